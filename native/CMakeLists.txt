@@ -1,0 +1,16 @@
+cmake_minimum_required(VERSION 3.18)
+project(groundmap_native LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+if(NOT CMAKE_BUILD_TYPE)
+  set(CMAKE_BUILD_TYPE Release)
+endif()
+
+find_package(Python REQUIRED COMPONENTS Interpreter Development.Module)
+find_package(pybind11 CONFIG REQUIRED)
+
+pybind11_add_module(_native MODULE src/binding.cpp src/voxel.cpp)
+target_include_directories(_native PRIVATE src)
+target_compile_options(_native PRIVATE -O3 -Wall -Wextra)
+install(TARGETS _native DESTINATION groundmap)

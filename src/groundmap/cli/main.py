@@ -1,0 +1,95 @@
+"""``groundmap`` entry point.
+
+Each command lives in its own module ``groundmap.cli.<name>`` exposing ``register(app)``; heavy imports happen
+inside the command functions, after parsing, so ``groundmap --help`` stays fast. Library errors
+(:class:`GroundmapError`) become one line on stderr and exit code 1; never a traceback.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+
+import typer
+
+from groundmap import __version__
+from groundmap.errors import GroundmapError
+
+# Command modules, in the order they appear in --help.
+COMMANDS: tuple[str, ...] = (
+    "info",
+)
+
+EXIT_DATA_ERROR = 1
+EXIT_INTERRUPTED = 130
+
+app = typer.Typer(
+    name="groundmap",
+    help="Multi-sensor ground maps beyond the visible spectrum: stereo, thermal, VIS-NIR and vibration layers,\n"
+    "per-patch ground features and change detection, from a ground vehicle's recording.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+def _version_callback(value: bool) -> None:
+    if value:
+        from groundmap import native
+
+        core = f"native core ABI {native.abi_version()}" if native.available() else "native core NOT built"
+        typer.echo(f"groundmap {__version__} ({core}, Python {sys.version.split()[0]})")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_version_callback, is_eager=True,
+                                 help="Print the version (and whether the native core loads) and exit."),
+) -> None:
+    """groundmap command line."""
+
+
+for _name in COMMANDS:
+    importlib.import_module(f"groundmap.cli.{_name}").register(app)
+
+
+def fail(message: str) -> None:
+    """Print one error line and leave with the data-error exit code (for CLI modules)."""
+    typer.secho(f"groundmap: error: {message}", fg=typer.colors.RED, err=True)
+    raise typer.Exit(EXIT_DATA_ERROR)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the exit code (GroundmapError -> one line and 1; Ctrl-C -> 130)."""
+    try:
+        app(args=argv, standalone_mode=False)
+    except GroundmapError as err:
+        typer.secho(f"groundmap: error: {err}", fg=typer.colors.RED, err=True)
+        return EXIT_DATA_ERROR
+    except KeyboardInterrupt:
+        typer.secho("groundmap: interrupted", err=True)
+        return EXIT_INTERRUPTED
+    except typer.Exit as ex:
+        return int(ex.exit_code)
+    except typer.Abort:
+        typer.secho("groundmap: aborted", err=True)
+        return EXIT_INTERRUPTED
+    except Exception as err:  # click usage errors and the like
+        import click
+
+        if isinstance(err, click.ClickException):
+            err.show()
+            return int(err.exit_code)
+        if os.environ.get("GROUNDMAP_DEBUG"):
+            raise
+        typer.secho(f"groundmap: internal error: {type(err).__name__}: {err} "
+                    "(set GROUNDMAP_DEBUG=1 for the traceback and please report it)", fg=typer.colors.RED, err=True)
+        return 3
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""groundmap.fusion"""

@@ -1,0 +1,554 @@
+"""The recording folder (ASL/EuRoC layout): reader and writer for every stream.
+
+Layout (docs/recording-format.md)::
+
+    REC/                      (or REC/mav0/, as EuRoC ships it)
+      rig.yaml                optional; without it only stamp-level tools work
+      cam0/ data.csv data/*.png sensor.yaml      left colour (or gray) images
+      cam1/ ...                                  right images, same stamps as cam0 (within a tolerance)
+      thermal0/ data.csv data/*.png              16-bit PNG radiometric counts
+      visnir0/ data.csv cube.hdr cube.bil        ENVI BIL cube, one line per row of data.csv
+      imu0/ data.csv                             gyro, accel (incl. gravity) [, quaternion wxyz]
+      odom0/ data.csv                            external odometry: position + quaternion wxyz
+      truth/                                     simulated runs only
+
+Stamps in the files are each sensor's own clock; messages carry ``t_ns`` on the common clock
+(sensor stamp + ``rig.clock_offsets_ns[sensor]``).
+"""
+
+from __future__ import annotations
+
+import heapq
+import os
+import shutil
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Any, BinaryIO
+
+import numpy as np
+import numpy.typing as npt
+import yaml
+
+from groundmap.errors import RecordingError, StampError
+from groundmap.geometry import FloatArray, Trajectory, pose_from_transform, transform_from_pose
+from groundmap.rig import Rig, Sensor
+from groundmap.types import (
+    ImageRef,
+    ImuSample,
+    ImuSeries,
+    Message,
+    PoseSample,
+    StereoPair,
+    ThermalFrame,
+    VisNirLine,
+)
+
+STREAM_FOLDERS: dict[str, str] = {
+    "left": "cam0",
+    "right": "cam1",
+    "thermal": "thermal0",
+    "visnir": "visnir0",
+    "imu": "imu0",
+    "odometry": "odom0",
+}
+IMAGE_HEADER = "#timestamp [ns],filename"
+VISNIR_HEADER = "#timestamp [ns],line"
+IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
+              "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]")
+IMU_QUAT_HEADER = ",q_ES_w [],q_ES_x [],q_ES_y [],q_ES_z []"
+ODOM_HEADER = "#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z []"
+VISNIR_REFLECTANCE_SCALE = 10000.0
+DEFAULT_STEREO_TOLERANCE_NS = 5_000_000
+
+
+class StampIssueKind(str, Enum):
+    NON_MONOTONIC = "non-monotonic"  # a stamp earlier than the one before it: an error
+    DUPLICATE = "duplicate"  # the same stamp twice: an error
+    GAP = "gap"  # a step much longer than the stream's period: a warning (dropped data)
+    UNPAIRED = "unpaired"  # a stereo image without its partner: a warning
+
+
+@dataclass(frozen=True)
+class StampIssue:
+    stream: str
+    kind: StampIssueKind
+    index: int
+    detail: str
+
+    @property
+    def is_error(self) -> bool:
+        return self.kind in (StampIssueKind.NON_MONOTONIC, StampIssueKind.DUPLICATE)
+
+    def __str__(self) -> str:
+        return f"{self.stream}: {self.kind.value} at row {self.index}: {self.detail}"
+
+
+def stamp_issues(stream: str, t_ns: npt.NDArray[np.int64], gap_factor: float = 2.5) -> list[StampIssue]:
+    """Non-monotonic and duplicated stamps (errors) and gaps longer than ``gap_factor`` periods (warnings)."""
+    issues: list[StampIssue] = []
+    if t_ns.size < 2:
+        return issues
+    dt = np.diff(t_ns)
+    for i in np.flatnonzero(dt < 0)[:20]:
+        issues.append(StampIssue(stream, StampIssueKind.NON_MONOTONIC, int(i + 1),
+                                 f"{t_ns[i + 1]} ns comes after {t_ns[i]} ns"))
+    for i in np.flatnonzero(dt == 0)[:20]:
+        issues.append(StampIssue(stream, StampIssueKind.DUPLICATE, int(i + 1), f"stamp {t_ns[i]} ns repeated"))
+    pos = dt[dt > 0]
+    if pos.size:
+        period = float(np.median(pos))
+        for i in np.flatnonzero(dt > gap_factor * period)[:20]:
+            issues.append(StampIssue(stream, StampIssueKind.GAP, int(i + 1),
+                                     f"{dt[i] * 1e-9:.3f} s step ({dt[i] / period:.1f} periods) after {t_ns[i]} ns"))
+    return issues
+
+
+@dataclass(frozen=True)
+class StreamIndex:
+    """What a stream's data.csv lists: sensor stamps and, for images, the file of each row."""
+
+    name: str
+    folder: Path
+    t_ns: npt.NDArray[np.int64]
+    files: tuple[Path, ...] = ()
+
+    @property
+    def csv(self) -> Path:
+        return self.folder / "data.csv"
+
+
+@dataclass
+class StreamSummary:
+    name: str
+    sensor: str
+    count: int
+    start_ns: int | None
+    end_ns: int | None
+    rate_hz: float | None
+    nominal_rate_hz: float | None
+    issues: list[StampIssue] = field(default_factory=list)
+
+    @property
+    def duration_s(self) -> float:
+        if self.start_ns is None or self.end_ns is None:
+            return 0.0
+        return (self.end_ns - self.start_ns) * 1e-9
+
+
+def _read_csv(path: Path, min_cols: int) -> tuple[npt.NDArray[np.int64], list[list[str]]]:
+    """Read a EuRoC-style CSV: '#' header, comma separated, first column int64 ns. Returns stamps and the rest."""
+    if not path.is_file():
+        raise RecordingError("data.csv is missing", path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as err:
+        raise RecordingError(f"cannot read ({err})", path) from err
+    stamps: list[int] = []
+    rows: list[list[str]] = []
+    for lineno, line in enumerate(lines, start=1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        cells = [c.strip() for c in s.split(",")]
+        if len(cells) < min_cols:
+            raise RecordingError(f"line {lineno}: expected at least {min_cols} comma-separated values, "
+                                 f"got {len(cells)}", path)
+        try:
+            stamps.append(int(cells[0]))
+        except ValueError as err:
+            raise RecordingError(f"line {lineno}: timestamp {cells[0]!r} is not an integer number of ns", path) from err
+        rows.append(cells[1:])
+    return np.asarray(stamps, dtype=np.int64), rows
+
+
+def _floats(rows: list[list[str]], ncols: int, path: Path) -> FloatArray:
+    try:
+        arr = np.asarray([r[:ncols] for r in rows], dtype=np.float64).reshape(len(rows), ncols)
+    except ValueError as err:
+        raise RecordingError(f"malformed numeric values ({err})", path) from err
+    if not np.all(np.isfinite(arr)):
+        row = int(np.flatnonzero(~np.all(np.isfinite(arr), axis=1))[0])
+        raise RecordingError(f"data row {row + 1}: non-finite value", path)
+    return arr
+
+
+def find_root(path: Path) -> Path:
+    """The folder holding the stream folders: ``path`` itself or its ``mav0`` (EuRoC)."""
+    path = Path(path)
+    if not path.exists():
+        raise RecordingError("recording does not exist", path)
+    if not path.is_dir():
+        raise RecordingError("is not a recording folder (bags are read by the bag source)", path)
+    if (path / "mav0").is_dir() and not (path / "cam0").is_dir():
+        return path / "mav0"
+    return path
+
+
+class FolderRecording:
+    """A recording folder opened for reading. Index files are read at open; images load lazily."""
+
+    def __init__(self, path: str | Path, rig: Rig | None = None, *, strict: bool = True,
+                 stereo_tolerance_ns: int = DEFAULT_STEREO_TOLERANCE_NS) -> None:
+        self.path = Path(path)
+        self.root = find_root(self.path)
+        rig_file = next((p for p in (self.path / "rig.yaml", self.root / "rig.yaml") if p.is_file()), None)
+        self.rig: Rig | None = rig if rig is not None else (Rig.load(rig_file) if rig_file else None)
+        self.stereo_tolerance_ns = int(stereo_tolerance_ns)
+        self.streams: dict[str, StreamIndex] = {}
+        self._imu_rows: tuple[npt.NDArray[np.int64], FloatArray, bool] | None = None
+        for name, folder in STREAM_FOLDERS.items():
+            if (self.root / folder / "data.csv").is_file():
+                self.streams[name] = self._index(name, self.root / folder)
+            elif (self.root / folder).is_dir() and name != "right":
+                raise RecordingError("stream folder has no data.csv", self.root / folder)
+        if "right" in STREAM_FOLDERS and (self.root / "cam1").is_dir() and "right" not in self.streams:
+            raise RecordingError("stream folder has no data.csv", self.root / "cam1")
+        if not self.streams:
+            raise RecordingError("no sensor streams found (expected folders like cam0/, cam1/, imu0/ with a "
+                                 "data.csv; see docs/recording-format.md)", self.path)
+        if "right" in self.streams and "left" not in self.streams:
+            raise RecordingError("cam1 (right) without cam0 (left)", self.root)
+        self.issues: list[StampIssue] = []
+        for s in self.streams.values():
+            self.issues += stamp_issues(s.name, s.t_ns)
+        self._pairs = self._pair_stereo()
+        if strict:
+            errors = [i for i in self.issues if i.is_error]
+            if errors:
+                e = errors[0]
+                more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+                raise StampError(f"{e.kind.value} stamp at row {e.index}: {e.detail}{more}",
+                                 self.streams[e.stream].csv)
+
+    # ------------------------------------------------------------------ indexing
+    def _index(self, name: str, folder: Path) -> StreamIndex:
+        csv = folder / "data.csv"
+        if name in ("left", "right", "thermal"):
+            t, rows = _read_csv(csv, 2)
+            files = tuple(folder / "data" / r[0] for r in rows)
+            return StreamIndex(name, folder, t, files)
+        if name == "visnir":
+            t, _ = _read_csv(csv, 1)
+            return StreamIndex(name, folder, t)
+        if name == "imu":
+            t, rows = _read_csv(csv, 7)
+            has_q = bool(rows) and all(len(r) >= 10 for r in rows)
+            vals = _floats(rows, 10 if has_q else 6, csv)
+            self._imu_rows = (t, vals, has_q)
+            return StreamIndex(name, folder, t)
+        t, rows = _read_csv(csv, 8)
+        self._odom_rows = _floats(rows, 7, csv)
+        return StreamIndex(name, folder, t)
+
+    def _offset(self, sensor: Sensor) -> int:
+        return self.rig.clock_offset_ns(sensor) if self.rig is not None else 0
+
+    def _pair_stereo(self) -> list[tuple[int, int]]:
+        """(left row, right row) pairs: nearest right stamp within the tolerance; the rest are reported."""
+        if "left" not in self.streams or "right" not in self.streams:
+            return []
+        tl, tr = self.streams["left"].t_ns, self.streams["right"].t_ns
+        if tr.size == 0:
+            return []
+        order = np.argsort(tr, kind="stable")
+        trs = tr[order]
+        j = np.clip(np.searchsorted(trs, tl), 1, max(trs.size - 1, 1))
+        cand = np.stack([j - 1, np.minimum(j, trs.size - 1)], axis=1)
+        err = np.abs(trs[cand] - tl[:, None])
+        best = cand[np.arange(tl.size), np.argmin(err, axis=1)]
+        ok = np.abs(trs[best] - tl) <= self.stereo_tolerance_ns
+        for i in np.flatnonzero(~ok)[:20]:
+            self.issues.append(StampIssue("left", StampIssueKind.UNPAIRED, int(i + 1),
+                                          f"no right image within {self.stereo_tolerance_ns * 1e-6:.1f} ms of "
+                                          f"{tl[i]} ns"))
+        return [(int(i), int(order[best[i]])) for i in np.flatnonzero(ok)]
+
+    # ------------------------------------------------------------------ streams
+    @property
+    def sensors(self) -> set[Sensor]:
+        out = set()
+        if self._pairs:
+            out.add(Sensor.STEREO)
+        for name, sensor in (("thermal", Sensor.THERMAL), ("visnir", Sensor.VISNIR), ("imu", Sensor.IMU),
+                             ("odometry", Sensor.ODOMETRY)):
+            if name in self.streams and self.streams[name].t_ns.size:
+                out.add(sensor)
+        return out
+
+    def stereo_pairs(self) -> Iterator[StereoPair]:
+        left, right = self.streams.get("left"), self.streams.get("right")
+        if left is None or right is None:
+            return
+        off = self._offset(Sensor.STEREO)
+        for k, (i, j) in enumerate(self._pairs):
+            yield StereoPair(int(left.t_ns[i]) + off, ImageRef(left.files[i]), ImageRef(right.files[j]), k)
+
+    def thermal_frames(self) -> Iterator[ThermalFrame]:
+        s = self.streams.get("thermal")
+        if s is None:
+            return
+        off = self._offset(Sensor.THERMAL)
+        for i, (t, f) in enumerate(zip(s.t_ns, s.files, strict=True)):
+            yield ThermalFrame(int(t) + off, ImageRef(f), i)
+
+    def visnir_cube(self) -> tuple[npt.NDArray[Any], float, FloatArray]:
+        """The VIS-NIR cube as a (lines, pixels, bands) memory map, its reflectance scale and wavelengths (nm)."""
+        s = self.streams["visnir"]
+        return read_visnir_cube(s.folder, expected_lines=int(s.t_ns.size))
+
+    def visnir_lines(self) -> Iterator[VisNirLine]:
+        s = self.streams.get("visnir")
+        if s is None:
+            return
+        cube, scale, _ = self.visnir_cube()
+        off = self._offset(Sensor.VISNIR)
+        for i, t in enumerate(s.t_ns):
+            yield VisNirLine(int(t) + off, (np.asarray(cube[i], dtype=np.float32) / np.float32(scale)), i)
+
+    def visnir_wavelengths_nm(self) -> FloatArray | None:
+        if "visnir" not in self.streams:
+            return None
+        return self.visnir_cube()[2]
+
+    def imu(self) -> ImuSeries | None:
+        if self._imu_rows is None:
+            return None
+        t, vals, has_q = self._imu_rows
+        q = vals[:, 6:10] if has_q else None
+        return ImuSeries(t + self._offset(Sensor.IMU), vals[:, 0:3], vals[:, 3:6], q)
+
+    def odometry(self) -> Trajectory | None:
+        s = self.streams.get("odometry")
+        if s is None or s.t_ns.size == 0:
+            return None
+        rows = self._odom_rows
+        t = s.t_ns + self._offset(Sensor.ODOMETRY)
+        order = np.argsort(t, kind="stable")
+        try:
+            return Trajectory(t[order], transform_from_pose(rows[order, 0:3], rows[order, 3:7]))
+        except Exception as err:
+            raise RecordingError(f"external odometry is unusable ({err})", s.csv) from err
+
+    def messages(self, sensors: Iterable[Sensor] | None = None) -> Iterator[Message]:
+        """All messages of the chosen sensors, merged in common-clock order (stable on equal stamps)."""
+        want = set(Sensor) if sensors is None else {Sensor(s) for s in sensors}
+        its: list[Iterator[Message]] = []
+        if Sensor.STEREO in want:
+            its.append(self.stereo_pairs())
+        if Sensor.THERMAL in want:
+            its.append(self.thermal_frames())
+        if Sensor.VISNIR in want:
+            its.append(self.visnir_lines())
+        if Sensor.IMU in want and (imu := self.imu()) is not None:
+            its.append(iter(imu.samples()))
+        if Sensor.ODOMETRY in want and (odo := self.odometry()) is not None:
+            its.append(PoseSample(int(t), T, i) for i, (t, T) in enumerate(zip(odo.t_ns, odo.world_from_body,
+                                                                                 strict=True)))
+        return heapq.merge(*its, key=lambda m: m.t_ns)
+
+    def summary(self) -> list[StreamSummary]:
+        out = []
+        for name, s in self.streams.items():
+            t = s.t_ns
+            rate = None
+            if t.size > 1 and t[-1] > t[0]:
+                rate = (t.size - 1) / ((t[-1] - t[0]) * 1e-9)
+            out.append(StreamSummary(name, s.folder.name, int(t.size), int(t[0]) if t.size else None,
+                                     int(t[-1]) if t.size else None, rate, _nominal_rate(s.folder),
+                                     [i for i in self.issues if i.stream == name]))
+        return out
+
+
+def _nominal_rate(folder: Path) -> float | None:
+    f = folder / "sensor.yaml"
+    if not f.is_file():
+        return None
+    try:
+        d = yaml.safe_load(f.read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError):
+        return None
+    rate = d.get("rate_hz") if isinstance(d, dict) else None
+    return float(rate) if isinstance(rate, int | float) else None
+
+
+def read_visnir_cube(folder: Path, expected_lines: int | None = None) -> tuple[npt.NDArray[Any], float, FloatArray]:
+    """Open ``folder/cube.hdr`` (ENVI, BIL) as a (lines, pixels, bands) memmap; returns it, scale, wavelengths_nm."""
+    from spectral.io import envi
+
+    hdr = folder / "cube.hdr"
+    if not hdr.is_file():
+        raise RecordingError("ENVI header cube.hdr is missing", folder)
+    try:
+        img = envi.open(str(hdr))
+        meta = img.metadata
+        expected = int(meta["lines"]) * int(meta["samples"]) * int(meta["bands"]) * np.dtype(img.dtype).itemsize
+        data_file = Path(img.filename)
+        size = data_file.stat().st_size - int(meta.get("header offset", 0))
+        if size < expected:
+            raise RecordingError(f"ENVI data is truncated: {size} bytes, header promises {expected}", data_file)
+        cube = img.open_memmap(interleave="bip")
+    except RecordingError:
+        raise
+    except Exception as err:  # spectral raises its own exception types and plain ones
+        raise RecordingError(f"cannot open ENVI cube ({type(err).__name__}: {err})", hdr) from err
+    if "wavelength" not in meta:
+        raise RecordingError("ENVI header has no 'wavelength' list; VIS-NIR bands need wavelengths in nm", hdr)
+    wl = np.asarray([float(w) for w in meta["wavelength"]], dtype=np.float64)
+    units = str(meta.get("wavelength units", "nm")).lower()
+    if units.startswith(("micro", "um", "µm")):
+        wl = wl * 1000.0
+    if "reflectance scale factor" in meta:
+        scale = float(meta["reflectance scale factor"])
+    elif np.issubdtype(cube.dtype, np.floating):
+        scale = 1.0
+    else:
+        raise RecordingError("integer VIS-NIR cube without 'reflectance scale factor': convert raw counts to "
+                             "reflectance (white/dark reference) or add the scale factor to the header", hdr)
+    if expected_lines is not None and cube.shape[0] != expected_lines:
+        raise RecordingError(f"ENVI cube has {cube.shape[0]} lines but data.csv lists {expected_lines}", hdr)
+    return cube, scale, wl
+
+
+# ---------------------------------------------------------------------- writer
+class FolderWriter:
+    """Write a recording folder. Data goes to ``OUT.partial`` and is renamed to ``OUT`` on :meth:`close`, so an
+    interrupted write never leaves a folder that looks complete. Stamps given are each sensor's own clock."""
+
+    def __init__(self, path: str | Path, rig: Rig | None = None, *, overwrite: bool = False,
+                 nominal_rates_hz: dict[str, float] | None = None) -> None:
+        self.path = Path(path)
+        if self.path.exists() and not overwrite:
+            raise RecordingError("output already exists (choose another path or pass overwrite)", self.path)
+        self.tmp = self.path.with_name(self.path.name + f".partial-{os.getpid()}")
+        if self.tmp.exists():
+            shutil.rmtree(self.tmp)
+        self.tmp.mkdir(parents=True)
+        self.rig = rig
+        self.rates = dict(nominal_rates_hz or {})
+        self._rows: dict[str, list[str]] = {k: [] for k in STREAM_FOLDERS}
+        self._visnir_fh: BinaryIO | None = None
+        self._visnir_shape: tuple[int, int] | None = None
+        self._visnir_wl: FloatArray | None = None
+        self._imu_has_q: bool | None = None
+        self._closed = False
+
+    @property
+    def truth_dir(self) -> Path:
+        d = self.tmp / "truth"
+        d.mkdir(exist_ok=True)
+        return d
+
+    def _image(self, stream: str, t_ns: int, image: npt.NDArray[Any]) -> None:
+        from groundmap.io.images import write_image
+
+        folder = self.tmp / STREAM_FOLDERS[stream] / "data"
+        folder.mkdir(parents=True, exist_ok=True)
+        name = f"{int(t_ns)}.png"
+        write_image(folder / name, image)
+        self._rows[stream].append(f"{int(t_ns)},{name}")
+
+    def add_stereo(self, t_ns: int, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8],
+                   t_right_ns: int | None = None) -> None:
+        self._image("left", t_ns, left)
+        self._image("right", t_ns if t_right_ns is None else t_right_ns, right)
+
+    def add_thermal(self, t_ns: int, counts: npt.NDArray[np.uint16]) -> None:
+        if counts.dtype != np.uint16:
+            raise RecordingError(f"thermal frames are uint16 counts, got {counts.dtype}", self.path)
+        self._image("thermal", t_ns, counts)
+
+    def add_visnir(self, t_ns: int, reflectance: npt.ArrayLike, wavelengths_nm: npt.ArrayLike) -> None:
+        """One scan line: (n_pixels, n_bands) reflectance fraction; stored as uint16 x 10000 (ENVI BIL)."""
+        r = np.asarray(reflectance, dtype=np.float64)
+        if self._visnir_fh is None:
+            folder = self.tmp / STREAM_FOLDERS["visnir"]
+            folder.mkdir(parents=True, exist_ok=True)
+            self._visnir_fh = open(folder / "cube.bil", "wb")  # noqa: SIM115 - closed in close()
+            self._visnir_shape = (r.shape[0], r.shape[1])
+            self._visnir_wl = np.asarray(wavelengths_nm, dtype=np.float64)
+        if r.shape != self._visnir_shape:
+            raise RecordingError(f"VIS-NIR line shape {r.shape} differs from the first line's {self._visnir_shape}",
+                                 self.path)
+        dn = np.clip(np.rint(r * VISNIR_REFLECTANCE_SCALE), 0, 65535).astype("<u2")
+        # BIL: for each line, band after band, each band a row of samples.
+        self._visnir_fh.write(np.ascontiguousarray(dn.T).tobytes())
+        self._rows["visnir"].append(f"{int(t_ns)},{len(self._rows['visnir'])}")
+
+    def add_imu(self, t_ns: int, gyro_radps: npt.ArrayLike, accel_mps2: npt.ArrayLike,
+                quat_wxyz: npt.ArrayLike | None = None) -> None:
+        has_q = quat_wxyz is not None
+        if self._imu_has_q is None:
+            self._imu_has_q = has_q
+        elif self._imu_has_q != has_q:
+            raise RecordingError("IMU samples must all have a quaternion or none", self.path)
+        vals = [*np.asarray(gyro_radps, float).reshape(3), *np.asarray(accel_mps2, float).reshape(3)]
+        if has_q:
+            vals += list(np.asarray(quat_wxyz, float).reshape(4))
+        self._rows["imu"].append(f"{int(t_ns)}," + ",".join(f"{v:.9g}" for v in vals))
+
+    def add_imu_series(self, imu: ImuSeries) -> None:
+        for s in imu.samples():
+            self.add_imu(s.t_ns, s.gyro_radps, s.accel_mps2, s.quat_wxyz)
+
+    def add_odometry(self, t_ns: int, world_from_vehicle: FloatArray) -> None:
+        p, q = pose_from_transform(np.asarray(world_from_vehicle, dtype=np.float64))
+        vals = [*p, *q]
+        self._rows["odometry"].append(f"{int(t_ns)}," + ",".join(f"{v:.9g}" for v in vals))
+
+    def close(self) -> Path:
+        """Write the indexes, rig and headers, then move the folder into place. Returns the final path."""
+        if self._closed:
+            return self.path
+        from groundmap.io.atomic import atomic_write_text
+
+        headers = {"left": IMAGE_HEADER, "right": IMAGE_HEADER, "thermal": IMAGE_HEADER, "visnir": VISNIR_HEADER,
+                   "imu": IMU_HEADER + (IMU_QUAT_HEADER if self._imu_has_q else ""), "odometry": ODOM_HEADER}
+        kinds = {"left": "camera", "right": "camera", "thermal": "thermal", "visnir": "visnir", "imu": "imu",
+                 "odometry": "odometry"}
+        for stream, rows in self._rows.items():
+            if not rows:
+                continue
+            folder = self.tmp / STREAM_FOLDERS[stream]
+            folder.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(folder / "data.csv", headers[stream] + "\n" + "\n".join(rows) + "\n")
+            meta: dict[str, Any] = {"sensor_type": kinds[stream], "comment": f"groundmap {stream} stream"}
+            if stream in self.rates:
+                meta["rate_hz"] = float(self.rates[stream])
+            atomic_write_text(folder / "sensor.yaml", yaml.safe_dump(meta, sort_keys=False))
+        if self._visnir_fh is not None:
+            from spectral.io import envi
+
+            self._visnir_fh.close()
+            assert self._visnir_shape is not None and self._visnir_wl is not None
+            envi.write_envi_header(str(self.tmp / "visnir0" / "cube.hdr"), {
+                "description": "groundmap VIS-NIR line-scan cube, one line per row of data.csv",
+                "samples": self._visnir_shape[0], "lines": len(self._rows["visnir"]),
+                "bands": self._visnir_shape[1], "header offset": 0, "file type": "ENVI Standard",
+                "data type": 12, "interleave": "bil", "byte order": 0,
+                "wavelength units": "nm", "wavelength": [f"{w:.3f}" for w in self._visnir_wl],
+                "reflectance scale factor": VISNIR_REFLECTANCE_SCALE,
+            })
+        if self.rig is not None:
+            self.rig.save(self.tmp / "rig.yaml")
+        if self.path.exists():
+            shutil.rmtree(self.path)
+        os.replace(self.tmp, self.path)
+        self._closed = True
+        return self.path
+
+    def abort(self) -> None:
+        if self._visnir_fh is not None:
+            self._visnir_fh.close()
+        shutil.rmtree(self.tmp, ignore_errors=True)
+        self._closed = True
+
+    def __enter__(self) -> FolderWriter:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()

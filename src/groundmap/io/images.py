@@ -1,0 +1,51 @@
+"""Image files: decode with OpenCV, RGB order outside OpenCV, clear errors for missing or corrupt files."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import RecordingError
+from groundmap.io.atomic import atomic_path
+
+
+def read_image(path: Path) -> npt.NDArray[Any]:
+    """Colour -> RGB uint8 (H, W, 3); gray -> uint8 (H, W); 16-bit -> uint16 (H, W). Raises RecordingError."""
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError("image file is missing", path)
+    data = np.fromfile(path, dtype=np.uint8)
+    if data.size == 0:
+        raise RecordingError("image file is empty", path)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise RecordingError("image file is corrupt or not an image OpenCV can decode", path)
+    if img.ndim == 3:
+        if img.shape[2] == 4:
+            img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+        elif img.shape[2] == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    # libpng decodes a truncated file partially and only warns: check the stream ended properly.
+    if path.suffix.lower() == ".png" and not data[-12:].tobytes().endswith(b"IEND\xaeB`\x82"):
+        raise RecordingError("PNG file is truncated (no IEND chunk)", path)
+    if path.suffix.lower() in (".jpg", ".jpeg") and not data[-2:].tobytes() == b"\xff\xd9":
+        raise RecordingError("JPEG file is truncated (no end-of-image marker)", path)
+    return img
+
+
+def write_image(path: Path, image: npt.NDArray[Any], png_compression: int = 1) -> None:
+    """Write RGB uint8 / gray uint8 / uint16 images (PNG keeps 16 bits); atomically."""
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    ext = Path(path).suffix.lower()
+    params = [cv2.IMWRITE_PNG_COMPRESSION, png_compression] if ext == ".png" else []
+    ok, buf = cv2.imencode(ext, img, params)
+    if not ok:
+        raise RecordingError(f"cannot encode image of shape {img.shape} dtype {img.dtype} as {ext}", path)
+    with atomic_path(Path(path)) as tmp:
+        buf.tofile(tmp)

@@ -1,0 +1,50 @@
+"""Typed wrappers over the private compiled core ``groundmap._native``."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError, NativeUnavailableError
+
+try:
+    from groundmap import _native
+except ImportError as err:  # pragma: no cover - only when the package was not built
+    _native = None
+    _IMPORT_ERROR: ImportError | None = err
+else:
+    _IMPORT_ERROR = None
+
+
+def available() -> bool:
+    return _native is not None
+
+
+def abi_version() -> int:
+    if _native is None:
+        raise NativeUnavailableError(f"groundmap's compiled core is not available ({_IMPORT_ERROR}); reinstall groundmap")
+    return int(_native.abi_version)
+
+
+def voxel_average(
+    xyz: npt.ArrayLike, attrs: npt.ArrayLike | None, voxel_m: float
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+    """Mean position and attributes of the points in each cubic voxel of edge ``voxel_m`` (metres).
+
+    xyz: (N, 3) positions; attrs: (N, K) per-point attributes (NaN = missing, left out of that mean).
+    Returns (M, 3) float64 means, (M, K) float32 means and (M,) int64 counts, voxels in order of first point.
+    """
+    if _native is None:
+        raise NativeUnavailableError(f"groundmap's compiled core is not available ({_IMPORT_ERROR}); reinstall groundmap")
+    p = np.asarray(xyz, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(f"voxel_average: xyz must have shape (N, 3), got {p.shape}")
+    a = np.zeros((p.shape[0], 0), np.float32) if attrs is None else np.asarray(attrs, dtype=np.float32)
+    if a.ndim == 1:
+        a = a[:, None]
+    if a.shape[0] != p.shape[0]:
+        raise InputError(f"voxel_average: attrs has {a.shape[0]} rows, xyz has {p.shape[0]}")
+    if not voxel_m > 0:
+        raise InputError(f"voxel_average: voxel_m must be > 0, got {voxel_m}")
+    out_xyz, out_attrs, count = _native.voxel_average(p, a, float(voxel_m))
+    return out_xyz, out_attrs, count

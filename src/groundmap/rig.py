@@ -1,0 +1,558 @@
+"""The sensor rig: camera models, extrinsics, the VIS-NIR scan-line model, the IMU mount, clock offsets.
+
+One YAML file (``rig.yaml``, schema in docs/rig.md) is loaded into frozen records and validated:
+wrong shapes, non-orthonormal rotations and missing fields raise :class:`RigError` naming the field.
+Kalibr camchains and OpenCV stereo calibration files import into the same model.
+
+Frames: camera optical (x right, y down, z forward); vehicle (x forward, y left, z up, REP-103).
+Clock offsets: ``t_common_ns = t_sensor_ns + clock_offsets_ns[sensor]``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import yaml
+
+from groundmap.errors import InputError, RigError
+from groundmap.geometry import FloatArray, check_array, check_transform, invert
+
+RIG_SCHEMA_VERSION = 1
+
+
+class CameraModelName(str, Enum):
+    """Projection + distortion model; names follow Kalibr (camera_model-distortion_model)."""
+
+    PINHOLE_RADTAN = "pinhole-radtan"  # OpenCV's k1 k2 p1 p2 [k3 [k4 k5 k6]]
+    PINHOLE_EQUI = "pinhole-equi"  # OpenCV fisheye / Kalibr equidistant k1 k2 k3 k4
+
+
+class Sensor(str, Enum):
+    """The streams a recording can hold; also the keys of ``Rig.clock_offsets_ns``."""
+
+    STEREO = "stereo"
+    THERMAL = "thermal"
+    VISNIR = "visnir"
+    IMU = "imu"
+    ODOMETRY = "odometry"
+
+
+def _matrix(value: Any, shape: tuple[int, ...], where: str) -> FloatArray:
+    try:
+        arr = check_array(value, shape, where)
+    except InputError as err:
+        raise RigError(str(err)) from err
+    if not np.all(np.isfinite(arr)):
+        raise RigError(f"{where}: contains non-finite values")
+    return arr
+
+
+def _transform(value: Any, where: str) -> FloatArray:
+    T = _matrix(value, (4, 4), where)
+    try:
+        return check_transform(T, where)
+    except InputError as err:
+        raise RigError(str(err)) from err
+
+
+@dataclass(frozen=True, eq=False)
+class CameraModel:
+    """Intrinsics of one camera: image size in px, K (3x3), distortion coefficients (OpenCV order)."""
+
+    width_px: int
+    height_px: int
+    K: FloatArray
+    dist: FloatArray
+    model: CameraModelName = CameraModelName.PINHOLE_RADTAN
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        where = f"camera '{self.name}'" if self.name else "camera"
+        if int(self.width_px) <= 0 or int(self.height_px) <= 0:
+            raise RigError(f"{where}: image size must be positive, got {self.width_px}x{self.height_px}")
+        K = _matrix(self.K, (3, 3), f"{where} K")
+        if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
+            raise RigError(f"{where} K: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+        dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
+        allowed = {CameraModelName.PINHOLE_RADTAN: (0, 4, 5, 8), CameraModelName.PINHOLE_EQUI: (4,)}
+        model = CameraModelName(self.model)
+        if dist.size not in allowed[model]:
+            raise RigError(f"{where}: {model.value} takes {allowed[model]} distortion coefficients, got {dist.size}")
+        object.__setattr__(self, "width_px", int(self.width_px))
+        object.__setattr__(self, "height_px", int(self.height_px))
+        object.__setattr__(self, "K", K)
+        object.__setattr__(self, "dist", dist)
+        object.__setattr__(self, "model", model)
+
+    @property
+    def size_px(self) -> tuple[int, int]:
+        """(width, height), the order OpenCV wants."""
+        return (self.width_px, self.height_px)
+
+    @property
+    def fx_px(self) -> float:
+        return float(self.K[0, 0])
+
+    @property
+    def fy_px(self) -> float:
+        return float(self.K[1, 1])
+
+    @property
+    def cx_px(self) -> float:
+        return float(self.K[0, 2])
+
+    @property
+    def cy_px(self) -> float:
+        return float(self.K[1, 2])
+
+    def project(self, p_cam: npt.ArrayLike) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+        """Project (N, 3) points in this camera's optical frame to (N, 2) pixels with distortion.
+
+        Returns the pixels and a mask of points in front of the camera and inside the image.
+        """
+        import cv2
+
+        p = np.asarray(p_cam, dtype=np.float64).reshape(-1, 3)
+        front = p[:, 2] > 1e-6
+        uv = np.full((p.shape[0], 2), np.nan)
+        if np.any(front):
+            pf = p[front].reshape(-1, 1, 3)
+            zero = np.zeros(3)
+            if self.model is CameraModelName.PINHOLE_EQUI:
+                # cv2.fisheye wants points already divided? No: it takes 3-D object points.
+                img, _ = cv2.fisheye.projectPoints(pf, zero, zero, self.K, self.dist)
+            else:
+                img, _ = cv2.projectPoints(pf, zero, zero, self.K, self.dist)
+            uv[front] = img.reshape(-1, 2)
+        inside = front & (uv[:, 0] >= -0.5) & (uv[:, 0] < self.width_px - 0.5)
+        inside &= (uv[:, 1] >= -0.5) & (uv[:, 1] < self.height_px - 0.5)
+        return uv, inside
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "model": self.model.value,
+            "width_px": self.width_px,
+            "height_px": self.height_px,
+            "K": self.K.tolist(),
+            "dist": self.dist.tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str) -> CameraModel:
+        d = _section(d, where)
+        _require(d, ("width_px", "height_px", "K"), where)
+        try:
+            model = CameraModelName(d.get("model", CameraModelName.PINHOLE_RADTAN.value))
+        except ValueError as err:
+            names = ", ".join(m.value for m in CameraModelName)
+            raise RigError(f"{where}.model: unknown camera model {d.get('model')!r} (known: {names})") from err
+        return cls(
+            width_px=d["width_px"],
+            height_px=d["height_px"],
+            K=d["K"],
+            dist=np.asarray(d.get("dist", []), dtype=np.float64),
+            model=model,
+            name=str(d.get("name", "")),
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class StereoRig:
+    """The stereo pair: two cameras and ``right_from_left`` (the left camera is the reference)."""
+
+    left: CameraModel
+    right: CameraModel
+    right_from_left: FloatArray
+
+    def __post_init__(self) -> None:
+        T = _transform(self.right_from_left, "stereo.right_from_left")
+        object.__setattr__(self, "right_from_left", T)
+        if self.left.size_px != self.right.size_px:
+            raise RigError(f"stereo: left and right image sizes differ ({self.left.size_px} vs {self.right.size_px})")
+        if self.baseline_m < 1e-4:
+            raise RigError(f"stereo.right_from_left: baseline {self.baseline_m:.2e} m is too small to triangulate")
+
+    @property
+    def baseline_m(self) -> float:
+        return float(np.linalg.norm(self.right_from_left[:3, 3]))
+
+
+class RadiometricModelName(str, Enum):
+    LINEAR = "linear"  # t_degc = gain_degc_per_count * counts + offset_degc
+
+
+@dataclass(frozen=True)
+class RadiometricModel:
+    """16-bit thermal counts -> degrees C.
+
+    The default is the Optris/Micro-Epsilon TIM160 convention (the paper's camera): t = (counts - 1000) / 10.
+    """
+
+    gain_degc_per_count: float = 0.1
+    offset_degc: float = -100.0
+    model: RadiometricModelName = RadiometricModelName.LINEAR
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.gain_degc_per_count) or self.gain_degc_per_count == 0:
+            raise RigError("thermal.radiometric.gain_degc_per_count must be finite and non-zero")
+        if not np.isfinite(self.offset_degc):
+            raise RigError("thermal.radiometric.offset_degc must be finite")
+        object.__setattr__(self, "model", RadiometricModelName(self.model))
+
+    def counts_to_degc(self, counts: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        c = np.asarray(counts, dtype=np.float32)
+        return (c * np.float32(self.gain_degc_per_count) + np.float32(self.offset_degc)).astype(np.float32)
+
+    def degc_to_counts(self, t_degc: npt.ArrayLike) -> npt.NDArray[np.uint16]:
+        c = (np.asarray(t_degc, dtype=np.float64) - self.offset_degc) / self.gain_degc_per_count
+        return np.clip(np.rint(c), 0, 65535).astype(np.uint16)
+
+
+@dataclass(frozen=True, eq=False)
+class ThermalCamera:
+    camera: CameraModel
+    thermal_from_left: FloatArray
+    radiometric: RadiometricModel = field(default_factory=RadiometricModel)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "thermal_from_left", _transform(self.thermal_from_left, "thermal.thermal_from_left"))
+
+
+@dataclass(frozen=True, eq=False)
+class VisNirScanner:
+    """A VIS-NIR line-scan camera registered to the left camera by its scan line.
+
+    Spatial pixel ``p`` (0 .. n_pixels-1) images the scene point seen at left-image (raw, distorted) pixel
+    ``(u(p), v(p))``, with ``u`` and ``v`` polynomials in ``p`` (coefficients low order first). This is the
+    paper's lamp-sweep calibration; it is exact when the scan plane contains the left camera's optical centre
+    and a good approximation when the two are a few cm apart and the ground is metres away.
+    """
+
+    n_pixels: int
+    wavelengths_nm: FloatArray
+    u_coeffs: FloatArray
+    v_coeffs: FloatArray
+
+    def __post_init__(self) -> None:
+        if int(self.n_pixels) < 1:
+            raise RigError(f"visnir.n_pixels must be >= 1, got {self.n_pixels}")
+        wl = np.asarray(self.wavelengths_nm, dtype=np.float64).reshape(-1)
+        if wl.size < 1 or not np.all(np.isfinite(wl)) or np.any(np.diff(wl) <= 0):
+            raise RigError("visnir.wavelengths_nm must be a non-empty, strictly increasing list of wavelengths in nm")
+        for name in ("u_coeffs", "v_coeffs"):
+            c = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1)
+            if c.size < 1 or not np.all(np.isfinite(c)):
+                raise RigError(f"visnir.scan_line_in_left.{name} must be a non-empty list of finite numbers")
+            object.__setattr__(self, name, c)
+        object.__setattr__(self, "n_pixels", int(self.n_pixels))
+        object.__setattr__(self, "wavelengths_nm", wl)
+
+    def line_in_left_px(self, pixel: npt.ArrayLike | None = None) -> FloatArray:
+        """(P, 2) left-image (u, v) of the given spatial pixels (all pixels when None)."""
+        p = np.arange(self.n_pixels, dtype=np.float64) if pixel is None else np.asarray(pixel, dtype=np.float64)
+        return np.stack([np.polynomial.polynomial.polyval(p, self.u_coeffs),
+                         np.polynomial.polynomial.polyval(p, self.v_coeffs)], axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class ImuMount:
+    vehicle_from_imu: FloatArray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "vehicle_from_imu", _transform(self.vehicle_from_imu, "imu.vehicle_from_imu"))
+
+
+@dataclass(frozen=True, eq=False)
+class Rig:
+    """Everything needed to put every sensor's data in the vehicle frame and on one clock.
+
+    Every sensor section is optional: a layer whose sensor is absent is skipped, never faked.
+    """
+
+    vehicle_from_left: FloatArray = field(default_factory=lambda: np.eye(4))
+    stereo: StereoRig | None = None
+    thermal: ThermalCamera | None = None
+    visnir: VisNirScanner | None = None
+    imu: ImuMount | None = None
+    clock_offsets_ns: dict[str, int] = field(default_factory=dict)
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "vehicle_from_left", _transform(self.vehicle_from_left, "vehicle_from_left"))
+        offsets: dict[str, int] = {}
+        for key, value in dict(self.clock_offsets_ns).items():
+            try:
+                sensor = Sensor(key)
+            except ValueError as err:
+                known = ", ".join(s.value for s in Sensor)
+                raise RigError(f"clock_offsets_ns: unknown sensor {key!r} (known: {known})") from err
+            if isinstance(value, bool) or not isinstance(value, int | np.integer):
+                raise RigError(f"clock_offsets_ns.{key}: must be an integer number of nanoseconds, got {value!r}")
+            offsets[sensor.value] = int(value)
+        object.__setattr__(self, "clock_offsets_ns", offsets)
+
+    def clock_offset_ns(self, sensor: Sensor | str) -> int:
+        return self.clock_offsets_ns.get(Sensor(sensor).value, 0)
+
+    @property
+    def left_from_vehicle(self) -> FloatArray:
+        return invert(self.vehicle_from_left)
+
+    def replace(self, **changes: Any) -> Rig:
+        return dataclasses.replace(self, **changes)
+
+    # ---------------------------------------------------------------- YAML
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"groundmap_rig": RIG_SCHEMA_VERSION, "name": self.name,
+                             "vehicle_from_left": self.vehicle_from_left.tolist()}
+        if self.stereo is not None:
+            d["stereo"] = {"left": self.stereo.left.to_dict(), "right": self.stereo.right.to_dict(),
+                           "right_from_left": self.stereo.right_from_left.tolist()}
+        if self.thermal is not None:
+            r = self.thermal.radiometric
+            d["thermal"] = {"camera": self.thermal.camera.to_dict(),
+                            "thermal_from_left": self.thermal.thermal_from_left.tolist(),
+                            "radiometric": {"model": r.model.value, "gain_degc_per_count": r.gain_degc_per_count,
+                                            "offset_degc": r.offset_degc}}
+        if self.visnir is not None:
+            d["visnir"] = {"n_pixels": self.visnir.n_pixels, "wavelengths_nm": self.visnir.wavelengths_nm.tolist(),
+                           "scan_line_in_left": {"u_coeffs": self.visnir.u_coeffs.tolist(),
+                                                 "v_coeffs": self.visnir.v_coeffs.tolist()}}
+        if self.imu is not None:
+            d["imu"] = {"vehicle_from_imu": self.imu.vehicle_from_imu.tolist()}
+        d["clock_offsets_ns"] = dict(self.clock_offsets_ns)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: Any, source: str = "rig") -> Rig:
+        d = _section(d, source)
+        version = d.get("groundmap_rig")
+        if version is None:
+            raise RigError(f"{source}: not a groundmap rig (no 'groundmap_rig' version key); "
+                           "import Kalibr or OpenCV files with Rig.from_kalibr / Rig.from_opencv")
+        if version != RIG_SCHEMA_VERSION:
+            raise RigError(f"{source}: rig schema version {version!r} is not supported (expected {RIG_SCHEMA_VERSION})")
+        known = {"groundmap_rig", "name", "vehicle_from_left", "stereo", "thermal", "visnir", "imu",
+                 "clock_offsets_ns"}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise RigError(f"{source}: unknown top-level keys {unknown} (known: {sorted(known)})")
+        stereo = thermal = visnir = imu = None
+        if d.get("stereo") is not None:
+            s = _section(d["stereo"], "stereo")
+            _require(s, ("left", "right", "right_from_left"), "stereo")
+            stereo = StereoRig(CameraModel.from_dict(s["left"], "stereo.left"),
+                               CameraModel.from_dict(s["right"], "stereo.right"), s["right_from_left"])
+        if d.get("thermal") is not None:
+            t = _section(d["thermal"], "thermal")
+            _require(t, ("camera", "thermal_from_left"), "thermal")
+            r = _section(t.get("radiometric", {}), "thermal.radiometric")
+            try:
+                radiometric = RadiometricModel(
+                    gain_degc_per_count=float(r.get("gain_degc_per_count", 0.1)),
+                    offset_degc=float(r.get("offset_degc", -100.0)),
+                    model=RadiometricModelName(r.get("model", "linear")),
+                )
+            except ValueError as err:
+                raise RigError(f"thermal.radiometric: {err}") from err
+            thermal = ThermalCamera(CameraModel.from_dict(t["camera"], "thermal.camera"), t["thermal_from_left"],
+                                    radiometric)
+        if d.get("visnir") is not None:
+            v = _section(d["visnir"], "visnir")
+            _require(v, ("n_pixels", "wavelengths_nm", "scan_line_in_left"), "visnir")
+            line = _section(v["scan_line_in_left"], "visnir.scan_line_in_left")
+            _require(line, ("u_coeffs", "v_coeffs"), "visnir.scan_line_in_left")
+            visnir = VisNirScanner(v["n_pixels"], _wavelengths(v["wavelengths_nm"]), line["u_coeffs"],
+                                   line["v_coeffs"])
+        if d.get("imu") is not None:
+            i = _section(d["imu"], "imu")
+            _require(i, ("vehicle_from_imu",), "imu")
+            imu = ImuMount(i["vehicle_from_imu"])
+        return cls(vehicle_from_left=d.get("vehicle_from_left", np.eye(4).tolist()), stereo=stereo,
+                   thermal=thermal, visnir=visnir, imu=imu, clock_offsets_ns=d.get("clock_offsets_ns") or {},
+                   name=str(d.get("name", "") or ""))
+
+    def save(self, path: str | Path) -> None:
+        """Write the rig as YAML (atomically: a temporary file, then a rename)."""
+        from groundmap.io.atomic import atomic_write_text
+
+        atomic_write_text(Path(path), "# groundmap rig, schema: docs/rig.md\n" +
+                          yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None, width=120))
+
+    @classmethod
+    def load(cls, path: str | Path) -> Rig:
+        """Load ``rig.yaml``; Kalibr camchains and OpenCV calibration files are recognised and imported."""
+        path = Path(path)
+        text = _read_text(path)
+        if "%YAML:1.0" in text.splitlines()[0:1] or path.suffix == ".xml":
+            return cls.from_opencv(path)
+        try:
+            data = yaml.safe_load(text)
+        except yaml.YAMLError as err:
+            raise RigError(f"{path}: not valid YAML ({_yaml_where(err)})") from err
+        if isinstance(data, dict) and "cam0" in data and "groundmap_rig" not in data:
+            return cls.from_kalibr(path)
+        try:
+            return cls.from_dict(data, str(path))
+        except RigError as err:
+            msg = str(err)
+            raise RigError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from err
+
+    # ---------------------------------------------------------------- imports
+    @classmethod
+    def from_kalibr(cls, path: str | Path, vehicle_from_left: FloatArray | None = None) -> Rig:
+        """Import a Kalibr camchain (``camchain.yaml`` or ``camchain-imucam.yaml``).
+
+        cam0 -> left, cam1 -> right, cam2 (optional) -> thermal. ``T_cn_cnm1`` chains each camera to the previous
+        one; ``T_cam_imu`` of cam0 gives the IMU mount; ``timeshift_cam_imu`` (s, t_imu = t_cam + shift) gives
+        the IMU clock offset relative to the cameras.
+        """
+        path = Path(path)
+        try:
+            data = yaml.safe_load(_read_text(path))
+        except yaml.YAMLError as err:
+            raise RigError(f"{path}: not valid YAML ({_yaml_where(err)})") from err
+        if not isinstance(data, dict) or "cam0" not in data or "cam1" not in data:
+            raise RigError(f"{path}: not a Kalibr stereo camchain (needs cam0 and cam1)")
+        try:
+            cams = [_kalibr_camera(data[f"cam{i}"], f"cam{i}") for i in range(3) if f"cam{i}" in data]
+            right_from_left = _transform(_section(data["cam1"], "cam1").get("T_cn_cnm1"), "cam1.T_cn_cnm1")
+            stereo = StereoRig(cams[0], cams[1], right_from_left)
+            thermal = None
+            if len(cams) > 2:
+                thermal_from_right = _transform(data["cam2"].get("T_cn_cnm1"), "cam2.T_cn_cnm1")
+                thermal = ThermalCamera(cams[2], thermal_from_right @ right_from_left)
+            vfl = np.eye(4) if vehicle_from_left is None else vehicle_from_left
+            imu = None
+            offsets: dict[str, int] = {}
+            cam0 = data["cam0"]
+            if "T_cam_imu" in cam0:
+                left_from_imu = _transform(cam0["T_cam_imu"], "cam0.T_cam_imu")
+                imu = ImuMount(vfl @ left_from_imu)
+                # Kalibr: t_imu = t_cam + timeshift. With the cameras as the common clock, IMU stamps map back.
+                shift_s = float(cam0.get("timeshift_cam_imu", 0.0))
+                offsets["imu"] = -round(shift_s * 1e9)
+            return cls(vehicle_from_left=vfl, stereo=stereo, thermal=thermal, imu=imu, clock_offsets_ns=offsets,
+                       name=path.stem)
+        except RigError as err:
+            raise RigError(f"{path}: {err}") from err
+
+    @classmethod
+    def from_opencv(cls, path: str | Path, image_size_px: tuple[int, int] | None = None,
+                    vehicle_from_left: FloatArray | None = None) -> Rig:
+        """Import an OpenCV stereo calibration (FileStorage YAML/XML with M1 D1 M2 D2 R T).
+
+        ``stereo_calib.cpp`` writes intrinsics and extrinsics to two files; give either and the other is
+        looked for beside it (``intrinsics.yml`` / ``extrinsics.yml``). The image size is read from
+        ``image_width``/``image_height`` or ``imageSize`` when present, else it must be passed.
+        """
+        import cv2
+
+        path = Path(path)
+        _read_text(path)  # existence and readability, with our message
+        nodes: dict[str, Any] = {}
+        candidates = [path] + [path.with_name(n) for n in ("intrinsics.yml", "extrinsics.yml") if path.name != n]
+        for p in candidates:
+            if not p.is_file():
+                continue
+            fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+            if not fs.isOpened():
+                raise RigError(f"{p}: OpenCV could not parse this calibration file")
+            try:
+                for key in ("M1", "D1", "M2", "D2", "R", "T", "imageSize", "image_width", "image_height"):
+                    node = fs.getNode(key)
+                    if key not in nodes and not node.empty():
+                        nodes[key] = node.mat() if node.isMap() or node.isSeq() or key in "M1D1M2D2RT" else node.real()
+            finally:
+                fs.release()
+        missing = [k for k in ("M1", "D1", "M2", "D2", "R", "T") if nodes.get(k) is None]
+        if missing:
+            raise RigError(f"{path}: OpenCV stereo calibration lacks {missing} (looked in "
+                           f"{[str(p) for p in candidates if p.is_file()]})")
+        if image_size_px is None:
+            if "imageSize" in nodes and nodes["imageSize"] is not None:
+                w, h = (int(v) for v in np.asarray(nodes["imageSize"]).reshape(-1)[:2])
+            elif "image_width" in nodes and "image_height" in nodes:
+                w, h = int(nodes["image_width"]), int(nodes["image_height"])
+            else:
+                raise RigError(f"{path}: no image size in the file; pass image_size_px=(width, height)")
+        else:
+            w, h = image_size_px
+        try:
+            left = CameraModel(w, h, nodes["M1"], np.asarray(nodes["D1"]).reshape(-1), name="left")
+            right = CameraModel(w, h, nodes["M2"], np.asarray(nodes["D2"]).reshape(-1), name="right")
+            R = np.asarray(nodes["R"], dtype=np.float64)
+            if R.size == 3:
+                R = cv2.Rodrigues(R.reshape(3))[0]
+            right_from_left = np.eye(4)
+            right_from_left[:3, :3] = R
+            right_from_left[:3, 3] = np.asarray(nodes["T"], dtype=np.float64).reshape(3)
+            stereo = StereoRig(left, right, right_from_left)
+        except RigError as err:
+            raise RigError(f"{path}: {err}") from err
+        return cls(vehicle_from_left=np.eye(4) if vehicle_from_left is None else vehicle_from_left, stereo=stereo,
+                   name=path.stem)
+
+
+def _kalibr_camera(d: Any, where: str) -> CameraModel:
+    d = _section(d, where)
+    _require(d, ("intrinsics", "resolution"), where)
+    proj = str(d.get("camera_model", "pinhole"))
+    distm = str(d.get("distortion_model", "radtan"))
+    if proj != "pinhole" or distm not in ("radtan", "equidistant", "none"):
+        raise RigError(f"{where}: Kalibr model {proj}-{distm} is not supported (pinhole with radtan, equidistant)")
+    fu, fv, pu, pv = (float(x) for x in d["intrinsics"])
+    w, h = (int(x) for x in d["resolution"])
+    coeffs = [float(x) for x in d.get("distortion_coeffs", [])]
+    model = CameraModelName.PINHOLE_EQUI if distm == "equidistant" else CameraModelName.PINHOLE_RADTAN
+    if distm == "none":
+        coeffs = []
+    K = [[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]]
+    return CameraModel(w, h, K, np.asarray(coeffs), model, name=str(d.get("rostopic", where)))
+
+
+def _wavelengths(value: Any) -> FloatArray:
+    """A list of nm, or {start_nm, step_nm, count} for a regular grid."""
+    if isinstance(value, dict):
+        _require(value, ("start_nm", "step_nm", "count"), "visnir.wavelengths_nm")
+        return float(value["start_nm"]) + float(value["step_nm"]) * np.arange(int(value["count"]))
+    try:
+        return np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as err:
+        raise RigError(f"visnir.wavelengths_nm: not a list of numbers ({err})") from err
+
+
+def _section(value: Any, where: str) -> dict[str, Any]:
+    if not isinstance(value, dict):
+        raise RigError(f"{where}: expected a mapping, got {type(value).__name__}")
+    return value
+
+
+def _require(d: dict[str, Any], keys: tuple[str, ...], where: str) -> None:
+    missing = [k for k in keys if k not in d or d[k] is None]
+    if missing:
+        raise RigError(f"{where}: missing required field(s) {missing}")
+
+
+def _read_text(path: Path) -> str:
+    if not path.exists():
+        raise RigError(f"{path}: rig file does not exist")
+    if not path.is_file():
+        raise RigError(f"{path}: is not a file")
+    try:
+        return path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise RigError(f"{path}: cannot read ({err})") from err
+
+
+def _yaml_where(err: yaml.YAMLError) -> str:
+    mark = getattr(err, "problem_mark", None)
+    problem = getattr(err, "problem", None) or "syntax error"
+    return f"line {mark.line + 1}: {problem}" if mark is not None else str(problem)

@@ -1,0 +1,122 @@
+"""Core records and the messages a source yields (frozen dataclasses; bulk data stays numpy).
+
+Every message carries ``t_ns``: int64 nanoseconds on the common clock (sensor stamp + the rig's clock offset
+for that sensor). Images load lazily: a message read from disk holds an :class:`ImageRef` and decodes the
+file only when asked.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import RecordingError
+from groundmap.rig import Sensor
+
+UInt8Image = npt.NDArray[np.uint8]
+UInt16Image = npt.NDArray[np.uint16]
+FloatArray = npt.NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class ImageRef:
+    """An image in memory or on disk. ``load()`` returns RGB uint8 (H, W, 3), gray uint8 (H, W) or uint16 (H, W)."""
+
+    path: Path | None = None
+    array: npt.NDArray[Any] | None = None
+    loader: Callable[[], npt.NDArray[Any]] | None = field(default=None, repr=False)
+
+    def load(self) -> npt.NDArray[Any]:
+        if self.array is not None:
+            return self.array
+        if self.loader is not None:
+            return self.loader()
+        if self.path is None:
+            raise RecordingError("image reference has neither data nor a path")
+        from groundmap.io.images import read_image
+
+        return read_image(self.path)
+
+    @classmethod
+    def of(cls, array: npt.NDArray[Any]) -> ImageRef:
+        return cls(array=array)
+
+
+@dataclass(frozen=True, eq=False)
+class StereoPair:
+    """Left and right images taken together (stamp of the left image). Images are raw, not rectified."""
+
+    t_ns: int
+    left: ImageRef
+    right: ImageRef
+    index: int = -1
+    sensor: Sensor = Sensor.STEREO
+
+
+@dataclass(frozen=True, eq=False)
+class ThermalFrame:
+    """A thermal image of 16-bit radiometric counts (convert with ``rig.thermal.radiometric``)."""
+
+    t_ns: int
+    counts: ImageRef
+    index: int = -1
+    sensor: Sensor = Sensor.THERMAL
+
+
+@dataclass(frozen=True, eq=False)
+class VisNirLine:
+    """One line of the VIS-NIR scanner: ``reflectance`` (n_pixels, n_bands) float32, fraction 0..1."""
+
+    t_ns: int
+    reflectance: npt.NDArray[np.float32]
+    index: int = -1
+    sensor: Sensor = Sensor.VISNIR
+
+
+@dataclass(frozen=True, eq=False)
+class ImuSample:
+    """One IMU reading in the IMU frame: angular rate (rad/s), specific force incl. gravity (m/s^2),
+    and the orientation ``earth_from_imu`` as a wxyz quaternion when the IMU provides one."""
+
+    t_ns: int
+    gyro_radps: FloatArray
+    accel_mps2: FloatArray
+    quat_wxyz: FloatArray | None = None
+    index: int = -1
+    sensor: Sensor = Sensor.IMU
+
+
+@dataclass(frozen=True, eq=False)
+class PoseSample:
+    """External odometry: ``world_from_vehicle`` at ``t_ns`` (e.g. wheel odometry, GNSS/INS)."""
+
+    t_ns: int
+    world_from_vehicle: FloatArray
+    index: int = -1
+    sensor: Sensor = Sensor.ODOMETRY
+
+
+Message = StereoPair | ThermalFrame | VisNirLine | ImuSample | PoseSample
+
+
+@dataclass(frozen=True, eq=False)
+class ImuSeries:
+    """A whole IMU stream as arrays: t_ns (N,), gyro_radps (N, 3), accel_mps2 (N, 3), quat_wxyz (N, 4) or None."""
+
+    t_ns: npt.NDArray[np.int64]
+    gyro_radps: FloatArray
+    accel_mps2: FloatArray
+    quat_wxyz: FloatArray | None = None
+
+    def __len__(self) -> int:
+        return int(self.t_ns.size)
+
+    def samples(self) -> list[ImuSample]:
+        q = self.quat_wxyz
+        return [ImuSample(int(self.t_ns[i]), self.gyro_radps[i], self.accel_mps2[i], None if q is None else q[i], i)
+                for i in range(len(self))]
