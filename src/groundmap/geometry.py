@@ -32,7 +32,7 @@ def check_array(
     ``None`` in ``shape`` matches any length on that axis.
     """
     try:
-        arr = np.ascontiguousarray(value, dtype=dtype)
+        arr: npt.NDArray[Any] = np.ascontiguousarray(value, dtype=dtype)
     except (TypeError, ValueError) as err:
         raise InputError(f"{name}: cannot be read as {np.dtype(dtype).name} array ({err})") from err
     if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape, strict=False)):
@@ -41,9 +41,9 @@ def check_array(
     return arr
 
 
-def check_rotation(R: Any, name: str = "rotation", tol: float = ORTHONORMAL_TOL) -> FloatArray:
+def check_rotation(value: Any, name: str = "rotation", tol: float = ORTHONORMAL_TOL) -> FloatArray:
     """Validate a 3x3 rotation matrix: orthonormal with determinant +1."""
-    R = check_array(R, (3, 3), name)
+    R: FloatArray = np.asarray(check_array(value, (3, 3), name), dtype=np.float64)
     if not np.all(np.isfinite(R)):
         raise InputError(f"{name}: contains non-finite values")
     err = float(np.abs(R @ R.T - np.eye(3)).max())
@@ -54,9 +54,9 @@ def check_rotation(R: Any, name: str = "rotation", tol: float = ORTHONORMAL_TOL)
     return R
 
 
-def check_transform(T: Any, name: str = "transform", tol: float = ORTHONORMAL_TOL) -> FloatArray:
+def check_transform(value: Any, name: str = "transform", tol: float = ORTHONORMAL_TOL) -> FloatArray:
     """Validate a 4x4 rigid transform and return it as float64."""
-    T = check_array(T, (4, 4), name)
+    T: FloatArray = np.asarray(check_array(value, (4, 4), name), dtype=np.float64)
     check_rotation(T[:3, :3], f"{name} rotation", tol)
     if not np.all(np.isfinite(T[:3, 3])):
         raise InputError(f"{name}: translation contains non-finite values")

@@ -8,12 +8,15 @@ import numpy.typing as npt
 from groundmap.errors import InputError, NativeUnavailableError
 
 try:
-    from groundmap import _native
+    from groundmap import _native  # type: ignore[attr-defined]
 except ImportError as err:  # pragma: no cover - only when the package was not built
     _native = None
     _IMPORT_ERROR: ImportError | None = err
 else:
     _IMPORT_ERROR = None
+
+
+_UNAVAILABLE = "groundmap's compiled core is not available ({}); reinstall groundmap"
 
 
 def available() -> bool:
@@ -22,7 +25,7 @@ def available() -> bool:
 
 def abi_version() -> int:
     if _native is None:
-        raise NativeUnavailableError(f"groundmap's compiled core is not available ({_IMPORT_ERROR}); reinstall groundmap")
+        raise NativeUnavailableError(_UNAVAILABLE.format(_IMPORT_ERROR))
     return int(_native.abi_version)
 
 
@@ -35,7 +38,7 @@ def voxel_average(
     Returns (M, 3) float64 means, (M, K) float32 means and (M,) int64 counts, voxels in order of first point.
     """
     if _native is None:
-        raise NativeUnavailableError(f"groundmap's compiled core is not available ({_IMPORT_ERROR}); reinstall groundmap")
+        raise NativeUnavailableError(_UNAVAILABLE.format(_IMPORT_ERROR))
     p = np.asarray(xyz, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"voxel_average: xyz must have shape (N, 3), got {p.shape}")

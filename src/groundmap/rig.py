@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -26,14 +26,14 @@ from groundmap.geometry import FloatArray, check_array, check_transform, invert
 RIG_SCHEMA_VERSION = 1
 
 
-class CameraModelName(str, Enum):
+class CameraModelName(StrEnum):
     """Projection + distortion model; names follow Kalibr (camera_model-distortion_model)."""
 
     PINHOLE_RADTAN = "pinhole-radtan"  # OpenCV's k1 k2 p1 p2 [k3 [k4 k5 k6]]
     PINHOLE_EQUI = "pinhole-equi"  # OpenCV fisheye / Kalibr equidistant k1 k2 k3 k4
 
 
-class Sensor(str, Enum):
+class Sensor(StrEnum):
     """The streams a recording can hold; also the keys of ``Rig.clock_offsets_ns``."""
 
     STEREO = "stereo"
@@ -184,7 +184,7 @@ class StereoRig:
         return float(np.linalg.norm(self.right_from_left[:3, 3]))
 
 
-class RadiometricModelName(str, Enum):
+class RadiometricModelName(StrEnum):
     LINEAR = "linear"  # t_degc = gain_degc_per_count * counts + offset_degc
 
 
@@ -488,9 +488,9 @@ class Rig:
         try:
             left = CameraModel(w, h, nodes["M1"], np.asarray(nodes["D1"]).reshape(-1), name="left")
             right = CameraModel(w, h, nodes["M2"], np.asarray(nodes["D2"]).reshape(-1), name="right")
-            R = np.asarray(nodes["R"], dtype=np.float64)
+            R: FloatArray = np.asarray(nodes["R"], dtype=np.float64)
             if R.size == 3:
-                R = cv2.Rodrigues(R.reshape(3))[0]
+                R = np.asarray(cv2.Rodrigues(R.reshape(3))[0], dtype=np.float64)
             right_from_left = np.eye(4)
             right_from_left[:3, :3] = R
             right_from_left[:3, 3] = np.asarray(nodes["T"], dtype=np.float64).reshape(3)
@@ -514,7 +514,7 @@ def _kalibr_camera(d: Any, where: str) -> CameraModel:
     model = CameraModelName.PINHOLE_EQUI if distm == "equidistant" else CameraModelName.PINHOLE_RADTAN
     if distm == "none":
         coeffs = []
-    K = [[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]]
+    K = np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]])
     return CameraModel(w, h, K, np.asarray(coeffs), model, name=str(d.get("rostopic", where)))
 
 
@@ -522,7 +522,7 @@ def _wavelengths(value: Any) -> FloatArray:
     """A list of nm, or {start_nm, step_nm, count} for a regular grid."""
     if isinstance(value, dict):
         _require(value, ("start_nm", "step_nm", "count"), "visnir.wavelengths_nm")
-        return float(value["start_nm"]) + float(value["step_nm"]) * np.arange(int(value["count"]))
+        return float(value["start_nm"]) + float(value["step_nm"]) * np.arange(int(value["count"]), dtype=np.float64)
     try:
         return np.asarray(value, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError) as err:

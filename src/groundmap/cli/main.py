@@ -65,7 +65,8 @@ def fail(message: str) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (GroundmapError -> one line and 1; Ctrl-C -> 130)."""
     try:
-        app(args=argv, standalone_mode=False)
+        # With standalone_mode=False click returns a command's Exit code instead of raising it.
+        rc = app(args=argv, standalone_mode=False)
     except GroundmapError as err:
         typer.secho(f"groundmap: error: {err}", fg=typer.colors.RED, err=True)
         return EXIT_DATA_ERROR
@@ -88,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         typer.secho(f"groundmap: internal error: {type(err).__name__}: {err} "
                     "(set GROUNDMAP_DEBUG=1 for the traceback and please report it)", fg=typer.colors.RED, err=True)
         return 3
-    return 0
+    return rc if isinstance(rc, int) else 0
 
 
 if __name__ == "__main__":

@@ -23,7 +23,7 @@ import os
 import shutil
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 from typing import Any, BinaryIO
 
@@ -36,7 +36,6 @@ from groundmap.geometry import FloatArray, Trajectory, pose_from_transform, tran
 from groundmap.rig import Rig, Sensor
 from groundmap.types import (
     ImageRef,
-    ImuSample,
     ImuSeries,
     Message,
     PoseSample,
@@ -63,7 +62,7 @@ VISNIR_REFLECTANCE_SCALE = 10000.0
 DEFAULT_STEREO_TOLERANCE_NS = 5_000_000
 
 
-class StampIssueKind(str, Enum):
+class StampIssueKind(StrEnum):
     NON_MONOTONIC = "non-monotonic"  # a stamp earlier than the one before it: an error
     DUPLICATE = "duplicate"  # the same stamp twice: an error
     GAP = "gap"  # a step much longer than the stream's period: a warning (dropped data)
@@ -465,7 +464,7 @@ class FolderWriter:
         if self._visnir_fh is None:
             folder = self.tmp / STREAM_FOLDERS["visnir"]
             folder.mkdir(parents=True, exist_ok=True)
-            self._visnir_fh = open(folder / "cube.bil", "wb")  # noqa: SIM115 - closed in close()
+            self._visnir_fh = (folder / "cube.bil").open("wb")
             self._visnir_shape = (r.shape[0], r.shape[1])
             self._visnir_wl = np.asarray(wavelengths_nm, dtype=np.float64)
         if r.shape != self._visnir_shape:
@@ -534,7 +533,7 @@ class FolderWriter:
             self.rig.save(self.tmp / "rig.yaml")
         if self.path.exists():
             shutil.rmtree(self.path)
-        os.replace(self.tmp, self.path)
+        self.tmp.replace(self.path)
         self._closed = True
         return self.path
 

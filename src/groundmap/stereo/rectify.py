@@ -4,6 +4,9 @@ Every later stage works in rectified geometry: the rectified left camera ``rect`
 ``K_rect`` (shared by both rectified images, zero-disparity principal points), rotation ``rect_from_left``
 from the raw left optical frame, and disparity ``d = x_left - x_right`` relates to depth as ``z = f B / d``.
 The simulator's truth disparity is defined in this same geometry.
+
+Already rectified pairs (Middlebury and the like) use :meth:`StereoRectification.identity`: no remap, and the
+right principal point may sit ``doffs_px`` to the right of the left one, so ``z = f B / (d + doffs)``.
 """
 
 from __future__ import annotations
@@ -32,10 +35,36 @@ class StereoRectification:
     Q: FloatArray  # (4, 4) OpenCV reprojection matrix
     maps_left: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]] = field(repr=False)
     maps_right: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]] = field(repr=False)
+    doffs_px: float = 0.0  # cx_right - cx_left of the rectified pair (0 for pairs rectified here)
+    is_identity: bool = False  # images are already rectified: rectify() returns them unchanged
 
     @property
     def focal_px(self) -> float:
         return float(self.K_rect[0, 0])
+
+    @classmethod
+    def identity(cls, size_px: tuple[int, int], focal_px: float, baseline_m: float, cx_px: float | None = None,
+                 cy_px: float | None = None, doffs_px: float = 0.0) -> StereoRectification:
+        """Geometry of an already rectified pair: square pixels of ``focal_px``, principal point (cx, cy) of the
+        left image (default: the image centre), the right one ``doffs_px`` further right; ``z = f B / (d + doffs)``.
+        """
+        w, h = (int(v) for v in size_px)
+        if w < 1 or h < 1:
+            raise InputError(f"rectified pair: image size must be positive, got {w}x{h}")
+        if not (np.isfinite(focal_px) and focal_px > 0):
+            raise InputError(f"rectified pair: focal_px must be > 0, got {focal_px}")
+        if not (np.isfinite(baseline_m) and baseline_m > 0):
+            raise InputError(f"rectified pair: baseline_m must be > 0 (right camera to the right), got {baseline_m}")
+        cx = (w - 1) / 2.0 if cx_px is None else float(cx_px)
+        cy = (h - 1) / 2.0 if cy_px is None else float(cy_px)
+        if not (np.isfinite(cx) and np.isfinite(cy) and np.isfinite(doffs_px)):
+            raise InputError("rectified pair: cx_px, cy_px and doffs_px must be finite numbers")
+        K = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
+        u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
+        Q = np.array([[1.0, 0, 0, -cx], [0, 1.0, 0, -cy], [0, 0, 0, focal_px],
+                      [0, 0, 1.0 / baseline_m, doffs_px / baseline_m]])
+        return cls((w, h), K, float(baseline_m), np.eye(4), np.eye(4), Q, (u, v), (u - np.float32(doffs_px), v),
+                   float(doffs_px), True)
 
     @classmethod
     def from_rig(cls, stereo: StereoRig, alpha: float = 0.0) -> StereoRectification:
@@ -64,8 +93,9 @@ class StereoRectification:
         rl[:3, :3] = R1
         rr = np.eye(4)
         rr[:3, :3] = R2
+        f32 = np.float32
         return cls(size, np.asarray(P1[:3, :3], dtype=np.float64), baseline, rl, rr, np.asarray(Q, np.float64),
-                   (m1[0], m1[1]), (m2[0], m2[1]))
+                   (np.asarray(m1[0], f32), np.asarray(m1[1], f32)), (np.asarray(m2[0], f32), np.asarray(m2[1], f32)))
 
     def rectify(self, left: npt.NDArray[Any], right: npt.NDArray[Any],
                 interpolation: int = cv2.INTER_LINEAR) -> tuple[npt.NDArray[Any], npt.NDArray[Any]]:
@@ -74,15 +104,27 @@ class StereoRectification:
         for name, img in (("left", left), ("right", right)):
             if img.shape[1] != w or img.shape[0] != h:
                 raise InputError(f"{name} image is {img.shape[1]}x{img.shape[0]}, the rig says {w}x{h}")
+        if self.is_identity:
+            return left, right
         return (cv2.remap(left, *self.maps_left, interpolation),
                 cv2.remap(right, *self.maps_right, interpolation))
 
     def disparity_from_depth(self, z_rect_m: npt.ArrayLike) -> npt.NDArray[np.float32]:
-        """Depth along the rectified optical axis (m) -> disparity (px): d = f B / z."""
+        """Depth along the rectified optical axis (m) -> disparity (px): d = f B / z - doffs."""
         z = np.asarray(z_rect_m, dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore"):
-            d = self.focal_px * self.baseline_m / z
+            d = self.focal_px * self.baseline_m / z - self.doffs_px
         return np.where(np.isfinite(d) & (z > 0), d, np.nan).astype(np.float32)
+
+    def depth_from_disparity(self, disparity_px: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """Disparity (px, NaN = invalid) -> depth along the rectified optical axis (m): z = f B / (d + doffs).
+
+        Disparities with ``d + doffs <= 0`` (at or beyond infinity) give NaN.
+        """
+        d = np.asarray(disparity_px, dtype=np.float64) + self.doffs_px
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = self.focal_px * self.baseline_m / d
+        return np.where(d > 0, z, np.nan)
 
     def rays_in_left(self) -> FloatArray:
         """(H, W, 3) unit-free ray directions of every rectified left pixel, in the raw left optical frame."""
