@@ -1,0 +1,139 @@
+"""Band math on VIS-NIR reflectance spectra: band averages, NDVI (the paper's Eq 3) and the false colour.
+
+Spectra are arrays whose last axis is the band axis, ``reflectance`` (..., B) as a fraction 0..1, with the
+band centres ``wavelengths_nm`` (B,) strictly increasing. Every function is vectorised over the leading axes,
+so one call handles a single spectrum (B,), a scan line (P, B) or a whole point set (M, B).
+
+NDVI (Milella et al. 2019, Eq 3): ``(NIR - RED) / (NIR + RED)`` with RED centred at 670 nm and NIR at 800 nm.
+Each of the two is the mean reflectance of the bands within ``width_nm / 2`` of the centre (the band nearest
+the centre when ``width_nm`` is 0). The false colour is the paper's: red, green and blue are the means of the
+first, second and last third of the bands.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError
+
+FloatArray = npt.NDArray[np.float64]
+Float32Array = npt.NDArray[np.float32]
+
+NDVI_RED_NM = 670.0
+NDVI_NIR_NM = 800.0
+
+
+def check_wavelengths(wavelengths_nm: npt.ArrayLike, name: str = "wavelengths_nm") -> FloatArray:
+    """Return the band centres as a (B,) float64 array, or raise InputError if not finite and increasing."""
+    wl = np.asarray(wavelengths_nm, dtype=np.float64).reshape(-1)
+    if wl.size < 1 or not np.all(np.isfinite(wl)) or np.any(np.diff(wl) <= 0):
+        raise InputError(f"{name}: expected a non-empty, finite, strictly increasing list of band centres in nm "
+                         f"(got {wl.size} values)")
+    return wl
+
+
+def _check_spectra(reflectance: npt.ArrayLike, n_bands: int) -> npt.NDArray[Any]:
+    r = np.asarray(reflectance)
+    if r.ndim < 1 or r.shape[-1] != n_bands:
+        raise InputError(f"reflectance: expected the last axis to hold the {n_bands} bands of wavelengths_nm, "
+                         f"got shape {r.shape}")
+    if not np.issubdtype(r.dtype, np.floating):
+        r = r.astype(np.float32)
+    return r
+
+
+def _half_step_nm(wl: FloatArray) -> float:
+    return 0.5 * float(np.median(np.diff(wl))) if wl.size > 1 else 0.5
+
+
+def check_covers(wavelengths_nm: npt.ArrayLike, centres_nm: npt.ArrayLike, what: str = "this index") -> FloatArray:
+    """Raise InputError unless every centre lies inside the bands' span (widened by half a band step).
+
+    The message gives the covered range, e.g. ``VIS-NIR bands cover 400.0-650.0 nm; NDVI needs 800 nm``.
+    Returns the validated wavelengths (B,) float64.
+    """
+    wl = check_wavelengths(wavelengths_nm)
+    half = _half_step_nm(wl)
+    lo, hi = wl[0] - half, wl[-1] + half
+    missing = sorted(float(c) for c in np.atleast_1d(np.asarray(centres_nm, dtype=np.float64)) if not lo <= c <= hi)
+    if missing:
+        need = ", ".join(f"{c:g} nm" for c in missing)
+        raise InputError(f"VIS-NIR bands cover {wl[0]:.1f}-{wl[-1]:.1f} nm; {what} needs {need} "
+                         "(use a scanner whose range includes it, or skip this layer)")
+    return wl
+
+
+def band_weights(wavelengths_nm: npt.ArrayLike, centre_nm: float, width_nm: float = 0.0) -> FloatArray:
+    """(B,) weights, summing to 1, that average the bands within ``width_nm / 2`` of ``centre_nm``.
+
+    With ``width_nm == 0`` (or a window narrower than the band spacing) the weight is 1 on the nearest band.
+    Raises InputError when the centre lies outside the bands' span or the width is negative.
+    """
+    if not (np.isfinite(width_nm) and width_nm >= 0):
+        raise InputError(f"width_nm: band averaging window must be >= 0 nm, got {width_nm}")
+    wl = check_covers(wavelengths_nm, [centre_nm], f"a band at {centre_nm:g} nm")
+    w = np.zeros(wl.size)
+    inside = np.abs(wl - centre_nm) <= 0.5 * width_nm + 1e-9
+    if width_nm > 0 and np.any(inside):
+        w[inside] = 1.0 / np.count_nonzero(inside)
+    else:
+        w[int(np.argmin(np.abs(wl - centre_nm)))] = 1.0
+    return w
+
+
+def band_mean(reflectance: npt.ArrayLike, wavelengths_nm: npt.ArrayLike, centre_nm: float,
+              width_nm: float = 0.0) -> Float32Array:
+    """Mean reflectance (...,) float32 of the bands around ``centre_nm`` (see :func:`band_weights`).
+
+    ``reflectance`` (..., B); NaN in a used band gives NaN.
+    """
+    w = band_weights(wavelengths_nm, centre_nm, width_nm)
+    r = _check_spectra(reflectance, w.size)
+    used = np.flatnonzero(w)
+    return (r[..., used].astype(np.float64) @ w[used]).astype(np.float32)
+
+
+def normalized_difference(reflectance: npt.ArrayLike, wavelengths_nm: npt.ArrayLike, a_nm: float, b_nm: float,
+                          width_nm: float = 0.0, what: str = "the index") -> Float32Array:
+    """``(R_a - R_b) / (R_a + R_b)`` per spectrum, (...,) float32; NaN where the sum is not positive.
+
+    ``reflectance`` (..., B) fraction; band values from :func:`band_mean` with the same ``width_nm``.
+    Raises InputError naming the covered range when a centre is outside the bands.
+    """
+    check_covers(wavelengths_nm, [a_nm, b_nm], what)
+    ra = band_mean(reflectance, wavelengths_nm, a_nm, width_nm).astype(np.float64)
+    rb = band_mean(reflectance, wavelengths_nm, b_nm, width_nm).astype(np.float64)
+    s = ra + rb
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(s > 0, (ra - rb) / s, np.nan)
+    return np.asarray(out, dtype=np.float32)
+
+
+def ndvi(reflectance: npt.ArrayLike, wavelengths_nm: npt.ArrayLike, width_nm: float = 0.0,
+         red_nm: float = NDVI_RED_NM, nir_nm: float = NDVI_NIR_NM) -> Float32Array:
+    """NDVI = (NIR - RED) / (NIR + RED) (paper Eq 3), (...,) float32 in [-1, 1], NaN where undefined.
+
+    ``reflectance`` (..., B) fraction 0..1; ``wavelengths_nm`` (B,) band centres; RED and NIR are the band
+    means within ``width_nm / 2`` of 670 nm and 800 nm (exactly the nearest band when ``width_nm`` is 0).
+    Raises InputError ("VIS-NIR bands cover A-B nm; NDVI needs 800 nm ...") when the bands miss a centre.
+    """
+    return normalized_difference(reflectance, wavelengths_nm, nir_nm, red_nm, width_nm, what="NDVI")
+
+
+def false_colour(reflectance: npt.ArrayLike, n_bands: int | None = None) -> Float32Array:
+    """The paper's false colour: (..., 3) float32 means of the first, second and last third of the bands.
+
+    ``reflectance`` (..., B) with B >= 3 (the thirds are ``np.array_split`` of the band axis, so they differ in
+    size by at most one band). The output keeps reflectance units (fraction); scale for display yourself.
+    ``n_bands`` optionally checks the band count.
+    """
+    r = np.asarray(reflectance)
+    if r.ndim < 1 or r.shape[-1] < 3 or (n_bands is not None and r.shape[-1] != n_bands):
+        raise InputError(f"reflectance: false colour needs (..., B) with B >= 3"
+                         f"{'' if n_bands is None else f' and B = {n_bands}'}, got shape {r.shape}")
+    parts = np.array_split(np.arange(r.shape[-1]), 3)
+    r64 = r.astype(np.float64, copy=False)
+    return np.stack([r64[..., p].mean(axis=-1) for p in parts], axis=-1).astype(np.float32)
