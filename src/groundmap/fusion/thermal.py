@@ -1,0 +1,224 @@
+"""Temperature for stereo points: project them into the thermal frame nearest in time (paper, "Integration of
+stereo and thermal data").
+
+For one stereo cloud (points in the raw left optical frame at the stereo stamp):
+
+1. the motion between the stereo stamp and the thermal stamp, from the trajectory
+   (:func:`left_motion_between`), moves the points to where the left camera sees them at the thermal stamp;
+2. ``rig.thermal.thermal_from_left`` puts them in the thermal optical frame;
+3. the full thermal camera model (intrinsics and distortion, :meth:`CameraModel.project`) gives pixels;
+4. a z-buffer keeps, per thermal pixel, only the points within a depth tolerance of the nearest one, so an
+   object in front hides the ground behind it while a surface does not hide its own points;
+5. the counts are sampled bilinearly and converted to degrees C with the rig's radiometric model.
+
+The frame association (:func:`associate_nearest`) and the motion helper are shared with the VIS-NIR stage.
+All functions are pure and vectorised: no loops over points or pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError
+from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_array, check_transform, invert
+from groundmap.rig import ThermalCamera
+
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+DEFAULT_THERMAL_TOLERANCE_NS = 40_000_000  # 40 ms: a 15 Hz thermal stream has a frame within 33 ms of any stamp
+DEFAULT_DEPTH_TOLERANCE_M = 0.05
+DEFAULT_DEPTH_TOLERANCE_REL = 0.05
+
+
+def associate_nearest(query_t_ns: npt.ArrayLike, reference_t_ns: npt.ArrayLike, tolerance_ns: int
+                      ) -> IntArray:
+    """Index into ``reference_t_ns`` of the stamp nearest each query stamp, -1 where none is within tolerance.
+
+    ``query_t_ns`` (M,) and ``reference_t_ns`` (R,) int64 ns on the common clock; the reference must be sorted
+    (non-decreasing). Ties go to the earlier reference stamp. Returns (M,) int64.
+    """
+    q = np.atleast_1d(np.asarray(query_t_ns))
+    ref = np.atleast_1d(np.asarray(reference_t_ns))
+    for name, arr in (("query_t_ns", q), ("reference_t_ns", ref)):
+        if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.integer):
+            raise InputError(f"{name}: expected a 1-D array of integer ns stamps, got {arr.dtype} {arr.shape}")
+    if tolerance_ns < 0:
+        raise InputError(f"tolerance_ns: must be >= 0, got {tolerance_ns}")
+    q = q.astype(np.int64)
+    ref = ref.astype(np.int64)
+    out = np.full(q.size, -1, dtype=np.int64)
+    if ref.size == 0 or q.size == 0:
+        return out
+    if np.any(np.diff(ref) < 0):
+        raise InputError("reference_t_ns: stamps must be sorted in time")
+    hi = np.clip(np.searchsorted(ref, q, side="left"), 0, ref.size - 1)
+    lo = np.clip(hi - 1, 0, ref.size - 1)
+    d_lo = np.abs(q - ref[lo])
+    d_hi = np.abs(ref[hi] - q)
+    best = np.where(d_lo <= d_hi, lo, hi)
+    ok = np.minimum(d_lo, d_hi) <= tolerance_ns
+    out[ok] = best[ok]
+    return out
+
+
+def left_motion_between(trajectory: Trajectory, vehicle_from_left: npt.ArrayLike, t_from_ns: npt.ArrayLike,
+                        t_to_ns: npt.ArrayLike, out_of_range: OutOfRange = OutOfRange.CLAMP) -> FloatArray:
+    """``left_at_to_from_left_at_from`` (M, 4, 4): the left camera's motion between two stamps.
+
+    ``trajectory`` holds ``world_from_vehicle``; ``vehicle_from_left`` (4, 4) is the rig's mount. A point seen
+    in the left optical frame at ``t_from_ns`` has coordinates ``T @ p`` in the left frame at ``t_to_ns``.
+    Stamps (M,) int64 ns (broadcast); poses are interpolated (SLERP + linear).
+    """
+    vfl = check_transform(vehicle_from_left, "vehicle_from_left")
+    t_from, t_to = np.broadcast_arrays(np.atleast_1d(np.asarray(t_from_ns)), np.atleast_1d(np.asarray(t_to_ns)))
+    w_from = trajectory.interpolate(t_from, out_of_range)
+    w_to = trajectory.interpolate(t_to, out_of_range)
+    return invert(vfl) @ invert(w_to) @ w_from @ vfl
+
+
+@dataclass(frozen=True, eq=False)
+class ThermalSample:
+    """Per-point result of :func:`sample_thermal` for N input points.
+
+    ``temperature_degc`` (N,) float32, NaN where the point is outside the thermal image, behind the camera or
+    hidden; ``uv_thermal_px`` (N,) x 2 float64 thermal pixels (NaN behind the camera); ``depth_thermal_m`` (N,)
+    float64 z in the thermal optical frame; ``in_image`` and ``visible`` (N,) bool masks.
+    """
+
+    temperature_degc: npt.NDArray[np.float32]
+    uv_thermal_px: FloatArray
+    depth_thermal_m: FloatArray
+    in_image: BoolArray
+    visible: BoolArray
+
+    @property
+    def coverage(self) -> float:
+        """Fraction of the input points that received a temperature."""
+        n = self.visible.size
+        return float(np.count_nonzero(self.visible)) / n if n else 0.0
+
+
+def zbuffer_visible(uv_px: npt.ArrayLike, depth_m: npt.ArrayLike, size_px: tuple[int, int],
+                    depth_tolerance_m: float = DEFAULT_DEPTH_TOLERANCE_M,
+                    depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL, splat_radius_px: int = 0
+                    ) -> BoolArray:
+    """Which points are not hidden by a nearer point: (N,) bool.
+
+    ``uv_px`` (N, 2) pixel positions, ``depth_m`` (N,) depth along the optical axis (NaN/inf or <= 0 = skip),
+    ``size_px`` (width, height). Each point writes its depth into the pixels within ``splat_radius_px`` of its
+    own (a (2r+1)^2 square, so a sparse occluder has no holes), keeping the minimum (``np.minimum.at``); a
+    point is visible when its depth is within ``depth_tolerance_m + depth_tolerance_rel * depth`` of its own
+    pixel's minimum. The tolerance keeps a surface from hiding its own neighbouring points: ground seen from
+    height h at depth z spans about z / (h f) of relative depth per pixel (f the focal length in px), 3 % at
+    z = 6 m, h = 1.2 m, f = 150 px, hence the 5 % default. Splatting (radius > 0) closes holes in an occluder
+    sparser than the thermal pixels, at the price of that tolerance having to cover 2r + 1 pixels of ground;
+    stereo clouds are much denser than a 160 x 120 thermal image, so the default is 0.
+    """
+    uv = check_array(uv_px, (None, 2), "uv_px")
+    z = check_array(depth_m, (uv.shape[0],), "depth_m")
+    w, h = int(size_px[0]), int(size_px[1])
+    if splat_radius_px < 0 or depth_tolerance_m < 0 or depth_tolerance_rel < 0:
+        raise InputError("zbuffer_visible: splat radius and depth tolerances must be >= 0")
+    with np.errstate(invalid="ignore"):
+        col = np.rint(uv[:, 0])
+        row = np.rint(uv[:, 1])
+        ok = np.isfinite(z) & (z > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    visible = np.zeros(uv.shape[0], dtype=bool)
+    if not np.any(ok):
+        return visible
+    idx = np.flatnonzero(ok)
+    ci = col[idx].astype(np.int64)
+    ri = row[idx].astype(np.int64)
+    zi = z[idx]
+    zbuf = np.full(w * h, np.inf)
+    r = int(splat_radius_px)
+    for dr in range(-r, r + 1):  # (2r+1)^2 vectorised passes, not a loop over points
+        for dc in range(-r, r + 1):
+            rr = ri + dr
+            cc = ci + dc
+            inb = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
+            np.minimum.at(zbuf, rr[inb] * w + cc[inb], zi[inb])
+    nearest = zbuf[ri * w + ci]
+    visible[idx] = zi <= nearest + depth_tolerance_m + depth_tolerance_rel * nearest
+    return visible
+
+
+def bilinear_sample(image: npt.ArrayLike, uv_px: npt.ArrayLike) -> FloatArray:
+    """Bilinear interpolation of a (H, W) image at (N, 2) pixel positions (u = column, v = row), (N,) float64.
+
+    Pixel centres are at integer coordinates; positions within half a pixel outside the image use the edge
+    value (``scipy.ndimage.map_coordinates`` with mode ``nearest``); NaN positions give NaN.
+    """
+    from scipy.ndimage import map_coordinates
+
+    img = np.asarray(image)
+    if img.ndim != 2:
+        raise InputError(f"image: expected a (H, W) array, got shape {img.shape}")
+    uv = check_array(uv_px, (None, 2), "uv_px")
+    good = np.all(np.isfinite(uv), axis=1)
+    out = np.full(uv.shape[0], np.nan)
+    if np.any(good):
+        coords = np.stack([uv[good, 1], uv[good, 0]])
+        out[good] = map_coordinates(img.astype(np.float64), coords, order=1, mode="nearest")
+    return out
+
+
+def sample_thermal(points_left_m: npt.ArrayLike, counts: npt.ArrayLike, thermal: ThermalCamera,
+                   left_at_thermal_from_left_at_stereo: npt.ArrayLike | None = None, *,
+                   depth_tolerance_m: float = DEFAULT_DEPTH_TOLERANCE_M,
+                   depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL, splat_radius_px: int = 0
+                   ) -> ThermalSample:
+    """Temperature of each stereo point from one thermal frame.
+
+    ``points_left_m`` (N, 3) float: points in the raw left optical frame at the stereo stamp (NaN rows are
+    skipped). ``counts`` (H, W) uint16 radiometric counts of the thermal frame, at its own stamp, with
+    (W, H) the thermal camera's size. ``thermal`` is ``rig.thermal`` (model, ``thermal_from_left``,
+    radiometric model). ``left_at_thermal_from_left_at_stereo`` (4, 4): the left camera's motion from the
+    stereo stamp to the thermal stamp (:func:`left_motion_between`); identity when None (synchronised
+    frames). Occlusion: :func:`zbuffer_visible` with the given tolerances. Returns a :class:`ThermalSample`.
+    """
+    p = check_array(points_left_m, (None, 3), "points_left_m")
+    c = np.asarray(counts)
+    cam = thermal.camera
+    if c.shape != (cam.height_px, cam.width_px):
+        raise InputError(f"counts: thermal frame is {c.shape[1] if c.ndim == 2 else '?'}x"
+                         f"{c.shape[0] if c.ndim else '?'} (shape {c.shape}), the rig's thermal camera is "
+                         f"{cam.width_px}x{cam.height_px}")
+    motion = np.eye(4) if left_at_thermal_from_left_at_stereo is None else check_transform(
+        left_at_thermal_from_left_at_stereo, "left_at_thermal_from_left_at_stereo")
+    thermal_from_stereo = thermal.thermal_from_left @ motion
+    p_th = p @ thermal_from_stereo[:3, :3].T + thermal_from_stereo[:3, 3]
+    finite = np.all(np.isfinite(p_th), axis=1)
+    uv = np.full((p.shape[0], 2), np.nan)
+    in_image = np.zeros(p.shape[0], dtype=bool)
+    if np.any(finite):
+        uv_f, in_f = cam.project(p_th[finite])
+        uv[finite] = uv_f
+        in_image[finite] = in_f
+    depth = np.where(finite, p_th[:, 2], np.nan)
+    uv_in = np.where(in_image[:, None], uv, np.nan)
+    visible = zbuffer_visible(uv_in, np.where(in_image, depth, np.nan), cam.size_px, depth_tolerance_m,
+                              depth_tolerance_rel, splat_radius_px)
+    temp = np.full(p.shape[0], np.nan, dtype=np.float32)
+    if np.any(visible):
+        sampled = bilinear_sample(c, uv[visible])
+        temp[visible] = thermal.radiometric.counts_to_degc(sampled)
+    return ThermalSample(temp, uv, depth, in_image, visible)
+
+
+def sample_thermal_from_trajectory(points_left_m: npt.ArrayLike, stereo_t_ns: int, counts: npt.ArrayLike,
+                                   thermal_t_ns: int, thermal: ThermalCamera, trajectory: Trajectory,
+                                   vehicle_from_left: npt.ArrayLike, *,
+                                   depth_tolerance_m: float = DEFAULT_DEPTH_TOLERANCE_M,
+                                   depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL,
+                                   splat_radius_px: int = 0) -> ThermalSample:
+    """:func:`sample_thermal` with the motion between the two stamps taken from ``trajectory``
+    (``world_from_vehicle``; stamps outside its span hold the end pose). Shapes as in :func:`sample_thermal`.
+    """
+    motion = left_motion_between(trajectory, vehicle_from_left, int(stereo_t_ns), int(thermal_t_ns))[0]
+    return sample_thermal(points_left_m, counts, thermal, motion, depth_tolerance_m=depth_tolerance_m,
+                          depth_tolerance_rel=depth_tolerance_rel, splat_radius_px=splat_radius_px)
