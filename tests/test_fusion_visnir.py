@@ -1,0 +1,174 @@
+"""VIS-NIR line projection on a synthetic scene with known answers: a camera 1 m above flat ground, a horizontal
+scan line in the distorted left image, ground spectra that depend on the world position, a moving vehicle."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from groundmap.errors import InputError
+from groundmap.fusion.spectral import ndvi
+from groundmap.fusion.visnir import PixelPointIndex, VisNirPoints, line_points, project_lines
+from groundmap.geometry import Trajectory, make_transform
+from groundmap.rig import CameraModel, VisNirScanner
+
+W, H = 320, 240
+SPEED_MPS = 1.0
+WL_NM = np.linspace(400.0, 1000.0, 61)
+
+
+def _left() -> CameraModel:
+    K = np.array([[300.0, 0.0, 161.0], [0.0, 300.0, 119.0], [0.0, 0.0, 1.0]])
+    return CameraModel(W, H, K, np.array([-0.2, 0.04, 0.0005, -0.0005]), name="left")
+
+
+def _vehicle_from_left() -> np.ndarray:
+    vehicle_from_optical = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    pitch_down = Rotation.from_euler("y", 30.0, degrees=True).as_matrix()
+    return make_transform(pitch_down @ vehicle_from_optical, [0.2, 0.0, 1.0])
+
+
+def _trajectory() -> Trajectory:
+    t = np.array([0, 2_000_000_000], dtype=np.int64)
+    return Trajectory(t, np.stack([make_transform(t=[0.0, 0.0, 0.0]), make_transform(t=[2.0 * SPEED_MPS, 0, 0])]))
+
+
+def _ground_hits(cam: CameraModel, uv: np.ndarray, world_from_left: np.ndarray) -> np.ndarray:
+    """World points z = 0 seen at raw pixels (Q, 2) by the left camera at ``world_from_left``."""
+    xy = cv2.undistortPoints(uv.reshape(-1, 1, 2).astype(np.float64), cam.K, cam.dist).reshape(-1, 2)
+    d = np.concatenate([xy, np.ones((xy.shape[0], 1))], 1) @ world_from_left[:3, :3].T
+    o = world_from_left[:3, 3]
+    s = -o[2] / d[:, 2]
+    return o + s[:, None] * d
+
+
+def _stereo_frame(t_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every raw left pixel of the lower image half with its ground point in the left frame at t_ns."""
+    cam = _left()
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H // 2, H, dtype=np.float64))
+    uv = np.column_stack([u.ravel(), v.ravel()])
+    wfl = _trajectory().interpolate([t_ns])[0] @ _vehicle_from_left()
+    world = _ground_hits(cam, uv, wfl)
+    left = (world - wfl[:3, 3]) @ wfl[:3, :3]  # left_from_world applied to row vectors
+    return uv, left
+
+
+def _scanner(n_pixels: int = 120) -> VisNirScanner:
+    # A slightly tilted horizontal line across the lower image, 160 px below the top.
+    return VisNirScanner(n_pixels, WL_NM, np.array([20.0, 280.0 / (n_pixels - 1)]),
+                         np.array([170.0, 10.0 / (n_pixels - 1)]))
+
+
+def _spectrum_at(world: np.ndarray) -> np.ndarray:
+    """Grass (red edge) for y > 0, bare soil for y <= 0; brightness varies with x."""
+    grass = np.where(WL_NM < 700, 0.05, 0.5)
+    soil = 0.1 + 0.0002 * (WL_NM - 400)
+    pick = (world[:, 1] > 0)[:, None]
+    return np.where(pick, grass, soil) * (1.0 + 0.1 * np.sin(world[:, :1]))
+
+
+def test_each_scanner_pixel_lands_on_the_ground_point_it_sees_at_the_line_stamp() -> None:
+    cam, scanner, traj, vfl = _left(), _scanner(), _trajectory(), _vehicle_from_left()
+    t_stereo = 500_000_000
+    uv, pts = _stereo_frame(t_stereo)
+    t_lines = t_stereo + np.array([-60_000_000, -20_000_000, 0, 30_000_000, 60_000_000], dtype=np.int64)
+    truth = np.stack([_ground_hits(cam, scanner.line_in_left_px(), traj.interpolate([t])[0] @ vfl)
+                      for t in t_lines])
+    refl = np.stack([_spectrum_at(x) for x in truth]).astype(np.float32)
+    out = project_lines(t_lines, refl, t_stereo, uv, pts, scanner, cam, traj, vfl)
+    assert isinstance(out, VisNirPoints)
+    assert len(out) == t_lines.size * scanner.n_pixels  # flat ground: every pixel finds its point
+    assert out.world_m.shape == (len(out), 3) and out.spectra.shape == (len(out), WL_NM.size)
+    assert out.spectra.dtype == np.float32 and out.t_ns.dtype == np.int64
+    err = np.linalg.norm(out.world_m - truth[out.line_index, out.pixel_index], axis=1)
+    assert np.max(err) < 0.01  # less than a left pixel's footprint (about 1 cm at 2 m)
+    np.testing.assert_array_equal(out.t_ns, t_lines[out.line_index])
+    np.testing.assert_array_equal(out.spectra, refl[out.line_index, out.pixel_index])
+
+
+def test_skipping_motion_compensation_would_misplace_lines_by_the_distance_driven() -> None:
+    cam, scanner, vfl = _left(), _scanner(), _vehicle_from_left()
+    t_stereo, t_line = 500_000_000, 560_000_000
+    uv, pts = _stereo_frame(t_stereo)
+    index = PixelPointIndex(uv, pts)
+    naive, found = line_points(scanner.line_in_left_px(), index, cam)  # as if the stamps were equal
+    wfl_s = _trajectory().interpolate([t_stereo])[0] @ vfl
+    world_naive = naive[0] @ wfl_s[:3, :3].T + wfl_s[:3, 3]
+    truth = _ground_hits(cam, scanner.line_in_left_px(), _trajectory().interpolate([t_line])[0] @ vfl)
+    err = np.linalg.norm(world_naive - truth, axis=1)
+    assert found.all()
+    assert np.median(err) == pytest.approx(SPEED_MPS * 0.06, abs=0.01)
+
+
+def test_ndvi_of_the_stitched_points_follows_the_ground_under_them() -> None:
+    cam, scanner, traj, vfl = _left(), _scanner(), _trajectory(), _vehicle_from_left()
+    parts = []
+    for k, t_stereo in enumerate((400_000_000, 533_333_333)):
+        uv, pts = _stereo_frame(t_stereo)
+        t_lines = t_stereo + np.arange(-3, 4, dtype=np.int64) * 8_000_000
+        truth = np.stack([_ground_hits(cam, scanner.line_in_left_px(), traj.interpolate([t])[0] @ vfl)
+                          for t in t_lines])
+        refl = np.stack([_spectrum_at(x) for x in truth])
+        parts.append(project_lines(t_lines, refl, t_stereo, uv, pts, scanner, cam, traj, vfl,
+                                   line_index=np.arange(7) + 7 * k))
+    stitched = VisNirPoints.concatenate(parts)
+    assert len(stitched) == 14 * scanner.n_pixels
+    assert np.unique(stitched.line_index).tolist() == list(range(14))
+    v = ndvi(stitched.spectra, stitched.wavelengths_nm)
+    grass = stitched.world_m[:, 1] > 0.02
+    soil = stitched.world_m[:, 1] < -0.02
+    assert np.all(v[grass] > 0.8) and np.all(v[soil] < 0.2)
+
+
+def test_pixels_with_no_stereo_point_nearby_are_dropped() -> None:
+    cam, scanner, traj, vfl = _left(), _scanner(), _trajectory(), _vehicle_from_left()
+    uv, pts = _stereo_frame(0)
+    keep = uv[:, 0] < 160  # the right half of the image has no disparity
+    refl = np.ones((1, scanner.n_pixels, WL_NM.size), np.float32)
+    out = project_lines(np.array([0]), refl, 0, uv[keep], pts[keep], scanner, cam, traj, vfl)
+    u_line = scanner.line_in_left_px()[:, 0]
+    assert 0 < len(out) < scanner.n_pixels
+    assert np.all(u_line[out.pixel_index] < 162)
+
+
+def test_an_object_between_camera_and_ground_is_what_the_scanner_sees() -> None:
+    cam, scanner = _left(), _scanner()
+    uv, pts = _stereo_frame(0)
+    near = uv[:, 0] > 200
+    pts = pts.copy()
+    pts[near] *= 0.5  # a box face at half the ground's distance covers the right of the image
+    found_pts, found = line_points(scanner.line_in_left_px(), PixelPointIndex(uv, pts), cam)
+    u_line = scanner.line_in_left_px()[:, 0]
+    right = u_line > 205
+    assert found.all()
+    np.testing.assert_allclose(np.linalg.norm(found_pts[0, right], axis=1),
+                               0.5 * np.linalg.norm(_ground_left(cam, scanner)[right], axis=1), rtol=0.02)
+
+
+def _ground_left(cam: CameraModel, scanner: VisNirScanner) -> np.ndarray:
+    wfl = _trajectory().interpolate([0])[0] @ _vehicle_from_left()
+    world = _ground_hits(cam, scanner.line_in_left_px(), wfl)
+    return (world - wfl[:3, 3]) @ wfl[:3, :3]
+
+
+def test_reflectance_that_does_not_match_the_scanner_is_rejected() -> None:
+    cam, scanner, traj, vfl = _left(), _scanner(), _trajectory(), _vehicle_from_left()
+    uv, pts = _stereo_frame(0)
+    with pytest.raises(InputError, match=r"expected \(L, P, B\) = \(2, 120, 61\)"):
+        project_lines(np.array([0, 1]), np.zeros((2, 100, 61)), 0, uv, pts, scanner, cam, traj, vfl)
+    with pytest.raises(InputError, match="integer ns"):
+        project_lines(np.array([0.5]), np.zeros((1, 120, 61)), 0, uv, pts, scanner, cam, traj, vfl)
+    with pytest.raises(InputError, match="points_left_m"):
+        PixelPointIndex(uv, pts[:10])
+    with pytest.raises(InputError, match=r"\(L, 4, 4\)"):
+        line_points(scanner.line_in_left_px(), PixelPointIndex(uv, pts), cam, np.eye(3))
+
+
+def test_an_empty_stereo_frame_gives_an_empty_point_set() -> None:
+    cam, scanner, traj, vfl = _left(), _scanner(), _trajectory(), _vehicle_from_left()
+    refl = np.ones((1, scanner.n_pixels, WL_NM.size), np.float32)
+    out = project_lines(np.array([0]), refl, 0, np.zeros((0, 2)), np.zeros((0, 3)), scanner, cam, traj, vfl)
+    assert len(out) == 0 and out.spectra.shape == (0, WL_NM.size)
+    assert len(VisNirPoints.concatenate([out, VisNirPoints.empty(WL_NM)])) == 0
