@@ -67,6 +67,7 @@ class StampIssueKind(StrEnum):
     DUPLICATE = "duplicate"  # the same stamp twice: an error
     GAP = "gap"  # a step much longer than the stream's period: a warning (dropped data)
     UNPAIRED = "unpaired"  # a stereo image without its partner: a warning
+    SKIPPED = "skipped"  # a message the source cannot use (bag: unknown encoding, bad size): a warning
 
 
 @dataclass(frozen=True)
