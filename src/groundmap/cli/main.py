@@ -19,6 +19,7 @@ from groundmap.errors import GroundmapError
 # Command modules, in the order they appear in --help.
 COMMANDS: tuple[str, ...] = (
     "info",
+    "convert",
 )
 
 EXIT_DATA_ERROR = 1

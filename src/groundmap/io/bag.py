@@ -38,7 +38,13 @@ import yaml
 
 from groundmap.errors import ConfigError, RecordingError, StampError
 from groundmap.geometry import FloatArray, Trajectory, pose_from_transform, transform_from_pose
-from groundmap.io.folder import DEFAULT_STEREO_TOLERANCE_NS, StampIssue, StreamSummary, stamp_issues
+from groundmap.io.folder import (
+    DEFAULT_STEREO_TOLERANCE_NS,
+    StampIssue,
+    StampIssueKind,
+    StreamSummary,
+    stamp_issues,
+)
 from groundmap.rig import CameraModel, CameraModelName, Rig, Sensor, StereoRig
 from groundmap.types import (
     ImageRef,
@@ -415,7 +421,7 @@ class BagRecording:
             self._pairs = pairs
             tl = self._valid_t("left")
             for i in unpaired[:20]:
-                self.issues.append(StampIssue("left", _kind("UNPAIRED"), int(i + 1),
+                self.issues.append(StampIssue("left", StampIssueKind.UNPAIRED, int(i + 1),
                                               f"no right image within {self.stereo_tolerance_ns * 1e-6:.1f} ms "
                                               f"of {tl[i]} ns"))
         if strict:
@@ -492,7 +498,7 @@ class BagRecording:
                 ok = False
                 first_skip[topic] = first_skip.get(topic, 0) + 1
                 if first_skip[topic] <= 20:
-                    self.issues.append(StampIssue(s.role.value, _kind("SKIPPED"), n + 1,
+                    self.issues.append(StampIssue(s.role.value, StampIssueKind.SKIPPED, n + 1,
                                                   f"topic {topic} ({conn.msgtype}): {why}; message skipped"))
             stamps[topic].append(self._stamp(msg, t_recv))
             keep[topic].append(ok)
@@ -510,7 +516,7 @@ class BagRecording:
         for topic, n in first_skip.items():
             if n > 20:
                 s = by_topic[topic]
-                self.issues.append(StampIssue(s.role.value, _kind("SKIPPED"), 0,
+                self.issues.append(StampIssue(s.role.value, StampIssueKind.SKIPPED, 0,
                                               f"topic {topic}: {n} messages skipped in all"))
         for s in self.streams.values():
             s.t_ns = np.asarray(stamps[s.topic], dtype=np.int64)
@@ -520,7 +526,7 @@ class BagRecording:
             vals = np.asarray(imu_rows, dtype=np.float64)
             all_q = all(imu_quat)
             if any(imu_quat) and not all_q:
-                self.issues.append(StampIssue("imu", _kind("SKIPPED"), 0, f"topic {self.topics.imu}: only "
+                self.issues.append(StampIssue("imu", StampIssueKind.SKIPPED, 0, f"topic {self.topics.imu}: only "
                                               f"{sum(imu_quat)} of {len(imu_quat)} samples carry an orientation; "
                                               "orientations dropped"))
             t = self.streams["imu"].t_ns
@@ -568,14 +574,14 @@ class BagRecording:
             try:
                 self.camera_infos[name] = camera_model_from_info(msg, name.removesuffix("_info"))
             except Exception as err:
-                self.issues.append(StampIssue(name.removesuffix("_info"), _kind("SKIPPED"), 0,
+                self.issues.append(StampIssue(name.removesuffix("_info"), StampIssueKind.SKIPPED, 0,
                                               f"camera info unusable ({err})"))
         if "left_info" in self._infos_raw and "right_info" in self._infos_raw:
             try:
                 return Rig(stereo=stereo_from_infos(self._infos_raw["left_info"], self._infos_raw["right_info"]),
                            name=f"{self.path.name} (stereo from CameraInfo)")
             except Exception as err:
-                self.issues.append(StampIssue("left", _kind("SKIPPED"), 0,
+                self.issues.append(StampIssue("left", StampIssueKind.SKIPPED, 0,
                                               f"stereo CameraInfo does not give a usable rig ({err})"))
         return None
 
@@ -721,12 +727,6 @@ class BagRecording:
                                      int(t[-1]) if t.size else None, rate, None,
                                      [i for i in self.issues if i.stream == name]))
         return out
-
-
-def _kind(name: str) -> Any:
-    from groundmap.io.folder import StampIssueKind
-
-    return StampIssueKind[name]
 
 
 def _size_bytes(path: Path) -> int:
