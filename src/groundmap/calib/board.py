@@ -1,0 +1,251 @@
+"""Checkerboard model and robust corner detection for visible and thermal views.
+
+Board frame: origin at the first inner corner, x along a row of inner corners (``cols`` of them), y along the
+columns (``rows`` of them), z = x cross y (into the board, away from a camera that sees its printed face);
+units metres. Corners are returned in a *canonical* order so that every camera, every detector and every
+polarity (visible or inverted thermal) number the same physical corner the same way: for a board whose
+``cols + rows`` is odd (e.g. 9x6 inner corners) the 180-degree ambiguity is resolved by the colour of the squares,
+the interior square next to corner 0 being the darker one in the image given.
+
+Detection tries, in order, OpenCV's sector-based detector (``findChessboardCornersSB``) and the classic detector
+(``findChessboardCorners`` + ``cornerSubPix``) on the image as given, after contrast normalisation (percentile
+stretch + CLAHE) and, for thermal views, on the inverted image; small images are upsampled first.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError
+
+UInt8Image = npt.NDArray[np.uint8]
+MIN_DETECT_WIDTH_PX = 640  # images narrower than this are upsampled for detection (thermal 160x120)
+
+
+class Polarity(StrEnum):
+    """Which image polarities detection tries."""
+
+    VISIBLE = "visible"  # as given, then contrast-normalised
+    THERMAL = "thermal"  # contrast-normalised, as given and inverted (heated boards show either way)
+
+
+@dataclass(frozen=True)
+class Board:
+    """A planar checkerboard: ``cols`` x ``rows`` inner corners, squares of ``square_m`` metres."""
+
+    cols: int
+    rows: int
+    square_m: float
+
+    def __post_init__(self) -> None:
+        if int(self.cols) < 2 or int(self.rows) < 2:
+            raise InputError(f"board: need at least 2x2 inner corners, got {self.cols}x{self.rows}")
+        if not np.isfinite(self.square_m) or self.square_m <= 0:
+            raise InputError(f"board: square size must be a positive number of metres, got {self.square_m}")
+        object.__setattr__(self, "cols", int(self.cols))
+        object.__setattr__(self, "rows", int(self.rows))
+        object.__setattr__(self, "square_m", float(self.square_m))
+
+    @classmethod
+    def parse(cls, size: str, square_m: float) -> Board:
+        """``"9x6"`` (inner corners, columns x rows) and the square size in metres."""
+        m = re.fullmatch(r"\s*(\d+)\s*[xX*,]\s*(\d+)\s*", size)
+        if m is None:
+            raise InputError(f"board size {size!r}: expected inner corners as COLSxROWS, e.g. 9x6")
+        return cls(int(m.group(1)), int(m.group(2)), square_m)
+
+    @property
+    def pattern_size(self) -> tuple[int, int]:
+        """(cols, rows), the order OpenCV wants."""
+        return (self.cols, self.rows)
+
+    @property
+    def n_corners(self) -> int:
+        return self.cols * self.rows
+
+    @property
+    def label(self) -> str:
+        return f"{self.cols}x{self.rows}"
+
+    def object_points(self) -> npt.NDArray[np.float32]:
+        """(cols*rows, 3) float32 corner positions in the board frame, metres, in detection order."""
+        k = np.arange(self.n_corners)
+        pts = np.zeros((self.n_corners, 3), dtype=np.float32)
+        pts[:, 0] = (k % self.cols) * self.square_m
+        pts[:, 1] = (k // self.cols) * self.square_m
+        return pts
+
+
+@dataclass(frozen=True, eq=False)
+class Detection:
+    """Corners of one view: ``corners_px`` (N, 2) float32 image pixels (pixel centres at integers)."""
+
+    corners_px: npt.NDArray[np.float32]
+    method: str  # e.g. "sb", "classic+subpix", with "/clahe", "/inverted", "/x4" qualifiers
+    image_size_px: tuple[int, int]  # (width, height)
+
+    def reversed(self) -> Detection:
+        """The same corners numbered from the opposite end (the board rotated 180 degrees about its normal)."""
+        return Detection(np.ascontiguousarray(self.corners_px[::-1]), self.method + "/reversed", self.image_size_px)
+
+
+def to_gray_u8(image: npt.NDArray[Any]) -> UInt8Image:
+    """RGB uint8 (H, W, 3), gray uint8 (H, W) or uint16 counts (H, W) -> gray uint8 (H, W).
+
+    Non-uint8 images (thermal counts) are stretched between their 0.5 and 99.5 percentiles.
+    """
+    import cv2
+
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        img = np.asarray(cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_RGB2GRAY)) \
+            if img.dtype == np.uint8 else img[..., :3].mean(axis=2)
+    if img.ndim != 2:
+        raise InputError(f"calibration image: expected (H, W) or (H, W, 3), got shape {img.shape}")
+    if img.dtype == np.uint8:
+        return np.ascontiguousarray(img)
+    return stretch_u8(img)
+
+
+def stretch_u8(image: npt.NDArray[Any], lo_pct: float = 0.5, hi_pct: float = 99.5) -> UInt8Image:
+    """Linear contrast stretch of any (H, W) array between two percentiles to uint8 0..255."""
+    f = np.asarray(image, dtype=np.float32)
+    lo, hi = np.percentile(f, [lo_pct, hi_pct])
+    if hi - lo < 1e-6:
+        return np.zeros(f.shape, dtype=np.uint8)
+    out: UInt8Image = np.clip((f - lo) * (255.0 / (hi - lo)), 0, 255).astype(np.uint8)
+    return out
+
+
+def _clahe(gray: UInt8Image) -> UInt8Image:
+    import cv2
+
+    tiles = max(2, min(8, min(gray.shape) // 64))
+    return np.asarray(cv2.createCLAHE(clipLimit=3.0, tileGridSize=(tiles, tiles)).apply(gray), dtype=np.uint8)
+
+
+def _subpix(gray: UInt8Image, corners: npt.NDArray[np.float32], board: Board) -> npt.NDArray[np.float32]:
+    """cornerSubPix with a window of 0.4 corner spacings (2..11 px half-size), so no neighbour corner enters it.
+
+    Measured on rendered boards with known intrinsics: the sector detector alone biases the focal length by
+    about +0.13 %, the refined corners by less than 0.02 % (docs/calibration.md).
+    """
+    import cv2
+
+    c = corners.reshape(-1, 1, 2).astype(np.float32)
+    grid = c.reshape(board.rows, board.cols, 2)
+    spacing = min(float(np.linalg.norm(np.diff(grid, axis=1), axis=2).min()),
+                  float(np.linalg.norm(np.diff(grid, axis=0), axis=2).min()))
+    win = int(np.clip(round(0.4 * spacing), 2, 11))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+    cv2.cornerSubPix(gray, c, (win, win), (-1, -1), criteria)
+    return c.reshape(-1, 2)
+
+
+def _find(gray: UInt8Image, board: Board) -> tuple[npt.NDArray[np.float32], str] | None:
+    import cv2
+
+    flags_sb = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+    ok, corners = cv2.findChessboardCornersSB(gray, board.pattern_size, flags=flags_sb)
+    if ok and corners is not None and corners.shape[0] == board.n_corners:
+        return _subpix(gray, np.asarray(corners, np.float32), board), "sb+subpix"
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    ok, corners = cv2.findChessboardCorners(gray, board.pattern_size, flags=flags)
+    if not ok or corners is None or corners.shape[0] != board.n_corners:
+        return None
+    return _subpix(gray, np.asarray(corners, np.float32), board), "classic+subpix"
+
+
+def _canonical(corners: npt.NDArray[np.float32], gray: UInt8Image, board: Board) -> npt.NDArray[np.float32]:
+    """Number the corners so that the interior square next to corner 0 is the darker one (when decidable)."""
+    import cv2
+
+    if (board.cols + board.rows) % 2 == 0:
+        return corners  # 180-degree symmetric colouring: the colours cannot tell the two numberings apart
+    g = corners.reshape(board.rows, board.cols, 2)
+    centres = 0.25 * (g[:-1, :-1] + g[:-1, 1:] + g[1:, :-1] + g[1:, 1:])  # (rows-1, cols-1, 2)
+    r, k = np.meshgrid(np.arange(board.rows - 1), np.arange(board.cols - 1), indexing="ij")
+    even = (r + k) % 2 == 0
+    blur = cv2.GaussianBlur(gray, (0, 0), 1.5)
+    mx = centres[..., 0].astype(np.float32)
+    my = centres[..., 1].astype(np.float32)
+    vals = cv2.remap(blur.astype(np.float32), mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    if float(vals[even].mean()) > float(vals[~even].mean()):
+        return np.ascontiguousarray(corners[::-1])
+    return corners
+
+
+def detect_board(image: npt.NDArray[Any], board: Board, polarity: Polarity = Polarity.VISIBLE) -> Detection | None:
+    """Find the board's inner corners in one image, or None.
+
+    ``image``: RGB uint8 (H, W, 3), gray uint8 (H, W) or thermal uint16 counts (H, W). Returns the corners in
+    canonical order (module docstring) in pixels of ``image``.
+    """
+    import cv2
+
+    gray = to_gray_u8(image)
+    h, w = gray.shape
+    scale = 1
+    while w * scale < MIN_DETECT_WIDTH_PX and scale < 8:
+        scale *= 2
+    work = np.asarray(cv2.resize(gray, (w * scale, h * scale), interpolation=cv2.INTER_CUBIC), np.uint8) \
+        if scale > 1 else gray
+    normalised = _clahe(stretch_u8(work, 1.0, 99.0))
+    candidates: list[tuple[UInt8Image, str, bool]] = []
+    if Polarity(polarity) is Polarity.VISIBLE:
+        candidates = [(work, "", False), (normalised, "/clahe", False)]
+    else:
+        candidates = [(normalised, "/clahe", False), (255 - normalised, "/clahe/inverted", True)]
+    for img, tag0, inverted in candidates:
+        tag = tag0
+        found = _find(img, board)
+        if found is None:
+            continue
+        corners, method = found
+        # Resolve the numbering on the non-inverted image, so both polarities give the same numbering.
+        corners = _canonical(corners, 255 - img if inverted else img, board)
+        if scale > 1:
+            corners = ((corners + 0.5) / scale - 0.5).astype(np.float32)
+            tag += f"/x{scale}"
+        return Detection(corners, method + tag, (w, h))
+    return None
+
+
+def board_hull_mask(corners_px: npt.NDArray[Any], image_size_px: tuple[int, int],
+                    cell_px: int = 8) -> npt.NDArray[np.bool_]:
+    """Coarse (ceil(H/cell), ceil(W/cell)) mask of the board's outer-corner hull, for coverage figures."""
+    import cv2
+
+    w, h = image_size_px
+    gw, gh = -(-w // cell_px), -(-h // cell_px)
+    mask = np.zeros((gh, gw), dtype=np.uint8)
+    hull = cv2.convexHull((np.asarray(corners_px, dtype=np.float32) / cell_px).reshape(-1, 1, 2))
+    cv2.fillConvexPoly(mask, np.rint(hull).astype(np.int32), 1)
+    return mask.astype(bool)
+
+
+def coverage(detections: Sequence[npt.NDArray[Any]], image_size_px: tuple[int, int],
+             cell_px: int = 8) -> tuple[float, list[str]]:
+    """Fraction of the image covered by the union of the boards' hulls, and the image regions (of a 3x3 split)
+    no board reached ("top-left", "centre", ...)."""
+    w, h = image_size_px
+    union = np.zeros((-(-h // cell_px), -(-w // cell_px)), dtype=bool)
+    for c in detections:
+        union |= board_hull_mask(c, image_size_px, cell_px)
+    names = [["top-left", "top", "top-right"], ["left", "centre", "right"],
+             ["bottom-left", "bottom", "bottom-right"]]
+    missing: list[str] = []
+    gh, gw = union.shape
+    for i in range(3):
+        for j in range(3):
+            block = union[i * gh // 3:(i + 1) * gh // 3, j * gw // 3:(j + 1) * gw // 3]
+            if block.size and float(block.mean()) < 0.15:
+                missing.append(names[i][j])
+    return float(union.mean()) if union.size else 0.0, missing
