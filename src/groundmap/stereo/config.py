@@ -1,0 +1,173 @@
+"""The stereo stage's configuration: one frozen record, every default written once, here.
+
+Defaults are tuned for outdoor ground seen by a forward-looking, downward-tilted stereo camera at 640x480 and
+checked on the real Middlebury 2014 "Motorcycle" pair (docs/stereo.md gives the numbers and how they were
+measured). Penalties are given per channel and per block pixel, so they keep their meaning when the block size
+or the number of colour channels changes: OpenCV's ``P1 = p1 * channels * block_size_px**2``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from enum import StrEnum
+from typing import Any
+
+from groundmap.errors import ConfigError
+
+
+class SgbmMode(StrEnum):
+    """OpenCV StereoSGBM aggregation modes."""
+
+    SGBM = "sgbm"  # 5 directions, single pass
+    HH = "hh"  # full 8-direction Hirschmuller 2008 (most memory: W*H*D costs)
+    THREE_WAY = "3way"  # 3 directions, multithreaded: fastest
+    HH4 = "hh4"  # 4 directions
+
+
+@dataclass(frozen=True)
+class StereoConfig:
+    """Disparity matcher, ground band, point filters. ``from_dict``/``to_dict`` for YAML.
+
+    Matcher (OpenCV StereoSGBM semantics):
+      backend: name in ``groundmap.stereo.BACKENDS``.
+      mode: one of :class:`SgbmMode` values.
+      min_disparity_px / max_disparity_px: full search range [min, max] (the count is rounded up to 16).
+      block_size_px: odd matching block edge.
+      p1, p2: smoothness penalties per channel and block pixel for a 1 px / larger disparity change (p2 > p1).
+      uniqueness_ratio_pct: best cost must beat the second best by this many percent.
+      speckle_window_px / speckle_range_px: connected regions smaller than the window whose disparity varies by
+        at most the range are removed (0 window = off).
+      disp12_max_diff_px: left-right consistency tolerance in px (< 0 = off).
+      prefilter_cap: clip of the x-derivative prefilter.
+      pad_left: pad both images on the left by the search range so the left image's first columns get a
+        disparity too (OpenCV leaves a band of ``min+num`` columns invalid otherwise).
+    Ground band (item 3 of issue 4):
+      ground_band: search each row only around the ground plane's expected disparity.
+      ground_roi: skip rows that are entirely above the ground's horizon (their disparity is NaN).
+      ground_height_m: height of the ground plane in the vehicle frame (z up).
+      band_below_px: room below the ground disparity (farther than the ground: holes, slope, pitch).
+      band_obstacle_height_m: the band reaches up to the disparity of a point this high above the ground.
+      band_above_px: extra margin above that.
+      band_strip_rows: granularity of the strips (rows) the band is matched in, one OpenCV call per strip;
+        band_overlap_rows: context rows matched above and below each strip.
+      band_edge_fraction: if more than this fraction of a strip's valid pixels sit at the band's upper edge
+        (something taller or closer than the band allows), the strip is matched again over the full range.
+    Points:
+      max_depth_m: drop points farther than this along the optical axis (None = keep all).
+      voxel_m: voxel edge of the thinning grid (positions and attributes are averaged per voxel).
+      outlier_k / outlier_std_ratio: statistical filter on the voxelised cloud: a point is kept when its mean
+        distance to its k nearest neighbours is at most mean + std_ratio * std over the cloud.
+    """
+
+    backend: str = "opencv-sgbm"
+    mode: str = SgbmMode.THREE_WAY.value
+    min_disparity_px: int = 0
+    max_disparity_px: int = 64
+    block_size_px: int = 5
+    p1: float = 4.0
+    p2: float = 16.0
+    uniqueness_ratio_pct: int = 10
+    speckle_window_px: int = 100
+    speckle_range_px: int = 2
+    disp12_max_diff_px: int = 1
+    prefilter_cap: int = 63
+    pad_left: bool = True
+    ground_band: bool = False
+    ground_roi: bool = False
+    ground_height_m: float = 0.0
+    band_below_px: float = 4.0
+    band_obstacle_height_m: float = 0.5
+    band_above_px: float = 4.0
+    band_strip_rows: int = 16
+    band_overlap_rows: int = 8
+    band_edge_fraction: float = 0.001
+    max_depth_m: float | None = None
+    voxel_m: float = 0.01
+    outlier_k: int = 16
+    outlier_std_ratio: float = 2.0
+
+    def __post_init__(self) -> None:
+        def bad(name: str, why: str) -> ConfigError:
+            return ConfigError(f"stereo.{name}: {why}, got {getattr(self, name)!r}")
+
+        try:
+            SgbmMode(self.mode)
+        except ValueError as err:
+            raise bad("mode", f"must be one of {[m.value for m in SgbmMode]}") from err
+        if self.block_size_px < 1 or self.block_size_px % 2 == 0:
+            raise bad("block_size_px", "must be an odd number >= 1")
+        if self.max_disparity_px <= self.min_disparity_px:
+            raise bad("max_disparity_px", f"must be larger than min_disparity_px ({self.min_disparity_px})")
+        if not (0 <= self.p1 < self.p2):
+            raise bad("p2", f"must be larger than p1 ({self.p1}) and p1 >= 0")
+        if not 0 <= self.uniqueness_ratio_pct <= 100:
+            raise bad("uniqueness_ratio_pct", "must be within 0..100")
+        if self.speckle_window_px < 0 or self.speckle_range_px < 0:
+            raise bad("speckle_window_px", "speckle window and range must be >= 0")
+        if not 1 <= self.prefilter_cap <= 63:
+            raise bad("prefilter_cap", "must be within 1..63")
+        if self.band_below_px < 0 or self.band_above_px < 0:
+            raise bad("band_below_px", "band margins must be >= 0")
+        if self.band_obstacle_height_m < 0:
+            raise bad("band_obstacle_height_m", "must be >= 0")
+        if self.band_strip_rows < 1 or self.band_overlap_rows < 0:
+            raise bad("band_strip_rows", "strip rows must be >= 1 and overlap >= 0")
+        if not 0 < self.band_edge_fraction <= 1:
+            raise bad("band_edge_fraction", "must be within (0, 1]")
+        if self.max_depth_m is not None and not self.max_depth_m > 0:
+            raise bad("max_depth_m", "must be > 0 or None")
+        if not self.voxel_m >= 0:
+            raise bad("voxel_m", "must be >= 0 (0 = no voxel grid)")
+        if self.outlier_k < 0:
+            raise bad("outlier_k", "must be >= 0 (0 = no statistical filter)")
+        if not self.outlier_std_ratio > 0:
+            raise bad("outlier_std_ratio", "must be > 0")
+
+    @property
+    def num_disparities(self) -> int:
+        """OpenCV's numDisparities: the search length rounded up to a multiple of 16."""
+        n = self.max_disparity_px - self.min_disparity_px
+        return int(-(-n // 16) * 16)
+
+    def replace(self, **changes: Any) -> StereoConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Any, where: str = "stereo") -> StereoConfig:
+        """Build from a mapping; missing keys take the defaults, unknown keys and wrong types raise ConfigError."""
+        if d is None:
+            return cls()
+        if not isinstance(d, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {type(d).__name__}")
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(fields))
+        if unknown:
+            raise ConfigError(f"{where}: unknown keys {unknown} (known: {sorted(fields)})")
+        defaults = cls()
+        values: dict[str, Any] = {}
+        for key, value in d.items():
+            default = getattr(defaults, key)
+            try:
+                if value is None and key == "max_depth_m":
+                    values[key] = None
+                elif isinstance(default, bool):
+                    if not isinstance(value, bool):
+                        raise TypeError("expected true or false")
+                    values[key] = value
+                elif isinstance(default, int):
+                    if isinstance(value, bool) or float(value) != int(value):
+                        raise TypeError("expected an integer")
+                    values[key] = int(value)
+                elif isinstance(default, float) or key == "max_depth_m":
+                    if isinstance(value, bool):
+                        raise TypeError("expected a number")
+                    values[key] = float(value)
+                else:
+                    values[key] = str(value)
+            except (TypeError, ValueError) as err:
+                raise ConfigError(f"{where}.{key}: {value!r} is not valid ({err})") from err
+        return cls(**values)

@@ -1,0 +1,118 @@
+"""Disparity -> 3-D points, and the two point filters: voxel-grid averaging and statistical outlier removal.
+
+Run the voxel grid first: it is O(N) and shrinks a 0.3-2 M point stereo cloud tenfold or more, after which the
+k-nearest-neighbour statistical filter (O(N log N) with a large constant) takes a fraction of a second instead
+of tens of seconds.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+from groundmap import native
+from groundmap.errors import InputError
+from groundmap.geometry import FloatArray, check_array, invert
+from groundmap.stereo.rectify import StereoRectification
+
+VoxelMethod = Literal["auto", "native", "numpy"]
+
+
+def disparity_to_points(rect: StereoRectification, disparity_px: npt.ArrayLike,
+                        max_depth_m: float | None = None) -> tuple[FloatArray, npt.NDArray[np.int64]]:
+    """Triangulate every valid pixel of a rectified-left disparity image.
+
+    disparity_px: (H, W) float, NaN = invalid, ``x_right = x_left - d``.
+    Returns ``points_left_m`` (N, 3) float64 in the raw left optical frame (x right, y down, z forward) and
+    ``pixel_index`` (N,) int64 flat indices ``v * W + u`` of the rectified pixels they come from.
+    """
+    w, h = rect.size_px
+    d = np.asarray(disparity_px)
+    if d.shape != (h, w):
+        raise InputError(f"disparity image is {d.shape[1] if d.ndim == 2 else d.shape}x"
+                         f"{d.shape[0] if d.ndim == 2 else ''}, the rectification is {w}x{h}")
+    flat = d.reshape(-1).astype(np.float64)
+    z_all = rect.depth_from_disparity(flat)
+    ok = np.isfinite(z_all)
+    if max_depth_m is not None:
+        ok &= z_all <= max_depth_m
+    idx = np.flatnonzero(ok).astype(np.int64)
+    z = z_all[idx]
+    u = (idx % w).astype(np.float64)
+    v = (idx // w).astype(np.float64)
+    K = rect.K_rect
+    y = (v - K[1, 2]) / K[1, 1] * z
+    x = ((u - K[0, 2]) - K[0, 1] * y / z) / K[0, 0] * z
+    p_rect = np.stack([x, y, z], axis=1)
+    left_from_rect = invert(rect.rect_from_left)
+    return p_rect @ left_from_rect[:3, :3].T, idx
+
+
+def statistical_outlier_filter(points: npt.ArrayLike, k: int = 16, std_ratio: float = 2.0) -> npt.NDArray[np.bool_]:
+    """Keep mask (N,) bool of the points whose mean distance to their ``k`` nearest neighbours is at most
+    ``mean + std_ratio * std`` of that distance over the cloud (PCL's StatisticalOutlierRemoval).
+
+    points: (N, 3) float, any frame and unit. Clouds of at most ``k`` points are kept whole.
+    """
+    p = check_array(points, (None, 3), "statistical_outlier_filter: points")
+    n = p.shape[0]
+    if k < 1:
+        raise InputError(f"statistical_outlier_filter: k must be >= 1, got {k}")
+    if not std_ratio > 0:
+        raise InputError(f"statistical_outlier_filter: std_ratio must be > 0, got {std_ratio}")
+    if not np.all(np.isfinite(p)):
+        raise InputError("statistical_outlier_filter: points contain NaN or inf; drop them first")
+    if n <= k:
+        return np.ones(n, dtype=bool)
+    dist, _ = cKDTree(p).query(p, k=k + 1, workers=-1)
+    mean_d = dist[:, 1:].mean(axis=1)  # column 0 is the point itself
+    return np.asarray(mean_d <= mean_d.mean() + std_ratio * mean_d.std(), dtype=bool)
+
+
+def voxel_grid(points: npt.ArrayLike, attrs: npt.ArrayLike | None, voxel_m: float,
+               method: VoxelMethod = "auto") -> tuple[FloatArray, npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+    """Average positions and every attribute over the points of each cubic voxel of edge ``voxel_m``.
+
+    points: (N, 3) positions in m (any frame; the grid is aligned to its axes, voxel edges at multiples of
+    ``voxel_m``); attrs: (N, K) or (N,) per-point values (e.g. RGB), NaN = missing, left out of that mean.
+    Returns (M, 3) float64 mean positions, (M, K) float32 mean attributes and (M,) int64 point counts.
+    ``method``: "native" (the C++ O(N) hash kernel; voxels in order of first point), "numpy" (sort based;
+    voxels in key order) or "auto" (native when built).
+    """
+    p = check_array(points, (None, 3), "voxel_grid: points")
+    a = np.zeros((p.shape[0], 0), np.float32) if attrs is None else np.asarray(attrs, dtype=np.float32)
+    if a.ndim == 1:
+        a = a[:, None]
+    if a.ndim != 2 or a.shape[0] != p.shape[0]:
+        raise InputError(f"voxel_grid: attrs must have shape (N, K) with N = {p.shape[0]}, got {a.shape}")
+    if not (np.isfinite(voxel_m) and voxel_m > 0):
+        raise InputError(f"voxel_grid: voxel_m must be > 0, got {voxel_m}")
+    if not np.all(np.isfinite(p)):
+        raise InputError("voxel_grid: points contain NaN or inf; drop them first")
+    if method == "auto":
+        method = "native" if native.available() else "numpy"
+    if method == "native":
+        return native.voxel_average(p, a, voxel_m)
+    if method != "numpy":
+        raise InputError(f"voxel_grid: method must be 'auto', 'native' or 'numpy', got {method!r}")
+    if p.shape[0] == 0:
+        return np.zeros((0, 3)), np.zeros((0, a.shape[1]), np.float32), np.zeros(0, np.int64)
+    ijk = np.floor(p / voxel_m).astype(np.int64)
+    ijk -= ijk.min(axis=0)
+    span = ijk.max(axis=0) + 1
+    key = (ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]
+    _, inverse, count = np.unique(key, return_inverse=True, return_counts=True)
+    m = count.size
+    xyz = np.stack([np.bincount(inverse, weights=p[:, j], minlength=m) for j in range(3)], axis=1) / count[:, None]
+    out = np.empty((m, a.shape[1]), np.float32)
+    for j in range(a.shape[1]):
+        col = a[:, j].astype(np.float64)
+        finite = np.isfinite(col)
+        s = np.bincount(inverse, weights=np.where(finite, col, 0.0), minlength=m)
+        n = np.bincount(inverse, weights=finite.astype(np.float64), minlength=m)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out[:, j] = np.where(n > 0, s / n, np.nan)
+    return xyz, out, count.astype(np.int64)

@@ -1,0 +1,176 @@
+"""One stereo pair -> rectified images, disparity, per-pixel 3-D points and a filtered cloud in the vehicle frame.
+
+``StereoProcessor(rig, config).process(left_rgb, right_rgb)`` runs: rectify -> disparity (backend, optionally
+banded to the ground) -> points in the raw left optical frame -> vehicle frame -> voxel grid -> statistical
+outlier filter. The per-point arrays are kept *before* filtering, so later stages (thermal and VIS-NIR fusion)
+can index them by pixel; the filtered cloud is what the point map merges.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError, RigError
+from groundmap.geometry import FloatArray, check_transform, transform_points
+from groundmap.rig import Rig
+from groundmap.stereo.backends import DisparityBackend, make_backend
+from groundmap.stereo.band import DisparitySearch, ground_band_search
+from groundmap.stereo.config import StereoConfig
+from groundmap.stereo.points import disparity_to_points, statistical_outlier_filter, voxel_grid
+from groundmap.stereo.rectify import StereoRectification
+
+UInt8Image = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True, eq=False)
+class StereoResult:
+    """Everything one pair gives. N = valid pixels (before filtering), M = points of the filtered cloud.
+
+    left_rect, right_rect: (H, W, 3) or (H, W) uint8 rectified images (RGB).
+    disparity_px: (H, W) float32 rectified-left disparity in px, NaN = invalid, ``x_right = x_left - d``.
+    points_left_m: (N, 3) float64, raw left optical frame.  points_vehicle_m: (N, 3) float64, vehicle frame.
+    rgb: (N, 3) uint8 colour of each point.  pixel_rect_px: (N, 2) float64 (u, v) in the rectified left image.
+    pixel_left_raw_px: (N, 2) float64 (u, v) where each point falls in the raw (distorted) left image.
+    cloud_vehicle_m: (M, 3) float64 voxel means that passed the outlier filter; cloud_rgb: (M, 3) uint8;
+    cloud_count: (M,) int64 raw points per voxel.
+    reason: "" when points were produced, else why the result is empty.
+    timings_ms: milliseconds per step (rectify, disparity, points, voxel, outliers).
+    """
+
+    left_rect: UInt8Image
+    right_rect: UInt8Image
+    disparity_px: npt.NDArray[np.float32]
+    points_left_m: FloatArray
+    points_vehicle_m: FloatArray
+    rgb: UInt8Image
+    pixel_rect_px: FloatArray
+    pixel_left_raw_px: FloatArray
+    cloud_vehicle_m: FloatArray
+    cloud_rgb: UInt8Image
+    cloud_count: npt.NDArray[np.int64]
+    reason: str = ""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def is_empty(self) -> bool:
+        return bool(self.points_left_m.shape[0] == 0)
+
+    @property
+    def density(self) -> float:
+        """Fraction of rectified left pixels with a valid disparity."""
+        return float(np.isfinite(self.disparity_px).mean()) if self.disparity_px.size else 0.0
+
+
+def _check_image(img: object, name: str) -> UInt8Image:
+    if not isinstance(img, np.ndarray):
+        raise InputError(f"{name} image: expected a numpy array, got {type(img).__name__}")
+    if img.size == 0:
+        raise InputError(f"{name} image is empty (shape {img.shape})")
+    if img.dtype != np.uint8:
+        raise InputError(f"{name} image: expected uint8 RGB or gray, got dtype {img.dtype}; scale it to 0..255 first")
+    if not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
+        raise InputError(f"{name} image: expected shape (H, W) or (H, W, 3), got {img.shape}")
+    return np.ascontiguousarray(img)
+
+
+class StereoProcessor:
+    """Stereo stage of one rig; build once, call :meth:`process` per pair (thread-compatible, no frame state).
+
+    rig: needs ``rig.stereo`` (or pass ``rectification`` for an already rectified pair) and
+    ``rig.vehicle_from_left``. The ground band (``config.ground_band``/``ground_roi``) needs the left camera above
+    the ground plane of the vehicle frame.
+    """
+
+    def __init__(self, rig: Rig, config: StereoConfig | None = None, *,
+                 rectification: StereoRectification | None = None,
+                 backend: DisparityBackend | None = None) -> None:
+        self.config = config if config is not None else StereoConfig()
+        if rectification is None:
+            if rig.stereo is None:
+                raise RigError("the rig has no stereo section; the stereo stage needs both cameras' calibration")
+            rectification = StereoRectification.from_rig(rig.stereo)
+        self.rig = rig
+        self.rect = rectification
+        self.vehicle_from_left = check_transform(rig.vehicle_from_left, "rig.vehicle_from_left")
+        self.backend = backend if backend is not None else make_backend(self.config)
+        self.search: DisparitySearch = ground_band_search(self.rect, self.vehicle_from_left, self.config)
+
+    @classmethod
+    def for_rectified(cls, size_px: tuple[int, int], focal_px: float, baseline_m: float,
+                      cx_px: float | None = None, cy_px: float | None = None, doffs_px: float = 0.0,
+                      config: StereoConfig | None = None,
+                      vehicle_from_left: FloatArray | None = None) -> StereoProcessor:
+        """A processor for an already rectified pair (no remap); the vehicle frame defaults to the left camera."""
+        rect = StereoRectification.identity(size_px, focal_px, baseline_m, cx_px, cy_px, doffs_px)
+        rig = Rig(vehicle_from_left=np.eye(4) if vehicle_from_left is None else vehicle_from_left)
+        return cls(rig, config, rectification=rect)
+
+    def disparity(self, left_rect: UInt8Image, right_rect: UInt8Image) -> npt.NDArray[np.float32]:
+        """Rectified pair -> (H, W) float32 disparity (NaN invalid) with this processor's search."""
+        return self.backend.compute(left_rect, right_rect, self.search)
+
+    def process(self, left_rgb: UInt8Image, right_rgb: UInt8Image) -> StereoResult:
+        """Raw left/right images ((H, W, 3) RGB or (H, W) gray uint8, the rig's size) -> :class:`StereoResult`.
+
+        Raises InputError for images of the wrong size, dtype or shape; an untextured (constant) pair or one
+        with no valid disparity gives an empty result whose ``reason`` says why.
+        """
+        left = _check_image(left_rgb, "left")
+        right = _check_image(right_rgb, "right")
+        if left.ndim != right.ndim:
+            raise InputError(f"left image has shape {left.shape}, right {right.shape}: both colour or both gray")
+        c = self.config
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        left_r, right_r = self.rect.rectify(left, right)
+        timings["rectify"] = (time.perf_counter() - t0) * 1e3
+        for name, img in (("left", left_r), ("right", right_r)):
+            if int(img.max()) == int(img.min()):
+                return self._empty(left_r, right_r, f"{name} image is constant (value {int(img.min())}): "
+                                   "no texture to match; check exposure and lens cap", timings)
+        t0 = time.perf_counter()
+        disp = self.disparity(left_r, right_r)
+        timings["disparity"] = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        p_left, idx = disparity_to_points(self.rect, disp, c.max_depth_m)
+        if idx.size == 0:
+            return self._empty(left_r, right_r, "no pixel has a valid disparity (untextured or mismatched pair, "
+                               "or max_disparity_px too small)", timings, disp)
+        w = self.rect.size_px[0]
+        u = idx % w
+        v = idx // w
+        p_vehicle = transform_points(self.vehicle_from_left, p_left)
+        colour = left_r.reshape(-1, 1 if left_r.ndim == 2 else 3)[idx]
+        rgb = np.repeat(colour, 3, axis=1) if colour.shape[1] == 1 else colour
+        pixel_rect = np.stack([u, v], axis=1).astype(np.float64)
+        mx, my = self.rect.maps_left
+        pixel_raw = np.stack([mx.reshape(-1)[idx], my.reshape(-1)[idx]], axis=1).astype(np.float64)
+        timings["points"] = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        if c.voxel_m > 0:
+            cloud, cloud_attr, count = voxel_grid(p_vehicle, rgb, c.voxel_m)
+        else:
+            cloud, cloud_attr, count = p_vehicle, rgb.astype(np.float32), np.ones(len(p_vehicle), np.int64)
+        timings["voxel"] = (time.perf_counter() - t0) * 1e3
+        t0 = time.perf_counter()
+        if c.outlier_k > 0:
+            keep = statistical_outlier_filter(cloud, c.outlier_k, c.outlier_std_ratio)
+            cloud, cloud_attr, count = cloud[keep], cloud_attr[keep], count[keep]
+        timings["outliers"] = (time.perf_counter() - t0) * 1e3
+        cloud_rgb = np.clip(np.rint(cloud_attr), 0, 255).astype(np.uint8)
+        return StereoResult(left_r, right_r, disp, p_left, p_vehicle, np.ascontiguousarray(rgb), pixel_rect,
+                            pixel_raw, cloud, cloud_rgb, count, "", timings)
+
+    def _empty(self, left_r: UInt8Image, right_r: UInt8Image, reason: str, timings: dict[str, float],
+               disp: npt.NDArray[np.float32] | None = None) -> StereoResult:
+        if disp is None:
+            disp = np.full(left_r.shape[:2], np.nan, np.float32)
+        z3 = np.zeros((0, 3))
+        z2 = np.zeros((0, 2))
+        c3 = np.zeros((0, 3), np.uint8)
+        return StereoResult(left_r, right_r, disp, z3, z3.copy(), c3, z2, z2.copy(), z3.copy(), c3.copy(),
+                            np.zeros(0, np.int64), reason, timings)
