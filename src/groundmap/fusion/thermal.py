@@ -24,7 +24,7 @@ import numpy.typing as npt
 
 from groundmap.errors import InputError
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_array, check_transform, invert
-from groundmap.rig import ThermalCamera
+from groundmap.rig import CameraModelName, ThermalCamera
 
 IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
@@ -193,6 +193,14 @@ def sample_thermal(points_left_m: npt.ArrayLike, counts: npt.ArrayLike, thermal:
     thermal_from_stereo = thermal.thermal_from_left @ motion
     p_th = p @ thermal_from_stereo[:3, :3].T + thermal_from_stereo[:3, 3]
     finite = np.all(np.isfinite(p_th), axis=1)
+    if cam.model is CameraModelName.PINHOLE_RADTAN:
+        # Cheap cone test before the (costly) OpenCV projection: drop points far outside the field of view.
+        # The margin (twice the image's half-extent in normalised coordinates) dwarfs any radtan distortion.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xn = (p_th[:, 0] / p_th[:, 2]) * cam.fx_px + cam.cx_px
+            yn = (p_th[:, 1] / p_th[:, 2]) * cam.fy_px + cam.cy_px
+        finite &= (p_th[:, 2] > 0) & (np.abs(xn - 0.5 * cam.width_px) < cam.width_px)
+        finite &= np.abs(yn - 0.5 * cam.height_px) < cam.height_px
     uv = np.full((p.shape[0], 2), np.nan)
     in_image = np.zeros(p.shape[0], dtype=bool)
     if np.any(finite):

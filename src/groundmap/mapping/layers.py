@@ -192,7 +192,9 @@ class CellSpectra:
         """Accumulate (N, B) spectra at (N, 3) world points; points outside or with a NaN band are left out."""
         wl = check_wavelengths(wavelengths_nm)
         p = _points(points_world_m)
-        s = _values(spectra, p.shape[0], "spectra", (wl.size,)).astype(np.float64)
+        s = _values(spectra, p.shape[0], "spectra", (wl.size,))
+        if not np.issubdtype(s.dtype, np.floating):
+            s = s.astype(np.float32)
         flat, inside = flat_cells(geometry, p)
         ok = inside & np.all(np.isfinite(s), axis=1)
         return cls._reduce(geometry, wl, flat[ok], np.ones(int(ok.sum()), np.int64), s[ok])
@@ -206,7 +208,7 @@ class CellSpectra:
         c = cells[order]
         starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
         return cls(geometry, wl, c[starts], np.add.reduceat(counts[order], starts),
-                   np.add.reduceat(sums[order].astype(np.float64), starts, axis=0).astype(np.float32))
+                   np.add.reduceat(sums[order], starts, axis=0, dtype=np.float64).astype(np.float32))
 
     def merge(self, other: CellSpectra) -> CellSpectra:
         """The store of both point sets (same geometry and bands)."""
