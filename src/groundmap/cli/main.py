@@ -20,6 +20,7 @@ from groundmap.errors import GroundmapError
 COMMANDS: tuple[str, ...] = (
     "info",
     "convert",
+    "calibrate",
 )
 
 EXIT_DATA_ERROR = 1
