@@ -1,0 +1,406 @@
+"""Ground patches along the vehicle path: the ground under the vehicle's footprint over N stereo frames.
+
+A patch (paper, "Multi-modal ground estimation") stitches the ground under the vehicle's body over
+``frames_per_patch`` consecutive stereo frames (default 4): its region is the union of the footprint rectangles
+(``footprint_length_m`` x ``footprint_width_m``, centred ``footprint_offset_x_m`` ahead of the vehicle origin,
+axis-aligned in the vehicle frame: x forward, y left) at those frames' poses. With the paper's 0.54 m x 0.70 m
+chassis at 0.8 m/s and 7.5 Hz that is about 0.86 m x 0.70 m.
+
+- Points: the camera sees a patch's ground from a distance, before the vehicle gets there. Every frame's world
+  points (with their colour, temperature and NDVI) are kept in a corridor buffer; when the patch is complete the
+  buffered points inside its region are its points (several frames' views of the same ground: the stitching).
+- IMU: the vertical dynamic acceleration samples taken while the vehicle drove over it, i.e. with stamps from
+  its first frame up to the first frame of the next patch (patches tile time), optionally only those taken
+  while the vehicle moved at ``min_speed_mps`` or faster (speed from the frame poses). Each sample is located
+  on the trajectory the frame poses make (linear / SLERP interpolation).
+- Emission: a patch is emitted by the first frame at which the vehicle footprint no longer overlaps its region
+  (the vehicle has left it) and the next patch has started (so every IMU sample over it has arrived). Its
+  ``emitted_ns`` is that frame's stamp: the moment a detector could know the patch, which is the stamp a
+  change found on it carries.
+
+Feed it in stamp order (``add_imu`` for samples before a frame's stamp before that ``add_frame``); with no
+stereo, :func:`frames_from_trajectory` turns external odometry into pose-only frames by distance travelled.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError
+from groundmap.estimation.features import (
+    DEFAULT_MIN_IMU_SAMPLES,
+    DEFAULT_MIN_POINTS,
+    FeatureVector,
+    patch_features,
+)
+from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_array, check_transform
+
+PAPER_FOOTPRINT_LENGTH_M = 0.54
+PAPER_FOOTPRINT_WIDTH_M = 0.70
+
+
+@dataclass(frozen=True)
+class PatchConfig:
+    """How patches are cut. Lengths in metres, in the vehicle frame (x forward, y left)."""
+
+    frames_per_patch: int = 4
+    footprint_length_m: float = PAPER_FOOTPRINT_LENGTH_M
+    footprint_width_m: float = PAPER_FOOTPRINT_WIDTH_M
+    footprint_offset_x_m: float = 0.0  # footprint centre ahead of the vehicle origin
+    min_points: int = DEFAULT_MIN_POINTS
+    min_imu_samples: int = DEFAULT_MIN_IMU_SAMPLES
+    min_speed_mps: float = 0.0  # IMU samples taken slower than this are not used (0: all are used)
+    corridor_ahead_m: float = 15.0  # buffered points further ahead than this (vehicle frame x) are dropped
+
+    def __post_init__(self) -> None:
+        if int(self.frames_per_patch) < 1:
+            raise InputError(f"frames_per_patch must be >= 1, got {self.frames_per_patch}")
+        if not (self.footprint_length_m > 0 and self.footprint_width_m > 0):
+            raise InputError(f"footprint must have positive size, got {self.footprint_length_m} m x "
+                             f"{self.footprint_width_m} m")
+        if self.min_speed_mps < 0:
+            raise InputError(f"min_speed_mps must be >= 0, got {self.min_speed_mps}")
+
+
+@dataclass(frozen=True, eq=False)
+class Patch:
+    """One emitted ground patch.
+
+    ``start_ns``: stamp of its first frame; ``end_ns``: stamp of the next patch's first frame (its IMU window is
+    ``[start_ns, end_ns)``); ``emitted_ns``: stamp of the frame at which the vehicle had left it.
+    ``center_m``: (3,) world position of the centre of its region; ``features``: the 21 features.
+    """
+
+    id: int
+    start_ns: int
+    end_ns: int
+    emitted_ns: int
+    center_m: FloatArray
+    n_frames: int
+    n_points: int
+    n_imu: int
+    features: FeatureVector
+    frame_poses: FloatArray = field(repr=False)  # (frames_per_patch, 4, 4) world_from_vehicle
+
+    @property
+    def reasons(self) -> dict[str, str]:
+        return self.features.reasons
+
+
+def _footprint_corners(cfg: PatchConfig) -> FloatArray:
+    hl, hw, ox = cfg.footprint_length_m / 2, cfg.footprint_width_m / 2, cfg.footprint_offset_x_m
+    return np.array([[ox - hl, -hw], [ox + hl, -hw], [ox + hl, hw], [ox - hl, hw]])
+
+
+def _rect_world(T: FloatArray, corners: FloatArray) -> FloatArray:
+    """(4, 2) xy corners of a footprint at pose T (world_from_vehicle), projected on the world xy plane."""
+    return corners @ T[:2, :2].T + T[:2, 3]
+
+
+def _rects_overlap(a: FloatArray, b: FloatArray) -> bool:
+    """Separating-axis test for two convex quadrilaterals given as (4, 2) corner arrays."""
+    for poly in (a, b):
+        edges = np.roll(poly, -1, axis=0) - poly
+        normals = np.stack([-edges[:, 1], edges[:, 0]], axis=1)
+        pa, pb = a @ normals.T, b @ normals.T
+        if np.any((pa.max(axis=0) < pb.min(axis=0)) | (pb.max(axis=0) < pa.min(axis=0))):
+            return False
+    return True
+
+
+def in_footprint(points_world: npt.ArrayLike, world_from_vehicle: npt.ArrayLike, config: PatchConfig) -> \
+        npt.NDArray[np.bool_]:
+    """(N,) bool: which (N, 3) world points lie inside the footprint (in xy of the vehicle frame) at that pose."""
+    p = check_array(points_world, (None, 3), "points_world")
+    T = check_transform(world_from_vehicle, "world_from_vehicle")
+    q = (p - T[:3, 3]) @ T[:3, :3]  # vehicle frame: R^T (p - t)
+    hl, hw = config.footprint_length_m / 2, config.footprint_width_m / 2
+    return (np.abs(q[:, 0] - config.footprint_offset_x_m) <= hl) & (np.abs(q[:, 1]) <= hw)
+
+
+@dataclass
+class _Pending:
+    id: int
+    t_ns: list[int]
+    poses: list[FloatArray]
+    end_ns: int | None = None
+
+
+class PatchBuilder:
+    """Streaming patch estimator: ``add_imu`` / ``add_frame`` return the patches completed so far.
+
+    Args:
+        config: patch geometry and minimum counts.
+    """
+
+    def __init__(self, config: PatchConfig | None = None) -> None:
+        self.config = config or PatchConfig()
+        self._corners = _footprint_corners(self.config)
+        self._next_id = 0
+        self._current: _Pending | None = None
+        self._waiting: list[_Pending] = []
+        self._frame_t: list[int] = []
+        self._frame_T: list[FloatArray] = []
+        # corridor buffer of points: world xyz and attributes (NaN-filled where absent)
+        self._pts = np.zeros((0, 3))
+        self._rgb = np.zeros((0, 3))
+        self._temp = np.zeros(0)
+        self._ndvi = np.zeros(0)
+        self._has = {"rgb": False, "temperature": False, "ndvi": False, "imu": False, "points": False}
+        self._imu_t = np.zeros(0, dtype=np.int64)
+        self._imu_a = np.zeros(0)
+        self._last_t: int | None = None
+
+    # ------------------------------------------------------------------ input
+    def add_imu(self, t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike) -> list[Patch]:
+        """Add IMU samples: (M,) int64 stamps (increasing) and (M,) vertical dynamic acceleration, m/s^2.
+
+        Returns the patches this completes (always empty: patches complete on frames; kept for symmetry).
+        """
+        t = np.atleast_1d(np.asarray(t_ns))
+        a = np.atleast_1d(np.asarray(accel_z_mps2, dtype=np.float64))
+        if t.ndim != 1 or a.shape != t.shape:
+            raise InputError(f"add_imu: t_ns and accel_z_mps2 must be (M,) arrays of one length, got {t.shape} "
+                             f"and {a.shape}")
+        if not np.issubdtype(t.dtype, np.integer):
+            raise InputError(f"add_imu: t_ns must be integer nanoseconds, got dtype {t.dtype}")
+        if t.size == 0:
+            return []
+        t = t.astype(np.int64)
+        if np.any(np.diff(t) < 0) or (self._imu_t.size and t[0] < self._imu_t[-1]):
+            raise InputError("add_imu: IMU stamps must be non-decreasing across calls")
+        self._has["imu"] = True
+        self._imu_t = np.concatenate([self._imu_t, t])
+        self._imu_a = np.concatenate([self._imu_a, a])
+        return []
+
+    def add_frame(self, t_ns: int, world_from_vehicle: npt.ArrayLike, points_world: npt.ArrayLike | None = None,
+                  *, rgb: npt.ArrayLike | None = None, temperature_degc: npt.ArrayLike | None = None,
+                  ndvi: npt.ArrayLike | None = None) -> list[Patch]:
+        """Add one stereo frame (or a pose-only frame) and return the patches the vehicle has now left.
+
+        Args:
+            t_ns: frame stamp, int ns, increasing.
+            world_from_vehicle: (4, 4) vehicle pose at ``t_ns``.
+            points_world: (N, 3) world points this frame reconstructed (None: a pose-only frame).
+            rgb: (N, 3) colour of the points (uint8 RGB or float); None without colour.
+            temperature_degc: (N,) point temperatures, NaN where the thermal camera did not see the point.
+            ndvi: (N,) point NDVI, NaN where the VIS-NIR line did not cover the point.
+        """
+        t = int(t_ns)
+        if self._last_t is not None and t <= self._last_t:
+            raise InputError(f"add_frame: frame stamps must increase ({self._last_t} -> {t} ns)")
+        T = check_transform(world_from_vehicle, "world_from_vehicle")
+        if points_world is not None:
+            self._buffer_points(T, points_world, rgb, temperature_degc, ndvi)
+        self._last_t = t
+        self._frame_t.append(t)
+        self._frame_T.append(T)
+        n = self.config.frames_per_patch
+        if self._current is None or len(self._current.t_ns) == n:
+            if self._current is not None:
+                self._current.end_ns = t
+                self._waiting.append(self._current)
+            self._current = _Pending(self._next_id, [], [])
+            self._next_id += 1
+        self._current.t_ns.append(t)
+        self._current.poses.append(T)
+        out: list[Patch] = []
+        here = _rect_world(T, self._corners)
+        while self._waiting and not any(_rects_overlap(here, _rect_world(P, self._corners))
+                                        for P in self._waiting[0].poses):
+            out.append(self._emit(self._waiting.pop(0), t))
+        self._prune()
+        return out
+
+    def finish(self) -> list[Patch]:
+        """End of the recording: emit every completed patch still waiting (the vehicle never left them).
+
+        Their ``emitted_ns`` is the last frame's stamp. The incomplete current patch is dropped.
+        """
+        out = [self._emit(p, int(self._last_t or 0)) for p in self._waiting]
+        self._waiting = []
+        return out
+
+    # ------------------------------------------------------------------ internals
+    def _buffer_points(self, T: FloatArray, points_world: npt.ArrayLike, rgb: npt.ArrayLike | None,
+                       temperature_degc: npt.ArrayLike | None, ndvi: npt.ArrayLike | None) -> None:
+        p = check_array(points_world, (None, 3), "points_world")
+        n = p.shape[0]
+        self._has["points"] = True
+
+        def attr(x: npt.ArrayLike | None, shape: tuple[int, ...], name: str, key: str) -> FloatArray:
+            if x is None:
+                return np.full(shape, np.nan)
+            v = np.asarray(x, dtype=np.float64)
+            if v.shape != shape:
+                raise InputError(f"add_frame: {name} must have shape {shape} to match points_world, got {v.shape}")
+            self._has[key] = True
+            return v
+
+        c = attr(rgb, (n, 3), "rgb", "rgb")
+        th = attr(temperature_degc, (n,), "temperature_degc", "temperature")
+        nd = attr(ndvi, (n,), "ndvi", "ndvi")
+        # keep only the corridor the vehicle body will sweep: |y| within the footprint, ahead within reach
+        q = (p - T[:3, 3]) @ T[:3, :3]
+        hw, hl = self.config.footprint_width_m / 2, self.config.footprint_length_m / 2
+        keep = (np.abs(q[:, 1]) <= hw + 0.5 * self.config.footprint_length_m) & \
+            (q[:, 0] >= self.config.footprint_offset_x_m - hl) & (q[:, 0] <= self.config.corridor_ahead_m) & \
+            np.all(np.isfinite(p), axis=1)
+        self._pts = np.concatenate([self._pts, p[keep]])
+        self._rgb = np.concatenate([self._rgb, c[keep]])
+        self._temp = np.concatenate([self._temp, th[keep]])
+        self._ndvi = np.concatenate([self._ndvi, nd[keep]])
+
+    def _prune(self) -> None:
+        """Drop buffered points and IMU samples no pending patch can use any more."""
+        oldest = self._waiting[0] if self._waiting else self._current
+        if oldest is None:
+            return
+        if self._imu_t.size:
+            k = int(np.searchsorted(self._imu_t, oldest.t_ns[0]))
+            if k:
+                self._imu_t, self._imu_a = self._imu_t[k:], self._imu_a[k:]
+        # frames before the oldest pending patch's first frame are not needed to locate its IMU samples
+        k = self._frame_t.index(oldest.t_ns[0])
+        if k > 1:
+            del self._frame_t[: k - 1]
+            del self._frame_T[: k - 1]
+        if self._pts.shape[0]:
+            T0 = oldest.poses[0]
+            q = (self._pts - T0[:3, 3]) @ T0[:3, :3]
+            behind = q[:, 0] < self.config.footprint_offset_x_m - self.config.footprint_length_m
+            if np.any(behind):
+                keep = ~behind
+                self._pts, self._rgb = self._pts[keep], self._rgb[keep]
+                self._temp, self._ndvi = self._temp[keep], self._ndvi[keep]
+
+    def _emit(self, p: _Pending, emitted_ns: int) -> Patch:
+        cfg = self.config
+        assert p.end_ns is not None  # a waiting patch always has its end stamp
+        poses = np.stack(p.poses)
+        # points under any of the patch's footprints
+        inside = np.zeros(self._pts.shape[0], dtype=bool)
+        for T in p.poses:
+            inside |= in_footprint(self._pts, T, cfg)
+        # IMU samples over the patch: [start, end), optionally only while moving
+        lo, hi = np.searchsorted(self._imu_t, [p.t_ns[0], p.end_ns], side="left")
+        t_imu, a_imu = self._imu_t[lo:hi], self._imu_a[lo:hi]
+        if cfg.min_speed_mps > 0 and t_imu.size:
+            t_imu, a_imu = self._moving(t_imu, a_imu)
+        n_pts = int(np.count_nonzero(inside))
+        feats = patch_features(
+            self._rgb[inside] if self._has["rgb"] else None,
+            self._temp[inside] if self._has["temperature"] else None,
+            self._ndvi[inside] if self._has["ndvi"] else None,
+            a_imu if self._has["imu"] else None,
+            min_points=cfg.min_points, min_imu_samples=cfg.min_imu_samples)
+        if not self._has["points"]:
+            # a pose-only run has no visual sensor at all: say so rather than "no colour data" thrice
+            visual = dict.fromkeys(("colour", "thermal", "ndvi"), "no stereo points")
+            feats = FeatureVector(feats.values, {**feats.reasons, **visual})
+        corners = np.concatenate([_rect_world(T, self._corners) for T in p.poses])
+        centre_xy = 0.5 * (corners.min(axis=0) + corners.max(axis=0))
+        centre = np.array([centre_xy[0], centre_xy[1], float(np.mean(poses[:, 2, 3]))])
+        return Patch(p.id, int(p.t_ns[0]), int(p.end_ns), int(emitted_ns), centre, len(p.poses), n_pts,
+                     int(t_imu.size), feats, poses)
+
+    def _moving(self, t_imu: npt.NDArray[np.int64], a_imu: FloatArray) -> tuple[npt.NDArray[np.int64], FloatArray]:
+        """Keep the IMU samples taken while the vehicle moved at ``min_speed_mps`` or faster."""
+        ft = np.asarray(self._frame_t, dtype=np.int64)
+        fp = np.stack(self._frame_T)[:, :3, 3]
+        if ft.size < 2:
+            return t_imu, a_imu
+        seg = np.clip(np.searchsorted(ft, t_imu, side="right") - 1, 0, ft.size - 2)
+        dist = np.linalg.norm(fp[seg + 1] - fp[seg], axis=1)
+        speed = dist / ((ft[seg + 1] - ft[seg]).astype(np.float64) * 1e-9)
+        ok = speed >= self.config.min_speed_mps
+        return t_imu[ok], a_imu[ok]
+
+
+def frames_from_trajectory(trajectory: Trajectory, spacing_m: float, *, min_dt_s: float = 0.0) -> \
+        tuple[npt.NDArray[np.int64], FloatArray]:
+    """Pose-only frames for an IMU-only run: a pose every ``spacing_m`` of distance travelled.
+
+    The distance is the path length of the trajectory positions (xy and z), interpolated linearly between
+    poses. While the vehicle stands still or turns on the spot no frame is made. ``min_dt_s`` merges frames
+    closer in time than that.
+
+    Returns:
+        ((F,) int64 stamps, (F, 4, 4) world_from_vehicle poses); the first trajectory pose is the first frame.
+    """
+    if not spacing_m > 0:
+        raise InputError(f"frame spacing must be > 0 m, got {spacing_m}")
+    pos = trajectory.world_from_body[:, :3, 3]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
+    targets = np.arange(0.0, s[-1] + 1e-12, spacing_m)
+    # first stamp at which the path length reaches each target (s is non-decreasing)
+    rel = (trajectory.t_ns - trajectory.t_ns[0]).astype(np.float64)
+    idx = np.searchsorted(s, targets, side="left")
+    idx = np.clip(idx, 1, s.size - 1)
+    s0, s1 = s[idx - 1], s[idx]
+    frac = np.where(s1 > s0, (targets - s0) / np.where(s1 > s0, s1 - s0, 1.0), 0.0)
+    t_rel = rel[idx - 1] + np.clip(frac, 0.0, 1.0) * (rel[idx] - rel[idx - 1])
+    t_rel[0] = 0.0
+    t = trajectory.t_ns[0] + np.rint(t_rel).astype(np.int64)
+    t = np.unique(t)
+    if min_dt_s > 0 and t.size > 1:
+        keep = [0]
+        for i in range(1, t.size):
+            if (t[i] - t[keep[-1]]) * 1e-9 >= min_dt_s:
+                keep.append(i)
+        t = t[keep]
+    return t, trajectory.interpolate(t, OutOfRange.CLAMP)
+
+
+def wheel_odometry(t_ns: npt.ArrayLike, speed_left_mps: npt.ArrayLike, speed_right_mps: npt.ArrayLike, *,
+                   track_m: float, start: npt.ArrayLike | None = None) -> Trajectory:
+    """Dead-reckoned planar trajectory of a differential / skid-steer vehicle from its wheel speeds.
+
+    Forward speed ``(vl + vr) / 2``, yaw rate ``(vr - vl) / track_m`` (both held over each interval, Euler
+    integration). Args: (K,) int64 stamps, (K,) left / right wheel ground speeds in m/s, the effective track
+    width in m, and an optional (4, 4) start pose. Returns the ``world_from_vehicle`` trajectory (z = 0 plane).
+    """
+    t = np.asarray(t_ns)
+    if t.ndim != 1 or t.size < 2 or not np.issubdtype(t.dtype, np.integer):
+        raise InputError(f"wheel_odometry: t_ns must be (K >= 2,) integer ns, got shape {t.shape} dtype {t.dtype}")
+    vl = check_array(speed_left_mps, (t.size,), "speed_left_mps")
+    vr = check_array(speed_right_mps, (t.size,), "speed_right_mps")
+    if not track_m > 0:
+        raise InputError(f"wheel_odometry: track_m must be > 0, got {track_m}")
+    dt = np.diff(t.astype(np.int64)).astype(np.float64) * 1e-9
+    v = 0.5 * (vl + vr)[:-1]
+    w = ((vr - vl) / track_m)[:-1]
+    yaw = np.concatenate([[0.0], np.cumsum(w * dt)])
+    x = np.concatenate([[0.0], np.cumsum(v * np.cos(yaw[:-1]) * dt)])
+    y = np.concatenate([[0.0], np.cumsum(v * np.sin(yaw[:-1]) * dt)])
+    T = np.zeros((t.size, 4, 4))
+    c, s = np.cos(yaw), np.sin(yaw)
+    T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = c, -s, s, c
+    T[:, 2, 2] = T[:, 3, 3] = 1.0
+    T[:, 0, 3], T[:, 1, 3] = x, y
+    if start is not None:
+        T = check_transform(start, "start") @ T
+    return Trajectory(t.astype(np.int64), T)
+
+
+def vehicle_positions(trajectory: Trajectory, t_ns: npt.ArrayLike) -> FloatArray:
+    """(M, 3) vehicle positions at the (M,) stamps (clamped to the trajectory's span)."""
+    T = trajectory.interpolate(np.asarray(t_ns, dtype=np.int64), OutOfRange.CLAMP)
+    return T[:, :3, 3].copy()
+
+
+__all__ = [
+    "PAPER_FOOTPRINT_LENGTH_M",
+    "PAPER_FOOTPRINT_WIDTH_M",
+    "Patch",
+    "PatchBuilder",
+    "PatchConfig",
+    "frames_from_trajectory",
+    "in_footprint",
+    "vehicle_positions",
+    "wheel_odometry",
+]

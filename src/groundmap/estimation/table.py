@@ -1,0 +1,106 @@
+"""The patch table (one row per patch) and the change events, as plain arrays ready for the writers."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError
+from groundmap.estimation.cusum import DetectionTable, DetectorConfig, detect_changes
+from groundmap.estimation.features import FEATURE_GROUPS, FEATURE_NAMES, N_FEATURES
+from groundmap.estimation.patches import Patch
+from groundmap.geometry import FloatArray
+
+IntArray = npt.NDArray[np.int64]
+
+
+@dataclass(frozen=True)
+class Change:
+    """A detected ground change.
+
+    ``t_ns`` is the stamp at which it could be known: the ``emitted_ns`` of the alarming patch (never a
+    back-dated patch start). ``detectors`` names what alarmed: ``"all"``, group names, feature names.
+    """
+
+    t_ns: int
+    patch_id: int
+    position_m: FloatArray  # (3,) world, centre of the alarming patch
+    detectors: tuple[str, ...]
+
+    def to_dict(self) -> dict[str, object]:
+        return {"t_ns": int(self.t_ns), "patch_id": int(self.patch_id),
+                "position_m": [float(v) for v in self.position_m], "detectors": list(self.detectors)}
+
+
+@dataclass(frozen=True, eq=False)
+class PatchTable:
+    """All patches of a run: (P,) columns, (P, 21) features, and the CUSUM alarms when detection ran."""
+
+    id: IntArray
+    start_ns: IntArray
+    end_ns: IntArray
+    emitted_ns: IntArray
+    center_m: FloatArray  # (P, 3)
+    n_points: IntArray
+    n_imu: IntArray
+    features: FloatArray  # (P, 21)
+    reasons: tuple[dict[str, str], ...]
+    alarms: DetectionTable | None = None
+
+    def __len__(self) -> int:
+        return int(self.id.size)
+
+    def columns(self) -> dict[str, npt.NDArray[np.generic] | list[str]]:
+        """Flat named columns (the patches.parquet / patches.csv schema), in order."""
+        cols: dict[str, npt.NDArray[np.generic] | list[str]] = {
+            "id": self.id, "start_ns": self.start_ns, "end_ns": self.end_ns, "emitted_ns": self.emitted_ns,
+            "x_m": self.center_m[:, 0], "y_m": self.center_m[:, 1], "z_m": self.center_m[:, 2],
+            "n_points": self.n_points, "n_imu": self.n_imu,
+        }
+        for j, name in enumerate(FEATURE_NAMES):
+            cols[name] = self.features[:, j]
+        if self.alarms is not None:
+            cols["alarm_all"] = self.alarms.all_alarms
+            for g, a in self.alarms.group_alarms.items():
+                cols[f"alarm_{g}"] = a
+            for j, name in enumerate(self.alarms.feature_names):
+                cols[f"alarm_{name}"] = self.alarms.feature_alarms[:, j]
+        cols["nan_reasons"] = ["; ".join(f"{g}: {r}" for g, r in d.items()) for d in self.reasons]
+        return cols
+
+    def with_detection(self, config: DetectorConfig | None = None) -> PatchTable:
+        """The same table with CUSUM alarms (per feature, per group, all) computed over its rows in order."""
+        det = detect_changes(self.features, FEATURE_NAMES, FEATURE_GROUPS, config)
+        return PatchTable(self.id, self.start_ns, self.end_ns, self.emitted_ns, self.center_m, self.n_points,
+                          self.n_imu, self.features, self.reasons, det)
+
+    def changes(self, detector: str | None = None) -> list[Change]:
+        """One :class:`Change` per patch where a detector alarmed (only ``detector`` if given)."""
+        if self.alarms is None:
+            raise InputError("patch table has no alarms: run with_detection() first")
+        out: list[Change] = []
+        for i in range(len(self)):
+            names = ["all"] if self.alarms.all_alarms[i] else []
+            names += [g for g, a in self.alarms.group_alarms.items() if a[i]]
+            names += [self.alarms.feature_names[j] for j in np.flatnonzero(self.alarms.feature_alarms[i])]
+            if detector is not None:
+                names = [n for n in names if n == detector]
+            if names:
+                out.append(Change(int(self.emitted_ns[i]), int(self.id[i]), self.center_m[i].copy(), tuple(names)))
+        return out
+
+
+def patch_table(patches: Sequence[Patch]) -> PatchTable:
+    """Collect emitted patches (in emission order) into a :class:`PatchTable`."""
+    n = len(patches)
+
+    def ints(attr: str) -> IntArray:
+        return np.array([getattr(p, attr) for p in patches], dtype=np.int64).reshape(n)
+
+    feats = np.stack([p.features.values for p in patches]) if n else np.zeros((0, N_FEATURES))
+    centre = np.stack([p.center_m for p in patches]) if n else np.zeros((0, 3))
+    return PatchTable(ints("id"), ints("start_ns"), ints("end_ns"), ints("emitted_ns"), centre, ints("n_points"),
+                      ints("n_imu"), feats, tuple(dict(p.features.reasons) for p in patches))

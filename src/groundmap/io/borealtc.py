@@ -1,0 +1,108 @@
+"""Reader for BorealTC runs (LaRocque et al. 2024; Husky A200 UGV, IMU at 100 Hz, wheel data at ~6.5 Hz).
+
+A BorealTC data folder holds one sub-folder per terrain class, each with ``imu_NN.csv`` (header
+``time,wx,wy,wz,ax,ay,az``: time in s from the run start, gyro rad/s, accelerometer m/s^2 including gravity,
+no orientation quaternion) and ``pro_NN.csv`` (``time,curL,curR,velL,velR``: motor currents A, wheel ground
+speeds m/s). :func:`join_runs` lays runs end to end on one clock, the way a change-detection test needs them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import RecordingError
+from groundmap.types import ImuSeries
+
+IMU_COLUMNS = ("time", "wx", "wy", "wz", "ax", "ay", "az")
+PRO_COLUMNS = ("time", "curL", "curR", "velL", "velR")
+#: Husky A200 track width (wheel centre to wheel centre), m.
+HUSKY_TRACK_M = 0.555
+#: Husky A200 outer length and width, m (the footprint its vibration patches use).
+HUSKY_LENGTH_M = 0.990
+HUSKY_WIDTH_M = 0.670
+
+
+@dataclass(frozen=True, eq=False)
+class BorealRun:
+    """One run: its IMU (stamps from 0 at the run start), wheel stamps and left / right wheel speeds (m/s)."""
+
+    terrain: str
+    index: int
+    imu: ImuSeries
+    wheel_t_ns: npt.NDArray[np.int64]
+    speed_left_mps: npt.NDArray[np.float64]
+    speed_right_mps: npt.NDArray[np.float64]
+
+    @property
+    def duration_ns(self) -> int:
+        return int(max(self.imu.t_ns[-1], self.wheel_t_ns[-1]))
+
+
+def _read(path: Path, columns: tuple[str, ...]) -> npt.NDArray[np.float64]:
+    if not path.is_file():
+        raise RecordingError("BorealTC file is missing", path)
+    try:
+        with path.open(encoding="utf-8") as fh:
+            header = tuple(c.strip() for c in fh.readline().split(","))
+            if header != columns:
+                raise RecordingError(f"expected the header {','.join(columns)}, got {','.join(header)}", path)
+            data = np.loadtxt(fh, delimiter=",", dtype=np.float64, ndmin=2)
+    except ValueError as err:
+        raise RecordingError(f"malformed numbers ({err})", path) from err
+    if data.shape[0] < 2 or data.shape[1] != len(columns):
+        raise RecordingError(f"expected at least 2 rows of {len(columns)} values, got shape {data.shape}", path)
+    if not np.all(np.isfinite(data)):
+        raise RecordingError("non-finite values", path)
+    if np.any(np.diff(data[:, 0]) <= 0):
+        raise RecordingError("time column is not strictly increasing", path)
+    return data
+
+
+def read_borealtc_run(root: str | Path, terrain: str, index: int) -> BorealRun:
+    """Read ``root/<terrain>/imu_<index>.csv`` and ``pro_<index>.csv`` (index zero-padded to 2 digits)."""
+    folder = Path(root) / terrain
+    imu = _read(folder / f"imu_{index:02d}.csv", IMU_COLUMNS)
+    pro = _read(folder / f"pro_{index:02d}.csv", PRO_COLUMNS)
+    t = np.rint(imu[:, 0] * 1e9).astype(np.int64)
+    tw = np.rint(pro[:, 0] * 1e9).astype(np.int64)
+    return BorealRun(terrain, int(index), ImuSeries(t, imu[:, 1:4].copy(), imu[:, 4:7].copy(), None), tw,
+                     pro[:, 3].copy(), pro[:, 4].copy())
+
+
+@dataclass(frozen=True, eq=False)
+class JoinedRuns:
+    """Runs laid end to end: one IMU series, one wheel series, and each run's [start, end] stamps."""
+
+    imu: ImuSeries
+    wheel_t_ns: npt.NDArray[np.int64]
+    speed_left_mps: npt.NDArray[np.float64]
+    speed_right_mps: npt.NDArray[np.float64]
+    segments: tuple[tuple[str, int, int, int], ...]  # (terrain, run index, start_ns, end_ns)
+
+    def terrain_changes_ns(self) -> list[tuple[int, str, str]]:
+        """(stamp, from, to) at each join where the terrain class changes."""
+        return [(b[2], a[0], b[0]) for a, b in zip(self.segments, self.segments[1:], strict=False) if a[0] != b[0]]
+
+
+def join_runs(runs: Sequence[BorealRun], gap_ns: int = 10_000_000, start_ns: int = 0) -> JoinedRuns:
+    """Lay ``runs`` end to end: each run starts ``gap_ns`` after the end of the one before."""
+    if not runs:
+        raise RecordingError("no BorealTC runs to join")
+    off = int(start_ns)
+    t, g, a, tw, vl, vr, seg = [], [], [], [], [], [], []
+    for r in runs:
+        t.append(r.imu.t_ns + off)
+        g.append(r.imu.gyro_radps)
+        a.append(r.imu.accel_mps2)
+        tw.append(r.wheel_t_ns + off)
+        vl.append(r.speed_left_mps)
+        vr.append(r.speed_right_mps)
+        seg.append((r.terrain, r.index, off, off + r.duration_ns))
+        off += r.duration_ns + int(gap_ns)
+    return JoinedRuns(ImuSeries(np.concatenate(t), np.concatenate(g), np.concatenate(a), None),
+                      np.concatenate(tw), np.concatenate(vl), np.concatenate(vr), tuple(seg))
