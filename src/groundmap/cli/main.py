@@ -19,8 +19,12 @@ from groundmap.errors import GroundmapError
 # Command modules, in the order they appear in --help.
 COMMANDS: tuple[str, ...] = (
     "info",
+    "run",
     "convert",
     "calibrate",
+    "stereo",
+    "vibration",
+    "import_borealtc",
 )
 
 EXIT_DATA_ERROR = 1

@@ -1,0 +1,244 @@
+"""Typed configuration of a run: one frozen section per stage, optional YAML, defaults written once.
+
+Each stage owns its section's dataclass (``StereoConfig`` in ``groundmap.stereo.config``, ``OdometryConfig`` in
+``groundmap.odometry``...); this module composes them into :class:`PipelineConfig`, loads a YAML file with
+unknown keys refused (a typo must not silently fall back to a default), and writes the effective configuration
+next to every result.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TypeVar
+
+import yaml
+
+from groundmap.errors import ConfigError
+
+T = TypeVar("T")
+
+
+def section_from_dict(cls: type[T], data: Any, where: str) -> T:
+    """Build the dataclass ``cls`` from a mapping; unknown keys and wrong types are ConfigErrors naming the key."""
+    if data is None:
+        return cls()
+    if dataclasses.is_dataclass(data) and isinstance(data, cls):
+        return data
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    if hasattr(cls, "from_dict") and cls.__dict__.get("from_dict") is not None:
+        try:
+            return cls.from_dict(data, where)  # type: ignore[attr-defined, no-any-return]
+        except TypeError:
+            return cls.from_dict(data)  # type: ignore[attr-defined, no-any-return]
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(fields)}")
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for key, value in data.items():
+        kwargs[key] = _coerce(value, hints.get(key, Any), f"{where}.{key}")
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"{where}: {err}") from err
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    origin = typing.get_origin(hint)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        last: ConfigError | None = None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, where)
+            except ConfigError as err:
+                last = err
+        raise last or ConfigError(f"{where}: invalid value {value!r}")
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if dataclasses.is_dataclass(hint) and isinstance(hint, type):
+        return section_from_dict(hint, value, where)
+    return value
+
+
+def section_to_dict(section: Any) -> dict[str, Any]:
+    if hasattr(section, "to_dict"):
+        return dict(section.to_dict())
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(section):
+        v = getattr(section, f.name)
+        if dataclasses.is_dataclass(v):
+            v = section_to_dict(v)
+        elif isinstance(v, tuple):
+            v = list(v)
+        elif hasattr(v, "value") and not isinstance(v, int | float | str):
+            v = v.value
+        out[f.name] = v
+    return out
+
+
+@dataclass(frozen=True)
+class OriginConfig:
+    """Geo-reference of the map: a projected CRS and where the world origin is on it (None = local frame)."""
+
+    crs: str = ""
+    easting_m: float = 0.0
+    northing_m: float = 0.0
+    heading_deg: float = 90.0  # compass heading of the world x axis (the vehicle's initial forward direction)
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Point map and top-view layers.
+
+    cell_m: layer cell edge (m). merge_cell_m: box-grid merge cell (pcmerge gridStep, m). margin_m: border
+    around the mapped area. corridor_half_width_m: half width of the driven corridor used for coverage figures.
+    elevation_statistic: mean | max | min per cell.
+    """
+
+    cell_m: float = 0.02
+    merge_cell_m: float = 0.01
+    margin_m: float = 0.2
+    elevation_statistic: str = "mean"
+    corridor_half_width_m: float = 0.35
+    origin: OriginConfig | None = None
+
+    def __post_init__(self) -> None:
+        if not self.cell_m > 0 or not self.merge_cell_m > 0:
+            raise ConfigError(f"map: cell_m and merge_cell_m must be > 0, got {self.cell_m}, {self.merge_cell_m}")
+        if self.elevation_statistic not in ("mean", "max", "min"):
+            raise ConfigError(f"map.elevation_statistic: mean, max or min, got {self.elevation_statistic!r}")
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Thermal, VIS-NIR and vibration association.
+
+    thermal_tolerance_ms: a thermal frame is used for a stereo frame within this time (nearest wins).
+    visnir_tolerance_ms: a VIS-NIR line is placed with the nearest stereo frame within this time.
+    ndvi_red_nm / ndvi_nir_nm / ndvi_width_nm: NDVI centre bands and averaging window (0 = nearest band).
+    footprint_length_m / footprint_width_m: the chassis footprint under which IMU samples are placed.
+    """
+
+    thermal_tolerance_ms: float = 40.0
+    visnir_tolerance_ms: float = 100.0
+    ndvi_red_nm: float = 670.0
+    ndvi_nir_nm: float = 800.0
+    ndvi_width_nm: float = 10.0
+    footprint_length_m: float = 0.54
+    footprint_width_m: float = 0.70
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """The loop itself. stereo_every: use every n-th stereo pair (1 = all). max_stereo_frames: stop after that
+    many (None = all). figures: write PNG figures and the HTML report. cloud: write cloud.ply."""
+
+    stereo_every: int = 1
+    max_stereo_frames: int | None = None
+    figures: bool = True
+    cloud: bool = True
+
+    def __post_init__(self) -> None:
+        if self.stereo_every < 1:
+            raise ConfigError(f"run.stereo_every must be >= 1, got {self.stereo_every}")
+
+
+def _stereo_default() -> Any:
+    from groundmap.stereo.config import StereoConfig
+
+    return StereoConfig()
+
+
+def _odometry_default() -> Any:
+    from groundmap.odometry.stereo import OdometryConfig
+
+    return OdometryConfig()
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """All sections of a run. ``PipelineConfig.load(path)`` reads YAML; ``save`` writes the effective config."""
+
+    stereo: Any = field(default_factory=_stereo_default)
+    odometry: Any = field(default_factory=_odometry_default)
+    map: MapConfig = field(default_factory=MapConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    estimation: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, data: Any, where: str = "config") -> PipelineConfig:
+        from groundmap.odometry.stereo import OdometryConfig
+        from groundmap.stereo.config import StereoConfig
+
+        if data is None:
+            return cls()
+        if not isinstance(data, dict):
+            raise ConfigError(f"{where}: expected a mapping of sections, got {type(data).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"{where}: unknown section(s) {unknown}; known: {sorted(known)}")
+        est = data.get("estimation") or {}
+        if not isinstance(est, dict):
+            raise ConfigError(f"{where}.estimation: expected a mapping")
+        return cls(
+            stereo=section_from_dict(StereoConfig, data.get("stereo"), f"{where}.stereo"),
+            odometry=section_from_dict(OdometryConfig, data.get("odometry"), f"{where}.odometry"),
+            map=section_from_dict(MapConfig, data.get("map"), f"{where}.map"),
+            fusion=section_from_dict(FusionConfig, data.get("fusion"), f"{where}.fusion"),
+            run=section_from_dict(RunConfig, data.get("run"), f"{where}.run"),
+            estimation=dict(est),
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"stereo": section_to_dict(self.stereo), "odometry": section_to_dict(self.odometry),
+                "map": section_to_dict(self.map), "fusion": section_to_dict(self.fusion),
+                "run": section_to_dict(self.run), "estimation": dict(self.estimation)}
+
+    @classmethod
+    def load(cls, path: str | Path) -> PipelineConfig:
+        path = Path(path)
+        if not path.is_file():
+            raise ConfigError(f"{path}: configuration file does not exist")
+        try:
+            data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        except (OSError, yaml.YAMLError) as err:
+            raise ConfigError(f"{path}: cannot read configuration ({err})") from err
+        try:
+            return cls.from_dict(data, where=str(path))
+        except ConfigError:
+            raise
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f"{path}: {err}") from err
+
+    def save(self, path: str | Path) -> None:
+        from groundmap.io.atomic import atomic_write_text
+
+        atomic_write_text(Path(path), "# effective groundmap configuration (defaults filled in)\n"
+                          + yaml.safe_dump(self.to_dict(), sort_keys=False))

@@ -1,0 +1,157 @@
+"""Output writers: GeoTIFF layers, binary PLY point clouds, JSON. All atomic (temporary name, then rename)."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError
+from groundmap.io.atomic import atomic_path, atomic_write_text
+from groundmap.mapping.grid import MapGeometry
+
+
+@dataclass(frozen=True)
+class GeoOrigin:
+    """Where the map's world frame sits on the Earth: a projected CRS, the world origin's easting/northing (m),
+    and the heading of the world x axis (degrees clockwise from north... as a compass: 90 = east)."""
+
+    crs: str
+    easting_m: float
+    northing_m: float
+    heading_deg: float = 90.0
+
+    def affine(self, geometry: MapGeometry) -> Any:
+        from affine import Affine
+
+        # world (x, y) -> (E, N): x axis at compass heading h, y axis 90 deg to its left.
+        h = math.radians(self.heading_deg)
+        ex, nx = math.sin(h), math.cos(h)  # unit x in (E, N)
+        ey, ny = -nx, ex  # unit y: x rotated +90 deg (counter-clockwise)
+        world = Affine(*geometry.affine)
+        to_en = Affine(ex, ey, self.easting_m, nx, ny, self.northing_m)
+        return to_en @ world
+
+
+def write_geotiff(path: Path, layer: npt.ArrayLike, geometry: MapGeometry, *, name: str, unit: str,
+                  description: str = "", origin: GeoOrigin | None = None, tags: Mapping[str, Any] | None = None
+                  ) -> None:
+    """One float32 band (H, W) with NaN nodata, or a 3-band uint8 image (H, W, 3) for RGB layers.
+
+    The band description is the layer name; tags carry unit, description and the map geometry, so a GIS shows
+    what the numbers are. Without ``origin`` the map is in a local engineering frame (no CRS).
+    """
+    import rasterio
+    from affine import Affine
+
+    arr = np.asarray(layer)
+    if arr.shape[:2] != geometry.shape:
+        raise InputError(f"layer {name!r}: shape {arr.shape[:2]} does not match the map geometry {geometry.shape}")
+    if arr.ndim == 3:
+        if arr.dtype != np.uint8:
+            raise InputError(f"layer {name!r}: multi-band layers must be uint8, got {arr.dtype}")
+        bands = np.moveaxis(arr, -1, 0)
+        dtype: str = "uint8"
+        nodata: float | None = None
+    else:
+        bands = np.asarray(arr, dtype=np.float32)[None]
+        dtype, nodata = "float32", float("nan")
+    transform = origin.affine(geometry) if origin is not None else Affine(*geometry.affine)
+    profile: dict[str, Any] = {
+        "driver": "GTiff", "height": geometry.rows, "width": geometry.cols, "count": bands.shape[0],
+        "dtype": dtype, "transform": transform, "compress": "deflate", "tiled": False,
+    }
+    if nodata is not None:
+        profile["nodata"] = nodata
+    if origin is not None:
+        profile["crs"] = origin.crs
+    all_tags = {"layer": name, "unit": unit, "description": description, "software": "groundmap",
+                "frame": "local world frame (vehicle at first pose), metres" if origin is None else origin.crs,
+                "geometry": json.dumps(geometry.to_dict())}
+    all_tags.update({k: str(v) for k, v in (tags or {}).items()})
+    with atomic_path(Path(path)) as tmp, rasterio.open(tmp, "w", **profile) as dst:
+        dst.write(bands)
+        dst.update_tags(**all_tags)
+        if bands.shape[0] == 3:
+            for i, c in enumerate(("red", "green", "blue"), start=1):
+                dst.set_band_description(i, f"{name} {c}")
+                dst.update_tags(i, unit=unit)
+        else:
+            dst.set_band_description(1, name)
+            dst.update_tags(1, unit=unit)
+
+
+def write_ply(path: Path, xyz: npt.ArrayLike, attributes: Mapping[str, npt.ArrayLike] | None = None,
+              comments: list[str] | None = None) -> int:
+    """Binary little-endian PLY with x, y, z (float64 in, float32 out... see below) and one property per attribute.
+
+    Positions are written as float64 when any coordinate exceeds 1e4 m (float32 would lose mm), else float32.
+    ``red``/``green``/``blue`` are uint8; other attributes keep float32 (2-D attributes become ``name_0..``).
+    Returns the number of vertices written.
+    """
+    from plyfile import PlyData, PlyElement
+
+    p = np.asarray(xyz, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(f"write_ply: xyz must be (N, 3), got {p.shape}")
+    n = p.shape[0]
+    pos_type = "f8" if n and np.nanmax(np.abs(p)) > 1e4 else "f4"
+    fields: list[tuple[str, str]] = [("x", pos_type), ("y", pos_type), ("z", pos_type)]
+    columns: dict[str, npt.NDArray[Any]] = {"x": p[:, 0], "y": p[:, 1], "z": p[:, 2]}
+    for key, value in (attributes or {}).items():
+        a = np.asarray(value)
+        if a.shape[0] != n:
+            raise InputError(f"write_ply: attribute {key!r} has {a.shape[0]} rows, xyz has {n}")
+        if key == "rgb":
+            for i, c in enumerate(("red", "green", "blue")):
+                fields.append((c, "u1"))
+                columns[c] = np.clip(np.rint(a[:, i]), 0, 255).astype(np.uint8)
+            continue
+        if a.ndim == 1:
+            fields.append((key, "f4"))
+            columns[key] = a.astype(np.float32)
+        else:
+            for j in range(a.shape[1]):
+                fields.append((f"{key}_{j}", "f4"))
+                columns[f"{key}_{j}"] = a[:, j].astype(np.float32)
+    vertex = np.empty(n, dtype=fields)
+    for name, _ in fields:
+        vertex[name] = columns[name]
+    ply = PlyData([PlyElement.describe(vertex, "vertex")], text=False, byte_order="<",
+                  comments=["groundmap point map", *(comments or [])])
+    with atomic_path(Path(path)) as tmp:
+        ply.write(str(tmp))
+    return int(n)
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.floating):
+        return None if not np.isfinite(obj) else float(obj)
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _finite(obj: Any) -> Any:
+    """NaN/inf are not JSON: write them as null."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_finite(v) for v in obj]
+    return obj
+
+
+def write_json(path: Path, doc: Any) -> None:
+    atomic_write_text(Path(path), json.dumps(_finite(doc), indent=2, default=_json_default) + "\n")

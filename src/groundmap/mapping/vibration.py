@@ -1,0 +1,58 @@
+"""The vibration layer: each IMU sample's vertical dynamic acceleration spread over the ground under the
+vehicle footprint at its pose, and the RMS of the samples over each cell (paper: "Integration of stereo and
+acceleration data" — the wheels feel the ground the cameras saw seconds earlier)."""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError
+from groundmap.mapping.grid import MapGeometry
+
+
+def footprint_offsets_m(length_m: float, width_m: float, cell_m: float) -> npt.NDArray[np.float64]:
+    """(K, 2) sample points (vehicle x forward, y left) covering the footprint rectangle at half-cell spacing,
+    so every cell the rotated rectangle covers receives at least one of them."""
+    step = cell_m / 2.0
+    xs = np.arange(-length_m / 2 + step / 2, length_m / 2, step)
+    ys = np.arange(-width_m / 2 + step / 2, width_m / 2, step)
+    gx, gy = np.meshgrid(xs, ys)
+    return np.stack([gx.ravel(), gy.ravel()], axis=1)
+
+
+def rasterize_vibration_rms(geometry: MapGeometry, world_from_vehicle: npt.ArrayLike, accel_z_mps2: npt.ArrayLike,
+                            length_m: float = 0.54, width_m: float = 0.70, chunk: int = 2048
+                            ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+    """RMS vertical dynamic acceleration per cell (m/s^2) and the number of samples per cell.
+
+    ``world_from_vehicle`` (N, 4, 4): the vehicle pose at each sample's stamp; ``accel_z_mps2`` (N,).
+    A sample counts once per cell it covers. Cells no sample covered are NaN (RMS) and 0 (count).
+    """
+    T = np.asarray(world_from_vehicle, dtype=np.float64)
+    a = np.asarray(accel_z_mps2, dtype=np.float64).reshape(-1)
+    if T.ndim != 3 or T.shape[1:] != (4, 4) or T.shape[0] != a.size:
+        raise InputError(f"rasterize_vibration_rms: poses {T.shape} and accelerations {a.shape} do not match")
+    offsets = footprint_offsets_m(length_m, width_m, geometry.cell_m)
+    n_cells = geometry.rows * geometry.cols
+    sum_sq = np.zeros(n_cells)
+    count = np.zeros(n_cells)
+    ok = np.isfinite(a) & np.all(np.isfinite(T[:, :3, 3]), axis=1)
+    T, a = T[ok], a[ok]
+    for s in range(0, a.size, chunk):
+        Tc, ac = T[s:s + chunk], a[s:s + chunk]
+        # world xy of every footprint point of every sample: (n, K, 2)
+        R = Tc[:, :2, :2]
+        xy = np.einsum("nij,kj->nki", R, offsets) + Tc[:, None, :2, 3]
+        r, c, inside = geometry.cell_of(xy[..., 0], xy[..., 1])
+        flat = r * geometry.cols + c
+        # One contribution per (sample, cell): de-duplicate the half-cell sub-samples.
+        sample = np.broadcast_to(np.arange(ac.size)[:, None], flat.shape)
+        key = np.unique(sample[inside] * n_cells + flat[inside])
+        cells = key % n_cells
+        who = key // n_cells
+        sum_sq += np.bincount(cells, weights=ac[who] ** 2, minlength=n_cells)
+        count += np.bincount(cells, minlength=n_cells)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rms = np.where(count > 0, np.sqrt(sum_sq / np.maximum(count, 1)), np.nan)
+    return rms.reshape(geometry.shape).astype(np.float32), count.reshape(geometry.shape).astype(np.float32)

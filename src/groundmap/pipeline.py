@@ -1,0 +1,439 @@
+"""The streaming pipeline: one loop over time-ordered messages drives every stage.
+
+The offline run is the online run fed from a file: :class:`Pipeline` takes one message at a time
+(:meth:`Pipeline.feed`) and keeps only what later messages still need (the last stereo frames, recent thermal
+frames, VIS-NIR lines since the last frame). A stereo frame is *finalised* when the next one arrives: by then
+every thermal frame and VIS-NIR line nearest to it has been seen, and the pose after it is known, so motion
+between a frame's stamp and a thermal or VIS-NIR stamp is interpolated, not extrapolated.
+
+Stages whose sensor (or rig section) is absent are skipped with a reason, never faked.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.config import PipelineConfig
+from groundmap.errors import GroundmapError, InputError
+from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, transform_points
+from groundmap.mapping.grid import MapGeometry
+from groundmap.rig import Rig, Sensor
+from groundmap.types import ImuSample, Message, PoseSample, StereoPair, ThermalFrame, VisNirLine
+
+# Cells of the world-anchored accumulation grid: +-BIG_EXTENT_M around the world origin. Cells are aligned to
+# multiples of the cell size, as MapGeometry.covering aligns the final layers, so they map one to one.
+BIG_EXTENT_M = 5000.0
+
+
+@dataclass
+class StageStatus:
+    """What one stage did: used or skipped (with why), how many inputs, how long it took."""
+
+    name: str
+    sensor: str
+    used: bool
+    reason: str = ""
+    count: int = 0
+    time_s: float = 0.0
+
+
+@dataclass
+class _Frame:
+    t_ns: int
+    world_from_vehicle: FloatArray
+    result: Any  # groundmap.stereo.StereoResult
+    odometry: Any  # groundmap.odometry.OdometryStep
+
+
+@dataclass
+class PipelineResult:
+    """Everything a run produced, in memory (the writers turn it into files)."""
+
+    trajectory: Trajectory | None
+    trajectory_source: str
+    map_points_m: FloatArray  # (M, 3) world
+    map_attributes: dict[str, npt.NDArray[Any]]  # per map point: rgb (M, 3), temperature_degc (M,), count (M,)
+    geometry: MapGeometry | None
+    layers: dict[str, tuple[npt.NDArray[Any], str]]  # name -> (array, unit)
+    visnir_points_m: FloatArray  # (V, 3) world positions of VIS-NIR samples
+    visnir_ndvi: npt.NDArray[np.float32]  # (V,)
+    imu_t_ns: npt.NDArray[np.int64]
+    imu_vertical_mps2: FloatArray
+    stages: list[StageStatus]
+    warnings: list[str]
+    odometry_steps: list[Any]
+    patches: list[Any] = field(default_factory=list)
+    changes: list[Any] = field(default_factory=list)
+    estimation: Any = None
+    recording_span_ns: tuple[int, int] | None = None
+
+
+class Pipeline:
+    """Drive every stage from one stream of messages. Build once per run; ``feed`` messages in stamp order;
+    ``finish`` returns the :class:`PipelineResult`.
+
+    sensors: the sensors the source has (stages without theirs are skipped and reported).
+    visnir_wavelengths_nm: band centres of the VIS-NIR stream (checked against NDVI's 670/800 nm).
+    external_odometry: world_from_vehicle from another source (used when there is no stereo, and by the visual
+    odometry as a fallback when tracking fails).
+    """
+
+    def __init__(self, rig: Rig, config: PipelineConfig | None = None, *, sensors: Iterable[Sensor],
+                 visnir_wavelengths_nm: npt.ArrayLike | None = None, external_odometry: Trajectory | None = None,
+                 on_warning: Callable[[str], None] | None = None) -> None:
+        self.rig = rig
+        self.config = config or PipelineConfig()
+        self.sensors = {Sensor(s) for s in sensors}
+        self.external_odometry = external_odometry
+        self.warnings: list[str] = []
+        self._on_warning = on_warning
+        self.stages: dict[str, StageStatus] = {}
+        self._frames: deque[_Frame] = deque()
+        self._n_stereo_seen = 0
+        self._thermal: deque[ThermalFrame] = deque(maxlen=16)
+        self._lines: list[VisNirLine] = []
+        self._imu: list[ImuSample] = []
+        self._vo_t: list[int] = []
+        self._vo_T: list[FloatArray] = []
+        self._odometry_steps: list[Any] = []
+        self._visnir_xy: list[FloatArray] = []
+        self._visnir_ndvi: list[npt.NDArray[np.float32]] = []
+        self._cell_spectra: Any = None
+        self._span: list[int] = []
+        self._setup(visnir_wavelengths_nm)
+
+    # ------------------------------------------------------------------ setup
+    def _stage(self, name: str, sensor: Sensor, used: bool, reason: str = "") -> None:
+        self.stages[name] = StageStatus(name, sensor.value, used, reason)
+        if not used and reason:
+            self.warn(f"{name}: skipped ({reason})")
+
+    def warn(self, message: str) -> None:
+        self.warnings.append(message)
+        if self._on_warning is not None:
+            self._on_warning(message)
+
+    def _setup(self, wavelengths: npt.ArrayLike | None) -> None:
+        cfg = self.config
+        rig = self.rig
+        self.processor: Any = None
+        self.odometry: Any = None
+        self.point_map: Any = None
+        has_stereo = Sensor.STEREO in self.sensors
+        if not has_stereo:
+            self._stage("stereo", Sensor.STEREO, False, "no stereo stream in the recording")
+        elif rig.stereo is None:
+            self._stage("stereo", Sensor.STEREO, False, "the rig has no stereo section")
+        else:
+            from groundmap.mapping.pointmap import PointMap
+            from groundmap.odometry.stereo import StereoOdometry
+            from groundmap.stereo.processor import StereoProcessor
+
+            self.processor = StereoProcessor(rig, cfg.stereo)
+            self.odometry = StereoOdometry(self.processor.rect, rig.vehicle_from_left, cfg.odometry,
+                                           external_odometry=self.external_odometry)
+            self.point_map = PointMap(cell_m=cfg.map.merge_cell_m)
+            self._stage("stereo", Sensor.STEREO, True)
+            self._stage("odometry", Sensor.STEREO, True)
+        stereo_ok = self.processor is not None
+        # Thermal
+        if Sensor.THERMAL not in self.sensors:
+            self._stage("thermal", Sensor.THERMAL, False, "no thermal stream in the recording")
+        elif rig.thermal is None:
+            self._stage("thermal", Sensor.THERMAL, False, "the rig has no thermal section (thermal_from_left, "
+                        "intrinsics); calibrate it with `groundmap calibrate thermal-stereo`")
+        elif not stereo_ok:
+            self._stage("thermal", Sensor.THERMAL, False, "thermal is projected onto stereo points: no stereo")
+        else:
+            self._stage("thermal", Sensor.THERMAL, True)
+        # VIS-NIR
+        self.visnir_wavelengths_nm: FloatArray | None = None
+        if Sensor.VISNIR not in self.sensors:
+            self._stage("visnir", Sensor.VISNIR, False, "no VIS-NIR stream in the recording")
+        elif rig.visnir is None:
+            self._stage("visnir", Sensor.VISNIR, False, "the rig has no visnir section (scan line in the left "
+                        "image); calibrate it with `groundmap calibrate visnir-line`")
+        elif not stereo_ok:
+            self._stage("visnir", Sensor.VISNIR, False, "VIS-NIR lines are placed on stereo points: no stereo")
+        else:
+            from groundmap.fusion.spectral import check_covers
+
+            wl = np.asarray(wavelengths if wavelengths is not None else rig.visnir.wavelengths_nm, dtype=np.float64)
+            try:
+                check_covers(wl, [cfg.fusion.ndvi_red_nm, cfg.fusion.ndvi_nir_nm], "NDVI")
+            except InputError as err:
+                self._stage("visnir", Sensor.VISNIR, False, str(err))
+            else:
+                if wl.size != rig.visnir.wavelengths_nm.size:
+                    self._stage("visnir", Sensor.VISNIR, False, f"the recording has {wl.size} VIS-NIR bands, "
+                                f"the rig {rig.visnir.wavelengths_nm.size}")
+                else:
+                    self.visnir_wavelengths_nm = wl
+                    self._stage("visnir", Sensor.VISNIR, True)
+        # IMU / vibration
+        if Sensor.IMU not in self.sensors:
+            self._stage("vibration", Sensor.IMU, False, "no IMU stream in the recording")
+        elif not stereo_ok and self.external_odometry is None:
+            self._stage("vibration", Sensor.IMU, False, "IMU samples are placed on the map by the trajectory: "
+                        "neither stereo nor external odometry")
+        else:
+            self._stage("vibration", Sensor.IMU, True)
+        if not stereo_ok:
+            if self.external_odometry is not None:
+                self._stage("odometry", Sensor.ODOMETRY, True, "external odometry (no stereo)")
+            else:
+                self._stage("odometry", Sensor.STEREO, False, "no stereo and no external odometry")
+
+    def used(self, name: str) -> bool:
+        s = self.stages.get(name)
+        return bool(s and s.used)
+
+    # ------------------------------------------------------------------ streaming
+    def feed(self, msg: Message) -> None:
+        """One message, in stamp order."""
+        t = int(msg.t_ns)
+        if not self._span:
+            self._span = [t, t]
+        self._span[1] = max(self._span[1], t)
+        if isinstance(msg, StereoPair):
+            self._on_stereo(msg)
+        elif isinstance(msg, ThermalFrame):
+            if self.used("thermal"):
+                self._thermal.append(msg)
+        elif isinstance(msg, VisNirLine):
+            if self.used("visnir"):
+                self._lines.append(msg)
+        elif isinstance(msg, ImuSample):
+            if self.used("vibration"):
+                self._imu.append(msg)
+        elif isinstance(msg, PoseSample):
+            pass  # external odometry is read whole by the source and given to the constructor
+
+    def _timed(self, name: str, t0: float, n: int = 1) -> None:
+        s = self.stages[name]
+        s.time_s += time.perf_counter() - t0
+        s.count += n
+
+    def _on_stereo(self, pair: StereoPair) -> None:
+        if self.processor is None:
+            return
+        self._n_stereo_seen += 1
+        run = self.config.run
+        if (self._n_stereo_seen - 1) % run.stereo_every:
+            return
+        if run.max_stereo_frames is not None and len(self._vo_t) >= run.max_stereo_frames:
+            return
+        t0 = time.perf_counter()
+        try:
+            left, right = pair.left.load(), pair.right.load()
+            result = self.processor.process(left, right)
+        except GroundmapError as err:
+            self.warn(f"stereo frame at {pair.t_ns} ns skipped: {err}")
+            return
+        self._timed("stereo", t0)
+        if result.reason:
+            self.warn(f"stereo frame at {pair.t_ns} ns: {result.reason}")
+        t0 = time.perf_counter()
+        if self._vo_t and pair.t_ns <= self._vo_t[-1]:
+            self.warn(f"stereo frame at {pair.t_ns} ns skipped: stamp not after the previous frame")
+            return
+        step = self.odometry.update(pair.t_ns, result.left_rect, result.right_rect)
+        self._timed("odometry", t0)
+        if step.status.value != "ok" or step.gap:
+            why = step.reason or step.status.value
+            self.warn(f"odometry at {pair.t_ns} ns: {why}" + (" (stamp gap)" if step.gap else "")
+                      + f", motion from {step.source.value}")
+        self._odometry_steps.append(step)
+        self._vo_t.append(int(pair.t_ns))
+        self._vo_T.append(step.world_from_vehicle)
+        self._frames.append(_Frame(int(pair.t_ns), step.world_from_vehicle, result, step))
+        while len(self._frames) > 1:
+            self._finalise(self._frames.popleft(), next_t_ns=self._frames[0].t_ns)
+
+    def _recent_trajectory(self) -> Trajectory:
+        n = min(len(self._vo_t), 6)
+        return Trajectory(np.asarray(self._vo_t[-n:], dtype=np.int64), np.stack(self._vo_T[-n:]))
+
+    def _finalise(self, frame: _Frame, next_t_ns: int | None) -> None:
+        """Fuse thermal and VIS-NIR into one stereo frame and add it to the map."""
+        res = frame.result
+        vfl = self.rig.vehicle_from_left
+        if res.cloud_vehicle_m.shape[0]:
+            t0 = time.perf_counter()
+            cloud_world = transform_points(frame.world_from_vehicle, res.cloud_vehicle_m)
+            temperature = np.full(cloud_world.shape[0], np.nan, dtype=np.float32)
+            if self.used("thermal"):
+                temperature = self._thermal_for(frame, transform_points(invert(vfl), res.cloud_vehicle_m))
+            self.point_map.add(cloud_world, {"rgb": res.cloud_rgb.astype(np.float32),
+                                             "temperature_degc": temperature})
+            self.stages["stereo"].time_s += time.perf_counter() - t0
+        if self.used("visnir"):
+            self._visnir_for(frame, next_t_ns)
+        frame.result = None  # release images and raw points
+
+    def _thermal_for(self, frame: _Frame, points_left_m: FloatArray) -> npt.NDArray[np.float32]:
+        from groundmap.fusion.thermal import sample_thermal_from_trajectory
+
+        assert self.rig.thermal is not None
+        t0 = time.perf_counter()
+        tol = int(self.config.fusion.thermal_tolerance_ms * 1e6)
+        best = min(self._thermal, key=lambda m: abs(m.t_ns - frame.t_ns), default=None)
+        out = np.full(points_left_m.shape[0], np.nan, dtype=np.float32)
+        if best is None or abs(best.t_ns - frame.t_ns) > tol:
+            self.stages["thermal"].time_s += time.perf_counter() - t0
+            return out
+        try:
+            counts = best.counts.load()
+            sample = sample_thermal_from_trajectory(points_left_m, frame.t_ns, counts, best.t_ns, self.rig.thermal,
+                                                    self._recent_trajectory(), self.rig.vehicle_from_left)
+        except GroundmapError as err:
+            self.warn(f"thermal frame at {best.t_ns} ns skipped: {err}")
+            return out
+        self._timed("thermal", t0)
+        return sample.temperature_degc
+
+    def _visnir_for(self, frame: _Frame, next_t_ns: int | None) -> None:
+        from groundmap.fusion.spectral import ndvi
+        from groundmap.fusion.visnir import project_lines
+        from groundmap.mapping.layers import CellSpectra
+
+        assert self.rig.visnir is not None and self.rig.stereo is not None and self.visnir_wavelengths_nm is not None
+        t0 = time.perf_counter()
+        tol = int(self.config.fusion.visnir_tolerance_ms * 1e6)
+        limit = frame.t_ns + tol if next_t_ns is None else min((frame.t_ns + next_t_ns) // 2, frame.t_ns + tol)
+        mine = [ln for ln in self._lines if frame.t_ns - tol <= ln.t_ns <= limit]
+        self._lines = [ln for ln in self._lines if ln.t_ns > limit]
+        res = frame.result
+        if not mine or res.points_left_m.shape[0] == 0:
+            return
+        try:
+            pts = project_lines(np.asarray([ln.t_ns for ln in mine], dtype=np.int64),
+                                np.stack([ln.reflectance for ln in mine]), frame.t_ns, res.pixel_left_raw_px,
+                                res.points_left_m, self.rig.visnir, self.rig.stereo.left, self._recent_trajectory(),
+                                self.rig.vehicle_from_left, line_index=np.asarray([ln.index for ln in mine]))
+        except GroundmapError as err:
+            self.warn(f"VIS-NIR lines near {frame.t_ns} ns skipped: {err}")
+            return
+        if len(pts):
+            wl = self.visnir_wavelengths_nm
+            f = self.config.fusion
+            self._visnir_xy.append(pts.world_m)
+            self._visnir_ndvi.append(ndvi(pts.spectra, wl, f.ndvi_width_nm).astype(np.float32))
+            store = CellSpectra.from_points(self._big_geometry(), pts.world_m, pts.spectra, wl)
+            self._cell_spectra = store if self._cell_spectra is None else self._cell_spectra.merge(store)
+        self._timed("visnir", t0, len(mine))
+
+    def _big_geometry(self) -> MapGeometry:
+        c = self.config.map.cell_m
+        n = round(2 * BIG_EXTENT_M / c)
+        return MapGeometry(-BIG_EXTENT_M, BIG_EXTENT_M, c, n, n)
+
+    # ------------------------------------------------------------------ finish
+    def finish(self) -> PipelineResult:
+        while self._frames:
+            self._finalise(self._frames.popleft(), next_t_ns=None)
+        trajectory: Trajectory | None = None
+        source = "none"
+        if self.odometry is not None and self._vo_t:
+            trajectory = self.odometry.result()
+            source = "stereo visual odometry"
+        elif self.external_odometry is not None:
+            T0 = invert(self.external_odometry.world_from_body[0])
+            trajectory = Trajectory(self.external_odometry.t_ns, T0 @ self.external_odometry.world_from_body)
+            source = "external odometry"
+        if self.point_map is not None:
+            pts, attrs = self.point_map.result()
+        else:
+            pts, attrs = np.zeros((0, 3)), {}
+        visnir_xy = np.concatenate(self._visnir_xy) if self._visnir_xy else np.zeros((0, 3))
+        visnir_ndvi = np.concatenate(self._visnir_ndvi) if self._visnir_ndvi else np.zeros(0, np.float32)
+        imu_t, imu_az, imu_pose = self._vibration(trajectory)
+        geometry = self._geometry(pts, trajectory)
+        layers = self._layers(geometry, pts, attrs, imu_pose, imu_az) if geometry is not None else {}
+        return PipelineResult(
+            trajectory=trajectory, trajectory_source=source, map_points_m=pts, map_attributes=attrs,
+            geometry=geometry, layers=layers, visnir_points_m=visnir_xy, visnir_ndvi=visnir_ndvi,
+            imu_t_ns=imu_t, imu_vertical_mps2=imu_az, stages=list(self.stages.values()), warnings=self.warnings,
+            odometry_steps=self._odometry_steps,
+            recording_span_ns=(self._span[0], self._span[1]) if self._span else None)
+
+    def _vibration(self, trajectory: Trajectory | None) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray]:
+        empty = (np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4, 4)))
+        if not self.used("vibration") or not self._imu or trajectory is None:
+            return empty
+        from groundmap.fusion.imu import vertical_dynamic_acceleration
+
+        t0 = time.perf_counter()
+        t = np.asarray([s.t_ns for s in self._imu], dtype=np.int64)
+        order = np.argsort(t, kind="stable")
+        keep = order[np.r_[True, np.diff(t[order]) > 0]]
+        t = t[keep]
+        acc = np.stack([self._imu[i].accel_mps2 for i in keep])
+        has_q = all(self._imu[i].quat_wxyz is not None for i in keep)
+        quat = np.stack([self._imu[i].quat_wxyz for i in keep]) if has_q else None
+        gyro = np.stack([self._imu[i].gyro_radps for i in keep])
+        az = vertical_dynamic_acceleration(t, acc, quat_wxyz=quat, gyro_radps=gyro)
+        poses, inside = trajectory.interpolate_with_mask(t, OutOfRange.NAN)
+        if not np.all(inside):
+            self.warn(f"vibration: {int((~inside).sum())} IMU samples outside the trajectory's time span were "
+                      "not placed on the map")
+        self._timed("vibration", t0, int(inside.sum()))
+        return t[inside], az[inside], poses[inside]
+
+    def _geometry(self, pts: FloatArray, trajectory: Trajectory | None) -> MapGeometry | None:
+        xy = [pts[:, :2]] if pts.shape[0] else []
+        if trajectory is not None:
+            xy.append(trajectory.world_from_body[:, :2, 3])
+        if not xy:
+            return None
+        allxy = np.concatenate(xy)
+        allxy = allxy[np.all(np.isfinite(allxy), axis=1)]
+        if allxy.shape[0] == 0:
+            return None
+        lo = np.percentile(allxy, 0.05, axis=0) if allxy.shape[0] > 1000 else allxy.min(axis=0)
+        hi = np.percentile(allxy, 99.95, axis=0) if allxy.shape[0] > 1000 else allxy.max(axis=0)
+        m = self.config.map
+        fp = max(m.corridor_half_width_m, self.config.fusion.footprint_width_m)
+        return MapGeometry.covering(lo[0] - fp, lo[1] - fp, hi[0] + fp, hi[1] + fp, m.cell_m, m.margin_m)
+
+    def _layers(self, g: MapGeometry, pts: FloatArray, attrs: dict[str, npt.NDArray[Any]], imu_pose: FloatArray,
+                imu_az: FloatArray) -> dict[str, tuple[npt.NDArray[Any], str]]:
+        from groundmap.mapping import layers as lay
+        from groundmap.mapping.grid import rasterize_mean
+        from groundmap.mapping.vibration import rasterize_vibration_rms
+
+        out: dict[str, tuple[npt.NDArray[Any], str]] = {}
+        if pts.shape[0]:
+            out["elevation"] = (lay.rasterize_elevation(g, pts, self.config.map.elevation_statistic), "m")
+            rgb_u8, _ = lay.rgb_to_uint8(lay.rasterize_rgb(g, pts, attrs["rgb"]))
+            out["rgb"] = (rgb_u8, "8-bit sRGB")
+            out["density"] = (lay.rasterize_density(g, pts), "points/m^2")
+            if self.used("thermal"):
+                out["thermal"] = (lay.rasterize_thermal(g, pts, attrs["temperature_degc"]), "degC")
+        if self.used("visnir") and self._cell_spectra is not None:
+            from groundmap.fusion.spectral import false_colour, ndvi
+
+            store = self._cell_spectra
+            big = self._big_geometry()
+            r, c = store.rows_cols
+            x = big.x_min_m + (c + 0.5) * big.cell_m
+            y = big.y_max_m - (r + 0.5) * big.cell_m
+            mean = store.mean
+            out["ndvi"] = (rasterize_mean(g, x, y, ndvi(mean, store.wavelengths_nm, self.config.fusion.ndvi_width_nm)),
+                           "1")
+            fc = false_colour(mean)
+            out["visnir_false_colour"] = (np.stack([rasterize_mean(g, x, y, fc[:, k]) for k in range(3)], axis=-1),
+                                          "reflectance")
+            self.cell_spectra_final = (store, x, y)
+        if self.used("vibration") and imu_az.size:
+            f = self.config.fusion
+            rms, _ = rasterize_vibration_rms(g, imu_pose, imu_az, f.footprint_length_m, f.footprint_width_m)
+            out["vibration_rms"] = (rms, "m/s^2")
+        return out

@@ -1,0 +1,109 @@
+"""Assemble the run report (report.html + figures/*.png) from a pipeline result and its run.json document."""
+
+from __future__ import annotations
+
+import html
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from groundmap.pipeline import PipelineResult
+from groundmap.report.figures import (
+    DEFAULT_CMAPS,
+    LayerView,
+    layers_figure,
+    save_png,
+    time_series_figure,
+    trajectory_figure,
+)
+from groundmap.report.html import Figure, Section, write_report
+
+LAYER_ORDER = ("rgb", "elevation", "density", "thermal", "visnir_false_colour", "ndvi", "vibration_rms")
+
+
+def layer_views(result: PipelineResult) -> list[LayerView]:
+    views = []
+    for name in sorted(result.layers, key=lambda n: LAYER_ORDER.index(n) if n in LAYER_ORDER else 99):
+        arr, unit = result.layers[name]
+        if arr.ndim == 3 and arr.dtype != np.uint8:
+            # Reflectance false colour: stretch each band to 0..255 for display (2-98 percentile).
+            disp = np.zeros(arr.shape, dtype=np.uint8)
+            for k in range(3):
+                band = arr[..., k]
+                ok = np.isfinite(band)
+                if ok.any():
+                    lo, hi = np.percentile(band[ok], [2, 98])
+                    disp[..., k][ok] = np.clip((band[ok] - lo) / max(hi - lo, 1e-9) * 254 + 1, 1, 255).astype(np.uint8)
+            arr = disp
+        vmin, vmax = (-1.0, 1.0) if name == "ndvi" else (None, None)
+        views.append(LayerView(name, arr, unit, DEFAULT_CMAPS.get(name, "viridis"), vmin, vmax))
+    return views
+
+
+def write_run_report(out: Path, result: PipelineResult, doc: dict[str, Any],
+                     extra_sections: list[Section] | None = None) -> None:
+    """Write figures/*.png and report.html. ``extra_sections`` are appended (metrics, estimation...)."""
+    fig_dir = out / "figures"
+    figures: dict[str, Figure] = {}
+
+    def add(fid: str, png: bytes, caption: str) -> Figure:
+        save_png(png, fig_dir / f"{fid}.png")
+        figures[fid] = Figure(fid, png, caption)
+        return figures[fid]
+
+    path_xy = result.trajectory.world_from_body[:, :2, 3] if result.trajectory is not None else None
+    summary = Section("Run summary")
+    summary.tables.append((("item", "value"), [
+        ("input", doc["input"]), ("recording duration [s]", float(doc["recording_duration_s"])),
+        ("wall time [s]", float(doc["wall_time_s"])),
+        ("real-time factor", float(doc["real_time_factor"] or 0.0)),
+        ("trajectory", doc["trajectory_source"]), ("map points", int(doc["map_points"])),
+        ("groundmap", doc["groundmap_version"]),
+    ]))
+    summary.tables.append((("stage", "sensor", "used", "inputs", "time [s]", "note"), [
+        (s.name, s.sensor, "yes" if s.used else "skipped", s.count, round(s.time_s, 3), s.reason)
+        for s in result.stages]))
+    if result.warnings:
+        shown = result.warnings[:40]
+        more = len(result.warnings) - len(shown)
+        summary.paragraphs.append('<span class="warn">Warnings:</span><br>' + "<br>".join(
+            html.escape(w) for w in shown) + (f"<br>... and {more} more (run.json)" if more else ""))
+    sections = [summary]
+    if result.geometry is not None and result.layers:
+        views = layer_views(result)
+        g = result.geometry
+        lay = Section("Map layers (top views)")
+        lay.paragraphs.append(
+            f"Map {g.cols} x {g.rows} cells of {g.cell_m * 100:.0f} cm, x {g.x_min_m:.2f}..{g.x_max_m:.2f} m, "
+            f"y {g.y_min_m:.2f}..{g.y_max_m:.2f} m (world = vehicle at the first pose; x forward, y left). "
+            "The dashed line is the driven path. GeoTIFFs of every layer are in <code>layers/</code>.")
+        lay.figures.append(add("layers", layers_figure(views, g, path_xy), "All layers side by side"))
+        for v in views:
+            lay.figures.append(add(f"layer-{v.name}", layers_figure([v], g, path_xy), f"Layer {v.name}"))
+        sections.append(lay)
+    if result.trajectory is not None:
+        tr = Section("Trajectory")
+        tr.figures.append(add("trajectory", trajectory_figure(result.trajectory.world_from_body[:, :2, 3]),
+                              f"Vehicle trajectory ({result.trajectory_source})"))
+        steps = result.odometry_steps
+        if len(steps) > 1:
+            t0 = steps[0].t_ns
+            ts = np.asarray([(s.t_ns - t0) * 1e-9 for s in steps[1:]])
+            tr.figures.append(add("odometry-health", time_series_figure(ts, {
+                "inliers": np.asarray([s.n_inliers for s in steps[1:]], float),
+                "reprojection RMS [px]": np.asarray([s.rms_px for s in steps[1:]], float),
+                "speed [m/s]": np.asarray([np.linalg.norm(s.previous_from_current[:3, 3]) / max(s.dt_s, 1e-9)
+                                           for s in steps[1:]]),
+            }, title="visual odometry health"), "Visual odometry: inliers, residuals, speed per frame"))
+        sections.append(tr)
+    if result.imu_t_ns.size:
+        vib = Section("Vibration")
+        t = (result.imu_t_ns - result.imu_t_ns[0]) * 1e-9
+        vib.figures.append(add("vibration", time_series_figure(t, {"vertical dynamic acceleration [m/s^2]":
+                                                                    result.imu_vertical_mps2}, ncols=1),
+                               "Vertical dynamic acceleration (gravity compensated, Earth frame)"))
+        sections.append(vib)
+    sections.extend(extra_sections or [])
+    write_report(out / "report.html", "groundmap run report", sections,
+                 meta={"groundmap": doc["groundmap_version"], "input": doc["input"]})

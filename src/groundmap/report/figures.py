@@ -1,0 +1,150 @@
+"""Figures of a run as PNG: layer top views side by side (the paper's Figs 11-14), the trajectory, and plots
+that later stages add. Matplotlib with the Agg backend only (headless, no display needed)."""
+
+from __future__ import annotations
+
+import io
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.io.atomic import atomic_write_bytes
+from groundmap.mapping.grid import MapGeometry
+
+
+@dataclass(frozen=True)
+class LayerView:
+    """How to show one layer: its data (H, W) float or (H, W, 3) uint8, title, unit, colour map, value range."""
+
+    name: str
+    data: npt.NDArray[Any]
+    unit: str = ""
+    cmap: str = "viridis"
+    vmin: float | None = None
+    vmax: float | None = None
+
+
+# Colour maps chosen per kind of quantity (perceptually uniform; diverging for NDVI around 0).
+DEFAULT_CMAPS = {"elevation": "terrain", "density": "magma", "thermal": "inferno", "ndvi": "RdYlGn",
+                 "vibration_rms": "plasma"}
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def figure_png(fig: Any, dpi: int = 110) -> bytes:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    _pyplot().close(fig)
+    return buf.getvalue()
+
+
+def save_png(data: bytes, path: Path) -> None:
+    atomic_write_bytes(Path(path), data)
+
+
+def _robust_range(a: npt.NDArray[Any]) -> tuple[float, float]:
+    v = a[np.isfinite(a)]
+    if v.size == 0:
+        return (0.0, 1.0)
+    lo, hi = np.percentile(v, [2, 98])
+    return (float(lo), float(hi if hi > lo else lo + 1e-6))
+
+
+def layers_figure(views: Sequence[LayerView], geometry: MapGeometry,
+                  path_xy_m: npt.NDArray[np.float64] | None = None, title: str = "") -> bytes:
+    """Top views of the layers side by side on the same extent (x right, y up), with the driven path."""
+    plt = _pyplot()
+    n = max(len(views), 1)
+    extent = (geometry.x_min_m, geometry.x_max_m, geometry.y_min_m, geometry.y_max_m)
+    aspect = (geometry.y_max_m - geometry.y_min_m) / max(geometry.x_max_m - geometry.x_min_m, 1e-9)
+    # Long corridors read best stacked; compact areas side by side.
+    stacked = aspect < 0.6
+    rows, cols = (n, 1) if stacked else (1, n)
+    w = 10.0 if stacked else 4.0 * n
+    h = (w * aspect + 0.6) * n if stacked else 4.0 * aspect + 1.0
+    fig, axes = plt.subplots(rows, cols, figsize=(w, min(max(h, 2.5), 40)), squeeze=False)
+    for ax, view in zip(axes.ravel(), views, strict=False):
+        data = view.data
+        if data.ndim == 3:
+            alpha = np.all(data > 0, axis=-1) | np.any(data > 0, axis=-1)
+            rgba = np.concatenate([data, (alpha * 255).astype(np.uint8)[..., None]], axis=-1)
+            ax.imshow(rgba, extent=extent, origin="upper", interpolation="nearest")
+        else:
+            lo, hi = _robust_range(data)
+            im = ax.imshow(np.ma.masked_invalid(data), extent=extent, origin="upper", interpolation="nearest",
+                           cmap=view.cmap, vmin=view.vmin if view.vmin is not None else lo,
+                           vmax=view.vmax if view.vmax is not None else hi)
+            fig.colorbar(im, ax=ax, shrink=0.8, label=view.unit, pad=0.01)
+        if path_xy_m is not None and len(path_xy_m):
+            ax.plot(path_xy_m[:, 0], path_xy_m[:, 1], color="white", lw=0.8, alpha=0.8)
+            ax.plot(path_xy_m[:, 0], path_xy_m[:, 1], color="black", lw=0.4, ls="--", alpha=0.8)
+        ax.set_title(view.name + (f" [{view.unit}]" if view.unit and data.ndim == 2 else ""), fontsize=10)
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_facecolor("#dddddd")
+        ax.set_aspect("equal")
+    for ax in axes.ravel()[len(views):]:
+        ax.axis("off")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return figure_png(fig)
+
+
+def trajectory_figure(estimated_xy_m: npt.NDArray[np.float64],
+                      truth_xy_m: npt.NDArray[np.float64] | None = None,
+                      labels: tuple[str, str] = ("estimated", "truth")) -> bytes:
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    if truth_xy_m is not None and len(truth_xy_m):
+        ax.plot(truth_xy_m[:, 0], truth_xy_m[:, 1], "k--", lw=1.2, label=labels[1])
+    if len(estimated_xy_m):
+        ax.plot(estimated_xy_m[:, 0], estimated_xy_m[:, 1], "-", color="tab:blue", lw=1.5, label=labels[0])
+        ax.plot(*estimated_xy_m[0], "o", color="tab:green", label="start")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8)
+    ax.set_title("vehicle trajectory (world = vehicle at first pose)")
+    fig.tight_layout()
+    return figure_png(fig)
+
+
+def time_series_figure(t_s: npt.NDArray[np.float64], series: Mapping[str, npt.NDArray[np.float64]],
+                       flags_s: Mapping[str, Sequence[float]] | None = None,
+                       truth_s: Sequence[float] = (), title: str = "", ncols: int = 3) -> bytes:
+    """One small panel per series over time; vertical red lines at alarms, dashed black at true changes."""
+    plt = _pyplot()
+    names = list(series)
+    n = max(len(names), 1)
+    rows = int(np.ceil(n / ncols))
+    fig, axes = plt.subplots(rows, ncols, figsize=(4.0 * ncols, 2.2 * rows), squeeze=False, sharex=True)
+    for ax, name in zip(axes.ravel(), names, strict=False):
+        ax.plot(t_s, series[name], ".-", ms=3, lw=0.8)
+        for ts in truth_s:
+            ax.axvline(ts, color="k", ls="--", lw=1)
+        for ts in (flags_s or {}).get(name, []):
+            ax.axvline(ts, color="tab:red", lw=1.2)
+        ax.set_title(name, fontsize=9)
+        ax.tick_params(labelsize=7)
+        ax.grid(True, alpha=0.3)
+    for ax in axes.ravel()[len(names):]:
+        ax.axis("off")
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return figure_png(fig)

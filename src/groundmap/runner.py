@@ -1,0 +1,164 @@
+"""``groundmap run``: a recording in, the output folder out.
+
+Opens the source, streams its messages through :class:`groundmap.pipeline.Pipeline` with a progress bar, and
+writes every output atomically (an interrupted run never leaves a truncated file under a final name):
+
+    OUT/config.yaml          effective configuration
+    OUT/layers/<name>.tif    top-view layers (GeoTIFF, float32 NaN nodata; rgb.tif 3-band uint8)
+    OUT/cloud.ply            merged point map, binary PLY with every per-point attribute
+    OUT/trajectory.tum       vehicle trajectory (TUM: t_s x y z qx qy qz qw), world = vehicle at first pose
+    OUT/run.json             version, input, sensors used and skipped, per-stage time, real-time factor, warnings
+    OUT/figures/*.png        the report's figures
+    OUT/report.html          self-contained report
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from groundmap import __version__
+from groundmap.config import PipelineConfig
+from groundmap.errors import RigError
+from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
+from groundmap.pipeline import Pipeline, PipelineResult
+from groundmap.rig import Rig
+
+LAYER_DESCRIPTIONS = {
+    "elevation": "ground height above the world origin (z up), mean per cell",
+    "rgb": "mean colour of the stereo points per cell",
+    "density": "stereo map points per square metre",
+    "thermal": "surface temperature from the thermal camera, mean per cell",
+    "ndvi": "NDVI of the cell's mean VIS-NIR spectrum (670/800 nm)",
+    "visnir_false_colour": "VIS-NIR false colour: means of the first, second and last third of the bands",
+    "vibration_rms": "RMS vertical dynamic acceleration of the IMU samples taken over each cell",
+}
+
+
+def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str | Path | None = None,
+                  config: PipelineConfig | None = None, progress: bool = True,
+                  log: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run the whole pipeline on a recording and write the outputs. Returns the run.json document."""
+    from groundmap.io import open_recording
+
+    out = Path(out_dir)
+    rig = Rig.load(rig_path) if rig_path is not None else None
+    rec = open_recording(recording, rig)
+    if rec.rig is None:
+        raise RigError(f"{recording}: no rig.yaml in the recording; pass --rig RIG.yaml (see docs/rig.md)")
+    cfg = config or PipelineConfig()
+    out.mkdir(parents=True, exist_ok=True)
+    cfg.save(out / "config.yaml")
+    say = log or (lambda s: None)
+    pipeline = Pipeline(rec.rig, cfg, sensors=rec.sensors, visnir_wavelengths_nm=rec.visnir_wavelengths_nm(),
+                        external_odometry=rec.odometry(), on_warning=lambda w: say(f"warning: {w}"))
+    total = sum(s.count for s in rec.summary() if s.name != "right")
+    t_wall = time.perf_counter()
+    span: list[int] = []
+    if progress:
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+        columns = (TextColumn("[bold]run"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rec]}"),
+                   TextColumn("{task.fields[rtf]}"), TimeElapsedColumn())
+        with Progress(*columns, transient=False) as bar:
+            task = bar.add_task("run", total=total, rec="", rtf="")
+            for i, msg in enumerate(rec.messages()):
+                pipeline.feed(msg)
+                if not span:
+                    span = [msg.t_ns, msg.t_ns]
+                span[1] = msg.t_ns
+                if i % 64 == 0:
+                    covered = (span[1] - span[0]) * 1e-9
+                    wall = time.perf_counter() - t_wall
+                    bar.update(task, completed=i + 1, rec=f"{covered:6.1f} s recorded",
+                               rtf=f"x{covered / wall:4.2f} real time" if wall > 0 else "")
+            bar.update(task, completed=total)
+    else:
+        for msg in rec.messages():
+            pipeline.feed(msg)
+    t_loop = time.perf_counter() - t_wall
+    t0 = time.perf_counter()
+    result = pipeline.finish()
+    t_finish = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    written = write_outputs(result, out, cfg)
+    t_write = time.perf_counter() - t0
+    wall = time.perf_counter() - t_wall
+    duration_s = ((result.recording_span_ns[1] - result.recording_span_ns[0]) * 1e-9
+                  if result.recording_span_ns else 0.0)
+    doc = {
+        "groundmap_version": __version__,
+        "input": str(recording),
+        "output": str(out),
+        "rig": rec.rig.name,
+        "sensors_in_recording": sorted(s.value for s in rec.sensors),
+        "stages": [asdict(s) for s in result.stages],
+        "sensors_used": sorted({s.sensor for s in result.stages if s.used}),
+        "skipped": {s.name: s.reason for s in result.stages if not s.used},
+        "trajectory_source": result.trajectory_source,
+        "recording_duration_s": duration_s,
+        "wall_time_s": wall,
+        "time_s": {"loop": t_loop, "finish": t_finish, "write": t_write},
+        "real_time_factor": duration_s / wall if wall > 0 else None,
+        "map_points": int(result.map_points_m.shape[0]),
+        "geometry": result.geometry.to_dict() if result.geometry else None,
+        "layers": {k: v[1] for k, v in result.layers.items()},
+        "outputs": written,
+        "warnings": result.warnings,
+        "odometry": _odometry_summary(result),
+    }
+    write_json(out / "run.json", doc)
+    if cfg.run.figures:
+        from groundmap.report.build import write_run_report
+
+        write_run_report(out, result, doc)
+    return doc
+
+
+def _odometry_summary(result: PipelineResult) -> dict[str, Any]:
+    steps = result.odometry_steps
+    if not steps:
+        return {}
+    status = [s.status.value for s in steps]
+    inl = np.asarray([s.n_inliers for s in steps[1:]]) if len(steps) > 1 else np.zeros(0)
+    return {"frames": len(steps), "ok": status.count("ok"), "predicted": status.count("predicted"),
+            "lost": status.count("lost"), "gaps": int(sum(bool(s.gap) for s in steps)),
+            "median_inliers": float(np.median(inl)) if inl.size else None}
+
+
+def write_outputs(result: PipelineResult, out: Path, cfg: PipelineConfig) -> list[str]:
+    """Write layers, cloud, trajectory. Returns the paths written, relative to ``out``."""
+    written: list[str] = []
+    origin = None
+    if cfg.map.origin is not None and cfg.map.origin.crs:
+        o = cfg.map.origin
+        origin = GeoOrigin(o.crs, o.easting_m, o.northing_m, o.heading_deg)
+    if result.geometry is not None:
+        for name, (arr, unit) in result.layers.items():
+            path = out / "layers" / f"{name}.tif"
+            if arr.ndim == 3 and arr.dtype != np.uint8:
+                # Reflectance false colour: keep the numbers (float32, 3 bands) in one file per band.
+                for k, c in enumerate(("red", "green", "blue")):
+                    p = out / "layers" / f"{name}_{c}.tif"
+                    write_geotiff(p, arr[..., k], result.geometry, name=f"{name}_{c}", unit=unit,
+                                  description=LAYER_DESCRIPTIONS.get(name, ""), origin=origin)
+                    written.append(str(p.relative_to(out)))
+                continue
+            write_geotiff(path, arr, result.geometry, name=name, unit=unit,
+                          description=LAYER_DESCRIPTIONS.get(name, ""), origin=origin)
+            written.append(str(path.relative_to(out)))
+    if cfg.run.cloud and result.map_points_m.shape[0]:
+        write_ply(out / "cloud.ply", result.map_points_m, result.map_attributes,
+                  comments=["frame: world = vehicle at first pose (x forward, y left, z up), metres"])
+        written.append("cloud.ply")
+    if result.trajectory is not None:
+        from groundmap.eval.trajectory import write_tum
+
+        write_tum(out / "trajectory.tum", result.trajectory)
+        written.append("trajectory.tum")
+    return written
