@@ -22,6 +22,8 @@ COMMANDS: tuple[str, ...] = (
     "run",
     "convert",
     "calibrate",
+    "vibration",
+    "import_borealtc",
     "stereo",
     "vibration",
     "import_borealtc",

@@ -75,7 +75,7 @@ def write_changes(out_dir: str | Path, changes: Sequence[Change], meta: Mapping[
 
 def read_patch_table(path: str | Path) -> dict[str, npt.NDArray[Any]]:
     """Read ``patches.parquet`` back as named numpy columns."""
-    import pyarrow.parquet as pq  # type: ignore[import-untyped]
+    import pyarrow.parquet as pq
 
     p = Path(path)
     if not p.is_file():
