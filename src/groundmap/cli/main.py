@@ -22,8 +22,6 @@ COMMANDS: tuple[str, ...] = (
     "run",
     "convert",
     "calibrate",
-    "vibration",
-    "import_borealtc",
     "stereo",
     "vibration",
     "import_borealtc",
