@@ -25,9 +25,9 @@ class OutputFormat(StrEnum):
     MCAP = "mcap"
 
 
-FORMAT_HELP = ("Output format: folder (recording folder, rig.yaml inside), rosbag1 (OUT.bag + OUT.rig.yaml), "
+FORMAT_HELP = ("Output format: folder (recording folder, rig.yaml inside), rosbag1 (OUT.bag + OUT.bag.rig.yaml), "
                "rosbag2 (ROS 2 bag folder, sqlite3 storage, rig.yaml inside), mcap (ROS 2 bag folder with MCAP "
-               "storage; a single file + NAME.rig.yaml when OUT ends in .mcap). See docs/bags.md.")
+               "storage; a single file + OUT.mcap.rig.yaml when OUT ends in .mcap). See docs/bags.md.")
 
 
 def format_option(default: OutputFormat = OutputFormat.FOLDER) -> Any:
@@ -39,7 +39,7 @@ def register(app: typer.Typer) -> None:
     app.command("convert", help=(
         "Convert a recording between the folder format and ROS 1, ROS 2 and MCAP bags (both directions), "
         "without a ROS installation. Stamps and pixels are kept exactly; the rig travels with the data "
-        "(inside the output folder, or as NAME.rig.yaml beside a bag file, and inside every bag on "
+        "(inside the output folder, or as FILE.rig.yaml beside a bag file, and inside every bag on "
         "/groundmap/meta).\n\nExamples:\n\n"
         "  groundmap convert runs/field1 runs/field1.bag --format rosbag1\n\n"
         "  groundmap convert runs/field1 runs/field1_ros2 --format rosbag2\n\n"

@@ -182,13 +182,23 @@ def is_bag_path(path: str | Path) -> bool:
 
 
 def rig_sidecar_path(bag: str | Path) -> Path:
-    """Where the rig of a bag lives: ``BAG/rig.yaml`` for a bag folder, ``NAME.rig.yaml`` beside a bag file."""
+    """Where groundmap writes the rig of a bag: ``BAG/rig.yaml`` in a bag folder, ``FILE.rig.yaml`` beside a bag
+    file (``run.bag`` -> ``run.bag.rig.yaml``, so ``run.bag`` and ``run.mcap`` do not share one)."""
     p = Path(bag)
     if p.is_dir() or (not p.exists() and p.suffix == ""):
         return p / "rig.yaml"
     if (p.parent / "metadata.yaml").is_file():  # a storage file inside a ROS 2 bag folder
         return p.parent / "rig.yaml"
-    return p.with_name(p.stem + ".rig.yaml")
+    return p.with_name(p.name + ".rig.yaml")
+
+
+def find_rig_sidecar(bag: str | Path) -> Path | None:
+    """The rig file found with a bag: :func:`rig_sidecar_path`, else ``STEM.rig.yaml`` beside a bag file."""
+    p = Path(bag)
+    for cand in (rig_sidecar_path(p), p.with_name(p.stem + ".rig.yaml")):
+        if cand.is_file():
+            return cand
+    return None
 
 
 # ---------------------------------------------------------------------- guessing topics
@@ -379,7 +389,7 @@ class BagRecording:
 
     Opening reads the bag once (messages are deserialised, images are not converted) to map topics, collect
     stamps, check encodings and sizes, and load the IMU and odometry streams; images are read again, stream by
-    stream, when iterated. ``rig``: an explicit rig wins, then ``rig_sidecar_path(path)``, then the rig embedded
+    stream, when iterated. ``rig``: an explicit rig wins, then ``find_rig_sidecar(path)``, then the rig embedded
     in the ``/groundmap/meta`` topic, then a stereo rig seeded from the left/right ``CameraInfo``.
 
     Raises :class:`RecordingError` for a missing, truncated or unreadable bag, :class:`ConfigError` for an
@@ -565,8 +575,8 @@ class BagRecording:
     def _resolve_rig(self, rig: Rig | None) -> Rig | None:
         if rig is not None:
             return rig
-        side = rig_sidecar_path(self.path)
-        if side.is_file():
+        side = find_rig_sidecar(self.path)
+        if side is not None:
             return Rig.load(side)
         if isinstance(self.meta.get("rig"), dict):
             return Rig.from_dict(self.meta["rig"], f"{self.path} ({META_TOPIC})")
@@ -742,9 +752,9 @@ def write_recording(recording: Recording, out: str | Path, fmt: BagFormat | str 
     """Write any source (folder, bag, simulator) as ``fmt``; returns the path written.
 
     - ``folder``: a recording folder at ``out`` (rig.yaml inside);
-    - ``rosbag1``: ``out`` (``.bag`` is appended when missing) + the rig beside it as ``NAME.rig.yaml``;
+    - ``rosbag1``: ``out`` (``.bag`` is appended when missing) + the rig beside it as ``OUT.bag.rig.yaml``;
     - ``rosbag2`` / ``mcap``: a ROS 2 bag folder at ``out`` with ``rig.yaml`` inside; ``mcap`` with ``out`` ending
-      in ``.mcap`` writes that single file + ``NAME.rig.yaml`` beside it.
+      in ``.mcap`` writes that single file + ``OUT.mcap.rig.yaml`` beside it.
 
     Every bag also carries the rig and the VIS-NIR wavelengths in one ``std_msgs/String`` message on
     ``/groundmap/meta`` (YAML), and ``CameraInfo`` for the cameras the rig describes. Stamps are written on each
