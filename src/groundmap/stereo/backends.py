@@ -167,6 +167,7 @@ class OpenCvSgbm:
                     d = self._match(left_rect[a0:a1], right_rect[a0:a1], new_lo, new_num)[r0 - a0:r1 - a0]
                     self.strips_rematched += 1
             out[r0:r1] = d
+        out[~search.active_rows] = np.nan
         return out
 
 
