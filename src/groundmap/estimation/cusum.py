@@ -12,9 +12,10 @@ the new ground). With ``adapt=True`` the mean and sigma keep being updated with 
 (a running mean of the process since the restart) instead of being frozen after the reference window.
 
 Combined detectors (a feature group, or all 21 features) pool the group's standardised errors into one
-statistic, the standardised chi-square ``z_t = (sum_j e_tj^2 - p_t) / sqrt(2 p_t)`` over the ``p_t`` finite
-features (each ``e`` first clipped to +-``clip`` so one wild value cannot alarm a whole group), and run a
-one-sided CUSUM ``S_t = max(0, S_{t-1} + z_t - drift)`` on it: a change in any direction of any feature raises
+statistic, a standardised chi-square ``z_t = (sum_j u_tj - sum_j E[u]) / sqrt(sum_j Var[u])`` over the ``p_t``
+finite features, with ``u = min(e^2, clip^2) / (1 + 1/n)`` (one wild value cannot alarm a whole group) whose
+H0 law with ``n`` reference values is F(1, n - 1), and run a one-sided CUSUM ``S_t = max(0, S_{t-1} + z_t -
+drift)`` on it: a change in any direction of any feature raises
 it, several features changing together raise it faster. A group of one feature is that feature's two-sided
 test. The combined test restarts its own reference windows after its alarm, independently of the per-feature
 tests.
@@ -174,6 +175,23 @@ class Cusum:
         return list(self._alarms)
 
 
+MIN_COMBINED_REFERENCE = 6
+
+
+def _pooled_statistic(e: FloatArray, n_ref: npt.NDArray[np.int64], clip: float) -> float:
+    """Standardised chi-square-like statistic of p standardised errors, exact in mean and variance under H0.
+
+    With mean and sigma estimated from ``n`` Gaussian reference values, ``u = e^2 / (1 + 1/n)`` follows
+    F(1, n - 1), mean ``nu / (nu - 2)``, variance ``2 nu^2 (nu - 1) / ((nu - 2)^2 (nu - 4))``: the sum over the
+    group is centred and scaled with those, so a group is not biased towards alarms by a short reference.
+    """
+    nu = np.maximum(n_ref.astype(np.float64) - 1.0, 5.0)
+    u = np.minimum(e * e, clip * clip) / (1.0 + 1.0 / np.maximum(n_ref, 1))
+    mean = nu / (nu - 2.0)
+    var = 2.0 * nu * nu * (nu - 1.0) / ((nu - 2.0) ** 2 * (nu - 4.0))
+    return float((np.sum(u) - np.sum(mean)) / np.sqrt(np.sum(var)))
+
+
 class CombinedCusum:
     """One CUSUM over a group of features: one-sided test on the standardised chi-square of their errors.
 
@@ -187,6 +205,10 @@ class CombinedCusum:
         self.config = CusumConfig(drift=drift, threshold=threshold, reference=int(reference), adapt=adapt,
                                   clip=clip, min_sigma=min_sigma)
         self.n_features = int(n_features)
+        if self.n_features > 1 and self.config.reference < MIN_COMBINED_REFERENCE:
+            raise InputError(f"a combined CUSUM needs a reference window of at least {MIN_COMBINED_REFERENCE} "
+                             f"values (the F-distribution variance of its errors is finite only then), "
+                             f"got {reference}")
         self._single = Cusum(1, drift=drift, threshold=threshold, reference=reference, adapt=adapt,
                              min_sigma=min_sigma) if self.n_features == 1 else None
         self._ref = _Reference(self.n_features, self.config)
@@ -208,8 +230,7 @@ class CombinedCusum:
             alarm = False
             p = int(np.count_nonzero(watch))
             if p:
-                e = np.clip(self._ref.errors(v)[watch], -self.config.clip, self.config.clip)
-                z = (float(np.sum(e * e)) - p) / np.sqrt(2.0 * p)
+                z = _pooled_statistic(self._ref.errors(v)[watch], self._ref.n[watch], self.config.clip)
                 self.stat = max(0.0, self.stat + z - self.config.drift)
                 alarm = self.stat > self.config.threshold
             grow = finite & (~ready | (self.config.adapt & (not alarm)))

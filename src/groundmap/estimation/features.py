@@ -95,7 +95,7 @@ def moments(x: npt.ArrayLike, min_points: int = DEFAULT_MIN_POINTS) -> tuple[Flo
         return out, f"too few points ({v.size} < {max(1, min_points)})"
     mean = float(v.mean())
     d = v - mean
-    m2 = float(np.mean(d * d))
+    m2 = 0.0 if float(np.ptp(v)) == 0.0 else float(np.mean(d * d))  # all equal: exactly 0, not rounding noise
     out[0], out[1] = mean, m2
     # Zero spread relative to the values' magnitude: skewness and kurtosis are 0/0.
     scale = max(abs(mean), float(np.max(np.abs(v))), np.finfo(np.float64).tiny)
