@@ -86,7 +86,7 @@ def test_degenerate_patches_give_nan_with_a_reason_not_a_crash() -> None:
     assert col["c1_mean"] == pytest.approx(np.arctan(1.0)) and col["c1_var"] == 0.0
     assert np.isnan(col["c1_skew"]) and np.isnan(col["temp_kurt"])
     assert "zero variance" in fv.reasons["colour"] and "zero variance" in fv.reasons["thermal"]
-    assert np.all(np.isnan(fv.values[group_slice("ndvi")])) and "too few points (1 < 10)" == fv.reasons["ndvi"]
+    assert np.all(np.isnan(fv.values[group_slice("ndvi")])) and fv.reasons["ndvi"] == "too few points (1 < 10)"
     assert np.isnan(col["accel_z_rms"]) and "too few IMU samples" in fv.reasons["vibration"]
 
 
@@ -107,5 +107,5 @@ def test_bad_colour_input_is_rejected() -> None:
         c1c2c3(np.zeros((4, 4)))
     with pytest.raises(InputError, match="non-negative"):
         c1c2c3(np.array([[-1.0, 0.0, 0.0]]))
-    with pytest.raises(InputError, match="temperature_degc|thermal"):
+    with pytest.raises(InputError, match=r"temperature_degc|thermal"):
         patch_features(None, np.zeros((3, 2)))
