@@ -2,9 +2,12 @@
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
 
+#include <algorithm>
 #include <cstring>
+#include <memory>
 #include <stdexcept>
 
+#include "raycast.hpp"
 #include "voxel.hpp"
 
 namespace py = pybind11;
@@ -35,10 +38,85 @@ py::tuple voxel_average(py::array_t<double, py::array::c_style | py::array::forc
   return py::make_tuple(out_xyz, out_attrs, out_count);
 }
 
+
+using F64 = py::array_t<double, py::array::c_style | py::array::forcecast>;
+using F32 = py::array_t<float, py::array::c_style | py::array::forcecast>;
+
+std::unique_ptr<groundmap::Heightfield> make_heightfield(F32 heights, double x_min, double y_max, double cell,
+                                                         int64_t tile) {
+  if (heights.ndim() != 2) throw std::invalid_argument("heights must have shape (rows, cols)");
+  std::vector<float> h(heights.data(), heights.data() + heights.size());
+  return std::make_unique<groundmap::Heightfield>(std::move(h), heights.shape(0), heights.shape(1), x_min, y_max,
+                                                  cell, tile);
+}
+
+void set_obstacles(groundmap::Heightfield& hf, F64 cylinders, F64 boxes) {
+  if (cylinders.ndim() != 2 || cylinders.shape(1) != 8)
+    throw std::invalid_argument("cylinders must have shape (K, 8): p0 xyz, p1 xyz, radius, id");
+  if (boxes.ndim() != 2 || boxes.shape(1) != 16)
+    throw std::invalid_argument("boxes must have shape (K, 16): centre xyz, half xyz, R (9, row-major), id");
+  std::vector<groundmap::Cylinder> cyl(static_cast<size_t>(cylinders.shape(0)));
+  for (py::ssize_t i = 0; i < cylinders.shape(0); ++i) {
+    const double* r = cylinders.data(i, 0);
+    auto& c = cyl[static_cast<size_t>(i)];
+    std::copy(r, r + 3, c.p0);
+    std::copy(r + 3, r + 6, c.p1);
+    c.radius = r[6];
+    c.id = static_cast<int32_t>(r[7]);
+  }
+  std::vector<groundmap::Box> box(static_cast<size_t>(boxes.shape(0)));
+  for (py::ssize_t i = 0; i < boxes.shape(0); ++i) {
+    const double* r = boxes.data(i, 0);
+    auto& b = box[static_cast<size_t>(i)];
+    std::copy(r, r + 3, b.centre);
+    std::copy(r + 3, r + 6, b.half);
+    std::copy(r + 6, r + 15, b.R);
+    b.id = static_cast<int32_t>(r[15]);
+  }
+  hf.set_obstacles(std::move(cyl), std::move(box));
+}
+
+py::tuple cast_rays(const groundmap::Heightfield& hf, F64 origins, F64 dirs, double t_max, int n_threads) {
+  if (origins.ndim() != 2 || origins.shape(1) != 3 || dirs.ndim() != 2 || dirs.shape(1) != 3 ||
+      origins.shape(0) != dirs.shape(0))
+    throw std::invalid_argument("origins and dirs must both have shape (N, 3)");
+  const int64_t n = origins.shape(0);
+  py::array_t<double> t(n);
+  py::array_t<float> nrm({static_cast<py::ssize_t>(n), py::ssize_t{3}});
+  py::array_t<int32_t> id(n);
+  {
+    py::gil_scoped_release release;
+    hf.cast(origins.data(), dirs.data(), n, t_max, t.mutable_data(), nrm.mutable_data(), id.mutable_data(),
+            n_threads);
+  }
+  return py::make_tuple(t, nrm, id);
+}
+
+py::array_t<float> sample_fields(F32 fields, double x_min, double y_max, double cell, F64 xy, int n_threads) {
+  if (fields.ndim() != 3) throw std::invalid_argument("fields must have shape (K, rows, cols)");
+  if (xy.ndim() != 2 || xy.shape(1) != 2) throw std::invalid_argument("xy must have shape (N, 2)");
+  if (fields.shape(1) < 2 || fields.shape(2) < 2) throw std::invalid_argument("fields need at least 2x2 cells");
+  const int64_t n = xy.shape(0), k = fields.shape(0);
+  py::array_t<float> out({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(k)});
+  {
+    py::gil_scoped_release release;
+    groundmap::sample_fields(fields.data(), k, fields.shape(1), fields.shape(2), x_min, y_max, cell, xy.data(), n,
+                             out.mutable_data(), n_threads);
+  }
+  return out;
+}
+
 }  // namespace
 
 PYBIND11_MODULE(_native, m) {
   m.doc() = "groundmap native kernels (private)";
   m.attr("abi_version") = 1;
   m.def("voxel_average", &voxel_average, py::arg("xyz"), py::arg("attrs"), py::arg("voxel_m"));
+  py::class_<groundmap::Heightfield>(m, "Heightfield")
+      .def(py::init(&make_heightfield), py::arg("heights"), py::arg("x_min"), py::arg("y_max"), py::arg("cell"),
+           py::arg("tile"))
+      .def("set_obstacles", &set_obstacles, py::arg("cylinders"), py::arg("boxes"))
+      .def("cast", &cast_rays, py::arg("origins"), py::arg("dirs"), py::arg("t_max"), py::arg("n_threads"));
+  m.def("sample_fields", &sample_fields, py::arg("fields"), py::arg("x_min"), py::arg("y_max"), py::arg("cell"),
+        py::arg("xy"), py::arg("n_threads"));
 }

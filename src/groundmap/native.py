@@ -51,3 +51,65 @@ def voxel_average(
         raise InputError(f"voxel_average: voxel_m must be > 0, got {voxel_m}")
     out_xyz, out_attrs, count = _native.voxel_average(p, a, float(voxel_m))
     return out_xyz, out_attrs, count
+
+
+def _require_native() -> None:
+    if _native is None:
+        raise NativeUnavailableError(f"groundmap's compiled core is not available ({_IMPORT_ERROR}); reinstall groundmap")
+
+
+class RaycastScene:
+    """A heightfield terrain (cell-centre samples on a ``MapGeometry``-style grid) plus analytic obstacles.
+
+    heights_m: (rows, cols) float32 terrain heights; cell (r, c) centre is x = x_min_m + (c + 0.5) cell_m,
+    y = y_max_m - (r + 0.5) cell_m (row 0 = largest y), heights bilinear between centres.
+    cylinders: (K, 8) float64 rows [p0 xyz, p1 xyz, radius, id]; boxes: (K, 16) rows [centre xyz, half-extents xyz,
+    world_from_box rotation (9, row-major), id]; ids are positive ints (0 is the terrain).
+    """
+
+    def __init__(self, heights_m: npt.ArrayLike, x_min_m: float, y_max_m: float, cell_m: float,
+                 cylinders: npt.ArrayLike | None = None, boxes: npt.ArrayLike | None = None, tile: int = 4) -> None:
+        _require_native()
+        h = np.ascontiguousarray(heights_m, dtype=np.float32)
+        if h.ndim != 2 or h.shape[0] < 2 or h.shape[1] < 2:
+            raise InputError(f"RaycastScene: heights must have shape (rows >= 2, cols >= 2), got {h.shape}")
+        if not np.all(np.isfinite(h)):
+            raise InputError("RaycastScene: heights must be finite")
+        if not cell_m > 0:
+            raise InputError(f"RaycastScene: cell_m must be > 0, got {cell_m}")
+        self.heights_m = h
+        self.x_min_m, self.y_max_m, self.cell_m = float(x_min_m), float(y_max_m), float(cell_m)
+        self._hf = _native.Heightfield(h, self.x_min_m, self.y_max_m, self.cell_m, int(tile))
+        cyl = np.zeros((0, 8)) if cylinders is None else np.asarray(cylinders, dtype=np.float64).reshape(-1, 8)
+        box = np.zeros((0, 16)) if boxes is None else np.asarray(boxes, dtype=np.float64).reshape(-1, 16)
+        self._hf.set_obstacles(cyl, box)
+
+    def cast(self, origins: npt.ArrayLike, dirs: npt.ArrayLike, t_max: float = 50.0, n_threads: int = 2
+             ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32], npt.NDArray[np.int32]]:
+        """First hits of rays ``origins + t * dirs`` ((N, 3) float64 each, world frame, dirs need not be unit).
+
+        Returns t (N,) float64 (NaN = no hit before ``t_max``), unit normals (N, 3) float32 and hit ids (N,) int32
+        (0 terrain, the obstacle id, -1 none).
+        """
+        o = np.ascontiguousarray(origins, dtype=np.float64).reshape(-1, 3)
+        d = np.ascontiguousarray(dirs, dtype=np.float64).reshape(-1, 3)
+        if o.shape != d.shape:
+            raise InputError(f"RaycastScene.cast: origins {o.shape} and dirs {d.shape} differ")
+        t, nrm, ids = self._hf.cast(o, d, float(t_max), int(n_threads))
+        return t, nrm, ids
+
+
+def sample_fields(fields: npt.ArrayLike, x_min_m: float, y_max_m: float, cell_m: float, xy_m: npt.ArrayLike,
+                  n_threads: int = 2) -> npt.NDArray[np.float32]:
+    """Bilinear samples of (K, rows, cols) float32 fields (grid as in :class:`RaycastScene`) at (N, 2) points.
+
+    Returns (N, K) float32; NaN for points more than half a cell outside the grid.
+    """
+    _require_native()
+    f = np.ascontiguousarray(fields, dtype=np.float32)
+    if f.ndim != 3 or f.shape[1] < 2 or f.shape[2] < 2:
+        raise InputError(f"sample_fields: fields must have shape (K, rows >= 2, cols >= 2), got {f.shape}")
+    xy = np.ascontiguousarray(xy_m, dtype=np.float64).reshape(-1, 2)
+    out: npt.NDArray[np.float32] = _native.sample_fields(f, float(x_min_m), float(y_max_m), float(cell_m), xy,
+                                                         int(n_threads))
+    return out

@@ -25,6 +25,7 @@ COMMANDS: tuple[str, ...] = (
     "stereo",
     "vibration",
     "import_borealtc",
+    "simulate",
 )
 
 EXIT_DATA_ERROR = 1

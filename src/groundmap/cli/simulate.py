@@ -1,0 +1,51 @@
+"""``groundmap simulate OUT``: a simulated field run (stereo, thermal, VIS-NIR, IMU) with its ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+
+def register(app: typer.Typer) -> None:
+    app.command("simulate", help=(
+        "Simulate a field run of the sensor box and write it as a recording folder with ground truth in "
+        "OUT/truth/ (docs/simulator.md).\n\nScenarios: grass-to-paved (10 s grass, then paved road), grass, paved, "
+        "ploughed, tour (all three, obstacles, a curve), calibration (checkerboard, heated board and lamp-sweep "
+        "sequences).\n\nExamples:\n\n  groundmap simulate runs/sim1 --scenario grass-to-paved --profile demo\n\n"
+        "  groundmap simulate runs/tour --scenario tour --duration-s 40 --seed 3\n\n"
+        "  groundmap simulate runs/paper --scenario grass --profile paper --duration-s 5\n\n"
+        "  groundmap simulate runs/calib --scenario calibration"
+    ))(simulate)
+
+
+def simulate(
+    out: Path = typer.Argument(..., help="Output recording folder (must not exist unless --overwrite)."),
+    scenario: str = typer.Option("grass-to-paved", "--scenario", "-s", help="Scenario name (see above)."),
+    duration_s: float | None = typer.Option(None, "--duration-s", "-d",
+                                            help="Simulated seconds (default: the scenario's own duration)."),
+    profile: str = typer.Option("demo", "--profile", "-p", help="demo (640x480, 320 px x 41 bands) or paper "
+                                "(1600x1200, 1920 px x 301 bands)."),
+    seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same recording."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
+    threads: int = typer.Option(2, "--threads", help="Threads for ray casting."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+) -> None:
+    from rich.console import Console
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    from groundmap.sim import simulate as run
+
+    con = Console(stderr=True)
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=con, disable=quiet) as bar:
+        tasks: dict[str, int] = {}
+
+        def report(stage: str, i: int, n: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=n)
+            bar.update(tasks[stage], completed=i, total=n)
+
+        path = run(out, scenario=scenario, duration_s=duration_s, profile=profile, seed=seed, overwrite=overwrite,
+                   n_threads=threads, progress=report)
+    con.print(f"wrote {path}")

@@ -1,0 +1,174 @@
+"""Sensor rendering by ray casting: raw stereo images, thermal counts, VIS-NIR lines and truth disparity.
+
+Camera rays go through the undistorted direction of every raw pixel (``cv2.undistortPoints``, once per camera),
+so the images carry the rig's distortion; the VIS-NIR scanner's pixel p looks along the left camera's ray through
+the rig's scan-line pixel (u(p), v(p)). Every parameter comes from the :class:`~groundmap.rig.Rig` given.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.geometry import FloatArray
+from groundmap.rig import CameraModel, CameraModelName, Rig
+from groundmap.sim.rigs import Profile
+from groundmap.sim.scenario import Material
+from groundmap.sim.spectra import SpectralLibrary, library
+from groundmap.sim.terrain import Terrain, abundances
+from groundmap.stereo.rectify import StereoRectification
+
+SUN_DIRECTION = np.array([-0.35, 0.45, 0.82]) / np.linalg.norm([-0.35, 0.45, 0.82])
+AMBIENT = 0.3
+EXPOSURE = 2.4
+SKY_RGB = np.array([0.80, 0.86, 0.95])
+SKY_DEGC = -20.0
+MAX_RANGE_M = 40.0
+
+
+def pixel_rays(camera: CameraModel) -> FloatArray:
+    """(H*W, 3) directions (z = 1) in the camera optical frame of every raw pixel centre, row-major."""
+    u, v = np.meshgrid(np.arange(camera.width_px, dtype=np.float64), np.arange(camera.height_px, dtype=np.float64))
+    return undistorted_rays(camera, np.stack([u.ravel(), v.ravel()], axis=1))
+
+
+def undistorted_rays(camera: CameraModel, uv_px: npt.ArrayLike) -> FloatArray:
+    """(N, 3) directions (z = 1) of raw (distorted) pixel positions (N, 2)."""
+    uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 1, 2)
+    if camera.model is CameraModelName.PINHOLE_EQUI:
+        xy = cv2.fisheye.undistortPoints(uv, camera.K, camera.dist)
+    else:
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+        xy = cv2.undistortPointsIter(uv, camera.K, camera.dist, None, None, crit)
+    xy = xy.reshape(-1, 2)
+    return np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
+
+
+@dataclass(frozen=True)
+class Surface:
+    """What rays hit: label (N,) uint8 (0 = nothing), abundances (N, M), albedo (N,), temperature (N,) degC,
+    shading (N,) Lambertian factor, t (N,) ray parameter (NaN = no hit), points (N, 3) world."""
+
+    label: npt.NDArray[np.uint8]
+    abund: FloatArray
+    albedo: FloatArray
+    temperature_degc: FloatArray
+    shade: FloatArray
+    t: FloatArray
+    points: FloatArray
+
+
+@dataclass(eq=False)
+class Renderer:
+    terrain: Terrain
+    rig: Rig
+    profile: Profile
+    n_threads: int = 2
+    lib: SpectralLibrary = field(default_factory=library)
+
+    def __post_init__(self) -> None:
+        assert self.rig.stereo is not None and self.rig.thermal is not None and self.rig.visnir is not None
+        st = self.rig.stereo
+        self.rays_left = pixel_rays(st.left)
+        self.rays_right = pixel_rays(st.right)
+        self.rays_thermal = pixel_rays(self.rig.thermal.camera)
+        self.rect = StereoRectification.from_rig(st)
+        self.rays_rect = self.rect.rays_in_left().reshape(-1, 3)
+        self.rays_visnir = undistorted_rays(st.left, self.rig.visnir.line_in_left_px())
+        self.left_from_right = np.linalg.inv(st.right_from_left)
+        self.left_from_thermal = np.linalg.inv(self.rig.thermal.thermal_from_left)
+        self.E_rgb = self.lib.rgb_matrix()
+        self.E_bands = self.lib.band_matrix(self.rig.visnir.wavelengths_nm, self.profile.visnir_fwhm_nm)
+        self.obstacles = self.terrain.obstacle_by_id()
+
+    # ------------------------------------------------------------------ geometry
+    def cast(self, world_from_cam: FloatArray, rays_cam: FloatArray) -> tuple[FloatArray, FloatArray,
+                                                                              npt.NDArray[np.float32],
+                                                                              npt.NDArray[np.int32]]:
+        """Cast camera rays (N, 3) from a camera pose; returns t (N,), origins (N, 3), normals, ids."""
+        d = rays_cam @ world_from_cam[:3, :3].T
+        o = np.broadcast_to(world_from_cam[:3, 3], d.shape)
+        t, nrm, ids = self.terrain.scene.cast(o, d, MAX_RANGE_M, self.n_threads)
+        return t, o + np.nan_to_num(t)[:, None] * d, nrm, ids
+
+    def surface(self, t: FloatArray, points: FloatArray, normals: npt.NDArray[np.float32],
+                ids: npt.NDArray[np.int32]) -> Surface:
+        n = t.size
+        hit = ids >= 0
+        terr = ids == 0
+        f = self.terrain.sample(points[:, :2], self.n_threads).astype(np.float64)  # (N, K)
+        label = np.zeros(n, np.uint8)
+        label[terr] = self.terrain.label_at(points[terr, :2])
+        mix1, mix2, albedo, temp = f[:, 1].copy(), f[:, 2].copy(), f[:, 3].copy(), f[:, 4].copy()
+        for oid, ob in self.obstacles.items():
+            m = ids == oid
+            if not np.any(m):
+                continue
+            p = points[m]
+            # texture the obstacle with the terrain's fine appearance noise, looked up at shifted coordinates
+            g = self.terrain.geometry
+            q = np.stack([np.clip(p[:, 0] + 0.71 * p[:, 2], g.x_min_m, g.x_max_m),
+                          np.clip(p[:, 1] + 1.31 * p[:, 2], g.y_min_m, g.y_max_m)], axis=1)
+            tex = self.terrain.sample(q, self.n_threads).astype(np.float64)
+            label[m] = ob.material
+            mix1[m], mix2[m] = 0.5, 0.5
+            albedo[m] = np.clip(0.75 + 0.5 * (tex[:, 3] - 0.75), 0.4, 1.6)
+            temp[m] = ob.temperature_degc + 0.6 * (tex[:, 3] - 1.0) + 0.2 * p[:, 2]
+        label[~hit] = Material.NONE
+        ab = abundances(label, mix1, mix2)
+        shade = AMBIENT + (1 - AMBIENT) * np.clip(normals.astype(np.float64) @ SUN_DIRECTION, 0.0, None)
+        albedo = np.where(hit, np.nan_to_num(albedo, nan=1.0), 0.0)
+        temp = np.where(hit, np.nan_to_num(temp, nan=SKY_DEGC), SKY_DEGC)
+        return Surface(label, ab, albedo, temp, shade, np.where(hit, t, np.nan), points)
+
+    # ------------------------------------------------------------------ sensors
+    def render_rgb(self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel,
+                   rng: np.random.Generator) -> npt.NDArray[np.uint8]:
+        """RGB uint8 (H, W, 3) image of a camera at ``world_from_cam`` (rays from :func:`pixel_rays`)."""
+        s = self.surface(*self.cast(world_from_cam, rays))
+        lin = (s.abund @ self.E_rgb) * (s.albedo * s.shade * EXPOSURE)[:, None]
+        lin[s.label == 0] = SKY_RGB
+        img = np.clip(lin, 0.0, 1.0) ** (1 / 2.2) * 255.0
+        img += rng.normal(0.0, self.profile.rgb_noise_dn, img.shape)
+        out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        return out.reshape(camera.height_px, camera.width_px, 3)
+
+    def render_stereo(self, world_from_left: FloatArray, rng: np.random.Generator
+                      ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
+        assert self.rig.stereo is not None
+        left = self.render_rgb(world_from_left, self.rays_left, self.rig.stereo.left, rng)
+        right = self.render_rgb(world_from_left @ self.left_from_right, self.rays_right, self.rig.stereo.right, rng)
+        return left, right
+
+    def render_disparity(self, world_from_left: FloatArray) -> npt.NDArray[np.float32]:
+        """(H, W) float32 truth disparity in rectified left geometry (d = f B / z_rect), NaN where no surface."""
+        t, _, _, _ = self.cast(world_from_left, self.rays_rect)  # rays have z_rect = 1, so t = z_rect
+        w, h = self.rect.size_px
+        return self.rect.disparity_from_depth(t).reshape(h, w)
+
+    def render_thermal(self, world_from_left: FloatArray, rng: np.random.Generator) -> npt.NDArray[np.uint16]:
+        """uint16 (120, 160) radiometric counts of the thermal camera (rig radiometric model)."""
+        assert self.rig.thermal is not None
+        cam = self.rig.thermal.camera
+        s = self.surface(*self.cast(world_from_left @ self.left_from_thermal, self.rays_thermal))
+        img = s.temperature_degc.reshape(cam.height_px, cam.width_px).astype(np.float32)
+        img = cv2.GaussianBlur(img, (0, 0), 0.6)
+        img = img + rng.normal(0.0, self.profile.thermal_netd_k, img.shape).astype(np.float32)
+        return self.rig.thermal.radiometric.degc_to_counts(img)
+
+    def render_visnir(self, world_from_left: FloatArray, rng: np.random.Generator) -> npt.NDArray[np.float64]:
+        """(L, P, B) reflectance of L scan lines, one left-camera pose (L, 4, 4) each."""
+        T = np.asarray(world_from_left).reshape(-1, 4, 4)
+        nl, P = T.shape[0], self.rays_visnir.shape[0]
+        d = np.einsum("lij,pj->lpi", T[:, :3, :3], self.rays_visnir).reshape(-1, 3)
+        o = np.repeat(T[:, :3, 3], P, axis=0)
+        t, nrm, ids = self.terrain.scene.cast(o, d, MAX_RANGE_M, self.n_threads)
+        s = self.surface(t, o + np.nan_to_num(t)[:, None] * d, nrm, ids)
+        flat = AMBIENT + (1 - AMBIENT) * SUN_DIRECTION[2]
+        refl = (s.abund @ self.E_bands) * (s.albedo * s.shade / flat)[:, None]
+        refl *= 1.0 + rng.normal(0.0, 0.01, (refl.shape[0], 1))
+        refl += rng.normal(0.0, self.profile.visnir_noise, refl.shape)
+        return np.clip(refl, 0.0, 6.0).reshape(nl, P, -1)

@@ -1,0 +1,208 @@
+"""``simulate()``: render a whole recording (stereo, thermal, VIS-NIR, IMU) with its ground truth."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError
+from groundmap.geometry import FloatArray
+from groundmap.io.atomic import atomic_write_text
+from groundmap.io.folder import FolderWriter
+from groundmap.sim import truth as truthmod
+from groundmap.sim.render import Renderer, pixel_rays
+from groundmap.sim.rigs import (
+    CLOCK_OFFSETS_NS,
+    RATES_HZ,
+    STAMP_JITTER_NS,
+    STREAM_RATES_HZ,
+    get_profile,
+    make_rig,
+)
+from groundmap.sim.scenario import SPEED_MPS, TARGET_RMS_VERTICAL_ACCEL_MPS2, Scenario, get_scenario
+from groundmap.sim.terrain import Terrain, build_terrain
+from groundmap.sim.vehicle import Motion, imu_measurements, simulate_motion
+
+#: True time of the run start (2025-06-15T15:06:40Z), ns since the Unix epoch.
+T0_NS = 1_750_000_000_000_000_000
+#: Phase of each sensor's first sample after the run start, s.
+PHASE_S = {"stereo": 0.013, "thermal": 0.021, "visnir": 0.0031, "imu": 0.0007}
+
+ProgressFn = Callable[[str, int, int], None]
+
+
+def sample_times(sensor: str, duration_s: float) -> FloatArray:
+    """True capture times (s from the run start) of a sensor at its rate over [0, duration_s]."""
+    rate = RATES_HZ[sensor]
+    n = int(np.floor((duration_s - PHASE_S[sensor]) * rate)) + 1
+    return PHASE_S[sensor] + np.arange(max(n, 0)) / rate
+
+
+def sensor_stamps(sensor: str, t_s: FloatArray, rng: np.random.Generator) -> npt.NDArray[np.int64]:
+    """Stamps on the sensor's own clock: t_true - clock offset + jitter (sub-ms, clipped at 3 sigma)."""
+    sigma = STAMP_JITTER_NS[sensor]
+    jitter = np.clip(rng.normal(0.0, sigma, t_s.size), -3 * sigma, 3 * sigma)
+    return (T0_NS + np.rint(t_s * 1e9) + np.rint(jitter)).astype(np.int64) - CLOCK_OFFSETS_NS[sensor]
+
+
+def terrain_bounds(scenario: Scenario, duration_s: float, left_ray_fn: Callable[[FloatArray], FloatArray]
+                   ) -> tuple[float, float, float, float]:
+    """Bounding box of everything the cameras can see over the run (flat-ground frustum footprint + margin)."""
+    t = np.arange(-0.5, duration_s + 0.75, 0.25)
+    x, y, yaw = scenario.path(SPEED_MPS * t, duration_s + 0.5)
+    pts = left_ray_fn(yaw)  # (T, K, 2) offsets in world for each pose (rotation applied)
+    X = x[:, None] + pts[..., 0]
+    Y = y[:, None] + pts[..., 1]
+    m = 0.6
+    x0, x1 = float(min(X.min(), x.min() - 1.0)) - m, float(max(X.max(), x.max() + 1.0)) + m
+    y0, y1 = float(min(Y.min(), y.min() - 1.0)) - m, float(max(Y.max(), y.max() + 1.0)) + m
+    return x0, y0, x1, y1
+
+
+def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: float | None = None,
+             profile: str = "demo", seed: int = 0, *, overwrite: bool = False, n_threads: int = 2,
+             progress: ProgressFn | None = None) -> Path:
+    """Simulate a run and write it as a recording folder with ``truth/`` (layout: docs/simulator.md).
+
+    Returns the recording path. Raises InputError for unknown scenario/profile or a non-positive duration.
+    """
+    scen = get_scenario(scenario)
+    prof = get_profile(profile)
+    dur = float(scen.default_duration_s if duration_s is None else duration_s)
+    if not (dur > 0 and np.isfinite(dur)):
+        raise InputError(f"duration_s must be a positive number of seconds, got {duration_s}")
+    rig = make_rig(prof)
+    assert rig.stereo is not None and rig.imu is not None
+    ss = np.random.SeedSequence([int(seed), 0x51A])
+    rngs = {k: np.random.default_rng(s) for k, s in zip(("stereo", "thermal", "visnir", "imu", "stamps"),
+                                                         ss.spawn(5), strict=True)}
+    report = progress or (lambda stage, i, n: None)
+
+    report("terrain", 0, 1)
+    rays = pixel_rays(rig.stereo.left)
+    h, w = rig.stereo.left.height_px, rig.stereo.left.width_px
+    border = np.concatenate([np.arange(0, w * h, w), np.arange(w - 1, w * h, w), np.arange(0, w, 8),
+                             np.arange(w * (h - 1), w * h, 8)])
+    rb = rays[border] @ rig.vehicle_from_left[:3, :3].T  # vehicle frame
+    cam = rig.vehicle_from_left[:3, 3]
+    tt = np.where(rb[:, 2] < -1e-3, -cam[2] / np.minimum(rb[:, 2], -1e-3), 1e9)
+    hv = np.hypot(rb[:, 0], rb[:, 1])
+    tt = np.minimum(tt, 8.0 / np.maximum(hv, 1e-6))
+    ground_v = cam[:2] + tt[:, None] * rb[:, :2]
+
+    def offsets(yaw: FloatArray) -> FloatArray:
+        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+        return np.stack([c * ground_v[None, :, 0] - s * ground_v[None, :, 1],
+                         s * ground_v[None, :, 0] + c * ground_v[None, :, 1]], axis=-1)
+
+    terrain = build_terrain(scen, terrain_bounds(scen, dur, offsets), seed, prof.terrain_cell_m)
+    report("terrain", 1, 1)
+    motion = simulate_motion(terrain, dur, rig.imu.vehicle_from_imu)
+    renderer = Renderer(terrain, rig, prof, n_threads=n_threads)
+
+    writer = FolderWriter(out, rig, nominal_rates_hz=STREAM_RATES_HZ, overwrite=overwrite)
+    try:
+        _write_streams(writer, renderer, motion, dur, rngs, report)
+        _write_truth(writer, terrain, motion, dur, rig, scen, prof.name, seed, renderer, rngs, report)
+    except BaseException:
+        writer.abort()
+        raise
+    return writer.close()
+
+
+def _write_streams(writer: FolderWriter, renderer: Renderer, motion: Motion, dur: float,
+                   rngs: dict[str, np.random.Generator], report: ProgressFn) -> None:
+    rig = renderer.rig
+    prof = renderer.profile
+    v_from_left = rig.vehicle_from_left
+    t_st = sample_times("stereo", dur)
+    st_stamps = sensor_stamps("stereo", t_st, rngs["stamps"])
+    t_th = sample_times("thermal", dur)
+    th_stamps = sensor_stamps("thermal", t_th, rngs["stamps"])
+    t_vn = sample_times("visnir", dur)
+    vn_stamps = sensor_stamps("visnir", t_vn, rngs["stamps"])
+    t_imu = sample_times("imu", dur)
+    imu_stamps = sensor_stamps("imu", t_imu, rngs["stamps"])
+    total = t_st.size + t_th.size // 4 + t_vn.size // 128 + 1
+    done = 0
+    disp_dir = writer.truth_dir / "disparity"
+    disp_dir.mkdir(exist_ok=True)
+    disp_rows = ["stamp_ns,t_ns"]
+    poses = motion.interpolate(t_st) @ v_from_left
+    for k in range(t_st.size):
+        left, right = renderer.render_stereo(poses[k], rngs["stereo"])
+        writer.add_stereo(int(st_stamps[k]), left, right)
+        if k % prof.disparity_every == 0:
+            truthmod.save_npy(disp_dir / f"{int(st_stamps[k])}.npy", renderer.render_disparity(poses[k]))
+            disp_rows.append(f"{int(st_stamps[k])},{T0_NS + round(t_st[k] * 1e9)}")
+        done += 1
+        report("render", done, total)
+    atomic_write_text(disp_dir / "index.csv", "\n".join(disp_rows) + "\n")
+    poses = motion.interpolate(t_th) @ v_from_left
+    for k in range(t_th.size):
+        writer.add_thermal(int(th_stamps[k]), renderer.render_thermal(poses[k], rngs["thermal"]))
+        if k % 4 == 3:
+            done += 1
+            report("render", done, total)
+    assert rig.visnir is not None
+    wl = rig.visnir.wavelengths_nm
+    for b in range(0, t_vn.size, 128):
+        sl = slice(b, min(b + 128, t_vn.size))
+        lines = renderer.render_visnir(motion.interpolate(t_vn[sl]) @ v_from_left, rngs["visnir"])
+        for i, line in enumerate(lines):
+            writer.add_visnir(int(vn_stamps[b + i]), line, wl)
+        done += 1
+        report("render", done, total)
+    gyro, accel, quat = imu_measurements(motion, t_imu, rngs["imu"], prof.accel_noise_mps2, prof.gyro_noise_radps)
+    for k in range(t_imu.size):
+        writer.add_imu(int(imu_stamps[k]), gyro[k], accel[k], quat[k])
+    report("render", total, total)
+
+
+def _write_truth(writer: FolderWriter, terrain: Terrain, motion: Motion, dur: float, rig: Any, scen: Scenario,
+                 profile: str, seed: int, renderer: Renderer, rngs: dict[str, np.random.Generator],
+                 report: ProgressFn) -> None:
+    truth = writer.truth_dir
+    report("truth", 0, 1)
+    t_pose = np.arange(0.0, dur + 1e-9, 1.0 / 128.0)
+    t_pose_ns = T0_NS + np.rint(t_pose * 1e9).astype(np.int64)
+    truthmod.write_poses(truth, t_pose_ns, motion.interpolate(t_pose))
+    rig.save(truth / "rig.yaml")
+    geo = truthmod.truth_geometry(terrain)
+    for name, arr in truthmod.rasters(terrain, geo, renderer.n_threads).items():
+        truthmod.save_npy(truth / f"{name}.npy", arr)
+    changes = truthmod.change_points(terrain, motion, T0_NS, dur)
+    atomic_write_text(truth / "changes.csv", "t_ns,x_m,y_m,from_material,to_material\n" + "".join(
+        f"{t},{x:.4f},{y:.4f},{a},{b}\n" for t, x, y, a, b in changes))
+    t_imu = sample_times("imu", dur)
+    az = motion.vertical_accel_at(t_imu)
+    ground = np.interp(t_imu, motion.t_s, motion.ground.astype(np.float64)).round().astype(int)
+    atomic_write_text(truth / "imu_dynamic.csv", "t_ns,vertical_dynamic_accel_mps2,ground_material\n" + "".join(
+        f"{T0_NS + round(t * 1e9)},{a:.6f},{g}\n" for t, a, g in zip(t_imu, az, ground, strict=True)))
+    rms = truthmod.vibration_rms(motion, t_imu)
+    meta = {
+        "expected_rms_vertical_accel_mps2": rms,
+        "rasters": {"material": "uint8 labels (materials above)", "elevation_m": "float32 top-surface height, m",
+                    "temperature_degc": "float32 surface temperature, degC", "ndvi": "float32 NDVI(670, 800 nm)"},
+        "scenario": {
+            "name": scen.name, "description": scen.description, "profile": profile, "seed": int(seed),
+            "duration_s": dur, "speed_mps": SPEED_MPS, "t0_ns": T0_NS,
+            "chassis_m": {"length": 0.54, "width": 0.70},
+            "obstacles": [{"kind": o.kind, "material": o.material.name.lower(),
+                           "temperature_degc": o.temperature_degc,
+                           **({"p0": list(o.p0), "p1": list(o.p1), "radius_m": o.radius_m} if o.kind == "cylinder"
+                              else {"centre": list(o.centre), "half_m": list(o.half_m), "yaw_rad": o.yaw_rad})}
+                          for o in scen.obstacles],
+            "manholes": [{"x_m": x, "y_m": y, "radius_m": r} for x, y, r in scen.manholes],
+            "vibration_gain": {truthmod.Material(m).name.lower(): g for m, g in motion.gains.items()},
+            "disparity": "truth/disparity/<stereo stamp_ns>.npy, every "
+                         f"{renderer.profile.disparity_every} stereo frame(s); index.csv maps stamps to t_ns",
+            "target_rms_vertical_accel_mps2": {m.name.lower(): v for m, v in TARGET_RMS_VERTICAL_ACCEL_MPS2.items()},
+        },
+    }
+    truthmod.write_map_yaml(truth, geo, meta)
+    report("truth", 1, 1)
