@@ -268,8 +268,8 @@ def _stamp_ns(msg: Any) -> int:
     return int(s.sec) * 1_000_000_000 + int(s.nanosec)
 
 
-def decode_image(msg: Any, encodings: dict[str, tuple[str, int]]) -> npt.NDArray[Any]:
-    """A ``sensor_msgs/Image`` -> RGB uint8 (H, W, 3), gray uint8 (H, W), uint16 (H, W) or float32 (H, W).
+def image_layout(msg: Any, encodings: dict[str, tuple[str, int]]) -> tuple[np.dtype[Any], int, int, int, int]:
+    """Check a ``sensor_msgs/Image`` without touching its pixels: returns (dtype, height, width, channels, step).
 
     Raises :class:`SkipMessage` naming the problem for an encoding not in ``encodings`` or a data buffer that does
     not hold ``height`` rows of ``step`` bytes with ``width`` pixels each.
@@ -281,21 +281,32 @@ def decode_image(msg: Any, encodings: dict[str, tuple[str, int]]) -> npt.NDArray
     dtype = np.dtype(kind).newbyteorder(">" if msg.is_bigendian else "<")
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
     row_bytes = w * channels * dtype.itemsize
-    data = np.asarray(msg.data, dtype=np.uint8)
+    size = len(msg.data)
     if h <= 0 or w <= 0:
         raise SkipMessage(f"image size {w}x{h} is empty")
-    if step < row_bytes or data.size < step * (h - 1) + row_bytes:
-        raise SkipMessage(f"data of {data.size} bytes does not hold a {w}x{h} {enc} image "
+    if step < row_bytes or size < step * (h - 1) + row_bytes:
+        raise SkipMessage(f"data of {size} bytes does not hold a {w}x{h} {enc} image "
                           f"(step {step}, needs {row_bytes} bytes per row)")
-    rows = np.lib.stride_tricks.as_strided(data, shape=(h, row_bytes), strides=(step, 1))
-    img = np.ascontiguousarray(rows).view(dtype).reshape(h, w, channels) if channels > 1 else \
-        np.ascontiguousarray(rows).view(dtype).reshape(h, w)
-    img = img.astype(dtype.newbyteorder("="), copy=False)
+    return dtype, h, w, channels, step
+
+
+def decode_image(msg: Any, encodings: dict[str, tuple[str, int]]) -> npt.NDArray[Any]:
+    """A ``sensor_msgs/Image`` -> RGB uint8 (H, W, 3), gray uint8 (H, W), uint16 (H, W) or float32 (H, W), in
+    native byte order, C-contiguous and writeable (a copy, never a view of the bag's buffer).
+
+    Raises :class:`SkipMessage` as :func:`image_layout` does.
+    """
+    dtype, h, w, channels, step = image_layout(msg, encodings)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    row_bytes = w * channels * dtype.itemsize
+    rows = np.lib.stride_tricks.as_strided(data, shape=(h, row_bytes), strides=(step, 1), writeable=False)
+    img = np.ascontiguousarray(rows).view(dtype).reshape((h, w, channels) if channels > 1 else (h, w))
+    enc = str(msg.encoding)
     if enc.startswith("bgr"):
         img = img[:, :, 2::-1]
     elif channels == 4:
         img = img[:, :, :3]
-    return np.ascontiguousarray(img)
+    return np.array(img, dtype=dtype.newbyteorder("="), order="C", copy=True)
 
 
 def decode_compressed(msg: Any, topic: str, t_ns: int) -> npt.NDArray[Any]:
@@ -410,8 +421,7 @@ class BagRecording:
         self.meta: dict[str, Any] = {}
         self.size_bytes = _size_bytes(self.path)
         self._infos_raw: dict[str, Any] = {}
-        self._visnir_shape: tuple[int, int] | None = None
-        self._shapes: dict[str, tuple[int, ...]] = {}
+        self._shapes: dict[str, tuple[int, int]] = {}
         self._imu_raw: tuple[npt.NDArray[np.int64], FloatArray, bool] | None = None
         self._odo_raw: tuple[npt.NDArray[np.int64], FloatArray] | None = None
         with self._reader() as reader:
@@ -552,17 +562,13 @@ class BagRecording:
             return
         enc = {Role.LEFT: COLOUR_ENCODINGS, Role.RIGHT: COLOUR_ENCODINGS, Role.THERMAL: COUNT_ENCODINGS,
                Role.VISNIR: VISNIR_ENCODINGS}[s.role]
-        img = decode_image(msg, enc)
-        if s.role is Role.VISNIR and self._visnir_shape is not None and img.shape != self._visnir_shape:
-            raise SkipMessage(f"line of {img.shape[0]} bands x {img.shape[1]} pixels; expected "
-                              f"{self._visnir_shape[0]} x {self._visnir_shape[1]} (the first line's or the rig's)")
-        if s.role is Role.VISNIR and self._visnir_shape is None:
-            self._visnir_shape = (img.shape[0], img.shape[1])
-        if s.role in (Role.LEFT, Role.RIGHT, Role.THERMAL):
-            first = self._shapes.setdefault(s.role.value, img.shape[:2])
-            if img.shape[:2] != first:
-                raise SkipMessage(f"image of {img.shape[1]}x{img.shape[0]} px differs from the topic's first "
-                                  f"image ({first[1]}x{first[0]} px)")
+        _, h, w, _, _ = image_layout(msg, enc)
+        first = self._shapes.setdefault(s.role.value, (h, w))
+        if (h, w) != first:
+            if s.role is Role.VISNIR:
+                raise SkipMessage(f"line of {h} bands x {w} pixels differs from the first line's "
+                                  f"{first[0]} x {first[1]}")
+            raise SkipMessage(f"image of {w}x{h} px differs from the topic's first image ({first[1]}x{first[0]} px)")
 
     def _read_meta(self, msg: Any) -> None:
         try:
@@ -637,7 +643,9 @@ class BagRecording:
             return
         left, right = self.streams["left"], self.streams["right"]
         off = self._offset(Sensor.STEREO)
-        need = {j: i for i, j in self._pairs}  # right index -> left index
+        uses: dict[int, int] = {}  # right index -> how many pairs still need it
+        for _, j in self._pairs:
+            uses[j] = uses.get(j, 0) + 1
         want_left = dict(self._pairs)
         held: dict[int, ImageRef] = {}
         r_it = self._iter("right")
@@ -652,9 +660,12 @@ class BagRecording:
                 except StopIteration:
                     raise RecordingError(f"topic {right.topic} ended before its paired image {j}",
                                          self.path) from None
-                if jj in need:
+                if jj in uses:
                     held[jj] = self._image(right, rmsg, tr)
-            ref = held[j] if list(want_left.values()).count(j) > 1 else held.pop(j)
+            ref = held[j]
+            uses[j] -= 1
+            if uses[j] == 0:
+                del held[j]
             yield StereoPair(t + off, self._image(left, msg, t), ref, k)
             k += 1
 
