@@ -59,6 +59,8 @@ from groundmap.types import (
 if TYPE_CHECKING:
     from rosbags.highlevel import AnyReader
     from rosbags.interfaces import Connection
+    from rosbags.rosbag1 import Reader as Reader1
+    from rosbags.rosbag2 import Reader as Reader2
     from rosbags.typesys.store import Typestore
 
     from groundmap.io.registry import Recording
@@ -425,6 +427,8 @@ class BagRecording:
         self._imu_raw: tuple[npt.NDArray[np.int64], FloatArray, bool] | None = None
         self._odo_raw: tuple[npt.NDArray[np.int64], FloatArray] | None = None
         with self._reader() as reader:
+            self._typestore: Typestore = reader.typestore
+            self._is2 = bool(reader.is2)
             self.types = {c.topic: c.msgtype for c in reader.connections}
             self.message_count = int(reader.message_count)
             self.topics = guess_topics(self.types, topics, guess=guess)
@@ -458,33 +462,65 @@ class BagRecording:
     # ------------------------------------------------------------------ opening and indexing
     @contextlib.contextmanager
     def _reader(self) -> Iterator[AnyReader]:
-        """The bag opened with rosbags; opening errors become :class:`RecordingError`."""
-        from rosbags.highlevel import AnyReader, AnyReaderError
+        """The bag opened with rosbags' AnyReader (which builds the typestore from the bag's own definitions)."""
+        from rosbags.highlevel import AnyReader
 
-        try:
+        with self._opening():
             reader = AnyReader([self.path])
             reader.open()
-        except (AnyReaderError, OSError, ValueError, KeyError, EOFError, IndexError) as err:
-            raise RecordingError(f"cannot open bag ({type(err).__name__}: {err}); is the file complete? "
-                                 "A bag cut short by a crash can often be repaired with 'rosbag reindex' "
-                                 "(ROS 1) or 'ros2 bag reindex' (ROS 2)", self.path) from err
         try:
             yield reader
         finally:
             reader.close()
 
-    def _messages(self, reader: AnyReader, topics: Iterable[str]) -> Iterator[tuple[Connection, int, Any]]:
+    @contextlib.contextmanager
+    def _stream_reader(self) -> Iterator[Reader1 | Reader2]:
+        """The bag opened with the plain rosbag1/rosbag2 reader, for the passes after the first: they reuse the
+        typestore the first pass built, so no message definition is parsed and no deserialiser generated twice."""
+        from rosbags.rosbag1 import Reader as Rosbag1Reader
+        from rosbags.rosbag2 import Reader as Rosbag2Reader
+
+        with self._opening():
+            reader: Reader1 | Reader2 = Rosbag2Reader(self.path) if self._is2 else Rosbag1Reader(self.path)
+            reader.open()
+        try:
+            yield reader
+        finally:
+            reader.close()
+
+    @contextlib.contextmanager
+    def _opening(self) -> Iterator[None]:
+        from rosbags.highlevel import AnyReaderError
+        from rosbags.rosbag1 import ReaderError as ReaderError1
+        from rosbags.rosbag2 import ReaderError as ReaderError2
+
+        try:
+            yield
+        except (AnyReaderError, ReaderError1, ReaderError2, OSError, ValueError, KeyError, EOFError,
+                IndexError) as err:
+            raise RecordingError(f"cannot open bag ({type(err).__name__}: {err}); is the file complete? "
+                                 "A bag cut short by a crash can often be repaired with 'rosbag reindex' "
+                                 "(ROS 1) or 'ros2 bag reindex' (ROS 2)", self.path) from err
+
+    def _messages(self, reader: AnyReader | Reader1 | Reader2,
+                  topics: Iterable[str]) -> Iterator[tuple[Connection, int, Any]]:
         """(connection, receive time, deserialised message) of ``topics``, in log order; read errors named."""
         from rosbags.highlevel import AnyReaderError
+        from rosbags.rosbag1 import ReaderError as ReaderError1
+        from rosbags.rosbag2 import ReaderError as ReaderError2
+        from rosbags.serde import SerdeError
 
         want = set(topics)
         conns = [c for c in reader.connections if c.topic in want]
         if not conns:
             return
+        ts = self._typestore
+        deser = ts.deserialize_cdr if self._is2 else ts.deserialize_ros1
         try:
             for conn, t_recv, raw in reader.messages(connections=conns):
-                yield conn, int(t_recv), reader.deserialize(raw, conn.msgtype)
-        except (AnyReaderError, OSError, ValueError, KeyError, EOFError, IndexError) as err:
+                yield conn, int(t_recv), deser(raw, conn.msgtype)
+        except (AnyReaderError, ReaderError1, ReaderError2, SerdeError, OSError, ValueError, KeyError, EOFError,
+                IndexError) as err:
             raise RecordingError(f"cannot read bag ({type(err).__name__}: {err}); the file may be truncated "
                                  "or corrupt", self.path) from err
 
@@ -623,7 +659,7 @@ class BagRecording:
         """(index among the kept messages, sensor stamp, message) of one stream, read from the bag."""
         s = self.streams[name]
         k = 0
-        with self._reader() as reader:
+        with self._stream_reader() as reader:
             for n, (_, t_recv, msg) in enumerate(self._messages(reader, [s.topic])):
                 if n >= s.keep.size:
                     raise RecordingError(f"topic {s.topic} has more messages than when the bag was opened",
