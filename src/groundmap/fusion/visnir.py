@@ -81,7 +81,8 @@ def _rays(camera: CameraModel, uv_px: FloatArray) -> FloatArray:
     if camera.model is CameraModelName.PINHOLE_EQUI:
         xy = cv2.fisheye.undistortPoints(pts, camera.K, camera.dist)
     else:
-        xy = cv2.undistortPoints(pts, camera.K, camera.dist)
+        crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
+        xy = cv2.undistortPointsIter(pts, camera.K, camera.dist, np.eye(3), np.eye(3), crit)
     xy = xy.reshape(-1, 2)
     return np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
 
