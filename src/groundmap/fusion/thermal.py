@@ -85,8 +85,9 @@ class ThermalSample:
     """Per-point result of :func:`sample_thermal` for N input points.
 
     ``temperature_degc`` (N,) float32, NaN where the point is outside the thermal image, behind the camera or
-    hidden; ``uv_thermal_px`` (N,) x 2 float64 thermal pixels (NaN behind the camera); ``depth_thermal_m`` (N,)
-    float64 z in the thermal optical frame; ``in_image`` and ``visible`` (N,) bool masks.
+    hidden; ``uv_thermal_px`` (N, 2) float64 thermal pixels (NaN behind the camera or far outside the view);
+    ``depth_thermal_m`` (N,) float64 z in the thermal optical frame (NaN for non-finite points);
+    ``in_image`` and ``visible`` (N,) bool masks.
     """
 
     temperature_degc: npt.NDArray[np.float32]
@@ -193,6 +194,7 @@ def sample_thermal(points_left_m: npt.ArrayLike, counts: npt.ArrayLike, thermal:
     thermal_from_stereo = thermal.thermal_from_left @ motion
     p_th = p @ thermal_from_stereo[:3, :3].T + thermal_from_stereo[:3, 3]
     finite = np.all(np.isfinite(p_th), axis=1)
+    depth = np.where(finite, p_th[:, 2], np.nan)
     if cam.model is CameraModelName.PINHOLE_RADTAN:
         # Cheap cone test before the (costly) OpenCV projection: drop points far outside the field of view.
         # The margin (twice the image's half-extent in normalised coordinates) dwarfs any radtan distortion.
@@ -207,7 +209,6 @@ def sample_thermal(points_left_m: npt.ArrayLike, counts: npt.ArrayLike, thermal:
         uv_f, in_f = cam.project(p_th[finite])
         uv[finite] = uv_f
         in_image[finite] = in_f
-    depth = np.where(finite, p_th[:, 2], np.nan)
     uv_in = np.where(in_image[:, None], uv, np.nan)
     visible = zbuffer_visible(uv_in, np.where(in_image, depth, np.nan), cam.size_px, depth_tolerance_m,
                               depth_tolerance_rel, splat_radius_px)
