@@ -200,3 +200,23 @@ def test_nearest_frame_association_respects_the_tolerance() -> None:
         associate_nearest(np.array([0.5]), ref, 10)
     with pytest.raises(InputError, match="sorted"):
         associate_nearest(q, ref[::-1].copy(), 10)
+
+
+def test_an_equidistant_thermal_camera_is_projected_with_its_own_model() -> None:
+    K = np.array([[120.0, 0.0, 80.0], [0.0, 120.0, 60.0], [0.0, 0.0, 1.0]])
+    cam = CameraModel(W, H, K, np.array([0.05, -0.01, 0.0, 0.0]), model="pinhole-equi")
+    thermal = ThermalCamera(cam, np.eye(4), RadiometricModel(0.01, -100.0))
+    counts = np.tile(np.arange(W, dtype=np.uint16) * 10 + 10000, (H, 1))  # 0.1 degC per column
+    p = np.array([[0.0, 0.0, 2.0], [1.0, 0.0, 2.0]])
+    out = sample_thermal(p, counts, thermal)
+    uv, _ = cv2.fisheye.projectPoints(p.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, cam.dist)
+    np.testing.assert_allclose(out.temperature_degc, 0.1 * uv.reshape(-1, 2)[:, 0], atol=1e-3)
+    assert out.visible.all()
+
+
+def test_motion_between_many_stamp_pairs_is_vectorised() -> None:
+    t = np.array([0, 1_000_000_000], dtype=np.int64)
+    traj = Trajectory(t, np.stack([make_transform(), make_transform(t=[2.0, 0.0, 0.0])]))
+    T = left_motion_between(traj, np.eye(4), np.array([0, 0, 500_000_000]), 500_000_000)
+    assert T.shape == (3, 4, 4)
+    np.testing.assert_allclose(T[:, 0, 3], [-1.0, -1.0, 0.0])
