@@ -51,3 +51,22 @@ def rig() -> Rig:
 @pytest.fixture
 def data_dir() -> Path:
     return Path(__file__).parent / "data"
+
+
+@pytest.fixture(scope="session")
+def sim_recording(tmp_path_factory) -> Path:
+    """A short simulated grass-to-paved recording (demo profile), made once per test session."""
+    from groundmap.sim import simulate
+
+    out = tmp_path_factory.mktemp("sim") / "grass2s"
+    return simulate(out, scenario="grass-to-paved", duration_s=2.0, profile="demo", seed=3)
+
+
+@pytest.fixture(scope="session")
+def sim_run(sim_recording, tmp_path_factory) -> Path:
+    """groundmap run on :func:`sim_recording` (all sensors)."""
+    from groundmap.runner import run_recording
+
+    out = tmp_path_factory.mktemp("run") / "all"
+    run_recording(sim_recording, out, progress=False)
+    return out

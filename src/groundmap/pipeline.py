@@ -349,7 +349,8 @@ class Pipeline:
             trajectory = Trajectory(self.external_odometry.t_ns, T0 @ self.external_odometry.world_from_body)
             source = "external odometry"
         if self.point_map is not None:
-            pts, attrs = self.point_map.result()
+            pm = self.point_map.result()
+            pts, attrs = pm.points_world, dict(pm.attributes)
         else:
             pts, attrs = np.zeros((0, 3)), {}
         visnir_xy = np.concatenate(self._visnir_xy) if self._visnir_xy else np.zeros((0, 3))

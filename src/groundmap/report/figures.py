@@ -68,12 +68,12 @@ def layers_figure(views: Sequence[LayerView], geometry: MapGeometry,
     n = max(len(views), 1)
     extent = (geometry.x_min_m, geometry.x_max_m, geometry.y_min_m, geometry.y_max_m)
     aspect = (geometry.y_max_m - geometry.y_min_m) / max(geometry.x_max_m - geometry.x_min_m, 1e-9)
-    # Long corridors read best stacked; compact areas side by side.
-    stacked = aspect < 0.6
-    rows, cols = (n, 1) if stacked else (1, n)
-    w = 10.0 if stacked else 4.0 * n
-    h = (w * aspect + 0.6) * n if stacked else 4.0 * aspect + 1.0
-    fig, axes = plt.subplots(rows, cols, figsize=(w, min(max(h, 2.5), 40)), squeeze=False)
+    # Long corridors read best stacked one per row; compact areas in a grid of up to 4 columns.
+    cols = 1 if aspect < 0.35 else min(n, 2 if aspect < 0.8 else 4)
+    rows = int(np.ceil(n / cols))
+    panel_w = 12.0 / cols
+    panel_h = panel_w * aspect + 0.9
+    fig, axes = plt.subplots(rows, cols, figsize=(12.0, min(max(rows * panel_h, 2.5), 60)), squeeze=False)
     for ax, view in zip(axes.ravel(), views, strict=False):
         data = view.data
         if data.ndim == 3:

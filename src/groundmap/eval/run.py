@@ -1,0 +1,219 @@
+"""``groundmap eval``: score a run's outputs against a simulated recording's truth; writes ``metrics.json``.
+
+Frames: the run's world is the vehicle frame at its first pose; the truth's world is the simulator's terrain
+frame. ``truth_from_run = truth_pose(t_first)`` (the true pose at the first estimated stamp) maps one into the
+other, so layer cells are compared where they really are, including the odometry's drift.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import yaml
+
+from groundmap.errors import InputError, RecordingError
+from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, transform_from_pose
+from groundmap.io.writers import write_json
+from groundmap.mapping.grid import MapGeometry
+
+LAYER_TRUTH = {"elevation": "elevation_m", "thermal": "temperature_degc", "ndvi": "ndvi"}
+
+
+class Truth:
+    """The ``truth/`` folder of a simulated recording (docs/simulator.md)."""
+
+    def __init__(self, recording: str | Path) -> None:
+        self.root = Path(recording) / "truth"
+        if not self.root.is_dir():
+            raise RecordingError("no truth/ folder: evaluation needs a simulated recording", Path(recording))
+        meta = yaml.safe_load((self.root / "map.yaml").read_text(encoding="utf-8"))
+        self.meta: dict[str, Any] = meta
+        self.geometry = MapGeometry.from_dict(meta["geometry"])
+        self.materials = {int(k): str(v) for k, v in meta.get("materials", {}).items()}
+        rows = np.loadtxt(self.root / "poses.csv", delimiter=",", skiprows=1, dtype=str, ndmin=2)
+        t = rows[:, 0].astype(np.int64)
+        v = rows[:, 1:].astype(np.float64)
+        quat_wxyz = np.concatenate([v[:, 6:7], v[:, 3:6]], axis=1)
+        self.trajectory = Trajectory(t, transform_from_pose(v[:, 0:3], quat_wxyz))
+
+    def raster(self, name: str) -> npt.NDArray[Any]:
+        arr: npt.NDArray[Any] = np.load(self.root / f"{name}.npy")
+        return arr
+
+    def changes(self) -> list[dict[str, Any]]:
+        f = self.root / "changes.csv"
+        if not f.is_file():
+            return []
+        lines = [ln.split(",") for ln in f.read_text(encoding="utf-8").splitlines()[1:] if ln.strip()]
+        return [{"t_ns": int(a[0]), "x_m": float(a[1]), "y_m": float(a[2]), "from": a[3], "to": a[4]} for a in lines]
+
+
+def _read_layer(path: Path) -> tuple[npt.NDArray[Any], MapGeometry]:
+    import rasterio
+
+    with rasterio.open(path) as src:
+        data = src.read()
+        t = src.transform
+        g = MapGeometry(t.c, t.f, t.a, src.height, src.width)
+    return (data[0] if data.shape[0] == 1 else np.moveaxis(data, 0, -1)), g
+
+
+def _sample(truth: npt.NDArray[Any], g: MapGeometry, xy: FloatArray) -> FloatArray:
+    r, c, inside = g.cell_of(xy[:, 0], xy[:, 1])
+    out = np.full(xy.shape[0], np.nan)
+    out[inside] = truth[r[inside], c[inside]]
+    return out
+
+
+def corridor_mask(geometry: MapGeometry, path_xy_m: FloatArray, half_width_m: float) -> npt.NDArray[np.bool_]:
+    """Cells whose centre lies within ``half_width_m`` of the driven path (the polyline of poses)."""
+    from scipy.spatial import cKDTree
+
+    X, Y = geometry.centres()
+    # Densify the path to cell spacing so point-to-polyline distance is point-to-nearest-sample.
+    seg = np.linalg.norm(np.diff(path_xy_m, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        dense = path_xy_m[:1]
+    else:
+        q = np.arange(0.0, s[-1], geometry.cell_m / 2)
+        dense = np.stack([np.interp(q, s, path_xy_m[:, 0]), np.interp(q, s, path_xy_m[:, 1])], axis=1)
+    d, _ = cKDTree(dense).query(np.stack([X.ravel(), Y.ravel()], axis=1), distance_upper_bound=half_width_m * 2)
+    mask: npt.NDArray[np.bool_] = (d <= half_width_m).reshape(geometry.shape)
+    return mask
+
+
+def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = True) -> dict[str, Any]:
+    """Every metric we have for a run against its truth. Writes OUT/metrics.json when ``write``."""
+    from groundmap.eval.trajectory import absolute_trajectory_error, read_tum, relative_errors
+
+    out = Path(out_dir)
+    truth = Truth(recording)
+    metrics: dict[str, Any] = {"recording": str(recording), "run": str(out)}
+    traj_file = out / "trajectory.tum"
+    est: Trajectory | None = read_tum(traj_file) if traj_file.is_file() else None
+    truth_from_run = np.eye(4)
+    if est is not None:
+        truth_from_run = truth.trajectory.interpolate(est.t_ns[:1], OutOfRange.CLAMP)[0]
+        m: dict[str, Any] = {"frames": len(est)}
+        try:
+            rel = relative_errors(truth.trajectory, est, lengths_m=_lengths(truth.trajectory, est))
+            m.update(translation_error_pct=rel.translation_pct, rotation_error_deg_per_m=rel.rotation_deg_per_m,
+                     pairs=rel.n_pairs, per_length_m={str(k): list(v) for k, v in rel.per_length.items()})
+        except InputError as err:
+            m["relative_error"] = f"not computed: {err}"
+        aligned = Trajectory(est.t_ns, truth_from_run @ est.world_from_body)
+        from groundmap.eval.trajectory import Alignment
+
+        ate = absolute_trajectory_error(truth.trajectory, aligned, Alignment.NONE)
+        m.update(ate_rmse_m=ate.rmse_m, ate_max_m=ate.max_m)
+        metrics["trajectory"] = m
+    span = (int(est.t_ns[0]), int(est.t_ns[-1])) if est is not None else None
+    metrics["layers"] = _layer_metrics(out, truth, truth_from_run, span)
+    metrics["changes"] = _change_metrics(out, truth)
+    if write:
+        write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+def _lengths(truth: Trajectory, est: Trajectory) -> tuple[float, ...]:
+    p = truth.interpolate(est.t_ns, OutOfRange.CLAMP)[:, :3, 3]
+    length = float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+    return tuple(L for L in (2.0, 4.0, 6.0, 8.0, 10.0) if length > L) or (max(length * 0.5, 0.5),)
+
+
+def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns: tuple[int, int] | None
+                   ) -> dict[str, Any]:
+    res: dict[str, Any] = {}
+    layers_dir = out / "layers"
+    if not layers_dir.is_dir():
+        return res
+    material = truth.raster("material")
+    # The corridor the vehicle drove while the run's trajectory covers it (truth poses may extend beyond).
+    tt = truth.trajectory
+    sel = np.ones(len(tt), bool) if span_ns is None else (tt.t_ns >= span_ns[0]) & (tt.t_ns <= span_ns[1])
+    path_truth = tt.world_from_body[sel] if sel.sum() > 1 else tt.world_from_body
+    path_run = (invert(truth_from_run) @ path_truth)[:, :2, 3]
+    elev_file = layers_dir / "elevation.tif"
+    elev = _read_layer(elev_file)[0] if elev_file.is_file() else None
+    for f in sorted(layers_dir.glob("*.tif")):
+        name = f.stem
+        data, g = _read_layer(f)
+        X, Y = g.centres()
+        z = elev if (elev is not None and elev.shape == data.shape[:2]) else np.zeros(g.shape)
+        p = np.stack([X.ravel(), Y.ravel(), np.nan_to_num(z.ravel())], axis=1)
+        pt = p @ truth_from_run[:3, :3].T + truth_from_run[:3, 3]
+        has = np.isfinite(data) if data.ndim == 2 else np.any(data > 0, axis=-1)
+        has = has.ravel()
+        # Coverage of the corridor the vehicle drove (its width), on the layer's own grid.
+        corridor = corridor_mask(g, path_run, 0.35).ravel()
+        entry: dict[str, Any] = {"cells_with_data": int(has.sum()),
+                                 "corridor_coverage": float(has[corridor].mean()) if corridor.any() else None}
+        mat = _sample(material.astype(np.float64), truth.geometry, pt[:, :2])
+        if name in LAYER_TRUTH and data.ndim == 2:
+            tv = _sample(truth.raster(LAYER_TRUTH[name]), truth.geometry, pt[:, :2])
+            mine = data.ravel().astype(np.float64)
+            if name == "elevation":
+                mine = pt[:, 2]  # the cell's height, in the truth frame
+            ok = has & np.isfinite(tv) & np.isfinite(mine)
+            err = mine[ok] - tv[ok]
+            if err.size:
+                entry.update(mae=float(np.mean(np.abs(err))), median_abs_error=float(np.median(np.abs(err))),
+                             rmse=float(np.sqrt(np.mean(err ** 2))), bias=float(np.mean(err)), n=int(err.size))
+                per = {}
+                for mid, mname in truth.materials.items():
+                    sel = mat[ok] == mid
+                    if np.count_nonzero(sel) >= 20:
+                        per[mname] = {"mae": float(np.mean(np.abs(err[sel]))),
+                                      "mean": float(np.mean(mine[ok][sel])), "truth_mean": float(np.mean(tv[ok][sel]))}
+                entry["per_material"] = per
+        if name == "vibration_rms":
+            target = truth.meta.get("expected_rms_vertical_accel_mps2") or truth.meta.get(
+                "target_rms_vertical_accel_mps2", {})
+            v = data.ravel().astype(np.float64)
+            per = {}
+            for mid, mname in truth.materials.items():
+                sel = has & (mat == mid) & np.isfinite(v)
+                if np.count_nonzero(sel) >= 20:
+                    val = float(np.median(v[sel]))
+                    t = target.get(mname)
+                    per[mname] = {"median_rms_mps2": val, "truth_mps2": t,  # type: ignore[dict-item]
+                                  "rel_error": (val - t) / t if t else None}
+            entry["per_material"] = per
+        res[name] = entry
+    return res
+
+
+def _change_metrics(out: Path, truth: Truth) -> dict[str, Any]:
+    import json
+
+    true_changes = truth.changes()
+    f = out / "changes.json"
+    if not f.is_file():
+        return {"truth": true_changes, "detected": None}
+    detected = json.loads(f.read_text(encoding="utf-8"))
+    return {"truth": true_changes, "detected": detected}
+
+
+def print_metrics(metrics: dict[str, Any], console: Any) -> None:
+    from rich.table import Table
+
+    t = Table(title="scores against the simulator's truth")
+    t.add_column("metric")
+    t.add_column("value", justify="right")
+    tr = metrics.get("trajectory", {})
+    for k in ("translation_error_pct", "rotation_error_deg_per_m", "ate_rmse_m"):
+        if isinstance(tr.get(k), float):
+            t.add_row(f"trajectory {k}", f"{tr[k]:.4g}")
+    for name, e in metrics.get("layers", {}).items():
+        if e.get("corridor_coverage") is not None:
+            t.add_row(f"{name} corridor coverage", f"{100 * e['corridor_coverage']:.1f} %")
+        if "median_abs_error" in e:
+            t.add_row(f"{name} median |error|", f"{e['median_abs_error']:.4g}")
+        for mname, pm in (e.get("per_material") or {}).items():
+            if "median_rms_mps2" in pm:
+                t.add_row(f"{name} on {mname}", f"{pm['median_rms_mps2']:.4f} (truth {pm['truth_mps2']})")
+    console.print(t)

@@ -1,0 +1,134 @@
+"""End-to-end runs of the pipeline on a short simulated recording (outputs, sensor subsets, the report)."""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from groundmap.cli.main import main
+from groundmap.eval.trajectory import read_tum
+from groundmap.runner import run_recording
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM = Path("/usr/bin/chromium")
+ARTIFACTS = Path(__file__).parent / "artifacts"
+
+
+def test_run_writes_every_output_in_a_readable_format(sim_run):
+    rasterio = pytest.importorskip("rasterio")
+    plyfile = pytest.importorskip("plyfile")
+    doc = json.loads((sim_run / "run.json").read_text())
+    assert doc["real_time_factor"] > 0 and doc["recording_duration_s"] == pytest.approx(2.0, abs=0.2)
+    assert set(doc["sensors_used"]) == {"stereo", "thermal", "visnir", "imu"}
+    assert doc["skipped"] == {}
+    for name in ("elevation", "rgb", "density", "thermal", "ndvi", "vibration_rms"):
+        with rasterio.open(sim_run / "layers" / f"{name}.tif") as src:
+            assert src.descriptions[0].startswith(name)
+            band = src.read(1).astype(np.float64)
+            if name != "rgb":
+                assert src.tags()["unit"] and np.isnan(src.nodata)
+                assert np.isfinite(band).sum() > 100, name
+    ply = plyfile.PlyData.read(str(sim_run / "cloud.ply"))
+    props = [p.name for p in ply["vertex"].properties]
+    assert props[:6] == ["x", "y", "z", "red", "green", "blue"] and "temperature_degc" in props
+    assert ply["vertex"].count == doc["map_points"] > 1000
+    traj = read_tum(sim_run / "trajectory.tum")
+    assert len(traj) == doc["odometry"]["frames"] >= 10
+    assert np.allclose(traj.world_from_body[0], np.eye(4), atol=1e-9)  # world = vehicle at the first pose
+    # TUM lines are "t x y z qx qy qz qw": 8 numbers, what evo reads.
+    line = next(ln for ln in (sim_run / "trajectory.tum").read_text().splitlines() if not ln.startswith("#"))
+    assert len(line.split()) == 8
+    assert (sim_run / "config.yaml").is_file()
+
+
+def test_every_layer_is_on_the_ground_where_the_truth_is(sim_run, sim_recording):
+    from groundmap.eval.run import evaluate_run
+
+    m = evaluate_run(sim_run, sim_recording)
+    assert m["trajectory"]["ate_rmse_m"] < 0.05
+    layers = m["layers"]
+    assert layers["thermal"]["median_abs_error"] < 0.5
+    assert layers["ndvi"]["mae"] < 0.05
+    assert layers["elevation"]["median_abs_error"] < 0.03
+    assert (sim_run / "metrics.json").is_file()
+
+
+def _copy_without(src: Path, dst: Path, drop: tuple[str, ...]) -> Path:
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns(*drop, "truth"))
+    return dst
+
+
+def test_stereo_only_recording_runs_and_reports_every_skip(sim_recording, tmp_path):
+    rec = _copy_without(sim_recording, tmp_path / "stereo_only", ("thermal0", "visnir0", "imu0"))
+    doc = run_recording(rec, tmp_path / "out", progress=False)
+    assert doc["sensors_used"] == ["stereo"]
+    assert set(doc["skipped"]) == {"thermal", "visnir", "vibration"}
+    assert "no thermal stream" in doc["skipped"]["thermal"]
+    assert (tmp_path / "out" / "layers" / "elevation.tif").is_file()
+    assert not (tmp_path / "out" / "layers" / "thermal.tif").exists()
+
+
+def test_stereo_and_imu_recording_gets_a_vibration_layer(sim_recording, tmp_path):
+    rec = _copy_without(sim_recording, tmp_path / "stereo_imu", ("thermal0", "visnir0"))
+    doc = run_recording(rec, tmp_path / "out", progress=False)
+    assert doc["sensors_used"] == ["imu", "stereo"]
+    assert set(doc["skipped"]) == {"thermal", "visnir"}
+    assert (tmp_path / "out" / "layers" / "vibration_rms.tif").is_file()
+
+
+def test_a_thermal_stream_without_a_rig_entry_is_skipped_with_a_message(sim_recording, tmp_path):
+    import yaml
+
+    rec = _copy_without(sim_recording, tmp_path / "no_thermal_rig", ("visnir0", "imu0"))
+    rig = yaml.safe_load((rec / "rig.yaml").read_text())
+    del rig["thermal"]
+    (rec / "rig.yaml").write_text(yaml.safe_dump(rig))
+    doc = run_recording(rec, tmp_path / "out", progress=False)
+    assert "the rig has no thermal section" in doc["skipped"]["thermal"]
+    assert any("thermal: skipped" in w for w in doc["warnings"])
+
+
+def test_run_cli_without_a_rig_is_one_clear_error(sim_recording, tmp_path, capsys):
+    rec = _copy_without(sim_recording, tmp_path / "norig", ())
+    (rec / "rig.yaml").unlink()
+    assert main(["run", str(rec), "--out", str(tmp_path / "o"), "-q"]) == 1
+    err = capsys.readouterr().err
+    assert "no rig.yaml" in err and "--rig" in err and "Traceback" not in err
+
+
+def test_report_renders_in_headless_chromium_with_every_layer(sim_run, tmp_path):
+    if not CHROMIUM.exists():
+        pytest.skip("Debian's chromium is not installed (apt-get install chromium)")
+    report = sim_run / "report.html"
+    page = report.read_text()
+    layers = sorted(p.stem for p in (sim_run / "layers").glob("*.tif"))
+    shown = set(re.findall(r'data-figure="layer-([a-z_]+)"', page))
+    for name in layers:
+        assert re.sub(r"_(red|green|blue)$", "", name) in shown, name
+    ARTIFACTS.mkdir(exist_ok=True)
+    shot = ARTIFACTS / "report.png"
+    common = [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--enable-logging=stderr", "--v=0",
+              "--window-size=1280,3000", f"--user-data-dir={tmp_path / 'profile'}"]
+    proc = subprocess.run([*common, f"--screenshot={shot}", report.as_uri()], capture_output=True, text=True,
+                          timeout=120, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    console = [ln for ln in proc.stderr.splitlines() if "CONSOLE" in ln or "Uncaught" in ln]
+    assert not console, console
+    img = cv2.imread(str(shot))
+    assert img is not None and img.shape[0] > 1000 and img.std() > 10  # a real page, not a blank one
+    dom = subprocess.run([*common, "--dump-dom", report.as_uri()], capture_output=True, text=True, timeout=120,
+                         check=True).stdout
+    images = re.findall(r'data-figure="([^"]+)" src="data:image/png;base64,([^"]+)"', dom)
+    assert {f"layer-{n}" for n in shown} <= {fid for fid, _ in images}
+    for fid, b64 in images:
+        decoded = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_COLOR)
+        assert decoded is not None and decoded.shape[0] > 50, fid
