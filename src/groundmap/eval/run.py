@@ -174,15 +174,15 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
             target = truth.meta.get("expected_rms_vertical_accel_mps2") or truth.meta.get(
                 "target_rms_vertical_accel_mps2", {})
             v = data.ravel().astype(np.float64)
-            per: dict[str, dict[str, Any]] = {}
+            vib: dict[str, dict[str, Any]] = {}
             for mid, mname in truth.materials.items():
                 sel = has & (mat == mid) & np.isfinite(v)
                 if np.count_nonzero(sel) >= 20:
                     val = float(np.median(v[sel]))
                     t = target.get(mname)
-                    per[mname] = {"median_rms_mps2": val, "truth_mps2": t,
+                    vib[mname] = {"median_rms_mps2": val, "truth_mps2": t,
                                   "rel_error": (val - t) / t if t else None}
-            entry["per_material"] = per
+            entry["per_material"] = vib
         res[name] = entry
     return res
 
