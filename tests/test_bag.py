@@ -479,3 +479,17 @@ def test_the_cli_format_choices_are_the_writer_formats():
     from groundmap.cli.convert import OutputFormat
 
     assert [f.value for f in OutputFormat] == [f.value for f in BagFormat]
+
+
+def test_one_right_image_can_pair_with_two_left_images_and_unused_images_are_not_kept(tmp_path):
+    b = BagBuilder(tmp_path / "shared.bag")
+    imgs = [np.full((2, 3), v, np.uint8) for v in range(4)]
+    b.image("/left/image_raw", T0, imgs[0], "mono8")
+    b.image("/right/image_raw", T0 + 1_000_000, imgs[1], "mono8")
+    b.image("/left/image_raw", T0 + 2_000_000, imgs[2], "mono8")
+    b.image("/right/image_raw", T0 + 900_000_000, imgs[3], "mono8")  # no partner
+    rec = BagRecording(b.close())
+    pairs = list(rec.stereo_pairs())
+    assert [p.t_ns for p in pairs] == [T0, T0 + 2_000_000]
+    assert [int(p.left.load()[0, 0]) for p in pairs] == [0, 2]
+    assert [int(p.right.load()[0, 0]) for p in pairs] == [1, 1]

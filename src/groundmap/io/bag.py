@@ -292,23 +292,44 @@ def image_layout(msg: Any, encodings: dict[str, tuple[str, int]]) -> tuple[np.dt
     return dtype, h, w, channels, step
 
 
+def image_view(msg: Any, encodings: dict[str, tuple[str, int]]) -> npt.NDArray[Any]:
+    """The pixels of a ``sensor_msgs/Image`` as (H, W[, C]) in the message's byte order and channel order,
+    without a copy when rows are unpadded: a read-only view of the message buffer. Raises as :func:`image_layout`."""
+    dtype, h, w, channels, step = image_layout(msg, encodings)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    row_bytes = w * channels * dtype.itemsize
+    rows = np.lib.stride_tricks.as_strided(data, shape=(h, row_bytes), strides=(step, 1), writeable=False)
+    return np.ascontiguousarray(rows).view(dtype).reshape((h, w, channels) if channels > 1 else (h, w))
+
+
 def decode_image(msg: Any, encodings: dict[str, tuple[str, int]]) -> npt.NDArray[Any]:
     """A ``sensor_msgs/Image`` -> RGB uint8 (H, W, 3), gray uint8 (H, W), uint16 (H, W) or float32 (H, W), in
     native byte order, C-contiguous and writeable (a copy, never a view of the bag's buffer).
 
     Raises :class:`SkipMessage` as :func:`image_layout` does.
     """
-    dtype, h, w, channels, step = image_layout(msg, encodings)
-    data = np.asarray(msg.data, dtype=np.uint8)
-    row_bytes = w * channels * dtype.itemsize
-    rows = np.lib.stride_tricks.as_strided(data, shape=(h, row_bytes), strides=(step, 1), writeable=False)
-    img = np.ascontiguousarray(rows).view(dtype).reshape((h, w, channels) if channels > 1 else (h, w))
+    img = image_view(msg, encodings)
     enc = str(msg.encoding)
     if enc.startswith("bgr"):
         img = img[:, :, 2::-1]
-    elif channels == 4:
+    elif img.ndim == 3 and img.shape[2] == 4:
         img = img[:, :, :3]
-    return np.array(img, dtype=dtype.newbyteorder("="), order="C", copy=True)
+    return np.array(img, dtype=img.dtype.newbyteorder("="), order="C", copy=True)
+
+
+def decode_visnir(msg: Any) -> npt.NDArray[np.float32]:
+    """A VIS-NIR line image (n_bands, n_pixels) -> reflectance (n_pixels, n_bands) float32, fraction 0..1.
+
+    mono16 / 16UC1 hold reflectance x 10000 and are divided in float32, exactly as the folder source divides its
+    ENVI cube; 32FC1 holds the fraction. One pass, transposing as it converts.
+    """
+    img = image_view(msg, VISNIR_ENCODINGS)
+    out = np.empty((img.shape[1], img.shape[0]), dtype=np.float32)
+    if img.dtype.kind == "f":
+        out[...] = img.T
+    else:
+        np.divide(img.T, np.float32(VISNIR_SCALE), out=out, dtype=np.float32)
+    return out
 
 
 def decode_compressed(msg: Any, topic: str, t_ns: int) -> npt.NDArray[Any]:
@@ -395,6 +416,48 @@ def pair_nearest(tl: npt.NDArray[np.int64], tr: npt.NDArray[np.int64],
     ok = np.abs(trs[best] - tl) <= tolerance_ns
     pairs = [(int(i), int(order[best[i]])) for i in np.flatnonzero(ok)]
     return pairs, np.flatnonzero(~ok).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """A message known from the index (stamp, position in the log) but not read yet."""
+
+    t_ns: int
+    sensor: Sensor
+    index: int
+    parts: tuple[tuple[str, int], ...]  # (stream name, index of the message in the topic's log order)
+
+
+class _Demux:
+    """One pass over the image topics in log order, handing out messages by (stream, log index).
+
+    Messages asked for later are held (deserialised) until taken; messages nobody asks for are not decoded.
+    """
+
+    def __init__(self, rec: BagRecording, reader: AnyReader | Reader1 | Reader2,
+                 uses: dict[str, dict[int, int]]) -> None:
+        self.rec = rec
+        self.by_topic = {rec.streams[n].topic: n for n in uses}
+        self.it = rec._raw(reader, self.by_topic)
+        self.count = dict.fromkeys(uses, 0)
+        self.uses = uses  # stream -> log index -> how many messages still need it
+        self.held: dict[tuple[str, int], Any] = {}
+
+    def take(self, name: str, n: int) -> Any:
+        key = (name, n)
+        while key not in self.held:
+            try:
+                conn, _, raw = next(self.it)
+            except StopIteration:
+                raise RecordingError(f"topic {self.rec.streams[name].topic} ended before message {n + 1}: the bag "
+                                     "changed since it was opened", self.rec.path) from None
+            got = self.by_topic[conn.topic]
+            m = self.count[got]
+            self.count[got] += 1
+            if m in self.uses[got]:
+                self.held[(got, m)] = self.rec._deserialize(raw, conn)
+        left = self.uses[name][n] = self.uses[name][n] - 1
+        return self.held[key] if left > 0 else self.held.pop(key)
 
 
 class BagRecording:
@@ -502,27 +565,40 @@ class BagRecording:
                                  "A bag cut short by a crash can often be repaired with 'rosbag reindex' "
                                  "(ROS 1) or 'ros2 bag reindex' (ROS 2)", self.path) from err
 
-    def _messages(self, reader: AnyReader | Reader1 | Reader2,
-                  topics: Iterable[str]) -> Iterator[tuple[Connection, int, Any]]:
-        """(connection, receive time, deserialised message) of ``topics``, in log order; read errors named."""
+    def _raw(self, reader: AnyReader | Reader1 | Reader2,
+             topics: Iterable[str]) -> Iterator[tuple[Connection, int, bytes | memoryview]]:
+        """(connection, receive time, serialised message) of ``topics``, in log order; read errors named."""
         from rosbags.highlevel import AnyReaderError
         from rosbags.rosbag1 import ReaderError as ReaderError1
         from rosbags.rosbag2 import ReaderError as ReaderError2
-        from rosbags.serde import SerdeError
 
         want = set(topics)
         conns = [c for c in reader.connections if c.topic in want]
         if not conns:
             return
-        ts = self._typestore
-        deser = ts.deserialize_cdr if self._is2 else ts.deserialize_ros1
         try:
             for conn, t_recv, raw in reader.messages(connections=conns):
-                yield conn, int(t_recv), deser(raw, conn.msgtype)
-        except (AnyReaderError, ReaderError1, ReaderError2, SerdeError, OSError, ValueError, KeyError, EOFError,
+                yield conn, int(t_recv), raw
+        except (AnyReaderError, ReaderError1, ReaderError2, OSError, ValueError, KeyError, EOFError,
                 IndexError) as err:
             raise RecordingError(f"cannot read bag ({type(err).__name__}: {err}); the file may be truncated "
                                  "or corrupt", self.path) from err
+
+    def _deserialize(self, raw: bytes | memoryview, conn: Connection) -> Any:
+        from rosbags.serde import SerdeError
+
+        ts = self._typestore
+        try:
+            return ts.deserialize_cdr(raw, conn.msgtype) if self._is2 else ts.deserialize_ros1(raw, conn.msgtype)
+        except (SerdeError, ValueError, IndexError, KeyError) as err:
+            raise RecordingError(f"topic {conn.topic}: message cannot be decoded as {conn.msgtype} "
+                                 f"({type(err).__name__}: {err}); the bag may be corrupt", self.path) from err
+
+    def _messages(self, reader: AnyReader | Reader1 | Reader2,
+                  topics: Iterable[str]) -> Iterator[tuple[Connection, int, Any]]:
+        """(connection, receive time, deserialised message) of ``topics``, in log order."""
+        for conn, t_recv, raw in self._raw(reader, topics):
+            yield conn, t_recv, self._deserialize(raw, conn)
 
     def _stamp(self, msg: Any, t_recv: int) -> int:
         return t_recv if self.stamps is StampSource.RECEIVE else _stamp_ns(msg)
@@ -655,74 +731,95 @@ class BagRecording:
                 out.add(ROLE_SENSOR[Role(name)])
         return out
 
-    def _iter(self, name: str) -> Iterator[tuple[int, int, Any]]:
-        """(index among the kept messages, sensor stamp, message) of one stream, read from the bag."""
-        s = self.streams[name]
-        k = 0
-        with self._stream_reader() as reader:
-            for n, (_, t_recv, msg) in enumerate(self._messages(reader, [s.topic])):
-                if n >= s.keep.size:
-                    raise RecordingError(f"topic {s.topic} has more messages than when the bag was opened",
-                                         self.path)
-                if s.keep[n]:
-                    yield k, self._stamp(msg, t_recv), msg
-                    k += 1
-
     def _image(self, s: _Stream, msg: Any, t_ns: int) -> ImageRef:
         if s.msgtype == COMPRESSED:
             return ImageRef(loader=lambda: decode_compressed(msg, s.topic, t_ns))
         enc = COUNT_ENCODINGS if s.role is Role.THERMAL else COLOUR_ENCODINGS
         return ImageRef.of(decode_image(msg, enc))
 
-    def stereo_pairs(self) -> Iterator[StereoPair]:
+    def _planned(self, name: str, sensor: Sensor) -> Iterator[_Pending]:
+        """The kept messages of one image stream as pending items: stamp and log index, no data yet."""
+        if name not in self.streams:
+            return
+        s = self.streams[name]
+        off = self._offset(sensor)
+        for k, n in enumerate(np.flatnonzero(s.keep)):
+            yield _Pending(int(s.t_ns[n]) + off, sensor, k, ((name, int(n)),))
+
+    def _planned_pairs(self) -> Iterator[_Pending]:
         if not self._pairs:
             return
-        left, right = self.streams["left"], self.streams["right"]
+        kl, kr = np.flatnonzero(self.streams["left"].keep), np.flatnonzero(self.streams["right"].keep)
+        tl = self.streams["left"].t_ns
         off = self._offset(Sensor.STEREO)
-        uses: dict[int, int] = {}  # right index -> how many pairs still need it
-        for _, j in self._pairs:
-            uses[j] = uses.get(j, 0) + 1
-        want_left = dict(self._pairs)
-        held: dict[int, ImageRef] = {}
-        r_it = self._iter("right")
-        k = 0
-        for i, t, msg in self._iter("left"):
-            if i not in want_left:
-                continue
-            j = want_left[i]
-            while j not in held:
-                try:
-                    jj, tr, rmsg = next(r_it)
-                except StopIteration:
-                    raise RecordingError(f"topic {right.topic} ended before its paired image {j}",
-                                         self.path) from None
-                if jj in uses:
-                    held[jj] = self._image(right, rmsg, tr)
-            ref = held[j]
-            uses[j] -= 1
-            if uses[j] == 0:
-                del held[j]
-            yield StereoPair(t + off, self._image(left, msg, t), ref, k)
-            k += 1
+        for k, (i, j) in enumerate(self._pairs):
+            yield _Pending(int(tl[kl[i]]) + off, Sensor.STEREO, k, (("left", int(kl[i])), ("right", int(kr[j]))))
+
+    def _materialise(self, p: _Pending, demux: _Demux) -> Message:
+        msgs = [demux.take(name, n) for name, n in p.parts]
+        sensor_t = p.t_ns - self._offset(p.sensor)
+        if p.sensor is Sensor.STEREO:
+            left, right = self.streams["left"], self.streams["right"]
+            return StereoPair(p.t_ns, self._image(left, msgs[0], sensor_t), self._image(right, msgs[1], sensor_t),
+                              p.index)
+        if p.sensor is Sensor.THERMAL:
+            return ThermalFrame(p.t_ns, self._image(self.streams["thermal"], msgs[0], sensor_t), p.index)
+        return VisNirLine(p.t_ns, decode_visnir(msgs[0]), p.index)
+
+    def messages(self, sensors: Iterable[Sensor] | None = None) -> Iterator[Message]:
+        """All messages of the chosen sensors, merged in common-clock order (stable on equal stamps).
+
+        The order comes from the stamps collected at open; the bag is then read once, in log order, and a message
+        logged before its turn is held until then (memory: the messages whose log order and stamp order differ).
+        """
+        want = set(Sensor) if sensors is None else {Sensor(s) for s in sensors}
+        its: list[Iterator[Message | _Pending]] = []
+        if Sensor.STEREO in want:
+            its.append(self._planned_pairs())
+        if Sensor.THERMAL in want:
+            its.append(self._planned("thermal", Sensor.THERMAL))
+        if Sensor.VISNIR in want:
+            its.append(self._planned("visnir", Sensor.VISNIR))
+        if Sensor.IMU in want and (imu := self.imu()) is not None:
+            its.append(iter(imu.samples()))
+        if Sensor.ODOMETRY in want and (odo := self.odometry()) is not None:
+            its.append(PoseSample(int(t), T, i) for i, (t, T) in enumerate(zip(odo.t_ns, odo.world_from_body,
+                                                                                 strict=True)))
+        merged = heapq.merge(*its, key=lambda m: m.t_ns)
+        uses: dict[str, dict[int, int]] = {}
+        if Sensor.STEREO in want and self._pairs:
+            kl, kr = np.flatnonzero(self.streams["left"].keep), np.flatnonzero(self.streams["right"].keep)
+            uses["left"] = {int(kl[i]): 1 for i, _ in self._pairs}
+            uses["right"] = {}
+            for _, j in self._pairs:
+                uses["right"][int(kr[j])] = uses["right"].get(int(kr[j]), 0) + 1
+        for name, sensor in (("thermal", Sensor.THERMAL), ("visnir", Sensor.VISNIR)):
+            if sensor in want and name in self.streams:
+                uses[name] = dict.fromkeys(np.flatnonzero(self.streams[name].keep).tolist(), 1)
+        uses = {k: v for k, v in uses.items() if v}
+        if not uses:
+            yield from (m for m in merged if not isinstance(m, _Pending))
+            return
+        with self._stream_reader() as reader:
+            demux = _Demux(self, reader, uses)
+            for m in merged:
+                yield self._materialise(m, demux) if isinstance(m, _Pending) else m
+
+    def stereo_pairs(self) -> Iterator[StereoPair]:
+        for m in self.messages([Sensor.STEREO]):
+            if isinstance(m, StereoPair):
+                yield m
 
     def thermal_frames(self) -> Iterator[ThermalFrame]:
-        if "thermal" not in self.streams:
-            return
-        s = self.streams["thermal"]
-        off = self._offset(Sensor.THERMAL)
-        for i, t, msg in self._iter("thermal"):
-            yield ThermalFrame(t + off, self._image(s, msg, t), i)
+        for m in self.messages([Sensor.THERMAL]):
+            if isinstance(m, ThermalFrame):
+                yield m
 
     def visnir_lines(self) -> Iterator[VisNirLine]:
         """Scan lines as (n_pixels, n_bands) float32 reflectance fractions."""
-        if "visnir" not in self.streams:
-            return
-        off = self._offset(Sensor.VISNIR)
-        for i, t, msg in self._iter("visnir"):
-            img = decode_image(msg, VISNIR_ENCODINGS)
-            refl = img.astype(np.float32) if img.dtype == np.float32 else \
-                img.astype(np.float32) / np.float32(VISNIR_SCALE)
-            yield VisNirLine(t + off, np.ascontiguousarray(refl.T), i)
+        for m in self.messages([Sensor.VISNIR]):
+            if isinstance(m, VisNirLine):
+                yield m
 
     def visnir_wavelengths_nm(self) -> FloatArray | None:
         """(n_bands,) float64 band centres in nm: the rig's, else those groundmap wrote to ``/groundmap/meta``."""
@@ -756,23 +853,6 @@ class BagRecording:
         except Exception as err:
             raise RecordingError(f"external odometry on {self.topics.odometry} is unusable ({err})",
                                  self.path) from err
-
-    def messages(self, sensors: Iterable[Sensor] | None = None) -> Iterator[Message]:
-        """All messages of the chosen sensors, merged in common-clock order (stable on equal stamps)."""
-        want = set(Sensor) if sensors is None else {Sensor(s) for s in sensors}
-        its: list[Iterator[Message]] = []
-        if Sensor.STEREO in want:
-            its.append(self.stereo_pairs())
-        if Sensor.THERMAL in want:
-            its.append(self.thermal_frames())
-        if Sensor.VISNIR in want:
-            its.append(self.visnir_lines())
-        if Sensor.IMU in want and (imu := self.imu()) is not None:
-            its.append(iter(imu.samples()))
-        if Sensor.ODOMETRY in want and (odo := self.odometry()) is not None:
-            its.append(PoseSample(int(t), T, i) for i, (t, T) in enumerate(zip(odo.t_ns, odo.world_from_body,
-                                                                                 strict=True)))
-        return heapq.merge(*its, key=lambda m: m.t_ns)
 
     def summary(self) -> list[StreamSummary]:
         """One row per mapped topic (``sensor`` holds the topic name); counts exclude skipped messages."""
