@@ -493,3 +493,10 @@ def test_one_right_image_can_pair_with_two_left_images_and_unused_images_are_not
     assert [p.t_ns for p in pairs] == [T0, T0 + 2_000_000]
     assert [int(p.left.load()[0, 0]) for p in pairs] == [0, 2]
     assert [int(p.right.load()[0, 0]) for p in pairs] == [1, 1]
+
+
+def test_a_bag_without_usable_topics_lists_what_it_has(tmp_path):
+    b = BagBuilder(tmp_path / "tf.bag")
+    b.add("/chatter", "std_msgs/msg/String", T0, b.ts.types["std_msgs/msg/String"](data="hi"))
+    with pytest.raises(RecordingError, match=r"no topic groundmap can use \(topics: /chatter \(std_msgs/msg/String\)"):
+        BagRecording(b.close())

@@ -497,6 +497,10 @@ class BagRecording:
             self.topics = guess_topics(self.types, topics, guess=guess)
             self.streams: dict[str, _Stream] = {
                 role.value: _Stream(role, t, self.types[t]) for role in Role if (t := self.topics.get(role))}
+            if not self.streams:
+                listed = ", ".join(f"{t} ({ty})" for t, ty in sorted(self.types.items())) or "none"
+                raise RecordingError(f"no topic groundmap can use (topics: {listed}); map one with --topic "
+                                     "ROLE=TOPIC (see docs/bags.md)", self.path)
             self._index(reader)
         self.rig = self._resolve_rig(rig)
         if "right" in self.streams and "left" not in self.streams:
