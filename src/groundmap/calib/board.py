@@ -7,9 +7,10 @@ polarity (visible or inverted thermal) number the same physical corner the same 
 ``cols + rows`` is odd (e.g. 9x6 inner corners) the 180-degree ambiguity is resolved by the colour of the squares,
 the interior square next to corner 0 being the darker one in the image given.
 
-Detection tries, in order, OpenCV's sector-based detector (``findChessboardCornersSB``) and the classic detector
-(``findChessboardCorners`` + ``cornerSubPix``) on the image as given, after contrast normalisation (percentile
-stretch + CLAHE) and, for thermal views, on the inverted image; small images are upsampled first.
+Detection tries, in order, OpenCV's sector-based detector (``findChessboardCornersSB``), the classic detector
+(``findChessboardCorners``) and the exhaustive sector search, all refined by ``cornerSubPix``, on the image as
+given, after contrast normalisation (percentile stretch + CLAHE) and, for thermal views, on the inverted image;
+small images are upsampled first.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy.typing as npt
 from groundmap.errors import InputError
 
 UInt8Image = npt.NDArray[np.uint8]
-MIN_DETECT_WIDTH_PX = 640  # images narrower than this are upsampled for detection (thermal 160x120)
+MIN_DETECT_WIDTH_PX = 320  # images narrower than this are upsampled for detection (thermal 160x120)
 
 
 class Polarity(StrEnum):
@@ -34,6 +35,9 @@ class Polarity(StrEnum):
 
     VISIBLE = "visible"  # as given, then contrast-normalised
     THERMAL = "thermal"  # contrast-normalised, as given and inverted (heated boards show either way)
+
+
+SUBPIX_WINDOW = {Polarity.VISIBLE: 0.4, Polarity.THERMAL: 0.5}  # cornerSubPix half-window / corner spacing
 
 
 @dataclass(frozen=True)
@@ -131,11 +135,14 @@ def _clahe(gray: UInt8Image) -> UInt8Image:
     return np.asarray(cv2.createCLAHE(clipLimit=3.0, tileGridSize=(tiles, tiles)).apply(gray), dtype=np.uint8)
 
 
-def _subpix(gray: UInt8Image, corners: npt.NDArray[np.float32], board: Board) -> npt.NDArray[np.float32]:
-    """cornerSubPix with a window of 0.4 corner spacings (2..11 px half-size), so no neighbour corner enters it.
+def _subpix(gray: UInt8Image, corners: npt.NDArray[np.float32], board: Board,
+            window: float) -> npt.NDArray[np.float32]:
+    """cornerSubPix with a half-window of ``window`` corner spacings (2..11 px).
 
-    Measured on rendered boards with known intrinsics: the sector detector alone biases the focal length by
-    about +0.13 %, the refined corners by less than 0.02 % (docs/calibration.md).
+    Measured on rendered boards with known corners (docs/calibration.md): the sector detector's own corners
+    bias the focal length by about +0.13 %; refined, they are within 0.06 px (visible, window 0.4) and
+    0.12 px (blurred 160x120 thermal views, window 0.5; 0.2 px with 0.4) of the truth, with no measurable
+    bias. On the real OpenCV set a 0.5 window makes one view an outlier, hence the two settings.
     """
     import cv2
 
@@ -143,24 +150,30 @@ def _subpix(gray: UInt8Image, corners: npt.NDArray[np.float32], board: Board) ->
     grid = c.reshape(board.rows, board.cols, 2)
     spacing = min(float(np.linalg.norm(np.diff(grid, axis=1), axis=2).min()),
                   float(np.linalg.norm(np.diff(grid, axis=0), axis=2).min()))
-    win = int(np.clip(round(0.4 * spacing), 2, 11))
+    win = int(np.clip(round(window * spacing), 2, 11))
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
     cv2.cornerSubPix(gray, c, (win, win), (-1, -1), criteria)
     return c.reshape(-1, 2)
 
 
-def _find(gray: UInt8Image, board: Board) -> tuple[npt.NDArray[np.float32], str] | None:
+def _find(gray: UInt8Image, board: Board, refine: UInt8Image,
+          window: float) -> tuple[npt.NDArray[np.float32], str] | None:
+    """Detect on ``gray``; refine on ``refine`` (linear contrast: CLAHE's tile-wise curves would shift corners)."""
     import cv2
 
-    flags_sb = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_EXHAUSTIVE | cv2.CALIB_CB_ACCURACY
+    flags_sb = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
     ok, corners = cv2.findChessboardCornersSB(gray, board.pattern_size, flags=flags_sb)
     if ok and corners is not None and corners.shape[0] == board.n_corners:
-        return _subpix(gray, np.asarray(corners, np.float32), board), "sb+subpix"
+        return _subpix(refine, np.asarray(corners, np.float32), board, window), "sb+subpix"
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     ok, corners = cv2.findChessboardCorners(gray, board.pattern_size, flags=flags)
-    if not ok or corners is None or corners.shape[0] != board.n_corners:
-        return None
-    return _subpix(gray, np.asarray(corners, np.float32), board), "classic+subpix"
+    if ok and corners is not None and corners.shape[0] == board.n_corners:
+        return _subpix(refine, np.asarray(corners, np.float32), board, window), "classic+subpix"
+    # The exhaustive sector search is the slowest (seconds on a failing 640x480 view): last.
+    ok, corners = cv2.findChessboardCornersSB(gray, board.pattern_size, flags=flags_sb | cv2.CALIB_CB_EXHAUSTIVE)
+    if ok and corners is not None and corners.shape[0] == board.n_corners:
+        return _subpix(refine, np.asarray(corners, np.float32), board, window), "sb-exhaustive+subpix"
+    return None
 
 
 def _canonical(corners: npt.NDArray[np.float32], gray: UInt8Image, board: Board) -> npt.NDArray[np.float32]:
@@ -197,7 +210,8 @@ def detect_board(image: npt.NDArray[Any], board: Board, polarity: Polarity = Pol
         scale *= 2
     work = np.asarray(cv2.resize(gray, (w * scale, h * scale), interpolation=cv2.INTER_CUBIC), np.uint8) \
         if scale > 1 else gray
-    normalised = _clahe(stretch_u8(work, 1.0, 99.0))
+    linear = stretch_u8(work, 1.0, 99.0)
+    normalised = _clahe(linear)
     candidates: list[tuple[UInt8Image, str, bool]] = []
     if Polarity(polarity) is Polarity.VISIBLE:
         candidates = [(work, "", False), (normalised, "/clahe", False)]
@@ -205,7 +219,7 @@ def detect_board(image: npt.NDArray[Any], board: Board, polarity: Polarity = Pol
         candidates = [(normalised, "/clahe", False), (255 - normalised, "/clahe/inverted", True)]
     for img, tag0, inverted in candidates:
         tag = tag0
-        found = _find(img, board)
+        found = _find(img, board, linear, SUBPIX_WINDOW[Polarity(polarity)])
         if found is None:
             continue
         corners, method = found

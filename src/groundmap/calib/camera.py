@@ -54,7 +54,7 @@ def detect_views(views: Iterable[tuple[str, npt.NDArray[Any]]], board: Board, re
 
 
 def _check_found(report: CalibrationReport, found: int, camera: str, board: Board) -> None:
-    what = f"the {camera} " if camera else ""
+    what = f"{camera} " if camera else ""
     if found == 0:
         raise fail(report, f"board {board.label} not found in any of {report.views_total} {what}views",
                    BOARD_NOT_FOUND_ADVICE)
@@ -116,10 +116,19 @@ def _advise_common(report: CalibrationReport, n_used: int) -> None:
     report.check_coverage()
 
 
+def distortion_flags(k3: bool = False, flags: int = 0) -> int:
+    """OpenCV calibration flags: k3 is fixed at 0 unless asked for (as in Bouguet's toolbox, which the paper
+    used: with boards that do not reach the image corners k3 is poorly determined and trades off against f)."""
+    import cv2
+
+    return flags if k3 else flags | cv2.CALIB_FIX_K3
+
+
 def calibrate_camera(views: Iterable[tuple[str, npt.NDArray[Any]]], board: Board, *, camera: str = "camera",
-                     polarity: Polarity = Polarity.VISIBLE, flags: int = 0,
+                     polarity: Polarity = Polarity.VISIBLE, k3: bool = False, flags: int = 0,
                      step: str = "camera") -> tuple[CameraModel, CalibrationReport]:
-    """Intrinsics (K, 5 radtan distortion coefficients) of one camera from checkerboard views."""
+    """Intrinsics (K, radtan distortion k1 k2 p1 p2 k3, k3 = 0 unless ``k3``) of one camera from board views."""
+    flags = distortion_flags(k3, flags)
     report = CalibrationReport(step)
     dets = detect_views(views, board, report, polarity, camera)
     model = calibrate_detections(dets, board, report, camera, flags)
@@ -130,7 +139,7 @@ def calibrate_camera(views: Iterable[tuple[str, npt.NDArray[Any]]], board: Board
 
 
 def calibrate_stereo(pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[Any]]], board: Board, *,
-                     flags: int = 0) -> tuple[StereoRig, CalibrationReport]:
+                     k3: bool = False, flags: int = 0) -> tuple[StereoRig, CalibrationReport]:
     """The stereo pair from simultaneous checkerboard views ``(name, left, right)``.
 
     Each camera is first calibrated alone on every view where it found the board, then ``stereoCalibrate``
@@ -139,6 +148,7 @@ def calibrate_stereo(pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[An
     """
     import cv2
 
+    flags = distortion_flags(k3, flags)
     report = CalibrationReport("stereo")
     left_dets: list[DetectedView] = []
     right_dets: list[DetectedView] = []
@@ -168,14 +178,16 @@ def calibrate_stereo(pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[An
     if not both:
         raise fail(report, f"board {board.label} not found in both images of any of {report.views_total} pairs",
                    BOARD_NOT_FOUND_ADVICE)
+    if len(both) < MIN_VIEWS:
+        raise fail(report, f"only {len(both)} usable pairs show the board in both images (need at least "
+                   f"{MIN_VIEWS})", f"record at least {RECOMMENDED_VIEWS} pairs with the whole board visible to "
+                   "both cameras")
     mono_report = CalibrationReport("stereo")
     left_model = calibrate_detections(left_dets, board, mono_report, "left", flags)
     right_model = calibrate_detections(right_dets, board, mono_report, "right", flags)
     report.figures.update(mono_report.figures)
     report.coverage, report.uncovered = mono_report.coverage, mono_report.uncovered
-    if len(both) < MIN_VIEWS:
-        raise fail(report, f"only {len(both)} pairs show the board in both images (need at least {MIN_VIEWS})",
-                   f"record at least {RECOMMENDED_VIEWS} pairs with the whole board visible to both cameras")
+    report.rejected += mono_report.rejected
     assert size is not None
     views = both
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-6)
