@@ -97,6 +97,8 @@ class OpenCvSgbm:
         raw = np.asarray(self._matcher(channels, min_disp, num_disp).compute(a, b))[:, pad:]
         d: DisparityImage = raw.astype(np.float32) * np.float32(1.0 / 16.0)
         d[raw < min_disp * 16] = np.nan
+        if pad:  # a match left of the right image's first column came from the padding
+            d[np.arange(d.shape[1], dtype=np.float32)[None, :] - d < 0] = np.nan
         return d
 
     def _plan(self, search: DisparitySearch, h: int) -> list[tuple[int, int, int, int]]:
