@@ -90,8 +90,8 @@ def test_one_wild_value_cannot_alarm_a_big_group_because_errors_are_clipped() ->
 def test_a_group_of_one_feature_is_that_features_two_sided_test() -> None:
     rng = np.random.default_rng(5)
     x = np.concatenate([rng.normal(0, 1, 30), rng.normal(-4, 1, 10)])
-    a = CombinedCusum(1, reference=10)
-    b = Cusum(1, reference=10)
+    a = CombinedCusum(1, reference=10, clip=3.0)
+    b = Cusum(1, reference=10, clip=3.0)
     assert [a.update([v]) for v in x] == [bool(b.update(v)[0]) for v in x]
 
 
@@ -117,6 +117,25 @@ def test_absent_sensors_leave_their_group_silent() -> None:
     table = detect_changes(x)
     assert not table.detector_alarms("thermal").any()
     assert np.flatnonzero(table.detector_alarms("vibration")).tolist() == [25]
+
+
+def test_clipped_errors_need_a_sustained_change_to_alarm() -> None:
+    x = np.concatenate([np.tile([1.0, -1.0], 10), [50.0, 0.0, 50.0, 50.0, 50.0, 50.0]])
+    raw, clipped = Cusum(1, reference=20), Cusum(1, reference=20, clip=3.0)
+    assert [i for i, v in enumerate(x) if raw.update(v)[0]][0] == 20
+    assert [i for i, v in enumerate(x) if clipped.update(v)[0]] == [23]  # 2.5, then 2.0, 4.5, 7.0 > 5
+
+
+def test_a_restart_makes_every_test_learn_again() -> None:
+    rng = np.random.default_rng(12)
+    x = rng.normal(0, 1, (40, N_FEATURES))
+    x[20:] += 20.0
+    restart = np.zeros(40, dtype=bool)
+    restart[20] = True  # a known nuisance change (e.g. the vehicle speed) at the same patch
+    table = detect_changes(x, restart_before=restart)
+    assert not table.all_alarms[20:].any()
+    with pytest.raises(InputError, match="restart_before"):
+        detect_changes(x, restart_before=np.zeros(3, dtype=bool))
 
 
 def test_bad_parameters_and_shapes_are_rejected() -> None:

@@ -10,13 +10,14 @@ import pytest
 from groundmap.errors import InputError
 from groundmap.estimation.features import group_slice
 from groundmap.estimation.patches import (
+    EmitRule,
     PatchBuilder,
     PatchConfig,
     frames_from_trajectory,
     in_footprint,
     wheel_odometry,
 )
-from groundmap.estimation.vibration import vibration_patches
+from groundmap.estimation.vibration import SpeedGate, speed_restarts, vibration_patches
 from groundmap.geometry import Trajectory, make_transform
 
 SPEED = 0.8
@@ -152,3 +153,27 @@ def test_bad_inputs_are_rejected_with_what_is_wrong() -> None:
         PatchConfig(frames_per_patch=0)
     with pytest.raises(InputError, match="rotation"):
         b.add_frame(30, np.diag([2.0, 1.0, 1.0, 1.0]))
+
+
+def test_imu_complete_emission_comes_at_the_next_patch_start_not_after_the_footprint_clears() -> None:
+    t = np.arange(0, 21, dtype=np.int64) * 100_000_000
+    x = 0.08 * np.arange(21)
+    patches_left, patches_imu = [], []
+    for rule, out in ((EmitRule.FOOTPRINT_LEFT, patches_left), (EmitRule.IMU_COMPLETE, patches_imu)):
+        b = PatchBuilder(PatchConfig(emit=rule))
+        for k in range(21):
+            out += b.add_frame(int(t[k]), _pose(float(x[k])))
+    assert [p.emitted_ns for p in patches_imu] == [p.end_ns for p in patches_imu]
+    assert all(a.emitted_ns > b.emitted_ns for a, b in zip(patches_left, patches_imu, strict=False))
+
+
+def test_a_patch_reports_the_mean_speed_of_its_frames() -> None:
+    _, patches = _drive(30)
+    assert patches[3].speed_mps == pytest.approx(SPEED)
+
+
+def test_the_speed_gate_restarts_on_a_speed_step_and_not_on_small_wobble() -> None:
+    v = [0.8, 0.82, 0.78, 0.8, 0.4, 0.41, np.nan, 0.39, 0.8]
+    assert speed_restarts(v, 0.25).tolist() == [False, False, False, False, True, False, False, False, True]
+    with pytest.raises(InputError, match="tolerance"):
+        SpeedGate(0.0)

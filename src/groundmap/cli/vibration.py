@@ -35,19 +35,27 @@ def vibration(
     threshold: float = typer.Option(5.0, help="CUSUM threshold h, in reference sigmas."),
     reference: int = typer.Option(10, help="Patches in the CUSUM reference window (after each restart)."),
     adapt: bool = typer.Option(False, help="Keep updating the CUSUM mean/sigma after the reference window."),
+    clip: float = typer.Option(float("inf"), help="Clip the standardised errors to +-CLIP (inf: off, the paper)."),
+    speed_tolerance: float = typer.Option(0.0, "--speed-tolerance",
+                                          help="Restart the CUSUM when the patch speed leaves the current speed "
+                                          "segment by more than this fraction (0: off)."),
+    emit: str = typer.Option("imu-complete", help="When a patch is emitted: imu-complete (its IMU window "
+                             "closed) or footprint-left (the vehicle footprint has cleared it)."),
     gravity_mps2: float = typer.Option(9.81, "--gravity", help="Gravity removed from the Earth z axis, m/s^2."),
     max_delay_s: float = typer.Option(5.0, "--max-delay", help="Scoring: an alarm this soon after a true change "
                                       "detects it, s."),
 ) -> None:
     import numpy as np
 
-    from groundmap.errors import RecordingError
+    from groundmap.errors import InputError, RecordingError
     from groundmap.estimation import (
         CusumConfig,
         DetectorConfig,
+        EmitRule,
         PatchConfig,
         patch_table,
         score_changes,
+        speed_restarts,
         vibration_patches,
     )
     from groundmap.fusion.imu import vertical_dynamic_acceleration
@@ -63,16 +71,24 @@ def vibration(
                              "trajectory to cut patches by distance", recording)
     az = vertical_dynamic_acceleration(imu.t_ns, imu.accel_mps2, quat_wxyz=imu.quat_wxyz, gyro_radps=imu.gyro_radps,
                                        gravity_mps2=gravity_mps2)
+    try:
+        rule = EmitRule(emit)
+    except ValueError as err:
+        raise InputError(f"--emit {emit!r}: choose {' or '.join(r.value for r in EmitRule)}") from err
     pcfg = PatchConfig(frames_per_patch=frames_per_patch, footprint_length_m=footprint_length_m,
-                       footprint_width_m=footprint_width_m, min_speed_mps=min_speed_mps)
+                       footprint_width_m=footprint_width_m, min_speed_mps=min_speed_mps, emit=rule)
     patches = vibration_patches(imu.t_ns, az, odo, spacing_m=spacing_m, config=pcfg)
-    cusum = CusumConfig(drift=drift, threshold=threshold, reference=reference, adapt=adapt)
-    table = patch_table(patches).with_detection(DetectorConfig(feature=cusum, combined=cusum))
+    cusum = CusumConfig(drift=drift, threshold=threshold, reference=reference, adapt=adapt, clip=clip)
+    table = patch_table(patches)
+    restarts = speed_restarts(table.speed_mps, speed_tolerance) if speed_tolerance > 0 else None  # type: ignore[arg-type]
+    table = table.with_detection(DetectorConfig(feature=cusum, combined=cusum), restart_before=restarts)
     changes = table.changes("vibration")
     meta: dict[str, object] = {
         "recording": str(recording), "detector": "vibration",
         "attitude": "imu quaternion" if imu.quat_wxyz is not None else "imufusion AHRS",
-        "patch_config": pcfg.__dict__, "frame_spacing_m": spacing_m, "cusum": cusum.__dict__,
+        "patch_config": {**pcfg.__dict__, "emit": rule.value}, "frame_spacing_m": spacing_m,
+        "cusum": {**cusum.__dict__, "clip": None if clip == float("inf") else clip},
+        "speed_tolerance": speed_tolerance or None,
         "n_patches": len(table),
     }
     truth_csv = rec.root / "truth" / "changes.csv"

@@ -24,6 +24,7 @@ from groundmap.estimation.features import (
     rms,
 )
 from groundmap.estimation.patches import (
+    EmitRule,
     Patch,
     PatchBuilder,
     PatchConfig,
@@ -33,7 +34,7 @@ from groundmap.estimation.patches import (
 )
 from groundmap.estimation.scoring import ChangeScore, score_changes
 from groundmap.estimation.table import Change, PatchTable, patch_table
-from groundmap.estimation.vibration import PAPER_FRAME_SPACING_M, vibration_patches
+from groundmap.estimation.vibration import PAPER_FRAME_SPACING_M, SpeedGate, speed_restarts, vibration_patches
 
 __all__ = [
     "FEATURE_GROUPS",
@@ -49,11 +50,13 @@ __all__ = [
     "DetectionStep",
     "DetectionTable",
     "DetectorConfig",
+    "EmitRule",
     "FeatureVector",
     "Patch",
     "PatchBuilder",
     "PatchConfig",
     "PatchTable",
+    "SpeedGate",
     "c1c2c3",
     "detect_changes",
     "frames_from_trajectory",
@@ -63,6 +66,7 @@ __all__ = [
     "patch_table",
     "rms",
     "score_changes",
+    "speed_restarts",
     "vibration_patches",
     "wheel_odometry",
 ]

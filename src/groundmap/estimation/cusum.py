@@ -6,7 +6,9 @@ learns the in-control mean and standard deviation (sample std, ddof 1); from the
 
     S+_t = max(0, S+_{t-1} + e_t - drift)        S-_t = max(0, S-_{t-1} - e_t - drift)
 
-are accumulated and an alarm is raised when either exceeds ``threshold`` (both in units of sigma). After an
+are accumulated and an alarm is raised when either exceeds ``threshold`` (both in units of sigma). With a
+finite ``clip`` each ``e_t`` is first limited to +-clip (winsorised), so that a single wild patch (a bump) cannot
+alarm alone: it takes about ``threshold / (clip - drift)`` patches of sustained change. After an
 alarm the test restarts: sums cleared, the alarming value is the first of a new reference window (it belongs to
 the new ground). With ``adapt=True`` the mean and sigma keep being updated with every value before ``x_t``
 (a running mean of the process since the restart) instead of being frozen after the reference window.
@@ -46,7 +48,7 @@ class CusumConfig:
     threshold: float = 5.0
     reference: int = 10
     adapt: bool = False
-    clip: float = 5.0  # standardised errors are clipped to +-clip (combined tests only)
+    clip: float = float("inf")  # standardised errors are clipped to +-clip (inf: not clipped, as in the paper)
     min_sigma: float = 1e-12  # absolute floor on the reference sigma (a constant reference would divide by 0)
 
     def __post_init__(self) -> None:
@@ -105,11 +107,11 @@ class Cusum:
     """
 
     def __init__(self, n_features: int = 1, *, drift: float = 0.5, threshold: float = 5.0, reference: int = 10,
-                 adapt: bool = False, min_sigma: float = 1e-12) -> None:
+                 adapt: bool = False, clip: float = float("inf"), min_sigma: float = 1e-12) -> None:
         if int(n_features) < 1:
             raise InputError(f"Cusum needs at least one feature, got {n_features}")
         self.config = CusumConfig(drift=drift, threshold=threshold, reference=int(reference), adapt=adapt,
-                                  min_sigma=min_sigma)
+                                  clip=clip, min_sigma=min_sigma)
         self.n_features = int(n_features)
         self._ref = _Reference(self.n_features, self.config)
         self.pos = np.zeros(self.n_features)
@@ -146,7 +148,7 @@ class Cusum:
         e = np.full(self.n_features, np.nan)
         alarm = np.zeros(self.n_features, dtype=bool)
         if np.any(watch):
-            e[watch] = self._ref.errors(v)[watch]
+            e[watch] = np.clip(self._ref.errors(v)[watch], -self.config.clip, self.config.clip)
             k = self.config.drift
             self.pos[watch] = np.maximum(0.0, self.pos[watch] + e[watch] - k)
             self.neg[watch] = np.maximum(0.0, self.neg[watch] - e[watch] - k)
@@ -209,7 +211,7 @@ class CombinedCusum:
             raise InputError(f"a combined CUSUM needs a reference window of at least {MIN_COMBINED_REFERENCE} "
                              f"values (the F-distribution variance of its errors is finite only then), "
                              f"got {reference}")
-        self._single = Cusum(1, drift=drift, threshold=threshold, reference=reference, adapt=adapt,
+        self._single = Cusum(1, drift=drift, threshold=threshold, reference=reference, adapt=adapt, clip=clip,
                              min_sigma=min_sigma) if self.n_features == 1 else None
         self._ref = _Reference(self.n_features, self.config)
         self.stat = 0.0
@@ -259,7 +261,7 @@ class DetectorConfig:
     """The parameters of the per-feature tests and of the combined (group / all) tests."""
 
     feature: CusumConfig = field(default_factory=CusumConfig)
-    combined: CusumConfig = field(default_factory=CusumConfig)
+    combined: CusumConfig = field(default_factory=lambda: CusumConfig(clip=5.0))
 
 
 @dataclass(frozen=True)
@@ -306,11 +308,13 @@ class ChangeDetector:
                 self.groups[g] = np.asarray(cols, dtype=np.intp)
         f, c = self.config.feature, self.config.combined
         self._features = Cusum(len(self.feature_names), drift=f.drift, threshold=f.threshold,
-                               reference=f.reference, adapt=f.adapt, min_sigma=f.min_sigma)
+                               reference=f.reference, adapt=f.adapt, clip=f.clip, min_sigma=f.min_sigma)
 
         def combined(p: int) -> CombinedCusum:
-            return CombinedCusum(p, drift=c.drift, threshold=c.threshold, reference=c.reference, adapt=c.adapt,
-                                 clip=c.clip, min_sigma=c.min_sigma)
+            # a group of one feature is exactly that feature's test (same parameters)
+            q = f if p == 1 else c
+            return CombinedCusum(p, drift=q.drift, threshold=q.threshold, reference=q.reference, adapt=q.adapt,
+                                 clip=q.clip, min_sigma=q.min_sigma)
 
         self._groups = {g: combined(cols.size) for g, cols in self.groups.items()}
         self._all = combined(len(self.feature_names))
@@ -327,6 +331,14 @@ class ChangeDetector:
                              self._all.update(v))
         self._steps.append(step)
         return step
+
+    def restart(self) -> None:
+        """Restart every test (sums cleared, references re-learnt), e.g. when a nuisance such as the vehicle
+        speed changes and the learnt in-control behaviour no longer applies."""
+        self._features.restart()
+        for g in self._groups.values():
+            g.restart()
+        self._all.restart()
 
     def result(self) -> list[DetectionStep]:
         return list(self._steps)
@@ -355,13 +367,25 @@ class DetectionTable:
 
 def detect_changes(features: npt.ArrayLike, feature_names: tuple[str, ...] = FEATURE_NAMES,
                    groups: Mapping[str, tuple[str, ...]] | None = None,
-                   config: DetectorConfig | None = None) -> DetectionTable:
-    """Run a :class:`ChangeDetector` over a (P, n_features) table, row by row (the online run, offline)."""
+                   config: DetectorConfig | None = None,
+                   restart_before: npt.ArrayLike | None = None) -> DetectionTable:
+    """Run a :class:`ChangeDetector` over a (P, n_features) table, row by row (the online run, offline).
+
+    ``restart_before`` (P,) bool restarts every test just before the marked rows.
+    """
     table = np.asarray(features, dtype=np.float64)
     if table.ndim != 2 or table.shape[1] != len(feature_names):
         raise InputError(f"detect_changes: expected a (P, {len(feature_names)}) feature table, got {table.shape}")
+    restart = np.zeros(table.shape[0], dtype=bool) if restart_before is None else \
+        np.asarray(restart_before, dtype=bool)
+    if restart.shape != (table.shape[0],):
+        raise InputError(f"restart_before: expected shape ({table.shape[0]},), got {restart.shape}")
     det = ChangeDetector(tuple(feature_names), groups, config)
-    steps = [det.update(row) for row in table]
+    steps = []
+    for row, r in zip(table, restart, strict=True):
+        if r:
+            det.restart()
+        steps.append(det.update(row))
     p = table.shape[0]
     fa = np.stack([s.feature_alarms for s in steps]) if steps else np.zeros((0, table.shape[1]), dtype=bool)
     ga = {g: np.array([s.group_alarms[g] for s in steps], dtype=bool).reshape(p) for g in det.groups}

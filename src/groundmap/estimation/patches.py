@@ -16,7 +16,9 @@ chassis at 0.8 m/s and 7.5 Hz that is about 0.86 m x 0.70 m.
 - Emission: a patch is emitted by the first frame at which the vehicle footprint no longer overlaps its region
   (the vehicle has left it) and the next patch has started (so every IMU sample over it has arrived). Its
   ``emitted_ns`` is that frame's stamp: the moment a detector could know the patch, which is the stamp a
-  change found on it carries.
+  change found on it carries. With ``emit=EmitRule.IMU_COMPLETE`` a patch is emitted as soon as its IMU
+  window has closed (at the next patch's first frame): for pose-only (IMU + odometry) runs, where there are no
+  points to wait for and waiting for the footprint to clear would only delay every detection.
 
 Feed it in stamp order (``add_imu`` for samples before a frame's stamp before that ``add_frame``); with no
 stereo, :func:`frames_from_trajectory` turns external odometry into pose-only frames by distance travelled.
@@ -25,6 +27,7 @@ stereo, :func:`frames_from_trajectory` turns external odometry into pose-only fr
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 import numpy.typing as npt
@@ -42,6 +45,13 @@ PAPER_FOOTPRINT_LENGTH_M = 0.54
 PAPER_FOOTPRINT_WIDTH_M = 0.70
 
 
+class EmitRule(StrEnum):
+    """When a completed patch is emitted."""
+
+    FOOTPRINT_LEFT = "footprint-left"  # the vehicle footprint no longer overlaps the patch (the issue's rule)
+    IMU_COMPLETE = "imu-complete"  # as soon as its IMU window has closed (the next patch started): pose-only runs
+
+
 @dataclass(frozen=True)
 class PatchConfig:
     """How patches are cut. Lengths in metres, in the vehicle frame (x forward, y left)."""
@@ -54,6 +64,7 @@ class PatchConfig:
     min_imu_samples: int = DEFAULT_MIN_IMU_SAMPLES
     min_speed_mps: float = 0.0  # IMU samples taken slower than this are not used (0: all are used)
     corridor_ahead_m: float = 15.0  # buffered points further ahead than this (vehicle frame x) are dropped
+    emit: EmitRule = EmitRule.FOOTPRINT_LEFT
 
     def __post_init__(self) -> None:
         if int(self.frames_per_patch) < 1:
@@ -84,6 +95,7 @@ class Patch:
     n_imu: int
     features: FeatureVector
     frame_poses: FloatArray = field(repr=False)  # (frames_per_patch, 4, 4) world_from_vehicle
+    speed_mps: float = float("nan")  # mean speed over [start_ns, end_ns): path length of the frame poses / time
 
     @property
     def reasons(self) -> dict[str, str]:
@@ -210,8 +222,8 @@ class PatchBuilder:
         self._current.poses.append(T)
         out: list[Patch] = []
         here = _rect_world(T, self._corners)
-        while self._waiting and not any(_rects_overlap(here, _rect_world(P, self._corners))
-                                        for P in self._waiting[0].poses):
+        while self._waiting and (self.config.emit is EmitRule.IMU_COMPLETE or not any(
+                _rects_overlap(here, _rect_world(P, self._corners)) for P in self._waiting[0].poses)):
             out.append(self._emit(self._waiting.pop(0), t))
         self._prune()
         return out
@@ -306,7 +318,15 @@ class PatchBuilder:
         centre_xy = 0.5 * (corners.min(axis=0) + corners.max(axis=0))
         centre = np.array([centre_xy[0], centre_xy[1], float(np.mean(poses[:, 2, 3]))])
         return Patch(p.id, int(p.t_ns[0]), int(p.end_ns), int(emitted_ns), centre, len(p.poses), n_pts,
-                     int(t_imu.size), feats, poses)
+                     int(t_imu.size), feats, poses, self._speed(p.t_ns[0], p.end_ns))
+
+    def _speed(self, t0: int, t1: int) -> float:
+        ft = np.asarray(self._frame_t, dtype=np.int64)
+        sel = (ft >= t0) & (ft <= t1)
+        if np.count_nonzero(sel) < 2 or t1 <= t0:
+            return float("nan")
+        pos = np.stack(self._frame_T)[sel, :3, 3]
+        return float(np.sum(np.linalg.norm(np.diff(pos, axis=0), axis=1)) / ((t1 - t0) * 1e-9))
 
     def _moving(self, t_imu: npt.NDArray[np.int64], a_imu: FloatArray) -> tuple[npt.NDArray[np.int64], FloatArray]:
         """Keep the IMU samples taken while the vehicle moved at ``min_speed_mps`` or faster."""
@@ -396,6 +416,7 @@ def vehicle_positions(trajectory: Trajectory, t_ns: npt.ArrayLike) -> FloatArray
 __all__ = [
     "PAPER_FOOTPRINT_LENGTH_M",
     "PAPER_FOOTPRINT_WIDTH_M",
+    "EmitRule",
     "Patch",
     "PatchBuilder",
     "PatchConfig",

@@ -49,6 +49,7 @@ class PatchTable:
     features: FloatArray  # (P, 21)
     reasons: tuple[dict[str, str], ...]
     alarms: DetectionTable | None = None
+    speed_mps: FloatArray | None = None  # (P,) mean vehicle speed over each patch
 
     def __len__(self) -> int:
         return int(self.id.size)
@@ -59,6 +60,7 @@ class PatchTable:
             "id": self.id, "start_ns": self.start_ns, "end_ns": self.end_ns, "emitted_ns": self.emitted_ns,
             "x_m": self.center_m[:, 0], "y_m": self.center_m[:, 1], "z_m": self.center_m[:, 2],
             "n_points": self.n_points, "n_imu": self.n_imu,
+            "speed_mps": self.speed_mps if self.speed_mps is not None else np.full(len(self), np.nan),
         }
         for j, name in enumerate(FEATURE_NAMES):
             cols[name] = self.features[:, j]
@@ -71,11 +73,21 @@ class PatchTable:
         cols["nan_reasons"] = ["; ".join(f"{g}: {r}" for g, r in d.items()) for d in self.reasons]
         return cols
 
-    def with_detection(self, config: DetectorConfig | None = None) -> PatchTable:
-        """The same table with CUSUM alarms (per feature, per group, all) computed over its rows in order."""
-        det = detect_changes(self.features, FEATURE_NAMES, FEATURE_GROUPS, config)
+    def with_detection(self, config: DetectorConfig | None = None,
+                       detection_features: FloatArray | None = None,
+                       restart_before: npt.ArrayLike | None = None) -> PatchTable:
+        """The same table with CUSUM alarms (per feature, per group, all) computed over its rows in order.
+
+        ``detection_features`` (P, 21), when given, is what the detectors watch instead of ``features`` (e.g.
+        a speed-normalised vibration column); the table keeps the paper's features. ``restart_before`` (P,)
+        bool restarts every test before the marked rows (see :class:`groundmap.estimation.SpeedGate`).
+        """
+        x = self.features if detection_features is None else np.asarray(detection_features, dtype=np.float64)
+        if x.shape != self.features.shape:
+            raise InputError(f"detection_features: expected shape {self.features.shape}, got {x.shape}")
+        det = detect_changes(x, FEATURE_NAMES, FEATURE_GROUPS, config, restart_before)
         return PatchTable(self.id, self.start_ns, self.end_ns, self.emitted_ns, self.center_m, self.n_points,
-                          self.n_imu, self.features, self.reasons, det)
+                          self.n_imu, self.features, self.reasons, det, self.speed_mps)
 
     def changes(self, detector: str | None = None) -> list[Change]:
         """One :class:`Change` per patch where a detector alarmed (only ``detector`` if given)."""
@@ -102,5 +114,6 @@ def patch_table(patches: Sequence[Patch]) -> PatchTable:
 
     feats = np.stack([p.features.values for p in patches]) if n else np.zeros((0, N_FEATURES))
     centre = np.stack([p.center_m for p in patches]) if n else np.zeros((0, 3))
+    speed = np.array([p.speed_mps for p in patches], dtype=np.float64).reshape(n)
     return PatchTable(ints("id"), ints("start_ns"), ints("end_ns"), ints("emitted_ns"), centre, ints("n_points"),
-                      ints("n_imu"), feats, tuple(dict(p.features.reasons) for p in patches))
+                      ints("n_imu"), feats, tuple(dict(p.features.reasons) for p in patches), None, speed)

@@ -49,3 +49,38 @@ def vibration_patches(imu_t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, traj
     builder.add_imu(t[prev:], a[prev:])
     out += builder.finish()
     return out
+
+
+class SpeedGate:
+    """Tells the change detector when the vehicle speed has changed enough to restart it.
+
+    The vibration a ground excites grows with speed (on BorealTC asphalt the RMS vertical acceleration is
+    about 0.34 m/s^2 at 0.23 m/s and 1.0 m/s^2 at 0.79 m/s), so a CUSUM that learnt its reference at one speed
+    alarms on a change of speed as if the ground had changed. ``update(speed_mps)`` returns True when the
+    patch speed differs from the mean speed of the patches since the last restart by more than
+    ``tolerance`` (relative); that patch then opens a new speed segment. NaN speeds are ignored.
+    """
+
+    def __init__(self, tolerance: float = 0.25) -> None:
+        if not tolerance > 0:
+            raise InputError(f"speed tolerance must be > 0, got {tolerance}")
+        self.tolerance = float(tolerance)
+        self._sum = 0.0
+        self._n = 0
+
+    def update(self, speed_mps: float) -> bool:
+        v = float(speed_mps)
+        if not np.isfinite(v):
+            return False
+        if self._n and abs(v - self._sum / self._n) > self.tolerance * max(self._sum / self._n, 1e-6):
+            self._sum, self._n = v, 1
+            return True
+        self._sum += v
+        self._n += 1
+        return False
+
+
+def speed_restarts(speed_mps: npt.ArrayLike, tolerance: float = 0.25) -> npt.NDArray[np.bool_]:
+    """(P,) bool: the patches before which a :class:`SpeedGate` restarts the detector (offline helper)."""
+    gate = SpeedGate(tolerance)
+    return np.array([gate.update(v) for v in np.asarray(speed_mps, dtype=np.float64).ravel()], dtype=bool)
