@@ -63,3 +63,34 @@ def test_the_vibration_command_refuses_a_recording_without_odometry(tmp_path: Pa
             w.add_imu(i * 10_000_000, [0, 0, 0], [0, 0, 9.81])
     assert main(["vibration", str(tmp_path / "rec"), "--out", str(tmp_path / "o")]) == 1
     assert "no external odometry" in capsys.readouterr().err
+
+
+def test_the_vibration_command_uses_the_imu_quaternion_and_finds_a_synthetic_roughness_step(tmp_path: Path) -> None:
+    """Seeded synthetic run: 0.8 m/s, tilted IMU with its quaternion, vibration x4 from t = 20 s."""
+    from scipy.spatial.transform import Rotation
+
+    from groundmap.geometry import make_transform, quat_xyzw_to_wxyz
+    from groundmap.io.folder import FolderWriter
+
+    rng = np.random.default_rng(21)
+    t_ns = np.arange(0, 40_000_000_000, 10_000_000, dtype=np.int64)
+    az = rng.normal(0.0, 1.0, t_ns.size) * np.where(t_ns >= 20_000_000_000, 0.4, 0.1)
+    rot = Rotation.from_euler("xyz", [5.0, -3.0, 40.0], degrees=True)
+    f = rot.inv().apply(np.stack([0 * az, 0 * az, az + 9.81], axis=1))
+    q = quat_xyzw_to_wxyz(np.tile(rot.as_quat(), (t_ns.size, 1)))
+    with FolderWriter(tmp_path / "rec") as w:
+        for k in range(t_ns.size):
+            w.add_imu(int(t_ns[k]), [0.0, 0.0, 0.0], f[k], q[k])
+        for k in range(0, t_ns.size, 10):
+            w.add_odometry(int(t_ns[k]), make_transform(t=[0.8 * t_ns[k] * 1e-9, 0.0, 0.0]))
+        (w.truth_dir / "changes.csv").write_text(
+            "t_ns,x_m,y_m,from_material,to_material\n20000000000,16.0,0.0,grass,paved\n")
+    out = tmp_path / "out"
+    assert main(["vibration", str(tmp_path / "rec"), "--out", str(out)]) == 0
+    doc = json.loads((out / "changes.json").read_text())
+    assert doc["attitude"] == "imu quaternion"
+    assert doc["score"]["false_alarms"] == 0
+    assert 0.0 <= doc["score"]["delays_s"][0] <= 1.5
+    cols = read_patch_table(out / "patches.parquet")
+    early = cols["end_ns"] < 19_000_000_000
+    assert np.median(cols["accel_z_rms"][early]) == pytest.approx(0.1, rel=0.15)
