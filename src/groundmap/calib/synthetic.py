@@ -152,12 +152,12 @@ def random_board_poses(cameras: list[tuple[CameraModel, FloatArray]], board: Boa
 
 def example_cameras() -> dict[str, Any]:
     """Small known cameras for tests: a 320x240 stereo pair (60 mm baseline) and a 160x120 thermal camera."""
-    left = CameraModel(320, 240, [[300.0, 0, 161.0], [0, 300.0, 118.5], [0, 0, 1]], [-0.12, 0.05, 0, 0, 0],
-                       name="left")
-    right = CameraModel(320, 240, [[302.0, 0, 158.0], [0, 302.0, 121.0], [0, 0, 1]], [-0.1, 0.03, 0, 0, 0],
-                        name="right")
-    thermal = CameraModel(160, 120, [[190.0, 0, 81.0], [0, 190.0, 59.0], [0, 0, 1]], [-0.2, 0.1, 0, 0, 0],
-                          name="thermal")
+    left = CameraModel(320, 240, np.array([[300.0, 0, 161.0], [0, 300.0, 118.5], [0, 0, 1]]),
+                       np.array([-0.12, 0.05, 0, 0, 0]), name="left")
+    right = CameraModel(320, 240, np.array([[302.0, 0, 158.0], [0, 302.0, 121.0], [0, 0, 1]]),
+                        np.array([-0.1, 0.03, 0, 0, 0]), name="right")
+    thermal = CameraModel(160, 120, np.array([[190.0, 0, 81.0], [0, 190.0, 59.0], [0, 0, 1]]),
+                          np.array([-0.2, 0.1, 0, 0, 0]), name="thermal")
     from scipy.spatial.transform import Rotation
 
     right_from_left = make_transform(Rotation.from_euler("xyz", [0.3, -0.5, 0.2], degrees=True).as_matrix(),

@@ -38,8 +38,8 @@ def lamp_peaks_px(lines: npt.ArrayLike, half_window_px: int = 6) -> FloatArray:
     """Sub-pixel lamp position along each scanner line, NaN where no lamp peak stands out.
 
     ``lines``: (L, P, B) reflectance/radiance (any units) or (L, P) intensity. Returns (L,) float64 pixel index
-    (0 .. P-1). The peak is the intensity-weighted centroid, over a window around the maximum, of the signal
-    above half the peak height.
+    (0 .. P-1). The peak is the centroid of the signal above the line's median over a window of
+    +-``half_window_px``, re-centred on the centroid.
     """
     a = np.asarray(lines, dtype=np.float64)
     if a.ndim == 3:
@@ -54,13 +54,18 @@ def lamp_peaks_px(lines: npt.ArrayLike, half_window_px: int = 6) -> FloatArray:
     height = peak - bg
     scale = np.maximum(np.abs(a).max(axis=1), 1e-12)
     ok = (height > PEAK_SNR * np.maximum(sigma, 1e-12)) & (height > MIN_PEAK_CONTRAST * scale)
+    # Centroid of the background-subtracted signal in a window, re-centred on the centroid twice: no threshold,
+    # so no bias from where the pixel grid cuts the peak.
     offs = np.arange(-half_window_px, half_window_px + 1)
-    idx = i_max[:, None] + offs[None, :]
-    inside = (idx >= 0) & (idx < n_px)
-    vals = a[np.arange(n_lines)[:, None], np.clip(idx, 0, n_px - 1)]
-    w = np.where(inside, np.maximum(vals - (bg + 0.5 * height)[:, None], 0.0), 0.0)
-    wsum = w.sum(axis=1)
-    pos = np.where(wsum > 0, (w * idx).sum(axis=1) / np.maximum(wsum, 1e-300), np.nan)
+    rows = np.arange(n_lines)[:, None]
+    pos = i_max.astype(np.float64)
+    for _ in range(3):
+        idx = np.rint(pos).astype(np.int64)[:, None] + offs[None, :]
+        inside = (idx >= 0) & (idx < n_px)
+        vals = a[rows, np.clip(idx, 0, n_px - 1)]
+        w = np.where(inside, np.maximum(vals - bg[:, None], 0.0), 0.0)
+        wsum = w.sum(axis=1)
+        pos = np.where(wsum > 0, (w * idx).sum(axis=1) / np.maximum(wsum, 1e-300), pos)
     return np.where(ok, pos, np.nan)
 
 
