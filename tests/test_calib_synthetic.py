@@ -27,8 +27,9 @@ from groundmap.calib.synthetic import (
 )
 from groundmap.cli.main import main
 from groundmap.geometry import invert, make_transform, rotation_angle_deg
+from groundmap.io import FolderWriter
 from groundmap.io.images import write_image
-from groundmap.rig import Rig, StereoRig
+from groundmap.rig import Rig, StereoRig, ThermalCamera
 
 CAMS = example_cameras()
 THERMAL_BOARD = Board(8, 5, 0.04)  # 9x6 squares: odd + even, so the numbering is decidable from the colours
@@ -202,3 +203,26 @@ def test_cli_thermal_stereo_without_intrinsics_says_what_to_run_first(
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and "groundmap calibrate thermal" in err[0]
     assert Rig.load(rig_path).thermal is None
+
+
+def test_cli_thermal_stereo_reads_a_recording_and_pairs_frames_by_stamp(
+        tmp_path: Path, thermal_views: list[tuple[str, Any, Any]]) -> None:
+    rig_path = tmp_path / "rig.yaml"
+    Rig(stereo=StereoRig(CAMS["left"], CAMS["right"], CAMS["right_from_left"]),
+        thermal=ThermalCamera(CAMS["thermal"], np.eye(4))).save(rig_path)
+    with FolderWriter(tmp_path / "rec") as w:
+        for k, (_, left, counts) in enumerate(thermal_views[:8]):
+            t = 1_000_000_000 + k * 500_000_000
+            w.add_stereo(t, np.repeat(left[..., None], 3, axis=2), np.repeat(left[..., None], 3, axis=2))
+            if k != 5:  # frame 5 has no thermal partner
+                w.add_thermal(t + 3_000_000, counts)
+    report = tmp_path / "ts.json"
+    assert main(["calibrate", "thermal-stereo", "--recording", str(tmp_path / "rec"), "--board", "8x5",
+                 "--square-m", "0.04", "--rig", str(rig_path), "--report", str(report)]) == 0
+    doc = json.loads(report.read_text())
+    assert {"name": "t=3500000000", "reason": "no thermal frame within 20 ms"} in doc["rejected"]
+    rig = Rig.load(rig_path)
+    assert rig.thermal is not None
+    true = CAMS["thermal_from_left"]
+    assert np.linalg.norm(rig.thermal.thermal_from_left[:3, 3] - true[:3, 3]) < 0.004
+    assert rotation_angle_deg(rig.thermal.thermal_from_left[:3, :3] @ true[:3, :3].T) < 0.3

@@ -8,10 +8,11 @@ atomic). The file written is the rig ``groundmap run`` reads (``Rig.load``).
 
 from __future__ import annotations
 
+import functools
 import glob
 import json
 import re
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -102,21 +103,25 @@ def _open(recording: Path, rig: Rig | None) -> Recording:
     return open_recording(recording, rig if rig is not None and rig.stereo is not None else None)
 
 
-def _left_frames(rec: Recording) -> Iterator[tuple[int, npt.NDArray[Any]]]:
-    """(t_ns, left image) of a recording: the stereo pairs' left images, or the left stream alone."""
+def _left_refs(rec: Recording) -> list[tuple[int, Callable[[], npt.NDArray[Any]]]]:
+    """(t_ns, loader) of a recording's left images: the stereo pairs' left images, or the left stream alone."""
     from groundmap.io import FolderRecording
     from groundmap.rig import Sensor
 
     pairs = list(rec.stereo_pairs())
     if pairs:
-        for p in pairs:
-            yield p.t_ns, p.left.load()
-        return
+        return [(p.t_ns, p.left.load) for p in pairs]
     if isinstance(rec, FolderRecording) and "left" in rec.streams:
         s = rec.streams["left"]
         off = rec.rig.clock_offset_ns(Sensor.STEREO) if rec.rig is not None else 0
-        for t, f in zip(s.t_ns, s.files, strict=True):
-            yield int(t) + off, _load(f)
+        return [(int(t) + off, functools.partial(_load, f)) for t, f in zip(s.t_ns, s.files, strict=True)]
+    return []
+
+
+def _left_frames(rec: Recording) -> Iterator[tuple[int, npt.NDArray[Any]]]:
+    """(t_ns, left image), loaded one at a time."""
+    for t, load in _left_refs(rec):
+        yield t, load()
 
 
 def _write_rig(rig: Rig, rig_path: Path | None, out: Path | None) -> Path:
@@ -317,19 +322,29 @@ def thermal_stereo(
         raise RigError(f"{rig_path}: has no {missing} calibration; run `groundmap calibrate "
                        f"{'stereo' if rig.stereo is None else 'thermal'}` first")
     views: Iterator[tuple[str, Any, Any]]
+    unmatched: list[str] = []
     if recording is not None:
         rec = _open(recording, rig)
         th = list(rec.thermal_frames())
-        if not th:
-            raise InputError(f"{recording}: recording has no thermal frames")
+        lefts = _left_refs(rec)
+        if not th or not lefts:
+            raise InputError(f"{recording}: recording needs left (cam0/) and thermal (thermal0/) frames; it has "
+                             f"{len(lefts)} left and {len(th)} thermal")
         t_th = np.asarray([f.t_ns for f in th], dtype=np.int64)
+        t_left = np.asarray([t for t, _ in lefts], dtype=np.int64)
+        nearest = np.abs(t_th[None, :] - t_left[:, None]).argmin(axis=1)
+        gap_ns = np.abs(t_th[nearest] - t_left)
         tol = int(tolerance_ms * 1e6)
+        unmatched = [f"t={t}" for t, g in zip(t_left, gap_ns, strict=True) if g > tol]
+        if len(unmatched) == len(lefts):
+            raise InputError(f"{recording}: no left frame has a thermal frame within {tolerance_ms:g} ms (closest: "
+                             f"{gap_ns.min() * 1e-6:.1f} ms); check the clock offsets in the rig or raise "
+                             "--tolerance-ms")
 
         def gen() -> Iterator[tuple[str, Any, Any]]:
-            for t, img in _left_frames(rec):
-                k = int(np.argmin(np.abs(t_th - t)))
-                if abs(int(t_th[k]) - t) <= tol:
-                    yield f"t={t}", img, th[k].counts.load()
+            for (t, load), k, g in zip(lefts, nearest, gap_ns, strict=True):
+                if g <= tol:
+                    yield f"t={t}", load(), th[int(k)].counts.load()
 
         views = gen()
     else:
@@ -343,6 +358,8 @@ def thermal_stereo(
     stereo_rig, thermal_cam = rig.stereo, rig.thermal
     T, report = _run(lambda: calibrate_thermal_to_left(views, b, stereo_rig.left, thermal_cam.camera),
                      report_path)
+    for name in unmatched:
+        report.reject(name, f"no thermal frame within {tolerance_ms:g} ms")
     new = ThermalCamera(thermal_cam.camera, T, thermal_cam.radiometric)
     target = _write_rig(rig.replace(thermal=new), rig_path, out)
     report.figures["rig"] = str(target)
