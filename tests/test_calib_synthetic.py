@@ -226,3 +226,23 @@ def test_cli_thermal_stereo_reads_a_recording_and_pairs_frames_by_stamp(
     true = CAMS["thermal_from_left"]
     assert np.linalg.norm(rig.thermal.thermal_from_left[:3, 3] - true[:3, 3]) < 0.004
     assert rotation_angle_deg(rig.thermal.thermal_from_left[:3, :3] @ true[:3, :3].T) < 0.3
+
+
+def test_compare_rigs_scores_each_section_against_the_bars() -> None:
+    from groundmap.calib.compare import bars_met, compare_rigs
+
+    true = Rig(stereo=StereoRig(CAMS["left"], CAMS["right"], CAMS["right_from_left"]),
+               thermal=ThermalCamera(CAMS["thermal"], CAMS["thermal_from_left"]))
+    K = CAMS["left"].K.copy()
+    K[0, 0] *= 1.01
+    from groundmap.rig import CameraModel
+
+    left = CameraModel(320, 240, K, CAMS["left"].dist)
+    est = Rig(stereo=StereoRig(left, CAMS["right"], make_transform(None, [0.001, 0, 0]) @ CAMS["right_from_left"]),
+              thermal=ThermalCamera(CAMS["thermal"], CAMS["thermal_from_left"]))
+    errors = compare_rigs(est, true)
+    assert errors["left_f_rel"] == pytest.approx(0.01) and errors["right_f_rel"] == 0.0
+    assert errors["right_from_left_t_m"] == pytest.approx(0.001) and errors["thermal_from_left_rot_deg"] < 1e-6
+    assert "scan_line_px" not in errors
+    verdict = bars_met(errors)
+    assert verdict["left_f_rel"]["met"] is False and verdict["right_from_left_t_m"]["met"] is True

@@ -48,6 +48,7 @@ BOARD_HELP = "Checkerboard INNER corners as COLSxROWS (a board of 10x7 squares i
 SQUARE_HELP = "Side of one checkerboard square in metres."
 RIG_HELP = "Rig YAML to update: loaded when it exists (only this step's part is replaced) and written back."
 OUT_HELP = "Write the updated rig here instead of back to --rig."
+K3_HELP = "Also estimate the radial k3 term (off by default, as in Bouguet's toolbox; needs full image coverage)."
 REPORT_HELP = "Also write the report (RMS, per-view errors, rejected views, coverage, advice) as JSON here."
 
 
@@ -221,6 +222,7 @@ def stereo(
     board: str = typer.Option(..., "--board", help=BOARD_HELP),
     square_m: float = typer.Option(..., "--square-m", help=SQUARE_HELP),
     rig_path: Path | None = typer.Option(None, "--rig", help=RIG_HELP),
+    k3: bool = typer.Option(False, "--k3", help=K3_HELP),
     out: Path | None = typer.Option(None, "--out", help=OUT_HELP),
     report_path: Path | None = typer.Option(None, "--report", help=REPORT_HELP),
 ) -> None:
@@ -241,7 +243,7 @@ def stereo(
             raise InputError(f"stereo: {len(lf)} left images ({left!r}) but {len(rf)} right images ({right!r}); "
                              "give one right image per left image")
         pairs = ((f"{a.name}|{c.name}", _load(a), _load(c)) for a, c in zip(lf, rf, strict=True))
-    result, report = _run(lambda: calibrate_stereo(pairs, b), report_path)
+    result, report = _run(lambda: calibrate_stereo(pairs, b, k3=k3), report_path)
     target = _write_rig(rig.replace(stereo=result), rig_path, out)
     report.figures["rig"] = str(target)
     _finish(report, report_path)
@@ -259,6 +261,7 @@ def thermal(
     board: str = typer.Option(..., "--board", help=BOARD_HELP),
     square_m: float = typer.Option(..., "--square-m", help=SQUARE_HELP),
     rig_path: Path | None = typer.Option(None, "--rig", help=RIG_HELP),
+    k3: bool = typer.Option(False, "--k3", help=K3_HELP),
     out: Path | None = typer.Option(None, "--out", help=OUT_HELP),
     report_path: Path | None = typer.Option(None, "--report", help=REPORT_HELP),
 ) -> None:
@@ -279,7 +282,7 @@ def thermal(
             raise InputError("thermal: give --images (or --recording)")
         views = ((f.name, _load(f)) for f in resolve_images(images, "--images"))
     model, report = _run(lambda: calibrate_camera(views, b, camera="thermal", polarity=Polarity.THERMAL,
-                                                  step="thermal"), report_path)
+                                                  k3=k3, step="thermal"), report_path)
     if rig.thermal is not None:
         new = ThermalCamera(model, rig.thermal.thermal_from_left, rig.thermal.radiometric)
     else:
