@@ -464,9 +464,10 @@ class BagRecording:
     """A ROS 1 / ROS 2 / MCAP bag opened for reading, with the reader interface of ``FolderRecording``.
 
     Opening reads the bag once (messages are deserialised, images are not converted) to map topics, collect
-    stamps, check encodings and sizes, and load the IMU and odometry streams; images are read again, stream by
-    stream, when iterated. ``rig``: an explicit rig wins, then ``find_rig_sidecar(path)``, then the rig embedded
-    in the ``/groundmap/meta`` topic, then a stereo rig seeded from the left/right ``CameraInfo``.
+    stamps, check encodings and sizes, and load the IMU and odometry streams; iterating reads the image topics once
+    more, in log order, and hands messages out in stamp order. ``rig``: an explicit rig wins, then
+    ``find_rig_sidecar(path)``, then the rig embedded in the ``/groundmap/meta`` topic, then a stereo rig seeded
+    from the left/right ``CameraInfo``.
 
     Raises :class:`RecordingError` for a missing, truncated or unreadable bag, :class:`ConfigError` for an
     ambiguous or wrong topic mapping, :class:`StampError` (``strict``) for out-of-order or duplicated stamps.
