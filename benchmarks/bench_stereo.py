@@ -13,6 +13,7 @@ grid native vs numpy, statistical filter after vs without the voxel grid) are ti
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from collections.abc import Callable
 from typing import Any
@@ -120,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeat", type=int, default=3, help="repetitions per measurement (the best is kept)")
     ap.add_argument("--mode", action="append", help="only this matcher variant (repeatable)")
     args = ap.parse_args(argv)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"load average {load:.1f} on {os.cpu_count()} cores (timings scale with it; numbers are best of "
+          f"{1 if args.quick else args.repeat})")
     if args.quick:
         run(160, 120, 1, args.mode, 32)
         return 0

@@ -83,7 +83,7 @@ class StereoConfig:
     band_overlap_rows: int = 8
     band_edge_fraction: float = 0.001
     max_depth_m: float | None = None
-    voxel_m: float = 0.01
+    voxel_m: float = 0.02
     outlier_k: int = 16
     outlier_std_ratio: float = 2.0
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial import cKDTree
@@ -40,15 +41,24 @@ def disparity_to_points(rect: StereoRectification, disparity_px: npt.ArrayLike,
     if max_depth_m is not None:
         ok &= z_all <= max_depth_m
     idx = np.flatnonzero(ok).astype(np.int64)
-    z = z_all[idx]
-    u = (idx % w).astype(np.float64)
-    v = (idx // w).astype(np.float64)
-    K = rect.K_rect
-    y = (v - K[1, 2]) / K[1, 1] * z
-    x = ((u - K[0, 2]) - K[0, 1] * y / z) / K[0, 0] * z
-    p_rect = np.stack([x, y, z], axis=1)
-    left_from_rect = invert(rect.rect_from_left)
-    return p_rect @ left_from_rect[:3, :3].T, idx
+    vi, ui = np.divmod(idx, w)
+    # a pixel (u, v, 1) scaled by its depth, through K^-1 and into the raw left frame: one 3x3 per point
+    uvz = np.empty((idx.size, 3))
+    uvz[:, 2] = z_all[idx]
+    uvz[:, 0] = ui * uvz[:, 2]
+    uvz[:, 1] = vi * uvz[:, 2]
+    left_from_pixel = invert(rect.rect_from_left)[:3, :3] @ np.linalg.inv(rect.K_rect)
+    return apply_transform(left_from_pixel, uvz), idx
+
+
+def apply_transform(M: FloatArray, points: FloatArray) -> FloatArray:
+    """(N, 3) float64 points through a 3x3 matrix or the rotation and translation of a 4x4 transform.
+
+    cv2.transform (SIMD, threaded): several times faster than ``points @ M.T`` on millions of points.
+    """
+    A = M[:3, :4] if M.shape == (4, 4) else M[:3, :3]
+    p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3)
+    return np.asarray(cv2.transform(p, np.ascontiguousarray(A)), dtype=np.float64).reshape(-1, 3)
 
 
 def statistical_outlier_filter(points: npt.ArrayLike, k: int = 16, std_ratio: float = 2.0) -> npt.NDArray[np.bool_]:

@@ -15,12 +15,12 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.errors import InputError, RigError
-from groundmap.geometry import FloatArray, check_transform, transform_points
+from groundmap.geometry import FloatArray, check_transform
 from groundmap.rig import Rig
 from groundmap.stereo.backends import DisparityBackend, make_backend
 from groundmap.stereo.band import DisparitySearch, ground_band_search
 from groundmap.stereo.config import StereoConfig
-from groundmap.stereo.points import disparity_to_points, statistical_outlier_filter, voxel_grid
+from groundmap.stereo.points import apply_transform, disparity_to_points, statistical_outlier_filter, voxel_grid
 from groundmap.stereo.rectify import StereoRectification
 
 UInt8Image = npt.NDArray[np.uint8]
@@ -143,7 +143,7 @@ class StereoProcessor:
         w = self.rect.size_px[0]
         u = idx % w
         v = idx // w
-        p_vehicle = transform_points(self.vehicle_from_left, p_left)
+        p_vehicle = apply_transform(self.vehicle_from_left, p_left)
         colour = left_r.reshape(-1, 1 if left_r.ndim == 2 else 3)[idx]
         rgb = np.repeat(colour, 3, axis=1) if colour.shape[1] == 1 else colour
         pixel_rect = np.stack([u, v], axis=1).astype(np.float64)
