@@ -1,1 +1,22 @@
-"""groundmap.odometry"""
+"""groundmap.odometry: stereo visual odometry (StereoScan-style, own implementation) and its synthetic test bed."""
+
+from groundmap.odometry.run import odometry_from_recording
+from groundmap.odometry.stereo import (
+    MotionSource,
+    OdometryConfig,
+    OdometryStatus,
+    OdometryStep,
+    StereoOdometry,
+)
+from groundmap.odometry.synthetic import SyntheticScene, SyntheticSequence
+
+__all__ = [
+    "MotionSource",
+    "OdometryConfig",
+    "OdometryStatus",
+    "OdometryStep",
+    "StereoOdometry",
+    "SyntheticScene",
+    "SyntheticSequence",
+    "odometry_from_recording",
+]

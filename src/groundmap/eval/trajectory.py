@@ -1,0 +1,239 @@
+"""Trajectory metrics against ground truth, and TUM-format trajectory files (which ``evo`` reads).
+
+- :func:`relative_errors`: the KITTI odometry metric (Geiger et al. 2012, ``devkit/cpp/evaluate_odometry.cpp``):
+  for every start frame (every ``step_frames``) and every sub-sequence length L, find the first frame whose
+  distance travelled along the *true* path exceeds the start's by L, compare the true and estimated relative
+  poses between the two, and divide the translation error by L (reported in %) and the rotation angle by L
+  (deg/m). KITTI uses L = 100..800 m; groundmap's runs are 10-30 m, so the lengths are a parameter, with
+  default :data:`DEFAULT_LENGTHS_M` = 2, 4, 6, 8, 10 m.
+- :func:`absolute_trajectory_error`: RMSE of position differences after an optional alignment (none, SE(3)
+  or Sim(3), Umeyama 1991 closed form; Horn's method gives the same rotation).
+- :func:`write_tum` / :func:`read_tum`: ``t_s x y z qx qy qz qw`` per line, stamps written with all nine
+  decimals so nanoseconds survive a round trip.
+
+Trajectories are associated by stamp: the truth is interpolated (SLERP) at the estimate's stamps, and
+estimate stamps outside the truth's span are left out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+from pathlib import Path
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial.transform import Rotation
+
+from groundmap.errors import InputError, RecordingError
+from groundmap.geometry import (
+    FloatArray,
+    OutOfRange,
+    Trajectory,
+    invert,
+    pose_from_transform,
+    quat_wxyz_to_xyzw,
+    quat_xyzw_to_wxyz,
+    transform_from_pose,
+)
+from groundmap.io.atomic import atomic_write_text
+
+DEFAULT_LENGTHS_M: tuple[float, ...] = (2.0, 4.0, 6.0, 8.0, 10.0)
+
+
+class Alignment(str, Enum):
+    """How the estimate is aligned to the truth before the absolute trajectory error."""
+
+    NONE = "none"  # both already share the world frame (groundmap: the vehicle at the first frame)
+    SE3 = "se3"  # best rotation + translation (Umeyama without scale)
+    SIM3 = "sim3"  # ... and scale (monocular methods)
+
+
+@dataclass(frozen=True)
+class RelativeErrors:
+    """KITTI-style relative errors.
+
+    translation_pct / rotation_deg_per_m: means over all (start, length) pairs, as KITTI reports them.
+    per_length: {L: (translation %, rotation deg/m, number of pairs)}; lengths with no pair are left out.
+    """
+
+    translation_pct: float
+    rotation_deg_per_m: float
+    n_pairs: int
+    per_length: dict[float, tuple[float, float, int]]
+
+
+@dataclass(frozen=True)
+class AbsoluteError:
+    """Position error after alignment: RMSE, mean, median and max (m), plus the alignment used."""
+
+    rmse_m: float
+    mean_m: float
+    median_m: float
+    max_m: float
+    n_poses: int
+    truth_from_estimate: FloatArray  # (4, 4) the alignment (a similarity when scale != 1)
+    scale: float
+
+
+def associate(truth: Trajectory, estimate: Trajectory) -> tuple[FloatArray, FloatArray, npt.NDArray[np.int64]]:
+    """Truth interpolated at the estimate's stamps inside the truth's span: ((M,4,4) truth, (M,4,4) estimate, t_ns)."""
+    T, inside = truth.interpolate_with_mask(estimate.t_ns, OutOfRange.NAN)
+    if not np.any(inside):
+        raise InputError(f"trajectory evaluation: the estimate's stamps [{estimate.t_ns[0]}, {estimate.t_ns[-1]}] ns "
+                         f"do not overlap the truth's [{truth.t_ns[0]}, {truth.t_ns[-1]}] ns")
+    return T[inside], estimate.world_from_body[inside], estimate.t_ns[inside]
+
+
+def relative_errors(truth: Trajectory, estimate: Trajectory, lengths_m: tuple[float, ...] = DEFAULT_LENGTHS_M,
+                    step_frames: int = 1) -> RelativeErrors:
+    """KITTI-style relative translation (%) and rotation (deg/m) errors over sub-sequences of ``lengths_m``.
+
+    truth / estimate: trajectories ``world_from_body`` (their worlds may differ: only relative poses are used).
+    step_frames: spacing of the start frames (KITTI uses 10 at 10 Hz; 1 uses every frame).
+    Raises InputError when the path is shorter than every length.
+    """
+    if not lengths_m or any(not (L > 0) for L in lengths_m):
+        raise InputError(f"relative_errors: lengths_m must be positive lengths in m, got {lengths_m}")
+    if step_frames < 1:
+        raise InputError(f"relative_errors: step_frames must be >= 1, got {step_frames}")
+    gt, est, _ = associate(truth, estimate)
+    dist = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(gt[:, :3, 3], axis=0), axis=1))])
+    starts = np.arange(0, gt.shape[0], step_frames)
+    t_errs: list[npt.NDArray[np.float64]] = []
+    r_errs: list[npt.NDArray[np.float64]] = []
+    per_length: dict[float, tuple[float, float, int]] = {}
+    for L in lengths_m:  # a handful of lengths; everything inside is vectorised over start frames
+        ends = np.searchsorted(dist, dist[starts] + L, side="left")
+        ok = ends < gt.shape[0]
+        if not np.any(ok):
+            continue
+        s, e = starts[ok], ends[ok]
+        rel_gt = invert(gt[s]) @ gt[e]
+        rel_est = invert(est[s]) @ est[e]
+        err = invert(rel_est) @ rel_gt
+        t_err = np.linalg.norm(err[:, :3, 3], axis=1) / L
+        r_err = np.degrees(np.linalg.norm(Rotation.from_matrix(err[:, :3, :3]).as_rotvec(), axis=1)) / L
+        per_length[float(L)] = (float(100.0 * t_err.mean()), float(r_err.mean()), int(t_err.size))
+        t_errs.append(t_err)
+        r_errs.append(r_err)
+    if not t_errs:
+        raise InputError(f"relative_errors: the true path is {dist[-1]:.2f} m long, shorter than every sub-sequence "
+                         f"length {tuple(lengths_m)} m; pass shorter lengths_m")
+    t_all = np.concatenate(t_errs)
+    r_all = np.concatenate(r_errs)
+    return RelativeErrors(float(100.0 * t_all.mean()), float(r_all.mean()), int(t_all.size), per_length)
+
+
+def umeyama(src: FloatArray, dst: FloatArray, with_scale: bool = False) -> tuple[FloatArray, float]:
+    """Similarity ``dst ~ s R src + t`` minimising squared error (Umeyama 1991). src, dst: (N, 3).
+
+    Returns the 4x4 ``dst_from_src`` (rotation and translation; the scale is applied to the rotation block
+    when ``with_scale``) and the scale.
+    """
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3 or src.shape[0] < 3:
+        raise InputError(f"umeyama: need two (N, 3) point sets with N >= 3, got {src.shape} and {dst.shape}")
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / src.shape[0]
+    U, D, Vt = np.linalg.svd(cov)
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1.0
+    R = U @ S @ Vt
+    var_s = float(np.mean(np.sum(xs**2, axis=1)))
+    scale = float(np.trace(np.diag(D) @ S) / var_s) if with_scale and var_s > 0 else 1.0
+    T = np.eye(4)
+    T[:3, :3] = scale * R
+    T[:3, 3] = mu_d - scale * R @ mu_s
+    return T, scale
+
+
+def absolute_trajectory_error(truth: Trajectory, estimate: Trajectory,
+                              alignment: Alignment | str = Alignment.NONE) -> AbsoluteError:
+    """Absolute trajectory error (m) of positions, after the chosen alignment of the estimate onto the truth."""
+    align = Alignment(alignment)
+    gt, est, _ = associate(truth, estimate)
+    p_gt, p_est = gt[:, :3, 3], est[:, :3, 3]
+    T, scale = np.eye(4), 1.0
+    if align is not Alignment.NONE:
+        if p_gt.shape[0] < 3:
+            raise InputError(f"absolute_trajectory_error: {align.value} alignment needs >= 3 poses, got {p_gt.shape[0]}")
+        T, scale = umeyama(p_est, p_gt, with_scale=align is Alignment.SIM3)
+    aligned = p_est @ T[:3, :3].T + T[:3, 3]
+    e = np.linalg.norm(aligned - p_gt, axis=1)
+    return AbsoluteError(float(np.sqrt(np.mean(e**2))), float(e.mean()), float(np.median(e)), float(e.max()),
+                         int(e.size), T, scale)
+
+
+# ---------------------------------------------------------------------------------------------------- TUM
+def format_tum(trajectory: Trajectory) -> str:
+    """TUM text: one ``t_s x y z qx qy qz qw`` line per pose (stamps exact to the ns)."""
+    p, q_wxyz = pose_from_transform(trajectory.world_from_body)
+    q = quat_wxyz_to_xyzw(q_wxyz)
+    t = trajectory.t_ns
+    sign = np.where(t < 0, "-", "")
+    a = np.abs(t)
+    lines = [f"{sg}{s}.{ns:09d} {x:.9f} {y:.9f} {z:.9f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}"
+             for sg, s, ns, (x, y, z), (qx, qy, qz, qw) in zip(sign, a // 1_000_000_000, a % 1_000_000_000, p, q,
+                                                               strict=True)]
+    return "# timestamp tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n"
+
+
+def parse_tum(text: str, source: str = "TUM text") -> Trajectory:
+    """Parse TUM text (``#`` comments, whitespace or comma separated) into a Trajectory (int64 ns stamps)."""
+    stamps: list[int] = []
+    rows: list[list[float]] = []
+    for lineno, line in enumerate(text.splitlines(), start=1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        cells = s.replace(",", " ").split()
+        if len(cells) != 8:
+            raise RecordingError(f"line {lineno}: expected 8 values 't_s x y z qx qy qz qw', got {len(cells)}", source)
+        try:
+            stamps.append(_seconds_to_ns(cells[0]))
+            rows.append([float(c) for c in cells[1:]])
+        except ValueError as err:
+            raise RecordingError(f"line {lineno}: not a number ({err})", source) from err
+    if not rows:
+        raise RecordingError("no poses in the file", source)
+    arr = np.asarray(rows, dtype=np.float64)
+    try:
+        return Trajectory(np.asarray(stamps, np.int64), transform_from_pose(arr[:, :3], quat_xyzw_to_wxyz(arr[:, 3:])))
+    except InputError as err:
+        raise RecordingError(str(err), source) from err
+
+
+def _seconds_to_ns(text: str) -> int:
+    """'1403636579.763555583' -> 1403636579763555583 exactly (also accepts exponents, via float)."""
+    t = text.strip()
+    if "e" in t.lower():
+        return int(round(float(t) * 1e9))
+    neg = t.startswith("-")
+    whole, _, frac = t.lstrip("+-").partition(".")
+    if not (whole or frac) or not (whole or "0").isdigit() or (frac and not frac.isdigit()):
+        raise ValueError(f"bad time stamp {text!r}")
+    ns = int(whole or "0") * 1_000_000_000 + int((frac + "000000000")[:9])
+    if len(frac) > 9 and int(frac[9]) >= 5:
+        ns += 1
+    return -ns if neg else ns
+
+
+def write_tum(path: str | Path, trajectory: Trajectory) -> Path:
+    """Write ``trajectory`` as a TUM file atomically (a temporary file renamed into place). Returns the path."""
+    p = Path(path)
+    atomic_write_text(p, format_tum(trajectory))
+    return p
+
+
+def read_tum(path: str | Path) -> Trajectory:
+    """Read a TUM trajectory file (as written by :func:`write_tum`, evo or the TUM tools)."""
+    p = Path(path)
+    if not p.is_file():
+        raise RecordingError("TUM trajectory file does not exist", p)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as err:
+        raise RecordingError(f"cannot read ({err})", p) from err
+    return parse_tum(text, str(p))

@@ -1,0 +1,253 @@
+"""The world point map: successive clouds merged with a box grid filter (MATLAB ``pcmerge`` semantics).
+
+For every new cloud (already in the world frame):
+
+1. the **overlap box** is the intersection of the map's and the cloud's axis-aligned bounding boxes;
+2. the map points and the new points inside it are grouped into cubic cells of ``cell_m``;
+3. each occupied cell becomes **one point**: the weighted mean position and the weighted mean of every
+   attribute of the points in it, the weight of a point being the number of raw points it already stands for
+   (a new point counts 1, or its ``count`` attribute when given), so a cell seen in 20 frames is not pulled
+   towards the 21st more than the 21st deserves;
+4. points outside the overlap box, map or new, are kept untouched.
+
+One difference from MATLAB, on purpose: cells are aligned to multiples of ``cell_m`` in the world frame, not to
+the corner of each overlap box, so successive merges fall into the same cells and a surface seen in many frames
+does not drift or blur from one merge to the next. Inside the map the density is at most one point per cell,
+so memory grows with the mapped area (surface / cell_m^2), not with the number of frames.
+
+Attributes are named float32 arrays, (N,) or (N, K) (``rgb``, ``temperature_degc``, ``ndvi``, band indexes...);
+NaN means "no value" and is left out of that attribute's mean. A cloud without an attribute the map has gets
+NaN for it, and a new attribute gets NaN for the points already in the map. The weight of each map point is
+returned as the ``count`` attribute.
+
+Storage is a dictionary of square xy tiles (``tile_m``): a merge touches only the tiles its overlap box
+covers, so the cost of one ``add`` depends on the size of the new cloud, not on the size of the map.
+Cells use keys of 21 bits per axis: +-10 km from the world origin at 1 cm cells.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError
+from groundmap.geometry import FloatArray
+
+Float32Array = npt.NDArray[np.float32]
+COUNT = "count"
+
+
+@dataclass(frozen=True)
+class MergeStats:
+    """What one :meth:`PointMap.add` did: points in, points of the map before/after, overlap-box points."""
+
+    n_new: int
+    n_before: int
+    n_after: int
+    n_overlap_map: int
+    n_overlap_new: int
+    n_cells_merged: int
+
+
+@dataclass(frozen=True, eq=False)
+class PointMapResult:
+    """The map as arrays: ``points_world`` (N, 3) float64 m; ``attributes`` name -> (N,) or (N, K) float32."""
+
+    points_world: FloatArray
+    attributes: dict[str, Float32Array]
+
+    def __len__(self) -> int:
+        return int(self.points_world.shape[0])
+
+
+_KEY_BITS = 21
+_KEY_HALF = 1 << (_KEY_BITS - 1)
+
+
+@dataclass
+class _Tile:
+    xyz: FloatArray
+    w: FloatArray
+    A: Float32Array
+
+
+class PointMap:
+    """A world point map fed cloud by cloud with :meth:`add` (box grid merge), read with :meth:`result`.
+
+    cell_m: edge of the merge cells in metres (the paper's "cells of specified size"; 1 cm keeps ground detail).
+    tile_m: edge of the storage tiles (a performance knob only; results do not depend on it).
+    """
+
+    def __init__(self, cell_m: float = 0.01, *, tile_m: float = 1.0) -> None:
+        if not (np.isfinite(cell_m) and cell_m > 0):
+            raise InputError(f"PointMap: cell_m must be a positive length in m, got {cell_m!r}")
+        if not (np.isfinite(tile_m) and tile_m >= cell_m):
+            raise InputError(f"PointMap: tile_m must be a length >= cell_m ({cell_m} m), got {tile_m!r}")
+        self.cell_m = float(cell_m)
+        self.tile_m = float(tile_m)
+        self._tiles: dict[tuple[int, int], _Tile] = {}
+        self._n_cols = 0
+        self._columns: dict[str, tuple[int, int, bool]] = {}  # name -> (first column, width, was 1-D)
+        self._lo = np.full(3, np.inf)
+        self._hi = np.full(3, -np.inf)
+        self._n = 0
+        self.n_added = 0
+
+    def __len__(self) -> int:
+        return self._n
+
+    @property
+    def attribute_names(self) -> tuple[str, ...]:
+        return tuple(self._columns)
+
+    # ------------------------------------------------------------------ input
+    def _prepare(self, points_world: npt.ArrayLike, attrs: dict[str, npt.ArrayLike] | None
+                 ) -> tuple[FloatArray, FloatArray, Float32Array]:
+        p = np.asarray(points_world, dtype=np.float64)
+        if p.ndim != 2 or p.shape[1] != 3:
+            raise InputError(f"PointMap.add: points_world must have shape (N, 3), got {p.shape}")
+        n = p.shape[0]
+        attrs = dict(attrs or {})
+        w = np.ones(n)
+        if COUNT in attrs:
+            w = np.asarray(attrs.pop(COUNT), dtype=np.float64).reshape(-1)
+            if w.shape != (n,) or not np.all(np.isfinite(w) & (w > 0)):
+                raise InputError(f"PointMap.add: '{COUNT}' must be (N,) positive weights for the {n} points")
+        cols: dict[str, Float32Array] = {}
+        for name, value in attrs.items():
+            a = np.asarray(value, dtype=np.float32)
+            if a.ndim not in (1, 2) or a.shape[0] != n:
+                raise InputError(f"PointMap.add: attribute '{name}' must be (N,) or (N, K) with N = {n}, "
+                                 f"got shape {a.shape}")
+            if name in self._columns:
+                _, width, flat = self._columns[name]
+                if (a.ndim == 1) != flat or (a.ndim == 2 and a.shape[1] != width):
+                    raise InputError(f"PointMap.add: attribute '{name}' has shape {a.shape[1:]} per point, the map "
+                                     f"holds {'()' if flat else (width,)}")
+            cols[name] = a.reshape(n, -1)
+        for name, a in cols.items():
+            if name not in self._columns:
+                self._add_column(name, a.shape[1], np.asarray(attrs[name]).ndim == 1)
+        A = np.full((n, self._n_cols), np.nan, np.float32)
+        for name, a in cols.items():
+            c0, width, _ = self._columns[name]
+            A[:, c0:c0 + width] = a
+        finite = np.all(np.isfinite(p), axis=1)
+        return p[finite], w[finite], A[finite]
+
+    def _add_column(self, name: str, width: int, flat: bool) -> None:
+        c0 = self._n_cols
+        self._columns[name] = (c0, width, flat)
+        self._n_cols += width
+        for tile in self._tiles.values():  # once per new attribute name, not per cloud
+            grown = np.full((tile.A.shape[0], self._n_cols), np.nan, np.float32)
+            grown[:, :c0] = tile.A
+            tile.A = grown
+
+    # ------------------------------------------------------------------ merge
+    def add(self, points_world: npt.ArrayLike, attrs: dict[str, npt.ArrayLike] | None = None) -> MergeStats:
+        """Merge a cloud: points_world (N, 3) in the world frame (m); attrs name -> (N,) or (N, K) values.
+
+        A ``count`` entry in ``attrs`` gives the weight (raw points represented) of each new point.
+        Non-finite points are dropped. Returns what the merge did.
+        """
+        p, w, A = self._prepare(points_world, attrs)
+        n_before = self._n
+        self.n_added += 1
+        if p.shape[0] == 0:
+            return MergeStats(0, n_before, n_before, 0, 0, 0)
+        lo_new, hi_new = p.min(axis=0), p.max(axis=0)
+        lo, hi = np.maximum(self._lo, lo_new), np.minimum(self._hi, hi_new)
+        self._lo = np.minimum(self._lo, lo_new)
+        self._hi = np.maximum(self._hi, hi_new)
+        if n_before == 0 or np.any(lo > hi):
+            self._distribute(p, w, A)
+            return MergeStats(p.shape[0], n_before, self._n, 0, 0, 0)
+        got_xyz, got_w, got_A = [], [], []
+        t0 = np.floor(lo[:2] / self.tile_m).astype(int)
+        t1 = np.floor(hi[:2] / self.tile_m).astype(int)
+        for key in [k for k in self._tiles if t0[0] <= k[0] <= t1[0] and t0[1] <= k[1] <= t1[1]]:
+            tile = self._tiles[key]  # a loop over the few tiles the box touches, not over points
+            inside = np.all((tile.xyz >= lo) & (tile.xyz <= hi), axis=1)
+            if not np.any(inside):
+                continue
+            got_xyz.append(tile.xyz[inside])
+            got_w.append(tile.w[inside])
+            got_A.append(tile.A[inside])
+            out = ~inside
+            tile.xyz, tile.w, tile.A = tile.xyz[out], tile.w[out], tile.A[out]
+        n_overlap_map = sum(x.shape[0] for x in got_xyz)
+        self._n -= n_overlap_map
+        in_new = np.all((p >= lo) & (p <= hi), axis=1)
+        m_xyz, m_w, m_A = self._cell_means(np.concatenate([*got_xyz, p[in_new]]), np.concatenate([*got_w, w[in_new]]),
+                                           np.concatenate([*got_A, A[in_new]]))
+        self._distribute(np.concatenate([m_xyz, p[~in_new]]), np.concatenate([m_w, w[~in_new]]),
+                         np.concatenate([m_A, A[~in_new]]))
+        return MergeStats(p.shape[0], n_before, self._n, n_overlap_map, int(in_new.sum()), int(m_w.size))
+
+    def _distribute(self, p: FloatArray, w: FloatArray, A: Float32Array) -> None:
+        """Append points to their tiles (grouped by one sort, then one concatenation per tile)."""
+        if p.shape[0] == 0:
+            return
+        txy = np.floor(p[:, :2] / self.tile_m).astype(np.int64)
+        order = np.lexsort((txy[:, 1], txy[:, 0]))
+        txy = txy[order]
+        change = np.flatnonzero(np.any(np.diff(txy, axis=0) != 0, axis=1)) + 1
+        bounds = np.concatenate([[0], change, [p.shape[0]]])
+        ps, ws, As = p[order], w[order], A[order]
+        for a, b in zip(bounds[:-1], bounds[1:], strict=True):  # one iteration per tile
+            key = (int(txy[a, 0]), int(txy[a, 1]))
+            tile = self._tiles.get(key)
+            if tile is None:
+                self._tiles[key] = _Tile(ps[a:b], ws[a:b], As[a:b])
+            else:
+                tile.xyz = np.concatenate([tile.xyz, ps[a:b]])
+                tile.w = np.concatenate([tile.w, ws[a:b]])
+                tile.A = np.concatenate([tile.A, As[a:b]])
+        self._n += p.shape[0]
+
+    def _cell_means(self, xyz: FloatArray, w: FloatArray, A: Float32Array
+                    ) -> tuple[FloatArray, FloatArray, Float32Array]:
+        """Weighted per-cell means of positions and attributes (numpy: one sort, then bincounts).
+
+        Returns (M, 3) float64 positions, (M,) float64 total weights, (M, K) float32 attributes; NaN values
+        are left out of their attribute's mean (NaN when a cell has none).
+        """
+        ijk = np.floor(xyz / self.cell_m).astype(np.int64) + _KEY_HALF
+        key = ijk[:, 0] | (ijk[:, 1] << _KEY_BITS) | (ijk[:, 2] << (2 * _KEY_BITS))
+        _, inv = np.unique(key, return_inverse=True)
+        inv = inv.reshape(-1)
+        m = int(inv.max()) + 1
+        W = np.bincount(inv, weights=w, minlength=m)
+        out_xyz = np.stack([np.bincount(inv, weights=w * xyz[:, d], minlength=m) for d in range(3)], axis=1)
+        out_xyz /= W[:, None]
+        out_A = np.full((m, A.shape[1]), np.nan, np.float32)
+        for j in range(A.shape[1]):  # one pass per attribute column
+            a = A[:, j].astype(np.float64)
+            f = np.isfinite(a)
+            if not np.any(f):
+                continue
+            if np.all(f):
+                num, den = np.bincount(inv, weights=w * a, minlength=m), W
+            else:
+                num = np.bincount(inv[f], weights=w[f] * a[f], minlength=m)
+                den = np.bincount(inv[f], weights=w[f], minlength=m)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                out_A[:, j] = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
+        return out_xyz, W, out_A
+
+    # ------------------------------------------------------------------ output
+    def result(self) -> PointMapResult:
+        """The map: (N, 3) float64 world points and float32 attributes (plus ``count``, the raw points per point)."""
+        tiles = [self._tiles[k] for k in sorted(self._tiles)]
+        xyz = np.concatenate([t.xyz for t in tiles]) if tiles else np.zeros((0, 3))
+        w = np.concatenate([t.w for t in tiles]) if tiles else np.zeros(0)
+        A = np.concatenate([t.A for t in tiles]) if tiles else np.zeros((0, self._n_cols), np.float32)
+        attrs: dict[str, Float32Array] = {}
+        for name, (c0, width, flat) in self._columns.items():
+            a = A[:, c0:c0 + width]
+            attrs[name] = (a[:, 0] if flat else a).copy()
+        attrs[COUNT] = w.astype(np.float32)
+        return PointMapResult(xyz, attrs)

@@ -1,0 +1,98 @@
+"""Feature detection with bucketing and pyramidal KLT matching, on rectified gray images.
+
+Everything here is vectorised over features: a detector that keeps the strongest Shi-Tomasi corner of every
+image bucket (so the whole image contributes, not only the most textured patch of ground), and thin wrappers
+over ``cv2.calcOpticalFlowPyrLK`` that take and return (N, 2) float32 pixel arrays plus a validity mask.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+Float32Array = npt.NDArray[np.float32]
+BoolArray = npt.NDArray[np.bool_]
+GrayImage = npt.NDArray[np.uint8]
+
+
+@dataclass(frozen=True, eq=False)
+class Pyramid:
+    """An image with the KLT window and pyramid depth used on it.
+
+    (OpenCV's Python binding does not take prebuilt pyramids in ``calcOpticalFlowPyrLK``, so the pyramid
+    itself is rebuilt inside each call; it costs far less than the tracking.)
+    """
+
+    image: GrayImage
+    window_px: int
+    max_level: int
+
+    @classmethod
+    def build(cls, gray: GrayImage, window_px: int, max_level: int) -> Pyramid:
+        return cls(gray, window_px, max_level)
+
+
+def detect_bucketed(gray: GrayImage, bucket_px: int, border_px: int, min_eigen: float,
+                    quality: float) -> Float32Array:
+    """The strongest Shi-Tomasi corner of every ``bucket_px`` square bucket of a gray image.
+
+    A corner is kept when its minimum eigenvalue exceeds both ``min_eigen`` (absolute, rejects blank or
+    flat images) and ``quality`` times the image's strongest corner. Returns (N, 2) float32 (u, v) pixels
+    (integer positions, refined by KLT later), at most one per bucket, ``border_px`` away from the edges.
+    """
+    h, w = gray.shape
+    score = cv2.cornerMinEigenVal(gray, blockSize=5, ksize=3)
+    if border_px > 0:
+        score[:border_px] = 0.0
+        score[-border_px:] = 0.0
+        score[:, :border_px] = 0.0
+        score[:, -border_px:] = 0.0
+    nb_r, nb_c = h // bucket_px, w // bucket_px
+    if nb_r == 0 or nb_c == 0:
+        return np.zeros((0, 2), np.float32)
+    blocks = score[: nb_r * bucket_px, : nb_c * bucket_px].reshape(nb_r, bucket_px, nb_c, bucket_px)
+    blocks = blocks.transpose(0, 2, 1, 3).reshape(nb_r, nb_c, bucket_px * bucket_px)
+    arg = np.argmax(blocks, axis=2)
+    best = np.take_along_axis(blocks, arg[..., None], axis=2)[..., 0]
+    peak = float(score.max())
+    keep = (best > min_eigen) & (best > quality * peak)
+    rows, cols = np.nonzero(keep)
+    a = arg[rows, cols]
+    v = rows * bucket_px + a // bucket_px
+    u = cols * bucket_px + a % bucket_px
+    return np.stack([u, v], axis=1).astype(np.float32)
+
+
+def klt(src: Pyramid, dst: Pyramid, pts: Float32Array, guess: Float32Array | None = None,
+        max_level: int | None = None) -> tuple[Float32Array, BoolArray]:
+    """Track (N, 2) float32 pixels from ``src`` to ``dst``; ``guess`` (N, 2) seeds the search.
+
+    Returns the tracked (N, 2) float32 pixels and a mask of points KLT converged on, whose whole window lies
+    inside ``dst``.
+    """
+    n = pts.shape[0]
+    if n == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+    p0 = np.ascontiguousarray(pts, dtype=np.float32).reshape(-1, 1, 2)
+    flags = 0
+    p1: Float32Array | None = None
+    if guess is not None:
+        p1 = np.ascontiguousarray(guess, dtype=np.float32).reshape(-1, 1, 2).copy()
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    level = src.max_level if max_level is None else min(max_level, src.max_level, dst.max_level)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.001)
+    out, status, _ = cv2.calcOpticalFlowPyrLK(src.image, dst.image, p0, p1,
+                                              winSize=(src.window_px, src.window_px), maxLevel=level,
+                                              criteria=criteria, flags=flags)
+    if out is None:
+        return np.zeros((n, 2), np.float32), np.zeros(n, bool)
+    q = out.reshape(-1, 2).astype(np.float32)
+    h, w = dst.image.shape[:2]
+    ok = (status.reshape(-1) == 1) & np.all(np.isfinite(q), axis=1)
+    # a window hanging over the image edge biases KLT towards the edge: keep whole windows only
+    m = src.window_px // 2 + 1
+    ok &= (q[:, 0] >= m) & (q[:, 0] <= w - 1 - m) & (q[:, 1] >= m) & (q[:, 1] <= h - 1 - m)
+    return q, ok

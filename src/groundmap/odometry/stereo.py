@@ -1,0 +1,364 @@
+"""Stereo visual odometry on rectified pairs, in the spirit of StereoScan (Geiger, Ziegler and Stiller 2011).
+
+Per frame ``t`` (both images rectified with :class:`~groundmap.stereo.rectify.StereoRectification`):
+
+1. **Features with bucketing**: the strongest Shi-Tomasi corner of every image bucket of ``left_t`` (ground
+   seen close up is textured everywhere; bucketing spreads features over the whole image, which conditions
+   the motion far better than many features in one patch).
+2. **Stereo matching** ``left_t -> right_t`` by pyramidal KLT, seeded with the disparity-versus-row line
+   fitted to the previous frame's matches (ground disparity is nearly linear in the row), checked back
+   ``right_t -> left_t`` and against the epipolar constraint (same row). Matches are triangulated.
+3. **Temporal matching, circular check**: the previous frame's stereo matches are tracked
+   ``left_{t-1} -> left_t`` and ``right_{t-1} -> right_t``, seeded by projecting their 3D points with the
+   predicted motion; a track survives when the left track maps back onto where it came from
+   (``left_t -> left_{t-1}``) and its two ends at ``t`` lie on one rectified row with positive disparity. So
+   every correspondence closes the loop left_{t-1} -> right_{t-1} -> right_t -> left_t -> left_{t-1}.
+4. **Motion**: RANSAC (``cv2.solvePnPRansac``, AP3P minimal solver) on 3D points of ``t-1`` against their
+   ``left_t`` pixels, then Gauss-Newton with Huber weights on the reprojection error in **both** images
+   (StereoScan's objective), inliers re-selected after refinement.
+
+Failure behaviour (documented in docs/odometry.md): when a frame has too few inliers, too large a residual or
+an implausible speed (blank or textureless image, motion blur, occlusion), the motion comes from the external
+odometry trajectory if one was given and covers the stamps, else from the constant-velocity model (the last
+good motion, scaled to this frame's ``dt``); the step is flagged ``PREDICTED``, and ``LOST`` once more than
+``max_predicted_frames`` frames in a row were predicted. A stamp gap longer than ``gap_factor`` nominal periods
+(a dropped frame) is flagged ``gap`` and the motion model used to seed tracking is scaled by ``dt``.
+Frames never raise for image content; only malformed inputs (shape, dtype, stamps going back) raise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import InputError
+from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_transform, invert
+from groundmap.odometry.features import Pyramid, detect_bucketed, klt
+from groundmap.odometry.motion import (
+    apply,
+    project_stereo,
+    ransac_pnp,
+    refine_stereo,
+    scale_motion,
+    stereo_residuals,
+    triangulate,
+)
+from groundmap.stereo.rectify import StereoRectification
+
+
+class OdometryStatus(str, Enum):
+    """How trustworthy a step's pose is."""
+
+    OK = "ok"  # motion measured from the images
+    PREDICTED = "predicted"  # images failed; motion from external odometry or the constant-velocity model
+    LOST = "lost"  # images failed for more than max_predicted_frames frames in a row (pose is a guess)
+
+
+class MotionSource(str, Enum):
+    """Where a step's motion came from."""
+
+    INITIAL = "initial"  # the first frame: the world origin
+    VISUAL = "visual"
+    EXTERNAL = "external"  # relative motion of the external odometry trajectory
+    CONSTANT_VELOCITY = "constant_velocity"  # the last motion, scaled to this step's dt
+    NONE = "none"  # nothing to predict from yet: the vehicle is assumed to stand still
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    """Tuning of :class:`StereoOdometry`. Defaults suit 0.3-2 MP ground-facing stereo at 5-30 Hz."""
+
+    bucket_px: int = 16  # one feature per bucket_px x bucket_px square of the left image
+    border_px: int = 8
+    min_eigen: float = 1e-4  # absolute Shi-Tomasi threshold: below it a bucket is "no texture"
+    quality: float = 0.002  # relative to the image's strongest corner
+    klt_window_px: int = 15
+    klt_levels: int = 3
+    max_epipolar_px: float = 1.0  # |v_left - v_right| allowed for a stereo match (rectified)
+    min_disparity_px: float = 0.5
+    max_fb_error_px: float = 0.5  # forward-backward KLT error allowed
+    ransac_reproj_px: float = 2.0
+    ransac_iterations: int = 100
+    ransac_confidence: float = 0.999
+    inlier_px: float = 1.0  # per-image reprojection error (after refinement) for a final inlier
+    huber_px: float = 1.0
+    min_inliers: int = 25
+    max_rms_px: float = 1.5
+    max_speed_mps: float = 15.0
+    max_turn_radps: float = 3.0
+    gap_factor: float = 1.8  # a step longer than this many nominal periods is a gap (dropped frames)
+    max_predicted_frames: int = 10
+    keyframe_min_flow_px: float = 3.0  # keep the keyframe while its features moved less than this (median)
+    keyframe_inlier_ratio: float = 0.6  # ... and at least this fraction of them are inliers
+
+    def __post_init__(self) -> None:
+        positive = ("bucket_px", "klt_window_px", "min_disparity_px", "max_fb_error_px", "ransac_reproj_px",
+                    "ransac_iterations", "inlier_px", "huber_px", "max_rms_px", "max_speed_mps", "max_turn_radps")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise InputError(f"odometry config: {name} must be > 0, got {getattr(self, name)!r}")
+        if self.min_inliers < 6:
+            raise InputError(f"odometry config: min_inliers must be >= 6 (RANSAC needs them), got {self.min_inliers}")
+        if self.gap_factor <= 1.0:
+            raise InputError(f"odometry config: gap_factor must be > 1, got {self.gap_factor}")
+        if self.klt_levels < 0 or self.max_predicted_frames < 0 or self.border_px < 0:
+            raise InputError("odometry config: klt_levels, max_predicted_frames and border_px must be >= 0")
+
+
+@dataclass(frozen=True, eq=False)
+class OdometryStep:
+    """The result of one :meth:`StereoOdometry.update`.
+
+    world_from_vehicle: (4, 4) float64 pose (world = vehicle frame at the first frame).
+    previous_from_current: (4, 4) float64 vehicle motion since the previous frame (``p_prev = M @ p_cur``).
+    """
+
+    t_ns: int
+    world_from_vehicle: FloatArray
+    previous_from_current: FloatArray
+    status: OdometryStatus
+    source: MotionSource
+    dt_s: float
+    gap: bool  # the step spans more than gap_factor nominal periods (dropped frames / stamp gap)
+    n_features: int  # stereo-matched features of this frame (tracked into the next one)
+    n_matches: int  # temporal matches that passed the circular check
+    n_inliers: int
+    rms_px: float  # reprojection RMS of the inliers over both images (NaN when not measured)
+    reason: str = ""  # why the images were not used, when they were not
+
+
+@dataclass
+class _Frame:
+    t_ns: int
+    left: Pyramid
+    right: Pyramid
+    uv_left: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    uv_right: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 2), np.float32))
+    X: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+
+
+class StereoOdometry:
+    """Frame-to-frame stereo visual odometry (see the module docstring for the method and failure behaviour).
+
+    rectification: the rig's rectification (images passed to :meth:`update` are already rectified with it).
+    vehicle_from_left: (4, 4) the raw left camera's pose in the vehicle frame (``Rig.vehicle_from_left``).
+    external_odometry: optional trajectory ``world_from_vehicle`` (any world) whose relative motion replaces
+    the constant-velocity model when the images fail.
+    """
+
+    def __init__(self, rectification: StereoRectification, vehicle_from_left: npt.ArrayLike | None = None,
+                 config: OdometryConfig | None = None, *, external_odometry: Trajectory | None = None) -> None:
+        self.rect = rectification
+        self.config = config or OdometryConfig()
+        V = np.eye(4) if vehicle_from_left is None else check_transform(vehicle_from_left, "vehicle_from_left")
+        # vehicle <- raw left <- rectified left
+        self._vehicle_from_rect = V @ invert(rectification.rect_from_left)
+        self._rect_from_vehicle = invert(self._vehicle_from_rect)
+        self.external_odometry = external_odometry
+        self._K = np.asarray(rectification.K_rect, dtype=np.float64)
+        self._B = float(rectification.baseline_m)
+        self._prev: _Frame | None = None
+        self._prev_from_key = np.eye(4)  # rectified-left motion from the keyframe to the previous frame
+        self._key: _Frame | None = None
+        self._key_pose = np.eye(4)
+        self._key_index = 0
+        self._last_flow_px = 0.0
+        self._velocity: tuple[FloatArray, float] | None = None  # (cur_from_prev in rect frame, dt_s)
+        self._disp_line: tuple[float, float] | None = None  # disparity ~ a * v + b
+        self._periods: list[float] = []
+        self._n_predicted = 0
+        self._pose = np.eye(4)
+        self._t: list[int] = []
+        self._poses: list[FloatArray] = []
+        self.steps: list[OdometryStep] = []
+
+    # ----------------------------------------------------------------- public
+    def update(self, t_ns: int, left_rect_gray: npt.ArrayLike, right_rect_gray: npt.ArrayLike) -> OdometryStep:
+        """Process one rectified pair. Images: (H, W) uint8 gray (or (H, W, 3) uint8 RGB, converted).
+
+        Returns the step (pose, motion, health). Raises InputError only for malformed input.
+        """
+        t_ns = int(t_ns)
+        left = self._gray(left_rect_gray, "left_rect_gray")
+        right = self._gray(right_rect_gray, "right_rect_gray")
+        cfg = self.config
+        frame = _Frame(t_ns, Pyramid.build(left, cfg.klt_window_px, cfg.klt_levels),
+                       Pyramid.build(right, cfg.klt_window_px, cfg.klt_levels))
+        prev, key = self._prev, self._key
+        if prev is not None and t_ns <= prev.t_ns:
+            raise InputError(f"odometry: stamp {t_ns} ns is not after the previous frame's {prev.t_ns} ns; "
+                             "feed pairs in time order without duplicates")
+        if prev is None or key is None:
+            self._make_key(frame, self._pose)
+            step = OdometryStep(t_ns, self._pose.copy(), np.eye(4), OdometryStatus.OK, MotionSource.INITIAL, 0.0,
+                                False, frame.X.shape[0], 0, 0, float("nan"))
+            return self._commit(step, frame, np.eye(4))
+        dt = (t_ns - prev.t_ns) * 1e-9
+        nominal = float(np.median(self._periods)) if self._periods else None
+        gap = nominal is not None and dt > cfg.gap_factor * nominal
+        step_guess = self._predict(dt)
+        cur_from_key, n_matches, n_inliers, rms, reason = self._visual(key, frame, step_guess @ self._prev_from_key,
+                                                                       dt + (prev.t_ns - key.t_ns) * 1e-9)
+        if cur_from_key is None and key is not prev:
+            # the keyframe is too far behind: start a new one at the previous frame and try again
+            self._make_key(prev, self._poses[-1])
+            key = prev
+            cur_from_key, n_matches, n_inliers, rms, reason = self._visual(key, frame, step_guess, dt)
+        if cur_from_key is not None:
+            cur_from_prev = cur_from_key @ invert(self._prev_from_key)
+            source, status = MotionSource.VISUAL, OdometryStatus.OK
+            self._n_predicted = 0
+            self._velocity = (cur_from_prev, dt)
+            self._pose = self._key_pose @ self._vehicle_motion(invert(cur_from_key))
+            promote = (n_inliers < cfg.keyframe_inlier_ratio * key.X.shape[0]
+                       or self._last_flow_px >= cfg.keyframe_min_flow_px)
+        else:
+            cur_from_prev, source = self._fallback(prev.t_ns, t_ns, dt)
+            self._n_predicted += 1
+            status = OdometryStatus.LOST if self._n_predicted > cfg.max_predicted_frames else OdometryStatus.PREDICTED
+            self._pose = self._pose @ self._vehicle_motion(invert(cur_from_prev))
+            cur_from_key = cur_from_prev
+            promote = True
+        if not gap:
+            self._periods = [*self._periods[-19:], dt]
+        n_key_features = key.X.shape[0]
+        if promote:
+            self._make_key(frame, self._pose)
+            cur_from_key = np.eye(4)
+        step = OdometryStep(t_ns, self._pose.copy(), self._vehicle_motion(invert(cur_from_prev)), status, source, dt,
+                            bool(gap), n_key_features, n_matches, n_inliers, rms, reason)
+        return self._commit(step, frame, cur_from_key)
+
+    def result(self) -> Trajectory:
+        """The trajectory ``world_from_vehicle`` of every frame so far (world = vehicle at the first frame)."""
+        if not self._t:
+            raise InputError("odometry: no frame has been processed yet; call update() first")
+        return Trajectory(np.asarray(self._t, dtype=np.int64), np.stack(self._poses))
+
+    # ----------------------------------------------------------------- steps
+    def _commit(self, step: OdometryStep, frame: _Frame, cur_from_key: FloatArray) -> OdometryStep:
+        self._prev = frame
+        self._prev_from_key = cur_from_key
+        self._t.append(step.t_ns)
+        self._poses.append(step.world_from_vehicle)
+        self.steps.append(step)
+        return step
+
+    def _gray(self, img: npt.ArrayLike, name: str) -> npt.NDArray[np.uint8]:
+        a = np.asarray(img)
+        w, h = self.rect.size_px
+        if a.ndim == 3 and a.shape[2] == 3:
+            a = cv2.cvtColor(np.ascontiguousarray(a, dtype=np.uint8), cv2.COLOR_RGB2GRAY)
+        if a.ndim != 2 or a.shape != (h, w):
+            raise InputError(f"odometry: {name} must be a rectified ({h}, {w}) gray image, got shape {a.shape}")
+        if a.dtype != np.uint8:
+            raise InputError(f"odometry: {name} must be uint8, got {a.dtype}")
+        return np.ascontiguousarray(a)
+
+    def _vehicle_motion(self, rect_a_from_b: FloatArray) -> FloatArray:
+        """A motion between two rectified-left frames, expressed between the matching vehicle frames."""
+        return self._vehicle_from_rect @ rect_a_from_b @ self._rect_from_vehicle
+
+    def _make_key(self, frame: _Frame, world_from_vehicle: FloatArray) -> None:
+        if frame.X.shape[0] == 0:
+            self._stereo_features(frame)
+        self._key = frame
+        self._key_pose = world_from_vehicle.copy()
+        self._key_index = len(self._t)
+
+    def _stereo_features(self, frame: _Frame) -> None:
+        cfg = self.config
+        pts = detect_bucketed(frame.left.image, cfg.bucket_px, max(cfg.border_px, 1), cfg.min_eigen, cfg.quality)
+        if pts.shape[0] == 0:
+            return
+        guess = pts.copy()
+        if self._disp_line is not None:
+            a, b = self._disp_line
+            guess[:, 0] -= np.maximum(a * pts[:, 1] + b, 0.0).astype(np.float32)
+        right_pts, ok = klt(frame.left, frame.right, pts, guess)
+        back, ok_b = klt(frame.right, frame.left, right_pts, pts)
+        ok &= ok_b & (np.linalg.norm(back - pts, axis=1) < cfg.max_fb_error_px)
+        d = pts[:, 0] - right_pts[:, 0]
+        ok &= (np.abs(pts[:, 1] - right_pts[:, 1]) < cfg.max_epipolar_px) & (d > cfg.min_disparity_px)
+        if np.count_nonzero(ok) >= 10:
+            A = np.stack([pts[ok, 1], np.ones(int(np.count_nonzero(ok)))], axis=1).astype(np.float64)
+            coef, *_ = np.linalg.lstsq(A, d[ok].astype(np.float64), rcond=None)
+            self._disp_line = (float(coef[0]), float(coef[1]))
+        frame.uv_left = pts[ok]
+        frame.uv_right = right_pts[ok]
+        frame.X = triangulate(frame.uv_left, frame.uv_right, self._K, self._B)
+
+    def _predict(self, dt: float) -> FloatArray:
+        if self._velocity is None:
+            return np.eye(4)
+        T, dt0 = self._velocity
+        return scale_motion(T, dt / dt0) if dt0 > 0 else T
+
+    def _fallback(self, t_prev_ns: int, t_ns: int, dt: float) -> tuple[FloatArray, MotionSource]:
+        ext = self.external_odometry
+        if ext is not None:
+            T, inside = ext.interpolate_with_mask(np.asarray([t_prev_ns, t_ns], np.int64), OutOfRange.NAN)
+            if bool(np.all(inside)):
+                prev_from_cur_vehicle = invert(T[0]) @ T[1]
+                cur_from_prev = invert(self._rect_from_vehicle @ prev_from_cur_vehicle @ self._vehicle_from_rect)
+                return cur_from_prev, MotionSource.EXTERNAL
+        if self._velocity is not None:
+            return self._predict(dt), MotionSource.CONSTANT_VELOCITY
+        return np.eye(4), MotionSource.NONE
+
+    def _visual(self, key: _Frame, cur: _Frame, guess: FloatArray, dt: float
+                ) -> tuple[FloatArray | None, int, int, float, str]:
+        cfg = self.config
+        n = key.X.shape[0]
+        if n < cfg.min_inliers:
+            return None, 0, 0, float("nan"), f"keyframe has {n} stereo features (< {cfg.min_inliers})"
+        pl, pr = project_stereo(apply(guess, key.X), self._K, self._B)
+        pl = np.where(np.isfinite(pl), pl, key.uv_left).astype(np.float32)
+        pr = np.where(np.isfinite(pr), pr, key.uv_right).astype(np.float32)
+        uvl, ok_l = klt(key.left, cur.left, key.uv_left, pl)
+        uvr, ok_r = klt(key.right, cur.right, key.uv_right, pr)
+        back, ok_b = klt(cur.left, key.left, uvl, key.uv_left)
+        ok = ok_l & ok_r & ok_b & (np.linalg.norm(back - key.uv_left, axis=1) < cfg.max_fb_error_px)
+        ok &= (np.abs(uvl[:, 1] - uvr[:, 1]) < cfg.max_epipolar_px) & (uvl[:, 0] - uvr[:, 0] > cfg.min_disparity_px)
+        n_matches = int(np.count_nonzero(ok))
+        if n_matches < cfg.min_inliers:
+            return None, n_matches, 0, float("nan"), f"{n_matches} temporal matches (< {cfg.min_inliers})"
+        X = key.X[ok]
+        ul = uvl[ok].astype(np.float64)
+        ur = uvr[ok].astype(np.float64)
+        T, inl = ransac_pnp(X, ul, self._K, guess, cfg.ransac_reproj_px, cfg.ransac_iterations,
+                            cfg.ransac_confidence)
+        if T is None or np.count_nonzero(inl) < cfg.min_inliers:
+            return None, n_matches, int(np.count_nonzero(inl)), float("nan"), "RANSAC found no consensus"
+        for _ in range(2):
+            T = refine_stereo(T, X[inl], ul[inl], ur[inl], self._K, self._B, cfg.huber_px)
+            r = stereo_residuals(T, X, ul, ur, self._K, self._B)
+            err = np.max(np.abs(r), axis=1)
+            inl = np.isfinite(err) & (err < cfg.inlier_px)
+            if np.count_nonzero(inl) < cfg.min_inliers:
+                break
+        n_inl = int(np.count_nonzero(inl))
+        if n_inl < cfg.min_inliers:
+            return None, n_matches, n_inl, float("nan"), f"{n_inl} inliers after refinement (< {cfg.min_inliers})"
+        rms = float(np.sqrt(np.mean(r[inl] ** 2)))
+        self._last_flow_px = float(np.median(np.linalg.norm(ul[inl] - key.uv_left[ok][inl], axis=1)))
+        if rms > cfg.max_rms_px:
+            return None, n_matches, n_inl, rms, f"reprojection RMS {rms:.2f} px (> {cfg.max_rms_px})"
+        speed = float(np.linalg.norm(T[:3, 3])) / max(dt, 1e-9)
+        turn = float(np.linalg.norm(cv2.Rodrigues(T[:3, :3])[0])) / max(dt, 1e-9)
+        if speed > cfg.max_speed_mps or turn > cfg.max_turn_radps:
+            return None, n_matches, n_inl, rms, f"implausible motion ({speed:.1f} m/s, {turn:.2f} rad/s)"
+        return T, n_matches, n_inl, rms, ""
+
+    def health(self) -> dict[str, Any]:
+        """Counts of steps per status and source, for reports."""
+        out: dict[str, Any] = {"frames": len(self.steps)}
+        for s in OdometryStatus:
+            out[s.value] = sum(1 for st in self.steps if st.status is s)
+        out["gaps"] = sum(1 for st in self.steps if st.gap)
+        return out

@@ -1,0 +1,218 @@
+"""Stereo visual odometry on a synthetic ray-cast sequence with known poses, and its failure behaviour."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from groundmap.errors import InputError
+from groundmap.eval.trajectory import relative_errors
+from groundmap.geometry import Trajectory, invert, make_transform, rotation_angle_deg
+from groundmap.odometry import (
+    MotionSource,
+    OdometryConfig,
+    OdometryStatus,
+    StereoOdometry,
+    SyntheticSequence,
+)
+from groundmap.odometry.features import Pyramid, detect_bucketed, klt
+from groundmap.odometry.motion import (
+    project_stereo,
+    ransac_pnp,
+    refine_stereo,
+    scale_motion,
+    stereo_residuals,
+    triangulate,
+)
+
+N_FRAMES = 16
+
+
+@pytest.fixture(scope="module")
+def seq() -> SyntheticSequence:
+    return SyntheticSequence.make(duration_s=(N_FRAMES - 1) / 7.5, rate_hz=7.5, seed=3, width_px=320,
+                                  height_px=240, focal_px=280.0, baseline_m=0.08, speed_mps=0.8)
+
+
+@pytest.fixture(scope="module")
+def pairs(seq: SyntheticSequence) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    return list(seq.pairs())
+
+
+def run(seq: SyntheticSequence, pairs: list[tuple[int, np.ndarray, np.ndarray]], **kw: object) -> StereoOdometry:
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left, **kw)  # type: ignore[arg-type]
+    for t, left, right in pairs:
+        vo.update(t, left, right)
+    return vo
+
+
+def test_odometry_follows_the_true_path_of_a_synthetic_sequence(seq, pairs) -> None:
+    vo = run(seq, pairs)
+    traj = vo.result()
+    assert len(traj) == N_FRAMES
+    assert np.allclose(traj.world_from_body[0], np.eye(4))
+    assert all(s.status is OdometryStatus.OK for s in vo.steps)
+    assert all(s.n_inliers > 100 and s.rms_px < 0.5 for s in vo.steps[1:])
+    err = relative_errors(seq.truth, traj, lengths_m=(0.5, 1.0, 1.5))
+    assert err.translation_pct < 1.0
+    assert err.rotation_deg_per_m < 0.2  # 320x240 images over 0.5-1.5 m: the bar on the simulator is separate
+    # end-point error after ~1.6 m of driving
+    truth = invert(seq.truth.world_from_body[0]) @ seq.truth.world_from_body[-1]
+    assert np.linalg.norm(truth[:3, 3] - traj.world_from_body[-1][:3, 3]) < 0.01
+
+
+def test_a_blank_frame_is_predicted_with_constant_velocity_and_tracking_recovers(seq, pairs) -> None:
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
+    steps = []
+    for i, (t, left, right) in enumerate(pairs[:8]):
+        if i == 4:
+            left, right = np.zeros_like(left), np.zeros_like(right)
+        steps.append(vo.update(t, left, right))
+    blank = steps[4]
+    assert blank.status is OdometryStatus.PREDICTED
+    assert blank.source is MotionSource.CONSTANT_VELOCITY
+    assert blank.reason
+    assert steps[5].status is OdometryStatus.PREDICTED  # nothing to track from a blank keyframe
+    assert steps[6].status is OdometryStatus.OK
+    # the predicted step is the previous motion again
+    assert np.allclose(blank.previous_from_current, steps[3].previous_from_current, atol=1e-9)
+    truth = invert(seq.truth.world_from_body[0]) @ seq.truth.world_from_body[7]
+    assert np.linalg.norm(truth[:3, 3] - steps[7].world_from_vehicle[:3, 3]) < 0.03
+
+
+def test_an_external_odometry_trajectory_bridges_frames_the_images_fail_on(seq, pairs) -> None:
+    truth = Trajectory(seq.truth.t_ns, invert(seq.truth.world_from_body[0]) @ seq.truth.world_from_body)
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left, external_odometry=truth)
+    steps = []
+    for i, (t, left, right) in enumerate(pairs[:6]):
+        if i == 3:
+            left = np.full_like(left, 90)
+            right = np.full_like(right, 90)
+        steps.append(vo.update(t, left, right))
+    assert steps[3].source is MotionSource.EXTERNAL
+    true_step = invert(truth.world_from_body[2]) @ truth.world_from_body[3]
+    assert np.allclose(steps[3].previous_from_current, true_step, atol=1e-9)
+
+
+def test_a_long_run_of_blank_frames_is_reported_lost_and_never_raises(seq, pairs) -> None:
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left, OdometryConfig(max_predicted_frames=2))
+    t0, left, right = pairs[0]
+    vo.update(t0, left, right)
+    blank = np.zeros_like(left)
+    statuses = [vo.update(t0 + k * 133_333_333, blank, blank).status for k in range(1, 6)]
+    assert statuses == [OdometryStatus.PREDICTED] * 2 + [OdometryStatus.LOST] * 3
+    assert vo.health()["lost"] == 3
+
+
+def test_a_blank_first_frame_gives_no_motion_source(seq, pairs) -> None:
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
+    blank = np.zeros_like(pairs[0][1])
+    vo.update(pairs[0][0], blank, blank)
+    step = vo.update(pairs[1][0], blank, blank)
+    assert step.source is MotionSource.NONE
+    assert np.allclose(step.world_from_vehicle, np.eye(4))
+
+
+def test_a_dropped_frame_is_flagged_as_a_gap_and_still_measured(seq, pairs) -> None:
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
+    keep = [0, 1, 2, 3, 4, 6, 7]  # frame 5 dropped
+    steps = [vo.update(*pairs[i]) for i in keep]
+    assert [s.gap for s in steps] == [False, False, False, False, False, True, False]
+    assert steps[5].status is OdometryStatus.OK
+    assert steps[5].dt_s == pytest.approx(2 / 7.5, abs=1e-6)
+    truth = invert(seq.truth.world_from_body[0]) @ seq.truth.world_from_body[7]
+    assert np.linalg.norm(truth[:3, 3] - steps[-1].world_from_vehicle[:3, 3]) < 0.01
+
+
+def test_rgb_images_are_accepted_and_converted(seq, pairs) -> None:
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
+    t, left, right = pairs[0]
+    step = vo.update(t, np.dstack([left] * 3), np.dstack([right] * 3))
+    assert step.n_features > 100
+
+
+def test_malformed_inputs_raise_input_errors(seq, pairs) -> None:
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
+    t, left, right = pairs[0]
+    with pytest.raises(InputError, match="rectified"):
+        vo.update(t, left[:-1], right)
+    with pytest.raises(InputError, match="uint8"):
+        vo.update(t, left.astype(np.float32), right)
+    vo.update(t, left, right)
+    with pytest.raises(InputError, match="not after"):
+        vo.update(t, left, right)
+    with pytest.raises(InputError, match="no frame"):
+        StereoOdometry(seq.rectification).result()
+    with pytest.raises(InputError, match="min_inliers"):
+        OdometryConfig(min_inliers=3)
+    with pytest.raises(InputError, match="gap_factor"):
+        OdometryConfig(gap_factor=1.0)
+
+
+# ------------------------------------------------------------------------------------------ building blocks
+def test_detection_keeps_one_corner_per_bucket_and_none_on_a_blank_image() -> None:
+    rng = np.random.default_rng(0)
+    img = (rng.random((96, 128)) * 255).astype(np.uint8)
+    pts = detect_bucketed(img, 16, 4, 1e-4, 0.0)
+    assert pts.shape == (6 * 8, 2) and pts.dtype == np.float32
+    buckets = set(map(tuple, (pts // 16).astype(int).tolist()))
+    assert len(buckets) == 48
+    assert detect_bucketed(np.zeros((96, 128), np.uint8), 16, 4, 1e-4, 0.0).shape == (0, 2)
+
+
+def test_klt_finds_a_known_subpixel_shift() -> None:
+    import cv2
+
+    rng = np.random.default_rng(1)
+    base = cv2.GaussianBlur(rng.random((200, 200)).astype(np.float32) * 255, (0, 0), 2.0)
+    M = np.float32([[1, 0, 2.3], [0, 1, -1.6]])
+    moved = cv2.warpAffine(base, M, (200, 200), flags=cv2.INTER_CUBIC)
+    pts = np.array([[60.0, 60.0], [100.0, 120.0], [140.0, 90.0]], np.float32)
+    q, ok = klt(Pyramid.build(base.astype(np.uint8), 15, 2), Pyramid.build(moved.astype(np.uint8), 15, 2), pts)
+    assert ok.all()
+    assert np.allclose(q - pts, [2.3, -1.6], atol=0.1)
+
+
+def _stereo_points(n: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(2)
+    X = np.stack([rng.uniform(-2, 2, n), rng.uniform(-1, 1.5, n), rng.uniform(2, 8, n)], axis=1)
+    K = np.array([[400.0, 0, 320], [0, 400.0, 240], [0, 0, 1]])
+    return X, K
+
+
+def test_triangulation_inverts_stereo_projection() -> None:
+    X, K = _stereo_points()
+    pl, pr = project_stereo(X, K, 0.1)
+    assert np.allclose(triangulate(pl.astype(np.float32), pr.astype(np.float32), K, 0.1), X, rtol=1e-4)
+
+
+def test_ransac_and_stereo_refinement_recover_a_known_motion_despite_outliers() -> None:
+    X, K = _stereo_points()
+    T = make_transform(Rotation.from_rotvec([0.01, -0.03, 0.005]).as_matrix(), [0.02, -0.01, -0.12])
+    pl, pr = project_stereo((T[:3, :3] @ X.T).T + T[:3, 3], K, 0.1)
+    rng = np.random.default_rng(3)
+    pl += rng.normal(0, 0.05, pl.shape)
+    pr += rng.normal(0, 0.05, pr.shape)
+    pl[:30] += rng.uniform(5, 20, (30, 2))  # 15 % gross outliers
+    T0, inl = ransac_pnp(X, pl, K, None, 2.0, 200, 0.999)
+    assert T0 is not None
+    assert not inl[:30].any() and inl[30:].mean() > 0.9
+    T1 = refine_stereo(T0, X[inl], pl[inl], pr[inl], K, 0.1)
+    assert rotation_angle_deg(T1[:3, :3].T @ T[:3, :3]) < 0.01
+    assert np.linalg.norm(T1[:3, 3] - T[:3, 3]) < 1e-3
+    assert np.sqrt(np.mean(stereo_residuals(T1, X[inl], pl[inl], pr[inl], K, 0.1) ** 2)) < 0.07
+
+
+def test_ransac_reports_no_consensus_on_too_few_points() -> None:
+    X, K = _stereo_points(5)
+    T, inl = ransac_pnp(X, project_stereo(X, K, 0.1)[0], K, None, 1.0, 50, 0.99)
+    assert T is None and not inl.any()
+
+
+def test_scaling_a_motion_scales_its_angle_and_translation() -> None:
+    T = make_transform(Rotation.from_rotvec([0.0, 0.0, 0.1]).as_matrix(), [0.5, 0.1, 0.0])
+    S = scale_motion(T, 2.0)
+    assert rotation_angle_deg(S[:3, :3]) == pytest.approx(2 * np.degrees(0.1))
+    assert np.allclose(S[:3, 3], [1.0, 0.2, 0.0])
+    assert np.allclose(scale_motion(T, 1.0), T)
