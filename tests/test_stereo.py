@@ -344,3 +344,14 @@ def test_gray_pairs_work_and_give_gray_colours() -> None:
     res = StereoProcessor(rig).process(gl, gr)
     assert res.density > 0.8
     assert np.all(res.rgb[:, 0] == res.rgb[:, 2])
+
+
+def test_backend_and_triangulation_reject_mismatched_sizes() -> None:
+    from groundmap.stereo import OpenCvSgbm, disparity_to_points
+
+    img = np.zeros((20, 40), np.uint8)
+    with pytest.raises(InputError, match="do not match"):
+        OpenCvSgbm(StereoConfig()).compute(img, img, DisparitySearch.full(10, StereoConfig()))
+    rect = StereoRectification.identity((40, 20), 100.0, 0.1)
+    with pytest.raises(InputError, match=r"expects \(20, 40\)"):
+        disparity_to_points(rect, np.zeros((10, 10), np.float32))

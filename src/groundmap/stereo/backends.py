@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from groundmap.errors import ConfigError
+from groundmap.errors import ConfigError, InputError
 from groundmap.stereo.band import DisparitySearch
 from groundmap.stereo.config import SgbmMode, StereoConfig
 
@@ -149,6 +149,9 @@ class OpenCvSgbm:
                 search: DisparitySearch) -> DisparityImage:
         c = self.config
         h = left_rect.shape[0]
+        if left_rect.shape != right_rect.shape or search.lo_px.shape != (h,) or search.hi_px.shape != (h,):
+            raise InputError(f"opencv-sgbm: images {left_rect.shape} / {right_rect.shape} and a search for "
+                             f"{search.lo_px.shape[0]} rows do not match")
         out = np.full(left_rect.shape[:2], np.nan, np.float32)
         self.strips_rematched = 0
         full_lo, full_n = c.min_disparity_px, c.num_disparities

@@ -33,8 +33,7 @@ def disparity_to_points(rect: StereoRectification, disparity_px: npt.ArrayLike,
     w, h = rect.size_px
     d = np.asarray(disparity_px)
     if d.shape != (h, w):
-        raise InputError(f"disparity image is {d.shape[1] if d.ndim == 2 else d.shape}x"
-                         f"{d.shape[0] if d.ndim == 2 else ''}, the rectification is {w}x{h}")
+        raise InputError(f"disparity image has shape {d.shape}, the rectification expects ({h}, {w})")
     flat = d.reshape(-1).astype(np.float64)
     z_all = rect.depth_from_disparity(flat)
     ok = np.isfinite(z_all)
