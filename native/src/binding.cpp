@@ -92,6 +92,32 @@ py::tuple cast_rays(const groundmap::Heightfield& hf, F64 origins, F64 dirs, dou
   return py::make_tuple(t, nrm, id);
 }
 
+void set_fields(groundmap::Heightfield& hf, F32 fields,
+                py::array_t<uint8_t, py::array::c_style | py::array::forcecast> label) {
+  if (fields.ndim() != 3 || label.ndim() != 2) throw std::invalid_argument("fields (K, rows, cols), label (rows, cols)");
+  std::vector<float> f(fields.data(), fields.data() + fields.size());
+  std::vector<uint8_t> l(label.data(), label.data() + label.size());
+  hf.set_fields(std::move(f), fields.shape(0), std::move(l));
+}
+
+py::tuple render(const groundmap::Heightfield& hf, F64 origin, F64 R, F64 rays, double t_max, int n_threads,
+                 bool with_fields) {
+  if (origin.size() != 3 || R.size() != 9 || rays.ndim() != 2 || rays.shape(1) != 3)
+    throw std::invalid_argument("origin (3,), R (3, 3), rays (N, 3)");
+  const int64_t n = rays.shape(0), k = with_fields ? hf.n_fields() : 0;
+  py::array_t<double> t(n);
+  py::array_t<float> nrm({static_cast<py::ssize_t>(n), py::ssize_t{3}});
+  py::array_t<int32_t> id(n);
+  py::array_t<uint8_t> label(n);
+  py::array_t<float> fields({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(k)});
+  {
+    py::gil_scoped_release release;
+    hf.render(origin.data(), R.data(), rays.data(), n, t_max, t.mutable_data(), nrm.mutable_data(), id.mutable_data(),
+              label.mutable_data(), fields.mutable_data(), n_threads, with_fields);
+  }
+  return py::make_tuple(t, nrm, id, label, fields);
+}
+
 py::array_t<float> sample_fields(F32 fields, double x_min, double y_max, double cell, F64 xy, int n_threads) {
   if (fields.ndim() != 3) throw std::invalid_argument("fields must have shape (K, rows, cols)");
   if (xy.ndim() != 2 || xy.shape(1) != 2) throw std::invalid_argument("xy must have shape (N, 2)");
@@ -116,6 +142,9 @@ PYBIND11_MODULE(_native, m) {
       .def(py::init(&make_heightfield), py::arg("heights"), py::arg("x_min"), py::arg("y_max"), py::arg("cell"),
            py::arg("tile"))
       .def("set_obstacles", &set_obstacles, py::arg("cylinders"), py::arg("boxes"))
+      .def("set_fields", &set_fields, py::arg("fields"), py::arg("label"))
+      .def("render", &render, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),
+           py::arg("n_threads"), py::arg("with_fields") = true)
       .def("cast", &cast_rays, py::arg("origins"), py::arg("dirs"), py::arg("t_max"), py::arg("n_threads"));
   m.def("sample_fields", &sample_fields, py::arg("fields"), py::arg("x_min"), py::arg("y_max"), py::arg("cell"),
         py::arg("xy"), py::arg("n_threads"));

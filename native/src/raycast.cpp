@@ -212,8 +212,9 @@ bool Heightfield::cast_terrain(const double* o, const double* d, double t_lim, d
     const float lo = tmin_[ti * tcols_ + tj], hi = tmax_[ti * tcols_ + tj];
     const double za = o[2] + d[2] * ta, zb = o[2] + d[2] * tb;
     if (std::min(za, zb) <= hi + 1e-6 && std::max(za, zb) >= lo - 1e-6) {
-      double dt = dt_h;
-      if (std::abs(d[2]) > kEps) dt = std::min(dt, std::max(1e-5, (hi - lo) / std::abs(d[2]) / 4.0));
+      // Steps of < 1 cell horizontally resolve the bilinear surface; the segment end is always sampled, so a
+      // steep ray (tiny horizontal motion) still brackets its hit within the tile's height range.
+      const double dt = dt_h;
       double tp = ta, fp = f(ta);
       if (fp <= 0.0) {
         t_hit = ta;
@@ -224,7 +225,7 @@ bool Heightfield::cast_terrain(const double* o, const double* d, double t_lim, d
         const double fn = f(tn);
         if (fn <= 0.0) {
           double a = tp, b = tn, fa2 = fp, fb2 = fn;
-          for (int it = 0; it < 10; ++it) {
+          for (int it = 0; it < 5; ++it) {
             const double m = 0.5 * (a + b), fm = f(m);
             if (fm > 0.0) {
               a = m;
@@ -285,8 +286,14 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
       id = 0;
       const double x = orr[0] + th * dr[0], y = orr[1] + th * dr[1];
       const double gx = (x - x_min_) / cell_ - 0.5, gy = (y_max_ - y) / cell_ - 0.5;
-      const double dhdx = (h_grid(gx + 0.5, gy) - h_grid(gx - 0.5, gy)) / cell_;
-      const double dhdy = -(h_grid(gx, gy + 0.5) - h_grid(gx, gy - 0.5)) / cell_;
+      // Analytic gradient of the bilinear patch holding the hit.
+      const int64_t j = std::clamp<int64_t>(static_cast<int64_t>(std::floor(gx)), 0, cols_ - 2);
+      const int64_t i = std::clamp<int64_t>(static_cast<int64_t>(std::floor(gy)), 0, rows_ - 2);
+      const double fx = std::clamp(gx - static_cast<double>(j), 0.0, 1.0), fy = std::clamp(gy - static_cast<double>(i), 0.0, 1.0);
+      const float* p = &h_[i * cols_ + j];
+      const double dgx = (1 - fy) * (p[1] - p[0]) + fy * (p[cols_ + 1] - p[cols_]);
+      const double dgy = (1 - fx) * (p[cols_] - p[0]) + fx * (p[cols_ + 1] - p[1]);
+      const double dhdx = dgx / cell_, dhdy = -dgy / cell_;
       nrm[0] = -dhdx;
       nrm[1] = -dhdy;
       nrm[2] = 1.0;
@@ -307,6 +314,69 @@ void Heightfield::cast(const double* o, const double* d, int64_t n, double t_max
                        int32_t* id_out, int n_threads) const {
   parallel_for(n, n_threads,
                [&](int64_t b, int64_t e) { cast_range(o, d, b, e, t_max, t_out, n_out, id_out); });
+}
+
+void Heightfield::set_fields(std::vector<float> fields, int64_t k, std::vector<uint8_t> label) {
+  if (static_cast<int64_t>(fields.size()) != k * rows_ * cols_) throw std::invalid_argument("fields size mismatch");
+  if (static_cast<int64_t>(label.size()) != rows_ * cols_) throw std::invalid_argument("label size mismatch");
+  fields_ = std::move(fields);
+  label_ = std::move(label);
+  k_ = k;
+}
+
+void Heightfield::sample_at(double x, double y, float* out) const {
+  const double gx = std::clamp((x - x_min_) / cell_ - 0.5, 0.0, static_cast<double>(cols_ - 1));
+  const double gy = std::clamp((y_max_ - y) / cell_ - 0.5, 0.0, static_cast<double>(rows_ - 1));
+  const int64_t j = std::clamp<int64_t>(static_cast<int64_t>(gx), 0, cols_ - 2);
+  const int64_t i = std::clamp<int64_t>(static_cast<int64_t>(gy), 0, rows_ - 2);
+  const double fx = gx - static_cast<double>(j), fy = gy - static_cast<double>(i);
+  for (int64_t c = 0; c < k_; ++c) {
+    const float* p = &fields_[c * rows_ * cols_ + i * cols_ + j];
+    out[c] = static_cast<float>((1 - fy) * ((1 - fx) * p[0] + fx * p[1]) + fy * ((1 - fx) * p[cols_] + fx * p[cols_ + 1]));
+  }
+}
+
+void Heightfield::render(const double* origin, const double* R, const double* rays, int64_t n, double t_max,
+                         double* t_out, float* n_out, int32_t* id_out, uint8_t* label_out, float* fields_out,
+                         int n_threads, bool with_fields) const {
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  parallel_for(n, n_threads, [&](int64_t b, int64_t e) {
+    constexpr int64_t kBlock = 256;
+    double o[3 * kBlock], d[3 * kBlock];
+    for (int64_t s = b; s < e; s += kBlock) {
+      const int64_t m = std::min(kBlock, e - s);
+      for (int64_t r = 0; r < m; ++r) {
+        const double* ray = rays + 3 * (s + r);
+        for (int i = 0; i < 3; ++i) {
+          o[3 * r + i] = origin[i];
+          d[3 * r + i] = R[3 * i] * ray[0] + R[3 * i + 1] * ray[1] + R[3 * i + 2] * ray[2];
+        }
+      }
+      cast_range(o - 3 * s, d - 3 * s, s, s + m, t_max, t_out, n_out, id_out);
+      for (int64_t r = s; r < s + m; ++r) {
+        const int64_t kk = with_fields ? k_ : 0;
+        float* f = fields_out + r * kk;
+        const int32_t id = id_out[r];
+        if (id < 0 || kk == 0) {
+          for (int64_t c = 0; c < kk; ++c) f[c] = nan;
+          label_out[r] = 0;
+          continue;
+        }
+        const double* dr = d + 3 * (r - s);
+        const double x = origin[0] + t_out[r] * dr[0], y = origin[1] + t_out[r] * dr[1],
+                     z = origin[2] + t_out[r] * dr[2];
+        if (id == 0) {
+          sample_at(x, y, f);
+          const int64_t col = std::clamp<int64_t>(static_cast<int64_t>(std::floor((x - x_min_) / cell_)), 0, cols_ - 1);
+          const int64_t row = std::clamp<int64_t>(static_cast<int64_t>(std::floor((y_max_ - y) / cell_)), 0, rows_ - 1);
+          label_out[r] = label_[row * cols_ + col];
+        } else {
+          sample_at(x + 0.71 * z, y + 1.31 * z, f);
+          label_out[r] = 0;
+        }
+      }
+    }
+  });
 }
 
 void sample_fields(const float* fields, int64_t k, int64_t rows, int64_t cols, double x_min, double y_max,

@@ -27,6 +27,15 @@ class Heightfield {
   void cast(const double* o, const double* d, int64_t n, double t_max, double* t_out, float* n_out, int32_t* id_out,
             int n_threads) const;
   double height(double x, double y) const;
+  // Attach k float32 fields (k, rows, cols) and a uint8 label grid (rows, cols) on the heightfield's grid.
+  void set_fields(std::vector<float> fields, int64_t k, std::vector<uint8_t> label);
+  // Cast n camera rays d = R ray (R row-major world_from_cam rotation) from one origin, and look up what they hit:
+  // t, normal, id as in cast(); label (terrain label, 0 for obstacles and misses); fields (n, k) sampled at the hit
+  // (for obstacles at (x + 0.71 z, y + 1.31 z) clamped to the grid: a texture lookup). Misses get NaN fields.
+  void render(const double* origin, const double* R, const double* rays, int64_t n, double t_max, double* t_out,
+              float* n_out, int32_t* id_out, uint8_t* label_out, float* fields_out, int n_threads,
+              bool with_fields = true) const;
+  int64_t n_fields() const { return k_; }
 
  private:
   void cast_range(const double* o, const double* d, int64_t begin, int64_t end, double t_max, double* t_out,
@@ -39,6 +48,10 @@ class Heightfield {
   int64_t tile_, trows_, tcols_;
   std::vector<float> tmin_, tmax_;
   float zmin_, zmax_;
+  void sample_at(double x, double y, float* out) const;
+  std::vector<float> fields_;
+  std::vector<uint8_t> label_;
+  int64_t k_ = 0;
   std::vector<Cylinder> cyl_;
   std::vector<Box> box_;
 };

@@ -78,11 +78,38 @@ class RaycastScene:
         if not cell_m > 0:
             raise InputError(f"RaycastScene: cell_m must be > 0, got {cell_m}")
         self.heights_m = h
+        self.n_fields = 0
         self.x_min_m, self.y_max_m, self.cell_m = float(x_min_m), float(y_max_m), float(cell_m)
         self._hf = _native.Heightfield(h, self.x_min_m, self.y_max_m, self.cell_m, int(tile))
         cyl = np.zeros((0, 8)) if cylinders is None else np.asarray(cylinders, dtype=np.float64).reshape(-1, 8)
         box = np.zeros((0, 16)) if boxes is None else np.asarray(boxes, dtype=np.float64).reshape(-1, 16)
         self._hf.set_obstacles(cyl, box)
+
+    def set_fields(self, fields: npt.ArrayLike, label: npt.ArrayLike) -> None:
+        """Attach (K, rows, cols) float32 surface fields and a (rows, cols) uint8 label grid (same grid)."""
+        f = np.ascontiguousarray(fields, dtype=np.float32)
+        lab = np.ascontiguousarray(label, dtype=np.uint8)
+        if f.ndim != 3 or f.shape[1:] != self.heights_m.shape or lab.shape != self.heights_m.shape:
+            raise InputError(f"RaycastScene.set_fields: fields {f.shape} / label {lab.shape} do not match the "
+                             f"heights {self.heights_m.shape}")
+        self._hf.set_fields(f, lab)
+        self.n_fields = f.shape[0]
+
+    def render(self, world_from_cam: npt.ArrayLike, rays_cam: npt.ArrayLike, t_max: float = 50.0,
+               n_threads: int = 2, with_fields: bool = True) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32], npt.NDArray[np.int32],
+                                            npt.NDArray[np.uint8], npt.NDArray[np.float32]]:
+        """Cast camera rays (N, 3) (camera frame) from the pose ``world_from_cam`` (4, 4) and look up the surface.
+
+        Returns t (N,) (ray parameter: depth along the camera z when rays have z = 1; NaN = miss), normals
+        (N, 3) float32 (world), ids (N,) int32, terrain labels (N,) uint8 (0 for obstacles and misses) and the
+        attached fields (N, K) float32 at the hit (obstacles: a texture lookup at (x + 0.71 z, y + 1.31 z));
+        ``with_fields=False`` skips the lookup (labels 0, fields (N, 0)).
+        """
+        T = np.asarray(world_from_cam, dtype=np.float64)
+        r = np.ascontiguousarray(rays_cam, dtype=np.float64).reshape(-1, 3)
+        out = self._hf.render(np.ascontiguousarray(T[:3, 3]), np.ascontiguousarray(T[:3, :3]), r, float(t_max),
+                              int(n_threads), bool(with_fields))
+        return out[0], out[1], out[2], out[3], out[4]
 
     def cast(self, origins: npt.ArrayLike, dirs: npt.ArrayLike, t_max: float = 50.0, n_threads: int = 2
              ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32], npt.NDArray[np.int32]]:

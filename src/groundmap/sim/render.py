@@ -18,7 +18,7 @@ from groundmap.rig import CameraModel, CameraModelName, Rig
 from groundmap.sim.rigs import Profile
 from groundmap.sim.scenario import Material
 from groundmap.sim.spectra import SpectralLibrary, library
-from groundmap.sim.terrain import Terrain, abundances
+from groundmap.sim.terrain import RECIPES, Terrain, abundances
 from groundmap.stereo.rectify import StereoRectification
 
 SUN_DIRECTION = np.array([-0.35, 0.45, 0.82]) / np.linalg.norm([-0.35, 0.45, 0.82])
@@ -83,6 +83,11 @@ class Renderer:
         self.E_rgb = self.lib.rgb_matrix()
         self.E_bands = self.lib.band_matrix(self.rig.visnir.wavelengths_nm, self.profile.visnir_fwhm_nm)
         self.obstacles = self.terrain.obstacle_by_id()
+        recipes = RECIPES.astype(np.float64)
+        self.table_rgb = (recipes @ self.E_rgb).astype(np.float32)  # (materials, 3 coefficients, 3 channels)
+        self.table_bands = (recipes @ self.E_bands).astype(np.float32)
+        self.gamma_lut = (np.linspace(0.0, 1.0, 4096) ** (1 / 2.2) * 255.0).astype(np.float32)
+        self.sun32 = SUN_DIRECTION.astype(np.float32)
 
     # ------------------------------------------------------------------ geometry
     def cast(self, world_from_cam: FloatArray, rays_cam: FloatArray) -> tuple[FloatArray, FloatArray,
@@ -125,15 +130,45 @@ class Renderer:
         return Surface(label, ab, albedo, temp, shade, np.where(hit, t, np.nan), points)
 
     # ------------------------------------------------------------------ sensors
+    def _camera_hits(self, world_from_cam: FloatArray, rays: FloatArray
+                     ) -> tuple[FloatArray, npt.NDArray[np.float32], npt.NDArray[np.int32], npt.NDArray[np.uint8],
+                                npt.NDArray[np.float32]]:
+        """Native cast + surface lookup; obstacle labels/fields filled in (mix 0.5, albedo from the texture)."""
+        t, nrm, ids, label, f = self.terrain.scene.render(world_from_cam, rays, MAX_RANGE_M, self.n_threads)
+        for oid, ob in self.obstacles.items():
+            m = ids == oid
+            if np.any(m):
+                label[m] = ob.material
+                tex = f[m, 3]
+                f[m, 1] = 0.5
+                f[m, 2] = 0.5
+                f[m, 3] = np.clip(0.75 + 0.5 * (tex - 0.75), 0.4, 1.6)
+                z = (world_from_cam[2, 3] + t[m] * (rays[m] @ world_from_cam[2, :3])).astype(np.float32)
+                f[m, 4] = ob.temperature_degc + 0.6 * (tex - 1.0) + 0.2 * z
+        return t, nrm, ids, label, f
+
+    def _linear_colour(self, table: npt.NDArray[np.float32], label: npt.NDArray[np.uint8],
+                       f: npt.NDArray[np.float32], nrm: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """(N, C) colour/spectrum: the material's linear mix of endmembers times albedo and Lambertian shading."""
+        C = table.shape[2]
+        T = np.take(table.reshape(table.shape[0], -1), label, axis=0)  # (N, 3 * C)
+        m1 = np.clip(np.nan_to_num(f[:, 1]), 0, 1)[:, None]
+        m2 = np.clip(np.nan_to_num(f[:, 2]), 0, 1)[:, None]
+        col = T[:, :C] + m1 * T[:, C:2 * C] + m2 * T[:, 2 * C:]
+        shade = np.float32(AMBIENT) + np.float32(1 - AMBIENT) * np.maximum(nrm @ self.sun32, np.float32(0.0))
+        col *= (np.nan_to_num(f[:, 3]) * shade)[:, None]
+        return col
+
     def render_rgb(self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel,
                    rng: np.random.Generator) -> npt.NDArray[np.uint8]:
         """RGB uint8 (H, W, 3) image of a camera at ``world_from_cam`` (rays from :func:`pixel_rays`)."""
-        s = self.surface(*self.cast(world_from_cam, rays))
-        lin = (s.abund @ self.E_rgb) * (s.albedo * s.shade * EXPOSURE)[:, None]
-        lin[s.label == 0] = SKY_RGB
-        img = np.clip(lin, 0.0, 1.0) ** (1 / 2.2) * 255.0
-        img += rng.normal(0.0, self.profile.rgb_noise_dn, img.shape)
-        out = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+        t, nrm, ids, label, f = self._camera_hits(world_from_cam, rays)
+        lin = self._linear_colour(self.table_rgb, label, f, nrm) * np.float32(EXPOSURE)
+        lin[ids < 0] = SKY_RGB
+        idx = np.clip(lin * 4095.0, 0, 4095).astype(np.int32)
+        img = self.gamma_lut[idx]
+        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(self.profile.rgb_noise_dn)
+        out = np.clip(img + 0.5, 0, 255).astype(np.uint8)
         return out.reshape(camera.height_px, camera.width_px, 3)
 
     def render_stereo(self, world_from_left: FloatArray, rng: np.random.Generator
@@ -145,7 +180,8 @@ class Renderer:
 
     def render_disparity(self, world_from_left: FloatArray) -> npt.NDArray[np.float32]:
         """(H, W) float32 truth disparity in rectified left geometry (d = f B / z_rect), NaN where no surface."""
-        t, _, _, _ = self.cast(world_from_left, self.rays_rect)  # rays have z_rect = 1, so t = z_rect
+        t = self.terrain.scene.render(world_from_left, self.rays_rect, MAX_RANGE_M, self.n_threads, False)[0]
+        # rays have z_rect = 1, so t = z_rect
         w, h = self.rect.size_px
         return self.rect.disparity_from_depth(t).reshape(h, w)
 
@@ -153,8 +189,9 @@ class Renderer:
         """uint16 (120, 160) radiometric counts of the thermal camera (rig radiometric model)."""
         assert self.rig.thermal is not None
         cam = self.rig.thermal.camera
-        s = self.surface(*self.cast(world_from_left @ self.left_from_thermal, self.rays_thermal))
-        img = s.temperature_degc.reshape(cam.height_px, cam.width_px).astype(np.float32)
+        t, _, ids, _, f = self._camera_hits(world_from_left @ self.left_from_thermal, self.rays_thermal)
+        temp = np.where(ids >= 0, np.nan_to_num(f[:, 4], nan=SKY_DEGC), SKY_DEGC)
+        img = temp.reshape(cam.height_px, cam.width_px).astype(np.float32)
         img = cv2.GaussianBlur(img, (0, 0), 0.6)
         img = img + rng.normal(0.0, self.profile.thermal_netd_k, img.shape).astype(np.float32)
         return self.rig.thermal.radiometric.degc_to_counts(img)

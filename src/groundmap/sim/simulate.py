@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +14,7 @@ from groundmap.errors import InputError
 from groundmap.geometry import FloatArray
 from groundmap.io.atomic import atomic_write_text
 from groundmap.io.folder import FolderWriter
+from groundmap.rig import Rig
 from groundmap.sim import truth as truthmod
 from groundmap.sim.render import Renderer, pixel_rays
 from groundmap.sim.rigs import (
@@ -63,26 +65,10 @@ def terrain_bounds(scenario: Scenario, duration_s: float, left_ray_fn: Callable[
     return x0, y0, x1, y1
 
 
-def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: float | None = None,
-             profile: str = "demo", seed: int = 0, *, overwrite: bool = False, n_threads: int = 2,
-             progress: ProgressFn | None = None) -> Path:
-    """Simulate a run and write it as a recording folder with ``truth/`` (layout: docs/simulator.md).
-
-    Returns the recording path. Raises InputError for unknown scenario/profile or a non-positive duration.
-    """
-    scen = get_scenario(scenario)
-    prof = get_profile(profile)
-    dur = float(scen.default_duration_s if duration_s is None else duration_s)
-    if not (dur > 0 and np.isfinite(dur)):
-        raise InputError(f"duration_s must be a positive number of seconds, got {duration_s}")
-    rig = make_rig(prof)
-    assert rig.stereo is not None and rig.imu is not None
-    ss = np.random.SeedSequence([int(seed), 0x51A])
-    rngs = {k: np.random.default_rng(s) for k, s in zip(("stereo", "thermal", "visnir", "imu", "stamps"),
-                                                         ss.spawn(5), strict=True)}
-    report = progress or (lambda stage, i, n: None)
-
-    report("terrain", 0, 1)
+def build_world(scen: Scenario, dur: float, cell_m: float, seed: int, rig: Rig) -> tuple[Terrain, Motion]:
+    """The terrain (covering everything the left camera can see during the run) and the vehicle's motion."""
+    if rig.stereo is None or rig.imu is None:
+        raise InputError("simulated rig needs a stereo pair and an IMU")
     rays = pixel_rays(rig.stereo.left)
     h, w = rig.stereo.left.height_px, rig.stereo.left.width_px
     border = np.concatenate([np.arange(0, w * h, w), np.arange(w - 1, w * h, w), np.arange(0, w, 8),
@@ -99,23 +85,58 @@ def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: floa
         return np.stack([c * ground_v[None, :, 0] - s * ground_v[None, :, 1],
                          s * ground_v[None, :, 0] + c * ground_v[None, :, 1]], axis=-1)
 
-    terrain = build_terrain(scen, terrain_bounds(scen, dur, offsets), seed, prof.terrain_cell_m)
-    report("terrain", 1, 1)
+    terrain = build_terrain(scen, terrain_bounds(scen, dur, offsets), seed, cell_m)
     motion = simulate_motion(terrain, dur, rig.imu.vehicle_from_imu)
+    return terrain, motion
+
+
+def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: float | None = None,
+             profile: str = "demo", seed: int = 0, *, overwrite: bool = False, n_threads: int = 2,
+             progress: ProgressFn | None = None) -> Path:
+    """Simulate a run and write it as a recording folder with ``truth/`` (layout: docs/simulator.md).
+
+    Returns the recording path. Raises InputError for unknown scenario/profile or a non-positive duration.
+    """
+    scen = get_scenario(scenario)
+    prof = get_profile(profile)
+    dur = float(scen.default_duration_s if duration_s is None else duration_s)
+    if not (dur > 0 and np.isfinite(dur)):
+        raise InputError(f"duration_s must be a positive number of seconds, got {duration_s}")
+    rig = make_rig(prof)
+    ss = np.random.SeedSequence([int(seed), 0x51A])
+    rngs = {k: np.random.default_rng(s) for k, s in zip(("stereo", "thermal", "visnir", "imu", "stamps"),
+                                                         ss.spawn(5), strict=True)}
+    report = progress or (lambda stage, i, n: None)
+
+    report("terrain", 0, 1)
+    terrain, motion = build_world(scen, dur, prof.terrain_cell_m, seed, rig)
+    report("terrain", 1, 1)
     renderer = Renderer(terrain, rig, prof, n_threads=n_threads)
 
     writer = FolderWriter(out, rig, nominal_rates_hz=STREAM_RATES_HZ, overwrite=overwrite)
+    # One background thread encodes and writes (PNG encoding releases the GIL): files and index rows stay in
+    # submission order, and rendering of the next frame overlaps with writing of the last.
+    pool = ThreadPoolExecutor(max_workers=1)
     try:
-        _write_streams(writer, renderer, motion, dur, rngs, report)
+        _write_streams(writer, renderer, motion, dur, rngs, report, pool)
+        pool.shutdown(wait=True)
         _write_truth(writer, terrain, motion, dur, rig, scen, prof.name, seed, renderer, rngs, report)
     except BaseException:
+        pool.shutdown(wait=True, cancel_futures=True)
         writer.abort()
         raise
     return writer.close()
 
 
 def _write_streams(writer: FolderWriter, renderer: Renderer, motion: Motion, dur: float,
-                   rngs: dict[str, np.random.Generator], report: ProgressFn) -> None:
+                   rngs: dict[str, np.random.Generator], report: ProgressFn, pool: ThreadPoolExecutor) -> None:
+    pending: list[Future[None]] = []
+
+    def submit(fn: Callable[..., None], *args: Any) -> None:
+        pending.append(pool.submit(fn, *args))
+        while len(pending) > 4:  # bounded queue; re-raises a writer error here
+            pending.pop(0).result()
+
     rig = renderer.rig
     prof = renderer.profile
     v_from_left = rig.vehicle_from_left
@@ -135,16 +156,16 @@ def _write_streams(writer: FolderWriter, renderer: Renderer, motion: Motion, dur
     poses = motion.interpolate(t_st) @ v_from_left
     for k in range(t_st.size):
         left, right = renderer.render_stereo(poses[k], rngs["stereo"])
-        writer.add_stereo(int(st_stamps[k]), left, right)
+        submit(writer.add_stereo, int(st_stamps[k]), left, right)
         if k % prof.disparity_every == 0:
-            truthmod.save_npy(disp_dir / f"{int(st_stamps[k])}.npy", renderer.render_disparity(poses[k]))
+            submit(truthmod.save_npy, disp_dir / f"{int(st_stamps[k])}.npy", renderer.render_disparity(poses[k]))
             disp_rows.append(f"{int(st_stamps[k])},{T0_NS + round(t_st[k] * 1e9)}")
         done += 1
         report("render", done, total)
     atomic_write_text(disp_dir / "index.csv", "\n".join(disp_rows) + "\n")
     poses = motion.interpolate(t_th) @ v_from_left
     for k in range(t_th.size):
-        writer.add_thermal(int(th_stamps[k]), renderer.render_thermal(poses[k], rngs["thermal"]))
+        submit(writer.add_thermal, int(th_stamps[k]), renderer.render_thermal(poses[k], rngs["thermal"]))
         if k % 4 == 3:
             done += 1
             report("render", done, total)
@@ -154,10 +175,12 @@ def _write_streams(writer: FolderWriter, renderer: Renderer, motion: Motion, dur
         sl = slice(b, min(b + 128, t_vn.size))
         lines = renderer.render_visnir(motion.interpolate(t_vn[sl]) @ v_from_left, rngs["visnir"])
         for i, line in enumerate(lines):
-            writer.add_visnir(int(vn_stamps[b + i]), line, wl)
+            submit(writer.add_visnir, int(vn_stamps[b + i]), line, wl)
         done += 1
         report("render", done, total)
     gyro, accel, quat = imu_measurements(motion, t_imu, rngs["imu"], prof.accel_noise_mps2, prof.gyro_noise_radps)
+    for fut in pending:
+        fut.result()
     for k in range(t_imu.size):
         writer.add_imu(int(imu_stamps[k]), gyro[k], accel[k], quat[k])
     report("render", total, total)

@@ -73,9 +73,9 @@ def _recipes() -> npt.NDArray[np.float64]:
     put(Material.GRASS, "green_grass", 1.0, -0.25, -0.10)
     put(Material.GRASS, "dry_grass", 0.0, 0.25)
     put(Material.GRASS, "soil", 0.0, 0.0, 0.10)
-    # stone setts: dark grey to light grey per block (mix1); sand in the joints (mix2 = 1 in a joint)
-    put(Material.PAVED, "paving_dark", 1.0, -0.8, -1.0)
-    put(Material.PAVED, "paving_light", 0.0, 0.8)
+    # stone setts: dark grey to light grey per block (mix1 = 0.8 tone (1 - joint)); sand in the joints (mix2)
+    put(Material.PAVED, "paving_dark", 1.0, -1.0, -1.0)
+    put(Material.PAVED, "paving_light", 0.0, 1.0)
     put(Material.PAVED, "joint_sand", 0.0, 0.0, 1.0)
     # ploughed: moist silty loam, dry lighter clods (mix1), a little crop residue (mix2)
     put(Material.PLOUGHED, "soil", 1.0, -0.45, -0.10)
@@ -190,7 +190,7 @@ def build_terrain(scenario: Scenario, bounds_m: tuple[float, float, float, float
         tilt_y = (_hash01(ix, iy, seed + 3) - 0.5) * 0.012
         h_paved = 0.004 + off + tilt_x * lx + tilt_y * ly + 0.0004 * fine - 0.006 * j ** 1.5
         height = np.where(m, height * 0.3 + h_paved, height)
-        mix1 = np.where(m, tone, mix1)
+        mix1 = np.where(m, 0.8 * tone * (1.0 - j), mix1)
         mix2 = np.where(m, j, mix2)
         albedo = np.where(m, 1.0 + 0.16 * fine + 0.12 * (_hash01(ix, iy, seed + 4) - 0.5) - 0.25 * j, albedo)
         temp = np.where(m, 30.5 + temp + 1.2 * (1.0 - tone) - 2.0 * j, temp)
@@ -222,6 +222,7 @@ def build_terrain(scenario: Scenario, bounds_m: tuple[float, float, float, float
     fields = np.stack([height, mix1, mix2, albedo, temp]).astype(np.float32)
     cyl, box = _obstacle_arrays(scenario.obstacles)
     scene = RaycastScene(fields[0], geometry.x_min_m, geometry.y_max_m, cell_m, cylinders=cyl, boxes=box)
+    scene.set_fields(fields, label)
     return Terrain(scenario, geometry, fields, label.astype(np.uint8), scenario.obstacles, scene)
 
 
