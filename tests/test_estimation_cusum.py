@@ -122,7 +122,7 @@ def test_absent_sensors_leave_their_group_silent() -> None:
 def test_clipped_errors_need_a_sustained_change_to_alarm() -> None:
     x = np.concatenate([np.tile([1.0, -1.0], 10), [50.0, 0.0, 50.0, 50.0, 50.0, 50.0]])
     raw, clipped = Cusum(1, reference=20), Cusum(1, reference=20, clip=3.0)
-    assert [i for i, v in enumerate(x) if raw.update(v)[0]][0] == 20
+    assert next(i for i, v in enumerate(x) if raw.update(v)[0]) == 20
     assert [i for i, v in enumerate(x) if clipped.update(v)[0]] == [23]  # 2.5, then 2.0, 4.5, 7.0 > 5
 
 

@@ -162,7 +162,7 @@ def test_imu_complete_emission_comes_at_the_next_patch_start_not_after_the_footp
     for rule, out in ((EmitRule.FOOTPRINT_LEFT, patches_left), (EmitRule.IMU_COMPLETE, patches_imu)):
         b = PatchBuilder(PatchConfig(emit=rule))
         for k in range(21):
-            out += b.add_frame(int(t[k]), _pose(float(x[k])))
+            out.extend(b.add_frame(int(t[k]), _pose(float(x[k]))))
     assert [p.emitted_ns for p in patches_imu] == [p.end_ns for p in patches_imu]
     assert all(a.emitted_ns > b.emitted_ns for a, b in zip(patches_left, patches_imu, strict=False))
 

@@ -63,7 +63,7 @@ class PatchConfig:
     min_points: int = DEFAULT_MIN_POINTS
     min_imu_samples: int = DEFAULT_MIN_IMU_SAMPLES
     min_speed_mps: float = 0.0  # IMU samples taken slower than this are not used (0: all are used)
-    corridor_ahead_m: float = 15.0  # buffered points further ahead than this (vehicle frame x) are dropped
+    corridor_ahead_m: float = 6.0  # points further ahead than this (vehicle x) are not buffered: seen again nearer
     emit: EmitRule = EmitRule.FOOTPRINT_LEFT
 
     def __post_init__(self) -> None:
@@ -133,6 +133,22 @@ def in_footprint(points_world: npt.ArrayLike, world_from_vehicle: npt.ArrayLike,
     return (np.abs(q[:, 0] - config.footprint_offset_x_m) <= hl) & (np.abs(q[:, 1]) <= hw)
 
 
+@dataclass(frozen=True, eq=False)
+class _Chunk:
+    """The corridor points one frame contributed (world xyz, RGB, temperature, NDVI; NaN where absent)."""
+
+    pts: FloatArray
+    rgb: FloatArray
+    temp: FloatArray
+    ndvi: FloatArray
+    lo_xy: FloatArray
+    hi_xy: FloatArray
+
+    def corners(self) -> FloatArray:
+        (x0, y0), (x1, y1) = self.lo_xy, self.hi_xy
+        return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+
+
 @dataclass
 class _Pending:
     id: int
@@ -157,10 +173,7 @@ class PatchBuilder:
         self._frame_t: list[int] = []
         self._frame_T: list[FloatArray] = []
         # corridor buffer of points: world xyz and attributes (NaN-filled where absent)
-        self._pts = np.zeros((0, 3))
-        self._rgb = np.zeros((0, 3))
-        self._temp = np.zeros(0)
-        self._ndvi = np.zeros(0)
+        self._chunks: list[_Chunk] = []  # one per frame: its corridor points, attributes and xy box
         self._has = {"rgb": False, "temperature": False, "ndvi": False, "imu": False, "points": False}
         self._imu_t = np.zeros(0, dtype=np.int64)
         self._imu_a = np.zeros(0)
@@ -256,16 +269,17 @@ class PatchBuilder:
         c = attr(rgb, (n, 3), "rgb", "rgb")
         th = attr(temperature_degc, (n,), "temperature_degc", "temperature")
         nd = attr(ndvi, (n,), "ndvi", "ndvi")
-        # keep only the corridor the vehicle body will sweep: |y| within the footprint, ahead within reach
+        # keep only the corridor the vehicle body will sweep: |y| within the footprint plus half its length (the
+        # margin a turn can swing the footprint over), from the footprint's rear to corridor_ahead_m ahead
         q = (p - T[:3, 3]) @ T[:3, :3]
         hw, hl = self.config.footprint_width_m / 2, self.config.footprint_length_m / 2
         keep = (np.abs(q[:, 1]) <= hw + 0.5 * self.config.footprint_length_m) & \
             (q[:, 0] >= self.config.footprint_offset_x_m - hl) & (q[:, 0] <= self.config.corridor_ahead_m) & \
             np.all(np.isfinite(p), axis=1)
-        self._pts = np.concatenate([self._pts, p[keep]])
-        self._rgb = np.concatenate([self._rgb, c[keep]])
-        self._temp = np.concatenate([self._temp, th[keep]])
-        self._ndvi = np.concatenate([self._ndvi, nd[keep]])
+        if np.any(keep):
+            pk = p[keep]
+            self._chunks.append(_Chunk(pk, c[keep], th[keep], nd[keep], pk[:, :2].min(axis=0),
+                                       pk[:, :2].max(axis=0)))
 
     def _prune(self) -> None:
         """Drop buffered points and IMU samples no pending patch can use any more."""
@@ -281,41 +295,53 @@ class PatchBuilder:
         if k > 1:
             del self._frame_t[: k - 1]
             del self._frame_T[: k - 1]
-        if self._pts.shape[0]:
+        if self._chunks:
+            # a frame's points go once its whole xy box is behind the oldest pending patch (cheap: 4 corners)
             T0 = oldest.poses[0]
-            q = (self._pts - T0[:3, 3]) @ T0[:3, :3]
-            behind = q[:, 0] < self.config.footprint_offset_x_m - self.config.footprint_length_m
-            if np.any(behind):
-                keep = ~behind
-                self._pts, self._rgb = self._pts[keep], self._rgb[keep]
-                self._temp, self._ndvi = self._temp[keep], self._ndvi[keep]
+            limit = self.config.footprint_offset_x_m - self.config.footprint_length_m
+            self._chunks = [ch for ch in self._chunks if float(np.max(
+                (ch.corners() - T0[:2, 3]) @ T0[:2, 0])) >= limit]
 
     def _emit(self, p: _Pending, emitted_ns: int) -> Patch:
         cfg = self.config
         assert p.end_ns is not None  # a waiting patch always has its end stamp
         poses = np.stack(p.poses)
-        # points under any of the patch's footprints
-        inside = np.zeros(self._pts.shape[0], dtype=bool)
-        for T in p.poses:
-            inside |= in_footprint(self._pts, T, cfg)
+        # points under any of the patch's footprints (an axis-aligned box around them first: cheap)
+        corners = np.concatenate([_rect_world(T, self._corners) for T in p.poses])
+        lo_xy, hi_xy = corners.min(axis=0), corners.max(axis=0)
+        sel_c, sel_t, sel_n = [], [], []
+        for ch in self._chunks:
+            if np.any(ch.hi_xy < lo_xy) or np.any(ch.lo_xy > hi_xy):
+                continue
+            box = np.all((ch.pts[:, :2] >= lo_xy) & (ch.pts[:, :2] <= hi_xy), axis=1)
+            cand = ch.pts[box]
+            inside = np.zeros(cand.shape[0], dtype=bool)
+            for T in p.poses:
+                inside |= in_footprint(cand, T, cfg)
+            idx = np.flatnonzero(box)[inside]
+            sel_c.append(ch.rgb[idx])
+            sel_t.append(ch.temp[idx])
+            sel_n.append(ch.ndvi[idx])
+        pts_rgb = np.concatenate(sel_c) if sel_c else np.zeros((0, 3))
+        pts_t = np.concatenate(sel_t) if sel_t else np.zeros(0)
+        pts_n = np.concatenate(sel_n) if sel_n else np.zeros(0)
         # IMU samples over the patch: [start, end), optionally only while moving
         lo, hi = np.searchsorted(self._imu_t, [p.t_ns[0], p.end_ns], side="left")
         t_imu, a_imu = self._imu_t[lo:hi], self._imu_a[lo:hi]
         if cfg.min_speed_mps > 0 and t_imu.size:
             t_imu, a_imu = self._moving(t_imu, a_imu)
-        n_pts = int(np.count_nonzero(inside))
+        n_pts = int(pts_t.size)
         feats = patch_features(
-            self._rgb[inside] if self._has["rgb"] else None,
-            self._temp[inside] if self._has["temperature"] else None,
-            self._ndvi[inside] if self._has["ndvi"] else None,
+            pts_rgb if self._has["rgb"] else None,
+            pts_t if self._has["temperature"] else None,
+            pts_n if self._has["ndvi"] else None,
             a_imu if self._has["imu"] else None,
             min_points=cfg.min_points, min_imu_samples=cfg.min_imu_samples)
         if not self._has["points"]:
             # a pose-only run has no visual sensor at all: say so rather than "no colour data" thrice
             visual = dict.fromkeys(("colour", "thermal", "ndvi"), "no stereo points")
             feats = FeatureVector(feats.values, {**feats.reasons, **visual})
-        corners = np.concatenate([_rect_world(T, self._corners) for T in p.poses])
-        centre_xy = 0.5 * (corners.min(axis=0) + corners.max(axis=0))
+        centre_xy = 0.5 * (lo_xy + hi_xy)
         centre = np.array([centre_xy[0], centre_xy[1], float(np.mean(poses[:, 2, 3]))])
         return Patch(p.id, int(p.t_ns[0]), int(p.end_ns), int(emitted_ns), centre, len(p.poses), n_pts,
                      int(t_imu.size), feats, poses, self._speed(p.t_ns[0], p.end_ns))
