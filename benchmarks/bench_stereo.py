@@ -3,8 +3,12 @@
 Input is the seeded synthetic ground scene of ``groundmap.stereo.synthetic`` (textured ground, a pole, a post
 and a wall; exact truth), at demo (640x480) and paper (1600x1200) resolution. For each matcher variant it
 prints the matching time, throughput, and bad-2 / density on ground and obstacle pixels separately, so the
-banded search is measured against the full search on the same frames. The point steps (triangulation, voxel
-grid native vs numpy, statistical filter after vs without the voxel grid) are timed on the full-search cloud.
+banded search is measured against the full search on the same frames. "searched" is the share of (pixel,
+disparity) candidates the search asks for relative to the full range; Mpix*disp/s divides those candidates by the
+wall time; "cpu ms" is the process CPU time of all threads (the work done, steadier than wall time when the
+machine is shared); "widened" counts strips re-matched with a wider range (winners at the band edge).
+The point steps (triangulation, voxel grid native vs numpy, statistical filter after vs without the voxel
+grid) are timed on the full-search cloud.
 
     .venv/bin/python benchmarks/bench_stereo.py            # demo + paper resolution
     .venv/bin/python benchmarks/bench_stereo.py --quick    # tiny input, for the smoke test
@@ -34,12 +38,19 @@ OBSTACLES = (Box(2.6, 2.8, -0.45, -0.25, 1.4), Box(2.2, 2.3, 0.35, 0.45, 0.7), B
 
 
 def _best_ms(fn: Callable[[], Any], repeat: int) -> tuple[float, Any]:
-    best, out = np.inf, None
+    ms, _, out = _best_ms_cpu(fn, repeat)
+    return ms, out
+
+
+def _best_ms_cpu(fn: Callable[[], Any], repeat: int) -> tuple[float, float, Any]:
+    """Best wall-clock ms, best process CPU ms (all threads: the work, less sensitive to a loaded machine)."""
+    best, best_cpu, out = np.inf, np.inf, None
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         best = min(best, (time.perf_counter() - t0) * 1e3)
-    return best, out
+        best_cpu = min(best_cpu, (time.process_time() - c0) * 1e3)
+    return best, best_cpu, out
 
 
 def variants(max_disp: int) -> dict[str, StereoConfig]:
@@ -65,15 +76,15 @@ def run(width: int, height: int, repeat: int, modes: list[str] | None, max_disp:
           f"{time.perf_counter() - t0:.1f} s (ground {pair.ground_mask.mean():.0%}, "
           f"obstacles {pair.obstacle_mask.mean():.0%} of pixels)")
     rows: list[dict[str, Any]] = []
-    print(f"{'matcher':26s} {'ms':>8s} {'Mpix*disp/s':>12s} {'searched':>9s} {'gnd bad2':>9s} {'gnd dens':>9s} "
-          f"{'obs bad2':>9s} {'obs dens':>9s} {'widened':>8s}")
+    print(f"{'matcher':26s} {'ms':>8s} {'cpu ms':>8s} {'Mpix*disp/s':>12s} {'searched':>9s} {'gnd bad2':>9s} "
+          f"{'gnd dens':>9s} {'obs bad2':>9s} {'obs dens':>9s} {'widened':>8s}")
     ref_full = None
     for name, cfg in variants(max_disp).items():
         if modes is not None and name not in modes:
             continue
         proc = StereoProcessor(rig, cfg)
         left_r, right_r = proc.rect.rectify(pair.left, pair.right)
-        ms, disp = _best_ms(lambda proc=proc, a=left_r, b=right_r: proc.disparity(a, b), repeat)
+        ms, cpu_ms, disp = _best_ms_cpu(lambda proc=proc, a=left_r, b=right_r: proc.disparity(a, b), repeat)
         searched = proc.search.candidates() * width
         if ref_full is None:
             ref_full = float(height * cfg.num_disparities * width)
@@ -81,10 +92,11 @@ def run(width: int, height: int, repeat: int, modes: list[str] | None, max_disp:
         o = disparity_errors(disp, pair.disparity_px, mask=pair.obstacle_mask)
         rate = searched / 1e6 / (ms / 1e3)
         widened = getattr(proc.backend, "strips_rematched", 0)
-        rows.append({"matcher": name, "ms": ms, "mpix_disp_per_s": rate, "searched": searched / ref_full,
+        rows.append({"matcher": name, "ms": ms, "cpu_ms": cpu_ms, "mpix_disp_per_s": rate,
+                     "searched": searched / ref_full,
                      "ground_bad2": g.bad_px_fraction, "ground_density": g.density,
                      "obstacle_bad2": o.bad_px_fraction, "obstacle_density": o.density, "widened": widened})
-        print(f"{name:26s} {ms:8.1f} {rate:12.0f} {searched / ref_full:9.0%} {g.bad_px_fraction:9.2%} "
+        print(f"{name:26s} {ms:8.1f} {cpu_ms:8.1f} {rate:12.0f} {searched / ref_full:9.0%} {g.bad_px_fraction:9.2%} "
               f"{g.density:9.1%} {o.bad_px_fraction:9.2%} {o.density:9.1%} {widened:8d}")
 
     # per-step timings of the whole processor (default config) and the filter order
