@@ -32,7 +32,7 @@ def _folder(path: Path, rig: Rig, n: int = 3) -> Path:
     """A small recording with every stream; right stamps equal left ones (a pair is written with one stamp)."""
     rng = np.random.default_rng(7)
     wl = rig.visnir.wavelengths_nm
-    with FolderWriter(path, rig) as w:
+    with FolderWriter(path, rig, nominal_rates_hz={"left": 10.0, "right": 10.0, "imu": 80.0}) as w:
         for i in range(n):
             w.add_stereo(T0 + i * PERIOD, rng.integers(0, 256, (240, 320, 3), dtype=np.uint8),
                          rng.integers(0, 256, (240, 320, 3), dtype=np.uint8))
@@ -157,6 +157,7 @@ def test_folder_to_bag_to_folder_keeps_every_stamp_and_every_pixel(folder, tmp_p
         stamps = [ln.split(",")[0] for ln in (folder / stream / "data.csv").read_text().splitlines()[1:]]
         again = [ln.split(",")[0] for ln in (tmp_path / "back" / stream / "data.csv").read_text().splitlines()[1:]]
         assert again == stamps, stream
+    assert [s.nominal_rate_hz for s in back.summary()] == [s.nominal_rate_hz for s in src.summary()]
     assert np.allclose(back.imu().accel_mps2, src.imu().accel_mps2, atol=1e-7)
     assert np.allclose(back.odometry().world_from_body, src.odometry().world_from_body, atol=1e-8)
 
@@ -187,6 +188,8 @@ def test_bag_reader_gives_the_folder_readers_messages_stamps_and_arrays(folder, 
         elif isinstance(a, PoseSample):
             assert np.allclose(a.world_from_vehicle, b.world_from_vehicle, atol=1e-8)
     assert [s.count for s in bag.summary()] == [s.count for s in src.summary()]
+    assert [s.nominal_rate_hz for s in bag.summary()] == [s.nominal_rate_hz for s in src.summary()]
+    assert [s.nominal_rate_hz for s in bag.summary()][:2] == [10.0, 10.0]
     assert not bag.issues
 
 

@@ -860,13 +860,16 @@ class BagRecording:
                                  self.path) from err
 
     def summary(self) -> list[StreamSummary]:
-        """One row per mapped topic (``sensor`` holds the topic name); counts exclude skipped messages."""
+        """One row per mapped topic (``sensor`` holds the topic name); counts exclude skipped messages; nominal
+        rates are those groundmap wrote to ``/groundmap/meta`` (None for other bags)."""
         out = []
         for name, s in self.streams.items():
             t = self._valid_t(name)
             rate = (t.size - 1) / ((t[-1] - t[0]) * 1e-9) if t.size > 1 and t[-1] > t[0] else None
+            nominal = rates.get(name) if isinstance(rates := self.meta.get("nominal_rates_hz"), dict) else None
             out.append(StreamSummary(name, s.topic, int(t.size), int(t[0]) if t.size else None,
-                                     int(t[-1]) if t.size else None, rate, None,
+                                     int(t[-1]) if t.size else None, rate,
+                                     float(nominal) if isinstance(nominal, int | float) else None,
                                      [i for i in self.issues if i.stream == name]))
         return out
 
@@ -931,6 +934,11 @@ def _remove(p: Path) -> None:
         p.unlink()
 
 
+def _nominal_rates(recording: Recording) -> dict[str, float]:
+    """Stream name -> nominal rate (Hz) as the source states it (folder: sensor.yaml; bag: /groundmap/meta)."""
+    return {s.name: float(s.nominal_rate_hz) for s in recording.summary() if s.nominal_rate_hz}
+
+
 def _sensor_t(recording: Recording, sensor: Sensor, t_ns: int) -> int:
     rig = recording.rig
     return int(t_ns) - (rig.clock_offset_ns(sensor) if rig is not None else 0)
@@ -941,7 +949,7 @@ def _write_folder(recording: Recording, out: Path, *, overwrite: bool,
     from groundmap.io.folder import FolderWriter
 
     wl = recording.visnir_wavelengths_nm()
-    with FolderWriter(out, recording.rig, overwrite=overwrite) as w:
+    with FolderWriter(out, recording.rig, overwrite=overwrite, nominal_rates_hz=_nominal_rates(recording)) as w:
         for n, m in enumerate(recording.messages(), start=1):
             if isinstance(m, StereoPair):
                 w.add_stereo(_sensor_t(recording, Sensor.STEREO, m.t_ns), m.left.load(), m.right.load())
@@ -1078,6 +1086,8 @@ def _write_bag(recording: Recording, path: Path, fmt: BagFormat, topics: BagTopi
     tp = topics
     try:
         meta: dict[str, Any] = {"groundmap_meta": 1, "topics": tp.as_dict()}
+        if rates := _nominal_rates(recording):
+            meta["nominal_rates_hz"] = rates
         if rig is not None:
             meta["rig"] = rig.to_dict()
         if wl is not None:
