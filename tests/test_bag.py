@@ -9,6 +9,8 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
@@ -503,3 +505,52 @@ def test_a_bag_without_usable_topics_lists_what_it_has(tmp_path):
     b.add("/chatter", "std_msgs/msg/String", T0, b.ts.types["std_msgs/msg/String"](data="hi"))
     with pytest.raises(RecordingError, match=r"no topic groundmap can use \(topics: /chatter \(std_msgs/msg/String\)"):
         BagRecording(b.close())
+
+
+@settings(max_examples=40, deadline=None)
+@given(h=st.integers(1, 9), w=st.integers(1, 9), pad=st.integers(0, 7),
+       enc=st.sampled_from(["rgb8", "bgr8", "rgba8", "mono8", "mono16", "16UC1"]), big=st.booleans(),
+       seed=st.integers(0, 2**16))
+def test_decode_image_recovers_any_size_padding_byte_order_and_channel_order(h, w, pad, enc, big, seed):
+    from types import SimpleNamespace
+
+    from groundmap.io.bag import COLOUR_ENCODINGS, COUNT_ENCODINGS, decode_image
+
+    rng = np.random.default_rng(seed)
+    if enc in ("mono16", "16UC1"):
+        want = rng.integers(0, 65536, (h, w), dtype=np.uint16)
+        stored = want.astype(">u2" if big else "<u2")
+    else:
+        ch = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "mono8": 1}[enc]
+        stored = rng.integers(0, 256, (h, w, ch) if ch > 1 else (h, w), dtype=np.uint8)
+        want = stored[:, :, 2::-1] if enc == "bgr8" else (stored[:, :, :3] if ch == 4 else stored)
+    rows = stored.reshape(h, -1).view(np.uint8)
+    buf = np.zeros((h, rows.shape[1] + pad), np.uint8)
+    buf[:, : rows.shape[1]] = rows
+    msg = SimpleNamespace(encoding=enc, is_bigendian=int(big), height=h, width=w, step=buf.shape[1],
+                          data=buf.reshape(-1))
+    got = decode_image(msg, {**COLOUR_ENCODINGS, **COUNT_ENCODINGS})
+    assert got.dtype == want.dtype.newbyteorder("=") and got.shape == want.shape and got.flags.writeable
+    assert np.array_equal(got, want)
+
+
+def test_visnir_lines_without_wavelengths_cannot_become_a_folder(tmp_path):
+    b = BagBuilder(tmp_path / "v.bag")
+    b.image("/visnir/line", T0, np.zeros((4, 8), np.uint16), "mono16")
+    rec = BagRecording(b.close())
+    assert rec.visnir_wavelengths_nm() is None
+    with pytest.raises(RecordingError, match="VIS-NIR lines without wavelengths: give a rig with a visnir section"):
+        write_recording(rec, tmp_path / "out", "folder")
+    assert not (tmp_path / "out").exists()
+
+
+def test_convert_lenient_reports_bad_stamps_and_converts_anyway(tmp_path, capsys):
+    b = BagBuilder(tmp_path / "d.bag")
+    for t in (T0, T0, T0 + PERIOD):  # a duplicated stamp
+        b.imu("/imu/data", t, None)
+    bag = b.close()
+    assert main(["convert", str(bag), str(tmp_path / "o")]) == 1
+    assert "duplicate" in capsys.readouterr().err
+    assert main(["convert", str(bag), str(tmp_path / "o"), "--lenient"]) == 0
+    assert "warning: imu: duplicate" in capsys.readouterr().err
+    assert len(open_recording(tmp_path / "o", strict=False).imu()) == 3
