@@ -554,3 +554,16 @@ def test_convert_lenient_reports_bad_stamps_and_converts_anyway(tmp_path, capsys
     assert main(["convert", str(bag), str(tmp_path / "o"), "--lenient"]) == 0
     assert "warning: imu: duplicate" in capsys.readouterr().err
     assert len(open_recording(tmp_path / "o", strict=False).imu()) == 3
+
+
+def test_a_simulated_runs_truth_travels_into_folder_outputs_but_not_beside_bag_files(folder, tmp_path):
+    (folder / "truth").mkdir()
+    (folder / "truth" / "trajectory.csv").write_text("#t\n1\n")
+    src = open_recording(folder)
+    ros2 = write_recording(src, tmp_path / "r2", "rosbag2")
+    assert (ros2 / "truth" / "trajectory.csv").read_text() == "#t\n1\n"
+    back = write_recording(open_recording(ros2), tmp_path / "back", "folder")
+    assert (back / "truth" / "trajectory.csv").read_text() == "#t\n1\n"
+    bag = write_recording(src, tmp_path / "f.bag", "rosbag1")
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("f.")) == ["f.bag", "f.bag.rig.yaml"]
+    assert open_recording(bag).sensors == set(Sensor)

@@ -895,7 +895,8 @@ def write_recording(recording: Recording, out: str | Path, fmt: BagFormat | str 
     ``/groundmap/meta`` (YAML), and ``CameraInfo`` for the cameras the rig describes. Stamps are written on each
     sensor's own clock (the message ``t_ns`` minus the rig's clock offset), as header stamp and log time alike,
     so reading the output back gives the same ``t_ns``. A stereo pair is written with the left stamp on both
-    images; unpaired images are not written. The output appears under its final name only when complete.
+    images; unpaired images are not written. A simulated run's ``truth/`` folder is copied into folder and ROS 2
+    bag folder outputs (not beside single-file bags). The output appears under its final name only when complete.
     """
     fmt = BagFormat(fmt)
     out = Path(out)
@@ -918,6 +919,8 @@ def write_recording(recording: Recording, out: str | Path, fmt: BagFormat | str 
         _write_bag(recording, inner, fmt, topics, progress)
         if fmt is BagFormat.MCAP and single_file:
             inner = next(inner.glob("*.mcap"))
+        elif not single_file and (truth := _truth_dir(recording)) is not None:
+            shutil.copytree(truth, inner / "truth")
         _remove(out)
         inner.replace(out)
     finally:
@@ -932,6 +935,12 @@ def _remove(p: Path) -> None:
         shutil.rmtree(p)
     elif p.exists():
         p.unlink()
+
+
+def _truth_dir(recording: Recording) -> Path | None:
+    """A simulated run's ``truth/`` folder beside the source's streams (folder or ROS 2 bag folder), if any."""
+    p = Path(recording.path) / "truth"
+    return p if p.is_dir() else None
 
 
 def _nominal_rates(recording: Recording) -> dict[str, float]:
@@ -950,6 +959,8 @@ def _write_folder(recording: Recording, out: Path, *, overwrite: bool,
 
     wl = recording.visnir_wavelengths_nm()
     with FolderWriter(out, recording.rig, overwrite=overwrite, nominal_rates_hz=_nominal_rates(recording)) as w:
+        if (truth := _truth_dir(recording)) is not None:
+            shutil.copytree(truth, w.truth_dir, dirs_exist_ok=True)
         for n, m in enumerate(recording.messages(), start=1):
             if isinstance(m, StereoPair):
                 w.add_stereo(_sensor_t(recording, Sensor.STEREO, m.t_ns), m.left.load(), m.right.load())
