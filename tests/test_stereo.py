@@ -355,3 +355,24 @@ def test_backend_and_triangulation_reject_mismatched_sizes() -> None:
     rect = StereoRectification.identity((40, 20), 100.0, 0.1)
     with pytest.raises(InputError, match=r"expects \(20, 40\)"):
         disparity_to_points(rect, np.zeros((10, 10), np.float32))
+
+
+def test_a_band_just_short_of_the_true_disparity_is_widened_where_winners_pile_up_at_its_edge() -> None:
+    from groundmap.stereo import OpenCvSgbm
+
+    rng = np.random.default_rng(4)
+    texture = cv2.GaussianBlur(rng.uniform(0, 255, (64, 260)).astype(np.float32), (0, 0), 1.0)
+    texture = cv2.normalize(texture, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    left, right = texture[:, 20:220], texture[:, 60:260]  # right(x) = left(x + 40): d = 40 everywhere
+    cfg = StereoConfig(max_disparity_px=64)
+    # a band just short of the truth (OpenCV range 24..39): the matcher's winners sit at its upper edge
+    too_low = DisparitySearch(np.full(64, 24, np.int32), np.full(64, 38, np.int32))
+    widened = OpenCvSgbm(cfg)
+    d = widened.compute(left, right, too_low)
+    assert widened.strips_rematched > 0
+    assert np.nanmedian(np.abs(d[:, 60:] - 40.0)) < 0.25
+    d_cut = OpenCvSgbm(cfg.replace(band_edge_fraction=1.0)).compute(left, right, too_low)
+    err_cut = np.abs(d_cut[np.isfinite(d_cut)] - 40.0)
+    assert np.median(err_cut) >= 0.9 and np.mean(err_cut < 0.5) < 0.01  # stuck at the edge (39) or worse
+    d_full = OpenCvSgbm(cfg).compute(left, right, DisparitySearch.full(64, cfg))
+    assert np.nanmedian(np.abs(d_full[:, 60:] - 40.0)) < 0.25
