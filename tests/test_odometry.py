@@ -66,9 +66,8 @@ def test_a_blank_frame_is_predicted_with_constant_velocity_and_tracking_recovers
     vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
     steps = []
     for i, (t, left, right) in enumerate(pairs[:8]):
-        if i == 4:
-            left, right = np.zeros_like(left), np.zeros_like(right)
-        steps.append(vo.update(t, left, right))
+        blank = i == 4
+        steps.append(vo.update(t, np.zeros_like(left) if blank else left, np.zeros_like(right) if blank else right))
     blank = steps[4]
     assert blank.status is OdometryStatus.PREDICTED
     assert blank.source is MotionSource.CONSTANT_VELOCITY
@@ -86,10 +85,8 @@ def test_an_external_odometry_trajectory_bridges_frames_the_images_fail_on(seq, 
     vo = StereoOdometry(seq.rectification, seq.vehicle_from_left, external_odometry=truth)
     steps = []
     for i, (t, left, right) in enumerate(pairs[:6]):
-        if i == 3:
-            left = np.full_like(left, 90)
-            right = np.full_like(right, 90)
-        steps.append(vo.update(t, left, right))
+        flat = i == 3  # a uniform grey frame: no texture at all
+        steps.append(vo.update(t, np.full_like(left, 90) if flat else left, np.full_like(right, 90) if flat else right))
     assert steps[3].source is MotionSource.EXTERNAL
     true_step = invert(truth.world_from_body[2]) @ truth.world_from_body[3]
     assert np.allclose(steps[3].previous_from_current, true_step, atol=1e-9)
@@ -185,6 +182,9 @@ def test_triangulation_inverts_stereo_projection() -> None:
     X, K = _stereo_points()
     pl, pr = project_stereo(X, K, 0.1)
     assert np.allclose(triangulate(pl.astype(np.float32), pr.astype(np.float32), K, 0.1), X, rtol=1e-4)
+    pl, pr = project_stereo(X, K, 0.1, doffs_px=12.5)  # right principal point 12.5 px further right
+    assert np.allclose(pl[:, 1], pr[:, 1])
+    assert np.allclose(triangulate(pl, pr, K, 0.1, doffs_px=12.5), X, rtol=1e-9)
 
 
 def test_ransac_and_stereo_refinement_recover_a_known_motion_despite_outliers() -> None:

@@ -18,7 +18,7 @@ estimate stamps outside the truth's span are left out.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from enum import Enum
+from enum import StrEnum
 from pathlib import Path
 
 import numpy as np
@@ -41,7 +41,7 @@ from groundmap.io.atomic import atomic_write_text
 DEFAULT_LENGTHS_M: tuple[float, ...] = (2.0, 4.0, 6.0, 8.0, 10.0)
 
 
-class Alignment(str, Enum):
+class Alignment(StrEnum):
     """How the estimate is aligned to the truth before the absolute trajectory error."""
 
     NONE = "none"  # both already share the world frame (groundmap: the vehicle at the first frame)
@@ -158,7 +158,8 @@ def absolute_trajectory_error(truth: Trajectory, estimate: Trajectory,
     T, scale = np.eye(4), 1.0
     if align is not Alignment.NONE:
         if p_gt.shape[0] < 3:
-            raise InputError(f"absolute_trajectory_error: {align.value} alignment needs >= 3 poses, got {p_gt.shape[0]}")
+            raise InputError(f"absolute_trajectory_error: {align.value} alignment needs >= 3 poses, "
+                             f"got {p_gt.shape[0]}")
         T, scale = umeyama(p_est, p_gt, with_scale=align is Alignment.SIM3)
     aligned = p_est @ T[:3, :3].T + T[:3, 3]
     e = np.linalg.norm(aligned - p_gt, axis=1)
@@ -209,7 +210,7 @@ def _seconds_to_ns(text: str) -> int:
     """'1403636579.763555583' -> 1403636579763555583 exactly (also accepts exponents, via float)."""
     t = text.strip()
     if "e" in t.lower():
-        return int(round(float(t) * 1e9))
+        return round(float(t) * 1e9)
     neg = t.startswith("-")
     whole, _, frac = t.lstrip("+-").partition(".")
     if not (whole or frac) or not (whole or "0").isdigit() or (frac and not frac.isdigit()):

@@ -27,6 +27,7 @@ Cells use keys of 21 bits per axis: +-10 km from the world origin at 1 cm cells.
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -197,7 +198,7 @@ class PointMap:
         change = np.flatnonzero(np.any(np.diff(txy, axis=0) != 0, axis=1)) + 1
         bounds = np.concatenate([[0], change, [p.shape[0]]])
         ps, ws, As = p[order], w[order], A[order]
-        for a, b in zip(bounds[:-1], bounds[1:], strict=True):  # one iteration per tile
+        for a, b in itertools.pairwise(bounds):  # one iteration per tile
             key = (int(txy[a, 0]), int(txy[a, 1]))
             tile = self._tiles.get(key)
             if tile is None:
@@ -220,20 +221,21 @@ class PointMap:
         _, inv = np.unique(key, return_inverse=True)
         inv = inv.reshape(-1)
         m = int(inv.max()) + 1
-        W = np.bincount(inv, weights=w, minlength=m)
-        out_xyz = np.stack([np.bincount(inv, weights=w * xyz[:, d], minlength=m) for d in range(3)], axis=1)
-        out_xyz /= W[:, None]
+        W: FloatArray = np.bincount(inv, weights=w, minlength=m).astype(np.float64)
+        sums = np.stack([np.bincount(inv, weights=w * xyz[:, d], minlength=m) for d in range(3)], axis=1)
+        out_xyz: FloatArray = sums.astype(np.float64) / W[:, None]
         out_A = np.full((m, A.shape[1]), np.nan, np.float32)
         for j in range(A.shape[1]):  # one pass per attribute column
             a = A[:, j].astype(np.float64)
             f = np.isfinite(a)
             if not np.any(f):
                 continue
+            den: FloatArray
             if np.all(f):
                 num, den = np.bincount(inv, weights=w * a, minlength=m), W
             else:
                 num = np.bincount(inv[f], weights=w[f] * a[f], minlength=m)
-                den = np.bincount(inv[f], weights=w[f], minlength=m)
+                den = np.bincount(inv[f], weights=w[f], minlength=m).astype(np.float64)
             with np.errstate(invalid="ignore", divide="ignore"):
                 out_A[:, j] = np.where(den > 0, num / np.where(den > 0, den, 1.0), np.nan)
         return out_xyz, W, out_A

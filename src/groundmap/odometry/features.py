@@ -53,8 +53,8 @@ def detect_bucketed(gray: GrayImage, bucket_px: int, border_px: int, min_eigen: 
     nb_r, nb_c = h // bucket_px, w // bucket_px
     if nb_r == 0 or nb_c == 0:
         return np.zeros((0, 2), np.float32)
-    blocks = score[: nb_r * bucket_px, : nb_c * bucket_px].reshape(nb_r, bucket_px, nb_c, bucket_px)
-    blocks = blocks.transpose(0, 2, 1, 3).reshape(nb_r, nb_c, bucket_px * bucket_px)
+    tiles = score[: nb_r * bucket_px, : nb_c * bucket_px].reshape(nb_r, bucket_px, nb_c, bucket_px)
+    blocks = tiles.transpose(0, 2, 1, 3).reshape(nb_r, nb_c, bucket_px * bucket_px)
     arg = np.argmax(blocks, axis=2)
     best = np.take_along_axis(blocks, arg[..., None], axis=2)[..., 0]
     peak = float(score.max())
@@ -78,12 +78,12 @@ def klt(src: Pyramid, dst: Pyramid, pts: Float32Array, guess: Float32Array | Non
         return np.zeros((0, 2), np.float32), np.zeros(0, bool)
     p0 = np.ascontiguousarray(pts, dtype=np.float32).reshape(-1, 1, 2)
     flags = 0
-    p1: Float32Array | None = None
+    p1: Float32Array = p0.copy()
     if guess is not None:
         p1 = np.ascontiguousarray(guess, dtype=np.float32).reshape(-1, 1, 2).copy()
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
     level = src.max_level if max_level is None else min(max_level, src.max_level, dst.max_level)
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.001)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.005)
     out, status, _ = cv2.calcOpticalFlowPyrLK(src.image, dst.image, p0, p1,
                                               winSize=(src.window_px, src.window_px), maxLevel=level,
                                               criteria=criteria, flags=flags)

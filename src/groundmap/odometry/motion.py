@@ -7,6 +7,8 @@ optical frame, metres) projects to ``K X / Z`` in the left image and ``K (X - [B
 
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import numpy as np
 import numpy.typing as npt
@@ -17,27 +19,29 @@ from groundmap.geometry import FloatArray
 BoolArray = npt.NDArray[np.bool_]
 
 
-def triangulate(uv_left: npt.NDArray[np.float32], uv_right: npt.NDArray[np.float32], K: FloatArray,
-                baseline_m: float) -> FloatArray:
+def triangulate(uv_left: npt.NDArray[Any], uv_right: npt.NDArray[Any], K: FloatArray,
+                baseline_m: float, doffs_px: float = 0.0) -> FloatArray:
     """(N, 2) rectified left/right pixels -> (N, 3) float64 points in the left rectified frame (m).
 
-    Uses the mean row of both images and ``z = f B / d``; callers keep ``d = u_l - u_r`` positive.
+    Uses the mean row of both images and ``z = f B / (d + doffs)``; callers keep ``d + doffs`` positive
+    (``doffs_px``: the right principal point's offset, 0 for pairs rectified by groundmap).
     """
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     ul = uv_left[:, 0].astype(np.float64)
-    d = ul - uv_right[:, 0].astype(np.float64)
+    d = ul - uv_right[:, 0].astype(np.float64) + doffs_px
     v = 0.5 * (uv_left[:, 1].astype(np.float64) + uv_right[:, 1].astype(np.float64))
     z = fx * baseline_m / d
     return np.stack([(ul - cx) * z / fx, (v - cy) * z / fy, z], axis=1)
 
 
-def project_stereo(X: FloatArray, K: FloatArray, baseline_m: float) -> tuple[FloatArray, FloatArray]:
+def project_stereo(X: FloatArray, K: FloatArray, baseline_m: float, doffs_px: float = 0.0
+                   ) -> tuple[FloatArray, FloatArray]:
     """(N, 3) points in the left rectified frame -> ((N, 2) left pixels, (N, 2) right pixels)."""
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     z = X[:, 2]
     v = fy * X[:, 1] / z + cy
     ul = fx * X[:, 0] / z + cx
-    ur = fx * (X[:, 0] - baseline_m) / z + cx
+    ur = fx * (X[:, 0] - baseline_m) / z + cx + doffs_px
     return np.stack([ul, v], axis=1), np.stack([ur, v], axis=1)
 
 
@@ -58,16 +62,26 @@ def scale_motion(b_from_a: FloatArray, factor: float) -> FloatArray:
     return out
 
 
+def average_motion(a: FloatArray, b: FloatArray) -> FloatArray:
+    """The mid-point of two nearby rigid motions: a @ exp(log(a^-1 b) / 2)."""
+    d = np.linalg.solve(a, b)
+    half = np.eye(4)
+    half[:3, :3] = Rotation.from_rotvec(Rotation.from_matrix(d[:3, :3]).as_rotvec() / 2).as_matrix()
+    half[:3, 3] = d[:3, 3] / 2
+    return a @ half
+
+
 def stereo_residuals(T: FloatArray, X: FloatArray, uv_left: FloatArray, uv_right: FloatArray, K: FloatArray,
-                     baseline_m: float) -> FloatArray:
+                     baseline_m: float, doffs_px: float = 0.0) -> FloatArray:
     """(N, 4) reprojection residuals (left u, v, right u, v; px) of points ``X`` moved by ``T`` (cur_from_prev)."""
     Xc = apply(T, X)
-    pl, pr = project_stereo(Xc, K, baseline_m)
+    pl, pr = project_stereo(Xc, K, baseline_m, doffs_px)
     return np.concatenate([pl - uv_left, pr - uv_right], axis=1)
 
 
 def refine_stereo(T0: FloatArray, X: FloatArray, uv_left: FloatArray, uv_right: FloatArray, K: FloatArray,
-                  baseline_m: float, huber_px: float = 1.0, iterations: int = 8) -> FloatArray:
+                  baseline_m: float, huber_px: float = 1.0, iterations: int = 8, doffs_px: float = 0.0
+                  ) -> FloatArray:
     """Minimise the reprojection error in both images over the 6-DoF motion ``T`` (Gauss-Newton, Huber weights).
 
     X: (N, 3) points in the previous left rectified frame; uv_left / uv_right: (N, 2) their pixels in the
@@ -82,7 +96,7 @@ def refine_stereo(T0: FloatArray, X: FloatArray, uv_left: FloatArray, uv_right: 
         if np.any(z <= 1e-6):
             break
         iz = 1.0 / z
-        r = stereo_residuals(T, X, uv_left, uv_right, K, baseline_m).reshape(n, 4)
+        r = stereo_residuals(T, X, uv_left, uv_right, K, baseline_m, doffs_px).reshape(n, 4)
         # d(pixel)/d(Xc): rows u_l, v, u_r, v_r
         J_proj = np.zeros((n, 4, 3))
         J_proj[:, 0, 0] = fx * iz
@@ -128,11 +142,11 @@ def ransac_pnp(X: FloatArray, uv_left: FloatArray, K: FloatArray, guess: FloatAr
     if n < 6:
         return None, mask
     use_guess = guess is not None
-    rvec = cv2.Rodrigues(guess[:3, :3])[0] if guess is not None else np.zeros((3, 1))
-    tvec = guess[:3, 3].reshape(3, 1).copy() if guess is not None else np.zeros((3, 1))
+    rvec0 = cv2.Rodrigues(guess[:3, :3])[0] if guess is not None else np.zeros((3, 1))
+    tvec0 = guess[:3, 3].reshape(3, 1).copy() if guess is not None else np.zeros((3, 1))
     try:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            X.reshape(-1, 1, 3), uv_left.astype(np.float64).reshape(-1, 1, 2), K, None, rvec, tvec,
+            X.reshape(-1, 1, 3), uv_left.astype(np.float64).reshape(-1, 1, 2), K, None, rvec0, tvec0,
             useExtrinsicGuess=use_guess, iterationsCount=iterations, reprojectionError=reproj_px,
             confidence=confidence, flags=cv2.SOLVEPNP_AP3P)
     except cv2.error:
@@ -141,6 +155,6 @@ def ransac_pnp(X: FloatArray, uv_left: FloatArray, K: FloatArray, guess: FloatAr
         return None, mask
     mask[inl.reshape(-1)] = True
     T = np.eye(4)
-    T[:3, :3] = cv2.Rodrigues(rvec)[0]
-    T[:3, 3] = tvec.reshape(3)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64))[0]
+    T[:3, 3] = np.asarray(tvec, dtype=np.float64).reshape(3)
     return T, mask

@@ -29,7 +29,7 @@ Frames never raise for image content; only malformed inputs (shape, dtype, stamp
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from enum import Enum
+from enum import StrEnum
 from typing import Any
 
 import cv2
@@ -41,6 +41,7 @@ from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_transfo
 from groundmap.odometry.features import Pyramid, detect_bucketed, klt
 from groundmap.odometry.motion import (
     apply,
+    average_motion,
     project_stereo,
     ransac_pnp,
     refine_stereo,
@@ -51,7 +52,7 @@ from groundmap.odometry.motion import (
 from groundmap.stereo.rectify import StereoRectification
 
 
-class OdometryStatus(str, Enum):
+class OdometryStatus(StrEnum):
     """How trustworthy a step's pose is."""
 
     OK = "ok"  # motion measured from the images
@@ -59,7 +60,7 @@ class OdometryStatus(str, Enum):
     LOST = "lost"  # images failed for more than max_predicted_frames frames in a row (pose is a guess)
 
 
-class MotionSource(str, Enum):
+class MotionSource(StrEnum):
     """Where a step's motion came from."""
 
     INITIAL = "initial"  # the first frame: the world origin
@@ -77,8 +78,11 @@ class OdometryConfig:
     border_px: int = 8
     min_eigen: float = 1e-4  # absolute Shi-Tomasi threshold: below it a bucket is "no texture"
     quality: float = 0.002  # relative to the image's strongest corner
-    klt_window_px: int = 15
-    klt_levels: int = 3
+    klt_window_px: int = 11
+    klt_levels: int = 3  # pyramid levels above the image when there is no prediction to seed KLT
+    klt_seeded_levels: int = 1  # ... and when the motion model / disparity line seeds it (a few px off)
+    symmetric: bool = False  # also fit the motion backwards (points of t into t-1) and average both fits
+    stereo_back_check: bool = False  # also track right -> left (the epipolar check catches most mismatches)
     max_epipolar_px: float = 1.0  # |v_left - v_right| allowed for a stereo match (rectified)
     min_disparity_px: float = 0.5
     max_fb_error_px: float = 0.5  # forward-backward KLT error allowed
@@ -106,8 +110,9 @@ class OdometryConfig:
             raise InputError(f"odometry config: min_inliers must be >= 6 (RANSAC needs them), got {self.min_inliers}")
         if self.gap_factor <= 1.0:
             raise InputError(f"odometry config: gap_factor must be > 1, got {self.gap_factor}")
-        if self.klt_levels < 0 or self.max_predicted_frames < 0 or self.border_px < 0:
-            raise InputError("odometry config: klt_levels, max_predicted_frames and border_px must be >= 0")
+        if min(self.klt_levels, self.klt_seeded_levels, self.max_predicted_frames, self.border_px) < 0:
+            raise InputError("odometry config: klt_levels, klt_seeded_levels, max_predicted_frames and border_px "
+                             "must be >= 0")
 
 
 @dataclass(frozen=True, eq=False)
@@ -162,6 +167,7 @@ class StereoOdometry:
         self.external_odometry = external_odometry
         self._K = np.asarray(rectification.K_rect, dtype=np.float64)
         self._B = float(rectification.baseline_m)
+        self._doffs = float(getattr(rectification, "doffs_px", 0.0))
         self._prev: _Frame | None = None
         self._prev_from_key = np.eye(4)  # rectified-left motion from the keyframe to the previous frame
         self._key: _Frame | None = None
@@ -277,13 +283,16 @@ class StereoOdometry:
         if pts.shape[0] == 0:
             return
         guess = pts.copy()
+        levels = cfg.klt_levels
         if self._disp_line is not None:
             a, b = self._disp_line
-            guess[:, 0] -= np.maximum(a * pts[:, 1] + b, 0.0).astype(np.float32)
-        right_pts, ok = klt(frame.left, frame.right, pts, guess)
-        back, ok_b = klt(frame.right, frame.left, right_pts, pts)
-        ok &= ok_b & (np.linalg.norm(back - pts, axis=1) < cfg.max_fb_error_px)
-        d = pts[:, 0] - right_pts[:, 0]
+            guess[:, 0] -= (np.maximum(a * pts[:, 1] + b, 0.0) - self._doffs).astype(np.float32)
+            levels = cfg.klt_seeded_levels
+        right_pts, ok = klt(frame.left, frame.right, pts, guess, levels)
+        if cfg.stereo_back_check:
+            back, ok_b = klt(frame.right, frame.left, right_pts, pts, levels)
+            ok &= ok_b & (np.linalg.norm(back - pts, axis=1) < cfg.max_fb_error_px)
+        d = pts[:, 0] - right_pts[:, 0] + self._doffs
         ok &= (np.abs(pts[:, 1] - right_pts[:, 1]) < cfg.max_epipolar_px) & (d > cfg.min_disparity_px)
         if np.count_nonzero(ok) >= 10:
             A = np.stack([pts[ok, 1], np.ones(int(np.count_nonzero(ok)))], axis=1).astype(np.float64)
@@ -291,7 +300,7 @@ class StereoOdometry:
             self._disp_line = (float(coef[0]), float(coef[1]))
         frame.uv_left = pts[ok]
         frame.uv_right = right_pts[ok]
-        frame.X = triangulate(frame.uv_left, frame.uv_right, self._K, self._B)
+        frame.X = triangulate(frame.uv_left, frame.uv_right, self._K, self._B, self._doffs)
 
     def _predict(self, dt: float) -> FloatArray:
         if self._velocity is None:
@@ -317,14 +326,16 @@ class StereoOdometry:
         n = key.X.shape[0]
         if n < cfg.min_inliers:
             return None, 0, 0, float("nan"), f"keyframe has {n} stereo features (< {cfg.min_inliers})"
-        pl, pr = project_stereo(apply(guess, key.X), self._K, self._B)
-        pl = np.where(np.isfinite(pl), pl, key.uv_left).astype(np.float32)
-        pr = np.where(np.isfinite(pr), pr, key.uv_right).astype(np.float32)
-        uvl, ok_l = klt(key.left, cur.left, key.uv_left, pl)
-        uvr, ok_r = klt(key.right, cur.right, key.uv_right, pr)
-        back, ok_b = klt(cur.left, key.left, uvl, key.uv_left)
+        pl, pr = project_stereo(apply(guess, key.X), self._K, self._B, self._doffs)
+        seed_l: npt.NDArray[np.float32] = np.where(np.isfinite(pl), pl, key.uv_left).astype(np.float32)
+        seed_r: npt.NDArray[np.float32] = np.where(np.isfinite(pr), pr, key.uv_right).astype(np.float32)
+        levels = cfg.klt_seeded_levels if self._velocity is not None else cfg.klt_levels
+        uvl, ok_l = klt(key.left, cur.left, key.uv_left, seed_l, levels)
+        uvr, ok_r = klt(key.right, cur.right, key.uv_right, seed_r, levels)
+        back, ok_b = klt(cur.left, key.left, uvl, key.uv_left, levels)
         ok = ok_l & ok_r & ok_b & (np.linalg.norm(back - key.uv_left, axis=1) < cfg.max_fb_error_px)
-        ok &= (np.abs(uvl[:, 1] - uvr[:, 1]) < cfg.max_epipolar_px) & (uvl[:, 0] - uvr[:, 0] > cfg.min_disparity_px)
+        ok &= np.abs(uvl[:, 1] - uvr[:, 1]) < cfg.max_epipolar_px
+        ok &= uvl[:, 0] - uvr[:, 0] + self._doffs > cfg.min_disparity_px
         n_matches = int(np.count_nonzero(ok))
         if n_matches < cfg.min_inliers:
             return None, n_matches, 0, float("nan"), f"{n_matches} temporal matches (< {cfg.min_inliers})"
@@ -336,8 +347,8 @@ class StereoOdometry:
         if T is None or np.count_nonzero(inl) < cfg.min_inliers:
             return None, n_matches, int(np.count_nonzero(inl)), float("nan"), "RANSAC found no consensus"
         for _ in range(2):
-            T = refine_stereo(T, X[inl], ul[inl], ur[inl], self._K, self._B, cfg.huber_px)
-            r = stereo_residuals(T, X, ul, ur, self._K, self._B)
+            T = refine_stereo(T, X[inl], ul[inl], ur[inl], self._K, self._B, cfg.huber_px, doffs_px=self._doffs)
+            r = stereo_residuals(T, X, ul, ur, self._K, self._B, self._doffs)
             err = np.max(np.abs(r), axis=1)
             inl = np.isfinite(err) & (err < cfg.inlier_px)
             if np.count_nonzero(inl) < cfg.min_inliers:
@@ -346,6 +357,13 @@ class StereoOdometry:
         if n_inl < cfg.min_inliers:
             return None, n_matches, n_inl, float("nan"), f"{n_inl} inliers after refinement (< {cfg.min_inliers})"
         rms = float(np.sqrt(np.mean(r[inl] ** 2)))
+        if cfg.symmetric:
+            # the same inliers the other way round: points triangulated now, reprojected into the keyframe
+            kl = key.uv_left[ok][inl].astype(np.float64)
+            kr = key.uv_right[ok][inl].astype(np.float64)
+            Xc = triangulate(ul[inl], ur[inl], self._K, self._B, self._doffs)
+            Tb = refine_stereo(invert(T), Xc, kl, kr, self._K, self._B, cfg.huber_px, doffs_px=self._doffs)
+            T = average_motion(T, invert(Tb))
         self._last_flow_px = float(np.median(np.linalg.norm(ul[inl] - key.uv_left[ok][inl], axis=1)))
         if rms > cfg.max_rms_px:
             return None, n_matches, n_inl, rms, f"reprojection RMS {rms:.2f} px (> {cfg.max_rms_px})"

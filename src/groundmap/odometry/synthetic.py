@@ -43,7 +43,7 @@ def simple_stereo_rig(width_px: int = 320, height_px: int = 240, focal_px: float
 def path_trajectory(duration_s: float, rate_hz: float, speed_mps: float = 1.0, yaw_rate_radps: float = 0.15,
                     wobble_deg: float = 1.0) -> Trajectory:
     """A smooth S-curve at constant speed with small roll/pitch wobble; ``world_from_vehicle`` at each frame."""
-    n = int(round(duration_s * rate_hz)) + 1
+    n = round(duration_s * rate_hz) + 1
     t_s = np.arange(n) / rate_hz
     yaw = yaw_rate_radps / 0.4 * np.sin(0.4 * t_s)  # yaw rate oscillates around zero: an S-curve
     fine = np.linspace(0, t_s[-1], 20 * n)

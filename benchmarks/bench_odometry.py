@@ -1,0 +1,100 @@
+"""Speed (and, on simulated runs, accuracy) of the stereo visual odometry alone.
+
+Images are loaded and rectified first; only ``StereoOdometry.update`` is timed, frame by frame, so the number is
+the VO's own rate (rectification is shared with stereo matching in the pipeline and measured there).
+
+    .venv/bin/python benchmarks/bench_odometry.py runs/tour              # a recording (e.g. groundmap simulate)
+    .venv/bin/python benchmarks/bench_odometry.py runs/tour --frames 60  # the first 60 pairs only
+    .venv/bin/python benchmarks/bench_odometry.py                        # synthetic 640x480 sequence
+    .venv/bin/python benchmarks/bench_odometry.py --quick                # tiny synthetic run (the smoke test)
+
+Prints frames/s (median and mean per-frame time), the machine's load average (the machine is shared: a high
+load slows everything), the health counts, and when the recording has ``truth/poses.tum`` the KITTI-style
+relative errors over 2, 4, 6, 8, 10 m (shorter lengths for short runs).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from groundmap.eval.trajectory import DEFAULT_LENGTHS_M, read_tum, relative_errors
+from groundmap.geometry import Trajectory
+from groundmap.odometry import OdometryConfig, StereoOdometry, SyntheticSequence
+from groundmap.odometry.run import to_gray
+from groundmap.stereo.rectify import StereoRectification
+
+
+def load_recording(path: Path, frames: int | None) -> tuple[StereoRectification, np.ndarray, list[tuple[int, np.ndarray,
+                                                                                                      np.ndarray]],
+                                                            Trajectory | None]:
+    from groundmap.errors import RigError
+    from groundmap.io.folder import FolderRecording
+
+    rec = FolderRecording(path)
+    if rec.rig is None or rec.rig.stereo is None:
+        raise RigError(f"{path}: no rig with a stereo section")
+    rect = StereoRectification.from_rig(rec.rig.stereo)
+    pairs = []
+    for k, pair in enumerate(rec.stereo_pairs()):
+        if frames is not None and k >= frames:
+            break
+        left, right = rect.rectify(to_gray(pair.left.load()), to_gray(pair.right.load()))
+        pairs.append((pair.t_ns, left, right))
+    truth_file = rec.root / "truth" / "poses.tum"
+    truth = read_tum(truth_file) if truth_file.is_file() else None
+    return rect, rec.rig.vehicle_from_left, pairs, truth
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("recording", nargs="?", type=Path, help="recording folder (default: a synthetic sequence)")
+    ap.add_argument("--frames", type=int, default=None, help="use only the first N stereo pairs")
+    ap.add_argument("--quick", action="store_true", help="tiny synthetic run for the smoke test")
+    args = ap.parse_args(argv)
+
+    truth: Trajectory | None
+    if args.recording is not None:
+        rect, vehicle_from_left, pairs, truth = load_recording(args.recording, args.frames)
+        what = str(args.recording)
+    else:
+        if args.quick:
+            seq = SyntheticSequence.make(duration_s=4 / 7.5, rate_hz=7.5, width_px=160, height_px=120,
+                                         focal_px=140.0, baseline_m=0.08, speed_mps=0.8)
+        else:
+            seq = SyntheticSequence.make(duration_s=(args.frames or 30) / 7.5, rate_hz=7.5, width_px=640,
+                                         height_px=480, focal_px=560.0, baseline_m=0.04, speed_mps=0.8)
+        rect, vehicle_from_left, truth = seq.rectification, seq.vehicle_from_left, seq.truth
+        pairs = list(seq.pairs())
+        what = f"synthetic {rect.size_px[0]}x{rect.size_px[1]}"
+    vo = StereoOdometry(rect, vehicle_from_left, OdometryConfig())
+    dt_s = []
+    for t_ns, left, right in pairs:
+        t0 = time.perf_counter()
+        vo.update(t_ns, left, right)
+        dt_s.append(time.perf_counter() - t0)
+    d = np.asarray(dt_s[1:] or dt_s)
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"odometry on {what}: {len(pairs)} frames, {rect.size_px[0]}x{rect.size_px[1]}")
+    print(f"  {1.0 / np.median(d):.1f} frames/s (median {1e3 * np.median(d):.1f} ms, mean {1e3 * d.mean():.1f} ms "
+          f"per frame); load average {load:.2f} on {os.cpu_count()} cores")
+    print(f"  health: {vo.health()}; mean inliers "
+          f"{np.mean([s.n_inliers for s in vo.steps[1:]] or [0]):.0f}, mean RMS "
+          f"{np.nanmean([s.rms_px for s in vo.steps[1:]] or [np.nan]):.3f} px")
+    if truth is not None and len(pairs) > 2:
+        est = vo.result()
+        path_m = float(np.sum(np.linalg.norm(np.diff(est.world_from_body[:, :3, 3], axis=0), axis=1)))
+        lengths = tuple(L for L in DEFAULT_LENGTHS_M if path_m > L) or (max(path_m / 2, 1e-3),)
+        err = relative_errors(truth, est, lengths_m=lengths)
+        print(f"  KITTI-style over {lengths} m: translation {err.translation_pct:.3f} %, rotation "
+              f"{err.rotation_deg_per_m:.4f} deg/m ({err.n_pairs} pairs)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
