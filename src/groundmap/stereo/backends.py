@@ -24,7 +24,8 @@ DisparityImage = npt.NDArray[np.float32]
 
 @runtime_checkable
 class DisparityBackend(Protocol):
-    """A stereo matcher. ``compute`` must not keep per-frame state between calls."""
+    """A stereo matcher. A result must not depend on earlier frames (caches of per-search plans and diagnostics
+    of the last call are fine)."""
 
     name: str
 

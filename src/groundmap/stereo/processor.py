@@ -78,7 +78,7 @@ def _check_image(img: object, name: str) -> UInt8Image:
 
 
 class StereoProcessor:
-    """Stereo stage of one rig; build once, call :meth:`process` per pair (thread-compatible, no frame state).
+    """Stereo stage of one rig; build once, call :meth:`process` per pair (results do not depend on earlier pairs).
 
     rig: needs ``rig.stereo`` (or pass ``rectification`` for an already rectified pair) and
     ``rig.vehicle_from_left``. The ground band (``config.ground_band``/``ground_roi``) needs the left camera above
