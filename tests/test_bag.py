@@ -567,3 +567,27 @@ def test_a_simulated_runs_truth_travels_into_folder_outputs_but_not_beside_bag_f
     bag = write_recording(src, tmp_path / "f.bag", "rosbag1")
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("f.")) == ["f.bag", "f.bag.rig.yaml"]
     assert open_recording(bag).sensors == set(Sensor)
+
+
+def test_non_finite_imu_samples_are_skipped_and_reported(tmp_path):
+    b = BagBuilder(tmp_path / "nan.bag")
+    for i in range(3):
+        b.imu("/imu/data", T0 + i * 1000, None)
+    T = b.ts.types
+    v = T["geometry_msgs/msg/Vector3"]
+    cov = np.full(9, -1.0)
+    b.add("/imu/data", "sensor_msgs/msg/Imu", T0 + 5000, T["sensor_msgs/msg/Imu"](
+        header=b.header(T0 + 5000), orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+        orientation_covariance=cov, angular_velocity=v(x=float("nan"), y=0.0, z=0.0), angular_velocity_covariance=cov,
+        linear_acceleration=v(x=0.0, y=0.0, z=9.81), linear_acceleration_covariance=cov))
+    rec = BagRecording(b.close())
+    assert len(rec.imu()) == 3 and np.all(np.isfinite(rec.imu().gyro_radps))
+    assert any("1 message(s) with non-finite values skipped" in str(i) for i in rec.issues)
+
+
+def test_visnir_lines_that_do_not_match_the_rig_are_refused_with_both_shapes(tmp_path, rig):
+    b = BagBuilder(tmp_path / "v.bag")
+    b.image("/visnir/line", T0, np.zeros((64, 16), np.uint16), "mono16")  # pixels x bands: the wrong way round
+    with pytest.raises(RecordingError, match=r"are 64 bands x 16 pixels but the rig's visnir section has 16 "
+                                             r"wavelengths and 64 pixels"):
+        BagRecording(b.close(), rig)

@@ -504,6 +504,14 @@ class BagRecording:
                                      "ROLE=TOPIC (see docs/bags.md)", self.path)
             self._index(reader)
         self.rig = self._resolve_rig(rig)
+        if self.rig is not None and self.rig.visnir is not None and "visnir" in self._shapes:
+            h, w = self._shapes["visnir"]
+            vn = self.rig.visnir
+            if (h, w) != (vn.wavelengths_nm.size, vn.n_pixels):
+                raise RecordingError(f"VIS-NIR lines on {self.streams['visnir'].topic} are {h} bands x {w} pixels "
+                                     f"but the rig's visnir section has {vn.wavelengths_nm.size} wavelengths and "
+                                     f"{vn.n_pixels} pixels (lines are images of height n_bands, width n_pixels: "
+                                     "docs/bags.md)", self.path)
         if "right" in self.streams and "left" not in self.streams:
             raise RecordingError(f"right images ({self.streams['right'].topic}) without left images; "
                                  "map the left topic with --topic left=TOPIC", self.path)
@@ -658,6 +666,16 @@ class BagRecording:
         for s in self.streams.values():
             s.t_ns = np.asarray(stamps[s.topic], dtype=np.int64)
             s.keep = np.asarray(keep[s.topic], dtype=bool)
+        for name, rows, ncols in (("imu", imu_rows, 6), ("odometry", odo_rows, 7)):
+            bad = np.flatnonzero(~np.isfinite(np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)[:, :ncols])
+                                 .all(axis=1)) if rows else np.zeros(0, np.int64)
+            if bad.size:
+                st = self.streams[name]
+                st.keep[bad] = False
+                self.issues.append(StampIssue(name, StampIssueKind.SKIPPED, int(bad[0]) + 1,
+                                              f"topic {st.topic}: {bad.size} message(s) with non-finite values "
+                                              "skipped"))
+        for s in self.streams.values():
             self.issues += stamp_issues(s.role.value, s.t_ns[s.keep])
         if imu_rows:
             vals = np.asarray(imu_rows, dtype=np.float64)
