@@ -89,10 +89,17 @@ def invert(a_from_b: FloatArray) -> FloatArray:
 
 def transform_points(a_from_b: FloatArray, p_b: npt.ArrayLike) -> FloatArray:
     """Apply a 4x4 transform to points of shape (N, 3); returns (N, 3) float64 in frame a."""
-    p = np.asarray(p_b, dtype=np.float64)
+    p = np.ascontiguousarray(p_b, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"points: expected shape (N, 3), got {p.shape}")
-    return p @ a_from_b[:3, :3].T + a_from_b[:3, 3]
+    if p.shape[0] == 0:
+        return p.copy()
+    import cv2
+
+    # cv2.transform: one pass in C; a numpy (N,3)@(3,3) product goes through BLAS and is several times slower
+    # here (thread start-up for a skinny matrix).
+    out: FloatArray = cv2.transform(p.reshape(-1, 1, 3), np.ascontiguousarray(a_from_b[:3, :], dtype=np.float64))
+    return out.reshape(-1, 3)
 
 
 def quat_wxyz_to_xyzw(quat_wxyz: npt.ArrayLike) -> FloatArray:
