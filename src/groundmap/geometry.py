@@ -98,7 +98,8 @@ def transform_points(a_from_b: FloatArray, p_b: npt.ArrayLike) -> FloatArray:
 
     # cv2.transform: one pass in C; a numpy (N,3)@(3,3) product goes through BLAS and is several times slower
     # here (thread start-up for a skinny matrix).
-    out: FloatArray = cv2.transform(p.reshape(-1, 1, 3), np.ascontiguousarray(a_from_b[:3, :], dtype=np.float64))
+    out = np.asarray(cv2.transform(p.reshape(-1, 1, 3), np.ascontiguousarray(a_from_b[:3, :], dtype=np.float64)),
+                     dtype=np.float64)
     return out.reshape(-1, 3)
 
 
