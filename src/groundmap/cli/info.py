@@ -17,7 +17,8 @@ def register(app: typer.Typer) -> None:
 
 
 def info(
-    recording: Path = typer.Argument(..., help="Recording folder (groundmap or EuRoC layout)."),
+    recording: Path = typer.Argument(..., help="Recording folder (groundmap or EuRoC layout) or a ROS 1 / ROS 2 / "
+                                     "MCAP bag."),
     as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON instead of a table."),
 ) -> None:
     from rich.console import Console
