@@ -90,6 +90,15 @@ def test_degenerate_patches_give_nan_with_a_reason_not_a_crash() -> None:
     assert np.isnan(col["accel_z_rms"]) and "too few IMU samples" in fv.reasons["vibration"]
 
 
+def test_tiny_and_huge_values_neither_underflow_nor_overflow() -> None:
+    x = np.array([8.6e-155, *([0.0] * 9)])
+    m, why = moments(x)
+    assert why is None and np.isfinite(m).all()
+    np.testing.assert_allclose(m[2:], _reference_moments(x / 1e-155)[2:], rtol=1e-9)
+    big = np.array([1e200, -1e200, 3e200, 0.0, 5e199] * 3)
+    np.testing.assert_allclose(moments(big)[0][2:], _reference_moments(big / 1e200)[2:], rtol=1e-9)
+
+
 def test_per_point_nans_are_dropped_from_their_group_only() -> None:
     rng = np.random.default_rng(5)
     temp = rng.normal(10, 1, 40)

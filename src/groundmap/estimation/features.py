@@ -95,14 +95,18 @@ def moments(x: npt.ArrayLike, min_points: int = DEFAULT_MIN_POINTS) -> tuple[Flo
         return out, f"too few points ({v.size} < {max(1, min_points)})"
     mean = float(v.mean())
     d = v - mean
-    m2 = 0.0 if float(np.ptp(v)) == 0.0 else float(np.mean(d * d))  # all equal: exactly 0, not rounding noise
+    with np.errstate(over="ignore"):  # a variance beyond float64's range is inf, as it should be
+        m2 = 0.0 if float(np.ptp(v)) == 0.0 else float(np.mean(d * d))  # all equal: exactly 0, not rounding noise
     out[0], out[1] = mean, m2
-    # Zero spread relative to the values' magnitude: skewness and kurtosis are 0/0.
-    scale = max(abs(mean), float(np.max(np.abs(v))), np.finfo(np.float64).tiny)
-    if m2 <= (64 * np.finfo(np.float64).eps * scale) ** 2:
+    # Skewness and kurtosis are scale-free: compute them on d / scale so that tiny or huge values neither
+    # underflow nor overflow. Zero spread relative to the values' magnitude makes them 0/0.
+    scale = max(float(np.max(np.abs(v))), np.finfo(np.float64).tiny)
+    u = d / scale
+    m2u = float(np.mean(u * u))
+    if m2 == 0.0 or m2u <= (64 * np.finfo(np.float64).eps) ** 2:
         return out, "zero variance: skewness and kurtosis undefined"
-    out[2] = float(np.mean(d**3)) / m2**1.5
-    out[3] = float(np.mean(d**4)) / m2**2
+    out[2] = float(np.mean(u**3)) / m2u**1.5
+    out[3] = float(np.mean(u**4)) / m2u**2
     return out, None
 
 
