@@ -70,14 +70,35 @@ def test_thermal_detection_says_it_used_the_normalised_image() -> None:
 
 def test_thermal_to_left_recovers_the_extrinsics_within_the_bars(
         thermal_views: list[tuple[str, Any, Any]]) -> None:
-    T, report = calibrate_thermal_to_left(thermal_views, THERMAL_BOARD, CAMS["left"], CAMS["thermal"])
+    """With the thermal intrinsics given exactly, the fixed-intrinsics solve meets 0.2 deg and 2 mm."""
+    T, same, report = calibrate_thermal_to_left(thermal_views, THERMAL_BOARD, CAMS["left"], CAMS["thermal"],
+                                                refine_thermal_intrinsics=False)
     true = CAMS["thermal_from_left"]
+    assert same is CAMS["thermal"]
     assert rotation_angle_deg(T[:3, :3] @ true[:3, :3].T) < 0.2
     assert np.linalg.norm(T[:3, 3] - true[:3, 3]) < 0.002
     # Hot black squares invert the thermal image: the thermal numbering is the reverse of the left one.
     assert report.figures["thermal_corner_numbering_reversed"] is True
     assert report.rms_px is not None and report.rms_px < 0.5
     np.testing.assert_allclose(report.to_dict()["thermal_from_left"], T)
+
+
+def test_joint_refinement_beats_fixed_estimated_thermal_intrinsics(
+        thermal_views: list[tuple[str, Any, Any]]) -> None:
+    """From the thermal step's own (imperfect) intrinsics, refining them jointly with the left-pinned board poses
+    gives better intrinsics and extrinsics than keeping them fixed."""
+    mono, _ = calibrate_camera([(n, t) for n, _, t in thermal_views], THERMAL_BOARD, camera="thermal",
+                               polarity=Polarity.THERMAL, tangential=False)
+    true = CAMS["thermal_from_left"]
+    errs = {}
+    for refine in (False, True):
+        T, cam, _ = calibrate_thermal_to_left(thermal_views, THERMAL_BOARD, CAMS["left"], mono,
+                                              refine_thermal_intrinsics=refine)
+        errs[refine] = (rotation_angle_deg(T[:3, :3] @ true[:3, :3].T), float(np.linalg.norm(T[:3, 3] - true[:3, 3])),
+                        abs(cam.fx_px / CAMS["thermal"].fx_px - 1))
+    assert errs[True][2] <= errs[False][2] + 1e-4
+    assert errs[True][0] < 0.5 and errs[True][1] < 0.003
+    assert errs[True][1] <= errs[False][1] + 5e-4
 
 
 def test_thermal_to_left_with_too_few_common_views_fails_with_advice(
@@ -171,7 +192,8 @@ def test_cli_thermal_then_thermal_stereo_then_mount_update_one_rig(
     assert rig2.thermal is not None and rig2.stereo is not None
     true = CAMS["thermal_from_left"]
     assert np.linalg.norm(rig2.thermal.thermal_from_left[:3, 3] - true[:3, 3]) < 0.01
-    assert rig2.thermal.camera.fx_px == rig.thermal.camera.fx_px  # thermal-stereo keeps the intrinsics
+    # thermal-stereo refines the thermal intrinsics with every board pose pinned by the left view
+    assert rig2.thermal.camera.fx_px == pytest.approx(CAMS["thermal"].fx_px, rel=0.01)
     assert np.allclose(rig2.stereo.right_from_left, CAMS["right_from_left"])
     doc = json.loads((tmp_path / "ts.json").read_text())
     assert doc["step"] == "thermal-stereo" and len(doc["per_view"]) >= 6
@@ -218,7 +240,7 @@ def test_cli_thermal_stereo_reads_a_recording_and_pairs_frames_by_stamp(
                 w.add_thermal(t + 3_000_000, counts)
     report = tmp_path / "ts.json"
     assert main(["calibrate", "thermal-stereo", "--recording", str(tmp_path / "rec"), "--board", "8x5",
-                 "--square-m", "0.04", "--rig", str(rig_path), "--report", str(report)]) == 0
+                 "--square-m", "0.04", "--rig", str(rig_path), "--report", str(report), "--fixed-intrinsics"]) == 0
     doc = json.loads(report.read_text())
     assert {"name": "t=3500000000", "reason": "no thermal frame within 20 ms"} in doc["rejected"]
     rig = Rig.load(rig_path)

@@ -116,19 +116,21 @@ def _advise_common(report: CalibrationReport, n_used: int) -> None:
     report.check_coverage()
 
 
-def distortion_flags(k3: bool = False, flags: int = 0) -> int:
+def distortion_flags(k3: bool = False, flags: int = 0, tangential: bool = True) -> int:
     """OpenCV calibration flags: k3 is fixed at 0 unless asked for (as in Bouguet's toolbox, which the paper
-    used: with boards that do not reach the image corners k3 is poorly determined and trades off against f)."""
+    used: with boards that do not reach the image corners k3 is poorly determined and trades off against f);
+    ``tangential=False`` holds p1 = p2 = 0 (small sensors, where they trade off against the principal point)."""
     import cv2
 
-    return flags if k3 else flags | cv2.CALIB_FIX_K3
+    flags = flags if k3 else flags | cv2.CALIB_FIX_K3
+    return flags if tangential else flags | cv2.CALIB_ZERO_TANGENT_DIST
 
 
 def calibrate_camera(views: Iterable[tuple[str, npt.NDArray[Any]]], board: Board, *, camera: str = "camera",
-                     polarity: Polarity = Polarity.VISIBLE, k3: bool = False, flags: int = 0,
-                     step: str = "camera") -> tuple[CameraModel, CalibrationReport]:
+                     polarity: Polarity = Polarity.VISIBLE, k3: bool = False, tangential: bool = True,
+                     flags: int = 0, step: str = "camera") -> tuple[CameraModel, CalibrationReport]:
     """Intrinsics (K, radtan distortion k1 k2 p1 p2 k3, k3 = 0 unless ``k3``) of one camera from board views."""
-    flags = distortion_flags(k3, flags)
+    flags = distortion_flags(k3, flags, tangential)
     report = CalibrationReport(step)
     dets = detect_views(views, board, report, polarity, camera)
     model = calibrate_detections(dets, board, report, camera, flags)

@@ -41,11 +41,78 @@ def _stereo_fixed(obj: list[npt.NDArray[np.float32]], ia: list[npt.NDArray[np.fl
     return float(rms), make_transform(_orthonormal(np.asarray(R, np.float64)), np.asarray(T).reshape(3)), per_view
 
 
+def _joint_refine(obj: npt.NDArray[np.float32], il: list[npt.NDArray[np.float32]], it: list[npt.NDArray[np.float32]],
+                  left: CameraModel, thermal: CameraModel, thermal_from_left: FloatArray
+                  ) -> tuple[CameraModel, FloatArray, float, FloatArray]:
+    """Least squares over the thermal intrinsics (fx fy cx cy k1 k2 p1 p2), ``thermal_from_left`` and every
+    board pose, with the left camera fixed: each board pose is pinned by the sharper left view, so the small
+    thermal image's intrinsics are far better determined than by thermal views alone.
+
+    Returns the refined thermal camera, ``thermal_from_left``, the RMS over both images and per-view RMS (N,).
+    """
+    import cv2
+    from scipy.optimize import least_squares
+    from scipy.sparse import lil_matrix
+    from scipy.spatial.transform import Rotation
+
+    n = len(il)
+    m = obj.shape[0]
+    poses = []
+    for uv in il:
+        _, rv, tv = cv2.solvePnP(obj, uv.reshape(-1, 1, 2).astype(np.float64), left.K, left.dist,
+                                 flags=cv2.SOLVEPNP_IPPE)
+        rv, tv = cv2.solvePnPRefineLM(obj, uv.reshape(-1, 1, 2).astype(np.float64), left.K, left.dist, rv, tv)
+        poses.append(np.concatenate([np.asarray(rv).reshape(3), np.asarray(tv).reshape(3)]))
+    d0 = np.concatenate([thermal.dist, np.zeros(max(0, 5 - thermal.dist.size))])[:5]
+    x0 = np.concatenate([[thermal.fx_px, thermal.fy_px, thermal.cx_px, thermal.cy_px], d0[:4],
+                         Rotation.from_matrix(thermal_from_left[:3, :3]).as_rotvec(), thermal_from_left[:3, 3],
+                         np.concatenate(poses)])
+    uv_l = np.stack([u.reshape(-1, 2) for u in il]).astype(np.float64)
+    uv_t = np.stack([u.reshape(-1, 2) for u in it]).astype(np.float64)
+    objd = obj.astype(np.float64)
+
+    def unpack(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        K = np.array([[x[0], 0.0, x[2]], [0.0, x[1], x[3]], [0.0, 0.0, 1.0]])
+        dist = np.concatenate([x[4:8], d0[4:5]])
+        R_tl = Rotation.from_rotvec(x[8:11]).as_matrix()
+        return K, dist, R_tl, x[11:14], x[14:].reshape(n, 6)
+
+    def residuals(x: FloatArray) -> FloatArray:
+        K, dist, R_tl, t_tl, pv = unpack(x)
+        out = np.empty((n, 2, m, 2))
+        R_lb = Rotation.from_rotvec(pv[:, :3]).as_matrix()
+        for i in range(n):
+            pl, _ = cv2.projectPoints(objd, pv[i, :3], pv[i, 3:], left.K, left.dist)
+            R_tb = R_tl @ R_lb[i]
+            pt, _ = cv2.projectPoints(objd, cv2.Rodrigues(R_tb)[0], R_tl @ pv[i, 3:] + t_tl, K, dist)
+            out[i, 0] = pl.reshape(-1, 2) - uv_l[i]
+            out[i, 1] = pt.reshape(-1, 2) - uv_t[i]
+        res: FloatArray = out.reshape(-1)
+        return res
+
+    sparsity = lil_matrix((n * 2 * m * 2, x0.size), dtype=np.int8)
+    for i in range(n):
+        rows_l = slice(i * 4 * m, i * 4 * m + 2 * m)
+        rows_t = slice(i * 4 * m + 2 * m, (i + 1) * 4 * m)
+        sparsity[rows_l, 14 + 6 * i:20 + 6 * i] = 1
+        sparsity[rows_t, 0:14] = 1
+        sparsity[rows_t, 14 + 6 * i:20 + 6 * i] = 1
+    sol = least_squares(residuals, x0, jac_sparsity=sparsity, x_scale="jac", method="trf", max_nfev=200)
+    K, dist, R_tl, t_tl, _ = unpack(sol.x)
+    r = sol.fun.reshape(n, 2, m, 2)
+    per_view = np.sqrt(np.mean(r**2, axis=(1, 2, 3)))
+    cam = CameraModel(thermal.width_px, thermal.height_px, K, dist, thermal.model, thermal.name)
+    return cam, make_transform(_orthonormal(R_tl), t_tl), float(np.sqrt(np.mean(r**2))), per_view
+
+
 def calibrate_thermal_to_left(views: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[Any]]], board: Board,
-                              left: CameraModel, thermal: CameraModel) -> tuple[FloatArray, CalibrationReport]:
+                              left: CameraModel, thermal: CameraModel, *, refine_thermal_intrinsics: bool = True
+                              ) -> tuple[FloatArray, CameraModel, CalibrationReport]:
     """``thermal_from_left`` (4x4, metres) from simultaneous ``(name, left_image, thermal_counts)`` views.
 
-    ``left`` and ``thermal`` are the calibrated intrinsics (from the stereo and thermal steps).
+    ``left`` and ``thermal`` are the calibrated intrinsics (from the stereo and thermal steps). With
+    ``refine_thermal_intrinsics`` (default) the thermal intrinsics are refined jointly (:func:`_joint_refine`)
+    and returned; otherwise ``thermal`` is returned unchanged.
     """
     report = CalibrationReport("thermal-stereo")
     both: list[tuple[str, Detection, Detection]] = []
@@ -98,6 +165,18 @@ def calibrate_thermal_to_left(views: Iterable[tuple[str, npt.NDArray[Any], npt.N
         views_used = [v for v, b in zip(views_used, bad, strict=True) if not b]
     assert best is not None
     rms, thermal_from_left, per_view, reversed_ = best
+    thermal_out = thermal
+    if refine_thermal_intrinsics:
+        it = [(v[2].reversed() if reversed_ else v[2]).corners_px for v in views_used]
+        refined, T, rms_j, pv_j = _joint_refine(board.object_points(), [v[1].corners_px for v in views_used], it,
+                                                left, thermal, thermal_from_left)
+        f = report.figures
+        f["thermal_fx_px_before"], f["thermal_fx_px"] = thermal.fx_px, refined.fx_px
+        f["thermal_cx_px_before"], f["thermal_cx_px"] = thermal.cx_px, refined.cx_px
+        f["thermal_cy_px_before"], f["thermal_cy_px"] = thermal.cy_px, refined.cy_px
+        f["rms_px_fixed_intrinsics"] = rms
+        thermal_out, thermal_from_left, rms, per_view = refined, T, rms_j, pv_j
+    report.figures["thermal_intrinsics_refined"] = bool(refine_thermal_intrinsics)
     report.rms_px = rms
     report.views = [ViewError(n, float(e), f"{dl.method} | {dt.method}")
                     for (n, dl, dt), e in zip(views_used, per_view, strict=True)]
@@ -115,7 +194,7 @@ def calibrate_thermal_to_left(views: Iterable[tuple[str, npt.NDArray[Any], npt.N
                       "instant and that the intrinsics in the rig are calibrated")
     report.check_coverage()
     report.ok = True
-    return thermal_from_left, report
+    return thermal_from_left, thermal_out, report
 
 
 def calibrate_mount(views: Iterable[tuple[str, npt.NDArray[Any], npt.ArrayLike]], board: Board,

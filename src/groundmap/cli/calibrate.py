@@ -262,6 +262,9 @@ def thermal(
     square_m: float = typer.Option(..., "--square-m", help=SQUARE_HELP),
     rig_path: Path | None = typer.Option(None, "--rig", help=RIG_HELP),
     k3: bool = typer.Option(False, "--k3", help=K3_HELP),
+    tangential: bool = typer.Option(False, "--tangential", help="Also estimate tangential distortion p1 p2 "
+                                    "(off by default: on a 160x120 sensor they trade off against the principal "
+                                    "point; thermal-stereo refines them jointly)."),
     out: Path | None = typer.Option(None, "--out", help=OUT_HELP),
     report_path: Path | None = typer.Option(None, "--report", help=REPORT_HELP),
 ) -> None:
@@ -282,7 +285,7 @@ def thermal(
             raise InputError("thermal: give --images (or --recording)")
         views = ((f.name, _load(f)) for f in resolve_images(images, "--images"))
     model, report = _run(lambda: calibrate_camera(views, b, camera="thermal", polarity=Polarity.THERMAL,
-                                                  k3=k3, step="thermal"), report_path)
+                                                  k3=k3, tangential=tangential, step="thermal"), report_path)
     if rig.thermal is not None:
         new = ThermalCamera(model, rig.thermal.thermal_from_left, rig.thermal.radiometric)
     else:
@@ -295,7 +298,9 @@ def thermal(
 
 @calibrate_app.command("thermal-stereo", help=(
     "thermal_from_left from simultaneous views of a heated checkerboard by the left and the thermal camera "
-    "(both intrinsics from --rig: run `stereo` and `thermal` first). Views pair up in sorted order, or by "
+    "(both intrinsics from --rig: run `stereo` and `thermal` first). The thermal intrinsics are refined "
+    "jointly (least squares with each board pose pinned by the left view) unless --fixed-intrinsics. "
+    "Views pair up in sorted order, or by "
     "nearest stamp in a recording.\n\nExamples:\n\n"
     "  groundmap calibrate thermal-stereo --left 'both/left*.png' --thermal 'both/thermal*.png' --board 9x6 "
     "--square-m 0.025 --rig rig.yaml\n\n"
@@ -306,6 +311,9 @@ def thermal_stereo(
     thermal_images: str | None = typer.Option(None, "--thermal", help="Thermal images: glob pattern or folder."),
     recording: Path | None = typer.Option(None, "--recording", help="Or a recording with cam0/ and thermal0/."),
     tolerance_ms: float = typer.Option(20.0, "--tolerance-ms", help="Recording: max left-thermal stamp gap."),
+    fixed_intrinsics: bool = typer.Option(False, "--fixed-intrinsics", help="Keep the thermal intrinsics of "
+                                          "--rig as they are (default: refine them jointly with the extrinsics, "
+                                          "each board pose pinned by the left view)."),
     board: str = typer.Option(..., "--board", help=BOARD_HELP),
     square_m: float = typer.Option(..., "--square-m", help=SQUARE_HELP),
     rig_path: Path = typer.Option(..., "--rig", help=RIG_HELP),
@@ -359,11 +367,12 @@ def thermal_stereo(
                              f"({thermal_images!r}); give one thermal image per left image")
         views = ((f"{a.name}|{c.name}", _load(a), _load(c)) for a, c in zip(lf, tf, strict=True))
     stereo_rig, thermal_cam = rig.stereo, rig.thermal
-    T, report = _run(lambda: calibrate_thermal_to_left(views, b, stereo_rig.left, thermal_cam.camera),
-                     report_path)
+    T, refined, report = _run(lambda: calibrate_thermal_to_left(views, b, stereo_rig.left, thermal_cam.camera,
+                                                                refine_thermal_intrinsics=not fixed_intrinsics),
+                              report_path)
     for name in unmatched:
         report.reject(name, f"no thermal frame within {tolerance_ms:g} ms")
-    new = ThermalCamera(thermal_cam.camera, T, thermal_cam.radiometric)
+    new = ThermalCamera(refined, T, thermal_cam.radiometric)
     target = _write_rig(rig.replace(thermal=new), rig_path, out)
     report.figures["rig"] = str(target)
     _finish(report, report_path)
