@@ -55,7 +55,8 @@ def voxel_average(
 
 def _require_native() -> None:
     if _native is None:
-        raise NativeUnavailableError(f"groundmap's compiled core is not available ({_IMPORT_ERROR}); reinstall groundmap")
+        raise NativeUnavailableError(f"groundmap's compiled core is not available ({_IMPORT_ERROR}); "
+                                     "reinstall groundmap")
 
 
 class RaycastScene:
@@ -96,8 +97,9 @@ class RaycastScene:
         self.n_fields = f.shape[0]
 
     def render(self, world_from_cam: npt.ArrayLike, rays_cam: npt.ArrayLike, t_max: float = 50.0,
-               n_threads: int = 2, with_fields: bool = True) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32], npt.NDArray[np.int32],
-                                            npt.NDArray[np.uint8], npt.NDArray[np.float32]]:
+               n_threads: int = 2, with_fields: bool = True
+               ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32], npt.NDArray[np.int32],
+                          npt.NDArray[np.uint8], npt.NDArray[np.float32]]:
         """Cast camera rays (N, 3) (camera frame) from the pose ``world_from_cam`` (4, 4) and look up the surface.
 
         Returns t (N,) (ray parameter: depth along the camera z when rays have z = 1; NaN = miss), normals

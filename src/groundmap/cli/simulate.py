@@ -32,20 +32,25 @@ def simulate(
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     from groundmap.sim import simulate as run
 
     con = Console(stderr=True)
     with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
                   TimeElapsedColumn(), TimeRemainingColumn(), console=con, disable=quiet) as bar:
-        tasks: dict[str, int] = {}
+        tasks: dict[str, TaskID] = {}
 
         def report(stage: str, i: int, n: int) -> None:
             if stage not in tasks:
                 tasks[stage] = bar.add_task(stage, total=n)
             bar.update(tasks[stage], completed=i, total=n)
 
-        path = run(out, scenario=scenario, duration_s=duration_s, profile=profile, seed=seed, overwrite=overwrite,
-                   n_threads=threads, progress=report)
+        if scenario == "calibration":
+            from groundmap.sim.calibration import simulate_calibration
+
+            path = simulate_calibration(out, profile=profile, seed=seed, overwrite=overwrite, progress=report)
+        else:
+            path = run(out, scenario=scenario, duration_s=duration_s, profile=profile, seed=seed,
+                       overwrite=overwrite, n_threads=threads, progress=report)
     con.print(f"wrote {path}")

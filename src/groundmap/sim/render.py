@@ -42,7 +42,7 @@ def undistorted_rays(camera: CameraModel, uv_px: npt.ArrayLike) -> FloatArray:
         xy = cv2.fisheye.undistortPoints(uv, camera.K, camera.dist)
     else:
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-12)
-        xy = cv2.undistortPointsIter(uv, camera.K, camera.dist, None, None, crit)
+        xy = cv2.undistortPointsIter(uv, camera.K, camera.dist, None, None, crit)  # type: ignore[call-overload]
     xy = xy.reshape(-1, 2)
     return np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
 
@@ -157,19 +157,19 @@ class Renderer:
         col = T[:, :C] + m1 * T[:, C:2 * C] + m2 * T[:, 2 * C:]
         shade = np.float32(AMBIENT) + np.float32(1 - AMBIENT) * np.maximum(nrm @ self.sun32, np.float32(0.0))
         col *= (np.nan_to_num(f[:, 3]) * shade)[:, None]
-        return col
+        return np.asarray(col, dtype=np.float32)
 
     def render_rgb(self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel,
                    rng: np.random.Generator) -> npt.NDArray[np.uint8]:
         """RGB uint8 (H, W, 3) image of a camera at ``world_from_cam`` (rays from :func:`pixel_rays`)."""
-        t, nrm, ids, label, f = self._camera_hits(world_from_cam, rays)
+        _, nrm, ids, label, f = self._camera_hits(world_from_cam, rays)
         lin = self._linear_colour(self.table_rgb, label, f, nrm) * np.float32(EXPOSURE)
         lin[ids < 0] = SKY_RGB
         idx = np.clip(lin * 4095.0, 0, 4095).astype(np.int32)
         img = self.gamma_lut[idx]
         img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(self.profile.rgb_noise_dn)
         out = np.clip(img + 0.5, 0, 255).astype(np.uint8)
-        return out.reshape(camera.height_px, camera.width_px, 3)
+        return np.asarray(out.reshape(camera.height_px, camera.width_px, 3), dtype=np.uint8)
 
     def render_stereo(self, world_from_left: FloatArray, rng: np.random.Generator
                       ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
@@ -189,10 +189,10 @@ class Renderer:
         """uint16 (120, 160) radiometric counts of the thermal camera (rig radiometric model)."""
         assert self.rig.thermal is not None
         cam = self.rig.thermal.camera
-        t, _, ids, _, f = self._camera_hits(world_from_left @ self.left_from_thermal, self.rays_thermal)
+        _, _, ids, _, f = self._camera_hits(world_from_left @ self.left_from_thermal, self.rays_thermal)
         temp = np.where(ids >= 0, np.nan_to_num(f[:, 4], nan=SKY_DEGC), SKY_DEGC)
         img = temp.reshape(cam.height_px, cam.width_px).astype(np.float32)
-        img = cv2.GaussianBlur(img, (0, 0), 0.6)
+        img = np.asarray(cv2.GaussianBlur(img, (0, 0), 0.6), dtype=np.float32)
         img = img + rng.normal(0.0, self.profile.thermal_netd_k, img.shape).astype(np.float32)
         return self.rig.thermal.radiometric.degc_to_counts(img)
 
@@ -208,4 +208,4 @@ class Renderer:
         refl = (s.abund @ self.E_bands) * (s.albedo * s.shade / flat)[:, None]
         refl *= 1.0 + rng.normal(0.0, 0.01, (refl.shape[0], 1))
         refl += rng.normal(0.0, self.profile.visnir_noise, refl.shape)
-        return np.clip(refl, 0.0, 6.0).reshape(nl, P, -1)
+        return np.asarray(np.clip(refl, 0.0, 6.0).reshape(nl, P, -1), dtype=np.float64)

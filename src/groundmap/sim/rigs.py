@@ -54,7 +54,7 @@ class Profile:
 
     @property
     def wavelengths_nm(self) -> FloatArray:
-        return self.visnir_start_nm + self.visnir_step_nm * np.arange(self.visnir_bands)
+        return np.asarray(self.visnir_start_nm + self.visnir_step_nm * np.arange(self.visnir_bands), np.float64)
 
 
 PROFILES: dict[str, Profile] = {
@@ -119,7 +119,7 @@ def fit_scan_line(profile: Profile, left: CameraModel, v_from_left: FloatArray, 
     p = np.arange(profile.visnir_pixels, dtype=np.float64)
     u = np.polynomial.polynomial.polyfit(p, uv[:, 0], degree)
     v = np.polynomial.polynomial.polyfit(p, uv[:, 1], degree)
-    return u, v
+    return np.asarray(u, np.float64), np.asarray(v, np.float64)
 
 
 def make_rig(profile: Profile) -> Rig:

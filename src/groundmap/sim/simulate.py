@@ -25,7 +25,7 @@ from groundmap.sim.rigs import (
     get_profile,
     make_rig,
 )
-from groundmap.sim.scenario import SPEED_MPS, TARGET_RMS_VERTICAL_ACCEL_MPS2, Scenario, get_scenario
+from groundmap.sim.scenario import SPEED_MPS, TARGET_RMS_VERTICAL_ACCEL_MPS2, Material, Scenario, get_scenario
 from groundmap.sim.terrain import Terrain, build_terrain
 from groundmap.sim.vehicle import Motion, imu_measurements, simulate_motion
 
@@ -221,7 +221,7 @@ def _write_truth(writer: FolderWriter, terrain: Terrain, motion: Motion, dur: fl
                               else {"centre": list(o.centre), "half_m": list(o.half_m), "yaw_rad": o.yaw_rad})}
                           for o in scen.obstacles],
             "manholes": [{"x_m": x, "y_m": y, "radius_m": r} for x, y, r in scen.manholes],
-            "vibration_gain": {truthmod.Material(m).name.lower(): g for m, g in motion.gains.items()},
+            "vibration_gain": {Material(m).name.lower(): g for m, g in motion.gains.items()},
             "disparity": "truth/disparity/<stereo stamp_ns>.npy, every "
                          f"{renderer.profile.disparity_every} stereo frame(s); index.csv maps stamps to t_ns",
             "target_rms_vertical_accel_mps2": {m.name.lower(): v for m, v in TARGET_RMS_VERTICAL_ACCEL_MPS2.items()},

@@ -75,7 +75,7 @@ def rgb_response(wavelengths_nm: FloatArray) -> FloatArray:
     centres, sigmas = (605.0, 540.0, 465.0), (32.0, 32.0, 28.0)
     ircut = 1.0 / (1.0 + np.exp((wl - 680.0) / 6.0))
     resp = np.stack([np.exp(-0.5 * ((wl - c) / s) ** 2) * ircut for c, s in zip(centres, sigmas, strict=True)])
-    return resp / resp.sum(axis=1, keepdims=True)
+    return np.asarray(resp / resp.sum(axis=1, keepdims=True), dtype=np.float64)
 
 
 def band_response(wavelengths_nm: FloatArray, centres_nm: npt.ArrayLike, fwhm_nm: float) -> FloatArray:
@@ -84,7 +84,7 @@ def band_response(wavelengths_nm: FloatArray, centres_nm: npt.ArrayLike, fwhm_nm
     c = np.asarray(centres_nm, dtype=np.float64).reshape(-1, 1)
     sigma = fwhm_nm / (2.0 * np.sqrt(2.0 * np.log(2.0)))
     resp = np.exp(-0.5 * ((wl[None, :] - c) / sigma) ** 2)
-    return resp / resp.sum(axis=1, keepdims=True)
+    return np.asarray(resp / resp.sum(axis=1, keepdims=True), dtype=np.float64)
 
 
 def ndvi(r670: npt.ArrayLike, r800: npt.ArrayLike) -> npt.NDArray[np.float64]:

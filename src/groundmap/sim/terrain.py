@@ -41,7 +41,7 @@ def fbm(shape: tuple[int, int], rng: np.random.Generator, scales_cells: tuple[fl
             continue
         cr, cc = int(np.ceil(rows / scale)) + 3, int(np.ceil(cols / scale)) + 3
         coarse = rng.standard_normal((cr, cc), dtype=np.float32)
-        up = cv2.resize(coarse, (int(round(cc * scale)), int(round(cr * scale))), interpolation=cv2.INTER_CUBIC)
+        up = cv2.resize(coarse, (round(cc * scale), round(cr * scale)), interpolation=cv2.INTER_CUBIC)
         o = int(scale)
         up = up[o:o + rows, o:o + cols]
         # cubic upsampling of white noise loses variance; rescale to unit std per octave
@@ -100,7 +100,7 @@ def abundances(label: npt.ArrayLike, mix1: npt.ArrayLike, mix2: npt.ArrayLike) -
     C = RECIPES[lab]  # (N, 3, M)
     a = np.clip(C[:, 0] + C[:, 1] * m1[:, None] + C[:, 2] * m2[:, None], 0.0, 1.0)
     total = a.sum(axis=1, keepdims=True)
-    return np.divide(a, total, out=np.zeros_like(a), where=total > 0)
+    return np.asarray(np.divide(a, total, out=np.zeros_like(a), where=total > 0), dtype=np.float64)
 
 
 @dataclass(eq=False)
@@ -116,7 +116,7 @@ class Terrain:
 
     @property
     def height_m(self) -> F32:
-        return self.fields[0]
+        return np.asarray(self.fields[0], dtype=np.float32)
 
     def sample(self, xy_m: npt.ArrayLike, n_threads: int = 2) -> F32:
         """(N, K) bilinear samples of every field at world points (N, 2); NaN outside the grid."""

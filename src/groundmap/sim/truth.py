@@ -34,7 +34,7 @@ WORLD_FRAME = ("terrain frame: x along the vehicle's start heading, y to its lef
 
 
 def save_npy(path: Path, array: npt.NDArray[Any]) -> None:
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+    with atomic_path(path) as tmp, tmp.open("wb") as fh:
         np.save(fh, array)
 
 
@@ -52,7 +52,7 @@ def write_poses(truth: Path, t_ns: npt.NDArray[np.int64], world_from_vehicle: Fl
 
 def truth_geometry(terrain: Terrain) -> MapGeometry:
     g = terrain.geometry
-    k = max(1, int(round(TRUTH_CELL_M / g.cell_m)))
+    k = max(1, round(TRUTH_CELL_M / g.cell_m))
     return MapGeometry(g.x_min_m, g.y_max_m, g.cell_m * k, g.rows // k, g.cols // k)
 
 
@@ -89,7 +89,7 @@ def front_edge_points(world_from_vehicle: FloatArray, n: int = 15) -> FloatArray
     ys = np.linspace(-CHASSIS_WIDTH_M / 2, CHASSIS_WIDTH_M / 2, n)
     local = np.stack([np.full(n, CHASSIS_LENGTH_M / 2), ys, np.zeros(n), np.ones(n)], axis=1)
     p = np.einsum("tij,nj->tni", world_from_vehicle, local)
-    return p[..., :2]
+    return np.asarray(p[..., :2], dtype=np.float64)
 
 
 def change_points(terrain: Terrain, motion: Motion, t0_ns: int, duration_s: float
@@ -109,7 +109,7 @@ def change_points(terrain: Terrain, motion: Motion, t0_ns: int, duration_s: floa
         if new.size:
             to = int(new[0])
             k = int(np.flatnonzero(mats[i] == to)[0])
-            t_ns = t0_ns + int(round(ts[i] * 1e9))
+            t_ns = t0_ns + round(float(ts[i]) * 1e9)
             out.append((t_ns, float(pts[i, k, 0]), float(pts[i, k, 1]), Material(current).name.lower(),
                         Material(to).name.lower()))
             current = to

@@ -71,7 +71,7 @@ def _suspension(x: FloatArray, fs: float) -> FloatArray:
 
 
 def _imu_average(x: FloatArray, fs: float) -> FloatArray:
-    n = max(1, int(round(IMU_AVERAGING_S * fs)))
+    n = max(1, round(IMU_AVERAGING_S * fs))
     k = np.ones(n) / n
     return np.asarray(signal.filtfilt(k, [1.0], x, axis=0, padlen=min(3 * n, x.shape[0] - 1)))
 

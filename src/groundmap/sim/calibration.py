@@ -1,0 +1,264 @@
+"""Calibration sequences rendered from the simulated rig (``groundmap simulate OUT --scenario calibration``).
+
+Layout of OUT (docs/simulator.md, "Calibration data")::
+
+    OUT/rig.yaml               the true rig (the answer key)
+    OUT/board.yaml             boards: {stereo: {cols, rows, square_m}, thermal: {...}} (inner corners)
+    OUT/stereo/                recording: cam0 + cam1, checkerboard views (1 view per second)
+    OUT/thermal/               recording: cam0 + cam1 + thermal0, heated checkerboard seen by left and thermal
+    OUT/visnir/                recording: cam0 + cam1 (7.5 Hz) + visnir0 (128 Hz), a lamp swept over the floor
+    OUT/truth/                 stereo_views.csv, thermal_views.csv (left_from_board per view), lamp.csv (lamp
+                               position on the floor, vehicle frame, per VIS-NIR line), rig.yaml
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+import yaml
+from scipy.spatial.transform import Rotation
+
+from groundmap.errors import RecordingError
+from groundmap.geometry import FloatArray, invert, make_transform
+from groundmap.io.atomic import atomic_write_text
+from groundmap.io.folder import FolderWriter
+from groundmap.rig import CameraModel, Rig
+from groundmap.sim.render import undistorted_rays
+from groundmap.sim.rigs import CLOCK_OFFSETS_NS, Profile, get_profile, make_rig, scanner_rays_vehicle
+
+T0_NS = 1_750_000_000_000_000_000
+STEREO_BOARD = {"cols": 9, "rows": 6, "square_m": 0.04}
+THERMAL_BOARD = {"cols": 9, "rows": 6, "square_m": 0.05}
+LAMP_RADIUS_M = 0.012
+LAMP_SIGMA_M = 0.006  # the lamp's light spot on the floor seen by the scanner: Gaussian fall-off
+
+ProgressFn = Callable[[str, int, int], None]
+
+
+def _supersampled_rays(camera: CameraModel, n: int) -> FloatArray:
+    """(n*n, H*W, 3) rays through n x n sub-pixel positions of every pixel."""
+    u, v = np.meshgrid(np.arange(camera.width_px, dtype=np.float64), np.arange(camera.height_px, dtype=np.float64))
+    offs = (np.arange(n) + 0.5) / n - 0.5
+    out = [undistorted_rays(camera, np.stack([u.ravel() + du, v.ravel() + dv], axis=1)) for dv in offs for du in offs]
+    return np.stack(out)
+
+
+def board_pattern(rays: FloatArray, cam_from_board: FloatArray, cols: int, rows: int, square_m: float
+                  ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+    """Board colour where rays (S, N, 3) hit the board plane: 1 = dark square, 0 = white; and the hit mask.
+
+    Board frame as groundmap.calib.board: origin at inner corner 0, x along a row, y down a column, z into the
+    board; the square between corner 0 and the board's interior is dark; a white margin of half a square."""
+    board_from_cam = invert(cam_from_board)
+    R, o = board_from_cam[:3, :3], board_from_cam[:3, 3]
+    d = rays @ R.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = -o[2] / d[..., 2]
+    x = o[0] + t * d[..., 0]
+    y = o[1] + t * d[..., 1]
+    m = 0.5 * square_m
+    hit = (t > 0) & (x > -square_m - m) & (x < cols * square_m + m) & (y > -square_m - m) & (y < rows * square_m + m)
+    ix, iy = np.floor(x / square_m), np.floor(y / square_m)
+    inside = (ix >= -1) & (ix <= cols - 1) & (iy >= -1) & (iy <= rows - 1)
+    dark = inside & (np.mod(ix + iy, 2) == 0)
+    return np.where(hit & dark, 1.0, 0.0), hit
+
+
+def _random_board_pose(rng: np.random.Generator, cols: int, rows: int, square_m: float, z_range: tuple[float, float]
+                       ) -> FloatArray:
+    R = Rotation.from_euler("xyz", [rng.uniform(-35, 35), rng.uniform(-35, 35), rng.uniform(-15, 15)],
+                            degrees=True).as_matrix()
+    z = rng.uniform(*z_range)
+    centre = np.array([rng.uniform(-0.45, 0.45) * z, rng.uniform(-0.32, 0.32) * z, z])
+    c_board = np.array([(cols - 1) * square_m / 2, (rows - 1) * square_m / 2, 0.0])
+    return make_transform(R, centre - R @ c_board)
+
+
+def _visible(camera: CameraModel, cam_from_board: FloatArray, cols: int, rows: int, square_m: float,
+             margin_px: float) -> bool:
+    xs, ys = np.meshgrid(np.arange(-1, cols + 1) * square_m, np.arange(-1, rows + 1) * square_m)
+    pts = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
+    p = pts @ cam_from_board[:3, :3].T + cam_from_board[:3, 3]
+    uv, ok = camera.project(p)
+    if not np.all(ok):
+        return False
+    return bool(np.all((uv[:, 0] > margin_px) & (uv[:, 0] < camera.width_px - margin_px)
+                       & (uv[:, 1] > margin_px) & (uv[:, 1] < camera.height_px - margin_px)))
+
+
+def _to_rgb(value: FloatArray, camera: CameraModel, rng: np.random.Generator, noise_dn: float) -> npt.NDArray[np.uint8]:
+    img = np.clip(value, 0, 1) ** (1 / 2.2) * 255.0 + rng.normal(0.0, noise_dn, value.shape)
+    g = np.clip(np.rint(img), 0, 255).astype(np.uint8).reshape(camera.height_px, camera.width_px)
+    return np.repeat(g[..., None], 3, axis=2)
+
+
+def _board_views(rig: Rig, n_views: int, board: dict[str, float], cameras: list[tuple[CameraModel, FloatArray]],
+                 rng: np.random.Generator, z_range: tuple[float, float]) -> list[FloatArray]:
+    """Random left_from_board poses with the whole board inside every camera (camera, cam_from_left)."""
+    cols, rows, sq = int(board["cols"]), int(board["rows"]), float(board["square_m"])
+    poses: list[FloatArray] = []
+    for _ in range(n_views * 200):
+        T = _random_board_pose(rng, cols, rows, sq, z_range)
+        if all(_visible(cam, c_from_l @ T, cols, rows, sq, 8.0) for cam, c_from_l in cameras):
+            poses.append(T)
+            if len(poses) == n_views:
+                return poses
+    raise RecordingError(f"could not place {n_views} board views inside every camera")
+
+
+def simulate_calibration(out: str | Path, profile: str = "demo", seed: int = 0, *, overwrite: bool = False,
+                         n_views: int = 20, lamp_duration_s: float = 30.0,
+                         progress: ProgressFn | None = None) -> Path:
+    """Write the calibration sequences (layout in the module docstring). Returns OUT."""
+    prof = get_profile(profile)
+    rig = make_rig(prof)
+    assert rig.stereo is not None and rig.thermal is not None and rig.visnir is not None
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise RecordingError("output already exists (choose another path or pass overwrite)", out)
+    tmp = out.with_name(out.name + f".partial-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    report = progress or (lambda stage, i, n: None)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xCA1]))
+    try:
+        (tmp / "truth").mkdir()
+        rig.save(tmp / "rig.yaml")
+        rig.save(tmp / "truth" / "rig.yaml")
+        atomic_write_text(tmp / "board.yaml", yaml.safe_dump({"stereo": STEREO_BOARD, "thermal": THERMAL_BOARD},
+                                                             sort_keys=False))
+        _stereo_set(tmp / "stereo", rig, prof, rng, n_views, report)
+        _thermal_set(tmp / "thermal", rig, prof, rng, max(12, n_views * 3 // 4), report)
+        _lamp_sweep(tmp / "visnir", rig, prof, rng, lamp_duration_s, report)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.replace(out)
+    return out
+
+
+def _stamp(t_s: float, sensor: str) -> int:
+    return T0_NS + round(t_s * 1e9) - CLOCK_OFFSETS_NS[sensor]
+
+
+def _views_csv(path: Path, stamps: list[int], poses: list[FloatArray]) -> None:
+    rows = ["stamp_ns," + ",".join(f"T{i}{j}" for i in range(4) for j in range(4))]
+    rows += [f"{s}," + ",".join(f"{v:.12g}" for v in T.ravel()) for s, T in zip(stamps, poses, strict=True)]
+    atomic_write_text(path, "\n".join(rows) + "\n")
+
+
+def _render_board_rgb(camera: CameraModel, rays: FloatArray, cam_from_board: FloatArray, board: dict[str, float],
+                      rng: np.random.Generator, prof: Profile) -> npt.NDArray[np.uint8]:
+    dark, hit = board_pattern(rays, cam_from_board, int(board["cols"]), int(board["rows"]), float(board["square_m"]))
+    val = np.where(hit, 0.85 - 0.8 * dark, 0.3)
+    return _to_rgb(val.mean(axis=0), camera, rng, prof.rgb_noise_dn)
+
+
+def _stereo_set(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, n_views: int,
+                report: ProgressFn) -> None:
+    st = rig.stereo
+    assert st is not None
+    poses = _board_views(rig, n_views, STEREO_BOARD, [(st.left, np.eye(4)), (st.right, st.right_from_left)], rng,
+                         (0.55, 1.3))
+    rl, rr = _supersampled_rays(st.left, 2), _supersampled_rays(st.right, 2)
+    stamps = []
+    with FolderWriter(folder, rig, nominal_rates_hz={"left": 1.0, "right": 1.0}) as w:
+        for k, T in enumerate(poses):
+            left = _render_board_rgb(st.left, rl, T, STEREO_BOARD, rng, prof)
+            right = _render_board_rgb(st.right, rr, st.right_from_left @ T, STEREO_BOARD, rng, prof)
+            stamps.append(_stamp(float(k), "stereo"))
+            w.add_stereo(stamps[-1], left, right)
+            report("calibration: stereo board", k + 1, len(poses))
+    _views_csv(folder.parent / "truth" / "stereo_views.csv", stamps, poses)
+
+
+def _thermal_set(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, n_views: int,
+                 report: ProgressFn) -> None:
+    st, th = rig.stereo, rig.thermal
+    assert st is not None and th is not None
+    poses = _board_views(rig, n_views, THERMAL_BOARD, [(st.left, np.eye(4)), (th.camera, th.thermal_from_left)],
+                         rng, (0.7, 1.5))
+    rl, rr = _supersampled_rays(st.left, 2), _supersampled_rays(st.right, 2)
+    rt = _supersampled_rays(th.camera, 4)
+    stamps = []
+    with FolderWriter(folder, rig, nominal_rates_hz={"left": 1.0, "right": 1.0, "thermal": 1.0}) as w:
+        for k, T in enumerate(poses):
+            left = _render_board_rgb(st.left, rl, T, THERMAL_BOARD, rng, prof)
+            right = _render_board_rgb(st.right, rr, st.right_from_left @ T, THERMAL_BOARD, rng, prof)
+            dark, hit = board_pattern(rt, th.thermal_from_left @ T, int(THERMAL_BOARD["cols"]),
+                                      int(THERMAL_BOARD["rows"]), float(THERMAL_BOARD["square_m"]))
+            # a heated board: the dark (absorbing) squares are hot, white squares warm, room background
+            temp = np.where(hit, 29.0 + 12.0 * dark, 21.0).mean(axis=0)
+            img = temp.reshape(th.camera.height_px, th.camera.width_px).astype(np.float32)
+            img = cv2.GaussianBlur(img, (0, 0), 0.6) + rng.normal(0, prof.thermal_netd_k, img.shape).astype(np.float32)
+            stamps.append(_stamp(float(k), "stereo"))
+            w.add_stereo(stamps[-1], left, right)
+            w.add_thermal(_stamp(float(k), "thermal"), th.radiometric.degc_to_counts(img))
+            report("calibration: heated board", k + 1, len(poses))
+    _views_csv(folder.parent / "truth" / "thermal_views.csv", stamps, poses)
+
+
+def lamp_position(t_s: npt.ArrayLike) -> FloatArray:
+    """(N, 2) lamp position on the floor in the vehicle frame: swept across the view (y from +0.9 to -0.9 m)
+    while crossing the scan line (x = 2 m) back and forth slowly."""
+    t = np.asarray(t_s, dtype=np.float64)
+    y = 0.9 - 1.8 * (t / max(float(t.max()) if t.size else 1.0, 1e-9))
+    x = 2.0 + 0.03 * np.sin(2 * np.pi * t / 8.0)
+    return np.stack([x, y], axis=-1)
+
+
+def _lamp_sweep(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, duration_s: float,
+                report: ProgressFn) -> None:
+    """Vehicle at rest on a flat floor (vehicle frame = world); a lamp disc (r = 3 cm) moves on the floor."""
+    st, vn = rig.stereo, rig.visnir
+    assert st is not None and vn is not None
+    t_line = 0.0031 + np.arange(int(duration_s * 128)) / 128.0
+    t_img = 0.0031 + np.arange(int(duration_s * 7.5)) * (16 / 128.0)  # 7.5 Hz on the line clock
+    path_t = np.concatenate([t_line, t_img])
+    lamp_all = lamp_position(path_t)
+    lamp_line, lamp_img = lamp_all[: t_line.size], lamp_all[t_line.size:]
+    c_s, d_s = scanner_rays_vehicle(prof)  # the physical scanner: its plane holds the left optical centre
+    s_floor = c_s[2] / -d_s[:, 2]
+    floor_pts = c_s[:2] + s_floor[:, None] * d_s[:, :2]  # (P, 2): the scan line on the floor
+    vfl = rig.vehicle_from_left
+
+    def floor_image(camera: CameraModel, rays: FloatArray, vehicle_from_cam: FloatArray, lamp: FloatArray
+                    ) -> FloatArray:
+        d = rays @ vehicle_from_cam[:3, :3].T
+        o = vehicle_from_cam[:3, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = -o[2] / d[..., 2]
+        x, y = o[0] + t * d[..., 0], o[1] + t * d[..., 1]
+        on = (t > 0) & ((x - lamp[0]) ** 2 + (y - lamp[1]) ** 2 <= LAMP_RADIUS_M ** 2)
+        tile = (np.floor(x / 0.3) + np.floor(y / 0.3)) % 2  # floor tiles, for a little structure
+        val = np.where(t > 0, 0.22 + 0.03 * tile, 0.5)
+        return np.asarray(np.where(on, 1.0, val).mean(axis=0), dtype=np.float64)
+
+    rl, rr = _supersampled_rays(st.left, 2), _supersampled_rays(st.right, 2)
+    v_from_right = vfl @ invert(st.right_from_left)
+    lines = []
+    for k in range(t_line.size):
+        d2 = np.sum((floor_pts - lamp_line[k]) ** 2, axis=1)
+        spot = 3.0 * np.exp(-0.5 * d2 / LAMP_SIGMA_M ** 2)
+        refl = (0.22 + spot)[:, None] * np.ones((1, vn.wavelengths_nm.size))
+        refl = refl + rng.normal(0.0, prof.visnir_noise, refl.shape)
+        lines.append(np.clip(refl, 0.0, 6.0))
+    lamp_rows = ["t_ns,x_m,y_m"] + [f"{T0_NS + round(t * 1e9)},{p[0]:.6f},{p[1]:.6f}"
+                                    for t, p in zip(t_line, lamp_line, strict=True)]
+    atomic_write_text(folder.parent / "truth" / "lamp.csv", "\n".join(lamp_rows) + "\n")
+    with FolderWriter(folder, rig, nominal_rates_hz={"left": 7.5, "right": 7.5, "visnir": 128.0}) as w:
+        for k in range(t_img.size):
+            left = _to_rgb(floor_image(st.left, rl, vfl, lamp_img[k]), st.left, rng, prof.rgb_noise_dn)
+            right = _to_rgb(floor_image(st.right, rr, v_from_right, lamp_img[k]), st.right, rng, prof.rgb_noise_dn)
+            w.add_stereo(_stamp(float(t_img[k]), "stereo"), left, right)
+            report("calibration: lamp sweep", k + 1, t_img.size)
+        for k in range(t_line.size):
+            w.add_visnir(_stamp(float(t_line[k]), "visnir"), lines[k], vn.wavelengths_nm)

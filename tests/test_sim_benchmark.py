@@ -1,0 +1,29 @@
+"""The simulator benchmark runs (on a tiny input)."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+
+def test_bench_sim_quick_runs_and_reports_seconds_per_simulated_second(capsys: pytest.CaptureFixture[str]) -> None:
+    path = Path(__file__).parents[1] / "benchmarks" / "bench_sim.py"
+    spec = importlib.util.spec_from_file_location("bench_sim", path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--quick"]) == 0
+    out = capsys.readouterr().out
+    assert "per simulated s" in out and "demo" in out
+
+
+def test_simulate_cli_writes_a_recording_that_info_reads(tmp_path: Path) -> None:
+    from groundmap.cli.main import main
+
+    out = tmp_path / "rec"
+    assert main(["simulate", str(out), "--scenario", "paved", "--duration-s", "0.4", "--quiet"]) == 0
+    assert (out / "truth" / "map.yaml").is_file() and (out / "rig.yaml").is_file()
+    assert main(["info", str(out)]) == 0
+    assert main(["simulate", str(out), "--duration-s", "0.4", "--quiet"]) == 1  # exists: one-line error
