@@ -9,7 +9,8 @@ the VO's own rate (rectification is shared with stereo matching in the pipeline 
     .venv/bin/python benchmarks/bench_odometry.py --quick                # tiny synthetic run (the smoke test)
 
 Prints frames/s (median and mean per-frame time), the machine's load average (the machine is shared: a high
-load slows everything), the health counts, and when the recording has ``truth/poses.tum`` the KITTI-style
+load slows everything), the CPU time per frame (all threads; what the VO costs whatever the load), the health
+counts, and when the recording has ``truth/poses.tum`` the KITTI-style
 relative errors over 2, 4, 6, 8, 10 m (shorter lengths for short runs).
 """
 
@@ -74,15 +75,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         what = f"synthetic {rect.size_px[0]}x{rect.size_px[1]}"
     vo = StereoOdometry(rect, vehicle_from_left, OdometryConfig())
     dt_s = []
+    c0 = time.process_time()
     for t_ns, left, right in pairs:
         t0 = time.perf_counter()
         vo.update(t_ns, left, right)
         dt_s.append(time.perf_counter() - t0)
+    cpu_per_frame_s = (time.process_time() - c0) / max(len(pairs), 1)
     d = np.asarray(dt_s[1:] or dt_s)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"odometry on {what}: {len(pairs)} frames, {rect.size_px[0]}x{rect.size_px[1]}")
     print(f"  {1.0 / np.median(d):.1f} frames/s (median {1e3 * np.median(d):.1f} ms, mean {1e3 * d.mean():.1f} ms "
           f"per frame); load average {load:.2f} on {os.cpu_count()} cores")
+    print(f"  CPU time {1e3 * cpu_per_frame_s:.1f} ms per frame, all threads together "
+          f"({1.0 / max(cpu_per_frame_s, 1e-9):.1f} frames per CPU-second)")
     print(f"  health: {vo.health()}; mean inliers "
           f"{np.mean([s.n_inliers for s in vo.steps[1:]] or [0]):.0f}, mean RMS "
           f"{np.nanmean([s.rms_px for s in vo.steps[1:]] or [np.nan]):.3f} px")

@@ -79,13 +79,13 @@ class OdometryConfig:
     min_eigen: float = 1e-4  # absolute Shi-Tomasi threshold: below it a bucket is "no texture"
     quality: float = 0.002  # relative to the image's strongest corner
     klt_window_px: int = 11
-    klt_levels: int = 3  # pyramid levels above the image when there is no prediction to seed KLT
+    klt_levels: int = 5  # pyramid levels above the image when there is no prediction to seed KLT
     klt_seeded_levels: int = 1  # ... and when the motion model / disparity line seeds it (a few px off)
     symmetric: bool = False  # also fit the motion backwards (points of t into t-1) and average both fits
     stereo_back_check: bool = False  # also track right -> left (the epipolar check catches most mismatches)
     max_epipolar_px: float = 1.0  # |v_left - v_right| allowed for a stereo match (rectified)
     min_disparity_px: float = 0.5
-    max_fb_error_px: float = 0.5  # forward-backward KLT error allowed
+    max_fb_error_px: float = 1.0  # forward-backward KLT error allowed
     ransac_reproj_px: float = 2.0
     ransac_iterations: int = 100
     ransac_confidence: float = 0.999
@@ -215,6 +215,10 @@ class StereoOdometry:
             self._make_key(prev, self._poses[-1])
             key = prev
             cur_from_key, n_matches, n_inliers, rms, reason = self._visual(key, frame, step_guess, dt)
+        if cur_from_key is None and self._velocity is not None:
+            # the motion model misled the seeded search (a jolt): search again unseeded, full pyramid
+            cur_from_key, n_matches, n_inliers, rms, reason = self._visual(
+                key, frame, np.eye(4), dt + (prev.t_ns - key.t_ns) * 1e-9, seeded=False)
         if cur_from_key is not None:
             cur_from_prev = cur_from_key @ invert(self._prev_from_key)
             source, status = MotionSource.VISUAL, OdometryStatus.OK
@@ -320,7 +324,7 @@ class StereoOdometry:
             return self._predict(dt), MotionSource.CONSTANT_VELOCITY
         return np.eye(4), MotionSource.NONE
 
-    def _visual(self, key: _Frame, cur: _Frame, guess: FloatArray, dt: float
+    def _visual(self, key: _Frame, cur: _Frame, guess: FloatArray, dt: float, seeded: bool = True
                 ) -> tuple[FloatArray | None, int, int, float, str]:
         cfg = self.config
         n = key.X.shape[0]
@@ -329,7 +333,7 @@ class StereoOdometry:
         pl, pr = project_stereo(apply(guess, key.X), self._K, self._B, self._doffs)
         seed_l: npt.NDArray[np.float32] = np.where(np.isfinite(pl), pl, key.uv_left).astype(np.float32)
         seed_r: npt.NDArray[np.float32] = np.where(np.isfinite(pr), pr, key.uv_right).astype(np.float32)
-        levels = cfg.klt_seeded_levels if self._velocity is not None else cfg.klt_levels
+        levels = cfg.klt_seeded_levels if seeded and self._velocity is not None else cfg.klt_levels
         uvl, ok_l = klt(key.left, cur.left, key.uv_left, seed_l, levels)
         uvr, ok_r = klt(key.right, cur.right, key.uv_right, seed_r, levels)
         back, ok_b = klt(cur.left, key.left, uvl, key.uv_left, levels)
