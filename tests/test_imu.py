@@ -88,3 +88,21 @@ def test_bad_shapes_and_stamps_are_rejected() -> None:
         estimate_attitude_wxyz(np.array([0, 0], dtype=np.int64), np.zeros((2, 3)), np.ones((2, 3)))
     with pytest.raises(InputError, match="integer"):
         vertical_dynamic_acceleration(np.array([0.0, 1.0]), np.ones((2, 3)), gyro_radps=np.zeros((2, 3)))
+
+
+def test_attitude_filter_fed_in_chunks_matches_the_batch_estimate():
+    from groundmap.fusion.imu import AttitudeFilter, estimate_attitude_wxyz
+
+    rng = np.random.default_rng(5)
+    n = 900
+    t = np.arange(n, dtype=np.int64) * 7_812_500
+    gyro = rng.normal(size=(n, 3)) * 0.05
+    acc = rng.normal(size=(n, 3)) * 0.3 + np.array([0.5, 0.2, 9.7])
+    batch = estimate_attitude_wxyz(t, gyro, acc)
+    f = AttitudeFilter(rate_hz=128.0)
+    # The first chunk covers the 1 s initialisation window, so the start is the same as the batch's.
+    cuts = [0, 200, 217, 400, 401, 650, n]
+    chunked = np.concatenate([f.update(t[a:b], gyro[a:b], acc[a:b]) for a, b in zip(cuts[:-1], cuts[1:], strict=True)])
+    assert np.allclose(chunked, batch, atol=1e-6)
+    with pytest.raises(InputError, match="continue after"):
+        f.update(t[:5], gyro[:5], acc[:5])

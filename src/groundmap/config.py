@@ -168,6 +168,53 @@ class RunConfig:
             raise ConfigError(f"run.stereo_every must be >= 1, got {self.stereo_every}")
 
 
+@dataclass(frozen=True)
+class EstimationConfig:
+    """Ground patches and CUSUM change detection (paper: "Multi-modal ground estimation").
+
+    frames_per_patch: stereo frames stitched into one patch (paper: 4). emit: footprint-left (the vehicle has
+    left the patch; the issue's rule) or imu-complete (its IMU window closed). min_speed_mps: IMU samples taken
+    slower than this are not used. pose_spacing_m: distance between pose-only frames when there is no stereo.
+    drift / threshold / reference / adapt / clip: per-feature CUSUM (units of the reference sigma);
+    combined_clip: clip of the standardised errors in the group and all-feature tests.
+    max_delay_s: scoring window (an alarm this soon after a true change detects it).
+    """
+
+    frames_per_patch: int = 4
+    emit: str = "footprint-left"
+    min_speed_mps: float = 0.0
+    pose_spacing_m: float = 0.8 / 7.5
+    drift: float = 0.5
+    threshold: float = 5.0
+    reference: int = 10
+    adapt: bool = False
+    clip: float = float("inf")
+    combined_clip: float = 5.0
+    max_delay_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        if self.emit not in ("footprint-left", "imu-complete"):
+            raise ConfigError(f"estimation.emit: footprint-left or imu-complete, got {self.emit!r}")
+        if self.frames_per_patch < 1:
+            raise ConfigError(f"estimation.frames_per_patch must be >= 1, got {self.frames_per_patch}")
+
+    def patch_config(self, footprint_length_m: float, footprint_width_m: float) -> Any:
+        from groundmap.estimation import EmitRule, PatchConfig
+
+        return PatchConfig(frames_per_patch=self.frames_per_patch, footprint_length_m=footprint_length_m,
+                           footprint_width_m=footprint_width_m, min_speed_mps=self.min_speed_mps,
+                           emit=EmitRule(self.emit))
+
+    def detector_config(self) -> Any:
+        from groundmap.estimation import CusumConfig, DetectorConfig
+
+        f = CusumConfig(drift=self.drift, threshold=self.threshold, reference=self.reference, adapt=self.adapt,
+                        clip=self.clip)
+        c = CusumConfig(drift=self.drift, threshold=self.threshold, reference=self.reference, adapt=self.adapt,
+                        clip=self.combined_clip)
+        return DetectorConfig(feature=f, combined=c)
+
+
 def _stereo_default() -> Any:
     from groundmap.stereo.config import StereoConfig
 
@@ -189,7 +236,7 @@ class PipelineConfig:
     map: MapConfig = field(default_factory=MapConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     run: RunConfig = field(default_factory=RunConfig)
-    estimation: dict[str, Any] = field(default_factory=dict)
+    estimation: EstimationConfig = field(default_factory=EstimationConfig)
 
     @classmethod
     def from_dict(cls, data: Any, where: str = "config") -> PipelineConfig:
@@ -204,22 +251,19 @@ class PipelineConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ConfigError(f"{where}: unknown section(s) {unknown}; known: {sorted(known)}")
-        est = data.get("estimation") or {}
-        if not isinstance(est, dict):
-            raise ConfigError(f"{where}.estimation: expected a mapping")
         return cls(
             stereo=section_from_dict(StereoConfig, data.get("stereo"), f"{where}.stereo"),
             odometry=section_from_dict(OdometryConfig, data.get("odometry"), f"{where}.odometry"),
             map=section_from_dict(MapConfig, data.get("map"), f"{where}.map"),
             fusion=section_from_dict(FusionConfig, data.get("fusion"), f"{where}.fusion"),
             run=section_from_dict(RunConfig, data.get("run"), f"{where}.run"),
-            estimation=dict(est),
+            estimation=section_from_dict(EstimationConfig, data.get("estimation"), f"{where}.estimation"),
         )
 
     def to_dict(self) -> dict[str, Any]:
         return {"stereo": section_to_dict(self.stereo), "odometry": section_to_dict(self.odometry),
                 "map": section_to_dict(self.map), "fusion": section_to_dict(self.fusion),
-                "run": section_to_dict(self.run), "estimation": dict(self.estimation)}
+                "run": section_to_dict(self.run), "estimation": section_to_dict(self.estimation)}
 
     @classmethod
     def load(cls, path: str | Path) -> PipelineConfig:

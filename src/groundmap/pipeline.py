@@ -99,7 +99,12 @@ class Pipeline:
         self._n_stereo_seen = 0
         self._thermal: deque[ThermalFrame] = deque(maxlen=16)
         self._lines: list[VisNirLine] = []
-        self._imu: list[ImuSample] = []
+        self._imu: list[ImuSample] = []  # received, not yet gravity compensated
+        self._imu_t: list[npt.NDArray[np.int64]] = []
+        self._imu_az: list[FloatArray] = []
+        self._imu_last_ns: int | None = None
+        self._attitude: Any = None
+        self._patches: list[Any] = []
         self._vo_t: list[int] = []
         self._vo_T: list[FloatArray] = []
         self._odometry_steps: list[Any] = []
@@ -185,6 +190,18 @@ class Pipeline:
                         "neither stereo nor external odometry")
         else:
             self._stage("vibration", Sensor.IMU, True)
+        self.patch_builder: Any = None
+        if stereo_ok:
+            from groundmap.estimation import PatchBuilder
+
+            f = cfg.fusion
+            self.patch_builder = PatchBuilder(cfg.estimation.patch_config(f.footprint_length_m, f.footprint_width_m))
+            self._stage("estimation", Sensor.STEREO, True)
+        elif self.used("vibration"):
+            self._stage("estimation", Sensor.IMU, True, "vibration feature only (no stereo)")
+        else:
+            self._stage("estimation", Sensor.STEREO, False, "ground patches need stereo, or an IMU with external "
+                        "odometry")
         if not stereo_ok:
             if self.external_odometry is not None:
                 self._stage("odometry", Sensor.ODOMETRY, True, "external odometry (no stereo)")
@@ -265,17 +282,35 @@ class Pipeline:
         """Fuse thermal and VIS-NIR into one stereo frame and add it to the map."""
         res = frame.result
         vfl = self.rig.vehicle_from_left
+        self._process_imu(frame.t_ns)
+        cloud_world = np.zeros((0, 3))
+        rgb = np.zeros((0, 3), np.float32)
+        temperature = np.zeros(0, np.float32)
         if res.cloud_vehicle_m.shape[0]:
             t0 = time.perf_counter()
             cloud_world = transform_points(frame.world_from_vehicle, res.cloud_vehicle_m)
+            rgb = res.cloud_rgb.astype(np.float32)
             temperature = np.full(cloud_world.shape[0], np.nan, dtype=np.float32)
             if self.used("thermal"):
                 temperature = self._thermal_for(frame, transform_points(invert(vfl), res.cloud_vehicle_m))
-            self.point_map.add(cloud_world, {"rgb": res.cloud_rgb.astype(np.float32),
-                                             "temperature_degc": temperature})
+            self.point_map.add(cloud_world, {"rgb": rgb, "temperature_degc": temperature})
             self.stages["stereo"].time_s += time.perf_counter() - t0
+        visnir_world, visnir_ndvi = np.zeros((0, 3)), np.zeros(0, np.float32)
         if self.used("visnir"):
-            self._visnir_for(frame, next_t_ns)
+            visnir_world, visnir_ndvi = self._visnir_for(frame, next_t_ns)
+        if self.patch_builder is not None:
+            t0 = time.perf_counter()
+            # The frame's map cloud carries colour and temperature, its VIS-NIR samples NDVI: one point set.
+            n, m = cloud_world.shape[0], visnir_world.shape[0]
+            points = np.concatenate([cloud_world, visnir_world])
+            rgb_all = np.concatenate([rgb, np.full((m, 3), np.nan, np.float32)])
+            temp_all = np.concatenate([temperature, np.full(m, np.nan, np.float32)])
+            ndvi_all = np.concatenate([np.full(n, np.nan, np.float32), visnir_ndvi])
+            self._patches += self.patch_builder.add_frame(
+                frame.t_ns, frame.world_from_vehicle, points, rgb=rgb_all,
+                temperature_degc=temp_all if self.used("thermal") else None,
+                ndvi=ndvi_all if self.used("visnir") else None)
+            self._timed("estimation", t0)
         frame.result = None  # release images and raw points
 
     def _thermal_for(self, frame: _Frame, points_left_m: FloatArray) -> npt.NDArray[np.float32]:
@@ -299,7 +334,8 @@ class Pipeline:
         self._timed("thermal", t0)
         return sample.temperature_degc
 
-    def _visnir_for(self, frame: _Frame, next_t_ns: int | None) -> None:
+    def _visnir_for(self, frame: _Frame, next_t_ns: int | None) -> tuple[FloatArray, npt.NDArray[np.float32]]:
+        """Place the VIS-NIR lines nearest to this frame on its points; returns their world points and NDVI."""
         from groundmap.fusion.spectral import ndvi
         from groundmap.fusion.visnir import project_lines
         from groundmap.mapping.layers import CellSpectra
@@ -311,8 +347,9 @@ class Pipeline:
         mine = [ln for ln in self._lines if frame.t_ns - tol <= ln.t_ns <= limit]
         self._lines = [ln for ln in self._lines if ln.t_ns > limit]
         res = frame.result
+        none = (np.zeros((0, 3)), np.zeros(0, np.float32))
         if not mine or res.points_left_m.shape[0] == 0:
-            return
+            return none
         try:
             pts = project_lines(np.asarray([ln.t_ns for ln in mine], dtype=np.int64),
                                 np.stack([ln.reflectance for ln in mine]), frame.t_ns, res.pixel_left_raw_px,
@@ -320,25 +357,69 @@ class Pipeline:
                                 self.rig.vehicle_from_left, line_index=np.asarray([ln.index for ln in mine]))
         except GroundmapError as err:
             self.warn(f"VIS-NIR lines near {frame.t_ns} ns skipped: {err}")
-            return
-        if len(pts):
-            wl = self.visnir_wavelengths_nm
-            f = self.config.fusion
-            self._visnir_xy.append(pts.world_m)
-            self._visnir_ndvi.append(ndvi(pts.spectra, wl, f.ndvi_width_nm).astype(np.float32))
-            store = CellSpectra.from_points(self._big_geometry(), pts.world_m, pts.spectra, wl)
-            self._cell_spectra = store if self._cell_spectra is None else self._cell_spectra.merge(store)
+            return none
         self._timed("visnir", t0, len(mine))
+        if not len(pts):
+            return none
+        wl = self.visnir_wavelengths_nm
+        f = self.config.fusion
+        point_ndvi = ndvi(pts.spectra, wl, f.ndvi_width_nm).astype(np.float32)
+        self._visnir_xy.append(pts.world_m)
+        self._visnir_ndvi.append(point_ndvi)
+        store = CellSpectra.from_points(self._big_geometry(), pts.world_m, pts.spectra, wl)
+        self._cell_spectra = store if self._cell_spectra is None else self._cell_spectra.merge(store)
+        return pts.world_m, point_ndvi
 
     def _big_geometry(self) -> MapGeometry:
         c = self.config.map.cell_m
         n = round(2 * BIG_EXTENT_M / c)
         return MapGeometry(-BIG_EXTENT_M, BIG_EXTENT_M, c, n, n)
 
+    def _process_imu(self, until_ns: int | None) -> None:
+        """Gravity-compensate the IMU samples received before ``until_ns`` (all when None), in stamp order, and
+        hand them to the patch builder. Stamps repeated or out of order are dropped with a warning."""
+        if not self.used("vibration") or not self._imu:
+            return
+        from groundmap.fusion.imu import AttitudeFilter, dynamic_acceleration_earth
+
+        t0 = time.perf_counter()
+        take = [s for s in self._imu if until_ns is None or s.t_ns < until_ns]
+        if not take:
+            return
+        self._imu = [s for s in self._imu if not (until_ns is None or s.t_ns < until_ns)]
+        take.sort(key=lambda s: s.t_ns)
+        t = np.asarray([s.t_ns for s in take], dtype=np.int64)
+        keep = np.r_[True, np.diff(t) > 0]
+        if self._imu_last_ns is not None:
+            keep &= t > self._imu_last_ns
+        if not np.all(keep):
+            self.warn(f"vibration: {int((~keep).sum())} IMU samples with repeated or late stamps dropped")
+        take = [s for s, k in zip(take, keep, strict=True) if k]
+        t = t[keep]
+        if t.size == 0:
+            return
+        acc = np.stack([s.accel_mps2 for s in take])
+        if all(s.quat_wxyz is not None for s in take) and self._attitude is None:
+            quat = np.stack([np.asarray(s.quat_wxyz) for s in take])
+        else:
+            # No orientation from the IMU: x-io's Fusion AHRS, run across chunks so its state carries over.
+            if self._attitude is None:
+                self._attitude = AttitudeFilter()
+                self.warn("vibration: the IMU gives no orientation; attitude estimated with the Fusion AHRS")
+            quat = self._attitude.update(t, np.stack([s.gyro_radps for s in take]), acc)
+        az = dynamic_acceleration_earth(acc, quat)[:, 2]
+        self._imu_t.append(t)
+        self._imu_az.append(az)
+        self._imu_last_ns = int(t[-1])
+        if self.patch_builder is not None:
+            self.patch_builder.add_imu(t, az)
+        self._timed("vibration", t0, int(t.size))
+
     # ------------------------------------------------------------------ finish
     def finish(self) -> PipelineResult:
         while self._frames:
             self._finalise(self._frames.popleft(), next_t_ns=None)
+        self._process_imu(None)
         trajectory: Trajectory | None = None
         source = "none"
         if self.odometry is not None and self._vo_t:
@@ -356,37 +437,52 @@ class Pipeline:
         visnir_xy = np.concatenate(self._visnir_xy) if self._visnir_xy else np.zeros((0, 3))
         visnir_ndvi = np.concatenate(self._visnir_ndvi) if self._visnir_ndvi else np.zeros(0, np.float32)
         imu_t, imu_az, imu_pose = self._vibration(trajectory)
+        table, changes = self._estimation(trajectory, imu_t, imu_az)
         geometry = self._geometry(pts, trajectory)
         layers = self._layers(geometry, pts, attrs, imu_pose, imu_az) if geometry is not None else {}
         return PipelineResult(
             trajectory=trajectory, trajectory_source=source, map_points_m=pts, map_attributes=attrs,
             geometry=geometry, layers=layers, visnir_points_m=visnir_xy, visnir_ndvi=visnir_ndvi,
             imu_t_ns=imu_t, imu_vertical_mps2=imu_az, stages=list(self.stages.values()), warnings=self.warnings,
-            odometry_steps=self._odometry_steps,
+            odometry_steps=self._odometry_steps, patches=list(self._patches), changes=changes, estimation=table,
             recording_span_ns=(self._span[0], self._span[1]) if self._span else None)
 
     def _vibration(self, trajectory: Trajectory | None) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray]:
+        """The gravity-compensated IMU samples inside the trajectory's span, with the vehicle pose at each."""
         empty = (np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4, 4)))
-        if not self.used("vibration") or not self._imu or trajectory is None:
+        if not self._imu_t or trajectory is None:
             return empty
-        from groundmap.fusion.imu import vertical_dynamic_acceleration
-
-        t0 = time.perf_counter()
-        t = np.asarray([s.t_ns for s in self._imu], dtype=np.int64)
-        order = np.argsort(t, kind="stable")
-        keep = order[np.r_[True, np.diff(t[order]) > 0]]
-        t = t[keep]
-        acc = np.stack([self._imu[i].accel_mps2 for i in keep])
-        has_q = all(self._imu[i].quat_wxyz is not None for i in keep)
-        quat = np.stack([self._imu[i].quat_wxyz for i in keep]) if has_q else None
-        gyro = np.stack([self._imu[i].gyro_radps for i in keep])
-        az = vertical_dynamic_acceleration(t, acc, quat_wxyz=quat, gyro_radps=gyro)
+        t = np.concatenate(self._imu_t)
+        az = np.concatenate(self._imu_az)
         poses, inside = trajectory.interpolate_with_mask(t, OutOfRange.NAN)
         if not np.all(inside):
             self.warn(f"vibration: {int((~inside).sum())} IMU samples outside the trajectory's time span were "
                       "not placed on the map")
-        self._timed("vibration", t0, int(inside.sum()))
         return t[inside], az[inside], poses[inside]
+
+    def _estimation(self, trajectory: Trajectory | None, imu_t: npt.NDArray[np.int64], imu_az: FloatArray
+                    ) -> tuple[Any, list[Any]]:
+        """Close the patches and run CUSUM over them (the same test, row by row, as online)."""
+        if not self.used("estimation"):
+            return None, []
+        from groundmap.estimation import patch_table, vibration_patches
+
+        t0 = time.perf_counter()
+        est = self.config.estimation
+        if self.patch_builder is not None:
+            self._patches += self.patch_builder.finish()
+        elif trajectory is not None and imu_t.size:
+            f = self.config.fusion
+            self._patches = vibration_patches(imu_t, imu_az, trajectory, spacing_m=est.pose_spacing_m,
+                                              config=est.patch_config(f.footprint_length_m, f.footprint_width_m))
+        table = patch_table(self._patches)
+        if len(table):
+            table = table.with_detection(est.detector_config())
+            changes = table.changes()
+        else:
+            changes = []
+        self._timed("estimation", t0, 0)
+        return table, changes
 
     def _geometry(self, pts: FloatArray, trajectory: Trajectory | None) -> MapGeometry | None:
         xy = [pts[:, :2]] if pts.shape[0] else []

@@ -24,7 +24,7 @@ import numpy as np
 
 from groundmap import __version__
 from groundmap.config import PipelineConfig
-from groundmap.errors import RigError
+from groundmap.errors import GroundmapError, RigError
 from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
 from groundmap.pipeline import Pipeline, PipelineResult
 from groundmap.rig import Rig
@@ -111,13 +111,29 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
         "outputs": written,
         "warnings": result.warnings,
         "odometry": _odometry_summary(result),
+        "patches": len(result.estimation) if result.estimation is not None else 0,
+        "changes": [{"t_s": (c.t_ns - result.recording_span_ns[0]) * 1e-9 if result.recording_span_ns else None,
+                     **c.to_dict()} for c in result.changes],
     }
     write_json(out / "run.json", doc)
     if cfg.run.figures:
         from groundmap.report.build import write_run_report
 
-        write_run_report(out, result, doc)
+        write_run_report(out, result, doc, truth_change_ns=_truth_changes(Path(recording)))
     return doc
+
+
+def _truth_changes(recording: Path) -> list[int]:
+    """True change stamps of a simulated recording (shown in the report's feature plot), else none."""
+    f = recording / "truth" / "changes.csv"
+    if not f.is_file():
+        return []
+    from groundmap.io.estimation import read_truth_changes
+
+    try:
+        return [int(t) for t in read_truth_changes(f).t_ns]
+    except GroundmapError:  # a malformed truth file must not fail a run: it only decorates a figure
+        return []
 
 
 def _odometry_summary(result: PipelineResult) -> dict[str, Any]:
@@ -161,4 +177,13 @@ def write_outputs(result: PipelineResult, out: Path, cfg: PipelineConfig) -> lis
 
         write_tum(out / "trajectory.tum", result.trajectory)
         written.append("trajectory.tum")
+    if result.estimation is not None and len(result.estimation):
+        from groundmap.config import section_to_dict
+        from groundmap.io.estimation import write_changes, write_patch_table
+
+        write_patch_table(out, result.estimation)
+        write_changes(out, result.changes, {"detector": "CUSUM per feature, per group and over all features",
+                                            "config": section_to_dict(cfg.estimation),
+                                            "n_patches": len(result.estimation)})
+        written += ["patches.parquet", "patches.csv", "changes.json"]
     return written

@@ -37,6 +37,7 @@ DEG_PER_RAD = 180.0 / np.pi
 
 __all__ = [
     "GRAVITY_MPS2",
+    "AttitudeFilter",
     "dynamic_acceleration_earth",
     "estimate_attitude_wxyz",
     "vertical_dynamic_acceleration",
@@ -79,61 +80,102 @@ def dynamic_acceleration_earth(accel_mps2: npt.ArrayLike, quat_wxyz: npt.ArrayLi
     return np.asarray(a_earth, dtype=np.float64)
 
 
-def estimate_attitude_wxyz(t_ns: npt.ArrayLike, gyro_radps: npt.ArrayLike, accel_mps2: npt.ArrayLike, *,
-                           gain: float = 0.5, acceleration_rejection_deg: float = 90.0,
-                           rejection_timeout_s: float = 5.0, init_window_s: float = 1.0,
-                           gravity_mps2: float = GRAVITY_MPS2) -> FloatArray:
-    """Attitude ``earth_from_imu`` from gyroscope and accelerometer with x-io's Fusion AHRS (``imufusion``).
+class AttitudeFilter:
+    """Streaming attitude ``earth_from_imu`` with x-io's Fusion AHRS (``imufusion``): feed chunks in stamp order.
 
-    The filter is started from the mean accelerometer reading over the first ``init_window_s`` (initial tilt
-    from gravity, heading 0; one reading alone is too noisy on a vibrating vehicle), then runs with the
-    per-sample period taken from the stamps, in the NWU convention (z up), without magnetometer.
+    The filter starts from the mean accelerometer reading over the first ``init_window_s`` of the first chunk
+    (initial tilt from gravity, heading 0; one reading alone is too noisy on a vibrating vehicle), then runs with
+    the per-sample period taken from the stamps, in the NWU convention (z up), without magnetometer. Fed the whole
+    stream in one chunk it is :func:`estimate_attitude_wxyz`.
 
     Args:
-        t_ns: (N,) int64 strictly increasing stamps, ns.
-        gyro_radps: (N, 3) angular rate in the IMU frame, rad/s.
-        accel_mps2: (N, 3) specific force in the IMU frame, m/s^2, including gravity.
         gain: Fusion AHRS gain (weight of the accelerometer correction; x-io's default is 0.5).
         acceleration_rejection_deg: accelerometer readings further than this from gravity are ignored. The
             default (90) disables rejection: on a vibrating ground vehicle the readings are routinely 10-20 deg
             off gravity, and rejecting them leaves the filter on the gyroscope alone.
         rejection_timeout_s: after this long of ignored readings the filter recovers on the accelerometer.
+        rate_hz: nominal sample rate for the filter's settings (None: from the first chunk's stamps).
+    """
+
+    def __init__(self, *, gain: float = 0.5, acceleration_rejection_deg: float = 90.0,
+                 rejection_timeout_s: float = 5.0, init_window_s: float = 1.0,
+                 gravity_mps2: float = GRAVITY_MPS2, rate_hz: float | None = None) -> None:
+        self.gain = float(gain)
+        self.acceleration_rejection_deg = float(acceleration_rejection_deg)
+        self.rejection_timeout_s = float(rejection_timeout_s)
+        self.init_window_s = float(init_window_s)
+        self.gravity_mps2 = float(gravity_mps2)
+        self.rate_hz = rate_hz
+        self._ahrs: Any = None
+        self._last_t: int | None = None
+
+    def _start(self, t: npt.NDArray[np.int64], f: FloatArray) -> None:
+        import imufusion
+
+        rate_hz = self.rate_hz
+        if rate_hz is None:
+            rate_hz = 1.0 / (float(np.median(np.diff(t))) * 1e-9) if t.size > 1 else 100.0
+        ahrs = imufusion.Ahrs()
+        ahrs.set_settings(imufusion.AhrsSettings(
+            sample_rate=rate_hz, convention=imufusion.CONVENTION_NWU, gain=self.gain, gyroscope_range=2000.0,
+            acceleration_rejection=self.acceleration_rejection_deg, magnetic_rejection=0.0,
+            rejection_timeout=max(1.0, self.rejection_timeout_s * rate_hz)))
+        n_init = max(1, int(np.searchsorted(t, t[0] + int(self.init_window_s * 1e9))))
+        ahrs.set_quaternion(_tilt_quat_wxyz(f[:n_init].mean(axis=0)).astype(np.float32))
+        ahrs.skip_startup()
+        self._ahrs = ahrs
+
+    def update(self, t_ns: npt.ArrayLike, gyro_radps: npt.ArrayLike, accel_mps2: npt.ArrayLike) -> FloatArray:
+        """(N,) int64 stamps, (N, 3) rad/s, (N, 3) m/s^2 specific force -> (N, 4) wxyz quaternions (w >= 0)."""
+        f = check_array(accel_mps2, (None, 3), "accel_mps2")
+        n = f.shape[0]
+        w = check_array(gyro_radps, (n, 3), "gyro_radps")
+        t = _check_stamps(t_ns, n)
+        if not (np.all(np.isfinite(f)) and np.all(np.isfinite(w))):
+            raise InputError("gyro_radps / accel_mps2: contain non-finite values")
+        out = np.zeros((n, 4))
+        if n == 0:
+            return out
+        if self._last_t is not None and int(t[0]) <= self._last_t:
+            raise InputError(f"AttitudeFilter.update: stamps must continue after {self._last_t} ns, got {t[0]}")
+        gyro_dps = w * DEG_PER_RAD
+        accel_g = f / self.gravity_mps2
+        start = 0
+        if self._ahrs is None:
+            self._start(t, f)
+            start = 1
+        ahrs = self._ahrs
+        if start:
+            out[0] = ahrs.get_quaternion()
+        prev = self._last_t if self._last_t is not None else int(t[0])
+        for i in range(start, n):
+            ahrs.set_sample_period(float(int(t[i]) - (prev if i == 0 else int(t[i - 1]))) * 1e-9)
+            ahrs.update_no_magnetometer(gyro_dps[i], accel_g[i])
+            out[i] = ahrs.get_quaternion()
+        self._last_t = int(t[-1])
+        out /= np.linalg.norm(out, axis=1, keepdims=True)
+        out[out[:, 0] < 0] *= -1.0
+        return out
+
+
+def estimate_attitude_wxyz(t_ns: npt.ArrayLike, gyro_radps: npt.ArrayLike, accel_mps2: npt.ArrayLike, *,
+                           gain: float = 0.5, acceleration_rejection_deg: float = 90.0,
+                           rejection_timeout_s: float = 5.0, init_window_s: float = 1.0,
+                           gravity_mps2: float = GRAVITY_MPS2) -> FloatArray:
+    """Attitude ``earth_from_imu`` of a whole IMU stream: :class:`AttitudeFilter` fed in one chunk.
+
+    Args:
+        t_ns: (N,) int64 strictly increasing stamps, ns.
+        gyro_radps: (N, 3) angular rate in the IMU frame, rad/s.
+        accel_mps2: (N, 3) specific force in the IMU frame, m/s^2, including gravity.
+        gain, acceleration_rejection_deg, rejection_timeout_s, init_window_s: see :class:`AttitudeFilter`.
 
     Returns:
         (N, 4) float64 quaternions w, x, y, z (``earth_from_imu``, w >= 0).
     """
-    import imufusion
-
-    f = check_array(accel_mps2, (None, 3), "accel_mps2")
-    n = f.shape[0]
-    w = check_array(gyro_radps, (n, 3), "gyro_radps")
-    t = _check_stamps(t_ns, n)
-    if not (np.all(np.isfinite(f)) and np.all(np.isfinite(w))):
-        raise InputError("gyro_radps / accel_mps2: contain non-finite values")
-    out = np.zeros((n, 4))
-    if n == 0:
-        return out
-    dt_s = np.diff(t).astype(np.float64) * 1e-9
-    period_s = float(np.median(dt_s)) if n > 1 else 0.01
-    rate_hz = 1.0 / period_s
-    ahrs = imufusion.Ahrs()
-    ahrs.set_settings(imufusion.AhrsSettings(
-        sample_rate=rate_hz, convention=imufusion.CONVENTION_NWU, gain=float(gain), gyroscope_range=2000.0,
-        acceleration_rejection=float(acceleration_rejection_deg), magnetic_rejection=0.0,
-        rejection_timeout=max(1.0, rejection_timeout_s * rate_hz)))
-    n_init = max(1, int(np.searchsorted(t, t[0] + int(init_window_s * 1e9))))
-    ahrs.set_quaternion(_tilt_quat_wxyz(f[:n_init].mean(axis=0)).astype(np.float32))
-    ahrs.skip_startup()
-    gyro_dps = w * DEG_PER_RAD
-    accel_g = f / float(gravity_mps2)
-    out[0] = ahrs.get_quaternion()
-    for i in range(1, n):
-        ahrs.set_sample_period(float(dt_s[i - 1]))
-        ahrs.update_no_magnetometer(gyro_dps[i], accel_g[i])
-        out[i] = ahrs.get_quaternion()
-    out /= np.linalg.norm(out, axis=1, keepdims=True)
-    out[out[:, 0] < 0] *= -1.0
-    return out
+    return AttitudeFilter(gain=gain, acceleration_rejection_deg=acceleration_rejection_deg,
+                          rejection_timeout_s=rejection_timeout_s, init_window_s=init_window_s,
+                          gravity_mps2=gravity_mps2).update(t_ns, gyro_radps, accel_mps2)
 
 
 def _tilt_quat_wxyz(f: FloatArray) -> FloatArray:

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ import numpy.typing as npt
 from groundmap.errors import RecordingError
 from groundmap.estimation.table import Change, PatchTable
 from groundmap.io.atomic import atomic_path, atomic_write_text
+from groundmap.io.writers import write_json
 
 PATCHES_PARQUET = "patches.parquet"
 PATCHES_CSV = "patches.csv"
@@ -69,7 +69,7 @@ def write_changes(out_dir: str | Path, changes: Sequence[Change], meta: Mapping[
     path = Path(out_dir) / CHANGES_JSON
     doc: dict[str, Any] = dict(meta or {})
     doc["changes"] = [c.to_dict() for c in changes]
-    atomic_write_text(path, json.dumps(doc, indent=2) + "\n")
+    write_json(path, doc)  # NaN/inf (e.g. an unclipped CUSUM) become null: strict JSON readers accept it
     return path
 
 

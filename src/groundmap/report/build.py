@@ -41,8 +41,42 @@ def layer_views(result: PipelineResult) -> list[LayerView]:
     return views
 
 
+def _estimation_section(table: Any, result: PipelineResult, add: Any, truth_change_ns: list[int]) -> Section:
+    """The paper's Fig 15: each feature over time with the CUSUM alarms (and, on simulated runs, the true change)."""
+    from groundmap.estimation import FEATURE_NAMES
+
+    t_start = result.recording_span_ns[0] if result.recording_span_ns else int(table.emitted_ns[0])
+    t_s = (table.emitted_ns - t_start) * 1e-9
+    series = {name: table.features[:, j] for j, name in enumerate(FEATURE_NAMES)}
+    flags: dict[str, list[float]] = {}
+    if table.alarms is not None:
+        for j, name in enumerate(FEATURE_NAMES):
+            flags[name] = [float(x) for x in t_s[table.alarms.feature_alarms[:, j]]]
+    truth_s = [(t - t_start) * 1e-9 for t in truth_change_ns]
+    sec = Section("Ground estimation: patch features and change detection")
+    rows = []
+    for c in result.changes:
+        rows.append((f"{(c.t_ns - t_start) * 1e-9:.2f}", c.patch_id, f"{c.position_m[0]:.2f}",
+                     f"{c.position_m[1]:.2f}", ", ".join(c.detectors)))
+    sec.paragraphs.append(
+        f"{len(table)} patches of {int(np.median(table.n_points))} points (median) along the path; "
+        f"{len(result.changes)} patch(es) with a CUSUM alarm. Time is when each patch was complete (the vehicle had "
+        "left it): the moment a detector could know it." + (" Dashed: the true change (simulator)." if truth_s else ""))
+    if rows:
+        sec.tables.append((("t [s]", "patch", "x [m]", "y [m]", "alarmed"), rows))
+    all_flags = [float(x) for x in t_s[table.alarms.all_alarms]] if table.alarms is not None else []
+    series_all = {"accel_z_rms [m/s^2]": series["accel_z_rms"], "c1_mean": series["c1_mean"],
+                  "temp_mean [degC]": series["temp_mean"], "ndvi_mean": series["ndvi_mean"]}
+    sec.figures.append(add("features-summary", time_series_figure(
+        t_s, series_all, dict.fromkeys(series_all, all_flags), truth_s, title="all-feature CUSUM alarms", ncols=4),
+        "One feature per group; red: alarms of the combined (all-feature) CUSUM"))
+    sec.figures.append(add("features", time_series_figure(t_s, series, flags, truth_s, ncols=4),
+                           "Each of the 21 features over time with its own CUSUM alarms (paper Fig 15)"))
+    return sec
+
+
 def write_run_report(out: Path, result: PipelineResult, doc: dict[str, Any],
-                     extra_sections: list[Section] | None = None) -> None:
+                     extra_sections: list[Section] | None = None, truth_change_ns: list[int] | None = None) -> None:
     """Write figures/*.png and report.html. ``extra_sections`` are appended (metrics, estimation...)."""
     fig_dir = out / "figures"
     figures: dict[str, Figure] = {}
@@ -104,6 +138,9 @@ def write_run_report(out: Path, result: PipelineResult, doc: dict[str, Any],
                                                                     result.imu_vertical_mps2}, ncols=1),
                                "Vertical dynamic acceleration (gravity compensated, Earth frame)"))
         sections.append(vib)
+    table = result.estimation
+    if table is not None and len(table):
+        sections.append(_estimation_section(table, result, add, truth_change_ns or []))
     sections.extend(extra_sections or [])
     write_report(out / "report.html", "groundmap run report", sections,
                  meta={"groundmap": doc["groundmap_version"], "input": doc["input"]})
