@@ -113,7 +113,7 @@ def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = Tr
         metrics["trajectory"] = m
     span = (int(est.t_ns[0]), int(est.t_ns[-1])) if est is not None else None
     metrics["layers"] = _layer_metrics(out, truth, truth_from_run, span)
-    metrics["changes"] = _change_metrics(out, truth)
+    metrics["changes"] = _change_metrics(out, truth, span)
     if write:
         write_json(out / "metrics.json", metrics)
     return metrics
@@ -187,15 +187,30 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
     return res
 
 
-def _change_metrics(out: Path, truth: Truth) -> dict[str, Any]:
+def _change_metrics(out: Path, truth: Truth, span_ns: tuple[int, int] | None) -> dict[str, Any]:
+    """Detection delay and false alarms of every detector (all features, each group) against the true changes."""
     import json
+
+    from groundmap.estimation import FEATURE_GROUPS, score_changes
 
     true_changes = truth.changes()
     f = out / "changes.json"
     if not f.is_file():
-        return {"truth": true_changes, "detected": None}
-    detected = json.loads(f.read_text(encoding="utf-8"))
-    return {"truth": true_changes, "detected": detected}
+        return {"truth": true_changes, "detectors": None, "note": "the run wrote no changes.json"}
+    doc = json.loads(f.read_text(encoding="utf-8"))
+    cfg = doc.get("config") or {}
+    max_delay_s = float(cfg.get("max_delay_s") or 5.0)
+    t_true = np.asarray([c["t_ns"] for c in true_changes], dtype=np.int64)
+    if span_ns is not None:
+        t_true = t_true[(t_true >= span_ns[0]) & (t_true <= span_ns[1])]
+    duration_s = (span_ns[1] - span_ns[0]) * 1e-9 if span_ns is not None else None
+    res: dict[str, Any] = {"truth_t_ns": [int(t) for t in t_true], "max_delay_s": max_delay_s, "detectors": {}}
+    for det in ("all", *FEATURE_GROUPS):
+        alarms = np.asarray([c["t_ns"] for c in doc.get("changes", []) if det in c.get("detectors", [])],
+                            dtype=np.int64)
+        res["detectors"][det] = score_changes(alarms, t_true, max_delay_s=max_delay_s,
+                                              duration_s=duration_s).to_dict()
+    return res
 
 
 def print_metrics(metrics: dict[str, Any], console: Any) -> None:
@@ -208,6 +223,9 @@ def print_metrics(metrics: dict[str, Any], console: Any) -> None:
     for k in ("translation_error_pct", "rotation_error_deg_per_m", "ate_rmse_m"):
         if isinstance(tr.get(k), float):
             t.add_row(f"trajectory {k}", f"{tr[k]:.4g}")
+    for det, sc in (metrics.get("changes", {}).get("detectors") or {}).items():
+        delays = ", ".join("missed" if d is None else f"{d:.2f} s" for d in sc["delays_s"]) or "no true change"
+        t.add_row(f"change detection ({det})", f"delay {delays}; {sc['false_alarms']} false alarm(s)")
     for name, e in metrics.get("layers", {}).items():
         if e.get("corridor_coverage") is not None:
             t.add_row(f"{name} corridor coverage", f"{100 * e['corridor_coverage']:.1f} %")
@@ -215,5 +233,7 @@ def print_metrics(metrics: dict[str, Any], console: Any) -> None:
             t.add_row(f"{name} median |error|", f"{e['median_abs_error']:.4g}")
         for mname, pm in (e.get("per_material") or {}).items():
             if "median_rms_mps2" in pm:
-                t.add_row(f"{name} on {mname}", f"{pm['median_rms_mps2']:.4f} (truth {pm['truth_mps2']})")
+                truth_v = pm["truth_mps2"]
+                t.add_row(f"{name} on {mname}", f"{pm['median_rms_mps2']:.4f} m/s^2 (truth "
+                          + (f"{truth_v:.4f})" if isinstance(truth_v, float) else "-)"))
     console.print(t)
