@@ -7,6 +7,12 @@ the VO's own rate (rectification is shared with stereo matching in the pipeline 
     .venv/bin/python benchmarks/bench_odometry.py runs/tour --frames 60  # the first 60 pairs only
     .venv/bin/python benchmarks/bench_odometry.py                        # synthetic 640x480 sequence
     .venv/bin/python benchmarks/bench_odometry.py --quick                # tiny synthetic run (the smoke test)
+    .venv/bin/python benchmarks/bench_odometry.py runs/gp --map          # also the merged point map's bars
+
+``--map`` (simulated runs): every frame's truth disparity (every 2nd pixel), placed with the VO poses, merged
+into a :class:`~groundmap.mapping.pointmap.PointMap` (1 cm cells); prints the map size against the distance
+driven, the merge time, and the height spread of the map points within 2 cm cells on paved ground
+(``truth/material.npy``).
 
 Prints frames/s (median and mean per-frame time), the machine's load average (the machine is shared: a high
 load slows everything), the CPU time per frame (all threads; what the VO costs whatever the load), the health
@@ -57,6 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("recording", nargs="?", type=Path, help="recording folder (default: a synthetic sequence)")
     ap.add_argument("--frames", type=int, default=None, help="use only the first N stereo pairs")
     ap.add_argument("--quick", action="store_true", help="tiny synthetic run for the smoke test")
+    ap.add_argument("--map", action="store_true", help="merge truth-disparity clouds with the VO poses (sim runs)")
     args = ap.parse_args(argv)
 
     truth: Trajectory | None
@@ -98,7 +105,73 @@ def main(argv: Sequence[str] | None = None) -> int:
         err = relative_errors(truth, est, lengths_m=lengths)
         print(f"  KITTI-style over {lengths} m: translation {err.translation_pct:.3f} %, rotation "
               f"{err.rotation_deg_per_m:.4f} deg/m ({err.n_pairs} pairs)")
+    if args.map and args.recording is not None:
+        map_bars(args.recording, rect, vehicle_from_left, pairs, vo.result(), truth)
     return 0
+
+
+def map_bars(root: Path, rect: StereoRectification, vehicle_from_left: np.ndarray,
+             pairs: list[tuple[int, np.ndarray, np.ndarray]], est: Trajectory, truth: Trajectory | None) -> None:
+    import yaml
+
+    from groundmap.geometry import transform_points
+    from groundmap.mapping.grid import MapGeometry
+    from groundmap.mapping.pointmap import PointMap
+    from groundmap.stereo.points import disparity_to_points
+
+    files = sorted((root / "truth" / "disparity").glob("*.npy"))
+    if truth is None or len(files) < len(pairs):
+        print("  map: needs truth/poses.tum and one truth/disparity/*.npy per stereo pair")
+        return
+    terrain_from_world = truth.interpolate(est.t_ns[:1])[0]  # VO world (first vehicle pose) -> truth world
+    pm = PointMap(0.01)
+    every = np.zeros(pairs[0][1].shape, bool)
+    every[::2, ::2] = True
+    merge_s, merge_cpu_s, sizes, dist = 0.0, 0.0, [], []
+    for k, (_, left, _) in enumerate(pairs):
+        disp = np.where(every, np.load(files[k]), np.nan)
+        p_left, idx = disparity_to_points(rect, disp, 6.0)
+        world_from_left = terrain_from_world @ est.world_from_body[k] @ vehicle_from_left
+        p_world = transform_points(world_from_left, p_left)
+        t0, c0 = time.perf_counter(), time.process_time()
+        pm.add(p_world, {"gray": left.reshape(-1)[idx].astype(np.float32)})
+        merge_s += time.perf_counter() - t0
+        merge_cpu_s += time.process_time() - c0
+        sizes.append(len(pm))
+        dist.append(float(np.linalg.norm(est.world_from_body[k][:3, 3])))
+    res = pm.result()
+    print(f"  map: {len(pm)} points after {len(pairs)} clouds of ~{p_left.shape[0]} points; merge {merge_s:.1f} s "
+          f"wall ({1e3 * merge_s / len(pairs):.0f} ms per cloud), {merge_cpu_s:.1f} s CPU "
+          f"({1e3 * merge_cpu_s / len(pairs):.0f} ms per cloud)")
+    step = max(1, len(pairs) // 6)
+    print("  map size against distance from the start: "
+          + ", ".join(f"{dist[i]:.1f} m: {sizes[i]}" for i in range(0, len(pairs), step)))
+    meta = yaml.safe_load((root / "truth" / "map.yaml").read_text(encoding="utf-8"))
+    geo_truth = MapGeometry.from_dict(meta["geometry"])
+    material = np.load(root / "truth" / "material.npy")
+    P = res.points_world
+    r, c, inside = geo_truth.cell_of(P[:, 0], P[:, 1])
+    paved = inside & (material[r, c] == 2)  # Material.PAVED
+    if not np.any(paved):
+        print("  map: no paved ground in this run")
+        return
+    geo = MapGeometry.covering(P[:, 0].min(), P[:, 1].min(), P[:, 0].max(), P[:, 1].max(), 0.02)
+    rr, cc, ins = geo.cell_of(P[:, 0], P[:, 1])
+    m = ins & paved
+    flat = (rr * geo.cols + cc)[m]
+    z = P[m, 2]
+    n = np.bincount(flat, minlength=geo.rows * geo.cols)
+    mean = np.bincount(flat, weights=z, minlength=n.size) / np.maximum(n, 1)
+    sd = np.sqrt(np.maximum(np.bincount(flat, weights=z * z, minlength=n.size) / np.maximum(n, 1) - mean**2, 0))
+    zmax = np.full(n.size, -np.inf)
+    zmin = np.full(n.size, np.inf)
+    np.maximum.at(zmax, flat, z)
+    np.minimum.at(zmin, flat, z)
+    has = n >= 3
+    spread = (zmax - zmin)[has]
+    print(f"  paved ground, 2 cm cells with >= 3 points: {int(has.sum())}; height std median "
+          f"{1e3 * np.median(sd[has]):.2f} mm, p95 {1e3 * np.percentile(sd[has], 95):.2f} mm; max - min median "
+          f"{1e3 * np.median(spread):.2f} mm, p95 {1e3 * np.percentile(spread, 95):.2f} mm")
 
 
 if __name__ == "__main__":
