@@ -41,7 +41,7 @@ from groundmap.io.folder import FolderRecording
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.layers import CellSpectra, rasterize_ndvi, rasterize_thermal
 from groundmap.rig import Sensor
-from groundmap.stereo.points import disparity_to_points
+from groundmap.stereo.points import disparity_to_points, voxel_grid
 from groundmap.stereo.rectify import StereoRectification
 
 MANHOLE_LABEL = 4
@@ -109,7 +109,7 @@ def manhole_edge_error(layer: np.ndarray, truth_label_frac: np.ndarray) -> dict[
 
 
 def evaluate(rec_path: Path, cell_m: float = 0.05, stride: int = 2, max_frames: int | None = None,
-             compensate_motion: bool = True) -> dict[str, Any]:
+             compensate_motion: bool = True, voxel_m: float = 0.0, splat_radius_px: int = 0) -> dict[str, Any]:
     t_start = time.perf_counter()
     rec = FolderRecording(rec_path)
     rig = rec.rig
@@ -149,9 +149,14 @@ def evaluate(rec_path: Path, cell_m: float = 0.05, stride: int = 2, max_frames: 
         if j >= 0:
             t_th = int(thermal_t[j]) if compensate_motion else int(t_st)
             motion = left_motion_between(traj, vfl, int(t_st), t_th)[0]
-            s = sample_thermal(pts_left, thermal[j].counts.load(), rig.thermal, motion)
+            pts_th = pts_left
+            if voxel_m > 0:  # as the pipeline thins its clouds (in the vehicle frame) before the thermal lookup
+                pts_veh, _, _ = voxel_grid(pts_left @ vfl[:3, :3].T + vfl[:3, 3], None, voxel_m)
+                pts_th = (pts_veh - vfl[:3, 3]) @ vfl[:3, :3]
+            s = sample_thermal(pts_th, thermal[j].counts.load(), rig.thermal, motion,
+                               splat_radius_px=splat_radius_px)
             keep = s.visible
-            th_world.append(pts_left[keep] @ world_from_left[:3, :3].T + world_from_left[:3, 3])
+            th_world.append(pts_th[keep] @ world_from_left[:3, :3].T + world_from_left[:3, 3])
             th_temp.append(s.temperature_degc[keep])
         lines = np.flatnonzero(line_to_stereo == i)
         if lines.size:
@@ -224,6 +229,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--max-frames", type=int, default=None)
     ap.add_argument("--no-motion", action="store_true",
                     help="ablation: treat thermal frames and VIS-NIR lines as taken at the stereo stamp")
+    ap.add_argument("--voxel-m", type=float, default=0.0,
+                    help="thin each cloud with a voxel grid before the thermal lookup, as the pipeline does")
+    ap.add_argument("--splat-px", type=int, default=0, help="z-buffer splat radius of the thermal lookup")
     ap.add_argument("--json", type=Path, help="also write the numbers here")
     args = ap.parse_args(argv)
     rec = args.recording
@@ -234,7 +242,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                        overwrite=True, n_threads=1)
     if rec is None:
         ap.error("give a recording or --simulate OUT")
-    out = evaluate(Path(rec), args.cell_m, args.stride, args.max_frames, compensate_motion=not args.no_motion)
+    out = evaluate(Path(rec), args.cell_m, args.stride, args.max_frames, compensate_motion=not args.no_motion,
+                   voxel_m=args.voxel_m, splat_radius_px=args.splat_px)
     for key, v in out.items():
         print(f"{key:42s} {v:.4f}" if isinstance(v, float) else f"{key:42s} {v}")
     if args.json:
