@@ -192,17 +192,19 @@ class PointMap:
         """Append points to their tiles (grouped by one sort, then one concatenation per tile)."""
         if p.shape[0] == 0:
             return
-        txy = np.floor(p[:, :2] / self.tile_m).astype(np.int64)
-        order = np.lexsort((txy[:, 1], txy[:, 0]))
+        txy = np.floor(p[:, :2] * (1.0 / self.tile_m)).astype(np.int64)
+        tile_key = txy[:, 0] * (1 << 32) + txy[:, 1]  # unique per tile while |tile index| < 2^31
+        order = np.argsort(tile_key, kind="stable")
+        ks = tile_key[order]
         txy = txy[order]
-        change = np.flatnonzero(np.any(np.diff(txy, axis=0) != 0, axis=1)) + 1
+        change = np.flatnonzero(ks[1:] != ks[:-1]) + 1
         bounds = np.concatenate([[0], change, [p.shape[0]]])
         ps, ws, As = p[order], w[order], A[order]
         for a, b in itertools.pairwise(bounds):  # one iteration per tile
-            key = (int(txy[a, 0]), int(txy[a, 1]))
-            tile = self._tiles.get(key)
+            tk = (int(txy[a, 0]), int(txy[a, 1]))
+            tile = self._tiles.get(tk)
             if tile is None:
-                self._tiles[key] = _Tile(ps[a:b], ws[a:b], As[a:b])
+                self._tiles[tk] = _Tile(ps[a:b], ws[a:b], As[a:b])
             else:
                 tile.xyz = np.concatenate([tile.xyz, ps[a:b]])
                 tile.w = np.concatenate([tile.w, ws[a:b]])
