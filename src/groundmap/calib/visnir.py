@@ -26,6 +26,7 @@ MIN_SAMPLES = 6
 PEAK_SNR = 8.0  # a lamp peak must stand this many noise sigmas (1.4826 MAD) above the line's median
 MIN_PEAK_CONTRAST = 0.05  # ... and this much above it, as a fraction of the line's maximum
 MIN_LINE_COVERAGE = 0.6
+ON_LINE_FRACTION = 0.6  # a sample counts when its scanner peak is at least this fraction of the strongest peaks
 
 
 def _mad_sigma(x: FloatArray, axis: int = -1) -> FloatArray:
@@ -156,7 +157,7 @@ def fit_scan_line(p_px: npt.ArrayLike, uv_px: npt.ArrayLike, n_pixels: int, degr
 
 
 def calibrate_visnir_line(left_frames: Iterable[tuple[int, npt.NDArray[Any]]], line_t_ns: npt.ArrayLike,
-                          lines: npt.ArrayLike, wavelengths_nm: npt.ArrayLike, *, degree: int = 2,
+                          lines: npt.ArrayLike, wavelengths_nm: npt.ArrayLike, *, degree: int = 3,
                           tolerance_ns: int | None = None) -> tuple[VisNirScanner, CalibrationReport]:
     """The scan-line model from a lamp sweep.
 
@@ -182,6 +183,7 @@ def calibrate_visnir_line(left_frames: Iterable[tuple[int, npt.NDArray[Any]]], l
     ts = t_lines[order]
     samples_p: list[float] = []
     samples_uv: list[tuple[float, float]] = []
+    samples_h: list[float] = []
     names: list[str] = []
     seen_by_scanner = 0
     for t_ns, image in left_frames:
@@ -194,7 +196,8 @@ def calibrate_visnir_line(left_frames: Iterable[tuple[int, npt.NDArray[Any]]], l
             report.reject(name, f"no VIS-NIR line within {tolerance_ns * 1e-6:.2f} ms")
             continue
         row = int(order[k])
-        p = float(lamp_peaks_px(np.asarray(cube[row])[None])[0])
+        line = np.asarray(cube[row], dtype=np.float64)
+        p = float(lamp_peaks_px(line[None])[0])
         if not np.isfinite(p):
             report.reject(name, "lamp not seen by the scanner (no peak along the line)")
             continue
@@ -203,6 +206,8 @@ def calibrate_visnir_line(left_frames: Iterable[tuple[int, npt.NDArray[Any]]], l
         if uv is None:
             report.reject(name, "lamp not found in the left image")
             continue
+        prof = line.mean(axis=1) if line.ndim == 2 else line
+        samples_h.append(float(prof.max() - np.median(prof)))
         samples_p.append(p)
         samples_uv.append(uv)
         names.append(name)
@@ -214,6 +219,19 @@ def calibrate_visnir_line(left_frames: Iterable[tuple[int, npt.NDArray[Any]]], l
                    f"image (need at least {MIN_SAMPLES}; {seen_by_scanner} had it in the scanner line)",
                    "sweep a bright lamp slowly along the whole scan line, in the left camera's view, with both "
                    "sensors recording")
+    # The scanner still sees a lamp a little off its plane, more weakly: in the image that lamp is off the line.
+    # Keep the samples whose peak is close to the strongest ones (the lamp on the plane).
+    heights = np.asarray(samples_h)
+    strong = heights >= ON_LINE_FRACTION * float(np.percentile(heights, 90))
+    if int(strong.sum()) >= MIN_SAMPLES:
+        for nm, h, ok in zip(names, heights, strong, strict=True):
+            if not ok:
+                report.reject(nm, f"lamp only grazes the scan line (scanner peak {h:.3g}, below "
+                              f"{ON_LINE_FRACTION:.0%} of the strongest)")
+        keep = np.flatnonzero(strong)
+        samples_p = [samples_p[i] for i in keep]
+        samples_uv = [samples_uv[i] for i in keep]
+        names = [names[i] for i in keep]
     degree = int(min(degree, len(samples_p) - 2))
     fit = fit_scan_line(samples_p, samples_uv, n_pixels, degree)
     for nm, ok, r in zip(names, fit.inliers, fit.residual_px, strict=True):

@@ -99,9 +99,13 @@ def _load_rig(rig_path: Path | None) -> Rig:
 
 
 def _open(recording: Path, rig: Rig | None) -> Recording:
+    """Open a calibration recording. Stamps go on the common clock with the clock offsets of ``rig`` when it
+    has any, else with those of the recording's own rig.yaml (if any)."""
     from groundmap.io import open_recording
 
-    return open_recording(recording, rig if rig is not None and rig.stereo is not None else None)
+    if rig is not None and rig.clock_offsets_ns and rig.stereo is not None:
+        return open_recording(recording, rig)
+    return open_recording(recording)
 
 
 def _left_refs(rec: Recording) -> list[tuple[int, Callable[[], npt.NDArray[Any]]]]:
@@ -384,10 +388,11 @@ def thermal_stereo(
     "scanner line give (scanner pixel, left-image u, v) samples; u(p) and v(p) polynomials are fitted robustly. "
     "Replaces the visnir section (n_pixels, wavelengths and scan line).\n\nExamples:\n\n"
     "  groundmap calibrate visnir-line runs/lamp_sweep --rig rig.yaml\n\n"
-    "  groundmap calibrate visnir-line runs/lamp_sweep --degree 3 --rig rig.yaml --report visnir.json"))
+    "  groundmap calibrate visnir-line runs/lamp_sweep --degree 2 --rig rig.yaml --report visnir.json"))
 def visnir_line(
     recording: Path = typer.Argument(..., help="Recording folder with cam0/ (left) and visnir0/."),
-    degree: int = typer.Option(2, "--degree", help="Polynomial degree of u(p) and v(p)."),
+    degree: int = typer.Option(3, "--degree", help="Polynomial degree of u(p) and v(p) (cubic follows the lens "
+                               "distortion along the line)."),
     tolerance_ms: float | None = typer.Option(None, "--tolerance-ms", help="Max frame-to-line stamp gap "
                                               "(default: half the scanner's line period)."),
     rig_path: Path | None = typer.Option(None, "--rig", help=RIG_HELP),
