@@ -58,6 +58,7 @@ def test_rig_sections_are_optional(tmp_path):
         (lambda d: d.update(vehicle_from_left=[[1.1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
          "not orthonormal"),
         (lambda d: d["stereo"]["left"].update(dist=[0.1, 0.2, 0.3]), "distortion coefficients"),
+        (lambda d: d["stereo"]["left"]["K"][0].__setitem__(1, 0.7), "skew"),
         (lambda d: d["stereo"]["left"].update(model="kannala"), "unknown camera model"),
         (lambda d: d.update(clock_offsets_ns={"lidar": 3}), "unknown sensor 'lidar'"),
         (lambda d: d.update(clock_offsets_ns={"imu": 0.5}), "integer number of nanoseconds"),
@@ -199,3 +200,13 @@ def test_opencv_import_without_image_size_says_how_to_fix(tmp_path):
         Rig.from_opencv(tmp_path / "extrinsics.yml")
     rig = Rig.from_opencv(tmp_path / "extrinsics.yml", image_size_px=(640, 480))
     assert rig.stereo is not None and rig.stereo.right.size_px == (640, 480)
+
+
+@pytest.mark.parametrize("dist", [[], [-0.3, 0.1, 0.001, -0.002], [-0.3, 0.1, 0.001, -0.002, 0.02],
+                                  [-0.3, 0.1, 0.001, -0.002, 0.02, 0.01, -0.005, 0.002]])
+def test_radtan_projection_matches_opencv_for_every_coefficient_count(dist):
+    cam = CameraModel(640, 480, [[500.0, 0.0, 320.0], [0.0, 505.0, 240.0], [0.0, 0.0, 1.0]], dist)
+    p = np.random.default_rng(4).uniform([-1.5, -1.0, 0.5], [1.5, 1.0, 4.0], size=(500, 3))
+    uv, _ = cam.project(p)
+    ref, _ = cv2.projectPoints(p.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cam.K, np.asarray(dist, float))
+    assert np.allclose(uv, ref.reshape(-1, 2), atol=1e-6)

@@ -78,7 +78,10 @@ class CameraModel:
             raise RigError(f"{where}: image size must be positive, got {self.width_px}x{self.height_px}")
         K = _matrix(self.K, (3, 3), f"{where} K")
         if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
-            raise RigError(f"{where} K: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+            raise RigError(f"{where} K: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
+        if abs(K[0, 1]) > 1e-9 * K[0, 0]:
+            raise RigError(f"{where} K: skew K[0][1] = {K[0, 1]} is not supported (OpenCV's and Kalibr's camera "
+                           "models have none); recalibrate without skew")
         dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
         allowed = {CameraModelName.PINHOLE_RADTAN: (0, 4, 5, 8), CameraModelName.PINHOLE_EQUI: (4,)}
         model = CameraModelName(self.model)
@@ -116,23 +119,37 @@ class CameraModel:
 
         Returns the pixels and a mask of points in front of the camera and inside the image.
         """
-        import cv2
-
         p = np.asarray(p_cam, dtype=np.float64).reshape(-1, 3)
         front = p[:, 2] > 1e-6
         uv = np.full((p.shape[0], 2), np.nan)
         if np.any(front):
-            pf = p[front].reshape(-1, 1, 3)
-            zero = np.zeros(3)
+            pf = p[front]
             if self.model is CameraModelName.PINHOLE_EQUI:
-                # cv2.fisheye wants points already divided? No: it takes 3-D object points.
-                img, _ = cv2.fisheye.projectPoints(pf, zero, zero, self.K, self.dist)
+                import cv2
+
+                zero = np.zeros(3)
+                img, _ = cv2.fisheye.projectPoints(pf.reshape(-1, 1, 3), zero, zero, self.K, self.dist)
+                uv[front] = img.reshape(-1, 2)
             else:
-                img, _ = cv2.projectPoints(pf, zero, zero, self.K, self.dist)
-            uv[front] = img.reshape(-1, 2)
+                # OpenCV's radial-tangential model written out: cv2.projectPoints also builds Jacobians and is
+                # ~20x slower on the 1e5-1e6 points of a stereo cloud.
+                uv[front] = self._project_radtan(pf[:, 0] / pf[:, 2], pf[:, 1] / pf[:, 2])
         inside = front & (uv[:, 0] >= -0.5) & (uv[:, 0] < self.width_px - 0.5)
         inside &= (uv[:, 1] >= -0.5) & (uv[:, 1] < self.height_px - 0.5)
         return uv, inside
+
+    def _project_radtan(self, x: FloatArray, y: FloatArray) -> FloatArray:
+        d = np.zeros(8)
+        d[: self.dist.size] = self.dist
+        k1, k2, p1, p2, k3, k4, k5, k6 = d
+        r2 = x * x + y * y
+        r4 = r2 * r2
+        r6 = r4 * r2
+        radial = (1.0 + k1 * r2 + k2 * r4 + k3 * r6) / (1.0 + k4 * r2 + k5 * r4 + k6 * r6)
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        K = self.K
+        return np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=1)
 
     def to_dict(self) -> dict[str, Any]:
         return {
