@@ -64,14 +64,24 @@ def _joint_refine(obj: npt.NDArray[np.float32], il: list[npt.NDArray[np.float32]
         rv, tv = cv2.solvePnPRefineLM(obj, uv.reshape(-1, 1, 2).astype(np.float64), left.K, left.dist, rv, tv)
         poses.append(np.concatenate([np.asarray(rv).reshape(3), np.asarray(tv).reshape(3)]))
     d0 = np.concatenate([thermal.dist, np.zeros(max(0, 5 - thermal.dist.size))])[:5]
-    x0 = np.concatenate([[thermal.fx_px, thermal.fy_px, thermal.cx_px, thermal.cy_px], d0[:4],
-                         Rotation.from_matrix(thermal_from_left[:3, :3]).as_rotvec(), thermal_from_left[:3, 3],
-                         np.concatenate(poses)])
+    full0 = np.concatenate([[thermal.fx_px, thermal.fy_px, thermal.cx_px, thermal.cy_px], d0[:4],
+                            Rotation.from_matrix(thermal_from_left[:3, :3]).as_rotvec(), thermal_from_left[:3, 3],
+                            np.concatenate(poses)])
+    # Every parameter is free: holding p1 p2 at the thermal step's 0 was measured worse on the simulator's set
+    # (0.41 vs 0.33 deg); the mask stays for parameters a caller wants fixed.
+    free = np.ones(full0.size, dtype=bool)
+    x0 = full0[free]
+
+    def full(x: FloatArray) -> FloatArray:
+        out = full0.copy()
+        out[free] = x
+        return out
     uv_l = np.stack([u.reshape(-1, 2) for u in il]).astype(np.float64)
     uv_t = np.stack([u.reshape(-1, 2) for u in it]).astype(np.float64)
     objd = obj.astype(np.float64)
 
-    def unpack(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    def unpack(xf: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        x = full(xf)
         K = np.array([[x[0], 0.0, x[2]], [0.0, x[1], x[3]], [0.0, 0.0, 1.0]])
         dist = np.concatenate([x[4:8], d0[4:5]])
         R_tl = Rotation.from_rotvec(x[8:11]).as_matrix()
@@ -90,14 +100,15 @@ def _joint_refine(obj: npt.NDArray[np.float32], il: list[npt.NDArray[np.float32]
         res: FloatArray = out.reshape(-1)
         return res
 
-    sparsity = lil_matrix((n * 2 * m * 2, x0.size), dtype=np.int8)
+    sparsity = lil_matrix((n * 2 * m * 2, full0.size), dtype=np.int8)
     for i in range(n):
         rows_l = slice(i * 4 * m, i * 4 * m + 2 * m)
         rows_t = slice(i * 4 * m + 2 * m, (i + 1) * 4 * m)
         sparsity[rows_l, 14 + 6 * i:20 + 6 * i] = 1
         sparsity[rows_t, 0:14] = 1
         sparsity[rows_t, 14 + 6 * i:20 + 6 * i] = 1
-    sol = least_squares(residuals, x0, jac_sparsity=sparsity, x_scale="jac", method="trf", max_nfev=200)
+    sol = least_squares(residuals, x0, jac_sparsity=sparsity.tocsc()[:, np.flatnonzero(free)], x_scale="jac",
+                        method="trf", max_nfev=200)
     K, dist, R_tl, t_tl, _ = unpack(sol.x)
     r = sol.fun.reshape(n, 2, m, 2)
     per_view = np.sqrt(np.mean(r**2, axis=(1, 2, 3)))

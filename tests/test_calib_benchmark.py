@@ -1,0 +1,27 @@
+"""benchmarks/bench_calib.py runs on a small input (few views) and scores its rig against the simulator's."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).parent.parent / "benchmarks" / "bench_calib.py"
+
+
+@pytest.mark.slow
+def test_the_calibration_benchmark_runs_quick_and_scores_every_section(capsys: pytest.CaptureFixture[str]) -> None:
+    spec = importlib.util.spec_from_file_location("bench_calib", BENCH)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    assert mod.main(["--quick"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["quick"] is True
+    for key in ("left_f_rel", "right_from_left_rot_deg", "thermal_from_left_t_m", "scan_line_px",
+                "vehicle_from_left_t_m"):
+        assert key in doc["bars"]
+    assert doc["bars"]["scan_line_px"]["met"] is True
+    assert doc["bars"]["vehicle_from_left_rot_deg"]["met"] is True
