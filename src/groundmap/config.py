@@ -121,7 +121,7 @@ class MapConfig:
     """
 
     cell_m: float = 0.02
-    merge_cell_m: float = 0.01
+    merge_cell_m: float = 0.02
     margin_m: float = 0.2
     elevation_statistic: str = "mean"
     corridor_half_width_m: float = 0.35
@@ -140,12 +140,15 @@ class FusionConfig:
 
     thermal_tolerance_ms: a thermal frame is used for a stereo frame within this time (nearest wins).
     visnir_tolerance_ms: a VIS-NIR line is placed with the nearest stereo frame within this time.
+    visnir_band_px: only stereo points within this many rows of the scan line's image are searched for the
+      line's points (the motion between a line and its frame moves the line by far less at rover speeds).
     ndvi_red_nm / ndvi_nir_nm / ndvi_width_nm: NDVI centre bands and averaging window (0 = nearest band).
     footprint_length_m / footprint_width_m: the chassis footprint under which IMU samples are placed.
     """
 
     thermal_tolerance_ms: float = 40.0
     visnir_tolerance_ms: float = 100.0
+    visnir_band_px: float = 60.0
     ndvi_red_nm: float = 670.0
     ndvi_nir_nm: float = 800.0
     ndvi_width_nm: float = 10.0

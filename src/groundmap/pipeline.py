@@ -350,10 +350,18 @@ class Pipeline:
         none = (np.zeros((0, 3)), np.zeros(0, np.float32))
         if not mine or res.points_left_m.shape[0] == 0:
             return none
+        # Index only the points near the scan line's image: a k-d tree over the whole cloud costs 10x more.
+        v_line = self.rig.visnir.line_in_left_px()[:, 1]
+        band = self.config.fusion.visnir_band_px
+        v = res.pixel_left_raw_px[:, 1]
+        near = (v >= v_line.min() - band) & (v <= v_line.max() + band)
+        if not np.any(near):
+            return none
         try:
             pts = project_lines(np.asarray([ln.t_ns for ln in mine], dtype=np.int64),
-                                np.stack([ln.reflectance for ln in mine]), frame.t_ns, res.pixel_left_raw_px,
-                                res.points_left_m, self.rig.visnir, self.rig.stereo.left, self._recent_trajectory(),
+                                np.stack([ln.reflectance for ln in mine]), frame.t_ns, res.pixel_left_raw_px[near],
+                                res.points_left_m[near], self.rig.visnir, self.rig.stereo.left,
+                                self._recent_trajectory(),
                                 self.rig.vehicle_from_left, line_index=np.asarray([ln.index for ln in mine]))
         except GroundmapError as err:
             self.warn(f"VIS-NIR lines near {frame.t_ns} ns skipped: {err}")

@@ -12,6 +12,7 @@ from groundmap.pipeline import PipelineResult
 from groundmap.report.figures import (
     DEFAULT_CMAPS,
     LayerView,
+    layer_image_png,
     layers_figure,
     save_png,
     time_series_figure,
@@ -114,7 +115,9 @@ def write_run_report(out: Path, result: PipelineResult, doc: dict[str, Any],
             "The dashed line is the driven path. GeoTIFFs of every layer are in <code>layers/</code>.")
         lay.figures.append(add("layers", layers_figure(views, g, path_xy), "All layers side by side"))
         for v in views:
-            lay.figures.append(add(f"layer-{v.name}", layers_figure([v], g, path_xy), f"Layer {v.name}"))
+            lay.figures.append(add(f"layer-{v.name}", layer_image_png(v),
+                                   f"Layer {v.name}: one block per {g.cell_m * 100:.0f} cm cell, north (+y) up, "
+                                   "grey = no data"))
         sections.append(lay)
     if result.trajectory is not None:
         tr = Section("Trajectory")

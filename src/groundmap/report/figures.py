@@ -61,6 +61,50 @@ def _robust_range(a: npt.NDArray[Any]) -> tuple[float, float]:
     return (float(lo), float(hi if hi > lo else lo + 1e-6))
 
 
+def layer_image_png(view: LayerView, min_width_px: int = 640) -> bytes:
+    """One layer as a colour-mapped raster PNG, one block per cell (north up), with a legend strip.
+
+    Drawn with numpy + OpenCV, not matplotlib: a report has one per layer, and this costs milliseconds.
+    NaN cells are light grey.
+    """
+    import cv2
+    import matplotlib
+
+    data = view.data
+    if data.ndim == 3:
+        rgb = np.asarray(data, dtype=np.uint8).copy()
+        empty = ~np.any(rgb > 0, axis=-1)
+        legend = view.name
+    else:
+        lo, hi = _robust_range(data)
+        lo = view.vmin if view.vmin is not None else lo
+        hi = view.vmax if view.vmax is not None else hi
+        lut = (matplotlib.colormaps[view.cmap](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
+        finite = np.isfinite(data)
+        idx = np.clip((np.nan_to_num(data, nan=lo) - lo) / max(hi - lo, 1e-12) * 255, 0, 255).astype(np.uint8)
+        rgb = lut[idx]
+        empty = ~finite
+        legend = f"{view.name}: {lo:.4g} .. {hi:.4g} {view.unit}".strip()
+    rgb[empty] = 225
+    scale = max(1, int(np.ceil(min_width_px / max(rgb.shape[1], 1))))
+    if scale > 1:
+        rgb = np.repeat(np.repeat(rgb, scale, axis=0), scale, axis=1)
+    bar = np.full((28, rgb.shape[1], 3), 255, np.uint8)
+    if data.ndim == 2:
+        ramp = lut[np.linspace(0, 255, max(rgb.shape[1] // 3, 2)).astype(int)]
+        bar[4:24, : ramp.shape[0]] = ramp[None]
+        x_text = ramp.shape[0] + 8
+    else:
+        x_text = 4
+    img = np.concatenate([rgb, bar], axis=0)
+    bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    cv2.putText(bgr, legend, (x_text, img.shape[0] - 9), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
+    ok, buf = cv2.imencode(".png", bgr)
+    if not ok:  # pragma: no cover - OpenCV always encodes a uint8 image
+        raise RuntimeError("PNG encoding failed")
+    return bytes(buf.tobytes())
+
+
 def layers_figure(views: Sequence[LayerView], geometry: MapGeometry,
                   path_xy_m: npt.NDArray[np.float64] | None = None, title: str = "") -> bytes:
     """Top views of the layers side by side on the same extent (x right, y up), with the driven path."""
