@@ -118,6 +118,25 @@ py::tuple render(const groundmap::Heightfield& hf, F64 origin, F64 R, F64 rays, 
   return py::make_tuple(t, nrm, id, label, fields);
 }
 
+py::array_t<uint8_t> shade_rgb(F32 table, py::array_t<uint8_t, py::array::c_style | py::array::forcecast> label,
+                               F32 fields, F32 normals, py::array_t<int32_t, py::array::c_style | py::array::forcecast> ids,
+                               F64 sun, double ambient, double exposure, F32 lut, F32 sky, F32 noise, int n_threads) {
+  if (table.ndim() != 3 || table.shape(1) != 3) throw std::invalid_argument("table must have shape (M, 3, C)");
+  const int64_t n = label.size(), c = table.shape(2);
+  if (fields.ndim() != 2 || fields.shape(0) != n || fields.shape(1) < 4)
+    throw std::invalid_argument("fields must have shape (N, K >= 4)");
+  if (normals.size() != 3 * n || ids.size() != n || noise.size() != n * c || sky.size() != c || sun.size() != 3)
+    throw std::invalid_argument("normals (N, 3), ids (N,), noise (N, C), sky (C,), sun (3,)");
+  py::array_t<uint8_t> out({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(c)});
+  {
+    py::gil_scoped_release release;
+    groundmap::shade_rgb(table.data(), table.shape(0), c, label.data(), fields.data(), fields.shape(1), normals.data(),
+                         ids.data(), n, sun.data(), ambient, exposure, lut.data(), lut.size(), sky.data(), noise.data(),
+                         out.mutable_data(), n_threads);
+  }
+  return out;
+}
+
 py::array_t<float> sample_fields(F32 fields, double x_min, double y_max, double cell, F64 xy, int n_threads) {
   if (fields.ndim() != 3) throw std::invalid_argument("fields must have shape (K, rows, cols)");
   if (xy.ndim() != 2 || xy.shape(1) != 2) throw std::invalid_argument("xy must have shape (N, 2)");
@@ -146,6 +165,9 @@ PYBIND11_MODULE(_native, m) {
       .def("render", &render, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),
            py::arg("n_threads"), py::arg("with_fields") = true)
       .def("cast", &cast_rays, py::arg("origins"), py::arg("dirs"), py::arg("t_max"), py::arg("n_threads"));
+  m.def("shade_rgb", &shade_rgb, py::arg("table"), py::arg("label"), py::arg("fields"), py::arg("normals"),
+        py::arg("ids"), py::arg("sun"), py::arg("ambient"), py::arg("exposure"), py::arg("lut"), py::arg("sky"),
+        py::arg("noise"), py::arg("n_threads"));
   m.def("sample_fields", &sample_fields, py::arg("fields"), py::arg("x_min"), py::arg("y_max"), py::arg("cell"),
         py::arg("xy"), py::arg("n_threads"));
 }

@@ -379,6 +379,34 @@ void Heightfield::render(const double* origin, const double* R, const double* ra
   });
 }
 
+void shade_rgb(const float* table, int64_t n_mat, int64_t c, const uint8_t* label, const float* fields, int64_t k,
+               const float* normals, const int32_t* ids, int64_t n, const double* sun, double ambient, double exposure,
+               const float* lut, int64_t n_lut, const float* sky, const float* noise, uint8_t* out, int n_threads) {
+  parallel_for(n, n_threads, [&](int64_t b, int64_t e) {
+    for (int64_t r = b; r < e; ++r) {
+      for (int64_t ch = 0; ch < c; ++ch) {
+        double lin;
+        if (ids[r] < 0) {
+          lin = sky[ch];
+        } else {
+          const int64_t m = std::min<int64_t>(label[r], n_mat - 1);
+          const float* f = fields + r * k;
+          const double m1 = std::clamp(std::isfinite(f[1]) ? f[1] : 0.0f, 0.0f, 1.0f);
+          const double m2 = std::clamp(std::isfinite(f[2]) ? f[2] : 0.0f, 0.0f, 1.0f);
+          const double alb = std::isfinite(f[3]) ? f[3] : 0.0;
+          const float* T = table + m * 3 * c;
+          const float* nr = normals + 3 * r;
+          const double ndl = std::max(0.0, nr[0] * sun[0] + nr[1] * sun[1] + nr[2] * sun[2]);
+          lin = (T[ch] + m1 * T[c + ch] + m2 * T[2 * c + ch]) * alb * (ambient + (1.0 - ambient) * ndl) * exposure;
+        }
+        const int64_t idx = std::clamp<int64_t>(static_cast<int64_t>(lin * static_cast<double>(n_lut - 1)), 0, n_lut - 1);
+        const double v = lut[idx] + noise[r * c + ch] + 0.5;
+        out[r * c + ch] = static_cast<uint8_t>(std::clamp(v, 0.0, 255.0));
+      }
+    }
+  });
+}
+
 void sample_fields(const float* fields, int64_t k, int64_t rows, int64_t cols, double x_min, double y_max,
                    double cell, const double* xy, int64_t n, float* out, int n_threads) {
   const float nan = std::numeric_limits<float>::quiet_NaN();

@@ -56,6 +56,14 @@ class Heightfield {
   std::vector<Box> box_;
 };
 
+// Colour of camera hits: per pixel the material's linear endmember mix c0 + mix1 c1 + mix2 c2 (table: (M, 3, C),
+// fields columns 1, 2 = mix1, mix2, column 3 = albedo), times albedo, Lambertian shading (ambient + (1 - ambient)
+// max(0, n.sun)) and exposure, through a tone curve lut (L entries over [0, 1]) plus noise (n, C); misses (id < 0)
+// get the sky colour. Output uint8 (n, C).
+void shade_rgb(const float* table, int64_t n_mat, int64_t c, const uint8_t* label, const float* fields, int64_t k,
+               const float* normals, const int32_t* ids, int64_t n, const double* sun, double ambient, double exposure,
+               const float* lut, int64_t n_lut, const float* sky, const float* noise, uint8_t* out, int n_threads);
+
 // Bilinear samples of k float32 fields (k, rows, cols) at n world points (x, y) on the same grid convention.
 // Points outside the grid get NaN.
 void sample_fields(const float* fields, int64_t k, int64_t rows, int64_t cols, double x_min, double y_max,

@@ -142,3 +142,23 @@ def sample_fields(fields: npt.ArrayLike, x_min_m: float, y_max_m: float, cell_m:
     out: npt.NDArray[np.float32] = _native.sample_fields(f, float(x_min_m), float(y_max_m), float(cell_m), xy,
                                                          int(n_threads))
     return out
+
+
+def shade_rgb(table: npt.ArrayLike, label: npt.ArrayLike, fields: npt.ArrayLike, normals: npt.ArrayLike,
+              ids: npt.ArrayLike, sun: npt.ArrayLike, ambient: float, exposure: float, lut: npt.ArrayLike,
+              sky: npt.ArrayLike, noise: npt.ArrayLike, n_threads: int = 2) -> npt.NDArray[np.uint8]:
+    """Colours (N, C) uint8 of camera hits (see native/src/raycast.hpp ``shade_rgb``).
+
+    table: (M, 3, C) float32 per-material endmember-mix coefficients (c0, c1, c2) per channel; label (N,) uint8;
+    fields (N, K >= 4) float32 (columns 1, 2 mix drivers, 3 albedo); normals (N, 3) float32 world; ids (N,) int32
+    (< 0 = sky); sun (3,) unit vector; lut (L,) float32 tone curve over linear [0, 1] -> DN; sky (C,) linear
+    colour; noise (N, C) float32 DN added after the tone curve.
+    """
+    _require_native()
+    out: npt.NDArray[np.uint8] = _native.shade_rgb(
+        np.ascontiguousarray(table, np.float32), np.ascontiguousarray(label, np.uint8),
+        np.ascontiguousarray(fields, np.float32), np.ascontiguousarray(normals, np.float32),
+        np.ascontiguousarray(ids, np.int32), np.ascontiguousarray(sun, np.float64), float(ambient), float(exposure),
+        np.ascontiguousarray(lut, np.float32), np.ascontiguousarray(sky, np.float32),
+        np.ascontiguousarray(noise, np.float32), int(n_threads))
+    return out

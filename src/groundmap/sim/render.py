@@ -14,6 +14,7 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.geometry import FloatArray
+from groundmap.native import shade_rgb
 from groundmap.rig import CameraModel, CameraModelName, Rig
 from groundmap.sim.rigs import Profile
 from groundmap.sim.scenario import Material
@@ -147,28 +148,13 @@ class Renderer:
                 f[m, 4] = ob.temperature_degc + 0.6 * (tex - 1.0) + 0.2 * z
         return t, nrm, ids, label, f
 
-    def _linear_colour(self, table: npt.NDArray[np.float32], label: npt.NDArray[np.uint8],
-                       f: npt.NDArray[np.float32], nrm: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
-        """(N, C) colour/spectrum: the material's linear mix of endmembers times albedo and Lambertian shading."""
-        C = table.shape[2]
-        T = np.take(table.reshape(table.shape[0], -1), label, axis=0)  # (N, 3 * C)
-        m1 = np.clip(np.nan_to_num(f[:, 1]), 0, 1)[:, None]
-        m2 = np.clip(np.nan_to_num(f[:, 2]), 0, 1)[:, None]
-        col = T[:, :C] + m1 * T[:, C:2 * C] + m2 * T[:, 2 * C:]
-        shade = np.float32(AMBIENT) + np.float32(1 - AMBIENT) * np.maximum(nrm @ self.sun32, np.float32(0.0))
-        col *= (np.nan_to_num(f[:, 3]) * shade)[:, None]
-        return np.asarray(col, dtype=np.float32)
-
     def render_rgb(self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel,
                    rng: np.random.Generator) -> npt.NDArray[np.uint8]:
         """RGB uint8 (H, W, 3) image of a camera at ``world_from_cam`` (rays from :func:`pixel_rays`)."""
         _, nrm, ids, label, f = self._camera_hits(world_from_cam, rays)
-        lin = self._linear_colour(self.table_rgb, label, f, nrm) * np.float32(EXPOSURE)
-        lin[ids < 0] = SKY_RGB
-        idx = np.clip(lin * 4095.0, 0, 4095).astype(np.int32)
-        img = self.gamma_lut[idx]
-        img += rng.standard_normal(img.shape, dtype=np.float32) * np.float32(self.profile.rgb_noise_dn)
-        out = np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        noise = rng.standard_normal((ids.size, 3), dtype=np.float32) * np.float32(self.profile.rgb_noise_dn)
+        out = shade_rgb(self.table_rgb, label, f, nrm, ids, SUN_DIRECTION, AMBIENT, EXPOSURE, self.gamma_lut,
+                        SKY_RGB, noise, self.n_threads)
         return np.asarray(out.reshape(camera.height_px, camera.width_px, 3), dtype=np.uint8)
 
     def render_stereo(self, world_from_left: FloatArray, rng: np.random.Generator

@@ -165,7 +165,7 @@ SCENARIOS: dict[str, Scenario] = {
                      radius_m=0.15),
         ),
         manholes=((4.0, 0.05, 0.30),),
-        params={"boundary_x_m": _BOUNDARY_X, "boundary_y_m": 3.0}),
+        params={"boundary_x_m": _BOUNDARY_X, "boundary_y_m": 3.0, "furrows_along_y": 1.0}),
 }
 
 

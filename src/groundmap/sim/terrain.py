@@ -197,8 +197,10 @@ def build_terrain(scenario: Scenario, bounds_m: tuple[float, float, float, float
     if Material.PLOUGHED in present:
         m = label == Material.PLOUGHED
         period, amp = 0.32, 0.025
-        wav = 0.04 * np.sin(2 * np.pi * X / 3.1) + 0.02 * np.sin(2 * np.pi * X / 1.3 + 1.0)
-        crest = np.cos(2 * np.pi * (Y + wav) / period).astype(np.float32)
+        # furrows run along x (or along y where the scenario drives along y over the ploughed field)
+        along, across = (Y, X) if scenario.params.get("furrows_along_y", 0.0) else (X, Y)
+        wav = 0.04 * np.sin(2 * np.pi * along / 3.1) + 0.02 * np.sin(2 * np.pi * along / 1.3 + 1.0)
+        crest = np.cos(2 * np.pi * (across + wav) / period).astype(np.float32)
         clods = np.abs(noise((3.0, 6.0, 12.0), (0.6, 0.6, 0.5)))
         h_pl = amp * crest + 0.009 * clods + 0.002 * noise((1.0,), (1.0,))
         height = np.where(m, height + h_pl, height)

@@ -95,7 +95,10 @@ def front_edge_points(world_from_vehicle: FloatArray, n: int = 15) -> FloatArray
 def change_points(terrain: Terrain, motion: Motion, t0_ns: int, duration_s: float
                   ) -> list[tuple[int, float, float, str, str]]:
     """(t_ns, x_m, y_m, from, to): the first moment a point of the footprint's front edge is on a new ground
-    material (grass / paved / ploughed; flush inclusions such as the manhole are not changes)."""
+    material (grass / paved / ploughed; flush inclusions such as the manhole are not changes).
+
+    A material is new when it differs from the current one and was not under the front edge a moment before,
+    so a boundary crossed at an angle (the edge on both materials for a while) gives one change, not a flicker."""
     sel = (motion.t_s >= 0.0) & (motion.t_s <= duration_s)
     T = motion.world_from_vehicle[sel]
     ts = motion.t_s[sel]
@@ -104,8 +107,11 @@ def change_points(terrain: Terrain, motion: Motion, t0_ns: int, duration_s: floa
     centre = terrain.scenario.ground_material(T[:1, 0, 3], T[:1, 1, 3])
     current = int(centre[0])
     out = []
+    previous = {current}
     for i in range(ts.size):
-        new = mats[i][mats[i] != current]
+        here = set(mats[i].tolist())
+        new = np.array([m for m in mats[i] if m != current and m not in previous])
+        previous = here
         if new.size:
             to = int(new[0])
             k = int(np.flatnonzero(mats[i] == to)[0])

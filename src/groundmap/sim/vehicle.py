@@ -2,7 +2,7 @@
 terrain under its four wheels, and heave/pitch/roll suspension dynamics excited by the terrain; the IMU it carries.
 
 Model (docs/simulator.md): each wheel's input is the terrain height averaged over a 5 x 3 cm contact patch, split
-into a slow part (zero-phase 0.8 Hz low-pass) and the micro-relief; the micro-relief is scaled by a per-material
+into a slow part (zero-phase 0.25 Hz low-pass) and the micro-relief; the micro-relief is scaled by a per-material
 transmissibility gain (calibrated so the RMS vertical acceleration matches the paper's measurements). The body's
 heave, pitch and roll follow the wheel plane through a second-order suspension (4.5 Hz, damping 0.35).
 """
@@ -27,7 +27,8 @@ TRACK_M = 0.60
 WHEELS_IN_VEHICLE_M = np.array([[0.2, 0.3], [0.2, -0.3], [-0.2, 0.3], [-0.2, -0.3]])  # FL FR RL RR
 SUSPENSION_HZ = 4.5
 SUSPENSION_DAMPING = 0.35
-IMU_AVERAGING_S = 1.0 / 128.0
+IMU_LOWPASS_HZ = 30.0
+SLOW_HZ = 0.25  # below this the body follows the terrain shape unscaled (wavelengths > 3 m at 0.8 m/s)
 
 
 @dataclass(frozen=True, eq=False)
@@ -35,7 +36,8 @@ class Motion:
     """The vehicle's true motion on the fine grid (``FINE_RATE_HZ``), t relative to the run start.
 
     t_s (N,), world_from_vehicle (N, 4, 4), imu_accel_world_mps2 (N, 3) acceleration of the IMU point (IMU
-    bandwidth), imu_gyro_radps (N, 3) angular rate of the IMU frame in the IMU frame, world_from_imu (N, 4, 4),
+    bandwidth: IMU_LOWPASS_HZ), imu_gyro_radps (N, 3) angular rate of the IMU frame in the IMU frame,
+    world_from_imu (N, 4, 4),
     ground (N,) uint8 ground material under all four wheels (0 = mixed), gains per material.
     """
 
@@ -71,9 +73,10 @@ def _suspension(x: FloatArray, fs: float) -> FloatArray:
 
 
 def _imu_average(x: FloatArray, fs: float) -> FloatArray:
-    n = max(1, round(IMU_AVERAGING_S * fs))
-    k = np.ones(n) / n
-    return np.asarray(signal.filtfilt(k, [1.0], x, axis=0, padlen=min(3 * n, x.shape[0] - 1)))
+    """The IMU's digital low-pass (4th-order Butterworth at IMU_LOWPASS_HZ, zero phase): the signals sampled at
+    128 Hz then carry the RMS of the continuous motion (no aliasing of the paving joints' sharp bumps)."""
+    b, a = signal.butter(4, IMU_LOWPASS_HZ, fs=fs)
+    return np.asarray(signal.filtfilt(b, a, x, axis=0))
 
 
 def simulate_motion(terrain: Terrain, duration_s: float, vehicle_from_imu: FloatArray,
@@ -99,7 +102,7 @@ def simulate_motion(terrain: Terrain, duration_s: float, vehicle_from_imu: Float
                         + c[:, None] * WHEELS_IN_VEHICLE_M[None, :, 1]], axis=-1)
     wheel_mat = terrain.scenario.ground_material(centres[..., 0], centres[..., 1])  # (n, 4)
     ground = np.where(np.all(wheel_mat == wheel_mat[:, :1], axis=1), wheel_mat[:, 0], 0).astype(np.uint8)
-    bl, al = signal.butter(2, 0.8, fs=fs)
+    bl, al = signal.butter(2, SLOW_HZ, fs=fs)
     slow = signal.filtfilt(bl, al, h, axis=0)
     micro = h - slow
     gains = {int(m): 1.0 for m in GROUND_MATERIALS}
