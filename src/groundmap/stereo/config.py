@@ -82,9 +82,9 @@ class StereoConfig:
     band_strip_rows: int = 16
     band_overlap_rows: int = 8
     band_edge_fraction: float = 0.001
-    max_depth_m: float | None = None
+    max_depth_m: float | None = 5.0
     voxel_m: float = 0.02
-    outlier_k: int = 16
+    outlier_k: int = 8
     outlier_std_ratio: float = 2.0
 
     def __post_init__(self) -> None:

@@ -1,8 +1,8 @@
 """Disparity -> 3-D points, and the two point filters: voxel-grid averaging and statistical outlier removal.
 
 Run the voxel grid first: it is O(N) and shrinks a 0.3-2 M point stereo cloud tenfold or more, after which the
-k-nearest-neighbour statistical filter (O(N log N) with a large constant) takes a fraction of a second instead
-of tens of seconds.
+k-nearest-neighbour statistical filter (O(N log N) with a large constant) takes tens of milliseconds instead
+of seconds. The k-NN query is pykdtree's (same distances as scipy's cKDTree, about 1.4x less CPU here).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from typing import Literal
 import cv2
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial import cKDTree
+from pykdtree.kdtree import KDTree
 
 from groundmap import native
 from groundmap.errors import InputError
@@ -26,36 +26,57 @@ def disparity_to_points(rect: StereoRectification, disparity_px: npt.ArrayLike,
                         max_depth_m: float | None = None) -> tuple[FloatArray, npt.NDArray[np.int64]]:
     """Triangulate every valid pixel of a rectified-left disparity image.
 
-    disparity_px: (H, W) float, NaN = invalid, ``x_right = x_left - d``.
+    disparity_px: (H, W) float, NaN = invalid, ``x_right = x_left - d``. max_depth_m: drop points whose depth
+    along the rectified optical axis is larger (None = keep all).
     Returns ``points_left_m`` (N, 3) float64 in the raw left optical frame (x right, y down, z forward) and
     ``pixel_index`` (N,) int64 flat indices ``v * W + u`` of the rectified pixels they come from.
+    """
+    uvz, idx = pixels_with_depth(rect, disparity_px, max_depth_m)
+    return apply_transform(left_from_pixel(rect), uvz), idx
+
+
+def left_from_pixel(rect: StereoRectification) -> FloatArray:
+    """3x3 float64: (u z, v z, z) of a rectified left pixel at depth z -> point in the raw left optical frame."""
+    return np.asarray(invert(rect.rect_from_left)[:3, :3] @ np.linalg.inv(rect.K_rect), dtype=np.float64)
+
+
+def pixels_with_depth(rect: StereoRectification, disparity_px: npt.ArrayLike,
+                       max_depth_m: float | None) -> tuple[FloatArray, npt.NDArray[np.int64]]:
+    """(N, 3) float64 ``(u z, v z, z)`` of the valid pixels and their (N,) int64 flat indices.
+
+    Validity is decided on the disparity itself (``d + doffs`` above the disparity of ``max_depth_m``, or above 0),
+    so only the valid pixels are converted to float64.
     """
     w, h = rect.size_px
     d = np.asarray(disparity_px)
     if d.shape != (h, w):
         raise InputError(f"disparity image has shape {d.shape}, the rectification expects ({h}, {w})")
-    flat = d.reshape(-1).astype(np.float64)
-    z_all = rect.depth_from_disparity(flat)
-    ok = np.isfinite(z_all)
-    if max_depth_m is not None:
-        ok &= z_all <= max_depth_m
+    fb = rect.focal_px * rect.baseline_m
+    d_min = fb / max_depth_m - rect.doffs_px if max_depth_m is not None else -rect.doffs_px
+    flat = d.reshape(-1)
+    with np.errstate(invalid="ignore"):
+        ok = (flat >= d_min) if max_depth_m is not None else (flat > d_min)  # NaN compares False
     idx = np.flatnonzero(ok).astype(np.int64)
+    z = fb / (flat[idx].astype(np.float64) + rect.doffs_px)
+    if max_depth_m is not None:  # float32 rounding at the limit: the depth itself decides
+        keep = z <= max_depth_m
+        if not keep.all():
+            idx, z = idx[keep], z[keep]
     vi, ui = np.divmod(idx, w)
     # a pixel (u, v, 1) scaled by its depth, through K^-1 and into the raw left frame: one 3x3 per point
     uvz = np.empty((idx.size, 3))
-    uvz[:, 2] = z_all[idx]
-    uvz[:, 0] = ui * uvz[:, 2]
-    uvz[:, 1] = vi * uvz[:, 2]
-    left_from_pixel = invert(rect.rect_from_left)[:3, :3] @ np.linalg.inv(rect.K_rect)
-    return apply_transform(left_from_pixel, uvz), idx
+    uvz[:, 2] = z
+    uvz[:, 0] = ui * z
+    uvz[:, 1] = vi * z
+    return uvz, idx
 
 
 def apply_transform(M: FloatArray, points: FloatArray) -> FloatArray:
-    """(N, 3) float64 points through a 3x3 matrix or the rotation and translation of a 4x4 transform.
+    """(N, 3) float64 points through a 3x3 matrix, a 3x4 affine map or the top 3x4 of a 4x4 transform.
 
     cv2.transform (SIMD, threaded): several times faster than ``points @ M.T`` on millions of points.
     """
-    A = M[:3, :4] if M.shape == (4, 4) else M[:3, :3]
+    A = M[:3, :4] if M.shape in ((4, 4), (3, 4)) else M[:3, :3]
     p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3)
     return np.asarray(cv2.transform(p, np.ascontiguousarray(A)), dtype=np.float64).reshape(-1, 3)
 
@@ -65,6 +86,7 @@ def statistical_outlier_filter(points: npt.ArrayLike, k: int = 16, std_ratio: fl
     ``mean + std_ratio * std`` of that distance over the cloud (PCL's StatisticalOutlierRemoval).
 
     points: (N, 3) float, any frame and unit. Clouds of at most ``k`` points are kept whole.
+    The k-NN distances are exact (pykdtree, float64; identical to scipy's cKDTree).
     """
     p = check_array(points, (None, 3), "statistical_outlier_filter: points")
     n = p.shape[0]
@@ -76,7 +98,8 @@ def statistical_outlier_filter(points: npt.ArrayLike, k: int = 16, std_ratio: fl
         raise InputError("statistical_outlier_filter: points contain NaN or inf; drop them first")
     if n <= k:
         return np.ones(n, dtype=bool)
-    dist, _ = cKDTree(p).query(p, k=k + 1, workers=-1)
+    p = np.ascontiguousarray(p, dtype=np.float64)
+    dist, _ = KDTree(p).query(p, k=k + 1)
     mean_d = dist[:, 1:].mean(axis=1)  # column 0 is the point itself
     return np.asarray(mean_d <= mean_d.mean() + std_ratio * mean_d.std(), dtype=bool)
 

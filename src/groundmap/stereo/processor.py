@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 import numpy.typing as npt
@@ -20,7 +21,13 @@ from groundmap.rig import Rig
 from groundmap.stereo.backends import DisparityBackend, make_backend
 from groundmap.stereo.band import DisparitySearch, ground_band_search
 from groundmap.stereo.config import StereoConfig
-from groundmap.stereo.points import apply_transform, disparity_to_points, statistical_outlier_filter, voxel_grid
+from groundmap.stereo.points import (
+    apply_transform,
+    left_from_pixel,
+    pixels_with_depth,
+    statistical_outlier_filter,
+    voxel_grid,
+)
 from groundmap.stereo.rectify import StereoRectification
 
 UInt8Image = npt.NDArray[np.uint8]
@@ -33,7 +40,8 @@ class StereoResult:
     left_rect, right_rect: (H, W, 3) or (H, W) uint8 rectified images (RGB).
     disparity_px: (H, W) float32 rectified-left disparity in px, NaN = invalid, ``x_right = x_left - d``.
     points_left_m: (N, 3) float64, raw left optical frame.  points_vehicle_m: (N, 3) float64, vehicle frame.
-    rgb: (N, 3) uint8 colour of each point.  pixel_rect_px: (N, 2) float64 (u, v) in the rectified left image.
+    rgb: (N, 3) uint8 colour of each point.  pixel_index: (N,) int64 flat index ``v * W + u`` of each point's
+    rectified left pixel; ``pixel_rect_px`` (N, 2) float64 (u, v) is derived from it on first use.
     pixel_left_raw_px: (N, 2) float64 (u, v) where each point falls in the raw (distorted) left image.
     cloud_vehicle_m: (M, 3) float64 voxel means that passed the outlier filter; cloud_rgb: (M, 3) uint8;
     cloud_count: (M,) int64 raw points per voxel.
@@ -47,13 +55,20 @@ class StereoResult:
     points_left_m: FloatArray
     points_vehicle_m: FloatArray
     rgb: UInt8Image
-    pixel_rect_px: FloatArray
+    pixel_index: npt.NDArray[np.int64]
     pixel_left_raw_px: FloatArray
     cloud_vehicle_m: FloatArray
     cloud_rgb: UInt8Image
     cloud_count: npt.NDArray[np.int64]
     reason: str = ""
     timings_ms: dict[str, float] = field(default_factory=dict)
+
+    @cached_property
+    def pixel_rect_px(self) -> FloatArray:
+        """(N, 2) float64 (u, v) of each point in the rectified left image (computed once, on first use)."""
+        w = self.disparity_px.shape[1]
+        v, u = np.divmod(self.pixel_index, w)
+        return np.stack([u, v], axis=1).astype(np.float64)
 
     @property
     def is_empty(self) -> bool:
@@ -98,6 +113,10 @@ class StereoProcessor:
         self.vehicle_from_left = check_transform(rig.vehicle_from_left, "rig.vehicle_from_left")
         self.backend = backend if backend is not None else make_backend(self.config)
         self.search: DisparitySearch = ground_band_search(self.rect, self.vehicle_from_left, self.config)
+        # (u z, v z, z) of a rectified pixel -> raw left frame, and straight on to the vehicle frame (3x4)
+        self._left_from_pixel = left_from_pixel(self.rect)
+        self._vehicle_from_pixel = np.hstack([self.vehicle_from_left[:3, :3] @ self._left_from_pixel,
+                                              self.vehicle_from_left[:3, 3:]])
 
     @classmethod
     def for_rectified(cls, size_px: tuple[int, int], focal_px: float, baseline_m: float,
@@ -136,19 +155,21 @@ class StereoProcessor:
         disp = self.disparity(left_r, right_r)
         timings["disparity"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
-        p_left, idx = disparity_to_points(self.rect, disp, c.max_depth_m)
+        uvz, idx = pixels_with_depth(self.rect, disp, c.max_depth_m)
         if idx.size == 0:
-            return self._empty(left_r, right_r, "no pixel has a valid disparity (untextured or mismatched pair, "
-                               "or max_disparity_px too small)", timings, disp)
-        w = self.rect.size_px[0]
-        u = idx % w
-        v = idx // w
-        p_vehicle = apply_transform(self.vehicle_from_left, p_left)
+            why = "no pixel has a valid disparity (untextured or mismatched pair, or max_disparity_px too small)"
+            if c.max_depth_m is not None and bool(np.any(np.isfinite(disp))):
+                why = f"no valid pixel is within max_depth_m = {c.max_depth_m} m"
+            return self._empty(left_r, right_r, why, timings, disp)
+        p_left = apply_transform(self._left_from_pixel, uvz)
+        p_vehicle = apply_transform(self._vehicle_from_pixel, uvz)
+        del uvz
         colour = left_r.reshape(-1, 1 if left_r.ndim == 2 else 3)[idx]
         rgb = np.repeat(colour, 3, axis=1) if colour.shape[1] == 1 else colour
-        pixel_rect = np.stack([u, v], axis=1).astype(np.float64)
         mx, my = self.rect.maps_left
-        pixel_raw = np.stack([mx.reshape(-1)[idx], my.reshape(-1)[idx]], axis=1).astype(np.float64)
+        pixel_raw = np.empty((idx.size, 2))
+        pixel_raw[:, 0] = mx.reshape(-1)[idx]
+        pixel_raw[:, 1] = my.reshape(-1)[idx]
         timings["points"] = (time.perf_counter() - t0) * 1e3
         t0 = time.perf_counter()
         if c.voxel_m > 0:
@@ -162,7 +183,7 @@ class StereoProcessor:
             cloud, cloud_attr, count = cloud[keep], cloud_attr[keep], count[keep]
         timings["outliers"] = (time.perf_counter() - t0) * 1e3
         cloud_rgb = np.clip(np.rint(cloud_attr), 0, 255).astype(np.uint8)
-        return StereoResult(left_r, right_r, disp, p_left, p_vehicle, np.ascontiguousarray(rgb), pixel_rect,
+        return StereoResult(left_r, right_r, disp, p_left, p_vehicle, np.ascontiguousarray(rgb), idx,
                             pixel_raw, cloud, cloud_rgb, count, "", timings)
 
     def _empty(self, left_r: UInt8Image, right_r: UInt8Image, reason: str, timings: dict[str, float],
@@ -172,5 +193,5 @@ class StereoProcessor:
         z3 = np.zeros((0, 3))
         z2 = np.zeros((0, 2))
         c3 = np.zeros((0, 3), np.uint8)
-        return StereoResult(left_r, right_r, disp, z3, z3.copy(), c3, z2, z2.copy(), z3.copy(), c3.copy(),
+        return StereoResult(left_r, right_r, disp, z3, z3.copy(), c3, np.zeros(0, np.int64), z2, z3.copy(), c3.copy(),
                             np.zeros(0, np.int64), reason, timings)
