@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from groundmap.errors import InputError
+from groundmap.errors import InputError, RecordingError
 from groundmap.geometry import FloatArray
 from groundmap.io.atomic import atomic_write_text
 from groundmap.io.folder import FolderWriter
@@ -102,6 +102,8 @@ def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: floa
     dur = float(scen.default_duration_s if duration_s is None else duration_s)
     if not (dur > 0 and np.isfinite(dur)):
         raise InputError(f"duration_s must be a positive number of seconds, got {duration_s}")
+    if Path(out).exists() and not overwrite:
+        raise RecordingError("output already exists (choose another path or pass overwrite)", out)
     rig = make_rig(prof)
     ss = np.random.SeedSequence([int(seed), 0x51A])
     rngs = {k: np.random.default_rng(s) for k, s in zip(("stereo", "thermal", "visnir", "imu", "stamps"),
