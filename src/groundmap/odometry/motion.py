@@ -158,3 +158,86 @@ def ransac_pnp(X: FloatArray, uv_left: FloatArray, K: FloatArray, guess: FloatAr
     T[:3, :3] = cv2.Rodrigues(np.asarray(rvec, dtype=np.float64))[0]
     T[:3, 3] = np.asarray(tvec, dtype=np.float64).reshape(3)
     return T, mask
+
+
+def _proj_jac(Xc: FloatArray, fx: float, fy: float) -> FloatArray:
+    """(N, 2, 3) d(u, v)/d(Xc) of the pinhole projection."""
+    iz = 1.0 / Xc[:, 2]
+    J = np.zeros((Xc.shape[0], 2, 3))
+    J[:, 0, 0] = fx * iz
+    J[:, 0, 2] = -fx * Xc[:, 0] * iz * iz
+    J[:, 1, 1] = fy * iz
+    J[:, 1, 2] = -fy * Xc[:, 1] * iz * iz
+    return J
+
+
+def refine_two_view(T0: FloatArray, X0: FloatArray, key_left: FloatArray, key_right: FloatArray,
+                    cur_left: FloatArray, cur_right: FloatArray, K: FloatArray, baseline_m: float,
+                    huber_px: float = 1.0, iterations: int = 5, doffs_px: float = 0.0
+                    ) -> tuple[FloatArray, FloatArray]:
+    """Two-view stereo bundle adjustment: the motion ``T`` (cur_from_key) and every point together.
+
+    Minimises the reprojection error of (N, 3) points ``X0`` (keyframe left rectified frame, m; refined too) in
+    all four images: ``key_left``, ``key_right``, ``cur_left``, ``cur_right`` (N, 2) rectified pixels. Unlike
+    :func:`refine_stereo`, which holds the keyframe's triangulated points fixed, the points' stereo noise is
+    not taken for truth (errors-in-variables), which removes a bias of the motion. Gauss-Newton with Huber
+    weights; the points are eliminated by the Schur complement (vectorised (N, 3, 3) blocks, one (6, 6) solve
+    per iteration). Returns the refined 4x4 ``cur_from_key`` and the refined (N, 3) points.
+    """
+    T = T0.copy()
+    X = X0.copy()
+    fx, fy = K[0, 0], K[1, 1]
+    n = X.shape[0]
+    b = np.array([baseline_m, 0.0, 0.0])
+    obs = np.concatenate([key_left, key_right, cur_left, cur_right], axis=1).reshape(n, 4, 2)
+    for _ in range(iterations):
+        Xc = apply(T, X)
+        if np.any(X[:, 2] <= 1e-6) or np.any(Xc[:, 2] <= 1e-6):
+            break
+        kl, kr = project_stereo(X, K, baseline_m, doffs_px)
+        cl, cr = project_stereo(Xc, K, baseline_m, doffs_px)
+        r = np.stack([kl, kr, cl, cr], axis=1) - obs  # (n, 4, 2)
+        Jk_l = _proj_jac(X, fx, fy)
+        Jk_r = _proj_jac(X - b, fx, fy)
+        Jc_l = _proj_jac(Xc, fx, fy)
+        Jc_r = _proj_jac(Xc - b, fx, fy)
+        R = T[:3, :3]
+        Jp = np.stack([Jk_l, Jk_r, Jc_l @ R, Jc_r @ R], axis=1).reshape(n, 8, 3)  # d r / d X
+        J_pt = np.zeros((n, 3, 6))
+        J_pt[:, 0, 1], J_pt[:, 0, 2] = Xc[:, 2], -Xc[:, 1]
+        J_pt[:, 1, 0], J_pt[:, 1, 2] = -Xc[:, 2], Xc[:, 0]
+        J_pt[:, 2, 0], J_pt[:, 2, 1] = Xc[:, 1], -Xc[:, 0]
+        J_pt[:, :, 3:] = np.eye(3)
+        Jm = np.zeros((n, 8, 6))
+        Jm[:, 4:6] = Jc_l @ J_pt
+        Jm[:, 6:8] = Jc_r @ J_pt
+        rf = r.reshape(n, 8)
+        a = np.abs(rf)
+        w = np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
+        Jpw = Jp * w[:, :, None]
+        Jmw = Jm * w[:, :, None]
+        Hpp = np.einsum("nki,nkj->nij", Jpw, Jp) + 1e-12 * np.eye(3)
+        Hmp = np.einsum("nki,nkj->nij", Jmw, Jp)  # (n, 6, 3)
+        gp = np.einsum("nki,nk->ni", Jpw, rf)
+        gm = np.einsum("nki,nk->ni", Jmw, rf)
+        Hmm = np.einsum("nki,nkj->ij", Jmw, Jm)
+        try:
+            Hpp_inv = np.linalg.inv(Hpp)
+        except np.linalg.LinAlgError:
+            break
+        M = np.einsum("nij,njk->nik", Hmp, Hpp_inv)  # (n, 6, 3)
+        S = Hmm - np.einsum("nij,nkj->ik", M, Hmp)
+        g = gm.sum(axis=0) - np.einsum("nij,nj->i", M, gp)
+        try:
+            xi = -np.linalg.solve(S + 1e-9 * np.eye(6), g)
+        except np.linalg.LinAlgError:
+            break
+        dX = -np.einsum("nij,nj->ni", Hpp_inv, gp + np.einsum("nji,j->ni", Hmp, xi))
+        dT = np.eye(4)
+        dT[:3, :3] = Rotation.from_rotvec(xi[:3]).as_matrix()
+        dT[:3, 3] = xi[3:]
+        T = dT @ T
+        X = X + dX
+        if np.linalg.norm(xi) < 1e-10:
+            break
+    return T, X

@@ -45,6 +45,7 @@ from groundmap.odometry.motion import (
     project_stereo,
     ransac_pnp,
     refine_stereo,
+    refine_two_view,
     scale_motion,
     stereo_residuals,
     triangulate,
@@ -99,6 +100,8 @@ class OdometryConfig:
     max_predicted_frames: int = 10
     keyframe_min_flow_px: float = 3.0  # keep the keyframe while its features moved less than this (median)
     keyframe_inlier_ratio: float = 0.6  # ... and at least this fraction of them are inliers
+    two_view_ba: bool = True  # refine motion and the keyframe's points together in all four images
+    ground_warp: bool = True  # track from keyframe images pre-warped by the predicted ground-plane homography
 
     def __post_init__(self) -> None:
         positive = ("bucket_px", "klt_window_px", "min_disparity_px", "max_fb_error_px", "ransac_reproj_px",
@@ -145,6 +148,7 @@ class _Frame:
     uv_left: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 2), np.float32))
     uv_right: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 2), np.float32))
     X: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    plane: tuple[FloatArray, float] | None = None  # ground plane n . X = d fitted to X (rectified left frame)
 
 
 class StereoOdometry:
@@ -305,6 +309,7 @@ class StereoOdometry:
         frame.uv_left = pts[ok]
         frame.uv_right = right_pts[ok]
         frame.X = triangulate(frame.uv_left, frame.uv_right, self._K, self._B, self._doffs)
+        frame.plane = fit_ground_plane(frame.X)
 
     def _predict(self, dt: float) -> FloatArray:
         if self._velocity is None:
@@ -333,11 +338,19 @@ class StereoOdometry:
         pl, pr = project_stereo(apply(guess, key.X), self._K, self._B, self._doffs)
         seed_l: npt.NDArray[np.float32] = np.where(np.isfinite(pl), pl, key.uv_left).astype(np.float32)
         seed_r: npt.NDArray[np.float32] = np.where(np.isfinite(pr), pr, key.uv_right).astype(np.float32)
-        levels = cfg.klt_seeded_levels if seeded and self._velocity is not None else cfg.klt_levels
-        uvl, ok_l = klt(key.left, cur.left, key.uv_left, seed_l, levels)
-        uvr, ok_r = klt(key.right, cur.right, key.uv_right, seed_r, levels)
-        back, ok_b = klt(cur.left, key.left, uvl, key.uv_left, levels)
-        ok = ok_l & ok_r & ok_b & (np.linalg.norm(back - key.uv_left, axis=1) < cfg.max_fb_error_px)
+        predicted = seeded and self._velocity is not None
+        levels = cfg.klt_seeded_levels if predicted else cfg.klt_levels
+        src_l, src_r, start_l, start_r = key.left, key.right, key.uv_left, key.uv_right
+        if cfg.ground_warp and predicted and key.plane is not None:
+            # the ground patches deform between frames (perspective): track from the keyframe images warped by
+            # the ground-plane homography of the predicted motion, so windows are compared undistorted
+            Hl, Hr = ground_homographies(guess, key.plane[0], key.plane[1], self._K, self._B, self._doffs)
+            src_l, start_l = _warped(key.left, Hl, key.uv_left)
+            src_r, start_r = _warped(key.right, Hr, key.uv_right)
+        uvl, ok_l = klt(src_l, cur.left, start_l, seed_l, levels)
+        uvr, ok_r = klt(src_r, cur.right, start_r, seed_r, levels)
+        back, ok_b = klt(cur.left, src_l, uvl, start_l, levels)
+        ok = ok_l & ok_r & ok_b & (np.linalg.norm(back - start_l, axis=1) < cfg.max_fb_error_px)
         ok &= np.abs(uvl[:, 1] - uvr[:, 1]) < cfg.max_epipolar_px
         ok &= uvl[:, 0] - uvr[:, 0] + self._doffs > cfg.min_disparity_px
         n_matches = int(np.count_nonzero(ok))
@@ -360,6 +373,11 @@ class StereoOdometry:
         n_inl = int(np.count_nonzero(inl))
         if n_inl < cfg.min_inliers:
             return None, n_matches, n_inl, float("nan"), f"{n_inl} inliers after refinement (< {cfg.min_inliers})"
+        if cfg.two_view_ba:
+            T, _ = refine_two_view(T, X[inl], key.uv_left[ok][inl].astype(np.float64),
+                                   key.uv_right[ok][inl].astype(np.float64), ul[inl], ur[inl], self._K, self._B,
+                                   cfg.huber_px, doffs_px=self._doffs)
+            r = stereo_residuals(T, X, ul, ur, self._K, self._B, self._doffs)
         rms = float(np.sqrt(np.mean(r[inl] ** 2)))
         if cfg.symmetric:
             # the same inliers the other way round: points triangulated now, reprojected into the keyframe
@@ -384,3 +402,48 @@ class StereoOdometry:
             out[s.value] = sum(1 for st in self.steps if st.status is s)
         out["gaps"] = sum(1 for st in self.steps if st.gap)
         return out
+
+
+def fit_ground_plane(X: FloatArray, trim: float = 3.0) -> tuple[FloatArray, float] | None:
+    """The dominant plane ``n . X = d`` (unit n, d > 0 m: distance from the camera) of (N, 3) points.
+
+    Least squares (SVD), refitted once without the points farther than ``trim`` median distances from the
+    first fit (boxes, stones). None when there are too few points or the fit is degenerate.
+    """
+    if X.shape[0] < 10 or not np.all(np.isfinite(X)):
+        return None
+    keep = np.ones(X.shape[0], bool)
+    n, d = np.zeros(3), 0.0
+    for _ in range(2):
+        c = X[keep].mean(axis=0)
+        n = np.linalg.svd(X[keep] - c, full_matrices=False)[2][2]
+        d = float(n @ c)
+        r = np.abs(X @ n - d)
+        keep = r <= trim * max(float(np.median(r)), 1e-6)
+        if np.count_nonzero(keep) < 10:
+            return None
+    if d < 0:
+        n, d = -n, -d
+    return (n, d) if d > 1e-3 else None
+
+
+def ground_homographies(cur_from_key: FloatArray, n: FloatArray, d: float, K: FloatArray, baseline_m: float,
+                        doffs_px: float = 0.0) -> tuple[FloatArray, FloatArray]:
+    """(3, 3) homographies keyframe -> current pixels of the plane ``n . X = d`` (keyframe left rectified frame),
+    left and right image, for the rectified-left motion ``cur_from_key``: ``H = K (R + t n^T / d) K^-1``."""
+    R, t = cur_from_key[:3, :3], cur_from_key[:3, 3]
+    b = np.array([baseline_m, 0.0, 0.0])
+    Kr = K.copy()
+    Kr[0, 2] += doffs_px
+    Hl = K @ (R + np.outer(t, n) / d) @ np.linalg.inv(K)
+    # right camera: X_r = X - b, so the plane is n . X_r = d - n . b and the motion's translation R b + t - b
+    Hr = Kr @ (R + np.outer(R @ b + t - b, n) / (d - float(n @ b))) @ np.linalg.inv(Kr)
+    return Hl, Hr
+
+
+def _warped(pyr: Pyramid, H: FloatArray, uv: npt.NDArray[np.float32]) -> tuple[Pyramid, npt.NDArray[np.float32]]:
+    """The pyramid's image warped by H (3x3, source -> destination pixels) and (N, 2) pixels mapped by H."""
+    h, w = pyr.image.shape[:2]
+    img = cv2.warpPerspective(pyr.image, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    q = cv2.perspectiveTransform(uv.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2).astype(np.float32)
+    return Pyramid(np.asarray(img, dtype=np.uint8), pyr.window_px, pyr.max_level), q
