@@ -12,6 +12,15 @@ grid) are timed on the full-search cloud.
 
     .venv/bin/python benchmarks/bench_stereo.py            # demo + paper resolution
     .venv/bin/python benchmarks/bench_stereo.py --quick    # tiny input, for the smoke test
+
+With ``--recording DIR`` it measures instead ``StereoProcessor.process`` as the pipeline calls it, on the stereo
+frames of a recording (``groundmap simulate``): CPU and wall ms per step and per frame, the default configuration
+next to the previous one (k = 16 cKDTree outlier filter, no depth limit), and, when DIR/truth exists, the ground
+height error at 1.75-2.25 m from the camera in the vehicle frame against the truth elevation, on the raw points
+and on the voxelised cloud (``cloud_vehicle_m``, what the map is built from):
+
+    .venv/bin/groundmap simulate /tmp/st2/gp4 --scenario grass-to-paved --duration-s 4
+    .venv/bin/python benchmarks/bench_stereo.py --recording /tmp/st2/gp4 --frames 8
 """
 
 from __future__ import annotations
@@ -20,6 +29,8 @@ import argparse
 import os
 import time
 from collections.abc import Callable
+from functools import partial
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,11 +38,13 @@ import numpy as np
 from groundmap.stereo import (
     StereoConfig,
     StereoProcessor,
+    StereoResult,
     disparity_errors,
     disparity_to_points,
     statistical_outlier_filter,
     voxel_grid,
 )
+from groundmap.stereo.points import KnnMethod
 from groundmap.stereo.synthetic import Box, demo_rig, render_pair
 
 OBSTACLES = (Box(2.6, 2.8, -0.45, -0.25, 1.4), Box(2.2, 2.3, 0.35, 0.45, 0.7), Box(5.0, 5.3, -3.0, 3.0, 2.0))
@@ -84,7 +97,7 @@ def run(width: int, height: int, repeat: int, modes: list[str] | None, max_disp:
             continue
         proc = StereoProcessor(rig, cfg)
         left_r, right_r = proc.rect.rectify(pair.left, pair.right)
-        ms, cpu_ms, disp = _best_ms_cpu(lambda proc=proc, a=left_r, b=right_r: proc.disparity(a, b), repeat)
+        ms, cpu_ms, disp = _best_ms_cpu(partial(proc.disparity, left_r, right_r), repeat)
         searched = proc.search.candidates() * width
         if ref_full is None:
             ref_full = float(height * cfg.num_disparities * width)
@@ -111,7 +124,7 @@ def run(width: int, height: int, repeat: int, modes: list[str] | None, max_disp:
     line = [f"points: {p.shape[0]} raw -> {result.cloud_vehicle_m.shape[0]} filtered; triangulate {ms_pts:.1f} ms"]
     for method in ("native", "numpy"):
         try:
-            ms_v, (vox, _, _) = _best_ms(lambda m=method: voxel_grid(p, rgb, cfg.voxel_m, method=m), repeat)
+            ms_v, (vox, _, _) = _best_ms(partial(voxel_grid, p, rgb, cfg.voxel_m, method=method), repeat)
             line.append(f"voxel {method} {ms_v:.1f} ms ({vox.shape[0]} voxels)")
         except Exception as err:  # native core not built
             line.append(f"voxel {method} unavailable ({type(err).__name__})")
@@ -127,15 +140,140 @@ def run(width: int, height: int, repeat: int, modes: list[str] | None, max_disp:
     return rows
 
 
+class _Truth:
+    """A recording's truth (``groundmap.sim``): rig, elevation raster, poses and per-frame truth disparities."""
+
+    def __init__(self, rec: Path) -> None:
+        import yaml
+        from scipy.ndimage import map_coordinates
+
+        from groundmap.geometry import Trajectory
+        from groundmap.mapping.grid import MapGeometry
+
+        t = rec / "truth"
+        self.geometry = MapGeometry.from_dict(yaml.safe_load((t / "map.yaml").read_text())["geometry"])
+        self.elevation_m = np.load(t / "elevation_m.npy")
+        rows = np.loadtxt(t / "poses.csv", delimiter=",", skiprows=1)
+        t_ns = np.loadtxt(t / "poses.csv", delimiter=",", skiprows=1, usecols=0, dtype=np.int64)
+        self.traj = Trajectory.from_positions_quats(t_ns, rows[:, 1:4], np.c_[rows[:, 7], rows[:, 4:7]])
+        index = np.loadtxt(t / "disparity" / "index.csv", delimiter=",", skiprows=1, dtype=np.int64).reshape(-1, 2)
+        self.t_ns = {int(a): int(b) for a, b in index}
+        self.rec = rec
+        self._interp = map_coordinates
+
+    def elevation_at(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
+        g = self.geometry
+        col = (x_m - g.x_min_m) / g.cell_m - 0.5
+        row = (g.y_max_m - y_m) / g.cell_m - 0.5
+        return np.asarray(self._interp(self.elevation_m, [row, col], order=1, mode="nearest"))
+
+    def height_errors(self, stamp: int, proc: StereoProcessor, res: StereoResult) -> tuple[np.ndarray, np.ndarray]:
+        """Height minus truth elevation (m) of ground points 1.75-2.25 m (horizontal) from the left camera:
+        raw points, and voxels of the cloud made only of ground pixels (truth point within 3 cm of the terrain)."""
+        from groundmap.geometry import transform_points
+
+        world_from_vehicle = self.traj.interpolate([self.t_ns[stamp]])[0]
+        truth_d = np.load(self.rec / "truth" / "disparity" / f"{stamp}.npy")
+        p_left, idx = disparity_to_points(proc.rect, truth_d)
+        pw = transform_points(world_from_vehicle @ proc.vehicle_from_left, p_left)
+        ground = np.zeros(truth_d.size, bool)
+        ground[idx[np.abs(pw[:, 2] - self.elevation_at(pw[:, 0], pw[:, 1])) < 0.03]] = True
+        cam = proc.vehicle_from_left[:3, 3]
+        cfg = proc.config
+
+        def dz_at_2m(p: np.ndarray, sel: np.ndarray) -> np.ndarray:
+            rng = np.hypot(p[:, 0] - cam[0], p[:, 1] - cam[1])
+            q = transform_points(world_from_vehicle, p[sel & (rng > 1.75) & (rng < 2.25)])
+            return np.asarray(q[:, 2] - self.elevation_at(q[:, 0], q[:, 1]))
+
+        g = ground[res.pixel_index]
+        raw = dz_at_2m(res.points_vehicle_m, g)
+        # the processor's cloud again, carrying each voxel's ground fraction: same voxels, same filter
+        vox, frac, _ = voxel_grid(res.points_vehicle_m, g.astype(np.float32), cfg.voxel_m)
+        if cfg.outlier_k:
+            knn: KnnMethod = "scipy" if cfg.outlier_knn == "scipy" else "pykdtree"
+            keep = statistical_outlier_filter(vox, cfg.outlier_k, cfg.outlier_std_ratio, knn=knn)
+            vox, frac = vox[keep], frac[keep]
+        return raw, dz_at_2m(vox, frac[:, 0] == 1.0)
+
+
+def run_recording(rec: Path, n_frames: int, repeat: int, block_size_px: int | None) -> dict[str, Any]:
+    """process() per frame on a recording's stereo pairs; height error at 2 m when it has truth."""
+    from groundmap.io.images import read_image
+    from groundmap.rig import Rig
+
+    has_truth = (rec / "truth" / "disparity" / "index.csv").is_file()
+    truth = _Truth(rec) if has_truth else None
+    rig = Rig.load(rec / "truth" / "rig.yaml" if has_truth else rec / "rig.yaml")
+    if truth is not None:
+        stamps = sorted(truth.t_ns)[:n_frames]
+    else:
+        stamps = sorted(int(p.stem) for p in (rec / "cam0" / "data").glob("*.png"))[:n_frames]
+    pairs = [(st, read_image(rec / "cam0" / "data" / f"{st}.png"), read_image(rec / "cam1" / "data" / f"{st}.png"))
+             for st in stamps]
+    base = StereoConfig() if block_size_px is None else StereoConfig(block_size_px=block_size_px)
+    configs = {"default": base,
+               "previous (k 16 cKDTree, no depth limit)": base.replace(outlier_k=16, max_depth_m=None,
+                                                                       outlier_knn="scipy")}
+    w, h = rig.stereo.left.size_px if rig.stereo is not None else (0, 0)
+    print(f"\n== {rec} ({w}x{h}), {len(pairs)} frames, best of {repeat} per frame")
+    out: dict[str, Any] = {}
+    for name, cfg in configs.items():
+        proc = StereoProcessor(rig, cfg)
+        cpu, wall, steps, raw, cloud, n_pts, n_cloud = [], [], [], [], [], [], []
+        for st, left, right in pairs:
+            best: tuple[float, float, StereoResult] | None = None
+            for _ in range(repeat):
+                c0, t0 = time.process_time(), time.perf_counter()
+                res = proc.process(left, right)
+                c, t = (time.process_time() - c0) * 1e3, (time.perf_counter() - t0) * 1e3
+                if best is None or c < best[0]:
+                    best = (c, t, res)
+            assert best is not None
+            cpu.append(best[0])
+            wall.append(best[1])
+            steps.append(best[2].cpu_ms)
+            n_pts.append(best[2].points_left_m.shape[0])
+            n_cloud.append(best[2].cloud_vehicle_m.shape[0])
+            if truth is not None:
+                a, b = truth.height_errors(st, proc, best[2])
+                raw.append(a)
+                cloud.append(b)
+        step_cpu = {k: float(np.median([s.get(k, np.nan) for s in steps])) for k in steps[0]}
+        print(f"{name}: process() CPU ms per frame median {np.median(cpu):.0f} (min {min(cpu):.0f}, "
+              f"max {max(cpu):.0f}), wall median {np.median(wall):.0f}; {np.median(n_pts):.0f} points -> "
+              f"{np.median(n_cloud):.0f} in the cloud; step CPU ms (median): "
+              + ", ".join(f"{k} {v:.1f}" for k, v in step_cpu.items()))
+        row: dict[str, Any] = {"cpu_ms": float(np.median(cpu)), "wall_ms": float(np.median(wall)), "steps": step_cpu}
+        if truth is not None:
+            for label, errs in (("raw points", raw), ("voxel cloud", cloud)):
+                per = [float(np.sqrt(np.mean(e ** 2))) * 100 for e in errs if e.size]
+                allz = np.concatenate(errs)
+                rms = float(np.sqrt(np.mean(allz ** 2))) * 100
+                print(f"  height error at 1.75-2.25 m, {label}: RMS {rms:.2f} cm (per frame {min(per):.2f}-"
+                      f"{max(per):.2f}), median {np.median(allz) * 1e3:+.1f} mm, median |dz| "
+                      f"{np.median(np.abs(allz)) * 100:.2f} cm, n = {allz.size} -> "
+                      f"{'meets' if rms <= 1.0 else 'misses'} the 1 cm bar")
+                row[label] = rms
+        out[name] = row
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="tiny 160x120 input, one repetition (smoke test)")
     ap.add_argument("--repeat", type=int, default=3, help="repetitions per measurement (the best is kept)")
     ap.add_argument("--mode", action="append", help="only this matcher variant (repeatable)")
+    ap.add_argument("--recording", type=Path, help="measure process() on this recording's stereo frames instead")
+    ap.add_argument("--frames", type=int, default=8, help="with --recording: first N frames (with truth if any)")
+    ap.add_argument("--block-size-px", type=int, help="with --recording: matcher block size override")
     args = ap.parse_args(argv)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average {load:.1f} on {os.cpu_count()} cores (timings scale with it; numbers are best of "
           f"{1 if args.quick else args.repeat})")
+    if args.recording is not None:
+        run_recording(args.recording, args.frames, 1 if args.quick else args.repeat, args.block_size_px)
+        return 0
     if args.quick:
         run(160, 120, 1, args.mode, 32)
         return 0

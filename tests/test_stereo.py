@@ -19,6 +19,7 @@ from groundmap.stereo import (
     StereoProcessor,
     StereoRectification,
     disparity_errors,
+    disparity_to_points,
     ground_band_search,
     register_backend,
     statistical_outlier_filter,
@@ -249,6 +250,45 @@ def test_statistical_filter_keeps_tiny_clouds_and_rejects_bad_input() -> None:
         statistical_outlier_filter(np.zeros((10, 3)), k=0)
     with pytest.raises(InputError, match="NaN"):
         statistical_outlier_filter(np.full((10, 3), np.nan), k=3)
+
+
+def test_pykdtree_and_scipy_outlier_filters_keep_exactly_the_same_points() -> None:
+    rng = np.random.default_rng(2)
+    cloud = np.r_[np.c_[rng.uniform(0, 2, (8000, 2)), rng.normal(0, 0.005, 8000)], rng.uniform(-1, 3, (80, 3))]
+    for k in (8, 16):
+        a = statistical_outlier_filter(cloud, k=k, knn="pykdtree")
+        b = statistical_outlier_filter(cloud, k=k, knn="scipy", workers=-1)
+        assert np.array_equal(a, b)
+        assert 0 < (~a).sum() < 200
+    with pytest.raises(InputError, match="knn"):
+        statistical_outlier_filter(cloud, k=8, knn="open3d")  # type: ignore[arg-type]
+
+
+def test_max_depth_drops_exactly_the_points_beyond_it_and_says_so_when_none_is_left() -> None:
+    pair, rig = ground_scene()
+    proc = StereoProcessor(rig, StereoConfig(max_depth_m=None))
+    res_all = proc.process(pair.left, pair.right)
+    p_all, idx_all = disparity_to_points(proc.rect, res_all.disparity_px)
+    near = StereoProcessor(rig, StereoConfig(max_depth_m=2.5)).process(pair.left, pair.right)
+    z = p_all @ proc.rect.rect_from_left[:3, :3].T + proc.rect.rect_from_left[:3, 3]  # depth along the rect. axis
+    assert np.array_equal(near.pixel_index, idx_all[z[:, 2] <= 2.5])
+    assert 0 < near.pixel_index.size < idx_all.size
+    none_left = StereoProcessor(rig, StereoConfig(max_depth_m=0.1)).process(pair.left, pair.right)
+    assert none_left.is_empty and "max_depth_m" in none_left.reason
+
+
+def test_vehicle_points_rgb_and_pixels_agree_with_the_left_points_and_the_rectified_image() -> None:
+    pair, rig = ground_scene()
+    proc = StereoProcessor(rig)
+    res = proc.process(pair.left, pair.right)
+    p = res.points_left_m
+    expect = p @ proc.vehicle_from_left[:3, :3].T + proc.vehicle_from_left[:3, 3]
+    np.testing.assert_allclose(res.points_vehicle_m, expect, atol=1e-9)
+    u, v = res.pixel_rect_px[:, 0].astype(int), res.pixel_rect_px[:, 1].astype(int)
+    assert np.array_equal(v * 320 + u, res.pixel_index)
+    assert np.array_equal(res.rgb, res.left_rect[v, u])
+    assert set(res.cpu_ms) == set(res.timings_ms) == {"rectify", "disparity", "points", "voxel", "outliers"}
+    assert res.points_left_m.dtype == res.cloud_vehicle_m.dtype == np.float64
 
 
 # ----------------------------------------------------------------------------------- config and backends

@@ -58,6 +58,7 @@ class StereoConfig:
       voxel_m: voxel edge of the thinning grid (positions and attributes are averaged per voxel).
       outlier_k / outlier_std_ratio: statistical filter on the voxelised cloud: a point is kept when its mean
         distance to its k nearest neighbours is at most mean + std_ratio * std over the cloud.
+      outlier_knn: k-NN implementation of that filter, "pykdtree" or "scipy" (cKDTree, all cores): same result.
     """
 
     backend: str = "opencv-sgbm"
@@ -86,6 +87,7 @@ class StereoConfig:
     voxel_m: float = 0.02
     outlier_k: int = 8
     outlier_std_ratio: float = 2.0
+    outlier_knn: str = "pykdtree"
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> ConfigError:
@@ -123,6 +125,8 @@ class StereoConfig:
             raise bad("outlier_k", "must be >= 0 (0 = no statistical filter)")
         if not self.outlier_std_ratio > 0:
             raise bad("outlier_std_ratio", "must be > 0")
+        if self.outlier_knn not in ("pykdtree", "scipy"):
+            raise bad("outlier_knn", "must be 'pykdtree' or 'scipy'")
 
     @property
     def num_disparities(self) -> int:

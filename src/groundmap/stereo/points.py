@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 from pykdtree.kdtree import KDTree
+from scipy.spatial import cKDTree
 
 from groundmap import native
 from groundmap.errors import InputError
@@ -20,6 +21,7 @@ from groundmap.geometry import FloatArray, check_array, invert
 from groundmap.stereo.rectify import StereoRectification
 
 VoxelMethod = Literal["auto", "native", "numpy"]
+KnnMethod = Literal["pykdtree", "scipy"]
 
 
 def disparity_to_points(rect: StereoRectification, disparity_px: npt.ArrayLike,
@@ -81,12 +83,14 @@ def apply_transform(M: FloatArray, points: FloatArray) -> FloatArray:
     return np.asarray(cv2.transform(p, np.ascontiguousarray(A)), dtype=np.float64).reshape(-1, 3)
 
 
-def statistical_outlier_filter(points: npt.ArrayLike, k: int = 16, std_ratio: float = 2.0) -> npt.NDArray[np.bool_]:
+def statistical_outlier_filter(points: npt.ArrayLike, k: int = 8, std_ratio: float = 2.0,
+                               knn: KnnMethod = "pykdtree", workers: int = 1) -> npt.NDArray[np.bool_]:
     """Keep mask (N,) bool of the points whose mean distance to their ``k`` nearest neighbours is at most
     ``mean + std_ratio * std`` of that distance over the cloud (PCL's StatisticalOutlierRemoval).
 
     points: (N, 3) float, any frame and unit. Clouds of at most ``k`` points are kept whole.
-    The k-NN distances are exact (pykdtree, float64; identical to scipy's cKDTree).
+    ``knn``: "pykdtree" (default; OpenMP threads per OMP_NUM_THREADS) or "scipy" (cKDTree, ``workers``
+    threads, -1 = all cores): both exact, the same distances; pykdtree takes about 0.7x the CPU time.
     """
     p = check_array(points, (None, 3), "statistical_outlier_filter: points")
     n = p.shape[0]
@@ -99,7 +103,12 @@ def statistical_outlier_filter(points: npt.ArrayLike, k: int = 16, std_ratio: fl
     if n <= k:
         return np.ones(n, dtype=bool)
     p = np.ascontiguousarray(p, dtype=np.float64)
-    dist, _ = KDTree(p).query(p, k=k + 1)
+    if knn == "pykdtree":
+        dist, _ = KDTree(p).query(p, k=k + 1)
+    elif knn == "scipy":
+        dist, _ = cKDTree(p, balanced_tree=False, compact_nodes=False).query(p, k=k + 1, workers=workers)
+    else:
+        raise InputError(f"statistical_outlier_filter: knn must be 'pykdtree' or 'scipy', got {knn!r}")
     mean_d = dist[:, 1:].mean(axis=1)  # column 0 is the point itself
     return np.asarray(mean_d <= mean_d.mean() + std_ratio * mean_d.std(), dtype=bool)
 

@@ -22,6 +22,7 @@ from groundmap.stereo.backends import DisparityBackend, make_backend
 from groundmap.stereo.band import DisparitySearch, ground_band_search
 from groundmap.stereo.config import StereoConfig
 from groundmap.stereo.points import (
+    KnnMethod,
     apply_transform,
     left_from_pixel,
     pixels_with_depth,
@@ -46,7 +47,8 @@ class StereoResult:
     cloud_vehicle_m: (M, 3) float64 voxel means that passed the outlier filter; cloud_rgb: (M, 3) uint8;
     cloud_count: (M,) int64 raw points per voxel.
     reason: "" when points were produced, else why the result is empty.
-    timings_ms: milliseconds per step (rectify, disparity, points, voxel, outliers).
+    timings_ms: wall-clock milliseconds per step (rectify, disparity, points, voxel, outliers); cpu_ms: the
+    process CPU time of the same steps (all threads), steadier than wall time on a shared machine.
     """
 
     left_rect: UInt8Image
@@ -62,6 +64,7 @@ class StereoResult:
     cloud_count: npt.NDArray[np.int64]
     reason: str = ""
     timings_ms: dict[str, float] = field(default_factory=dict)
+    cpu_ms: dict[str, float] = field(default_factory=dict)
 
     @cached_property
     def pixel_rect_px(self) -> FloatArray:
@@ -78,6 +81,22 @@ class StereoResult:
     def density(self) -> float:
         """Fraction of rectified left pixels with a valid disparity."""
         return float(np.isfinite(self.disparity_px).mean()) if self.disparity_px.size else 0.0
+
+
+class _StepClock:
+    """Wall and process-CPU milliseconds per named step."""
+
+    def __init__(self) -> None:
+        self.wall_ms: dict[str, float] = {}
+        self.cpu_ms: dict[str, float] = {}
+        self._t = time.perf_counter()
+        self._c = time.process_time()
+
+    def lap(self, name: str) -> None:
+        t, c = time.perf_counter(), time.process_time()
+        self.wall_ms[name] = (t - self._t) * 1e3
+        self.cpu_ms[name] = (c - self._c) * 1e3
+        self._t, self._c = t, c
 
 
 def _check_image(img: object, name: str) -> UInt8Image:
@@ -143,24 +162,21 @@ class StereoProcessor:
         if left.ndim != right.ndim:
             raise InputError(f"left image has shape {left.shape}, right {right.shape}: both colour or both gray")
         c = self.config
-        timings: dict[str, float] = {}
-        t0 = time.perf_counter()
+        clock = _StepClock()
         left_r, right_r = self.rect.rectify(left, right)
-        timings["rectify"] = (time.perf_counter() - t0) * 1e3
+        clock.lap("rectify")
         for name, img in (("left", left_r), ("right", right_r)):
             if int(img.max()) == int(img.min()):
                 return self._empty(left_r, right_r, f"{name} image is constant (value {int(img.min())}): "
-                                   "no texture to match; check exposure and lens cap", timings)
-        t0 = time.perf_counter()
+                                   "no texture to match; check exposure and lens cap", clock)
         disp = self.disparity(left_r, right_r)
-        timings["disparity"] = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
+        clock.lap("disparity")
         uvz, idx = pixels_with_depth(self.rect, disp, c.max_depth_m)
         if idx.size == 0:
             why = "no pixel has a valid disparity (untextured or mismatched pair, or max_disparity_px too small)"
             if c.max_depth_m is not None and bool(np.any(np.isfinite(disp))):
                 why = f"no valid pixel is within max_depth_m = {c.max_depth_m} m"
-            return self._empty(left_r, right_r, why, timings, disp)
+            return self._empty(left_r, right_r, why, clock, disp)
         p_left = apply_transform(self._left_from_pixel, uvz)
         p_vehicle = apply_transform(self._vehicle_from_pixel, uvz)
         del uvz
@@ -170,23 +186,22 @@ class StereoProcessor:
         pixel_raw = np.empty((idx.size, 2))
         pixel_raw[:, 0] = mx.reshape(-1)[idx]
         pixel_raw[:, 1] = my.reshape(-1)[idx]
-        timings["points"] = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
+        clock.lap("points")
         if c.voxel_m > 0:
             cloud, cloud_attr, count = voxel_grid(p_vehicle, rgb, c.voxel_m)
         else:
             cloud, cloud_attr, count = p_vehicle, rgb.astype(np.float32), np.ones(len(p_vehicle), np.int64)
-        timings["voxel"] = (time.perf_counter() - t0) * 1e3
-        t0 = time.perf_counter()
+        clock.lap("voxel")
         if c.outlier_k > 0:
-            keep = statistical_outlier_filter(cloud, c.outlier_k, c.outlier_std_ratio)
+            knn: KnnMethod = "scipy" if c.outlier_knn == "scipy" else "pykdtree"
+            keep = statistical_outlier_filter(cloud, c.outlier_k, c.outlier_std_ratio, knn=knn, workers=-1)
             cloud, cloud_attr, count = cloud[keep], cloud_attr[keep], count[keep]
-        timings["outliers"] = (time.perf_counter() - t0) * 1e3
+        clock.lap("outliers")
         cloud_rgb = np.clip(np.rint(cloud_attr), 0, 255).astype(np.uint8)
         return StereoResult(left_r, right_r, disp, p_left, p_vehicle, np.ascontiguousarray(rgb), idx,
-                            pixel_raw, cloud, cloud_rgb, count, "", timings)
+                            pixel_raw, cloud, cloud_rgb, count, "", clock.wall_ms, clock.cpu_ms)
 
-    def _empty(self, left_r: UInt8Image, right_r: UInt8Image, reason: str, timings: dict[str, float],
+    def _empty(self, left_r: UInt8Image, right_r: UInt8Image, reason: str, clock: _StepClock,
                disp: npt.NDArray[np.float32] | None = None) -> StereoResult:
         if disp is None:
             disp = np.full(left_r.shape[:2], np.nan, np.float32)
@@ -194,4 +209,4 @@ class StereoProcessor:
         z2 = np.zeros((0, 2))
         c3 = np.zeros((0, 3), np.uint8)
         return StereoResult(left_r, right_r, disp, z3, z3.copy(), c3, np.zeros(0, np.int64), z2, z3.copy(), c3.copy(),
-                            np.zeros(0, np.int64), reason, timings)
+                            np.zeros(0, np.int64), reason, clock.wall_ms, clock.cpu_ms)
