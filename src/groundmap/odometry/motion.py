@@ -173,7 +173,7 @@ def _proj_jac(Xc: FloatArray, fx: float, fy: float) -> FloatArray:
 
 def refine_two_view(T0: FloatArray, X0: FloatArray, key_left: FloatArray, key_right: FloatArray,
                     cur_left: FloatArray, cur_right: FloatArray, K: FloatArray, baseline_m: float,
-                    huber_px: float = 1.0, iterations: int = 5, doffs_px: float = 0.0
+                    huber_px: float = 1.0, iterations: int = 3, doffs_px: float = 0.0
                     ) -> tuple[FloatArray, FloatArray]:
     """Two-view stereo bundle adjustment: the motion ``T`` (cur_from_key) and every point together.
 
@@ -214,25 +214,25 @@ def refine_two_view(T0: FloatArray, X0: FloatArray, key_left: FloatArray, key_ri
         rf = r.reshape(n, 8)
         a = np.abs(rf)
         w = np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
-        Jpw = Jp * w[:, :, None]
-        Jmw = Jm * w[:, :, None]
-        Hpp = np.einsum("nki,nkj->nij", Jpw, Jp) + 1e-12 * np.eye(3)
-        Hmp = np.einsum("nki,nkj->nij", Jmw, Jp)  # (n, 6, 3)
-        gp = np.einsum("nki,nk->ni", Jpw, rf)
-        gm = np.einsum("nki,nk->ni", Jmw, rf)
-        Hmm = np.einsum("nki,nkj->ij", Jmw, Jm)
+        Jpw_t = (Jp * w[:, :, None]).transpose(0, 2, 1)  # (n, 3, 8)
+        Jmw_t = (Jm * w[:, :, None]).transpose(0, 2, 1)  # (n, 6, 8)
+        Hpp = Jpw_t @ Jp + 1e-12 * np.eye(3)
+        Hmp = Jmw_t @ Jp  # (n, 6, 3)
+        gp = (Jpw_t @ rf[:, :, None])[:, :, 0]
+        gm = (Jmw_t @ rf[:, :, None])[:, :, 0]
+        Hmm = Jmw_t.transpose(1, 0, 2).reshape(6, -1) @ Jm.reshape(-1, 6)
         try:
             Hpp_inv = np.linalg.inv(Hpp)
         except np.linalg.LinAlgError:
             break
-        M = np.einsum("nij,njk->nik", Hmp, Hpp_inv)  # (n, 6, 3)
-        S = Hmm - np.einsum("nij,nkj->ik", M, Hmp)
-        g = gm.sum(axis=0) - np.einsum("nij,nj->i", M, gp)
+        M = Hmp @ Hpp_inv  # (n, 6, 3)
+        S = Hmm - (M.transpose(1, 0, 2).reshape(6, -1) @ Hmp.transpose(0, 2, 1).reshape(-1, 6))
+        g = gm.sum(axis=0) - (M.transpose(1, 0, 2).reshape(6, -1) @ gp.reshape(-1))
         try:
             xi = -np.linalg.solve(S + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
             break
-        dX = -np.einsum("nij,nj->ni", Hpp_inv, gp + np.einsum("nji,j->ni", Hmp, xi))
+        dX = -(Hpp_inv @ (gp + (Hmp.transpose(0, 2, 1) @ xi))[:, :, None])[:, :, 0]
         dT = np.eye(4)
         dT[:3, :3] = Rotation.from_rotvec(xi[:3]).as_matrix()
         dT[:3, 3] = xi[3:]

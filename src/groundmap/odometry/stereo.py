@@ -102,6 +102,7 @@ class OdometryConfig:
     keyframe_inlier_ratio: float = 0.6  # ... and at least this fraction of them are inliers
     two_view_ba: bool = True  # refine motion and the keyframe's points together in all four images
     ground_warp: bool = True  # track from keyframe images pre-warped by the predicted ground-plane homography
+    stereo_warp: bool = True  # stereo-match from the left image warped onto the right by the ground plane
 
     def __post_init__(self) -> None:
         positive = ("bucket_px", "klt_window_px", "min_disparity_px", "max_fb_error_px", "ransac_reproj_px",
@@ -296,7 +297,15 @@ class StereoOdometry:
             a, b = self._disp_line
             guess[:, 0] -= (np.maximum(a * pts[:, 1] + b, 0.0) - self._doffs).astype(np.float32)
             levels = cfg.klt_seeded_levels
-        right_pts, ok = klt(frame.left, frame.right, pts, guess, levels)
+        plane = self._key.plane if self._key is not None else None
+        if cfg.stereo_warp and plane is not None and self._disp_line is not None:
+            # the ground looks sheared from the right camera: match from the left image warped onto the right
+            # one by the last keyframe's ground plane (it moves little between frames)
+            H = stereo_homography(plane[0], plane[1], self._K, self._B, self._doffs)
+            src, start = _warped(frame.left, H, pts)
+            right_pts, ok = klt(src, frame.right, start, guess, levels)
+        else:
+            right_pts, ok = klt(frame.left, frame.right, pts, guess, levels)
         if cfg.stereo_back_check:
             back, ok_b = klt(frame.right, frame.left, right_pts, pts, levels)
             ok &= ok_b & (np.linalg.norm(back - pts, axis=1) < cfg.max_fb_error_px)
@@ -439,6 +448,14 @@ def ground_homographies(cur_from_key: FloatArray, n: FloatArray, d: float, K: Fl
     # right camera: X_r = X - b, so the plane is n . X_r = d - n . b and the motion's translation R b + t - b
     Hr = Kr @ (R + np.outer(R @ b + t - b, n) / (d - float(n @ b))) @ np.linalg.inv(Kr)
     return Hl, Hr
+
+
+def stereo_homography(n: FloatArray, d: float, K: FloatArray, baseline_m: float, doffs_px: float = 0.0
+                      ) -> FloatArray:
+    """(3, 3) homography left -> right rectified pixels of the plane ``n . X = d`` (left rectified frame)."""
+    Kr = K.copy()
+    Kr[0, 2] += doffs_px
+    return np.asarray(Kr @ (np.eye(3) - np.outer([baseline_m, 0.0, 0.0], n) / d) @ np.linalg.inv(K))
 
 
 def _warped(pyr: Pyramid, H: FloatArray, uv: npt.NDArray[np.float32]) -> tuple[Pyramid, npt.NDArray[np.float32]]:
