@@ -591,3 +591,14 @@ def test_visnir_lines_that_do_not_match_the_rig_are_refused_with_both_shapes(tmp
     with pytest.raises(RecordingError, match=r"are 64 bands x 16 pixels but the rig's visnir section has 16 "
                                              r"wavelengths and 64 pixels"):
         BagRecording(b.close(), rig)
+
+
+def test_simulate_writes_its_recording_straight_to_a_bag(tmp_path):
+    from groundmap.cli.main import main
+    from groundmap.io import open_recording
+
+    out = tmp_path / "sim.bag"
+    assert main(["simulate", str(out), "--duration-s", "0.5", "--format", "rosbag1", "-q"]) == 0
+    assert out.is_file() and not (tmp_path / "sim.bag.simulated").exists()
+    rec = open_recording(out)
+    assert len(list(rec.stereo_pairs())) >= 3 and rec.imu() is not None and rec.rig is not None

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import typer
 
+from groundmap.cli.convert import OutputFormat, format_option
+
 
 def register(app: typer.Typer) -> None:
     app.command("simulate", help=(
@@ -15,7 +17,8 @@ def register(app: typer.Typer) -> None:
         "sequences).\n\nExamples:\n\n  groundmap simulate runs/sim1 --scenario grass-to-paved --profile demo\n\n"
         "  groundmap simulate runs/tour --scenario tour --duration-s 40 --seed 3\n\n"
         "  groundmap simulate runs/paper --scenario grass --profile paper --duration-s 5\n\n"
-        "  groundmap simulate runs/calib --scenario calibration"
+        "  groundmap simulate runs/calib --scenario calibration\n\n"
+        "  groundmap simulate runs/sim.bag --format rosbag1   (also rosbag2, mcap: the recording as a bag)"
     ))(simulate)
 
 
@@ -30,7 +33,10 @@ def simulate(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
     threads: int = typer.Option(2, "--threads", help="Threads for ray casting."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    fmt: OutputFormat = format_option(),
 ) -> None:
+    import shutil
+
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
@@ -46,11 +52,25 @@ def simulate(
                 tasks[stage] = bar.add_task(stage, total=n)
             bar.update(tasks[stage], completed=i, total=n)
 
+        # Bags are written from a recording folder: simulate into a scratch folder beside OUT, then convert.
+        folder = out if fmt is OutputFormat.FOLDER else out.with_name(out.name + ".simulated")
         if scenario == "calibration":
+            if fmt is not OutputFormat.FOLDER:
+                from groundmap.errors import InputError
+
+                raise InputError("--scenario calibration writes folders of calibration views: use --format folder")
             from groundmap.sim.calibration import simulate_calibration
 
             path = simulate_calibration(out, profile=profile, seed=seed, overwrite=overwrite, progress=report)
         else:
-            path = run(out, scenario=scenario, duration_s=duration_s, profile=profile, seed=seed,
-                       overwrite=overwrite, n_threads=threads, progress=report)
+            path = run(folder, scenario=scenario, duration_s=duration_s, profile=profile, seed=seed,
+                       overwrite=overwrite or folder != out, n_threads=threads, progress=report)
+    if fmt is not OutputFormat.FOLDER:
+        from groundmap.io import open_recording
+        from groundmap.io.bag import write_recording
+
+        try:
+            path = write_recording(open_recording(folder), out, fmt.value, overwrite=overwrite)
+        finally:
+            shutil.rmtree(folder, ignore_errors=True)
     con.print(f"wrote {path}")
