@@ -17,7 +17,8 @@ def register(app: typer.Typer) -> None:
 
 def demo(
     out: Path = typer.Option(Path("demo-out"), "--out", "-o", help="Folder for the recording and the results."),
-    duration_s: float = typer.Option(20.0, "--duration-s", help="Simulated seconds."),
+    duration_s: float = typer.Option(14.0, "--duration-s", help="Simulated seconds (the change to paved road comes "
+                                     "at 10 s)."),
     seed: int = typer.Option(7, "--seed", help="Simulator seed."),
     scenario: str = typer.Option("grass-to-paved", "--scenario", help="Simulator scenario."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bars."),
@@ -39,7 +40,19 @@ def demo(
         shutil.rmtree(rec)
     t0 = time.perf_counter()
     con.print(f"[bold]1/3 simulating[/] {scenario}, {duration_s:g} s, demo profile -> {rec}")
-    simulate(rec, scenario=scenario, duration_s=duration_s, profile="demo", seed=seed, progress=not quiet)
+    from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+
+    with Progress(TextColumn("  {task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), console=con, disable=quiet) as bar:
+        tasks: dict[str, TaskID] = {}
+
+        def report(stage: str, i: int, n: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=n)
+            bar.update(tasks[stage], completed=i, total=n)
+
+        simulate(rec, scenario=scenario, duration_s=duration_s, profile="demo", seed=seed, overwrite=True,
+                 progress=report)
     t_sim = time.perf_counter() - t0
     con.print(f"[bold]2/3 running the pipeline[/] -> {res}")
     doc = run_recording(rec, res, progress=not quiet,

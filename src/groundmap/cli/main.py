@@ -18,14 +18,16 @@ from groundmap.errors import GroundmapError
 
 # Command modules, in the order they appear in --help.
 COMMANDS: tuple[str, ...] = (
-    "info",
+    "demo",
     "run",
-    "convert",
-    "calibrate",
+    "info",
+    "simulate",
+    "eval",
     "stereo",
+    "calibrate",
+    "convert",
     "vibration",
     "import_borealtc",
-    "simulate",
 )
 
 EXIT_DATA_ERROR = 1
