@@ -79,7 +79,7 @@ class OdometryConfig:
     border_px: int = 8
     min_eigen: float = 1e-4  # absolute Shi-Tomasi threshold: below it a bucket is "no texture"
     quality: float = 0.002  # relative to the image's strongest corner
-    klt_window_px: int = 11
+    klt_window_px: int = 7  # small windows: less of the ground relief's changing appearance in each (measured 5-11)
     klt_levels: int = 5  # pyramid levels above the image when there is no prediction to seed KLT
     klt_seeded_levels: int = 1  # ... and when the motion model / disparity line seeds it (a few px off)
     symmetric: bool = False  # also fit the motion backwards (points of t into t-1) and average both fits
@@ -100,6 +100,7 @@ class OdometryConfig:
     max_predicted_frames: int = 10
     keyframe_min_flow_px: float = 3.0  # keep the keyframe while its features moved less than this (median)
     keyframe_inlier_ratio: float = 0.6  # ... and at least this fraction of them are inliers
+    retrack_deg: float = 0.3  # track again from the measured motion when it turned this far from the prediction
     two_view_ba: bool = True  # refine motion and the keyframe's points together in all four images
     ground_warp: bool = True  # track from keyframe images pre-warped by the predicted ground-plane homography
     stereo_warp: bool = True  # stereo-match from the left image warped onto the right by the ground plane
@@ -224,6 +225,13 @@ class StereoOdometry:
             # the motion model misled the seeded search (a jolt): search again unseeded, full pyramid
             cur_from_key, n_matches, n_inliers, rms, reason = self._visual(
                 key, frame, np.eye(4), dt + (prev.t_ns - key.t_ns) * 1e-9, seeded=False)
+        guess_used = step_guess @ self._prev_from_key
+        if cur_from_key is not None and cfg.retrack_deg > 0 and _angle_deg(cur_from_key, guess_used) > cfg.retrack_deg:
+            # the motion was far from the prediction (a jolt): the seeds and the ground warp were off, so track
+            # once more from the measured motion and keep that when it explains more of the matches
+            again = self._visual(key, frame, cur_from_key, dt + (prev.t_ns - key.t_ns) * 1e-9)
+            if again[0] is not None and again[2] >= n_inliers:
+                cur_from_key, n_matches, n_inliers, rms, reason = again
         if cur_from_key is not None:
             cur_from_prev = cur_from_key @ invert(self._prev_from_key)
             source, status = MotionSource.VISUAL, OdometryStatus.OK
@@ -411,6 +419,12 @@ class StereoOdometry:
             out[s.value] = sum(1 for st in self.steps if st.status is s)
         out["gaps"] = sum(1 for st in self.steps if st.gap)
         return out
+
+
+def _angle_deg(a: FloatArray, b: FloatArray) -> float:
+    """Rotation angle (deg) between the rotations of two 4x4 motions."""
+    c = (float(np.trace(a[:3, :3].T @ b[:3, :3])) - 1.0) / 2.0
+    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 def fit_ground_plane(X: FloatArray, trim: float = 3.0) -> tuple[FloatArray, float] | None:
