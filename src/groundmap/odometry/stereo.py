@@ -98,7 +98,7 @@ class OdometryConfig:
     max_turn_radps: float = 3.0
     gap_factor: float = 1.8  # a step longer than this many nominal periods is a gap (dropped frames)
     max_predicted_frames: int = 10
-    keyframe_min_flow_px: float = 3.0  # keep the keyframe while its features moved less than this (median)
+    keyframe_min_flow_px: float = 25.0  # keep the keyframe while its features moved less than this (median px)
     keyframe_inlier_ratio: float = 0.6  # ... and at least this fraction of them are inliers
     retrack_deg: float = 0.3  # track again from the measured motion when it turned this far from the prediction
     two_view_ba: bool = True  # refine motion and the keyframe's points together in all four images
