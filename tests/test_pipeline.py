@@ -132,3 +132,20 @@ def test_report_renders_in_headless_chromium_with_every_layer(sim_run, tmp_path)
     for fid, b64 in images:
         decoded = cv2.imdecode(np.frombuffer(base64.b64decode(b64), np.uint8), cv2.IMREAD_COLOR)
         assert decoded is not None and decoded.shape[0] > 50, fid
+
+
+def test_grass_to_paved_change_is_flagged_by_every_feature_group_within_two_seconds(tmp_path):
+    """Issue 8's bar on the demo scenario: the combined detector and each group alarm 0-2 s after the true change
+    (the footprint entering the paved road), never before it, and nothing else."""
+    from groundmap.eval.run import evaluate_run
+    from groundmap.sim import simulate
+
+    rec = simulate(tmp_path / "gp", scenario="grass-to-paved", duration_s=14.0, profile="demo", seed=7)
+    out = tmp_path / "run"
+    run_recording(rec, out, progress=False)
+    m = evaluate_run(out, rec)["changes"]
+    assert len(m["truth_t_ns"]) == 1
+    for det in ("all", "colour", "thermal", "ndvi", "vibration"):
+        score = m["detectors"][det]
+        assert score["detected"] == 1 and score["false_alarms"] == 0, (det, score)
+        assert 0.0 <= score["delays_s"][0] <= 2.0, (det, score)

@@ -181,6 +181,11 @@ class EstimationConfig:
     drift / threshold / reference / adapt / clip: per-feature CUSUM (units of the reference sigma);
     combined_clip: clip of the standardised errors in the group and all-feature tests.
     max_delay_s: scoring window (an alarm this soon after a true change detects it).
+
+    Threshold 8 with a 6-patch reference (not the textbook 5 / 10): on simulated 14 s grass-to-paved runs (seeds 0,
+    11, 23) grass alone varies enough (dry tufts, soil, slow temperature drift) that h = 5 raised an alarm before
+    the change on 2 of 3 runs; h = 8 raised none, at the cost of the vibration group flagging 2.4 s after the
+    change on seed 23. On the demo's seed 7 every group flags 0.8-1.4 s after the change (docs/estimation.md).
     """
 
     frames_per_patch: int = 4
@@ -188,8 +193,8 @@ class EstimationConfig:
     min_speed_mps: float = 0.0
     pose_spacing_m: float = 0.8 / 7.5
     drift: float = 0.5
-    threshold: float = 5.0
-    reference: int = 10
+    threshold: float = 8.0
+    reference: int = 6
     adapt: bool = False
     clip: float = float("inf")
     combined_clip: float = 5.0
