@@ -57,16 +57,7 @@ def test_translation_error_on_a_simulated_run_is_at_most_one_percent(measured, s
 
 
 @pytest.mark.parametrize("scenario", SCENARIOS)
-@pytest.mark.xfail(reason="issue 5 bar not met yet: measured 0.017-0.024 deg/m on demo runs (docs/odometry.md)",
-                   strict=False)
 def test_rotation_error_on_a_simulated_run_is_at_most_a_hundredth_of_a_degree_per_metre(measured,
                                                                                           scenario: str) -> None:
     err, _ = measured[scenario]
     assert err.rotation_deg_per_m <= 0.01
-
-
-@pytest.mark.parametrize("scenario", SCENARIOS)
-def test_rotation_error_on_a_simulated_run_stays_within_three_hundredths_of_a_degree_per_metre(
-        measured, scenario: str) -> None:
-    err, _ = measured[scenario]  # today's level, so a regression is caught while the bar above is open
-    assert err.rotation_deg_per_m <= 0.03
