@@ -18,13 +18,16 @@ from groundmap.odometry import (
 )
 from groundmap.odometry.features import Pyramid, detect_bucketed, klt
 from groundmap.odometry.motion import (
+    apply,
     project_stereo,
     ransac_pnp,
     refine_stereo,
+    refine_two_view,
     scale_motion,
     stereo_residuals,
     triangulate,
 )
+from groundmap.odometry.stereo import fit_ground_plane, ground_homographies, stereo_homography
 
 N_FRAMES = 16
 
@@ -216,3 +219,67 @@ def test_scaling_a_motion_scales_its_angle_and_translation() -> None:
     assert rotation_angle_deg(S[:3, :3]) == pytest.approx(2 * np.degrees(0.1))
     assert np.allclose(S[:3, 3], [1.0, 0.2, 0.0])
     assert np.allclose(scale_motion(T, 1.0), T)
+
+
+def _ground_points(n: int, rng: np.random.Generator) -> np.ndarray:
+    """Points of the plane y = 1 m - 0.3 z (a camera 1 m above ground, tilted), left rectified frame."""
+    x = rng.uniform(-1.0, 1.0, n)
+    z = rng.uniform(1.5, 4.0, n)
+    return np.stack([x, 1.0 - 0.3 * z, z], axis=1)
+
+
+def test_the_ground_plane_fit_ignores_points_off_the_plane() -> None:
+    rng = np.random.default_rng(4)
+    X = _ground_points(300, rng)
+    X[:30, 1] -= 0.4  # a box standing on the ground
+    plane = fit_ground_plane(X)
+    assert plane is not None
+    n, d = plane
+    expected = np.array([0.0, 1.0, 0.3]) / np.hypot(1.0, 0.3)
+    assert np.allclose(n, expected, atol=1e-9) and d == pytest.approx(1.0 / np.hypot(1.0, 0.3), abs=1e-9)
+    assert fit_ground_plane(X[:5]) is None
+
+
+def test_ground_homographies_map_plane_points_between_frames_and_cameras() -> None:
+    K = np.array([[560.0, 0.0, 320.0], [0.0, 560.0, 240.0], [0.0, 0.0, 1.0]])
+    B = 0.04
+    X = _ground_points(50, np.random.default_rng(5))
+    n, d = fit_ground_plane(X) or (np.zeros(3), 0.0)
+    T = make_transform(Rotation.from_euler("xyz", [1.5, -0.8, 0.4], degrees=True).as_matrix(), [0.01, -0.02, -0.11])
+    Hl, Hr = ground_homographies(T, n, d, K, B, doffs_px=0.7)
+    kl, kr = project_stereo(X, K, B, 0.7)
+    cl, cr = project_stereo(apply(T, X), K, B, 0.7)
+
+    def h(H: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        p: np.ndarray = np.c_[uv, np.ones(len(uv))] @ H.T
+        out: np.ndarray = p[:, :2] / p[:, 2:]
+        return out
+
+    assert np.abs(h(Hl, kl) - cl).max() < 1e-9
+    assert np.abs(h(Hr, kr) - cr).max() < 1e-9
+    assert np.abs(h(stereo_homography(n, d, K, B, 0.7), kl) - kr).max() < 1e-9
+
+
+def test_two_view_adjustment_removes_the_pitch_bias_that_noisy_keyframe_points_cause() -> None:
+    # zero-mean stereo noise makes the keyframe's triangulated depths noisy; holding those points fixed
+    # (refine_stereo, errors in variables) biases the pitch of the motion, refining points and motion together
+    # in all four images (refine_two_view) does not. Mean over 20 seeded trials of 800 ground points.
+    K = np.array([[560.0, 0.0, 320.0], [0.0, 560.0, 240.0], [0.0, 0.0, 1.0]])
+    B = 0.04
+    rng = np.random.default_rng(6)
+    T = make_transform(Rotation.from_euler("x", 2.0, degrees=True).as_matrix(), [0.0, 0.03, -0.1])
+    err_fixed, err_ba = [], []
+    for _ in range(20):
+        X = _ground_points(800, rng)
+        kl, kr = project_stereo(X, K, B)
+        cl, cr = project_stereo(apply(T, X), K, B)
+        kl, kr, cl, cr = (o + rng.normal(0.0, 0.2, o.shape) for o in (kl, kr, cl, cr))
+        T_fixed = refine_stereo(T, triangulate(kl, kr, K, B), cl, cr, K, B)
+        T_ba, X_ba = refine_two_view(T_fixed, triangulate(kl, kr, K, B), kl, kr, cl, cr, K, B, iterations=5)
+        assert X_ba.shape == X.shape
+        err_fixed.append(Rotation.from_matrix((invert(T) @ T_fixed)[:3, :3]).as_rotvec(degrees=True))
+        err_ba.append(Rotation.from_matrix((invert(T) @ T_ba)[:3, :3]).as_rotvec(degrees=True))
+    pitch_fixed = float(np.mean(err_fixed, axis=0)[0])
+    pitch_ba = float(np.mean(err_ba, axis=0)[0])
+    assert pitch_fixed < -0.008  # measured -0.012 deg (std of one trial 0.004)
+    assert abs(pitch_ba) < 0.003  # measured 0.0000 deg
