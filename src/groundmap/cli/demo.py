@@ -51,8 +51,9 @@ def demo(
                 tasks[stage] = bar.add_task(stage, total=n)
             bar.update(tasks[stage], completed=i, total=n)
 
+        # The demo scores layers, trajectory and changes, not the matcher: truth disparity for every 10th frame.
         simulate(rec, scenario=scenario, duration_s=duration_s, profile="demo", seed=seed, overwrite=True,
-                 progress=report)
+                 progress=report, disparity_every=10)
     t_sim = time.perf_counter() - t0
     con.print(f"[bold]2/3 running the pipeline[/] -> {res}")
     doc = run_recording(rec, res, progress=not quiet,

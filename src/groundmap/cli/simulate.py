@@ -34,6 +34,8 @@ def simulate(
     threads: int = typer.Option(2, "--threads", help="Threads for ray casting."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     fmt: OutputFormat = format_option(),
+    disparity_every: int | None = typer.Option(None, "--disparity-every", help="Write truth disparity for every "
+                                               "n-th stereo frame only (default: the profile's, 1 for demo)."),
 ) -> None:
     import shutil
 
@@ -64,7 +66,8 @@ def simulate(
             path = simulate_calibration(out, profile=profile, seed=seed, overwrite=overwrite, progress=report)
         else:
             path = run(folder, scenario=scenario, duration_s=duration_s, profile=profile, seed=seed,
-                       overwrite=overwrite or folder != out, n_threads=threads, progress=report)
+                       overwrite=overwrite or folder != out, n_threads=threads, progress=report,
+                       disparity_every=disparity_every)
     if fmt is not OutputFormat.FOLDER:
         from groundmap.io import open_recording
         from groundmap.io.bag import write_recording

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -92,13 +93,20 @@ def build_world(scen: Scenario, dur: float, cell_m: float, seed: int, rig: Rig) 
 
 def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: float | None = None,
              profile: str = "demo", seed: int = 0, *, overwrite: bool = False, n_threads: int = 2,
-             progress: ProgressFn | None = None) -> Path:
+             progress: ProgressFn | None = None,
+             disparity_every: int | None = None) -> Path:
     """Simulate a run and write it as a recording folder with ``truth/`` (layout: docs/simulator.md).
 
     Returns the recording path. Raises InputError for unknown scenario/profile or a non-positive duration.
     """
     scen = get_scenario(scenario)
     prof = get_profile(profile)
+    if disparity_every is not None:
+        # Truth disparity costs a third of the stereo rendering and most of the disk: a documented subset
+        # is enough for runs that are not scoring the matcher (the demo).
+        if int(disparity_every) < 1:
+            raise InputError(f"disparity_every must be >= 1, got {disparity_every}")
+        prof = dataclasses.replace(prof, disparity_every=int(disparity_every))
     dur = float(scen.default_duration_s if duration_s is None else duration_s)
     if not (dur > 0 and np.isfinite(dur)):
         raise InputError(f"duration_s must be a positive number of seconds, got {duration_s}")
