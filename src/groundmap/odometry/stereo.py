@@ -6,16 +6,21 @@ Per frame ``t`` (both images rectified with :class:`~groundmap.stereo.rectify.St
    seen close up is textured everywhere; bucketing spreads features over the whole image, which conditions
    the motion far better than many features in one patch).
 2. **Stereo matching** ``left_t -> right_t`` by pyramidal KLT, seeded with the disparity-versus-row line
-   fitted to the previous frame's matches (ground disparity is nearly linear in the row), checked back
-   ``right_t -> left_t`` and against the epipolar constraint (same row). Matches are triangulated.
-3. **Temporal matching, circular check**: the previous frame's stereo matches are tracked
-   ``left_{t-1} -> left_t`` and ``right_{t-1} -> right_t``, seeded by projecting their 3D points with the
-   predicted motion; a track survives when the left track maps back onto where it came from
-   (``left_t -> left_{t-1}``) and its two ends at ``t`` lie on one rectified row with positive disparity. So
-   every correspondence closes the loop left_{t-1} -> right_{t-1} -> right_t -> left_t -> left_{t-1}.
-4. **Motion**: RANSAC (``cv2.solvePnPRansac``, AP3P minimal solver) on 3D points of ``t-1`` against their
+   fitted to the previous frame's matches (ground disparity is nearly linear in the row), from the left image
+   warped onto the right one by the ground-plane homography (the ground is sheared between the two views), and
+   checked against the epipolar constraint (same row). Matches are triangulated and a ground plane is fitted.
+3. **Temporal matching, circular check**: the keyframe's stereo matches are tracked ``left_key -> left_t`` and
+   ``right_key -> right_t``, seeded by projecting their 3D points with the predicted motion, from keyframe
+   images pre-warped by the ground-plane homography of that motion (the ground patches deform as the camera
+   approaches them); a track survives when the left track maps back onto where it came from and its two ends
+   at ``t`` lie on one rectified row with positive disparity. So every correspondence closes the loop
+   left_key -> right_key -> right_t -> left_t -> left_key.
+4. **Motion**: RANSAC (``cv2.solvePnPRansac``, AP3P minimal solver) on keyframe 3D points against their
    ``left_t`` pixels, then Gauss-Newton with Huber weights on the reprojection error in **both** images
-   (StereoScan's objective), inliers re-selected after refinement.
+   (StereoScan's objective), inliers re-selected after refinement, then a two-view stereo bundle adjustment
+   (motion and points together in all four images: the keyframe's stereo noise is not taken for truth, which
+   removes a pitch bias). After a jolt (measured rotation far from the prediction) tracking runs once more
+   from the measured motion. The keyframe is kept until its features moved ``keyframe_min_flow_px``.
 
 Failure behaviour (documented in docs/odometry.md): when a frame has too few inliers, too large a residual or
 an implausible speed (blank or textureless image, motion blur, occlusion), the motion comes from the external
