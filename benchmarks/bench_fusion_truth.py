@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 import yaml
-from scipy import ndimage
 
+from groundmap.eval.layers import manhole_edge_error
 from groundmap.fusion.spectral import ndvi
 from groundmap.fusion.thermal import (
     DEFAULT_THERMAL_TOLERANCE_NS,
@@ -81,31 +81,6 @@ def corridor_mask(geom: MapGeometry, xy_path: np.ndarray, s_min_m: float = 0.0) 
     X, Y = geom.centres()
     d, _ = cKDTree(pts).query(np.column_stack([X.ravel(), Y.ravel()]))
     return (d <= HALF_WIDTH_M).reshape(geom.shape)
-
-
-def manhole_edge_error(layer: np.ndarray, truth_label_frac: np.ndarray) -> dict[str, float]:
-    """Threshold the thermal layer midway between the manhole and its surroundings; the largest distance (cells)
-    of a misclassified cell from the true edge, and the radius from the area."""
-    truth = truth_label_frac >= 0.5
-    if not truth.any():
-        return {}
-    inner = ndimage.binary_erosion(truth, iterations=2)
-    ring = ndimage.binary_dilation(truth, iterations=4) & ~ndimage.binary_dilation(truth, iterations=2)
-    t_in, t_out = np.nanmedian(layer[inner]), np.nanmedian(layer[ring])
-    thr = 0.5 * (t_in + t_out)
-    window = ndimage.binary_dilation(truth, iterations=8)
-    covered = window & np.isfinite(layer)
-    est = covered & ((layer > thr) if t_in > t_out else (layer < thr))
-    lab, _ = ndimage.label(est)
-    ids = np.unique(lab[truth & est])
-    est = np.isin(lab, ids[ids > 0])
-    edge = truth ^ ndimage.binary_erosion(truth)
-    dist = ndimage.distance_transform_edt(~edge)
-    wrong = (est ^ truth) & covered
-    return {"manhole_edge_max_err_cells": float(dist[wrong].max() - 0.0) if wrong.any() else 0.0,
-            "manhole_wrong_cells": int(wrong.sum()), "manhole_cells": int(truth.sum()),
-            "manhole_covered_frac": float(np.mean(np.isfinite(layer[truth]))),
-            "manhole_inside_degc": float(t_in), "manhole_ring_degc": float(t_out)}
 
 
 def evaluate(rec_path: Path, cell_m: float = 0.05, stride: int = 2, max_frames: int | None = None,

@@ -170,6 +170,13 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
                         per[mname] = {"mae": float(np.mean(np.abs(err[sel]))),
                                       "mean": float(np.mean(mine[ok][sel])), "truth_mean": float(np.mean(tv[ok][sel]))}
                 entry["per_material"] = per
+        if name == "thermal" and data.ndim == 2:
+            from groundmap.eval.layers import manhole_edge_error
+
+            manhole = [k for k, v in truth.materials.items() if v == "manhole"]
+            if manhole:
+                frac = (mat == manhole[0]).reshape(g.shape).astype(np.float32)
+                entry.update(manhole_edge_error(data.astype(np.float64), frac))
         if name == "vibration_rms":
             target = truth.meta.get("expected_rms_vertical_accel_mps2") or truth.meta.get(
                 "target_rms_vertical_accel_mps2", {})
