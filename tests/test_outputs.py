@@ -131,3 +131,13 @@ def test_report_is_self_contained_html():
     page = render("t", [Section("s", ["<b>p</b>"], [(("a", "b"), [(1, 2.5)])], [Figure("f1", png, "cap <x>")])])
     assert "data:image/png;base64," in page and "cap &lt;x&gt;" in page
     assert "http://" not in page and "https://" not in page and "<script" not in page
+
+
+def test_configuration_doc_lists_the_current_defaults():
+    from pathlib import Path
+
+    from groundmap.config import configuration_doc
+
+    doc = Path(__file__).parents[1] / "docs" / "configuration.md"
+    assert doc.read_text() == configuration_doc(), "regenerate: python -c 'from groundmap.config import " \
+        "configuration_doc; open(\"docs/configuration.md\", \"w\").write(configuration_doc())'"

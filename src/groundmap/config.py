@@ -294,3 +294,28 @@ class PipelineConfig:
 
         atomic_write_text(Path(path), "# effective groundmap configuration (defaults filled in)\n"
                           + yaml.safe_dump(self.to_dict(), sort_keys=False))
+
+
+def configuration_doc() -> str:
+    """docs/configuration.md, generated from the section dataclasses (a test keeps the file in sync)."""
+    from groundmap.odometry.stereo import OdometryConfig
+    from groundmap.stereo.config import StereoConfig
+
+    d = PipelineConfig().to_dict()
+    lines = [
+        "# Configuration of `groundmap run`", "",
+        "`groundmap run REC --out OUT --config cfg.yaml` reads a YAML file of sections; every key is optional and",
+        "unknown keys are refused (a typo must not silently fall back to a default). The effective configuration,",
+        "with every default filled in, is written to `OUT/config.yaml`: copy it to start your own. Each default is",
+        "written once, in its section's dataclass; this page is generated from them",
+        "(`groundmap.config.configuration_doc()`).", "",
+        "Example: coarser layers, every second stereo pair, a geo-referenced map:", "", "```yaml",
+        "map:", "  cell_m: 0.05",
+        "  origin: {crs: 'EPSG:32633', easting_m: 512345.0, northing_m: 4567890.0, heading_deg: 90.0}",
+        "run:", "  stereo_every: 2", "```", "", "## Sections and their defaults", ""]
+    sections = (("stereo", StereoConfig), ("odometry", OdometryConfig), ("map", MapConfig), ("fusion", FusionConfig),
+                ("run", RunConfig), ("estimation", EstimationConfig))
+    for name, cls in sections:
+        lines += [f"### `{name}`", "", "```", (cls.__doc__ or "").strip(), "```", "", "```yaml",
+                  yaml.safe_dump({name: d[name]}, sort_keys=False).rstrip(), "```", ""]
+    return "\n".join(lines) + "\n"
