@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -102,7 +104,7 @@ def test_attitude_filter_fed_in_chunks_matches_the_batch_estimate():
     f = AttitudeFilter(rate_hz=128.0)
     # The first chunk covers the 1 s initialisation window, so the start is the same as the batch's.
     cuts = [0, 200, 217, 400, 401, 650, n]
-    chunked = np.concatenate([f.update(t[a:b], gyro[a:b], acc[a:b]) for a, b in zip(cuts[:-1], cuts[1:], strict=True)])
+    chunked = np.concatenate([f.update(t[a:b], gyro[a:b], acc[a:b]) for a, b in itertools.pairwise(cuts)])
     assert np.allclose(chunked, batch, atol=1e-6)
     with pytest.raises(InputError, match="continue after"):
         f.update(t[:5], gyro[:5], acc[:5])
