@@ -40,17 +40,9 @@ def demo(
         shutil.rmtree(rec)
     t0 = time.perf_counter()
     con.print(f"[bold]1/3 simulating[/] {scenario}, {duration_s:g} s, demo profile -> {rec}")
-    from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn
+    from groundmap.cli.simulate import stage_progress
 
-    with Progress(TextColumn("  {task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TimeElapsedColumn(), console=con, disable=quiet) as bar:
-        tasks: dict[str, TaskID] = {}
-
-        def report(stage: str, i: int, n: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=n)
-            bar.update(tasks[stage], completed=i, total=n)
-
+    with stage_progress(con, quiet) as report:
         # The demo scores layers, trajectory and changes, not the matcher: truth disparity for every 10th frame.
         simulate(rec, scenario=scenario, duration_s=duration_s, profile="demo", seed=seed, overwrite=True,
                  progress=report, disparity_every=10)

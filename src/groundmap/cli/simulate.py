@@ -2,11 +2,31 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 
 import typer
 
 from groundmap.cli.convert import OutputFormat, format_option
+
+
+@contextlib.contextmanager
+def stage_progress(console: Any, quiet: bool) -> Iterator[Callable[[str, int, int], None]]:
+    """A rich progress display with one bar per stage, as the simulator reports them ``(stage, i, n)``."""
+    from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet) as bar:
+        tasks: dict[str, TaskID] = {}
+
+        def report(stage: str, i: int, n: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=n)
+            bar.update(tasks[stage], completed=i, total=n)
+
+        yield report
 
 
 def register(app: typer.Typer) -> None:
@@ -40,20 +60,11 @@ def simulate(
     import shutil
 
     from rich.console import Console
-    from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     from groundmap.sim import simulate as run
 
     con = Console(stderr=True)
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TimeElapsedColumn(), TimeRemainingColumn(), console=con, disable=quiet) as bar:
-        tasks: dict[str, TaskID] = {}
-
-        def report(stage: str, i: int, n: int) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=n)
-            bar.update(tasks[stage], completed=i, total=n)
-
+    with stage_progress(con, quiet) as report:
         # Bags are written from a recording folder: simulate into a scratch folder beside OUT, then convert.
         folder = out if fmt is OutputFormat.FOLDER else out.with_name(out.name + ".simulated")
         if scenario == "calibration":
