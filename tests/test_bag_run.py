@@ -26,7 +26,7 @@ def _data_outputs(run: Path) -> list[str]:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("fmt", "name"), [("rosbag1", "sim.bag"), ("mcap", "sim.mcap")])
+@pytest.mark.parametrize(("fmt", "name"), [("rosbag1", "sim.bag"), ("rosbag2", "sim_ros2"), ("mcap", "sim.mcap")])
 def test_run_on_a_bag_gives_the_same_layers_cloud_trajectory_and_patches_as_on_the_folder(
         sim_recording, sim_run, tmp_path, fmt, name):
     import rasterio
