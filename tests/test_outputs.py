@@ -141,3 +141,14 @@ def test_configuration_doc_lists_the_current_defaults():
     doc = Path(__file__).parents[1] / "docs" / "configuration.md"
     assert doc.read_text() == configuration_doc(), "regenerate: python -c 'from groundmap.config import " \
         "configuration_doc; open(\"docs/configuration.md\", \"w\").write(configuration_doc())'"
+
+
+def test_visnir_bands_without_670_or_800_nm_skip_the_layer_with_a_message(rig):
+    from groundmap.pipeline import Pipeline
+    from groundmap.rig import Sensor, VisNirScanner
+
+    narrow = rig.replace(visnir=VisNirScanner(64, np.linspace(400.0, 650.0, 16), [10.0, 4.7], [150.0, 0.0]))
+    p = Pipeline(narrow, sensors={Sensor.STEREO, Sensor.VISNIR, Sensor.THERMAL})
+    assert not p.used("visnir") and p.used("thermal")
+    assert "670" in p.stages["visnir"].reason and "400.0-650.0 nm" in p.stages["visnir"].reason
+    assert any(w.startswith("visnir: skipped") for w in p.warnings)
