@@ -180,15 +180,25 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
         if name == "vibration_rms":
             target = truth.meta.get("expected_rms_vertical_accel_mps2") or truth.meta.get(
                 "target_rms_vertical_accel_mps2", {})
+            from scipy import ndimage
+
             v = data.ravel().astype(np.float64)
             vib: dict[str, dict[str, Any]] = {}
+            # A cell's samples were taken while the footprint covered it; within half the footprint's diagonal
+            # of another material they mix both grounds, while the truth is per material under all wheels.
+            r = int(np.ceil(0.45 / g.cell_m))
+            disk = np.hypot(*np.mgrid[-r:r + 1, -r:r + 1]) <= r
+            mat2 = mat.reshape(g.shape)
             for mid, mname in truth.materials.items():
-                sel = has & (mat == mid) & np.isfinite(v)
+                pure = ndimage.binary_erosion(mat2 == mid, structure=disk).ravel()
+                sel = has & pure & np.isfinite(v)
                 if np.count_nonzero(sel) >= 20:
-                    val = float(np.median(v[sel]))
+                    # The RMS over the material is the root of the mean of the cells' mean squares; the median
+                    # cell is lower on impulsive ground (sett joints), so it is reported beside it, not compared.
+                    val = float(np.sqrt(np.mean(v[sel] ** 2)))
                     t = target.get(mname)
-                    vib[mname] = {"median_rms_mps2": val, "truth_mps2": t,
-                                  "rel_error": (val - t) / t if t else None}
+                    vib[mname] = {"rms_mps2": val, "median_cell_rms_mps2": float(np.median(v[sel])),
+                                  "truth_mps2": t, "rel_error": (val - t) / t if t else None}
             entry["per_material"] = vib
         res[name] = entry
     return res
@@ -239,8 +249,8 @@ def print_metrics(metrics: dict[str, Any], console: Any) -> None:
         if "median_abs_error" in e:
             t.add_row(f"{name} median |error|", f"{e['median_abs_error']:.4g}")
         for mname, pm in (e.get("per_material") or {}).items():
-            if "median_rms_mps2" in pm:
+            if "rms_mps2" in pm:
                 truth_v = pm["truth_mps2"]
-                t.add_row(f"{name} on {mname}", f"{pm['median_rms_mps2']:.4f} m/s^2 (truth "
+                t.add_row(f"{name} on {mname}", f"{pm['rms_mps2']:.4f} m/s^2 (truth "
                           + (f"{truth_v:.4f})" if isinstance(truth_v, float) else "-)"))
     console.print(t)
