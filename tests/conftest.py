@@ -70,3 +70,16 @@ def sim_run(sim_recording, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("run") / "all"
     run_recording(sim_recording, out, progress=False)
     return out
+
+
+def load_benchmark(path: Path) -> object:
+    """Import a benchmark script (benchmarks/ is not a package) so a smoke test can call its ``main``."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location(path.stem, path)
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[path.stem] = mod  # dataclasses in the script look their module up by name
+    spec.loader.exec_module(mod)
+    return mod

@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
+from typing import Any
+
+from conftest import load_benchmark
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_bag.py"
 
 
 def test_bag_benchmark_runs_quick_and_reports_throughput_for_every_format() -> None:
-    spec = importlib.util.spec_from_file_location("bench_bag", BENCH)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod: Any = load_benchmark(BENCH)
     out = mod.main(["--quick"])
     for fmt in ("rosbag1", "rosbag2", "mcap"):
         assert out[f"{fmt}_size_mb"] > 0

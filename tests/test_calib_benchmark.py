@@ -2,21 +2,20 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
+from typing import Any
 
 import pytest
+
+from conftest import load_benchmark
 
 BENCH = Path(__file__).parent.parent / "benchmarks" / "bench_calib.py"
 
 
 @pytest.mark.slow
 def test_the_calibration_benchmark_runs_quick_and_scores_every_section(capsys: pytest.CaptureFixture[str]) -> None:
-    spec = importlib.util.spec_from_file_location("bench_calib", BENCH)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod: Any = load_benchmark(BENCH)
     assert mod.main(["--quick"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["quick"] is True

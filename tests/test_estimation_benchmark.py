@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
+from typing import Any
+
+from conftest import load_benchmark
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_estimation.py"
 
 
 def test_the_estimation_benchmark_runs_quick_and_reports_every_stage() -> None:
-    spec = importlib.util.spec_from_file_location("bench_estimation", BENCH)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod: Any = load_benchmark(BENCH)
     out = mod.main(["--quick"])
     assert out["patches"] >= 3
     assert all(out[k] > 0 for k in ("frame_mean_s", "frame_p95_s", "cusum_per_patch_s", "ahrs_per_sample_s"))
@@ -48,10 +47,7 @@ def test_the_simulated_recording_evaluation_runs_on_a_tiny_recording(tmp_path: P
         rows = ["t_ns,x_m,y_m,z_m,qx,qy,qz,qw", *[f"{t},{0.08 * i},0,0,0,0,0,1" for i, t in enumerate(tp)]]
         (truth / "poses.csv").write_text("\n".join(rows) + "\n")
         (truth / "changes.csv").write_text(f"t_ns,x_m,y_m,from_material,to_material\n{t0 + 10**9},0.8,0,grass,paved\n")
-    spec = importlib.util.spec_from_file_location("bench_estimation_sim", BENCH.with_name("bench_estimation_sim.py"))
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod: Any = load_benchmark(BENCH.with_name("bench_estimation_sim.py"))
     out = mod.main([str(rec), "--spacing-m", "0.1"])
     assert set(out) == {"all", "colour", "thermal", "ndvi", "vibration", "run"}
     assert out["run"]["patches"] >= 1 and out["run"]["truth_s"] == [1.0]

@@ -2,17 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
+from typing import Any
+
+from conftest import load_benchmark
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_fusion.py"
 
 
 def test_fusion_benchmark_runs_quick_and_reports_every_stage() -> None:
-    spec = importlib.util.spec_from_file_location("bench_fusion", BENCH)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod: Any = load_benchmark(BENCH)
     out = mod.main(["--quick", "--repeat", "1"])
     assert set(out) == {"thermal_s", "visnir_index_s", "visnir_lines_s", "ndvi_s", "layer_thermal_s",
                         "cell_spectra_s"}

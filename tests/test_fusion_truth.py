@@ -4,11 +4,13 @@ on a tour run (docs/fusion.md)."""
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from pathlib import Path
+from typing import Any
 
 import pytest
+
+from conftest import load_benchmark
 
 pytestmark = pytest.mark.slow
 
@@ -16,10 +18,7 @@ BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_fusion_truth
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_fusion_truth", BENCH)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod: Any = load_benchmark(BENCH)
     return mod
 
 

@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
+from typing import Any
 
 import pytest
+
+from conftest import load_benchmark
 
 
 def test_bench_sim_quick_runs_and_reports_seconds_per_simulated_second(capsys: pytest.CaptureFixture[str]) -> None:
     path = Path(__file__).parents[1] / "benchmarks" / "bench_sim.py"
-    spec = importlib.util.spec_from_file_location("bench_sim", path)
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod: Any = load_benchmark(path)
     assert mod.main(["--quick"]) == 0
     out = capsys.readouterr().out
     assert "per simulated s" in out and "demo" in out

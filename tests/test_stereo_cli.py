@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -13,6 +12,7 @@ import rasterio
 import yaml
 from plyfile import PlyData
 
+from conftest import load_benchmark
 from groundmap.cli.main import main
 from groundmap.stereo import disparity_errors
 from groundmap.stereo.synthetic import demo_rig, render_pair
@@ -81,9 +81,5 @@ def test_stereo_command_needs_either_a_rig_or_rectified_geometry(tmp_path: Path,
 
 
 def test_stereo_benchmark_quick_mode_runs() -> None:
-    spec = importlib.util.spec_from_file_location("bench_stereo", ROOT / "benchmarks" / "bench_stereo.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_stereo"] = mod
-    spec.loader.exec_module(mod)
+    mod: Any = load_benchmark(ROOT / "benchmarks" / "bench_stereo.py")
     assert mod.main(["--quick"]) == 0

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +10,7 @@ import pytest
 import yaml
 from scipy.ndimage import map_coordinates
 
+from conftest import load_benchmark
 from groundmap.geometry import Trajectory, transform_points
 from groundmap.io.images import read_image
 from groundmap.mapping.grid import MapGeometry
@@ -152,11 +151,7 @@ def test_demo_profile_height_rms_at_2m_stays_at_the_figures_the_xfail_states(tru
 
 
 def test_stereo_benchmark_measures_a_recording_with_truth(truth: Truth, capsys: pytest.CaptureFixture[str]) -> None:
-    spec = importlib.util.spec_from_file_location("bench_stereo", ROOT / "benchmarks" / "bench_stereo.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_stereo"] = mod
-    spec.loader.exec_module(mod)
+    mod: Any = load_benchmark(ROOT / "benchmarks" / "bench_stereo.py")
     out = mod.run_recording(truth.rec, 1, 1, None)
     assert out["default"]["cpu_ms"] > 0 and set(out["default"]["steps"]) >= {"disparity", "outliers"}
     assert 0.5 < out["default"]["raw points"] < 2.5 and 0.5 < out["default"]["voxel cloud"] < 2.5  # cm
