@@ -43,7 +43,10 @@ def test_run_writes_every_output_in_a_readable_format(sim_run):
     assert ply["vertex"].count == doc["map_points"] > 1000
     traj = read_tum(sim_run / "trajectory.tum")
     assert len(traj) == doc["odometry"]["frames"] >= 10
-    assert np.allclose(traj.world_from_body[0], np.eye(4), atol=1e-9)  # world = vehicle at the first pose
+    # world = the vehicle at the first pose (origin there), levelled by the IMU: what run.json says it is.
+    w0 = np.asarray(doc["world_from_vehicle0"])
+    assert np.allclose(traj.world_from_body[0], w0, atol=1e-9) and np.allclose(w0[:3, 3], 0.0)
+    assert "levelled" in doc["world_frame"]
     # TUM lines are "t x y z qx qy qz qw": 8 numbers, what evo reads.
     line = next(ln for ln in (sim_run / "trajectory.tum").read_text().splitlines() if not ln.startswith("#"))
     assert len(line.split()) == 8
@@ -149,3 +152,18 @@ def test_grass_to_paved_change_is_flagged_by_every_feature_group_within_two_seco
         score = m["detectors"][det]
         assert score["detected"] == 1 and score["false_alarms"] == 0, (det, score)
         assert 0.0 <= score["delays_s"][0] <= 2.0, (det, score)
+
+
+def test_the_world_is_levelled_by_the_imu_so_map_z_is_up(sim_run, sim_recording):
+    """The first pose's roll and pitch are the true vehicle's (truth world z is up); its heading is zero."""
+    from scipy.spatial.transform import Rotation
+
+    from groundmap.eval.run import Truth
+    from groundmap.geometry import OutOfRange
+
+    traj = read_tum(sim_run / "trajectory.tum")
+    truth = Truth(sim_recording).trajectory.interpolate(traj.t_ns[:1], OutOfRange.CLAMP)[0]
+    yaw, pitch, roll = Rotation.from_matrix(traj.world_from_body[0, :3, :3]).as_euler("ZYX", degrees=True)
+    _, t_pitch, t_roll = Rotation.from_matrix(truth[:3, :3]).as_euler("ZYX", degrees=True)
+    assert abs(yaw) < 1e-6
+    assert abs(pitch - t_pitch) < 0.1 and abs(roll - t_roll) < 0.1

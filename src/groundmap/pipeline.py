@@ -73,6 +73,8 @@ class PipelineResult:
     changes: list[Any] = field(default_factory=list)
     estimation: Any = None
     recording_span_ns: tuple[int, int] | None = None
+    world_from_vehicle0: FloatArray | None = None  # (4, 4) the world frame relative to the first vehicle pose
+    world_levelled: bool = False  # True when the IMU's gravity levelled the world (z up)
 
 
 class Pipeline:
@@ -103,6 +105,11 @@ class Pipeline:
         self._imu_t: list[npt.NDArray[np.int64]] = []
         self._imu_az: list[FloatArray] = []
         self._imu_last_ns: int | None = None
+        self._imu_quat_last: tuple[int, FloatArray] | None = None  # (t_ns, earth_from_imu wxyz) of the last sample
+        # world_from_vehicle0: the world is the vehicle frame at the first pose, levelled with the IMU's gravity
+        # (roll and pitch removed, heading kept) when there is one; None until the first pose.
+        self.world_from_vehicle0: FloatArray | None = None
+        self.world_levelled = False
         self._attitude: Any = None
         self._patches: list[Any] = []
         self._vo_t: list[int] = []
@@ -263,16 +270,37 @@ class Pipeline:
             return
         step = self.odometry.update(pair.t_ns, result.left_rect, result.right_rect)
         self._timed("odometry", t0)
+        if self.world_from_vehicle0 is None:
+            self._process_imu(pair.t_ns)  # the IMU's attitude just before the first frame levels the world
+            self.world_from_vehicle0 = self._levelling(pair.t_ns)
+        world_from_vehicle = self.world_from_vehicle0 @ step.world_from_vehicle
         if step.status.value != "ok" or step.gap:
             why = step.reason or step.status.value
             self.warn(f"odometry at {pair.t_ns} ns: {why}" + (" (stamp gap)" if step.gap else "")
                       + f", motion from {step.source.value}")
         self._odometry_steps.append(step)
         self._vo_t.append(int(pair.t_ns))
-        self._vo_T.append(step.world_from_vehicle)
-        self._frames.append(_Frame(int(pair.t_ns), step.world_from_vehicle, result, step))
+        self._vo_T.append(world_from_vehicle)
+        self._frames.append(_Frame(int(pair.t_ns), world_from_vehicle, result, step))
         while len(self._frames) > 1:
             self._finalise(self._frames.popleft(), next_t_ns=self._frames[0].t_ns)
+
+    def _levelling(self, t_ns: int) -> FloatArray:
+        """``world_from_vehicle0``: the rotation that removes the vehicle's roll and pitch at ``t_ns`` (from the IMU
+        attitude within 50 ms before it), keeping its heading; identity without an IMU or its mount."""
+        from groundmap.geometry import rotation_from_quat_wxyz
+
+        last = self._imu_quat_last
+        if last is None or self.rig.imu is None or abs(t_ns - last[0]) > 50_000_000:
+            return np.eye(4)
+        earth_from_imu = rotation_from_quat_wxyz(last[1]).as_matrix()
+        R = earth_from_imu @ invert(self.rig.imu.vehicle_from_imu)[:3, :3]  # earth_from_vehicle
+        yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+        c, s = np.cos(-yaw), np.sin(-yaw)
+        out = np.eye(4)
+        out[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
+        self.world_levelled = True
+        return out
 
     def _recent_trajectory(self) -> Trajectory:
         n = min(len(self._vo_t), 6)
@@ -327,7 +355,8 @@ class Pipeline:
         try:
             counts = best.counts.load()
             sample = sample_thermal_from_trajectory(points_left_m, frame.t_ns, counts, best.t_ns, self.rig.thermal,
-                                                    self._recent_trajectory(), self.rig.vehicle_from_left)
+                                                    self._recent_trajectory(), self.rig.vehicle_from_left,
+                                                    max_depth_m=self.config.fusion.thermal_max_depth_m)
         except GroundmapError as err:
             self.warn(f"thermal frame at {best.t_ns} ns skipped: {err}")
             return out
@@ -416,6 +445,7 @@ class Pipeline:
                 self.warn("vibration: the IMU gives no orientation; attitude estimated with the Fusion AHRS")
             quat = self._attitude.update(t, np.stack([s.gyro_radps for s in take]), acc)
         az = dynamic_acceleration_earth(acc, quat)[:, 2]
+        self._imu_quat_last = (int(t[-1]), np.asarray(quat[-1], dtype=np.float64))
         self._imu_t.append(t)
         self._imu_az.append(az)
         self._imu_last_ns = int(t[-1])
@@ -431,11 +461,15 @@ class Pipeline:
         trajectory: Trajectory | None = None
         source = "none"
         if self.odometry is not None and self._vo_t:
-            trajectory = self.odometry.result()
+            vo = self.odometry.result()
+            assert self.world_from_vehicle0 is not None
+            trajectory = Trajectory(vo.t_ns, self.world_from_vehicle0 @ vo.world_from_body)
             source = "stereo visual odometry"
         elif self.external_odometry is not None:
-            T0 = invert(self.external_odometry.world_from_body[0])
-            trajectory = Trajectory(self.external_odometry.t_ns, T0 @ self.external_odometry.world_from_body)
+            ext = self.external_odometry
+            self.world_from_vehicle0 = self._levelling(int(ext.t_ns[0]))
+            T0 = self.world_from_vehicle0 @ invert(ext.world_from_body[0])
+            trajectory = Trajectory(ext.t_ns, T0 @ ext.world_from_body)
             source = "external odometry"
         if self.point_map is not None:
             pm = self.point_map.result()
@@ -453,7 +487,8 @@ class Pipeline:
             geometry=geometry, layers=layers, visnir_points_m=visnir_xy, visnir_ndvi=visnir_ndvi,
             imu_t_ns=imu_t, imu_vertical_mps2=imu_az, stages=list(self.stages.values()), warnings=self.warnings,
             odometry_steps=self._odometry_steps, patches=list(self._patches), changes=changes, estimation=table,
-            recording_span_ns=(self._span[0], self._span[1]) if self._span else None)
+            recording_span_ns=(self._span[0], self._span[1]) if self._span else None,
+            world_from_vehicle0=self.world_from_vehicle0, world_levelled=self.world_levelled)
 
     def _vibration(self, trajectory: Trajectory | None) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray]:
         """The gravity-compensated IMU samples inside the trajectory's span, with the vehicle pose at each."""

@@ -101,6 +101,11 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
         "sensors_used": sorted({s.sensor for s in result.stages if s.used}),
         "skipped": {s.name: s.reason for s in result.stages if not s.used},
         "trajectory_source": result.trajectory_source,
+        "world_frame": ("the vehicle frame at the first pose, levelled with the IMU's gravity (z up; roll and pitch "
+                        "removed, heading kept)" if result.world_levelled else
+                        "the vehicle frame at the first pose (no IMU attitude to level it)"),
+        "world_from_vehicle0": (result.world_from_vehicle0.tolist() if result.world_from_vehicle0 is not None
+                                else None),
         "recording_duration_s": duration_s,
         "wall_time_s": wall,
         "time_s": {"loop": t_loop, "finish": t_finish, "write": t_write},

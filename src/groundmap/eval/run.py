@@ -97,7 +97,15 @@ def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = Tr
     est: Trajectory | None = read_tum(traj_file) if traj_file.is_file() else None
     truth_from_run = np.eye(4)
     if est is not None:
-        truth_from_run = truth.trajectory.interpolate(est.t_ns[:1], OutOfRange.CLAMP)[0]
+        # The run's world is world_from_vehicle0 applied to the first vehicle pose (run.json; identity if absent).
+        run_doc = out / "run.json"
+        w0 = None
+        if run_doc.is_file():
+            import json
+
+            w0 = json.loads(run_doc.read_text(encoding="utf-8")).get("world_from_vehicle0")
+        world_from_vehicle0 = np.asarray(w0, dtype=np.float64) if w0 is not None else np.eye(4)
+        truth_from_run = truth.trajectory.interpolate(est.t_ns[:1], OutOfRange.CLAMP)[0] @ invert(world_from_vehicle0)
         m: dict[str, Any] = {"frames": len(est)}
         try:
             rel = relative_errors(truth.trajectory, est, lengths_m=_lengths(truth.trajectory, est))
