@@ -6,7 +6,7 @@ writes every output atomically (an interrupted run never leaves a truncated file
     OUT/config.yaml          effective configuration
     OUT/layers/<name>.tif    top-view layers (GeoTIFF, float32 NaN nodata; rgb.tif 3-band uint8)
     OUT/cloud.ply            merged point map, binary PLY with every per-point attribute
-    OUT/trajectory.tum       vehicle trajectory (TUM: t_s x y z qx qy qz qw), world = vehicle at first pose
+    OUT/trajectory.tum       vehicle trajectory (TUM: t_s x y z qx qy qz qw), world = first vehicle pose, levelled
     OUT/run.json             version, input, sensors used and skipped, per-stage time, real-time factor, warnings
     OUT/figures/*.png        the report's figures
     OUT/report.html          self-contained report
@@ -175,7 +175,8 @@ def write_outputs(result: PipelineResult, out: Path, cfg: PipelineConfig) -> lis
             written.append(str(path.relative_to(out)))
     if cfg.run.cloud and result.map_points_m.shape[0]:
         write_ply(out / "cloud.ply", result.map_points_m, result.map_attributes,
-                  comments=["frame: world = vehicle at first pose (x forward, y left, z up), metres"])
+                  comments=["frame: world = the first vehicle pose, levelled by the IMU when present "
+                            "(x forward, y left, z up), metres"])
         written.append("cloud.ply")
     if result.trajectory is not None:
         from groundmap.eval.trajectory import write_tum

@@ -111,7 +111,8 @@ def write_run_report(out: Path, result: PipelineResult, doc: dict[str, Any],
         lay = Section("Map layers (top views)")
         lay.paragraphs.append(
             f"Map {g.cols} x {g.rows} cells of {g.cell_m * 100:.0f} cm, x {g.x_min_m:.2f}..{g.x_max_m:.2f} m, "
-            f"y {g.y_min_m:.2f}..{g.y_max_m:.2f} m (world = vehicle at the first pose; x forward, y left). "
+            f"y {g.y_min_m:.2f}..{g.y_max_m:.2f} m (world = the first vehicle pose, levelled when an IMU gives "
+            "gravity; x forward, y left). "
             "The dashed line is the driven path. GeoTIFFs of every layer are in <code>layers/</code>.")
         lay.figures.append(add("layers", layers_figure(views, g, path_xy), "All layers side by side"))
         for v in views:

@@ -161,7 +161,7 @@ def trajectory_figure(estimated_xy_m: npt.NDArray[np.float64],
     ax.set_aspect("equal", adjustable="datalim")
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8)
-    ax.set_title("vehicle trajectory (world = vehicle at first pose)")
+    ax.set_title("vehicle trajectory (world = first vehicle pose)")
     fig.tight_layout()
     return figure_png(fig)
 
