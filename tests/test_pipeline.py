@@ -167,3 +167,16 @@ def test_the_world_is_levelled_by_the_imu_so_map_z_is_up(sim_run, sim_recording)
     _, t_pitch, t_roll = Rotation.from_matrix(truth[:3, :3]).as_euler("ZYX", degrees=True)
     assert abs(yaw) < 1e-6
     assert abs(pitch - t_pitch) < 0.1 and abs(roll - t_roll) < 0.1
+
+
+def test_imu_and_external_odometry_without_a_rig_run_the_vibration_path(tmp_path, data_dir):
+    """The 'IMU + external odometry' subset: no camera, so no calibration is needed (real BorealTC data)."""
+    from groundmap.cli.main import main
+
+    rec = tmp_path / "bor"
+    assert main(["import-borealtc", str(data_dir / "borealtc"), "--run", "ASPHALT/3", "--run", "SANDY_LOAM/8",
+                 "--out", str(rec)]) == 0
+    doc = run_recording(rec, tmp_path / "out", progress=False)
+    assert doc["sensors_used"] == ["imu", "odometry"] and doc["trajectory_source"] == "external odometry"
+    assert {"stereo", "thermal", "visnir"} <= set(doc["skipped"])
+    assert doc["patches"] > 20 and (tmp_path / "out" / "layers" / "vibration_rms.tif").is_file()

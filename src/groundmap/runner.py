@@ -27,7 +27,7 @@ from groundmap.config import PipelineConfig
 from groundmap.errors import GroundmapError, RigError
 from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
 from groundmap.pipeline import Pipeline, PipelineResult
-from groundmap.rig import Rig
+from groundmap.rig import Rig, Sensor
 
 LAYER_DESCRIPTIONS = {
     "elevation": "ground height above the world origin (z up), mean per cell",
@@ -50,12 +50,18 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
     rig = Rig.load(rig_path) if rig_path is not None else None
     rec = open_recording(recording, rig)
     if rec.rig is None:
-        raise RigError(f"{recording}: no rig.yaml in the recording; pass --rig RIG.yaml (see docs/rig.md)")
+        cameras = rec.sensors & {Sensor.STEREO, Sensor.THERMAL, Sensor.VISNIR}
+        if cameras:
+            raise RigError(f"{recording}: no rig.yaml in the recording; pass --rig RIG.yaml (see docs/rig.md)")
+        # IMU + external odometry needs no calibration: vertical acceleration is taken in the Earth frame.
+        rec = open_recording(recording, Rig(name="none: IMU and odometry only"))
+    the_rig = rec.rig
+    assert the_rig is not None  # loaded, given, or the empty rig above
     cfg = config or PipelineConfig()
     out.mkdir(parents=True, exist_ok=True)
     cfg.save(out / "config.yaml")
     say = log or (lambda s: None)
-    pipeline = Pipeline(rec.rig, cfg, sensors=rec.sensors, visnir_wavelengths_nm=rec.visnir_wavelengths_nm(),
+    pipeline = Pipeline(the_rig, cfg, sensors=rec.sensors, visnir_wavelengths_nm=rec.visnir_wavelengths_nm(),
                         external_odometry=rec.odometry(), on_warning=lambda w: say(f"warning: {w}"))
     total = sum(s.count for s in rec.summary() if s.name != "right")
     t_wall = time.perf_counter()
@@ -95,7 +101,7 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
         "groundmap_version": __version__,
         "input": str(recording),
         "output": str(out),
-        "rig": rec.rig.name,
+        "rig": the_rig.name,
         "sensors_in_recording": sorted(s.value for s in rec.sensors),
         "stages": [asdict(s) for s in result.stages],
         "sensors_used": sorted({s.sensor for s in result.stages if s.used}),

@@ -29,15 +29,19 @@ class Truth:
         self.root = Path(recording) / "truth"
         if not self.root.is_dir():
             raise RecordingError("no truth/ folder: evaluation needs a simulated recording", Path(recording))
-        meta = yaml.safe_load((self.root / "map.yaml").read_text(encoding="utf-8"))
-        self.meta: dict[str, Any] = meta
-        self.geometry = MapGeometry.from_dict(meta["geometry"])
-        self.materials = {int(k): str(v) for k, v in meta.get("materials", {}).items()}
-        rows = np.loadtxt(self.root / "poses.csv", delimiter=",", skiprows=1, dtype=str, ndmin=2)
-        t = rows[:, 0].astype(np.int64)
-        v = rows[:, 1:].astype(np.float64)
-        quat_wxyz = np.concatenate([v[:, 6:7], v[:, 3:6]], axis=1)
-        self.trajectory = Trajectory(t, transform_from_pose(v[:, 0:3], quat_wxyz))
+        # A simulated run has every part; imported real data (e.g. BorealTC) may have only changes.csv.
+        map_file, poses_file = self.root / "map.yaml", self.root / "poses.csv"
+        self.meta: dict[str, Any] = (yaml.safe_load(map_file.read_text(encoding="utf-8")) or {}
+                                     if map_file.is_file() else {})
+        self.geometry = MapGeometry.from_dict(self.meta["geometry"]) if "geometry" in self.meta else None
+        self.materials = {int(k): str(v) for k, v in self.meta.get("materials", {}).items()}
+        self.trajectory: Trajectory | None = None
+        if poses_file.is_file():
+            rows = np.loadtxt(poses_file, delimiter=",", skiprows=1, dtype=str, ndmin=2)
+            t = rows[:, 0].astype(np.int64)
+            v = rows[:, 1:].astype(np.float64)
+            quat_wxyz = np.concatenate([v[:, 6:7], v[:, 3:6]], axis=1)
+            self.trajectory = Trajectory(t, transform_from_pose(v[:, 0:3], quat_wxyz))
 
     def raster(self, name: str) -> npt.NDArray[Any]:
         arr: npt.NDArray[Any] = np.load(self.root / f"{name}.npy")
@@ -96,7 +100,7 @@ def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = Tr
     traj_file = out / "trajectory.tum"
     est: Trajectory | None = read_tum(traj_file) if traj_file.is_file() else None
     truth_from_run = np.eye(4)
-    if est is not None:
+    if est is not None and truth.trajectory is not None:
         # The run's world is world_from_vehicle0 applied to the first vehicle pose (run.json; identity if absent).
         run_doc = out / "run.json"
         w0 = None
@@ -120,7 +124,7 @@ def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = Tr
         m.update(ate_rmse_m=ate.rmse_m, ate_max_m=ate.max_m)
         metrics["trajectory"] = m
     span = (int(est.t_ns[0]), int(est.t_ns[-1])) if est is not None else None
-    metrics["layers"] = _layer_metrics(out, truth, truth_from_run, span)
+    metrics["layers"] = _layer_metrics(out, truth, truth_from_run, span) if truth.geometry is not None else {}
     metrics["changes"] = _change_metrics(out, truth, span)
     if write:
         write_json(out / "metrics.json", metrics)
@@ -137,11 +141,11 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
                    ) -> dict[str, Any]:
     res: dict[str, Any] = {}
     layers_dir = out / "layers"
-    if not layers_dir.is_dir():
+    geometry, tt = truth.geometry, truth.trajectory
+    if not layers_dir.is_dir() or geometry is None or tt is None:
         return res
     material = truth.raster("material")
     # The corridor the vehicle drove while the run's trajectory covers it (truth poses may extend beyond).
-    tt = truth.trajectory
     sel = np.ones(len(tt), bool) if span_ns is None else (tt.t_ns >= span_ns[0]) & (tt.t_ns <= span_ns[1])
     path_truth = tt.world_from_body[sel] if sel.sum() > 1 else tt.world_from_body
     path_run = (invert(truth_from_run) @ path_truth)[:, :2, 3]
@@ -160,9 +164,9 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
         corridor = corridor_mask(g, path_run, 0.35).ravel()
         entry: dict[str, Any] = {"cells_with_data": int(has.sum()),
                                  "corridor_coverage": float(has[corridor].mean()) if corridor.any() else None}
-        mat = _sample(material.astype(np.float64), truth.geometry, pt[:, :2])
+        mat = _sample(material.astype(np.float64), geometry, pt[:, :2])
         if name in LAYER_TRUTH and data.ndim == 2:
-            tv = _sample(truth.raster(LAYER_TRUTH[name]), truth.geometry, pt[:, :2])
+            tv = _sample(truth.raster(LAYER_TRUTH[name]), geometry, pt[:, :2])
             mine = data.ravel().astype(np.float64)
             if name == "elevation":
                 mine = pt[:, 2]  # the cell's height, in the truth frame
