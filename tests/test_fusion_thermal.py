@@ -220,3 +220,22 @@ def test_motion_between_many_stamp_pairs_is_vectorised() -> None:
     T = left_motion_between(traj, np.eye(4), np.array([0, 0, 500_000_000]), 500_000_000)
     assert T.shape == (3, 4, 4)
     np.testing.assert_allclose(T[:, 0, 3], [-1.0, -1.0, 0.0])
+
+
+def test_points_beyond_the_maximum_depth_get_no_temperature_and_nearer_ones_are_unchanged() -> None:
+    thermal = _thermal_camera(k1=0.0)
+    counts = np.full((H, W), 12000, dtype=np.uint16)
+    g = np.linspace(-0.3, 0.3, 31)
+    bx, by = np.meshgrid(g, g)
+    box = np.column_stack([bx.ravel(), by.ravel(), np.full(bx.size, 2.0)])  # 2 m away, in front of the plane
+    plane = _plane_points(20000, seed=5)
+    pts = np.vstack([box, plane])
+    full = sample_thermal(pts, counts, thermal)
+    near = sample_thermal(pts, counts, thermal, max_depth_m=2.5)
+    depth = near.depth_thermal_m
+    assert np.count_nonzero(full.visible & (depth > 2.5)) > 1000
+    assert not np.any(near.visible & (depth > 2.5))  # the plane (3 m) gets no temperature...
+    np.testing.assert_array_equal(near.visible[depth <= 2.5], full.visible[depth <= 2.5])  # ...the box is as without
+    assert np.all(np.isnan(near.temperature_degc[depth > 2.5]))
+    with pytest.raises(InputError, match="max_depth_m"):
+        sample_thermal(pts, counts, thermal, max_depth_m=0.0)

@@ -172,3 +172,26 @@ def test_an_empty_stereo_frame_gives_an_empty_point_set() -> None:
     out = project_lines(np.array([0]), refl, 0, np.zeros((0, 2)), np.zeros((0, 3)), scanner, cam, traj, vfl)
     assert len(out) == 0 and out.spectra.shape == (0, WL_NM.size)
     assert len(VisNirPoints.concatenate([out, VisNirPoints.empty(WL_NM)])) == 0
+
+
+def test_lines_land_on_the_ground_through_terraced_stereo_depth_where_single_points_would_not() -> None:
+    # SGM disparities come in 1/16 px steps: with a 4 cm baseline the ground 2 m ahead is a staircase of
+    # fronto-parallel terraces a few rows deep. The scanner's ray must meet the ground, not a terrace.
+    cam, scanner, traj, vfl = _left(), _scanner(), _trajectory(), _vehicle_from_left()
+    t_stereo = 500_000_000
+    uv, pts = _stereo_frame(t_stereo)
+    fb = 300.0 * 0.04
+    d_q = np.round(fb / pts[:, 2] * 16.0) / 16.0
+    terraced = pts * ((fb / d_q) / pts[:, 2])[:, None]
+    t_lines = t_stereo + np.arange(-60_000_000, 60_000_001, 8_000_000, dtype=np.int64)
+    truth = np.stack([_ground_hits(cam, scanner.line_in_left_px(), traj.interpolate([t])[0] @ vfl)
+                      for t in t_lines])
+    refl = np.ones((t_lines.size, scanner.n_pixels, WL_NM.size), np.float32)
+    index = PixelPointIndex(uv, terraced)
+    fitted = project_lines(t_lines, refl, t_stereo, index, None, scanner, cam, traj, vfl)
+    single = project_lines(t_lines, refl, t_stereo, index, None, scanner, cam, traj, vfl, surface_radius_px=0.0)
+    err_fit = np.linalg.norm(fitted.world_m - truth[fitted.line_index, fitted.pixel_index], axis=1)
+    err_one = np.linalg.norm(single.world_m - truth[single.line_index, single.pixel_index], axis=1)
+    assert len(fitted) == len(single) == t_lines.size * scanner.n_pixels
+    assert np.median(err_fit) < 0.004 and np.percentile(err_fit, 99) < 0.01
+    assert np.median(err_one) > 2 * np.median(err_fit)

@@ -139,6 +139,9 @@ class FusionConfig:
     """Thermal, VIS-NIR and vibration association.
 
     thermal_tolerance_ms: a thermal frame is used for a stereo frame within this time (nearest wins).
+    thermal_max_depth_m: stereo points farther than this from the thermal camera (along its axis) get no
+      temperature from that frame: a thermal pixel covers more ground far away, and the same ground is seen
+      again, sharper, from nearer a few frames later (null = no limit).
     visnir_tolerance_ms: a VIS-NIR line is placed with the nearest stereo frame within this time.
     visnir_band_px: only stereo points within this many rows of the scan line's image are searched for the
       line's points (the motion between a line and its frame moves the line by far less at rover speeds).
@@ -147,6 +150,7 @@ class FusionConfig:
     """
 
     thermal_tolerance_ms: float = 40.0
+    thermal_max_depth_m: float | None = 2.0
     visnir_tolerance_ms: float = 100.0
     visnir_band_px: float = 60.0
     ndvi_red_nm: float = 670.0

@@ -87,7 +87,8 @@ class ThermalSample:
     ``temperature_degc`` (N,) float32, NaN where the point is outside the thermal image, behind the camera or
     hidden; ``uv_thermal_px`` (N, 2) float64 thermal pixels (NaN behind the camera or far outside the view);
     ``depth_thermal_m`` (N,) float64 z in the thermal optical frame (NaN for non-finite points);
-    ``in_image`` and ``visible`` (N,) bool masks.
+    ``in_image`` and ``visible`` (N,) bool masks (``visible``: got a temperature, i.e. in the image, not
+    hidden and within ``max_depth_m``).
     """
 
     temperature_degc: npt.NDArray[np.float32]
@@ -171,8 +172,8 @@ def bilinear_sample(image: npt.ArrayLike, uv_px: npt.ArrayLike) -> FloatArray:
 def sample_thermal(points_left_m: npt.ArrayLike, counts: npt.ArrayLike, thermal: ThermalCamera,
                    left_at_thermal_from_left_at_stereo: npt.ArrayLike | None = None, *,
                    depth_tolerance_m: float = DEFAULT_DEPTH_TOLERANCE_M,
-                   depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL, splat_radius_px: int = 0
-                   ) -> ThermalSample:
+                   depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL, splat_radius_px: int = 0,
+                   max_depth_m: float | None = None) -> ThermalSample:
     """Temperature of each stereo point from one thermal frame.
 
     ``points_left_m`` (N, 3) float: points in the raw left optical frame at the stereo stamp (NaN rows are
@@ -180,7 +181,11 @@ def sample_thermal(points_left_m: npt.ArrayLike, counts: npt.ArrayLike, thermal:
     (W, H) the thermal camera's size. ``thermal`` is ``rig.thermal`` (model, ``thermal_from_left``,
     radiometric model). ``left_at_thermal_from_left_at_stereo`` (4, 4): the left camera's motion from the
     stereo stamp to the thermal stamp (:func:`left_motion_between`); identity when None (synchronised
-    frames). Occlusion: :func:`zbuffer_visible` with the given tolerances. Returns a :class:`ThermalSample`.
+    frames). Occlusion: :func:`zbuffer_visible` with the given tolerances. ``max_depth_m``: points farther
+    than this along the thermal optical axis get no temperature (they still hide what is behind them); a
+    thermal pixel's ground footprint grows with depth (``z / (f sin(grazing))``: 1.3 cm at 1.7 m, 3.4 cm at
+    2.7 m for f = 235 px from 1 m height), so far samples blur edges that nearer frames of the same ground
+    see sharply. None keeps all. Returns a :class:`ThermalSample`.
     """
     p = check_array(points_left_m, (None, 3), "points_left_m")
     c = np.asarray(counts)
@@ -212,6 +217,11 @@ def sample_thermal(points_left_m: npt.ArrayLike, counts: npt.ArrayLike, thermal:
     uv_in = np.where(in_image[:, None], uv, np.nan)
     visible = zbuffer_visible(uv_in, np.where(in_image, depth, np.nan), cam.size_px, depth_tolerance_m,
                               depth_tolerance_rel, splat_radius_px)
+    if max_depth_m is not None:
+        if not max_depth_m > 0:
+            raise InputError(f"max_depth_m: must be > 0 (or None for no limit), got {max_depth_m}")
+        with np.errstate(invalid="ignore"):
+            visible = visible & (depth <= max_depth_m)
     temp = np.full(p.shape[0], np.nan, dtype=np.float32)
     if np.any(visible):
         sampled = bilinear_sample(c, uv[visible])
@@ -224,10 +234,11 @@ def sample_thermal_from_trajectory(points_left_m: npt.ArrayLike, stereo_t_ns: in
                                    vehicle_from_left: npt.ArrayLike, *,
                                    depth_tolerance_m: float = DEFAULT_DEPTH_TOLERANCE_M,
                                    depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL,
-                                   splat_radius_px: int = 0) -> ThermalSample:
+                                   splat_radius_px: int = 0, max_depth_m: float | None = None) -> ThermalSample:
     """:func:`sample_thermal` with the motion between the two stamps taken from ``trajectory``
     (``world_from_vehicle``; stamps outside its span hold the end pose). Shapes as in :func:`sample_thermal`.
     """
     motion = left_motion_between(trajectory, vehicle_from_left, int(stereo_t_ns), int(thermal_t_ns))[0]
     return sample_thermal(points_left_m, counts, thermal, motion, depth_tolerance_m=depth_tolerance_m,
-                          depth_tolerance_rel=depth_tolerance_rel, splat_radius_px=splat_radius_px)
+                          depth_tolerance_rel=depth_tolerance_rel, splat_radius_px=splat_radius_px,
+                          max_depth_m=max_depth_m)

@@ -34,6 +34,9 @@ IntArray = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
 DEFAULT_RADIUS_PX = 2.0
+DEFAULT_SURFACE_RADIUS_PX = 15.0
+SURFACE_THIN = 12  # depth_at fits every 12th stereo point
+SURFACE_MAX_SHIFT_REL = 0.02  # a fit moving the point by more than 2 % of its range straddles a depth edge
 DEFAULT_VISNIR_TOLERANCE_NS = 80_000_000  # 80 ms: a 7.5 Hz stereo stream has a frame within 67 ms of any line
 
 
@@ -53,9 +56,55 @@ class PixelPointIndex:
         self.pixel_px: FloatArray = px[good]
         self.points_left_m: FloatArray = pts[good]
         self._tree = cKDTree(self.pixel_px) if self.pixel_px.shape[0] else None
+        self._sparse: tuple[cKDTree, FloatArray, FloatArray] | None = None
 
     def __len__(self) -> int:
         return int(self.points_left_m.shape[0])
+
+    def depth_at(self, uv_px: npt.ArrayLike, radius_px: float = DEFAULT_SURFACE_RADIUS_PX, k: int = 64
+                 ) -> FloatArray:
+        """The stereo surface's depth (z, m) at each (Q, 2) pixel from a local fit: (Q,) float64, NaN where
+        fewer than 12 points lie within ``radius_px``.
+
+        Inverse depth is fitted as a linear function of the pixel (a plane's inverse depth is linear in the
+        normalised image coordinates, so locally in raw pixels) over up to ``k`` points within ``radius_px``
+        (least squares), and evaluated at the pixel. A single stereo point carries its disparity's sub-pixel
+        quantisation (1/16 px: 11 mm of depth at 2 m for a 4 cm baseline), which terraces the ground into
+        fronto-parallel steps a few rows long, and its matching noise; the fit over several rows has neither.
+        """
+        from scipy.spatial import cKDTree
+
+        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        out = np.full(uv.shape[0], np.nan)
+        good = np.all(np.isfinite(uv), axis=1)
+        if self._tree is None or len(self) < 12 * SURFACE_THIN or not np.any(good):
+            return out
+        if self._sparse is None:  # every SURFACE_THIN-th point: the wide window holds ~60 points
+            self._sparse = (cKDTree(self.pixel_px[::SURFACE_THIN]), self.pixel_px[::SURFACE_THIN],
+                            self.points_left_m[::SURFACE_THIN, 2].copy())
+        tree, pix, zs = self._sparse
+        n = pix.shape[0]
+        rows = np.flatnonzero(good)
+        _, idx = tree.query(uv[rows], k=min(int(k), n), distance_upper_bound=float(radius_px))
+        idx = idx.reshape(rows.size, -1)
+        valid = idx < n
+        cnt = valid.sum(axis=1)
+        safe = np.where(valid, idx, 0)
+        w = valid.astype(np.float64)
+        duv = (pix[safe] - uv[rows][:, None]) * w[..., None]  # (Q, k, 2)
+        A = np.concatenate([w[..., None], duv], axis=-1)  # (Q, k, 3), zero rows for missing neighbours
+        with np.errstate(divide="ignore", invalid="ignore"):
+            b = np.where(valid, 1.0 / zs[safe], 0.0)
+        ata = np.einsum("qki,qkj->qij", A, A) + 1e-9 * np.eye(3)
+        atb = np.einsum("qki,qk->qi", A, b)
+        ok = (cnt >= 12) & (np.abs(np.linalg.det(ata)) > 1e-6)
+        sol = np.zeros((rows.size, 3))
+        if np.any(ok):
+            sol[ok] = np.linalg.solve(ata[ok], atb[ok][..., None])[..., 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.where(ok & (sol[:, 0] > 0), 1.0 / sol[:, 0], np.nan)
+        out[rows] = z
+        return out
 
     def query(self, uv_px: npt.ArrayLike, radius_px: float = DEFAULT_RADIUS_PX) -> tuple[FloatArray, BoolArray]:
         """Nearest point within ``radius_px`` of each (Q, 2) pixel: ((Q, 3) points, NaN where none; (Q,) found)."""
@@ -89,14 +138,18 @@ def _rays(camera: CameraModel, uv_px: FloatArray) -> FloatArray:
 
 def line_points(line_px: npt.ArrayLike, index: PixelPointIndex, left_camera: CameraModel,
                 left_at_stereo_from_left_at_line: npt.ArrayLike | None = None, *,
-                radius_px: float = DEFAULT_RADIUS_PX, iterations: int = 2) -> tuple[FloatArray, BoolArray]:
+                radius_px: float = DEFAULT_RADIUS_PX, iterations: int = 2,
+                surface_radius_px: float = DEFAULT_SURFACE_RADIUS_PX) -> tuple[FloatArray, BoolArray]:
     """The stereo point each scanner pixel sees, for L lines against one stereo frame.
 
     ``line_px`` (P, 2) raw left pixels of the scan line (``rig.visnir.line_in_left_px()``); ``index`` the
     stereo frame's :class:`PixelPointIndex`; ``left_camera`` the raw left camera (``rig.stereo.left``);
     ``left_at_stereo_from_left_at_line`` (L, 4, 4) or (4, 4), the left camera's motion from each line's stamp
     to the stereo stamp (identity when None). Returns ((L, P, 3) points in the left optical frame *at the
-    stereo stamp*, NaN where none; (L, P) found mask). Vectorised over L * P.
+    stereo stamp*, NaN where none; (L, P) found mask). Vectorised over L * P. With ``surface_radius_px`` > 0
+    each found point is then moved to where the scanner pixel's ray meets the plane of the stereo points within
+    that radius (:meth:`PixelPointIndex.depth_at`), which removes the disparity quantisation of the single
+    stereo point (0 keeps the point itself).
     """
     uv_line = check_array(line_px, (None, 2), "line_px")
     if left_at_stereo_from_left_at_line is None:
@@ -142,6 +195,25 @@ def line_points(line_px: npt.ArrayLike, index: PixelPointIndex, left_camera: Cam
     with np.errstate(invalid="ignore"):
         found = found & inside_back.reshape(n_lines, n_px) & (err <= 2.0 * radius_px)
     pts[~found] = np.nan
+    if surface_radius_px > 0 and np.any(found):
+        # Where the scanner pixel's ray meets the locally fitted stereo surface: z_line scaled by the ratio of
+        # the surface depth to the ray point's depth at its pixel (once: the found point is already within a
+        # pixel or two of the intersection, and the surface changes little over that).
+        li, pi = np.nonzero(found)
+        d_st = np.einsum("qij,qj->qi", R[li], rays[pi])  # the ray in the stereo frame, per unit z_line
+        z_line = back[li, pi, 2]
+        x = pts[li, pi]
+        for _ in range(1):
+            x = d_st * z_line[:, None] + t[li]
+            uv_q, _ = left_camera.project(x)
+            z_surf = index.depth_at(uv_q, surface_radius_px)
+            with np.errstate(invalid="ignore"):
+                z_line = np.where(np.isfinite(z_surf) & (x[:, 2] > 0), z_line * z_surf / x[:, 2], np.nan)
+        x = d_st * z_line[:, None] + t[li]
+        with np.errstate(invalid="ignore"):
+            use = np.all(np.isfinite(x), axis=1) & (np.linalg.norm(x - pts[li, pi], axis=1)
+                                                    <= SURFACE_MAX_SHIFT_REL * np.linalg.norm(pts[li, pi], axis=1))
+        pts[li[use], pi[use]] = x[use]
     return pts, found
 
 
@@ -188,7 +260,8 @@ def project_lines(line_t_ns: npt.ArrayLike, reflectance: npt.ArrayLike, stereo_t
                   pixel_left_raw_px: npt.ArrayLike | PixelPointIndex, points_left_m: npt.ArrayLike | None,
                   scanner: VisNirScanner, left_camera: CameraModel, trajectory: Trajectory,
                   vehicle_from_left: npt.ArrayLike, *, radius_px: float = DEFAULT_RADIUS_PX, iterations: int = 2,
-                  line_index: npt.ArrayLike | None = None) -> VisNirPoints:
+                  line_index: npt.ArrayLike | None = None,
+                  surface_radius_px: float = DEFAULT_SURFACE_RADIUS_PX) -> VisNirPoints:
     """World points and spectra for the L lines associated with one stereo frame.
 
     ``line_t_ns`` (L,) int64 line stamps; ``reflectance`` (L, P, B) float reflectance with P =
@@ -197,7 +270,8 @@ def project_lines(line_t_ns: npt.ArrayLike, reflectance: npt.ArrayLike, stereo_t
     left optical frame at the stereo stamp), or a prebuilt :class:`PixelPointIndex` with ``points_left_m``
     None. ``trajectory`` holds ``world_from_vehicle`` (stamps outside it hold the end pose);
     ``vehicle_from_left`` (4, 4) the rig mount. ``line_index`` (L,) labels the lines in the output (default
-    0..L-1). Returns a :class:`VisNirPoints` (only scanner pixels that found a point).
+    0..L-1); ``surface_radius_px`` as in :func:`line_points`. Returns a :class:`VisNirPoints` (only scanner
+    pixels that found a point).
     """
     t_lines = np.atleast_1d(np.asarray(line_t_ns))
     if t_lines.ndim != 1 or not np.issubdtype(t_lines.dtype, np.integer):
@@ -222,7 +296,7 @@ def project_lines(line_t_ns: npt.ArrayLike, reflectance: npt.ArrayLike, stereo_t
     vfl = check_transform(vehicle_from_left, "vehicle_from_left")
     motion = left_motion_between(trajectory, vfl, t_lines.astype(np.int64), int(stereo_t_ns))
     pts, found = line_points(scanner.line_in_left_px(), index, left_camera, motion, radius_px=radius_px,
-                             iterations=iterations)
+                             iterations=iterations, surface_radius_px=surface_radius_px)
     world_from_left = trajectory.interpolate(np.asarray([stereo_t_ns], dtype=np.int64), OutOfRange.CLAMP)[0] @ vfl
     li, pi = np.nonzero(found)
     p = pts[li, pi]
