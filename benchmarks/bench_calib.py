@@ -33,6 +33,7 @@ from groundmap.calib.compare import bars_met, compare_rigs
 from groundmap.calib.synthetic import random_board_poses, render_board_gray, render_board_thermal
 from groundmap.geometry import make_transform, transform_points
 from groundmap.rig import Rig, ThermalCamera
+from groundmap.sim.calibration import covering_board_views
 
 
 def _lamp_sweep(truth: Rig, profile: Any, rng: np.random.Generator, n_frames: int) -> tuple[list[Any], Any, Any]:
@@ -71,7 +72,7 @@ def run(quick: bool, seed: int = 1) -> dict[str, Any]:
     truth = make_rig(profile)
     assert truth.stereo is not None and truth.thermal is not None and truth.visnir is not None
     rng = np.random.default_rng(seed)
-    n_stereo, n_thermal, n_lamp = (6, 6, 30) if quick else (20, 16, 80)
+    n_stereo, n_thermal, n_lamp = (6, 9, 30) if quick else (20, 18, 80)
     timings: dict[str, float] = {}
     left, right = truth.stereo.left, truth.stereo.right
 
@@ -88,8 +89,9 @@ def run(quick: bool, seed: int = 1) -> dict[str, Any]:
     t0 = time.perf_counter()
     tboard = Board(8, 5, 0.05)
     th = truth.thermal
-    poses = random_board_poses([(left, np.eye(4)), (th.camera, th.thermal_from_left)], tboard, n_thermal, rng,
-                               distance_m=(1.0, 1.7), max_tilt_deg=40)
+    # aimed at the thermal image's corners, edges and centre in turn, as the simulator's heated-board set
+    poses = covering_board_views(n_thermal, {"cols": tboard.cols, "rows": tboard.rows, "square_m": tboard.square_m},
+                                 th.camera, th.thermal_from_left, [(left, np.eye(4))], rng, (0.75, 1.6), 45.0)
     views = [(f"t{i}", render_board_gray(left, tboard, T, rng),
               render_board_thermal(th.camera, tboard, th.thermal_from_left @ T, rng, blur_px=0.8))
              for i, T in enumerate(poses)]

@@ -16,7 +16,7 @@ small images are upsampled first.
 from __future__ import annotations
 
 import re
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
@@ -156,23 +156,44 @@ def _subpix(gray: UInt8Image, corners: npt.NDArray[np.float32], board: Board,
     return c.reshape(-1, 2)
 
 
+GRID_BEND_LIMIT = 0.2  # largest second difference along a row or column of corners, in corner spacings
+
+
+def grid_bend(corners: npt.NDArray[Any], board: Board) -> float:
+    """Largest second difference of the (N, 2) corners along any row or column, in units of the median corner
+    spacing: about 0.05 for a board tilted 45 deg (perspective, lens distortion); one corner refined onto the
+    wrong saddle or edge raises it to 0.3 or more."""
+    g = np.asarray(corners, np.float64).reshape(board.rows, board.cols, 2)
+    d2 = [g[:, :-2] - 2 * g[:, 1:-1] + g[:, 2:], g[:-2] - 2 * g[1:-1] + g[2:]]
+    step = np.concatenate([np.linalg.norm(np.diff(g, axis=1), axis=-1).ravel(),
+                           np.linalg.norm(np.diff(g, axis=0), axis=-1).ravel()])
+    bend = max(float(np.linalg.norm(d, axis=-1).max()) if d.size else 0.0 for d in d2)
+    return bend / max(float(np.median(step)), 1e-9)
+
+
 def _find(gray: UInt8Image, board: Board, refine: UInt8Image,
           window: float) -> tuple[npt.NDArray[np.float32], str] | None:
-    """Detect on ``gray``; refine on ``refine`` (linear contrast: CLAHE's tile-wise curves would shift corners)."""
+    """Detect on ``gray``; refine on ``refine`` (linear contrast: CLAHE's tile-wise curves would shift corners).
+
+    A refined grid that bends (:func:`grid_bend` above GRID_BEND_LIMIT: a corner pulled off its saddle) is
+    dropped and the next detector tried."""
     import cv2
 
     flags_sb = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
-    ok, corners = cv2.findChessboardCornersSB(gray, board.pattern_size, flags=flags_sb)
-    if ok and corners is not None and corners.shape[0] == board.n_corners:
-        return _subpix(refine, np.asarray(corners, np.float32), board, window), "sb+subpix"
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
-    ok, corners = cv2.findChessboardCorners(gray, board.pattern_size, flags=flags)
-    if ok and corners is not None and corners.shape[0] == board.n_corners:
-        return _subpix(refine, np.asarray(corners, np.float32), board, window), "classic+subpix"
     # The exhaustive sector search is the slowest (seconds on a failing 640x480 view): last.
-    ok, corners = cv2.findChessboardCornersSB(gray, board.pattern_size, flags=flags_sb | cv2.CALIB_CB_EXHAUSTIVE)
-    if ok and corners is not None and corners.shape[0] == board.n_corners:
-        return _subpix(refine, np.asarray(corners, np.float32), board, window), "sb-exhaustive+subpix"
+    detectors: list[tuple[str, Callable[[], Any]]] = [
+        ("sb+subpix", lambda: cv2.findChessboardCornersSB(gray, board.pattern_size, flags=flags_sb)),
+        ("classic+subpix", lambda: cv2.findChessboardCorners(gray, board.pattern_size, flags=flags)),
+        ("sb-exhaustive+subpix", lambda: cv2.findChessboardCornersSB(
+            gray, board.pattern_size, flags=flags_sb | cv2.CALIB_CB_EXHAUSTIVE)),
+    ]
+    for method, detect in detectors:
+        ok, corners = detect()
+        if ok and corners is not None and corners.shape[0] == board.n_corners:
+            refined = _subpix(refine, np.asarray(corners, np.float32), board, window)
+            if grid_bend(refined, board) <= GRID_BEND_LIMIT:
+                return refined, method
     return None
 
 

@@ -203,7 +203,9 @@ def calibrate_thermal_to_left(views: Iterable[tuple[str, npt.NDArray[Any], npt.N
     if rms > 2 * GOOD_RMS_PX:
         report.advise(f"RMS {rms:.2f} px is high: check that the left and thermal images were taken at the same "
                       "instant and that the intrinsics in the rig are calibrated")
-    report.check_coverage()
+    # The left intrinsics are fixed here (from the stereo step), and the narrower thermal view bounds the left
+    # coverage: only the thermal image's coverage says whether more views are needed.
+    report.check_coverage(("thermal",))
     report.ok = True
     return thermal_from_left, thermal_out, report
 

@@ -67,14 +67,23 @@ class CalibrationReport:
         if text not in self.advice:
             self.advice.append(text)
 
-    def check_coverage(self) -> None:
-        """Add advice for cameras whose boards covered too little of the image."""
+    def check_coverage(self, cameras: tuple[str, ...] | None = None) -> None:
+        """Add advice, saying what views to add, for cameras (all, or ``cameras``) whose boards covered too
+        little of the image."""
         for cam, frac in self.coverage.items():
+            if cameras is not None and cam not in cameras:
+                continue
             if frac < MIN_GOOD_COVERAGE:
                 where = self.uncovered.get(cam, [])
-                hint = f" (no board reached: {', '.join(where)})" if where else ""
-                self.advise(f"poor coverage of the {cam} image: boards cover {100 * frac:.0f}% of it{hint}; "
-                            "add views with the board near the edges and corners of the image")
+                regions = (f"the {', '.join(where)} of the image" if where
+                           else "each corner and each edge of the image")
+                self.advise(
+                    f"poor coverage of the {cam} image: boards cover {100 * frac:.0f}% of it"
+                    + (f" (no board reached: {', '.join(where)})" if where else "")
+                    + f", so its principal point and distortion are poorly determined; record more views with the "
+                    f"board's edge within about one square of {regions}, the board tilted 20-45 deg about its "
+                    "horizontal and its vertical axis (both ways), at two or three distances, until the boards "
+                    f"cover {100 * MIN_GOOD_COVERAGE:.0f}% or more; then run this step again")
 
     def to_dict(self) -> dict[str, Any]:
         return {

@@ -5,7 +5,8 @@ Layout of OUT (docs/simulator.md, "Calibration data")::
     OUT/rig.yaml               the true rig (the answer key)
     OUT/board.yaml             boards: {stereo: {cols, rows, square_m}, thermal: {...}} (inner corners)
     OUT/stereo/                recording: cam0 + cam1, checkerboard views (1 view per second)
-    OUT/thermal/               recording: cam0 + cam1 + thermal0, heated checkerboard seen by left and thermal
+    OUT/thermal/               recording: cam0 + cam1 + thermal0, heated checkerboard seen by left and thermal,
+                           aimed at the thermal image's corners, edges and centre in turn
     OUT/visnir/                recording: cam0 + cam1 (7.5 Hz) + visnir0 (128 Hz), a lamp swept over the floor
     OUT/truth/                 stereo_views.csv, thermal_views.csv (left_from_board per view), lamp.csv (lamp
                                position on the floor, vehicle frame, per VIS-NIR line), rig.yaml
@@ -35,6 +36,8 @@ from groundmap.sim.rigs import CLOCK_OFFSETS_NS, Profile, get_profile, make_rig,
 T0_NS = 1_750_000_000_000_000_000
 STEREO_BOARD = {"cols": 9, "rows": 6, "square_m": 0.04}
 THERMAL_BOARD = {"cols": 9, "rows": 6, "square_m": 0.05}
+THERMAL_Z_RANGE_M = (0.75, 1.6)
+THERMAL_MAX_TILT_DEG = 45.0
 LAMP_RADIUS_M = 0.012
 LAMP_SIGMA_M = 0.006  # the lamp's light spot on the floor seen by the scanner: Gaussian fall-off
 
@@ -92,6 +95,62 @@ def _visible(camera: CameraModel, cam_from_board: FloatArray, cols: int, rows: i
                        & (uv[:, 1] > margin_px) & (uv[:, 1] < camera.height_px - margin_px)))
 
 
+# Where the heated board is aimed in the thermal image: its corners, edges and centre (unit offsets from the
+# image centre), cycled in this order so that every prefix of the set spreads over the image.
+THERMAL_TARGETS = ((-1, -1), (1, 1), (1, -1), (-1, 1), (0, -1), (0, 1), (-1, 0), (1, 0), (0, 0))
+
+
+def covering_board_views(n_views: int, board: dict[str, float], aim: CameraModel, aim_from_left: FloatArray,
+                    others: list[tuple[CameraModel, FloatArray]], rng: np.random.Generator,
+                    z_range: tuple[float, float], max_tilt_deg: float) -> list[FloatArray]:
+    """(n_views, 4, 4) left_from_board poses (metres) that cover the ``aim`` camera's image, as a careful
+    calibration session would. ``aim_from_left`` (4x4) places the aim camera; ``board`` is {cols, rows, square_m}.
+
+    View k aims at THERMAL_TARGETS[k % 9] (a corner, an edge or the centre of the aim image): a random distance
+    in z_range (m), a tilt of 15 deg to max_tilt_deg about a random axis in the board plane (so about both board
+    axes, either way) and up to 15 deg of roll, then the board is pushed from the image centre towards the target
+    as far as it stays whole inside the aim image (3 px margin) and every camera in ``others`` (8 px margin)."""
+    cols, rows, sq = int(board["cols"]), int(board["rows"]), float(board["square_m"])
+    left_from_aim = invert(aim_from_left)
+    c_board = np.array([(cols - 1) * sq / 2, (rows - 1) * sq / 2, 0.0])
+    cx, cy = float(aim.K[0, 2]), float(aim.K[1, 2])
+    half = np.array([aim.width_px / 2.0, aim.height_px / 2.0])
+
+    def pose(R: FloatArray, z: float, target: npt.NDArray[np.float64], s: float) -> FloatArray:
+        uv = np.array([[cx, cy]]) + s * target * half
+        ray = undistorted_rays(aim, uv)[0]
+        centre = ray / ray[2] * z
+        return left_from_aim @ make_transform(R, centre - R @ c_board)
+
+    def ok(T: FloatArray) -> bool:
+        return _visible(aim, aim_from_left @ T, cols, rows, sq, 3.0) and all(
+            _visible(cam, c_from_l @ T, cols, rows, sq, 8.0) for cam, c_from_l in others)
+
+    poses: list[FloatArray] = []
+    for k in range(n_views):
+        target = np.asarray(THERMAL_TARGETS[k % len(THERMAL_TARGETS)], dtype=np.float64)
+        for _ in range(200):
+            axis = rng.uniform(0.0, 2 * np.pi)  # the tilt axis in the board plane: any mix of the two board axes
+            tilt = Rotation.from_rotvec(np.radians(rng.uniform(15.0, max_tilt_deg)) * np.array(
+                [np.cos(axis), np.sin(axis), 0.0]))
+            R = (tilt * Rotation.from_euler("z", rng.uniform(-15, 15), degrees=True)).as_matrix()
+            z = float(rng.uniform(*z_range))
+            if not ok(pose(R, z, target, 0.0)):
+                continue
+            lo, hi = 0.0, 1.0
+            if ok(pose(R, z, target, hi)):
+                lo = hi
+            else:
+                for _ in range(12):  # the farthest push towards the target that keeps the board whole
+                    mid = 0.5 * (lo + hi)
+                    lo, hi = (mid, hi) if ok(pose(R, z, target, mid)) else (lo, mid)
+            poses.append(pose(R, z, target, lo))
+            break
+        else:
+            raise RecordingError(f"could not place a board view towards {tuple(target)} of the {aim.name} image")
+    return poses
+
+
 def _to_rgb(value: FloatArray, camera: CameraModel, rng: np.random.Generator, noise_dn: float) -> npt.NDArray[np.uint8]:
     img = np.clip(value, 0, 1) ** (1 / 2.2) * 255.0 + rng.normal(0.0, noise_dn, value.shape)
     g = np.clip(np.rint(img), 0, 255).astype(np.uint8).reshape(camera.height_px, camera.width_px)
@@ -113,9 +172,12 @@ def _board_views(rig: Rig, n_views: int, board: dict[str, float], cameras: list[
 
 
 def simulate_calibration(out: str | Path, profile: str = "demo", seed: int = 0, *, overwrite: bool = False,
-                         n_views: int = 20, lamp_duration_s: float = 30.0,
+                         n_views: int = 20, lamp_duration_s: float = 30.0, n_thermal_views: int | None = None,
                          progress: ProgressFn | None = None) -> Path:
-    """Write the calibration sequences (layout in the module docstring). Returns OUT."""
+    """Write the calibration sequences (layout in the module docstring). Returns OUT.
+
+    ``n_views`` stereo board views; ``n_thermal_views`` heated-board views (default max(12, n_views)), aimed in
+    turn at the thermal image's corners, edges and centre (:func:`covering_board_views`)."""
     prof = get_profile(profile)
     rig = make_rig(prof)
     assert rig.stereo is not None and rig.thermal is not None and rig.visnir is not None
@@ -134,7 +196,7 @@ def simulate_calibration(out: str | Path, profile: str = "demo", seed: int = 0, 
         atomic_write_text(tmp / "board.yaml", yaml.safe_dump({"stereo": STEREO_BOARD, "thermal": THERMAL_BOARD},
                                                              sort_keys=False))
         _stereo_set(tmp / "stereo", rig, prof, rng, n_views, report)
-        _thermal_set(tmp / "thermal", rig, prof, rng, max(12, n_views * 3 // 4), report)
+        _thermal_set(tmp / "thermal", rig, prof, rng, n_thermal_views or max(12, n_views), report)
         _lamp_sweep(tmp / "visnir", rig, prof, rng, lamp_duration_s, report)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -184,8 +246,8 @@ def _thermal_set(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator
                  report: ProgressFn) -> None:
     st, th = rig.stereo, rig.thermal
     assert st is not None and th is not None
-    poses = _board_views(rig, n_views, THERMAL_BOARD, [(st.left, np.eye(4)), (th.camera, th.thermal_from_left)],
-                         rng, (0.7, 1.5))
+    poses = covering_board_views(n_views, THERMAL_BOARD, th.camera, th.thermal_from_left, [(st.left, np.eye(4))], rng,
+                            THERMAL_Z_RANGE_M, THERMAL_MAX_TILT_DEG)
     rl, rr = _supersampled_rays(st.left, 2), _supersampled_rays(st.right, 2)
     rt = _supersampled_rays(th.camera, 4)
     stamps = []
