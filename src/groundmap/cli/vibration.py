@@ -16,7 +16,11 @@ def register(app: typer.Typer) -> None:
         "recording, changes.json also scores the alarms (detection delay, false alarms).\n\nExamples:\n\n"
         "  groundmap vibration runs/asphalt_sand --out out/asphalt_sand\n\n"
         "  groundmap vibration runs/husky --out out/husky --footprint-length 0.99 --footprint-width 0.67 "
-        "--min-speed 0.05 --drift 1 --threshold 10"
+        "--min-speed 0.05 --drift 1 --threshold 10\n\n"
+        "  # watch the 1-5 Hz band's log RMS divided by speed^0.27 (learnt on BorealTC training runs, "
+        "docs/estimation.md):\n\n"
+        "  groundmap vibration runs/asphalt_sand --out out/asphalt_sand --footprint-length 0.99 "
+        "--footprint-width 0.67 --band-low 1 --band-high 5 --log --speed-exponent 0.27"
     ))(vibration)
 
 
@@ -32,10 +36,21 @@ def vibration(
                                         help="IMU samples taken slower than this (standing, turning on the spot) "
                                         "are not used, m/s."),
     drift: float = typer.Option(0.5, help="CUSUM drift k, in reference sigmas."),
-    threshold: float = typer.Option(5.0, help="CUSUM threshold h, in reference sigmas."),
+    threshold: float = typer.Option(5.0, help="CUSUM threshold h, in reference sigmas (the pipeline's default is "
+                                    "8 with a 6-patch reference: docs/estimation.md says why they differ)."),
     reference: int = typer.Option(10, help="Patches in the CUSUM reference window (after each restart)."),
     adapt: bool = typer.Option(False, help="Keep updating the CUSUM mean/sigma after the reference window."),
     clip: float = typer.Option(float("inf"), help="Clip the standardised errors to +-CLIP (inf: off, the paper)."),
+    band_low_hz: float = typer.Option(0.0, "--band-low", help="Take the RMS of the vertical acceleration above "
+                                      "this frequency only (causal Butterworth high-pass), Hz; 0: off (the "
+                                      "paper)."),
+    band_high_hz: float = typer.Option(0.0, "--band-high", help="... and below this frequency only (low-pass), "
+                                       "Hz; 0: off (the paper)."),
+    log: bool = typer.Option(False, "--log/--no-log", help="The CUSUM watches log(RMS) instead of the RMS."),
+    speed_exponent: float = typer.Option(0.0, "--speed-exponent", help="With --log: watch log(RMS) - B log(speed), "
+                                         "i.e. RMS / speed^B with the patch speed from the odometry; 0: off."),
+    min_sigma: float = typer.Option(0.0, "--min-sigma", help="Floor on the CUSUM reference sigma, in the watched "
+                                    "value's units (log units with --log); 0: off."),
     speed_tolerance: float = typer.Option(0.0, "--speed-tolerance",
                                           help="Restart the CUSUM when the patch speed leaves the current speed "
                                           "segment by more than this fraction (0: off)."),
@@ -53,10 +68,9 @@ def vibration(
         DetectorConfig,
         EmitRule,
         PatchConfig,
-        patch_table,
+        VibrationDetection,
         score_changes,
-        speed_restarts,
-        vibration_patches,
+        vibration_table,
     )
     from groundmap.fusion.imu import vertical_dynamic_acceleration
     from groundmap.io.estimation import read_truth_changes, write_changes, write_patch_table
@@ -77,11 +91,11 @@ def vibration(
         raise InputError(f"--emit {emit!r}: choose {' or '.join(r.value for r in EmitRule)}") from err
     pcfg = PatchConfig(frames_per_patch=frames_per_patch, footprint_length_m=footprint_length_m,
                        footprint_width_m=footprint_width_m, min_speed_mps=min_speed_mps, emit=rule)
-    patches = vibration_patches(imu.t_ns, az, odo, spacing_m=spacing_m, config=pcfg)
+    watch = VibrationDetection(low_hz=band_low_hz or None, high_hz=band_high_hz or None, log=log,
+                               speed_exponent=speed_exponent, min_sigma=min_sigma)
     cusum = CusumConfig(drift=drift, threshold=threshold, reference=reference, adapt=adapt, clip=clip)
-    table = patch_table(patches)
-    restarts = speed_restarts(table.speed_mps, speed_tolerance) if speed_tolerance > 0 else None  # type: ignore[arg-type]
-    table = table.with_detection(DetectorConfig(feature=cusum, combined=cusum), restart_before=restarts)
+    table = vibration_table(imu.t_ns, az, odo, spacing_m=spacing_m, config=pcfg, detection=watch,
+                            detector=DetectorConfig(feature=cusum, combined=cusum), speed_tolerance=speed_tolerance)
     changes = table.changes("vibration")
     meta: dict[str, object] = {
         "recording": str(recording), "detector": "vibration",
@@ -89,6 +103,7 @@ def vibration(
         "patch_config": {**pcfg.__dict__, "emit": rule.value}, "frame_spacing_m": spacing_m,
         "cusum": {**cusum.__dict__, "clip": None if clip == float("inf") else clip},
         "speed_tolerance": speed_tolerance or None,
+        "vibration_watched": {**watch.__dict__, "paper_feature": watch.is_paper},
         "n_patches": len(table),
     }
     truth_csv = rec.root / "truth" / "changes.csv"

@@ -34,7 +34,15 @@ from groundmap.estimation.patches import (
 )
 from groundmap.estimation.scoring import ChangeScore, score_changes
 from groundmap.estimation.table import Change, PatchTable, patch_table
-from groundmap.estimation.vibration import PAPER_FRAME_SPACING_M, SpeedGate, speed_restarts, vibration_patches
+from groundmap.estimation.vibration import (
+    PAPER_FRAME_SPACING_M,
+    SpeedGate,
+    VibrationDetection,
+    band_limited_acceleration,
+    speed_restarts,
+    vibration_patches,
+    vibration_table,
+)
 
 __all__ = [
     "FEATURE_GROUPS",
@@ -57,6 +65,8 @@ __all__ = [
     "PatchConfig",
     "PatchTable",
     "SpeedGate",
+    "VibrationDetection",
+    "band_limited_acceleration",
     "c1c2c3",
     "detect_changes",
     "frames_from_trajectory",
@@ -68,5 +78,6 @@ __all__ = [
     "score_changes",
     "speed_restarts",
     "vibration_patches",
+    "vibration_table",
     "wheel_odometry",
 ]

@@ -50,6 +50,9 @@ class PatchTable:
     reasons: tuple[dict[str, str], ...]
     alarms: DetectionTable | None = None
     speed_mps: FloatArray | None = None  # (P,) mean vehicle speed over each patch
+    #: (P,) what the vibration detectors watched instead of ``accel_z_rms`` (band-limited, log, speed-normalised:
+    #: :func:`groundmap.estimation.vibration_table`); None when they watched the paper's feature
+    vibration_detection: FloatArray | None = None
 
     def __len__(self) -> int:
         return int(self.id.size)
@@ -64,6 +67,8 @@ class PatchTable:
         }
         for j, name in enumerate(FEATURE_NAMES):
             cols[name] = self.features[:, j]
+        if self.vibration_detection is not None:
+            cols["vibration_detection"] = self.vibration_detection
         if self.alarms is not None:
             cols["alarm_all"] = self.alarms.all_alarms
             for g, a in self.alarms.group_alarms.items():
@@ -75,19 +80,24 @@ class PatchTable:
 
     def with_detection(self, config: DetectorConfig | None = None,
                        detection_features: FloatArray | None = None,
-                       restart_before: npt.ArrayLike | None = None) -> PatchTable:
+                       restart_before: npt.ArrayLike | None = None,
+                       vibration_detection: FloatArray | None = None) -> PatchTable:
         """The same table with CUSUM alarms (per feature, per group, all) computed over its rows in order.
 
         ``detection_features`` (P, 21), when given, is what the detectors watch instead of ``features`` (e.g.
         a speed-normalised vibration column); the table keeps the paper's features. ``restart_before`` (P,)
         bool restarts every test before the marked rows (see :class:`groundmap.estimation.SpeedGate`).
+        ``vibration_detection`` (P,) is kept as the table's ``vibration_detection`` column (what the vibration
+        tests watched, when it is not the paper's feature).
         """
         x = self.features if detection_features is None else np.asarray(detection_features, dtype=np.float64)
         if x.shape != self.features.shape:
             raise InputError(f"detection_features: expected shape {self.features.shape}, got {x.shape}")
         det = detect_changes(x, FEATURE_NAMES, FEATURE_GROUPS, config, restart_before)
         return PatchTable(self.id, self.start_ns, self.end_ns, self.emitted_ns, self.center_m, self.n_points,
-                          self.n_imu, self.features, self.reasons, det, self.speed_mps)
+                          self.n_imu, self.features, self.reasons, det, self.speed_mps,
+                          self.vibration_detection if vibration_detection is None else
+                          np.asarray(vibration_detection, dtype=np.float64))
 
     def changes(self, detector: str | None = None) -> list[Change]:
         """One :class:`Change` per patch where a detector alarmed (only ``detector`` if given)."""

@@ -7,15 +7,21 @@ and are fed to the same :class:`PatchBuilder` as the pipeline's stereo frames, i
 
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+
 import numpy as np
 import numpy.typing as npt
 
 from groundmap.errors import InputError
+from groundmap.estimation.cusum import DetectorConfig
+from groundmap.estimation.features import FEATURE_NAMES
 from groundmap.estimation.patches import Patch, PatchBuilder, PatchConfig, frames_from_trajectory
-from groundmap.geometry import Trajectory
+from groundmap.estimation.table import PatchTable, patch_table
+from groundmap.geometry import FloatArray, Trajectory
 
 #: The paper's frame spacing: 0.8 m/s at 7.5 Hz.
 PAPER_FRAME_SPACING_M = 0.8 / 7.5
+_RMS = FEATURE_NAMES.index("accel_z_rms")
 
 
 def vibration_patches(imu_t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, trajectory: Trajectory, *,
@@ -84,3 +90,134 @@ def speed_restarts(speed_mps: npt.ArrayLike, tolerance: float = 0.25) -> npt.NDA
     """(P,) bool: the patches before which a :class:`SpeedGate` restarts the detector (offline helper)."""
     gate = SpeedGate(tolerance)
     return np.array([gate.update(v) for v in np.asarray(speed_mps, dtype=np.float64).ravel()], dtype=bool)
+
+
+def band_limited_acceleration(t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, *, low_hz: float | None = None,
+                              high_hz: float | None = None, order: int = 2) -> FloatArray:
+    """The vertical dynamic acceleration restricted to a frequency band (causal Butterworth, scipy ``sosfilt``).
+
+    Args:
+        t_ns: (M,) int64 IMU stamps, increasing; the sample rate is taken from their median spacing.
+        accel_z_mps2: (M,) vertical dynamic acceleration, m/s^2 (``groundmap.fusion.imu``).
+        low_hz: high-pass corner, Hz (None: no high-pass).
+        high_hz: low-pass corner, Hz (None: no low-pass); below the Nyquist frequency.
+        order: Butterworth order of each side.
+
+    Returns:
+        (M,) float64 filtered acceleration, m/s^2 (the input unchanged when both corners are None). The filter
+        is causal, as an online run would apply it: a sample depends only on the samples before it.
+    """
+    from scipy.signal import butter, sosfilt
+
+    t = np.asarray(t_ns)
+    a = np.asarray(accel_z_mps2, dtype=np.float64)
+    if t.ndim != 1 or a.shape != t.shape:
+        raise InputError(f"band_limited_acceleration: expected (M,) stamps and (M,) accelerations, got {t.shape} "
+                         f"and {a.shape}")
+    if low_hz is None and high_hz is None:
+        return a.copy()
+    if t.size < 2:
+        raise InputError("band_limited_acceleration: need at least 2 IMU samples to know the sample rate")
+    fs = 1.0 / (float(np.median(np.diff(t.astype(np.int64)))) * 1e-9)
+    for name, f in (("low", low_hz), ("high", high_hz)):
+        if f is not None and not 0 < f < fs / 2:
+            raise InputError(f"vibration band: {name} corner {f} Hz must be in (0, {fs / 2:.1f}) Hz (IMU at "
+                             f"{fs:.1f} Hz)")
+    if low_hz is not None and high_hz is not None:
+        if not low_hz < high_hz:
+            raise InputError(f"vibration band: low corner {low_hz} Hz must be below the high corner {high_hz} Hz")
+        sos = butter(order, [low_hz, high_hz], "bandpass", fs=fs, output="sos")
+    elif low_hz is not None:
+        sos = butter(order, low_hz, "highpass", fs=fs, output="sos")
+    else:
+        sos = butter(order, high_hz, "lowpass", fs=fs, output="sos")
+    return np.asarray(sosfilt(sos, a), dtype=np.float64)
+
+
+@dataclass(frozen=True)
+class VibrationDetection:
+    """What the vibration CUSUM watches, from the paper's RMS (all defaults) to a speed-normalised log RMS.
+
+    - ``low_hz`` / ``high_hz``: the RMS is taken of the vertical acceleration in this band
+      (:func:`band_limited_acceleration`; None: that side open);
+    - ``log``: the test watches ``log(RMS / 1 m/s^2)`` (RMS is close to log-normal; a change of roughness is a
+      ratio);
+    - ``speed_exponent`` ``b`` (needs ``log``): it watches ``log(RMS) - b log(v / 1 m/s)``, i.e. the RMS divided
+      by ``v^b``, with ``v`` the patch speed from the odometry: the vibration a ground excites grows with speed;
+    - ``min_sigma``: floor on the CUSUM's reference sigma, in the watched feature's units (a short reference of
+      correlated patches underestimates the spread of the ground).
+
+    The patch table keeps the paper's ``accel_z_rms``; the watched value is its ``vibration_detection`` column.
+    """
+
+    low_hz: float | None = None
+    high_hz: float | None = None
+    log: bool = False
+    speed_exponent: float = 0.0
+    min_sigma: float = 0.0
+    order: int = 2
+
+    def __post_init__(self) -> None:
+        if self.speed_exponent != 0.0 and not self.log:
+            raise InputError("a vibration speed exponent needs the log feature (log RMS - b log speed)")
+        if not (np.isfinite(self.speed_exponent) and self.min_sigma >= 0):
+            raise InputError(f"vibration detection: speed exponent must be finite and min sigma >= 0, got "
+                             f"{self.speed_exponent} and {self.min_sigma}")
+
+    @property
+    def is_paper(self) -> bool:
+        """True when the test watches the paper's feature unchanged."""
+        return self.low_hz is None and self.high_hz is None and not self.log
+
+    def feature(self, rms_mps2: npt.ArrayLike, speed_mps: npt.ArrayLike) -> FloatArray:
+        """(P,) watched value from (P,) band RMS (m/s^2) and (P,) patch speeds (m/s); NaN where undefined."""
+        r = np.asarray(rms_mps2, dtype=np.float64)
+        if not self.log:
+            return r.copy()
+        v = np.asarray(speed_mps, dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = np.log(r)
+            if self.speed_exponent != 0.0:
+                x = x - self.speed_exponent * np.log(v)
+        return np.where(np.isfinite(x), x, np.nan)
+
+
+def vibration_table(imu_t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, trajectory: Trajectory, *,
+                    spacing_m: float = PAPER_FRAME_SPACING_M, config: PatchConfig | None = None,
+                    detection: VibrationDetection | None = None, detector: DetectorConfig | None = None,
+                    speed_tolerance: float = 0.0) -> PatchTable:
+    """The IMU-only path end to end: vibration patches, the watched vibration value, and the CUSUM alarms.
+
+    Args:
+        imu_t_ns, accel_z_mps2, trajectory, spacing_m, config: as :func:`vibration_patches`.
+        detection: what the vibration tests watch (default: the paper's RMS).
+        detector: CUSUM parameters (``detection.min_sigma`` raises their ``min_sigma``).
+        speed_tolerance: > 0 restarts the tests when the patch speed changes by more than this fraction
+            (:class:`SpeedGate`).
+
+    Returns:
+        The patch table (the paper's features, ``vibration_detection`` when it differs) with its alarms.
+    """
+    det = detection or VibrationDetection()
+    table = patch_table(vibration_patches(imu_t_ns, accel_z_mps2, trajectory, spacing_m=spacing_m, config=config))
+    cfg = detector or DetectorConfig()
+    if det.min_sigma > 0:
+        cfg = DetectorConfig(feature=replace(cfg.feature, min_sigma=max(cfg.feature.min_sigma, det.min_sigma)),
+                             combined=replace(cfg.combined, min_sigma=max(cfg.combined.min_sigma, det.min_sigma)))
+    restarts = speed_restarts(table.speed_mps, speed_tolerance) if speed_tolerance > 0 and \
+        table.speed_mps is not None else None
+    if det.is_paper:
+        return table.with_detection(cfg, restart_before=restarts)
+    rms = table.features[:, _RMS]
+    if det.low_hz is not None or det.high_hz is not None:
+        band = band_limited_acceleration(imu_t_ns, accel_z_mps2, low_hz=det.low_hz, high_hz=det.high_hz,
+                                         order=det.order)
+        band_table = patch_table(vibration_patches(imu_t_ns, band, trajectory, spacing_m=spacing_m, config=config))
+        if not np.array_equal(band_table.start_ns, table.start_ns):
+            raise InputError("vibration_table: the band-limited patches do not match the raw ones")  # same frames
+        rms = band_table.features[:, _RMS]
+    speed = table.speed_mps if table.speed_mps is not None else np.full(len(table), np.nan)
+    x = det.feature(rms, speed)
+    watched = table.features.copy()
+    watched[:, _RMS] = x
+    return table.with_detection(cfg, detection_features=watched, restart_before=restarts, vibration_detection=x)
