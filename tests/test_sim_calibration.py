@@ -105,3 +105,20 @@ def test_heated_board_views_cover_the_thermal_image_and_bring_the_thermal_calibr
     assert set(verdict) == {"thermal_f_rel", "thermal_from_left_rot_deg", "thermal_from_left_t_m"}
     assert all(v["met"] for v in verdict.values()), verdict
     assert errors["thermal_c_rel"] < 0.01, errors
+
+
+def test_mount_set_gives_vehicle_from_left_within_the_extrinsic_bars_through_the_cli(
+        calib: Path, tmp_path: Path) -> None:
+    """The simulator's mount set (the board laid flat at surveyed places on the floor) runs through `groundmap
+    calibrate mount` as documented and recovers the true vehicle_from_left within 0.2 deg and 2 mm."""
+    from groundmap.cli.main import main
+
+    truth = Rig.load(calib / "truth" / "rig.yaml")
+    start = truth.replace(vehicle_from_left=np.eye(4))  # everything but the mount is known here
+    start.save(tmp_path / "rig.yaml")
+    board = yaml.safe_load((calib / "board.yaml").read_text())["mount"]
+    assert main(["calibrate", "mount", "--left", str(calib / "mount" / "left_*.png"), "--board-pose",
+                 str(calib / "mount" / "board_poses.yaml"), "--board", f"{board['cols']}x{board['rows']}",
+                 "--square-m", str(board["square_m"]), "--rig", str(tmp_path / "rig.yaml")]) == 0
+    errors = compare_rigs(Rig.load(tmp_path / "rig.yaml"), truth)
+    assert errors["vehicle_from_left_rot_deg"] < 0.2 and errors["vehicle_from_left_t_m"] < 0.002, errors

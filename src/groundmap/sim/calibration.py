@@ -8,6 +8,9 @@ Layout of OUT (docs/simulator.md, "Calibration data")::
     OUT/thermal/               recording: cam0 + cam1 + thermal0, heated checkerboard seen by left and thermal,
                            aimed at the thermal image's corners, edges and centre in turn
     OUT/visnir/                recording: cam0 + cam1 (7.5 Hz) + visnir0 (128 Hz), a lamp swept over the floor
+    OUT/mount/                 left_00.png ...: a large board lying on the floor at surveyed places ahead of the
+                               vehicle, and board_poses.yaml ({views: {file: vehicle_from_board 4x4}}), the input
+                               of ``groundmap calibrate mount``
     OUT/truth/                 stereo_views.csv, thermal_views.csv (left_from_board per view), lamp.csv (lamp
                                position on the floor, vehicle frame, per VIS-NIR line), rig.yaml
 """
@@ -38,6 +41,10 @@ STEREO_BOARD = {"cols": 9, "rows": 6, "square_m": 0.04}
 THERMAL_BOARD = {"cols": 9, "rows": 6, "square_m": 0.05}
 THERMAL_Z_RANGE_M = (0.75, 1.6)
 THERMAL_MAX_TILT_DEG = 45.0
+MOUNT_BOARD = {"cols": 9, "rows": 6, "square_m": 0.08}
+# Where the board is laid on the floor for the mount step, vehicle frame (x forward, y left), metres: three
+# placements at different distances and sides, as one would tape out on a workshop floor.
+MOUNT_PLACEMENTS_XY_M = ((1.6, 0.0), (1.9, 0.35), (2.4, -0.25))
 LAMP_RADIUS_M = 0.012
 LAMP_SIGMA_M = 0.006  # the lamp's light spot on the floor seen by the scanner: Gaussian fall-off
 
@@ -193,11 +200,12 @@ def simulate_calibration(out: str | Path, profile: str = "demo", seed: int = 0, 
         (tmp / "truth").mkdir()
         rig.save(tmp / "rig.yaml")
         rig.save(tmp / "truth" / "rig.yaml")
-        atomic_write_text(tmp / "board.yaml", yaml.safe_dump({"stereo": STEREO_BOARD, "thermal": THERMAL_BOARD},
-                                                             sort_keys=False))
+        atomic_write_text(tmp / "board.yaml", yaml.safe_dump(
+            {"stereo": STEREO_BOARD, "thermal": THERMAL_BOARD, "mount": MOUNT_BOARD}, sort_keys=False))
         _stereo_set(tmp / "stereo", rig, prof, rng, n_views, report)
         _thermal_set(tmp / "thermal", rig, prof, rng, n_thermal_views or max(12, n_views), report)
         _lamp_sweep(tmp / "visnir", rig, prof, rng, lamp_duration_s, report)
+        _mount_set(tmp / "mount", rig, prof, rng, report)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -324,3 +332,33 @@ def _lamp_sweep(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator,
             report("calibration: lamp sweep", k + 1, t_img.size)
         for k in range(t_line.size):
             w.add_visnir(_stamp(float(t_line[k]), "visnir"), lines[k], vn.wavelengths_nm)
+
+
+def mount_placements() -> list[FloatArray]:
+    """vehicle_from_board (4x4, metres) of each mount placement: the board flat on the floor (z = 0), face up
+    (board z, into the board, points down), its rows of corners across the vehicle."""
+    R_board = np.stack([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], axis=1)
+    return [make_transform(R_board, [x, y, 0.0]) for x, y in MOUNT_PLACEMENTS_XY_M]
+
+
+def _mount_set(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, report: ProgressFn) -> None:
+    """Left images of the mount board at each surveyed placement, and the placements as the mount step reads
+    them. The floor around the board is plain (the board is what the step needs)."""
+    st = rig.stereo
+    assert st is not None
+    folder.mkdir(parents=True)
+    rl = _supersampled_rays(st.left, 2)
+    placements = mount_placements()
+    views: dict[str, list[list[float]]] = {}
+    for k, vehicle_from_board in enumerate(placements):
+        cam_from_board = rig.left_from_vehicle @ vehicle_from_board
+        if not _visible(st.left, cam_from_board, int(MOUNT_BOARD["cols"]), int(MOUNT_BOARD["rows"]),
+                        float(MOUNT_BOARD["square_m"]), 8.0):
+            raise RecordingError(f"mount placement {k} ({MOUNT_PLACEMENTS_XY_M[k]} m) is not whole in the left image")
+        img = _render_board_rgb(st.left, rl, cam_from_board, MOUNT_BOARD, rng, prof)
+        name = f"left_{k:02d}.png"
+        if not cv2.imwrite(str(folder / name), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
+            raise RecordingError("could not write the mount image", folder / name)
+        views[name] = vehicle_from_board.tolist()
+        report("calibration: mount board", k + 1, len(placements))
+    atomic_write_text(folder / "board_poses.yaml", yaml.safe_dump({"views": views}, sort_keys=False))
