@@ -42,12 +42,11 @@ py::tuple voxel_average(py::array_t<double, py::array::c_style | py::array::forc
 using F64 = py::array_t<double, py::array::c_style | py::array::forcecast>;
 using F32 = py::array_t<float, py::array::c_style | py::array::forcecast>;
 
-std::unique_ptr<groundmap::Heightfield> make_heightfield(F32 heights, double x_min, double y_max, double cell,
-                                                         int64_t tile) {
+std::unique_ptr<groundmap::Heightfield> make_heightfield(F32 heights, double x_min, double y_max, double cell) {
   if (heights.ndim() != 2) throw std::invalid_argument("heights must have shape (rows, cols)");
   std::vector<float> h(heights.data(), heights.data() + heights.size());
   return std::make_unique<groundmap::Heightfield>(std::move(h), heights.shape(0), heights.shape(1), x_min, y_max,
-                                                  cell, tile);
+                                                  cell);
 }
 
 void set_obstacles(groundmap::Heightfield& hf, F64 cylinders, F64 boxes) {
@@ -158,8 +157,7 @@ PYBIND11_MODULE(_native, m) {
   m.attr("abi_version") = 1;
   m.def("voxel_average", &voxel_average, py::arg("xyz"), py::arg("attrs"), py::arg("voxel_m"));
   py::class_<groundmap::Heightfield>(m, "Heightfield")
-      .def(py::init(&make_heightfield), py::arg("heights"), py::arg("x_min"), py::arg("y_max"), py::arg("cell"),
-           py::arg("tile"))
+      .def(py::init(&make_heightfield), py::arg("heights"), py::arg("x_min"), py::arg("y_max"), py::arg("cell"))
       .def("set_obstacles", &set_obstacles, py::arg("cylinders"), py::arg("boxes"))
       .def("set_fields", &set_fields, py::arg("fields"), py::arg("label"))
       .def("render", &render, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),

@@ -1,12 +1,33 @@
 #include "raycast.hpp"
 
 #include <algorithm>
+#include <atomic>
 #include <cmath>
 #include <limits>
 #include <stdexcept>
+#include <cstring>
+#include <new>
 #include <thread>
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 namespace groundmap {
+
+template <class T>
+void GridArray<T>::reset(size_t n) {
+  constexpr size_t kAlign = size_t{2} << 20;
+  const size_t bytes = std::max<size_t>(kAlign, (n * sizeof(T) + kAlign - 1) / kAlign * kAlign);
+  void* p = std::aligned_alloc(kAlign, bytes);
+  if (p == nullptr) throw std::bad_alloc();
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+  madvise(p, bytes, MADV_HUGEPAGE);  // advice only: ignored where huge pages are off
+#endif
+  p_.reset(static_cast<T*>(p));
+  n_ = n;
+}
+template class GridArray<float>;
+template class GridArray<uint8_t>;
 
 namespace {
 constexpr double kInf = std::numeric_limits<double>::infinity();
@@ -14,6 +35,15 @@ constexpr double kEps = 1e-9;
 
 inline double dot3(const double* a, const double* b) { return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]; }
 
+// floor() as an integer without a libm call (the default x86-64 target has no SSE4.1 round instruction).
+inline int64_t ffloor(double x) {
+  const auto i = static_cast<int64_t>(x);
+  return static_cast<double>(i) > x ? i - 1 : i;
+}
+
+// Split [0, n) over n_threads threads in chunks taken in turn from a shared counter: the cost per item varies a
+// lot across an image (far, grazing rays march longer), so fixed halves left one thread idle. Items are
+// independent, so results do not depend on the split.
 template <class F>
 void parallel_for(int64_t n, int n_threads, F f) {
   n_threads = std::max(1, std::min<int>(n_threads, static_cast<int>(std::max<int64_t>(1, n / 2048))));
@@ -21,13 +51,48 @@ void parallel_for(int64_t n, int n_threads, F f) {
     f(int64_t{0}, n);
     return;
   }
+  constexpr int64_t kChunk = 1024;
+  std::atomic<int64_t> next{0};
+  auto work = [&] {
+    for (int64_t b = next.fetch_add(kChunk); b < n; b = next.fetch_add(kChunk)) f(b, std::min(n, b + kChunk));
+  };
   std::vector<std::thread> pool;
-  const int64_t chunk = (n + n_threads - 1) / n_threads;
-  for (int k = 0; k < n_threads; ++k) {
-    const int64_t b = k * chunk, e = std::min(n, b + chunk);
-    if (b < e) pool.emplace_back([=, &f] { f(b, e); });
-  }
+  for (int k = 1; k < n_threads; ++k) pool.emplace_back(work);
+  work();  // the calling thread works too
   for (auto& th : pool) th.join();
+}
+
+// The cells of size S (in patch units) that the ray (ax + bx t, ay + by t) crosses for t in [ta, tb], in order,
+// within the cell index ranges [i_lo, i_hi] x [j_lo, j_hi]: visit(i, j, t_in, t_out) for each until it returns true.
+// Incremental (Amanatides-Woo) stepping; a point on a cell boundary belongs to the cell the ray enters.
+template <class Visit>
+inline bool dda(const Ray& r, int64_t S, int64_t i_lo, int64_t i_hi, int64_t j_lo, int64_t j_hi, double ta, double tb,
+                Visit&& visit) {
+  const double Sd = static_cast<double>(S), inv = 1.0 / Sd;  // S is a power of two: exact
+  const bool mx = r.ibx != 0.0, my = r.iby != 0.0;
+  const double nx = mx ? std::copysign(1e-7, r.bx) : 0.0, ny = my ? std::copysign(1e-7, r.by) : 0.0;
+  int64_t j = std::clamp<int64_t>(ffloor((r.ax + r.bx * ta + nx) * inv), j_lo, j_hi);
+  int64_t i = std::clamp<int64_t>(ffloor((r.ay + r.by * ta + ny) * inv), i_lo, i_hi);
+  const int64_t sj = r.bx > 0 ? 1 : -1, si = r.by > 0 ? 1 : -1;
+  double tmx = mx ? ((static_cast<double>(j + (r.bx > 0 ? 1 : 0)) * Sd) - r.ax) * r.ibx : kInf;
+  double tmy = my ? ((static_cast<double>(i + (r.by > 0 ? 1 : 0)) * Sd) - r.ay) * r.iby : kInf;
+  const double dtx = mx ? Sd * std::abs(r.ibx) : kInf, dty = my ? Sd * std::abs(r.iby) : kInf;
+  double t = ta;
+  for (;;) {
+    const double t_out = std::min(std::min(tmx, tmy), tb);
+    if (visit(i, j, t, std::max(t, t_out))) return true;
+    if (t_out >= tb) return false;
+    if (tmx < tmy) {
+      j += sj;
+      tmx += dtx;
+      if (j < j_lo || j > j_hi) return false;
+    } else {
+      i += si;
+      tmy += dty;
+      if (i < i_lo || i > i_hi) return false;
+    }
+    t = std::max(t, t_out);
+  }
 }
 
 // First hit of a ray with a finite cylinder (side and both caps); returns t (kInf if none) and the normal.
@@ -113,35 +178,41 @@ double hit_box(const Box& b, const double* o, const double* d, double* nrm) {
 }  // namespace
 
 Heightfield::Heightfield(std::vector<float> heights, int64_t rows, int64_t cols, double x_min, double y_max,
-                         double cell, int64_t tile)
-    : h_(std::move(heights)), rows_(rows), cols_(cols), x_min_(x_min), y_max_(y_max), cell_(cell), tile_(tile) {
+                         double cell)
+    : rows_(rows), cols_(cols), x_min_(x_min), y_max_(y_max), cell_(cell), inv_cell_(1.0 / cell) {
   if (rows_ < 2 || cols_ < 2) throw std::invalid_argument("heightfield needs at least 2x2 cells");
-  if (static_cast<int64_t>(h_.size()) != rows_ * cols_) throw std::invalid_argument("heights size mismatch");
-  if (!(cell_ > 0.0) || tile_ < 1) throw std::invalid_argument("cell must be > 0 and tile >= 1");
-  trows_ = (rows_ - 1 + tile_ - 1) / tile_;
-  tcols_ = (cols_ - 1 + tile_ - 1) / tile_;
-  tmin_.assign(static_cast<size_t>(trows_ * tcols_), std::numeric_limits<float>::infinity());
-  tmax_.assign(static_cast<size_t>(trows_ * tcols_), -std::numeric_limits<float>::infinity());
+  if (static_cast<int64_t>(heights.size()) != rows_ * cols_) throw std::invalid_argument("heights size mismatch");
+  h_.reset(heights.size());
+  std::memcpy(h_.data(), heights.data(), heights.size() * sizeof(float));
+  if (!(cell_ > 0.0)) throw std::invalid_argument("cell must be > 0");
   zmin_ = std::numeric_limits<float>::infinity();
   zmax_ = -zmin_;
-  for (int64_t r = 0; r < rows_; ++r) {
-    for (int64_t c = 0; c < cols_; ++c) {
-      const float v = h_[r * cols_ + c];
-      if (!std::isfinite(v)) throw std::invalid_argument("heights must be finite");
-      zmin_ = std::min(zmin_, v);
-      zmax_ = std::max(zmax_, v);
-      // A cell centre is a corner of up to four tiles (those whose span [k T, (k+1) T] contains it).
-      const int64_t tr0 = std::max<int64_t>(0, (r - 1) / tile_), tr1 = std::min(trows_ - 1, r / tile_);
-      const int64_t tc0 = std::max<int64_t>(0, (c - 1) / tile_), tc1 = std::min(tcols_ - 1, c / tile_);
-      for (int64_t tr = tr0; tr <= tr1; ++tr)
-        for (int64_t tc = tc0; tc <= tc1; ++tc) {
-          float& lo = tmin_[tr * tcols_ + tc];
-          float& hi = tmax_[tr * tcols_ + tc];
-          lo = std::min(lo, v);
-          hi = std::max(hi, v);
-        }
-    }
+  for (const float v : heights) {
+    if (!std::isfinite(v)) throw std::invalid_argument("heights must be finite");
+    zmin_ = std::min(zmin_, v);
+    zmax_ = std::max(zmax_, v);
   }
+  // Block maxima for the traversal: the largest corner height of the patches in each kFine x kFine and
+  // kCoarse x kCoarse block of patches (patch (i, j) has corners (i..i+1, j..j+1)).
+  const int64_t pr = rows_ - 1, pc = cols_ - 1;
+  const auto block_max = [&](int64_t S, int64_t& nr, int64_t& nc) {
+    nr = (pr + S - 1) / S;
+    nc = (pc + S - 1) / S;
+    std::vector<float> m(static_cast<size_t>(nr * nc), -std::numeric_limits<float>::infinity());
+    for (int64_t r = 0; r < rows_; ++r) {
+      // A grid point is a corner of the patches of rows r - 1 and r: blocks (r - 1) / S and r / S.
+      const int64_t b0 = std::max<int64_t>(0, (r - 1) / S), b1 = std::min(nr - 1, r / S);
+      for (int64_t c = 0; c < cols_; ++c) {
+        const float v = h_[r * cols_ + c];
+        const int64_t c0 = std::max<int64_t>(0, (c - 1) / S), c1 = std::min(nc - 1, c / S);
+        for (int64_t bi = b0; bi <= b1; ++bi)
+          for (int64_t bj = c0; bj <= c1; ++bj) m[bi * nc + bj] = std::max(m[bi * nc + bj], v);
+      }
+    }
+    return m;
+  };
+  max_fine_ = block_max(kFine, frows_, fcols_);
+  max_coarse_ = block_max(kCoarse, crows_, ccols_);
 }
 
 void Heightfield::set_obstacles(std::vector<Cylinder> cyl, std::vector<Box> box) {
@@ -150,111 +221,115 @@ void Heightfield::set_obstacles(std::vector<Cylinder> cyl, std::vector<Box> box)
 }
 
 double Heightfield::h_grid(double gx, double gy) const {
-  int64_t j = static_cast<int64_t>(std::floor(gx)), i = static_cast<int64_t>(std::floor(gy));
-  j = std::clamp<int64_t>(j, 0, cols_ - 2);
-  i = std::clamp<int64_t>(i, 0, rows_ - 2);
+  const int64_t j = std::clamp<int64_t>(ffloor(gx), 0, cols_ - 2);
+  const int64_t i = std::clamp<int64_t>(ffloor(gy), 0, rows_ - 2);
   const double fx = gx - static_cast<double>(j), fy = gy - static_cast<double>(i);
   const float* p = &h_[i * cols_ + j];
   return (1 - fy) * ((1 - fx) * p[0] + fx * p[1]) + fy * ((1 - fx) * p[cols_] + fx * p[cols_ + 1]);
 }
 
 double Heightfield::height(double x, double y) const {
-  return h_grid((x - x_min_) / cell_ - 0.5, (y_max_ - y) / cell_ - 0.5);
+  return h_grid((x - x_min_) * inv_cell_ - 0.5, (y_max_ - y) * inv_cell_ - 0.5);
+}
+
+// First parameter s in [0, s_end] where the ray z0 + dz s (grid direction (bx, by) from the patch-local point
+// (u0, v0)) meets the bilinear patch with corners h00 (u=0, v=0), h01 (u=1), h10 (v=1), h11: along the ray the
+// patch height is a quadratic in s, so the crossing is solved exactly. Returns false if the ray stays above.
+bool Heightfield::hit_patch(int64_t i, int64_t j, double u0, double v0, double bx, double by, double z0, double dz,
+                            double s_end, double& s_hit) const {
+  const float* p = &h_[i * cols_ + j];
+  const double h00 = p[0], h01 = p[1], h10 = p[cols_], h11 = p[cols_ + 1];
+  const double P = h01 - h00, Q = h10 - h00, E = h00 - h01 - h10 + h11;
+  const double f0 = z0 - (h00 + P * u0 + Q * v0 + E * u0 * v0);
+  if (f0 <= 0.0) {
+    s_hit = 0.0;
+    return true;
+  }
+  const double f1 = dz - (P * bx + Q * by + E * (u0 * by + v0 * bx));
+  const double f2 = -E * bx * by;
+  // f(s) = f0 + f1 s + f2 s^2 with f0 > 0: the first root in (0, s_end].
+  double s = kInf;
+  if (std::abs(f2) * s_end <= 1e-12 * (std::abs(f1) + 1e-300)) {
+    if (f1 < 0.0) s = -f0 / f1;
+  } else {
+    const double disc = f1 * f1 - 4.0 * f2 * f0;
+    if (disc >= 0.0) {
+      const double q = -0.5 * (f1 + std::copysign(std::sqrt(disc), f1));
+      const double r1 = q / f2, r2 = q != 0.0 ? f0 / q : kInf;
+      if (r1 >= 0.0) s = r1;
+      if (r2 >= 0.0) s = std::min(s, r2);
+    }
+  }
+  if (!(s <= s_end)) return false;
+  s_hit = s;
+  return true;
 }
 
 bool Heightfield::cast_terrain(const double* o, const double* d, double t_lim, double& t_hit) const {
-  const double ax = (o[0] - x_min_) / cell_ - 0.5, bx = d[0] / cell_;
-  const double ay = (y_max_ - o[1]) / cell_ - 0.5, by = -d[1] / cell_;
+  // (Reciprocals once per ray: divisions dominated the per-ray cost.)
+  const double ax = (o[0] - x_min_) * inv_cell_ - 0.5, bx = d[0] * inv_cell_;
+  const double ay = (y_max_ - o[1]) * inv_cell_ - 0.5, by = -d[1] * inv_cell_;
+  const bool mx = std::abs(bx) >= 1e-12, my = std::abs(by) >= 1e-12;
+  const Ray ray{ax, ay, bx, by, mx ? 1.0 / bx : 0.0, my ? 1.0 / by : 0.0};
   double t0 = 0.0, t1 = t_lim;
   // The band of heights.
   if (std::abs(d[2]) < kEps) {
     if (o[2] > zmax_ + 1e-4 || o[2] < zmin_ - 1e-4) return false;
   } else {
     // The band is padded a little so that a flat terrain (zmin == zmax) still brackets the hit.
-    double ta = (zmax_ + 1e-4 - o[2]) / d[2], tb = (zmin_ - 1e-4 - o[2]) / d[2];
+    const double idz = 1.0 / d[2];
+    double ta = (zmax_ + 1e-4 - o[2]) * idz, tb = (zmin_ - 1e-4 - o[2]) * idz;
     if (ta > tb) std::swap(ta, tb);
     t0 = std::max(t0, ta);
     t1 = std::min(t1, tb);
   }
   // The grid domain in grid coordinates.
   const double gmax[2] = {static_cast<double>(cols_ - 1), static_cast<double>(rows_ - 1)};
-  const double as[2] = {ax, ay}, bs[2] = {bx, by};
+  const double as[2] = {ax, ay}, ibs[2] = {ray.ibx, ray.iby};
+  const bool ms[2] = {mx, my};
   for (int k = 0; k < 2; ++k) {
-    if (std::abs(bs[k]) < 1e-12) {
+    if (!ms[k]) {
       if (as[k] < 0.0 || as[k] > gmax[k]) return false;
     } else {
-      double ta = (0.0 - as[k]) / bs[k], tb = (gmax[k] - as[k]) / bs[k];
+      double ta = (0.0 - as[k]) * ibs[k], tb = (gmax[k] - as[k]) * ibs[k];
       if (ta > tb) std::swap(ta, tb);
       t0 = std::max(t0, ta);
       t1 = std::min(t1, tb);
     }
   }
   if (!(t0 < t1)) return false;
-  auto f = [&](double t) { return o[2] + d[2] * t - h_grid(ax + bx * t, ay + by * t); };
-  double fa = f(t0);
-  if (fa <= 0.0) {
+  if (o[2] + d[2] * t0 - h_grid(ax + bx * t0, ay + by * t0) <= 0.0) {  // starts under the surface
     t_hit = t0;
     return true;
   }
-  const double T = static_cast<double>(tile_);
-  const double gx0 = ax + bx * t0, gy0 = ay + by * t0;
-  int64_t tj = std::clamp<int64_t>(static_cast<int64_t>(std::floor(gx0 / T)), 0, tcols_ - 1);
-  int64_t ti = std::clamp<int64_t>(static_cast<int64_t>(std::floor(gy0 / T)), 0, trows_ - 1);
-  const int64_t sj = bx > 0 ? 1 : -1, si = by > 0 ? 1 : -1;
-  double tmx = std::abs(bx) < 1e-12 ? kInf : ((static_cast<double>(tj + (bx > 0 ? 1 : 0)) * T) - ax) / bx;
-  double tmy = std::abs(by) < 1e-12 ? kInf : ((static_cast<double>(ti + (by > 0 ? 1 : 0)) * T) - ay) / by;
-  const double tdx = std::abs(bx) < 1e-12 ? kInf : T / std::abs(bx);
-  const double tdy = std::abs(by) < 1e-12 ? kInf : T / std::abs(by);
-  const double dt_h = 0.9 / std::max(1e-12, std::sqrt(bx * bx + by * by));  // < 1 cell per step
-  double ta = t0;
-  while (ta < t1) {
-    const double tb = std::min({tmx, tmy, t1});
-    const float lo = tmin_[ti * tcols_ + tj], hi = tmax_[ti * tcols_ + tj];
-    const double za = o[2] + d[2] * ta, zb = o[2] + d[2] * tb;
-    if (std::min(za, zb) <= hi + 1e-6 && std::max(za, zb) >= lo - 1e-6) {
-      // Steps of < 1 cell horizontally resolve the bilinear surface; the segment end is always sampled, so a
-      // steep ray (tiny horizontal motion) still brackets its hit within the tile's height range.
-      const double dt = dt_h;
-      double tp = ta, fp = f(ta);
-      if (fp <= 0.0) {
-        t_hit = ta;
+  // Three nested 2-D DDAs: coarse blocks, fine blocks, single bilinear patches. A block whose largest height is
+  // below the ray over the block is skipped whole. The ray is above the surface at the start of every segment
+  // (else an earlier patch reported the crossing), so the test is exact and a nearer rise is never missed; the
+  // patches left are solved exactly (hit_patch).
+  const int64_t pr = rows_ - 1, pc = cols_ - 1;
+  const auto zlow = [&](double ta, double tb) { return std::min(o[2] + d[2] * ta, o[2] + d[2] * tb); };
+  return dda(ray, kCoarse, 0, (pr - 1) / kCoarse, 0, (pc - 1) / kCoarse, t0, t1,
+             [&](int64_t I, int64_t J, double ta, double tb) {
+    if (zlow(ta, tb) > max_coarse_[I * ccols_ + J]) return false;
+    const int64_t r = kCoarse / kFine;
+    return dda(ray, kFine, I * r, std::min((I + 1) * r, frows_) - 1, J * r, std::min((J + 1) * r, fcols_) - 1, ta, tb,
+               [&](int64_t fi, int64_t fj, double fa, double fb) {
+      if (zlow(fa, fb) > max_fine_[fi * fcols_ + fj]) return false;
+      return dda(ray, 1, fi * kFine, std::min((fi + 1) * kFine, pr) - 1, fj * kFine, std::min((fj + 1) * kFine, pc) - 1,
+                 fa, fb, [&](int64_t i, int64_t j, double pa, double pb) {
+        const float* p = &h_[i * cols_ + j];
+        const double za = o[2] + d[2] * pa;
+        if (std::min(za, o[2] + d[2] * pb) > std::max(std::max(p[0], p[1]), std::max(p[cols_], p[cols_ + 1])))
+          return false;
+        double s = 0.0;
+        if (!hit_patch(i, j, ax + bx * pa - static_cast<double>(j), ay + by * pa - static_cast<double>(i), bx, by, za,
+                       d[2], pb - pa, s))
+          return false;
+        t_hit = pa + s;
         return true;
-      }
-      while (tp < tb) {
-        const double tn = std::min(tp + dt, tb);
-        const double fn = f(tn);
-        if (fn <= 0.0) {
-          double a = tp, b = tn, fa2 = fp, fb2 = fn;
-          for (int it = 0; it < 5; ++it) {
-            const double m = 0.5 * (a + b), fm = f(m);
-            if (fm > 0.0) {
-              a = m;
-              fa2 = fm;
-            } else {
-              b = m;
-              fb2 = fm;
-            }
-          }
-          // Final secant step inside the (tiny) bracket.
-          t_hit = (fa2 - fb2) > 0.0 ? a + (b - a) * fa2 / (fa2 - fb2) : b;
-          return true;
-        }
-        tp = tn;
-        fp = fn;
-      }
-    }
-    if (tb >= t1) break;
-    if (tmx < tmy) {
-      tj += sj;
-      tmx += tdx;
-    } else {
-      ti += si;
-      tmy += tdy;
-    }
-    if (tj < 0 || tj >= tcols_ || ti < 0 || ti >= trows_) break;
-    ta = tb;
-  }
-  return false;
+      });
+    });
+  });
 }
 
 void Heightfield::cast_range(const double* o, const double* d, int64_t begin, int64_t end, double t_max,
@@ -262,7 +337,7 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
   for (int64_t r = begin; r < end; ++r) {
     const double* orr = o + 3 * r;
     const double* dr = d + 3 * r;
-    double best = t_max, nrm[3] = {0, 0, 1}, tmp[3];
+    double best = t_max, nrm[3] = {0, 0, 1}, tmp[3] = {0, 0, 0};
     int32_t id = -1;
     for (const auto& c : cyl_) {
       const double t = hit_cylinder(c, orr, dr, tmp);
@@ -285,15 +360,15 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
       best = th;
       id = 0;
       const double x = orr[0] + th * dr[0], y = orr[1] + th * dr[1];
-      const double gx = (x - x_min_) / cell_ - 0.5, gy = (y_max_ - y) / cell_ - 0.5;
+      const double gx = (x - x_min_) * inv_cell_ - 0.5, gy = (y_max_ - y) * inv_cell_ - 0.5;
       // Analytic gradient of the bilinear patch holding the hit.
-      const int64_t j = std::clamp<int64_t>(static_cast<int64_t>(std::floor(gx)), 0, cols_ - 2);
-      const int64_t i = std::clamp<int64_t>(static_cast<int64_t>(std::floor(gy)), 0, rows_ - 2);
+      const int64_t j = std::clamp<int64_t>(ffloor(gx), 0, cols_ - 2);
+      const int64_t i = std::clamp<int64_t>(ffloor(gy), 0, rows_ - 2);
       const double fx = std::clamp(gx - static_cast<double>(j), 0.0, 1.0), fy = std::clamp(gy - static_cast<double>(i), 0.0, 1.0);
       const float* p = &h_[i * cols_ + j];
       const double dgx = (1 - fy) * (p[1] - p[0]) + fy * (p[cols_ + 1] - p[cols_]);
       const double dgy = (1 - fx) * (p[cols_] - p[0]) + fx * (p[cols_ + 1] - p[1]);
-      const double dhdx = dgx / cell_, dhdy = -dgy / cell_;
+      const double dhdx = dgx * inv_cell_, dhdy = -dgy * inv_cell_;
       nrm[0] = -dhdx;
       nrm[1] = -dhdy;
       nrm[2] = 1.0;
@@ -302,9 +377,9 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
       t_out[r] = std::numeric_limits<double>::quiet_NaN();
       n_out[3 * r] = n_out[3 * r + 1] = n_out[3 * r + 2] = 0.0f;
     } else {
-      const double nn = std::sqrt(dot3(nrm, nrm));
+      const double inn = 1.0 / std::sqrt(dot3(nrm, nrm));
       t_out[r] = best;
-      for (int i = 0; i < 3; ++i) n_out[3 * r + i] = static_cast<float>(nrm[i] / nn);
+      for (int i = 0; i < 3; ++i) n_out[3 * r + i] = static_cast<float>(nrm[i] * inn);
     }
     id_out[r] = id;
   }
@@ -319,21 +394,27 @@ void Heightfield::cast(const double* o, const double* d, int64_t n, double t_max
 void Heightfield::set_fields(std::vector<float> fields, int64_t k, std::vector<uint8_t> label) {
   if (static_cast<int64_t>(fields.size()) != k * rows_ * cols_) throw std::invalid_argument("fields size mismatch");
   if (static_cast<int64_t>(label.size()) != rows_ * cols_) throw std::invalid_argument("label size mismatch");
-  fields_ = std::move(fields);
-  label_ = std::move(label);
+  // Stored interleaved, (rows, cols, k): a hit's bilinear lookup of all k fields touches two cache lines
+  // instead of 2 k scattered ones.
+  const int64_t n = rows_ * cols_;
+  fields_.reset(static_cast<size_t>(k * n));
+  for (int64_t c = 0; c < k; ++c)
+    for (int64_t q = 0; q < n; ++q) fields_[q * k + c] = fields[c * n + q];
+  label_.reset(label.size());
+  std::memcpy(label_.data(), label.data(), label.size());
   k_ = k;
 }
 
 void Heightfield::sample_at(double x, double y, float* out) const {
-  const double gx = std::clamp((x - x_min_) / cell_ - 0.5, 0.0, static_cast<double>(cols_ - 1));
-  const double gy = std::clamp((y_max_ - y) / cell_ - 0.5, 0.0, static_cast<double>(rows_ - 1));
+  const double gx = std::clamp((x - x_min_) * inv_cell_ - 0.5, 0.0, static_cast<double>(cols_ - 1));
+  const double gy = std::clamp((y_max_ - y) * inv_cell_ - 0.5, 0.0, static_cast<double>(rows_ - 1));
   const int64_t j = std::clamp<int64_t>(static_cast<int64_t>(gx), 0, cols_ - 2);
   const int64_t i = std::clamp<int64_t>(static_cast<int64_t>(gy), 0, rows_ - 2);
   const double fx = gx - static_cast<double>(j), fy = gy - static_cast<double>(i);
-  for (int64_t c = 0; c < k_; ++c) {
-    const float* p = &fields_[c * rows_ * cols_ + i * cols_ + j];
-    out[c] = static_cast<float>((1 - fy) * ((1 - fx) * p[0] + fx * p[1]) + fy * ((1 - fx) * p[cols_] + fx * p[cols_ + 1]));
-  }
+  const float* p00 = &fields_[(i * cols_ + j) * k_];
+  const float *p01 = p00 + k_, *p10 = p00 + cols_ * k_, *p11 = p10 + k_;
+  for (int64_t c = 0; c < k_; ++c)
+    out[c] = static_cast<float>((1 - fy) * ((1 - fx) * p00[c] + fx * p01[c]) + fy * ((1 - fx) * p10[c] + fx * p11[c]));
 }
 
 void Heightfield::render(const double* origin, const double* R, const double* rays, int64_t n, double t_max,
@@ -367,8 +448,8 @@ void Heightfield::render(const double* origin, const double* R, const double* ra
                      z = origin[2] + t_out[r] * dr[2];
         if (id == 0) {
           sample_at(x, y, f);
-          const int64_t col = std::clamp<int64_t>(static_cast<int64_t>(std::floor((x - x_min_) / cell_)), 0, cols_ - 1);
-          const int64_t row = std::clamp<int64_t>(static_cast<int64_t>(std::floor((y_max_ - y) / cell_)), 0, rows_ - 1);
+          const int64_t col = std::clamp<int64_t>(ffloor((x - x_min_) * inv_cell_), 0, cols_ - 1);
+          const int64_t row = std::clamp<int64_t>(ffloor((y_max_ - y) * inv_cell_), 0, rows_ - 1);
           label_out[r] = label_[row * cols_ + col];
         } else {
           sample_at(x + 0.71 * z, y + 1.31 * z, f);

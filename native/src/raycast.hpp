@@ -1,15 +1,43 @@
 // Ray casting of a heightfield terrain with analytic obstacles (the simulator's renderer core).
 #pragma once
+#include <cstddef>
 #include <cstdint>
+#include <cstdlib>
+#include <memory>
 #include <vector>
 
 namespace groundmap {
+
+// A fixed-size array for the big per-cell grids, on 2 MB-aligned memory that the kernel is asked to back with
+// huge pages where it can (camera rays walk across grid rows: with 4 KB pages nearly every lookup missed the TLB).
+template <class T>
+class GridArray {
+ public:
+  void reset(size_t n);  // n default-initialised elements
+  T* data() { return p_.get(); }
+  const T* data() const { return p_.get(); }
+  T& operator[](size_t i) { return p_.get()[i]; }
+  const T& operator[](size_t i) const { return p_.get()[i]; }
+  size_t size() const { return n_; }
+
+ private:
+  struct Free {
+    void operator()(T* p) const { std::free(p); }
+  };
+  std::unique_ptr<T, Free> p_;
+  size_t n_ = 0;
+};
 
 // A heightfield sampled at cell centres: cell (r, c) centre is x = x_min + (c + 0.5) cell, y = y_max - (r + 0.5) cell,
 // heights interpolated bilinearly between centres. Obstacles are finite cylinders (any axis) and oriented boxes.
 struct Cylinder {
   double p0[3], p1[3], radius;
   int32_t id;
+};
+// A ray in grid coordinates: (ax + bx t, ay + by t) in cells (x along columns, y along rows); ibx = 1 / bx and
+// iby = 1 / by (0 where the component is 0: no motion along that axis).
+struct Ray {
+  double ax, ay, bx, by, ibx, iby;
 };
 struct Box {
   double centre[3], half[3];
@@ -19,8 +47,7 @@ struct Box {
 
 class Heightfield {
  public:
-  Heightfield(std::vector<float> heights, int64_t rows, int64_t cols, double x_min, double y_max, double cell,
-              int64_t tile);
+  Heightfield(std::vector<float> heights, int64_t rows, int64_t cols, double x_min, double y_max, double cell);
   void set_obstacles(std::vector<Cylinder> cyl, std::vector<Box> box);
   // Cast n rays (origins, directions: (n, 3) row-major, directions need not be unit). Outputs: t (ray parameter,
   // NaN = no hit), normal (n, 3) unit, id (0 terrain, obstacle id, -1 none). Threads split the rays.
@@ -41,16 +68,21 @@ class Heightfield {
   void cast_range(const double* o, const double* d, int64_t begin, int64_t end, double t_max, double* t_out,
                   float* n_out, int32_t* id_out) const;
   bool cast_terrain(const double* o, const double* d, double t_lim, double& t_hit) const;
+  bool hit_patch(int64_t i, int64_t j, double u0, double v0, double bx, double by, double z0, double dz, double s_end,
+                 double& s_hit) const;
   double h_grid(double gx, double gy) const;  // bilinear in grid coordinates
-  std::vector<float> h_;
+  GridArray<float> h_;
   int64_t rows_, cols_;
-  double x_min_, y_max_, cell_;
-  int64_t tile_, trows_, tcols_;
-  std::vector<float> tmin_, tmax_;
+  double x_min_, y_max_, cell_, inv_cell_;
+  // Block maxima of the patch corner heights for the traversal (kFine and kCoarse patches a side).
+  static constexpr int64_t kFine = 4;
+  static constexpr int64_t kCoarse = 32;  // a multiple of kFine
+  std::vector<float> max_fine_, max_coarse_;
+  int64_t frows_ = 0, fcols_ = 0, crows_ = 0, ccols_ = 0;
   float zmin_, zmax_;
   void sample_at(double x, double y, float* out) const;
-  std::vector<float> fields_;
-  std::vector<uint8_t> label_;
+  GridArray<float> fields_;
+  GridArray<uint8_t> label_;
   int64_t k_ = 0;
   std::vector<Cylinder> cyl_;
   std::vector<Box> box_;

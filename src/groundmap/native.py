@@ -69,7 +69,7 @@ class RaycastScene:
     """
 
     def __init__(self, heights_m: npt.ArrayLike, x_min_m: float, y_max_m: float, cell_m: float,
-                 cylinders: npt.ArrayLike | None = None, boxes: npt.ArrayLike | None = None, tile: int = 4) -> None:
+                 cylinders: npt.ArrayLike | None = None, boxes: npt.ArrayLike | None = None) -> None:
         _require_native()
         h = np.ascontiguousarray(heights_m, dtype=np.float32)
         if h.ndim != 2 or h.shape[0] < 2 or h.shape[1] < 2:
@@ -81,7 +81,7 @@ class RaycastScene:
         self.heights_m = h
         self.n_fields = 0
         self.x_min_m, self.y_max_m, self.cell_m = float(x_min_m), float(y_max_m), float(cell_m)
-        self._hf = _native.Heightfield(h, self.x_min_m, self.y_max_m, self.cell_m, int(tile))
+        self._hf = _native.Heightfield(h, self.x_min_m, self.y_max_m, self.cell_m)
         cyl = np.zeros((0, 8)) if cylinders is None else np.asarray(cylinders, dtype=np.float64).reshape(-1, 8)
         box = np.zeros((0, 16)) if boxes is None else np.asarray(boxes, dtype=np.float64).reshape(-1, 16)
         self._hf.set_obstacles(cyl, box)
