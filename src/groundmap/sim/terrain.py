@@ -97,10 +97,19 @@ def abundances(label: npt.ArrayLike, mix1: npt.ArrayLike, mix2: npt.ArrayLike) -
     lab = np.asarray(label, dtype=np.int64).reshape(-1)
     m1 = np.clip(np.nan_to_num(np.asarray(mix1, dtype=np.float64).reshape(-1)), 0.0, 1.0)
     m2 = np.clip(np.nan_to_num(np.asarray(mix2, dtype=np.float64).reshape(-1)), 0.0, 1.0)
-    C = RECIPES[lab]  # (N, 3, M)
-    a = np.clip(C[:, 0] + C[:, 1] * m1[:, None] + C[:, 2] * m2[:, None], 0.0, 1.0)
-    total = a.sum(axis=1, keepdims=True)
-    return np.asarray(np.divide(a, total, out=np.zeros_like(a), where=total > 0), dtype=np.float64)
+    out = np.zeros((lab.size, RECIPES.shape[2]), dtype=np.float64)
+    # Per material, only the (at most three) endmembers of its recipe: gathering the whole (N, 3, M) recipe table
+    # cost seconds on a truth raster.
+    for mat in np.unique(lab):
+        C = RECIPES[mat]
+        cols = np.flatnonzero(np.any(C != 0.0, axis=0))
+        if cols.size == 0:
+            continue
+        sel = np.flatnonzero(lab == mat)
+        a = np.clip(C[0, cols] + C[1, cols] * m1[sel, None] + C[2, cols] * m2[sel, None], 0.0, 1.0)
+        total = a.sum(axis=1, keepdims=True)
+        out[np.ix_(sel, cols)] = np.divide(a, total, out=np.zeros_like(a), where=total > 0)
+    return out
 
 
 @dataclass(eq=False)
@@ -178,21 +187,35 @@ def build_terrain(scenario: Scenario, bounds_m: tuple[float, float, float, float
     if Material.PAVED in present:
         m = label == Material.PAVED
         bw, bh, joint = 0.20, 0.10, 0.004  # setts 20 x 10 cm, running bond, joints 8 mm wide
-        iy = np.floor(Y / bh).astype(np.int64)
-        xo = X + 0.5 * bw * (iy % 2)
-        ix = np.floor(xo / bw).astype(np.int64)
-        lx, ly = xo - (ix + 0.5) * bw, Y - (iy + 0.5) * bh  # local coordinates in the block
+        # Block indices and in-block coordinates are separable: iy and ly depend on the row only, ix and lx on
+        # the column and the row's parity (running bond), so they are computed on those small axes and
+        # broadcast; the per-block random numbers are hashed once per block, not per cell.
+        iy_r = np.floor(ys / bh).astype(np.int64)  # (rows,)
+        par = iy_r % 2
+        xo_p = xs[None, :] + 0.5 * bw * np.arange(2)[:, None]  # (2, cols): the two row parities
+        ix_p = np.floor(xo_p / bw).astype(np.int64)
+        lx = (xo_p - (ix_p + 0.5) * bw)[par]  # local coordinates in the block
+        ly = (ys - (iy_r + 0.5) * bh)[:, None]
         edge = np.minimum(0.5 * bw - np.abs(lx), 0.5 * bh - np.abs(ly))
         j = np.clip(1.0 - (edge - 0.5 * joint) / joint, 0.0, 1.0).astype(np.float32)  # 1 in the joint
-        tone = _hash01(ix, iy, seed)
-        off = (_hash01(ix, iy, seed + 1) - 0.5) * 0.003
-        tilt_x = (_hash01(ix, iy, seed + 2) - 0.5) * 0.012
-        tilt_y = (_hash01(ix, iy, seed + 3) - 0.5) * 0.012
+        ux, ux_inv = np.unique(ix_p, return_inverse=True)
+        uy, uy_inv = np.unique(iy_r, return_inverse=True)
+        col_of = ux_inv.reshape(ix_p.shape)[par]  # (rows, cols) index into ux
+        row_of = uy_inv.reshape(-1)[:, None]  # (rows, 1) index into uy
+        IX, IY = np.meshgrid(ux, uy)
+
+        def per_block(salt: int) -> F32:
+            return _hash01(IX, IY, salt)[row_of, col_of]
+
+        tone = per_block(seed)
+        off = (per_block(seed + 1) - 0.5) * 0.003
+        tilt_x = (per_block(seed + 2) - 0.5) * 0.012
+        tilt_y = (per_block(seed + 3) - 0.5) * 0.012
         h_paved = 0.004 + off + tilt_x * lx + tilt_y * ly + 0.0004 * fine - 0.006 * j ** 1.5
         height = np.where(m, height * 0.3 + h_paved, height)
         mix1 = np.where(m, 0.8 * tone * (1.0 - j), mix1)
         mix2 = np.where(m, j, mix2)
-        albedo = np.where(m, 1.0 + 0.16 * fine + 0.12 * (_hash01(ix, iy, seed + 4) - 0.5) - 0.25 * j, albedo)
+        albedo = np.where(m, 1.0 + 0.16 * fine + 0.12 * (per_block(seed + 4) - 0.5) - 0.25 * j, albedo)
         temp = np.where(m, 30.5 + temp + 1.2 * (1.0 - tone) - 2.0 * j, temp)
     if Material.PLOUGHED in present:
         m = label == Material.PLOUGHED
