@@ -49,6 +49,14 @@ def vibration(
     log: bool = typer.Option(False, "--log/--no-log", help="The CUSUM watches log(RMS) instead of the RMS."),
     speed_exponent: float = typer.Option(0.0, "--speed-exponent", help="With --log: watch log(RMS) - B log(speed), "
                                          "i.e. RMS / speed^B with the patch speed from the odometry; 0: off."),
+    ratio_low_hz: float = typer.Option(0.0, "--ratio-low", help="Watch the band RMS divided by the RMS above this "
+                                       "frequency (the spectral shape), Hz; 0: off."),
+    forward_only: bool = typer.Option(False, "--forward-only", help="Leave out of the watched RMS the samples "
+                                      "taken while reversing (odometry forward speed below --min-speed)."),
+    max_accel_mps2: float = typer.Option(float("inf"), "--max-accel", help="Leave out of the watched RMS the "
+                                         "samples within --settle s of a speed change faster than this, m/s^2 "
+                                         "(starts, stops); inf: off."),
+    settle_s: float = typer.Option(0.5, "--settle", help="Half-width of the window --max-accel leaves out, s."),
     min_sigma: float = typer.Option(0.0, "--min-sigma", help="Floor on the CUSUM reference sigma, in the watched "
                                     "value's units (log units with --log); 0: off."),
     speed_tolerance: float = typer.Option(0.0, "--speed-tolerance",
@@ -92,7 +100,8 @@ def vibration(
     pcfg = PatchConfig(frames_per_patch=frames_per_patch, footprint_length_m=footprint_length_m,
                        footprint_width_m=footprint_width_m, min_speed_mps=min_speed_mps, emit=rule)
     watch = VibrationDetection(low_hz=band_low_hz or None, high_hz=band_high_hz or None, log=log,
-                               speed_exponent=speed_exponent, min_sigma=min_sigma)
+                               speed_exponent=speed_exponent, min_sigma=min_sigma, ratio_low_hz=ratio_low_hz,
+                               forward_only=forward_only, max_accel_mps2=max_accel_mps2, settle_s=settle_s)
     cusum = CusumConfig(drift=drift, threshold=threshold, reference=reference, adapt=adapt, clip=clip)
     table = vibration_table(imu.t_ns, az, odo, spacing_m=spacing_m, config=pcfg, detection=watch,
                             detector=DetectorConfig(feature=cusum, combined=cusum), speed_tolerance=speed_tolerance)

@@ -134,6 +134,50 @@ def band_limited_acceleration(t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, 
     return np.asarray(sosfilt(sos, a), dtype=np.float64)
 
 
+def motion_mask(imu_t_ns: npt.ArrayLike, trajectory: Trajectory, *, forward_only: bool = False,
+                min_speed_mps: float = 0.0, max_accel_mps2: float = float("inf"),
+                settle_s: float = 0.5) -> npt.NDArray[np.bool_]:
+    """(M,) bool: the IMU samples taken in steady driving, by the odometry.
+
+    Args:
+        imu_t_ns: (M,) int64 IMU stamps.
+        trajectory: ``world_from_vehicle`` (external odometry); the speed over each trajectory interval is the
+            displacement along the vehicle's x axis (forward) divided by the interval.
+        forward_only: drop the samples taken while the vehicle drives backwards or slower than
+            ``min_speed_mps`` forwards (a skid-steer vehicle reversing shakes differently).
+        min_speed_mps: with ``forward_only``, the slowest forward speed kept, m/s.
+        max_accel_mps2: drop the samples within ``settle_s`` of a speed change faster than this (starting,
+            stopping, changing speed: pitching and load transfer, not the ground), m/s^2; inf: off.
+        settle_s: half-width of the window dropped around each such change, s.
+
+    Samples outside the trajectory's time span are kept (nothing is known against them).
+    """
+    t = np.asarray(imu_t_ns, dtype=np.int64)
+    keep = np.ones(t.shape, dtype=bool)
+    tt = trajectory.t_ns
+    if tt.size < 2 or (not forward_only and not np.isfinite(max_accel_mps2)):
+        return keep
+    T = trajectory.world_from_body
+    dt = np.diff(tt).astype(np.float64) * 1e-9
+    v = np.einsum("ki,ki->k", T[1:, :3, 3] - T[:-1, :3, 3], T[:-1, :3, 0]) / np.where(dt > 0, dt, np.inf)
+    seg = np.searchsorted(tt, t, side="right") - 1
+    inside = (seg >= 0) & (seg < tt.size - 1)
+    if forward_only:
+        keep[inside] &= v[seg[inside]] >= min_speed_mps
+    if np.isfinite(max_accel_mps2) and v.size >= 2:
+        mid = 0.5 * (tt[1:] + tt[:-1]).astype(np.float64)
+        acc = np.diff(v) / (np.diff(mid) * 1e-9)
+        jumps = 0.5 * (mid[1:] + mid[:-1])[np.abs(acc) > max_accel_mps2]  # stamps of fast speed changes, ns
+        if jumps.size:
+            k = np.searchsorted(jumps, t.astype(np.float64))
+            near = np.full(t.shape, np.inf)
+            for j in (k - 1, k):
+                ok = (j >= 0) & (j < jumps.size)
+                near[ok] = np.minimum(near[ok], np.abs(t[ok] - jumps[j[ok]]) * 1e-9)
+            keep &= near > settle_s
+    return keep
+
+
 @dataclass(frozen=True)
 class VibrationDetection:
     """What the vibration CUSUM watches, from the paper's RMS (all defaults) to a speed-normalised log RMS.
@@ -145,7 +189,12 @@ class VibrationDetection:
     - ``speed_exponent`` ``b`` (needs ``log``): it watches ``log(RMS) - b log(v / 1 m/s)``, i.e. the RMS divided
       by ``v^b``, with ``v`` the patch speed from the odometry: the vibration a ground excites grows with speed;
     - ``min_sigma``: floor on the CUSUM's reference sigma, in the watched feature's units (a short reference of
-      correlated patches underestimates the spread of the ground).
+      correlated patches underestimates the spread of the ground);
+    - ``ratio_low_hz``: > 0 watches the ratio of the band RMS to the RMS above this frequency (the spectral
+      shape: a soft ground adds slow heave and damps the fast vibration of the drive train);
+    - ``forward_only``, ``max_accel_mps2``, ``settle_s``: leave out of the watched RMS the samples taken while
+      reversing or around a fast speed change (:func:`motion_mask`; ``PatchConfig.min_speed_mps`` is the
+      forward speed floor).
 
     The patch table keeps the paper's ``accel_z_rms``; the watched value is its ``vibration_detection`` column.
     """
@@ -155,6 +204,10 @@ class VibrationDetection:
     log: bool = False
     speed_exponent: float = 0.0
     min_sigma: float = 0.0
+    ratio_low_hz: float = 0.0
+    forward_only: bool = False
+    max_accel_mps2: float = float("inf")
+    settle_s: float = 0.5
     order: int = 2
 
     def __post_init__(self) -> None:
@@ -167,7 +220,8 @@ class VibrationDetection:
     @property
     def is_paper(self) -> bool:
         """True when the test watches the paper's feature unchanged."""
-        return self.low_hz is None and self.high_hz is None and not self.log
+        return self.low_hz is None and self.high_hz is None and not self.log and not self.ratio_low_hz and \
+            not self.forward_only and not np.isfinite(self.max_accel_mps2)
 
     def feature(self, rms_mps2: npt.ArrayLike, speed_mps: npt.ArrayLike) -> FloatArray:
         """(P,) watched value from (P,) band RMS (m/s^2) and (P,) patch speeds (m/s); NaN where undefined."""
@@ -208,14 +262,21 @@ def vibration_table(imu_t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, trajec
         table.speed_mps is not None else None
     if det.is_paper:
         return table.with_detection(cfg, restart_before=restarts)
-    rms = table.features[:, _RMS]
-    if det.low_hz is not None or det.high_hz is not None:
-        band = band_limited_acceleration(imu_t_ns, accel_z_mps2, low_hz=det.low_hz, high_hz=det.high_hz,
-                                         order=det.order)
-        band_table = patch_table(vibration_patches(imu_t_ns, band, trajectory, spacing_m=spacing_m, config=config))
-        if not np.array_equal(band_table.start_ns, table.start_ns):
+    pcfg = config or PatchConfig()
+    keep = motion_mask(imu_t_ns, trajectory, forward_only=det.forward_only, min_speed_mps=pcfg.min_speed_mps,
+                       max_accel_mps2=det.max_accel_mps2, settle_s=det.settle_s)
+
+    def watched_rms(low: float | None, high: float | None) -> FloatArray:
+        a = band_limited_acceleration(imu_t_ns, accel_z_mps2, low_hz=low, high_hz=high, order=det.order)
+        a = np.where(keep, a, np.nan)  # filtered on the whole stream first, as online
+        t2 = patch_table(vibration_patches(imu_t_ns, a, trajectory, spacing_m=spacing_m, config=config))
+        if not np.array_equal(t2.start_ns, table.start_ns):
             raise InputError("vibration_table: the band-limited patches do not match the raw ones")  # same frames
-        rms = band_table.features[:, _RMS]
+        return t2.features[:, _RMS]
+
+    rms = watched_rms(det.low_hz, det.high_hz)
+    if det.ratio_low_hz > 0:
+        rms = rms / watched_rms(det.ratio_low_hz, None)
     speed = table.speed_mps if table.speed_mps is not None else np.full(len(table), np.nan)
     x = det.feature(rms, speed)
     watched = table.features.copy()
