@@ -117,6 +117,26 @@ py::tuple render(const groundmap::Heightfield& hf, F64 origin, F64 R, F64 rays, 
   return py::make_tuple(t, nrm, id, label, fields);
 }
 
+py::array_t<uint8_t> render_rgb(const groundmap::Heightfield& hf, F64 origin, F64 R, F64 rays, double t_max,
+                                py::array_t<uint8_t, py::array::c_style | py::array::forcecast> obstacle_material,
+                                F32 table, F64 sun, double ambient, double exposure, F32 lut, F32 sky, F32 noise,
+                                int n_threads) {
+  if (origin.size() != 3 || R.size() != 9 || rays.ndim() != 2 || rays.shape(1) != 3)
+    throw std::invalid_argument("origin (3,), R (3, 3), rays (N, 3)");
+  if (table.ndim() != 3 || table.shape(1) != 3) throw std::invalid_argument("table must have shape (M, 3, C)");
+  const int64_t n = rays.shape(0), c = table.shape(2);
+  if (noise.size() != n * c || sky.size() != c || sun.size() != 3 || lut.size() < 1)
+    throw std::invalid_argument("noise (N, C), sky (C,), sun (3,), lut (L >= 1,)");
+  py::array_t<uint8_t> out({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(c)});
+  {
+    py::gil_scoped_release release;
+    hf.render_rgb(origin.data(), R.data(), rays.data(), n, t_max, obstacle_material.data(), obstacle_material.size(),
+                  table.data(), table.shape(0), c, sun.data(), ambient, exposure, lut.data(), lut.size(), sky.data(),
+                  noise.data(), out.mutable_data(), n_threads);
+  }
+  return out;
+}
+
 py::array_t<uint8_t> shade_rgb(F32 table, py::array_t<uint8_t, py::array::c_style | py::array::forcecast> label,
                                F32 fields, F32 normals, py::array_t<int32_t, py::array::c_style | py::array::forcecast> ids,
                                F64 sun, double ambient, double exposure, F32 lut, F32 sky, F32 noise, int n_threads) {
@@ -162,6 +182,9 @@ PYBIND11_MODULE(_native, m) {
       .def("set_fields", &set_fields, py::arg("fields"), py::arg("label"))
       .def("render", &render, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),
            py::arg("n_threads"), py::arg("with_fields") = true)
+      .def("render_rgb", &render_rgb, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),
+           py::arg("obstacle_material"), py::arg("table"), py::arg("sun"), py::arg("ambient"), py::arg("exposure"),
+           py::arg("lut"), py::arg("sky"), py::arg("noise"), py::arg("n_threads"))
       .def("cast", &cast_rays, py::arg("origins"), py::arg("dirs"), py::arg("t_max"), py::arg("n_threads"));
   m.def("shade_rgb", &shade_rgb, py::arg("table"), py::arg("label"), py::arg("fields"), py::arg("normals"),
         py::arg("ids"), py::arg("sun"), py::arg("ambient"), py::arg("exposure"), py::arg("lut"), py::arg("sky"),

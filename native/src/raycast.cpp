@@ -247,21 +247,20 @@ bool Heightfield::hit_patch(int64_t i, int64_t j, double u0, double v0, double b
   }
   const double f1 = dz - (P * bx + Q * by + E * (u0 * by + v0 * bx));
   const double f2 = -E * bx * by;
-  // f(s) = f0 + f1 s + f2 s^2 with f0 > 0: the first root in (0, s_end].
-  double s = kInf;
-  if (std::abs(f2) * s_end <= 1e-12 * (std::abs(f1) + 1e-300)) {
-    if (f1 < 0.0) s = -f0 / f1;
-  } else {
-    const double disc = f1 * f1 - 4.0 * f2 * f0;
-    if (disc >= 0.0) {
-      const double q = -0.5 * (f1 + std::copysign(std::sqrt(disc), f1));
-      const double r1 = q / f2, r2 = q != 0.0 ? f0 / q : kInf;
-      if (r1 >= 0.0) s = r1;
-      if (r2 >= 0.0) s = std::min(s, r2);
-    }
+  // f(s) = f0 + f1 s + f2 s^2 with f0 > 0: the first root in (0, s_end]. With both ends above, a concave or
+  // linear f (f2 <= 0) or a convex one rising from the start (f1 >= 0) has none: no square root needed.
+  const double fe = f0 + s_end * (f1 + f2 * s_end);
+  if (fe > 0.0 && (f2 <= 0.0 || f1 >= 0.0)) return false;
+  const double disc = f1 * f1 - 4.0 * f2 * f0;
+  if (disc < 0.0) return false;  // (a convex f that never reaches 0)
+  const double sq = std::sqrt(disc);
+  // The smaller positive root in the cancellation-free form (f1 >= 0 here implies f2 < 0).
+  double s = f1 < 0.0 ? 2.0 * f0 / (sq - f1) : (f1 + sq) / (-2.0 * f2);
+  if (!(s <= s_end)) {
+    if (!(fe <= 0.0)) return false;
+    s = s_end;  // rounding: f changes sign inside, so the root is at the end
   }
-  if (!(s <= s_end)) return false;
-  s_hit = s;
+  s_hit = std::max(s, 0.0);
   return true;
 }
 
@@ -298,10 +297,7 @@ bool Heightfield::cast_terrain(const double* o, const double* d, double t_lim, d
     }
   }
   if (!(t0 < t1)) return false;
-  if (o[2] + d[2] * t0 - h_grid(ax + bx * t0, ay + by * t0) <= 0.0) {  // starts under the surface
-    t_hit = t0;
-    return true;
-  }
+  // (A ray starting under the surface passes every block test and stops at its first patch, s = 0.)
   // Three nested 2-D DDAs: coarse blocks, fine blocks, single bilinear patches. A block whose largest height is
   // below the ray over the block is skipped whole. The ray is above the surface at the start of every segment
   // (else an earlier patch reported the crossing), so the test is exact and a nearer rise is never missed; the
@@ -417,44 +413,101 @@ void Heightfield::sample_at(double x, double y, float* out) const {
     out[c] = static_cast<float>((1 - fy) * ((1 - fx) * p00[c] + fx * p01[c]) + fy * ((1 - fx) * p10[c] + fx * p11[c]));
 }
 
+void Heightfield::render_block(const double* origin, const double* R, const double* rays, int64_t m, double t_max,
+                               double* t_out, float* n_out, int32_t* id_out, uint8_t* label_out, float* fields_out,
+                               bool with_fields) const {
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  double o[3 * kBlock], d[3 * kBlock];
+  for (int64_t r = 0; r < m; ++r) {
+    const double* ray = rays + 3 * r;
+    for (int i = 0; i < 3; ++i) {
+      o[3 * r + i] = origin[i];
+      d[3 * r + i] = R[3 * i] * ray[0] + R[3 * i + 1] * ray[1] + R[3 * i + 2] * ray[2];
+    }
+  }
+  cast_range(o, d, 0, m, t_max, t_out, n_out, id_out);
+  const int64_t kk = with_fields ? k_ : 0;
+  for (int64_t r = 0; r < m; ++r) {
+    float* f = fields_out + r * kk;
+    const int32_t id = id_out[r];
+    if (id < 0 || kk == 0) {
+      for (int64_t c = 0; c < kk; ++c) f[c] = nan;
+      label_out[r] = 0;
+      continue;
+    }
+    const double* dr = d + 3 * r;
+    const double x = origin[0] + t_out[r] * dr[0], y = origin[1] + t_out[r] * dr[1], z = origin[2] + t_out[r] * dr[2];
+    if (id == 0) {
+      sample_at(x, y, f);
+      const int64_t col = std::clamp<int64_t>(ffloor((x - x_min_) * inv_cell_), 0, cols_ - 1);
+      const int64_t row = std::clamp<int64_t>(ffloor((y_max_ - y) * inv_cell_), 0, rows_ - 1);
+      label_out[r] = label_[row * cols_ + col];
+    } else {
+      sample_at(x + 0.71 * z, y + 1.31 * z, f);
+      label_out[r] = 0;
+    }
+  }
+}
+
 void Heightfield::render(const double* origin, const double* R, const double* rays, int64_t n, double t_max,
                          double* t_out, float* n_out, int32_t* id_out, uint8_t* label_out, float* fields_out,
                          int n_threads, bool with_fields) const {
-  const float nan = std::numeric_limits<float>::quiet_NaN();
+  const int64_t kk = with_fields ? k_ : 0;
   parallel_for(n, n_threads, [&](int64_t b, int64_t e) {
-    constexpr int64_t kBlock = 256;
-    double o[3 * kBlock], d[3 * kBlock];
+    for (int64_t s = b; s < e; s += kBlock)
+      render_block(origin, R, rays + 3 * s, std::min(kBlock, e - s), t_max, t_out + s, n_out + 3 * s, id_out + s,
+                   label_out + s, fields_out + s * kk, with_fields);
+  });
+}
+
+namespace {
+// One camera pixel's colour (see shade_rgb in raycast.hpp).
+inline void shade_one(const float* table, int64_t n_mat, int64_t c, uint8_t label, const float* f, const float* nr,
+                      int32_t id, const double* sun, double ambient, double exposure, const float* lut, int64_t n_lut,
+                      const float* sky, const float* noise, uint8_t* out) {
+  for (int64_t ch = 0; ch < c; ++ch) {
+    double lin;
+    if (id < 0) {
+      lin = sky[ch];
+    } else {
+      const int64_t m = std::min<int64_t>(label, n_mat - 1);
+      const double m1 = std::clamp(std::isfinite(f[1]) ? f[1] : 0.0f, 0.0f, 1.0f);
+      const double m2 = std::clamp(std::isfinite(f[2]) ? f[2] : 0.0f, 0.0f, 1.0f);
+      const double alb = std::isfinite(f[3]) ? f[3] : 0.0;
+      const float* T = table + m * 3 * c;
+      const double ndl = std::max(0.0, nr[0] * sun[0] + nr[1] * sun[1] + nr[2] * sun[2]);
+      lin = (T[ch] + m1 * T[c + ch] + m2 * T[2 * c + ch]) * alb * (ambient + (1.0 - ambient) * ndl) * exposure;
+    }
+    const int64_t idx = std::clamp<int64_t>(static_cast<int64_t>(lin * static_cast<double>(n_lut - 1)), 0, n_lut - 1);
+    const double v = lut[idx] + noise[ch] + 0.5;
+    out[ch] = static_cast<uint8_t>(std::clamp(v, 0.0, 255.0));
+  }
+}
+}  // namespace
+
+void Heightfield::render_rgb(const double* origin, const double* R, const double* rays, int64_t n, double t_max,
+                             const uint8_t* obstacle_material, int64_t n_ids, const float* table, int64_t n_mat,
+                             int64_t c, const double* sun, double ambient, double exposure, const float* lut,
+                             int64_t n_lut, const float* sky, const float* noise, uint8_t* out, int n_threads) const {
+  if (k_ < 4) throw std::invalid_argument("render_rgb needs the fields attached (K >= 4)");
+  parallel_for(n, n_threads, [&](int64_t b, int64_t e) {
+    double t[kBlock];
+    float nrm[3 * kBlock];
+    int32_t id[kBlock];
+    uint8_t label[kBlock];
+    std::vector<float> fields(static_cast<size_t>(kBlock * k_));
     for (int64_t s = b; s < e; s += kBlock) {
       const int64_t m = std::min(kBlock, e - s);
+      render_block(origin, R, rays + 3 * s, m, t_max, t, nrm, id, label, fields.data(), true);
       for (int64_t r = 0; r < m; ++r) {
-        const double* ray = rays + 3 * (s + r);
-        for (int i = 0; i < 3; ++i) {
-          o[3 * r + i] = origin[i];
-          d[3 * r + i] = R[3 * i] * ray[0] + R[3 * i + 1] * ray[1] + R[3 * i + 2] * ray[2];
+        float* f = fields.data() + r * k_;
+        if (id[r] > 0) {  // obstacles: their material, an even endmember mix, albedo from the texture lookup
+          label[r] = id[r] < n_ids ? obstacle_material[id[r]] : 0;
+          f[1] = f[2] = 0.5f;
+          f[3] = std::clamp(0.75f + 0.5f * (f[3] - 0.75f), 0.4f, 1.6f);
         }
-      }
-      cast_range(o - 3 * s, d - 3 * s, s, s + m, t_max, t_out, n_out, id_out);
-      for (int64_t r = s; r < s + m; ++r) {
-        const int64_t kk = with_fields ? k_ : 0;
-        float* f = fields_out + r * kk;
-        const int32_t id = id_out[r];
-        if (id < 0 || kk == 0) {
-          for (int64_t c = 0; c < kk; ++c) f[c] = nan;
-          label_out[r] = 0;
-          continue;
-        }
-        const double* dr = d + 3 * (r - s);
-        const double x = origin[0] + t_out[r] * dr[0], y = origin[1] + t_out[r] * dr[1],
-                     z = origin[2] + t_out[r] * dr[2];
-        if (id == 0) {
-          sample_at(x, y, f);
-          const int64_t col = std::clamp<int64_t>(ffloor((x - x_min_) * inv_cell_), 0, cols_ - 1);
-          const int64_t row = std::clamp<int64_t>(ffloor((y_max_ - y) * inv_cell_), 0, rows_ - 1);
-          label_out[r] = label_[row * cols_ + col];
-        } else {
-          sample_at(x + 0.71 * z, y + 1.31 * z, f);
-          label_out[r] = 0;
-        }
+        shade_one(table, n_mat, c, label[r], f, nrm + 3 * r, id[r], sun, ambient, exposure, lut, n_lut, sky,
+                  noise + (s + r) * c, out + (s + r) * c);
       }
     }
   });
@@ -464,27 +517,9 @@ void shade_rgb(const float* table, int64_t n_mat, int64_t c, const uint8_t* labe
                const float* normals, const int32_t* ids, int64_t n, const double* sun, double ambient, double exposure,
                const float* lut, int64_t n_lut, const float* sky, const float* noise, uint8_t* out, int n_threads) {
   parallel_for(n, n_threads, [&](int64_t b, int64_t e) {
-    for (int64_t r = b; r < e; ++r) {
-      for (int64_t ch = 0; ch < c; ++ch) {
-        double lin;
-        if (ids[r] < 0) {
-          lin = sky[ch];
-        } else {
-          const int64_t m = std::min<int64_t>(label[r], n_mat - 1);
-          const float* f = fields + r * k;
-          const double m1 = std::clamp(std::isfinite(f[1]) ? f[1] : 0.0f, 0.0f, 1.0f);
-          const double m2 = std::clamp(std::isfinite(f[2]) ? f[2] : 0.0f, 0.0f, 1.0f);
-          const double alb = std::isfinite(f[3]) ? f[3] : 0.0;
-          const float* T = table + m * 3 * c;
-          const float* nr = normals + 3 * r;
-          const double ndl = std::max(0.0, nr[0] * sun[0] + nr[1] * sun[1] + nr[2] * sun[2]);
-          lin = (T[ch] + m1 * T[c + ch] + m2 * T[2 * c + ch]) * alb * (ambient + (1.0 - ambient) * ndl) * exposure;
-        }
-        const int64_t idx = std::clamp<int64_t>(static_cast<int64_t>(lin * static_cast<double>(n_lut - 1)), 0, n_lut - 1);
-        const double v = lut[idx] + noise[r * c + ch] + 0.5;
-        out[r * c + ch] = static_cast<uint8_t>(std::clamp(v, 0.0, 255.0));
-      }
-    }
+    for (int64_t r = b; r < e; ++r)
+      shade_one(table, n_mat, c, label[r], fields + r * k, normals + 3 * r, ids[r], sun, ambient, exposure, lut, n_lut,
+                sky, noise + r * c, out + r * c);
   });
 }
 

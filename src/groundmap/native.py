@@ -113,6 +113,29 @@ class RaycastScene:
                               int(n_threads), bool(with_fields))
         return out[0], out[1], out[2], out[3], out[4]
 
+    def render_rgb(self, world_from_cam: npt.ArrayLike, rays_cam: npt.ArrayLike, t_max: float,
+                   obstacle_material: npt.ArrayLike, table: npt.ArrayLike, sun: npt.ArrayLike, ambient: float,
+                   exposure: float, lut: npt.ArrayLike, sky: npt.ArrayLike, noise: npt.ArrayLike,
+                   n_threads: int = 2) -> npt.NDArray[np.uint8]:
+        """Colour image of camera rays in one pass: :meth:`render` then :func:`shade_rgb`, without the
+        intermediate arrays. Needs :meth:`set_fields` (K >= 4: mix1, mix2, albedo in columns 1-3).
+
+        obstacle_material: (max id + 1,) uint8 label of each obstacle id (its hits get an even endmember mix and
+        albedo clip(0.75 + 0.5 (texture albedo - 0.75), 0.4, 1.6)); other arguments as :func:`shade_rgb`.
+        Returns (N, C) uint8.
+        """
+        if self.n_fields < 4:
+            raise InputError("RaycastScene.render_rgb: attach the fields first (set_fields with K >= 4)")
+        T = np.asarray(world_from_cam, dtype=np.float64)
+        r = np.ascontiguousarray(rays_cam, dtype=np.float64).reshape(-1, 3)
+        out: npt.NDArray[np.uint8] = self._hf.render_rgb(
+            np.ascontiguousarray(T[:3, 3]), np.ascontiguousarray(T[:3, :3]), r, float(t_max),
+            np.ascontiguousarray(obstacle_material, np.uint8), np.ascontiguousarray(table, np.float32),
+            np.ascontiguousarray(sun, np.float64), float(ambient), float(exposure),
+            np.ascontiguousarray(lut, np.float32), np.ascontiguousarray(sky, np.float32),
+            np.ascontiguousarray(noise, np.float32), int(n_threads))
+        return out
+
     def cast(self, origins: npt.ArrayLike, dirs: npt.ArrayLike, t_max: float = 50.0, n_threads: int = 2
              ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float32], npt.NDArray[np.int32]]:
         """First hits of rays ``origins + t * dirs`` ((N, 3) float64 each, world frame, dirs need not be unit).

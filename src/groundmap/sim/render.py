@@ -84,6 +84,9 @@ class Renderer:
         self.E_rgb = self.lib.rgb_matrix()
         self.E_bands = self.lib.band_matrix(self.rig.visnir.wavelengths_nm, self.profile.visnir_fwhm_nm)
         self.obstacles = self.terrain.obstacle_by_id()
+        self.obstacle_material = np.zeros(max(self.obstacles, default=0) + 1, np.uint8)
+        for oid, ob in self.obstacles.items():
+            self.obstacle_material[oid] = ob.material
         recipes = RECIPES.astype(np.float64)
         self.table_rgb = (recipes @ self.E_rgb).astype(np.float32)  # (materials, 3 coefficients, 3 channels)
         self.table_bands = (recipes @ self.E_bands).astype(np.float32)
@@ -150,7 +153,20 @@ class Renderer:
 
     def render_rgb(self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel,
                    rng: np.random.Generator) -> npt.NDArray[np.uint8]:
-        """RGB uint8 (H, W, 3) image of a camera at ``world_from_cam`` (rays from :func:`pixel_rays`)."""
+        """RGB uint8 (H, W, 3) image of a camera at ``world_from_cam`` (rays from :func:`pixel_rays`).
+
+        One native pass (cast, surface lookup, obstacle materials, shading): the same colours as shading the
+        output of :meth:`_camera_hits` with :func:`groundmap.native.shade_rgb`.
+        """
+        noise = rng.standard_normal((rays.shape[0], 3), dtype=np.float32) * np.float32(self.profile.rgb_noise_dn)
+        out = self.terrain.scene.render_rgb(world_from_cam, rays, MAX_RANGE_M, self.obstacle_material,
+                                            self.table_rgb, SUN_DIRECTION, AMBIENT, EXPOSURE, self.gamma_lut,
+                                            SKY_RGB, noise, self.n_threads)
+        return np.asarray(out.reshape(camera.height_px, camera.width_px, 3), dtype=np.uint8)
+
+    def render_rgb_unfused(self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel,
+                           rng: np.random.Generator) -> npt.NDArray[np.uint8]:
+        """:meth:`render_rgb` in separate steps (reference for tests)."""
         _, nrm, ids, label, f = self._camera_hits(world_from_cam, rays)
         noise = rng.standard_normal((ids.size, 3), dtype=np.float32) * np.float32(self.profile.rgb_noise_dn)
         out = shade_rgb(self.table_rgb, label, f, nrm, ids, SUN_DIRECTION, AMBIENT, EXPOSURE, self.gamma_lut,
