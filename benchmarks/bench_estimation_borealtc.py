@@ -28,6 +28,7 @@ attitude filter's state at a join), and the CUSUM is the vibration group's test 
 
     .venv/bin/python benchmarks/bench_estimation_borealtc.py                 # all variants, both folds
     .venv/bin/python benchmarks/bench_estimation_borealtc.py --variant ratio-2f --joins
+    .venv/bin/python benchmarks/bench_estimation_borealtc.py --spectra       # band RMS of every forward run
     .venv/bin/python benchmarks/bench_estimation_borealtc.py --quick         # the vendored excerpt (smoke test)
 """
 
@@ -115,8 +116,9 @@ def run_patches(root: Path, run: Run, variant: Variant) -> RunPatches:
     return RunPatches(np.asarray(value, dtype=np.float64), speed, t.emitted_ns, r.duration_ns)
 
 
-def fit_speed(patches: dict[Run, RunPatches], runs: Sequence[Run], log: bool) -> tuple[float, float]:
-    """(b, s): slope of the watched value on log speed with one intercept per terrain, and the residual spread."""
+def fit_speed(patches: dict[Run, RunPatches], runs: Sequence[Run], log: bool) -> tuple[float, float, float]:
+    """(b, s, d): slope of the watched value on log speed with one intercept per terrain, the residual spread,
+    and the separation (sandy-loam intercept - asphalt intercept) / s."""
     ys, xs, gs = [], [], []
     for run in runs:
         p = patches[run]
@@ -127,10 +129,12 @@ def fit_speed(patches: dict[Run, RunPatches], runs: Sequence[Run], log: bool) ->
     y, x, g = np.concatenate(ys), np.concatenate(xs), np.concatenate(gs)
     if not log:  # the paper's RMS is not speed-normalised: only the within-terrain spread
         res = y - np.where(g, np.mean(y[g]), np.mean(y[~g]))
-        return 0.0, float(np.std(res))
+        sd = float(np.std(res))
+        return 0.0, sd, float((np.mean(y[g]) - np.mean(y[~g])) / sd)
     m = np.stack([~g, g, x], axis=1).astype(np.float64)
     coef, *_ = np.linalg.lstsq(m, y, rcond=None)
-    return float(coef[2]), float(np.std(y - m @ coef))
+    sd = float(np.std(y - m @ coef))
+    return float(coef[2]), sd, float((coef[1] - coef[0]) / sd)
 
 
 @dataclass(frozen=True)
@@ -212,7 +216,7 @@ def evaluate(root: Path, folds: dict[str, list[Run]], names: Sequence[str], grid
         for train_name, train in folds.items():
             test_name = next((n for n in folds if n != train_name), train_name)
             test = folds[test_name]
-            b, s = fit_speed(patches, train, variant.watch.log)
+            b, s, sep = fit_speed(patches, train, variant.watch.log)
             cfg, train_tot = choose_cusum(patches, train, b, s, grid)
             scores = [score_sequence(patches, q, b, cfg, cfg["floor"] * s) for q in fold_sequences(test)]
             tot = totals(scores)
@@ -221,13 +225,14 @@ def evaluate(root: Path, folds: dict[str, list[Run]], names: Sequence[str], grid
             opts += f" --drift {cfg['k']} --threshold {cfg['h']} --reference {cfg['ref']}"
             opts += " --adapt" if cfg["adapt"] else ""
             res[f"train {train_name} -> test {test_name}"] = {
-                "speed_exponent": b, "spread": s, "cusum": cfg, "train": train_tot, "test": tot,
+                "speed_exponent": b, "spread": s, "separation": sep, "cusum": cfg, "train": train_tot, "test": tot,
                 "cli": opts.strip(),
                 "sequences": [{"runs": "->".join(f"{t[0]}/{t[1]}" for t in q.runs), "delays_s": q.delays_s,
                                "false_alarms": q.false_alarms, "duration_s": q.duration_s,
                                "false_alarm_at": q.false_alarm_s} for q in scores],
             }
-            print(f"{name:16s} train {train_name}: b {b:+.2f} s {s:.2f} k {cfg['k']} h {cfg['h']} ref {cfg['ref']} "
+            print(f"{name:16s} train {train_name}: b {b:+.2f} s {s:.2f} sep {sep:.2f} k {cfg['k']} h {cfg['h']} "
+                  f"ref {cfg['ref']} "
                   f"adapt {cfg['adapt']} floor {cfg['floor']} | train {train_tot['detected']}/{train_tot['joins']} "
                   f"FA/5min {train_tot['false_alarms_per_5min']:.2f} | test {test_name} {tot['detected']}/"
                   f"{tot['joins']} FA {tot['false_alarms']} FA/5min {tot['false_alarms_per_5min']:.2f}", flush=True)
@@ -240,15 +245,42 @@ def evaluate(root: Path, folds: dict[str, list[Run]], names: Sequence[str], grid
     return out
 
 
+def spectra(root: Path) -> dict[str, list[float]]:
+    """Per forward run: median speed and the RMS of the vertical dynamic acceleration in bands (Welch, 2.56 s
+    segments, samples taken at 0.1 m/s or faster), m/s^2."""
+    from scipy.signal import welch
+
+    out: dict[str, list[float]] = {}
+    print("run            v m/s  " + "  ".join(f"{lo:>2.0f}-{hi:<2.0f} Hz" for lo, hi in BANDS_HZ))
+    for terrain, ids in FORWARD.items():
+        for i in ids:
+            r = read_borealtc_run(root, terrain, i)
+            az = vertical_dynamic_acceleration(r.imu.t_ns, r.imu.accel_mps2, gyro_radps=r.imu.gyro_radps)
+            v = np.interp(r.imu.t_ns, r.wheel_t_ns, 0.5 * (r.speed_left_mps + r.speed_right_mps))
+            f, psd = welch(az[v > 0.1], fs=100.0, nperseg=256)
+            df = float(f[1] - f[0])
+            row = [float(np.median(v[v > 0.1]))] + [float(np.sqrt(np.sum(psd[(f >= lo) & (f < hi)]) * df))
+                                                    for lo, hi in BANDS_HZ]
+            out[f"{terrain}/{i}"] = row
+            print(f"{terrain + '/' + str(i):14s} {row[0]:5.2f}  " + "  ".join(f"{x:8.3f}" for x in row[1:]))
+    return out
+
+
+BANDS_HZ = ((0.0, 5.0), (5.0, 10.0), (10.0, 20.0), (20.0, 50.0))
+
+
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", type=Path, default=DATA, help="BorealTC folder with ASPHALT/ and SANDY_LOAM/")
     ap.add_argument("--variant", action="append", choices=sorted(VARIANTS), help="(repeat) default: all")
     ap.add_argument("--joins", action="store_true", help="print every scored sequence")
     ap.add_argument("--json", type=Path, help="write the results here")
+    ap.add_argument("--spectra", action="store_true", help="only print the band RMS of every forward run")
     ap.add_argument("--quick", action="store_true", help="the vendored excerpt (ASPHALT 3, SANDY_LOAM 8), one "
                     "variant, a small grid; train = test (a smoke run, not an evaluation)")
     args = ap.parse_args(argv)
+    if args.spectra:
+        return spectra(args.data)
     if args.quick:
         folds = {"excerpt": [("ASPHALT", 3), ("SANDY_LOAM", 8)]}
         grid = {"k": (0.5,), "h": (5.0,), "ref": (10,), "adapt": (False,), "floor": (0.0, 1.0)}

@@ -51,3 +51,12 @@ def test_the_simulated_recording_evaluation_runs_on_a_tiny_recording(tmp_path: P
     out = mod.main([str(rec), "--spacing-m", "0.1"])
     assert set(out) == {"all", "colour", "thermal", "ndvi", "vibration", "run"}
     assert out["run"]["patches"] >= 1 and out["run"]["truth_s"] == [1.0]
+
+
+def test_the_borealtc_evaluation_runs_quick_on_the_vendored_excerpt_and_scores_both_orders() -> None:
+    mod: Any = load_benchmark(BENCH.with_name("bench_estimation_borealtc.py"))
+    out = mod.main(["--quick"])
+    res = out["band"]["train excerpt -> test excerpt"]
+    assert [s["runs"] for s in res["sequences"]] == ["ASPHALT/3->SANDY_LOAM/8", "SANDY_LOAM/8->ASPHALT/3"]
+    assert res["test"]["joins"] == 2 and res["test"]["duration_s"] > 90
+    assert res["cli"].startswith("--band-low 1 --band-high 5 --log --speed-exponent")

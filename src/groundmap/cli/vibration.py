@@ -17,10 +17,11 @@ def register(app: typer.Typer) -> None:
         "  groundmap vibration runs/asphalt_sand --out out/asphalt_sand\n\n"
         "  groundmap vibration runs/husky --out out/husky --footprint-length 0.99 --footprint-width 0.67 "
         "--min-speed 0.05 --drift 1 --threshold 10\n\n"
-        "  # watch the 1-5 Hz band's log RMS divided by speed^0.27 (learnt on BorealTC training runs, "
-        "docs/estimation.md):\n\n"
+        "  # watch log(RMS 1-5 Hz / RMS above 20 Hz x speed^0.70) on 2-frame patches (learnt on BorealTC "
+        "training runs, docs/estimation.md):\n\n"
         "  groundmap vibration runs/asphalt_sand --out out/asphalt_sand --footprint-length 0.99 "
-        "--footprint-width 0.67 --band-low 1 --band-high 5 --log --speed-exponent 0.27"
+        "--footprint-width 0.67 --frames-per-patch 2 --band-low 1 --band-high 5 --ratio-low 20 --log "
+        "--speed-exponent -0.70 --min-sigma 0.60 --drift 1 --threshold 5 --reference 20 --adapt"
     ))(vibration)
 
 
