@@ -96,7 +96,7 @@ def run(quick: bool, seed: int = 1) -> dict[str, Any]:
               render_board_thermal(th.camera, tboard, th.thermal_from_left @ T, rng, blur_px=0.8))
              for i, T in enumerate(poses)]
     thermal_cam, rep_thermal = calibrate_camera([(n, c) for n, _, c in views], tboard, camera="thermal",
-                                                polarity=Polarity.THERMAL, tangential=False,
+                                                polarity=Polarity.THERMAL,
                                                 step="thermal")
     thermal_from_left, thermal_cam, rep_ts = calibrate_thermal_to_left(views, tboard, stereo.left, thermal_cam)
     timings["thermal_s"] = time.perf_counter() - t0

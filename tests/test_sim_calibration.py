@@ -87,24 +87,23 @@ def test_heated_board_views_cover_the_thermal_image_and_bring_the_thermal_calibr
         calib: Path) -> None:
     """The heated-board views reach every region of the 160x120 image, so the thermal step pins the principal
     point, and the thermal-stereo step (joint refinement, the CLI default) meets the issue's bars for the focal
-    length and thermal_from_left against the true rig. The principal point is held to 1 %: across renders of
-    18-20 views it came out at 0.1-0.6 % (bar 0.5 %; 2.2 % with the earlier views that covered 45 % of the image),
-    see docs/calibration.md."""
+    length, the principal point and thermal_from_left against the true rig. 18 views is the small end: with the
+    saddle-refined corners, random 18-view subsets of a 116-view render gave the principal point within 0.08-0.38 %
+    (bar 0.5 %), see docs/calibration.md."""
     truth = Rig.load(calib / "truth" / "rig.yaml")
     assert truth.stereo is not None and truth.thermal is not None
     board = Board(**yaml.safe_load((calib / "board.yaml").read_text())["thermal"])
     views = _thermal_views(calib, truth)
     cam, report = calibrate_camera([(n, t) for n, _, t in views], board, camera="thermal",
-                                   polarity=Polarity.THERMAL, tangential=False, step="thermal")
+                                   polarity=Polarity.THERMAL, step="thermal")
     assert report.coverage["thermal"] >= 0.55 and report.uncovered["thermal"] == []
     assert not any("poor coverage" in a for a in report.advice)
     T, cam_out, _ = calibrate_thermal_to_left(views, board, truth.stereo.left, cam)
     est = dataclasses.replace(truth, thermal=dataclasses.replace(truth.thermal, camera=cam_out, thermal_from_left=T))
     errors = compare_rigs(est, truth)
-    verdict = bars_met({k: v for k, v in errors.items() if k.startswith("thermal") and k != "thermal_c_rel"})
-    assert set(verdict) == {"thermal_f_rel", "thermal_from_left_rot_deg", "thermal_from_left_t_m"}
+    verdict = bars_met({k: v for k, v in errors.items() if k.startswith("thermal")})
+    assert set(verdict) == {"thermal_f_rel", "thermal_c_rel", "thermal_from_left_rot_deg", "thermal_from_left_t_m"}
     assert all(v["met"] for v in verdict.values()), verdict
-    assert errors["thermal_c_rel"] < 0.01, errors
 
 
 def test_mount_set_gives_vehicle_from_left_within_the_extrinsic_bars_through_the_cli(

@@ -156,6 +156,59 @@ def _subpix(gray: UInt8Image, corners: npt.NDArray[np.float32], board: Board,
     return c.reshape(-1, 2)
 
 
+SADDLE_RADIUS_PX = 3  # half-size of the window the saddle surface is fitted on, pixels of the original image
+SADDLE_PRE_BLUR_PX = 1.0  # Gaussian sigma applied before the fit, so the corner looks like a smooth saddle
+SADDLE_WEIGHT_SIGMA_PX = 1.5  # Gaussian weight of the fit: the saddle's neighbourhood counts most
+
+
+def _gray_float(image: npt.NDArray[Any]) -> npt.NDArray[np.float32]:
+    """(H, W) float32 intensity of an RGB, gray or counts image, at full precision (no 8-bit stretch)."""
+    img = np.asarray(image)
+    if img.ndim == 3:
+        img = img[..., :3] @ np.array([0.299, 0.587, 0.114])
+    return np.ascontiguousarray(img, dtype=np.float32)
+
+
+def refine_saddles(image: npt.NDArray[Any], corners: npt.NDArray[Any], *, radius_px: int = SADDLE_RADIUS_PX,
+                   iterations: int = 4) -> npt.NDArray[np.float32]:
+    """Corners (N, 2) moved to the saddle point of a quadratic surface fitted to the image around each.
+
+    ``cornerSubPix`` (gradient orthogonality over a window) is biased where the board's edges are short, curved
+    by the lens or foreshortened: on rendered 160x120 thermal boards with known corners it leaves 0.036 px RMS
+    even without noise, systematic per view, so it does not average out over views and it moved the thermal
+    principal point by up to 0.5 px. A weighted least-squares fit of ``a x^2 + b xy + c y^2 + d x + e y + f``
+    on the slightly blurred image, at full intensity precision, and its saddle (the stationary point, where the
+    Hessian's determinant is negative) halve that (0.017 px; 0.075 -> 0.042 px on noisy 4x-supersampled views).
+    A corner whose fit is not a saddle, or whose step exceeds a pixel, keeps its position.
+    """
+    import cv2
+
+    f = np.asarray(cv2.GaussianBlur(_gray_float(image), (0, 0), SADDLE_PRE_BLUR_PX), np.float32)
+    c = np.asarray(corners, np.float64).reshape(-1, 2).copy()
+    if c.size == 0:
+        return c.astype(np.float32)
+    o = np.arange(-radius_px, radius_px + 1, dtype=np.float64)
+    dy, dx = np.meshgrid(o, o, indexing="ij")
+    A = np.stack([dx * dx, dx * dy, dy * dy, dx, dy, np.ones_like(dx)], axis=-1).reshape(-1, 6)
+    sw = np.sqrt(np.exp(-(dx**2 + dy**2) / (2 * SADDLE_WEIGHT_SIGMA_PX**2))).reshape(-1)
+    P = np.linalg.pinv(A * sw[:, None])  # (6, k*k): the weighted fit as one matrix
+    n, k = c.shape[0], o.size
+    for _ in range(iterations):
+        mx = (c[:, 0, None, None] + dx[None]).astype(np.float32).reshape(n * k, k)
+        my = (c[:, 1, None, None] + dy[None]).astype(np.float32).reshape(n * k, k)
+        v = np.asarray(cv2.remap(f, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE),
+                       np.float64).reshape(n, -1)
+        q = (v * sw[None]) @ P.T  # (n, 6)
+        H = np.stack([np.stack([2 * q[:, 0], q[:, 1]], -1), np.stack([q[:, 1], 2 * q[:, 2]], -1)], -2)
+        det = np.linalg.det(H)
+        saddle = det < -1e-12 * np.maximum(np.abs(H).max(axis=(1, 2)) ** 2, 1e-30)
+        Hs = np.where(saddle[:, None, None], H, np.eye(2)[None])
+        step = np.linalg.solve(Hs, -q[:, 3:5, None])[..., 0]
+        ok = saddle & (np.abs(step).max(axis=1) < 1.0)
+        c[ok] += step[ok]
+    return c.astype(np.float32)
+
+
 GRID_BEND_LIMIT = 0.2  # largest second difference along a row or column of corners, in corner spacings
 
 
@@ -249,6 +302,9 @@ def detect_board(image: npt.NDArray[Any], board: Board, polarity: Polarity = Pol
         if scale > 1:
             corners = ((corners + 0.5) / scale - 0.5).astype(np.float32)
             tag += f"/x{scale}"
+        saddles = refine_saddles(image, corners)
+        if grid_bend(saddles, board) <= GRID_BEND_LIMIT:
+            corners, tag = saddles, tag + "/saddle"
         return Detection(corners, method + tag, (w, h))
     return None
 

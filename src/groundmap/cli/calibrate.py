@@ -266,9 +266,9 @@ def thermal(
     square_m: float = typer.Option(..., "--square-m", help=SQUARE_HELP),
     rig_path: Path | None = typer.Option(None, "--rig", help=RIG_HELP),
     k3: bool = typer.Option(False, "--k3", help=K3_HELP),
-    tangential: bool = typer.Option(False, "--tangential", help="Also estimate tangential distortion p1 p2 "
-                                    "(off by default: on a 160x120 sensor they trade off against the principal "
-                                    "point; thermal-stereo refines them jointly)."),
+    tangential: bool = typer.Option(True, "--tangential/--no-tangential", help="Estimate tangential distortion "
+                                    "p1 p2 (default). --no-tangential holds them at 0: only for few or poor views, "
+                                    "where they trade off against the principal point of a 160x120 sensor."),
     out: Path | None = typer.Option(None, "--out", help=OUT_HELP),
     report_path: Path | None = typer.Option(None, "--report", help=REPORT_HELP),
 ) -> None:

@@ -41,6 +41,9 @@ STEREO_BOARD = {"cols": 9, "rows": 6, "square_m": 0.04}
 THERMAL_BOARD = {"cols": 9, "rows": 6, "square_m": 0.05}
 THERMAL_Z_RANGE_M = (0.75, 1.6)
 THERMAL_MAX_TILT_DEG = 45.0
+# 4 heated-board views per aim target (9 of them): with 18-24 views the thermal principal point lands 0.1-0.4 %
+# from the truth, with 36 0.04-0.17 % (docs/calibration.md), against the 0.5 % a registration needs.
+THERMAL_VIEWS = 36
 MOUNT_BOARD = {"cols": 9, "rows": 6, "square_m": 0.08}
 # Where the board is laid on the floor for the mount step, vehicle frame (x forward, y left), metres: three
 # placements at different distances and sides, as one would tape out on a workshop floor.
@@ -183,8 +186,8 @@ def simulate_calibration(out: str | Path, profile: str = "demo", seed: int = 0, 
                          progress: ProgressFn | None = None) -> Path:
     """Write the calibration sequences (layout in the module docstring). Returns OUT.
 
-    ``n_views`` stereo board views; ``n_thermal_views`` heated-board views (default max(12, n_views)), aimed in
-    turn at the thermal image's corners, edges and centre (:func:`covering_board_views`)."""
+    ``n_views`` stereo board views; ``n_thermal_views`` heated-board views (default max(THERMAL_VIEWS,
+    n_views)), aimed in turn at the thermal image's corners, edges and centre (:func:`covering_board_views`)."""
     prof = get_profile(profile)
     rig = make_rig(prof)
     assert rig.stereo is not None and rig.thermal is not None and rig.visnir is not None
@@ -203,7 +206,7 @@ def simulate_calibration(out: str | Path, profile: str = "demo", seed: int = 0, 
         atomic_write_text(tmp / "board.yaml", yaml.safe_dump(
             {"stereo": STEREO_BOARD, "thermal": THERMAL_BOARD, "mount": MOUNT_BOARD}, sort_keys=False))
         _stereo_set(tmp / "stereo", rig, prof, rng, n_views, report)
-        _thermal_set(tmp / "thermal", rig, prof, rng, n_thermal_views or max(12, n_views), report)
+        _thermal_set(tmp / "thermal", rig, prof, rng, n_thermal_views or max(THERMAL_VIEWS, n_views), report)
         _lamp_sweep(tmp / "visnir", rig, prof, rng, lamp_duration_s, report)
         _mount_set(tmp / "mount", rig, prof, rng, report)
     except BaseException:
