@@ -117,6 +117,19 @@ py::tuple render(const groundmap::Heightfield& hf, F64 origin, F64 R, F64 rays, 
   return py::make_tuple(t, nrm, id, label, fields);
 }
 
+py::array_t<double> render_depth(const groundmap::Heightfield& hf, F64 origin, F64 R, F64 rays, double t_max,
+                                 int n_threads) {
+  if (origin.size() != 3 || R.size() != 9 || rays.ndim() != 2 || rays.shape(1) != 3)
+    throw std::invalid_argument("origin (3,), R (3, 3), rays (N, 3)");
+  const int64_t n = rays.shape(0);
+  py::array_t<double> t(n);
+  {
+    py::gil_scoped_release release;
+    hf.render_depth(origin.data(), R.data(), rays.data(), n, t_max, t.mutable_data(), n_threads);
+  }
+  return t;
+}
+
 py::array_t<uint8_t> render_rgb(const groundmap::Heightfield& hf, F64 origin, F64 R, F64 rays, double t_max,
                                 py::array_t<uint8_t, py::array::c_style | py::array::forcecast> obstacle_material,
                                 F32 table, F64 sun, double ambient, double exposure, F32 lut, F32 sky, F32 noise,
@@ -182,6 +195,8 @@ PYBIND11_MODULE(_native, m) {
       .def("set_fields", &set_fields, py::arg("fields"), py::arg("label"))
       .def("render", &render, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),
            py::arg("n_threads"), py::arg("with_fields") = true)
+      .def("render_depth", &render_depth, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),
+           py::arg("n_threads"))
       .def("render_rgb", &render_rgb, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),
            py::arg("obstacle_material"), py::arg("table"), py::arg("sun"), py::arg("ambient"), py::arg("exposure"),
            py::arg("lut"), py::arg("sky"), py::arg("noise"), py::arg("n_threads"))

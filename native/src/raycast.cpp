@@ -355,6 +355,11 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
     if (cast_terrain(orr, dr, best, th)) {
       best = th;
       id = 0;
+      if (n_out == nullptr) {  // depth only
+        t_out[r] = best;
+        id_out[r] = id;
+        continue;
+      }
       const double x = orr[0] + th * dr[0], y = orr[1] + th * dr[1];
       const double gx = (x - x_min_) * inv_cell_ - 0.5, gy = (y_max_ - y) * inv_cell_ - 0.5;
       // Analytic gradient of the bilinear patch holding the hit.
@@ -371,7 +376,9 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
     }
     if (id < 0) {
       t_out[r] = std::numeric_limits<double>::quiet_NaN();
-      n_out[3 * r] = n_out[3 * r + 1] = n_out[3 * r + 2] = 0.0f;
+      if (n_out != nullptr) n_out[3 * r] = n_out[3 * r + 1] = n_out[3 * r + 2] = 0.0f;
+    } else if (n_out == nullptr) {
+      t_out[r] = best;
     } else {
       const double inn = 1.0 / std::sqrt(dot3(nrm, nrm));
       t_out[r] = best;
@@ -457,6 +464,25 @@ void Heightfield::render(const double* origin, const double* R, const double* ra
     for (int64_t s = b; s < e; s += kBlock)
       render_block(origin, R, rays + 3 * s, std::min(kBlock, e - s), t_max, t_out + s, n_out + 3 * s, id_out + s,
                    label_out + s, fields_out + s * kk, with_fields);
+  });
+}
+
+void Heightfield::render_depth(const double* origin, const double* R, const double* rays, int64_t n, double t_max,
+                               double* t_out, int n_threads) const {
+  parallel_for(n, n_threads, [&](int64_t b, int64_t e) {
+    double o[3 * kBlock], d[3 * kBlock];
+    int32_t id[kBlock];
+    for (int64_t s = b; s < e; s += kBlock) {
+      const int64_t m = std::min(kBlock, e - s);
+      for (int64_t r = 0; r < m; ++r) {
+        const double* ray = rays + 3 * (s + r);
+        for (int i = 0; i < 3; ++i) {
+          o[3 * r + i] = origin[i];
+          d[3 * r + i] = R[3 * i] * ray[0] + R[3 * i + 1] * ray[1] + R[3 * i + 2] * ray[2];
+        }
+      }
+      cast_range(o, d, 0, m, t_max, t_out + s, nullptr, id);
+    }
   });
 }
 

@@ -62,6 +62,9 @@ class Heightfield {
   void render(const double* origin, const double* R, const double* rays, int64_t n, double t_max, double* t_out,
               float* n_out, int32_t* id_out, uint8_t* label_out, float* fields_out, int n_threads,
               bool with_fields = true) const;
+  // Only the ray parameter t of render() (NaN = no hit): no normals, no surface lookup.
+  void render_depth(const double* origin, const double* R, const double* rays, int64_t n, double t_max,
+                    double* t_out, int n_threads) const;
   // Colour camera image in one pass: render() as above, obstacles given their material (obstacle_material[id],
   // n_ids entries), mix 0.5 / 0.5 and albedo clip(0.75 + 0.5 (texture albedo - 0.75), 0.4, 1.6), then shaded
   // exactly as shade_rgb() below. Output uint8 (n, c).
@@ -76,6 +79,7 @@ class Heightfield {
   void render_block(const double* origin, const double* R, const double* rays, int64_t m, double t_max,
                     double* t_out, float* n_out, int32_t* id_out, uint8_t* label_out, float* fields_out,
                     bool with_fields) const;
+  // n_out may be nullptr: no normals computed.
   void cast_range(const double* o, const double* d, int64_t begin, int64_t end, double t_max, double* t_out,
                   float* n_out, int32_t* id_out) const;
   bool cast_terrain(const double* o, const double* d, double t_lim, double& t_hit) const;

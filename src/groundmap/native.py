@@ -113,6 +113,16 @@ class RaycastScene:
                               int(n_threads), bool(with_fields))
         return out[0], out[1], out[2], out[3], out[4]
 
+    def render_depth(self, world_from_cam: npt.ArrayLike, rays_cam: npt.ArrayLike, t_max: float = 50.0,
+                     n_threads: int = 2) -> npt.NDArray[np.float64]:
+        """Only the ray parameters t (N,) of :meth:`render` (NaN = miss), without normals or surface lookup."""
+        T = np.asarray(world_from_cam, dtype=np.float64)
+        r = np.ascontiguousarray(rays_cam, dtype=np.float64).reshape(-1, 3)
+        out: npt.NDArray[np.float64] = self._hf.render_depth(np.ascontiguousarray(T[:3, 3]),
+                                                             np.ascontiguousarray(T[:3, :3]), r, float(t_max),
+                                                             int(n_threads))
+        return out
+
     def render_rgb(self, world_from_cam: npt.ArrayLike, rays_cam: npt.ArrayLike, t_max: float,
                    obstacle_material: npt.ArrayLike, table: npt.ArrayLike, sun: npt.ArrayLike, ambient: float,
                    exposure: float, lut: npt.ArrayLike, sky: npt.ArrayLike, noise: npt.ArrayLike,

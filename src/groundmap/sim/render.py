@@ -182,7 +182,7 @@ class Renderer:
 
     def render_disparity(self, world_from_left: FloatArray) -> npt.NDArray[np.float32]:
         """(H, W) float32 truth disparity in rectified left geometry (d = f B / z_rect), NaN where no surface."""
-        t = self.terrain.scene.render(world_from_left, self.rays_rect, MAX_RANGE_M, self.n_threads, False)[0]
+        t = self.terrain.scene.render_depth(world_from_left, self.rays_rect, MAX_RANGE_M, self.n_threads)
         # rays have z_rect = 1, so t = z_rect
         w, h = self.rect.size_px
         return self.rect.disparity_from_depth(t).reshape(h, w)

@@ -194,9 +194,10 @@ def build_terrain(scenario: Scenario, bounds_m: tuple[float, float, float, float
         par = iy_r % 2
         xo_p = xs[None, :] + 0.5 * bw * np.arange(2)[:, None]  # (2, cols): the two row parities
         ix_p = np.floor(xo_p / bw).astype(np.int64)
-        lx = (xo_p - (ix_p + 0.5) * bw)[par]  # local coordinates in the block
+        lx_p = xo_p - (ix_p + 0.5) * bw  # local coordinates in the block
+        lx = lx_p[par]
         ly = (ys - (iy_r + 0.5) * bh)[:, None]
-        edge = np.minimum(0.5 * bw - np.abs(lx), 0.5 * bh - np.abs(ly))
+        edge = np.minimum((0.5 * bw - np.abs(lx_p))[par], 0.5 * bh - np.abs(ly))
         j = np.clip(1.0 - (edge - 0.5 * joint) / joint, 0.0, 1.0).astype(np.float32)  # 1 in the joint
         ux, ux_inv = np.unique(ix_p, return_inverse=True)
         uy, uy_inv = np.unique(iy_r, return_inverse=True)
@@ -244,7 +245,8 @@ def build_terrain(scenario: Scenario, bounds_m: tuple[float, float, float, float
         temp = np.where(m, 37.0 + 0.5 * temp + 0.3 * fine, temp)
 
     albedo = np.clip(albedo, 0.3, 2.0)
-    fields = np.stack([height, mix1, mix2, albedo, temp]).astype(np.float32)
+    # (float32 field by field: stacking the float64 ones first cost a 5-field float64 copy)
+    fields = np.stack([np.asarray(f, dtype=np.float32) for f in (height, mix1, mix2, albedo, temp)])
     cyl, box = _obstacle_arrays(scenario.obstacles)
     scene = RaycastScene(fields[0], geometry.x_min_m, geometry.y_max_m, cell_m, cylinders=cyl, boxes=box)
     scene.set_fields(fields, label)
