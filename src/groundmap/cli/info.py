@@ -40,7 +40,7 @@ def info(
                 "issues": [{"kind": i.kind.value, "row": i.index, "detail": i.detail, "error": i.is_error}
                            for i in s.issues],
             } for s in summary],
-            "stereo_pairs": len(rec._pairs),
+            "stereo_pairs": rec.n_stereo_pairs,
             "ok": not errors,
         }
         typer.echo(json.dumps(doc, indent=2))
@@ -59,8 +59,8 @@ def info(
                           f"{s.rate_hz:.3f}" if s.rate_hz else "-",
                           f"{s.nominal_rate_hz:g}" if s.nominal_rate_hz else "-", probs, style=style)
         con.print(table)
-        if rec._pairs:
-            con.print(f"stereo pairs: {len(rec._pairs)}")
+        if rec.n_stereo_pairs:
+            con.print(f"stereo pairs: {rec.n_stereo_pairs}")
         for i in rec.issues[:30]:
             con.print(f"[{'red' if i.is_error else 'yellow'}]{i}[/]")
     if errors:

@@ -828,6 +828,10 @@ class BagRecording:
             for m in merged:
                 yield self._materialise(m, demux) if isinstance(m, _Pending) else m
 
+    @property
+    def n_stereo_pairs(self) -> int:
+        return len(self._pairs)
+
     def stereo_pairs(self) -> Iterator[StereoPair]:
         for m in self.messages([Sensor.STEREO]):
             if isinstance(m, StereoPair):

@@ -277,6 +277,10 @@ class FolderRecording:
                 out.add(sensor)
         return out
 
+    @property
+    def n_stereo_pairs(self) -> int:
+        return len(self._pairs)
+
     def stereo_pairs(self) -> Iterator[StereoPair]:
         left, right = self.streams.get("left"), self.streams.get("right")
         if left is None or right is None:

@@ -28,10 +28,13 @@ class Recording(Protocol):
     path: Path
     rig: Rig | None
     issues: list[StampIssue]
-    _pairs: list[tuple[int, int]]  # (left, right) index pairs; ``groundmap info`` counts them
-
     @property
     def sensors(self) -> set[Sensor]: ...
+
+    @property
+    def n_stereo_pairs(self) -> int:
+        """How many stereo pairs ``stereo_pairs()`` will yield (left and right matched by stamp)."""
+        ...
 
     def stereo_pairs(self) -> Iterator[StereoPair]: ...
 
