@@ -12,7 +12,7 @@ find_package(pybind11 CONFIG REQUIRED)
 
 pybind11_add_module(_native MODULE src/binding.cpp src/voxel.cpp src/raycast.cpp)
 target_include_directories(_native PRIVATE src)
-target_compile_options(_native PRIVATE -O3 -Wall -Wextra)
+target_compile_options(_native PRIVATE -O3 -fno-math-errno -Wall -Wextra)
 find_package(Threads REQUIRED)
 target_link_libraries(_native PRIVATE Threads::Threads)
 install(TARGETS _native DESTINATION groundmap)

@@ -151,14 +151,21 @@ class Renderer:
                 f[m, 4] = ob.temperature_degc + 0.6 * (tex - 1.0) + 0.2 * z
         return t, nrm, ids, label, f
 
+    def rgb_noise(self, camera: CameraModel, rng: np.random.Generator) -> npt.NDArray[np.float32]:
+        """(H*W, 3) float32 sensor noise (DN) of one colour image, drawn from ``rng``."""
+        n = camera.width_px * camera.height_px
+        return rng.standard_normal((n, 3), dtype=np.float32) * np.float32(self.profile.rgb_noise_dn)
+
     def render_rgb(self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel,
-                   rng: np.random.Generator) -> npt.NDArray[np.uint8]:
+                   rng: np.random.Generator, noise: npt.NDArray[np.float32] | None = None) -> npt.NDArray[np.uint8]:
         """RGB uint8 (H, W, 3) image of a camera at ``world_from_cam`` (rays from :func:`pixel_rays`).
 
         One native pass (cast, surface lookup, obstacle materials, shading): the same colours as shading the
-        output of :meth:`_camera_hits` with :func:`groundmap.native.shade_rgb`.
+        output of :meth:`_camera_hits` with :func:`groundmap.native.shade_rgb`. ``noise`` (from
+        :meth:`rgb_noise`, drawn ahead) replaces the draw from ``rng``.
         """
-        noise = rng.standard_normal((rays.shape[0], 3), dtype=np.float32) * np.float32(self.profile.rgb_noise_dn)
+        if noise is None:
+            noise = self.rgb_noise(camera, rng)
         out = self.terrain.scene.render_rgb(world_from_cam, rays, MAX_RANGE_M, self.obstacle_material,
                                             self.table_rgb, SUN_DIRECTION, AMBIENT, EXPOSURE, self.gamma_lut,
                                             SKY_RGB, noise, self.n_threads)
@@ -173,11 +180,20 @@ class Renderer:
                         SKY_RGB, noise, self.n_threads)
         return np.asarray(out.reshape(camera.height_px, camera.width_px, 3), dtype=np.uint8)
 
-    def render_stereo(self, world_from_left: FloatArray, rng: np.random.Generator
-                      ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
+    def stereo_noise(self, rng: np.random.Generator) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+        """The noise of one stereo pair (left, then right: the order :meth:`render_stereo` draws them)."""
         assert self.rig.stereo is not None
-        left = self.render_rgb(world_from_left, self.rays_left, self.rig.stereo.left, rng)
-        right = self.render_rgb(world_from_left @ self.left_from_right, self.rays_right, self.rig.stereo.right, rng)
+        return self.rgb_noise(self.rig.stereo.left, rng), self.rgb_noise(self.rig.stereo.right, rng)
+
+    def render_stereo(self, world_from_left: FloatArray, rng: np.random.Generator,
+                      noise: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None
+                      ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
+        """Left and right RGB images; ``noise`` from :meth:`stereo_noise` (drawn ahead) or drawn from ``rng``."""
+        assert self.rig.stereo is not None
+        nl, nr = self.stereo_noise(rng) if noise is None else noise
+        left = self.render_rgb(world_from_left, self.rays_left, self.rig.stereo.left, rng, nl)
+        right = self.render_rgb(world_from_left @ self.left_from_right, self.rays_right, self.rig.stereo.right, rng,
+                                nr)
         return left, right
 
     def render_disparity(self, world_from_left: FloatArray) -> npt.NDArray[np.float32]:

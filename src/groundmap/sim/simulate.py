@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
@@ -151,13 +152,11 @@ def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: floa
 
 def _write_streams(writer: FolderWriter, renderer: Renderer, motion: Motion, dur: float,
                    rngs: dict[str, np.random.Generator], report: ProgressFn, pool: ThreadPoolExecutor) -> None:
-    pending: list[Future[None]] = []
-
-    def submit(fn: Callable[..., None], *args: Any) -> None:
-        pending.append(pool.submit(fn, *args))
-        while len(pending) > 4:  # bounded queue; re-raises a writer error here
-            pending.pop(0).result()
-
+    """Render and write every stream. The stereo pairs are rendered here; thermal frames and VIS-NIR lines in a
+    second thread meanwhile, and each pair's image noise is drawn a frame ahead in a third (numpy draws without
+    the GIL), so the serial Python parts of one overlap the native casts of the other. Every stream draws from
+    its own generator in a fixed order, and the writer keeps each stream's files in submission order: the
+    recording does not depend on the timing."""
     rig = renderer.rig
     prof = renderer.profile
     v_from_left = rig.vehicle_from_left
@@ -170,38 +169,69 @@ def _write_streams(writer: FolderWriter, renderer: Renderer, motion: Motion, dur
     t_imu = sample_times("imu", dur)
     imu_stamps = sensor_stamps("imu", t_imu, rngs["stamps"])
     total = t_st.size + t_th.size // 4 + t_vn.size // 128 + 1
-    done = 0
-    disp_dir = writer.truth_dir / "disparity"
-    disp_dir.mkdir(exist_ok=True)
-    disp_rows = ["stamp_ns,t_ns"]
-    poses = motion.interpolate(t_st) @ v_from_left
-    for k in range(t_st.size):
-        left, right = renderer.render_stereo(poses[k], rngs["stereo"])
-        submit(writer.add_stereo, int(st_stamps[k]), left, right)
-        if k % prof.disparity_every == 0:
-            submit(truthmod.save_npy, disp_dir / f"{int(st_stamps[k])}.npy", renderer.render_disparity(poses[k]))
-            disp_rows.append(f"{int(st_stamps[k])},{T0_NS + round(t_st[k] * 1e9)}")
-        done += 1
-        report("render", done, total)
-    atomic_write_text(disp_dir / "index.csv", "\n".join(disp_rows) + "\n")
-    poses = motion.interpolate(t_th) @ v_from_left
-    for k in range(t_th.size):
-        submit(writer.add_thermal, int(th_stamps[k]), renderer.render_thermal(poses[k], rngs["thermal"]))
-        if k % 4 == 3:
-            done += 1
-            report("render", done, total)
-    assert rig.visnir is not None
-    wl = rig.visnir.wavelengths_nm
-    for b in range(0, t_vn.size, 128):
-        sl = slice(b, min(b + 128, t_vn.size))
-        lines = renderer.render_visnir(motion.interpolate(t_vn[sl]) @ v_from_left, rngs["visnir"])
-        for i, line in enumerate(lines):
-            submit(writer.add_visnir, int(vn_stamps[b + i]), line, wl)
-        done += 1
-        report("render", done, total)
-    gyro, accel, quat = imu_measurements(motion, t_imu, rngs["imu"], prof.accel_noise_mps2, prof.gyro_noise_radps)
-    for fut in pending:
-        fut.result()
+    progress = {"done": 0}
+    lock = threading.Lock()
+
+    def step() -> None:
+        with lock:
+            progress["done"] += 1
+            report("render", progress["done"], total)
+
+    def submitter() -> tuple[Callable[..., None], list[Future[None]]]:
+        pending: list[Future[None]] = []
+
+        def submit(fn: Callable[..., None], *args: Any) -> None:
+            pending.append(pool.submit(fn, *args))
+            while len(pending) > 4:  # bounded queue; re-raises a writer error here
+                pending.pop(0).result()
+
+        return submit, pending
+
+    def thermal_and_visnir() -> None:
+        submit, pending = submitter()
+        poses = motion.interpolate(t_th) @ v_from_left
+        for k in range(t_th.size):
+            submit(writer.add_thermal, int(th_stamps[k]), renderer.render_thermal(poses[k], rngs["thermal"]))
+            if k % 4 == 3:
+                step()
+        assert rig.visnir is not None
+        wl = rig.visnir.wavelengths_nm
+        for b in range(0, t_vn.size, 128):
+            sl = slice(b, min(b + 128, t_vn.size))
+            lines = renderer.render_visnir(motion.interpolate(t_vn[sl]) @ v_from_left, rngs["visnir"])
+            for i, line in enumerate(lines):
+                submit(writer.add_visnir, int(vn_stamps[b + i]), line, wl)
+            step()
+        for fut in pending:
+            fut.result()
+
+    aux = ThreadPoolExecutor(max_workers=2)
+    try:
+        side = aux.submit(thermal_and_visnir)
+        submit, pending = submitter()
+        disp_dir = writer.truth_dir / "disparity"
+        disp_dir.mkdir(exist_ok=True)
+        disp_rows = ["stamp_ns,t_ns"]
+        poses = motion.interpolate(t_st) @ v_from_left
+        noise = aux.submit(renderer.stereo_noise, rngs["stereo"]) if t_st.size else None
+        for k in range(t_st.size):
+            assert noise is not None
+            pair_noise = noise.result()
+            noise = aux.submit(renderer.stereo_noise, rngs["stereo"]) if k + 1 < t_st.size else None
+            left, right = renderer.render_stereo(poses[k], rngs["stereo"], pair_noise)
+            submit(writer.add_stereo, int(st_stamps[k]), left, right)
+            if k % prof.disparity_every == 0:
+                submit(truthmod.save_npy, disp_dir / f"{int(st_stamps[k])}.npy", renderer.render_disparity(poses[k]))
+                disp_rows.append(f"{int(st_stamps[k])},{T0_NS + round(t_st[k] * 1e9)}")
+            step()
+        atomic_write_text(disp_dir / "index.csv", "\n".join(disp_rows) + "\n")
+        gyro, accel, quat = imu_measurements(motion, t_imu, rngs["imu"], prof.accel_noise_mps2,
+                                             prof.gyro_noise_radps)
+        side.result()
+        for fut in pending:
+            fut.result()
+    finally:
+        aux.shutdown(wait=True, cancel_futures=True)
     for k in range(t_imu.size):
         writer.add_imu(int(imu_stamps[k]), gyro[k], accel[k], quat[k])
     report("render", total, total)
