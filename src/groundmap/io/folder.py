@@ -421,9 +421,9 @@ class FolderWriter:
     interrupted write never leaves a folder that looks complete. Stamps given are each sensor's own clock."""
 
     def __init__(self, path: str | Path, rig: Rig | None = None, *, overwrite: bool = False,
-                 nominal_rates_hz: dict[str, float] | None = None, png_strategy: int | None = None) -> None:
+                 nominal_rates_hz: dict[str, float] | None = None, png_params: tuple[int, ...] = ()) -> None:
         self.path = Path(path)
-        self.png_strategy = png_strategy  # see groundmap.io.images.write_image
+        self.png_params = tuple(png_params)  # extra PNG encoder flags, see groundmap.io.images.write_image
         if self.path.exists() and not overwrite:
             raise RecordingError("output already exists (choose another path or pass overwrite)", self.path)
         self.tmp = self.path.with_name(self.path.name + f".partial-{os.getpid()}")
@@ -451,7 +451,7 @@ class FolderWriter:
         folder = self.tmp / STREAM_FOLDERS[stream] / "data"
         folder.mkdir(parents=True, exist_ok=True)
         name = f"{int(t_ns)}.png"
-        write_image(folder / name, image, png_strategy=self.png_strategy)
+        write_image(folder / name, image, png_params=self.png_params)
         self._rows[stream].append(f"{int(t_ns)},{name}")
 
     def add_stereo(self, t_ns: int, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8],

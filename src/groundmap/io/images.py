@@ -38,18 +38,19 @@ def read_image(path: Path) -> npt.NDArray[Any]:
 
 
 def write_image(path: Path, image: npt.NDArray[Any], png_compression: int = 1,
-                png_strategy: int | None = None) -> None:
+                png_params: tuple[int, ...] = ()) -> None:
     """Write RGB uint8 / gray uint8 / uint16 images (PNG keeps 16 bits); atomically.
 
-    png_strategy: an OpenCV ``IMWRITE_PNG_STRATEGY_*`` value (None: zlib's default); lossless either way
-    (``IMWRITE_PNG_STRATEGY_RLE`` encodes noisy camera images ~25 % faster and a little smaller)."""
+    png_params: more OpenCV PNG flag/value pairs, e.g. ``(cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
+    cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_AVG)`` (lossless; encodes noisy camera images ~40 % faster
+    than the default adaptive filtering, same size)."""
     img = np.asarray(image)
     if img.ndim == 3:
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
     ext = Path(path).suffix.lower()
     params = [cv2.IMWRITE_PNG_COMPRESSION, png_compression] if ext == ".png" else []
-    if ext == ".png" and png_strategy is not None:
-        params += [cv2.IMWRITE_PNG_STRATEGY, int(png_strategy)]
+    if ext == ".png":
+        params += [int(v) for v in png_params]
     ok, buf = cv2.imencode(ext, img, params)
     if not ok:
         raise RecordingError(f"cannot encode image of shape {img.shape} dtype {img.dtype} as {ext}", path)
