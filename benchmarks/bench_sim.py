@@ -4,7 +4,11 @@
     .venv/bin/python benchmarks/bench_sim.py --quick      # tiny run (used by the smoke test)
 
 The issue's bar: a 30 s demo run in <= 60 s on the 2-core machine. Wall time depends on what else runs on the
-machine, so the CPU time (all threads) and the load average are printed too.
+machine, so the CPU time (all threads) and the load average are printed too. Measured (docs/simulator.md, Cost):
+
+    --profiles demo --demo-s 30    wall 43.5 s, CPU 78.4 s, load average 1.5 before / 2.3 after (74-82 s wall
+                                   when other jobs held the cores at load 4.4-5.4)
+    --profiles paper --paper-s 2   wall 19.0 s, CPU 33.1 s (16.5 CPU-s per simulated s), load 2.1 / 2.6
 """
 
 from __future__ import annotations
