@@ -366,6 +366,13 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
       const int64_t j = std::clamp<int64_t>(ffloor(gx), 0, cols_ - 2);
       const int64_t i = std::clamp<int64_t>(ffloor(gy), 0, rows_ - 2);
       const double fx = std::clamp(gx - static_cast<double>(j), 0.0, 1.0), fy = std::clamp(gy - static_cast<double>(i), 0.0, 1.0);
+      if (k_ > 0) {  // render() looks the fields up here next: start fetching the patch's cache lines now
+        const float* q = &fields_[(i * cols_ + j) * k_];
+        __builtin_prefetch(q);
+        __builtin_prefetch(q + 2 * k_ - 1);
+        __builtin_prefetch(q + cols_ * k_);
+        __builtin_prefetch(q + (cols_ + 2) * k_ - 1);
+      }
       const float* p = &h_[i * cols_ + j];
       const double dgx = (1 - fy) * (p[1] - p[0]) + fy * (p[cols_ + 1] - p[cols_]);
       const double dgy = (1 - fx) * (p[cols_] - p[0]) + fx * (p[cols_ + 1] - p[1]);
