@@ -264,7 +264,8 @@ bool Heightfield::hit_patch(int64_t i, int64_t j, double u0, double v0, double b
   return true;
 }
 
-bool Heightfield::cast_terrain(const double* o, const double* d, double t_lim, double& t_hit) const {
+bool Heightfield::cast_terrain(const double* o, const double* d, double t_lim, double& t_hit, int64_t& pi,
+                               int64_t& pj, double& pu, double& pv) const {
   // (Reciprocals once per ray: divisions dominated the per-ray cost.)
   const double ax = (o[0] - x_min_) * inv_cell_ - 0.5, bx = d[0] * inv_cell_;
   const double ay = (y_max_ - o[1]) * inv_cell_ - 0.5, by = -d[1] * inv_cell_;
@@ -318,10 +319,13 @@ bool Heightfield::cast_terrain(const double* o, const double* d, double t_lim, d
         if (std::min(za, o[2] + d[2] * pb) > std::max(std::max(p[0], p[1]), std::max(p[cols_], p[cols_ + 1])))
           return false;
         double s = 0.0;
-        if (!hit_patch(i, j, ax + bx * pa - static_cast<double>(j), ay + by * pa - static_cast<double>(i), bx, by, za,
-                       d[2], pb - pa, s))
-          return false;
+        const double u0 = ax + bx * pa - static_cast<double>(j), v0 = ay + by * pa - static_cast<double>(i);
+        if (!hit_patch(i, j, u0, v0, bx, by, za, d[2], pb - pa, s)) return false;
         t_hit = pa + s;
+        pi = i;
+        pj = j;
+        pu = std::clamp(u0 + bx * s, 0.0, 1.0);
+        pv = std::clamp(v0 + by * s, 0.0, 1.0);
         return true;
       });
     });
@@ -351,8 +355,9 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
         std::copy(tmp, tmp + 3, nrm);
       }
     }
-    double th = 0.0;
-    if (cast_terrain(orr, dr, best, th)) {
+    double th = 0.0, fx = 0.0, fy = 0.0;
+    int64_t i = 0, j = 0;
+    if (cast_terrain(orr, dr, best, th, i, j, fx, fy)) {
       best = th;
       id = 0;
       if (n_out == nullptr) {  // depth only
@@ -360,12 +365,7 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
         id_out[r] = id;
         continue;
       }
-      const double x = orr[0] + th * dr[0], y = orr[1] + th * dr[1];
-      const double gx = (x - x_min_) * inv_cell_ - 0.5, gy = (y_max_ - y) * inv_cell_ - 0.5;
       // Analytic gradient of the bilinear patch holding the hit.
-      const int64_t j = std::clamp<int64_t>(ffloor(gx), 0, cols_ - 2);
-      const int64_t i = std::clamp<int64_t>(ffloor(gy), 0, rows_ - 2);
-      const double fx = std::clamp(gx - static_cast<double>(j), 0.0, 1.0), fy = std::clamp(gy - static_cast<double>(i), 0.0, 1.0);
       if (k_ > 0) {  // render() looks the fields up here next: start fetching the patch's cache lines now
         const float* q = &fields_[(i * cols_ + j) * k_];
         __builtin_prefetch(q);
@@ -389,7 +389,7 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
     } else {
       const double inn = 1.0 / std::sqrt(dot3(nrm, nrm));
       t_out[r] = best;
-      for (int i = 0; i < 3; ++i) n_out[3 * r + i] = static_cast<float>(nrm[i] * inn);
+      for (int c = 0; c < 3; ++c) n_out[3 * r + c] = static_cast<float>(nrm[c] * inn);
     }
     id_out[r] = id;
   }

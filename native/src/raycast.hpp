@@ -82,7 +82,9 @@ class Heightfield {
   // n_out may be nullptr: no normals computed.
   void cast_range(const double* o, const double* d, int64_t begin, int64_t end, double t_max, double* t_out,
                   float* n_out, int32_t* id_out) const;
-  bool cast_terrain(const double* o, const double* d, double t_lim, double& t_hit) const;
+  // First terrain hit before t_lim: t_hit, and the patch (i, j) holding it with the hit's patch-local (u, v).
+  bool cast_terrain(const double* o, const double* d, double t_lim, double& t_hit, int64_t& pi, int64_t& pj,
+                    double& pu, double& pv) const;
   bool hit_patch(int64_t i, int64_t j, double u0, double v0, double bx, double by, double z0, double dz, double s_end,
                  double& s_hit) const;
   double h_grid(double gx, double gy) const;  // bilinear in grid coordinates
