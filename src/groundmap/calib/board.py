@@ -275,13 +275,30 @@ def detect_board(image: npt.NDArray[Any], board: Board, polarity: Polarity = Pol
     ``image``: RGB uint8 (H, W, 3), gray uint8 (H, W) or thermal uint16 counts (H, W). Returns the corners in
     canonical order (module docstring) in pixels of ``image``.
     """
-    import cv2
-
     gray = to_gray_u8(image)
     h, w = gray.shape
     scale = 1
     while w * scale < MIN_DETECT_WIDTH_PX and scale < 8:
         scale *= 2
+    # A small image is tried at twice that scale as well when the first finds nothing: on 160x120 heated-board
+    # views with 5-7 px squares the detectors find some boards only at x4 (29 -> 31 of 36 simulated views).
+    for s in (scale, 2 * scale) if scale > 1 else (1,):
+        found = _detect_at_scale(gray, board, polarity, s)
+        if found is not None:
+            corners, tag = found
+            saddles = refine_saddles(image, corners)
+            if grid_bend(saddles, board) <= GRID_BEND_LIMIT:
+                corners, tag = saddles, tag + "/saddle"
+            return Detection(corners, tag, (w, h))
+    return None
+
+
+def _detect_at_scale(gray: UInt8Image, board: Board, polarity: Polarity, scale: int
+                     ) -> tuple[npt.NDArray[np.float32], str] | None:
+    """Corners (N, 2) in pixels of ``gray`` and the method string, detected on ``gray`` upsampled ``scale`` x."""
+    import cv2
+
+    h, w = gray.shape
     work = np.asarray(cv2.resize(gray, (w * scale, h * scale), interpolation=cv2.INTER_CUBIC), np.uint8) \
         if scale > 1 else gray
     linear = stretch_u8(work, 1.0, 99.0)
@@ -291,8 +308,7 @@ def detect_board(image: npt.NDArray[Any], board: Board, polarity: Polarity = Pol
         candidates = [(work, "", False), (normalised, "/clahe", False)]
     else:
         candidates = [(normalised, "/clahe", False), (255 - normalised, "/clahe/inverted", True)]
-    for img, tag0, inverted in candidates:
-        tag = tag0
+    for img, tag, inverted in candidates:
         found = _find(img, board, linear, SUBPIX_WINDOW[Polarity(polarity)])
         if found is None:
             continue
@@ -301,11 +317,7 @@ def detect_board(image: npt.NDArray[Any], board: Board, polarity: Polarity = Pol
         corners = _canonical(corners, 255 - img if inverted else img, board)
         if scale > 1:
             corners = ((corners + 0.5) / scale - 0.5).astype(np.float32)
-            tag += f"/x{scale}"
-        saddles = refine_saddles(image, corners)
-        if grid_bend(saddles, board) <= GRID_BEND_LIMIT:
-            corners, tag = saddles, tag + "/saddle"
-        return Detection(corners, method + tag, (w, h))
+        return corners, method + tag + (f"/x{scale}" if scale > 1 else "")
     return None
 
 

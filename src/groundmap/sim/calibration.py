@@ -41,9 +41,10 @@ STEREO_BOARD = {"cols": 9, "rows": 6, "square_m": 0.04}
 THERMAL_BOARD = {"cols": 9, "rows": 6, "square_m": 0.05}
 THERMAL_Z_RANGE_M = (0.75, 1.6)
 THERMAL_MAX_TILT_DEG = 45.0
-# 4 heated-board views per aim target (9 of them): with 18-24 views the thermal principal point lands 0.1-0.4 %
-# from the truth, with 36 0.04-0.17 % (docs/calibration.md), against the 0.5 % a registration needs.
-THERMAL_VIEWS = 36
+# 6 heated-board views per aim target (9 of them), about a 7 s sweep at 7.5 Hz: with the saddle-refined corners
+# 36 views gave the thermal principal point 0.01-0.47 % from the truth over 5 renders (bar 0.5 %), so more views
+# buy the margin (docs/calibration.md).
+THERMAL_VIEWS = 54
 MOUNT_BOARD = {"cols": 9, "rows": 6, "square_m": 0.08}
 # Where the board is laid on the floor for the mount step, vehicle frame (x forward, y left), metres: three
 # placements at different distances and sides, as one would tape out on a workshop floor.
