@@ -93,10 +93,11 @@ py::tuple cast_rays(const groundmap::Heightfield& hf, F64 origins, F64 dirs, dou
 
 void set_fields(groundmap::Heightfield& hf, F32 fields,
                 py::array_t<uint8_t, py::array::c_style | py::array::forcecast> label) {
-  if (fields.ndim() != 3 || label.ndim() != 2) throw std::invalid_argument("fields (K, rows, cols), label (rows, cols)");
-  std::vector<float> f(fields.data(), fields.data() + fields.size());
-  std::vector<uint8_t> l(label.data(), label.data() + label.size());
-  hf.set_fields(std::move(f), fields.shape(0), std::move(l));
+  if (fields.ndim() != 3 || label.ndim() != 2 || fields.shape(1) != hf.rows() || fields.shape(2) != hf.cols() ||
+      label.shape(0) != hf.rows() || label.shape(1) != hf.cols() || fields.shape(0) < 1)
+    throw std::invalid_argument("fields (K >= 1, rows, cols), label (rows, cols) on the heightfield's grid");
+  py::gil_scoped_release release;
+  hf.set_fields(fields.data(), fields.shape(0), label.data());
 }
 
 py::tuple render(const groundmap::Heightfield& hf, F64 origin, F64 R, F64 rays, double t_max, int n_threads,

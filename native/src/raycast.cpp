@@ -401,17 +401,16 @@ void Heightfield::cast(const double* o, const double* d, int64_t n, double t_max
                [&](int64_t b, int64_t e) { cast_range(o, d, b, e, t_max, t_out, n_out, id_out); });
 }
 
-void Heightfield::set_fields(std::vector<float> fields, int64_t k, std::vector<uint8_t> label) {
-  if (static_cast<int64_t>(fields.size()) != k * rows_ * cols_) throw std::invalid_argument("fields size mismatch");
-  if (static_cast<int64_t>(label.size()) != rows_ * cols_) throw std::invalid_argument("label size mismatch");
+void Heightfield::set_fields(const float* fields, int64_t k, const uint8_t* label) {
+  if (k < 1) throw std::invalid_argument("fields: need at least one");
   // Stored interleaved, (rows, cols, k): a hit's bilinear lookup of all k fields touches two cache lines
-  // instead of 2 k scattered ones.
+  // instead of 2 k scattered ones. Copied straight from the caller's (k, rows, cols) array.
   const int64_t n = rows_ * cols_;
   fields_.reset(static_cast<size_t>(k * n));
-  for (int64_t c = 0; c < k; ++c)
-    for (int64_t q = 0; q < n; ++q) fields_[q * k + c] = fields[c * n + q];
-  label_.reset(label.size());
-  std::memcpy(label_.data(), label.data(), label.size());
+  for (int64_t q = 0; q < n; ++q)
+    for (int64_t c = 0; c < k; ++c) fields_[q * k + c] = fields[c * n + q];
+  label_.reset(static_cast<size_t>(n));
+  std::memcpy(label_.data(), label, static_cast<size_t>(n));
   k_ = k;
 }
 

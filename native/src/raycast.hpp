@@ -55,7 +55,7 @@ class Heightfield {
             int n_threads) const;
   double height(double x, double y) const;
   // Attach k float32 fields (k, rows, cols) and a uint8 label grid (rows, cols) on the heightfield's grid.
-  void set_fields(std::vector<float> fields, int64_t k, std::vector<uint8_t> label);
+  void set_fields(const float* fields, int64_t k, const uint8_t* label);  // fields (k, rows, cols), label (rows, cols)
   // Cast n camera rays d = R ray (R row-major world_from_cam rotation) from one origin, and look up what they hit:
   // t, normal, id as in cast(); label (terrain label, 0 for obstacles and misses); fields (n, k) sampled at the hit
   // (for obstacles at (x + 0.71 z, y + 1.31 z) clamped to the grid: a texture lookup). Misses get NaN fields.
@@ -73,6 +73,8 @@ class Heightfield {
                   const double* sun, double ambient, double exposure, const float* lut, int64_t n_lut,
                   const float* sky, const float* noise, uint8_t* out, int n_threads) const;
   int64_t n_fields() const { return k_; }
+  int64_t rows() const { return rows_; }
+  int64_t cols() const { return cols_; }
 
  private:
   static constexpr int64_t kBlock = 256;  // rays per render block

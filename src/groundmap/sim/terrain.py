@@ -9,6 +9,7 @@ meaning per material, see :func:`abundances`); ``albedo`` (brightness multiplier
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -174,18 +175,9 @@ def build_terrain(scenario: Scenario, bounds_m: tuple[float, float, float, float
     present |= {int(Material.MANHOLE)} if scenario.manholes else set()
     fine = noise((0.5, 1.0, 2.0), (0.55, 0.55, 0.4))  # pixel-scale appearance texture for stereo matching
 
-    if Material.GRASS in present:
-        m = label == Material.GRASS
-        tuft = np.float32(0.0035) * noise((1.0, 2.0, 4.0), (0.5, 0.6, 0.6))
-        dry = np.clip(0.5 + 0.6 * noise((40.0, 12.0), (0.8, 0.4)), 0.0, 1.0) ** 2
-        soil = np.clip(noise((15.0, 5.0), (0.8, 0.4)) - 0.6, 0.0, 1.0)
-        height = np.where(m, height + tuft, height)
-        mix1 = np.where(m, dry, mix1)
-        mix2 = np.where(m, soil, mix2)
-        albedo = np.where(m, 1.0 + 0.28 * fine + 40.0 * tuft, albedo)
-        temp = np.where(m, 21.0 + temp + 1.5 * dry + 3.0 * soil, temp)
-    if Material.PAVED in present:
-        m = label == Material.PAVED
+    def paved_fields(height0: F32, temp0: F32) -> tuple[npt.NDArray[np.floating], ...]:
+        """Height, mix1, mix2, albedo and temperature of the setts where the label is paved (pure arithmetic on
+        the base fields: computed in a thread while the grass fields are drawn; no random draws)."""
         bw, bh, joint = 0.20, 0.10, 0.004  # setts 20 x 10 cm, running bond, joints 8 mm wide
         # Block indices and in-block coordinates are separable: iy and ly depend on the row only, ix and lx on
         # the column and the row's parity (running bond), so they are computed on those small axes and
@@ -213,11 +205,31 @@ def build_terrain(scenario: Scenario, bounds_m: tuple[float, float, float, float
         tilt_x = (per_block(seed + 2) - 0.5) * 0.012
         tilt_y = (per_block(seed + 3) - 0.5) * 0.012
         h_paved = 0.004 + off + tilt_x * lx + tilt_y * ly + 0.0004 * fine - 0.006 * j ** 1.5
-        height = np.where(m, height * 0.3 + h_paved, height)
-        mix1 = np.where(m, 0.8 * tone * (1.0 - j), mix1)
-        mix2 = np.where(m, j, mix2)
-        albedo = np.where(m, 1.0 + 0.16 * fine + 0.12 * (per_block(seed + 4) - 0.5) - 0.25 * j, albedo)
-        temp = np.where(m, 30.5 + temp + 1.2 * (1.0 - tone) - 2.0 * j, temp)
+        return (height0 * 0.3 + h_paved, 0.8 * tone * (1.0 - j), j,
+                1.0 + 0.16 * fine + 0.12 * (per_block(seed + 4) - 0.5) - 0.25 * j,
+                30.5 + temp0 + 1.2 * (1.0 - tone) - 2.0 * j)
+
+    with ThreadPoolExecutor(max_workers=1) as helper:
+        paved_future = helper.submit(paved_fields, height, temp) if Material.PAVED in present else None
+        if Material.GRASS in present:
+            m = label == Material.GRASS
+            tuft = np.float32(0.0035) * noise((1.0, 2.0, 4.0), (0.5, 0.6, 0.6))
+            dry = np.clip(0.5 + 0.6 * noise((40.0, 12.0), (0.8, 0.4)), 0.0, 1.0) ** 2
+            soil = np.clip(noise((15.0, 5.0), (0.8, 0.4)) - 0.6, 0.0, 1.0)
+            height = np.where(m, height + tuft, height)
+            mix1 = np.where(m, dry, mix1)
+            mix2 = np.where(m, soil, mix2)
+            albedo = np.where(m, 1.0 + 0.28 * fine + 40.0 * tuft, albedo)
+            temp = np.where(m, 21.0 + temp + 1.5 * dry + 3.0 * soil, temp)
+        if paved_future is not None:
+            # paved and grass cells are disjoint: the setts' values do not depend on the grass block
+            m = label == Material.PAVED
+            hp, m1p, m2p, alp, tp = paved_future.result()
+            height = np.where(m, hp, height)
+            mix1 = np.where(m, m1p, mix1)
+            mix2 = np.where(m, m2p, mix2)
+            albedo = np.where(m, alp, albedo)
+            temp = np.where(m, tp, temp)
     if Material.PLOUGHED in present:
         m = label == Material.PLOUGHED
         period, amp = 0.32, 0.025
