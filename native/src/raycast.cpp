@@ -333,7 +333,7 @@ bool Heightfield::cast_terrain(const double* o, const double* d, double t_lim, d
 }
 
 void Heightfield::cast_range(const double* o, const double* d, int64_t begin, int64_t end, double t_max,
-                             double* t_out, float* n_out, int32_t* id_out) const {
+                             double* t_out, float* n_out, int32_t* id_out, PatchHit* ph_out) const {
   for (int64_t r = begin; r < end; ++r) {
     const double* orr = o + 3 * r;
     const double* dr = d + 3 * r;
@@ -360,6 +360,7 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
     if (cast_terrain(orr, dr, best, th, i, j, fx, fy)) {
       best = th;
       id = 0;
+      if (ph_out != nullptr) ph_out[r] = PatchHit{i, j, fx, fy};
       if (n_out == nullptr) {  // depth only
         t_out[r] = best;
         id_out[r] = id;
@@ -438,7 +439,8 @@ void Heightfield::render_block(const double* origin, const double* R, const doub
       d[3 * r + i] = R[3 * i] * ray[0] + R[3 * i + 1] * ray[1] + R[3 * i + 2] * ray[2];
     }
   }
-  cast_range(o, d, 0, m, t_max, t_out, n_out, id_out);
+  PatchHit ph[kBlock];
+  cast_range(o, d, 0, m, t_max, t_out, n_out, id_out, ph);
   const int64_t kk = with_fields ? k_ : 0;
   for (int64_t r = 0; r < m; ++r) {
     float* f = fields_out + r * kk;
@@ -448,14 +450,18 @@ void Heightfield::render_block(const double* origin, const double* R, const doub
       label_out[r] = 0;
       continue;
     }
-    const double* dr = d + 3 * r;
-    const double x = origin[0] + t_out[r] * dr[0], y = origin[1] + t_out[r] * dr[1], z = origin[2] + t_out[r] * dr[2];
-    if (id == 0) {
-      sample_at(x, y, f);
-      const int64_t col = std::clamp<int64_t>(ffloor((x - x_min_) * inv_cell_), 0, cols_ - 1);
-      const int64_t row = std::clamp<int64_t>(ffloor((y_max_ - y) * inv_cell_), 0, rows_ - 1);
-      label_out[r] = label_[row * cols_ + col];
+    if (id == 0) {  // straight from the patch the hit was solved in: fields bilinear, label of the nearest cell
+      const PatchHit& h = ph[r];
+      const double fx = h.u, fy = h.v;
+      const float* p00 = &fields_[(h.i * cols_ + h.j) * k_];
+      const float *p01 = p00 + k_, *p10 = p00 + cols_ * k_, *p11 = p10 + k_;
+      for (int64_t c = 0; c < k_; ++c)
+        f[c] = static_cast<float>((1 - fy) * ((1 - fx) * p00[c] + fx * p01[c]) + fy * ((1 - fx) * p10[c] + fx * p11[c]));
+      label_out[r] = label_[(h.i + (fy >= 0.5 ? 1 : 0)) * cols_ + h.j + (fx >= 0.5 ? 1 : 0)];
     } else {
+      const double* dr = d + 3 * r;
+      const double x = origin[0] + t_out[r] * dr[0], y = origin[1] + t_out[r] * dr[1],
+                   z = origin[2] + t_out[r] * dr[2];
       sample_at(x + 0.71 * z, y + 1.31 * z, f);
       label_out[r] = 0;
     }

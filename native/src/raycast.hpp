@@ -81,9 +81,14 @@ class Heightfield {
   void render_block(const double* origin, const double* R, const double* rays, int64_t m, double t_max,
                     double* t_out, float* n_out, int32_t* id_out, uint8_t* label_out, float* fields_out,
                     bool with_fields) const;
-  // n_out may be nullptr: no normals computed.
+  // Where a terrain hit lies: patch (i, j) and the patch-local point (u, v) in [0, 1]^2.
+  struct PatchHit {
+    int64_t i, j;
+    double u, v;
+  };
+  // n_out may be nullptr: no normals computed; ph_out (optional) gets the patch of every terrain hit.
   void cast_range(const double* o, const double* d, int64_t begin, int64_t end, double t_max, double* t_out,
-                  float* n_out, int32_t* id_out) const;
+                  float* n_out, int32_t* id_out, PatchHit* ph_out = nullptr) const;
   // First terrain hit before t_lim: t_hit, and the patch (i, j) holding it with the hit's patch-local (u, v).
   bool cast_terrain(const double* o, const double* d, double t_lim, double& t_hit, int64_t& pi, int64_t& pj,
                     double& pu, double& pv) const;
