@@ -154,7 +154,9 @@ class Renderer:
     def rgb_noise(self, camera: CameraModel, rng: np.random.Generator) -> npt.NDArray[np.float32]:
         """(H*W, 3) float32 sensor noise (DN) of one colour image, drawn from ``rng``."""
         n = camera.width_px * camera.height_px
-        return rng.standard_normal((n, 3), dtype=np.float32) * np.float32(self.profile.rgb_noise_dn)
+        noise = rng.standard_normal((n, 3), dtype=np.float32)
+        noise *= np.float32(self.profile.rgb_noise_dn)  # in place: one 3.7 MB array less per image
+        return noise
 
     def render_rgb(self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel,
                    rng: np.random.Generator, noise: npt.NDArray[np.float32] | None = None) -> npt.NDArray[np.uint8]:
