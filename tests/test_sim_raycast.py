@@ -89,3 +89,24 @@ def test_vertical_and_upward_rays_and_a_pole_in_front_of_the_ground() -> None:
     assert id2[0] == 7
     assert t2[0] == pytest.approx((0.3 - 0.02) / 0.3, abs=1e-9)
     assert np.allclose(n2[0], [-1.0, 0.0, 0.0], atol=1e-6)
+
+
+def test_one_pass_colour_image_has_the_pixels_of_the_separate_steps_with_obstacles_in_view() -> None:
+    from groundmap.sim.render import Renderer
+    from groundmap.sim.rigs import get_profile, make_rig
+    from groundmap.sim.scenario import get_scenario
+    from groundmap.sim.simulate import build_world, sample_times
+
+    prof = get_profile("demo")
+    rig = make_rig(prof)
+    assert rig.stereo is not None
+    terrain, motion = build_world(get_scenario("tour"), 10.0, prof.terrain_cell_m, 2, rig)
+    r = Renderer(terrain, rig, prof)
+    t = sample_times("stereo", 10.0)
+    pose = motion.interpolate(t[np.abs(t - 8.5).argmin():][:1])[0] @ rig.vehicle_from_left  # wall, poles ahead
+    ids = terrain.scene.render(pose, r.rays_left, 40.0, 2, False)[2]
+    assert np.count_nonzero(ids > 0) > 1000
+    one = r.render_rgb(pose, r.rays_left, rig.stereo.left, np.random.default_rng(1))
+    steps = r.render_rgb_unfused(pose, r.rays_left, rig.stereo.left, np.random.default_rng(1))
+    assert one.shape == (480, 640, 3)
+    assert np.array_equal(one, steps)
