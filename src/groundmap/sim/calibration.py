@@ -304,20 +304,37 @@ def _lamp_sweep(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator,
     floor_pts = c_s[:2] + s_floor[:, None] * d_s[:, :2]  # (P, 2): the scan line on the floor
     vfl = rig.vehicle_from_left
 
-    def floor_image(camera: CameraModel, rays: FloatArray, vehicle_from_cam: FloatArray, lamp: FloatArray
-                    ) -> FloatArray:
-        d = rays @ vehicle_from_cam[:3, :3].T
-        o = vehicle_from_cam[:3, 3]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t = -o[2] / d[..., 2]
-        x, y = o[0] + t * d[..., 0], o[1] + t * d[..., 1]
-        on = (t > 0) & ((x - lamp[0]) ** 2 + (y - lamp[1]) ** 2 <= LAMP_RADIUS_M ** 2)
-        tile = (np.floor(x / 0.3) + np.floor(y / 0.3)) % 2  # floor tiles, for a little structure
-        val = np.where(t > 0, 0.22 + 0.03 * tile, 0.5)
-        return np.asarray(np.where(on, 1.0, val).mean(axis=0), dtype=np.float64)
+    class FloorView:
+        """One camera's view of the floor: the floor is static and only the lamp moves, so the floor hits and the
+        lamp-free image are computed once, and each frame only recomputes the pixels near the lamp."""
 
-    rl, rr = _supersampled_rays(st.left, 2), _supersampled_rays(st.right, 2)
-    v_from_right = vfl @ invert(st.right_from_left)
+        def __init__(self, rays: FloatArray, vehicle_from_cam: FloatArray) -> None:
+            d = rays @ vehicle_from_cam[:3, :3].T
+            o = vehicle_from_cam[:3, 3]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = -o[2] / d[..., 2]
+            self.hit = t > 0
+            self.x = np.where(self.hit, o[0] + t * d[..., 0], np.inf)  # (S, N) floor hits, vehicle frame
+            self.y = np.where(self.hit, o[1] + t * d[..., 1], np.inf)
+            tile = (np.floor(self.x / 0.3) + np.floor(self.y / 0.3)) % 2  # floor tiles, for a little structure
+            self.val = np.where(self.hit, 0.22 + 0.03 * tile, 0.5)
+            self.base = self.val.mean(axis=0)
+            # a pixel's sub-samples lie within its footprint of its first sample: its largest spread, bounded
+            self.reach = float(np.nanmax(np.where(np.isfinite(self.x[0]), np.hypot(
+                np.ptp(np.where(self.hit, self.x, self.x[:1]), axis=0),
+                np.ptp(np.where(self.hit, self.y, self.y[:1]), axis=0)), 0.0)))
+
+        def image(self, lamp: FloatArray) -> FloatArray:
+            near = np.flatnonzero((self.x[0] - lamp[0]) ** 2 + (self.y[0] - lamp[1]) ** 2
+                                  <= (LAMP_RADIUS_M + self.reach) ** 2)
+            out = self.base.copy()
+            x, y = self.x[:, near], self.y[:, near]
+            on = (x - lamp[0]) ** 2 + (y - lamp[1]) ** 2 <= LAMP_RADIUS_M ** 2
+            out[near] = np.where(on, 1.0, self.val[:, near]).mean(axis=0)
+            return np.asarray(out, dtype=np.float64)
+
+    view_l = FloorView(_supersampled_rays(st.left, 2), vfl)
+    view_r = FloorView(_supersampled_rays(st.right, 2), vfl @ invert(st.right_from_left))
     lines = []
     for k in range(t_line.size):
         d2 = np.sum((floor_pts - lamp_line[k]) ** 2, axis=1)
@@ -330,8 +347,8 @@ def _lamp_sweep(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator,
     atomic_write_text(folder.parent / "truth" / "lamp.csv", "\n".join(lamp_rows) + "\n")
     with FolderWriter(folder, rig, nominal_rates_hz={"left": 7.5, "right": 7.5, "visnir": 128.0}) as w:
         for k in range(t_img.size):
-            left = _to_rgb(floor_image(st.left, rl, vfl, lamp_img[k]), st.left, rng, prof.rgb_noise_dn)
-            right = _to_rgb(floor_image(st.right, rr, v_from_right, lamp_img[k]), st.right, rng, prof.rgb_noise_dn)
+            left = _to_rgb(view_l.image(lamp_img[k]), st.left, rng, prof.rgb_noise_dn)
+            right = _to_rgb(view_r.image(lamp_img[k]), st.right, rng, prof.rgb_noise_dn)
             w.add_stereo(_stamp(float(t_img[k]), "stereo"), left, right)
             report("calibration: lamp sweep", k + 1, t_img.size)
         for k in range(t_line.size):
