@@ -6,9 +6,10 @@
 The issue's bar: a 30 s demo run in <= 60 s on the 2-core machine. Wall time depends on what else runs on the
 machine, so the CPU time (all threads) and the load average are printed too. Measured (docs/simulator.md, Cost):
 
-    --profiles demo --demo-s 30    wall 43.5 s, CPU 78.4 s, load average 1.5 before / 2.3 after (74-82 s wall
-                                   when other jobs held the cores at load 4.4-5.4)
-    --profiles paper --paper-s 2   wall 19.0 s, CPU 33.1 s (16.5 CPU-s per simulated s), load 2.1 / 2.6
+    --profiles demo --demo-s 30    wall 40.9 s, CPU 75.6 s, load average 0.9 before / 2.2 after (67.7 s wall
+                                   at load 3.1 / 4.9, with another job holding 1.2 cores)
+    --profiles paper --paper-s 2   wall 25.2-29.8 s, CPU 35.4-42.3 s (17.7-21.2 CPU-s per simulated s),
+                                   load 2.2-3.6
 """
 
 from __future__ import annotations
