@@ -11,6 +11,15 @@
 #if defined(__linux__)
 #include <sys/mman.h>
 #endif
+#if defined(_WIN32)
+#include <malloc.h>
+#endif
+
+#if defined(__GNUC__) || defined(__clang__)
+#define GM_PREFETCH(p) __builtin_prefetch(p)
+#else
+#define GM_PREFETCH(p) ((void)(p))
+#endif
 
 namespace groundmap {
 
@@ -18,13 +27,25 @@ template <class T>
 void GridArray<T>::reset(size_t n) {
   constexpr size_t kAlign = size_t{2} << 20;
   const size_t bytes = std::max<size_t>(kAlign, (n * sizeof(T) + kAlign - 1) / kAlign * kAlign);
+#if defined(_WIN32)
+  void* p = _aligned_malloc(bytes, kAlign);
+#else
   void* p = std::aligned_alloc(kAlign, bytes);
+#endif
   if (p == nullptr) throw std::bad_alloc();
 #if defined(__linux__) && defined(MADV_HUGEPAGE)
   madvise(p, bytes, MADV_HUGEPAGE);  // advice only: ignored where huge pages are off
 #endif
   p_.reset(static_cast<T*>(p));
   n_ = n;
+}
+template <class T>
+void GridArray<T>::Free::operator()(T* p) const {
+#if defined(_WIN32)
+  _aligned_free(p);
+#else
+  std::free(p);
+#endif
 }
 template class GridArray<float>;
 template class GridArray<uint8_t>;
@@ -369,10 +390,10 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
       // Analytic gradient of the bilinear patch holding the hit.
       if (k_ > 0) {  // render() looks the fields up here next: start fetching the patch's cache lines now
         const float* q = &fields_[(i * cols_ + j) * k_];
-        __builtin_prefetch(q);
-        __builtin_prefetch(q + 2 * k_ - 1);
-        __builtin_prefetch(q + cols_ * k_);
-        __builtin_prefetch(q + (cols_ + 2) * k_ - 1);
+        GM_PREFETCH(q);
+        GM_PREFETCH(q + 2 * k_ - 1);
+        GM_PREFETCH(q + cols_ * k_);
+        GM_PREFETCH(q + (cols_ + 2) * k_ - 1);
       }
       const float* p = &h_[i * cols_ + j];
       const double dgx = (1 - fy) * (p[1] - p[0]) + fy * (p[cols_ + 1] - p[cols_]);

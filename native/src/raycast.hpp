@@ -22,7 +22,7 @@ class GridArray {
 
  private:
   struct Free {
-    void operator()(T* p) const { std::free(p); }
+    void operator()(T* p) const;
   };
   std::unique_ptr<T, Free> p_;
   size_t n_ = 0;
