@@ -116,6 +116,15 @@ inline bool dda(const Ray& r, int64_t S, int64_t i_lo, int64_t i_hi, int64_t j_l
   }
 }
 
+// Whether the ray o + t d (t > 0) can meet the sphere (centre s[0..2], radius^2 s[3]): false only when it surely
+// does not (starts outside and moves away, or its line passes outside).
+inline bool may_hit(const double* s, const double* o, const double* d) {
+  const double w[3] = {o[0] - s[0], o[1] - s[1], o[2] - s[2]};
+  const double b = dot3(w, d), c = dot3(w, w) - s[3];
+  if (c > 0.0 && b > 0.0) return false;
+  return b * b - dot3(d, d) * c >= 0.0;
+}
+
 // First hit of a ray with a finite cylinder (side and both caps); returns t (kInf if none) and the normal.
 double hit_cylinder(const Cylinder& c, const double* o, const double* d, double* nrm) {
   double a[3] = {c.p1[0] - c.p0[0], c.p1[1] - c.p0[1], c.p1[2] - c.p0[2]};
@@ -239,6 +248,17 @@ Heightfield::Heightfield(std::vector<float> heights, int64_t rows, int64_t cols,
 void Heightfield::set_obstacles(std::vector<Cylinder> cyl, std::vector<Box> box) {
   cyl_ = std::move(cyl);
   box_ = std::move(box);
+  cyl_bound_.clear();
+  box_bound_.clear();
+  for (const auto& c : cyl_) {
+    const double a[3] = {c.p1[0] - c.p0[0], c.p1[1] - c.p0[1], c.p1[2] - c.p0[2]};
+    const double r = std::sqrt(0.25 * dot3(a, a) + c.radius * c.radius) * (1.0 + 1e-9) + 1e-9;
+    cyl_bound_.push_back({0.5 * (c.p0[0] + c.p1[0]), 0.5 * (c.p0[1] + c.p1[1]), 0.5 * (c.p0[2] + c.p1[2]), r * r});
+  }
+  for (const auto& b : box_) {
+    const double r = std::sqrt(dot3(b.half, b.half)) * (1.0 + 1e-9) + 1e-9;
+    box_bound_.push_back({b.centre[0], b.centre[1], b.centre[2], r * r});
+  }
 }
 
 double Heightfield::h_grid(double gx, double gy) const {
@@ -360,7 +380,9 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
     const double* dr = d + 3 * r;
     double best = t_max, nrm[3] = {0, 0, 1}, tmp[3] = {0, 0, 0};
     int32_t id = -1;
-    for (const auto& c : cyl_) {
+    for (size_t k = 0; k < cyl_.size(); ++k) {
+      if (!may_hit(cyl_bound_[k].data(), orr, dr)) continue;
+      const Cylinder& c = cyl_[k];
       const double t = hit_cylinder(c, orr, dr, tmp);
       if (t < best) {
         best = t;
@@ -368,7 +390,9 @@ void Heightfield::cast_range(const double* o, const double* d, int64_t begin, in
         std::copy(tmp, tmp + 3, nrm);
       }
     }
-    for (const auto& b : box_) {
+    for (size_t k = 0; k < box_.size(); ++k) {
+      if (!may_hit(box_bound_[k].data(), orr, dr)) continue;
+      const Box& b = box_[k];
       const double t = hit_box(b, orr, dr, tmp);
       if (t < best) {
         best = t;

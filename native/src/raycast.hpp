@@ -1,6 +1,7 @@
 // Ray casting of a heightfield terrain with analytic obstacles (the simulator's renderer core).
 #pragma once
 #include <cstddef>
+#include <array>
 #include <cstdint>
 #include <cstdlib>
 #include <memory>
@@ -110,6 +111,8 @@ class Heightfield {
   int64_t k_ = 0;
   std::vector<Cylinder> cyl_;
   std::vector<Box> box_;
+  // Bounding spheres (centre xyz, radius^2) of the obstacles: most rays miss them, and the sphere test is cheap.
+  std::vector<std::array<double, 4>> cyl_bound_, box_bound_;
 };
 
 // Colour of camera hits: per pixel the material's linear endmember mix c0 + mix1 c1 + mix2 c2 (table: (M, 3, C),
