@@ -6,10 +6,9 @@
 The issue's bar: a 30 s demo run in <= 60 s on the 2-core machine. Wall time depends on what else runs on the
 machine, so the CPU time (all threads) and the load average are printed too. Measured (docs/simulator.md, Cost):
 
-    --profiles demo --demo-s 30    wall 40.9 s, CPU 75.6 s, load average 0.9 before / 2.2 after (67.7 s wall
-                                   at load 3.1 / 4.9, with another job holding 1.2 cores)
-    --profiles paper --paper-s 2   wall 25.2-29.8 s, CPU 35.4-42.3 s (17.7-21.2 CPU-s per simulated s),
-                                   load 2.2-3.6
+    --profiles demo --demo-s 30    wall 37.8 s, CPU 69.3 s, load average 0.5 before / 1.9 after (67.7 s wall
+                                   at load 3.1 / 4.9 a few commits earlier, with another job holding 1.2 cores)
+    --profiles paper --paper-s 2   wall 17.2 s, CPU 30.6 s (15.3 CPU-s per simulated s), load 1.9 / 2.4
 """
 
 from __future__ import annotations
