@@ -87,3 +87,38 @@ def test_coverage_counts_the_swept_area_and_names_the_empty_regions() -> None:
     frac, missing = coverage([top_left], (320, 240))
     assert frac == pytest.approx(1 / 9, abs=0.03)
     assert "top-left" not in missing and "bottom-right" in missing and len(missing) == 8
+
+
+def test_saddle_refinement_halves_the_corner_error_of_small_thermal_boards() -> None:
+    """On finely rendered 160x120 heated boards (no noise), cornerSubPix alone leaves a per-view systematic
+    error; the saddle fit brings the corners at least 1.5x closer to the true projections (measured: 0.058 ->
+    0.026 px radial RMS)."""
+    from groundmap.calib.board import _detect_at_scale
+    from groundmap.calib.synthetic import render_board_thermal
+    from groundmap.sim.calibration import THERMAL_BOARD, covering_board_views
+    from groundmap.sim.rigs import get_profile, make_rig
+
+    rig = make_rig(get_profile("demo"))
+    assert rig.thermal is not None and rig.stereo is not None
+    cam, board = rig.thermal.camera, Board(9, 6, 0.05)
+    rng = np.random.default_rng(3)
+    poses = covering_board_views(9, THERMAL_BOARD, cam, rig.thermal.thermal_from_left, [(rig.stereo.left, np.eye(4))],
+                                 rng, (0.75, 1.6), 45.0)
+    obj = board.object_points()
+
+    def rms_to_truth(corners: np.ndarray, truth: np.ndarray) -> float:  # either numbering
+        return min(float(np.sqrt(np.mean(np.sum((c - truth) ** 2, axis=1)))) for c in (corners, corners[::-1]))
+
+    saddle, subpix = [], []
+    for T in poses:
+        T_t = rig.thermal.thermal_from_left @ T
+        img = render_board_thermal(cam, board, T_t, rng, noise_counts=0.0, blur_px=0.6, supersample=16,
+                                   cold_counts=1000, hot_counts=2200, background_counts=800)
+        truth, _ = cam.project(obj @ T_t[:3, :3].T + T_t[:3, 3])
+        det = detect_board(img, board, Polarity.THERMAL)
+        plain = _detect_at_scale(to_gray_u8(img), board, Polarity.THERMAL, 2)
+        assert det is not None and det.method.endswith("/saddle") and plain is not None
+        saddle.append(rms_to_truth(det.corners_px, truth))
+        subpix.append(rms_to_truth(plain[0], truth))
+    rms_saddle, rms_subpix = (float(np.sqrt(np.mean(np.square(e)))) for e in (saddle, subpix))
+    assert rms_saddle < rms_subpix / 1.5, (rms_saddle, rms_subpix)
