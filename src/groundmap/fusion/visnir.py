@@ -91,12 +91,18 @@ class PixelPointIndex:
         cnt = valid.sum(axis=1)
         safe = np.where(valid, idx, 0)
         w = valid.astype(np.float64)
-        duv = (pix[safe] - uv[rows][:, None]) * w[..., None]  # (Q, k, 2)
-        A = np.concatenate([w[..., None], duv], axis=-1)  # (Q, k, 3), zero rows for missing neighbours
+        # The normal equations of the fit b = c0 + c1 du + c2 dv from their six distinct sums (zero weight for
+        # missing neighbours): the same numbers as A^T A / A^T b over (Q, k, 3), without building A.
+        q_uv = uv[rows]
+        du = (pix[safe, 0] - q_uv[:, :1]) * w  # (Q, k)
+        dv = (pix[safe, 1] - q_uv[:, 1:]) * w
         with np.errstate(divide="ignore", invalid="ignore"):
             b = np.where(valid, 1.0 / zs[safe], 0.0)
-        ata = np.einsum("qki,qkj->qij", A, A) + 1e-9 * np.eye(3)
-        atb = np.einsum("qki,qk->qi", A, b)
+        s_u, s_v = du.sum(axis=1), dv.sum(axis=1)
+        s_uu, s_uv, s_vv = (du * du).sum(axis=1), (du * dv).sum(axis=1), (dv * dv).sum(axis=1)
+        ata = np.stack([np.stack([w.sum(axis=1), s_u, s_v], -1), np.stack([s_u, s_uu, s_uv], -1),
+                        np.stack([s_v, s_uv, s_vv], -1)], axis=-2) + 1e-9 * np.eye(3)
+        atb = np.stack([b.sum(axis=1), (b * du).sum(axis=1), (b * dv).sum(axis=1)], axis=-1)
         ok = (cnt >= 12) & (np.abs(np.linalg.det(ata)) > 1e-6)
         sol = np.zeros((rows.size, 3))
         if np.any(ok):
