@@ -281,7 +281,7 @@ def detect_board(image: npt.NDArray[Any], board: Board, polarity: Polarity = Pol
     while w * scale < MIN_DETECT_WIDTH_PX and scale < 8:
         scale *= 2
     # A small image is tried at twice that scale as well when the first finds nothing: on 160x120 heated-board
-    # views with 5-7 px squares the detectors find some boards only at x4 (29 -> 31 of 36 simulated views).
+    # views with 5-7 px squares the detectors find some boards only at x4 (29 -> 32 of 36 simulated views).
     for s in (scale, 2 * scale) if scale > 1 else (1,):
         found = _detect_at_scale(gray, board, polarity, s)
         if found is not None:

@@ -32,6 +32,7 @@ from groundmap.errors import RecordingError
 from groundmap.geometry import FloatArray, invert, make_transform
 from groundmap.io.atomic import atomic_write_text
 from groundmap.io.folder import FolderWriter
+from groundmap.io.images import write_image
 from groundmap.rig import CameraModel, Rig
 from groundmap.sim.render import undistorted_rays
 from groundmap.sim.rigs import CLOCK_OFFSETS_NS, Profile, get_profile, make_rig, scanner_rays_vehicle
@@ -319,10 +320,10 @@ def _lamp_sweep(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator,
             tile = (np.floor(self.x / 0.3) + np.floor(self.y / 0.3)) % 2  # floor tiles, for a little structure
             self.val = np.where(self.hit, 0.22 + 0.03 * tile, 0.5)
             self.base = self.val.mean(axis=0)
-            # a pixel's sub-samples lie within its footprint of its first sample: its largest spread, bounded
-            self.reach = float(np.nanmax(np.where(np.isfinite(self.x[0]), np.hypot(
-                np.ptp(np.where(self.hit, self.x, self.x[:1]), axis=0),
-                np.ptp(np.where(self.hit, self.y, self.y[:1]), axis=0)), 0.0)))
+            # how far a pixel's sub-samples lie from its first one on the floor (pixels seeing the floor only)
+            floor = self.hit.all(axis=0)
+            self.reach = float(np.hypot(np.ptp(self.x[:, floor], axis=0), np.ptp(self.y[:, floor], axis=0)).max(
+                initial=0.0))
 
         def image(self, lamp: FloatArray) -> FloatArray:
             near = np.flatnonzero((self.x[0] - lamp[0]) ** 2 + (self.y[0] - lamp[1]) ** 2
@@ -378,8 +379,7 @@ def _mount_set(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, 
             raise RecordingError(f"mount placement {k} ({MOUNT_PLACEMENTS_XY_M[k]} m) is not whole in the left image")
         img = _render_board_rgb(st.left, rl, cam_from_board, MOUNT_BOARD, rng, prof)
         name = f"left_{k:02d}.png"
-        if not cv2.imwrite(str(folder / name), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
-            raise RecordingError("could not write the mount image", folder / name)
+        write_image(folder / name, img)
         views[name] = vehicle_from_board.tolist()
         report("calibration: mount board", k + 1, len(placements))
     atomic_write_text(folder / "board_poses.yaml", yaml.safe_dump({"views": views}, sort_keys=False))
