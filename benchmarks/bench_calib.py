@@ -29,8 +29,8 @@ from groundmap.calib import (
     calibrate_thermal_to_left,
     calibrate_visnir_line,
 )
-from groundmap.calib.compare import bars_met, compare_rigs
 from groundmap.calib.synthetic import random_board_poses, render_board_gray, render_board_thermal
+from groundmap.eval.calibration import bars_met, compare_rigs
 from groundmap.geometry import make_transform, transform_points
 from groundmap.rig import Rig, ThermalCamera
 from groundmap.sim.calibration import covering_board_views

@@ -50,10 +50,10 @@ from groundmap.estimation import (
     EmitRule,
     PatchConfig,
     VibrationDetection,
-    score_changes,
     vibration_table,
     wheel_odometry,
 )
+from groundmap.eval.changes import score_changes
 from groundmap.fusion.imu import vertical_dynamic_acceleration
 from groundmap.io.borealtc import HUSKY_LENGTH_M, HUSKY_TRACK_M, HUSKY_WIDTH_M, read_borealtc_run
 

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from groundmap.estimation import EmitRule, PatchBuilder, PatchConfig, patch_table, score_changes
+from groundmap.estimation import EmitRule, PatchBuilder, PatchConfig, patch_table
+from groundmap.eval.changes import score_changes
 from groundmap.fusion.imu import vertical_dynamic_acceleration
 from groundmap.geometry import OutOfRange, Trajectory, invert, transform_from_pose
 from groundmap.io.estimation import read_truth_changes

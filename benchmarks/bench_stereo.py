@@ -35,11 +35,11 @@ from typing import Any
 
 import numpy as np
 
+from groundmap.eval.disparity import disparity_errors
 from groundmap.stereo import (
     StereoConfig,
     StereoProcessor,
     StereoResult,
-    disparity_errors,
     disparity_to_points,
     statistical_outlier_filter,
     voxel_grid,

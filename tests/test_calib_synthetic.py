@@ -251,7 +251,7 @@ def test_cli_thermal_stereo_reads_a_recording_and_pairs_frames_by_stamp(
 
 
 def test_compare_rigs_scores_each_section_against_the_bars() -> None:
-    from groundmap.calib.compare import bars_met, compare_rigs
+    from groundmap.eval.calibration import bars_met, compare_rigs
 
     true = Rig(stereo=StereoRig(CAMS["left"], CAMS["right"], CAMS["right_from_left"]),
                thermal=ThermalCamera(CAMS["thermal"], CAMS["thermal_from_left"]))

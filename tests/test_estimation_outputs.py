@@ -12,8 +12,8 @@ import pytest
 from groundmap.errors import InputError, RecordingError
 from groundmap.estimation.features import FEATURE_NAMES, FeatureVector
 from groundmap.estimation.patches import Patch
-from groundmap.estimation.scoring import score_changes
 from groundmap.estimation.table import patch_table
+from groundmap.eval.changes import score_changes
 from groundmap.io.estimation import read_patch_table, read_truth_changes, write_changes, write_patch_table
 
 

@@ -13,7 +13,7 @@ import pytest
 import yaml
 
 from groundmap.calib import Board, Polarity, calibrate_camera, calibrate_thermal_to_left
-from groundmap.calib.compare import bars_met, compare_rigs
+from groundmap.eval.calibration import bars_met, compare_rigs
 from groundmap.io.folder import FolderRecording
 from groundmap.rig import Rig
 from groundmap.sim.calibration import simulate_calibration

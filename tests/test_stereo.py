@@ -11,6 +11,7 @@ import pytest
 
 from groundmap import native
 from groundmap.errors import ConfigError, InputError
+from groundmap.eval.disparity import disparity_errors
 from groundmap.stereo import (
     BACKENDS,
     DisparitySearch,
@@ -18,7 +19,6 @@ from groundmap.stereo import (
     StereoConfig,
     StereoProcessor,
     StereoRectification,
-    disparity_errors,
     disparity_to_points,
     ground_band_search,
     register_backend,

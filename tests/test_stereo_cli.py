@@ -14,7 +14,7 @@ from plyfile import PlyData
 
 from conftest import load_benchmark
 from groundmap.cli.main import main
-from groundmap.stereo import disparity_errors
+from groundmap.eval.disparity import disparity_errors
 from groundmap.stereo.synthetic import demo_rig, render_pair
 
 MB = Path(__file__).parent / "data" / "middlebury_motorcycle"

@@ -11,6 +11,7 @@ import yaml
 from scipy.ndimage import map_coordinates
 
 from conftest import load_benchmark
+from groundmap.eval.disparity import disparity_errors
 from groundmap.geometry import Trajectory, transform_points
 from groundmap.io.images import read_image
 from groundmap.mapping.grid import MapGeometry
@@ -18,7 +19,6 @@ from groundmap.rig import Rig
 from groundmap.stereo import (
     StereoConfig,
     StereoProcessor,
-    disparity_errors,
     disparity_to_points,
     statistical_outlier_filter,
     voxel_grid,

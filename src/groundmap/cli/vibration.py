@@ -78,9 +78,9 @@ def vibration(
         EmitRule,
         PatchConfig,
         VibrationDetection,
-        score_changes,
         vibration_table,
     )
+    from groundmap.eval.changes import score_changes
     from groundmap.fusion.imu import vertical_dynamic_acceleration
     from groundmap.io.estimation import read_truth_changes, write_changes, write_patch_table
     from groundmap.io.folder import FolderRecording

@@ -32,7 +32,6 @@ from groundmap.estimation.patches import (
     in_footprint,
     wheel_odometry,
 )
-from groundmap.estimation.scoring import ChangeScore, score_changes
 from groundmap.estimation.table import Change, PatchTable, patch_table
 from groundmap.estimation.vibration import (
     PAPER_FRAME_SPACING_M,
@@ -51,7 +50,6 @@ __all__ = [
     "PAPER_FRAME_SPACING_M",
     "Change",
     "ChangeDetector",
-    "ChangeScore",
     "CombinedCusum",
     "Cusum",
     "CusumConfig",
@@ -75,7 +73,6 @@ __all__ = [
     "patch_features",
     "patch_table",
     "rms",
-    "score_changes",
     "speed_restarts",
     "vibration_patches",
     "vibration_table",

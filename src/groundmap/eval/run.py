@@ -220,7 +220,8 @@ def _change_metrics(out: Path, truth: Truth, span_ns: tuple[int, int] | None) ->
     """Detection delay and false alarms of every detector (all features, each group) against the true changes."""
     import json
 
-    from groundmap.estimation import FEATURE_GROUPS, score_changes
+    from groundmap.estimation import FEATURE_GROUPS
+    from groundmap.eval.changes import score_changes
 
     true_changes = truth.changes()
     f = out / "changes.json"

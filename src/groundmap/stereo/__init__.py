@@ -8,7 +8,6 @@ the backend registry :data:`BACKENDS` with the :class:`DisparityBackend` protoco
 from groundmap.stereo.backends import BACKENDS, DisparityBackend, OpenCvSgbm, make_backend, register_backend
 from groundmap.stereo.band import DisparitySearch, GroundPlane, ground_band_search
 from groundmap.stereo.config import SgbmMode, StereoConfig
-from groundmap.stereo.metrics import DisparityErrors, disparity_errors
 from groundmap.stereo.points import disparity_to_points, statistical_outlier_filter, voxel_grid
 from groundmap.stereo.processor import StereoProcessor, StereoResult
 from groundmap.stereo.rectify import StereoRectification
@@ -16,7 +15,6 @@ from groundmap.stereo.rectify import StereoRectification
 __all__ = [
     "BACKENDS",
     "DisparityBackend",
-    "DisparityErrors",
     "DisparitySearch",
     "GroundPlane",
     "OpenCvSgbm",
@@ -25,7 +23,6 @@ __all__ = [
     "StereoProcessor",
     "StereoRectification",
     "StereoResult",
-    "disparity_errors",
     "disparity_to_points",
     "ground_band_search",
     "make_backend",
