@@ -30,8 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from groundmap.eval.trajectory import DEFAULT_LENGTHS_M, read_tum, relative_errors
+from groundmap.eval.trajectory import DEFAULT_LENGTHS_M, relative_errors
 from groundmap.geometry import Trajectory
+from groundmap.io.tum import read_tum
 from groundmap.odometry import OdometryConfig, StereoOdometry, SyntheticSequence
 from groundmap.odometry.run import to_gray
 from groundmap.stereo.rectify import StereoRectification

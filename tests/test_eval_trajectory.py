@@ -7,17 +7,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from groundmap.errors import InputError, RecordingError
-from groundmap.eval.trajectory import (
-    Alignment,
-    absolute_trajectory_error,
-    format_tum,
-    parse_tum,
-    read_tum,
-    relative_errors,
-    umeyama,
-    write_tum,
-)
+from groundmap.eval.trajectory import Alignment, absolute_trajectory_error, relative_errors, umeyama
 from groundmap.geometry import Trajectory, make_transform
+from groundmap.io.tum import format_tum, parse_tum, read_tum, write_tum
 
 
 def straight(n: int = 101, step_m: float = 0.1, t0_ns: int = 1_750_000_000_000_000_000) -> Trajectory:

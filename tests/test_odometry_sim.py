@@ -13,8 +13,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundmap.eval.trajectory import DEFAULT_LENGTHS_M, RelativeErrors, read_tum, relative_errors
+from groundmap.eval.trajectory import DEFAULT_LENGTHS_M, RelativeErrors, relative_errors
 from groundmap.io.folder import FolderRecording
+from groundmap.io.tum import read_tum
 from groundmap.odometry import OdometryStatus, odometry_from_recording
 
 pytestmark = pytest.mark.slow

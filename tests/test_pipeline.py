@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from groundmap.cli.main import main
-from groundmap.eval.trajectory import read_tum
+from groundmap.io.tum import read_tum
 from groundmap.runner import run_recording
 
 pytestmark = pytest.mark.slow

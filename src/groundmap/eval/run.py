@@ -92,7 +92,8 @@ def corridor_mask(geometry: MapGeometry, path_xy_m: FloatArray, half_width_m: fl
 
 def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = True) -> dict[str, Any]:
     """Every metric we have for a run against its truth. Writes OUT/metrics.json when ``write``."""
-    from groundmap.eval.trajectory import absolute_trajectory_error, read_tum, relative_errors
+    from groundmap.eval.trajectory import absolute_trajectory_error, relative_errors
+    from groundmap.io.tum import read_tum
 
     out = Path(out_dir)
     truth = Truth(recording)
