@@ -51,11 +51,11 @@ from groundmap.estimation import (
     PatchConfig,
     VibrationDetection,
     vibration_table,
-    wheel_odometry,
 )
 from groundmap.eval.changes import score_changes
 from groundmap.fusion.imu import vertical_dynamic_acceleration
 from groundmap.io.borealtc import HUSKY_LENGTH_M, HUSKY_TRACK_M, HUSKY_WIDTH_M, read_borealtc_run
+from groundmap.odometry.wheel import wheel_odometry
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "imu_terrain" / "borealtc"

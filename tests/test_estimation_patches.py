@@ -15,10 +15,10 @@ from groundmap.estimation.patches import (
     PatchConfig,
     frames_from_trajectory,
     in_footprint,
-    wheel_odometry,
 )
 from groundmap.estimation.vibration import SpeedGate, speed_restarts, vibration_patches
 from groundmap.geometry import Trajectory, make_transform
+from groundmap.odometry.wheel import wheel_odometry
 
 SPEED = 0.8
 RATE_HZ = 7.5

@@ -10,11 +10,12 @@ import pytest
 
 from groundmap.cli.main import main
 from groundmap.errors import InputError
-from groundmap.estimation import VibrationDetection, band_limited_acceleration, wheel_odometry
+from groundmap.estimation import VibrationDetection, band_limited_acceleration
 from groundmap.estimation.vibration import motion_mask
 from groundmap.fusion.imu import vertical_dynamic_acceleration
 from groundmap.io.borealtc import read_borealtc_run
 from groundmap.io.estimation import read_patch_table
+from groundmap.odometry.wheel import wheel_odometry
 
 DATA = Path(__file__).parent / "data" / "borealtc"
 FS = 100.0

@@ -29,10 +29,11 @@ def import_borealtc(
     import numpy as np
 
     from groundmap.errors import InputError
-    from groundmap.estimation.patches import vehicle_positions, wheel_odometry
+    from groundmap.estimation.patches import vehicle_positions
     from groundmap.io.atomic import atomic_write_text
     from groundmap.io.borealtc import join_runs, read_borealtc_run
     from groundmap.io.folder import FolderWriter
+    from groundmap.odometry.wheel import wheel_odometry
 
     runs = []
     for spec in run:

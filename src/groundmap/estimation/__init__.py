@@ -30,7 +30,6 @@ from groundmap.estimation.patches import (
     PatchConfig,
     frames_from_trajectory,
     in_footprint,
-    wheel_odometry,
 )
 from groundmap.estimation.table import Change, PatchTable, patch_table
 from groundmap.estimation.vibration import (
@@ -76,5 +75,4 @@ __all__ = [
     "speed_restarts",
     "vibration_patches",
     "vibration_table",
-    "wheel_odometry",
 ]
