@@ -30,7 +30,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration-s", type=float, default=14.0)
     ap.add_argument("--seed", type=int, default=7)
     args = ap.parse_args(argv)
-    from groundmap.eval.run import evaluate_run
+    from groundmap.eval.score_run import evaluate_run
     from groundmap.runner import run_recording
     from groundmap.sim import simulate
 

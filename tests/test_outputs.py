@@ -7,7 +7,7 @@ from groundmap.config import MapConfig, PipelineConfig
 from groundmap.errors import ConfigError, InputError
 from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
 from groundmap.mapping.grid import MapGeometry, rasterize_mean
-from groundmap.mapping.vibration import rasterize_vibration_rms
+from groundmap.mapping.vibration_layer import rasterize_vibration_rms
 from groundmap.report.figures import LayerView, layers_figure
 from groundmap.report.html import Figure, Section, render
 

@@ -54,7 +54,7 @@ def test_run_writes_every_output_in_a_readable_format(sim_run):
 
 
 def test_every_layer_is_on_the_ground_where_the_truth_is(sim_run, sim_recording):
-    from groundmap.eval.run import evaluate_run
+    from groundmap.eval.score_run import evaluate_run
 
     m = evaluate_run(sim_run, sim_recording)
     assert m["trajectory"]["ate_rmse_m"] < 0.05
@@ -140,7 +140,7 @@ def test_report_renders_in_headless_chromium_with_every_layer(sim_run, tmp_path)
 def test_grass_to_paved_change_is_flagged_by_every_feature_group_within_two_seconds(tmp_path):
     """Issue 8's bar on the demo scenario: the combined detector and each group alarm 0-2 s after the true change
     (the footprint entering the paved road), never before it, and nothing else."""
-    from groundmap.eval.run import evaluate_run
+    from groundmap.eval.score_run import evaluate_run
     from groundmap.sim import simulate
 
     rec = simulate(tmp_path / "gp", scenario="grass-to-paved", duration_s=14.0, profile="demo", seed=7)
@@ -158,7 +158,7 @@ def test_the_world_is_levelled_by_the_imu_so_map_z_is_up(sim_run, sim_recording)
     """The first pose's roll and pitch are the true vehicle's (truth world z is up); its heading is zero."""
     from scipy.spatial.transform import Rotation
 
-    from groundmap.eval.run import Truth
+    from groundmap.eval.score_run import Truth
     from groundmap.geometry import OutOfRange
 
     traj = read_tum(sim_run / "trajectory.tum")

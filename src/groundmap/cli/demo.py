@@ -29,7 +29,7 @@ def demo(
     from rich.console import Console
 
     from groundmap.cli.run import print_summary
-    from groundmap.eval.run import evaluate_run
+    from groundmap.eval.score_run import evaluate_run
     from groundmap.runner import run_recording
     from groundmap.sim import simulate
 
@@ -53,7 +53,7 @@ def demo(
     print_summary(doc, con)
     con.print("[bold]3/3 scoring against the simulator's truth[/]")
     metrics = evaluate_run(res, rec)
-    from groundmap.eval.run import print_metrics
+    from groundmap.eval.score_run import print_metrics
 
     print_metrics(metrics, con)
     con.print(f"demo done in {time.perf_counter() - t0:.0f} s (simulation {t_sim:.0f} s). "

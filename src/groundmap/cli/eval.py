@@ -27,7 +27,7 @@ def eval_command(
     from rich.console import Console
 
     from groundmap.errors import RecordingError
-    from groundmap.eval.run import evaluate_run, print_metrics
+    from groundmap.eval.score_run import evaluate_run, print_metrics
 
     if not run_dir.is_dir():
         raise RecordingError("run folder does not exist", run_dir)
