@@ -31,7 +31,6 @@ from groundmap.eval.layers import manhole_edge_error
 from groundmap.fusion.spectral import ndvi
 from groundmap.fusion.thermal import (
     DEFAULT_THERMAL_TOLERANCE_NS,
-    associate_nearest,
     left_motion_between,
     sample_thermal,
 )
@@ -40,9 +39,10 @@ from groundmap.geometry import OutOfRange, Trajectory
 from groundmap.io.folder import FolderRecording
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.layers import CellSpectra, rasterize_ndvi, rasterize_thermal
-from groundmap.rig import Sensor
 from groundmap.stereo.points import disparity_to_points, voxel_grid
 from groundmap.stereo.rectify import StereoRectification
+from groundmap.sync import nearest_within
+from groundmap.types import Sensor
 
 MANHOLE_LABEL = 4
 HALF_WIDTH_M = 0.35  # half the chassis width (0.70 m)
@@ -108,8 +108,8 @@ def evaluate(rec_path: Path, cell_m: float = 0.05, stride: int = 2, max_frames: 
     thermal_t = np.array([f.t_ns for f in thermal], dtype=np.int64)
     cube, scale, wl = rec.visnir_cube()
     line_t = rec.streams["visnir"].t_ns + rig.clock_offset_ns(Sensor.VISNIR)
-    line_to_stereo = associate_nearest(line_t, stereo_t, DEFAULT_VISNIR_TOLERANCE_NS)
-    stereo_to_thermal = associate_nearest(stereo_t, thermal_t, DEFAULT_THERMAL_TOLERANCE_NS)
+    line_to_stereo = nearest_within(line_t, stereo_t, DEFAULT_VISNIR_TOLERANCE_NS)
+    stereo_to_thermal = nearest_within(stereo_t, thermal_t, DEFAULT_THERMAL_TOLERANCE_NS)
 
     th_world, th_temp, vis_parts = [], [], []
     h, w = rect.size_px[1], rect.size_px[0]

@@ -10,7 +10,6 @@ from scipy.spatial.transform import Rotation
 
 from groundmap.errors import InputError
 from groundmap.fusion.thermal import (
-    associate_nearest,
     left_motion_between,
     sample_thermal,
     sample_thermal_from_trajectory,
@@ -188,18 +187,6 @@ def test_zbuffer_keeps_the_nearest_point_per_pixel_within_the_tolerance() -> Non
     z = np.array([2.0, 2.05, 3.0, 4.0, 1.0])
     vis = zbuffer_visible(uv, z, (20, 20), depth_tolerance_m=0.05, depth_tolerance_rel=0.02, splat_radius_px=0)
     assert vis.tolist() == [True, True, False, True, False]
-
-
-def test_nearest_frame_association_respects_the_tolerance() -> None:
-    ref = np.array([0, 100, 200, 300], dtype=np.int64)
-    q = np.array([-30, 49, 50, 151, 260, 390, 1000], dtype=np.int64)
-    idx = associate_nearest(q, ref, tolerance_ns=50)
-    assert idx.tolist() == [0, 0, 0, 2, 3, -1, -1]
-    assert associate_nearest(q, np.zeros(0, np.int64), 50).tolist() == [-1] * 7
-    with pytest.raises(InputError, match="integer ns"):
-        associate_nearest(np.array([0.5]), ref, 10)
-    with pytest.raises(InputError, match="sorted"):
-        associate_nearest(q, ref[::-1].copy(), 10)
 
 
 def test_an_equidistant_thermal_camera_is_projected_with_its_own_model() -> None:

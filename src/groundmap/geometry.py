@@ -12,14 +12,20 @@ from dataclasses import dataclass
 from enum import Enum
 from typing import Any
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation, Slerp
 
 from groundmap.errors import InputError
+from groundmap.types import FloatArray, IntArray
 
-FloatArray = npt.NDArray[np.float64]
-IntArray = npt.NDArray[np.int64]
+# FloatArray and IntArray are defined in groundmap.types and re-exported here: many modules import them from here.
+__all__ = [
+    "ORTHONORMAL_TOL", "FloatArray", "IntArray", "OutOfRange", "Trajectory", "check_array", "check_rotation",
+    "check_transform", "invert", "make_transform", "pose_from_transform", "quat_wxyz_to_xyzw", "quat_xyzw_to_wxyz",
+    "rotation_angle_deg", "rotation_from_quat_wxyz", "transform_from_pose", "transform_points",
+]
 
 ORTHONORMAL_TOL = 1e-6
 
@@ -94,8 +100,6 @@ def transform_points(a_from_b: FloatArray, p_b: npt.ArrayLike) -> FloatArray:
         raise InputError(f"points: expected shape (N, 3), got {p.shape}")
     if p.shape[0] == 0:
         return p.copy()
-    import cv2
-
     # cv2.transform: one pass in C; a numpy (N,3)@(3,3) product goes through BLAS and is several times slower
     # here (thread start-up for a skinny matrix).
     out = np.asarray(cv2.transform(p.reshape(-1, 1, 3), np.ascontiguousarray(a_from_b[:3, :], dtype=np.float64)),

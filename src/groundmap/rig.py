@@ -16,12 +16,21 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 import yaml
 
+from groundmap.atomic import atomic_write_text
 from groundmap.errors import InputError, RigError
-from groundmap.geometry import FloatArray, check_array, check_transform, invert
+from groundmap.geometry import check_array, check_transform, invert
+from groundmap.types import FloatArray, Sensor
+
+# Sensor is defined in groundmap.types and re-exported here while modules still import it from here.
+__all__ = [
+    "RIG_SCHEMA_VERSION", "CameraModel", "CameraModelName", "ImuMount", "RadiometricModel", "RadiometricModelName",
+    "Rig", "Sensor", "StereoRig", "ThermalCamera", "VisNirScanner",
+]
 
 RIG_SCHEMA_VERSION = 1
 
@@ -31,16 +40,6 @@ class CameraModelName(StrEnum):
 
     PINHOLE_RADTAN = "pinhole-radtan"  # OpenCV's k1 k2 p1 p2 [k3 [k4 k5 k6]]
     PINHOLE_EQUI = "pinhole-equi"  # OpenCV fisheye / Kalibr equidistant k1 k2 k3 k4
-
-
-class Sensor(StrEnum):
-    """The streams a recording can hold; also the keys of ``Rig.clock_offsets_ns``."""
-
-    STEREO = "stereo"
-    THERMAL = "thermal"
-    VISNIR = "visnir"
-    IMU = "imu"
-    ODOMETRY = "odometry"
 
 
 def _matrix(value: Any, shape: tuple[int, ...], where: str) -> FloatArray:
@@ -125,8 +124,6 @@ class CameraModel:
         if np.any(front):
             pf = p[front]
             if self.model is CameraModelName.PINHOLE_EQUI:
-                import cv2
-
                 zero = np.zeros(3)
                 img, _ = cv2.fisheye.projectPoints(pf.reshape(-1, 1, 3), zero, zero, self.K, self.dist)
                 uv[front] = img.reshape(-1, 2)
@@ -398,8 +395,6 @@ class Rig:
 
     def save(self, path: str | Path) -> None:
         """Write the rig as YAML (atomically: a temporary file, then a rename)."""
-        from groundmap.io.atomic import atomic_write_text
-
         atomic_write_text(Path(path), "# groundmap rig, schema: docs/rig.md\n" +
                           yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None, width=120))
 
@@ -470,8 +465,6 @@ class Rig:
         looked for beside it (``intrinsics.yml`` / ``extrinsics.yml``). The image size is read from
         ``image_width``/``image_height`` or ``imageSize`` when present, else it must be passed.
         """
-        import cv2
-
         path = Path(path)
         _read_text(path)  # existence and readability, with our message
         nodes: dict[str, Any] = {}

@@ -1,14 +1,18 @@
 """Core records and the messages a source yields (frozen dataclasses; bulk data stays numpy).
 
 Every message carries ``t_ns``: int64 nanoseconds on the common clock (sensor stamp + the rig's clock offset
-for that sensor). Images load lazily: a message read from disk holds an :class:`ImageRef` and decodes the
-file only when asked.
+for that sensor). Images load lazily: a message read from disk holds an :class:`ImageRef` whose ``loader`` (given
+by the source) decodes the file only when asked.
+
+This module is the bottom of the package: it imports nothing from groundmap but :mod:`groundmap.errors`. The
+array type aliases used across the package are defined here, once.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -16,16 +20,31 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.errors import RecordingError
-from groundmap.rig import Sensor
 
-UInt8Image = npt.NDArray[np.uint8]
-UInt16Image = npt.NDArray[np.uint16]
 FloatArray = npt.NDArray[np.float64]
+Float32Array = npt.NDArray[np.float32]
+IntArray = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+UInt8Image = npt.NDArray[np.uint8]
+
+
+class Sensor(StrEnum):
+    """The streams a recording can hold; also the keys of ``Rig.clock_offsets_ns``."""
+
+    STEREO = "stereo"
+    THERMAL = "thermal"
+    VISNIR = "visnir"
+    IMU = "imu"
+    ODOMETRY = "odometry"
 
 
 @dataclass(frozen=True, eq=False)
 class ImageRef:
-    """An image in memory or on disk. ``load()`` returns RGB uint8 (H, W, 3), gray uint8 (H, W) or uint16 (H, W)."""
+    """An image in memory or on disk. ``load()`` returns RGB uint8 (H, W, 3), gray uint8 (H, W) or uint16 (H, W).
+
+    ``path`` names the file an image comes from (for messages); the source that made the reference gives the
+    ``loader`` that decodes it (e.g. ``functools.partial(groundmap.io.images.read_image, path)``).
+    """
 
     path: Path | None = None
     array: npt.NDArray[Any] | None = None
@@ -36,11 +55,7 @@ class ImageRef:
             return self.array
         if self.loader is not None:
             return self.loader()
-        if self.path is None:
-            raise RecordingError("image reference has neither data nor a path")
-        from groundmap.io.images import read_image
-
-        return read_image(self.path)
+        raise RecordingError("image reference has neither data nor a loader", self.path)
 
     @classmethod
     def of(cls, array: npt.NDArray[Any]) -> ImageRef:
@@ -73,7 +88,7 @@ class VisNirLine:
     """One line of the VIS-NIR scanner: ``reflectance`` (n_pixels, n_bands) float32, fraction 0..1."""
 
     t_ns: int
-    reflectance: npt.NDArray[np.float32]
+    reflectance: Float32Array
     index: int = -1
     sensor: Sensor = Sensor.VISNIR
 
@@ -108,7 +123,7 @@ Message = StereoPair | ThermalFrame | VisNirLine | ImuSample | PoseSample
 class ImuSeries:
     """A whole IMU stream as arrays: t_ns (N,), gyro_radps (N, 3), accel_mps2 (N, 3), quat_wxyz (N, 4) or None."""
 
-    t_ns: npt.NDArray[np.int64]
+    t_ns: IntArray
     gyro_radps: FloatArray
     accel_mps2: FloatArray
     quat_wxyz: FloatArray | None = None

@@ -326,6 +326,7 @@ def thermal_stereo(
 ) -> None:
     import numpy as np
 
+    from groundmap import sync
     from groundmap.calib import calibrate_thermal_to_left
     from groundmap.errors import InputError, RigError
     from groundmap.rig import ThermalCamera
@@ -347,18 +348,18 @@ def thermal_stereo(
                              f"{len(lefts)} left and {len(th)} thermal")
         t_th = np.asarray([f.t_ns for f in th], dtype=np.int64)
         t_left = np.asarray([t for t, _ in lefts], dtype=np.int64)
-        nearest = np.abs(t_th[None, :] - t_left[:, None]).argmin(axis=1)
-        gap_ns = np.abs(t_th[nearest] - t_left)
         tol = int(tolerance_ms * 1e6)
-        unmatched = [f"t={t}" for t, g in zip(t_left, gap_ns, strict=True) if g > tol]
+        nearest, within = sync.nearest(t_left, t_th, tol)
+        gap_ns = np.abs(t_th[nearest] - t_left)
+        unmatched = [f"t={t}" for t, ok in zip(t_left, within, strict=True) if not ok]
         if len(unmatched) == len(lefts):
             raise InputError(f"{recording}: no left frame has a thermal frame within {tolerance_ms:g} ms (closest: "
                              f"{gap_ns.min() * 1e-6:.1f} ms); check the clock offsets in the rig or raise "
                              "--tolerance-ms")
 
         def gen() -> Iterator[tuple[str, Any, Any]]:
-            for (t, load), k, g in zip(lefts, nearest, gap_ns, strict=True):
-                if g <= tol:
+            for (t, load), k, ok in zip(lefts, nearest, within, strict=True):
+                if ok:
                     yield f"t={t}", load(), th[int(k)].counts.load()
 
         views = gen()

@@ -26,11 +26,14 @@ from __future__ import annotations
 
 from typing import Any
 
+import imufusion
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial.transform import Rotation
 
 from groundmap.errors import InputError
-from groundmap.geometry import FloatArray, check_array, rotation_from_quat_wxyz
+from groundmap.geometry import check_array, rotation_from_quat_wxyz
+from groundmap.types import FloatArray
 
 GRAVITY_MPS2 = 9.81
 DEG_PER_RAD = 180.0 / np.pi
@@ -110,8 +113,6 @@ class AttitudeFilter:
         self._last_t: int | None = None
 
     def _start(self, t: npt.NDArray[np.int64], f: FloatArray) -> None:
-        import imufusion
-
         rate_hz = self.rate_hz
         if rate_hz is None:
             rate_hz = 1.0 / (float(np.median(np.diff(t))) * 1e-9) if t.size > 1 else 100.0
@@ -180,8 +181,6 @@ def estimate_attitude_wxyz(t_ns: npt.ArrayLike, gyro_radps: npt.ArrayLike, accel
 
 def _tilt_quat_wxyz(f: FloatArray) -> FloatArray:
     """The smallest rotation taking the IMU's measured 'up' (specific force direction) to Earth z."""
-    from scipy.spatial.transform import Rotation
-
     norm = float(np.linalg.norm(f))
     if norm < 1e-6:
         return np.array([1.0, 0.0, 0.0, 0.0])

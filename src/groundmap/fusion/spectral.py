@@ -18,9 +18,7 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.errors import InputError
-
-FloatArray = npt.NDArray[np.float64]
-Float32Array = npt.NDArray[np.float32]
+from groundmap.types import Float32Array, FloatArray
 
 NDVI_RED_NM = 670.0
 NDVI_NIR_NM = 800.0

@@ -11,7 +11,7 @@ For one stereo cloud (points in the raw left optical frame at the stereo stamp):
    object in front hides the ground behind it while a surface does not hide its own points;
 5. the counts are sampled bilinearly and converted to degrees C with the rig's radiometric model.
 
-The frame association (:func:`associate_nearest`) and the motion helper are shared with the VIS-NIR stage.
+The frame association is :func:`groundmap.sync.nearest`; the motion helper is shared with the VIS-NIR stage.
 All functions are pure and vectorised: no loops over points or pixels.
 """
 
@@ -21,48 +21,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from scipy.ndimage import map_coordinates
 
 from groundmap.errors import InputError
-from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_array, check_transform, invert
+from groundmap.geometry import OutOfRange, Trajectory, check_array, check_transform, invert
 from groundmap.rig import CameraModelName, ThermalCamera
-
-IntArray = npt.NDArray[np.int64]
-BoolArray = npt.NDArray[np.bool_]
+from groundmap.types import BoolArray, Float32Array, FloatArray
 
 DEFAULT_THERMAL_TOLERANCE_NS = 40_000_000  # 40 ms: a 15 Hz thermal stream has a frame within 33 ms of any stamp
 DEFAULT_DEPTH_TOLERANCE_M = 0.05
 DEFAULT_DEPTH_TOLERANCE_REL = 0.05
-
-
-def associate_nearest(query_t_ns: npt.ArrayLike, reference_t_ns: npt.ArrayLike, tolerance_ns: int
-                      ) -> IntArray:
-    """Index into ``reference_t_ns`` of the stamp nearest each query stamp, -1 where none is within tolerance.
-
-    ``query_t_ns`` (M,) and ``reference_t_ns`` (R,) int64 ns on the common clock; the reference must be sorted
-    (non-decreasing). Ties go to the earlier reference stamp. Returns (M,) int64.
-    """
-    q = np.atleast_1d(np.asarray(query_t_ns))
-    ref = np.atleast_1d(np.asarray(reference_t_ns))
-    for name, arr in (("query_t_ns", q), ("reference_t_ns", ref)):
-        if arr.ndim != 1 or not np.issubdtype(arr.dtype, np.integer):
-            raise InputError(f"{name}: expected a 1-D array of integer ns stamps, got {arr.dtype} {arr.shape}")
-    if tolerance_ns < 0:
-        raise InputError(f"tolerance_ns: must be >= 0, got {tolerance_ns}")
-    q = q.astype(np.int64)
-    ref = ref.astype(np.int64)
-    out = np.full(q.size, -1, dtype=np.int64)
-    if ref.size == 0 or q.size == 0:
-        return out
-    if np.any(np.diff(ref) < 0):
-        raise InputError("reference_t_ns: stamps must be sorted in time")
-    hi = np.clip(np.searchsorted(ref, q, side="left"), 0, ref.size - 1)
-    lo = np.clip(hi - 1, 0, ref.size - 1)
-    d_lo = np.abs(q - ref[lo])
-    d_hi = np.abs(ref[hi] - q)
-    best = np.where(d_lo <= d_hi, lo, hi)
-    ok = np.minimum(d_lo, d_hi) <= tolerance_ns
-    out[ok] = best[ok]
-    return out
 
 
 def left_motion_between(trajectory: Trajectory, vehicle_from_left: npt.ArrayLike, t_from_ns: npt.ArrayLike,
@@ -91,7 +59,7 @@ class ThermalSample:
     hidden and within ``max_depth_m``).
     """
 
-    temperature_degc: npt.NDArray[np.float32]
+    temperature_degc: Float32Array
     uv_thermal_px: FloatArray
     depth_thermal_m: FloatArray
     in_image: BoolArray
@@ -155,8 +123,6 @@ def bilinear_sample(image: npt.ArrayLike, uv_px: npt.ArrayLike) -> FloatArray:
     Pixel centres are at integer coordinates; positions within half a pixel outside the image use the edge
     value (``scipy.ndimage.map_coordinates`` with mode ``nearest``); NaN positions give NaN.
     """
-    from scipy.ndimage import map_coordinates
-
     img = np.asarray(image)
     if img.ndim != 2:
         raise InputError(f"image: expected a (H, W) array, got shape {img.shape}")

@@ -22,16 +22,16 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial import cKDTree
 
 from groundmap.errors import InputError
 from groundmap.fusion.thermal import left_motion_between
-from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_array, check_transform
+from groundmap.geometry import OutOfRange, Trajectory, check_array, check_transform
 from groundmap.rig import CameraModel, CameraModelName, VisNirScanner
-
-IntArray = npt.NDArray[np.int64]
-BoolArray = npt.NDArray[np.bool_]
+from groundmap.types import BoolArray, Float32Array, FloatArray, IntArray
 
 DEFAULT_RADIUS_PX = 2.0
 DEFAULT_SURFACE_RADIUS_PX = 15.0
@@ -48,8 +48,6 @@ class PixelPointIndex:
     """
 
     def __init__(self, pixel_left_raw_px: npt.ArrayLike, points_left_m: npt.ArrayLike) -> None:
-        from scipy.spatial import cKDTree
-
         px = check_array(pixel_left_raw_px, (None, 2), "pixel_left_raw_px")
         pts = check_array(points_left_m, (px.shape[0], 3), "points_left_m")
         good = np.all(np.isfinite(px), axis=1) & np.all(np.isfinite(pts), axis=1)
@@ -72,8 +70,6 @@ class PixelPointIndex:
         quantisation (1/16 px: 11 mm of depth at 2 m for a 4 cm baseline), which terraces the ground into
         fronto-parallel steps a few rows long, and its matching noise; the fit over several rows has neither.
         """
-        from scipy.spatial import cKDTree
-
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
         out = np.full(uv.shape[0], np.nan)
         good = np.all(np.isfinite(uv), axis=1)
@@ -130,8 +126,6 @@ class PixelPointIndex:
 
 def _rays(camera: CameraModel, uv_px: FloatArray) -> FloatArray:
     """(P, 3) rays (z = 1) in the optical frame of raw (distorted) pixels (P, 2)."""
-    import cv2
-
     pts = uv_px.reshape(-1, 1, 2).astype(np.float64)
     if camera.model is CameraModelName.PINHOLE_EQUI:
         xy = cv2.fisheye.undistortPoints(pts, camera.K, camera.dist)
@@ -233,7 +227,7 @@ class VisNirPoints:
     """
 
     world_m: FloatArray
-    spectra: npt.NDArray[np.float32]
+    spectra: Float32Array
     t_ns: IntArray
     line_index: IntArray
     pixel_index: IntArray

@@ -45,12 +45,14 @@ from groundmap.io.folder import (
     StreamSummary,
     stamp_issues,
 )
-from groundmap.rig import CameraModel, CameraModelName, Rig, Sensor, StereoRig
+from groundmap.rig import CameraModel, CameraModelName, Rig, StereoRig
+from groundmap.sync import nearest
 from groundmap.types import (
     ImageRef,
     ImuSeries,
     Message,
     PoseSample,
+    Sensor,
     StereoPair,
     ThermalFrame,
     VisNirLine,
@@ -405,16 +407,8 @@ def pair_nearest(tl: npt.NDArray[np.int64], tr: npt.NDArray[np.int64],
 
     Returns the (left index, right index) pairs and the left indices left unpaired.
     """
-    if tl.size == 0 or tr.size == 0:
-        return [], np.arange(tl.size, dtype=np.int64)
-    order = np.argsort(tr, kind="stable")
-    trs = tr[order]
-    j = np.clip(np.searchsorted(trs, tl), 1, max(trs.size - 1, 1))
-    cand = np.stack([j - 1, np.minimum(j, trs.size - 1)], axis=1)
-    err = np.abs(trs[cand] - tl[:, None])
-    best = cand[np.arange(tl.size), np.argmin(err, axis=1)]
-    ok = np.abs(trs[best] - tl) <= tolerance_ns
-    pairs = [(int(i), int(order[best[i]])) for i in np.flatnonzero(ok)]
+    best, ok = nearest(tl, tr, tolerance_ns)
+    pairs = [(int(i), int(best[i])) for i in np.flatnonzero(ok)]
     return pairs, np.flatnonzero(~ok).astype(np.int64)
 
 

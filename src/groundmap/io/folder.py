@@ -18,6 +18,7 @@ Stamps in the files are each sensor's own clock; messages carry ``t_ns`` on the 
 
 from __future__ import annotations
 
+import functools
 import heapq
 import os
 import shutil
@@ -33,12 +34,15 @@ import yaml
 
 from groundmap.errors import RecordingError, StampError
 from groundmap.geometry import FloatArray, Trajectory, pose_from_transform, transform_from_pose
-from groundmap.rig import Rig, Sensor
+from groundmap.io.images import read_image
+from groundmap.rig import Rig
+from groundmap.sync import nearest
 from groundmap.types import (
     ImageRef,
     ImuSeries,
     Message,
     PoseSample,
+    Sensor,
     StereoPair,
     ThermalFrame,
     VisNirLine,
@@ -252,18 +256,12 @@ class FolderRecording:
         tl, tr = self.streams["left"].t_ns, self.streams["right"].t_ns
         if tr.size == 0:
             return []
-        order = np.argsort(tr, kind="stable")
-        trs = tr[order]
-        j = np.clip(np.searchsorted(trs, tl), 1, max(trs.size - 1, 1))
-        cand = np.stack([j - 1, np.minimum(j, trs.size - 1)], axis=1)
-        err = np.abs(trs[cand] - tl[:, None])
-        best = cand[np.arange(tl.size), np.argmin(err, axis=1)]
-        ok = np.abs(trs[best] - tl) <= self.stereo_tolerance_ns
+        best, ok = nearest(tl, tr, self.stereo_tolerance_ns)
         for i in np.flatnonzero(~ok)[:20]:
             self.issues.append(StampIssue("left", StampIssueKind.UNPAIRED, int(i + 1),
                                           f"no right image within {self.stereo_tolerance_ns * 1e-6:.1f} ms of "
                                           f"{tl[i]} ns"))
-        return [(int(i), int(order[best[i]])) for i in np.flatnonzero(ok)]
+        return [(int(i), int(best[i])) for i in np.flatnonzero(ok)]
 
     # ------------------------------------------------------------------ streams
     @property
@@ -287,7 +285,7 @@ class FolderRecording:
             return
         off = self._offset(Sensor.STEREO)
         for k, (i, j) in enumerate(self._pairs):
-            yield StereoPair(int(left.t_ns[i]) + off, ImageRef(left.files[i]), ImageRef(right.files[j]), k)
+            yield StereoPair(int(left.t_ns[i]) + off, _file_ref(left.files[i]), _file_ref(right.files[j]), k)
 
     def thermal_frames(self) -> Iterator[ThermalFrame]:
         s = self.streams.get("thermal")
@@ -295,7 +293,7 @@ class FolderRecording:
             return
         off = self._offset(Sensor.THERMAL)
         for i, (t, f) in enumerate(zip(s.t_ns, s.files, strict=True)):
-            yield ThermalFrame(int(t) + off, ImageRef(f), i)
+            yield ThermalFrame(int(t) + off, _file_ref(f), i)
 
     def visnir_cube(self) -> tuple[npt.NDArray[Any], float, FloatArray]:
         """The VIS-NIR cube as a (lines, pixels, bands) memory map, its reflectance scale and wavelengths (nm)."""
@@ -363,6 +361,11 @@ class FolderRecording:
                                      int(t[-1]) if t.size else None, rate, _nominal_rate(s.folder),
                                      [i for i in self.issues if i.stream == name]))
         return out
+
+
+def _file_ref(path: Path) -> ImageRef:
+    """A lazy reference to an image file: decoded by :func:`read_image` when loaded."""
+    return ImageRef(path, loader=functools.partial(read_image, path))
 
 
 def _nominal_rate(folder: Path) -> float | None:
