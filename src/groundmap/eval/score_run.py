@@ -7,15 +7,26 @@ other, so layer cells are compared where they really are, including the odometry
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
+import rasterio
 import yaml
+from rich.console import Console
+from rich.table import Table
+from scipy import ndimage
+from scipy.spatial import cKDTree
 
 from groundmap.errors import InputError, RecordingError
+from groundmap.estimation import FEATURE_GROUPS
+from groundmap.eval.changes import score_changes
+from groundmap.eval.layers import manhole_edge_error
+from groundmap.eval.trajectory import Alignment, absolute_trajectory_error, relative_errors
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, transform_from_pose
+from groundmap.io.tum import read_tum
 from groundmap.io.writers import write_json
 from groundmap.mapping.grid import MapGeometry
 
@@ -56,8 +67,6 @@ class Truth:
 
 
 def _read_layer(path: Path) -> tuple[npt.NDArray[Any], MapGeometry]:
-    import rasterio
-
     with rasterio.open(path) as src:
         data = src.read()
         t = src.transform
@@ -74,8 +83,6 @@ def _sample(truth: npt.NDArray[Any], g: MapGeometry, xy: FloatArray) -> FloatArr
 
 def corridor_mask(geometry: MapGeometry, path_xy_m: FloatArray, half_width_m: float) -> npt.NDArray[np.bool_]:
     """Cells whose centre lies within ``half_width_m`` of the driven path (the polyline of poses)."""
-    from scipy.spatial import cKDTree
-
     X, Y = geometry.centres()
     # Densify the path to cell spacing so point-to-polyline distance is point-to-nearest-sample.
     seg = np.linalg.norm(np.diff(path_xy_m, axis=0), axis=1)
@@ -92,9 +99,6 @@ def corridor_mask(geometry: MapGeometry, path_xy_m: FloatArray, half_width_m: fl
 
 def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = True) -> dict[str, Any]:
     """Every metric we have for a run against its truth. Writes OUT/metrics.json when ``write``."""
-    from groundmap.eval.trajectory import absolute_trajectory_error, relative_errors
-    from groundmap.io.tum import read_tum
-
     out = Path(out_dir)
     truth = Truth(recording)
     metrics: dict[str, Any] = {"recording": str(recording), "run": str(out)}
@@ -106,8 +110,6 @@ def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = Tr
         run_doc = out / "run.json"
         w0 = None
         if run_doc.is_file():
-            import json
-
             w0 = json.loads(run_doc.read_text(encoding="utf-8")).get("world_from_vehicle0")
         world_from_vehicle0 = np.asarray(w0, dtype=np.float64) if w0 is not None else np.eye(4)
         truth_from_run = truth.trajectory.interpolate(est.t_ns[:1], OutOfRange.CLAMP)[0] @ invert(world_from_vehicle0)
@@ -119,8 +121,6 @@ def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = Tr
         except InputError as err:
             m["relative_error"] = f"not computed: {err}"
         aligned = Trajectory(est.t_ns, truth_from_run @ est.world_from_body)
-        from groundmap.eval.trajectory import Alignment
-
         ate = absolute_trajectory_error(truth.trajectory, aligned, Alignment.NONE)
         m.update(ate_rmse_m=ate.rmse_m, ate_max_m=ate.max_m)
         metrics["trajectory"] = m
@@ -184,8 +184,6 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
                                       "mean": float(np.mean(mine[ok][sel])), "truth_mean": float(np.mean(tv[ok][sel]))}
                 entry["per_material"] = per
         if name == "thermal" and data.ndim == 2:
-            from groundmap.eval.layers import manhole_edge_error
-
             manhole = [k for k, v in truth.materials.items() if v == "manhole"]
             if manhole:
                 frac = (mat == manhole[0]).reshape(g.shape).astype(np.float32)
@@ -193,8 +191,6 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
         if name == "vibration_rms":
             target = truth.meta.get("expected_rms_vertical_accel_mps2") or truth.meta.get(
                 "target_rms_vertical_accel_mps2", {})
-            from scipy import ndimage
-
             v = data.ravel().astype(np.float64)
             vib: dict[str, dict[str, Any]] = {}
             # A cell's samples were taken while the footprint covered it; within half the footprint's diagonal
@@ -219,11 +215,6 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
 
 def _change_metrics(out: Path, truth: Truth, span_ns: tuple[int, int] | None) -> dict[str, Any]:
     """Detection delay and false alarms of every detector (all features, each group) against the true changes."""
-    import json
-
-    from groundmap.estimation import FEATURE_GROUPS
-    from groundmap.eval.changes import score_changes
-
     true_changes = truth.changes()
     f = out / "changes.json"
     if not f.is_file():
@@ -244,9 +235,7 @@ def _change_metrics(out: Path, truth: Truth, span_ns: tuple[int, int] | None) ->
     return res
 
 
-def print_metrics(metrics: dict[str, Any], console: Any) -> None:
-    from rich.table import Table
-
+def print_metrics(metrics: dict[str, Any], console: Console) -> None:
     t = Table(title="scores against the simulator's truth")
     t.add_column("metric")
     t.add_column("value", justify="right")
