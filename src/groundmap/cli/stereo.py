@@ -61,8 +61,10 @@ def stereo(
     import numpy as np
     import yaml
 
+    from groundmap.atomic import atomic_write_text
     from groundmap.errors import ConfigError, InputError
     from groundmap.io.images import read_image
+    from groundmap.io.writers import write_image_tiff, write_ply
     from groundmap.rig import Rig
     from groundmap.stereo import StereoConfig, StereoProcessor
 
@@ -106,40 +108,20 @@ def stereo(
     result = proc.process(left_img, right_img)
 
     out.mkdir(parents=True, exist_ok=True)
-    _write_tiff(out / "disparity.tif", result.disparity_px)
+    write_image_tiff(out / "disparity.tif", result.disparity_px, band_tags={
+        "description": "disparity of the rectified left image, px, NaN = invalid, x_right = x_left - d",
+        "units": "px"})
     _write_png(out / "disparity.png", result.disparity_px)
     if raw_cloud:
         xyz, rgb = result.points_vehicle_m, result.rgb
     else:
         xyz, rgb = result.cloud_vehicle_m, result.cloud_rgb
-    _write_ply(out / "cloud.ply", xyz, rgb)
-    from groundmap.io.atomic import atomic_write_text
-
+    write_ply(out / "cloud.ply", xyz, {"rgb": rgb})
     atomic_write_text(out / "stereo_config.yaml", "# groundmap stereo: effective configuration\n"
                       + yaml.safe_dump({"stereo": cfg.to_dict()}, sort_keys=False))
     msg = (f"density {result.density:.1%}, {result.points_left_m.shape[0]} points, {xyz.shape[0]} written to "
            f"{out / 'cloud.ply'}; " + ", ".join(f"{k} {v:.0f} ms" for k, v in result.timings_ms.items()))
     typer.echo(msg if not result.reason else f"empty result: {result.reason}")
-
-
-def _write_tiff(path: Path, disparity: Any) -> None:
-    """Plain (not georeferenced) float32 TIFF, deflate-compressed, NaN nodata, one band."""
-    import warnings
-
-    import numpy as np
-    import rasterio
-    from rasterio.errors import NotGeoreferencedWarning
-
-    from groundmap.io.atomic import atomic_path
-
-    d = np.asarray(disparity, dtype=np.float32)
-    with atomic_path(path) as tmp, warnings.catch_warnings():
-        warnings.simplefilter("ignore", NotGeoreferencedWarning)
-        with rasterio.open(tmp, "w", driver="GTiff", width=d.shape[1], height=d.shape[0], count=1,
-                           dtype="float32", nodata=float("nan"), compress="deflate") as dst:
-            dst.write(d, 1)
-            dst.update_tags(1, description="disparity of the rectified left image, px, NaN = invalid, "
-                            "x_right = x_left - d", units="px")
 
 
 def _write_png(path: Path, disparity: Any) -> None:
@@ -157,19 +139,3 @@ def _write_png(path: Path, disparity: Any) -> None:
         img = cv2.cvtColor(cv2.applyColorMap(scaled, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
         img[~valid] = 0
     write_image(path, img)
-
-
-def _write_ply(path: Path, xyz: Any, rgb: Any) -> None:
-    import numpy as np
-    from plyfile import PlyData, PlyElement
-
-    from groundmap.io.atomic import atomic_path
-
-    vertex = np.empty(xyz.shape[0], dtype=[("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"),
-                                            ("blue", "u1")])
-    for i, k in enumerate("xyz"):
-        vertex[k] = xyz[:, i]
-    for i, k in enumerate(("red", "green", "blue")):
-        vertex[k] = rgb[:, i]
-    with atomic_path(path) as tmp:
-        PlyData([PlyElement.describe(vertex, "vertex")], text=False).write(str(tmp))

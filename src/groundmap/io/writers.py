@@ -87,6 +87,26 @@ def write_geotiff(path: Path, layer: npt.ArrayLike, geometry: MapGeometry, *, na
             dst.update_tags(1, unit=unit)
 
 
+def write_image_tiff(path: Path, band: npt.ArrayLike, *, band_tags: Mapping[str, str] | None = None) -> None:
+    """One float32 band (H, W) as a plain TIFF: no georeferencing (an image, not a map: e.g. a disparity), NaN
+    nodata, deflate-compressed, ``band_tags`` on the band."""
+    import warnings
+
+    import rasterio
+    from rasterio.errors import NotGeoreferencedWarning
+
+    d = np.asarray(band, dtype=np.float32)
+    if d.ndim != 2:
+        raise InputError(f"write_image_tiff: expected one (H, W) band, got shape {d.shape}")
+    with atomic_path(Path(path)) as tmp, warnings.catch_warnings():
+        warnings.simplefilter("ignore", NotGeoreferencedWarning)
+        with rasterio.open(tmp, "w", driver="GTiff", width=d.shape[1], height=d.shape[0], count=1,
+                           dtype="float32", nodata=float("nan"), compress="deflate") as dst:
+            dst.write(d, 1)
+            if band_tags:
+                dst.update_tags(1, **band_tags)
+
+
 def write_ply(path: Path, xyz: npt.ArrayLike, attributes: Mapping[str, npt.ArrayLike] | None = None,
               comments: list[str] | None = None) -> int:
     """Binary little-endian PLY with x, y, z (float64 in, float32 out... see below) and one property per attribute.
