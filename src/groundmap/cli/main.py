@@ -65,12 +65,6 @@ for _name in COMMANDS:
     importlib.import_module(f"groundmap.cli.{_name}").register(app)
 
 
-def fail(message: str) -> None:
-    """Print one error line and leave with the data-error exit code (for CLI modules)."""
-    typer.secho(f"groundmap: error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(EXIT_DATA_ERROR)
-
-
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (GroundmapError -> one line and 1; Ctrl-C -> 130)."""
     try:

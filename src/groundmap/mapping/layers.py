@@ -35,17 +35,6 @@ Float32Layer = npt.NDArray[np.float32]
 IntArray = npt.NDArray[np.int64]
 
 
-class LayerName(StrEnum):
-    """The names of the top-view layers, as files and reports call them."""
-
-    ELEVATION = "elevation"
-    RGB = "rgb"
-    DENSITY = "density"
-    THERMAL = "thermal"
-    NDVI = "ndvi"
-    VISNIR_FALSE_COLOUR = "visnir_false_colour"
-
-
 class ElevationStatistic(StrEnum):
     MEAN = "mean"
     MAX = "max"

@@ -183,7 +183,6 @@ class StereoOdometry:
         self._prev_from_key = np.eye(4)  # rectified-left motion from the keyframe to the previous frame
         self._key: _Frame | None = None
         self._key_pose = np.eye(4)
-        self._key_index = 0
         self._last_flow_px = 0.0
         self._velocity: tuple[FloatArray, float] | None = None  # (cur_from_prev in rect frame, dt_s)
         self._disp_line: tuple[float, float] | None = None  # disparity ~ a * v + b
@@ -297,7 +296,6 @@ class StereoOdometry:
             self._stereo_features(frame)
         self._key = frame
         self._key_pose = world_from_vehicle.copy()
-        self._key_index = len(self._t)
 
     def _stereo_features(self, frame: _Frame) -> None:
         cfg = self.config
