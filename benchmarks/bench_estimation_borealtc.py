@@ -47,6 +47,7 @@ import numpy.typing as npt
 
 from groundmap.estimation import (
     Cusum,
+    CusumConfig,
     EmitRule,
     PatchConfig,
     VibrationDetection,
@@ -148,8 +149,8 @@ class SequenceScore:
 
 def score_sequence(patches: dict[Run, RunPatches], runs: Sequence[Run], b: float, cusum: dict[str, Any],
                    floor: float) -> SequenceScore:
-    test = Cusum(1, drift=cusum["k"], threshold=cusum["h"], reference=cusum["ref"], adapt=cusum["adapt"],
-                 min_sigma=max(floor, 1e-12))
+    test = Cusum(1, CusumConfig(drift=cusum["k"], threshold=cusum["h"], reference=cusum["ref"],
+                                adapt=cusum["adapt"], min_sigma=max(floor, 1e-12)))
     off, alarms, where, truth = 0, [], [], []
     for i, run in enumerate(runs):
         p = patches[run]

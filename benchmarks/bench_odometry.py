@@ -34,7 +34,7 @@ from groundmap.eval.trajectory import DEFAULT_LENGTHS_M, relative_errors
 from groundmap.geometry import Trajectory
 from groundmap.io.tum import read_tum
 from groundmap.odometry import OdometryConfig, StereoOdometry, SyntheticSequence
-from groundmap.odometry.run import to_gray
+from groundmap.calib.board import to_gray_u8
 from groundmap.stereo.rectify import StereoRectification
 
 
@@ -52,7 +52,7 @@ def load_recording(path: Path, frames: int | None) -> tuple[StereoRectification,
     for k, pair in enumerate(rec.stereo_pairs()):
         if frames is not None and k >= frames:
             break
-        left, right = rect.rectify(to_gray(pair.left.load()), to_gray(pair.right.load()))
+        left, right = rect.rectify(to_gray_u8(pair.left.load()), to_gray_u8(pair.right.load()))
         pairs.append((pair.t_ns, left, right))
     truth_file = rec.root / "truth" / "poses.tum"
     truth = read_tum(truth_file) if truth_file.is_file() else None

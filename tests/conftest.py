@@ -72,6 +72,25 @@ def sim_run(sim_recording, tmp_path_factory) -> Path:
     return out
 
 
+@pytest.fixture(scope="session")
+def demo_recording(tmp_path_factory) -> Path:
+    """The demo's recording: grass-to-paved, 14 s, demo profile, seed 7 (as `groundmap demo` makes it)."""
+    from groundmap.sim import simulate
+
+    return simulate(tmp_path_factory.mktemp("demo") / "recording", scenario="grass-to-paved", duration_s=14.0,
+                    profile="demo", seed=7, disparity_every=10)
+
+
+@pytest.fixture(scope="session")
+def demo_run(demo_recording, tmp_path_factory) -> Path:
+    """groundmap run on :func:`demo_recording`, default configuration."""
+    from groundmap.runner import run_recording
+
+    out = tmp_path_factory.mktemp("demo") / "run"
+    run_recording(demo_recording, out, progress=False)
+    return out
+
+
 def load_benchmark(path: Path) -> object:
     """Import a benchmark script (benchmarks/ is not a package) so a smoke test can call its ``main``."""
     import importlib.util

@@ -16,7 +16,8 @@ import pytest
 from groundmap.eval.trajectory import DEFAULT_LENGTHS_M, RelativeErrors, relative_errors
 from groundmap.io.folder import FolderRecording
 from groundmap.io.tum import read_tum
-from groundmap.odometry import OdometryStatus, odometry_from_recording
+from groundmap.odometry import OdometryStatus, StereoOdometry
+from groundmap.stereo.rectify import StereoRectification
 
 pytestmark = pytest.mark.slow
 
@@ -37,7 +38,13 @@ def measured(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Relati
             path = simulate(tmp_path_factory.mktemp("vo") / name, scenario=name, duration_s=DURATION_S,
                             profile="demo", seed=5)
         rec = FolderRecording(path)
-        traj, steps = odometry_from_recording(rec, use_external=False)
+        # The odometry stage as the pipeline drives it, on the rectified pairs alone (no SGM: not needed here).
+        assert rec.rig is not None and rec.rig.stereo is not None
+        rect = StereoRectification.from_rig(rec.rig.stereo)
+        vo = StereoOdometry(rect, rec.rig.vehicle_from_left)
+        for pair in rec.stereo_pairs():
+            vo.update(pair.t_ns, *rect.rectify(pair.left.load(), pair.right.load()))
+        traj, steps = vo.result(), vo.steps
         truth = read_tum(rec.root / "truth" / "poses.tum")
         length = float(np.sum(np.linalg.norm(np.diff(traj.world_from_body[:, :3, 3], axis=0), axis=1)))
         lengths = tuple(L for L in DEFAULT_LENGTHS_M if length > L) or (1.0, 2.0, 3.0)

@@ -3,7 +3,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from groundmap.config import MapConfig, PipelineConfig
+from groundmap.mapping.config import MapConfig
+from groundmap.pipeline_config import PipelineConfig
 from groundmap.errors import ConfigError, InputError
 from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
 from groundmap.mapping.grid import MapGeometry, rasterize_mean
@@ -136,10 +137,10 @@ def test_report_is_self_contained_html():
 def test_configuration_doc_lists_the_current_defaults():
     from pathlib import Path
 
-    from groundmap.config import configuration_doc
+    from groundmap.pipeline_config import configuration_doc
 
     doc = Path(__file__).parents[1] / "docs" / "configuration.md"
-    assert doc.read_text() == configuration_doc(), "regenerate: python -c 'from groundmap.config import " \
+    assert doc.read_text() == configuration_doc(), "regenerate: python -c 'from groundmap.pipeline_config import " \
         "configuration_doc; open(\"docs/configuration.md\", \"w\").write(configuration_doc())'"
 
 

@@ -137,16 +137,12 @@ def test_report_renders_in_headless_chromium_with_every_layer(sim_run, tmp_path)
         assert decoded is not None and decoded.shape[0] > 50, fid
 
 
-def test_grass_to_paved_change_is_flagged_by_every_feature_group_within_two_seconds(tmp_path):
+def test_grass_to_paved_change_is_flagged_by_every_feature_group_within_two_seconds(demo_run, demo_recording):
     """Issue 8's bar on the demo scenario: the combined detector and each group alarm 0-2 s after the true change
     (the footprint entering the paved road), never before it, and nothing else."""
     from groundmap.eval.score_run import evaluate_run
-    from groundmap.sim import simulate
 
-    rec = simulate(tmp_path / "gp", scenario="grass-to-paved", duration_s=14.0, profile="demo", seed=7)
-    out = tmp_path / "run"
-    run_recording(rec, out, progress=False)
-    m = evaluate_run(out, rec)["changes"]
+    m = evaluate_run(demo_run, demo_recording)["changes"]
     assert len(m["truth_t_ns"]) == 1
     for det in ("all", "colour", "thermal", "ndvi", "vibration"):
         score = m["detectors"][det]

@@ -16,41 +16,42 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from groundmap import __version__
-from groundmap.config import PipelineConfig
+from groundmap.config import section_to_dict
 from groundmap.errors import GroundmapError, RigError
+from groundmap.eval.changes import score_changes
+from groundmap.io import open_recording
+from groundmap.io.estimation import read_truth_changes, write_changes, write_patch_table
+from groundmap.io.tum import write_tum
 from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
+from groundmap.mapping.catalog import LAYERS
+from groundmap.odometry.stereo import OdometryStatus
 from groundmap.pipeline import Pipeline, PipelineResult
-from groundmap.rig import Rig, Sensor
-
-LAYER_DESCRIPTIONS = {
-    "elevation": "ground height above the world origin (z up), mean per cell",
-    "rgb": "mean colour of the stereo points per cell",
-    "density": "stereo map points per square metre",
-    "thermal": "surface temperature from the thermal camera, mean per cell",
-    "ndvi": "NDVI of the cell's mean VIS-NIR spectrum (670/800 nm)",
-    "visnir_false_colour": "VIS-NIR false colour: means of the first, second and last third of the bands",
-    "vibration_rms": "RMS vertical dynamic acceleration of the IMU samples taken over each cell",
-}
+from groundmap.pipeline_config import PipelineConfig
+from groundmap.report.build import write_run_report
+from groundmap.rig import Rig
+from groundmap.types import Sensor
 
 
 def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str | Path | None = None,
                   config: PipelineConfig | None = None, progress: bool = True,
-                  log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Run the whole pipeline on a recording and write the outputs. Returns the run.json document."""
-    from groundmap.io import open_recording
+                  log: Callable[[str], None] | None = None, sensors: set[Sensor] | None = None) -> dict[str, Any]:
+    """Run the whole pipeline on a recording and write the outputs. Returns the run.json document.
 
+    ``sensors``: use only these of the recording's streams (default all; ``groundmap vibration`` takes the IMU
+    and the external odometry)."""
     out = Path(out_dir)
     rig = Rig.load(rig_path) if rig_path is not None else None
     rec = open_recording(recording, rig)
+    use = rec.sensors if sensors is None else rec.sensors & sensors
     if rec.rig is None:
-        cameras = rec.sensors & {Sensor.STEREO, Sensor.THERMAL, Sensor.VISNIR}
+        cameras = use & {Sensor.STEREO, Sensor.THERMAL, Sensor.VISNIR}
         if cameras:
             raise RigError(f"{recording}: no rig.yaml in the recording; pass --rig RIG.yaml (see docs/rig.md)")
         # IMU + external odometry needs no calibration: vertical acceleration is taken in the Earth frame.
@@ -61,19 +62,17 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
     out.mkdir(parents=True, exist_ok=True)
     cfg.save(out / "config.yaml")
     say = log or (lambda s: None)
-    pipeline = Pipeline(the_rig, cfg, sensors=rec.sensors, visnir_wavelengths_nm=rec.visnir_wavelengths_nm(),
-                        external_odometry=rec.odometry(), on_warning=lambda w: say(f"warning: {w}"))
-    total = sum(s.count for s in rec.summary() if s.name != "right")
+    pipeline = Pipeline(the_rig, cfg, sensors=use, visnir_wavelengths_nm=rec.visnir_wavelengths_nm(),
+                        on_warning=lambda w: say(f"warning: {w}"))
+    total = sum(s.count for s in rec.summary() if s.name != "right" and s.sensor in use)
     t_wall = time.perf_counter()
     span: list[int] = []
     if progress:
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
         columns = (TextColumn("[bold]run"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rec]}"),
                    TextColumn("{task.fields[rtf]}"), TimeElapsedColumn())
         with Progress(*columns, transient=False) as bar:
             task = bar.add_task("run", total=total, rec="", rtf="")
-            for i, msg in enumerate(rec.messages()):
+            for i, msg in enumerate(rec.messages(use)):
                 pipeline.feed(msg)
                 if not span:
                     span = [msg.t_ns, msg.t_ns]
@@ -85,14 +84,14 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
                                rtf=f"x{covered / wall:4.2f} real time" if wall > 0 else "")
             bar.update(task, completed=total)
     else:
-        for msg in rec.messages():
+        for msg in rec.messages(use):
             pipeline.feed(msg)
     t_loop = time.perf_counter() - t_wall
     t0 = time.perf_counter()
     result = pipeline.finish()
     t_finish = time.perf_counter() - t0
     t0 = time.perf_counter()
-    written = write_outputs(result, out, cfg)
+    written = write_outputs(result, out, cfg, truth_changes_ns=_truth_changes(Path(recording)))
     t_write = time.perf_counter() - t0
     wall = time.perf_counter() - t_wall
     duration_s = ((result.recording_span_ns[1] - result.recording_span_ns[0]) * 1e-9
@@ -103,9 +102,9 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
         "output": str(out),
         "rig": the_rig.name,
         "sensors_in_recording": sorted(s.value for s in rec.sensors),
-        "stages": [asdict(s) for s in result.stages],
-        "sensors_used": sorted({s.sensor for s in result.stages if s.used}),
-        "skipped": {s.name: s.reason for s in result.stages if not s.used},
+        "stages": [s.to_dict() for s in result.stages],
+        "sensors_used": sorted({s.sensor.value for s in result.stages if s.used}),
+        "skipped": {s.name.value: s.reason for s in result.stages if not s.used},
         "trajectory_source": result.trajectory_source,
         "world_frame": ("the vehicle frame at the first pose, levelled with the IMU's gravity (z up; roll and pitch "
                         "removed, heading kept)" if result.world_levelled else
@@ -122,14 +121,12 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
         "outputs": written,
         "warnings": result.warnings,
         "odometry": _odometry_summary(result),
-        "patches": len(result.estimation) if result.estimation is not None else 0,
+        "patches": len(result.estimation),
         "changes": [{"t_s": (c.t_ns - result.recording_span_ns[0]) * 1e-9 if result.recording_span_ns else None,
                      **c.to_dict()} for c in result.changes],
     }
     write_json(out / "run.json", doc)
     if cfg.run.figures:
-        from groundmap.report.build import write_run_report
-
         write_run_report(out, result, doc, truth_change_ns=_truth_changes(Path(recording)))
     return doc
 
@@ -139,8 +136,6 @@ def _truth_changes(recording: Path) -> list[int]:
     f = recording / "truth" / "changes.csv"
     if not f.is_file():
         return []
-    from groundmap.io.estimation import read_truth_changes
-
     try:
         return [int(t) for t in read_truth_changes(f).t_ns]
     except GroundmapError:  # a malformed truth file must not fail a run: it only decorates a figure
@@ -151,15 +146,19 @@ def _odometry_summary(result: PipelineResult) -> dict[str, Any]:
     steps = result.odometry_steps
     if not steps:
         return {}
-    status = [s.status.value for s in steps]
+    status = [s.status for s in steps]
     inl = np.asarray([s.n_inliers for s in steps[1:]]) if len(steps) > 1 else np.zeros(0)
-    return {"frames": len(steps), "ok": status.count("ok"), "predicted": status.count("predicted"),
-            "lost": status.count("lost"), "gaps": int(sum(bool(s.gap) for s in steps)),
+    return {"frames": len(steps), **{k.value: status.count(k) for k in OdometryStatus},
+            "gaps": int(sum(bool(s.gap) for s in steps)),
             "median_inliers": float(np.median(inl)) if inl.size else None}
 
 
-def write_outputs(result: PipelineResult, out: Path, cfg: PipelineConfig) -> list[str]:
-    """Write layers, cloud, trajectory. Returns the paths written, relative to ``out``."""
+def write_outputs(result: PipelineResult, out: Path, cfg: PipelineConfig, *,
+                  truth_changes_ns: list[int] | None = None) -> list[str]:
+    """Write layers, cloud, trajectory, patches and changes. Returns the paths written, relative to ``out``.
+
+    With the true change stamps of a simulated (or labelled) recording, ``changes.json`` also scores the alarms.
+    """
     written: list[str] = []
     origin = None
     if cfg.map.origin is not None and cfg.map.origin.crs:
@@ -173,11 +172,11 @@ def write_outputs(result: PipelineResult, out: Path, cfg: PipelineConfig) -> lis
                 for k, c in enumerate(("red", "green", "blue")):
                     p = out / "layers" / f"{name}_{c}.tif"
                     write_geotiff(p, arr[..., k], result.geometry, name=f"{name}_{c}", unit=unit,
-                                  description=LAYER_DESCRIPTIONS.get(name, ""), origin=origin)
+                                  description=LAYERS[name].description, origin=origin)
                     written.append(str(p.relative_to(out)))
                 continue
             write_geotiff(path, arr, result.geometry, name=name, unit=unit,
-                          description=LAYER_DESCRIPTIONS.get(name, ""), origin=origin)
+                          description=LAYERS[name].description, origin=origin)
             written.append(str(path.relative_to(out)))
     if cfg.run.cloud and result.map_points_m.shape[0]:
         write_ply(out / "cloud.ply", result.map_points_m, result.map_attributes,
@@ -185,17 +184,20 @@ def write_outputs(result: PipelineResult, out: Path, cfg: PipelineConfig) -> lis
                             "(x forward, y left, z up), metres"])
         written.append("cloud.ply")
     if result.trajectory is not None:
-        from groundmap.eval.trajectory import write_tum
-
         write_tum(out / "trajectory.tum", result.trajectory)
         written.append("trajectory.tum")
-    if result.estimation is not None and len(result.estimation):
-        from groundmap.config import section_to_dict
-        from groundmap.io.estimation import write_changes, write_patch_table
-
+    if len(result.estimation):
+        meta: dict[str, Any] = {"detector": "CUSUM per feature, per group and over all features",
+                                "config": section_to_dict(cfg.estimation), "n_patches": len(result.estimation),
+                                "attitude": result.imu_attitude}
+        if truth_changes_ns and result.recording_span_ns is not None:
+            span = result.recording_span_ns
+            alarms = np.asarray([c.t_ns for c in result.changes], dtype=np.int64)
+            meta["score"] = score_changes(alarms, np.asarray(truth_changes_ns, dtype=np.int64),
+                                          max_delay_s=cfg.estimation.max_delay_s,
+                                          duration_s=(span[1] - span[0]) * 1e-9).to_dict()
+            meta["truth_t_ns"] = [int(t) for t in truth_changes_ns]
         write_patch_table(out, result.estimation)
-        write_changes(out, result.changes, {"detector": "CUSUM per feature, per group and over all features",
-                                            "config": section_to_dict(cfg.estimation),
-                                            "n_patches": len(result.estimation)})
+        write_changes(out, result.changes, meta)
         written += ["patches.parquet", "patches.csv", "changes.json"]
     return written

@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
+
+if TYPE_CHECKING:
+    from groundmap.pipeline_config import PipelineConfig
 
 
 def register(app: typer.Typer) -> None:
@@ -23,18 +26,34 @@ def run(
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; existing files are replaced)."),
     rig: Path | None = typer.Option(None, "--rig", help="Rig file; default: RECORDING/rig.yaml."),
     config: Path | None = typer.Option(None, "--config", help="YAML configuration (docs/configuration.md)."),
+    preset: str = typer.Option("default", "--preset", help="Named set of values under --config "
+                               "(groundmap.presets: default, textbook-cusum, borealtc-husky, borealtc-husky-ratio)."),
+    assign: list[str] = typer.Option([], "--set", help="SECTION.KEY=VALUE over --config, e.g. "
+                                     "--set estimation.patch.frames_per_patch=2 (repeatable)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     from rich.console import Console
 
-    from groundmap.config import PipelineConfig
     from groundmap.runner import run_recording
 
     con = Console(stderr=True)
-    cfg = PipelineConfig.load(config) if config is not None else PipelineConfig()
-    doc = run_recording(recording, out, rig_path=rig, config=cfg, progress=not quiet,
+    doc = run_recording(recording, out, rig_path=rig, config=effective_config(preset, config, assign),
+                        progress=not quiet,
                         log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)))
     print_summary(doc, Console())
+
+
+def effective_config(preset: str, config: Path | None, assign: list[str]) -> PipelineConfig:
+    """The preset, then the YAML file over it, then each ``--set`` over that."""
+    from groundmap.pipeline_config import PipelineConfig, parse_assignment
+    from groundmap.presets import preset as named
+
+    cfg = named(preset)
+    if config is not None:
+        cfg = PipelineConfig.load(config, base=cfg)
+    for text in assign:
+        cfg = cfg.updated(parse_assignment(text), f"--set {text}")
+    return cfg
 
 
 def print_summary(doc: dict[str, Any], con: object) -> None:

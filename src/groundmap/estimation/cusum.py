@@ -42,11 +42,18 @@ BoolArray = npt.NDArray[np.bool_]
 
 @dataclass(frozen=True)
 class CusumConfig:
-    """Parameters of one CUSUM test. ``drift`` and ``threshold`` are in units of the reference sigma."""
+    """Parameters of one CUSUM test. ``drift`` and ``threshold`` are in units of the reference sigma.
+
+    Threshold 8 with a 6-patch reference (not the textbook 5 / 10, which ``groundmap.presets`` keeps as
+    ``textbook-cusum``): on simulated 14 s grass-to-paved runs (seeds 0, 11, 23) grass alone varies enough (dry
+    tufts, soil, slow temperature drift) that h = 5 raised an alarm before the change on 2 of 3 runs; h = 8
+    raised none, at the cost of the vibration group flagging 2.4 s after the change on seed 23. On the demo's
+    seed 7 every group flags 0.8-1.4 s after the change (docs/estimation.md).
+    """
 
     drift: float = 0.5
-    threshold: float = 5.0
-    reference: int = 10
+    threshold: float = 8.0
+    reference: int = 6
     adapt: bool = False
     clip: float = float("inf")  # standardised errors are clipped to +-clip (inf: not clipped, as in the paper)
     min_sigma: float = 1e-12  # absolute floor on the reference sigma (a constant reference would divide by 0)
@@ -106,12 +113,10 @@ class Cusum:
     ``update(x)`` takes (n_features,) values (NaN = missing) and returns (n_features,) bool alarms.
     """
 
-    def __init__(self, n_features: int = 1, *, drift: float = 0.5, threshold: float = 5.0, reference: int = 10,
-                 adapt: bool = False, clip: float = float("inf"), min_sigma: float = 1e-12) -> None:
+    def __init__(self, n_features: int = 1, config: CusumConfig | None = None) -> None:
         if int(n_features) < 1:
             raise InputError(f"Cusum needs at least one feature, got {n_features}")
-        self.config = CusumConfig(drift=drift, threshold=threshold, reference=int(reference), adapt=adapt,
-                                  clip=clip, min_sigma=min_sigma)
+        self.config = config or CusumConfig()
         self.n_features = int(n_features)
         self._ref = _Reference(self.n_features, self.config)
         self.pos = np.zeros(self.n_features)
@@ -200,19 +205,16 @@ class CombinedCusum:
     With one feature it is that feature's two-sided test. ``update(x)`` takes (n_features,) and returns bool.
     """
 
-    def __init__(self, n_features: int, *, drift: float = 0.5, threshold: float = 5.0, reference: int = 10,
-                 adapt: bool = False, clip: float = 5.0, min_sigma: float = 1e-12) -> None:
+    def __init__(self, n_features: int, config: CusumConfig | None = None) -> None:
         if int(n_features) < 1:
             raise InputError(f"CombinedCusum needs at least one feature, got {n_features}")
-        self.config = CusumConfig(drift=drift, threshold=threshold, reference=int(reference), adapt=adapt,
-                                  clip=clip, min_sigma=min_sigma)
+        self.config = config or DetectorConfig().combined
         self.n_features = int(n_features)
         if self.n_features > 1 and self.config.reference < MIN_COMBINED_REFERENCE:
             raise InputError(f"a combined CUSUM needs a reference window of at least {MIN_COMBINED_REFERENCE} "
                              f"values (the F-distribution variance of its errors is finite only then), "
-                             f"got {reference}")
-        self._single = Cusum(1, drift=drift, threshold=threshold, reference=reference, adapt=adapt, clip=clip,
-                             min_sigma=min_sigma) if self.n_features == 1 else None
+                             f"got {self.config.reference}")
+        self._single = Cusum(1, self.config) if self.n_features == 1 else None
         self._ref = _Reference(self.n_features, self.config)
         self.stat = 0.0
         self._t = 0
@@ -307,14 +309,11 @@ class ChangeDetector:
             if cols:
                 self.groups[g] = np.asarray(cols, dtype=np.intp)
         f, c = self.config.feature, self.config.combined
-        self._features = Cusum(len(self.feature_names), drift=f.drift, threshold=f.threshold,
-                               reference=f.reference, adapt=f.adapt, clip=f.clip, min_sigma=f.min_sigma)
+        self._features = Cusum(len(self.feature_names), f)
 
         def combined(p: int) -> CombinedCusum:
             # a group of one feature is exactly that feature's test (same parameters)
-            q = f if p == 1 else c
-            return CombinedCusum(p, drift=q.drift, threshold=q.threshold, reference=q.reference, adapt=q.adapt,
-                                 clip=q.clip, min_sigma=q.min_sigma)
+            return CombinedCusum(p, f if p == 1 else c)
 
         self._groups = {g: combined(cols.size) for g, cols in self.groups.items()}
         self._all = combined(len(self.feature_names))

@@ -41,15 +41,19 @@ from groundmap.estimation.features import (
 )
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_array, check_transform
 
-PAPER_FOOTPRINT_LENGTH_M = 0.54
-PAPER_FOOTPRINT_WIDTH_M = 0.70
-
 
 class EmitRule(StrEnum):
     """When a completed patch is emitted."""
 
+    AUTO = "auto"  # footprint-left when patches have points (stereo), imu-complete when they are pose-only
     FOOTPRINT_LEFT = "footprint-left"  # the vehicle footprint no longer overlaps the patch (the issue's rule)
     IMU_COMPLETE = "imu-complete"  # as soon as its IMU window has closed (the next patch started): pose-only runs
+
+    def resolve(self, with_points: bool) -> EmitRule:
+        """The rule to apply: AUTO waits for the footprint to clear only when there are points to wait for."""
+        if self is not EmitRule.AUTO:
+            return self
+        return EmitRule.FOOTPRINT_LEFT if with_points else EmitRule.IMU_COMPLETE
 
 
 @dataclass(frozen=True)
@@ -57,14 +61,14 @@ class PatchConfig:
     """How patches are cut. Lengths in metres, in the vehicle frame (x forward, y left)."""
 
     frames_per_patch: int = 4
-    footprint_length_m: float = PAPER_FOOTPRINT_LENGTH_M
-    footprint_width_m: float = PAPER_FOOTPRINT_WIDTH_M
+    footprint_length_m: float = 0.54  # the paper's chassis, 0.54 m x 0.70 m
+    footprint_width_m: float = 0.70
     footprint_offset_x_m: float = 0.0  # footprint centre ahead of the vehicle origin
     min_points: int = DEFAULT_MIN_POINTS
     min_imu_samples: int = DEFAULT_MIN_IMU_SAMPLES
     min_speed_mps: float = 0.0  # IMU samples taken slower than this are not used (0: all are used)
     corridor_ahead_m: float = 6.0  # points further ahead than this (vehicle x) are not buffered: seen again nearer
-    emit: EmitRule = EmitRule.FOOTPRINT_LEFT
+    emit: EmitRule = EmitRule.AUTO
 
     def __post_init__(self) -> None:
         if int(self.frames_per_patch) < 1:
@@ -235,7 +239,8 @@ class PatchBuilder:
         self._current.poses.append(T)
         out: list[Patch] = []
         here = _rect_world(T, self._corners)
-        while self._waiting and (self.config.emit is EmitRule.IMU_COMPLETE or not any(
+        imu_complete = self.config.emit.resolve(with_points=points_world is not None) is EmitRule.IMU_COMPLETE
+        while self._waiting and (imu_complete or not any(
                 _rects_overlap(here, _rect_world(P, self._corners)) for P in self._waiting[0].poses)):
             out.append(self._emit(self._waiting.pop(0), t))
         self._prune()
@@ -409,8 +414,6 @@ def vehicle_positions(trajectory: Trajectory, t_ns: npt.ArrayLike) -> FloatArray
 
 
 __all__ = [
-    "PAPER_FOOTPRINT_LENGTH_M",
-    "PAPER_FOOTPRINT_WIDTH_M",
     "EmitRule",
     "Patch",
     "PatchBuilder",

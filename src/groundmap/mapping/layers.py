@@ -207,6 +207,18 @@ class CellSpectra:
         return self._reduce(self.geometry, self.wavelengths_nm, np.concatenate([self.cell_index, other.cell_index]),
                             np.concatenate([self.count, other.count]), np.concatenate([self.sum, other.sum]))
 
+    def regrid(self, geometry: MapGeometry) -> CellSpectra:
+        """The same spectra on another grid (each stored cell goes to the cell holding its centre; cells that
+        fall together are pooled, cells outside are dropped). With grids aligned to multiples of the same cell
+        size, as :meth:`MapGeometry.covering` makes them, cells map one to one and nothing changes."""
+        g = self.geometry
+        r, c = self.rows_cols
+        x = g.x_min_m + (c + 0.5) * g.cell_m
+        y = g.y_max_m - (r + 0.5) * g.cell_m
+        rows, cols, inside = geometry.cell_of(x, y)
+        flat = (rows * geometry.cols + cols)[inside].astype(np.int64)
+        return self._reduce(geometry, self.wavelengths_nm, flat, self.count[inside], self.sum[inside])
+
     def __len__(self) -> int:
         return int(self.cell_index.size)
 

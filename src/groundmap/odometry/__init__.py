@@ -1,6 +1,5 @@
 """groundmap.odometry: stereo visual odometry (StereoScan-style, own implementation) and its synthetic test bed."""
 
-from groundmap.odometry.run import odometry_from_recording
 from groundmap.odometry.stereo import (
     MotionSource,
     OdometryConfig,
@@ -18,5 +17,4 @@ __all__ = [
     "StereoOdometry",
     "SyntheticScene",
     "SyntheticSequence",
-    "odometry_from_recording",
 ]

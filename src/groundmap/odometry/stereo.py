@@ -35,7 +35,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import Any
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -158,6 +158,13 @@ class _Frame:
     plane: tuple[FloatArray, float] | None = None  # ground plane n . X = d fitted to X (rectified left frame)
 
 
+class PoseSource(Protocol):
+    """Poses of another odometry (a :class:`Trajectory`, or the stream received so far)."""
+
+    def interpolate_with_mask(self, t_query_ns: npt.ArrayLike, out_of_range: OutOfRange = ...
+                              ) -> tuple[FloatArray, npt.NDArray[np.bool_]]: ...
+
+
 class StereoOdometry:
     """Frame-to-frame stereo visual odometry (see the module docstring for the method and failure behaviour).
 
@@ -168,7 +175,7 @@ class StereoOdometry:
     """
 
     def __init__(self, rectification: StereoRectification, vehicle_from_left: npt.ArrayLike | None = None,
-                 config: OdometryConfig | None = None, *, external_odometry: Trajectory | None = None) -> None:
+                 config: OdometryConfig | None = None, *, external_odometry: PoseSource | None = None) -> None:
         self.rect = rectification
         self.config = config or OdometryConfig()
         V = np.eye(4) if vehicle_from_left is None else check_transform(vehicle_from_left, "vehicle_from_left")

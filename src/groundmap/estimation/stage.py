@@ -1,0 +1,60 @@
+"""The estimation stage of a run: ground patches from the fused frames (or the trajectory alone), and CUSUM.
+
+With stereo, every finalised frame brings its world points with colour, temperature and NDVI, and the IMU
+samples taken before it; patches are emitted online as the vehicle leaves them. Without stereo (IMU and external
+odometry only), patches are pose-only frames cut by distance along the trajectory, carrying the vibration
+feature alone. Either way the CUSUM runs over the patch table row by row, the same test as online.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.estimation.config import EstimationConfig
+from groundmap.estimation.patches import Patch, PatchBuilder
+from groundmap.estimation.table import Change, PatchTable, patch_table
+from groundmap.estimation.vibration import vibration_table
+from groundmap.geometry import FloatArray, Trajectory
+
+
+class EstimationStage:
+    """Patches and change points. ``with_points``: frames bring stereo points (else pose-only patches)."""
+
+    def __init__(self, config: EstimationConfig, *, with_points: bool) -> None:
+        self.config = config
+        self.with_points = with_points
+        self._builder = PatchBuilder(config.patch) if with_points else None
+        self._patches: list[Patch] = []
+
+    def add_imu(self, t_ns: npt.NDArray[np.int64], accel_z_mps2: FloatArray) -> None:
+        if self._builder is not None and t_ns.size:
+            self._builder.add_imu(t_ns, accel_z_mps2)
+
+    def add_frame(self, t_ns: int, world_from_vehicle: FloatArray, points_world_m: FloatArray, *,
+                  rgb: npt.NDArray[np.float32], temperature_degc: npt.NDArray[np.float32] | None,
+                  ndvi: npt.NDArray[np.float32] | None) -> None:
+        """One fused stereo frame: its world points with their attributes (None: that sensor is not used)."""
+        if self._builder is None:
+            raise RuntimeError("EstimationStage.add_frame on a pose-only stage")
+        self._patches += self._builder.add_frame(t_ns, world_from_vehicle, points_world_m, rgb=rgb,
+                                                 temperature_degc=temperature_degc, ndvi=ndvi)
+
+    def result(self, trajectory: Trajectory | None, imu_t_ns: npt.NDArray[np.int64], accel_z_mps2: FloatArray
+               ) -> tuple[PatchTable, list[Change], list[Patch]]:
+        """Close the patches and run the detectors. Pose-only: patches along ``trajectory`` from the IMU
+        samples (stamps inside its span)."""
+        cfg = self.config
+        if self._builder is not None:
+            self._patches += self._builder.finish()
+            table = patch_table(self._patches)
+            if len(table):
+                table = table.with_detection(cfg.detector)
+        elif trajectory is not None and imu_t_ns.size:
+            table = vibration_table(imu_t_ns, accel_z_mps2, trajectory, spacing_m=cfg.pose_spacing_m,
+                                    config=cfg.patch, detection=cfg.vibration, detector=cfg.detector,
+                                    speed_tolerance=cfg.speed_tolerance)
+        else:
+            table = patch_table([])
+        changes = table.changes() if table.alarms is not None else []
+        return table, changes, list(self._patches)

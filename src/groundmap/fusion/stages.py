@@ -1,0 +1,203 @@
+"""The fusion stages of a run: thermal on stereo points, VIS-NIR lines on stereo points, IMU vibration.
+
+Each stage takes its sensor's messages through ``update`` in stamp order and answers for one stereo frame when
+the pipeline finalises it (by then every partner message nearest to the frame has arrived). They hold only what
+a later frame can still use, so memory does not grow with the length of the run (the VIS-NIR stage keeps
+per-cell sums, which grow with the mapped area).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import GroundmapError
+from groundmap.fusion.config import FusionConfig
+from groundmap.fusion.imu import AttitudeFilter, dynamic_acceleration_earth
+from groundmap.fusion.spectral import ndvi
+from groundmap.fusion.thermal import sample_thermal_from_trajectory
+from groundmap.fusion.visnir import project_lines
+from groundmap.geometry import FloatArray, Trajectory
+from groundmap.mapping.grid import MapGeometry
+from groundmap.mapping.layers import CellSpectra
+from groundmap.rig import Rig
+from groundmap.sync import nearest
+from groundmap.types import ImuSample, ThermalFrame, VisNirLine
+
+Warn = Callable[[str], None]
+
+# The world-anchored accumulation grid of the VIS-NIR spectra: +-BIG_EXTENT_M around the world origin. Cells
+# are aligned to multiples of the cell size, as MapGeometry.covering aligns the final layers, so they map one to
+# one (the map's extent is unknown while driving).
+BIG_EXTENT_M = 5000.0
+
+
+def accumulation_geometry(cell_m: float) -> MapGeometry:
+    n = round(2 * BIG_EXTENT_M / cell_m)
+    return MapGeometry(-BIG_EXTENT_M, BIG_EXTENT_M, cell_m, n, n)
+
+
+class ThermalStage:
+    """Thermal frames -> a temperature for each point of a stereo frame (the nearest frame within tolerance)."""
+
+    def __init__(self, rig: Rig, config: FusionConfig, warn: Warn) -> None:
+        if rig.thermal is None:
+            raise GroundmapError("ThermalStage needs a rig with a thermal section")
+        self.rig, self.thermal, self.config, self.warn = rig, rig.thermal, config, warn
+        self._frames: deque[ThermalFrame] = deque()
+
+    def update(self, frame: ThermalFrame) -> None:
+        self._frames.append(frame)
+
+    def temperatures(self, t_ns: int, points_left_m: FloatArray, trajectory: Trajectory) -> npt.NDArray[np.float32]:
+        """(N,) degC for the (N, 3) points (raw left optical frame) of the stereo frame at ``t_ns``; NaN where
+        no thermal frame is near enough or the point is not seen. Frames too old for any later stereo frame
+        (stereo stamps increase) are dropped."""
+        tol = self.config.thermal_tolerance_ns
+        while self._frames and self._frames[0].t_ns < t_ns - tol:
+            self._frames.popleft()
+        out = np.full(points_left_m.shape[0], np.nan, dtype=np.float32)
+        stamps = np.fromiter((f.t_ns for f in self._frames), dtype=np.int64, count=len(self._frames))
+        index, found = nearest(np.asarray([t_ns], np.int64), stamps, tol)
+        if not found[0]:
+            return out
+        best = self._frames[int(index[0])]
+        try:
+            sample = sample_thermal_from_trajectory(points_left_m, t_ns, best.counts.load(), best.t_ns, self.thermal,
+                                                    trajectory, self.rig.vehicle_from_left,
+                                                    max_depth_m=self.config.thermal_max_depth_m)
+        except GroundmapError as err:
+            self.warn(f"thermal frame at {best.t_ns} ns skipped: {err}")
+            return out
+        return sample.temperature_degc
+
+
+class VisNirStage:
+    """VIS-NIR lines -> world points with spectra and NDVI, placed on the stereo frame nearest to each line."""
+
+    def __init__(self, rig: Rig, config: FusionConfig, wavelengths_nm: FloatArray, cell_m: float,
+                 warn: Warn) -> None:
+        if rig.visnir is None or rig.stereo is None:
+            raise GroundmapError("VisNirStage needs a rig with stereo and visnir sections")
+        self.rig, self.scanner, self.left = rig, rig.visnir, rig.stereo.left
+        self.config, self.wavelengths_nm, self.warn = config, wavelengths_nm, warn
+        self.geometry = accumulation_geometry(cell_m)
+        self._lines: list[VisNirLine] = []
+        self._cells: CellSpectra | None = None
+        self._points: list[FloatArray] = []
+        self._ndvi: list[npt.NDArray[np.float32]] = []
+        self._v_line = self.scanner.line_in_left_px()[:, 1]
+
+    def update(self, line: VisNirLine) -> None:
+        self._lines.append(line)
+
+    def place(self, t_ns: int, next_t_ns: int | None, pixel_left_raw_px: FloatArray, points_left_m: FloatArray,
+              trajectory: Trajectory) -> tuple[FloatArray, npt.NDArray[np.float32], int]:
+        """World points (V, 3) and NDVI (V,) of the lines nearest to the stereo frame at ``t_ns`` (its points
+        and their raw left pixels), and how many lines that was. Lines up to half-way to the next frame (within
+        the tolerance) are this frame's."""
+        tol = self.config.visnir_tolerance_ns
+        limit = t_ns + tol if next_t_ns is None else min((t_ns + next_t_ns) // 2, t_ns + tol)
+        mine = [ln for ln in self._lines if t_ns - tol <= ln.t_ns <= limit]
+        self._lines = [ln for ln in self._lines if ln.t_ns > limit]
+        none = (np.zeros((0, 3)), np.zeros(0, np.float32), 0)
+        if not mine or points_left_m.shape[0] == 0:
+            return none
+        # Index only the points near the scan line's image: a k-d tree over the whole cloud costs 10x more.
+        band = self.config.visnir_band_px
+        v = pixel_left_raw_px[:, 1]
+        near = (v >= self._v_line.min() - band) & (v <= self._v_line.max() + band)
+        if not np.any(near):
+            return none
+        try:
+            pts = project_lines(np.asarray([ln.t_ns for ln in mine], dtype=np.int64),
+                                np.stack([ln.reflectance for ln in mine]), t_ns, pixel_left_raw_px[near],
+                                points_left_m[near], self.scanner, self.left, trajectory,
+                                self.rig.vehicle_from_left, line_index=np.asarray([ln.index for ln in mine]))
+        except GroundmapError as err:
+            self.warn(f"VIS-NIR lines near {t_ns} ns skipped: {err}")
+            return none
+        if not len(pts):
+            return np.zeros((0, 3)), np.zeros(0, np.float32), len(mine)
+        point_ndvi = ndvi(pts.spectra, self.wavelengths_nm, self.config.ndvi_width_nm).astype(np.float32)
+        self._points.append(pts.world_m)
+        self._ndvi.append(point_ndvi)
+        store = CellSpectra.from_points(self.geometry, pts.world_m, pts.spectra, self.wavelengths_nm)
+        self._cells = store if self._cells is None else self._cells.merge(store)
+        return pts.world_m, point_ndvi, len(mine)
+
+    def result(self) -> tuple[CellSpectra | None, FloatArray, npt.NDArray[np.float32]]:
+        """The per-cell spectra (on :func:`accumulation_geometry`), every placed sample's world point and NDVI."""
+        pts = np.concatenate(self._points) if self._points else np.zeros((0, 3))
+        values = np.concatenate(self._ndvi) if self._ndvi else np.zeros(0, np.float32)
+        return self._cells, pts, values
+
+
+class VibrationStage:
+    """IMU samples -> gravity-compensated vertical acceleration in the Earth frame, in stamp order.
+
+    Samples are compensated in chunks, when the pipeline asks up to a stereo frame's stamp; the orientation is
+    the IMU's quaternion, or x-io's Fusion AHRS (its state carried across chunks) when the IMU gives none.
+    """
+
+    def __init__(self, warn: Warn) -> None:
+        self.warn = warn
+        self._pending: list[ImuSample] = []
+        self._t: list[npt.NDArray[np.int64]] = []
+        self._az: list[FloatArray] = []
+        self._last_ns: int | None = None
+        self._attitude: AttitudeFilter | None = None
+        self.last_attitude: tuple[int, FloatArray] | None = None  # (t_ns, earth_from_imu wxyz) of the last sample
+
+    def update(self, sample: ImuSample) -> None:
+        self._pending.append(sample)
+
+    def process(self, until_ns: int | None) -> tuple[npt.NDArray[np.int64], FloatArray]:
+        """Compensate the samples received before ``until_ns`` (all when None); returns their stamps and
+        vertical accelerations (m/s^2). Stamps repeated or out of order are dropped with a warning."""
+        empty = (np.zeros(0, np.int64), np.zeros(0))
+        take = [s for s in self._pending if until_ns is None or s.t_ns < until_ns]
+        if not take:
+            return empty
+        self._pending = [s for s in self._pending if not (until_ns is None or s.t_ns < until_ns)]
+        take.sort(key=lambda s: s.t_ns)
+        t = np.asarray([s.t_ns for s in take], dtype=np.int64)
+        keep = np.r_[True, np.diff(t) > 0]
+        if self._last_ns is not None:
+            keep &= t > self._last_ns
+        if not np.all(keep):
+            self.warn(f"vibration: {int((~keep).sum())} IMU samples with repeated or late stamps dropped")
+        take = [s for s, k in zip(take, keep, strict=True) if k]
+        t = t[keep]
+        if t.size == 0:
+            return empty
+        acc = np.stack([s.accel_mps2 for s in take])
+        if self._attitude is None and all(s.quat_wxyz is not None for s in take):
+            quat = np.stack([np.asarray(s.quat_wxyz) for s in take])
+        else:
+            if self._attitude is None:
+                self._attitude = AttitudeFilter()
+                self.warn("vibration: the IMU gives no orientation; attitude estimated with the Fusion AHRS")
+            quat = self._attitude.update(t, np.stack([s.gyro_radps for s in take]), acc)
+        az = dynamic_acceleration_earth(acc, quat)[:, 2]
+        self.last_attitude = (int(t[-1]), np.asarray(quat[-1], dtype=np.float64))
+        self._t.append(t)
+        self._az.append(az)
+        self._last_ns = int(t[-1])
+        return t, az
+
+    @property
+    def attitude_source(self) -> str:
+        """Where the orientation came from: "imu quaternion" or "imufusion AHRS" ("" before any sample)."""
+        if self._attitude is not None:
+            return "imufusion AHRS"
+        return "imu quaternion" if self._t else ""
+
+    def result(self) -> tuple[npt.NDArray[np.int64], FloatArray]:
+        """Every compensated sample: (M,) stamps and (M,) vertical dynamic acceleration, m/s^2."""
+        if not self._t:
+            return np.zeros(0, np.int64), np.zeros(0)
+        return np.concatenate(self._t), np.concatenate(self._az)

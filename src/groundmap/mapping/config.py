@@ -1,0 +1,39 @@
+"""The mapping stage's configuration section: point-map merge, top-view layer grid, geo-reference."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from groundmap.errors import ConfigError
+from groundmap.mapping.layers import ElevationStatistic
+
+
+@dataclass(frozen=True)
+class OriginConfig:
+    """Geo-reference of the map: a projected CRS and where the world origin is on it (None = local frame)."""
+
+    crs: str = ""
+    easting_m: float = 0.0
+    northing_m: float = 0.0
+    heading_deg: float = 90.0  # compass heading of the world x axis (the vehicle's initial forward direction)
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    """Point map and top-view layers.
+
+    cell_m: layer cell edge (m). merge_cell_m: box-grid merge cell (pcmerge gridStep, m). margin_m: border
+    around the mapped area. corridor_half_width_m: half width of the driven corridor used for coverage figures.
+    elevation_statistic: mean | max | min per cell.
+    """
+
+    cell_m: float = 0.02
+    merge_cell_m: float = 0.02
+    margin_m: float = 0.2
+    elevation_statistic: ElevationStatistic = ElevationStatistic.MEAN
+    corridor_half_width_m: float = 0.35
+    origin: OriginConfig | None = None
+
+    def __post_init__(self) -> None:
+        if not self.cell_m > 0 or not self.merge_cell_m > 0:
+            raise ConfigError(f"map: cell_m and merge_cell_m must be > 0, got {self.cell_m}, {self.merge_cell_m}")

@@ -1,0 +1,57 @@
+"""The stages of one run, what each did, and the clock that times them.
+
+A stage (stereo, odometry, thermal, VIS-NIR, vibration, estimation) is an object owned by its package, built
+from its own configuration section; :func:`groundmap.pipeline.plan_stages` decides which run and why the others
+do not, and :class:`groundmap.pipeline.Pipeline` routes messages to them. This module holds only what every
+layer shares: the names, the status record written to ``run.json`` and the timer.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from enum import StrEnum
+
+from groundmap.types import Sensor
+
+
+class Stage(StrEnum):
+    """The stages of a run, in the order ``run.json`` and the report list them."""
+
+    STEREO = "stereo"
+    ODOMETRY = "odometry"
+    THERMAL = "thermal"
+    VISNIR = "visnir"
+    VIBRATION = "vibration"
+    ESTIMATION = "estimation"
+
+
+@dataclass
+class StageStatus:
+    """What one stage did: used or skipped (with why), from which sensor, how many inputs, how long it took.
+
+    ``time_s`` is wall-clock seconds spent inside the stage (:meth:`timed`), summed over the run.
+    """
+
+    name: Stage
+    sensor: Sensor
+    used: bool
+    reason: str = ""
+    count: int = 0
+    time_s: float = 0.0
+
+    @contextmanager
+    def timed(self, n: int = 1) -> Iterator[None]:
+        """Add the wall time of the ``with`` body to ``time_s`` (always) and ``n`` to ``count`` (when it returns)."""
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.time_s += time.perf_counter() - t0
+        self.count += n
+
+    def to_dict(self) -> dict[str, object]:
+        return {"name": self.name.value, "sensor": self.sensor.value, "used": self.used, "reason": self.reason,
+                "count": self.count, "time_s": self.time_s}

@@ -1,0 +1,51 @@
+"""Issue 14's bar: the architecture refactor leaves what a run produces unchanged.
+
+The fixtures were made once, from main before the refactor (commit caa26df), with
+``python tests/regression_snapshot.py RUN_DIR tests/data/regression/NAME.npz``:
+
+- ``demo_seed7.npz``: ``groundmap demo`` (grass-to-paved, 14 s, demo profile, seed 7);
+- ``tour40_seed3.npz``: ``groundmap simulate REC --scenario tour --duration-s 40 --seed 3`` then
+  ``groundmap run REC --out RUN``.
+
+Every layer (max |diff| <= 1e-6 where finite, same NaN mask), the trajectory (<= 1e-9 m), the patch table and
+the changes of ``changes.json`` are compared. The simulator is deterministic (same seed, same bytes), so a
+difference is the pipeline's.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from groundmap.runner import run_recording
+from groundmap.sim import simulate
+from regression_snapshot import differences, load, snapshot
+
+pytestmark = pytest.mark.slow
+
+FIXTURES = Path(__file__).parent / "data" / "regression"
+
+
+def test_the_demo_run_is_unchanged_by_the_refactor(demo_run: Path) -> None:
+    problems = differences(load(FIXTURES / "demo_seed7.npz"), snapshot(demo_run))
+    assert not problems, "\n".join(problems)
+
+
+def test_a_40_s_tour_run_is_unchanged_by_the_refactor(tmp_path: Path) -> None:
+    rec = simulate(tmp_path / "tour", scenario="tour", duration_s=40.0, profile="demo", seed=3)
+    out = tmp_path / "run"
+    run_recording(rec, out, progress=False)
+    problems = differences(load(FIXTURES / "tour40_seed3.npz"), snapshot(out))
+    assert not problems, "\n".join(problems)
+
+
+def test_the_comparison_sees_a_changed_layer_value() -> None:
+    """The bar can fail: one elevation cell moved by 1e-5 m is reported."""
+    reference = load(FIXTURES / "demo_seed7.npz")
+    changed = dict(reference)
+    elev = reference["layer/elevation"].copy()
+    row, col = (int(i[0]) for i in (elev[0] == elev[0]).nonzero())
+    elev[0, row, col] += 1e-5
+    changed["layer/elevation"] = elev
+    assert any("layer/elevation" in p for p in differences(reference, changed))
