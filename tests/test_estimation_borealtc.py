@@ -44,8 +44,7 @@ def test_the_documented_commands_detect_the_asphalt_to_sandy_loam_join(tmp_path:
                  str(rec)]) == 0
     r = FolderRecording(rec)
     assert r.imu() is not None and r.odometry() is not None
-    assert main(["vibration", str(rec), "--out", str(out), "--footprint-length", "0.99", "--footprint-width",
-                 "0.67"]) == 0
+    assert main(["vibration", str(rec), "--out", str(out), "--preset", "borealtc-husky", "-q"]) == 0
     doc = json.loads((out / "changes.json").read_text())
     assert doc["attitude"] == "imufusion AHRS"
     delay = doc["score"]["delays_s"][0]
@@ -86,7 +85,8 @@ def test_the_vibration_command_uses_the_imu_quaternion_and_finds_a_synthetic_rou
         (w.truth_dir / "changes.csv").write_text(
             "t_ns,x_m,y_m,from_material,to_material\n20000000000,16.0,0.0,grass,paved\n")
     out = tmp_path / "out"
-    assert main(["vibration", str(tmp_path / "rec"), "--out", str(out)]) == 0
+    # h 8 / reference 6 raises 2 false alarms here: 6 patches of this noise give too small a sigma
+    assert main(["vibration", str(tmp_path / "rec"), "--out", str(out), "--preset", "textbook-cusum", "-q"]) == 0
     doc = json.loads((out / "changes.json").read_text())
     assert doc["attitude"] == "imu quaternion"
     assert doc["score"]["false_alarms"] == 0

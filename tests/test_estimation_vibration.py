@@ -109,14 +109,14 @@ def test_the_vibration_command_writes_what_it_watched_next_to_the_paper_feature(
     rec, out = tmp_path / "rec", tmp_path / "out"
     assert main(["import-borealtc", str(DATA), "--run", "ASPHALT/3", "--run", "SANDY_LOAM/8", "--out",
                  str(rec)]) == 0
-    assert main(["vibration", str(rec), "--out", str(out), "--footprint-length", "0.99", "--footprint-width",
-                 "0.67", "--band-low", "1", "--band-high", "5", "--ratio-low", "20", "--log", "--speed-exponent",
+    assert main(["vibration", str(rec), "--out", str(out), "--preset", "borealtc-husky", "-q", "--band-low", "1",
+                 "--band-high", "5", "--ratio-low", "20", "--log", "--speed-exponent",
                  "-0.5"]) == 0
     cols = read_patch_table(out / "patches.parquet")
     ok = np.isfinite(cols["vibration_detection"]) & np.isfinite(cols["accel_z_rms"])
     assert ok.mean() > 0.9
     assert not np.allclose(cols["vibration_detection"][ok], np.log(cols["accel_z_rms"][ok]))
     doc = json.loads((out / "changes.json").read_text())
-    assert doc["vibration_watched"]["ratio_low_hz"] == 20.0 and doc["vibration_watched"]["paper_feature"] is False
+    assert doc["config"]["vibration"]["ratio_low_hz"] == 20.0 and doc["config"]["vibration"]["log"] is True
     delay = doc["score"]["delays_s"][0]
     assert delay is not None and 0.0 <= delay <= 5.0

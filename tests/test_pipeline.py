@@ -176,3 +176,24 @@ def test_imu_and_external_odometry_without_a_rig_run_the_vibration_path(tmp_path
     assert doc["sensors_used"] == ["imu", "odometry"] and doc["trajectory_source"] == "external odometry"
     assert {"stereo", "thermal", "visnir"} <= set(doc["skipped"])
     assert doc["patches"] > 20 and (tmp_path / "out" / "layers" / "vibration_rms.tif").is_file()
+
+
+def test_vibration_is_run_on_the_imu_and_odometry_and_gives_the_same_changes(tmp_path, data_dir):
+    """`groundmap vibration` is `groundmap run` with the IMU + odometry plan: same config, same changes.json."""
+    from groundmap.cli.main import main
+
+    rec = tmp_path / "bor"
+    assert main(["import-borealtc", str(data_dir / "borealtc"), "--run", "ASPHALT/3", "--run", "SANDY_LOAM/8",
+                 "--out", str(rec)]) == 0
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("estimation:\n  patch: {footprint_length_m: 0.99, footprint_width_m: 0.67}\n"
+                   "run: {figures: false}\n", encoding="utf-8")
+    assert main(["run", str(rec), "--out", str(tmp_path / "run"), "--config", str(cfg), "-q"]) == 0
+    assert main(["vibration", str(rec), "--out", str(tmp_path / "vib"), "--config", str(cfg), "-q"]) == 0
+    run_doc = json.loads((tmp_path / "run" / "changes.json").read_text())
+    vib_doc = json.loads((tmp_path / "vib" / "changes.json").read_text())
+    assert run_doc == vib_doc and run_doc["changes"], run_doc
+    # the shorthand options are the configuration keys: the same values given as options change nothing
+    assert main(["vibration", str(rec), "--out", str(tmp_path / "opt"), "--footprint-length", "0.99",
+                 "--footprint-width", "0.67", "--set", "run.figures=false", "-q"]) == 0
+    assert json.loads((tmp_path / "opt" / "changes.json").read_text()) == run_doc

@@ -11,6 +11,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
+from scipy.signal import butter, sosfilt
 
 from groundmap.errors import InputError
 from groundmap.estimation.cusum import DetectorConfig
@@ -107,8 +108,6 @@ def band_limited_acceleration(t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, 
         (M,) float64 filtered acceleration, m/s^2 (the input unchanged when both corners are None). The filter
         is causal, as an online run would apply it: a sample depends only on the samples before it.
     """
-    from scipy.signal import butter, sosfilt
-
     t = np.asarray(t_ns)
     a = np.asarray(accel_z_mps2, dtype=np.float64)
     if t.ndim != 1 or a.shape != t.shape:
