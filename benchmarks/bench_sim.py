@@ -21,22 +21,23 @@ import tempfile
 import time
 from pathlib import Path
 
+from groundmap.native import DEFAULT_THREADS
+from groundmap.sim import simulate
+
 
 def _cpu_s() -> float:
     r = resource.getrusage(resource.RUSAGE_SELF)
     return float(r.ru_utime + r.ru_stime)
 
 
-def run(profile: str, scenario: str, duration_s: float, threads: int, keep: Path | None,
+def run(profile: str, scenario: str, duration_s: float, threads: int | None, keep: Path | None,
         disparity_every: int | None = None) -> dict[str, float]:
-    from groundmap.sim import simulate
-
     tmp = Path(tempfile.mkdtemp(prefix="bench_sim_"))
     out = (keep or tmp) / f"{scenario}-{profile}-{duration_s:g}s"
     try:
         t0, c0 = time.perf_counter(), _cpu_s()
         simulate(out, scenario=scenario, duration_s=duration_s, profile=profile, seed=0, overwrite=True,
-                 n_threads=threads, disparity_every=disparity_every)
+                 n_threads=DEFAULT_THREADS if threads is None else threads, disparity_every=disparity_every)
         wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
         size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     finally:
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--demo-s", type=float, default=30.0)
     ap.add_argument("--paper-s", type=float, default=2.0)
     ap.add_argument("--scenario", default="grass-to-paved")
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=None, help="threads for ray casting (default: all cores)")
     ap.add_argument("--keep", type=Path, default=None, help="keep the recordings under this folder")
     ap.add_argument("--disparity-every", type=int, default=None,
                     help="truth disparity for every n-th stereo frame only (default: the profile's)")

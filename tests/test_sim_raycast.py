@@ -1,11 +1,20 @@
-"""The simulator's ray caster (groundmap.native.RaycastScene) against brute-force references."""
+"""The simulator's ray caster (groundmap.sim.raycast.RaycastScene) against brute-force references."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from groundmap.native import RaycastScene
+from groundmap.errors import InputError
+from groundmap.sim.raycast import (
+    RaycastScene,
+    Shading,
+    obstacle_look,
+    obstacle_mix,
+    obstacle_texture_xy,
+    sample_fields,
+    shade_rgb,
+)
 
 CELL_M = 0.005
 
@@ -110,3 +119,63 @@ def test_one_pass_colour_image_has_the_pixels_of_the_separate_steps_with_obstacl
     steps = r.render_rgb_unfused(pose, r.rays_left, rig.stereo.left, np.random.default_rng(1))
     assert one.shape == (480, 640, 3)
     assert np.array_equal(one, steps)
+
+
+def _scene_with_a_pole(rng: np.random.Generator) -> tuple[RaycastScene, np.ndarray, np.ndarray, np.ndarray]:
+    """A rough 0.8 x 0.6 m terrain with 5 fields and one pole (id 1, material 3, 31 degC), a camera looking at
+    it and its rays, and the fields."""
+    h = _rough_field(rng, 120, 160)
+    pole = [0.4, 0.3, -0.1, 0.4, 0.3, 0.5, 0.05, 1.0]
+    scene = RaycastScene(h, 0.0, 0.6, CELL_M, cylinders=np.array([pole]))
+    fields = np.stack([h, *(rng.uniform(0.2, 1.4, h.shape).astype(np.float32) for _ in range(4))])
+    scene.set_fields(fields, rng.integers(1, 3, h.shape).astype(np.uint8))
+    scene.set_obstacle_looks(np.array([0, 3], np.uint8), np.array([0.0, 31.0]))
+    world_from_cam = np.eye(4)
+    world_from_cam[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]  # optical axis along +x
+    world_from_cam[:3, 3] = [0.1, 0.3, 0.2]
+    u, v = np.meshgrid(np.linspace(-0.4, 0.4, 96), np.linspace(-0.3, 0.5, 64))
+    rays = np.column_stack([u.ravel(), v.ravel(), np.ones(u.size)])
+    return scene, world_from_cam, rays, fields
+
+
+def test_obstacle_hits_get_their_material_and_the_look_the_vis_nir_path_computes_from_the_same_rules() -> None:
+    scene, pose, rays, fields = _scene_with_a_pole(np.random.default_rng(8))
+    t, _, ids, label, f = scene.render(pose, rays, 5.0, 2)
+    pole = ids == 1
+    assert pole.sum() > 200 and np.count_nonzero(ids == 0) > 200
+    assert np.all(label[pole] == 3)
+    assert np.all(f[pole, 1] == obstacle_mix()) and np.all(f[pole, 2] == obstacle_mix())
+    points = pose[:3, 3] + t[pole, None] * (rays[pole] @ pose[:3, :3].T)
+    q = np.clip(obstacle_texture_xy(points), [0.0, 0.0], [0.8, 0.6])  # as the VIS-NIR path clamps to the grid
+    tex = sample_fields(fields, 0.0, 0.6, CELL_M, q)
+    albedo, degc = obstacle_look(tex[:, 3], points[:, 2], 31.0)
+    assert np.allclose(f[pole, 3], albedo, atol=1e-5)
+    assert np.allclose(f[pole, 4], degc, atol=1e-4)
+
+
+def test_the_thread_count_does_not_change_a_rendered_colour_image() -> None:
+    scene, pose, rays, _ = _scene_with_a_pole(np.random.default_rng(9))
+    rays = np.repeat(rays, 4, axis=0)  # enough rays that every thread gets chunks
+    shading = Shading(table=np.random.default_rng(1).uniform(0.0, 0.4, (4, 3, 3)).astype(np.float32),
+                      sun=np.array([0.0, 0.6, 0.8]), ambient=0.3, exposure=2.0,
+                      lut=np.linspace(0.0, 255.0, 256, dtype=np.float32), sky=np.full(3, 0.9, np.float32))
+    noise = np.random.default_rng(2).normal(0.0, 2.0, (rays.shape[0], 3)).astype(np.float32)
+    one = scene.render_rgb(pose, rays, shading, noise, 5.0, n_threads=1)
+    for n in (2, 3, 7):
+        assert np.array_equal(scene.render_rgb(pose, rays, shading, noise, 5.0, n_threads=n), one)
+    t1, nrm1, ids1, label1, f1 = scene.render(pose, rays, 5.0, 1)
+    t3, nrm3, ids3, label3, f3 = scene.render(pose, rays, 5.0, 3)
+    assert np.array_equal(t1, t3, equal_nan=True) and np.array_equal(f1, f3, equal_nan=True)
+    assert np.array_equal(ids1, ids3) and np.array_equal(label1, label3) and np.array_equal(nrm1, nrm3)
+    steps = shade_rgb(shading, label1, f1, nrm1, ids1, noise, 2)
+    assert np.array_equal(steps, one)
+
+
+def test_shading_says_which_input_has_the_wrong_shape() -> None:
+    ok = {"sun": np.array([0.0, 0.0, 1.0]), "ambient": 0.3, "exposure": 1.0,
+          "lut": np.linspace(0.0, 255.0, 8, dtype=np.float32), "sky": np.ones(3, np.float32)}
+    with pytest.raises(InputError, match="table must have shape"):
+        Shading(table=np.zeros((2, 2, 3), np.float32), **ok)
+    with pytest.raises(InputError, match="sky must have shape"):
+        Shading(table=np.zeros((2, 3, 4), np.float32), **ok)
+    assert Shading(table=np.zeros((2, 3, 3), np.float32), **ok).n_channels == 3

@@ -131,43 +131,83 @@ py::array_t<double> render_depth(const groundmap::Heightfield& hf, F64 origin, F
   return t;
 }
 
+using U8 = py::array_t<uint8_t, py::array::c_style | py::array::forcecast>;
+
+std::unique_ptr<groundmap::Shading> make_shading(F32 table, F64 sun, double ambient, double exposure, F32 lut,
+                                                 F32 sky) {
+  if (table.ndim() != 3 || table.shape(1) != 3) throw std::invalid_argument("table must have shape (M, 3, C)");
+  if (sun.size() != 3 || sky.ndim() != 1 || sky.shape(0) != table.shape(2) || lut.ndim() != 1)
+    throw std::invalid_argument("sun (3,), sky (C,), lut (L,)");
+  return std::make_unique<groundmap::Shading>(std::vector<float>(table.data(), table.data() + table.size()),
+                                              table.shape(0), table.shape(2), sun.data(), ambient, exposure,
+                                              std::vector<float>(lut.data(), lut.data() + lut.size()),
+                                              std::vector<float>(sky.data(), sky.data() + sky.size()));
+}
+
+void set_obstacle_looks(groundmap::Heightfield& hf, U8 material, F32 temperature_degc) {
+  if (material.ndim() != 1 || temperature_degc.ndim() != 1 || material.size() != temperature_degc.size())
+    throw std::invalid_argument("material (n_ids,) and temperature_degc (n_ids,)");
+  hf.set_obstacle_looks(std::vector<uint8_t>(material.data(), material.data() + material.size()),
+                        std::vector<float>(temperature_degc.data(), temperature_degc.data() + temperature_degc.size()));
+}
+
 py::array_t<uint8_t> render_rgb(const groundmap::Heightfield& hf, F64 origin, F64 R, F64 rays, double t_max,
-                                py::array_t<uint8_t, py::array::c_style | py::array::forcecast> obstacle_material,
-                                F32 table, F64 sun, double ambient, double exposure, F32 lut, F32 sky, F32 noise,
-                                int n_threads) {
+                                const groundmap::Shading& shading, F32 noise, int n_threads) {
   if (origin.size() != 3 || R.size() != 9 || rays.ndim() != 2 || rays.shape(1) != 3)
     throw std::invalid_argument("origin (3,), R (3, 3), rays (N, 3)");
-  if (table.ndim() != 3 || table.shape(1) != 3) throw std::invalid_argument("table must have shape (M, 3, C)");
-  const int64_t n = rays.shape(0), c = table.shape(2);
-  if (noise.size() != n * c || sky.size() != c || sun.size() != 3 || lut.size() < 1)
-    throw std::invalid_argument("noise (N, C), sky (C,), sun (3,), lut (L >= 1,)");
+  const int64_t n = rays.shape(0), c = shading.c;
+  if (noise.size() != n * c) throw std::invalid_argument("noise must have shape (N, C)");
   py::array_t<uint8_t> out({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(c)});
   {
     py::gil_scoped_release release;
-    hf.render_rgb(origin.data(), R.data(), rays.data(), n, t_max, obstacle_material.data(), obstacle_material.size(),
-                  table.data(), table.shape(0), c, sun.data(), ambient, exposure, lut.data(), lut.size(), sky.data(),
-                  noise.data(), out.mutable_data(), n_threads);
+    hf.render_rgb(origin.data(), R.data(), rays.data(), n, t_max, shading, noise.data(), out.mutable_data(),
+                  n_threads);
   }
   return out;
 }
 
-py::array_t<uint8_t> shade_rgb(F32 table, py::array_t<uint8_t, py::array::c_style | py::array::forcecast> label,
-                               F32 fields, F32 normals, py::array_t<int32_t, py::array::c_style | py::array::forcecast> ids,
-                               F64 sun, double ambient, double exposure, F32 lut, F32 sky, F32 noise, int n_threads) {
-  if (table.ndim() != 3 || table.shape(1) != 3) throw std::invalid_argument("table must have shape (M, 3, C)");
-  const int64_t n = label.size(), c = table.shape(2);
-  if (fields.ndim() != 2 || fields.shape(0) != n || fields.shape(1) < 4)
+py::array_t<uint8_t> shade_rgb(const groundmap::Shading& shading, U8 label, F32 fields, F32 normals,
+                               py::array_t<int32_t, py::array::c_style | py::array::forcecast> ids, F32 noise,
+                               int n_threads) {
+  const int64_t n = label.size(), c = shading.c;
+  if (fields.ndim() != 2 || fields.shape(0) != n || fields.shape(1) <= groundmap::kAlbedo)
     throw std::invalid_argument("fields must have shape (N, K >= 4)");
-  if (normals.size() != 3 * n || ids.size() != n || noise.size() != n * c || sky.size() != c || sun.size() != 3)
-    throw std::invalid_argument("normals (N, 3), ids (N,), noise (N, C), sky (C,), sun (3,)");
+  if (normals.size() != 3 * n || ids.size() != n || noise.size() != n * c)
+    throw std::invalid_argument("normals (N, 3), ids (N,), noise (N, C)");
   py::array_t<uint8_t> out({static_cast<py::ssize_t>(n), static_cast<py::ssize_t>(c)});
   {
     py::gil_scoped_release release;
-    groundmap::shade_rgb(table.data(), table.shape(0), c, label.data(), fields.data(), fields.shape(1), normals.data(),
-                         ids.data(), n, sun.data(), ambient, exposure, lut.data(), lut.size(), sky.data(), noise.data(),
-                         out.mutable_data(), n_threads);
+    groundmap::shade_rgb(shading, label.data(), fields.data(), fields.shape(1), normals.data(), ids.data(), n,
+                         noise.data(), out.mutable_data(), n_threads);
   }
   return out;
+}
+
+// The obstacle rules of raycast.hpp for points the caller cast itself: texture lookup points (N, 2) of hits
+// (N, 3), and albedo and temperature (N,) each from the texture albedo and hit z (N,) and the own temperature.
+py::array_t<double> obstacle_texture_xy(F64 points) {
+  if (points.ndim() != 2 || points.shape(1) != 3) throw std::invalid_argument("points must have shape (N, 3)");
+  const py::ssize_t n = points.shape(0);
+  py::array_t<double> out({n, py::ssize_t{2}});
+  const double* p = points.data();
+  double* q = out.mutable_data();
+  for (py::ssize_t r = 0; r < n; ++r) groundmap::obstacle_texture_xy(p[3 * r], p[3 * r + 1], p[3 * r + 2], q[2 * r],
+                                                                     q[2 * r + 1]);
+  return out;
+}
+
+py::tuple obstacle_look(F64 texture_albedo, F64 z, double own_degc) {
+  if (texture_albedo.ndim() != 1 || z.ndim() != 1 || texture_albedo.shape(0) != z.shape(0))
+    throw std::invalid_argument("texture_albedo (N,) and z (N,)");
+  const py::ssize_t n = z.shape(0);
+  py::array_t<double> albedo(n), degc(n);
+  const double *a = texture_albedo.data(), *h = z.data();
+  double *oa = albedo.mutable_data(), *od = degc.mutable_data();
+  for (py::ssize_t r = 0; r < n; ++r) {
+    oa[r] = groundmap::obstacle_albedo(a[r]);
+    od[r] = groundmap::obstacle_temperature(own_degc, a[r], h[r]);
+  }
+  return py::make_tuple(albedo, degc);
 }
 
 py::array_t<float> sample_fields(F32 fields, double x_min, double y_max, double cell, F64 xy, int n_threads) {
@@ -188,7 +228,7 @@ py::array_t<float> sample_fields(F32 fields, double x_min, double y_max, double 
 
 PYBIND11_MODULE(_native, m) {
   m.doc() = "groundmap native kernels (private)";
-  m.attr("abi_version") = 1;
+  m.attr("abi_version") = 2;
   m.def("voxel_average", &voxel_average, py::arg("xyz"), py::arg("attrs"), py::arg("voxel_m"));
   py::class_<groundmap::Heightfield>(m, "Heightfield")
       .def(py::init(&make_heightfield), py::arg("heights"), py::arg("x_min"), py::arg("y_max"), py::arg("cell"))
@@ -198,13 +238,19 @@ PYBIND11_MODULE(_native, m) {
            py::arg("n_threads"), py::arg("with_fields") = true)
       .def("render_depth", &render_depth, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),
            py::arg("n_threads"))
+      .def("set_obstacle_looks", &set_obstacle_looks, py::arg("material"), py::arg("temperature_degc"))
       .def("render_rgb", &render_rgb, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),
-           py::arg("obstacle_material"), py::arg("table"), py::arg("sun"), py::arg("ambient"), py::arg("exposure"),
-           py::arg("lut"), py::arg("sky"), py::arg("noise"), py::arg("n_threads"))
+           py::arg("shading"), py::arg("noise"), py::arg("n_threads"))
       .def("cast", &cast_rays, py::arg("origins"), py::arg("dirs"), py::arg("t_max"), py::arg("n_threads"));
-  m.def("shade_rgb", &shade_rgb, py::arg("table"), py::arg("label"), py::arg("fields"), py::arg("normals"),
-        py::arg("ids"), py::arg("sun"), py::arg("ambient"), py::arg("exposure"), py::arg("lut"), py::arg("sky"),
-        py::arg("noise"), py::arg("n_threads"));
+  py::class_<groundmap::Shading>(m, "Shading")
+      .def(py::init(&make_shading), py::arg("table"), py::arg("sun"), py::arg("ambient"), py::arg("exposure"),
+           py::arg("lut"), py::arg("sky"))
+      .def_readonly("n_channels", &groundmap::Shading::c);
+  m.def("shade_rgb", &shade_rgb, py::arg("shading"), py::arg("label"), py::arg("fields"), py::arg("normals"),
+        py::arg("ids"), py::arg("noise"), py::arg("n_threads"));
+  m.attr("obstacle_mix") = groundmap::kObstacleMix;
+  m.def("obstacle_texture_xy", &obstacle_texture_xy, py::arg("points"));
+  m.def("obstacle_look", &obstacle_look, py::arg("texture_albedo"), py::arg("z"), py::arg("own_degc"));
   m.def("sample_fields", &sample_fields, py::arg("fields"), py::arg("x_min"), py::arg("y_max"), py::arg("cell"),
         py::arg("xy"), py::arg("n_threads"));
 }

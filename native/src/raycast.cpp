@@ -507,10 +507,31 @@ void Heightfield::render_block(const double* origin, const double* R, const doub
       const double* dr = d + 3 * r;
       const double x = origin[0] + t_out[r] * dr[0], y = origin[1] + t_out[r] * dr[1],
                    z = origin[2] + t_out[r] * dr[2];
-      sample_at(x + 0.71 * z, y + 1.31 * z, f);
-      label_out[r] = 0;
+      double tx = 0.0, ty = 0.0;
+      obstacle_texture_xy(x, y, z, tx, ty);
+      sample_at(tx, ty, f);
+      apply_obstacle_look(id, z, label_out[r], f);
     }
   }
+}
+
+void Heightfield::set_obstacle_looks(std::vector<uint8_t> material, std::vector<float> temperature_degc) {
+  if (material.size() != temperature_degc.size())
+    throw std::invalid_argument("obstacle looks: material and temperature_degc differ in length");
+  obstacle_material_ = std::move(material);
+  obstacle_degc_ = std::move(temperature_degc);
+}
+
+void Heightfield::apply_obstacle_look(int32_t id, double z, uint8_t& label, float* f) const {
+  const bool known = id >= 0 && static_cast<size_t>(id) < obstacle_material_.size();
+  label = known ? obstacle_material_[static_cast<size_t>(id)] : 0;
+  if (k_ <= kAlbedo) return;
+  const float texture_albedo = f[kAlbedo];
+  f[kMix1] = f[kMix2] = kObstacleMix;
+  f[kAlbedo] = obstacle_albedo(texture_albedo);
+  if (k_ > kTemperature)
+    f[kTemperature] = obstacle_temperature(known ? obstacle_degc_[static_cast<size_t>(id)] : 0.0f, texture_albedo,
+                                           static_cast<float>(z));
 }
 
 void Heightfield::render(const double* origin, const double* R, const double* rays, int64_t n, double t_max,
@@ -543,36 +564,45 @@ void Heightfield::render_depth(const double* origin, const double* R, const doub
   });
 }
 
+Shading::Shading(std::vector<float> table_, int64_t n_mat_, int64_t c_, const double* sun_, double ambient_,
+                 double exposure_, std::vector<float> lut_, std::vector<float> sky_)
+    : table(std::move(table_)), n_mat(n_mat_), c(c_), sun{sun_[0], sun_[1], sun_[2]}, ambient(ambient_),
+      exposure(exposure_), lut(std::move(lut_)), sky(std::move(sky_)) {
+  if (n_mat < 1 || c < 1 || static_cast<int64_t>(table.size()) != n_mat * 3 * c)
+    throw std::invalid_argument("shading: table must have shape (M >= 1, 3, C >= 1)");
+  if (static_cast<int64_t>(sky.size()) != c) throw std::invalid_argument("shading: sky must have C entries");
+  if (lut.empty()) throw std::invalid_argument("shading: the tone curve needs at least one entry");
+}
+
 namespace {
 // One camera pixel's colour (see shade_rgb in raycast.hpp).
-inline void shade_one(const float* table, int64_t n_mat, int64_t c, uint8_t label, const float* f, const float* nr,
-                      int32_t id, const double* sun, double ambient, double exposure, const float* lut, int64_t n_lut,
-                      const float* sky, const float* noise, uint8_t* out) {
+inline void shade_one(const Shading& s, uint8_t label, const float* f, const float* nr, int32_t id,
+                      const float* noise, uint8_t* out) {
+  const int64_t c = s.c, n_lut = static_cast<int64_t>(s.lut.size());
   for (int64_t ch = 0; ch < c; ++ch) {
     double lin;
     if (id < 0) {
-      lin = sky[ch];
+      lin = s.sky[ch];
     } else {
-      const int64_t m = std::min<int64_t>(label, n_mat - 1);
-      const double m1 = std::clamp(std::isfinite(f[1]) ? f[1] : 0.0f, 0.0f, 1.0f);
-      const double m2 = std::clamp(std::isfinite(f[2]) ? f[2] : 0.0f, 0.0f, 1.0f);
-      const double alb = std::isfinite(f[3]) ? f[3] : 0.0;
-      const float* T = table + m * 3 * c;
-      const double ndl = std::max(0.0, nr[0] * sun[0] + nr[1] * sun[1] + nr[2] * sun[2]);
-      lin = (T[ch] + m1 * T[c + ch] + m2 * T[2 * c + ch]) * alb * (ambient + (1.0 - ambient) * ndl) * exposure;
+      const int64_t m = std::min<int64_t>(label, s.n_mat - 1);
+      const double m1 = std::clamp(std::isfinite(f[kMix1]) ? f[kMix1] : 0.0f, 0.0f, 1.0f);
+      const double m2 = std::clamp(std::isfinite(f[kMix2]) ? f[kMix2] : 0.0f, 0.0f, 1.0f);
+      const double alb = std::isfinite(f[kAlbedo]) ? f[kAlbedo] : 0.0;
+      const float* T = s.table.data() + m * 3 * c;
+      const double ndl = std::max(0.0, nr[0] * s.sun[0] + nr[1] * s.sun[1] + nr[2] * s.sun[2]);
+      lin = (T[ch] + m1 * T[c + ch] + m2 * T[2 * c + ch]) * alb * (s.ambient + (1.0 - s.ambient) * ndl) * s.exposure;
     }
     const int64_t idx = std::clamp<int64_t>(static_cast<int64_t>(lin * static_cast<double>(n_lut - 1)), 0, n_lut - 1);
-    const double v = lut[idx] + noise[ch] + 0.5;
+    const double v = s.lut[idx] + noise[ch] + 0.5;
     out[ch] = static_cast<uint8_t>(std::clamp(v, 0.0, 255.0));
   }
 }
 }  // namespace
 
 void Heightfield::render_rgb(const double* origin, const double* R, const double* rays, int64_t n, double t_max,
-                             const uint8_t* obstacle_material, int64_t n_ids, const float* table, int64_t n_mat,
-                             int64_t c, const double* sun, double ambient, double exposure, const float* lut,
-                             int64_t n_lut, const float* sky, const float* noise, uint8_t* out, int n_threads) const {
-  if (k_ < 4) throw std::invalid_argument("render_rgb needs the fields attached (K >= 4)");
+                             const Shading& shading, const float* noise, uint8_t* out, int n_threads) const {
+  if (k_ <= kAlbedo) throw std::invalid_argument("render_rgb needs the fields attached (K >= 4)");
+  const int64_t c = shading.c;
   parallel_for(n, n_threads, [&](int64_t b, int64_t e) {
     double t[kBlock];
     float nrm[3 * kBlock];
@@ -582,27 +612,19 @@ void Heightfield::render_rgb(const double* origin, const double* R, const double
     for (int64_t s = b; s < e; s += kBlock) {
       const int64_t m = std::min(kBlock, e - s);
       render_block(origin, R, rays + 3 * s, m, t_max, t, nrm, id, label, fields.data(), true);
-      for (int64_t r = 0; r < m; ++r) {
-        float* f = fields.data() + r * k_;
-        if (id[r] > 0) {  // obstacles: their material, an even endmember mix, albedo from the texture lookup
-          label[r] = id[r] < n_ids ? obstacle_material[id[r]] : 0;
-          f[1] = f[2] = 0.5f;
-          f[3] = std::clamp(0.75f + 0.5f * (f[3] - 0.75f), 0.4f, 1.6f);
-        }
-        shade_one(table, n_mat, c, label[r], f, nrm + 3 * r, id[r], sun, ambient, exposure, lut, n_lut, sky,
-                  noise + (s + r) * c, out + (s + r) * c);
-      }
+      for (int64_t r = 0; r < m; ++r)
+        shade_one(shading, label[r], fields.data() + r * k_, nrm + 3 * r, id[r], noise + (s + r) * c,
+                  out + (s + r) * c);
     }
   });
 }
 
-void shade_rgb(const float* table, int64_t n_mat, int64_t c, const uint8_t* label, const float* fields, int64_t k,
-               const float* normals, const int32_t* ids, int64_t n, const double* sun, double ambient, double exposure,
-               const float* lut, int64_t n_lut, const float* sky, const float* noise, uint8_t* out, int n_threads) {
+void shade_rgb(const Shading& shading, const uint8_t* label, const float* fields, int64_t k, const float* normals,
+               const int32_t* ids, int64_t n, const float* noise, uint8_t* out, int n_threads) {
+  const int64_t c = shading.c;
   parallel_for(n, n_threads, [&](int64_t b, int64_t e) {
     for (int64_t r = b; r < e; ++r)
-      shade_one(table, n_mat, c, label[r], fields + r * k, normals + 3 * r, ids[r], sun, ambient, exposure, lut, n_lut,
-                sky, noise + r * c, out + r * c);
+      shade_one(shading, label[r], fields + r * k, normals + 3 * r, ids[r], noise + r * c, out + r * c);
   });
 }
 

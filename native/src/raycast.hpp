@@ -1,13 +1,50 @@
 // Ray casting of a heightfield terrain with analytic obstacles (the simulator's renderer core).
 #pragma once
-#include <cstddef>
+#include <algorithm>
 #include <array>
+#include <cstddef>
 #include <cstdint>
 #include <cstdlib>
 #include <memory>
 #include <vector>
 
 namespace groundmap {
+
+// Columns of the surface fields attached with Heightfield::set_fields (groundmap.sim.terrain.FIELD_NAMES).
+enum Field : int64_t { kHeight = 0, kMix1 = 1, kMix2 = 2, kAlbedo = 3, kTemperature = 4 };
+
+// How an obstacle looks: the one definition of these rules (render() applies them; the simulator's VIS-NIR path,
+// which casts in Python, calls them through the binding). The surface fields at an obstacle hit (x, y, z) come
+// from a texture lookup into the terrain's fields at obstacle_texture_xy(x, y, z); then mix1 = mix2 =
+// kObstacleMix, albedo = obstacle_albedo(texture albedo) and temperature = obstacle_temperature(the obstacle's
+// own temperature, texture albedo, z). T is float in the renderer, double in the VIS-NIR path.
+constexpr float kObstacleMix = 0.5f;
+inline void obstacle_texture_xy(double x, double y, double z, double& tx, double& ty) {
+  tx = x + 0.71 * z;
+  ty = y + 1.31 * z;
+}
+template <class T>
+inline T obstacle_albedo(T texture_albedo) {
+  return std::clamp(T(0.75) + T(0.5) * (texture_albedo - T(0.75)), T(0.4), T(1.6));
+}
+template <class T>
+inline T obstacle_temperature(T own_degc, T texture_albedo, T z) {
+  return own_degc + T(0.6) * (texture_albedo - T(1)) + T(0.2) * z;
+}
+
+// How camera hits become colours (shade_rgb below): per material the linear endmember-mix coefficients
+// table (n_mat, 3, c) (c0, c1, c2 per channel), the unit sun direction, the ambient share, the exposure, a tone
+// curve lut (over linear [0, 1] -> DN) and the sky's linear colour (c,).
+struct Shading {
+  Shading(std::vector<float> table, int64_t n_mat, int64_t c, const double* sun, double ambient, double exposure,
+          std::vector<float> lut, std::vector<float> sky);
+  std::vector<float> table;
+  int64_t n_mat, c;
+  double sun[3];
+  double ambient, exposure;
+  std::vector<float> lut;
+  std::vector<float> sky;
+};
 
 // A fixed-size array for the big per-cell grids, on 2 MB-aligned memory that the kernel is asked to back with
 // huge pages where it can (camera rays walk across grid rows: with 4 KB pages nearly every lookup missed the TLB).
@@ -57,22 +94,23 @@ class Heightfield {
   double height(double x, double y) const;
   // Attach k float32 fields (k, rows, cols) and a uint8 label grid (rows, cols) on the heightfield's grid.
   void set_fields(const float* fields, int64_t k, const uint8_t* label);  // fields (k, rows, cols), label (rows, cols)
+  // What each obstacle id is made of: material[id] (its terrain label) and its own temperature_degc[id], n_ids
+  // entries (ids beyond get material 0 and 0 degC).
+  void set_obstacle_looks(std::vector<uint8_t> material, std::vector<float> temperature_degc);
   // Cast n camera rays d = R ray (R row-major world_from_cam rotation) from one origin, and look up what they hit:
-  // t, normal, id as in cast(); label (terrain label, 0 for obstacles and misses); fields (n, k) sampled at the hit
-  // (for obstacles at (x + 0.71 z, y + 1.31 z) clamped to the grid: a texture lookup). Misses get NaN fields.
+  // t, normal, id as in cast(); label (the terrain label, the obstacle's material, 0 for misses); fields (n, k)
+  // sampled at the hit (for obstacles the texture lookup and the rules of obstacle_albedo() and friends above).
+  // Misses get NaN fields.
   void render(const double* origin, const double* R, const double* rays, int64_t n, double t_max, double* t_out,
               float* n_out, int32_t* id_out, uint8_t* label_out, float* fields_out, int n_threads,
               bool with_fields = true) const;
   // Only the ray parameter t of render() (NaN = no hit): no normals, no surface lookup.
   void render_depth(const double* origin, const double* R, const double* rays, int64_t n, double t_max,
                     double* t_out, int n_threads) const;
-  // Colour camera image in one pass: render() as above, obstacles given their material (obstacle_material[id],
-  // n_ids entries), mix 0.5 / 0.5 and albedo clip(0.75 + 0.5 (texture albedo - 0.75), 0.4, 1.6), then shaded
-  // exactly as shade_rgb() below. Output uint8 (n, c).
+  // Colour camera image in one pass: render() as above, then shaded exactly as shade_rgb() below, noise (n, c)
+  // DN added after the tone curve. Output uint8 (n, c).
   void render_rgb(const double* origin, const double* R, const double* rays, int64_t n, double t_max,
-                  const uint8_t* obstacle_material, int64_t n_ids, const float* table, int64_t n_mat, int64_t c,
-                  const double* sun, double ambient, double exposure, const float* lut, int64_t n_lut,
-                  const float* sky, const float* noise, uint8_t* out, int n_threads) const;
+                  const Shading& shading, const float* noise, uint8_t* out, int n_threads) const;
   int64_t n_fields() const { return k_; }
   int64_t rows() const { return rows_; }
   int64_t cols() const { return cols_; }
@@ -82,6 +120,7 @@ class Heightfield {
   void render_block(const double* origin, const double* R, const double* rays, int64_t m, double t_max,
                     double* t_out, float* n_out, int32_t* id_out, uint8_t* label_out, float* fields_out,
                     bool with_fields) const;
+  void apply_obstacle_look(int32_t id, double z, uint8_t& label, float* f) const;
   // Where a terrain hit lies: patch (i, j) and the patch-local point (u, v) in [0, 1]^2.
   struct PatchHit {
     int64_t i, j;
@@ -111,17 +150,17 @@ class Heightfield {
   int64_t k_ = 0;
   std::vector<Cylinder> cyl_;
   std::vector<Box> box_;
+  std::vector<uint8_t> obstacle_material_;
+  std::vector<float> obstacle_degc_;
   // Bounding spheres (centre xyz, radius^2) of the obstacles: most rays miss them, and the sphere test is cheap.
   std::vector<std::array<double, 4>> cyl_bound_, box_bound_;
 };
 
-// Colour of camera hits: per pixel the material's linear endmember mix c0 + mix1 c1 + mix2 c2 (table: (M, 3, C),
-// fields columns 1, 2 = mix1, mix2, column 3 = albedo), times albedo, Lambertian shading (ambient + (1 - ambient)
-// max(0, n.sun)) and exposure, through a tone curve lut (L entries over [0, 1]) plus noise (n, C); misses (id < 0)
-// get the sky colour. Output uint8 (n, C).
-void shade_rgb(const float* table, int64_t n_mat, int64_t c, const uint8_t* label, const float* fields, int64_t k,
-               const float* normals, const int32_t* ids, int64_t n, const double* sun, double ambient, double exposure,
-               const float* lut, int64_t n_lut, const float* sky, const float* noise, uint8_t* out, int n_threads);
+// Colour of camera hits: per pixel the material's linear endmember mix c0 + mix1 c1 + mix2 c2 (fields columns
+// kMix1, kMix2), times the albedo (column kAlbedo), Lambertian shading (ambient + (1 - ambient) max(0, n.sun)) and
+// exposure, through the tone curve plus noise (n, c); misses (id < 0) get the sky colour. Output uint8 (n, c).
+void shade_rgb(const Shading& shading, const uint8_t* label, const float* fields, int64_t k, const float* normals,
+               const int32_t* ids, int64_t n, const float* noise, uint8_t* out, int n_threads);
 
 // Bilinear samples of k float32 fields (k, rows, cols) at n world points (x, y) on the same grid convention.
 // Points outside the grid get NaN.

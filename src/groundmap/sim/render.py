@@ -13,14 +13,15 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from groundmap.geometry import FloatArray
-from groundmap.native import shade_rgb
+from groundmap.native import DEFAULT_THREADS
 from groundmap.rig import CameraModel, CameraModelName, Rig
+from groundmap.sim.raycast import Shading, obstacle_look, obstacle_mix, obstacle_texture_xy, shade_rgb
 from groundmap.sim.rigs import Profile
 from groundmap.sim.scenario import Material
 from groundmap.sim.spectra import SpectralLibrary, library
 from groundmap.sim.terrain import RECIPES, Terrain, abundances
 from groundmap.stereo.rectify import StereoRectification
+from groundmap.types import FloatArray
 
 SUN_DIRECTION = np.array([-0.35, 0.45, 0.82]) / np.linalg.norm([-0.35, 0.45, 0.82])
 AMBIENT = 0.3
@@ -67,7 +68,7 @@ class Renderer:
     terrain: Terrain
     rig: Rig
     profile: Profile
-    n_threads: int = 2
+    n_threads: int = DEFAULT_THREADS
     lib: SpectralLibrary = field(default_factory=library)
 
     def __post_init__(self) -> None:
@@ -84,14 +85,12 @@ class Renderer:
         self.E_rgb = self.lib.rgb_matrix()
         self.E_bands = self.lib.band_matrix(self.rig.visnir.wavelengths_nm, self.profile.visnir_fwhm_nm)
         self.obstacles = self.terrain.obstacle_by_id()
-        self.obstacle_material = np.zeros(max(self.obstacles, default=0) + 1, np.uint8)
-        for oid, ob in self.obstacles.items():
-            self.obstacle_material[oid] = ob.material
         recipes = RECIPES.astype(np.float64)
-        self.table_rgb = (recipes @ self.E_rgb).astype(np.float32)  # (materials, 3 coefficients, 3 channels)
-        self.table_bands = (recipes @ self.E_bands).astype(np.float32)
-        self.gamma_lut = (np.linspace(0.0, 1.0, 4096) ** (1 / 2.2) * 255.0).astype(np.float32)
-        self.sun32 = SUN_DIRECTION.astype(np.float32)
+        gamma_lut = (np.linspace(0.0, 1.0, 4096) ** (1 / 2.2) * 255.0).astype(np.float32)
+        # (materials, 3 coefficients, 3 channels)
+        self.shading_rgb = Shading(table=(recipes @ self.E_rgb).astype(np.float32), sun=SUN_DIRECTION,
+                                   ambient=AMBIENT, exposure=EXPOSURE, lut=gamma_lut,
+                                   sky=SKY_RGB.astype(np.float32))
 
     # ------------------------------------------------------------------ geometry
     def cast(self, world_from_cam: FloatArray, rays_cam: FloatArray) -> tuple[FloatArray, FloatArray,
@@ -112,20 +111,19 @@ class Renderer:
         label = np.zeros(n, np.uint8)
         label[terr] = self.terrain.label_at(points[terr, :2])
         mix1, mix2, albedo, temp = f[:, 1].copy(), f[:, 2].copy(), f[:, 3].copy(), f[:, 4].copy()
+        g = self.terrain.geometry
         for oid, ob in self.obstacles.items():
             m = ids == oid
             if not np.any(m):
                 continue
             p = points[m]
-            # texture the obstacle with the terrain's fine appearance noise, looked up at shifted coordinates
-            g = self.terrain.geometry
-            q = np.stack([np.clip(p[:, 0] + 0.71 * p[:, 2], g.x_min_m, g.x_max_m),
-                          np.clip(p[:, 1] + 1.31 * p[:, 2], g.y_min_m, g.y_max_m)], axis=1)
+            # the obstacle's texture: the terrain's fine appearance, looked up where the native rules say
+            q = obstacle_texture_xy(p)
+            q = np.stack([np.clip(q[:, 0], g.x_min_m, g.x_max_m), np.clip(q[:, 1], g.y_min_m, g.y_max_m)], axis=1)
             tex = self.terrain.sample(q, self.n_threads).astype(np.float64)
             label[m] = ob.material
-            mix1[m], mix2[m] = 0.5, 0.5
-            albedo[m] = np.clip(0.75 + 0.5 * (tex[:, 3] - 0.75), 0.4, 1.6)
-            temp[m] = ob.temperature_degc + 0.6 * (tex[:, 3] - 1.0) + 0.2 * p[:, 2]
+            mix1[m] = mix2[m] = obstacle_mix()
+            albedo[m], temp[m] = obstacle_look(tex[:, 3], p[:, 2], ob.temperature_degc)
         label[~hit] = Material.NONE
         ab = abundances(label, mix1, mix2)
         shade = AMBIENT + (1 - AMBIENT) * np.clip(normals.astype(np.float64) @ SUN_DIRECTION, 0.0, None)
@@ -137,19 +135,8 @@ class Renderer:
     def _camera_hits(self, world_from_cam: FloatArray, rays: FloatArray
                      ) -> tuple[FloatArray, npt.NDArray[np.float32], npt.NDArray[np.int32], npt.NDArray[np.uint8],
                                 npt.NDArray[np.float32]]:
-        """Native cast + surface lookup; obstacle labels/fields filled in (mix 0.5, albedo from the texture)."""
-        t, nrm, ids, label, f = self.terrain.scene.render(world_from_cam, rays, MAX_RANGE_M, self.n_threads)
-        for oid, ob in self.obstacles.items():
-            m = ids == oid
-            if np.any(m):
-                label[m] = ob.material
-                tex = f[m, 3]
-                f[m, 1] = 0.5
-                f[m, 2] = 0.5
-                f[m, 3] = np.clip(0.75 + 0.5 * (tex - 0.75), 0.4, 1.6)
-                z = (world_from_cam[2, 3] + t[m] * (rays[m] @ world_from_cam[2, :3])).astype(np.float32)
-                f[m, 4] = ob.temperature_degc + 0.6 * (tex - 1.0) + 0.2 * z
-        return t, nrm, ids, label, f
+        """Native cast + surface lookup (obstacles with their material and the fields their look gives)."""
+        return self.terrain.scene.render(world_from_cam, rays, MAX_RANGE_M, self.n_threads)
 
     def rgb_noise(self, camera: CameraModel, rng: np.random.Generator) -> npt.NDArray[np.float32]:
         """(H*W, 3) float32 sensor noise (DN) of one colour image, drawn from ``rng``."""
@@ -163,14 +150,13 @@ class Renderer:
         """RGB uint8 (H, W, 3) image of a camera at ``world_from_cam`` (rays from :func:`pixel_rays`).
 
         One native pass (cast, surface lookup, obstacle materials, shading): the same colours as shading the
-        output of :meth:`_camera_hits` with :func:`groundmap.native.shade_rgb`. ``noise`` (from
+        output of :meth:`_camera_hits` with :func:`groundmap.sim.raycast.shade_rgb`. ``noise`` (from
         :meth:`rgb_noise`, drawn ahead) replaces the draw from ``rng``.
         """
         if noise is None:
             noise = self.rgb_noise(camera, rng)
-        out = self.terrain.scene.render_rgb(world_from_cam, rays, MAX_RANGE_M, self.obstacle_material,
-                                            self.table_rgb, SUN_DIRECTION, AMBIENT, EXPOSURE, self.gamma_lut,
-                                            SKY_RGB, noise, self.n_threads)
+        out = self.terrain.scene.render_rgb(world_from_cam, rays, self.shading_rgb, noise, MAX_RANGE_M,
+                                            self.n_threads)
         return np.asarray(out.reshape(camera.height_px, camera.width_px, 3), dtype=np.uint8)
 
     def render_rgb_unfused(self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel,
@@ -178,8 +164,7 @@ class Renderer:
         """:meth:`render_rgb` in separate steps (reference for tests)."""
         _, nrm, ids, label, f = self._camera_hits(world_from_cam, rays)
         noise = rng.standard_normal((ids.size, 3), dtype=np.float32) * np.float32(self.profile.rgb_noise_dn)
-        out = shade_rgb(self.table_rgb, label, f, nrm, ids, SUN_DIRECTION, AMBIENT, EXPOSURE, self.gamma_lut,
-                        SKY_RGB, noise, self.n_threads)
+        out = shade_rgb(self.shading_rgb, label, f, nrm, ids, noise, self.n_threads)
         return np.asarray(out.reshape(camera.height_px, camera.width_px, 3), dtype=np.uint8)
 
     def stereo_noise(self, rng: np.random.Generator) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:

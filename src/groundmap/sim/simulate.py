@@ -13,11 +13,11 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from groundmap.atomic import atomic_write_text
 from groundmap.errors import InputError, RecordingError
-from groundmap.geometry import FloatArray
-from groundmap.io.atomic import atomic_write_text
 from groundmap.io.folder import FolderWriter
 from groundmap.mapping.grid import MapGeometry
+from groundmap.native import DEFAULT_THREADS
 from groundmap.rig import Rig
 from groundmap.sim import truth as truthmod
 from groundmap.sim.render import Renderer, pixel_rays
@@ -32,6 +32,7 @@ from groundmap.sim.rigs import (
 from groundmap.sim.scenario import SPEED_MPS, TARGET_RMS_VERTICAL_ACCEL_MPS2, Material, Scenario, get_scenario
 from groundmap.sim.terrain import Terrain, build_terrain
 from groundmap.sim.vehicle import Motion, imu_measurements, simulate_motion
+from groundmap.types import FloatArray
 
 #: True time of the run start (2025-06-15T15:06:40Z), ns since the Unix epoch.
 T0_NS = 1_750_000_000_000_000_000
@@ -95,7 +96,7 @@ def build_world(scen: Scenario, dur: float, cell_m: float, seed: int, rig: Rig) 
 
 
 def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: float | None = None,
-             profile: str = "demo", seed: int = 0, *, overwrite: bool = False, n_threads: int = 2,
+             profile: str = "demo", seed: int = 0, *, overwrite: bool = False, n_threads: int = DEFAULT_THREADS,
              progress: ProgressFn | None = None,
              disparity_every: int | None = None) -> Path:
     """Simulate a run and write it as a recording folder with ``truth/`` (layout: docs/simulator.md).

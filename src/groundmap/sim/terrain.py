@@ -1,7 +1,7 @@
 """The terrain: a heightfield with material, mixing, albedo and temperature fields on one fine grid, plus obstacles.
 
 Grid: a :class:`~groundmap.mapping.grid.MapGeometry` (row 0 = largest y); field values are at cell centres and
-interpolated bilinearly between them (the ray caster and :func:`groundmap.native.sample_fields` agree on this).
+interpolated bilinearly between them (the ray caster and :func:`groundmap.sim.raycast.sample_fields` agree on this).
 Fields (all float32 (rows, cols) unless said): ``height_m``; ``mix1``/``mix2`` (0..1 drivers of the spectral mix,
 meaning per material, see :func:`abundances`); ``albedo`` (brightness multiplier of the mixed spectrum);
 ``temperature_degc``; ``label`` uint8 (:class:`Material`).
@@ -16,11 +16,12 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from groundmap.geometry import FloatArray
 from groundmap.mapping.grid import MapGeometry
-from groundmap.native import RaycastScene, sample_fields
+from groundmap.native import DEFAULT_THREADS
+from groundmap.sim.raycast import RaycastScene, sample_fields
 from groundmap.sim.scenario import Material, Obstacle, Scenario
 from groundmap.sim.spectra import ENDMEMBER_NAMES
+from groundmap.types import FloatArray
 
 F32 = npt.NDArray[np.float32]
 
@@ -128,7 +129,7 @@ class Terrain:
     def height_m(self) -> F32:
         return np.asarray(self.fields[0], dtype=np.float32)
 
-    def sample(self, xy_m: npt.ArrayLike, n_threads: int = 2) -> F32:
+    def sample(self, xy_m: npt.ArrayLike, n_threads: int = DEFAULT_THREADS) -> F32:
         """(N, K) bilinear samples of every field at world points (N, 2); NaN outside the grid."""
         g = self.geometry
         return sample_fields(self.fields, g.x_min_m, g.y_max_m, g.cell_m, xy_m, n_threads)
@@ -262,6 +263,12 @@ def build_terrain(scenario: Scenario, bounds_m: tuple[float, float, float, float
     cyl, box = _obstacle_arrays(scenario.obstacles)
     scene = RaycastScene(fields[0], geometry.x_min_m, geometry.y_max_m, cell_m, cylinders=cyl, boxes=box)
     scene.set_fields(fields, label)
+    ids = [obstacle_id(i) for i in range(len(scenario.obstacles))]
+    material = np.zeros(max(ids, default=0) + 1, np.uint8)
+    temperature_degc = np.zeros(material.shape, np.float64)
+    for oid, ob in zip(ids, scenario.obstacles, strict=True):
+        material[oid], temperature_degc[oid] = ob.material, ob.temperature_degc
+    scene.set_obstacle_looks(material, temperature_degc)
     return Terrain(scenario, geometry, fields, label.astype(np.uint8), scenario.obstacles, scene)
 
 

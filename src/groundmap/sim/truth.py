@@ -12,9 +12,10 @@ import numpy as np
 import numpy.typing as npt
 import yaml
 
-from groundmap.geometry import FloatArray, pose_from_transform
-from groundmap.io.atomic import atomic_path, atomic_write_text
+from groundmap.atomic import atomic_path, atomic_write_text
+from groundmap.geometry import pose_from_transform
 from groundmap.mapping.grid import MapGeometry
+from groundmap.native import DEFAULT_THREADS
 from groundmap.sim.scenario import (
     CHASSIS_LENGTH_M,
     CHASSIS_WIDTH_M,
@@ -25,6 +26,7 @@ from groundmap.sim.scenario import (
 from groundmap.sim.spectra import library, ndvi
 from groundmap.sim.terrain import Terrain, abundances
 from groundmap.sim.vehicle import Motion
+from groundmap.types import FloatArray
 
 TRUTH_CELL_M = 0.01
 WORLD_FRAME = ("terrain frame: x along the vehicle's start heading, y to its left, z up (metres); origin on the "
@@ -56,7 +58,7 @@ def truth_geometry(terrain: Terrain) -> MapGeometry:
     return MapGeometry(g.x_min_m, g.y_max_m, g.cell_m * k, g.rows // k, g.cols // k)
 
 
-def rasters(terrain: Terrain, geometry: MapGeometry, n_threads: int = 2) -> dict[str, npt.NDArray[Any]]:
+def rasters(terrain: Terrain, geometry: MapGeometry, n_threads: int = DEFAULT_THREADS) -> dict[str, npt.NDArray[Any]]:
     """Top-view truth: material (uint8), elevation_m (top surface incl. obstacles), temperature_degc, ndvi."""
     X, Y = geometry.centres()
     xy = np.stack([X.ravel(), Y.ravel()], axis=1)
