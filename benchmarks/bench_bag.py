@@ -2,7 +2,7 @@
 
 A synthetic recording at the paper's sizes and rates (1600 x 1200 RGB stereo at 7.5 Hz, 160 x 120 thermal at
 15 Hz, 1920-pixel x 301-band VIS-NIR lines at 128 Hz, IMU at 128 Hz; about 240 MB per recorded second) is written
-once per format with :func:`groundmap.io.bag.write_recording`, then read back the way ``groundmap run`` reads it:
+once per format with :func:`groundmap.io.convert.write_recording`, then read back the way ``groundmap run`` reads it:
 open (index pass), then every message in time order with every image decoded.
 
     .venv/bin/python benchmarks/bench_bag.py                  # paper sizes, 1 s of recording per format
@@ -26,10 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from groundmap.geometry import FloatArray, Trajectory
-from groundmap.io.bag import BagRecording, write_recording
-from groundmap.io.folder import StampIssue, StreamSummary
-from groundmap.rig import Rig, Sensor
-from groundmap.types import ImageRef, ImuSeries, Message, StereoPair, ThermalFrame, VisNirLine
+from groundmap.io.bag import BagRecording
+from groundmap.io.base import StampIssue, StreamSummary
+from groundmap.io.convert import write_recording
+from groundmap.rig import Rig
+from groundmap.types import ImageRef, ImuSeries, Message, Sensor, StereoPair, ThermalFrame, VisNirLine
 
 T0 = 1_750_000_000_000_000_000
 

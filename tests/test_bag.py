@@ -19,10 +19,11 @@ from rosbags.typesys import Stores, get_typestore
 from groundmap.cli.main import main
 from groundmap.errors import ConfigError, RecordingError, StampError
 from groundmap.io import FolderWriter, guess_source, open_recording
-from groundmap.io.bag import BagFormat, BagRecording, BagTopics, guess_topics, rig_sidecar_path, write_recording
-from groundmap.io.folder import StampIssueKind
-from groundmap.rig import Rig, Sensor
-from groundmap.types import ImuSample, PoseSample, StereoPair, ThermalFrame, VisNirLine
+from groundmap.io.bag import BagFormat, BagRecording, BagTopics, guess_topics, rig_sidecar_path
+from groundmap.io.base import StampIssueKind
+from groundmap.io.convert import write_recording
+from groundmap.rig import Rig
+from groundmap.types import ImuSample, PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
 
 T0 = 1_700_000_000_000_000_000
 PERIOD = 100_000_000

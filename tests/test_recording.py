@@ -12,8 +12,7 @@ import pytest
 from groundmap.cli.main import main
 from groundmap.errors import RecordingError, StampError
 from groundmap.io import FolderWriter, open_recording
-from groundmap.rig import Sensor
-from groundmap.types import ImuSample, StereoPair, ThermalFrame, VisNirLine
+from groundmap.types import ImuSample, Sensor, StereoPair, ThermalFrame, VisNirLine
 
 PERIOD_STEREO = 133_333_333
 PERIOD_IMU = 7_812_500

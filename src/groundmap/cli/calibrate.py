@@ -8,7 +8,6 @@ atomic). The file written is the rig ``groundmap run`` reads (``Rig.load``).
 
 from __future__ import annotations
 
-import functools
 import glob
 import json
 import re
@@ -110,17 +109,10 @@ def _open(recording: Path, rig: Rig | None) -> Recording:
 
 def _left_refs(rec: Recording) -> list[tuple[int, Callable[[], npt.NDArray[Any]]]]:
     """(t_ns, loader) of a recording's left images: the stereo pairs' left images, or the left stream alone."""
-    from groundmap.io import FolderRecording
-    from groundmap.rig import Sensor
-
     pairs = list(rec.stereo_pairs())
     if pairs:
         return [(p.t_ns, p.left.load) for p in pairs]
-    if isinstance(rec, FolderRecording) and "left" in rec.streams:
-        s = rec.streams["left"]
-        off = rec.rig.clock_offset_ns(Sensor.STEREO) if rec.rig is not None else 0
-        return [(int(t) + off, functools.partial(_load, f)) for t, f in zip(s.t_ns, s.files, strict=True)]
-    return []
+    return [(t, ref.load) for t, ref in rec.left_images()]
 
 
 def _left_frames(rec: Recording) -> Iterator[tuple[int, npt.NDArray[Any]]]:
@@ -400,30 +392,20 @@ def visnir_line(
     out: Path | None = typer.Option(None, "--out", help=OUT_HELP),
     report_path: Path | None = typer.Option(None, "--report", help=REPORT_HELP),
 ) -> None:
-    import numpy as np
 
     from groundmap.calib import calibrate_visnir_line
     from groundmap.errors import InputError
-    from groundmap.io import FolderRecording
-    from groundmap.rig import Sensor
+    from groundmap.types import Sensor
 
     rig = _load_rig(rig_path)
     rec = _open(recording, rig if rig_path is not None and rig_path.exists() else None)
-    if Sensor.VISNIR not in rec.sensors:
+    raw = rec.visnir_raw() if Sensor.VISNIR in rec.sensors else None
+    if raw is None:
         raise InputError(f"{recording}: recording has no VIS-NIR stream (visnir0/)")
-    if isinstance(rec, FolderRecording):
-        cube, _scale, wl = rec.visnir_cube()  # peaks are scale-free: the raw stored values do
-        off = rec.rig.clock_offset_ns(Sensor.VISNIR) if rec.rig is not None else 0
-        t_lines = rec.streams["visnir"].t_ns + off
-        lines: Any = cube
-    else:
-        got = list(rec.visnir_lines())
-        t_lines = np.asarray([m.t_ns for m in got], dtype=np.int64)
-        lines = np.stack([m.reflectance for m in got])
-        wl_or_none = rec.visnir_wavelengths_nm()
-        if wl_or_none is None:
-            raise InputError(f"{recording}: the VIS-NIR stream has no wavelengths")
-        wl = wl_or_none
+    if raw.wavelengths_nm is None:
+        raise InputError(f"{recording}: the VIS-NIR stream has no wavelengths")
+    # Peaks are scale-free: the values as stored do.
+    t_lines, lines, wl = raw.t_ns, raw.values, raw.wavelengths_nm
     tol = None if tolerance_ms is None else int(tolerance_ms * 1e6)
     scanner, report = _run(lambda: calibrate_visnir_line(_left_frames(rec), t_lines, lines, wl, degree=degree,
                                                          tolerance_ns=tol), report_path)

@@ -1,7 +1,7 @@
 """``groundmap convert IN OUT --format folder|rosbag1|rosbag2|mcap``: between recording folders and bags.
 
 The ``--format`` option is shared: other commands that write recordings (``groundmap simulate``) take it with
-:func:`format_option` and write with :func:`groundmap.io.bag.write_recording`.
+:func:`format_option` and write with :func:`groundmap.io.convert.write_recording`.
 """
 
 from __future__ import annotations
@@ -67,7 +67,8 @@ def convert(
 ) -> None:
     from groundmap.errors import ConfigError
     from groundmap.io import guess_source, open_recording
-    from groundmap.io.bag import BagFormat, BagTopics, StampSource, write_recording
+    from groundmap.io.bag import BagFormat, BagTopics, StampSource
+    from groundmap.io.convert import write_recording
     from groundmap.rig import Rig
 
     options: dict[str, Any] = {}

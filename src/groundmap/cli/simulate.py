@@ -81,7 +81,7 @@ def simulate(
                        disparity_every=disparity_every)
     if fmt is not OutputFormat.FOLDER:
         from groundmap.io import open_recording
-        from groundmap.io.bag import write_recording
+        from groundmap.io.convert import write_recording
 
         try:
             path = write_recording(open_recording(folder), out, fmt.value, overwrite=overwrite)

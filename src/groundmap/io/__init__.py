@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
+from groundmap.io.base import Recording
 from groundmap.io.folder import FolderRecording, FolderWriter
-from groundmap.io.registry import SOURCES, Recording, guess_source, open_recording
+from groundmap.io.registry import SOURCES, guess_source, open_recording
 
 __all__ = ["SOURCES", "FolderRecording", "FolderWriter", "Recording", "guess_source", "open_recording"]

@@ -23,25 +23,36 @@ import heapq
 import os
 import shutil
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
-from enum import StrEnum
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, BinaryIO
 
 import numpy as np
 import numpy.typing as npt
 import yaml
+from spectral.io import envi
 
+from groundmap.atomic import atomic_write_text
 from groundmap.errors import RecordingError, StampError
-from groundmap.geometry import FloatArray, Trajectory, pose_from_transform, transform_from_pose
-from groundmap.io.images import read_image
+from groundmap.geometry import Trajectory, pose_from_transform
+from groundmap.io.base import (
+    DEFAULT_STEREO_TOLERANCE_NS,
+    VISNIR_REFLECTANCE_SCALE,
+    StampIssue,
+    StreamSummary,
+    VisNirCube,
+    odometry_trajectory,
+    pair_stereo,
+    pose_messages,
+    stamp_issues,
+)
+from groundmap.io.images import read_image, write_image
 from groundmap.rig import Rig
-from groundmap.sync import nearest
 from groundmap.types import (
+    FloatArray,
     ImageRef,
     ImuSeries,
     Message,
-    PoseSample,
     Sensor,
     StereoPair,
     ThermalFrame,
@@ -62,51 +73,6 @@ IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z 
               "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]")
 IMU_QUAT_HEADER = ",q_ES_w [],q_ES_x [],q_ES_y [],q_ES_z []"
 ODOM_HEADER = "#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z []"
-VISNIR_REFLECTANCE_SCALE = 10000.0
-DEFAULT_STEREO_TOLERANCE_NS = 5_000_000
-
-
-class StampIssueKind(StrEnum):
-    NON_MONOTONIC = "non-monotonic"  # a stamp earlier than the one before it: an error
-    DUPLICATE = "duplicate"  # the same stamp twice: an error
-    GAP = "gap"  # a step much longer than the stream's period: a warning (dropped data)
-    UNPAIRED = "unpaired"  # a stereo image without its partner: a warning
-    SKIPPED = "skipped"  # a message the source cannot use (bag: unknown encoding, bad size): a warning
-
-
-@dataclass(frozen=True)
-class StampIssue:
-    stream: str
-    kind: StampIssueKind
-    index: int
-    detail: str
-
-    @property
-    def is_error(self) -> bool:
-        return self.kind in (StampIssueKind.NON_MONOTONIC, StampIssueKind.DUPLICATE)
-
-    def __str__(self) -> str:
-        return f"{self.stream}: {self.kind.value} at row {self.index}: {self.detail}"
-
-
-def stamp_issues(stream: str, t_ns: npt.NDArray[np.int64], gap_factor: float = 2.5) -> list[StampIssue]:
-    """Non-monotonic and duplicated stamps (errors) and gaps longer than ``gap_factor`` periods (warnings)."""
-    issues: list[StampIssue] = []
-    if t_ns.size < 2:
-        return issues
-    dt = np.diff(t_ns)
-    for i in np.flatnonzero(dt < 0)[:20]:
-        issues.append(StampIssue(stream, StampIssueKind.NON_MONOTONIC, int(i + 1),
-                                 f"{t_ns[i + 1]} ns comes after {t_ns[i]} ns"))
-    for i in np.flatnonzero(dt == 0)[:20]:
-        issues.append(StampIssue(stream, StampIssueKind.DUPLICATE, int(i + 1), f"stamp {t_ns[i]} ns repeated"))
-    pos = dt[dt > 0]
-    if pos.size:
-        period = float(np.median(pos))
-        for i in np.flatnonzero(dt > gap_factor * period)[:20]:
-            issues.append(StampIssue(stream, StampIssueKind.GAP, int(i + 1),
-                                     f"{dt[i] * 1e-9:.3f} s step ({dt[i] / period:.1f} periods) after {t_ns[i]} ns"))
-    return issues
 
 
 @dataclass(frozen=True)
@@ -121,24 +87,6 @@ class StreamIndex:
     @property
     def csv(self) -> Path:
         return self.folder / "data.csv"
-
-
-@dataclass
-class StreamSummary:
-    name: str
-    sensor: str
-    count: int
-    start_ns: int | None
-    end_ns: int | None
-    rate_hz: float | None
-    nominal_rate_hz: float | None
-    issues: list[StampIssue] = field(default_factory=list)
-
-    @property
-    def duration_s(self) -> float:
-        if self.start_ns is None or self.end_ns is None:
-            return 0.0
-        return (self.end_ns - self.start_ns) * 1e-9
 
 
 def _read_csv(path: Path, min_cols: int) -> tuple[npt.NDArray[np.int64], list[list[str]]]:
@@ -256,12 +204,9 @@ class FolderRecording:
         tl, tr = self.streams["left"].t_ns, self.streams["right"].t_ns
         if tr.size == 0:
             return []
-        best, ok = nearest(tl, tr, self.stereo_tolerance_ns)
-        for i in np.flatnonzero(~ok)[:20]:
-            self.issues.append(StampIssue("left", StampIssueKind.UNPAIRED, int(i + 1),
-                                          f"no right image within {self.stereo_tolerance_ns * 1e-6:.1f} ms of "
-                                          f"{tl[i]} ns"))
-        return [(int(i), int(best[i])) for i in np.flatnonzero(ok)]
+        pairs, unpaired = pair_stereo(tl, tr, self.stereo_tolerance_ns)
+        self.issues += unpaired
+        return pairs
 
     # ------------------------------------------------------------------ streams
     @property
@@ -287,6 +232,15 @@ class FolderRecording:
         for k, (i, j) in enumerate(self._pairs):
             yield StereoPair(int(left.t_ns[i]) + off, _file_ref(left.files[i]), _file_ref(right.files[j]), k)
 
+    def left_images(self) -> Iterator[tuple[int, ImageRef]]:
+        """Every row of cam0/, paired with a right image or not: (t_ns on the common clock, image)."""
+        s = self.streams.get("left")
+        if s is None:
+            return
+        off = self._offset(Sensor.STEREO)
+        for t, f in zip(s.t_ns, s.files, strict=True):
+            yield int(t) + off, _file_ref(f)
+
     def thermal_frames(self) -> Iterator[ThermalFrame]:
         s = self.streams.get("thermal")
         if s is None:
@@ -299,6 +253,14 @@ class FolderRecording:
         """The VIS-NIR cube as a (lines, pixels, bands) memory map, its reflectance scale and wavelengths (nm)."""
         s = self.streams["visnir"]
         return read_visnir_cube(s.folder, expected_lines=int(s.t_ns.size))
+
+    def visnir_raw(self) -> VisNirCube | None:
+        """The ENVI cube memory-mapped, its stored values unscaled, with the stamps of data.csv."""
+        s = self.streams.get("visnir")
+        if s is None:
+            return None
+        cube, scale, wl = self.visnir_cube()
+        return VisNirCube(s.t_ns + self._offset(Sensor.VISNIR), cube, scale, wl)
 
     def visnir_lines(self) -> Iterator[VisNirLine]:
         s = self.streams.get("visnir")
@@ -325,13 +287,8 @@ class FolderRecording:
         s = self.streams.get("odometry")
         if s is None or s.t_ns.size == 0:
             return None
-        rows = self._odom_rows
-        t = s.t_ns + self._offset(Sensor.ODOMETRY)
-        order = np.argsort(t, kind="stable")
-        try:
-            return Trajectory(t[order], transform_from_pose(rows[order, 0:3], rows[order, 3:7]))
-        except Exception as err:
-            raise RecordingError(f"external odometry is unusable ({err})", s.csv) from err
+        return odometry_trajectory(s.t_ns + self._offset(Sensor.ODOMETRY), self._odom_rows, "external odometry",
+                                   s.csv)
 
     def messages(self, sensors: Iterable[Sensor] | None = None) -> Iterator[Message]:
         """All messages of the chosen sensors, merged in common-clock order (stable on equal stamps)."""
@@ -346,21 +303,12 @@ class FolderRecording:
         if Sensor.IMU in want and (imu := self.imu()) is not None:
             its.append(iter(imu.samples()))
         if Sensor.ODOMETRY in want and (odo := self.odometry()) is not None:
-            its.append(PoseSample(int(t), T, i) for i, (t, T) in enumerate(zip(odo.t_ns, odo.world_from_body,
-                                                                                 strict=True)))
+            its.append(pose_messages(odo))
         return heapq.merge(*its, key=lambda m: m.t_ns)
 
     def summary(self) -> list[StreamSummary]:
-        out = []
-        for name, s in self.streams.items():
-            t = s.t_ns
-            rate = None
-            if t.size > 1 and t[-1] > t[0]:
-                rate = (t.size - 1) / ((t[-1] - t[0]) * 1e-9)
-            out.append(StreamSummary(name, s.folder.name, int(t.size), int(t[0]) if t.size else None,
-                                     int(t[-1]) if t.size else None, rate, _nominal_rate(s.folder),
-                                     [i for i in self.issues if i.stream == name]))
-        return out
+        return [StreamSummary.of(name, s.folder.name, s.t_ns, _nominal_rate(s.folder),
+                                 [i for i in self.issues if i.stream == name]) for name, s in self.streams.items()]
 
 
 def _file_ref(path: Path) -> ImageRef:
@@ -382,8 +330,6 @@ def _nominal_rate(folder: Path) -> float | None:
 
 def read_visnir_cube(folder: Path, expected_lines: int | None = None) -> tuple[npt.NDArray[Any], float, FloatArray]:
     """Open ``folder/cube.hdr`` (ENVI, BIL) as a (lines, pixels, bands) memmap; returns it, scale, wavelengths_nm."""
-    from spectral.io import envi
-
     hdr = folder / "cube.hdr"
     if not hdr.is_file():
         raise RecordingError("ENVI header cube.hdr is missing", folder)
@@ -449,8 +395,6 @@ class FolderWriter:
         return d
 
     def _image(self, stream: str, t_ns: int, image: npt.NDArray[Any]) -> None:
-        from groundmap.io.images import write_image
-
         folder = self.tmp / STREAM_FOLDERS[stream] / "data"
         folder.mkdir(parents=True, exist_ok=True)
         name = f"{int(t_ns)}.png"
@@ -509,8 +453,6 @@ class FolderWriter:
         """Write the indexes, rig and headers, then move the folder into place. Returns the final path."""
         if self._closed:
             return self.path
-        from groundmap.io.atomic import atomic_write_text
-
         headers = {"left": IMAGE_HEADER, "right": IMAGE_HEADER, "thermal": IMAGE_HEADER, "visnir": VISNIR_HEADER,
                    "imu": IMU_HEADER + (IMU_QUAT_HEADER if self._imu_has_q else ""), "odometry": ODOM_HEADER}
         kinds = {"left": "camera", "right": "camera", "thermal": "thermal", "visnir": "visnir", "imu": "imu",
@@ -526,8 +468,6 @@ class FolderWriter:
                 meta["rate_hz"] = float(self.rates[stream])
             atomic_write_text(folder / "sensor.yaml", yaml.safe_dump(meta, sort_keys=False))
         if self._visnir_fh is not None:
-            from spectral.io import envi
-
             self._visnir_fh.close()
             assert self._visnir_shape is not None and self._visnir_wl is not None
             envi.write_envi_header(str(self.tmp / "visnir0" / "cube.hdr"), {

@@ -1,0 +1,150 @@
+"""Decoding bag messages without ROS: ``sensor_msgs/Image`` and ``CompressedImage`` to numpy images, VIS-NIR
+line images to reflectance, ``CameraInfo`` to camera models. A message the reader cannot use raises
+:class:`SkipMessage` (the reader skips and reports it)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import cv2
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.errors import RecordingError
+from groundmap.io.base import VISNIR_REFLECTANCE_SCALE
+from groundmap.rig import CameraModel, CameraModelName, StereoRig
+
+# Supported raw encodings per role: encoding -> (numpy dtype, channels).
+COLOUR_ENCODINGS: dict[str, tuple[str, int]] = {"rgb8": ("u1", 3), "bgr8": ("u1", 3), "rgba8": ("u1", 4),
+                                                "bgra8": ("u1", 4), "mono8": ("u1", 1), "8UC1": ("u1", 1)}
+COUNT_ENCODINGS: dict[str, tuple[str, int]] = {"mono16": ("u2", 1), "16UC1": ("u2", 1)}
+VISNIR_ENCODINGS: dict[str, tuple[str, int]] = {"mono16": ("u2", 1), "16UC1": ("u2", 1), "32FC1": ("f4", 1)}
+
+
+
+class SkipMessage(Exception):  # noqa: N818 - a control-flow signal, caught by the reader
+    """Raised by the decoders for a message the source skips (and reports)."""
+
+
+def header_stamp_ns(msg: Any) -> int:
+    """``header.stamp`` of a message in int64 ns (the sensor's own clock)."""
+    s = msg.header.stamp
+    return int(s.sec) * 1_000_000_000 + int(s.nanosec)
+
+
+def image_layout(msg: Any, encodings: dict[str, tuple[str, int]]) -> tuple[np.dtype[Any], int, int, int, int]:
+    """Check a ``sensor_msgs/Image`` without touching its pixels: returns (dtype, height, width, channels, step).
+
+    Raises :class:`SkipMessage` naming the problem for an encoding not in ``encodings`` or a data buffer that does
+    not hold ``height`` rows of ``step`` bytes with ``width`` pixels each.
+    """
+    enc = str(msg.encoding)
+    if enc not in encodings:
+        raise SkipMessage(f"encoding {enc!r} is not supported here (supported: {', '.join(encodings)})")
+    kind, channels = encodings[enc]
+    dtype = np.dtype(kind).newbyteorder(">" if msg.is_bigendian else "<")
+    h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    row_bytes = w * channels * dtype.itemsize
+    size = len(msg.data)
+    if h <= 0 or w <= 0:
+        raise SkipMessage(f"image size {w}x{h} is empty")
+    if step < row_bytes or size < step * (h - 1) + row_bytes:
+        raise SkipMessage(f"data of {size} bytes does not hold a {w}x{h} {enc} image "
+                          f"(step {step}, needs {row_bytes} bytes per row)")
+    return dtype, h, w, channels, step
+
+
+def image_view(msg: Any, encodings: dict[str, tuple[str, int]]) -> npt.NDArray[Any]:
+    """The pixels of a ``sensor_msgs/Image`` as (H, W[, C]) in the message's byte order and channel order,
+    without a copy when rows are unpadded: a read-only view of the message buffer. Raises as :func:`image_layout`."""
+    dtype, h, w, channels, step = image_layout(msg, encodings)
+    data = np.asarray(msg.data, dtype=np.uint8)
+    row_bytes = w * channels * dtype.itemsize
+    rows = np.lib.stride_tricks.as_strided(data, shape=(h, row_bytes), strides=(step, 1), writeable=False)
+    return np.ascontiguousarray(rows).view(dtype).reshape((h, w, channels) if channels > 1 else (h, w))
+
+
+def decode_image(msg: Any, encodings: dict[str, tuple[str, int]]) -> npt.NDArray[Any]:
+    """A ``sensor_msgs/Image`` -> RGB uint8 (H, W, 3), gray uint8 (H, W), uint16 (H, W) or float32 (H, W), in
+    native byte order, C-contiguous and writeable (a copy, never a view of the bag's buffer).
+
+    Raises :class:`SkipMessage` as :func:`image_layout` does.
+    """
+    img = image_view(msg, encodings)
+    enc = str(msg.encoding)
+    if enc.startswith("bgr"):
+        img = img[:, :, 2::-1]
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = img[:, :, :3]
+    return np.array(img, dtype=img.dtype.newbyteorder("="), order="C", copy=True)
+
+
+def decode_visnir(msg: Any) -> npt.NDArray[np.float32]:
+    """A VIS-NIR line image (n_bands, n_pixels) -> reflectance (n_pixels, n_bands) float32, fraction 0..1.
+
+    mono16 / 16UC1 hold reflectance x 10000 and are divided in float32, exactly as the folder source divides its
+    ENVI cube; 32FC1 holds the fraction. One pass, transposing as it converts.
+    """
+    img = image_view(msg, VISNIR_ENCODINGS)
+    out = np.empty((img.shape[1], img.shape[0]), dtype=np.float32)
+    if img.dtype.kind == "f":
+        out[...] = img.T
+    else:
+        np.divide(img.T, np.float32(VISNIR_REFLECTANCE_SCALE), out=out, dtype=np.float32)
+    return out
+
+
+def decode_compressed(msg: Any, topic: str, t_ns: int) -> npt.NDArray[Any]:
+    """A ``sensor_msgs/CompressedImage`` (JPEG, PNG) -> the arrays :func:`decode_image` gives."""
+    data = np.asarray(msg.data, dtype=np.uint8)
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
+    if img is None:
+        raise RecordingError(f"topic {topic}: compressed image at {t_ns} ns ({msg.format!r}) cannot be decoded")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB if img.shape[2] == 4 else cv2.COLOR_BGR2RGB)
+    return np.asarray(img)
+
+
+def check_compressed(msg: Any) -> None:
+    """Raise :class:`SkipMessage` for a ``CompressedImage`` the reader cannot decode (not JPEG/PNG, or empty)."""
+    fmt = str(msg.format).lower()
+    if not any(k in fmt for k in ("jpeg", "jpg", "png")) or "compresseddepth" in fmt:
+        raise SkipMessage(f"compressed format {msg.format!r} is not supported (jpeg, png)")
+    if len(msg.data) == 0:
+        raise SkipMessage("compressed image has no data")
+
+
+def camera_model_from_info(msg: Any, name: str = "") -> CameraModel:
+    """A ``sensor_msgs/CameraInfo`` -> :class:`CameraModel` (plumb_bob / rational_polynomial / equidistant)."""
+    K = np.asarray(_field(msg, "k"), dtype=np.float64).reshape(3, 3)
+    D = np.asarray(_field(msg, "d"), dtype=np.float64).reshape(-1)
+    dm = str(msg.distortion_model)
+    if dm in ("equidistant", "fisheye"):
+        return CameraModel(int(msg.width), int(msg.height), K, D[:4], CameraModelName.PINHOLE_EQUI, name)
+    n = D.size
+    keep = 0 if n == 0 else (4 if n == 4 else (5 if n <= 5 else 8))
+    dist = np.zeros(keep)
+    dist[: min(n, keep)] = D[: min(n, keep)]
+    return CameraModel(int(msg.width), int(msg.height), K, dist, CameraModelName.PINHOLE_RADTAN, name)
+
+
+def stereo_from_infos(left: Any, right: Any) -> StereoRig:
+    """The stereo rig a pair of ROS stereo ``CameraInfo`` messages describes.
+
+    ROS convention: ``R`` rotates each camera into the common rectified frame and the right ``P`` holds
+    ``P[0, 3] = -fx * baseline``, so ``right_from_left = R_right^T @ [I | (P[0,3]/fx, P[1,3]/fy, 0)] @ R_left``.
+    """
+    R1 = np.asarray(_field(left, "r"), dtype=np.float64).reshape(3, 3)
+    R2 = np.asarray(_field(right, "r"), dtype=np.float64).reshape(3, 3)
+    P2 = np.asarray(_field(right, "p"), dtype=np.float64).reshape(3, 4)
+    rect = np.eye(4)
+    rect[0, 3] = P2[0, 3] / P2[0, 0]
+    rect[1, 3] = P2[1, 3] / P2[1, 1]
+    A, B = np.eye(4), np.eye(4)
+    A[:3, :3], B[:3, :3] = R1, R2.T
+    return StereoRig(camera_model_from_info(left, "left"), camera_model_from_info(right, "right"), B @ rect @ A)
+
+
+def _field(msg: Any, name: str) -> Any:
+    """CameraInfo matrices are ``K`` in ROS 1 and ``k`` in ROS 2."""
+    return getattr(msg, name) if hasattr(msg, name) else getattr(msg, name.upper())

@@ -1,0 +1,590 @@
+"""ROS 1 (``.bag``), ROS 2 (``.db3`` / bag folder) and MCAP recordings: a source with the folder's reader interface
+(:class:`groundmap.io.base.Recording`).
+
+Reading needs no ROS installation: the pure-Python ``rosbags`` library parses the bags; message definitions come
+from the bag itself (every format here embeds them). Conventions (docs/bags.md):
+
+- stereo: two ``sensor_msgs/Image`` (rgb8, bgr8, rgba8, bgra8, mono8) or ``sensor_msgs/CompressedImage`` topics,
+  paired by nearest stamp within a tolerance, as in the folder source;
+- thermal: ``sensor_msgs/Image`` mono16 / 16UC1 radiometric counts (or a PNG ``CompressedImage``);
+- VIS-NIR: one ``sensor_msgs/Image`` per scan line, height = n_bands, width = n_pixels (a height-1 image is a
+  one-band line); mono16 / 16UC1 hold reflectance x 10000, 32FC1 the reflectance fraction. Wavelengths come from
+  the rig's ``visnir`` section, else from the ``/groundmap/meta`` topic groundmap writes;
+- IMU: ``sensor_msgs/Imu``; the orientation is used when ``orientation_covariance[0] != -1`` (REP-145);
+- external odometry: ``nav_msgs/Odometry`` or ``geometry_msgs/PoseStamped``, pose = ``world_from_vehicle``.
+
+``t_ns`` of a message is its header stamp (or, with ``stamps="receive"``, the time the recorder logged it) plus the
+rig's clock offset for that sensor, exactly as the folder source adds it to the stamps in ``data.csv``. A message
+the source cannot use (unknown encoding, data size that does not match width x height) is skipped and reported in
+:attr:`BagRecording.issues`; a bag that cannot be read at all raises :class:`RecordingError`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import numpy.typing as npt
+import yaml
+from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.rosbag1 import Reader as Reader1
+from rosbags.rosbag1 import ReaderError as ReaderError1
+from rosbags.rosbag2 import Reader as Reader2
+from rosbags.rosbag2 import ReaderError as ReaderError2
+from rosbags.serde import SerdeError
+
+from groundmap.errors import RecordingError, StampError
+from groundmap.geometry import Trajectory
+from groundmap.io.bag.decode import (
+    COLOUR_ENCODINGS,
+    COUNT_ENCODINGS,
+    VISNIR_ENCODINGS,
+    SkipMessage,
+    camera_model_from_info,
+    check_compressed,
+    decode_compressed,
+    decode_image,
+    decode_visnir,
+    header_stamp_ns,
+    image_layout,
+    stereo_from_infos,
+)
+from groundmap.io.bag.topics import (
+    COMPRESSED,
+    META_TOPIC,
+    ODOMETRY,
+    ROLE_SENSOR,
+    BagTopics,
+    Role,
+    find_rig_sidecar,
+    guess_topics,
+)
+from groundmap.io.base import (
+    DEFAULT_STEREO_TOLERANCE_NS,
+    StampIssue,
+    StampIssueKind,
+    StreamSummary,
+    VisNirCube,
+    odometry_trajectory,
+    pair_stereo,
+    pose_messages,
+    stamp_issues,
+)
+from groundmap.rig import CameraModel, Rig
+from groundmap.types import (
+    FloatArray,
+    ImageRef,
+    ImuSeries,
+    Message,
+    Sensor,
+    StereoPair,
+    ThermalFrame,
+    VisNirLine,
+)
+
+if TYPE_CHECKING:
+    from rosbags.interfaces import Connection
+    from rosbags.typesys.store import Typestore
+
+
+class StampSource(StrEnum):
+    """Which time a bag message is stamped with."""
+
+    HEADER = "header"  # ``header.stamp``: when the sensor took the data (default)
+    RECEIVE = "receive"  # the recorder's log time: for drivers that leave the header stamp at zero
+
+
+@dataclass
+class _Stream:
+    role: Role
+    topic: str
+    msgtype: str
+    t_ns: npt.NDArray[np.int64] = field(default_factory=lambda: np.zeros(0, np.int64))
+    keep: npt.NDArray[np.bool_] = field(default_factory=lambda: np.zeros(0, bool))  # per message in log order
+
+
+@dataclass(frozen=True)
+class _Pending:
+    """A message known from the index (stamp, position in the log) but not read yet."""
+
+    t_ns: int
+    sensor: Sensor
+    index: int
+    parts: tuple[tuple[str, int], ...]  # (stream name, index of the message in the topic's log order)
+
+
+class _Demux:
+    """One pass over the image topics in log order, handing out messages by (stream, log index).
+
+    Messages asked for later are held (deserialised) until taken; messages nobody asks for are not decoded.
+    """
+
+    def __init__(self, rec: BagRecording, reader: AnyReader | Reader1 | Reader2,
+                 uses: dict[str, dict[int, int]]) -> None:
+        self.rec = rec
+        self.by_topic = {rec.streams[n].topic: n for n in uses}
+        self.it = rec._raw(reader, self.by_topic)
+        self.count = dict.fromkeys(uses, 0)
+        self.uses = uses  # stream -> log index -> how many messages still need it
+        self.held: dict[tuple[str, int], Any] = {}
+
+    def take(self, name: str, n: int) -> Any:
+        key = (name, n)
+        while key not in self.held:
+            try:
+                conn, _, raw = next(self.it)
+            except StopIteration:
+                raise RecordingError(f"topic {self.rec.streams[name].topic} ended before message {n + 1}: the bag "
+                                     "changed since it was opened", self.rec.path) from None
+            got = self.by_topic[conn.topic]
+            m = self.count[got]
+            self.count[got] += 1
+            if m in self.uses[got]:
+                self.held[(got, m)] = self.rec._deserialize(raw, conn)
+        left = self.uses[name][n] = self.uses[name][n] - 1
+        return self.held[key] if left > 0 else self.held.pop(key)
+
+
+class BagRecording:
+    """A ROS 1 / ROS 2 / MCAP bag opened for reading, with the reader interface of ``FolderRecording``.
+
+    Opening reads the bag once (messages are deserialised, images are not converted) to map topics, collect
+    stamps, check encodings and sizes, and load the IMU and odometry streams; iterating reads the image topics once
+    more, in log order, and hands messages out in stamp order. ``rig``: an explicit rig wins, then
+    ``find_rig_sidecar(path)``, then the rig embedded in the ``/groundmap/meta`` topic, then a stereo rig seeded
+    from the left/right ``CameraInfo``.
+
+    Raises :class:`RecordingError` for a missing, truncated or unreadable bag, :class:`ConfigError` for an
+    ambiguous or wrong topic mapping, :class:`StampError` (``strict``) for out-of-order or duplicated stamps.
+    """
+
+    def __init__(self, path: str | Path, rig: Rig | None = None, *, strict: bool = True,
+                 topics: BagTopics | None = None, guess: bool = True,
+                 stamps: StampSource | str = StampSource.HEADER,
+                 stereo_tolerance_ns: int = DEFAULT_STEREO_TOLERANCE_NS) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise RecordingError("bag does not exist", self.path)
+        self.stamps = StampSource(stamps)
+        self.stereo_tolerance_ns = int(stereo_tolerance_ns)
+        self.issues: list[StampIssue] = []
+        self.camera_infos: dict[str, CameraModel] = {}
+        self.meta: dict[str, Any] = {}
+        self.size_bytes = _size_bytes(self.path)
+        self._infos_raw: dict[str, Any] = {}
+        self._shapes: dict[str, tuple[int, int]] = {}
+        self._imu_raw: tuple[npt.NDArray[np.int64], FloatArray, bool] | None = None
+        self._odo_raw: tuple[npt.NDArray[np.int64], FloatArray] | None = None
+        with self._reader() as reader:
+            self._typestore: Typestore = reader.typestore
+            self._is2 = bool(reader.is2)
+            self.types = {c.topic: c.msgtype for c in reader.connections}
+            self.message_count = int(reader.message_count)
+            self.topics = guess_topics(self.types, topics, guess=guess)
+            self.streams: dict[str, _Stream] = {
+                role.value: _Stream(role, t, self.types[t]) for role in Role if (t := self.topics.get(role))}
+            if not self.streams:
+                listed = ", ".join(f"{t} ({ty})" for t, ty in sorted(self.types.items())) or "none"
+                raise RecordingError(f"no topic groundmap can use (topics: {listed}); map one with --topic "
+                                     "ROLE=TOPIC (see docs/bags.md)", self.path)
+            self._index(reader)
+        self.rig = self._resolve_rig(rig)
+        if self.rig is not None and self.rig.visnir is not None and "visnir" in self._shapes:
+            h, w = self._shapes["visnir"]
+            vn = self.rig.visnir
+            if (h, w) != (vn.wavelengths_nm.size, vn.n_pixels):
+                raise RecordingError(f"VIS-NIR lines on {self.streams['visnir'].topic} are {h} bands x {w} pixels "
+                                     f"but the rig's visnir section has {vn.wavelengths_nm.size} wavelengths and "
+                                     f"{vn.n_pixels} pixels (lines are images of height n_bands, width n_pixels: "
+                                     "docs/bags.md)", self.path)
+        if "right" in self.streams and "left" not in self.streams:
+            raise RecordingError(f"right images ({self.streams['right'].topic}) without left images; "
+                                 "map the left topic with --topic left=TOPIC", self.path)
+        self._pairs: list[tuple[int, int]] = []
+        if "left" in self.streams and "right" in self.streams:
+            self._pairs, unpaired = pair_stereo(self._valid_t("left"), self._valid_t("right"),
+                                                self.stereo_tolerance_ns)
+            self.issues += unpaired
+        if strict:
+            errors = [i for i in self.issues if i.is_error]
+            if errors:
+                e = errors[0]
+                more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+                hint = ""
+                if self.stamps is StampSource.HEADER and not np.any(self._valid_t(e.stream)):
+                    hint = "; the header stamps are all zero: read with stamps='receive' (--stamps receive)"
+                raise StampError(f"topic {self.streams[e.stream].topic}: {e.kind.value} stamp at message "
+                                 f"{e.index}: {e.detail}{more}{hint}", self.path)
+
+    # ------------------------------------------------------------------ opening and indexing
+    @contextlib.contextmanager
+    def _reader(self) -> Iterator[AnyReader]:
+        """The bag opened with rosbags' AnyReader (which builds the typestore from the bag's own definitions)."""
+        with self._opening():
+            reader = AnyReader([self.path])
+            reader.open()
+        try:
+            yield reader
+        finally:
+            reader.close()
+
+    @contextlib.contextmanager
+    def _stream_reader(self) -> Iterator[Reader1 | Reader2]:
+        """The bag opened with the plain rosbag1/rosbag2 reader, for the passes after the first: they reuse the
+        typestore the first pass built, so no message definition is parsed and no deserialiser generated twice."""
+        with self._opening():
+            reader: Reader1 | Reader2 = Reader2(self.path) if self._is2 else Reader1(self.path)
+            reader.open()
+        try:
+            yield reader
+        finally:
+            reader.close()
+
+    @contextlib.contextmanager
+    def _opening(self) -> Iterator[None]:
+        try:
+            yield
+        except (AnyReaderError, ReaderError1, ReaderError2, OSError, ValueError, KeyError, EOFError,
+                IndexError) as err:
+            raise RecordingError(f"cannot open bag ({type(err).__name__}: {err}); is the file complete? "
+                                 "A bag cut short by a crash can often be repaired with 'rosbag reindex' "
+                                 "(ROS 1) or 'ros2 bag reindex' (ROS 2)", self.path) from err
+
+    def _raw(self, reader: AnyReader | Reader1 | Reader2,
+             topics: Iterable[str]) -> Iterator[tuple[Connection, int, bytes | memoryview]]:
+        """(connection, receive time, serialised message) of ``topics``, in log order; read errors named."""
+        want = set(topics)
+        conns = [c for c in reader.connections if c.topic in want]
+        if not conns:
+            return
+        try:
+            for conn, t_recv, raw in reader.messages(connections=conns):
+                yield conn, int(t_recv), raw
+        except (AnyReaderError, ReaderError1, ReaderError2, OSError, ValueError, KeyError, EOFError,
+                IndexError) as err:
+            raise RecordingError(f"cannot read bag ({type(err).__name__}: {err}); the file may be truncated "
+                                 "or corrupt", self.path) from err
+
+    def _deserialize(self, raw: bytes | memoryview, conn: Connection) -> Any:
+        ts = self._typestore
+        try:
+            return ts.deserialize_cdr(raw, conn.msgtype) if self._is2 else ts.deserialize_ros1(raw, conn.msgtype)
+        except (SerdeError, ValueError, IndexError, KeyError) as err:
+            raise RecordingError(f"topic {conn.topic}: message cannot be decoded as {conn.msgtype} "
+                                 f"({type(err).__name__}: {err}); the bag may be corrupt", self.path) from err
+
+    def _messages(self, reader: AnyReader | Reader1 | Reader2,
+                  topics: Iterable[str]) -> Iterator[tuple[Connection, int, Any]]:
+        """(connection, receive time, deserialised message) of ``topics``, in log order."""
+        for conn, t_recv, raw in self._raw(reader, topics):
+            yield conn, t_recv, self._deserialize(raw, conn)
+
+    def _stamp(self, msg: Any, t_recv: int) -> int:
+        return t_recv if self.stamps is StampSource.RECEIVE else header_stamp_ns(msg)
+
+    def _index(self, reader: AnyReader) -> None:
+        by_topic = {s.topic: s for s in self.streams.values()}
+        info_topics = {t: n for n in ("left_info", "right_info", "thermal_info") if (t := getattr(self.topics, n))}
+        stamps: dict[str, list[int]] = {s.topic: [] for s in self.streams.values()}
+        keep: dict[str, list[bool]] = {s.topic: [] for s in self.streams.values()}
+        imu_rows: list[list[float]] = []
+        imu_quat: list[bool] = []
+        odo_rows: list[list[float]] = []
+        first_skip: dict[str, int] = {}
+        wanted = [*by_topic, *info_topics, *([META_TOPIC] if META_TOPIC in self.types else [])]
+        for conn, t_recv, msg in self._messages(reader, wanted):
+            topic = conn.topic
+            if topic == META_TOPIC:
+                self._read_meta(msg)
+                continue
+            if topic in info_topics:
+                self._infos_raw.setdefault(info_topics[topic], msg)
+                continue
+            s = by_topic[topic]
+            n = len(stamps[topic])
+            ok = True
+            try:
+                self._validate(s, msg)
+            except SkipMessage as why:
+                ok = False
+                first_skip[topic] = first_skip.get(topic, 0) + 1
+                if first_skip[topic] <= 20:
+                    self.issues.append(StampIssue(s.role.value, StampIssueKind.SKIPPED, n + 1,
+                                                  f"topic {topic} ({conn.msgtype}): {why}; message skipped"))
+            stamps[topic].append(self._stamp(msg, t_recv))
+            keep[topic].append(ok)
+            if s.role is Role.IMU:
+                q = msg.orientation
+                has_q = float(msg.orientation_covariance[0]) != -1.0
+                imu_quat.append(has_q)
+                imu_rows.append([msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z,
+                                 msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z,
+                                 q.w, q.x, q.y, q.z])
+            elif s.role is Role.ODOMETRY:
+                pose = msg.pose.pose if conn.msgtype == ODOMETRY else msg.pose
+                p, q = pose.position, pose.orientation
+                odo_rows.append([p.x, p.y, p.z, q.w, q.x, q.y, q.z])
+        for topic, n in first_skip.items():
+            if n > 20:
+                s = by_topic[topic]
+                self.issues.append(StampIssue(s.role.value, StampIssueKind.SKIPPED, 0,
+                                              f"topic {topic}: {n} messages skipped in all"))
+        for s in self.streams.values():
+            s.t_ns = np.asarray(stamps[s.topic], dtype=np.int64)
+            s.keep = np.asarray(keep[s.topic], dtype=bool)
+        for name, rows, ncols in (("imu", imu_rows, 6), ("odometry", odo_rows, 7)):
+            bad = np.flatnonzero(~np.isfinite(np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)[:, :ncols])
+                                 .all(axis=1)) if rows else np.zeros(0, np.int64)
+            if bad.size:
+                st = self.streams[name]
+                st.keep[bad] = False
+                self.issues.append(StampIssue(name, StampIssueKind.SKIPPED, int(bad[0]) + 1,
+                                              f"topic {st.topic}: {bad.size} message(s) with non-finite values "
+                                              "skipped"))
+        for s in self.streams.values():
+            self.issues += stamp_issues(s.role.value, s.t_ns[s.keep])
+        if imu_rows:
+            vals = np.asarray(imu_rows, dtype=np.float64)
+            all_q = all(imu_quat)
+            if any(imu_quat) and not all_q:
+                self.issues.append(StampIssue("imu", StampIssueKind.SKIPPED, 0, f"topic {self.topics.imu}: only "
+                                              f"{sum(imu_quat)} of {len(imu_quat)} samples carry an orientation; "
+                                              "orientations dropped"))
+            t = self.streams["imu"].t_ns
+            self._imu_raw = (t, vals, all_q)
+        if odo_rows:
+            self._odo_raw = (self.streams["odometry"].t_ns, np.asarray(odo_rows, dtype=np.float64))
+
+    def _validate(self, s: _Stream, msg: Any) -> None:
+        if s.role in (Role.IMU, Role.ODOMETRY):
+            return
+        if s.msgtype == COMPRESSED:
+            check_compressed(msg)
+            return
+        enc = {Role.LEFT: COLOUR_ENCODINGS, Role.RIGHT: COLOUR_ENCODINGS, Role.THERMAL: COUNT_ENCODINGS,
+               Role.VISNIR: VISNIR_ENCODINGS}[s.role]
+        _, h, w, _, _ = image_layout(msg, enc)
+        first = self._shapes.setdefault(s.role.value, (h, w))
+        if (h, w) != first:
+            if s.role is Role.VISNIR:
+                raise SkipMessage(f"line of {h} bands x {w} pixels differs from the first line's "
+                                  f"{first[0]} x {first[1]}")
+            raise SkipMessage(f"image of {w}x{h} px differs from the topic's first image ({first[1]}x{first[0]} px)")
+
+    def _read_meta(self, msg: Any) -> None:
+        try:
+            doc = yaml.safe_load(str(msg.data))
+        except yaml.YAMLError:
+            return
+        if isinstance(doc, dict) and doc.get("groundmap_meta") == 1:
+            self.meta = doc
+
+    def _resolve_rig(self, rig: Rig | None) -> Rig | None:
+        if rig is not None:
+            return rig
+        side = find_rig_sidecar(self.path)
+        if side is not None:
+            return Rig.load(side)
+        if isinstance(self.meta.get("rig"), dict):
+            return Rig.from_dict(self.meta["rig"], f"{self.path} ({META_TOPIC})")
+        for name, msg in self._infos_raw.items():
+            try:
+                self.camera_infos[name] = camera_model_from_info(msg, name.removesuffix("_info"))
+            except Exception as err:
+                self.issues.append(StampIssue(name.removesuffix("_info"), StampIssueKind.SKIPPED, 0,
+                                              f"camera info unusable ({err})"))
+        if "left_info" in self._infos_raw and "right_info" in self._infos_raw:
+            try:
+                return Rig(stereo=stereo_from_infos(self._infos_raw["left_info"], self._infos_raw["right_info"]),
+                           name=f"{self.path.name} (stereo from CameraInfo)")
+            except Exception as err:
+                self.issues.append(StampIssue("left", StampIssueKind.SKIPPED, 0,
+                                              f"stereo CameraInfo does not give a usable rig ({err})"))
+        return None
+
+    def _offset(self, sensor: Sensor) -> int:
+        return self.rig.clock_offset_ns(sensor) if self.rig is not None else 0
+
+    def _valid_t(self, name: str) -> npt.NDArray[np.int64]:
+        s = self.streams[name]
+        return s.t_ns[s.keep]
+
+    # ------------------------------------------------------------------ streams
+    @property
+    def sensors(self) -> set[Sensor]:
+        out: set[Sensor] = set()
+        if self._pairs:
+            out.add(Sensor.STEREO)
+        for name in ("thermal", "visnir", "imu", "odometry"):
+            if name in self.streams and self._valid_t(name).size:
+                out.add(ROLE_SENSOR[Role(name)])
+        return out
+
+    def _image(self, s: _Stream, msg: Any, t_ns: int) -> ImageRef:
+        if s.msgtype == COMPRESSED:
+            return ImageRef(loader=lambda: decode_compressed(msg, s.topic, t_ns))
+        enc = COUNT_ENCODINGS if s.role is Role.THERMAL else COLOUR_ENCODINGS
+        return ImageRef.of(decode_image(msg, enc))
+
+    def _planned(self, name: str, sensor: Sensor) -> Iterator[_Pending]:
+        """The kept messages of one image stream as pending items: stamp and log index, no data yet."""
+        if name not in self.streams:
+            return
+        s = self.streams[name]
+        off = self._offset(sensor)
+        for k, n in enumerate(np.flatnonzero(s.keep)):
+            yield _Pending(int(s.t_ns[n]) + off, sensor, k, ((name, int(n)),))
+
+    def _planned_pairs(self) -> Iterator[_Pending]:
+        if not self._pairs:
+            return
+        kl, kr = np.flatnonzero(self.streams["left"].keep), np.flatnonzero(self.streams["right"].keep)
+        tl = self.streams["left"].t_ns
+        off = self._offset(Sensor.STEREO)
+        for k, (i, j) in enumerate(self._pairs):
+            yield _Pending(int(tl[kl[i]]) + off, Sensor.STEREO, k, (("left", int(kl[i])), ("right", int(kr[j]))))
+
+    def _materialise(self, p: _Pending, demux: _Demux) -> Message:
+        msgs = [demux.take(name, n) for name, n in p.parts]
+        sensor_t = p.t_ns - self._offset(p.sensor)
+        if p.sensor is Sensor.STEREO:
+            left, right = self.streams["left"], self.streams["right"]
+            return StereoPair(p.t_ns, self._image(left, msgs[0], sensor_t), self._image(right, msgs[1], sensor_t),
+                              p.index)
+        if p.sensor is Sensor.THERMAL:
+            return ThermalFrame(p.t_ns, self._image(self.streams["thermal"], msgs[0], sensor_t), p.index)
+        return VisNirLine(p.t_ns, decode_visnir(msgs[0]), p.index)
+
+    def messages(self, sensors: Iterable[Sensor] | None = None) -> Iterator[Message]:
+        """All messages of the chosen sensors, merged in common-clock order (stable on equal stamps).
+
+        The order comes from the stamps collected at open; the bag is then read once, in log order, and a message
+        logged before its turn is held until then (memory: the messages whose log order and stamp order differ).
+        """
+        want = set(Sensor) if sensors is None else {Sensor(s) for s in sensors}
+        its: list[Iterator[Message | _Pending]] = []
+        if Sensor.STEREO in want:
+            its.append(self._planned_pairs())
+        if Sensor.THERMAL in want:
+            its.append(self._planned("thermal", Sensor.THERMAL))
+        if Sensor.VISNIR in want:
+            its.append(self._planned("visnir", Sensor.VISNIR))
+        if Sensor.IMU in want and (imu := self.imu()) is not None:
+            its.append(iter(imu.samples()))
+        if Sensor.ODOMETRY in want and (odo := self.odometry()) is not None:
+            its.append(pose_messages(odo))
+        merged = heapq.merge(*its, key=lambda m: m.t_ns)
+        uses: dict[str, dict[int, int]] = {}
+        if Sensor.STEREO in want and self._pairs:
+            kl, kr = np.flatnonzero(self.streams["left"].keep), np.flatnonzero(self.streams["right"].keep)
+            uses["left"] = {int(kl[i]): 1 for i, _ in self._pairs}
+            uses["right"] = {}
+            for _, j in self._pairs:
+                uses["right"][int(kr[j])] = uses["right"].get(int(kr[j]), 0) + 1
+        for name, sensor in (("thermal", Sensor.THERMAL), ("visnir", Sensor.VISNIR)):
+            if sensor in want and name in self.streams:
+                uses[name] = dict.fromkeys(np.flatnonzero(self.streams[name].keep).tolist(), 1)
+        uses = {k: v for k, v in uses.items() if v}
+        if not uses:
+            yield from (m for m in merged if not isinstance(m, _Pending))
+            return
+        with self._stream_reader() as reader:
+            demux = _Demux(self, reader, uses)
+            for m in merged:
+                yield self._materialise(m, demux) if isinstance(m, _Pending) else m
+
+    @property
+    def n_stereo_pairs(self) -> int:
+        return len(self._pairs)
+
+    def stereo_pairs(self) -> Iterator[StereoPair]:
+        for m in self.messages([Sensor.STEREO]):
+            if isinstance(m, StereoPair):
+                yield m
+
+    def left_images(self) -> Iterator[tuple[int, ImageRef]]:
+        """Every kept left image, paired with a right image or not: (t_ns on the common clock, image), in log
+        order (one more read of the left topic)."""
+        if "left" not in self.streams:
+            return
+        s = self.streams["left"]
+        kept = np.flatnonzero(s.keep).tolist()
+        if not kept:
+            return
+        off = self._offset(Sensor.STEREO)
+        with self._stream_reader() as reader:
+            demux = _Demux(self, reader, {"left": dict.fromkeys(kept, 1)})
+            for n in kept:
+                t = int(s.t_ns[n])
+                yield t + off, self._image(s, demux.take("left", n), t)
+
+    def thermal_frames(self) -> Iterator[ThermalFrame]:
+        for m in self.messages([Sensor.THERMAL]):
+            if isinstance(m, ThermalFrame):
+                yield m
+
+    def visnir_lines(self) -> Iterator[VisNirLine]:
+        """Scan lines as (n_pixels, n_bands) float32 reflectance fractions."""
+        for m in self.messages([Sensor.VISNIR]):
+            if isinstance(m, VisNirLine):
+                yield m
+
+    def visnir_raw(self) -> VisNirCube | None:
+        """All kept scan lines stacked: (lines, pixels, bands) float32 fractions (scale 1), one read of the topic."""
+        if "visnir" not in self.streams:
+            return None
+        lines = list(self.visnir_lines())
+        values = np.stack([m.reflectance for m in lines]) if lines else np.zeros((0, 0, 0), np.float32)
+        return VisNirCube(np.asarray([m.t_ns for m in lines], dtype=np.int64), values, 1.0,
+                          self.visnir_wavelengths_nm())
+
+    def visnir_wavelengths_nm(self) -> FloatArray | None:
+        """(n_bands,) float64 band centres in nm: the rig's, else those groundmap wrote to ``/groundmap/meta``."""
+        if "visnir" not in self.streams:
+            return None
+        if self.rig is not None and self.rig.visnir is not None:
+            return self.rig.visnir.wavelengths_nm
+        wl = self.meta.get("visnir_wavelengths_nm")
+        return None if wl is None else np.asarray(wl, dtype=np.float64)
+
+    def imu(self) -> ImuSeries | None:
+        """The IMU stream: t_ns (N,), gyro_radps (N, 3), accel_mps2 (N, 3), quat_wxyz (N, 4) or None."""
+        raw = self._imu_raw
+        if raw is None:
+            return None
+        t, vals, has_q = raw
+        keep = self.streams["imu"].keep
+        return ImuSeries(t[keep] + self._offset(Sensor.IMU), vals[keep, 0:3], vals[keep, 3:6],
+                         vals[keep, 6:10] if has_q else None)
+
+    def odometry(self) -> Trajectory | None:
+        """External odometry ``world_from_vehicle`` (N, 4, 4), sorted by stamp."""
+        raw = self._odo_raw
+        if raw is None:
+            return None
+        t, rows = raw
+        return odometry_trajectory(t + self._offset(Sensor.ODOMETRY), rows,
+                                   f"external odometry on {self.topics.odometry}", self.path)
+
+    def summary(self) -> list[StreamSummary]:
+        """One row per mapped topic (``sensor`` holds the topic name); counts exclude skipped messages; nominal
+        rates are those groundmap wrote to ``/groundmap/meta`` (None for other bags)."""
+        out = []
+        for name, s in self.streams.items():
+            nominal = rates.get(name) if isinstance(rates := self.meta.get("nominal_rates_hz"), dict) else None
+            out.append(StreamSummary.of(name, s.topic, self._valid_t(name),
+                                        float(nominal) if isinstance(nominal, int | float) else None,
+                                        [i for i in self.issues if i.stream == name]))
+        return out
+
+
+def _size_bytes(path: Path) -> int:
+    if path.is_dir():
+        return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
+    return path.stat().st_size
