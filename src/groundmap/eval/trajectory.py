@@ -25,10 +25,6 @@ from scipy.spatial.transform import Rotation
 from groundmap.errors import InputError
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert
 
-# The TUM functions moved to groundmap.io.tum; re-exported here (in __all__) until runner.py imports write_tum
-# from there. Remove then.
-from groundmap.io.tum import format_tum, parse_tum, read_tum, write_tum
-
 __all__ = [
     "DEFAULT_LENGTHS_M",
     "AbsoluteError",
@@ -36,12 +32,8 @@ __all__ = [
     "RelativeErrors",
     "absolute_trajectory_error",
     "associate",
-    "format_tum",
-    "parse_tum",
-    "read_tum",
     "relative_errors",
     "umeyama",
-    "write_tum",
 ]
 
 DEFAULT_LENGTHS_M: tuple[float, ...] = (2.0, 4.0, 6.0, 8.0, 10.0)
