@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
@@ -105,8 +106,6 @@ def to_gray_u8(image: npt.NDArray[Any]) -> UInt8Image:
 
     Non-uint8 images (thermal counts) are stretched between their 0.5 and 99.5 percentiles.
     """
-    import cv2
-
     img = np.asarray(image)
     if img.ndim == 3 and img.shape[2] in (3, 4):
         img = np.asarray(cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_RGB2GRAY)) \
@@ -129,8 +128,6 @@ def stretch_u8(image: npt.NDArray[Any], lo_pct: float = 0.5, hi_pct: float = 99.
 
 
 def _clahe(gray: UInt8Image) -> UInt8Image:
-    import cv2
-
     tiles = max(2, min(8, min(gray.shape) // 64))
     return np.asarray(cv2.createCLAHE(clipLimit=3.0, tileGridSize=(tiles, tiles)).apply(gray), dtype=np.uint8)
 
@@ -144,8 +141,6 @@ def _subpix(gray: UInt8Image, corners: npt.NDArray[np.float32], board: Board,
     0.12 px (blurred 160x120 thermal views, window 0.5; 0.2 px with 0.4) of the truth, with no measurable
     bias. On the real OpenCV set a 0.5 window makes one view an outlier, hence the two settings.
     """
-    import cv2
-
     c = corners.reshape(-1, 1, 2).astype(np.float32)
     grid = c.reshape(board.rows, board.cols, 2)
     spacing = min(float(np.linalg.norm(np.diff(grid, axis=1), axis=2).min()),
@@ -181,8 +176,6 @@ def refine_saddles(image: npt.NDArray[Any], corners: npt.NDArray[Any], *, radius
     Hessian's determinant is negative) halve that (0.017 px; 0.075 -> 0.042 px on noisy 4x-supersampled views).
     A corner whose fit is not a saddle, or whose step exceeds a pixel, keeps its position.
     """
-    import cv2
-
     f = np.asarray(cv2.GaussianBlur(_gray_float(image), (0, 0), SADDLE_PRE_BLUR_PX), np.float32)
     c = np.asarray(corners, np.float64).reshape(-1, 2).copy()
     if c.size == 0:
@@ -230,8 +223,6 @@ def _find(gray: UInt8Image, board: Board, refine: UInt8Image,
 
     A refined grid that bends (:func:`grid_bend` above GRID_BEND_LIMIT: a corner pulled off its saddle) is
     dropped and the next detector tried."""
-    import cv2
-
     flags_sb = cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_ACCURACY
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     # The exhaustive sector search is the slowest (seconds on a failing 640x480 view): last.
@@ -252,8 +243,6 @@ def _find(gray: UInt8Image, board: Board, refine: UInt8Image,
 
 def _canonical(corners: npt.NDArray[np.float32], gray: UInt8Image, board: Board) -> npt.NDArray[np.float32]:
     """Number the corners so that the interior square next to corner 0 is the darker one (when decidable)."""
-    import cv2
-
     if (board.cols + board.rows) % 2 == 0:
         return corners  # 180-degree symmetric colouring: the colours cannot tell the two numberings apart
     g = corners.reshape(board.rows, board.cols, 2)
@@ -296,8 +285,6 @@ def detect_board(image: npt.NDArray[Any], board: Board, polarity: Polarity = Pol
 def _detect_at_scale(gray: UInt8Image, board: Board, polarity: Polarity, scale: int
                      ) -> tuple[npt.NDArray[np.float32], str] | None:
     """Corners (N, 2) in pixels of ``gray`` and the method string, detected on ``gray`` upsampled ``scale`` x."""
-    import cv2
-
     h, w = gray.shape
     work = np.asarray(cv2.resize(gray, (w * scale, h * scale), interpolation=cv2.INTER_CUBIC), np.uint8) \
         if scale > 1 else gray
@@ -324,8 +311,6 @@ def _detect_at_scale(gray: UInt8Image, board: Board, polarity: Polarity, scale: 
 def board_hull_mask(corners_px: npt.NDArray[Any], image_size_px: tuple[int, int],
                     cell_px: int = 8) -> npt.NDArray[np.bool_]:
     """Coarse (ceil(H/cell), ceil(W/cell)) mask of the board's outer-corner hull, for coverage figures."""
-    import cv2
-
     w, h = image_size_px
     gw, gh = -(-w // cell_px), -(-h // cell_px)
     mask = np.zeros((gh, gw), dtype=np.uint8)

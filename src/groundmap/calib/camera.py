@@ -11,13 +11,15 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
 from groundmap.calib.board import Board, Detection, Polarity, coverage, detect_board
 from groundmap.calib.report import GOOD_RMS_PX, RECOMMENDED_VIEWS, CalibrationReport, ViewError, fail
-from groundmap.geometry import FloatArray, make_transform, rotation_angle_deg
+from groundmap.geometry import make_transform, rotation_angle_deg
 from groundmap.rig import CameraModel, StereoRig
+from groundmap.types import FloatArray
 
 MIN_VIEWS = 3
 OUTLIER_FACTOR = 3.0  # a view whose RMS exceeds this many times the median (and OUTLIER_MIN_PX) is dropped
@@ -72,8 +74,6 @@ def _obj(board: Board, n: int) -> list[npt.NDArray[np.float32]]:
 def calibrate_detections(dets: list[DetectedView], board: Board, report: CalibrationReport, camera: str,
                          flags: int = 0, reject_outliers: bool = True) -> CameraModel:
     """calibrateCamera on detected views; drops outlier views once; fills report figures for ``camera``."""
-    import cv2
-
     _check_found(report, len(dets), camera, board)
     size = dets[0].detection.image_size_px
     views = list(dets)
@@ -120,8 +120,6 @@ def distortion_flags(k3: bool = False, flags: int = 0, tangential: bool = True) 
     """OpenCV calibration flags: k3 is fixed at 0 unless asked for (as in Bouguet's toolbox, which the paper
     used: with boards that do not reach the image corners k3 is poorly determined and trades off against f);
     ``tangential=False`` holds p1 = p2 = 0 (small sensors, where they trade off against the principal point)."""
-    import cv2
-
     flags = flags if k3 else flags | cv2.CALIB_FIX_K3
     return flags if tangential else flags | cv2.CALIB_ZERO_TANGENT_DIST
 
@@ -148,8 +146,6 @@ def calibrate_stereo(pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[An
     refines both jointly with ``right_from_left`` on the views where both did. The report's figures hold
     ``baseline_m``, ``right_from_left_t_m``, ``rotation_deg`` and the per-camera intrinsics.
     """
-    import cv2
-
     flags = distortion_flags(k3, flags)
     report = CalibrationReport("stereo")
     left_dets: list[DetectedView] = []
@@ -237,8 +233,6 @@ def calibrate_stereo(pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[An
 
 def _dist(dist: Any, flags: int) -> FloatArray:
     """OpenCV returns up to 14 coefficients; the rig keeps 5 (k1 k2 p1 p2 k3) or 8 with the rational model."""
-    import cv2
-
     d = np.asarray(dist, dtype=np.float64).reshape(-1)
     n = 8 if flags & cv2.CALIB_RATIONAL_MODEL else 5
     return np.concatenate([d, np.zeros(max(0, n - d.size))])[:n]

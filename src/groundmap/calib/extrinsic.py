@@ -15,23 +15,26 @@ from __future__ import annotations
 from collections.abc import Iterable
 from typing import Any
 
+import cv2
 import numpy as np
 import numpy.typing as npt
+from scipy.optimize import least_squares
+from scipy.sparse import lil_matrix
+from scipy.spatial.transform import Rotation
 
 from groundmap.calib.board import Board, Detection, Polarity, coverage, detect_board
 from groundmap.calib.camera import BOARD_NOT_FOUND_ADVICE, MIN_VIEWS, OUTLIER_FACTOR, OUTLIER_MIN_PX, _orthonormal
 from groundmap.calib.report import GOOD_RMS_PX, CalibrationReport, ViewError, fail
 from groundmap.errors import InputError
-from groundmap.geometry import FloatArray, check_transform, invert, make_transform, rotation_angle_deg
+from groundmap.geometry import check_transform, invert, make_transform, rotation_angle_deg
 from groundmap.rig import CameraModel
+from groundmap.types import FloatArray
 
 
 def _stereo_fixed(obj: list[npt.NDArray[np.float32]], ia: list[npt.NDArray[np.float32]],
                   ib: list[npt.NDArray[np.float32]], a: CameraModel, b: CameraModel) -> tuple[float, FloatArray,
                                                                                             FloatArray]:
     """stereoCalibrate with both intrinsics fixed: (rms_px, b_from_a (4x4), per-view RMS (N,))."""
-    import cv2
-
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-9)
     out: Any = cv2.stereoCalibrateExtended(obj, [x.reshape(-1, 1, 2) for x in ia], [x.reshape(-1, 1, 2) for x in ib],
                                       a.K.copy(), a.dist.copy(), b.K.copy(), b.dist.copy(), a.size_px, np.eye(3),
@@ -50,11 +53,6 @@ def _joint_refine(obj: npt.NDArray[np.float32], il: list[npt.NDArray[np.float32]
 
     Returns the refined thermal camera, ``thermal_from_left``, the RMS over both images and per-view RMS (N,).
     """
-    import cv2
-    from scipy.optimize import least_squares
-    from scipy.sparse import lil_matrix
-    from scipy.spatial.transform import Rotation
-
     n = len(il)
     m = obj.shape[0]
     poses = []
@@ -218,8 +216,6 @@ def calibrate_mount(views: Iterable[tuple[str, npt.NDArray[Any], npt.ArrayLike]]
     of the board frame (origin at the first inner corner, x along the rows of corners) in the vehicle frame
     (x forward, y left, z up). One view suffices; several placements constrain the solution better.
     """
-    import cv2
-
     report = CalibrationReport("mount")
     obj_v: list[FloatArray] = []
     img: list[npt.NDArray[np.float32]] = []

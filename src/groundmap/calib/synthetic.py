@@ -10,12 +10,15 @@ from __future__ import annotations
 
 from typing import Any
 
+import cv2
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial.transform import Rotation
 
 from groundmap.calib.board import Board
-from groundmap.geometry import FloatArray, invert, make_transform
+from groundmap.geometry import invert, make_transform
 from groundmap.rig import CameraModel
+from groundmap.types import FloatArray
 
 EDGE_STEPS = 4  # segments per square edge
 
@@ -33,8 +36,6 @@ def board_fractions(camera: CameraModel, board: Board, camera_from_board: FloatA
     The board has a white margin of one square around its squares; the square at the board frame's origin
     (next to inner corner 0, at x, y in [-s, 0]) is black.
     """
-    import cv2
-
     s, S = board.square_m, int(supersample)
     w, h = camera.size_px
     n_sq_x, n_sq_y = board.cols + 1, board.rows + 1
@@ -78,8 +79,6 @@ def render_board_gray(camera: CameraModel, board: Board, camera_from_board: Floa
                       background: float = 120.0, blur_px: float = 0.7, noise: float = 2.0,
                       supersample: int = 4) -> npt.NDArray[np.uint8]:
     """A visible-camera view (H, W) uint8 of the board at ``camera_from_board`` (4x4, metres)."""
-    import cv2
-
     img = _shade(board_fractions(camera, board, camera_from_board, supersample=supersample), black, white,
                  background)
     if blur_px > 0:
@@ -97,8 +96,6 @@ def render_board_thermal(camera: CameraModel, board: Board, camera_from_board: F
 
     ``hot_squares="black"``: the black squares absorbed the heat lamp and look bright (inverted polarity).
     """
-    import cv2
-
     lo, hi = (hot_counts, cold_counts) if hot_squares == "black" else (cold_counts, hot_counts)
     img = _shade(board_fractions(camera, board, camera_from_board, supersample=supersample), lo, hi,
                  background_counts)
@@ -119,8 +116,6 @@ def random_board_poses(cameras: list[tuple[CameraModel, FloatArray]], board: Boa
                        max_tilt_deg: float = 35.0, margin_px: float = 0.02) -> list[FloatArray]:
     """``n`` poses ``ref_from_board`` (4x4) spread over the image of the first camera, the whole board (with a
     margin of ``margin_px`` times the image width) inside every camera ``(model, cam_from_ref)``."""
-    from scipy.spatial.transform import Rotation
-
     ref_cam = cameras[0][0]
     outer = np.array([[-2, -2, 0], [board.cols + 1, -2, 0], [board.cols + 1, board.rows + 1, 0],
                       [-2, board.rows + 1, 0]], dtype=np.float64) * board.square_m
@@ -158,8 +153,6 @@ def example_cameras() -> dict[str, Any]:
                         np.array([-0.1, 0.03, 0, 0, 0]), name="right")
     thermal = CameraModel(160, 120, np.array([[190.0, 0, 81.0], [0, 190.0, 59.0], [0, 0, 1]]),
                           np.array([-0.2, 0.1, 0, 0, 0]), name="thermal")
-    from scipy.spatial.transform import Rotation
-
     right_from_left = make_transform(Rotation.from_euler("xyz", [0.3, -0.5, 0.2], degrees=True).as_matrix(),
                                      [-0.060, 0.0004, 0.001])
     thermal_from_left = make_transform(Rotation.from_euler("xyz", [1.0, 2.0, -0.5], degrees=True).as_matrix(),

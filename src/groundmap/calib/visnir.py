@@ -14,13 +14,16 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
+import cv2
 import numpy as np
 import numpy.typing as npt
+from numpy.polynomial import Polynomial
+from scipy.optimize import least_squares
 
 from groundmap.calib.report import CalibrationReport, ViewError, fail
 from groundmap.errors import InputError
-from groundmap.geometry import FloatArray
 from groundmap.rig import VisNirScanner
+from groundmap.types import FloatArray
 
 MIN_SAMPLES = 6
 PEAK_SNR = 8.0  # a lamp peak must stand this many noise sigmas (1.4826 MAD) above the line's median
@@ -76,8 +79,6 @@ def lamp_in_image_px(image: npt.NDArray[Any], min_area_px: int = 2) -> tuple[flo
     ``image``: RGB uint8 (H, W, 3), gray (H, W) any dtype. The blob is the connected region around the maximum
     above half the peak height over the median background; its position is the weighted centroid.
     """
-    import cv2
-
     img = np.asarray(image)
     g = img.astype(np.float32).mean(axis=2) if img.ndim == 3 else img.astype(np.float32)
     if g.ndim != 2:
@@ -118,9 +119,6 @@ class ScanLineFit:
 
 def _robust_poly(p: FloatArray, y: FloatArray, degree: int, domain: tuple[float, float]) -> FloatArray:
     """Huber-loss polynomial fit (scipy least_squares) on a [-1, 1]-scaled variable; raw-variable coefficients."""
-    from numpy.polynomial import Polynomial
-    from scipy.optimize import least_squares
-
     c, s = 0.5 * (domain[0] + domain[1]), max(0.5 * (domain[1] - domain[0]), 1e-9)
     x = (p - c) / s
     V = np.vander(x, degree + 1, increasing=True)

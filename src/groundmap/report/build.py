@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import html
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
+import numpy.typing as npt
 
+from groundmap.estimation import FEATURE_NAMES
 from groundmap.pipeline import PipelineResult
 from groundmap.report.figures import (
     DEFAULT_CMAPS,
@@ -31,7 +33,7 @@ def layer_views(result: PipelineResult) -> list[LayerView]:
             # Reflectance false colour: stretch each band to 0..255 for display (2-98 percentile).
             disp = np.zeros(arr.shape, dtype=np.uint8)
             for k in range(3):
-                band = arr[..., k]
+                band = cast("npt.NDArray[np.floating[Any]]", arr[..., k])
                 ok = np.isfinite(band)
                 if ok.any():
                     lo, hi = np.percentile(band[ok], [2, 98])
@@ -44,8 +46,6 @@ def layer_views(result: PipelineResult) -> list[LayerView]:
 
 def _estimation_section(table: Any, result: PipelineResult, add: Any, truth_change_ns: list[int]) -> Section:
     """The paper's Fig 15: each feature over time with the CUSUM alarms (and, on simulated runs, the true change)."""
-    from groundmap.estimation import FEATURE_NAMES
-
     t_start = result.recording_span_ns[0] if result.recording_span_ns else int(table.emitted_ns[0])
     t_s = (table.emitted_ns - t_start) * 1e-9
     series = {name: table.features[:, j] for j, name in enumerate(FEATURE_NAMES)}

@@ -9,10 +9,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
+import matplotlib
 import numpy as np
 import numpy.typing as npt
+from matplotlib.figure import Figure
 
-from groundmap.io.atomic import atomic_write_bytes
+from groundmap.atomic import atomic_write_bytes
 from groundmap.mapping.grid import MapGeometry
 
 
@@ -33,19 +36,10 @@ DEFAULT_CMAPS = {"elevation": "terrain", "density": "magma", "thermal": "inferno
                  "vibration_rms": "plasma"}
 
 
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg", force=True)
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def figure_png(fig: Any, dpi: int = 110) -> bytes:
+def figure_png(fig: Figure, dpi: int = 110) -> bytes:
+    """A matplotlib figure as PNG bytes (a plain ``Figure``, drawn by Agg: no pyplot state, no display)."""
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
-    _pyplot().close(fig)
     return buf.getvalue()
 
 
@@ -67,9 +61,6 @@ def layer_image_png(view: LayerView, min_width_px: int = 640) -> bytes:
     Drawn with numpy + OpenCV, not matplotlib: a report has one per layer, and this costs milliseconds.
     NaN cells are light grey.
     """
-    import cv2
-    import matplotlib
-
     data = view.data
     if data.ndim == 3:
         rgb = np.asarray(data, dtype=np.uint8).copy()
@@ -108,7 +99,6 @@ def layer_image_png(view: LayerView, min_width_px: int = 640) -> bytes:
 def layers_figure(views: Sequence[LayerView], geometry: MapGeometry,
                   path_xy_m: npt.NDArray[np.float64] | None = None, title: str = "") -> bytes:
     """Top views of the layers side by side on the same extent (x right, y up), with the driven path."""
-    plt = _pyplot()
     n = max(len(views), 1)
     extent = (geometry.x_min_m, geometry.x_max_m, geometry.y_min_m, geometry.y_max_m)
     aspect = (geometry.y_max_m - geometry.y_min_m) / max(geometry.x_max_m - geometry.x_min_m, 1e-9)
@@ -117,7 +107,8 @@ def layers_figure(views: Sequence[LayerView], geometry: MapGeometry,
     rows = int(np.ceil(n / cols))
     panel_w = 12.0 / cols
     panel_h = panel_w * aspect + 0.9
-    fig, axes = plt.subplots(rows, cols, figsize=(12.0, min(max(rows * panel_h, 2.5), 60)), squeeze=False)
+    fig = Figure(figsize=(12.0, min(max(rows * panel_h, 2.5), 60)))
+    axes = fig.subplots(rows, cols, squeeze=False)
     for ax, view in zip(axes.ravel(), views, strict=False):
         data = view.data
         if data.ndim == 3:
@@ -149,8 +140,8 @@ def layers_figure(views: Sequence[LayerView], geometry: MapGeometry,
 def trajectory_figure(estimated_xy_m: npt.NDArray[np.float64],
                       truth_xy_m: npt.NDArray[np.float64] | None = None,
                       labels: tuple[str, str] = ("estimated", "truth")) -> bytes:
-    plt = _pyplot()
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
     if truth_xy_m is not None and len(truth_xy_m):
         ax.plot(truth_xy_m[:, 0], truth_xy_m[:, 1], "k--", lw=1.2, label=labels[1])
     if len(estimated_xy_m):
@@ -170,11 +161,11 @@ def time_series_figure(t_s: npt.NDArray[np.float64], series: Mapping[str, npt.ND
                        flags_s: Mapping[str, Sequence[float]] | None = None,
                        truth_s: Sequence[float] = (), title: str = "", ncols: int = 3) -> bytes:
     """One small panel per series over time; vertical red lines at alarms, dashed black at true changes."""
-    plt = _pyplot()
     names = list(series)
     n = max(len(names), 1)
     rows = int(np.ceil(n / ncols))
-    fig, axes = plt.subplots(rows, ncols, figsize=(4.0 * ncols, 2.2 * rows), squeeze=False, sharex=True)
+    fig = Figure(figsize=(4.0 * ncols, 2.2 * rows))
+    axes = fig.subplots(rows, ncols, squeeze=False, sharex=True)
     for ax, name in zip(axes.ravel(), names, strict=False):
         ax.plot(t_s, series[name], ".-", ms=3, lw=0.8)
         for ts in truth_s:

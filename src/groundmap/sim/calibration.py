@@ -28,14 +28,15 @@ import numpy.typing as npt
 import yaml
 from scipy.spatial.transform import Rotation
 
+from groundmap.atomic import atomic_write_text
 from groundmap.errors import RecordingError
-from groundmap.geometry import FloatArray, invert, make_transform
-from groundmap.io.atomic import atomic_write_text
+from groundmap.geometry import invert, make_transform
 from groundmap.io.folder import FolderWriter
 from groundmap.io.images import write_image
 from groundmap.rig import CameraModel, Rig
 from groundmap.sim.render import undistorted_rays
 from groundmap.sim.rigs import CLOCK_OFFSETS_NS, Profile, get_profile, make_rig, scanner_rays_vehicle
+from groundmap.types import FloatArray
 
 T0_NS = 1_750_000_000_000_000_000
 STEREO_BOARD = {"cols": 9, "rows": 6, "square_m": 0.04}

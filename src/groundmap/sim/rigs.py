@@ -13,8 +13,9 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from groundmap.errors import InputError
-from groundmap.geometry import FloatArray, invert, make_transform, transform_points
+from groundmap.geometry import invert, make_transform, transform_points
 from groundmap.rig import CameraModel, ImuMount, Rig, StereoRig, ThermalCamera, VisNirScanner
+from groundmap.types import FloatArray
 
 RATES_HZ = {"stereo": 7.5, "thermal": 15.0, "visnir": 128.0, "imu": 128.0}
 #: Nominal rates per recording stream (FolderWriter keys).

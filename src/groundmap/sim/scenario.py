@@ -13,7 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.errors import InputError
-from groundmap.geometry import FloatArray
+from groundmap.types import FloatArray
 
 
 class Material(IntEnum):

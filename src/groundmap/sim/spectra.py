@@ -14,7 +14,7 @@ from importlib import resources
 import numpy as np
 import numpy.typing as npt
 
-from groundmap.geometry import FloatArray
+from groundmap.types import FloatArray
 
 #: Endmember name -> column of ``data/spectra_400_1000nm_1nm.csv``.
 ENDMEMBERS: dict[str, str] = {

@@ -16,9 +16,10 @@ import numpy.typing as npt
 from scipy import signal
 from scipy.spatial.transform import Rotation
 
-from groundmap.geometry import FloatArray, Trajectory, make_transform
+from groundmap.geometry import Trajectory, make_transform
 from groundmap.sim.scenario import GROUND_MATERIALS, SPEED_MPS, TARGET_RMS_VERTICAL_ACCEL_MPS2, Material
 from groundmap.sim.terrain import Terrain
+from groundmap.types import FloatArray
 
 GRAVITY_MPS2 = 9.81
 FINE_RATE_HZ = 1024.0
