@@ -6,7 +6,7 @@
 - ``DIR/changes.json``: ``{"changes": [{"t_ns", "patch_id", "position_m", "detectors"}], ...metadata}``;
 - ``truth/changes.csv`` (simulated runs): ``t_ns,x_m,y_m,from_material,to_material``.
 
-Every file is written atomically (``groundmap.io.atomic``).
+Every file is written atomically (:mod:`groundmap.atomic`).
 """
 
 from __future__ import annotations
@@ -17,15 +17,33 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
+import pyarrow as pa  # type: ignore[import-untyped]
+import pyarrow.parquet as pq  # type: ignore[import-untyped]
 
+from groundmap.atomic import atomic_path, atomic_write_text
 from groundmap.errors import RecordingError
-from groundmap.estimation.table import Change, PatchTable
-from groundmap.io.atomic import atomic_path, atomic_write_text
 from groundmap.io.writers import write_json
+
+
+# io sits below the estimation stage, so the records it writes (groundmap.estimation.table.PatchTable and
+# Change) are named by what the writers use of them.
+class PatchTable(Protocol):
+    """A table of patches: its length and its flat named columns, in order (``PatchTable.columns()``)."""
+
+    def __len__(self) -> int: ...
+
+    def columns(self) -> dict[str, npt.NDArray[np.generic] | list[str]]: ...
+
+
+class Change(Protocol):
+    """A detected change, as the dict ``changes.json`` lists."""
+
+    def to_dict(self) -> dict[str, object]: ...
+
 
 PATCHES_PARQUET = "patches.parquet"
 PATCHES_CSV = "patches.csv"
@@ -35,9 +53,6 @@ TRUTH_CHANGES_HEADER = ("t_ns", "x_m", "y_m", "from_material", "to_material")
 
 def write_patch_table(out_dir: str | Path, table: PatchTable) -> tuple[Path, Path]:
     """Write ``patches.parquet`` and ``patches.csv`` into ``out_dir``; returns both paths."""
-    import pyarrow as pa  # type: ignore[import-untyped]
-    import pyarrow.parquet as pq  # type: ignore[import-untyped]
-
     out = Path(out_dir)
     cols = table.columns()
     arrow = pa.table({k: pa.array(v) for k, v in cols.items()})
@@ -75,8 +90,6 @@ def write_changes(out_dir: str | Path, changes: Sequence[Change], meta: Mapping[
 
 def read_patch_table(path: str | Path) -> dict[str, npt.NDArray[Any]]:
     """Read ``patches.parquet`` back as named numpy columns."""
-    import pyarrow.parquet as pq
-
     p = Path(path)
     if not p.is_file():
         raise RecordingError("patch table does not exist", p)

@@ -4,17 +4,40 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
+import rasterio
+from affine import Affine
+from plyfile import PlyData, PlyElement
+from rasterio.errors import NotGeoreferencedWarning
 
+from groundmap.atomic import atomic_path, atomic_write_text
 from groundmap.errors import InputError
-from groundmap.io.atomic import atomic_path, atomic_write_text
-from groundmap.mapping.grid import MapGeometry
+
+
+class GridGeometry(Protocol):
+    """What the writers need of a map grid (:class:`groundmap.mapping.grid.MapGeometry` has it; io sits below
+    mapping, so it names the grid by its shape, not by its class)."""
+
+    @property
+    def rows(self) -> int: ...
+
+    @property
+    def cols(self) -> int: ...
+
+    @property
+    def shape(self) -> tuple[int, int]: ...
+
+    @property
+    def affine(self) -> tuple[float, float, float, float, float, float]: ...
+
+    def to_dict(self) -> dict[str, Any]: ...
 
 
 @dataclass(frozen=True)
@@ -27,9 +50,7 @@ class GeoOrigin:
     northing_m: float
     heading_deg: float = 90.0
 
-    def affine(self, geometry: MapGeometry) -> Any:
-        from affine import Affine
-
+    def affine(self, geometry: GridGeometry) -> Any:
         # world (x, y) -> (E, N): x axis at compass heading h, y axis 90 deg to its left.
         h = math.radians(self.heading_deg)
         ex, nx = math.sin(h), math.cos(h)  # unit x in (E, N)
@@ -39,7 +60,7 @@ class GeoOrigin:
         return to_en @ world
 
 
-def write_geotiff(path: Path, layer: npt.ArrayLike, geometry: MapGeometry, *, name: str, unit: str,
+def write_geotiff(path: Path, layer: npt.ArrayLike, geometry: GridGeometry, *, name: str, unit: str,
                   description: str = "", origin: GeoOrigin | None = None, tags: Mapping[str, Any] | None = None
                   ) -> None:
     """One float32 band (H, W) with NaN nodata, or a 3-band uint8 image (H, W, 3) for RGB layers.
@@ -47,9 +68,6 @@ def write_geotiff(path: Path, layer: npt.ArrayLike, geometry: MapGeometry, *, na
     The band description is the layer name; tags carry unit, description and the map geometry, so a GIS shows
     what the numbers are. Without ``origin`` the map is in a local engineering frame (no CRS).
     """
-    import rasterio
-    from affine import Affine
-
     arr = np.asarray(layer)
     if arr.shape[:2] != geometry.shape:
         raise InputError(f"layer {name!r}: shape {arr.shape[:2]} does not match the map geometry {geometry.shape}")
@@ -90,11 +108,6 @@ def write_geotiff(path: Path, layer: npt.ArrayLike, geometry: MapGeometry, *, na
 def write_image_tiff(path: Path, band: npt.ArrayLike, *, band_tags: Mapping[str, str] | None = None) -> None:
     """One float32 band (H, W) as a plain TIFF: no georeferencing (an image, not a map: e.g. a disparity), NaN
     nodata, deflate-compressed, ``band_tags`` on the band."""
-    import warnings
-
-    import rasterio
-    from rasterio.errors import NotGeoreferencedWarning
-
     d = np.asarray(band, dtype=np.float32)
     if d.ndim != 2:
         raise InputError(f"write_image_tiff: expected one (H, W) band, got shape {d.shape}")
@@ -115,8 +128,6 @@ def write_ply(path: Path, xyz: npt.ArrayLike, attributes: Mapping[str, npt.Array
     ``red``/``green``/``blue`` are uint8; other attributes keep float32 (2-D attributes become ``name_0..``).
     Returns the number of vertices written.
     """
-    from plyfile import PlyData, PlyElement
-
     p = np.asarray(xyz, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"write_ply: xyz must be (N, 3), got {p.shape}")
