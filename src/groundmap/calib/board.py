@@ -26,8 +26,8 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.errors import InputError
+from groundmap.types import UInt8Image
 
-UInt8Image = npt.NDArray[np.uint8]
 MIN_DETECT_WIDTH_PX = 320  # images narrower than this are upsampled for detection (thermal 160x120)
 
 

@@ -134,7 +134,7 @@ def _write_rig(rig: Rig, rig_path: Path | None, out: Path | None) -> Path:
 def _finish(report: CalibrationReport, report_path: Path | None) -> None:
     _print_report(report)
     if report_path is not None:
-        from groundmap.io.atomic import atomic_write_text
+        from groundmap.atomic import atomic_write_text
 
         atomic_write_text(report_path, json.dumps(report.to_dict(), indent=2) + "\n")
 
@@ -147,7 +147,7 @@ def _run(step: Any, report_path: Path | None) -> Any:
         return step()
     except CalibrationFailedError as err:
         if report_path is not None:
-            from groundmap.io.atomic import atomic_write_text
+            from groundmap.atomic import atomic_write_text
 
             atomic_write_text(report_path, json.dumps(err.report.to_dict(), indent=2) + "\n")
         if err.report.rejected:

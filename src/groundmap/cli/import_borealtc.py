@@ -28,9 +28,9 @@ def import_borealtc(
 ) -> None:
     import numpy as np
 
+    from groundmap.atomic import atomic_write_text
     from groundmap.errors import InputError
     from groundmap.estimation.patches import vehicle_positions
-    from groundmap.io.atomic import atomic_write_text
     from groundmap.io.borealtc import join_runs, read_borealtc_run
     from groundmap.io.folder import FolderWriter
     from groundmap.odometry.wheel import wheel_odometry

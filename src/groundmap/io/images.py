@@ -9,8 +9,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from groundmap.atomic import atomic_path
 from groundmap.errors import RecordingError
-from groundmap.io.atomic import atomic_path
 
 
 def read_image(path: Path) -> npt.NDArray[Any]:

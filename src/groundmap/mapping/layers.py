@@ -30,9 +30,9 @@ from groundmap.errors import InputError
 from groundmap.fusion.spectral import check_wavelengths, false_colour, ndvi
 from groundmap.geometry import check_array
 from groundmap.mapping.grid import MapGeometry, rasterize_mean
+from groundmap.types import IntArray
 
 Float32Layer = npt.NDArray[np.float32]
-IntArray = npt.NDArray[np.int64]
 
 
 class ElevationStatistic(StrEnum):

@@ -34,9 +34,8 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.errors import InputError
-from groundmap.geometry import FloatArray
+from groundmap.types import Float32Array, FloatArray
 
-Float32Array = npt.NDArray[np.float32]
 COUNT = "count"
 
 

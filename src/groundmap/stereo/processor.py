@@ -30,8 +30,7 @@ from groundmap.stereo.points import (
     voxel_grid,
 )
 from groundmap.stereo.rectify import StereoRectification
-
-UInt8Image = npt.NDArray[np.uint8]
+from groundmap.types import UInt8Image
 
 
 @dataclass(frozen=True, eq=False)
