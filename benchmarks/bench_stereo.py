@@ -44,7 +44,6 @@ from groundmap.stereo import (
     statistical_outlier_filter,
     voxel_grid,
 )
-from groundmap.stereo.points import KnnMethod
 from groundmap.stereo.synthetic import Box, demo_rig, render_pair
 
 OBSTACLES = (Box(2.6, 2.8, -0.45, -0.25, 1.4), Box(2.2, 2.3, 0.35, 0.45, 0.7), Box(5.0, 5.3, -3.0, 3.0, 2.0))
@@ -191,8 +190,7 @@ class _Truth:
         # the processor's cloud again, carrying each voxel's ground fraction: same voxels, same filter
         vox, frac, _ = voxel_grid(res.points_vehicle_m, g.astype(np.float32), cfg.voxel_m)
         if cfg.outlier_k:
-            knn: KnnMethod = "scipy" if cfg.outlier_knn == "scipy" else "pykdtree"
-            keep = statistical_outlier_filter(vox, cfg.outlier_k, cfg.outlier_std_ratio, knn=knn)
+            keep = statistical_outlier_filter(vox, cfg.outlier_k, cfg.outlier_std_ratio, knn=cfg.outlier_knn)
             vox, frac = vox[keep], frac[keep]
         return raw, dz_at_2m(vox, frac[:, 0] == 1.0)
 

@@ -110,8 +110,12 @@ def test_config_refuses_unknown_keys_and_wrong_types():
         PipelineConfig.from_dict({"map": {"cel_m": 0.1}})
     with pytest.raises(ConfigError, match="expected a number"):
         PipelineConfig.from_dict({"map": {"cell_m": "big"}})
-    with pytest.raises(ConfigError, match="unknown section"):
+    with pytest.raises(ConfigError, match=r"config: unknown key\(s\) \['mapp'\]"):
         PipelineConfig.from_dict({"mapp": {}})
+    with pytest.raises(ConfigError, match=r"config.estimation.patch.emit: 'later' is not one of"):
+        PipelineConfig.from_dict({"estimation": {"patch": {"emit": "later"}}})
+    with pytest.raises(ConfigError, match=r"config.estimation.detector.feature: unknown key\(s\) \['treshold'\]"):
+        PipelineConfig.from_dict({"estimation": {"detector": {"feature": {"treshold": 5}}}})
     with pytest.raises(ConfigError, match="must be > 0"):
         MapConfig(cell_m=0.0)
 
@@ -146,10 +150,37 @@ def test_configuration_doc_lists_the_current_defaults():
 
 def test_visnir_bands_without_670_or_800_nm_skip_the_layer_with_a_message(rig):
     from groundmap.pipeline import Pipeline
-    from groundmap.rig import Sensor, VisNirScanner
+    from groundmap.plan import plan_stages
+    from groundmap.rig import VisNirScanner
+    from groundmap.stage import Stage
+    from groundmap.types import Sensor
 
     narrow = rig.replace(visnir=VisNirScanner(64, np.linspace(400.0, 650.0, 16), [10.0, 4.7], [150.0, 0.0]))
-    p = Pipeline(narrow, sensors={Sensor.STEREO, Sensor.VISNIR, Sensor.THERMAL})
-    assert not p.used("visnir") and p.used("thermal")
-    assert "670" in p.stages["visnir"].reason and "400.0-650.0 nm" in p.stages["visnir"].reason
+    sensors = {Sensor.STEREO, Sensor.VISNIR, Sensor.THERMAL}
+    plan = plan_stages(sensors, narrow, PipelineConfig())
+    assert not plan[Stage.VISNIR].used and plan[Stage.THERMAL].used
+    assert "670" in plan[Stage.VISNIR].reason and "400.0-650.0 nm" in plan[Stage.VISNIR].reason
+    p = Pipeline(narrow, sensors=sensors)
+    assert p.visnir is None and p.thermal is not None
     assert any(w.startswith("visnir: skipped") for w in p.warnings)
+
+
+def test_the_plan_says_why_each_stage_cannot_run(rig):
+    """plan_stages is pure: every stage is planned, each skip with the reason a user can act on."""
+    from groundmap.plan import plan_stages
+    from groundmap.rig import Rig
+    from groundmap.stage import Stage
+    from groundmap.types import Sensor
+
+    full = plan_stages(set(Sensor), rig, PipelineConfig())
+    assert list(full) == list(Stage) and all(s.used for s in full.values())
+    pose_only = plan_stages({Sensor.IMU, Sensor.ODOMETRY}, Rig(name="none"), PipelineConfig())
+    assert [s for s, st in pose_only.items() if st.used] == [Stage.ODOMETRY, Stage.VIBRATION, Stage.ESTIMATION]
+    assert pose_only[Stage.ODOMETRY].sensor is Sensor.ODOMETRY
+    assert pose_only[Stage.STEREO].reason == "no stereo stream in the recording"
+    imu_only = plan_stages({Sensor.IMU}, Rig(name="none"), PipelineConfig())
+    assert not imu_only[Stage.VIBRATION].used and "neither stereo nor external odometry" in \
+        imu_only[Stage.VIBRATION].reason
+    no_rig = plan_stages({Sensor.STEREO, Sensor.THERMAL}, Rig(name="none"), PipelineConfig())
+    assert no_rig[Stage.STEREO].reason == "the rig has no stereo section"
+    assert "calibrate thermal-stereo" in no_rig[Stage.THERMAL].reason

@@ -299,7 +299,7 @@ def test_config_round_trips_through_a_dict_and_rejects_unknown_or_bad_values() -
     assert StereoConfig.from_dict(cfg.to_dict()) == cfg
     assert StereoConfig.from_dict({}) == StereoConfig()
     assert StereoConfig.from_dict({"max_depth_m": None}).max_depth_m is None
-    with pytest.raises(ConfigError, match="unknown keys"):
+    with pytest.raises(ConfigError, match=r"stereo: unknown key\(s\) \[.blocksize.\]"):
         StereoConfig.from_dict({"blocksize": 5})
     with pytest.raises(ConfigError, match="block_size_px"):
         StereoConfig.from_dict({"block_size_px": 4})

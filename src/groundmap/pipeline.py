@@ -25,78 +25,22 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
-from groundmap.errors import InputError
 from groundmap.estimation.stage import EstimationStage
 from groundmap.estimation.table import Change, PatchTable, patch_table
-from groundmap.fusion.spectral import check_covers
 from groundmap.fusion.stages import ThermalStage, VibrationStage, VisNirStage
-from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, rotation_from_quat_wxyz, transform_points
+from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, transform_points
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.pointmap import PointMap
 from groundmap.mapping.raster import Layer, LayerInputs, map_geometry, map_layers
 from groundmap.odometry.external import PoseBuffer
 from groundmap.odometry.stereo import OdometryStatus, OdometryStep, StereoOdometry
 from groundmap.pipeline_config import PipelineConfig
+from groundmap.plan import plan_stages
 from groundmap.rig import Rig
 from groundmap.stage import Stage, StageStatus
 from groundmap.stereo.processor import StereoResult
 from groundmap.stereo.stage import StereoStage
 from groundmap.types import ImuSample, Message, PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
-
-LEVELLING_WINDOW_NS = 50_000_000  # the IMU attitude that levels the world must be this close to the first pose
-
-
-def plan_stages(sensors: Iterable[Sensor], rig: Rig, config: PipelineConfig, *,
-                visnir_wavelengths_nm: npt.ArrayLike | None = None) -> dict[Stage, StageStatus]:
-    """Which stages run on these sensors with this rig, and why each other one cannot (pure)."""
-    have = {Sensor(s) for s in sensors}
-    plan: dict[Stage, StageStatus] = {}
-
-    def decide(stage: Stage, sensor: Sensor, why_not: str, reason: str = "") -> bool:
-        plan[stage] = StageStatus(stage, sensor, not why_not, why_not or reason)
-        return not why_not
-
-    stereo = decide(Stage.STEREO, Sensor.STEREO, "no stereo stream in the recording" if Sensor.STEREO not in have
-                    else "the rig has no stereo section" if rig.stereo is None else "")
-    external = Sensor.ODOMETRY in have
-    if stereo:
-        decide(Stage.ODOMETRY, Sensor.STEREO, "")
-    else:
-        decide(Stage.ODOMETRY, Sensor.ODOMETRY if external else Sensor.STEREO,
-               "" if external else "no stereo and no external odometry", "external odometry (no stereo)")
-    decide(Stage.THERMAL, Sensor.THERMAL, "no thermal stream in the recording" if Sensor.THERMAL not in have else
-           "the rig has no thermal section (thermal_from_left, intrinsics); calibrate it with `groundmap "
-           "calibrate thermal-stereo`" if rig.thermal is None else
-           "thermal is projected onto stereo points: no stereo" if not stereo else "")
-    decide(Stage.VISNIR, Sensor.VISNIR, _visnir_problem(have, rig, config, stereo, visnir_wavelengths_nm))
-    vibration = decide(Stage.VIBRATION, Sensor.IMU, "no IMU stream in the recording" if Sensor.IMU not in have else
-                       "IMU samples are placed on the map by the trajectory: neither stereo nor external odometry"
-                       if not (stereo or external) else "")
-    if stereo:
-        decide(Stage.ESTIMATION, Sensor.STEREO, "")
-    else:
-        decide(Stage.ESTIMATION, Sensor.IMU if vibration else Sensor.STEREO, "" if vibration else
-               "ground patches need stereo, or an IMU with external odometry", "vibration feature only (no stereo)")
-    return plan
-
-
-def _visnir_problem(have: set[Sensor], rig: Rig, config: PipelineConfig, stereo: bool,
-                    wavelengths_nm: npt.ArrayLike | None) -> str:
-    if Sensor.VISNIR not in have:
-        return "no VIS-NIR stream in the recording"
-    if rig.visnir is None:
-        return "the rig has no visnir section (scan line in the left image); calibrate it with `groundmap " \
-               "calibrate visnir-line`"
-    if not stereo:
-        return "VIS-NIR lines are placed on stereo points: no stereo"
-    wl = np.asarray(wavelengths_nm if wavelengths_nm is not None else rig.visnir.wavelengths_nm, dtype=np.float64)
-    try:
-        check_covers(wl, [config.fusion.ndvi_red_nm, config.fusion.ndvi_nir_nm], "NDVI")
-    except InputError as err:
-        return str(err)
-    if wl.size != rig.visnir.wavelengths_nm.size:
-        return f"the recording has {wl.size} VIS-NIR bands, the rig {rig.visnir.wavelengths_nm.size}"
-    return ""
 
 
 @dataclass
@@ -232,18 +176,12 @@ class Pipeline:
             self._fuse(frame, self._frames[0].t_ns if self._frames else None)
 
     def _levelling(self, t_ns: int) -> FloatArray:
-        """``world_from_vehicle0``: the rotation that removes the vehicle's roll and pitch at ``t_ns`` (from the IMU
-        attitude just before it), keeping its heading; identity without an IMU or its mount."""
-        last = self.vibration.last_attitude if self.vibration is not None else None
-        if last is None or self.rig.imu is None or abs(t_ns - last[0]) > LEVELLING_WINDOW_NS:
-            return np.eye(4)
-        R = rotation_from_quat_wxyz(last[1]).as_matrix() @ invert(self.rig.imu.vehicle_from_imu)[:3, :3]
-        yaw = float(np.arctan2(R[1, 0], R[0, 0]))
-        c, s = np.cos(-yaw), np.sin(-yaw)
-        out = np.eye(4)
-        out[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
-        self.world_levelled = True
-        return out
+        """``world_from_vehicle0``: the first pose without its roll and pitch (IMU attitude), heading kept."""
+        level = None
+        if self.vibration is not None and self.rig.imu is not None:
+            level = self.vibration.levelling(t_ns, self.rig.imu.vehicle_from_imu)
+        self.world_levelled = self.world_levelled or level is not None
+        return np.eye(4) if level is None else level
 
     def _recent_trajectory(self) -> Trajectory:
         recent = self._poses[-6:]

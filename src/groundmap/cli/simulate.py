@@ -51,7 +51,8 @@ def simulate(
                                 "(1600x1200, 1920 px x 301 bands)."),
     seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same recording."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
-    threads: int = typer.Option(2, "--threads", help="Threads for ray casting."),
+    threads: int | None = typer.Option(None, "--threads", help="Threads for ray casting (default: the cores this "
+                                       "process may use; the recording is the same for any count)."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     fmt: OutputFormat = format_option(),
     disparity_every: int | None = typer.Option(None, "--disparity-every", help="Write truth disparity for every "
@@ -61,6 +62,7 @@ def simulate(
 
     from rich.console import Console
 
+    from groundmap import native
     from groundmap.sim import simulate as run
 
     con = Console(stderr=True)
@@ -77,7 +79,8 @@ def simulate(
             path = simulate_calibration(out, profile=profile, seed=seed, overwrite=overwrite, progress=report)
         else:
             path = run(folder, scenario=scenario, duration_s=duration_s, profile=profile, seed=seed,
-                       overwrite=overwrite or folder != out, n_threads=threads, progress=report,
+                       overwrite=overwrite or folder != out, n_threads=threads or native.DEFAULT_THREADS,
+                       progress=report,
                        disparity_every=disparity_every)
     if fmt is not OutputFormat.FOLDER:
         from groundmap.io import open_recording

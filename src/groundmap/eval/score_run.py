@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 from groundmap.errors import InputError, RecordingError
 from groundmap.estimation import FEATURE_GROUPS
+from groundmap.estimation.config import EstimationConfig
 from groundmap.eval.changes import score_changes
 from groundmap.eval.layers import manhole_edge_error
 from groundmap.eval.trajectory import Alignment, absolute_trajectory_error, relative_errors
@@ -221,7 +222,7 @@ def _change_metrics(out: Path, truth: Truth, span_ns: tuple[int, int] | None) ->
         return {"truth": true_changes, "detectors": None, "note": "the run wrote no changes.json"}
     doc = json.loads(f.read_text(encoding="utf-8"))
     cfg = doc.get("config") or {}
-    max_delay_s = float(cfg.get("max_delay_s") or 5.0)
+    max_delay_s = float(cfg.get("max_delay_s") or EstimationConfig().max_delay_s)  # older runs did not write it
     t_true = np.asarray([c["t_ns"] for c in true_changes], dtype=np.int64)
     if span_ns is not None:
         t_true = t_true[(t_true >= span_ns[0]) & (t_true <= span_ns[1])]

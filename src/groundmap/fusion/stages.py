@@ -20,7 +20,7 @@ from groundmap.fusion.imu import AttitudeFilter, dynamic_acceleration_earth
 from groundmap.fusion.spectral import ndvi
 from groundmap.fusion.thermal import sample_thermal_from_trajectory
 from groundmap.fusion.visnir import project_lines
-from groundmap.geometry import FloatArray, Trajectory
+from groundmap.geometry import FloatArray, Trajectory, invert, rotation_from_quat_wxyz
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.layers import CellSpectra
 from groundmap.rig import Rig
@@ -33,6 +33,7 @@ Warn = Callable[[str], None]
 # are aligned to multiples of the cell size, as MapGeometry.covering aligns the final layers, so they map one to
 # one (the map's extent is unknown while driving).
 BIG_EXTENT_M = 5000.0
+LEVELLING_WINDOW_NS = 50_000_000  # the IMU attitude that levels the world is this close to the first pose
 
 
 def accumulation_geometry(cell_m: float) -> MapGeometry:
@@ -188,6 +189,19 @@ class VibrationStage:
         self._az.append(az)
         self._last_ns = int(t[-1])
         return t, az
+
+    def levelling(self, t_ns: int, vehicle_from_imu: FloatArray) -> FloatArray | None:
+        """The rotation that removes the vehicle's roll and pitch at ``t_ns``, keeping its heading (4, 4), from the
+        attitude of the last compensated sample if it is within LEVELLING_WINDOW_NS of ``t_ns``; else None."""
+        last = self.last_attitude
+        if last is None or abs(t_ns - last[0]) > LEVELLING_WINDOW_NS:
+            return None
+        R = rotation_from_quat_wxyz(last[1]).as_matrix() @ invert(vehicle_from_imu)[:3, :3]  # earth_from_vehicle
+        yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+        c, s = np.cos(-yaw), np.sin(-yaw)
+        out = np.eye(4)
+        out[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ R
+        return out
 
     @property
     def attitude_source(self) -> str:

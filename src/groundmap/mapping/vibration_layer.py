@@ -22,7 +22,7 @@ def footprint_offsets_m(length_m: float, width_m: float, cell_m: float) -> npt.N
 
 
 def rasterize_vibration_rms(geometry: MapGeometry, world_from_vehicle: npt.ArrayLike, accel_z_mps2: npt.ArrayLike,
-                            length_m: float = 0.54, width_m: float = 0.70, chunk: int = 2048
+                            length_m: float, width_m: float, chunk: int = 2048
                             ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """RMS vertical dynamic acceleration per cell (m/s^2) and the number of samples per cell.
 

@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.errors import InputError
+from groundmap.estimation.patches import PatchConfig
 from groundmap.types import FloatArray
 
 
@@ -39,8 +40,9 @@ TARGET_RMS_VERTICAL_ACCEL_MPS2: dict[Material, float] = {
 }
 
 SPEED_MPS = 0.8
-CHASSIS_LENGTH_M = 0.54  # along x (paper: 0.54 (L) x 0.70 (W) m)
-CHASSIS_WIDTH_M = 0.70
+# The simulated rover is the paper's: its chassis is the footprint patches are cut with (0.54 (L) x 0.70 (W) m).
+CHASSIS_LENGTH_M = PatchConfig().footprint_length_m  # along x
+CHASSIS_WIDTH_M = PatchConfig().footprint_width_m
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,15 @@ from groundmap.sim.rigs import (
     get_profile,
     make_rig,
 )
-from groundmap.sim.scenario import SPEED_MPS, TARGET_RMS_VERTICAL_ACCEL_MPS2, Material, Scenario, get_scenario
+from groundmap.sim.scenario import (
+    CHASSIS_LENGTH_M,
+    CHASSIS_WIDTH_M,
+    SPEED_MPS,
+    TARGET_RMS_VERTICAL_ACCEL_MPS2,
+    Material,
+    Scenario,
+    get_scenario,
+)
 from groundmap.sim.terrain import Terrain, build_terrain
 from groundmap.sim.vehicle import Motion, imu_measurements, simulate_motion
 from groundmap.types import FloatArray
@@ -267,7 +275,7 @@ def _write_truth(writer: FolderWriter, terrain: Terrain, motion: Motion, dur: fl
         "scenario": {
             "name": scen.name, "description": scen.description, "profile": profile, "seed": int(seed),
             "duration_s": dur, "speed_mps": SPEED_MPS, "t0_ns": T0_NS,
-            "chassis_m": {"length": 0.54, "width": 0.70},
+            "chassis_m": {"length": CHASSIS_LENGTH_M, "width": CHASSIS_WIDTH_M},
             "obstacles": [{"kind": o.kind, "material": o.material.name.lower(),
                            "temperature_degc": o.temperature_degc,
                            **({"p0": list(o.p0), "p1": list(o.p1), "radius_m": o.radius_m} if o.kind == "cylinder"

@@ -13,7 +13,9 @@ from dataclasses import dataclass
 from enum import StrEnum
 from typing import Any
 
+from groundmap.config import section_from_dict, section_to_dict
 from groundmap.errors import ConfigError
+from groundmap.stereo.points import KnnMethod
 
 
 class SgbmMode(StrEnum):
@@ -58,11 +60,12 @@ class StereoConfig:
       voxel_m: voxel edge of the thinning grid (positions and attributes are averaged per voxel).
       outlier_k / outlier_std_ratio: statistical filter on the voxelised cloud: a point is kept when its mean
         distance to its k nearest neighbours is at most mean + std_ratio * std over the cloud.
-      outlier_knn: k-NN implementation of that filter, "pykdtree" or "scipy" (cKDTree, all cores): same result.
+      outlier_knn: k-NN implementation of that filter (:class:`KnnMethod`: pykdtree, or scipy cKDTree on all
+        cores): same result.
     """
 
     backend: str = "opencv-sgbm"
-    mode: str = SgbmMode.THREE_WAY.value
+    mode: SgbmMode = SgbmMode.THREE_WAY
     min_disparity_px: int = 0
     max_disparity_px: int = 64
     block_size_px: int = 5
@@ -87,16 +90,17 @@ class StereoConfig:
     voxel_m: float = 0.02
     outlier_k: int = 8
     outlier_std_ratio: float = 2.0
-    outlier_knn: str = "pykdtree"
+    outlier_knn: KnnMethod = KnnMethod.PYKDTREE
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> ConfigError:
             return ConfigError(f"stereo.{name}: {why}, got {getattr(self, name)!r}")
 
-        try:
-            SgbmMode(self.mode)
-        except ValueError as err:
-            raise bad("mode", f"must be one of {[m.value for m in SgbmMode]}") from err
+        for name, kind in (("mode", SgbmMode), ("outlier_knn", KnnMethod)):
+            try:  # a plain string (Python callers) becomes the member
+                object.__setattr__(self, name, kind(getattr(self, name)))
+            except ValueError as err:
+                raise bad(name, f"must be one of {[m.value for m in kind]}") from err
         if self.block_size_px < 1 or self.block_size_px % 2 == 0:
             raise bad("block_size_px", "must be an odd number >= 1")
         if self.max_disparity_px <= self.min_disparity_px:
@@ -125,8 +129,6 @@ class StereoConfig:
             raise bad("outlier_k", "must be >= 0 (0 = no statistical filter)")
         if not self.outlier_std_ratio > 0:
             raise bad("outlier_std_ratio", "must be > 0")
-        if self.outlier_knn not in ("pykdtree", "scipy"):
-            raise bad("outlier_knn", "must be 'pykdtree' or 'scipy'")
 
     @property
     def num_disparities(self) -> int:
@@ -138,40 +140,9 @@ class StereoConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        return section_to_dict(self)
 
     @classmethod
     def from_dict(cls, d: Any, where: str = "stereo") -> StereoConfig:
         """Build from a mapping; missing keys take the defaults, unknown keys and wrong types raise ConfigError."""
-        if d is None:
-            return cls()
-        if not isinstance(d, dict):
-            raise ConfigError(f"{where}: expected a mapping, got {type(d).__name__}")
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - set(fields))
-        if unknown:
-            raise ConfigError(f"{where}: unknown keys {unknown} (known: {sorted(fields)})")
-        defaults = cls()
-        values: dict[str, Any] = {}
-        for key, value in d.items():
-            default = getattr(defaults, key)
-            try:
-                if value is None and key == "max_depth_m":
-                    values[key] = None
-                elif isinstance(default, bool):
-                    if not isinstance(value, bool):
-                        raise TypeError("expected true or false")
-                    values[key] = value
-                elif isinstance(default, int):
-                    if isinstance(value, bool) or float(value) != int(value):
-                        raise TypeError("expected an integer")
-                    values[key] = int(value)
-                elif isinstance(default, float) or key == "max_depth_m":
-                    if isinstance(value, bool):
-                        raise TypeError("expected a number")
-                    values[key] = float(value)
-                else:
-                    values[key] = str(value)
-            except (TypeError, ValueError) as err:
-                raise ConfigError(f"{where}.{key}: {value!r} is not valid ({err})") from err
-        return cls(**values)
+        return section_from_dict(cls, d, where)

@@ -7,6 +7,7 @@ of seconds. The k-NN query is pykdtree's (same distances as scipy's cKDTree, abo
 
 from __future__ import annotations
 
+from enum import StrEnum
 from typing import Literal
 
 import cv2
@@ -21,7 +22,11 @@ from groundmap.geometry import FloatArray, check_array, invert
 from groundmap.stereo.rectify import StereoRectification
 
 VoxelMethod = Literal["auto", "native", "numpy"]
-KnnMethod = Literal["pykdtree", "scipy"]
+class KnnMethod(StrEnum):
+    """k-NN implementation of :func:`statistical_outlier_filter` (same result, different speed)."""
+
+    PYKDTREE = "pykdtree"  # OpenMP threads per OMP_NUM_THREADS
+    SCIPY = "scipy"  # cKDTree, ``workers`` threads
 
 
 def disparity_to_points(rect: StereoRectification, disparity_px: npt.ArrayLike,
@@ -84,7 +89,7 @@ def apply_transform(M: FloatArray, points: FloatArray) -> FloatArray:
 
 
 def statistical_outlier_filter(points: npt.ArrayLike, k: int = 8, std_ratio: float = 2.0,
-                               knn: KnnMethod = "pykdtree", workers: int = 1) -> npt.NDArray[np.bool_]:
+                               knn: KnnMethod | str = KnnMethod.PYKDTREE, workers: int = 1) -> npt.NDArray[np.bool_]:
     """Keep mask (N,) bool of the points whose mean distance to their ``k`` nearest neighbours is at most
     ``mean + std_ratio * std`` of that distance over the cloud (PCL's StatisticalOutlierRemoval).
 

@@ -22,7 +22,6 @@ from groundmap.stereo.backends import DisparityBackend, make_backend
 from groundmap.stereo.band import DisparitySearch, ground_band_search
 from groundmap.stereo.config import StereoConfig
 from groundmap.stereo.points import (
-    KnnMethod,
     apply_transform,
     left_from_pixel,
     pixels_with_depth,
@@ -192,8 +191,7 @@ class StereoProcessor:
             cloud, cloud_attr, count = p_vehicle, rgb.astype(np.float32), np.ones(len(p_vehicle), np.int64)
         clock.lap("voxel")
         if c.outlier_k > 0:
-            knn: KnnMethod = "scipy" if c.outlier_knn == "scipy" else "pykdtree"
-            keep = statistical_outlier_filter(cloud, c.outlier_k, c.outlier_std_ratio, knn=knn, workers=-1)
+            keep = statistical_outlier_filter(cloud, c.outlier_k, c.outlier_std_ratio, knn=c.outlier_knn, workers=-1)
             cloud, cloud_attr, count = cloud[keep], cloud_attr[keep], count[keep]
         clock.lap("outliers")
         cloud_rgb = np.clip(np.rint(cloud_attr), 0, 255).astype(np.uint8)
