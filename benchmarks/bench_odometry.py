@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
+from groundmap.calib.board import to_gray_u8
 from groundmap.eval.trajectory import DEFAULT_LENGTHS_M, relative_errors
 from groundmap.geometry import Trajectory
 from groundmap.io.tum import read_tum
 from groundmap.odometry import OdometryConfig, StereoOdometry, SyntheticSequence
-from groundmap.calib.board import to_gray_u8
 from groundmap.stereo.rectify import StereoRectification
 
 

@@ -20,7 +20,7 @@ def test_the_import_layers_hold() -> None:
     if exe is None:
         pytest.fail("lint-imports is not installed: pip install -e '.[test]'")
     done = subprocess.run([exe, "--config", str(ROOT / "pyproject.toml")], cwd=ROOT, capture_output=True, text=True,
-                          timeout=300)
+                          timeout=300, check=False)
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
 
 

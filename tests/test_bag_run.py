@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundmap.pipeline_config import PipelineConfig, RunConfig
 from groundmap.io import open_recording
 from groundmap.io.convert import write_recording
+from groundmap.pipeline_config import PipelineConfig, RunConfig
 
 # Written by the run and independent of the input path; run.json, config.yaml and the report name the input.
 SKIP = {"run.json", "config.yaml", "report.html"}

@@ -3,12 +3,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from groundmap.mapping.config import MapConfig
-from groundmap.pipeline_config import PipelineConfig
 from groundmap.errors import ConfigError, InputError
 from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
+from groundmap.mapping.config import MapConfig
 from groundmap.mapping.grid import MapGeometry, rasterize_mean
 from groundmap.mapping.vibration_layer import rasterize_vibration_rms
+from groundmap.pipeline_config import PipelineConfig
 from groundmap.report.figures import LayerView, layers_figure
 from groundmap.report.html import Figure, Section, render
 

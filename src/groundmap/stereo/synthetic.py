@@ -18,7 +18,7 @@ from scipy.ndimage import map_coordinates
 
 from groundmap.errors import InputError
 from groundmap.geometry import FloatArray, invert
-from groundmap.rig import CameraModel, Rig, StereoRig
+from groundmap.rig import CameraModel, CameraModelName, Rig, StereoRig
 from groundmap.stereo.rectify import StereoRectification
 
 
@@ -122,7 +122,7 @@ def _render(camera: CameraModel, vehicle_from_cam: FloatArray, boxes: tuple[Box,
     u = np.arange(w)[None, :, None, None] + offs[None, None, None, :]  # (1, W, 1, k)
     v = np.arange(h)[:, None, None, None] + offs[None, None, :, None]  # (H, 1, k, 1)
     uv = np.stack(np.broadcast_arrays(u, v), axis=-1).reshape(-1, 1, 2)  # (H * W * k * k, 1, 2)
-    if camera.model.value == "pinhole-equi":
+    if camera.model is CameraModelName.PINHOLE_EQUI:
         norm = cv2.fisheye.undistortPoints(uv, camera.K, camera.dist)
     else:
         norm = cv2.undistortPoints(uv, camera.K, camera.dist)
