@@ -20,52 +20,27 @@ from __future__ import annotations
 
 from collections import deque
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
 from groundmap.estimation.stage import EstimationStage
-from groundmap.estimation.table import Change, PatchTable, patch_table
+from groundmap.estimation.table import Change, patch_table
 from groundmap.fusion.stages import ThermalStage, VibrationStage, VisNirStage
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, transform_points
-from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.pointmap import PointMap
-from groundmap.mapping.raster import Layer, LayerInputs, map_geometry, map_layers
+from groundmap.mapping.raster import LayerInputs, map_geometry, map_layers
 from groundmap.odometry.external import PoseBuffer
 from groundmap.odometry.stereo import OdometryStatus, OdometryStep, StereoOdometry
 from groundmap.pipeline_config import PipelineConfig
 from groundmap.plan import plan_stages
+from groundmap.result import PipelineResult
 from groundmap.rig import Rig
-from groundmap.stage import Stage, StageStatus
+from groundmap.stage import Stage
 from groundmap.stereo.processor import StereoResult
 from groundmap.stereo.stage import StereoStage
 from groundmap.types import ImuSample, Message, PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
-
-
-@dataclass
-class PipelineResult:
-    """Everything a run produced, in memory (the writers turn it into files). World frame: see ``world_*``."""
-
-    trajectory: Trajectory | None
-    trajectory_source: str
-    map_points_m: FloatArray  # (M, 3) world
-    map_attributes: dict[str, npt.NDArray[np.generic]]  # per map point: rgb (M, 3), temperature_degc (M,), count
-    geometry: MapGeometry | None
-    layers: dict[str, Layer]
-    visnir_points_m: FloatArray  # (V, 3) world positions of VIS-NIR samples
-    visnir_ndvi: npt.NDArray[np.float32]  # (V,)
-    imu_t_ns: npt.NDArray[np.int64]
-    imu_vertical_mps2: FloatArray
-    stages: list[StageStatus]
-    warnings: list[str]
-    odometry_steps: list[OdometryStep]
-    estimation: PatchTable
-    changes: list[Change] = field(default_factory=list)
-    recording_span_ns: tuple[int, int] | None = None
-    world_from_vehicle0: FloatArray | None = None  # (4, 4) the world frame relative to the first vehicle pose
-    world_levelled: bool = False  # True when the IMU's gravity levelled the world (z up)
-    imu_attitude: str = ""  # where the IMU orientation came from ("imu quaternion", "imufusion AHRS")
 
 
 @dataclass

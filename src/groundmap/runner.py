@@ -32,9 +32,10 @@ from groundmap.io.tum import write_tum
 from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
 from groundmap.mapping.catalog import LAYERS
 from groundmap.odometry.stereo import OdometryStatus
-from groundmap.pipeline import Pipeline, PipelineResult
+from groundmap.pipeline import Pipeline
 from groundmap.pipeline_config import PipelineConfig
 from groundmap.report.build import write_run_report
+from groundmap.result import PipelineResult
 from groundmap.rig import Rig
 from groundmap.types import Sensor
 

@@ -10,7 +10,6 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.estimation import FEATURE_NAMES
-from groundmap.pipeline import PipelineResult
 from groundmap.report.figures import (
     DEFAULT_CMAPS,
     LayerView,
@@ -21,6 +20,7 @@ from groundmap.report.figures import (
     trajectory_figure,
 )
 from groundmap.report.html import Figure, Section, write_report
+from groundmap.result import PipelineResult
 
 LAYER_ORDER = ("rgb", "elevation", "density", "thermal", "visnir_false_colour", "ndvi", "vibration_rms")
 

@@ -1,0 +1,40 @@
+"""What one run produced, in memory: the record the writers, the report and the evaluation read."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+
+from groundmap.estimation.table import Change, PatchTable
+from groundmap.geometry import FloatArray, Trajectory
+from groundmap.mapping.grid import MapGeometry
+from groundmap.mapping.raster import Layer
+from groundmap.odometry.stereo import OdometryStep
+from groundmap.stage import StageStatus
+
+
+@dataclass
+class PipelineResult:
+    """Everything a run produced, in memory (the writers turn it into files). World frame: see ``world_*``."""
+
+    trajectory: Trajectory | None
+    trajectory_source: str
+    map_points_m: FloatArray  # (M, 3) world
+    map_attributes: dict[str, npt.NDArray[np.generic]]  # per map point: rgb (M, 3), temperature_degc (M,), count
+    geometry: MapGeometry | None
+    layers: dict[str, Layer]
+    visnir_points_m: FloatArray  # (V, 3) world positions of VIS-NIR samples
+    visnir_ndvi: npt.NDArray[np.float32]  # (V,)
+    imu_t_ns: npt.NDArray[np.int64]
+    imu_vertical_mps2: FloatArray
+    stages: list[StageStatus]
+    warnings: list[str]
+    odometry_steps: list[OdometryStep]
+    estimation: PatchTable
+    changes: list[Change] = field(default_factory=list)
+    recording_span_ns: tuple[int, int] | None = None
+    world_from_vehicle0: FloatArray | None = None  # (4, 4) the world frame relative to the first vehicle pose
+    world_levelled: bool = False  # True when the IMU's gravity levelled the world (z up)
+    imu_attitude: str = ""  # where the IMU orientation came from ("imu quaternion", "imufusion AHRS")
