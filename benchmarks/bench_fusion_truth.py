@@ -28,13 +28,14 @@ import numpy as np
 import yaml
 
 from groundmap.eval.layers import manhole_edge_error
+from groundmap.fusion.config import FusionConfig
 from groundmap.fusion.spectral import ndvi
 from groundmap.fusion.thermal import (
     DEFAULT_THERMAL_TOLERANCE_NS,
     left_motion_between,
     sample_thermal,
 )
-from groundmap.fusion.visnir import DEFAULT_VISNIR_TOLERANCE_NS, PixelPointIndex, VisNirPoints, project_lines
+from groundmap.fusion.visnir import PixelPointIndex, VisNirPoints, project_lines
 from groundmap.geometry import OutOfRange, Trajectory
 from groundmap.io.folder import FolderRecording
 from groundmap.mapping.grid import MapGeometry
@@ -108,7 +109,7 @@ def evaluate(rec_path: Path, cell_m: float = 0.05, stride: int = 2, max_frames: 
     thermal_t = np.array([f.t_ns for f in thermal], dtype=np.int64)
     cube, scale, wl = rec.visnir_cube()
     line_t = rec.streams["visnir"].t_ns + rig.clock_offset_ns(Sensor.VISNIR)
-    line_to_stereo = nearest_within(line_t, stereo_t, DEFAULT_VISNIR_TOLERANCE_NS)
+    line_to_stereo = nearest_within(line_t, stereo_t, FusionConfig().visnir_tolerance_ns)  # as the pipeline
     stereo_to_thermal = nearest_within(stereo_t, thermal_t, DEFAULT_THERMAL_TOLERANCE_NS)
 
     th_world, th_temp, vis_parts = [], [], []

@@ -37,7 +37,6 @@ DEFAULT_RADIUS_PX = 2.0
 DEFAULT_SURFACE_RADIUS_PX = 15.0
 SURFACE_THIN = 12  # depth_at fits every 12th stereo point
 SURFACE_MAX_SHIFT_REL = 0.02  # a fit moving the point by more than 2 % of its range straddles a depth edge
-DEFAULT_VISNIR_TOLERANCE_NS = 80_000_000  # 80 ms: a 7.5 Hz stereo stream has a frame within 67 ms of any line
 
 
 class PixelPointIndex:
@@ -303,10 +302,3 @@ def project_lines(line_t_ns: npt.ArrayLike, reflectance: npt.ArrayLike, stereo_t
     world = p @ world_from_left[:3, :3].T + world_from_left[:3, 3]
     return VisNirPoints(world, refl[li, pi], t_lines.astype(np.int64)[li], labels[li], pi.astype(np.int64),
                         scanner.wavelengths_nm.copy())
-
-
-def world_from_left_at(trajectory: Trajectory, vehicle_from_left: npt.ArrayLike, t_ns: npt.ArrayLike) -> FloatArray:
-    """``world_from_left`` (M, 4, 4) at the given stamps (trajectory of ``world_from_vehicle``, clamped)."""
-    vfl = check_transform(vehicle_from_left, "vehicle_from_left")
-    return trajectory.interpolate(np.atleast_1d(np.asarray(t_ns)), OutOfRange.CLAMP) @ vfl
-
