@@ -161,3 +161,16 @@ def test_bad_parameters_and_shapes_are_rejected() -> None:
         detect_changes(np.zeros((3, 4)))
     with pytest.raises(InputError, match="unknown detector"):
         detect_changes(np.zeros((3, 21))).detector_alarms("sonar")
+
+
+def test_features_a_run_cannot_have_are_left_out_of_the_combined_tests() -> None:
+    """IMU + odometry: only the vibration column has values, so 'all' is the vibration test itself."""
+    rng = np.random.default_rng(5)
+    x = np.full((60, N_FEATURES), np.nan)
+    x[:, -1] = rng.normal(0.0, 1.0, 60)
+    x[40:, -1] += 6.0
+    table = detect_changes(x, config=TEXTBOOK)
+    assert np.array_equal(table.all_alarms, table.detector_alarms("vibration"))
+    assert np.array_equal(table.all_alarms, table.detector_alarms("accel_z_rms"))
+    assert not table.detector_alarms("thermal").any()  # groups with no feature at all stay silent
+    assert table.all_alarms[40:45].any()

@@ -27,7 +27,7 @@ NaN values are skipped (no update, no alarm): a patch without thermal data does 
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -294,14 +294,17 @@ class ChangeDetector:
         groups: group name -> its feature names (default :data:`FEATURE_GROUPS`); groups whose features are all
             absent from ``feature_names`` are dropped.
         config: the test parameters.
+        absent: features the run cannot have (its sensor is not there: every value NaN). They are left out of the
+            group and all-feature tests, so that a run with one feature (IMU + odometry: the vibration) has one
+            test of it, not the same test again with the combined test's parameters.
     """
 
     def __init__(self, feature_names: tuple[str, ...] = FEATURE_NAMES,
                  groups: Mapping[str, tuple[str, ...]] | None = None,
-                 config: DetectorConfig | None = None) -> None:
+                 config: DetectorConfig | None = None, absent: Collection[str] = ()) -> None:
         self.feature_names = tuple(feature_names)
         self.config = config or DetectorConfig()
-        index = {n: j for j, n in enumerate(self.feature_names)}
+        index = {n: j for j, n in enumerate(self.feature_names) if n not in absent}
         groups = FEATURE_GROUPS if groups is None else groups
         self.groups: dict[str, npt.NDArray[np.intp]] = {}
         for g, names in groups.items():
@@ -316,7 +319,9 @@ class ChangeDetector:
             return CombinedCusum(p, f if p == 1 else c)
 
         self._groups = {g: combined(cols.size) for g, cols in self.groups.items()}
-        self._all = combined(len(self.feature_names))
+        present = [j for j, n in enumerate(self.feature_names) if n not in absent]
+        self._all_cols = np.asarray(present or range(len(self.feature_names)), dtype=np.intp)
+        self._all = combined(self._all_cols.size)
         self._steps: list[DetectionStep] = []
 
     def update(self, x: npt.ArrayLike) -> DetectionStep:
@@ -327,7 +332,7 @@ class ChangeDetector:
                              f"got shape {v.shape}")
         step = DetectionStep(self._features.update(v),
                              {g: self._groups[g].update(v[cols]) for g, cols in self.groups.items()},
-                             self._all.update(v))
+                             self._all.update(v[self._all_cols]))
         self._steps.append(step)
         return step
 
@@ -370,7 +375,8 @@ def detect_changes(features: npt.ArrayLike, feature_names: tuple[str, ...] = FEA
                    restart_before: npt.ArrayLike | None = None) -> DetectionTable:
     """Run a :class:`ChangeDetector` over a (P, n_features) table, row by row (the online run, offline).
 
-    ``restart_before`` (P,) bool restarts every test just before the marked rows.
+    ``restart_before`` (P,) bool restarts every test just before the marked rows. Features without a finite value
+    in any row are the run's absent ones (:class:`ChangeDetector`).
     """
     table = np.asarray(features, dtype=np.float64)
     if table.ndim != 2 or table.shape[1] != len(feature_names):
@@ -379,7 +385,9 @@ def detect_changes(features: npt.ArrayLike, feature_names: tuple[str, ...] = FEA
         np.asarray(restart_before, dtype=bool)
     if restart.shape != (table.shape[0],):
         raise InputError(f"restart_before: expected shape ({table.shape[0]},), got {restart.shape}")
-    det = ChangeDetector(tuple(feature_names), groups, config)
+    has_value: BoolArray = np.asarray(np.isfinite(table).any(axis=0), dtype=bool)
+    absent = [n for j, n in enumerate(feature_names) if not has_value[j]]
+    det = ChangeDetector(tuple(feature_names), groups, config, absent if table.shape[0] else ())
     steps = []
     for row, r in zip(table, restart, strict=True):
         if r:
@@ -388,5 +396,8 @@ def detect_changes(features: npt.ArrayLike, feature_names: tuple[str, ...] = FEA
     p = table.shape[0]
     fa = np.stack([s.feature_alarms for s in steps]) if steps else np.zeros((0, table.shape[1]), dtype=bool)
     ga = {g: np.array([s.group_alarms[g] for s in steps], dtype=bool).reshape(p) for g in det.groups}
+    for g, names in (FEATURE_GROUPS if groups is None else groups).items():  # absent groups: listed, silent
+        if g not in ga and any(n in feature_names for n in names):
+            ga[g] = np.zeros(p, dtype=bool)
     aa = np.array([s.all_alarm for s in steps], dtype=bool).reshape(p)
     return DetectionTable(fa, ga, aa, tuple(feature_names))
