@@ -95,6 +95,31 @@ def test_an_external_odometry_trajectory_bridges_frames_the_images_fail_on(seq, 
     assert np.allclose(steps[3].previous_from_current, true_step, atol=1e-9)
 
 
+def test_external_poses_streamed_up_to_the_next_pair_bridge_a_frame_as_the_whole_trajectory_does(seq, pairs) -> None:
+    """The pipeline runs the odometry on a pair when the next pair arrives: the PoseSample messages received by
+    then bracket the frame, so the streamed buffer gives the same step as the whole trajectory."""
+    from groundmap.odometry.external import PoseBuffer
+    from groundmap.types import PoseSample
+
+    truth = Trajectory(seq.truth.t_ns, invert(seq.truth.world_from_body[0]) @ seq.truth.world_from_body)
+    buffer = PoseBuffer()
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left, external_odometry=buffer)
+    samples = iter(range(len(truth)))
+    pending = next(samples)
+    steps = []
+    for i, (t, left, right) in enumerate(pairs[:6]):
+        t_next = pairs[i + 1][0]
+        while pending is not None and truth.t_ns[pending] <= t_next:  # what has arrived when pair i + 1 does
+            assert buffer.add(PoseSample(int(truth.t_ns[pending]), truth.world_from_body[pending]))
+            pending = next(samples, None)
+        flat = i == 3
+        steps.append(vo.update(t, np.full_like(left, 90) if flat else left, np.full_like(right, 90) if flat else right))
+    assert steps[3].source is MotionSource.EXTERNAL
+    true_step = invert(truth.world_from_body[2]) @ truth.world_from_body[3]
+    assert np.allclose(steps[3].previous_from_current, true_step, atol=1e-9)
+    assert not buffer.add(PoseSample(int(truth.t_ns[0]), truth.world_from_body[0]))  # out of order: refused
+
+
 def test_a_long_run_of_blank_frames_is_reported_lost_and_never_raises(seq, pairs) -> None:
     vo = StereoOdometry(seq.rectification, seq.vehicle_from_left, OdometryConfig(max_predicted_frames=2))
     t0, left, right = pairs[0]
