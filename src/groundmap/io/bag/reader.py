@@ -23,11 +23,11 @@ from __future__ import annotations
 
 import contextlib
 import heapq
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -91,6 +91,15 @@ from groundmap.types import (
 if TYPE_CHECKING:
     from rosbags.interfaces import Connection
     from rosbags.typesys.store import Typestore
+
+
+class _Openable(Protocol):
+    def open(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+_R = TypeVar("_R", bound=_Openable)
 
 
 class StampSource(StrEnum):
@@ -226,20 +235,24 @@ class BagRecording:
     @contextlib.contextmanager
     def _reader(self) -> Iterator[AnyReader]:
         """The bag opened with rosbags' AnyReader (which builds the typestore from the bag's own definitions)."""
-        with self._opening():
-            reader = AnyReader([self.path])
-            reader.open()
-        try:
+        with self._opened(lambda: AnyReader([self.path])) as reader:
             yield reader
-        finally:
-            reader.close()
 
     @contextlib.contextmanager
     def _stream_reader(self) -> Iterator[Reader1 | Reader2]:
         """The bag opened with the plain rosbag1/rosbag2 reader, for the passes after the first: they reuse the
         typestore the first pass built, so no message definition is parsed and no deserialiser generated twice."""
+        def make() -> Reader1 | Reader2:
+            return Reader2(self.path) if self._is2 else Reader1(self.path)
+
+        with self._opened(make) as reader:
+            yield reader
+
+    @contextlib.contextmanager
+    def _opened(self, make: Callable[[], _R]) -> Iterator[_R]:
+        """The reader ``make()`` builds, opened (errors of both named as :meth:`_opening` does), closed after."""
         with self._opening():
-            reader: Reader1 | Reader2 = Reader2(self.path) if self._is2 else Reader1(self.path)
+            reader = make()
             reader.open()
         try:
             yield reader
