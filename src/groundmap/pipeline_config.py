@@ -14,11 +14,11 @@ from typing import Any
 
 import yaml
 
+from groundmap.atomic import atomic_write_text
 from groundmap.config import read_yaml, section_from_dict, section_to_dict
 from groundmap.errors import ConfigError
 from groundmap.estimation.config import EstimationConfig
 from groundmap.fusion.config import FusionConfig
-from groundmap.io.atomic import atomic_write_text
 from groundmap.mapping.config import MapConfig
 from groundmap.odometry.stereo import OdometryConfig
 from groundmap.stereo.config import StereoConfig

@@ -23,6 +23,7 @@ from scipy.optimize import least_squares
 from groundmap.calib.report import CalibrationReport, ViewError, fail
 from groundmap.errors import InputError
 from groundmap.rig import VisNirScanner
+from groundmap.sync import nearest
 from groundmap.types import FloatArray
 
 MIN_SAMPLES = 6
@@ -177,8 +178,6 @@ def calibrate_visnir_line(left_frames: Iterable[tuple[int, npt.NDArray[Any]]], l
     if tolerance_ns is None:
         period = float(np.median(np.diff(t_lines))) if t_lines.size > 1 else 1e7
         tolerance_ns = max(int(0.5 * period), 1)
-    order = np.argsort(t_lines, kind="stable")
-    ts = t_lines[order]
     samples_p: list[float] = []
     samples_uv: list[tuple[float, float]] = []
     samples_h: list[float] = []
@@ -187,13 +186,11 @@ def calibrate_visnir_line(left_frames: Iterable[tuple[int, npt.NDArray[Any]]], l
     for t_ns, image in left_frames:
         report.views_total += 1
         name = f"t={int(t_ns)}"
-        j = int(np.clip(np.searchsorted(ts, t_ns), 1, max(ts.size - 1, 1))) if ts.size > 1 else 0
-        cand = [k for k in (j - 1, j) if 0 <= k < ts.size]
-        k = min(cand, key=lambda c: abs(int(ts[c]) - int(t_ns)))
-        if abs(int(ts[k]) - int(t_ns)) > tolerance_ns:
+        index, within = nearest(np.asarray([t_ns], np.int64), t_lines, tolerance_ns)
+        if not within[0]:
             report.reject(name, f"no VIS-NIR line within {tolerance_ns * 1e-6:.2f} ms")
             continue
-        row = int(order[k])
+        row = int(index[0])
         line = np.asarray(cube[row], dtype=np.float64)
         p = float(lamp_peaks_px(line[None])[0])
         if not np.isfinite(p):
