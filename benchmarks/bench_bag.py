@@ -60,8 +60,12 @@ class SyntheticRecording:
         rng = np.random.default_rng(1)
         w, h = self.stereo_wh
         for i, t in enumerate(self._t("stereo")):
-            yield StereoPair(int(t), ImageRef.of(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)),
-                             ImageRef.of(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)), i)
+            yield StereoPair(
+                int(t),
+                ImageRef.of(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)),
+                ImageRef.of(rng.integers(0, 256, (h, w, 3), dtype=np.uint8)),
+                i,
+            )
 
     def thermal_frames(self) -> Iterator[ThermalFrame]:
         rng = np.random.default_rng(2)
@@ -88,8 +92,12 @@ class SyntheticRecording:
     def messages(self, sensors: Iterable[Sensor] | None = None) -> Iterator[Message]:
         imu = self.imu()
         assert imu is not None
-        its: list[Iterator[Message]] = [self.stereo_pairs(), self.thermal_frames(), self.visnir_lines(),
-                                        iter(imu.samples())]
+        its: list[Iterator[Message]] = [
+            self.stereo_pairs(),
+            self.thermal_frames(),
+            self.visnir_lines(),
+            iter(imu.samples()),
+        ]
         return heapq.merge(*its, key=lambda m: m.t_ns)
 
     def summary(self) -> list[StreamSummary]:
@@ -127,6 +135,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     rec = SyntheticRecording(duration, stereo_wh, visnir)
     # The import of rosbags and its type generation happen once, outside the timings.
     import rosbags.highlevel  # noqa: F401
+
     results: dict[str, float] = {}
     with tempfile.TemporaryDirectory(prefix="bench_bag_") as tmp:
         for fmt in [f.strip() for f in args.formats.split(",") if f.strip()]:
@@ -138,12 +147,21 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
             _read_all(bag)  # warm-up: type generation and the page cache, as a second run would see
             open_s, read_s, n = _read_all(bag)
             total = open_s + read_s
-            results |= {f"{fmt}_size_mb": size_mb, f"{fmt}_write_s": write_s, f"{fmt}_open_s": open_s,
-                        f"{fmt}_read_s": read_s, f"{fmt}_mb_per_s": size_mb / total,
-                        f"{fmt}_msgs_per_s": n / total, f"{fmt}_real_time_factor": duration / total}
-            print(f"{fmt:8s} {size_mb:8.1f} MB  {n:6d} msgs  write {write_s:6.2f} s  open {open_s:6.2f} s  "
-                  f"read {read_s:6.2f} s  {size_mb / total:7.1f} MB/s  {n / total:8.0f} msgs/s  "
-                  f"x{duration / total:5.2f} real time", flush=True)
+            results |= {
+                f"{fmt}_size_mb": size_mb,
+                f"{fmt}_write_s": write_s,
+                f"{fmt}_open_s": open_s,
+                f"{fmt}_read_s": read_s,
+                f"{fmt}_mb_per_s": size_mb / total,
+                f"{fmt}_msgs_per_s": n / total,
+                f"{fmt}_real_time_factor": duration / total,
+            }
+            print(
+                f"{fmt:8s} {size_mb:8.1f} MB  {n:6d} msgs  write {write_s:6.2f} s  open {open_s:6.2f} s  "
+                f"read {read_s:6.2f} s  {size_mb / total:7.1f} MB/s  {n / total:8.0f} msgs/s  "
+                f"x{duration / total:5.2f} real time",
+                flush=True,
+            )
             shutil.rmtree(bag) if bag.is_dir() else bag.unlink()
     return results
 

@@ -45,7 +45,7 @@ def _lamp_sweep(truth: Rig, profile: Any, rng: np.random.Generator, n_frames: in
     centre, dirs = scanner_rays_vehicle(profile)
     n_px = truth.visnir.n_pixels
     frames, stamps, lines = [], [], []
-    yy, xx = np.mgrid[0:left.height_px, 0:left.width_px]
+    yy, xx = np.mgrid[0 : left.height_px, 0 : left.width_px]
     idx = np.arange(n_px)
     for k in range(n_frames):
         p_true = 3.0 + (n_px - 7.0) * k / max(n_frames - 1, 1)
@@ -78,11 +78,22 @@ def run(quick: bool, seed: int = 1) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     board = Board(9, 6, 0.04)
-    poses = random_board_poses([(left, np.eye(4)), (right, truth.stereo.right_from_left)], board, n_stereo, rng,
-                               distance_m=(0.35, 0.9), max_tilt_deg=45)
-    pairs = [(f"s{i}", render_board_gray(left, board, T, rng, noise=profile.rgb_noise_dn),
-              render_board_gray(right, board, truth.stereo.right_from_left @ T, rng, noise=profile.rgb_noise_dn))
-             for i, T in enumerate(poses)]
+    poses = random_board_poses(
+        [(left, np.eye(4)), (right, truth.stereo.right_from_left)],
+        board,
+        n_stereo,
+        rng,
+        distance_m=(0.35, 0.9),
+        max_tilt_deg=45,
+    )
+    pairs = [
+        (
+            f"s{i}",
+            render_board_gray(left, board, T, rng, noise=profile.rgb_noise_dn),
+            render_board_gray(right, board, truth.stereo.right_from_left @ T, rng, noise=profile.rgb_noise_dn),
+        )
+        for i, T in enumerate(poses)
+    ]
     stereo, rep_stereo = calibrate_stereo(pairs, board)
     timings["stereo_s"] = time.perf_counter() - t0
 
@@ -90,14 +101,27 @@ def run(quick: bool, seed: int = 1) -> dict[str, Any]:
     tboard = Board(8, 5, 0.05)
     th = truth.thermal
     # aimed at the thermal image's corners, edges and centre in turn, as the simulator's heated-board set
-    poses = covering_board_views(n_thermal, {"cols": tboard.cols, "rows": tboard.rows, "square_m": tboard.square_m},
-                                 th.camera, th.thermal_from_left, [(left, np.eye(4))], rng, (0.75, 1.6), 45.0)
-    views = [(f"t{i}", render_board_gray(left, tboard, T, rng),
-              render_board_thermal(th.camera, tboard, th.thermal_from_left @ T, rng, blur_px=0.8))
-             for i, T in enumerate(poses)]
-    thermal_cam, rep_thermal = calibrate_camera([(n, c) for n, _, c in views], tboard, camera="thermal",
-                                                polarity=Polarity.THERMAL,
-                                                step="thermal")
+    poses = covering_board_views(
+        n_thermal,
+        {"cols": tboard.cols, "rows": tboard.rows, "square_m": tboard.square_m},
+        th.camera,
+        th.thermal_from_left,
+        [(left, np.eye(4))],
+        rng,
+        (0.75, 1.6),
+        45.0,
+    )
+    views = [
+        (
+            f"t{i}",
+            render_board_gray(left, tboard, T, rng),
+            render_board_thermal(th.camera, tboard, th.thermal_from_left @ T, rng, blur_px=0.8),
+        )
+        for i, T in enumerate(poses)
+    ]
+    thermal_cam, rep_thermal = calibrate_camera(
+        [(n, c) for n, _, c in views], tboard, camera="thermal", polarity=Polarity.THERMAL, step="thermal"
+    )
     thermal_from_left, thermal_cam, rep_ts = calibrate_thermal_to_left(views, tboard, stereo.left, thermal_cam)
     timings["thermal_s"] = time.perf_counter() - t0
 
@@ -105,8 +129,10 @@ def run(quick: bool, seed: int = 1) -> dict[str, Any]:
     mboard = Board(9, 6, 0.08)
     R_board = np.stack([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], axis=1)  # flat, face up
     placements = [make_transform(R_board, [x, y, 0.0]) for x, y in ((1.9, 0.35), (2.4, 0.1), (1.6, 0.0))]
-    mviews = [(f"m{i}", render_board_gray(left, mboard, truth.left_from_vehicle @ P, rng), P)
-              for i, P in enumerate(placements)]
+    mviews = [
+        (f"m{i}", render_board_gray(left, mboard, truth.left_from_vehicle @ P, rng), P)
+        for i, P in enumerate(placements)
+    ]
     vehicle_from_left, rep_mount = calibrate_mount(mviews, mboard, stereo.left)
     timings["mount_s"] = time.perf_counter() - t0
 
@@ -115,18 +141,36 @@ def run(quick: bool, seed: int = 1) -> dict[str, Any]:
     scanner, rep_visnir = calibrate_visnir_line(frames, stamps, lines, truth.visnir.wavelengths_nm, degree=3)
     timings["visnir_s"] = time.perf_counter() - t0
 
-    est = Rig(vehicle_from_left=vehicle_from_left, stereo=stereo,
-              thermal=ThermalCamera(thermal_cam, thermal_from_left), visnir=scanner)
+    est = Rig(
+        vehicle_from_left=vehicle_from_left,
+        stereo=stereo,
+        thermal=ThermalCamera(thermal_cam, thermal_from_left),
+        visnir=scanner,
+    )
     errors = compare_rigs(est, truth)
     verdict = bars_met(errors)
-    return {"profile": profile.name, "quick": quick,
-            "views": {"stereo": rep_stereo.views_used, "thermal": rep_thermal.views_used,
-                      "thermal_stereo": rep_ts.views_used, "mount": rep_mount.views_used,
-                      "lamp_samples": rep_visnir.views_used},
-            "rms_px": {"stereo": rep_stereo.rms_px, "thermal": rep_thermal.rms_px, "thermal_stereo": rep_ts.rms_px,
-                       "mount": rep_mount.rms_px, "visnir_line": rep_visnir.rms_px},
-            "errors": errors, "bars": verdict, "all_bars_met": all(v["met"] for v in verdict.values()),
-            "timings_s": timings}
+    return {
+        "profile": profile.name,
+        "quick": quick,
+        "views": {
+            "stereo": rep_stereo.views_used,
+            "thermal": rep_thermal.views_used,
+            "thermal_stereo": rep_ts.views_used,
+            "mount": rep_mount.views_used,
+            "lamp_samples": rep_visnir.views_used,
+        },
+        "rms_px": {
+            "stereo": rep_stereo.rms_px,
+            "thermal": rep_thermal.rms_px,
+            "thermal_stereo": rep_ts.rms_px,
+            "mount": rep_mount.rms_px,
+            "visnir_line": rep_visnir.rms_px,
+        },
+        "errors": errors,
+        "bars": verdict,
+        "all_bars_met": all(v["met"] for v in verdict.values()),
+        "timings_s": timings,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

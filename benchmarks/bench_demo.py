@@ -40,8 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         steps: list[tuple[str, float, float]] = []
         t0, c0 = time.perf_counter(), _cpu_s()
-        rec = simulate(tmp / "rec", scenario="grass-to-paved", duration_s=dur, profile="demo", seed=args.seed,
-                       disparity_every=10)
+        rec = simulate(
+            tmp / "rec", scenario="grass-to-paved", duration_s=dur, profile="demo", seed=args.seed, disparity_every=10
+        )
         steps.append(("simulate", time.perf_counter() - t0, _cpu_s() - c0))
         t0, c0 = time.perf_counter(), _cpu_s()
         doc = run_recording(rec, tmp / "run", progress=False)
@@ -53,8 +54,10 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(tmp, ignore_errors=True)
     for name, wall, cpu in steps:
         print(f"{name:9s} wall {wall:7.1f} s   CPU {cpu:7.1f} s")
-    print(f"{'total':9s} wall {sum(s[1] for s in steps):7.1f} s   CPU {sum(s[2] for s in steps):7.1f} s   "
-          f"({dur:g} s simulated; pipeline real-time factor {doc['real_time_factor']:.2f})")
+    print(
+        f"{'total':9s} wall {sum(s[1] for s in steps):7.1f} s   CPU {sum(s[2] for s in steps):7.1f} s   "
+        f"({dur:g} s simulated; pipeline real-time factor {doc['real_time_factor']:.2f})"
+    )
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     return 0
 

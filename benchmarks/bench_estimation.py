@@ -48,8 +48,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
         x = SPEED_MPS * t * 1e-9
         ts = np.arange(t_imu, t, dt_imu, dtype=np.int64)
         t_imu = int(ts[-1]) + dt_imu if ts.size else t_imu
-        pts = np.stack([rng.uniform(x + 1.0, x + 6.0, n_pts), rng.uniform(-2.0, 2.0, n_pts),
-                        rng.normal(0.0, 0.01, n_pts)], axis=1)
+        pts = np.stack(
+            [rng.uniform(x + 1.0, x + 6.0, n_pts), rng.uniform(-2.0, 2.0, n_pts), rng.normal(0.0, 0.01, n_pts)], axis=1
+        )
         rgb = rng.integers(0, 256, (n_pts, 3), dtype=np.uint8)
         temp, ndvi = rng.normal(25.0, 2.0, n_pts), rng.uniform(-0.2, 0.9, n_pts)
         t0 = time.perf_counter()
@@ -69,10 +70,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     ahrs_s = (time.perf_counter() - t2) / n_imu
     fs = np.asarray(frame_s)
     res = {
-        "frame_mean_s": float(fs.mean()), "frame_p95_s": float(np.percentile(fs, 95)),
+        "frame_mean_s": float(fs.mean()),
+        "frame_p95_s": float(np.percentile(fs, 95)),
         "cusum_per_patch_s": float(np.mean(patch_s)) if patch_s else float("nan"),
-        "ahrs_per_sample_s": ahrs_s, "realtime_factor": float((1.0 / STEREO_HZ) / fs.mean()),
-        "patches": float(patches), "points_per_frame": float(n_pts),
+        "ahrs_per_sample_s": ahrs_s,
+        "realtime_factor": float((1.0 / STEREO_HZ) / fs.mean()),
+        "patches": float(patches),
+        "points_per_frame": float(n_pts),
     }
     print(json.dumps(res, indent=2))
     return res

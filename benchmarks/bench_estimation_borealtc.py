@@ -81,20 +81,29 @@ VARIANTS: dict[str, Variant] = {
     "paper": Variant(VibrationDetection(), 4, ""),
     "paper-2f": Variant(VibrationDetection(), 2, "--frames-per-patch 2"),
     "band": Variant(VibrationDetection(low_hz=1.0, high_hz=5.0, log=True), 4, "--band-low 1 --band-high 5 --log"),
-    "band-2f": Variant(VibrationDetection(low_hz=1.0, high_hz=5.0, log=True), 2,
-                       "--frames-per-patch 2 --band-low 1 --band-high 5 --log"),
-    "ratio": Variant(VibrationDetection(low_hz=1.0, high_hz=5.0, ratio_low_hz=20.0, log=True), 4,
-                     "--band-low 1 --band-high 5 --ratio-low 20 --log"),
-    "ratio-2f": Variant(VibrationDetection(low_hz=1.0, high_hz=5.0, ratio_low_hz=20.0, log=True), 2,
-                        "--frames-per-patch 2 --band-low 1 --band-high 5 --ratio-low 20 --log"),
-    "ratio-2f-steady": Variant(VibrationDetection(low_hz=1.0, high_hz=5.0, ratio_low_hz=20.0, log=True,
-                                                  forward_only=True, max_accel_mps2=0.3), 2,
-                               "--frames-per-patch 2 --band-low 1 --band-high 5 --ratio-low 20 --log "
-                               "--forward-only --max-accel 0.3"),
+    "band-2f": Variant(
+        VibrationDetection(low_hz=1.0, high_hz=5.0, log=True),
+        2,
+        "--frames-per-patch 2 --band-low 1 --band-high 5 --log",
+    ),
+    "ratio": Variant(
+        VibrationDetection(low_hz=1.0, high_hz=5.0, ratio_low_hz=20.0, log=True),
+        4,
+        "--band-low 1 --band-high 5 --ratio-low 20 --log",
+    ),
+    "ratio-2f": Variant(
+        VibrationDetection(low_hz=1.0, high_hz=5.0, ratio_low_hz=20.0, log=True),
+        2,
+        "--frames-per-patch 2 --band-low 1 --band-high 5 --ratio-low 20 --log",
+    ),
+    "ratio-2f-steady": Variant(
+        VibrationDetection(low_hz=1.0, high_hz=5.0, ratio_low_hz=20.0, log=True, forward_only=True, max_accel_mps2=0.3),
+        2,
+        "--frames-per-patch 2 --band-low 1 --band-high 5 --ratio-low 20 --log --forward-only --max-accel 0.3",
+    ),
 }
 #: CUSUM parameters searched on the training fold: drift k, threshold h, reference, adapt, sigma floor (x s).
-GRID = {"k": (0.5, 1.0, 1.5), "h": (3.0, 5.0, 8.0, 12.0), "ref": (10, 20), "adapt": (False, True),
-        "floor": (0.0, 1.0)}
+GRID = {"k": (0.5, 1.0, 1.5), "h": (3.0, 5.0, 8.0, 12.0), "ref": (10, 20), "adapt": (False, True), "floor": (0.0, 1.0)}
 
 
 @dataclass(frozen=True)
@@ -109,8 +118,13 @@ def run_patches(root: Path, run: Run, variant: Variant) -> RunPatches:
     r = read_borealtc_run(root, run[0], run[1])
     az = vertical_dynamic_acceleration(r.imu.t_ns, r.imu.accel_mps2, gyro_radps=r.imu.gyro_radps)
     traj = wheel_odometry(r.wheel_t_ns, r.speed_left_mps, r.speed_right_mps, track_m=HUSKY_TRACK_M)
-    pcfg = PatchConfig(frames_per_patch=variant.frames_per_patch, footprint_length_m=HUSKY_LENGTH_M,
-                       footprint_width_m=HUSKY_WIDTH_M, min_speed_mps=0.05, emit=EmitRule.IMU_COMPLETE)
+    pcfg = PatchConfig(
+        frames_per_patch=variant.frames_per_patch,
+        footprint_length_m=HUSKY_LENGTH_M,
+        footprint_width_m=HUSKY_WIDTH_M,
+        min_speed_mps=0.05,
+        emit=EmitRule.IMU_COMPLETE,
+    )
     t = vibration_table(r.imu.t_ns, az, traj, config=pcfg, detection=variant.watch)
     value = t.features[:, -1] if t.vibration_detection is None else t.vibration_detection
     speed = t.speed_mps if t.speed_mps is not None else np.full(len(t), np.nan)
@@ -147,10 +161,19 @@ class SequenceScore:
     false_alarm_s: list[tuple[str, float]]  # (run, seconds from that run's start)
 
 
-def score_sequence(patches: dict[Run, RunPatches], runs: Sequence[Run], b: float, cusum: dict[str, Any],
-                   floor: float) -> SequenceScore:
-    test = Cusum(1, CusumConfig(drift=cusum["k"], threshold=cusum["h"], reference=cusum["ref"],
-                                adapt=cusum["adapt"], min_sigma=max(floor, 1e-12)))
+def score_sequence(
+    patches: dict[Run, RunPatches], runs: Sequence[Run], b: float, cusum: dict[str, Any], floor: float
+) -> SequenceScore:
+    test = Cusum(
+        1,
+        CusumConfig(
+            drift=cusum["k"],
+            threshold=cusum["h"],
+            reference=cusum["ref"],
+            adapt=cusum["adapt"],
+            min_sigma=max(floor, 1e-12),
+        ),
+    )
     off, alarms, where, truth = 0, [], [], []
     for i, run in enumerate(runs):
         p = patches[run]
@@ -162,12 +185,20 @@ def score_sequence(patches: dict[Run, RunPatches], runs: Sequence[Run], b: float
                 alarms.append(off + int(p.emitted_ns[j]))
                 where.append((f"{run[0]}/{run[1]}", float(p.emitted_ns[j] * 1e-9)))
         off += p.duration_ns + GAP_NS
-    score = score_changes(np.array(alarms, dtype=np.int64), np.array(truth, dtype=np.int64),
-                          max_delay_s=MAX_DELAY_S, duration_s=(off - GAP_NS) * 1e-9)
+    score = score_changes(
+        np.array(alarms, dtype=np.int64),
+        np.array(truth, dtype=np.int64),
+        max_delay_s=MAX_DELAY_S,
+        duration_s=(off - GAP_NS) * 1e-9,
+    )
     false = {int(t) for t in score.false_alarm_ns}
-    return SequenceScore(tuple(runs), [None if not np.isfinite(d) else float(d) for d in score.delays_s],
-                         score.false_alarms, score.duration_s,
-                         [w for a, w in zip(alarms, where, strict=True) if a in false])
+    return SequenceScore(
+        tuple(runs),
+        [None if not np.isfinite(d) else float(d) for d in score.delays_s],
+        score.false_alarms,
+        score.duration_s,
+        [w for a, w in zip(alarms, where, strict=True) if a in false],
+    )
 
 
 def fold_sequences(fold: Sequence[Run]) -> list[list[Run]]:
@@ -185,17 +216,22 @@ def totals(scores: Sequence[SequenceScore]) -> dict[str, Any]:
     delays = [d for s in scores for d in s.delays_s]
     found = [d for d in delays if d is not None]
     fa, dur = sum(s.false_alarms for s in scores), sum(s.duration_s for s in scores)
-    return {"joins": len(delays), "detected": len(found), "false_alarms": fa, "duration_s": dur,
-            "false_alarms_per_5min": fa / (dur / 300.0) if dur else float("nan"),
-            "mean_delay_s": float(np.mean(found)) if found else None}
+    return {
+        "joins": len(delays),
+        "detected": len(found),
+        "false_alarms": fa,
+        "duration_s": dur,
+        "false_alarms_per_5min": fa / (dur / 300.0) if dur else float("nan"),
+        "mean_delay_s": float(np.mean(found)) if found else None,
+    }
 
 
-def choose_cusum(patches: dict[Run, RunPatches], train: Sequence[Run], b: float, s: float,
-                 grid: dict[str, Sequence[Any]]) -> tuple[dict[str, Any], dict[str, Any]]:
+def choose_cusum(
+    patches: dict[Run, RunPatches], train: Sequence[Run], b: float, s: float, grid: dict[str, Sequence[Any]]
+) -> tuple[dict[str, Any], dict[str, Any]]:
     seqs = fold_sequences(train)
     best: tuple[tuple[float, ...], dict[str, Any], dict[str, Any]] | None = None
-    for k, h, ref, adapt, floor in itertools.product(grid["k"], grid["h"], grid["ref"], grid["adapt"],
-                                                     grid["floor"]):
+    for k, h, ref, adapt, floor in itertools.product(grid["k"], grid["h"], grid["ref"], grid["adapt"], grid["floor"]):
         cfg = {"k": k, "h": h, "ref": ref, "adapt": adapt, "floor": floor}
         tot = totals([score_sequence(patches, q, b, cfg, floor * s) for q in seqs])
         far = tot["false_alarms_per_5min"]
@@ -206,8 +242,9 @@ def choose_cusum(patches: dict[Run, RunPatches], train: Sequence[Run], b: float,
     return best[1], best[2]
 
 
-def evaluate(root: Path, folds: dict[str, list[Run]], names: Sequence[str], grid: dict[str, Sequence[Any]],
-             show_joins: bool) -> dict[str, Any]:
+def evaluate(
+    root: Path, folds: dict[str, list[Run]], names: Sequence[str], grid: dict[str, Sequence[Any]], show_joins: bool
+) -> dict[str, Any]:
     runs = sorted({r for f in folds.values() for r in f})
     out: dict[str, Any] = {}
     for name in names:
@@ -226,22 +263,39 @@ def evaluate(root: Path, folds: dict[str, list[Run]], names: Sequence[str], grid
             opts += f" --drift {cfg['k']} --threshold {cfg['h']} --reference {cfg['ref']}"
             opts += " --adapt" if cfg["adapt"] else ""
             res[f"train {train_name} -> test {test_name}"] = {
-                "speed_exponent": b, "spread": s, "separation": sep, "cusum": cfg, "train": train_tot, "test": tot,
+                "speed_exponent": b,
+                "spread": s,
+                "separation": sep,
+                "cusum": cfg,
+                "train": train_tot,
+                "test": tot,
                 "cli": opts.strip(),
-                "sequences": [{"runs": "->".join(f"{t[0]}/{t[1]}" for t in q.runs), "delays_s": q.delays_s,
-                               "false_alarms": q.false_alarms, "duration_s": q.duration_s,
-                               "false_alarm_at": q.false_alarm_s} for q in scores],
+                "sequences": [
+                    {
+                        "runs": "->".join(f"{t[0]}/{t[1]}" for t in q.runs),
+                        "delays_s": q.delays_s,
+                        "false_alarms": q.false_alarms,
+                        "duration_s": q.duration_s,
+                        "false_alarm_at": q.false_alarm_s,
+                    }
+                    for q in scores
+                ],
             }
-            print(f"{name:16s} train {train_name}: b {b:+.2f} s {s:.2f} sep {sep:.2f} k {cfg['k']} h {cfg['h']} "
-                  f"ref {cfg['ref']} "
-                  f"adapt {cfg['adapt']} floor {cfg['floor']} | train {train_tot['detected']}/{train_tot['joins']} "
-                  f"FA/5min {train_tot['false_alarms_per_5min']:.2f} | test {test_name} {tot['detected']}/"
-                  f"{tot['joins']} FA {tot['false_alarms']} FA/5min {tot['false_alarms_per_5min']:.2f}", flush=True)
+            print(
+                f"{name:16s} train {train_name}: b {b:+.2f} s {s:.2f} sep {sep:.2f} k {cfg['k']} h {cfg['h']} "
+                f"ref {cfg['ref']} "
+                f"adapt {cfg['adapt']} floor {cfg['floor']} | train {train_tot['detected']}/{train_tot['joins']} "
+                f"FA/5min {train_tot['false_alarms_per_5min']:.2f} | test {test_name} {tot['detected']}/"
+                f"{tot['joins']} FA {tot['false_alarms']} FA/5min {tot['false_alarms_per_5min']:.2f}",
+                flush=True,
+            )
             if show_joins:
                 for q in scores:
                     d = ", ".join("missed" if x is None else f"{x:.2f} s" for x in q.delays_s)
-                    print(f"    {'->'.join(f'{t[0][0]}{t[1]}' for t in q.runs):28s} {q.duration_s:6.0f} s  join "
-                          f"{d:16s} FA {q.false_alarms}  {q.false_alarm_s}")
+                    print(
+                        f"    {'->'.join(f'{t[0][0]}{t[1]}' for t in q.runs):28s} {q.duration_s:6.0f} s  join "
+                        f"{d:16s} FA {q.false_alarms}  {q.false_alarm_s}"
+                    )
         out[name] = res
     return out
 
@@ -260,8 +314,9 @@ def spectra(root: Path) -> dict[str, list[float]]:
             v = np.interp(r.imu.t_ns, r.wheel_t_ns, 0.5 * (r.speed_left_mps + r.speed_right_mps))
             f, psd = welch(az[v > 0.1], fs=100.0, nperseg=256)
             df = float(f[1] - f[0])
-            row = [float(np.median(v[v > 0.1]))] + [float(np.sqrt(np.sum(psd[(f >= lo) & (f < hi)]) * df))
-                                                    for lo, hi in BANDS_HZ]
+            row = [float(np.median(v[v > 0.1]))] + [
+                float(np.sqrt(np.sum(psd[(f >= lo) & (f < hi)]) * df)) for lo, hi in BANDS_HZ
+            ]
             out[f"{terrain}/{i}"] = row
             print(f"{terrain + '/' + str(i):14s} {row[0]:5.2f}  " + "  ".join(f"{x:8.3f}" for x in row[1:]))
     return out
@@ -277,8 +332,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--joins", action="store_true", help="print every scored sequence")
     ap.add_argument("--json", type=Path, help="write the results here")
     ap.add_argument("--spectra", action="store_true", help="only print the band RMS of every forward run")
-    ap.add_argument("--quick", action="store_true", help="the vendored excerpt (ASPHALT 3, SANDY_LOAM 8), one "
-                    "variant, a small grid; train = test (a smoke run, not an evaluation)")
+    ap.add_argument(
+        "--quick",
+        action="store_true",
+        help="the vendored excerpt (ASPHALT 3, SANDY_LOAM 8), one "
+        "variant, a small grid; train = test (a smoke run, not an evaluation)",
+    )
     args = ap.parse_args(argv)
     if args.spectra:
         return spectra(args.data)

@@ -54,8 +54,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, object]]:
     rasters = {k: np.load(truth_dir / f"{k}.npy") for k in ("elevation_m", "temperature_degc", "ndvi")}
     poses = np.loadtxt(truth_dir / "poses.csv", delimiter=",", skiprows=1, ndmin=2)
     traj = Trajectory(poses[:, 0].astype(np.int64), transform_from_pose(poses[:, 1:4], poses[:, [7, 4, 5, 6]]))
-    az = vertical_dynamic_acceleration(imu.t_ns, imu.accel_mps2, quat_wxyz=imu.quat_wxyz,
-                                       gyro_radps=imu.gyro_radps)
+    az = vertical_dynamic_acceleration(imu.t_ns, imu.accel_mps2, quat_wxyz=imu.quat_wxyz, gyro_radps=imu.gyro_radps)
     s = args.spacing_m
     gx, gy = np.meshgrid(np.arange(0.5, 6.0, s), np.arange(-1.0, 1.0, s))
     grid = np.stack([gx.ravel(), gy.ravel()], axis=1)
@@ -76,8 +75,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, object]]:
         img = pair.left.load()
         ui = np.clip(np.rint(uv[vis]).astype(np.int64), 0, [img.shape[1] - 1, img.shape[0] - 1])
         pts, r, c = pts[vis], r[vis], c[vis]
-        patches += builder.add_frame(pair.t_ns, T, pts, rgb=img[ui[:, 1], ui[:, 0]],
-                                     temperature_degc=rasters["temperature_degc"][r, c], ndvi=rasters["ndvi"][r, c])
+        patches += builder.add_frame(
+            pair.t_ns,
+            T,
+            pts,
+            rgb=img[ui[:, 1], ui[:, 0]],
+            temperature_degc=rasters["temperature_degc"][r, c],
+            ndvi=rasters["ndvi"][r, c],
+        )
     builder.add_imu(imu.t_ns[k:], az[k:])
     patches += builder.finish()
     table = patch_table(patches).with_detection()
@@ -90,9 +95,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict[str, object]]:
         alarm_ns = table.emitted_ns[table.alarms.detector_alarms(det)]
         score = score_changes(alarm_ns, truth.t_ns, max_delay_s=args.max_delay_s, duration_s=span_s)
         out[det] = {"alarms_s": [round((int(t) - t0) * 1e-9, 3) for t in alarm_ns], **score.to_dict()}
-    out["run"] = {"recording": str(args.recording), "emit": args.emit, "patches": len(table),
-                  "truth_s": [round((int(t) - t0) * 1e-9, 3) for t in truth.t_ns],
-                  "wall_s": round(time.perf_counter() - t_start, 2)}
+    out["run"] = {
+        "recording": str(args.recording),
+        "emit": args.emit,
+        "patches": len(table),
+        "truth_s": [round((int(t) - t0) * 1e-9, 3) for t in truth.t_ns],
+        "wall_s": round(time.perf_counter() - t_start, 2),
+    }
     print(json.dumps(out, indent=1))
     return out
 

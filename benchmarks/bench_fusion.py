@@ -45,8 +45,12 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     n_px, n_bands, n_lines = (64, 12, 4) if args.quick else (1920, 301, 17)
     w, h, f = (160, 120, 140.0) if args.quick else (1600, 1200, 1400.0)
 
-    thermal = ThermalCamera(CameraModel(160, 120, [[235.0, 0, 80.5], [0, 235.0, 59.5], [0, 0, 1]],
-                                        np.array([-0.15, 0.05, 3e-4, -2e-4, 0.0])), np.eye(4))
+    thermal = ThermalCamera(
+        CameraModel(
+            160, 120, [[235.0, 0, 80.5], [0, 235.0, 59.5], [0, 0, 1]], np.array([-0.15, 0.05, 3e-4, -2e-4, 0.0])
+        ),
+        np.eye(4),
+    )
     z = rng.uniform(2.0, 6.0, n_points)
     pts = np.column_stack([rng.uniform(-0.6, 0.6, n_points) * z, rng.uniform(-0.4, 0.4, n_points) * z, z])
     counts = rng.integers(11000, 13000, (120, 120 + 40), dtype=np.uint16)
@@ -67,7 +71,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     index = PixelPointIndex(pix, pix_pts)
     results["visnir_lines_s"] = _timed(
         lambda: project_lines(t_lines, refl, int(t_lines[n_lines // 2]), index, None, scanner, left, traj, vfl),
-        args.repeat)
+        args.repeat,
+    )
     flat = refl.reshape(-1, n_bands)
     results["ndvi_s"] = _timed(lambda: ndvi(flat, wl, 10.0), args.repeat)
 
@@ -78,9 +83,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, float]:
     m = flat.shape[0]
     results["cell_spectra_s"] = _timed(lambda: CellSpectra.from_points(geom, world[:m], flat, wl), args.repeat)
 
-    sizes = {"thermal_s": f"{n_points} points -> 160x120", "visnir_index_s": f"{n_points} points",
-             "visnir_lines_s": f"{n_lines} lines x {n_px} px x {n_bands} bands", "ndvi_s": f"{m} spectra",
-             "layer_thermal_s": f"{n_points} points -> 200x200", "cell_spectra_s": f"{m} spectra x {n_bands} bands"}
+    sizes = {
+        "thermal_s": f"{n_points} points -> 160x120",
+        "visnir_index_s": f"{n_points} points",
+        "visnir_lines_s": f"{n_lines} lines x {n_px} px x {n_bands} bands",
+        "ndvi_s": f"{m} spectra",
+        "layer_thermal_s": f"{n_points} points -> 200x200",
+        "cell_spectra_s": f"{m} spectra x {n_bands} bands",
+    }
     for k, v in results.items():
         print(f"{k:18s} {sizes[k]:42s} {v * 1e3:9.1f} ms")
     return results

@@ -84,8 +84,15 @@ def corridor_mask(geom: MapGeometry, xy_path: np.ndarray, s_min_m: float = 0.0) 
     return (d <= HALF_WIDTH_M).reshape(geom.shape)
 
 
-def evaluate(rec_path: Path, cell_m: float = 0.05, stride: int = 2, max_frames: int | None = None,
-             compensate_motion: bool = True, voxel_m: float = 0.0, splat_radius_px: int = 0) -> dict[str, Any]:
+def evaluate(
+    rec_path: Path,
+    cell_m: float = 0.05,
+    stride: int = 2,
+    max_frames: int | None = None,
+    compensate_motion: bool = True,
+    voxel_m: float = 0.0,
+    splat_radius_px: int = 0,
+) -> dict[str, Any]:
     t_start = time.perf_counter()
     rec = FolderRecording(rec_path)
     rig = rec.rig
@@ -129,8 +136,7 @@ def evaluate(rec_path: Path, cell_m: float = 0.05, stride: int = 2, max_frames: 
             if voxel_m > 0:  # as the pipeline thins its clouds (in the vehicle frame) before the thermal lookup
                 pts_veh, _, _ = voxel_grid(pts_left @ vfl[:3, :3].T + vfl[:3, 3], None, voxel_m)
                 pts_th = (pts_veh - vfl[:3, 3]) @ vfl[:3, :3]
-            s = sample_thermal(pts_th, thermal[j].counts.load(), rig.thermal, motion,
-                               splat_radius_px=splat_radius_px)
+            s = sample_thermal(pts_th, thermal[j].counts.load(), rig.thermal, motion, splat_radius_px=splat_radius_px)
             keep = s.visible
             th_world.append(pts_th[keep] @ world_from_left[:3, :3].T + world_from_left[:3, 3])
             th_temp.append(s.temperature_degc[keep])
@@ -140,8 +146,11 @@ def evaluate(rec_path: Path, cell_m: float = 0.05, stride: int = 2, max_frames: 
             index = PixelPointIndex(raw_px, pts_left)
             refl = np.asarray(cube[lines], dtype=np.float32) / np.float32(scale)
             t_lines = line_t[lines] if compensate_motion else np.full(lines.size, int(t_st), dtype=np.int64)
-            vis_parts.append(project_lines(t_lines, refl, int(t_st), index, None, rig.visnir,
-                                           rig.stereo.left, traj, vfl, line_index=lines))
+            vis_parts.append(
+                project_lines(
+                    t_lines, refl, int(t_st), index, None, rig.visnir, rig.stereo.left, traj, vfl, line_index=lines
+                )
+            )
     world_th = np.concatenate(th_world)
     temp = np.concatenate(th_temp)
     vis = VisNirPoints.concatenate(vis_parts) if vis_parts else VisNirPoints.empty(wl)
@@ -175,14 +184,23 @@ def evaluate(rec_path: Path, cell_m: float = 0.05, stride: int = 2, max_frames: 
     _, nd_mae_c, _ = err_stats(np.where(corridor, ndvi_layer, np.nan), n_truth)
     _, nd_cells_mae, _ = err_stats(ndvi_cells, n_truth)
     out: dict[str, Any] = {
-        "recording": str(rec_path), "cell_m": geom.cell_m, "stereo_frames": len(stereo_files),
+        "recording": str(rec_path),
+        "cell_m": geom.cell_m,
+        "stereo_frames": len(stereo_files),
         "thermal_frames_used": int(np.count_nonzero(stereo_to_thermal >= 0)),
-        "visnir_lines_used": int(np.count_nonzero(line_to_stereo >= 0)), "visnir_lines": int(line_t.size),
-        "thermal_points": int(temp.size), "visnir_points": len(vis),
-        "thermal_median_abs_err_degc": th_med, "thermal_mean_abs_err_degc": th_mae, "thermal_cells": th_n,
+        "visnir_lines_used": int(np.count_nonzero(line_to_stereo >= 0)),
+        "visnir_lines": int(line_t.size),
+        "thermal_points": int(temp.size),
+        "visnir_points": len(vis),
+        "thermal_median_abs_err_degc": th_med,
+        "thermal_mean_abs_err_degc": th_mae,
+        "thermal_cells": th_n,
         "thermal_median_abs_err_corridor_degc": th_med_c,
-        "ndvi_mean_abs_err": nd_mae, "ndvi_median_abs_err": nd_med, "ndvi_cells": nd_n,
-        "ndvi_mean_abs_err_corridor": nd_mae_c, "ndvi_of_mean_spectrum_mean_abs_err": nd_cells_mae,
+        "ndvi_mean_abs_err": nd_mae,
+        "ndvi_median_abs_err": nd_med,
+        "ndvi_cells": nd_n,
+        "ndvi_mean_abs_err_corridor": nd_mae_c,
+        "ndvi_of_mean_spectrum_mean_abs_err": nd_cells_mae,
         "thermal_corridor_coverage": coverage(thermal_layer, corridor),
         "ndvi_corridor_coverage": coverage(ndvi_layer, corridor),
         "thermal_corridor_ahead_coverage": coverage(thermal_layer, corridor_ahead),
@@ -203,10 +221,17 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     ap.add_argument("--cell-m", type=float, default=0.05)
     ap.add_argument("--stride", type=int, default=2, help="use every n-th truth-disparity pixel per axis")
     ap.add_argument("--max-frames", type=int, default=None)
-    ap.add_argument("--no-motion", action="store_true",
-                    help="ablation: treat thermal frames and VIS-NIR lines as taken at the stereo stamp")
-    ap.add_argument("--voxel-m", type=float, default=0.0,
-                    help="thin each cloud with a voxel grid before the thermal lookup, as the pipeline does")
+    ap.add_argument(
+        "--no-motion",
+        action="store_true",
+        help="ablation: treat thermal frames and VIS-NIR lines as taken at the stereo stamp",
+    )
+    ap.add_argument(
+        "--voxel-m",
+        type=float,
+        default=0.0,
+        help="thin each cloud with a voxel grid before the thermal lookup, as the pipeline does",
+    )
     ap.add_argument("--splat-px", type=int, default=0, help="z-buffer splat radius of the thermal lookup")
     ap.add_argument("--json", type=Path, help="also write the numbers here")
     args = ap.parse_args(argv)
@@ -214,12 +239,25 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if args.simulate is not None:
         from groundmap.sim.simulate import simulate
 
-        rec = simulate(args.simulate, scenario=args.scenario, duration_s=args.duration_s, profile=args.profile,
-                       overwrite=True, n_threads=1)
+        rec = simulate(
+            args.simulate,
+            scenario=args.scenario,
+            duration_s=args.duration_s,
+            profile=args.profile,
+            overwrite=True,
+            n_threads=1,
+        )
     if rec is None:
         ap.error("give a recording or --simulate OUT")
-    out = evaluate(Path(rec), args.cell_m, args.stride, args.max_frames, compensate_motion=not args.no_motion,
-                   voxel_m=args.voxel_m, splat_radius_px=args.splat_px)
+    out = evaluate(
+        Path(rec),
+        args.cell_m,
+        args.stride,
+        args.max_frames,
+        compensate_motion=not args.no_motion,
+        voxel_m=args.voxel_m,
+        splat_radius_px=args.splat_px,
+    )
     for key, v in out.items():
         print(f"{key:42s} {v:.4f}" if isinstance(v, float) else f"{key:42s} {v}")
     if args.json:

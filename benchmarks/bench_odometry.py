@@ -38,9 +38,9 @@ from groundmap.odometry import OdometryConfig, StereoOdometry, SyntheticSequence
 from groundmap.stereo.rectify import StereoRectification
 
 
-def load_recording(path: Path, frames: int | None) -> tuple[StereoRectification, np.ndarray, list[tuple[int, np.ndarray,
-                                                                                                      np.ndarray]],
-                                                            Trajectory | None]:
+def load_recording(
+    path: Path, frames: int | None
+) -> tuple[StereoRectification, np.ndarray, list[tuple[int, np.ndarray, np.ndarray]], Trajectory | None]:
     from groundmap.errors import RigError
     from groundmap.io.folder import FolderRecording
 
@@ -73,11 +73,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         what = str(args.recording)
     else:
         if args.quick:
-            seq = SyntheticSequence.make(duration_s=4 / 7.5, rate_hz=7.5, width_px=160, height_px=120,
-                                         focal_px=140.0, baseline_m=0.08, speed_mps=0.8)
+            seq = SyntheticSequence.make(
+                duration_s=4 / 7.5,
+                rate_hz=7.5,
+                width_px=160,
+                height_px=120,
+                focal_px=140.0,
+                baseline_m=0.08,
+                speed_mps=0.8,
+            )
         else:
-            seq = SyntheticSequence.make(duration_s=(args.frames or 30) / 7.5, rate_hz=7.5, width_px=640,
-                                         height_px=480, focal_px=560.0, baseline_m=0.04, speed_mps=0.8)
+            seq = SyntheticSequence.make(
+                duration_s=(args.frames or 30) / 7.5,
+                rate_hz=7.5,
+                width_px=640,
+                height_px=480,
+                focal_px=560.0,
+                baseline_m=0.04,
+                speed_mps=0.8,
+            )
         rect, vehicle_from_left, truth = seq.rectification, seq.vehicle_from_left, seq.truth
         pairs = list(seq.pairs())
         what = f"synthetic {rect.size_px[0]}x{rect.size_px[1]}"
@@ -92,27 +106,41 @@ def main(argv: Sequence[str] | None = None) -> int:
     d = np.asarray(dt_s[1:] or dt_s)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"odometry on {what}: {len(pairs)} frames, {rect.size_px[0]}x{rect.size_px[1]}")
-    print(f"  {1.0 / np.median(d):.1f} frames/s (median {1e3 * np.median(d):.1f} ms, mean {1e3 * d.mean():.1f} ms "
-          f"per frame); load average {load:.2f} on {os.cpu_count()} cores")
-    print(f"  CPU time {1e3 * cpu_per_frame_s:.1f} ms per frame, all threads together "
-          f"({1.0 / max(cpu_per_frame_s, 1e-9):.1f} frames per CPU-second)")
-    print(f"  health: {vo.health()}; mean inliers "
-          f"{np.mean([s.n_inliers for s in vo.steps[1:]] or [0]):.0f}, mean RMS "
-          f"{np.nanmean([s.rms_px for s in vo.steps[1:]] or [np.nan]):.3f} px")
+    print(
+        f"  {1.0 / np.median(d):.1f} frames/s (median {1e3 * np.median(d):.1f} ms, mean {1e3 * d.mean():.1f} ms "
+        f"per frame); load average {load:.2f} on {os.cpu_count()} cores"
+    )
+    print(
+        f"  CPU time {1e3 * cpu_per_frame_s:.1f} ms per frame, all threads together "
+        f"({1.0 / max(cpu_per_frame_s, 1e-9):.1f} frames per CPU-second)"
+    )
+    print(
+        f"  health: {vo.health()}; mean inliers "
+        f"{np.mean([s.n_inliers for s in vo.steps[1:]] or [0]):.0f}, mean RMS "
+        f"{np.nanmean([s.rms_px for s in vo.steps[1:]] or [np.nan]):.3f} px"
+    )
     if truth is not None and len(pairs) > 2:
         est = vo.result()
         path_m = float(np.sum(np.linalg.norm(np.diff(est.world_from_body[:, :3, 3], axis=0), axis=1)))
         lengths = tuple(L for L in DEFAULT_LENGTHS_M if path_m > L) or (max(path_m / 2, 1e-3),)
         err = relative_errors(truth, est, lengths_m=lengths)
-        print(f"  KITTI-style over {lengths} m: translation {err.translation_pct:.3f} %, rotation "
-              f"{err.rotation_deg_per_m:.4f} deg/m ({err.n_pairs} pairs)")
+        print(
+            f"  KITTI-style over {lengths} m: translation {err.translation_pct:.3f} %, rotation "
+            f"{err.rotation_deg_per_m:.4f} deg/m ({err.n_pairs} pairs)"
+        )
     if args.map and args.recording is not None:
         map_bars(args.recording, rect, vehicle_from_left, pairs, vo.result(), truth)
     return 0
 
 
-def map_bars(root: Path, rect: StereoRectification, vehicle_from_left: np.ndarray,
-             pairs: list[tuple[int, np.ndarray, np.ndarray]], est: Trajectory, truth: Trajectory | None) -> None:
+def map_bars(
+    root: Path,
+    rect: StereoRectification,
+    vehicle_from_left: np.ndarray,
+    pairs: list[tuple[int, np.ndarray, np.ndarray]],
+    est: Trajectory,
+    truth: Trajectory | None,
+) -> None:
     import yaml
 
     from groundmap.geometry import transform_points
@@ -141,12 +169,16 @@ def map_bars(root: Path, rect: StereoRectification, vehicle_from_left: np.ndarra
         sizes.append(len(pm))
         dist.append(float(np.linalg.norm(est.world_from_body[k][:3, 3])))
     res = pm.result()
-    print(f"  map: {len(pm)} points after {len(pairs)} clouds of ~{p_left.shape[0]} points; merge {merge_s:.1f} s "
-          f"wall ({1e3 * merge_s / len(pairs):.0f} ms per cloud), {merge_cpu_s:.1f} s CPU "
-          f"({1e3 * merge_cpu_s / len(pairs):.0f} ms per cloud)")
+    print(
+        f"  map: {len(pm)} points after {len(pairs)} clouds of ~{p_left.shape[0]} points; merge {merge_s:.1f} s "
+        f"wall ({1e3 * merge_s / len(pairs):.0f} ms per cloud), {merge_cpu_s:.1f} s CPU "
+        f"({1e3 * merge_cpu_s / len(pairs):.0f} ms per cloud)"
+    )
     step = max(1, len(pairs) // 6)
-    print("  map size against distance from the start: "
-          + ", ".join(f"{dist[i]:.1f} m: {sizes[i]}" for i in range(0, len(pairs), step)))
+    print(
+        "  map size against distance from the start: "
+        + ", ".join(f"{dist[i]:.1f} m: {sizes[i]}" for i in range(0, len(pairs), step))
+    )
     meta = yaml.safe_load((root / "truth" / "map.yaml").read_text(encoding="utf-8"))
     geo_truth = MapGeometry.from_dict(meta["geometry"])
     material = np.load(root / "truth" / "material.npy")
@@ -170,9 +202,11 @@ def map_bars(root: Path, rect: StereoRectification, vehicle_from_left: np.ndarra
     np.minimum.at(zmin, flat, z)
     has = n >= 3
     spread = (zmax - zmin)[has]
-    print(f"  paved ground, 2 cm cells with >= 3 points: {int(has.sum())}; height std median "
-          f"{1e3 * np.median(sd[has]):.2f} mm, p95 {1e3 * np.percentile(sd[has], 95):.2f} mm; max - min median "
-          f"{1e3 * np.median(spread):.2f} mm, p95 {1e3 * np.percentile(spread, 95):.2f} mm")
+    print(
+        f"  paved ground, 2 cm cells with >= 3 points: {int(has.sum())}; height std median "
+        f"{1e3 * np.median(sd[has]):.2f} mm, p95 {1e3 * np.percentile(sd[has], 95):.2f} mm; max - min median "
+        f"{1e3 * np.median(spread):.2f} mm, p95 {1e3 * np.percentile(spread, 95):.2f} mm"
+    )
 
 
 if __name__ == "__main__":

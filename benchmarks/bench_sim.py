@@ -30,21 +30,40 @@ def _cpu_s() -> float:
     return float(r.ru_utime + r.ru_stime)
 
 
-def run(profile: str, scenario: str, duration_s: float, threads: int | None, keep: Path | None,
-        disparity_every: int | None = None) -> dict[str, float]:
+def run(
+    profile: str,
+    scenario: str,
+    duration_s: float,
+    threads: int | None,
+    keep: Path | None,
+    disparity_every: int | None = None,
+) -> dict[str, float]:
     tmp = Path(tempfile.mkdtemp(prefix="bench_sim_"))
     out = (keep or tmp) / f"{scenario}-{profile}-{duration_s:g}s"
     try:
         t0, c0 = time.perf_counter(), _cpu_s()
-        simulate(out, scenario=scenario, duration_s=duration_s, profile=profile, seed=0, overwrite=True,
-                 n_threads=DEFAULT_THREADS if threads is None else threads, disparity_every=disparity_every)
+        simulate(
+            out,
+            scenario=scenario,
+            duration_s=duration_s,
+            profile=profile,
+            seed=0,
+            overwrite=True,
+            n_threads=DEFAULT_THREADS if threads is None else threads,
+            disparity_every=disparity_every,
+        )
         wall, cpu = time.perf_counter() - t0, _cpu_s() - c0
         size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     finally:
         if keep is None:
             shutil.rmtree(tmp, ignore_errors=True)
-    return {"wall_s": wall, "cpu_s": cpu, "wall_per_sim_s": wall / duration_s, "cpu_per_sim_s": cpu / duration_s,
-            "size_mb": size / 1e6}
+    return {
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "wall_per_sim_s": wall / duration_s,
+        "cpu_per_sim_s": cpu / duration_s,
+        "size_mb": size / 1e6,
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,18 +75,28 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenario", default="grass-to-paved")
     ap.add_argument("--threads", type=int, default=None, help="threads for ray casting (default: all cores)")
     ap.add_argument("--keep", type=Path, default=None, help="keep the recordings under this folder")
-    ap.add_argument("--disparity-every", type=int, default=None,
-                    help="truth disparity for every n-th stereo frame only (default: the profile's)")
+    ap.add_argument(
+        "--disparity-every",
+        type=int,
+        default=None,
+        help="truth disparity for every n-th stereo frame only (default: the profile's)",
+    )
     args = ap.parse_args(argv)
-    plan = [("demo", 0.5)] if args.quick else [
-        (p, args.demo_s if p == "demo" else args.paper_s) for p in args.profiles.split(",")]
+    plan = (
+        [("demo", 0.5)]
+        if args.quick
+        else [(p, args.demo_s if p == "demo" else args.paper_s) for p in args.profiles.split(",")]
+    )
     print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")
     for profile, dur in plan:
         r = run(profile, args.scenario, dur, args.threads, args.keep, args.disparity_every)
         sub = f" disparity every {args.disparity_every}" if args.disparity_every else ""
-        print(f"{profile:6s}{sub} {args.scenario} {dur:5.1f} s simulated: wall {r['wall_s']:7.1f} s "
-              f"({r['wall_per_sim_s']:.2f} s per simulated s), CPU {r['cpu_s']:7.1f} s "
-              f"({r['cpu_per_sim_s']:.2f} s/s), output {r['size_mb']:.0f} MB", flush=True)
+        print(
+            f"{profile:6s}{sub} {args.scenario} {dur:5.1f} s simulated: wall {r['wall_s']:7.1f} s "
+            f"({r['wall_per_sim_s']:.2f} s per simulated s), CPU {r['cpu_s']:7.1f} s "
+            f"({r['cpu_per_sim_s']:.2f} s/s), output {r['size_mb']:.0f} MB",
+            flush=True,
+        )
     print(f"load average after: {os.getloadavg()[0]:.2f}")
     return 0
 

@@ -74,8 +74,9 @@ def variants(max_disp: int) -> dict[str, StereoConfig]:
         "3WAY band": base.replace(ground_band=True),
         "3WAY band, no widening": base.replace(ground_band=True, band_edge_fraction=1.0),
         "3WAY band+roi": base.replace(ground_band=True, ground_roi=True),
-        "3WAY band +-12 sym.": base.replace(ground_band=True, band_obstacle_height_m=0.0, band_above_px=12.0,
-                                            band_below_px=12.0, band_edge_fraction=1.0),
+        "3WAY band +-12 sym.": base.replace(
+            ground_band=True, band_obstacle_height_m=0.0, band_above_px=12.0, band_below_px=12.0, band_edge_fraction=1.0
+        ),
         "SGBM band": base.replace(mode="sgbm", ground_band=True),
     }
 
@@ -84,12 +85,16 @@ def run(width: int, height: int, repeat: int, modes: list[str] | None, max_disp:
     rig = demo_rig(width, height)
     t0 = time.perf_counter()
     pair = render_pair(rig, OBSTACLES, seed=7, supersample=2 if width <= 800 else 1)
-    print(f"\n== {width}x{height}, max disparity {max_disp} px, scene rendered in "
-          f"{time.perf_counter() - t0:.1f} s (ground {pair.ground_mask.mean():.0%}, "
-          f"obstacles {pair.obstacle_mask.mean():.0%} of pixels)")
+    print(
+        f"\n== {width}x{height}, max disparity {max_disp} px, scene rendered in "
+        f"{time.perf_counter() - t0:.1f} s (ground {pair.ground_mask.mean():.0%}, "
+        f"obstacles {pair.obstacle_mask.mean():.0%} of pixels)"
+    )
     rows: list[dict[str, Any]] = []
-    print(f"{'matcher':26s} {'ms':>8s} {'cpu ms':>8s} {'Mpix*disp/s':>12s} {'searched':>9s} {'gnd bad2':>9s} "
-          f"{'gnd dens':>9s} {'obs bad2':>9s} {'obs dens':>9s} {'widened':>8s}")
+    print(
+        f"{'matcher':26s} {'ms':>8s} {'cpu ms':>8s} {'Mpix*disp/s':>12s} {'searched':>9s} {'gnd bad2':>9s} "
+        f"{'gnd dens':>9s} {'obs bad2':>9s} {'obs dens':>9s} {'widened':>8s}"
+    )
     ref_full = None
     for name, cfg in variants(max_disp).items():
         if modes is not None and name not in modes:
@@ -104,12 +109,24 @@ def run(width: int, height: int, repeat: int, modes: list[str] | None, max_disp:
         o = disparity_errors(disp, pair.disparity_px, mask=pair.obstacle_mask)
         rate = searched / 1e6 / (ms / 1e3)
         widened = getattr(proc.backend, "strips_rematched", 0)
-        rows.append({"matcher": name, "ms": ms, "cpu_ms": cpu_ms, "mpix_disp_per_s": rate,
-                     "searched": searched / ref_full,
-                     "ground_bad2": g.bad_px_fraction, "ground_density": g.density,
-                     "obstacle_bad2": o.bad_px_fraction, "obstacle_density": o.density, "widened": widened})
-        print(f"{name:26s} {ms:8.1f} {cpu_ms:8.1f} {rate:12.0f} {searched / ref_full:9.0%} {g.bad_px_fraction:9.2%} "
-              f"{g.density:9.1%} {o.bad_px_fraction:9.2%} {o.density:9.1%} {widened:8d}")
+        rows.append(
+            {
+                "matcher": name,
+                "ms": ms,
+                "cpu_ms": cpu_ms,
+                "mpix_disp_per_s": rate,
+                "searched": searched / ref_full,
+                "ground_bad2": g.bad_px_fraction,
+                "ground_density": g.density,
+                "obstacle_bad2": o.bad_px_fraction,
+                "obstacle_density": o.density,
+                "widened": widened,
+            }
+        )
+        print(
+            f"{name:26s} {ms:8.1f} {cpu_ms:8.1f} {rate:12.0f} {searched / ref_full:9.0%} {g.bad_px_fraction:9.2%} "
+            f"{g.density:9.1%} {o.bad_px_fraction:9.2%} {o.density:9.1%} {widened:8d}"
+        )
 
     # per-step timings of the whole processor (default config) and the filter order
     proc = StereoProcessor(rig, StereoConfig(max_disparity_px=max_disp))
@@ -207,12 +224,15 @@ def run_recording(rec: Path, n_frames: int, repeat: int, block_size_px: int | No
         stamps = sorted(truth.t_ns)[:n_frames]
     else:
         stamps = sorted(int(p.stem) for p in (rec / "cam0" / "data").glob("*.png"))[:n_frames]
-    pairs = [(st, read_image(rec / "cam0" / "data" / f"{st}.png"), read_image(rec / "cam1" / "data" / f"{st}.png"))
-             for st in stamps]
+    pairs = [
+        (st, read_image(rec / "cam0" / "data" / f"{st}.png"), read_image(rec / "cam1" / "data" / f"{st}.png"))
+        for st in stamps
+    ]
     base = StereoConfig() if block_size_px is None else StereoConfig(block_size_px=block_size_px)
-    configs = {"default": base,
-               "previous (k 16 cKDTree, no depth limit)": base.replace(outlier_k=16, max_depth_m=None,
-                                                                       outlier_knn="scipy")}
+    configs = {
+        "default": base,
+        "previous (k 16 cKDTree, no depth limit)": base.replace(outlier_k=16, max_depth_m=None, outlier_knn="scipy"),
+    }
     w, h = rig.stereo.left.size_px if rig.stereo is not None else (0, 0)
     print(f"\n== {rec} ({w}x{h}), {len(pairs)} frames, best of {repeat} per frame")
     out: dict[str, Any] = {}
@@ -238,20 +258,24 @@ def run_recording(rec: Path, n_frames: int, repeat: int, block_size_px: int | No
                 raw.append(a)
                 cloud.append(b)
         step_cpu = {k: float(np.median([s.get(k, np.nan) for s in steps])) for k in steps[0]}
-        print(f"{name}: process() CPU ms per frame median {np.median(cpu):.0f} (min {min(cpu):.0f}, "
-              f"max {max(cpu):.0f}), wall median {np.median(wall):.0f}; {np.median(n_pts):.0f} points -> "
-              f"{np.median(n_cloud):.0f} in the cloud; step CPU ms (median): "
-              + ", ".join(f"{k} {v:.1f}" for k, v in step_cpu.items()))
+        print(
+            f"{name}: process() CPU ms per frame median {np.median(cpu):.0f} (min {min(cpu):.0f}, "
+            f"max {max(cpu):.0f}), wall median {np.median(wall):.0f}; {np.median(n_pts):.0f} points -> "
+            f"{np.median(n_cloud):.0f} in the cloud; step CPU ms (median): "
+            + ", ".join(f"{k} {v:.1f}" for k, v in step_cpu.items())
+        )
         row: dict[str, Any] = {"cpu_ms": float(np.median(cpu)), "wall_ms": float(np.median(wall)), "steps": step_cpu}
         if truth is not None:
             for label, errs in (("raw points", raw), ("voxel cloud", cloud)):
-                per = [float(np.sqrt(np.mean(e ** 2))) * 100 for e in errs if e.size]
+                per = [float(np.sqrt(np.mean(e**2))) * 100 for e in errs if e.size]
                 allz = np.concatenate(errs)
-                rms = float(np.sqrt(np.mean(allz ** 2))) * 100
-                print(f"  height error at 1.75-2.25 m, {label}: RMS {rms:.2f} cm (per frame {min(per):.2f}-"
-                      f"{max(per):.2f}), median {np.median(allz) * 1e3:+.1f} mm, median |dz| "
-                      f"{np.median(np.abs(allz)) * 100:.2f} cm, n = {allz.size} -> "
-                      f"{'meets' if rms <= 1.0 else 'misses'} the 1 cm bar")
+                rms = float(np.sqrt(np.mean(allz**2))) * 100
+                print(
+                    f"  height error at 1.75-2.25 m, {label}: RMS {rms:.2f} cm (per frame {min(per):.2f}-"
+                    f"{max(per):.2f}), median {np.median(allz) * 1e3:+.1f} mm, median |dz| "
+                    f"{np.median(np.abs(allz)) * 100:.2f} cm, n = {allz.size} -> "
+                    f"{'meets' if rms <= 1.0 else 'misses'} the 1 cm bar"
+                )
                 row[label] = rms
         out[name] = row
     return out
@@ -267,8 +291,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--block-size-px", type=int, help="with --recording: matcher block size override")
     args = ap.parse_args(argv)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"load average {load:.1f} on {os.cpu_count()} cores (timings scale with it; numbers are best of "
-          f"{1 if args.quick else args.repeat})")
+    print(
+        f"load average {load:.1f} on {os.cpu_count()} cores (timings scale with it; numbers are best of "
+        f"{1 if args.quick else args.repeat})"
+    )
     if args.recording is not None:
         run_recording(args.recording, args.frames, 1 if args.quick else args.repeat, args.block_size_px)
         return 0

@@ -24,11 +24,13 @@ def small_rig() -> Rig:
     K = [[320.0, 0.0, 160.0], [0.0, 320.0, 120.0], [0.0, 0.0, 1.0]]
     left = CameraModel(320, 240, K, [-0.05, 0.01, 0.0005, -0.0003, 0.0], name="left")
     right = CameraModel(320, 240, K, [-0.04, 0.008, 0.0, 0.0, 0.0], name="right")
-    right_from_left = make_transform(Rotation.from_euler("xyz", [0.1, -0.2, 0.05], degrees=True).as_matrix(),
-                                     [-0.04, 0.0002, 0.0001])
+    right_from_left = make_transform(
+        Rotation.from_euler("xyz", [0.1, -0.2, 0.05], degrees=True).as_matrix(), [-0.04, 0.0002, 0.0001]
+    )
     thermal = ThermalCamera(
-        CameraModel(160, 120, [[140.0, 0.0, 80.0], [0.0, 140.0, 60.0], [0.0, 0.0, 1.0]], [-0.1, 0.02, 0, 0],
-                    name="thermal"),
+        CameraModel(
+            160, 120, [[140.0, 0.0, 80.0], [0.0, 140.0, 60.0], [0.0, 0.0, 1.0]], [-0.1, 0.02, 0, 0], name="thermal"
+        ),
         make_transform(Rotation.from_euler("y", 1.0, degrees=True).as_matrix(), [0.03, -0.02, 0.0]),
     )
     visnir = VisNirScanner(64, np.linspace(400.0, 1000.0, 16), [10.0, 4.7], [150.0, 0.0, 1e-4])
@@ -37,10 +39,15 @@ def small_rig() -> Rig:
     pitch = Rotation.from_euler("y", 30.0, degrees=True).as_matrix()
     vehicle_from_left = make_transform(pitch @ R_vehicle_from_cam, [0.3, 0.02, 1.0])
     imu = ImuMount(make_transform(None, [0.0, 0.0, 0.3]))
-    return Rig(vehicle_from_left=vehicle_from_left, stereo=StereoRig(left, right, right_from_left),
-               thermal=thermal, visnir=visnir, imu=imu,
-               clock_offsets_ns={"stereo": 0, "thermal": 1_500_000, "visnir": -250_000, "imu": 3_000_000},
-               name="test-rig")
+    return Rig(
+        vehicle_from_left=vehicle_from_left,
+        stereo=StereoRig(left, right, right_from_left),
+        thermal=thermal,
+        visnir=visnir,
+        imu=imu,
+        clock_offsets_ns={"stereo": 0, "thermal": 1_500_000, "visnir": -250_000, "imu": 3_000_000},
+        name="test-rig",
+    )
 
 
 @pytest.fixture
@@ -77,8 +84,14 @@ def demo_recording(tmp_path_factory) -> Path:
     """The demo's recording: grass-to-paved, 14 s, demo profile, seed 7 (as `groundmap demo` makes it)."""
     from groundmap.sim import simulate
 
-    return simulate(tmp_path_factory.mktemp("demo") / "recording", scenario="grass-to-paved", duration_s=14.0,
-                    profile="demo", seed=7, disparity_every=10)
+    return simulate(
+        tmp_path_factory.mktemp("demo") / "recording",
+        scenario="grass-to-paved",
+        duration_s=14.0,
+        profile="demo",
+        seed=7,
+        disparity_every=10,
+    )
 
 
 @pytest.fixture(scope="session")

@@ -19,8 +19,14 @@ def test_the_import_layers_hold() -> None:
     exe = shutil.which("lint-imports", path=str(Path(sys.executable).parent))
     if exe is None:
         pytest.fail("lint-imports is not installed: pip install -e '.[test]'")
-    done = subprocess.run([exe, "--config", str(ROOT / "pyproject.toml")], cwd=ROOT, capture_output=True, text=True,
-                          timeout=300, check=False)
+    done = subprocess.run(
+        [exe, "--config", str(ROOT / "pyproject.toml")],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert done.returncode == 0, done.stdout[-4000:] + done.stderr[-2000:]
 
 
@@ -39,8 +45,9 @@ def _local_imports(path: Path, root: Path = ROOT) -> list[str]:
 
 
 def test_no_library_module_imports_inside_a_function() -> None:
-    found = [hit for p in sorted(SRC.rglob("*.py")) if "cli" not in p.relative_to(SRC).parts
-             for hit in _local_imports(p)]
+    found = [
+        hit for p in sorted(SRC.rglob("*.py")) if "cli" not in p.relative_to(SRC).parts for hit in _local_imports(p)
+    ]
     assert not found, "function-local imports outside groundmap.cli:\n" + "\n".join(found)
 
 

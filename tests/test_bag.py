@@ -37,14 +37,21 @@ def _folder(path: Path, rig: Rig, n: int = 3) -> Path:
     wl = rig.visnir.wavelengths_nm
     with FolderWriter(path, rig, nominal_rates_hz={"left": 10.0, "right": 10.0, "imu": 80.0}) as w:
         for i in range(n):
-            w.add_stereo(T0 + i * PERIOD, rng.integers(0, 256, (240, 320, 3), dtype=np.uint8),
-                         rng.integers(0, 256, (240, 320, 3), dtype=np.uint8))
+            w.add_stereo(
+                T0 + i * PERIOD,
+                rng.integers(0, 256, (240, 320, 3), dtype=np.uint8),
+                rng.integers(0, 256, (240, 320, 3), dtype=np.uint8),
+            )
             w.add_thermal(T0 + i * PERIOD + 30_000, rng.integers(900, 1500, (120, 160), dtype=np.uint16))
             for k in range(2):
                 w.add_visnir(T0 + i * PERIOD + k * PERIOD // 2 + 7, rng.random((64, wl.size)), wl)
         for i in range(8 * n):
-            w.add_imu(T0 + i * PERIOD // 8 + 11, rng.normal(size=3) * 0.01, rng.normal(size=3) + np.array([0, 0, 9.81]),
-                      [1.0, 0.0, 0.0, 0.0])
+            w.add_imu(
+                T0 + i * PERIOD // 8 + 11,
+                rng.normal(size=3) * 0.01,
+                rng.normal(size=3) + np.array([0, 0, 9.81]),
+                [1.0, 0.0, 0.0, 0.0],
+            )
         for i in range(n):
             T = np.eye(4)
             T[:3, 3] = [0.5 * i, 0.01 * i, 0.0]
@@ -66,8 +73,9 @@ class BagBuilder:
         if self.ros1:
             self.w: Any = Writer1(path)
         else:
-            self.w = Writer2(path, version=9,
-                             storage_plugin=StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3)
+            self.w = Writer2(
+                path, version=9, storage_plugin=StoragePlugin.MCAP if fmt == "mcap" else StoragePlugin.SQLITE3
+            )
         self.w.open()
         self.conns: dict[str, Any] = {}
         self.path = path
@@ -85,9 +93,19 @@ class BagBuilder:
         raw = self.ts.serialize_ros1(msg, msgtype) if self.ros1 else self.ts.serialize_cdr(msg, msgtype)
         self.w.write(self.conns[topic], t_recv, raw)
 
-    def image(self, topic: str, t_ns: int, img: np.ndarray, encoding: str, *, step: int | None = None,
-              bigendian: bool = False, data: np.ndarray | None = None, t_recv: int | None = None,
-              stamp_ns: int | None = None) -> None:
+    def image(
+        self,
+        topic: str,
+        t_ns: int,
+        img: np.ndarray,
+        encoding: str,
+        *,
+        step: int | None = None,
+        bigendian: bool = False,
+        data: np.ndarray | None = None,
+        t_recv: int | None = None,
+        stamp_ns: int | None = None,
+    ) -> None:
         a = np.ascontiguousarray(img)
         if bigendian:
             a = a.astype(a.dtype.newbyteorder(">"))
@@ -98,8 +116,14 @@ class BagBuilder:
             buf[:, : rows.shape[1]] = rows
             data = buf.reshape(-1)
         msg = self.ts.types["sensor_msgs/msg/Image"](
-            header=self.header(t_ns if stamp_ns is None else stamp_ns), height=a.shape[0], width=a.shape[1],
-            encoding=encoding, is_bigendian=int(bigendian), step=step, data=data)
+            header=self.header(t_ns if stamp_ns is None else stamp_ns),
+            height=a.shape[0],
+            width=a.shape[1],
+            encoding=encoding,
+            is_bigendian=int(bigendian),
+            step=step,
+            data=data,
+        )
         self.add(topic, "sensor_msgs/msg/Image", t_ns if t_recv is None else t_recv, msg)
 
     def imu(self, topic: str, t_ns: int, quat_xyzw: tuple[float, ...] | None) -> None:
@@ -109,18 +133,28 @@ class BagBuilder:
         cov = np.zeros(9)
         cov[0] = 0.0 if quat_xyzw is not None else -1.0
         msg = T["sensor_msgs/msg/Imu"](
-            header=self.header(t_ns), orientation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
-            orientation_covariance=cov, angular_velocity=v(x=0.1, y=0.2, z=0.3), angular_velocity_covariance=cov,
-            linear_acceleration=v(x=0.0, y=0.0, z=9.81), linear_acceleration_covariance=cov)
+            header=self.header(t_ns),
+            orientation=T["geometry_msgs/msg/Quaternion"](x=q[0], y=q[1], z=q[2], w=q[3]),
+            orientation_covariance=cov,
+            angular_velocity=v(x=0.1, y=0.2, z=0.3),
+            angular_velocity_covariance=cov,
+            linear_acceleration=v(x=0.0, y=0.0, z=9.81),
+            linear_acceleration_covariance=cov,
+        )
         self.add(topic, "sensor_msgs/msg/Imu", t_ns, msg)
 
     def pose(self, topic: str, t_ns: int, xyz: tuple[float, float, float]) -> None:
         T = self.ts.types
-        pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=xyz[0], y=xyz[1], z=xyz[2]),
-                                           orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0,
-                                                                                         w=1.0))
-        self.add(topic, "geometry_msgs/msg/PoseStamped", t_ns,
-                 T["geometry_msgs/msg/PoseStamped"](header=self.header(t_ns), pose=pose))
+        pose = T["geometry_msgs/msg/Pose"](
+            position=T["geometry_msgs/msg/Point"](x=xyz[0], y=xyz[1], z=xyz[2]),
+            orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+        )
+        self.add(
+            topic,
+            "geometry_msgs/msg/PoseStamped",
+            t_ns,
+            T["geometry_msgs/msg/PoseStamped"](header=self.header(t_ns), pose=pose),
+        )
 
     def close(self) -> Path:
         self.w.close()
@@ -324,10 +358,18 @@ def test_compressed_images_decode_lazily_to_rgb(tmp_path):
     assert ok
     T = b.ts.types
     for side in ("left", "right"):
-        b.add(f"/{side}/image/compressed", "sensor_msgs/msg/CompressedImage", T0,
-              T["sensor_msgs/msg/CompressedImage"](header=b.header(T0), format="png", data=png.reshape(-1)))
-    b.add("/left/junk/compressed", "sensor_msgs/msg/CompressedImage", T0,
-          T["sensor_msgs/msg/CompressedImage"](header=b.header(T0), format="png", data=np.zeros(0, np.uint8)))
+        b.add(
+            f"/{side}/image/compressed",
+            "sensor_msgs/msg/CompressedImage",
+            T0,
+            T["sensor_msgs/msg/CompressedImage"](header=b.header(T0), format="png", data=png.reshape(-1)),
+        )
+    b.add(
+        "/left/junk/compressed",
+        "sensor_msgs/msg/CompressedImage",
+        T0,
+        T["sensor_msgs/msg/CompressedImage"](header=b.header(T0), format="png", data=np.zeros(0, np.uint8)),
+    )
     rec = BagRecording(b.close(), topics=BagTopics(left="/left/image/compressed"))
     pair = next(rec.stereo_pairs())
     assert pair.left.array is None  # not decoded until asked
@@ -409,21 +451,35 @@ def test_header_order_not_log_order_sets_the_merge_order(tmp_path):
 
 # ---------------------------------------------------------------------- topic mapping
 def test_topics_are_guessed_from_types_and_names():
-    types = {"/zed/left/image_raw": "sensor_msgs/msg/Image", "/zed/right/image_raw": "sensor_msgs/msg/Image",
-             "/zed/left/camera_info": "sensor_msgs/msg/CameraInfo", "/optris/thermal_image": "sensor_msgs/msg/Image",
-             "/specim/visnir": "sensor_msgs/msg/Image", "/xsens/imu": "sensor_msgs/msg/Imu",
-             "/odom": "nav_msgs/msg/Odometry", "/tf": "tf2_msgs/msg/TFMessage"}
+    types = {
+        "/zed/left/image_raw": "sensor_msgs/msg/Image",
+        "/zed/right/image_raw": "sensor_msgs/msg/Image",
+        "/zed/left/camera_info": "sensor_msgs/msg/CameraInfo",
+        "/optris/thermal_image": "sensor_msgs/msg/Image",
+        "/specim/visnir": "sensor_msgs/msg/Image",
+        "/xsens/imu": "sensor_msgs/msg/Imu",
+        "/odom": "nav_msgs/msg/Odometry",
+        "/tf": "tf2_msgs/msg/TFMessage",
+    }
     t = guess_topics(types)
     assert (t.left, t.right, t.thermal, t.visnir, t.imu, t.odometry) == (
-        "/zed/left/image_raw", "/zed/right/image_raw", "/optris/thermal_image", "/specim/visnir", "/xsens/imu",
-        "/odom")
+        "/zed/left/image_raw",
+        "/zed/right/image_raw",
+        "/optris/thermal_image",
+        "/specim/visnir",
+        "/xsens/imu",
+        "/odom",
+    )
     assert t.left_info == "/zed/left/camera_info" and t.right_info is None
 
 
 def test_an_ambiguous_guess_lists_the_candidates_and_the_option_to_choose(tmp_path):
     types = {"/a/left/image_raw": "sensor_msgs/msg/Image", "/b/left/image_raw": "sensor_msgs/msg/Image"}
-    with pytest.raises(ConfigError, match=r"left stream: candidates /a/left/image_raw, /b/left/image_raw; "
-                                          r"choose one with --topic left=TOPIC"):
+    with pytest.raises(
+        ConfigError,
+        match=r"left stream: candidates /a/left/image_raw, /b/left/image_raw; "
+        r"choose one with --topic left=TOPIC",
+    ):
         guess_topics(types)
     assert guess_topics(types, BagTopics(left="/b/left/image_raw")).left == "/b/left/image_raw"
     assert guess_topics(types, guess=False) == BagTopics()
@@ -509,9 +565,14 @@ def test_a_bag_without_usable_topics_lists_what_it_has(tmp_path):
 
 
 @settings(max_examples=40, deadline=None)
-@given(h=st.integers(1, 9), w=st.integers(1, 9), pad=st.integers(0, 7),
-       enc=st.sampled_from(["rgb8", "bgr8", "rgba8", "mono8", "mono16", "16UC1"]), big=st.booleans(),
-       seed=st.integers(0, 2**16))
+@given(
+    h=st.integers(1, 9),
+    w=st.integers(1, 9),
+    pad=st.integers(0, 7),
+    enc=st.sampled_from(["rgb8", "bgr8", "rgba8", "mono8", "mono16", "16UC1"]),
+    big=st.booleans(),
+    seed=st.integers(0, 2**16),
+)
 def test_decode_image_recovers_any_size_padding_byte_order_and_channel_order(h, w, pad, enc, big, seed):
     from types import SimpleNamespace
 
@@ -528,8 +589,9 @@ def test_decode_image_recovers_any_size_padding_byte_order_and_channel_order(h, 
     rows = stored.reshape(h, -1).view(np.uint8)
     buf = np.zeros((h, rows.shape[1] + pad), np.uint8)
     buf[:, : rows.shape[1]] = rows
-    msg = SimpleNamespace(encoding=enc, is_bigendian=int(big), height=h, width=w, step=buf.shape[1],
-                          data=buf.reshape(-1))
+    msg = SimpleNamespace(
+        encoding=enc, is_bigendian=int(big), height=h, width=w, step=buf.shape[1], data=buf.reshape(-1)
+    )
     got = decode_image(msg, {**COLOUR_ENCODINGS, **COUNT_ENCODINGS})
     assert got.dtype == want.dtype.newbyteorder("=") and got.shape == want.shape and got.flags.writeable
     assert np.array_equal(got, want)
@@ -577,10 +639,20 @@ def test_non_finite_imu_samples_are_skipped_and_reported(tmp_path):
     T = b.ts.types
     v = T["geometry_msgs/msg/Vector3"]
     cov = np.full(9, -1.0)
-    b.add("/imu/data", "sensor_msgs/msg/Imu", T0 + 5000, T["sensor_msgs/msg/Imu"](
-        header=b.header(T0 + 5000), orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
-        orientation_covariance=cov, angular_velocity=v(x=float("nan"), y=0.0, z=0.0), angular_velocity_covariance=cov,
-        linear_acceleration=v(x=0.0, y=0.0, z=9.81), linear_acceleration_covariance=cov))
+    b.add(
+        "/imu/data",
+        "sensor_msgs/msg/Imu",
+        T0 + 5000,
+        T["sensor_msgs/msg/Imu"](
+            header=b.header(T0 + 5000),
+            orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+            orientation_covariance=cov,
+            angular_velocity=v(x=float("nan"), y=0.0, z=0.0),
+            angular_velocity_covariance=cov,
+            linear_acceleration=v(x=0.0, y=0.0, z=9.81),
+            linear_acceleration_covariance=cov,
+        ),
+    )
     rec = BagRecording(b.close())
     assert len(rec.imu()) == 3 and np.all(np.isfinite(rec.imu().gyro_radps))
     assert any("1 message(s) with non-finite values skipped" in str(i) for i in rec.issues)
@@ -589,8 +661,11 @@ def test_non_finite_imu_samples_are_skipped_and_reported(tmp_path):
 def test_visnir_lines_that_do_not_match_the_rig_are_refused_with_both_shapes(tmp_path, rig):
     b = BagBuilder(tmp_path / "v.bag")
     b.image("/visnir/line", T0, np.zeros((64, 16), np.uint16), "mono16")  # pixels x bands: the wrong way round
-    with pytest.raises(RecordingError, match=r"are 64 bands x 16 pixels but the rig's visnir section has 16 "
-                                             r"wavelengths and 64 pixels"):
+    with pytest.raises(
+        RecordingError,
+        match=r"are 64 bands x 16 pixels but the rig's visnir section has 16 "
+        r"wavelengths and 64 pixels",
+    ):
         BagRecording(b.close(), rig)
 
 

@@ -21,14 +21,16 @@ SKIP = {"run.json", "config.yaml", "report.html"}
 
 
 def _data_outputs(run: Path) -> list[str]:
-    return sorted(str(p.relative_to(run)) for p in run.rglob("*")
-                  if p.is_file() and p.name not in SKIP and p.suffix != ".png")
+    return sorted(
+        str(p.relative_to(run)) for p in run.rglob("*") if p.is_file() and p.name not in SKIP and p.suffix != ".png"
+    )
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize(("fmt", "name"), [("rosbag1", "sim.bag"), ("rosbag2", "sim_ros2"), ("mcap", "sim.mcap")])
 def test_run_on_a_bag_gives_the_same_layers_cloud_trajectory_and_patches_as_on_the_folder(
-        sim_recording, sim_run, tmp_path, fmt, name):
+    sim_recording, sim_run, tmp_path, fmt, name
+):
     import rasterio
 
     from groundmap.runner import run_recording

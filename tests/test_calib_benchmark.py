@@ -19,8 +19,13 @@ def test_the_calibration_benchmark_runs_quick_and_scores_every_section(capsys: p
     assert mod.main(["--quick"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["quick"] is True
-    for key in ("left_f_rel", "right_from_left_rot_deg", "thermal_from_left_t_m", "scan_line_px",
-                "vehicle_from_left_t_m"):
+    for key in (
+        "left_f_rel",
+        "right_from_left_rot_deg",
+        "thermal_from_left_t_m",
+        "scan_line_px",
+        "vehicle_from_left_t_m",
+    ):
         assert key in doc["bars"]
     assert doc["bars"]["scan_line_px"]["met"] is True
     assert doc["bars"]["vehicle_from_left_rot_deg"]["met"] is True

@@ -102,8 +102,9 @@ def test_saddle_refinement_halves_the_corner_error_of_small_thermal_boards() -> 
     assert rig.thermal is not None and rig.stereo is not None
     cam, board = rig.thermal.camera, Board(9, 6, 0.05)
     rng = np.random.default_rng(3)
-    poses = covering_board_views(9, THERMAL_BOARD, cam, rig.thermal.thermal_from_left, [(rig.stereo.left, np.eye(4))],
-                                 rng, (0.75, 1.6), 45.0)
+    poses = covering_board_views(
+        9, THERMAL_BOARD, cam, rig.thermal.thermal_from_left, [(rig.stereo.left, np.eye(4))], rng, (0.75, 1.6), 45.0
+    )
     obj = board.object_points()
 
     def rms_to_truth(corners: np.ndarray, truth: np.ndarray) -> float:  # either numbering
@@ -112,8 +113,18 @@ def test_saddle_refinement_halves_the_corner_error_of_small_thermal_boards() -> 
     saddle, subpix = [], []
     for T in poses:
         T_t = rig.thermal.thermal_from_left @ T
-        img = render_board_thermal(cam, board, T_t, rng, noise_counts=0.0, blur_px=0.6, supersample=16,
-                                   cold_counts=1000, hot_counts=2200, background_counts=800)
+        img = render_board_thermal(
+            cam,
+            board,
+            T_t,
+            rng,
+            noise_counts=0.0,
+            blur_px=0.6,
+            supersample=16,
+            cold_counts=1000,
+            hot_counts=2200,
+            background_counts=800,
+        )
         truth, _ = cam.project(obj @ T_t[:3, :3].T + T_t[:3, 3])
         det = detect_board(img, board, Polarity.THERMAL)
         plain = _detect_at_scale(to_gray_u8(img), board, Polarity.THERMAL, 2)

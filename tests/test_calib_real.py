@@ -24,8 +24,24 @@ def calibrated(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, st
     rig_path = out / "rig.yaml"
     Rig(visnir=VisNirScanner(64, np.linspace(400, 1000, 8), [1.0, 2.0], [100.0]), name="keep-me").save(rig_path)
     report = out / "stereo.json"
-    code = main(["calibrate", "stereo", "--left", str(DATA / "left*.jpg"), "--right", str(DATA / "right*.jpg"),
-                 "--board", "9x6", "--square-m", "0.025", "--rig", str(rig_path), "--report", str(report)])
+    code = main(
+        [
+            "calibrate",
+            "stereo",
+            "--left",
+            str(DATA / "left*.jpg"),
+            "--right",
+            str(DATA / "right*.jpg"),
+            "--board",
+            "9x6",
+            "--square-m",
+            "0.025",
+            "--rig",
+            str(rig_path),
+            "--report",
+            str(report),
+        ]
+    )
     assert code == 0
     return rig_path, report, ""
 
@@ -46,8 +62,7 @@ def test_stereo_on_the_real_set_meets_the_rms_and_baseline_bars(calibrated: tupl
     assert report["rotation_deg"] == pytest.approx(0.31, abs=0.3)
 
 
-def test_the_written_rig_is_what_rig_load_reads_and_keeps_other_sections(
-        calibrated: tuple[Path, Path, str]) -> None:
+def test_the_written_rig_is_what_rig_load_reads_and_keeps_other_sections(calibrated: tuple[Path, Path, str]) -> None:
     rig_path, report_path, _ = calibrated
     rig = Rig.load(rig_path)
     report = json.loads(report_path.read_text())
@@ -65,42 +80,90 @@ def test_the_report_flags_the_uncovered_image_corners_of_the_real_set(calibrated
 
 
 def test_no_matching_images_gives_one_clear_line(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    code = main(["calibrate", "stereo", "--left", str(tmp_path / "nothing*.png"), "--right", str(DATA / "right*.jpg"),
-                 "--board", "9x6", "--square-m", "0.025", "--rig", str(tmp_path / "rig.yaml")])
+    code = main(
+        [
+            "calibrate",
+            "stereo",
+            "--left",
+            str(tmp_path / "nothing*.png"),
+            "--right",
+            str(DATA / "right*.jpg"),
+            "--board",
+            "9x6",
+            "--square-m",
+            "0.025",
+            "--rig",
+            str(tmp_path / "rig.yaml"),
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1
     assert len(err) == 1 and "no images match" in err[0] and "nothing*.png" in err[0]
     assert not (tmp_path / "rig.yaml").exists()
 
 
-def test_mismatched_left_and_right_counts_give_one_clear_line(tmp_path: Path,
-                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    code = main(["calibrate", "stereo", "--left", str(DATA / "left0*.jpg"), "--right", str(DATA / "right*.jpg"),
-                 "--board", "9x6", "--square-m", "0.025", "--rig", str(tmp_path / "rig.yaml")])
+def test_mismatched_left_and_right_counts_give_one_clear_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(
+        [
+            "calibrate",
+            "stereo",
+            "--left",
+            str(DATA / "left0*.jpg"),
+            "--right",
+            str(DATA / "right*.jpg"),
+            "--board",
+            "9x6",
+            "--square-m",
+            "0.025",
+            "--rig",
+            str(tmp_path / "rig.yaml"),
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1
     assert len(err) == 1 and "9 left images" in err[0] and "13 right images" in err[0]
 
 
-def test_a_board_found_in_no_view_gives_one_line_and_a_report(tmp_path: Path,
-                                                              capsys: pytest.CaptureFixture[str]) -> None:
+def test_a_board_found_in_no_view_gives_one_line_and_a_report(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     report = tmp_path / "r.json"
-    code = main(["calibrate", "stereo", "--left", str(DATA / "left01.jpg"), "--right",
-                 str(DATA / "right01.jpg"), "--board", "12x9", "--square-m", "0.025",
-                 "--rig", str(tmp_path / "rig.yaml"), "--report", str(report)])
+    code = main(
+        [
+            "calibrate",
+            "stereo",
+            "--left",
+            str(DATA / "left01.jpg"),
+            "--right",
+            str(DATA / "right01.jpg"),
+            "--board",
+            "12x9",
+            "--square-m",
+            "0.025",
+            "--rig",
+            str(tmp_path / "rig.yaml"),
+            "--report",
+            str(report),
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1
     assert len(err) == 1 and "board 12x9 not found" in err[0] and "INNER corners" in err[0]
     doc = json.loads(report.read_text())
     assert doc["ok"] is False
-    assert doc["rejected"] == [{"name": "left01.jpg|right01.jpg",
-                                "reason": "board 12x9 not found in the left and right images"}]
+    assert doc["rejected"] == [
+        {"name": "left01.jpg|right01.jpg", "reason": "board 12x9 not found in the left and right images"}
+    ]
     assert not (tmp_path / "rig.yaml").exists()
 
 
 def test_too_few_views_is_refused_with_advice() -> None:
-    pairs = [(p.name, read_image(p), read_image(DATA / p.name.replace("left", "right")))
-             for p in sorted(DATA.glob("left0[12].jpg"))]
+    pairs = [
+        (p.name, read_image(p), read_image(DATA / p.name.replace("left", "right")))
+        for p in sorted(DATA.glob("left0[12].jpg"))
+    ]
     with pytest.raises(CalibrationFailedError, match=r"only 2 usable pairs.*need at least 3") as info:
         calibrate_stereo(pairs, Board(9, 6, 0.025))
     assert info.value.report.views_total == 2

@@ -39,22 +39,42 @@ THERMAL_BOARD = Board(8, 5, 0.04)  # 9x6 squares: odd + even, so the numbering i
 def thermal_views() -> list[tuple[str, Any, Any]]:
     """12 simultaneous (left, thermal) views of a heated board whose black squares are the hot ones."""
     rng = np.random.default_rng(7)
-    poses = random_board_poses([(CAMS["left"], np.eye(4)), (CAMS["thermal"], CAMS["thermal_from_left"])],
-                               THERMAL_BOARD, 12, rng, distance_m=(0.55, 0.95), max_tilt_deg=40)
-    return [(f"v{i:02d}", render_board_gray(CAMS["left"], THERMAL_BOARD, T, rng),
-             render_board_thermal(CAMS["thermal"], THERMAL_BOARD, CAMS["thermal_from_left"] @ T, rng))
-            for i, T in enumerate(poses)]
+    poses = random_board_poses(
+        [(CAMS["left"], np.eye(4)), (CAMS["thermal"], CAMS["thermal_from_left"])],
+        THERMAL_BOARD,
+        12,
+        rng,
+        distance_m=(0.55, 0.95),
+        max_tilt_deg=40,
+    )
+    return [
+        (
+            f"v{i:02d}",
+            render_board_gray(CAMS["left"], THERMAL_BOARD, T, rng),
+            render_board_thermal(CAMS["thermal"], THERMAL_BOARD, CAMS["thermal_from_left"] @ T, rng),
+        )
+        for i, T in enumerate(poses)
+    ]
 
 
 def test_thermal_intrinsics_from_low_contrast_inverted_boards(thermal_views: list[tuple[str, Any, Any]]) -> None:
-    model, report = calibrate_camera([(n, t) for n, _, t in thermal_views], THERMAL_BOARD, camera="thermal",
-                                     polarity=Polarity.THERMAL, step="thermal")
+    model, report = calibrate_camera(
+        [(n, t) for n, _, t in thermal_views],
+        THERMAL_BOARD,
+        camera="thermal",
+        polarity=Polarity.THERMAL,
+        step="thermal",
+    )
     true = CAMS["thermal"]
     assert report.ok and report.views_used >= 10
     assert report.rms_px is not None and report.rms_px < 0.3
     assert model.size_px == (160, 120)
-    for got, want in ((model.fx_px, true.fx_px), (model.fy_px, true.fy_px), (model.cx_px, true.cx_px),
-                      (model.cy_px, true.cy_px)):
+    for got, want in (
+        (model.fx_px, true.fx_px),
+        (model.fy_px, true.fy_px),
+        (model.cx_px, true.cx_px),
+        (model.cy_px, true.cy_px),
+    ):
         assert got == pytest.approx(want, rel=0.01)
 
 
@@ -68,11 +88,11 @@ def test_thermal_detection_says_it_used_the_normalised_image() -> None:
     assert det.corners_px.shape == (THERMAL_BOARD.n_corners, 2) and det.corners_px.dtype == np.float32
 
 
-def test_thermal_to_left_recovers_the_extrinsics_within_the_bars(
-        thermal_views: list[tuple[str, Any, Any]]) -> None:
+def test_thermal_to_left_recovers_the_extrinsics_within_the_bars(thermal_views: list[tuple[str, Any, Any]]) -> None:
     """With the thermal intrinsics given exactly, the fixed-intrinsics solve meets 0.2 deg and 2 mm."""
-    T, same, report = calibrate_thermal_to_left(thermal_views, THERMAL_BOARD, CAMS["left"], CAMS["thermal"],
-                                                refine_thermal_intrinsics=False)
+    T, same, report = calibrate_thermal_to_left(
+        thermal_views, THERMAL_BOARD, CAMS["left"], CAMS["thermal"], refine_thermal_intrinsics=False
+    )
     true = CAMS["thermal_from_left"]
     assert same is CAMS["thermal"]
     assert rotation_angle_deg(T[:3, :3] @ true[:3, :3].T) < 0.2
@@ -83,26 +103,33 @@ def test_thermal_to_left_recovers_the_extrinsics_within_the_bars(
     np.testing.assert_allclose(report.to_dict()["thermal_from_left"], T)
 
 
-def test_joint_refinement_beats_fixed_estimated_thermal_intrinsics(
-        thermal_views: list[tuple[str, Any, Any]]) -> None:
+def test_joint_refinement_beats_fixed_estimated_thermal_intrinsics(thermal_views: list[tuple[str, Any, Any]]) -> None:
     """From the thermal step's own (imperfect) intrinsics, refining them jointly with the left-pinned board poses
     gives better intrinsics and extrinsics than keeping them fixed."""
-    mono, _ = calibrate_camera([(n, t) for n, _, t in thermal_views], THERMAL_BOARD, camera="thermal",
-                               polarity=Polarity.THERMAL, tangential=False)
+    mono, _ = calibrate_camera(
+        [(n, t) for n, _, t in thermal_views],
+        THERMAL_BOARD,
+        camera="thermal",
+        polarity=Polarity.THERMAL,
+        tangential=False,
+    )
     true = CAMS["thermal_from_left"]
     errs = {}
     for refine in (False, True):
-        T, cam, _ = calibrate_thermal_to_left(thermal_views, THERMAL_BOARD, CAMS["left"], mono,
-                                              refine_thermal_intrinsics=refine)
-        errs[refine] = (rotation_angle_deg(T[:3, :3] @ true[:3, :3].T), float(np.linalg.norm(T[:3, 3] - true[:3, 3])),
-                        abs(cam.fx_px / CAMS["thermal"].fx_px - 1))
+        T, cam, _ = calibrate_thermal_to_left(
+            thermal_views, THERMAL_BOARD, CAMS["left"], mono, refine_thermal_intrinsics=refine
+        )
+        errs[refine] = (
+            rotation_angle_deg(T[:3, :3] @ true[:3, :3].T),
+            float(np.linalg.norm(T[:3, 3] - true[:3, 3])),
+            abs(cam.fx_px / CAMS["thermal"].fx_px - 1),
+        )
     assert errs[True][2] <= errs[False][2] + 1e-4
     assert errs[True][0] < 0.5 and errs[True][1] < 0.003
     assert errs[True][1] <= errs[False][1] + 5e-4
 
 
-def test_thermal_to_left_with_too_few_common_views_fails_with_advice(
-        thermal_views: list[tuple[str, Any, Any]]) -> None:
+def test_thermal_to_left_with_too_few_common_views_fails_with_advice(thermal_views: list[tuple[str, Any, Any]]) -> None:
     blank = np.full((120, 160), 1200, np.uint16)
     views = [(n, left, blank) for n, left, _ in thermal_views[:4]]
     with pytest.raises(CalibrationFailedError, match="not found in both images of any of 4 views") as info:
@@ -113,10 +140,22 @@ def test_thermal_to_left_with_too_few_common_views_fails_with_advice(
 def test_stereo_on_rendered_views_recovers_the_pair() -> None:
     rng = np.random.default_rng(11)
     board = Board(9, 6, 0.04)
-    poses = random_board_poses([(CAMS["left"], np.eye(4)), (CAMS["right"], CAMS["right_from_left"])], board, 14,
-                               rng, distance_m=(0.3, 0.7), max_tilt_deg=45)
-    pairs = [(f"p{i}", render_board_gray(CAMS["left"], board, T, rng),
-              render_board_gray(CAMS["right"], board, CAMS["right_from_left"] @ T, rng)) for i, T in enumerate(poses)]
+    poses = random_board_poses(
+        [(CAMS["left"], np.eye(4)), (CAMS["right"], CAMS["right_from_left"])],
+        board,
+        14,
+        rng,
+        distance_m=(0.3, 0.7),
+        max_tilt_deg=45,
+    )
+    pairs = [
+        (
+            f"p{i}",
+            render_board_gray(CAMS["left"], board, T, rng),
+            render_board_gray(CAMS["right"], board, CAMS["right_from_left"] @ T, rng),
+        )
+        for i, T in enumerate(poses)
+    ]
     stereo, report = calibrate_stereo(pairs, board)
     true = CAMS["right_from_left"]
     assert report.rms_px is not None and report.rms_px < 0.2
@@ -143,8 +182,10 @@ def test_mount_recovers_vehicle_from_left_from_boards_at_known_places() -> None:
     vehicle_from_left, poses = _mount_truth()
     board = Board(9, 6, 0.06)
     rng = np.random.default_rng(5)
-    views = [(f"m{i}", render_board_gray(CAMS["left"], board, invert(vehicle_from_left) @ P, rng), P)
-             for i, P in enumerate(poses)]
+    views = [
+        (f"m{i}", render_board_gray(CAMS["left"], board, invert(vehicle_from_left) @ P, rng), P)
+        for i, P in enumerate(poses)
+    ]
     T, report = calibrate_mount(views, board, CAMS["left"])
     assert rotation_angle_deg(T[:3, :3] @ vehicle_from_left[:3, :3].T) < 0.2
     assert np.linalg.norm(T[:3, 3] - vehicle_from_left[:3, 3]) < 0.01
@@ -159,8 +200,9 @@ def test_mount_with_a_wrong_board_pose_is_flagged() -> None:
     img = render_board_gray(CAMS["left"], board, invert(vehicle_from_left) @ poses[0], rng)
     wrong = poses[1]  # the pose of the other placement
     img2 = render_board_gray(CAMS["left"], board, invert(vehicle_from_left) @ poses[1], rng)
-    _, report = calibrate_mount([("a", img, poses[0]), ("b", img2, wrong @ make_transform(None, [0.1, 0, 0]))],
-                                board, CAMS["left"])
+    _, report = calibrate_mount(
+        [("a", img, poses[0]), ("b", img2, wrong @ make_transform(None, [0.1, 0, 0]))], board, CAMS["left"]
+    )
     assert any("do not match the images" in a for a in report.advice)
 
 
@@ -171,7 +213,8 @@ def test_mount_rejects_a_non_rigid_board_pose() -> None:
 
 
 def test_cli_thermal_then_thermal_stereo_then_mount_update_one_rig(
-        tmp_path: Path, thermal_views: list[tuple[str, Any, Any]]) -> None:
+    tmp_path: Path, thermal_views: list[tuple[str, Any, Any]]
+) -> None:
     for name, left, counts in thermal_views[:8]:  # plumbing: the accuracy is measured above
         write_image(tmp_path / "left" / f"{name}.png", left)
         write_image(tmp_path / "thermal" / f"{name}.png", counts)
@@ -179,15 +222,41 @@ def test_cli_thermal_then_thermal_stereo_then_mount_update_one_rig(
     stereo = StereoRig(CAMS["left"], CAMS["right"], CAMS["right_from_left"])
     Rig(stereo=stereo, name="cli").save(rig_path)
     b = ["--board", "8x5", "--square-m", "0.04", "--rig", str(rig_path)]
-    assert main(["calibrate", "thermal", "--images", str(tmp_path / "thermal"), *b,
-                 "--report", str(tmp_path / "thermal.json")]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "thermal",
+                "--images",
+                str(tmp_path / "thermal"),
+                *b,
+                "--report",
+                str(tmp_path / "thermal.json"),
+            ]
+        )
+        == 0
+    )
     rig = Rig.load(rig_path)
     assert rig.thermal is not None and rig.thermal.camera.fx_px == pytest.approx(CAMS["thermal"].fx_px, rel=0.02)
     assert np.allclose(rig.thermal.thermal_from_left, np.eye(4))  # not calibrated yet, and the report says so
     doc = json.loads((tmp_path / "thermal.json").read_text())
     assert any("thermal-stereo" in a for a in doc["advice"])
-    assert main(["calibrate", "thermal-stereo", "--left", str(tmp_path / "left" / "*.png"), "--thermal",
-                 str(tmp_path / "thermal"), *b, "--report", str(tmp_path / "ts.json")]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "thermal-stereo",
+                "--left",
+                str(tmp_path / "left" / "*.png"),
+                "--thermal",
+                str(tmp_path / "thermal"),
+                *b,
+                "--report",
+                str(tmp_path / "ts.json"),
+            ]
+        )
+        == 0
+    )
     rig2 = Rig.load(rig_path)
     assert rig2.thermal is not None and rig2.stereo is not None
     true = CAMS["thermal_from_left"]
@@ -202,12 +271,31 @@ def test_cli_thermal_then_thermal_stereo_then_mount_update_one_rig(
     board = Board(9, 6, 0.06)
     rng = np.random.default_rng(5)
     for i, P in enumerate(poses):
-        write_image(tmp_path / "mount" / f"m{i}.png", render_board_gray(CAMS["left"], board,
-                                                                         invert(vehicle_from_left) @ P, rng))
-    (tmp_path / "poses.yaml").write_text("views:\n" + "".join(f"  m{i}.png: {P.tolist()}\n"
-                                                               for i, P in enumerate(poses)))
-    assert main(["calibrate", "mount", "--left", str(tmp_path / "mount"), "--board-pose",
-                 str(tmp_path / "poses.yaml"), "--board", "9x6", "--square-m", "0.06", "--rig", str(rig_path)]) == 0
+        write_image(
+            tmp_path / "mount" / f"m{i}.png", render_board_gray(CAMS["left"], board, invert(vehicle_from_left) @ P, rng)
+        )
+    (tmp_path / "poses.yaml").write_text(
+        "views:\n" + "".join(f"  m{i}.png: {P.tolist()}\n" for i, P in enumerate(poses))
+    )
+    assert (
+        main(
+            [
+                "calibrate",
+                "mount",
+                "--left",
+                str(tmp_path / "mount"),
+                "--board-pose",
+                str(tmp_path / "poses.yaml"),
+                "--board",
+                "9x6",
+                "--square-m",
+                "0.06",
+                "--rig",
+                str(rig_path),
+            ]
+        )
+        == 0
+    )
     rig3 = Rig.load(rig_path)
     assert np.linalg.norm(rig3.vehicle_from_left[:3, 3] - vehicle_from_left[:3, 3]) < 0.01
     assert rig3.thermal is not None
@@ -215,23 +303,41 @@ def test_cli_thermal_then_thermal_stereo_then_mount_update_one_rig(
 
 
 def test_cli_thermal_stereo_without_intrinsics_says_what_to_run_first(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     rig_path = tmp_path / "rig.yaml"
     Rig(stereo=StereoRig(CAMS["left"], CAMS["right"], CAMS["right_from_left"])).save(rig_path)
     write_image(tmp_path / "l.png", np.zeros((240, 320), np.uint8))
     write_image(tmp_path / "t.png", np.zeros((120, 160), np.uint16))
-    code = main(["calibrate", "thermal-stereo", "--left", str(tmp_path / "l.png"), "--thermal",
-                 str(tmp_path / "t.png"), "--board", "8x5", "--square-m", "0.04", "--rig", str(rig_path)])
+    code = main(
+        [
+            "calibrate",
+            "thermal-stereo",
+            "--left",
+            str(tmp_path / "l.png"),
+            "--thermal",
+            str(tmp_path / "t.png"),
+            "--board",
+            "8x5",
+            "--square-m",
+            "0.04",
+            "--rig",
+            str(rig_path),
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 1 and len(err) == 1 and "groundmap calibrate thermal" in err[0]
     assert Rig.load(rig_path).thermal is None
 
 
 def test_cli_thermal_stereo_reads_a_recording_and_pairs_frames_by_stamp(
-        tmp_path: Path, thermal_views: list[tuple[str, Any, Any]]) -> None:
+    tmp_path: Path, thermal_views: list[tuple[str, Any, Any]]
+) -> None:
     rig_path = tmp_path / "rig.yaml"
-    Rig(stereo=StereoRig(CAMS["left"], CAMS["right"], CAMS["right_from_left"]),
-        thermal=ThermalCamera(CAMS["thermal"], np.eye(4))).save(rig_path)
+    Rig(
+        stereo=StereoRig(CAMS["left"], CAMS["right"], CAMS["right_from_left"]),
+        thermal=ThermalCamera(CAMS["thermal"], np.eye(4)),
+    ).save(rig_path)
     with FolderWriter(tmp_path / "rec") as w:
         for k, (_, left, counts) in enumerate(thermal_views[:8]):
             t = 1_000_000_000 + k * 500_000_000
@@ -239,8 +345,26 @@ def test_cli_thermal_stereo_reads_a_recording_and_pairs_frames_by_stamp(
             if k != 5:  # frame 5 has no thermal partner
                 w.add_thermal(t + 3_000_000, counts)
     report = tmp_path / "ts.json"
-    assert main(["calibrate", "thermal-stereo", "--recording", str(tmp_path / "rec"), "--board", "8x5",
-                 "--square-m", "0.04", "--rig", str(rig_path), "--report", str(report), "--fixed-intrinsics"]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "thermal-stereo",
+                "--recording",
+                str(tmp_path / "rec"),
+                "--board",
+                "8x5",
+                "--square-m",
+                "0.04",
+                "--rig",
+                str(rig_path),
+                "--report",
+                str(report),
+                "--fixed-intrinsics",
+            ]
+        )
+        == 0
+    )
     doc = json.loads(report.read_text())
     assert {"name": "t=3500000000", "reason": "no thermal frame within 20 ms"} in doc["rejected"]
     rig = Rig.load(rig_path)
@@ -253,15 +377,19 @@ def test_cli_thermal_stereo_reads_a_recording_and_pairs_frames_by_stamp(
 def test_compare_rigs_scores_each_section_against_the_bars() -> None:
     from groundmap.eval.calibration import bars_met, compare_rigs
 
-    true = Rig(stereo=StereoRig(CAMS["left"], CAMS["right"], CAMS["right_from_left"]),
-               thermal=ThermalCamera(CAMS["thermal"], CAMS["thermal_from_left"]))
+    true = Rig(
+        stereo=StereoRig(CAMS["left"], CAMS["right"], CAMS["right_from_left"]),
+        thermal=ThermalCamera(CAMS["thermal"], CAMS["thermal_from_left"]),
+    )
     K = CAMS["left"].K.copy()
     K[0, 0] *= 1.01
     from groundmap.rig import CameraModel
 
     left = CameraModel(320, 240, K, CAMS["left"].dist)
-    est = Rig(stereo=StereoRig(left, CAMS["right"], make_transform(None, [0.001, 0, 0]) @ CAMS["right_from_left"]),
-              thermal=ThermalCamera(CAMS["thermal"], CAMS["thermal_from_left"]))
+    est = Rig(
+        stereo=StereoRig(left, CAMS["right"], make_transform(None, [0.001, 0, 0]) @ CAMS["right_from_left"]),
+        thermal=ThermalCamera(CAMS["thermal"], CAMS["thermal_from_left"]),
+    )
     errors = compare_rigs(est, true)
     assert errors["left_f_rel"] == pytest.approx(0.01) and errors["right_f_rel"] == 0.0
     assert errors["right_from_left_t_m"] == pytest.approx(0.001) and errors["thermal_from_left_rot_deg"] < 1e-6

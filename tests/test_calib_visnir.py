@@ -28,7 +28,7 @@ def _line(p: np.ndarray) -> np.ndarray:
 
 
 def _blob(img: np.ndarray, u: float, v: float, amplitude: float, sigma_px: float = 2.5) -> None:
-    yy, xx = np.mgrid[0:img.shape[0], 0:img.shape[1]]
+    yy, xx = np.mgrid[0 : img.shape[0], 0 : img.shape[1]]
     img += amplitude * np.exp(-((xx - u) ** 2 + (yy - v) ** 2) / (2 * sigma_px**2))
 
 
@@ -131,5 +131,4 @@ def test_a_sweep_without_a_lamp_fails_in_one_line(tmp_path: Path, capsys: pytest
     with pytest.raises(CalibrationFailedError):
         r = FolderRecording(rec)
         cube, _, wl = r.visnir_cube()
-        calibrate_visnir_line(((p.t_ns, p.left.load()) for p in r.stereo_pairs()), r.streams["visnir"].t_ns,
-                              cube, wl)
+        calibrate_visnir_line(((p.t_ns, p.left.load()) for p in r.stereo_pairs()), r.streams["visnir"].t_ns, cube, wl)

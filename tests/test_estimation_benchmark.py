@@ -37,8 +37,9 @@ def test_the_simulated_recording_evaluation_runs_on_a_tiny_recording(tmp_path: P
         for k in range(200):
             w.add_imu(t0 + int(k * 1e9 / 128), [0, 0, 0], [0, 0, 9.81 + 0.01 * (-1) ** k], [1, 0, 0, 0])
         truth = w.truth_dir
-        (truth / "map.yaml").write_text(yaml.safe_dump(
-            {"geometry": {"x_min_m": -2.0, "y_max_m": 2.0, "cell_m": 0.05, "rows": 80, "cols": 200}}))
+        (truth / "map.yaml").write_text(
+            yaml.safe_dump({"geometry": {"x_min_m": -2.0, "y_max_m": 2.0, "cell_m": 0.05, "rows": 80, "cols": 200}})
+        )
         rng = np.random.default_rng(0)
         np.save(truth / "elevation_m.npy", np.zeros((80, 200), np.float32))
         np.save(truth / "temperature_degc.npy", rng.normal(20, 1, (80, 200)).astype(np.float32))

@@ -40,8 +40,7 @@ def test_a_missing_run_names_the_file() -> None:
 
 def test_the_documented_commands_detect_the_asphalt_to_sandy_loam_join(tmp_path: Path) -> None:
     rec, out = tmp_path / "rec", tmp_path / "out"
-    assert main(["import-borealtc", str(DATA), "--run", "ASPHALT/3", "--run", "SANDY_LOAM/8", "--out",
-                 str(rec)]) == 0
+    assert main(["import-borealtc", str(DATA), "--run", "ASPHALT/3", "--run", "SANDY_LOAM/8", "--out", str(rec)]) == 0
     r = FolderRecording(rec)
     assert r.imu() is not None and r.odometry() is not None
     assert main(["vibration", str(rec), "--out", str(out), "--preset", "borealtc-husky", "-q"]) == 0
@@ -53,8 +52,9 @@ def test_the_documented_commands_detect_the_asphalt_to_sandy_loam_join(tmp_path:
     assert np.isfinite(cols["accel_z_rms"]).mean() > 0.9 and np.isnan(cols["c1_mean"]).all()
 
 
-def test_the_vibration_command_refuses_a_recording_without_odometry(tmp_path: Path,
-                                                                    capsys: pytest.CaptureFixture[str]) -> None:
+def test_the_vibration_command_refuses_a_recording_without_odometry(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     from groundmap.io.folder import FolderWriter
 
     with FolderWriter(tmp_path / "rec") as w:
@@ -83,7 +83,8 @@ def test_the_vibration_command_uses_the_imu_quaternion_and_finds_a_synthetic_rou
         for k in range(0, t_ns.size, 10):
             w.add_odometry(int(t_ns[k]), make_transform(t=[0.8 * t_ns[k] * 1e-9, 0.0, 0.0]))
         (w.truth_dir / "changes.csv").write_text(
-            "t_ns,x_m,y_m,from_material,to_material\n20000000000,16.0,0.0,grass,paved\n")
+            "t_ns,x_m,y_m,from_material,to_material\n20000000000,16.0,0.0,grass,paved\n"
+        )
     out = tmp_path / "out"
     # h 8 / reference 6 raises 2 false alarms here: 6 patches of this noise give too small a sigma
     assert main(["vibration", str(tmp_path / "rec"), "--out", str(out), "--preset", "textbook-cusum", "-q"]) == 0

@@ -17,15 +17,16 @@ from groundmap.estimation.cusum import (
 from groundmap.estimation.features import FEATURE_NAMES, N_FEATURES, group_slice
 
 # The textbook parameters (h 5, reference 10) these behaviours were written for; the default is h 8 / ref 6.
-TEXTBOOK = DetectorConfig(feature=CusumConfig(threshold=5.0, reference=10),
-                          combined=CusumConfig(threshold=5.0, reference=10, clip=5.0))
+TEXTBOOK = DetectorConfig(
+    feature=CusumConfig(threshold=5.0, reference=10), combined=CusumConfig(threshold=5.0, reference=10, clip=5.0)
+)
 
 
 def _hand_cusum(x: np.ndarray, k: float, h: float, ref: int) -> list[int]:
     """An independent scalar implementation with restart, to check the estimator against."""
     alarms, i = [], 0
     while i < len(x):
-        r = x[i:i + ref]
+        r = x[i : i + ref]
         if len(r) < ref:
             break
         mu, sd = r.mean(), r.std(ddof=1)

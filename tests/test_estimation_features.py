@@ -23,8 +23,9 @@ from groundmap.estimation.features import (
 
 
 def _reference_moments(x: np.ndarray) -> np.ndarray:
-    return np.array([np.mean(x), np.var(x, ddof=0), stats.skew(x, bias=True),
-                     stats.kurtosis(x, fisher=False, bias=True)])
+    return np.array(
+        [np.mean(x), np.var(x, ddof=0), stats.skew(x, bias=True), stats.kurtosis(x, fisher=False, bias=True)]
+    )
 
 
 def test_there_are_21_features_in_four_groups() -> None:
@@ -66,8 +67,14 @@ def test_random_patches_give_the_scipy_features_in_every_column() -> None:
         fv = patch_features(rgb, temp, ndvi, acc)
         c = c1c2c3(rgb)
         ok = np.all(np.isfinite(c), axis=1)
-        want = np.concatenate([*(_reference_moments(c[ok, k]) for k in range(3)), _reference_moments(temp),
-                               _reference_moments(ndvi), [np.sqrt(np.mean(acc**2))]])
+        want = np.concatenate(
+            [
+                *(_reference_moments(c[ok, k]) for k in range(3)),
+                _reference_moments(temp),
+                _reference_moments(ndvi),
+                [np.sqrt(np.mean(acc**2))],
+            ]
+        )
         np.testing.assert_allclose(fv.values, want, rtol=1e-9)
         assert fv.reasons == {}
 

@@ -25,8 +25,20 @@ def _patches(n: int = 30, change: int = 20) -> list[Patch]:
         v[12:16] = np.nan
         fv = FeatureVector(v, {"thermal": "no thermal data"})
         t0 = i * 500_000_000
-        out.append(Patch(i, t0, t0 + 500_000_000, t0 + 1_200_000_000, np.array([0.4 * i, 0.0, 0.0]), 4, 100, 64,
-                         fv, np.tile(np.eye(4), (4, 1, 1))))
+        out.append(
+            Patch(
+                i,
+                t0,
+                t0 + 500_000_000,
+                t0 + 1_200_000_000,
+                np.array([0.4 * i, 0.0, 0.0]),
+                4,
+                100,
+                64,
+                fv,
+                np.tile(np.eye(4), (4, 1, 1)),
+            )
+        )
     return out
 
 
@@ -45,8 +57,20 @@ def test_parquet_and_csv_hold_one_row_per_patch_with_features_and_alarms(tmp_pat
     table = patch_table(_patches()).with_detection()
     pq_path, csv_path = write_patch_table(tmp_path, table)
     cols = read_patch_table(pq_path)
-    for name in ("id", "start_ns", "end_ns", "emitted_ns", "x_m", "y_m", "z_m", *FEATURE_NAMES, "alarm_all",
-                 "alarm_vibration", "alarm_accel_z_rms", "nan_reasons"):
+    for name in (
+        "id",
+        "start_ns",
+        "end_ns",
+        "emitted_ns",
+        "x_m",
+        "y_m",
+        "z_m",
+        *FEATURE_NAMES,
+        "alarm_all",
+        "alarm_vibration",
+        "alarm_accel_z_rms",
+        "nan_reasons",
+    ):
         assert name in cols
     np.testing.assert_array_equal(cols["id"], np.arange(30))
     np.testing.assert_allclose(cols["accel_z_rms"], table.features[:, -1])
@@ -86,8 +110,7 @@ def test_truth_changes_are_read_and_malformed_files_are_named(tmp_path: Path) ->
 
 def test_scoring_gives_delay_misses_false_and_early_alarms() -> None:
     s = 1_000_000_000
-    score = score_changes([5 * s, 11 * s, 40 * s, 58 * s], [10 * s, 30 * s, 60 * s], max_delay_s=2.0,
-                          duration_s=300.0)
+    score = score_changes([5 * s, 11 * s, 40 * s, 58 * s], [10 * s, 30 * s, 60 * s], max_delay_s=2.0, duration_s=300.0)
     assert score.delays_s[0] == pytest.approx(1.0)
     assert np.isnan(score.delays_s[1]) and np.isnan(score.delays_s[2])
     assert score.detected == 1 and score.missed == 2

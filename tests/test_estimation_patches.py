@@ -130,8 +130,7 @@ def test_the_imu_only_path_gives_vibration_patches_and_drops_samples_taken_stand
     t_imu = np.arange(0, 20_000_000_000, 10_000_000, dtype=np.int64)
     v = np.where((t_imu > 8e9) & (t_imu < 12e9), 0.0, 0.5)  # stops for 4 s
     x = np.concatenate([[0.0], np.cumsum(v[:-1] * 0.01)])
-    traj = Trajectory.from_positions_quats(t_imu, np.stack([x, 0 * x, 0 * x], 1),
-                                           np.tile([1.0, 0, 0, 0], (x.size, 1)))
+    traj = Trajectory.from_positions_quats(t_imu, np.stack([x, 0 * x, 0 * x], 1), np.tile([1.0, 0, 0, 0], (x.size, 1)))
     az = np.where(v > 0, 0.2, 5.0) * np.where(np.arange(x.size) % 2, 1.0, -1.0)
     patches = vibration_patches(t_imu, az, traj, config=PatchConfig(min_speed_mps=0.05))
     rms = np.array([p.features.values[-1] for p in patches])

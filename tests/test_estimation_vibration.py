@@ -38,8 +38,9 @@ def test_the_band_filter_is_causal_and_open_corners_return_the_input() -> None:
     t, a = _tone(3.0)
     b = a.copy()
     b[2000:] = 0.0  # changing the future must not change the past
-    np.testing.assert_array_equal(band_limited_acceleration(t, a, high_hz=5.0)[:2000],
-                                  band_limited_acceleration(t, b, high_hz=5.0)[:2000])
+    np.testing.assert_array_equal(
+        band_limited_acceleration(t, a, high_hz=5.0)[:2000], band_limited_acceleration(t, b, high_hz=5.0)[:2000]
+    )
     np.testing.assert_array_equal(band_limited_acceleration(t, a), a)
 
 
@@ -87,8 +88,9 @@ def test_on_borealtc_at_one_speed_the_low_band_separates_sandy_loam_from_asphalt
         r = read_borealtc_run(DATA, terrain, index)
         az = vertical_dynamic_acceleration(r.imu.t_ns, r.imu.accel_mps2, gyro_radps=r.imu.gyro_radps)
         traj = wheel_odometry(r.wheel_t_ns, r.speed_left_mps, r.speed_right_mps, track_m=0.555)
-        pc = PatchConfig(footprint_length_m=0.99, footprint_width_m=0.67, min_speed_mps=0.05,
-                         emit=EmitRule.IMU_COMPLETE)
+        pc = PatchConfig(
+            footprint_length_m=0.99, footprint_width_m=0.67, min_speed_mps=0.05, emit=EmitRule.IMU_COMPLETE
+        )
         t = vibration_table(r.imu.t_ns, az, traj, config=pc, detection=det)
         x = np.log(t.features[:, -1]) if t.vibration_detection is None else t.vibration_detection
         return np.asarray(x[np.isfinite(x)])
@@ -107,11 +109,30 @@ def test_on_borealtc_at_one_speed_the_low_band_separates_sandy_loam_from_asphalt
 
 def test_the_vibration_command_writes_what_it_watched_next_to_the_paper_feature(tmp_path: Path) -> None:
     rec, out = tmp_path / "rec", tmp_path / "out"
-    assert main(["import-borealtc", str(DATA), "--run", "ASPHALT/3", "--run", "SANDY_LOAM/8", "--out",
-                 str(rec)]) == 0
-    assert main(["vibration", str(rec), "--out", str(out), "--preset", "borealtc-husky", "-q", "--band-low", "1",
-                 "--band-high", "5", "--ratio-low", "20", "--log", "--speed-exponent",
-                 "-0.5"]) == 0
+    assert main(["import-borealtc", str(DATA), "--run", "ASPHALT/3", "--run", "SANDY_LOAM/8", "--out", str(rec)]) == 0
+    assert (
+        main(
+            [
+                "vibration",
+                str(rec),
+                "--out",
+                str(out),
+                "--preset",
+                "borealtc-husky",
+                "-q",
+                "--band-low",
+                "1",
+                "--band-high",
+                "5",
+                "--ratio-low",
+                "20",
+                "--log",
+                "--speed-exponent",
+                "-0.5",
+            ]
+        )
+        == 0
+    )
     cols = read_patch_table(out / "patches.parquet")
     ok = np.isfinite(cols["vibration_detection"]) & np.isfinite(cols["accel_z_rms"])
     assert ok.mean() > 0.9

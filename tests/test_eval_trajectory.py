@@ -104,8 +104,9 @@ def test_tum_parsing_accepts_evo_style_text_and_reports_bad_lines() -> None:
     text = "# comment\n1.5 0 0 0 0 0 0 1\n2.25e0 1 0 0 0 0 0.7071068 0.7071068\n"
     traj = parse_tum(text)
     assert traj.t_ns.tolist() == [1_500_000_000, 2_250_000_000]
-    assert np.allclose(traj.world_from_body[1][:3, :3], Rotation.from_euler("z", 90, degrees=True).as_matrix(),
-                       atol=1e-6)
+    assert np.allclose(
+        traj.world_from_body[1][:3, :3], Rotation.from_euler("z", 90, degrees=True).as_matrix(), atol=1e-6
+    )
     with pytest.raises(RecordingError, match="line 2: expected 8"):
         parse_tum("# x\n1.0 0 0 0 0 0 1\n")
     with pytest.raises(RecordingError, match="not a number"):

@@ -24,8 +24,9 @@ def _spectra() -> tuple[np.ndarray, list[str], np.ndarray]:
 
 def _reference() -> dict[str, tuple[float, float, float]]:
     with (DATA / "ndvi_670_800_reference.csv").open(newline="", encoding="utf-8") as f:
-        return {r["material"]: (float(r["R670"]), float(r["R800"]), float(r["NDVI_670_800"]))
-                for r in csv.DictReader(f)}
+        return {
+            r["material"]: (float(r["R670"]), float(r["R800"]), float(r["NDVI_670_800"])) for r in csv.DictReader(f)
+        }
 
 
 def test_ndvi_of_real_spectra_reproduces_every_reference_value_to_0_005() -> None:

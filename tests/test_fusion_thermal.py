@@ -36,8 +36,9 @@ def _temperature_degc(p_left: np.ndarray) -> np.ndarray:
     return t + 8.0 * ((x - 0.4) ** 2 + (y - 0.2) ** 2 < 0.3**2)
 
 
-def _render_counts(thermal: ThermalCamera, left_from_left_at_thermal: np.ndarray,
-                   pattern=_temperature_degc) -> np.ndarray:
+def _render_counts(
+    thermal: ThermalCamera, left_from_left_at_thermal: np.ndarray, pattern=_temperature_degc
+) -> np.ndarray:
     """Counts image of the plane z = PLANE_Z_M (left frame at the stereo stamp) seen by the thermal camera at the
     thermal stamp; ``left_from_left_at_thermal`` maps the thermal-stamp left frame to the stereo-stamp one."""
     cam = thermal.camera
@@ -79,8 +80,9 @@ def test_plane_points_get_the_known_temperature_through_a_distorted_thermal_came
 def test_ignoring_the_distortion_would_put_the_warm_disc_in_the_wrong_place() -> None:
     thermal = _thermal_camera(k1=-0.25)
     counts = _render_counts(thermal, np.eye(4))
-    no_dist = ThermalCamera(CameraModel(W, H, thermal.camera.K, np.zeros(4)), thermal.thermal_from_left,
-                            thermal.radiometric)
+    no_dist = ThermalCamera(
+        CameraModel(W, H, thermal.camera.K, np.zeros(4)), thermal.thermal_from_left, thermal.radiometric
+    )
     p = _plane_points(4000, seed=1)
     good = sample_thermal(p, counts, thermal)
     bad = sample_thermal(p, counts, no_dist)
@@ -101,8 +103,8 @@ def test_an_occluding_box_hides_the_plane_behind_it_but_not_its_own_points() -> 
     box = np.column_stack([bx.ravel(), by.ravel(), np.full(bx.size, 2.0)])  # front face of a box 1 m closer
     counts = _render_counts(thermal, np.eye(4))
     out = sample_thermal(np.vstack([plane, box]), counts, thermal)
-    vis_plane, vis_box = out.visible[: len(plane)], out.visible[len(plane):]
-    assert np.all(vis_box[out.in_image[len(plane):]])
+    vis_plane, vis_box = out.visible[: len(plane)], out.visible[len(plane) :]
+    assert np.all(vis_box[out.in_image[len(plane) :]])
     # Plane points whose line of sight to the thermal centre crosses the box face, with a margin of 2 px.
     c = invert(thermal.thermal_from_left)[:3, 3]
     s = (2.0 - c[2]) / (plane[:, 2] - c[2])
@@ -133,8 +135,9 @@ def test_a_slanted_ground_plane_does_not_hide_its_own_points() -> None:
 def test_motion_between_the_stereo_and_thermal_stamps_is_compensated() -> None:
     thermal = _thermal_camera()
     # The left camera moved 8 cm right and 5 cm forward between the stereo stamp and the thermal stamp.
-    left_from_left_at_thermal = make_transform(Rotation.from_euler("y", 1.5, degrees=True).as_matrix(),
-                                               [0.08, 0.0, 0.05])
+    left_from_left_at_thermal = make_transform(
+        Rotation.from_euler("y", 1.5, degrees=True).as_matrix(), [0.08, 0.0, 0.05]
+    )
     counts = _render_counts(thermal, left_from_left_at_thermal)
     p = _plane_points(4000, seed=4)
     ok_mask = _away_from_disc_edge(p, 0.1)
@@ -148,8 +151,7 @@ def test_motion_between_the_stereo_and_thermal_stamps_is_compensated() -> None:
 
 
 def test_motion_from_a_trajectory_matches_the_vehicle_displacement() -> None:
-    vehicle_from_left = make_transform(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]),
-                                       [0.3, 0.0, 1.0])
+    vehicle_from_left = make_transform(np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]), [0.3, 0.0, 1.0])
     t = np.array([0, 1_000_000_000], dtype=np.int64)
     traj = Trajectory(t, np.stack([make_transform(t=[0.0, 0.0, 0.0]), make_transform(t=[1.0, 0.0, 0.0])]))
     T = left_motion_between(traj, vehicle_from_left, 100_000_000, 300_000_000)

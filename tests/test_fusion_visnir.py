@@ -57,8 +57,9 @@ def _stereo_frame(t_ns: int) -> tuple[np.ndarray, np.ndarray]:
 
 def _scanner(n_pixels: int = 120) -> VisNirScanner:
     # A slightly tilted horizontal line across the lower image, 160 px below the top.
-    return VisNirScanner(n_pixels, WL_NM, np.array([20.0, 280.0 / (n_pixels - 1)]),
-                         np.array([170.0, 10.0 / (n_pixels - 1)]))
+    return VisNirScanner(
+        n_pixels, WL_NM, np.array([20.0, 280.0 / (n_pixels - 1)]), np.array([170.0, 10.0 / (n_pixels - 1)])
+    )
 
 
 def _spectrum_at(world: np.ndarray) -> np.ndarray:
@@ -74,8 +75,7 @@ def test_each_scanner_pixel_lands_on_the_ground_point_it_sees_at_the_line_stamp(
     t_stereo = 500_000_000
     uv, pts = _stereo_frame(t_stereo)
     t_lines = t_stereo + np.array([-60_000_000, -20_000_000, 0, 30_000_000, 60_000_000], dtype=np.int64)
-    truth = np.stack([_ground_hits(cam, scanner.line_in_left_px(), traj.interpolate([t])[0] @ vfl)
-                      for t in t_lines])
+    truth = np.stack([_ground_hits(cam, scanner.line_in_left_px(), traj.interpolate([t])[0] @ vfl) for t in t_lines])
     refl = np.stack([_spectrum_at(x) for x in truth]).astype(np.float32)
     out = project_lines(t_lines, refl, t_stereo, uv, pts, scanner, cam, traj, vfl)
     assert isinstance(out, VisNirPoints)
@@ -108,11 +108,13 @@ def test_ndvi_of_the_stitched_points_follows_the_ground_under_them() -> None:
     for k, t_stereo in enumerate((400_000_000, 533_333_333)):
         uv, pts = _stereo_frame(t_stereo)
         t_lines = t_stereo + np.arange(-3, 4, dtype=np.int64) * 8_000_000
-        truth = np.stack([_ground_hits(cam, scanner.line_in_left_px(), traj.interpolate([t])[0] @ vfl)
-                          for t in t_lines])
+        truth = np.stack(
+            [_ground_hits(cam, scanner.line_in_left_px(), traj.interpolate([t])[0] @ vfl) for t in t_lines]
+        )
         refl = np.stack([_spectrum_at(x) for x in truth])
-        parts.append(project_lines(t_lines, refl, t_stereo, uv, pts, scanner, cam, traj, vfl,
-                                   line_index=np.arange(7) + 7 * k))
+        parts.append(
+            project_lines(t_lines, refl, t_stereo, uv, pts, scanner, cam, traj, vfl, line_index=np.arange(7) + 7 * k)
+        )
     stitched = VisNirPoints.concatenate(parts)
     assert len(stitched) == 14 * scanner.n_pixels
     assert np.unique(stitched.line_index).tolist() == list(range(14))
@@ -143,8 +145,11 @@ def test_an_object_between_camera_and_ground_is_what_the_scanner_sees() -> None:
     u_line = scanner.line_in_left_px()[:, 0]
     right = u_line > 205
     assert found.all()
-    np.testing.assert_allclose(np.linalg.norm(found_pts[0, right], axis=1),
-                               0.5 * np.linalg.norm(_ground_left(cam, scanner)[right], axis=1), rtol=0.02)
+    np.testing.assert_allclose(
+        np.linalg.norm(found_pts[0, right], axis=1),
+        0.5 * np.linalg.norm(_ground_left(cam, scanner)[right], axis=1),
+        rtol=0.02,
+    )
 
 
 def _ground_left(cam: CameraModel, scanner: VisNirScanner) -> np.ndarray:
@@ -184,8 +189,7 @@ def test_lines_land_on_the_ground_through_terraced_stereo_depth_where_single_poi
     d_q = np.round(fb / pts[:, 2] * 16.0) / 16.0
     terraced = pts * ((fb / d_q) / pts[:, 2])[:, None]
     t_lines = t_stereo + np.arange(-60_000_000, 60_000_001, 8_000_000, dtype=np.int64)
-    truth = np.stack([_ground_hits(cam, scanner.line_in_left_px(), traj.interpolate([t])[0] @ vfl)
-                      for t in t_lines])
+    truth = np.stack([_ground_hits(cam, scanner.line_in_left_px(), traj.interpolate([t])[0] @ vfl) for t in t_lines])
     refl = np.ones((t_lines.size, scanner.n_pixels, WL_NM.size), np.float32)
     index = PixelPointIndex(uv, terraced)
     fitted = project_lines(t_lines, refl, t_stereo, index, None, scanner, cam, traj, vfl)

@@ -21,8 +21,7 @@ from groundmap.geometry import (
     transform_points,
 )
 
-quats = st.lists(st.floats(-1, 1, allow_nan=False), min_size=4, max_size=4).filter(
-    lambda q: np.linalg.norm(q) > 0.1)
+quats = st.lists(st.floats(-1, 1, allow_nan=False), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1)
 vecs = st.lists(st.floats(-100, 100, allow_nan=False), min_size=3, max_size=3)
 
 
@@ -82,8 +81,12 @@ def test_check_transform_rejects_reflection_and_bad_shape():
 
 def _traj():
     t = np.array([0, 1_000_000_000, 2_000_000_000], dtype=np.int64)
-    T = np.stack([make_transform(Rotation.from_euler("z", a, degrees=True).as_matrix(), [a / 10, 0, 0])
-                  for a in (0.0, 90.0, 180.0)])
+    T = np.stack(
+        [
+            make_transform(Rotation.from_euler("z", a, degrees=True).as_matrix(), [a / 10, 0, 0])
+            for a in (0.0, 90.0, 180.0)
+        ]
+    )
     return Trajectory(t, T)
 
 
@@ -116,8 +119,10 @@ def test_interpolation_out_of_range_raises_clamps_or_gives_nan():
 
 def test_interpolation_keeps_nanosecond_precision_at_epoch_scale():
     t0 = 1_700_000_000_000_000_000
-    tr = Trajectory(np.array([t0, t0 + 10], dtype=np.int64),
-                    np.stack([make_transform(None, [0, 0, 0]), make_transform(None, [10.0, 0, 0])]))
+    tr = Trajectory(
+        np.array([t0, t0 + 10], dtype=np.int64),
+        np.stack([make_transform(None, [0, 0, 0]), make_transform(None, [10.0, 0, 0])]),
+    )
     assert tr.interpolate(np.array([t0 + 3]))[0, 0, 3] == pytest.approx(3.0, abs=1e-6)
 
 

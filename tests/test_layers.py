@@ -103,7 +103,8 @@ def test_merging_two_stores_equals_the_store_of_all_points() -> None:
     spectra[7, 3] = np.nan  # a spectrum with a bad band is left out
     whole = CellSpectra.from_points(GEOM, pts, spectra, wl)
     merged = CellSpectra.from_points(GEOM, pts[:200], spectra[:200], wl).merge(
-        CellSpectra.from_points(GEOM, pts[200:], spectra[200:], wl))
+        CellSpectra.from_points(GEOM, pts[200:], spectra[200:], wl)
+    )
     np.testing.assert_array_equal(merged.cell_index, whole.cell_index)
     np.testing.assert_array_equal(merged.count, whole.count)
     np.testing.assert_allclose(merged.mean, whole.mean, rtol=1e-6)

@@ -34,8 +34,16 @@ N_FRAMES = 16
 
 @pytest.fixture(scope="module")
 def seq() -> SyntheticSequence:
-    return SyntheticSequence.make(duration_s=(N_FRAMES - 1) / 7.5, rate_hz=7.5, seed=3, width_px=320,
-                                  height_px=240, focal_px=280.0, baseline_m=0.08, speed_mps=0.8)
+    return SyntheticSequence.make(
+        duration_s=(N_FRAMES - 1) / 7.5,
+        rate_hz=7.5,
+        seed=3,
+        width_px=320,
+        height_px=240,
+        focal_px=280.0,
+        baseline_m=0.08,
+        speed_mps=0.8,
+    )
 
 
 @pytest.fixture(scope="module")

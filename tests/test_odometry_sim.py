@@ -35,8 +35,9 @@ def measured(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[Relati
         else:
             from groundmap.sim import simulate
 
-            path = simulate(tmp_path_factory.mktemp("vo") / name, scenario=name, duration_s=DURATION_S,
-                            profile="demo", seed=5)
+            path = simulate(
+                tmp_path_factory.mktemp("vo") / name, scenario=name, duration_s=DURATION_S, profile="demo", seed=5
+            )
         rec = FolderRecording(path)
         # The odometry stage as the pipeline drives it, on the rectified pairs alone (no SGM: not needed here).
         assert rec.rig is not None and rec.rig.stereo is not None
@@ -65,7 +66,8 @@ def test_translation_error_on_a_simulated_run_is_at_most_one_percent(measured, s
 
 
 @pytest.mark.parametrize("scenario", SCENARIOS)
-def test_rotation_error_on_a_simulated_run_is_at_most_a_hundredth_of_a_degree_per_metre(measured,
-                                                                                          scenario: str) -> None:
+def test_rotation_error_on_a_simulated_run_is_at_most_a_hundredth_of_a_degree_per_metre(
+    measured, scenario: str
+) -> None:
     err, _ = measured[scenario]
     assert err.rotation_deg_per_m <= 0.01

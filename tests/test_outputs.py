@@ -121,8 +121,9 @@ def test_config_refuses_unknown_keys_and_wrong_types():
 
 
 def test_effective_config_round_trips_through_yaml(tmp_path):
-    c = PipelineConfig.from_dict({"map": {"cell_m": 0.05, "origin": {"crs": "EPSG:32633", "easting_m": 1.0}},
-                                  "run": {"stereo_every": 2}})
+    c = PipelineConfig.from_dict(
+        {"map": {"cell_m": 0.05, "origin": {"crs": "EPSG:32633", "easting_m": 1.0}}, "run": {"stereo_every": 2}}
+    )
     c.save(tmp_path / "config.yaml")
     c2 = PipelineConfig.load(tmp_path / "config.yaml")
     assert c2.to_dict() == c.to_dict()
@@ -144,8 +145,10 @@ def test_configuration_doc_lists_the_current_defaults():
     from groundmap.pipeline_config import configuration_doc
 
     doc = Path(__file__).parents[1] / "docs" / "configuration.md"
-    assert doc.read_text() == configuration_doc(), "regenerate: python -c 'from groundmap.pipeline_config import " \
-        "configuration_doc; open(\"docs/configuration.md\", \"w\").write(configuration_doc())'"
+    assert doc.read_text() == configuration_doc(), (
+        "regenerate: python -c 'from groundmap.pipeline_config import "
+        'configuration_doc; open("docs/configuration.md", "w").write(configuration_doc())\''
+    )
 
 
 def test_visnir_bands_without_670_or_800_nm_skip_the_layer_with_a_message(rig):
@@ -179,8 +182,10 @@ def test_the_plan_says_why_each_stage_cannot_run(rig):
     assert pose_only[Stage.ODOMETRY].sensor is Sensor.ODOMETRY
     assert pose_only[Stage.STEREO].reason == "no stereo stream in the recording"
     imu_only = plan_stages({Sensor.IMU}, Rig(name="none"), PipelineConfig())
-    assert not imu_only[Stage.VIBRATION].used and "neither stereo nor external odometry" in \
-        imu_only[Stage.VIBRATION].reason
+    assert (
+        not imu_only[Stage.VIBRATION].used
+        and "neither stereo nor external odometry" in imu_only[Stage.VIBRATION].reason
+    )
     no_rig = plan_stages({Sensor.STEREO, Sensor.THERMAL}, Rig(name="none"), PipelineConfig())
     assert no_rig[Stage.STEREO].reason == "the rig has no stereo section"
     assert "calibrate thermal-stereo" in no_rig[Stage.THERMAL].reason

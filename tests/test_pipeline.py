@@ -119,17 +119,27 @@ def test_report_renders_in_headless_chromium_with_every_layer(sim_run, tmp_path)
         assert re.sub(r"_(red|green|blue)$", "", name) in shown, name
     ARTIFACTS.mkdir(exist_ok=True)
     shot = ARTIFACTS / "report.png"
-    common = [str(CHROMIUM), "--headless", "--no-sandbox", "--disable-gpu", "--enable-logging=stderr", "--v=0",
-              "--window-size=1280,3000", f"--user-data-dir={tmp_path / 'profile'}"]
-    proc = subprocess.run([*common, f"--screenshot={shot}", report.as_uri()], capture_output=True, text=True,
-                          timeout=120, check=False)
+    common = [
+        str(CHROMIUM),
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--enable-logging=stderr",
+        "--v=0",
+        "--window-size=1280,3000",
+        f"--user-data-dir={tmp_path / 'profile'}",
+    ]
+    proc = subprocess.run(
+        [*common, f"--screenshot={shot}", report.as_uri()], capture_output=True, text=True, timeout=120, check=False
+    )
     assert proc.returncode == 0, proc.stderr[-2000:]
     console = [ln for ln in proc.stderr.splitlines() if "CONSOLE" in ln or "Uncaught" in ln]
     assert not console, console
     img = cv2.imread(str(shot))
     assert img is not None and img.shape[0] > 1000 and img.std() > 10  # a real page, not a blank one
-    dom = subprocess.run([*common, "--dump-dom", report.as_uri()], capture_output=True, text=True, timeout=120,
-                         check=True).stdout
+    dom = subprocess.run(
+        [*common, "--dump-dom", report.as_uri()], capture_output=True, text=True, timeout=120, check=True
+    ).stdout
     images = re.findall(r'data-figure="([^"]+)" src="data:image/png;base64,([^"]+)"', dom)
     assert {f"layer-{n}" for n in shown} <= {fid for fid, _ in images}
     for fid, b64 in images:
@@ -170,8 +180,21 @@ def test_imu_and_external_odometry_without_a_rig_run_the_vibration_path(tmp_path
     from groundmap.cli.main import main
 
     rec = tmp_path / "bor"
-    assert main(["import-borealtc", str(data_dir / "borealtc"), "--run", "ASPHALT/3", "--run", "SANDY_LOAM/8",
-                 "--out", str(rec)]) == 0
+    assert (
+        main(
+            [
+                "import-borealtc",
+                str(data_dir / "borealtc"),
+                "--run",
+                "ASPHALT/3",
+                "--run",
+                "SANDY_LOAM/8",
+                "--out",
+                str(rec),
+            ]
+        )
+        == 0
+    )
     doc = run_recording(rec, tmp_path / "out", progress=False)
     assert doc["sensors_used"] == ["imu", "odometry"] and doc["trajectory_source"] == "external odometry"
     assert {"stereo", "thermal", "visnir"} <= set(doc["skipped"])
@@ -183,17 +206,48 @@ def test_vibration_is_run_on_the_imu_and_odometry_and_gives_the_same_changes(tmp
     from groundmap.cli.main import main
 
     rec = tmp_path / "bor"
-    assert main(["import-borealtc", str(data_dir / "borealtc"), "--run", "ASPHALT/3", "--run", "SANDY_LOAM/8",
-                 "--out", str(rec)]) == 0
+    assert (
+        main(
+            [
+                "import-borealtc",
+                str(data_dir / "borealtc"),
+                "--run",
+                "ASPHALT/3",
+                "--run",
+                "SANDY_LOAM/8",
+                "--out",
+                str(rec),
+            ]
+        )
+        == 0
+    )
     cfg = tmp_path / "cfg.yaml"
-    cfg.write_text("estimation:\n  patch: {footprint_length_m: 0.99, footprint_width_m: 0.67}\n"
-                   "run: {figures: false}\n", encoding="utf-8")
+    cfg.write_text(
+        "estimation:\n  patch: {footprint_length_m: 0.99, footprint_width_m: 0.67}\nrun: {figures: false}\n",
+        encoding="utf-8",
+    )
     assert main(["run", str(rec), "--out", str(tmp_path / "run"), "--config", str(cfg), "-q"]) == 0
     assert main(["vibration", str(rec), "--out", str(tmp_path / "vib"), "--config", str(cfg), "-q"]) == 0
     run_doc = json.loads((tmp_path / "run" / "changes.json").read_text())
     vib_doc = json.loads((tmp_path / "vib" / "changes.json").read_text())
     assert run_doc == vib_doc and run_doc["changes"], run_doc
     # the shorthand options are the configuration keys: the same values given as options change nothing
-    assert main(["vibration", str(rec), "--out", str(tmp_path / "opt"), "--footprint-length", "0.99",
-                 "--footprint-width", "0.67", "--set", "run.figures=false", "-q"]) == 0
+    assert (
+        main(
+            [
+                "vibration",
+                str(rec),
+                "--out",
+                str(tmp_path / "opt"),
+                "--footprint-length",
+                "0.99",
+                "--footprint-width",
+                "0.67",
+                "--set",
+                "run.figures=false",
+                "-q",
+            ]
+        )
+        == 0
+    )
     assert json.loads((tmp_path / "opt" / "changes.json").read_text()) == run_doc

@@ -10,8 +10,9 @@ from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.pointmap import PointMap
 
 
-def ground_patch(rng: np.random.Generator, x0: float, n: int = 20_000, noise_m: float = 0.002,
-                 size_m: float = 1.0) -> np.ndarray:
+def ground_patch(
+    rng: np.random.Generator, x0: float, n: int = 20_000, noise_m: float = 0.002, size_m: float = 1.0
+) -> np.ndarray:
     return np.stack([rng.uniform(x0, x0 + size_m, n), rng.uniform(0.0, size_m, n), rng.normal(0, noise_m, n)], 1)
 
 
@@ -35,8 +36,10 @@ def test_points_outside_the_overlap_box_are_untouched_and_inside_become_cell_mea
     pm.add(a, {"v": np.array([1.0, 2.0, 3.0, 4.0])})
     pm.add(b, {"v": np.array([6.0, 9.0, 7.0])})
     res = pm.result()
-    got = {tuple(np.round(p, 6)): (float(v), float(c))
-           for p, v, c in zip(res.points_world, res.attributes["v"], res.attributes["count"], strict=True)}
+    got = {
+        tuple(np.round(p, 6)): (float(v), float(c))
+        for p, v, c in zip(res.points_world, res.attributes["v"], res.attributes["count"], strict=True)
+    }
     # overlap box = [0.05, 5] x [0.05, 5] x [0, 0]: the map's first two points and (9, 9) are outside it
     assert got[(0.01, 0.01, 0.0)] == (1.0, 1.0)
     assert got[(0.02, 0.03, 0.0)] == (2.0, 1.0)
@@ -59,10 +62,13 @@ def test_merges_weight_points_by_the_raw_points_they_stand_for() -> None:
 
 def test_missing_values_are_left_out_of_each_attributes_mean() -> None:
     pm = PointMap(1.0)
-    pm.add(np.array([[0.5, 0.5, 0.5], [0.6, 0.6, 0.6]]),
-           {"rgb": np.array([[10.0, 20.0, 30.0], [np.nan, np.nan, np.nan]]), "t": np.array([np.nan, 5.0])})
-    pm.add(np.array([[0.5, 0.5, 0.5], [0.6, 0.6, 0.6]]),
-           {"rgb": np.array([[30.0, 40.0, 50.0], [np.nan, np.nan, np.nan]])})  # no "t" at all
+    pm.add(
+        np.array([[0.5, 0.5, 0.5], [0.6, 0.6, 0.6]]),
+        {"rgb": np.array([[10.0, 20.0, 30.0], [np.nan, np.nan, np.nan]]), "t": np.array([np.nan, 5.0])},
+    )
+    pm.add(
+        np.array([[0.5, 0.5, 0.5], [0.6, 0.6, 0.6]]), {"rgb": np.array([[30.0, 40.0, 50.0], [np.nan, np.nan, np.nan]])}
+    )  # no "t" at all
     res = pm.result()
     assert len(res) == 1
     assert res.attributes["rgb"].shape == (1, 3)

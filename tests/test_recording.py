@@ -121,14 +121,19 @@ def _euroc(tmp_path: Path) -> Path:
             "  data: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]\n"
             "rate_hz: 20\nresolution: [752, 480]\ncamera_model: pinhole\n"
             "intrinsics: [458.654, 457.296, 367.215, 248.375]\ndistortion_model: radial-tangential\n"
-            "distortion_coefficients: [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]\n")
+            "distortion_coefficients: [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]\n"
+        )
     (root / "imu0").mkdir()
-    rows = ["#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
-            "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]"]
+    rows = [
+        "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
+        "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]"
+    ]
     for i in range(40):
         t = 1403636579758555392 + i * 5_000_000
-        rows.append(f"{t},-0.099134701513277898,0.14730578886832138,0.02722713633111154,"
-                    "8.1476917083333333,-0.37592158333333331,-2.4026292499999999")
+        rows.append(
+            f"{t},-0.099134701513277898,0.14730578886832138,0.02722713633111154,"
+            "8.1476917083333333,-0.37592158333333331,-2.4026292499999999"
+        )
     (root / "imu0" / "data.csv").write_text("\n".join(rows) + "\n")
     (root / "imu0" / "sensor.yaml").write_text("sensor_type: imu\nrate_hz: 200\n")
     return root.parent
@@ -220,8 +225,11 @@ def test_truncated_and_corrupt_images_name_the_file(tmp_path):
     files[2].write_bytes(b"not a png at all")
     files[3].unlink()
     pairs = list(open_recording(root).stereo_pairs())
-    with pytest.raises(RecordingError, match=rf"{files[1].name}: PNG file is (truncated|corrupt)|"
-                                             rf"{files[1].name}: image file is corrupt"):
+    with pytest.raises(
+        RecordingError,
+        match=rf"{files[1].name}: PNG file is (truncated|corrupt)|"
+        rf"{files[1].name}: image file is corrupt",
+    ):
         pairs[1].left.load()
     with pytest.raises(RecordingError, match=rf"{files[2].name}: image file is corrupt"):
         pairs[2].left.load()
@@ -269,8 +277,12 @@ def test_info_json_reports_rates_and_problems(tmp_path, capsys):
 
 
 def test_cli_errors_are_one_line_without_traceback(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "groundmap.cli.main", "info", str(tmp_path / "nope")],
-                          capture_output=True, text=True, check=False)
+    proc = subprocess.run(
+        [sys.executable, "-m", "groundmap.cli.main", "info", str(tmp_path / "nope")],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     assert proc.returncode == 1
     assert proc.stderr.strip().count("\n") == 0
     assert "does not exist" in proc.stderr and "Traceback" not in proc.stderr

@@ -55,8 +55,10 @@ def test_rig_sections_are_optional(tmp_path):
     [
         (lambda d: d["stereo"].pop("right_from_left"), r"stereo: missing required field\(s\) \['right_from_left'\]"),
         (lambda d: d["stereo"]["left"].update(K=[[1, 0], [0, 1]]), r"K: expected shape \(3, 3\)"),
-        (lambda d: d.update(vehicle_from_left=[[1.1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
-         "not orthonormal"),
+        (
+            lambda d: d.update(vehicle_from_left=[[1.1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+            "not orthonormal",
+        ),
         (lambda d: d["stereo"]["left"].update(dist=[0.1, 0.2, 0.3]), "distortion coefficients"),
         (lambda d: d["stereo"]["left"]["K"][0].__setitem__(1, 0.7), "skew"),
         (lambda d: d["stereo"]["left"].update(model="kannala"), "unknown camera model"),
@@ -202,8 +204,15 @@ def test_opencv_import_without_image_size_says_how_to_fix(tmp_path):
     assert rig.stereo is not None and rig.stereo.right.size_px == (640, 480)
 
 
-@pytest.mark.parametrize("dist", [[], [-0.3, 0.1, 0.001, -0.002], [-0.3, 0.1, 0.001, -0.002, 0.02],
-                                  [-0.3, 0.1, 0.001, -0.002, 0.02, 0.01, -0.005, 0.002]])
+@pytest.mark.parametrize(
+    "dist",
+    [
+        [],
+        [-0.3, 0.1, 0.001, -0.002],
+        [-0.3, 0.1, 0.001, -0.002, 0.02],
+        [-0.3, 0.1, 0.001, -0.002, 0.02, 0.01, -0.005, 0.002],
+    ],
+)
 def test_radtan_projection_matches_opencv_for_every_coefficient_count(dist):
     cam = CameraModel(640, 480, [[500.0, 0.0, 320.0], [0.0, 505.0, 240.0], [0.0, 0.0, 1.0]], dist)
     p = np.random.default_rng(4).uniform([-1.5, -1.0, 0.5], [1.5, 1.0, 4.0], size=(500, 3))

@@ -21,8 +21,9 @@ from groundmap.sim.calibration import simulate_calibration
 
 @pytest.fixture(scope="module")
 def calib(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return simulate_calibration(tmp_path_factory.mktemp("cal") / "cal", n_views=3, lamp_duration_s=3.0,
-                                n_thermal_views=18)
+    return simulate_calibration(
+        tmp_path_factory.mktemp("cal") / "cal", n_views=3, lamp_duration_s=3.0, n_thermal_views=18
+    )
 
 
 def _views(path: Path) -> tuple[npt.NDArray[Any], npt.NDArray[Any]]:
@@ -38,8 +39,10 @@ def test_checkerboard_corners_are_where_the_true_rig_projects_them(calib: Path) 
     cols, rows, sq = board["cols"], board["rows"], board["square_m"]
     obj = np.stack(np.meshgrid(np.arange(cols) * sq, np.arange(rows) * sq), axis=-1).reshape(-1, 2)
     obj = np.concatenate([obj, np.zeros((obj.shape[0], 1))], axis=1)
-    for cam, folder, c_from_l in ((rig.stereo.left, "cam0", np.eye(4)), (rig.stereo.right, "cam1",
-                                                                       rig.stereo.right_from_left)):
+    for cam, folder, c_from_l in (
+        (rig.stereo.left, "cam0", np.eye(4)),
+        (rig.stereo.right, "cam1", rig.stereo.right_from_left),
+    ):
         img = cv2.imread(str(calib / "stereo" / folder / "data" / f"{stamps[0]}.png"), cv2.IMREAD_GRAYSCALE)
         assert img is not None
         ok, corners = cv2.findChessboardCornersSB(img, (cols, rows), flags=cv2.CALIB_CB_ACCURACY)
@@ -83,8 +86,7 @@ def _thermal_views(calib: Path, rig: Rig) -> list[tuple[str, npt.NDArray[Any], n
     return views
 
 
-def test_heated_board_views_cover_the_thermal_image_and_bring_the_thermal_calibration_to_the_bars(
-        calib: Path) -> None:
+def test_heated_board_views_cover_the_thermal_image_and_bring_the_thermal_calibration_to_the_bars(calib: Path) -> None:
     """The heated-board views reach every region of the 160x120 image, so the thermal step pins the principal
     point, and the thermal-stereo step (joint refinement, the CLI default) meets the issue's bars for the focal
     length, the principal point and thermal_from_left against the true rig. 18 views is the small end: with the
@@ -94,8 +96,9 @@ def test_heated_board_views_cover_the_thermal_image_and_bring_the_thermal_calibr
     assert truth.stereo is not None and truth.thermal is not None
     board = Board(**yaml.safe_load((calib / "board.yaml").read_text())["thermal"])
     views = _thermal_views(calib, truth)
-    cam, report = calibrate_camera([(n, t) for n, _, t in views], board, camera="thermal",
-                                   polarity=Polarity.THERMAL, step="thermal")
+    cam, report = calibrate_camera(
+        [(n, t) for n, _, t in views], board, camera="thermal", polarity=Polarity.THERMAL, step="thermal"
+    )
     assert report.coverage["thermal"] >= 0.55 and report.uncovered["thermal"] == []
     assert not any("poor coverage" in a for a in report.advice)
     T, cam_out, _ = calibrate_thermal_to_left(views, board, truth.stereo.left, cam)
@@ -107,7 +110,8 @@ def test_heated_board_views_cover_the_thermal_image_and_bring_the_thermal_calibr
 
 
 def test_mount_set_gives_vehicle_from_left_within_the_extrinsic_bars_through_the_cli(
-        calib: Path, tmp_path: Path) -> None:
+    calib: Path, tmp_path: Path
+) -> None:
     """The simulator's mount set (the board laid flat at surveyed places on the floor) runs through `groundmap
     calibrate mount` as documented and recovers the true vehicle_from_left within 0.2 deg and 2 mm."""
     from groundmap.cli.main import main
@@ -116,8 +120,24 @@ def test_mount_set_gives_vehicle_from_left_within_the_extrinsic_bars_through_the
     start = truth.replace(vehicle_from_left=np.eye(4))  # everything but the mount is known here
     start.save(tmp_path / "rig.yaml")
     board = yaml.safe_load((calib / "board.yaml").read_text())["mount"]
-    assert main(["calibrate", "mount", "--left", str(calib / "mount" / "left_*.png"), "--board-pose",
-                 str(calib / "mount" / "board_poses.yaml"), "--board", f"{board['cols']}x{board['rows']}",
-                 "--square-m", str(board["square_m"]), "--rig", str(tmp_path / "rig.yaml")]) == 0
+    assert (
+        main(
+            [
+                "calibrate",
+                "mount",
+                "--left",
+                str(calib / "mount" / "left_*.png"),
+                "--board-pose",
+                str(calib / "mount" / "board_poses.yaml"),
+                "--board",
+                f"{board['cols']}x{board['rows']}",
+                "--square-m",
+                str(board["square_m"]),
+                "--rig",
+                str(tmp_path / "rig.yaml"),
+            ]
+        )
+        == 0
+    )
     errors = compare_rigs(Rig.load(tmp_path / "rig.yaml"), truth)
     assert errors["vehicle_from_left_rot_deg"] < 0.2 and errors["vehicle_from_left_t_m"] < 0.002, errors

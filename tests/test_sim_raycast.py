@@ -25,7 +25,7 @@ def _bilinear(h: np.ndarray, x_min: float, y_max: float, x: np.ndarray, y: np.nd
     j = np.clip(np.floor(gx).astype(int), 0, h.shape[1] - 2)
     i = np.clip(np.floor(gy).astype(int), 0, h.shape[0] - 2)
     fx, fy = gx - j, gy - i
-    return ((1 - fy) * ((1 - fx) * h[i, j] + fx * h[i, j + 1]) + fy * ((1 - fx) * h[i + 1, j] + fx * h[i + 1, j + 1]))
+    return (1 - fy) * ((1 - fx) * h[i, j] + fx * h[i, j + 1]) + fy * ((1 - fx) * h[i + 1, j] + fx * h[i + 1, j + 1])
 
 
 def _rough_field(rng: np.random.Generator, rows: int = 240, cols: int = 320) -> np.ndarray:
@@ -35,15 +35,20 @@ def _rough_field(rng: np.random.Generator, rows: int = 240, cols: int = 320) -> 
     return (slow + 0.004 * rng.standard_normal((rows, cols))).astype(np.float32)
 
 
-def _first_crossing(h: np.ndarray, x_min: float, y_max: float, o: np.ndarray, d: np.ndarray,
-                    t_hi: float, n: int = 40000) -> np.ndarray:
+def _first_crossing(
+    h: np.ndarray, x_min: float, y_max: float, o: np.ndarray, d: np.ndarray, t_hi: float, n: int = 40000
+) -> np.ndarray:
     """First t where each ray is at or under the bilinear surface, by dense sampling (NaN if never)."""
     ts = np.linspace(0.0, t_hi, n)
     out = np.full(o.shape[0], np.nan)
     for k in range(o.shape[0]):
         p = o[k][None, :] + ts[:, None] * d[k][None, :]
-        inside = ((p[:, 0] > x_min + CELL_M / 2) & (p[:, 0] < x_min + (h.shape[1] - 0.5) * CELL_M)
-                  & (p[:, 1] < y_max - CELL_M / 2) & (p[:, 1] > y_max - (h.shape[0] - 0.5) * CELL_M))
+        inside = (
+            (p[:, 0] > x_min + CELL_M / 2)
+            & (p[:, 0] < x_min + (h.shape[1] - 0.5) * CELL_M)
+            & (p[:, 1] < y_max - CELL_M / 2)
+            & (p[:, 1] > y_max - (h.shape[0] - 0.5) * CELL_M)
+        )
         under = inside & (p[:, 2] <= _bilinear(h, x_min, y_max, p[:, 0], p[:, 1]))
         if np.any(under):
             out[k] = ts[np.argmax(under)]
@@ -112,7 +117,7 @@ def test_one_pass_colour_image_has_the_pixels_of_the_separate_steps_with_obstacl
     terrain, motion = build_world(get_scenario("tour"), 10.0, prof.terrain_cell_m, 2, rig)
     r = Renderer(terrain, rig, prof)
     t = sample_times("stereo", 10.0)
-    pose = motion.interpolate(t[np.abs(t - 8.5).argmin():][:1])[0] @ rig.vehicle_from_left  # wall, poles ahead
+    pose = motion.interpolate(t[np.abs(t - 8.5).argmin() :][:1])[0] @ rig.vehicle_from_left  # wall, poles ahead
     ids = terrain.scene.render(pose, r.rays_left, 40.0, 2, False)[2]
     assert np.count_nonzero(ids > 0) > 1000
     one = r.render_rgb(pose, r.rays_left, rig.stereo.left, np.random.default_rng(1))
@@ -156,9 +161,14 @@ def test_obstacle_hits_get_their_material_and_the_look_the_vis_nir_path_computes
 def test_the_thread_count_does_not_change_a_rendered_colour_image() -> None:
     scene, pose, rays, _ = _scene_with_a_pole(np.random.default_rng(9))
     rays = np.repeat(rays, 4, axis=0)  # enough rays that every thread gets chunks
-    shading = Shading(table=np.random.default_rng(1).uniform(0.0, 0.4, (4, 3, 3)).astype(np.float32),
-                      sun=np.array([0.0, 0.6, 0.8]), ambient=0.3, exposure=2.0,
-                      lut=np.linspace(0.0, 255.0, 256, dtype=np.float32), sky=np.full(3, 0.9, np.float32))
+    shading = Shading(
+        table=np.random.default_rng(1).uniform(0.0, 0.4, (4, 3, 3)).astype(np.float32),
+        sun=np.array([0.0, 0.6, 0.8]),
+        ambient=0.3,
+        exposure=2.0,
+        lut=np.linspace(0.0, 255.0, 256, dtype=np.float32),
+        sky=np.full(3, 0.9, np.float32),
+    )
     noise = np.random.default_rng(2).normal(0.0, 2.0, (rays.shape[0], 3)).astype(np.float32)
     one = scene.render_rgb(pose, rays, shading, noise, 5.0, n_threads=1)
     for n in (2, 3, 7):
@@ -172,8 +182,13 @@ def test_the_thread_count_does_not_change_a_rendered_colour_image() -> None:
 
 
 def test_shading_says_which_input_has_the_wrong_shape() -> None:
-    ok = {"sun": np.array([0.0, 0.0, 1.0]), "ambient": 0.3, "exposure": 1.0,
-          "lut": np.linspace(0.0, 255.0, 8, dtype=np.float32), "sky": np.ones(3, np.float32)}
+    ok = {
+        "sun": np.array([0.0, 0.0, 1.0]),
+        "ambient": 0.3,
+        "exposure": 1.0,
+        "lut": np.linspace(0.0, 255.0, 8, dtype=np.float32),
+        "sky": np.ones(3, np.float32),
+    }
     with pytest.raises(InputError, match="table must have shape"):
         Shading(table=np.zeros((2, 2, 3), np.float32), **ok)
     with pytest.raises(InputError, match="sky must have shape"):

@@ -177,7 +177,7 @@ def test_ground_roi_skips_rows_above_the_horizon() -> None:
     horizon_row = rect.K_rect[1, 2] - rect.focal_px * np.tan(np.radians(10.0))
     skipped = ~search.active_rows
     assert skipped[: int(horizon_row) - 2].all()
-    assert not skipped[int(horizon_row) + 2:].any()
+    assert not skipped[int(horizon_row) + 2 :].any()
     pair = render_pair(rig, (), seed=1, supersample=1)
     d = StereoProcessor(rig, StereoConfig(ground_roi=True)).process(pair.left, pair.right).disparity_px
     assert np.isnan(d[skipped]).all()

@@ -39,8 +39,9 @@ class Truth:
         rows = np.loadtxt(t / "poses.csv", delimiter=",", skiprows=1)
         t_ns = np.loadtxt(t / "poses.csv", delimiter=",", skiprows=1, usecols=0, dtype=np.int64)
         self.traj = Trajectory.from_positions_quats(t_ns, rows[:, 1:4], np.c_[rows[:, 7], rows[:, 4:7]])
-        self.frames = np.loadtxt(t / "disparity" / "index.csv", delimiter=",", skiprows=1,
-                                 dtype=np.int64).reshape(-1, 2)
+        self.frames = np.loadtxt(t / "disparity" / "index.csv", delimiter=",", skiprows=1, dtype=np.int64).reshape(
+            -1, 2
+        )
 
     def elevation_at(self, x_m: np.ndarray, y_m: np.ndarray) -> np.ndarray:
         g = self.geometry
@@ -50,10 +51,12 @@ class Truth:
 
     def frame(self, k: int) -> dict[str, Any]:
         stamp, t_ns = (int(v) for v in self.frames[k])
-        return {"left": read_image(self.rec / "cam0" / "data" / f"{stamp}.png"),
-                "right": read_image(self.rec / "cam1" / "data" / f"{stamp}.png"),
-                "disparity": np.load(self.rec / "truth" / "disparity" / f"{stamp}.npy"),
-                "world_from_vehicle": self.traj.interpolate([t_ns])[0]}
+        return {
+            "left": read_image(self.rec / "cam0" / "data" / f"{stamp}.png"),
+            "right": read_image(self.rec / "cam1" / "data" / f"{stamp}.png"),
+            "disparity": np.load(self.rec / "truth" / "disparity" / f"{stamp}.npy"),
+            "world_from_vehicle": self.traj.interpolate([t_ns])[0],
+        }
 
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,8 +64,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def truth(tmp_path_factory: pytest.TempPathFactory) -> Truth:
-    rec = simulate_mod.simulate(tmp_path_factory.mktemp("sim") / "run", "grass-to-paved", duration_s=0.5,
-                                profile="demo", seed=4)
+    rec = simulate_mod.simulate(
+        tmp_path_factory.mktemp("sim") / "run", "grass-to-paved", duration_s=0.5, profile="demo", seed=4
+    )
     return Truth(Path(rec))
 
 
@@ -88,13 +92,15 @@ def height_errors_at_2m(truth: Truth, result: Any, mask: np.ndarray, f: dict[str
     return _dz_at_2m(truth, result.points_vehicle_m, mask.reshape(-1)[result.pixel_index], f)
 
 
-def cloud_height_errors_at_2m(truth: Truth, proc: StereoProcessor, result: Any, mask: np.ndarray,
-                              f: dict[str, Any]) -> np.ndarray:
+def cloud_height_errors_at_2m(
+    truth: Truth, proc: StereoProcessor, result: Any, mask: np.ndarray, f: dict[str, Any]
+) -> np.ndarray:
     """The same on the voxelised cloud (``cloud_vehicle_m``, what the map is built from), voxels made only of
     ground pixels: the processor's voxel grid and filter again, carrying each voxel's ground fraction."""
     c = proc.config
-    vox, frac, _ = voxel_grid(result.points_vehicle_m, mask.reshape(-1)[result.pixel_index].astype(np.float32),
-                              c.voxel_m)
+    vox, frac, _ = voxel_grid(
+        result.points_vehicle_m, mask.reshape(-1)[result.pixel_index].astype(np.float32), c.voxel_m
+    )
     keep = statistical_outlier_filter(vox, c.outlier_k, c.outlier_std_ratio)
     assert int(keep.sum()) == result.cloud_vehicle_m.shape[0]
     return _dz_at_2m(truth, vox[keep], frac[keep, 0] == 1.0, f)
@@ -122,20 +128,23 @@ def test_simulated_ground_height_at_2m_is_within_2p5cm_rms_and_unbiased(truth: T
     assert dz.size > 5000
     assert abs(float(np.median(dz))) < 0.005  # no bias: the geometry (rig, rectification, frames) is right
     assert float(np.median(np.abs(dz))) < 0.012
-    assert float(np.sqrt(np.mean(dz ** 2))) < 0.025
+    assert float(np.sqrt(np.mean(dz**2))) < 0.025
 
 
-@pytest.mark.xfail(strict=True, reason="issue 4 asks for <= 1 cm RMS at 2 m; at the demo profile (640x480, "
-                   "f = 560 px, 4 cm baseline) 1 cm is ~0.1 px of disparity, SGBM's sub-pixel error; the best block "
-                   "(9) gives 1.39 cm on raw points, 1.42 cm on the voxel cloud here (default block 5: 1.57 / 1.70); "
-                   "the paper profile meets it on the cloud (docs/stereo.md)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="issue 4 asks for <= 1 cm RMS at 2 m; at the demo profile (640x480, "
+    "f = 560 px, 4 cm baseline) 1 cm is ~0.1 px of disparity, SGBM's sub-pixel error; the best block "
+    "(9) gives 1.39 cm on raw points, 1.42 cm on the voxel cloud here (default block 5: 1.57 / 1.70); "
+    "the paper profile meets it on the cloud (docs/stereo.md)",
+)
 def test_simulated_ground_height_rms_at_2m_meets_the_1cm_goal_at_the_demo_profile(truth: Truth) -> None:
     proc = StereoProcessor(truth.rig, StereoConfig(block_size_px=9))
     f = truth.frame(0)
     res = proc.process(f["left"], f["right"])
     mask = ground_mask(truth, proc, f)
     cloud = cloud_height_errors_at_2m(truth, proc, res, mask, f)
-    assert float(np.sqrt(np.mean(cloud ** 2))) <= 0.01
+    assert float(np.sqrt(np.mean(cloud**2))) <= 0.01
 
 
 def test_demo_profile_height_rms_at_2m_stays_at_the_figures_the_xfail_states(truth: Truth) -> None:
@@ -160,8 +169,9 @@ def test_stereo_benchmark_measures_a_recording_with_truth(truth: Truth, capsys: 
 
 @pytest.fixture(scope="module")
 def paper_truth(tmp_path_factory: pytest.TempPathFactory) -> Truth:
-    rec = simulate_mod.simulate(tmp_path_factory.mktemp("sim_paper") / "run", "grass-to-paved", duration_s=0.3,
-                                profile="paper", seed=4)
+    rec = simulate_mod.simulate(
+        tmp_path_factory.mktemp("sim_paper") / "run", "grass-to-paved", duration_s=0.3, profile="paper", seed=4
+    )
     return Truth(Path(rec))
 
 
@@ -176,9 +186,11 @@ def test_paper_profile_cloud_meets_the_1cm_ground_height_rms_at_2m(paper_truth: 
     mask = ground_mask(paper_truth, proc, f)
     cloud = cloud_height_errors_at_2m(paper_truth, proc, res, mask, f)
     raw = height_errors_at_2m(paper_truth, res, mask, f)
-    print(f"paper profile, frame 0: raw {np.sqrt(np.mean(raw ** 2)) * 100:.2f} cm, "
-          f"cloud {np.sqrt(np.mean(cloud ** 2)) * 100:.2f} cm")
+    print(
+        f"paper profile, frame 0: raw {np.sqrt(np.mean(raw**2)) * 100:.2f} cm, "
+        f"cloud {np.sqrt(np.mean(cloud**2)) * 100:.2f} cm"
+    )
     assert cloud.size > 2000 and raw.size > 100_000
     assert abs(float(np.median(cloud))) < 0.003
-    assert float(np.sqrt(np.mean(cloud ** 2))) <= 0.01
-    assert float(np.sqrt(np.mean(raw ** 2))) < 0.0125
+    assert float(np.sqrt(np.mean(cloud**2))) <= 0.01
+    assert float(np.sqrt(np.mean(raw**2))) < 0.0125

@@ -17,7 +17,8 @@ I64 = npt.NDArray[np.int64]
 stamps = st.lists(st.integers(-1_000, 1_000), max_size=30).map(lambda v: np.asarray(v, dtype=np.int64))
 sorted_stamps = stamps.map(np.sort)
 unique_sorted = st.lists(st.integers(-1_000, 1_000), max_size=30, unique=True).map(
-    lambda v: np.asarray(sorted(v), dtype=np.int64))
+    lambda v: np.asarray(sorted(v), dtype=np.int64)
+)
 tolerances = st.integers(0, 300)
 
 
@@ -99,8 +100,7 @@ def test_any_reference_gives_the_nearest_stamp_value_and_the_earlier_on_ties(q: 
 
 @settings(max_examples=300, deadline=None)
 @given(stamps, stamps, tolerances)
-def test_identical_to_the_old_stereo_pairing_even_with_unsorted_and_repeated_stamps(tl: I64, tr: I64,
-                                                                                    tol: int) -> None:
+def test_identical_to_the_old_stereo_pairing_even_with_unsorted_and_repeated_stamps(tl: I64, tr: I64, tol: int) -> None:
     idx, ok = nearest(tl, tr, tol)
     pairs, unpaired = legacy_pair_nearest(tl, tr, tol)
     assert [(int(i), int(idx[i])) for i in np.flatnonzero(ok)] == pairs

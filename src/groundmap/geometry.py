@@ -22,17 +22,29 @@ from groundmap.types import FloatArray, IntArray
 
 # FloatArray and IntArray are defined in groundmap.types and re-exported here: many modules import them from here.
 __all__ = [
-    "ORTHONORMAL_TOL", "FloatArray", "IntArray", "OutOfRange", "Trajectory", "check_array", "check_rotation",
-    "check_transform", "invert", "make_transform", "pose_from_transform", "quat_wxyz_to_xyzw", "quat_xyzw_to_wxyz",
-    "rotation_angle_deg", "rotation_from_quat_wxyz", "transform_from_pose", "transform_points",
+    "ORTHONORMAL_TOL",
+    "FloatArray",
+    "IntArray",
+    "OutOfRange",
+    "Trajectory",
+    "check_array",
+    "check_rotation",
+    "check_transform",
+    "invert",
+    "make_transform",
+    "pose_from_transform",
+    "quat_wxyz_to_xyzw",
+    "quat_xyzw_to_wxyz",
+    "rotation_angle_deg",
+    "rotation_from_quat_wxyz",
+    "transform_from_pose",
+    "transform_points",
 ]
 
 ORTHONORMAL_TOL = 1e-6
 
 
-def check_array(
-    value: Any, shape: tuple[int | None, ...], name: str, dtype: type = np.float64
-) -> npt.NDArray[Any]:
+def check_array(value: Any, shape: tuple[int | None, ...], name: str, dtype: type = np.float64) -> npt.NDArray[Any]:
     """Return ``value`` as a C-contiguous array of ``dtype``, or raise InputError naming the mismatch.
 
     ``None`` in ``shape`` matches any length on that axis.
@@ -102,8 +114,9 @@ def transform_points(a_from_b: FloatArray, p_b: npt.ArrayLike) -> FloatArray:
         return p.copy()
     # cv2.transform: one pass in C; a numpy (N,3)@(3,3) product goes through BLAS and is several times slower
     # here (thread start-up for a skinny matrix).
-    out = np.asarray(cv2.transform(p.reshape(-1, 1, 3), np.ascontiguousarray(a_from_b[:3, :], dtype=np.float64)),
-                     dtype=np.float64)
+    out = np.asarray(
+        cv2.transform(p.reshape(-1, 1, 3), np.ascontiguousarray(a_from_b[:3, :], dtype=np.float64)), dtype=np.float64
+    )
     return out.reshape(-1, 3)
 
 

@@ -53,9 +53,15 @@ class _Frame:
 class Pipeline:
     """Route time-ordered messages to the planned stages. ``feed`` messages in stamp order, then ``finish``."""
 
-    def __init__(self, rig: Rig, config: PipelineConfig | None = None, *, sensors: Iterable[Sensor],
-                 visnir_wavelengths_nm: npt.ArrayLike | None = None,
-                 on_warning: Callable[[str], None] | None = None) -> None:
+    def __init__(
+        self,
+        rig: Rig,
+        config: PipelineConfig | None = None,
+        *,
+        sensors: Iterable[Sensor],
+        visnir_wavelengths_nm: npt.ArrayLike | None = None,
+        on_warning: Callable[[str], None] | None = None,
+    ) -> None:
         self.rig, self.config = rig, config or PipelineConfig()
         self.warnings: list[str] = []
         self._on_warning = on_warning
@@ -67,8 +73,13 @@ class Pipeline:
         used = {s for s, st in self.plan.items() if st.used}
         self.stereo = StereoStage(rig, cfg.stereo, self.warn) if Stage.STEREO in used else None
         self.external = PoseBuffer()
-        self.odometry = (StereoOdometry(self.stereo.processor.rect, rig.vehicle_from_left, cfg.odometry,
-                                        external_odometry=self.external) if self.stereo else None)
+        self.odometry = (
+            StereoOdometry(
+                self.stereo.processor.rect, rig.vehicle_from_left, cfg.odometry, external_odometry=self.external
+            )
+            if self.stereo
+            else None
+        )
         self.point_map = PointMap(cell_m=cfg.map.merge_cell_m) if self.stereo else None
         self.thermal = ThermalStage(rig, cfg.fusion, self.warn) if Stage.THERMAL in used else None
         self.visnir = None
@@ -76,8 +87,9 @@ class Pipeline:
             wl = rig.visnir.wavelengths_nm if visnir_wavelengths_nm is None else visnir_wavelengths_nm
             self.visnir = VisNirStage(rig, cfg.fusion, np.asarray(wl, np.float64), cfg.map.cell_m, self.warn)
         self.vibration = VibrationStage(self.warn) if Stage.VIBRATION in used else None
-        self.estimation = (EstimationStage(cfg.estimation, with_points=self.stereo is not None)
-                           if Stage.ESTIMATION in used else None)
+        self.estimation = (
+            EstimationStage(cfg.estimation, with_points=self.stereo is not None) if Stage.ESTIMATION in used else None
+        )
         self._n_pairs = 0
         self._pending: deque[_Frame] = deque()  # stereo done, odometry waiting for the next pair
         self._frames: deque[_Frame] = deque()  # odometry done, fusion waiting for the next pose
@@ -114,8 +126,9 @@ class Pipeline:
         self._n_pairs += 1
         run = self.config.run
         accepted = len(self._poses) + len(self._pending)
-        if (self._n_pairs - 1) % run.stereo_every or (run.max_stereo_frames is not None
-                                                      and accepted >= run.max_stereo_frames):
+        if (self._n_pairs - 1) % run.stereo_every or (
+            run.max_stereo_frames is not None and accepted >= run.max_stereo_frames
+        ):
             return
         with self.plan[Stage.STEREO].timed():
             result = self.stereo.update(pair)
@@ -141,8 +154,11 @@ class Pipeline:
                 self.world_from_vehicle0 = self._levelling(frame.t_ns)
             frame.world_from_vehicle = self.world_from_vehicle0 @ step.world_from_vehicle
             if step.status is not OdometryStatus.OK or step.gap:
-                self.warn(f"odometry at {frame.t_ns} ns: {step.reason or step.status.value}"
-                          + (" (stamp gap)" if step.gap else "") + f", motion from {step.source.value}")
+                self.warn(
+                    f"odometry at {frame.t_ns} ns: {step.reason or step.status.value}"
+                    + (" (stamp gap)" if step.gap else "")
+                    + f", motion from {step.source.value}"
+                )
             self._steps.append(step)
             self._poses.append((frame.t_ns, frame.world_from_vehicle))
             self._frames.append(frame)
@@ -192,18 +208,25 @@ class Pipeline:
         if self.visnir is not None:
             with self.plan[Stage.VISNIR].timed(0):
                 visnir_world, visnir_ndvi, n_lines = self.visnir.place(
-                    frame.t_ns, next_t_ns, res.pixel_left_raw_px, res.points_left_m, self._recent_trajectory())
+                    frame.t_ns, next_t_ns, res.pixel_left_raw_px, res.points_left_m, self._recent_trajectory()
+                )
                 self.plan[Stage.VISNIR].count += n_lines
         if self.estimation is not None:
             # The frame's map cloud carries colour and temperature, its VIS-NIR samples NDVI: one point set.
             n, m = cloud_world.shape[0], visnir_world.shape[0]
             with self.plan[Stage.ESTIMATION].timed():
                 self.estimation.add_frame(
-                    frame.t_ns, T, np.concatenate([cloud_world, visnir_world]),
+                    frame.t_ns,
+                    T,
+                    np.concatenate([cloud_world, visnir_world]),
                     rgb=np.concatenate([rgb, np.full((m, 3), np.nan, np.float32)]),
-                    temperature_degc=(np.concatenate([temperature, np.full(m, np.nan, np.float32)])
-                                      if self.thermal is not None else None),
-                    ndvi=np.concatenate([np.full(n, np.nan, np.float32), visnir_ndvi]) if self.visnir else None)
+                    temperature_degc=(
+                        np.concatenate([temperature, np.full(m, np.nan, np.float32)])
+                        if self.thermal is not None
+                        else None
+                    ),
+                    ndvi=np.concatenate([np.full(n, np.nan, np.float32), visnir_ndvi]) if self.visnir else None,
+                )
 
     # ------------------------------------------------------------------ finish
     def finish(self) -> PipelineResult:
@@ -214,14 +237,15 @@ class Pipeline:
         pm = self.point_map.result() if self.point_map is not None else None
         pts = pm.points_world if pm is not None else np.zeros((0, 3))
         attrs: dict[str, npt.NDArray[np.generic]] = dict(pm.attributes) if pm is not None else {}
-        imu_t, imu_az = self.vibration.result() if self.vibration is not None else (np.zeros(0, np.int64),
-                                                                                    np.zeros(0))
+        imu_t, imu_az = self.vibration.result() if self.vibration is not None else (np.zeros(0, np.int64), np.zeros(0))
         imu_pose = np.zeros((0, 4, 4))
         if trajectory is not None and imu_t.size:
             imu_pose, inside = trajectory.interpolate_with_mask(imu_t, OutOfRange.NAN)
             if not np.all(inside):
-                self.warn(f"vibration: {int((~inside).sum())} IMU samples outside the trajectory's time span were "
-                          "not placed on the map")
+                self.warn(
+                    f"vibration: {int((~inside).sum())} IMU samples outside the trajectory's time span were "
+                    "not placed on the map"
+                )
             imu_t, imu_az, imu_pose = imu_t[inside], imu_az[inside], imu_pose[inside]
         table, changes = patch_table([]), list[Change]()
         if self.estimation is not None:
@@ -229,20 +253,41 @@ class Pipeline:
                 table, changes, _ = self.estimation.result(trajectory, imu_t, imu_az)
         patch = self.config.estimation.patch
         geometry = map_geometry(pts, trajectory, self.config.map, patch.footprint_width_m)
-        cells, visnir_pts, visnir_ndvi = self.visnir.result() if self.visnir else (None, np.zeros((0, 3)),
-                                                                                   np.zeros(0, np.float32))
-        inputs = LayerInputs(pts, attrs.get("rgb", np.zeros((0, 3), np.float32)),
-                             attrs.get("temperature_degc") if self.thermal is not None else None, cells,
-                             self.config.fusion.ndvi_width_nm, imu_pose, imu_az, patch.footprint_length_m,
-                             patch.footprint_width_m)
+        cells, visnir_pts, visnir_ndvi = (
+            self.visnir.result() if self.visnir else (None, np.zeros((0, 3)), np.zeros(0, np.float32))
+        )
+        inputs = LayerInputs(
+            pts,
+            attrs.get("rgb", np.zeros((0, 3), np.float32)),
+            attrs.get("temperature_degc") if self.thermal is not None else None,
+            cells,
+            self.config.fusion.ndvi_width_nm,
+            imu_pose,
+            imu_az,
+            patch.footprint_length_m,
+            patch.footprint_width_m,
+        )
         return PipelineResult(
-            trajectory=trajectory, trajectory_source=source, map_points_m=pts, map_attributes=attrs,
-            geometry=geometry, layers=map_layers(geometry, inputs, self.config.map) if geometry else {},
-            visnir_points_m=visnir_pts, visnir_ndvi=visnir_ndvi, imu_t_ns=imu_t, imu_vertical_mps2=imu_az,
-            stages=[self.plan[s] for s in Stage], warnings=self.warnings, odometry_steps=self._steps,
-            estimation=table, changes=changes, recording_span_ns=self._span,
-            world_from_vehicle0=self.world_from_vehicle0, world_levelled=self.world_levelled,
-            imu_attitude=self.vibration.attitude_source if self.vibration is not None else "")
+            trajectory=trajectory,
+            trajectory_source=source,
+            map_points_m=pts,
+            map_attributes=attrs,
+            geometry=geometry,
+            layers=map_layers(geometry, inputs, self.config.map) if geometry else {},
+            visnir_points_m=visnir_pts,
+            visnir_ndvi=visnir_ndvi,
+            imu_t_ns=imu_t,
+            imu_vertical_mps2=imu_az,
+            stages=[self.plan[s] for s in Stage],
+            warnings=self.warnings,
+            odometry_steps=self._steps,
+            estimation=table,
+            changes=changes,
+            recording_span_ns=self._span,
+            world_from_vehicle0=self.world_from_vehicle0,
+            world_levelled=self.world_levelled,
+            imu_attitude=self.vibration.attitude_source if self.vibration is not None else "",
+        )
 
     def _trajectory(self) -> tuple[Trajectory | None, str]:
         """The run's trajectory in the world frame, and where it came from."""

@@ -71,8 +71,11 @@ class PipelineConfig:
         return (base or cls()).updated(data or {}, str(path))
 
     def save(self, path: str | Path) -> None:
-        atomic_write_text(Path(path), "# effective groundmap configuration (defaults filled in)\n"
-                          + yaml.safe_dump(self.to_dict(), sort_keys=False))
+        atomic_write_text(
+            Path(path),
+            "# effective groundmap configuration (defaults filled in)\n"
+            + yaml.safe_dump(self.to_dict(), sort_keys=False),
+        )
 
 
 def merge_dicts(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
@@ -108,21 +111,42 @@ def configuration_doc() -> str:
     """docs/configuration.md, generated from the section dataclasses (a test keeps the file in sync)."""
     d = PipelineConfig().to_dict()
     lines = [
-        "# Configuration of `groundmap run`", "",
+        "# Configuration of `groundmap run`",
+        "",
         "`groundmap run REC --out OUT --config cfg.yaml` reads a YAML file of sections; every key is optional and",
         "unknown keys are refused (a typo must not silently fall back to a default). `--preset NAME` starts from a",
         "named set of values (`groundmap.presets`), `--set SECTION.KEY=VALUE` changes one key on top. The effective",
         "configuration, with every default filled in, is written to `OUT/config.yaml`: copy it to start your own.",
         "Each default is written once, in its section's dataclass; this page is generated from them",
-        "(`groundmap.pipeline_config.configuration_doc()`).", "",
-        "Example: coarser layers, every second stereo pair, a geo-referenced map:", "", "```yaml",
-        "map:", "  cell_m: 0.05",
+        "(`groundmap.pipeline_config.configuration_doc()`).",
+        "",
+        "Example: coarser layers, every second stereo pair, a geo-referenced map:",
+        "",
+        "```yaml",
+        "map:",
+        "  cell_m: 0.05",
         "  origin: {crs: 'EPSG:32633', easting_m: 512345.0, northing_m: 4567890.0, heading_deg: 90.0}",
-        "run:", "  stereo_every: 2", "```", "", "## Sections and their defaults", ""]
+        "run:",
+        "  stereo_every: 2",
+        "```",
+        "",
+        "## Sections and their defaults",
+        "",
+    ]
     for f in dataclasses.fields(PipelineConfig):
         cls = type(getattr(PipelineConfig(), f.name))
-        lines += [f"### `{f.name}`", "", "```", (cls.__doc__ or "").strip(), "```", "", "```yaml",
-                  yaml.safe_dump({f.name: d[f.name]}, sort_keys=False).rstrip(), "```", ""]
+        lines += [
+            f"### `{f.name}`",
+            "",
+            "```",
+            (cls.__doc__ or "").strip(),
+            "```",
+            "",
+            "```yaml",
+            yaml.safe_dump({f.name: d[f.name]}, sort_keys=False).rstrip(),
+            "```",
+            "",
+        ]
         for sub in dataclasses.fields(cls):
             value = getattr(getattr(PipelineConfig(), f.name), sub.name)
             if dataclasses.is_dataclass(value):

@@ -13,33 +13,62 @@ from groundmap.errors import ConfigError
 from groundmap.io.borealtc import HUSKY_LENGTH_M, HUSKY_WIDTH_M
 from groundmap.pipeline_config import PipelineConfig
 
-_TEXTBOOK_CUSUM: dict[str, Any] = {"detector": {"feature": {"threshold": 5.0, "reference": 10},
-                                                "combined": {"threshold": 5.0, "reference": 10}}}
+_TEXTBOOK_CUSUM: dict[str, Any] = {
+    "detector": {"feature": {"threshold": 5.0, "reference": 10}, "combined": {"threshold": 5.0, "reference": 10}}
+}
 
 #: name -> (what it is and where its values come from, the partial configuration)
 PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
-    "default": ("the defaults of every section (h 8 / reference 6 CUSUM, measured on simulated grass-to-paved "
-                "runs: docs/estimation.md)", {}),
-    "textbook-cusum": ("CUSUM k 0.5, h 5, reference 10 (the textbook values; on IMU + odometry runs 6 reference "
-                       "patches of correlated noise give too small a sigma: docs/estimation.md)",
-                       {"estimation": _TEXTBOOK_CUSUM}),
-    "borealtc-husky": ("the Husky UGV of BorealTC: 0.99 m x 0.67 m footprint, samples under 0.05 m/s left out, "
-                       "textbook CUSUM (docs/estimation.md)",
-                       {"estimation": {"patch": {"footprint_length_m": HUSKY_LENGTH_M,
-                                                 "footprint_width_m": HUSKY_WIDTH_M, "min_speed_mps": 0.05},
-                                       **_TEXTBOOK_CUSUM}}),
-    "borealtc-husky-ratio": ("the Husky with the speed-normalised spectral-ratio vibration test learnt on "
-                             "BorealTC training runs (fold A, docs/estimation.md)",
-                             {"estimation": {"patch": {"footprint_length_m": HUSKY_LENGTH_M,
-                                                       "footprint_width_m": HUSKY_WIDTH_M, "min_speed_mps": 0.05,
-                                                       "frames_per_patch": 2},
-                                             "vibration": {"low_hz": 1.0, "high_hz": 5.0, "ratio_low_hz": 20.0,
-                                                           "log": True, "speed_exponent": -0.70,
-                                                           "min_sigma": 0.60},
-                                             "detector": {"feature": {"drift": 1.0, "threshold": 5.0,
-                                                                      "reference": 20, "adapt": True},
-                                                          "combined": {"drift": 1.0, "threshold": 5.0,
-                                                                       "reference": 20, "adapt": True}}}}),
+    "default": (
+        "the defaults of every section (h 8 / reference 6 CUSUM, measured on simulated grass-to-paved "
+        "runs: docs/estimation.md)",
+        {},
+    ),
+    "textbook-cusum": (
+        "CUSUM k 0.5, h 5, reference 10 (the textbook values; on IMU + odometry runs 6 reference "
+        "patches of correlated noise give too small a sigma: docs/estimation.md)",
+        {"estimation": _TEXTBOOK_CUSUM},
+    ),
+    "borealtc-husky": (
+        "the Husky UGV of BorealTC: 0.99 m x 0.67 m footprint, samples under 0.05 m/s left out, "
+        "textbook CUSUM (docs/estimation.md)",
+        {
+            "estimation": {
+                "patch": {
+                    "footprint_length_m": HUSKY_LENGTH_M,
+                    "footprint_width_m": HUSKY_WIDTH_M,
+                    "min_speed_mps": 0.05,
+                },
+                **_TEXTBOOK_CUSUM,
+            }
+        },
+    ),
+    "borealtc-husky-ratio": (
+        "the Husky with the speed-normalised spectral-ratio vibration test learnt on "
+        "BorealTC training runs (fold A, docs/estimation.md)",
+        {
+            "estimation": {
+                "patch": {
+                    "footprint_length_m": HUSKY_LENGTH_M,
+                    "footprint_width_m": HUSKY_WIDTH_M,
+                    "min_speed_mps": 0.05,
+                    "frames_per_patch": 2,
+                },
+                "vibration": {
+                    "low_hz": 1.0,
+                    "high_hz": 5.0,
+                    "ratio_low_hz": 20.0,
+                    "log": True,
+                    "speed_exponent": -0.70,
+                    "min_sigma": 0.60,
+                },
+                "detector": {
+                    "feature": {"drift": 1.0, "threshold": 5.0, "reference": 20, "adapt": True},
+                    "combined": {"drift": 1.0, "threshold": 5.0, "reference": 20, "adapt": True},
+                },
+            }
+        },
+    ),
 }
 
 

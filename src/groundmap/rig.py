@@ -28,8 +28,17 @@ from groundmap.types import FloatArray, Sensor
 
 # Sensor is defined in groundmap.types and re-exported here while modules still import it from here.
 __all__ = [
-    "RIG_SCHEMA_VERSION", "CameraModel", "CameraModelName", "ImuMount", "RadiometricModel", "RadiometricModelName",
-    "Rig", "Sensor", "StereoRig", "ThermalCamera", "VisNirScanner",
+    "RIG_SCHEMA_VERSION",
+    "CameraModel",
+    "CameraModelName",
+    "ImuMount",
+    "RadiometricModel",
+    "RadiometricModelName",
+    "Rig",
+    "Sensor",
+    "StereoRig",
+    "ThermalCamera",
+    "VisNirScanner",
 ]
 
 RIG_SCHEMA_VERSION = 1
@@ -79,8 +88,10 @@ class CameraModel:
         if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
             raise RigError(f"{where} K: expected [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0")
         if abs(K[0, 1]) > 1e-9 * K[0, 0]:
-            raise RigError(f"{where} K: skew K[0][1] = {K[0, 1]} is not supported (OpenCV's and Kalibr's camera "
-                           "models have none); recalibrate without skew")
+            raise RigError(
+                f"{where} K: skew K[0][1] = {K[0, 1]} is not supported (OpenCV's and Kalibr's camera "
+                "models have none); recalibrate without skew"
+            )
         dist = np.asarray(self.dist, dtype=np.float64).reshape(-1)
         allowed = {CameraModelName.PINHOLE_RADTAN: (0, 4, 5, 8), CameraModelName.PINHOLE_EQUI: (4,)}
         model = CameraModelName(self.model)
@@ -271,8 +282,10 @@ class VisNirScanner:
     def line_in_left_px(self, pixel: npt.ArrayLike | None = None) -> FloatArray:
         """(P, 2) left-image (u, v) of the given spatial pixels (all pixels when None)."""
         p = np.arange(self.n_pixels, dtype=np.float64) if pixel is None else np.asarray(pixel, dtype=np.float64)
-        return np.stack([np.polynomial.polynomial.polyval(p, self.u_coeffs),
-                         np.polynomial.polynomial.polyval(p, self.v_coeffs)], axis=-1)
+        return np.stack(
+            [np.polynomial.polynomial.polyval(p, self.u_coeffs), np.polynomial.polynomial.polyval(p, self.v_coeffs)],
+            axis=-1,
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -324,21 +337,37 @@ class Rig:
 
     # ---------------------------------------------------------------- YAML
     def to_dict(self) -> dict[str, Any]:
-        d: dict[str, Any] = {"groundmap_rig": RIG_SCHEMA_VERSION, "name": self.name,
-                             "vehicle_from_left": self.vehicle_from_left.tolist()}
+        d: dict[str, Any] = {
+            "groundmap_rig": RIG_SCHEMA_VERSION,
+            "name": self.name,
+            "vehicle_from_left": self.vehicle_from_left.tolist(),
+        }
         if self.stereo is not None:
-            d["stereo"] = {"left": self.stereo.left.to_dict(), "right": self.stereo.right.to_dict(),
-                           "right_from_left": self.stereo.right_from_left.tolist()}
+            d["stereo"] = {
+                "left": self.stereo.left.to_dict(),
+                "right": self.stereo.right.to_dict(),
+                "right_from_left": self.stereo.right_from_left.tolist(),
+            }
         if self.thermal is not None:
             r = self.thermal.radiometric
-            d["thermal"] = {"camera": self.thermal.camera.to_dict(),
-                            "thermal_from_left": self.thermal.thermal_from_left.tolist(),
-                            "radiometric": {"model": r.model.value, "gain_degc_per_count": r.gain_degc_per_count,
-                                            "offset_degc": r.offset_degc}}
+            d["thermal"] = {
+                "camera": self.thermal.camera.to_dict(),
+                "thermal_from_left": self.thermal.thermal_from_left.tolist(),
+                "radiometric": {
+                    "model": r.model.value,
+                    "gain_degc_per_count": r.gain_degc_per_count,
+                    "offset_degc": r.offset_degc,
+                },
+            }
         if self.visnir is not None:
-            d["visnir"] = {"n_pixels": self.visnir.n_pixels, "wavelengths_nm": self.visnir.wavelengths_nm.tolist(),
-                           "scan_line_in_left": {"u_coeffs": self.visnir.u_coeffs.tolist(),
-                                                 "v_coeffs": self.visnir.v_coeffs.tolist()}}
+            d["visnir"] = {
+                "n_pixels": self.visnir.n_pixels,
+                "wavelengths_nm": self.visnir.wavelengths_nm.tolist(),
+                "scan_line_in_left": {
+                    "u_coeffs": self.visnir.u_coeffs.tolist(),
+                    "v_coeffs": self.visnir.v_coeffs.tolist(),
+                },
+            }
         if self.imu is not None:
             d["imu"] = {"vehicle_from_imu": self.imu.vehicle_from_imu.tolist()}
         d["clock_offsets_ns"] = dict(self.clock_offsets_ns)
@@ -349,12 +378,13 @@ class Rig:
         d = _section(d, source)
         version = d.get("groundmap_rig")
         if version is None:
-            raise RigError(f"{source}: not a groundmap rig (no 'groundmap_rig' version key); "
-                           "import Kalibr or OpenCV files with Rig.from_kalibr / Rig.from_opencv")
+            raise RigError(
+                f"{source}: not a groundmap rig (no 'groundmap_rig' version key); "
+                "import Kalibr or OpenCV files with Rig.from_kalibr / Rig.from_opencv"
+            )
         if version != RIG_SCHEMA_VERSION:
             raise RigError(f"{source}: rig schema version {version!r} is not supported (expected {RIG_SCHEMA_VERSION})")
-        known = {"groundmap_rig", "name", "vehicle_from_left", "stereo", "thermal", "visnir", "imu",
-                 "clock_offsets_ns"}
+        known = {"groundmap_rig", "name", "vehicle_from_left", "stereo", "thermal", "visnir", "imu", "clock_offsets_ns"}
         unknown = sorted(set(d) - known)
         if unknown:
             raise RigError(f"{source}: unknown top-level keys {unknown} (known: {sorted(known)})")
@@ -362,8 +392,11 @@ class Rig:
         if d.get("stereo") is not None:
             s = _section(d["stereo"], "stereo")
             _require(s, ("left", "right", "right_from_left"), "stereo")
-            stereo = StereoRig(CameraModel.from_dict(s["left"], "stereo.left"),
-                               CameraModel.from_dict(s["right"], "stereo.right"), s["right_from_left"])
+            stereo = StereoRig(
+                CameraModel.from_dict(s["left"], "stereo.left"),
+                CameraModel.from_dict(s["right"], "stereo.right"),
+                s["right_from_left"],
+            )
         if d.get("thermal") is not None:
             t = _section(d["thermal"], "thermal")
             _require(t, ("camera", "thermal_from_left"), "thermal")
@@ -376,27 +409,36 @@ class Rig:
                 )
             except ValueError as err:
                 raise RigError(f"thermal.radiometric: {err}") from err
-            thermal = ThermalCamera(CameraModel.from_dict(t["camera"], "thermal.camera"), t["thermal_from_left"],
-                                    radiometric)
+            thermal = ThermalCamera(
+                CameraModel.from_dict(t["camera"], "thermal.camera"), t["thermal_from_left"], radiometric
+            )
         if d.get("visnir") is not None:
             v = _section(d["visnir"], "visnir")
             _require(v, ("n_pixels", "wavelengths_nm", "scan_line_in_left"), "visnir")
             line = _section(v["scan_line_in_left"], "visnir.scan_line_in_left")
             _require(line, ("u_coeffs", "v_coeffs"), "visnir.scan_line_in_left")
-            visnir = VisNirScanner(v["n_pixels"], _wavelengths(v["wavelengths_nm"]), line["u_coeffs"],
-                                   line["v_coeffs"])
+            visnir = VisNirScanner(v["n_pixels"], _wavelengths(v["wavelengths_nm"]), line["u_coeffs"], line["v_coeffs"])
         if d.get("imu") is not None:
             i = _section(d["imu"], "imu")
             _require(i, ("vehicle_from_imu",), "imu")
             imu = ImuMount(i["vehicle_from_imu"])
-        return cls(vehicle_from_left=d.get("vehicle_from_left", np.eye(4).tolist()), stereo=stereo,
-                   thermal=thermal, visnir=visnir, imu=imu, clock_offsets_ns=d.get("clock_offsets_ns") or {},
-                   name=str(d.get("name", "") or ""))
+        return cls(
+            vehicle_from_left=d.get("vehicle_from_left", np.eye(4).tolist()),
+            stereo=stereo,
+            thermal=thermal,
+            visnir=visnir,
+            imu=imu,
+            clock_offsets_ns=d.get("clock_offsets_ns") or {},
+            name=str(d.get("name", "") or ""),
+        )
 
     def save(self, path: str | Path) -> None:
         """Write the rig as YAML (atomically: a temporary file, then a rename)."""
-        atomic_write_text(Path(path), "# groundmap rig, schema: docs/rig.md\n" +
-                          yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None, width=120))
+        atomic_write_text(
+            Path(path),
+            "# groundmap rig, schema: docs/rig.md\n"
+            + yaml.safe_dump(self.to_dict(), sort_keys=False, default_flow_style=None, width=120),
+        )
 
     @classmethod
     def load(cls, path: str | Path) -> Rig:
@@ -451,14 +493,16 @@ class Rig:
                 # Kalibr: t_imu = t_cam + timeshift. With the cameras as the common clock, IMU stamps map back.
                 shift_s = float(cam0.get("timeshift_cam_imu", 0.0))
                 offsets["imu"] = -round(shift_s * 1e9)
-            return cls(vehicle_from_left=vfl, stereo=stereo, thermal=thermal, imu=imu, clock_offsets_ns=offsets,
-                       name=path.stem)
+            return cls(
+                vehicle_from_left=vfl, stereo=stereo, thermal=thermal, imu=imu, clock_offsets_ns=offsets, name=path.stem
+            )
         except RigError as err:
             raise RigError(f"{path}: {err}") from err
 
     @classmethod
-    def from_opencv(cls, path: str | Path, image_size_px: tuple[int, int] | None = None,
-                    vehicle_from_left: FloatArray | None = None) -> Rig:
+    def from_opencv(
+        cls, path: str | Path, image_size_px: tuple[int, int] | None = None, vehicle_from_left: FloatArray | None = None
+    ) -> Rig:
         """Import an OpenCV stereo calibration (FileStorage YAML/XML with M1 D1 M2 D2 R T).
 
         ``stereo_calib.cpp`` writes intrinsics and extrinsics to two files; give either and the other is
@@ -484,8 +528,10 @@ class Rig:
                 fs.release()
         missing = [k for k in ("M1", "D1", "M2", "D2", "R", "T") if nodes.get(k) is None]
         if missing:
-            raise RigError(f"{path}: OpenCV stereo calibration lacks {missing} (looked in "
-                           f"{[str(p) for p in candidates if p.is_file()]})")
+            raise RigError(
+                f"{path}: OpenCV stereo calibration lacks {missing} (looked in "
+                f"{[str(p) for p in candidates if p.is_file()]})"
+            )
         if image_size_px is None:
             if "imageSize" in nodes and nodes["imageSize"] is not None:
                 w, h = (int(v) for v in np.asarray(nodes["imageSize"]).reshape(-1)[:2])
@@ -507,8 +553,11 @@ class Rig:
             stereo = StereoRig(left, right, right_from_left)
         except RigError as err:
             raise RigError(f"{path}: {err}") from err
-        return cls(vehicle_from_left=np.eye(4) if vehicle_from_left is None else vehicle_from_left, stereo=stereo,
-                   name=path.stem)
+        return cls(
+            vehicle_from_left=np.eye(4) if vehicle_from_left is None else vehicle_from_left,
+            stereo=stereo,
+            name=path.stem,
+        )
 
 
 def _kalibr_camera(d: Any, where: str) -> CameraModel:

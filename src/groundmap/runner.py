@@ -40,9 +40,16 @@ from groundmap.rig import Rig
 from groundmap.types import Sensor
 
 
-def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str | Path | None = None,
-                  config: PipelineConfig | None = None, progress: bool = True,
-                  log: Callable[[str], None] | None = None, sensors: set[Sensor] | None = None) -> dict[str, Any]:
+def run_recording(
+    recording: str | Path,
+    out_dir: str | Path,
+    *,
+    rig_path: str | Path | None = None,
+    config: PipelineConfig | None = None,
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+    sensors: set[Sensor] | None = None,
+) -> dict[str, Any]:
     """Run the whole pipeline on a recording and write the outputs. Returns the run.json document.
 
     ``sensors``: use only these of the recording's streams (default all; ``groundmap vibration`` takes the IMU
@@ -63,14 +70,25 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
     out.mkdir(parents=True, exist_ok=True)
     cfg.save(out / "config.yaml")
     say = log or (lambda s: None)
-    pipeline = Pipeline(the_rig, cfg, sensors=use, visnir_wavelengths_nm=rec.visnir_wavelengths_nm(),
-                        on_warning=lambda w: say(f"warning: {w}"))
+    pipeline = Pipeline(
+        the_rig,
+        cfg,
+        sensors=use,
+        visnir_wavelengths_nm=rec.visnir_wavelengths_nm(),
+        on_warning=lambda w: say(f"warning: {w}"),
+    )
     total = sum(s.count for s in rec.summary() if s.name != "right" and s.sensor in use)
     t_wall = time.perf_counter()
     span: list[int] = []
     if progress:
-        columns = (TextColumn("[bold]run"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rec]}"),
-                   TextColumn("{task.fields[rtf]}"), TimeElapsedColumn())
+        columns = (
+            TextColumn("[bold]run"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("{task.fields[rec]}"),
+            TextColumn("{task.fields[rtf]}"),
+            TimeElapsedColumn(),
+        )
         with Progress(*columns, transient=False) as bar:
             task = bar.add_task("run", total=total, rec="", rtf="")
             for i, msg in enumerate(rec.messages(use)):
@@ -81,8 +99,12 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
                 if i % 64 == 0:
                     covered = (span[1] - span[0]) * 1e-9
                     wall = time.perf_counter() - t_wall
-                    bar.update(task, completed=i + 1, rec=f"{covered:6.1f} s recorded",
-                               rtf=f"x{covered / wall:4.2f} real time" if wall > 0 else "")
+                    bar.update(
+                        task,
+                        completed=i + 1,
+                        rec=f"{covered:6.1f} s recorded",
+                        rtf=f"x{covered / wall:4.2f} real time" if wall > 0 else "",
+                    )
             bar.update(task, completed=total)
     else:
         for msg in rec.messages(use):
@@ -95,8 +117,7 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
     written = write_outputs(result, out, cfg, truth_changes_ns=_truth_changes(Path(recording)))
     t_write = time.perf_counter() - t0
     wall = time.perf_counter() - t_wall
-    duration_s = ((result.recording_span_ns[1] - result.recording_span_ns[0]) * 1e-9
-                  if result.recording_span_ns else 0.0)
+    duration_s = (result.recording_span_ns[1] - result.recording_span_ns[0]) * 1e-9 if result.recording_span_ns else 0.0
     doc = {
         "groundmap_version": __version__,
         "input": str(recording),
@@ -107,11 +128,15 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
         "sensors_used": sorted({s.sensor.value for s in result.stages if s.used}),
         "skipped": {s.name.value: s.reason for s in result.stages if not s.used},
         "trajectory_source": result.trajectory_source,
-        "world_frame": ("the vehicle frame at the first pose, levelled with the IMU's gravity (z up; roll and pitch "
-                        "removed, heading kept)" if result.world_levelled else
-                        "the vehicle frame at the first pose (no IMU attitude to level it)"),
-        "world_from_vehicle0": (result.world_from_vehicle0.tolist() if result.world_from_vehicle0 is not None
-                                else None),
+        "world_frame": (
+            "the vehicle frame at the first pose, levelled with the IMU's gravity (z up; roll and pitch "
+            "removed, heading kept)"
+            if result.world_levelled
+            else "the vehicle frame at the first pose (no IMU attitude to level it)"
+        ),
+        "world_from_vehicle0": (
+            result.world_from_vehicle0.tolist() if result.world_from_vehicle0 is not None else None
+        ),
         "recording_duration_s": duration_s,
         "wall_time_s": wall,
         "time_s": {"loop": t_loop, "finish": t_finish, "write": t_write},
@@ -123,8 +148,10 @@ def run_recording(recording: str | Path, out_dir: str | Path, *, rig_path: str |
         "warnings": result.warnings,
         "odometry": _odometry_summary(result),
         "patches": len(result.estimation),
-        "changes": [{"t_s": (c.t_ns - result.recording_span_ns[0]) * 1e-9 if result.recording_span_ns else None,
-                     **c.to_dict()} for c in result.changes],
+        "changes": [
+            {"t_s": (c.t_ns - result.recording_span_ns[0]) * 1e-9 if result.recording_span_ns else None, **c.to_dict()}
+            for c in result.changes
+        ],
     }
     write_json(out / "run.json", doc)
     if cfg.run.figures:
@@ -149,13 +176,17 @@ def _odometry_summary(result: PipelineResult) -> dict[str, Any]:
         return {}
     status = [s.status for s in steps]
     inl = np.asarray([s.n_inliers for s in steps[1:]]) if len(steps) > 1 else np.zeros(0)
-    return {"frames": len(steps), **{k.value: status.count(k) for k in OdometryStatus},
-            "gaps": int(sum(bool(s.gap) for s in steps)),
-            "median_inliers": float(np.median(inl)) if inl.size else None}
+    return {
+        "frames": len(steps),
+        **{k.value: status.count(k) for k in OdometryStatus},
+        "gaps": int(sum(bool(s.gap) for s in steps)),
+        "median_inliers": float(np.median(inl)) if inl.size else None,
+    }
 
 
-def write_outputs(result: PipelineResult, out: Path, cfg: PipelineConfig, *,
-                  truth_changes_ns: list[int] | None = None) -> list[str]:
+def write_outputs(
+    result: PipelineResult, out: Path, cfg: PipelineConfig, *, truth_changes_ns: list[int] | None = None
+) -> list[str]:
     """Write layers, cloud, trajectory, patches and changes. Returns the paths written, relative to ``out``.
 
     With the true change stamps of a simulated (or labelled) recording, ``changes.json`` also scores the alarms.
@@ -172,31 +203,51 @@ def write_outputs(result: PipelineResult, out: Path, cfg: PipelineConfig, *,
                 # Reflectance false colour: keep the numbers (float32, 3 bands) in one file per band.
                 for k, c in enumerate(("red", "green", "blue")):
                     p = out / "layers" / f"{name}_{c}.tif"
-                    write_geotiff(p, arr[..., k], result.geometry, name=f"{name}_{c}", unit=unit,
-                                  description=LAYERS[name].description, origin=origin)
+                    write_geotiff(
+                        p,
+                        arr[..., k],
+                        result.geometry,
+                        name=f"{name}_{c}",
+                        unit=unit,
+                        description=LAYERS[name].description,
+                        origin=origin,
+                    )
                     written.append(str(p.relative_to(out)))
                 continue
-            write_geotiff(path, arr, result.geometry, name=name, unit=unit,
-                          description=LAYERS[name].description, origin=origin)
+            write_geotiff(
+                path, arr, result.geometry, name=name, unit=unit, description=LAYERS[name].description, origin=origin
+            )
             written.append(str(path.relative_to(out)))
     if cfg.run.cloud and result.map_points_m.shape[0]:
-        write_ply(out / "cloud.ply", result.map_points_m, result.map_attributes,
-                  comments=["frame: world = the first vehicle pose, levelled by the IMU when present "
-                            "(x forward, y left, z up), metres"])
+        write_ply(
+            out / "cloud.ply",
+            result.map_points_m,
+            result.map_attributes,
+            comments=[
+                "frame: world = the first vehicle pose, levelled by the IMU when present "
+                "(x forward, y left, z up), metres"
+            ],
+        )
         written.append("cloud.ply")
     if result.trajectory is not None:
         write_tum(out / "trajectory.tum", result.trajectory)
         written.append("trajectory.tum")
     if len(result.estimation):
-        meta: dict[str, Any] = {"detector": "CUSUM per feature, per group and over all features",
-                                "config": section_to_dict(cfg.estimation), "n_patches": len(result.estimation),
-                                "attitude": result.imu_attitude}
+        meta: dict[str, Any] = {
+            "detector": "CUSUM per feature, per group and over all features",
+            "config": section_to_dict(cfg.estimation),
+            "n_patches": len(result.estimation),
+            "attitude": result.imu_attitude,
+        }
         if truth_changes_ns and result.recording_span_ns is not None:
             span = result.recording_span_ns
             alarms = np.asarray([c.t_ns for c in result.changes], dtype=np.int64)
-            meta["score"] = score_changes(alarms, np.asarray(truth_changes_ns, dtype=np.int64),
-                                          max_delay_s=cfg.estimation.max_delay_s,
-                                          duration_s=(span[1] - span[0]) * 1e-9).to_dict()
+            meta["score"] = score_changes(
+                alarms,
+                np.asarray(truth_changes_ns, dtype=np.int64),
+                max_delay_s=cfg.estimation.max_delay_s,
+                duration_s=(span[1] - span[0]) * 1e-9,
+            ).to_dict()
             meta["truth_t_ns"] = [int(t) for t in truth_changes_ns]
         write_patch_table(out, result.estimation)
         write_changes(out, result.changes, meta)

@@ -53,5 +53,11 @@ class StageStatus:
         self.count += n
 
     def to_dict(self) -> dict[str, object]:
-        return {"name": self.name.value, "sensor": self.sensor.value, "used": self.used, "reason": self.reason,
-                "count": self.count, "time_s": self.time_s}
+        return {
+            "name": self.name.value,
+            "sensor": self.sensor.value,
+            "used": self.used,
+            "reason": self.reason,
+            "count": self.count,
+            "time_s": self.time_s,
+        }

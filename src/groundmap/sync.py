@@ -22,8 +22,9 @@ def _stamps(value: npt.ArrayLike, name: str) -> IntArray:
     return arr.astype(np.int64, copy=False)
 
 
-def nearest(t_query_ns: npt.ArrayLike, t_ref_ns: npt.ArrayLike,
-            tolerance_ns: int | None = None) -> tuple[IntArray, BoolArray]:
+def nearest(
+    t_query_ns: npt.ArrayLike, t_ref_ns: npt.ArrayLike, tolerance_ns: int | None = None
+) -> tuple[IntArray, BoolArray]:
     """For each query stamp, the reference stamp nearest in time, and whether it lies within the tolerance.
 
     ``t_query_ns`` (M,) and ``t_ref_ns`` (R,): integer ns stamps on one clock; the reference need not be sorted.

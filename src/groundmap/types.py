@@ -133,5 +133,7 @@ class ImuSeries:
 
     def samples(self) -> list[ImuSample]:
         q = self.quat_wxyz
-        return [ImuSample(int(self.t_ns[i]), self.gyro_radps[i], self.accel_mps2[i], None if q is None else q[i], i)
-                for i in range(len(self))]
+        return [
+            ImuSample(int(self.t_ns[i]), self.gyro_radps[i], self.accel_mps2[i], None if q is None else q[i], i)
+            for i in range(len(self))
+        ]

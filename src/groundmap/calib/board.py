@@ -108,8 +108,11 @@ def to_gray_u8(image: npt.NDArray[Any]) -> UInt8Image:
     """
     img = np.asarray(image)
     if img.ndim == 3 and img.shape[2] in (3, 4):
-        img = np.asarray(cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_RGB2GRAY)) \
-            if img.dtype == np.uint8 else img[..., :3].mean(axis=2)
+        img = (
+            np.asarray(cv2.cvtColor(np.ascontiguousarray(img[..., :3]), cv2.COLOR_RGB2GRAY))
+            if img.dtype == np.uint8
+            else img[..., :3].mean(axis=2)
+        )
     if img.ndim != 2:
         raise InputError(f"calibration image: expected (H, W) or (H, W, 3), got shape {img.shape}")
     if img.dtype == np.uint8:
@@ -132,8 +135,7 @@ def _clahe(gray: UInt8Image) -> UInt8Image:
     return np.asarray(cv2.createCLAHE(clipLimit=3.0, tileGridSize=(tiles, tiles)).apply(gray), dtype=np.uint8)
 
 
-def _subpix(gray: UInt8Image, corners: npt.NDArray[np.float32], board: Board,
-            window: float) -> npt.NDArray[np.float32]:
+def _subpix(gray: UInt8Image, corners: npt.NDArray[np.float32], board: Board, window: float) -> npt.NDArray[np.float32]:
     """cornerSubPix with a half-window of ``window`` corner spacings (2..11 px).
 
     Measured on rendered boards with known corners (docs/calibration.md): the sector detector's own corners
@@ -143,8 +145,10 @@ def _subpix(gray: UInt8Image, corners: npt.NDArray[np.float32], board: Board,
     """
     c = corners.reshape(-1, 1, 2).astype(np.float32)
     grid = c.reshape(board.rows, board.cols, 2)
-    spacing = min(float(np.linalg.norm(np.diff(grid, axis=1), axis=2).min()),
-                  float(np.linalg.norm(np.diff(grid, axis=0), axis=2).min()))
+    spacing = min(
+        float(np.linalg.norm(np.diff(grid, axis=1), axis=2).min()),
+        float(np.linalg.norm(np.diff(grid, axis=0), axis=2).min()),
+    )
     win = int(np.clip(round(window * spacing), 2, 11))
     criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
     cv2.cornerSubPix(gray, c, (win, win), (-1, -1), criteria)
@@ -164,8 +168,9 @@ def _gray_float(image: npt.NDArray[Any]) -> npt.NDArray[np.float32]:
     return np.ascontiguousarray(img, dtype=np.float32)
 
 
-def refine_saddles(image: npt.NDArray[Any], corners: npt.NDArray[Any], *, radius_px: int = SADDLE_RADIUS_PX,
-                   iterations: int = 4) -> npt.NDArray[np.float32]:
+def refine_saddles(
+    image: npt.NDArray[Any], corners: npt.NDArray[Any], *, radius_px: int = SADDLE_RADIUS_PX, iterations: int = 4
+) -> npt.NDArray[np.float32]:
     """Corners (N, 2) moved to the saddle point of a quadratic surface fitted to the image around each.
 
     ``cornerSubPix`` (gradient orthogonality over a window) is biased where the board's edges are short, curved
@@ -189,8 +194,9 @@ def refine_saddles(image: npt.NDArray[Any], corners: npt.NDArray[Any], *, radius
     for _ in range(iterations):
         mx = (c[:, 0, None, None] + dx[None]).astype(np.float32).reshape(n * k, k)
         my = (c[:, 1, None, None] + dy[None]).astype(np.float32).reshape(n * k, k)
-        v = np.asarray(cv2.remap(f, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE),
-                       np.float64).reshape(n, -1)
+        v = np.asarray(cv2.remap(f, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE), np.float64).reshape(
+            n, -1
+        )
         q = (v * sw[None]) @ P.T  # (n, 6)
         H = np.stack([np.stack([2 * q[:, 0], q[:, 1]], -1), np.stack([q[:, 1], 2 * q[:, 2]], -1)], -2)
         det = np.linalg.det(H)
@@ -211,14 +217,16 @@ def grid_bend(corners: npt.NDArray[Any], board: Board) -> float:
     wrong saddle or edge raises it to 0.3 or more."""
     g = np.asarray(corners, np.float64).reshape(board.rows, board.cols, 2)
     d2 = [g[:, :-2] - 2 * g[:, 1:-1] + g[:, 2:], g[:-2] - 2 * g[1:-1] + g[2:]]
-    step = np.concatenate([np.linalg.norm(np.diff(g, axis=1), axis=-1).ravel(),
-                           np.linalg.norm(np.diff(g, axis=0), axis=-1).ravel()])
+    step = np.concatenate(
+        [np.linalg.norm(np.diff(g, axis=1), axis=-1).ravel(), np.linalg.norm(np.diff(g, axis=0), axis=-1).ravel()]
+    )
     bend = max(float(np.linalg.norm(d, axis=-1).max()) if d.size else 0.0 for d in d2)
     return bend / max(float(np.median(step)), 1e-9)
 
 
-def _find(gray: UInt8Image, board: Board, refine: UInt8Image,
-          window: float) -> tuple[npt.NDArray[np.float32], str] | None:
+def _find(
+    gray: UInt8Image, board: Board, refine: UInt8Image, window: float
+) -> tuple[npt.NDArray[np.float32], str] | None:
     """Detect on ``gray``; refine on ``refine`` (linear contrast: CLAHE's tile-wise curves would shift corners).
 
     A refined grid that bends (:func:`grid_bend` above GRID_BEND_LIMIT: a corner pulled off its saddle) is
@@ -229,8 +237,10 @@ def _find(gray: UInt8Image, board: Board, refine: UInt8Image,
     detectors: list[tuple[str, Callable[[], Any]]] = [
         ("sb+subpix", lambda: cv2.findChessboardCornersSB(gray, board.pattern_size, flags=flags_sb)),
         ("classic+subpix", lambda: cv2.findChessboardCorners(gray, board.pattern_size, flags=flags)),
-        ("sb-exhaustive+subpix", lambda: cv2.findChessboardCornersSB(
-            gray, board.pattern_size, flags=flags_sb | cv2.CALIB_CB_EXHAUSTIVE)),
+        (
+            "sb-exhaustive+subpix",
+            lambda: cv2.findChessboardCornersSB(gray, board.pattern_size, flags=flags_sb | cv2.CALIB_CB_EXHAUSTIVE),
+        ),
     ]
     for method, detect in detectors:
         ok, corners = detect()
@@ -282,12 +292,16 @@ def detect_board(image: npt.NDArray[Any], board: Board, polarity: Polarity = Pol
     return None
 
 
-def _detect_at_scale(gray: UInt8Image, board: Board, polarity: Polarity, scale: int
-                     ) -> tuple[npt.NDArray[np.float32], str] | None:
+def _detect_at_scale(
+    gray: UInt8Image, board: Board, polarity: Polarity, scale: int
+) -> tuple[npt.NDArray[np.float32], str] | None:
     """Corners (N, 2) in pixels of ``gray`` and the method string, detected on ``gray`` upsampled ``scale`` x."""
     h, w = gray.shape
-    work = np.asarray(cv2.resize(gray, (w * scale, h * scale), interpolation=cv2.INTER_CUBIC), np.uint8) \
-        if scale > 1 else gray
+    work = (
+        np.asarray(cv2.resize(gray, (w * scale, h * scale), interpolation=cv2.INTER_CUBIC), np.uint8)
+        if scale > 1
+        else gray
+    )
     linear = stretch_u8(work, 1.0, 99.0)
     normalised = _clahe(linear)
     candidates: list[tuple[UInt8Image, str, bool]] = []
@@ -308,8 +322,9 @@ def _detect_at_scale(gray: UInt8Image, board: Board, polarity: Polarity, scale: 
     return None
 
 
-def board_hull_mask(corners_px: npt.NDArray[Any], image_size_px: tuple[int, int],
-                    cell_px: int = 8) -> npt.NDArray[np.bool_]:
+def board_hull_mask(
+    corners_px: npt.NDArray[Any], image_size_px: tuple[int, int], cell_px: int = 8
+) -> npt.NDArray[np.bool_]:
     """Coarse (ceil(H/cell), ceil(W/cell)) mask of the board's outer-corner hull, for coverage figures."""
     w, h = image_size_px
     gw, gh = -(-w // cell_px), -(-h // cell_px)
@@ -319,21 +334,21 @@ def board_hull_mask(corners_px: npt.NDArray[Any], image_size_px: tuple[int, int]
     return mask.astype(bool)
 
 
-def coverage(detections: Sequence[npt.NDArray[Any]], image_size_px: tuple[int, int],
-             cell_px: int = 8) -> tuple[float, list[str]]:
+def coverage(
+    detections: Sequence[npt.NDArray[Any]], image_size_px: tuple[int, int], cell_px: int = 8
+) -> tuple[float, list[str]]:
     """Fraction of the image covered by the union of the boards' hulls, and the image regions (of a 3x3 split)
     no board reached ("top-left", "centre", ...)."""
     w, h = image_size_px
     union = np.zeros((-(-h // cell_px), -(-w // cell_px)), dtype=bool)
     for c in detections:
         union |= board_hull_mask(c, image_size_px, cell_px)
-    names = [["top-left", "top", "top-right"], ["left", "centre", "right"],
-             ["bottom-left", "bottom", "bottom-right"]]
+    names = [["top-left", "top", "top-right"], ["left", "centre", "right"], ["bottom-left", "bottom", "bottom-right"]]
     missing: list[str] = []
     gh, gw = union.shape
     for i in range(3):
         for j in range(3):
-            block = union[i * gh // 3:(i + 1) * gh // 3, j * gw // 3:(j + 1) * gw // 3]
+            block = union[i * gh // 3 : (i + 1) * gh // 3, j * gw // 3 : (j + 1) * gw // 3]
             if block.size and float(block.mean()) < 0.15:
                 missing.append(names[i][j])
     return float(union.mean()) if union.size else 0.0, missing

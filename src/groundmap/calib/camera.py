@@ -32,12 +32,19 @@ class DetectedView:
     detection: Detection
 
 
-BOARD_NOT_FOUND_ADVICE = ("check that --board gives the INNER corners as COLSxROWS (a board of 10x7 squares is "
-                          "9x6), that the whole board is inside the image, in focus and not over-exposed")
+BOARD_NOT_FOUND_ADVICE = (
+    "check that --board gives the INNER corners as COLSxROWS (a board of 10x7 squares is "
+    "9x6), that the whole board is inside the image, in focus and not over-exposed"
+)
 
 
-def detect_views(views: Iterable[tuple[str, npt.NDArray[Any]]], board: Board, report: CalibrationReport,
-                 polarity: Polarity = Polarity.VISIBLE, camera: str = "") -> list[DetectedView]:
+def detect_views(
+    views: Iterable[tuple[str, npt.NDArray[Any]]],
+    board: Board,
+    report: CalibrationReport,
+    polarity: Polarity = Polarity.VISIBLE,
+    camera: str = "",
+) -> list[DetectedView]:
     """Detect the board in every view; views without it are recorded in ``report.rejected``."""
     found: list[DetectedView] = []
     size: tuple[int, int] | None = None
@@ -58,12 +65,15 @@ def detect_views(views: Iterable[tuple[str, npt.NDArray[Any]]], board: Board, re
 def _check_found(report: CalibrationReport, found: int, camera: str, board: Board) -> None:
     what = f"{camera} " if camera else ""
     if found == 0:
-        raise fail(report, f"board {board.label} not found in any of {report.views_total} {what}views",
-                   BOARD_NOT_FOUND_ADVICE)
+        raise fail(
+            report, f"board {board.label} not found in any of {report.views_total} {what}views", BOARD_NOT_FOUND_ADVICE
+        )
     if found < MIN_VIEWS:
-        raise fail(report, f"only {found} usable {what}views (need at least {MIN_VIEWS})",
-                   f"record at least {RECOMMENDED_VIEWS} views with the board at different places, distances and "
-                   "tilts")
+        raise fail(
+            report,
+            f"only {found} usable {what}views (need at least {MIN_VIEWS})",
+            f"record at least {RECOMMENDED_VIEWS} views with the board at different places, distances and tilts",
+        )
 
 
 def _obj(board: Board, n: int) -> list[npt.NDArray[np.float32]]:
@@ -71,8 +81,14 @@ def _obj(board: Board, n: int) -> list[npt.NDArray[np.float32]]:
     return [o] * n
 
 
-def calibrate_detections(dets: list[DetectedView], board: Board, report: CalibrationReport, camera: str,
-                         flags: int = 0, reject_outliers: bool = True) -> CameraModel:
+def calibrate_detections(
+    dets: list[DetectedView],
+    board: Board,
+    report: CalibrationReport,
+    camera: str,
+    flags: int = 0,
+    reject_outliers: bool = True,
+) -> CameraModel:
     """calibrateCamera on detected views; drops outlier views once; fills report figures for ``camera``."""
     _check_found(report, len(dets), camera, board)
     size = dets[0].detection.image_size_px
@@ -124,9 +140,17 @@ def distortion_flags(k3: bool = False, flags: int = 0, tangential: bool = True) 
     return flags if tangential else flags | cv2.CALIB_ZERO_TANGENT_DIST
 
 
-def calibrate_camera(views: Iterable[tuple[str, npt.NDArray[Any]]], board: Board, *, camera: str = "camera",
-                     polarity: Polarity = Polarity.VISIBLE, k3: bool = False, tangential: bool = True,
-                     flags: int = 0, step: str = "camera") -> tuple[CameraModel, CalibrationReport]:
+def calibrate_camera(
+    views: Iterable[tuple[str, npt.NDArray[Any]]],
+    board: Board,
+    *,
+    camera: str = "camera",
+    polarity: Polarity = Polarity.VISIBLE,
+    k3: bool = False,
+    tangential: bool = True,
+    flags: int = 0,
+    step: str = "camera",
+) -> tuple[CameraModel, CalibrationReport]:
     """Intrinsics (K, radtan distortion k1 k2 p1 p2 k3, k3 = 0 unless ``k3``) of one camera from board views."""
     flags = distortion_flags(k3, flags, tangential)
     report = CalibrationReport(step)
@@ -138,8 +162,9 @@ def calibrate_camera(views: Iterable[tuple[str, npt.NDArray[Any]]], board: Board
     return model, report
 
 
-def calibrate_stereo(pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[Any]]], board: Board, *,
-                     k3: bool = False, flags: int = 0) -> tuple[StereoRig, CalibrationReport]:
+def calibrate_stereo(
+    pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[Any]]], board: Board, *, k3: bool = False, flags: int = 0
+) -> tuple[StereoRig, CalibrationReport]:
     """The stereo pair from simultaneous checkerboard views ``(name, left, right)``.
 
     Each camera is first calibrated alone on every view where it found the board, then ``stereoCalibrate``
@@ -156,8 +181,11 @@ def calibrate_stereo(pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[An
         report.views_total += 1
         dl, dr = detect_board(left, board), detect_board(right, board)
         if dl is not None and dr is not None and dl.image_size_px != dr.image_size_px:
-            raise fail(report, f"{name}: left image is {dl.image_size_px} but right is {dr.image_size_px}",
-                       "give images of one stereo camera pair (both the same size)")
+            raise fail(
+                report,
+                f"{name}: left image is {dl.image_size_px} but right is {dr.image_size_px}",
+                "give images of one stereo camera pair (both the same size)",
+            )
         s = (dl or dr).image_size_px if (dl or dr) is not None else None  # type: ignore[union-attr]
         if s is not None and size is not None and s != size:
             report.reject(name, f"image size {s} differs from the first view's {size}")
@@ -168,18 +196,26 @@ def calibrate_stereo(pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[An
         if dr is not None:
             right_dets.append(DetectedView(name, dr))
         if dl is None or dr is None:
-            which = "left and right images" if dl is None and dr is None else ("left image" if dl is None
-                                                                                 else "right image")
+            which = (
+                "left and right images"
+                if dl is None and dr is None
+                else ("left image" if dl is None else "right image")
+            )
             report.reject(name, f"board {board.label} not found in the {which}")
             continue
         both.append((name, dl, dr))
     if not both:
-        raise fail(report, f"board {board.label} not found in both images of any of {report.views_total} pairs",
-                   BOARD_NOT_FOUND_ADVICE)
+        raise fail(
+            report,
+            f"board {board.label} not found in both images of any of {report.views_total} pairs",
+            BOARD_NOT_FOUND_ADVICE,
+        )
     if len(both) < MIN_VIEWS:
-        raise fail(report, f"only {len(both)} usable pairs show the board in both images (need at least "
-                   f"{MIN_VIEWS})", f"record at least {RECOMMENDED_VIEWS} pairs with the whole board visible to "
-                   "both cameras")
+        raise fail(
+            report,
+            f"only {len(both)} usable pairs show the board in both images (need at least {MIN_VIEWS})",
+            f"record at least {RECOMMENDED_VIEWS} pairs with the whole board visible to both cameras",
+        )
     mono_report = CalibrationReport("stereo")
     left_model = calibrate_detections(left_dets, board, mono_report, "left", flags)
     right_model = calibrate_detections(right_dets, board, mono_report, "right", flags)
@@ -193,10 +229,20 @@ def calibrate_stereo(pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[An
         obj = _obj(board, len(views))
         il = [v[1].corners_px.reshape(-1, 1, 2) for v in views]
         ir = [v[2].corners_px.reshape(-1, 1, 2) for v in views]
-        out: Any = cv2.stereoCalibrateExtended(obj, il, ir, left_model.K.copy(), left_model.dist.copy(),
-                                               right_model.K.copy(), right_model.dist.copy(), size, np.eye(3),
-                                               np.zeros((3, 1)),
-                                               flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS, criteria=crit)
+        out: Any = cv2.stereoCalibrateExtended(
+            obj,
+            il,
+            ir,
+            left_model.K.copy(),
+            left_model.dist.copy(),
+            right_model.K.copy(),
+            right_model.dist.copy(),
+            size,
+            np.eye(3),
+            np.zeros((3, 1)),
+            flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS,
+            criteria=crit,
+        )
         rms, K1, D1, K2, D2, R, T = out[:7]
         per_view = np.sqrt(np.mean(np.asarray(out[-1], dtype=np.float64).reshape(-1, 2) ** 2, axis=1))
         limit = max(OUTLIER_FACTOR * float(np.median(per_view)), OUTLIER_MIN_PX)
@@ -208,12 +254,15 @@ def calibrate_stereo(pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[An
                 report.reject(v[0], f"stereo reprojection error {e:.2f} px is an outlier (> {limit:.2f} px)")
         views = [v for v, b in zip(views, bad, strict=True) if not b]
     R = _orthonormal(np.asarray(R, dtype=np.float64))
-    stereo = StereoRig(CameraModel(size[0], size[1], np.asarray(K1, np.float64), _dist(D1, flags), name="left"),
-                       CameraModel(size[0], size[1], np.asarray(K2, np.float64), _dist(D2, flags), name="right"),
-                       make_transform(R, np.asarray(T, dtype=np.float64).reshape(3)))
+    stereo = StereoRig(
+        CameraModel(size[0], size[1], np.asarray(K1, np.float64), _dist(D1, flags), name="left"),
+        CameraModel(size[0], size[1], np.asarray(K2, np.float64), _dist(D2, flags), name="right"),
+        make_transform(R, np.asarray(T, dtype=np.float64).reshape(3)),
+    )
     report.rms_px = float(rms)
-    report.views = [ViewError(n, float(e), f"{dl.method} | {dr.method}")
-                    for (n, dl, dr), e in zip(views, per_view, strict=True)]
+    report.views = [
+        ViewError(n, float(e), f"{dl.method} | {dr.method}") for (n, dl, dr), e in zip(views, per_view, strict=True)
+    ]
     f = report.figures
     f["baseline_m"] = stereo.baseline_m
     f["right_from_left_t_m"] = stereo.right_from_left[:3, 3].tolist()
@@ -225,8 +274,10 @@ def calibrate_stereo(pairs: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[An
     f["pairs_used"] = len(views)
     _advise_common(report, len(views))
     if stereo.right_from_left[0, 3] > 0:
-        report.advise("the right camera is to the LEFT of the left camera (T_x > 0): the --left and --right "
-                      "images are probably swapped")
+        report.advise(
+            "the right camera is to the LEFT of the left camera (T_x > 0): the --left and --right "
+            "images are probably swapped"
+        )
     report.ok = True
     return stereo, report
 

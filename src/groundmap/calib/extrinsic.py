@@ -31,22 +31,42 @@ from groundmap.rig import CameraModel
 from groundmap.types import FloatArray
 
 
-def _stereo_fixed(obj: list[npt.NDArray[np.float32]], ia: list[npt.NDArray[np.float32]],
-                  ib: list[npt.NDArray[np.float32]], a: CameraModel, b: CameraModel) -> tuple[float, FloatArray,
-                                                                                            FloatArray]:
+def _stereo_fixed(
+    obj: list[npt.NDArray[np.float32]],
+    ia: list[npt.NDArray[np.float32]],
+    ib: list[npt.NDArray[np.float32]],
+    a: CameraModel,
+    b: CameraModel,
+) -> tuple[float, FloatArray, FloatArray]:
     """stereoCalibrate with both intrinsics fixed: (rms_px, b_from_a (4x4), per-view RMS (N,))."""
     crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 200, 1e-9)
-    out: Any = cv2.stereoCalibrateExtended(obj, [x.reshape(-1, 1, 2) for x in ia], [x.reshape(-1, 1, 2) for x in ib],
-                                      a.K.copy(), a.dist.copy(), b.K.copy(), b.dist.copy(), a.size_px, np.eye(3),
-                                      np.zeros((3, 1)), flags=cv2.CALIB_FIX_INTRINSIC, criteria=crit)
+    out: Any = cv2.stereoCalibrateExtended(
+        obj,
+        [x.reshape(-1, 1, 2) for x in ia],
+        [x.reshape(-1, 1, 2) for x in ib],
+        a.K.copy(),
+        a.dist.copy(),
+        b.K.copy(),
+        b.dist.copy(),
+        a.size_px,
+        np.eye(3),
+        np.zeros((3, 1)),
+        flags=cv2.CALIB_FIX_INTRINSIC,
+        criteria=crit,
+    )
     rms, R, T = out[0], out[5], out[6]
     per_view = np.sqrt(np.mean(np.asarray(out[-1], dtype=np.float64).reshape(-1, 2) ** 2, axis=1))
     return float(rms), make_transform(_orthonormal(np.asarray(R, np.float64)), np.asarray(T).reshape(3)), per_view
 
 
-def _joint_refine(obj: npt.NDArray[np.float32], il: list[npt.NDArray[np.float32]], it: list[npt.NDArray[np.float32]],
-                  left: CameraModel, thermal: CameraModel, thermal_from_left: FloatArray
-                  ) -> tuple[CameraModel, FloatArray, float, FloatArray]:
+def _joint_refine(
+    obj: npt.NDArray[np.float32],
+    il: list[npt.NDArray[np.float32]],
+    it: list[npt.NDArray[np.float32]],
+    left: CameraModel,
+    thermal: CameraModel,
+    thermal_from_left: FloatArray,
+) -> tuple[CameraModel, FloatArray, float, FloatArray]:
     """Least squares over the thermal intrinsics (fx fy cx cy k1 k2 p1 p2), ``thermal_from_left`` and every
     board pose, with the left camera fixed: each board pose is pinned by the sharper left view, so the small
     thermal image's intrinsics are far better determined than by thermal views alone.
@@ -57,14 +77,21 @@ def _joint_refine(obj: npt.NDArray[np.float32], il: list[npt.NDArray[np.float32]
     m = obj.shape[0]
     poses = []
     for uv in il:
-        _, rv, tv = cv2.solvePnP(obj, uv.reshape(-1, 1, 2).astype(np.float64), left.K, left.dist,
-                                 flags=cv2.SOLVEPNP_IPPE)
+        _, rv, tv = cv2.solvePnP(
+            obj, uv.reshape(-1, 1, 2).astype(np.float64), left.K, left.dist, flags=cv2.SOLVEPNP_IPPE
+        )
         rv, tv = cv2.solvePnPRefineLM(obj, uv.reshape(-1, 1, 2).astype(np.float64), left.K, left.dist, rv, tv)
         poses.append(np.concatenate([np.asarray(rv).reshape(3), np.asarray(tv).reshape(3)]))
     d0 = np.concatenate([thermal.dist, np.zeros(max(0, 5 - thermal.dist.size))])[:5]
-    full0 = np.concatenate([[thermal.fx_px, thermal.fy_px, thermal.cx_px, thermal.cy_px], d0[:4],
-                            Rotation.from_matrix(thermal_from_left[:3, :3]).as_rotvec(), thermal_from_left[:3, 3],
-                            np.concatenate(poses)])
+    full0 = np.concatenate(
+        [
+            [thermal.fx_px, thermal.fy_px, thermal.cx_px, thermal.cy_px],
+            d0[:4],
+            Rotation.from_matrix(thermal_from_left[:3, :3]).as_rotvec(),
+            thermal_from_left[:3, 3],
+            np.concatenate(poses),
+        ]
+    )
     # Every parameter is free: holding p1 p2 at the thermal step's 0 was measured worse on the simulator's set
     # (0.41 vs 0.33 deg); the mask stays for parameters a caller wants fixed.
     free = np.ones(full0.size, dtype=bool)
@@ -74,6 +101,7 @@ def _joint_refine(obj: npt.NDArray[np.float32], il: list[npt.NDArray[np.float32]
         out = full0.copy()
         out[free] = x
         return out
+
     uv_l = np.stack([u.reshape(-1, 2) for u in il]).astype(np.float64)
     uv_t = np.stack([u.reshape(-1, 2) for u in it]).astype(np.float64)
     objd = obj.astype(np.float64)
@@ -102,11 +130,12 @@ def _joint_refine(obj: npt.NDArray[np.float32], il: list[npt.NDArray[np.float32]
     for i in range(n):
         rows_l = slice(i * 4 * m, i * 4 * m + 2 * m)
         rows_t = slice(i * 4 * m + 2 * m, (i + 1) * 4 * m)
-        sparsity[rows_l, 14 + 6 * i:20 + 6 * i] = 1
+        sparsity[rows_l, 14 + 6 * i : 20 + 6 * i] = 1
         sparsity[rows_t, 0:14] = 1
-        sparsity[rows_t, 14 + 6 * i:20 + 6 * i] = 1
-    sol = least_squares(residuals, x0, jac_sparsity=sparsity.tocsc()[:, np.flatnonzero(free)], x_scale="jac",
-                        method="trf", max_nfev=200)
+        sparsity[rows_t, 14 + 6 * i : 20 + 6 * i] = 1
+    sol = least_squares(
+        residuals, x0, jac_sparsity=sparsity.tocsc()[:, np.flatnonzero(free)], x_scale="jac", method="trf", max_nfev=200
+    )
     K, dist, R_tl, t_tl, _ = unpack(sol.x)
     r = sol.fun.reshape(n, 2, m, 2)
     per_view = np.sqrt(np.mean(r**2, axis=(1, 2, 3)))
@@ -114,9 +143,14 @@ def _joint_refine(obj: npt.NDArray[np.float32], il: list[npt.NDArray[np.float32]
     return cam, make_transform(_orthonormal(R_tl), t_tl), float(np.sqrt(np.mean(r**2))), per_view
 
 
-def calibrate_thermal_to_left(views: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[Any]]], board: Board,
-                              left: CameraModel, thermal: CameraModel, *, refine_thermal_intrinsics: bool = True
-                              ) -> tuple[FloatArray, CameraModel, CalibrationReport]:
+def calibrate_thermal_to_left(
+    views: Iterable[tuple[str, npt.NDArray[Any], npt.NDArray[Any]]],
+    board: Board,
+    left: CameraModel,
+    thermal: CameraModel,
+    *,
+    refine_thermal_intrinsics: bool = True,
+) -> tuple[FloatArray, CameraModel, CalibrationReport]:
     """``thermal_from_left`` (4x4, metres) from simultaneous ``(name, left_image, thermal_counts)`` views.
 
     ``left`` and ``thermal`` are the calibrated intrinsics (from the stereo and thermal steps). With
@@ -134,23 +168,37 @@ def calibrate_thermal_to_left(views: Iterable[tuple[str, npt.NDArray[Any], npt.N
         thermal_found += dt is not None
         for det, cam, want in ((dl, "left", left.size_px), (dt, "thermal", thermal.size_px)):
             if det is not None and det.image_size_px != want:
-                raise fail(report, f"{name}: {cam} image is {det.image_size_px} px but the rig's {cam} camera is "
-                           f"{want}", f"give the {cam} images the camera was calibrated with")
+                raise fail(
+                    report,
+                    f"{name}: {cam} image is {det.image_size_px} px but the rig's {cam} camera is {want}",
+                    f"give the {cam} images the camera was calibrated with",
+                )
         if dl is None or dt is None:
-            which = ("left and thermal images" if dl is None and dt is None
-                     else "left image" if dl is None else "thermal image")
+            which = (
+                "left and thermal images"
+                if dl is None and dt is None
+                else "left image"
+                if dl is None
+                else "thermal image"
+            )
             report.reject(name, f"board {board.label} not found in the {which}")
             continue
         both.append((name, dl, dt))
     report.figures["left_views_with_board"] = left_found
     report.figures["thermal_views_with_board"] = thermal_found
     if not both:
-        raise fail(report, f"board {board.label} not found in both images of any of {report.views_total} views "
-                   f"(left found it in {left_found}, thermal in {thermal_found})",
-                   BOARD_NOT_FOUND_ADVICE + "; heat the board evenly so its squares differ by a few degrees")
+        raise fail(
+            report,
+            f"board {board.label} not found in both images of any of {report.views_total} views "
+            f"(left found it in {left_found}, thermal in {thermal_found})",
+            BOARD_NOT_FOUND_ADVICE + "; heat the board evenly so its squares differ by a few degrees",
+        )
     if len(both) < MIN_VIEWS:
-        raise fail(report, f"only {len(both)} views show the board to both cameras (need at least {MIN_VIEWS})",
-                   "record 8 or more simultaneous views with the board at different places and tilts")
+        raise fail(
+            report,
+            f"only {len(both)} views show the board to both cameras (need at least {MIN_VIEWS})",
+            "record 8 or more simultaneous views with the board at different places and tilts",
+        )
     views_used = both
     best: tuple[float, FloatArray, FloatArray, bool] | None = None
     for attempt in range(2):
@@ -177,8 +225,9 @@ def calibrate_thermal_to_left(views: Iterable[tuple[str, npt.NDArray[Any], npt.N
     thermal_out = thermal
     if refine_thermal_intrinsics:
         it = [(v[2].reversed() if reversed_ else v[2]).corners_px for v in views_used]
-        refined, T, rms_j, pv_j = _joint_refine(board.object_points(), [v[1].corners_px for v in views_used], it,
-                                                left, thermal, thermal_from_left)
+        refined, T, rms_j, pv_j = _joint_refine(
+            board.object_points(), [v[1].corners_px for v in views_used], it, left, thermal, thermal_from_left
+        )
         f = report.figures
         f["thermal_fx_px_before"], f["thermal_fx_px"] = thermal.fx_px, refined.fx_px
         f["thermal_cx_px_before"], f["thermal_cx_px"] = thermal.cx_px, refined.cx_px
@@ -187,10 +236,14 @@ def calibrate_thermal_to_left(views: Iterable[tuple[str, npt.NDArray[Any], npt.N
         thermal_out, thermal_from_left, rms, per_view = refined, T, rms_j, pv_j
     report.figures["thermal_intrinsics_refined"] = bool(refine_thermal_intrinsics)
     report.rms_px = rms
-    report.views = [ViewError(n, float(e), f"{dl.method} | {dt.method}")
-                    for (n, dl, dt), e in zip(views_used, per_view, strict=True)]
-    for cam, dets, size in (("left", [v[1] for v in views_used], left.size_px),
-                            ("thermal", [v[2] for v in views_used], thermal.size_px)):
+    report.views = [
+        ViewError(n, float(e), f"{dl.method} | {dt.method}")
+        for (n, dl, dt), e in zip(views_used, per_view, strict=True)
+    ]
+    for cam, dets, size in (
+        ("left", [v[1] for v in views_used], left.size_px),
+        ("thermal", [v[2] for v in views_used], thermal.size_px),
+    ):
         cov, missing = coverage([d.corners_px for d in dets], size)
         report.coverage[cam], report.uncovered[cam] = cov, missing
     report.figures["thermal_from_left"] = thermal_from_left.tolist()
@@ -199,8 +252,10 @@ def calibrate_thermal_to_left(views: Iterable[tuple[str, npt.NDArray[Any], npt.N
     report.figures["thermal_corner_numbering_reversed"] = bool(reversed_)
     report.figures["views_used"] = len(views_used)
     if rms > 2 * GOOD_RMS_PX:
-        report.advise(f"RMS {rms:.2f} px is high: check that the left and thermal images were taken at the same "
-                      "instant and that the intrinsics in the rig are calibrated")
+        report.advise(
+            f"RMS {rms:.2f} px is high: check that the left and thermal images were taken at the same "
+            "instant and that the intrinsics in the rig are calibrated"
+        )
     # The left intrinsics are fixed here (from the stereo step), and the narrower thermal view bounds the left
     # coverage: only the thermal image's coverage says whether more views are needed.
     report.check_coverage(("thermal",))
@@ -208,8 +263,9 @@ def calibrate_thermal_to_left(views: Iterable[tuple[str, npt.NDArray[Any], npt.N
     return thermal_from_left, thermal_out, report
 
 
-def calibrate_mount(views: Iterable[tuple[str, npt.NDArray[Any], npt.ArrayLike]], board: Board,
-                    left: CameraModel) -> tuple[FloatArray, CalibrationReport]:
+def calibrate_mount(
+    views: Iterable[tuple[str, npt.NDArray[Any], npt.ArrayLike]], board: Board, left: CameraModel
+) -> tuple[FloatArray, CalibrationReport]:
     """``vehicle_from_left`` (4x4, metres) from left images of the board at known poses.
 
     ``views``: ``(name, left_image, vehicle_from_board)`` with ``vehicle_from_board`` a 4x4 transform (metres)
@@ -231,25 +287,34 @@ def calibrate_mount(views: Iterable[tuple[str, npt.NDArray[Any], npt.ArrayLike]]
             report.reject(name, f"board {board.label} not found")
             continue
         if det.image_size_px != left.size_px:
-            raise fail(report, f"{name}: image is {det.image_size_px} px but the rig's left camera is {left.size_px}",
-                       "give images of the left camera")
+            raise fail(
+                report,
+                f"{name}: image is {det.image_size_px} px but the rig's left camera is {left.size_px}",
+                "give images of the left camera",
+            )
         pts = board.object_points().astype(np.float64)
         obj_v.append(pts @ vehicle_from_board[:3, :3].T + vehicle_from_board[:3, 3])
         img.append(det.corners_px)
         names.append((name, det.method))
     if not img:
-        raise fail(report, f"board {board.label} not found in any of {report.views_total} views",
-                   BOARD_NOT_FOUND_ADVICE)
+        raise fail(
+            report, f"board {board.label} not found in any of {report.views_total} views", BOARD_NOT_FOUND_ADVICE
+        )
     P = np.concatenate(obj_v).reshape(-1, 1, 3)
     uv = np.concatenate(img).astype(np.float64).reshape(-1, 1, 2)
     ok, rvec, tvec = cv2.solvePnP(P, uv, left.K, left.dist, flags=cv2.SOLVEPNP_SQPNP)
     if not ok:
-        raise fail(report, "PnP found no camera pose for the board corners",
-                   "check the board poses (metres, vehicle frame) and the board size")
-    rvec, tvec = cv2.solvePnPRefineLM(P, uv, left.K, left.dist, rvec, tvec,
-                                      (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-12))
-    left_from_vehicle = make_transform(_orthonormal(np.asarray(cv2.Rodrigues(rvec)[0], np.float64)),
-                                       np.asarray(tvec, np.float64).reshape(3))
+        raise fail(
+            report,
+            "PnP found no camera pose for the board corners",
+            "check the board poses (metres, vehicle frame) and the board size",
+        )
+    rvec, tvec = cv2.solvePnPRefineLM(
+        P, uv, left.K, left.dist, rvec, tvec, (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 100, 1e-12)
+    )
+    left_from_vehicle = make_transform(
+        _orthonormal(np.asarray(cv2.Rodrigues(rvec)[0], np.float64)), np.asarray(tvec, np.float64).reshape(3)
+    )
     proj, _ = cv2.projectPoints(P, rvec, tvec, left.K, left.dist)
     err2 = np.sum((proj.reshape(-1, 2) - uv.reshape(-1, 2)) ** 2, axis=1)
     n = board.n_corners
@@ -265,13 +330,20 @@ def calibrate_mount(views: Iterable[tuple[str, npt.NDArray[Any], npt.ArrayLike]]
     report.figures["optical_axis_pitch_down_deg"] = float(np.degrees(np.arcsin(np.clip(-axis[2], -1, 1))))
     depth = (P.reshape(-1, 3) @ left_from_vehicle[:3, :3].T + left_from_vehicle[:3, 3])[:, 2]
     if np.any(depth <= 0):
-        raise fail(report, "the solved camera has board corners behind it",
-                   "check that the board poses are vehicle_from_board (board frame to vehicle frame), in metres")
+        raise fail(
+            report,
+            "the solved camera has board corners behind it",
+            "check that the board poses are vehicle_from_board (board frame to vehicle frame), in metres",
+        )
     if report.rms_px > 2 * GOOD_RMS_PX:
-        report.advise(f"RMS {report.rms_px:.2f} px is high: the board poses given do not match the images "
-                      "(wrong pose, wrong corner numbering or wrong square size)")
+        report.advise(
+            f"RMS {report.rms_px:.2f} px is high: the board poses given do not match the images "
+            "(wrong pose, wrong corner numbering or wrong square size)"
+        )
     if len(img) == 1:
-        report.advise("one view: the mount is as good as that single board pose; add placements at other "
-                      "distances for a better-conditioned solution")
+        report.advise(
+            "one view: the mount is as good as that single board pose; add placements at other "
+            "distances for a better-conditioned solution"
+        )
     report.ok = True
     return vehicle_from_left, report

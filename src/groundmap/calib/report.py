@@ -75,22 +75,28 @@ class CalibrationReport:
                 continue
             if frac < MIN_GOOD_COVERAGE:
                 where = self.uncovered.get(cam, [])
-                regions = (f"the {', '.join(where)} of the image" if where
-                           else "each corner and each edge of the image")
+                regions = f"the {', '.join(where)} of the image" if where else "each corner and each edge of the image"
                 self.advise(
                     f"poor coverage of the {cam} image: boards cover {100 * frac:.0f}% of it"
                     + (f" (no board reached: {', '.join(where)})" if where else "")
                     + f", so its principal point and distortion are poorly determined; record more views with the "
                     f"board's edge within about one square of {regions}, the board tilted 20-45 deg about its "
                     "horizontal and its vertical axis (both ways), at two or three distances, until the boards "
-                    f"cover {100 * MIN_GOOD_COVERAGE:.0f}% or more; then run this step again")
+                    f"cover {100 * MIN_GOOD_COVERAGE:.0f}% or more; then run this step again"
+                )
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "step": self.step, "ok": self.ok, "rms_px": self.rms_px, "views_total": self.views_total,
-            "views_used": self.views_used, "per_view": [v.to_dict() for v in self.views],
-            "rejected": [r.to_dict() for r in self.rejected], "coverage": dict(self.coverage),
-            "uncovered": {k: list(v) for k, v in self.uncovered.items()}, **dict(self.figures),
+            "step": self.step,
+            "ok": self.ok,
+            "rms_px": self.rms_px,
+            "views_total": self.views_total,
+            "views_used": self.views_used,
+            "per_view": [v.to_dict() for v in self.views],
+            "rejected": [r.to_dict() for r in self.rejected],
+            "coverage": dict(self.coverage),
+            "uncovered": {k: list(v) for k, v in self.uncovered.items()},
+            **dict(self.figures),
             "advice": list(self.advice),
         }
 

@@ -29,8 +29,9 @@ def _project(camera: CameraModel, camera_from_board: FloatArray, pts_board: Floa
     return uv
 
 
-def board_fractions(camera: CameraModel, board: Board, camera_from_board: FloatArray, *,
-                    supersample: int = 4) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+def board_fractions(
+    camera: CameraModel, board: Board, camera_from_board: FloatArray, *, supersample: int = 4
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """Per pixel, the fraction covered by black squares and by white (squares and margin): two (H, W) float32.
 
     The board has a white margin of one square around its squares; the square at the board frame's origin
@@ -67,20 +68,29 @@ def board_fractions(camera: CameraModel, board: Board, camera_from_board: FloatA
     return black, white
 
 
-def _shade(fr: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]], black: float, white: float,
-           background: float) -> npt.NDArray[np.float32]:
+def _shade(
+    fr: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]], black: float, white: float, background: float
+) -> npt.NDArray[np.float32]:
     b, w = fr
     out: npt.NDArray[np.float32] = (background * (1.0 - b - w) + black * b + white * w).astype(np.float32)
     return out
 
 
-def render_board_gray(camera: CameraModel, board: Board, camera_from_board: FloatArray,
-                      rng: np.random.Generator, *, black: float = 30.0, white: float = 220.0,
-                      background: float = 120.0, blur_px: float = 0.7, noise: float = 2.0,
-                      supersample: int = 4) -> npt.NDArray[np.uint8]:
+def render_board_gray(
+    camera: CameraModel,
+    board: Board,
+    camera_from_board: FloatArray,
+    rng: np.random.Generator,
+    *,
+    black: float = 30.0,
+    white: float = 220.0,
+    background: float = 120.0,
+    blur_px: float = 0.7,
+    noise: float = 2.0,
+    supersample: int = 4,
+) -> npt.NDArray[np.uint8]:
     """A visible-camera view (H, W) uint8 of the board at ``camera_from_board`` (4x4, metres)."""
-    img = _shade(board_fractions(camera, board, camera_from_board, supersample=supersample), black, white,
-                 background)
+    img = _shade(board_fractions(camera, board, camera_from_board, supersample=supersample), black, white, background)
     if blur_px > 0:
         img = np.asarray(cv2.GaussianBlur(img, (0, 0), blur_px), np.float32)
     img = img + rng.normal(0.0, noise, img.shape).astype(np.float32)
@@ -88,17 +98,26 @@ def render_board_gray(camera: CameraModel, board: Board, camera_from_board: Floa
     return out
 
 
-def render_board_thermal(camera: CameraModel, board: Board, camera_from_board: FloatArray,
-                         rng: np.random.Generator, *, hot_squares: str = "black", cold_counts: float = 1200.0,
-                         hot_counts: float = 1260.0, background_counts: float = 1215.0, blur_px: float = 1.0,
-                         noise_counts: float = 2.0, supersample: int = 4) -> npt.NDArray[np.uint16]:
+def render_board_thermal(
+    camera: CameraModel,
+    board: Board,
+    camera_from_board: FloatArray,
+    rng: np.random.Generator,
+    *,
+    hot_squares: str = "black",
+    cold_counts: float = 1200.0,
+    hot_counts: float = 1260.0,
+    background_counts: float = 1215.0,
+    blur_px: float = 1.0,
+    noise_counts: float = 2.0,
+    supersample: int = 4,
+) -> npt.NDArray[np.uint16]:
     """A thermal view (H, W) uint16 counts: low contrast (60 counts = 6 degC by default), blurred, noisy.
 
     ``hot_squares="black"``: the black squares absorbed the heat lamp and look bright (inverted polarity).
     """
     lo, hi = (hot_counts, cold_counts) if hot_squares == "black" else (cold_counts, hot_counts)
-    img = _shade(board_fractions(camera, board, camera_from_board, supersample=supersample), lo, hi,
-                 background_counts)
+    img = _shade(board_fractions(camera, board, camera_from_board, supersample=supersample), lo, hi, background_counts)
     if blur_px > 0:
         img = np.asarray(cv2.GaussianBlur(img, (0, 0), blur_px), np.float32)
     img = img + rng.normal(0.0, noise_counts, img.shape).astype(np.float32)
@@ -111,14 +130,26 @@ def board_centre(board: Board) -> FloatArray:
     return np.array([(board.cols - 1) * board.square_m / 2, (board.rows - 1) * board.square_m / 2, 0.0])
 
 
-def random_board_poses(cameras: list[tuple[CameraModel, FloatArray]], board: Board, n: int,
-                       rng: np.random.Generator, *, distance_m: tuple[float, float] = (0.4, 0.9),
-                       max_tilt_deg: float = 35.0, margin_px: float = 0.02) -> list[FloatArray]:
+def random_board_poses(
+    cameras: list[tuple[CameraModel, FloatArray]],
+    board: Board,
+    n: int,
+    rng: np.random.Generator,
+    *,
+    distance_m: tuple[float, float] = (0.4, 0.9),
+    max_tilt_deg: float = 35.0,
+    margin_px: float = 0.02,
+) -> list[FloatArray]:
     """``n`` poses ``ref_from_board`` (4x4) spread over the image of the first camera, the whole board (with a
     margin of ``margin_px`` times the image width) inside every camera ``(model, cam_from_ref)``."""
     ref_cam = cameras[0][0]
-    outer = np.array([[-2, -2, 0], [board.cols + 1, -2, 0], [board.cols + 1, board.rows + 1, 0],
-                      [-2, board.rows + 1, 0]], dtype=np.float64) * board.square_m
+    outer = (
+        np.array(
+            [[-2, -2, 0], [board.cols + 1, -2, 0], [board.cols + 1, board.rows + 1, 0], [-2, board.rows + 1, 0]],
+            dtype=np.float64,
+        )
+        * board.square_m
+    )
     out: list[FloatArray] = []
     tries = 0
     while len(out) < n:
@@ -136,8 +167,13 @@ def random_board_poses(cameras: list[tuple[CameraModel, FloatArray]], board: Boa
         for cam, cam_from_ref in cameras:
             uv = _project(cam, cam_from_ref @ T, outer)
             m = margin_px * cam.width_px
-            if not (np.all(np.isfinite(uv)) and np.all(uv[:, 0] > m) and np.all(uv[:, 0] < cam.width_px - m)
-                    and np.all(uv[:, 1] > m) and np.all(uv[:, 1] < cam.height_px - m)):
+            if not (
+                np.all(np.isfinite(uv))
+                and np.all(uv[:, 0] > m)
+                and np.all(uv[:, 0] < cam.width_px - m)
+                and np.all(uv[:, 1] > m)
+                and np.all(uv[:, 1] < cam.height_px - m)
+            ):
                 ok = False
                 break
         if ok:
@@ -147,15 +183,38 @@ def random_board_poses(cameras: list[tuple[CameraModel, FloatArray]], board: Boa
 
 def example_cameras() -> dict[str, Any]:
     """Small known cameras for tests: a 320x240 stereo pair (60 mm baseline) and a 160x120 thermal camera."""
-    left = CameraModel(320, 240, np.array([[300.0, 0, 161.0], [0, 300.0, 118.5], [0, 0, 1]]),
-                       np.array([-0.12, 0.05, 0, 0, 0]), name="left")
-    right = CameraModel(320, 240, np.array([[302.0, 0, 158.0], [0, 302.0, 121.0], [0, 0, 1]]),
-                        np.array([-0.1, 0.03, 0, 0, 0]), name="right")
-    thermal = CameraModel(160, 120, np.array([[190.0, 0, 81.0], [0, 190.0, 59.0], [0, 0, 1]]),
-                          np.array([-0.2, 0.1, 0, 0, 0]), name="thermal")
-    right_from_left = make_transform(Rotation.from_euler("xyz", [0.3, -0.5, 0.2], degrees=True).as_matrix(),
-                                     [-0.060, 0.0004, 0.001])
-    thermal_from_left = make_transform(Rotation.from_euler("xyz", [1.0, 2.0, -0.5], degrees=True).as_matrix(),
-                                       [-0.025, 0.035, -0.004])
-    return {"left": left, "right": right, "thermal": thermal, "right_from_left": right_from_left,
-            "thermal_from_left": thermal_from_left, "left_from_thermal": invert(thermal_from_left)}
+    left = CameraModel(
+        320,
+        240,
+        np.array([[300.0, 0, 161.0], [0, 300.0, 118.5], [0, 0, 1]]),
+        np.array([-0.12, 0.05, 0, 0, 0]),
+        name="left",
+    )
+    right = CameraModel(
+        320,
+        240,
+        np.array([[302.0, 0, 158.0], [0, 302.0, 121.0], [0, 0, 1]]),
+        np.array([-0.1, 0.03, 0, 0, 0]),
+        name="right",
+    )
+    thermal = CameraModel(
+        160,
+        120,
+        np.array([[190.0, 0, 81.0], [0, 190.0, 59.0], [0, 0, 1]]),
+        np.array([-0.2, 0.1, 0, 0, 0]),
+        name="thermal",
+    )
+    right_from_left = make_transform(
+        Rotation.from_euler("xyz", [0.3, -0.5, 0.2], degrees=True).as_matrix(), [-0.060, 0.0004, 0.001]
+    )
+    thermal_from_left = make_transform(
+        Rotation.from_euler("xyz", [1.0, 2.0, -0.5], degrees=True).as_matrix(), [-0.025, 0.035, -0.004]
+    )
+    return {
+        "left": left,
+        "right": right,
+        "thermal": thermal,
+        "right_from_left": right_from_left,
+        "thermal_from_left": thermal_from_left,
+        "left_from_thermal": invert(thermal_from_left),
+    }

@@ -131,8 +131,9 @@ def _robust_poly(p: FloatArray, y: FloatArray, degree: int, domain: tuple[float,
     return coef
 
 
-def fit_scan_line(p_px: npt.ArrayLike, uv_px: npt.ArrayLike, n_pixels: int, degree: int = 2,
-                  outlier_px: float = 3.0) -> ScanLineFit:
+def fit_scan_line(
+    p_px: npt.ArrayLike, uv_px: npt.ArrayLike, n_pixels: int, degree: int = 2, outlier_px: float = 3.0
+) -> ScanLineFit:
     """Fit ``u(p)``, ``v(p)`` robustly: Huber fit, drop samples farther than ``max(outlier_px, 3 sigma)``, refit."""
     p = np.asarray(p_px, dtype=np.float64).reshape(-1)
     uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
@@ -155,9 +156,15 @@ def fit_scan_line(p_px: npt.ArrayLike, uv_px: npt.ArrayLike, n_pixels: int, degr
     return ScanLineFit(cu, cv, p, uv, inl, r)
 
 
-def calibrate_visnir_line(left_frames: Iterable[tuple[int, npt.NDArray[Any]]], line_t_ns: npt.ArrayLike,
-                          lines: npt.ArrayLike, wavelengths_nm: npt.ArrayLike, *, degree: int = 3,
-                          tolerance_ns: int | None = None) -> tuple[VisNirScanner, CalibrationReport]:
+def calibrate_visnir_line(
+    left_frames: Iterable[tuple[int, npt.NDArray[Any]]],
+    line_t_ns: npt.ArrayLike,
+    lines: npt.ArrayLike,
+    wavelengths_nm: npt.ArrayLike,
+    *,
+    degree: int = 3,
+    tolerance_ns: int | None = None,
+) -> tuple[VisNirScanner, CalibrationReport]:
     """The scan-line model from a lamp sweep.
 
     ``left_frames``: ``(t_ns, image)`` of the left camera (common clock); ``line_t_ns`` (L,) int64 stamps of the
@@ -210,10 +217,13 @@ def calibrate_visnir_line(left_frames: Iterable[tuple[int, npt.NDArray[Any]]], l
     if report.views_total == 0:
         raise fail(report, "the recording has no left-camera frames", "record the sweep with the left camera")
     if len(samples_p) < MIN_SAMPLES:
-        raise fail(report, f"only {len(samples_p)} frames show the lamp in both the scanner line and the left "
-                   f"image (need at least {MIN_SAMPLES}; {seen_by_scanner} had it in the scanner line)",
-                   "sweep a bright lamp slowly along the whole scan line, in the left camera's view, with both "
-                   "sensors recording")
+        raise fail(
+            report,
+            f"only {len(samples_p)} frames show the lamp in both the scanner line and the left "
+            f"image (need at least {MIN_SAMPLES}; {seen_by_scanner} had it in the scanner line)",
+            "sweep a bright lamp slowly along the whole scan line, in the left camera's view, with both "
+            "sensors recording",
+        )
     # The scanner still sees a lamp a little off its plane, more weakly: in the image that lamp is off the line.
     # Keep the samples whose peak is close to the strongest ones (the lamp on the plane).
     heights = np.asarray(samples_h)
@@ -221,8 +231,11 @@ def calibrate_visnir_line(left_frames: Iterable[tuple[int, npt.NDArray[Any]]], l
     if int(strong.sum()) >= MIN_SAMPLES:
         for nm, h, ok in zip(names, heights, strong, strict=True):
             if not ok:
-                report.reject(nm, f"lamp only grazes the scan line (scanner peak {h:.3g}, below "
-                              f"{ON_LINE_FRACTION:.0%} of the strongest)")
+                report.reject(
+                    nm,
+                    f"lamp only grazes the scan line (scanner peak {h:.3g}, below "
+                    f"{ON_LINE_FRACTION:.0%} of the strongest)",
+                )
         keep = np.flatnonzero(strong)
         samples_p = [samples_p[i] for i in keep]
         samples_uv = [samples_uv[i] for i in keep]
@@ -232,21 +245,35 @@ def calibrate_visnir_line(left_frames: Iterable[tuple[int, npt.NDArray[Any]]], l
     for nm, ok, r in zip(names, fit.inliers, fit.residual_px, strict=True):
         if not ok:
             report.reject(nm, f"lamp sample {r:.1f} px off the fitted line (outlier)")
-    report.views = [ViewError(nm, float(r), f"p={p:.2f} px")
-                    for nm, ok, r, p in zip(names, fit.inliers, fit.residual_px, fit.p_px, strict=True) if ok]
+    report.views = [
+        ViewError(nm, float(r), f"p={p:.2f} px")
+        for nm, ok, r, p in zip(names, fit.inliers, fit.residual_px, fit.p_px, strict=True)
+        if ok
+    ]
     report.rms_px = float(np.sqrt(np.mean(fit.residual_px[fit.inliers] ** 2)))
     pin = fit.p_px[fit.inliers]
     span = float((pin.max() - pin.min()) / max(n_pixels - 1, 1))
     report.coverage["scan_line"] = span
-    report.figures.update({"n_pixels": n_pixels, "degree": degree, "u_coeffs": fit.u_coeffs.tolist(),
-                           "v_coeffs": fit.v_coeffs.tolist(), "samples": int(fit.inliers.sum()),
-                           "p_range_px": [float(pin.min()), float(pin.max())]})
+    report.figures.update(
+        {
+            "n_pixels": n_pixels,
+            "degree": degree,
+            "u_coeffs": fit.u_coeffs.tolist(),
+            "v_coeffs": fit.v_coeffs.tolist(),
+            "samples": int(fit.inliers.sum()),
+            "p_range_px": [float(pin.min()), float(pin.max())],
+        }
+    )
     if span < MIN_LINE_COVERAGE:
-        report.advise(f"the lamp covered scanner pixels {pin.min():.0f}..{pin.max():.0f} of 0..{n_pixels - 1}: "
-                      "sweep it along the whole scan line, the fit is extrapolated elsewhere")
+        report.advise(
+            f"the lamp covered scanner pixels {pin.min():.0f}..{pin.max():.0f} of 0..{n_pixels - 1}: "
+            "sweep it along the whole scan line, the fit is extrapolated elsewhere"
+        )
     if report.rms_px > 2.0:
-        report.advise(f"fit RMS {report.rms_px:.1f} px is high: check the clocks (scanner vs camera offset) and "
-                      "sweep the lamp more slowly")
+        report.advise(
+            f"fit RMS {report.rms_px:.1f} px is high: check the clocks (scanner vs camera offset) and "
+            "sweep the lamp more slowly"
+        )
     report.ok = True
     scanner = VisNirScanner(n_pixels, np.asarray(wavelengths_nm, dtype=np.float64), fit.u_coeffs, fit.v_coeffs)
     return scanner, report

@@ -28,18 +28,20 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".pp
 
 calibrate_app = typer.Typer(
     name="calibrate",
-    help=("Calibrate the rig from checkerboard views and a lamp sweep, step by step as in the paper: stereo, "
-          "thermal, thermal-stereo, visnir-line, mount. Each step updates only its part of --rig.\n\n"
-          "Examples:\n\n"
-          "  groundmap calibrate stereo --left 'calib/left*.jpg' --right 'calib/right*.jpg' --board 9x6 "
-          "--square-m 0.025 --rig rig.yaml\n\n"
-          "  groundmap calibrate thermal --images calib/thermal --board 9x6 --square-m 0.025 --rig rig.yaml\n\n"
-          "  groundmap calibrate thermal-stereo --left 'both/left*.png' --thermal 'both/thermal*.png' "
-          "--board 9x6 --square-m 0.025 --rig rig.yaml\n\n"
-          "  groundmap calibrate visnir-line runs/lamp_sweep --rig rig.yaml\n\n"
-          "  groundmap calibrate mount --left mount/left.png --board-pose mount/board_pose.yaml --board 9x6 "
-          "--square-m 0.025 --rig rig.yaml\n\n"
-          "See docs/calibration.md."),
+    help=(
+        "Calibrate the rig from checkerboard views and a lamp sweep, step by step as in the paper: stereo, "
+        "thermal, thermal-stereo, visnir-line, mount. Each step updates only its part of --rig.\n\n"
+        "Examples:\n\n"
+        "  groundmap calibrate stereo --left 'calib/left*.jpg' --right 'calib/right*.jpg' --board 9x6 "
+        "--square-m 0.025 --rig rig.yaml\n\n"
+        "  groundmap calibrate thermal --images calib/thermal --board 9x6 --square-m 0.025 --rig rig.yaml\n\n"
+        "  groundmap calibrate thermal-stereo --left 'both/left*.png' --thermal 'both/thermal*.png' "
+        "--board 9x6 --square-m 0.025 --rig rig.yaml\n\n"
+        "  groundmap calibrate visnir-line runs/lamp_sweep --rig rig.yaml\n\n"
+        "  groundmap calibrate mount --left mount/left.png --board-pose mount/board_pose.yaml --board 9x6 "
+        "--square-m 0.025 --rig rig.yaml\n\n"
+        "See docs/calibration.md."
+    ),
     no_args_is_help=True,
 )
 
@@ -205,12 +207,16 @@ def _print_report(report: CalibrationReport, summary: bool = True) -> None:
 
 
 # -------------------------------------------------------------------------------------------------- commands
-@calibrate_app.command("stereo", help=(
-    "Both cameras' intrinsics and right_from_left from checkerboard views of the stereo pair; replaces the "
-    "stereo section of the rig. Left and right views pair up in sorted (natural) order.\n\nExamples:\n\n"
-    "  groundmap calibrate stereo --left 'calib/left*.jpg' --right 'calib/right*.jpg' --board 9x6 "
-    "--square-m 0.025 --rig rig.yaml --report stereo.json\n\n"
-    "  groundmap calibrate stereo --recording runs/calib_stereo --board 9x6 --square-m 0.025 --rig rig.yaml"))
+@calibrate_app.command(
+    "stereo",
+    help=(
+        "Both cameras' intrinsics and right_from_left from checkerboard views of the stereo pair; replaces the "
+        "stereo section of the rig. Left and right views pair up in sorted (natural) order.\n\nExamples:\n\n"
+        "  groundmap calibrate stereo --left 'calib/left*.jpg' --right 'calib/right*.jpg' --board 9x6 "
+        "--square-m 0.025 --rig rig.yaml --report stereo.json\n\n"
+        "  groundmap calibrate stereo --recording runs/calib_stereo --board 9x6 --square-m 0.025 --rig rig.yaml"
+    ),
+)
 def stereo(
     left: str | None = typer.Option(None, "--left", help="Left images: glob pattern or folder."),
     right: str | None = typer.Option(None, "--right", help="Right images: glob pattern or folder."),
@@ -236,8 +242,10 @@ def stereo(
             raise InputError("stereo: give --left and --right image sets (or --recording)")
         lf, rf = resolve_images(left, "--left"), resolve_images(right, "--right")
         if len(lf) != len(rf):
-            raise InputError(f"stereo: {len(lf)} left images ({left!r}) but {len(rf)} right images ({right!r}); "
-                             "give one right image per left image")
+            raise InputError(
+                f"stereo: {len(lf)} left images ({left!r}) but {len(rf)} right images ({right!r}); "
+                "give one right image per left image"
+            )
         pairs = ((f"{a.name}|{c.name}", _load(a), _load(c)) for a, c in zip(lf, rf, strict=True))
     result, report = _run(lambda: calibrate_stereo(pairs, b, k3=k3), report_path)
     target = _write_rig(rig.replace(stereo=result), rig_path, out)
@@ -245,12 +253,16 @@ def stereo(
     _finish(report, report_path)
 
 
-@calibrate_app.command("thermal", help=(
-    "Thermal camera intrinsics from views of a heated checkerboard (16-bit counts or 8-bit images; contrast is "
-    "normalised and both polarities tried). Replaces thermal.camera; keeps thermal_from_left and the "
-    "radiometric model.\n\nExamples:\n\n"
-    "  groundmap calibrate thermal --images 'calib/thermal*.png' --board 9x6 --square-m 0.025 --rig rig.yaml\n\n"
-    "  groundmap calibrate thermal --recording runs/calib_thermal --board 9x6 --square-m 0.025 --rig rig.yaml"))
+@calibrate_app.command(
+    "thermal",
+    help=(
+        "Thermal camera intrinsics from views of a heated checkerboard (16-bit counts or 8-bit images; contrast is "
+        "normalised and both polarities tried). Replaces thermal.camera; keeps thermal_from_left and the "
+        "radiometric model.\n\nExamples:\n\n"
+        "  groundmap calibrate thermal --images 'calib/thermal*.png' --board 9x6 --square-m 0.025 --rig rig.yaml\n\n"
+        "  groundmap calibrate thermal --recording runs/calib_thermal --board 9x6 --square-m 0.025 --rig rig.yaml"
+    ),
+)
 def thermal(
     images: str | None = typer.Option(None, "--images", help="Thermal images: glob pattern or folder."),
     recording: Path | None = typer.Option(None, "--recording", help="Or a recording folder with thermal0/."),
@@ -258,9 +270,13 @@ def thermal(
     square_m: float = typer.Option(..., "--square-m", help=SQUARE_HELP),
     rig_path: Path | None = typer.Option(None, "--rig", help=RIG_HELP),
     k3: bool = typer.Option(False, "--k3", help=K3_HELP),
-    tangential: bool = typer.Option(True, "--tangential/--no-tangential", help="Estimate tangential distortion "
-                                    "p1 p2 (default). --no-tangential holds them at 0: only for few or poor views, "
-                                    "where they trade off against the principal point of a 160x120 sensor."),
+    tangential: bool = typer.Option(
+        True,
+        "--tangential/--no-tangential",
+        help="Estimate tangential distortion "
+        "p1 p2 (default). --no-tangential holds them at 0: only for few or poor views, "
+        "where they trade off against the principal point of a 160x120 sensor.",
+    ),
     out: Path | None = typer.Option(None, "--out", help=OUT_HELP),
     report_path: Path | None = typer.Option(None, "--report", help=REPORT_HELP),
 ) -> None:
@@ -280,8 +296,12 @@ def thermal(
         if images is None:
             raise InputError("thermal: give --images (or --recording)")
         views = ((f.name, _load(f)) for f in resolve_images(images, "--images"))
-    model, report = _run(lambda: calibrate_camera(views, b, camera="thermal", polarity=Polarity.THERMAL,
-                                                  k3=k3, tangential=tangential, step="thermal"), report_path)
+    model, report = _run(
+        lambda: calibrate_camera(
+            views, b, camera="thermal", polarity=Polarity.THERMAL, k3=k3, tangential=tangential, step="thermal"
+        ),
+        report_path,
+    )
     if rig.thermal is not None:
         new = ThermalCamera(model, rig.thermal.thermal_from_left, rig.thermal.radiometric)
     else:
@@ -292,24 +312,32 @@ def thermal(
     _finish(report, report_path)
 
 
-@calibrate_app.command("thermal-stereo", help=(
-    "thermal_from_left from simultaneous views of a heated checkerboard by the left and the thermal camera "
-    "(both intrinsics from --rig: run `stereo` and `thermal` first). The thermal intrinsics are refined "
-    "jointly (least squares with each board pose pinned by the left view) unless --fixed-intrinsics. "
-    "Views pair up in sorted order, or by "
-    "nearest stamp in a recording.\n\nExamples:\n\n"
-    "  groundmap calibrate thermal-stereo --left 'both/left*.png' --thermal 'both/thermal*.png' --board 9x6 "
-    "--square-m 0.025 --rig rig.yaml\n\n"
-    "  groundmap calibrate thermal-stereo --recording runs/calib_thermal --board 9x6 --square-m 0.025 "
-    "--rig rig.yaml"))
+@calibrate_app.command(
+    "thermal-stereo",
+    help=(
+        "thermal_from_left from simultaneous views of a heated checkerboard by the left and the thermal camera "
+        "(both intrinsics from --rig: run `stereo` and `thermal` first). The thermal intrinsics are refined "
+        "jointly (least squares with each board pose pinned by the left view) unless --fixed-intrinsics. "
+        "Views pair up in sorted order, or by "
+        "nearest stamp in a recording.\n\nExamples:\n\n"
+        "  groundmap calibrate thermal-stereo --left 'both/left*.png' --thermal 'both/thermal*.png' --board 9x6 "
+        "--square-m 0.025 --rig rig.yaml\n\n"
+        "  groundmap calibrate thermal-stereo --recording runs/calib_thermal --board 9x6 --square-m 0.025 "
+        "--rig rig.yaml"
+    ),
+)
 def thermal_stereo(
     left: str | None = typer.Option(None, "--left", help="Left images: glob pattern or folder."),
     thermal_images: str | None = typer.Option(None, "--thermal", help="Thermal images: glob pattern or folder."),
     recording: Path | None = typer.Option(None, "--recording", help="Or a recording with cam0/ and thermal0/."),
     tolerance_ms: float = typer.Option(20.0, "--tolerance-ms", help="Recording: max left-thermal stamp gap."),
-    fixed_intrinsics: bool = typer.Option(False, "--fixed-intrinsics", help="Keep the thermal intrinsics of "
-                                          "--rig as they are (default: refine them jointly with the extrinsics, "
-                                          "each board pose pinned by the left view)."),
+    fixed_intrinsics: bool = typer.Option(
+        False,
+        "--fixed-intrinsics",
+        help="Keep the thermal intrinsics of "
+        "--rig as they are (default: refine them jointly with the extrinsics, "
+        "each board pose pinned by the left view).",
+    ),
     board: str = typer.Option(..., "--board", help=BOARD_HELP),
     square_m: float = typer.Option(..., "--square-m", help=SQUARE_HELP),
     rig_path: Path = typer.Option(..., "--rig", help=RIG_HELP),
@@ -327,8 +355,10 @@ def thermal_stereo(
     rig = _load_rig(rig_path)
     if rig.stereo is None or rig.thermal is None:
         missing = " and ".join(s for s, v in (("stereo", rig.stereo), ("thermal", rig.thermal)) if v is None)
-        raise RigError(f"{rig_path}: has no {missing} calibration; run `groundmap calibrate "
-                       f"{'stereo' if rig.stereo is None else 'thermal'}` first")
+        raise RigError(
+            f"{rig_path}: has no {missing} calibration; run `groundmap calibrate "
+            f"{'stereo' if rig.stereo is None else 'thermal'}` first"
+        )
     views: Iterator[tuple[str, Any, Any]]
     unmatched: list[str] = []
     if recording is not None:
@@ -336,8 +366,10 @@ def thermal_stereo(
         th = list(rec.thermal_frames())
         lefts = _left_refs(rec)
         if not th or not lefts:
-            raise InputError(f"{recording}: recording needs left (cam0/) and thermal (thermal0/) frames; it has "
-                             f"{len(lefts)} left and {len(th)} thermal")
+            raise InputError(
+                f"{recording}: recording needs left (cam0/) and thermal (thermal0/) frames; it has "
+                f"{len(lefts)} left and {len(th)} thermal"
+            )
         t_th = np.asarray([f.t_ns for f in th], dtype=np.int64)
         t_left = np.asarray([t for t, _ in lefts], dtype=np.int64)
         tol = int(tolerance_ms * 1e6)
@@ -345,9 +377,11 @@ def thermal_stereo(
         gap_ns = np.abs(t_th[nearest] - t_left)
         unmatched = [f"t={t}" for t, ok in zip(t_left, within, strict=True) if not ok]
         if len(unmatched) == len(lefts):
-            raise InputError(f"{recording}: no left frame has a thermal frame within {tolerance_ms:g} ms (closest: "
-                             f"{gap_ns.min() * 1e-6:.1f} ms); check the clock offsets in the rig or raise "
-                             "--tolerance-ms")
+            raise InputError(
+                f"{recording}: no left frame has a thermal frame within {tolerance_ms:g} ms (closest: "
+                f"{gap_ns.min() * 1e-6:.1f} ms); check the clock offsets in the rig or raise "
+                "--tolerance-ms"
+            )
 
         def gen() -> Iterator[tuple[str, Any, Any]]:
             for (t, load), k, ok in zip(lefts, nearest, within, strict=True):
@@ -360,13 +394,18 @@ def thermal_stereo(
             raise InputError("thermal-stereo: give --left and --thermal image sets (or --recording)")
         lf, tf = resolve_images(left, "--left"), resolve_images(thermal_images, "--thermal")
         if len(lf) != len(tf):
-            raise InputError(f"thermal-stereo: {len(lf)} left images ({left!r}) but {len(tf)} thermal images "
-                             f"({thermal_images!r}); give one thermal image per left image")
+            raise InputError(
+                f"thermal-stereo: {len(lf)} left images ({left!r}) but {len(tf)} thermal images "
+                f"({thermal_images!r}); give one thermal image per left image"
+            )
         views = ((f"{a.name}|{c.name}", _load(a), _load(c)) for a, c in zip(lf, tf, strict=True))
     stereo_rig, thermal_cam = rig.stereo, rig.thermal
-    T, refined, report = _run(lambda: calibrate_thermal_to_left(views, b, stereo_rig.left, thermal_cam.camera,
-                                                                refine_thermal_intrinsics=not fixed_intrinsics),
-                              report_path)
+    T, refined, report = _run(
+        lambda: calibrate_thermal_to_left(
+            views, b, stereo_rig.left, thermal_cam.camera, refine_thermal_intrinsics=not fixed_intrinsics
+        ),
+        report_path,
+    )
     for name in unmatched:
         report.reject(name, f"no thermal frame within {tolerance_ms:g} ms")
     new = ThermalCamera(refined, T, thermal_cam.radiometric)
@@ -375,19 +414,25 @@ def thermal_stereo(
     _finish(report, report_path)
 
 
-@calibrate_app.command("visnir-line", help=(
-    "The VIS-NIR scan line in the left image from a lamp sweep: a recording (left camera cam0/ and scanner "
-    "visnir0/) of a bright lamp moved across the floor along the scan line. Frames where the lamp peaks in the "
-    "scanner line give (scanner pixel, left-image u, v) samples; u(p) and v(p) polynomials are fitted robustly. "
-    "Replaces the visnir section (n_pixels, wavelengths and scan line).\n\nExamples:\n\n"
-    "  groundmap calibrate visnir-line runs/lamp_sweep --rig rig.yaml\n\n"
-    "  groundmap calibrate visnir-line runs/lamp_sweep --degree 2 --rig rig.yaml --report visnir.json"))
+@calibrate_app.command(
+    "visnir-line",
+    help=(
+        "The VIS-NIR scan line in the left image from a lamp sweep: a recording (left camera cam0/ and scanner "
+        "visnir0/) of a bright lamp moved across the floor along the scan line. Frames where the lamp peaks in the "
+        "scanner line give (scanner pixel, left-image u, v) samples; u(p) and v(p) polynomials are fitted robustly. "
+        "Replaces the visnir section (n_pixels, wavelengths and scan line).\n\nExamples:\n\n"
+        "  groundmap calibrate visnir-line runs/lamp_sweep --rig rig.yaml\n\n"
+        "  groundmap calibrate visnir-line runs/lamp_sweep --degree 2 --rig rig.yaml --report visnir.json"
+    ),
+)
 def visnir_line(
     recording: Path = typer.Argument(..., help="Recording folder with cam0/ (left) and visnir0/."),
-    degree: int = typer.Option(3, "--degree", help="Polynomial degree of u(p) and v(p) (cubic follows the lens "
-                               "distortion along the line)."),
-    tolerance_ms: float | None = typer.Option(None, "--tolerance-ms", help="Max frame-to-line stamp gap "
-                                              "(default: half the scanner's line period)."),
+    degree: int = typer.Option(
+        3, "--degree", help="Polynomial degree of u(p) and v(p) (cubic follows the lens distortion along the line)."
+    ),
+    tolerance_ms: float | None = typer.Option(
+        None, "--tolerance-ms", help="Max frame-to-line stamp gap (default: half the scanner's line period)."
+    ),
     rig_path: Path | None = typer.Option(None, "--rig", help=RIG_HELP),
     out: Path | None = typer.Option(None, "--out", help=OUT_HELP),
     report_path: Path | None = typer.Option(None, "--report", help=REPORT_HELP),
@@ -407,8 +452,10 @@ def visnir_line(
     # Peaks are scale-free: the values as stored do.
     t_lines, lines, wl = raw.t_ns, raw.values, raw.wavelengths_nm
     tol = None if tolerance_ms is None else int(tolerance_ms * 1e6)
-    scanner, report = _run(lambda: calibrate_visnir_line(_left_frames(rec), t_lines, lines, wl, degree=degree,
-                                                         tolerance_ns=tol), report_path)
+    scanner, report = _run(
+        lambda: calibrate_visnir_line(_left_frames(rec), t_lines, lines, wl, degree=degree, tolerance_ns=tol),
+        report_path,
+    )
     target = _write_rig(rig.replace(visnir=scanner), rig_path, out)
     report.figures["rig"] = str(target)
     _finish(report, report_path)
@@ -450,14 +497,18 @@ def _board_poses(path: Path, names: list[str]) -> list[Any]:
     raise InputError(f"{path}: expected 'vehicle_from_board: <4x4>' or 'views: {{file: <4x4>}}'")
 
 
-@calibrate_app.command("mount", help=(
-    "vehicle_from_left from left images of the checkerboard placed at a known pose in the vehicle frame "
-    "(x forward, y left, z up). --board-pose is YAML: 'vehicle_from_board: <4x4 or {translation_m, rpy_deg}>' "
-    "for all images, or 'views: {left01.png: <pose>, ...}'. The board frame has its origin at the first inner "
-    "corner, x along a row of corners, y along a column, z into the board (docs/calibration.md). Needs the "
-    "stereo calibration in --rig.\n\nExamples:\n\n"
-    "  groundmap calibrate mount --left mount/left.png --board-pose mount/pose.yaml --board 9x6 --square-m 0.025 "
-    "--rig rig.yaml"))
+@calibrate_app.command(
+    "mount",
+    help=(
+        "vehicle_from_left from left images of the checkerboard placed at a known pose in the vehicle frame "
+        "(x forward, y left, z up). --board-pose is YAML: 'vehicle_from_board: <4x4 or {translation_m, rpy_deg}>' "
+        "for all images, or 'views: {left01.png: <pose>, ...}'. The board frame has its origin at the first inner "
+        "corner, x along a row of corners, y along a column, z into the board (docs/calibration.md). Needs the "
+        "stereo calibration in --rig.\n\nExamples:\n\n"
+        "  groundmap calibrate mount --left mount/left.png --board-pose mount/pose.yaml --board 9x6 --square-m 0.025 "
+        "--rig rig.yaml"
+    ),
+)
 def mount(
     left: str = typer.Option(..., "--left", help="Left images of the board: glob pattern, folder or file."),
     board_pose: Path = typer.Option(..., "--board-pose", help="YAML with vehicle_from_board (see above)."),

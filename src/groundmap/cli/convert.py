@@ -25,9 +25,11 @@ class OutputFormat(StrEnum):
     MCAP = "mcap"
 
 
-FORMAT_HELP = ("Output format: folder (recording folder, rig.yaml inside), rosbag1 (OUT.bag + OUT.bag.rig.yaml), "
-               "rosbag2 (ROS 2 bag folder, sqlite3 storage, rig.yaml inside), mcap (ROS 2 bag folder with MCAP "
-               "storage; a single file + OUT.mcap.rig.yaml when OUT ends in .mcap). See docs/bags.md.")
+FORMAT_HELP = (
+    "Output format: folder (recording folder, rig.yaml inside), rosbag1 (OUT.bag + OUT.bag.rig.yaml), "
+    "rosbag2 (ROS 2 bag folder, sqlite3 storage, rig.yaml inside), mcap (ROS 2 bag folder with MCAP "
+    "storage; a single file + OUT.mcap.rig.yaml when OUT ends in .mcap). See docs/bags.md."
+)
 
 
 def format_option(default: OutputFormat = OutputFormat.FOLDER) -> Any:
@@ -36,34 +38,48 @@ def format_option(default: OutputFormat = OutputFormat.FOLDER) -> Any:
 
 
 def register(app: typer.Typer) -> None:
-    app.command("convert", help=(
-        "Convert a recording between the folder format and ROS 1, ROS 2 and MCAP bags (both directions), "
-        "without a ROS installation. Stamps and pixels are kept exactly; the rig travels with the data "
-        "(inside the output folder, or as FILE.rig.yaml beside a bag file, and inside every bag on "
-        "/groundmap/meta).\n\nExamples:\n\n"
-        "  groundmap convert runs/field1 runs/field1.bag --format rosbag1\n\n"
-        "  groundmap convert runs/field1 runs/field1_ros2 --format rosbag2\n\n"
-        "  groundmap convert runs/field1 runs/field1.mcap --format mcap\n\n"
-        "  groundmap convert drive.bag runs/drive --format folder --rig calib/rig.yaml "
-        "--topic left=/zed/left/image_raw --topic right=/zed/right/image_raw\n\n"
-        "  groundmap convert drive.bag runs/drive --stamps receive   (drivers that leave header stamps at 0)"
-    ))(convert)
+    app.command(
+        "convert",
+        help=(
+            "Convert a recording between the folder format and ROS 1, ROS 2 and MCAP bags (both directions), "
+            "without a ROS installation. Stamps and pixels are kept exactly; the rig travels with the data "
+            "(inside the output folder, or as FILE.rig.yaml beside a bag file, and inside every bag on "
+            "/groundmap/meta).\n\nExamples:\n\n"
+            "  groundmap convert runs/field1 runs/field1.bag --format rosbag1\n\n"
+            "  groundmap convert runs/field1 runs/field1_ros2 --format rosbag2\n\n"
+            "  groundmap convert runs/field1 runs/field1.mcap --format mcap\n\n"
+            "  groundmap convert drive.bag runs/drive --format folder --rig calib/rig.yaml "
+            "--topic left=/zed/left/image_raw --topic right=/zed/right/image_raw\n\n"
+            "  groundmap convert drive.bag runs/drive --stamps receive   (drivers that leave header stamps at 0)"
+        ),
+    )(convert)
 
 
 def convert(
     source: Path = typer.Argument(..., help="Input: recording folder, .bag, ROS 2 bag folder, .db3 or .mcap."),
     out: Path = typer.Argument(..., help="Output path (see --format)."),
     fmt: OutputFormat = format_option(),
-    rig: Path | None = typer.Option(None, "--rig", help="Rig YAML for the input (default: the one that travels "
-                                    "with it; for a bag without one, stereo is seeded from CameraInfo)."),
-    topic: list[str] = typer.Option([], "--topic", "-t", help="Bag input: map a topic, ROLE=TOPIC; roles left, "
-                                    "right, thermal, visnir, imu, odometry, left_info, right_info, "
-                                    "thermal_info. Unmapped roles are guessed from topic types and names."),
-    stamps: str = typer.Option("header", "--stamps", help="Bag input: 'header' (header.stamp) or 'receive' "
-                               "(the recorder's log time)."),
+    rig: Path | None = typer.Option(
+        None,
+        "--rig",
+        help="Rig YAML for the input (default: the one that travels "
+        "with it; for a bag without one, stereo is seeded from CameraInfo).",
+    ),
+    topic: list[str] = typer.Option(
+        [],
+        "--topic",
+        "-t",
+        help="Bag input: map a topic, ROLE=TOPIC; roles left, "
+        "right, thermal, visnir, imu, odometry, left_info, right_info, "
+        "thermal_info. Unmapped roles are guessed from topic types and names.",
+    ),
+    stamps: str = typer.Option(
+        "header", "--stamps", help="Bag input: 'header' (header.stamp) or 'receive' (the recorder's log time)."
+    ),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
-    lenient: bool = typer.Option(False, "--lenient", help="Convert even when stamps are out of order or "
-                                 "duplicated (they are reported)."),
+    lenient: bool = typer.Option(
+        False, "--lenient", help="Convert even when stamps are out of order or duplicated (they are reported)."
+    ),
 ) -> None:
     from groundmap.errors import ConfigError
     from groundmap.io import guess_source, open_recording

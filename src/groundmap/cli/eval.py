@@ -8,13 +8,16 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
-    app.command("eval", help=(
-        "Score a run's outputs against the truth of the simulated recording it came from and write "
-        "DIR/metrics.json: trajectory (KITTI-style relative errors, ATE), every layer (error, per material, "
-        "corridor coverage), vibration per material, change detection delay and false alarms.\n\n"
-        "Example:\n\n  groundmap simulate rec --scenario tour && groundmap run rec --out out && "
-        "groundmap eval out --truth rec"
-    ))(eval_command)
+    app.command(
+        "eval",
+        help=(
+            "Score a run's outputs against the truth of the simulated recording it came from and write "
+            "DIR/metrics.json: trajectory (KITTI-style relative errors, ATE), every layer (error, per material, "
+            "corridor coverage), vibration per material, change detection delay and false alarms.\n\n"
+            "Example:\n\n  groundmap simulate rec --scenario tour && groundmap run rec --out out && "
+            "groundmap eval out --truth rec"
+        ),
+    )(eval_command)
 
 
 def eval_command(

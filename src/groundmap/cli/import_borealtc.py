@@ -8,15 +8,18 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
-    app.command("import-borealtc", help=(
-        "Join BorealTC runs (Husky UGV: IMU at 100 Hz, wheel speeds) end to end into a recording folder with\n"
-        "imu0/ (no quaternion), odom0/ (wheel odometry) and truth/changes.csv (each join where the terrain\n"
-        "class changes), ready for `groundmap vibration`.\n\nExamples:\n\n"
-        "  groundmap import-borealtc tests/data/borealtc --run ASPHALT/3 --run SANDY_LOAM/8 --out runs/ab\n\n"
-        "  groundmap import-borealtc ../shared/data/imu_terrain/borealtc --run ASPHALT/1 --run ASPHALT/3 "
-        "--run SANDY_LOAM/6 --run SANDY_LOAM/8 --out runs/asphalt_sand\n\n"
-        "  groundmap vibration runs/asphalt_sand --out out/asphalt_sand"
-    ))(import_borealtc)
+    app.command(
+        "import-borealtc",
+        help=(
+            "Join BorealTC runs (Husky UGV: IMU at 100 Hz, wheel speeds) end to end into a recording folder with\n"
+            "imu0/ (no quaternion), odom0/ (wheel odometry) and truth/changes.csv (each join where the terrain\n"
+            "class changes), ready for `groundmap vibration`.\n\nExamples:\n\n"
+            "  groundmap import-borealtc tests/data/borealtc --run ASPHALT/3 --run SANDY_LOAM/8 --out runs/ab\n\n"
+            "  groundmap import-borealtc ../shared/data/imu_terrain/borealtc --run ASPHALT/1 --run ASPHALT/3 "
+            "--run SANDY_LOAM/6 --run SANDY_LOAM/8 --out runs/asphalt_sand\n\n"
+            "  groundmap vibration runs/asphalt_sand --out out/asphalt_sand"
+        ),
+    )(import_borealtc)
 
 
 def import_borealtc(
@@ -55,5 +58,7 @@ def import_borealtc(
         atomic_write_text(w.truth_dir / "changes.csv", "\n".join(rows) + "\n")
         seg = ["terrain,run,start_ns,end_ns", *[f"{a},{i},{s},{e}" for a, i, s, e in joined.segments]]
         atomic_write_text(w.truth_dir / "segments.csv", "\n".join(seg) + "\n")
-    typer.echo(f"wrote {out}: {len(runs)} runs, {len(joined.imu)} IMU samples, "
-               f"{(joined.segments[-1][3] - joined.segments[0][2]) * 1e-9:.1f} s, {len(changes)} terrain change(s)")
+    typer.echo(
+        f"wrote {out}: {len(runs)} runs, {len(joined.imu)} IMU samples, "
+        f"{(joined.segments[-1][3] - joined.segments[0][2]) * 1e-9:.1f} s, {len(changes)} terrain change(s)"
+    )

@@ -9,16 +9,20 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
-    app.command("info", help=(
-        "Describe a recording: streams, message counts, measured and nominal rates, durations, gaps and stamp "
-        "problems.\n\nExamples:\n\n  groundmap info runs/field1\n\n  groundmap info runs/field1 --json > info.json"
-        "\n\nExit code 1 when stamps are out of order or duplicated (the pipeline would refuse the recording)."
-    ))(info)
+    app.command(
+        "info",
+        help=(
+            "Describe a recording: streams, message counts, measured and nominal rates, durations, gaps and stamp "
+            "problems.\n\nExamples:\n\n  groundmap info runs/field1\n\n  groundmap info runs/field1 --json > info.json"
+            "\n\nExit code 1 when stamps are out of order or duplicated (the pipeline would refuse the recording)."
+        ),
+    )(info)
 
 
 def info(
-    recording: Path = typer.Argument(..., help="Recording folder (groundmap or EuRoC layout) or a ROS 1 / ROS 2 / "
-                                     "MCAP bag."),
+    recording: Path = typer.Argument(
+        ..., help="Recording folder (groundmap or EuRoC layout) or a ROS 1 / ROS 2 / MCAP bag."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON instead of a table."),
 ) -> None:
     from rich.console import Console
@@ -34,12 +38,23 @@ def info(
             "recording": str(recording),
             "rig": rec.rig is not None,
             "sensors": sorted(s.value for s in rec.sensors),
-            "streams": [{
-                "name": s.name, "folder": s.sensor, "count": s.count, "start_ns": s.start_ns, "end_ns": s.end_ns,
-                "duration_s": s.duration_s, "rate_hz": s.rate_hz, "nominal_rate_hz": s.nominal_rate_hz,
-                "issues": [{"kind": i.kind.value, "row": i.index, "detail": i.detail, "error": i.is_error}
-                           for i in s.issues],
-            } for s in summary],
+            "streams": [
+                {
+                    "name": s.name,
+                    "folder": s.sensor,
+                    "count": s.count,
+                    "start_ns": s.start_ns,
+                    "end_ns": s.end_ns,
+                    "duration_s": s.duration_s,
+                    "rate_hz": s.rate_hz,
+                    "nominal_rate_hz": s.nominal_rate_hz,
+                    "issues": [
+                        {"kind": i.kind.value, "row": i.index, "detail": i.detail, "error": i.is_error}
+                        for i in s.issues
+                    ],
+                }
+                for s in summary
+            ],
             "stereo_pairs": rec.n_stereo_pairs,
             "ok": not errors,
         }
@@ -55,9 +70,16 @@ def info(
                 kinds[i.kind.value] = kinds.get(i.kind.value, 0) + 1
             probs = ", ".join(f"{n} {k}" for k, n in kinds.items()) or "-"
             style = "red" if any(i.is_error for i in s.issues) else ("yellow" if s.issues else "")
-            table.add_row(s.name, s.sensor, str(s.count), f"{s.duration_s:.2f}",
-                          f"{s.rate_hz:.3f}" if s.rate_hz else "-",
-                          f"{s.nominal_rate_hz:g}" if s.nominal_rate_hz else "-", probs, style=style)
+            table.add_row(
+                s.name,
+                s.sensor,
+                str(s.count),
+                f"{s.duration_s:.2f}",
+                f"{s.rate_hz:.3f}" if s.rate_hz else "-",
+                f"{s.nominal_rate_hz:g}" if s.nominal_rate_hz else "-",
+                probs,
+                style=style,
+            )
         con.print(table)
         if rec.n_stereo_pairs:
             con.print(f"stereo pairs: {rec.n_stereo_pairs}")

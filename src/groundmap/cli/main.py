@@ -55,8 +55,13 @@ def _version_callback(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: bool = typer.Option(False, "--version", callback=_version_callback, is_eager=True,
-                                 help="Print the version (and whether the native core loads) and exit."),
+    version: bool = typer.Option(
+        False,
+        "--version",
+        callback=_version_callback,
+        is_eager=True,
+        help="Print the version (and whether the native core loads) and exit.",
+    ),
 ) -> None:
     """groundmap command line."""
 
@@ -89,8 +94,12 @@ def main(argv: list[str] | None = None) -> int:
             return int(err.exit_code)
         if os.environ.get("GROUNDMAP_DEBUG"):
             raise
-        typer.secho(f"groundmap: internal error: {type(err).__name__}: {err} "
-                    "(set GROUNDMAP_DEBUG=1 for the traceback and please report it)", fg=typer.colors.RED, err=True)
+        typer.secho(
+            f"groundmap: internal error: {type(err).__name__}: {err} "
+            "(set GROUNDMAP_DEBUG=1 for the traceback and please report it)",
+            fg=typer.colors.RED,
+            err=True,
+        )
         return 3
     return rc if isinstance(rc, int) else 0
 

@@ -12,13 +12,16 @@ if TYPE_CHECKING:
 
 
 def register(app: typer.Typer) -> None:
-    app.command("run", help=(
-        "Turn a recording into map layers (GeoTIFF), a point cloud (PLY), the trajectory (TUM), patch features "
-        "and change points, and an HTML report.\n\n"
-        "Examples:\n\n  groundmap run runs/field1 --out out/field1\n\n"
-        "  groundmap run runs/field1 --out out/field1 --rig calib/rig.yaml --config my.yaml\n\n"
-        "Sensors missing from the recording (or the rig) are skipped and reported; see OUT/run.json."
-    ))(run)
+    app.command(
+        "run",
+        help=(
+            "Turn a recording into map layers (GeoTIFF), a point cloud (PLY), the trajectory (TUM), patch features "
+            "and change points, and an HTML report.\n\n"
+            "Examples:\n\n  groundmap run runs/field1 --out out/field1\n\n"
+            "  groundmap run runs/field1 --out out/field1 --rig calib/rig.yaml --config my.yaml\n\n"
+            "Sensors missing from the recording (or the rig) are skipped and reported; see OUT/run.json."
+        ),
+    )(run)
 
 
 def run(
@@ -26,10 +29,17 @@ def run(
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; existing files are replaced)."),
     rig: Path | None = typer.Option(None, "--rig", help="Rig file; default: RECORDING/rig.yaml."),
     config: Path | None = typer.Option(None, "--config", help="YAML configuration (docs/configuration.md)."),
-    preset: str = typer.Option("default", "--preset", help="Named set of values under --config "
-                               "(groundmap.presets: default, textbook-cusum, borealtc-husky, borealtc-husky-ratio)."),
-    assign: list[str] = typer.Option([], "--set", help="SECTION.KEY=VALUE over --config, e.g. "
-                                     "--set estimation.patch.frames_per_patch=2 (repeatable)."),
+    preset: str = typer.Option(
+        "default",
+        "--preset",
+        help="Named set of values under --config "
+        "(groundmap.presets: default, textbook-cusum, borealtc-husky, borealtc-husky-ratio).",
+    ),
+    assign: list[str] = typer.Option(
+        [],
+        "--set",
+        help="SECTION.KEY=VALUE over --config, e.g. --set estimation.patch.frames_per_patch=2 (repeatable).",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     from rich.console import Console
@@ -37,9 +47,14 @@ def run(
     from groundmap.runner import run_recording
 
     con = Console(stderr=True)
-    doc = run_recording(recording, out, rig_path=rig, config=effective_config(preset, config, assign),
-                        progress=not quiet,
-                        log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)))
+    doc = run_recording(
+        recording,
+        out,
+        rig_path=rig,
+        config=effective_config(preset, config, assign),
+        progress=not quiet,
+        log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)),
+    )
     print_summary(doc, Console())
 
 
@@ -68,13 +83,17 @@ def print_summary(doc: dict[str, Any], con: object) -> None:
     t.add_column("time [s]", justify="right")
     t.add_column("note")
     for s in doc["stages"]:
-        t.add_row(s["name"], "yes" if s["used"] else "[yellow]skipped[/]", str(s["count"]), f"{s['time_s']:.2f}",
-                  s["reason"])
+        t.add_row(
+            s["name"], "yes" if s["used"] else "[yellow]skipped[/]", str(s["count"]), f"{s['time_s']:.2f}", s["reason"]
+        )
     con.print(t)
     rtf = doc.get("real_time_factor") or 0.0
-    con.print(f"recording {doc['recording_duration_s']:.1f} s processed in {doc['wall_time_s']:.1f} s "
-              f"(real-time factor {rtf:.2f}); {doc['map_points']} map points; "
-              f"{len(doc['warnings'])} warning(s)")
-    con.print(f"outputs in {doc['output']}: " + ", ".join(doc["outputs"][:12])
-              + (" ..." if len(doc["outputs"]) > 12 else ""))
+    con.print(
+        f"recording {doc['recording_duration_s']:.1f} s processed in {doc['wall_time_s']:.1f} s "
+        f"(real-time factor {rtf:.2f}); {doc['map_points']} map points; "
+        f"{len(doc['warnings'])} warning(s)"
+    )
+    con.print(
+        f"outputs in {doc['output']}: " + ", ".join(doc["outputs"][:12]) + (" ..." if len(doc["outputs"]) > 12 else "")
+    )
     con.print(f"report: {Path(doc['output']) / 'report.html'}")

@@ -17,8 +17,15 @@ def stage_progress(console: Any, quiet: bool) -> Iterator[Callable[[str, int, in
     """A rich progress display with one bar per stage, as the simulator reports them ``(stage, i, n)``."""
     from rich.progress import BarColumn, Progress, TaskID, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
-    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
-                  TimeElapsedColumn(), TimeRemainingColumn(), console=console, disable=quiet) as bar:
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        disable=quiet,
+    ) as bar:
         tasks: dict[str, TaskID] = {}
 
         def report(stage: str, i: int, n: int) -> None:
@@ -30,33 +37,45 @@ def stage_progress(console: Any, quiet: bool) -> Iterator[Callable[[str, int, in
 
 
 def register(app: typer.Typer) -> None:
-    app.command("simulate", help=(
-        "Simulate a field run of the sensor box and write it as a recording folder with ground truth in "
-        "OUT/truth/ (docs/simulator.md).\n\nScenarios: grass-to-paved (10 s grass, then paved road), grass, paved, "
-        "ploughed, tour (all three, obstacles, a curve), calibration (checkerboard, heated board and lamp-sweep "
-        "sequences).\n\nExamples:\n\n  groundmap simulate runs/sim1 --scenario grass-to-paved --profile demo\n\n"
-        "  groundmap simulate runs/tour --scenario tour --duration-s 40 --seed 3\n\n"
-        "  groundmap simulate runs/paper --scenario grass --profile paper --duration-s 5\n\n"
-        "  groundmap simulate runs/calib --scenario calibration\n\n"
-        "  groundmap simulate runs/sim.bag --format rosbag1   (also rosbag2, mcap: the recording as a bag)"
-    ))(simulate)
+    app.command(
+        "simulate",
+        help=(
+            "Simulate a field run of the sensor box and write it as a recording folder with ground truth in "
+            "OUT/truth/ (docs/simulator.md).\n\nScenarios: grass-to-paved (10 s grass, then paved road), grass, paved, "
+            "ploughed, tour (all three, obstacles, a curve), calibration (checkerboard, heated board and lamp-sweep "
+            "sequences).\n\nExamples:\n\n  groundmap simulate runs/sim1 --scenario grass-to-paved --profile demo\n\n"
+            "  groundmap simulate runs/tour --scenario tour --duration-s 40 --seed 3\n\n"
+            "  groundmap simulate runs/paper --scenario grass --profile paper --duration-s 5\n\n"
+            "  groundmap simulate runs/calib --scenario calibration\n\n"
+            "  groundmap simulate runs/sim.bag --format rosbag1   (also rosbag2, mcap: the recording as a bag)"
+        ),
+    )(simulate)
 
 
 def simulate(
     out: Path = typer.Argument(..., help="Output recording folder (must not exist unless --overwrite)."),
     scenario: str = typer.Option("grass-to-paved", "--scenario", "-s", help="Scenario name (see above)."),
-    duration_s: float | None = typer.Option(None, "--duration-s", "-d",
-                                            help="Simulated seconds (default: the scenario's own duration)."),
-    profile: str = typer.Option("demo", "--profile", "-p", help="demo (640x480, 320 px x 41 bands) or paper "
-                                "(1600x1200, 1920 px x 301 bands)."),
+    duration_s: float | None = typer.Option(
+        None, "--duration-s", "-d", help="Simulated seconds (default: the scenario's own duration)."
+    ),
+    profile: str = typer.Option(
+        "demo", "--profile", "-p", help="demo (640x480, 320 px x 41 bands) or paper (1600x1200, 1920 px x 301 bands)."
+    ),
     seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same recording."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
-    threads: int | None = typer.Option(None, "--threads", help="Threads for ray casting (default: the cores this "
-                                       "process may use; the recording is the same for any count)."),
+    threads: int | None = typer.Option(
+        None,
+        "--threads",
+        help="Threads for ray casting (default: the cores this "
+        "process may use; the recording is the same for any count).",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     fmt: OutputFormat = format_option(),
-    disparity_every: int | None = typer.Option(None, "--disparity-every", help="Write truth disparity for every "
-                                               "n-th stereo frame only (default: the profile's, 1 for demo)."),
+    disparity_every: int | None = typer.Option(
+        None,
+        "--disparity-every",
+        help="Write truth disparity for every n-th stereo frame only (default: the profile's, 1 for demo).",
+    ),
 ) -> None:
     import shutil
 
@@ -78,10 +97,17 @@ def simulate(
 
             path = simulate_calibration(out, profile=profile, seed=seed, overwrite=overwrite, progress=report)
         else:
-            path = run(folder, scenario=scenario, duration_s=duration_s, profile=profile, seed=seed,
-                       overwrite=overwrite or folder != out, n_threads=threads or native.DEFAULT_THREADS,
-                       progress=report,
-                       disparity_every=disparity_every)
+            path = run(
+                folder,
+                scenario=scenario,
+                duration_s=duration_s,
+                profile=profile,
+                seed=seed,
+                overwrite=overwrite or folder != out,
+                n_threads=threads or native.DEFAULT_THREADS,
+                progress=report,
+                disparity_every=disparity_every,
+            )
     if fmt is not OutputFormat.FOLDER:
         from groundmap.io import open_recording
         from groundmap.io.convert import write_recording

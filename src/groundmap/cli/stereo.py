@@ -36,16 +36,21 @@ def stereo(
     right: Path = typer.Argument(..., help="Right image, same size as the left."),
     out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if missing)."),
     rig: Path | None = typer.Option(None, "--rig", help="rig.yaml (or Kalibr / OpenCV calibration) with stereo."),
-    rectified: bool = typer.Option(False, "--rectified", help="The pair is already rectified (give --focal-px "
-                                   "and --baseline-m instead of --rig)."),
+    rectified: bool = typer.Option(
+        False, "--rectified", help="The pair is already rectified (give --focal-px and --baseline-m instead of --rig)."
+    ),
     focal_px: float | None = typer.Option(None, "--focal-px", help="Rectified focal length in px."),
     baseline_m: float | None = typer.Option(None, "--baseline-m", help="Stereo baseline in m."),
     cx_px: float | None = typer.Option(None, "--cx-px", help="Left principal point x (default: image centre)."),
     cy_px: float | None = typer.Option(None, "--cy-px", help="Principal point y (default: image centre)."),
-    doffs_px: float = typer.Option(0.0, "--doffs-px", help="cx_right - cx_left (Middlebury doffs): "
-                                   "z = f B / (d + doffs)."),
-    config: Path | None = typer.Option(None, "--config", help="YAML with StereoConfig keys (top level or under "
-                                       "'stereo:'); options given here override it."),
+    doffs_px: float = typer.Option(
+        0.0, "--doffs-px", help="cx_right - cx_left (Middlebury doffs): z = f B / (d + doffs)."
+    ),
+    config: Path | None = typer.Option(
+        None,
+        "--config",
+        help="YAML with StereoConfig keys (top level or under 'stereo:'); options given here override it.",
+    ),
     min_disparity_px: int | None = typer.Option(None, "--min-disparity-px"),
     max_disparity_px: int | None = typer.Option(None, "--max-disparity-px", help="Largest disparity searched."),
     block_size_px: int | None = typer.Option(None, "--block-size-px", help="Odd matching block size."),
@@ -53,8 +58,9 @@ def stereo(
     p2: float | None = typer.Option(None, "--p2", help="Large-jump penalty per channel and block pixel."),
     uniqueness: int | None = typer.Option(None, "--uniqueness", help="Uniqueness ratio in percent."),
     mode: str | None = typer.Option(None, "--mode", help="SGBM mode: sgbm, hh, 3way, hh4."),
-    ground_band: bool | None = typer.Option(None, "--ground-band/--no-ground-band",
-                                            help="Search each row only around the ground (needs --rig)."),
+    ground_band: bool | None = typer.Option(
+        None, "--ground-band/--no-ground-band", help="Search each row only around the ground (needs --rig)."
+    ),
     voxel_m: float | None = typer.Option(None, "--voxel-m", help="Voxel edge in m (0 = none)."),
     raw_cloud: bool = typer.Option(False, "--raw-cloud", help="Write every triangulated pixel, unfiltered."),
 ) -> None:
@@ -79,9 +85,17 @@ def stereo(
         base = loaded.get("stereo", loaded) if isinstance(loaded, dict) else loaded
         if not isinstance(base, dict):
             raise ConfigError(f"{config}: expected a mapping of StereoConfig keys")
-    overrides = {"min_disparity_px": min_disparity_px, "max_disparity_px": max_disparity_px,
-                 "block_size_px": block_size_px, "p1": p1, "p2": p2, "uniqueness_ratio_pct": uniqueness,
-                 "mode": mode, "ground_band": ground_band, "voxel_m": voxel_m}
+    overrides = {
+        "min_disparity_px": min_disparity_px,
+        "max_disparity_px": max_disparity_px,
+        "block_size_px": block_size_px,
+        "p1": p1,
+        "p2": p2,
+        "uniqueness_ratio_pct": uniqueness,
+        "mode": mode,
+        "ground_band": ground_band,
+        "voxel_m": voxel_m,
+    }
     base.update({k: v for k, v in overrides.items() if v is not None})
     cfg = StereoConfig.from_dict(base, str(config) if config else "stereo")
 
@@ -89,8 +103,10 @@ def stereo(
     right_img = read_image(right)
     for name, img in (("left", left_img), ("right", right_img)):
         if img.dtype != np.uint8:
-            raise InputError(f"{name} image {left if name == 'left' else right}: 16-bit images are not supported "
-                             "by the matcher; convert to 8 bit")
+            raise InputError(
+                f"{name} image {left if name == 'left' else right}: 16-bit images are not supported "
+                "by the matcher; convert to 8 bit"
+            )
     if left_img.ndim != right_img.ndim:  # one gray, one colour: match in gray
         left_img = left_img if left_img.ndim == 2 else left_img.mean(axis=2).astype(np.uint8)
         right_img = right_img if right_img.ndim == 2 else right_img.mean(axis=2).astype(np.uint8)
@@ -108,19 +124,28 @@ def stereo(
     result = proc.process(left_img, right_img)
 
     out.mkdir(parents=True, exist_ok=True)
-    write_image_tiff(out / "disparity.tif", result.disparity_px, band_tags={
-        "description": "disparity of the rectified left image, px, NaN = invalid, x_right = x_left - d",
-        "units": "px"})
+    write_image_tiff(
+        out / "disparity.tif",
+        result.disparity_px,
+        band_tags={
+            "description": "disparity of the rectified left image, px, NaN = invalid, x_right = x_left - d",
+            "units": "px",
+        },
+    )
     _write_png(out / "disparity.png", result.disparity_px)
     if raw_cloud:
         xyz, rgb = result.points_vehicle_m, result.rgb
     else:
         xyz, rgb = result.cloud_vehicle_m, result.cloud_rgb
     write_ply(out / "cloud.ply", xyz, {"rgb": rgb})
-    atomic_write_text(out / "stereo_config.yaml", "# groundmap stereo: effective configuration\n"
-                      + yaml.safe_dump({"stereo": cfg.to_dict()}, sort_keys=False))
-    msg = (f"density {result.density:.1%}, {result.points_left_m.shape[0]} points, {xyz.shape[0]} written to "
-           f"{out / 'cloud.ply'}; " + ", ".join(f"{k} {v:.0f} ms" for k, v in result.timings_ms.items()))
+    atomic_write_text(
+        out / "stereo_config.yaml",
+        "# groundmap stereo: effective configuration\n" + yaml.safe_dump({"stereo": cfg.to_dict()}, sort_keys=False),
+    )
+    msg = (
+        f"density {result.density:.1%}, {result.points_left_m.shape[0]} points, {xyz.shape[0]} written to "
+        f"{out / 'cloud.ply'}; " + ", ".join(f"{k} {v:.0f} ms" for k, v in result.timings_ms.items())
+    )
     typer.echo(msg if not result.reason else f"empty result: {result.reason}")
 
 

@@ -39,50 +39,54 @@ _KEYS: dict[str, tuple[str, ...]] = {
 
 
 def register(app: typer.Typer) -> None:
-    app.command("vibration", help=(
-        "`groundmap run` with the IMU and external odometry (odom0/) alone: gravity-compensated vertical\n"
-        "acceleration (the IMU quaternion, or an AHRS estimate when it has none), patches cut by distance\n"
-        "travelled, RMS vertical acceleration per patch (paper Eq 11), CUSUM. Same outputs and configuration as\n"
-        "`run` (patches.parquet, patches.csv, changes.json scored against truth/changes.csv when the recording has\n"
-        "one, the vibration layer, run.json); each option below is a shorthand for a configuration key.\n\n"
-        "Examples:\n\n"
-        "  groundmap vibration runs/asphalt_sand --out out/asphalt_sand --preset borealtc-husky\n\n"
-        "  # watch log(RMS 1-5 Hz / RMS above 20 Hz x speed^0.70) on 2-frame patches (learnt on BorealTC "
-        "training runs, docs/estimation.md):\n\n"
-        "  groundmap vibration runs/asphalt_sand --out out/asphalt_sand --preset borealtc-husky-ratio"
-    ))(vibration)
+    app.command(
+        "vibration",
+        help=(
+            "`groundmap run` with the IMU and external odometry (odom0/) alone: gravity-compensated vertical\n"
+            "acceleration (the IMU quaternion, or an AHRS estimate when it has none), patches cut by distance\n"
+            "travelled, RMS vertical acceleration per patch (paper Eq 11), CUSUM. Same outputs and configuration as\n"
+            "`run` (patches.parquet and .csv, changes.json scored against truth/changes.csv when the recording has\n"
+            "one, the vibration layer, run.json); each option below is a shorthand for a configuration key.\n\n"
+            "Examples:\n\n"
+            "  groundmap vibration runs/asphalt_sand --out out/asphalt_sand --preset borealtc-husky\n\n"
+            "  # watch log(RMS 1-5 Hz / RMS above 20 Hz x speed^0.70) on 2-frame patches (learnt on BorealTC "
+            "training runs, docs/estimation.md):\n\n"
+            "  groundmap vibration runs/asphalt_sand --out out/asphalt_sand --preset borealtc-husky-ratio"
+        ),
+    )(vibration)
 
 
 def vibration(
     recording: Path = typer.Argument(..., help="Recording folder with imu0/ and odom0/."),
     out: Path = typer.Option(..., "--out", help="Output folder (created)."),
     config: Path | None = typer.Option(None, "--config", help="YAML configuration (docs/configuration.md)."),
-    preset: str = typer.Option("default", "--preset", help="Named set of values under --config "
-                               "(groundmap.presets)."),
+    preset: str = typer.Option("default", "--preset", help="Named set of values under --config (groundmap.presets)."),
     assign: list[str] = typer.Option([], "--set", help="SECTION.KEY=VALUE over --config (repeatable)."),
     frames_per_patch: int | None = typer.Option(None, help="estimation.patch.frames_per_patch"),
     spacing_m: float | None = typer.Option(None, "--spacing", help="estimation.pose_spacing_m (m)"),
-    footprint_length_m: float | None = typer.Option(None, "--footprint-length",
-                                                    help="estimation.patch.footprint_length_m (m)"),
-    footprint_width_m: float | None = typer.Option(None, "--footprint-width",
-                                                   help="estimation.patch.footprint_width_m (m)"),
+    footprint_length_m: float | None = typer.Option(
+        None, "--footprint-length", help="estimation.patch.footprint_length_m (m)"
+    ),
+    footprint_width_m: float | None = typer.Option(
+        None, "--footprint-width", help="estimation.patch.footprint_width_m (m)"
+    ),
     min_speed_mps: float | None = typer.Option(None, "--min-speed", help="estimation.patch.min_speed_mps (m/s)"),
     emit: str | None = typer.Option(None, help="estimation.patch.emit: auto, imu-complete or footprint-left"),
     drift: float | None = typer.Option(None, help="estimation.detector.{feature,combined}.drift"),
     threshold: float | None = typer.Option(None, help="estimation.detector.{feature,combined}.threshold"),
     reference: int | None = typer.Option(None, help="estimation.detector.{feature,combined}.reference"),
-    adapt: bool | None = typer.Option(None, "--adapt/--no-adapt",
-                                      help="estimation.detector.{feature,combined}.adapt"),
+    adapt: bool | None = typer.Option(None, "--adapt/--no-adapt", help="estimation.detector.{feature,combined}.adapt"),
     band_low_hz: float | None = typer.Option(None, "--band-low", help="estimation.vibration.low_hz (Hz)"),
     band_high_hz: float | None = typer.Option(None, "--band-high", help="estimation.vibration.high_hz (Hz)"),
     log: bool | None = typer.Option(None, "--log/--no-log", help="estimation.vibration.log"),
-    speed_exponent: float | None = typer.Option(None, "--speed-exponent",
-                                                help="estimation.vibration.speed_exponent"),
+    speed_exponent: float | None = typer.Option(None, "--speed-exponent", help="estimation.vibration.speed_exponent"),
     ratio_low_hz: float | None = typer.Option(None, "--ratio-low", help="estimation.vibration.ratio_low_hz (Hz)"),
-    forward_only: bool | None = typer.Option(None, "--forward-only/--any-direction",
-                                             help="estimation.vibration.forward_only"),
-    max_accel_mps2: float | None = typer.Option(None, "--max-accel",
-                                                help="estimation.vibration.max_accel_mps2 (m/s^2)"),
+    forward_only: bool | None = typer.Option(
+        None, "--forward-only/--any-direction", help="estimation.vibration.forward_only"
+    ),
+    max_accel_mps2: float | None = typer.Option(
+        None, "--max-accel", help="estimation.vibration.max_accel_mps2 (m/s^2)"
+    ),
     settle_s: float | None = typer.Option(None, "--settle", help="estimation.vibration.settle_s (s)"),
     min_sigma: float | None = typer.Option(None, "--min-sigma", help="estimation.vibration.min_sigma"),
     speed_tolerance: float | None = typer.Option(None, "--speed-tolerance", help="estimation.speed_tolerance"),
@@ -107,11 +111,20 @@ def vibration(
     if Sensor.IMU not in sensors:
         raise RecordingError("no IMU stream (imu0/data.csv): the vibration path needs one", recording)
     if Sensor.ODOMETRY not in sensors:
-        raise RecordingError("no external odometry (odom0/data.csv): the IMU-only path needs the vehicle "
-                             "trajectory to cut patches by distance", recording)
+        raise RecordingError(
+            "no external odometry (odom0/data.csv): the IMU-only path needs the vehicle "
+            "trajectory to cut patches by distance",
+            recording,
+        )
     con = Console(stderr=True)
-    doc = run_recording(recording, out, config=cfg, progress=not quiet, sensors={Sensor.IMU, Sensor.ODOMETRY},
-                        log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)))
+    doc = run_recording(
+        recording,
+        out,
+        config=cfg,
+        progress=not quiet,
+        sensors={Sensor.IMU, Sensor.ODOMETRY},
+        log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)),
+    )
     print_summary(doc, Console())
 
 

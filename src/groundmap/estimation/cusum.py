@@ -64,8 +64,7 @@ class CusumConfig:
         if not (self.threshold > 0 and np.isfinite(self.threshold)):
             raise InputError(f"CUSUM threshold must be finite and > 0, got {self.threshold}")
         if int(self.reference) < 2:
-            raise InputError(f"CUSUM reference window must hold at least 2 values to learn sigma, "
-                             f"got {self.reference}")
+            raise InputError(f"CUSUM reference window must hold at least 2 values to learn sigma, got {self.reference}")
         if not self.clip > 0:
             raise InputError(f"CUSUM clip must be > 0, got {self.clip}")
         if not self.min_sigma > 0:
@@ -211,9 +210,11 @@ class CombinedCusum:
         self.config = config or DetectorConfig().combined
         self.n_features = int(n_features)
         if self.n_features > 1 and self.config.reference < MIN_COMBINED_REFERENCE:
-            raise InputError(f"a combined CUSUM needs a reference window of at least {MIN_COMBINED_REFERENCE} "
-                             f"values (the F-distribution variance of its errors is finite only then), "
-                             f"got {self.config.reference}")
+            raise InputError(
+                f"a combined CUSUM needs a reference window of at least {MIN_COMBINED_REFERENCE} "
+                f"values (the F-distribution variance of its errors is finite only then), "
+                f"got {self.config.reference}"
+            )
         self._single = Cusum(1, self.config) if self.n_features == 1 else None
         self._ref = _Reference(self.n_features, self.config)
         self.stat = 0.0
@@ -299,9 +300,13 @@ class ChangeDetector:
             test of it, not the same test again with the combined test's parameters.
     """
 
-    def __init__(self, feature_names: tuple[str, ...] = FEATURE_NAMES,
-                 groups: Mapping[str, tuple[str, ...]] | None = None,
-                 config: DetectorConfig | None = None, absent: Collection[str] = ()) -> None:
+    def __init__(
+        self,
+        feature_names: tuple[str, ...] = FEATURE_NAMES,
+        groups: Mapping[str, tuple[str, ...]] | None = None,
+        config: DetectorConfig | None = None,
+        absent: Collection[str] = (),
+    ) -> None:
         self.feature_names = tuple(feature_names)
         self.config = config or DetectorConfig()
         index = {n: j for j, n in enumerate(self.feature_names) if n not in absent}
@@ -328,11 +333,12 @@ class ChangeDetector:
         """Feed one feature vector (n_features,) float (NaN = missing); returns the alarms of this step."""
         v = np.atleast_1d(np.asarray(x, dtype=np.float64))
         if v.shape != (len(self.feature_names),):
-            raise InputError(f"ChangeDetector.update: expected {len(self.feature_names)} features, "
-                             f"got shape {v.shape}")
-        step = DetectionStep(self._features.update(v),
-                             {g: self._groups[g].update(v[cols]) for g, cols in self.groups.items()},
-                             self._all.update(v[self._all_cols]))
+            raise InputError(f"ChangeDetector.update: expected {len(self.feature_names)} features, got shape {v.shape}")
+        step = DetectionStep(
+            self._features.update(v),
+            {g: self._groups[g].update(v[cols]) for g, cols in self.groups.items()},
+            self._all.update(v[self._all_cols]),
+        )
         self._steps.append(step)
         return step
 
@@ -369,10 +375,13 @@ class DetectionTable:
         raise InputError(f"unknown detector {detector!r} (known: {', '.join(known)})")
 
 
-def detect_changes(features: npt.ArrayLike, feature_names: tuple[str, ...] = FEATURE_NAMES,
-                   groups: Mapping[str, tuple[str, ...]] | None = None,
-                   config: DetectorConfig | None = None,
-                   restart_before: npt.ArrayLike | None = None) -> DetectionTable:
+def detect_changes(
+    features: npt.ArrayLike,
+    feature_names: tuple[str, ...] = FEATURE_NAMES,
+    groups: Mapping[str, tuple[str, ...]] | None = None,
+    config: DetectorConfig | None = None,
+    restart_before: npt.ArrayLike | None = None,
+) -> DetectionTable:
     """Run a :class:`ChangeDetector` over a (P, n_features) table, row by row (the online run, offline).
 
     ``restart_before`` (P,) bool restarts every test just before the marked rows. Features without a finite value
@@ -381,8 +390,7 @@ def detect_changes(features: npt.ArrayLike, feature_names: tuple[str, ...] = FEA
     table = np.asarray(features, dtype=np.float64)
     if table.ndim != 2 or table.shape[1] != len(feature_names):
         raise InputError(f"detect_changes: expected a (P, {len(feature_names)}) feature table, got {table.shape}")
-    restart = np.zeros(table.shape[0], dtype=bool) if restart_before is None else \
-        np.asarray(restart_before, dtype=bool)
+    restart = np.zeros(table.shape[0], dtype=bool) if restart_before is None else np.asarray(restart_before, dtype=bool)
     if restart.shape != (table.shape[0],):
         raise InputError(f"restart_before: expected shape ({table.shape[0]},), got {restart.shape}")
     has_value: BoolArray = np.asarray(np.isfinite(table).any(axis=0), dtype=bool)

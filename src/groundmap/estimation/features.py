@@ -69,9 +69,9 @@ def c1c2c3(rgb: npt.ArrayLike) -> FloatArray:
     if np.any(x < 0):
         raise InputError("rgb: colour values must be non-negative")
     r, g, b = x[:, 0], x[:, 1], x[:, 2]
-    out = np.stack([np.arctan2(r, np.maximum(g, b)),
-                    np.arctan2(g, np.maximum(r, b)),
-                    np.arctan2(b, np.maximum(r, g))], axis=1)
+    out = np.stack(
+        [np.arctan2(r, np.maximum(g, b)), np.arctan2(g, np.maximum(r, b)), np.arctan2(b, np.maximum(r, g))], axis=1
+    )
     black = (r == 0) & (g == 0) & (b == 0)
     out[black] = np.nan
     return out
@@ -139,10 +139,15 @@ def _column(x: npt.ArrayLike | None, name: str) -> FloatArray | None:
     return v
 
 
-def patch_features(rgb: npt.ArrayLike | None = None, temperature_degc: npt.ArrayLike | None = None,
-                   ndvi: npt.ArrayLike | None = None, accel_z_mps2: npt.ArrayLike | None = None, *,
-                   min_points: int = DEFAULT_MIN_POINTS,
-                   min_imu_samples: int = DEFAULT_MIN_IMU_SAMPLES) -> FeatureVector:
+def patch_features(
+    rgb: npt.ArrayLike | None = None,
+    temperature_degc: npt.ArrayLike | None = None,
+    ndvi: npt.ArrayLike | None = None,
+    accel_z_mps2: npt.ArrayLike | None = None,
+    *,
+    min_points: int = DEFAULT_MIN_POINTS,
+    min_imu_samples: int = DEFAULT_MIN_IMU_SAMPLES,
+) -> FeatureVector:
     """The 21 features of one ground patch.
 
     Args:
@@ -166,7 +171,7 @@ def patch_features(rgb: npt.ArrayLike | None = None, temperature_degc: npt.Array
         parts: list[str] = []
         for k in range(3):
             m, why = moments(c[ok, k], min_points)
-            values[4 * k: 4 * k + 4] = m
+            values[4 * k : 4 * k + 4] = m
             if why is not None:
                 parts.append(f"{COLOUR_CHANNELS[k]}: {why}")
         if parts:

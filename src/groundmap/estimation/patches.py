@@ -74,8 +74,9 @@ class PatchConfig:
         if int(self.frames_per_patch) < 1:
             raise InputError(f"frames_per_patch must be >= 1, got {self.frames_per_patch}")
         if not (self.footprint_length_m > 0 and self.footprint_width_m > 0):
-            raise InputError(f"footprint must have positive size, got {self.footprint_length_m} m x "
-                             f"{self.footprint_width_m} m")
+            raise InputError(
+                f"footprint must have positive size, got {self.footprint_length_m} m x {self.footprint_width_m} m"
+            )
         if self.min_speed_mps < 0:
             raise InputError(f"min_speed_mps must be >= 0, got {self.min_speed_mps}")
 
@@ -127,8 +128,9 @@ def _rects_overlap(a: FloatArray, b: FloatArray) -> bool:
     return True
 
 
-def in_footprint(points_world: npt.ArrayLike, world_from_vehicle: npt.ArrayLike, config: PatchConfig) -> \
-        npt.NDArray[np.bool_]:
+def in_footprint(
+    points_world: npt.ArrayLike, world_from_vehicle: npt.ArrayLike, config: PatchConfig
+) -> npt.NDArray[np.bool_]:
     """(N,) bool: which (N, 3) world points lie inside the footprint (in xy of the vehicle frame) at that pose."""
     p = check_array(points_world, (None, 3), "points_world")
     T = check_transform(world_from_vehicle, "world_from_vehicle")
@@ -192,8 +194,9 @@ class PatchBuilder:
         t = np.atleast_1d(np.asarray(t_ns))
         a = np.atleast_1d(np.asarray(accel_z_mps2, dtype=np.float64))
         if t.ndim != 1 or a.shape != t.shape:
-            raise InputError(f"add_imu: t_ns and accel_z_mps2 must be (M,) arrays of one length, got {t.shape} "
-                             f"and {a.shape}")
+            raise InputError(
+                f"add_imu: t_ns and accel_z_mps2 must be (M,) arrays of one length, got {t.shape} and {a.shape}"
+            )
         if not np.issubdtype(t.dtype, np.integer):
             raise InputError(f"add_imu: t_ns must be integer nanoseconds, got dtype {t.dtype}")
         if t.size == 0:
@@ -206,9 +209,16 @@ class PatchBuilder:
         self._imu_a = np.concatenate([self._imu_a, a])
         return []
 
-    def add_frame(self, t_ns: int, world_from_vehicle: npt.ArrayLike, points_world: npt.ArrayLike | None = None,
-                  *, rgb: npt.ArrayLike | None = None, temperature_degc: npt.ArrayLike | None = None,
-                  ndvi: npt.ArrayLike | None = None) -> list[Patch]:
+    def add_frame(
+        self,
+        t_ns: int,
+        world_from_vehicle: npt.ArrayLike,
+        points_world: npt.ArrayLike | None = None,
+        *,
+        rgb: npt.ArrayLike | None = None,
+        temperature_degc: npt.ArrayLike | None = None,
+        ndvi: npt.ArrayLike | None = None,
+    ) -> list[Patch]:
         """Add one stereo frame (or a pose-only frame) and return the patches the vehicle has now left.
 
         Args:
@@ -240,8 +250,9 @@ class PatchBuilder:
         out: list[Patch] = []
         here = _rect_world(T, self._corners)
         imu_complete = self.config.emit.resolve(with_points=points_world is not None) is EmitRule.IMU_COMPLETE
-        while self._waiting and (imu_complete or not any(
-                _rects_overlap(here, _rect_world(P, self._corners)) for P in self._waiting[0].poses)):
+        while self._waiting and (
+            imu_complete or not any(_rects_overlap(here, _rect_world(P, self._corners)) for P in self._waiting[0].poses)
+        ):
             out.append(self._emit(self._waiting.pop(0), t))
         self._prune()
         return out
@@ -256,8 +267,14 @@ class PatchBuilder:
         return out
 
     # ------------------------------------------------------------------ internals
-    def _buffer_points(self, T: FloatArray, points_world: npt.ArrayLike, rgb: npt.ArrayLike | None,
-                       temperature_degc: npt.ArrayLike | None, ndvi: npt.ArrayLike | None) -> None:
+    def _buffer_points(
+        self,
+        T: FloatArray,
+        points_world: npt.ArrayLike,
+        rgb: npt.ArrayLike | None,
+        temperature_degc: npt.ArrayLike | None,
+        ndvi: npt.ArrayLike | None,
+    ) -> None:
         p = check_array(points_world, (None, 3), "points_world")
         n = p.shape[0]
         self._has["points"] = True
@@ -278,13 +295,15 @@ class PatchBuilder:
         # margin a turn can swing the footprint over), from the footprint's rear to corridor_ahead_m ahead
         q = (p - T[:3, 3]) @ T[:3, :3]
         hw, hl = self.config.footprint_width_m / 2, self.config.footprint_length_m / 2
-        keep = (np.abs(q[:, 1]) <= hw + 0.5 * self.config.footprint_length_m) & \
-            (q[:, 0] >= self.config.footprint_offset_x_m - hl) & (q[:, 0] <= self.config.corridor_ahead_m) & \
-            np.all(np.isfinite(p), axis=1)
+        keep = (
+            (np.abs(q[:, 1]) <= hw + 0.5 * self.config.footprint_length_m)
+            & (q[:, 0] >= self.config.footprint_offset_x_m - hl)
+            & (q[:, 0] <= self.config.corridor_ahead_m)
+            & np.all(np.isfinite(p), axis=1)
+        )
         if np.any(keep):
             pk = p[keep]
-            self._chunks.append(_Chunk(pk, c[keep], th[keep], nd[keep], pk[:, :2].min(axis=0),
-                                       pk[:, :2].max(axis=0)))
+            self._chunks.append(_Chunk(pk, c[keep], th[keep], nd[keep], pk[:, :2].min(axis=0), pk[:, :2].max(axis=0)))
 
     def _prune(self) -> None:
         """Drop buffered points and IMU samples no pending patch can use any more."""
@@ -304,8 +323,7 @@ class PatchBuilder:
             # a frame's points go once its whole xy box is behind the oldest pending patch (cheap: 4 corners)
             T0 = oldest.poses[0]
             limit = self.config.footprint_offset_x_m - self.config.footprint_length_m
-            self._chunks = [ch for ch in self._chunks if float(np.max(
-                (ch.corners() - T0[:2, 3]) @ T0[:2, 0])) >= limit]
+            self._chunks = [ch for ch in self._chunks if float(np.max((ch.corners() - T0[:2, 3]) @ T0[:2, 0])) >= limit]
 
     def _emit(self, p: _Pending, emitted_ns: int) -> Patch:
         cfg = self.config
@@ -341,15 +359,28 @@ class PatchBuilder:
             pts_t if self._has["temperature"] else None,
             pts_n if self._has["ndvi"] else None,
             a_imu if self._has["imu"] else None,
-            min_points=cfg.min_points, min_imu_samples=cfg.min_imu_samples)
+            min_points=cfg.min_points,
+            min_imu_samples=cfg.min_imu_samples,
+        )
         if not self._has["points"]:
             # a pose-only run has no visual sensor at all: say so rather than "no colour data" thrice
             visual = dict.fromkeys(("colour", "thermal", "ndvi"), "no stereo points")
             feats = FeatureVector(feats.values, {**feats.reasons, **visual})
         centre_xy = 0.5 * (lo_xy + hi_xy)
         centre = np.array([centre_xy[0], centre_xy[1], float(np.mean(poses[:, 2, 3]))])
-        return Patch(p.id, int(p.t_ns[0]), int(p.end_ns), int(emitted_ns), centre, len(p.poses), n_pts,
-                     int(t_imu.size), feats, poses, self._speed(p.t_ns[0], p.end_ns))
+        return Patch(
+            p.id,
+            int(p.t_ns[0]),
+            int(p.end_ns),
+            int(emitted_ns),
+            centre,
+            len(p.poses),
+            n_pts,
+            int(t_imu.size),
+            feats,
+            poses,
+            self._speed(p.t_ns[0], p.end_ns),
+        )
 
     def _speed(self, t0: int, t1: int) -> float:
         ft = np.asarray(self._frame_t, dtype=np.int64)
@@ -372,8 +403,9 @@ class PatchBuilder:
         return t_imu[ok], a_imu[ok]
 
 
-def frames_from_trajectory(trajectory: Trajectory, spacing_m: float, *, min_dt_s: float = 0.0) -> \
-        tuple[npt.NDArray[np.int64], FloatArray]:
+def frames_from_trajectory(
+    trajectory: Trajectory, spacing_m: float, *, min_dt_s: float = 0.0
+) -> tuple[npt.NDArray[np.int64], FloatArray]:
     """Pose-only frames for an IMU-only run: a pose every ``spacing_m`` of distance travelled.
 
     The distance is the path length of the trajectory positions (xy and z), interpolated linearly between

@@ -31,17 +31,26 @@ class EstimationStage:
         if self._builder is not None and t_ns.size:
             self._builder.add_imu(t_ns, accel_z_mps2)
 
-    def add_frame(self, t_ns: int, world_from_vehicle: FloatArray, points_world_m: FloatArray, *,
-                  rgb: npt.NDArray[np.float32], temperature_degc: npt.NDArray[np.float32] | None,
-                  ndvi: npt.NDArray[np.float32] | None) -> None:
+    def add_frame(
+        self,
+        t_ns: int,
+        world_from_vehicle: FloatArray,
+        points_world_m: FloatArray,
+        *,
+        rgb: npt.NDArray[np.float32],
+        temperature_degc: npt.NDArray[np.float32] | None,
+        ndvi: npt.NDArray[np.float32] | None,
+    ) -> None:
         """One fused stereo frame: its world points with their attributes (None: that sensor is not used)."""
         if self._builder is None:
             raise RuntimeError("EstimationStage.add_frame on a pose-only stage")
-        self._patches += self._builder.add_frame(t_ns, world_from_vehicle, points_world_m, rgb=rgb,
-                                                 temperature_degc=temperature_degc, ndvi=ndvi)
+        self._patches += self._builder.add_frame(
+            t_ns, world_from_vehicle, points_world_m, rgb=rgb, temperature_degc=temperature_degc, ndvi=ndvi
+        )
 
-    def result(self, trajectory: Trajectory | None, imu_t_ns: npt.NDArray[np.int64], accel_z_mps2: FloatArray
-               ) -> tuple[PatchTable, list[Change], list[Patch]]:
+    def result(
+        self, trajectory: Trajectory | None, imu_t_ns: npt.NDArray[np.int64], accel_z_mps2: FloatArray
+    ) -> tuple[PatchTable, list[Change], list[Patch]]:
         """Close the patches and run the detectors. Pose-only: patches along ``trajectory`` from the IMU
         samples (stamps inside its span)."""
         cfg = self.config
@@ -51,9 +60,16 @@ class EstimationStage:
             if len(table):
                 table = table.with_detection(cfg.detector)
         elif trajectory is not None and imu_t_ns.size:
-            table = vibration_table(imu_t_ns, accel_z_mps2, trajectory, spacing_m=cfg.pose_spacing_m,
-                                    config=cfg.patch, detection=cfg.vibration, detector=cfg.detector,
-                                    speed_tolerance=cfg.speed_tolerance)
+            table = vibration_table(
+                imu_t_ns,
+                accel_z_mps2,
+                trajectory,
+                spacing_m=cfg.pose_spacing_m,
+                config=cfg.patch,
+                detection=cfg.vibration,
+                detector=cfg.detector,
+                speed_tolerance=cfg.speed_tolerance,
+            )
         else:
             table = patch_table([])
         changes = table.changes() if table.alarms is not None else []

@@ -31,8 +31,12 @@ class Change:
     detectors: tuple[str, ...]
 
     def to_dict(self) -> dict[str, object]:
-        return {"t_ns": int(self.t_ns), "patch_id": int(self.patch_id),
-                "position_m": [float(v) for v in self.position_m], "detectors": list(self.detectors)}
+        return {
+            "t_ns": int(self.t_ns),
+            "patch_id": int(self.patch_id),
+            "position_m": [float(v) for v in self.position_m],
+            "detectors": list(self.detectors),
+        }
 
 
 @dataclass(frozen=True, eq=False)
@@ -60,9 +64,15 @@ class PatchTable:
     def columns(self) -> dict[str, npt.NDArray[np.generic] | list[str]]:
         """Flat named columns (the patches.parquet / patches.csv schema), in order."""
         cols: dict[str, npt.NDArray[np.generic] | list[str]] = {
-            "id": self.id, "start_ns": self.start_ns, "end_ns": self.end_ns, "emitted_ns": self.emitted_ns,
-            "x_m": self.center_m[:, 0], "y_m": self.center_m[:, 1], "z_m": self.center_m[:, 2],
-            "n_points": self.n_points, "n_imu": self.n_imu,
+            "id": self.id,
+            "start_ns": self.start_ns,
+            "end_ns": self.end_ns,
+            "emitted_ns": self.emitted_ns,
+            "x_m": self.center_m[:, 0],
+            "y_m": self.center_m[:, 1],
+            "z_m": self.center_m[:, 2],
+            "n_points": self.n_points,
+            "n_imu": self.n_imu,
             "speed_mps": self.speed_mps if self.speed_mps is not None else np.full(len(self), np.nan),
         }
         for j, name in enumerate(FEATURE_NAMES):
@@ -78,10 +88,13 @@ class PatchTable:
         cols["nan_reasons"] = ["; ".join(f"{g}: {r}" for g, r in d.items()) for d in self.reasons]
         return cols
 
-    def with_detection(self, config: DetectorConfig | None = None,
-                       detection_features: FloatArray | None = None,
-                       restart_before: npt.ArrayLike | None = None,
-                       vibration_detection: FloatArray | None = None) -> PatchTable:
+    def with_detection(
+        self,
+        config: DetectorConfig | None = None,
+        detection_features: FloatArray | None = None,
+        restart_before: npt.ArrayLike | None = None,
+        vibration_detection: FloatArray | None = None,
+    ) -> PatchTable:
         """The same table with CUSUM alarms (per feature, per group, all) computed over its rows in order.
 
         ``detection_features`` (P, 21), when given, is what the detectors watch instead of ``features`` (e.g.
@@ -94,10 +107,22 @@ class PatchTable:
         if x.shape != self.features.shape:
             raise InputError(f"detection_features: expected shape {self.features.shape}, got {x.shape}")
         det = detect_changes(x, FEATURE_NAMES, FEATURE_GROUPS, config, restart_before)
-        return PatchTable(self.id, self.start_ns, self.end_ns, self.emitted_ns, self.center_m, self.n_points,
-                          self.n_imu, self.features, self.reasons, det, self.speed_mps,
-                          self.vibration_detection if vibration_detection is None else
-                          np.asarray(vibration_detection, dtype=np.float64))
+        return PatchTable(
+            self.id,
+            self.start_ns,
+            self.end_ns,
+            self.emitted_ns,
+            self.center_m,
+            self.n_points,
+            self.n_imu,
+            self.features,
+            self.reasons,
+            det,
+            self.speed_mps,
+            self.vibration_detection
+            if vibration_detection is None
+            else np.asarray(vibration_detection, dtype=np.float64),
+        )
 
     def changes(self, detector: str | None = None) -> list[Change]:
         """One :class:`Change` per patch where a detector alarmed (only ``detector`` if given)."""
@@ -125,5 +150,16 @@ def patch_table(patches: Sequence[Patch]) -> PatchTable:
     feats = np.stack([p.features.values for p in patches]) if n else np.zeros((0, N_FEATURES))
     centre = np.stack([p.center_m for p in patches]) if n else np.zeros((0, 3))
     speed = np.array([p.speed_mps for p in patches], dtype=np.float64).reshape(n)
-    return PatchTable(ints("id"), ints("start_ns"), ints("end_ns"), ints("emitted_ns"), centre, ints("n_points"),
-                      ints("n_imu"), feats, tuple(dict(p.features.reasons) for p in patches), None, speed)
+    return PatchTable(
+        ints("id"),
+        ints("start_ns"),
+        ints("end_ns"),
+        ints("emitted_ns"),
+        centre,
+        ints("n_points"),
+        ints("n_imu"),
+        feats,
+        tuple(dict(p.features.reasons) for p in patches),
+        None,
+        speed,
+    )

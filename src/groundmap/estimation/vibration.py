@@ -25,8 +25,14 @@ PAPER_FRAME_SPACING_M = 0.8 / 7.5
 _RMS = FEATURE_NAMES.index("accel_z_rms")
 
 
-def vibration_patches(imu_t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, trajectory: Trajectory, *,
-                      spacing_m: float = PAPER_FRAME_SPACING_M, config: PatchConfig | None = None) -> list[Patch]:
+def vibration_patches(
+    imu_t_ns: npt.ArrayLike,
+    accel_z_mps2: npt.ArrayLike,
+    trajectory: Trajectory,
+    *,
+    spacing_m: float = PAPER_FRAME_SPACING_M,
+    config: PatchConfig | None = None,
+) -> list[Patch]:
     """Patches (with only the vibration feature) from an IMU stream located on an external trajectory.
 
     Args:
@@ -42,15 +48,17 @@ def vibration_patches(imu_t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, traj
     t = np.asarray(imu_t_ns)
     a = np.asarray(accel_z_mps2, dtype=np.float64)
     if t.ndim != 1 or a.shape != t.shape or not np.issubdtype(t.dtype, np.integer):
-        raise InputError(f"vibration_patches: expected (M,) int ns stamps and (M,) accelerations, got "
-                         f"{t.shape} {t.dtype} and {a.shape}")
+        raise InputError(
+            f"vibration_patches: expected (M,) int ns stamps and (M,) accelerations, got "
+            f"{t.shape} {t.dtype} and {a.shape}"
+        )
     frame_t, frame_T = frames_from_trajectory(trajectory, spacing_m)
     builder = PatchBuilder(config)
     out: list[Patch] = []
     cut = np.searchsorted(t, frame_t, side="left")
     prev = 0
     for k in range(frame_t.size):
-        builder.add_imu(t[prev:cut[k]], a[prev:cut[k]])
+        builder.add_imu(t[prev : cut[k]], a[prev : cut[k]])
         prev = int(cut[k])
         out += builder.add_frame(int(frame_t[k]), frame_T[k])
     builder.add_imu(t[prev:], a[prev:])
@@ -93,8 +101,14 @@ def speed_restarts(speed_mps: npt.ArrayLike, tolerance: float = 0.25) -> npt.NDA
     return np.array([gate.update(v) for v in np.asarray(speed_mps, dtype=np.float64).ravel()], dtype=bool)
 
 
-def band_limited_acceleration(t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, *, low_hz: float | None = None,
-                              high_hz: float | None = None, order: int = 2) -> FloatArray:
+def band_limited_acceleration(
+    t_ns: npt.ArrayLike,
+    accel_z_mps2: npt.ArrayLike,
+    *,
+    low_hz: float | None = None,
+    high_hz: float | None = None,
+    order: int = 2,
+) -> FloatArray:
     """The vertical dynamic acceleration restricted to a frequency band (causal Butterworth, scipy ``sosfilt``).
 
     Args:
@@ -111,8 +125,9 @@ def band_limited_acceleration(t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, 
     t = np.asarray(t_ns)
     a = np.asarray(accel_z_mps2, dtype=np.float64)
     if t.ndim != 1 or a.shape != t.shape:
-        raise InputError(f"band_limited_acceleration: expected (M,) stamps and (M,) accelerations, got {t.shape} "
-                         f"and {a.shape}")
+        raise InputError(
+            f"band_limited_acceleration: expected (M,) stamps and (M,) accelerations, got {t.shape} and {a.shape}"
+        )
     if low_hz is None and high_hz is None:
         return a.copy()
     if t.size < 2:
@@ -120,8 +135,9 @@ def band_limited_acceleration(t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, 
     fs = 1.0 / (float(np.median(np.diff(t.astype(np.int64)))) * 1e-9)
     for name, f in (("low", low_hz), ("high", high_hz)):
         if f is not None and not 0 < f < fs / 2:
-            raise InputError(f"vibration band: {name} corner {f} Hz must be in (0, {fs / 2:.1f}) Hz (IMU at "
-                             f"{fs:.1f} Hz)")
+            raise InputError(
+                f"vibration band: {name} corner {f} Hz must be in (0, {fs / 2:.1f}) Hz (IMU at {fs:.1f} Hz)"
+            )
     if low_hz is not None and high_hz is not None:
         if not low_hz < high_hz:
             raise InputError(f"vibration band: low corner {low_hz} Hz must be below the high corner {high_hz} Hz")
@@ -133,9 +149,15 @@ def band_limited_acceleration(t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, 
     return np.asarray(sosfilt(sos, a), dtype=np.float64)
 
 
-def motion_mask(imu_t_ns: npt.ArrayLike, trajectory: Trajectory, *, forward_only: bool = False,
-                min_speed_mps: float = 0.0, max_accel_mps2: float = float("inf"),
-                settle_s: float = 0.5) -> npt.NDArray[np.bool_]:
+def motion_mask(
+    imu_t_ns: npt.ArrayLike,
+    trajectory: Trajectory,
+    *,
+    forward_only: bool = False,
+    min_speed_mps: float = 0.0,
+    max_accel_mps2: float = float("inf"),
+    settle_s: float = 0.5,
+) -> npt.NDArray[np.bool_]:
     """(M,) bool: the IMU samples taken in steady driving, by the odometry.
 
     Args:
@@ -213,14 +235,22 @@ class VibrationDetection:
         if self.speed_exponent != 0.0 and not self.log:
             raise InputError("a vibration speed exponent needs the log feature (log RMS - b log speed)")
         if not (np.isfinite(self.speed_exponent) and self.min_sigma >= 0):
-            raise InputError(f"vibration detection: speed exponent must be finite and min sigma >= 0, got "
-                             f"{self.speed_exponent} and {self.min_sigma}")
+            raise InputError(
+                f"vibration detection: speed exponent must be finite and min sigma >= 0, got "
+                f"{self.speed_exponent} and {self.min_sigma}"
+            )
 
     @property
     def is_paper(self) -> bool:
         """True when the test watches the paper's feature unchanged."""
-        return self.low_hz is None and self.high_hz is None and not self.log and not self.ratio_low_hz and \
-            not self.forward_only and not np.isfinite(self.max_accel_mps2)
+        return (
+            self.low_hz is None
+            and self.high_hz is None
+            and not self.log
+            and not self.ratio_low_hz
+            and not self.forward_only
+            and not np.isfinite(self.max_accel_mps2)
+        )
 
     def feature(self, rms_mps2: npt.ArrayLike, speed_mps: npt.ArrayLike) -> FloatArray:
         """(P,) watched value from (P,) band RMS (m/s^2) and (P,) patch speeds (m/s); NaN where undefined."""
@@ -235,10 +265,17 @@ class VibrationDetection:
         return np.where(np.isfinite(x), x, np.nan)
 
 
-def vibration_table(imu_t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, trajectory: Trajectory, *,
-                    spacing_m: float = PAPER_FRAME_SPACING_M, config: PatchConfig | None = None,
-                    detection: VibrationDetection | None = None, detector: DetectorConfig | None = None,
-                    speed_tolerance: float = 0.0) -> PatchTable:
+def vibration_table(
+    imu_t_ns: npt.ArrayLike,
+    accel_z_mps2: npt.ArrayLike,
+    trajectory: Trajectory,
+    *,
+    spacing_m: float = PAPER_FRAME_SPACING_M,
+    config: PatchConfig | None = None,
+    detection: VibrationDetection | None = None,
+    detector: DetectorConfig | None = None,
+    speed_tolerance: float = 0.0,
+) -> PatchTable:
     """The IMU-only path end to end: vibration patches, the watched vibration value, and the CUSUM alarms.
 
     Args:
@@ -255,15 +292,26 @@ def vibration_table(imu_t_ns: npt.ArrayLike, accel_z_mps2: npt.ArrayLike, trajec
     table = patch_table(vibration_patches(imu_t_ns, accel_z_mps2, trajectory, spacing_m=spacing_m, config=config))
     cfg = detector or DetectorConfig()
     if det.min_sigma > 0:
-        cfg = DetectorConfig(feature=replace(cfg.feature, min_sigma=max(cfg.feature.min_sigma, det.min_sigma)),
-                             combined=replace(cfg.combined, min_sigma=max(cfg.combined.min_sigma, det.min_sigma)))
-    restarts = speed_restarts(table.speed_mps, speed_tolerance) if speed_tolerance > 0 and \
-        table.speed_mps is not None else None
+        cfg = DetectorConfig(
+            feature=replace(cfg.feature, min_sigma=max(cfg.feature.min_sigma, det.min_sigma)),
+            combined=replace(cfg.combined, min_sigma=max(cfg.combined.min_sigma, det.min_sigma)),
+        )
+    restarts = (
+        speed_restarts(table.speed_mps, speed_tolerance)
+        if speed_tolerance > 0 and table.speed_mps is not None
+        else None
+    )
     if det.is_paper:
         return table.with_detection(cfg, restart_before=restarts)
     pcfg = config or PatchConfig()
-    keep = motion_mask(imu_t_ns, trajectory, forward_only=det.forward_only, min_speed_mps=pcfg.min_speed_mps,
-                       max_accel_mps2=det.max_accel_mps2, settle_s=det.settle_s)
+    keep = motion_mask(
+        imu_t_ns,
+        trajectory,
+        forward_only=det.forward_only,
+        min_speed_mps=pcfg.min_speed_mps,
+        max_accel_mps2=det.max_accel_mps2,
+        settle_s=det.settle_s,
+    )
 
     def watched_rms(low: float | None, high: float | None) -> FloatArray:
         a = band_limited_acceleration(imu_t_ns, accel_z_mps2, low_hz=low, high_hz=high, order=det.order)

@@ -44,14 +44,19 @@ class ChangeScore:
     def to_dict(self) -> dict[str, object]:
         return {
             "delays_s": [None if not np.isfinite(d) else float(d) for d in self.delays_s],
-            "detected": self.detected, "missed": self.missed, "false_alarms": self.false_alarms,
-            "early_alarms": self.early, "false_alarm_ns": [int(t) for t in self.false_alarm_ns],
-            "duration_s": self.duration_s, "false_alarms_per_5min": self.false_alarms_per_5min,
+            "detected": self.detected,
+            "missed": self.missed,
+            "false_alarms": self.false_alarms,
+            "early_alarms": self.early,
+            "false_alarm_ns": [int(t) for t in self.false_alarm_ns],
+            "duration_s": self.duration_s,
+            "false_alarms_per_5min": self.false_alarms_per_5min,
         }
 
 
-def score_changes(alarm_ns: npt.ArrayLike, truth_ns: npt.ArrayLike, *, max_delay_s: float,
-                  duration_s: float | None = None) -> ChangeScore:
+def score_changes(
+    alarm_ns: npt.ArrayLike, truth_ns: npt.ArrayLike, *, max_delay_s: float, duration_s: float | None = None
+) -> ChangeScore:
     """Match alarms (K,) int ns to true change stamps (T,) int ns; ``duration_s`` of the scored span."""
     a = np.sort(np.asarray(alarm_ns, dtype=np.int64).ravel())
     tr = np.sort(np.asarray(truth_ns, dtype=np.int64).ravel())

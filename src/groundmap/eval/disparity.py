@@ -24,8 +24,9 @@ class DisparityErrors:
     threshold_px: float
 
 
-def disparity_errors(disparity_px: npt.ArrayLike, truth_px: npt.ArrayLike, threshold_px: float = 2.0,
-                     mask: npt.ArrayLike | None = None) -> DisparityErrors:
+def disparity_errors(
+    disparity_px: npt.ArrayLike, truth_px: npt.ArrayLike, threshold_px: float = 2.0, mask: npt.ArrayLike | None = None
+) -> DisparityErrors:
     """Compare (H, W) disparities on pixels where the truth is finite (and ``mask`` is True).
 
     disparity_px: estimate, NaN = invalid; truth_px: NaN or +-inf = unknown (Middlebury uses +inf).
@@ -47,5 +48,11 @@ def disparity_errors(disparity_px: npt.ArrayLike, truth_px: npt.ArrayLike, thres
     nv = int(valid.sum())
     err = np.abs(d[valid] - gt[valid])
     bad = int(np.sum(err > threshold_px))
-    return DisparityErrors(n, nv / n, bad / nv if nv else float("nan"), (bad + n - nv) / n,
-                           float(err.mean()) if nv else float("nan"), float(threshold_px))
+    return DisparityErrors(
+        n,
+        nv / n,
+        bad / nv if nv else float("nan"),
+        (bad + n - nv) / n,
+        float(err.mean()) if nv else float("nan"),
+        float(threshold_px),
+    )

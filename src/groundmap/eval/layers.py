@@ -26,7 +26,11 @@ def manhole_edge_error(layer: npt.NDArray[np.float64], truth_label_frac: npt.NDA
     edge = truth ^ ndimage.binary_erosion(truth)
     dist = ndimage.distance_transform_edt(~edge)
     wrong = (est ^ truth) & covered
-    return {"manhole_edge_max_err_cells": float(dist[wrong].max() - 0.0) if wrong.any() else 0.0,
-            "manhole_wrong_cells": int(wrong.sum()), "manhole_cells": int(truth.sum()),
-            "manhole_covered_frac": float(np.mean(np.isfinite(layer[truth]))),
-            "manhole_inside_degc": float(t_in), "manhole_ring_degc": float(t_out)}
+    return {
+        "manhole_edge_max_err_cells": float(dist[wrong].max() - 0.0) if wrong.any() else 0.0,
+        "manhole_wrong_cells": int(wrong.sum()),
+        "manhole_cells": int(truth.sum()),
+        "manhole_covered_frac": float(np.mean(np.isfinite(layer[truth]))),
+        "manhole_inside_degc": float(t_in),
+        "manhole_ring_degc": float(t_out),
+    }

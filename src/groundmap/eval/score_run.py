@@ -43,8 +43,9 @@ class Truth:
             raise RecordingError("no truth/ folder: evaluation needs a simulated recording", Path(recording))
         # A simulated run has every part; imported real data (e.g. BorealTC) may have only changes.csv.
         map_file, poses_file = self.root / "map.yaml", self.root / "poses.csv"
-        self.meta: dict[str, Any] = (yaml.safe_load(map_file.read_text(encoding="utf-8")) or {}
-                                     if map_file.is_file() else {})
+        self.meta: dict[str, Any] = (
+            yaml.safe_load(map_file.read_text(encoding="utf-8")) or {} if map_file.is_file() else {}
+        )
         self.geometry = MapGeometry.from_dict(self.meta["geometry"]) if "geometry" in self.meta else None
         self.materials = {int(k): str(v) for k, v in self.meta.get("materials", {}).items()}
         self.trajectory: Trajectory | None = None
@@ -117,8 +118,12 @@ def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = Tr
         m: dict[str, Any] = {"frames": len(est)}
         try:
             rel = relative_errors(truth.trajectory, est, lengths_m=_lengths(truth.trajectory, est))
-            m.update(translation_error_pct=rel.translation_pct, rotation_error_deg_per_m=rel.rotation_deg_per_m,
-                     pairs=rel.n_pairs, per_length_m={str(k): list(v) for k, v in rel.per_length.items()})
+            m.update(
+                translation_error_pct=rel.translation_pct,
+                rotation_error_deg_per_m=rel.rotation_deg_per_m,
+                pairs=rel.n_pairs,
+                per_length_m={str(k): list(v) for k, v in rel.per_length.items()},
+            )
         except InputError as err:
             m["relative_error"] = f"not computed: {err}"
         aligned = Trajectory(est.t_ns, truth_from_run @ est.world_from_body)
@@ -139,8 +144,9 @@ def _lengths(truth: Trajectory, est: Trajectory) -> tuple[float, ...]:
     return tuple(L for L in (2.0, 4.0, 6.0, 8.0, 10.0) if length > L) or (max(length * 0.5, 0.5),)
 
 
-def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns: tuple[int, int] | None
-                   ) -> dict[str, Any]:
+def _layer_metrics(
+    out: Path, truth: Truth, truth_from_run: FloatArray, span_ns: tuple[int, int] | None
+) -> dict[str, Any]:
     res: dict[str, Any] = {}
     layers_dir = out / "layers"
     geometry, tt = truth.geometry, truth.trajectory
@@ -164,8 +170,10 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
         has = has.ravel()
         # Coverage of the corridor the vehicle drove (its width), on the layer's own grid.
         corridor = corridor_mask(g, path_run, 0.35).ravel()
-        entry: dict[str, Any] = {"cells_with_data": int(has.sum()),
-                                 "corridor_coverage": float(has[corridor].mean()) if corridor.any() else None}
+        entry: dict[str, Any] = {
+            "cells_with_data": int(has.sum()),
+            "corridor_coverage": float(has[corridor].mean()) if corridor.any() else None,
+        }
         mat = _sample(material.astype(np.float64), geometry, pt[:, :2])
         if name in LAYER_TRUTH and data.ndim == 2:
             tv = _sample(truth.raster(LAYER_TRUTH[name]), geometry, pt[:, :2])
@@ -175,14 +183,22 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
             ok = has & np.isfinite(tv) & np.isfinite(mine)
             err = mine[ok] - tv[ok]
             if err.size:
-                entry.update(mae=float(np.mean(np.abs(err))), median_abs_error=float(np.median(np.abs(err))),
-                             rmse=float(np.sqrt(np.mean(err ** 2))), bias=float(np.mean(err)), n=int(err.size))
+                entry.update(
+                    mae=float(np.mean(np.abs(err))),
+                    median_abs_error=float(np.median(np.abs(err))),
+                    rmse=float(np.sqrt(np.mean(err**2))),
+                    bias=float(np.mean(err)),
+                    n=int(err.size),
+                )
                 per = {}
                 for mid, mname in truth.materials.items():
                     sel = mat[ok] == mid
                     if np.count_nonzero(sel) >= 20:
-                        per[mname] = {"mae": float(np.mean(np.abs(err[sel]))),
-                                      "mean": float(np.mean(mine[ok][sel])), "truth_mean": float(np.mean(tv[ok][sel]))}
+                        per[mname] = {
+                            "mae": float(np.mean(np.abs(err[sel]))),
+                            "mean": float(np.mean(mine[ok][sel])),
+                            "truth_mean": float(np.mean(tv[ok][sel])),
+                        }
                 entry["per_material"] = per
         if name == "thermal" and data.ndim == 2:
             manhole = [k for k, v in truth.materials.items() if v == "manhole"]
@@ -191,13 +207,14 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
                 entry.update(manhole_edge_error(data.astype(np.float64), frac))
         if name == "vibration_rms":
             target = truth.meta.get("expected_rms_vertical_accel_mps2") or truth.meta.get(
-                "target_rms_vertical_accel_mps2", {})
+                "target_rms_vertical_accel_mps2", {}
+            )
             v = data.ravel().astype(np.float64)
             vib: dict[str, dict[str, Any]] = {}
             # A cell's samples were taken while the footprint covered it; within half the footprint's diagonal
             # of another material they mix both grounds, while the truth is per material under all wheels.
             r = int(np.ceil(0.45 / g.cell_m))
-            disk = np.hypot(*np.mgrid[-r:r + 1, -r:r + 1]) <= r
+            disk = np.hypot(*np.mgrid[-r : r + 1, -r : r + 1]) <= r
             mat2 = mat.reshape(g.shape)
             for mid, mname in truth.materials.items():
                 pure = ndimage.binary_erosion(mat2 == mid, structure=disk).ravel()
@@ -207,8 +224,12 @@ def _layer_metrics(out: Path, truth: Truth, truth_from_run: FloatArray, span_ns:
                     # cell is lower on impulsive ground (sett joints), so it is reported beside it, not compared.
                     val = float(np.sqrt(np.mean(v[sel] ** 2)))
                     t = target.get(mname)
-                    vib[mname] = {"rms_mps2": val, "median_cell_rms_mps2": float(np.median(v[sel])),
-                                  "truth_mps2": t, "rel_error": (val - t) / t if t else None}
+                    vib[mname] = {
+                        "rms_mps2": val,
+                        "median_cell_rms_mps2": float(np.median(v[sel])),
+                        "truth_mps2": t,
+                        "rel_error": (val - t) / t if t else None,
+                    }
             entry["per_material"] = vib
         res[name] = entry
     return res
@@ -229,10 +250,10 @@ def _change_metrics(out: Path, truth: Truth, span_ns: tuple[int, int] | None) ->
     duration_s = (span_ns[1] - span_ns[0]) * 1e-9 if span_ns is not None else None
     res: dict[str, Any] = {"truth_t_ns": [int(t) for t in t_true], "max_delay_s": max_delay_s, "detectors": {}}
     for det in ("all", *FEATURE_GROUPS):
-        alarms = np.asarray([c["t_ns"] for c in doc.get("changes", []) if det in c.get("detectors", [])],
-                            dtype=np.int64)
-        res["detectors"][det] = score_changes(alarms, t_true, max_delay_s=max_delay_s,
-                                              duration_s=duration_s).to_dict()
+        alarms = np.asarray(
+            [c["t_ns"] for c in doc.get("changes", []) if det in c.get("detectors", [])], dtype=np.int64
+        )
+        res["detectors"][det] = score_changes(alarms, t_true, max_delay_s=max_delay_s, duration_s=duration_s).to_dict()
     return res
 
 
@@ -255,6 +276,8 @@ def print_metrics(metrics: dict[str, Any], console: Console) -> None:
         for mname, pm in (e.get("per_material") or {}).items():
             if "rms_mps2" in pm:
                 truth_v = pm["truth_mps2"]
-                t.add_row(f"{name} on {mname}", f"{pm['rms_mps2']:.4f} m/s^2 (truth "
-                          + (f"{truth_v:.4f})" if isinstance(truth_v, float) else "-)"))
+                t.add_row(
+                    f"{name} on {mname}",
+                    f"{pm['rms_mps2']:.4f} m/s^2 (truth " + (f"{truth_v:.4f})" if isinstance(truth_v, float) else "-)"),
+                )
     console.print(t)

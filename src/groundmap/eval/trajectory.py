@@ -78,13 +78,16 @@ def associate(truth: Trajectory, estimate: Trajectory) -> tuple[FloatArray, Floa
     """Truth interpolated at the estimate's stamps inside the truth's span: ((M,4,4) truth, (M,4,4) estimate, t_ns)."""
     T, inside = truth.interpolate_with_mask(estimate.t_ns, OutOfRange.NAN)
     if not np.any(inside):
-        raise InputError(f"trajectory evaluation: the estimate's stamps [{estimate.t_ns[0]}, {estimate.t_ns[-1]}] ns "
-                         f"do not overlap the truth's [{truth.t_ns[0]}, {truth.t_ns[-1]}] ns")
+        raise InputError(
+            f"trajectory evaluation: the estimate's stamps [{estimate.t_ns[0]}, {estimate.t_ns[-1]}] ns "
+            f"do not overlap the truth's [{truth.t_ns[0]}, {truth.t_ns[-1]}] ns"
+        )
     return T[inside], estimate.world_from_body[inside], estimate.t_ns[inside]
 
 
-def relative_errors(truth: Trajectory, estimate: Trajectory, lengths_m: tuple[float, ...] = DEFAULT_LENGTHS_M,
-                    step_frames: int = 1) -> RelativeErrors:
+def relative_errors(
+    truth: Trajectory, estimate: Trajectory, lengths_m: tuple[float, ...] = DEFAULT_LENGTHS_M, step_frames: int = 1
+) -> RelativeErrors:
     """KITTI-style relative translation (%) and rotation (deg/m) errors over sub-sequences of ``lengths_m``.
 
     truth / estimate: trajectories ``world_from_body`` (their worlds may differ: only relative poses are used).
@@ -116,8 +119,10 @@ def relative_errors(truth: Trajectory, estimate: Trajectory, lengths_m: tuple[fl
         t_errs.append(t_err)
         r_errs.append(r_err)
     if not t_errs:
-        raise InputError(f"relative_errors: the true path is {dist[-1]:.2f} m long, shorter than every sub-sequence "
-                         f"length {tuple(lengths_m)} m; pass shorter lengths_m")
+        raise InputError(
+            f"relative_errors: the true path is {dist[-1]:.2f} m long, shorter than every sub-sequence "
+            f"length {tuple(lengths_m)} m; pass shorter lengths_m"
+        )
     t_all = np.concatenate(t_errs)
     r_all = np.concatenate(r_errs)
     return RelativeErrors(float(100.0 * t_all.mean()), float(r_all.mean()), int(t_all.size), per_length)
@@ -147,8 +152,9 @@ def umeyama(src: FloatArray, dst: FloatArray, with_scale: bool = False) -> tuple
     return T, scale
 
 
-def absolute_trajectory_error(truth: Trajectory, estimate: Trajectory,
-                              alignment: Alignment | str = Alignment.NONE) -> AbsoluteError:
+def absolute_trajectory_error(
+    truth: Trajectory, estimate: Trajectory, alignment: Alignment | str = Alignment.NONE
+) -> AbsoluteError:
     """Absolute trajectory error (m) of positions, after the chosen alignment of the estimate onto the truth."""
     align = Alignment(alignment)
     gt, est, _ = associate(truth, estimate)
@@ -156,10 +162,12 @@ def absolute_trajectory_error(truth: Trajectory, estimate: Trajectory,
     T, scale = np.eye(4), 1.0
     if align is not Alignment.NONE:
         if p_gt.shape[0] < 3:
-            raise InputError(f"absolute_trajectory_error: {align.value} alignment needs >= 3 poses, "
-                             f"got {p_gt.shape[0]}")
+            raise InputError(
+                f"absolute_trajectory_error: {align.value} alignment needs >= 3 poses, got {p_gt.shape[0]}"
+            )
         T, scale = umeyama(p_est, p_gt, with_scale=align is Alignment.SIM3)
     aligned = p_est @ T[:3, :3].T + T[:3, 3]
     e = np.linalg.norm(aligned - p_gt, axis=1)
-    return AbsoluteError(float(np.sqrt(np.mean(e**2))), float(e.mean()), float(np.median(e)), float(e.max()),
-                         int(e.size), T, scale)
+    return AbsoluteError(
+        float(np.sqrt(np.mean(e**2))), float(e.mean()), float(np.median(e)), float(e.max()), int(e.size), T, scale
+    )

@@ -60,8 +60,9 @@ def _check_stamps(t_ns: Any, n: int, name: str = "t_ns") -> npt.NDArray[np.int64
     return t
 
 
-def dynamic_acceleration_earth(accel_mps2: npt.ArrayLike, quat_wxyz: npt.ArrayLike,
-                               gravity_mps2: float = GRAVITY_MPS2) -> FloatArray:
+def dynamic_acceleration_earth(
+    accel_mps2: npt.ArrayLike, quat_wxyz: npt.ArrayLike, gravity_mps2: float = GRAVITY_MPS2
+) -> FloatArray:
     """Dynamic acceleration in the Earth frame (paper Eqs 1-2, sign convention in the module docstring).
 
     Args:
@@ -100,9 +101,16 @@ class AttitudeFilter:
         rate_hz: nominal sample rate for the filter's settings (None: from the first chunk's stamps).
     """
 
-    def __init__(self, *, gain: float = 0.5, acceleration_rejection_deg: float = 90.0,
-                 rejection_timeout_s: float = 5.0, init_window_s: float = 1.0,
-                 gravity_mps2: float = GRAVITY_MPS2, rate_hz: float | None = None) -> None:
+    def __init__(
+        self,
+        *,
+        gain: float = 0.5,
+        acceleration_rejection_deg: float = 90.0,
+        rejection_timeout_s: float = 5.0,
+        init_window_s: float = 1.0,
+        gravity_mps2: float = GRAVITY_MPS2,
+        rate_hz: float | None = None,
+    ) -> None:
         self.gain = float(gain)
         self.acceleration_rejection_deg = float(acceleration_rejection_deg)
         self.rejection_timeout_s = float(rejection_timeout_s)
@@ -117,10 +125,17 @@ class AttitudeFilter:
         if rate_hz is None:
             rate_hz = 1.0 / (float(np.median(np.diff(t))) * 1e-9) if t.size > 1 else 100.0
         ahrs = imufusion.Ahrs()
-        ahrs.set_settings(imufusion.AhrsSettings(
-            sample_rate=rate_hz, convention=imufusion.CONVENTION_NWU, gain=self.gain, gyroscope_range=2000.0,
-            acceleration_rejection=self.acceleration_rejection_deg, magnetic_rejection=0.0,
-            rejection_timeout=max(1.0, self.rejection_timeout_s * rate_hz)))
+        ahrs.set_settings(
+            imufusion.AhrsSettings(
+                sample_rate=rate_hz,
+                convention=imufusion.CONVENTION_NWU,
+                gain=self.gain,
+                gyroscope_range=2000.0,
+                acceleration_rejection=self.acceleration_rejection_deg,
+                magnetic_rejection=0.0,
+                rejection_timeout=max(1.0, self.rejection_timeout_s * rate_hz),
+            )
+        )
         n_init = max(1, int(np.searchsorted(t, t[0] + int(self.init_window_s * 1e9))))
         ahrs.set_quaternion(_tilt_quat_wxyz(f[:n_init].mean(axis=0)).astype(np.float32))
         ahrs.skip_startup()
@@ -159,10 +174,17 @@ class AttitudeFilter:
         return out
 
 
-def estimate_attitude_wxyz(t_ns: npt.ArrayLike, gyro_radps: npt.ArrayLike, accel_mps2: npt.ArrayLike, *,
-                           gain: float = 0.5, acceleration_rejection_deg: float = 90.0,
-                           rejection_timeout_s: float = 5.0, init_window_s: float = 1.0,
-                           gravity_mps2: float = GRAVITY_MPS2) -> FloatArray:
+def estimate_attitude_wxyz(
+    t_ns: npt.ArrayLike,
+    gyro_radps: npt.ArrayLike,
+    accel_mps2: npt.ArrayLike,
+    *,
+    gain: float = 0.5,
+    acceleration_rejection_deg: float = 90.0,
+    rejection_timeout_s: float = 5.0,
+    init_window_s: float = 1.0,
+    gravity_mps2: float = GRAVITY_MPS2,
+) -> FloatArray:
     """Attitude ``earth_from_imu`` of a whole IMU stream: :class:`AttitudeFilter` fed in one chunk.
 
     Args:
@@ -174,9 +196,13 @@ def estimate_attitude_wxyz(t_ns: npt.ArrayLike, gyro_radps: npt.ArrayLike, accel
     Returns:
         (N, 4) float64 quaternions w, x, y, z (``earth_from_imu``, w >= 0).
     """
-    return AttitudeFilter(gain=gain, acceleration_rejection_deg=acceleration_rejection_deg,
-                          rejection_timeout_s=rejection_timeout_s, init_window_s=init_window_s,
-                          gravity_mps2=gravity_mps2).update(t_ns, gyro_radps, accel_mps2)
+    return AttitudeFilter(
+        gain=gain,
+        acceleration_rejection_deg=acceleration_rejection_deg,
+        rejection_timeout_s=rejection_timeout_s,
+        init_window_s=init_window_s,
+        gravity_mps2=gravity_mps2,
+    ).update(t_ns, gyro_radps, accel_mps2)
 
 
 def _tilt_quat_wxyz(f: FloatArray) -> FloatArray:
@@ -189,10 +215,15 @@ def _tilt_quat_wxyz(f: FloatArray) -> FloatArray:
     return np.array([w, x, y, z])
 
 
-def vertical_dynamic_acceleration(t_ns: npt.ArrayLike, accel_mps2: npt.ArrayLike, *,
-                                  quat_wxyz: npt.ArrayLike | None = None,
-                                  gyro_radps: npt.ArrayLike | None = None,
-                                  gravity_mps2: float = GRAVITY_MPS2, ahrs_gain: float = 0.5) -> FloatArray:
+def vertical_dynamic_acceleration(
+    t_ns: npt.ArrayLike,
+    accel_mps2: npt.ArrayLike,
+    *,
+    quat_wxyz: npt.ArrayLike | None = None,
+    gyro_radps: npt.ArrayLike | None = None,
+    gravity_mps2: float = GRAVITY_MPS2,
+    ahrs_gain: float = 0.5,
+) -> FloatArray:
     """Vertical (Earth z, up) dynamic acceleration of the IMU, m/s^2, shape (N,) float64.
 
     Uses the IMU's own quaternion when given (``quat_wxyz``, ``earth_from_imu``, (N, 4)); otherwise estimates
@@ -203,7 +234,9 @@ def vertical_dynamic_acceleration(t_ns: npt.ArrayLike, accel_mps2: npt.ArrayLike
     _check_stamps(t_ns, f.shape[0])
     if quat_wxyz is None:
         if gyro_radps is None:
-            raise InputError("vertical_dynamic_acceleration: the IMU gives no quaternion, so gyro_radps is needed "
-                             "to estimate the attitude (pass quat_wxyz or gyro_radps)")
+            raise InputError(
+                "vertical_dynamic_acceleration: the IMU gives no quaternion, so gyro_radps is needed "
+                "to estimate the attitude (pass quat_wxyz or gyro_radps)"
+            )
         quat_wxyz = estimate_attitude_wxyz(t_ns, gyro_radps, f, gain=ahrs_gain, gravity_mps2=gravity_mps2)
     return dynamic_acceleration_earth(f, quat_wxyz, gravity_mps2)[:, 2].copy()

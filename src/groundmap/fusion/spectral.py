@@ -28,16 +28,19 @@ def check_wavelengths(wavelengths_nm: npt.ArrayLike, name: str = "wavelengths_nm
     """Return the band centres as a (B,) float64 array, or raise InputError if not finite and increasing."""
     wl = np.asarray(wavelengths_nm, dtype=np.float64).reshape(-1)
     if wl.size < 1 or not np.all(np.isfinite(wl)) or np.any(np.diff(wl) <= 0):
-        raise InputError(f"{name}: expected a non-empty, finite, strictly increasing list of band centres in nm "
-                         f"(got {wl.size} values)")
+        raise InputError(
+            f"{name}: expected a non-empty, finite, strictly increasing list of band centres in nm "
+            f"(got {wl.size} values)"
+        )
     return wl
 
 
 def _check_spectra(reflectance: npt.ArrayLike, n_bands: int) -> npt.NDArray[Any]:
     r = np.asarray(reflectance)
     if r.ndim < 1 or r.shape[-1] != n_bands:
-        raise InputError(f"reflectance: expected the last axis to hold the {n_bands} bands of wavelengths_nm, "
-                         f"got shape {r.shape}")
+        raise InputError(
+            f"reflectance: expected the last axis to hold the {n_bands} bands of wavelengths_nm, got shape {r.shape}"
+        )
     if not np.issubdtype(r.dtype, np.floating):
         r = r.astype(np.float32)
     return r
@@ -59,8 +62,10 @@ def check_covers(wavelengths_nm: npt.ArrayLike, centres_nm: npt.ArrayLike, what:
     missing = sorted(float(c) for c in np.atleast_1d(np.asarray(centres_nm, dtype=np.float64)) if not lo <= c <= hi)
     if missing:
         need = ", ".join(f"{c:g} nm" for c in missing)
-        raise InputError(f"VIS-NIR bands cover {wl[0]:.1f}-{wl[-1]:.1f} nm; {what} needs {need} "
-                         "(use a scanner whose range includes it, or skip this layer)")
+        raise InputError(
+            f"VIS-NIR bands cover {wl[0]:.1f}-{wl[-1]:.1f} nm; {what} needs {need} "
+            "(use a scanner whose range includes it, or skip this layer)"
+        )
     return wl
 
 
@@ -82,8 +87,9 @@ def band_weights(wavelengths_nm: npt.ArrayLike, centre_nm: float, width_nm: floa
     return w
 
 
-def band_mean(reflectance: npt.ArrayLike, wavelengths_nm: npt.ArrayLike, centre_nm: float,
-              width_nm: float = 0.0) -> Float32Array:
+def band_mean(
+    reflectance: npt.ArrayLike, wavelengths_nm: npt.ArrayLike, centre_nm: float, width_nm: float = 0.0
+) -> Float32Array:
     """Mean reflectance (...,) float32 of the bands around ``centre_nm`` (see :func:`band_weights`).
 
     ``reflectance`` (..., B); NaN in a used band gives NaN.
@@ -94,8 +100,14 @@ def band_mean(reflectance: npt.ArrayLike, wavelengths_nm: npt.ArrayLike, centre_
     return (r[..., used].astype(np.float64) @ w[used]).astype(np.float32)
 
 
-def normalized_difference(reflectance: npt.ArrayLike, wavelengths_nm: npt.ArrayLike, a_nm: float, b_nm: float,
-                          width_nm: float = 0.0, what: str = "the index") -> Float32Array:
+def normalized_difference(
+    reflectance: npt.ArrayLike,
+    wavelengths_nm: npt.ArrayLike,
+    a_nm: float,
+    b_nm: float,
+    width_nm: float = 0.0,
+    what: str = "the index",
+) -> Float32Array:
     """``(R_a - R_b) / (R_a + R_b)`` per spectrum, (...,) float32; NaN where the sum is not positive.
 
     ``reflectance`` (..., B) fraction; band values from :func:`band_mean` with the same ``width_nm``.
@@ -110,8 +122,13 @@ def normalized_difference(reflectance: npt.ArrayLike, wavelengths_nm: npt.ArrayL
     return np.asarray(out, dtype=np.float32)
 
 
-def ndvi(reflectance: npt.ArrayLike, wavelengths_nm: npt.ArrayLike, width_nm: float = 0.0,
-         red_nm: float = NDVI_RED_NM, nir_nm: float = NDVI_NIR_NM) -> Float32Array:
+def ndvi(
+    reflectance: npt.ArrayLike,
+    wavelengths_nm: npt.ArrayLike,
+    width_nm: float = 0.0,
+    red_nm: float = NDVI_RED_NM,
+    nir_nm: float = NDVI_NIR_NM,
+) -> Float32Array:
     """NDVI = (NIR - RED) / (NIR + RED) (paper Eq 3), (...,) float32 in [-1, 1], NaN where undefined.
 
     ``reflectance`` (..., B) fraction 0..1; ``wavelengths_nm`` (B,) band centres; RED and NIR are the band
@@ -130,8 +147,10 @@ def false_colour(reflectance: npt.ArrayLike, n_bands: int | None = None) -> Floa
     """
     r = np.asarray(reflectance)
     if r.ndim < 1 or r.shape[-1] < 3 or (n_bands is not None and r.shape[-1] != n_bands):
-        raise InputError(f"reflectance: false colour needs (..., B) with B >= 3"
-                         f"{'' if n_bands is None else f' and B = {n_bands}'}, got shape {r.shape}")
+        raise InputError(
+            f"reflectance: false colour needs (..., B) with B >= 3"
+            f"{'' if n_bands is None else f' and B = {n_bands}'}, got shape {r.shape}"
+        )
     parts = np.array_split(np.arange(r.shape[-1]), 3)
     r64 = r.astype(np.float64, copy=False)
     return np.stack([r64[..., p].mean(axis=-1) for p in parts], axis=-1).astype(np.float32)

@@ -67,9 +67,16 @@ class ThermalStage:
             return out
         best = self._frames[int(index[0])]
         try:
-            sample = sample_thermal_from_trajectory(points_left_m, t_ns, best.counts.load(), best.t_ns, self.thermal,
-                                                    trajectory, self.rig.vehicle_from_left,
-                                                    max_depth_m=self.config.thermal_max_depth_m)
+            sample = sample_thermal_from_trajectory(
+                points_left_m,
+                t_ns,
+                best.counts.load(),
+                best.t_ns,
+                self.thermal,
+                trajectory,
+                self.rig.vehicle_from_left,
+                max_depth_m=self.config.thermal_max_depth_m,
+            )
         except GroundmapError as err:
             self.warn(f"thermal frame at {best.t_ns} ns skipped: {err}")
             return out
@@ -79,8 +86,7 @@ class ThermalStage:
 class VisNirStage:
     """VIS-NIR lines -> world points with spectra and NDVI, placed on the stereo frame nearest to each line."""
 
-    def __init__(self, rig: Rig, config: FusionConfig, wavelengths_nm: FloatArray, cell_m: float,
-                 warn: Warn) -> None:
+    def __init__(self, rig: Rig, config: FusionConfig, wavelengths_nm: FloatArray, cell_m: float, warn: Warn) -> None:
         if rig.visnir is None or rig.stereo is None:
             raise GroundmapError("VisNirStage needs a rig with stereo and visnir sections")
         self.rig, self.scanner, self.left = rig, rig.visnir, rig.stereo.left
@@ -95,8 +101,14 @@ class VisNirStage:
     def update(self, line: VisNirLine) -> None:
         self._lines.append(line)
 
-    def place(self, t_ns: int, next_t_ns: int | None, pixel_left_raw_px: FloatArray, points_left_m: FloatArray,
-              trajectory: Trajectory) -> tuple[FloatArray, npt.NDArray[np.float32], int]:
+    def place(
+        self,
+        t_ns: int,
+        next_t_ns: int | None,
+        pixel_left_raw_px: FloatArray,
+        points_left_m: FloatArray,
+        trajectory: Trajectory,
+    ) -> tuple[FloatArray, npt.NDArray[np.float32], int]:
         """World points (V, 3) and NDVI (V,) of the lines nearest to the stereo frame at ``t_ns`` (its points
         and their raw left pixels), and how many lines that was. Lines up to half-way to the next frame (within
         the tolerance) are this frame's."""
@@ -114,10 +126,18 @@ class VisNirStage:
         if not np.any(near):
             return none
         try:
-            pts = project_lines(np.asarray([ln.t_ns for ln in mine], dtype=np.int64),
-                                np.stack([ln.reflectance for ln in mine]), t_ns, pixel_left_raw_px[near],
-                                points_left_m[near], self.scanner, self.left, trajectory,
-                                self.rig.vehicle_from_left, line_index=np.asarray([ln.index for ln in mine]))
+            pts = project_lines(
+                np.asarray([ln.t_ns for ln in mine], dtype=np.int64),
+                np.stack([ln.reflectance for ln in mine]),
+                t_ns,
+                pixel_left_raw_px[near],
+                points_left_m[near],
+                self.scanner,
+                self.left,
+                trajectory,
+                self.rig.vehicle_from_left,
+                line_index=np.asarray([ln.index for ln in mine]),
+            )
         except GroundmapError as err:
             self.warn(f"VIS-NIR lines near {t_ns} ns skipped: {err}")
             return none

@@ -33,8 +33,13 @@ DEFAULT_DEPTH_TOLERANCE_M = 0.05
 DEFAULT_DEPTH_TOLERANCE_REL = 0.05
 
 
-def left_motion_between(trajectory: Trajectory, vehicle_from_left: npt.ArrayLike, t_from_ns: npt.ArrayLike,
-                        t_to_ns: npt.ArrayLike, out_of_range: OutOfRange = OutOfRange.CLAMP) -> FloatArray:
+def left_motion_between(
+    trajectory: Trajectory,
+    vehicle_from_left: npt.ArrayLike,
+    t_from_ns: npt.ArrayLike,
+    t_to_ns: npt.ArrayLike,
+    out_of_range: OutOfRange = OutOfRange.CLAMP,
+) -> FloatArray:
     """``left_at_to_from_left_at_from`` (M, 4, 4): the left camera's motion between two stamps.
 
     ``trajectory`` holds ``world_from_vehicle``; ``vehicle_from_left`` (4, 4) is the rig's mount. A point seen
@@ -72,10 +77,14 @@ class ThermalSample:
         return float(np.count_nonzero(self.visible)) / n if n else 0.0
 
 
-def zbuffer_visible(uv_px: npt.ArrayLike, depth_m: npt.ArrayLike, size_px: tuple[int, int],
-                    depth_tolerance_m: float = DEFAULT_DEPTH_TOLERANCE_M,
-                    depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL, splat_radius_px: int = 0
-                    ) -> BoolArray:
+def zbuffer_visible(
+    uv_px: npt.ArrayLike,
+    depth_m: npt.ArrayLike,
+    size_px: tuple[int, int],
+    depth_tolerance_m: float = DEFAULT_DEPTH_TOLERANCE_M,
+    depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL,
+    splat_radius_px: int = 0,
+) -> BoolArray:
     """Which points are not hidden by a nearer point: (N,) bool.
 
     ``uv_px`` (N, 2) pixel positions, ``depth_m`` (N,) depth along the optical axis (NaN/inf or <= 0 = skip),
@@ -135,11 +144,17 @@ def bilinear_sample(image: npt.ArrayLike, uv_px: npt.ArrayLike) -> FloatArray:
     return out
 
 
-def sample_thermal(points_left_m: npt.ArrayLike, counts: npt.ArrayLike, thermal: ThermalCamera,
-                   left_at_thermal_from_left_at_stereo: npt.ArrayLike | None = None, *,
-                   depth_tolerance_m: float = DEFAULT_DEPTH_TOLERANCE_M,
-                   depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL, splat_radius_px: int = 0,
-                   max_depth_m: float | None = None) -> ThermalSample:
+def sample_thermal(
+    points_left_m: npt.ArrayLike,
+    counts: npt.ArrayLike,
+    thermal: ThermalCamera,
+    left_at_thermal_from_left_at_stereo: npt.ArrayLike | None = None,
+    *,
+    depth_tolerance_m: float = DEFAULT_DEPTH_TOLERANCE_M,
+    depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL,
+    splat_radius_px: int = 0,
+    max_depth_m: float | None = None,
+) -> ThermalSample:
     """Temperature of each stereo point from one thermal frame.
 
     ``points_left_m`` (N, 3) float: points in the raw left optical frame at the stereo stamp (NaN rows are
@@ -157,11 +172,16 @@ def sample_thermal(points_left_m: npt.ArrayLike, counts: npt.ArrayLike, thermal:
     c = np.asarray(counts)
     cam = thermal.camera
     if c.shape != (cam.height_px, cam.width_px):
-        raise InputError(f"counts: thermal frame is {c.shape[1] if c.ndim == 2 else '?'}x"
-                         f"{c.shape[0] if c.ndim else '?'} (shape {c.shape}), the rig's thermal camera is "
-                         f"{cam.width_px}x{cam.height_px}")
-    motion = np.eye(4) if left_at_thermal_from_left_at_stereo is None else check_transform(
-        left_at_thermal_from_left_at_stereo, "left_at_thermal_from_left_at_stereo")
+        raise InputError(
+            f"counts: thermal frame is {c.shape[1] if c.ndim == 2 else '?'}x"
+            f"{c.shape[0] if c.ndim else '?'} (shape {c.shape}), the rig's thermal camera is "
+            f"{cam.width_px}x{cam.height_px}"
+        )
+    motion = (
+        np.eye(4)
+        if left_at_thermal_from_left_at_stereo is None
+        else check_transform(left_at_thermal_from_left_at_stereo, "left_at_thermal_from_left_at_stereo")
+    )
     thermal_from_stereo = thermal.thermal_from_left @ motion
     p_th = p @ thermal_from_stereo[:3, :3].T + thermal_from_stereo[:3, 3]
     finite = np.all(np.isfinite(p_th), axis=1)
@@ -181,8 +201,9 @@ def sample_thermal(points_left_m: npt.ArrayLike, counts: npt.ArrayLike, thermal:
         uv[finite] = uv_f
         in_image[finite] = in_f
     uv_in = np.where(in_image[:, None], uv, np.nan)
-    visible = zbuffer_visible(uv_in, np.where(in_image, depth, np.nan), cam.size_px, depth_tolerance_m,
-                              depth_tolerance_rel, splat_radius_px)
+    visible = zbuffer_visible(
+        uv_in, np.where(in_image, depth, np.nan), cam.size_px, depth_tolerance_m, depth_tolerance_rel, splat_radius_px
+    )
     if max_depth_m is not None:
         if not max_depth_m > 0:
             raise InputError(f"max_depth_m: must be > 0 (or None for no limit), got {max_depth_m}")
@@ -195,16 +216,31 @@ def sample_thermal(points_left_m: npt.ArrayLike, counts: npt.ArrayLike, thermal:
     return ThermalSample(temp, uv, depth, in_image, visible)
 
 
-def sample_thermal_from_trajectory(points_left_m: npt.ArrayLike, stereo_t_ns: int, counts: npt.ArrayLike,
-                                   thermal_t_ns: int, thermal: ThermalCamera, trajectory: Trajectory,
-                                   vehicle_from_left: npt.ArrayLike, *,
-                                   depth_tolerance_m: float = DEFAULT_DEPTH_TOLERANCE_M,
-                                   depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL,
-                                   splat_radius_px: int = 0, max_depth_m: float | None = None) -> ThermalSample:
+def sample_thermal_from_trajectory(
+    points_left_m: npt.ArrayLike,
+    stereo_t_ns: int,
+    counts: npt.ArrayLike,
+    thermal_t_ns: int,
+    thermal: ThermalCamera,
+    trajectory: Trajectory,
+    vehicle_from_left: npt.ArrayLike,
+    *,
+    depth_tolerance_m: float = DEFAULT_DEPTH_TOLERANCE_M,
+    depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL,
+    splat_radius_px: int = 0,
+    max_depth_m: float | None = None,
+) -> ThermalSample:
     """:func:`sample_thermal` with the motion between the two stamps taken from ``trajectory``
     (``world_from_vehicle``; stamps outside its span hold the end pose). Shapes as in :func:`sample_thermal`.
     """
     motion = left_motion_between(trajectory, vehicle_from_left, int(stereo_t_ns), int(thermal_t_ns))[0]
-    return sample_thermal(points_left_m, counts, thermal, motion, depth_tolerance_m=depth_tolerance_m,
-                          depth_tolerance_rel=depth_tolerance_rel, splat_radius_px=splat_radius_px,
-                          max_depth_m=max_depth_m)
+    return sample_thermal(
+        points_left_m,
+        counts,
+        thermal,
+        motion,
+        depth_tolerance_m=depth_tolerance_m,
+        depth_tolerance_rel=depth_tolerance_rel,
+        splat_radius_px=splat_radius_px,
+        max_depth_m=max_depth_m,
+    )

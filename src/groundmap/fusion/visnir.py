@@ -58,8 +58,7 @@ class PixelPointIndex:
     def __len__(self) -> int:
         return int(self.points_left_m.shape[0])
 
-    def depth_at(self, uv_px: npt.ArrayLike, radius_px: float = DEFAULT_SURFACE_RADIUS_PX, k: int = 64
-                 ) -> FloatArray:
+    def depth_at(self, uv_px: npt.ArrayLike, radius_px: float = DEFAULT_SURFACE_RADIUS_PX, k: int = 64) -> FloatArray:
         """The stereo surface's depth (z, m) at each (Q, 2) pixel from a local fit: (Q,) float64, NaN where
         fewer than 12 points lie within ``radius_px``.
 
@@ -75,8 +74,11 @@ class PixelPointIndex:
         if self._tree is None or len(self) < 12 * SURFACE_THIN or not np.any(good):
             return out
         if self._sparse is None:  # every SURFACE_THIN-th point: the wide window holds ~60 points
-            self._sparse = (cKDTree(self.pixel_px[::SURFACE_THIN]), self.pixel_px[::SURFACE_THIN],
-                            self.points_left_m[::SURFACE_THIN, 2].copy())
+            self._sparse = (
+                cKDTree(self.pixel_px[::SURFACE_THIN]),
+                self.pixel_px[::SURFACE_THIN],
+                self.points_left_m[::SURFACE_THIN, 2].copy(),
+            )
         tree, pix, zs = self._sparse
         n = pix.shape[0]
         rows = np.flatnonzero(good)
@@ -95,8 +97,10 @@ class PixelPointIndex:
             b = np.where(valid, 1.0 / zs[safe], 0.0)
         s_u, s_v = du.sum(axis=1), dv.sum(axis=1)
         s_uu, s_uv, s_vv = (du * du).sum(axis=1), (du * dv).sum(axis=1), (dv * dv).sum(axis=1)
-        ata = np.stack([np.stack([w.sum(axis=1), s_u, s_v], -1), np.stack([s_u, s_uu, s_uv], -1),
-                        np.stack([s_v, s_uv, s_vv], -1)], axis=-2) + 1e-9 * np.eye(3)
+        ata = np.stack(
+            [np.stack([w.sum(axis=1), s_u, s_v], -1), np.stack([s_u, s_uu, s_uv], -1), np.stack([s_v, s_uv, s_vv], -1)],
+            axis=-2,
+        ) + 1e-9 * np.eye(3)
         atb = np.stack([b.sum(axis=1), (b * du).sum(axis=1), (b * dv).sum(axis=1)], axis=-1)
         ok = (cnt >= 12) & (np.abs(np.linalg.det(ata)) > 1e-6)
         sol = np.zeros((rows.size, 3))
@@ -135,10 +139,16 @@ def _rays(camera: CameraModel, uv_px: FloatArray) -> FloatArray:
     return np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
 
 
-def line_points(line_px: npt.ArrayLike, index: PixelPointIndex, left_camera: CameraModel,
-                left_at_stereo_from_left_at_line: npt.ArrayLike | None = None, *,
-                radius_px: float = DEFAULT_RADIUS_PX, iterations: int = 2,
-                surface_radius_px: float = DEFAULT_SURFACE_RADIUS_PX) -> tuple[FloatArray, BoolArray]:
+def line_points(
+    line_px: npt.ArrayLike,
+    index: PixelPointIndex,
+    left_camera: CameraModel,
+    left_at_stereo_from_left_at_line: npt.ArrayLike | None = None,
+    *,
+    radius_px: float = DEFAULT_RADIUS_PX,
+    iterations: int = 2,
+    surface_radius_px: float = DEFAULT_SURFACE_RADIUS_PX,
+) -> tuple[FloatArray, BoolArray]:
     """The stereo point each scanner pixel sees, for L lines against one stereo frame.
 
     ``line_px`` (P, 2) raw left pixels of the scan line (``rig.visnir.line_in_left_px()``); ``index`` the
@@ -210,8 +220,9 @@ def line_points(line_px: npt.ArrayLike, index: PixelPointIndex, left_camera: Cam
                 z_line = np.where(np.isfinite(z_surf) & (x[:, 2] > 0), z_line * z_surf / x[:, 2], np.nan)
         x = d_st * z_line[:, None] + t[li]
         with np.errstate(invalid="ignore"):
-            use = np.all(np.isfinite(x), axis=1) & (np.linalg.norm(x - pts[li, pi], axis=1)
-                                                    <= SURFACE_MAX_SHIFT_REL * np.linalg.norm(pts[li, pi], axis=1))
+            use = np.all(np.isfinite(x), axis=1) & (
+                np.linalg.norm(x - pts[li, pi], axis=1) <= SURFACE_MAX_SHIFT_REL * np.linalg.norm(pts[li, pi], axis=1)
+            )
         pts[li[use], pi[use]] = x[use]
     return pts, found
 
@@ -250,17 +261,32 @@ class VisNirPoints:
         for p in parts[1:]:
             if p.wavelengths_nm.shape != wl.shape or not np.allclose(p.wavelengths_nm, wl):
                 raise InputError("VisNirPoints.concatenate: parts have different bands")
-        return cls(np.concatenate([p.world_m for p in parts]), np.concatenate([p.spectra for p in parts]),
-                   np.concatenate([p.t_ns for p in parts]), np.concatenate([p.line_index for p in parts]),
-                   np.concatenate([p.pixel_index for p in parts]), wl)
+        return cls(
+            np.concatenate([p.world_m for p in parts]),
+            np.concatenate([p.spectra for p in parts]),
+            np.concatenate([p.t_ns for p in parts]),
+            np.concatenate([p.line_index for p in parts]),
+            np.concatenate([p.pixel_index for p in parts]),
+            wl,
+        )
 
 
-def project_lines(line_t_ns: npt.ArrayLike, reflectance: npt.ArrayLike, stereo_t_ns: int,
-                  pixel_left_raw_px: npt.ArrayLike | PixelPointIndex, points_left_m: npt.ArrayLike | None,
-                  scanner: VisNirScanner, left_camera: CameraModel, trajectory: Trajectory,
-                  vehicle_from_left: npt.ArrayLike, *, radius_px: float = DEFAULT_RADIUS_PX, iterations: int = 2,
-                  line_index: npt.ArrayLike | None = None,
-                  surface_radius_px: float = DEFAULT_SURFACE_RADIUS_PX) -> VisNirPoints:
+def project_lines(
+    line_t_ns: npt.ArrayLike,
+    reflectance: npt.ArrayLike,
+    stereo_t_ns: int,
+    pixel_left_raw_px: npt.ArrayLike | PixelPointIndex,
+    points_left_m: npt.ArrayLike | None,
+    scanner: VisNirScanner,
+    left_camera: CameraModel,
+    trajectory: Trajectory,
+    vehicle_from_left: npt.ArrayLike,
+    *,
+    radius_px: float = DEFAULT_RADIUS_PX,
+    iterations: int = 2,
+    line_index: npt.ArrayLike | None = None,
+    surface_radius_px: float = DEFAULT_SURFACE_RADIUS_PX,
+) -> VisNirPoints:
     """World points and spectra for the L lines associated with one stereo frame.
 
     ``line_t_ns`` (L,) int64 line stamps; ``reflectance`` (L, P, B) float reflectance with P =
@@ -280,10 +306,15 @@ def project_lines(line_t_ns: npt.ArrayLike, reflectance: npt.ArrayLike, stereo_t
         refl = refl[None]
     n_bands = scanner.wavelengths_nm.size
     if refl.shape != (t_lines.size, scanner.n_pixels, n_bands):
-        raise InputError(f"reflectance: expected (L, P, B) = ({t_lines.size}, {scanner.n_pixels}, {n_bands}) from "
-                         f"the line stamps and rig.visnir, got {refl.shape}")
-    labels = (np.arange(t_lines.size, dtype=np.int64) if line_index is None
-              else np.asarray(line_index, dtype=np.int64).reshape(-1))
+        raise InputError(
+            f"reflectance: expected (L, P, B) = ({t_lines.size}, {scanner.n_pixels}, {n_bands}) from "
+            f"the line stamps and rig.visnir, got {refl.shape}"
+        )
+    labels = (
+        np.arange(t_lines.size, dtype=np.int64)
+        if line_index is None
+        else np.asarray(line_index, dtype=np.int64).reshape(-1)
+    )
     if labels.size != t_lines.size:
         raise InputError(f"line_index: expected {t_lines.size} labels, got {labels.size}")
     if isinstance(pixel_left_raw_px, PixelPointIndex):
@@ -294,11 +325,24 @@ def project_lines(line_t_ns: npt.ArrayLike, reflectance: npt.ArrayLike, stereo_t
         index = PixelPointIndex(pixel_left_raw_px, points_left_m)
     vfl = check_transform(vehicle_from_left, "vehicle_from_left")
     motion = left_motion_between(trajectory, vfl, t_lines.astype(np.int64), int(stereo_t_ns))
-    pts, found = line_points(scanner.line_in_left_px(), index, left_camera, motion, radius_px=radius_px,
-                             iterations=iterations, surface_radius_px=surface_radius_px)
+    pts, found = line_points(
+        scanner.line_in_left_px(),
+        index,
+        left_camera,
+        motion,
+        radius_px=radius_px,
+        iterations=iterations,
+        surface_radius_px=surface_radius_px,
+    )
     world_from_left = trajectory.interpolate(np.asarray([stereo_t_ns], dtype=np.int64), OutOfRange.CLAMP)[0] @ vfl
     li, pi = np.nonzero(found)
     p = pts[li, pi]
     world = p @ world_from_left[:3, :3].T + world_from_left[:3, 3]
-    return VisNirPoints(world, refl[li, pi], t_lines.astype(np.int64)[li], labels[li], pi.astype(np.int64),
-                        scanner.wavelengths_nm.copy())
+    return VisNirPoints(
+        world,
+        refl[li, pi],
+        t_lines.astype(np.int64)[li],
+        labels[li],
+        pi.astype(np.int64),
+        scanner.wavelengths_nm.copy(),
+    )

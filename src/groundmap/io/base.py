@@ -68,27 +68,41 @@ def stamp_issues(stream: str, t_ns: npt.NDArray[np.int64], gap_factor: float = 2
         return issues
     dt = np.diff(t_ns)
     for i in np.flatnonzero(dt < 0)[:20]:
-        issues.append(StampIssue(stream, StampIssueKind.NON_MONOTONIC, int(i + 1),
-                                 f"{t_ns[i + 1]} ns comes after {t_ns[i]} ns"))
+        issues.append(
+            StampIssue(stream, StampIssueKind.NON_MONOTONIC, int(i + 1), f"{t_ns[i + 1]} ns comes after {t_ns[i]} ns")
+        )
     for i in np.flatnonzero(dt == 0)[:20]:
         issues.append(StampIssue(stream, StampIssueKind.DUPLICATE, int(i + 1), f"stamp {t_ns[i]} ns repeated"))
     pos = dt[dt > 0]
     if pos.size:
         period = float(np.median(pos))
         for i in np.flatnonzero(dt > gap_factor * period)[:20]:
-            issues.append(StampIssue(stream, StampIssueKind.GAP, int(i + 1),
-                                     f"{dt[i] * 1e-9:.3f} s step ({dt[i] / period:.1f} periods) after {t_ns[i]} ns"))
+            issues.append(
+                StampIssue(
+                    stream,
+                    StampIssueKind.GAP,
+                    int(i + 1),
+                    f"{dt[i] * 1e-9:.3f} s step ({dt[i] / period:.1f} periods) after {t_ns[i]} ns",
+                )
+            )
     return issues
 
 
-def pair_stereo(t_left_ns: IntArray, t_right_ns: IntArray,
-                tolerance_ns: int) -> tuple[list[tuple[int, int]], list[StampIssue]]:
+def pair_stereo(
+    t_left_ns: IntArray, t_right_ns: IntArray, tolerance_ns: int
+) -> tuple[list[tuple[int, int]], list[StampIssue]]:
     """(left row, right row) pairs: each left image with the nearest right image within ``tolerance_ns``
     (:func:`groundmap.sync.nearest`), and an ``unpaired`` warning for (up to 20 of) the left images left out."""
     best, ok = nearest(t_left_ns, t_right_ns, tolerance_ns)
-    issues = [StampIssue("left", StampIssueKind.UNPAIRED, int(i + 1),
-                         f"no right image within {tolerance_ns * 1e-6:.1f} ms of {t_left_ns[i]} ns")
-              for i in np.flatnonzero(~ok)[:20]]
+    issues = [
+        StampIssue(
+            "left",
+            StampIssueKind.UNPAIRED,
+            int(i + 1),
+            f"no right image within {tolerance_ns * 1e-6:.1f} ms of {t_left_ns[i]} ns",
+        )
+        for i in np.flatnonzero(~ok)[:20]
+    ]
     return [(int(i), int(best[i])) for i in np.flatnonzero(ok)], issues
 
 
@@ -110,13 +124,22 @@ class StreamSummary:
         return (self.end_ns - self.start_ns) * 1e-9
 
     @classmethod
-    def of(cls, name: str, sensor: str, t_ns: IntArray, nominal_rate_hz: float | None,
-           issues: list[StampIssue]) -> StreamSummary:
+    def of(
+        cls, name: str, sensor: str, t_ns: IntArray, nominal_rate_hz: float | None, issues: list[StampIssue]
+    ) -> StreamSummary:
         """The summary of one stream from its stamps (rate = intervals / span)."""
         t = t_ns
         rate = (t.size - 1) / ((t[-1] - t[0]) * 1e-9) if t.size > 1 and t[-1] > t[0] else None
-        return cls(name, sensor, int(t.size), int(t[0]) if t.size else None, int(t[-1]) if t.size else None, rate,
-                   nominal_rate_hz, issues)
+        return cls(
+            name,
+            sensor,
+            int(t.size),
+            int(t[0]) if t.size else None,
+            int(t[-1]) if t.size else None,
+            rate,
+            nominal_rate_hz,
+            issues,
+        )
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,5 +220,6 @@ def odometry_trajectory(t_ns: IntArray, rows: FloatArray, what: str, path: Path)
 
 def pose_messages(odometry: Trajectory) -> Iterator[PoseSample]:
     """An odometry trajectory as :class:`PoseSample` messages, in order."""
-    return (PoseSample(int(t), T, i) for i, (t, T) in enumerate(zip(odometry.t_ns, odometry.world_from_body,
-                                                                    strict=True)))
+    return (
+        PoseSample(int(t), T, i) for i, (t, T) in enumerate(zip(odometry.t_ns, odometry.world_from_body, strict=True))
+    )

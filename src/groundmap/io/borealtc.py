@@ -70,8 +70,14 @@ def read_borealtc_run(root: str | Path, terrain: str, index: int) -> BorealRun:
     pro = _read(folder / f"pro_{index:02d}.csv", PRO_COLUMNS)
     t = np.rint(imu[:, 0] * 1e9).astype(np.int64)
     tw = np.rint(pro[:, 0] * 1e9).astype(np.int64)
-    return BorealRun(terrain, int(index), ImuSeries(t, imu[:, 1:4].copy(), imu[:, 4:7].copy(), None), tw,
-                     pro[:, 3].copy(), pro[:, 4].copy())
+    return BorealRun(
+        terrain,
+        int(index),
+        ImuSeries(t, imu[:, 1:4].copy(), imu[:, 4:7].copy(), None),
+        tw,
+        pro[:, 3].copy(),
+        pro[:, 4].copy(),
+    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -104,5 +110,10 @@ def join_runs(runs: Sequence[BorealRun], gap_ns: int = 10_000_000, start_ns: int
         vr.append(r.speed_right_mps)
         seg.append((r.terrain, r.index, off, off + r.duration_ns))
         off += r.duration_ns + int(gap_ns)
-    return JoinedRuns(ImuSeries(np.concatenate(t), np.concatenate(g), np.concatenate(a), None),
-                      np.concatenate(tw), np.concatenate(vl), np.concatenate(vr), tuple(seg))
+    return JoinedRuns(
+        ImuSeries(np.concatenate(t), np.concatenate(g), np.concatenate(a), None),
+        np.concatenate(tw),
+        np.concatenate(vl),
+        np.concatenate(vr),
+        tuple(seg),
+    )

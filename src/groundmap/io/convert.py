@@ -16,9 +16,15 @@ from groundmap.io.folder import FolderWriter
 from groundmap.types import PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
 
 
-def write_recording(recording: Recording, out: str | Path, fmt: BagFormat | str = BagFormat.FOLDER, *,
-                    overwrite: bool = False, topics: BagTopics = DEFAULT_TOPICS,
-                    progress: Callable[[int], None] | None = None) -> Path:
+def write_recording(
+    recording: Recording,
+    out: str | Path,
+    fmt: BagFormat | str = BagFormat.FOLDER,
+    *,
+    overwrite: bool = False,
+    topics: BagTopics = DEFAULT_TOPICS,
+    progress: Callable[[int], None] | None = None,
+) -> Path:
     """Write any source (folder, bag, simulator) as ``fmt``; returns the path written.
 
     - ``folder``: a recording folder at ``out`` (rig.yaml inside);
@@ -78,8 +84,7 @@ def _truth_dir(recording: Recording) -> Path | None:
     return p if p.is_dir() else None
 
 
-def _write_folder(recording: Recording, out: Path, *, overwrite: bool,
-                  progress: Callable[[int], None] | None) -> Path:
+def _write_folder(recording: Recording, out: Path, *, overwrite: bool, progress: Callable[[int], None] | None) -> Path:
     wl = recording.visnir_wavelengths_nm()
     with FolderWriter(out, recording.rig, overwrite=overwrite, nominal_rates_hz=nominal_rates(recording)) as w:
         if (truth := _truth_dir(recording)) is not None:
@@ -91,8 +96,7 @@ def _write_folder(recording: Recording, out: Path, *, overwrite: bool,
                 w.add_thermal(sensor_clock_ns(recording, Sensor.THERMAL, m.t_ns), m.counts.load())
             elif isinstance(m, VisNirLine):
                 if wl is None:
-                    raise RecordingError("VIS-NIR lines without wavelengths: give a rig with a visnir section",
-                                         out)
+                    raise RecordingError("VIS-NIR lines without wavelengths: give a rig with a visnir section", out)
                 w.add_visnir(sensor_clock_ns(recording, Sensor.VISNIR, m.t_ns), m.reflectance, wl)
             elif isinstance(m, PoseSample):
                 w.add_odometry(sensor_clock_ns(recording, Sensor.ODOMETRY, m.t_ns), m.world_from_vehicle)

@@ -131,5 +131,6 @@ def read_truth_changes(path: str | Path) -> TruthChanges:
             raise RecordingError(f"line {lineno}: {err}", p) from err
         fm.append(r[3].strip())
         tm.append(r[4].strip())
-    return TruthChanges(np.asarray(t, dtype=np.int64), np.asarray(xy, dtype=np.float64).reshape(-1, 2),
-                        tuple(fm), tuple(tm))
+    return TruthChanges(
+        np.asarray(t, dtype=np.int64), np.asarray(xy, dtype=np.float64).reshape(-1, 2), tuple(fm), tuple(tm)
+    )

@@ -69,8 +69,10 @@ STREAM_FOLDERS: dict[str, str] = {
 }
 IMAGE_HEADER = "#timestamp [ns],filename"
 VISNIR_HEADER = "#timestamp [ns],line"
-IMU_HEADER = ("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
-              "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]")
+IMU_HEADER = (
+    "#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
+    "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]"
+)
 IMU_QUAT_HEADER = ",q_ES_w [],q_ES_x [],q_ES_y [],q_ES_z []"
 ODOM_HEADER = "#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z []"
 
@@ -105,8 +107,9 @@ def _read_csv(path: Path, min_cols: int) -> tuple[npt.NDArray[np.int64], list[li
             continue
         cells = [c.strip() for c in s.split(",")]
         if len(cells) < min_cols:
-            raise RecordingError(f"line {lineno}: expected at least {min_cols} comma-separated values, "
-                                 f"got {len(cells)}", path)
+            raise RecordingError(
+                f"line {lineno}: expected at least {min_cols} comma-separated values, got {len(cells)}", path
+            )
         try:
             stamps.append(int(cells[0]))
         except ValueError as err:
@@ -141,8 +144,14 @@ def find_root(path: Path) -> Path:
 class FolderRecording:
     """A recording folder opened for reading. Index files are read at open; images load lazily."""
 
-    def __init__(self, path: str | Path, rig: Rig | None = None, *, strict: bool = True,
-                 stereo_tolerance_ns: int = DEFAULT_STEREO_TOLERANCE_NS) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        rig: Rig | None = None,
+        *,
+        strict: bool = True,
+        stereo_tolerance_ns: int = DEFAULT_STEREO_TOLERANCE_NS,
+    ) -> None:
         self.path = Path(path)
         self.root = find_root(self.path)
         rig_file = next((p for p in (self.path / "rig.yaml", self.root / "rig.yaml") if p.is_file()), None)
@@ -158,8 +167,11 @@ class FolderRecording:
         if "right" in STREAM_FOLDERS and (self.root / "cam1").is_dir() and "right" not in self.streams:
             raise RecordingError("stream folder has no data.csv", self.root / "cam1")
         if not self.streams:
-            raise RecordingError("no sensor streams found (expected folders like cam0/, cam1/, imu0/ with a "
-                                 "data.csv; see docs/recording-format.md)", self.path)
+            raise RecordingError(
+                "no sensor streams found (expected folders like cam0/, cam1/, imu0/ with a "
+                "data.csv; see docs/recording-format.md)",
+                self.path,
+            )
         if "right" in self.streams and "left" not in self.streams:
             raise RecordingError("cam1 (right) without cam0 (left)", self.root)
         self.issues: list[StampIssue] = []
@@ -171,8 +183,7 @@ class FolderRecording:
             if errors:
                 e = errors[0]
                 more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-                raise StampError(f"{e.kind.value} stamp at row {e.index}: {e.detail}{more}",
-                                 self.streams[e.stream].csv)
+                raise StampError(f"{e.kind.value} stamp at row {e.index}: {e.detail}{more}", self.streams[e.stream].csv)
 
     # ------------------------------------------------------------------ indexing
     def _index(self, name: str, folder: Path) -> StreamIndex:
@@ -214,8 +225,12 @@ class FolderRecording:
         out = set()
         if self._pairs:
             out.add(Sensor.STEREO)
-        for name, sensor in (("thermal", Sensor.THERMAL), ("visnir", Sensor.VISNIR), ("imu", Sensor.IMU),
-                             ("odometry", Sensor.ODOMETRY)):
+        for name, sensor in (
+            ("thermal", Sensor.THERMAL),
+            ("visnir", Sensor.VISNIR),
+            ("imu", Sensor.IMU),
+            ("odometry", Sensor.ODOMETRY),
+        ):
             if name in self.streams and self.streams[name].t_ns.size:
                 out.add(sensor)
         return out
@@ -287,8 +302,7 @@ class FolderRecording:
         s = self.streams.get("odometry")
         if s is None or s.t_ns.size == 0:
             return None
-        return odometry_trajectory(s.t_ns + self._offset(Sensor.ODOMETRY), self._odom_rows, "external odometry",
-                                   s.csv)
+        return odometry_trajectory(s.t_ns + self._offset(Sensor.ODOMETRY), self._odom_rows, "external odometry", s.csv)
 
     def messages(self, sensors: Iterable[Sensor] | None = None) -> Iterator[Message]:
         """All messages of the chosen sensors, merged in common-clock order (stable on equal stamps)."""
@@ -307,8 +321,12 @@ class FolderRecording:
         return heapq.merge(*its, key=lambda m: m.t_ns)
 
     def summary(self) -> list[StreamSummary]:
-        return [StreamSummary.of(name, s.folder.name, s.t_ns, _nominal_rate(s.folder),
-                                 [i for i in self.issues if i.stream == name]) for name, s in self.streams.items()]
+        return [
+            StreamSummary.of(
+                name, s.folder.name, s.t_ns, _nominal_rate(s.folder), [i for i in self.issues if i.stream == name]
+            )
+            for name, s in self.streams.items()
+        ]
 
 
 def _file_ref(path: Path) -> ImageRef:
@@ -357,8 +375,11 @@ def read_visnir_cube(folder: Path, expected_lines: int | None = None) -> tuple[n
     elif np.issubdtype(cube.dtype, np.floating):
         scale = 1.0
     else:
-        raise RecordingError("integer VIS-NIR cube without 'reflectance scale factor': convert raw counts to "
-                             "reflectance (white/dark reference) or add the scale factor to the header", hdr)
+        raise RecordingError(
+            "integer VIS-NIR cube without 'reflectance scale factor': convert raw counts to "
+            "reflectance (white/dark reference) or add the scale factor to the header",
+            hdr,
+        )
     if expected_lines is not None and cube.shape[0] != expected_lines:
         raise RecordingError(f"ENVI cube has {cube.shape[0]} lines but data.csv lists {expected_lines}", hdr)
     return cube, scale, wl
@@ -369,8 +390,15 @@ class FolderWriter:
     """Write a recording folder. Data goes to ``OUT.partial`` and is renamed to ``OUT`` on :meth:`close`, so an
     interrupted write never leaves a folder that looks complete. Stamps given are each sensor's own clock."""
 
-    def __init__(self, path: str | Path, rig: Rig | None = None, *, overwrite: bool = False,
-                 nominal_rates_hz: dict[str, float] | None = None, png_params: tuple[int, ...] = ()) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        rig: Rig | None = None,
+        *,
+        overwrite: bool = False,
+        nominal_rates_hz: dict[str, float] | None = None,
+        png_params: tuple[int, ...] = (),
+    ) -> None:
         self.path = Path(path)
         self.png_params = tuple(png_params)  # extra PNG encoder flags, see groundmap.io.images.write_image
         if self.path.exists() and not overwrite:
@@ -401,8 +429,9 @@ class FolderWriter:
         write_image(folder / name, image, png_params=self.png_params)
         self._rows[stream].append(f"{int(t_ns)},{name}")
 
-    def add_stereo(self, t_ns: int, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8],
-                   t_right_ns: int | None = None) -> None:
+    def add_stereo(
+        self, t_ns: int, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], t_right_ns: int | None = None
+    ) -> None:
         self._image("left", t_ns, left)
         self._image("right", t_ns if t_right_ns is None else t_right_ns, right)
 
@@ -421,15 +450,17 @@ class FolderWriter:
             self._visnir_shape = (r.shape[0], r.shape[1])
             self._visnir_wl = np.asarray(wavelengths_nm, dtype=np.float64)
         if r.shape != self._visnir_shape:
-            raise RecordingError(f"VIS-NIR line shape {r.shape} differs from the first line's {self._visnir_shape}",
-                                 self.path)
+            raise RecordingError(
+                f"VIS-NIR line shape {r.shape} differs from the first line's {self._visnir_shape}", self.path
+            )
         dn = np.clip(np.rint(r * VISNIR_REFLECTANCE_SCALE), 0, 65535).astype("<u2")
         # BIL: for each line, band after band, each band a row of samples.
         self._visnir_fh.write(np.ascontiguousarray(dn.T).tobytes())
         self._rows["visnir"].append(f"{int(t_ns)},{len(self._rows['visnir'])}")
 
-    def add_imu(self, t_ns: int, gyro_radps: npt.ArrayLike, accel_mps2: npt.ArrayLike,
-                quat_wxyz: npt.ArrayLike | None = None) -> None:
+    def add_imu(
+        self, t_ns: int, gyro_radps: npt.ArrayLike, accel_mps2: npt.ArrayLike, quat_wxyz: npt.ArrayLike | None = None
+    ) -> None:
         has_q = quat_wxyz is not None
         if self._imu_has_q is None:
             self._imu_has_q = has_q
@@ -453,10 +484,22 @@ class FolderWriter:
         """Write the indexes, rig and headers, then move the folder into place. Returns the final path."""
         if self._closed:
             return self.path
-        headers = {"left": IMAGE_HEADER, "right": IMAGE_HEADER, "thermal": IMAGE_HEADER, "visnir": VISNIR_HEADER,
-                   "imu": IMU_HEADER + (IMU_QUAT_HEADER if self._imu_has_q else ""), "odometry": ODOM_HEADER}
-        kinds = {"left": "camera", "right": "camera", "thermal": "thermal", "visnir": "visnir", "imu": "imu",
-                 "odometry": "odometry"}
+        headers = {
+            "left": IMAGE_HEADER,
+            "right": IMAGE_HEADER,
+            "thermal": IMAGE_HEADER,
+            "visnir": VISNIR_HEADER,
+            "imu": IMU_HEADER + (IMU_QUAT_HEADER if self._imu_has_q else ""),
+            "odometry": ODOM_HEADER,
+        }
+        kinds = {
+            "left": "camera",
+            "right": "camera",
+            "thermal": "thermal",
+            "visnir": "visnir",
+            "imu": "imu",
+            "odometry": "odometry",
+        }
         for stream, rows in self._rows.items():
             if not rows:
                 continue
@@ -470,14 +513,23 @@ class FolderWriter:
         if self._visnir_fh is not None:
             self._visnir_fh.close()
             assert self._visnir_shape is not None and self._visnir_wl is not None
-            envi.write_envi_header(str(self.tmp / "visnir0" / "cube.hdr"), {
-                "description": "groundmap VIS-NIR line-scan cube, one line per row of data.csv",
-                "samples": self._visnir_shape[0], "lines": len(self._rows["visnir"]),
-                "bands": self._visnir_shape[1], "header offset": 0, "file type": "ENVI Standard",
-                "data type": 12, "interleave": "bil", "byte order": 0,
-                "wavelength units": "nm", "wavelength": [f"{w:.3f}" for w in self._visnir_wl],
-                "reflectance scale factor": VISNIR_REFLECTANCE_SCALE,
-            })
+            envi.write_envi_header(
+                str(self.tmp / "visnir0" / "cube.hdr"),
+                {
+                    "description": "groundmap VIS-NIR line-scan cube, one line per row of data.csv",
+                    "samples": self._visnir_shape[0],
+                    "lines": len(self._rows["visnir"]),
+                    "bands": self._visnir_shape[1],
+                    "header offset": 0,
+                    "file type": "ENVI Standard",
+                    "data type": 12,
+                    "interleave": "bil",
+                    "byte order": 0,
+                    "wavelength units": "nm",
+                    "wavelength": [f"{w:.3f}" for w in self._visnir_wl],
+                    "reflectance scale factor": VISNIR_REFLECTANCE_SCALE,
+                },
+            )
         if self.rig is not None:
             self.rig.save(self.tmp / "rig.yaml")
         if self.path.exists():

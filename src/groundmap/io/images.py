@@ -37,8 +37,9 @@ def read_image(path: Path) -> npt.NDArray[Any]:
     return img
 
 
-def write_image(path: Path, image: npt.NDArray[Any], png_compression: int = 1,
-                png_params: tuple[int, ...] = ()) -> None:
+def write_image(
+    path: Path, image: npt.NDArray[Any], png_compression: int = 1, png_params: tuple[int, ...] = ()
+) -> None:
     """Write RGB uint8 / gray uint8 / uint16 images (PNG keeps 16 bits); atomically.
 
     png_params: more OpenCV PNG flag/value pairs, e.g. ``(cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,

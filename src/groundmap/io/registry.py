@@ -61,8 +61,9 @@ def guess_source(path: str | Path) -> str:
     raise RecordingError(f"not a recording groundmap can read ({kinds})", p)
 
 
-def open_recording(path: str | Path, rig: Rig | None = None, *, strict: bool = True, source: str | None = None,
-                   **options: Any) -> Recording:
+def open_recording(
+    path: str | Path, rig: Rig | None = None, *, strict: bool = True, source: str | None = None, **options: Any
+) -> Recording:
     """Open a recording with the source named ``source``, or the one guessed from the path.
 
     ``options`` go to the source (for bags: ``topics``, ``guess``, ``stamps``, ``stereo_tolerance_ns``).

@@ -28,9 +28,12 @@ def format_tum(trajectory: Trajectory) -> str:
     t = trajectory.t_ns
     sign = np.where(t < 0, "-", "")
     a = np.abs(t)
-    lines = [f"{sg}{s}.{ns:09d} {x:.9f} {y:.9f} {z:.9f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}"
-             for sg, s, ns, (x, y, z), (qx, qy, qz, qw) in zip(sign, a // 1_000_000_000, a % 1_000_000_000, p, q,
-                                                               strict=True)]
+    lines = [
+        f"{sg}{s}.{ns:09d} {x:.9f} {y:.9f} {z:.9f} {qx:.9f} {qy:.9f} {qz:.9f} {qw:.9f}"
+        for sg, s, ns, (x, y, z), (qx, qy, qz, qw) in zip(
+            sign, a // 1_000_000_000, a % 1_000_000_000, p, q, strict=True
+        )
+    ]
     return "# timestamp tx ty tz qx qy qz qw\n" + "\n".join(lines) + "\n"
 
 

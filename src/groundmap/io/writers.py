@@ -60,9 +60,17 @@ class GeoOrigin:
         return to_en @ world
 
 
-def write_geotiff(path: Path, layer: npt.ArrayLike, geometry: GridGeometry, *, name: str, unit: str,
-                  description: str = "", origin: GeoOrigin | None = None, tags: Mapping[str, Any] | None = None
-                  ) -> None:
+def write_geotiff(
+    path: Path,
+    layer: npt.ArrayLike,
+    geometry: GridGeometry,
+    *,
+    name: str,
+    unit: str,
+    description: str = "",
+    origin: GeoOrigin | None = None,
+    tags: Mapping[str, Any] | None = None,
+) -> None:
     """One float32 band (H, W) with NaN nodata, or a 3-band uint8 image (H, W, 3) for RGB layers.
 
     The band description is the layer name; tags carry unit, description and the map geometry, so a GIS shows
@@ -82,16 +90,27 @@ def write_geotiff(path: Path, layer: npt.ArrayLike, geometry: GridGeometry, *, n
         dtype, nodata = "float32", float("nan")
     transform = origin.affine(geometry) if origin is not None else Affine(*geometry.affine)
     profile: dict[str, Any] = {
-        "driver": "GTiff", "height": geometry.rows, "width": geometry.cols, "count": bands.shape[0],
-        "dtype": dtype, "transform": transform, "compress": "deflate", "tiled": False,
+        "driver": "GTiff",
+        "height": geometry.rows,
+        "width": geometry.cols,
+        "count": bands.shape[0],
+        "dtype": dtype,
+        "transform": transform,
+        "compress": "deflate",
+        "tiled": False,
     }
     if nodata is not None:
         profile["nodata"] = nodata
     if origin is not None:
         profile["crs"] = origin.crs
-    all_tags = {"layer": name, "unit": unit, "description": description, "software": "groundmap",
-                "frame": "local world frame (vehicle at first pose), metres" if origin is None else origin.crs,
-                "geometry": json.dumps(geometry.to_dict())}
+    all_tags = {
+        "layer": name,
+        "unit": unit,
+        "description": description,
+        "software": "groundmap",
+        "frame": "local world frame (vehicle at first pose), metres" if origin is None else origin.crs,
+        "geometry": json.dumps(geometry.to_dict()),
+    }
     all_tags.update({k: str(v) for k, v in (tags or {}).items()})
     with atomic_path(Path(path)) as tmp, rasterio.open(tmp, "w", **profile) as dst:
         dst.write(bands)
@@ -113,15 +132,28 @@ def write_image_tiff(path: Path, band: npt.ArrayLike, *, band_tags: Mapping[str,
         raise InputError(f"write_image_tiff: expected one (H, W) band, got shape {d.shape}")
     with atomic_path(Path(path)) as tmp, warnings.catch_warnings():
         warnings.simplefilter("ignore", NotGeoreferencedWarning)
-        with rasterio.open(tmp, "w", driver="GTiff", width=d.shape[1], height=d.shape[0], count=1,
-                           dtype="float32", nodata=float("nan"), compress="deflate") as dst:
+        with rasterio.open(
+            tmp,
+            "w",
+            driver="GTiff",
+            width=d.shape[1],
+            height=d.shape[0],
+            count=1,
+            dtype="float32",
+            nodata=float("nan"),
+            compress="deflate",
+        ) as dst:
             dst.write(d, 1)
             if band_tags:
                 dst.update_tags(1, **band_tags)
 
 
-def write_ply(path: Path, xyz: npt.ArrayLike, attributes: Mapping[str, npt.ArrayLike] | None = None,
-              comments: list[str] | None = None) -> int:
+def write_ply(
+    path: Path,
+    xyz: npt.ArrayLike,
+    attributes: Mapping[str, npt.ArrayLike] | None = None,
+    comments: list[str] | None = None,
+) -> int:
     """Binary little-endian PLY with x, y, z (float64 in, float32 out... see below) and one property per attribute.
 
     Positions are written as float64 when any coordinate exceeds 1e4 m (float32 would lose mm), else float32.
@@ -154,8 +186,12 @@ def write_ply(path: Path, xyz: npt.ArrayLike, attributes: Mapping[str, npt.Array
     vertex = np.empty(n, dtype=fields)
     for name, _ in fields:
         vertex[name] = columns[name]
-    ply = PlyData([PlyElement.describe(vertex, "vertex")], text=False, byte_order="<",
-                  comments=["groundmap point map", *(comments or [])])
+    ply = PlyData(
+        [PlyElement.describe(vertex, "vertex")],
+        text=False,
+        byte_order="<",
+        comments=["groundmap point map", *(comments or [])],
+    )
     with atomic_path(Path(path)) as tmp:
         ply.write(str(tmp))
     return int(n)

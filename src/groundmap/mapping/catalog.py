@@ -16,13 +16,21 @@ class LayerInfo:
     description: str
 
 
-LAYERS: dict[str, LayerInfo] = {info.name: info for info in (
-    LayerInfo("elevation", "m", "ground height above the world origin (z up), mean per cell"),
-    LayerInfo("rgb", "8-bit sRGB", "mean colour of the stereo points per cell"),
-    LayerInfo("density", "points/m^2", "stereo map points per square metre"),
-    LayerInfo("thermal", "degC", "surface temperature from the thermal camera, mean per cell"),
-    LayerInfo("ndvi", "1", "NDVI of the cell's mean VIS-NIR spectrum (670/800 nm)"),
-    LayerInfo("visnir_false_colour", "reflectance",
-              "VIS-NIR false colour: means of the first, second and last third of the bands"),
-    LayerInfo("vibration_rms", "m/s^2", "RMS vertical dynamic acceleration of the IMU samples taken over each cell"),
-)}
+LAYERS: dict[str, LayerInfo] = {
+    info.name: info
+    for info in (
+        LayerInfo("elevation", "m", "ground height above the world origin (z up), mean per cell"),
+        LayerInfo("rgb", "8-bit sRGB", "mean colour of the stereo points per cell"),
+        LayerInfo("density", "points/m^2", "stereo map points per square metre"),
+        LayerInfo("thermal", "degC", "surface temperature from the thermal camera, mean per cell"),
+        LayerInfo("ndvi", "1", "NDVI of the cell's mean VIS-NIR spectrum (670/800 nm)"),
+        LayerInfo(
+            "visnir_false_colour",
+            "reflectance",
+            "VIS-NIR false colour: means of the first, second and last third of the bands",
+        ),
+        LayerInfo(
+            "vibration_rms", "m/s^2", "RMS vertical dynamic acceleration of the IMU samples taken over each cell"
+        ),
+    )
+}

@@ -31,8 +31,9 @@ class MapGeometry:
             raise InputError(f"map geometry: shape must be at least 1x1, got {self.rows}x{self.cols}")
 
     @classmethod
-    def covering(cls, x_min_m: float, y_min_m: float, x_max_m: float, y_max_m: float, cell_m: float,
-                 margin_m: float = 0.0) -> MapGeometry:
+    def covering(
+        cls, x_min_m: float, y_min_m: float, x_max_m: float, y_max_m: float, cell_m: float, margin_m: float = 0.0
+    ) -> MapGeometry:
         """The smallest grid aligned to multiples of ``cell_m`` that covers the box (plus a margin)."""
         x0 = np.floor((x_min_m - margin_m) / cell_m) * cell_m
         y1 = np.ceil((y_max_m + margin_m) / cell_m) * cell_m
@@ -57,16 +58,20 @@ class MapGeometry:
         """GDAL/rasterio affine (a, b, c, d, e, f): x = a*col + b*row + c, y = d*col + e*row + f (corners)."""
         return (self.cell_m, 0.0, self.x_min_m, 0.0, -self.cell_m, self.y_max_m)
 
-    def cell_of(self, x_m: npt.ArrayLike, y_m: npt.ArrayLike) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64],
-                                                                      npt.NDArray[np.bool_]]:
+    def cell_of(
+        self, x_m: npt.ArrayLike, y_m: npt.ArrayLike
+    ) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
         """(row, col, inside) of world points; row/col are clipped where outside (use the mask)."""
         x = np.asarray(x_m, dtype=np.float64)
         y = np.asarray(y_m, dtype=np.float64)
         col = np.floor((x - self.x_min_m) / self.cell_m)
         row = np.floor((self.y_max_m - y) / self.cell_m)
         inside = (col >= 0) & (col < self.cols) & (row >= 0) & (row < self.rows) & np.isfinite(x) & np.isfinite(y)
-        return (np.clip(np.nan_to_num(row), 0, self.rows - 1).astype(np.int64),
-                np.clip(np.nan_to_num(col), 0, self.cols - 1).astype(np.int64), inside)
+        return (
+            np.clip(np.nan_to_num(row), 0, self.rows - 1).astype(np.int64),
+            np.clip(np.nan_to_num(col), 0, self.cols - 1).astype(np.int64),
+            inside,
+        )
 
     def centres(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
         """(rows, cols) arrays of cell-centre x and y in metres."""
@@ -75,8 +80,13 @@ class MapGeometry:
         return np.meshgrid(xs, ys)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"x_min_m": self.x_min_m, "y_max_m": self.y_max_m, "cell_m": self.cell_m, "rows": self.rows,
-                "cols": self.cols}
+        return {
+            "x_min_m": self.x_min_m,
+            "y_max_m": self.y_max_m,
+            "cell_m": self.cell_m,
+            "rows": self.rows,
+            "cols": self.cols,
+        }
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> MapGeometry:
@@ -86,8 +96,9 @@ class MapGeometry:
             raise InputError(f"map geometry: needs x_min_m, y_max_m, cell_m, rows, cols ({err})") from err
 
 
-def rasterize_mean(geometry: MapGeometry, x_m: npt.ArrayLike, y_m: npt.ArrayLike, values: npt.ArrayLike
-                   ) -> npt.NDArray[np.float32]:
+def rasterize_mean(
+    geometry: MapGeometry, x_m: npt.ArrayLike, y_m: npt.ArrayLike, values: npt.ArrayLike
+) -> npt.NDArray[np.float32]:
     """Mean of ``values`` per cell (NaN values ignored); NaN where a cell has none. Vectorised (bincount)."""
     v = np.asarray(values, dtype=np.float64).reshape(-1)
     r, c, inside = geometry.cell_of(x_m, y_m)

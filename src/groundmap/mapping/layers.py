@@ -47,8 +47,11 @@ def _points(points_world_m: npt.ArrayLike) -> npt.NDArray[np.float64]:
 
 def _values(values: npt.ArrayLike, n: int, name: str, trailing: tuple[int | None, ...] = ()) -> npt.NDArray[Any]:
     v = np.asarray(values)
-    if v.ndim != 1 + len(trailing) or v.shape[0] != n or any(
-            t is not None and t != s for t, s in zip(trailing, v.shape[1:], strict=False)):
+    if (
+        v.ndim != 1 + len(trailing)
+        or v.shape[0] != n
+        or any(t is not None and t != s for t, s in zip(trailing, v.shape[1:], strict=False))
+    ):
         want = ", ".join(["N", *("B" if t is None else str(t) for t in trailing)])
         raise InputError(f"{name}: expected shape ({want}) with N = {n} points, got {v.shape}")
     return v
@@ -61,8 +64,9 @@ def flat_cells(geometry: MapGeometry, points_world_m: npt.ArrayLike) -> tuple[In
     return r * geometry.cols + c, inside
 
 
-def rasterize_elevation(geometry: MapGeometry, points_world_m: npt.ArrayLike,
-                        statistic: ElevationStatistic | str = ElevationStatistic.MEAN) -> Float32Layer:
+def rasterize_elevation(
+    geometry: MapGeometry, points_world_m: npt.ArrayLike, statistic: ElevationStatistic | str = ElevationStatistic.MEAN
+) -> Float32Layer:
     """Elevation layer (rows, cols) float32 in m: mean, max or min of the points' z per cell."""
     p = _points(points_world_m)
     stat = ElevationStatistic(statistic)
@@ -81,8 +85,7 @@ def rasterize_elevation(geometry: MapGeometry, points_world_m: npt.ArrayLike,
     return acc.astype(np.float32).reshape(geometry.shape)
 
 
-def rasterize_bands(geometry: MapGeometry, points_world_m: npt.ArrayLike, values: npt.ArrayLike
-                    ) -> Float32Layer:
+def rasterize_bands(geometry: MapGeometry, points_world_m: npt.ArrayLike, values: npt.ArrayLike) -> Float32Layer:
     """Per-cell mean of a (N, C) attribute: (rows, cols, C) float32, NaN where a cell has none.
 
     A point whose attribute has any NaN is left out of every band (so the bands of a cell share one count).
@@ -128,24 +131,25 @@ def rasterize_density(geometry: MapGeometry, points_world_m: npt.ArrayLike) -> F
     return out.astype(np.float32).reshape(geometry.shape)
 
 
-def rasterize_thermal(geometry: MapGeometry, points_world_m: npt.ArrayLike, temperature_degc: npt.ArrayLike
-                      ) -> Float32Layer:
+def rasterize_thermal(
+    geometry: MapGeometry, points_world_m: npt.ArrayLike, temperature_degc: npt.ArrayLike
+) -> Float32Layer:
     """Thermal layer (rows, cols) float32 in degrees C: mean of the points' temperatures (NaN ignored)."""
     p = _points(points_world_m)
     t = _values(temperature_degc, p.shape[0], "temperature_degc")
     return rasterize_mean(geometry, p[:, 0], p[:, 1], t)
 
 
-def rasterize_ndvi(geometry: MapGeometry, points_world_m: npt.ArrayLike, ndvi_values: npt.ArrayLike
-                   ) -> Float32Layer:
+def rasterize_ndvi(geometry: MapGeometry, points_world_m: npt.ArrayLike, ndvi_values: npt.ArrayLike) -> Float32Layer:
     """NDVI layer (rows, cols) float32: mean of per-point NDVI (from :func:`groundmap.fusion.spectral.ndvi`)."""
     p = _points(points_world_m)
     v = _values(ndvi_values, p.shape[0], "ndvi_values")
     return rasterize_mean(geometry, p[:, 0], p[:, 1], v)
 
 
-def rasterize_visnir_false_colour(geometry: MapGeometry, points_world_m: npt.ArrayLike, spectra: npt.ArrayLike
-                                  ) -> Float32Layer:
+def rasterize_visnir_false_colour(
+    geometry: MapGeometry, points_world_m: npt.ArrayLike, spectra: npt.ArrayLike
+) -> Float32Layer:
     """False-colour layer (rows, cols, 3) float32 reflectance: per-cell mean of the points' false colour
     (means of the first, second and last third of the bands; ``spectra`` (N, B))."""
     p = _points(points_world_m)
@@ -176,8 +180,9 @@ class CellSpectra:
         return cls(geometry, wl, np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, wl.size), np.float32))
 
     @classmethod
-    def from_points(cls, geometry: MapGeometry, points_world_m: npt.ArrayLike, spectra: npt.ArrayLike,
-                    wavelengths_nm: npt.ArrayLike) -> CellSpectra:
+    def from_points(
+        cls, geometry: MapGeometry, points_world_m: npt.ArrayLike, spectra: npt.ArrayLike, wavelengths_nm: npt.ArrayLike
+    ) -> CellSpectra:
         """Accumulate (N, B) spectra at (N, 3) world points; points outside or with a NaN band are left out."""
         wl = check_wavelengths(wavelengths_nm)
         p = _points(points_world_m)
@@ -189,23 +194,42 @@ class CellSpectra:
         return cls._reduce(geometry, wl, flat[ok], np.ones(int(ok.sum()), np.int64), s[ok])
 
     @classmethod
-    def _reduce(cls, geometry: MapGeometry, wl: npt.NDArray[np.float64], cells: IntArray, counts: IntArray,
-                sums: npt.NDArray[Any]) -> CellSpectra:
+    def _reduce(
+        cls,
+        geometry: MapGeometry,
+        wl: npt.NDArray[np.float64],
+        cells: IntArray,
+        counts: IntArray,
+        sums: npt.NDArray[Any],
+    ) -> CellSpectra:
         if cells.size == 0:
             return cls.empty(geometry, wl)
         order = np.argsort(cells, kind="stable")
         c = cells[order]
         starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
-        return cls(geometry, wl, c[starts], np.add.reduceat(counts[order], starts),
-                   np.add.reduceat(sums[order], starts, axis=0, dtype=np.float64).astype(np.float32))
+        return cls(
+            geometry,
+            wl,
+            c[starts],
+            np.add.reduceat(counts[order], starts),
+            np.add.reduceat(sums[order], starts, axis=0, dtype=np.float64).astype(np.float32),
+        )
 
     def merge(self, other: CellSpectra) -> CellSpectra:
         """The store of both point sets (same geometry and bands)."""
-        if other.geometry != self.geometry or other.wavelengths_nm.shape != self.wavelengths_nm.shape or not \
-                np.allclose(other.wavelengths_nm, self.wavelengths_nm):
+        if (
+            other.geometry != self.geometry
+            or other.wavelengths_nm.shape != self.wavelengths_nm.shape
+            or not np.allclose(other.wavelengths_nm, self.wavelengths_nm)
+        ):
             raise InputError("CellSpectra.merge: stores differ in map geometry or bands")
-        return self._reduce(self.geometry, self.wavelengths_nm, np.concatenate([self.cell_index, other.cell_index]),
-                            np.concatenate([self.count, other.count]), np.concatenate([self.sum, other.sum]))
+        return self._reduce(
+            self.geometry,
+            self.wavelengths_nm,
+            np.concatenate([self.cell_index, other.cell_index]),
+            np.concatenate([self.count, other.count]),
+            np.concatenate([self.sum, other.sum]),
+        )
 
     def regrid(self, geometry: MapGeometry) -> CellSpectra:
         """The same spectra on another grid (each stored cell goes to the cell holding its centre; cells that
@@ -242,8 +266,9 @@ class CellSpectra:
         out[self.cell_index] = v
         return out.reshape(*self.geometry.shape, *v.shape[1:])
 
-    def index_layer(self, index: Callable[[npt.NDArray[np.float32], npt.NDArray[np.float64]], npt.ArrayLike]
-                    ) -> Float32Layer:
+    def index_layer(
+        self, index: Callable[[npt.NDArray[np.float32], npt.NDArray[np.float64]], npt.ArrayLike]
+    ) -> Float32Layer:
         """Any spectral index of the mean spectra as a layer: ``index(mean (K, B), wavelengths_nm (B,))``."""
         return self.to_layer(index(self.mean, self.wavelengths_nm))
 

@@ -103,8 +103,9 @@ class PointMap:
         return tuple(self._columns)
 
     # ------------------------------------------------------------------ input
-    def _prepare(self, points_world: npt.ArrayLike, attrs: dict[str, npt.ArrayLike] | None
-                 ) -> tuple[FloatArray, FloatArray, Float32Array]:
+    def _prepare(
+        self, points_world: npt.ArrayLike, attrs: dict[str, npt.ArrayLike] | None
+    ) -> tuple[FloatArray, FloatArray, Float32Array]:
         p = np.asarray(points_world, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] != 3:
             raise InputError(f"PointMap.add: points_world must have shape (N, 3), got {p.shape}")
@@ -119,13 +120,16 @@ class PointMap:
         for name, value in attrs.items():
             a = np.asarray(value, dtype=np.float32)
             if a.ndim not in (1, 2) or a.shape[0] != n:
-                raise InputError(f"PointMap.add: attribute '{name}' must be (N,) or (N, K) with N = {n}, "
-                                 f"got shape {a.shape}")
+                raise InputError(
+                    f"PointMap.add: attribute '{name}' must be (N,) or (N, K) with N = {n}, got shape {a.shape}"
+                )
             if name in self._columns:
                 _, width, flat = self._columns[name]
                 if (a.ndim == 1) != flat or (a.ndim == 2 and a.shape[1] != width):
-                    raise InputError(f"PointMap.add: attribute '{name}' has shape {a.shape[1:]} per point, the map "
-                                     f"holds {'()' if flat else (width,)}")
+                    raise InputError(
+                        f"PointMap.add: attribute '{name}' has shape {a.shape[1:]} per point, the map "
+                        f"holds {'()' if flat else (width,)}"
+                    )
             cols[name] = a.reshape(n, -1)
         for name, a in cols.items():
             if name not in self._columns:
@@ -133,7 +137,7 @@ class PointMap:
         A = np.full((n, self._n_cols), np.nan, np.float32)
         for name, a in cols.items():
             c0, width, _ = self._columns[name]
-            A[:, c0:c0 + width] = a
+            A[:, c0 : c0 + width] = a
         finite = np.all(np.isfinite(p), axis=1)
         return p[finite], w[finite], A[finite]
 
@@ -181,10 +185,14 @@ class PointMap:
         n_overlap_map = sum(x.shape[0] for x in got_xyz)
         self._n -= n_overlap_map
         in_new = np.all((p >= lo) & (p <= hi), axis=1)
-        m_xyz, m_w, m_A = self._cell_means(np.concatenate([*got_xyz, p[in_new]]), np.concatenate([*got_w, w[in_new]]),
-                                           np.concatenate([*got_A, A[in_new]]))
-        self._distribute(np.concatenate([m_xyz, p[~in_new]]), np.concatenate([m_w, w[~in_new]]),
-                         np.concatenate([m_A, A[~in_new]]))
+        m_xyz, m_w, m_A = self._cell_means(
+            np.concatenate([*got_xyz, p[in_new]]),
+            np.concatenate([*got_w, w[in_new]]),
+            np.concatenate([*got_A, A[in_new]]),
+        )
+        self._distribute(
+            np.concatenate([m_xyz, p[~in_new]]), np.concatenate([m_w, w[~in_new]]), np.concatenate([m_A, A[~in_new]])
+        )
         return MergeStats(p.shape[0], n_before, self._n, n_overlap_map, int(in_new.sum()), int(m_w.size))
 
     def _distribute(self, p: FloatArray, w: FloatArray, A: Float32Array) -> None:
@@ -210,8 +218,9 @@ class PointMap:
                 tile.A = np.concatenate([tile.A, As[a:b]])
         self._n += p.shape[0]
 
-    def _cell_means(self, xyz: FloatArray, w: FloatArray, A: Float32Array
-                    ) -> tuple[FloatArray, FloatArray, Float32Array]:
+    def _cell_means(
+        self, xyz: FloatArray, w: FloatArray, A: Float32Array
+    ) -> tuple[FloatArray, FloatArray, Float32Array]:
         """Weighted per-cell means of positions and attributes (numpy: one sort, then bincounts).
 
         Returns (M, 3) float64 positions, (M,) float64 total weights, (M, K) float32 attributes; NaN values
@@ -250,7 +259,7 @@ class PointMap:
         A = np.concatenate([t.A for t in tiles]) if tiles else np.zeros((0, self._n_cols), np.float32)
         attrs: dict[str, Float32Array] = {}
         for name, (c0, width, flat) in self._columns.items():
-            a = A[:, c0:c0 + width]
+            a = A[:, c0 : c0 + width]
             attrs[name] = (a[:, 0] if flat else a).copy()
         attrs[COUNT] = w.astype(np.float32)
         return PointMapResult(xyz, attrs)

@@ -17,8 +17,9 @@ from groundmap.mapping.vibration_layer import rasterize_vibration_rms
 Layer = tuple[npt.NDArray[np.generic], str]  # (rows, cols[, bands]) values and their unit
 
 
-def map_geometry(points_world_m: FloatArray, trajectory: Trajectory | None, config: MapConfig,
-                 footprint_width_m: float) -> MapGeometry | None:
+def map_geometry(
+    points_world_m: FloatArray, trajectory: Trajectory | None, config: MapConfig, footprint_width_m: float
+) -> MapGeometry | None:
     """The grid covering the map points and the driven path (robust to a few far outliers), None if empty."""
     xy = [points_world_m[:, :2]] if points_world_m.shape[0] else []
     if trajectory is not None:
@@ -54,6 +55,7 @@ class LayerInputs:
 
 def map_layers(g: MapGeometry, inputs: LayerInputs, config: MapConfig) -> dict[str, Layer]:
     """Every layer the inputs support, by name (``mapping.catalog.LAYERS``), on the grid ``g``."""
+
     def unit(name: str) -> str:
         return LAYERS[name].unit
 
@@ -70,7 +72,12 @@ def map_layers(g: MapGeometry, inputs: LayerInputs, config: MapConfig) -> dict[s
         out["ndvi"] = (cells.ndvi(inputs.ndvi_width_nm), unit("ndvi"))
         out["visnir_false_colour"] = (cells.false_colour(), unit("visnir_false_colour"))
     if inputs.imu_accel_z_mps2.size:
-        rms, _ = rasterize_vibration_rms(g, inputs.imu_world_from_vehicle, inputs.imu_accel_z_mps2,
-                                         inputs.footprint_length_m, inputs.footprint_width_m)
+        rms, _ = rasterize_vibration_rms(
+            g,
+            inputs.imu_world_from_vehicle,
+            inputs.imu_accel_z_mps2,
+            inputs.footprint_length_m,
+            inputs.footprint_width_m,
+        )
         out["vibration_rms"] = (rms, unit("vibration_rms"))
     return out

@@ -21,9 +21,14 @@ def footprint_offsets_m(length_m: float, width_m: float, cell_m: float) -> npt.N
     return np.stack([gx.ravel(), gy.ravel()], axis=1)
 
 
-def rasterize_vibration_rms(geometry: MapGeometry, world_from_vehicle: npt.ArrayLike, accel_z_mps2: npt.ArrayLike,
-                            length_m: float, width_m: float, chunk: int = 2048
-                            ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
+def rasterize_vibration_rms(
+    geometry: MapGeometry,
+    world_from_vehicle: npt.ArrayLike,
+    accel_z_mps2: npt.ArrayLike,
+    length_m: float,
+    width_m: float,
+    chunk: int = 2048,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """RMS vertical dynamic acceleration per cell (m/s^2) and the number of samples per cell.
 
     ``world_from_vehicle`` (N, 4, 4): the vehicle pose at each sample's stamp; ``accel_z_mps2`` (N,).
@@ -40,7 +45,7 @@ def rasterize_vibration_rms(geometry: MapGeometry, world_from_vehicle: npt.Array
     ok = np.isfinite(a) & np.all(np.isfinite(T[:, :3, 3]), axis=1)
     T, a = T[ok], a[ok]
     for s in range(0, a.size, chunk):
-        Tc, ac = T[s:s + chunk], a[s:s + chunk]
+        Tc, ac = T[s : s + chunk], a[s : s + chunk]
         # world xy of every footprint point of every sample: (n, K, 2)
         R = Tc[:, :2, :2]
         xy = np.einsum("nij,kj->nki", R, offsets) + Tc[:, None, :2, 3]

@@ -44,8 +44,9 @@ class PoseBuffer:
             self._cached = Trajectory(np.asarray(self._t, dtype=np.int64), np.stack(self._T))
         return self._cached
 
-    def interpolate_with_mask(self, t_query_ns: npt.ArrayLike, out_of_range: OutOfRange = OutOfRange.RAISE
-                              ) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
+    def interpolate_with_mask(
+        self, t_query_ns: npt.ArrayLike, out_of_range: OutOfRange = OutOfRange.RAISE
+    ) -> tuple[FloatArray, npt.NDArray[np.bool_]]:
         """As :meth:`Trajectory.interpolate_with_mask` over the samples so far (nothing inside before any)."""
         traj = self.trajectory()
         if traj is None:

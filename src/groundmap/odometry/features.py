@@ -35,8 +35,7 @@ class Pyramid:
         return cls(gray, window_px, max_level)
 
 
-def detect_bucketed(gray: GrayImage, bucket_px: int, border_px: int, min_eigen: float,
-                    quality: float) -> Float32Array:
+def detect_bucketed(gray: GrayImage, bucket_px: int, border_px: int, min_eigen: float, quality: float) -> Float32Array:
     """The strongest Shi-Tomasi corner of every ``bucket_px`` square bucket of a gray image.
 
     A corner is kept when its minimum eigenvalue exceeds both ``min_eigen`` (absolute, rejects blank or
@@ -66,8 +65,9 @@ def detect_bucketed(gray: GrayImage, bucket_px: int, border_px: int, min_eigen: 
     return np.stack([u, v], axis=1).astype(np.float32)
 
 
-def klt(src: Pyramid, dst: Pyramid, pts: Float32Array, guess: Float32Array | None = None,
-        max_level: int | None = None) -> tuple[Float32Array, BoolArray]:
+def klt(
+    src: Pyramid, dst: Pyramid, pts: Float32Array, guess: Float32Array | None = None, max_level: int | None = None
+) -> tuple[Float32Array, BoolArray]:
     """Track (N, 2) float32 pixels from ``src`` to ``dst``; ``guess`` (N, 2) seeds the search.
 
     Returns the tracked (N, 2) float32 pixels and a mask of points KLT converged on, whose whole window lies
@@ -84,9 +84,16 @@ def klt(src: Pyramid, dst: Pyramid, pts: Float32Array, guess: Float32Array | Non
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
     level = src.max_level if max_level is None else min(max_level, src.max_level, dst.max_level)
     criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.005)
-    out, status, _ = cv2.calcOpticalFlowPyrLK(src.image, dst.image, p0, p1,
-                                              winSize=(src.window_px, src.window_px), maxLevel=level,
-                                              criteria=criteria, flags=flags)
+    out, status, _ = cv2.calcOpticalFlowPyrLK(
+        src.image,
+        dst.image,
+        p0,
+        p1,
+        winSize=(src.window_px, src.window_px),
+        maxLevel=level,
+        criteria=criteria,
+        flags=flags,
+    )
     if out is None:
         return np.zeros((n, 2), np.float32), np.zeros(n, bool)
     q = out.reshape(-1, 2).astype(np.float32)

@@ -19,8 +19,9 @@ from groundmap.geometry import FloatArray
 BoolArray = npt.NDArray[np.bool_]
 
 
-def triangulate(uv_left: npt.NDArray[Any], uv_right: npt.NDArray[Any], K: FloatArray,
-                baseline_m: float, doffs_px: float = 0.0) -> FloatArray:
+def triangulate(
+    uv_left: npt.NDArray[Any], uv_right: npt.NDArray[Any], K: FloatArray, baseline_m: float, doffs_px: float = 0.0
+) -> FloatArray:
     """(N, 2) rectified left/right pixels -> (N, 3) float64 points in the left rectified frame (m).
 
     Uses the mean row of both images and ``z = f B / (d + doffs)``; callers keep ``d + doffs`` positive
@@ -34,8 +35,9 @@ def triangulate(uv_left: npt.NDArray[Any], uv_right: npt.NDArray[Any], K: FloatA
     return np.stack([(ul - cx) * z / fx, (v - cy) * z / fy, z], axis=1)
 
 
-def project_stereo(X: FloatArray, K: FloatArray, baseline_m: float, doffs_px: float = 0.0
-                   ) -> tuple[FloatArray, FloatArray]:
+def project_stereo(
+    X: FloatArray, K: FloatArray, baseline_m: float, doffs_px: float = 0.0
+) -> tuple[FloatArray, FloatArray]:
     """(N, 3) points in the left rectified frame -> ((N, 2) left pixels, (N, 2) right pixels)."""
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     z = X[:, 2]
@@ -71,17 +73,32 @@ def average_motion(a: FloatArray, b: FloatArray) -> FloatArray:
     return a @ half
 
 
-def stereo_residuals(T: FloatArray, X: FloatArray, uv_left: FloatArray, uv_right: FloatArray, K: FloatArray,
-                     baseline_m: float, doffs_px: float = 0.0) -> FloatArray:
+def stereo_residuals(
+    T: FloatArray,
+    X: FloatArray,
+    uv_left: FloatArray,
+    uv_right: FloatArray,
+    K: FloatArray,
+    baseline_m: float,
+    doffs_px: float = 0.0,
+) -> FloatArray:
     """(N, 4) reprojection residuals (left u, v, right u, v; px) of points ``X`` moved by ``T`` (cur_from_prev)."""
     Xc = apply(T, X)
     pl, pr = project_stereo(Xc, K, baseline_m, doffs_px)
     return np.concatenate([pl - uv_left, pr - uv_right], axis=1)
 
 
-def refine_stereo(T0: FloatArray, X: FloatArray, uv_left: FloatArray, uv_right: FloatArray, K: FloatArray,
-                  baseline_m: float, huber_px: float = 1.0, iterations: int = 8, doffs_px: float = 0.0
-                  ) -> FloatArray:
+def refine_stereo(
+    T0: FloatArray,
+    X: FloatArray,
+    uv_left: FloatArray,
+    uv_right: FloatArray,
+    K: FloatArray,
+    baseline_m: float,
+    huber_px: float = 1.0,
+    iterations: int = 8,
+    doffs_px: float = 0.0,
+) -> FloatArray:
     """Minimise the reprojection error in both images over the 6-DoF motion ``T`` (Gauss-Newton, Huber weights).
 
     X: (N, 3) points in the previous left rectified frame; uv_left / uv_right: (N, 2) their pixels in the
@@ -131,8 +148,15 @@ def refine_stereo(T0: FloatArray, X: FloatArray, uv_left: FloatArray, uv_right: 
     return T
 
 
-def ransac_pnp(X: FloatArray, uv_left: FloatArray, K: FloatArray, guess: FloatArray | None, reproj_px: float,
-               iterations: int, confidence: float) -> tuple[FloatArray | None, BoolArray]:
+def ransac_pnp(
+    X: FloatArray,
+    uv_left: FloatArray,
+    K: FloatArray,
+    guess: FloatArray | None,
+    reproj_px: float,
+    iterations: int,
+    confidence: float,
+) -> tuple[FloatArray | None, BoolArray]:
     """RANSAC motion from (N, 3) previous-frame points and their (N, 2) current left pixels (cv2.solvePnPRansac).
 
     Returns ``cur_from_prev`` (4x4) or None when no consensus, and the (N,) inlier mask.
@@ -146,9 +170,18 @@ def ransac_pnp(X: FloatArray, uv_left: FloatArray, K: FloatArray, guess: FloatAr
     tvec0 = guess[:3, 3].reshape(3, 1).copy() if guess is not None else np.zeros((3, 1))
     try:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            X.reshape(-1, 1, 3), uv_left.astype(np.float64).reshape(-1, 1, 2), K, None, rvec0, tvec0,
-            useExtrinsicGuess=use_guess, iterationsCount=iterations, reprojectionError=reproj_px,
-            confidence=confidence, flags=cv2.SOLVEPNP_AP3P)
+            X.reshape(-1, 1, 3),
+            uv_left.astype(np.float64).reshape(-1, 1, 2),
+            K,
+            None,
+            rvec0,
+            tvec0,
+            useExtrinsicGuess=use_guess,
+            iterationsCount=iterations,
+            reprojectionError=reproj_px,
+            confidence=confidence,
+            flags=cv2.SOLVEPNP_AP3P,
+        )
     except cv2.error:
         return None, mask
     if not ok or inl is None or len(inl) < 6:
@@ -171,10 +204,19 @@ def _proj_jac(Xc: FloatArray, fx: float, fy: float) -> FloatArray:
     return J
 
 
-def refine_two_view(T0: FloatArray, X0: FloatArray, key_left: FloatArray, key_right: FloatArray,
-                    cur_left: FloatArray, cur_right: FloatArray, K: FloatArray, baseline_m: float,
-                    huber_px: float = 1.0, iterations: int = 3, doffs_px: float = 0.0
-                    ) -> tuple[FloatArray, FloatArray]:
+def refine_two_view(
+    T0: FloatArray,
+    X0: FloatArray,
+    key_left: FloatArray,
+    key_right: FloatArray,
+    cur_left: FloatArray,
+    cur_right: FloatArray,
+    K: FloatArray,
+    baseline_m: float,
+    huber_px: float = 1.0,
+    iterations: int = 3,
+    doffs_px: float = 0.0,
+) -> tuple[FloatArray, FloatArray]:
     """Two-view stereo bundle adjustment: the motion ``T`` (cur_from_key) and every point together.
 
     Minimises the reprojection error of (N, 3) points ``X0`` (keyframe left rectified frame, m; refined too) in

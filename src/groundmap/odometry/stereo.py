@@ -111,8 +111,19 @@ class OdometryConfig:
     stereo_warp: bool = True  # stereo-match from the left image warped onto the right by the ground plane
 
     def __post_init__(self) -> None:
-        positive = ("bucket_px", "klt_window_px", "min_disparity_px", "max_fb_error_px", "ransac_reproj_px",
-                    "ransac_iterations", "inlier_px", "huber_px", "max_rms_px", "max_speed_mps", "max_turn_radps")
+        positive = (
+            "bucket_px",
+            "klt_window_px",
+            "min_disparity_px",
+            "max_fb_error_px",
+            "ransac_reproj_px",
+            "ransac_iterations",
+            "inlier_px",
+            "huber_px",
+            "max_rms_px",
+            "max_speed_mps",
+            "max_turn_radps",
+        )
         for name in positive:
             if not getattr(self, name) > 0:
                 raise InputError(f"odometry config: {name} must be > 0, got {getattr(self, name)!r}")
@@ -121,8 +132,9 @@ class OdometryConfig:
         if self.gap_factor <= 1.0:
             raise InputError(f"odometry config: gap_factor must be > 1, got {self.gap_factor}")
         if min(self.klt_levels, self.klt_seeded_levels, self.max_predicted_frames, self.border_px) < 0:
-            raise InputError("odometry config: klt_levels, klt_seeded_levels, max_predicted_frames and border_px "
-                             "must be >= 0")
+            raise InputError(
+                "odometry config: klt_levels, klt_seeded_levels, max_predicted_frames and border_px must be >= 0"
+            )
 
 
 @dataclass(frozen=True, eq=False)
@@ -161,8 +173,9 @@ class _Frame:
 class PoseSource(Protocol):
     """Poses of another odometry (a :class:`Trajectory`, or the stream received so far)."""
 
-    def interpolate_with_mask(self, t_query_ns: npt.ArrayLike, out_of_range: OutOfRange = ...
-                              ) -> tuple[FloatArray, npt.NDArray[np.bool_]]: ...
+    def interpolate_with_mask(
+        self, t_query_ns: npt.ArrayLike, out_of_range: OutOfRange = ...
+    ) -> tuple[FloatArray, npt.NDArray[np.bool_]]: ...
 
 
 class StereoOdometry:
@@ -174,8 +187,14 @@ class StereoOdometry:
     the constant-velocity model when the images fail.
     """
 
-    def __init__(self, rectification: StereoRectification, vehicle_from_left: npt.ArrayLike | None = None,
-                 config: OdometryConfig | None = None, *, external_odometry: PoseSource | None = None) -> None:
+    def __init__(
+        self,
+        rectification: StereoRectification,
+        vehicle_from_left: npt.ArrayLike | None = None,
+        config: OdometryConfig | None = None,
+        *,
+        external_odometry: PoseSource | None = None,
+    ) -> None:
         self.rect = rectification
         self.config = config or OdometryConfig()
         V = np.eye(4) if vehicle_from_left is None else check_transform(vehicle_from_left, "vehicle_from_left")
@@ -210,23 +229,40 @@ class StereoOdometry:
         left = self._gray(left_rect_gray, "left_rect_gray")
         right = self._gray(right_rect_gray, "right_rect_gray")
         cfg = self.config
-        frame = _Frame(t_ns, Pyramid.build(left, cfg.klt_window_px, cfg.klt_levels),
-                       Pyramid.build(right, cfg.klt_window_px, cfg.klt_levels))
+        frame = _Frame(
+            t_ns,
+            Pyramid.build(left, cfg.klt_window_px, cfg.klt_levels),
+            Pyramid.build(right, cfg.klt_window_px, cfg.klt_levels),
+        )
         prev, key = self._prev, self._key
         if prev is not None and t_ns <= prev.t_ns:
-            raise InputError(f"odometry: stamp {t_ns} ns is not after the previous frame's {prev.t_ns} ns; "
-                             "feed pairs in time order without duplicates")
+            raise InputError(
+                f"odometry: stamp {t_ns} ns is not after the previous frame's {prev.t_ns} ns; "
+                "feed pairs in time order without duplicates"
+            )
         if prev is None or key is None:
             self._make_key(frame, self._pose)
-            step = OdometryStep(t_ns, self._pose.copy(), np.eye(4), OdometryStatus.OK, MotionSource.INITIAL, 0.0,
-                                False, frame.X.shape[0], 0, 0, float("nan"))
+            step = OdometryStep(
+                t_ns,
+                self._pose.copy(),
+                np.eye(4),
+                OdometryStatus.OK,
+                MotionSource.INITIAL,
+                0.0,
+                False,
+                frame.X.shape[0],
+                0,
+                0,
+                float("nan"),
+            )
             return self._commit(step, frame, np.eye(4))
         dt = (t_ns - prev.t_ns) * 1e-9
         nominal = float(np.median(self._periods)) if self._periods else None
         gap = nominal is not None and dt > cfg.gap_factor * nominal
         step_guess = self._predict(dt)
-        cur_from_key, n_matches, n_inliers, rms, reason = self._visual(key, frame, step_guess @ self._prev_from_key,
-                                                                       dt + (prev.t_ns - key.t_ns) * 1e-9)
+        cur_from_key, n_matches, n_inliers, rms, reason = self._visual(
+            key, frame, step_guess @ self._prev_from_key, dt + (prev.t_ns - key.t_ns) * 1e-9
+        )
         if cur_from_key is None and key is not prev:
             # the keyframe is too far behind: start a new one at the previous frame and try again
             self._make_key(prev, self._poses[-1])
@@ -235,7 +271,8 @@ class StereoOdometry:
         if cur_from_key is None and self._velocity is not None:
             # the motion model misled the seeded search (a jolt): search again unseeded, full pyramid
             cur_from_key, n_matches, n_inliers, rms, reason = self._visual(
-                key, frame, np.eye(4), dt + (prev.t_ns - key.t_ns) * 1e-9, seeded=False)
+                key, frame, np.eye(4), dt + (prev.t_ns - key.t_ns) * 1e-9, seeded=False
+            )
         guess_used = step_guess @ self._prev_from_key
         if cur_from_key is not None and cfg.retrack_deg > 0 and _angle_deg(cur_from_key, guess_used) > cfg.retrack_deg:
             # the motion was far from the prediction (a jolt): the seeds and the ground warp were off, so track
@@ -249,8 +286,9 @@ class StereoOdometry:
             self._n_predicted = 0
             self._velocity = (cur_from_prev, dt)
             self._pose = self._key_pose @ self._vehicle_motion(invert(cur_from_key))
-            promote = (n_inliers < cfg.keyframe_inlier_ratio * key.X.shape[0]
-                       or self._last_flow_px >= cfg.keyframe_min_flow_px)
+            promote = (
+                n_inliers < cfg.keyframe_inlier_ratio * key.X.shape[0] or self._last_flow_px >= cfg.keyframe_min_flow_px
+            )
         else:
             cur_from_prev, source = self._fallback(prev.t_ns, t_ns, dt)
             self._n_predicted += 1
@@ -264,8 +302,20 @@ class StereoOdometry:
         if promote:
             self._make_key(frame, self._pose)
             cur_from_key = np.eye(4)
-        step = OdometryStep(t_ns, self._pose.copy(), self._vehicle_motion(invert(cur_from_prev)), status, source, dt,
-                            bool(gap), n_key_features, n_matches, n_inliers, rms, reason)
+        step = OdometryStep(
+            t_ns,
+            self._pose.copy(),
+            self._vehicle_motion(invert(cur_from_prev)),
+            status,
+            source,
+            dt,
+            bool(gap),
+            n_key_features,
+            n_matches,
+            n_inliers,
+            rms,
+            reason,
+        )
         return self._commit(step, frame, cur_from_key)
 
     def result(self) -> Trajectory:
@@ -356,8 +406,9 @@ class StereoOdometry:
             return self._predict(dt), MotionSource.CONSTANT_VELOCITY
         return np.eye(4), MotionSource.NONE
 
-    def _visual(self, key: _Frame, cur: _Frame, guess: FloatArray, dt: float, seeded: bool = True
-                ) -> tuple[FloatArray | None, int, int, float, str]:
+    def _visual(
+        self, key: _Frame, cur: _Frame, guess: FloatArray, dt: float, seeded: bool = True
+    ) -> tuple[FloatArray | None, int, int, float, str]:
         cfg = self.config
         n = key.X.shape[0]
         if n < cfg.min_inliers:
@@ -386,8 +437,7 @@ class StereoOdometry:
         X = key.X[ok]
         ul = uvl[ok].astype(np.float64)
         ur = uvr[ok].astype(np.float64)
-        T, inl = ransac_pnp(X, ul, self._K, guess, cfg.ransac_reproj_px, cfg.ransac_iterations,
-                            cfg.ransac_confidence)
+        T, inl = ransac_pnp(X, ul, self._K, guess, cfg.ransac_reproj_px, cfg.ransac_iterations, cfg.ransac_confidence)
         if T is None or np.count_nonzero(inl) < cfg.min_inliers:
             return None, n_matches, int(np.count_nonzero(inl)), float("nan"), "RANSAC found no consensus"
         for _ in range(2):
@@ -401,9 +451,18 @@ class StereoOdometry:
         if n_inl < cfg.min_inliers:
             return None, n_matches, n_inl, float("nan"), f"{n_inl} inliers after refinement (< {cfg.min_inliers})"
         if cfg.two_view_ba:
-            T, _ = refine_two_view(T, X[inl], key.uv_left[ok][inl].astype(np.float64),
-                                   key.uv_right[ok][inl].astype(np.float64), ul[inl], ur[inl], self._K, self._B,
-                                   cfg.huber_px, doffs_px=self._doffs)
+            T, _ = refine_two_view(
+                T,
+                X[inl],
+                key.uv_left[ok][inl].astype(np.float64),
+                key.uv_right[ok][inl].astype(np.float64),
+                ul[inl],
+                ur[inl],
+                self._K,
+                self._B,
+                cfg.huber_px,
+                doffs_px=self._doffs,
+            )
             r = stereo_residuals(T, X, ul, ur, self._K, self._B, self._doffs)
         rms = float(np.sqrt(np.mean(r[inl] ** 2)))
         if cfg.symmetric:
@@ -460,8 +519,9 @@ def fit_ground_plane(X: FloatArray, trim: float = 3.0) -> tuple[FloatArray, floa
     return (n, d) if d > 1e-3 else None
 
 
-def ground_homographies(cur_from_key: FloatArray, n: FloatArray, d: float, K: FloatArray, baseline_m: float,
-                        doffs_px: float = 0.0) -> tuple[FloatArray, FloatArray]:
+def ground_homographies(
+    cur_from_key: FloatArray, n: FloatArray, d: float, K: FloatArray, baseline_m: float, doffs_px: float = 0.0
+) -> tuple[FloatArray, FloatArray]:
     """(3, 3) homographies keyframe -> current pixels of the plane ``n . X = d`` (keyframe left rectified frame),
     left and right image, for the rectified-left motion ``cur_from_key``: ``H = K (R + t n^T / d) K^-1``."""
     R, t = cur_from_key[:3, :3], cur_from_key[:3, 3]
@@ -474,8 +534,7 @@ def ground_homographies(cur_from_key: FloatArray, n: FloatArray, d: float, K: Fl
     return Hl, Hr
 
 
-def stereo_homography(n: FloatArray, d: float, K: FloatArray, baseline_m: float, doffs_px: float = 0.0
-                      ) -> FloatArray:
+def stereo_homography(n: FloatArray, d: float, K: FloatArray, baseline_m: float, doffs_px: float = 0.0) -> FloatArray:
     """(3, 3) homography left -> right rectified pixels of the plane ``n . X = d`` (left rectified frame)."""
     Kr = K.copy()
     Kr[0, 2] += doffs_px

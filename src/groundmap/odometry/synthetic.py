@@ -31,8 +31,9 @@ def default_vehicle_from_left(height_m: float = 1.0, pitch_down_deg: float = 35.
     return make_transform(pitch @ R_level, [0.3, 0.0, height_m])
 
 
-def simple_stereo_rig(width_px: int = 320, height_px: int = 240, focal_px: float = 300.0,
-                      baseline_m: float = 0.12) -> StereoRig:
+def simple_stereo_rig(
+    width_px: int = 320, height_px: int = 240, focal_px: float = 300.0, baseline_m: float = 0.12
+) -> StereoRig:
     """An ideal (undistorted, parallel) stereo rig: rectification is the identity."""
     K = np.array([[focal_px, 0.0, (width_px - 1) / 2], [0.0, focal_px, (height_px - 1) / 2], [0.0, 0.0, 1.0]])
     left = CameraModel(width_px, height_px, K, np.zeros(5), name="left")
@@ -40,8 +41,9 @@ def simple_stereo_rig(width_px: int = 320, height_px: int = 240, focal_px: float
     return StereoRig(left, right, make_transform(t=[-baseline_m, 0.0, 0.0]))
 
 
-def path_trajectory(duration_s: float, rate_hz: float, speed_mps: float = 1.0, yaw_rate_radps: float = 0.15,
-                    wobble_deg: float = 1.0) -> Trajectory:
+def path_trajectory(
+    duration_s: float, rate_hz: float, speed_mps: float = 1.0, yaw_rate_radps: float = 0.15, wobble_deg: float = 1.0
+) -> Trajectory:
     """A smooth S-curve at constant speed with small roll/pitch wobble; ``world_from_vehicle`` at each frame."""
     n = round(duration_s * rate_hz) + 1
     t_s = np.arange(n) / rate_hz
@@ -88,8 +90,9 @@ class SyntheticScene:
         boxes = np.stack([cx - half, cy - half, cx + half, cy + half, height], axis=1)
         return cls(tex, boxes)
 
-    def render(self, K: FloatArray, size_px: tuple[int, int], world_from_cam: FloatArray,
-               supersample: int = 2) -> npt.NDArray[np.uint8]:
+    def render(
+        self, K: FloatArray, size_px: tuple[int, int], world_from_cam: FloatArray, supersample: int = 2
+    ) -> npt.NDArray[np.uint8]:
         """Gray uint8 (H, W) image of an ideal pinhole camera (optical frame) at ``world_from_cam``."""
         w, h = size_px
         s = supersample
@@ -142,12 +145,25 @@ class SyntheticSequence:
     scene: SyntheticScene
 
     @classmethod
-    def make(cls, duration_s: float = 3.0, rate_hz: float = 10.0, seed: int = 0, width_px: int = 320,
-             height_px: int = 240, focal_px: float = 300.0, baseline_m: float = 0.12,
-             speed_mps: float = 1.0) -> SyntheticSequence:
+    def make(
+        cls,
+        duration_s: float = 3.0,
+        rate_hz: float = 10.0,
+        seed: int = 0,
+        width_px: int = 320,
+        height_px: int = 240,
+        focal_px: float = 300.0,
+        baseline_m: float = 0.12,
+        speed_mps: float = 1.0,
+    ) -> SyntheticSequence:
         rig = simple_stereo_rig(width_px, height_px, focal_px, baseline_m)
-        return cls(rig, StereoRectification.from_rig(rig), default_vehicle_from_left(),
-                   path_trajectory(duration_s, rate_hz, speed_mps), SyntheticScene.make(seed))
+        return cls(
+            rig,
+            StereoRectification.from_rig(rig),
+            default_vehicle_from_left(),
+            path_trajectory(duration_s, rate_hz, speed_mps),
+            SyntheticScene.make(seed),
+        )
 
     def pair(self, i: int) -> tuple[int, npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
         """(t_ns, left, right) rectified gray images of frame ``i``."""
@@ -155,8 +171,11 @@ class SyntheticSequence:
         world_from_left = self.truth.world_from_body[i] @ self.vehicle_from_left
         left_from_right = make_transform(t=[self.rectification.baseline_m, 0.0, 0.0])
         size = self.rectification.size_px
-        return (int(self.truth.t_ns[i]), self.scene.render(K, size, world_from_left),
-                self.scene.render(K, size, world_from_left @ left_from_right))
+        return (
+            int(self.truth.t_ns[i]),
+            self.scene.render(K, size, world_from_left),
+            self.scene.render(K, size, world_from_left @ left_from_right),
+        )
 
     def pairs(self) -> Iterator[tuple[int, npt.NDArray[np.uint8], npt.NDArray[np.uint8]]]:
         for i in range(len(self.truth)):

@@ -9,8 +9,14 @@ from groundmap.errors import InputError
 from groundmap.geometry import Trajectory, check_array, check_transform
 
 
-def wheel_odometry(t_ns: npt.ArrayLike, speed_left_mps: npt.ArrayLike, speed_right_mps: npt.ArrayLike, *,
-                   track_m: float, start: npt.ArrayLike | None = None) -> Trajectory:
+def wheel_odometry(
+    t_ns: npt.ArrayLike,
+    speed_left_mps: npt.ArrayLike,
+    speed_right_mps: npt.ArrayLike,
+    *,
+    track_m: float,
+    start: npt.ArrayLike | None = None,
+) -> Trajectory:
     """Dead-reckoned planar trajectory of a differential / skid-steer vehicle from its wheel speeds.
 
     Forward speed ``(vl + vr) / 2``, yaw rate ``(vr - vl) / track_m`` (both held over each interval, Euler

@@ -57,27 +57,60 @@ def _estimation_section(table: Any, result: PipelineResult, add: Any, truth_chan
     sec = Section("Ground estimation: patch features and change detection")
     rows = []
     for c in result.changes:
-        rows.append((f"{(c.t_ns - t_start) * 1e-9:.2f}", c.patch_id, f"{c.position_m[0]:.2f}",
-                     f"{c.position_m[1]:.2f}", ", ".join(c.detectors)))
+        rows.append(
+            (
+                f"{(c.t_ns - t_start) * 1e-9:.2f}",
+                c.patch_id,
+                f"{c.position_m[0]:.2f}",
+                f"{c.position_m[1]:.2f}",
+                ", ".join(c.detectors),
+            )
+        )
     sec.paragraphs.append(
         f"{len(table)} patches of {int(np.median(table.n_points))} points (median) along the path; "
         f"{len(result.changes)} patch(es) with a CUSUM alarm. Time is when each patch was complete (the vehicle had "
-        "left it): the moment a detector could know it." + (" Dashed: the true change (simulator)." if truth_s else ""))
+        "left it): the moment a detector could know it." + (" Dashed: the true change (simulator)." if truth_s else "")
+    )
     if rows:
         sec.tables.append((("t [s]", "patch", "x [m]", "y [m]", "alarmed"), rows))
     all_flags = [float(x) for x in t_s[table.alarms.all_alarms]] if table.alarms is not None else []
-    series_all = {"accel_z_rms [m/s^2]": series["accel_z_rms"], "c1_mean": series["c1_mean"],
-                  "temp_mean [degC]": series["temp_mean"], "ndvi_mean": series["ndvi_mean"]}
-    sec.figures.append(add("features-summary", time_series_figure(
-        t_s, series_all, dict.fromkeys(series_all, all_flags), truth_s, title="all-feature CUSUM alarms", ncols=4),
-        "One feature per group; red: alarms of the combined (all-feature) CUSUM"))
-    sec.figures.append(add("features", time_series_figure(t_s, series, flags, truth_s, ncols=4),
-                           "Each of the 21 features over time with its own CUSUM alarms (paper Fig 15)"))
+    series_all = {
+        "accel_z_rms [m/s^2]": series["accel_z_rms"],
+        "c1_mean": series["c1_mean"],
+        "temp_mean [degC]": series["temp_mean"],
+        "ndvi_mean": series["ndvi_mean"],
+    }
+    sec.figures.append(
+        add(
+            "features-summary",
+            time_series_figure(
+                t_s,
+                series_all,
+                dict.fromkeys(series_all, all_flags),
+                truth_s,
+                title="all-feature CUSUM alarms",
+                ncols=4,
+            ),
+            "One feature per group; red: alarms of the combined (all-feature) CUSUM",
+        )
+    )
+    sec.figures.append(
+        add(
+            "features",
+            time_series_figure(t_s, series, flags, truth_s, ncols=4),
+            "Each of the 21 features over time with its own CUSUM alarms (paper Fig 15)",
+        )
+    )
     return sec
 
 
-def write_run_report(out: Path, result: PipelineResult, doc: dict[str, Any],
-                     extra_sections: list[Section] | None = None, truth_change_ns: list[int] | None = None) -> None:
+def write_run_report(
+    out: Path,
+    result: PipelineResult,
+    doc: dict[str, Any],
+    extra_sections: list[Section] | None = None,
+    truth_change_ns: list[int] | None = None,
+) -> None:
     """Write figures/*.png and report.html. ``extra_sections`` are appended (metrics, estimation...)."""
     fig_dir = out / "figures"
     figures: dict[str, Figure] = {}
@@ -89,21 +122,37 @@ def write_run_report(out: Path, result: PipelineResult, doc: dict[str, Any],
 
     path_xy = result.trajectory.world_from_body[:, :2, 3] if result.trajectory is not None else None
     summary = Section("Run summary")
-    summary.tables.append((("item", "value"), [
-        ("input", doc["input"]), ("recording duration [s]", float(doc["recording_duration_s"])),
-        ("wall time [s]", float(doc["wall_time_s"])),
-        ("real-time factor", float(doc["real_time_factor"] or 0.0)),
-        ("trajectory", doc["trajectory_source"]), ("map points", int(doc["map_points"])),
-        ("groundmap", doc["groundmap_version"]),
-    ]))
-    summary.tables.append((("stage", "sensor", "used", "inputs", "time [s]", "note"), [
-        (s.name, s.sensor, "yes" if s.used else "skipped", s.count, round(s.time_s, 3), s.reason)
-        for s in result.stages]))
+    summary.tables.append(
+        (
+            ("item", "value"),
+            [
+                ("input", doc["input"]),
+                ("recording duration [s]", float(doc["recording_duration_s"])),
+                ("wall time [s]", float(doc["wall_time_s"])),
+                ("real-time factor", float(doc["real_time_factor"] or 0.0)),
+                ("trajectory", doc["trajectory_source"]),
+                ("map points", int(doc["map_points"])),
+                ("groundmap", doc["groundmap_version"]),
+            ],
+        )
+    )
+    summary.tables.append(
+        (
+            ("stage", "sensor", "used", "inputs", "time [s]", "note"),
+            [
+                (s.name, s.sensor, "yes" if s.used else "skipped", s.count, round(s.time_s, 3), s.reason)
+                for s in result.stages
+            ],
+        )
+    )
     if result.warnings:
         shown = result.warnings[:40]
         more = len(result.warnings) - len(shown)
-        summary.paragraphs.append('<span class="warn">Warnings:</span><br>' + "<br>".join(
-            html.escape(w) for w in shown) + (f"<br>... and {more} more (run.json)" if more else ""))
+        summary.paragraphs.append(
+            '<span class="warn">Warnings:</span><br>'
+            + "<br>".join(html.escape(w) for w in shown)
+            + (f"<br>... and {more} more (run.json)" if more else "")
+        )
     sections = [summary]
     if result.geometry is not None and result.layers:
         views = layer_views(result)
@@ -113,38 +162,67 @@ def write_run_report(out: Path, result: PipelineResult, doc: dict[str, Any],
             f"Map {g.cols} x {g.rows} cells of {g.cell_m * 100:.0f} cm, x {g.x_min_m:.2f}..{g.x_max_m:.2f} m, "
             f"y {g.y_min_m:.2f}..{g.y_max_m:.2f} m (world = the first vehicle pose, levelled when an IMU gives "
             "gravity; x forward, y left). "
-            "The dashed line is the driven path. GeoTIFFs of every layer are in <code>layers/</code>.")
+            "The dashed line is the driven path. GeoTIFFs of every layer are in <code>layers/</code>."
+        )
         lay.figures.append(add("layers", layers_figure(views, g, path_xy), "All layers side by side"))
         for v in views:
-            lay.figures.append(add(f"layer-{v.name}", layer_image_png(v),
-                                   f"Layer {v.name}: one block per {g.cell_m * 100:.0f} cm cell, north (+y) up, "
-                                   "grey = no data"))
+            lay.figures.append(
+                add(
+                    f"layer-{v.name}",
+                    layer_image_png(v),
+                    f"Layer {v.name}: one block per {g.cell_m * 100:.0f} cm cell, north (+y) up, grey = no data",
+                )
+            )
         sections.append(lay)
     if result.trajectory is not None:
         tr = Section("Trajectory")
-        tr.figures.append(add("trajectory", trajectory_figure(result.trajectory.world_from_body[:, :2, 3]),
-                              f"Vehicle trajectory ({result.trajectory_source})"))
+        tr.figures.append(
+            add(
+                "trajectory",
+                trajectory_figure(result.trajectory.world_from_body[:, :2, 3]),
+                f"Vehicle trajectory ({result.trajectory_source})",
+            )
+        )
         steps = result.odometry_steps
         if len(steps) > 1:
             t0 = steps[0].t_ns
             ts = np.asarray([(s.t_ns - t0) * 1e-9 for s in steps[1:]])
-            tr.figures.append(add("odometry-health", time_series_figure(ts, {
-                "inliers": np.asarray([s.n_inliers for s in steps[1:]], float),
-                "reprojection RMS [px]": np.asarray([s.rms_px for s in steps[1:]], float),
-                "speed [m/s]": np.asarray([np.linalg.norm(s.previous_from_current[:3, 3]) / max(s.dt_s, 1e-9)
-                                           for s in steps[1:]]),
-            }, title="visual odometry health"), "Visual odometry: inliers, residuals, speed per frame"))
+            tr.figures.append(
+                add(
+                    "odometry-health",
+                    time_series_figure(
+                        ts,
+                        {
+                            "inliers": np.asarray([s.n_inliers for s in steps[1:]], float),
+                            "reprojection RMS [px]": np.asarray([s.rms_px for s in steps[1:]], float),
+                            "speed [m/s]": np.asarray(
+                                [np.linalg.norm(s.previous_from_current[:3, 3]) / max(s.dt_s, 1e-9) for s in steps[1:]]
+                            ),
+                        },
+                        title="visual odometry health",
+                    ),
+                    "Visual odometry: inliers, residuals, speed per frame",
+                )
+            )
         sections.append(tr)
     if result.imu_t_ns.size:
         vib = Section("Vibration")
         t = (result.imu_t_ns - result.imu_t_ns[0]) * 1e-9
-        vib.figures.append(add("vibration", time_series_figure(t, {"vertical dynamic acceleration [m/s^2]":
-                                                                    result.imu_vertical_mps2}, ncols=1),
-                               "Vertical dynamic acceleration (gravity compensated, Earth frame)"))
+        vib.figures.append(
+            add(
+                "vibration",
+                time_series_figure(t, {"vertical dynamic acceleration [m/s^2]": result.imu_vertical_mps2}, ncols=1),
+                "Vertical dynamic acceleration (gravity compensated, Earth frame)",
+            )
+        )
         sections.append(vib)
     table = result.estimation
     if table is not None and len(table):
         sections.append(_estimation_section(table, result, add, truth_change_ns or []))
     sections.extend(extra_sections or [])
-    write_report(out / "report.html", "groundmap run report", sections,
-                 meta={"groundmap": doc["groundmap_version"], "input": doc["input"]})
+    write_report(
+        out / "report.html",
+        "groundmap run report",
+        sections,
+        meta={"groundmap": doc["groundmap_version"], "input": doc["input"]},
+    )

@@ -32,8 +32,13 @@ class LayerView:
 
 
 # Colour maps chosen per kind of quantity (perceptually uniform; diverging for NDVI around 0).
-DEFAULT_CMAPS = {"elevation": "terrain", "density": "magma", "thermal": "inferno", "ndvi": "RdYlGn",
-                 "vibration_rms": "plasma"}
+DEFAULT_CMAPS = {
+    "elevation": "terrain",
+    "density": "magma",
+    "thermal": "inferno",
+    "ndvi": "RdYlGn",
+    "vibration_rms": "plasma",
+}
 
 
 def figure_png(fig: Figure, dpi: int = 110) -> bytes:
@@ -96,8 +101,9 @@ def layer_image_png(view: LayerView, min_width_px: int = 640) -> bytes:
     return bytes(buf.tobytes())
 
 
-def layers_figure(views: Sequence[LayerView], geometry: MapGeometry,
-                  path_xy_m: npt.NDArray[np.float64] | None = None, title: str = "") -> bytes:
+def layers_figure(
+    views: Sequence[LayerView], geometry: MapGeometry, path_xy_m: npt.NDArray[np.float64] | None = None, title: str = ""
+) -> bytes:
     """Top views of the layers side by side on the same extent (x right, y up), with the driven path."""
     n = max(len(views), 1)
     extent = (geometry.x_min_m, geometry.x_max_m, geometry.y_min_m, geometry.y_max_m)
@@ -117,9 +123,15 @@ def layers_figure(views: Sequence[LayerView], geometry: MapGeometry,
             ax.imshow(rgba, extent=extent, origin="upper", interpolation="nearest")
         else:
             lo, hi = _robust_range(data)
-            im = ax.imshow(np.ma.masked_invalid(data), extent=extent, origin="upper", interpolation="nearest",
-                           cmap=view.cmap, vmin=view.vmin if view.vmin is not None else lo,
-                           vmax=view.vmax if view.vmax is not None else hi)
+            im = ax.imshow(
+                np.ma.masked_invalid(data),
+                extent=extent,
+                origin="upper",
+                interpolation="nearest",
+                cmap=view.cmap,
+                vmin=view.vmin if view.vmin is not None else lo,
+                vmax=view.vmax if view.vmax is not None else hi,
+            )
             fig.colorbar(im, ax=ax, shrink=0.8, label=view.unit, pad=0.01)
         if path_xy_m is not None and len(path_xy_m):
             ax.plot(path_xy_m[:, 0], path_xy_m[:, 1], color="white", lw=0.8, alpha=0.8)
@@ -129,7 +141,7 @@ def layers_figure(views: Sequence[LayerView], geometry: MapGeometry,
         ax.set_ylabel("y [m]")
         ax.set_facecolor("#dddddd")
         ax.set_aspect("equal")
-    for ax in axes.ravel()[len(views):]:
+    for ax in axes.ravel()[len(views) :]:
         ax.axis("off")
     if title:
         fig.suptitle(title)
@@ -137,9 +149,11 @@ def layers_figure(views: Sequence[LayerView], geometry: MapGeometry,
     return figure_png(fig)
 
 
-def trajectory_figure(estimated_xy_m: npt.NDArray[np.float64],
-                      truth_xy_m: npt.NDArray[np.float64] | None = None,
-                      labels: tuple[str, str] = ("estimated", "truth")) -> bytes:
+def trajectory_figure(
+    estimated_xy_m: npt.NDArray[np.float64],
+    truth_xy_m: npt.NDArray[np.float64] | None = None,
+    labels: tuple[str, str] = ("estimated", "truth"),
+) -> bytes:
     fig = Figure(figsize=(7, 4))
     ax = fig.subplots()
     if truth_xy_m is not None and len(truth_xy_m):
@@ -157,9 +171,14 @@ def trajectory_figure(estimated_xy_m: npt.NDArray[np.float64],
     return figure_png(fig)
 
 
-def time_series_figure(t_s: npt.NDArray[np.float64], series: Mapping[str, npt.NDArray[np.float64]],
-                       flags_s: Mapping[str, Sequence[float]] | None = None,
-                       truth_s: Sequence[float] = (), title: str = "", ncols: int = 3) -> bytes:
+def time_series_figure(
+    t_s: npt.NDArray[np.float64],
+    series: Mapping[str, npt.NDArray[np.float64]],
+    flags_s: Mapping[str, Sequence[float]] | None = None,
+    truth_s: Sequence[float] = (),
+    title: str = "",
+    ncols: int = 3,
+) -> bytes:
     """One small panel per series over time; vertical red lines at alarms, dashed black at true changes."""
     names = list(series)
     n = max(len(names), 1)
@@ -175,7 +194,7 @@ def time_series_figure(t_s: npt.NDArray[np.float64], series: Mapping[str, npt.ND
         ax.set_title(name, fontsize=9)
         ax.tick_params(labelsize=7)
         ax.grid(True, alpha=0.3)
-    for ax in axes.ravel()[len(names):]:
+    for ax in axes.ravel()[len(names) :]:
         ax.axis("off")
     for ax in axes[-1]:
         ax.set_xlabel("time [s]", fontsize=8)

@@ -47,13 +47,19 @@ def _cell(v: Any) -> str:
 
 
 def render(title: str, sections: Sequence[Section], meta: Mapping[str, Any] | None = None) -> str:
-    out = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-           '<meta name="viewport" content="width=device-width, initial-scale=1">',
-           f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>",
-           f"<h1>{html.escape(title)}</h1>"]
+    out = [
+        "<!DOCTYPE html>",
+        '<html lang="en"><head><meta charset="utf-8">',
+        '<meta name="viewport" content="width=device-width, initial-scale=1">',
+        f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>",
+        f"<h1>{html.escape(title)}</h1>",
+    ]
     if meta:
-        out.append('<p class="muted">' + " &middot; ".join(f"{html.escape(str(k))}: {html.escape(str(v))}"
-                                                          for k, v in meta.items()) + "</p>")
+        out.append(
+            '<p class="muted">'
+            + " &middot; ".join(f"{html.escape(str(k))}: {html.escape(str(v))}" for k, v in meta.items())
+            + "</p>"
+        )
     for s in sections:
         out.append(f"<section><h2>{html.escape(s.title)}</h2>")
         out.extend(f"<p>{p}</p>" for p in s.paragraphs)  # paragraphs are trusted, pre-escaped HTML
@@ -63,9 +69,11 @@ def render(title: str, sections: Sequence[Section], meta: Mapping[str, Any] | No
             out.append("</table>")
         for f in s.figures:
             b64 = base64.b64encode(f.png).decode("ascii")
-            out.append(f'<figure id="{html.escape(f.id)}"><img alt="{html.escape(f.caption)}" '
-                       f'data-figure="{html.escape(f.id)}" src="data:image/png;base64,{b64}">'
-                       f"<figcaption>{html.escape(f.caption)}</figcaption></figure>")
+            out.append(
+                f'<figure id="{html.escape(f.id)}"><img alt="{html.escape(f.caption)}" '
+                f'data-figure="{html.escape(f.id)}" src="data:image/png;base64,{b64}">'
+                f"<figcaption>{html.escape(f.caption)}</figcaption></figure>"
+            )
         out.append("</section>")
     out.append("</body></html>")
     return "\n".join(out)

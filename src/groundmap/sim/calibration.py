@@ -65,8 +65,9 @@ def _supersampled_rays(camera: CameraModel, n: int) -> FloatArray:
     return np.stack(out)
 
 
-def board_pattern(rays: FloatArray, cam_from_board: FloatArray, cols: int, rows: int, square_m: float
-                  ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
+def board_pattern(
+    rays: FloatArray, cam_from_board: FloatArray, cols: int, rows: int, square_m: float
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
     """Board colour where rays (S, N, 3) hit the board plane: 1 = dark square, 0 = white; and the hit mask.
 
     Board frame as groundmap.calib.board: origin at inner corner 0, x along a row, y down a column, z into the
@@ -86,26 +87,35 @@ def board_pattern(rays: FloatArray, cam_from_board: FloatArray, cols: int, rows:
     return np.where(hit & dark, 1.0, 0.0), hit
 
 
-def _random_board_pose(rng: np.random.Generator, cols: int, rows: int, square_m: float, z_range: tuple[float, float]
-                       ) -> FloatArray:
-    R = Rotation.from_euler("xyz", [rng.uniform(-35, 35), rng.uniform(-35, 35), rng.uniform(-15, 15)],
-                            degrees=True).as_matrix()
+def _random_board_pose(
+    rng: np.random.Generator, cols: int, rows: int, square_m: float, z_range: tuple[float, float]
+) -> FloatArray:
+    R = Rotation.from_euler(
+        "xyz", [rng.uniform(-35, 35), rng.uniform(-35, 35), rng.uniform(-15, 15)], degrees=True
+    ).as_matrix()
     z = rng.uniform(*z_range)
     centre = np.array([rng.uniform(-0.45, 0.45) * z, rng.uniform(-0.32, 0.32) * z, z])
     c_board = np.array([(cols - 1) * square_m / 2, (rows - 1) * square_m / 2, 0.0])
     return make_transform(R, centre - R @ c_board)
 
 
-def _visible(camera: CameraModel, cam_from_board: FloatArray, cols: int, rows: int, square_m: float,
-             margin_px: float) -> bool:
+def _visible(
+    camera: CameraModel, cam_from_board: FloatArray, cols: int, rows: int, square_m: float, margin_px: float
+) -> bool:
     xs, ys = np.meshgrid(np.arange(-1, cols + 1) * square_m, np.arange(-1, rows + 1) * square_m)
     pts = np.stack([xs.ravel(), ys.ravel(), np.zeros(xs.size)], axis=1)
     p = pts @ cam_from_board[:3, :3].T + cam_from_board[:3, 3]
     uv, ok = camera.project(p)
     if not np.all(ok):
         return False
-    return bool(np.all((uv[:, 0] > margin_px) & (uv[:, 0] < camera.width_px - margin_px)
-                       & (uv[:, 1] > margin_px) & (uv[:, 1] < camera.height_px - margin_px)))
+    return bool(
+        np.all(
+            (uv[:, 0] > margin_px)
+            & (uv[:, 0] < camera.width_px - margin_px)
+            & (uv[:, 1] > margin_px)
+            & (uv[:, 1] < camera.height_px - margin_px)
+        )
+    )
 
 
 # Where the heated board is aimed in the thermal image: its corners, edges and centre (unit offsets from the
@@ -113,9 +123,16 @@ def _visible(camera: CameraModel, cam_from_board: FloatArray, cols: int, rows: i
 THERMAL_TARGETS = ((-1, -1), (1, 1), (1, -1), (-1, 1), (0, -1), (0, 1), (-1, 0), (1, 0), (0, 0))
 
 
-def covering_board_views(n_views: int, board: dict[str, float], aim: CameraModel, aim_from_left: FloatArray,
-                    others: list[tuple[CameraModel, FloatArray]], rng: np.random.Generator,
-                    z_range: tuple[float, float], max_tilt_deg: float) -> list[FloatArray]:
+def covering_board_views(
+    n_views: int,
+    board: dict[str, float],
+    aim: CameraModel,
+    aim_from_left: FloatArray,
+    others: list[tuple[CameraModel, FloatArray]],
+    rng: np.random.Generator,
+    z_range: tuple[float, float],
+    max_tilt_deg: float,
+) -> list[FloatArray]:
     """(n_views, 4, 4) left_from_board poses (metres) that cover the ``aim`` camera's image, as a careful
     calibration session would. ``aim_from_left`` (4x4) places the aim camera; ``board`` is {cols, rows, square_m}.
 
@@ -137,15 +154,17 @@ def covering_board_views(n_views: int, board: dict[str, float], aim: CameraModel
 
     def ok(T: FloatArray) -> bool:
         return _visible(aim, aim_from_left @ T, cols, rows, sq, 3.0) and all(
-            _visible(cam, c_from_l @ T, cols, rows, sq, 8.0) for cam, c_from_l in others)
+            _visible(cam, c_from_l @ T, cols, rows, sq, 8.0) for cam, c_from_l in others
+        )
 
     poses: list[FloatArray] = []
     for k in range(n_views):
         target = np.asarray(THERMAL_TARGETS[k % len(THERMAL_TARGETS)], dtype=np.float64)
         for _ in range(200):
             axis = rng.uniform(0.0, 2 * np.pi)  # the tilt axis in the board plane: any mix of the two board axes
-            tilt = Rotation.from_rotvec(np.radians(rng.uniform(15.0, max_tilt_deg)) * np.array(
-                [np.cos(axis), np.sin(axis), 0.0]))
+            tilt = Rotation.from_rotvec(
+                np.radians(rng.uniform(15.0, max_tilt_deg)) * np.array([np.cos(axis), np.sin(axis), 0.0])
+            )
             R = (tilt * Rotation.from_euler("z", rng.uniform(-15, 15), degrees=True)).as_matrix()
             z = float(rng.uniform(*z_range))
             if not ok(pose(R, z, target, 0.0)):
@@ -170,8 +189,14 @@ def _to_rgb(value: FloatArray, camera: CameraModel, rng: np.random.Generator, no
     return np.repeat(g[..., None], 3, axis=2)
 
 
-def _board_views(rig: Rig, n_views: int, board: dict[str, float], cameras: list[tuple[CameraModel, FloatArray]],
-                 rng: np.random.Generator, z_range: tuple[float, float]) -> list[FloatArray]:
+def _board_views(
+    rig: Rig,
+    n_views: int,
+    board: dict[str, float],
+    cameras: list[tuple[CameraModel, FloatArray]],
+    rng: np.random.Generator,
+    z_range: tuple[float, float],
+) -> list[FloatArray]:
     """Random left_from_board poses with the whole board inside every camera (camera, cam_from_left)."""
     cols, rows, sq = int(board["cols"]), int(board["rows"]), float(board["square_m"])
     poses: list[FloatArray] = []
@@ -184,9 +209,17 @@ def _board_views(rig: Rig, n_views: int, board: dict[str, float], cameras: list[
     raise RecordingError(f"could not place {n_views} board views inside every camera")
 
 
-def simulate_calibration(out: str | Path, profile: str = "demo", seed: int = 0, *, overwrite: bool = False,
-                         n_views: int = 20, lamp_duration_s: float = 30.0, n_thermal_views: int | None = None,
-                         progress: ProgressFn | None = None) -> Path:
+def simulate_calibration(
+    out: str | Path,
+    profile: str = "demo",
+    seed: int = 0,
+    *,
+    overwrite: bool = False,
+    n_views: int = 20,
+    lamp_duration_s: float = 30.0,
+    n_thermal_views: int | None = None,
+    progress: ProgressFn | None = None,
+) -> Path:
     """Write the calibration sequences (layout in the module docstring). Returns OUT.
 
     ``n_views`` stereo board views; ``n_thermal_views`` heated-board views (default max(THERMAL_VIEWS,
@@ -206,8 +239,10 @@ def simulate_calibration(out: str | Path, profile: str = "demo", seed: int = 0, 
         (tmp / "truth").mkdir()
         rig.save(tmp / "rig.yaml")
         rig.save(tmp / "truth" / "rig.yaml")
-        atomic_write_text(tmp / "board.yaml", yaml.safe_dump(
-            {"stereo": STEREO_BOARD, "thermal": THERMAL_BOARD, "mount": MOUNT_BOARD}, sort_keys=False))
+        atomic_write_text(
+            tmp / "board.yaml",
+            yaml.safe_dump({"stereo": STEREO_BOARD, "thermal": THERMAL_BOARD, "mount": MOUNT_BOARD}, sort_keys=False),
+        )
         _stereo_set(tmp / "stereo", rig, prof, rng, n_views, report)
         _thermal_set(tmp / "thermal", rig, prof, rng, n_thermal_views or max(THERMAL_VIEWS, n_views), report)
         _lamp_sweep(tmp / "visnir", rig, prof, rng, lamp_duration_s, report)
@@ -231,19 +266,27 @@ def _views_csv(path: Path, stamps: list[int], poses: list[FloatArray]) -> None:
     atomic_write_text(path, "\n".join(rows) + "\n")
 
 
-def _render_board_rgb(camera: CameraModel, rays: FloatArray, cam_from_board: FloatArray, board: dict[str, float],
-                      rng: np.random.Generator, prof: Profile) -> npt.NDArray[np.uint8]:
+def _render_board_rgb(
+    camera: CameraModel,
+    rays: FloatArray,
+    cam_from_board: FloatArray,
+    board: dict[str, float],
+    rng: np.random.Generator,
+    prof: Profile,
+) -> npt.NDArray[np.uint8]:
     dark, hit = board_pattern(rays, cam_from_board, int(board["cols"]), int(board["rows"]), float(board["square_m"]))
     val = np.where(hit, 0.85 - 0.8 * dark, 0.3)
     return _to_rgb(val.mean(axis=0), camera, rng, prof.rgb_noise_dn)
 
 
-def _stereo_set(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, n_views: int,
-                report: ProgressFn) -> None:
+def _stereo_set(
+    folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, n_views: int, report: ProgressFn
+) -> None:
     st = rig.stereo
     assert st is not None
-    poses = _board_views(rig, n_views, STEREO_BOARD, [(st.left, np.eye(4)), (st.right, st.right_from_left)], rng,
-                         (0.55, 1.3))
+    poses = _board_views(
+        rig, n_views, STEREO_BOARD, [(st.left, np.eye(4)), (st.right, st.right_from_left)], rng, (0.55, 1.3)
+    )
     rl, rr = _supersampled_rays(st.left, 2), _supersampled_rays(st.right, 2)
     stamps = []
     with FolderWriter(folder, rig, nominal_rates_hz={"left": 1.0, "right": 1.0}) as w:
@@ -256,12 +299,21 @@ def _stereo_set(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator,
     _views_csv(folder.parent / "truth" / "stereo_views.csv", stamps, poses)
 
 
-def _thermal_set(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, n_views: int,
-                 report: ProgressFn) -> None:
+def _thermal_set(
+    folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, n_views: int, report: ProgressFn
+) -> None:
     st, th = rig.stereo, rig.thermal
     assert st is not None and th is not None
-    poses = covering_board_views(n_views, THERMAL_BOARD, th.camera, th.thermal_from_left, [(st.left, np.eye(4))], rng,
-                            THERMAL_Z_RANGE_M, THERMAL_MAX_TILT_DEG)
+    poses = covering_board_views(
+        n_views,
+        THERMAL_BOARD,
+        th.camera,
+        th.thermal_from_left,
+        [(st.left, np.eye(4))],
+        rng,
+        THERMAL_Z_RANGE_M,
+        THERMAL_MAX_TILT_DEG,
+    )
     rl, rr = _supersampled_rays(st.left, 2), _supersampled_rays(st.right, 2)
     rt = _supersampled_rays(th.camera, 4)
     stamps = []
@@ -269,8 +321,13 @@ def _thermal_set(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator
         for k, T in enumerate(poses):
             left = _render_board_rgb(st.left, rl, T, THERMAL_BOARD, rng, prof)
             right = _render_board_rgb(st.right, rr, st.right_from_left @ T, THERMAL_BOARD, rng, prof)
-            dark, hit = board_pattern(rt, th.thermal_from_left @ T, int(THERMAL_BOARD["cols"]),
-                                      int(THERMAL_BOARD["rows"]), float(THERMAL_BOARD["square_m"]))
+            dark, hit = board_pattern(
+                rt,
+                th.thermal_from_left @ T,
+                int(THERMAL_BOARD["cols"]),
+                int(THERMAL_BOARD["rows"]),
+                float(THERMAL_BOARD["square_m"]),
+            )
             # a heated board: the dark (absorbing) squares are hot, white squares warm, room background
             temp = np.where(hit, 29.0 + 12.0 * dark, 21.0).mean(axis=0)
             img = temp.reshape(th.camera.height_px, th.camera.width_px).astype(np.float32)
@@ -291,8 +348,9 @@ def lamp_position(t_s: npt.ArrayLike) -> FloatArray:
     return np.stack([x, y], axis=-1)
 
 
-def _lamp_sweep(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, duration_s: float,
-                report: ProgressFn) -> None:
+def _lamp_sweep(
+    folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, duration_s: float, report: ProgressFn
+) -> None:
     """Vehicle at rest on a flat floor (vehicle frame = world); a lamp disc (r = 3 cm) moves on the floor."""
     st, vn = rig.stereo, rig.visnir
     assert st is not None and vn is not None
@@ -300,7 +358,7 @@ def _lamp_sweep(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator,
     t_img = 0.0031 + np.arange(int(duration_s * 7.5)) * (16 / 128.0)  # 7.5 Hz on the line clock
     path_t = np.concatenate([t_line, t_img])
     lamp_all = lamp_position(path_t)
-    lamp_line, lamp_img = lamp_all[: t_line.size], lamp_all[t_line.size:]
+    lamp_line, lamp_img = lamp_all[: t_line.size], lamp_all[t_line.size :]
     c_s, d_s = scanner_rays_vehicle(prof)  # the physical scanner: its plane holds the left optical centre
     s_floor = c_s[2] / -d_s[:, 2]
     floor_pts = c_s[:2] + s_floor[:, None] * d_s[:, :2]  # (P, 2): the scan line on the floor
@@ -323,15 +381,17 @@ def _lamp_sweep(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator,
             self.base = self.val.mean(axis=0)
             # how far a pixel's sub-samples lie from its first one on the floor (pixels seeing the floor only)
             floor = self.hit.all(axis=0)
-            self.reach = float(np.hypot(np.ptp(self.x[:, floor], axis=0), np.ptp(self.y[:, floor], axis=0)).max(
-                initial=0.0))
+            self.reach = float(
+                np.hypot(np.ptp(self.x[:, floor], axis=0), np.ptp(self.y[:, floor], axis=0)).max(initial=0.0)
+            )
 
         def image(self, lamp: FloatArray) -> FloatArray:
-            near = np.flatnonzero((self.x[0] - lamp[0]) ** 2 + (self.y[0] - lamp[1]) ** 2
-                                  <= (LAMP_RADIUS_M + self.reach) ** 2)
+            near = np.flatnonzero(
+                (self.x[0] - lamp[0]) ** 2 + (self.y[0] - lamp[1]) ** 2 <= (LAMP_RADIUS_M + self.reach) ** 2
+            )
             out = self.base.copy()
             x, y = self.x[:, near], self.y[:, near]
-            on = (x - lamp[0]) ** 2 + (y - lamp[1]) ** 2 <= LAMP_RADIUS_M ** 2
+            on = (x - lamp[0]) ** 2 + (y - lamp[1]) ** 2 <= LAMP_RADIUS_M**2
             out[near] = np.where(on, 1.0, self.val[:, near]).mean(axis=0)
             return np.asarray(out, dtype=np.float64)
 
@@ -340,12 +400,13 @@ def _lamp_sweep(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator,
     lines = []
     for k in range(t_line.size):
         d2 = np.sum((floor_pts - lamp_line[k]) ** 2, axis=1)
-        spot = 3.0 * np.exp(-0.5 * d2 / LAMP_SIGMA_M ** 2)
+        spot = 3.0 * np.exp(-0.5 * d2 / LAMP_SIGMA_M**2)
         refl = (0.22 + spot)[:, None] * np.ones((1, vn.wavelengths_nm.size))
         refl = refl + rng.normal(0.0, prof.visnir_noise, refl.shape)
         lines.append(np.clip(refl, 0.0, 6.0))
-    lamp_rows = ["t_ns,x_m,y_m"] + [f"{T0_NS + round(t * 1e9)},{p[0]:.6f},{p[1]:.6f}"
-                                    for t, p in zip(t_line, lamp_line, strict=True)]
+    lamp_rows = ["t_ns,x_m,y_m"] + [
+        f"{T0_NS + round(t * 1e9)},{p[0]:.6f},{p[1]:.6f}" for t, p in zip(t_line, lamp_line, strict=True)
+    ]
     atomic_write_text(folder.parent / "truth" / "lamp.csv", "\n".join(lamp_rows) + "\n")
     with FolderWriter(folder, rig, nominal_rates_hz={"left": 7.5, "right": 7.5, "visnir": 128.0}) as w:
         for k in range(t_img.size):
@@ -375,8 +436,14 @@ def _mount_set(folder: Path, rig: Rig, prof: Profile, rng: np.random.Generator, 
     views: dict[str, list[list[float]]] = {}
     for k, vehicle_from_board in enumerate(placements):
         cam_from_board = rig.left_from_vehicle @ vehicle_from_board
-        if not _visible(st.left, cam_from_board, int(MOUNT_BOARD["cols"]), int(MOUNT_BOARD["rows"]),
-                        float(MOUNT_BOARD["square_m"]), 8.0):
+        if not _visible(
+            st.left,
+            cam_from_board,
+            int(MOUNT_BOARD["cols"]),
+            int(MOUNT_BOARD["rows"]),
+            float(MOUNT_BOARD["square_m"]),
+            8.0,
+        ):
             raise RecordingError(f"mount placement {k} ({MOUNT_PLACEMENTS_XY_M[k]} m) is not whole in the left image")
         img = _render_board_rgb(st.left, rl, cam_from_board, MOUNT_BOARD, rng, prof)
         name = f"left_{k:02d}.png"

@@ -52,12 +52,14 @@ class Shading:
         sun = np.ascontiguousarray(self.sun, np.float64).reshape(-1)
         lut = np.ascontiguousarray(self.lut, np.float32).reshape(-1)
         if sun.shape != (3,) or lut.size < 1:
-            raise InputError(f"Shading: sun must have shape (3,) and lut at least one entry, got {sun.shape}, "
-                             f"{lut.shape}")
+            raise InputError(
+                f"Shading: sun must have shape (3,) and lut at least one entry, got {sun.shape}, {lut.shape}"
+            )
         for name, value in (("table", table), ("sky", sky), ("sun", sun), ("lut", lut)):
             object.__setattr__(self, name, value)
-        object.__setattr__(self, "_core", core().Shading(table, sun, float(self.ambient), float(self.exposure),
-                                                         lut, sky))
+        object.__setattr__(
+            self, "_core", core().Shading(table, sun, float(self.ambient), float(self.exposure), lut, sky)
+        )
 
     @property
     def n_channels(self) -> int:
@@ -73,8 +75,15 @@ class RaycastScene:
     world_from_box rotation (9, row-major), id]; ids are positive ints (0 is the terrain).
     """
 
-    def __init__(self, heights_m: npt.ArrayLike, x_min_m: float, y_max_m: float, cell_m: float,
-                 cylinders: npt.ArrayLike | None = None, boxes: npt.ArrayLike | None = None) -> None:
+    def __init__(
+        self,
+        heights_m: npt.ArrayLike,
+        x_min_m: float,
+        y_max_m: float,
+        cell_m: float,
+        cylinders: npt.ArrayLike | None = None,
+        boxes: npt.ArrayLike | None = None,
+    ) -> None:
         native = core()
         h = np.ascontiguousarray(heights_m, dtype=np.float32)
         if h.ndim != 2 or h.shape[0] < 2 or h.shape[1] < 2:
@@ -99,8 +108,10 @@ class RaycastScene:
         f = np.ascontiguousarray(fields, dtype=np.float32)
         lab = np.ascontiguousarray(label, dtype=np.uint8)
         if f.ndim != 3 or f.shape[1:] != self.heights_m.shape or lab.shape != self.heights_m.shape:
-            raise InputError(f"RaycastScene.set_fields: fields {f.shape} / label {lab.shape} do not match the "
-                             f"heights {self.heights_m.shape}")
+            raise InputError(
+                f"RaycastScene.set_fields: fields {f.shape} / label {lab.shape} do not match the "
+                f"heights {self.heights_m.shape}"
+            )
         self._hf.set_fields(f, lab)
         self.n_fields = f.shape[0]
 
@@ -113,13 +124,19 @@ class RaycastScene:
         m = np.ascontiguousarray(material, dtype=np.uint8).reshape(-1)
         t = np.ascontiguousarray(temperature_degc, dtype=np.float32).reshape(-1)
         if m.shape != t.shape:
-            raise InputError(f"RaycastScene.set_obstacle_looks: material {m.shape} and temperature_degc {t.shape} "
-                             "differ")
+            raise InputError(
+                f"RaycastScene.set_obstacle_looks: material {m.shape} and temperature_degc {t.shape} differ"
+            )
         self._hf.set_obstacle_looks(m, t)
 
-    def render(self, world_from_cam: npt.ArrayLike, rays_cam: npt.ArrayLike, t_max: float = DEFAULT_T_MAX,
-               n_threads: int = DEFAULT_THREADS, with_fields: bool = True
-               ) -> tuple[FloatArray, Float32Array, npt.NDArray[np.int32], npt.NDArray[np.uint8], Float32Array]:
+    def render(
+        self,
+        world_from_cam: npt.ArrayLike,
+        rays_cam: npt.ArrayLike,
+        t_max: float = DEFAULT_T_MAX,
+        n_threads: int = DEFAULT_THREADS,
+        with_fields: bool = True,
+    ) -> tuple[FloatArray, Float32Array, npt.NDArray[np.int32], npt.NDArray[np.uint8], Float32Array]:
         """Cast camera rays (N, 3) (camera frame) from the pose ``world_from_cam`` (4, 4) and look up the surface.
 
         Returns t (N,) (ray parameter: depth along the camera z when rays have z = 1; NaN = miss), normals
@@ -130,22 +147,40 @@ class RaycastScene:
         """
         T = np.asarray(world_from_cam, dtype=np.float64)
         r = np.ascontiguousarray(rays_cam, dtype=np.float64).reshape(-1, 3)
-        out = self._hf.render(np.ascontiguousarray(T[:3, 3]), np.ascontiguousarray(T[:3, :3]), r, float(t_max),
-                              int(n_threads), bool(with_fields))
+        out = self._hf.render(
+            np.ascontiguousarray(T[:3, 3]),
+            np.ascontiguousarray(T[:3, :3]),
+            r,
+            float(t_max),
+            int(n_threads),
+            bool(with_fields),
+        )
         return out[0], out[1], out[2], out[3], out[4]
 
-    def render_depth(self, world_from_cam: npt.ArrayLike, rays_cam: npt.ArrayLike, t_max: float = DEFAULT_T_MAX,
-                     n_threads: int = DEFAULT_THREADS) -> FloatArray:
+    def render_depth(
+        self,
+        world_from_cam: npt.ArrayLike,
+        rays_cam: npt.ArrayLike,
+        t_max: float = DEFAULT_T_MAX,
+        n_threads: int = DEFAULT_THREADS,
+    ) -> FloatArray:
         """Only the ray parameters t (N,) of :meth:`render` (NaN = miss), without normals or surface lookup."""
         T = np.asarray(world_from_cam, dtype=np.float64)
         r = np.ascontiguousarray(rays_cam, dtype=np.float64).reshape(-1, 3)
-        out: FloatArray = self._hf.render_depth(np.ascontiguousarray(T[:3, 3]), np.ascontiguousarray(T[:3, :3]), r,
-                                                float(t_max), int(n_threads))
+        out: FloatArray = self._hf.render_depth(
+            np.ascontiguousarray(T[:3, 3]), np.ascontiguousarray(T[:3, :3]), r, float(t_max), int(n_threads)
+        )
         return out
 
-    def render_rgb(self, world_from_cam: npt.ArrayLike, rays_cam: npt.ArrayLike, shading: Shading,
-                   noise: npt.ArrayLike, t_max: float = DEFAULT_T_MAX, n_threads: int = DEFAULT_THREADS
-                   ) -> npt.NDArray[np.uint8]:
+    def render_rgb(
+        self,
+        world_from_cam: npt.ArrayLike,
+        rays_cam: npt.ArrayLike,
+        shading: Shading,
+        noise: npt.ArrayLike,
+        t_max: float = DEFAULT_T_MAX,
+        n_threads: int = DEFAULT_THREADS,
+    ) -> npt.NDArray[np.uint8]:
         """Colour image of camera rays in one pass: :meth:`render` then :func:`shade_rgb`, without the
         intermediate arrays. Needs :meth:`set_fields` (K >= 4). noise: (N, C) float32 DN added after the tone
         curve. Returns (N, C) uint8.
@@ -155,12 +190,23 @@ class RaycastScene:
         T = np.asarray(world_from_cam, dtype=np.float64)
         r = np.ascontiguousarray(rays_cam, dtype=np.float64).reshape(-1, 3)
         out: npt.NDArray[np.uint8] = self._hf.render_rgb(
-            np.ascontiguousarray(T[:3, 3]), np.ascontiguousarray(T[:3, :3]), r, float(t_max), shading._core,
-            np.ascontiguousarray(noise, np.float32), int(n_threads))
+            np.ascontiguousarray(T[:3, 3]),
+            np.ascontiguousarray(T[:3, :3]),
+            r,
+            float(t_max),
+            shading._core,
+            np.ascontiguousarray(noise, np.float32),
+            int(n_threads),
+        )
         return out
 
-    def cast(self, origins: npt.ArrayLike, dirs: npt.ArrayLike, t_max: float = DEFAULT_T_MAX,
-             n_threads: int = DEFAULT_THREADS) -> tuple[FloatArray, Float32Array, npt.NDArray[np.int32]]:
+    def cast(
+        self,
+        origins: npt.ArrayLike,
+        dirs: npt.ArrayLike,
+        t_max: float = DEFAULT_T_MAX,
+        n_threads: int = DEFAULT_THREADS,
+    ) -> tuple[FloatArray, Float32Array, npt.NDArray[np.int32]]:
         """First hits of rays ``origins + t * dirs`` ((N, 3) float64 each, world frame, dirs need not be unit).
 
         Returns t (N,) float64 (NaN = no hit before ``t_max``), unit normals (N, 3) float32 and hit ids (N,) int32
@@ -174,8 +220,14 @@ class RaycastScene:
         return t, nrm, ids
 
 
-def sample_fields(fields: npt.ArrayLike, x_min_m: float, y_max_m: float, cell_m: float, xy_m: npt.ArrayLike,
-                  n_threads: int = DEFAULT_THREADS) -> Float32Array:
+def sample_fields(
+    fields: npt.ArrayLike,
+    x_min_m: float,
+    y_max_m: float,
+    cell_m: float,
+    xy_m: npt.ArrayLike,
+    n_threads: int = DEFAULT_THREADS,
+) -> Float32Array:
     """Bilinear samples of (K, rows, cols) float32 fields (grid as in :class:`RaycastScene`) at (N, 2) points.
 
     Returns (N, K) float32; NaN for points more than half a cell outside the grid.
@@ -189,17 +241,29 @@ def sample_fields(fields: npt.ArrayLike, x_min_m: float, y_max_m: float, cell_m:
     return out
 
 
-def shade_rgb(shading: Shading, label: npt.ArrayLike, fields: npt.ArrayLike, normals: npt.ArrayLike,
-              ids: npt.ArrayLike, noise: npt.ArrayLike, n_threads: int = DEFAULT_THREADS) -> npt.NDArray[np.uint8]:
+def shade_rgb(
+    shading: Shading,
+    label: npt.ArrayLike,
+    fields: npt.ArrayLike,
+    normals: npt.ArrayLike,
+    ids: npt.ArrayLike,
+    noise: npt.ArrayLike,
+    n_threads: int = DEFAULT_THREADS,
+) -> npt.NDArray[np.uint8]:
     """Colours (N, C) uint8 of camera hits, as :meth:`RaycastScene.render_rgb` shades them.
 
     label (N,) uint8; fields (N, K >= 4) float32 (columns 1, 2 mix drivers, 3 albedo); normals (N, 3) float32
     world; ids (N,) int32 (< 0 = sky); noise (N, C) float32 DN added after the tone curve.
     """
     out: npt.NDArray[np.uint8] = core().shade_rgb(
-        shading._core, np.ascontiguousarray(label, np.uint8), np.ascontiguousarray(fields, np.float32),
-        np.ascontiguousarray(normals, np.float32), np.ascontiguousarray(ids, np.int32),
-        np.ascontiguousarray(noise, np.float32), int(n_threads))
+        shading._core,
+        np.ascontiguousarray(label, np.uint8),
+        np.ascontiguousarray(fields, np.float32),
+        np.ascontiguousarray(normals, np.float32),
+        np.ascontiguousarray(ids, np.int32),
+        np.ascontiguousarray(noise, np.float32),
+        int(n_threads),
+    )
     return out
 
 
@@ -215,8 +279,7 @@ def obstacle_texture_xy(points: npt.ArrayLike) -> FloatArray:
     return out
 
 
-def obstacle_look(texture_albedo: npt.ArrayLike, z_m: npt.ArrayLike, own_degc: float
-                  ) -> tuple[FloatArray, FloatArray]:
+def obstacle_look(texture_albedo: npt.ArrayLike, z_m: npt.ArrayLike, own_degc: float) -> tuple[FloatArray, FloatArray]:
     """Albedo and temperature (degC) (N,) float64 of obstacle hits from their texture albedo and height z (N,)
     and the obstacle's own temperature."""
     a = np.ascontiguousarray(texture_albedo, dtype=np.float64).reshape(-1)

@@ -88,22 +88,28 @@ class Renderer:
         recipes = RECIPES.astype(np.float64)
         gamma_lut = (np.linspace(0.0, 1.0, 4096) ** (1 / 2.2) * 255.0).astype(np.float32)
         # (materials, 3 coefficients, 3 channels)
-        self.shading_rgb = Shading(table=(recipes @ self.E_rgb).astype(np.float32), sun=SUN_DIRECTION,
-                                   ambient=AMBIENT, exposure=EXPOSURE, lut=gamma_lut,
-                                   sky=SKY_RGB.astype(np.float32))
+        self.shading_rgb = Shading(
+            table=(recipes @ self.E_rgb).astype(np.float32),
+            sun=SUN_DIRECTION,
+            ambient=AMBIENT,
+            exposure=EXPOSURE,
+            lut=gamma_lut,
+            sky=SKY_RGB.astype(np.float32),
+        )
 
     # ------------------------------------------------------------------ geometry
-    def cast(self, world_from_cam: FloatArray, rays_cam: FloatArray) -> tuple[FloatArray, FloatArray,
-                                                                              npt.NDArray[np.float32],
-                                                                              npt.NDArray[np.int32]]:
+    def cast(
+        self, world_from_cam: FloatArray, rays_cam: FloatArray
+    ) -> tuple[FloatArray, FloatArray, npt.NDArray[np.float32], npt.NDArray[np.int32]]:
         """Cast camera rays (N, 3) from a camera pose; returns t (N,), origins (N, 3), normals, ids."""
         d = rays_cam @ world_from_cam[:3, :3].T
         o = np.broadcast_to(world_from_cam[:3, 3], d.shape)
         t, nrm, ids = self.terrain.scene.cast(o, d, MAX_RANGE_M, self.n_threads)
         return t, o + np.nan_to_num(t)[:, None] * d, nrm, ids
 
-    def surface(self, t: FloatArray, points: FloatArray, normals: npt.NDArray[np.float32],
-                ids: npt.NDArray[np.int32]) -> Surface:
+    def surface(
+        self, t: FloatArray, points: FloatArray, normals: npt.NDArray[np.float32], ids: npt.NDArray[np.int32]
+    ) -> Surface:
         n = t.size
         hit = ids >= 0
         terr = ids == 0
@@ -132,9 +138,11 @@ class Renderer:
         return Surface(label, ab, albedo, temp, shade, np.where(hit, t, np.nan), points)
 
     # ------------------------------------------------------------------ sensors
-    def _camera_hits(self, world_from_cam: FloatArray, rays: FloatArray
-                     ) -> tuple[FloatArray, npt.NDArray[np.float32], npt.NDArray[np.int32], npt.NDArray[np.uint8],
-                                npt.NDArray[np.float32]]:
+    def _camera_hits(
+        self, world_from_cam: FloatArray, rays: FloatArray
+    ) -> tuple[
+        FloatArray, npt.NDArray[np.float32], npt.NDArray[np.int32], npt.NDArray[np.uint8], npt.NDArray[np.float32]
+    ]:
         """Native cast + surface lookup (obstacles with their material and the fields their look gives)."""
         return self.terrain.scene.render(world_from_cam, rays, MAX_RANGE_M, self.n_threads)
 
@@ -145,8 +153,14 @@ class Renderer:
         noise *= np.float32(self.profile.rgb_noise_dn)  # in place: one 3.7 MB array less per image
         return noise
 
-    def render_rgb(self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel,
-                   rng: np.random.Generator, noise: npt.NDArray[np.float32] | None = None) -> npt.NDArray[np.uint8]:
+    def render_rgb(
+        self,
+        world_from_cam: FloatArray,
+        rays: FloatArray,
+        camera: CameraModel,
+        rng: np.random.Generator,
+        noise: npt.NDArray[np.float32] | None = None,
+    ) -> npt.NDArray[np.uint8]:
         """RGB uint8 (H, W, 3) image of a camera at ``world_from_cam`` (rays from :func:`pixel_rays`).
 
         One native pass (cast, surface lookup, obstacle materials, shading): the same colours as shading the
@@ -155,12 +169,12 @@ class Renderer:
         """
         if noise is None:
             noise = self.rgb_noise(camera, rng)
-        out = self.terrain.scene.render_rgb(world_from_cam, rays, self.shading_rgb, noise, MAX_RANGE_M,
-                                            self.n_threads)
+        out = self.terrain.scene.render_rgb(world_from_cam, rays, self.shading_rgb, noise, MAX_RANGE_M, self.n_threads)
         return np.asarray(out.reshape(camera.height_px, camera.width_px, 3), dtype=np.uint8)
 
-    def render_rgb_unfused(self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel,
-                           rng: np.random.Generator) -> npt.NDArray[np.uint8]:
+    def render_rgb_unfused(
+        self, world_from_cam: FloatArray, rays: FloatArray, camera: CameraModel, rng: np.random.Generator
+    ) -> npt.NDArray[np.uint8]:
         """:meth:`render_rgb` in separate steps (reference for tests)."""
         _, nrm, ids, label, f = self._camera_hits(world_from_cam, rays)
         noise = rng.standard_normal((ids.size, 3), dtype=np.float32) * np.float32(self.profile.rgb_noise_dn)
@@ -172,15 +186,17 @@ class Renderer:
         assert self.rig.stereo is not None
         return self.rgb_noise(self.rig.stereo.left, rng), self.rgb_noise(self.rig.stereo.right, rng)
 
-    def render_stereo(self, world_from_left: FloatArray, rng: np.random.Generator,
-                      noise: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None
-                      ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
+    def render_stereo(
+        self,
+        world_from_left: FloatArray,
+        rng: np.random.Generator,
+        noise: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]] | None = None,
+    ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
         """Left and right RGB images; ``noise`` from :meth:`stereo_noise` (drawn ahead) or drawn from ``rng``."""
         assert self.rig.stereo is not None
         nl, nr = self.stereo_noise(rng) if noise is None else noise
         left = self.render_rgb(world_from_left, self.rays_left, self.rig.stereo.left, rng, nl)
-        right = self.render_rgb(world_from_left @ self.left_from_right, self.rays_right, self.rig.stereo.right, rng,
-                                nr)
+        right = self.render_rgb(world_from_left @ self.left_from_right, self.rays_right, self.rig.stereo.right, rng, nr)
         return left, right
 
     def render_disparity(self, world_from_left: FloatArray) -> npt.NDArray[np.float32]:

@@ -107,8 +107,9 @@ def scanner_rays_vehicle(profile: Profile) -> tuple[FloatArray, FloatArray]:
     return centre, rays @ R.T
 
 
-def fit_scan_line(profile: Profile, left: CameraModel, v_from_left: FloatArray, degree: int = 3
-                  ) -> tuple[FloatArray, FloatArray]:
+def fit_scan_line(
+    profile: Profile, left: CameraModel, v_from_left: FloatArray, degree: int = 3
+) -> tuple[FloatArray, FloatArray]:
     """u/v polynomial coefficients (low order first) of the scan line in the raw left image, fitted from the
     scanner's pixels intersected with the flat ground (z = 0 in the vehicle frame at rest)."""
     centre, dirs = scanner_rays_vehicle(profile)
@@ -127,14 +128,26 @@ def make_rig(profile: Profile) -> Rig:
     """The simulated rig for a profile (mild radtan distortion, a slightly rotated right camera, 40 mm baseline)."""
     s = profile.width_px / 640.0
     f = profile.focal_px
-    K_left = np.array([[f, 0.0, 0.5 * profile.width_px + 1.3 * s], [0.0, f * 1.0008, 0.5 * profile.height_px - 1.1 * s],
-                       [0.0, 0.0, 1.0]])
-    K_right = np.array([[f * 1.002, 0.0, 0.5 * profile.width_px - 0.9 * s],
-                        [0.0, f * 1.0011, 0.5 * profile.height_px + 0.8 * s], [0.0, 0.0, 1.0]])
-    left = CameraModel(profile.width_px, profile.height_px, K_left, np.array([-0.08, 0.03, 2e-4, -1e-4, 0.0]),
-                       name="left")
-    right = CameraModel(profile.width_px, profile.height_px, K_right, np.array([-0.075, 0.025, -1e-4, 1.5e-4, 0.0]),
-                        name="right")
+    K_left = np.array(
+        [
+            [f, 0.0, 0.5 * profile.width_px + 1.3 * s],
+            [0.0, f * 1.0008, 0.5 * profile.height_px - 1.1 * s],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    K_right = np.array(
+        [
+            [f * 1.002, 0.0, 0.5 * profile.width_px - 0.9 * s],
+            [0.0, f * 1.0011, 0.5 * profile.height_px + 0.8 * s],
+            [0.0, 0.0, 1.0],
+        ]
+    )
+    left = CameraModel(
+        profile.width_px, profile.height_px, K_left, np.array([-0.08, 0.03, 2e-4, -1e-4, 0.0]), name="left"
+    )
+    right = CameraModel(
+        profile.width_px, profile.height_px, K_right, np.array([-0.075, 0.025, -1e-4, 1.5e-4, 0.0]), name="right"
+    )
     R_rl = _rot(0.25, -0.40, 0.15)  # right_from_left rotation: a fraction of a degree about each axis
     c_right_in_left = np.array([BASELINE_M, 0.0004, -0.0003])
     right_from_left = make_transform(R_rl, -R_rl @ c_right_in_left)
@@ -146,5 +159,12 @@ def make_rig(profile: Profile) -> Rig:
     u, v = fit_scan_line(profile, left, v_from_left)
     visnir = VisNirScanner(profile.visnir_pixels, profile.wavelengths_nm, u, v)
     imu = ImuMount(make_transform(_rot(0.3, -0.2, 0.4), IMU_IN_VEHICLE_M))
-    return Rig(vehicle_from_left=v_from_left, stereo=StereoRig(left, right, right_from_left), thermal=thermal,
-               visnir=visnir, imu=imu, clock_offsets_ns=dict(CLOCK_OFFSETS_NS), name=f"groundmap-sim-{profile.name}")
+    return Rig(
+        vehicle_from_left=v_from_left,
+        stereo=StereoRig(left, right, right_from_left),
+        thermal=thermal,
+        visnir=visnir,
+        imu=imu,
+        clock_offsets_ns=dict(CLOCK_OFFSETS_NS),
+        name=f"groundmap-sim-{profile.name}",
+    )

@@ -148,26 +148,35 @@ _BOUNDARY_X = 8.0 + CHASSIS_LENGTH_M / 2  # the footprint's front edge reaches i
 
 SCENARIOS: dict[str, Scenario] = {
     "grass-to-paved": Scenario(
-        "grass-to-paved", "straight run: about 10 s on grass, then a stone-paved road (paper Figs 14-15)",
-        ((LINE, 40.0),), "grass-to-paved", 20.0, params={"boundary_x_m": _BOUNDARY_X}),
+        "grass-to-paved",
+        "straight run: about 10 s on grass, then a stone-paved road (paper Figs 14-15)",
+        ((LINE, 40.0),),
+        "grass-to-paved",
+        20.0,
+        params={"boundary_x_m": _BOUNDARY_X},
+    ),
     "grass": Scenario("grass", "straight run on grass", ((LINE, 40.0),), "grass", 15.0),
     "paved": Scenario("paved", "straight run on a stone-paved road", ((LINE, 40.0),), "paved", 15.0),
-    "ploughed": Scenario("ploughed", "straight run along the furrows of ploughed soil", ((LINE, 40.0),),
-                         "ploughed", 15.0),
+    "ploughed": Scenario(
+        "ploughed", "straight run along the furrows of ploughed soil", ((LINE, 40.0),), "ploughed", 15.0
+    ),
     "tour": Scenario(
-        "tour", "grass with a flush manhole cover, a paved road between a wall and poles, a left curve, "
-                "then ploughed soil past a fallen trunk",
-        ((LINE, 14.0), (ARC, 4.0, np.pi / 2), (LINE, 20.0)), "tour", 40.0,
+        "tour",
+        "grass with a flush manhole cover, a paved road between a wall and poles, a left curve, "
+        "then ploughed soil past a fallen trunk",
+        ((LINE, 14.0), (ARC, 4.0, np.pi / 2), (LINE, 20.0)),
+        "tour",
+        40.0,
         obstacles=(
             Obstacle("box", Material.WALL, 28.0, centre=(11.0, -1.35, 0.5), half_m=(2.0, 0.08, 0.5)),
             Obstacle("cylinder", Material.POLE, 26.0, p0=(9.6, 1.1, -0.1), p1=(9.6, 1.1, 1.4), radius_m=0.05),
             Obstacle("cylinder", Material.POLE, 26.0, p0=(12.4, 1.1, -0.1), p1=(12.4, 1.1, 1.4), radius_m=0.05),
             Obstacle("cylinder", Material.POLE, 26.0, p0=(16.2, -0.9, -0.1), p1=(16.2, -0.9, 1.4), radius_m=0.05),
-            Obstacle("cylinder", Material.TRUNK, 15.0, p0=(19.05, 8.0, 0.11), p1=(19.25, 10.6, 0.13),
-                     radius_m=0.15),
+            Obstacle("cylinder", Material.TRUNK, 15.0, p0=(19.05, 8.0, 0.11), p1=(19.25, 10.6, 0.13), radius_m=0.15),
         ),
         manholes=((4.0, 0.05, 0.30),),
-        params={"boundary_x_m": _BOUNDARY_X, "boundary_y_m": 3.0, "furrows_along_y": 1.0}),
+        params={"boundary_x_m": _BOUNDARY_X, "boundary_y_m": 3.0, "furrows_along_y": 1.0},
+    ),
 }
 
 

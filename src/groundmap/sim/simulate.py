@@ -64,8 +64,9 @@ def sensor_stamps(sensor: str, t_s: FloatArray, rng: np.random.Generator) -> npt
     return (T0_NS + np.rint(t_s * 1e9) + np.rint(jitter)).astype(np.int64) - CLOCK_OFFSETS_NS[sensor]
 
 
-def terrain_bounds(scenario: Scenario, duration_s: float, left_ray_fn: Callable[[FloatArray], FloatArray]
-                   ) -> tuple[float, float, float, float]:
+def terrain_bounds(
+    scenario: Scenario, duration_s: float, left_ray_fn: Callable[[FloatArray], FloatArray]
+) -> tuple[float, float, float, float]:
     """Bounding box of everything the cameras can see over the run (flat-ground frustum footprint + margin)."""
     t = np.arange(-0.5, duration_s + 0.75, 0.25)
     x, y, yaw = scenario.path(SPEED_MPS * t, duration_s + 0.5)
@@ -84,8 +85,9 @@ def build_world(scen: Scenario, dur: float, cell_m: float, seed: int, rig: Rig) 
         raise InputError("simulated rig needs a stereo pair and an IMU")
     rays = pixel_rays(rig.stereo.left)
     h, w = rig.stereo.left.height_px, rig.stereo.left.width_px
-    border = np.concatenate([np.arange(0, w * h, w), np.arange(w - 1, w * h, w), np.arange(0, w, 8),
-                             np.arange(w * (h - 1), w * h, 8)])
+    border = np.concatenate(
+        [np.arange(0, w * h, w), np.arange(w - 1, w * h, w), np.arange(0, w, 8), np.arange(w * (h - 1), w * h, 8)]
+    )
     rb = rays[border] @ rig.vehicle_from_left[:3, :3].T  # vehicle frame
     cam = rig.vehicle_from_left[:3, 3]
     tt = np.where(rb[:, 2] < -1e-3, -cam[2] / np.minimum(rb[:, 2], -1e-3), 1e9)
@@ -95,18 +97,28 @@ def build_world(scen: Scenario, dur: float, cell_m: float, seed: int, rig: Rig) 
 
     def offsets(yaw: FloatArray) -> FloatArray:
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        return np.stack([c * ground_v[None, :, 0] - s * ground_v[None, :, 1],
-                         s * ground_v[None, :, 0] + c * ground_v[None, :, 1]], axis=-1)
+        return np.stack(
+            [c * ground_v[None, :, 0] - s * ground_v[None, :, 1], s * ground_v[None, :, 0] + c * ground_v[None, :, 1]],
+            axis=-1,
+        )
 
     terrain = build_terrain(scen, terrain_bounds(scen, dur, offsets), seed, cell_m)
     motion = simulate_motion(terrain, dur, rig.imu.vehicle_from_imu)
     return terrain, motion
 
 
-def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: float | None = None,
-             profile: str = "demo", seed: int = 0, *, overwrite: bool = False, n_threads: int = DEFAULT_THREADS,
-             progress: ProgressFn | None = None,
-             disparity_every: int | None = None) -> Path:
+def simulate(
+    out: str | Path,
+    scenario: str = "grass-to-paved",
+    duration_s: float | None = None,
+    profile: str = "demo",
+    seed: int = 0,
+    *,
+    overwrite: bool = False,
+    n_threads: int = DEFAULT_THREADS,
+    progress: ProgressFn | None = None,
+    disparity_every: int | None = None,
+) -> Path:
     """Simulate a run and write it as a recording folder with ``truth/`` (layout: docs/simulator.md).
 
     Returns the recording path. Raises InputError for unknown scenario/profile or a non-positive duration.
@@ -126,8 +138,10 @@ def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: floa
         raise RecordingError("output already exists (choose another path or pass overwrite)", out)
     rig = make_rig(prof)
     ss = np.random.SeedSequence([int(seed), 0x51A])
-    rngs = {k: np.random.default_rng(s) for k, s in zip(("stereo", "thermal", "visnir", "imu", "stamps"),
-                                                         ss.spawn(5), strict=True)}
+    rngs = {
+        k: np.random.default_rng(s)
+        for k, s in zip(("stereo", "thermal", "visnir", "imu", "stamps"), ss.spawn(5), strict=True)
+    }
     report = progress or (lambda stage, i, n: None)
 
     report("terrain", 0, 1)
@@ -137,9 +151,18 @@ def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: floa
 
     # PNG: run-length deflate and one fixed row filter (camera noise defeats LZ77 matching and the per-row
     # filter search anyway): ~40 % less encoding time than the defaults, lossless, same size.
-    writer = FolderWriter(out, rig, nominal_rates_hz=STREAM_RATES_HZ, overwrite=overwrite,
-                          png_params=(cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_RLE,
-                                      cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_AVG))
+    writer = FolderWriter(
+        out,
+        rig,
+        nominal_rates_hz=STREAM_RATES_HZ,
+        overwrite=overwrite,
+        png_params=(
+            cv2.IMWRITE_PNG_STRATEGY,
+            cv2.IMWRITE_PNG_STRATEGY_RLE,
+            cv2.IMWRITE_PNG_FILTER,
+            cv2.IMWRITE_PNG_FILTER_AVG,
+        ),
+    )
     # One background thread encodes and writes (PNG encoding releases the GIL): files and index rows stay in
     # submission order, and rendering of the next frame overlaps with writing of the last. Another computes the
     # truth rasters meanwhile (they depend on the terrain only), filling the gaps the render loop leaves.
@@ -150,8 +173,7 @@ def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: floa
     try:
         _write_streams(writer, renderer, motion, dur, rngs, report, pool)
         pool.shutdown(wait=True)
-        _write_truth(writer, terrain, motion, dur, rig, scen, prof.name, seed, renderer, geo, rasters.result(),
-                     report)
+        _write_truth(writer, terrain, motion, dur, rig, scen, prof.name, seed, renderer, geo, rasters.result(), report)
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)
         writer.abort()
@@ -161,8 +183,15 @@ def simulate(out: str | Path, scenario: str = "grass-to-paved", duration_s: floa
     return writer.close()
 
 
-def _write_streams(writer: FolderWriter, renderer: Renderer, motion: Motion, dur: float,
-                   rngs: dict[str, np.random.Generator], report: ProgressFn, pool: ThreadPoolExecutor) -> None:
+def _write_streams(
+    writer: FolderWriter,
+    renderer: Renderer,
+    motion: Motion,
+    dur: float,
+    rngs: dict[str, np.random.Generator],
+    report: ProgressFn,
+    pool: ThreadPoolExecutor,
+) -> None:
     """Render and write every stream. The stereo pairs are rendered here; thermal frames and VIS-NIR lines in a
     second thread meanwhile, and each pair's image noise is drawn a frame ahead in a third (numpy draws without
     the GIL), so the serial Python parts of one overlap the native casts of the other. Every stream draws from
@@ -236,8 +265,7 @@ def _write_streams(writer: FolderWriter, renderer: Renderer, motion: Motion, dur
                 disp_rows.append(f"{int(st_stamps[k])},{T0_NS + round(t_st[k] * 1e9)}")
             step()
         atomic_write_text(disp_dir / "index.csv", "\n".join(disp_rows) + "\n")
-        gyro, accel, quat = imu_measurements(motion, t_imu, rngs["imu"], prof.accel_noise_mps2,
-                                             prof.gyro_noise_radps)
+        gyro, accel, quat = imu_measurements(motion, t_imu, rngs["imu"], prof.accel_noise_mps2, prof.gyro_noise_radps)
         side.result()
         for fut in pending:
             fut.result()
@@ -248,9 +276,20 @@ def _write_streams(writer: FolderWriter, renderer: Renderer, motion: Motion, dur
     report("render", total, total)
 
 
-def _write_truth(writer: FolderWriter, terrain: Terrain, motion: Motion, dur: float, rig: Any, scen: Scenario,
-                 profile: str, seed: int, renderer: Renderer, geo: MapGeometry, rasters: dict[str, npt.NDArray[Any]],
-                 report: ProgressFn) -> None:
+def _write_truth(
+    writer: FolderWriter,
+    terrain: Terrain,
+    motion: Motion,
+    dur: float,
+    rig: Any,
+    scen: Scenario,
+    profile: str,
+    seed: int,
+    renderer: Renderer,
+    geo: MapGeometry,
+    rasters: dict[str, npt.NDArray[Any]],
+    report: ProgressFn,
+) -> None:
     truth = writer.truth_dir
     report("truth", 0, 1)
     t_pose = np.arange(0.0, dur + 1e-9, 1.0 / 128.0)
@@ -260,31 +299,54 @@ def _write_truth(writer: FolderWriter, terrain: Terrain, motion: Motion, dur: fl
     for name, arr in rasters.items():
         truthmod.save_npy(truth / f"{name}.npy", arr)
     changes = truthmod.change_points(terrain, motion, T0_NS, dur)
-    atomic_write_text(truth / "changes.csv", "t_ns,x_m,y_m,from_material,to_material\n" + "".join(
-        f"{t},{x:.4f},{y:.4f},{a},{b}\n" for t, x, y, a, b in changes))
+    atomic_write_text(
+        truth / "changes.csv",
+        "t_ns,x_m,y_m,from_material,to_material\n"
+        + "".join(f"{t},{x:.4f},{y:.4f},{a},{b}\n" for t, x, y, a, b in changes),
+    )
     t_imu = sample_times("imu", dur)
     az = motion.vertical_accel_at(t_imu)
     ground = np.interp(t_imu, motion.t_s, motion.ground.astype(np.float64)).round().astype(int)
-    atomic_write_text(truth / "imu_dynamic.csv", "t_ns,vertical_dynamic_accel_mps2,ground_material\n" + "".join(
-        f"{T0_NS + round(t * 1e9)},{a:.6f},{g}\n" for t, a, g in zip(t_imu, az, ground, strict=True)))
+    atomic_write_text(
+        truth / "imu_dynamic.csv",
+        "t_ns,vertical_dynamic_accel_mps2,ground_material\n"
+        + "".join(f"{T0_NS + round(t * 1e9)},{a:.6f},{g}\n" for t, a, g in zip(t_imu, az, ground, strict=True)),
+    )
     rms = truthmod.vibration_rms(motion, t_imu)
     meta = {
         "expected_rms_vertical_accel_mps2": rms,
-        "rasters": {"material": "uint8 labels (materials above)", "elevation_m": "float32 top-surface height, m",
-                    "temperature_degc": "float32 surface temperature, degC", "ndvi": "float32 NDVI(670, 800 nm)"},
+        "rasters": {
+            "material": "uint8 labels (materials above)",
+            "elevation_m": "float32 top-surface height, m",
+            "temperature_degc": "float32 surface temperature, degC",
+            "ndvi": "float32 NDVI(670, 800 nm)",
+        },
         "scenario": {
-            "name": scen.name, "description": scen.description, "profile": profile, "seed": int(seed),
-            "duration_s": dur, "speed_mps": SPEED_MPS, "t0_ns": T0_NS,
+            "name": scen.name,
+            "description": scen.description,
+            "profile": profile,
+            "seed": int(seed),
+            "duration_s": dur,
+            "speed_mps": SPEED_MPS,
+            "t0_ns": T0_NS,
             "chassis_m": {"length": CHASSIS_LENGTH_M, "width": CHASSIS_WIDTH_M},
-            "obstacles": [{"kind": o.kind, "material": o.material.name.lower(),
-                           "temperature_degc": o.temperature_degc,
-                           **({"p0": list(o.p0), "p1": list(o.p1), "radius_m": o.radius_m} if o.kind == "cylinder"
-                              else {"centre": list(o.centre), "half_m": list(o.half_m), "yaw_rad": o.yaw_rad})}
-                          for o in scen.obstacles],
+            "obstacles": [
+                {
+                    "kind": o.kind,
+                    "material": o.material.name.lower(),
+                    "temperature_degc": o.temperature_degc,
+                    **(
+                        {"p0": list(o.p0), "p1": list(o.p1), "radius_m": o.radius_m}
+                        if o.kind == "cylinder"
+                        else {"centre": list(o.centre), "half_m": list(o.half_m), "yaw_rad": o.yaw_rad}
+                    ),
+                }
+                for o in scen.obstacles
+            ],
             "manholes": [{"x_m": x, "y_m": y, "radius_m": r} for x, y, r in scen.manholes],
             "vibration_gain": {Material(m).name.lower(): g for m, g in motion.gains.items()},
             "disparity": "truth/disparity/<stereo stamp_ns>.npy, every "
-                         f"{renderer.profile.disparity_every} stereo frame(s); index.csv maps stamps to t_ns",
+            f"{renderer.profile.disparity_every} stereo frame(s); index.csv maps stamps to t_ns",
             "target_rms_vertical_accel_mps2": {m.name.lower(): v for m, v in TARGET_RMS_VERTICAL_ACCEL_MPS2.items()},
         },
     }

@@ -29,8 +29,9 @@ F32 = npt.NDArray[np.float32]
 FIELD_NAMES = ("height_m", "mix1", "mix2", "albedo", "temperature_degc")
 
 
-def fbm(shape: tuple[int, int], rng: np.random.Generator, scales_cells: tuple[float, ...],
-        weights: tuple[float, ...]) -> F32:
+def fbm(
+    shape: tuple[int, int], rng: np.random.Generator, scales_cells: tuple[float, ...], weights: tuple[float, ...]
+) -> F32:
     """Multi-scale value noise: for each scale, white noise on a grid that coarse, cubic-upsampled; weighted sum.
 
     Each octave has unit standard deviation before weighting (approximately). Returns float32 ``shape``.
@@ -45,7 +46,7 @@ def fbm(shape: tuple[int, int], rng: np.random.Generator, scales_cells: tuple[fl
         coarse = rng.standard_normal((cr, cc), dtype=np.float32)
         up = cv2.resize(coarse, (round(cc * scale), round(cr * scale)), interpolation=cv2.INTER_CUBIC)
         o = int(scale)
-        up = up[o:o + rows, o:o + cols]
+        up = up[o : o + rows, o : o + cols]
         # cubic upsampling of white noise loses variance; rescale to unit std per octave
         s = float(up[:: max(1, rows // 64), :: max(1, cols // 64)].std()) or 1.0
         out += np.float32(w / s) * up
@@ -150,8 +151,9 @@ def obstacle_id(index: int) -> int:
     return index + 1
 
 
-def build_terrain(scenario: Scenario, bounds_m: tuple[float, float, float, float], seed: int,
-                  cell_m: float = 0.005) -> Terrain:
+def build_terrain(
+    scenario: Scenario, bounds_m: tuple[float, float, float, float], seed: int, cell_m: float = 0.005
+) -> Terrain:
     """Generate the terrain over ``bounds_m`` = (x_min, y_min, x_max, y_max) in the world (terrain) frame."""
     geometry = MapGeometry.covering(*bounds_m, cell_m=cell_m)
     rows, cols = geometry.shape
@@ -205,10 +207,14 @@ def build_terrain(scenario: Scenario, bounds_m: tuple[float, float, float, float
         off = (per_block(seed + 1) - 0.5) * 0.003
         tilt_x = (per_block(seed + 2) - 0.5) * 0.012
         tilt_y = (per_block(seed + 3) - 0.5) * 0.012
-        h_paved = 0.004 + off + tilt_x * lx + tilt_y * ly + 0.0004 * fine - 0.006 * j ** 1.5
-        return (height0 * 0.3 + h_paved, 0.8 * tone * (1.0 - j), j,
-                1.0 + 0.16 * fine + 0.12 * (per_block(seed + 4) - 0.5) - 0.25 * j,
-                30.5 + temp0 + 1.2 * (1.0 - tone) - 2.0 * j)
+        h_paved = 0.004 + off + tilt_x * lx + tilt_y * ly + 0.0004 * fine - 0.006 * j**1.5
+        return (
+            height0 * 0.3 + h_paved,
+            0.8 * tone * (1.0 - j),
+            j,
+            1.0 + 0.16 * fine + 0.12 * (per_block(seed + 4) - 0.5) - 0.25 * j,
+            30.5 + temp0 + 1.2 * (1.0 - tone) - 2.0 * j,
+        )
 
     with ThreadPoolExecutor(max_workers=1) as helper:
         paved_future = helper.submit(paved_fields, height, temp) if Material.PAVED in present else None

@@ -29,10 +29,12 @@ from groundmap.sim.vehicle import Motion
 from groundmap.types import FloatArray
 
 TRUTH_CELL_M = 0.01
-WORLD_FRAME = ("terrain frame: x along the vehicle's start heading, y to its left, z up (metres); origin on the "
-               "ground at the start position. Truth poses are world_from_vehicle in this frame (vehicle frame: origin "
-               "on the ground under the chassis centre, x forward, y left, z up). The pipeline's world is the "
-               "vehicle frame at the first pose: compose estimates with truth pose 0 before comparing.")
+WORLD_FRAME = (
+    "terrain frame: x along the vehicle's start heading, y to its left, z up (metres); origin on the "
+    "ground at the start position. Truth poses are world_from_vehicle in this frame (vehicle frame: origin "
+    "on the ground under the chassis centre, x forward, y left, z up). The pipeline's world is the "
+    "vehicle frame at the first pose: compose estimates with truth pose 0 before comparing."
+)
 
 
 def save_npy(path: Path, array: npt.NDArray[Any]) -> None:
@@ -80,10 +82,12 @@ def rasters(terrain: Terrain, geometry: MapGeometry, n_threads: int = DEFAULT_TH
     nd = ndvi(ab @ lib.at_nm(670.0), ab @ lib.at_nm(800.0))
     shape = geometry.shape
     elev = np.where(ids >= 0, z0 - t, np.nan)
-    return {"material": label.reshape(shape).astype(np.uint8),
-            "elevation_m": elev.reshape(shape).astype(np.float32),
-            "temperature_degc": temp.reshape(shape).astype(np.float32),
-            "ndvi": nd.reshape(shape).astype(np.float32)}
+    return {
+        "material": label.reshape(shape).astype(np.uint8),
+        "elevation_m": elev.reshape(shape).astype(np.float32),
+        "temperature_degc": temp.reshape(shape).astype(np.float32),
+        "ndvi": nd.reshape(shape).astype(np.float32),
+    }
 
 
 def front_edge_points(world_from_vehicle: FloatArray, n: int = 15) -> FloatArray:
@@ -94,8 +98,9 @@ def front_edge_points(world_from_vehicle: FloatArray, n: int = 15) -> FloatArray
     return np.asarray(p[..., :2], dtype=np.float64)
 
 
-def change_points(terrain: Terrain, motion: Motion, t0_ns: int, duration_s: float
-                  ) -> list[tuple[int, float, float, str, str]]:
+def change_points(
+    terrain: Terrain, motion: Motion, t0_ns: int, duration_s: float
+) -> list[tuple[int, float, float, str, str]]:
     """(t_ns, x_m, y_m, from, to): the first moment a point of the footprint's front edge is on a new ground
     material (grass / paved / ploughed; flush inclusions such as the manhole are not changes).
 
@@ -118,8 +123,15 @@ def change_points(terrain: Terrain, motion: Motion, t0_ns: int, duration_s: floa
             to = int(new[0])
             k = int(np.flatnonzero(mats[i] == to)[0])
             t_ns = t0_ns + round(float(ts[i]) * 1e9)
-            out.append((t_ns, float(pts[i, k, 0]), float(pts[i, k, 1]), Material(current).name.lower(),
-                        Material(to).name.lower()))
+            out.append(
+                (
+                    t_ns,
+                    float(pts[i, k, 0]),
+                    float(pts[i, k, 1]),
+                    Material(current).name.lower(),
+                    Material(to).name.lower(),
+                )
+            )
             current = to
     return out
 

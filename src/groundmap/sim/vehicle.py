@@ -80,8 +80,9 @@ def _imu_average(x: FloatArray, fs: float) -> FloatArray:
     return np.asarray(signal.filtfilt(b, a, x, axis=0))
 
 
-def simulate_motion(terrain: Terrain, duration_s: float, vehicle_from_imu: FloatArray,
-                    calibrate_iterations: int = 4) -> Motion:
+def simulate_motion(
+    terrain: Terrain, duration_s: float, vehicle_from_imu: FloatArray, calibrate_iterations: int = 4
+) -> Motion:
     """Drive the scenario path for ``duration_s`` (plus 0.5 s margins) and compute poses and IMU kinematics."""
     fs = FINE_RATE_HZ
     t = np.arange(-0.5, duration_s + 0.5 + 0.5 / fs, 1.0 / fs)
@@ -97,10 +98,13 @@ def simulate_motion(terrain: Terrain, duration_s: float, vehicle_from_imu: Float
     xy = np.stack([wx.ravel(), wy.ravel()], axis=1)
     h = terrain.sample(xy)[:, 0].astype(np.float64).reshape(n, nw, npch).mean(axis=2)  # (n, 4)
     h = np.nan_to_num(h)
-    centres = np.stack([x[:, None] + c[:, None] * WHEELS_IN_VEHICLE_M[None, :, 0]
-                        - s[:, None] * WHEELS_IN_VEHICLE_M[None, :, 1],
-                        y[:, None] + s[:, None] * WHEELS_IN_VEHICLE_M[None, :, 0]
-                        + c[:, None] * WHEELS_IN_VEHICLE_M[None, :, 1]], axis=-1)
+    centres = np.stack(
+        [
+            x[:, None] + c[:, None] * WHEELS_IN_VEHICLE_M[None, :, 0] - s[:, None] * WHEELS_IN_VEHICLE_M[None, :, 1],
+            y[:, None] + s[:, None] * WHEELS_IN_VEHICLE_M[None, :, 0] + c[:, None] * WHEELS_IN_VEHICLE_M[None, :, 1],
+        ],
+        axis=-1,
+    )
     wheel_mat = terrain.scenario.ground_material(centres[..., 0], centres[..., 1])  # (n, 4)
     ground = np.where(np.all(wheel_mat == wheel_mat[:, :1], axis=1), wheel_mat[:, 0], 0).astype(np.uint8)
     bl, al = signal.butter(2, SLOW_HZ, fs=fs)
@@ -146,8 +150,9 @@ def simulate_motion(terrain: Terrain, duration_s: float, vehicle_from_imu: Float
     return Motion(t, T, Ti, acc, gyro, ground, gains)
 
 
-def imu_measurements(motion: Motion, t_s: FloatArray, rng: np.random.Generator, accel_noise_mps2: float,
-                     gyro_noise_radps: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+def imu_measurements(
+    motion: Motion, t_s: FloatArray, rng: np.random.Generator, accel_noise_mps2: float, gyro_noise_radps: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Gyro (N, 3) rad/s, specific force incl. gravity (N, 3) m/s^2 in the IMU frame and orientation
     earth_from_imu (N, 4) wxyz (earth = the terrain frame, z up) at times t_s, with noise and small biases."""
     ti = np.asarray(t_s, dtype=np.float64)

@@ -29,8 +29,9 @@ class DisparityBackend(Protocol):
 
     name: str
 
-    def compute(self, left_rect: npt.NDArray[np.uint8], right_rect: npt.NDArray[np.uint8],
-                search: DisparitySearch) -> DisparityImage:
+    def compute(
+        self, left_rect: npt.NDArray[np.uint8], right_rect: npt.NDArray[np.uint8], search: DisparitySearch
+    ) -> DisparityImage:
         """Rectified pair -> (H, W) float32 disparity in px (NaN = invalid) of the left image."""
         ...
 
@@ -78,16 +79,24 @@ class OpenCvSgbm:
 
     def _matcher(self, channels: int, min_disp: int, num_disp: int) -> Any:
         c = self.config
-        area = channels * c.block_size_px ** 2
+        area = channels * c.block_size_px**2
         return cv2.StereoSGBM.create(
-            minDisparity=int(min_disp), numDisparities=int(num_disp), blockSize=c.block_size_px,
-            P1=round(c.p1 * area), P2=round(c.p2 * area), disp12MaxDiff=c.disp12_max_diff_px,
-            preFilterCap=c.prefilter_cap, uniquenessRatio=c.uniqueness_ratio_pct,
-            speckleWindowSize=c.speckle_window_px, speckleRange=c.speckle_range_px,
-            mode=_CV_MODES[SgbmMode(c.mode)])
+            minDisparity=int(min_disp),
+            numDisparities=int(num_disp),
+            blockSize=c.block_size_px,
+            P1=round(c.p1 * area),
+            P2=round(c.p2 * area),
+            disp12MaxDiff=c.disp12_max_diff_px,
+            preFilterCap=c.prefilter_cap,
+            uniquenessRatio=c.uniqueness_ratio_pct,
+            speckleWindowSize=c.speckle_window_px,
+            speckleRange=c.speckle_range_px,
+            mode=_CV_MODES[SgbmMode(c.mode)],
+        )
 
-    def _match(self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], min_disp: int,
-               num_disp: int) -> DisparityImage:
+    def _match(
+        self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], min_disp: int, num_disp: int
+    ) -> DisparityImage:
         channels = 1 if left.ndim == 2 else left.shape[2]
         pad = max(0, min_disp + num_disp) if self.config.pad_left else 0
         a: npt.NDArray[Any] = left
@@ -146,20 +155,23 @@ class OpenCvSgbm:
         self._plan_cache = (key, calls)
         return calls
 
-    def compute(self, left_rect: npt.NDArray[np.uint8], right_rect: npt.NDArray[np.uint8],
-                search: DisparitySearch) -> DisparityImage:
+    def compute(
+        self, left_rect: npt.NDArray[np.uint8], right_rect: npt.NDArray[np.uint8], search: DisparitySearch
+    ) -> DisparityImage:
         c = self.config
         h = left_rect.shape[0]
         if left_rect.shape != right_rect.shape or search.lo_px.shape != (h,) or search.hi_px.shape != (h,):
-            raise InputError(f"opencv-sgbm: images {left_rect.shape} / {right_rect.shape} and a search for "
-                             f"{search.lo_px.shape[0]} rows do not match")
+            raise InputError(
+                f"opencv-sgbm: images {left_rect.shape} / {right_rect.shape} and a search for "
+                f"{search.lo_px.shape[0]} rows do not match"
+            )
         out = np.full(left_rect.shape[:2], np.nan, np.float32)
         self.strips_rematched = 0
         full_lo, full_n = c.min_disparity_px, c.num_disparities
         calls = self._plan(search, h)
         for r0, r1, lo, num in calls:
             a0, a1 = max(0, r0 - c.band_overlap_rows), min(h, r1 + c.band_overlap_rows)
-            d = self._match(left_rect[a0:a1], right_rect[a0:a1], lo, num)[r0 - a0:r1 - a0]
+            d = self._match(left_rect[a0:a1], right_rect[a0:a1], lo, num)[r0 - a0 : r1 - a0]
             if (lo, num) != (full_lo, full_n):
                 valid = d[np.isfinite(d)]
                 limit = c.band_edge_fraction * valid.size
@@ -170,7 +182,7 @@ class OpenCvSgbm:
                     new_hi = full_lo + full_n if at_hi else lo + num
                     new_num = int(-(-(new_hi - new_lo) // 16) * 16)
                     new_lo = max(full_lo, min(new_lo, full_lo + full_n - new_num))
-                    d = self._match(left_rect[a0:a1], right_rect[a0:a1], new_lo, new_num)[r0 - a0:r1 - a0]
+                    d = self._match(left_rect[a0:a1], right_rect[a0:a1], new_lo, new_num)[r0 - a0 : r1 - a0]
                     self.strips_rematched += 1
             out[r0:r1] = d
         out[~search.active_rows] = np.nan

@@ -37,8 +37,9 @@ class GroundPlane:
         return -self.offset_m
 
     @classmethod
-    def from_rig(cls, rect: StereoRectification, vehicle_from_left: FloatArray,
-                 ground_height_m: float = 0.0) -> GroundPlane:
+    def from_rig(
+        cls, rect: StereoRectification, vehicle_from_left: FloatArray, ground_height_m: float = 0.0
+    ) -> GroundPlane:
         """Ground ``z_vehicle = ground_height_m`` seen from the rectified left camera."""
         vehicle_from_rect = vehicle_from_left @ invert(rect.rect_from_left)
         R = vehicle_from_rect[:3, :3]
@@ -46,8 +47,10 @@ class GroundPlane:
         normal = R[2, :].copy()  # e_z of the vehicle frame, expressed in the rectified frame
         offset = float(ground_height_m - t[2])
         if offset >= 0:
-            raise InputError(f"ground band: the left camera is not above the ground (height {-offset:.3f} m over "
-                             f"z_vehicle = {ground_height_m} m); check rig.vehicle_from_left or ground_height_m")
+            raise InputError(
+                f"ground band: the left camera is not above the ground (height {-offset:.3f} m over "
+                f"z_vehicle = {ground_height_m} m); check rig.vehicle_from_left or ground_height_m"
+            )
         return cls(normal, offset)
 
     def disparity_px(self, rect: StereoRectification) -> npt.NDArray[np.float64]:
@@ -85,8 +88,9 @@ class DisparitySearch:
         return int(np.sum(np.maximum(self.hi_px - self.lo_px + 1, 0)))
 
 
-def ground_band_search(rect: StereoRectification, vehicle_from_left: FloatArray,
-                       config: StereoConfig) -> DisparitySearch:
+def ground_band_search(
+    rect: StereoRectification, vehicle_from_left: FloatArray, config: StereoConfig
+) -> DisparitySearch:
     """The per-row search of ``config.ground_band`` / ``config.ground_roi`` (see the module docstring).
 
     Rows below the horizon search ``[min_u(d_g) - band_below_px, max_u(d_obstacle) + band_above_px]``, clipped to

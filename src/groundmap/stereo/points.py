@@ -22,6 +22,8 @@ from groundmap.geometry import FloatArray, check_array, invert
 from groundmap.stereo.rectify import StereoRectification
 
 VoxelMethod = Literal["auto", "native", "numpy"]
+
+
 class KnnMethod(StrEnum):
     """k-NN implementation of :func:`statistical_outlier_filter` (same result, different speed)."""
 
@@ -29,8 +31,9 @@ class KnnMethod(StrEnum):
     SCIPY = "scipy"  # cKDTree, ``workers`` threads
 
 
-def disparity_to_points(rect: StereoRectification, disparity_px: npt.ArrayLike,
-                        max_depth_m: float | None = None) -> tuple[FloatArray, npt.NDArray[np.int64]]:
+def disparity_to_points(
+    rect: StereoRectification, disparity_px: npt.ArrayLike, max_depth_m: float | None = None
+) -> tuple[FloatArray, npt.NDArray[np.int64]]:
     """Triangulate every valid pixel of a rectified-left disparity image.
 
     disparity_px: (H, W) float, NaN = invalid, ``x_right = x_left - d``. max_depth_m: drop points whose depth
@@ -47,8 +50,9 @@ def left_from_pixel(rect: StereoRectification) -> FloatArray:
     return np.asarray(invert(rect.rect_from_left)[:3, :3] @ np.linalg.inv(rect.K_rect), dtype=np.float64)
 
 
-def pixels_with_depth(rect: StereoRectification, disparity_px: npt.ArrayLike,
-                       max_depth_m: float | None) -> tuple[FloatArray, npt.NDArray[np.int64]]:
+def pixels_with_depth(
+    rect: StereoRectification, disparity_px: npt.ArrayLike, max_depth_m: float | None
+) -> tuple[FloatArray, npt.NDArray[np.int64]]:
     """(N, 3) float64 ``(u z, v z, z)`` of the valid pixels and their (N,) int64 flat indices.
 
     Validity is decided on the disparity itself (``d + doffs`` above the disparity of ``max_depth_m``, or above 0),
@@ -88,8 +92,13 @@ def apply_transform(M: FloatArray, points: FloatArray) -> FloatArray:
     return np.asarray(cv2.transform(p, np.ascontiguousarray(A)), dtype=np.float64).reshape(-1, 3)
 
 
-def statistical_outlier_filter(points: npt.ArrayLike, k: int = 8, std_ratio: float = 2.0,
-                               knn: KnnMethod | str = KnnMethod.PYKDTREE, workers: int = 1) -> npt.NDArray[np.bool_]:
+def statistical_outlier_filter(
+    points: npt.ArrayLike,
+    k: int = 8,
+    std_ratio: float = 2.0,
+    knn: KnnMethod | str = KnnMethod.PYKDTREE,
+    workers: int = 1,
+) -> npt.NDArray[np.bool_]:
     """Keep mask (N,) bool of the points whose mean distance to their ``k`` nearest neighbours is at most
     ``mean + std_ratio * std`` of that distance over the cloud (PCL's StatisticalOutlierRemoval).
 
@@ -118,8 +127,9 @@ def statistical_outlier_filter(points: npt.ArrayLike, k: int = 8, std_ratio: flo
     return np.asarray(mean_d <= mean_d.mean() + std_ratio * mean_d.std(), dtype=bool)
 
 
-def voxel_grid(points: npt.ArrayLike, attrs: npt.ArrayLike | None, voxel_m: float,
-               method: VoxelMethod = "auto") -> tuple[FloatArray, npt.NDArray[np.float32], npt.NDArray[np.int64]]:
+def voxel_grid(
+    points: npt.ArrayLike, attrs: npt.ArrayLike | None, voxel_m: float, method: VoxelMethod = "auto"
+) -> tuple[FloatArray, npt.NDArray[np.float32], npt.NDArray[np.int64]]:
     """Average positions and every attribute over the points of each cubic voxel of edge ``voxel_m``.
 
     points: (N, 3) positions in m (any frame; the grid is aligned to its axes, voxel edges at multiples of

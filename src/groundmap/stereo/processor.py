@@ -117,9 +117,14 @@ class StereoProcessor:
     the ground plane of the vehicle frame.
     """
 
-    def __init__(self, rig: Rig, config: StereoConfig | None = None, *,
-                 rectification: StereoRectification | None = None,
-                 backend: DisparityBackend | None = None) -> None:
+    def __init__(
+        self,
+        rig: Rig,
+        config: StereoConfig | None = None,
+        *,
+        rectification: StereoRectification | None = None,
+        backend: DisparityBackend | None = None,
+    ) -> None:
         self.config = config if config is not None else StereoConfig()
         if rectification is None:
             if rig.stereo is None:
@@ -132,14 +137,22 @@ class StereoProcessor:
         self.search: DisparitySearch = ground_band_search(self.rect, self.vehicle_from_left, self.config)
         # (u z, v z, z) of a rectified pixel -> raw left frame, and straight on to the vehicle frame (3x4)
         self._left_from_pixel = left_from_pixel(self.rect)
-        self._vehicle_from_pixel = np.hstack([self.vehicle_from_left[:3, :3] @ self._left_from_pixel,
-                                              self.vehicle_from_left[:3, 3:]])
+        self._vehicle_from_pixel = np.hstack(
+            [self.vehicle_from_left[:3, :3] @ self._left_from_pixel, self.vehicle_from_left[:3, 3:]]
+        )
 
     @classmethod
-    def for_rectified(cls, size_px: tuple[int, int], focal_px: float, baseline_m: float,
-                      cx_px: float | None = None, cy_px: float | None = None, doffs_px: float = 0.0,
-                      config: StereoConfig | None = None,
-                      vehicle_from_left: FloatArray | None = None) -> StereoProcessor:
+    def for_rectified(
+        cls,
+        size_px: tuple[int, int],
+        focal_px: float,
+        baseline_m: float,
+        cx_px: float | None = None,
+        cy_px: float | None = None,
+        doffs_px: float = 0.0,
+        config: StereoConfig | None = None,
+        vehicle_from_left: FloatArray | None = None,
+    ) -> StereoProcessor:
         """A processor for an already rectified pair (no remap); the vehicle frame defaults to the left camera."""
         rect = StereoRectification.identity(size_px, focal_px, baseline_m, cx_px, cy_px, doffs_px)
         rig = Rig(vehicle_from_left=np.eye(4) if vehicle_from_left is None else vehicle_from_left)
@@ -165,8 +178,13 @@ class StereoProcessor:
         clock.lap("rectify")
         for name, img in (("left", left_r), ("right", right_r)):
             if int(img.max()) == int(img.min()):
-                return self._empty(left_r, right_r, f"{name} image is constant (value {int(img.min())}): "
-                                   "no texture to match; check exposure and lens cap", clock)
+                return self._empty(
+                    left_r,
+                    right_r,
+                    f"{name} image is constant (value {int(img.min())}): "
+                    "no texture to match; check exposure and lens cap",
+                    clock,
+                )
         disp = self.disparity(left_r, right_r)
         clock.lap("disparity")
         uvz, idx = pixels_with_depth(self.rect, disp, c.max_depth_m)
@@ -195,15 +213,49 @@ class StereoProcessor:
             cloud, cloud_attr, count = cloud[keep], cloud_attr[keep], count[keep]
         clock.lap("outliers")
         cloud_rgb = np.clip(np.rint(cloud_attr), 0, 255).astype(np.uint8)
-        return StereoResult(left_r, right_r, disp, p_left, p_vehicle, np.ascontiguousarray(rgb), idx,
-                            pixel_raw, cloud, cloud_rgb, count, "", clock.wall_ms, clock.cpu_ms)
+        return StereoResult(
+            left_r,
+            right_r,
+            disp,
+            p_left,
+            p_vehicle,
+            np.ascontiguousarray(rgb),
+            idx,
+            pixel_raw,
+            cloud,
+            cloud_rgb,
+            count,
+            "",
+            clock.wall_ms,
+            clock.cpu_ms,
+        )
 
-    def _empty(self, left_r: UInt8Image, right_r: UInt8Image, reason: str, clock: _StepClock,
-               disp: npt.NDArray[np.float32] | None = None) -> StereoResult:
+    def _empty(
+        self,
+        left_r: UInt8Image,
+        right_r: UInt8Image,
+        reason: str,
+        clock: _StepClock,
+        disp: npt.NDArray[np.float32] | None = None,
+    ) -> StereoResult:
         if disp is None:
             disp = np.full(left_r.shape[:2], np.nan, np.float32)
         z3 = np.zeros((0, 3))
         z2 = np.zeros((0, 2))
         c3 = np.zeros((0, 3), np.uint8)
-        return StereoResult(left_r, right_r, disp, z3, z3.copy(), c3, np.zeros(0, np.int64), z2, z3.copy(), c3.copy(),
-                            np.zeros(0, np.int64), reason, clock.wall_ms, clock.cpu_ms)
+        return StereoResult(
+            left_r,
+            right_r,
+            disp,
+            z3,
+            z3.copy(),
+            c3,
+            np.zeros(0, np.int64),
+            z2,
+            z3.copy(),
+            c3.copy(),
+            np.zeros(0, np.int64),
+            reason,
+            clock.wall_ms,
+            clock.cpu_ms,
+        )

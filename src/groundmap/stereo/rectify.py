@@ -43,8 +43,15 @@ class StereoRectification:
         return float(self.K_rect[0, 0])
 
     @classmethod
-    def identity(cls, size_px: tuple[int, int], focal_px: float, baseline_m: float, cx_px: float | None = None,
-                 cy_px: float | None = None, doffs_px: float = 0.0) -> StereoRectification:
+    def identity(
+        cls,
+        size_px: tuple[int, int],
+        focal_px: float,
+        baseline_m: float,
+        cx_px: float | None = None,
+        cy_px: float | None = None,
+        doffs_px: float = 0.0,
+    ) -> StereoRectification:
         """Geometry of an already rectified pair: square pixels of ``focal_px``, principal point (cx, cy) of the
         left image (default: the image centre), the right one ``doffs_px`` further right; ``z = f B / (d + doffs)``.
         """
@@ -61,10 +68,21 @@ class StereoRectification:
             raise InputError("rectified pair: cx_px, cy_px and doffs_px must be finite numbers")
         K = np.array([[focal_px, 0.0, cx], [0.0, focal_px, cy], [0.0, 0.0, 1.0]])
         u, v = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
-        Q = np.array([[1.0, 0, 0, -cx], [0, 1.0, 0, -cy], [0, 0, 0, focal_px],
-                      [0, 0, 1.0 / baseline_m, doffs_px / baseline_m]])
-        return cls((w, h), K, float(baseline_m), np.eye(4), np.eye(4), Q, (u, v), (u - np.float32(doffs_px), v),
-                   float(doffs_px), True)
+        Q = np.array(
+            [[1.0, 0, 0, -cx], [0, 1.0, 0, -cy], [0, 0, 0, focal_px], [0, 0, 1.0 / baseline_m, doffs_px / baseline_m]]
+        )
+        return cls(
+            (w, h),
+            K,
+            float(baseline_m),
+            np.eye(4),
+            np.eye(4),
+            Q,
+            (u, v),
+            (u - np.float32(doffs_px), v),
+            float(doffs_px),
+            True,
+        )
 
     @classmethod
     def from_rig(cls, stereo: StereoRig, alpha: float = 0.0) -> StereoRectification:
@@ -74,31 +92,44 @@ class StereoRectification:
         T = stereo.right_from_left[:3, 3]
         size = left.size_px
         if left.model is CameraModelName.PINHOLE_EQUI:
-            R1, R2, P1, P2, Q = cv2.fisheye.stereoRectify(left.K, left.dist, right.K, right.dist, size, R, T,
-                                                          flags=cv2.CALIB_ZERO_DISPARITY, balance=alpha)
+            R1, R2, P1, P2, Q = cv2.fisheye.stereoRectify(
+                left.K, left.dist, right.K, right.dist, size, R, T, flags=cv2.CALIB_ZERO_DISPARITY, balance=alpha
+            )
             m1 = cv2.fisheye.initUndistortRectifyMap(left.K, left.dist, R1, P1, size, cv2.CV_32FC1)
             m2 = cv2.fisheye.initUndistortRectifyMap(right.K, right.dist, R2, P2, size, cv2.CV_32FC1)
         else:
-            R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(left.K, left.dist, right.K, right.dist, size, R, T,
-                                                        flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha)
+            R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+                left.K, left.dist, right.K, right.dist, size, R, T, flags=cv2.CALIB_ZERO_DISPARITY, alpha=alpha
+            )
             m1 = cv2.initUndistortRectifyMap(left.K, left.dist, R1, P1, size, cv2.CV_32FC1)
             m2 = cv2.initUndistortRectifyMap(right.K, right.dist, R2, P2, size, cv2.CV_32FC1)
         if abs(P2[1, 3]) > 1e-6 * abs(P2[0, 3]):
             raise InputError("stereo rig is vertically arranged; groundmap expects a horizontal pair (left/right)")
         baseline = float(-P2[0, 3] / P2[0, 0])
         if baseline <= 0:
-            raise InputError("stereo rig: the right camera is not to the right of the left one "
-                             f"(rectified baseline {baseline:.4f} m); swap left and right")
+            raise InputError(
+                "stereo rig: the right camera is not to the right of the left one "
+                f"(rectified baseline {baseline:.4f} m); swap left and right"
+            )
         rl = np.eye(4)
         rl[:3, :3] = R1
         rr = np.eye(4)
         rr[:3, :3] = R2
         f32 = np.float32
-        return cls(size, np.asarray(P1[:3, :3], dtype=np.float64), baseline, rl, rr, np.asarray(Q, np.float64),
-                   (np.asarray(m1[0], f32), np.asarray(m1[1], f32)), (np.asarray(m2[0], f32), np.asarray(m2[1], f32)))
+        return cls(
+            size,
+            np.asarray(P1[:3, :3], dtype=np.float64),
+            baseline,
+            rl,
+            rr,
+            np.asarray(Q, np.float64),
+            (np.asarray(m1[0], f32), np.asarray(m1[1], f32)),
+            (np.asarray(m2[0], f32), np.asarray(m2[1], f32)),
+        )
 
-    def rectify(self, left: npt.NDArray[Any], right: npt.NDArray[Any],
-                interpolation: int = cv2.INTER_LINEAR) -> tuple[npt.NDArray[Any], npt.NDArray[Any]]:
+    def rectify(
+        self, left: npt.NDArray[Any], right: npt.NDArray[Any], interpolation: int = cv2.INTER_LINEAR
+    ) -> tuple[npt.NDArray[Any], npt.NDArray[Any]]:
         """Raw left/right images (H, W[, 3]) -> rectified images of the same size."""
         w, h = self.size_px
         for name, img in (("left", left), ("right", right)):
@@ -106,8 +137,7 @@ class StereoRectification:
                 raise InputError(f"{name} image is {img.shape[1]}x{img.shape[0]}, the rig says {w}x{h}")
         if self.is_identity:
             return left, right
-        return (cv2.remap(left, *self.maps_left, interpolation),
-                cv2.remap(right, *self.maps_right, interpolation))
+        return (cv2.remap(left, *self.maps_left, interpolation), cv2.remap(right, *self.maps_right, interpolation))
 
     def disparity_from_depth(self, z_rect_m: npt.ArrayLike) -> npt.NDArray[np.float32]:
         """Depth along the rectified optical axis (m) -> disparity (px): d = f B / z - doffs."""

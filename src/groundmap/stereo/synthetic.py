@@ -45,8 +45,14 @@ class SyntheticPair:
     ground_mask: npt.NDArray[np.bool_]
 
 
-def demo_rig(width_px: int = 640, height_px: int = 480, focal_px: float | None = None, baseline_m: float = 0.12,
-             camera_height_m: float = 1.0, pitch_down_deg: float = 20.0) -> Rig:
+def demo_rig(
+    width_px: int = 640,
+    height_px: int = 480,
+    focal_px: float | None = None,
+    baseline_m: float = 0.12,
+    camera_height_m: float = 1.0,
+    pitch_down_deg: float = 20.0,
+) -> Rig:
     """A forward-looking stereo camera tilted down, without distortion (focal default: 0.78 * width)."""
     f = 0.78 * width_px if focal_px is None else focal_px
     K = np.array([[f, 0.0, (width_px - 1) / 2], [0.0, f, (height_px - 1) / 2], [0.0, 0.0, 1.0]])
@@ -74,13 +80,19 @@ class _Texture:
         self.mix = np.array([[0.5, 0.3, 0.2], [0.35, 0.45, 0.2], [0.45, 0.2, 0.35]])  # (channel, octave)
 
     def __call__(self, s: FloatArray, t: FloatArray, tint: tuple[float, float, float]) -> FloatArray:
-        octaves = np.stack([map_coordinates(grid, np.stack([t / cell, s / cell]), order=1, mode="grid-wrap")
-                            for grid, cell in zip(self.grids, self.cells_m, strict=True)], axis=1)
+        octaves = np.stack(
+            [
+                map_coordinates(grid, np.stack([t / cell, s / cell]), order=1, mode="grid-wrap")
+                for grid, cell in zip(self.grids, self.cells_m, strict=True)
+            ],
+            axis=1,
+        )
         return np.asarray((octaves @ self.mix.T) * np.asarray(tint) * 255.0, dtype=np.float64)
 
 
-def _cast(origin: FloatArray, dirs: FloatArray, boxes: tuple[Box, ...]) -> tuple[FloatArray, FloatArray,
-                                                                                 npt.NDArray[np.int64]]:
+def _cast(
+    origin: FloatArray, dirs: FloatArray, boxes: tuple[Box, ...]
+) -> tuple[FloatArray, FloatArray, npt.NDArray[np.int64]]:
     """Nearest hit along each ray: (N,) distance t (inf = none), (N, 2) surface coords, (N,) surface id
     (-1 none, 0 ground, 1 + 3*box + axis for box faces)."""
     n = dirs.shape[0]
@@ -114,8 +126,9 @@ def _cast(origin: FloatArray, dirs: FloatArray, boxes: tuple[Box, ...]) -> tuple
     return t_best, st, surface
 
 
-def _render(camera: CameraModel, vehicle_from_cam: FloatArray, boxes: tuple[Box, ...], texture: _Texture,
-            supersample: int) -> npt.NDArray[np.uint8]:
+def _render(
+    camera: CameraModel, vehicle_from_cam: FloatArray, boxes: tuple[Box, ...], texture: _Texture, supersample: int
+) -> npt.NDArray[np.uint8]:
     w, h = camera.size_px
     k = supersample
     offs = (np.arange(k) + 0.5) / k - 0.5

@@ -15,11 +15,16 @@ from groundmap.io.base import VISNIR_REFLECTANCE_SCALE
 from groundmap.rig import CameraModel, CameraModelName, StereoRig
 
 # Supported raw encodings per role: encoding -> (numpy dtype, channels).
-COLOUR_ENCODINGS: dict[str, tuple[str, int]] = {"rgb8": ("u1", 3), "bgr8": ("u1", 3), "rgba8": ("u1", 4),
-                                                "bgra8": ("u1", 4), "mono8": ("u1", 1), "8UC1": ("u1", 1)}
+COLOUR_ENCODINGS: dict[str, tuple[str, int]] = {
+    "rgb8": ("u1", 3),
+    "bgr8": ("u1", 3),
+    "rgba8": ("u1", 4),
+    "bgra8": ("u1", 4),
+    "mono8": ("u1", 1),
+    "8UC1": ("u1", 1),
+}
 COUNT_ENCODINGS: dict[str, tuple[str, int]] = {"mono16": ("u2", 1), "16UC1": ("u2", 1)}
 VISNIR_ENCODINGS: dict[str, tuple[str, int]] = {"mono16": ("u2", 1), "16UC1": ("u2", 1), "32FC1": ("f4", 1)}
-
 
 
 class SkipMessage(Exception):  # noqa: N818 - a control-flow signal, caught by the reader
@@ -49,8 +54,9 @@ def image_layout(msg: Any, encodings: dict[str, tuple[str, int]]) -> tuple[np.dt
     if h <= 0 or w <= 0:
         raise SkipMessage(f"image size {w}x{h} is empty")
     if step < row_bytes or size < step * (h - 1) + row_bytes:
-        raise SkipMessage(f"data of {size} bytes does not hold a {w}x{h} {enc} image "
-                          f"(step {step}, needs {row_bytes} bytes per row)")
+        raise SkipMessage(
+            f"data of {size} bytes does not hold a {w}x{h} {enc} image (step {step}, needs {row_bytes} bytes per row)"
+        )
     return dtype, h, w, channels, step
 
 

@@ -134,8 +134,9 @@ class _Demux:
     Messages asked for later are held (deserialised) until taken; messages nobody asks for are not decoded.
     """
 
-    def __init__(self, rec: BagRecording, reader: AnyReader | Reader1 | Reader2,
-                 uses: dict[str, dict[int, int]]) -> None:
+    def __init__(
+        self, rec: BagRecording, reader: AnyReader | Reader1 | Reader2, uses: dict[str, dict[int, int]]
+    ) -> None:
         self.rec = rec
         self.by_topic = {rec.streams[n].topic: n for n in uses}
         self.it = rec._raw(reader, self.by_topic)
@@ -149,8 +150,11 @@ class _Demux:
             try:
                 conn, _, raw = next(self.it)
             except StopIteration:
-                raise RecordingError(f"topic {self.rec.streams[name].topic} ended before message {n + 1}: the bag "
-                                     "changed since it was opened", self.rec.path) from None
+                raise RecordingError(
+                    f"topic {self.rec.streams[name].topic} ended before message {n + 1}: the bag "
+                    "changed since it was opened",
+                    self.rec.path,
+                ) from None
             got = self.by_topic[conn.topic]
             m = self.count[got]
             self.count[got] += 1
@@ -173,10 +177,17 @@ class BagRecording:
     ambiguous or wrong topic mapping, :class:`StampError` (``strict``) for out-of-order or duplicated stamps.
     """
 
-    def __init__(self, path: str | Path, rig: Rig | None = None, *, strict: bool = True,
-                 topics: BagTopics | None = None, guess: bool = True,
-                 stamps: StampSource | str = StampSource.HEADER,
-                 stereo_tolerance_ns: int = DEFAULT_STEREO_TOLERANCE_NS) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        rig: Rig | None = None,
+        *,
+        strict: bool = True,
+        topics: BagTopics | None = None,
+        guess: bool = True,
+        stamps: StampSource | str = StampSource.HEADER,
+        stereo_tolerance_ns: int = DEFAULT_STEREO_TOLERANCE_NS,
+    ) -> None:
         self.path = Path(path)
         if not self.path.exists():
             raise RecordingError("bag does not exist", self.path)
@@ -197,28 +208,37 @@ class BagRecording:
             self.message_count = int(reader.message_count)
             self.topics = guess_topics(self.types, topics, guess=guess)
             self.streams: dict[str, _Stream] = {
-                role.value: _Stream(role, t, self.types[t]) for role in Role if (t := self.topics.get(role))}
+                role.value: _Stream(role, t, self.types[t]) for role in Role if (t := self.topics.get(role))
+            }
             if not self.streams:
                 listed = ", ".join(f"{t} ({ty})" for t, ty in sorted(self.types.items())) or "none"
-                raise RecordingError(f"no topic groundmap can use (topics: {listed}); map one with --topic "
-                                     "ROLE=TOPIC (see docs/bags.md)", self.path)
+                raise RecordingError(
+                    f"no topic groundmap can use (topics: {listed}); map one with --topic "
+                    "ROLE=TOPIC (see docs/bags.md)",
+                    self.path,
+                )
             self._index(reader)
         self.rig = self._resolve_rig(rig)
         if self.rig is not None and self.rig.visnir is not None and "visnir" in self._shapes:
             h, w = self._shapes["visnir"]
             vn = self.rig.visnir
             if (h, w) != (vn.wavelengths_nm.size, vn.n_pixels):
-                raise RecordingError(f"VIS-NIR lines on {self.streams['visnir'].topic} are {h} bands x {w} pixels "
-                                     f"but the rig's visnir section has {vn.wavelengths_nm.size} wavelengths and "
-                                     f"{vn.n_pixels} pixels (lines are images of height n_bands, width n_pixels: "
-                                     "docs/bags.md)", self.path)
+                raise RecordingError(
+                    f"VIS-NIR lines on {self.streams['visnir'].topic} are {h} bands x {w} pixels "
+                    f"but the rig's visnir section has {vn.wavelengths_nm.size} wavelengths and "
+                    f"{vn.n_pixels} pixels (lines are images of height n_bands, width n_pixels: "
+                    "docs/bags.md)",
+                    self.path,
+                )
         if "right" in self.streams and "left" not in self.streams:
-            raise RecordingError(f"right images ({self.streams['right'].topic}) without left images; "
-                                 "map the left topic with --topic left=TOPIC", self.path)
+            raise RecordingError(
+                f"right images ({self.streams['right'].topic}) without left images; "
+                "map the left topic with --topic left=TOPIC",
+                self.path,
+            )
         self._pairs: list[tuple[int, int]] = []
         if "left" in self.streams and "right" in self.streams:
-            self._pairs, unpaired = pair_stereo(self._valid_t("left"), self._valid_t("right"),
-                                                self.stereo_tolerance_ns)
+            self._pairs, unpaired = pair_stereo(self._valid_t("left"), self._valid_t("right"), self.stereo_tolerance_ns)
             self.issues += unpaired
         if strict:
             errors = [i for i in self.issues if i.is_error]
@@ -228,8 +248,11 @@ class BagRecording:
                 hint = ""
                 if self.stamps is StampSource.HEADER and not np.any(self._valid_t(e.stream)):
                     hint = "; the header stamps are all zero: read with stamps='receive' (--stamps receive)"
-                raise StampError(f"topic {self.streams[e.stream].topic}: {e.kind.value} stamp at message "
-                                 f"{e.index}: {e.detail}{more}{hint}", self.path)
+                raise StampError(
+                    f"topic {self.streams[e.stream].topic}: {e.kind.value} stamp at message "
+                    f"{e.index}: {e.detail}{more}{hint}",
+                    self.path,
+                )
 
     # ------------------------------------------------------------------ opening and indexing
     @contextlib.contextmanager
@@ -242,6 +265,7 @@ class BagRecording:
     def _stream_reader(self) -> Iterator[Reader1 | Reader2]:
         """The bag opened with the plain rosbag1/rosbag2 reader, for the passes after the first: they reuse the
         typestore the first pass built, so no message definition is parsed and no deserialiser generated twice."""
+
         def make() -> Reader1 | Reader2:
             return Reader2(self.path) if self._is2 else Reader1(self.path)
 
@@ -263,14 +287,17 @@ class BagRecording:
     def _opening(self) -> Iterator[None]:
         try:
             yield
-        except (AnyReaderError, ReaderError1, ReaderError2, OSError, ValueError, KeyError, EOFError,
-                IndexError) as err:
-            raise RecordingError(f"cannot open bag ({type(err).__name__}: {err}); is the file complete? "
-                                 "A bag cut short by a crash can often be repaired with 'rosbag reindex' "
-                                 "(ROS 1) or 'ros2 bag reindex' (ROS 2)", self.path) from err
+        except (AnyReaderError, ReaderError1, ReaderError2, OSError, ValueError, KeyError, EOFError, IndexError) as err:
+            raise RecordingError(
+                f"cannot open bag ({type(err).__name__}: {err}); is the file complete? "
+                "A bag cut short by a crash can often be repaired with 'rosbag reindex' "
+                "(ROS 1) or 'ros2 bag reindex' (ROS 2)",
+                self.path,
+            ) from err
 
-    def _raw(self, reader: AnyReader | Reader1 | Reader2,
-             topics: Iterable[str]) -> Iterator[tuple[Connection, int, bytes | memoryview]]:
+    def _raw(
+        self, reader: AnyReader | Reader1 | Reader2, topics: Iterable[str]
+    ) -> Iterator[tuple[Connection, int, bytes | memoryview]]:
         """(connection, receive time, serialised message) of ``topics``, in log order; read errors named."""
         want = set(topics)
         conns = [c for c in reader.connections if c.topic in want]
@@ -279,21 +306,25 @@ class BagRecording:
         try:
             for conn, t_recv, raw in reader.messages(connections=conns):
                 yield conn, int(t_recv), raw
-        except (AnyReaderError, ReaderError1, ReaderError2, OSError, ValueError, KeyError, EOFError,
-                IndexError) as err:
-            raise RecordingError(f"cannot read bag ({type(err).__name__}: {err}); the file may be truncated "
-                                 "or corrupt", self.path) from err
+        except (AnyReaderError, ReaderError1, ReaderError2, OSError, ValueError, KeyError, EOFError, IndexError) as err:
+            raise RecordingError(
+                f"cannot read bag ({type(err).__name__}: {err}); the file may be truncated or corrupt", self.path
+            ) from err
 
     def _deserialize(self, raw: bytes | memoryview, conn: Connection) -> Any:
         ts = self._typestore
         try:
             return ts.deserialize_cdr(raw, conn.msgtype) if self._is2 else ts.deserialize_ros1(raw, conn.msgtype)
         except (SerdeError, ValueError, IndexError, KeyError) as err:
-            raise RecordingError(f"topic {conn.topic}: message cannot be decoded as {conn.msgtype} "
-                                 f"({type(err).__name__}: {err}); the bag may be corrupt", self.path) from err
+            raise RecordingError(
+                f"topic {conn.topic}: message cannot be decoded as {conn.msgtype} "
+                f"({type(err).__name__}: {err}); the bag may be corrupt",
+                self.path,
+            ) from err
 
-    def _messages(self, reader: AnyReader | Reader1 | Reader2,
-                  topics: Iterable[str]) -> Iterator[tuple[Connection, int, Any]]:
+    def _messages(
+        self, reader: AnyReader | Reader1 | Reader2, topics: Iterable[str]
+    ) -> Iterator[tuple[Connection, int, Any]]:
         """(connection, receive time, deserialised message) of ``topics``, in log order."""
         for conn, t_recv, raw in self._raw(reader, topics):
             yield conn, t_recv, self._deserialize(raw, conn)
@@ -328,17 +359,34 @@ class BagRecording:
                 ok = False
                 first_skip[topic] = first_skip.get(topic, 0) + 1
                 if first_skip[topic] <= 20:
-                    self.issues.append(StampIssue(s.role.value, StampIssueKind.SKIPPED, n + 1,
-                                                  f"topic {topic} ({conn.msgtype}): {why}; message skipped"))
+                    self.issues.append(
+                        StampIssue(
+                            s.role.value,
+                            StampIssueKind.SKIPPED,
+                            n + 1,
+                            f"topic {topic} ({conn.msgtype}): {why}; message skipped",
+                        )
+                    )
             stamps[topic].append(self._stamp(msg, t_recv))
             keep[topic].append(ok)
             if s.role is Role.IMU:
                 q = msg.orientation
                 has_q = float(msg.orientation_covariance[0]) != -1.0
                 imu_quat.append(has_q)
-                imu_rows.append([msg.angular_velocity.x, msg.angular_velocity.y, msg.angular_velocity.z,
-                                 msg.linear_acceleration.x, msg.linear_acceleration.y, msg.linear_acceleration.z,
-                                 q.w, q.x, q.y, q.z])
+                imu_rows.append(
+                    [
+                        msg.angular_velocity.x,
+                        msg.angular_velocity.y,
+                        msg.angular_velocity.z,
+                        msg.linear_acceleration.x,
+                        msg.linear_acceleration.y,
+                        msg.linear_acceleration.z,
+                        q.w,
+                        q.x,
+                        q.y,
+                        q.z,
+                    ]
+                )
             elif s.role is Role.ODOMETRY:
                 pose = msg.pose.pose if conn.msgtype == ODOMETRY else msg.pose
                 p, q = pose.position, pose.orientation
@@ -346,29 +394,47 @@ class BagRecording:
         for topic, n in first_skip.items():
             if n > 20:
                 s = by_topic[topic]
-                self.issues.append(StampIssue(s.role.value, StampIssueKind.SKIPPED, 0,
-                                              f"topic {topic}: {n} messages skipped in all"))
+                self.issues.append(
+                    StampIssue(s.role.value, StampIssueKind.SKIPPED, 0, f"topic {topic}: {n} messages skipped in all")
+                )
         for s in self.streams.values():
             s.t_ns = np.asarray(stamps[s.topic], dtype=np.int64)
             s.keep = np.asarray(keep[s.topic], dtype=bool)
         for name, rows, ncols in (("imu", imu_rows, 6), ("odometry", odo_rows, 7)):
-            bad = np.flatnonzero(~np.isfinite(np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)[:, :ncols])
-                                 .all(axis=1)) if rows else np.zeros(0, np.int64)
+            bad = (
+                np.flatnonzero(
+                    ~np.isfinite(np.asarray(rows, dtype=np.float64).reshape(len(rows), -1)[:, :ncols]).all(axis=1)
+                )
+                if rows
+                else np.zeros(0, np.int64)
+            )
             if bad.size:
                 st = self.streams[name]
                 st.keep[bad] = False
-                self.issues.append(StampIssue(name, StampIssueKind.SKIPPED, int(bad[0]) + 1,
-                                              f"topic {st.topic}: {bad.size} message(s) with non-finite values "
-                                              "skipped"))
+                self.issues.append(
+                    StampIssue(
+                        name,
+                        StampIssueKind.SKIPPED,
+                        int(bad[0]) + 1,
+                        f"topic {st.topic}: {bad.size} message(s) with non-finite values skipped",
+                    )
+                )
         for s in self.streams.values():
             self.issues += stamp_issues(s.role.value, s.t_ns[s.keep])
         if imu_rows:
             vals = np.asarray(imu_rows, dtype=np.float64)
             all_q = all(imu_quat)
             if any(imu_quat) and not all_q:
-                self.issues.append(StampIssue("imu", StampIssueKind.SKIPPED, 0, f"topic {self.topics.imu}: only "
-                                              f"{sum(imu_quat)} of {len(imu_quat)} samples carry an orientation; "
-                                              "orientations dropped"))
+                self.issues.append(
+                    StampIssue(
+                        "imu",
+                        StampIssueKind.SKIPPED,
+                        0,
+                        f"topic {self.topics.imu}: only "
+                        f"{sum(imu_quat)} of {len(imu_quat)} samples carry an orientation; "
+                        "orientations dropped",
+                    )
+                )
             t = self.streams["imu"].t_ns
             self._imu_raw = (t, vals, all_q)
         if odo_rows:
@@ -380,14 +446,19 @@ class BagRecording:
         if s.msgtype == COMPRESSED:
             check_compressed(msg)
             return
-        enc = {Role.LEFT: COLOUR_ENCODINGS, Role.RIGHT: COLOUR_ENCODINGS, Role.THERMAL: COUNT_ENCODINGS,
-               Role.VISNIR: VISNIR_ENCODINGS}[s.role]
+        enc = {
+            Role.LEFT: COLOUR_ENCODINGS,
+            Role.RIGHT: COLOUR_ENCODINGS,
+            Role.THERMAL: COUNT_ENCODINGS,
+            Role.VISNIR: VISNIR_ENCODINGS,
+        }[s.role]
         _, h, w, _, _ = image_layout(msg, enc)
         first = self._shapes.setdefault(s.role.value, (h, w))
         if (h, w) != first:
             if s.role is Role.VISNIR:
-                raise SkipMessage(f"line of {h} bands x {w} pixels differs from the first line's "
-                                  f"{first[0]} x {first[1]}")
+                raise SkipMessage(
+                    f"line of {h} bands x {w} pixels differs from the first line's {first[0]} x {first[1]}"
+                )
             raise SkipMessage(f"image of {w}x{h} px differs from the topic's first image ({first[1]}x{first[0]} px)")
 
     def _read_meta(self, msg: Any) -> None:
@@ -410,15 +481,21 @@ class BagRecording:
             try:
                 self.camera_infos[name] = camera_model_from_info(msg, name.removesuffix("_info"))
             except Exception as err:
-                self.issues.append(StampIssue(name.removesuffix("_info"), StampIssueKind.SKIPPED, 0,
-                                              f"camera info unusable ({err})"))
+                self.issues.append(
+                    StampIssue(name.removesuffix("_info"), StampIssueKind.SKIPPED, 0, f"camera info unusable ({err})")
+                )
         if "left_info" in self._infos_raw and "right_info" in self._infos_raw:
             try:
-                return Rig(stereo=stereo_from_infos(self._infos_raw["left_info"], self._infos_raw["right_info"]),
-                           name=f"{self.path.name} (stereo from CameraInfo)")
+                return Rig(
+                    stereo=stereo_from_infos(self._infos_raw["left_info"], self._infos_raw["right_info"]),
+                    name=f"{self.path.name} (stereo from CameraInfo)",
+                )
             except Exception as err:
-                self.issues.append(StampIssue("left", StampIssueKind.SKIPPED, 0,
-                                              f"stereo CameraInfo does not give a usable rig ({err})"))
+                self.issues.append(
+                    StampIssue(
+                        "left", StampIssueKind.SKIPPED, 0, f"stereo CameraInfo does not give a usable rig ({err})"
+                    )
+                )
         return None
 
     def _offset(self, sensor: Sensor) -> int:
@@ -468,8 +545,9 @@ class BagRecording:
         sensor_t = p.t_ns - self._offset(p.sensor)
         if p.sensor is Sensor.STEREO:
             left, right = self.streams["left"], self.streams["right"]
-            return StereoPair(p.t_ns, self._image(left, msgs[0], sensor_t), self._image(right, msgs[1], sensor_t),
-                              p.index)
+            return StereoPair(
+                p.t_ns, self._image(left, msgs[0], sensor_t), self._image(right, msgs[1], sensor_t), p.index
+            )
         if p.sensor is Sensor.THERMAL:
             return ThermalFrame(p.t_ns, self._image(self.streams["thermal"], msgs[0], sensor_t), p.index)
         return VisNirLine(p.t_ns, decode_visnir(msgs[0]), p.index)
@@ -554,8 +632,9 @@ class BagRecording:
             return None
         lines = list(self.visnir_lines())
         values = np.stack([m.reflectance for m in lines]) if lines else np.zeros((0, 0, 0), np.float32)
-        return VisNirCube(np.asarray([m.t_ns for m in lines], dtype=np.int64), values, 1.0,
-                          self.visnir_wavelengths_nm())
+        return VisNirCube(
+            np.asarray([m.t_ns for m in lines], dtype=np.int64), values, 1.0, self.visnir_wavelengths_nm()
+        )
 
     def visnir_wavelengths_nm(self) -> FloatArray | None:
         """(n_bands,) float64 band centres in nm: the rig's, else those groundmap wrote to ``/groundmap/meta``."""
@@ -573,8 +652,9 @@ class BagRecording:
             return None
         t, vals, has_q = raw
         keep = self.streams["imu"].keep
-        return ImuSeries(t[keep] + self._offset(Sensor.IMU), vals[keep, 0:3], vals[keep, 3:6],
-                         vals[keep, 6:10] if has_q else None)
+        return ImuSeries(
+            t[keep] + self._offset(Sensor.IMU), vals[keep, 0:3], vals[keep, 3:6], vals[keep, 6:10] if has_q else None
+        )
 
     def odometry(self) -> Trajectory | None:
         """External odometry ``world_from_vehicle`` (N, 4, 4), sorted by stamp."""
@@ -582,8 +662,9 @@ class BagRecording:
         if raw is None:
             return None
         t, rows = raw
-        return odometry_trajectory(t + self._offset(Sensor.ODOMETRY), rows,
-                                   f"external odometry on {self.topics.odometry}", self.path)
+        return odometry_trajectory(
+            t + self._offset(Sensor.ODOMETRY), rows, f"external odometry on {self.topics.odometry}", self.path
+        )
 
     def summary(self) -> list[StreamSummary]:
         """One row per mapped topic (``sensor`` holds the topic name); counts exclude skipped messages; nominal
@@ -591,9 +672,15 @@ class BagRecording:
         out = []
         for name, s in self.streams.items():
             nominal = rates.get(name) if isinstance(rates := self.meta.get("nominal_rates_hz"), dict) else None
-            out.append(StreamSummary.of(name, s.topic, self._valid_t(name),
-                                        float(nominal) if isinstance(nominal, int | float) else None,
-                                        [i for i in self.issues if i.stream == name]))
+            out.append(
+                StreamSummary.of(
+                    name,
+                    s.topic,
+                    self._valid_t(name),
+                    float(nominal) if isinstance(nominal, int | float) else None,
+                    [i for i in self.issues if i.stream == name],
+                )
+            )
         return out
 
 

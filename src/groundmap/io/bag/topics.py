@@ -37,9 +37,14 @@ class Role(StrEnum):
     ODOMETRY = "odometry"
 
 
-ROLE_TYPES: dict[Role, tuple[str, ...]] = {Role.LEFT: IMAGE_TYPES, Role.RIGHT: IMAGE_TYPES,
-                                           Role.THERMAL: IMAGE_TYPES, Role.VISNIR: (IMAGE,), Role.IMU: (IMU,),
-                                           Role.ODOMETRY: POSE_TYPES}
+ROLE_TYPES: dict[Role, tuple[str, ...]] = {
+    Role.LEFT: IMAGE_TYPES,
+    Role.RIGHT: IMAGE_TYPES,
+    Role.THERMAL: IMAGE_TYPES,
+    Role.VISNIR: (IMAGE,),
+    Role.IMU: (IMU,),
+    Role.ODOMETRY: POSE_TYPES,
+}
 # Topic-name words that suggest a role (the name is split at '/', '_', '-' and '.').
 ROLE_WORDS: dict[Role, frozenset[str]] = {
     Role.LEFT: frozenset({"left", "cam0", "l"}),
@@ -47,8 +52,14 @@ ROLE_WORDS: dict[Role, frozenset[str]] = {
     Role.THERMAL: frozenset({"thermal", "therm", "ir", "lwir", "flir", "optris", "tir", "thermal0"}),
     Role.VISNIR: frozenset({"visnir", "vnir", "nir", "hyperspectral", "spectral", "hsi", "linescan", "visnir0"}),
 }
-ROLE_SENSOR: dict[Role, Sensor] = {Role.LEFT: Sensor.STEREO, Role.RIGHT: Sensor.STEREO, Role.THERMAL: Sensor.THERMAL,
-                                   Role.VISNIR: Sensor.VISNIR, Role.IMU: Sensor.IMU, Role.ODOMETRY: Sensor.ODOMETRY}
+ROLE_SENSOR: dict[Role, Sensor] = {
+    Role.LEFT: Sensor.STEREO,
+    Role.RIGHT: Sensor.STEREO,
+    Role.THERMAL: Sensor.THERMAL,
+    Role.VISNIR: Sensor.VISNIR,
+    Role.IMU: Sensor.IMU,
+    Role.ODOMETRY: Sensor.ODOMETRY,
+}
 
 
 @dataclass(frozen=True)
@@ -93,9 +104,14 @@ class BagTopics:
 
 # The topics groundmap writes (and reads back without guessing).
 DEFAULT_TOPICS = BagTopics(
-    left="/stereo/left/image_raw", right="/stereo/right/image_raw", thermal="/thermal/image_raw",
-    visnir="/visnir/reflectance", imu="/imu/data", odometry="/odometry",
-    left_info="/stereo/left/camera_info", right_info="/stereo/right/camera_info",
+    left="/stereo/left/image_raw",
+    right="/stereo/right/image_raw",
+    thermal="/thermal/image_raw",
+    visnir="/visnir/reflectance",
+    imu="/imu/data",
+    odometry="/odometry",
+    left_info="/stereo/left/camera_info",
+    right_info="/stereo/right/camera_info",
     thermal_info="/thermal/camera_info",
 )
 
@@ -146,11 +162,15 @@ def guess_topics(types: dict[str, str], given: BagTopics | None = None, *, guess
         topic = given.get(role)
         if topic is not None:
             if topic not in types:
-                raise ConfigError(f"topic {topic!r} given for {role.value} is not in the bag "
-                                  f"(topics: {', '.join(sorted(types)) or 'none'})")
+                raise ConfigError(
+                    f"topic {topic!r} given for {role.value} is not in the bag "
+                    f"(topics: {', '.join(sorted(types)) or 'none'})"
+                )
             if types[topic] not in ROLE_TYPES[role]:
-                raise ConfigError(f"topic {topic!r} given for {role.value} has type {types[topic]}; "
-                                  f"expected {' or '.join(ROLE_TYPES[role])}")
+                raise ConfigError(
+                    f"topic {topic!r} given for {role.value} has type {types[topic]}; "
+                    f"expected {' or '.join(ROLE_TYPES[role])}"
+                )
             chosen[role.value] = topic
     if guess:
         taken = set(chosen.values())
@@ -167,9 +187,11 @@ def guess_topics(types: dict[str, str], given: BagTopics | None = None, *, guess
             if len(cands) == 1:
                 chosen[role.value] = cands[0]
             elif len(cands) > 1:
-                raise ConfigError(f"cannot tell which topic is the {role.value} stream: candidates "
-                                  f"{', '.join(cands)}; choose one with --topic {role.value}=TOPIC "
-                                  f"(or BagTopics({role.value}=...))")
+                raise ConfigError(
+                    f"cannot tell which topic is the {role.value} stream: candidates "
+                    f"{', '.join(cands)}; choose one with --topic {role.value}=TOPIC "
+                    f"(or BagTopics({role.value}=...))"
+                )
     for role, info in ((Role.LEFT, "left_info"), (Role.RIGHT, "right_info"), (Role.THERMAL, "thermal_info")):
         explicit = getattr(given, info)
         if explicit is not None:

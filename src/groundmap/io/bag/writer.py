@@ -85,27 +85,43 @@ class _BagSink:
         a = np.ascontiguousarray(img)
         if encoding is None:
             encoding = {("u1", 3): "rgb8", ("u1", 2): "mono8", ("u2", 2): "mono16", ("f4", 2): "32FC1"}.get(
-                (a.dtype.str[1:], a.ndim), "")
+                (a.dtype.str[1:], a.ndim), ""
+            )
             if not encoding:
                 raise RecordingError(f"cannot write image of shape {a.shape} dtype {a.dtype} to {topic}", self.path)
         a = a.astype(a.dtype.newbyteorder("<"), copy=False)
         data = np.frombuffer(a.tobytes(), dtype=np.uint8)
-        msg = self.ts.types[IMAGE](header=self.header(topic, t_ns, frame_id), height=a.shape[0], width=a.shape[1],
-                                   encoding=encoding, is_bigendian=0, step=data.size // a.shape[0], data=data)
+        msg = self.ts.types[IMAGE](
+            header=self.header(topic, t_ns, frame_id),
+            height=a.shape[0],
+            width=a.shape[1],
+            encoding=encoding,
+            is_bigendian=0,
+            step=data.size // a.shape[0],
+            data=data,
+        )
         self.write(topic, IMAGE, t_ns, msg)
 
-    def camera_info(self, topic: str, t_ns: int, frame_id: str, cam: CameraModel, R: FloatArray,
-                    P: FloatArray) -> None:
+    def camera_info(self, topic: str, t_ns: int, frame_id: str, cam: CameraModel, R: FloatArray, P: FloatArray) -> None:
         Roi = self.ts.types["sensor_msgs/msg/RegionOfInterest"]
-        dm = "equidistant" if cam.model is CameraModelName.PINHOLE_EQUI else (
-            "rational_polynomial" if cam.dist.size == 8 else "plumb_bob")
+        dm = (
+            "equidistant"
+            if cam.model is CameraModelName.PINHOLE_EQUI
+            else ("rational_polynomial" if cam.dist.size == 8 else "plumb_bob")
+        )
         mats = {"d": cam.dist.astype(np.float64), "k": cam.K.reshape(-1), "r": R.reshape(-1), "p": P.reshape(-1)}
         if self.ros1:
             mats = {k.upper(): v for k, v in mats.items()}
-        msg = self.ts.types[CAMERA_INFO](header=self.header(topic, t_ns, frame_id), height=cam.height_px,
-                                         width=cam.width_px, distortion_model=dm, binning_x=0, binning_y=0,
-                                         roi=Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
-                                         **mats)
+        msg = self.ts.types[CAMERA_INFO](
+            header=self.header(topic, t_ns, frame_id),
+            height=cam.height_px,
+            width=cam.width_px,
+            distortion_model=dm,
+            binning_x=0,
+            binning_y=0,
+            roi=Roi(x_offset=0, y_offset=0, height=0, width=0, do_rectify=False),
+            **mats,
+        )
         self.write(topic, CAMERA_INFO, t_ns, msg)
 
     def close(self) -> None:
@@ -127,16 +143,28 @@ class _BagSink:
 def _stereo_infos(rig: Rig) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None:
     """ROS stereo CameraInfo R1, P1, R2, P2 (rectification of the raw pair), radtan models only."""
     st = rig.stereo
-    if st is None or st.left.model is not CameraModelName.PINHOLE_RADTAN or \
-            st.right.model is not CameraModelName.PINHOLE_RADTAN:
+    if (
+        st is None
+        or st.left.model is not CameraModelName.PINHOLE_RADTAN
+        or st.right.model is not CameraModelName.PINHOLE_RADTAN
+    ):
         return None
-    R1, R2, P1, P2, *_ = cv2.stereoRectify(st.left.K, st.left.dist, st.right.K, st.right.dist, st.left.size_px,
-                                           st.right_from_left[:3, :3], st.right_from_left[:3, 3], alpha=0)
+    R1, R2, P1, P2, *_ = cv2.stereoRectify(
+        st.left.K,
+        st.left.dist,
+        st.right.K,
+        st.right.dist,
+        st.left.size_px,
+        st.right_from_left[:3, :3],
+        st.right_from_left[:3, 3],
+        alpha=0,
+    )
     return np.asarray(R1), np.asarray(P1), np.asarray(R2), np.asarray(P2)
 
 
-def write_bag(recording: Recording, path: Path, fmt: BagFormat, topics: BagTopics,
-              progress: Callable[[int], None] | None) -> None:
+def write_bag(
+    recording: Recording, path: Path, fmt: BagFormat, topics: BagTopics, progress: Callable[[int], None] | None
+) -> None:
     """Write every message of ``recording`` to a new bag at ``path`` (a ``.bag`` file for ROS 1, a bag folder
     otherwise), with the ``/groundmap/meta`` message first and ``CameraInfo`` beside the images; stamps on each
     sensor's own clock. The caller (:func:`groundmap.io.convert.write_recording`) names and places the output."""
@@ -168,8 +196,11 @@ def write_bag(recording: Recording, path: Path, fmt: BagFormat, topics: BagTopic
                 sink.image(_topic(tp, "right"), t, "right_camera_optical", m.right.load())
                 if rig is not None and rig.stereo is not None:
                     st = rig.stereo
-                    R1, P1, R2, P2 = infos if infos is not None else (
-                        np.eye(3), np.c_[st.left.K, np.zeros(3)], np.eye(3), np.c_[st.right.K, np.zeros(3)])
+                    R1, P1, R2, P2 = (
+                        infos
+                        if infos is not None
+                        else (np.eye(3), np.c_[st.left.K, np.zeros(3)], np.eye(3), np.c_[st.right.K, np.zeros(3)])
+                    )
                     if tp.left_info:
                         sink.camera_info(tp.left_info, t, "left_camera_optical", st.left, R1, P1)
                     if tp.right_info:
@@ -177,17 +208,16 @@ def write_bag(recording: Recording, path: Path, fmt: BagFormat, topics: BagTopic
             elif isinstance(m, ThermalFrame):
                 counts = m.counts.load()
                 if counts.dtype != np.uint16:
-                    raise RecordingError(f"thermal frame {m.index} is {counts.dtype}, expected uint16 counts",
-                                         path)
+                    raise RecordingError(f"thermal frame {m.index} is {counts.dtype}, expected uint16 counts", path)
                 sink.image(_topic(tp, "thermal"), t, "thermal_camera_optical", counts, "mono16")
                 if rig is not None and rig.thermal is not None and tp.thermal_info:
                     cam = rig.thermal.camera
-                    sink.camera_info(tp.thermal_info, t, "thermal_camera_optical", cam, np.eye(3),
-                                     np.c_[cam.K, np.zeros(3)])
+                    sink.camera_info(
+                        tp.thermal_info, t, "thermal_camera_optical", cam, np.eye(3), np.c_[cam.K, np.zeros(3)]
+                    )
             elif isinstance(m, VisNirLine):
                 dn = np.clip(np.rint(np.asarray(m.reflectance, np.float64) * VISNIR_REFLECTANCE_SCALE), 0, 65535)
-                sink.image(_topic(tp, "visnir"), t, "visnir", np.ascontiguousarray(dn.T.astype(np.uint16)),
-                           "mono16")
+                sink.image(_topic(tp, "visnir"), t, "visnir", np.ascontiguousarray(dn.T.astype(np.uint16)), "mono16")
             elif isinstance(m, PoseSample):
                 _write_pose(sink, _topic(tp, "odometry"), t, m.world_from_vehicle)
             else:
@@ -217,18 +247,23 @@ def _vec(ts: Typestore, v: Sequence[float] | FloatArray) -> Any:
     return ts.types["geometry_msgs/msg/Vector3"](x=float(v[0]), y=float(v[1]), z=float(v[2]))
 
 
-def _write_imu(sink: _BagSink, topic: str, t_ns: int, gyro: FloatArray, accel: FloatArray,
-               quat_wxyz: FloatArray | None) -> None:
+def _write_imu(
+    sink: _BagSink, topic: str, t_ns: int, gyro: FloatArray, accel: FloatArray, quat_wxyz: FloatArray | None
+) -> None:
     T = sink.ts.types
     q = (1.0, 0.0, 0.0, 0.0) if quat_wxyz is None else tuple(float(x) for x in quat_wxyz)
     cov_q = np.zeros(9)
     if quat_wxyz is None:
         cov_q[0] = -1.0  # REP-145: no orientation estimate
-    msg = T[IMU](header=sink.header(topic, t_ns, "imu"),
-                 orientation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]),
-                 orientation_covariance=cov_q, angular_velocity=_vec(sink.ts, gyro),
-                 angular_velocity_covariance=np.zeros(9), linear_acceleration=_vec(sink.ts, accel),
-                 linear_acceleration_covariance=np.zeros(9))
+    msg = T[IMU](
+        header=sink.header(topic, t_ns, "imu"),
+        orientation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]),
+        orientation_covariance=cov_q,
+        angular_velocity=_vec(sink.ts, gyro),
+        angular_velocity_covariance=np.zeros(9),
+        linear_acceleration=_vec(sink.ts, accel),
+        linear_acceleration_covariance=np.zeros(9),
+    )
     sink.write(topic, IMU, t_ns, msg)
 
 
@@ -237,9 +272,13 @@ def _write_pose(sink: _BagSink, topic: str, t_ns: int, world_from_vehicle: Float
     p, q = pose_from_transform(np.asarray(world_from_vehicle, dtype=np.float64))
     pose = T["geometry_msgs/msg/Pose"](
         position=T["geometry_msgs/msg/Point"](x=float(p[0]), y=float(p[1]), z=float(p[2])),
-        orientation=T["geometry_msgs/msg/Quaternion"](x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])))
+        orientation=T["geometry_msgs/msg/Quaternion"](x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])),
+    )
     twist = T["geometry_msgs/msg/Twist"](linear=_vec(sink.ts, np.zeros(3)), angular=_vec(sink.ts, np.zeros(3)))
-    msg = T[ODOMETRY](header=sink.header(topic, t_ns, "world"), child_frame_id="vehicle",
-                      pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
-                      twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)))
+    msg = T[ODOMETRY](
+        header=sink.header(topic, t_ns, "world"),
+        child_frame_id="vehicle",
+        pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
+        twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)),
+    )
     sink.write(topic, ODOMETRY, t_ns, msg)
