@@ -120,6 +120,13 @@ def test_config_refuses_unknown_keys_and_wrong_types():
         MapConfig(cell_m=0.0)
 
 
+def test_a_configuration_of_the_old_layout_says_where_its_keys_moved(tmp_path):
+    old = tmp_path / "old.yaml"
+    old.write_text("estimation:\n  threshold: 5\nfusion:\n  footprint_width_m: 0.6\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match=r"estimation.threshold is now estimation.detector.feature.threshold"):
+        PipelineConfig.load(old)
+
+
 def test_effective_config_round_trips_through_yaml(tmp_path):
     c = PipelineConfig.from_dict(
         {"map": {"cell_m": 0.05, "origin": {"crs": "EPSG:32633", "easting_m": 1.0}}, "run": {"stereo_every": 2}}

@@ -59,7 +59,13 @@ class PipelineConfig:
 
     def updated(self, changes: dict[str, Any], where: str) -> PipelineConfig:
         """This configuration with the sections / keys of ``changes`` (nested mappings) replaced."""
-        return PipelineConfig.from_dict(merge_dicts(self.to_dict(), changes), where)
+        try:
+            return PipelineConfig.from_dict(merge_dicts(self.to_dict(), changes), where)
+        except ConfigError as err:
+            moved = [f"{old} is now {new}" for old, new in MOVED_KEYS.items() if _has(changes, old)]
+            if moved:
+                raise ConfigError(f"{err} ({'; '.join(moved)}: docs/configuration.md)") from err
+            raise
 
     @classmethod
     def load(cls, path: str | Path, base: PipelineConfig | None = None) -> PipelineConfig:
@@ -76,6 +82,29 @@ class PipelineConfig:
             "# effective groundmap configuration (defaults filled in)\n"
             + yaml.safe_dump(self.to_dict(), sort_keys=False),
         )
+
+
+# Keys of configurations written before issue 14 (one home per default) and where they live now.
+MOVED_KEYS: dict[str, str] = {
+    **{f"estimation.{k}": f"estimation.patch.{k}" for k in ("frames_per_patch", "emit", "min_speed_mps")},
+    **{
+        f"estimation.{k}": f"estimation.detector.feature.{k} and .combined.{k}"
+        for k in ("drift", "threshold", "reference", "adapt")
+    },
+    "estimation.clip": "estimation.detector.feature.clip",
+    "estimation.combined_clip": "estimation.detector.combined.clip",
+    "fusion.footprint_length_m": "estimation.patch.footprint_length_m",
+    "fusion.footprint_width_m": "estimation.patch.footprint_width_m",
+}
+
+
+def _has(data: dict[str, Any], dotted: str) -> bool:
+    node: Any = data
+    for part in dotted.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False
+        node = node[part]
+    return True
 
 
 def merge_dicts(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
