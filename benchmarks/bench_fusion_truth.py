@@ -31,7 +31,6 @@ from groundmap.eval.layers import manhole_edge_error
 from groundmap.fusion.config import FusionConfig
 from groundmap.fusion.spectral import ndvi
 from groundmap.fusion.thermal import (
-    DEFAULT_THERMAL_TOLERANCE_NS,
     left_motion_between,
     sample_thermal,
 )
@@ -117,7 +116,7 @@ def evaluate(
     cube, scale, wl = rec.visnir_cube()
     line_t = rec.streams["visnir"].t_ns + rig.clock_offset_ns(Sensor.VISNIR)
     line_to_stereo = nearest_within(line_t, stereo_t, FusionConfig().visnir_tolerance_ns)  # as the pipeline
-    stereo_to_thermal = nearest_within(stereo_t, thermal_t, DEFAULT_THERMAL_TOLERANCE_NS)
+    stereo_to_thermal = nearest_within(stereo_t, thermal_t, FusionConfig().thermal_tolerance_ns)
 
     th_world, th_temp, vis_parts = [], [], []
     h, w = rect.size_px[1], rect.size_px[0]

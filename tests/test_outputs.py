@@ -172,7 +172,7 @@ def test_visnir_bands_without_670_or_800_nm_skip_the_layer_with_a_message(rig):
     assert "670" in plan[Stage.VISNIR].reason and "400.0-650.0 nm" in plan[Stage.VISNIR].reason
     p = Pipeline(narrow, sensors=sensors)
     assert p.visnir is None and p.thermal is not None
-    assert any(w.startswith("visnir: skipped") for w in p.warnings)
+    assert any(w.startswith("visnir: skipped") for w in p.warnings.result())
 
 
 def test_the_plan_says_why_each_stage_cannot_run(rig):

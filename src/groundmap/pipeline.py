@@ -28,7 +28,7 @@ import numpy.typing as npt
 from groundmap.estimation.stage import EstimationStage
 from groundmap.estimation.table import Change, patch_table
 from groundmap.fusion.stages import ThermalStage, VibrationStage, VisNirStage
-from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, transform_points
+from groundmap.geometry import FloatArray, Trajectory, invert, transform_points
 from groundmap.mapping.pointmap import PointMap
 from groundmap.mapping.raster import LayerInputs, map_geometry, map_layers
 from groundmap.odometry.external import PoseBuffer
@@ -37,10 +37,14 @@ from groundmap.pipeline_config import PipelineConfig
 from groundmap.plan import plan_stages
 from groundmap.result import PipelineResult
 from groundmap.rig import Rig
-from groundmap.stage import Stage
+from groundmap.stage import Stage, WarningLog
 from groundmap.stereo.processor import StereoResult
 from groundmap.stereo.stage import StereoStage
 from groundmap.types import ImuSample, Message, PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
+
+# What a stage that does not run gives: no IMU samples (stamps, accelerations, poses); no VIS-NIR cells or points.
+_NO_IMU = (np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4, 4)))
+_NO_VISNIR = (None, np.zeros((0, 3)), np.zeros(0, np.float32))
 
 
 @dataclass
@@ -63,8 +67,8 @@ class Pipeline:
         on_warning: Callable[[str], None] | None = None,
     ) -> None:
         self.rig, self.config = rig, config or PipelineConfig()
-        self.warnings: list[str] = []
-        self._on_warning = on_warning
+        self.warnings = WarningLog(on_warning)
+        self.warn = self.warnings.warn
         cfg = self.config
         self.plan = plan_stages(sensors, rig, cfg, visnir_wavelengths_nm=visnir_wavelengths_nm)
         for status in self.plan.values():
@@ -98,11 +102,6 @@ class Pipeline:
         self._span: tuple[int, int] | None = None
         self.world_from_vehicle0: FloatArray | None = None
         self.world_levelled = False
-
-    def warn(self, message: str) -> None:
-        self.warnings.append(message)
-        if self._on_warning is not None:
-            self._on_warning(message)
 
     # ------------------------------------------------------------------ routing
     def feed(self, msg: Message) -> None:
@@ -212,20 +211,16 @@ class Pipeline:
                 )
                 self.plan[Stage.VISNIR].count += n_lines
         if self.estimation is not None:
-            # The frame's map cloud carries colour and temperature, its VIS-NIR samples NDVI: one point set.
-            n, m = cloud_world.shape[0], visnir_world.shape[0]
             with self.plan[Stage.ESTIMATION].timed():
+                thermal, visnir = self.thermal is not None, self.visnir is not None
                 self.estimation.add_frame(
                     frame.t_ns,
                     T,
-                    np.concatenate([cloud_world, visnir_world]),
-                    rgb=np.concatenate([rgb, np.full((m, 3), np.nan, np.float32)]),
-                    temperature_degc=(
-                        np.concatenate([temperature, np.full(m, np.nan, np.float32)])
-                        if self.thermal is not None
-                        else None
-                    ),
-                    ndvi=np.concatenate([np.full(n, np.nan, np.float32), visnir_ndvi]) if self.visnir else None,
+                    cloud_world,
+                    rgb,
+                    temperature if thermal else None,
+                    visnir_world,
+                    visnir_ndvi if visnir else None,
                 )
 
     # ------------------------------------------------------------------ finish
@@ -237,25 +232,14 @@ class Pipeline:
         pm = self.point_map.result() if self.point_map is not None else None
         pts = pm.points_world if pm is not None else np.zeros((0, 3))
         attrs: dict[str, npt.NDArray[np.generic]] = dict(pm.attributes) if pm is not None else {}
-        imu_t, imu_az = self.vibration.result() if self.vibration is not None else (np.zeros(0, np.int64), np.zeros(0))
-        imu_pose = np.zeros((0, 4, 4))
-        if trajectory is not None and imu_t.size:
-            imu_pose, inside = trajectory.interpolate_with_mask(imu_t, OutOfRange.NAN)
-            if not np.all(inside):
-                self.warn(
-                    f"vibration: {int((~inside).sum())} IMU samples outside the trajectory's time span were "
-                    "not placed on the map"
-                )
-            imu_t, imu_az, imu_pose = imu_t[inside], imu_az[inside], imu_pose[inside]
+        imu_t, imu_az, imu_pose = self.vibration.placed(trajectory) if self.vibration else _NO_IMU
         table, changes = patch_table([]), list[Change]()
         if self.estimation is not None:
             with self.plan[Stage.ESTIMATION].timed(0):
                 table, changes, _ = self.estimation.result(trajectory, imu_t, imu_az)
         patch = self.config.estimation.patch
         geometry = map_geometry(pts, trajectory, self.config.map, patch.footprint_width_m)
-        cells, visnir_pts, visnir_ndvi = (
-            self.visnir.result() if self.visnir else (None, np.zeros((0, 3)), np.zeros(0, np.float32))
-        )
+        cells, visnir_pts, visnir_ndvi = self.visnir.result() if self.visnir else _NO_VISNIR
         inputs = LayerInputs(
             pts,
             attrs.get("rgb", np.zeros((0, 3), np.float32)),
@@ -279,7 +263,7 @@ class Pipeline:
             imu_t_ns=imu_t,
             imu_vertical_mps2=imu_az,
             stages=[self.plan[s] for s in Stage],
-            warnings=self.warnings,
+            warnings=self.warnings.result(),
             odometry_steps=self._steps,
             estimation=table,
             changes=changes,

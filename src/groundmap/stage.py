@@ -8,8 +8,9 @@ layer shares: the names, the status record written to ``run.json`` and the timer
 
 from __future__ import annotations
 
+import re
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from enum import StrEnum
@@ -61,3 +62,34 @@ class StageStatus:
             "count": self.count,
             "time_s": self.time_s,
         }
+
+
+class WarningLog:
+    """A run's warnings, each said once: a message that differs from an earlier one only in its numbers (a
+    stamp, a count) is counted, not repeated. ``on_warning`` hears the first of each kind as it happens;
+    :meth:`result` lists each kind once, with how many times it came when more than once."""
+
+    _NUMBER = re.compile(r"[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?")
+
+    def __init__(self, on_warning: Callable[[str], None] | None = None) -> None:
+        self._on_warning = on_warning
+        self._index: dict[str, int] = {}
+        self._messages: list[str] = []
+        self._counts: list[int] = []
+
+    def warn(self, message: str) -> None:
+        kind = self._NUMBER.sub("#", message)
+        if kind in self._index:
+            self._counts[self._index[kind]] += 1
+            return
+        self._index[kind] = len(self._messages)
+        self._messages.append(message)
+        self._counts.append(1)
+        if self._on_warning is not None:
+            self._on_warning(message)
+
+    def result(self) -> list[str]:
+        return [
+            m if n == 1 else f"{m} ({n} times in all; this is the first)"
+            for m, n in zip(self._messages, self._counts, strict=True)
+        ]

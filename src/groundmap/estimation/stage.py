@@ -35,17 +35,27 @@ class EstimationStage:
         self,
         t_ns: int,
         world_from_vehicle: FloatArray,
-        points_world_m: FloatArray,
-        *,
+        cloud_world_m: FloatArray,
         rgb: npt.NDArray[np.float32],
         temperature_degc: npt.NDArray[np.float32] | None,
+        visnir_world_m: FloatArray,
         ndvi: npt.NDArray[np.float32] | None,
     ) -> None:
-        """One fused stereo frame: its world points with their attributes (None: that sensor is not used)."""
+        """One fused stereo frame: its map cloud (N, 3) with colour (N, 3) and temperature (N,), and its VIS-NIR
+        samples (M, 3) with NDVI (M,); None: that sensor is not used. One point set, NaN where a point has no
+        value of an attribute."""
         if self._builder is None:
             raise RuntimeError("EstimationStage.add_frame on a pose-only stage")
+        n, m = cloud_world_m.shape[0], visnir_world_m.shape[0]
         self._patches += self._builder.add_frame(
-            t_ns, world_from_vehicle, points_world_m, rgb=rgb, temperature_degc=temperature_degc, ndvi=ndvi
+            t_ns,
+            world_from_vehicle,
+            np.concatenate([cloud_world_m, visnir_world_m]),
+            rgb=np.concatenate([rgb, np.full((m, 3), np.nan, np.float32)]),
+            temperature_degc=None
+            if temperature_degc is None
+            else np.concatenate([temperature_degc, np.full(m, np.nan, np.float32)]),
+            ndvi=None if ndvi is None else np.concatenate([np.full(n, np.nan, np.float32), ndvi]),
         )
 
     def result(

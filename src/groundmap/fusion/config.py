@@ -9,7 +9,8 @@ from dataclasses import dataclass
 class FusionConfig:
     """Thermal and VIS-NIR association, NDVI.
 
-    thermal_tolerance_ms: a thermal frame is used for a stereo frame within this time (nearest wins).
+    thermal_tolerance_ms: a thermal frame is used for a stereo frame within this time (nearest wins; a 15 Hz
+      thermal stream has a frame within 33 ms of any stamp).
     thermal_max_depth_m: stereo points farther than this from the thermal camera (along its axis) get no
       temperature from that frame: a thermal pixel covers more ground far away, and the same ground is seen
       again, sharper, from nearer a few frames later (null = no limit).

@@ -20,7 +20,7 @@ from groundmap.fusion.imu import AttitudeFilter, dynamic_acceleration_earth
 from groundmap.fusion.spectral import ndvi
 from groundmap.fusion.thermal import sample_thermal_from_trajectory
 from groundmap.fusion.visnir import project_lines
-from groundmap.geometry import FloatArray, Trajectory, invert, rotation_from_quat_wxyz
+from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, rotation_from_quat_wxyz
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.layers import CellSpectra
 from groundmap.rig import Rig
@@ -229,6 +229,20 @@ class VibrationStage:
         if self._attitude is not None:
             return "imufusion AHRS"
         return "imu quaternion" if self._t else ""
+
+    def placed(self, trajectory: Trajectory | None) -> tuple[npt.NDArray[np.int64], FloatArray, FloatArray]:
+        """The compensated samples inside the trajectory's span: stamps (M,), vertical acceleration (M,) and the
+        vehicle pose ``world_from_vehicle`` (M, 4, 4) at each; the others are said once and left out."""
+        t, az = self.result()
+        if trajectory is None or t.size == 0:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4, 4))
+        poses, inside = trajectory.interpolate_with_mask(t, OutOfRange.NAN)
+        if not np.all(inside):
+            self.warn(
+                f"vibration: {int((~inside).sum())} IMU samples outside the trajectory's time span were not "
+                "placed on the map"
+            )
+        return t[inside], az[inside], poses[inside]
 
     def result(self) -> tuple[npt.NDArray[np.int64], FloatArray]:
         """Every compensated sample: (M,) stamps and (M,) vertical dynamic acceleration, m/s^2."""

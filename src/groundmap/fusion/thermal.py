@@ -28,7 +28,6 @@ from groundmap.geometry import OutOfRange, Trajectory, check_array, check_transf
 from groundmap.rig import CameraModelName, ThermalCamera
 from groundmap.types import BoolArray, Float32Array, FloatArray
 
-DEFAULT_THERMAL_TOLERANCE_NS = 40_000_000  # 40 ms: a 15 Hz thermal stream has a frame within 33 ms of any stamp
 DEFAULT_DEPTH_TOLERANCE_M = 0.05
 DEFAULT_DEPTH_TOLERANCE_REL = 0.05
 
