@@ -24,62 +24,59 @@ def plan_stages(
 ) -> dict[Stage, StageStatus]:
     """Which stages run on these sensors with this rig, and why each other one cannot (pure)."""
     have = {Sensor(s) for s in sensors}
-    plan: dict[Stage, StageStatus] = {}
-
-    def decide(stage: Stage, sensor: Sensor, why_not: str, reason: str = "") -> bool:
-        plan[stage] = StageStatus(stage, sensor, not why_not, why_not or reason)
-        return not why_not
-
-    stereo = decide(
-        Stage.STEREO,
-        Sensor.STEREO,
-        "no stereo stream in the recording"
-        if Sensor.STEREO not in have
-        else "the rig has no stereo section"
-        if rig.stereo is None
-        else "",
-    )
+    stereo = Sensor.STEREO in have and rig.stereo is not None
     external = Sensor.ODOMETRY in have
-    if stereo:
-        decide(Stage.ODOMETRY, Sensor.STEREO, "")
-    else:
-        decide(
-            Stage.ODOMETRY,
-            Sensor.ODOMETRY if external else Sensor.STEREO,
-            "" if external else "no stereo and no external odometry",
-            "external odometry (no stereo)",
-        )
-    decide(
-        Stage.THERMAL,
-        Sensor.THERMAL,
-        "no thermal stream in the recording"
-        if Sensor.THERMAL not in have
-        else "the rig has no thermal section (thermal_from_left, intrinsics); calibrate it with `groundmap "
-        "calibrate thermal-stereo`"
-        if rig.thermal is None
-        else "thermal is projected onto stereo points: no stereo"
-        if not stereo
-        else "",
-    )
-    decide(Stage.VISNIR, Sensor.VISNIR, _visnir_problem(have, rig, config, stereo, visnir_wavelengths_nm))
-    vibration = decide(
-        Stage.VIBRATION,
-        Sensor.IMU,
-        "no IMU stream in the recording"
-        if Sensor.IMU not in have
-        else "IMU samples are placed on the map by the trajectory: neither stereo nor external odometry"
-        if not (stereo or external)
-        else "",
-    )
-    if stereo:
-        decide(Stage.ESTIMATION, Sensor.STEREO, "")
-    else:
-        decide(
-            Stage.ESTIMATION,
-            Sensor.IMU if vibration else Sensor.STEREO,
-            "" if vibration else "ground patches need stereo, or an IMU with external odometry",
-            "vibration feature only (no stereo)",
-        )
+    vibration = Sensor.IMU in have and (stereo or external)
+    # stage -> (its sensor, [(a condition that stops it, why)...] in the order a user should fix them, or a note)
+    rules: dict[Stage, tuple[Sensor, list[tuple[bool, str]], str]] = {
+        Stage.STEREO: (
+            Sensor.STEREO,
+            [
+                (Sensor.STEREO not in have, "no stereo stream in the recording"),
+                (rig.stereo is None, "the rig has no stereo section"),
+            ],
+            "",
+        ),
+        Stage.ODOMETRY: (
+            Sensor.STEREO if stereo or not external else Sensor.ODOMETRY,
+            [(not (stereo or external), "no stereo and no external odometry")],
+            "" if stereo else "external odometry (no stereo)",
+        ),
+        Stage.THERMAL: (
+            Sensor.THERMAL,
+            [
+                (Sensor.THERMAL not in have, "no thermal stream in the recording"),
+                (
+                    rig.thermal is None,
+                    "the rig has no thermal section (thermal_from_left, intrinsics); calibrate it "
+                    "with `groundmap calibrate thermal-stereo`",
+                ),
+                (not stereo, "thermal is projected onto stereo points: no stereo"),
+            ],
+            "",
+        ),
+        Stage.VISNIR: (Sensor.VISNIR, [(True, _visnir_problem(have, rig, config, stereo, visnir_wavelengths_nm))], ""),
+        Stage.VIBRATION: (
+            Sensor.IMU,
+            [
+                (Sensor.IMU not in have, "no IMU stream in the recording"),
+                (
+                    not (stereo or external),
+                    "IMU samples are placed on the map by the trajectory: neither stereo nor external odometry",
+                ),
+            ],
+            "",
+        ),
+        Stage.ESTIMATION: (
+            Sensor.STEREO if stereo or not vibration else Sensor.IMU,
+            [(not (stereo or vibration), "ground patches need stereo, or an IMU with external odometry")],
+            "" if stereo else "vibration feature only (no stereo)",
+        ),
+    }
+    plan: dict[Stage, StageStatus] = {}
+    for stage, (sensor, stops, note) in rules.items():
+        why = next((why for stopped, why in stops if stopped and why), "")
+        plan[stage] = StageStatus(stage, sensor, not why, why or note)
     return plan
 
 
