@@ -33,7 +33,8 @@ class Stage(StrEnum):
 class StageStatus:
     """What one stage did: used or skipped (with why), from which sensor, how many inputs, how long it took.
 
-    ``time_s`` is wall-clock seconds spent inside the stage (:meth:`timed`), summed over the run.
+    ``time_s`` is wall-clock seconds spent inside the stage (:meth:`timed`), summed over the run; ``cpu_s`` the
+    process CPU seconds (all threads) over the same spans, steadier than wall time on a shared machine.
     """
 
     name: Stage
@@ -42,15 +43,17 @@ class StageStatus:
     reason: str = ""
     count: int = 0
     time_s: float = 0.0
+    cpu_s: float = 0.0
 
     @contextmanager
     def timed(self, n: int = 1) -> Iterator[None]:
         """Add the wall time of the ``with`` body to ``time_s`` (always) and ``n`` to ``count`` (when it returns)."""
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             yield
         finally:
             self.time_s += time.perf_counter() - t0
+            self.cpu_s += time.process_time() - c0
         self.count += n
 
     def to_dict(self) -> dict[str, object]:
@@ -61,6 +64,7 @@ class StageStatus:
             "reason": self.reason,
             "count": self.count,
             "time_s": self.time_s,
+            "cpu_s": self.cpu_s,
         }
 
 

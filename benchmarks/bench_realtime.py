@@ -1,0 +1,169 @@
+"""Real-time factor of `groundmap run` at the paper's rates, with its accuracy in the same run (issue 15).
+
+    .venv/bin/python benchmarks/bench_realtime.py                    # paper profile, 14 s grass-to-paved, seed 7
+    .venv/bin/python benchmarks/bench_realtime.py --profile demo --duration-s 14
+    .venv/bin/python benchmarks/bench_realtime.py --quick            # 2 s demo profile (the CI smoke test)
+    .venv/bin/python benchmarks/bench_realtime.py --json out.json    # also write every figure as JSON
+
+The recording is simulated once and cached (``$XDG_CACHE_HOME/groundmap/bench_realtime``, keyed by profile,
+duration, seed and a hash of the simulator's source), so a second run measures the pipeline alone. The pipeline
+runs as `groundmap run` in a child process, so its CPU seconds and peak RSS are its own, not the simulator's.
+Reported: real-time factor (recorded seconds per wall second), CPU seconds per recorded second, per-stage CPU and
+wall ms per input from run.json, peak RSS, and `groundmap eval`'s scores. Wall time depends on what else runs on
+the machine: the load average before and after is printed, and CPU time is the steadier figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import resource
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import groundmap
+from groundmap.eval.score_run import evaluate_run
+from groundmap.sim import simulate
+
+BUDGET_CORES = 2  # the issue's machine: real time means both cores together keep up
+
+
+def _simulator_hash() -> str:
+    root = Path(groundmap.__file__).parent / "sim"
+    h = hashlib.sha256(groundmap.__version__.encode())
+    for f in sorted(root.rglob("*.py")):
+        h.update(f.read_bytes())
+    return h.hexdigest()[:12]
+
+
+def _recording(profile: str, duration_s: float, seed: int, cache: Path | None, tmp: Path) -> Path:
+    """The simulated recording, from the cache when it holds the same one."""
+    name = f"grass-to-paved_{profile}_{duration_s:g}s_seed{seed}_{_simulator_hash()}"
+    target = (cache / name) if cache is not None else (tmp / name)
+    if (target / "rig.yaml").is_file():
+        print(f"recording: cached {target}")
+        return target
+    t0 = time.perf_counter()
+    partial = target.with_name(target.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    simulate(partial, scenario="grass-to-paved", duration_s=duration_s, profile=profile, seed=seed, overwrite=True)
+    partial.rename(target)  # a half-written recording is never taken for a cached one
+    print(f"recording: simulated {target} in {time.perf_counter() - t0:.0f} s")
+    return target
+
+
+def _run_child(rec: Path, out: Path) -> tuple[float, float, float]:
+    """`groundmap run` in a child process: (wall s, CPU s, peak RSS MiB) of that process alone."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    cmd = [sys.executable, "-m", "groundmap.cli.main", "run", str(rec), "--out", str(out), "-q"]
+    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    wall = time.perf_counter() - t0
+    if done.returncode != 0:
+        raise SystemExit(f"bench_realtime: groundmap run failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, cpu, after.ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _accuracy(metrics: dict[str, Any]) -> dict[str, Any]:
+    """The figures issue 15 must keep while getting to real time."""
+    tr = metrics.get("trajectory", {})
+    layers = metrics.get("layers", {})
+    out: dict[str, Any] = {
+        "vo_translation_pct": tr.get("translation_error_pct"),
+        "vo_rotation_deg_per_m": tr.get("rotation_error_deg_per_m"),
+    }
+    for name in ("elevation", "thermal", "ndvi"):
+        out[f"{name}_median_abs_error"] = layers.get(name, {}).get("median_abs_error")
+    for material, pm in (layers.get("vibration_rms", {}).get("per_material") or {}).items():
+        out[f"vibration_rms_{material}_mps2"] = pm.get("rms_mps2")
+        out[f"vibration_rms_{material}_truth_mps2"] = pm.get("truth_mps2")
+    for det, sc in (metrics.get("changes", {}).get("detectors") or {}).items():
+        out[f"change_delay_s_{det}"] = sc["delays_s"][0] if sc["delays_s"] else None
+        out[f"false_alarms_{det}"] = sc["false_alarms"]
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--profile", choices=("paper", "demo"), default="paper")
+    ap.add_argument(
+        "--duration-s",
+        type=float,
+        default=14.0,
+        help="14 s: the road starts at 10 s, so the change delays are measured too",
+    )
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--quick", action="store_true", help="2 s at the demo profile, not cached (CI smoke test)")
+    ap.add_argument("--no-cache", action="store_true", help="simulate into a temporary folder")
+    ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
+    args = ap.parse_args(argv)
+    profile, duration = ("demo", 2.0) if args.quick else (args.profile, args.duration_s)
+    cache_root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_realtime"
+    cache = None if (args.quick or args.no_cache) else cache_root
+    if cache is not None:
+        cache.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_realtime_"))
+    try:
+        rec = _recording(profile, duration, args.seed, cache, tmp)
+        load_before = os.getloadavg()[0]
+        wall, cpu, rss_mib = _run_child(rec, tmp / "run")
+        load_after = os.getloadavg()[0]
+        doc = json.loads((tmp / "run" / "run.json").read_text(encoding="utf-8"))
+        metrics = evaluate_run(tmp / "run", rec, write=False)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    recorded = float(doc["recording_duration_s"])
+    result: dict[str, Any] = {
+        "profile": profile,
+        "recorded_s": recorded,
+        "seed": args.seed,
+        "groundmap": groundmap.__version__,
+        "load_average": [load_before, load_after],
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "real_time_factor": recorded / wall,
+        "cpu_s_per_recorded_s": cpu / recorded,
+        "cpu_real_time_factor_on_budget": BUDGET_CORES * recorded / cpu,
+        "peak_rss_mib": rss_mib,
+        "stages": {
+            s["name"]: {
+                "count": s["count"],
+                "cpu_ms_per_input": 1e3 * s.get("cpu_s", 0.0) / s["count"] if s["count"] else None,
+                "wall_ms_per_input": 1e3 * s["time_s"] / s["count"] if s["count"] else None,
+                "cpu_s": s.get("cpu_s"),
+            }
+            for s in doc["stages"]
+            if s["used"]
+        },
+        "accuracy": _accuracy(metrics),
+    }
+    print(f"profile {profile}, {recorded:.1f} s recorded, load average {load_before:.2f} -> {load_after:.2f}")
+    print(
+        f"real-time factor {result['real_time_factor']:.3f} (wall {wall:.1f} s); CPU {cpu:.1f} s = "
+        f"{result['cpu_s_per_recorded_s']:.2f} CPU-s per recorded s (real time on {BUDGET_CORES} cores needs "
+        f"<= {BUDGET_CORES}); peak RSS {rss_mib:.0f} MiB"
+    )
+    print(f"{'stage':12s} {'inputs':>7s} {'CPU ms/input':>13s} {'wall ms/input':>14s}")
+    for name, st in result["stages"].items():
+        cpu_ms = "-" if st["cpu_ms_per_input"] is None else f"{st['cpu_ms_per_input']:.2f}"
+        wall_ms = "-" if st["wall_ms_per_input"] is None else f"{st['wall_ms_per_input']:.2f}"
+        print(f"{name:12s} {st['count']:7d} {cpu_ms:>13s} {wall_ms:>14s}")
+    print("accuracy (groundmap eval, same run):")
+    for k, v in result["accuracy"].items():
+        print(f"  {k:40s} {v if not isinstance(v, float) else f'{v:.4g}'}")
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
