@@ -175,52 +175,34 @@ def test_the_world_is_levelled_by_the_imu_so_map_z_is_up(sim_run, sim_recording)
     assert abs(pitch - t_pitch) < 0.1 and abs(roll - t_roll) < 0.1
 
 
-def test_imu_and_external_odometry_without_a_rig_run_the_vibration_path(tmp_path, data_dir):
-    """The 'IMU + external odometry' subset: no camera, so no calibration is needed (real BorealTC data)."""
-    from groundmap.cli.main import main
+@pytest.fixture(scope="module")
+def borealtc_recording(tmp_path_factory):
+    """Real BorealTC runs ASPHALT/3 then SANDY_LOAM/8 as an IMU + wheel-odometry recording (no camera)."""
+    rec = tmp_path_factory.mktemp("bor") / "bor"
+    args = [
+        "import-borealtc",
+        str(Path(__file__).parent / "data" / "borealtc"),
+        "--run",
+        "ASPHALT/3",
+        "--run",
+        "SANDY_LOAM/8",
+    ]
+    assert main([*args, "--out", str(rec)]) == 0
+    return rec
 
-    rec = tmp_path / "bor"
-    assert (
-        main(
-            [
-                "import-borealtc",
-                str(data_dir / "borealtc"),
-                "--run",
-                "ASPHALT/3",
-                "--run",
-                "SANDY_LOAM/8",
-                "--out",
-                str(rec),
-            ]
-        )
-        == 0
-    )
+
+def test_imu_and_external_odometry_without_a_rig_run_the_vibration_path(tmp_path, borealtc_recording):
+    """The 'IMU + external odometry' subset: no camera, so no calibration is needed (real BorealTC data)."""
+    rec = borealtc_recording
     doc = run_recording(rec, tmp_path / "out", progress=False)
     assert doc["sensors_used"] == ["imu", "odometry"] and doc["trajectory_source"] == "external odometry"
     assert {"stereo", "thermal", "visnir"} <= set(doc["skipped"])
     assert doc["patches"] > 20 and (tmp_path / "out" / "layers" / "vibration_rms.tif").is_file()
 
 
-def test_vibration_is_run_on_the_imu_and_odometry_and_gives_the_same_changes(tmp_path, data_dir):
+def test_vibration_is_run_on_the_imu_and_odometry_and_gives_the_same_changes(tmp_path, borealtc_recording):
     """`groundmap vibration` is `groundmap run` with the IMU + odometry plan: same config, same changes.json."""
-    from groundmap.cli.main import main
-
-    rec = tmp_path / "bor"
-    assert (
-        main(
-            [
-                "import-borealtc",
-                str(data_dir / "borealtc"),
-                "--run",
-                "ASPHALT/3",
-                "--run",
-                "SANDY_LOAM/8",
-                "--out",
-                str(rec),
-            ]
-        )
-        == 0
-    )
+    rec = borealtc_recording
     cfg = tmp_path / "cfg.yaml"
     cfg.write_text(
         "estimation:\n  patch: {footprint_length_m: 0.99, footprint_width_m: 0.67}\nrun: {figures: false}\n",

@@ -236,7 +236,7 @@ class Pipeline:
         table, changes = patch_table([]), list[Change]()
         if self.estimation is not None:
             with self.plan[Stage.ESTIMATION].timed(0):
-                table, changes, _ = self.estimation.result(trajectory, imu_t, imu_az)
+                table, changes = self.estimation.result(trajectory, imu_t, imu_az)
         patch = self.config.estimation.patch
         geometry = map_geometry(pts, trajectory, self.config.map, patch.footprint_width_m)
         cells, visnir_pts, visnir_ndvi = self.visnir.result() if self.visnir else _NO_VISNIR

@@ -138,7 +138,8 @@ def parse_assignment(text: str) -> dict[str, Any]:
 
 def configuration_doc() -> str:
     """docs/configuration.md, generated from the section dataclasses (a test keeps the file in sync)."""
-    d = PipelineConfig().to_dict()
+    defaults = PipelineConfig()
+    d = defaults.to_dict()
     lines = [
         "# Configuration of `groundmap run`",
         "",
@@ -163,7 +164,8 @@ def configuration_doc() -> str:
         "",
     ]
     for f in dataclasses.fields(PipelineConfig):
-        cls = type(getattr(PipelineConfig(), f.name))
+        section = getattr(defaults, f.name)
+        cls = type(section)
         lines += [
             f"### `{f.name}`",
             "",
@@ -177,7 +179,7 @@ def configuration_doc() -> str:
             "",
         ]
         for sub in dataclasses.fields(cls):
-            value = getattr(getattr(PipelineConfig(), f.name), sub.name)
+            value = getattr(section, sub.name)
             if dataclasses.is_dataclass(value):
                 lines += [f"#### `{f.name}.{sub.name}`", "", "```", (type(value).__doc__ or "").strip(), "```", ""]
     return "\n".join(lines) + "\n"

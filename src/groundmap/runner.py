@@ -24,7 +24,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from groundmap import __version__
 from groundmap.config import section_to_dict
-from groundmap.errors import GroundmapError, RigError
+from groundmap.errors import GroundmapError, RecordingError, RigError
 from groundmap.eval.changes import score_changes
 from groundmap.io import open_recording
 from groundmap.io.estimation import read_truth_changes, write_changes, write_patch_table
@@ -39,6 +39,9 @@ from groundmap.result import PipelineResult
 from groundmap.rig import Rig
 from groundmap.types import Sensor
 
+# How a user finds a stream in a recording folder, for the error when a run needs one the recording lacks.
+_STREAM_NAMES = {Sensor.IMU: "IMU stream (imu0/data.csv)", Sensor.ODOMETRY: "external odometry (odom0/data.csv)"}
+
 
 def run_recording(
     recording: str | Path,
@@ -52,12 +55,21 @@ def run_recording(
 ) -> dict[str, Any]:
     """Run the whole pipeline on a recording and write the outputs. Returns the run.json document.
 
-    ``sensors``: use only these of the recording's streams (default all; ``groundmap vibration`` takes the IMU
-    and the external odometry)."""
+    ``sensors``: use only these of the recording's streams, each of which it must have (default: all it has;
+    ``groundmap vibration`` takes the IMU and the external odometry)."""
     out = Path(out_dir)
     rig = Rig.load(rig_path) if rig_path is not None else None
     rec = open_recording(recording, rig)
-    use = rec.sensors if sensors is None else rec.sensors & sensors
+    missing = [s for s in Sensor if s in (sensors or set()) - rec.sensors]
+    if missing:
+        needs = ", ".join(_STREAM_NAMES.get(s, f"{s.value} stream") for s in sorted(sensors or set()))
+        raise RecordingError(
+            "no "
+            + " and no ".join(_STREAM_NAMES.get(s, f"{s.value} stream") for s in missing)
+            + f": this run needs {needs}",
+            recording,
+        )
+    use = rec.sensors if sensors is None else sensors
     if rec.rig is None:
         cameras = use & {Sensor.STEREO, Sensor.THERMAL, Sensor.VISNIR}
         if cameras:

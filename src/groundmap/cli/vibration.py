@@ -96,8 +96,6 @@ def vibration(
     from rich.console import Console
 
     from groundmap.cli.run import effective_config, print_summary
-    from groundmap.errors import RecordingError
-    from groundmap.io import open_recording
     from groundmap.runner import run_recording
     from groundmap.types import Sensor
 
@@ -107,15 +105,6 @@ def vibration(
             given[k] = None
     sets = [f"{key}={_yaml(value)}" for name, value in given.items() for key in _KEYS[name]]
     cfg = effective_config(preset, config, [*assign, *sets])
-    sensors = open_recording(recording).sensors
-    if Sensor.IMU not in sensors:
-        raise RecordingError("no IMU stream (imu0/data.csv): the vibration path needs one", recording)
-    if Sensor.ODOMETRY not in sensors:
-        raise RecordingError(
-            "no external odometry (odom0/data.csv): the IMU-only path needs the vehicle "
-            "trajectory to cut patches by distance",
-            recording,
-        )
     con = Console(stderr=True)
     doc = run_recording(
         recording,

@@ -60,7 +60,7 @@ class EstimationStage:
 
     def result(
         self, trajectory: Trajectory | None, imu_t_ns: npt.NDArray[np.int64], accel_z_mps2: FloatArray
-    ) -> tuple[PatchTable, list[Change], list[Patch]]:
+    ) -> tuple[PatchTable, list[Change]]:
         """Close the patches and run the detectors. Pose-only: patches along ``trajectory`` from the IMU
         samples (stamps inside its span)."""
         cfg = self.config
@@ -83,4 +83,4 @@ class EstimationStage:
         else:
             table = patch_table([])
         changes = table.changes() if table.alarms is not None else []
-        return table, changes, list(self._patches)
+        return table, changes
