@@ -14,12 +14,20 @@ the others cannot); :class:`Pipeline` builds them and routes each message (:meth
 
 :meth:`Pipeline.finish` closes the patches, runs the change detector and rasterises the layers. Each stage
 lives in its package and takes its own configuration section; this module holds no algorithm.
+
+Concurrency (``run.concurrent``): a stereo pair's decoding and matching depend on nothing but the pair, so a
+worker thread computes them up to :data:`STEREO_LOOKAHEAD` pairs ahead while the main thread does the rest. Every
+message still takes its turn in stamp order: one that arrives after a pair waits in a queue until that pair's
+stereo result is ready, so the run routes exactly what the sequential run routes, in the same order, and gives
+the same outputs (the heavy work of both threads is OpenCV and the compiled core, which release the GIL).
 """
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from collections.abc import Callable, Iterable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -37,7 +45,7 @@ from groundmap.pipeline_config import PipelineConfig
 from groundmap.plan import plan_stages
 from groundmap.result import PipelineResult
 from groundmap.rig import Rig
-from groundmap.stage import Stage, WarningLog
+from groundmap.stage import CpuClock, Stage, WarningLog
 from groundmap.stereo.processor import StereoResult
 from groundmap.stereo.stage import StereoStage
 from groundmap.types import ImuSample, Message, PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
@@ -45,6 +53,21 @@ from groundmap.types import ImuSample, Message, PoseSample, Sensor, StereoPair, 
 # What a stage that does not run gives: no IMU samples (stamps, accelerations, poses); no VIS-NIR cells or points.
 _NO_IMU = (np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4, 4)))
 _NO_VISNIR = (None, np.zeros((0, 3)), np.zeros(0, np.float32))
+
+#: Stereo pairs the worker may compute ahead of the main thread. Two keep the worker busy while the main thread
+#: finishes a frame (one being matched, one ready); each costs a StereoResult (~0.1 GB at 1600x1200), so more
+#: would only raise the peak memory.
+STEREO_LOOKAHEAD = 2
+
+
+@dataclass(frozen=True)
+class _StereoOutcome:
+    """A stereo pair computed in the worker: its result, the warnings to say on its turn, and its cost."""
+
+    result: StereoResult | None
+    warnings: list[str]
+    time_s: float
+    cpu_s: float
 
 
 @dataclass
@@ -95,6 +118,12 @@ class Pipeline:
             EstimationStage(cfg.estimation, with_points=self.stereo is not None) if Stage.ESTIMATION in used else None
         )
         self._n_pairs = 0
+        self._worker = ThreadPoolExecutor(1, "groundmap-stereo") if self.stereo and cfg.run.concurrent else None
+        self._queue: deque[tuple[Message, Future[_StereoOutcome] | None]] = deque()  # in stamp order
+        self._jobs = 0  # stereo pairs in the queue
+        if self._worker is not None:
+            for status in self.plan.values():
+                status.cpu_clock = CpuClock.THREAD
         self._pending: deque[_Frame] = deque()  # stereo done, odometry waiting for the next pair
         self._frames: deque[_Frame] = deque()  # odometry done, fusion waiting for the next pose
         self._poses: list[tuple[int, FloatArray]] = []  # (t_ns, world_from_vehicle) of every frame with a pose
@@ -108,8 +137,39 @@ class Pipeline:
         """One message, in stamp order."""
         t = int(msg.t_ns)
         self._span = (t, t) if self._span is None else (self._span[0], max(self._span[1], t))
+        if self._worker is None:
+            self._route(msg, None)
+            return
+        job = None
+        if isinstance(msg, StereoPair) and self.stereo is not None:
+            if not self._take_pair() or self._at_frame_limit():
+                return
+            job = self._worker.submit(self._stereo_job, self.stereo, msg)
+            self._jobs += 1
+        self._queue.append((msg, job))
+        self._drain(until_jobs=STEREO_LOOKAHEAD)
+
+    def _drain(self, until_jobs: int) -> None:
+        """Route the queue's messages in order while they are ready; wait for stereo results while more than
+        ``until_jobs`` pairs are queued."""
+        while self._queue:
+            msg, job = self._queue[0]
+            if job is not None and not job.done() and self._jobs <= until_jobs:
+                return
+            self._queue.popleft()
+            if job is not None:
+                self._jobs -= 1
+            self._route(msg, job.result() if job is not None else None)
+
+    @staticmethod
+    def _stereo_job(stage: StereoStage, pair: StereoPair) -> _StereoOutcome:
+        t0, c0 = time.perf_counter(), time.thread_time()
+        result, said = stage.compute(pair)
+        return _StereoOutcome(result, said, time.perf_counter() - t0, time.thread_time() - c0)
+
+    def _route(self, msg: Message, stereo: _StereoOutcome | None) -> None:
         if isinstance(msg, StereoPair):
-            self._on_stereo(msg)
+            self._on_stereo(msg, stereo)
         elif isinstance(msg, ThermalFrame) and self.thermal is not None:
             self.thermal.update(msg)
         elif isinstance(msg, VisNirLine) and self.visnir is not None:
@@ -119,18 +179,30 @@ class Pipeline:
         elif isinstance(msg, PoseSample) and not self.external.add(msg):
             self.warn(f"external odometry sample at {msg.t_ns} ns dropped: stamp not after the previous one")
 
-    def _on_stereo(self, pair: StereoPair) -> None:
-        if self.stereo is None:
-            return
+    def _take_pair(self) -> bool:
+        """Count a stereo pair; False when ``run.stereo_every`` skips it."""
         self._n_pairs += 1
-        run = self.config.run
-        accepted = len(self._poses) + len(self._pending)
-        if (self._n_pairs - 1) % run.stereo_every or (
-            run.max_stereo_frames is not None and accepted >= run.max_stereo_frames
-        ):
+        return (self._n_pairs - 1) % self.config.run.stereo_every == 0
+
+    def _at_frame_limit(self) -> bool:
+        limit = self.config.run.max_stereo_frames
+        return limit is not None and len(self._poses) + len(self._pending) >= limit
+
+    def _on_stereo(self, pair: StereoPair, computed: _StereoOutcome | None) -> None:
+        """A pair's turn. ``computed``: its result from the worker (concurrent run), else it is computed here."""
+        if self.stereo is None or (computed is None and not self._take_pair()):
             return
-        with self.plan[Stage.STEREO].timed():
-            result = self.stereo.update(pair)
+        if self._at_frame_limit():
+            return  # a concurrent run may have matched it already: that work is dropped, as the limit says
+        status = self.plan[Stage.STEREO]
+        if computed is None:
+            with status.timed():
+                result, said = self.stereo.compute(pair)
+        else:
+            result, said = computed.result, computed.warnings
+            status.add(computed.time_s, computed.cpu_s)
+        for message in said:
+            self.warn(message)
         if result is None:
             return
         last = self._pending[-1].t_ns if self._pending else self._poses[-1][0] if self._poses else None
@@ -223,8 +295,21 @@ class Pipeline:
                     visnir_ndvi if visnir else None,
                 )
 
+    def close(self) -> None:
+        """Stop the stereo worker (after its current pair); :meth:`finish` calls it, a caller that gives up on
+        a run should too. Queued messages are dropped."""
+        if self._worker is not None:
+            self._worker.shutdown(wait=True, cancel_futures=True)
+            self._worker = None
+            self._queue.clear()
+            self._jobs = 0
+
     # ------------------------------------------------------------------ finish
     def finish(self) -> PipelineResult:
+        try:
+            self._drain(until_jobs=-1)
+        finally:
+            self.close()
         if self.odometry is not None:
             self._advance(final=True)
         self._compensate_imu(None)

@@ -27,12 +27,15 @@ from groundmap.stereo.config import StereoConfig
 @dataclass(frozen=True)
 class RunConfig:
     """The loop itself. stereo_every: use every n-th stereo pair (1 = all). max_stereo_frames: stop after that
-    many (None = all). figures: write PNG figures and the HTML report. cloud: write cloud.ply."""
+    many (None = all). figures: write PNG figures and the HTML report. cloud: write cloud.ply. concurrent:
+    decode and match the next stereo pairs in a worker thread while the main thread does odometry, fusion and
+    mapping (same outputs as false, which runs one stage at a time)."""
 
     stereo_every: int = 1
     max_stereo_frames: int | None = None
     figures: bool = True
     cloud: bool = True
+    concurrent: bool = True
 
     def __post_init__(self) -> None:
         if self.stereo_every < 1:

@@ -92,35 +92,39 @@ def run_recording(
     total = sum(s.count for s in rec.summary() if s.name != "right" and s.sensor in use)
     t_wall = time.perf_counter()
     span: list[int] = []
-    if progress:
-        columns = (
-            TextColumn("[bold]run"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[rec]}"),
-            TextColumn("{task.fields[rtf]}"),
-            TimeElapsedColumn(),
-        )
-        with Progress(*columns, transient=False) as bar:
-            task = bar.add_task("run", total=total, rec="", rtf="")
-            for i, msg in enumerate(rec.messages(use)):
+    try:
+        if progress:
+            columns = (
+                TextColumn("[bold]run"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("{task.fields[rec]}"),
+                TextColumn("{task.fields[rtf]}"),
+                TimeElapsedColumn(),
+            )
+            with Progress(*columns, transient=False) as bar:
+                task = bar.add_task("run", total=total, rec="", rtf="")
+                for i, msg in enumerate(rec.messages(use)):
+                    pipeline.feed(msg)
+                    if not span:
+                        span = [msg.t_ns, msg.t_ns]
+                    span[1] = msg.t_ns
+                    if i % 64 == 0:
+                        covered = (span[1] - span[0]) * 1e-9
+                        wall = time.perf_counter() - t_wall
+                        bar.update(
+                            task,
+                            completed=i + 1,
+                            rec=f"{covered:6.1f} s recorded",
+                            rtf=f"x{covered / wall:4.2f} real time" if wall > 0 else "",
+                        )
+                bar.update(task, completed=total)
+        else:
+            for msg in rec.messages(use):
                 pipeline.feed(msg)
-                if not span:
-                    span = [msg.t_ns, msg.t_ns]
-                span[1] = msg.t_ns
-                if i % 64 == 0:
-                    covered = (span[1] - span[0]) * 1e-9
-                    wall = time.perf_counter() - t_wall
-                    bar.update(
-                        task,
-                        completed=i + 1,
-                        rec=f"{covered:6.1f} s recorded",
-                        rtf=f"x{covered / wall:4.2f} real time" if wall > 0 else "",
-                    )
-            bar.update(task, completed=total)
-    else:
-        for msg in rec.messages(use):
-            pipeline.feed(msg)
+    except BaseException:
+        pipeline.close()  # the stereo worker stops after its pair; nothing is written for a failed run
+        raise
     t_loop = time.perf_counter() - t_wall
     t0 = time.perf_counter()
     result = pipeline.finish()

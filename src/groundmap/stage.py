@@ -29,12 +29,26 @@ class Stage(StrEnum):
     ESTIMATION = "estimation"
 
 
+class CpuClock(StrEnum):
+    """Which CPU time a stage's ``cpu_s`` counts."""
+
+    PROCESS = "process"  # every thread of the process: exact when one stage runs at a time
+    THREAD = "thread"  # the thread that runs the stage: what stays meaningful when stages overlap
+
+    @property
+    def now(self) -> Callable[[], float]:
+        return time.process_time if self is CpuClock.PROCESS else time.thread_time
+
+
 @dataclass
 class StageStatus:
     """What one stage did: used or skipped (with why), from which sensor, how many inputs, how long it took.
 
     ``time_s`` is wall-clock seconds spent inside the stage (:meth:`timed`), summed over the run; ``cpu_s`` the
-    process CPU seconds (all threads) over the same spans, steadier than wall time on a shared machine.
+    CPU seconds over the same spans, steadier than wall time on a shared machine: of the whole process (all
+    threads) in a sequential run, of the calling thread only (``cpu_clock = "thread"``) when stages run
+    concurrently, where the process clock would count the other stages' work too (threads that a native kernel
+    starts for itself are then not counted).
     """
 
     name: Stage
@@ -44,16 +58,24 @@ class StageStatus:
     count: int = 0
     time_s: float = 0.0
     cpu_s: float = 0.0
+    cpu_clock: CpuClock = CpuClock.PROCESS
 
     @contextmanager
     def timed(self, n: int = 1) -> Iterator[None]:
         """Add the wall time of the ``with`` body to ``time_s`` (always) and ``n`` to ``count`` (when it returns)."""
-        t0, c0 = time.perf_counter(), time.process_time()
+        cpu = self.cpu_clock.now
+        t0, c0 = time.perf_counter(), cpu()
         try:
             yield
         finally:
             self.time_s += time.perf_counter() - t0
-            self.cpu_s += time.process_time() - c0
+            self.cpu_s += cpu() - c0
+        self.count += n
+
+    def add(self, time_s: float, cpu_s: float, n: int = 1) -> None:
+        """Work timed elsewhere (a worker thread, with :meth:`CpuClock.now` of ``cpu_clock``)."""
+        self.time_s += time_s
+        self.cpu_s += cpu_s
         self.count += n
 
     def to_dict(self) -> dict[str, object]:
@@ -65,6 +87,7 @@ class StageStatus:
             "count": self.count,
             "time_s": self.time_s,
             "cpu_s": self.cpu_s,
+            "cpu_clock": self.cpu_clock.value,
         }
 
 

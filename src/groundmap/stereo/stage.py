@@ -20,11 +20,16 @@ class StereoStage:
         self.warn = warn
 
     def update(self, pair: StereoPair) -> StereoResult | None:
+        result, said = self.compute(pair)
+        for message in said:
+            self.warn(message)
+        return result
+
+    def compute(self, pair: StereoPair) -> tuple[StereoResult | None, list[str]]:
+        """The result and the warnings it gives, without saying them: safe in a worker thread (the scheduler
+        says them when the pair's turn comes, so the run's warnings keep the order of its messages)."""
         try:
             result = self.processor.process(pair.left.load(), pair.right.load())
         except GroundmapError as err:
-            self.warn(f"stereo frame at {pair.t_ns} ns skipped: {err}")
-            return None
-        if result.reason:
-            self.warn(f"stereo frame at {pair.t_ns} ns: {result.reason}")
-        return result
+            return None, [f"stereo frame at {pair.t_ns} ns skipped: {err}"]
+        return result, [f"stereo frame at {pair.t_ns} ns: {result.reason}"] if result.reason else []
