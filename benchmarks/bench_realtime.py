@@ -4,6 +4,13 @@
     .venv/bin/python benchmarks/bench_realtime.py --profile demo --duration-s 14
     .venv/bin/python benchmarks/bench_realtime.py --quick            # 2 s demo profile (the CI smoke test)
     .venv/bin/python benchmarks/bench_realtime.py --json out.json    # also write every figure as JSON
+    .venv/bin/python benchmarks/bench_realtime.py --compare-sequential  # also run.concurrent=false: RSS ratio
+
+With ``--compare-sequential`` the same recording is also run one stage at a time (``run.concurrent: false``):
+its real-time factor, peak RSS (the concurrent run's ratio to it) and per-stage CPU with the process clock, and
+whether both runs wrote byte-identical trajectory, cloud and patch table. In the concurrent run a stage's CPU is
+its own thread's (run.json ``cpu_clock: thread``), so the stereo stage's row leaves out the threads OpenCV and the
+compiled core start for it; the sequential run's rows count every thread.
 
 The recording is simulated once and cached (``$XDG_CACHE_HOME/groundmap/bench_realtime``, keyed by profile,
 duration, seed and a hash of the simulator's source), so a second run measures the pipeline alone. The pipeline
@@ -19,7 +26,6 @@ import argparse
 import hashlib
 import json
 import os
-import resource
 import shutil
 import subprocess
 import sys
@@ -59,18 +65,50 @@ def _recording(profile: str, duration_s: float, seed: int, cache: Path | None, t
     return target
 
 
-def _run_child(rec: Path, out: Path) -> tuple[float, float, float]:
+def _run_child(rec: Path, out: Path, settings: list[str]) -> tuple[float, float, float]:
     """`groundmap run` in a child process: (wall s, CPU s, peak RSS MiB) of that process alone."""
-    before = resource.getrusage(resource.RUSAGE_CHILDREN)
-    t0 = time.perf_counter()
     cmd = [sys.executable, "-m", "groundmap.cli.main", "run", str(rec), "--out", str(out), "-q"]
-    done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    for assignment in settings:
+        cmd += ["--set", assignment]
+    t0 = time.perf_counter()
+    # os.wait4 gives this child's own rusage (RUSAGE_CHILDREN's maxrss is the largest of all children so far)
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    assert proc.stderr is not None
+    err = proc.stderr.read()
+    _, status, usage = os.wait4(proc.pid, 0)
+    proc.returncode = os.waitstatus_to_exitcode(status)
     wall = time.perf_counter() - t0
-    if done.returncode != 0:
-        raise SystemExit(f"bench_realtime: groundmap run failed ({done.returncode}): {done.stderr.strip()[-2000:]}")
-    after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
-    return wall, cpu, after.ru_maxrss / 1024.0  # Linux: KiB
+    if proc.returncode != 0:
+        raise SystemExit(f"bench_realtime: groundmap run failed ({proc.returncode}): {err.strip()[-2000:]}")
+    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024.0  # Linux: KiB
+
+
+def _stage_rows(doc: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {
+        s["name"]: {
+            "count": s["count"],
+            "cpu_ms_per_input": 1e3 * s.get("cpu_s", 0.0) / s["count"] if s["count"] else None,
+            "wall_ms_per_input": 1e3 * s["time_s"] / s["count"] if s["count"] else None,
+            "cpu_s": s.get("cpu_s"),
+            "cpu_clock": s.get("cpu_clock", "process"),
+        }
+        for s in doc["stages"]
+        if s["used"]
+    }
+
+
+def _print_stages(stages: dict[str, dict[str, Any]]) -> None:
+    print(f"{'stage':12s} {'inputs':>7s} {'CPU ms/input':>13s} {'wall ms/input':>14s}  clock")
+    for name, st in stages.items():
+        cpu_ms = "-" if st["cpu_ms_per_input"] is None else f"{st['cpu_ms_per_input']:.2f}"
+        wall_ms = "-" if st["wall_ms_per_input"] is None else f"{st['wall_ms_per_input']:.2f}"
+        print(f"{name:12s} {st['count']:7d} {cpu_ms:>13s} {wall_ms:>14s}  {st['cpu_clock']}")
+
+
+def _same_files(a: Path, b: Path) -> dict[str, bool]:
+    """Which of the run's data files are byte-identical between two output folders."""
+    names = ("trajectory.tum", "cloud.ply", "patches.csv", *(f"layers/{p.name}" for p in sorted(a.glob("layers/*"))))
+    return {n: (a / n).is_file() and (b / n).is_file() and (a / n).read_bytes() == (b / n).read_bytes() for n in names}
 
 
 def _accuracy(metrics: dict[str, Any]) -> dict[str, Any]:
@@ -105,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="2 s at the demo profile, not cached (CI smoke test)")
     ap.add_argument("--no-cache", action="store_true", help="simulate into a temporary folder")
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
+    ap.add_argument(
+        "--compare-sequential", action="store_true", help="also run with run.concurrent=false (RSS, same outputs)"
+    )
     args = ap.parse_args(argv)
     profile, duration = ("demo", 2.0) if args.quick else (args.profile, args.duration_s)
     cache_root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_realtime"
@@ -115,10 +156,23 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rec = _recording(profile, duration, args.seed, cache, tmp)
         load_before = os.getloadavg()[0]
-        wall, cpu, rss_mib = _run_child(rec, tmp / "run")
+        wall, cpu, rss_mib = _run_child(rec, tmp / "run", [])
         load_after = os.getloadavg()[0]
         doc = json.loads((tmp / "run" / "run.json").read_text(encoding="utf-8"))
         metrics = evaluate_run(tmp / "run", rec, write=False)
+        sequential: dict[str, Any] | None = None
+        if args.compare_sequential:
+            s_wall, s_cpu, s_rss = _run_child(rec, tmp / "seq", ["run.concurrent=false"])
+            s_doc = json.loads((tmp / "seq" / "run.json").read_text(encoding="utf-8"))
+            sequential = {
+                "wall_s": s_wall,
+                "cpu_s": s_cpu,
+                "real_time_factor": float(s_doc["recording_duration_s"]) / s_wall,
+                "peak_rss_mib": s_rss,
+                "concurrent_rss_ratio": rss_mib / s_rss,
+                "identical_files": _same_files(tmp / "run", tmp / "seq"),
+                "stages": _stage_rows(s_doc),
+            }
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     recorded = float(doc["recording_duration_s"])
@@ -134,17 +188,9 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_s_per_recorded_s": cpu / recorded,
         "cpu_real_time_factor_on_budget": BUDGET_CORES * recorded / cpu,
         "peak_rss_mib": rss_mib,
-        "stages": {
-            s["name"]: {
-                "count": s["count"],
-                "cpu_ms_per_input": 1e3 * s.get("cpu_s", 0.0) / s["count"] if s["count"] else None,
-                "wall_ms_per_input": 1e3 * s["time_s"] / s["count"] if s["count"] else None,
-                "cpu_s": s.get("cpu_s"),
-            }
-            for s in doc["stages"]
-            if s["used"]
-        },
+        "stages": _stage_rows(doc),
         "accuracy": _accuracy(metrics),
+        "sequential": sequential,
     }
     print(f"profile {profile}, {recorded:.1f} s recorded, load average {load_before:.2f} -> {load_after:.2f}")
     print(
@@ -152,14 +198,19 @@ def main(argv: list[str] | None = None) -> int:
         f"{result['cpu_s_per_recorded_s']:.2f} CPU-s per recorded s (real time on {BUDGET_CORES} cores needs "
         f"<= {BUDGET_CORES}); peak RSS {rss_mib:.0f} MiB"
     )
-    print(f"{'stage':12s} {'inputs':>7s} {'CPU ms/input':>13s} {'wall ms/input':>14s}")
-    for name, st in result["stages"].items():
-        cpu_ms = "-" if st["cpu_ms_per_input"] is None else f"{st['cpu_ms_per_input']:.2f}"
-        wall_ms = "-" if st["wall_ms_per_input"] is None else f"{st['wall_ms_per_input']:.2f}"
-        print(f"{name:12s} {st['count']:7d} {cpu_ms:>13s} {wall_ms:>14s}")
+    _print_stages(result["stages"])
     print("accuracy (groundmap eval, same run):")
     for k, v in result["accuracy"].items():
         print(f"  {k:40s} {v if not isinstance(v, float) else f'{v:.4g}'}")
+    if sequential is not None:
+        same = sequential["identical_files"]
+        print(
+            f"sequential run: real-time factor {sequential['real_time_factor']:.3f} (wall {sequential['wall_s']:.1f} s,"
+            f" CPU {sequential['cpu_s']:.1f} s), peak RSS {sequential['peak_rss_mib']:.0f} MiB: the concurrent run "
+            f"uses {sequential['concurrent_rss_ratio']:.2f}x; byte-identical files: {sum(same.values())}/{len(same)}"
+            + ("" if all(same.values()) else f" (differ: {[n for n, ok in same.items() if not ok]})")
+        )
+        _print_stages(sequential["stages"])
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
     return 0
