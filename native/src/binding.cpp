@@ -8,6 +8,7 @@
 #include <stdexcept>
 
 #include "raycast.hpp"
+#include "sgm.hpp"
 #include "voxel.hpp"
 
 namespace py = pybind11;
@@ -253,4 +254,5 @@ PYBIND11_MODULE(_native, m) {
   m.def("obstacle_look", &obstacle_look, py::arg("texture_albedo"), py::arg("z"), py::arg("own_degc"));
   m.def("sample_fields", &sample_fields, py::arg("fields"), py::arg("x_min"), py::arg("y_max"), py::arg("cell"),
         py::arg("xy"), py::arg("n_threads"));
+  groundmap::bind_sgm(m);
 }

@@ -72,3 +72,75 @@ def voxel_average(
         raise InputError(f"voxel_average: voxel_m must be > 0, got {voxel_m}")
     out_xyz, out_attrs, count = native.voxel_average(p, a, float(voxel_m))
     return out_xyz, out_attrs, count
+
+
+def sgm_disparity(
+    left_grey: npt.NDArray[np.uint8],
+    right_grey: npt.NDArray[np.uint8],
+    lo_px: npt.NDArray[np.int16],
+    hi_px: npt.NDArray[np.int16],
+    *,
+    p1: int,
+    p2: int,
+    p2_edge: int,
+    uniqueness_pct: int,
+    lr_max_diff_px: int,
+    min_disparity_px: int,
+    max_disparity_px: int,
+    band_rows: int = 96,
+    warmup_rows: int = 24,
+    n_threads: int = DEFAULT_THREADS,
+) -> npt.NDArray[np.float32]:
+    """Semi-global matching of a rectified grey pair with a per-pixel disparity range (native/src/sgm.hpp).
+
+    left_grey, right_grey: (H, W) uint8. lo_px, hi_px: (H, W) inclusive range of each left pixel in px, clipped
+    to [min_disparity_px, max_disparity_px] and rounded outward to blocks of 8; hi < lo skips the pixel.
+    p1 / p2: path penalties of a 1 px / larger disparity step (census costs are 0..31); p2_edge > 0 lowers p2
+    across grey steps (p2 * e / (e + step)). uniqueness_pct: OpenCV's uniqueness ratio; lr_max_diff_px:
+    left-right tolerance (< 0 = no check). Rows are matched in fixed bands of ``band_rows`` (with ``warmup_rows``
+    of context), so the result does not depend on ``n_threads``. Returns (H, W) float32 px, NaN = invalid,
+    ``x_right = x_left - d``.
+    """
+    native = core()
+    a, b = np.asarray(left_grey), np.asarray(right_grey)
+    for name, img in (("left_grey", a), ("right_grey", b)):
+        if img.dtype != np.uint8 or img.ndim != 2 or img.size == 0:
+            raise InputError(f"sgm_disparity: {name} must be a non-empty (H, W) uint8 image, got {img.dtype} {img.shape}")
+    if a.shape != b.shape:
+        raise InputError(f"sgm_disparity: left {a.shape} and right {b.shape} images differ in shape")
+    lo, hi = np.asarray(lo_px), np.asarray(hi_px)
+    if lo.shape != a.shape or hi.shape != a.shape:
+        raise InputError(f"sgm_disparity: lo_px {lo.shape} and hi_px {hi.shape} must have the images' shape {a.shape}")
+    if not 0 <= p1 < p2 <= 4096:
+        raise InputError(f"sgm_disparity: need 0 <= p1 < p2 <= 4096, got p1 {p1}, p2 {p2}")
+    if p2_edge < 0:
+        raise InputError(f"sgm_disparity: p2_edge must be >= 0, got {p2_edge}")
+    if not 0 <= uniqueness_pct <= 99:
+        raise InputError(f"sgm_disparity: uniqueness_pct must be within 0..99, got {uniqueness_pct}")
+    if not -4096 < min_disparity_px <= max_disparity_px < 4096:
+        raise InputError(
+            f"sgm_disparity: need min_disparity_px <= max_disparity_px within (-4096, 4096), got "
+            f"{min_disparity_px}, {max_disparity_px}"
+        )
+    if band_rows < 1 or warmup_rows < 0 or n_threads < 1:
+        raise InputError(
+            f"sgm_disparity: band_rows >= 1, warmup_rows >= 0, n_threads >= 1, got {band_rows}, {warmup_rows}, "
+            f"{n_threads}"
+        )
+    out: npt.NDArray[np.float32] = native.sgm_disparity(
+        np.ascontiguousarray(a),
+        np.ascontiguousarray(b),
+        np.ascontiguousarray(lo, dtype=np.int16),
+        np.ascontiguousarray(hi, dtype=np.int16),
+        int(p1),
+        int(p2),
+        int(p2_edge),
+        int(uniqueness_pct),
+        int(lr_max_diff_px),
+        int(min_disparity_px),
+        int(max_disparity_px),
+        int(band_rows),
+        int(warmup_rows),
+        int(n_threads),
+    )
+    return out

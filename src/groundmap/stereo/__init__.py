@@ -8,6 +8,7 @@ the backend registry :data:`BACKENDS` with the :class:`DisparityBackend` protoco
 from groundmap.stereo.backends import BACKENDS, DisparityBackend, OpenCvSgbm, make_backend, register_backend
 from groundmap.stereo.band import DisparitySearch, GroundPlane, ground_band_search
 from groundmap.stereo.config import SgbmMode, StereoConfig
+from groundmap.stereo.native_sgm import NativeSgm
 from groundmap.stereo.points import disparity_to_points, statistical_outlier_filter, voxel_grid
 from groundmap.stereo.processor import StereoProcessor, StereoResult
 from groundmap.stereo.rectify import StereoRectification
@@ -17,6 +18,7 @@ __all__ = [
     "DisparityBackend",
     "DisparitySearch",
     "GroundPlane",
+    "NativeSgm",
     "OpenCvSgbm",
     "SgbmMode",
     "StereoConfig",

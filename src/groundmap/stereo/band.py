@@ -69,10 +69,13 @@ class DisparitySearch:
     """Per-row disparity search range of the rectified left image: rows with ``hi < lo`` are skipped (NaN).
 
     lo_px, hi_px: (H,) int32 inclusive bounds in px.
+    ground_disparity_px: with the ground band, (H, W) float32 expected ground disparity of each pixel (NaN above
+    the horizon), for backends that search per pixel (native-sgm); None = search the rows' ranges.
     """
 
     lo_px: IntRows
     hi_px: IntRows
+    ground_disparity_px: npt.NDArray[np.float32] | None = None
 
     @classmethod
     def full(cls, height_px: int, config: StereoConfig) -> DisparitySearch:
@@ -123,4 +126,5 @@ def ground_band_search(
         skip = np.arange(h) < first_ground
         lo[skip] = 0
         hi[skip] = -1
-    return DisparitySearch(lo, hi)
+    ground = d_ground.astype(np.float32) if config.ground_band else None
+    return DisparitySearch(lo, hi, ground)

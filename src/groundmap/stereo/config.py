@@ -55,6 +55,14 @@ class StereoConfig:
         band_overlap_rows: context rows matched above and below each strip.
       band_edge_fraction: if more than this fraction of a strip's valid pixels sit at the band's upper edge
         (something taller or closer than the band allows), the strip is matched again over the full range.
+    Native matcher (``backend: native-sgm``, docs/stereo.md "Native SGM"; census costs are 0..31 per pixel):
+      native_p1 / native_p2: path penalties of a 1 px / larger disparity step; native_p2_edge: > 0 lowers p2
+        across grey steps to ``p2 * e / (e + step)``, 0 = constant.
+      native_uniqueness_pct / native_lr_max_diff_px: uniqueness ratio and left-right tolerance (< 0 = off) of the
+        native matcher (the speckle filter is speckle_window_px / speckle_range_px, as for OpenCV).
+      native_widen_margin_px: with the ground band, each pixel searches the ground band
+        [d_ground - band_below_px, d_ground + band_above_px]; where a quarter-resolution full-range pass finds
+        something closer than that band nearby, the range is widened up to its disparity plus this margin.
     Points:
       max_depth_m: drop points farther than this along the optical axis (None = keep all).
       voxel_m: voxel edge of the thinning grid (positions and attributes are averaged per voxel).
@@ -86,6 +94,12 @@ class StereoConfig:
     band_strip_rows: int = 16
     band_overlap_rows: int = 8
     band_edge_fraction: float = 0.001
+    native_p1: int = 12
+    native_p2: int = 128
+    native_p2_edge: int = 8
+    native_uniqueness_pct: int = 3
+    native_lr_max_diff_px: int = 2
+    native_widen_margin_px: float = 6.0
     max_depth_m: float | None = 5.0
     voxel_m: float = 0.02
     outlier_k: int = 8
@@ -121,6 +135,14 @@ class StereoConfig:
             raise bad("band_strip_rows", "strip rows must be >= 1 and overlap >= 0")
         if not 0 < self.band_edge_fraction <= 1:
             raise bad("band_edge_fraction", "must be within (0, 1]")
+        if not 0 <= self.native_p1 < self.native_p2 <= 4096:
+            raise bad("native_p2", f"must be larger than native_p1 ({self.native_p1}) and at most 4096, p1 >= 0")
+        if self.native_p2_edge < 0:
+            raise bad("native_p2_edge", "must be >= 0 (0 = constant p2)")
+        if not 0 <= self.native_uniqueness_pct <= 99:
+            raise bad("native_uniqueness_pct", "must be within 0..99")
+        if not self.native_widen_margin_px >= 0:
+            raise bad("native_widen_margin_px", "must be >= 0")
         if self.max_depth_m is not None and not self.max_depth_m > 0:
             raise bad("max_depth_m", "must be > 0 or None")
         if not self.voxel_m >= 0:

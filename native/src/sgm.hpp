@@ -1,0 +1,42 @@
+// Semi-global matching with a per-pixel disparity range (groundmap's native stereo matcher).
+//
+// Cost: centre-symmetric census 9x7 (31 bits) on grey images, Hamming distance. Aggregation: 5 paths in one
+// top-down sweep (down, down-right, down-left, left-to-right, right-to-left), 16-bit path costs in 8-lane
+// vectors (GCC/Clang vector extensions: SSE2 on x86-64 baseline, NEON on aarch64, scalar code elsewhere).
+// Every pixel searches its own range [lo, hi], rounded outward to blocks of 8 disparities; a path cost of the
+// previous pixel outside its range counts as infinite, so with one range for every pixel this is ordinary SGM.
+// Then winner-take-all with a uniqueness ratio, parabolic sub-pixel, left-right check. A winner at the edge of
+// a pixel's range (that is not the edge of the global range) is invalid: the match may lie outside the band.
+#pragma once
+
+#include <cstdint>
+
+namespace pybind11 {
+class module_;
+}
+
+namespace groundmap {
+
+struct SgmParams {
+  int p1 = 8;                // penalty of a 1 px disparity change along a path
+  int p2 = 64;               // penalty of a larger change (> p1)
+  int p2_edge = 0;           // > 0: p2 * e / (e + |grey step|) (at least p1 + 1) between pixels of a path, so
+                             // disparity jumps are cheaper across intensity edges; 0 = constant p2
+  int uniqueness_pct = 10;   // best must beat every disparity farther than 1 px from it by this many percent
+  int disp12_max_diff = 1;   // left-right tolerance in px, < 0 = no check
+  int global_lo = 0;         // the global disparity range [global_lo, global_hi] (a pixel's range is clipped)
+  int global_hi = 63;
+  int band_rows = 96;        // rows are matched in bands of this height (fixed: results do not depend on threads)
+  int warmup_rows = 24;      // rows above a band aggregated (not output) so its downward paths start warm
+  int n_threads = 1;
+};
+
+// left, right: (h, w) grey uint8, row-major. lo, hi: (h, w) int16 inclusive range per pixel (hi < lo: skip).
+// out: (h, w) float32 disparity of the left image (x_right = x_left - d), NaN = invalid.
+void sgm_disparity(const uint8_t* left, const uint8_t* right, int h, int w, const int16_t* lo, const int16_t* hi,
+                   const SgmParams& params, float* out);
+
+// Python binding of this file's kernels (called from PYBIND11_MODULE).
+void bind_sgm(pybind11::module_& m);
+
+}  // namespace groundmap
