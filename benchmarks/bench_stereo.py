@@ -33,10 +33,14 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
+from groundmap import native
 from groundmap.eval.disparity import disparity_errors
 from groundmap.stereo import (
+    DisparitySearch,
+    NativeSgm,
     StereoConfig,
     StereoProcessor,
     StereoResult,
@@ -78,6 +82,8 @@ def variants(max_disp: int) -> dict[str, StereoConfig]:
             ground_band=True, band_obstacle_height_m=0.0, band_above_px=12.0, band_below_px=12.0, band_edge_fraction=1.0
         ),
         "SGBM band": base.replace(mode="sgbm", ground_band=True),
+        "native full": base.replace(backend="native-sgm"),
+        "native band": base.replace(backend="native-sgm", ground_band=True),
     }
 
 
@@ -103,6 +109,8 @@ def run(width: int, height: int, repeat: int, modes: list[str] | None, max_disp:
         left_r, right_r = proc.rect.rectify(pair.left, pair.right)
         ms, cpu_ms, disp = _best_ms_cpu(partial(proc.disparity, left_r, right_r), repeat)
         searched = proc.search.candidates() * width
+        if isinstance(proc.backend, NativeSgm):  # per-pixel ranges (coarse pass included)
+            searched = proc.backend.candidates
         if ref_full is None:
             ref_full = float(height * cfg.num_disparities * width)
         g = disparity_errors(disp, pair.disparity_px, mask=pair.ground_mask)
@@ -127,6 +135,19 @@ def run(width: int, height: int, repeat: int, modes: list[str] | None, max_disp:
             f"{name:26s} {ms:8.1f} {cpu_ms:8.1f} {rate:12.0f} {searched / ref_full:9.0%} {g.bad_px_fraction:9.2%} "
             f"{g.density:9.1%} {o.bad_px_fraction:9.2%} {o.density:9.1%} {widened:8d}"
         )
+
+    by_name = {r["matcher"]: r for r in rows}
+    ref = by_name.get("3WAY (default)")
+    for name in ("native full", "native band"):
+        if ref is not None and name in by_name:
+            r = by_name[name]
+            print(
+                f"{name} vs 3WAY (default), same frame, {native.DEFAULT_THREADS} threads each: CPU ms "
+                f"{r['cpu_ms']:.0f} vs {ref['cpu_ms']:.0f} (3WAY / native = {ref['cpu_ms'] / r['cpu_ms']:.2f}); "
+                f"ground bad-2 {r['ground_bad2']:.2%} vs "
+                f"{ref['ground_bad2']:.2%}, obstacle bad-2 {r['obstacle_bad2']:.2%} vs {ref['obstacle_bad2']:.2%}, "
+                f"obstacle density {r['obstacle_density']:.1%} vs {ref['obstacle_density']:.1%}"
+            )
 
     # per-step timings of the whole processor (default config) and the filter order
     proc = StereoProcessor(rig, StereoConfig(max_disparity_px=max_disp))
@@ -281,6 +302,29 @@ def run_recording(rec: Path, n_frames: int, repeat: int, block_size_px: int | No
     return out
 
 
+def run_middlebury(repeat: int) -> None:
+    """The vendored Middlebury Motorcycle pair, full search: OpenCV default vs native-sgm (bad-2, density, CPU)."""
+    from groundmap.stereo.backends import OpenCvSgbm
+
+    mb = Path(__file__).resolve().parents[1] / "tests" / "data" / "middlebury_motorcycle"
+    left = cv2.cvtColor(cv2.imread(str(mb / "motorcycle_left.png")), cv2.COLOR_BGR2RGB)
+    right = cv2.cvtColor(cv2.imread(str(mb / "motorcycle_right.png")), cv2.COLOR_BGR2RGB)
+    gt = np.load(mb / "motorcycle_disp.npz")["arr_0"]
+    cfg = StereoConfig()
+    search = DisparitySearch.full(left.shape[0], cfg)
+    print(f"\n== Middlebury Motorcycle {left.shape[1]}x{left.shape[0]}, full search {cfg.num_disparities} px")
+    for name, backend in (
+        ("3WAY (default)", OpenCvSgbm(cfg)),
+        ("native full", NativeSgm(cfg.replace(backend="native-sgm"))),
+    ):
+        _, cpu_ms, d = _best_ms_cpu(partial(backend.compute, left, right, search), repeat)
+        e = disparity_errors(d, gt)
+        print(
+            f"{name:16s} cpu ms {cpu_ms:7.1f}  bad-2 {e.bad_px_fraction:.2%}  density {e.density:.1%}  "
+            f"EPE {e.epe_px:.3f}"
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="tiny 160x120 input, one repetition (smoke test)")
@@ -290,6 +334,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=8, help="with --recording: first N frames (with truth if any)")
     ap.add_argument("--block-size-px", type=int, help="with --recording: matcher block size override")
     args = ap.parse_args(argv)
+    cv2.setNumThreads(native.DEFAULT_THREADS)  # OpenCV and the native matcher on the same thread count
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(
         f"load average {load:.1f} on {os.cpu_count()} cores (timings scale with it; numbers are best of "
@@ -300,7 +345,9 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if args.quick:
         run(160, 120, 1, args.mode, 32)
+        run_middlebury(1)
         return 0
+    run_middlebury(args.repeat)
     run(640, 480, args.repeat, args.mode, 64)
     run(1600, 1200, max(1, args.repeat - 1), args.mode, 160)
     return 0

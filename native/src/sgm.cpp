@@ -373,7 +373,8 @@ struct BandMatcher {
       V8 vm2 = splat(kInf);
       for (int j = 0; j < nb; ++j)
         vm2 = vmin(vm2, select(band_mask(splat(8 * (b0 + j)) + iota8(), d - 1, d + 1), splat(kInf), s[j]));
-      if (static_cast<int>(hmin(vm2)) * (100 - P.uniqueness_pct) < static_cast<int>(m) * 100) return;
+      // a tie is not unique either (OpenCV uses <, which lets a textureless region with zero cost through)
+      if (static_cast<int>(hmin(vm2)) * (100 - P.uniqueness_pct) <= static_cast<int>(m) * 100) return;
     }
     const int16_t* sf = reinterpret_cast<const int16_t*>(s);
     float ds = static_cast<float>(d);

@@ -105,7 +105,9 @@ def sgm_disparity(
     a, b = np.asarray(left_grey), np.asarray(right_grey)
     for name, img in (("left_grey", a), ("right_grey", b)):
         if img.dtype != np.uint8 or img.ndim != 2 or img.size == 0:
-            raise InputError(f"sgm_disparity: {name} must be a non-empty (H, W) uint8 image, got {img.dtype} {img.shape}")
+            raise InputError(
+                f"sgm_disparity: {name} must be a non-empty (H, W) uint8 image, got {img.dtype} {img.shape}"
+            )
     if a.shape != b.shape:
         raise InputError(f"sgm_disparity: left {a.shape} and right {b.shape} images differ in shape")
     lo, hi = np.asarray(lo_px), np.asarray(hi_px)

@@ -31,8 +31,7 @@ COARSE_DILATE = 2
 def _grey(img: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
     if img.ndim == 2:
         return np.ascontiguousarray(img)
-    out: npt.NDArray[np.uint8] = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
-    return out
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY), dtype=np.uint8)
 
 
 class NativeSgm:
@@ -52,14 +51,28 @@ class NativeSgm:
         return c.min_disparity_px, c.min_disparity_px + c.num_disparities - 1
 
     def _match(
-        self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], lo: npt.NDArray[np.int16],
-        hi: npt.NDArray[np.int16], glo: int, ghi: int,
+        self,
+        left: npt.NDArray[np.uint8],
+        right: npt.NDArray[np.uint8],
+        lo: npt.NDArray[np.int16],
+        hi: npt.NDArray[np.int16],
+        glo: int,
+        ghi: int,
     ) -> DisparityImage:
         c = self.config
         d = native.sgm_disparity(
-            left, right, lo, hi, p1=c.native_p1, p2=c.native_p2, p2_edge=c.native_p2_edge,
-            uniqueness_pct=c.native_uniqueness_pct, lr_max_diff_px=c.native_lr_max_diff_px,
-            min_disparity_px=glo, max_disparity_px=ghi, n_threads=self.n_threads,
+            left,
+            right,
+            lo,
+            hi,
+            p1=c.native_p1,
+            p2=c.native_p2,
+            p2_edge=c.native_p2_edge,
+            uniqueness_pct=c.native_uniqueness_pct,
+            lr_max_diff_px=c.native_lr_max_diff_px,
+            min_disparity_px=glo,
+            max_disparity_px=ghi,
+            n_threads=self.n_threads,
         )
         blocks_lo = np.floor_divide(np.maximum(lo, glo), 8)
         blocks_hi = np.floor_divide(np.minimum(hi, ghi), 8)
@@ -81,8 +94,8 @@ class NativeSgm:
         h, w = left.shape
         f = COARSE_FACTOR
         wc, hc = max(1, w // f), max(1, h // f)
-        left_c = cv2.resize(left, (wc, hc), interpolation=cv2.INTER_AREA)
-        right_c = cv2.resize(right, (wc, hc), interpolation=cv2.INTER_AREA)
+        left_c = np.asarray(cv2.resize(left, (wc, hc), interpolation=cv2.INTER_AREA), dtype=np.uint8)
+        right_c = np.asarray(cv2.resize(right, (wc, hc), interpolation=cv2.INTER_AREA), dtype=np.uint8)
         clo, chi = glo // f, -(-ghi // f)
         d_c = self._match(
             left_c, right_c, np.full((hc, wc), clo, np.int16), np.full((hc, wc), chi, np.int16), clo, chi
@@ -136,6 +149,11 @@ class NativeSgm:
             hi[inactive] = lo[inactive] - 1
         d = self._match(left, right, np.ascontiguousarray(lo), np.ascontiguousarray(hi), glo, ghi)
         d[inactive] = np.nan
+        if search.ground_disparity_px is not None:
+            # A match left of the right image's first column has no right pixel: over the full range the
+            # left-right check mostly rejects such winners (many left pixels compete for the same clamped
+            # border), within a narrow band it cannot, so they are invalid here.
+            d[np.arange(w, dtype=np.float32)[None, :] - d < 0] = np.nan
         return d
 
 
