@@ -9,7 +9,16 @@ import numpy as np
 import pytest
 
 from groundmap.errors import InputError
-from groundmap.fusion.spectral import band_mean, band_weights, check_covers, false_colour, ndvi
+from groundmap.fusion.spectral import (
+    LayerBands,
+    band_mean,
+    band_weights,
+    check_covers,
+    false_colour,
+    false_colour_from_channels,
+    ndvi,
+    ndvi_from_channels,
+)
 
 DATA = Path(__file__).parent / "data" / "spectra"
 
@@ -118,3 +127,33 @@ def test_false_colour_is_the_mean_of_the_first_second_and_last_third_of_the_band
     np.testing.assert_allclose(false_colour(np.arange(10.0)), [1.5, 5.0, 8.0])  # 4 + 3 + 3 bands
     with pytest.raises(InputError, match="B >= 3"):
         false_colour(np.zeros((4, 2)))
+
+
+def test_layer_bands_from_stored_uint16_lines_give_the_ndvi_and_false_colour_of_the_float_conversion() -> None:
+    # A folder recording's line: the ENVI BIL row (bands x pixels, uint16 = reflectance x 10000), seen as
+    # (pixels, bands); the channels sum its integers without converting any band to float.
+    rng = np.random.default_rng(3)
+    wl = 400.0 + 2.0 * np.arange(301)
+    bil = rng.integers(0, 65536, (301, 1920), dtype=np.uint16)  # up to the full range: no overflow
+    values = bil.T
+    refl = values.astype(np.float32) / np.float32(10000.0)  # what VisNirLine.reflectance gives
+    for width in (0.0, 10.0, 30.0):
+        bands = LayerBands.for_layers(wl, width)
+        ch = bands.channels(values, 10000.0)
+        assert ch.shape == (1920, 5) and ch.dtype == np.float64
+        np.testing.assert_allclose(ndvi_from_channels(ch), ndvi(refl, wl, width), atol=2e-7)
+        np.testing.assert_allclose(false_colour_from_channels(ch), false_colour(refl), rtol=2e-7)
+        red = np.flatnonzero(band_weights(wl, 670.0, width))
+        assert bands.runs[0] == (red[0], red[-1] + 1)
+        np.testing.assert_allclose(ch[:, 0], bil[red].astype(np.float64).mean(axis=0) / 10000.0, rtol=1e-12)
+    float_ch = LayerBands.for_layers(wl, 10.0).channels(refl)  # float sources (bags) go the same way
+    np.testing.assert_allclose(float_ch, LayerBands.for_layers(wl, 10.0).channels(values, 10000.0), rtol=1e-6)
+
+
+def test_layer_bands_reject_bands_that_miss_ndvi_or_values_with_other_bands() -> None:
+    with pytest.raises(InputError, match="NDVI needs 800 nm"):
+        LayerBands.for_layers(np.linspace(400.0, 700.0, 31))
+    bands = LayerBands.for_layers(np.linspace(400.0, 1000.0, 61))
+    with pytest.raises(InputError, match="61 bands"):
+        bands.channels(np.zeros((4, 60), np.uint16))
+    assert np.isnan(ndvi_from_channels(np.zeros(5)))

@@ -228,3 +228,19 @@ def test_points_beyond_the_maximum_depth_get_no_temperature_and_nearer_ones_are_
     assert np.all(np.isnan(near.temperature_degc[depth > 2.5]))
     with pytest.raises(InputError, match="max_depth_m"):
         sample_thermal(pts, counts, thermal, max_depth_m=0.0)
+
+
+def test_skipping_the_points_beyond_the_maximum_depth_gives_the_same_temperatures() -> None:
+    thermal = _thermal_camera()
+    counts = np.random.default_rng(8).integers(11000, 13000, (H, W), dtype=np.uint16)
+    g = np.linspace(-0.3, 0.3, 31)
+    bx, by = np.meshgrid(g, g)
+    box = np.column_stack([bx.ravel(), by.ravel(), np.full(bx.size, 2.0)])
+    pts = np.vstack([box, _plane_points(20000, seed=6)])
+    for limit in (2.2, 2.5, 3.5):
+        full = sample_thermal(pts, counts, thermal, max_depth_m=limit, splat_radius_px=1)
+        fast = sample_thermal(pts, counts, thermal, max_depth_m=limit, splat_radius_px=1, skip_beyond_max_depth=True)
+        np.testing.assert_array_equal(fast.temperature_degc, full.temperature_degc)
+        np.testing.assert_array_equal(fast.visible, full.visible)
+        assert np.count_nonzero(full.visible) > 500
+        assert not np.any(fast.in_image[full.depth_thermal_m > limit])  # never projected

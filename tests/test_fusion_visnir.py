@@ -9,10 +9,15 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from groundmap.errors import InputError
+from groundmap.fusion.config import FusionConfig
 from groundmap.fusion.spectral import ndvi
+from groundmap.fusion.stages import VisNirStage
 from groundmap.fusion.visnir import PixelPointIndex, VisNirPoints, line_points, project_lines
 from groundmap.geometry import Trajectory, make_transform
-from groundmap.rig import CameraModel, VisNirScanner
+from groundmap.mapping.grid import MapGeometry
+from groundmap.mapping.layers import CellSpectra
+from groundmap.rig import CameraModel, Rig, StereoRig, VisNirScanner
+from groundmap.types import VisNirLine
 
 W, H = 320, 240
 SPEED_MPS = 1.0
@@ -199,3 +204,67 @@ def test_lines_land_on_the_ground_through_terraced_stereo_depth_where_single_poi
     assert len(fitted) == len(single) == t_lines.size * scanner.n_pixels
     assert np.median(err_fit) < 0.004 and np.percentile(err_fit, 99) < 0.01
     assert np.median(err_one) > 2 * np.median(err_fit)
+
+
+def test_the_surface_fit_is_exact_on_a_plane_and_blind_where_the_window_is_empty() -> None:
+    cam = _left()
+    uv, pts = _stereo_frame(500_000_000)  # flat ground: inverse depth is linear in the normalised image coords
+    index = PixelPointIndex(uv, pts)
+    rng = np.random.default_rng(4)
+    q = np.column_stack([rng.uniform(20, 300, 500), rng.uniform(135, 225, 500)])
+    truth = _ground_hits(cam, q, _trajectory().interpolate([500_000_000])[0] @ _vehicle_from_left())
+    wfl = _trajectory().interpolate([500_000_000])[0] @ _vehicle_from_left()
+    z_true = ((truth - wfl[:3, 3]) @ wfl[:3, :3])[:, 2]
+    z = index.depth_at(q)
+    np.testing.assert_allclose(z, z_true, rtol=2e-3)  # locally linear in raw pixels: mild distortion only
+    assert np.all(np.isnan(index.depth_at(np.array([[150.0, 40.0], [np.nan, 150.0]]))))  # above the points
+
+
+def test_the_index_keeps_the_row_band_it_is_given_and_finds_only_points_within_the_radius() -> None:
+    uv, pts = _stereo_frame(0)
+    pts = pts.copy()
+    pts[10] = np.nan  # a point without a position is left out
+    band = PixelPointIndex(uv, pts, rows_px=(160.0, 180.0))
+    near = (uv[:, 1] >= 160) & (uv[:, 1] <= 180) & np.isfinite(pts).all(axis=1)
+    assert len(band) == np.count_nonzero(near)
+    q = np.array([[100.2, 170.3], [100.2, 190.0], [100.2, 181.6], [100.2, 182.4]])
+    got, found = band.query(q, radius_px=2.0)
+    assert found.tolist() == [True, False, True, False]  # 2 px beyond the band's last row (180) is the limit
+    np.testing.assert_allclose(got[0], pts[np.flatnonzero((uv[:, 0] == 100) & (uv[:, 1] == 170))[0]])
+    with pytest.raises(InputError, match="spread over"):
+        PixelPointIndex(np.array([[0.0, 0.0], [1e5, 1e5]]), np.ones((2, 3)))
+
+
+def test_the_stage_reads_only_the_layer_bands_of_uint16_lines_and_gives_the_ndvi_of_the_full_conversion() -> None:
+    cam, scanner, traj, vfl = _left(), _scanner(), _trajectory(), _vehicle_from_left()
+    right = CameraModel(W, H, cam.K, cam.dist, name="right")
+    rig = Rig(vehicle_from_left=vfl, stereo=StereoRig(cam, right, make_transform(t=[-0.04, 0, 0])), visnir=scanner)
+    cfg = FusionConfig(visnir_band_px=40.0)
+    stage = VisNirStage(rig, cfg, WL_NM, 0.02, lambda msg: None)
+    t_stereo = 500_000_000
+    uv, pts = _stereo_frame(t_stereo)
+    t_lines = t_stereo + np.arange(-5, 6, dtype=np.int64) * 7_812_500
+    truth = np.stack([_ground_hits(cam, scanner.line_in_left_px(), traj.interpolate([t])[0] @ vfl) for t in t_lines])
+    dn = np.stack([np.rint(_spectrum_at(x) * 10000.0) for x in truth]).astype(np.uint16)  # (L, P, B)
+    bil = np.ascontiguousarray(np.swapaxes(dn, 1, 2))  # as an ENVI BIL cube stores them: (L, B, P)
+    for i, t in enumerate(t_lines):
+        stage.update(VisNirLine(int(t), bil[i].T, i, scale=10000.0))
+    world, point_ndvi, n = stage.place(t_stereo, None, uv, pts, traj)
+    full = project_lines(
+        t_lines, dn.astype(np.float32) / np.float32(10000.0), t_stereo, uv, pts, scanner, cam, traj, vfl
+    )
+    assert n == t_lines.size and world.shape == full.world_m.shape
+    # The stage fits the surface over its row band only (another grid origin): the points agree to 0.1 mm.
+    np.testing.assert_allclose(world, full.world_m, atol=1e-4)
+    np.testing.assert_allclose(point_ndvi, ndvi(full.spectra, WL_NM, cfg.ndvi_width_nm), atol=2e-7)
+    cells, placed, _ = stage.result()
+    assert cells is not None and placed.shape == world.shape
+    reference = CellSpectra.from_points(stage.geometry, full.world_m, full.spectra, WL_NM)
+    np.testing.assert_array_equal(cells.cell_index, reference.cell_index)
+    g = MapGeometry.covering(1.0, -1.5, 3.0, 1.5, 0.02)  # the accumulation grid is 10 km wide: look at the patch
+    layer = cells.regrid(g).ndvi(cfg.ndvi_width_nm)
+    assert np.count_nonzero(np.isfinite(layer)) == len(cells) > 100
+    np.testing.assert_allclose(layer, reference.regrid(g).ndvi(cfg.ndvi_width_nm), atol=1e-6)
+    bad = VisNirStage(rig, cfg, WL_NM, 0.02, lambda msg: None)
+    bad.update(VisNirLine(int(t_stereo), np.zeros((scanner.n_pixels, 3), np.uint16), 0, scale=10000.0))
+    assert bad.place(t_stereo, None, uv, pts, traj)[2] == 1 and bad.result()[0] is None

@@ -6,10 +6,13 @@ import numpy as np
 import pytest
 
 from groundmap.errors import InputError
-from groundmap.fusion.spectral import false_colour, ndvi
+from groundmap.fusion.spectral import LayerBands, false_colour, ndvi
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.layers import (
+    CellBandAccumulator,
+    CellBands,
     CellSpectra,
+    flat_cells,
     rasterize_density,
     rasterize_elevation,
     rasterize_ndvi,
@@ -113,3 +116,52 @@ def test_merging_two_stores_equals_the_store_of_all_points() -> None:
     with pytest.raises(InputError, match="differ"):
         whole.merge(CellSpectra.empty(GEOM, wl[:-1]))
     assert len(CellSpectra.empty(GEOM, wl).merge(CellSpectra.empty(GEOM, wl))) == 0
+
+
+def test_cell_bands_give_the_ndvi_and_false_colour_of_the_cell_mean_spectra() -> None:
+    rng = np.random.default_rng(1)
+    wl = np.linspace(400, 1000, 61)
+    pts = np.column_stack([rng.uniform(-0.2, 1.7, 400), rng.uniform(-0.2, 1.2, 400), np.zeros(400)])
+    spectra = rng.uniform(0, 1, (400, wl.size))
+    spectra[5, 2] = np.nan  # a spectrum with a bad band is left out of both stores
+    bands = LayerBands.for_layers(wl, 30.0)
+    full = CellSpectra.from_points(GEOM, pts, spectra, wl)
+    compact = CellBands.from_points(GEOM, pts, bands.channels(spectra), bands)
+    np.testing.assert_array_equal(compact.cell_index, full.cell_index)
+    np.testing.assert_array_equal(compact.count, full.count)
+    np.testing.assert_allclose(compact.ndvi(30.0), full.ndvi(30.0), atol=1e-6)
+    np.testing.assert_allclose(compact.false_colour(), full.false_colour(), atol=1e-6)
+    assert np.isnan(compact.ndvi()[~np.isfinite(full.ndvi(30.0))]).all()
+    with pytest.raises(InputError, match="30 nm windows"):
+        compact.ndvi(10.0)
+    regridded = compact.regrid(MapGeometry(x_min_m=-0.5, y_max_m=1.5, cell_m=0.5, rows=4, cols=5))
+    assert regridded.count.sum() == compact.count.sum() and regridded.ndvi().shape == (4, 5)
+    halves = CellBands.from_points(GEOM, pts[:150], bands.channels(spectra[:150]), bands).merge(
+        CellBands.from_points(GEOM, pts[150:], bands.channels(spectra[150:]), bands)
+    )
+    np.testing.assert_allclose(halves.sum, compact.sum, rtol=1e-12)
+
+
+def test_the_accumulator_adds_frame_after_frame_across_tiles_and_far_apart_points() -> None:
+    rng = np.random.default_rng(2)
+    geom = MapGeometry(x_min_m=-100.0, y_max_m=100.0, cell_m=0.02, rows=10000, cols=10000)
+    bands = LayerBands.for_layers(np.linspace(400, 1000, 31))
+    frames = []
+    for k in range(6):  # a strip driven along x, each frame crossing tile borders
+        xy = np.column_stack([rng.uniform(k * 0.5, k * 0.5 + 1.5, 3000), rng.uniform(-0.8, 0.8, 3000)])
+        frames.append((np.column_stack([xy, np.zeros(3000)]), rng.uniform(0, 1, (3000, 5))))
+    far = np.array([[95.0, -95.0, 0.0], [-95.0, 95.0, 0.0], [0.01, 0.01, 0.0]])  # far apart in one frame
+    frames.append((far, rng.uniform(0, 1, (3, 5))))
+    acc = CellBandAccumulator(geom, bands, tile_cells=16)
+    for pts, ch in frames:
+        acc.add(pts, ch)
+    pts_all = np.concatenate([p for p, _ in frames])
+    ch_all = np.concatenate([c for _, c in frames])
+    flat, inside = flat_cells(geom, pts_all)
+    order = np.argsort(flat[inside], kind="stable")
+    cells, starts = np.unique(flat[inside][order], return_index=True)
+    got = acc.result()
+    np.testing.assert_array_equal(got.cell_index, cells)
+    np.testing.assert_array_equal(got.count, np.diff(np.r_[starts, inside.sum()]))
+    np.testing.assert_allclose(got.sum, np.add.reduceat(ch_all[inside][order], starts, axis=0), rtol=1e-12)
+    assert acc.n_points == pts_all.shape[0] and len(CellBandAccumulator(geom, bands).result()) == 0

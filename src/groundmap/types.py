@@ -85,12 +85,29 @@ class ThermalFrame:
 
 @dataclass(frozen=True, eq=False)
 class VisNirLine:
-    """One line of the VIS-NIR scanner: ``reflectance`` (n_pixels, n_bands) float32, fraction 0..1."""
+    """One line of the VIS-NIR scanner as its source holds it: ``values`` (n_pixels, n_bands), with reflectance
+    (fraction 0..1) = ``values / scale``.
+
+    A folder recording gives a memory-mapped view of the ENVI cube's uint16 row (nothing is read or converted
+    until used); a bag or an in-memory source float32 fractions with ``scale`` 1. :attr:`reflectance` converts the
+    whole line to float32; the fusion stage reads only the band groups its layers use
+    (``groundmap.fusion.spectral.LayerBands``), summed in integers, so 301-band lines at 128 Hz are never
+    converted to float.
+    """
 
     t_ns: int
-    reflectance: Float32Array
+    values: npt.NDArray[Any]
     index: int = -1
     sensor: Sensor = Sensor.VISNIR
+    scale: float = 1.0
+
+    @property
+    def reflectance(self) -> Float32Array:
+        """(n_pixels, n_bands) float32 reflectance fraction (``values / scale`` in float32; no copy when the values
+        already are float32 fractions)."""
+        if self.values.dtype == np.float32 and self.scale == 1.0:
+            return self.values
+        return np.asarray(self.values, dtype=np.float32) / np.float32(self.scale)
 
 
 @dataclass(frozen=True, eq=False)

@@ -12,6 +12,7 @@ first, second and last third of the bands.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -154,3 +155,90 @@ def false_colour(reflectance: npt.ArrayLike, n_bands: int | None = None) -> Floa
     parts = np.array_split(np.arange(r.shape[-1]), 3)
     r64 = r.astype(np.float64, copy=False)
     return np.stack([r64[..., p].mean(axis=-1) for p in parts], axis=-1).astype(np.float32)
+
+
+CHANNELS = ("red", "nir", "false_red", "false_green", "false_blue")  # LayerBands.channels' last axis
+
+
+def _run(weights: FloatArray, what: str) -> tuple[int, int]:
+    used = np.flatnonzero(weights)
+    if used.size == 0 or used[-1] - used[0] + 1 != used.size or not np.allclose(weights[used], weights[used[0]]):
+        raise InputError(f"{what}: expected equal weights on a contiguous run of bands")  # band_weights never does
+    return int(used[0]), int(used[-1]) + 1
+
+
+@dataclass(frozen=True)
+class LayerBands:
+    """The bands the VIS-NIR layers read, as five contiguous runs ``[start, stop)`` of band indices: NDVI's red and
+    NIR windows (:func:`band_weights` with the same centres and width) and the false colour's three thirds
+    (``np.array_split`` of the band axis, as :func:`false_colour`).
+
+    :meth:`channels` turns stored values (any dtype; a folder's uint16 ENVI rows) into the five channel means in
+    reflectance: integer values are summed per run in uint32 (exact: 65535 x 2^16 bands fit) and only the five
+    sums are converted, so a 301-band line costs one pass over its integers instead of a float conversion of
+    every band. NDVI and false colour are linear in the spectrum up to the final ratio, so the per-cell means
+    of these channels give exactly the NDVI and false colour of the cell's mean spectrum.
+    """
+
+    n_bands: int
+    runs: tuple[tuple[int, int], ...]  # (start, stop) per channel, in CHANNELS order
+    red_nm: float = NDVI_RED_NM
+    nir_nm: float = NDVI_NIR_NM
+    width_nm: float = 0.0
+
+    @classmethod
+    def for_layers(
+        cls,
+        wavelengths_nm: npt.ArrayLike,
+        width_nm: float = 0.0,
+        red_nm: float = NDVI_RED_NM,
+        nir_nm: float = NDVI_NIR_NM,
+    ) -> LayerBands:
+        """The runs for these bands; raises InputError when the bands miss an NDVI centre or are fewer than 3."""
+        wl = check_covers(wavelengths_nm, [red_nm, nir_nm], "NDVI")
+        if wl.size < 3:
+            raise InputError(f"VIS-NIR false colour needs at least 3 bands, got {wl.size}")
+        red = _run(band_weights(wl, red_nm, width_nm), "red window")
+        nir = _run(band_weights(wl, nir_nm, width_nm), "NIR window")
+        thirds = tuple((int(p[0]), int(p[-1]) + 1) for p in np.array_split(np.arange(wl.size), 3))
+        return cls(int(wl.size), (red, nir, *thirds), float(red_nm), float(nir_nm), float(width_nm))
+
+    @property
+    def n_channels(self) -> int:
+        return len(self.runs)
+
+    def channels(self, values: npt.ArrayLike, scale: float = 1.0) -> FloatArray:
+        """(..., 5) float64 mean reflectance of each run (CHANNELS order) of stored ``values`` (..., B), with
+        reflectance = ``values / scale``. NaN in a float run gives NaN in that channel."""
+        v = np.asarray(values)
+        if v.ndim < 1 or v.shape[-1] != self.n_bands:
+            raise InputError(f"values: expected the last axis to hold {self.n_bands} bands, got shape {v.shape}")
+        integer = np.issubdtype(v.dtype, np.integer)
+        if integer and (v.dtype.itemsize > 2 or np.issubdtype(v.dtype, np.signedinteger)):
+            v = v.astype(np.int64)  # wider or signed integers: sum exactly in int64
+            acc: type[np.generic] = np.int64
+        else:
+            acc = np.uint32 if integer else np.float64
+        # The band axis last: move it first so each run is a block of whole rows (a BIL line's (B, P) rows are
+        # contiguous, so the sums stream through memory once).
+        vb = np.moveaxis(v, -1, 0)
+        out = np.empty((*v.shape[:-1], len(self.runs)), dtype=np.float64)
+        for k, (a, b) in enumerate(self.runs):  # 5 runs, each one vectorised reduction
+            out[..., k] = vb[a:b].sum(axis=0, dtype=acc)
+            out[..., k] /= (b - a) * float(scale)
+        return out
+
+
+def ndvi_from_channels(channels: npt.ArrayLike) -> Float32Array:
+    """NDVI (...,) float32 from :meth:`LayerBands.channels` (or per-cell means of them); NaN where red + NIR <= 0."""
+    c = np.asarray(channels, dtype=np.float64)
+    red, nir = c[..., 0], c[..., 1]
+    s = nir + red
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(s > 0, (nir - red) / s, np.nan)
+    return np.asarray(out, dtype=np.float32)
+
+
+def false_colour_from_channels(channels: npt.ArrayLike) -> Float32Array:
+    """False colour (..., 3) float32 from :meth:`LayerBands.channels` (or per-cell means of them)."""
+    return np.asarray(np.asarray(channels)[..., 2:5], dtype=np.float32)

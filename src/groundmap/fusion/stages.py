@@ -17,12 +17,12 @@ import numpy.typing as npt
 from groundmap.errors import GroundmapError
 from groundmap.fusion.config import FusionConfig
 from groundmap.fusion.imu import AttitudeFilter, dynamic_acceleration_earth
-from groundmap.fusion.spectral import ndvi
+from groundmap.fusion.spectral import LayerBands, ndvi_from_channels
 from groundmap.fusion.thermal import sample_thermal_from_trajectory
-from groundmap.fusion.visnir import project_lines
+from groundmap.fusion.visnir import PixelPointIndex, pixel_rays, place_lines
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, rotation_from_quat_wxyz
 from groundmap.mapping.grid import MapGeometry
-from groundmap.mapping.layers import CellSpectra
+from groundmap.mapping.layers import CellBandAccumulator, CellBands
 from groundmap.rig import Rig
 from groundmap.sync import nearest
 from groundmap.types import ImuSample, ThermalFrame, VisNirLine
@@ -76,6 +76,7 @@ class ThermalStage:
                 trajectory,
                 self.rig.vehicle_from_left,
                 max_depth_m=self.config.thermal_max_depth_m,
+                skip_beyond_max_depth=True,  # only the temperatures are used: far points cost nothing
             )
         except GroundmapError as err:
             self.warn(f"thermal frame at {best.t_ns} ns skipped: {err}")
@@ -84,7 +85,15 @@ class ThermalStage:
 
 
 class VisNirStage:
-    """VIS-NIR lines -> world points with spectra and NDVI, placed on the stereo frame nearest to each line."""
+    """VIS-NIR lines -> world points with NDVI, placed on the stereo frame nearest to each line, and the per-cell
+    sums of the layers' channels.
+
+    Of each line only the five band runs of :class:`LayerBands` (NDVI's red and NIR windows, the false colour's
+    thirds) are read, summed in integers straight from the source's values (a folder's memory-mapped uint16
+    rows), so no line is converted to float or copied; the per-point NDVI and the cell sums come from those
+    channels. The geometry (:func:`place_lines`) indexes only the stereo points within ``visnir_band_px`` rows
+    of the scan line's image, with the scanner pixels' rays computed once.
+    """
 
     def __init__(self, rig: Rig, config: FusionConfig, wavelengths_nm: FloatArray, cell_m: float, warn: Warn) -> None:
         if rig.visnir is None or rig.stereo is None:
@@ -92,11 +101,16 @@ class VisNirStage:
         self.rig, self.scanner, self.left = rig, rig.visnir, rig.stereo.left
         self.config, self.wavelengths_nm, self.warn = config, wavelengths_nm, warn
         self.geometry = accumulation_geometry(cell_m)
+        self.bands = LayerBands.for_layers(wavelengths_nm, config.ndvi_width_nm, config.ndvi_red_nm, config.ndvi_nir_nm)
         self._lines: list[VisNirLine] = []
-        self._cells: CellSpectra | None = None
+        self._cells = CellBandAccumulator(self.geometry, self.bands)
+        self._placed = False
         self._points: list[FloatArray] = []
         self._ndvi: list[npt.NDArray[np.float32]] = []
-        self._v_line = self.scanner.line_in_left_px()[:, 1]
+        line_px = self.scanner.line_in_left_px()
+        self._v_line = line_px[:, 1]
+        self._rays = pixel_rays(self.left, line_px)  # fixed for the rig: undistorted once, not every frame
+        self._line_shape = (self.scanner.n_pixels, int(np.asarray(wavelengths_nm).size))
 
     def update(self, line: VisNirLine) -> None:
         self._lines.append(line)
@@ -119,42 +133,55 @@ class VisNirStage:
         none = (np.zeros((0, 3)), np.zeros(0, np.float32), 0)
         if not mine or points_left_m.shape[0] == 0:
             return none
-        # Index only the points near the scan line's image: a k-d tree over the whole cloud costs 10x more.
+        bad = [ln for ln in mine if ln.values.shape != self._line_shape]
+        if bad:
+            self.warn(
+                f"VIS-NIR lines near {t_ns} ns skipped: {len(bad)} of {len(mine)} are {bad[0].values.shape}, "
+                f"the scanner gives (pixels, bands) = {self._line_shape}"
+            )
+            return np.zeros((0, 3)), np.zeros(0, np.float32), len(mine)
+        # Index only the points near the scan line's image: the whole cloud costs several times more.
         band = self.config.visnir_band_px
-        v = pixel_left_raw_px[:, 1]
-        near = (v >= self._v_line.min() - band) & (v <= self._v_line.max() + band)
-        if not np.any(near):
-            return none
+        rows = (float(self._v_line.min()) - band, float(self._v_line.max()) + band)
         try:
-            pts = project_lines(
+            index = PixelPointIndex(pixel_left_raw_px, points_left_m, rows_px=rows)
+            if not len(index):
+                return none
+            world, li, pi = place_lines(
                 np.asarray([ln.t_ns for ln in mine], dtype=np.int64),
-                np.stack([ln.reflectance for ln in mine]),
                 t_ns,
-                pixel_left_raw_px[near],
-                points_left_m[near],
+                index,
                 self.scanner,
                 self.left,
                 trajectory,
                 self.rig.vehicle_from_left,
-                line_index=np.asarray([ln.index for ln in mine]),
+                rays=self._rays,
             )
         except GroundmapError as err:
             self.warn(f"VIS-NIR lines near {t_ns} ns skipped: {err}")
             return none
-        if not len(pts):
+        if not world.shape[0]:
             return np.zeros((0, 3)), np.zeros(0, np.float32), len(mine)
-        point_ndvi = ndvi(pts.spectra, self.wavelengths_nm, self.config.ndvi_width_nm).astype(np.float32)
-        self._points.append(pts.world_m)
+        # The layers' channels of the lines' found pixels only: 5 integer band sums each, no float spectra.
+        channels = np.empty((world.shape[0], self.bands.n_channels))
+        bounds = np.searchsorted(li, np.arange(len(mine) + 1))  # li is sorted (np.nonzero order)
+        for k, ln in enumerate(mine):  # ~17 lines a frame, each one vectorised pass over its stored values
+            a, b = int(bounds[k]), int(bounds[k + 1])
+            if b > a:
+                channels[a:b] = self.bands.channels(ln.values, ln.scale)[pi[a:b]]
+        point_ndvi = ndvi_from_channels(channels)
+        self._points.append(world)
         self._ndvi.append(point_ndvi)
-        store = CellSpectra.from_points(self.geometry, pts.world_m, pts.spectra, self.wavelengths_nm)
-        self._cells = store if self._cells is None else self._cells.merge(store)
-        return pts.world_m, point_ndvi, len(mine)
+        self._cells.add(world, channels)
+        self._placed = True
+        return world, point_ndvi, len(mine)
 
-    def result(self) -> tuple[CellSpectra | None, FloatArray, npt.NDArray[np.float32]]:
-        """The per-cell spectra (on :func:`accumulation_geometry`), every placed sample's world point and NDVI."""
+    def result(self) -> tuple[CellBands | None, FloatArray, npt.NDArray[np.float32]]:
+        """The per-cell channel sums (on :func:`accumulation_geometry`; None if no line was placed), every placed
+        sample's world point and NDVI."""
         pts = np.concatenate(self._points) if self._points else np.zeros((0, 3))
         values = np.concatenate(self._ndvi) if self._ndvi else np.zeros(0, np.float32)
-        return self._cells, pts, values
+        return (self._cells.result() if self._placed else None), pts, values
 
 
 class VibrationStage:

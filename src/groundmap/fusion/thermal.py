@@ -24,7 +24,7 @@ import numpy.typing as npt
 from scipy.ndimage import map_coordinates
 
 from groundmap.errors import InputError
-from groundmap.geometry import OutOfRange, Trajectory, check_array, check_transform, invert
+from groundmap.geometry import OutOfRange, Trajectory, check_array, check_transform, invert, transform_points
 from groundmap.rig import CameraModelName, ThermalCamera
 from groundmap.types import BoolArray, Float32Array, FloatArray
 
@@ -153,6 +153,7 @@ def sample_thermal(
     depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL,
     splat_radius_px: int = 0,
     max_depth_m: float | None = None,
+    skip_beyond_max_depth: bool = False,
 ) -> ThermalSample:
     """Temperature of each stereo point from one thermal frame.
 
@@ -165,7 +166,11 @@ def sample_thermal(
     than this along the thermal optical axis get no temperature (they still hide what is behind them); a
     thermal pixel's ground footprint grows with depth (``z / (f sin(grazing))``: 1.3 cm at 1.7 m, 3.4 cm at
     2.7 m for f = 235 px from 1 m height), so far samples blur edges that nearer frames of the same ground
-    see sharply. None keeps all. Returns a :class:`ThermalSample`.
+    see sharply. None keeps all. ``skip_beyond_max_depth``: points farther than ``max_depth_m`` are not
+    projected at all (their ``uv_thermal_px`` NaN, ``in_image`` False): the temperatures are the same, since a
+    point farther than the limit can only hide points farther still (a pixel's nearest depth is never set by
+    it when the pixel holds a point within the limit), and the far part of a cloud (half of it, or more, for a
+    2 m limit) costs the projection and the z-buffer nothing. Returns a :class:`ThermalSample`.
     """
     p = check_array(points_left_m, (None, 3), "points_left_m")
     c = np.asarray(counts)
@@ -181,10 +186,16 @@ def sample_thermal(
         if left_at_thermal_from_left_at_stereo is None
         else check_transform(left_at_thermal_from_left_at_stereo, "left_at_thermal_from_left_at_stereo")
     )
+    if max_depth_m is not None and not max_depth_m > 0:
+        raise InputError(f"max_depth_m: must be > 0 (or None for no limit), got {max_depth_m}")
     thermal_from_stereo = thermal.thermal_from_left @ motion
-    p_th = p @ thermal_from_stereo[:3, :3].T + thermal_from_stereo[:3, 3]
-    finite = np.all(np.isfinite(p_th), axis=1)
+    p_th = transform_points(thermal_from_stereo, p)  # cv2: a skinny (N, 3) @ (3, 3) in BLAS costs several times more
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(p_th[:, 0] + p_th[:, 1] + p_th[:, 2])
     depth = np.where(finite, p_th[:, 2], np.nan)
+    if skip_beyond_max_depth and max_depth_m is not None:
+        with np.errstate(invalid="ignore"):
+            finite &= depth <= max_depth_m
     if cam.model is CameraModelName.PINHOLE_RADTAN:
         # Cheap cone test before the (costly) OpenCV projection: drop points far outside the field of view.
         # The margin (twice the image's half-extent in normalised coordinates) dwarfs any radtan distortion.
@@ -204,8 +215,6 @@ def sample_thermal(
         uv_in, np.where(in_image, depth, np.nan), cam.size_px, depth_tolerance_m, depth_tolerance_rel, splat_radius_px
     )
     if max_depth_m is not None:
-        if not max_depth_m > 0:
-            raise InputError(f"max_depth_m: must be > 0 (or None for no limit), got {max_depth_m}")
         with np.errstate(invalid="ignore"):
             visible = visible & (depth <= max_depth_m)
     temp = np.full(p.shape[0], np.nan, dtype=np.float32)
@@ -228,6 +237,7 @@ def sample_thermal_from_trajectory(
     depth_tolerance_rel: float = DEFAULT_DEPTH_TOLERANCE_REL,
     splat_radius_px: int = 0,
     max_depth_m: float | None = None,
+    skip_beyond_max_depth: bool = False,
 ) -> ThermalSample:
     """:func:`sample_thermal` with the motion between the two stamps taken from ``trajectory``
     (``world_from_vehicle``; stamps outside its span hold the end pose). Shapes as in :func:`sample_thermal`.
@@ -242,4 +252,5 @@ def sample_thermal_from_trajectory(
         depth_tolerance_rel=depth_tolerance_rel,
         splat_radius_px=splat_radius_px,
         max_depth_m=max_depth_m,
+        skip_beyond_max_depth=skip_beyond_max_depth,
     )

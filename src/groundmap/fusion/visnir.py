@@ -25,109 +25,278 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial import cKDTree
 
 from groundmap.errors import InputError
 from groundmap.fusion.thermal import left_motion_between
-from groundmap.geometry import OutOfRange, Trajectory, check_array, check_transform
+from groundmap.geometry import OutOfRange, Trajectory, check_array, check_transform, transform_points
 from groundmap.rig import CameraModel, CameraModelName, VisNirScanner
 from groundmap.types import BoolArray, Float32Array, FloatArray, IntArray
 
 DEFAULT_RADIUS_PX = 2.0
 DEFAULT_SURFACE_RADIUS_PX = 15.0
-SURFACE_THIN = 12  # depth_at fits every 12th stereo point
+SURFACE_THIN = 4  # the surface fit takes every 4th stereo point: ~220 points in a 30 x 30 px window
+SURFACE_BLOCK = 5  # a fit window is 5 x 5 cells of 2 * radius / 5 px (6 px for the 15 px default)
+SURFACE_MIN_FILL = 0.2  # a window whose (thinned) points cover less than 20 % of its pixels gives no depth
 SURFACE_MAX_SHIFT_REL = 0.02  # a fit moving the point by more than 2 % of its range straddles a depth edge
+MAX_INDEX_CELLS = 50_000_000  # the pixel index image; raw left pixels of a camera span far fewer
+
+
+@dataclass(frozen=True, eq=False)
+class _SurfaceGrid:
+    """Inverse-depth planes ``b = b0 + bu (u - uc) + bv (v - vc)`` fitted around each cell centre (uc, vc)."""
+
+    u0: float
+    v0: float
+    cell_px: float
+    valid: FloatArray  # (rows, cols): 1 where the window held a plane, 0 where too few points or collinear
+    b0: FloatArray  # (rows * cols,) inverse depth at the cell centre (0 where not valid), 1/m
+    bu: FloatArray  # (rows * cols,) its gradient along u and v, 1/(m px)
+    bv: FloatArray
 
 
 class PixelPointIndex:
-    """Stereo points indexed by their raw left-image pixel: ``query`` returns the point under a pixel.
+    """Stereo points indexed by their raw left-image pixel: ``query`` returns a point under a pixel,
+    ``depth_at`` the local stereo surface's depth there.
 
     ``pixel_left_raw_px`` (N, 2) float (u, v) raw (distorted) left pixels of the points ``points_left_m``
-    (N, 3) in the raw left optical frame; rows with a NaN are left out.
+    (N, 3) in the raw left optical frame; rows with a NaN are left out. ``rows_px`` (v_min, v_max) optionally
+    keeps only the points in those raw rows (the scan line's image band), which is cheaper than selecting them
+    beforehand (one pass over the cloud's v, then the finiteness check on the band only).
+
+    Stereo points come from a regular rectified pixel grid, so in the raw image they are about one per pixel:
+    the index is an image of 1-px cells holding one point's row each (the last of the points rounding to it),
+    built with one scatter; the surface is a grid of inverse-depth planes fitted once per frame
+    (:meth:`depth_at`). Neither needs a k-d tree.
     """
 
-    def __init__(self, pixel_left_raw_px: npt.ArrayLike, points_left_m: npt.ArrayLike) -> None:
-        px = check_array(pixel_left_raw_px, (None, 2), "pixel_left_raw_px")
-        pts = check_array(points_left_m, (px.shape[0], 3), "points_left_m")
-        good = np.all(np.isfinite(px), axis=1) & np.all(np.isfinite(pts), axis=1)
-        self.pixel_px: FloatArray = px[good]
-        self.points_left_m: FloatArray = pts[good]
-        self._tree = cKDTree(self.pixel_px) if self.pixel_px.shape[0] else None
-        self._sparse: tuple[cKDTree, FloatArray, FloatArray] | None = None
+    def __init__(
+        self,
+        pixel_left_raw_px: npt.ArrayLike,
+        points_left_m: npt.ArrayLike,
+        rows_px: tuple[float, float] | None = None,
+    ) -> None:
+        px = np.asarray(pixel_left_raw_px, dtype=np.float64)
+        pts = np.asarray(points_left_m, dtype=np.float64)
+        if px.ndim != 2 or px.shape[1] != 2:
+            px = check_array(px, (None, 2), "pixel_left_raw_px")
+        if pts.ndim != 2 or pts.shape != (px.shape[0], 3):
+            pts = check_array(pts, (px.shape[0], 3), "points_left_m")
+        if rows_px is not None:
+            v = px[:, 1]
+            with np.errstate(invalid="ignore"):
+                band = np.flatnonzero((v >= rows_px[0]) & (v <= rows_px[1]))
+            px, pts = np.take(px, band, axis=0), np.take(pts, band, axis=0)  # take: ~10x faster than px[band]
+        # A row with a NaN or inf anywhere has a non-finite sum (column adds: reductions over axis 1 of width
+        # 2 or 3 are slow in numpy).
+        with np.errstate(invalid="ignore"):
+            good = np.isfinite(px[:, 0] + px[:, 1] + pts[:, 0] + pts[:, 1] + pts[:, 2])
+        if not good.all():
+            keep = np.flatnonzero(good)
+            px, pts = np.take(px, keep, axis=0), np.take(pts, keep, axis=0)
+        self.pixel_px: FloatArray = px
+        self.points_left_m: FloatArray = pts
+        self._surface: dict[float, _SurfaceGrid | None] = {}
+        self._u0 = self._v0 = 0
+        self._image = np.full((0, 0), -1, dtype=np.int32)
+        if px.shape[0]:
+            ui = np.rint(px[:, 0]).astype(np.int64)
+            vi = np.rint(px[:, 1]).astype(np.int64)
+            self._u0, self._v0 = int(ui.min()), int(vi.min())
+            w, h = int(ui.max()) - self._u0 + 1, int(vi.max()) - self._v0 + 1
+            if w * h > MAX_INDEX_CELLS:
+                raise InputError(
+                    f"pixel_left_raw_px: points spread over {w} x {h} px; expected raw pixels of one camera image"
+                )
+            self._image = np.full((h, w), -1, dtype=np.int32)
+            self._image[vi - self._v0, ui - self._u0] = np.arange(px.shape[0], dtype=np.int32)
 
     def __len__(self) -> int:
         return int(self.points_left_m.shape[0])
 
-    def depth_at(self, uv_px: npt.ArrayLike, radius_px: float = DEFAULT_SURFACE_RADIUS_PX, k: int = 64) -> FloatArray:
-        """The stereo surface's depth (z, m) at each (Q, 2) pixel from a local fit: (Q,) float64, NaN where
-        fewer than 12 points lie within ``radius_px``.
-
-        Inverse depth is fitted as a linear function of the pixel (a plane's inverse depth is linear in the
-        normalised image coordinates, so locally in raw pixels) over up to ``k`` points within ``radius_px``
-        (least squares), and evaluated at the pixel. A single stereo point carries its disparity's sub-pixel
-        quantisation (1/16 px: 11 mm of depth at 2 m for a 4 cm baseline), which terraces the ground into
-        fronto-parallel steps a few rows long, and its matching noise; the fit over several rows has neither.
-        """
-        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
-        out = np.full(uv.shape[0], np.nan)
-        good = np.all(np.isfinite(uv), axis=1)
-        if self._tree is None or len(self) < 12 * SURFACE_THIN or not np.any(good):
-            return out
-        if self._sparse is None:  # every SURFACE_THIN-th point: the wide window holds ~60 points
-            self._sparse = (
-                cKDTree(self.pixel_px[::SURFACE_THIN]),
-                self.pixel_px[::SURFACE_THIN],
-                self.points_left_m[::SURFACE_THIN, 2].copy(),
-            )
-        tree, pix, zs = self._sparse
-        n = pix.shape[0]
-        rows = np.flatnonzero(good)
-        _, idx = tree.query(uv[rows], k=min(int(k), n), distance_upper_bound=float(radius_px))
-        idx = idx.reshape(rows.size, -1)
-        valid = idx < n
-        cnt = valid.sum(axis=1)
-        safe = np.where(valid, idx, 0)
-        w = valid.astype(np.float64)
-        # The normal equations of the fit b = c0 + c1 du + c2 dv from their six distinct sums (zero weight for
-        # missing neighbours): the same numbers as A^T A / A^T b over (Q, k, 3), without building A.
-        q_uv = uv[rows]
-        du = (pix[safe, 0] - q_uv[:, :1]) * w  # (Q, k)
-        dv = (pix[safe, 1] - q_uv[:, 1:]) * w
-        with np.errstate(divide="ignore", invalid="ignore"):
-            b = np.where(valid, 1.0 / zs[safe], 0.0)
-        s_u, s_v = du.sum(axis=1), dv.sum(axis=1)
-        s_uu, s_uv, s_vv = (du * du).sum(axis=1), (du * dv).sum(axis=1), (dv * dv).sum(axis=1)
-        ata = np.stack(
-            [np.stack([w.sum(axis=1), s_u, s_v], -1), np.stack([s_u, s_uu, s_uv], -1), np.stack([s_v, s_uv, s_vv], -1)],
-            axis=-2,
-        ) + 1e-9 * np.eye(3)
-        atb = np.stack([b.sum(axis=1), (b * du).sum(axis=1), (b * dv).sum(axis=1)], axis=-1)
-        ok = (cnt >= 12) & (np.abs(np.linalg.det(ata)) > 1e-6)
-        sol = np.zeros((rows.size, 3))
-        if np.any(ok):
-            sol[ok] = np.linalg.solve(ata[ok], atb[ok][..., None])[..., 0]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            z = np.where(ok & (sol[:, 0] > 0), 1.0 / sol[:, 0], np.nan)
-        out[rows] = z
+    def _cells(self, uv: FloatArray) -> IntArray:
+        """Point row in each (Q, 2) pixel's 1-px cell, -1 where empty or outside (NaN pixels: -1)."""
+        h, w = self._image.shape
+        out = np.full(uv.shape[0], -1, dtype=np.int64)
+        with np.errstate(invalid="ignore"):
+            c = np.rint(uv[:, 0]) - self._u0
+            r = np.rint(uv[:, 1]) - self._v0
+            ok = (c >= 0) & (c < w) & (r >= 0) & (r < h)
+        out[ok] = self._image[r[ok].astype(np.int64), c[ok].astype(np.int64)]
         return out
 
     def query(self, uv_px: npt.ArrayLike, radius_px: float = DEFAULT_RADIUS_PX) -> tuple[FloatArray, BoolArray]:
-        """Nearest point within ``radius_px`` of each (Q, 2) pixel: ((Q, 3) points, NaN where none; (Q,) found)."""
+        """A point within ``radius_px`` of each (Q, 2) pixel: ((Q, 3) points, NaN where none; (Q,) found).
+
+        The point in the pixel's own 1-px cell when there is one (within 0.71 px), else the nearest of those in
+        the cells within ``radius_px + 0.71`` (one point per cell: where several round to a cell, one of them).
+        """
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
         out = np.full((uv.shape[0], 3), np.nan)
         found = np.zeros(uv.shape[0], dtype=bool)
-        good = np.all(np.isfinite(uv), axis=1)
-        if self._tree is None or not np.any(good):
+        if len(self) == 0 or uv.shape[0] == 0:
             return out, found
-        _, idx = self._tree.query(uv[good], k=1, distance_upper_bound=float(radius_px))
-        hit = idx < len(self)
-        rows = np.flatnonzero(good)[hit]
-        out[rows] = self.points_left_m[idx[hit]]
-        found[rows] = True
+        idx = self._cells(uv)
+        if radius_px < 0.75:  # else a point rounding to the pixel's own cell is within 0.71 px of it
+            own = self.pixel_px[np.maximum(idx, 0)] - uv
+            with np.errstate(invalid="ignore"):
+                idx[own[:, 0] ** 2 + own[:, 1] ** 2 > float(radius_px) ** 2] = -1
+        miss = np.flatnonzero((idx < 0) & np.isfinite(uv[:, 0] + uv[:, 1]))
+        if miss.size:
+            reach = float(radius_px) + 0.75
+            n = int(np.ceil(reach))
+            du, dv = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1))
+            keep = (du**2 + dv**2 <= reach**2) & ((du != 0) | (dv != 0))
+            offsets = np.stack([du[keep], dv[keep]], axis=1).astype(np.float64)  # (K, 2), K ~ 20 for 2 px
+            cand_uv = (uv[miss, None, :] + offsets[None]).reshape(-1, 2)
+            cand = self._cells(cand_uv).reshape(miss.size, -1)
+            dc = self.pixel_px[np.maximum(cand, 0)] - uv[miss, None, :]
+            d2c = dc[..., 0] ** 2 + dc[..., 1] ** 2
+            d2c[cand < 0] = np.inf
+            best = np.argmin(d2c, axis=1)
+            best_d2 = d2c[np.arange(miss.size), best]
+            idx[miss] = np.where(best_d2 <= float(radius_px) ** 2, cand[np.arange(miss.size), best], -1)
+        found = idx >= 0
+        out[found] = self.points_left_m[idx[found]]
         return out, found
 
+    def _surface_grid(self, radius_px: float) -> _SurfaceGrid | None:
+        """The plane grid for this window radius, fitted once (every SURFACE_THIN-th point)."""
+        key = float(radius_px)
+        if key in self._surface:
+            return self._surface[key]
+        grid = None
+        cell = max(1.0, round(2.0 * key / SURFACE_BLOCK))
+        px = self.pixel_px[::SURFACE_THIN]
+        z = self.points_left_m[::SURFACE_THIN, 2]
+        front = z > 0
+        px, z = px[front], z[front]
+        if px.shape[0] >= 12:
+            u0, v0 = float(px[:, 0].min()), float(px[:, 1].min())
+            ci = ((px[:, 0] - u0) // cell).astype(np.int64)
+            ri = ((px[:, 1] - v0) // cell).astype(np.int64)
+            rows, cols = int(ri.max()) + 1, int(ci.max()) + 1
+            flat = ri * cols + ci
+            du = px[:, 0] - (u0 + (ci + 0.5) * cell)  # relative to the own cell's centre: small numbers
+            dv = px[:, 1] - (v0 + (ri + 0.5) * cell)
+            b = 1.0 / z
+            n = rows * cols
 
-def _rays(camera: CameraModel, uv_px: FloatArray) -> FloatArray:
+            def acc(w: FloatArray | None) -> npt.NDArray[np.float64]:
+                return np.bincount(flat, weights=w, minlength=n).astype(np.float64).reshape(rows, cols)
+
+            m = {
+                "n": acc(None),
+                "u": acc(du),
+                "v": acc(dv),
+                "uu": acc(du * du),
+                "uv": acc(du * dv),
+                "vv": acc(dv * dv),
+                "b": acc(b),
+                "bu": acc(b * du),
+                "bv": acc(b * dv),
+            }
+            grid = _fit_planes(m, u0, v0, cell)
+        self._surface[key] = grid
+        return grid
+
+    def depth_at(self, uv_px: npt.ArrayLike, radius_px: float = DEFAULT_SURFACE_RADIUS_PX) -> FloatArray:
+        """The stereo surface's depth (z, m) at each (Q, 2) pixel from local plane fits: (Q,) float64, NaN where
+        no fit is near.
+
+        Inverse depth is fitted as a linear function of the pixel (a plane's inverse depth is linear in the
+        normalised image coordinates, so locally in raw pixels) by least squares over the (thinned) points of a
+        square window of about ``2 * radius_px`` around each cell centre of a grid of ``2 * radius_px / 5`` px
+        cells, once per frame (moments per cell by ``np.bincount``, summed over 5 x 5 cells by a box filter);
+        a pixel's depth blends the planes of the four cell centres around it bilinearly (each plane evaluated at
+        the pixel), so it is continuous. A single stereo point carries its disparity's sub-pixel quantisation
+        (1/16 px: 11 mm of depth at 2 m for a 4 cm baseline), which terraces the ground into fronto-parallel
+        steps a few rows long, and its matching noise; the fit over several rows has neither. A window whose
+        points fill less than 20 % of it, or lie on a line, gives no plane.
+        """
+        uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
+        out = np.full(uv.shape[0], np.nan)
+        grid = self._surface_grid(radius_px) if len(self) else None
+        if grid is None or uv.shape[0] == 0:
+            return out
+        # The grid has a ring of empty cells around it (valid 0), so the four corners of any pixel within a
+        # cell of the data are inside it: gathers from flat arrays, no bounds checks per corner.
+        rows, cols = grid.valid.shape
+        fx = (uv[:, 0] - grid.u0) / grid.cell_px - 0.5
+        fy = (uv[:, 1] - grid.v0) / grid.cell_px - 0.5
+        with np.errstate(invalid="ignore"):
+            good = (fx >= 0) & (fx < cols - 1) & (fy >= 0) & (fy < rows - 1)
+        q = np.flatnonzero(good)
+        fxq, fyq = fx[q], fy[q]
+        ix0, iy0 = fxq.astype(np.int64), fyq.astype(np.int64)  # floor: both are >= 0 here
+        wx, wy = fxq - ix0, fyq - iy0
+        du0, dv0 = (fxq - ix0) * grid.cell_px, (fyq - iy0) * grid.cell_px  # from corner (0, 0)'s centre, px
+        flat0 = iy0 * cols + ix0
+        num = np.zeros(q.size)
+        den = np.zeros(q.size)
+        for ox, oy in ((0, 0), (1, 0), (0, 1), (1, 1)):  # the four plane centres around each pixel
+            f = flat0 + (oy * cols + ox)
+            w = (wx if ox else 1.0 - wx) * (wy if oy else 1.0 - wy) * np.take(grid.valid, f)
+            b = (
+                np.take(grid.b0, f)
+                + np.take(grid.bu, f) * (du0 - ox * grid.cell_px)
+                + np.take(grid.bv, f) * (dv0 - oy * grid.cell_px)
+            )
+            num += w * b
+            den += w
+        with np.errstate(divide="ignore", invalid="ignore"):
+            b_q = num / den
+            out[q] = np.where((den > 1e-6) & (b_q > 0), 1.0 / b_q, np.nan)
+        return out
+
+
+def _box(img: FloatArray, kernel: FloatArray) -> FloatArray:
+    """Correlation of a (rows, cols) image with a small kernel, zero outside (cells without points)."""
+    return np.asarray(cv2.filter2D(img, cv2.CV_64F, kernel, borderType=cv2.BORDER_CONSTANT), dtype=np.float64)
+
+
+def _fit_planes(m: dict[str, FloatArray], u0: float, v0: float, cell: float) -> _SurfaceGrid | None:
+    """Least-squares inverse-depth planes over SURFACE_BLOCK x SURFACE_BLOCK cells around each cell.
+
+    ``m`` holds per-cell moments about each cell's own centre (n, sums of du, dv, du^2, du dv, dv^2, b, b du,
+    b dv). Moved to the window's centre cell, a neighbour at offset (ox, oy) cells contributes du + ox * cell:
+    so the window sums are box filters of the moments plus ramp-weighted filters of the lower ones.
+    """
+    k = SURFACE_BLOCK
+    o = (np.arange(k, dtype=np.float64) - k // 2) * cell
+    one = np.ones((k, k))
+    X = np.broadcast_to(o[None, :], (k, k)).copy()  # the tap's u offset from the window centre, px
+    Y = np.broadcast_to(o[:, None], (k, k)).copy()
+    n = _box(m["n"], one)
+    su = _box(m["u"], one) + _box(m["n"], X)
+    sv = _box(m["v"], one) + _box(m["n"], Y)
+    suu = _box(m["uu"], one) + 2.0 * _box(m["u"], X) + _box(m["n"], X * X)
+    svv = _box(m["vv"], one) + 2.0 * _box(m["v"], Y) + _box(m["n"], Y * Y)
+    suv = _box(m["uv"], one) + _box(m["v"], X) + _box(m["u"], Y) + _box(m["n"], X * Y)
+    sb = _box(m["b"], one)
+    sbu = _box(m["bu"], one) + _box(m["b"], X)
+    sbv = _box(m["bv"], one) + _box(m["b"], Y)
+    min_n = max(12.0, SURFACE_MIN_FILL * (k * cell) ** 2 / SURFACE_THIN)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mu, mv, mb = su / n, sv / n, sb / n
+        cuu, cvv, cuv = suu - su * mu, svv - sv * mv, suv - su * mv
+        cbu, cbv = sbu - sb * mu, sbv - sb * mv
+        det = cuu * cvv - cuv * cuv
+        ok = (n >= min_n) & (det > 1e-3 * np.abs(cuu * cvv)) & (cuu > 0) & (cvv > 0)
+        bu = (cbu * cvv - cbv * cuv) / det
+        bv = (cbv * cuu - cbu * cuv) / det
+        b0 = mb - bu * mu - bv * mv
+    if not np.any(ok):
+        return None
+
+    def padded(a: FloatArray) -> FloatArray:  # one empty cell on every side (see depth_at)
+        return np.pad(np.where(ok, a, 0.0), 1).reshape(-1)
+
+    return _SurfaceGrid(
+        u0 - cell, v0 - cell, cell, np.pad(ok.astype(np.float64), 1), padded(b0), padded(bu), padded(bv)
+    )
+
+
+def pixel_rays(camera: CameraModel, uv_px: FloatArray) -> FloatArray:
     """(P, 3) rays (z = 1) in the optical frame of raw (distorted) pixels (P, 2)."""
     pts = uv_px.reshape(-1, 1, 2).astype(np.float64)
     if camera.model is CameraModelName.PINHOLE_EQUI:
@@ -148,6 +317,7 @@ def line_points(
     radius_px: float = DEFAULT_RADIUS_PX,
     iterations: int = 2,
     surface_radius_px: float = DEFAULT_SURFACE_RADIUS_PX,
+    rays: FloatArray | None = None,
 ) -> tuple[FloatArray, BoolArray]:
     """The stereo point each scanner pixel sees, for L lines against one stereo frame.
 
@@ -158,7 +328,8 @@ def line_points(
     stereo stamp*, NaN where none; (L, P) found mask). Vectorised over L * P. With ``surface_radius_px`` > 0
     each found point is then moved to where the scanner pixel's ray meets the plane of the stereo points within
     that radius (:meth:`PixelPointIndex.depth_at`), which removes the disparity quantisation of the single
-    stereo point (0 keeps the point itself).
+    stereo point (0 keeps the point itself). ``rays`` (P, 3) the scanner pixels' rays (:func:`pixel_rays`), which
+    are fixed for a rig: pass them to skip undistorting the line every frame.
     """
     uv_line = check_array(line_px, (None, 2), "line_px")
     if left_at_stereo_from_left_at_line is None:
@@ -174,7 +345,10 @@ def line_points(
     if iterations < 1 or radius_px <= 0:
         raise InputError(f"line_points: iterations must be >= 1 and radius_px > 0, got {iterations}, {radius_px}")
     n_lines, n_px = T.shape[0], uv_line.shape[0]
-    rays = _rays(left_camera, uv_line)  # (P, 3), line frame == left frame at the line stamp
+    if rays is None:
+        rays = pixel_rays(left_camera, uv_line)  # (P, 3), line frame == left frame at the line stamp
+    elif rays.shape != (n_px, 3):
+        raise InputError(f"rays: expected ({n_px}, 3) for the {n_px} line pixels, got {rays.shape}")
     first, ok0 = index.query(uv_line, radius_px)
     z0 = first[:, 2]
     if not np.any(ok0):
@@ -182,47 +356,50 @@ def line_points(
     # Pixels with no point under them at the stereo stamp start from the line's median depth.
     z = np.broadcast_to(np.where(ok0, z0, np.nanmedian(z0)), (n_lines, n_px)).copy()
     R, t = T[:, :3, :3], T[:, :3, 3]
-    R_inv, t_inv = np.swapaxes(R, 1, 2), -np.einsum("lji,lj->li", R, t)
+    t_inv = -np.matmul(t[:, None, :], R)[:, 0]  # (L, 3): left_at_line_from_left_at_stereo = (R^T, -R^T t)
+    # Batched 3x3 products as matmul (row vectors: R @ x is x @ R^T), which is BLAS-fast where einsum over
+    # (L, P, 3) is not. The rays in the stereo frame are fixed per line: a ray point at depth z is z * D + t.
+    D = np.matmul(rays[None], np.swapaxes(R, 1, 2))  # (L, P, 3)
+    R_z = R[:, :, 2:3]  # (L, 3, 1): z in the line frame of a stereo-frame point q is q @ R[:, :, 2] + t_inv_z
     pts = np.full((n_lines, n_px, 3), np.nan)
     found = np.zeros((n_lines, n_px), dtype=bool)
     for _ in range(int(iterations)):  # a fixed number of vectorised passes
-        x_line = rays[None] * z[..., None]  # (L, P, 3)
-        x_stereo = np.einsum("lij,lpj->lpi", R, x_line) + t[:, None]
+        x_stereo = D * z[..., None] + t[:, None]
         uv, inside = left_camera.project(x_stereo.reshape(-1, 3))
         uv[~inside] = np.nan
-        q, hit = index.query(uv, radius_px)
-        q = q.reshape(n_lines, n_px, 3)
-        hit = hit.reshape(n_lines, n_px)
-        pts = np.where(hit[..., None], q, np.nan)
-        found = hit
-        z_new = (np.einsum("lij,lpj->lpi", R_inv, q) + t_inv[:, None])[..., 2]
-        z = np.where(hit & (z_new > 0), z_new, z)
+        q, hit = index.query(uv, radius_px)  # q is NaN where not hit
+        pts = q.reshape(n_lines, n_px, 3)
+        found = hit.reshape(n_lines, n_px)
+        z_new = np.matmul(pts, R_z)[..., 0] + t_inv[:, None, 2]
+        with np.errstate(invalid="ignore"):
+            z = np.where(found & (z_new > 0), z_new, z)
     # The point found must project back onto the scanner pixel at the line stamp.
-    back = np.einsum("lij,lpj->lpi", R_inv, np.nan_to_num(pts)) + t_inv[:, None]
+    back = np.matmul(np.nan_to_num(pts), R) + t_inv[:, None]
     uv_back, inside_back = left_camera.project(back.reshape(-1, 3))
-    err = np.linalg.norm(uv_back.reshape(n_lines, n_px, 2) - uv_line[None], axis=-1)
+    d_back = uv_back.reshape(n_lines, n_px, 2) - uv_line[None]
     with np.errstate(invalid="ignore"):
-        found = found & inside_back.reshape(n_lines, n_px) & (err <= 2.0 * radius_px)
+        err2 = d_back[..., 0] ** 2 + d_back[..., 1] ** 2
+        found = found & inside_back.reshape(n_lines, n_px) & (err2 <= (2.0 * radius_px) ** 2)
     pts[~found] = np.nan
     if surface_radius_px > 0 and np.any(found):
         # Where the scanner pixel's ray meets the locally fitted stereo surface: z_line scaled by the ratio of
         # the surface depth to the ray point's depth at its pixel (once: the found point is already within a
         # pixel or two of the intersection, and the surface changes little over that).
         li, pi = np.nonzero(found)
-        d_st = np.einsum("qij,qj->qi", R[li], rays[pi])  # the ray in the stereo frame, per unit z_line
+        d_st = D[li, pi]  # the ray in the stereo frame, per unit z_line
         z_line = back[li, pi, 2]
-        x = pts[li, pi]
-        for _ in range(1):
-            x = d_st * z_line[:, None] + t[li]
-            uv_q, _ = left_camera.project(x)
-            z_surf = index.depth_at(uv_q, surface_radius_px)
-            with np.errstate(invalid="ignore"):
-                z_line = np.where(np.isfinite(z_surf) & (x[:, 2] > 0), z_line * z_surf / x[:, 2], np.nan)
         x = d_st * z_line[:, None] + t[li]
+        uv_q, _ = left_camera.project(x)
+        z_surf = index.depth_at(uv_q, surface_radius_px)
         with np.errstate(invalid="ignore"):
-            use = np.all(np.isfinite(x), axis=1) & (
-                np.linalg.norm(x - pts[li, pi], axis=1) <= SURFACE_MAX_SHIFT_REL * np.linalg.norm(pts[li, pi], axis=1)
-            )
+            z_line = np.where(np.isfinite(z_surf) & (x[:, 2] > 0), z_line * z_surf / x[:, 2], np.nan)
+        x = d_st * z_line[:, None] + t[li]
+        p_found = pts[li, pi]
+        with np.errstate(invalid="ignore"):
+            d = x - p_found
+            shift2 = d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2
+            range2 = p_found[:, 0] ** 2 + p_found[:, 1] ** 2 + p_found[:, 2] ** 2
+            use = np.isfinite(shift2) & (shift2 <= SURFACE_MAX_SHIFT_REL**2 * range2)
         pts[li[use], pi[use]] = x[use]
     return pts, found
 
@@ -323,8 +500,49 @@ def project_lines(
         if points_left_m is None:
             raise InputError("project_lines: points_left_m is required with pixel_left_raw_px")
         index = PixelPointIndex(pixel_left_raw_px, points_left_m)
+    world, li, pi = place_lines(
+        t_lines.astype(np.int64),
+        stereo_t_ns,
+        index,
+        scanner,
+        left_camera,
+        trajectory,
+        vehicle_from_left,
+        radius_px=radius_px,
+        iterations=iterations,
+        surface_radius_px=surface_radius_px,
+    )
+    return VisNirPoints(
+        world,
+        refl[li, pi],
+        t_lines.astype(np.int64)[li],
+        labels[li],
+        pi,
+        scanner.wavelengths_nm.copy(),
+    )
+
+
+def place_lines(
+    line_t_ns: npt.ArrayLike,
+    stereo_t_ns: int,
+    index: PixelPointIndex,
+    scanner: VisNirScanner,
+    left_camera: CameraModel,
+    trajectory: Trajectory,
+    vehicle_from_left: npt.ArrayLike,
+    *,
+    radius_px: float = DEFAULT_RADIUS_PX,
+    iterations: int = 2,
+    surface_radius_px: float = DEFAULT_SURFACE_RADIUS_PX,
+    rays: FloatArray | None = None,
+) -> tuple[FloatArray, IntArray, IntArray]:
+    """Where the scanner pixels of L lines land in the world, without their spectra: (M, 3) world points of the
+    found pixels, their (M,) line (0..L-1) and (M,) scanner pixel. The geometry of :func:`project_lines`; the
+    caller takes from each line only the values it needs (``VisNirStage``: the layers' band sums).
+    ``rays`` as in :func:`line_points`."""
+    t_lines = np.atleast_1d(np.asarray(line_t_ns, dtype=np.int64))
     vfl = check_transform(vehicle_from_left, "vehicle_from_left")
-    motion = left_motion_between(trajectory, vfl, t_lines.astype(np.int64), int(stereo_t_ns))
+    motion = left_motion_between(trajectory, vfl, t_lines, int(stereo_t_ns))
     pts, found = line_points(
         scanner.line_in_left_px(),
         index,
@@ -333,16 +551,9 @@ def project_lines(
         radius_px=radius_px,
         iterations=iterations,
         surface_radius_px=surface_radius_px,
+        rays=rays,
     )
     world_from_left = trajectory.interpolate(np.asarray([stereo_t_ns], dtype=np.int64), OutOfRange.CLAMP)[0] @ vfl
     li, pi = np.nonzero(found)
-    p = pts[li, pi]
-    world = p @ world_from_left[:3, :3].T + world_from_left[:3, 3]
-    return VisNirPoints(
-        world,
-        refl[li, pi],
-        t_lines.astype(np.int64)[li],
-        labels[li],
-        pi.astype(np.int64),
-        scanner.wavelengths_nm.copy(),
-    )
+    world = transform_points(world_from_left, pts[li, pi])  # cv2: no BLAS threads for a skinny product
+    return world, li.astype(np.int64), pi.astype(np.int64)

@@ -284,7 +284,7 @@ class FolderRecording:
         cube, scale, _ = self.visnir_cube()
         off = self._offset(Sensor.VISNIR)
         for i, t in enumerate(s.t_ns):
-            yield VisNirLine(int(t) + off, (np.asarray(cube[i], dtype=np.float32) / np.float32(scale)), i)
+            yield VisNirLine(int(t) + off, cube[i], i, scale=scale)  # a view of the memory map: read when used
 
     def visnir_wavelengths_nm(self) -> FloatArray | None:
         if "visnir" not in self.streams:

@@ -13,7 +13,10 @@ Layers (name: unit):
 - ``ndvi``: unitless -1..1, mean per cell of the per-point NDVI;
 - ``visnir_false_colour``: (rows, cols, 3) reflectance fraction, the paper's thirds-of-the-bands colour;
 - :class:`CellSpectra`: the mean spectrum of every cell with data, stored compactly (flat cell index +
-  (K, B) means + counts) so that any other index can be computed later, e.g. ``cells.ndvi()``.
+  (K, B) means + counts) so that any other index can be computed later, e.g. ``cells.ndvi()``;
+- :class:`CellBands`: what the ``ndvi`` and ``visnir_false_colour`` layers need of those mean spectra, five
+  channels per cell (:class:`groundmap.fusion.spectral.LayerBands`), built frame by frame in O(new points) by a
+  :class:`CellBandAccumulator`. A run keeps this one, not the 301-band spectra (which no output uses).
 """
 
 from __future__ import annotations
@@ -27,10 +30,18 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.errors import InputError
-from groundmap.fusion.spectral import check_wavelengths, false_colour, ndvi
+from groundmap.fusion.spectral import (
+    CHANNELS,
+    LayerBands,
+    check_wavelengths,
+    false_colour,
+    false_colour_from_channels,
+    ndvi,
+    ndvi_from_channels,
+)
 from groundmap.geometry import check_array
 from groundmap.mapping.grid import MapGeometry, rasterize_mean
-from groundmap.types import IntArray
+from groundmap.types import FloatArray, IntArray
 
 Float32Layer = npt.NDArray[np.float32]
 
@@ -283,3 +294,196 @@ class CellSpectra:
     def count_layer(self) -> Float32Layer:
         """Points per cell (rows, cols) float32, NaN where none."""
         return self.to_layer(self.count.astype(np.float32))
+
+
+def _reduce_cells(cells: IntArray, counts: IntArray, sums: npt.NDArray[Any]) -> tuple[IntArray, IntArray, FloatArray]:
+    """Pool rows with the same flat cell: sorted unique cells (K,), summed counts (K,), summed (K, C) float64."""
+    order = np.argsort(cells, kind="stable")
+    c = cells[order]
+    starts = np.flatnonzero(np.r_[True, c[1:] != c[:-1]])
+    return (
+        c[starts],
+        np.add.reduceat(counts[order], starts),
+        np.add.reduceat(sums[order], starts, axis=0, dtype=np.float64),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class CellBands:
+    """Per-cell sums of the VIS-NIR layers' channels (``fusion.spectral.CHANNELS``: NDVI's red and NIR window
+    means, the false colour's three thirds), for the K cells with data.
+
+    ``cell_index`` (K,) int64 flat ``row * cols + col``, sorted; ``count`` (K,) int64 points per cell; ``sum``
+    (K, 5) float64 sums of the points' channel means (reflectance); ``bands`` the band runs they were taken
+    over. The channels are linear in the spectrum, so :meth:`ndvi` and :meth:`false_colour` equal those of the
+    cell's mean spectrum (``CellSpectra.ndvi(width)`` / ``.false_colour()`` of the same points), at 6 numbers a
+    cell instead of 302.
+    """
+
+    geometry: MapGeometry
+    bands: LayerBands
+    cell_index: IntArray
+    count: IntArray
+    sum: FloatArray
+
+    @classmethod
+    def empty(cls, geometry: MapGeometry, bands: LayerBands) -> CellBands:
+        z = np.zeros(0, np.int64)
+        return cls(geometry, bands, z, z.copy(), np.zeros((0, len(CHANNELS))))
+
+    @classmethod
+    def from_points(
+        cls, geometry: MapGeometry, points_world_m: npt.ArrayLike, channels: npt.ArrayLike, bands: LayerBands
+    ) -> CellBands:
+        """Accumulate (N, 5) channels (``bands.channels``) at (N, 3) world points; points outside or with a NaN
+        channel are left out."""
+        acc = CellBandAccumulator(geometry, bands)
+        acc.add(points_world_m, channels)
+        return acc.result()
+
+    def merge(self, other: CellBands) -> CellBands:
+        """The store of both point sets (same geometry and bands)."""
+        if other.geometry != self.geometry or other.bands != self.bands:
+            raise InputError("CellBands.merge: stores differ in map geometry or bands")
+        c, n, s = _reduce_cells(
+            np.concatenate([self.cell_index, other.cell_index]),
+            np.concatenate([self.count, other.count]),
+            np.concatenate([self.sum, other.sum]),
+        )
+        return CellBands(self.geometry, self.bands, c, n, s)
+
+    def regrid(self, geometry: MapGeometry) -> CellBands:
+        """The same cells on another grid (as :meth:`CellSpectra.regrid`: one to one between aligned grids)."""
+        g = self.geometry
+        r, c = self.cell_index // g.cols, self.cell_index % g.cols
+        rows, cols, inside = geometry.cell_of(g.x_min_m + (c + 0.5) * g.cell_m, g.y_max_m - (r + 0.5) * g.cell_m)
+        flat = (rows * geometry.cols + cols)[inside].astype(np.int64)
+        if flat.size == 0:
+            return CellBands.empty(geometry, self.bands)
+        cells, n, s = _reduce_cells(flat, self.count[inside], self.sum[inside])
+        return CellBands(geometry, self.bands, cells, n, s)
+
+    def __len__(self) -> int:
+        return int(self.cell_index.size)
+
+    @property
+    def mean(self) -> FloatArray:
+        """(K, 5) float64 mean channels per stored cell."""
+        return self.sum / np.maximum(self.count, 1)[:, None]
+
+    def to_layer(self, values: npt.ArrayLike) -> Float32Layer:
+        """Scatter per-cell values (K,) or (K, C) into a (rows, cols[, C]) float32 NaN-nodata layer."""
+        v = np.asarray(values, dtype=np.float32)
+        if v.shape[:1] != (len(self),):
+            raise InputError(f"values: expected one row per stored cell ({len(self)}), got shape {v.shape}")
+        out = np.full((self.geometry.rows * self.geometry.cols, *v.shape[1:]), np.nan, dtype=np.float32)
+        out[self.cell_index] = v
+        return out.reshape(*self.geometry.shape, *v.shape[1:])
+
+    def ndvi(self, width_nm: float | None = None) -> Float32Layer:
+        """NDVI of each cell's mean spectrum, (rows, cols) float32. The window is the one the channels were summed
+        over (``bands.width_nm``); asking for another raises InputError (the bands are gone)."""
+        if width_nm is not None and not np.isclose(width_nm, self.bands.width_nm):
+            raise InputError(
+                f"CellBands.ndvi: the channels were summed over {self.bands.width_nm:g} nm windows, not {width_nm:g} nm"
+            )
+        return self.to_layer(ndvi_from_channels(self.mean))
+
+    def false_colour(self) -> Float32Layer:
+        """False colour of each cell's mean spectrum, (rows, cols, 3) float32."""
+        return self.to_layer(false_colour_from_channels(self.mean))
+
+    def count_layer(self) -> Float32Layer:
+        """Points per cell (rows, cols) float32, NaN where none."""
+        return self.to_layer(self.count.astype(np.float32))
+
+
+ACCUMULATOR_TILE_CELLS = 64  # a tile is 64 x 64 cells (1.28 m at 2 cm): 200 kB, allocated when first touched
+_MAX_DENSE_CELLS = 64 * ACCUMULATOR_TILE_CELLS**2  # one add() bins into one dense block over up to 64 tiles
+
+
+class CellBandAccumulator:
+    """Builds a :class:`CellBands` from frame after frame of points in O(points of the frame): per-cell counts
+    and channel sums live in square tiles of the geometry, allocated when a point first falls in them, so
+    memory follows the mapped area and nothing already stored is copied when a frame is added (a merge of sorted
+    stores re-sorts every stored cell each frame). Sums are float64 in the order the points came, so the same
+    points in the same order give the same bits.
+    """
+
+    def __init__(self, geometry: MapGeometry, bands: LayerBands, tile_cells: int = ACCUMULATOR_TILE_CELLS) -> None:
+        if tile_cells < 1:
+            raise InputError(f"tile_cells: must be >= 1, got {tile_cells}")
+        self.geometry, self.bands, self.tile = geometry, bands, int(tile_cells)
+        self._tile_cols = -(-geometry.cols // self.tile)
+        self._tiles: dict[int, tuple[IntArray, FloatArray]] = {}  # key -> (count (T*T,), sums (C, T*T))
+        self.n_points = 0
+
+    def add(self, points_world_m: npt.ArrayLike, channels: npt.ArrayLike) -> None:
+        """Add (N, 5) channels at (N, 3) world points; points outside the grid or with a NaN channel are left
+        out."""
+        p = _points(points_world_m)
+        ch = _values(channels, p.shape[0], "channels", (len(CHANNELS),)).astype(np.float64, copy=False)
+        r, c, inside = self.geometry.cell_of(p[:, 0], p[:, 1])
+        ok = inside & np.isfinite(ch).all(axis=1)
+        if not ok.all():
+            r, c, ch = r[ok], c[ok], ch[ok]
+        if r.size == 0:
+            return
+        self.n_points += int(r.size)
+        t = self.tile
+        tr, tc = r // t, c // t
+        tr0, tc0 = int(tr.min()), int(tc.min())
+        ntr, ntc = int(tr.max()) - tr0 + 1, int(tc.max()) - tc0 + 1
+        if ntr * ntc * t * t <= _MAX_DENSE_CELLS:
+            self._add_block(tr0, tc0, ntr, ntc, r - tr0 * t, c - tc0 * t, ch)
+            return
+        # Points spread far apart (a stray far point): each tile's points on their own.
+        key = tr * self._tile_cols + tc
+        keys, inverse = np.unique(key, return_inverse=True)
+        for k, kk in enumerate(keys):  # one vectorised pass per tile touched, not per point
+            sel = inverse == k
+            r0, c0 = divmod(int(kk), self._tile_cols)
+            self._add_block(r0, c0, 1, 1, r[sel] - r0 * t, c[sel] - c0 * t, ch[sel])
+
+    def _add_block(
+        self, tr0: int, tc0: int, ntr: int, ntc: int, r_local: IntArray, c_local: IntArray, ch: FloatArray
+    ) -> None:
+        """Bin points (rows/cols relative to tile (tr0, tc0)) over ntr x ntc tiles, then add tile by tile."""
+        t = self.tile
+        width = ntc * t
+        flat = r_local * width + c_local
+        size = ntr * t * width
+        count = np.bincount(flat, minlength=size).reshape(ntr, t, ntc, t)
+        sums = np.stack([np.bincount(flat, weights=ch[:, k], minlength=size) for k in range(ch.shape[1])])
+        sums4 = sums.reshape(ch.shape[1], ntr, t, ntc, t)
+        for i in range(ntr):  # the few tiles the block spans
+            for j in range(ntc):
+                block = count[i, :, j, :]
+                if not block.any():
+                    continue
+                key = (tr0 + i) * self._tile_cols + tc0 + j
+                tile = self._tiles.get(key)
+                if tile is None:
+                    tile = (np.zeros(t * t, np.int64), np.zeros((ch.shape[1], t * t)))
+                    self._tiles[key] = tile
+                tile_count, tile_sums = tile
+                tile_count += block.reshape(-1)
+                tile_sums += sums4[:, i, :, j, :].reshape(ch.shape[1], -1)
+
+    def result(self) -> CellBands:
+        """The cells with data so far, as a :class:`CellBands` (the accumulator can go on adding)."""
+        if not self._tiles:
+            return CellBands.empty(self.geometry, self.bands)
+        t, cells, counts, sums = self.tile, [], [], []
+        for key, (n, s) in self._tiles.items():
+            local = np.flatnonzero(n)
+            tr, tc = divmod(key, self._tile_cols)
+            row, col = tr * t + local // t, tc * t + local % t
+            cells.append(row * self.geometry.cols + col)
+            counts.append(n[local])
+            sums.append(s[:, local].T)
+        flat = np.concatenate(cells)
+        order = np.argsort(flat)
+        return CellBands(
+            self.geometry, self.bands, flat[order], np.concatenate(counts)[order], np.concatenate(sums)[order]
+        )

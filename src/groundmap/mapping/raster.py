@@ -45,7 +45,7 @@ class LayerInputs:
     points_world_m: FloatArray
     rgb: npt.NDArray[np.generic]  # (N, 3) 0..255
     temperature_degc: npt.NDArray[np.generic] | None  # (N,) degC
-    spectra: lay.CellSpectra | None
+    spectra: lay.CellSpectra | lay.CellBands | None
     ndvi_width_nm: float
     imu_world_from_vehicle: FloatArray
     imu_accel_z_mps2: FloatArray
