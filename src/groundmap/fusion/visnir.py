@@ -12,14 +12,23 @@ slightly different stamp, from a slightly different place, so the lookup is moti
    stamps); a point whose projection at the line stamp lands more than ``radius_px`` away from the scanner
    pixel (an occlusion, a hole) is dropped.
 
-The lookup uses a k-d tree over the stereo points' raw left pixel positions (``StereoResult.pixel_left_raw_px``),
-built once per stereo frame and shared by every line associated with it. Lines are stitched along the trajectory
-into a :class:`VisNirPoints` set in the world frame, ready for :mod:`groundmap.mapping.layers`.
+4. the point is then moved along the scanner pixel's ray onto the local stereo surface (an inverse-depth plane
+   fitted over ~30 x 30 px), which removes the 1/16 px disparity terracing; a move by more than 2 % of the range
+   straddles a depth edge and keeps the stereo point.
+
+The lookup (:class:`PixelPointIndex`) is built once per stereo frame from the points in the scan line's image
+band (``StereoResult.pixel_left_raw_px``) and shared by every line associated with it: an image of 1-px cells
+holding a point each (the points come from a regular rectified grid, about one per raw pixel) and a grid of
+inverse-depth planes fitted once (per-cell moments summed by box filters), so no k-d tree and no per-query fit.
+:func:`place_lines` gives the world points; :func:`project_lines` adds the full spectra and stitches lines along
+the trajectory into a :class:`VisNirPoints` set in the world frame, ready for :mod:`groundmap.mapping.layers`
+(the pipeline's stage reads only the layers' bands instead, ``fusion.stages.VisNirStage``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+import functools
 from dataclasses import dataclass
 
 import cv2
@@ -52,6 +61,23 @@ class _SurfaceGrid:
     b0: FloatArray  # (rows * cols,) inverse depth at the cell centre (0 where not valid), 1/m
     bu: FloatArray  # (rows * cols,) its gradient along u and v, 1/(m px)
     bv: FloatArray
+
+
+@functools.cache
+def _rings(radius_px: float) -> tuple[FloatArray, ...]:
+    """Offsets (K, 2) of the 1-px cells around a pixel's own that can hold a point within ``radius_px`` (cell
+    centres within radius + 0.75 px), in two rings by distance: the 8 neighbours, then the rest."""
+    reach = radius_px + 0.75
+    n = int(np.ceil(reach))
+    du, dv = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1))
+    d2 = du**2 + dv**2
+    keep = (d2 <= reach**2) & (d2 > 0)
+    rings = []
+    for lo, hi in ((0, 2), (2, np.inf)):
+        m = keep & (d2 > lo) & (d2 <= hi)
+        if np.any(m):
+            rings.append(np.stack([du[m], dv[m]], axis=1).astype(np.float64))
+    return tuple(rings)
 
 
 class PixelPointIndex:
@@ -128,7 +154,9 @@ class PixelPointIndex:
         """A point within ``radius_px`` of each (Q, 2) pixel: ((Q, 3) points, NaN where none; (Q,) found).
 
         The point in the pixel's own 1-px cell when there is one (within 0.71 px), else the nearest of those in
-        the cells within ``radius_px + 0.71`` (one point per cell: where several round to a cell, one of them).
+        its 8 neighbour cells, else of those in the cells out to ``radius_px + 0.75`` (one point per cell: where
+        several round to a cell, one of them). Not always the nearest point, but one within a pixel or so of it,
+        which is what "the stereo point under the pixel" needs.
         """
         uv = np.asarray(uv_px, dtype=np.float64).reshape(-1, 2)
         out = np.full((uv.shape[0], 3), np.nan)
@@ -141,20 +169,19 @@ class PixelPointIndex:
             with np.errstate(invalid="ignore"):
                 idx[own[:, 0] ** 2 + own[:, 1] ** 2 > float(radius_px) ** 2] = -1
         miss = np.flatnonzero((idx < 0) & np.isfinite(uv[:, 0] + uv[:, 1]))
-        if miss.size:
-            reach = float(radius_px) + 0.75
-            n = int(np.ceil(reach))
-            du, dv = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1))
-            keep = (du**2 + dv**2 <= reach**2) & ((du != 0) | (dv != 0))
-            offsets = np.stack([du[keep], dv[keep]], axis=1).astype(np.float64)  # (K, 2), K ~ 20 for 2 px
-            cand_uv = (uv[miss, None, :] + offsets[None]).reshape(-1, 2)
-            cand = self._cells(cand_uv).reshape(miss.size, -1)
+        r2 = float(radius_px) ** 2
+        for ring in _rings(float(radius_px)):  # nearer cells first; a pixel found in a ring stops there
+            if miss.size == 0:
+                break
+            cand = self._cells((uv[miss, None, :] + ring[None]).reshape(-1, 2)).reshape(miss.size, -1)
             dc = self.pixel_px[np.maximum(cand, 0)] - uv[miss, None, :]
             d2c = dc[..., 0] ** 2 + dc[..., 1] ** 2
             d2c[cand < 0] = np.inf
             best = np.argmin(d2c, axis=1)
-            best_d2 = d2c[np.arange(miss.size), best]
-            idx[miss] = np.where(best_d2 <= float(radius_px) ** 2, cand[np.arange(miss.size), best], -1)
+            rows = np.arange(miss.size)
+            hit = d2c[rows, best] <= r2
+            idx[miss[hit]] = cand[rows[hit], best[hit]]
+            miss = miss[~hit]
         found = idx >= 0
         out[found] = self.points_left_m[idx[found]]
         return out, found
