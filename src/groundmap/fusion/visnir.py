@@ -27,8 +27,8 @@ the trajectory into a :class:`VisNirPoints` set in the world frame, ready for :m
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -37,7 +37,14 @@ import numpy.typing as npt
 
 from groundmap.errors import InputError
 from groundmap.fusion.thermal import left_motion_between
-from groundmap.geometry import OutOfRange, Trajectory, check_array, check_transform, transform_points
+from groundmap.geometry import (
+    ORTHONORMAL_TOL,
+    OutOfRange,
+    Trajectory,
+    check_array,
+    check_transform,
+    transform_points,
+)
 from groundmap.rig import CameraModel, CameraModelName, VisNirScanner
 from groundmap.types import BoolArray, Float32Array, FloatArray, IntArray
 
@@ -335,6 +342,22 @@ def pixel_rays(camera: CameraModel, uv_px: FloatArray) -> FloatArray:
     return np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
 
 
+def _check_transforms(T: FloatArray, name: str) -> None:
+    """Validate (L, 4, 4) rigid transforms at once (check_transform's tests, vectorised); the message names the
+    first bad one through check_transform itself."""
+    R = T[:, :3, :3]
+    with np.errstate(invalid="ignore"):
+        err = np.abs(np.matmul(R, np.swapaxes(R, 1, 2)) - np.eye(3)).max(axis=(1, 2))
+        ok = (
+            np.isfinite(T[:, :3, :]).all(axis=(1, 2))
+            & (err <= ORTHONORMAL_TOL)
+            & (np.linalg.det(R) > 0)
+            & np.all(np.abs(T[:, 3] - [0.0, 0.0, 0.0, 1.0]) <= 1e-12, axis=1)
+        )
+    for i in np.flatnonzero(~ok)[:1]:
+        check_transform(T[i], f"{name}[{i}]")
+
+
 def line_points(
     line_px: npt.ArrayLike,
     index: PixelPointIndex,
@@ -367,8 +390,7 @@ def line_points(
             T = T[None]
         if T.ndim != 3 or T.shape[1:] != (4, 4):
             raise InputError(f"left_at_stereo_from_left_at_line: expected (L, 4, 4) or (4, 4), got {T.shape}")
-        for i in range(T.shape[0]):  # L small checks, not per point
-            check_transform(T[i], f"left_at_stereo_from_left_at_line[{i}]")
+        _check_transforms(T, "left_at_stereo_from_left_at_line")
     if iterations < 1 or radius_px <= 0:
         raise InputError(f"line_points: iterations must be >= 1 and radius_px > 0, got {iterations}, {radius_px}")
     n_lines, n_px = T.shape[0], uv_line.shape[0]
@@ -412,22 +434,26 @@ def line_points(
         # Where the scanner pixel's ray meets the locally fitted stereo surface: z_line scaled by the ratio of
         # the surface depth to the ray point's depth at its pixel (once: the found point is already within a
         # pixel or two of the intersection, and the surface changes little over that).
-        li, pi = np.nonzero(found)
-        d_st = D[li, pi]  # the ray in the stereo frame, per unit z_line
-        z_line = back[li, pi, 2]
-        x = d_st * z_line[:, None] + t[li]
+        # Flat row indices and np.take: fancy indexing with two index arrays costs several times more.
+        flat = np.flatnonzero(found)
+        li = flat // n_px
+        d_st = np.take(D.reshape(-1, 3), flat, axis=0)  # the ray in the stereo frame, per unit z_line
+        z_line = np.take(back[..., 2].reshape(-1), flat)
+        t_q = np.take(t, li, axis=0)
+        x = d_st * z_line[:, None] + t_q
         uv_q, _ = left_camera.project(x)
         z_surf = index.depth_at(uv_q, surface_radius_px)
         with np.errstate(invalid="ignore"):
             z_line = np.where(np.isfinite(z_surf) & (x[:, 2] > 0), z_line * z_surf / x[:, 2], np.nan)
-        x = d_st * z_line[:, None] + t[li]
-        p_found = pts[li, pi]
+        x = d_st * z_line[:, None] + t_q
+        pts_flat = pts.reshape(-1, 3)
+        p_found = np.take(pts_flat, flat, axis=0)
         with np.errstate(invalid="ignore"):
             d = x - p_found
             shift2 = d[:, 0] ** 2 + d[:, 1] ** 2 + d[:, 2] ** 2
             range2 = p_found[:, 0] ** 2 + p_found[:, 1] ** 2 + p_found[:, 2] ** 2
             use = np.isfinite(shift2) & (shift2 <= SURFACE_MAX_SHIFT_REL**2 * range2)
-        pts[li[use], pi[use]] = x[use]
+        pts_flat[flat[use]] = x[use]
     return pts, found
 
 
@@ -581,6 +607,7 @@ def place_lines(
         rays=rays,
     )
     world_from_left = trajectory.interpolate(np.asarray([stereo_t_ns], dtype=np.int64), OutOfRange.CLAMP)[0] @ vfl
-    li, pi = np.nonzero(found)
-    world = transform_points(world_from_left, pts[li, pi])  # cv2: no BLAS threads for a skinny product
+    flat = np.flatnonzero(found)
+    li, pi = np.divmod(flat, found.shape[1])
+    world = transform_points(world_from_left, np.take(pts.reshape(-1, 3), flat, axis=0))  # cv2: no BLAS threads
     return world, li.astype(np.int64), pi.astype(np.int64)
