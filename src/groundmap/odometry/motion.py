@@ -88,6 +88,28 @@ def stereo_residuals(
     return np.concatenate([pl - uv_left, pr - uv_right], axis=1)
 
 
+def _so3_exp(omega: npt.ArrayLike) -> FloatArray:
+    """(3, 3) rotation matrix of a rotation vector (Rodrigues' formula; cv2.Rodrigues is the same, cheaper)."""
+    return np.asarray(cv2.Rodrigues(np.asarray(omega, dtype=np.float64).reshape(3, 1))[0], dtype=np.float64)
+
+
+def _motion_rows(a: FloatArray, b: FloatArray, c: FloatArray, Xc: FloatArray) -> list[FloatArray]:
+    """The six columns d(pixel)/d(xi) of one image row from its projection derivatives ``(a, b, c)`` =
+    d(pixel)/d(Xc) (each (N,)) and the moved points Xc (N, 3), for ``T <- exp(xi) T``, ``xi = (omega, v)``:
+    ``d Xc = -[Xc]x omega + v``.
+
+    Written out instead of a batched (N, 2, 3) @ (N, 3, 6) product: numpy's einsum / matmul over millions of tiny
+    matrices costs more than the whole rest of the refinement.
+    """
+    x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
+    return [c * y - b * z, a * z - c * x, b * x - a * y, a, b, c]
+
+
+def _huber_weights(r: FloatArray, huber_px: float) -> FloatArray:
+    a = np.abs(r)
+    return np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
+
+
 def refine_stereo(
     T0: FloatArray,
     X: FloatArray,
@@ -102,45 +124,45 @@ def refine_stereo(
     """Minimise the reprojection error in both images over the 6-DoF motion ``T`` (Gauss-Newton, Huber weights).
 
     X: (N, 3) points in the previous left rectified frame; uv_left / uv_right: (N, 2) their pixels in the
-    current rectified pair. Returns the refined 4x4 ``cur_from_prev``. Vectorised: one (6, 6) solve per iteration.
+    current rectified pair. Returns the refined 4x4 ``cur_from_prev``. Vectorised: one (6, 6) solve per iteration,
+    the Jacobian written out per column (no batched small-matrix products).
     """
     T = T0.copy()
-    fx, fy = K[0, 0], K[1, 1]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     n = X.shape[0]
+    zero = np.zeros(n)
+    J = np.empty((6, 4, n))  # d(pixel)/d(xi): parameter, image row (u_l, v, u_r, v_r), point
+    r = np.empty((4, n))
     for _ in range(iterations):
         Xc = apply(T, X)
         x, y, z = Xc[:, 0], Xc[:, 1], Xc[:, 2]
         if np.any(z <= 1e-6):
             break
         iz = 1.0 / z
-        r = stereo_residuals(T, X, uv_left, uv_right, K, baseline_m, doffs_px).reshape(n, 4)
-        # d(pixel)/d(Xc): rows u_l, v, u_r, v_r
-        J_proj = np.zeros((n, 4, 3))
-        J_proj[:, 0, 0] = fx * iz
-        J_proj[:, 0, 2] = -fx * x * iz * iz
-        J_proj[:, 1, 1] = fy * iz
-        J_proj[:, 1, 2] = -fy * y * iz * iz
-        J_proj[:, 2, 0] = fx * iz
-        J_proj[:, 2, 2] = -fx * (x - baseline_m) * iz * iz
-        J_proj[:, 3] = J_proj[:, 1]
-        # d(Xc)/d(xi) for T <- exp(xi) T, xi = (omega, v): d Xc = -[Xc]x omega + v
-        J_pt = np.zeros((n, 3, 6))
-        J_pt[:, 0, 1], J_pt[:, 0, 2] = z, -y
-        J_pt[:, 1, 0], J_pt[:, 1, 2] = -z, x
-        J_pt[:, 2, 0], J_pt[:, 2, 1] = y, -x
-        J_pt[:, :, 3:] = np.eye(3)
-        J = np.einsum("nij,njk->nik", J_proj, J_pt).reshape(4 * n, 6)
+        u_l = fx * x * iz + cx
+        v = fy * y * iz + cy
+        r[0] = u_l - uv_left[:, 0]
+        r[1] = v - uv_left[:, 1]
+        r[2] = u_l - fx * baseline_m * iz + doffs_px - uv_right[:, 0]
+        r[3] = v - uv_right[:, 1]
+        a_u, a_v = fx * iz, fy * iz
+        c_ul, c_v = -(u_l - cx) * iz, -(v - cy) * iz
+        c_ur = c_ul + fx * baseline_m * iz * iz
+        for k, (a, b, c) in enumerate(((a_u, zero, c_ul), (zero, a_v, c_v), (a_u, zero, c_ur))):
+            for i, col in enumerate(_motion_rows(a, b, c, Xc)):
+                J[i, k] = col
+        J[:, 3] = J[:, 1]
+        Jf = J.reshape(6, 4 * n)
         rf = r.reshape(-1)
-        a = np.abs(rf)
-        w = np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
-        H = (J * w[:, None]).T @ J
-        g = (J * w[:, None]).T @ rf
+        Jw = Jf * _huber_weights(rf, huber_px)
+        H = Jw @ Jf.T
+        g = Jw @ rf
         try:
             xi = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
             break
         dT = np.eye(4)
-        dT[:3, :3] = Rotation.from_rotvec(xi[:3]).as_matrix()
+        dT[:3, :3] = _so3_exp(xi[:3])
         dT[:3, 3] = xi[3:]
         T = dT @ T
         if np.linalg.norm(xi) < 1e-10:
@@ -193,17 +215,6 @@ def ransac_pnp(
     return T, mask
 
 
-def _proj_jac(Xc: FloatArray, fx: float, fy: float) -> FloatArray:
-    """(N, 2, 3) d(u, v)/d(Xc) of the pinhole projection."""
-    iz = 1.0 / Xc[:, 2]
-    J = np.zeros((Xc.shape[0], 2, 3))
-    J[:, 0, 0] = fx * iz
-    J[:, 0, 2] = -fx * Xc[:, 0] * iz * iz
-    J[:, 1, 1] = fy * iz
-    J[:, 1, 2] = -fy * Xc[:, 1] * iz * iz
-    return J
-
-
 def refine_two_view(
     T0: FloatArray,
     X0: FloatArray,
@@ -223,60 +234,122 @@ def refine_two_view(
     all four images: ``key_left``, ``key_right``, ``cur_left``, ``cur_right`` (N, 2) rectified pixels. Unlike
     :func:`refine_stereo`, which holds the keyframe's triangulated points fixed, the points' stereo noise is
     not taken for truth (errors-in-variables), which removes a bias of the motion. Gauss-Newton with Huber
-    weights; the points are eliminated by the Schur complement (vectorised (N, 3, 3) blocks, one (6, 6) solve
-    per iteration). Returns the refined 4x4 ``cur_from_key`` and the refined (N, 3) points.
+    weights; the points are eliminated by the Schur complement (one (6, 6) solve per iteration). Every per-point
+    block (the 3x3 point block, its inverse, the 6x3 coupling) is written out component by component over (N,)
+    arrays: batched products and inverses of millions of tiny matrices cost far more in numpy. Returns the refined
+    4x4 ``cur_from_key`` and the refined (N, 3) points.
     """
     T = T0.copy()
     X = X0.copy()
-    fx, fy = K[0, 0], K[1, 1]
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     n = X.shape[0]
-    b = np.array([baseline_m, 0.0, 0.0])
-    obs = np.concatenate([key_left, key_right, cur_left, cur_right], axis=1).reshape(n, 4, 2)
+    zero = np.zeros(n)
     for _ in range(iterations):
-        Xc = apply(T, X)
+        R, t = T[:3, :3], T[:3, 3]
+        Xc = X @ R.T + t
         if np.any(X[:, 2] <= 1e-6) or np.any(Xc[:, 2] <= 1e-6):
             break
-        kl, kr = project_stereo(X, K, baseline_m, doffs_px)
-        cl, cr = project_stereo(Xc, K, baseline_m, doffs_px)
-        r = np.stack([kl, kr, cl, cr], axis=1) - obs  # (n, 4, 2)
-        Jk_l = _proj_jac(X, fx, fy)
-        Jk_r = _proj_jac(X - b, fx, fy)
-        Jc_l = _proj_jac(Xc, fx, fy)
-        Jc_r = _proj_jac(Xc - b, fx, fy)
-        R = T[:3, :3]
-        Jp = np.stack([Jk_l, Jk_r, Jc_l @ R, Jc_r @ R], axis=1).reshape(n, 8, 3)  # d r / d X
-        J_pt = np.zeros((n, 3, 6))
-        J_pt[:, 0, 1], J_pt[:, 0, 2] = Xc[:, 2], -Xc[:, 1]
-        J_pt[:, 1, 0], J_pt[:, 1, 2] = -Xc[:, 2], Xc[:, 0]
-        J_pt[:, 2, 0], J_pt[:, 2, 1] = Xc[:, 1], -Xc[:, 0]
-        J_pt[:, :, 3:] = np.eye(3)
-        Jm = np.zeros((n, 8, 6))
-        Jm[:, 4:6] = Jc_l @ J_pt
-        Jm[:, 6:8] = Jc_r @ J_pt
-        rf = r.reshape(n, 8)
-        a = np.abs(rf)
-        w = np.where(a <= huber_px, 1.0, huber_px / np.maximum(a, 1e-12))
-        Jpw_t = (Jp * w[:, :, None]).transpose(0, 2, 1)  # (n, 3, 8)
-        Jmw_t = (Jm * w[:, :, None]).transpose(0, 2, 1)  # (n, 6, 8)
-        Hpp = Jpw_t @ Jp + 1e-12 * np.eye(3)
-        Hmp = Jmw_t @ Jp  # (n, 6, 3)
-        gp = (Jpw_t @ rf[:, :, None])[:, :, 0]
-        gm = (Jmw_t @ rf[:, :, None])[:, :, 0]
-        Hmm = Jmw_t.transpose(1, 0, 2).reshape(6, -1) @ Jm.reshape(-1, 6)
-        try:
-            Hpp_inv = np.linalg.inv(Hpp)
-        except np.linalg.LinAlgError:
+        # Residuals and derivatives of the 8 image rows of every point: keyframe left u, v, right u, v (the right
+        # v equals the left one: rectified), then the same in the current pair. Each row is (N,) arrays.
+        izk, izc = 1.0 / X[:, 2], 1.0 / Xc[:, 2]
+        xk, yk, xc, yc = X[:, 0], X[:, 1], Xc[:, 0], Xc[:, 1]
+        vk = fy * yk * izk + cy
+        vc = fy * yc * izc + cy
+        res = [
+            fx * xk * izk + cx - key_left[:, 0],
+            vk - key_left[:, 1],
+            fx * (xk - baseline_m) * izk + cx + doffs_px - key_right[:, 0],
+            vk - key_right[:, 1],
+            fx * xc * izc + cx - cur_left[:, 0],
+            vc - cur_left[:, 1],
+            fx * (xc - baseline_m) * izc + cx + doffs_px - cur_right[:, 0],
+            vc - cur_right[:, 1],
+        ]
+        w = [_huber_weights(ri, huber_px) for ri in res]
+        # d(pixel)/d(point in the frame it is seen from) as (a, b, c); u rows have b = 0, v rows a = 0
+        au_k, av_k = fx * izk, fy * izk
+        au_c, av_c = fx * izc, fy * izc
+        d_cam = [
+            (au_k, zero, -fx * xk * izk * izk),
+            (zero, av_k, -fy * yk * izk * izk),
+            (au_k, zero, -fx * (xk - baseline_m) * izk * izk),
+            (zero, av_k, -fy * yk * izk * izk),
+            (au_c, zero, -fx * xc * izc * izc),
+            (zero, av_c, -fy * yc * izc * izc),
+            (au_c, zero, -fx * (xc - baseline_m) * izc * izc),
+            (zero, av_c, -fy * yc * izc * izc),
+        ]
+        # d r / d X: keyframe rows directly, current rows through Xc = R X + t (row vector times R)
+        Jp = [
+            (a, b, c) if k < 4 else tuple(a * R[0, j] + b * R[1, j] + c * R[2, j] for j in range(3))
+            for k, (a, b, c) in enumerate(d_cam)
+        ]
+        Jm = [_motion_rows(a, b, c, Xc) for a, b, c in d_cam[4:]]  # d r / d xi, current rows only
+        # point blocks: Hpp (symmetric 3x3), gp (3)
+        Hpp = [[np.zeros(n) for _ in range(3)] for _ in range(3)]
+        gp = [np.zeros(n) for _ in range(3)]
+        for k in range(8):
+            wk, Jk, rk = w[k], Jp[k], res[k]
+            for i in range(3):
+                wJi = wk * Jk[i]
+                gp[i] += wJi * rk
+                for j in range(i, 3):
+                    Hpp[i][j] += wJi * Jk[j]
+        for i in range(3):
+            Hpp[i][i] = Hpp[i][i] + 1e-12
+            for j in range(i):
+                Hpp[i][j] = Hpp[j][i]
+        # motion-point coupling Hmp (6x3 per point), motion gradient and the summed motion block
+        Hmp = [[np.zeros(n) for _ in range(3)] for _ in range(6)]
+        gm = np.zeros(6)
+        Jm_all = np.empty((4 * n, 6))
+        w_all = np.empty(4 * n)
+        r_all = np.empty(4 * n)
+        for q in range(4):
+            k = 4 + q
+            wk, Jk, rk, Mq = w[k], Jp[k], res[k], Jm[q]
+            for i in range(6):
+                wMi = wk * Mq[i]
+                for j in range(3):
+                    Hmp[i][j] += wMi * Jk[j]
+                Jm_all[q * n : (q + 1) * n, i] = Mq[i]
+            w_all[q * n : (q + 1) * n] = wk
+            r_all[q * n : (q + 1) * n] = rk
+        Jmw = Jm_all * w_all[:, None]
+        Hmm = Jmw.T @ Jm_all
+        gm = Jmw.T @ r_all
+        # inverse of the symmetric 3x3 point blocks (adjugate / determinant)
+        a00, a01, a02 = Hpp[0]
+        a11, a12, a22 = Hpp[1][1], Hpp[1][2], Hpp[2][2]
+        c00 = a11 * a22 - a12 * a12
+        c01 = a02 * a12 - a01 * a22
+        c02 = a01 * a12 - a02 * a11
+        det = a00 * c00 + a01 * c01 + a02 * c02
+        if not np.all(np.isfinite(det)) or np.any(det == 0.0):
             break
-        M = Hmp @ Hpp_inv  # (n, 6, 3)
-        S = Hmm - (M.transpose(1, 0, 2).reshape(6, -1) @ Hmp.transpose(0, 2, 1).reshape(-1, 6))
-        g = gm.sum(axis=0) - (M.transpose(1, 0, 2).reshape(6, -1) @ gp.reshape(-1))
+        idet = 1.0 / det
+        inv = [
+            [c00 * idet, c01 * idet, c02 * idet],
+            [c01 * idet, (a00 * a22 - a02 * a02) * idet, (a01 * a02 - a00 * a12) * idet],
+            [c02 * idet, (a01 * a02 - a00 * a12) * idet, (a00 * a11 - a01 * a01) * idet],
+        ]
+        # M = Hmp Hpp^-1 (6x3 per point); Schur complement S = Hmm - sum M Hmp^T, g = gm - sum M gp
+        M = np.empty((6, 3, n))
+        for i in range(6):
+            for j in range(3):
+                M[i, j] = Hmp[i][0] * inv[0][j] + Hmp[i][1] * inv[1][j] + Hmp[i][2] * inv[2][j]
+        Hmp_a = np.asarray(Hmp)  # (6, 3, n)
+        S = Hmm - M.reshape(6, -1) @ Hmp_a.reshape(6, -1).T
+        g = gm - M.reshape(6, -1) @ np.asarray(gp).reshape(-1)
         try:
             xi = -np.linalg.solve(S + 1e-9 * np.eye(6), g)
         except np.linalg.LinAlgError:
             break
-        dX = -(Hpp_inv @ (gp + (Hmp.transpose(0, 2, 1) @ xi))[:, :, None])[:, :, 0]
+        # back-substitution of the points: dX = -Hpp^-1 (gp + Hmp^T xi)
+        rhs = [gp[j] + np.tensordot(xi, Hmp_a[:, j], axes=1) for j in range(3)]
+        dX = np.stack([-(inv[i][0] * rhs[0] + inv[i][1] * rhs[1] + inv[i][2] * rhs[2]) for i in range(3)], axis=1)
         dT = np.eye(4)
-        dT[:3, :3] = Rotation.from_rotvec(xi[:3]).as_matrix()
+        dT[:3, :3] = _so3_exp(xi[:3])
         dT[:3, 3] = xi[3:]
         T = dT @ T
         X = X + dX
