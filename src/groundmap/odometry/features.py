@@ -35,13 +35,27 @@ class Pyramid:
         return cls(gray, window_px, max_level)
 
 
-def detect_bucketed(gray: GrayImage, bucket_px: int, border_px: int, min_eigen: float, quality: float) -> Float32Array:
+def detect_bucketed(
+    gray: GrayImage, bucket_px: int, border_px: int, min_eigen: float, quality: float, level: int = 0
+) -> Float32Array:
     """The strongest Shi-Tomasi corner of every ``bucket_px`` square bucket of a gray image.
 
     A corner is kept when its minimum eigenvalue exceeds both ``min_eigen`` (absolute, rejects blank or
     flat images) and ``quality`` times the image's strongest corner. Returns (N, 2) float32 (u, v) pixels
     (integer positions, refined by KLT later), at most one per bucket, ``border_px`` away from the edges.
+
+    ``level`` > 0: the score is computed on that level of the image's Gaussian pyramid (``cv2.pyrDown``, whose
+    pixel ``j`` is centred on full-resolution pixel ``2 j``) with buckets and border ``2**level`` times smaller, and
+    the corners are returned in full-resolution pixels (multiples of ``2**level``). The same number of features,
+    spread the same way, for a quarter of the cost per level; KLT then works on the full-resolution images.
     """
+    if level > 0:
+        small = gray
+        for _ in range(level):
+            small = np.asarray(cv2.pyrDown(small), dtype=np.uint8)
+        s = 1 << level
+        pts = detect_bucketed(small, max(bucket_px // s, 1), max(border_px // s, 1), min_eigen, quality)
+        return pts * np.float32(s)
     h, w = gray.shape
     score = cv2.cornerMinEigenVal(gray, blockSize=5, ksize=3)
     if border_px > 0:

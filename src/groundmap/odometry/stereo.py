@@ -20,7 +20,8 @@ Per frame ``t`` (both images rectified with :class:`~groundmap.stereo.rectify.St
    (StereoScan's objective), inliers re-selected after refinement, then a two-view stereo bundle adjustment
    (motion and points together in all four images: the keyframe's stereo noise is not taken for truth, which
    removes a pitch bias). After a jolt (measured rotation far from the prediction) tracking runs once more
-   from the measured motion. The keyframe is kept until its features moved ``keyframe_min_flow_px``.
+   from the measured motion. The keyframe is kept until its features moved ``keyframe_min_flow_frac`` of the
+   image width.
 
 Failure behaviour (documented in docs/odometry.md): when a frame has too few inliers, too large a residual or
 an implausible speed (blank or textureless image, motion blur, occlusion), the motion comes from the external
@@ -81,14 +82,25 @@ class OdometryConfig:
     """Tuning of :class:`StereoOdometry`. Defaults suit 0.3-2 MP ground-facing stereo at 5-30 Hz."""
 
     bucket_px: int = 16  # one feature per bucket_px x bucket_px square of the left image
+    # the corner score is computed on the first pyramid level at most this wide (features are mapped back to full
+    # resolution, where KLT refines them): at 1600 px it costs 30-50 ms on the full image and 4 ms on the 800 px one
+    detect_max_width_px: int = 1000
     border_px: int = 8
     min_eigen: float = 1e-4  # absolute Shi-Tomasi threshold: below it a bucket is "no texture"
     quality: float = 0.002  # relative to the image's strongest corner
     klt_window_px: int = 7  # small windows: less of the ground relief's changing appearance in each (measured 5-11)
     klt_levels: int = 5  # pyramid levels above the image when there is no prediction to seed KLT
     klt_seeded_levels: int = 1  # ... and when the motion model / disparity line seeds it (a few px off)
+    # KLT on the full-resolution level alone (no pyramid) while the last prediction was this good (90th percentile
+    # px: the motion model's for tracking, the ground plane's for stereo matching), i.e. within the basin of a
+    # klt_window_px window; a jolt beyond it sends the next frame back to klt_seeded_levels (0: never)
+    klt_single_level_seed_px: float = 3.0
     symmetric: bool = False  # also fit the motion backwards (points of t into t-1) and average both fits
     stereo_back_check: bool = False  # also track right -> left (the epipolar check catches most mismatches)
+    # also track each current left track back into the keyframe and drop it when it misses by max_fb_error_px:
+    # the same-row test of the two current ends, RANSAC and the four-image inlier test after refinement already
+    # reject what it would (simulated runs: same inliers and errors without it), at a third of the tracking cost
+    temporal_back_check: bool = False
     max_epipolar_px: float = 1.0  # |v_left - v_right| allowed for a stereo match (rectified)
     min_disparity_px: float = 0.5
     max_fb_error_px: float = 1.0  # forward-backward KLT error allowed
@@ -103,7 +115,9 @@ class OdometryConfig:
     max_turn_radps: float = 3.0
     gap_factor: float = 1.8  # a step longer than this many nominal periods is a gap (dropped frames)
     max_predicted_frames: int = 10
-    keyframe_min_flow_px: float = 25.0  # keep the keyframe while its features moved less than this (median px)
+    # keep the keyframe while its features moved less than this fraction of the image width (median; 25 px at 640 px
+    # wide, 62.5 px at 1600: the same angle of view, so the same two-frame keyframes at 7.5 Hz and 0.8 m/s)
+    keyframe_min_flow_frac: float = 0.0390625
     keyframe_inlier_ratio: float = 0.6  # ... and at least this fraction of them are inliers
     retrack_deg: float = 0.3  # track again from the measured motion when it turned this far from the prediction
     two_view_ba: bool = True  # refine motion and the keyframe's points together in all four images
@@ -134,6 +148,11 @@ class OdometryConfig:
         if min(self.klt_levels, self.klt_seeded_levels, self.max_predicted_frames, self.border_px) < 0:
             raise InputError(
                 "odometry config: klt_levels, klt_seeded_levels, max_predicted_frames and border_px must be >= 0"
+            )
+        if self.detect_max_width_px < 1 or self.klt_single_level_seed_px < 0 or self.keyframe_min_flow_frac < 0:
+            raise InputError(
+                "odometry config: detect_max_width_px must be >= 1, klt_single_level_seed_px and "
+                "keyframe_min_flow_frac >= 0"
             )
 
 
@@ -210,6 +229,14 @@ class StereoOdometry:
         self._key: _Frame | None = None
         self._key_pose = np.eye(4)
         self._last_flow_px = 0.0
+        # 90th percentile px between where the last measured step put the keyframe's features (left image) and
+        # where the motion model had predicted them; and between the last stereo matches and their plane seeds
+        self._seed_err_px = float("inf")
+        self._stereo_seed_err_px = float("inf")
+        w = int(rectification.size_px[0])
+        self._detect_level = 0  # the pyramid level the corner score is computed on
+        while (w >> self._detect_level) > self.config.detect_max_width_px:
+            self._detect_level += 1
         self._velocity: tuple[FloatArray, float] | None = None  # (cur_from_prev in rect frame, dt_s)
         self._disp_line: tuple[float, float] | None = None  # disparity ~ a * v + b
         self._periods: list[float] = []
@@ -286,11 +313,11 @@ class StereoOdometry:
             self._n_predicted = 0
             self._velocity = (cur_from_prev, dt)
             self._pose = self._key_pose @ self._vehicle_motion(invert(cur_from_key))
-            promote = (
-                n_inliers < cfg.keyframe_inlier_ratio * key.X.shape[0] or self._last_flow_px >= cfg.keyframe_min_flow_px
-            )
+            min_flow_px = cfg.keyframe_min_flow_frac * self.rect.size_px[0]
+            promote = n_inliers < cfg.keyframe_inlier_ratio * key.X.shape[0] or self._last_flow_px >= min_flow_px
         else:
             cur_from_prev, source = self._fallback(prev.t_ns, t_ns, dt)
+            self._seed_err_px = float("inf")  # no measured motion to trust the prediction by
             self._n_predicted += 1
             status = OdometryStatus.LOST if self._n_predicted > cfg.max_predicted_frames else OdometryStatus.PREDICTED
             self._pose = self._pose @ self._vehicle_motion(invert(cur_from_prev))
@@ -356,7 +383,9 @@ class StereoOdometry:
 
     def _stereo_features(self, frame: _Frame) -> None:
         cfg = self.config
-        pts = detect_bucketed(frame.left.image, cfg.bucket_px, max(cfg.border_px, 1), cfg.min_eigen, cfg.quality)
+        pts = detect_bucketed(
+            frame.left.image, cfg.bucket_px, max(cfg.border_px, 1), cfg.min_eigen, cfg.quality, self._detect_level
+        )
         if pts.shape[0] == 0:
             return
         guess = pts.copy()
@@ -370,8 +399,15 @@ class StereoOdometry:
             # the ground looks sheared from the right camera: match from the left image warped onto the right
             # one by the last keyframe's ground plane (it moves little between frames)
             H = stereo_homography(plane[0], plane[1], self._K, self._B, self._doffs)
-            src, start = _warped(frame.left, H, pts)
+            if self._stereo_seed_err_px < cfg.klt_single_level_seed_px:
+                levels = 0  # the plane predicted the last keyframe's matches to a fraction of the window
+            warp = _warped_windows if levels == 0 and not cfg.stereo_back_check else _warped
+            src, start = warp(frame.left, H, pts)
+            # the plane maps each feature onto the right image (the disparity line ignores the ground's roll)
+            guess = _homography_map(H, pts)
             right_pts, ok = klt(src, frame.right, start, guess, levels)
+            if np.any(ok):
+                self._stereo_seed_err_px = float(np.percentile(np.linalg.norm(right_pts[ok] - guess[ok], axis=1), 90))
         else:
             right_pts, ok = klt(frame.left, frame.right, pts, guess, levels)
         if cfg.stereo_back_check:
@@ -418,17 +454,23 @@ class StereoOdometry:
         seed_r: npt.NDArray[np.float32] = np.where(np.isfinite(pr), pr, key.uv_right).astype(np.float32)
         predicted = seeded and self._velocity is not None
         levels = cfg.klt_seeded_levels if predicted else cfg.klt_levels
+        if predicted and self._seed_err_px < cfg.klt_single_level_seed_px:
+            levels = 0  # the last prediction was good to a fraction of the window: no pyramid needed
         src_l, src_r, start_l, start_r = key.left, key.right, key.uv_left, key.uv_right
         if cfg.ground_warp and predicted and key.plane is not None:
             # the ground patches deform between frames (perspective): track from the keyframe images warped by
             # the ground-plane homography of the predicted motion, so windows are compared undistorted
             Hl, Hr = ground_homographies(guess, key.plane[0], key.plane[1], self._K, self._B, self._doffs)
-            src_l, start_l = _warped(key.left, Hl, key.uv_left)
-            src_r, start_r = _warped(key.right, Hr, key.uv_right)
+            # one level and no back-track into the warped image: only the windows KLT reads need warping
+            warp = _warped_windows if levels == 0 and not cfg.temporal_back_check else _warped
+            src_l, start_l = warp(key.left, Hl, key.uv_left)
+            src_r, start_r = warp(key.right, Hr, key.uv_right)
         uvl, ok_l = klt(src_l, cur.left, start_l, seed_l, levels)
         uvr, ok_r = klt(src_r, cur.right, start_r, seed_r, levels)
-        back, ok_b = klt(cur.left, src_l, uvl, start_l, levels)
-        ok = ok_l & ok_r & ok_b & (np.linalg.norm(back - start_l, axis=1) < cfg.max_fb_error_px)
+        ok = ok_l & ok_r
+        if cfg.temporal_back_check:
+            back, ok_b = klt(cur.left, src_l, uvl, start_l, levels)
+            ok &= ok_b & (np.linalg.norm(back - start_l, axis=1) < cfg.max_fb_error_px)
         ok &= np.abs(uvl[:, 1] - uvr[:, 1]) < cfg.max_epipolar_px
         ok &= uvl[:, 0] - uvr[:, 0] + self._doffs > cfg.min_disparity_px
         n_matches = int(np.count_nonzero(ok))
@@ -479,6 +521,11 @@ class StereoOdometry:
         turn = float(np.linalg.norm(cv2.Rodrigues(T[:3, :3])[0])) / max(dt, 1e-9)
         if speed > cfg.max_speed_mps or turn > cfg.max_turn_radps:
             return None, n_matches, n_inl, rms, f"implausible motion ({speed:.1f} m/s, {turn:.2f} rad/s)"
+        # how far off the prediction was, over all the keyframe's features (not only the tracks that survived,
+        # which a poor prediction at one pyramid level would bias towards small errors)
+        moved, _ = project_stereo(apply(T, key.X), self._K, self._B, self._doffs)
+        miss = np.linalg.norm(moved - pl, axis=1)
+        self._seed_err_px = float(np.percentile(miss[np.isfinite(miss)], 90)) if np.isfinite(miss).any() else np.inf
         return T, n_matches, n_inl, rms, ""
 
     def health(self) -> dict[str, Any]:
@@ -541,9 +588,61 @@ def stereo_homography(n: FloatArray, d: float, K: FloatArray, baseline_m: float,
     return np.asarray(Kr @ (np.eye(3) - np.outer([baseline_m, 0.0, 0.0], n) / d) @ np.linalg.inv(K))
 
 
+def _homography_map(H: FloatArray, uv: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+    """(N, 2) float32 pixels mapped by the 3x3 homography H."""
+    out = cv2.perspectiveTransform(uv.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2)
+    return np.asarray(out, dtype=np.float32)
+
+
+def _warped_windows(
+    pyr: Pyramid, H: FloatArray, uv: npt.NDArray[np.float32]
+) -> tuple[Pyramid, npt.NDArray[np.float32]]:
+    """What :func:`_warped` gives one-level KLT, warping only the pixels it reads: a mosaic of small tiles.
+
+    KLT on one pyramid level reads the source image only in a ``window + 1`` square around each point (bilinear
+    interpolation) plus one pixel for its Scharr derivatives. So instead of the whole warped image, each
+    feature's ``window + 3`` tile of it (the same pixels, sampled as ``cv2.warpPerspective`` samples them: the
+    same fixed-point bilinear remap) is laid out in a grid on an image of the source's size (KLT wants both images
+    the same size), and the returned start points sit in their tiles at the same sub-pixel offset. At 1600x1200
+    with 7300 features that is 730k pixels instead of 1.9M and a tenth of the per-pixel arithmetic (the tile
+    coordinates are a per-tile base plus one shared grid). Falls back to :func:`_warped` when the tiles do not fit.
+    """
+    h, w = pyr.image.shape[:2]
+    q = _homography_map(H, uv)
+    n = q.shape[0]
+    tile = pyr.window_px + 3
+    per_row, rows = w // tile, -(-n // max(w // tile, 1))
+    if n == 0 or per_row == 0 or rows * tile > h or not np.all(np.isfinite(q)):
+        return _warped(pyr, H, uv)
+    origin = np.floor(q).astype(np.float64) - (pyr.window_px // 2 + 1)  # warped-image pixel of each tile's corner
+    # source pixel of warped pixel (ox + gx, oy + gy) is Hi applied to it: a per-tile base plus one shared grid,
+    # laid out directly as (grid row, tile row, grid column, tile column) so no transpose copy is needed
+    Hi = np.linalg.inv(H)
+    base = np.empty((rows * per_row, 3))
+    base[:n] = origin @ Hi[:, :2].T + Hi[:, 2]
+    base[n:] = base[0]  # unused slots: copies of the first tile
+    b = base.astype(np.float32).reshape(rows, 1, per_row, 1, 3)
+    g = np.arange(tile, dtype=np.float64)
+    grid = (Hi[:, 0, None, None] * g[None, None, :] + Hi[:, 1, None, None] * g[None, :, None]).astype(np.float32)
+    den = b[..., 2] + grid[2][None, :, None, :]
+    mx = ((b[..., 0] + grid[0][None, :, None, :]) / den).reshape(rows * tile, per_row * tile)
+    my = ((b[..., 1] + grid[1][None, :, None, :]) / den).reshape(rows * tile, per_row * tile)
+    tiles = cv2.remap(pyr.image, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mosaic = np.zeros_like(pyr.image)
+    mosaic[: rows * tile, : per_row * tile] = tiles
+    k = np.arange(n)
+    corner = np.stack([(k % per_row) * tile, (k // per_row) * tile], axis=1)
+    start = (corner + (q - origin)).astype(np.float32)
+    return Pyramid(mosaic, pyr.window_px, 0), start
+
+
 def _warped(pyr: Pyramid, H: FloatArray, uv: npt.NDArray[np.float32]) -> tuple[Pyramid, npt.NDArray[np.float32]]:
     """The pyramid's image warped by H (3x3, source -> destination pixels) and (N, 2) pixels mapped by H."""
     h, w = pyr.image.shape[:2]
-    img = cv2.warpPerspective(pyr.image, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    if H[2, 0] == 0.0 and H[2, 1] == 0.0 and H[2, 2] == 1.0:
+        # affine (the stereo homography of rectified cameras): warpAffine costs 2.5x less than warpPerspective
+        img = cv2.warpAffine(pyr.image, H[:2], (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    else:
+        img = cv2.warpPerspective(pyr.image, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     q = cv2.perspectiveTransform(uv.reshape(-1, 1, 2).astype(np.float64), H).reshape(-1, 2).astype(np.float32)
     return Pyramid(np.asarray(img, dtype=np.uint8), pyr.window_px, pyr.max_level), q
