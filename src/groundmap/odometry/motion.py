@@ -165,7 +165,7 @@ def refine_stereo(
         dT[:3, :3] = _so3_exp(xi[:3])
         dT[:3, 3] = xi[3:]
         T = dT @ T
-        if np.linalg.norm(xi) < 1e-10:
+        if np.linalg.norm(xi) < 1e-8:  # 1e-8 rad / m: 1e-5 px at 1400 px focal length; further steps change nothing
             break
     return T
 
