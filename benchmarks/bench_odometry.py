@@ -8,6 +8,15 @@ the VO's own rate (rectification is shared with stereo matching in the pipeline 
     .venv/bin/python benchmarks/bench_odometry.py                        # synthetic 640x480 sequence
     .venv/bin/python benchmarks/bench_odometry.py --quick                # tiny synthetic run (the smoke test)
     .venv/bin/python benchmarks/bench_odometry.py runs/gp --map          # also the merged point map's bars
+    .venv/bin/python benchmarks/bench_odometry.py --paper                # paper profile: 1600x1200, 7.5 Hz
+    .venv/bin/python benchmarks/bench_odometry.py --paper --against bucket_px=24 klt_single_level_seed_px=0
+
+``--paper``: a 4 s (``--duration-s``) paper-profile ``grass-to-paved`` recording (1600x1200 stereo at 7.5 Hz, seed
+7), simulated once and cached in ``$XDG_CACHE_HOME/groundmap/bench_odometry`` (keyed by the simulator's source).
+
+``--against KEY=VALUE ...``: a second :class:`~groundmap.odometry.OdometryConfig` (the defaults with these fields
+changed) runs on the same frames in the same process, interleaved frame by frame with the default one so both see
+the same machine load; prints both CPU times per frame, their ratio and both accuracies.
 
 ``--map`` (simulated runs): every frame's truth disparity (every 2nd pixel), placed with the VO poses, merged
 into a :class:`~groundmap.mapping.pointmap.PointMap` (1 cm cells); prints the map size against the distance
@@ -23,13 +32,16 @@ relative errors over 2, 4, 6, 8, 10 m (shorter lengths for short runs).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
+import shutil
 import time
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
+import groundmap
 from groundmap.calib.board import to_gray_u8
 from groundmap.eval.trajectory import DEFAULT_LENGTHS_M, relative_errors
 from groundmap.geometry import Trajectory
@@ -59,15 +71,62 @@ def load_recording(
     return rect, rec.rig.vehicle_from_left, pairs, truth
 
 
+def paper_recording(duration_s: float, seed: int = 7) -> Path:
+    """A paper-profile grass-to-paved recording, simulated once and cached (keyed by the simulator's source)."""
+    from groundmap.sim import simulate
+
+    h = hashlib.sha256(groundmap.__version__.encode())
+    for f in sorted((Path(groundmap.__file__).parent / "sim").rglob("*.py")):
+        h.update(f.read_bytes())
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_odometry"
+    target = cache / f"grass-to-paved_paper_{duration_s:g}s_seed{seed}_{h.hexdigest()[:12]}"
+    if (target / "rig.yaml").is_file():
+        return target
+    cache.mkdir(parents=True, exist_ok=True)
+    partial = target.with_name(target.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    simulate(partial, scenario="grass-to-paved", duration_s=duration_s, profile="paper", seed=seed, overwrite=True)
+    partial.rename(target)  # a half-written recording is never taken for a cached one
+    return target
+
+
+def config_with(pairs: Sequence[str]) -> OdometryConfig:
+    """The default config with ``KEY=VALUE`` fields changed (values parsed as the field's type)."""
+    default = OdometryConfig()
+    changes: dict[str, object] = {}
+    for item in pairs:
+        key, _, value = item.partition("=")
+        if not hasattr(default, key):
+            raise SystemExit(f"--against: OdometryConfig has no field {key!r}")
+        old = getattr(default, key)
+        changes[key] = value.lower() in ("1", "true", "yes") if isinstance(old, bool) else type(old)(value)
+    return OdometryConfig(**changes)
+
+
+def kitti(truth: Trajectory, est: Trajectory) -> str:
+    path_m = float(np.sum(np.linalg.norm(np.diff(est.world_from_body[:, :3, 3], axis=0), axis=1)))
+    lengths = tuple(L for L in DEFAULT_LENGTHS_M if path_m > L) or (max(path_m / 2, 1e-3),)
+    err = relative_errors(truth, est, lengths_m=lengths)
+    return (
+        f"KITTI-style over {lengths} m: translation {err.translation_pct:.4f} %, rotation "
+        f"{err.rotation_deg_per_m:.5f} deg/m ({err.n_pairs} pairs)"
+    )
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("recording", nargs="?", type=Path, help="recording folder (default: a synthetic sequence)")
     ap.add_argument("--frames", type=int, default=None, help="use only the first N stereo pairs")
     ap.add_argument("--quick", action="store_true", help="tiny synthetic run for the smoke test")
     ap.add_argument("--map", action="store_true", help="merge truth-disparity clouds with the VO poses (sim runs)")
+    ap.add_argument("--paper", action="store_true", help="a cached paper-profile recording (1600x1200, 7.5 Hz)")
+    ap.add_argument("--duration-s", type=float, default=4.0, help="--paper: recording length (default 4 s)")
+    ap.add_argument("--against", nargs="+", metavar="KEY=VALUE", help="also run this config, interleaved, as a ratio")
     args = ap.parse_args(argv)
 
     truth: Trajectory | None
+    if args.paper and args.recording is None:
+        args.recording = paper_recording(args.duration_s)
     if args.recording is not None:
         rect, vehicle_from_left, pairs, truth = load_recording(args.recording, args.frames)
         what = str(args.recording)
@@ -96,13 +155,19 @@ def main(argv: Sequence[str] | None = None) -> int:
         pairs = list(seq.pairs())
         what = f"synthetic {rect.size_px[0]}x{rect.size_px[1]}"
     vo = StereoOdometry(rect, vehicle_from_left, OdometryConfig())
+    other = StereoOdometry(rect, vehicle_from_left, config_with(args.against)) if args.against else None
     dt_s = []
-    c0 = time.process_time()
+    cpu_s, other_cpu_s = 0.0, 0.0
     for t_ns, left, right in pairs:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         vo.update(t_ns, left, right)
         dt_s.append(time.perf_counter() - t0)
-    cpu_per_frame_s = (time.process_time() - c0) / max(len(pairs), 1)
+        cpu_s += time.process_time() - c0
+        if other is not None:  # interleaved: both configurations see the same load on this shared machine
+            c0 = time.process_time()
+            other.update(t_ns, left, right)
+            other_cpu_s += time.process_time() - c0
+    cpu_per_frame_s = cpu_s / max(len(pairs), 1)
     d = np.asarray(dt_s[1:] or dt_s)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"odometry on {what}: {len(pairs)} frames, {rect.size_px[0]}x{rect.size_px[1]}")
@@ -120,14 +185,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{np.nanmean([s.rms_px for s in vo.steps[1:]] or [np.nan]):.3f} px"
     )
     if truth is not None and len(pairs) > 2:
-        est = vo.result()
-        path_m = float(np.sum(np.linalg.norm(np.diff(est.world_from_body[:, :3, 3], axis=0), axis=1)))
-        lengths = tuple(L for L in DEFAULT_LENGTHS_M if path_m > L) or (max(path_m / 2, 1e-3),)
-        err = relative_errors(truth, est, lengths_m=lengths)
+        print(f"  {kitti(truth, vo.result())}")
+    if other is not None:
+        other_per_frame_s = other_cpu_s / max(len(pairs), 1)
         print(
-            f"  KITTI-style over {lengths} m: translation {err.translation_pct:.3f} %, rotation "
-            f"{err.rotation_deg_per_m:.4f} deg/m ({err.n_pairs} pairs)"
+            f"  against {' '.join(args.against)}: CPU time {1e3 * other_per_frame_s:.1f} ms per frame "
+            f"({other_per_frame_s / max(cpu_per_frame_s, 1e-12):.2f} x the default's, same frames, interleaved); "
+            f"health {other.health()}"
         )
+        if truth is not None and len(pairs) > 2:
+            print(f"  against: {kitti(truth, other.result())}")
     if args.map and args.recording is not None:
         map_bars(args.recording, rect, vehicle_from_left, pairs, vo.result(), truth)
     return 0

@@ -4,17 +4,20 @@ Per frame ``t`` (both images rectified with :class:`~groundmap.stereo.rectify.St
 
 1. **Features with bucketing**: the strongest Shi-Tomasi corner of every image bucket of ``left_t`` (ground
    seen close up is textured everywhere; bucketing spreads features over the whole image, which conditions
-   the motion far better than many features in one patch).
-2. **Stereo matching** ``left_t -> right_t`` by pyramidal KLT, seeded with the disparity-versus-row line
-   fitted to the previous frame's matches (ground disparity is nearly linear in the row), from the left image
-   warped onto the right one by the ground-plane homography (the ground is sheared between the two views), and
-   checked against the epipolar constraint (same row). Matches are triangulated and a ground plane is fitted.
+   the motion far better than many features in one patch). On wide images the corner score is computed on a
+   pyramid level (``detect_max_width_px``) and the corners mapped back to full resolution.
+2. **Stereo matching** ``left_t -> right_t`` by KLT from the left image warped onto the right one by the last
+   keyframe's ground-plane homography (the ground is sheared between the two views), seeded where that plane
+   puts each feature (the disparity-versus-row line before there is a plane), and checked against the epipolar
+   constraint (same row). Matches are triangulated and a ground plane is fitted.
 3. **Temporal matching, circular check**: the keyframe's stereo matches are tracked ``left_key -> left_t`` and
    ``right_key -> right_t``, seeded by projecting their 3D points with the predicted motion, from keyframe
    images pre-warped by the ground-plane homography of that motion (the ground patches deform as the camera
-   approaches them); a track survives when the left track maps back onto where it came from and its two ends
-   at ``t`` lie on one rectified row with positive disparity. So every correspondence closes the loop
-   left_key -> right_key -> right_t -> left_t -> left_key.
+   approaches them); a track survives when its two ends at ``t`` lie on one rectified row with positive
+   disparity (and, with ``temporal_back_check``, when the left track maps back onto where it came from). So every
+   correspondence closes the loop left_key -> right_key -> right_t -> left_t. While the last prediction was good
+   to a fraction of the KLT window (``klt_single_level_seed_px``), KLT runs on the full-resolution level alone,
+   and only the windows it reads are warped (``_warped_windows``).
 4. **Motion**: RANSAC (``cv2.solvePnPRansac``, AP3P minimal solver) on keyframe 3D points against their
    ``left_t`` pixels, then Gauss-Newton with Huber weights on the reprojection error in **both** images
    (StereoScan's objective), inliers re-selected after refinement, then a two-view stereo bundle adjustment
@@ -616,17 +619,18 @@ def _warped_windows(
         return _warped(pyr, H, uv)
     origin = np.floor(q).astype(np.float64) - (pyr.window_px // 2 + 1)  # warped-image pixel of each tile's corner
     # source pixel of warped pixel (ox + gx, oy + gy) is Hi applied to it: a per-tile base plus one shared grid,
-    # laid out directly as (grid row, tile row, grid column, tile column) so no transpose copy is needed
+    # laid out as (grid row, tile row, grid column * tile column) so the arithmetic runs along image-long rows
     Hi = np.linalg.inv(H)
     base = np.empty((rows * per_row, 3))
     base[:n] = origin @ Hi[:, :2].T + Hi[:, 2]
     base[n:] = base[0]  # unused slots: copies of the first tile
-    b = base.astype(np.float32).reshape(rows, 1, per_row, 1, 3)
+    b = np.repeat(base.astype(np.float32).reshape(rows, 1, per_row, 3), tile, axis=2)  # (rows, 1, L, 3)
     g = np.arange(tile, dtype=np.float64)
-    grid = (Hi[:, 0, None, None] * g[None, None, :] + Hi[:, 1, None, None] * g[None, :, None]).astype(np.float32)
-    den = b[..., 2] + grid[2][None, :, None, :]
-    mx = ((b[..., 0] + grid[0][None, :, None, :]) / den).reshape(rows * tile, per_row * tile)
-    my = ((b[..., 1] + grid[1][None, :, None, :]) / den).reshape(rows * tile, per_row * tile)
+    grid = Hi[:, 0, None, None] * g[None, None, :] + Hi[:, 1, None, None] * g[None, :, None]  # (3, tile, tile)
+    grid_l = np.tile(grid.astype(np.float32), (1, 1, per_row))  # (3, tile, L)
+    den = b[..., 2] + grid_l[2]
+    mx = ((b[..., 0] + grid_l[0]) / den).reshape(rows * tile, per_row * tile)
+    my = ((b[..., 1] + grid_l[1]) / den).reshape(rows * tile, per_row * tile)
     tiles = cv2.remap(pyr.image, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     mosaic = np.zeros_like(pyr.image)
     mosaic[: rows * tile, : per_row * tile] = tiles
