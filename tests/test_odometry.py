@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -27,7 +28,13 @@ from groundmap.odometry.motion import (
     stereo_residuals,
     triangulate,
 )
-from groundmap.odometry.stereo import fit_ground_plane, ground_homographies, stereo_homography
+from groundmap.odometry.stereo import (
+    _warped,
+    _warped_windows,
+    fit_ground_plane,
+    ground_homographies,
+    stereo_homography,
+)
 
 N_FRAMES = 16
 
@@ -316,3 +323,33 @@ def test_two_view_adjustment_removes_the_pitch_bias_that_noisy_keyframe_points_c
     pitch_ba = float(np.mean(err_ba, axis=0)[0])
     assert pitch_fixed < -0.008  # measured -0.012 deg (std of one trial 0.004)
     assert abs(pitch_ba) < 0.003  # measured 0.0000 deg
+
+
+def test_detection_on_a_pyramid_level_keeps_the_bucket_grid_in_full_resolution_pixels() -> None:
+    rng = np.random.default_rng(7)
+    img = cv2.GaussianBlur((rng.random((192, 256)) * 255).astype(np.uint8), (0, 0), 1.0)
+    full = detect_bucketed(img, 16, 8, 1e-4, 0.0)
+    coarse = detect_bucketed(img, 16, 8, 1e-4, 0.0, level=1)
+    assert coarse.shape == full.shape == (12 * 16, 2)
+    assert np.all(coarse % 2 == 0)  # pyrDown pixel j is centred on full-resolution pixel 2 j
+    assert set(map(tuple, (coarse // 16).astype(int).tolist())) == set(map(tuple, (full // 16).astype(int).tolist()))
+
+
+def test_warping_only_the_klt_windows_tracks_like_warping_the_whole_image() -> None:
+    rng = np.random.default_rng(8)
+    base = cv2.GaussianBlur((rng.random((240, 320)) * 255).astype(np.float32), (0, 0), 1.5)
+    img = np.clip(128 + 3 * (base - base.mean()), 0, 255).astype(np.uint8)
+    H = np.array([[1.02, 0.01, -2.5], [0.002, 1.05, 6.0], [1e-5, 1.5e-4, 1.0]])
+    moved = cv2.warpPerspective(img, H, (320, 240), flags=cv2.INTER_LINEAR)
+    pts = detect_bucketed(img, 16, 24, 1e-4, 0.0)
+    src, dst = Pyramid.build(img, 7, 0), Pyramid.build(moved, 7, 0)
+    full, start_full = _warped(src, H, pts)
+    tiles, start_tiles = _warped_windows(src, H, pts)
+    assert tiles.image.shape == img.shape and tiles.max_level == 0
+    seed = start_full + np.float32(0.6)  # KLT has to move the points
+    q_full, ok_full = klt(full, dst, start_full, seed, 0)
+    q_tiles, ok_tiles = klt(tiles, dst, start_tiles, seed, 0)
+    both = ok_full & ok_tiles
+    assert both.mean() > 0.9
+    assert np.median(np.abs(q_full[both] - q_tiles[both])) < 1e-3  # same pixels: the same tracks
+    assert np.median(np.linalg.norm(q_tiles[both] - start_full[both], axis=1)) < 0.05  # and the right ones
