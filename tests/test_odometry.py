@@ -353,3 +353,16 @@ def test_warping_only_the_klt_windows_tracks_like_warping_the_whole_image() -> N
     assert both.mean() > 0.9
     assert np.median(np.abs(q_full[both] - q_tiles[both])) < 1e-3  # same pixels: the same tracks
     assert np.median(np.linalg.norm(q_tiles[both] - start_full[both], axis=1)) < 0.05  # and the right ones
+
+
+def test_a_sudden_stop_far_from_the_one_level_prediction_is_still_measured(seq, pairs) -> None:
+    # at speed the prediction is good, so tracking runs on one pyramid level; a stop puts every feature a whole
+    # step (tens of px) away from its seed, far outside a 7 px window: the frame must still be measured
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
+    for p in pairs[:6]:
+        vo.update(*p)
+    assert vo._seed_err_px < vo.config.klt_single_level_seed_px  # one level was in use
+    t, left, right = pairs[5]
+    steps = [vo.update(t + k * 133_333_333, left, right) for k in (1, 2)]  # the same images again: standing still
+    assert all(s.status is OdometryStatus.OK for s in steps)
+    assert all(np.linalg.norm(s.previous_from_current[:3, 3]) < 1e-3 for s in steps)
