@@ -98,6 +98,7 @@ MOVED_KEYS: dict[str, str] = {
     "estimation.combined_clip": "estimation.detector.combined.clip",
     "fusion.footprint_length_m": "estimation.patch.footprint_length_m",
     "fusion.footprint_width_m": "estimation.patch.footprint_width_m",
+    "odometry.keyframe_min_flow_px": "odometry.keyframe_min_flow_frac (a fraction of the image width: px / width)",
 }
 
 
