@@ -1,4 +1,12 @@
 // Semi-global matching with a per-pixel disparity range; see sgm.hpp for the algorithm.
+//
+// Layout of one image row: every pixel's candidates are one contiguous run of 8 * nb int16 lanes starting at its
+// own disparity s (any integer, not a multiple of 8), with 8 lanes of "infinite" path cost between pixels. A path's
+// previous pixel q is then read from the current pixel p's point of view by plain unaligned loads at offset
+// s_p - s_q, as long as p's lanes -1 .. 8 nb_p fall within q's run or its guards (ranges of neighbours mostly
+// overlap like that); otherwise through a scratch copy. Per pixel the work is: 8 * nb Hamming costs, the three
+// downward paths and the path from the left in one pass (their minima in one transposed reduction), then, right
+// to left, the path from the right, the sum, the winner, uniqueness, sub-pixel and the right view's minima.
 #include "sgm.hpp"
 
 #include <algorithm>
@@ -12,14 +20,15 @@
 namespace groundmap {
 namespace {
 
-constexpr int16_t kInf = 0x3FFF;  // a path cost outside a pixel's range; + P1/P2 stays far from int16 overflow
+constexpr int16_t kInf = 0x3FFF;   // a path cost outside a pixel's range; + P1/P2 stays far from int16 overflow
 constexpr int16_t kOutCost = 255;  // matching cost of a disparity outside the global range (census costs <= 31)
+constexpr int16_t kNoMatch = std::numeric_limits<int16_t>::min();  // best[x] of a pixel without a valid winner
 
 // ---------------------------------------------------------------------------------------------------------
 // 8 x int16 lanes: compiler vector extensions where available (SSE2 / NEON code from portable source), else a
 // plain struct with the same operations. Signed lanes: min and compare are single SSE2 instructions.
-#if (defined(__GNUC__) || defined(__clang__)) && !defined(GROUNDMAP_SGM_SCALAR) && \
-    defined(__BYTE_ORDER__) && __BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__
+#if (defined(__GNUC__) || defined(__clang__)) && !defined(GROUNDMAP_SGM_SCALAR) && defined(__BYTE_ORDER__) && \
+    __BYTE_ORDER__ == __ORDER_LITTLE_ENDIAN__
 #define GM_SGM_VECTOR 1
 #if defined(__SSE2__)
 #include <emmintrin.h>
@@ -27,15 +36,8 @@ constexpr int16_t kOutCost = 255;  // matching cost of a disparity outside the g
 #include <arm_neon.h>
 #endif
 typedef int16_t V8 __attribute__((vector_size(16)));
-typedef uint32_t U4 __attribute__((vector_size(16)));
+typedef uint16_t VU8 __attribute__((vector_size(16)));
 typedef int8_t B16 __attribute__((vector_size(16)));
-#if defined(__clang__)
-#define GM_SHUF2(a, b, ...) __builtin_shufflevector(a, b, __VA_ARGS__)
-#define GM_SHUF1(a, ...) __builtin_shufflevector(a, a, __VA_ARGS__)
-#else
-#define GM_SHUF2(a, b, ...) __builtin_shuffle(a, b, V8{__VA_ARGS__})
-#define GM_SHUF1(a, ...) __builtin_shuffle(a, V8{__VA_ARGS__})
-#endif
 inline V8 splat(int x) { return V8{} + static_cast<int16_t>(x); }
 inline V8 iota8() { return V8{0, 1, 2, 3, 4, 5, 6, 7}; }
 #if defined(__SSE2__)
@@ -45,50 +47,91 @@ inline V8 vmin(V8 a, V8 b) { return a < b ? a : b; }
 #endif
 inline V8 select(V8 mask, V8 a, V8 b) { return (a & mask) | (b & ~mask); }  // mask lanes 0 / -1
 inline V8 lt(V8 a, V8 b) { return a < b; }
-inline V8 eq(V8 a, V8 b) { return a == b; }
-inline V8 band_mask(V8 d, int lo, int hi) { return (d >= splat(lo)) & (d <= splat(hi)); }
-// lane i = cur[i - 1], lane 0 = prev[7]: the path cost at d - 1; lane i = cur[i + 1], lane 7 = next[0]: at d + 1.
-// Byte shifts where the baseline instruction set has them (a generic two-vector shuffle compiles to lane-by-lane
-// moves on SSE2).
-#if defined(__SSE2__)
-inline V8 shift_up(V8 prev, V8 cur) {
-  return (V8)_mm_or_si128(_mm_slli_si128((__m128i)cur, 2), _mm_srli_si128((__m128i)prev, 14));
-}
-inline V8 shift_down(V8 cur, V8 next) {
-  return (V8)_mm_or_si128(_mm_srli_si128((__m128i)cur, 2), _mm_slli_si128((__m128i)next, 14));
-}
-inline int16_t hmin(V8 v) {
-  v = vmin(v, (V8)_mm_shuffle_epi32((__m128i)v, 0x4E));
-  v = vmin(v, (V8)_mm_shuffle_epi32((__m128i)v, 0xB1));
-  v = vmin(v, (V8)_mm_srli_epi32((__m128i)v, 16));
-  return v[0];
-}
-#elif defined(__ARM_NEON)
-inline V8 shift_up(V8 prev, V8 cur) { return (V8)vextq_s16((int16x8_t)prev, (int16x8_t)cur, 7); }
-inline V8 shift_down(V8 cur, V8 next) { return (V8)vextq_s16((int16x8_t)cur, (int16x8_t)next, 1); }
-inline int16_t hmin(V8 v) { return vminvq_s16((int16x8_t)v); }
-#else
-inline V8 shift_up(V8 prev, V8 cur) { return GM_SHUF2(prev, cur, 7, 8, 9, 10, 11, 12, 13, 14); }
-inline V8 shift_down(V8 cur, V8 next) { return GM_SHUF2(cur, next, 1, 2, 3, 4, 5, 6, 7, 8); }
-inline int16_t hmin(V8 v) {
-  v = vmin(v, GM_SHUF1(v, 4, 5, 6, 7, 0, 1, 2, 3));
-  v = vmin(v, GM_SHUF1(v, 2, 3, 0, 1, 6, 7, 4, 5));
-  v = vmin(v, GM_SHUF1(v, 1, 0, 3, 2, 5, 4, 7, 6));
-  return v[0];
-}
-#endif
-inline bool any(V8 mask) {
-  uint64_t q[2];
-  std::memcpy(q, &mask, 16);
-  return (q[0] | q[1]) != 0;
-}
 inline V8 loadu(const int16_t* p) {
   V8 v;
   std::memcpy(&v, p, 16);
   return v;
 }
 inline void storeu(int16_t* p, V8 v) { std::memcpy(p, &v, 16); }
-inline int16_t lane(V8 v, int i) { return v[i]; }
+inline V8 load(const int16_t* p) { return *reinterpret_cast<const V8*>(p); }  // 16-byte aligned
+inline void store(int16_t* p, V8 v) { *reinterpret_cast<V8*>(p) = v; }
+// Hamming distance of 8 candidates whose 31-bit census words are split in low / high 16 bits: SWAR bit count in
+// 16-bit lanes, the two halves added once their nibble counts are formed (x86-64 baseline has no popcnt).
+inline V8 hamming(V8 rl, V8 rh, V8 cl, V8 ch) {
+  VU8 a = (VU8)(rl ^ cl), b = (VU8)(rh ^ ch);
+  a = a - ((a >> 1) & 0x5555);
+  b = b - ((b >> 1) & 0x5555);
+  a = (a & 0x3333) + ((a >> 2) & 0x3333);
+  b = (b & 0x3333) + ((b >> 2) & 0x3333);
+  a = a + b;                       // 4-bit fields <= 8
+  a = (a + (a >> 4)) & 0x0F0F;     // bytes <= 16
+  return (V8)((a + (a >> 8)) & 0x00FF);  // <= 32
+}
+// The smallest lane index i with v[i] == m, or -1.
+inline int first_eq(V8 v, int16_t m) {
+#if defined(__SSE2__)
+  const int bits = _mm_movemask_epi8(_mm_cmpeq_epi16((__m128i)v, _mm_set1_epi16(m)));
+  return bits ? __builtin_ctz(static_cast<unsigned>(bits)) >> 1 : -1;
+#else
+  for (int i = 0; i < 8; ++i)
+    if (v[i] == m) return i;
+  return -1;
+#endif
+}
+// Bytes a0 b0 a1 b1 ... of the low (high) halves of a and b: little-endian int16 lanes a_i | b_i << 8.
+#if defined(__SSE2__)
+inline B16 interleave_lo(B16 a, B16 b) { return (B16)_mm_unpacklo_epi8((__m128i)a, (__m128i)b); }
+inline B16 interleave_hi(B16 a, B16 b) { return (B16)_mm_unpackhi_epi8((__m128i)a, (__m128i)b); }
+#elif defined(__clang__)
+inline B16 interleave_lo(B16 a, B16 b) {
+  return __builtin_shufflevector(a, b, 0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23);
+}
+inline B16 interleave_hi(B16 a, B16 b) {
+  return __builtin_shufflevector(a, b, 8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31);
+}
+#else
+inline B16 interleave_lo(B16 a, B16 b) {
+  return __builtin_shuffle(a, b, B16{0, 16, 1, 17, 2, 18, 3, 19, 4, 20, 5, 21, 6, 22, 7, 23});
+}
+inline B16 interleave_hi(B16 a, B16 b) {
+  return __builtin_shuffle(a, b, B16{8, 24, 9, 25, 10, 26, 11, 27, 12, 28, 13, 29, 14, 30, 15, 31});
+}
+#endif
+// Lane mask of v < t, 2 bits per lane (0 = none).
+inline unsigned mask_lt(V8 v, V8 t) {
+#if defined(__SSE2__)
+  return static_cast<unsigned>(_mm_movemask_epi8((__m128i)(v < t)));
+#else
+  unsigned m = 0;
+  const V8 c = v < t;
+  for (int i = 0; i < 8; ++i) m |= c[i] ? 3u << (2 * i) : 0u;
+  return m;
+#endif
+}
+// Horizontal minima of four vectors at once (a transposed reduction: 11 instructions for 4 minima on SSE2).
+inline void hmin4(V8 a, V8 b, V8 c, V8 d, int16_t* out) {
+#if defined(__SSE2__)
+  const __m128i ab = _mm_min_epi16(_mm_unpacklo_epi16((__m128i)a, (__m128i)b), _mm_unpackhi_epi16((__m128i)a, (__m128i)b));
+  const __m128i cd = _mm_min_epi16(_mm_unpacklo_epi16((__m128i)c, (__m128i)d), _mm_unpackhi_epi16((__m128i)c, (__m128i)d));
+  __m128i r = _mm_min_epi16(_mm_unpacklo_epi32(ab, cd), _mm_unpackhi_epi32(ab, cd));
+  r = _mm_min_epi16(r, _mm_shuffle_epi32(r, 0x4E));
+  int16_t t[8];
+  std::memcpy(t, &r, 16);
+  for (int i = 0; i < 4; ++i) out[i] = t[i];
+#elif defined(__ARM_NEON)
+  out[0] = vminvq_s16((int16x8_t)a);
+  out[1] = vminvq_s16((int16x8_t)b);
+  out[2] = vminvq_s16((int16x8_t)c);
+  out[3] = vminvq_s16((int16x8_t)d);
+#else
+  const V8 v[4] = {a, b, c, d};
+  for (int k = 0; k < 4; ++k) {
+    int16_t m = v[k][0];
+    for (int i = 1; i < 8; ++i) m = std::min<int16_t>(m, v[k][i]);
+    out[k] = m;
+  }
+#endif
+}
 #else
 struct V8 {
   int16_t v[8];
@@ -99,37 +142,53 @@ inline V8 splat(int x) {
   return r;
 }
 inline V8 iota8() { return V8{{0, 1, 2, 3, 4, 5, 6, 7}}; }
-#define GM_LANEWISE(expr)                          \
-  V8 r;                                            \
-  for (int i = 0; i < 8; ++i) r.v[i] = (expr);     \
+#define GM_LANEWISE(expr)                      \
+  V8 r;                                        \
+  for (int i = 0; i < 8; ++i) r.v[i] = (expr); \
   return r
 inline V8 operator+(V8 a, V8 b) { GM_LANEWISE(static_cast<int16_t>(a.v[i] + b.v[i])); }
 inline V8 operator-(V8 a, V8 b) { GM_LANEWISE(static_cast<int16_t>(a.v[i] - b.v[i])); }
 inline V8 vmin(V8 a, V8 b) { GM_LANEWISE(std::min(a.v[i], b.v[i])); }
 inline V8 select(V8 m, V8 a, V8 b) { GM_LANEWISE(m.v[i] ? a.v[i] : b.v[i]); }
 inline V8 lt(V8 a, V8 b) { GM_LANEWISE(static_cast<int16_t>(a.v[i] < b.v[i] ? -1 : 0)); }
-inline V8 eq(V8 a, V8 b) { GM_LANEWISE(static_cast<int16_t>(a.v[i] == b.v[i] ? -1 : 0)); }
-inline V8 band_mask(V8 d, int lo, int hi) { GM_LANEWISE(static_cast<int16_t>(d.v[i] >= lo && d.v[i] <= hi ? -1 : 0)); }
-inline V8 shift_up(V8 prev, V8 cur) { GM_LANEWISE(i == 0 ? prev.v[7] : cur.v[i - 1]); }
-inline V8 shift_down(V8 cur, V8 next) { GM_LANEWISE(i == 7 ? next.v[0] : cur.v[i + 1]); }
-#undef GM_LANEWISE
-inline int16_t hmin(V8 v) { return *std::min_element(v.v, v.v + 8); }
-inline bool any(V8 m) {
-  for (int16_t e : m.v)
-    if (e) return true;
-  return false;
+inline V8 hamming(V8 rl, V8 rh, V8 cl, V8 ch) {
+  GM_LANEWISE(static_cast<int16_t>(
+      std::bitset<16>(static_cast<uint16_t>(rl.v[i] ^ cl.v[i])).count() +
+      std::bitset<16>(static_cast<uint16_t>(rh.v[i] ^ ch.v[i])).count()));
 }
+#undef GM_LANEWISE
 inline V8 loadu(const int16_t* p) {
   V8 v;
   std::memcpy(v.v, p, 16);
   return v;
 }
 inline void storeu(int16_t* p, V8 v) { std::memcpy(p, v.v, 16); }
-inline int16_t lane(V8 v, int i) { return v.v[i]; }
+inline V8 load(const int16_t* p) { return loadu(p); }
+inline void store(int16_t* p, V8 v) { storeu(p, v); }
+inline int first_eq(V8 v, int16_t m) {
+  for (int i = 0; i < 8; ++i)
+    if (v.v[i] == m) return i;
+  return -1;
+}
+inline void hmin4(V8 a, V8 b, V8 c, V8 d, int16_t* out) {
+  const V8 v[4] = {a, b, c, d};
+  for (int k = 0; k < 4; ++k) out[k] = *std::min_element(v[k].v, v[k].v + 8);
+}
+inline unsigned mask_lt(V8 v, V8 t) {
+  unsigned m = 0;
+  for (int i = 0; i < 8; ++i) m |= v.v[i] < t.v[i] ? 3u << (2 * i) : 0u;
+  return m;
+}
+#endif
+}  // namespace
+}  // namespace groundmap
+
+#ifndef GM_SGM_VECTOR
+#include <bitset>
 #endif
 
-
-inline int floor_div8(int x) { return x >= 0 ? x / 8 : -((-x + 7) / 8); }
+namespace groundmap {
+namespace {
 
 // ---------------------------------------------------------------------------------------------------------
 // Centre-symmetric census 9x7: 31 comparisons of the pixel pairs mirrored about the centre. Borders replicate.
@@ -160,36 +219,56 @@ void parallel_for(int n_items, int n_threads, F&& f) {
   for (auto& th : pool) th.join();
 }
 
-void census(const uint8_t* img, int h, int w, int n_threads, uint32_t* out) {
+// The census of `img` as two int16 planes (low and high 16 bits of each 31-bit word). With rev_n > 0 each row is
+// written reversed and clamped for the right image: out[j] = census at column clamp(rev_off - j, 0, w - 1),
+// j = 0 .. rev_n - 1, so that a left pixel's 8 consecutive candidates d .. d + 7 are 8 consecutive words.
+void census(const uint8_t* img, int h, int w, int n_threads, int rev_off, int rev_n, int16_t* out_lo,
+            int16_t* out_hi) {
   constexpr int kPadX = 4, kPadY = 3;
   const int w16 = (w + 15) / 16 * 16;
   const int pw = w16 + 2 * kPadX + 16, ph = h + 2 * kPadY;
-  // signed copy (x ^ 0x80) so that an int8 compare orders like the uint8 grey values
+  const int row_n = rev_n > 0 ? rev_n : w;
+  // signed copy (x ^ 0x80) so that an int8 compare orders like the uint8 grey values; borders replicate
   std::vector<int8_t> pad(static_cast<size_t>(pw) * ph);
-  for (int y = 0; y < ph; ++y) {
+  parallel_for(ph, n_threads, [&](int y, int) {
     const uint8_t* src = img + static_cast<size_t>(std::clamp(y - kPadY, 0, h - 1)) * w;
     int8_t* dst = pad.data() + static_cast<size_t>(y) * pw;
-    for (int x = 0; x < pw; ++x) dst[x] = static_cast<int8_t>(src[std::clamp(x - kPadX, 0, w - 1)] ^ 0x80);
-  }
+    for (int x = 0; x < kPadX; ++x) dst[x] = static_cast<int8_t>(src[0] ^ 0x80);
+    for (int x = 0; x < w; ++x) dst[kPadX + x] = static_cast<int8_t>(src[x] ^ 0x80);
+    for (int x = kPadX + w; x < pw; ++x) dst[x] = static_cast<int8_t>(src[w - 1] ^ 0x80);
+  });
   const std::vector<CensusPair> pairs = census_pairs();
   parallel_for((h + 15) / 16, n_threads, [&](int chunk, int) {
-    std::vector<uint32_t> row(static_cast<size_t>(w16));
+    std::vector<int16_t> row_lo(static_cast<size_t>(w16)), row_hi(static_cast<size_t>(w16));
     for (int y = chunk * 16; y < std::min(h, chunk * 16 + 16); ++y) {
 #ifdef GM_SGM_VECTOR
       for (int x = 0; x < w16; x += 16) {
-        B16 plane[4] = {B16{}, B16{}, B16{}, B16{}};
-        for (size_t k = 0; k < pairs.size(); ++k) {
-          const auto& q = pairs[k];
-          B16 a, b;
-          std::memcpy(&a, pad.data() + static_cast<size_t>(y + kPadY + q.dy) * pw + x + kPadX + q.dx, 16);
-          std::memcpy(&b, pad.data() + static_cast<size_t>(y + kPadY - q.dy) * pw + x + kPadX - q.dx, 16);
-          plane[k >> 3] |= (a > b) & static_cast<int8_t>(1 << (k & 7));
+        // the pairs in order dy = -3..0, dx = -4..4 (dy < 0 or dx < 0), unrolled: plane p holds bits 8p .. 8p + 7
+        const int8_t* base = pad.data() + static_cast<size_t>(y + kPadY) * pw + x + kPadX;
+        B16 plane[4];
+#pragma GCC unroll 4
+        for (int pl = 0; pl < 4; ++pl) {
+          B16 acc = B16{};
+#pragma GCC unroll 8
+          for (int bit = 0; bit < 8; ++bit) {
+            const int k = 8 * pl + bit;
+            if (k < 31) {
+              const int dy = -3 + k / 9, dx = -4 + k % 9;
+              B16 a, b;
+              std::memcpy(&a, base + dy * pw + dx, 16);
+              std::memcpy(&b, base - dy * pw - dx, 16);
+              acc |= (a > b) & static_cast<int8_t>(1 << bit);
+            }
+          }
+          plane[pl] = acc;
         }
-        for (int i = 0; i < 16; ++i)
-          row[static_cast<size_t>(x + i)] = static_cast<uint8_t>(plane[0][i]) |
-                                            (static_cast<uint32_t>(static_cast<uint8_t>(plane[1][i])) << 8) |
-                                            (static_cast<uint32_t>(static_cast<uint8_t>(plane[2][i])) << 16) |
-                                            (static_cast<uint32_t>(static_cast<uint8_t>(plane[3][i])) << 24);
+        // bytes of planes 0 / 1 (2 / 3) interleaved: the low (high) 16-bit halves of 16 census words
+        const B16 l0 = interleave_lo(plane[0], plane[1]), l1 = interleave_hi(plane[0], plane[1]);
+        const B16 h0 = interleave_lo(plane[2], plane[3]), h1 = interleave_hi(plane[2], plane[3]);
+        std::memcpy(row_lo.data() + x, &l0, 16);
+        std::memcpy(row_lo.data() + x + 8, &l1, 16);
+        std::memcpy(row_hi.data() + x, &h0, 16);
+        std::memcpy(row_hi.data() + x + 8, &h1, 16);
       }
 #else
       for (int x = 0; x < w; ++x) {
@@ -200,77 +279,81 @@ void census(const uint8_t* img, int h, int w, int n_threads, uint32_t* out) {
           const int8_t b = pad[static_cast<size_t>(y + kPadY - q.dy) * pw + x + kPadX - q.dx];
           bits |= static_cast<uint32_t>(a > b) << k;
         }
-        row[static_cast<size_t>(x)] = bits;
+        row_lo[static_cast<size_t>(x)] = static_cast<int16_t>(bits & 0xFFFFu);
+        row_hi[static_cast<size_t>(x)] = static_cast<int16_t>(bits >> 16);
       }
 #endif
-      std::memcpy(out + static_cast<size_t>(y) * w, row.data(), static_cast<size_t>(w) * 4);
+      int16_t* lo = out_lo + static_cast<size_t>(y) * row_n;
+      int16_t* hi = out_hi + static_cast<size_t>(y) * row_n;
+      if (rev_n > 0) {
+        for (int j = 0; j < rev_n; ++j) {
+          const size_t xs = static_cast<size_t>(std::clamp(rev_off - j, 0, w - 1));
+          lo[j] = row_lo[xs];
+          hi[j] = row_hi[xs];
+        }
+      } else {
+        std::memcpy(lo, row_lo.data(), static_cast<size_t>(w) * 2);
+        std::memcpy(hi, row_hi.data(), static_cast<size_t>(w) * 2);
+      }
     }
   });
 }
 
-// Hamming cost of one block of 8 disparities: even candidates from `ev`, odd ones from `od` (4 words each).
-inline V8 block_cost(uint32_t cl, const uint32_t* ev, const uint32_t* od) {
-#ifdef GM_SGM_VECTOR
-  U4 a, b;
-  std::memcpy(&a, ev, 16);
-  std::memcpy(&b, od, 16);
-  auto popc = [](U4 x) {  // SWAR bit count per 32-bit lane (no popcnt instruction on x86-64 baseline)
-    x = x - ((x >> 1) & 0x55555555u);
-    x = (x & 0x33333333u) + ((x >> 2) & 0x33333333u);
-    x = (x + (x >> 4)) & 0x0F0F0F0Fu;
-    x = x + (x >> 8);
-    x = x + (x >> 16);
-    return x & 0x3Fu;
-  };
-  // little-endian: the low half of 32-bit lane i is int16 lane 2i (even candidate), the high half lane 2i + 1
-  const U4 r = popc(a ^ cl) | (popc(b ^ cl) << 16);
-  V8 v;
-  std::memcpy(&v, &r, 16);
-  return v;
-#else
-  V8 v;
-  for (int i = 0; i < 4; ++i) {
-    v.v[2 * i] = static_cast<int16_t>(__builtin_popcount(ev[i] ^ cl));
-    v.v[2 * i + 1] = static_cast<int16_t>(__builtin_popcount(od[i] ^ cl));
-  }
-  return v;
-#endif
-}
-
-// Row layout: each pixel's blocks of 8 disparities, stored with one guard block before and after (path costs
-// there are "infinite"), so that the costs at d - 1 and d + 1 of a block are two unaligned loads.
+// One row's layout: pixel x searches disparities s[x] .. s[x] + 8 nb[x] - 1, stored from lane off[x] of the
+// row's arrays, with 8 guard lanes before every pixel and after the last one.
 struct RowLayout {
-  std::vector<int16_t> b0, nb;  // first block (disparity 8 * b0) and block count of each pixel (0 = skipped)
-  std::vector<int32_t> off;     // index of each pixel's first block in the row's block arrays
+  std::vector<int16_t> s, nb, e;  // e = s + 8 nb (nb = 0: e far below s, so no path reads the pixel in place)
+  std::vector<int32_t> off;
   int total = 0, max_nb = 0;
+  // [lo, hi] of each pixel clipped to [glo, ghi], its length rounded up to whole blocks with the slack split
+  // evenly below and above, then shifted inside the global range where that is wide enough.
   void build(const int16_t* lo, const int16_t* hi, int w, int glo, int ghi) {
-    b0.resize(static_cast<size_t>(w));
+    s.resize(static_cast<size_t>(w));
     nb.resize(static_cast<size_t>(w));
+    e.resize(static_cast<size_t>(w));
     off.resize(static_cast<size_t>(w));
-    total = 0;
+    int pos = 8;
     max_nb = 0;
     for (int x = 0; x < w; ++x) {
       const int l = std::max<int>(lo[x], glo), h = std::min<int>(hi[x], ghi);
-      const int first = floor_div8(l);
-      b0[x] = static_cast<int16_t>(h < l ? 0 : first);
-      nb[x] = static_cast<int16_t>(h < l ? 0 : floor_div8(h) - first + 1);
-      off[x] = total + 1;
-      total += nb[x] + 2;
-      max_nb = std::max<int>(max_nb, nb[x]);
+      int n = 0, start = 0;
+      if (h >= l) {
+        n = (h - l + 8) / 8;
+        start = l - (8 * n - (h - l + 1)) / 2;
+        start = std::min(start, ghi - 8 * n + 1);
+        start = std::max(start, glo);
+      }
+      s[x] = static_cast<int16_t>(start);
+      nb[x] = static_cast<int16_t>(n);
+      e[x] = static_cast<int16_t>(n > 0 ? start + 8 * n : -30000);
+      if (n == 0) s[x] = 30000;
+      off[x] = pos;
+      pos += 8 * n + 8;
+      max_nb = std::max(max_nb, n);
     }
+    total = pos;
   }
 };
 
-// Where one path's previous pixel q is, as seen from pixel p: src[j] is q's cost in p's block j (src[-1] and
-// src[nb_p] valid), min_q its minimum. A path that starts at p reads zeros (then L_p = C_p).
+// Where one path's previous pixel q is, as seen from pixel p: p[i] is q's cost at p's disparity s_p + i, for
+// i in -1 .. 8 nb_p. A path that starts at p reads zeros (then L_p = C_p).
 struct PathSource {
-  const V8* src;
+  const int16_t* p;
   int16_t min_q;
   int16_t p2;
 };
 
+struct AlignedBuf {  // int16 lanes on 16-byte boundaries (std::vector<V8> storage)
+  std::vector<V8> v;
+  int16_t* data() { return reinterpret_cast<int16_t*>(v.data()); }
+  const int16_t* data() const { return reinterpret_cast<const int16_t*>(v.data()); }
+  void fit(size_t lanes) {
+    if (v.size() * 8 < lanes) v.resize((lanes + 7) / 8);
+  }
+};
+
 struct BandMatcher {
-  const uint32_t *cen_l, *cen_r;
+  const int16_t *cl_lo, *cl_hi, *cr_lo, *cr_hi;  // census planes: left (h, w), right reversed (h, n_j)
   const uint8_t* grey_l;
   const int16_t *lo, *hi;
   std::vector<int16_t> p2_table;  // P2 by the absolute grey step between a path's pixels
@@ -281,209 +364,238 @@ struct BandMatcher {
 
   // per-thread buffers
   RowLayout lay_prev, lay_cur;
-  std::vector<V8> C, S, Lv_prev[3], Lv_cur[3], Lh, zeros, scratch[4];
-  std::vector<int16_t> minv_prev[3], minv_cur[3];
-  std::vector<uint32_t> ev, od;
+  AlignedBuf C, S, Lv_prev[3], Lv_cur[3], Lh, zeros, scratch[4];
+  std::vector<int16_t> minv_prev[3], minv_cur[3], minh;
+  const int16_t *r_lo = nullptr, *r_hi = nullptr;  // this row's right census by j
   std::vector<int16_t> rmin, rarg, best;
   std::vector<float> sub;
 
-  void build_right(int v) {
-    // Rext[j] = right census at column clamp(joff - j); split by parity so that a block's even and odd
-    // candidates are 4 consecutive words each.
-    const uint32_t* cr = cen_r + static_cast<size_t>(v) * w;
-    const int half = n_j / 2 + 8;
-    ev.resize(static_cast<size_t>(half));
-    od.resize(static_cast<size_t>(half));
-    for (int j = 0; j < 2 * half; ++j) {
-      const uint32_t c = cr[std::clamp(joff - j, 0, w - 1)];
-      (j & 1 ? od : ev)[static_cast<size_t>(j >> 1)] = c;
+  // q = pixel qx of layout lq with path costs Lq (guards infinite), seen from pixel x of lay_cur.
+  PathSource source(bool has_q, const RowLayout& lq, const int16_t* Lq, const int16_t* minq, int qx, int x, int k,
+                    const uint8_t* grey_q, const uint8_t* grey_p) {
+    const int sp = lay_cur.s[x];
+    if (has_q) {
+      const int16_t p2 = p2_table[static_cast<size_t>(std::abs(int(grey_q[qx]) - int(grey_p[x])))];
+      // q's run (or its guards) covers p's lanes -1 .. 8 nb_p: read it in place (e = s + 8 nb, nb = 0: never)
+      if (sp >= lq.s[qx] - 7 && lay_cur.e[x] <= lq.e[qx] + 7) return {Lq + lq.off[qx] + (sp - lq.s[qx]), minq[qx], p2};
+      if (lq.nb[qx] > 0) {
+        const int nbp = lay_cur.nb[x], nbq = lq.nb[qx], o = sp - lq.s[qx];
+        const int16_t* q = Lq + lq.off[qx];
+        int16_t* sc = scratch[k].data() + 8;
+        for (int i = -1; i <= 8 * nbp; ++i) {
+          const int iq = o + i;
+          sc[i] = iq >= 0 && iq < 8 * nbq ? q[iq] : kInf;
+        }
+        return {sc, minq[qx], p2};
+      }
     }
-  }
-
-  inline V8 cost(uint32_t cl, int x, int B) const {
-    const int d0 = 8 * B;
-    const int j0 = d0 - x + joff, hh = j0 >> 1;
-    V8 c = (j0 & 1) ? block_cost(cl, od.data() + hh, ev.data() + hh + 1) : block_cost(cl, ev.data() + hh, od.data() + hh);
-    if (d0 < P.global_lo || d0 + 7 > P.global_hi)
-      c = select(band_mask(splat(d0) + iota8(), P.global_lo, P.global_hi), c, splat(kOutCost));
-    return c;
-  }
-
-  // q = pixel qx of layout lq with costs Lq, seen from pixel x of lay_cur; k picks the scratch buffer.
-  PathSource source(bool has_q, const RowLayout& lq, const std::vector<V8>& Lq, const int16_t* minq, int qx, int x,
-                    int k, const uint8_t* grey_q, const uint8_t* grey_p) {
-    if (!has_q || lq.nb[qx] == 0) return {zeros.data() + 1, 0, static_cast<int16_t>(P.p2)};
-    const int16_t p2 = p2_table[static_cast<size_t>(std::abs(int(grey_q[qx]) - int(grey_p[x])))];
-    const int b0p = lay_cur.b0[x], nbp = lay_cur.nb[x], b0q = lq.b0[qx], nbq = lq.nb[qx];
-    const V8* q = Lq.data() + lq.off[qx];
-    if (b0q == b0p && nbq == nbp) return {q, minq[qx], p2};
-    V8* s = scratch[k].data();
-    const V8 inf = splat(kInf);
-    for (int j = -1; j <= nbp; ++j) {
-      const int bq = b0p + j - b0q;
-      s[j + 1] = bq >= 0 && bq < nbq ? q[bq] : inf;
-    }
-    return {s + 1, minq[qx], p2};
+    return {zeros.data() + 8, 0, static_cast<int16_t>(P.p2)};
   }
 
   // The path costs of pixel p from N sources: L_k(d) = C(d) + min(L_q(d), L_q(d -+ 1) + P1, min_q + P2) - min_q.
-  // Stores each path's costs and minimum; with kSum, S = the sum of the N paths (kAdd: S += it).
-  template <int N, bool kSum, bool kAdd>
-  inline void paths(const V8* c, int nb, const PathSource* srcs, V8* const* out, int16_t* mins, V8* s) const {
-    const V8 P1 = splat(P.p1);
-    V8 base[N], subv[N], vm[N];
+  // Stores each path's costs and their minima; with kSum, S = the sum of the N paths.
+  template <int N, bool kSum>
+  inline void paths(const int16_t* c, int nb, const PathSource* srcs, int16_t* const* out, int16_t* mins,
+                    int16_t* s) const {
+    const V8 P1 = splat(P.p1), inf = splat(kInf);
+    V8 base[N], subv[N], vm[4] = {inf, inf, inf, inf};
     for (int k = 0; k < N; ++k) {
       base[k] = splat(srcs[k].min_q + srcs[k].p2);
       subv[k] = splat(srcs[k].min_q);
-      vm[k] = splat(kInf);
     }
-    for (int j = 0; j < nb; ++j) {
-      const V8 cj = c[j];
-      V8 acc = kAdd ? s[j] : splat(0);
+    for (int j = 0; j < 8 * nb; j += 8) {
+      const V8 cj = load(c + j);
+      V8 acc = splat(0);
       for (int k = 0; k < N; ++k) {
-        const int16_t* flat = reinterpret_cast<const int16_t*>(srcs[k].src + j);
-        const V8 nbr = vmin(loadu(flat - 1), loadu(flat + 1)) + P1;
-        const V8 L = cj + vmin(vmin(srcs[k].src[j], base[k]), nbr) - subv[k];
-        out[k][j] = L;
+        const int16_t* q = srcs[k].p + j;
+        const V8 nbr = vmin(loadu(q - 1), loadu(q + 1)) + P1;
+        const V8 L = cj + vmin(vmin(loadu(q), base[k]), nbr) - subv[k];
+        store(out[k] + j, L);
         vm[k] = vmin(vm[k], L);
         if (kSum) acc = acc + L;
       }
-      if (kSum) s[j] = acc;
+      if (kSum) store(s + j, acc);
     }
-    for (int k = 0; k < N; ++k) mins[k] = hmin(vm[k]);
+    int16_t m[4];
+    hmin4(vm[0], vm[1], vm[2], vm[3], m);
+    for (int k = 0; k < N; ++k) mins[k] = m[k];
   }
 
-  // Winner, uniqueness, range edge and sub-pixel of pixel x from its summed costs; best = -1: invalid.
-  void winner(int x, int16_t m) {
-    best[x] = -1;
-    const int nb = lay_cur.nb[x], b0 = lay_cur.b0[x];
-    const V8* s = S.data() + lay_cur.off[x];
-    int d = -1;
-    const V8 mv = splat(m);
-    for (int j = 0; j < nb && d < 0; ++j)
-      if (any(eq(s[j], mv)))
-        for (int i = 0; i < 8; ++i)
-          if (lane(s[j], i) == m) {
-            d = 8 * (b0 + j) + i;
-            break;
-          }
-    const int lo_eff = std::max(8 * b0, P.global_lo), hi_eff = std::min(8 * (b0 + nb) - 1, P.global_hi);
-    if ((d == lo_eff && lo_eff > P.global_lo) || (d == hi_eff && hi_eff < P.global_hi)) return;
-    if (P.uniqueness_pct > 0) {
-      V8 vm2 = splat(kInf);
-      for (int j = 0; j < nb; ++j)
-        vm2 = vmin(vm2, select(band_mask(splat(8 * (b0 + j)) + iota8(), d - 1, d + 1), splat(kInf), s[j]));
-      // a tie is not unique either (OpenCV uses <, which lets a textureless region with zero cost through)
-      if (static_cast<int>(hmin(vm2)) * (100 - P.uniqueness_pct) <= static_cast<int>(m) * 100) return;
+  // Right to left at pixel x: the path from the right (overwriting the path from the left, no longer needed),
+  // the total T = S + L, the winner with uniqueness / range edge / sub-pixel, and the right view's minima.
+  inline void finish_pixel(int x, const PathSource& src) {
+    const int nb = lay_cur.nb[x], s0 = lay_cur.s[x], off = lay_cur.off[x];
+    const V8 P1 = splat(P.p1), inf = splat(kInf);
+    const V8 base = splat(src.min_q + src.p2), subv = splat(src.min_q);
+    const int16_t* c = C.data() + off;
+    int16_t* lh = Lh.data() + off;
+    int16_t* t = S.data() + off;
+    V8 vmL = inf, vmT = inf;
+    for (int j = 0; j < 8 * nb; j += 8) {
+      const int16_t* q = src.p + j;
+      const V8 nbr = vmin(loadu(q - 1), loadu(q + 1)) + P1;
+      const V8 L = load(c + j) + vmin(vmin(loadu(q), base), nbr) - subv;
+      store(lh + j, L);
+      vmL = vmin(vmL, L);
+      const V8 T = load(t + j) + L;
+      store(t + j, T);
+      vmT = vmin(vmT, T);
     }
-    const int16_t* sf = reinterpret_cast<const int16_t*>(s);
-    float ds = static_cast<float>(d);
-    if (d > lo_eff && d < hi_eff) {
-      const int sm = sf[d - 1 - 8 * b0], sp = sf[d + 1 - 8 * b0];
-      const int denom = sm + sp - 2 * m;
-      if (denom > 0) ds += static_cast<float>(sm - sp) / static_cast<float>(2 * denom);
+    int16_t m2[4];
+    hmin4(vmL, vmT, vmT, vmT, m2);
+    minh[x] = m2[0];
+    const int16_t m = m2[1];
+    best[x] = kNoMatch;
+    int dr = -1;  // winner relative to s0: the smallest disparity of least total cost
+    for (int j = 0; j < 8 * nb; j += 8) {
+      const int i = first_eq(load(t + j), m);
+      if (i >= 0) {
+        dr = j + i;
+        break;
+      }
     }
-    best[x] = static_cast<int16_t>(d);
-    sub[x] = ds;
+    const int d = s0 + dr;
+    const int lo_eff = std::max(s0, P.global_lo), hi_eff = std::min(s0 + 8 * nb - 1, P.global_hi);
+    const bool edge = (d == lo_eff && lo_eff > P.global_lo) || (d == hi_eff && hi_eff < P.global_hi);
+    bool ok = !edge;
+    if (ok && P.uniqueness_pct > 0) {
+      // unique: every total cost farther than 1 px from the winner is above m * 100 / (100 - u); a tie is not
+      // unique either (OpenCV uses <, which lets a textureless region with zero cost through)
+      const V8 thr = splat(std::min(32767, static_cast<int>(m) * 100 / (100 - P.uniqueness_pct) + 1));
+      unsigned any = 0;
+      for (int j = 0; j < 8 * nb; j += 8) {
+        unsigned bits = mask_lt(load(t + j), thr);
+        const int rel = dr - 1 - j;  // the winner's lanes -1 .. +1 within this block: excluded
+        if (rel >= -2 && rel <= 7) bits &= ~static_cast<unsigned>((0x3Full << (2 * rel + 16)) >> 16);
+        any |= bits;
+      }
+      ok = any == 0;
+    }
+    if (ok) {
+      float ds = static_cast<float>(d);
+      if (d > lo_eff && d < hi_eff) {
+        const int sm = t[dr - 1], sp = t[dr + 1];
+        const int denom = sm + sp - 2 * m;
+        if (denom > 0) ds += static_cast<float>(sm - sp) / static_cast<float>(2 * denom);
+      }
+      best[x] = static_cast<int16_t>(d);
+      sub[x] = ds;
+    }
+    if (P.disp12_max_diff >= 0) {
+      // right-view winners: for each right column xr = x - d, the d of least total cost over the left pixels
+      for (int j = 0; j < 8 * nb; j += 8) {
+        const int d0 = s0 + j, j0 = d0 - x + joff;
+        const V8 dv = splat(d0) + iota8();
+        V8 T = load(t + j);
+        if (d0 < P.global_lo || d0 + 7 > P.global_hi)
+          T = select(lt(dv, splat(P.global_lo)) | lt(splat(P.global_hi), dv), inf, T);
+        const V8 old = loadu(rmin.data() + j0);
+        storeu(rmin.data() + j0, vmin(T, old));
+        storeu(rarg.data() + j0, select(lt(T, old), dv, loadu(rarg.data() + j0)));
+      }
+    }
   }
 
-  // Right-view winners: for each right column xr = x - d, the d of least summed cost over the left pixels.
-  void right_view(int x) {
-    const int nb = lay_cur.nb[x], b0 = lay_cur.b0[x];
-    const V8* s = S.data() + lay_cur.off[x];
-    for (int j = 0; j < nb; ++j) {
-      const int d0 = 8 * (b0 + j), j0 = d0 - x + joff;
-      const V8 dv = splat(d0) + iota8();
-      V8 c = s[j];
-      if (d0 < P.global_lo || d0 + 7 > P.global_hi)
-        c = select(band_mask(dv, P.global_lo, P.global_hi), c, splat(kInf));
-      const V8 old = loadu(rmin.data() + j0);
-      const V8 better = lt(c, old);
-      storeu(rmin.data() + j0, vmin(c, old));
-      storeu(rarg.data() + j0, select(better, dv, loadu(rarg.data() + j0)));
+  // Matching costs of pixel x's blocks.
+  inline void costs(int x, int16_t lo16, int16_t hi16) {
+    const int nb = lay_cur.nb[x], s0 = lay_cur.s[x];
+    int16_t* c = C.data() + lay_cur.off[x];
+    const V8 cl_lo = splat(lo16), cl_hi = splat(hi16);
+    for (int j = 0; j < 8 * nb; j += 8) {
+      const int d0 = s0 + j, j0 = d0 - x + joff;
+      V8 cv = hamming(loadu(r_lo + j0), loadu(r_hi + j0), cl_lo, cl_hi);
+      if (d0 < P.global_lo || d0 + 7 > P.global_hi) {
+        const V8 dv = splat(d0) + iota8();
+        cv = select(lt(dv, splat(P.global_lo)) | lt(splat(P.global_hi), dv), splat(kOutCost), cv);
+      }
+      store(c + j, cv);
+    }
+  }
+
+  // NV downward paths (down; with 3: also down-right, down-left) and, in produced rows, the path from the left.
+  template <int NV>
+  void left_to_right(int, bool produce, bool has_prev, const int16_t* c_lo, const int16_t* c_hi, const uint8_t* gl) {
+    const int dx[3] = {0, -1, 1};  // down (from above), down-right (from up-left), down-left (from up-right)
+    int16_t* lh = Lh.data();
+    for (int x = 0; x < w; ++x) {
+      const int nb = lay_cur.nb[x], off = lay_cur.off[x];
+      if (nb == 0) continue;
+      costs(x, c_lo[x], c_hi[x]);
+      PathSource src[NV + 1];
+      int16_t* dst[NV + 1];
+      for (int k = 0; k < NV; ++k) {
+        const int qx = x + dx[k];
+        src[k] = source(has_prev && qx >= 0 && qx < w, lay_prev, Lv_prev[k].data(), minv_prev[k].data(), qx, x, k,
+                        gl - w, gl);
+        dst[k] = Lv_cur[k].data() + off;
+      }
+      dst[NV] = lh + off;
+      int16_t mins[4];
+      if (produce) {
+        src[NV] = source(x > 0, lay_cur, lh, minh.data(), x - 1, x, 3, gl, gl);
+        paths<NV + 1, true>(C.data() + off, nb, src, dst, mins, S.data() + off);
+        minh[x] = mins[NV];
+      } else {
+        paths<NV, false>(C.data() + off, nb, src, dst, mins, nullptr);
+      }
+      for (int k = 0; k < NV; ++k) minv_cur[k][x] = mins[k];
     }
   }
 
   void run_band(int r0, int r1, float* out) {
     const int start = std::max(0, r0 - P.warmup_rows);
-    const int dx[3] = {0, -1, 1};  // down (from above), down-right (from up-left), down-left (from up-right)
     best.resize(static_cast<size_t>(w));
     sub.resize(static_cast<size_t>(w));
+    minh.resize(static_cast<size_t>(w));
     for (int k = 0; k < 3; ++k) {
       minv_prev[k].resize(static_cast<size_t>(w));
       minv_cur[k].resize(static_cast<size_t>(w));
     }
-    std::vector<int16_t> minh(static_cast<size_t>(w));
     const V8 inf = splat(kInf);
     for (int v = start; v < r1; ++v) {
       const bool produce = v >= r0;
       const size_t row = static_cast<size_t>(v) * w;
       lay_cur.build(lo + row, hi + row, w, P.global_lo, P.global_hi);
-      const size_t n = static_cast<size_t>(lay_cur.total);
-      const size_t scratch_n = static_cast<size_t>(std::max(lay_cur.max_nb, lay_prev.max_nb)) + 2;
-      if (zeros.size() < scratch_n) zeros.assign(scratch_n, splat(0));
-      for (auto& sc : scratch)
-        if (sc.size() < scratch_n) sc.resize(scratch_n);
-      C.resize(n);
-      S.resize(n);
-      for (int k = 0; k < 3; ++k) Lv_cur[k].resize(n);
-      if (produce) Lh.resize(n);
-      for (int x = 0; x < w; ++x) {  // the guard blocks around each pixel's blocks: infinite path costs
-        const size_t g0 = static_cast<size_t>(lay_cur.off[x] - 1), g1 = g0 + 1 + lay_cur.nb[x];
-        for (int k = 0; k < 3; ++k) Lv_cur[k][g0] = Lv_cur[k][g1] = inf;
-        if (produce) Lh[g0] = Lh[g1] = inf;
+      const size_t n = static_cast<size_t>(lay_cur.total) + 8;
+      const size_t scratch_n = 8 * static_cast<size_t>(std::max(lay_cur.max_nb, lay_prev.max_nb)) + 24;
+      if (zeros.v.size() * 8 < scratch_n) zeros.v.assign((scratch_n + 7) / 8, splat(0));
+      for (auto& sc : scratch) sc.fit(scratch_n);
+      C.fit(n);
+      S.fit(n);
+      for (int k = 0; k < 3; ++k) Lv_cur[k].fit(n);
+      Lh.fit(n);
+      int16_t* lv[3] = {Lv_cur[0].data(), Lv_cur[1].data(), Lv_cur[2].data()};
+      int16_t* lh = Lh.data();
+      for (int x = 0; x <= w; ++x) {  // the guards before each pixel and after the last: infinite path costs
+        const size_t g = x < w ? static_cast<size_t>(lay_cur.off[static_cast<size_t>(x)] - 8)
+                               : static_cast<size_t>(lay_cur.total - 8);
+        for (int k = 0; k < 3; ++k) store(lv[k] + g, inf);
+        store(lh + g, inf);
       }
-      build_right(v);
-      const uint32_t* cl = cen_l + row;
+      r_lo = cr_lo + static_cast<size_t>(v) * n_j;
+      r_hi = cr_hi + static_cast<size_t>(v) * n_j;
+      const int16_t *c_lo = cl_lo + row, *c_hi = cl_hi + row;
       const uint8_t* gl = grey_l + row;
-      // left to right: costs, the three downward paths and the path from the left
-      for (int x = 0; x < w; ++x) {
-        const int nb = lay_cur.nb[x], b0 = lay_cur.b0[x], off = lay_cur.off[x];
-        if (nb == 0) continue;
-        V8* c = C.data() + off;
-        for (int j = 0; j < nb; ++j) c[j] = cost(cl[x], x, b0 + j);
-        PathSource src[4];
-        for (int k = 0; k < 3; ++k) {
-          const int qx = x + dx[k];
-          src[k] = source(v > start && qx >= 0 && qx < w, lay_prev, Lv_prev[k], minv_prev[k].data(), qx, x, k,
-                          gl - w, gl);
-        }
-        V8* dst[4] = {Lv_cur[0].data() + off, Lv_cur[1].data() + off, Lv_cur[2].data() + off, Lh.data() + off};
-        int16_t mins[4];
-        if (produce) {
-          src[3] = source(x > 0, lay_cur, Lh, minh.data(), x - 1, x, 3, gl, gl);
-          paths<4, true, false>(c, nb, src, dst, mins, S.data() + off);
-          minh[x] = mins[3];
-        } else {
-          paths<3, false, false>(c, nb, src, dst, mins, nullptr);
-        }
-        for (int k = 0; k < 3; ++k) minv_cur[k][x] = mins[k];
-      }
+      const bool has_prev = v > start;
+      // left to right: costs, the downward paths and the path from the left
+      if (P.n_paths == 5)
+        left_to_right<3>(v, produce, has_prev, c_lo, c_hi, gl);
+      else
+        left_to_right<1>(v, produce, has_prev, c_lo, c_hi, gl);
       if (produce) {
-        // right to left: the path from the right (its costs overwrite the path from the left, no longer
-        // needed), then the winner of each pixel and the right view
         std::fill(rmin.begin(), rmin.end(), kInf);
         for (int x = w - 1; x >= 0; --x) {
-          const int nb = lay_cur.nb[x], off = lay_cur.off[x];
-          if (nb == 0) {
-            best[x] = -1;
+          if (lay_cur.nb[x] == 0) {
+            best[x] = kNoMatch;
             continue;
           }
-          PathSource src = source(x + 1 < w, lay_cur, Lh, minh.data(), x + 1, x, 0, gl, gl);
-          V8* dst = Lh.data() + off;
-          int16_t m;
-          paths<1, true, true>(C.data() + off, nb, &src, &dst, &m, S.data() + off);
-          minh[x] = m;
-          V8 vm = inf;
-          const V8* s = S.data() + off;
-          for (int j = 0; j < nb; ++j) vm = vmin(vm, s[j]);
-          winner(x, hmin(vm));
-          if (P.disp12_max_diff >= 0) right_view(x);
+          const PathSource src = source(x + 1 < w, lay_cur, lh, minh.data(), x + 1, x, 0, gl, gl);
+          finish_pixel(x, src);
         }
         float* o = out + row;
         for (int x = 0; x < w; ++x) {
           const int d = best[x];
-          bool ok = d >= 0;
+          bool ok = d != kNoMatch;
           if (ok && P.disp12_max_diff >= 0) {
             const int dr = rarg[static_cast<size_t>(d - x + joff)];
             ok = std::abs(dr - d) <= P.disp12_max_diff;
@@ -504,16 +616,20 @@ struct BandMatcher {
 
 void sgm_disparity(const uint8_t* left, const uint8_t* right, int h, int w, const int16_t* lo, const int16_t* hi,
                    const SgmParams& params, float* out) {
-  std::vector<uint32_t> cen_l(static_cast<size_t>(h) * w), cen_r(static_cast<size_t>(h) * w);
-  census(left, h, w, params.n_threads, cen_l.data());
-  census(right, h, w, params.n_threads, cen_r.data());
+  const int d_lo = params.global_lo, d_hi = params.global_hi + 8;
+  const int joff = w - 1 - d_lo, n_j = w + (d_hi - d_lo + 1) + 16;
+  std::vector<int16_t> cl_lo(static_cast<size_t>(h) * w), cl_hi(cl_lo.size());
+  std::vector<int16_t> cr_lo(static_cast<size_t>(h) * n_j), cr_hi(cr_lo.size());
+  census(left, h, w, params.n_threads, 0, 0, cl_lo.data(), cl_hi.data());
+  census(right, h, w, params.n_threads, joff, n_j, cr_lo.data(), cr_hi.data());
   const int n_bands = (h + params.band_rows - 1) / params.band_rows;
   const int n_threads = std::max(1, std::min(params.n_threads, n_bands));
   std::vector<BandMatcher> matchers(static_cast<size_t>(n_threads));
-  const int d_lo = 8 * floor_div8(params.global_lo), d_hi = 8 * floor_div8(params.global_hi) + 7;
   for (auto& m : matchers) {
-    m.cen_l = cen_l.data();
-    m.cen_r = cen_r.data();
+    m.cl_lo = cl_lo.data();
+    m.cl_hi = cl_hi.data();
+    m.cr_lo = cr_lo.data();
+    m.cr_hi = cr_hi.data();
     m.grey_l = left;
     m.p2_table.resize(256);
     for (int g = 0; g < 256; ++g)
@@ -524,8 +640,8 @@ void sgm_disparity(const uint8_t* left, const uint8_t* right, int h, int w, cons
     m.h = h;
     m.w = w;
     m.P = params;
-    m.joff = w - 1 - d_lo;
-    m.n_j = w + (d_hi - d_lo + 1) + 16;
+    m.joff = joff;
+    m.n_j = n_j;
     m.rmin.assign(static_cast<size_t>(m.n_j), kInf);
     m.rarg.assign(static_cast<size_t>(m.n_j), -1);
   }

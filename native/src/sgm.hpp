@@ -1,10 +1,11 @@
 // Semi-global matching with a per-pixel disparity range (groundmap's native stereo matcher).
 //
-// Cost: centre-symmetric census 9x7 (31 bits) on grey images, Hamming distance. Aggregation: 5 paths in one
-// top-down sweep (down, down-right, down-left, left-to-right, right-to-left), 16-bit path costs in 8-lane
-// vectors (GCC/Clang vector extensions: SSE2 on x86-64 baseline, NEON on aarch64, scalar code elsewhere).
-// Every pixel searches its own range [lo, hi], rounded outward to blocks of 8 disparities; a path cost of the
-// previous pixel outside its range counts as infinite, so with one range for every pixel this is ordinary SGM.
+// Cost: centre-symmetric census 9x7 (31 bits) on grey images, Hamming distance. Aggregation: 3 paths (down,
+// left-to-right, right-to-left) or 5 (also down-right, down-left) in one top-down sweep, 16-bit path costs in
+// 8-lane vectors (GCC/Clang vector extensions: SSE2 on x86-64 baseline, NEON on aarch64, scalar code elsewhere).
+// Every pixel searches its own range [lo, hi], its length rounded up to whole blocks of 8 disparities starting
+// at any disparity (the slack split below and above); a path cost of the previous pixel outside its range counts
+// as infinite, so with one range for every pixel this is ordinary SGM.
 // Then winner-take-all with a uniqueness ratio, parabolic sub-pixel, left-right check. A winner at the edge of
 // a pixel's range (that is not the edge of the global range) is invalid: the match may lie outside the band.
 #pragma once
@@ -28,6 +29,7 @@ struct SgmParams {
   int global_hi = 63;
   int band_rows = 96;        // rows are matched in bands of this height (fixed: results do not depend on threads)
   int warmup_rows = 24;      // rows above a band aggregated (not output) so its downward paths start warm
+  int n_paths = 5;           // 5 (down, down-right, down-left, left-right, right-left) or 3 (down and the two rows)
   int n_threads = 1;
 };
 

@@ -16,7 +16,7 @@ using I16 = py::array_t<int16_t, py::array::c_style | py::array::forcecast>;
 
 py::array_t<float> py_sgm_disparity(U8 left, U8 right, I16 lo, I16 hi, int p1, int p2, int p2_edge, int uniqueness_pct,
                                  int disp12_max_diff, int global_lo, int global_hi, int band_rows, int warmup_rows,
-                                 int n_threads) {
+                                 int n_threads, int n_paths) {
   if (left.ndim() != 2 || right.ndim() != 2 || left.shape(0) != right.shape(0) || left.shape(1) != right.shape(1))
     throw std::invalid_argument("left and right must be grey images of the same shape (H, W)");
   if (lo.ndim() != 2 || hi.ndim() != 2 || lo.shape(0) != left.shape(0) || lo.shape(1) != left.shape(1) ||
@@ -28,6 +28,7 @@ py::array_t<float> py_sgm_disparity(U8 left, U8 right, I16 lo, I16 hi, int p1, i
     throw std::invalid_argument("need global_lo <= global_hi within (-4096, 4096)");
   if (p2_edge < 0) throw std::invalid_argument("p2_edge must be >= 0");
   if (uniqueness_pct < 0 || uniqueness_pct > 99) throw std::invalid_argument("uniqueness_pct must be within 0..99");
+  if (n_paths != 3 && n_paths != 5) throw std::invalid_argument("n_paths must be 3 or 5");
   if (band_rows < 1 || warmup_rows < 0 || n_threads < 1)
     throw std::invalid_argument("band_rows >= 1, warmup_rows >= 0 and n_threads >= 1");
   const int h = static_cast<int>(left.shape(0)), w = static_cast<int>(left.shape(1));
@@ -42,6 +43,7 @@ py::array_t<float> py_sgm_disparity(U8 left, U8 right, I16 lo, I16 hi, int p1, i
   P.band_rows = band_rows;
   P.warmup_rows = warmup_rows;
   P.n_threads = n_threads;
+  P.n_paths = n_paths;
   py::array_t<float> out({static_cast<py::ssize_t>(h), static_cast<py::ssize_t>(w)});
   {
     py::gil_scoped_release release;
@@ -57,7 +59,8 @@ namespace groundmap {
 void bind_sgm(py::module_& m) {
   m.def("sgm_disparity", &py_sgm_disparity, py::arg("left"), py::arg("right"), py::arg("lo"), py::arg("hi"),
         py::arg("p1"), py::arg("p2"), py::arg("p2_edge"), py::arg("uniqueness_pct"), py::arg("disp12_max_diff"), py::arg("global_lo"),
-        py::arg("global_hi"), py::arg("band_rows"), py::arg("warmup_rows"), py::arg("n_threads"));
+        py::arg("global_hi"), py::arg("band_rows"), py::arg("warmup_rows"), py::arg("n_threads"),
+        py::arg("n_paths") = 5);
 }
 
 }  // namespace groundmap

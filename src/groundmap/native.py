@@ -90,11 +90,14 @@ def sgm_disparity(
     band_rows: int = 96,
     warmup_rows: int = 24,
     n_threads: int = DEFAULT_THREADS,
+    n_paths: int = 5,
 ) -> npt.NDArray[np.float32]:
     """Semi-global matching of a rectified grey pair with a per-pixel disparity range (native/src/sgm.hpp).
 
     left_grey, right_grey: (H, W) uint8. lo_px, hi_px: (H, W) inclusive range of each left pixel in px, clipped
-    to [min_disparity_px, max_disparity_px] and rounded outward to blocks of 8; hi < lo skips the pixel.
+    to [min_disparity_px, max_disparity_px], its length rounded up to blocks of 8 (starting at any disparity, the
+    slack split below and above, kept inside the global range); hi < lo skips the pixel. n_paths: 3 (down,
+    left-right, right-left) or 5 (also the two downward diagonals).
     p1 / p2: path penalties of a 1 px / larger disparity step (census costs are 0..31); p2_edge > 0 lowers p2
     across grey steps (p2 * e / (e + step)). uniqueness_pct: OpenCV's uniqueness ratio; lr_max_diff_px:
     left-right tolerance (< 0 = no check). Rows are matched in fixed bands of ``band_rows`` (with ``warmup_rows``
@@ -124,6 +127,8 @@ def sgm_disparity(
             f"sgm_disparity: need min_disparity_px <= max_disparity_px within (-4096, 4096), got "
             f"{min_disparity_px}, {max_disparity_px}"
         )
+    if n_paths not in (3, 5):
+        raise InputError(f"sgm_disparity: n_paths must be 3 or 5, got {n_paths}")
     if band_rows < 1 or warmup_rows < 0 or n_threads < 1:
         raise InputError(
             f"sgm_disparity: band_rows >= 1, warmup_rows >= 0, n_threads >= 1, got {band_rows}, {warmup_rows}, "
@@ -144,5 +149,6 @@ def sgm_disparity(
         int(band_rows),
         int(warmup_rows),
         int(n_threads),
+        int(n_paths),
     )
     return out

@@ -23,6 +23,11 @@ from groundmap.mapping.config import MapConfig
 from groundmap.odometry.stereo import OdometryConfig
 from groundmap.stereo.config import StereoConfig
 
+#: The stereo stage of a run: the native ground-band matcher (docs/stereo.md "Native SGM": 4x less CPU than
+#: OpenCV SGBM_3WAY at 1600x1200 with ground and obstacle bad-2 no worse). ``stereo.backend: opencv-sgbm`` with
+#: ``stereo.ground_band: false`` selects the previous default.
+PIPELINE_STEREO = StereoConfig(backend="native-sgm", ground_band=True)
+
 
 @dataclass(frozen=True)
 class RunConfig:
@@ -46,7 +51,7 @@ class RunConfig:
 class PipelineConfig:
     """All sections of a run. ``PipelineConfig.load(path)`` reads YAML; ``save`` writes the effective config."""
 
-    stereo: StereoConfig = field(default_factory=StereoConfig)
+    stereo: StereoConfig = field(default_factory=lambda: PIPELINE_STEREO)
     odometry: OdometryConfig = field(default_factory=OdometryConfig)
     map: MapConfig = field(default_factory=MapConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)

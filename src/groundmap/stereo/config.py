@@ -60,9 +60,13 @@ class StereoConfig:
         across grey steps to ``p2 * e / (e + step)``, 0 = constant.
       native_uniqueness_pct / native_lr_max_diff_px: uniqueness ratio and left-right tolerance (< 0 = off) of the
         native matcher (the speckle filter is speckle_window_px / speckle_range_px, as for OpenCV).
-      native_widen_margin_px: with the ground band, each pixel searches the ground band
-        [d_ground - band_below_px, d_ground + band_above_px]; where a quarter-resolution full-range pass finds
-        something closer than that band nearby, the range is widened up to its disparity plus this margin.
+      native_widen_margin_px: with the ground band, each pixel searches the span of the disparities a
+        quarter-resolution full-range pass finds within 2 coarse pixels, plus this margin each side (the ground
+        band [d_ground - band_below_px, d_ground + band_above_px] where that pass found nothing).
+      native_paths: aggregation paths, 3 (down, left-right, right-left) or 5 (also the two down diagonals).
+      native_band_uniqueness_pct / native_band_lr_max_diff_px: uniqueness and left-right tolerance of the fine
+        pass of the ground band (stricter than the full search's: within narrow ranges fewer candidates compete
+        in the left-right check).
     Points:
       max_depth_m: drop points farther than this along the optical axis (None = keep all).
       voxel_m: voxel edge of the thinning grid (positions and attributes are averaged per voxel).
@@ -99,7 +103,10 @@ class StereoConfig:
     native_p2_edge: int = 8
     native_uniqueness_pct: int = 3
     native_lr_max_diff_px: int = 2
-    native_widen_margin_px: float = 6.0
+    native_widen_margin_px: float = 3.0
+    native_paths: int = 3
+    native_band_uniqueness_pct: int = 20
+    native_band_lr_max_diff_px: int = 1
     max_depth_m: float | None = 5.0
     voxel_m: float = 0.02
     outlier_k: int = 8
@@ -141,6 +148,10 @@ class StereoConfig:
             raise bad("native_p2_edge", "must be >= 0 (0 = constant p2)")
         if not 0 <= self.native_uniqueness_pct <= 99:
             raise bad("native_uniqueness_pct", "must be within 0..99")
+        if not 0 <= self.native_band_uniqueness_pct <= 99:
+            raise bad("native_band_uniqueness_pct", "must be within 0..99")
+        if self.native_paths not in (3, 5):
+            raise bad("native_paths", "must be 3 (down, left-right, right-left) or 5 (also the two down diagonals)")
         if not self.native_widen_margin_px >= 0:
             raise bad("native_widen_margin_px", "must be >= 0")
         if self.max_depth_m is not None and not self.max_depth_m > 0:

@@ -1,16 +1,17 @@
 """The native semi-global matcher as a disparity backend (``StereoConfig(backend="native-sgm")``).
 
-Census 9x7 cost, 5 aggregation paths, uniqueness, sub-pixel and left-right check run in the compiled core
+Census 9x7 cost, 3 (or 5) aggregation paths, uniqueness, sub-pixel and left-right check run in the compiled core
 (:func:`groundmap.native.sgm_disparity`); this module chooses each pixel's disparity range and runs the speckle
 filter. Without the ground band every pixel searches its row's range (the full range: ordinary SGM). With it
-(``search.ground_disparity_px`` set), each pixel searches the band around its own ground disparity, widened
-upward where a quarter-resolution full-range pass sees something closer than the ground nearby (posts, walls,
-people, crops), so obstacles are matched at full resolution without searching the full range everywhere.
-Pixels without ground (above the horizon) search what the coarse pass found around them, or are skipped (NaN)
-when it found nothing there. See docs/stereo.md "Native SGM".
+(``search.ground_disparity_px`` set) the search is coarse to fine: a quarter-resolution full-range pass, then
+each pixel searches the span of the coarse disparities around it (x 4, plus ``native_widen_margin_px``): a narrow
+range on the ground and on each obstacle, a wide one only across depth edges. Pixels with no coarse disparity
+nearby search the ground band; above the horizon they are skipped (NaN). See docs/stereo.md "Native SGM".
 """
 
 from __future__ import annotations
+
+import warnings
 
 import cv2
 import numpy as np
@@ -22,10 +23,20 @@ from groundmap.stereo.backends import DisparityImage, register_backend
 from groundmap.stereo.band import DisparitySearch
 from groundmap.stereo.config import StereoConfig
 
+#: The image is matched in this many fixed bands of rows (shared among the threads; not by thread count, so
+#: that results do not depend on it), each with WARMUP_ROWS rows of context above for the downward paths.
+BANDS = 8
+WARMUP_ROWS = 16
 #: Downscale factor of the coarse pass that decides where the ground band is widened.
 COARSE_FACTOR = 4
-#: Coarse pixels of dilation around a coarse pixel above the ground band (each side).
+#: Coarse pixels (each side) whose disparities a fine pixel's range must span.
 COARSE_DILATE = 2
+
+
+def _candidates(lo: npt.NDArray[np.int16], hi: npt.NDArray[np.int16], glo: int, ghi: int) -> int:
+    """(pixel, disparity) pairs the kernel searches: each range clipped to [glo, ghi] and rounded up to blocks of 8."""
+    n = np.minimum(hi, ghi).astype(np.int32) - np.maximum(lo, glo) + 1
+    return int(np.sum((np.maximum(n, 0) + 7) // 8)) * 8
 
 
 def _grey(img: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
@@ -44,6 +55,8 @@ class NativeSgm:
         self.n_threads = native.DEFAULT_THREADS if n_threads is None else int(n_threads)
         self.candidates = 0  # (pixel, disparity) pairs the last compute() searched, coarse pass included
         self.widened_fraction = 0.0  # share of pixels whose band the coarse pass widened in the last compute()
+        self._fine_candidates = 0
+        self._ground_cache: tuple[object, np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def global_range(self) -> tuple[int, int]:
@@ -58,7 +71,11 @@ class NativeSgm:
         hi: npt.NDArray[np.int16],
         glo: int,
         ghi: int,
+        fine_band: bool = False,
+        candidates: int | None = None,
     ) -> DisparityImage:
+        """fine_band: the fine pass of the ground band (its own uniqueness and left-right tolerance); candidates:
+        the (pixel, disparity) pairs searched when the caller knows them (else counted here)."""
         c = self.config
         d = native.sgm_disparity(
             left,
@@ -68,27 +85,53 @@ class NativeSgm:
             p1=c.native_p1,
             p2=c.native_p2,
             p2_edge=c.native_p2_edge,
-            uniqueness_pct=c.native_uniqueness_pct,
-            lr_max_diff_px=c.native_lr_max_diff_px,
+            uniqueness_pct=c.native_band_uniqueness_pct if fine_band else c.native_uniqueness_pct,
+            lr_max_diff_px=c.native_band_lr_max_diff_px if fine_band else c.native_lr_max_diff_px,
             min_disparity_px=glo,
             max_disparity_px=ghi,
             n_threads=self.n_threads,
+            n_paths=c.native_paths,
+            band_rows=max(16, -(-left.shape[0] // BANDS)),
+            warmup_rows=WARMUP_ROWS,
         )
-        blocks_lo = np.floor_divide(np.maximum(lo, glo), 8)
-        blocks_hi = np.floor_divide(np.minimum(hi, ghi), 8)
-        self.candidates += int(np.sum(np.where(hi >= lo, (blocks_hi - blocks_lo + 1) * 8, 0)))
+        self.candidates += _candidates(lo, hi, glo, ghi) if candidates is None else candidates
         if c.speckle_window_px > 0:
-            # OpenCV's own speckle filter on 1/16 px fixed point, as StereoSGBM runs it
-            valid = np.isfinite(d)
-            fixed = np.where(valid, np.rint(d * 16.0), (glo - 1) * 16).astype(np.int16)
-            cv2.filterSpeckles(fixed, (glo - 1) * 16, c.speckle_window_px, 16 * c.speckle_range_px)
-            d[fixed == (glo - 1) * 16] = np.nan
+            # OpenCV's own speckle filter on 1/16 px fixed point, as StereoSGBM runs it (in place: this runs on
+            # every full-resolution frame)
+            invalid = (glo - 1) * 16
+            fixed_f = np.multiply(d, np.float32(16.0))
+            np.rint(fixed_f, out=fixed_f)
+            np.nan_to_num(fixed_f, copy=False, nan=invalid)
+            fixed = fixed_f.astype(np.int16)
+            cv2.filterSpeckles(fixed, invalid, c.speckle_window_px, 16 * c.speckle_range_px)
+            d[fixed == invalid] = np.nan
         return d
+
+    def _coarse_ground(self, ground: npt.NDArray[np.float32], hc: int, wc: int) -> tuple[np.ndarray, np.ndarray]:
+        """Least and largest ground disparity of each coarse cell (NaN: no ground), cached per search."""
+        key = (id(ground), hc, wc)
+        if self._ground_cache is None or self._ground_cache[0] != key:
+            h, w = ground.shape
+            f = COARSE_FACTOR
+            g = np.full((hc * f, wc * f), np.nan, np.float32)
+            g[: min(h, hc * f), : min(w, wc * f)] = ground[: hc * f, : wc * f]
+            cells = g.reshape(hc, f, wc, f)
+            with np.errstate(invalid="ignore"), warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN cells stay NaN
+                g_min = np.nanmin(cells, axis=(1, 3))
+                g_max = np.nanmax(cells, axis=(1, 3))
+            self._ground_cache = (key, g_min, g_max, ground)
+        return self._ground_cache[1], self._ground_cache[2]
 
     def _band(
         self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], ground: npt.NDArray[np.float32]
     ) -> tuple[npt.NDArray[np.int16], npt.NDArray[np.int16]]:
-        """Per-pixel [lo, hi]: the ground band, widened upward where the coarse pass sees something closer."""
+        """Per-pixel [lo, hi] from a quarter-resolution full-range pass (coarse to fine).
+
+        Where the coarse pass has a disparity within COARSE_DILATE cells, the pixel searches the span of those
+        coarse disparities (x 4) plus ``native_widen_margin_px`` each side: narrow on the ground and on an obstacle,
+        wide only across a depth edge. Elsewhere it searches the ground band; above the horizon it is skipped.
+        """
         c = self.config
         glo, ghi = self.global_range
         h, w = left.shape
@@ -96,28 +139,36 @@ class NativeSgm:
         wc, hc = max(1, w // f), max(1, h // f)
         left_c = np.asarray(cv2.resize(left, (wc, hc), interpolation=cv2.INTER_AREA), dtype=np.uint8)
         right_c = np.asarray(cv2.resize(right, (wc, hc), interpolation=cv2.INTER_AREA), dtype=np.uint8)
-        clo, chi = glo // f, -(-ghi // f)
+        clo = glo // f
+        n_c = -(-ghi // f) - clo + 1
+        chi = clo + (n_c // 8 * 8 if n_c >= 8 else n_c) - 1  # whole blocks of 8: the last partial one costs a block
         d_c = self._match(
             left_c, right_c, np.full((hc, wc), clo, np.int16), np.full((hc, wc), chi, np.int16), clo, chi
         ) * np.float32(f)
-        ground_c = cv2.resize(ground, (wc, hc), interpolation=cv2.INTER_AREA)
-        with np.errstate(invalid="ignore"):
-            # closer than the ground band (or no ground there): the full-resolution range must reach it
-            above = np.isfinite(d_c) & ~(d_c <= ground_c + c.band_above_px)
+        valid = np.isfinite(d_c)
         k = np.ones((2 * COARSE_DILATE + 1, 2 * COARSE_DILATE + 1), np.uint8)
-        top_c = cv2.dilate(np.where(above, d_c + c.native_widen_margin_px + f, -1e4).astype(np.float32), k)
-        bottom_c = cv2.erode(np.where(above, d_c - c.native_widen_margin_px - f, 1e4).astype(np.float32), k)
-        top = cv2.resize(top_c, (w, h), interpolation=cv2.INTER_NEAREST)
-        bottom = cv2.resize(bottom_c, (w, h), interpolation=cv2.INTER_NEAREST)
-        has_ground = np.isfinite(ground)
-        g = np.where(has_ground, ground, 0.0)
-        lo = np.where(has_ground, np.floor(g - c.band_below_px), np.ceil(bottom))
-        hi_ground = np.where(has_ground, np.ceil(g + c.band_above_px), -1e4)
-        hi = np.maximum(hi_ground, np.floor(top))
-        self.widened_fraction = float(np.mean(hi > hi_ground))
-        lo = np.clip(lo, glo, ghi + 1)
-        hi = np.clip(hi, glo - 1, ghi)
-        return lo.astype(np.int16), hi.astype(np.int16)
+        top_c = cv2.dilate(np.where(valid, d_c, -1e4).astype(np.float32), k)
+        bot_c = cv2.erode(np.where(valid, d_c, 1e4).astype(np.float32), k)
+        near = top_c > -1e3  # some coarse disparity within the window
+        g_min, g_max = self._coarse_ground(ground, hc, wc)
+        has_g = np.isfinite(g_min)
+        m = c.native_widen_margin_px
+        lo_c = np.where(near, np.floor(bot_c - m), np.where(has_g, np.floor(np.nan_to_num(g_min) - c.band_below_px), 1))
+        hi_c = np.where(near, np.ceil(top_c + m), np.where(has_g, np.ceil(np.nan_to_num(g_max) + c.band_above_px), 0))
+        skip = ~near & ~has_g
+        lo_c = np.clip(lo_c, glo, ghi + 1)
+        hi_c = np.clip(hi_c, glo - 1, ghi)
+        lo_c[skip], hi_c[skip] = glo, glo - 1
+        with np.errstate(invalid="ignore"):
+            # ranges reaching well above the ground band (obstacles, no ground): more than a coarse step over it
+            over = hi_c > np.nan_to_num(g_max, nan=-1e4) + c.band_above_px + m + f
+            self.widened_fraction = float(np.mean(over & (hi_c >= lo_c)))
+        lo_c, hi_c = lo_c.astype(np.int16), hi_c.astype(np.int16)
+        lo = np.asarray(cv2.resize(lo_c, (w, h), interpolation=cv2.INTER_NEAREST), dtype=np.int16)
+        hi = np.asarray(cv2.resize(hi_c, (w, h), interpolation=cv2.INTER_NEAREST), dtype=np.int16)
+        # each coarse cell's range repeats over (about) f x f pixels: count there, not at full resolution
+        self._fine_candidates = _candidates(lo_c, hi_c, glo, ghi) * (h * w) // (hc * wc)
+        return lo, hi
 
     def compute(
         self, left_rect: npt.NDArray[np.uint8], right_rect: npt.NDArray[np.uint8], search: DisparitySearch
@@ -147,7 +198,17 @@ class NativeSgm:
         if np.any(inactive):
             hi = hi.copy()
             hi[inactive] = lo[inactive] - 1
-        d = self._match(left, right, np.ascontiguousarray(lo), np.ascontiguousarray(hi), glo, ghi)
+        banded = search.ground_disparity_px is not None
+        d = self._match(
+            left,
+            right,
+            np.ascontiguousarray(lo),
+            np.ascontiguousarray(hi),
+            glo,
+            ghi,
+            fine_band=banded,
+            candidates=self._fine_candidates if banded and not np.any(inactive) else None,
+        )
         d[inactive] = np.nan
         if search.ground_disparity_px is not None:
             # A match left of the right image's first column has no right pixel: over the full range the
