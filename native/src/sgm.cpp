@@ -10,6 +10,7 @@
 #include "sgm.hpp"
 
 #include <algorithm>
+#include <bitset>
 #include <atomic>
 #include <cmath>
 #include <cstring>
@@ -63,8 +64,8 @@ inline V8 hamming(V8 rl, V8 rh, V8 cl, V8 ch) {
   b = b - ((b >> 1) & 0x5555);
   a = (a & 0x3333) + ((a >> 2) & 0x3333);
   b = (b & 0x3333) + ((b >> 2) & 0x3333);
-  a = a + b;                       // 4-bit fields <= 8
-  a = (a + (a >> 4)) & 0x0F0F;     // bytes <= 16
+  a = a + b;                                 // 4-bit fields <= 8
+  a = (a & 0x0F0F) + ((a >> 4) & 0x0F0F);    // bytes <= 16 (masked before adding: 16 needs a fifth bit)
   return (V8)((a + (a >> 8)) & 0x00FF);  // <= 32
 }
 // The smallest lane index i with v[i] == m, or -1.
@@ -151,6 +152,7 @@ inline V8 operator-(V8 a, V8 b) { GM_LANEWISE(static_cast<int16_t>(a.v[i] - b.v[
 inline V8 vmin(V8 a, V8 b) { GM_LANEWISE(std::min(a.v[i], b.v[i])); }
 inline V8 select(V8 m, V8 a, V8 b) { GM_LANEWISE(m.v[i] ? a.v[i] : b.v[i]); }
 inline V8 lt(V8 a, V8 b) { GM_LANEWISE(static_cast<int16_t>(a.v[i] < b.v[i] ? -1 : 0)); }
+inline V8 operator|(V8 a, V8 b) { GM_LANEWISE(static_cast<int16_t>(a.v[i] | b.v[i])); }
 inline V8 hamming(V8 rl, V8 rh, V8 cl, V8 ch) {
   GM_LANEWISE(static_cast<int16_t>(
       std::bitset<16>(static_cast<uint16_t>(rl.v[i] ^ cl.v[i])).count() +
@@ -183,9 +185,6 @@ inline unsigned mask_lt(V8 v, V8 t) {
 }  // namespace
 }  // namespace groundmap
 
-#ifndef GM_SGM_VECTOR
-#include <bitset>
-#endif
 
 namespace groundmap {
 namespace {
