@@ -120,6 +120,15 @@ def test_config_refuses_unknown_keys_and_wrong_types():
         MapConfig(cell_m=0.0)
 
 
+def test_a_section_given_in_part_keeps_the_runs_defaults_for_the_rest():
+    run_default = PipelineConfig().stereo
+    assert run_default.backend == "native-sgm" and run_default.ground_band  # the run's, not StereoConfig()'s
+    part = PipelineConfig.from_dict({"stereo": {"max_depth_m": 4.0}})
+    assert part.stereo == run_default.replace(max_depth_m=4.0)
+    old = PipelineConfig.from_dict({"stereo": {"backend": "opencv-sgbm", "ground_band": False}}).stereo
+    assert (old.backend, old.ground_band) == ("opencv-sgbm", False)
+
+
 def test_a_configuration_of_the_old_layout_says_where_its_keys_moved(tmp_path):
     old = tmp_path / "old.yaml"
     old.write_text("estimation:\n  threshold: 5\nfusion:\n  footprint_width_m: 0.6\n", encoding="utf-8")

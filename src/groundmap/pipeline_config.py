@@ -60,6 +60,10 @@ class PipelineConfig:
 
     @classmethod
     def from_dict(cls, data: Any, where: str = "config") -> PipelineConfig:
+        """Sections and keys of ``data`` over this class's defaults: a section given in part keeps the run's
+        defaults for the rest (the stereo section's are :data:`PIPELINE_STEREO`, not ``StereoConfig()``'s)."""
+        if isinstance(data, dict):
+            data = merge_dicts(cls().to_dict(), data)
         return section_from_dict(cls, data, where)
 
     def to_dict(self) -> dict[str, Any]:
