@@ -31,6 +31,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=7)
     args = ap.parse_args(argv)
     from groundmap.eval.score_run import evaluate_run
+    from groundmap.report.build import write_run_report
     from groundmap.runner import run_recording
     from groundmap.sim import simulate
 
@@ -45,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         steps.append(("simulate", time.perf_counter() - t0, _cpu_s() - c0))
         t0, c0 = time.perf_counter(), _cpu_s()
-        doc = run_recording(rec, tmp / "run", progress=False)
+        doc = run_recording(rec, tmp / "run", progress=False, report=write_run_report)
         steps.append(("run", time.perf_counter() - t0, _cpu_s() - c0))
         t0, c0 = time.perf_counter(), _cpu_s()
         evaluate_run(tmp / "run", rec)

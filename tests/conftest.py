@@ -71,11 +71,12 @@ def sim_recording(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def sim_run(sim_recording, tmp_path_factory) -> Path:
-    """groundmap run on :func:`sim_recording` (all sensors)."""
+    """groundmap run on :func:`sim_recording` (all sensors), with its report."""
+    from groundmap.report.build import write_run_report
     from groundmap.runner import run_recording
 
     out = tmp_path_factory.mktemp("run") / "all"
-    run_recording(sim_recording, out, progress=False)
+    run_recording(sim_recording, out, progress=False, report=write_run_report)
     return out
 
 
@@ -96,11 +97,12 @@ def demo_recording(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def demo_run(demo_recording, tmp_path_factory) -> Path:
-    """groundmap run on :func:`demo_recording`, default configuration."""
+    """groundmap run on :func:`demo_recording`, default configuration, with its report."""
+    from groundmap.report.build import write_run_report
     from groundmap.runner import run_recording
 
     out = tmp_path_factory.mktemp("demo") / "run"
-    run_recording(demo_recording, out, progress=False)
+    run_recording(demo_recording, out, progress=False, report=write_run_report)
     return out
 
 

@@ -8,8 +8,11 @@ writes every output atomically (an interrupted run never leaves a truncated file
     OUT/cloud.ply            merged point map, binary PLY with every per-point attribute
     OUT/trajectory.tum       vehicle trajectory (TUM: t_s x y z qx qy qz qw), world = first vehicle pose, levelled
     OUT/run.json             version, input, sensors used and skipped, per-stage time, real-time factor, warnings
-    OUT/figures/*.png        the report's figures
-    OUT/report.html          self-contained report
+    OUT/figures/*.png        the report's figures  } written by ``report`` (the CLI passes
+    OUT/report.html          self-contained report } groundmap.report.build.write_run_report)
+
+The runner does not import the report (matplotlib): a run pays for plotting only when it writes the figures,
+and the CLI imports the report writer then.
 """
 
 from __future__ import annotations
@@ -17,7 +20,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -34,13 +37,20 @@ from groundmap.mapping.catalog import LAYERS
 from groundmap.odometry.stereo import OdometryStatus
 from groundmap.pipeline import Pipeline
 from groundmap.pipeline_config import PipelineConfig
-from groundmap.report.build import write_run_report
 from groundmap.result import PipelineResult
 from groundmap.rig import Rig
 from groundmap.types import Sensor
 
 # How a user finds a stream in a recording folder, for the error when a run needs one the recording lacks.
 _STREAM_NAMES = {Sensor.IMU: "IMU stream (imu0/data.csv)", Sensor.ODOMETRY: "external odometry (odom0/data.csv)"}
+
+
+class ReportWriter(Protocol):
+    """Writes OUT/figures/*.png and OUT/report.html (:func:`groundmap.report.build.write_run_report`)."""
+
+    def __call__(
+        self, out: Path, result: PipelineResult, doc: dict[str, Any], *, truth_change_ns: list[int]
+    ) -> None: ...
 
 
 def run_recording(
@@ -52,11 +62,13 @@ def run_recording(
     progress: bool = True,
     log: Callable[[str], None] | None = None,
     sensors: set[Sensor] | None = None,
+    report: ReportWriter | None = None,
 ) -> dict[str, Any]:
     """Run the whole pipeline on a recording and write the outputs. Returns the run.json document.
 
     ``sensors``: use only these of the recording's streams, each of which it must have (default: all it has;
-    ``groundmap vibration`` takes the IMU and the external odometry)."""
+    ``groundmap vibration`` takes the IMU and the external odometry). ``report``: writes the figures and
+    report.html when the configuration asks for figures (None: no report)."""
     out = Path(out_dir)
     rig = Rig.load(rig_path) if rig_path is not None else None
     rec = open_recording(recording, rig)
@@ -126,7 +138,8 @@ def run_recording(
     result = pipeline.finish()
     t_finish = time.perf_counter() - t0
     t0 = time.perf_counter()
-    written = write_outputs(result, out, cfg, truth_changes_ns=_truth_changes(Path(recording)))
+    truth_changes_ns = _truth_changes(Path(recording))
+    written = write_outputs(result, out, cfg, truth_changes_ns=truth_changes_ns)
     t_write = time.perf_counter() - t0
     wall = time.perf_counter() - t_wall
     duration_s = (result.recording_span_ns[1] - result.recording_span_ns[0]) * 1e-9 if result.recording_span_ns else 0.0
@@ -166,8 +179,8 @@ def run_recording(
         ],
     }
     write_json(out / "run.json", doc)
-    if cfg.run.figures:
-        write_run_report(out, result, doc, truth_change_ns=_truth_changes(Path(recording)))
+    if cfg.run.figures and report is not None:
+        report(out, result, doc, truth_change_ns=truth_changes_ns)
     return doc
 
 

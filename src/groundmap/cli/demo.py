@@ -32,7 +32,7 @@ def demo(
 
     from rich.console import Console
 
-    from groundmap.cli.run import print_summary
+    from groundmap.cli.run import print_summary, write_report
     from groundmap.eval.score_run import evaluate_run
     from groundmap.runner import run_recording
     from groundmap.sim import simulate
@@ -61,7 +61,11 @@ def demo(
     t_sim = time.perf_counter() - t0
     con.print(f"[bold]2/3 running the pipeline[/] -> {res}")
     doc = run_recording(
-        rec, res, progress=not quiet, log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False))
+        rec,
+        res,
+        progress=not quiet,
+        log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)),
+        report=write_report,
     )
     print_summary(doc, con)
     con.print("[bold]3/3 scoring against the simulator's truth[/]")

@@ -9,6 +9,7 @@ import typer
 
 if TYPE_CHECKING:
     from groundmap.pipeline_config import PipelineConfig
+    from groundmap.result import PipelineResult
 
 
 def register(app: typer.Typer) -> None:
@@ -54,8 +55,17 @@ def run(
         config=effective_config(preset, config, assign),
         progress=not quiet,
         log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)),
+        report=write_report,
     )
     print_summary(doc, Console())
+
+
+def write_report(out: Path, result: PipelineResult, doc: dict[str, Any], *, truth_change_ns: list[int]) -> None:
+    """The run's figures and report.html, importing the report (matplotlib, ~1.5 CPU-s) only now: the run
+    itself never plots, and a run with ``run.figures: false`` never pays for it."""
+    from groundmap.report.build import write_run_report
+
+    write_run_report(out, result, doc, truth_change_ns=truth_change_ns)
 
 
 def effective_config(preset: str, config: Path | None, assign: list[str]) -> PipelineConfig:

@@ -95,7 +95,7 @@ def vibration(
 ) -> None:
     from rich.console import Console
 
-    from groundmap.cli.run import effective_config, print_summary
+    from groundmap.cli.run import effective_config, print_summary, write_report
     from groundmap.runner import run_recording
     from groundmap.types import Sensor
 
@@ -113,6 +113,7 @@ def vibration(
         progress=not quiet,
         sensors={Sensor.IMU, Sensor.ODOMETRY},
         log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)),
+        report=write_report,
     )
     print_summary(doc, Console())
 

@@ -11,7 +11,11 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
-from scipy.signal import butter, sosfilt
+
+# scipy.signal is loaded on first use through scipy's lazy submodules (``scipy.signal`` is an attribute that
+# imports itself when read): it costs ~1.5 CPU-s to import (it pulls in scipy.stats, interpolate, optimize) and
+# only a pose-only vibration run with a band filter needs it, never a stereo `groundmap run`.
+import scipy
 
 from groundmap.errors import InputError
 from groundmap.estimation.cusum import DetectorConfig
@@ -141,12 +145,12 @@ def band_limited_acceleration(
     if low_hz is not None and high_hz is not None:
         if not low_hz < high_hz:
             raise InputError(f"vibration band: low corner {low_hz} Hz must be below the high corner {high_hz} Hz")
-        sos = butter(order, [low_hz, high_hz], "bandpass", fs=fs, output="sos")
+        sos = scipy.signal.butter(order, [low_hz, high_hz], "bandpass", fs=fs, output="sos")
     elif low_hz is not None:
-        sos = butter(order, low_hz, "highpass", fs=fs, output="sos")
+        sos = scipy.signal.butter(order, low_hz, "highpass", fs=fs, output="sos")
     else:
-        sos = butter(order, high_hz, "lowpass", fs=fs, output="sos")
-    return np.asarray(sosfilt(sos, a), dtype=np.float64)
+        sos = scipy.signal.butter(order, high_hz, "lowpass", fs=fs, output="sos")
+    return np.asarray(scipy.signal.sosfilt(sos, a), dtype=np.float64)
 
 
 def motion_mask(

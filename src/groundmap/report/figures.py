@@ -171,6 +171,35 @@ def trajectory_figure(
     return figure_png(fig)
 
 
+def decimate_min_max(
+    t_s: npt.NDArray[np.float64], y: npt.NDArray[np.float64], n_bins: int
+) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+    """A long series cut to its envelope at ``n_bins`` columns: in each column the minimum and the maximum, in
+    time order (what a line plot of every sample shows at that width). Short series (at most ``2 n_bins``
+    samples) and series with NaN are returned as they are."""
+    n = t_s.size
+    if n <= 2 * n_bins or n_bins < 1 or not np.all(np.isfinite(y)):
+        return t_s, y
+    edges = np.linspace(0, n, n_bins + 1).astype(np.int64)
+    starts = edges[:-1][np.diff(edges) > 0]
+    ends = np.append(starts[1:], n)
+    seg = np.repeat(np.arange(starts.size), ends - starts)
+    # position of each column's min and max: first index per column of a lexicographic (column, value) order
+    order_lo = np.lexsort((y, seg))
+    order_hi = np.lexsort((-y, seg))
+    i_lo, i_hi = order_lo[starts], order_hi[starts]
+    idx = np.sort(np.stack([i_lo, i_hi], axis=1), axis=1).ravel()
+    return t_s[idx], y[idx]
+
+
+# Figure layout in inches, fixed instead of measured: tight_layout and bbox_inches="tight" each draw the whole
+# figure once more to measure its text (three draws of 21 panels for the features figure, ~70 % of its time).
+_PANEL_W_IN, _PANEL_H_IN = 4.0, 2.2
+_LEFT_IN, _RIGHT_IN, _BOTTOM_IN, _TOP_IN, _TITLE_IN = 0.5, 0.12, 0.42, 0.25, 0.35
+_WSPACE_IN, _HSPACE_IN = 0.45, 0.42
+_FIGURE_DPI = 110
+
+
 def time_series_figure(
     t_s: npt.NDArray[np.float64],
     series: Mapping[str, npt.NDArray[np.float64]],
@@ -179,19 +208,40 @@ def time_series_figure(
     title: str = "",
     ncols: int = 3,
 ) -> bytes:
-    """One small panel per series over time; vertical red lines at alarms, dashed black at true changes."""
+    """One small panel per series over time; vertical red lines at alarms, dashed black at true changes.
+
+    A series longer than twice its panel's width in pixels is drawn as its per-pixel min/max envelope (the same
+    picture as every sample; markers only where samples are sparse enough to be seen one by one)."""
     names = list(series)
     n = max(len(names), 1)
     rows = int(np.ceil(n / ncols))
-    fig = Figure(figsize=(4.0 * ncols, 2.2 * rows))
+    top_in = _TOP_IN + (_TITLE_IN if title else 0.0)
+    width_in = _PANEL_W_IN * ncols
+    height_in = _PANEL_H_IN * rows
+    fig = Figure(figsize=(width_in, height_in), dpi=_FIGURE_DPI)
     axes = fig.subplots(rows, ncols, squeeze=False, sharex=True)
+    panel_w_in = (width_in - _LEFT_IN - _RIGHT_IN - (ncols - 1) * _WSPACE_IN) / ncols
+    panel_h_in = (height_in - _BOTTOM_IN - top_in - (rows - 1) * _HSPACE_IN) / rows
+    fig.subplots_adjust(
+        left=_LEFT_IN / width_in,
+        right=1.0 - _RIGHT_IN / width_in,
+        bottom=_BOTTOM_IN / height_in,
+        top=1.0 - top_in / height_in,
+        wspace=_WSPACE_IN / panel_w_in,
+        hspace=_HSPACE_IN / panel_h_in,
+    )
+    t = np.asarray(t_s, dtype=np.float64)
+    n_px = max(int(panel_w_in * _FIGURE_DPI), 1)
     for ax, name in zip(axes.ravel(), names, strict=False):
-        ax.plot(t_s, series[name], ".-", ms=3, lw=0.8)
+        tt, yy = decimate_min_max(t, np.asarray(series[name], dtype=np.float64), n_px)
+        ax.plot(tt, yy, ".-" if tt.size == t.size else "-", ms=3, lw=0.8)
         for ts in truth_s:
             ax.axvline(ts, color="k", ls="--", lw=1)
         for ts in (flags_s or {}).get(name, []):
             ax.axvline(ts, color="tab:red", lw=1.2)
-        ax.set_title(name, fontsize=9)
+        # y given: the title stays at its default place without matplotlib measuring every tick label to see
+        # whether it must move up (there are none on top here), a third of the figure's drawing time
+        ax.set_title(name, fontsize=9, y=1.0)
         ax.tick_params(labelsize=7)
         ax.grid(True, alpha=0.3)
     for ax in axes.ravel()[len(names) :]:
@@ -199,6 +249,7 @@ def time_series_figure(
     for ax in axes[-1]:
         ax.set_xlabel("time [s]", fontsize=8)
     if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    return figure_png(fig)
+        fig.suptitle(title, y=1.0 - 0.08 / height_in, va="top")
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=_FIGURE_DPI)
+    return buf.getvalue()
