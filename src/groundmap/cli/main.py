@@ -11,6 +11,12 @@ import importlib
 import os
 import sys
 
+# One OpenBLAS thread, set before numpy loads (the user's own setting wins). numpy's matmuls here are tall and
+# thin ((N, 3) points @ (3, 3) rotations): OpenBLAS splits them over its threads, whose spinning costs ~15x the
+# CPU of one thread on this 2-core laptop (96k points: 29 vs 2 CPU-ms, same bits), while the stages that need
+# the cores (stereo, odometry) have threads of their own.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import typer
 
 from groundmap import __version__

@@ -102,11 +102,14 @@ def moments(x: npt.ArrayLike, min_points: int = DEFAULT_MIN_POINTS) -> tuple[Flo
     # underflow nor overflow. Zero spread relative to the values' magnitude makes them 0/0.
     scale = max(float(np.max(np.abs(v))), np.finfo(np.float64).tiny)
     u = d / scale
-    m2u = float(np.mean(u * u))
+    u2 = u * u
+    m2u = float(np.mean(u2))
     if m2 == 0.0 or m2u <= (64 * np.finfo(np.float64).eps) ** 2:
         return out, "zero variance: skewness and kurtosis undefined"
-    out[2] = float(np.mean(u**3)) / m2u**1.5
-    out[3] = float(np.mean(u**4)) / m2u**2
+    # Powers as products: numpy's u**3 and u**4 call pow() per element, 20x the time of two multiplications
+    # (the moments agree to a few ulp; the mean over the points rounds more than that).
+    out[2] = float(np.mean(u2 * u)) / m2u**1.5
+    out[3] = float(np.mean(u2 * u2)) / m2u**2
     return out, None
 
 
@@ -166,7 +169,12 @@ def patch_features(
     if rgb is None:
         reasons["colour"] = "no colour data"
     else:
-        c = c1c2c3(rgb)
+        x = np.asarray(rgb, dtype=np.float64)
+        if x.ndim == 2 and x.shape[1] == 3:
+            # Points without colour (NaN: a patch's VIS-NIR samples, a third of its points) have no c1c2c3 and
+            # would be dropped below: drop them before the arctangents, the statistics are the same.
+            x = x[np.isfinite(x[:, 0]) & np.isfinite(x[:, 1]) & np.isfinite(x[:, 2])]
+        c = c1c2c3(x)
         ok = np.all(np.isfinite(c), axis=1)
         parts: list[str] = []
         for k in range(3):

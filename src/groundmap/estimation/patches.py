@@ -26,6 +26,7 @@ stereo, :func:`frames_from_trajectory` turns external odometry into pose-only fr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -134,14 +135,26 @@ def in_footprint(
     """(N,) bool: which (N, 3) world points lie inside the footprint (in xy of the vehicle frame) at that pose."""
     p = check_array(points_world, (None, 3), "points_world")
     T = check_transform(world_from_vehicle, "world_from_vehicle")
+    return _in_footprint(p, T, config)
+
+
+def _in_footprint(p: FloatArray, T: FloatArray, config: PatchConfig) -> npt.NDArray[np.bool_]:
+    """:func:`in_footprint` of checked (N, 3) float64 points and a checked pose."""
     q = (p - T[:3, 3]) @ T[:3, :3]  # vehicle frame: R^T (p - t)
     hl, hw = config.footprint_length_m / 2, config.footprint_width_m / 2
     return (np.abs(q[:, 0] - config.footprint_offset_x_m) <= hl) & (np.abs(q[:, 1]) <= hw)
 
 
+#: Width of the bins a frame's corridor points are sorted into along the longer side of their xy box, so that a
+#: patch looks only at the bins its box overlaps (a frame's points serve ~15 patches; most bins are far away).
+_BIN_M = 0.25
+
+
 @dataclass(frozen=True, eq=False)
 class _Chunk:
-    """The corridor points one frame contributed (world xyz, RGB, temperature, NDVI; NaN where absent)."""
+    """The corridor points one frame contributed (world xyz, RGB, temperature, NDVI; NaN where absent), sorted
+    by bin of ``_BIN_M`` along ``axis`` (0: x, 1: y); ``order``: each row's index in the frame's order (the
+    order a patch's points keep), ``bin_start``: (bins + 1,) row offsets of the bins."""
 
     pts: FloatArray
     rgb: FloatArray
@@ -149,10 +162,49 @@ class _Chunk:
     ndvi: FloatArray
     lo_xy: FloatArray
     hi_xy: FloatArray
+    axis: int
+    order: npt.NDArray[np.intp]
+    bin_start: npt.NDArray[np.intp]
+
+    @staticmethod
+    def binned(pts: FloatArray, rgb: FloatArray, temp: FloatArray, ndvi: FloatArray) -> _Chunk:
+        # per column: a strided (N, 2) reduction along axis 0 is ~20x slower in numpy (same values)
+        x, y = pts[:, 0], pts[:, 1]
+        lo, hi = np.array([x.min(), y.min()]), np.array([x.max(), y.max()])
+        axis = int(np.argmax(hi - lo))
+        # coordinates >= lo: truncation is the floor; int16 lets numpy's stable sort be a radix sort
+        bins = ((pts[:, axis] - lo[axis]) / _BIN_M).astype(np.int64)
+        n_bins = int(bins.max()) + 1
+        order = np.argsort(bins.astype(np.int16) if n_bins < 2**15 else bins, kind="stable")
+        bin_start = np.searchsorted(bins[order], np.arange(n_bins + 1), side="left")
+
+        def take(a: FloatArray) -> FloatArray:
+            return np.take(a, order, axis=0)  # rows by index: ~4x faster than a[order] for (N, 3)
+
+        return _Chunk(take(pts), take(rgb), take(temp), take(ndvi), lo, hi, axis, order, bin_start)
+
+    def rows_near(self, lo_xy: FloatArray, hi_xy: FloatArray) -> slice:
+        """The rows of the bins that [lo_xy, hi_xy] overlaps along ``axis``: every row inside the box is there
+        (the bin of a coordinate grows with it)."""
+        a, n_bins = self.axis, self.bin_start.size - 1
+        b0 = int(np.clip(np.floor((lo_xy[a] - self.lo_xy[a]) / _BIN_M), 0, n_bins - 1))
+        b1 = int(np.clip(np.floor((hi_xy[a] - self.lo_xy[a]) / _BIN_M), 0, n_bins - 1))
+        return slice(int(self.bin_start[b0]), int(self.bin_start[b1 + 1]))
 
     def corners(self) -> FloatArray:
         (x0, y0), (x1, y1) = self.lo_xy, self.hi_xy
         return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+
+
+@dataclass(frozen=True, eq=False)
+class PointSet:
+    """Some of a frame's world points (N, 3) with their attributes, each None where this set has none:
+    rgb (N, 3), temperature_degc (N,), ndvi (N,) (see :meth:`PatchBuilder.add_frame`)."""
+
+    points_world: npt.ArrayLike
+    rgb: npt.ArrayLike | None = None
+    temperature_degc: npt.ArrayLike | None = None
+    ndvi: npt.ArrayLike | None = None
 
 
 @dataclass
@@ -229,12 +281,21 @@ class PatchBuilder:
             temperature_degc: (N,) point temperatures, NaN where the thermal camera did not see the point.
             ndvi: (N,) point NDVI, NaN where the VIS-NIR line did not cover the point.
         """
+        parts = None if points_world is None else [PointSet(points_world, rgb, temperature_degc, ndvi)]
+        return self.add_frame_parts(t_ns, world_from_vehicle, parts)
+
+    def add_frame_parts(
+        self, t_ns: int, world_from_vehicle: npt.ArrayLike, parts: Sequence[PointSet] | None
+    ) -> list[Patch]:
+        """:meth:`add_frame` with the frame's points in several sets (e.g. the stereo cloud with colour and
+        temperature, the VIS-NIR samples with NDVI): the same as one set of them all in that order, with NaN
+        for an attribute a set lacks (None) while another has it, without building that set."""
         t = int(t_ns)
         if self._last_t is not None and t <= self._last_t:
             raise InputError(f"add_frame: frame stamps must increase ({self._last_t} -> {t} ns)")
         T = check_transform(world_from_vehicle, "world_from_vehicle")
-        if points_world is not None:
-            self._buffer_points(T, points_world, rgb, temperature_degc, ndvi)
+        if parts is not None:
+            self._buffer_points(T, parts)
         self._last_t = t
         self._frame_t.append(t)
         self._frame_T.append(T)
@@ -249,7 +310,7 @@ class PatchBuilder:
         self._current.poses.append(T)
         out: list[Patch] = []
         here = _rect_world(T, self._corners)
-        imu_complete = self.config.emit.resolve(with_points=points_world is not None) is EmitRule.IMU_COMPLETE
+        imu_complete = self.config.emit.resolve(with_points=parts is not None) is EmitRule.IMU_COMPLETE
         while self._waiting and (
             imu_complete or not any(_rects_overlap(here, _rect_world(P, self._corners)) for P in self._waiting[0].poses)
         ):
@@ -267,43 +328,49 @@ class PatchBuilder:
         return out
 
     # ------------------------------------------------------------------ internals
-    def _buffer_points(
-        self,
-        T: FloatArray,
-        points_world: npt.ArrayLike,
-        rgb: npt.ArrayLike | None,
-        temperature_degc: npt.ArrayLike | None,
-        ndvi: npt.ArrayLike | None,
-    ) -> None:
-        p = check_array(points_world, (None, 3), "points_world")
-        n = p.shape[0]
+    def _buffer_points(self, T: FloatArray, parts: Sequence[PointSet]) -> None:
         self._has["points"] = True
+        kept: list[tuple[FloatArray, FloatArray, FloatArray, FloatArray]] = []
+        for part in parts:
+            p = check_array(part.points_world, (None, 3), "points_world")
+            n = p.shape[0]
+            # Only the corridor's points are converted and kept: about half of a frame's at the paper's rates.
+            keep = np.flatnonzero(self._corridor(T, p))
+            c = self._attribute(part.rgb, keep, (n, 3), "rgb", "rgb")
+            th = self._attribute(part.temperature_degc, keep, (n,), "temperature_degc", "temperature")
+            nd = self._attribute(part.ndvi, keep, (n,), "ndvi", "ndvi")
+            if keep.size:
+                kept.append((np.take(p, keep, axis=0), c, th, nd))
+        if kept:
+            pk, ck, tk, nk = (np.concatenate(cols) if len(kept) > 1 else cols[0] for cols in zip(*kept, strict=True))
+            self._chunks.append(_Chunk.binned(pk, ck, tk, nk))
 
-        def attr(x: npt.ArrayLike | None, shape: tuple[int, ...], name: str, key: str) -> FloatArray:
-            if x is None:
-                return np.full(shape, np.nan)
-            v = np.asarray(x, dtype=np.float64)
-            if v.shape != shape:
-                raise InputError(f"add_frame: {name} must have shape {shape} to match points_world, got {v.shape}")
-            self._has[key] = True
-            return v
+    def _attribute(
+        self, x: npt.ArrayLike | None, keep: npt.NDArray[np.intp], shape: tuple[int, ...], name: str, key: str
+    ) -> FloatArray:
+        """The kept rows of one attribute of a point set as float64 (NaN when the set has none)."""
+        if x is None:
+            return np.full((keep.size, *shape[1:]), np.nan)
+        v = np.asarray(x)
+        if v.shape != shape:
+            raise InputError(f"add_frame: {name} must have shape {shape} to match points_world, got {v.shape}")
+        self._has[key] = True
+        return np.asarray(np.take(v, keep, axis=0), dtype=np.float64)
 
-        c = attr(rgb, (n, 3), "rgb", "rgb")
-        th = attr(temperature_degc, (n,), "temperature_degc", "temperature")
-        nd = attr(ndvi, (n,), "ndvi", "ndvi")
-        # keep only the corridor the vehicle body will sweep: |y| within the footprint plus half its length (the
-        # margin a turn can swing the footprint over), from the footprint's rear to corridor_ahead_m ahead
+    def _corridor(self, T: FloatArray, p: FloatArray) -> npt.NDArray[np.bool_]:
+        """(N,) bool: the finite points in the corridor the vehicle body will sweep: |y| within the footprint
+        plus half its length (the margin a turn can swing the footprint over), from the footprint's rear to
+        ``corridor_ahead_m`` ahead (vehicle frame at pose T)."""
         q = (p - T[:3, 3]) @ T[:3, :3]
         hw, hl = self.config.footprint_width_m / 2, self.config.footprint_length_m / 2
-        keep = (
+        return (
             (np.abs(q[:, 1]) <= hw + 0.5 * self.config.footprint_length_m)
             & (q[:, 0] >= self.config.footprint_offset_x_m - hl)
             & (q[:, 0] <= self.config.corridor_ahead_m)
-            & np.all(np.isfinite(p), axis=1)
+            & np.isfinite(p[:, 0])
+            & np.isfinite(p[:, 1])
+            & np.isfinite(p[:, 2])
         )
-        if np.any(keep):
-            pk = p[keep]
-            self._chunks.append(_Chunk(pk, c[keep], th[keep], nd[keep], pk[:, :2].min(axis=0), pk[:, :2].max(axis=0)))
 
     def _prune(self) -> None:
         """Drop buffered points and IMU samples no pending patch can use any more."""
@@ -336,13 +403,19 @@ class PatchBuilder:
         for ch in self._chunks:
             if np.any(ch.hi_xy < lo_xy) or np.any(ch.lo_xy > hi_xy):
                 continue
-            box = np.all((ch.pts[:, :2] >= lo_xy) & (ch.pts[:, :2] <= hi_xy), axis=1)
-            cand = ch.pts[box]
+            rows = ch.rows_near(lo_xy, hi_xy)
+            near = ch.pts[rows]
+            x, y = near[:, 0], near[:, 1]
+            box = np.flatnonzero((x >= lo_xy[0]) & (x <= hi_xy[0]) & (y >= lo_xy[1]) & (y <= hi_xy[1]))
+            cand = np.take(near, box, axis=0)
             inside = np.zeros(cand.shape[0], dtype=bool)
             for T in p.poses:
-                inside |= in_footprint(cand, T, cfg)
-            idx = np.flatnonzero(box)[inside]
-            sel_c.append(ch.rgb[idx])
+                # only the points no earlier footprint holds (consecutive footprints overlap by ~80 %)
+                out_k = np.flatnonzero(~inside)
+                inside[out_k] = _in_footprint(np.take(cand, out_k, axis=0), T, cfg)
+            idx = rows.start + box[inside]
+            idx = idx[np.argsort(ch.order[idx])]  # the frame's order, as the points came
+            sel_c.append(np.take(ch.rgb, idx, axis=0))
             sel_t.append(ch.temp[idx])
             sel_n.append(ch.ndvi[idx])
         pts_rgb = np.concatenate(sel_c) if sel_c else np.zeros((0, 3))
@@ -450,6 +523,7 @@ __all__ = [
     "Patch",
     "PatchBuilder",
     "PatchConfig",
+    "PointSet",
     "frames_from_trajectory",
     "in_footprint",
     "vehicle_positions",

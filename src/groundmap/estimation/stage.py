@@ -12,7 +12,7 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.estimation.config import EstimationConfig
-from groundmap.estimation.patches import Patch, PatchBuilder
+from groundmap.estimation.patches import Patch, PatchBuilder, PointSet
 from groundmap.estimation.table import Change, PatchTable, patch_table
 from groundmap.estimation.vibration import vibration_table
 from groundmap.geometry import FloatArray, Trajectory
@@ -46,16 +46,11 @@ class EstimationStage:
         value of an attribute."""
         if self._builder is None:
             raise RuntimeError("EstimationStage.add_frame on a pose-only stage")
-        n, m = cloud_world_m.shape[0], visnir_world_m.shape[0]
-        self._patches += self._builder.add_frame(
+        # Two point sets, not one concatenation of every point: the builder keeps only the corridor's.
+        self._patches += self._builder.add_frame_parts(
             t_ns,
             world_from_vehicle,
-            np.concatenate([cloud_world_m, visnir_world_m]),
-            rgb=np.concatenate([rgb, np.full((m, 3), np.nan, np.float32)]),
-            temperature_degc=None
-            if temperature_degc is None
-            else np.concatenate([temperature_degc, np.full(m, np.nan, np.float32)]),
-            ndvi=None if ndvi is None else np.concatenate([np.full(n, np.nan, np.float32), ndvi]),
+            [PointSet(cloud_world_m, rgb, temperature_degc), PointSet(visnir_world_m, ndvi=ndvi)],
         )
 
     def result(
