@@ -21,6 +21,33 @@ def footprint_offsets_m(length_m: float, width_m: float, cell_m: float) -> npt.N
     return np.stack([gx.ravel(), gy.ravel()], axis=1)
 
 
+def _covered_cells(
+    r: npt.NDArray[np.int64], c: npt.NDArray[np.int64], inside: npt.NDArray[np.bool_], cols: int
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64]]:
+    """Each (sample, cell) pair once: the flat cells and the samples of the (n, K) sub-sample cells ``r``, ``c``
+    (only where ``inside``), ordered by sample, then cell.
+
+    A footprint covers a small window of cells; marking a (samples, window) boolean array and reading it back
+    row-major gives the pairs in that order without sorting every sub-sample (np.unique over 4.8 M keys took
+    1.9 CPU-s for the 10 s paper run; the window is ~10x cheaper). Window rows are cell rows, so row-major order
+    in it is the order of ``r * cols + c``."""
+    n = r.shape[0]
+    has = inside.any(axis=1)
+    big = np.iinfo(np.int64).max
+    r0 = np.where(has, np.where(inside, r, big).min(axis=1), 0)
+    c0 = np.where(has, np.where(inside, c, big).min(axis=1), 0)
+    dr, dc = r - r0[:, None], c - c0[:, None]
+    if not has.any():
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    h, w = int(dr[inside].max()) + 1, int(dc[inside].max()) + 1
+    mark = np.zeros((n, h * w), dtype=bool)
+    sample = np.broadcast_to(np.arange(n)[:, None], r.shape)
+    mark[sample[inside], (dr * w + dc)[inside]] = True
+    who, local = np.nonzero(mark)
+    cells = (r0[who] + local // w) * cols + (c0[who] + local % w)
+    return cells.astype(np.int64), who.astype(np.int64)
+
+
 def rasterize_vibration_rms(
     geometry: MapGeometry,
     world_from_vehicle: npt.ArrayLike,
@@ -50,12 +77,7 @@ def rasterize_vibration_rms(
         R = Tc[:, :2, :2]
         xy = np.einsum("nij,kj->nki", R, offsets) + Tc[:, None, :2, 3]
         r, c, inside = geometry.cell_of(xy[..., 0], xy[..., 1])
-        flat = r * geometry.cols + c
-        # One contribution per (sample, cell): de-duplicate the half-cell sub-samples.
-        sample = np.broadcast_to(np.arange(ac.size)[:, None], flat.shape)
-        key = np.unique(sample[inside] * n_cells + flat[inside])
-        cells = key % n_cells
-        who = key // n_cells
+        cells, who = _covered_cells(r, c, inside, geometry.cols)
         sum_sq += np.bincount(cells, weights=ac[who] ** 2, minlength=n_cells)
         count += np.bincount(cells, minlength=n_cells)
     with np.errstate(invalid="ignore", divide="ignore"):
