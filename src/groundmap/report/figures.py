@@ -42,9 +42,12 @@ DEFAULT_CMAPS = {
 
 
 def figure_png(fig: Figure, dpi: int = 110) -> bytes:
-    """A matplotlib figure as PNG bytes (a plain ``Figure``, drawn by Agg: no pyplot state, no display)."""
+    """A matplotlib figure as PNG bytes (a plain ``Figure``, drawn by Agg: no pyplot state, no display).
+
+    The figures are laid out before (tight_layout or fixed margins): ``bbox_inches="tight"`` would draw the
+    whole figure once more only to trim a few pixels of border."""
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=dpi)
     return buf.getvalue()
 
 
@@ -250,6 +253,4 @@ def time_series_figure(
         ax.set_xlabel("time [s]", fontsize=8)
     if title:
         fig.suptitle(title, y=1.0 - 0.08 / height_in, va="top")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=_FIGURE_DPI)
-    return buf.getvalue()
+    return figure_png(fig, _FIGURE_DPI)
