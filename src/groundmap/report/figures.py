@@ -116,8 +116,22 @@ def layers_figure(
     rows = int(np.ceil(n / cols))
     panel_w = 12.0 / cols
     panel_h = panel_w * aspect + 0.9
-    fig = Figure(figsize=(12.0, min(max(rows * panel_h, 2.5), 60)))
+    height_in = min(max(rows * panel_h, 2.5), 60)
+    fig = Figure(figsize=(12.0, height_in))
     axes = fig.subplots(rows, cols, squeeze=False)
+    # Fixed margins in inches (tick labels, axis labels, titles, each colour bar's labels before the next
+    # column) instead of tight_layout, which measures every text by drawing the figure once more.
+    top_in = 0.35 + (0.35 if title else 0.0)
+    cell_w = (12.0 - 0.65 - 0.8 - (cols - 1) * 1.3) / cols
+    cell_h = (height_in - 0.5 - top_in - (rows - 1) * 0.8) / rows
+    fig.subplots_adjust(
+        left=0.65 / 12.0,
+        right=1.0 - 0.8 / 12.0,
+        bottom=0.5 / height_in,
+        top=1.0 - top_in / height_in,
+        wspace=1.3 / max(cell_w, 1e-3),
+        hspace=0.8 / max(cell_h, 1e-3),
+    )
     for ax, view in zip(axes.ravel(), views, strict=False):
         data = view.data
         if data.ndim == 3:
@@ -139,7 +153,7 @@ def layers_figure(
         if path_xy_m is not None and len(path_xy_m):
             ax.plot(path_xy_m[:, 0], path_xy_m[:, 1], color="white", lw=0.8, alpha=0.8)
             ax.plot(path_xy_m[:, 0], path_xy_m[:, 1], color="black", lw=0.4, ls="--", alpha=0.8)
-        ax.set_title(view.name + (f" [{view.unit}]" if view.unit and data.ndim == 2 else ""), fontsize=10)
+        ax.set_title(view.name + (f" [{view.unit}]" if view.unit and data.ndim == 2 else ""), fontsize=10, y=1.0)
         ax.set_xlabel("x [m]")
         ax.set_ylabel("y [m]")
         ax.set_facecolor("#dddddd")
@@ -147,8 +161,7 @@ def layers_figure(
     for ax in axes.ravel()[len(views) :]:
         ax.axis("off")
     if title:
-        fig.suptitle(title)
-    fig.tight_layout()
+        fig.suptitle(title, y=1.0 - 0.08 / height_in, va="top")
     return figure_png(fig)
 
 
