@@ -10,7 +10,8 @@ endif()
 find_package(Python REQUIRED COMPONENTS Interpreter Development.Module)
 find_package(pybind11 CONFIG REQUIRED)
 
-pybind11_add_module(_native MODULE src/binding.cpp src/voxel.cpp src/raycast.cpp)
+pybind11_add_module(_native MODULE src/binding.cpp src/voxel.cpp src/raycast.cpp
+  src/cloud.cpp src/cloud_binding.cpp src/pointmap.cpp)
 target_include_directories(_native PRIVATE src)
 target_compile_options(_native PRIVATE -O3 -fno-math-errno -Wall -Wextra)
 find_package(Threads REQUIRED)

@@ -12,6 +12,8 @@
 
 namespace py = pybind11;
 
+void bind_cloud(py::module_& m);  // cloud_binding.cpp
+
 namespace {
 
 py::tuple voxel_average(py::array_t<double, py::array::c_style | py::array::forcecast> xyz,
@@ -229,6 +231,7 @@ py::array_t<float> sample_fields(F32 fields, double x_min, double y_max, double 
 PYBIND11_MODULE(_native, m) {
   m.doc() = "groundmap native kernels (private)";
   m.attr("abi_version") = 2;
+  bind_cloud(m);
   m.def("voxel_average", &voxel_average, py::arg("xyz"), py::arg("attrs"), py::arg("voxel_m"));
   py::class_<groundmap::Heightfield>(m, "Heightfield")
       .def(py::init(&make_heightfield), py::arg("heights"), py::arg("x_min"), py::arg("y_max"), py::arg("cell"))

@@ -21,18 +21,22 @@ NaN for it, and a new attribute gets NaN for the points already in the map. The 
 returned as the ``count`` attribute.
 
 Storage is a dictionary of square xy tiles (``tile_m``): a merge touches only the tiles its overlap box
-covers, so the cost of one ``add`` depends on the size of the new cloud, not on the size of the map.
-Cells use keys of 21 bits per axis: +-10 km from the world origin at 1 cm cells.
+covers (the box lies inside the new cloud's bounding box), so the cost of one ``add`` depends on the size of the
+new cloud, not on the size of the map. Cells use keys of 21 bits per axis: +-10 km from the world origin at 1 cm
+cells. The tiles live in the compiled core when it is built (``method="native"``: points of a tile in place,
+cells summed in one hash pass); ``method="numpy"`` is the reference, with the same points in the same order.
 """
 
 from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 
+from groundmap import native
 from groundmap.errors import InputError
 from groundmap.types import Float32Array, FloatArray
 
@@ -78,9 +82,13 @@ class PointMap:
 
     cell_m: edge of the merge cells in metres (the paper's "cells of specified size"; 1 cm keeps ground detail).
     tile_m: edge of the storage tiles (a performance knob only; results do not depend on it).
+    method: "native" (tiles in the compiled core), "numpy" (the reference) or "auto" (native when built): the
+    same points in the same order, means equal to float64 rounding.
     """
 
-    def __init__(self, cell_m: float = 0.01, *, tile_m: float = 1.0) -> None:
+    def __init__(
+        self, cell_m: float = 0.01, *, tile_m: float = 1.0, method: Literal["auto", "native", "numpy"] = "auto"
+    ) -> None:
         if not (np.isfinite(cell_m) and cell_m > 0):
             raise InputError(f"PointMap: cell_m must be a positive length in m, got {cell_m!r}")
         if not (np.isfinite(tile_m) and tile_m >= cell_m):
@@ -94,9 +102,15 @@ class PointMap:
         self._hi = np.full(3, -np.inf)
         self._n = 0
         self.n_added = 0
+        if method == "auto":
+            method = "native" if native.available() else "numpy"
+        if method not in ("native", "numpy"):
+            raise InputError(f"PointMap: method must be 'auto', 'native' or 'numpy', got {method!r}")
+        self.method = method
+        self._core: Any = native.core().PointMapCore(self.cell_m, self.tile_m) if method == "native" else None
 
     def __len__(self) -> int:
-        return self._n
+        return len(self._core) if self._core is not None else self._n
 
     @property
     def attribute_names(self) -> tuple[str, ...]:
@@ -139,12 +153,17 @@ class PointMap:
             c0, width, _ = self._columns[name]
             A[:, c0 : c0 + width] = a
         finite = np.all(np.isfinite(p), axis=1)
+        if finite.all():  # the usual case: no copies
+            return p, w, A
         return p[finite], w[finite], A[finite]
 
     def _add_column(self, name: str, width: int, flat: bool) -> None:
         c0 = self._n_cols
         self._columns[name] = (c0, width, flat)
         self._n_cols += width
+        if self._core is not None:
+            self._core.add_columns(width)
+            return
         for tile in self._tiles.values():  # once per new attribute name, not per cloud
             grown = np.full((tile.A.shape[0], self._n_cols), np.nan, np.float32)
             grown[:, :c0] = tile.A
@@ -158,7 +177,7 @@ class PointMap:
         Non-finite points are dropped. Returns what the merge did.
         """
         p, w, A = self._prepare(points_world, attrs)
-        n_before = self._n
+        n_before = len(self)
         self.n_added += 1
         if p.shape[0] == 0:
             return MergeStats(0, n_before, n_before, 0, 0, 0)
@@ -166,6 +185,10 @@ class PointMap:
         lo, hi = np.maximum(self._lo, lo_new), np.minimum(self._hi, hi_new)
         self._lo = np.minimum(self._lo, lo_new)
         self._hi = np.maximum(self._hi, hi_new)
+        if self._core is not None:
+            merge = not (n_before == 0 or np.any(lo > hi))
+            n_map, n_new, n_cells = self._core.add(p, w, A, lo, hi, merge)
+            return MergeStats(p.shape[0], n_before, len(self), int(n_map), int(n_new), int(n_cells))
         if n_before == 0 or np.any(lo > hi):
             self._distribute(p, w, A)
             return MergeStats(p.shape[0], n_before, self._n, 0, 0, 0)
@@ -253,10 +276,13 @@ class PointMap:
     # ------------------------------------------------------------------ output
     def result(self) -> PointMapResult:
         """The map: (N, 3) float64 world points and float32 attributes (plus ``count``, the raw points per point)."""
-        tiles = [self._tiles[k] for k in sorted(self._tiles)]
-        xyz = np.concatenate([t.xyz for t in tiles]) if tiles else np.zeros((0, 3))
-        w = np.concatenate([t.w for t in tiles]) if tiles else np.zeros(0)
-        A = np.concatenate([t.A for t in tiles]) if tiles else np.zeros((0, self._n_cols), np.float32)
+        if self._core is not None:
+            xyz, w, A = self._core.result()
+        else:
+            tiles = [self._tiles[k] for k in sorted(self._tiles)]
+            xyz = np.concatenate([t.xyz for t in tiles]) if tiles else np.zeros((0, 3))
+            w = np.concatenate([t.w for t in tiles]) if tiles else np.zeros(0)
+            A = np.concatenate([t.A for t in tiles]) if tiles else np.zeros((0, self._n_cols), np.float32)
         attrs: dict[str, Float32Array] = {}
         for name, (c0, width, flat) in self._columns.items():
             a = A[:, c0 : c0 + width]

@@ -60,8 +60,8 @@ class StereoConfig:
       voxel_m: voxel edge of the thinning grid (positions and attributes are averaged per voxel).
       outlier_k / outlier_std_ratio: statistical filter on the voxelised cloud: a point is kept when its mean
         distance to its k nearest neighbours is at most mean + std_ratio * std over the cloud.
-      outlier_knn: k-NN implementation of that filter (:class:`KnnMethod`: pykdtree, or scipy cKDTree on all
-        cores): same result.
+      outlier_knn: k-NN implementation of that filter (:class:`KnnMethod`: native, the compiled core's exact grid
+        search on all cores, pykdtree, or scipy cKDTree on all cores): same result.
     """
 
     backend: str = "opencv-sgbm"
@@ -90,7 +90,7 @@ class StereoConfig:
     voxel_m: float = 0.02
     outlier_k: int = 8
     outlier_std_ratio: float = 2.0
-    outlier_knn: KnnMethod = KnnMethod.PYKDTREE
+    outlier_knn: KnnMethod = KnnMethod.NATIVE
 
     def __post_init__(self) -> None:
         def bad(name: str, why: str) -> ConfigError:

@@ -1,14 +1,15 @@
 """Disparity -> 3-D points, and the two point filters: voxel-grid averaging and statistical outlier removal.
 
 Run the voxel grid first: it is O(N) and shrinks a 0.3-2 M point stereo cloud tenfold or more, after which the
-k-nearest-neighbour statistical filter (O(N log N) with a large constant) takes tens of milliseconds instead
-of seconds. The k-NN query is pykdtree's (same distances as scipy's cKDTree, about 1.4x less CPU here).
+k-nearest-neighbour statistical filter takes milliseconds instead of seconds. The per-frame steps run in the
+compiled core when it is built (one pass from disparity to every per-point array, an open-addressing voxel hash,
+an exact grid k-NN); the numpy / pykdtree paths give the same results and stay as the reference and fallback.
 """
 
 from __future__ import annotations
 
 from enum import StrEnum
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import cv2
 import numpy as np
@@ -19,6 +20,7 @@ from scipy.spatial import cKDTree
 from groundmap import native
 from groundmap.errors import InputError
 from groundmap.geometry import FloatArray, check_array, invert
+from groundmap.native import DEFAULT_THREADS
 from groundmap.stereo.rectify import StereoRectification
 
 VoxelMethod = Literal["auto", "native", "numpy"]
@@ -27,8 +29,93 @@ VoxelMethod = Literal["auto", "native", "numpy"]
 class KnnMethod(StrEnum):
     """k-NN implementation of :func:`statistical_outlier_filter` (same result, different speed)."""
 
+    NATIVE = "native"  # the compiled core's exact grid search, ``workers`` threads (pykdtree when not built)
     PYKDTREE = "pykdtree"  # OpenMP threads per OMP_NUM_THREADS
     SCIPY = "scipy"  # cKDTree, ``workers`` threads
+
+
+class PixelPoints(NamedTuple):
+    """Every per-point array of the valid pixels of one disparity image, in row-major pixel order (N points).
+
+    points_left_m (N, 3) float64 raw left optical frame; points_vehicle_m (N, 3) float64 vehicle frame;
+    rgb (N, 3) uint8 colour of the rectified left pixel (gray repeated); pixel_left_raw_px (N, 2) float64 (u, v)
+    in the raw left image (the rectification maps); pixel_index (N,) int64 flat rectified index ``v * W + u``.
+    """
+
+    points_left_m: FloatArray
+    points_vehicle_m: FloatArray
+    rgb: npt.NDArray[np.uint8]
+    pixel_left_raw_px: FloatArray
+    pixel_index: npt.NDArray[np.int64]
+
+
+def _threads(workers: int) -> int:
+    return DEFAULT_THREADS if workers < 1 else workers
+
+
+def pixel_points(
+    rect: StereoRectification,
+    disparity_px: npt.ArrayLike,
+    left_rect: npt.NDArray[np.uint8],
+    max_depth_m: float | None,
+    vehicle_from_left: FloatArray,
+    method: VoxelMethod = "auto",
+    workers: int = -1,
+) -> PixelPoints:
+    """Disparity -> :class:`PixelPoints`: the valid pixels (:func:`pixels_with_depth`'s rule) as points in the
+    raw left and vehicle frames, their colour in ``left_rect`` ((H, W, 3) or (H, W) uint8), raw left pixel and
+    rectified pixel index.
+
+    ``method``: "native" (one multi-threaded pass over rows in the compiled core, ``workers`` threads, -1 = all
+    cores; float32 disparity), "numpy" (the reference) or "auto" (native when built and the disparity is float32).
+    Both give the same arrays (positions to float64 rounding: the 3x3 products may be summed in another order).
+    """
+    w, h = rect.size_px
+    d = np.asarray(disparity_px)
+    if d.shape != (h, w):
+        raise InputError(f"disparity image has shape {d.shape}, the rectification expects ({h}, {w})")
+    img = np.asarray(left_rect)
+    if img.dtype != np.uint8 or img.shape[:2] != (h, w) or not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
+        raise InputError(f"pixel_points: left_rect must be ({h}, {w}[, 3]) uint8, got {img.shape} {img.dtype}")
+    T = check_array(vehicle_from_left, (4, 4), "pixel_points: vehicle_from_left")
+    L = left_from_pixel(rect)
+    V = np.hstack([T[:3, :3] @ L, T[:3, 3:]])
+    if method == "auto":
+        method = "native" if native.available() and d.dtype == np.float32 else "numpy"
+    if method == "numpy":
+        uvz, idx = pixels_with_depth(rect, d, max_depth_m)
+        colour = img.reshape(-1, 1 if img.ndim == 2 else 3)[idx]
+        rgb = np.repeat(colour, 3, axis=1) if colour.shape[1] == 1 else colour
+        mx, my = rect.maps_left
+        raw = np.empty((idx.size, 2))
+        raw[:, 0] = mx.reshape(-1)[idx]
+        raw[:, 1] = my.reshape(-1)[idx]
+        return PixelPoints(apply_transform(L, uvz), apply_transform(V, uvz), np.ascontiguousarray(rgb), raw, idx)
+    if method != "native":
+        raise InputError(f"pixel_points: method must be 'auto', 'native' or 'numpy', got {method!r}")
+    if d.dtype != np.float32:
+        raise InputError(f"pixel_points: the native pass takes a float32 disparity, got {d.dtype}")
+    fb = rect.focal_px * rect.baseline_m
+    d_min = fb / max_depth_m - rect.doffs_px if max_depth_m is not None else -rect.doffs_px
+    # numpy compares a float32 image with a Python float in float32, with a numpy float64 in float64: the same here
+    f32 = bool(np.result_type(d.dtype, d_min) == np.float32)
+    mx, my = rect.maps_left
+    out = native.core().pixel_points(
+        d,
+        float(fb),
+        float(rect.doffs_px),
+        float(d_min),
+        float(max_depth_m) if max_depth_m is not None else 0.0,
+        max_depth_m is not None,
+        f32,
+        L,
+        V,
+        np.ascontiguousarray(img),
+        mx,
+        my,
+        _threads(workers),
+    )
+    return PixelPoints(*out)
 
 
 def disparity_to_points(
@@ -96,15 +183,16 @@ def statistical_outlier_filter(
     points: npt.ArrayLike,
     k: int = 8,
     std_ratio: float = 2.0,
-    knn: KnnMethod | str = KnnMethod.PYKDTREE,
+    knn: KnnMethod | str = KnnMethod.NATIVE,
     workers: int = 1,
 ) -> npt.NDArray[np.bool_]:
     """Keep mask (N,) bool of the points whose mean distance to their ``k`` nearest neighbours is at most
     ``mean + std_ratio * std`` of that distance over the cloud (PCL's StatisticalOutlierRemoval).
 
     points: (N, 3) float, any frame and unit. Clouds of at most ``k`` points are kept whole.
-    ``knn``: "pykdtree" (default; OpenMP threads per OMP_NUM_THREADS) or "scipy" (cKDTree, ``workers``
-    threads, -1 = all cores): both exact, the same distances; pykdtree takes about 0.7x the CPU time.
+    ``knn``: "native" (default: the compiled core's exact grid search, ``workers`` threads, -1 = all cores;
+    pykdtree when the core is not built), "pykdtree" (OpenMP threads per OMP_NUM_THREADS) or "scipy" (cKDTree,
+    ``workers`` threads): all exact, the same distances and so the same mask.
     """
     p = check_array(points, (None, 3), "statistical_outlier_filter: points")
     n = p.shape[0]
@@ -117,29 +205,44 @@ def statistical_outlier_filter(
     if n <= k:
         return np.ones(n, dtype=bool)
     p = np.ascontiguousarray(p, dtype=np.float64)
+    if knn == "native" and not native.available():
+        knn = KnnMethod.PYKDTREE
+    if knn == "native":
+        mean_d = native.core().knn_distances(p, k, _threads(workers)).mean(axis=1)
+        return np.asarray(mean_d <= mean_d.mean() + std_ratio * mean_d.std(), dtype=bool)
     if knn == "pykdtree":
         dist, _ = KDTree(p).query(p, k=k + 1)
     elif knn == "scipy":
         dist, _ = cKDTree(p, balanced_tree=False, compact_nodes=False).query(p, k=k + 1, workers=workers)
     else:
-        raise InputError(f"statistical_outlier_filter: knn must be 'pykdtree' or 'scipy', got {knn!r}")
+        raise InputError(f"statistical_outlier_filter: knn must be 'native', 'pykdtree' or 'scipy', got {knn!r}")
     mean_d = dist[:, 1:].mean(axis=1)  # column 0 is the point itself
     return np.asarray(mean_d <= mean_d.mean() + std_ratio * mean_d.std(), dtype=bool)
 
 
 def voxel_grid(
-    points: npt.ArrayLike, attrs: npt.ArrayLike | None, voxel_m: float, method: VoxelMethod = "auto"
+    points: npt.ArrayLike,
+    attrs: npt.ArrayLike | None,
+    voxel_m: float,
+    method: VoxelMethod = "auto",
+    workers: int = -1,
 ) -> tuple[FloatArray, npt.NDArray[np.float32], npt.NDArray[np.int64]]:
     """Average positions and every attribute over the points of each cubic voxel of edge ``voxel_m``.
 
     points: (N, 3) positions in m (any frame; the grid is aligned to its axes, voxel edges at multiples of
     ``voxel_m``); attrs: (N, K) or (N,) per-point values (e.g. RGB), NaN = missing, left out of that mean.
     Returns (M, 3) float64 mean positions, (M, K) float32 mean attributes and (M,) int64 point counts.
-    ``method``: "native" (the C++ O(N) hash kernel; voxels in order of first point), "numpy" (sort based;
-    voxels in key order) or "auto" (native when built).
+    ``method``: "native" (the compiled core's O(N) open-addressing hash, ``workers`` threads, -1 = all cores, over
+    fixed blocks of points so the thread count never changes a bit; voxels in order of first point; uint8
+    attributes are read as they are), "numpy" (sort based; voxels in key order) or "auto" (native when built).
     """
     p = check_array(points, (None, 3), "voxel_grid: points")
-    a = np.zeros((p.shape[0], 0), np.float32) if attrs is None else np.asarray(attrs, dtype=np.float32)
+    u8 = attrs is not None and np.asarray(attrs).dtype == np.uint8
+    a = (
+        np.zeros((p.shape[0], 0), np.float32)
+        if attrs is None
+        else np.asarray(attrs, dtype=np.uint8 if u8 else np.float32)
+    )
     if a.ndim == 1:
         a = a[:, None]
     if a.ndim != 2 or a.shape[0] != p.shape[0]:
@@ -151,7 +254,9 @@ def voxel_grid(
     if method == "auto":
         method = "native" if native.available() else "numpy"
     if method == "native":
-        return native.voxel_average(p, a, voxel_m)
+        kernel = native.core().voxel_grid_u8 if u8 else native.core().voxel_grid_f32
+        xyz, mean_a, count = kernel(np.ascontiguousarray(p, dtype=np.float64), a, float(voxel_m), _threads(workers))
+        return xyz, mean_a, count
     if method != "numpy":
         raise InputError(f"voxel_grid: method must be 'auto', 'native' or 'numpy', got {method!r}")
     if p.shape[0] == 0:

@@ -21,13 +21,7 @@ from groundmap.rig import Rig
 from groundmap.stereo.backends import DisparityBackend, make_backend
 from groundmap.stereo.band import DisparitySearch, ground_band_search
 from groundmap.stereo.config import StereoConfig
-from groundmap.stereo.points import (
-    apply_transform,
-    left_from_pixel,
-    pixels_with_depth,
-    statistical_outlier_filter,
-    voxel_grid,
-)
+from groundmap.stereo.points import pixel_points, statistical_outlier_filter, voxel_grid
 from groundmap.stereo.rectify import StereoRectification
 from groundmap.types import UInt8Image
 
@@ -135,11 +129,6 @@ class StereoProcessor:
         self.vehicle_from_left = check_transform(rig.vehicle_from_left, "rig.vehicle_from_left")
         self.backend = backend if backend is not None else make_backend(self.config)
         self.search: DisparitySearch = ground_band_search(self.rect, self.vehicle_from_left, self.config)
-        # (u z, v z, z) of a rectified pixel -> raw left frame, and straight on to the vehicle frame (3x4)
-        self._left_from_pixel = left_from_pixel(self.rect)
-        self._vehicle_from_pixel = np.hstack(
-            [self.vehicle_from_left[:3, :3] @ self._left_from_pixel, self.vehicle_from_left[:3, 3:]]
-        )
 
     @classmethod
     def for_rectified(
@@ -187,21 +176,13 @@ class StereoProcessor:
                 )
         disp = self.disparity(left_r, right_r)
         clock.lap("disparity")
-        uvz, idx = pixels_with_depth(self.rect, disp, c.max_depth_m)
-        if idx.size == 0:
+        pts = pixel_points(self.rect, disp, left_r, c.max_depth_m, self.vehicle_from_left)
+        if pts.pixel_index.size == 0:
             why = "no pixel has a valid disparity (untextured or mismatched pair, or max_disparity_px too small)"
             if c.max_depth_m is not None and bool(np.any(np.isfinite(disp))):
                 why = f"no valid pixel is within max_depth_m = {c.max_depth_m} m"
             return self._empty(left_r, right_r, why, clock, disp)
-        p_left = apply_transform(self._left_from_pixel, uvz)
-        p_vehicle = apply_transform(self._vehicle_from_pixel, uvz)
-        del uvz
-        colour = left_r.reshape(-1, 1 if left_r.ndim == 2 else 3)[idx]
-        rgb = np.repeat(colour, 3, axis=1) if colour.shape[1] == 1 else colour
-        mx, my = self.rect.maps_left
-        pixel_raw = np.empty((idx.size, 2))
-        pixel_raw[:, 0] = mx.reshape(-1)[idx]
-        pixel_raw[:, 1] = my.reshape(-1)[idx]
+        p_left, p_vehicle, rgb, pixel_raw, idx = pts
         clock.lap("points")
         if c.voxel_m > 0:
             cloud, cloud_attr, count = voxel_grid(p_vehicle, rgb, c.voxel_m)
@@ -219,7 +200,7 @@ class StereoProcessor:
             disp,
             p_left,
             p_vehicle,
-            np.ascontiguousarray(rgb),
+            rgb,
             idx,
             pixel_raw,
             cloud,

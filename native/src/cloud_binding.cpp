@@ -1,0 +1,171 @@
+// Bindings of cloud.hpp and pointmap.hpp (issue 15, item 2), registered from PYBIND11_MODULE by bind_cloud(m).
+// Wrapped by typed Python functions in groundmap.stereo.points and groundmap.mapping.pointmap; not public API.
+#include <pybind11/numpy.h>
+#include <pybind11/pybind11.h>
+
+#include <cstring>
+#include <stdexcept>
+#include <vector>
+
+#include "cloud.hpp"
+#include "pointmap.hpp"
+
+namespace py = pybind11;
+
+namespace {
+
+using F64 = py::array_t<double, py::array::c_style | py::array::forcecast>;
+using F32 = py::array_t<float, py::array::c_style | py::array::forcecast>;
+using U8 = py::array_t<uint8_t, py::array::c_style | py::array::forcecast>;
+
+py::tuple pixel_points(F32 disparity, double fb, double doffs_px, double d_min, double max_depth_m,
+                       bool has_max_depth, bool compare_f32, F64 left_from_pixel, F64 vehicle_from_pixel, U8 image,
+                       F32 map_x, F32 map_y, int n_threads) {
+  if (disparity.ndim() != 2) throw std::invalid_argument("disparity must have shape (H, W)");
+  const py::ssize_t h = disparity.shape(0), w = disparity.shape(1);
+  if (left_from_pixel.size() != 9 || vehicle_from_pixel.size() != 12)
+    throw std::invalid_argument("left_from_pixel (3, 3), vehicle_from_pixel (3, 4)");
+  const int channels = image.ndim() == 2 ? 1 : (image.ndim() == 3 ? static_cast<int>(image.shape(2)) : 0);
+  if (image.shape(0) != h || image.shape(1) != w || (channels != 1 && channels != 3))
+    throw std::invalid_argument("image must have shape (H, W) or (H, W, 3) of the disparity's size");
+  if (map_x.ndim() != 2 || map_y.ndim() != 2 || map_x.shape(0) != h || map_x.shape(1) != w || map_y.shape(0) != h ||
+      map_y.shape(1) != w)
+    throw std::invalid_argument("map_x, map_y must have shape (H, W) of the disparity's size");
+  groundmap::PixelRule rule;
+  rule.fb = fb;
+  rule.doffs_px = doffs_px;
+  rule.d_min = d_min;
+  rule.max_depth_m = max_depth_m;
+  rule.has_max_depth = has_max_depth;
+  rule.compare_f32 = compare_f32;
+  std::vector<uint8_t> keep(static_cast<size_t>(h * w));
+  std::vector<int64_t> row_start(static_cast<size_t>(h) + 1, 0);
+  {
+    py::gil_scoped_release release;
+    groundmap::count_valid_pixels(disparity.data(), h, w, rule, keep.data(), row_start.data() + 1, n_threads);
+    for (py::ssize_t r = 0; r < h; ++r) row_start[r + 1] += row_start[r];
+  }
+  const py::ssize_t n = static_cast<py::ssize_t>(row_start[h]);
+  py::array_t<double> p_left({n, py::ssize_t{3}}), p_vehicle({n, py::ssize_t{3}}), raw({n, py::ssize_t{2}});
+  py::array_t<uint8_t> rgb({n, py::ssize_t{3}});
+  py::array_t<int64_t> index(n);
+  groundmap::PixelOutputs out{p_left.mutable_data(), p_vehicle.mutable_data(), rgb.mutable_data(), raw.mutable_data(),
+                              index.mutable_data()};
+  {
+    py::gil_scoped_release release;
+    groundmap::fill_pixel_points(disparity.data(), h, w, rule, keep.data(), row_start.data(), left_from_pixel.data(),
+                                 vehicle_from_pixel.data(), image.data(), channels, map_x.data(), map_y.data(), out,
+                                 n_threads);
+  }
+  return py::make_tuple(p_left, p_vehicle, rgb, raw, index);
+}
+
+py::tuple grid_to_arrays(const groundmap::VoxelGrid& r, int64_t k) {
+  const auto m = static_cast<py::ssize_t>(r.count.size());
+  py::array_t<double> xyz({m, py::ssize_t{3}});
+  py::array_t<float> attrs({m, static_cast<py::ssize_t>(k)});
+  py::array_t<int64_t> count(m);
+  if (m > 0) {
+    std::memcpy(xyz.mutable_data(), r.xyz.data(), r.xyz.size() * sizeof(double));
+    if (k > 0) std::memcpy(attrs.mutable_data(), r.attrs.data(), r.attrs.size() * sizeof(float));
+    std::memcpy(count.mutable_data(), r.count.data(), r.count.size() * sizeof(int64_t));
+  }
+  return py::make_tuple(xyz, attrs, count);
+}
+
+void check_voxel_input(const F64& xyz, const py::array& attrs, double voxel_m) {
+  if (xyz.ndim() != 2 || xyz.shape(1) != 3) throw std::invalid_argument("xyz must have shape (N, 3)");
+  if (attrs.ndim() != 2 || attrs.shape(0) != xyz.shape(0))
+    throw std::invalid_argument("attrs must have shape (N, K) with the same N as xyz");
+  if (!(voxel_m > 0.0)) throw std::invalid_argument("voxel_m must be > 0");
+}
+
+py::tuple voxel_grid_f32(F64 xyz, F32 attrs, double voxel_m, int n_threads) {
+  check_voxel_input(xyz, attrs, voxel_m);
+  const int64_t n = xyz.shape(0), k = attrs.shape(1);
+  groundmap::VoxelGrid r;
+  {
+    py::gil_scoped_release release;
+    r = groundmap::voxel_grid_f32(xyz.data(), attrs.data(), n, k, voxel_m, n_threads);
+  }
+  return grid_to_arrays(r, k);
+}
+
+py::tuple voxel_grid_u8(F64 xyz, U8 attrs, double voxel_m, int n_threads) {
+  check_voxel_input(xyz, attrs, voxel_m);
+  const int64_t n = xyz.shape(0), k = attrs.shape(1);
+  groundmap::VoxelGrid r;
+  {
+    py::gil_scoped_release release;
+    r = groundmap::voxel_grid_u8(xyz.data(), attrs.data(), n, k, voxel_m, n_threads);
+  }
+  return grid_to_arrays(r, k);
+}
+
+py::array_t<double> knn_distances(F64 xyz, int k, int n_threads) {
+  if (xyz.ndim() != 2 || xyz.shape(1) != 3) throw std::invalid_argument("xyz must have shape (N, 3)");
+  if (k < 1 || xyz.shape(0) <= k) throw std::invalid_argument("knn_distances needs 1 <= k < N");
+  const py::ssize_t n = xyz.shape(0);
+  py::array_t<double> dist({n, static_cast<py::ssize_t>(k)});
+  {
+    py::gil_scoped_release release;
+    groundmap::knn_distances(xyz.data(), n, k, dist.mutable_data(), n_threads);
+  }
+  return dist;
+}
+
+py::tuple pointmap_add(groundmap::PointMapCore& core, F64 p, F64 w, F32 A, F64 lo, F64 hi, bool merge) {
+  if (p.ndim() != 2 || p.shape(1) != 3) throw std::invalid_argument("points must have shape (N, 3)");
+  const py::ssize_t n = p.shape(0);
+  if (w.ndim() != 1 || w.shape(0) != n) throw std::invalid_argument("weights must have shape (N,)");
+  if (A.ndim() != 2 || A.shape(0) != n || A.shape(1) != core.n_cols())
+    throw std::invalid_argument("attributes must have shape (N, n_cols) of the map");
+  if (lo.size() != 3 || hi.size() != 3) throw std::invalid_argument("lo, hi must have shape (3,)");
+  groundmap::MergeCounts c;
+  {
+    py::gil_scoped_release release;
+    c = core.add(p.data(), w.data(), A.data(), n, lo.data(), hi.data(), merge);
+  }
+  return py::make_tuple(c.n_overlap_map, c.n_overlap_new, c.n_cells_merged);
+}
+
+py::tuple pointmap_result(const groundmap::PointMapCore& core) {
+  std::vector<double> xyz, w;
+  std::vector<float> A;
+  {
+    py::gil_scoped_release release;
+    core.result(xyz, w, A);
+  }
+  const auto n = static_cast<py::ssize_t>(w.size());
+  py::array_t<double> out_xyz({n, py::ssize_t{3}}), out_w(n);
+  py::array_t<float> out_A({n, static_cast<py::ssize_t>(core.n_cols())});
+  if (n > 0) {
+    std::memcpy(out_xyz.mutable_data(), xyz.data(), xyz.size() * sizeof(double));
+    std::memcpy(out_w.mutable_data(), w.data(), w.size() * sizeof(double));
+    if (!A.empty()) std::memcpy(out_A.mutable_data(), A.data(), A.size() * sizeof(float));
+  }
+  return py::make_tuple(out_xyz, out_w, out_A);
+}
+
+void bind_pointmap(py::module_& m) {
+  py::class_<groundmap::PointMapCore>(m, "PointMapCore")
+      .def(py::init<double, double>(), py::arg("cell_m"), py::arg("tile_m"))
+      .def("add_columns", &groundmap::PointMapCore::add_columns, py::arg("width"))
+      .def("add", &pointmap_add, py::arg("points"), py::arg("weights"), py::arg("attributes"), py::arg("lo"),
+           py::arg("hi"), py::arg("merge"))
+      .def("result", &pointmap_result)
+      .def("__len__", &groundmap::PointMapCore::size)
+      .def_property_readonly("n_cols", &groundmap::PointMapCore::n_cols);
+}
+
+}  // namespace
+
+void bind_cloud(py::module_& m) {
+  m.def("pixel_points", &pixel_points, py::arg("disparity"), py::arg("fb"), py::arg("doffs_px"), py::arg("d_min"),
+        py::arg("max_depth_m"), py::arg("has_max_depth"), py::arg("compare_f32"), py::arg("left_from_pixel"),
+        py::arg("vehicle_from_pixel"), py::arg("image"), py::arg("map_x"), py::arg("map_y"), py::arg("n_threads"));
+  m.def("voxel_grid_f32", &voxel_grid_f32, py::arg("xyz"), py::arg("attrs"), py::arg("voxel_m"), py::arg("n_threads"));
+  m.def("voxel_grid_u8", &voxel_grid_u8, py::arg("xyz"), py::arg("attrs"), py::arg("voxel_m"), py::arg("n_threads"));
+  m.def("knn_distances", &knn_distances, py::arg("xyz"), py::arg("k"), py::arg("n_threads"));
+  bind_pointmap(m);
+}

@@ -1,0 +1,214 @@
+#include "pointmap.hpp"
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <numeric>
+
+
+namespace groundmap {
+
+namespace {
+// cell keys of mapping/pointmap.py: floor(x / cell) + 2^20 per axis, 21 bits apart (no masking, as numpy)
+constexpr int64_t kKeyBits = 21;
+constexpr int64_t kKeyHalf = int64_t{1} << (kKeyBits - 1);
+
+// exact floor of a finite double in int64 range without the libm call (no SSE4.1 rounding at baseline x86-64)
+inline int64_t floor_i64(double x) {
+  const int64_t t = static_cast<int64_t>(x);
+  return t - (x < static_cast<double>(t) ? 1 : 0);
+}
+
+inline bool inside(const double* p, const double* lo, const double* hi) {
+  return p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1] && p[2] >= lo[2] && p[2] <= hi[2];
+}
+}  // namespace
+
+PointMapCore::PointMapCore(double cell_m, double tile_m)
+    : cell_m_(cell_m), tile_m_(tile_m), inv_tile_m_(1.0 / tile_m) {}
+
+void PointMapCore::add_columns(int64_t width) {
+  const int64_t old = n_cols_, now = n_cols_ + width;
+  for (auto& kv : tiles_) {
+    Tile& t = kv.second;
+    const size_t n = t.w.size();
+    std::vector<float> grown(n * static_cast<size_t>(now), std::numeric_limits<float>::quiet_NaN());
+    for (size_t i = 0; i < n; ++i) std::copy_n(&t.A[i * old], old, &grown[i * now]);
+    t.A.swap(grown);
+  }
+  n_cols_ = now;
+}
+
+void PointMapCore::append(const double* p, double w, const float* a) {
+  // the tile of a point as _distribute computes it: floor(x * (1 / tile_m))
+  const std::pair<int64_t, int64_t> key{floor_i64(p[0] * inv_tile_m_), floor_i64(p[1] * inv_tile_m_)};
+  if (last_tile_ == nullptr || key != last_key_) {  // runs of points share a tile: one map lookup per run
+    last_tile_ = &tiles_[key];
+    last_key_ = key;
+  }
+  Tile& t = *last_tile_;
+  t.xyz.insert(t.xyz.end(), p, p + 3);
+  t.w.push_back(w);
+  t.A.insert(t.A.end(), a, a + n_cols_);
+  ++n_;
+}
+
+MergeCounts PointMapCore::add(const double* p, const double* w, const float* A, int64_t n, const double* lo,
+                              const double* hi, bool merge) {
+  MergeCounts out;
+  const int64_t k = n_cols_;
+  if (!merge) {
+    for (int64_t i = 0; i < n; ++i) append(p + 3 * i, w[i], A + i * k);
+    return out;
+  }
+  // 1. the map's points inside the box leave their tiles (the rest keep their order)
+  const int64_t tx0 = static_cast<int64_t>(std::floor(lo[0] / tile_m_)), tx1 = static_cast<int64_t>(std::floor(hi[0] / tile_m_));
+  const int64_t ty0 = static_cast<int64_t>(std::floor(lo[1] / tile_m_)), ty1 = static_cast<int64_t>(std::floor(hi[1] / tile_m_));
+  std::vector<Tile*> touched;  // the tiles the box covers that exist: a few lookups per column of tiles
+  size_t room = static_cast<size_t>(n);
+  for (int64_t tx = tx0; tx <= tx1; ++tx)
+    for (auto it = tiles_.lower_bound({tx, ty0}); it != tiles_.end() && it->first.first == tx && it->first.second <= ty1;
+         ++it) {
+      touched.push_back(&it->second);
+      room += it->second.w.size();
+    }
+  std::vector<double> g_xyz, g_w;
+  std::vector<float> g_A;
+  g_xyz.reserve(3 * room);
+  g_w.reserve(room);
+  g_A.reserve(room * static_cast<size_t>(k));
+  for (Tile* tile : touched) {
+    Tile& t = *tile;
+    const size_t m = t.w.size();
+    size_t keep = 0;
+    for (size_t i = 0; i < m; ++i) {
+      const double* q = &t.xyz[3 * i];
+      if (inside(q, lo, hi)) {
+        g_xyz.insert(g_xyz.end(), q, q + 3);
+        g_w.push_back(t.w[i]);
+        g_A.insert(g_A.end(), &t.A[i * k], &t.A[i * k] + k);
+        continue;
+      }
+      if (keep != i) {
+        std::copy_n(q, 3, &t.xyz[3 * keep]);
+        t.w[keep] = t.w[i];
+        std::copy_n(&t.A[i * k], k, &t.A[keep * k]);
+      }
+      ++keep;
+    }
+    t.xyz.resize(3 * keep);
+    t.w.resize(keep);
+    t.A.resize(keep * static_cast<size_t>(k));
+  }
+  out.n_overlap_map = static_cast<int64_t>(g_w.size());
+  n_ -= out.n_overlap_map;
+  // 2. with the cloud's points inside the box
+  std::vector<uint8_t> in_new(static_cast<size_t>(n), 0);
+  for (int64_t i = 0; i < n; ++i) {
+    if (!inside(p + 3 * i, lo, hi)) continue;
+    in_new[i] = 1;
+    g_xyz.insert(g_xyz.end(), p + 3 * i, p + 3 * i + 3);
+    g_w.push_back(w[i]);
+    g_A.insert(g_A.end(), A + i * k, A + i * k + k);
+    ++out.n_overlap_new;
+  }
+  // 3. one weighted mean per cell, NaN attributes left out of their mean, cells in key order (np.unique's) and
+  // each cell summed in the order of its points (bincount's): a stable radix sort of the cell keys, then one
+  // sweep. The keys are (iz, iy, ix) offsets from their minimum, which sort as the packed 21-bit keys do.
+  const size_t g = g_w.size();
+  std::vector<int64_t> cell(3 * g);
+  int64_t cmin[3] = {std::numeric_limits<int64_t>::max(), std::numeric_limits<int64_t>::max(),
+                     std::numeric_limits<int64_t>::max()};
+  int64_t cmax[3] = {std::numeric_limits<int64_t>::min(), std::numeric_limits<int64_t>::min(),
+                     std::numeric_limits<int64_t>::min()};
+  for (size_t i = 0; i < g; ++i)
+    for (int d = 0; d < 3; ++d) {
+      const int64_t c = floor_i64(g_xyz[3 * i + d] / cell_m_) + kKeyHalf;
+      cell[3 * i + d] = c;
+      cmin[d] = std::min(cmin[d], c);
+      cmax[d] = std::max(cmax[d], c);
+    }
+  std::vector<uint64_t> key(g);
+  int bits = 0;
+  {
+    uint64_t span[3];
+    for (int d = 0; d < 3; ++d) span[d] = g ? static_cast<uint64_t>(cmax[d] - cmin[d]) + 1 : 1;
+    const double cells = static_cast<double>(span[0]) * static_cast<double>(span[1]) * static_cast<double>(span[2]);
+    if (cells < 9.0e18) {
+      for (size_t i = 0; i < g; ++i)
+        key[i] = (static_cast<uint64_t>(cell[3 * i + 2] - cmin[2]) * span[1] +
+                  static_cast<uint64_t>(cell[3 * i + 1] - cmin[1])) * span[0] +
+                 static_cast<uint64_t>(cell[3 * i] - cmin[0]);
+      while (bits < 64 && (cells > std::ldexp(1.0, bits))) ++bits;
+    } else {  // beyond the key range: the packed keys as numpy forms them (no masking)
+      for (size_t i = 0; i < g; ++i)
+        key[i] = static_cast<uint64_t>(cell[3 * i] | (cell[3 * i + 1] << kKeyBits) | (cell[3 * i + 2] << (2 * kKeyBits))) ^
+                 (uint64_t{1} << 63);  // signed order as unsigned
+      bits = 64;
+    }
+  }
+  std::vector<uint32_t> order(g), tmp(g);
+  std::iota(order.begin(), order.end(), 0u);
+  constexpr int kDigit = 11;
+  std::vector<size_t> hist(size_t{1} << kDigit);
+  for (int shift = 0; shift < bits; shift += kDigit) {  // LSD radix sort: stable
+    std::fill(hist.begin(), hist.end(), 0);
+    for (size_t i = 0; i < g; ++i) ++hist[(key[order[i]] >> shift) & ((1u << kDigit) - 1)];
+    size_t sum = 0;
+    for (auto& h : hist) {
+      const size_t c = h;
+      h = sum;
+      sum += c;
+    }
+    for (size_t i = 0; i < g; ++i) tmp[hist[(key[order[i]] >> shift) & ((1u << kDigit) - 1)]++] = order[i];
+    order.swap(tmp);
+  }
+  // 4. back into the tiles: the cell means in key order, then the cloud's points outside the box in input order
+  std::vector<double> num(static_cast<size_t>(k)), den(static_cast<size_t>(k));
+  std::vector<float> a(static_cast<size_t>(k));
+  for (size_t r = 0; r < g;) {
+    const uint64_t kr = key[order[r]];
+    double W = 0.0, S[3] = {0.0, 0.0, 0.0};
+    std::fill(num.begin(), num.end(), 0.0);
+    std::fill(den.begin(), den.end(), 0.0);
+    size_t e = r;
+    for (; e < g && key[order[e]] == kr; ++e) {
+      const size_t i = order[e];
+      const double wi = g_w[i];
+      W += wi;
+      for (int d = 0; d < 3; ++d) S[d] += wi * g_xyz[3 * i + d];
+      for (int64_t j = 0; j < k; ++j) {
+        const double v = static_cast<double>(g_A[i * k + j]);
+        if (std::isfinite(v)) {
+          num[j] += wi * v;
+          den[j] += wi;
+        }
+      }
+    }
+    const double q[3] = {S[0] / W, S[1] / W, S[2] / W};
+    for (int64_t j = 0; j < k; ++j)
+      a[j] = den[j] > 0 ? static_cast<float>(num[j] / den[j]) : std::numeric_limits<float>::quiet_NaN();
+    append(q, W, a.data());
+    ++out.n_cells_merged;
+    r = e;
+  }
+  for (int64_t i = 0; i < n; ++i)
+    if (!in_new[i]) append(p + 3 * i, w[i], A + i * k);
+  return out;
+}
+
+void PointMapCore::result(std::vector<double>& xyz, std::vector<double>& w, std::vector<float>& A) const {
+  xyz.clear();
+  w.clear();
+  A.clear();
+  xyz.reserve(3 * static_cast<size_t>(n_));
+  w.reserve(static_cast<size_t>(n_));
+  A.reserve(static_cast<size_t>(n_ * n_cols_));
+  for (const auto& kv : tiles_) {
+    xyz.insert(xyz.end(), kv.second.xyz.begin(), kv.second.xyz.end());
+    w.insert(w.end(), kv.second.w.begin(), kv.second.w.end());
+    A.insert(A.end(), kv.second.A.begin(), kv.second.A.end());
+  }
+}
+
+}  // namespace groundmap

@@ -1,0 +1,53 @@
+// The world point map's box-grid merge (mapping/pointmap.py) in the compiled core: the same tiles, the same
+// order of points, the same cell means; a merge reads and rewrites only the tiles the overlap box touches, and
+// sums cells in one hash pass where numpy sorts.
+#pragma once
+#include <cstdint>
+#include <map>
+#include <utility>
+#include <vector>
+
+namespace groundmap {
+
+struct MergeCounts {
+  int64_t n_overlap_map = 0;   // map points inside the overlap box (replaced by cell means)
+  int64_t n_overlap_new = 0;   // new points inside it
+  int64_t n_cells_merged = 0;  // cell means written back
+};
+
+class PointMapCore {
+ public:
+  PointMapCore(double cell_m, double tile_m);
+
+  // Widen every point's attributes by `width` NaN columns (a new attribute name).
+  void add_columns(int64_t width);
+
+  // One cloud: p (n, 3), w (n,) weights, A (n, n_cols) float32, all finite positions. With merge, the points
+  // of the map and of the cloud inside the box [lo, hi] become one weighted mean per cell of cell_m; the rest
+  // is appended to its tile untouched. Without merge (first cloud, or boxes apart) everything is appended.
+  MergeCounts add(const double* p, const double* w, const float* A, int64_t n, const double* lo, const double* hi,
+                  bool merge);
+
+  // The map in tile order (tiles sorted by (tx, ty), points of a tile in the order they were stored).
+  void result(std::vector<double>& xyz, std::vector<double>& w, std::vector<float>& A) const;
+
+  int64_t size() const { return n_; }
+  int64_t n_cols() const { return n_cols_; }
+
+ private:
+  struct Tile {
+    std::vector<double> xyz;
+    std::vector<double> w;
+    std::vector<float> A;
+  };
+  void append(const double* p, double w, const float* a);
+
+  double cell_m_, tile_m_, inv_tile_m_;
+  int64_t n_cols_ = 0;
+  int64_t n_ = 0;
+  std::map<std::pair<int64_t, int64_t>, Tile> tiles_;  // nodes never move: the cached pointer stays valid
+  Tile* last_tile_ = nullptr;
+  std::pair<int64_t, int64_t> last_key_{0, 0};
+};
+
+}  // namespace groundmap
