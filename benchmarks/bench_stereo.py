@@ -7,8 +7,8 @@ banded search is measured against the full search on the same frames. "searched"
 disparity) candidates the search asks for relative to the full range; Mpix*disp/s divides those candidates by the
 wall time; "cpu ms" is the process CPU time of all threads (the work done, steadier than wall time when the
 machine is shared); "widened" counts strips re-matched with a wider range (winners at the band edge).
-The point steps (triangulation, voxel grid native vs numpy, statistical filter after vs without the voxel
-grid) are timed on the full-search cloud.
+The point steps (disparity -> points, voxel grid, statistical filter, point-map merge) are timed on the
+full-search frame as CPU ms, the compiled core's kernels against the numpy / pykdtree paths in the same run.
 
     .venv/bin/python benchmarks/bench_stereo.py            # demo + paper resolution
     .venv/bin/python benchmarks/bench_stereo.py --quick    # tiny input, for the smoke test
@@ -36,6 +36,8 @@ from typing import Any
 import numpy as np
 
 from groundmap.eval.disparity import disparity_errors
+from groundmap.mapping.pointmap import PointMap
+from groundmap.native import voxel_average as native_voxel_average
 from groundmap.stereo import (
     StereoConfig,
     StereoProcessor,
@@ -44,6 +46,7 @@ from groundmap.stereo import (
     statistical_outlier_filter,
     voxel_grid,
 )
+from groundmap.stereo.points import pixel_points
 from groundmap.stereo.synthetic import Box, demo_rig, render_pair
 
 OBSTACLES = (Box(2.6, 2.8, -0.45, -0.25, 1.4), Box(2.2, 2.3, 0.35, 0.45, 0.7), Box(5.0, 5.3, -3.0, 3.0, 2.0))
@@ -133,27 +136,63 @@ def run(width: int, height: int, repeat: int, modes: list[str] | None, max_disp:
     ms_total, result = _best_ms(lambda: proc.process(pair.left, pair.right), repeat)
     steps = ", ".join(f"{k} {v:.1f}" for k, v in result.timings_ms.items())
     print(f"process() total {ms_total:.1f} ms per frame: {steps} (ms)")
-    ms_pts, _ = _best_ms(lambda: disparity_to_points(proc.rect, result.disparity_px), repeat)
-    p = result.points_vehicle_m
-    rgb = result.rgb
-    cfg = proc.config
-    line = [f"points: {p.shape[0]} raw -> {result.cloud_vehicle_m.shape[0]} filtered; triangulate {ms_pts:.1f} ms"]
-    for method in ("native", "numpy"):
-        try:
-            ms_v, (vox, _, _) = _best_ms(partial(voxel_grid, p, rgb, cfg.voxel_m, method=method), repeat)
-            line.append(f"voxel {method} {ms_v:.1f} ms ({vox.shape[0]} voxels)")
-        except Exception as err:  # native core not built
-            line.append(f"voxel {method} unavailable ({type(err).__name__})")
-    vox = voxel_grid(p, rgb, cfg.voxel_m)[0]
-    ms_sv, _ = _best_ms(lambda: statistical_outlier_filter(vox, cfg.outlier_k, cfg.outlier_std_ratio), repeat)
-    line.append(f"statistical filter after voxel {ms_sv:.1f} ms")
-    raw_sub = p if p.shape[0] <= 400_000 else p[:: max(1, p.shape[0] // 400_000)]
-    ms_sr, _ = _best_ms(lambda: statistical_outlier_filter(raw_sub, cfg.outlier_k, cfg.outlier_std_ratio), 1)
-    line.append(f"on {raw_sub.shape[0]} raw points {ms_sr:.0f} ms")
-    print("; ".join(line))
+    point_steps(proc, result, repeat)
     for row in rows:
         row.update({"width": width, "height": height})
     return rows
+
+
+def point_steps(proc: StereoProcessor, result: StereoResult, repeat: int) -> dict[str, float]:
+    """CPU ms of each point step, the compiled core's kernel against the numpy / pykdtree path in the same run.
+
+    pixels: disparity -> points (left and vehicle frame), colour, raw pixel, index (one threaded native pass vs
+    pixels_with_depth + cv2.transform + numpy gathers); voxel: the open-addressing hash (uint8 colours read as
+    they are) vs numpy's sort and the previous std::unordered_map kernel; filter: the exact grid k-NN vs pykdtree
+    (same mask); merge: PointMap.add of the voxel cloud shifted 4 cm a frame over 8 frames (native tiles vs numpy).
+    """
+    cfg = proc.config
+    cpu: dict[str, float] = {}
+
+    def best(name: str, fn: Callable[[], Any]) -> Any:
+        _, cpu[name], out = _best_ms_cpu(fn, repeat)
+        return out
+
+    d, img = result.disparity_px, result.left_rect
+    pts = best("pixels native", lambda: pixel_points(proc.rect, d, img, cfg.max_depth_m, proc.vehicle_from_left))
+    best("pixels numpy", partial(pixel_points, proc.rect, d, img, cfg.max_depth_m, proc.vehicle_from_left, "numpy"))
+    p, rgb = pts.points_vehicle_m, pts.rgb
+    vox, vox_rgb, count = best("voxel native", partial(voxel_grid, p, rgb, cfg.voxel_m, method="native"))
+    best("voxel numpy", partial(voxel_grid, p, rgb, cfg.voxel_m, method="numpy"))
+    best("voxel unordered_map", partial(native_voxel_average, p, rgb.astype(np.float32), cfg.voxel_m))
+    k, r = cfg.outlier_k, cfg.outlier_std_ratio
+    keep = best("filter native", partial(statistical_outlier_filter, vox, k, r, knn="native", workers=-1))
+    keep_ref = best("filter pykdtree", partial(statistical_outlier_filter, vox, k, r, knn="pykdtree"))
+    assert np.array_equal(keep, keep_ref), "native and pykdtree filters disagree"
+    cloud, attrs = vox[keep], {"rgb": vox_rgb[keep], "count": count[keep]}
+    for method in ("native", "numpy"):
+        pm = PointMap(0.02, method=method)  # type: ignore[arg-type]
+        pm.add(cloud, attrs)
+        c0 = time.process_time()
+        for i in range(1, 9):
+            pm.add(cloud + np.array([0.04 * i, 0.0, 0.0]), attrs)
+        cpu[f"merge {method}"] = (time.process_time() - c0) * 1e3 / 8
+    print(f"point steps (CPU ms a frame, best of {repeat}): {p.shape[0]} points -> {vox.shape[0]} voxels")
+    for step, old in (
+        ("pixels", "numpy"),
+        ("voxel", "numpy"),
+        ("voxel", "unordered_map"),
+        ("filter", "pykdtree"),
+        ("merge", "numpy"),
+    ):
+        new_ms, old_ms = cpu[f"{step} native"], cpu[f"{step} {old}"]
+        print(f"  {step:7s} native {new_ms:7.1f}  {old:14s} {old_ms:7.1f}  ratio {old_ms / max(new_ms, 1e-3):5.1f}x")
+    total_new = sum(cpu[f"{s} native"] for s in ("pixels", "voxel", "filter", "merge"))
+    total_old = cpu["pixels numpy"] + cpu["voxel unordered_map"] + cpu["filter pykdtree"] + cpu["merge numpy"]
+    print(
+        f"  all four native {total_new:.1f}, before (numpy pixels, unordered_map voxel, pykdtree, numpy merge) "
+        f"{total_old:.1f}: ratio {total_old / max(total_new, 1e-3):.1f}x"
+    )
+    return cpu
 
 
 class _Truth:

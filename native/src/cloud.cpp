@@ -1,14 +1,9 @@
 #include "cloud.hpp"
 
 #include "slot_table.hpp"
-#ifndef GM_CELLS
-#define GM_CELLS 16.0
-#endif
-#ifndef GM_TARGET
-#define GM_TARGET 0.5
-#endif
 
 #include <algorithm>
+#include <array>
 #include <atomic>
 #include <cmath>
 #include <cstring>
@@ -142,8 +137,11 @@ struct VoxelSums {
 template <class A>
 constexpr bool kMayBeMissing = std::is_floating_point<A>::value;
 
-template <class A>
-void accumulate(const double* xyz, const A* attrs, int64_t b, int64_t e, int64_t k, double inv, VoxelSums<A>& s) {
+// KF > 0: the attribute count known at compile time (3 for RGB), so a run's sums can live in registers.
+template <class A, int KF>
+void accumulate(const double* xyz, const A* attrs, int64_t b, int64_t e, int64_t k_runtime, double inv,
+                VoxelSums<A>& s) {
+  const int64_t k = KF > 0 ? KF : k_runtime;
   SlotTable table(static_cast<size_t>((e - b) / 8 + 16));
   // The voxels one image row touches are mostly the ones the rows just above touched: a small direct-mapped
   // cache (L1-sized) in front of the table answers most lookups.
@@ -153,8 +151,13 @@ void accumulate(const double* xyz, const A* attrs, int64_t b, int64_t e, int64_t
   // the voxel's sums once (a read-modify-write of memory per point would chain store-to-load latencies).
   int64_t run_key = -1, run_slot = -1, run_count = 0;
   double run_xyz[3] = {0.0, 0.0, 0.0};
-  std::vector<double> run_attr(static_cast<size_t>(k), 0.0);
-  std::vector<int64_t> run_n(static_cast<size_t>(k), 0);
+  constexpr size_t kFixed = KF > 0 ? KF : 1;
+  std::array<double, kFixed> run_attr_fixed{};
+  std::array<int64_t, kFixed> run_n_fixed{};
+  std::vector<double> run_attr_any(KF > 0 ? 0 : static_cast<size_t>(k), 0.0);
+  std::vector<int64_t> run_n_any(KF > 0 ? 0 : static_cast<size_t>(k), 0);
+  double* run_attr = KF > 0 ? run_attr_fixed.data() : run_attr_any.data();
+  int64_t* run_n = KF > 0 ? run_n_fixed.data() : run_n_any.data();
   auto flush = [&]() {
     if (run_slot < 0) return;
     double* sx = &s.xyz[3 * run_slot];
@@ -193,8 +196,8 @@ void accumulate(const double* xyz, const A* attrs, int64_t b, int64_t e, int64_t
       run_slot = slot;
       run_count = 0;
       run_xyz[0] = run_xyz[1] = run_xyz[2] = 0.0;
-      std::fill(run_attr.begin(), run_attr.end(), 0.0);
-      std::fill(run_n.begin(), run_n.end(), 0);
+      std::fill(run_attr, run_attr + k, 0.0);
+      std::fill(run_n, run_n + k, 0);
     }
     run_xyz[0] += x;
     run_xyz[1] += y;
@@ -225,7 +228,10 @@ VoxelGrid voxel_grid_impl(const double* xyz, const A* attrs, int64_t n, int64_t 
   const int64_t n_chunks = std::max<int64_t>(1, (n + kVoxelChunk - 1) / kVoxelChunk);
   std::vector<VoxelSums<A>> part(static_cast<size_t>(n_chunks));
   parallel_chunks(n, kVoxelChunk, n_threads, [&](int64_t c, int64_t b, int64_t e) {
-    accumulate(xyz, attrs, b, e, k, inv, part[static_cast<size_t>(c)]);
+    if (k == 3)
+      accumulate<A, 3>(xyz, attrs, b, e, k, inv, part[static_cast<size_t>(c)]);
+    else
+      accumulate<A, 0>(xyz, attrs, b, e, k, inv, part[static_cast<size_t>(c)]);
   });
   VoxelSums<A>* total = &part[0];
   VoxelSums<A> merged;
@@ -320,7 +326,7 @@ int64_t occupied_cells(const double* xyz, int64_t n, const double* lo, double h,
   return c;
 }
 
-// Cell edge: at most ~4 cells a point (memory), and about k/2 points per occupied cell so that the 3x3x3 block
+// Cell edge: at most ~16 cells a point (memory), and about k/2 points per occupied cell so that the 3x3x3 block
 // around a point usually holds its k nearest neighbours. Only speed depends on it, never the result.
 void choose_cell(const double* xyz, int64_t n, int k, double* lo, double& h, int64_t* dim) {
   double hi[3];
@@ -336,7 +342,7 @@ void choose_cell(const double* xyz, int64_t n, int k, double* lo, double& h, int
   double ext[3];
   for (int a = 0; a < 3; ++a) ext[a] = hi[a] - lo[a];
   std::sort(ext, ext + 3);
-  const double max_cells = std::max<double>(GM_CELLS * static_cast<double>(n), 1 << 20);
+  const double max_cells = std::max<double>(16.0 * static_cast<double>(n), 1 << 20);
   auto dims_for = [&](double hh, int64_t* d) {
     for (int a = 0; a < 3; ++a) d[a] = static_cast<int64_t>(std::floor((hi[a] - lo[a]) / hh)) + 1;
   };
@@ -356,7 +362,7 @@ void choose_cell(const double* xyz, int64_t n, int k, double* lo, double& h, int
   }
   // a surface guess (the two largest extents), corrected once by the measured occupancy
   const double area = ext[1] > 0 ? ext[2] * ext[1] : ext[2] * ext[2] / static_cast<double>(n);
-  const double target = std::max(1.0, GM_TARGET * k);
+  const double target = std::max(1.0, 0.5 * k);
   h = fit_memory(std::sqrt(area * target / static_cast<double>(n)));
   dims_for(h, dim);
   std::vector<uint8_t> seen;
