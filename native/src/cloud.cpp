@@ -6,7 +6,9 @@
 #include <array>
 #include <atomic>
 #include <cmath>
+#include <cstdlib>
 #include <cstring>
+#include <new>
 #include <limits>
 #include <thread>
 
@@ -124,29 +126,90 @@ inline int64_t pack(int64_t ix, int64_t iy, int64_t iz) {
   return ((ix + kHalf) & kMask) | (((iy + kHalf) & kMask) << kBits) | (((iz + kHalf) & kMask) << (2 * kBits));
 }
 
-// Per-voxel sums of one chunk of points, voxels in order of first point.
-template <class A>
-struct VoxelSums {
-  std::vector<int64_t> key;
-  std::vector<double> xyz;      // (m, 3)
-  std::vector<double> attr;     // (m, k)
-  std::vector<int64_t> n_attr;  // (m, k), float attributes only (uint8 ones are never missing)
-  std::vector<int64_t> count;   // (m,)
-};
-
 template <class A>
 constexpr bool kMayBeMissing = std::is_floating_point<A>::value;
+
+// Per-voxel sums of one chunk of points, voxels in order of first point, one record a voxel:
+// [key (bits), count, x, y, z, attr sums (k), attr counts (k, float attributes only)] as doubles, records
+// 64-byte aligned so that a voxel with RGB (8 doubles) is one cache line: adding a run to its voxel then costs
+// one miss, not one per array.
+template <class A>
+class VoxelSums {
+ public:
+  explicit VoxelSums(int64_t k) : k_(k), stride_(5 + k + (kMayBeMissing<A> ? k : 0)) {}
+  VoxelSums(const VoxelSums&) = delete;
+  VoxelSums& operator=(const VoxelSums&) = delete;
+  VoxelSums(VoxelSums&& o) noexcept : k_(o.k_), stride_(o.stride_), n_(o.n_), cap_(o.cap_), rec_(o.rec_) {
+    o.rec_ = nullptr;
+    o.n_ = o.cap_ = 0;
+  }
+  ~VoxelSums() { std::free(rec_); }
+
+  size_t size() const { return n_; }
+  int64_t key(size_t v) const {
+    int64_t key;
+    std::memcpy(&key, rec_ + v * stride_, sizeof key);
+    return key;
+  }
+  double* rec(size_t v) { return rec_ + v * stride_; }
+  const double* rec(size_t v) const { return rec_ + v * stride_; }
+  int64_t k() const { return k_; }
+
+  // A new voxel of zero sums; returns its slot.
+  int64_t add(int64_t key) {
+    if (n_ == cap_) grow();
+    double* r = rec_ + n_ * stride_;
+    std::fill(r, r + stride_, 0.0);
+    std::memcpy(r, &key, sizeof key);
+    return static_cast<int64_t>(n_++);
+  }
+
+ private:
+  void grow() {
+    const size_t cap = std::max<size_t>(1024, 2 * cap_);
+    const size_t bytes = (cap * static_cast<size_t>(stride_) * sizeof(double) + 63) / 64 * 64;
+    auto* fresh = static_cast<double*>(std::aligned_alloc(64, bytes));
+    if (fresh == nullptr) throw std::bad_alloc();
+    if (n_ > 0) std::memcpy(fresh, rec_, n_ * static_cast<size_t>(stride_) * sizeof(double));
+    std::free(rec_);
+    rec_ = fresh;
+    cap_ = cap;
+  }
+  int64_t k_;
+  size_t stride_;
+  size_t n_ = 0, cap_ = 0;
+  double* rec_ = nullptr;
+};
+
 
 // KF > 0: the attribute count known at compile time (3 for RGB), so a run's sums can live in registers.
 template <class A, int KF>
 void accumulate(const double* xyz, const A* attrs, int64_t b, int64_t e, int64_t k_runtime, double inv,
                 VoxelSums<A>& s) {
   const int64_t k = KF > 0 ? KF : k_runtime;
-  SlotTable table(static_cast<size_t>((e - b) / 8 + 16));
+  SlotTable table(static_cast<size_t>((e - b) / 32 + 16));  // ~30 points a voxel in a stereo frame; grows
   // The voxels one image row touches are mostly the ones the rows just above touched: a small direct-mapped
-  // cache (L1-sized) in front of the table answers most lookups.
-  constexpr size_t kCache = 1024;
-  std::vector<int64_t> cache_key(kCache, -1), cache_slot(kCache, 0);
+  // cache (64 KB) in front of the table answers most lookups.
+  constexpr size_t kCache = 4096;
+  struct Cached {
+    int64_t key, slot;
+  };
+  std::vector<Cached> cache(kCache, Cached{-1, 0});
+  // A stereo frame spans a few metres: when the chunk's xy extent is small, a dense (x, y) column index (int32
+  // heads, a short list of voxels per column, chained through `next`) replaces the hash; it stays in cache.
+  double lo_x = std::numeric_limits<double>::infinity(), lo_y = lo_x, hi_x = -lo_x, hi_y = -lo_x;
+  for (int64_t i = b; i < e; ++i) {
+    lo_x = std::min(lo_x, xyz[3 * i]);
+    hi_x = std::max(hi_x, xyz[3 * i]);
+    lo_y = std::min(lo_y, xyz[3 * i + 1]);
+    hi_y = std::max(hi_y, xyz[3 * i + 1]);
+  }
+  const int64_t ix0 = floor_i64(lo_x * inv), iy0 = floor_i64(lo_y * inv);  // floor(x * inv) is monotone in x
+  const int64_t nx = floor_i64(hi_x * inv) - ix0 + 1, ny = floor_i64(hi_y * inv) - iy0 + 1;
+  const bool in_range = ix0 >= -kHalf && iy0 >= -kHalf && ix0 + nx <= kHalf && iy0 + ny <= kHalf;  // no wrap
+  const bool columns = e > b && in_range && nx * ny <= (int64_t{1} << 22) && nx * ny <= 4 * (e - b);
+  std::vector<int32_t> head(columns ? static_cast<size_t>(nx * ny) : 0, -1);
+  std::vector<int32_t> next;
   // Neighbouring pixels mostly share a voxel: a run of points in one voxel is summed in registers and added to
   // the voxel's sums once (a read-modify-write of memory per point would chain store-to-load latencies).
   int64_t run_key = -1, run_slot = -1, run_count = 0;
@@ -160,37 +223,50 @@ void accumulate(const double* xyz, const A* attrs, int64_t b, int64_t e, int64_t
   int64_t* run_n = KF > 0 ? run_n_fixed.data() : run_n_any.data();
   auto flush = [&]() {
     if (run_slot < 0) return;
-    double* sx = &s.xyz[3 * run_slot];
-    for (int d = 0; d < 3; ++d) sx[d] += run_xyz[d];
-    double* sa = s.attr.data() + run_slot * k;
-    for (int64_t j = 0; j < k; ++j) sa[j] += run_attr[j];
+    double* r = s.rec(static_cast<size_t>(run_slot));
+    r[1] += static_cast<double>(run_count);
+    for (int d = 0; d < 3; ++d) r[2 + d] += run_xyz[d];
+    for (int64_t j = 0; j < k; ++j) r[5 + j] += run_attr[j];
     if constexpr (kMayBeMissing<A>) {
-      int64_t* na = s.n_attr.data() + run_slot * k;
-      for (int64_t j = 0; j < k; ++j) na[j] += run_n[j];
+      for (int64_t j = 0; j < k; ++j) r[5 + k + j] += static_cast<double>(run_n[j]);
     }
-    s.count[run_slot] += run_count;
   };
   for (int64_t i = b; i < e; ++i) {
     const double x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2];
-    const int64_t key = pack(floor_i64(x * inv), floor_i64(y * inv), floor_i64(z * inv));
+    const int64_t ix = floor_i64(x * inv), iy = floor_i64(y * inv);
+    const int64_t key = pack(ix, iy, floor_i64(z * inv));
     if (key != run_key) {
       flush();
-      const size_t c = static_cast<size_t>((static_cast<uint64_t>(key) * 0x9E3779B97F4A7C15ull) >> 54);  // 10 bits
+      if (columns) {
+        int32_t& h = head[static_cast<size_t>((ix - ix0) * ny + (iy - iy0))];
+        int64_t slot = -1;
+        for (int32_t sl = h; sl >= 0; sl = next[static_cast<size_t>(sl)])
+          if (s.key(static_cast<size_t>(sl)) == key) {
+            slot = sl;
+            break;
+          }
+        if (slot < 0) {
+          slot = s.add(key);
+          next.push_back(h);
+          h = static_cast<int32_t>(slot);
+        }
+        run_key = key;
+        run_slot = slot;
+        run_count = 0;
+        run_xyz[0] = run_xyz[1] = run_xyz[2] = 0.0;
+        std::fill(run_attr, run_attr + k, 0.0);
+        std::fill(run_n, run_n + k, 0);
+        goto add_point;
+      }
+      Cached& cached = cache[static_cast<size_t>((static_cast<uint64_t>(key) * 0x9E3779B97F4A7C15ull) >> 52)];
       int64_t slot;
-      if (cache_key[c] == key) {
-        slot = cache_slot[c];
+      if (cached.key == key) {
+        slot = cached.slot;
       } else {
         bool inserted = false;
-        slot = table.find_or_insert(key, static_cast<int64_t>(s.count.size()), inserted);
-        cache_key[c] = key;
-        cache_slot[c] = slot;
-        if (inserted) {
-          s.key.push_back(key);
-          s.xyz.insert(s.xyz.end(), {0.0, 0.0, 0.0});
-          s.attr.resize(s.attr.size() + k, 0.0);
-          if (kMayBeMissing<A>) s.n_attr.resize(s.n_attr.size() + k, 0);
-          s.count.push_back(0);
-        }
+        slot = table.find_or_insert(key, static_cast<int64_t>(s.size()), inserted);
+        cached = Cached{key, slot};
+        if (inserted) s.add(key);
       }
       run_key = key;
       run_slot = slot;
@@ -199,6 +275,7 @@ void accumulate(const double* xyz, const A* attrs, int64_t b, int64_t e, int64_t
       std::fill(run_attr, run_attr + k, 0.0);
       std::fill(run_n, run_n + k, 0);
     }
+  add_point:
     run_xyz[0] += x;
     run_xyz[1] += y;
     run_xyz[2] += z;
@@ -226,51 +303,47 @@ template <class A>
 VoxelGrid voxel_grid_impl(const double* xyz, const A* attrs, int64_t n, int64_t k, double voxel_m, int n_threads) {
   const double inv = 1.0 / voxel_m;
   const int64_t n_chunks = std::max<int64_t>(1, (n + kVoxelChunk - 1) / kVoxelChunk);
-  std::vector<VoxelSums<A>> part(static_cast<size_t>(n_chunks));
+  std::vector<VoxelSums<A>> part;
+  part.reserve(static_cast<size_t>(n_chunks));
+  for (int64_t c = 0; c < n_chunks; ++c) part.emplace_back(k);
   parallel_chunks(n, kVoxelChunk, n_threads, [&](int64_t c, int64_t b, int64_t e) {
     if (k == 3)
       accumulate<A, 3>(xyz, attrs, b, e, k, inv, part[static_cast<size_t>(c)]);
     else
       accumulate<A, 0>(xyz, attrs, b, e, k, inv, part[static_cast<size_t>(c)]);
   });
-  VoxelSums<A>* total = &part[0];
-  VoxelSums<A> merged;
+  const VoxelSums<A>* total = &part[0];
+  VoxelSums<A> merged(k);
+  const size_t stride = static_cast<size_t>(5 + k + (kMayBeMissing<A> ? k : 0));
   if (n_chunks > 1) {
     // chunks in order, each chunk's voxels in order of first point: the global order of first points
-    SlotTable table(part[0].count.size() * static_cast<size_t>(n_chunks));
+    SlotTable table(part[0].size() * static_cast<size_t>(n_chunks));
     for (const auto& p : part) {
-      for (size_t v = 0; v < p.count.size(); ++v) {
+      for (size_t v = 0; v < p.size(); ++v) {
         bool inserted = false;
-        const int64_t s = table.find_or_insert(p.key[v], static_cast<int64_t>(merged.count.size()), inserted);
-        if (inserted) {
-          merged.key.push_back(p.key[v]);
-          merged.xyz.insert(merged.xyz.end(), {0.0, 0.0, 0.0});
-          merged.attr.resize(merged.attr.size() + k, 0.0);
-          if (kMayBeMissing<A>) merged.n_attr.resize(merged.n_attr.size() + k, 0);
-          merged.count.push_back(0);
-        }
-        for (int d = 0; d < 3; ++d) merged.xyz[3 * s + d] += p.xyz[3 * v + d];
-        for (int64_t j = 0; j < k; ++j) {
-          merged.attr[s * k + j] += p.attr[v * k + j];
-          if (kMayBeMissing<A>) merged.n_attr[s * k + j] += p.n_attr[v * k + j];
-        }
-        merged.count[s] += p.count[v];
+        const int64_t key = p.key(v);
+        const int64_t slot = table.find_or_insert(key, static_cast<int64_t>(merged.size()), inserted);
+        if (inserted) merged.add(key);
+        double* r = merged.rec(static_cast<size_t>(slot));
+        const double* q = p.rec(v);
+        for (size_t j = 1; j < stride; ++j) r[j] += q[j];
       }
     }
     total = &merged;
   }
   VoxelGrid out;
-  const size_t m = total->count.size();
+  const size_t m = total->size();
   out.xyz.resize(3 * m);
   out.attrs.resize(m * static_cast<size_t>(k));
-  out.count = total->count;
-  for (size_t s = 0; s < m; ++s) {
-    const double c = static_cast<double>(total->count[s]);
-    for (int d = 0; d < 3; ++d) out.xyz[3 * s + d] = total->xyz[3 * s + d] / c;
+  out.count.resize(m);
+  for (size_t v = 0; v < m; ++v) {
+    const double* r = total->rec(v);
+    const double c = r[1];
+    out.count[v] = static_cast<int64_t>(c);
+    for (int d = 0; d < 3; ++d) out.xyz[3 * v + d] = r[2 + d] / c;
     for (int64_t j = 0; j < k; ++j) {
-      const double na = kMayBeMissing<A> ? static_cast<double>(total->n_attr[s * k + j]) : c;
-      out.attrs[s * k + j] = na > 0 ? static_cast<float>(total->attr[s * k + j] / na)
-                                    : std::numeric_limits<float>::quiet_NaN();
+      const double na = kMayBeMissing<A> ? r[5 + k + j] : c;
+      out.attrs[v * k + j] = na > 0 ? static_cast<float>(r[5 + j] / na) : std::numeric_limits<float>::quiet_NaN();
     }
   }
   return out;
@@ -300,6 +373,14 @@ struct Grid {
   std::vector<int64_t> order;  // (n,) original index of each sorted point
   std::vector<int64_t> cell_of;  // (n,) cell of each original point
   std::vector<int64_t> occupied; // cells holding points, ascending
+  // A coarse level (kCoarse^3 cells each) for far, isolated points: its occupied cells, each with its occupied
+  // fine cells (CSR), so such a point looks at the few hundred coarse cells instead of a huge block of mostly
+  // empty fine ones.
+  static constexpr int64_t kCoarse = 8;
+  int64_t cdim[3] = {1, 1, 1};
+  std::vector<int64_t> coarse;         // occupied coarse cells (coarse coordinates packed like fine ones)
+  std::vector<int64_t> coarse_start;   // (coarse.size() + 1,) into coarse_fine
+  std::vector<int64_t> coarse_fine;    // fine occupied cells, grouped by coarse cell
 
   int64_t cell_index(const double* p, int64_t* c) const {
     for (int a = 0; a < 3; ++a) {
@@ -386,6 +467,24 @@ void build_grid(const double* xyz, int64_t n, int k, Grid& g) {
     if (g.start[c + 1] > 0) g.occupied.push_back(c);
     g.start[c + 1] += g.start[c];
   }
+  for (int a = 0; a < 3; ++a) g.cdim[a] = (g.dim[a] + Grid::kCoarse - 1) / Grid::kCoarse;
+  {
+    std::vector<std::pair<int64_t, int64_t>> cf;  // (coarse cell, fine cell)
+    cf.reserve(g.occupied.size());
+    for (const int64_t cell : g.occupied) {
+      const int64_t x = cell % g.dim[0], y = (cell / g.dim[0]) % g.dim[1], z = cell / (g.dim[0] * g.dim[1]);
+      cf.emplace_back(((z / Grid::kCoarse) * g.cdim[1] + y / Grid::kCoarse) * g.cdim[0] + x / Grid::kCoarse, cell);
+    }
+    std::sort(cf.begin(), cf.end());
+    for (size_t i = 0; i < cf.size(); ++i) {
+      if (i == 0 || cf[i].first != cf[i - 1].first) {
+        g.coarse.push_back(cf[i].first);
+        g.coarse_start.push_back(static_cast<int64_t>(i));
+      }
+      g.coarse_fine.push_back(cf[i].second);
+    }
+    g.coarse_start.push_back(static_cast<int64_t>(cf.size()));
+  }
   std::vector<int64_t> fill(g.start.begin(), g.start.end() - 1);
   g.sorted.resize(static_cast<size_t>(3 * n));
   g.order.resize(static_cast<size_t>(n));
@@ -433,22 +532,42 @@ void scan_cell(const Grid& g, int64_t cell, const double* p, Best& best) {
   for (int64_t j = g.start[cell]; j < g.start[cell + 1]; ++j) best.offer(sq_dist(p, &g.sorted[3 * j]));
 }
 
+void coarse_search(const Grid& g, const double* p, const int64_t* c, int64_t r_done, Best& best) {
+  std::vector<std::pair<double, size_t>> near;
+  near.reserve(g.coarse.size());
+  const double side = g.h * static_cast<double>(Grid::kCoarse);
+  for (size_t i = 0; i < g.coarse.size(); ++i) {
+    const int64_t cc = g.coarse[i];
+    const int64_t q[3] = {cc % g.cdim[0], (cc / g.cdim[0]) % g.cdim[1], cc / (g.cdim[0] * g.cdim[1])};
+    double lb = 0.0;
+    for (int a = 0; a < 3; ++a) {
+      const double lo = g.lo[a] + static_cast<double>(q[a]) * side, hi = lo + side;
+      const double d = p[a] < lo ? lo - p[a] : (p[a] > hi ? p[a] - hi : 0.0);
+      lb += d * d;
+    }
+    if (lb * (1.0 - 1e-9) <= best.worst()) near.emplace_back(lb, i);
+  }
+  std::sort(near.begin(), near.end());
+  for (const auto& [lb, i] : near) {
+    if (lb * (1.0 - 1e-9) > best.worst()) break;
+    for (int64_t f = g.coarse_start[i]; f < g.coarse_start[i + 1]; ++f) {
+      const int64_t cell = g.coarse_fine[static_cast<size_t>(f)];
+      const int64_t q[3] = {cell % g.dim[0], (cell / g.dim[0]) % g.dim[1], cell / (g.dim[0] * g.dim[1])};
+      if (std::max({std::abs(q[0] - c[0]), std::abs(q[1] - c[1]), std::abs(q[2] - c[2])}) <= r_done) continue;
+      if (cell_lower_bound(g, p, q) * (1.0 - 1e-9) <= best.worst()) scan_cell(g, cell, p, best);
+    }
+  }
+}
+
 void query_point(const Grid& g, const double* p, Best& best) {
   best.clear();
   int64_t c[3];
   g.cell_index(p, c);
   const int64_t max_r = std::max({g.dim[0], g.dim[1], g.dim[2]});
-  const double n_occupied = static_cast<double>(g.occupied.size());
   for (int64_t r = 0; r <= max_r; ++r) {
-    // a block bigger than the list of occupied cells: scan that list instead (far, isolated points)
-    const double side = static_cast<double>(2 * r + 1);
-    if (r > 1 && side * side * side > 2.0 * n_occupied) {
-      for (const int64_t cell : g.occupied) {
-        int64_t q[3] = {cell % g.dim[0], (cell / g.dim[0]) % g.dim[1], cell / (g.dim[0] * g.dim[1])};
-        const int64_t cheb = std::max({std::abs(q[0] - c[0]), std::abs(q[1] - c[1]), std::abs(q[2] - c[2])});
-        if (cheb < r) continue;  // already scanned
-        if (cell_lower_bound(g, p, q) * (1.0 - 1e-9) <= best.worst()) scan_cell(g, cell, p, best);
-      }
+    // past a few shells (far, isolated points): the coarse cells nearest first, skipping what the shells saw
+    if (r > 3) {
+      coarse_search(g, p, c, r - 1, best);
       return;
     }
     // the shell of Chebyshev radius r around the point's cell, clipped to the grid
@@ -491,13 +610,77 @@ void query_point(const Grid& g, const double* p, Best& best) {
 void knn_distances(const double* xyz, int64_t n, int k, double* dist_out, int n_threads) {
   Grid g;
   build_grid(xyz, n, k, g);
-  // queries in cell order (neighbouring queries read the same cells), each written to its own row
-  parallel_chunks(n, 1024, n_threads, [&](int64_t, int64_t b, int64_t e) {
+  // Cell by cell: the points of the 3x3x3 block around a cell are copied once into contiguous x, y, z arrays and
+  // every point of the cell is measured against all of them (a loop the compiler vectorises); a point whose k-th
+  // distance is not inside the block (the block's nearest open face) is searched again shell by shell.
+  const int64_t n_cells = static_cast<int64_t>(g.occupied.size());
+  parallel_chunks(n_cells, 256, n_threads, [&](int64_t, int64_t b, int64_t e) {
     Best best(k + 1);
-    for (int64_t j = b; j < e; ++j) {
-      query_point(g, &g.sorted[3 * j], best);
-      double* row = dist_out + g.order[j] * k;
-      for (int i = 0; i < k; ++i) row[i] = std::sqrt(best.d2[static_cast<size_t>(i) + 1]);
+    std::vector<double> bx, by, bz, d2;
+    for (int64_t oc = b; oc < e; ++oc) {
+      const int64_t cell = g.occupied[static_cast<size_t>(oc)];
+      const int64_t c[3] = {cell % g.dim[0], (cell / g.dim[0]) % g.dim[1], cell / (g.dim[0] * g.dim[1])};
+      bx.clear();
+      by.clear();
+      bz.clear();
+      for (int64_t z = std::max<int64_t>(c[2] - 1, 0); z <= std::min(c[2] + 1, g.dim[2] - 1); ++z)
+        for (int64_t y = std::max<int64_t>(c[1] - 1, 0); y <= std::min(c[1] + 1, g.dim[1] - 1); ++y) {
+          // the three cells of a row of the block are contiguous in the sorted points
+          const int64_t row = (z * g.dim[1] + y) * g.dim[0];
+          const int64_t j0 = g.start[row + std::max<int64_t>(c[0] - 1, 0)];
+          const int64_t j1 = g.start[row + std::min(c[0] + 1, g.dim[0] - 1) + 1];
+          for (int64_t j = j0; j < j1; ++j) {
+            bx.push_back(g.sorted[3 * j]);
+            by.push_back(g.sorted[3 * j + 1]);
+            bz.push_back(g.sorted[3 * j + 2]);
+          }
+        }
+      const size_t m = bx.size();
+      d2.resize(m);
+      // the block's faces; a face on the grid's border has nothing beyond it
+      double face_lo[3], face_hi[3];
+      for (int a = 0; a < 3; ++a) {
+        face_lo[a] = c[a] - 1 > 0 ? g.lo[a] + static_cast<double>(c[a] - 1) * g.h : -std::numeric_limits<double>::infinity();
+        face_hi[a] = c[a] + 1 < g.dim[a] - 1 ? g.lo[a] + static_cast<double>(c[a] + 2) * g.h
+                                             : std::numeric_limits<double>::infinity();
+      }
+      for (int64_t j = g.start[cell]; j < g.start[cell + 1]; ++j) {
+        const double* p = &g.sorted[3 * j];
+        const double px = p[0], py = p[1], pz = p[2];
+        // every point nearer than the block's nearest open face is in the block; a face on the grid's border has
+        // nothing beyond it
+        double guaranteed = std::numeric_limits<double>::infinity();
+        for (int a = 0; a < 3; ++a) guaranteed = std::min({guaranteed, p[a] - face_lo[a], face_hi[a] - p[a]});
+        guaranteed = std::max(0.0, guaranteed * (1.0 - 1e-9));  // margin for the rounding of cell bounds
+        const double g2 = guaranteed * guaranteed;
+        // distances, keeping (without a branch) only those inside that radius: if k + 1 of them are, the k + 1
+        // nearest are among them; if not, the point is searched shell by shell
+        size_t cnt = 0;
+        for (size_t i = 0; i < m; ++i) {
+          const double dx = px - bx[i], dy = py - by[i], dz = pz - bz[i];
+          const double v = dx * dx + dy * dy + dz * dz;  // pykdtree's order: ((dx^2 + dy^2) + dz^2)
+          d2[cnt] = v;
+          cnt += v <= g2 ? 1 : 0;
+        }
+        const int k1 = k + 1;
+        if (cnt < static_cast<size_t>(k1)) {
+          query_point(g, p, best);
+        } else {
+          // the k + 1 smallest: a sorted array, each further candidate merged in without a branch
+          // (new[i] = max(old[i-1], min(old[i], v)), high index first), exact since min/max pick values
+          double* bd = best.d2.data();
+          std::copy_n(d2.data(), k1, bd);
+          std::sort(bd, bd + k1);
+          for (size_t i = static_cast<size_t>(k1); i < cnt; ++i) {
+            const double v = d2[i];
+            if (!(v < bd[k1 - 1])) continue;
+            for (int q = k1 - 1; q > 0; --q) bd[q] = std::max(bd[q - 1], std::min(bd[q], v));
+            bd[0] = std::min(bd[0], v);
+          }
+        }
+        double* out = dist_out + g.order[j] * k;
+        for (int i = 0; i < k; ++i) out[i] = std::sqrt(best.d2[static_cast<size_t>(i) + 1]);
+      }
     }
   });
 }

@@ -6,8 +6,8 @@
 
 namespace groundmap {
 
-// Open-addressing key -> slot table (linear probing, power-of-two capacity, at most half full): one cache line
-// per lookup where std::unordered_map chases a node pointer.
+// Linear probing, power-of-two capacity, at most half full, key and slot side by side: one cache line per
+// lookup where std::unordered_map chases a node pointer.
 class SlotTable {
  public:
   explicit SlotTable(size_t expected) { reset(expected); }
@@ -15,8 +15,7 @@ class SlotTable {
   void reset(size_t expected) {
     size_t cap = 1024;
     while (cap < 2 * expected) cap <<= 1;
-    keys_.assign(cap, kEmpty);
-    slots_.assign(cap, 0);
+    entries_.assign(cap, Entry{kEmpty, 0});
     mask_ = cap - 1;
     used_ = 0;
   }
@@ -25,22 +24,25 @@ class SlotTable {
   int64_t find_or_insert(int64_t key, int64_t next_slot, bool& inserted) {
     size_t i = hash(key) & mask_;
     while (true) {
-      const int64_t k = keys_[i];
-      if (k == key) {
+      const Entry& e = entries_[i];
+      if (e.key == key) {
         inserted = false;
-        return slots_[i];
+        return e.slot;
       }
-      if (k == kEmpty) break;
+      if (e.key == kEmpty) break;
       i = (i + 1) & mask_;
     }
-    keys_[i] = key;
-    slots_[i] = next_slot;
+    entries_[i] = Entry{key, next_slot};
     inserted = true;
-    if (2 * ++used_ > keys_.size()) grow();
+    if (2 * ++used_ > entries_.size()) grow();
     return next_slot;
   }
 
  private:
+  struct Entry {
+    int64_t key;
+    int64_t slot;
+  };
   static constexpr int64_t kEmpty = -1;  // packed keys are >= 0
   static size_t hash(int64_t key) {  // splitmix64's finaliser: every key bit reaches the low (index) bits
     uint64_t x = static_cast<uint64_t>(key);
@@ -51,22 +53,18 @@ class SlotTable {
     return static_cast<size_t>(x ^ (x >> 31));
   }
   void grow() {
-    std::vector<int64_t> keys(keys_.size() * 2, kEmpty);
-    std::vector<int64_t> slots(keys.size(), 0);
-    const size_t mask = keys.size() - 1;
-    for (size_t j = 0; j < keys_.size(); ++j) {
-      if (keys_[j] == kEmpty) continue;
-      size_t i = hash(keys_[j]) & mask;
-      while (keys[i] != kEmpty) i = (i + 1) & mask;
-      keys[i] = keys_[j];
-      slots[i] = slots_[j];
+    std::vector<Entry> entries(entries_.size() * 2, Entry{kEmpty, 0});
+    const size_t mask = entries.size() - 1;
+    for (const Entry& e : entries_) {
+      if (e.key == kEmpty) continue;
+      size_t i = hash(e.key) & mask;
+      while (entries[i].key != kEmpty) i = (i + 1) & mask;
+      entries[i] = e;
     }
-    keys_.swap(keys);
-    slots_.swap(slots);
+    entries_.swap(entries);
     mask_ = mask;
   }
-  std::vector<int64_t> keys_;
-  std::vector<int64_t> slots_;
+  std::vector<Entry> entries_;
   size_t mask_ = 0;
   size_t used_ = 0;
 };
