@@ -53,16 +53,17 @@ def test_run_writes_every_output_in_a_readable_format(sim_run):
     assert (sim_run / "config.yaml").is_file()
 
 
-def test_every_layer_is_on_the_ground_where_the_truth_is(sim_run, sim_recording):
+def test_every_layer_is_on_the_ground_where_the_truth_is(sim_run, sim_recording, tmp_path):
     from groundmap.eval.score_run import evaluate_run
 
-    m = evaluate_run(sim_run, sim_recording)
+    run = shutil.copytree(sim_run, tmp_path / "run")  # eval writes metrics.json: the shared run stays as made
+    m = evaluate_run(run, sim_recording)
     assert m["trajectory"]["ate_rmse_m"] < 0.05
     layers = m["layers"]
     assert layers["thermal"]["median_abs_error"] < 0.5
     assert layers["ndvi"]["mae"] < 0.05
     assert layers["elevation"]["median_abs_error"] < 0.03
-    assert (sim_run / "metrics.json").is_file()
+    assert (run / "metrics.json").is_file() and not (sim_run / "metrics.json").exists()
 
 
 def _copy_without(src: Path, dst: Path, drop: tuple[str, ...]) -> Path:
