@@ -363,11 +363,11 @@ struct BandMatcher {
 
   // per-thread buffers
   RowLayout lay_prev, lay_cur;
-  AlignedBuf C, S, Lv_prev[3], Lv_cur[3], Lh, zeros, scratch[4];
+  AlignedBuf C, S, Lv_prev[3], Lv_cur[3], Lh, zeros, scratch[4], Hs;
   std::vector<int16_t> minv_prev[3], minv_cur[3], minh;
   const int16_t *r_lo = nullptr, *r_hi = nullptr;  // this row's right census by j
   std::vector<int16_t> rmin, rarg, best;
-  std::vector<float> sub;
+  std::vector<float> sub, lag;
 
   // q = pixel qx of layout lq with path costs Lq (guards infinite), seen from pixel x of lay_cur.
   PathSource source(bool has_q, const RowLayout& lq, const int16_t* Lq, const int16_t* minq, int qx, int x, int k,
@@ -429,11 +429,13 @@ struct BandMatcher {
     const int16_t* c = C.data() + off;
     int16_t* lh = Lh.data() + off;
     int16_t* t = S.data() + off;
+    int16_t* hs = Hs.data();
     V8 vmL = inf, vmT = inf;
     for (int j = 0; j < 8 * nb; j += 8) {
       const int16_t* q = src.p + j;
       const V8 nbr = vmin(loadu(q - 1), loadu(q + 1)) + P1;
       const V8 L = load(c + j) + vmin(vmin(loadu(q), base), nbr) - subv;
+      store(hs + j, load(lh + j) + L);  // lh still holds the path from the left: the two row paths' sum
       store(lh + j, L);
       vmL = vmin(vmL, L);
       const V8 T = load(t + j) + L;
@@ -471,12 +473,24 @@ struct BandMatcher {
       ok = any == 0;
     }
     if (ok) {
-      float ds = static_cast<float>(d);
+      float ds = static_cast<float>(d), dh = 0.f;
       if (d > lo_eff && d < hi_eff) {
+        // Equiangular (V) fit, not a parabola: SGM totals of census costs are V-shaped about the minimum
+        // (slopes ~P1), and a parabola pulls them to whole pixels (pixel locking: robust spread of the
+        // disparity error 0.205 px against 0.167 on the demo recording).
         const int sm = t[dr - 1], sp = t[dr + 1];
-        const int denom = sm + sp - 2 * m;
-        if (denom > 0) ds += static_cast<float>(sm - sp) / static_cast<float>(2 * denom);
+        const int slope = std::max(sm, sp) - m;
+        if (slope > 0) ds += static_cast<float>(sm - sp) / static_cast<float>(2 * slope);
+        // The same fit on the two row paths alone: the downward paths carry the rows above, so on a surface
+        // whose disparity grows downwards (the ground) the total lags by a few rows' disparity change; the
+        // row paths do not (noisier, unbiased). Their difference is the caller's lag estimate.
+        const int hm = hs[dr - 1], h0 = hs[dr], hp = hs[dr + 1];
+        const int hslope = std::max(hm, hp) - h0;
+        if (hslope > 0)
+          dh = std::min(1.f, std::max(-1.f, static_cast<float>(hm - hp) / static_cast<float>(2 * hslope)));
+        dh += static_cast<float>(d) - ds;
       }
+      lag[x] = dh;
       best[x] = static_cast<int16_t>(d);
       sub[x] = ds;
     }
@@ -541,10 +555,11 @@ struct BandMatcher {
     }
   }
 
-  void run_band(int r0, int r1, float* out) {
+  void run_band(int r0, int r1, float* out, float* lag_out) {
     const int start = std::max(0, r0 - P.warmup_rows);
     best.resize(static_cast<size_t>(w));
     sub.resize(static_cast<size_t>(w));
+    lag.resize(static_cast<size_t>(w));
     minh.resize(static_cast<size_t>(w));
     for (int k = 0; k < 3; ++k) {
       minv_prev[k].resize(static_cast<size_t>(w));
@@ -559,6 +574,7 @@ struct BandMatcher {
       const size_t scratch_n = 8 * static_cast<size_t>(std::max(lay_cur.max_nb, lay_prev.max_nb)) + 24;
       if (zeros.v.size() * 8 < scratch_n) zeros.v.assign((scratch_n + 7) / 8, splat(0));
       for (auto& sc : scratch) sc.fit(scratch_n);
+      Hs.fit(scratch_n);
       C.fit(n);
       S.fit(n);
       for (int k = 0; k < 3; ++k) Lv_cur[k].fit(n);
@@ -600,6 +616,7 @@ struct BandMatcher {
             ok = std::abs(dr - d) <= P.disp12_max_diff;
           }
           o[x] = ok ? sub[x] : std::numeric_limits<float>::quiet_NaN();
+          if (lag_out) lag_out[row + x] = ok ? lag[x] : std::numeric_limits<float>::quiet_NaN();
         }
       }
       std::swap(lay_prev, lay_cur);
@@ -614,7 +631,7 @@ struct BandMatcher {
 }  // namespace
 
 void sgm_disparity(const uint8_t* left, const uint8_t* right, int h, int w, const int16_t* lo, const int16_t* hi,
-                   const SgmParams& params, float* out) {
+                   const SgmParams& params, float* out, float* lag_out) {
   const int d_lo = params.global_lo, d_hi = params.global_hi + 8;
   const int joff = w - 1 - d_lo, n_j = w + (d_hi - d_lo + 1) + 16;
   std::vector<int16_t> cl_lo(static_cast<size_t>(h) * w), cl_hi(cl_lo.size());
@@ -646,7 +663,7 @@ void sgm_disparity(const uint8_t* left, const uint8_t* right, int h, int w, cons
   }
   parallel_for(n_bands, n_threads, [&](int band, int t) {
     matchers[static_cast<size_t>(t)].run_band(band * params.band_rows, std::min(h, (band + 1) * params.band_rows),
-                                              out);
+                                              out, lag_out);
   });
 }
 

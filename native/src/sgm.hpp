@@ -6,7 +6,7 @@
 // Every pixel searches its own range [lo, hi], its length rounded up to whole blocks of 8 disparities starting
 // at any disparity (the slack split below and above); a path cost of the previous pixel outside its range counts
 // as infinite, so with one range for every pixel this is ordinary SGM.
-// Then winner-take-all with a uniqueness ratio, parabolic sub-pixel, left-right check. A winner at the edge of
+// Then winner-take-all with a uniqueness ratio, equiangular sub-pixel, left-right check. A winner at the edge of
 // a pixel's range (that is not the edge of the global range) is invalid: the match may lie outside the band.
 #pragma once
 
@@ -35,8 +35,10 @@ struct SgmParams {
 
 // left, right: (h, w) grey uint8, row-major. lo, hi: (h, w) int16 inclusive range per pixel (hi < lo: skip).
 // out: (h, w) float32 disparity of the left image (x_right = x_left - d), NaN = invalid.
+// lag_out (optional, (h, w)): where out is valid, the sub-pixel fit of the two row paths alone minus out's (the
+// downward paths' lag on surfaces slanted in v, plus noise); NaN elsewhere.
 void sgm_disparity(const uint8_t* left, const uint8_t* right, int h, int w, const int16_t* lo, const int16_t* hi,
-                   const SgmParams& params, float* out);
+                   const SgmParams& params, float* out, float* lag_out = nullptr);
 
 // Python binding of this file's kernels (called from PYBIND11_MODULE).
 void bind_sgm(pybind11::module_& m);

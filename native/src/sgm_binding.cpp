@@ -16,7 +16,7 @@ using I16 = py::array_t<int16_t, py::array::c_style | py::array::forcecast>;
 
 py::array_t<float> py_sgm_disparity(U8 left, U8 right, I16 lo, I16 hi, int p1, int p2, int p2_edge, int uniqueness_pct,
                                  int disp12_max_diff, int global_lo, int global_hi, int band_rows, int warmup_rows,
-                                 int n_threads, int n_paths) {
+                                 int n_threads, int n_paths, py::object lag_out) {
   if (left.ndim() != 2 || right.ndim() != 2 || left.shape(0) != right.shape(0) || left.shape(1) != right.shape(1))
     throw std::invalid_argument("left and right must be grey images of the same shape (H, W)");
   if (lo.ndim() != 2 || hi.ndim() != 2 || lo.shape(0) != left.shape(0) || lo.shape(1) != left.shape(1) ||
@@ -45,9 +45,16 @@ py::array_t<float> py_sgm_disparity(U8 left, U8 right, I16 lo, I16 hi, int p1, i
   P.n_threads = n_threads;
   P.n_paths = n_paths;
   py::array_t<float> out({static_cast<py::ssize_t>(h), static_cast<py::ssize_t>(w)});
+  float* lag = nullptr;
+  if (!lag_out.is_none()) {
+    auto a = lag_out.cast<py::array_t<float, py::array::c_style>>();
+    if (!a.writeable() || a.ndim() != 2 || a.shape(0) != h || a.shape(1) != w || a.ptr() != lag_out.ptr())
+      throw std::invalid_argument("lag_out must be a writeable C-contiguous float32 array of the images' shape");
+    lag = a.mutable_data();
+  }
   {
     py::gil_scoped_release release;
-    groundmap::sgm_disparity(left.data(), right.data(), h, w, lo.data(), hi.data(), P, out.mutable_data());
+    groundmap::sgm_disparity(left.data(), right.data(), h, w, lo.data(), hi.data(), P, out.mutable_data(), lag);
   }
   return out;
 }
@@ -60,7 +67,7 @@ void bind_sgm(py::module_& m) {
   m.def("sgm_disparity", &py_sgm_disparity, py::arg("left"), py::arg("right"), py::arg("lo"), py::arg("hi"),
         py::arg("p1"), py::arg("p2"), py::arg("p2_edge"), py::arg("uniqueness_pct"), py::arg("disp12_max_diff"), py::arg("global_lo"),
         py::arg("global_hi"), py::arg("band_rows"), py::arg("warmup_rows"), py::arg("n_threads"),
-        py::arg("n_paths") = 5);
+        py::arg("n_paths") = 5, py::arg("lag_out") = py::none());
 }
 
 }  // namespace groundmap

@@ -91,6 +91,7 @@ def sgm_disparity(
     warmup_rows: int = 24,
     n_threads: int = DEFAULT_THREADS,
     n_paths: int = 5,
+    lag_out: npt.NDArray[np.float32] | None = None,
 ) -> npt.NDArray[np.float32]:
     """Semi-global matching of a rectified grey pair with a per-pixel disparity range (native/src/sgm.hpp).
 
@@ -102,7 +103,10 @@ def sgm_disparity(
     across grey steps (p2 * e / (e + step)). uniqueness_pct: OpenCV's uniqueness ratio; lr_max_diff_px:
     left-right tolerance (< 0 = no check). Rows are matched in fixed bands of ``band_rows`` (with ``warmup_rows``
     of context), so the result does not depend on ``n_threads``. Returns (H, W) float32 px, NaN = invalid,
-    ``x_right = x_left - d``.
+    ``x_right = x_left - d``. Sub-pixel: equiangular fit of the aggregated costs about the winner.
+    lag_out: an (H, W) C-contiguous float32 array the kernel fills with, where the result is valid, the same fit
+    on the two row paths alone minus the result (NaN elsewhere): the downward paths' lag on surfaces whose
+    disparity changes down the image, plus noise (``groundmap.stereo.native_sgm`` removes it on the ground).
     """
     native = core()
     a, b = np.asarray(left_grey), np.asarray(right_grey)
@@ -129,6 +133,10 @@ def sgm_disparity(
         )
     if n_paths not in (3, 5):
         raise InputError(f"sgm_disparity: n_paths must be 3 or 5, got {n_paths}")
+    if lag_out is not None and (
+        lag_out.dtype != np.float32 or lag_out.shape != a.shape or not lag_out.flags.c_contiguous
+    ):
+        raise InputError(f"sgm_disparity: lag_out must be C-contiguous float32 {a.shape}, got {lag_out.dtype} {lag_out.shape}")
     if band_rows < 1 or warmup_rows < 0 or n_threads < 1:
         raise InputError(
             f"sgm_disparity: band_rows >= 1, warmup_rows >= 0, n_threads >= 1, got {band_rows}, {warmup_rows}, "
@@ -150,5 +158,6 @@ def sgm_disparity(
         int(warmup_rows),
         int(n_threads),
         int(n_paths),
+        lag_out,
     )
     return out

@@ -67,6 +67,9 @@ class StereoConfig:
       native_band_uniqueness_pct / native_band_lr_max_diff_px: uniqueness and left-right tolerance of the fine
         pass of the ground band (stricter than the full search's: within narrow ranges fewer candidates compete
         in the left-right check).
+      native_median_px: 0 (off), 3 or 5: median filter of the native disparity (after the speckle filter). One
+        pixel's census costs alone set its sub-pixel position, so neighbours scatter (0.10 px pixel-to-pixel
+        against OpenCV's 0.03 with its 5x5 block cost): 60 % more voxels, each a noisy thermal / VIS-NIR sample.
     Points:
       max_depth_m: drop points farther than this along the optical axis (None = keep all).
       voxel_m: voxel edge of the thinning grid (positions and attributes are averaged per voxel).
@@ -107,6 +110,7 @@ class StereoConfig:
     native_paths: int = 3
     native_band_uniqueness_pct: int = 20
     native_band_lr_max_diff_px: int = 1
+    native_median_px: int = 5
     max_depth_m: float | None = 5.0
     voxel_m: float = 0.02
     outlier_k: int = 8
@@ -152,6 +156,8 @@ class StereoConfig:
             raise bad("native_band_uniqueness_pct", "must be within 0..99")
         if self.native_paths not in (3, 5):
             raise bad("native_paths", "must be 3 (down, left-right, right-left) or 5 (also the two down diagonals)")
+        if self.native_median_px not in (0, 3, 5):
+            raise bad("native_median_px", "must be 0 (off), 3 or 5")
         if not self.native_widen_margin_px >= 0:
             raise bad("native_widen_margin_px", "must be >= 0")
         if self.max_depth_m is not None and not self.max_depth_m > 0:

@@ -31,6 +31,12 @@ WARMUP_ROWS = 16
 COARSE_FACTOR = 4
 #: Coarse pixels (each side) whose disparities a fine pixel's range must span.
 COARSE_DILATE = 2
+#: The ground lag (see NativeSgm._remove_ground_lag) is estimated only from at least this many (subsampled) ground
+#: pixels, and clamped to [0, LAG_MAX_ROWS] rows.
+LAG_MIN_PIXELS = 500
+LAG_MAX_ROWS = 8.0
+#: Fill value of invalid pixels in the median filter (far outside any disparity).
+BIG = np.float32(1e4)
 
 
 def _candidates(lo: npt.NDArray[np.int16], hi: npt.NDArray[np.int16], glo: int, ghi: int) -> int:
@@ -57,6 +63,8 @@ class NativeSgm:
         self.widened_fraction = 0.0  # share of pixels whose band the coarse pass widened in the last compute()
         self._fine_candidates = 0
         self._ground_cache: tuple[object, np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._gradient_cache: tuple[np.ndarray, npt.NDArray[np.float32]] | None = None
+        self._fill_cache: npt.NDArray[np.float32] | None = None
 
     @property
     def global_range(self) -> tuple[int, int]:
@@ -73,9 +81,11 @@ class NativeSgm:
         ghi: int,
         fine_band: bool = False,
         candidates: int | None = None,
+        lag_out: npt.NDArray[np.float32] | None = None,
     ) -> DisparityImage:
         """fine_band: the fine pass of the ground band (its own uniqueness and left-right tolerance); candidates:
-        the (pixel, disparity) pairs searched when the caller knows them (else counted here)."""
+        the (pixel, disparity) pairs searched when the caller knows them (else counted here); lag_out: filled
+        by the kernel (:func:`groundmap.native.sgm_disparity`)."""
         c = self.config
         d = native.sgm_disparity(
             left,
@@ -93,6 +103,7 @@ class NativeSgm:
             n_paths=c.native_paths,
             band_rows=max(16, -(-left.shape[0] // BANDS)),
             warmup_rows=WARMUP_ROWS,
+            lag_out=lag_out,
         )
         self.candidates += _candidates(lo, hi, glo, ghi) if candidates is None else candidates
         if c.speckle_window_px > 0:
@@ -199,6 +210,7 @@ class NativeSgm:
             hi = hi.copy()
             hi[inactive] = lo[inactive] - 1
         banded = search.ground_disparity_px is not None
+        lag = np.empty((h, w), np.float32) if banded else None
         d = self._match(
             left,
             right,
@@ -208,6 +220,7 @@ class NativeSgm:
             ghi,
             fine_band=banded,
             candidates=self._fine_candidates if banded and not np.any(inactive) else None,
+            lag_out=lag,
         )
         d[inactive] = np.nan
         if search.ground_disparity_px is not None:
@@ -215,7 +228,62 @@ class NativeSgm:
             # left-right check mostly rejects such winners (many left pixels compete for the same clamped
             # border), within a narrow band it cannot, so they are invalid here.
             d[np.arange(w, dtype=np.float32)[None, :] - d < 0] = np.nan
+            assert lag is not None
+            self._remove_ground_lag(d, lag, search.ground_disparity_px)
+        if self.config.native_median_px > 0:
+            d = self._median(d, self.config.native_median_px)
         return d
+
+    def _median(self, d: npt.NDArray[np.float32], k: int) -> npt.NDArray[np.float32]:
+        """k x k median of the valid disparities (see StereoConfig.native_median_px); invalid pixels stay invalid.
+
+        Invalid pixels enter the median as -BIG and +BIG on alternate pixels, so a few of them in a window do not
+        push it either way, and a window mostly invalid gives +-BIG: invalid.
+        """
+        h, w = d.shape
+        if self._fill_cache is None or self._fill_cache.shape != (h, w):
+            self._fill_cache = np.where((np.arange(h)[:, None] + np.arange(w)[None, :]) % 2 == 0, -BIG, BIG).astype(
+                np.float32
+            )
+        invalid = np.isnan(d)
+        m = np.asarray(cv2.medianBlur(np.where(invalid, self._fill_cache, d), k), dtype=np.float32)
+        m[invalid | (np.abs(m) > BIG / 2)] = np.nan
+        return m
+
+    def _remove_ground_lag(
+        self, d: npt.NDArray[np.float32], lag: npt.NDArray[np.float32], ground: npt.NDArray[np.float32]
+    ) -> None:
+        """Remove the downward paths' lag from the ground pixels of ``d`` (in place).
+
+        The downward path carries the rows above, whose disparity on the ground is smaller (by the ground's
+        vertical disparity gradient g, ~0.025 px a row here), so the total's minimum sits a few rows' worth low:
+        -0.06 px on the demo recording, -0.09 px on the paper one, i.e. depth ~0.5 % long, which moves every
+        thermal and VIS-NIR sample (projected from a camera beside the left one) off its cell. The row paths alone
+        are unbiased but noisier; ``lag`` is their fit minus the total's per pixel. Its mean is regressed on g
+        over the ground pixels of the frame (the lag in rows, k: it depends on texture and resolution, 2.5 rows
+        on the demo, 4 on the paper profile) and k g is added back to the ground pixels: the bias goes, the
+        total's lower noise stays. Obstacles (disparity constant down a face) are left alone.
+        """
+        c = self.config
+        g_v = self._ground_gradient(ground)
+        with np.errstate(invalid="ignore"):
+            on_ground = (d >= ground - c.band_below_px) & (d <= ground + c.band_above_px) & np.isfinite(lag)
+        s = (slice(None, None, 2), slice(None, None, 2))  # every 4th pixel is plenty for one number a frame
+        sel = on_ground[s]
+        gs = g_v[s][sel]
+        den = float(np.dot(gs, gs))
+        if sel.sum() < LAG_MIN_PIXELS or den <= 0:
+            return
+        k = float(np.dot(lag[s][sel].astype(np.float64), gs)) / den
+        k = min(max(k, 0.0), LAG_MAX_ROWS)
+        d[on_ground] += np.float32(k) * g_v[on_ground]
+
+    def _ground_gradient(self, ground: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+        """The ground disparity's change per row down the image (0 where unknown), cached per search."""
+        if self._gradient_cache is None or self._gradient_cache[0] is not ground:
+            g = np.gradient(ground, axis=0).astype(np.float32)
+            self._gradient_cache = (ground, np.nan_to_num(g, nan=0.0))
+        return self._gradient_cache[1]
 
 
 register_backend(NativeSgm.name, NativeSgm)
