@@ -55,6 +55,40 @@ def test_native_is_no_worse_than_opencv_sgbm_on_ground_and_obstacles() -> None:
             assert e.density >= r.density - 0.03, (cfg.ground_band, e, r)
 
 
+def _pixel_scatter_px(e: np.ndarray) -> float:
+    """Robust spread of an error image about its 3x3 mean (NaN = no estimate): the pixel-to-pixel noise."""
+    x, w = np.nan_to_num(e).astype(np.float32), np.isfinite(e).astype(np.float32)
+    r = (e - cv2.blur(x, (3, 3)) / np.maximum(cv2.blur(w, (3, 3)), 1e-6))[np.isfinite(e)]
+    return float(1.4826 * np.median(np.abs(r - np.median(r))))
+
+
+def test_band_ground_disparity_is_unbiased_and_smooth() -> None:
+    # The downward path lags on the ground (-0.14 px here uncorrected, depth 1 % long) and one pixel's census
+    # costs scatter its sub-pixel position (0.10 px pixel to pixel); the thermal and VIS-NIR samples follow both.
+    pair = scene()[0]
+    cfg = StereoConfig(max_disparity_px=64, backend="native-sgm", ground_band=True)
+    d, _ = match(cfg)
+    e = np.where(pair.ground_mask, d - pair.disparity_px, np.nan)
+    assert abs(float(np.nanmean(e))) <= 0.03
+    assert _pixel_scatter_px(e) <= 0.05
+    raw, _ = match(cfg.replace(native_median_px=0))
+    assert _pixel_scatter_px(np.where(pair.ground_mask, raw - pair.disparity_px, np.nan)) > 0.07
+
+
+def test_lag_out_is_nan_where_the_disparity_is() -> None:
+    _, left, right = scene()
+    lg, rg = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+    z = np.zeros(lg.shape, np.int16)
+    lag = np.full(lg.shape, 7.0, np.float32)
+    kw = {**PARAMS, "uniqueness_pct": 10, "lr_max_diff_px": 1, "min_disparity_px": 0, "max_disparity_px": 63}
+    d = native.sgm_disparity(lg, rg, z, z + 63, lag_out=lag, **kw)
+    assert np.array_equal(np.isnan(lag), np.isnan(d))
+    assert np.all(np.abs(lag[np.isfinite(lag)]) <= 1.5)
+    assert np.array_equal(d, native.sgm_disparity(lg, rg, z, z + 63, **kw), equal_nan=True)
+    with pytest.raises(InputError, match="lag_out"):
+        native.sgm_disparity(lg, rg, z, z + 63, lag_out=np.zeros(lg.shape, np.float64), **kw)  # type: ignore[arg-type]
+
+
 def test_invalid_stays_nan_and_skipped_rows_are_nan() -> None:
     _, left, right = scene()
     cfg = StereoConfig(max_disparity_px=64, backend="native-sgm")
