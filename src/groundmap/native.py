@@ -136,7 +136,9 @@ def sgm_disparity(
     if lag_out is not None and (
         lag_out.dtype != np.float32 or lag_out.shape != a.shape or not lag_out.flags.c_contiguous
     ):
-        raise InputError(f"sgm_disparity: lag_out must be C-contiguous float32 {a.shape}, got {lag_out.dtype} {lag_out.shape}")
+        raise InputError(
+            f"sgm_disparity: lag_out must be C-contiguous float32 {a.shape}, got {lag_out.dtype} {lag_out.shape}"
+        )
     if band_rows < 1 or warmup_rows < 0 or n_threads < 1:
         raise InputError(
             f"sgm_disparity: band_rows >= 1, warmup_rows >= 0, n_threads >= 1, got {band_rows}, {warmup_rows}, "
