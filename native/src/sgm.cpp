@@ -363,7 +363,7 @@ struct BandMatcher {
 
   // per-thread buffers
   RowLayout lay_prev, lay_cur;
-  AlignedBuf C, S, Lv_prev[3], Lv_cur[3], Lh, zeros, scratch[4], Hs;
+  AlignedBuf C, S, Lv_prev[3], Lv_cur[3], Lh, Lr, zeros, scratch[4];
   std::vector<int16_t> minv_prev[3], minv_cur[3], minh;
   const int16_t *r_lo = nullptr, *r_hi = nullptr;  // this row's right census by j
   std::vector<int16_t> rmin, rarg, best;
@@ -420,8 +420,8 @@ struct BandMatcher {
     for (int k = 0; k < N; ++k) mins[k] = m[k];
   }
 
-  // Right to left at pixel x: the path from the right (overwriting the path from the left, no longer needed),
-  // the total T = S + L, the winner with uniqueness / range edge / sub-pixel, and the right view's minima.
+  // Right to left at pixel x: the path from the right (into Lr; Lh keeps the path from the left for the fit of the
+  // row paths), the total T = S + L, the winner with uniqueness / range edge / sub-pixel, the right view's minima.
   inline void finish_pixel(int x, const PathSource& src) {
     const int nb = lay_cur.nb[x], s0 = lay_cur.s[x], off = lay_cur.off[x];
     const V8 P1 = splat(P.p1), inf = splat(kInf);
@@ -429,14 +429,13 @@ struct BandMatcher {
     const int16_t* c = C.data() + off;
     int16_t* lh = Lh.data() + off;
     int16_t* t = S.data() + off;
-    int16_t* hs = Hs.data();
+    int16_t* lr = Lr.data() + off;  // the path from the right; lh keeps the path from the left
     V8 vmL = inf, vmT = inf;
     for (int j = 0; j < 8 * nb; j += 8) {
       const int16_t* q = src.p + j;
       const V8 nbr = vmin(loadu(q - 1), loadu(q + 1)) + P1;
       const V8 L = load(c + j) + vmin(vmin(loadu(q), base), nbr) - subv;
-      store(hs + j, load(lh + j) + L);  // lh still holds the path from the left: the two row paths' sum
-      store(lh + j, L);
+      store(lr + j, L);
       vmL = vmin(vmL, L);
       const V8 T = load(t + j) + L;
       store(t + j, T);
@@ -484,7 +483,7 @@ struct BandMatcher {
         // The same fit on the two row paths alone: the downward paths carry the rows above, so on a surface
         // whose disparity grows downwards (the ground) the total lags by a few rows' disparity change; the
         // row paths do not (noisier, unbiased). Their difference is the caller's lag estimate.
-        const int hm = hs[dr - 1], h0 = hs[dr], hp = hs[dr + 1];
+        const int hm = lh[dr - 1] + lr[dr - 1], h0 = lh[dr] + lr[dr], hp = lh[dr + 1] + lr[dr + 1];
         const int hslope = std::max(hm, hp) - h0;
         if (hslope > 0)
           dh = std::min(1.f, std::max(-1.f, static_cast<float>(hm - hp) / static_cast<float>(2 * hslope)));
@@ -574,11 +573,11 @@ struct BandMatcher {
       const size_t scratch_n = 8 * static_cast<size_t>(std::max(lay_cur.max_nb, lay_prev.max_nb)) + 24;
       if (zeros.v.size() * 8 < scratch_n) zeros.v.assign((scratch_n + 7) / 8, splat(0));
       for (auto& sc : scratch) sc.fit(scratch_n);
-      Hs.fit(scratch_n);
       C.fit(n);
       S.fit(n);
       for (int k = 0; k < 3; ++k) Lv_cur[k].fit(n);
       Lh.fit(n);
+      Lr.fit(n);
       int16_t* lv[3] = {Lv_cur[0].data(), Lv_cur[1].data(), Lv_cur[2].data()};
       int16_t* lh = Lh.data();
       for (int x = 0; x <= w; ++x) {  // the guards before each pixel and after the last: infinite path costs
@@ -586,6 +585,7 @@ struct BandMatcher {
                                : static_cast<size_t>(lay_cur.total - 8);
         for (int k = 0; k < 3; ++k) store(lv[k] + g, inf);
         store(lh + g, inf);
+        store(Lr.data() + g, inf);
       }
       r_lo = cr_lo + static_cast<size_t>(v) * n_j;
       r_hi = cr_hi + static_cast<size_t>(v) * n_j;
@@ -604,7 +604,7 @@ struct BandMatcher {
             best[x] = kNoMatch;
             continue;
           }
-          const PathSource src = source(x + 1 < w, lay_cur, lh, minh.data(), x + 1, x, 0, gl, gl);
+          const PathSource src = source(x + 1 < w, lay_cur, Lr.data(), minh.data(), x + 1, x, 0, gl, gl);
           finish_pixel(x, src);
         }
         float* o = out + row;

@@ -63,7 +63,9 @@ class NativeSgm:
         self.widened_fraction = 0.0  # share of pixels whose band the coarse pass widened in the last compute()
         self._fine_candidates = 0
         self._ground_cache: tuple[object, np.ndarray, np.ndarray, np.ndarray] | None = None
-        self._gradient_cache: tuple[np.ndarray, npt.NDArray[np.float32]] | None = None
+        self._ground_model_cache: (
+            tuple[np.ndarray, npt.NDArray[np.float32], np.float32, npt.NDArray[np.float32]] | None
+        ) = None
         self._fill_cache: npt.NDArray[np.float32] | None = None
 
     @property
@@ -246,8 +248,11 @@ class NativeSgm:
                 np.float32
             )
         invalid = np.isnan(d)
-        m = np.asarray(cv2.medianBlur(np.where(invalid, self._fill_cache, d), k), dtype=np.float32)
-        m[invalid | (np.abs(m) > BIG / 2)] = np.nan
+        np.copyto(d, self._fill_cache, where=invalid)
+        m = np.asarray(cv2.medianBlur(d, k), dtype=np.float32)
+        m[invalid] = np.nan
+        with np.errstate(invalid="ignore"):
+            m[np.abs(m) > BIG / 2] = np.nan
         return m
 
     def _remove_ground_lag(
@@ -264,26 +269,35 @@ class NativeSgm:
         on the demo, 4 on the paper profile) and k g is added back to the ground pixels: the bias goes, the
         total's lower noise stays. Obstacles (disparity constant down a face) are left alone.
         """
-        c = self.config
-        g_v = self._ground_gradient(ground)
+        mid, half, g_v = self._ground_model(ground)
+        # on the ground: within the ground band (NaN disparities compare False; lag is NaN exactly there)
+        diff = np.subtract(d, mid)
+        np.abs(diff, out=diff)
         with np.errstate(invalid="ignore"):
-            on_ground = (d >= ground - c.band_below_px) & (d <= ground + c.band_above_px) & np.isfinite(lag)
+            on_ground = diff <= half
         s = (slice(None, None, 2), slice(None, None, 2))  # every 4th pixel is plenty for one number a frame
         sel = on_ground[s]
         gs = g_v[s][sel]
         den = float(np.dot(gs, gs))
-        if sel.sum() < LAG_MIN_PIXELS or den <= 0:
+        if gs.size < LAG_MIN_PIXELS or den <= 0:
             return
-        k = float(np.dot(lag[s][sel].astype(np.float64), gs)) / den
+        k = float(np.dot(lag[s][sel], gs)) / den
         k = min(max(k, 0.0), LAG_MAX_ROWS)
-        d[on_ground] += np.float32(k) * g_v[on_ground]
+        np.multiply(g_v, np.float32(k), out=diff)
+        np.add(d, diff, out=d, where=on_ground)
 
-    def _ground_gradient(self, ground: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
-        """The ground disparity's change per row down the image (0 where unknown), cached per search."""
-        if self._gradient_cache is None or self._gradient_cache[0] is not ground:
-            g = np.gradient(ground, axis=0).astype(np.float32)
-            self._gradient_cache = (ground, np.nan_to_num(g, nan=0.0))
-        return self._gradient_cache[1]
+    def _ground_model(
+        self, ground: npt.NDArray[np.float32]
+    ) -> tuple[npt.NDArray[np.float32], np.float32, npt.NDArray[np.float32]]:
+        """The ground band's middle and half width, and the ground disparity's change per row down the image (0
+        where unknown), cached per search."""
+        if self._ground_model_cache is None or self._ground_model_cache[0] is not ground:
+            c = self.config
+            g = np.nan_to_num(np.gradient(ground, axis=0).astype(np.float32), nan=0.0)
+            mid = (ground + np.float32((c.band_above_px - c.band_below_px) / 2)).astype(np.float32)
+            half = np.float32((c.band_above_px + c.band_below_px) / 2)
+            self._ground_model_cache = (ground, mid, half, g)
+        return self._ground_model_cache[1], self._ground_model_cache[2], self._ground_model_cache[3]
 
 
 register_backend(NativeSgm.name, NativeSgm)
