@@ -1,7 +1,8 @@
-"""Issue 14's bar: the architecture refactor leaves what a run produces unchanged.
+"""What a run produces does not change unless a change means it to (issue 14's bar, kept as a guard).
 
-The fixtures were made once, from main before the refactor (commit caa26df), with
-``python tests/regression_snapshot.py RUN_DIR tests/data/regression/NAME.npz``:
+The fixtures were made from main before the refactor of issue 14 (commit caa26df) and re-made once by issue 15,
+whose native matcher, odometry and VIS-NIR changes alter the outputs on purpose (docs/performance.md gives the
+accuracy before and after), with ``python tests/regression_snapshot.py RUN_DIR tests/data/regression/NAME.npz``:
 
 - ``demo_seed7.npz``: ``groundmap demo`` (grass-to-paved, 14 s, demo profile, seed 7);
 - ``tour40_seed3.npz``: ``groundmap simulate REC --scenario tour --duration-s 40 --seed 3`` then
@@ -27,12 +28,12 @@ pytestmark = pytest.mark.slow
 FIXTURES = Path(__file__).parent / "data" / "regression"
 
 
-def test_the_demo_run_is_unchanged_by_the_refactor(demo_run: Path) -> None:
+def test_the_demo_run_is_unchanged(demo_run: Path) -> None:
     problems = differences(load(FIXTURES / "demo_seed7.npz"), snapshot(demo_run))
     assert not problems, "\n".join(problems)
 
 
-def test_a_40_s_tour_run_is_unchanged_by_the_refactor(tmp_path: Path) -> None:
+def test_a_40_s_tour_run_is_unchanged(tmp_path: Path) -> None:
     rec = simulate(tmp_path / "tour", scenario="tour", duration_s=40.0, profile="demo", seed=3)
     out = tmp_path / "run"
     run_recording(rec, out, progress=False)
