@@ -52,3 +52,13 @@ def test_a_broken_pair_is_skipped_with_its_warning_in_order(sim_recording, tmp_p
     assert con["warnings"] == seq["warnings"]
     assert any(frames[3].stem in w for w in con["warnings"])
     _same_numbers(tmp_path / "seq", tmp_path / "con")
+
+
+def test_the_progress_bar_counts_every_message_the_run_will_take(sim_recording):
+    from groundmap.io import open_recording
+    from groundmap.runner import progress_total
+    from groundmap.types import Sensor
+
+    rec = open_recording(sim_recording)
+    for use in (rec.sensors, {Sensor.STEREO}, {Sensor.IMU, Sensor.THERMAL}):
+        assert progress_total(rec, use) == sum(1 for _ in rec.messages(use)) > 0

@@ -30,6 +30,7 @@ from groundmap.config import section_to_dict
 from groundmap.errors import GroundmapError, RecordingError, RigError
 from groundmap.eval.changes import score_changes
 from groundmap.io import open_recording
+from groundmap.io.base import Recording
 from groundmap.io.estimation import read_truth_changes, write_changes, write_patch_table
 from groundmap.io.tum import write_tum
 from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
@@ -51,6 +52,12 @@ class ReportWriter(Protocol):
     def __call__(
         self, out: Path, result: PipelineResult, doc: dict[str, Any], *, truth_change_ns: list[int]
     ) -> None: ...
+
+
+def progress_total(rec: Recording, use: set[Sensor]) -> int:
+    """How many messages ``rec.messages(use)`` gives: a stereo pair is one (its right image is not counted)."""
+    by_stream = {"left": Sensor.STEREO, **{s.value: s for s in Sensor}}  # StreamSummary.name -> its sensor
+    return sum(s.count for s in rec.summary() if by_stream.get(s.name) in use)
 
 
 def run_recording(
@@ -101,7 +108,7 @@ def run_recording(
         visnir_wavelengths_nm=rec.visnir_wavelengths_nm(),
         on_warning=lambda w: say(f"warning: {w}"),
     )
-    total = sum(s.count for s in rec.summary() if s.name != "right" and s.sensor in use)
+    total = progress_total(rec, use)
     t_wall = time.perf_counter()
     span: list[int] = []
     try:
