@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import rasterio
 
 from groundmap.cli.main import main
 from groundmap.io.tum import read_tum
@@ -234,3 +235,17 @@ def test_vibration_is_run_on_the_imu_and_odometry_and_gives_the_same_changes(tmp
         == 0
     )
     assert json.loads((tmp_path / "opt" / "changes.json").read_text()) == run_doc
+
+
+def test_8_bit_thermal_images_are_skipped_with_one_warning_not_turned_into_temperatures(sim_recording, tmp_path):
+    """An 8-bit grey thermal image (a preview, not radiometric counts) gave a -90 degC layer without a word."""
+    rec = shutil.copytree(sim_recording, tmp_path / "rec")
+    frames = sorted((rec / "thermal0" / "data").glob("*.png"))
+    for f in frames:
+        counts = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(f), (counts >> 8).astype(np.uint8))
+    doc = run_recording(rec, tmp_path / "run", progress=False, report=None)
+    said = [w for w in doc["warnings"] if "thermal image is uint8" in w]
+    assert len(said) == 1 and frames[0].parent.name in said[0] and "times in all" in said[0]
+    with rasterio.open(tmp_path / "run" / "layers" / "thermal.tif") as src:
+        assert np.isnan(src.read(1)).all()

@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 import numpy.typing as npt
 
-from groundmap.errors import GroundmapError
+from groundmap.errors import GroundmapError, RecordingError
 from groundmap.fusion.config import FusionConfig
 from groundmap.fusion.imu import AttitudeFilter, dynamic_acceleration_earth
 from groundmap.fusion.spectral import LayerBands, ndvi_from_channels
@@ -67,10 +67,19 @@ class ThermalStage:
             return out
         best = self._frames[int(index[0])]
         try:
+            counts = best.counts.load()
+            if counts.dtype != np.uint16 or counts.ndim != 2:
+                # an 8-bit or colour image (a preview, a screenshot) is no radiometric count: its gain and offset
+                # would turn it into temperatures 100 degC off without a word
+                raise RecordingError(
+                    f"thermal image is {counts.dtype} with shape {counts.shape}; the rig's radiometric model needs "
+                    "one-channel 16-bit counts (uint16)",
+                    best.counts.path,
+                )
             sample = sample_thermal_from_trajectory(
                 points_left_m,
                 t_ns,
-                best.counts.load(),
+                counts,
                 best.t_ns,
                 self.thermal,
                 trajectory,
