@@ -298,3 +298,37 @@ def test_installed_console_script_reports_version_and_help():
     assert v.startswith(f"groundmap {__version__}") and "native core ABI" in v
     h = subprocess.run([str(exe), "--help"], capture_output=True, text=True, check=True).stdout
     assert "info" in h
+
+
+def _imu_csv(rec: Path) -> Path:
+    return rec / "imu0" / "data.csv"
+
+
+def test_an_imu_file_with_a_column_missing_or_a_quaternion_on_some_rows_is_refused(rig, tmp_path):
+    """A missing column shifted gyro into accel and dropped coverage, with only 'IMU gives no orientation'."""
+    write_recording(tmp_path / "rec", rig)
+    csv = _imu_csv(tmp_path / "rec")
+    lines = csv.read_text().splitlines()
+    good = [ln for ln in lines if not ln.startswith("#")]
+    csv.write_text("\n".join([lines[0], *(",".join(ln.split(",")[:-1]) for ln in good)]) + "\n")  # 10 columns
+    with pytest.raises(RecordingError, match=r"data.csv: IMU rows have 10 columns; every row must have 7 .* or 11"):
+        open_recording(tmp_path / "rec")
+    half = [ln if i % 2 else ",".join(ln.split(",")[:7]) for i, ln in enumerate(good)]  # quaternion on half
+    csv.write_text("\n".join([lines[0], *half]) + "\n")
+    with pytest.raises(RecordingError, match=r"IMU rows have 7, 11 columns"):
+        open_recording(tmp_path / "rec")
+
+
+def test_imu_accelerations_in_g_are_refused_with_the_unit_named(rig, tmp_path):
+    write_recording(tmp_path / "rec", rig)
+    csv = _imu_csv(tmp_path / "rec")
+    lines = csv.read_text().splitlines()
+    out = [lines[0]]
+    for ln in lines[1:]:
+        c = ln.split(",")
+        c[4:7] = [f"{float(v) / 9.81:.6g}" for v in c[4:7]]
+        out.append(",".join(c))
+    csv.write_text("\n".join(out) + "\n")
+    with pytest.raises(RecordingError, match=r"median magnitude of 0.99\d* m/s\^2 .* looks like it is in g"):
+        open_recording(tmp_path / "rec")
+    assert main(["info", str(tmp_path / "rec")]) != 0  # one clean line, no traceback

@@ -129,6 +129,39 @@ def _floats(rows: list[list[str]], ncols: int, path: Path) -> FloatArray:
     return arr
 
 
+def _imu_width(rows: list[list[str]], path: Path) -> int:
+    """6 (gyro, accel) or 10 (and the quaternion wxyz) values after the stamp, the same on every row: a column
+    missing or a quaternion on some rows only would shift or drop values without a word."""
+    widths = sorted({len(r) - (1 if r and r[-1] == "" else 0) for r in rows})  # a trailing comma is no column
+    if widths and (len(widths) > 1 or widths[0] not in (6, 10)):
+        counts = ", ".join(str(w + 1) for w in widths)
+        raise RecordingError(
+            f"IMU rows have {counts} columns; every row must have 7 (t_ns, gyro xyz rad/s, accel xyz m/s^2) "
+            "or 11 (and the orientation quaternion w, x, y, z)",
+            path,
+        )
+    return widths[0] if widths else 6
+
+
+#: The median specific force of a ground vehicle's IMU is gravity's 9.81 m/s^2 give or take its vibration; far
+#: outside this range the accelerometer is in g (1.0), in another unit, or its columns are not the accelerometer.
+GRAVITY_RANGE_MPS2 = (5.0, 20.0)
+
+
+def _check_gravity(accel_mps2: FloatArray, path: Path) -> None:
+    if accel_mps2.shape[0] == 0:
+        return
+    g = float(np.median(np.linalg.norm(accel_mps2, axis=1)))
+    lo, hi = GRAVITY_RANGE_MPS2
+    if not lo <= g <= hi:
+        hint = " (the accelerometer looks like it is in g: groundmap needs m/s^2)" if 0.5 <= g <= 2.0 else ""
+        raise RecordingError(
+            f"IMU accelerations have a median magnitude of {g:.3g} m/s^2 over {accel_mps2.shape[0]} samples, where "
+            f"gravity alone gives 9.81{hint}; check the unit and the column order (t_ns, gyro xyz, accel xyz)",
+            path,
+        )
+
+
 def find_root(path: Path) -> Path:
     """The folder holding the stream folders: ``path`` itself or its ``mav0`` (EuRoC)."""
     path = Path(path)
@@ -197,8 +230,9 @@ class FolderRecording:
             return StreamIndex(name, folder, t)
         if name == "imu":
             t, rows = _read_csv(csv, 7)
-            has_q = bool(rows) and all(len(r) >= 10 for r in rows)
+            has_q = _imu_width(rows, csv) == 10
             vals = _floats(rows, 10 if has_q else 6, csv)
+            _check_gravity(vals[:, 3:6], csv)
             self._imu_rows = (t, vals, has_q)
             return StreamIndex(name, folder, t)
         t, rows = _read_csv(csv, 8)
