@@ -249,3 +249,16 @@ def test_8_bit_thermal_images_are_skipped_with_one_warning_not_turned_into_tempe
     assert len(said) == 1 and frames[0].parent.name in said[0] and "times in all" in said[0]
     with rasterio.open(tmp_path / "run" / "layers" / "thermal.tif") as src:
         assert np.isnan(src.read(1)).all()
+
+
+def test_a_rig_for_other_image_sizes_stops_the_run_with_the_cause(sim_recording, tmp_path, capsys):
+    """A wrong stereo resolution in the rig skipped every frame and wrote an empty map with exit 0."""
+    rec = shutil.copytree(sim_recording, tmp_path / "rec")
+    rig = (rec / "rig.yaml").read_text()
+    (rec / "rig.yaml").write_text(
+        rig.replace("width_px: 640", "width_px: 1280").replace("height_px: 480", "height_px: 960")
+    )
+    assert main(["run", str(rec), "--out", str(tmp_path / "o"), "-q"]) == 1
+    err = capsys.readouterr().err
+    assert "left image is 640x480, the rig says 1280x960" in err and "is this the recording's rig" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) <= 3

@@ -17,6 +17,10 @@ class InputError(GroundmapError, ValueError):
     """An argument or array does not have the expected shape, dtype or value."""
 
 
+class ImageSizeError(InputError):
+    """An image is not the size the rig's calibration is for."""
+
+
 class ConfigError(GroundmapError, ValueError):
     """A configuration file or section is invalid."""
 

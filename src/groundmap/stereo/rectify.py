@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
-from groundmap.errors import InputError
+from groundmap.errors import ImageSizeError, InputError
 from groundmap.geometry import FloatArray
 from groundmap.rig import CameraModelName, StereoRig
 
@@ -134,7 +134,7 @@ class StereoRectification:
         w, h = self.size_px
         for name, img in (("left", left), ("right", right)):
             if img.shape[1] != w or img.shape[0] != h:
-                raise InputError(f"{name} image is {img.shape[1]}x{img.shape[0]}, the rig says {w}x{h}")
+                raise ImageSizeError(f"{name} image is {img.shape[1]}x{img.shape[0]}, the rig says {w}x{h}")
         if self.is_identity:
             return left, right
         return (cv2.remap(left, *self.maps_left, interpolation), cv2.remap(right, *self.maps_right, interpolation))
