@@ -221,6 +221,14 @@ void accumulate(const double* xyz, const A* attrs, int64_t b, int64_t e, int64_t
   std::vector<int64_t> run_n_any(KF > 0 ? 0 : static_cast<size_t>(k), 0);
   double* run_attr = KF > 0 ? run_attr_fixed.data() : run_attr_any.data();
   int64_t* run_n = KF > 0 ? run_n_fixed.data() : run_n_any.data();
+  auto start_run = [&](int64_t key, int64_t slot) {  // a new run of points in one voxel
+    run_key = key;
+    run_slot = slot;
+    run_count = 0;
+    run_xyz[0] = run_xyz[1] = run_xyz[2] = 0.0;
+    std::fill(run_attr, run_attr + k, 0.0);
+    std::fill(run_n, run_n + k, 0);
+  };
   auto flush = [&]() {
     if (run_slot < 0) return;
     double* r = s.rec(static_cast<size_t>(run_slot));
@@ -250,12 +258,7 @@ void accumulate(const double* xyz, const A* attrs, int64_t b, int64_t e, int64_t
           next.push_back(h);
           h = static_cast<int32_t>(slot);
         }
-        run_key = key;
-        run_slot = slot;
-        run_count = 0;
-        run_xyz[0] = run_xyz[1] = run_xyz[2] = 0.0;
-        std::fill(run_attr, run_attr + k, 0.0);
-        std::fill(run_n, run_n + k, 0);
+        start_run(key, slot);
         goto add_point;
       }
       Cached& cached = cache[static_cast<size_t>((static_cast<uint64_t>(key) * 0x9E3779B97F4A7C15ull) >> 52)];
@@ -268,12 +271,7 @@ void accumulate(const double* xyz, const A* attrs, int64_t b, int64_t e, int64_t
         cached = Cached{key, slot};
         if (inserted) s.add(key);
       }
-      run_key = key;
-      run_slot = slot;
-      run_count = 0;
-      run_xyz[0] = run_xyz[1] = run_xyz[2] = 0.0;
-      std::fill(run_attr, run_attr + k, 0.0);
-      std::fill(run_n, run_n + k, 0);
+      start_run(key, slot);
     }
   add_point:
     run_xyz[0] += x;
