@@ -272,3 +272,94 @@ def test_bad_inputs_raise_input_error() -> None:
         native.sgm_disparity(g, g, z, z, **PARAMS, min_disparity_px=0, max_disparity_px=15, n_threads=0)
     with pytest.raises(ConfigError, match="native_p2"):
         StereoConfig(native_p1=50, native_p2=40)
+
+
+def _opencv_speckle(d: np.ndarray, glo: int, window: int, range_px: int) -> np.ndarray:
+    """The speckle step as it ran before the compiled one: numpy fixed point, cv2.filterSpeckles, NaN."""
+    d = d.copy()
+    invalid = (glo - 1) * 16
+    fixed_f = np.rint(np.multiply(d, np.float32(16.0)))
+    fixed = np.nan_to_num(fixed_f, nan=invalid).astype(np.int16)
+    cv2.filterSpeckles(fixed, invalid, window, 16 * range_px)
+    d[fixed == invalid] = np.nan
+    return d
+
+
+def test_native_speckle_filter_removes_exactly_the_pixels_opencv_removes() -> None:
+    rng = np.random.default_rng(3)
+    removed = 0
+    for _ in range(150):
+        h, w = int(rng.integers(1, 50)), int(rng.integers(1, 70))
+        glo = int(rng.integers(-3, 5))
+        blocks = rng.integers(glo, glo + 12, size=(h // 4 + 1, w // 4 + 1)).astype(np.float32)
+        noise = rng.normal(0, rng.choice([0.1, 0.8, 2.0]), (h, w)).astype(np.float32)
+        d = np.maximum(np.kron(blocks, np.ones((4, 4), np.float32))[:h, :w] + noise, glo).astype(np.float32)
+        d[rng.random((h, w)) < rng.choice([0.0, 0.1, 0.4])] = np.nan
+        d[rng.random((h, w)) < 0.02] = glo - 1  # exactly OpenCV's invalid value: invalid too
+        d[rng.random((h, w)) < 0.02] = glo + 0.53125  # exact halves of 1/16 px: numpy rounds them to even
+        window, range_px = int(rng.integers(0, 40)), int(rng.integers(0, 3))
+        ref = _opencv_speckle(d, glo, window, range_px)
+        removed += int(np.isnan(ref).sum() - np.isnan(d).sum())
+        for threads in (1, 3):
+            out = d.copy()
+            native.core().sgm_speckle(out, (glo - 1) * 16, window, 16 * range_px, -1, 0.0, threads)
+            assert np.array_equal(out, ref, equal_nan=True)
+    assert removed > 1000  # the cases did remove regions
+
+
+def test_native_speckle_fill_and_left_check() -> None:
+    d = np.full((4, 6), 3.0, np.float32)
+    d[0, 0] = np.nan
+    d[2, 1] = 2.5  # x - d < 0
+    d[3, 5] = 9.0  # a one-pixel region
+    native.core().sgm_speckle(d, -16, 1, 32, 8, 1e4, 1)
+    invalid = np.zeros(d.shape, bool)
+    invalid[0, 0] = invalid[2, 1] = invalid[3, 5] = True
+    invalid[:, :3] |= np.arange(3)[None, :] - 3.0 < 0  # every column left of d = 3
+    checker = np.where((np.arange(4)[:, None] + np.arange(6)[None, :]) % 2 == 0, -1e4, 1e4)
+    assert np.array_equal(d[invalid], checker[invalid].astype(np.float32))
+    assert np.all(d[~invalid] == 3.0)
+
+
+def test_native_post_processing_equals_the_numpy_opencv_chain() -> None:
+    """compute() (compiled speckle step, fill, median restore) gives the previous numpy + OpenCV chain's
+    disparity bit for bit: kernel, speckle, matches left of the image dropped (band), ground lag, median."""
+    for banded in (False, True):
+        cfg = StereoConfig(max_disparity_px=64, backend="native-sgm", ground_band=banded)
+        got, proc = match(cfg)
+        backend = proc.backend
+        assert isinstance(backend, NativeSgm)
+        _, left, right = scene()
+        lg, rg = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+        glo, ghi = backend.global_range
+        search = proc.search
+        h, w = lg.shape
+        if banded:
+            assert search.ground_disparity_px is not None
+            lo, hi = backend._band(lg, rg, search.ground_disparity_px)
+        else:
+            lo = np.broadcast_to(search.lo_px.astype(np.int16)[:, None], (h, w))
+            hi = np.broadcast_to(search.hi_px.astype(np.int16)[:, None], (h, w))
+        lag = np.empty((h, w), np.float32)
+        c = cfg
+        d = native.sgm_disparity(
+            lg, rg, np.ascontiguousarray(lo), np.ascontiguousarray(hi), p1=c.native_p1, p2=c.native_p2,
+            p2_edge=c.native_p2_edge,
+            uniqueness_pct=c.native_band_uniqueness_pct if banded else c.native_uniqueness_pct,
+            lr_max_diff_px=c.native_band_lr_max_diff_px if banded else c.native_lr_max_diff_px,
+            min_disparity_px=glo, max_disparity_px=ghi, n_threads=backend.n_threads, n_paths=c.native_paths,
+            band_rows=max(16, -(-h // 8)), warmup_rows=16, lag_out=lag if banded else None,
+        )  # fmt: skip
+        d = _opencv_speckle(d, glo, c.speckle_window_px, c.speckle_range_px)
+        if banded:
+            d[np.arange(w, dtype=np.float32)[None, :] - d < 0] = np.nan
+            assert search.ground_disparity_px is not None
+            backend._remove_ground_lag(d, lag, search.ground_disparity_px)
+        fill = np.where((np.arange(h)[:, None] + np.arange(w)[None, :]) % 2 == 0, -1e4, 1e4).astype(np.float32)
+        invalid = np.isnan(d)
+        np.copyto(d, fill, where=invalid)
+        ref = cv2.medianBlur(d, c.native_median_px)
+        ref[invalid] = np.nan
+        ref[np.abs(ref) > 5e3] = np.nan
+        assert np.isfinite(ref).mean() > 0.8
+        assert np.array_equal(got, ref, equal_nan=True), banded

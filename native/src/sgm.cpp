@@ -15,6 +15,7 @@
 #include <cmath>
 #include <cstring>
 #include <limits>
+#include <memory>
 #include <thread>
 #include <vector>
 
@@ -665,6 +666,162 @@ void sgm_disparity(const uint8_t* left, const uint8_t* right, int h, int w, cons
     matchers[static_cast<size_t>(t)].run_band(band * params.band_rows, std::min(h, (band + 1) * params.band_rows),
                                               out, lag_out);
   });
+}
+
+}  // namespace groundmap
+
+// ---------------------------------------------------------------------------------------------------------
+// Post-processing of a disparity image: OpenCV's speckle filter, exactly, without the round trip through
+// numpy's fixed-point copies (issue 15: ~27 CPU ms a 1600x1200 frame went to filterSpeckles and its passes).
+//
+// filterSpeckles removes every 4-connected region of at most max_size pixels, where neighbours belong together
+// when both are valid and their 1/16 px values differ by at most max_diff. The regions are the connected
+// components of that graph, so any labelling gives OpenCV's result: here runs of horizontally connected pixels
+// are labelled per row (threads over rows), then runs touching across rows are joined by union-find, band by
+// band in parallel (a band's unions touch only its own runs), then across the band boundaries.
+namespace groundmap {
+namespace {
+
+struct RunForest {
+  std::vector<int32_t> parent, size;
+  int32_t find(int32_t a) {
+    while (parent[static_cast<size_t>(a)] != a) {
+      const int32_t g = parent[static_cast<size_t>(parent[static_cast<size_t>(a)])];
+      parent[static_cast<size_t>(a)] = g;  // path halving
+      a = g;
+    }
+    return a;
+  }
+  void join(int32_t a, int32_t b) {
+    a = find(a);
+    b = find(b);
+    if (a == b) return;
+    if (size[static_cast<size_t>(a)] < size[static_cast<size_t>(b)]) std::swap(a, b);
+    parent[static_cast<size_t>(b)] = a;
+    size[static_cast<size_t>(a)] += size[static_cast<size_t>(b)];
+  }
+};
+
+}  // namespace
+
+void disparity_speckle(float* d, int h, int w, const SpeckleParams& sp) {
+  const size_t n = static_cast<size_t>(h) * w;
+  const int bad = sp.invalid_fixed, md = sp.max_diff;
+  // Kept per calling thread between frames (fresh pages cost more than the passes that fill them): the 1/16 px
+  // values OpenCV would see (bad = invalid) and each row's runs as [x0, x1) pairs.
+  thread_local std::vector<int16_t> fx_buf;
+  thread_local std::vector<std::vector<int32_t>> runs_buf;
+  if (fx_buf.size() < n) fx_buf.resize(n);
+  if (runs_buf.size() < static_cast<size_t>(h)) runs_buf.resize(static_cast<size_t>(h));
+  std::vector<std::vector<int32_t>>& runs = runs_buf;  // the caller's: the worker threads' thread_local differ
+  int16_t* fx = fx_buf.data();
+  std::vector<int32_t> row_off(static_cast<size_t>(h) + 1, 0);
+  // 1. fixed point, then the row's runs: a run is a maximal stretch of valid pixels whose neighbours differ by
+  // at most max_diff
+  parallel_for(h, sp.n_threads, [&](int y, int) {
+    const float* dr = d + static_cast<size_t>(y) * w;
+    int16_t* f = fx + static_cast<size_t>(y) * w;
+    for (int x = 0; x < w; ++x) {
+      const float v = dr[x];
+      // round half to even by the 1.5 * 2^23 trick (exact for |16 v| < 2^22; nearbyint is a library call on
+      // baseline x86-64), then numpy's float -> int16 cast; NaN is invalid
+      const float r16 = (v * 16.f + 12582912.f) - 12582912.f;
+      f[x] = v == v ? static_cast<int16_t>(static_cast<int>(r16)) : static_cast<int16_t>(bad);
+    }
+    std::vector<int32_t>& r = runs[static_cast<size_t>(y)];
+    r.clear();
+    bool pv = false;
+    int prev = 0;
+    for (int x = 0; x < w; ++x) {
+      const int q = f[x];
+      const bool v = q != bad;
+      if (!(pv && v && std::abs(q - prev) <= md)) {
+        if (pv) r.push_back(x);
+        if (v) r.push_back(x);
+      }
+      pv = v;
+      prev = q;
+    }
+    if (pv) r.push_back(w);
+    row_off[static_cast<size_t>(y) + 1] = static_cast<int32_t>(r.size() / 2);
+  });
+  for (int y = 0; y < h; ++y) row_off[static_cast<size_t>(y) + 1] += row_off[static_cast<size_t>(y)];
+  const int32_t n_runs = row_off[static_cast<size_t>(h)];
+  RunForest uf;
+  uf.parent.resize(static_cast<size_t>(n_runs));
+  uf.size.resize(static_cast<size_t>(n_runs));
+  for (int y = 0; y < h; ++y) {
+    const std::vector<int32_t>& r = runs[static_cast<size_t>(y)];
+    for (size_t k = 0; k < r.size() / 2; ++k) {
+      const size_t id = static_cast<size_t>(row_off[static_cast<size_t>(y)]) + k;
+      uf.parent[id] = static_cast<int32_t>(id);
+      uf.size[id] = r[2 * k + 1] - r[2 * k];
+    }
+  }
+  // 2. join the runs of rows y - 1 and y that overlap and touch somewhere (a vertical pair within max_diff)
+  auto join_rows = [&](int y) {
+    const int16_t *fa = fx + static_cast<size_t>(y - 1) * w, *fb = fa + w;
+    const std::vector<int32_t>&ra = runs[static_cast<size_t>(y) - 1], &rb = runs[static_cast<size_t>(y)];
+    const int32_t oa = row_off[static_cast<size_t>(y) - 1], ob = row_off[static_cast<size_t>(y)];
+    size_t i = 0, j = 0;
+    while (i < ra.size() && j < rb.size()) {
+      const int lo = std::max(ra[i], rb[j]), hi = std::min(ra[i + 1], rb[j + 1]);
+      for (int x = lo; x < hi; ++x)
+        if (std::abs(int(fa[x]) - int(fb[x])) <= md) {
+          uf.join(oa + static_cast<int32_t>(i / 2), ob + static_cast<int32_t>(j / 2));
+          break;
+        }
+      if (ra[i + 1] < rb[j + 1])
+        i += 2;
+      else
+        j += 2;
+    }
+  };
+  const int n_bands = std::max(1, std::min(sp.n_threads, h / 32));
+  const int band_h = (h + n_bands - 1) / n_bands;
+  parallel_for(n_bands, sp.n_threads, [&](int b, int) {  // a band's unions touch only its own runs
+    for (int y = std::max(1, b * band_h + 1); y < std::min(h, (b + 1) * band_h); ++y) join_rows(y);
+  });
+  for (int b = 1; b < n_bands; ++b)
+    if (b * band_h < h) join_rows(b * band_h);
+  // 3. runs of small regions, then the output: invalid pixels (gaps between runs, removed runs, and with
+  // left_check_max_d >= 0 matches left of the right image) NaN or the median's fill
+  std::vector<uint8_t> removed(static_cast<size_t>(n_runs));
+  for (int32_t i = 0; i < n_runs; ++i)
+    removed[static_cast<size_t>(i)] = uf.size[static_cast<size_t>(uf.find(i))] <= sp.max_size;
+  const float nan = std::numeric_limits<float>::quiet_NaN();
+  // d <= left_check_max_d: x - d < 0 is possible only left of column left_check_max_d + 1
+  const int x_check = std::min(w, sp.left_check_max_d + 1);
+  parallel_for(h, sp.n_threads, [&](int y, int) {
+    float* dr = d + static_cast<size_t>(y) * w;
+    const std::vector<int32_t>& r = runs[static_cast<size_t>(y)];
+    const uint8_t* rm = removed.data() + row_off[static_cast<size_t>(y)];
+    auto invalidate = [&](int x0, int x1) {
+      if (sp.fill_big > 0)
+        for (int x = x0; x < x1; ++x) dr[x] = (x + y) % 2 == 0 ? -sp.fill_big : sp.fill_big;
+      else
+        for (int x = x0; x < x1; ++x) dr[x] = nan;
+    };
+    int x_end = 0;  // end of the previous run
+    for (size_t k = 0; k < r.size() / 2; ++k) {
+      const int x0 = r[2 * k], x1 = r[2 * k + 1];
+      invalidate(x_end, x0);
+      if (rm[k]) {
+        invalidate(x0, x1);
+      } else {
+        for (int x = x0; x < std::min(x1, x_check); ++x)
+          if (static_cast<float>(x) - dr[x] < 0.f) invalidate(x, x + 1);
+      }
+      x_end = x1;
+    }
+    invalidate(x_end, w);
+  });
+}
+
+void median_restore(float* m, const float* filled, size_t n, float big) {
+  const float half = big / 2, nan = std::numeric_limits<float>::quiet_NaN();
+  for (size_t i = 0; i < n; ++i)
+    if (std::abs(filled[i]) > half || std::abs(m[i]) > half) m[i] = nan;
 }
 
 }  // namespace groundmap

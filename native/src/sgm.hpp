@@ -10,6 +10,7 @@
 // a pixel's range (that is not the edge of the global range) is invalid: the match may lie outside the band.
 #pragma once
 
+#include <cstddef>
 #include <cstdint>
 
 namespace pybind11 {
@@ -39,6 +40,24 @@ struct SgmParams {
 // downward paths' lag on surfaces slanted in v, plus noise); NaN elsewhere.
 void sgm_disparity(const uint8_t* left, const uint8_t* right, int h, int w, const int16_t* lo, const int16_t* hi,
                    const SgmParams& params, float* out, float* lag_out = nullptr);
+
+struct SpeckleParams {
+  int invalid_fixed = -16;   // OpenCV's newVal: the 1/16 px value of an invalid pixel ((global_lo - 1) * 16)
+  int max_size = 100;        // regions of at most this many pixels are removed (0: none)
+  int max_diff = 32;         // neighbours whose 1/16 px values differ by at most this belong together
+  int left_check_max_d = -1; // >= 0: after the filter, invalid where x - d < 0 (the match has no right pixel);
+                             // d never exceeds this (the kernel's global_hi), so only columns up to it are checked
+  float fill_big = 0.f;      // > 0: invalid pixels become -fill_big / +fill_big on alternate pixels (the input of
+                             // the median, see native_sgm.py), else NaN
+  int n_threads = 1;
+};
+
+// In place on d ((h, w) float32, NaN = invalid): OpenCV's filterSpeckles(round(16 d), invalid_fixed, max_size,
+// max_diff) with the pixels it invalidates (and those at invalid_fixed) made invalid; the same pixels, bit for bit.
+void disparity_speckle(float* d, int h, int w, const SpeckleParams& params);
+
+// m[i] = NaN where |filled[i]| or |m[i]| > big / 2 (the median's fill, or a window mostly invalid).
+void median_restore(float* m, const float* filled, size_t n, float big);
 
 // Python binding of this file's kernels (called from PYBIND11_MODULE).
 void bind_sgm(pybind11::module_& m);

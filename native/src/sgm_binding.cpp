@@ -59,6 +59,46 @@ py::array_t<float> py_sgm_disparity(U8 left, U8 right, I16 lo, I16 hi, int p1, i
   return out;
 }
 
+using F32 = py::array_t<float, py::array::c_style>;
+
+F32 writeable_f32(py::object a, const char* name) {
+  auto arr = a.cast<F32>();
+  if (!arr.writeable() || arr.ndim() != 2 || arr.ptr() != a.ptr())
+    throw std::invalid_argument(std::string(name) + " must be a writeable C-contiguous float32 (H, W) array");
+  return arr;
+}
+
+void py_sgm_speckle(py::object disparity, int invalid_fixed, int max_size, int max_diff, int left_check_max_d,
+                    float fill_big, int n_threads) {
+  F32 d = writeable_f32(disparity, "disparity");
+  if (max_size < 0 || max_diff < 0 || n_threads < 1 || !(fill_big >= 0))
+    throw std::invalid_argument("need max_size >= 0, max_diff >= 0, fill_big >= 0 and n_threads >= 1");
+  if (invalid_fixed < -32768 || invalid_fixed > 32767) throw std::invalid_argument("invalid_fixed must fit int16");
+  groundmap::SpeckleParams P;
+  P.invalid_fixed = invalid_fixed;
+  P.max_size = max_size;
+  P.max_diff = max_diff;
+  P.left_check_max_d = left_check_max_d;
+  P.fill_big = fill_big;
+  P.n_threads = n_threads;
+  const int h = static_cast<int>(d.shape(0)), w = static_cast<int>(d.shape(1));
+  float* p = d.mutable_data();
+  py::gil_scoped_release release;
+  groundmap::disparity_speckle(p, h, w, P);
+}
+
+void py_sgm_median_restore(py::object median, py::object filled, float big) {
+  F32 m = writeable_f32(median, "median");
+  auto f = filled.cast<F32>();
+  if (f.ndim() != 2 || f.shape(0) != m.shape(0) || f.shape(1) != m.shape(1) || f.ptr() != filled.ptr())
+    throw std::invalid_argument("filled must be a C-contiguous float32 array of the median's shape");
+  float* pm = m.mutable_data();
+  const float* pf = f.data();
+  const size_t n = static_cast<size_t>(m.size());
+  py::gil_scoped_release release;
+  groundmap::median_restore(pm, pf, n, big);
+}
+
 }  // namespace
 
 namespace groundmap {
@@ -68,6 +108,9 @@ void bind_sgm(py::module_& m) {
         py::arg("p1"), py::arg("p2"), py::arg("p2_edge"), py::arg("uniqueness_pct"), py::arg("disp12_max_diff"), py::arg("global_lo"),
         py::arg("global_hi"), py::arg("band_rows"), py::arg("warmup_rows"), py::arg("n_threads"),
         py::arg("n_paths") = 5, py::arg("lag_out") = py::none());
+  m.def("sgm_speckle", &py_sgm_speckle, py::arg("disparity"), py::arg("invalid_fixed"), py::arg("max_size"),
+        py::arg("max_diff"), py::arg("left_check_max_d"), py::arg("fill_big"), py::arg("n_threads"));
+  m.def("sgm_median_restore", &py_sgm_median_restore, py::arg("median"), py::arg("filled"), py::arg("big"));
 }
 
 }  // namespace groundmap

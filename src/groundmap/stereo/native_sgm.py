@@ -66,7 +66,6 @@ class NativeSgm:
         self._ground_model_cache: (
             tuple[np.ndarray, npt.NDArray[np.float32], np.float32, npt.NDArray[np.float32]] | None
         ) = None
-        self._fill_cache: npt.NDArray[np.float32] | None = None
 
     @property
     def global_range(self) -> tuple[int, int]:
@@ -84,10 +83,13 @@ class NativeSgm:
         fine_band: bool = False,
         candidates: int | None = None,
         lag_out: npt.NDArray[np.float32] | None = None,
+        fill: bool = False,
     ) -> DisparityImage:
-        """fine_band: the fine pass of the ground band (its own uniqueness and left-right tolerance); candidates:
-        the (pixel, disparity) pairs searched when the caller knows them (else counted here); lag_out: filled
-        by the kernel (:func:`groundmap.native.sgm_disparity`)."""
+        """fine_band: the fine pass of the ground band (its own uniqueness and left-right tolerance; a match left
+        of the right image's first column is invalid); candidates: the (pixel, disparity) pairs searched when the
+        caller knows them (else counted here); lag_out: filled by the kernel
+        (:func:`groundmap.native.sgm_disparity`); fill: invalid pixels are -BIG / +BIG on alternate pixels (the
+        median's input, see _median) instead of NaN."""
         c = self.config
         d = native.sgm_disparity(
             left,
@@ -108,16 +110,18 @@ class NativeSgm:
             lag_out=lag_out,
         )
         self.candidates += _candidates(lo, hi, glo, ghi) if candidates is None else candidates
-        if c.speckle_window_px > 0:
-            # OpenCV's own speckle filter on 1/16 px fixed point, as StereoSGBM runs it (in place: this runs on
-            # every full-resolution frame)
-            invalid = (glo - 1) * 16
-            fixed_f = np.multiply(d, np.float32(16.0))
-            np.rint(fixed_f, out=fixed_f)
-            np.nan_to_num(fixed_f, copy=False, nan=invalid)
-            fixed = fixed_f.astype(np.int16)
-            cv2.filterSpeckles(fixed, invalid, c.speckle_window_px, 16 * c.speckle_range_px)
-            d[fixed == invalid] = np.nan
+        # OpenCV's filterSpeckles on 1/16 px fixed point as StereoSGBM runs it, in the compiled core: the same
+        # pixels removed (tested against cv2.filterSpeckles), without numpy's fixed-point copies; window 0 removes
+        # nothing. It also drops (fine band pass) matches left of the right image and writes the median's fill.
+        native.core().sgm_speckle(
+            d,
+            invalid_fixed=(glo - 1) * 16,
+            max_size=max(0, c.speckle_window_px),
+            max_diff=16 * c.speckle_range_px,
+            left_check_max_d=ghi if fine_band else -1,
+            fill_big=float(BIG) if fill else 0.0,
+            n_threads=self.n_threads,
+        )
         return d
 
     def _coarse_ground(self, ground: npt.NDArray[np.float32], hc: int, wc: int) -> tuple[np.ndarray, np.ndarray]:
@@ -213,6 +217,11 @@ class NativeSgm:
             hi[inactive] = lo[inactive] - 1
         banded = search.ground_disparity_px is not None
         lag = np.empty((h, w), np.float32) if banded else None
+        median = self.config.native_median_px > 0
+        # Rows without a range (hi < lo: inactive) come back invalid from the kernel. In the band's fine pass a
+        # match left of the right image's first column has no right pixel: over the full range the left-right
+        # check mostly rejects such winners (many left pixels compete for the same clamped border), within a
+        # narrow band it cannot, so the speckle step makes them invalid.
         d = self._match(
             left,
             right,
@@ -223,36 +232,25 @@ class NativeSgm:
             fine_band=banded,
             candidates=self._fine_candidates if banded and not np.any(inactive) else None,
             lag_out=lag,
+            fill=median,
         )
-        d[inactive] = np.nan
         if search.ground_disparity_px is not None:
-            # A match left of the right image's first column has no right pixel: over the full range the
-            # left-right check mostly rejects such winners (many left pixels compete for the same clamped
-            # border), within a narrow band it cannot, so they are invalid here.
-            d[np.arange(w, dtype=np.float32)[None, :] - d < 0] = np.nan
             assert lag is not None
+            # the fill (+-BIG) is never within the ground band, so it is left alone like NaN
             self._remove_ground_lag(d, lag, search.ground_disparity_px)
-        if self.config.native_median_px > 0:
+        if median:
             d = self._median(d, self.config.native_median_px)
         return d
 
-    def _median(self, d: npt.NDArray[np.float32], k: int) -> npt.NDArray[np.float32]:
+    def _median(self, filled: npt.NDArray[np.float32], k: int) -> npt.NDArray[np.float32]:
         """k x k median of the valid disparities (see StereoConfig.native_median_px); invalid pixels stay invalid.
 
-        Invalid pixels enter the median as -BIG and +BIG on alternate pixels, so a few of them in a window do not
-        push it either way, and a window mostly invalid gives +-BIG: invalid.
+        ``filled`` has its invalid pixels at -BIG and +BIG on alternate pixels (written by the speckle step), so a
+        few of them in a window do not push the median either way, and a window mostly invalid gives +-BIG:
+        invalid. One native pass then makes NaN of both.
         """
-        h, w = d.shape
-        if self._fill_cache is None or self._fill_cache.shape != (h, w):
-            self._fill_cache = np.where((np.arange(h)[:, None] + np.arange(w)[None, :]) % 2 == 0, -BIG, BIG).astype(
-                np.float32
-            )
-        invalid = np.isnan(d)
-        np.copyto(d, self._fill_cache, where=invalid)
-        m = np.asarray(cv2.medianBlur(d, k), dtype=np.float32)
-        m[invalid] = np.nan
-        with np.errstate(invalid="ignore"):
-            m[np.abs(m) > BIG / 2] = np.nan
+        m = np.asarray(cv2.medianBlur(filled, k), dtype=np.float32)
+        native.core().sgm_median_restore(m, filled, float(BIG))
         return m
 
     def _remove_ground_lag(
