@@ -335,6 +335,14 @@ struct RowLayout {
   }
 };
 
+// Raw pointers into a RowLayout, taken once per row: the pixel loops then read them from registers instead of
+// reloading each std::vector's storage after every store (~20 instructions a pixel and path).
+struct LayoutView {
+  const int16_t *s, *e, *nb;
+  const int32_t* off;
+  explicit LayoutView(const RowLayout& l) : s(l.s.data()), e(l.e.data()), nb(l.nb.data()), off(l.off.data()) {}
+};
+
 // Where one path's previous pixel q is, as seen from pixel p: p[i] is q's cost at p's disparity s_p + i, for
 // i in -1 .. 8 nb_p. A path that starts at p reads zeros (then L_p = C_p).
 struct PathSource {
@@ -357,6 +365,11 @@ struct BandMatcher {
   const uint8_t* grey_l;
   const int16_t *lo, *hi;
   std::vector<int16_t> p2_table;  // P2 by the absolute grey step between a path's pixels
+  // uniqueness threshold by the least total m: min(32767, m * 100 / (100 - u) + 1), a lookup instead of an
+  // integer division per pixel
+  std::vector<int16_t> uniq_thr;
+  const int16_t* p2_lut = nullptr;  // p2_table.data(), read once per pixel and path
+  V8 vP1{};                         // splat(P.p1), once per band rather than per pixel
   int h, w;
   SgmParams P;
   int joff;  // candidate (x, d) -> index j = d - x + joff into the right-view arrays
@@ -371,15 +384,16 @@ struct BandMatcher {
   std::vector<float> sub, lag;
 
   // q = pixel qx of layout lq with path costs Lq (guards infinite), seen from pixel x of lay_cur.
-  PathSource source(bool has_q, const RowLayout& lq, const int16_t* Lq, const int16_t* minq, int qx, int x, int k,
-                    const uint8_t* grey_q, const uint8_t* grey_p) {
-    const int sp = lay_cur.s[x];
+  PathSource source(bool has_q, const LayoutView& lq, const LayoutView& lp, const int16_t* Lq, const int16_t* minq,
+                    int qx, int x, int k, const uint8_t* grey_q, const uint8_t* grey_p) {
+    const int sp = lp.s[x];
     if (has_q) {
-      const int16_t p2 = p2_table[static_cast<size_t>(std::abs(int(grey_q[qx]) - int(grey_p[x])))];
+      const int16_t p2 = p2_lut[std::abs(int(grey_q[qx]) - int(grey_p[x]))];
       // q's run (or its guards) covers p's lanes -1 .. 8 nb_p: read it in place (e = s + 8 nb, nb = 0: never)
-      if (sp >= lq.s[qx] - 7 && lay_cur.e[x] <= lq.e[qx] + 7) return {Lq + lq.off[qx] + (sp - lq.s[qx]), minq[qx], p2};
+      const int sq = lq.s[qx];
+      if (sp >= sq - 7 && lp.e[x] <= lq.e[qx] + 7) return {Lq + lq.off[qx] + (sp - sq), minq[qx], p2};
       if (lq.nb[qx] > 0) {
-        const int nbp = lay_cur.nb[x], nbq = lq.nb[qx], o = sp - lq.s[qx];
+        const int nbp = lp.nb[x], nbq = lq.nb[qx], o = sp - lq.s[qx];
         const int16_t* q = Lq + lq.off[qx];
         int16_t* sc = scratch[k].data() + 8;
         for (int i = -1; i <= 8 * nbp; ++i) {
@@ -397,7 +411,7 @@ struct BandMatcher {
   template <int N, bool kSum>
   inline void paths(const int16_t* c, int nb, const PathSource* srcs, int16_t* const* out, int16_t* mins,
                     int16_t* s) const {
-    const V8 P1 = splat(P.p1), inf = splat(kInf);
+    const V8 P1 = vP1, inf = splat(kInf);
     V8 base[N], subv[N], vm[4] = {inf, inf, inf, inf};
     for (int k = 0; k < N; ++k) {
       base[k] = splat(srcs[k].min_q + srcs[k].p2);
@@ -423,9 +437,9 @@ struct BandMatcher {
 
   // Right to left at pixel x: the path from the right (into Lr; Lh keeps the path from the left for the fit of the
   // row paths), the total T = S + L, the winner with uniqueness / range edge / sub-pixel, the right view's minima.
-  inline void finish_pixel(int x, const PathSource& src) {
-    const int nb = lay_cur.nb[x], s0 = lay_cur.s[x], off = lay_cur.off[x];
-    const V8 P1 = splat(P.p1), inf = splat(kInf);
+  inline void finish_pixel(int x, const PathSource& src, const LayoutView& lc) {
+    const int nb = lc.nb[x], s0 = lc.s[x], off = lc.off[x];
+    const V8 P1 = vP1, inf = splat(kInf);
     const V8 base = splat(src.min_q + src.p2), subv = splat(src.min_q);
     const int16_t* c = C.data() + off;
     int16_t* lh = Lh.data() + off;
@@ -462,14 +476,16 @@ struct BandMatcher {
     if (ok && P.uniqueness_pct > 0) {
       // unique: every total cost farther than 1 px from the winner is above m * 100 / (100 - u); a tie is not
       // unique either (OpenCV uses <, which lets a textureless region with zero cost through)
-      const V8 thr = splat(std::min(32767, static_cast<int>(m) * 100 / (100 - P.uniqueness_pct) + 1));
+      const V8 thr = splat(uniq_thr[static_cast<size_t>(std::max<int16_t>(m, 0))]);
+      // the winner's lanes -1 .. +1 are excluded: set to the largest cost for the test, then restored (lanes -1
+      // and 8 nb are guards, outside the blocks tested)
+      const int16_t keep[3] = {t[dr - 1], t[dr], t[dr + 1]};
+      t[dr - 1] = t[dr] = t[dr + 1] = 32767;
       unsigned any = 0;
-      for (int j = 0; j < 8 * nb; j += 8) {
-        unsigned bits = mask_lt(load(t + j), thr);
-        const int rel = dr - 1 - j;  // the winner's lanes -1 .. +1 within this block: excluded
-        if (rel >= -2 && rel <= 7) bits &= ~static_cast<unsigned>((0x3Full << (2 * rel + 16)) >> 16);
-        any |= bits;
-      }
+      for (int j = 0; j < 8 * nb; j += 8) any |= mask_lt(load(t + j), thr);
+      t[dr - 1] = keep[0];
+      t[dr] = keep[1];
+      t[dr + 1] = keep[2];
       ok = any == 0;
     }
     if (ok) {
@@ -496,27 +512,33 @@ struct BandMatcher {
     }
     if (P.disp12_max_diff >= 0) {
       // right-view winners: for each right column xr = x - d, the d of least total cost over the left pixels
-      for (int j = 0; j < 8 * nb; j += 8) {
-        const int d0 = s0 + j, j0 = d0 - x + joff;
-        const V8 dv = splat(d0) + iota8();
+      const bool inside = s0 >= P.global_lo && s0 + 8 * nb - 1 <= P.global_hi;
+      int16_t *rm = rmin.data() + (s0 - x + joff), *ra = rarg.data() + (s0 - x + joff);
+      V8 dv = splat(s0) + iota8();
+      const V8 eight = splat(8);
+      for (int j = 0; j < 8 * nb; j += 8, dv = dv + eight) {
         V8 T = load(t + j);
-        if (d0 < P.global_lo || d0 + 7 > P.global_hi)
-          T = select(lt(dv, splat(P.global_lo)) | lt(splat(P.global_hi), dv), inf, T);
-        const V8 old = loadu(rmin.data() + j0);
-        storeu(rmin.data() + j0, vmin(T, old));
-        storeu(rarg.data() + j0, select(lt(T, old), dv, loadu(rarg.data() + j0)));
+        if (!inside) T = select(lt(dv, splat(P.global_lo)) | lt(splat(P.global_hi), dv), inf, T);
+        const V8 old = loadu(rm + j);
+        storeu(rm + j, vmin(T, old));
+        storeu(ra + j, select(lt(T, old), dv, loadu(ra + j)));
       }
     }
   }
 
   // Matching costs of pixel x's blocks.
-  inline void costs(int x, int16_t lo16, int16_t hi16) {
-    const int nb = lay_cur.nb[x], s0 = lay_cur.s[x];
-    int16_t* c = C.data() + lay_cur.off[x];
+  inline void costs(int x, int16_t lo16, int16_t hi16, const LayoutView& lc) {
+    const int nb = lc.nb[x], s0 = lc.s[x];
+    int16_t* c = C.data() + lc.off[x];
     const V8 cl_lo = splat(lo16), cl_hi = splat(hi16);
+    const int16_t *rl = r_lo + (s0 - x + joff), *rh = r_hi + (s0 - x + joff);
+    if (s0 >= P.global_lo && s0 + 8 * nb - 1 <= P.global_hi) {  // the usual case: no lane outside the range
+      for (int j = 0; j < 8 * nb; j += 8) store(c + j, hamming(loadu(rl + j), loadu(rh + j), cl_lo, cl_hi));
+      return;
+    }
     for (int j = 0; j < 8 * nb; j += 8) {
-      const int d0 = s0 + j, j0 = d0 - x + joff;
-      V8 cv = hamming(loadu(r_lo + j0), loadu(r_hi + j0), cl_lo, cl_hi);
+      const int d0 = s0 + j;
+      V8 cv = hamming(loadu(rl + j), loadu(rh + j), cl_lo, cl_hi);
       if (d0 < P.global_lo || d0 + 7 > P.global_hi) {
         const V8 dv = splat(d0) + iota8();
         cv = select(lt(dv, splat(P.global_lo)) | lt(splat(P.global_hi), dv), splat(kOutCost), cv);
@@ -530,22 +552,23 @@ struct BandMatcher {
   void left_to_right(int, bool produce, bool has_prev, const int16_t* c_lo, const int16_t* c_hi, const uint8_t* gl) {
     const int dx[3] = {0, -1, 1};  // down (from above), down-right (from up-left), down-left (from up-right)
     int16_t* lh = Lh.data();
+    const LayoutView lc(lay_cur), lp(lay_prev);
     for (int x = 0; x < w; ++x) {
-      const int nb = lay_cur.nb[x], off = lay_cur.off[x];
+      const int nb = lc.nb[x], off = lc.off[x];
       if (nb == 0) continue;
-      costs(x, c_lo[x], c_hi[x]);
+      costs(x, c_lo[x], c_hi[x], lc);
       PathSource src[NV + 1];
       int16_t* dst[NV + 1];
       for (int k = 0; k < NV; ++k) {
         const int qx = x + dx[k];
-        src[k] = source(has_prev && qx >= 0 && qx < w, lay_prev, Lv_prev[k].data(), minv_prev[k].data(), qx, x, k,
+        src[k] = source(has_prev && qx >= 0 && qx < w, lp, lc, Lv_prev[k].data(), minv_prev[k].data(), qx, x, k,
                         gl - w, gl);
         dst[k] = Lv_cur[k].data() + off;
       }
       dst[NV] = lh + off;
       int16_t mins[4];
       if (produce) {
-        src[NV] = source(x > 0, lay_cur, lh, minh.data(), x - 1, x, 3, gl, gl);
+        src[NV] = source(x > 0, lc, lc, lh, minh.data(), x - 1, x, 3, gl, gl);
         paths<NV + 1, true>(C.data() + off, nb, src, dst, mins, S.data() + off);
         minh[x] = mins[NV];
       } else {
@@ -557,6 +580,7 @@ struct BandMatcher {
 
   void run_band(int r0, int r1, float* out, float* lag_out) {
     const int start = std::max(0, r0 - P.warmup_rows);
+    vP1 = splat(P.p1);
     best.resize(static_cast<size_t>(w));
     sub.resize(static_cast<size_t>(w));
     lag.resize(static_cast<size_t>(w));
@@ -580,11 +604,12 @@ struct BandMatcher {
       Lh.fit(n);
       Lr.fit(n);
       int16_t* lv[3] = {Lv_cur[0].data(), Lv_cur[1].data(), Lv_cur[2].data()};
+      const int n_down = P.n_paths == 5 ? 3 : 1;  // downward paths in use (only their guards are read)
       int16_t* lh = Lh.data();
       for (int x = 0; x <= w; ++x) {  // the guards before each pixel and after the last: infinite path costs
         const size_t g = x < w ? static_cast<size_t>(lay_cur.off[static_cast<size_t>(x)] - 8)
                                : static_cast<size_t>(lay_cur.total - 8);
-        for (int k = 0; k < 3; ++k) store(lv[k] + g, inf);
+        for (int k = 0; k < n_down; ++k) store(lv[k] + g, inf);
         store(lh + g, inf);
         store(Lr.data() + g, inf);
       }
@@ -600,13 +625,14 @@ struct BandMatcher {
         left_to_right<1>(v, produce, has_prev, c_lo, c_hi, gl);
       if (produce) {
         std::fill(rmin.begin(), rmin.end(), kInf);
+        const LayoutView lc(lay_cur);
         for (int x = w - 1; x >= 0; --x) {
-          if (lay_cur.nb[x] == 0) {
+          if (lc.nb[x] == 0) {
             best[x] = kNoMatch;
             continue;
           }
-          const PathSource src = source(x + 1 < w, lay_cur, Lr.data(), minh.data(), x + 1, x, 0, gl, gl);
-          finish_pixel(x, src);
+          const PathSource src = source(x + 1 < w, lc, lc, Lr.data(), minh.data(), x + 1, x, 0, gl, gl);
+          finish_pixel(x, src, lc);
         }
         float* o = out + row;
         for (int x = 0; x < w; ++x) {
@@ -635,23 +661,32 @@ void sgm_disparity(const uint8_t* left, const uint8_t* right, int h, int w, cons
                    const SgmParams& params, float* out, float* lag_out) {
   const int d_lo = params.global_lo, d_hi = params.global_hi + 8;
   const int joff = w - 1 - d_lo, n_j = w + (d_hi - d_lo + 1) + 16;
-  std::vector<int16_t> cl_lo(static_cast<size_t>(h) * w), cl_hi(cl_lo.size());
-  std::vector<int16_t> cr_lo(static_cast<size_t>(h) * n_j), cr_hi(cr_lo.size());
-  census(left, h, w, params.n_threads, 0, 0, cl_lo.data(), cl_hi.data());
-  census(right, h, w, params.n_threads, joff, n_j, cr_lo.data(), cr_hi.data());
+  // census planes, every element written by census() (not value-initialised: ~16 MB at 1600x1200)
+  const size_t n_l = static_cast<size_t>(h) * w, n_r = static_cast<size_t>(h) * n_j;
+  std::unique_ptr<int16_t[]> cl_lo(new int16_t[n_l]), cl_hi(new int16_t[n_l]);
+  std::unique_ptr<int16_t[]> cr_lo(new int16_t[n_r]), cr_hi(new int16_t[n_r]);
+  census(left, h, w, params.n_threads, 0, 0, cl_lo.get(), cl_hi.get());
+  census(right, h, w, params.n_threads, joff, n_j, cr_lo.get(), cr_hi.get());
   const int n_bands = (h + params.band_rows - 1) / params.band_rows;
   const int n_threads = std::max(1, std::min(params.n_threads, n_bands));
   std::vector<BandMatcher> matchers(static_cast<size_t>(n_threads));
   for (auto& m : matchers) {
-    m.cl_lo = cl_lo.data();
-    m.cl_hi = cl_hi.data();
-    m.cr_lo = cr_lo.data();
-    m.cr_hi = cr_hi.data();
+    m.cl_lo = cl_lo.get();
+    m.cl_hi = cl_hi.get();
+    m.cr_lo = cr_lo.get();
+    m.cr_hi = cr_hi.get();
     m.grey_l = left;
     m.p2_table.resize(256);
     for (int g = 0; g < 256; ++g)
       m.p2_table[static_cast<size_t>(g)] = static_cast<int16_t>(
           params.p2_edge > 0 ? std::max(params.p1 + 1, params.p2 * params.p2_edge / (params.p2_edge + g)) : params.p2);
+    if (params.uniqueness_pct > 0) {
+      m.uniq_thr.resize(32768);
+      for (int t = 0; t < 32768; ++t)
+        m.uniq_thr[static_cast<size_t>(t)] =
+            static_cast<int16_t>(std::min(32767, t * 100 / (100 - params.uniqueness_pct) + 1));
+    }
+    m.p2_lut = m.p2_table.data();
     m.lo = lo;
     m.hi = hi;
     m.h = h;
