@@ -1,4 +1,10 @@
-"""Image files: decode with OpenCV, RGB order outside OpenCV, clear errors for missing or corrupt files."""
+"""Image files: decode with OpenCV, RGB order outside OpenCV, clear errors for missing or corrupt files.
+
+libspng (PyPI ``pyspng`` 0.1.4) was measured as a faster decoder on the paper-profile recording's PNGs, same
+process: 1600x1200 RGB 34 vs 40 CPU ms a frame with OpenCV's BGR->RGB included (1.2x, identical pixels), 160x120
+16-bit grey no faster and returned as grey + alpha (H, W, 2). Below the 1.3x that would pay for a second decoder
+and its edge cases, so OpenCV stays the only one (issue 15).
+"""
 
 from __future__ import annotations
 
