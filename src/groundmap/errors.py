@@ -50,3 +50,8 @@ class CalibrationError(GroundmapError, RuntimeError):
 
 class NativeUnavailableError(GroundmapError, ImportError):
     """The compiled core is not built or does not match this Python package."""
+
+
+class OutputError(GroundmapError, OSError):
+    """An output cannot be written where it was asked for (a file in the way, no permission, no space, an earlier
+    output without ``--overwrite``, the input itself). The message names the output path."""

@@ -1,13 +1,15 @@
 """``groundmap run``: a recording in, the output folder out.
 
 Opens the source, streams its messages through :class:`groundmap.pipeline.Pipeline` with a progress bar, and
-writes every output atomically (an interrupted run never leaves a truncated file under a final name):
+writes the outputs as one transaction (groundmap.atomic.StagedOutput): into a hidden staging folder beside OUT,
+renamed to OUT once run.json is written; a failed or interrupted run leaves OUT as it was:
 
     OUT/config.yaml          effective configuration
     OUT/layers/<name>.tif    top-view layers (GeoTIFF, float32 NaN nodata; rgb.tif 3-band uint8)
     OUT/cloud.ply            merged point map, binary PLY with every per-point attribute
     OUT/trajectory.tum       vehicle trajectory (TUM: t_s x y z qx qy qz qw), world = first vehicle pose, levelled
-    OUT/run.json             version, input, sensors used and skipped, per-stage time, real-time factor, warnings
+    OUT/run.json             version, input, sensors used and skipped, per-stage time, real-time factor, warnings,
+                             "complete": true (written last)
     OUT/figures/*.png        the report's figures  } written by ``report`` (the CLI passes
     OUT/report.html          self-contained report } groundmap.report.build.write_run_report)
 
@@ -26,6 +28,7 @@ import numpy as np
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from groundmap import __version__
+from groundmap.atomic import RUN_MARKERS, StagedOutput, pause_for_test, pause_requested, paused_midway
 from groundmap.config import section_to_dict
 from groundmap.errors import GroundmapError, RecordingError, RigError
 from groundmap.eval.changes import score_changes
@@ -41,6 +44,10 @@ from groundmap.pipeline_config import PipelineConfig
 from groundmap.result import PipelineResult
 from groundmap.rig import Rig
 from groundmap.types import Sensor
+
+# The free-space pre-flight's estimate of a run's outputs (estimated_run_output_bytes).
+RUN_OUTPUT_BASE_BYTES = 16_000_000
+RUN_OUTPUT_BYTES_PER_S = 4_000_000
 
 # How a user finds a stream in a recording folder, for the error when a run needs one the recording lacks.
 _STREAM_NAMES = {Sensor.IMU: "IMU stream (imu0/data.csv)", Sensor.ODOMETRY: "external odometry (odom0/data.csv)"}
@@ -70,8 +77,13 @@ def run_recording(
     log: Callable[[str], None] | None = None,
     sensors: set[Sensor] | None = None,
     report: ReportWriter | None = None,
+    overwrite: bool = False,
 ) -> dict[str, Any]:
     """Run the whole pipeline on a recording and write the outputs. Returns the run.json document.
+
+    The outputs appear at ``out_dir`` only when all are written (a staged output, groundmap.atomic); an earlier
+    run there is refused unless ``overwrite``, which replaces it whole. An interrupted or failed run leaves
+    ``out_dir`` as it was.
 
     ``sensors``: use only these of the recording's streams, each of which it must have (default: all it has;
     ``groundmap vibration`` takes the IMU and the external odometry). ``report``: writes the figures and
@@ -98,8 +110,46 @@ def run_recording(
     the_rig = rec.rig
     assert the_rig is not None  # loaded, given, or the empty rig above
     cfg = config or PipelineConfig()
-    out.mkdir(parents=True, exist_ok=True)
-    cfg.save(out / "config.yaml")
+    # The pre-flight (output location, free space) before any heavy work; every output goes into the staging
+    # folder, which becomes OUT only when run.json is written (an earlier run there is replaced whole).
+    inputs = [Path(recording), *([Path(rig_path)] if rig_path is not None else [])]
+    stage = StagedOutput(
+        out,
+        overwrite=overwrite,
+        inputs=inputs,
+        markers=RUN_MARKERS,
+        need_bytes=estimated_run_output_bytes(rec),
+        what="run",
+    )
+    with stage:
+        pause_for_test("start")
+        doc = _run_staged(rec, the_rig, use, cfg, stage.path, recording, out, progress, log, report)
+    return doc
+
+
+def estimated_run_output_bytes(rec: Recording) -> int:
+    """What a run's outputs take on disk, for the free-space pre-flight: RUN_OUTPUT_BASE_BYTES plus
+    RUN_OUTPUT_BYTES_PER_S per recorded second (the longest stream's span). The point cloud dominates and grows with
+    the ground covered; a demo run writes ~3 MB per recorded second (3 s: 9.5 MB with the report), so the
+    estimate has about 1.5x margin at walking speed (docs/reliability.md)."""
+    duration_s = max((s.duration_s for s in rec.summary()), default=0.0)
+    return int(RUN_OUTPUT_BASE_BYTES + RUN_OUTPUT_BYTES_PER_S * duration_s)
+
+
+def _run_staged(
+    rec: Recording,
+    the_rig: Rig,
+    use: set[Sensor],
+    cfg: PipelineConfig,
+    work: Path,
+    recording: str | Path,
+    out: Path,
+    progress: bool,
+    log: Callable[[str], None] | None,
+    report: ReportWriter | None,
+) -> dict[str, Any]:
+    """The run itself, writing into the staging folder ``work`` (``out`` is where it will be)."""
+    cfg.save(work / "config.yaml")
     say = log or (lambda s: None)
     pipeline = Pipeline(
         the_rig,
@@ -109,6 +159,9 @@ def run_recording(
         on_warning=lambda w: say(f"warning: {w}"),
     )
     total = progress_total(rec, use)
+    messages = rec.messages(use)
+    if pause_requested():
+        messages = paused_midway(messages, total)
     t_wall = time.perf_counter()
     span: list[int] = []
     try:
@@ -123,7 +176,7 @@ def run_recording(
             )
             with Progress(*columns, transient=False) as bar:
                 task = bar.add_task("run", total=total, rec="", rtf="")
-                for i, msg in enumerate(rec.messages(use)):
+                for i, msg in enumerate(messages):
                     pipeline.feed(msg)
                     if not span:
                         span = [msg.t_ns, msg.t_ns]
@@ -139,7 +192,7 @@ def run_recording(
                         )
                 bar.update(task, completed=total)
         else:
-            for msg in rec.messages(use):
+            for msg in messages:
                 pipeline.feed(msg)
     except BaseException:
         pipeline.close()  # the stereo worker stops after its pair; nothing is written for a failed run
@@ -150,7 +203,7 @@ def run_recording(
     t_finish = time.perf_counter() - t0
     t0 = time.perf_counter()
     truth_changes_ns = _truth_changes(Path(recording))
-    written = write_outputs(result, out, cfg, truth_changes_ns=truth_changes_ns)
+    written = write_outputs(result, work, cfg, truth_changes_ns=truth_changes_ns)
     t_write = time.perf_counter() - t0
     wall = time.perf_counter() - t_wall
     duration_s = (result.recording_span_ns[1] - result.recording_span_ns[0]) * 1e-9 if result.recording_span_ns else 0.0
@@ -189,9 +242,12 @@ def run_recording(
             for c in result.changes
         ],
     }
-    write_json(out / "run.json", doc)
     if cfg.run.figures and report is not None:
-        report(out, result, doc, truth_change_ns=truth_changes_ns)
+        report(work, result, doc, truth_change_ns=truth_changes_ns)
+    # run.json last: a folder named OUT always holds a complete run (the staging folder is renamed only now).
+    doc["complete"] = True
+    write_json(work / "run.json", doc)
+    pause_for_test("written")
     return doc
 
 
@@ -254,6 +310,7 @@ def write_outputs(
                 path, arr, result.geometry, name=name, unit=unit, description=LAYERS[name].description, origin=origin
             )
             written.append(str(path.relative_to(out)))
+            pause_for_test("layers")
     if cfg.run.cloud and result.map_points_m.shape[0]:
         write_ply(
             out / "cloud.ply",

@@ -66,6 +66,7 @@ def demo(
         progress=not quiet,
         log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)),
         report=write_report,
+        overwrite=True,  # the demo's own folder: each demo replaces the last one
     )
     print_summary(doc, con)
     con.print("[bold]3/3 scoring against the simulator's truth[/]")

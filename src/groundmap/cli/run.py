@@ -20,14 +20,17 @@ def register(app: typer.Typer) -> None:
             "and change points, and an HTML report.\n\n"
             "Examples:\n\n  groundmap run runs/field1 --out out/field1\n\n"
             "  groundmap run runs/field1 --out out/field1 --rig calib/rig.yaml --config my.yaml\n\n"
-            "Sensors missing from the recording (or the rig) are skipped and reported; see OUT/run.json."
+            "Sensors missing from the recording (or the rig) are skipped and reported; see OUT/run.json. OUT appears "
+            "only when the run is complete; an interrupted or failed run leaves it as it was (docs/reliability.md)."
         ),
     )(run)
 
 
 def run(
     recording: Path = typer.Argument(..., help="Recording folder (groundmap/EuRoC layout) or bag."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created; existing files are replaced)."),
+    out: Path = typer.Option(
+        ..., "--out", "-o", help="Output folder (created when the run is complete; see --overwrite)."
+    ),
     rig: Path | None = typer.Option(None, "--rig", help="Rig file; default: RECORDING/rig.yaml."),
     config: Path | None = typer.Option(None, "--config", help="YAML configuration (docs/configuration.md)."),
     preset: str = typer.Option(
@@ -40,6 +43,9 @@ def run(
         [],
         "--set",
         help="SECTION.KEY=VALUE over --config, e.g. --set estimation.patch.frames_per_patch=2 (repeatable).",
+    ),
+    overwrite: bool = typer.Option(
+        False, "--overwrite", help="Replace an earlier run in OUT (whole: no file of it is kept)."
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -56,6 +62,7 @@ def run(
         progress=not quiet,
         log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)),
         report=write_report,
+        overwrite=overwrite,
     )
     print_summary(doc, Console())
 

@@ -58,7 +58,8 @@ def register(app: typer.Typer) -> None:
 
 def vibration(
     recording: Path = typer.Argument(..., help="Recording folder with imu0/ and odom0/."),
-    out: Path = typer.Option(..., "--out", help="Output folder (created)."),
+    out: Path = typer.Option(..., "--out", help="Output folder (created when the run is complete)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier run in OUT (whole)."),
     config: Path | None = typer.Option(None, "--config", help="YAML configuration (docs/configuration.md)."),
     preset: str = typer.Option("default", "--preset", help="Named set of values under --config (groundmap.presets)."),
     assign: list[str] = typer.Option([], "--set", help="SECTION.KEY=VALUE over --config (repeatable)."),
@@ -114,6 +115,7 @@ def vibration(
         sensors={Sensor.IMU, Sensor.ODOMETRY},
         log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)),
         report=write_report,
+        overwrite=overwrite,
     )
     print_summary(doc, Console())
 
