@@ -17,7 +17,7 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
 from groundmap.cli.main import main
-from groundmap.errors import ConfigError, RecordingError, StampError
+from groundmap.errors import ConfigError, OutputError, RecordingError, StampError
 from groundmap.io import FolderWriter, guess_source, open_recording
 from groundmap.io.bag import BagFormat, BagRecording, BagTopics, guess_topics, rig_sidecar_path
 from groundmap.io.base import StampIssueKind
@@ -252,7 +252,7 @@ def test_rig_travels_beside_a_bag_file_and_inside_a_bag_folder(folder, tmp_path)
     assert (tmp_path / "b" / "rig.yaml").is_file() and (tmp_path / "b" / "b.db3").is_file()
     write_recording(src, tmp_path / "c.mcap", "mcap")
     assert (tmp_path / "c.mcap.rig.yaml").is_file() and (tmp_path / "c.mcap").is_file()
-    assert not list(tmp_path.glob(".*partial*"))
+    assert not list(tmp_path.glob(".*groundmap-staging*"))
     # Without the sidecar the rig embedded on /groundmap/meta is used.
     # A hand-made STEM.rig.yaml is found too; without any sidecar the rig embedded on /groundmap/meta is used.
     side.rename(tmp_path / "a.rig.yaml")
@@ -266,7 +266,7 @@ def test_rig_travels_beside_a_bag_file_and_inside_a_bag_folder(folder, tmp_path)
 def test_writing_over_an_existing_output_needs_overwrite(folder, tmp_path):
     src = open_recording(folder)
     write_recording(src, tmp_path / "a.bag", "rosbag1")
-    with pytest.raises(RecordingError, match="already exists"):
+    with pytest.raises(OutputError, match="already exists; pass --overwrite"):
         write_recording(src, tmp_path / "a.bag", "rosbag1")
     write_recording(src, tmp_path / "a.bag", "rosbag1", overwrite=True)
     assert open_recording(tmp_path / "a.bag").sensors == set(Sensor)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from groundmap.cli.main import main
-from groundmap.errors import RecordingError, StampError
+from groundmap.errors import OutputError, RecordingError, StampError
 from groundmap.io import FolderWriter, open_recording
 from groundmap.types import ImuSample, Sensor, StereoPair, ThermalFrame, VisNirLine
 
@@ -95,13 +95,13 @@ def test_imu_without_quaternion_reads_as_none(rig, tmp_path):
 
 def test_writer_refuses_to_overwrite_and_leaves_no_partial_folder_on_error(rig, tmp_path):
     write_recording(tmp_path / "rec", rig, n_frames=1)
-    with pytest.raises(RecordingError, match="already exists"):
+    with pytest.raises(OutputError, match="holds an earlier recording; pass --overwrite"):
         FolderWriter(tmp_path / "rec", rig)
     with pytest.raises(RuntimeError), FolderWriter(tmp_path / "other", rig) as w:
         w.add_imu(0, [0, 0, 0], [0, 0, 9.81])
         raise RuntimeError("interrupted")
     assert not (tmp_path / "other").exists()
-    assert not list(tmp_path.glob("other.partial*"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rec"]  # no staging folder left
 
 
 def _euroc(tmp_path: Path) -> Path:

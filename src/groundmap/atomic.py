@@ -162,7 +162,7 @@ def tree_size_bytes(path: Path) -> int:
     for root, _dirs, files in os.walk(p):
         for f in files:
             with contextlib.suppress(OSError):
-                total += os.lstat(os.path.join(root, f)).st_size
+                total += (Path(root) / f).lstat().st_size
     return total
 
 
@@ -199,7 +199,8 @@ class StagedOutput:
     to it), nor hold one. ``markers``: names (any one suffices) that identify an earlier output of this kind, which
     ``overwrite`` may replace whole. ``need_bytes``: the estimated output size, checked against the free space.
     ``sidecars``: final paths of extra files (a bag's ``OUT.bag.rig.yaml``) committed with the output. ``what``
-    names the output in messages ("run", "recording").
+    names the output in messages ("run", "recording"). ``make_folder=False``: the writer creates :attr:`path`
+    itself (a ROS 2 bag writer wants a new folder).
 
     Write the output at :attr:`path` (a folder for kind "folder", created; a file path for kind "file"), each
     sidecar at :meth:`sidecar`; then :meth:`commit`, or :meth:`abort`. As a context manager: begin on enter,
@@ -217,6 +218,7 @@ class StagedOutput:
         need_bytes: int = 0,
         sidecars: Iterable[str | Path] = (),
         what: str = "output",
+        make_folder: bool = True,
     ) -> None:
         if kind not in ("folder", "file"):
             raise ValueError(f"kind must be 'folder' or 'file', not {kind!r}")
@@ -228,6 +230,7 @@ class StagedOutput:
         self.need_bytes = int(need_bytes)
         self.sidecars = [Path(p) for p in sidecars]
         self.what = what
+        self.make_folder = make_folder
         self.root = staging_path(self.out)
         self.path = self.root / self.out.name
         self._created_parents: list[Path] = []
@@ -296,9 +299,14 @@ class StagedOutput:
             return  # no figure: the writes themselves will say it
         if free < self.need_bytes:
             raise OutputError(
-                f"{self.out}: needs about {_mb(self.need_bytes)} free (estimated output size), "
-                f"{where} has {_mb(free)}"
+                f"{self.out}: needs about {_mb(self.need_bytes)} free (estimated output size), {where} has {_mb(free)}"
             )
+
+    def preflight(self) -> None:
+        """:meth:`check` and the free-space check, creating nothing: for a command to run before its heavy work
+        when the writer begins the transaction only later."""
+        self.check()
+        self._check_space()
 
     def begin(self) -> Path:
         """Pre-flight, remove stale staging folders beside the output, create the staging folder. Returns
@@ -314,7 +322,7 @@ class StagedOutput:
             clean_stale_staging(parent)
             self.root.mkdir()
             _ACTIVE.add(self.root)
-            if self.kind == "folder":
+            if self.kind == "folder" and self.make_folder:
                 self.path.mkdir()
         except OSError as err:
             self._remove_staging()
@@ -366,6 +374,8 @@ class StagedOutput:
             staged = self.root / f"sidecar-{i}"
             if staged.exists():
                 staged.replace(side)
+            elif side.is_file():
+                side.unlink()  # the output is replaced whole: an earlier output's sidecar would describe it wrongly
 
     def abort(self) -> None:
         """Remove the staging folder (and parent folders the transaction created); the output is untouched."""
@@ -489,4 +499,3 @@ def paused_midway(messages: Iterable[Any], total: int) -> Iterator[Any]:
 
 def pause_requested() -> bool:
     return bool(os.environ.get("GROUNDMAP_TEST_PAUSE_AT"))
-

@@ -122,9 +122,7 @@ def run_recording(
         what="run",
     )
     with stage:
-        pause_for_test("start")
-        doc = _run_staged(rec, the_rig, use, cfg, stage.path, recording, out, progress, log, report)
-    return doc
+        return _run_staged(rec, the_rig, use, cfg, stage.path, recording, out, progress, log, report)
 
 
 def estimated_run_output_bytes(rec: Recording) -> int:
@@ -150,6 +148,7 @@ def _run_staged(
 ) -> dict[str, Any]:
     """The run itself, writing into the staging folder ``work`` (``out`` is where it will be)."""
     cfg.save(work / "config.yaml")
+    pause_for_test("start")
     say = log or (lambda s: None)
     pipeline = Pipeline(
         the_rig,

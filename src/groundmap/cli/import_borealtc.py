@@ -46,7 +46,7 @@ def import_borealtc(
         runs.append(read_borealtc_run(source, terrain, int(idx)))
     joined = join_runs(runs)
     traj = wheel_odometry(joined.wheel_t_ns, joined.speed_left_mps, joined.speed_right_mps, track_m=track_m)
-    with FolderWriter(out, overwrite=overwrite, nominal_rates_hz={"imu": 100.0, "odometry": 6.5}) as w:
+    with FolderWriter(out, overwrite=overwrite, nominal_rates_hz={"imu": 100.0, "odometry": 6.5}, inputs=[source]) as w:
         w.add_imu_series(joined.imu)
         for t, T in zip(traj.t_ns, traj.world_from_body, strict=True):
             w.add_odometry(int(t), T)

@@ -77,6 +77,7 @@ def _interrupt_handler() -> Callable[[int, FrameType | None], None]:
 
     return handle
 
+
 app = typer.Typer(
     name="groundmap",
     help="Multi-sensor ground maps beyond the visible spectrum: stereo, thermal, VIS-NIR and vibration layers,\n"

@@ -36,6 +36,30 @@ def stage_progress(console: Any, quiet: bool) -> Iterator[Callable[[str, int, in
         yield report
 
 
+# What a simulated recording takes on disk per simulated second (measured: demo 25 MB/s with truth disparity for
+# every frame, paper 210 MB/s), with margin; for the free-space pre-flight (docs/reliability.md). Calibration:
+# the demo set measured 245 MB; the paper one is scaled by its pixel count.
+SIM_BYTES_PER_S = {"demo": 35_000_000, "paper": 280_000_000}
+SIM_CALIBRATION_BYTES = {"demo": 300_000_000, "paper": 2_000_000_000}  # demo measured: 245 MB
+
+
+def estimated_simulation_bytes(scenario: str, profile: str, duration_s: float | None) -> int:
+    """The free-space pre-flight's estimate of ``groundmap simulate``'s output (0 for an unknown scenario or
+    profile: the simulator names it)."""
+    import math
+
+    from groundmap.sim.scenario import SCENARIOS
+
+    if scenario == "calibration":
+        return SIM_CALIBRATION_BYTES.get(profile, 0)
+    scen = SCENARIOS.get(scenario)
+    if scen is None or profile not in SIM_BYTES_PER_S:
+        return 0
+    dur = scen.default_duration_s if duration_s is None else duration_s
+    dur = float(dur)
+    return int(SIM_BYTES_PER_S[profile] * dur) if math.isfinite(dur) and dur > 0 else 0
+
+
 def register(app: typer.Typer) -> None:
     app.command(
         "simulate",
@@ -82,38 +106,46 @@ def simulate(
     from rich.console import Console
 
     from groundmap import native
+    from groundmap.atomic import staging_path
+    from groundmap.io.convert import preflight_output
     from groundmap.sim import simulate as run
 
+    # The output location and free space are checked before the world is built (seconds to minutes of work).
+    preflight_output(
+        out, fmt.value, overwrite=overwrite, need_bytes=estimated_simulation_bytes(scenario, profile, duration_s)
+    )
     con = Console(stderr=True)
-    with stage_progress(con, quiet) as report:
-        # Bags are written from a recording folder: simulate into a scratch folder beside OUT, then convert.
-        folder = out if fmt is OutputFormat.FOLDER else out.with_name(out.name + ".simulated")
-        if scenario == "calibration":
-            if fmt is not OutputFormat.FOLDER:
-                from groundmap.errors import InputError
+    # Bags are written from a recording folder: simulate into a hidden scratch folder beside OUT (removed after,
+    # or by the next start if this process is killed), then convert.
+    folder = out if fmt is OutputFormat.FOLDER else staging_path(out, "sim")
+    try:
+        with stage_progress(con, quiet) as report:
+            if scenario == "calibration":
+                if fmt is not OutputFormat.FOLDER:
+                    from groundmap.errors import InputError
 
-                raise InputError("--scenario calibration writes folders of calibration views: use --format folder")
-            from groundmap.sim.calibration import simulate_calibration
+                    raise InputError("--scenario calibration writes folders of calibration views: use --format folder")
+                from groundmap.sim.calibration import simulate_calibration
 
-            path = simulate_calibration(out, profile=profile, seed=seed, overwrite=overwrite, progress=report)
-        else:
-            path = run(
-                folder,
-                scenario=scenario,
-                duration_s=duration_s,
-                profile=profile,
-                seed=seed,
-                overwrite=overwrite or folder != out,
-                n_threads=threads or native.DEFAULT_THREADS,
-                progress=report,
-                disparity_every=disparity_every,
-            )
-    if fmt is not OutputFormat.FOLDER:
-        from groundmap.io import open_recording
-        from groundmap.io.convert import write_recording
+                path = simulate_calibration(out, profile=profile, seed=seed, overwrite=overwrite, progress=report)
+            else:
+                path = run(
+                    folder,
+                    scenario=scenario,
+                    duration_s=duration_s,
+                    profile=profile,
+                    seed=seed,
+                    overwrite=overwrite or folder != out,
+                    n_threads=threads or native.DEFAULT_THREADS,
+                    progress=report,
+                    disparity_every=disparity_every,
+                )
+        if fmt is not OutputFormat.FOLDER:
+            from groundmap.io import open_recording
+            from groundmap.io.convert import write_recording
 
-        try:
             path = write_recording(open_recording(folder), out, fmt.value, overwrite=overwrite)
-        finally:
+    finally:
+        if folder != out:
             shutil.rmtree(folder, ignore_errors=True)
     con.print(f"wrote {path}")

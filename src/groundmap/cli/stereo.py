@@ -34,7 +34,8 @@ def register(app: typer.Typer) -> None:
 def stereo(
     left: Path = typer.Argument(..., help="Left image (PNG/JPEG, raw unless --rectified)."),
     right: Path = typer.Argument(..., help="Right image, same size as the left."),
-    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created if missing)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Output folder (created when complete; see --overwrite)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an earlier result in OUT (whole)."),
     rig: Path | None = typer.Option(None, "--rig", help="rig.yaml (or Kalibr / OpenCV calibration) with stereo."),
     rectified: bool = typer.Option(
         False, "--rectified", help="The pair is already rectified (give --focal-px and --baseline-m instead of --rig)."
@@ -67,10 +68,9 @@ def stereo(
     import numpy as np
     import yaml
 
-    from groundmap.atomic import atomic_write_text
+    from groundmap.atomic import STEREO_MARKERS, StagedOutput
     from groundmap.errors import ConfigError, InputError
     from groundmap.io.images import read_image
-    from groundmap.io.writers import write_image_tiff, write_ply
     from groundmap.rig import Rig
     from groundmap.stereo import StereoConfig, StereoProcessor
 
@@ -121,9 +121,38 @@ def stereo(
         proc = StereoProcessor(Rig.load(rig), cfg)
     else:
         raise InputError("give --rig RIG.yaml")
+    # Pre-flight before matching; the files appear in OUT together, when all are written.
+    stage = StagedOutput(
+        out,
+        overwrite=overwrite,
+        inputs=[left, right, *(p for p in (rig, config) if p is not None)],
+        markers=STEREO_MARKERS,
+        need_bytes=STEREO_BYTES_PER_PX * left_img.shape[0] * left_img.shape[1],
+        what="stereo result",
+    )
+    stage.preflight()
     result = proc.process(left_img, right_img)
+    with stage:
+        _write_result(stage.path, result, cfg, raw_cloud=raw_cloud)
+    xyz = result.points_vehicle_m if raw_cloud else result.cloud_vehicle_m
+    msg = (
+        f"density {result.density:.1%}, {result.points_left_m.shape[0]} points, {xyz.shape[0]} written to "
+        f"{out / 'cloud.ply'}; " + ", ".join(f"{k} {v:.0f} ms" for k, v in result.timings_ms.items())
+    )
+    typer.echo(msg if not result.reason else f"empty result: {result.reason}")
 
-    out.mkdir(parents=True, exist_ok=True)
+
+# Output size per pixel of the left image, for the free-space pre-flight: float32 disparity TIFF (<= 4 B), the
+# colour PNG (<= 3 B) and a raw cloud of up to one point per pixel (x y z float32 + rgb: 15 B), with margin.
+STEREO_BYTES_PER_PX = 32
+
+
+def _write_result(out: Path, result: Any, cfg: Any, *, raw_cloud: bool) -> None:
+    import yaml
+
+    from groundmap.atomic import atomic_write_text
+    from groundmap.io.writers import write_image_tiff, write_ply
+
     write_image_tiff(
         out / "disparity.tif",
         result.disparity_px,
@@ -142,11 +171,6 @@ def stereo(
         out / "stereo_config.yaml",
         "# groundmap stereo: effective configuration\n" + yaml.safe_dump({"stereo": cfg.to_dict()}, sort_keys=False),
     )
-    msg = (
-        f"density {result.density:.1%}, {result.points_left_m.shape[0]} points, {xyz.shape[0]} written to "
-        f"{out / 'cloud.ply'}; " + ", ".join(f"{k} {v:.0f} ms" for k, v in result.timings_ms.items())
-    )
-    typer.echo(msg if not result.reason else f"empty result: {result.reason}")
 
 
 def _write_png(path: Path, disparity: Any) -> None:

@@ -20,8 +20,6 @@ from __future__ import annotations
 
 import functools
 import heapq
-import os
-import shutil
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,8 +30,8 @@ import numpy.typing as npt
 import yaml
 from spectral.io import envi
 
-from groundmap.atomic import atomic_write_text
-from groundmap.errors import RecordingError, StampError
+from groundmap.atomic import RECORDING_MARKERS, StagedOutput, atomic_write_text
+from groundmap.errors import GroundmapError, RecordingError, StampError
 from groundmap.geometry import Trajectory, pose_from_transform
 from groundmap.io.base import (
     DEFAULT_STEREO_TOLERANCE_NS,
@@ -421,8 +419,11 @@ def read_visnir_cube(folder: Path, expected_lines: int | None = None) -> tuple[n
 
 # ---------------------------------------------------------------------- writer
 class FolderWriter:
-    """Write a recording folder. Data goes to ``OUT.partial`` and is renamed to ``OUT`` on :meth:`close`, so an
-    interrupted write never leaves a folder that looks complete. Stamps given are each sensor's own clock."""
+    """Write a recording folder as a staged output (groundmap.atomic.StagedOutput): data goes to a hidden staging
+    folder beside ``OUT`` and is renamed to ``OUT`` on :meth:`close` (an earlier recording there replaced whole
+    with ``overwrite``), so an interrupted write never leaves a folder that looks complete. ``inputs``: what the
+    recording is made from (the output may not be inside it); ``need_bytes``: its estimated size, checked against
+    the free space. Stamps given are each sensor's own clock."""
 
     def __init__(
         self,
@@ -432,15 +433,20 @@ class FolderWriter:
         overwrite: bool = False,
         nominal_rates_hz: dict[str, float] | None = None,
         png_params: tuple[int, ...] = (),
+        inputs: Iterable[str | Path] = (),
+        need_bytes: int = 0,
     ) -> None:
         self.path = Path(path)
         self.png_params = tuple(png_params)  # extra PNG encoder flags, see groundmap.io.images.write_image
-        if self.path.exists() and not overwrite:
-            raise RecordingError("output already exists (choose another path or pass overwrite)", self.path)
-        self.tmp = self.path.with_name(self.path.name + f".partial-{os.getpid()}")
-        if self.tmp.exists():
-            shutil.rmtree(self.tmp)
-        self.tmp.mkdir(parents=True)
+        self._stage = StagedOutput(
+            self.path,
+            overwrite=overwrite,
+            inputs=inputs,
+            markers=RECORDING_MARKERS,
+            need_bytes=need_bytes,
+            what="recording",
+        )
+        self.tmp = self._stage.begin()
         self.rig = rig
         self.rates = dict(nominal_rates_hz or {})
         self._rows: dict[str, list[str]] = {k: [] for k in STREAM_FOLDERS}
@@ -518,6 +524,18 @@ class FolderWriter:
         """Write the indexes, rig and headers, then move the folder into place. Returns the final path."""
         if self._closed:
             return self.path
+        try:
+            self._write_indexes()
+        except BaseException as exc:
+            self.abort()
+            if isinstance(exc, OSError) and not isinstance(exc, GroundmapError):
+                raise self._stage.error_for(exc) from exc
+            raise
+        self._stage.commit()
+        self._closed = True
+        return self.path
+
+    def _write_indexes(self) -> None:
         headers = {
             "left": IMAGE_HEADER,
             "right": IMAGE_HEADER,
@@ -566,16 +584,11 @@ class FolderWriter:
             )
         if self.rig is not None:
             self.rig.save(self.tmp / "rig.yaml")
-        if self.path.exists():
-            shutil.rmtree(self.path)
-        self.tmp.replace(self.path)
-        self._closed = True
-        return self.path
 
     def abort(self) -> None:
         if self._visnir_fh is not None:
             self._visnir_fh.close()
-        shutil.rmtree(self.tmp, ignore_errors=True)
+        self._stage.abort()
         self._closed = True
 
     def __enter__(self) -> FolderWriter:
@@ -586,3 +599,5 @@ class FolderWriter:
             self.close()
         else:
             self.abort()
+            if isinstance(exc, OSError) and not isinstance(exc, GroundmapError):
+                raise self._stage.error_for(exc) from exc

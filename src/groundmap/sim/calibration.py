@@ -17,8 +17,6 @@ Layout of OUT (docs/simulator.md, "Calibration data")::
 
 from __future__ import annotations
 
-import os
-import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -28,7 +26,7 @@ import numpy.typing as npt
 import yaml
 from scipy.spatial.transform import Rotation
 
-from groundmap.atomic import atomic_write_text
+from groundmap.atomic import CALIBRATION_MARKERS, StagedOutput, atomic_write_text
 from groundmap.errors import RecordingError
 from groundmap.geometry import invert, make_transform
 from groundmap.io.folder import FolderWriter
@@ -228,14 +226,10 @@ def simulate_calibration(
     rig = make_rig(prof)
     assert rig.stereo is not None and rig.thermal is not None and rig.visnir is not None
     out = Path(out)
-    if out.exists() and not overwrite:
-        raise RecordingError("output already exists (choose another path or pass overwrite)", out)
-    tmp = out.with_name(out.name + f".partial-{os.getpid()}")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
     report = progress or (lambda stage, i, n: None)
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xCA1]))
-    try:
+    with StagedOutput(out, overwrite=overwrite, markers=CALIBRATION_MARKERS, what="calibration set") as staged:
+        tmp = staged.path
         (tmp / "truth").mkdir()
         rig.save(tmp / "rig.yaml")
         rig.save(tmp / "truth" / "rig.yaml")
@@ -247,12 +241,6 @@ def simulate_calibration(
         _thermal_set(tmp / "thermal", rig, prof, rng, n_thermal_views or max(THERMAL_VIEWS, n_views), report)
         _lamp_sweep(tmp / "visnir", rig, prof, rng, lamp_duration_s, report)
         _mount_set(tmp / "mount", rig, prof, rng, report)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if out.exists():
-        shutil.rmtree(out)
-    tmp.replace(out)
     return out
 
 
