@@ -18,10 +18,10 @@ from typing import Any
 
 import pytest
 
-import groundmap.io.writers as writers
 from groundmap.atomic import STAGING_TAG, StagedOutput, clean_stale_staging
 from groundmap.cli.main import main
 from groundmap.errors import OutputError
+from groundmap.io import writers
 
 NO_FIGURES = ["--set", "run.figures=false"]  # the report costs ~8 s and is not what is tested here
 
@@ -165,7 +165,8 @@ def test_out_inside_the_input_recording_is_refused(
 def test_convert_into_its_own_input_is_refused(sim_recording: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = sim_recording / "copy"
     code, err = run_cli(capsys, "convert", str(sim_recording), str(out))
-    assert (code, err) == (1, f"groundmap: error: {out}: is inside the input {sim_recording}; write the output elsewhere\n")
+    expected = f"groundmap: error: {out}: is inside the input {sim_recording}; write the output elsewhere\n"
+    assert (code, err) == (1, expected)
     assert not out.exists()
 
 
