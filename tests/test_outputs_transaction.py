@@ -18,6 +18,7 @@ from typing import Any
 
 import pytest
 
+from groundmap import atomic
 from groundmap.atomic import STAGING_TAG, StagedOutput, clean_stale_staging
 from groundmap.cli.main import main
 from groundmap.errors import OutputError
@@ -107,8 +108,7 @@ def test_a_folder_that_refuses_the_staging_folder_gives_one_line(
     monkeypatch.setattr(Path, "mkdir", mkdir)
     out = tmp_path / "run"
     code, err = run_cli(capsys, "run", str(sim_recording), "--out", str(out), "-q")
-    staged = tmp_path / f".run{STAGING_TAG}{os.getpid()}"
-    assert (code, err) == (1, f"groundmap: error: {out}: cannot write in {staged} (Permission denied)\n")
+    assert (code, err) == (1, f"groundmap: error: {out}: cannot write in {tmp_path} (Permission denied)\n")
     assert list(tmp_path.iterdir()) == []
 
 
@@ -235,7 +235,12 @@ def test_stale_staging_folders_of_dead_processes_are_removed_on_the_next_start(t
     assert clean_stale_staging(tmp_path) == []
 
 
-def test_commit_swaps_an_earlier_output_whole_and_abort_leaves_it(tmp_path: Path) -> None:
+@pytest.mark.parametrize("exchange", [True, False], ids=["renameat2", "two-renames"])
+def test_commit_swaps_an_earlier_output_whole_and_abort_leaves_it(
+    exchange: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    if not exchange:  # a kernel or file system without RENAME_EXCHANGE
+        monkeypatch.setattr(atomic, "_exchange", lambda a, b: False)
     out = tmp_path / "o"
     out.mkdir()
     (out / "run.json").write_text("old")

@@ -111,7 +111,6 @@ CALIBRATION_MARKERS = ("board.yaml", "rig.yaml")
 
 # Outputs this process renamed into place (a late interrupt must not claim that nothing was written).
 COMMITTED: list[Path] = []
-_ACTIVE: set[Path] = set()
 
 
 def staging_path(out: Path, tag: str = "") -> Path:
@@ -132,8 +131,8 @@ def _pid_alive(pid: int) -> bool:
 
 
 def clean_stale_staging(folder: Path) -> list[Path]:
-    """Remove the staging folders in ``folder`` whose process is no longer alive (and this process's own ones that
-    no transaction is using). Returns what was removed. Only names of the staging pattern are touched."""
+    """Remove the staging folders in ``folder`` whose process is no longer alive. Returns what was removed. Only
+    names of the staging pattern are touched; a live process's (another user's too) are left alone."""
     removed: list[Path] = []
     try:
         entries = list(os.scandir(folder))
@@ -145,7 +144,7 @@ def clean_stale_staging(folder: Path) -> list[Path]:
             continue
         path = Path(entry.path)
         pid = int(m["pid"])
-        if (pid == os.getpid() and path not in _ACTIVE) or not _pid_alive(pid):
+        if not _pid_alive(pid):
             shutil.rmtree(path, ignore_errors=True)
             with contextlib.suppress(OSError):
                 path.unlink()  # a staged single file left at the top
@@ -321,12 +320,12 @@ class StagedOutput:
             self._created_parents = missing
             clean_stale_staging(parent)
             self.root.mkdir()
-            _ACTIVE.add(self.root)
             if self.kind == "folder" and self.make_folder:
                 self.path.mkdir()
         except OSError as err:
             self._remove_staging()
-            where = err.filename or parent
+            failed = Path(err.filename) if isinstance(err.filename, str | os.PathLike) else None
+            where = parent if failed is None or _is_within(failed, self.root) else failed
             raise OutputError(f"{self.out}: cannot write in {where} ({_strerror(err)})") from err
         try:
             self._check_space()
@@ -363,10 +362,16 @@ class StagedOutput:
     def _move_into_place(self) -> None:
         out = self.out
         if self.kind == "folder" and out.is_dir() and any(out.iterdir()):
+            if not self.overwrite:  # appeared since the pre-flight: not ours to replace
+                raise OutputError(f"{out}: holds an earlier {self.what}; pass --overwrite to replace it")
             if not _exchange(self.path, out):
                 old = self.root / ".replaced"
                 out.rename(old)
-                self.path.rename(out)
+                try:
+                    self.path.rename(out)
+                except OSError:
+                    old.rename(out)  # the earlier output back where it was, before the staging folder goes
+                    raise
         else:
             # rename(2) replaces a file or an empty folder atomically
             self.path.replace(out)
@@ -392,7 +397,6 @@ class StagedOutput:
 
     def _remove_staging(self) -> None:
         shutil.rmtree(self.root, ignore_errors=True)
-        _ACTIVE.discard(self.root)
 
     def error_for(self, err: OSError) -> OutputError:
         """One line naming the output (and the file inside it, as the user will find it) for an OS error."""
