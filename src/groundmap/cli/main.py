@@ -18,6 +18,7 @@ import importlib
 import os
 import signal
 import sys
+import threading
 from collections.abc import Callable
 from types import FrameType
 
@@ -119,7 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the exit code (module docstring)."""
     COMMITTED.clear()
     handler = _interrupt_handler()
-    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    # Handlers can be set in the main thread only (main() called from another thread keeps Python's defaults).
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)} if in_main else {}
     try:
         return _main(argv)
     except Interrupted as sig:
