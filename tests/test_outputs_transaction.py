@@ -258,6 +258,19 @@ def test_commit_swaps_an_earlier_output_whole_and_abort_leaves_it(
     assert staging_left(tmp_path) == []
 
 
+def test_an_empty_folder_the_user_made_is_kept_and_filled(tmp_path: Path) -> None:
+    """``--out .`` in a new empty folder: the folder itself (the shell's current one) stays, the files move in."""
+    out = tmp_path / "o"
+    out.mkdir()
+    inode = out.stat().st_ino
+    with StagedOutput(out, markers=("run.json",)) as stage:
+        (stage.path / "layers").mkdir()
+        (stage.path / "layers" / "a.tif").write_text("a")
+        (stage.path / "run.json").write_text("{}")
+    assert out.stat().st_ino == inode
+    assert set(listing(out)) == {"layers/a.tif", "run.json"} and staging_left(tmp_path) == []
+
+
 def test_an_os_error_inside_a_staged_output_names_the_output(tmp_path: Path) -> None:
     out = tmp_path / "o"
     with pytest.raises(OutputError) as info, StagedOutput(out) as stage:

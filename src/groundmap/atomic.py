@@ -222,6 +222,8 @@ class StagedOutput:
         if kind not in ("folder", "file"):
             raise ValueError(f"kind must be 'folder' or 'file', not {kind!r}")
         self.out = Path(out)
+        if self.out.name in ("", ".", ".."):  # "." or "..": name the folder, so the staging folder has a name
+            self.out = self.out.resolve()
         self.kind = kind
         self.overwrite = overwrite
         self.inputs = [Path(p) for p in inputs]
@@ -372,8 +374,14 @@ class StagedOutput:
                 except OSError:
                     old.rename(out)  # the earlier output back where it was, before the staging folder goes
                     raise
+        elif self.kind == "folder" and out.is_dir():
+            # An empty folder the user made (maybe the current one, or with permissions of its own) is kept: the
+            # entries move into it, the markers (run.json) last, so it looks complete only when it is.
+            entries = sorted(self.path.iterdir(), key=lambda p: (p.name in self.markers, p.name))
+            for entry in entries:
+                entry.rename(out / entry.name)
         else:
-            # rename(2) replaces a file or an empty folder atomically
+            # rename(2) replaces a file atomically
             self.path.replace(out)
         for i, side in enumerate(self.sidecars):
             staged = self.root / f"sidecar-{i}"
