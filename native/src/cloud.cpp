@@ -1,62 +1,16 @@
 #include "cloud.hpp"
 
-#include "slot_table.hpp"
+#include "cloud_common.hpp"
 
 #include <algorithm>
-#include <array>
-#include <atomic>
 #include <cmath>
-#include <cstdlib>
 #include <cstring>
-#include <new>
 #include <limits>
-#include <thread>
+#include <vector>
 
 namespace groundmap {
 
-namespace {
-
-// Split [0, n) into chunks of `grain` items taken in turn from a shared counter by n_threads threads (the
-// caller's thread works too). Each item is computed alone, so the split never changes a result.
-template <class F>
-void parallel_chunks(int64_t n, int64_t grain, int n_threads, F f) {
-  if (n <= 0) return;
-  grain = std::max<int64_t>(1, grain);
-  const int64_t n_chunks = (n + grain - 1) / grain;
-  n_threads = static_cast<int>(std::max<int64_t>(1, std::min<int64_t>(n_threads, n_chunks)));
-  if (n_threads == 1) {
-    for (int64_t c = 0; c < n_chunks; ++c) f(c, c * grain, std::min(n, (c + 1) * grain));
-    return;
-  }
-  std::atomic<int64_t> next{0};
-  auto work = [&]() {
-    for (int64_t c = next.fetch_add(1); c < n_chunks; c = next.fetch_add(1)) f(c, c * grain, std::min(n, (c + 1) * grain));
-  };
-  std::vector<std::thread> pool;
-  for (int t = 1; t < n_threads; ++t) pool.emplace_back(work);
-  work();
-  for (auto& t : pool) t.join();
-}
-
-inline bool pixel_ok(float d, const PixelRule& r) {
-  if (r.compare_f32) {
-    const float t = static_cast<float>(r.d_min);
-    return r.has_max_depth ? (d >= t) : (d > t);  // NaN compares false
-  }
-  const double dd = static_cast<double>(d);
-  return r.has_max_depth ? (dd >= r.d_min) : (dd > r.d_min);
-}
-
-// floor of a finite double within int64 range, exact, without the libm call std::floor is at baseline x86-64
-// (no SSE4.1 round instruction): truncate, then step down for negative non-integers.
-inline int64_t floor_i64(double x) {
-  const int64_t t = static_cast<int64_t>(x);
-  return t - (x < static_cast<double>(t) ? 1 : 0);
-}
-
-inline double pixel_depth(float d, const PixelRule& r) { return r.fb / (static_cast<double>(d) + r.doffs_px); }
-
-}  // namespace
+using namespace detail;
 
 // ----------------------------------------------------------------------------------------------------------
 void count_valid_pixels(const float* disparity, int64_t h, int64_t w, const PixelRule& rule, uint8_t* keep,
@@ -67,8 +21,7 @@ void count_valid_pixels(const float* disparity, int64_t h, int64_t w, const Pixe
       uint8_t* k = keep + r * w;
       int64_t c = 0;
       for (int64_t u = 0; u < w; ++u) {
-        bool ok = pixel_ok(d[u], rule);
-        if (ok && rule.has_max_depth) ok = pixel_depth(d[u], rule) <= rule.max_depth_m;
+        const bool ok = pixel_valid(d[u], rule);
         k[u] = ok ? 1 : 0;
         c += ok ? 1 : 0;
       }
@@ -87,27 +40,71 @@ void fill_pixel_points(const float* disparity, int64_t h, int64_t w, const Pixel
       for (int64_t u = 0; u < w; ++u) {
         const int64_t i = r * w + u;
         if (!keep[i]) continue;
+        if (out.points_left != nullptr || out.points_vehicle != nullptr) {
+          const double z = pixel_depth(disparity[i], rule);
+          const double x = static_cast<double>(u) * z, y = v * z;  // (u z, v z, z) through the 3x3 / 3x4 maps
+          if (out.points_left != nullptr)
+            for (int a = 0; a < 3; ++a) out.points_left[3 * j + a] = map_row(L + 3 * a, x, y, z, 0.0);
+          if (out.points_vehicle != nullptr)
+            for (int a = 0; a < 3; ++a) out.points_vehicle[3 * j + a] = map_row(V + 4 * a, x, y, z, V[4 * a + 3]);
+        }
+        if (out.rgb != nullptr) {
+          uint8_t* c = out.rgb + 3 * j;
+          if (channels == 3) {
+            const uint8_t* px = image + 3 * i;
+            c[0] = px[0];
+            c[1] = px[1];
+            c[2] = px[2];
+          } else {
+            c[0] = c[1] = c[2] = image[i];
+          }
+        }
+        if (out.pixel_raw != nullptr) {
+          out.pixel_raw[2 * j] = static_cast<double>(map_x[i]);
+          out.pixel_raw[2 * j + 1] = static_cast<double>(map_y[i]);
+        }
+        if (out.pixel_index != nullptr) out.pixel_index[j] = i;
+        ++j;
+      }
+    }
+  });
+}
+
+namespace {
+// numpy's (v >= v_min) & (v <= v_max) on the float64 value of the map (NaN: outside)
+inline bool in_band(float v, double v_min, double v_max) {
+  const double vd = static_cast<double>(v);
+  return vd >= v_min && vd <= v_max;
+}
+}  // namespace
+
+void count_band_pixels(const uint8_t* keep, const float* map_y, int64_t h, int64_t w, double v_min, double v_max,
+                       int64_t* row_count, int n_threads) {
+  parallel_chunks(h, 16, n_threads, [&](int64_t, int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      int64_t c = 0;
+      for (int64_t u = 0; u < w; ++u) c += (keep[r * w + u] && in_band(map_y[r * w + u], v_min, v_max)) ? 1 : 0;
+      row_count[r] = c;
+    }
+  });
+}
+
+void fill_band_pixels(const float* disparity, int64_t h, int64_t w, const PixelRule& rule, const uint8_t* keep,
+                      const float* map_x, const float* map_y, double v_min, double v_max, const int64_t* row_start,
+                      const double* L, double* pixel_raw, double* points_left, int n_threads) {
+  parallel_chunks(h, 16, n_threads, [&](int64_t, int64_t r0, int64_t r1) {
+    for (int64_t r = r0; r < r1; ++r) {
+      int64_t j = row_start[r];
+      if (row_start[r + 1] == j) continue;
+      const double v = static_cast<double>(r);
+      for (int64_t u = 0; u < w; ++u) {
+        const int64_t i = r * w + u;
+        if (!keep[i] || !in_band(map_y[i], v_min, v_max)) continue;
         const double z = pixel_depth(disparity[i], rule);
-        // (u z, v z, z) through the 3x3 / 3x4 maps, in cv2.transform's order of operations
         const double x = static_cast<double>(u) * z, y = v * z;
-        double* pl = out.points_left + 3 * j;
-        double* pv = out.points_vehicle + 3 * j;
-        for (int a = 0; a < 3; ++a) {
-          pl[a] = L[3 * a] * x + L[3 * a + 1] * y + L[3 * a + 2] * z + 0.0;
-          pv[a] = V[4 * a] * x + V[4 * a + 1] * y + V[4 * a + 2] * z + V[4 * a + 3];
-        }
-        uint8_t* c = out.rgb + 3 * j;
-        if (channels == 3) {
-          const uint8_t* px = image + 3 * i;
-          c[0] = px[0];
-          c[1] = px[1];
-          c[2] = px[2];
-        } else {
-          c[0] = c[1] = c[2] = image[i];
-        }
-        out.pixel_raw[2 * j] = static_cast<double>(map_x[i]);
-        out.pixel_raw[2 * j + 1] = static_cast<double>(map_y[i]);
-        out.pixel_index[j] = i;
+        for (int a = 0; a < 3; ++a) points_left[3 * j + a] = map_row(L + 3 * a, x, y, z, 0.0);
+        pixel_raw[2 * j] = static_cast<double>(map_x[i]);
+        pixel_raw[2 * j + 1] = static_cast<double>(map_y[i]);
         ++j;
       }
     }
@@ -117,185 +114,25 @@ void fill_pixel_points(const float* disparity, int64_t h, int64_t w, const Pixel
 // ----------------------------------------------------------------------------------------------------------
 namespace {
 
-// 21 bits per axis, as voxel.cpp: +-1M voxels per axis (+-10 km at 1 cm).
-constexpr int64_t kBits = 21;
-constexpr int64_t kHalf = int64_t{1} << (kBits - 1);
-constexpr int64_t kMask = (int64_t{1} << kBits) - 1;
-
-inline int64_t pack(int64_t ix, int64_t iy, int64_t iz) {
-  return ((ix + kHalf) & kMask) | (((iy + kHalf) & kMask) << kBits) | (((iz + kHalf) & kMask) << (2 * kBits));
-}
-
+// Points given as arrays: xyz (n, 3) and attrs (n, k).
 template <class A>
-constexpr bool kMayBeMissing = std::is_floating_point<A>::value;
-
-// Per-voxel sums of one chunk of points, voxels in order of first point, one record a voxel:
-// [key (bits), count, x, y, z, attr sums (k), attr counts (k, float attributes only)] as doubles, records
-// 64-byte aligned so that a voxel with RGB (8 doubles) is one cache line: adding a run to its voxel then costs
-// one miss, not one per array.
-template <class A>
-class VoxelSums {
- public:
-  explicit VoxelSums(int64_t k) : k_(k), stride_(5 + k + (kMayBeMissing<A> ? k : 0)) {}
-  VoxelSums(const VoxelSums&) = delete;
-  VoxelSums& operator=(const VoxelSums&) = delete;
-  VoxelSums(VoxelSums&& o) noexcept : k_(o.k_), stride_(o.stride_), n_(o.n_), cap_(o.cap_), rec_(o.rec_) {
-    o.rec_ = nullptr;
-    o.n_ = o.cap_ = 0;
+struct ArrayPoints {
+  const double* xyz;
+  const A* attrs;
+  int64_t k;
+  void bbox(int64_t b, int64_t e, double& lo_x, double& hi_x, double& lo_y, double& hi_y) const {
+    for (int64_t i = b; i < e; ++i) {
+      lo_x = std::min(lo_x, xyz[3 * i]);
+      hi_x = std::max(hi_x, xyz[3 * i]);
+      lo_y = std::min(lo_y, xyz[3 * i + 1]);
+      hi_y = std::max(hi_y, xyz[3 * i + 1]);
+    }
   }
-  ~VoxelSums() { std::free(rec_); }
-
-  size_t size() const { return n_; }
-  int64_t key(size_t v) const {
-    int64_t key;
-    std::memcpy(&key, rec_ + v * stride_, sizeof key);
-    return key;
+  template <class F>
+  void for_each(int64_t b, int64_t e, F&& f) const {
+    for (int64_t i = b; i < e; ++i) f(xyz[3 * i], xyz[3 * i + 1], xyz[3 * i + 2], attrs + i * k);
   }
-  double* rec(size_t v) { return rec_ + v * stride_; }
-  const double* rec(size_t v) const { return rec_ + v * stride_; }
-  int64_t k() const { return k_; }
-
-  // A new voxel of zero sums; returns its slot.
-  int64_t add(int64_t key) {
-    if (n_ == cap_) grow();
-    double* r = rec_ + n_ * stride_;
-    std::fill(r, r + stride_, 0.0);
-    std::memcpy(r, &key, sizeof key);
-    return static_cast<int64_t>(n_++);
-  }
-
- private:
-  void grow() {
-    const size_t cap = std::max<size_t>(1024, 2 * cap_);
-    const size_t bytes = (cap * static_cast<size_t>(stride_) * sizeof(double) + 63) / 64 * 64;
-    auto* fresh = static_cast<double*>(std::aligned_alloc(64, bytes));
-    if (fresh == nullptr) throw std::bad_alloc();
-    if (n_ > 0) std::memcpy(fresh, rec_, n_ * static_cast<size_t>(stride_) * sizeof(double));
-    std::free(rec_);
-    rec_ = fresh;
-    cap_ = cap;
-  }
-  int64_t k_;
-  size_t stride_;
-  size_t n_ = 0, cap_ = 0;
-  double* rec_ = nullptr;
 };
-
-
-// KF > 0: the attribute count known at compile time (3 for RGB), so a run's sums can live in registers.
-template <class A, int KF>
-void accumulate(const double* xyz, const A* attrs, int64_t b, int64_t e, int64_t k_runtime, double inv,
-                VoxelSums<A>& s) {
-  const int64_t k = KF > 0 ? KF : k_runtime;
-  SlotTable table(static_cast<size_t>((e - b) / 32 + 16));  // ~30 points a voxel in a stereo frame; grows
-  // The voxels one image row touches are mostly the ones the rows just above touched: a small direct-mapped
-  // cache (64 KB) in front of the table answers most lookups.
-  constexpr size_t kCache = 4096;
-  struct Cached {
-    int64_t key, slot;
-  };
-  std::vector<Cached> cache(kCache, Cached{-1, 0});
-  // A stereo frame spans a few metres: when the chunk's xy extent is small, a dense (x, y) column index (int32
-  // heads, a short list of voxels per column, chained through `next`) replaces the hash; it stays in cache.
-  double lo_x = std::numeric_limits<double>::infinity(), lo_y = lo_x, hi_x = -lo_x, hi_y = -lo_x;
-  for (int64_t i = b; i < e; ++i) {
-    lo_x = std::min(lo_x, xyz[3 * i]);
-    hi_x = std::max(hi_x, xyz[3 * i]);
-    lo_y = std::min(lo_y, xyz[3 * i + 1]);
-    hi_y = std::max(hi_y, xyz[3 * i + 1]);
-  }
-  const int64_t ix0 = floor_i64(lo_x * inv), iy0 = floor_i64(lo_y * inv);  // floor(x * inv) is monotone in x
-  const int64_t nx = floor_i64(hi_x * inv) - ix0 + 1, ny = floor_i64(hi_y * inv) - iy0 + 1;
-  const bool in_range = ix0 >= -kHalf && iy0 >= -kHalf && ix0 + nx <= kHalf && iy0 + ny <= kHalf;  // no wrap
-  const bool columns = e > b && in_range && nx * ny <= (int64_t{1} << 22) && nx * ny <= 4 * (e - b);
-  std::vector<int32_t> head(columns ? static_cast<size_t>(nx * ny) : 0, -1);
-  std::vector<int32_t> next;
-  // Neighbouring pixels mostly share a voxel: a run of points in one voxel is summed in registers and added to
-  // the voxel's sums once (a read-modify-write of memory per point would chain store-to-load latencies).
-  int64_t run_key = -1, run_slot = -1, run_count = 0;
-  double run_xyz[3] = {0.0, 0.0, 0.0};
-  constexpr size_t kFixed = KF > 0 ? KF : 1;
-  std::array<double, kFixed> run_attr_fixed{};
-  std::array<int64_t, kFixed> run_n_fixed{};
-  std::vector<double> run_attr_any(KF > 0 ? 0 : static_cast<size_t>(k), 0.0);
-  std::vector<int64_t> run_n_any(KF > 0 ? 0 : static_cast<size_t>(k), 0);
-  double* run_attr = KF > 0 ? run_attr_fixed.data() : run_attr_any.data();
-  int64_t* run_n = KF > 0 ? run_n_fixed.data() : run_n_any.data();
-  auto start_run = [&](int64_t key, int64_t slot) {  // a new run of points in one voxel
-    run_key = key;
-    run_slot = slot;
-    run_count = 0;
-    run_xyz[0] = run_xyz[1] = run_xyz[2] = 0.0;
-    std::fill(run_attr, run_attr + k, 0.0);
-    std::fill(run_n, run_n + k, 0);
-  };
-  auto flush = [&]() {
-    if (run_slot < 0) return;
-    double* r = s.rec(static_cast<size_t>(run_slot));
-    r[1] += static_cast<double>(run_count);
-    for (int d = 0; d < 3; ++d) r[2 + d] += run_xyz[d];
-    for (int64_t j = 0; j < k; ++j) r[5 + j] += run_attr[j];
-    if constexpr (kMayBeMissing<A>) {
-      for (int64_t j = 0; j < k; ++j) r[5 + k + j] += static_cast<double>(run_n[j]);
-    }
-  };
-  for (int64_t i = b; i < e; ++i) {
-    const double x = xyz[3 * i], y = xyz[3 * i + 1], z = xyz[3 * i + 2];
-    const int64_t ix = floor_i64(x * inv), iy = floor_i64(y * inv);
-    const int64_t key = pack(ix, iy, floor_i64(z * inv));
-    if (key != run_key) {
-      flush();
-      if (columns) {
-        int32_t& h = head[static_cast<size_t>((ix - ix0) * ny + (iy - iy0))];
-        int64_t slot = -1;
-        for (int32_t sl = h; sl >= 0; sl = next[static_cast<size_t>(sl)])
-          if (s.key(static_cast<size_t>(sl)) == key) {
-            slot = sl;
-            break;
-          }
-        if (slot < 0) {
-          slot = s.add(key);
-          next.push_back(h);
-          h = static_cast<int32_t>(slot);
-        }
-        start_run(key, slot);
-        goto add_point;
-      }
-      Cached& cached = cache[static_cast<size_t>((static_cast<uint64_t>(key) * 0x9E3779B97F4A7C15ull) >> 52)];
-      int64_t slot;
-      if (cached.key == key) {
-        slot = cached.slot;
-      } else {
-        bool inserted = false;
-        slot = table.find_or_insert(key, static_cast<int64_t>(s.size()), inserted);
-        cached = Cached{key, slot};
-        if (inserted) s.add(key);
-      }
-      start_run(key, slot);
-    }
-  add_point:
-    run_xyz[0] += x;
-    run_xyz[1] += y;
-    run_xyz[2] += z;
-    const A* a = attrs + i * k;
-    if constexpr (kMayBeMissing<A>) {
-      for (int64_t j = 0; j < k; ++j) {
-        if (std::isfinite(a[j])) {
-          run_attr[j] += a[j];
-          run_n[j] += 1;
-        }
-      }
-    } else {
-      for (int64_t j = 0; j < k; ++j) run_attr[j] += a[j];
-    }
-    ++run_count;
-  }
-  flush();
-}
-
-// Points per chunk of the voxel grid. Fixed (not a function of the thread count), so the summation order and
-// hence every bit of the result is the same for any number of threads.
-constexpr int64_t kVoxelChunk = int64_t{1} << 19;
 
 template <class A>
 VoxelGrid voxel_grid_impl(const double* xyz, const A* attrs, int64_t n, int64_t k, double voxel_m, int n_threads) {
@@ -304,47 +141,14 @@ VoxelGrid voxel_grid_impl(const double* xyz, const A* attrs, int64_t n, int64_t 
   std::vector<VoxelSums<A>> part;
   part.reserve(static_cast<size_t>(n_chunks));
   for (int64_t c = 0; c < n_chunks; ++c) part.emplace_back(k);
+  const ArrayPoints<A> src{xyz, attrs, k};
   parallel_chunks(n, kVoxelChunk, n_threads, [&](int64_t c, int64_t b, int64_t e) {
     if (k == 3)
-      accumulate<A, 3>(xyz, attrs, b, e, k, inv, part[static_cast<size_t>(c)]);
+      accumulate<A, 3>(src, b, e, k, inv, part[static_cast<size_t>(c)]);
     else
-      accumulate<A, 0>(xyz, attrs, b, e, k, inv, part[static_cast<size_t>(c)]);
+      accumulate<A, 0>(src, b, e, k, inv, part[static_cast<size_t>(c)]);
   });
-  const VoxelSums<A>* total = &part[0];
-  VoxelSums<A> merged(k);
-  const size_t stride = static_cast<size_t>(5 + k + (kMayBeMissing<A> ? k : 0));
-  if (n_chunks > 1) {
-    // chunks in order, each chunk's voxels in order of first point: the global order of first points
-    SlotTable table(part[0].size() * static_cast<size_t>(n_chunks));
-    for (const auto& p : part) {
-      for (size_t v = 0; v < p.size(); ++v) {
-        bool inserted = false;
-        const int64_t key = p.key(v);
-        const int64_t slot = table.find_or_insert(key, static_cast<int64_t>(merged.size()), inserted);
-        if (inserted) merged.add(key);
-        double* r = merged.rec(static_cast<size_t>(slot));
-        const double* q = p.rec(v);
-        for (size_t j = 1; j < stride; ++j) r[j] += q[j];
-      }
-    }
-    total = &merged;
-  }
-  VoxelGrid out;
-  const size_t m = total->size();
-  out.xyz.resize(3 * m);
-  out.attrs.resize(m * static_cast<size_t>(k));
-  out.count.resize(m);
-  for (size_t v = 0; v < m; ++v) {
-    const double* r = total->rec(v);
-    const double c = r[1];
-    out.count[v] = static_cast<int64_t>(c);
-    for (int d = 0; d < 3; ++d) out.xyz[3 * v + d] = r[2 + d] / c;
-    for (int64_t j = 0; j < k; ++j) {
-      const double na = kMayBeMissing<A> ? r[5 + k + j] : c;
-      out.attrs[v * k + j] = na > 0 ? static_cast<float>(r[5 + j] / na) : std::numeric_limits<float>::quiet_NaN();
-    }
-  }
-  return out;
+  return finish_voxels(part, k);
 }
 
 }  // namespace

@@ -28,6 +28,7 @@ void count_valid_pixels(const float* disparity, int64_t h, int64_t w, const Pixe
 // Pass 2: fill the outputs of the valid pixels in row-major order, row r starting at row_start[r].
 // left_from_pixel: 3x3 row-major, applied to (u z, v z, z); vehicle_from_pixel: 3x4 row-major (rotation | t).
 // image: (h, w, channels) uint8 with channels 1 (gray, repeated to RGB) or 3. map_x/map_y: (h, w) float32.
+// An output left null is not filled (and its inputs, image or maps, are not read): callers ask for what they use.
 struct PixelOutputs {
   double* points_left = nullptr;    // (N, 3)
   double* points_vehicle = nullptr; // (N, 3)
@@ -39,6 +40,15 @@ void fill_pixel_points(const float* disparity, int64_t h, int64_t w, const Pixel
                        const int64_t* row_start, const double* left_from_pixel, const double* vehicle_from_pixel,
                        const uint8_t* image, int channels, const float* map_x, const float* map_y,
                        const PixelOutputs& out, int n_threads);
+
+// The valid pixels (keep) whose raw left row map_y lies in [v_min, v_max] (what VIS-NIR fusion indexes: the
+// scan line's band of the raw image): pass 1 counts them per row, pass 2 fills their raw pixel (n, 2) and left
+// frame point (n, 3), in row-major order (the order of fill_pixel_points' rows, band rows only).
+void count_band_pixels(const uint8_t* keep, const float* map_y, int64_t h, int64_t w, double v_min, double v_max,
+                       int64_t* row_count, int n_threads);
+void fill_band_pixels(const float* disparity, int64_t h, int64_t w, const PixelRule& rule, const uint8_t* keep,
+                      const float* map_x, const float* map_y, double v_min, double v_max, const int64_t* row_start,
+                      const double* left_from_pixel, double* pixel_raw, double* points_left, int n_threads);
 
 // ----------------------------------------------------------------------------------------------------------
 // Voxel grid: mean position and attributes per cubic voxel of edge voxel_m, voxels in order of their first

@@ -5,6 +5,7 @@
 
 #include <cstring>
 #include <stdexcept>
+#include <string>
 #include <vector>
 
 #include "cloud.hpp"
@@ -58,6 +59,112 @@ py::tuple pixel_points(F32 disparity, double fb, double doffs_px, double d_min, 
                                  n_threads);
   }
   return py::make_tuple(p_left, p_vehicle, rgb, raw, index);
+}
+
+// The (H, W) uint8 keep mask of the valid pixels and the (H + 1,) int64 first point of each row: computed once per
+// frame, then each per-pixel array is filled alone (pixel_fill) when a consumer asks for it.
+py::tuple pixel_valid(F32 disparity, double fb, double doffs_px, double d_min, double max_depth_m, bool has_max_depth,
+                      bool compare_f32, int n_threads) {
+  if (disparity.ndim() != 2) throw std::invalid_argument("disparity must have shape (H, W)");
+  const py::ssize_t h = disparity.shape(0), w = disparity.shape(1);
+  groundmap::PixelRule rule;
+  rule.fb = fb;
+  rule.doffs_px = doffs_px;
+  rule.d_min = d_min;
+  rule.max_depth_m = max_depth_m;
+  rule.has_max_depth = has_max_depth;
+  rule.compare_f32 = compare_f32;
+  py::array_t<uint8_t> keep({h, w});
+  py::array_t<int64_t> row_start(h + 1);
+  int64_t* rs = row_start.mutable_data();
+  {
+    py::gil_scoped_release release;
+    rs[0] = 0;
+    groundmap::count_valid_pixels(disparity.data(), h, w, rule, keep.mutable_data(), rs + 1, n_threads);
+    for (py::ssize_t r = 0; r < h; ++r) rs[r + 1] += rs[r];
+  }
+  return py::make_tuple(keep, row_start);
+}
+
+// One per-pixel array of the valid pixels (pixel_valid's keep and row_start): "points_left", "points_vehicle",
+// "rgb", "pixel_raw" or "pixel_index".
+py::array pixel_fill(const std::string& which, F32 disparity, double fb, double doffs_px, U8 keep,
+                     py::array_t<int64_t, py::array::c_style | py::array::forcecast> row_start, F64 left_from_pixel,
+                     F64 vehicle_from_pixel, U8 image, F32 map_x, F32 map_y, int n_threads) {
+  if (disparity.ndim() != 2) throw std::invalid_argument("disparity must have shape (H, W)");
+  const py::ssize_t h = disparity.shape(0), w = disparity.shape(1);
+  if (keep.ndim() != 2 || keep.shape(0) != h || keep.shape(1) != w || row_start.ndim() != 1 ||
+      row_start.shape(0) != h + 1)
+    throw std::invalid_argument("keep (H, W) and row_start (H + 1,) of the disparity's size");
+  if (left_from_pixel.size() != 9 || vehicle_from_pixel.size() != 12)
+    throw std::invalid_argument("left_from_pixel (3, 3), vehicle_from_pixel (3, 4)");
+  const int channels = image.ndim() == 2 ? 1 : (image.ndim() == 3 ? static_cast<int>(image.shape(2)) : 0);
+  if (image.shape(0) != h || image.shape(1) != w || (channels != 1 && channels != 3))
+    throw std::invalid_argument("image must have shape (H, W) or (H, W, 3) of the disparity's size");
+  if (map_x.ndim() != 2 || map_y.ndim() != 2 || map_x.shape(0) != h || map_x.shape(1) != w || map_y.shape(0) != h ||
+      map_y.shape(1) != w)
+    throw std::invalid_argument("map_x, map_y must have shape (H, W) of the disparity's size");
+  groundmap::PixelRule rule;  // fill only needs the depth of a kept pixel
+  rule.fb = fb;
+  rule.doffs_px = doffs_px;
+  const py::ssize_t n = static_cast<py::ssize_t>(row_start.data()[h]);
+  groundmap::PixelOutputs out;
+  py::array result;
+  if (which == "points_left" || which == "points_vehicle") {
+    py::array_t<double> a({n, py::ssize_t{3}});
+    (which == "points_left" ? out.points_left : out.points_vehicle) = a.mutable_data();
+    result = a;
+  } else if (which == "rgb") {
+    py::array_t<uint8_t> a({n, py::ssize_t{3}});
+    out.rgb = a.mutable_data();
+    result = a;
+  } else if (which == "pixel_raw") {
+    py::array_t<double> a({n, py::ssize_t{2}});
+    out.pixel_raw = a.mutable_data();
+    result = a;
+  } else if (which == "pixel_index") {
+    py::array_t<int64_t> a(n);
+    out.pixel_index = a.mutable_data();
+    result = a;
+  } else {
+    throw std::invalid_argument("pixel_fill: unknown array " + which);
+  }
+  {
+    py::gil_scoped_release release;
+    groundmap::fill_pixel_points(disparity.data(), h, w, rule, keep.data(), row_start.data(), left_from_pixel.data(),
+                                 vehicle_from_pixel.data(), image.data(), channels, map_x.data(), map_y.data(), out,
+                                 n_threads);
+  }
+  return result;
+}
+
+// pixel_valid's pixels whose raw left row is in [v_min, v_max]: (raw pixel (M, 2), left frame point (M, 3)).
+py::tuple pixel_band(F32 disparity, double fb, double doffs_px, U8 keep, F64 left_from_pixel, F32 map_x, F32 map_y,
+                     double v_min, double v_max, int n_threads) {
+  if (disparity.ndim() != 2) throw std::invalid_argument("disparity must have shape (H, W)");
+  const py::ssize_t h = disparity.shape(0), w = disparity.shape(1);
+  if (keep.ndim() != 2 || keep.shape(0) != h || keep.shape(1) != w || map_x.ndim() != 2 || map_y.ndim() != 2 ||
+      map_x.shape(0) != h || map_x.shape(1) != w || map_y.shape(0) != h || map_y.shape(1) != w)
+    throw std::invalid_argument("keep, map_x, map_y must have shape (H, W) of the disparity's size");
+  if (left_from_pixel.size() != 9) throw std::invalid_argument("left_from_pixel must have shape (3, 3)");
+  groundmap::PixelRule rule;  // only the depth of a kept pixel is needed
+  rule.fb = fb;
+  rule.doffs_px = doffs_px;
+  std::vector<int64_t> row_start(static_cast<size_t>(h) + 1, 0);
+  {
+    py::gil_scoped_release release;
+    groundmap::count_band_pixels(keep.data(), map_y.data(), h, w, v_min, v_max, row_start.data() + 1, n_threads);
+    for (py::ssize_t r = 0; r < h; ++r) row_start[r + 1] += row_start[r];
+  }
+  const auto n = static_cast<py::ssize_t>(row_start[h]);
+  py::array_t<double> raw({n, py::ssize_t{2}}), points({n, py::ssize_t{3}});
+  double *raw_p = raw.mutable_data(), *points_p = points.mutable_data();
+  {
+    py::gil_scoped_release release;
+    groundmap::fill_band_pixels(disparity.data(), h, w, rule, keep.data(), map_x.data(), map_y.data(), v_min, v_max,
+                                row_start.data(), left_from_pixel.data(), raw_p, points_p, n_threads);
+  }
+  return py::make_tuple(raw, points);
 }
 
 py::tuple grid_to_arrays(const groundmap::VoxelGrid& r, int64_t k) {
@@ -164,6 +271,14 @@ void bind_cloud(py::module_& m) {
   m.def("pixel_points", &pixel_points, py::arg("disparity"), py::arg("fb"), py::arg("doffs_px"), py::arg("d_min"),
         py::arg("max_depth_m"), py::arg("has_max_depth"), py::arg("compare_f32"), py::arg("left_from_pixel"),
         py::arg("vehicle_from_pixel"), py::arg("image"), py::arg("map_x"), py::arg("map_y"), py::arg("n_threads"));
+  m.def("pixel_valid", &pixel_valid, py::arg("disparity"), py::arg("fb"), py::arg("doffs_px"), py::arg("d_min"),
+        py::arg("max_depth_m"), py::arg("has_max_depth"), py::arg("compare_f32"), py::arg("n_threads"));
+  m.def("pixel_fill", &pixel_fill, py::arg("which"), py::arg("disparity"), py::arg("fb"), py::arg("doffs_px"),
+        py::arg("keep"), py::arg("row_start"), py::arg("left_from_pixel"), py::arg("vehicle_from_pixel"),
+        py::arg("image"), py::arg("map_x"), py::arg("map_y"), py::arg("n_threads"));
+  m.def("pixel_band", &pixel_band, py::arg("disparity"), py::arg("fb"), py::arg("doffs_px"), py::arg("keep"),
+        py::arg("left_from_pixel"), py::arg("map_x"), py::arg("map_y"), py::arg("v_min"), py::arg("v_max"),
+        py::arg("n_threads"));
   m.def("voxel_grid_f32", &voxel_grid_f32, py::arg("xyz"), py::arg("attrs"), py::arg("voxel_m"), py::arg("n_threads"));
   m.def("voxel_grid_u8", &voxel_grid_u8, py::arg("xyz"), py::arg("attrs"), py::arg("voxel_m"), py::arg("n_threads"));
   m.def("knn_distances", &knn_distances, py::arg("xyz"), py::arg("k"), py::arg("n_threads"));

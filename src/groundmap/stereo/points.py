@@ -9,6 +9,7 @@ an exact grid k-NN); the numpy / pykdtree paths give the same results and stay a
 from __future__ import annotations
 
 from enum import StrEnum
+from functools import cached_property
 from typing import Literal, NamedTuple
 
 import cv2
@@ -70,13 +71,7 @@ def pixel_points(
     cores; float32 disparity), "numpy" (the reference) or "auto" (native when built and the disparity is float32).
     Both give the same arrays (positions to float64 rounding: the 3x3 products may be summed in another order).
     """
-    w, h = rect.size_px
-    d = np.asarray(disparity_px)
-    if d.shape != (h, w):
-        raise InputError(f"disparity image has shape {d.shape}, the rectification expects ({h}, {w})")
-    img = np.asarray(left_rect)
-    if img.dtype != np.uint8 or img.shape[:2] != (h, w) or not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
-        raise InputError(f"pixel_points: left_rect must be ({h}, {w}[, 3]) uint8, got {img.shape} {img.dtype}")
+    d, img = _check_pixel_inputs(rect, disparity_px, left_rect, "pixel_points")
     T = check_array(vehicle_from_left, (4, 4), "pixel_points: vehicle_from_left")
     L = left_from_pixel(rect)
     V = np.hstack([T[:3, :3] @ L, T[:3, 3:]])
@@ -95,27 +90,185 @@ def pixel_points(
         raise InputError(f"pixel_points: method must be 'auto', 'native' or 'numpy', got {method!r}")
     if d.dtype != np.float32:
         raise InputError(f"pixel_points: the native pass takes a float32 disparity, got {d.dtype}")
+    mx, my = rect.maps_left
+    out = native.core().pixel_points(
+        d, *_native_rule(rect, d, max_depth_m), L, V, np.ascontiguousarray(img), mx, my, _threads(workers)
+    )
+    return PixelPoints(*out)
+
+
+def _native_rule(
+    rect: StereoRectification, d: npt.NDArray[np.floating], max_depth_m: float | None
+) -> tuple[float, float, float, float, bool, bool]:
+    """The compiled core's arguments for :func:`pixels_with_depth`'s rule: fb, doffs, d_min, max depth, whether
+    there is one, and whether numpy compares in float32."""
     fb = rect.focal_px * rect.baseline_m
     d_min = fb / max_depth_m - rect.doffs_px if max_depth_m is not None else -rect.doffs_px
     # numpy compares a float32 image with a Python float in float32, with a numpy float64 in float64: the same here
     f32 = bool(np.result_type(d.dtype, d_min) == np.float32)
-    mx, my = rect.maps_left
-    out = native.core().pixel_points(
-        d,
-        float(fb),
-        float(rect.doffs_px),
-        float(d_min),
-        float(max_depth_m) if max_depth_m is not None else 0.0,
-        max_depth_m is not None,
-        f32,
-        L,
-        V,
-        np.ascontiguousarray(img),
-        mx,
-        my,
-        _threads(workers),
+    depth = float(max_depth_m) if max_depth_m is not None else 0.0
+    return float(fb), float(rect.doffs_px), float(d_min), depth, max_depth_m is not None, f32
+
+
+def _check_pixel_inputs(
+    rect: StereoRectification, disparity_px: npt.ArrayLike, left_rect: npt.NDArray[np.uint8], name: str
+) -> tuple[npt.NDArray[np.floating], npt.NDArray[np.uint8]]:
+    w, h = rect.size_px
+    d = np.asarray(disparity_px)
+    if d.shape != (h, w):
+        raise InputError(f"disparity image has shape {d.shape}, the rectification expects ({h}, {w})")
+    img = np.asarray(left_rect)
+    if img.dtype != np.uint8 or img.shape[:2] != (h, w) or not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
+        raise InputError(f"{name}: left_rect must be ({h}, {w}[, 3]) uint8, got {img.shape} {img.dtype}")
+    return d, np.ascontiguousarray(img)
+
+
+def disparity_voxel_grid(
+    rect: StereoRectification,
+    disparity_px: npt.NDArray[np.float32],
+    left_rect: npt.NDArray[np.uint8],
+    max_depth_m: float | None,
+    vehicle_from_left: FloatArray,
+    voxel_m: float,
+    workers: int = -1,
+) -> tuple[FloatArray, npt.NDArray[np.float32], npt.NDArray[np.int64], int]:
+    """:func:`voxel_grid` of :func:`pixel_points`' vehicle-frame points and colours, straight from the disparity
+    image in one compiled pass (``workers`` threads, -1 = all cores) that never writes a point per pixel.
+
+    The same points, sums and voxel order as ``voxel_grid(pixel_points(...).points_vehicle_m, .rgb, voxel_m)``
+    with the native kernels, so the same bits. Needs the compiled core and a float32 disparity.
+    Returns (M, 3) float64 mean positions (vehicle frame), (M, 3) float32 mean RGB, (M,) int64 points per voxel
+    and the number of valid pixels.
+    """
+    d, img = _check_pixel_inputs(rect, disparity_px, left_rect, "disparity_voxel_grid")
+    if d.dtype != np.float32:
+        raise InputError(f"disparity_voxel_grid: takes a float32 disparity, got {d.dtype}")
+    if not (np.isfinite(voxel_m) and voxel_m > 0):
+        raise InputError(f"disparity_voxel_grid: voxel_m must be > 0, got {voxel_m}")
+    T = check_array(vehicle_from_left, (4, 4), "disparity_voxel_grid: vehicle_from_left")
+    L = left_from_pixel(rect)
+    V = np.ascontiguousarray(np.hstack([T[:3, :3] @ L, T[:3, 3:]]))
+    xyz, rgb, count, n = native.core().disparity_voxel_grid(
+        d, *_native_rule(rect, d, max_depth_m), V, img, float(voxel_m), _threads(workers)
     )
-    return PixelPoints(*out)
+    return xyz, rgb, count, int(n)
+
+
+class PixelArrays:
+    """The :class:`PixelPoints` arrays of one disparity image, each computed on first use (and kept).
+
+    The per-pixel arrays cost ~75 bytes a valid pixel (~140 MB at 1600x1200): a consumer asks only for the ones it
+    needs (VIS-NIR fusion: ``pixel_left_raw_px`` and ``points_left_m``) and the frame's cloud comes from
+    :func:`disparity_voxel_grid` without any of them. With the compiled core and a float32 disparity the valid
+    pixels are found once and each array is filled alone (the same values as :func:`pixel_points`); otherwise
+    the first use computes all of them with :func:`pixel_points`.
+    """
+
+    def __init__(
+        self,
+        rect: StereoRectification,
+        disparity_px: npt.ArrayLike,
+        left_rect: npt.NDArray[np.uint8],
+        max_depth_m: float | None,
+        vehicle_from_left: FloatArray,
+        method: VoxelMethod = "auto",
+        workers: int = -1,
+    ) -> None:
+        d, img = _check_pixel_inputs(rect, disparity_px, left_rect, "pixel_points")
+        T = check_array(vehicle_from_left, (4, 4), "pixel_points: vehicle_from_left")
+        if method == "auto":
+            method = "native" if native.available() and d.dtype == np.float32 else "numpy"
+        if method not in ("native", "numpy"):
+            raise InputError(f"pixel_points: method must be 'auto', 'native' or 'numpy', got {method!r}")
+        if method == "native" and d.dtype != np.float32:
+            raise InputError(f"pixel_points: the native pass takes a float32 disparity, got {d.dtype}")
+        self.native = method == "native"
+        self._rect, self._d, self._img, self._T = rect, d, img, T
+        self._max_depth_m, self._workers = max_depth_m, workers
+
+    @classmethod
+    def empty(cls, rect: StereoRectification, left_rect: npt.NDArray[np.uint8]) -> PixelArrays:
+        """No valid pixel (an all-NaN disparity)."""
+        w, h = rect.size_px
+        return cls(rect, np.full((h, w), np.nan, np.float32), left_rect, None, np.eye(4), "numpy")
+
+    @cached_property
+    def _all(self) -> PixelPoints:
+        return pixel_points(self._rect, self._d, self._img, self._max_depth_m, self._T, "numpy", self._workers)
+
+    @cached_property
+    def _valid(self) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.int64]]:
+        keep, row_start = native.core().pixel_valid(
+            self._d, *_native_rule(self._rect, self._d, self._max_depth_m), _threads(self._workers)
+        )
+        return keep, row_start
+
+    def _fill(self, which: str) -> npt.NDArray[np.generic]:
+        keep, row_start = self._valid
+        L = left_from_pixel(self._rect)
+        V = np.hstack([self._T[:3, :3] @ L, self._T[:3, 3:]])
+        mx, my = self._rect.maps_left
+        fb, doffs = self._rect.focal_px * self._rect.baseline_m, self._rect.doffs_px
+        out: npt.NDArray[np.generic] = native.core().pixel_fill(
+            which, self._d, fb, doffs, keep, row_start, L, V, self._img, mx, my, _threads(self._workers)
+        )
+        return out
+
+    def in_raw_rows(self, v_min_px: float, v_max_px: float) -> tuple[FloatArray, FloatArray]:
+        """``pixel_left_raw_px`` and ``points_left_m`` of only the points whose raw left row ``v`` is in
+        [v_min_px, v_max_px] (in point order): what :class:`groundmap.fusion.visnir.PixelPointIndex` keeps with
+        ``rows_px=(v_min_px, v_max_px)``, without the full per-pixel arrays (a scan line's band is a few % of them).
+        """
+        if not self.native or "pixel_left_raw_px" in self.__dict__:  # computed already: select from it
+            raw, pts = self.pixel_left_raw_px, self.points_left_m
+            with np.errstate(invalid="ignore"):
+                band = np.flatnonzero((raw[:, 1] >= v_min_px) & (raw[:, 1] <= v_max_px))
+            return np.take(raw, band, axis=0), np.take(pts, band, axis=0)
+        mx, my = self._rect.maps_left
+        fb, doffs = self._rect.focal_px * self._rect.baseline_m, self._rect.doffs_px
+        raw, pts = native.core().pixel_band(
+            self._d,
+            fb,
+            doffs,
+            self._valid[0],
+            left_from_pixel(self._rect),
+            mx,
+            my,
+            float(v_min_px),
+            float(v_max_px),
+            _threads(self._workers),
+        )
+        return raw, pts
+
+    @property
+    def n_points(self) -> int:
+        """Valid pixels (N)."""
+        return int(self._valid[1][-1]) if self.native else int(self._all.pixel_index.size)
+
+    @cached_property
+    def points_left_m(self) -> FloatArray:
+        """(N, 3) float64, raw left optical frame."""
+        return self._fill("points_left") if self.native else self._all.points_left_m  # type: ignore[return-value]
+
+    @cached_property
+    def points_vehicle_m(self) -> FloatArray:
+        """(N, 3) float64, vehicle frame."""
+        return self._fill("points_vehicle") if self.native else self._all.points_vehicle_m  # type: ignore[return-value]
+
+    @cached_property
+    def rgb(self) -> npt.NDArray[np.uint8]:
+        """(N, 3) uint8 colour of each point's rectified left pixel (gray repeated)."""
+        return self._fill("rgb") if self.native else self._all.rgb  # type: ignore[return-value]
+
+    @cached_property
+    def pixel_left_raw_px(self) -> FloatArray:
+        """(N, 2) float64 (u, v) in the raw left image."""
+        return self._fill("pixel_raw") if self.native else self._all.pixel_left_raw_px  # type: ignore[return-value]
+
+    @cached_property
+    def pixel_index(self) -> npt.NDArray[np.int64]:
+        """(N,) int64 flat rectified index ``v * W + u``."""
+        return self._fill("pixel_index") if self.native else self._all.pixel_index  # type: ignore[return-value]
 
 
 def disparity_to_points(
@@ -176,6 +329,8 @@ def apply_transform(M: FloatArray, points: FloatArray) -> FloatArray:
     """
     A = M[:3, :4] if M.shape in ((4, 4), (3, 4)) else M[:3, :3]
     p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 1, 3)
+    if p.shape[0] == 0:  # cv2.transform returns a 1-element array for no points
+        return np.zeros((0, 3))
     return np.asarray(cv2.transform(p, np.ascontiguousarray(A)), dtype=np.float64).reshape(-1, 3)
 
 

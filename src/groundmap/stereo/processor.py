@@ -2,8 +2,9 @@
 
 ``StereoProcessor(rig, config).process(left_rgb, right_rgb)`` runs: rectify -> disparity (backend, optionally
 banded to the ground) -> points in the raw left optical frame -> vehicle frame -> voxel grid -> statistical
-outlier filter. The per-point arrays are kept *before* filtering, so later stages (thermal and VIS-NIR fusion)
-can index them by pixel; the filtered cloud is what the point map merges.
+outlier filter. The per-point arrays are those of every valid pixel *before* filtering, so later stages (VIS-NIR
+fusion) can index them by pixel; they are computed when first asked for (:class:`PixelArrays`): with the compiled
+core the voxel grid comes straight from the disparity image. The filtered cloud is what the point map merges.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from groundmap.rig import Rig
 from groundmap.stereo.backends import DisparityBackend, make_backend
 from groundmap.stereo.band import DisparitySearch, ground_band_search
 from groundmap.stereo.config import StereoConfig
-from groundmap.stereo.points import pixel_points, statistical_outlier_filter, voxel_grid
+from groundmap.stereo.points import PixelArrays, disparity_voxel_grid, statistical_outlier_filter, voxel_grid
 from groundmap.stereo.rectify import StereoRectification
 from groundmap.types import UInt8Image
 
@@ -32,31 +33,55 @@ class StereoResult:
 
     left_rect, right_rect: (H, W, 3) or (H, W) uint8 rectified images (RGB).
     disparity_px: (H, W) float32 rectified-left disparity in px, NaN = invalid, ``x_right = x_left - d``.
-    points_left_m: (N, 3) float64, raw left optical frame.  points_vehicle_m: (N, 3) float64, vehicle frame.
-    rgb: (N, 3) uint8 colour of each point.  pixel_index: (N,) int64 flat index ``v * W + u`` of each point's
-    rectified left pixel; ``pixel_rect_px`` (N, 2) float64 (u, v) is derived from it on first use.
-    pixel_left_raw_px: (N, 2) float64 (u, v) where each point falls in the raw (distorted) left image.
+    pixels: the per-pixel arrays (:class:`PixelArrays`), each computed on first use and read through:
+    points_left_m (N, 3) float64, raw left optical frame; points_vehicle_m (N, 3) float64, vehicle frame;
+    rgb (N, 3) uint8 colour of each point; pixel_index (N,) int64 flat index ``v * W + u`` of each point's
+    rectified left pixel (``pixel_rect_px`` (N, 2) float64 (u, v) is derived from it);
+    pixel_left_raw_px (N, 2) float64 (u, v) where each point falls in the raw (distorted) left image.
     cloud_vehicle_m: (M, 3) float64 voxel means that passed the outlier filter; cloud_rgb: (M, 3) uint8;
     cloud_count: (M,) int64 raw points per voxel.
     reason: "" when points were produced, else why the result is empty.
     timings_ms: wall-clock milliseconds per step (rectify, disparity, points, voxel, outliers); cpu_ms: the
-    process CPU time of the same steps (all threads), steadier than wall time on a shared machine.
+    process CPU time of the same steps (all threads), steadier than wall time on a shared machine. With the
+    compiled core "points" only sets up the lazy per-pixel arrays and "voxel" is the one pass from disparity to
+    voxel means; without it (or with ``voxel_m`` 0) "points" computes every per-pixel array.
     """
 
     left_rect: UInt8Image
     right_rect: UInt8Image
     disparity_px: npt.NDArray[np.float32]
-    points_left_m: FloatArray
-    points_vehicle_m: FloatArray
-    rgb: UInt8Image
-    pixel_index: npt.NDArray[np.int64]
-    pixel_left_raw_px: FloatArray
+    pixels: PixelArrays
     cloud_vehicle_m: FloatArray
     cloud_rgb: UInt8Image
     cloud_count: npt.NDArray[np.int64]
     reason: str = ""
     timings_ms: dict[str, float] = field(default_factory=dict)
     cpu_ms: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def points_left_m(self) -> FloatArray:
+        return self.pixels.points_left_m
+
+    @property
+    def points_vehicle_m(self) -> FloatArray:
+        return self.pixels.points_vehicle_m
+
+    @property
+    def rgb(self) -> UInt8Image:
+        return self.pixels.rgb
+
+    @property
+    def pixel_index(self) -> npt.NDArray[np.int64]:
+        return self.pixels.pixel_index
+
+    @property
+    def pixel_left_raw_px(self) -> FloatArray:
+        return self.pixels.pixel_left_raw_px
+
+    @property
+    def n_points(self) -> int:
+        """Valid pixels (N), without computing any per-pixel array."""
+        return self.pixels.n_points
 
     @cached_property
     def pixel_rect_px(self) -> FloatArray:
@@ -67,7 +92,7 @@ class StereoResult:
 
     @property
     def is_empty(self) -> bool:
-        return bool(self.points_left_m.shape[0] == 0)
+        return self.pixels.n_points == 0
 
     @property
     def density(self) -> float:
@@ -176,18 +201,24 @@ class StereoProcessor:
                 )
         disp = self.disparity(left_r, right_r)
         clock.lap("disparity")
-        pts = pixel_points(self.rect, disp, left_r, c.max_depth_m, self.vehicle_from_left)
-        if pts.pixel_index.size == 0:
+        pixels = PixelArrays(self.rect, disp, left_r, c.max_depth_m, self.vehicle_from_left)
+        if pixels.native and c.voxel_m > 0:  # the grid straight from the disparity; per-pixel arrays when asked
+            clock.lap("points")
+            cloud, cloud_attr, count, n_points = disparity_voxel_grid(
+                self.rect, disp, left_r, c.max_depth_m, self.vehicle_from_left, c.voxel_m
+            )
+        else:
+            p_vehicle, rgb, n_points = pixels.points_vehicle_m, pixels.rgb, pixels.n_points
+            clock.lap("points")
+            if c.voxel_m > 0:
+                cloud, cloud_attr, count = voxel_grid(p_vehicle, rgb, c.voxel_m)
+            else:
+                cloud, cloud_attr, count = p_vehicle, rgb.astype(np.float32), np.ones(len(p_vehicle), np.int64)
+        if n_points == 0:
             why = "no pixel has a valid disparity (untextured or mismatched pair, or max_disparity_px too small)"
             if c.max_depth_m is not None and bool(np.any(np.isfinite(disp))):
                 why = f"no valid pixel is within max_depth_m = {c.max_depth_m} m"
             return self._empty(left_r, right_r, why, clock, disp)
-        p_left, p_vehicle, rgb, pixel_raw, idx = pts
-        clock.lap("points")
-        if c.voxel_m > 0:
-            cloud, cloud_attr, count = voxel_grid(p_vehicle, rgb, c.voxel_m)
-        else:
-            cloud, cloud_attr, count = p_vehicle, rgb.astype(np.float32), np.ones(len(p_vehicle), np.int64)
         clock.lap("voxel")
         if c.outlier_k > 0:
             keep = statistical_outlier_filter(cloud, c.outlier_k, c.outlier_std_ratio, knn=c.outlier_knn, workers=-1)
@@ -198,11 +229,7 @@ class StereoProcessor:
             left_r,
             right_r,
             disp,
-            p_left,
-            p_vehicle,
-            rgb,
-            idx,
-            pixel_raw,
+            pixels,
             cloud,
             cloud_rgb,
             count,
@@ -221,20 +248,13 @@ class StereoProcessor:
     ) -> StereoResult:
         if disp is None:
             disp = np.full(left_r.shape[:2], np.nan, np.float32)
-        z3 = np.zeros((0, 3))
-        z2 = np.zeros((0, 2))
-        c3 = np.zeros((0, 3), np.uint8)
         return StereoResult(
             left_r,
             right_r,
             disp,
-            z3,
-            z3.copy(),
-            c3,
-            np.zeros(0, np.int64),
-            z2,
-            z3.copy(),
-            c3.copy(),
+            PixelArrays.empty(self.rect, left_r),
+            np.zeros((0, 3)),
+            np.zeros((0, 3), np.uint8),
             np.zeros(0, np.int64),
             reason,
             clock.wall_ms,
