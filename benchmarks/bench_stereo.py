@@ -8,13 +8,16 @@ disparity) candidates the search asks for relative to the full range; Mpix*disp/
 wall time; "cpu ms" is the process CPU time of all threads (the work done, steadier than wall time when the
 machine is shared); "widened" counts strips re-matched with a wider range (winners at the band edge).
 The point steps (disparity -> points, voxel grid, statistical filter, point-map merge) are timed on the
-full-search frame as CPU ms, the compiled core's kernels against the numpy / pykdtree paths in the same run.
+full-search frame as CPU ms, the compiled core's kernels against the numpy / pykdtree paths in the same run, and
+the voxel grid straight from the disparity (what process() runs) against the per-pixel path it replaced (native
+pixel_points then voxel_grid) in fresh memory, as in a run (the last results kept alive), bit for bit equal.
 
     .venv/bin/python benchmarks/bench_stereo.py            # demo + paper resolution
     .venv/bin/python benchmarks/bench_stereo.py --quick    # tiny input, for the smoke test
 
 With ``--recording DIR`` it measures instead ``StereoProcessor.process`` as the pipeline calls it, on the stereo
-frames of a recording (``groundmap simulate``): CPU and wall ms per step and per frame, the default configuration
+frames of a recording (``groundmap simulate``): CPU and wall ms per step and per frame, the fresh-memory point
+steps above on the recording's disparities, the default configuration
 next to the previous one (k = 16 cKDTree outlier filter, no depth limit), and, when DIR/truth exists, the ground
 height error at 1.75-2.25 m from the camera in the vehicle frame against the truth elevation, on the raw points
 and on the voxelised cloud (``cloud_vehicle_m``, what the map is built from):
@@ -50,7 +53,7 @@ from groundmap.stereo import (
     statistical_outlier_filter,
     voxel_grid,
 )
-from groundmap.stereo.points import pixel_points
+from groundmap.stereo.points import PixelArrays, disparity_voxel_grid, pixel_points
 from groundmap.stereo.synthetic import Box, demo_rig, render_pair
 
 OBSTACLES = (Box(2.6, 2.8, -0.45, -0.25, 1.4), Box(2.2, 2.3, 0.35, 0.45, 0.7), Box(5.0, 5.3, -3.0, 3.0, 2.0))
@@ -158,6 +161,7 @@ def run(width: int, height: int, repeat: int, modes: list[str] | None, max_disp:
     steps = ", ".join(f"{k} {v:.1f}" for k, v in result.timings_ms.items())
     print(f"process() total {ms_total:.1f} ms per frame: {steps} (ms)")
     point_steps(proc, result, repeat)
+    fresh_point_steps(proc, [result], rounds=max(3, repeat))
     for row in rows:
         row.update({"width": width, "height": height})
     return rows
@@ -214,6 +218,64 @@ def point_steps(proc: StereoProcessor, result: StereoResult, repeat: int) -> dic
         f"{total_old:.1f}: ratio {total_old / max(total_new, 1e-3):.1f}x"
     )
     return cpu
+
+
+def _per_pixel_path(proc: StereoProcessor, d: np.ndarray, img: np.ndarray) -> tuple[Any, ...]:
+    pts = pixel_points(proc.rect, d, img, proc.config.max_depth_m, proc.vehicle_from_left)
+    return pts, voxel_grid(pts.points_vehicle_m, pts.rgb, proc.config.voxel_m)
+
+
+def _visnir_full(proc: StereoProcessor, d: np.ndarray, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    p = PixelArrays(proc.rect, d, img, proc.config.max_depth_m, proc.vehicle_from_left)
+    return p.pixel_left_raw_px, p.points_left_m
+
+
+def _visnir_band(proc: StereoProcessor, d: np.ndarray, img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    p = PixelArrays(proc.rect, d, img, proc.config.max_depth_m, proc.vehicle_from_left)
+    h = d.shape[0]
+    return p.in_raw_rows(0.45 * h, 0.55 * h)
+
+
+def fresh_point_steps(proc: StereoProcessor, frames: list[StereoResult], rounds: int = 3) -> dict[str, float]:
+    """Median CPU ms a frame of the point steps in fresh memory, each output kept alive for a few more frames (a
+    run holds results in its queues, so each frame's arrays are new pages, not malloc's recycled ones):
+
+    per-pixel: native pixel_points (all five per-pixel arrays) then voxel_grid, what process() ran before;
+    from disparity: disparity_voxel_grid, what it runs now (the same bits, asserted);
+    VIS-NIR full / band: the two per-pixel arrays VIS-NIR fusion reads, computed on use (``PixelArrays``) for all
+    valid pixels or only for the raw rows of a 10 % band (``PixelArrays.in_raw_rows``).
+    """
+    cfg = proc.config
+    held: list[Any] = []
+    cpu: dict[str, list[float]] = {"per-pixel": [], "from disparity": [], "VIS-NIR full": [], "VIS-NIR band": []}
+
+    def timed(name: str, fn: Callable[[], Any]) -> Any:
+        c0 = time.process_time()
+        out = fn()
+        cpu[name].append((time.process_time() - c0) * 1e3)
+        held.append(out)
+        del held[:-12]
+        return out
+
+    for _ in range(rounds):
+        for res in frames:
+            d, img = res.disparity_px, res.left_rect
+            old = timed("per-pixel", partial(_per_pixel_path, proc, d, img))[1]
+            new = timed(
+                "from disparity",
+                partial(disparity_voxel_grid, proc.rect, d, img, cfg.max_depth_m, proc.vehicle_from_left, cfg.voxel_m),
+            )
+            assert all(np.array_equal(a, b) for a, b in zip(old, new[:3], strict=True)), "fused grid differs"
+            timed("VIS-NIR full", partial(_visnir_full, proc, d, img))
+            timed("VIS-NIR band", partial(_visnir_band, proc, d, img))
+    med = {k: float(np.median(v)) for k, v in cpu.items()}
+    print(
+        f"point steps in fresh memory (CPU ms a frame, median of {rounds} x {len(frames)}): per-pixel path "
+        f"{med['per-pixel']:.1f}, voxel grid from the disparity {med['from disparity']:.1f} (same bits; ratio "
+        f"{med['per-pixel'] / max(med['from disparity'], 1e-3):.1f}x); VIS-NIR's two per-pixel arrays on use: all "
+        f"pixels {med['VIS-NIR full']:.1f}, a 10 % band of raw rows {med['VIS-NIR band']:.1f}"
+    )
+    return med
 
 
 class _Truth:
@@ -298,7 +360,7 @@ def run_recording(rec: Path, n_frames: int, repeat: int, block_size_px: int | No
     out: dict[str, Any] = {}
     for name, cfg in configs.items():
         proc = StereoProcessor(rig, cfg)
-        cpu, wall, steps, raw, cloud, n_pts, n_cloud = [], [], [], [], [], [], []
+        cpu, wall, steps, raw, cloud, n_pts, n_cloud, results = [], [], [], [], [], [], [], []
         for st, left, right in pairs:
             best: tuple[float, float, StereoResult] | None = None
             for _ in range(repeat):
@@ -310,8 +372,9 @@ def run_recording(rec: Path, n_frames: int, repeat: int, block_size_px: int | No
             assert best is not None
             cpu.append(best[0])
             wall.append(best[1])
+            results.append(best[2])
             steps.append(best[2].cpu_ms)
-            n_pts.append(best[2].points_left_m.shape[0])
+            n_pts.append(best[2].n_points)
             n_cloud.append(best[2].cloud_vehicle_m.shape[0])
             if truth is not None:
                 a, b = truth.height_errors(st, proc, best[2])
@@ -325,6 +388,8 @@ def run_recording(rec: Path, n_frames: int, repeat: int, block_size_px: int | No
             + ", ".join(f"{k} {v:.1f}" for k, v in step_cpu.items())
         )
         row: dict[str, Any] = {"cpu_ms": float(np.median(cpu)), "wall_ms": float(np.median(wall)), "steps": step_cpu}
+        if name == "default":
+            row["fresh_point_steps"] = fresh_point_steps(proc, results, rounds=max(1, repeat))
         if truth is not None:
             for label, errs in (("raw points", raw), ("voxel cloud", cloud)):
                 per = [float(np.sqrt(np.mean(e**2))) * 100 for e in errs if e.size]
