@@ -41,27 +41,65 @@ struct DisparityPoints {
   template <class F>
   void for_each(int64_t b, int64_t e, F&& f) const {
     if (e <= b) return;
+    // each row's points first, for every pixel and without a branch (a loop the compiler vectorises: the
+    // divisions overlap), then the valid ones handed on in order
+    std::vector<double> X(static_cast<size_t>(w)), Y(X.size()), Z(X.size());
+    std::vector<uint8_t> ok(X.size());
     int64_t j = row_start[row_of(b)];
     for (int64_t r = row_of(b); r < h; ++r) {
-      const float* d = disparity + r * w;
-      const double v = static_cast<double>(r);
+      if (row_start[r + 1] == row_start[r]) continue;
+      row_points(disparity + r * w, static_cast<double>(r), X.data(), Y.data(), Z.data(), ok.data());
       for (int64_t u = 0; u < w; ++u) {
-        if (!pixel_valid(d[u], rule)) continue;
+        if (!ok[static_cast<size_t>(u)]) continue;
         if (j >= b) {
-          const double z = pixel_depth(d[u], rule);
-          const double x = static_cast<double>(u) * z, y = v * z;
-          const double px = map_row(V, x, y, z, V[3]), py = map_row(V + 4, x, y, z, V[7]),
-                       pz = map_row(V + 8, x, y, z, V[11]);
           const int64_t i = r * w + u;
+          const size_t q = static_cast<size_t>(u);
           if (channels == 3) {
-            f(px, py, pz, image + 3 * i);
+            f(X[q], Y[q], Z[q], image + 3 * i);
           } else {
             const uint8_t grey[3] = {image[i], image[i], image[i]};
-            f(px, py, pz, grey);
+            f(X[q], Y[q], Z[q], grey);
           }
         }
         if (++j == e) return;
       }
+    }
+  }
+
+  void row_points(const float* d, double v, double* X, double* Y, double* Z, uint8_t* ok) const {
+    if (rule.compare_f32) {
+      if (rule.has_max_depth)
+        row_points_t<true, true>(d, v, X, Y, Z, ok);
+      else
+        row_points_t<true, false>(d, v, X, Y, Z, ok);
+    } else if (rule.has_max_depth) {
+      row_points_t<false, true>(d, v, X, Y, Z, ok);
+    } else {
+      row_points_t<false, false>(d, v, X, Y, Z, ok);
+    }
+  }
+
+  // pixel_valid's rule (the depth computed for every pixel and ANDed: the same answer) and the points of
+  // fill_pixel_points (u as a double counter: exact, and vectorisable where int64 -> double is not in SSE2)
+  template <bool F32, bool MAXD>
+  void row_points_t(const float* d, double v, double* X, double* Y, double* Z, uint8_t* ok) const {
+    const float tf = static_cast<float>(rule.d_min);
+    const double fb = rule.fb, doffs = rule.doffs_px, d_min = rule.d_min, zmax = rule.max_depth_m;
+    double ud = 0.0;
+    for (int64_t u = 0; u < w; ++u, ud += 1.0) {
+      const float dv = d[u];
+      bool good;
+      if constexpr (F32)
+        good = MAXD ? (dv >= tf) : (dv > tf);
+      else
+        good = MAXD ? (static_cast<double>(dv) >= d_min) : (static_cast<double>(dv) > d_min);
+      const double z = fb / (static_cast<double>(dv) + doffs);
+      if constexpr (MAXD) good = good & (z <= zmax);
+      const double x = ud * z, y = v * z;
+      X[u] = map_row(V, x, y, z, V[3]);
+      Y[u] = map_row(V + 4, x, y, z, V[7]);
+      Z[u] = map_row(V + 8, x, y, z, V[11]);
+      ok[u] = good ? 1 : 0;
     }
   }
 };
