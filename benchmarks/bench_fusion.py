@@ -257,7 +257,7 @@ def bench_visnir_stage(profile_name: str, n_frames: int) -> dict[str, float]:
         nxt = frames[k + 1][0] if k + 1 < len(frames) else None
         for name, stage in (("ref", ref), ("new", new)):
             t0 = time.process_time()
-            world, nd, count = stage.place(t, nxt, px, pts, traj)
+            world, nd, count = stage.place(t, nxt, lambda lo, hi, px=px, pts=pts: (px, pts), traj)
             cpu[name] += time.process_time() - t0
             placed[name].append((world, nd))
         n_placed += count

@@ -249,7 +249,7 @@ def test_the_stage_reads_only_the_layer_bands_of_uint16_lines_and_gives_the_ndvi
     bil = np.ascontiguousarray(np.swapaxes(dn, 1, 2))  # as an ENVI BIL cube stores them: (L, B, P)
     for i, t in enumerate(t_lines):
         stage.update(VisNirLine(int(t), bil[i].T, i, scale=10000.0))
-    world, point_ndvi, n = stage.place(t_stereo, None, uv, pts, traj)
+    world, point_ndvi, n = stage.place(t_stereo, None, lambda lo, hi: (uv, pts), traj)
     full = project_lines(
         t_lines, dn.astype(np.float32) / np.float32(10000.0), t_stereo, uv, pts, scanner, cam, traj, vfl
     )
@@ -267,4 +267,4 @@ def test_the_stage_reads_only_the_layer_bands_of_uint16_lines_and_gives_the_ndvi
     np.testing.assert_allclose(layer, reference.regrid(g).ndvi(cfg.ndvi_width_nm), atol=1e-6)
     bad = VisNirStage(rig, cfg, WL_NM, 0.02, lambda msg: None)
     bad.update(VisNirLine(int(t_stereo), np.zeros((scanner.n_pixels, 3), np.uint16), 0, scale=10000.0))
-    assert bad.place(t_stereo, None, uv, pts, traj)[2] == 1 and bad.result()[0] is None
+    assert bad.place(t_stereo, None, lambda lo, hi: (uv, pts), traj)[2] == 1 and bad.result()[0] is None

@@ -279,7 +279,7 @@ class Pipeline:
         if self.visnir is not None:
             with self.plan[Stage.VISNIR].timed(0):
                 visnir_world, visnir_ndvi, n_lines = self.visnir.place(
-                    frame.t_ns, next_t_ns, res.pixel_left_raw_px, res.points_left_m, self._recent_trajectory()
+                    frame.t_ns, next_t_ns, res.pixels.in_raw_rows, self._recent_trajectory()
                 )
                 self.plan[Stage.VISNIR].count += n_lines
         if self.estimation is not None:

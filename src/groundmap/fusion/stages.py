@@ -128,19 +128,21 @@ class VisNirStage:
         self,
         t_ns: int,
         next_t_ns: int | None,
-        pixel_left_raw_px: FloatArray,
-        points_left_m: FloatArray,
+        points_in_rows: Callable[[float, float], tuple[FloatArray, FloatArray]],
         trajectory: Trajectory,
     ) -> tuple[FloatArray, npt.NDArray[np.float32], int]:
-        """World points (V, 3) and NDVI (V,) of the lines nearest to the stereo frame at ``t_ns`` (its points
-        and their raw left pixels), and how many lines that was. Lines up to half-way to the next frame (within
-        the tolerance) are this frame's."""
+        """World points (V, 3) and NDVI (V,) of the lines nearest to the stereo frame at ``t_ns``, and how many
+        lines that was. Lines up to half-way to the next frame (within the tolerance) are this frame's.
+
+        ``points_in_rows(v_min_px, v_max_px)`` gives the frame's stereo points (left camera, m) and their raw
+        left pixels, at least those whose raw row is in the range (e.g. ``StereoResult.pixels.in_raw_rows``,
+        which computes only that band: the whole frame's per-pixel arrays cost ~30 ms at 1600x1200)."""
         tol = self.config.visnir_tolerance_ns
         limit = t_ns + tol if next_t_ns is None else min((t_ns + next_t_ns) // 2, t_ns + tol)
         mine = [ln for ln in self._lines if t_ns - tol <= ln.t_ns <= limit]
         self._lines = [ln for ln in self._lines if ln.t_ns > limit]
         none = (np.zeros((0, 3)), np.zeros(0, np.float32), 0)
-        if not mine or points_left_m.shape[0] == 0:
+        if not mine:
             return none
         bad = [ln for ln in mine if ln.values.shape != self._line_shape]
         if bad:
@@ -152,6 +154,9 @@ class VisNirStage:
         # Index only the points near the scan line's image: the whole cloud costs several times more.
         band = self.config.visnir_band_px
         rows = (float(self._v_line.min()) - band, float(self._v_line.max()) + band)
+        pixel_left_raw_px, points_left_m = points_in_rows(*rows)
+        if points_left_m.shape[0] == 0:
+            return none
         try:
             index = PixelPointIndex(pixel_left_raw_px, points_left_m, rows_px=rows)
             if not len(index):
