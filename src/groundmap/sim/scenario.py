@@ -144,6 +144,7 @@ class Scenario:
 
 
 LINE, ARC = 0.0, 1.0
+LOOP_RADIUS_M = 4.0
 _BOUNDARY_X = 8.0 + CHASSIS_LENGTH_M / 2  # the footprint's front edge reaches it after 10 s at 0.8 m/s
 
 SCENARIOS: dict[str, Scenario] = {
@@ -159,6 +160,15 @@ SCENARIOS: dict[str, Scenario] = {
     "paved": Scenario("paved", "straight run on a stone-paved road", ((LINE, 40.0),), "paved", 15.0),
     "ploughed": Scenario(
         "ploughed", "straight run along the furrows of ploughed soil", ((LINE, 40.0),), "ploughed", 15.0
+    ),
+    # Memory over time at a fixed mapped area (issue 16): laps of one circle on grass, so a 10-minute run maps
+    # the ground of a 1-minute run again and again (a straight run maps area in proportion to time).
+    "loop": Scenario(
+        "loop",
+        "laps of a circle of 4 m radius on grass (31 s a lap): the same ground mapped again and again",
+        ((ARC, LOOP_RADIUS_M, 2 * np.pi * 200),),
+        "grass",
+        60.0,
     ),
     "tour": Scenario(
         "tour",
