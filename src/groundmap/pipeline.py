@@ -50,9 +50,8 @@ from groundmap.stereo.processor import StereoResult
 from groundmap.stereo.stage import StereoStage
 from groundmap.types import ImuSample, Message, PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
 
-# What a stage that does not run gives: no IMU samples (stamps, accelerations, poses); no VIS-NIR cells or points.
+# What a stage that does not run gives: no IMU samples (stamps, accelerations, poses).
 _NO_IMU = (np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4, 4)))
-_NO_VISNIR = (None, np.zeros((0, 3)), np.zeros(0, np.float32))
 
 #: Stereo pairs the worker may compute ahead of the main thread. Two keep the worker busy while the main thread
 #: finishes a frame (one being matched, one ready); each costs a StereoResult (~0.1 GB at 1600x1200), so more
@@ -112,7 +111,9 @@ class Pipeline:
         self.visnir = None
         if Stage.VISNIR in used and rig.visnir is not None:
             wl = rig.visnir.wavelengths_nm if visnir_wavelengths_nm is None else visnir_wavelengths_nm
-            self.visnir = VisNirStage(rig, cfg.fusion, np.asarray(wl, np.float64), cfg.map.cell_m, self.warn)
+            self.visnir = VisNirStage(
+                rig, cfg.fusion, np.asarray(wl, np.float64), cfg.map.cell_m, self.warn, keep_samples=False
+            )
         self.vibration = VibrationStage(self.warn) if Stage.VIBRATION in used else None
         self.estimation = (
             EstimationStage(cfg.estimation, with_points=self.stereo is not None) if Stage.ESTIMATION in used else None
@@ -306,6 +307,9 @@ class Pipeline:
 
     # ------------------------------------------------------------------ finish
     def finish(self) -> PipelineResult:
+        """End the run: the last frames, the trajectory, the patches and changes, the layers. Each stage's state
+        is released once its result is taken (the point map's tiles, the patch buffer, the VIS-NIR cell sums),
+        so the layers are built beside one copy of the map, not two; the pipeline takes no message after it."""
         try:
             self._drain(until_jobs=-1)
         finally:
@@ -314,7 +318,9 @@ class Pipeline:
             self._advance(final=True)
         self._compensate_imu(None)
         trajectory, source = self._trajectory()
+        self.stereo = self.odometry = None  # rectification maps, keyframe pyramids
         pm = self.point_map.result() if self.point_map is not None else None
+        self.point_map = None
         pts = pm.points_world if pm is not None else np.zeros((0, 3))
         attrs: dict[str, npt.NDArray[np.generic]] = dict(pm.attributes) if pm is not None else {}
         imu_t, imu_az, imu_pose = self.vibration.placed(trajectory) if self.vibration else _NO_IMU
@@ -322,13 +328,16 @@ class Pipeline:
         if self.estimation is not None:
             with self.plan[Stage.ESTIMATION].timed(0):
                 table, changes = self.estimation.result(trajectory, imu_t, imu_az)
+            self.estimation = None  # the corridor's buffered points
         patch = self.config.estimation.patch
         geometry = map_geometry(pts, trajectory, self.config.map, patch.footprint_width_m)
-        cells, visnir_pts, visnir_ndvi = self.visnir.result() if self.visnir else _NO_VISNIR
+        cells = self.visnir.result()[0] if self.visnir else None
+        self.visnir = None  # the accumulator's tiles: `cells` holds the cells with data
+        with_thermal, self.thermal = self.thermal is not None, None
         inputs = LayerInputs(
             pts,
             attrs.get("rgb", np.zeros((0, 3), np.float32)),
-            attrs.get("temperature_degc") if self.thermal is not None else None,
+            attrs.get("temperature_degc") if with_thermal else None,
             cells,
             self.config.fusion.ndvi_width_nm,
             imu_pose,
@@ -343,8 +352,6 @@ class Pipeline:
             map_attributes=attrs,
             geometry=geometry,
             layers=map_layers(geometry, inputs, self.config.map) if geometry else {},
-            visnir_points_m=visnir_pts,
-            visnir_ndvi=visnir_ndvi,
             imu_t_ns=imu_t,
             imu_vertical_mps2=imu_az,
             stages=[self.plan[s] for s in Stage],

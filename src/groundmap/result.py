@@ -25,8 +25,6 @@ class PipelineResult:
     map_attributes: dict[str, npt.NDArray[np.generic]]  # per map point: rgb (M, 3), temperature_degc (M,), count
     geometry: MapGeometry | None
     layers: dict[str, Layer]
-    visnir_points_m: FloatArray  # (V, 3) world positions of VIS-NIR samples
-    visnir_ndvi: npt.NDArray[np.float32]  # (V,)
     imu_t_ns: npt.NDArray[np.int64]
     imu_vertical_mps2: FloatArray
     stages: list[StageStatus]

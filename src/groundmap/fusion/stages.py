@@ -21,6 +21,7 @@ from groundmap.fusion.spectral import LayerBands, ndvi_from_channels
 from groundmap.fusion.thermal import sample_thermal_from_trajectory
 from groundmap.fusion.visnir import PixelPointIndex, pixel_rays, place_lines
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, rotation_from_quat_wxyz
+from groundmap.io.pages import release_pages
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.layers import CellBandAccumulator, CellBands
 from groundmap.rig import Rig
@@ -104,7 +105,18 @@ class VisNirStage:
     of the scan line's image, with the scanner pixels' rays computed once.
     """
 
-    def __init__(self, rig: Rig, config: FusionConfig, wavelengths_nm: FloatArray, cell_m: float, warn: Warn) -> None:
+    def __init__(
+        self,
+        rig: Rig,
+        config: FusionConfig,
+        wavelengths_nm: FloatArray,
+        cell_m: float,
+        warn: Warn,
+        *,
+        keep_samples: bool = True,
+    ) -> None:
+        """``keep_samples``: keep every placed sample's world point and NDVI for :meth:`result` (a run does not:
+        they grow with time, ~1 MB per recorded second at the demo profile, and no output uses them)."""
         if rig.visnir is None or rig.stereo is None:
             raise GroundmapError("VisNirStage needs a rig with stereo and visnir sections")
         self.rig, self.scanner, self.left = rig, rig.visnir, rig.stereo.left
@@ -114,6 +126,7 @@ class VisNirStage:
         self._lines: list[VisNirLine] = []
         self._cells = CellBandAccumulator(self.geometry, self.bands)
         self._placed = False
+        self.keep_samples = keep_samples
         self._points: list[FloatArray] = []
         self._ndvi: list[npt.NDArray[np.float32]] = []
         line_px = self.scanner.line_in_left_px()
@@ -138,7 +151,23 @@ class VisNirStage:
         tol = self.config.visnir_tolerance_ns
         limit = t_ns + tol if next_t_ns is None else min((t_ns + next_t_ns) // 2, t_ns + tol)
         mine = [ln for ln in self._lines if t_ns - tol <= ln.t_ns <= limit]
+        done = [ln for ln in self._lines if ln.t_ns <= limit]
         self._lines = [ln for ln in self._lines if ln.t_ns > limit]
+        try:
+            return self._place(mine, t_ns, pixel_left_raw_px, points_left_m, trajectory)
+        finally:
+            # No later frame reads these lines: their memory-mapped pages leave the resident set (a folder's
+            # cube would otherwise stay resident as it is read, growing with the recording).
+            release_pages(ln.values for ln in done)
+
+    def _place(
+        self,
+        mine: list[VisNirLine],
+        t_ns: int,
+        pixel_left_raw_px: FloatArray,
+        points_left_m: FloatArray,
+        trajectory: Trajectory,
+    ) -> tuple[FloatArray, npt.NDArray[np.float32], int]:
         none = (np.zeros((0, 3)), np.zeros(0, np.float32), 0)
         if not mine or points_left_m.shape[0] == 0:
             return none
@@ -179,15 +208,16 @@ class VisNirStage:
             if b > a:
                 channels[a:b] = self.bands.channels(ln.values, ln.scale)[pi[a:b]]
         point_ndvi = ndvi_from_channels(channels)
-        self._points.append(world)
-        self._ndvi.append(point_ndvi)
+        if self.keep_samples:
+            self._points.append(world)
+            self._ndvi.append(point_ndvi)
         self._cells.add(world, channels)
         self._placed = True
         return world, point_ndvi, len(mine)
 
     def result(self) -> tuple[CellBands | None, FloatArray, npt.NDArray[np.float32]]:
         """The per-cell channel sums (on :func:`accumulation_geometry`; None if no line was placed), every placed
-        sample's world point and NDVI."""
+        sample's world point and NDVI (none without ``keep_samples``)."""
         pts = np.concatenate(self._points) if self._points else np.zeros((0, 3))
         values = np.concatenate(self._ndvi) if self._ndvi else np.zeros(0, np.float32)
         return (self._cells.result() if self._placed else None), pts, values

@@ -54,7 +54,7 @@ def rasterize_vibration_rms(
     accel_z_mps2: npt.ArrayLike,
     length_m: float,
     width_m: float,
-    chunk: int = 2048,
+    chunk: int = 256,
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
     """RMS vertical dynamic acceleration per cell (m/s^2) and the number of samples per cell.
 
