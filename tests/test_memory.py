@@ -51,3 +51,14 @@ def test_arrays_in_memory_and_writable_maps_are_left_alone(tmp_path):
     assert release_pages([rw[0], np.zeros(10_000, np.uint8), np.zeros(0, np.uint8)]) == 0
     assert list(rw[0, :4]) == [7, 7, 7, 7]
     assert release_pages([]) == 0
+
+
+def test_before_bytes_also_releases_pages_a_fault_mapped_again_before_the_span(tmp_path):
+    f = _cube(tmp_path)
+    cube = np.memmap(f, np.uint8, "r").reshape(64, -1)
+    assert int(cube[:40].sum()) > 0
+    release_pages([cube[i] for i in range(40)])
+    assert int(cube[10:30].sum()) > 0  # an earlier line read again (as fault-around does): resident again
+    again = _resident_kib(f.resolve())
+    release_pages([cube[40]], before_bytes=40 * cube.shape[1])
+    assert _resident_kib(f.resolve()) <= again - 20 * 3 * mmap.PAGESIZE // 1024

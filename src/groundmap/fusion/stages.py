@@ -34,6 +34,9 @@ Warn = Callable[[str], None]
 # are aligned to multiples of the cell size, as MapGeometry.covering aligns the final layers, so they map one to
 # one (the map's extent is unknown while driving).
 BIG_EXTENT_M = 5000.0
+#: How far before the VIS-NIR lines a frame is done with their pages are released again: the earlier lines are
+#: done too, and a page fault maps up to 64 KiB of cached pages around it (io/pages.py).
+_FAULT_AROUND_BYTES = 1 << 20
 LEVELLING_WINDOW_NS = 50_000_000  # the IMU attitude that levels the world is this close to the first pose
 
 
@@ -158,7 +161,7 @@ class VisNirStage:
         finally:
             # No later frame reads these lines: their memory-mapped pages leave the resident set (a folder's
             # cube would otherwise stay resident as it is read, growing with the recording).
-            release_pages(ln.values for ln in done)
+            release_pages((ln.values for ln in done), before_bytes=_FAULT_AROUND_BYTES)
 
     def _place(
         self,

@@ -36,12 +36,15 @@ def _read_only_map(values: Any) -> mmap.mmap | None:
     return None
 
 
-def release_pages(arrays: Iterable[Any]) -> int:
+def release_pages(arrays: Iterable[Any], *, before_bytes: int = 0) -> int:
     """Drop the pages under each array that is a view of a read-only memory map from the resident set; returns
     the bytes released (0 for arrays in memory). The arrays stay valid: reading them again maps the file again.
 
     Pages are rounded outwards, so a page shared with a neighbouring line that is still needed is dropped too
-    and read back from the page cache when that line is used (a minor fault, no disk read)."""
+    and read back from the page cache when that line is used (a minor fault, no disk read). ``before_bytes``:
+    also drop that much of the map before each span, for a caller that has finished with everything before it:
+    a page fault maps the cached pages around it too (the kernel's fault-around, 64 KiB by default), which
+    brings back pages released earlier (7 MB per recorded minute of the demo's VIS-NIR cube without it)."""
     spans: dict[int, tuple[mmap.mmap, int, int, list[tuple[int, int]]]] = {}
     for values in arrays:
         mm = _read_only_map(values)
@@ -64,7 +67,7 @@ def release_pages(arrays: Iterable[Any]) -> int:
             else:
                 merged.append([lo, hi])
         for lo, hi in merged:
-            start = lo // _PAGE * _PAGE
+            start = max(0, lo - before_bytes) // _PAGE * _PAGE
             end = min(size, -(-hi // _PAGE) * _PAGE)
             if end > start:
                 mm.madvise(mmap.MADV_DONTNEED, start, end - start)
