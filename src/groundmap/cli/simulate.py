@@ -66,7 +66,8 @@ def register(app: typer.Typer) -> None:
         help=(
             "Simulate a field run of the sensor box and write it as a recording folder with ground truth in "
             "OUT/truth/ (docs/simulator.md).\n\nScenarios: grass-to-paved (10 s grass, then paved road), grass, paved, "
-            "ploughed, tour (all three, obstacles, a curve), loop (laps of a 4 m circle on grass), calibration (checkerboard, heated board and lamp-sweep "
+            "ploughed, tour (all three, obstacles, a curve), loop (laps of a 4 m circle on grass), calibration "
+            "(checkerboard, heated board and lamp-sweep "
             "sequences).\n\nExamples:\n\n  groundmap simulate runs/sim1 --scenario grass-to-paved --profile demo\n\n"
             "  groundmap simulate runs/tour --scenario tour --duration-s 40 --seed 3\n\n"
             "  groundmap simulate runs/paper --scenario grass --profile paper --duration-s 5\n\n"
