@@ -11,6 +11,7 @@ Clock offsets: ``t_common_ns = t_sensor_ns + clock_offsets_ns[sensor]``.
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -24,6 +25,18 @@ import yaml
 from groundmap.atomic import atomic_write_text
 from groundmap.errors import InputError, RigError
 from groundmap.geometry import check_array, check_transform, invert
+from groundmap.schema import (
+    Field,
+    FieldError,
+    any_value,
+    check_mapping,
+    choice,
+    integer,
+    mapping,
+    matrix,
+    number,
+    numbers,
+)
 from groundmap.types import FloatArray, Sensor
 
 # Sensor is defined in groundmap.types and re-exported here while modules still import it from here.
@@ -171,21 +184,12 @@ class CameraModel:
 
     @classmethod
     def from_dict(cls, d: Any, where: str) -> CameraModel:
-        d = _section(d, where)
-        _require(d, ("width_px", "height_px", "K"), where)
+        """A camera from its rig.yaml mapping (:data:`CAMERA_SCHEMA`); errors name the field under ``where``."""
+        c = check_mapping(d, where, CAMERA_SCHEMA)
         try:
-            model = CameraModelName(d.get("model", CameraModelName.PINHOLE_RADTAN.value))
-        except ValueError as err:
-            names = ", ".join(m.value for m in CameraModelName)
-            raise RigError(f"{where}.model: unknown camera model {d.get('model')!r} (known: {names})") from err
-        return cls(
-            width_px=d["width_px"],
-            height_px=d["height_px"],
-            K=d["K"],
-            dist=np.asarray(d.get("dist", []), dtype=np.float64),
-            model=model,
-            name=str(d.get("name", "")),
-        )
+            return cls(c["width_px"], c["height_px"], c["K"], c["dist"], CameraModelName(c["model"]), c["name"])
+        except RigError as err:
+            raise RigError(f"{where}: {err}") from err
 
 
 @dataclass(frozen=True, eq=False)
@@ -375,7 +379,10 @@ class Rig:
 
     @classmethod
     def from_dict(cls, d: Any, source: str = "rig") -> Rig:
-        d = _section(d, source)
+        """A rig from its YAML mapping (schema: docs/rig.md, :data:`RIG_SCHEMA`). Every key at every level must be
+        known: a typo (``distortion:`` for ``dist:``) would otherwise drop a calibration without a word."""
+        if not isinstance(d, dict):
+            raise RigError(f"{source}: expected a mapping, got {type(d).__name__}")
         version = d.get("groundmap_rig")
         if version is None:
             raise RigError(
@@ -384,52 +391,47 @@ class Rig:
             )
         if version != RIG_SCHEMA_VERSION:
             raise RigError(f"{source}: rig schema version {version!r} is not supported (expected {RIG_SCHEMA_VERSION})")
-        known = {"groundmap_rig", "name", "vehicle_from_left", "stereo", "thermal", "visnir", "imu", "clock_offsets_ns"}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise RigError(f"{source}: unknown top-level keys {unknown} (known: {sorted(known)})")
+        try:
+            r = check_mapping(d, "", RIG_SCHEMA)
+            return cls._from_checked(r)
+        except FieldError as err:
+            raise RigError(f"{source}: {err}") from err
+        except RigError as err:
+            raise RigError(f"{source}: {err}") from err
+
+    @classmethod
+    def _from_checked(cls, r: dict[str, Any]) -> Rig:
         stereo = thermal = visnir = imu = None
-        if d.get("stereo") is not None:
-            s = _section(d["stereo"], "stereo")
-            _require(s, ("left", "right", "right_from_left"), "stereo")
+        if (s := r["stereo"]) is not None:
             stereo = StereoRig(
                 CameraModel.from_dict(s["left"], "stereo.left"),
                 CameraModel.from_dict(s["right"], "stereo.right"),
                 s["right_from_left"],
             )
-        if d.get("thermal") is not None:
-            t = _section(d["thermal"], "thermal")
-            _require(t, ("camera", "thermal_from_left"), "thermal")
-            r = _section(t.get("radiometric", {}), "thermal.radiometric")
-            try:
-                radiometric = RadiometricModel(
-                    gain_degc_per_count=float(r.get("gain_degc_per_count", 0.1)),
-                    offset_degc=float(r.get("offset_degc", -100.0)),
-                    model=RadiometricModelName(r.get("model", "linear")),
-                )
-            except ValueError as err:
-                raise RigError(f"thermal.radiometric: {err}") from err
+        if (t := r["thermal"]) is not None:
+            rad = t["radiometric"] or {}
+            radiometric = RadiometricModel(
+                gain_degc_per_count=rad.get("gain_degc_per_count", 0.1),
+                offset_degc=rad.get("offset_degc", -100.0),
+                model=RadiometricModelName(rad.get("model", "linear")),
+            )
             thermal = ThermalCamera(
                 CameraModel.from_dict(t["camera"], "thermal.camera"), t["thermal_from_left"], radiometric
             )
-        if d.get("visnir") is not None:
-            v = _section(d["visnir"], "visnir")
-            _require(v, ("n_pixels", "wavelengths_nm", "scan_line_in_left"), "visnir")
-            line = _section(v["scan_line_in_left"], "visnir.scan_line_in_left")
-            _require(line, ("u_coeffs", "v_coeffs"), "visnir.scan_line_in_left")
-            visnir = VisNirScanner(v["n_pixels"], _wavelengths(v["wavelengths_nm"]), line["u_coeffs"], line["v_coeffs"])
-        if d.get("imu") is not None:
-            i = _section(d["imu"], "imu")
-            _require(i, ("vehicle_from_imu",), "imu")
+        if (v := r["visnir"]) is not None:
+            line = v["scan_line_in_left"]
+            visnir = VisNirScanner(v["n_pixels"], v["wavelengths_nm"], line["u_coeffs"], line["v_coeffs"])
+        if (i := r["imu"]) is not None:
             imu = ImuMount(i["vehicle_from_imu"])
+        offsets = {k: n for k, n in (r["clock_offsets_ns"] or {}).items() if n is not None}
         return cls(
-            vehicle_from_left=d.get("vehicle_from_left", np.eye(4).tolist()),
+            vehicle_from_left=r["vehicle_from_left"] if r["vehicle_from_left"] is not None else np.eye(4),
             stereo=stereo,
             thermal=thermal,
             visnir=visnir,
             imu=imu,
-            clock_offsets_ns=d.get("clock_offsets_ns") or {},
-            name=str(d.get("name", "") or ""),
+            clock_offsets_ns=offsets,
+            name=r["name"],
         )
 
     def save(self, path: str | Path) -> None:
@@ -453,6 +455,11 @@ class Rig:
             raise RigError(f"{path}: not valid YAML ({_yaml_where(err)})") from err
         if isinstance(data, dict) and "cam0" in data and "groundmap_rig" not in data:
             return cls.from_kalibr(path)
+        if isinstance(data, dict) and "imu0" in data and "groundmap_rig" not in data:
+            raise RigError(
+                f"{path}: a Kalibr IMU file (imu0: noise densities, rate) holds no camera and no IMU mount; load the "
+                "camchain-imucam.yaml Kalibr wrote beside it (its cam0.T_cam_imu is the IMU mount)"
+            )
         try:
             return cls.from_dict(data, str(path))
         except RigError as err:
@@ -476,27 +483,28 @@ class Rig:
         if not isinstance(data, dict) or "cam0" not in data or "cam1" not in data:
             raise RigError(f"{path}: not a Kalibr stereo camchain (needs cam0 and cam1)")
         try:
-            cams = [_kalibr_camera(data[f"cam{i}"], f"cam{i}") for i in range(3) if f"cam{i}" in data]
-            right_from_left = _transform(_section(data["cam1"], "cam1").get("T_cn_cnm1"), "cam1.T_cn_cnm1")
+            chain = check_mapping(data, "", KALIBR_SCHEMA)
+            cams = [_kalibr_camera(chain[f"cam{i}"], f"cam{i}") for i in range(3) if chain[f"cam{i}"] is not None]
+            right_from_left = _transform(_kalibr_field(chain["cam1"], "T_cn_cnm1", "cam1"), "cam1.T_cn_cnm1")
             stereo = StereoRig(cams[0], cams[1], right_from_left)
             thermal = None
             if len(cams) > 2:
-                thermal_from_right = _transform(data["cam2"].get("T_cn_cnm1"), "cam2.T_cn_cnm1")
+                thermal_from_right = _transform(_kalibr_field(chain["cam2"], "T_cn_cnm1", "cam2"), "cam2.T_cn_cnm1")
                 thermal = ThermalCamera(cams[2], thermal_from_right @ right_from_left)
             vfl = np.eye(4) if vehicle_from_left is None else vehicle_from_left
             imu = None
             offsets: dict[str, int] = {}
-            cam0 = data["cam0"]
-            if "T_cam_imu" in cam0:
+            cam0 = chain["cam0"]
+            if cam0["T_cam_imu"] is not None:
                 left_from_imu = _transform(cam0["T_cam_imu"], "cam0.T_cam_imu")
                 imu = ImuMount(vfl @ left_from_imu)
                 # Kalibr: t_imu = t_cam + timeshift. With the cameras as the common clock, IMU stamps map back.
-                shift_s = float(cam0.get("timeshift_cam_imu", 0.0))
+                shift_s = cam0["timeshift_cam_imu"] or 0.0
                 offsets["imu"] = -round(shift_s * 1e9)
             return cls(
                 vehicle_from_left=vfl, stereo=stereo, thermal=thermal, imu=imu, clock_offsets_ns=offsets, name=path.stem
             )
-        except RigError as err:
+        except (RigError, FieldError) as err:
             raise RigError(f"{path}: {err}") from err
 
     @classmethod
@@ -516,16 +524,24 @@ class Rig:
         for p in candidates:
             if not p.is_file():
                 continue
-            fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+            try:
+                fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+            except (cv2.error, SystemError) as err:  # a parse error comes as a SystemError caused by cv2.error
+                raise RigError(f"{p}: OpenCV could not parse this calibration file ({_cv_reason(err)})") from err
             if not fs.isOpened():
                 raise RigError(f"{p}: OpenCV could not parse this calibration file")
             try:
-                for key in ("M1", "D1", "M2", "D2", "R", "T", "imageSize", "image_width", "image_height"):
-                    node = fs.getNode(key)
-                    if key not in nodes and not node.empty():
-                        nodes[key] = node.mat() if node.isMap() or node.isSeq() or key in "M1D1M2D2RT" else node.real()
+                root = fs.root()
+                values = {str(k): _opencv_value(root.getNode(k)) for k in root.keys()}  # noqa: SIM118 (a FileNode)
             finally:
                 fs.release()
+            try:
+                checked = check_mapping(values, "", OPENCV_SCHEMA)
+            except FieldError as err:
+                raise RigError(f"{p}: {err}") from err
+            for key, value in checked.items():
+                if value is not None and nodes.get(key) is None:
+                    nodes[key] = value
         missing = [k for k in ("M1", "D1", "M2", "D2", "R", "T") if nodes.get(k) is None]
         if missing:
             raise RigError(
@@ -533,9 +549,9 @@ class Rig:
                 f"{[str(p) for p in candidates if p.is_file()]})"
             )
         if image_size_px is None:
-            if "imageSize" in nodes and nodes["imageSize"] is not None:
+            if nodes.get("imageSize") is not None:
                 w, h = (int(v) for v in np.asarray(nodes["imageSize"]).reshape(-1)[:2])
-            elif "image_width" in nodes and "image_height" in nodes:
+            elif nodes.get("image_width") is not None and nodes.get("image_height") is not None:
                 w, h = int(nodes["image_width"]), int(nodes["image_height"])
             else:
                 raise RigError(f"{path}: no image size in the file; pass image_size_px=(width, height)")
@@ -560,44 +576,210 @@ class Rig:
         )
 
 
-def _kalibr_camera(d: Any, where: str) -> CameraModel:
-    d = _section(d, where)
-    _require(d, ("intrinsics", "resolution"), where)
-    proj = str(d.get("camera_model", "pinhole"))
-    distm = str(d.get("distortion_model", "radtan"))
+def _kalibr_camera(d: dict[str, Any], where: str) -> CameraModel:
+    proj, distm = d["camera_model"], d["distortion_model"]
     if proj != "pinhole" or distm not in ("radtan", "equidistant", "none"):
         raise RigError(f"{where}: Kalibr model {proj}-{distm} is not supported (pinhole with radtan, equidistant)")
     fu, fv, pu, pv = (float(x) for x in d["intrinsics"])
     w, h = (int(x) for x in d["resolution"])
-    coeffs = [float(x) for x in d.get("distortion_coeffs", [])]
+    coeffs = [] if distm == "none" or d["distortion_coeffs"] is None else list(d["distortion_coeffs"])
     model = CameraModelName.PINHOLE_EQUI if distm == "equidistant" else CameraModelName.PINHOLE_RADTAN
-    if distm == "none":
-        coeffs = []
     K = np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]])
-    return CameraModel(w, h, K, np.asarray(coeffs), model, name=str(d.get("rostopic", where)))
+    try:
+        return CameraModel(w, h, K, np.asarray(coeffs), model, name=d["rostopic"] or where)
+    except RigError as err:
+        raise RigError(f"{where}: {err}") from err
 
 
-def _wavelengths(value: Any) -> FloatArray:
+def _kalibr_field(cam: dict[str, Any], key: str, where: str) -> Any:
+    if cam[key] is None:
+        raise RigError(f"{where}: missing required field(s) [{key!r}]")
+    return cam[key]
+
+
+def _opencv_value(node: Any) -> Any:
+    """A FileStorage node as a Python value: matrices as arrays, sequences as lists, scalars, text."""
+    if node.isMap():
+        mat = node.mat()
+        return mat if mat is not None else {str(k): _opencv_value(node.getNode(k)) for k in node.keys()}  # noqa: SIM118
+    if node.isSeq():
+        return [_opencv_value(node.at(i)) for i in range(node.size())]
+    if node.isInt():
+        return int(node.real())
+    if node.isReal():
+        return float(node.real())
+    if node.isString():
+        return str(node.string())
+    return None
+
+
+def _cv_reason(err: BaseException) -> str:
+    """OpenCV's own words, without its source path: ``... in function 'FILE(2): Missing , between the elements'``
+    -> ``line 2: Missing , between the elements``."""
+    cause = err.__cause__ if isinstance(err, SystemError) and err.__cause__ is not None else err
+    text = str(cause).strip().splitlines()[0] if str(cause).strip() else type(cause).__name__
+    found = re.search(r"\((\d+)\): (.*?)'?$", text)
+    return f"line {found.group(1)}: {found.group(2)}" if found else text
+
+
+def _wavelengths(value: Any, where: str) -> FloatArray:
     """A list of nm, or {start_nm, step_nm, count} for a regular grid."""
     if isinstance(value, dict):
-        _require(value, ("start_nm", "step_nm", "count"), "visnir.wavelengths_nm")
-        return float(value["start_nm"]) + float(value["step_nm"]) * np.arange(int(value["count"]), dtype=np.float64)
-    try:
-        return np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError) as err:
-        raise RigError(f"visnir.wavelengths_nm: not a list of numbers ({err})") from err
+        g = check_mapping(value, where, WAVELENGTH_GRID_SCHEMA)
+        grid: FloatArray = g["start_nm"] + g["step_nm"] * np.arange(g["count"], dtype=np.float64)
+        return grid
+    arr: FloatArray = numbers(min_size=1)(value, where)
+    return arr
 
 
-def _section(value: Any, where: str) -> dict[str, Any]:
-    if not isinstance(value, dict):
-        raise RigError(f"{where}: expected a mapping, got {type(value).__name__}")
-    return value
+def _name(value: Any, where: str) -> str:
+    """Free text; a number written without quotes (``name: 2024``) is its text."""
+    if isinstance(value, dict | list):
+        raise FieldError(where, f"expected text, got {type(value).__name__}")
+    return str(value)
 
 
-def _require(d: dict[str, Any], keys: tuple[str, ...], where: str) -> None:
-    missing = [k for k in keys if k not in d or d[k] is None]
-    if missing:
-        raise RigError(f"{where}: missing required field(s) {missing}")
+def _clock_offset(value: Any, where: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise FieldError(where, f"must be an integer number of nanoseconds, got {value!r}")
+    return int(value)
+
+
+def _rotation(value: Any, where: str) -> FloatArray:
+    """OpenCV's R: a 3x3 matrix or a Rodrigues vector."""
+    vector = value.size == 3 if isinstance(value, np.ndarray) else isinstance(value, list) and len(value) == 3
+    if vector and not (isinstance(value, list) and any(isinstance(v, list) for v in value)):
+        rvec: FloatArray = numbers(sizes=(3,))(value, where)
+        return np.asarray(cv2.Rodrigues(rvec.reshape(3))[0], dtype=np.float64)
+    R: FloatArray = matrix(3, 3)(value, where)
+    return R
+
+
+_TRANSFORM = matrix(4, 4)
+
+#: A camera model in rig.yaml.
+CAMERA_SCHEMA: dict[str, Field] = {
+    "name": Field(_name, default=""),
+    "model": Field(
+        choice((m.value for m in CameraModelName), "camera model"), default=CameraModelName.PINHOLE_RADTAN.value
+    ),
+    "width_px": Field(integer(lo=1, hi=1_000_000), required=True),
+    "height_px": Field(integer(lo=1, hi=1_000_000), required=True),
+    "K": Field(matrix(3, 3), required=True),
+    "dist": Field(numbers(), default=np.zeros(0)),
+}
+WAVELENGTH_GRID_SCHEMA: dict[str, Field] = {
+    "start_nm": Field(number(positive=True), required=True),
+    "step_nm": Field(number(positive=True), required=True),
+    "count": Field(integer(lo=1), required=True),
+}
+#: rig.yaml, schema version 1 (docs/rig.md).
+RIG_SCHEMA: dict[str, Field] = {
+    "groundmap_rig": Field(integer(lo=1), required=True),
+    "name": Field(_name, default=""),
+    "vehicle_from_left": Field(_TRANSFORM),
+    "stereo": Field(
+        mapping(
+            {
+                "left": Field(any_value, required=True),  # checked by CameraModel.from_dict with its own path
+                "right": Field(any_value, required=True),
+                "right_from_left": Field(_TRANSFORM, required=True),
+            }
+        )
+    ),
+    "thermal": Field(
+        mapping(
+            {
+                "camera": Field(any_value, required=True),
+                "thermal_from_left": Field(_TRANSFORM, required=True),
+                "radiometric": Field(
+                    mapping(
+                        {
+                            "model": Field(
+                                choice((m.value for m in RadiometricModelName), "radiometric model"), default="linear"
+                            ),
+                            "gain_degc_per_count": Field(number(nonzero=True), default=0.1),
+                            "offset_degc": Field(number(), default=-100.0),
+                        }
+                    )
+                ),
+            }
+        )
+    ),
+    "visnir": Field(
+        mapping(
+            {
+                "n_pixels": Field(integer(lo=1), required=True),
+                "wavelengths_nm": Field(_wavelengths, required=True),
+                "scan_line_in_left": Field(
+                    mapping(
+                        {
+                            "u_coeffs": Field(numbers(min_size=1), required=True),
+                            "v_coeffs": Field(numbers(min_size=1), required=True),
+                        }
+                    ),
+                    required=True,
+                ),
+            }
+        )
+    ),
+    "imu": Field(mapping({"vehicle_from_imu": Field(_TRANSFORM, required=True)})),
+    "clock_offsets_ns": Field(mapping({s.value: Field(_clock_offset) for s in Sensor})),
+}
+
+#: One camera of a Kalibr camchain (camchain.yaml / camchain-imucam.yaml), as Kalibr writes it.
+KALIBR_CAMERA_SCHEMA: dict[str, Field] = {
+    "camera_model": Field(choice(("pinhole", "omni", "eucm", "ds"), "Kalibr camera model"), default="pinhole"),
+    "distortion_model": Field(
+        choice(("radtan", "equidistant", "fov", "none"), "Kalibr distortion model"), default="radtan"
+    ),
+    "intrinsics": Field(numbers(sizes=(4,), hint="[fu, fv, pu, pv]"), required=True),
+    "resolution": Field(numbers(sizes=(2,), hint="[width, height]", ints=True), required=True),
+    "distortion_coeffs": Field(numbers()),
+    "rostopic": Field(_name),
+    "T_cn_cnm1": Field(_TRANSFORM),
+    "T_cam_imu": Field(_TRANSFORM),
+    "timeshift_cam_imu": Field(number()),
+    "cam_overlaps": Field(numbers(ints=True)),
+}
+KALIBR_SCHEMA: dict[str, Field] = {
+    "cam0": Field(mapping(KALIBR_CAMERA_SCHEMA), required=True),
+    "cam1": Field(mapping(KALIBR_CAMERA_SCHEMA), required=True),
+    "cam2": Field(mapping(KALIBR_CAMERA_SCHEMA)),
+}
+
+_MAT = any_value  # OpenCV matrices: shapes are checked where they are used, with the camera named
+#: What OpenCV's stereo_calib.cpp and calibration.cpp samples write to a FileStorage file.
+OPENCV_SCHEMA: dict[str, Field] = {
+    "M1": Field(matrix(3, 3)),
+    "M2": Field(matrix(3, 3)),
+    "D1": Field(numbers()),
+    "D2": Field(numbers()),
+    "R": Field(_rotation),
+    "T": Field(numbers(sizes=(3,))),
+    **{k: Field(_MAT) for k in ("E", "F", "R1", "R2", "P1", "P2", "Q")},
+    "imageSize": Field(numbers(sizes=(2,), hint="[width, height]")),
+    "image_width": Field(integer(lo=1)),
+    "image_height": Field(integer(lo=1)),
+    **{
+        k: Field(any_value)
+        for k in (
+            "calibration_time",
+            "nframes",
+            "rms",
+            "avg_reprojection_error",
+            "board_width",
+            "board_height",
+            "square_size",
+            "flags",
+            "fisheye_model",
+            "per_view_reprojection_errors",
+            "extrinsic_parameters",
+            "image_points",
+            "grid_points",
+        )
+    },
+}
 
 
 def _read_text(path: Path) -> str:
