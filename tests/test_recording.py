@@ -177,7 +177,7 @@ def test_malformed_csv_names_file_and_line(tmp_path):
     lines = csv.read_text().splitlines()
     lines[5] = "1403636579783555392,0.1,abc,0.2,1,2,3"
     csv.write_text("\n".join(lines) + "\n")
-    with pytest.raises(RecordingError, match=r"imu0/data.csv: malformed numeric values"):
+    with pytest.raises(RecordingError, match=r"imu0/data.csv: line 6: malformed numeric values"):
         open_recording(root)
     lines[5] = "14036365797835x,0.1,0.1,0.2,1,2,3"
     csv.write_text("\n".join(lines) + "\n")

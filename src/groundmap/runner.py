@@ -157,6 +157,9 @@ def _run_staged(
         visnir_wavelengths_nm=rec.visnir_wavelengths_nm(),
         on_warning=lambda w: say(f"warning: {w}"),
     )
+    for issue in rec.issues:  # what the reader found (unpaired or unlisted images, outliers, gaps): said, counted
+        if not issue.is_error:
+            pipeline.warn(f"{recording}: {issue}")
     total = progress_total(rec, use)
     messages = rec.messages(use)
     if pause_requested():

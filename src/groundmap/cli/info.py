@@ -4,8 +4,13 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
+
+if TYPE_CHECKING:
+    from groundmap.io.base import Recording
+    from groundmap.io.check import Finding
 
 
 def register(app: typer.Typer) -> None:
@@ -14,7 +19,10 @@ def register(app: typer.Typer) -> None:
         help=(
             "Describe a recording: streams, message counts, measured and nominal rates, durations, gaps and stamp "
             "problems.\n\nExamples:\n\n  groundmap info runs/field1\n\n  groundmap info runs/field1 --json > info.json"
-            "\n\nExit code 1 when stamps are out of order or duplicated (the pipeline would refuse the recording)."
+            "\n\n  groundmap info runs/field1 --check"
+            "\n\nExit code 1 when stamps are out of order or duplicated (the pipeline would refuse the recording), "
+            "and with --check when `run` would stop (every image and header is opened: undecodable images, wrong "
+            "bit depth or size for the sensor, VIS-NIR header problems, stages the rig cannot run)."
         ),
     )(info)
 
@@ -24,6 +32,9 @@ def info(
         ..., help="Recording folder (groundmap or EuRoC layout) or a ROS 1 / ROS 2 / MCAP bag."
     ),
     as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON instead of a table."),
+    check: bool = typer.Option(
+        False, "--check", help="Open every image and header and report what `run` would stop on or skip."
+    ),
 ) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -33,6 +44,8 @@ def info(
     rec = open_recording(recording, strict=False)
     summary = rec.summary()
     errors = [i for i in rec.issues if i.is_error]
+    findings = run_findings(rec) if check else []
+    stops = [f for f in findings if f.severity.value == "stop"]
     if as_json:
         doc = {
             "recording": str(recording),
@@ -49,15 +62,33 @@ def info(
                     "rate_hz": s.rate_hz,
                     "nominal_rate_hz": s.nominal_rate_hz,
                     "issues": [
-                        {"kind": i.kind.value, "row": i.index, "detail": i.detail, "error": i.is_error}
+                        {
+                            "kind": i.kind.value,
+                            "row": i.index,
+                            "unit": i.unit,
+                            "count": i.count,
+                            "detail": i.detail,
+                            "error": i.is_error,
+                        }
                         for i in s.issues
                     ],
                 }
                 for s in summary
             ],
             "stereo_pairs": rec.n_stereo_pairs,
-            "ok": not errors,
+            "ok": not errors and not stops,
         }
+        if check:
+            doc["check"] = [
+                {
+                    "severity": f.severity.value,
+                    "stream": f.stream,
+                    "kind": f.kind,
+                    "message": f.message,
+                    "count": f.count,
+                }
+                for f in findings
+            ]
         typer.echo(json.dumps(doc, indent=2))
     else:
         con = Console()
@@ -67,7 +98,7 @@ def info(
         for s in summary:
             kinds: dict[str, int] = {}
             for i in s.issues:
-                kinds[i.kind.value] = kinds.get(i.kind.value, 0) + 1
+                kinds[i.kind.value] = kinds.get(i.kind.value, 0) + i.count
             probs = ", ".join(f"{n} {k}" for k, n in kinds.items()) or "-"
             style = "red" if any(i.is_error for i in s.issues) else ("yellow" if s.issues else "")
             table.add_row(
@@ -84,6 +115,40 @@ def info(
         if rec.n_stereo_pairs:
             con.print(f"stereo pairs: {rec.n_stereo_pairs}")
         for i in rec.issues[:30]:
-            con.print(f"[{'red' if i.is_error else 'yellow'}]{i}[/]")
-    if errors:
+            con.print(f"[{'red' if i.is_error else 'yellow'}]{i}[/]", highlight=False, soft_wrap=True)
+        for f in findings:
+            con.print(f"[{'red' if f in stops else 'yellow'}]{f}[/]", highlight=False, soft_wrap=True)
+        if check and not findings:
+            con.print("check: every image and header opened; nothing run would stop on or skip")
+    if errors or stops:
         raise typer.Exit(1)
+
+
+def run_findings(rec: Recording) -> list[Finding]:
+    """What ``run`` would stop on or skip: every image and header opened (:func:`groundmap.io.check`), and the
+    stages planned and built as ``run`` builds them with the default configuration (a rig section the sensors'
+    data do not fit, VIS-NIR bands that do not cover NDVI's)."""
+    from groundmap.errors import GroundmapError
+    from groundmap.io.check import Finding, Severity, check_recording
+    from groundmap.pipeline import Pipeline
+    from groundmap.types import Sensor
+
+    findings = check_recording(rec)
+    if any(f.severity is Severity.STOP for f in findings):
+        return findings
+    cameras = rec.sensors & {Sensor.STEREO, Sensor.THERMAL, Sensor.VISNIR}
+    if rec.rig is None:
+        if cameras:
+            findings.append(
+                Finding(Severity.STOP, "rig", "missing", f"{rec.path}: no rig.yaml in the recording; pass --rig")
+            )
+        return findings
+    said: list[str] = []
+    try:
+        Pipeline(
+            rec.rig, sensors=rec.sensors, visnir_wavelengths_nm=rec.visnir_wavelengths_nm(), on_warning=said.append
+        ).close()
+    except GroundmapError as err:
+        findings.append(Finding(Severity.STOP, "pipeline", "setup", str(err)))
+    findings += [Finding(Severity.SKIP, "pipeline", "stage", w) for w in said]
+    return findings

@@ -64,6 +64,9 @@ def run(
         report=write_report,
         overwrite=overwrite,
     )
+    if quiet:  # no progress, no warnings as they came: each kind of warning once, with its count, at the end
+        for w in doc["warnings"]:
+            con.print(f"[yellow]warning: {w}[/]", highlight=False)
     print_summary(doc, Console())
 
 

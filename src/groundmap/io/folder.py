@@ -18,6 +18,7 @@ Stamps in the files are each sensor's own clock; messages carry ``t_ns`` on the 
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import heapq
 from collections.abc import Iterable, Iterator
@@ -36,12 +37,16 @@ from groundmap.geometry import Trajectory, pose_from_transform
 from groundmap.io.base import (
     DEFAULT_STEREO_TOLERANCE_NS,
     VISNIR_REFLECTANCE_SCALE,
+    ImuLimits,
     StampIssue,
+    StampIssueKind,
     StreamSummary,
     VisNirCube,
+    imu_plausibility,
     odometry_trajectory,
     pair_stereo,
     pose_messages,
+    rate_issues,
     stamp_issues,
 )
 from groundmap.io.images import read_image, write_image
@@ -83,14 +88,21 @@ class StreamIndex:
     folder: Path
     t_ns: npt.NDArray[np.int64]
     files: tuple[Path, ...] = ()
+    #: The 1-based line of data.csv each row came from (what an editor shows; messages name lines).
+    lines: npt.NDArray[np.int64] = dataclasses.field(default_factory=lambda: np.zeros(0, np.int64))
 
     @property
     def csv(self) -> Path:
         return self.folder / "data.csv"
 
+    def line(self, row: int) -> int:
+        """The file line of 1-based data row ``row`` (0 stays 0: the whole stream)."""
+        return int(self.lines[row - 1]) if 1 <= row <= self.lines.size else row
 
-def _read_csv(path: Path, min_cols: int) -> tuple[npt.NDArray[np.int64], list[list[str]]]:
-    """Read a EuRoC-style CSV: '#' header, comma separated, first column int64 ns. Returns stamps and the rest."""
+
+def _read_csv(path: Path, min_cols: int) -> tuple[npt.NDArray[np.int64], list[list[str]], npt.NDArray[np.int64]]:
+    """Read a EuRoC-style CSV: '#' header, comma separated, first column int64 ns. Returns stamps, the other
+    cells and each row's 1-based line number in the file."""
     if not path.is_file():
         raise RecordingError("data.csv is missing", path)
     try:
@@ -99,6 +111,7 @@ def _read_csv(path: Path, min_cols: int) -> tuple[npt.NDArray[np.int64], list[li
         raise RecordingError(f"cannot read ({err})", path) from err
     stamps: list[int] = []
     rows: list[list[str]] = []
+    linenos: list[int] = []
     for lineno, line in enumerate(lines, start=1):
         s = line.strip()
         if not s or s.startswith("#"):
@@ -113,17 +126,26 @@ def _read_csv(path: Path, min_cols: int) -> tuple[npt.NDArray[np.int64], list[li
         except ValueError as err:
             raise RecordingError(f"line {lineno}: timestamp {cells[0]!r} is not an integer number of ns", path) from err
         rows.append(cells[1:])
-    return np.asarray(stamps, dtype=np.int64), rows
+        linenos.append(lineno)
+    return np.asarray(stamps, dtype=np.int64), rows, np.asarray(linenos, dtype=np.int64)
 
 
-def _floats(rows: list[list[str]], ncols: int, path: Path) -> FloatArray:
+def _floats(rows: list[list[str]], ncols: int, path: Path, lines: npt.NDArray[np.int64]) -> FloatArray:
     try:
         arr = np.asarray([r[:ncols] for r in rows], dtype=np.float64).reshape(len(rows), ncols)
     except ValueError as err:
+        for k, r in enumerate(rows):  # only on failure: find the line to name
+            for cell in r[:ncols]:
+                try:
+                    float(cell)
+                except ValueError:
+                    raise RecordingError(
+                        f"line {lines[k]}: malformed numeric values ({cell!r} is not a number)", path
+                    ) from err
         raise RecordingError(f"malformed numeric values ({err})", path) from err
     if not np.all(np.isfinite(arr)):
         row = int(np.flatnonzero(~np.all(np.isfinite(arr), axis=1))[0])
-        raise RecordingError(f"data row {row + 1}: non-finite value", path)
+        raise RecordingError(f"line {lines[row]}: non-finite value", path)
     return arr
 
 
@@ -139,25 +161,6 @@ def _imu_width(rows: list[list[str]], path: Path) -> int:
             path,
         )
     return widths[0] if widths else 6
-
-
-#: The median specific force of a ground vehicle's IMU is gravity's 9.81 m/s^2 give or take its vibration; far
-#: outside this range the accelerometer is in g (1.0), in another unit, or its columns are not the accelerometer.
-GRAVITY_RANGE_MPS2 = (5.0, 20.0)
-
-
-def _check_gravity(accel_mps2: FloatArray, path: Path) -> None:
-    if accel_mps2.shape[0] == 0:
-        return
-    g = float(np.median(np.linalg.norm(accel_mps2, axis=1)))
-    lo, hi = GRAVITY_RANGE_MPS2
-    if not lo <= g <= hi:
-        hint = " (the accelerometer looks like it is in g: groundmap needs m/s^2)" if 0.5 <= g <= 2.0 else ""
-        raise RecordingError(
-            f"IMU accelerations have a median magnitude of {g:.3g} m/s^2 over {accel_mps2.shape[0]} samples, where "
-            f"gravity alone gives 9.81{hint}; check the unit and the column order (t_ns, gyro xyz, accel xyz)",
-            path,
-        )
 
 
 def find_root(path: Path) -> Path:
@@ -182,14 +185,17 @@ class FolderRecording:
         *,
         strict: bool = True,
         stereo_tolerance_ns: int = DEFAULT_STEREO_TOLERANCE_NS,
+        imu_limits: ImuLimits | None = None,
     ) -> None:
         self.path = Path(path)
         self.root = find_root(self.path)
+        self.imu_limits = imu_limits or ImuLimits()
+        self._read_issues: list[StampIssue] = []  # found while indexing (already numbered by line)
         rig_file = next((p for p in (self.path / "rig.yaml", self.root / "rig.yaml") if p.is_file()), None)
         self.rig: Rig | None = rig if rig is not None else (Rig.load(rig_file) if rig_file else None)
         self.stereo_tolerance_ns = int(stereo_tolerance_ns)
         self.streams: dict[str, StreamIndex] = {}
-        self._imu_rows: tuple[npt.NDArray[np.int64], FloatArray, bool] | None = None
+        self._imu_rows: tuple[npt.NDArray[np.int64], FloatArray, bool, npt.NDArray[np.bool_]] | None = None
         for name, folder in STREAM_FOLDERS.items():
             if (self.root / folder / "data.csv").is_file():
                 self.streams[name] = self._index(name, self.root / folder)
@@ -205,51 +211,64 @@ class FolderRecording:
             )
         if "right" in self.streams and "left" not in self.streams:
             raise RecordingError("cam1 (right) without cam0 (left)", self.root)
-        self.issues: list[StampIssue] = []
+        left, right = self.streams.get("left"), self.streams.get("right")
+        if left is not None and right is not None and left.t_ns.size == 0 and right.t_ns.size > 0:
+            raise RecordingError(
+                f"lists no images while cam1/data.csv lists {right.t_ns.size}: without left images there is no "
+                "stereo (restore cam0/data.csv: one 't_ns,filename' row per image in cam0/data/)",
+                left.csv,
+            )
+        issues: list[StampIssue] = []
         for s in self.streams.values():
-            self.issues += stamp_issues(s.name, s.t_ns)
-        self._pairs = self._pair_stereo()
+            issues += stamp_issues(s.name, s.t_ns)
+            issues += rate_issues(s.name, s.t_ns, _nominal_rate(s.folder))
+            issues += _unlisted_files(s)
+        self._pairs, unpaired = self._pair_stereo()
+        # Rows become file lines, the numbering every folder message uses.
+        self.issues: list[StampIssue] = self._read_issues + [
+            dataclasses.replace(i, index=self.streams[i.stream].line(i.index), unit="line") for i in issues + unpaired
+        ]
         if strict:
             errors = [i for i in self.issues if i.is_error]
             if errors:
                 e = errors[0]
                 more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-                raise StampError(f"{e.kind.value} stamp at row {e.index}: {e.detail}{more}", self.streams[e.stream].csv)
+                raise StampError(
+                    f"{e.kind.value} stamp at line {e.index}: {e.detail}{more}", self.streams[e.stream].csv
+                )
 
     # ------------------------------------------------------------------ indexing
     def _index(self, name: str, folder: Path) -> StreamIndex:
         csv = folder / "data.csv"
         if name in ("left", "right", "thermal"):
-            t, rows = _read_csv(csv, 2)
+            t, rows, lines = _read_csv(csv, 2)
             files = tuple(folder / "data" / r[0] for r in rows)
-            return StreamIndex(name, folder, t, files)
+            return StreamIndex(name, folder, t, files, lines)
         if name == "visnir":
-            t, _ = _read_csv(csv, 1)
-            return StreamIndex(name, folder, t)
+            t, _, lines = _read_csv(csv, 1)
+            return StreamIndex(name, folder, t, lines=lines)
         if name == "imu":
-            t, rows = _read_csv(csv, 7)
+            t, rows, lines = _read_csv(csv, 7)
             has_q = _imu_width(rows, csv) == 10
-            vals = _floats(rows, 10 if has_q else 6, csv)
-            _check_gravity(vals[:, 3:6], csv)
-            self._imu_rows = (t, vals, has_q)
-            return StreamIndex(name, folder, t)
-        t, rows = _read_csv(csv, 8)
-        self._odom_rows = _floats(rows, 7, csv)
-        return StreamIndex(name, folder, t)
+            vals = _floats(rows, 10 if has_q else 6, csv, lines)
+            keep, issues = imu_plausibility(
+                vals[:, 0:3], vals[:, 3:6], csv, limits=self.imu_limits, numbers=lines, unit="line"
+            )
+            self._read_issues += issues
+            self._imu_rows = (t, vals, has_q, keep)
+            return StreamIndex(name, folder, t, lines=lines)
+        t, rows, lines = _read_csv(csv, 8)
+        self._odom_rows = _floats(rows, 7, csv, lines)
+        return StreamIndex(name, folder, t, lines=lines)
 
     def _offset(self, sensor: Sensor) -> int:
         return self.rig.clock_offset_ns(sensor) if self.rig is not None else 0
 
-    def _pair_stereo(self) -> list[tuple[int, int]]:
+    def _pair_stereo(self) -> tuple[list[tuple[int, int]], list[StampIssue]]:
         """(left row, right row) pairs: nearest right stamp within the tolerance; the rest are reported."""
         if "left" not in self.streams or "right" not in self.streams:
-            return []
-        tl, tr = self.streams["left"].t_ns, self.streams["right"].t_ns
-        if tr.size == 0:
-            return []
-        pairs, unpaired = pair_stereo(tl, tr, self.stereo_tolerance_ns)
-        self.issues += unpaired
-        return pairs
+            return [], []
+        return pair_stereo(self.streams["left"].t_ns, self.streams["right"].t_ns, self.stereo_tolerance_ns)
 
     # ------------------------------------------------------------------ streams
     @property
@@ -326,7 +345,9 @@ class FolderRecording:
     def imu(self) -> ImuSeries | None:
         if self._imu_rows is None:
             return None
-        t, vals, has_q = self._imu_rows
+        t, vals, has_q, keep = self._imu_rows
+        if not keep.all():  # outliers beyond the sensor range (counted in self.issues)
+            t, vals = t[keep], vals[keep]
         q = vals[:, 6:10] if has_q else None
         return ImuSeries(t + self._offset(Sensor.IMU), vals[:, 0:3], vals[:, 3:6], q)
 
@@ -364,6 +385,31 @@ class FolderRecording:
 def _file_ref(path: Path) -> ImageRef:
     """A lazy reference to an image file: decoded by :func:`read_image` when loaded."""
     return ImageRef(path, loader=functools.partial(read_image, path))
+
+
+def _unlisted_files(s: StreamIndex) -> list[StampIssue]:
+    """Images in ``FOLDER/data/`` that data.csv does not list: never read, so say so (a data.csv cut short, or
+    written before the recording ended, loses them otherwise without a word)."""
+    if s.name not in ("left", "right", "thermal"):
+        return []
+    data = s.folder / "data"
+    try:
+        on_disk = {e.name for e in os.scandir(data) if e.is_file() and not e.name.startswith(".")}
+    except OSError:
+        return []
+    unlisted = sorted(on_disk - {f.name for f in s.files})
+    if not unlisted:
+        return []
+    return [
+        StampIssue(
+            s.name,
+            StampIssueKind.UNLISTED,
+            0,
+            f"{s.folder.name}/data/ holds {len(unlisted)} file(s) that {s.folder.name}/data.csv does not list; they "
+            f"are not read (first: {unlisted[0]})",
+            len(unlisted),
+        )
+    ]
 
 
 def _nominal_rate(folder: Path) -> float | None:

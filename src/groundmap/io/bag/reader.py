@@ -22,6 +22,7 @@ the source cannot use (unknown encoding, data size that does not match width x h
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import heapq
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
@@ -67,13 +68,16 @@ from groundmap.io.bag.topics import (
 )
 from groundmap.io.base import (
     DEFAULT_STEREO_TOLERANCE_NS,
+    ImuLimits,
     StampIssue,
     StampIssueKind,
     StreamSummary,
     VisNirCube,
+    imu_plausibility,
     odometry_trajectory,
     pair_stereo,
     pose_messages,
+    rate_issues,
     stamp_issues,
 )
 from groundmap.rig import CameraModel, Rig
@@ -187,10 +191,12 @@ class BagRecording:
         guess: bool = True,
         stamps: StampSource | str = StampSource.HEADER,
         stereo_tolerance_ns: int = DEFAULT_STEREO_TOLERANCE_NS,
+        imu_limits: ImuLimits | None = None,
     ) -> None:
         self.path = Path(path)
         if not self.path.exists():
             raise RecordingError("bag does not exist", self.path)
+        self.imu_limits = imu_limits or ImuLimits()
         self.stamps = StampSource(stamps)
         self.stereo_tolerance_ns = int(stereo_tolerance_ns)
         self.issues: list[StampIssue] = []
@@ -239,7 +245,13 @@ class BagRecording:
         self._pairs: list[tuple[int, int]] = []
         if "left" in self.streams and "right" in self.streams:
             self._pairs, unpaired = pair_stereo(self._valid_t("left"), self._valid_t("right"), self.stereo_tolerance_ns)
-            self.issues += unpaired
+            self.issues += [self._as_message(i) for i in unpaired]
+        for name in self.streams:
+            nominal = rates.get(name) if isinstance(rates := self.meta.get("nominal_rates_hz"), dict) else None
+            if isinstance(nominal, int | float):
+                self.issues += rate_issues(name, self._valid_t(name), float(nominal))
+        # Every bag issue counts the topic's messages from 1.
+        self.issues = [dataclasses.replace(i, unit="message") for i in self.issues]
         if strict:
             errors = [i for i in self.issues if i.is_error]
             if errors:
@@ -419,10 +431,24 @@ class BagRecording:
                         f"topic {st.topic}: {bad.size} message(s) with non-finite values skipped",
                     )
                 )
-        for s in self.streams.values():
-            self.issues += stamp_issues(s.role.value, s.t_ns[s.keep])
         if imu_rows:
             vals = np.asarray(imu_rows, dtype=np.float64)
+            st = self.streams["imu"]
+            valid = np.flatnonzero(st.keep)
+            plausible, found = imu_plausibility(
+                vals[valid, 0:3],
+                vals[valid, 3:6],
+                self.path,
+                limits=self.imu_limits,
+                numbers=valid + 1,
+                unit="message",
+                prefix=f"topic {st.topic}: ",
+            )
+            st.keep[valid[~plausible]] = False
+            self.issues += found
+        for s in self.streams.values():
+            self.issues += [self._as_message(i) for i in stamp_issues(s.role.value, s.t_ns[s.keep])]
+        if imu_rows:
             all_q = all(imu_quat)
             if any(imu_quat) and not all_q:
                 self.issues.append(
@@ -439,6 +465,13 @@ class BagRecording:
             self._imu_raw = (t, vals, all_q)
         if odo_rows:
             self._odo_raw = (self.streams["odometry"].t_ns, np.asarray(odo_rows, dtype=np.float64))
+
+    def _as_message(self, issue: StampIssue) -> StampIssue:
+        """An issue found on the stream's valid messages, renumbered to the topic's message (1-based)."""
+        valid = np.flatnonzero(self.streams[issue.stream].keep)
+        if not 1 <= issue.index <= valid.size:
+            return issue
+        return dataclasses.replace(issue, index=int(valid[issue.index - 1]) + 1)
 
     def _validate(self, s: _Stream, msg: Any) -> None:
         if s.role in (Role.IMU, Role.ODOMETRY):
