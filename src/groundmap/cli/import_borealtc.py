@@ -43,7 +43,7 @@ def import_borealtc(
         terrain, _, idx = spec.partition("/")
         if not terrain or not idx.isdigit():
             raise InputError(f"--run {spec!r}: expected TERRAIN/INDEX, e.g. ASPHALT/3")
-        runs.append(read_borealtc_run(source, terrain, int(idx)))
+        runs.append(read_borealtc_run(source, terrain, int(idx), warn=lambda w: typer.secho(f"warning: {w}", err=True)))
     joined = join_runs(runs)
     traj = wheel_odometry(joined.wheel_t_ns, joined.speed_left_mps, joined.speed_right_mps, track_m=track_m)
     with FolderWriter(out, overwrite=overwrite, nominal_rates_hz={"imu": 100.0, "odometry": 6.5}, inputs=[source]) as w:

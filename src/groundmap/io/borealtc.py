@@ -8,7 +8,7 @@ speeds m/s). :func:`join_runs` lays runs end to end on one clock, the way a chan
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +16,7 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.errors import RecordingError
+from groundmap.io.base import ImuLimits, imu_plausibility
 from groundmap.types import ImuSeries
 
 IMU_COLUMNS = ("time", "wx", "wy", "wz", "ax", "ay", "az")
@@ -56,18 +57,41 @@ def _read(path: Path, columns: tuple[str, ...]) -> npt.NDArray[np.float64]:
         raise RecordingError(f"malformed numbers ({err})", path) from err
     if data.shape[0] < 2 or data.shape[1] != len(columns):
         raise RecordingError(f"expected at least 2 rows of {len(columns)} values, got shape {data.shape}", path)
+    # Line numbers as an editor shows them: the header is line 1, data row k (0-based) is line k + 2.
     if not np.all(np.isfinite(data)):
-        raise RecordingError("non-finite values", path)
+        raise RecordingError(
+            f"line {int(np.flatnonzero(~np.isfinite(data).all(axis=1))[0]) + 2}: non-finite value", path
+        )
     if np.any(np.diff(data[:, 0]) <= 0):
-        raise RecordingError("time column is not strictly increasing", path)
+        k = int(np.flatnonzero(np.diff(data[:, 0]) <= 0)[0]) + 1
+        raise RecordingError(f"line {k + 2}: time column is not strictly increasing", path)
     return data
 
 
-def read_borealtc_run(root: str | Path, terrain: str, index: int) -> BorealRun:
-    """Read ``root/<terrain>/imu_<index>.csv`` and ``pro_<index>.csv`` (index zero-padded to 2 digits)."""
+def read_borealtc_run(
+    root: str | Path,
+    terrain: str,
+    index: int,
+    *,
+    limits: ImuLimits | None = None,
+    warn: Callable[[str], None] | None = None,
+) -> BorealRun:
+    """Read ``root/<terrain>/imu_<index>.csv`` and ``pro_<index>.csv`` (index zero-padded to 2 digits).
+
+    IMU samples beyond ``limits`` are dropped, ``warn`` hears how many; accelerations whose median is not
+    gravity's raise :class:`RecordingError` (:func:`groundmap.io.base.imu_plausibility`)."""
     folder = Path(root) / terrain
-    imu = _read(folder / f"imu_{index:02d}.csv", IMU_COLUMNS)
+    imu_csv = folder / f"imu_{index:02d}.csv"
+    imu = _read(imu_csv, IMU_COLUMNS)
     pro = _read(folder / f"pro_{index:02d}.csv", PRO_COLUMNS)
+    # The checks every IMU reader makes: gravity's magnitude, samples beyond the sensor range dropped and counted.
+    keep, issues = imu_plausibility(
+        imu[:, 1:4], imu[:, 4:7], imu_csv, limits=limits, numbers=np.arange(2, imu.shape[0] + 2), unit="line"
+    )
+    if issues and warn is not None:
+        for issue in issues:
+            warn(f"{imu_csv}: {issue.detail} (first at line {issue.index})")
+    imu = imu[keep]
     t = np.rint(imu[:, 0] * 1e9).astype(np.int64)
     tw = np.rint(pro[:, 0] * 1e9).astype(np.int64)
     return BorealRun(

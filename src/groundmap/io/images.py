@@ -8,6 +8,8 @@ and its edge cases, so OpenCV stays the only one (issue 15).
 
 from __future__ import annotations
 
+import os
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +20,46 @@ import numpy.typing as npt
 from groundmap.atomic import atomic_path
 from groundmap.errors import RecordingError
 
+# OpenCV's own warnings ("[ WARN:0@0.1] global ...") are not for groundmap's users: it says what went wrong itself.
+# The user's OPENCV_LOG_LEVEL wins.
+if "OPENCV_LOG_LEVEL" not in os.environ:
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+#: Ancillary chunks that change the decoded pixels, kept: transparency (cv2 reads it into the alpha channel).
+_PNG_KEEP_ANCILLARY = frozenset({b"tRNS"})
+
+
+def png_pixels_only(data: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
+    """The PNG ``data`` without the ancillary chunks that do not change the pixels (text, ICC profile, time,
+    physical size...): libpng warns about bad ones ('libpng warning: iCCP: known incorrect sRGB profile',
+    'tEXt: CRC error') straight onto the terminal from inside OpenCV, where no log level reaches. The pixels
+    decode the same. ``data`` itself when there is nothing to drop (groundmap's own PNGs: a walk over the chunk
+    headers, no copy); a buffer too short or malformed is returned as is for the decoder to refuse."""
+    view = np.ascontiguousarray(data, dtype=np.uint8).reshape(-1).data
+    if bytes(view[:8]) != _PNG_SIGNATURE:
+        return data
+    keep: list[tuple[int, int]] = []
+    dropped = False
+    pos, n = 8, len(view)
+    while pos + 12 <= n:
+        length = struct.unpack_from(">I", view, pos)[0]
+        kind = bytes(view[pos + 4 : pos + 8])
+        end = pos + 12 + length
+        if end > n:  # truncated: let the decoder (and read_image's IEND check) say so
+            return data
+        if kind[0] & 0x20 and kind not in _PNG_KEEP_ANCILLARY:  # lower-case first letter: ancillary
+            dropped = True
+        else:
+            keep.append((pos, end))
+        pos = end
+        if kind == b"IEND":
+            break
+    if not dropped:
+        return data
+    parts = [bytes(view[:8]), *(bytes(view[a:b]) for a, b in keep)]
+    return np.frombuffer(b"".join(parts), dtype=np.uint8)
+
 
 def read_image(path: Path) -> npt.NDArray[Any]:
     """Colour -> RGB uint8 (H, W, 3); gray -> uint8 (H, W); 16-bit -> uint16 (H, W). Raises RecordingError."""
@@ -27,7 +69,7 @@ def read_image(path: Path) -> npt.NDArray[Any]:
     data = np.fromfile(path, dtype=np.uint8)
     if data.size == 0:
         raise RecordingError("image file is empty", path)
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    img = cv2.imdecode(png_pixels_only(data), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise RecordingError("image file is corrupt or not an image OpenCV can decode", path)
     if img.ndim == 3:
