@@ -60,13 +60,13 @@ def run(
         rig_path=rig,
         config=effective_config(preset, config, assign),
         progress=not quiet,
-        log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False)),
+        log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False, soft_wrap=True)),
         report=write_report,
         overwrite=overwrite,
     )
     if quiet:  # no progress, no warnings as they came: each kind of warning once, with its count, at the end
         for w in doc["warnings"]:
-            con.print(f"[yellow]warning: {w}[/]", highlight=False)
+            con.print(f"[yellow]warning: {w}[/]", highlight=False, soft_wrap=True)
     print_summary(doc, Console())
 
 
