@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import heapq
+import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
