@@ -530,9 +530,16 @@ class Rig:
                 raise RigError(f"{p}: OpenCV could not parse this calibration file ({_cv_reason(err)})") from err
             if not fs.isOpened():
                 raise RigError(f"{p}: OpenCV could not parse this calibration file")
+            values: dict[str, Any] = {}
             try:
                 root = fs.root()
-                values = {str(k): _opencv_value(root.getNode(k)) for k in root.keys()}  # noqa: SIM118 (a FileNode)
+                if not root.isMap():
+                    raise RigError(f"{p}: not an OpenCV calibration (the file's top level is no mapping of nodes)")
+                for key in root.keys():  # noqa: SIM118 (a FileNode, no dict)
+                    try:
+                        values[str(key)] = _opencv_value(root.getNode(key))
+                    except (cv2.error, SystemError) as err:  # a matrix node without its dt, rows or data
+                        raise RigError(f"{p}: {key}: OpenCV cannot read this node ({_cv_reason(err)})") from err
             finally:
                 fs.release()
             try:

@@ -123,9 +123,12 @@ def _read_csv(path: Path, min_cols: int) -> tuple[npt.NDArray[np.int64], list[li
                 f"line {lineno}: expected at least {min_cols} comma-separated values, got {len(cells)}", path
             )
         try:
-            stamps.append(int(cells[0]))
+            stamp = int(cells[0])
         except ValueError as err:
             raise RecordingError(f"line {lineno}: timestamp {cells[0]!r} is not an integer number of ns", path) from err
+        if not -(2**63) <= stamp < 2**63:
+            raise RecordingError(f"line {lineno}: timestamp {cells[0]!r} ns is beyond int64 (year 2262)", path)
+        stamps.append(stamp)
         rows.append(cells[1:])
         linenos.append(lineno)
     return np.asarray(stamps, dtype=np.int64), rows, np.asarray(linenos, dtype=np.int64)
@@ -414,15 +417,19 @@ def _unlisted_files(s: StreamIndex) -> list[StampIssue]:
 
 
 def _nominal_rate(folder: Path) -> float | None:
+    """``rate_hz`` of the stream's sensor.yaml: informative only (info's nominal column, the rate check), so an
+    unreadable file or a rate that is no positive finite number gives None, not an error."""
     f = folder / "sensor.yaml"
     if not f.is_file():
         return None
     try:
         d = yaml.safe_load(f.read_text(encoding="utf-8"))
-    except (OSError, yaml.YAMLError):
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
         return None
     rate = d.get("rate_hz") if isinstance(d, dict) else None
-    return float(rate) if isinstance(rate, int | float) else None
+    if isinstance(rate, bool) or not isinstance(rate, int | float) or not 0 < float(rate) < float("inf"):
+        return None
+    return float(rate)
 
 
 def read_visnir_cube(folder: Path, expected_lines: int | None = None) -> tuple[npt.NDArray[Any], float, FloatArray]:

@@ -299,7 +299,17 @@ class BagRecording:
     def _opening(self) -> Iterator[None]:
         try:
             yield
-        except (AnyReaderError, ReaderError1, ReaderError2, OSError, ValueError, KeyError, EOFError, IndexError) as err:
+        except (
+            AnyReaderError,
+            ReaderError1,
+            ReaderError2,
+            OSError,
+            ValueError,
+            KeyError,
+            EOFError,
+            IndexError,
+            OverflowError,
+        ) as err:
             raise RecordingError(
                 f"cannot open bag ({type(err).__name__}: {err}); is the file complete? "
                 "A bag cut short by a crash can often be repaired with 'rosbag reindex' "
@@ -318,7 +328,17 @@ class BagRecording:
         try:
             for conn, t_recv, raw in reader.messages(connections=conns):
                 yield conn, int(t_recv), raw
-        except (AnyReaderError, ReaderError1, ReaderError2, OSError, ValueError, KeyError, EOFError, IndexError) as err:
+        except (
+            AnyReaderError,
+            ReaderError1,
+            ReaderError2,
+            OSError,
+            ValueError,
+            KeyError,
+            EOFError,
+            IndexError,
+            OverflowError,
+        ) as err:
             raise RecordingError(
                 f"cannot read bag ({type(err).__name__}: {err}); the file may be truncated or corrupt", self.path
             ) from err
@@ -327,7 +347,7 @@ class BagRecording:
         ts = self._typestore
         try:
             return ts.deserialize_cdr(raw, conn.msgtype) if self._is2 else ts.deserialize_ros1(raw, conn.msgtype)
-        except (SerdeError, ValueError, IndexError, KeyError) as err:
+        except (SerdeError, ValueError, IndexError, KeyError, OverflowError) as err:
             raise RecordingError(
                 f"topic {conn.topic}: message cannot be decoded as {conn.msgtype} "
                 f"({type(err).__name__}: {err}); the bag may be corrupt",
