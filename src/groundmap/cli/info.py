@@ -140,7 +140,12 @@ def run_findings(rec: Recording) -> list[Finding]:
     if rec.rig is None:
         if cameras:
             findings.append(
-                Finding(Severity.STOP, "rig", "missing", f"{rec.path}: no rig.yaml in the recording; pass --rig")
+                Finding(
+                    Severity.STOP,
+                    "rig",
+                    "missing",
+                    f"{rec.path}: no rig.yaml in the recording (run needs --rig RIG.yaml)",
+                )
             )
         return findings
     said: list[str] = []
