@@ -156,11 +156,11 @@ def _main(argv: list[str] | None) -> int:
         typer.secho("groundmap: aborted", err=True)
         return EXIT_INTERRUPTED
     except Exception as err:  # click usage errors and the like
-        import click
-
-        if isinstance(err, click.ClickException):
-            err.show()
-            return int(err.exit_code)
+        # typer >= 0.20 raises its own vendored copy of click's exceptions (typer._click), older ones click's:
+        # recognise either by the class, not by the module it came from.
+        if any(c.__name__ == "ClickException" for c in type(err).__mro__):
+            err.show()  # type: ignore[attr-defined]
+            return int(err.exit_code)  # type: ignore[attr-defined]
         if os.environ.get("GROUNDMAP_DEBUG"):
             raise
         typer.secho(

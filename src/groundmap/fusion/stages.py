@@ -159,7 +159,7 @@ class VisNirStage:
         done = [ln for ln in self._lines if ln.t_ns <= limit]
         self._lines = [ln for ln in self._lines if ln.t_ns > limit]
         try:
-            return self._place(mine, t_ns, pixel_left_raw_px, points_left_m, trajectory)
+            return self._place(mine, t_ns, points_in_rows, trajectory)
         finally:
             # No later frame reads these lines: their memory-mapped pages leave the resident set (a folder's
             # cube would otherwise stay resident as it is read, growing with the recording).
@@ -169,8 +169,7 @@ class VisNirStage:
         self,
         mine: list[VisNirLine],
         t_ns: int,
-        pixel_left_raw_px: FloatArray,
-        points_left_m: FloatArray,
+        points_in_rows: Callable[[float, float], tuple[FloatArray, FloatArray]],
         trajectory: Trajectory,
     ) -> tuple[FloatArray, npt.NDArray[np.float32], int]:
         none = (np.zeros((0, 3)), np.zeros(0, np.float32), 0)
