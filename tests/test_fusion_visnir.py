@@ -268,3 +268,27 @@ def test_the_stage_reads_only_the_layer_bands_of_uint16_lines_and_gives_the_ndvi
     bad = VisNirStage(rig, cfg, WL_NM, 0.02, lambda msg: None)
     bad.update(VisNirLine(int(t_stereo), np.zeros((scanner.n_pixels, 3), np.uint16), 0, scale=10000.0))
     assert bad.place(t_stereo, None, lambda lo, hi: (uv, pts), traj)[2] == 1 and bad.result()[0] is None
+
+
+def test_lines_no_stereo_frame_places_are_said_once_with_their_count() -> None:
+    """A stereo stream that ends early (cam0/data.csv cut) leaves the later lines off the map: said, not lost."""
+    cam, scanner, traj, vfl = _left(), _scanner(), _trajectory(), _vehicle_from_left()
+    right = CameraModel(W, H, cam.K, cam.dist, name="right")
+    rig = Rig(vehicle_from_left=vfl, stereo=StereoRig(cam, right, make_transform(t=[-0.04, 0, 0])), visnir=scanner)
+    said: list[str] = []
+    stage = VisNirStage(rig, FusionConfig(visnir_band_px=40.0), WL_NM, 0.02, said.append)
+    t_stereo = 500_000_000
+    uv, pts = _stereo_frame(t_stereo)
+    zeros = np.zeros((scanner.n_pixels, WL_NM.size), np.uint16)
+    t_lines = t_stereo + np.arange(-20, 40, dtype=np.int64) * 7_812_500  # 156 ms before to 305 ms after
+    for i, t in enumerate(t_lines):
+        stage.update(VisNirLine(int(t), zeros, i, scale=10000.0))
+    n = stage.place(t_stereo, None, lambda lo, hi: (uv, pts), traj)[2]
+    assert said == []
+    stage.result()
+    unmatched = int(np.count_nonzero(np.abs(t_lines - t_stereo) > 100_000_000))
+    assert n + unmatched == t_lines.size and unmatched > 20
+    assert said == [
+        f"VIS-NIR: {unmatched} of {t_lines.size} lines are farther than 100 ms from any stereo pair (before the "
+        "first, after the last or in a gap of the stereo stream) and are not on the map"
+    ]

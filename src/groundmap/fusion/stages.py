@@ -129,6 +129,8 @@ class VisNirStage:
         self._lines: list[VisNirLine] = []
         self._cells = CellBandAccumulator(self.geometry, self.bands)
         self._placed = False
+        self.n_lines = 0
+        self.n_unmatched = 0  # lines no stereo frame was near enough to place (said once, in result())
         self.keep_samples = keep_samples
         self._points: list[FloatArray] = []
         self._ndvi: list[npt.NDArray[np.float32]] = []
@@ -139,6 +141,7 @@ class VisNirStage:
 
     def update(self, line: VisNirLine) -> None:
         self._lines.append(line)
+        self.n_lines += 1
 
     def place(
         self,
@@ -158,6 +161,7 @@ class VisNirStage:
         mine = [ln for ln in self._lines if t_ns - tol <= ln.t_ns <= limit]
         done = [ln for ln in self._lines if ln.t_ns <= limit]
         self._lines = [ln for ln in self._lines if ln.t_ns > limit]
+        self.n_unmatched += len(done) - len(mine)
         try:
             return self._place(mine, t_ns, points_in_rows, trajectory)
         finally:
@@ -224,7 +228,17 @@ class VisNirStage:
 
     def result(self) -> tuple[CellBands | None, FloatArray, npt.NDArray[np.float32]]:
         """The per-cell channel sums (on :func:`accumulation_geometry`; None if no line was placed), every placed
-        sample's world point and NDVI (none without ``keep_samples``)."""
+        sample's world point and NDVI (none without ``keep_samples``). Lines no stereo frame was near enough to
+        place (before the first pair, after the last, in a gap of the stereo stream) are said once with their
+        count: they are data the map does not show."""
+        unmatched, self.n_unmatched = self.n_unmatched + len(self._lines), 0
+        self._lines = []
+        if unmatched:
+            self.warn(
+                f"VIS-NIR: {unmatched} of {self.n_lines} lines are farther than "
+                f"{self.config.visnir_tolerance_ns / 1e6:g} ms from any stereo pair (before the first, after the "
+                "last or in a gap of the stereo stream) and are not on the map"
+            )
         pts = np.concatenate(self._points) if self._points else np.zeros((0, 3))
         values = np.concatenate(self._ndvi) if self._ndvi else np.zeros(0, np.float32)
         return (self._cells.result() if self._placed else None), pts, values
