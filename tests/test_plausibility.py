@@ -308,6 +308,23 @@ def test_libpng_warnings_about_metadata_do_not_reach_the_terminal(tmp_path, capf
     assert np.array_equal(img, raw)
 
 
+def test_a_damaged_png_is_our_one_line_not_libpngs(tmp_path, capfd):
+    """A flipped byte in the pixel data made libpng print 'libpng error: bad adaptive filter value' raw."""
+    ok, buf = cv2.imencode(".png", np.random.default_rng(1).integers(0, 255, (64, 64, 3), dtype=np.uint8))
+    assert ok
+    b = bytearray(buf.tobytes())
+    idat = b.index(b"IDAT")
+    b[idat + 40] ^= 0xFF
+    path = tmp_path / "x.png"
+    path.write_bytes(bytes(b))
+    cv2.imdecode(np.frombuffer(bytes(b), np.uint8), cv2.IMREAD_UNCHANGED)
+    assert "libpng error" in capfd.readouterr().err  # the noise is real
+    with pytest.raises(RecordingError) as err:
+        read_image(path)
+    assert str(err.value) == f"{path}: image file is damaged: PNG chunk 'IDAT' at byte {idat - 4} fails its CRC check"
+    assert capfd.readouterr().err == ""
+
+
 def test_run_quiet_still_prints_each_warning_once_with_its_count(tmp_path, capsys):
     a = _gravity(400) + np.random.default_rng(0).normal(0, 0.3, (400, 3))
     a[9, 2] = 1e30

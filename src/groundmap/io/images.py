@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import struct
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -30,12 +31,17 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_KEEP_ANCILLARY = frozenset({b"tRNS"})
 
 
+class PngDamagedError(RecordingError):
+    """A PNG whose critical chunk fails its CRC: damaged on disk or in transfer."""
+
+
 def png_pixels_only(data: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
     """The PNG ``data`` without the ancillary chunks that do not change the pixels (text, ICC profile, time,
     physical size...): libpng warns about bad ones ('libpng warning: iCCP: known incorrect sRGB profile',
     'tEXt: CRC error') straight onto the terminal from inside OpenCV, where no log level reaches. The pixels
     decode the same. ``data`` itself when there is nothing to drop (groundmap's own PNGs: a walk over the chunk
-    headers, no copy); a buffer too short or malformed is returned as is for the decoder to refuse."""
+    headers, no copy); a buffer too short or malformed is returned as is for the decoder to refuse. Raises
+    :class:`PngDamagedError` (no path: the caller names the file or message) for a critical chunk whose CRC fails."""
     view = np.ascontiguousarray(data, dtype=np.uint8).reshape(-1).data
     if bytes(view[:8]) != _PNG_SIGNATURE:
         return data
@@ -51,6 +57,10 @@ def png_pixels_only(data: npt.NDArray[np.uint8]) -> npt.NDArray[np.uint8]:
         if kind[0] & 0x20 and kind not in _PNG_KEEP_ANCILLARY:  # lower-case first letter: ancillary
             dropped = True
         else:
+            # A damaged critical chunk makes libpng print 'libpng error: ...' raw onto the terminal before
+            # OpenCV gives up; the CRC says so first (~0.3 ms a MB, zlib releases the GIL).
+            if zlib.crc32(view[pos + 4 : end - 4]) != struct.unpack_from(">I", view, end - 4)[0]:
+                raise PngDamagedError(f"PNG chunk {kind.decode('latin-1')!r} at byte {pos} fails its CRC check")
             keep.append((pos, end))
         pos = end
         if kind == b"IEND":
@@ -69,7 +79,10 @@ def read_image(path: Path) -> npt.NDArray[Any]:
     data = np.fromfile(path, dtype=np.uint8)
     if data.size == 0:
         raise RecordingError("image file is empty", path)
-    img = cv2.imdecode(png_pixels_only(data), cv2.IMREAD_UNCHANGED)
+    try:
+        img = cv2.imdecode(png_pixels_only(data), cv2.IMREAD_UNCHANGED)
+    except PngDamagedError as err:
+        raise RecordingError(f"image file is damaged: {err}", path) from err
     if img is None:
         raise RecordingError("image file is corrupt or not an image OpenCV can decode", path)
     if img.ndim == 3:

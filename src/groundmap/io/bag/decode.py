@@ -12,7 +12,7 @@ import numpy.typing as npt
 
 from groundmap.errors import RecordingError
 from groundmap.io.base import VISNIR_REFLECTANCE_SCALE
-from groundmap.io.images import png_pixels_only
+from groundmap.io.images import PngDamagedError, png_pixels_only
 from groundmap.rig import CameraModel, CameraModelName, StereoRig
 
 # Supported raw encodings per role: encoding -> (numpy dtype, channels).
@@ -104,7 +104,10 @@ def decode_visnir(msg: Any) -> npt.NDArray[np.float32]:
 def decode_compressed(msg: Any, topic: str, t_ns: int) -> npt.NDArray[Any]:
     """A ``sensor_msgs/CompressedImage`` (JPEG, PNG) -> the arrays :func:`decode_image` gives."""
     data = np.asarray(msg.data, dtype=np.uint8)
-    img = cv2.imdecode(png_pixels_only(data), cv2.IMREAD_UNCHANGED) if data.size else None
+    try:
+        img = cv2.imdecode(png_pixels_only(data), cv2.IMREAD_UNCHANGED) if data.size else None
+    except PngDamagedError as err:
+        raise RecordingError(f"topic {topic}: compressed image at {t_ns} ns is damaged: {err}") from err
     if img is None:
         raise RecordingError(f"topic {topic}: compressed image at {t_ns} ns ({msg.format!r}) cannot be decoded")
     if img.ndim == 3:
