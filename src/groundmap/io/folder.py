@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import heapq
+import logging
 import os
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
@@ -62,6 +63,10 @@ from groundmap.types import (
     ThermalFrame,
     VisNirLine,
 )
+
+# spectral logs a header field it cannot parse ('spectral:WARNING: Unable to parse "wavelength" field') straight
+# onto the terminal; groundmap checks those fields itself and says what is wrong in one line.
+logging.getLogger("spectral").setLevel(logging.ERROR)
 
 STREAM_FOLDERS: dict[str, str] = {
     "left": "cam0",
@@ -452,12 +457,24 @@ def read_visnir_cube(folder: Path, expected_lines: int | None = None) -> tuple[n
         raise RecordingError(f"cannot open ENVI cube ({type(err).__name__}: {err})", hdr) from err
     if "wavelength" not in meta:
         raise RecordingError("ENVI header has no 'wavelength' list; VIS-NIR bands need wavelengths in nm", hdr)
-    wl = np.asarray([float(w) for w in meta["wavelength"]], dtype=np.float64)
+    try:
+        wl = np.asarray([float(w) for w in meta["wavelength"]], dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise RecordingError(f"ENVI header's 'wavelength' list is not numbers ({err})", hdr) from err
+    if not np.all(np.isfinite(wl)) or wl.size != int(meta["bands"]):
+        raise RecordingError(
+            f"ENVI header's 'wavelength' list needs {meta['bands']} finite band centres, got {wl.size}: "
+            f"{np.array2string(wl[:4], separator=', ')}...",
+            hdr,
+        )
     units = str(meta.get("wavelength units", "nm")).lower()
     if units.startswith(("micro", "um", "µm")):
         wl = wl * 1000.0
     if "reflectance scale factor" in meta:
-        scale = float(meta["reflectance scale factor"])
+        try:
+            scale = float(meta["reflectance scale factor"])
+        except (TypeError, ValueError) as err:
+            raise RecordingError(f"ENVI header's 'reflectance scale factor' is not a number ({err})", hdr) from err
     elif np.issubdtype(cube.dtype, np.floating):
         scale = 1.0
     else:

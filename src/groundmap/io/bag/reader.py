@@ -40,6 +40,11 @@ from rosbags.rosbag2 import Reader as Reader2
 from rosbags.rosbag2 import ReaderError as ReaderError2
 from rosbags.serde import SerdeError
 
+try:  # rosbags reads ROS 2 .db3 files through apsw (older releases through the standard library's sqlite3)
+    from apsw import Error as _SqliteError
+except ImportError:  # pragma: no cover - depends on the rosbags release
+    from sqlite3 import Error as _SqliteError  # type: ignore[assignment]
+
 from groundmap.errors import RecordingError, StampError
 from groundmap.geometry import Trajectory
 from groundmap.io.bag.decode import (
@@ -95,6 +100,21 @@ from groundmap.types import (
 if TYPE_CHECKING:
     from rosbags.interfaces import Connection
     from rosbags.typesys.store import Typestore
+
+
+# What the bag libraries raise on a damaged file (a corrupt ROS 2 database raised apsw's CorruptError raw).
+_READ_ERRORS = (
+    AnyReaderError,
+    ReaderError1,
+    ReaderError2,
+    _SqliteError,
+    OSError,
+    ValueError,
+    KeyError,
+    EOFError,
+    IndexError,
+    OverflowError,
+)
 
 
 class _Openable(Protocol):
@@ -299,17 +319,7 @@ class BagRecording:
     def _opening(self) -> Iterator[None]:
         try:
             yield
-        except (
-            AnyReaderError,
-            ReaderError1,
-            ReaderError2,
-            OSError,
-            ValueError,
-            KeyError,
-            EOFError,
-            IndexError,
-            OverflowError,
-        ) as err:
+        except _READ_ERRORS as err:
             raise RecordingError(
                 f"cannot open bag ({type(err).__name__}: {err}); is the file complete? "
                 "A bag cut short by a crash can often be repaired with 'rosbag reindex' "
@@ -328,17 +338,7 @@ class BagRecording:
         try:
             for conn, t_recv, raw in reader.messages(connections=conns):
                 yield conn, int(t_recv), raw
-        except (
-            AnyReaderError,
-            ReaderError1,
-            ReaderError2,
-            OSError,
-            ValueError,
-            KeyError,
-            EOFError,
-            IndexError,
-            OverflowError,
-        ) as err:
+        except _READ_ERRORS as err:
             raise RecordingError(
                 f"cannot read bag ({type(err).__name__}: {err}); the file may be truncated or corrupt", self.path
             ) from err
