@@ -20,7 +20,6 @@ run's peak to the shortest's (the issue's bar: a 10-minute run at most 2 GB and 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import math
 import os
@@ -35,8 +34,7 @@ from typing import Any
 import numpy as np
 import rasterio
 
-import groundmap
-from groundmap.sim import simulate
+from groundmap.sim import simulate, source_hash
 from groundmap.sim.calibration import T0_NS
 from groundmap.sim.scenario import LOOP_RADIUS_M, SPEED_MPS
 
@@ -46,17 +44,9 @@ BASE_S = 60.0  # one lap (31.4 s) and most of a second simulated
 IMAGE_STREAMS = ("cam0", "cam1", "thermal0")
 
 
-def _simulator_hash() -> str:
-    root = Path(groundmap.__file__).parent / "sim"
-    h = hashlib.sha256(groundmap.__version__.encode())
-    for f in sorted(root.rglob("*.py")):
-        h.update(f.read_bytes())
-    return h.hexdigest()[:12]
-
-
 def _base(seed: int, duration_s: float, cache: Path) -> Path:
     """The simulated loop, from the cache when it holds the same one (no truth disparity: nothing scores it)."""
-    target = cache / f"loop_demo_{duration_s:g}s_seed{seed}_{_simulator_hash()}"
+    target = cache / f"loop_demo_{duration_s:g}s_seed{seed}_{source_hash()}"
     if (target / "rig.yaml").is_file():
         return target
     t0 = time.perf_counter()

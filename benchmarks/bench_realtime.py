@@ -23,7 +23,6 @@ the machine: the load average before and after is printed, and CPU time is the s
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 import shutil
@@ -36,22 +35,14 @@ from typing import Any
 
 import groundmap
 from groundmap.eval.score_run import evaluate_run
-from groundmap.sim import simulate
+from groundmap.sim import simulate, source_hash
 
 BUDGET_CORES = 2  # the issue's machine: real time means both cores together keep up
 
 
-def _simulator_hash() -> str:
-    root = Path(groundmap.__file__).parent / "sim"
-    h = hashlib.sha256(groundmap.__version__.encode())
-    for f in sorted(root.rglob("*.py")):
-        h.update(f.read_bytes())
-    return h.hexdigest()[:12]
-
-
 def _recording(profile: str, duration_s: float, seed: int, cache: Path | None, tmp: Path) -> Path:
     """The simulated recording, from the cache when it holds the same one."""
-    name = f"grass-to-paved_{profile}_{duration_s:g}s_seed{seed}_{_simulator_hash()}"
+    name = f"grass-to-paved_{profile}_{duration_s:g}s_seed{seed}_{source_hash()}"
     target = (cache / name) if cache is not None else (tmp / name)
     if (target / "rig.yaml").is_file():
         print(f"recording: cached {target}")
