@@ -2,6 +2,7 @@
 // Wrapped by typed Python functions in groundmap.stereo.points and groundmap.mapping.pointmap; not public API.
 #include <pybind11/numpy.h>
 #include <pybind11/pybind11.h>
+#include <pybind11/stl.h>  // take()'s column groups
 
 #include <cstring>
 #include <stdexcept>
@@ -254,6 +255,37 @@ py::tuple pointmap_result(const groundmap::PointMapCore& core) {
   return py::make_tuple(out_xyz, out_w, out_A);
 }
 
+// The map emptied into arrays (PointMapCore::take): (xyz (N, 3) float64, count (N,) float32, [(N, width) float32
+// per (c0, width) group]). The arrays are allocated before the copy but only touched as the tiles are freed.
+py::tuple pointmap_take(groundmap::PointMapCore& core, const std::vector<std::pair<int64_t, int64_t>>& groups) {
+  const int64_t k = core.n_cols();
+  std::vector<int64_t> c0, width;
+  for (const auto& g : groups) {
+    if (g.first < 0 || g.second < 1 || g.first + g.second > k)
+      throw std::invalid_argument("take: column group (" + std::to_string(g.first) + ", " + std::to_string(g.second) +
+                                  ") outside the map's " + std::to_string(k) + " columns");
+    c0.push_back(g.first);
+    width.push_back(g.second);
+  }
+  const auto n = static_cast<py::ssize_t>(core.size());
+  py::array_t<double> out_xyz({n, py::ssize_t{3}});
+  py::array_t<float> out_count(n);
+  py::list out_attrs;
+  std::vector<float*> dst;
+  for (const int64_t w : width) {
+    py::array_t<float> a({n, static_cast<py::ssize_t>(w)});
+    dst.push_back(a.mutable_data());
+    out_attrs.append(a);
+  }
+  double* xyz = out_xyz.mutable_data();
+  float* count = out_count.mutable_data();
+  {
+    py::gil_scoped_release release;
+    core.take(xyz, count, c0.data(), width.data(), dst.data(), static_cast<int64_t>(dst.size()));
+  }
+  return py::make_tuple(out_xyz, out_count, out_attrs);
+}
+
 void bind_pointmap(py::module_& m) {
   py::class_<groundmap::PointMapCore>(m, "PointMapCore")
       .def(py::init<double, double>(), py::arg("cell_m"), py::arg("tile_m"))
@@ -261,6 +293,7 @@ void bind_pointmap(py::module_& m) {
       .def("add", &pointmap_add, py::arg("points"), py::arg("weights"), py::arg("attributes"), py::arg("lo"),
            py::arg("hi"), py::arg("merge"))
       .def("result", &pointmap_result)
+      .def("take", &pointmap_take, py::arg("groups"))
       .def("__len__", &groundmap::PointMapCore::size)
       .def_property_readonly("n_cols", &groundmap::PointMapCore::n_cols);
 }

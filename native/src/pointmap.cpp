@@ -4,6 +4,9 @@
 #include <cmath>
 #include <limits>
 #include <numeric>
+#if defined(__GLIBC__)
+#include <malloc.h>  // malloc_trim
+#endif
 
 
 namespace groundmap {
@@ -209,6 +212,40 @@ void PointMapCore::result(std::vector<double>& xyz, std::vector<double>& w, std:
     w.insert(w.end(), kv.second.w.begin(), kv.second.w.end());
     A.insert(A.end(), kv.second.A.begin(), kv.second.A.end());
   }
+}
+
+void PointMapCore::take(double* xyz, float* count, const int64_t* c0, const int64_t* width, float* const* attrs,
+                        int64_t n_groups) {
+  const int64_t k = n_cols_;
+  // freed tiles sit in the heap's free lists inside the heap (the output arrays are new mappings): they return to
+  // the system only when trimmed, so trim every kTrimBytes of freed tiles (a trim walks the free lists: not per tile)
+  constexpr size_t kTrimBytes = size_t{32} << 20;
+  size_t freed = 0;
+  int64_t at = 0;
+  for (auto it = tiles_.begin(); it != tiles_.end();) {
+    Tile& t = it->second;
+    const int64_t m = static_cast<int64_t>(t.w.size());
+    std::copy(t.xyz.begin(), t.xyz.end(), xyz + 3 * at);
+    for (int64_t i = 0; i < m; ++i) count[at + i] = static_cast<float>(t.w[i]);  // numpy's astype(float32)
+    for (int64_t g = 0; g < n_groups; ++g) {
+      float* dst = attrs[g] + at * width[g];
+      for (int64_t i = 0; i < m; ++i) std::copy_n(&t.A[i * k + c0[g]], width[g], dst + i * width[g]);
+    }
+    at += m;
+    freed += t.xyz.capacity() * sizeof(double) + t.w.capacity() * sizeof(double) + t.A.capacity() * sizeof(float);
+    it = tiles_.erase(it);
+#if defined(__GLIBC__)
+    if (freed >= kTrimBytes) {
+      malloc_trim(0);
+      freed = 0;
+    }
+#endif
+  }
+#if defined(__GLIBC__)
+  if (freed > 0) malloc_trim(0);
+#endif
+  n_ = 0;
+  last_tile_ = nullptr;
 }
 
 }  // namespace groundmap

@@ -31,6 +31,13 @@ class PointMapCore {
   // The map in tile order (tiles sorted by (tx, ty), points of a tile in the order they were stored).
   void result(std::vector<double>& xyz, std::vector<double>& w, std::vector<float>& A) const;
 
+  // The map read out and emptied in the same tile order as result(), each tile freed once copied (the run's
+  // finish step: the map is held about once, tiles shrinking as the arrays fill, instead of tiles + a vector copy
+  // + the arrays). xyz (size(), 3) float64; count (size(),) the weights as float32; attribute group g, columns
+  // [c0[g], c0[g] + width[g]), into attrs[g] (size(), width[g]) float32. The columns stay, the points are gone.
+  void take(double* xyz, float* count, const int64_t* c0, const int64_t* width, float* const* attrs,
+            int64_t n_groups);
+
   int64_t size() const { return n_; }
   int64_t n_cols() const { return n_cols_; }
 

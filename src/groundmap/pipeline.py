@@ -319,7 +319,7 @@ class Pipeline:
         self._compensate_imu(None)
         trajectory, source = self._trajectory()
         self.stereo = self.odometry = None  # rectification maps, keyframe pyramids
-        pm = self.point_map.result() if self.point_map is not None else None
+        pm = self.point_map.take() if self.point_map is not None else None  # emptied as read: held once
         self.point_map = None
         pts = pm.points_world if pm is not None else np.zeros((0, 3))
         attrs: dict[str, npt.NDArray[np.generic]] = dict(pm.attributes) if pm is not None else {}

@@ -148,6 +148,9 @@ def write_image_tiff(path: Path, band: npt.ArrayLike, *, band_tags: Mapping[str,
                 dst.update_tags(1, **band_tags)
 
 
+PLY_CHUNK = 1 << 18  # vertices converted and written at a time
+
+
 def write_ply(
     path: Path,
     xyz: npt.ArrayLike,
@@ -164,36 +167,49 @@ def write_ply(
     if p.ndim != 2 or p.shape[1] != 3:
         raise InputError(f"write_ply: xyz must be (N, 3), got {p.shape}")
     n = p.shape[0]
-    pos_type = "f8" if n and np.nanmax(np.abs(p)) > 1e4 else "f4"
+    big = any(bool(np.any(np.abs(p[a : a + PLY_CHUNK]) > 1e4)) for a in range(0, n, PLY_CHUNK))  # NaN is not big
+    pos_type = "f8" if big else "f4"
     fields: list[tuple[str, str]] = [("x", pos_type), ("y", pos_type), ("z", pos_type)]
-    columns: dict[str, npt.NDArray[Any]] = {"x": p[:, 0], "y": p[:, 1], "z": p[:, 2]}
+    # property -> (array, its column or -1 for a 1-D array, rgb to round to uint8): the file is written a chunk of
+    # vertices at a time, so the conversions hold one chunk, never a second copy of the cloud
+    columns: dict[str, tuple[npt.NDArray[Any], int, bool]] = {
+        axis: (p, i, False) for i, axis in enumerate(("x", "y", "z"))
+    }
     for key, value in (attributes or {}).items():
-        a = np.asarray(value)
-        if a.shape[0] != n:
-            raise InputError(f"write_ply: attribute {key!r} has {a.shape[0]} rows, xyz has {n}")
+        v = np.asarray(value)
+        if v.shape[0] != n:
+            raise InputError(f"write_ply: attribute {key!r} has {v.shape[0]} rows, xyz has {n}")
         if key == "rgb":
             for i, c in enumerate(("red", "green", "blue")):
                 fields.append((c, "u1"))
-                columns[c] = np.clip(np.rint(a[:, i]), 0, 255).astype(np.uint8)
+                columns[c] = (v, i, True)
             continue
-        if a.ndim == 1:
+        if v.ndim == 1:
             fields.append((key, "f4"))
-            columns[key] = a.astype(np.float32)
+            columns[key] = (v, -1, False)
         else:
-            for j in range(a.shape[1]):
+            for j in range(v.shape[1]):
                 fields.append((f"{key}_{j}", "f4"))
-                columns[f"{key}_{j}"] = a[:, j].astype(np.float32)
-    vertex = np.empty(n, dtype=fields)
-    for name, _ in fields:
-        vertex[name] = columns[name]
-    ply = PlyData(
-        [PlyElement.describe(vertex, "vertex")],
+                columns[f"{key}_{j}"] = (v, j, False)
+    dtype = np.dtype([(name, "<" + t) for name, t in fields])  # the file's little-endian records
+    # plyfile's header for these properties (the count patched in: the element is described empty)
+    header = PlyData(
+        [PlyElement.describe(np.empty(0, dtype=dtype), "vertex")],
         text=False,
         byte_order="<",
         comments=["groundmap point map", *(comments or [])],
-    )
-    with atomic_path(Path(path)) as tmp:
-        ply.write(str(tmp))
+    ).header.replace("\nelement vertex 0\n", f"\nelement vertex {n}\n", 1)
+    with atomic_path(Path(path)) as tmp, Path(tmp).open("wb") as f:
+        f.write(header.encode("ascii") + b"\n")
+        for a in range(0, n, PLY_CHUNK):
+            b = min(a + PLY_CHUNK, n)
+            vertex = np.empty(b - a, dtype=dtype)
+            for name, _ in fields:
+                v, j, as_rgb = columns[name]
+                rows = v[a:b] if j < 0 else v[a:b, j]
+                # the same conversions as over the whole cloud: rgb rounded and clipped to uint8, the rest cast
+                vertex[name] = np.clip(np.rint(rows), 0, 255).astype(np.uint8) if as_rgb else rows
+            f.write(vertex.tobytes())
     return int(n)
 
 

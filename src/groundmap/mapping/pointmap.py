@@ -289,3 +289,36 @@ class PointMap:
             attrs[name] = (a[:, 0] if flat else a).copy()
         attrs[COUNT] = w.astype(np.float32)
         return PointMapResult(xyz, attrs)
+
+    def take(self) -> PointMapResult:
+        """:meth:`result` (the same arrays, the same order), emptying the map as it is read out.
+
+        Each tile is freed once copied, so the map is held about once (tiles shrinking as the arrays fill), where
+        :meth:`result` holds the tiles beside the arrays (and, natively, a vector copy while it reads): the end of
+        a run's mapping. The attribute names stay; the map can be fed again.
+        """
+        groups = [(c0, width) for c0, width, _ in self._columns.values()]
+        if self._core is not None:
+            xyz, count, cols = self._core.take(groups)
+        else:
+            n = self._n
+            xyz = np.empty((n, 3))
+            count = np.empty(n, np.float32)
+            cols = [np.empty((n, width), np.float32) for _, width in groups]
+            at = 0
+            for key in sorted(self._tiles):  # tile order, as result(); one tile at a time
+                tile = self._tiles.pop(key)
+                m = tile.w.shape[0]
+                xyz[at : at + m] = tile.xyz
+                count[at : at + m] = tile.w
+                for (c0, width), col in zip(groups, cols, strict=True):
+                    col[at : at + m] = tile.A[:, c0 : c0 + width]
+                at += m
+            self._n = 0
+        self._lo = np.full(3, np.inf)
+        self._hi = np.full(3, -np.inf)
+        attrs: dict[str, Float32Array] = {}
+        for (name, (_, _, flat)), col in zip(self._columns.items(), cols, strict=True):
+            attrs[name] = col.reshape(-1) if flat else col  # (N, 1) -> (N,): a view of the same memory
+        attrs[COUNT] = count
+        return PointMapResult(xyz, attrs)
