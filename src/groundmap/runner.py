@@ -207,6 +207,10 @@ def _run_staged(
     truth_changes_ns = _truth_changes(Path(recording))
     written = write_outputs(result, work, cfg, truth_changes_ns=truth_changes_ns)
     t_write = time.perf_counter() - t0
+    # The cloud is written and no figure draws the map's points: they go before the report (issue 16: the point
+    # map is the largest thing the end of a run holds, ~45 bytes a point, 75 MiB at 1.8 M points)
+    n_map_points = int(result.map_points_m.shape[0])
+    result.map_points_m, result.map_attributes = np.zeros((0, 3)), {}
     wall = time.perf_counter() - t_wall
     duration_s = (result.recording_span_ns[1] - result.recording_span_ns[0]) * 1e-9 if result.recording_span_ns else 0.0
     doc = {
@@ -232,7 +236,7 @@ def _run_staged(
         "wall_time_s": wall,
         "time_s": {"loop": t_loop, "finish": t_finish, "write": t_write},
         "real_time_factor": duration_s / wall if wall > 0 else None,
-        "map_points": int(result.map_points_m.shape[0]),
+        "map_points": n_map_points,
         "geometry": result.geometry.to_dict() if result.geometry else None,
         "layers": {k: v[1] for k, v in result.layers.items()},
         "outputs": written,
