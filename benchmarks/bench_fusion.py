@@ -255,9 +255,12 @@ def bench_visnir_stage(profile_name: str, n_frames: int) -> dict[str, float]:
     n_placed = 0
     for k, (t, px, pts) in enumerate(frames):
         nxt = frames[k + 1][0] if k + 1 < len(frames) else None
-        for name, stage in (("ref", ref), ("new", new)):
+        for name in ("ref", "new"):
             t0 = time.process_time()
-            world, nd, count = stage.place(t, nxt, lambda lo, hi, px=px, pts=pts: (px, pts), traj)
+            if name == "ref":
+                world, nd, count = ref.place(t, nxt, px, pts, traj)
+            else:  # the pipeline's stage asks for the points of the scan line's rows
+                world, nd, count = new.place(t, nxt, lambda lo, hi, px=px, pts=pts: (px, pts), traj)
             cpu[name] += time.process_time() - t0
             placed[name].append((world, nd))
         n_placed += count
