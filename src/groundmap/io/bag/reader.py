@@ -102,9 +102,11 @@ if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore
 
 
-# What the bag libraries raise on a damaged file (a corrupt ROS 2 database raised apsw's CorruptError raw).
+# What the bag libraries raise on a damaged file (a corrupt ROS 2 database raised apsw's CorruptError raw;
+# rosbags' ROS 1 reader asserts that a chunk's index and its message agree on the stamp).
 _READ_ERRORS = (
     AnyReaderError,
+    AssertionError,
     ReaderError1,
     ReaderError2,
     _SqliteError,
