@@ -323,6 +323,10 @@ def test_a_damaged_png_is_our_one_line_not_libpngs(tmp_path, capfd):
         read_image(path)
     assert str(err.value) == f"{path}: image file is damaged: PNG chunk 'IDAT' at byte {idat - 4} fails its CRC check"
     assert capfd.readouterr().err == ""
+    path.write_bytes(buf.tobytes()[: len(buf) // 2])  # cut short: libpng said 'PNG input buffer is incomplete'
+    with pytest.raises(RecordingError, match="PNG file is truncated"):
+        read_image(path)
+    assert capfd.readouterr().err == ""
 
 
 def test_run_quiet_still_prints_each_warning_once_with_its_count(tmp_path, capsys):

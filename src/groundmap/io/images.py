@@ -79,6 +79,13 @@ def read_image(path: Path) -> npt.NDArray[Any]:
     data = np.fromfile(path, dtype=np.uint8)
     if data.size == 0:
         raise RecordingError("image file is empty", path)
+    # libpng decodes a truncated file partially and only warns (or prints 'libpng error: PNG input buffer is
+    # incomplete' raw): check the stream ended properly before decoding.
+    head = data[:8].tobytes()
+    if head == _PNG_SIGNATURE and not data[-12:].tobytes().endswith(b"IEND\xaeB`\x82"):
+        raise RecordingError("PNG file is truncated (no IEND chunk)", path)
+    if head[:2] == b"\xff\xd8" and not data[-2:].tobytes() == b"\xff\xd9":
+        raise RecordingError("JPEG file is truncated (no end-of-image marker)", path)
     try:
         img = cv2.imdecode(png_pixels_only(data), cv2.IMREAD_UNCHANGED)
     except PngDamagedError as err:
@@ -90,11 +97,6 @@ def read_image(path: Path) -> npt.NDArray[Any]:
             img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
         elif img.shape[2] == 3:
             img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    # libpng decodes a truncated file partially and only warns: check the stream ended properly.
-    if path.suffix.lower() == ".png" and not data[-12:].tobytes().endswith(b"IEND\xaeB`\x82"):
-        raise RecordingError("PNG file is truncated (no IEND chunk)", path)
-    if path.suffix.lower() in (".jpg", ".jpeg") and not data[-2:].tobytes() == b"\xff\xd9":
-        raise RecordingError("JPEG file is truncated (no end-of-image marker)", path)
     return img
 
 
