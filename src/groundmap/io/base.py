@@ -112,35 +112,25 @@ def pair_stereo(
     else:
         best, ok = nearest(t_left_ns, t_right_ns, tolerance_ns)
     tol_ms = f"{tolerance_ns * 1e-6:.1f} ms"
-    issues = []
-    lonely_left = np.flatnonzero(~ok)
-    if lonely_left.size and t_right_ns.size:
-        i = int(lonely_left[0])
-        issues.append(
-            StampIssue(
-                "left",
-                StampIssueKind.UNPAIRED,
-                i + 1,
-                f"{lonely_left.size} of {t_left_ns.size} left images have no right image within {tol_ms} and are not "
-                f"used (first: {t_left_ns[i]} ns)",
-                int(lonely_left.size),
-            )
-        )
     used = np.zeros(t_right_ns.size, bool)
     used[best[ok]] = True
-    lonely_right = np.flatnonzero(~used)
-    if lonely_right.size and t_left_ns.size:
-        j = int(lonely_right[0])
-        issues.append(
-            StampIssue(
-                "right",
-                StampIssueKind.UNPAIRED,
-                j + 1,
-                f"{lonely_right.size} of {t_right_ns.size} right images have no left image within {tol_ms} and are "
-                f"not used (first: {t_right_ns[j]} ns)",
-                int(lonely_right.size),
+    issues = []
+    for side, other, t_side, t_other, lonely in (
+        ("left", "right", t_left_ns, t_right_ns, np.flatnonzero(~ok)),
+        ("right", "left", t_right_ns, t_left_ns, np.flatnonzero(~used)),
+    ):
+        if lonely.size and t_other.size:
+            i = int(lonely[0])
+            issues.append(
+                StampIssue(
+                    side,
+                    StampIssueKind.UNPAIRED,
+                    i + 1,
+                    f"{lonely.size} of {t_side.size} {side} images have no {other} image within {tol_ms} and are "
+                    f"not used (first: {t_side[i]} ns)",
+                    int(lonely.size),
+                )
             )
-        )
     return [(int(i), int(best[i])) for i in np.flatnonzero(ok)], issues
 
 
