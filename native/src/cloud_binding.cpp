@@ -33,13 +33,7 @@ py::tuple pixel_points(F32 disparity, double fb, double doffs_px, double d_min, 
   if (map_x.ndim() != 2 || map_y.ndim() != 2 || map_x.shape(0) != h || map_x.shape(1) != w || map_y.shape(0) != h ||
       map_y.shape(1) != w)
     throw std::invalid_argument("map_x, map_y must have shape (H, W) of the disparity's size");
-  groundmap::PixelRule rule;
-  rule.fb = fb;
-  rule.doffs_px = doffs_px;
-  rule.d_min = d_min;
-  rule.max_depth_m = max_depth_m;
-  rule.has_max_depth = has_max_depth;
-  rule.compare_f32 = compare_f32;
+  const groundmap::PixelRule rule{fb, doffs_px, d_min, max_depth_m, has_max_depth, compare_f32};
   std::vector<uint8_t> keep(static_cast<size_t>(h * w));
   std::vector<int64_t> row_start(static_cast<size_t>(h) + 1, 0);
   {
@@ -68,13 +62,7 @@ py::tuple pixel_valid(F32 disparity, double fb, double doffs_px, double d_min, d
                       bool compare_f32, int n_threads) {
   if (disparity.ndim() != 2) throw std::invalid_argument("disparity must have shape (H, W)");
   const py::ssize_t h = disparity.shape(0), w = disparity.shape(1);
-  groundmap::PixelRule rule;
-  rule.fb = fb;
-  rule.doffs_px = doffs_px;
-  rule.d_min = d_min;
-  rule.max_depth_m = max_depth_m;
-  rule.has_max_depth = has_max_depth;
-  rule.compare_f32 = compare_f32;
+  const groundmap::PixelRule rule{fb, doffs_px, d_min, max_depth_m, has_max_depth, compare_f32};
   py::array_t<uint8_t> keep({h, w});
   py::array_t<int64_t> row_start(h + 1);
   int64_t* rs = row_start.mutable_data();

@@ -26,13 +26,7 @@ py::tuple disparity_voxel_grid(F32 disparity, double fb, double doffs_px, double
   if (image.shape(0) != h || image.shape(1) != w || (channels != 1 && channels != 3))
     throw std::invalid_argument("image must have shape (H, W) or (H, W, 3) of the disparity's size");
   if (!(voxel_m > 0.0)) throw std::invalid_argument("voxel_m must be > 0");
-  groundmap::PixelRule rule;
-  rule.fb = fb;
-  rule.doffs_px = doffs_px;
-  rule.d_min = d_min;
-  rule.max_depth_m = max_depth_m;
-  rule.has_max_depth = has_max_depth;
-  rule.compare_f32 = compare_f32;
+  const groundmap::PixelRule rule{fb, doffs_px, d_min, max_depth_m, has_max_depth, compare_f32};
   groundmap::VoxelGrid r;
   int64_t n_points = 0;
   {
