@@ -15,6 +15,7 @@ from groundmap.errors import ConfigError, RecordingError
 from groundmap.io.bag import BagRecording, is_bag_path
 from groundmap.io.base import Recording
 from groundmap.io.folder import FolderRecording
+from groundmap.io.kitti import KittiOdometryRecording, KittiRawRecording, is_kitti_odometry, is_kitti_raw
 from groundmap.rig import Rig
 
 Opener = Callable[..., Recording]
@@ -34,6 +35,16 @@ def _open_bag(path: Path, rig: Rig | None, *, strict: bool = True, **options: An
     return BagRecording(path, rig, strict=strict, **options)
 
 
+def _is_kitti(path: Path) -> bool:
+    return is_kitti_raw(path) or is_kitti_odometry(path)
+
+
+def _open_kitti(path: Path, rig: Rig | None, *, strict: bool = True, **options: Any) -> Recording:
+    if is_kitti_raw(path):
+        return KittiRawRecording(path, rig, strict=strict, **options)
+    return KittiOdometryRecording(path, rig, strict=strict, **options)
+
+
 def _is_folder(path: Path) -> bool:
     return path.is_dir()
 
@@ -42,9 +53,16 @@ def _open_folder(path: Path, rig: Rig | None, *, strict: bool = True, **options:
     return FolderRecording(path, rig, strict=strict, **options)
 
 
-# Order matters: a ROS 2 bag is a folder too (one with metadata.yaml), so bags are tried first.
+# Order matters: a ROS 2 bag is a folder too (one with metadata.yaml), so bags are tried first; a KITTI drive or
+# sequence is a folder too, with its own layout, so it is tried before the groundmap/EuRoC folder.
 SOURCES: dict[str, Source] = {
     "bag": Source(is_bag_path, _open_bag, "ROS 1 .bag, ROS 2 bag folder or .db3, MCAP file (docs/bags.md)"),
+    "kitti": Source(
+        _is_kitti,
+        _open_kitti,
+        "KITTI raw drive (<date>_drive_NNNN_sync or _extract beside <date>/calib_*.txt) or odometry sequence "
+        "(sequences/NN with image_0/, calib.txt, times.txt)",
+    ),
     "folder": Source(_is_folder, _open_folder, "recording folder, groundmap or EuRoC layout"),
 }
 
