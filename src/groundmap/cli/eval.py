@@ -1,4 +1,5 @@
-"""``groundmap eval DIR --truth RECORDING``: score a run against a simulated recording's truth."""
+"""``groundmap eval DIR --truth RECORDING``: score a run against a simulated recording's truth, or its trajectory
+against the ground truth a KITTI recording carries."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ def register(app: typer.Typer) -> None:
         help=(
             "Score a run's outputs against the truth of the simulated recording it came from and write "
             "DIR/metrics.json: trajectory (KITTI-style relative errors, ATE), every layer (error, per material, "
-            "corridor coverage), vibration per material, change detection delay and false alarms.\n\n"
+            "corridor coverage), vibration per material, change detection delay and false alarms. Against a "
+            "KITTI raw drive (OXTS poses) or odometry sequence (poses/NN.txt): the trajectory only.\n\n"
             "Example:\n\n  groundmap simulate rec --scenario tour && groundmap run rec --out out && "
             "groundmap eval out --truth rec"
         ),
@@ -22,7 +24,12 @@ def register(app: typer.Typer) -> None:
 
 def eval_command(
     run_dir: Path = typer.Argument(..., help="Output folder of `groundmap run`."),
-    truth: Path = typer.Option(..., "--truth", help="The simulated recording (with truth/)."),
+    truth: Path = typer.Option(
+        ...,
+        "--truth",
+        help="The recording the run came from: simulated (with truth/), a KITTI raw drive with oxts/ or a KITTI "
+        "odometry sequence with poses/NN.txt.",
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON."),
 ) -> None:
     import json

@@ -1,4 +1,5 @@
-"""``groundmap eval``: score a run's outputs against a simulated recording's truth; writes ``metrics.json``.
+"""``groundmap eval``: score a run's outputs against a simulated recording's truth, or its trajectory against the
+ground truth poses a recording carries (KITTI OXTS, KITTI odometry poses); writes ``metrics.json``.
 
 Frames: the run's world is the vehicle frame at its first pose; the truth's world is the simulator's terrain
 frame. ``truth_from_run = truth_pose(t_first)`` (the true pose at the first estimated stamp) maps one into the
@@ -27,6 +28,7 @@ from groundmap.eval.changes import score_changes
 from groundmap.eval.layers import manhole_edge_error
 from groundmap.eval.trajectory import Alignment, absolute_trajectory_error, relative_errors
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, transform_from_pose
+from groundmap.io.registry import open_recording
 from groundmap.io.tum import read_tum
 from groundmap.io.writers import write_json
 from groundmap.mapping.grid import MapGeometry
@@ -100,36 +102,22 @@ def corridor_mask(geometry: MapGeometry, path_xy_m: FloatArray, half_width_m: fl
 
 
 def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = True) -> dict[str, Any]:
-    """Every metric we have for a run against its truth. Writes OUT/metrics.json when ``write``."""
+    """Every metric we have for a run against its truth. Writes OUT/metrics.json when ``write``.
+
+    ``recording``: a simulated recording (its ``truth/``: trajectory, layers, changes) or a recording whose
+    source carries ground truth poses (KITTI: OXTS, ``poses/NN.txt``): the trajectory only, the one metric such
+    truth supports."""
     out = Path(out_dir)
+    if not (Path(recording) / "truth").is_dir():
+        return _evaluate_trajectory_only(out, Path(recording), write=write)
     truth = Truth(recording)
     metrics: dict[str, Any] = {"recording": str(recording), "run": str(out)}
     traj_file = out / "trajectory.tum"
     est: Trajectory | None = read_tum(traj_file) if traj_file.is_file() else None
     truth_from_run = np.eye(4)
     if est is not None and truth.trajectory is not None:
-        # The run's world is world_from_vehicle0 applied to the first vehicle pose (run.json; identity if absent).
-        run_doc = out / "run.json"
-        w0 = None
-        if run_doc.is_file():
-            w0 = json.loads(run_doc.read_text(encoding="utf-8")).get("world_from_vehicle0")
-        world_from_vehicle0 = np.asarray(w0, dtype=np.float64) if w0 is not None else np.eye(4)
-        truth_from_run = truth.trajectory.interpolate(est.t_ns[:1], OutOfRange.CLAMP)[0] @ invert(world_from_vehicle0)
-        m: dict[str, Any] = {"frames": len(est)}
-        try:
-            rel = relative_errors(truth.trajectory, est, lengths_m=_lengths(truth.trajectory, est))
-            m.update(
-                translation_error_pct=rel.translation_pct,
-                rotation_error_deg_per_m=rel.rotation_deg_per_m,
-                pairs=rel.n_pairs,
-                per_length_m={str(k): list(v) for k, v in rel.per_length.items()},
-            )
-        except InputError as err:
-            m["relative_error"] = f"not computed: {err}"
-        aligned = Trajectory(est.t_ns, truth_from_run @ est.world_from_body)
-        ate = absolute_trajectory_error(truth.trajectory, aligned, Alignment.NONE)
-        m.update(ate_rmse_m=ate.rmse_m, ate_max_m=ate.max_m)
-        metrics["trajectory"] = m
+        truth_from_run = _truth_from_run(out, truth.trajectory, est)
+        metrics["trajectory"] = _trajectory_metrics(truth.trajectory, est, truth_from_run)
     span = (int(est.t_ns[0]), int(est.t_ns[-1])) if est is not None else None
     metrics["layers"] = _layer_metrics(out, truth, truth_from_run, span) if truth.geometry is not None else {}
     metrics["changes"] = _change_metrics(out, truth, span)
@@ -138,9 +126,89 @@ def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = Tr
     return metrics
 
 
+def _truth_from_run(out: Path, truth: Trajectory, est: Trajectory) -> FloatArray:
+    """The run's world in the truth's: the true pose at the first estimated stamp, after the run's levelled
+    ``world_from_vehicle0`` (run.json; identity if absent)."""
+    run_doc = out / "run.json"
+    w0 = None
+    if run_doc.is_file():
+        w0 = json.loads(run_doc.read_text(encoding="utf-8")).get("world_from_vehicle0")
+    world_from_vehicle0 = np.asarray(w0, dtype=np.float64) if w0 is not None else np.eye(4)
+    out_T: FloatArray = truth.interpolate(est.t_ns[:1], OutOfRange.CLAMP)[0] @ invert(world_from_vehicle0)
+    return out_T
+
+
+def _anchor(truth: Trajectory, est: Trajectory) -> FloatArray:
+    """``truth_from_run`` at the first estimated pose inside the truth's span: a real recording's ground truth
+    (KITTI's OXTS at its own stamps) may begin a few ms after the first image, and a pose clamped there would
+    shift the whole estimate by the distance driven meanwhile."""
+    inside = np.flatnonzero((est.t_ns >= truth.t_ns[0]) & (est.t_ns <= truth.t_ns[-1]))
+    if inside.size == 0:
+        raise InputError(
+            f"trajectory evaluation: the run's stamps [{est.t_ns[0]}, {est.t_ns[-1]}] ns do not overlap the ground "
+            f"truth's [{truth.t_ns[0]}, {truth.t_ns[-1]}] ns"
+        )
+    k = int(inside[0])
+    out: FloatArray = truth.interpolate(est.t_ns[k : k + 1])[0] @ invert(est.world_from_body[k])
+    return out
+
+
+def _trajectory_metrics(truth: Trajectory, est: Trajectory, truth_from_run: FloatArray) -> dict[str, Any]:
+    """KITTI-style relative errors and the ATE of ``est`` (the run's world) against ``truth``."""
+    m: dict[str, Any] = {"frames": len(est)}
+    try:
+        rel = relative_errors(truth, est, lengths_m=_lengths(truth, est))
+        m.update(
+            translation_error_pct=rel.translation_pct,
+            rotation_error_deg_per_m=rel.rotation_deg_per_m,
+            pairs=rel.n_pairs,
+            per_length_m={str(k): list(v) for k, v in rel.per_length.items()},
+        )
+    except InputError as err:
+        m["relative_error"] = f"not computed: {err}"
+    aligned = Trajectory(est.t_ns, truth_from_run @ est.world_from_body)
+    ate = absolute_trajectory_error(truth, aligned, Alignment.NONE)
+    m.update(ate_rmse_m=ate.rmse_m, ate_max_m=ate.max_m)
+    return m
+
+
+def _evaluate_trajectory_only(out: Path, recording: Path, *, write: bool) -> dict[str, Any]:
+    """A run against the ground truth poses its recording's source carries (``ground_truth()``: KITTI OXTS or
+    odometry poses, ``world_from_vehicle`` in the same vehicle frame as the run's)."""
+    rec = open_recording(recording, strict=False)
+    ground_truth = getattr(rec, "ground_truth", None)
+    truth = ground_truth() if callable(ground_truth) else None
+    if not isinstance(truth, Trajectory):
+        raise RecordingError(
+            "no ground truth: evaluation needs a simulated recording (truth/), a KITTI raw drive with oxts/ or a "
+            "KITTI odometry sequence with poses/NN.txt",
+            recording,
+        )
+    traj_file = out / "trajectory.tum"
+    if not traj_file.is_file():
+        raise RecordingError("the run wrote no trajectory.tum: nothing to score against the ground truth", out)
+    est = read_tum(traj_file)
+    metrics: dict[str, Any] = {
+        "recording": str(recording),
+        "run": str(out),
+        "truth_source": str(getattr(rec, "truth_source", "")) or "the recording's ground truth",
+        "trajectory": _trajectory_metrics(truth, est, _anchor(truth, est)),
+    }
+    if write:
+        write_json(out / "metrics.json", metrics)
+    return metrics
+
+
+#: KITTI's own sub-sequence lengths (devkit evaluate_odometry.cpp), for paths long enough to hold them.
+KITTI_LENGTHS_M = (100.0, 200.0, 300.0, 400.0, 500.0, 600.0, 700.0, 800.0)
+
+
 def _lengths(truth: Trajectory, est: Trajectory) -> tuple[float, ...]:
+    """groundmap's 2..10 m for rover runs; KITTI's 100..800 m once the path is longer than 200 m (a car drive)."""
     p = truth.interpolate(est.t_ns, OutOfRange.CLAMP)[:, :3, 3]
     length = float(np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)))
+    if length > 2 * KITTI_LENGTHS_M[0]:
+        return tuple(L for L in KITTI_LENGTHS_M if length > L)
     return tuple(L for L in (2.0, 4.0, 6.0, 8.0, 10.0) if length > L) or (max(length * 0.5, 0.5),)
 
 
@@ -258,7 +326,8 @@ def _change_metrics(out: Path, truth: Truth, span_ns: tuple[int, int] | None) ->
 
 
 def print_metrics(metrics: dict[str, Any], console: Console) -> None:
-    t = Table(title="scores against the simulator's truth")
+    source = metrics.get("truth_source")
+    t = Table(title=f"scores against {source}" if source else "scores against the simulator's truth")
     t.add_column("metric")
     t.add_column("value", justify="right")
     tr = metrics.get("trajectory", {})
