@@ -243,7 +243,7 @@ def _read_lines(path: Path, what: str) -> list[str]:
 def read_datetimes_ns(path: Path) -> IntArray:
     """A raw drive's ``timestamps.txt`` ("2011-09-26 13:02:25.964389445", one a line) as int64 ns since the Unix
     epoch, the text taken as UTC (KITTI says no zone: only differences matter)."""
-    lines = _read_lines(path, "timestamps.txt")
+    lines = _read_lines(path, "the stream's stamp file (one date and time a frame)")
     try:
         return np.asarray([ln.replace(" ", "T", 1) for ln in lines], dtype="datetime64[ns]").astype(np.int64)
     except ValueError:
@@ -259,7 +259,7 @@ def read_datetimes_ns(path: Path) -> IntArray:
 
 def read_seconds_ns(path: Path) -> IntArray:
     """An odometry sequence's ``times.txt`` (seconds, e.g. ``1.037359e-01``, one a line) as int64 ns."""
-    lines = _read_lines(path, "times.txt")
+    lines = _read_lines(path, "the sequence's stamp file (seconds, one a frame)")
     try:
         s = np.asarray(lines, dtype=np.float64)
     except ValueError:
@@ -788,7 +788,7 @@ class KittiOdometryRecording(_KittiBase):
         """poses/NN.txt: rectified camera 0 at frame k in camera 0 at frame 0 (3x4 row-major a line) ->
         ``world_from_vehicle`` (world: the vehicle at frame 0)."""
         f = self.poses_file
-        lines = _read_lines(f, "poses file")
+        lines = _read_lines(f, "the ground truth file")
         if len(lines) != t.size:
             raise RecordingError(f"{len(lines)} poses but {t.size} lines in times.txt", f)
         P = np.zeros((len(lines), 4, 4))
