@@ -14,6 +14,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from groundmap.cli.main import EXIT_DATA_ERROR, main
+from groundmap.errors import RecordingError
 from groundmap.geometry import OutOfRange, Trajectory, invert
 from groundmap.io import guess_source, open_recording
 from groundmap.io.kitti import (
@@ -95,6 +96,17 @@ def test_raw_rig_equals_the_calibration_files(kitti, cameras, cl, cr):
     np.testing.assert_allclose(rig.imu.vehicle_from_imu, vehicle_from_imu, rtol=0, atol=1e-9)
     # The simulated rig's rectified baseline (the fixture's cameras 2/3 are the same pair as 0/1).
     assert st.baseline_m == pytest.approx(0.04, abs=1e-4)
+
+
+def test_a_date_folder_opens_its_one_drive_and_lists_several(kitti, drive_copy):
+    assert open_recording(drive_copy.parent).drive == drive_copy
+    shutil.copytree(drive_copy, drive_copy.parent / "2011_09_26_drive_0002_sync")
+    with pytest.raises(RecordingError) as err:
+        open_recording(drive_copy.parent)
+    assert str(err.value) == (
+        f"{drive_copy.parent}: holds 2 KITTI drives (2011_09_26_drive_0001_sync, 2011_09_26_drive_0002_sync): open "
+        "one of them"
+    )
 
 
 def test_odometry_rig_equals_calib_txt(kitti, sim_recording):

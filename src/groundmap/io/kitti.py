@@ -445,20 +445,30 @@ class _KittiBase:
 
 # ---------------------------------------------------------------------- raw drives
 def _drive_folder(path: Path) -> Path | None:
-    """The drive folder of ``path``: itself when it looks like one (name or image_0X/data), else None."""
+    """The drive folder of ``path``: itself when it looks like one (name or image_0X/data), the one drive of a
+    date folder (``calib_cam_to_cam.txt`` beside one ``<date>_drive_NNNN_*``), else None."""
     if not path.is_dir():
         return None
     if _DRIVE_RE.match(path.name):
         return path
     if any((path / f"image_0{k}" / "data").is_dir() for k in range(4)) and (path / "oxts").is_dir():
         return path
-    return None
+    drives = _drives_of_date(path)
+    return drives[0] if len(drives) == 1 else None
+
+
+def _drives_of_date(path: Path) -> list[Path]:
+    if not (path / "calib_cam_to_cam.txt").is_file():
+        return []
+    return sorted(p for p in path.iterdir() if p.is_dir() and _DRIVE_RE.match(p.name))
 
 
 def is_kitti_raw(path: Path) -> bool:
     """A KITTI raw drive folder (``<date>_drive_NNNN_sync`` / ``_extract``, or a folder with ``image_0X/data/``
-    and ``oxts/``)."""
-    return _drive_folder(Path(path)) is not None
+    and ``oxts/``), or a date folder (``calib_cam_to_cam.txt``): with one drive it opens that drive, with more
+    the error lists them."""
+    p = Path(path)
+    return _drive_folder(p) is not None or (p / "calib_cam_to_cam.txt").is_file()
 
 
 @dataclass(frozen=True, eq=False)
@@ -566,6 +576,10 @@ class KittiRawRecording(_KittiBase):
         self.path = Path(path)
         drive = _drive_folder(self.path)
         if drive is None:
+            drives = _drives_of_date(self.path)
+            if drives:
+                names = ", ".join(d.name for d in drives[:5]) + (", ..." if len(drives) > 5 else "")
+                raise RecordingError(f"holds {len(drives)} KITTI drives ({names}): open one of them", self.path)
             raise RecordingError("is not a KITTI raw drive folder (<date>_drive_NNNN_sync or _extract)", self.path)
         if cameras not in CAMERA_PAIRS:
             raise RecordingError(f"cameras must be one of {', '.join(CAMERA_PAIRS)}, got {cameras!r}", self.path)
