@@ -699,7 +699,9 @@ class KittiRawRecording(_KittiBase):
         )
         order_ok = t.size < 2 or bool(np.all(np.diff(t) > 0))
         if order_ok:
-            imu_from_vehicle = invert(self.calibration.imu.vehicle_from_imu) if self.calibration.imu else np.eye(4)
+            # The vehicle frame of the rig in use (a given rig's IMU mount, else the calibration files').
+            mount = self.rig.imu if self.rig is not None and self.rig.imu is not None else self.calibration.imu
+            imu_from_vehicle = invert(mount.vehicle_from_imu) if mount is not None else np.eye(4)
             world_from_vehicle = oxts_poses(vals) @ imu_from_vehicle
             self._truth = Trajectory(t + off, invert(world_from_vehicle[0]) @ world_from_vehicle)
             self.truth_source = "KITTI OXTS poses (devkit convertOxtsToPose)"
