@@ -371,3 +371,23 @@ def test_odometry_poses_are_the_left_camera(kitti, sim_recording):
     t_sim = np.asarray([p.t_ns for p in open_recording(sim_recording).stereo_pairs()])
     T = _sim_truth(sim_recording).interpolate(t_sim, OutOfRange.CLAMP)
     np.testing.assert_allclose(truth.world_from_body, invert(T[0]) @ T, atol=2e-5)
+
+
+def test_stamps_out_of_order_name_the_stamp_file_and_line(drive_copy, tmp_path, capsys):
+    stamps = drive_copy / "image_00" / "timestamps.txt"
+    lines = stamps.read_text().splitlines()
+    lines[2], lines[3] = lines[3], lines[2]
+    stamps.write_text("\n".join(lines) + "\n")
+    rc, err = _error(["run", str(drive_copy), "-o", str(tmp_path / "out"), "-q"], capsys)
+    assert rc == EXIT_DATA_ERROR
+    # Lines 3 and 4 swapped: line 4's stamp is the one earlier than the line before it.
+    t3, t4 = (np.datetime64(ln.replace(" ", "T"), "ns").astype(np.int64) for ln in (lines[2], lines[3]))
+    assert err == f"groundmap: error: {stamps}: non-monotonic stamp at line 4: {t4} ns comes after {t3} ns"
+
+
+def test_odometry_summary_names_the_camera_folders(kitti):
+    rec = open_recording(kitti["odometry"])
+    assert [(s.name, s.sensor, s.count) for s in rec.summary()] == [
+        ("left", "image_0", rec.n_stereo_pairs),
+        ("right", "image_1", rec.n_stereo_pairs),
+    ]

@@ -35,6 +35,7 @@ and the ground truth (:meth:`ground_truth`: the devkit's Mercator poses, world =
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import heapq
 import os
@@ -281,6 +282,11 @@ class _Frames:
     stamps_file: Path
 
     @property
+    def label(self) -> str:
+        """The camera's folder as KITTI names it: image_00 (raw: its images are in image_00/data/) or image_0."""
+        return self.folder.parent.name if self.folder.name == "data" else self.folder.name
+
+    @property
     def n_missing(self) -> int:
         return sum(f is None for f in self.files)
 
@@ -302,6 +308,11 @@ def _index_images(name: str, data: Path, stamps_file: Path, t_ns: IntArray, digi
         )
     files = tuple(data / e if e in names else None for e in expected)
     return _Frames(name, data, t_ns, files, stamps_file)
+
+
+def _line_issues(stream: str, t_ns: IntArray) -> list[StampIssue]:
+    """:func:`stamp_issues` numbered by line: a KITTI stamp file has one stamp a line, no header."""
+    return [dataclasses.replace(i, unit="line") for i in stamp_issues(stream, t_ns)]
 
 
 def _image_ref(path: Path, maps: Any = None) -> ImageRef:
@@ -326,6 +337,7 @@ class _KittiBase:
     _pairs: list[int]
     _maps: tuple[Any, Any] = (None, None)
     _truth: Trajectory | None = None
+    _digits = _RAW_IMAGE_DIGITS  # of the image file names
     truth_source: str = ""
 
     def _pair_frames(self) -> list[StampIssue]:
@@ -342,7 +354,7 @@ class _KittiBase:
                         side.name,
                         StampIssueKind.SKIPPED,
                         k + 1,
-                        f"{side.n_missing} of {side.t_ns.size} images of {side.folder.parent.name}/ are missing, "
+                        f"{side.n_missing} of {side.t_ns.size} images of {side.label}/ are missing, "
                         f"their frames are skipped (first: {side.folder / f'{k:0{self._digits}d}.png'})",
                         side.n_missing,
                         "line",
@@ -362,8 +374,6 @@ class _KittiBase:
                 )
             )
         return issues
-
-    _digits = _RAW_IMAGE_DIGITS
 
     def _strict(self, strict: bool, files: dict[str, Path]) -> None:
         if not strict:
@@ -435,7 +445,7 @@ class _KittiBase:
 
     def _summaries(self) -> list[StreamSummary]:
         return [
-            StreamSummary.of(s.name, s.folder.parent.name, s.t_ns, None, [i for i in self.issues if i.stream == s.name])
+            StreamSummary.of(s.name, s.label, s.t_ns, None, [i for i in self.issues if i.stream == s.name])
             for s in (self._left, self._right)
         ]
 
@@ -604,7 +614,7 @@ class KittiRawRecording(_KittiBase):
             self._maps = (self._rect_maps(cl), self._rect_maps(cr))
         issues = self._pair_frames()
         for s in (self._left, self._right):
-            issues += stamp_issues(s.name, s.t_ns)
+            issues += _line_issues(s.name, s.t_ns)
         # OXTS: the IMU stream, the GNSS fixes and the ground truth.
         self._imu: ImuSeries | None = None
         self._gnss: GnssFixes | None = None
@@ -627,7 +637,7 @@ class KittiRawRecording(_KittiBase):
                         "line",
                     )
                 )
-            issues += stamp_issues("imu", t)
+            issues += _line_issues("imu", t)
             self._oxts_t_ns = t
             t, vals = t[have], vals[have]
             if t.size:
@@ -765,7 +775,7 @@ class KittiOdometryRecording(_KittiBase):
         self.calibration = self._read_calibration(cl, cr, velo_height_m)
         self.rig = rig if rig is not None else self.calibration
         issues = self._pair_frames()
-        issues += stamp_issues("left", t)
+        issues += _line_issues("left", t)
         self.issues = issues
         self._strict(strict, {"left": times, "right": times})
         self.poses_file = self.path.parent.parent / "poses" / f"{self.path.name}.txt"
