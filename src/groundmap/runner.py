@@ -101,12 +101,14 @@ def run_recording(
             recording,
         )
     use = rec.sensors if sensors is None else sensors
+    rig_source = str(rig_path) if rig_path is not None else getattr(rec, "rig_source", None)
     if rec.rig is None:
         cameras = use & {Sensor.STEREO, Sensor.THERMAL, Sensor.VISNIR}
         if cameras:
             raise RigError(f"{recording}: no rig.yaml in the recording; pass --rig RIG.yaml (see docs/rig.md)")
         # IMU + external odometry needs no calibration: vertical acceleration is taken in the Earth frame.
         rec = open_recording(recording, Rig(name="none: IMU and odometry only"))
+        rig_source = "none (IMU and odometry only)"
     the_rig = rec.rig
     assert the_rig is not None  # loaded, given, or the empty rig above
     cfg = config or PipelineConfig()
@@ -122,7 +124,9 @@ def run_recording(
         what="run",
     )
     with stage:
-        return _run_staged(rec, the_rig, use, cfg, stage.path, recording, out, progress, log, report)
+        return _run_staged(
+            rec, the_rig, use, cfg, stage.path, recording, out, progress, log, report, rig_source=rig_source
+        )
 
 
 def estimated_run_output_bytes(rec: Recording) -> int:
@@ -145,6 +149,8 @@ def _run_staged(
     progress: bool,
     log: Callable[[str], None] | None,
     report: ReportWriter | None,
+    *,
+    rig_source: str | None = None,
 ) -> dict[str, Any]:
     """The run itself, writing into the staging folder ``work`` (``out`` is where it will be)."""
     cfg.save(work / "config.yaml")
@@ -218,6 +224,9 @@ def _run_staged(
         "input": str(recording),
         "output": str(out),
         "rig": the_rig.name,
+        # Where the rig came from (a --rig file, the recording's rig.yaml, the data's own calibration: EuRoC
+        # sensor.yaml, a bag's CameraInfo and /tf_static), as the source says it.
+        "rig_source": rig_source,
         "sensors_in_recording": sorted(s.value for s in rec.sensors),
         "stages": [s.to_dict() for s in result.stages],
         "sensors_used": sorted({s.sensor.value for s in result.stages if s.used}),

@@ -50,6 +50,7 @@ def info(
         doc = {
             "recording": str(recording),
             "rig": rec.rig is not None,
+            "rig_source": getattr(rec, "rig_source", None),
             "sensors": sorted(s.value for s in rec.sensors),
             "streams": [
                 {
@@ -112,6 +113,8 @@ def info(
                 style=style,
             )
         con.print(table)
+        if (source := getattr(rec, "rig_source", None)) is not None:
+            con.print(f"rig: {source}", highlight=False, soft_wrap=True)
         if rec.n_stereo_pairs:
             con.print(f"stereo pairs: {rec.n_stereo_pairs}")
         for i in rec.issues[:30]:

@@ -3,7 +3,8 @@
 Layout (docs/recording-format.md)::
 
     REC/                      (or REC/mav0/, as EuRoC ships it)
-      rig.yaml                optional; without it only stamp-level tools work
+      rig.yaml                optional; without it the rig comes from cam0/cam1/imu0 sensor.yaml when they carry
+                              EuRoC calibration (groundmap.io.euroc), else only stamp-level tools work
       cam0/ data.csv data/*.png sensor.yaml      left colour (or gray) images
       cam1/ ...                                  right images, same stamps as cam0 (within a tolerance)
       thermal0/ data.csv data/*.png              16-bit PNG radiometric counts
@@ -51,6 +52,7 @@ from groundmap.io.base import (
     rate_issues,
     stamp_issues,
 )
+from groundmap.io.euroc import rig_from_sensor_yamls
 from groundmap.io.images import read_image, write_image
 from groundmap.rig import Rig
 from groundmap.types import (
@@ -200,8 +202,11 @@ class FolderRecording:
         self.root = find_root(self.path)
         self.imu_limits = imu_limits or ImuLimits()
         self._read_issues: list[StampIssue] = []  # found while indexing (already numbered by line)
-        rig_file = next((p for p in (self.path / "rig.yaml", self.root / "rig.yaml") if p.is_file()), None)
-        self.rig: Rig | None = rig if rig is not None else (Rig.load(rig_file) if rig_file else None)
+        self.rig: Rig | None
+        #: Where :attr:`rig` came from, in words for the user (``groundmap info``, run.json): "given by the caller",
+        #: the rig.yaml path, the EuRoC sensor.yaml files, or "none".
+        self.rig_source: str
+        self.rig, self.rig_source = self._resolve_rig(rig)
         self.stereo_tolerance_ns = int(stereo_tolerance_ns)
         self.streams: dict[str, StreamIndex] = {}
         self._imu_rows: tuple[npt.NDArray[np.int64], FloatArray, bool, npt.NDArray[np.bool_]] | None = None
@@ -245,6 +250,19 @@ class FolderRecording:
                 raise StampError(
                     f"{e.kind.value} stamp at line {e.index}: {e.detail}{more}", self.streams[e.stream].csv
                 )
+
+    def _resolve_rig(self, rig: Rig | None) -> tuple[Rig | None, str]:
+        """The rig given, else rig.yaml (beside mav0/ or in it), else the one cam0/cam1/imu0 sensor.yaml describe
+        (EuRoC: groundmap.io.euroc), else None."""
+        if rig is not None:
+            return rig, "given by the caller (--rig)"
+        rig_file = next((p for p in (self.path / "rig.yaml", self.root / "rig.yaml") if p.is_file()), None)
+        if rig_file is not None:
+            return Rig.load(rig_file), str(rig_file)
+        found = rig_from_sensor_yamls(self.root, name=f"{self.path.name} (EuRoC sensor.yaml)")
+        if found is not None:
+            return found.rig, found.source
+        return None, "none"
 
     # ------------------------------------------------------------------ indexing
     def _index(self, name: str, folder: Path) -> StreamIndex:

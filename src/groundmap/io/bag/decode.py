@@ -11,9 +11,11 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.errors import RecordingError
+from groundmap.geometry import invert
 from groundmap.io.base import VISNIR_REFLECTANCE_SCALE
 from groundmap.io.images import PngDamagedError, png_pixels_only
 from groundmap.rig import CameraModel, CameraModelName, StereoRig
+from groundmap.types import FloatArray
 
 # Supported raw encodings per role: encoding -> (numpy dtype, channels).
 COLOUR_ENCODINGS: dict[str, tuple[str, int]] = {
@@ -124,35 +126,77 @@ def check_compressed(msg: Any) -> None:
         raise SkipMessage("compressed image has no data")
 
 
-def camera_model_from_info(msg: Any, name: str = "") -> CameraModel:
-    """A ``sensor_msgs/CameraInfo`` -> :class:`CameraModel` (plumb_bob / rational_polynomial / equidistant)."""
+#: ``CameraInfo.distortion_model`` -> (groundmap model, coefficient counts accepted). ROS's plumb_bob is k1 k2 t1 t2 k3
+#: (a few drivers send the first four only), rational_polynomial k1 k2 t1 t2 k3 k4 k5 k6, equidistant k1..k4 (the
+#: ``fisheye`` name is OpenCV's for the same model).
+DISTORTION_MODELS: dict[str, tuple[CameraModelName, tuple[int, ...]]] = {
+    "plumb_bob": (CameraModelName.PINHOLE_RADTAN, (0, 4, 5)),
+    "rational_polynomial": (CameraModelName.PINHOLE_RADTAN, (0, 8)),
+    "equidistant": (CameraModelName.PINHOLE_EQUI, (0, 4)),
+    "fisheye": (CameraModelName.PINHOLE_EQUI, (0, 4)),
+    "": (CameraModelName.PINHOLE_RADTAN, (0,)),
+}
+
+
+def camera_model_from_info(msg: Any, name: str = "", *, rectified: bool = False) -> CameraModel:
+    """A ``sensor_msgs/CameraInfo`` -> :class:`CameraModel`.
+
+    Raw images (default): K and D with ``distortion_model`` plumb_bob (radtan 4/5), rational_polynomial (radtan 8)
+    or equidistant (equi 4); another model or a coefficient count the model does not have raises
+    :class:`RecordingError` naming them. ``rectified``: the images are the rectified ones (``image_rect``), whose
+    camera is P's left 3x3 without distortion."""
+    w, h = int(msg.width), int(msg.height)
+    if rectified:
+        P = np.asarray(_field(msg, "p"), dtype=np.float64).reshape(3, 4)
+        return CameraModel(w, h, P[:, :3], np.zeros(0), CameraModelName.PINHOLE_RADTAN, name)
     K = np.asarray(_field(msg, "k"), dtype=np.float64).reshape(3, 3)
     D = np.asarray(_field(msg, "d"), dtype=np.float64).reshape(-1)
     dm = str(msg.distortion_model)
-    if dm in ("equidistant", "fisheye"):
-        return CameraModel(int(msg.width), int(msg.height), K, D[:4], CameraModelName.PINHOLE_EQUI, name)
-    n = D.size
-    keep = 0 if n == 0 else (4 if n == 4 else (5 if n <= 5 else 8))
-    dist = np.zeros(keep)
-    dist[: min(n, keep)] = D[: min(n, keep)]
-    return CameraModel(int(msg.width), int(msg.height), K, dist, CameraModelName.PINHOLE_RADTAN, name)
+    if dm not in DISTORTION_MODELS:
+        known = ", ".join(k for k in DISTORTION_MODELS if k)
+        raise RecordingError(f"CameraInfo distortion_model {dm!r} is not supported (supported: {known})")
+    model, counts = DISTORTION_MODELS[dm]
+    if D.size not in counts:
+        raise RecordingError(
+            f"CameraInfo distortion_model {dm!r} takes {' or '.join(str(c) for c in counts if c)} coefficients in D, "
+            f"got {D.size}"
+        )
+    if D.size == 0 and model is CameraModelName.PINHOLE_EQUI:
+        D = np.zeros(4)
+    return CameraModel(w, h, K, D, model, name)
 
 
-def stereo_from_infos(left: Any, right: Any) -> StereoRig:
+def rect_from_raw(info: Any) -> FloatArray:
+    """``R`` of a CameraInfo as a 4x4 transform: the rectified camera frame from the raw one (ROS convention)."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(_field(info, "r"), dtype=np.float64).reshape(3, 3)
+    if not np.any(T[:3, :3]):  # an all-zero R: a monocular driver that never set it
+        T[:3, :3] = np.eye(3)
+    return T
+
+
+def stereo_from_infos(left: Any, right: Any, *, rectified: bool = False) -> StereoRig:
     """The stereo rig a pair of ROS stereo ``CameraInfo`` messages describes.
 
     ROS convention: ``R`` rotates each camera into the common rectified frame and the right ``P`` holds
-    ``P[0, 3] = -fx * baseline``, so ``right_from_left = R_right^T @ [I | (P[0,3]/fx, P[1,3]/fy, 0)] @ R_left``.
+    ``P[0, 3] = Tx = -fx * baseline``, so for the raw images ``right_from_left = R_right^T @ [I | (Tx/fx, Ty/fy, 0)]
+    @ R_left``; for rectified images (``rectified``) both cameras are the rectified ones (P, no distortion) and
+    ``right_from_left = [I | (Tx/fx, Ty/fy, 0)]`` (baseline ``-Tx/fx``).
     """
-    R1 = np.asarray(_field(left, "r"), dtype=np.float64).reshape(3, 3)
-    R2 = np.asarray(_field(right, "r"), dtype=np.float64).reshape(3, 3)
+    P1 = np.asarray(_field(left, "p"), dtype=np.float64).reshape(3, 4)
     P2 = np.asarray(_field(right, "p"), dtype=np.float64).reshape(3, 4)
+    if P2[0, 0] <= 0 or P2[1, 1] <= 0:
+        raise RecordingError("the right CameraInfo's P has no focal length (P[0][0], P[1][1] must be > 0)")
     rect = np.eye(4)
-    rect[0, 3] = P2[0, 3] / P2[0, 0]
-    rect[1, 3] = P2[1, 3] / P2[1, 1]
-    A, B = np.eye(4), np.eye(4)
-    A[:3, :3], B[:3, :3] = R1, R2.T
-    return StereoRig(camera_model_from_info(left, "left"), camera_model_from_info(right, "right"), B @ rect @ A)
+    # Tx of the left P is 0 in a ROS stereo pair; a non-zero one (the left camera not at the rectified origin)
+    # is taken away so only the relative position counts.
+    rect[0, 3] = P2[0, 3] / P2[0, 0] - (P1[0, 3] / P1[0, 0] if P1[0, 0] > 0 else 0.0)
+    rect[1, 3] = P2[1, 3] / P2[1, 1] - (P1[1, 3] / P1[1, 1] if P1[1, 1] > 0 else 0.0)
+    L = camera_model_from_info(left, "left", rectified=rectified)
+    R = camera_model_from_info(right, "right", rectified=rectified)
+    if rectified:
+        return StereoRig(L, R, rect)
+    return StereoRig(L, R, invert(rect_from_raw(right)) @ rect @ rect_from_raw(left))
 
 
 def _field(msg: Any, name: str) -> Any:

@@ -24,6 +24,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import heapq
+import re
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -45,8 +46,8 @@ try:  # rosbags reads ROS 2 .db3 files through apsw (older releases through the 
 except ImportError:  # pragma: no cover - depends on the rosbags release
     from sqlite3 import Error as _SqliteError  # type: ignore[assignment]
 
-from groundmap.errors import RecordingError, StampError
-from groundmap.geometry import Trajectory
+from groundmap.errors import ConfigError, RecordingError, StampError
+from groundmap.geometry import Trajectory, invert
 from groundmap.io.bag.decode import (
     COLOUR_ENCODINGS,
     COUNT_ENCODINGS,
@@ -59,9 +60,12 @@ from groundmap.io.bag.decode import (
     decode_visnir,
     header_stamp_ns,
     image_layout,
+    rect_from_raw,
     stereo_from_infos,
 )
+from groundmap.io.bag.tf import TF_MESSAGE, TF_TOPICS, TfTree
 from groundmap.io.bag.topics import (
+    CAMERA_INFO,
     COMPRESSED,
     META_TOPIC,
     ODOMETRY,
@@ -85,7 +89,7 @@ from groundmap.io.base import (
     rate_issues,
     stamp_issues,
 )
-from groundmap.rig import CameraModel, Rig
+from groundmap.rig import CameraModel, ImuMount, Rig
 from groundmap.types import (
     FloatArray,
     ImageRef,
@@ -214,10 +218,20 @@ class BagRecording:
         stamps: StampSource | str = StampSource.HEADER,
         stereo_tolerance_ns: int = DEFAULT_STEREO_TOLERANCE_NS,
         imu_limits: ImuLimits | None = None,
+        vehicle_frame: str | None = None,
     ) -> None:
         self.path = Path(path)
         if not self.path.exists():
             raise RecordingError("bag does not exist", self.path)
+        #: The tf frame taken for the vehicle when the rig comes from CameraInfo and /tf_static (None: base_link,
+        #: and without a base_link the left camera's frame, said in :attr:`issues`).
+        self.vehicle_frame = vehicle_frame
+        #: Where :attr:`rig` came from, in words for the user (``groundmap info``, run.json).
+        self.rig_source = "none"
+        self.tf = TfTree()
+        #: The first ``header.frame_id`` of each stream (images: the optical frame; IMU: the IMU's frame).
+        self.frame_ids: dict[str, str] = {}
+        self._all_infos: dict[str, Any] = {}  # first message of every CameraInfo topic
         self.imu_limits = imu_limits or ImuLimits()
         self.stamps = StampSource(stamps)
         self.stereo_tolerance_ns = int(stereo_tolerance_ns)
@@ -375,16 +389,27 @@ class BagRecording:
         imu_quat: list[bool] = []
         odo_rows: list[list[float]] = []
         first_skip: dict[str, int] = {}
-        wanted = [*by_topic, *info_topics, *([META_TOPIC] if META_TOPIC in self.types else [])]
-        for conn, t_recv, msg in self._messages(reader, wanted):
+        all_infos = [t for t, ty in self.types.items() if ty == CAMERA_INFO]
+        tf_topics = [t for t in TF_TOPICS if self.types.get(t) == TF_MESSAGE]
+        wanted = [*by_topic, *all_infos, *tf_topics, *([META_TOPIC] if META_TOPIC in self.types else [])]
+        for conn, t_recv, raw in self._raw(reader, wanted):
             topic = conn.topic
+            if topic in self._all_infos:  # one CameraInfo per topic is read: the calibration does not change
+                continue
+            msg = self._deserialize(raw, conn)
             if topic == META_TOPIC:
                 self._read_meta(msg)
                 continue
-            if topic in info_topics:
-                self._infos_raw.setdefault(info_topics[topic], msg)
+            if topic in tf_topics:
+                self.tf.add_message(msg, static=topic == "/tf_static")
+                continue
+            if conn.msgtype == CAMERA_INFO:
+                self._all_infos[topic] = msg
+                if topic in info_topics:
+                    self._infos_raw.setdefault(info_topics[topic], msg)
                 continue
             s = by_topic[topic]
+            self.frame_ids.setdefault(s.role.value, str(msg.header.frame_id))
             n = len(stamps[topic])
             ok = True
             try:
@@ -526,32 +551,127 @@ class BagRecording:
 
     def _resolve_rig(self, rig: Rig | None) -> Rig | None:
         if rig is not None:
+            self.rig_source = "given by the caller (--rig)"
             return rig
         side = find_rig_sidecar(self.path)
         if side is not None:
+            self.rig_source = str(side)
             return Rig.load(side)
         if isinstance(self.meta.get("rig"), dict):
+            self.rig_source = f"{self.path} ({META_TOPIC})"
             return Rig.from_dict(self.meta["rig"], f"{self.path} ({META_TOPIC})")
+        self._match_infos_by_frame()
         for name, msg in self._infos_raw.items():
+            role = name.removesuffix("_info")
             try:
-                self.camera_infos[name] = camera_model_from_info(msg, name.removesuffix("_info"))
+                self.camera_infos[name] = camera_model_from_info(msg, role, rectified=self._rectified(role))
             except Exception as err:
-                self.issues.append(
-                    StampIssue(name.removesuffix("_info"), StampIssueKind.SKIPPED, 0, f"camera info unusable ({err})")
+                self.issues.append(StampIssue(role, StampIssueKind.SKIPPED, 0, f"camera info unusable ({err})"))
+        if "left_info" not in self._infos_raw or "right_info" not in self._infos_raw:
+            return None
+        left_info, right_info = self._infos_raw["left_info"], self._infos_raw["right_info"]
+        rectified = self._rectified("left")
+        try:
+            stereo = stereo_from_infos(left_info, right_info, rectified=rectified)
+        except Exception as err:
+            self.issues.append(
+                StampIssue("left", StampIssueKind.SKIPPED, 0, f"stereo CameraInfo does not give a usable rig ({err})")
+            )
+            return None
+        source = f"CameraInfo {self.topics.left_info}, {self.topics.right_info}" + (
+            " (rectified images: P)" if rectified else ""
+        )
+        vehicle_from_left, imu, frames = self._mounts(left_info, rectified)
+        self.rig_source = source + frames
+        return Rig(vehicle_from_left=vehicle_from_left, stereo=stereo, imu=imu, name=f"{self.path.name} ({source})")
+
+    def _rectified(self, role: str) -> bool:
+        """Whether the role's images are the rectified ones (``image_rect``, ``image_rect_color``): their camera is
+        then CameraInfo's P, undistorted, not K and D."""
+        topic = self.topics.get(Role(role))
+        return topic is not None and any(w.startswith("rect") for w in re.split(r"[/_\-.]+", topic.lower()))
+
+    def _match_infos_by_frame(self) -> None:
+        """A camera whose CameraInfo is not at ``<image folder>/camera_info`` takes the CameraInfo topic with its
+        images' ``frame_id``; :class:`ConfigError` lists the candidates when several have it."""
+        found: dict[str, str] = {}
+        taken = set(self.topics.as_dict().values())
+        for role in ("left", "right", "thermal"):
+            info = f"{role}_info"
+            if getattr(self.topics, info) is not None or role not in self.streams:
+                continue
+            frame = self.frame_ids.get(role, "").lstrip("/")
+            if not frame:
+                continue
+            cands = sorted(
+                t for t, m in self._all_infos.items() if t not in taken and str(m.header.frame_id).lstrip("/") == frame
+            )
+            if len(cands) > 1:
+                raise ConfigError(
+                    f"{self.path}: cannot tell which CameraInfo topic belongs to the {role} images (frame "
+                    f"{frame!r}): candidates {', '.join(cands)}; choose one with --topic {info}=TOPIC "
+                    f"(or BagTopics({info}=...))"
                 )
-        if "left_info" in self._infos_raw and "right_info" in self._infos_raw:
-            try:
-                return Rig(
-                    stereo=stereo_from_infos(self._infos_raw["left_info"], self._infos_raw["right_info"]),
-                    name=f"{self.path.name} (stereo from CameraInfo)",
+            if cands:
+                found[info] = cands[0]
+                taken.add(cands[0])
+                self._infos_raw[info] = self._all_infos[cands[0]]
+        if found:
+            self.topics = dataclasses.replace(self.topics, **found)
+
+    def _mounts(self, left_info: Any, rectified: bool) -> tuple[FloatArray, ImuMount | None, str]:
+        """``vehicle_from_left`` and the IMU mount from /tf_static (+ /tf), and the words saying so.
+
+        The vehicle is the frame :attr:`vehicle_frame` names (default ``base_link``); the left camera's frame is
+        its CameraInfo's ``header.frame_id`` (else its images'); the IMU's is the Imu messages' ``frame_id``. For
+        rectified images the left camera is the rectified one: ``vehicle_from_left = vehicle_from_raw @ R^T``."""
+        vehicle = (self.vehicle_frame or "base_link").lstrip("/")
+        left_frame = (str(left_info.header.frame_id) or self.frame_ids.get("left", "")).lstrip("/")
+        known = ", ".join(self.tf.frames) or "none"
+        if self.vehicle_frame is not None and vehicle not in self.tf.frames:
+            raise ConfigError(f"{self.path}: vehicle frame {vehicle!r} is not in /tf_static or /tf (frames: {known})")
+        if vehicle not in self.tf.frames:
+            what = (
+                "no /tf_static or /tf"
+                if not self.tf
+                else f"no frame {vehicle!r} in /tf_static or /tf (frames: {known})"
+            )
+            self.issues.append(
+                StampIssue(
+                    "left",
+                    StampIssueKind.SKIPPED,
+                    0,
+                    f"{what}: the vehicle frame is the left camera's optical frame (x right, y down, z forward), "
+                    "not a z-up vehicle frame; give a rig.yaml or name the vehicle frame (vehicle_frame=...)",
                 )
-            except Exception as err:
+            )
+            return np.eye(4), None, ""
+        vehicle_from_raw = self.tf.lookup(vehicle, left_frame)
+        if vehicle_from_raw is None:
+            raise ConfigError(
+                f"{self.path}: the left camera's frame {left_frame!r} (its CameraInfo's frame_id) is not connected "
+                f"to the vehicle frame {vehicle!r} in /tf_static or /tf (frames: {known})"
+            )
+        vehicle_from_left = vehicle_from_raw @ invert(rect_from_raw(left_info)) if rectified else vehicle_from_raw
+        imu = None
+        said = f" + /tf_static ({vehicle} -> {left_frame}"
+        if "imu" in self.streams:
+            imu_frame = self.frame_ids.get("imu", "").lstrip("/")
+            vehicle_from_imu = self.tf.lookup(vehicle, imu_frame) if imu_frame else None
+            if vehicle_from_imu is None:
                 self.issues.append(
                     StampIssue(
-                        "left", StampIssueKind.SKIPPED, 0, f"stereo CameraInfo does not give a usable rig ({err})"
+                        "imu",
+                        StampIssueKind.SKIPPED,
+                        0,
+                        f"the IMU's frame {imu_frame!r} is not connected to {vehicle!r} in /tf_static or /tf: no IMU "
+                        "mount (the world is not levelled, vibration is not mapped); give a rig.yaml",
                     )
                 )
-        return None
+            else:
+                imu = ImuMount(vehicle_from_imu)
+                said += f", {vehicle} -> {imu_frame}"
+        return vehicle_from_left, imu, said + ")"
 
     def _offset(self, sensor: Sensor) -> int:
         return self.rig.clock_offset_ns(sensor) if self.rig is not None else 0

@@ -18,10 +18,11 @@ from rosbags.rosbag1 import WriterError as WriterError1
 from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.rosbag2 import WriterError as WriterError2
-from rosbags.typesys import Stores, get_typestore
+from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from groundmap.errors import ConfigError, RecordingError
-from groundmap.geometry import pose_from_transform
+from groundmap.geometry import invert, pose_from_transform
+from groundmap.io.bag.tf import TF_MESSAGE
 from groundmap.io.bag.topics import CAMERA_INFO, IMAGE, IMU, META_TOPIC, ODOMETRY, STRING, BagTopics, Role
 from groundmap.io.base import VISNIR_REFLECTANCE_SCALE, Recording, nominal_rates, sensor_clock_ns
 from groundmap.rig import CameraModel, CameraModelName, Rig
@@ -30,6 +31,15 @@ from groundmap.types import FloatArray, Message, PoseSample, StereoPair, Thermal
 if TYPE_CHECKING:
     from rosbags.interfaces import Connection
     from rosbags.typesys.store import Typestore
+
+
+# The tf frames groundmap writes: the vehicle and, under it on /tf_static, each sensor (REP-105 / REP-103 names).
+VEHICLE_FRAME = "base_link"
+LEFT_FRAME = "left_camera_optical"
+RIGHT_FRAME = "right_camera_optical"
+THERMAL_FRAME = "thermal_camera_optical"
+IMU_FRAME = "imu"
+TF_STATIC_TOPIC = "/tf_static"
 
 
 class BagFormat(StrEnum):
@@ -57,6 +67,8 @@ class _BagSink:
             self.w2.open()
         self.conns: dict[str, Connection] = {}
         self.seq: dict[str, int] = {}
+        if TF_MESSAGE not in self.ts.types:  # rosbags' ROS 1 store lacks tf2_msgs: its one-line definition
+            self.ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", TF_MESSAGE))
         T = self.ts.types
         self.Time, self.Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
 
@@ -124,6 +136,26 @@ class _BagSink:
         )
         self.write(topic, CAMERA_INFO, t_ns, msg)
 
+    def tf_static(self, t_ns: int, parent: str, children: dict[str, FloatArray]) -> None:
+        """One ``/tf_static`` message: ``parent -> child`` for each ``child: parent_from_child`` (4x4)."""
+        T = self.ts.types
+        transforms = []
+        for child, M in children.items():
+            p, q = pose_from_transform(np.asarray(M, dtype=np.float64))
+            transforms.append(
+                T["geometry_msgs/msg/TransformStamped"](
+                    header=self.header(TF_STATIC_TOPIC, t_ns, parent),
+                    child_frame_id=child,
+                    transform=T["geometry_msgs/msg/Transform"](
+                        translation=_vec(self.ts, p),
+                        rotation=T["geometry_msgs/msg/Quaternion"](
+                            x=float(q[1]), y=float(q[2]), z=float(q[3]), w=float(q[0])
+                        ),
+                    ),
+                )
+            )
+        self.write(TF_STATIC_TOPIC, TF_MESSAGE, t_ns, T[TF_MESSAGE](transforms=transforms))
+
     def close(self) -> None:
         if self.ros1:
             self.w1.close()
@@ -162,12 +194,32 @@ def _stereo_infos(rig: Rig) -> tuple[FloatArray, FloatArray, FloatArray, FloatAr
     return np.asarray(R1), np.asarray(P1), np.asarray(R2), np.asarray(P2)
 
 
+def rig_frames(rig: Rig) -> dict[str, FloatArray]:
+    """The rig's sensor frames as ``/tf_static`` children of :data:`VEHICLE_FRAME`: ``vehicle_from_frame`` each."""
+    frames: dict[str, FloatArray] = {LEFT_FRAME: rig.vehicle_from_left}
+    if rig.stereo is not None:
+        frames[RIGHT_FRAME] = rig.vehicle_from_left @ invert(rig.stereo.right_from_left)
+    if rig.thermal is not None:
+        frames[THERMAL_FRAME] = rig.vehicle_from_left @ invert(rig.thermal.thermal_from_left)
+    if rig.imu is not None:
+        frames[IMU_FRAME] = rig.imu.vehicle_from_imu
+    return frames
+
+
 def write_bag(
-    recording: Recording, path: Path, fmt: BagFormat, topics: BagTopics, progress: Callable[[int], None] | None
+    recording: Recording,
+    path: Path,
+    fmt: BagFormat,
+    topics: BagTopics,
+    progress: Callable[[int], None] | None,
+    *,
+    meta: bool = True,
 ) -> None:
     """Write every message of ``recording`` to a new bag at ``path`` (a ``.bag`` file for ROS 1, a bag folder
-    otherwise), with the ``/groundmap/meta`` message first and ``CameraInfo`` beside the images; stamps on each
-    sensor's own clock. The caller (:func:`groundmap.io.convert.write_recording`) names and places the output."""
+    otherwise), with the ``/groundmap/meta`` message first (unless ``meta`` is False: a bag as a ROS driver would
+    record it, whose rig is only in CameraInfo and /tf_static), the rig's frames on ``/tf_static`` and
+    ``CameraInfo`` beside the images; stamps on each sensor's own clock. The caller
+    (:func:`groundmap.io.convert.write_recording`) names and places the output."""
     try:
         sink = _BagSink(path, fmt)
     except (WriterError1, WriterError2, OSError) as err:
@@ -176,24 +228,26 @@ def write_bag(
     wl = recording.visnir_wavelengths_nm()
     tp = topics
     try:
-        meta: dict[str, Any] = {"groundmap_meta": 1, "topics": tp.as_dict()}
+        doc: dict[str, Any] = {"groundmap_meta": 1, "topics": tp.as_dict()}
         if rates := nominal_rates(recording):
-            meta["nominal_rates_hz"] = rates
+            doc["nominal_rates_hz"] = rates
         if rig is not None:
-            meta["rig"] = rig.to_dict()
+            doc["rig"] = rig.to_dict()
         if wl is not None:
-            meta["visnir_wavelengths_nm"] = [float(w) for w in wl]
+            doc["visnir_wavelengths_nm"] = [float(w) for w in wl]
         msgs = recording.messages()
         first = next(msgs, None)
         t0 = 0 if first is None else sensor_clock_ns(recording, first.sensor, first.t_ns)
-        meta_msg = sink.ts.types[STRING](data=yaml.safe_dump(meta, sort_keys=False))
-        sink.write(META_TOPIC, STRING, t0, meta_msg)
+        if meta:
+            sink.write(META_TOPIC, STRING, t0, sink.ts.types[STRING](data=yaml.safe_dump(doc, sort_keys=False)))
+        if rig is not None:
+            sink.tf_static(t0, VEHICLE_FRAME, rig_frames(rig))
         infos = _stereo_infos(rig) if rig is not None else None
         for n, m in enumerate(_chain(first, msgs), start=1):
             t = sensor_clock_ns(recording, m.sensor, m.t_ns)
             if isinstance(m, StereoPair):
-                sink.image(_topic(tp, "left"), t, "left_camera_optical", m.left.load())
-                sink.image(_topic(tp, "right"), t, "right_camera_optical", m.right.load())
+                sink.image(_topic(tp, "left"), t, LEFT_FRAME, m.left.load())
+                sink.image(_topic(tp, "right"), t, RIGHT_FRAME, m.right.load())
                 if rig is not None and rig.stereo is not None:
                     st = rig.stereo
                     R1, P1, R2, P2 = (
@@ -202,19 +256,17 @@ def write_bag(
                         else (np.eye(3), np.c_[st.left.K, np.zeros(3)], np.eye(3), np.c_[st.right.K, np.zeros(3)])
                     )
                     if tp.left_info:
-                        sink.camera_info(tp.left_info, t, "left_camera_optical", st.left, R1, P1)
+                        sink.camera_info(tp.left_info, t, LEFT_FRAME, st.left, R1, P1)
                     if tp.right_info:
-                        sink.camera_info(tp.right_info, t, "right_camera_optical", st.right, R2, P2)
+                        sink.camera_info(tp.right_info, t, RIGHT_FRAME, st.right, R2, P2)
             elif isinstance(m, ThermalFrame):
                 counts = m.counts.load()
                 if counts.dtype != np.uint16:
                     raise RecordingError(f"thermal frame {m.index} is {counts.dtype}, expected uint16 counts", path)
-                sink.image(_topic(tp, "thermal"), t, "thermal_camera_optical", counts, "mono16")
+                sink.image(_topic(tp, "thermal"), t, THERMAL_FRAME, counts, "mono16")
                 if rig is not None and rig.thermal is not None and tp.thermal_info:
                     cam = rig.thermal.camera
-                    sink.camera_info(
-                        tp.thermal_info, t, "thermal_camera_optical", cam, np.eye(3), np.c_[cam.K, np.zeros(3)]
-                    )
+                    sink.camera_info(tp.thermal_info, t, THERMAL_FRAME, cam, np.eye(3), np.c_[cam.K, np.zeros(3)])
             elif isinstance(m, VisNirLine):
                 dn = np.clip(np.rint(np.asarray(m.reflectance, np.float64) * VISNIR_REFLECTANCE_SCALE), 0, 65535)
                 sink.image(_topic(tp, "visnir"), t, "visnir", np.ascontiguousarray(dn.T.astype(np.uint16)), "mono16")
@@ -256,7 +308,7 @@ def _write_imu(
     if quat_wxyz is None:
         cov_q[0] = -1.0  # REP-145: no orientation estimate
     msg = T[IMU](
-        header=sink.header(topic, t_ns, "imu"),
+        header=sink.header(topic, t_ns, IMU_FRAME),
         orientation=T["geometry_msgs/msg/Quaternion"](x=q[1], y=q[2], z=q[3], w=q[0]),
         orientation_covariance=cov_q,
         angular_velocity=_vec(sink.ts, gyro),
