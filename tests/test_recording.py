@@ -116,9 +116,10 @@ def _euroc(tmp_path: Path) -> Path:
             cv2.imwrite(str(root / cam / "data" / f"{t}.png"), rng.integers(0, 255, (48, 64), dtype=np.uint8))
             rows.append(f"{t},{t}.png")
         (root / cam / "data.csv").write_text("\n".join(rows) + "\n")
+        y_m = 0.0 if cam == "cam0" else 0.11  # cam1 11 cm to the side, as on EuRoC's VI-sensor
         (root / cam / "sensor.yaml").write_text(
             "sensor_type: camera\ncomment: VI-Sensor cam0 (MT9M034)\nT_BS:\n  cols: 4\n  rows: 4\n"
-            "  data: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]\n"
+            f"  data: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, {y_m}, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]\n"
             "rate_hz: 20\nresolution: [752, 480]\ncamera_model: pinhole\n"
             "intrinsics: [458.654, 457.296, 367.215, 248.375]\ndistortion_model: radial-tangential\n"
             "distortion_coefficients: [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]\n"
@@ -141,7 +142,9 @@ def _euroc(tmp_path: Path) -> Path:
 
 def test_euroc_layout_reads_as_it_is(tmp_path):
     rec = open_recording(_euroc(tmp_path))
-    assert rec.rig is None
+    # The rig comes from cam0/cam1 sensor.yaml (tests/test_rig_from_data.py checks its values).
+    assert rec.rig is not None and rec.rig.stereo is not None and rec.rig.imu is None
+    assert rec.rig.stereo.baseline_m == pytest.approx(0.11)
     pairs = list(rec.stereo_pairs())
     assert len(pairs) == 4
     assert pairs[0].left.load().shape == (48, 64)
