@@ -94,6 +94,10 @@ def test_raw_rig_equals_the_calibration_files(kitti, cameras, cl, cr):
     np.testing.assert_allclose(st.right_from_left, expected_rfl, rtol=0, atol=1e-9)
     np.testing.assert_allclose(rig.vehicle_from_left, invert(left_from_vehicle), rtol=0, atol=1e-9)
     np.testing.assert_allclose(rig.imu.vehicle_from_imu, vehicle_from_imu, rtol=0, atol=1e-9)
+    assert rec.rig_source == (
+        f"KITTI calibration: {drive.parent / 'calib_cam_to_cam.txt'}, calib_imu_to_velo.txt, calib_velo_to_cam.txt "
+        f"(image_0{cl}/image_0{cr})"
+    )
     # The simulated rig's rectified baseline (the fixture's cameras 2/3 are the same pair as 0/1).
     assert st.baseline_m == pytest.approx(0.04, abs=1e-4)
 
@@ -117,6 +121,7 @@ def test_odometry_rig_equals_calib_txt(kitti, sim_recording):
     P0, P1 = c["P0"].reshape(3, 4), c["P1"].reshape(3, 4)
     rect0_from_velo = np.vstack([c["Tr"].reshape(3, 4), [0, 0, 0, 1]])
     st = rec.rig.stereo
+    assert rec.rig_source == f"KITTI calibration: {seq / 'calib.txt'} (P0, P1, Tr)"
     np.testing.assert_allclose(st.left.K, P0[:, :3], rtol=0, atol=1e-9)
     np.testing.assert_allclose(st.right.K, P1[:, :3], rtol=0, atol=1e-9)
     np.testing.assert_allclose(st.right_from_left, _tx(P1[0, 3] / P1[0, 0]), rtol=0, atol=1e-9)

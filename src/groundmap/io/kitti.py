@@ -331,6 +331,7 @@ class _KittiBase:
 
     path: Path
     rig: Rig | None
+    rig_source: str
     issues: list[StampIssue]
     _left: _Frames
     _right: _Frames
@@ -601,6 +602,13 @@ class KittiRawRecording(_KittiBase):
         cl, cr = CAMERA_PAIRS[cameras]
         self.calibration = self._read_calibration(cl, cr, velo_height_m)
         self.rig = rig if rig is not None else self.calibration
+        # What `groundmap info` and run.json say the rig came from (as the folder and bag sources do).
+        self.rig_source = (
+            "given by the caller (--rig)"
+            if rig is not None
+            else f"KITTI calibration: {self.calib_dir / 'calib_cam_to_cam.txt'}, calib_imu_to_velo.txt, "
+            f"calib_velo_to_cam.txt (image_0{cl}/image_0{cr})"
+        )
         stamps: dict[str, Path] = {}
         frames = []
         for side, cam in (("left", cl), ("right", cr)):
@@ -774,6 +782,11 @@ class KittiOdometryRecording(_KittiBase):
         self._left, self._right = frames
         self.calibration = self._read_calibration(cl, cr, velo_height_m)
         self.rig = rig if rig is not None else self.calibration
+        self.rig_source = (
+            "given by the caller (--rig)"
+            if rig is not None
+            else f"KITTI calibration: {self.path / 'calib.txt'} (P{cl}, P{cr}, Tr)"
+        )
         issues = self._pair_frames()
         issues += _line_issues("left", t)
         self.issues = issues
