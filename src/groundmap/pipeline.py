@@ -45,10 +45,31 @@ from groundmap.pipeline_config import PipelineConfig
 from groundmap.plan import plan_stages
 from groundmap.result import PipelineResult
 from groundmap.rig import Rig
-from groundmap.stage import CpuClock, Stage, WarningLog
+from groundmap.stage import CpuClock, RunWarning, Stage, WarningLog, WarningRecord
 from groundmap.stereo.processor import StereoResult
 from groundmap.stereo.stage import StereoStage
 from groundmap.types import ImuSample, Message, PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
+
+
+def _odometry_warning(t_ns: int, step: OdometryStep) -> RunWarning:
+    """A frame whose motion did not come from its images (or that follows a stamp gap), said per frame and
+    counted per kind (the reason, where the motion came from)."""
+    gap = " (stamp gap)" if step.gap else ""
+    why = step.reason or step.status.value
+    source = step.source.value.replace("_", " ")
+    return RunWarning(
+        f"odometry at {t_ns} ns: {why}{gap}, motion from {step.source.value}",
+        f"odometry.{step.status.value}" + ("_after_gap" if step.gap else ""),
+        int(t_ns),
+        hint="see the odometry section of the report; odometry.* settings in docs/configuration.md",
+        counted="odometry frames",
+        summary=(
+            f"took their motion from {source}, not from their images (the first: {why}{gap})"
+            if step.status is not OdometryStatus.OK
+            else f"followed a gap in the stereo stamps (motion from {source})"
+        ),
+    )
+
 
 # What a stage that does not run gives: no IMU samples (stamps, accelerations, poses).
 _NO_IMU = (np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4, 4)))
@@ -64,7 +85,7 @@ class _StereoOutcome:
     """A stereo pair computed in the worker: its result, the warnings to say on its turn, and its cost."""
 
     result: StereoResult | None
-    warnings: list[str]
+    warnings: list[RunWarning]
     time_s: float
     cpu_s: float
 
@@ -95,7 +116,7 @@ class Pipeline:
         self.plan = plan_stages(sensors, rig, cfg, visnir_wavelengths_nm=visnir_wavelengths_nm)
         for status in self.plan.values():
             if not status.used:
-                self.warn(f"{status.name.value}: skipped ({status.reason})")
+                self.warn(RunWarning(f"{status.name.value}: skipped ({status.reason})", f"{status.name.value}.skipped"))
         used = {s for s, st in self.plan.items() if st.used}
         self.stereo = StereoStage(rig, cfg.stereo, self.warn) if Stage.STEREO in used else None
         self.external = PoseBuffer()
@@ -119,6 +140,7 @@ class Pipeline:
             EstimationStage(cfg.estimation, with_points=self.stereo is not None) if Stage.ESTIMATION in used else None
         )
         self._n_pairs = 0
+        self._n_pose_samples = 0  # external odometry samples received (the total their warnings count out of)
         self._worker = ThreadPoolExecutor(1, "groundmap-stereo") if self.stereo and cfg.run.concurrent else None
         self._queue: deque[tuple[Message, Future[_StereoOutcome] | None]] = deque()  # in stamp order
         self._jobs = 0  # stereo pairs in the queue
@@ -177,8 +199,19 @@ class Pipeline:
             self.visnir.update(msg)
         elif isinstance(msg, ImuSample) and self.vibration is not None:
             self.vibration.update(msg)
-        elif isinstance(msg, PoseSample) and not self.external.add(msg):
-            self.warn(f"external odometry sample at {msg.t_ns} ns dropped: stamp not after the previous one")
+        elif isinstance(msg, PoseSample):
+            self._n_pose_samples += 1
+            if not self.external.add(msg):
+                self.warn(
+                    RunWarning(
+                        f"external odometry sample at {msg.t_ns} ns dropped: stamp not after the previous one",
+                        "odometry.external_sample_out_of_order",
+                        int(msg.t_ns),
+                        hint="check the odometry stream's stamps (`groundmap info RECORDING`)",
+                        counted="external odometry samples",
+                        summary="were dropped: stamp not after the previous one",
+                    )
+                )
 
     def _take_pair(self) -> bool:
         """Count a stereo pair; False when ``run.stereo_every`` skips it."""
@@ -208,7 +241,16 @@ class Pipeline:
             return
         last = self._pending[-1].t_ns if self._pending else self._poses[-1][0] if self._poses else None
         if last is not None and pair.t_ns <= last:
-            self.warn(f"stereo frame at {pair.t_ns} ns skipped: stamp not after the previous frame")
+            self.warn(
+                RunWarning(
+                    f"stereo frame at {pair.t_ns} ns skipped: stamp not after the previous frame",
+                    "stereo.frame_out_of_order",
+                    int(pair.t_ns),
+                    hint="check the stereo stream's stamps (`groundmap info RECORDING`)",
+                    counted="stereo frames",
+                    summary="were skipped: stamp not after the previous frame",
+                )
+            )
             return
         self._pending.append(_Frame(int(pair.t_ns), result))
         self._advance(final=False)
@@ -226,11 +268,7 @@ class Pipeline:
                 self.world_from_vehicle0 = self._levelling(frame.t_ns)
             frame.world_from_vehicle = self.world_from_vehicle0 @ step.world_from_vehicle
             if step.status is not OdometryStatus.OK or step.gap:
-                self.warn(
-                    f"odometry at {frame.t_ns} ns: {step.reason or step.status.value}"
-                    + (" (stamp gap)" if step.gap else "")
-                    + f", motion from {step.source.value}"
-                )
+                self.warn(_odometry_warning(frame.t_ns, step))
             self._steps.append(step)
             self._poses.append((frame.t_ns, frame.world_from_vehicle))
             self._frames.append(frame)
@@ -332,8 +370,12 @@ class Pipeline:
         patch = self.config.estimation.patch
         geometry = map_geometry(pts, trajectory, self.config.map, patch.footprint_width_m)
         cells = self.visnir.result()[0] if self.visnir else None
+        if self.visnir is not None:
+            self.warnings.totals["VIS-NIR lines"] = self.visnir.n_lines
         self.visnir = None  # the accumulator's tiles: `cells` holds the cells with data
         with_thermal, self.thermal = self.thermal is not None, None
+        records = self._warning_records()
+        warnings = [r.line for r in records]
         inputs = LayerInputs(
             pts,
             attrs.get("rgb", np.zeros((0, 3), np.float32)),
@@ -355,7 +397,8 @@ class Pipeline:
             imu_t_ns=imu_t,
             imu_vertical_mps2=imu_az,
             stages=[self.plan[s] for s in Stage],
-            warnings=self.warnings.result(),
+            warnings=warnings,
+            warning_records=records,
             odometry_steps=self._steps,
             estimation=table,
             changes=changes,
@@ -364,6 +407,21 @@ class Pipeline:
             world_levelled=self.world_levelled,
             imu_attitude=self.vibration.attitude_source if self.vibration is not None else "",
         )
+
+    def _warning_records(self) -> list[WarningRecord]:
+        """Each kind of warning once, with the totals its count is out of and stamps from the run's start."""
+        log = self.warnings
+        log.start_ns = self._span[0] if self._span is not None else None
+        log.totals.update(
+            {
+                "stereo frames": self.plan[Stage.STEREO].count,
+                "odometry frames": self.plan[Stage.ODOMETRY].count,
+                "external odometry samples": self._n_pose_samples,
+            }
+        )
+        if self.vibration is not None:
+            log.totals["IMU samples"] = self.vibration.n_samples
+        return log.records()
 
     def _trajectory(self) -> tuple[Trajectory | None, str]:
         """The run's trajectory in the world frame, and where it came from."""

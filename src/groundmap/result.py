@@ -12,7 +12,7 @@ from groundmap.geometry import FloatArray, Trajectory
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.raster import Layer
 from groundmap.odometry.stereo import OdometryStep
-from groundmap.stage import StageStatus
+from groundmap.stage import StageStatus, WarningRecord
 
 
 @dataclass
@@ -28,7 +28,7 @@ class PipelineResult:
     imu_t_ns: npt.NDArray[np.int64]
     imu_vertical_mps2: FloatArray
     stages: list[StageStatus]
-    warnings: list[str]
+    warnings: list[str]  # each kind of warning once, as the line a person reads (``warning_records[i].line``)
     odometry_steps: list[OdometryStep]
     estimation: PatchTable
     changes: list[Change] = field(default_factory=list)
@@ -36,3 +36,4 @@ class PipelineResult:
     world_from_vehicle0: FloatArray | None = None  # (4, 4) the world frame relative to the first vehicle pose
     world_levelled: bool = False  # True when the IMU's gravity levelled the world (z up)
     imu_attitude: str = ""  # where the IMU orientation came from ("imu quaternion", "imufusion AHRS")
+    warning_records: list[WarningRecord] = field(default_factory=list)  # the warnings, structured (run.json)

@@ -8,8 +8,9 @@ renamed to OUT once run.json is written; a failed or interrupted run leaves OUT 
     OUT/layers/<name>.tif    top-view layers (GeoTIFF, float32 NaN nodata; rgb.tif 3-band uint8)
     OUT/cloud.ply            merged point map, binary PLY with every per-point attribute
     OUT/trajectory.tum       vehicle trajectory (TUM: t_s x y z qx qy qz qw), world = first vehicle pose, levelled
-    OUT/run.json             version, input, sensors used and skipped, per-stage time, real-time factor, warnings,
-                             "complete": true (written last)
+    OUT/run.json             version, input, sensors used and skipped, per-stage time, real-time factor, warnings
+                             (each kind once: "warnings" the lines, "warning_records" code, count, out_of,
+                             first/last stamp, hint), "complete": true (written last)
     OUT/figures/*.png        the report's figures  } written by ``report`` (the CLI passes
     OUT/report.html          self-contained report } groundmap.report.build.write_run_report)
 
@@ -43,6 +44,7 @@ from groundmap.pipeline import Pipeline
 from groundmap.pipeline_config import PipelineConfig
 from groundmap.result import PipelineResult
 from groundmap.rig import Rig
+from groundmap.stage import RunWarning
 from groundmap.types import Sensor
 
 # The free-space pre-flight's estimate of a run's outputs (estimated_run_output_bytes).
@@ -159,7 +161,7 @@ def _run_staged(
     )
     for issue in rec.issues:  # what the reader found (unpaired or unlisted images, outliers, gaps): said, counted
         if not issue.is_error:
-            pipeline.warn(f"{recording}: {issue}")
+            pipeline.warn(RunWarning(f"{recording}: {issue}", f"recording.{issue.kind.value}"))
     total = progress_total(rec, use)
     messages = rec.messages(use)
     if pause_requested():
@@ -241,6 +243,7 @@ def _run_staged(
         "layers": {k: v[1] for k, v in result.layers.items()},
         "outputs": written,
         "warnings": result.warnings,
+        "warning_records": [r.to_dict() for r in result.warning_records],
         "odometry": _odometry_summary(result),
         "patches": len(result.estimation),
         "changes": [

@@ -64,7 +64,11 @@ def run(
         report=write_report,
         overwrite=overwrite,
     )
-    if quiet:  # no progress, no warnings as they came: each kind of warning once, with its count, at the end
+    # The first of each kind was said as it came (not with --quiet); here each kind once, with its count, stamps
+    # and what to do, so a repeated warning is read once, at the end, whatever scrolled by.
+    if doc["warnings"]:
+        if not quiet:
+            con.print(f"[yellow]{len(doc['warnings'])} kind(s) of warning in this run:[/]", highlight=False)
         for w in doc["warnings"]:
             con.print(f"[yellow]warning: {w}[/]", highlight=False, soft_wrap=True)
     print_summary(doc, Console())
@@ -111,7 +115,7 @@ def print_summary(doc: dict[str, Any], con: object) -> None:
     con.print(
         f"recording {doc['recording_duration_s']:.1f} s processed in {doc['wall_time_s']:.1f} s "
         f"(real-time factor {rtf:.2f}); {doc['map_points']} map points; "
-        f"{len(doc['warnings'])} warning(s)"
+        f"{len(doc['warnings'])} kind(s) of warning"
     )
     con.print(
         f"outputs in {doc['output']}: " + ", ".join(doc["outputs"][:12]) + (" ..." if len(doc["outputs"]) > 12 else "")

@@ -25,10 +25,9 @@ from groundmap.io.pages import release_pages
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.layers import CellBandAccumulator, CellBands
 from groundmap.rig import Rig
+from groundmap.stage import RunWarning, Warn
 from groundmap.sync import nearest
 from groundmap.types import ImuSample, ThermalFrame, VisNirLine
-
-Warn = Callable[[str], None]
 
 # The world-anchored accumulation grid of the VIS-NIR spectra: +-BIG_EXTENT_M around the world origin. Cells
 # are aligned to multiples of the cell size, as MapGeometry.covering aligns the final layers, so they map one to
@@ -92,7 +91,18 @@ class ThermalStage:
                 skip_beyond_max_depth=True,  # only the temperatures are used: far points cost nothing
             )
         except GroundmapError as err:
-            self.warn(f"thermal frame at {best.t_ns} ns skipped: {err}")
+            self.warn(
+                RunWarning(
+                    f"thermal frame at {best.t_ns} ns skipped: {err}",
+                    "thermal.frame_skipped",
+                    int(best.t_ns),
+                    hint="the thermal stream must hold the camera's raw 16-bit counts for thermal.radiometric "
+                    "(docs/rig.md); `groundmap info RECORDING` checks its images",
+                    counted="stereo frames",
+                    summary=f"got no temperature: their thermal frame was skipped (the first, at {best.t_ns} ns: "
+                    f"{err})",
+                )
+            )
             return out
         return sample.temperature_degc
 
@@ -182,8 +192,17 @@ class VisNirStage:
         bad = [ln for ln in mine if ln.values.shape != self._line_shape]
         if bad:
             self.warn(
-                f"VIS-NIR lines near {t_ns} ns skipped: {len(bad)} of {len(mine)} are {bad[0].values.shape}, "
-                f"the scanner gives (pixels, bands) = {self._line_shape}"
+                RunWarning(
+                    f"VIS-NIR lines near {t_ns} ns skipped: {len(bad)} of {len(mine)} are {bad[0].values.shape}, "
+                    f"the scanner gives (pixels, bands) = {self._line_shape}",
+                    "visnir.line_shape_mismatch",
+                    int(t_ns),
+                    hint="visnir.n_pixels and the wavelengths in the rig (docs/rig.md) must match the lines recorded",
+                    counted="VIS-NIR lines",
+                    summary=f"were skipped: lines of shape {bad[0].values.shape} came where the scanner gives "
+                    f"(pixels, bands) = {self._line_shape}",
+                    n=len(mine),
+                )
             )
             return np.zeros((0, 3)), np.zeros(0, np.float32), len(mine)
         # Index only the points near the scan line's image: the whole cloud costs several times more.
@@ -207,7 +226,16 @@ class VisNirStage:
                 rays=self._rays,
             )
         except GroundmapError as err:
-            self.warn(f"VIS-NIR lines near {t_ns} ns skipped: {err}")
+            self.warn(
+                RunWarning(
+                    f"VIS-NIR lines near {t_ns} ns skipped: {err}",
+                    "visnir.lines_skipped",
+                    int(t_ns),
+                    counted="VIS-NIR lines",
+                    summary=f"were skipped (the first, near {t_ns} ns: {err})",
+                    n=len(mine),
+                )
+            )
             return none
         if not world.shape[0]:
             return np.zeros((0, 3)), np.zeros(0, np.float32), len(mine)
@@ -234,10 +262,19 @@ class VisNirStage:
         unmatched, self.n_unmatched = self.n_unmatched + len(self._lines), 0
         self._lines = []
         if unmatched:
+            where = (
+                f"farther than {self.config.visnir_tolerance_ns / 1e6:g} ms from any stereo pair (before the first, "
+                "after the last or in a gap of the stereo stream) and are not on the map"
+            )
             self.warn(
-                f"VIS-NIR: {unmatched} of {self.n_lines} lines are farther than "
-                f"{self.config.visnir_tolerance_ns / 1e6:g} ms from any stereo pair (before the first, after the "
-                "last or in a gap of the stereo stream) and are not on the map"
+                RunWarning(
+                    f"VIS-NIR: {unmatched} of {self.n_lines} lines are {where}",
+                    "visnir.lines_unmatched",
+                    hint="fusion.visnir_tolerance_ns sets how far from its stereo pair a line may be",
+                    counted="VIS-NIR lines",
+                    summary=f"are {where}",
+                    n=unmatched,
+                )
             )
         pts = np.concatenate(self._points) if self._points else np.zeros((0, 3))
         values = np.concatenate(self._ndvi) if self._ndvi else np.zeros(0, np.float32)
@@ -259,9 +296,11 @@ class VibrationStage:
         self._last_ns: int | None = None
         self._attitude: AttitudeFilter | None = None
         self.last_attitude: tuple[int, FloatArray] | None = None  # (t_ns, earth_from_imu wxyz) of the last sample
+        self.n_samples = 0  # received: the total the IMU warnings count out of
 
     def update(self, sample: ImuSample) -> None:
         self._pending.append(sample)
+        self.n_samples += 1
 
     def process(self, until_ns: int | None) -> tuple[npt.NDArray[np.int64], FloatArray]:
         """Compensate the samples received before ``until_ns`` (all when None); returns their stamps and
@@ -277,7 +316,18 @@ class VibrationStage:
         if self._last_ns is not None:
             keep &= t > self._last_ns
         if not np.all(keep):
-            self.warn(f"vibration: {int((~keep).sum())} IMU samples with repeated or late stamps dropped")
+            dropped = int((~keep).sum())
+            self.warn(
+                RunWarning(
+                    f"vibration: {dropped} IMU samples with repeated or late stamps dropped",
+                    "imu.samples_out_of_order",
+                    int(t[~keep][0]),
+                    hint="check the IMU stream's stamps (`groundmap info RECORDING`)",
+                    counted="IMU samples",
+                    summary="were dropped: their stamps repeat or come late",
+                    n=dropped,
+                )
+            )
         take = [s for s, k in zip(take, keep, strict=True) if k]
         t = t[keep]
         if t.size == 0:
@@ -288,7 +338,13 @@ class VibrationStage:
         else:
             if self._attitude is None:
                 self._attitude = AttitudeFilter()
-                self.warn("vibration: the IMU gives no orientation; attitude estimated with the Fusion AHRS")
+                self.warn(
+                    RunWarning(
+                        "vibration: the IMU gives no orientation; attitude estimated with the Fusion AHRS",
+                        "imu.no_orientation",
+                        int(t[0]),
+                    )
+                )
             quat = self._attitude.update(t, np.stack([s.gyro_radps for s in take]), acc)
         az = dynamic_acceleration_earth(acc, quat)[:, 2]
         self.last_attitude = (int(t[-1]), np.asarray(quat[-1], dtype=np.float64))
@@ -325,9 +381,15 @@ class VibrationStage:
             return np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 4, 4))
         poses, inside = trajectory.interpolate_with_mask(t, OutOfRange.NAN)
         if not np.all(inside):
+            outside = int((~inside).sum())
             self.warn(
-                f"vibration: {int((~inside).sum())} IMU samples outside the trajectory's time span were not "
-                "placed on the map"
+                RunWarning(
+                    f"vibration: {outside} IMU samples outside the trajectory's time span were not placed on the map",
+                    "imu.samples_outside_trajectory",
+                    counted="IMU samples",
+                    summary="are outside the trajectory's time span and are not on the map",
+                    n=outside,
+                )
             )
         return t[inside], az[inside], poses[inside]
 

@@ -145,13 +145,33 @@ def write_run_report(
             ],
         )
     )
-    if result.warnings:
-        shown = result.warnings[:40]
-        more = len(result.warnings) - len(shown)
+    if result.warning_records:  # each kind of warning once, with its count and stamps (run.json: warning_records)
+        shown = result.warning_records[:40]
+        more = len(result.warning_records) - len(shown)
         summary.paragraphs.append(
-            '<span class="warn">Warnings:</span><br>'
-            + "<br>".join(html.escape(w) for w in shown)
-            + (f"<br>... and {more} more (run.json)" if more else "")
+            '<span class="warn">Warnings</span> (each kind once; times from the start of the run)'
+            + (f"; {more} more kinds in run.json" if more else "")
+        )
+        summary.tables.append(
+            (
+                ("code", "count", "of", "first [s]", "last [s]", "warning", "what to do"),
+                [
+                    (
+                        r.code,
+                        r.count,
+                        "" if r.out_of is None else r.out_of,
+                        "" if r.first_s is None else round(r.first_s, 2),
+                        "" if r.last_s is None else round(r.last_s, 2),
+                        r.message,
+                        r.hint,
+                    )
+                    for r in shown
+                ],
+            )
+        )
+    elif result.warnings:  # a result built without records (older callers): the lines as they are
+        summary.paragraphs.append(
+            '<span class="warn">Warnings:</span><br>' + "<br>".join(html.escape(w) for w in result.warnings[:40])
         )
     sections = [summary]
     if result.geometry is not None and result.layers:
