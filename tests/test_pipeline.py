@@ -246,7 +246,10 @@ def test_8_bit_thermal_images_are_skipped_with_one_warning_not_turned_into_tempe
         cv2.imwrite(str(f), (counts >> 8).astype(np.uint8))
     doc = run_recording(rec, tmp_path / "run", progress=False, report=None)
     said = [w for w in doc["warnings"] if "thermal image is uint8" in w]
-    assert len(said) == 1 and frames[0].parent.name in said[0] and "times in all" in said[0]
+    assert len(said) == 1 and frames[0].parent.name in said[0]
+    (rec,) = [r for r in doc["warning_records"] if r["code"] == "thermal.frame_skipped"]
+    assert said[0].startswith(f"{rec['count']} of {rec['out_of']} stereo frames got no temperature")
+    assert rec["count"] > 1 and rec["first_t_ns"] < rec["last_t_ns"]
     with rasterio.open(tmp_path / "run" / "layers" / "thermal.tif") as src:
         assert np.isnan(src.read(1)).all()
 

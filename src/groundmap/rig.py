@@ -32,6 +32,7 @@ from groundmap.schema import (
     check_mapping,
     choice,
     integer,
+    join,
     mapping,
     matrix,
     number,
@@ -45,6 +46,8 @@ __all__ = [
     "CameraModel",
     "CameraModelName",
     "ImuMount",
+    "PlanckModel",
+    "Radiometric",
     "RadiometricModel",
     "RadiometricModelName",
     "Rig",
@@ -215,6 +218,7 @@ class StereoRig:
 
 class RadiometricModelName(StrEnum):
     LINEAR = "linear"  # t_degc = gain_degc_per_count * counts + offset_degc
+    PLANCK = "planck"  # FLIR radiometric raw counts: the camera's Planck constants, emissivity, reflection, air
 
 
 @dataclass(frozen=True)
@@ -243,12 +247,161 @@ class RadiometricModel:
         c = (np.asarray(t_degc, dtype=np.float64) - self.offset_degc) / self.gain_degc_per_count
         return np.clip(np.rint(c), 0, 65535).astype(np.uint16)
 
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "model": self.model.value,
+            "gain_degc_per_count": self.gain_degc_per_count,
+            "offset_degc": self.offset_degc,
+        }
+
+
+#: FLIR's atmospheric transmission constants as most FLIR cameras publish them (ExifTool AtmosphericTransAlpha1,
+#: AtmosphericTransAlpha2, AtmosphericTransBeta1, AtmosphericTransBeta2, AtmosphericTransX; these are the FLIR
+#: SC660's, the values Thermimage's raw2temp defaults to).
+FLIR_ATMOSPHERE = {"alpha1": 0.006569, "alpha2": 0.01262, "beta1": -0.002276, "beta2": -0.00667, "x": 1.9}
+_KELVIN = 273.15
+
+
+@dataclass(frozen=True)
+class PlanckModel:
+    """FLIR radiometric cameras' raw 16-bit counts -> degrees C (the model FLIR publishes with the counts).
+
+    The camera's factory calibration maps a black body's temperature T (K) to the counts it gives:
+    ``S(T) = R1 / (R2 * (exp(B / T) - F)) - O`` (ExifTool tags PlanckR1, PlanckR2, PlanckB, PlanckF, PlanckO), so
+    ``T = B / ln(R1 / (R2 * (S + O)) + F)``. What reaches the sensor is not the object's black-body signal alone:
+    an object of emissivity E also reflects its surroundings (ReflectedApparentTemperature), the air between
+    transmits tau and emits the rest at AtmosphericTemperature, and an IR window (IRWindowTransmission,
+    IRWindowTemperature) does the same. Counts are linear in radiance, so the recorded counts are
+
+        S_raw = tau2 * (W * (tau1 * (E * S_obj + (1 - E) * S_refl) + (1 - tau1) * S_atm) + (1 - W) * S_win)
+                + (1 - tau2) * S_atm
+
+    with the air split in two halves around the window (tau1 = tau2; Minkina & Dudzik 2009, the conversion of
+    ExifTool's FLIR forum thread and of Thermimage's raw2temp). The object's S_obj is solved from S_raw and turned
+    into its temperature. ``atmospheric_transmission`` gives the whole path's tau directly; without it tau follows
+    from ``object_distance_m``, ``relative_humidity_percent`` and the air temperature with FLIR's constants
+    (:data:`FLIR_ATMOSPHERE`). Temperatures in degrees C; the air and window temperatures default to the reflected
+    one (as FLIR's software does). See docs/rig.md for where each constant is on a camera.
+    """
+
+    planck_r1: float
+    planck_r2: float
+    planck_b: float
+    planck_f: float
+    planck_o: float
+    emissivity: float = 1.0
+    reflected_temperature_degc: float = 20.0
+    atmospheric_temperature_degc: float | None = None  # None: the reflected temperature
+    atmospheric_transmission: float | None = None  # whole path; None: from object distance and humidity
+    object_distance_m: float = 1.0
+    relative_humidity_percent: float = 50.0
+    window_transmission: float = 1.0
+    window_temperature_degc: float | None = None  # None: the reflected temperature
+    atmospheric_trans_alpha1: float = FLIR_ATMOSPHERE["alpha1"]
+    atmospheric_trans_alpha2: float = FLIR_ATMOSPHERE["alpha2"]
+    atmospheric_trans_beta1: float = FLIR_ATMOSPHERE["beta1"]
+    atmospheric_trans_beta2: float = FLIR_ATMOSPHERE["beta2"]
+    atmospheric_trans_x: float = FLIR_ATMOSPHERE["x"]
+    model: RadiometricModelName = RadiometricModelName.PLANCK
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "model", RadiometricModelName(self.model))
+        where = "thermal.radiometric"
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name != "model" and value is not None and not np.isfinite(value):
+                raise RigError(f"{where}.{f.name} must be finite, got {value}")
+        for name in ("planck_r1", "planck_r2", "planck_b"):
+            if not getattr(self, name) > 0:
+                raise RigError(f"{where}.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("emissivity", "window_transmission", "atmospheric_transmission"):
+            value = getattr(self, name)
+            if value is not None and not 0 < value <= 1:
+                raise RigError(f"{where}.{name} must be in (0, 1], got {value}")
+        if self.object_distance_m < 0:
+            raise RigError(f"{where}.object_distance_m must be >= 0, got {self.object_distance_m}")
+        if not 0 <= self.relative_humidity_percent <= 100:
+            raise RigError(
+                f"{where}.relative_humidity_percent must be in [0, 100], got {self.relative_humidity_percent} "
+                "(exiftool -n gives RelativeHumidity as a fraction: multiply by 100)"
+            )
+        g, _ = self._gain_offset_counts
+        if not (np.isfinite(g) and g > 0):
+            raise RigError(f"{where}: emissivity and transmissions give no signal of the object (gain {g})")
+
+    def blackbody_counts(self, t_degc: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        """The counts a black body at ``t_degc`` gives (the factory calibration), float64."""
+        t_k = np.asarray(t_degc, dtype=np.float64) + _KELVIN
+        return self.planck_r1 / (self.planck_r2 * (np.exp(self.planck_b / t_k) - self.planck_f)) - self.planck_o
+
+    @property
+    def air_transmission_half(self) -> float:
+        """tau of half the path (tau1 = tau2), given or from FLIR's humidity model."""
+        if self.atmospheric_transmission is not None:
+            return float(np.sqrt(self.atmospheric_transmission))
+        t = self._air_degc
+        # water vapour from relative humidity and air temperature (FLIR's polynomial, as in ExifTool's thread)
+        h2o = (self.relative_humidity_percent / 100.0) * np.exp(
+            1.5587 + 0.06939 * t - 0.00027816 * t**2 + 0.00000068455 * t**3
+        )
+        d = np.sqrt(self.object_distance_m / 2.0)
+        x = self.atmospheric_trans_x
+        a1 = self.atmospheric_trans_alpha1 + self.atmospheric_trans_beta1 * np.sqrt(h2o)
+        a2 = self.atmospheric_trans_alpha2 + self.atmospheric_trans_beta2 * np.sqrt(h2o)
+        return float(x * np.exp(-d * a1) + (1.0 - x) * np.exp(-d * a2))
+
+    @property
+    def _air_degc(self) -> float:
+        a = self.atmospheric_temperature_degc
+        return self.reflected_temperature_degc if a is None else a
+
+    @property
+    def _gain_offset_counts(self) -> tuple[float, float]:
+        """(g, c0) with ``S_raw = g * S_obj + c0``: what the object's own signal is scaled by, and what the
+        surroundings, the air and the window add."""
+        e, w, tau = self.emissivity, self.window_transmission, self.air_transmission_half
+        win = self.reflected_temperature_degc if self.window_temperature_degc is None else self.window_temperature_degc
+        s_refl, s_atm, s_win = (
+            float(v) for v in self.blackbody_counts([self.reflected_temperature_degc, self._air_degc, win])
+        )
+        gain = tau * w * tau * e
+        offset = tau * (w * (tau * (1.0 - e) * s_refl + (1.0 - tau) * s_atm) + (1.0 - w) * s_win) + (1.0 - tau) * s_atm
+        return gain, offset
+
+    def counts_to_degc(self, counts: npt.ArrayLike) -> npt.NDArray[np.float32]:
+        """Raw counts (any shape, integer or bilinearly sampled) -> degC, float32; NaN where the counts are below
+        what any object temperature gives (the log's argument is not > 1)."""
+        g, c0 = self._gain_offset_counts
+        s_obj = (np.asarray(counts, dtype=np.float64) - c0) / g
+        with np.errstate(divide="ignore", invalid="ignore"):
+            arg = self.planck_r1 / (self.planck_r2 * (s_obj + self.planck_o)) + self.planck_f
+            t = self.planck_b / np.log(arg) - _KELVIN
+        t = np.where((s_obj + self.planck_o > 0) & (arg > 1), t, np.nan)
+        return t.astype(np.float32)
+
+    def degc_to_counts(self, t_degc: npt.ArrayLike) -> npt.NDArray[np.uint16]:
+        """The raw counts an object at ``t_degc`` gives through this scene (the simulator's camera), uint16."""
+        g, c0 = self._gain_offset_counts
+        raw = g * self.blackbody_counts(t_degc) + c0
+        return np.clip(np.rint(np.nan_to_num(raw, nan=0.0)), 0, 65535).astype(np.uint16)
+
+    def to_dict(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"model": self.model.value}
+        for f in dataclasses.fields(self):
+            if f.name != "model" and (value := getattr(self, f.name)) is not None:
+                d[f.name] = value
+        return d
+
+
+#: A thermal camera's counts-to-degrees model: linear (gain, offset) or FLIR's Planck model.
+Radiometric = RadiometricModel | PlanckModel
+
 
 @dataclass(frozen=True, eq=False)
 class ThermalCamera:
     camera: CameraModel
     thermal_from_left: FloatArray
-    radiometric: RadiometricModel = field(default_factory=RadiometricModel)
+    radiometric: Radiometric = field(default_factory=RadiometricModel)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "thermal_from_left", _transform(self.thermal_from_left, "thermal.thermal_from_left"))
@@ -353,15 +506,10 @@ class Rig:
                 "right_from_left": self.stereo.right_from_left.tolist(),
             }
         if self.thermal is not None:
-            r = self.thermal.radiometric
             d["thermal"] = {
                 "camera": self.thermal.camera.to_dict(),
                 "thermal_from_left": self.thermal.thermal_from_left.tolist(),
-                "radiometric": {
-                    "model": r.model.value,
-                    "gain_degc_per_count": r.gain_degc_per_count,
-                    "offset_degc": r.offset_degc,
-                },
+                "radiometric": self.thermal.radiometric.to_dict(),
             }
         if self.visnir is not None:
             d["visnir"] = {
@@ -409,12 +557,7 @@ class Rig:
                 s["right_from_left"],
             )
         if (t := r["thermal"]) is not None:
-            rad = t["radiometric"] or {}
-            radiometric = RadiometricModel(
-                gain_degc_per_count=rad.get("gain_degc_per_count", 0.1),
-                offset_degc=rad.get("offset_degc", -100.0),
-                model=RadiometricModelName(rad.get("model", "linear")),
-            )
+            radiometric = t["radiometric"] or RadiometricModel()  # parsed by _radiometric (its model's keys)
             thermal = ThermalCamera(
                 CameraModel.from_dict(t["camera"], "thermal.camera"), t["thermal_from_left"], radiometric
             )
@@ -680,6 +823,68 @@ WAVELENGTH_GRID_SCHEMA: dict[str, Field] = {
     "step_nm": Field(number(positive=True), required=True),
     "count": Field(integer(lo=1), required=True),
 }
+_RADIOMETRIC_MODEL = Field(choice((m.value for m in RadiometricModelName), "radiometric model"), default="linear")
+#: thermal.radiometric with ``model: linear`` (the default).
+LINEAR_RADIOMETRIC_SCHEMA: dict[str, Field] = {
+    "model": _RADIOMETRIC_MODEL,
+    "gain_degc_per_count": Field(number(nonzero=True), default=0.1),
+    "offset_degc": Field(number(), default=-100.0),
+}
+#: thermal.radiometric with ``model: planck``: FLIR's constants (exiftool -Planck* -Emissivity ... IMAGE).
+PLANCK_RADIOMETRIC_SCHEMA: dict[str, Field] = {
+    "model": _RADIOMETRIC_MODEL,
+    **{k: Field(number(positive=True), required=True) for k in ("planck_r1", "planck_r2", "planck_b")},
+    "planck_f": Field(number(), required=True),
+    "planck_o": Field(number(), required=True),
+    "emissivity": Field(number(positive=True, hi=1.0), default=1.0),
+    "reflected_temperature_degc": Field(number(lo=-_KELVIN), default=20.0),
+    "atmospheric_temperature_degc": Field(number(lo=-_KELVIN)),
+    "atmospheric_transmission": Field(number(positive=True, hi=1.0)),
+    "object_distance_m": Field(number(lo=0.0)),
+    "relative_humidity_percent": Field(number(lo=0.0, hi=100.0)),
+    "window_transmission": Field(number(positive=True, hi=1.0), default=1.0),
+    "window_temperature_degc": Field(number(lo=-_KELVIN)),
+    **{f"atmospheric_trans_{k}": Field(number(), default=v) for k, v in FLIR_ATMOSPHERE.items()},
+}
+
+
+def _radiometric(value: Any, where: str) -> Radiometric:
+    """thermal.radiometric: its ``model`` first, then that model's keys (a key of the other model is unknown)."""
+    model = value.get("model") if isinstance(value, dict) else None
+    name = RadiometricModelName(
+        _RADIOMETRIC_MODEL.check(model, join(where, "model")) if model is not None else "linear"
+    )
+    # A key of the other model is a model mixed up, not a typo: say so (constants without ``model: planck`` would
+    # otherwise be refused as unknown keys, or worse, read as the linear model's defaults if dropped)
+    mine, other = (
+        (LINEAR_RADIOMETRIC_SCHEMA, PLANCK_RADIOMETRIC_SCHEMA)
+        if name is RadiometricModelName.LINEAR
+        else (PLANCK_RADIOMETRIC_SCHEMA, LINEAR_RADIOMETRIC_SCHEMA)
+    )
+    for key in value if isinstance(value, dict) else ():
+        if key in other and key not in mine:
+            hint = (
+                "(add model: planck)" if name is RadiometricModelName.LINEAR else "(docs/rig.md, thermal.radiometric)"
+            )
+            other_name = "planck" if name is RadiometricModelName.LINEAR else "linear"
+            raise FieldError(join(where, key), f"a key of the {other_name} model, not of model: {name.value} {hint}")
+    if name is RadiometricModelName.LINEAR:
+        r = check_mapping(value, where, LINEAR_RADIOMETRIC_SCHEMA)
+        return RadiometricModel(r["gain_degc_per_count"], r["offset_degc"], name)
+    r = check_mapping(value, where, PLANCK_RADIOMETRIC_SCHEMA)
+    if r["atmospheric_transmission"] is not None and (
+        r["object_distance_m"] is not None or r["relative_humidity_percent"] is not None
+    ):
+        raise FieldError(
+            join(where, "atmospheric_transmission"),
+            "give the air's transmission or object_distance_m / relative_humidity_percent to compute it, not both",
+        )
+    r["object_distance_m"] = 1.0 if r["object_distance_m"] is None else r["object_distance_m"]
+    r["relative_humidity_percent"] = 50.0 if r["relative_humidity_percent"] is None else r["relative_humidity_percent"]
+    del r["model"]
+    return PlanckModel(**r)
+
+
 #: rig.yaml, schema version 1 (docs/rig.md).
 RIG_SCHEMA: dict[str, Field] = {
     "groundmap_rig": Field(integer(lo=1), required=True),
@@ -699,17 +904,7 @@ RIG_SCHEMA: dict[str, Field] = {
             {
                 "camera": Field(any_value, required=True),
                 "thermal_from_left": Field(_TRANSFORM, required=True),
-                "radiometric": Field(
-                    mapping(
-                        {
-                            "model": Field(
-                                choice((m.value for m in RadiometricModelName), "radiometric model"), default="linear"
-                            ),
-                            "gain_degc_per_count": Field(number(nonzero=True), default=0.1),
-                            "offset_degc": Field(number(), default=-100.0),
-                        }
-                    )
-                ),
+                "radiometric": Field(_radiometric),
             }
         )
     ),
