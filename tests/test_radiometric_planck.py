@@ -3,13 +3,18 @@ them (issue 17, item 4), checked against FLIR's own software, both directions, a
 
 from __future__ import annotations
 
+import shutil
+
+import cv2
 import numpy as np
 import pytest
+import rasterio
 import yaml
 
 from groundmap.errors import RigError
 from groundmap.fusion.thermal import sample_thermal
 from groundmap.rig import PlanckModel, RadiometricModel, Rig, ThermalCamera
+from groundmap.runner import run_recording
 from test_fusion_thermal import _away_from_disc_edge, _plane_points, _render_counts, _temperature_degc, _thermal_camera
 
 # The FLIR SC660 of gtatters/ThermimageCalibration (IguanaImageData/IguanaImage.jpg): its Planck constants as
@@ -194,3 +199,28 @@ def test_an_unusable_constant_set_is_refused_when_built_in_code() -> None:
         PlanckModel(**{**SC660, "planck_r2": 0.0})
     with pytest.raises(RigError, match=r"thermal.radiometric.relative_humidity_percent must be in \[0, 100\]"):
         PlanckModel(**SC660, relative_humidity_percent=150.0)
+
+
+def test_a_run_on_flir_raw_counts_maps_the_temperatures_the_linear_counts_give(sim_recording, sim_run, tmp_path):
+    """The same recording, its thermal frames rewritten as a FLIR SC660's raw counts of the same temperatures and
+    its rig given the Planck model: the run's thermal layer is the linear run's, to the counts' resolution."""
+    rec = shutil.copytree(sim_recording, tmp_path / "rec")
+    rig_doc = yaml.safe_load((rec / "rig.yaml").read_text())
+    linear = Rig.from_dict(rig_doc).thermal
+    assert linear is not None and isinstance(linear.radiometric, RadiometricModel)
+    planck = PlanckModel(**SC660, emissivity=0.95)
+    for f in sorted((rec / "thermal0" / "data").glob("*.png")):
+        counts = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
+        cv2.imwrite(str(f), planck.degc_to_counts(linear.radiometric.counts_to_degc(counts)))
+    rig_doc["thermal"]["radiometric"] = planck.to_dict()
+    (rec / "rig.yaml").write_text(yaml.safe_dump(rig_doc))
+    run_recording(rec, tmp_path / "run", progress=False, report=None)
+    with (
+        rasterio.open(sim_run / "layers" / "thermal.tif") as a,
+        rasterio.open(tmp_path / "run" / "layers" / "thermal.tif") as b,
+    ):
+        t_linear, t_planck = a.read(1), b.read(1)
+    both = np.isfinite(t_linear) & np.isfinite(t_planck)
+    assert both.sum() > 0.9 * np.isfinite(t_linear).sum() > 100
+    # SC660 counts are ~0.06 degC apart at 20-30 degC, the simulator's linear counts 0.1 degC
+    assert np.max(np.abs(t_planck[both] - t_linear[both])) < 0.15
