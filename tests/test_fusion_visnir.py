@@ -17,6 +17,7 @@ from groundmap.geometry import Trajectory, make_transform
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.layers import CellSpectra
 from groundmap.rig import CameraModel, Rig, StereoRig, VisNirScanner
+from groundmap.stage import RunWarning
 from groundmap.types import VisNirLine
 
 W, H = 320, 240
@@ -275,7 +276,7 @@ def test_lines_no_stereo_frame_places_are_said_once_with_their_count() -> None:
     cam, scanner, traj, vfl = _left(), _scanner(), _trajectory(), _vehicle_from_left()
     right = CameraModel(W, H, cam.K, cam.dist, name="right")
     rig = Rig(vehicle_from_left=vfl, stereo=StereoRig(cam, right, make_transform(t=[-0.04, 0, 0])), visnir=scanner)
-    said: list[str] = []
+    said: list[str | RunWarning] = []
     stage = VisNirStage(rig, FusionConfig(visnir_band_px=40.0), WL_NM, 0.02, said.append)
     t_stereo = 500_000_000
     uv, pts = _stereo_frame(t_stereo)
@@ -288,7 +289,7 @@ def test_lines_no_stereo_frame_places_are_said_once_with_their_count() -> None:
     stage.result()
     unmatched = int(np.count_nonzero(np.abs(t_lines - t_stereo) > 100_000_000))
     assert n + unmatched == t_lines.size and unmatched > 20
-    assert said == [
+    assert [w.message if isinstance(w, RunWarning) else w for w in said] == [
         f"VIS-NIR: {unmatched} of {t_lines.size} lines are farther than 100 ms from any stereo pair (before the "
         "first, after the last or in a gap of the stereo stream) and are not on the map"
     ]
