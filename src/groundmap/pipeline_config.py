@@ -21,12 +21,12 @@ from groundmap.estimation.config import EstimationConfig
 from groundmap.fusion.config import FusionConfig
 from groundmap.mapping.config import MapConfig
 from groundmap.odometry.stereo import OdometryConfig
-from groundmap.stereo.config import StereoConfig
+from groundmap.stereo.config import AUTO, StereoConfig
 
 #: The stereo stage of a run: the native ground-band matcher (docs/stereo.md "Native SGM": 4x less CPU than
 #: OpenCV SGBM_3WAY at 1600x1200 with ground and obstacle bad-2 no worse). ``stereo.backend: opencv-sgbm`` with
 #: ``stereo.ground_band: false`` selects the previous default.
-PIPELINE_STEREO = StereoConfig(backend="native-sgm", ground_band=True)
+PIPELINE_STEREO = StereoConfig(backend="native-sgm", ground_band=True, max_depth_m=AUTO, max_disparity_px=AUTO)
 
 
 @dataclass(frozen=True)

@@ -39,7 +39,7 @@ def stage_progress(console: Any, quiet: bool) -> Iterator[Callable[[str, int, in
 # What a simulated recording takes on disk per simulated second (measured: demo 25 MB/s with truth disparity for
 # every frame, paper 210 MB/s), with margin; for the free-space pre-flight (docs/reliability.md). Calibration:
 # the demo set measured 245 MB; the paper one is scaled by its pixel count.
-SIM_BYTES_PER_S = {"demo": 35_000_000, "paper": 280_000_000}
+SIM_BYTES_PER_S = {"demo": 35_000_000, "paper": 280_000_000, "car": 70_000_000}
 SIM_CALIBRATION_BYTES = {"demo": 300_000_000, "paper": 2_000_000_000}  # demo measured: 245 MB
 
 
@@ -66,11 +66,12 @@ def register(app: typer.Typer) -> None:
         help=(
             "Simulate a field run of the sensor box and write it as a recording folder with ground truth in "
             "OUT/truth/ (docs/simulator.md).\n\nScenarios: grass-to-paved (10 s grass, then paved road), grass, paved, "
-            "ploughed, tour (all three, obstacles, a curve), loop (laps of a 4 m circle on grass), calibration "
+            "ploughed, tour (all three, obstacles, a curve), road (a car's paved street, 8 m/s; --profile car), loop (laps of a 4 m circle on grass), calibration "
             "(checkerboard, heated board and lamp-sweep "
             "sequences).\n\nExamples:\n\n  groundmap simulate runs/sim1 --scenario grass-to-paved --profile demo\n\n"
             "  groundmap simulate runs/tour --scenario tour --duration-s 40 --seed 3\n\n"
             "  groundmap simulate runs/paper --scenario grass --profile paper --duration-s 5\n\n"
+            "  groundmap simulate runs/car --scenario road --profile car --duration-s 5\n\n"
             "  groundmap simulate runs/calib --scenario calibration\n\n"
             "  groundmap simulate runs/sim.bag --format rosbag1   (also rosbag2, mcap: the recording as a bag)"
         ),
@@ -84,7 +85,8 @@ def simulate(
         None, "--duration-s", "-d", help="Simulated seconds (default: the scenario's own duration)."
     ),
     profile: str = typer.Option(
-        "demo", "--profile", "-p", help="demo (640x480, 320 px x 41 bands) or paper (1600x1200, 1920 px x 301 bands)."
+        "demo", "--profile", "-p", help="demo (640x480, 320 px x 41 bands), paper (1600x1200, 1920 px x 301 bands) or car (forward stereo "
+        "1242x375 at 1.65 m, 10 Hz, IMU; no thermal / VIS-NIR: use --scenario road).",
     ),
     seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same recording."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),

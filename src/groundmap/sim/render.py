@@ -28,7 +28,7 @@ AMBIENT = 0.3
 EXPOSURE = 2.4
 SKY_RGB = np.array([0.80, 0.86, 0.95])
 SKY_DEGC = -20.0
-MAX_RANGE_M = 40.0
+MAX_RANGE_M = 40.0  # the rover profiles' ray length (Profile.max_range_m)
 
 
 def pixel_rays(camera: CameraModel) -> FloatArray:
@@ -72,18 +72,21 @@ class Renderer:
     lib: SpectralLibrary = field(default_factory=library)
 
     def __post_init__(self) -> None:
-        assert self.rig.stereo is not None and self.rig.thermal is not None and self.rig.visnir is not None
+        assert self.rig.stereo is not None
         st = self.rig.stereo
+        self.max_range_m = self.profile.max_range_m
         self.rays_left = pixel_rays(st.left)
         self.rays_right = pixel_rays(st.right)
-        self.rays_thermal = pixel_rays(self.rig.thermal.camera)
         self.rect = StereoRectification.from_rig(st)
         self.rays_rect = self.rect.rays_in_left().reshape(-1, 3)
-        self.rays_visnir = undistorted_rays(st.left, self.rig.visnir.line_in_left_px())
         self.left_from_right = np.linalg.inv(st.right_from_left)
-        self.left_from_thermal = np.linalg.inv(self.rig.thermal.thermal_from_left)
         self.E_rgb = self.lib.rgb_matrix()
-        self.E_bands = self.lib.band_matrix(self.rig.visnir.wavelengths_nm, self.profile.visnir_fwhm_nm)
+        if self.rig.thermal is not None:  # the thermal camera and the VIS-NIR scanner are optional (car profile)
+            self.rays_thermal = pixel_rays(self.rig.thermal.camera)
+            self.left_from_thermal = np.linalg.inv(self.rig.thermal.thermal_from_left)
+        if self.rig.visnir is not None:
+            self.rays_visnir = undistorted_rays(st.left, self.rig.visnir.line_in_left_px())
+            self.E_bands = self.lib.band_matrix(self.rig.visnir.wavelengths_nm, self.profile.visnir_fwhm_nm)
         self.obstacles = self.terrain.obstacle_by_id()
         recipes = RECIPES.astype(np.float64)
         gamma_lut = (np.linspace(0.0, 1.0, 4096) ** (1 / 2.2) * 255.0).astype(np.float32)
@@ -104,7 +107,7 @@ class Renderer:
         """Cast camera rays (N, 3) from a camera pose; returns t (N,), origins (N, 3), normals, ids."""
         d = rays_cam @ world_from_cam[:3, :3].T
         o = np.broadcast_to(world_from_cam[:3, 3], d.shape)
-        t, nrm, ids = self.terrain.scene.cast(o, d, MAX_RANGE_M, self.n_threads)
+        t, nrm, ids = self.terrain.scene.cast(o, d, self.max_range_m, self.n_threads)
         return t, o + np.nan_to_num(t)[:, None] * d, nrm, ids
 
     def surface(
@@ -144,7 +147,7 @@ class Renderer:
         FloatArray, npt.NDArray[np.float32], npt.NDArray[np.int32], npt.NDArray[np.uint8], npt.NDArray[np.float32]
     ]:
         """Native cast + surface lookup (obstacles with their material and the fields their look gives)."""
-        return self.terrain.scene.render(world_from_cam, rays, MAX_RANGE_M, self.n_threads)
+        return self.terrain.scene.render(world_from_cam, rays, self.max_range_m, self.n_threads)
 
     def rgb_noise(self, camera: CameraModel, rng: np.random.Generator) -> npt.NDArray[np.float32]:
         """(H*W, 3) float32 sensor noise (DN) of one colour image, drawn from ``rng``."""
@@ -169,7 +172,7 @@ class Renderer:
         """
         if noise is None:
             noise = self.rgb_noise(camera, rng)
-        out = self.terrain.scene.render_rgb(world_from_cam, rays, self.shading_rgb, noise, MAX_RANGE_M, self.n_threads)
+        out = self.terrain.scene.render_rgb(world_from_cam, rays, self.shading_rgb, noise, self.max_range_m, self.n_threads)
         return np.asarray(out.reshape(camera.height_px, camera.width_px, 3), dtype=np.uint8)
 
     def render_rgb_unfused(
@@ -201,7 +204,7 @@ class Renderer:
 
     def render_disparity(self, world_from_left: FloatArray) -> npt.NDArray[np.float32]:
         """(H, W) float32 truth disparity in rectified left geometry (d = f B / z_rect), NaN where no surface."""
-        t = self.terrain.scene.render_depth(world_from_left, self.rays_rect, MAX_RANGE_M, self.n_threads)
+        t = self.terrain.scene.render_depth(world_from_left, self.rays_rect, self.max_range_m, self.n_threads)
         # rays have z_rect = 1, so t = z_rect
         w, h = self.rect.size_px
         return self.rect.disparity_from_depth(t).reshape(h, w)
@@ -223,7 +226,7 @@ class Renderer:
         nl, P = T.shape[0], self.rays_visnir.shape[0]
         d = np.einsum("lij,pj->lpi", T[:, :3, :3], self.rays_visnir).reshape(-1, 3)
         o = np.repeat(T[:, :3, 3], P, axis=0)
-        t, nrm, ids = self.terrain.scene.cast(o, d, MAX_RANGE_M, self.n_threads)
+        t, nrm, ids = self.terrain.scene.cast(o, d, self.max_range_m, self.n_threads)
         s = self.surface(t, o + np.nan_to_num(t)[:, None] * d, nrm, ids)
         flat = AMBIENT + (1 - AMBIENT) * SUN_DIRECTION[2]
         refl = (s.abund @ self.E_bands) * (s.albedo * s.shade / flat)[:, None]

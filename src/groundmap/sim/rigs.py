@@ -52,15 +52,73 @@ class Profile:
     visnir_noise: float = 0.003
     accel_noise_mps2: float = 0.005
     gyro_noise_radps: float = 0.002
+    # The mount and the sensors carried (the rover's box by default; docs/simulator.md "Profiles").
+    left_in_vehicle_m: tuple[float, float, float] = LEFT_IN_VEHICLE_M
+    pitch_down_deg: float = CAMERA_PITCH_DOWN_DEG
+    baseline_m: float = BASELINE_M
+    stereo_hz: float = RATES_HZ["stereo"]
+    thermal: bool = True
+    visnir: bool = True
+    imu_in_vehicle_m: tuple[float, float, float] = IMU_IN_VEHICLE_M
+    wheelbase_m: float = 0.40  # the chassis the motion model's four wheels sit on
+    track_m: float = 0.60
+    view_range_m: float = 8.0  # horizontal ground distance to which the terrain is built around the frustum
+    max_range_m: float = 40.0  # ray length of the renderer (beyond: sky)
+    terrain_half_width_m: float | None = None  # the terrain's lateral half width around the path (None: the view)
+    truth_cell_m: float = 0.01
 
     @property
     def wavelengths_nm(self) -> FloatArray:
         return np.asarray(self.visnir_start_nm + self.visnir_step_nm * np.arange(self.visnir_bands), np.float64)
 
+    @property
+    def rates_hz(self) -> dict[str, float]:
+        """Sample rates per sensor of this profile."""
+        return {**RATES_HZ, "stereo": self.stereo_hz}
+
+    @property
+    def stream_rates_hz(self) -> dict[str, float]:
+        """Nominal rates per recording stream written (FolderWriter keys); absent sensors left out."""
+        rates = {**STREAM_RATES_HZ, "left": self.stereo_hz, "right": self.stereo_hz}
+        return {k: v for k, v in rates.items() if (k != "thermal" or self.thermal) and (k != "visnir" or self.visnir)}
+
+
+#: The car (issue 17): a forward-looking stereo pair as on the KITTI car (1242x375, f ~720 px, 0.54 m baseline,
+#: 1.65 m above the road, 10 Hz), pitched 5 deg down, with an IMU; no thermal camera or VIS-NIR scanner (the rig
+#: makes every sensor optional). The terrain is built 60 m ahead, past the 47 m the automatic depth limit keeps
+#: (docs/stereo.md "Mount geometry"), on 2 cm cells: a pixel sees 6 mm across at the image's bottom edge and 6 cm
+#: at the depth limit; ±15 m across the road (beyond: sky). The cameras sit on the car's centre line.
+CAR_PROFILE = Profile(
+    "car",
+    1242,
+    375,
+    720.0,
+    0,
+    400.0,
+    15.0,
+    0,
+    15.0,
+    0.02,
+    2,
+    left_in_vehicle_m=(1.20, 0.27, 1.65),
+    pitch_down_deg=5.0,
+    baseline_m=0.54,
+    stereo_hz=10.0,
+    thermal=False,
+    visnir=False,
+    imu_in_vehicle_m=(0.0, 0.0, 0.50),
+    wheelbase_m=2.70,
+    track_m=1.60,
+    view_range_m=60.0,
+    max_range_m=80.0,
+    terrain_half_width_m=15.0,
+    truth_cell_m=0.04,
+)
 
 PROFILES: dict[str, Profile] = {
     "demo": Profile("demo", 640, 480, 560.0, 320, 400.0, 15.0, 41, 15.0, 0.005, 1),
     "paper": Profile("paper", 1600, 1200, 1400.0, 1920, 400.0, 2.0, 301, 8.0, 0.005, 4),
+    "car": CAR_PROFILE,
 }
 
 
@@ -74,11 +132,13 @@ def _rot(rx_deg: float, ry_deg: float, rz_deg: float) -> FloatArray:
     return np.asarray(Rotation.from_euler("xyz", [rx_deg, ry_deg, rz_deg], degrees=True).as_matrix())
 
 
-def vehicle_from_left() -> FloatArray:
-    """Left camera optical frame in the vehicle frame: forward, pitched down by CAMERA_PITCH_DOWN_DEG."""
+def vehicle_from_left(
+    pitch_down_deg: float = CAMERA_PITCH_DOWN_DEG, left_in_vehicle_m: tuple[float, float, float] = LEFT_IN_VEHICLE_M
+) -> FloatArray:
+    """Left camera optical frame in the vehicle frame: forward, pitched down by ``pitch_down_deg``."""
     R0 = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # columns: cam x, y, z in vehicle
-    Ry = Rotation.from_euler("y", CAMERA_PITCH_DOWN_DEG, degrees=True).as_matrix()  # nose-down about vehicle y
-    return make_transform(Ry @ R0, LEFT_IN_VEHICLE_M)
+    Ry = Rotation.from_euler("y", pitch_down_deg, degrees=True).as_matrix()  # nose-down about vehicle y
+    return make_transform(Ry @ R0, left_in_vehicle_m)
 
 
 def scanner_geometry(profile: Profile) -> tuple[FloatArray, FloatArray, float]:
@@ -125,7 +185,8 @@ def fit_scan_line(
 
 
 def make_rig(profile: Profile) -> Rig:
-    """The simulated rig for a profile (mild radtan distortion, a slightly rotated right camera, 40 mm baseline)."""
+    """The simulated rig for a profile (mild radtan distortion, a slightly rotated right camera, the profile's
+    baseline, mount and sensors)."""
     s = profile.width_px / 640.0
     f = profile.focal_px
     K_left = np.array(
@@ -149,22 +210,28 @@ def make_rig(profile: Profile) -> Rig:
         profile.width_px, profile.height_px, K_right, np.array([-0.075, 0.025, -1e-4, 1.5e-4, 0.0]), name="right"
     )
     R_rl = _rot(0.25, -0.40, 0.15)  # right_from_left rotation: a fraction of a degree about each axis
-    c_right_in_left = np.array([BASELINE_M, 0.0004, -0.0003])
+    c_right_in_left = np.array([profile.baseline_m, 0.0004, -0.0003])
     right_from_left = make_transform(R_rl, -R_rl @ c_right_in_left)
-    K_th = np.array([[235.0, 0.0, 80.6], [0.0, 235.3, 59.2], [0.0, 0.0, 1.0]])
-    thermal_cam = CameraModel(160, 120, K_th, np.array([-0.15, 0.05, 3e-4, -2e-4, 0.0]), name="thermal")
-    left_from_thermal = make_transform(_rot(0.6, -0.4, 0.3), [0.021, 0.034, 0.004])
-    thermal = ThermalCamera(thermal_cam, invert(left_from_thermal))
-    v_from_left = vehicle_from_left()
-    u, v = fit_scan_line(profile, left, v_from_left)
-    visnir = VisNirScanner(profile.visnir_pixels, profile.wavelengths_nm, u, v)
-    imu = ImuMount(make_transform(_rot(0.3, -0.2, 0.4), IMU_IN_VEHICLE_M))
+    thermal = None
+    if profile.thermal:
+        K_th = np.array([[235.0, 0.0, 80.6], [0.0, 235.3, 59.2], [0.0, 0.0, 1.0]])
+        thermal_cam = CameraModel(160, 120, K_th, np.array([-0.15, 0.05, 3e-4, -2e-4, 0.0]), name="thermal")
+        left_from_thermal = make_transform(_rot(0.6, -0.4, 0.3), [0.021, 0.034, 0.004])
+        thermal = ThermalCamera(thermal_cam, invert(left_from_thermal))
+    v_from_left = vehicle_from_left(profile.pitch_down_deg, profile.left_in_vehicle_m)
+    visnir = None
+    if profile.visnir:
+        u, v = fit_scan_line(profile, left, v_from_left)
+        visnir = VisNirScanner(profile.visnir_pixels, profile.wavelengths_nm, u, v)
+    imu = ImuMount(make_transform(_rot(0.3, -0.2, 0.4), profile.imu_in_vehicle_m))
     return Rig(
         vehicle_from_left=v_from_left,
         stereo=StereoRig(left, right, right_from_left),
         thermal=thermal,
         visnir=visnir,
         imu=imu,
-        clock_offsets_ns=dict(CLOCK_OFFSETS_NS),
+        clock_offsets_ns={
+            k: v for k, v in CLOCK_OFFSETS_NS.items() if (k != "thermal" or profile.thermal) and (k != "visnir" or profile.visnir)
+        },
         name=f"groundmap-sim-{profile.name}",
     )

@@ -74,6 +74,7 @@ class Scenario:
     obstacles: tuple[Obstacle, ...] = ()
     manholes: tuple[tuple[float, float, float], ...] = ()  # (x, y, radius_m), flush in the ground
     params: dict[str, float] = field(default_factory=dict)
+    speed_mps: float = SPEED_MPS  # the constant speed the path is driven at
 
     # ------------------------------------------------------------------ ground layout
     def ground_material(self, x_m: npt.ArrayLike, y_m: npt.ArrayLike) -> npt.NDArray[np.uint8]:
@@ -85,6 +86,8 @@ class Scenario:
             out[...] = {"grass": Material.GRASS, "paved": Material.PAVED, "ploughed": Material.PLOUGHED}[self.layout]
         elif self.layout == "grass-to-paved":
             out[...] = np.where(x < self.params["boundary_x_m"], Material.GRASS, Material.PAVED)
+        elif self.layout == "road":
+            out[...] = np.where(np.abs(y) <= self.params["road_half_width_m"], Material.PAVED, Material.GRASS)
         elif self.layout == "tour":
             bx, by = self.params["boundary_x_m"], self.params["boundary_y_m"]
             out[...] = np.where(x < bx, Material.GRASS, np.where(y < by, Material.PAVED, Material.PLOUGHED))
@@ -113,7 +116,7 @@ class Scenario:
         s0 = 0.0
         segs = list(self.segments)
         total = sum(seg[1] if seg[0] == 0 else abs(seg[1] * seg[2]) for seg in segs)
-        need = SPEED_MPS * duration_s + 1.0
+        need = self.speed_mps * duration_s + 1.0
         if need > total:
             segs.append((0.0, need - total))
         for k, seg in enumerate(segs):
@@ -169,6 +172,21 @@ SCENARIOS: dict[str, Scenario] = {
         ((ARC, LOOP_RADIUS_M, 2 * np.pi * 200),),
         "grass",
         60.0,
+    ),
+    # The car's scenario (issue 17, docs/simulator.md): a straight stone-paved street 7 m wide between grass
+    # verges, driven at 8 m/s (29 km/h, a residential street) with a few poles at its edges.
+    "road": Scenario(
+        "road",
+        "a car at 8 m/s on a straight paved street 7 m wide between grass verges, poles at its edges",
+        ((LINE, 200.0),),
+        "road",
+        5.0,
+        obstacles=tuple(
+            Obstacle("cylinder", Material.POLE, 26.0, p0=(x, y, -0.1), p1=(x, y, 2.5), radius_m=0.08)
+            for x, y in ((18.0, 4.2), (34.0, -4.2), (50.0, 4.2), (66.0, -4.2), (82.0, 4.2))
+        ),
+        params={"road_half_width_m": 3.5},
+        speed_mps=8.0,
     ),
     "tour": Scenario(
         "tour",

@@ -25,14 +25,13 @@ from groundmap.sim.rigs import (
     CLOCK_OFFSETS_NS,
     RATES_HZ,
     STAMP_JITTER_NS,
-    STREAM_RATES_HZ,
+    Profile,
     get_profile,
     make_rig,
 )
 from groundmap.sim.scenario import (
     CHASSIS_LENGTH_M,
     CHASSIS_WIDTH_M,
-    SPEED_MPS,
     TARGET_RMS_VERTICAL_ACCEL_MPS2,
     Material,
     Scenario,
@@ -50,9 +49,10 @@ PHASE_S = {"stereo": 0.013, "thermal": 0.021, "visnir": 0.0031, "imu": 0.0007}
 ProgressFn = Callable[[str, int, int], None]
 
 
-def sample_times(sensor: str, duration_s: float) -> FloatArray:
-    """True capture times (s from the run start) of a sensor at its rate over [0, duration_s]."""
-    rate = RATES_HZ[sensor]
+def sample_times(sensor: str, duration_s: float, rates_hz: dict[str, float] | None = None) -> FloatArray:
+    """True capture times (s from the run start) of a sensor at its rate (default: the rover's) over
+    [0, duration_s]."""
+    rate = (rates_hz or RATES_HZ)[sensor]
     n = int(np.floor((duration_s - PHASE_S[sensor]) * rate)) + 1
     return PHASE_S[sensor] + np.arange(max(n, 0)) / rate
 
@@ -69,7 +69,7 @@ def terrain_bounds(
 ) -> tuple[float, float, float, float]:
     """Bounding box of everything the cameras can see over the run (flat-ground frustum footprint + margin)."""
     t = np.arange(-0.5, duration_s + 0.75, 0.25)
-    x, y, yaw = scenario.path(SPEED_MPS * t, duration_s + 0.5)
+    x, y, yaw = scenario.path(scenario.speed_mps * t, duration_s + 0.5)
     pts = left_ray_fn(yaw)  # (T, K, 2) offsets in world for each pose (rotation applied)
     X = x[:, None] + pts[..., 0]
     Y = y[:, None] + pts[..., 1]
@@ -79,8 +79,12 @@ def terrain_bounds(
     return x0, y0, x1, y1
 
 
-def build_world(scen: Scenario, dur: float, cell_m: float, seed: int, rig: Rig) -> tuple[Terrain, Motion]:
-    """The terrain (covering everything the left camera can see during the run) and the vehicle's motion."""
+def build_world(
+    scen: Scenario, dur: float, cell_m: float, seed: int, rig: Rig, profile: Profile | None = None
+) -> tuple[Terrain, Motion]:
+    """The terrain (covering the ground the left camera sees during the run, up to the profile's view range
+    and lateral half width) and the vehicle's motion."""
+    prof = profile if profile is not None else get_profile("demo")
     if rig.stereo is None or rig.imu is None:
         raise InputError("simulated rig needs a stereo pair and an IMU")
     rays = pixel_rays(rig.stereo.left)
@@ -92,8 +96,10 @@ def build_world(scen: Scenario, dur: float, cell_m: float, seed: int, rig: Rig) 
     cam = rig.vehicle_from_left[:3, 3]
     tt = np.where(rb[:, 2] < -1e-3, -cam[2] / np.minimum(rb[:, 2], -1e-3), 1e9)
     hv = np.hypot(rb[:, 0], rb[:, 1])
-    tt = np.minimum(tt, 8.0 / np.maximum(hv, 1e-6))
+    tt = np.minimum(tt, prof.view_range_m / np.maximum(hv, 1e-6))
     ground_v = cam[:2] + tt[:, None] * rb[:, :2]
+    if prof.terrain_half_width_m is not None:
+        ground_v[:, 1] = np.clip(ground_v[:, 1], -prof.terrain_half_width_m, prof.terrain_half_width_m)
 
     def offsets(yaw: FloatArray) -> FloatArray:
         c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
@@ -103,7 +109,9 @@ def build_world(scen: Scenario, dur: float, cell_m: float, seed: int, rig: Rig) 
         )
 
     terrain = build_terrain(scen, terrain_bounds(scen, dur, offsets), seed, cell_m)
-    motion = simulate_motion(terrain, dur, rig.imu.vehicle_from_imu)
+    motion = simulate_motion(
+        terrain, dur, rig.imu.vehicle_from_imu, wheelbase_m=prof.wheelbase_m, track_m=prof.track_m
+    )
     return terrain, motion
 
 
@@ -145,7 +153,7 @@ def simulate(
     report = progress or (lambda stage, i, n: None)
 
     report("terrain", 0, 1)
-    terrain, motion = build_world(scen, dur, prof.terrain_cell_m, seed, rig)
+    terrain, motion = build_world(scen, dur, prof.terrain_cell_m, seed, rig, prof)
     report("terrain", 1, 1)
     renderer = Renderer(terrain, rig, prof, n_threads=n_threads)
 
@@ -154,7 +162,7 @@ def simulate(
     writer = FolderWriter(
         out,
         rig,
-        nominal_rates_hz=STREAM_RATES_HZ,
+        nominal_rates_hz=prof.stream_rates_hz,
         overwrite=overwrite,
         png_params=(
             cv2.IMWRITE_PNG_STRATEGY,
@@ -168,7 +176,7 @@ def simulate(
     # truth rasters meanwhile (they depend on the terrain only), filling the gaps the render loop leaves.
     pool = ThreadPoolExecutor(max_workers=1)
     truth_pool = ThreadPoolExecutor(max_workers=1)
-    geo = truthmod.truth_geometry(terrain)
+    geo = truthmod.truth_geometry(terrain, prof.truth_cell_m)
     rasters = truth_pool.submit(truthmod.rasters, terrain, geo, 1)
     try:
         _write_streams(writer, renderer, motion, dur, rngs, report, pool)
@@ -200,13 +208,19 @@ def _write_streams(
     rig = renderer.rig
     prof = renderer.profile
     v_from_left = rig.vehicle_from_left
-    t_st = sample_times("stereo", dur)
+    rates = prof.rates_hz
+    t_st = sample_times("stereo", dur, rates)
     st_stamps = sensor_stamps("stereo", t_st, rngs["stamps"])
-    t_th = sample_times("thermal", dur)
+    # absent sensors draw their stamps all the same: the other streams' stamps do not depend on the profile
+    t_th = sample_times("thermal", dur, rates)
     th_stamps = sensor_stamps("thermal", t_th, rngs["stamps"])
-    t_vn = sample_times("visnir", dur)
+    t_vn = sample_times("visnir", dur, rates)
     vn_stamps = sensor_stamps("visnir", t_vn, rngs["stamps"])
-    t_imu = sample_times("imu", dur)
+    if rig.thermal is None:
+        t_th = t_th[:0]
+    if rig.visnir is None:
+        t_vn = t_vn[:0]
+    t_imu = sample_times("imu", dur, rates)
     imu_stamps = sensor_stamps("imu", t_imu, rngs["stamps"])
     total = t_st.size + t_th.size // 4 + t_vn.size // 128 + 1
     progress = {"done": 0}
@@ -234,7 +248,8 @@ def _write_streams(
             submit(writer.add_thermal, int(th_stamps[k]), renderer.render_thermal(poses[k], rngs["thermal"]))
             if k % 4 == 3:
                 step()
-        assert rig.visnir is not None
+        if rig.visnir is None:
+            return
         wl = rig.visnir.wavelengths_nm
         for b in range(0, t_vn.size, 128):
             sl = slice(b, min(b + 128, t_vn.size))
@@ -304,7 +319,7 @@ def _write_truth(
         "t_ns,x_m,y_m,from_material,to_material\n"
         + "".join(f"{t},{x:.4f},{y:.4f},{a},{b}\n" for t, x, y, a, b in changes),
     )
-    t_imu = sample_times("imu", dur)
+    t_imu = sample_times("imu", dur, get_profile(profile).rates_hz)
     az = motion.vertical_accel_at(t_imu)
     ground = np.interp(t_imu, motion.t_s, motion.ground.astype(np.float64)).round().astype(int)
     atomic_write_text(
@@ -327,7 +342,7 @@ def _write_truth(
             "profile": profile,
             "seed": int(seed),
             "duration_s": dur,
-            "speed_mps": SPEED_MPS,
+            "speed_mps": scen.speed_mps,
             "t0_ns": T0_NS,
             "chassis_m": {"length": CHASSIS_LENGTH_M, "width": CHASSIS_WIDTH_M},
             "obstacles": [

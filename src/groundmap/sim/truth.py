@@ -54,9 +54,10 @@ def write_poses(truth: Path, t_ns: npt.NDArray[np.int64], world_from_vehicle: Fl
     atomic_write_text(truth / "poses.csv", "\n".join(csv) + "\n")
 
 
-def truth_geometry(terrain: Terrain) -> MapGeometry:
+def truth_geometry(terrain: Terrain, cell_m: float = TRUTH_CELL_M) -> MapGeometry:
+    """The truth rasters' grid: the terrain's, coarsened to about ``cell_m``."""
     g = terrain.geometry
-    k = max(1, round(TRUTH_CELL_M / g.cell_m))
+    k = max(1, round(cell_m / g.cell_m))
     return MapGeometry(g.x_min_m, g.y_max_m, g.cell_m * k, g.rows // k, g.cols // k)
 
 

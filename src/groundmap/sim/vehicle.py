@@ -17,7 +17,7 @@ from scipy import signal
 from scipy.spatial.transform import Rotation
 
 from groundmap.geometry import Trajectory, make_transform
-from groundmap.sim.scenario import GROUND_MATERIALS, SPEED_MPS, TARGET_RMS_VERTICAL_ACCEL_MPS2, Material
+from groundmap.sim.scenario import GROUND_MATERIALS, TARGET_RMS_VERTICAL_ACCEL_MPS2, Material
 from groundmap.sim.terrain import Terrain
 from groundmap.types import FloatArray
 
@@ -81,18 +81,25 @@ def _imu_average(x: FloatArray, fs: float) -> FloatArray:
 
 
 def simulate_motion(
-    terrain: Terrain, duration_s: float, vehicle_from_imu: FloatArray, calibrate_iterations: int = 4
+    terrain: Terrain,
+    duration_s: float,
+    vehicle_from_imu: FloatArray,
+    calibrate_iterations: int = 4,
+    wheelbase_m: float = WHEELBASE_M,
+    track_m: float = TRACK_M,
 ) -> Motion:
-    """Drive the scenario path for ``duration_s`` (plus 0.5 s margins) and compute poses and IMU kinematics."""
+    """Drive the scenario path at its speed for ``duration_s`` (plus 0.5 s margins) and compute poses and IMU
+    kinematics; the four wheels sit ``wheelbase_m`` x ``track_m`` apart (default: the rover's)."""
     fs = FINE_RATE_HZ
     t = np.arange(-0.5, duration_s + 0.5 + 0.5 / fs, 1.0 / fs)
-    x, y, yaw = terrain.scenario.path(SPEED_MPS * t, duration_s + 0.5)
+    x, y, yaw = terrain.scenario.path(terrain.scenario.speed_mps * t, duration_s + 0.5)
+    wheels = np.array([[1, 1], [1, -1], [-1, 1], [-1, -1]]) * np.array([wheelbase_m / 2, track_m / 2])
     c, s = np.cos(yaw), np.sin(yaw)
     # Contact patches: 5 x 3 points over 5 cm x 3 cm around each wheel.
     px, py = np.meshgrid(np.linspace(-0.025, 0.025, 5), np.linspace(-0.015, 0.015, 3))
     patch = np.stack([px.ravel(), py.ravel()], axis=1)
-    n, nw, npch = t.size, WHEELS_IN_VEHICLE_M.shape[0], patch.shape[0]
-    local = (WHEELS_IN_VEHICLE_M[:, None, :] + patch[None]).reshape(-1, 2)  # (nw*npch, 2)
+    n, nw, npch = t.size, wheels.shape[0], patch.shape[0]
+    local = (wheels[:, None, :] + patch[None]).reshape(-1, 2)  # (nw*npch, 2)
     wx = x[:, None] + c[:, None] * local[None, :, 0] - s[:, None] * local[None, :, 1]
     wy = y[:, None] + s[:, None] * local[None, :, 0] + c[:, None] * local[None, :, 1]
     xy = np.stack([wx.ravel(), wy.ravel()], axis=1)
@@ -100,8 +107,8 @@ def simulate_motion(
     h = np.nan_to_num(h)
     centres = np.stack(
         [
-            x[:, None] + c[:, None] * WHEELS_IN_VEHICLE_M[None, :, 0] - s[:, None] * WHEELS_IN_VEHICLE_M[None, :, 1],
-            y[:, None] + s[:, None] * WHEELS_IN_VEHICLE_M[None, :, 0] + c[:, None] * WHEELS_IN_VEHICLE_M[None, :, 1],
+            x[:, None] + c[:, None] * wheels[None, :, 0] - s[:, None] * wheels[None, :, 1],
+            y[:, None] + s[:, None] * wheels[None, :, 0] + c[:, None] * wheels[None, :, 1],
         ],
         axis=-1,
     )
@@ -120,8 +127,8 @@ def simulate_motion(
         g = lut[wheel_mat]
         w = slow + g * micro
         zc = _suspension(w.mean(axis=1), fs)
-        pitch = _suspension(-np.arctan(((w[:, 0] + w[:, 1]) - (w[:, 2] + w[:, 3])) / 2 / WHEELBASE_M), fs)
-        roll = _suspension(np.arctan(((w[:, 0] + w[:, 2]) - (w[:, 1] + w[:, 3])) / 2 / TRACK_M), fs)
+        pitch = _suspension(-np.arctan(((w[:, 0] + w[:, 1]) - (w[:, 2] + w[:, 3])) / 2 / wheelbase_m), fs)
+        roll = _suspension(np.arctan(((w[:, 0] + w[:, 2]) - (w[:, 1] + w[:, 3])) / 2 / track_m), fs)
         R = Rotation.from_euler("ZYX", np.stack([yaw, pitch, roll], axis=1)).as_matrix()
         T = np.zeros((n, 4, 4))
         T[:, :3, :3] = R

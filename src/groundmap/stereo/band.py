@@ -19,6 +19,7 @@ import numpy.typing as npt
 from groundmap.errors import InputError
 from groundmap.geometry import FloatArray, invert
 from groundmap.stereo.config import StereoConfig
+from groundmap.stereo.mount import MountGeometry
 from groundmap.stereo.rectify import StereoRectification
 
 IntRows = npt.NDArray[np.int32]
@@ -98,7 +99,9 @@ def ground_band_search(
 
     Rows below the horizon search ``[min_u(d_g) - band_below_px, max_u(d_obstacle) + band_above_px]``, clipped to
     the full range, where ``d_obstacle`` is the disparity of a point ``band_obstacle_height_m`` above the ground.
-    Rows crossing or above the horizon search the full range, or are skipped with ``ground_roi``.
+    Rows crossing or above the horizon search the full range, or are skipped with ``ground_roi``. With a depth
+    limit, rows above the first one where a point up to ``band_obstacle_height_m`` above the ground can lie
+    within ``max_depth_m`` are skipped (:meth:`MountGeometry.row_within_depth`): nothing matched there is kept.
     """
     h = rect.size_px[1]
     full = DisparitySearch.full(h, config)
@@ -120,11 +123,16 @@ def ground_band_search(
         band_hi = np.ceil(d_obst.max(axis=1) + config.band_above_px)
         lo[rows] = np.clip(band_lo, full.lo_px[0], full.hi_px[0]).astype(np.int32)
         hi[rows] = np.clip(band_hi, full.lo_px[0], full.hi_px[0]).astype(np.int32)
+    first_row = 0
     if config.ground_roi:
         # Skip rows wholly above the horizon, keeping a margin of rows for obstacles that rise above it.
-        first_ground = int(np.argmax(~above_horizon)) if np.any(~above_horizon) else h
-        skip = np.arange(h) < first_ground
-        lo[skip] = 0
-        hi[skip] = -1
+        first_row = int(np.argmax(~above_horizon)) if np.any(~above_horizon) else h
+    max_depth_m = config.depth_limit_m
+    if max_depth_m is not None:
+        mount = MountGeometry.from_rectification(rect, vehicle_from_left, config.ground_height_m)
+        first_row = max(first_row, mount.row_within_depth(max_depth_m, config.band_obstacle_height_m))
+    skip = np.arange(h) < first_row
+    lo[skip] = 0
+    hi[skip] = -1
     ground = d_ground.astype(np.float32) if config.ground_band else None
     return DisparitySearch(lo, hi, ground)

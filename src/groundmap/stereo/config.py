@@ -17,6 +17,10 @@ from groundmap.config import section_from_dict, section_to_dict
 from groundmap.errors import ConfigError
 from groundmap.stereo.points import KnnMethod
 
+#: The value of a key that follows from the rig (``max_depth_m``, ``max_disparity_px``): resolved by
+#: :func:`groundmap.stereo.mount.resolve_stereo_config` when the stage is built for a rig.
+AUTO = "auto"
+
 
 class SgbmMode(StrEnum):
     """OpenCV StereoSGBM aggregation modes."""
@@ -35,6 +39,8 @@ class StereoConfig:
       backend: name in ``groundmap.stereo.BACKENDS``.
       mode: one of :class:`SgbmMode` values.
       min_disparity_px / max_disparity_px: full search range [min, max] (the count is rounded up to 16).
+        max_disparity_px: auto = the disparity of the nearest ground the image sees plus band_above_px, the range a
+        multiple of 16, at least 64 (docs/stereo.md "Mount geometry").
       block_size_px: odd matching block edge.
       p1, p2: smoothness penalties per channel and block pixel for a 1 px / larger disparity change (p2 > p1).
       uniqueness_ratio_pct: best cost must beat the second best by this many percent.
@@ -47,6 +53,8 @@ class StereoConfig:
     Ground band (item 3 of issue 4):
       ground_band: search each row only around the ground plane's expected disparity.
       ground_roi: skip rows that are entirely above the ground's horizon (their disparity is NaN).
+        With ground_band or ground_roi and a depth limit, rows where no point up to band_obstacle_height_m above
+        the ground lies within max_depth_m are skipped too (they cannot contribute to the map).
       ground_height_m: height of the ground plane in the vehicle frame (z up).
       band_below_px: room below the ground disparity (farther than the ground: holes, slope, pitch).
       band_obstacle_height_m: the band reaches up to the disparity of a point this high above the ground.
@@ -71,7 +79,11 @@ class StereoConfig:
         pixel's census costs alone set its sub-pixel position, so neighbours scatter (0.10 px pixel-to-pixel
         against OpenCV's 0.03 with its 5x5 block cost): 60 % more voxels, each a noisy thermal / VIS-NIR sample.
     Points:
-      max_depth_m: drop points farther than this along the optical axis (None = keep all).
+      max_depth_m: drop points farther than this along the optical axis (None = keep all; auto = the depth where a
+        0.1 px disparity error gives target_height_error_m of height error on the ground, from the rig's mount:
+        ``target * f * B / (camera height * 0.1 px)``, docs/stereo.md "Mount geometry"; `groundmap rig show`
+        prints it).
+      target_height_error_m: the height error max_depth_m: auto is stated for.
       voxel_m: voxel edge of the thinning grid (positions and attributes are averaged per voxel).
       outlier_k / outlier_std_ratio: statistical filter on the voxelised cloud: a point is kept when its mean
         distance to its k nearest neighbours is at most mean + std_ratio * std over the cloud.
@@ -82,7 +94,7 @@ class StereoConfig:
     backend: str = "opencv-sgbm"
     mode: SgbmMode = SgbmMode.THREE_WAY
     min_disparity_px: int = 0
-    max_disparity_px: int = 64
+    max_disparity_px: int | str = 64
     block_size_px: int = 5
     p1: float = 4.0
     p2: float = 16.0
@@ -111,7 +123,8 @@ class StereoConfig:
     native_band_uniqueness_pct: int = 20
     native_band_lr_max_diff_px: int = 1
     native_median_px: int = 5
-    max_depth_m: float | None = 5.0
+    max_depth_m: float | str | None = 5.0
+    target_height_error_m: float = 0.02
     voxel_m: float = 0.02
     outlier_k: int = 8
     outlier_std_ratio: float = 2.0
@@ -128,7 +141,10 @@ class StereoConfig:
                 raise bad(name, f"must be one of {[m.value for m in kind]}") from err
         if self.block_size_px < 1 or self.block_size_px % 2 == 0:
             raise bad("block_size_px", "must be an odd number >= 1")
-        if self.max_disparity_px <= self.min_disparity_px:
+        if isinstance(self.max_disparity_px, str):
+            if self.max_disparity_px != AUTO:
+                raise bad("max_disparity_px", f"must be an integer or {AUTO!r}")
+        elif self.max_disparity_px <= self.min_disparity_px:
             raise bad("max_disparity_px", f"must be larger than min_disparity_px ({self.min_disparity_px})")
         if not (0 <= self.p1 < self.p2):
             raise bad("p2", f"must be larger than p1 ({self.p1}) and p1 >= 0")
@@ -160,8 +176,13 @@ class StereoConfig:
             raise bad("native_median_px", "must be 0 (off), 3 or 5")
         if not self.native_widen_margin_px >= 0:
             raise bad("native_widen_margin_px", "must be >= 0")
-        if self.max_depth_m is not None and not self.max_depth_m > 0:
-            raise bad("max_depth_m", "must be > 0 or None")
+        if isinstance(self.max_depth_m, str):
+            if self.max_depth_m != AUTO:
+                raise bad("max_depth_m", f"must be a number > 0, {AUTO!r} or None")
+        elif self.max_depth_m is not None and not self.max_depth_m > 0:
+            raise bad("max_depth_m", f"must be a number > 0, {AUTO!r} or None")
+        if not self.target_height_error_m > 0:
+            raise bad("target_height_error_m", "must be > 0")
         if not self.voxel_m >= 0:
             raise bad("voxel_m", "must be >= 0 (0 = no voxel grid)")
         if self.outlier_k < 0:
@@ -170,8 +191,22 @@ class StereoConfig:
             raise bad("outlier_std_ratio", "must be > 0")
 
     @property
+    def is_resolved(self) -> bool:
+        """No ``auto`` value is left (the matcher can be built)."""
+        return self.max_depth_m != AUTO and self.max_disparity_px != AUTO
+
+    @property
+    def depth_limit_m(self) -> float | None:
+        """max_depth_m of a resolved configuration (None = no limit)."""
+        if isinstance(self.max_depth_m, str):
+            raise ConfigError("stereo.max_depth_m: auto is resolved from the rig (StereoProcessor) before use")
+        return self.max_depth_m
+
+    @property
     def num_disparities(self) -> int:
         """OpenCV's numDisparities: the search length rounded up to a multiple of 16."""
+        if isinstance(self.max_disparity_px, str):
+            raise ConfigError("stereo.max_disparity_px: auto is resolved from the rig (StereoProcessor) before use")
         n = self.max_disparity_px - self.min_disparity_px
         return int(-(-n // 16) * 16)
 

@@ -66,6 +66,7 @@ class NativeSgm:
         self._ground_model_cache: (
             tuple[np.ndarray, npt.NDArray[np.float32], np.float32, npt.NDArray[np.float32]] | None
         ) = None
+        self._crop_cache: tuple[tuple[int, int, int, int], DisparitySearch, DisparitySearch] | None = None
 
     @property
     def global_range(self) -> tuple[int, int]:
@@ -203,6 +204,42 @@ class NativeSgm:
         if left_rect.dtype != np.uint8 or right_rect.dtype != np.uint8:
             raise InputError(f"native-sgm: images must be uint8, got {left_rect.dtype} / {right_rect.dtype}")
         left, right = _grey(left_rect), _grey(right_rect)
+        active = search.active_rows
+        if np.all(active):
+            return self._compute_rows(left, right, search)
+        out = np.full((h, w), np.nan, np.float32)
+        if not np.any(active):
+            self.candidates, self.widened_fraction = 0, 0.0
+            return out
+        # Rows that cannot contribute (above the horizon, beyond the depth limit) are not matched at all: the
+        # image is cut to the rows from the first to the last active one, with WARMUP_ROWS rows of context above
+        # (matched, then dropped) so the downward paths start warm, as they do in the kernel's own bands.
+        r0 = int(np.argmax(active))
+        r1 = h - int(np.argmax(active[::-1]))
+        a0 = max(0, r0 - WARMUP_ROWS)
+        sub = self._cropped_search(search, a0, r0, r1)
+        out[a0:r1] = self._compute_rows(left[a0:r1], right[a0:r1], sub)
+        out[~active] = np.nan
+        return out
+
+    def _cropped_search(self, search: DisparitySearch, a0: int, r0: int, r1: int) -> DisparitySearch:
+        """``search`` over rows [a0, r1), the context rows [a0, r0) searching row r0's range; cached per search
+        (the same object every frame, so the ground caches keyed on it hold)."""
+        key = (id(search), a0, r0, r1)
+        if self._crop_cache is not None and self._crop_cache[0] == key:
+            return self._crop_cache[1]
+        lo, hi = search.lo_px[a0:r1].copy(), search.hi_px[a0:r1].copy()
+        lo[: r0 - a0], hi[: r0 - a0] = search.lo_px[r0], search.hi_px[r0]
+        ground = search.ground_disparity_px
+        sub = DisparitySearch(lo, hi, None if ground is None else np.ascontiguousarray(ground[a0:r1]))
+        self._crop_cache = (key, sub, search)
+        return sub
+
+    def _compute_rows(
+        self, left: npt.NDArray[np.uint8], right: npt.NDArray[np.uint8], search: DisparitySearch
+    ) -> DisparityImage:
+        """:meth:`compute` on grey images whose rows the search covers."""
+        h, w = left.shape
         glo, ghi = self.global_range
         self.candidates = 0
         if search.ground_disparity_px is None:

@@ -22,6 +22,7 @@ from groundmap.rig import Rig
 from groundmap.stereo.backends import DisparityBackend, make_backend
 from groundmap.stereo.band import DisparitySearch, ground_band_search
 from groundmap.stereo.config import StereoConfig
+from groundmap.stereo.mount import resolve_stereo_config
 from groundmap.stereo.points import PixelArrays, disparity_voxel_grid, statistical_outlier_filter, voxel_grid
 from groundmap.stereo.rectify import StereoRectification
 from groundmap.types import UInt8Image
@@ -132,8 +133,9 @@ class StereoProcessor:
     """Stereo stage of one rig; build once, call :meth:`process` per pair (results do not depend on earlier pairs).
 
     rig: needs ``rig.stereo`` (or pass ``rectification`` for an already rectified pair) and
-    ``rig.vehicle_from_left``. The ground band (``config.ground_band``/``ground_roi``) needs the left camera above
-    the ground plane of the vehicle frame.
+    ``rig.vehicle_from_left``. The ground band (``config.ground_band``/``ground_roi``) and the ``auto`` values
+    (``max_depth_m``, ``max_disparity_px``) need the left camera above the ground plane of the vehicle frame;
+    ``self.config`` holds them resolved (:func:`groundmap.stereo.mount.resolve_stereo_config`).
     """
 
     def __init__(
@@ -144,7 +146,7 @@ class StereoProcessor:
         rectification: StereoRectification | None = None,
         backend: DisparityBackend | None = None,
     ) -> None:
-        self.config = config if config is not None else StereoConfig()
+        config = config if config is not None else StereoConfig()
         if rectification is None:
             if rig.stereo is None:
                 raise RigError("the rig has no stereo section; the stereo stage needs both cameras' calibration")
@@ -152,6 +154,7 @@ class StereoProcessor:
         self.rig = rig
         self.rect = rectification
         self.vehicle_from_left = check_transform(rig.vehicle_from_left, "rig.vehicle_from_left")
+        self.config = resolve_stereo_config(config, self.rect, self.vehicle_from_left)
         self.backend = backend if backend is not None else make_backend(self.config)
         self.search: DisparitySearch = ground_band_search(self.rect, self.vehicle_from_left, self.config)
 
@@ -187,6 +190,7 @@ class StereoProcessor:
         if left.ndim != right.ndim:
             raise InputError(f"left image has shape {left.shape}, right {right.shape}: both colour or both gray")
         c = self.config
+        max_depth_m = c.depth_limit_m
         clock = _StepClock()
         left_r, right_r = self.rect.rectify(left, right)
         clock.lap("rectify")
@@ -201,11 +205,11 @@ class StereoProcessor:
                 )
         disp = self.disparity(left_r, right_r)
         clock.lap("disparity")
-        pixels = PixelArrays(self.rect, disp, left_r, c.max_depth_m, self.vehicle_from_left)
+        pixels = PixelArrays(self.rect, disp, left_r, max_depth_m, self.vehicle_from_left)
         if pixels.native and c.voxel_m > 0:  # the grid straight from the disparity; per-pixel arrays when asked
             clock.lap("points")
             cloud, cloud_attr, count, n_points = disparity_voxel_grid(
-                self.rect, disp, left_r, c.max_depth_m, self.vehicle_from_left, c.voxel_m
+                self.rect, disp, left_r, max_depth_m, self.vehicle_from_left, c.voxel_m
             )
         else:
             p_vehicle, rgb, n_points = pixels.points_vehicle_m, pixels.rgb, pixels.n_points
@@ -216,8 +220,8 @@ class StereoProcessor:
                 cloud, cloud_attr, count = p_vehicle, rgb.astype(np.float32), np.ones(len(p_vehicle), np.int64)
         if n_points == 0:
             why = "no pixel has a valid disparity (untextured or mismatched pair, or max_disparity_px too small)"
-            if c.max_depth_m is not None and bool(np.any(np.isfinite(disp))):
-                why = f"no valid pixel is within max_depth_m = {c.max_depth_m} m"
+            if max_depth_m is not None and bool(np.any(np.isfinite(disp))):
+                why = f"no valid pixel is within max_depth_m = {max_depth_m:g} m (see `groundmap rig show`)"
             return self._empty(left_r, right_r, why, clock, disp)
         clock.lap("voxel")
         if c.outlier_k > 0:
