@@ -39,6 +39,7 @@ COMMANDS: tuple[str, ...] = (
     "demo",
     "run",
     "info",
+    "rig",
     "simulate",
     "eval",
     "stereo",

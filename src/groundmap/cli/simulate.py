@@ -66,7 +66,8 @@ def register(app: typer.Typer) -> None:
         help=(
             "Simulate a field run of the sensor box and write it as a recording folder with ground truth in "
             "OUT/truth/ (docs/simulator.md).\n\nScenarios: grass-to-paved (10 s grass, then paved road), grass, paved, "
-            "ploughed, tour (all three, obstacles, a curve), road (a car's paved street, 8 m/s; --profile car), loop (laps of a 4 m circle on grass), calibration "
+            "ploughed, tour (all three, obstacles, a curve), road (a car's paved street, 8 m/s; --profile car), "
+            "loop (laps of a 4 m circle on grass), calibration "
             "(checkerboard, heated board and lamp-sweep "
             "sequences).\n\nExamples:\n\n  groundmap simulate runs/sim1 --scenario grass-to-paved --profile demo\n\n"
             "  groundmap simulate runs/tour --scenario tour --duration-s 40 --seed 3\n\n"
@@ -85,8 +86,11 @@ def simulate(
         None, "--duration-s", "-d", help="Simulated seconds (default: the scenario's own duration)."
     ),
     profile: str = typer.Option(
-        "demo", "--profile", "-p", help="demo (640x480, 320 px x 41 bands), paper (1600x1200, 1920 px x 301 bands) or car (forward stereo "
-        "1242x375 at 1.65 m, 10 Hz, IMU; no thermal / VIS-NIR: use --scenario road).",
+        "demo",
+        "--profile",
+        "-p",
+        help="demo (640x480, 320 px x 41 bands), paper (1600x1200, 1920 px x 301 bands) or car "
+        "(forward stereo 1242x375 at 1.65 m, 10 Hz, IMU; no thermal / VIS-NIR: use --scenario road).",
     ),
     seed: int = typer.Option(0, "--seed", help="Random seed: the same seed gives the same recording."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),

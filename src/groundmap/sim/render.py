@@ -172,7 +172,9 @@ class Renderer:
         """
         if noise is None:
             noise = self.rgb_noise(camera, rng)
-        out = self.terrain.scene.render_rgb(world_from_cam, rays, self.shading_rgb, noise, self.max_range_m, self.n_threads)
+        out = self.terrain.scene.render_rgb(
+            world_from_cam, rays, self.shading_rgb, noise, self.max_range_m, self.n_threads
+        )
         return np.asarray(out.reshape(camera.height_px, camera.width_px, 3), dtype=np.uint8)
 
     def render_rgb_unfused(

@@ -231,7 +231,9 @@ def make_rig(profile: Profile) -> Rig:
         visnir=visnir,
         imu=imu,
         clock_offsets_ns={
-            k: v for k, v in CLOCK_OFFSETS_NS.items() if (k != "thermal" or profile.thermal) and (k != "visnir" or profile.visnir)
+            k: v
+            for k, v in CLOCK_OFFSETS_NS.items()
+            if (k != "thermal" or profile.thermal) and (k != "visnir" or profile.visnir)
         },
         name=f"groundmap-sim-{profile.name}",
     )

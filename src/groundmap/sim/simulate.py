@@ -109,9 +109,7 @@ def build_world(
         )
 
     terrain = build_terrain(scen, terrain_bounds(scen, dur, offsets), seed, cell_m)
-    motion = simulate_motion(
-        terrain, dur, rig.imu.vehicle_from_imu, wheelbase_m=prof.wheelbase_m, track_m=prof.track_m
-    )
+    motion = simulate_motion(terrain, dur, rig.imu.vehicle_from_imu, wheelbase_m=prof.wheelbase_m, track_m=prof.track_m)
     return terrain, motion
 
 

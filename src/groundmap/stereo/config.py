@@ -81,8 +81,8 @@ class StereoConfig:
     Points:
       max_depth_m: drop points farther than this along the optical axis (None = keep all; auto = the depth where a
         0.1 px disparity error gives target_height_error_m of height error on the ground, from the rig's mount:
-        ``target * f * B / (camera height * 0.1 px)``, docs/stereo.md "Mount geometry"; `groundmap rig show`
-        prints it).
+        ``target * f * B / (camera height * 0.1 px)``, at least 5 m, docs/stereo.md "Mount geometry";
+        `groundmap rig show` prints it).
       target_height_error_m: the height error max_depth_m: auto is stated for.
       voxel_m: voxel edge of the thinning grid (positions and attributes are averaged per voxel).
       outlier_k / outlier_std_ratio: statistical filter on the voxelised cloud: a point is kept when its mean
@@ -193,7 +193,7 @@ class StereoConfig:
     @property
     def is_resolved(self) -> bool:
         """No ``auto`` value is left (the matcher can be built)."""
-        return self.max_depth_m != AUTO and self.max_disparity_px != AUTO
+        return AUTO not in (self.max_depth_m, self.max_disparity_px)
 
     @property
     def depth_limit_m(self) -> float | None:

@@ -30,6 +30,11 @@ from groundmap.stereo.rectify import StereoRectification
 #: The disparity error the automatic depth limit is stated for (px): a good sub-pixel matcher's typical error on
 #: textured ground (docs/stereo.md measures 0.03-0.10 px).
 DISPARITY_ERROR_PX = 0.1
+#: ``max_depth_m: auto`` is never shorter than this (the fixed limit before it): the rover's 2 cm depth is 4.45 m
+#: (demo profile) while its image sees ground to 4.54 m, and without the floor its run would change (3 % fewer
+#: map cells, the farthest, at 2.0-2.25 cm height error). The target only ever extends the limit, for a car or
+#: a tractor whose target depth is tens of metres; set a number to go below it.
+AUTO_MIN_MAX_DEPTH_M = 5.0
 #: ``max_disparity_px: auto`` never searches less than this (today's fixed range): with the ground band the full
 #: range is searched only at quarter resolution (16 candidates), so a narrower one saves next to nothing, and the
 #: rover keeps its figures.
@@ -101,7 +106,7 @@ class MountGeometry:
         """Rotation of the image rows about the optical axis against the ground plane (positive: the image's
         right side lower)."""
         n = self.normal_cam
-        return float(np.degrees(np.arctan2(-n[0], -n[1])))
+        return float(np.degrees(np.arctan2(-n[0], -n[1]))) + 0.0  # no "-0.00"
 
     @property
     def fov_deg(self) -> tuple[float, float]:
@@ -204,13 +209,14 @@ def resolve_stereo_config(
 ) -> StereoConfig:
     """``config`` with its ``auto`` values replaced by the rig's (docs/stereo.md "Mount geometry").
 
-    max_depth_m: auto: the depth where a 0.1 px disparity error gives ``target_height_error_m`` on the ground.
+    max_depth_m: auto: the depth where a 0.1 px disparity error gives ``target_height_error_m`` on the ground, at
+    least :data:`AUTO_MIN_MAX_DEPTH_M`.
     max_disparity_px: auto: the disparity of the nearest ground the image sees (its bottom row) plus
     ``band_above_px``, the range a multiple of 16, at least :data:`AUTO_MIN_MAX_DISPARITY_PX` (something nearer
-    than the nearest visible ground is not searched: set a number for that). Raises ConfigError when ``auto`` cannot be derived (camera not above the
-    ground plane).
+    than the nearest visible ground is not searched: set a number for that). Raises ConfigError when ``auto``
+    cannot be derived (camera not above the ground plane).
     """
-    if config.max_depth_m != AUTO and config.max_disparity_px != AUTO:
+    if config.is_resolved:
         return config
     mount = MountGeometry.from_rectification(rect, vehicle_from_left, config.ground_height_m)
     if not mount.is_above_ground:
@@ -223,7 +229,7 @@ def resolve_stereo_config(
     changes: dict[str, Any] = {}
     max_depth = config.max_depth_m
     if max_depth == AUTO:
-        max_depth = mount.depth_for_height_error(config.target_height_error_m)
+        max_depth = max(AUTO_MIN_MAX_DEPTH_M, mount.depth_for_height_error(config.target_height_error_m))
         changes["max_depth_m"] = max_depth
     if config.max_disparity_px == AUTO:
         w, h = mount.size_px
