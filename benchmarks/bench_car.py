@@ -56,7 +56,9 @@ def measure(rec: Path, n_frames: int, repeat: int) -> dict[str, dict[str, float]
     every_row = StereoProcessor(rig, PIPELINE_STEREO)
     # before this work no row was skipped for the depth limit: both searched without it
     for proc in (rover, every_row):
-        proc.search = ground_band_search(proc.rect, proc.vehicle_from_left, proc.config.replace(max_depth_m=None))
+        proc.search = ground_band_search(
+            proc.rect, proc.vehicle_from_left, proc.config.replace(max_depth_m=None, ground_roi=False)
+        )
     procs = {"rover settings (before)": rover, "auto, every row": every_row, "auto (after)": auto}
     w, h = rig.stereo.left.size_px if rig.stereo is not None else (0, 0)
     c = auto.config

@@ -77,7 +77,9 @@ def test_auto_needs_the_camera_above_the_ground() -> None:
         "stereo.max_depth_m: auto needs the left camera above the ground plane (it is 0.000 m above "
         "z_vehicle = 0.0 m: check rig.vehicle_from_left, or set stereo.max_depth_m to a number)"
     )
-    StereoProcessor(rig, PIPELINE_STEREO.replace(max_depth_m=5.0, max_disparity_px=64, ground_band=False))
+    StereoProcessor(
+        rig, PIPELINE_STEREO.replace(max_depth_m=5.0, max_disparity_px=64, ground_band=False, ground_roi=False)
+    )
 
 
 def test_rows_that_cannot_contribute_are_not_searched() -> None:
@@ -102,7 +104,7 @@ def test_the_native_matcher_runs_only_on_the_rows_searched(tmp_path: Path) -> No
     left = rng.integers(0, 255, (h, w), dtype=np.uint8)
     right = np.roll(left, -8, axis=1)
     rect = StereoRectification.identity((w, h), 200.0, 0.1)
-    cfg = PIPELINE_STEREO.replace(max_depth_m=None, max_disparity_px=32, ground_band=False)
+    cfg = PIPELINE_STEREO.replace(max_depth_m=None, max_disparity_px=32, ground_band=False, ground_roi=False)
     search = ground_band_search(rect, np.eye(4), cfg)
     sgm = NativeSgm(cfg)
     full = sgm.compute(left, right, search)

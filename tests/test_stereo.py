@@ -25,6 +25,7 @@ from groundmap.stereo import (
     statistical_outlier_filter,
     voxel_grid,
 )
+from groundmap.stereo.mount import MountGeometry
 from groundmap.stereo.synthetic import Box, SyntheticPair, demo_rig, render_pair
 
 MB = Path(__file__).parent / "data" / "middlebury_motorcycle"
@@ -173,14 +174,19 @@ def test_ground_band_is_asymmetric_leaving_room_above_the_ground_for_obstacles()
 def test_ground_roi_skips_rows_above_the_horizon() -> None:
     rig = demo_rig(320, 240, pitch_down_deg=10.0)
     rect = StereoRectification.from_rig(rig.stereo)
-    search = ground_band_search(rect, rig.vehicle_from_left, StereoConfig(ground_roi=True))
+    search = ground_band_search(rect, rig.vehicle_from_left, StereoConfig(ground_roi=True, max_depth_m=None))
     horizon_row = rect.K_rect[1, 2] - rect.focal_px * np.tan(np.radians(10.0))
     skipped = ~search.active_rows
     assert skipped[: int(horizon_row) - 2].all()
     assert not skipped[int(horizon_row) + 2 :].any()
+    # with a depth limit (5 m) also the rows where nothing up to 0.5 m above the ground is within it
+    limited = ground_band_search(rect, rig.vehicle_from_left, StereoConfig(ground_roi=True))
+    first = MountGeometry.from_rectification(rect, rig.vehicle_from_left).row_within_depth(5.0, 0.5)
+    assert first > horizon_row + 2
+    assert np.array_equal(limited.active_rows, np.arange(rect.size_px[1]) >= first)
     pair = render_pair(rig, (), seed=1, supersample=1)
     d = StereoProcessor(rig, StereoConfig(ground_roi=True)).process(pair.left, pair.right).disparity_px
-    assert np.isnan(d[skipped]).all()
+    assert np.isnan(d[~limited.active_rows]).all()
 
 
 def test_camera_below_the_ground_plane_gives_a_clear_error_for_the_band() -> None:

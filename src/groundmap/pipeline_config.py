@@ -26,7 +26,12 @@ from groundmap.stereo.config import AUTO, StereoConfig
 #: The stereo stage of a run: the native ground-band matcher (docs/stereo.md "Native SGM": 4x less CPU than
 #: OpenCV SGBM_3WAY at 1600x1200 with ground and obstacle bad-2 no worse). ``stereo.backend: opencv-sgbm`` with
 #: ``stereo.ground_band: false`` selects the previous default.
-PIPELINE_STEREO = StereoConfig(backend="native-sgm", ground_band=True, max_depth_m=AUTO, max_disparity_px=AUTO)
+#: The depth limit and the search follow from the rig (docs/stereo.md "Mount geometry", issue 17), and rows that
+#: cannot contribute to the map (above the horizon, beyond the depth limit) are not matched (``ground_roi``): the
+#: rover's runs are unchanged (it has no such row; its limit stays 5 m, its search 0..64 px), a car gets 47 m.
+PIPELINE_STEREO = StereoConfig(
+    backend="native-sgm", ground_band=True, ground_roi=True, max_depth_m=AUTO, max_disparity_px=AUTO
+)
 
 
 @dataclass(frozen=True)

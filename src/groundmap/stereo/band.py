@@ -99,9 +99,9 @@ def ground_band_search(
 
     Rows below the horizon search ``[min_u(d_g) - band_below_px, max_u(d_obstacle) + band_above_px]``, clipped to
     the full range, where ``d_obstacle`` is the disparity of a point ``band_obstacle_height_m`` above the ground.
-    Rows crossing or above the horizon search the full range, or are skipped with ``ground_roi``. With a depth
-    limit, rows above the first one where a point up to ``band_obstacle_height_m`` above the ground can lie
-    within ``max_depth_m`` are skipped (:meth:`MountGeometry.row_within_depth`): nothing matched there is kept.
+    Rows crossing or above the horizon search the full range, or are skipped with ``ground_roi``. With
+    ``ground_roi`` and a depth limit, rows above the first one where a point up to ``band_obstacle_height_m``
+    above the ground can lie within ``max_depth_m`` are skipped too (:meth:`MountGeometry.row_within_depth`).
     """
     h = rect.size_px[1]
     full = DisparitySearch.full(h, config)
@@ -128,7 +128,7 @@ def ground_band_search(
         # Skip rows wholly above the horizon, keeping a margin of rows for obstacles that rise above it.
         first_row = int(np.argmax(~above_horizon)) if np.any(~above_horizon) else h
     max_depth_m = config.depth_limit_m
-    if max_depth_m is not None:
+    if config.ground_roi and max_depth_m is not None:
         mount = MountGeometry.from_rectification(rect, vehicle_from_left, config.ground_height_m)
         first_row = max(first_row, mount.row_within_depth(max_depth_m, config.band_obstacle_height_m))
     skip = np.arange(h) < first_row

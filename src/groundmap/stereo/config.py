@@ -52,9 +52,9 @@ class StereoConfig:
         disparity too (OpenCV leaves a band of ``min+num`` columns invalid otherwise).
     Ground band (item 3 of issue 4):
       ground_band: search each row only around the ground plane's expected disparity.
-      ground_roi: skip rows that are entirely above the ground's horizon (their disparity is NaN).
-        With ground_band or ground_roi and a depth limit, rows where no point up to band_obstacle_height_m above
-        the ground lies within max_depth_m are skipped too (they cannot contribute to the map).
+      ground_roi: skip rows that are entirely above the ground's horizon (their disparity is NaN), and with a
+        depth limit the rows where no point up to band_obstacle_height_m above the ground can lie within
+        max_depth_m (ground only: taller things in those rows are not matched).
       ground_height_m: height of the ground plane in the vehicle frame (z up).
       band_below_px: room below the ground disparity (farther than the ground: holes, slope, pitch).
       band_obstacle_height_m: the band reaches up to the disparity of a point this high above the ground.
