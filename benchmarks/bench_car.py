@@ -105,6 +105,13 @@ def measure(rec: Path, n_frames: int, repeat: int) -> dict[str, dict[str, float]
     return out
 
 
+def quick() -> dict[str, dict[str, float]]:
+    """A 0.3 s car run simulated into a temporary folder, 2 frames measured once (the smoke test's)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        rec = simulate(Path(tmp) / "car", scenario="road", duration_s=0.3, profile="car", seed=1)
+        return measure(rec, 2, 1)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--recording", type=Path, help="a car recording (groundmap simulate --profile car)")
@@ -115,9 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average {load:.1f} on {os.cpu_count()} cores, {native.DEFAULT_THREADS} matcher threads")
     if args.quick or args.recording is None:
-        with tempfile.TemporaryDirectory() as tmp:
-            rec = simulate(Path(tmp) / "car", scenario="road", duration_s=0.3, profile="car", seed=1)
-            measure(rec, 2, 1)
+        quick()
         return 0
     measure(args.recording, args.frames, args.repeat)
     return 0
