@@ -39,7 +39,7 @@ def stage_progress(console: Any, quiet: bool) -> Iterator[Callable[[str, int, in
 # What a simulated recording takes on disk per simulated second (measured: demo 25 MB/s with truth disparity for
 # every frame, paper 210 MB/s), with margin; for the free-space pre-flight (docs/reliability.md). Calibration:
 # the demo set measured 245 MB; the paper one is scaled by its pixel count.
-SIM_BYTES_PER_S = {"demo": 35_000_000, "paper": 280_000_000, "car": 70_000_000}
+SIM_BYTES_PER_S = {"demo": 35_000_000, "paper": 280_000_000, "car": 45_000_000}  # car measured: 30 MB/s (5 s road)
 SIM_CALIBRATION_BYTES = {"demo": 300_000_000, "paper": 2_000_000_000}  # demo measured: 245 MB
 
 
