@@ -21,12 +21,17 @@ from groundmap.estimation.config import EstimationConfig
 from groundmap.fusion.config import FusionConfig
 from groundmap.mapping.config import MapConfig
 from groundmap.odometry.stereo import OdometryConfig
-from groundmap.stereo.config import StereoConfig
+from groundmap.stereo.config import AUTO, StereoConfig
 
 #: The stereo stage of a run: the native ground-band matcher (docs/stereo.md "Native SGM": 4x less CPU than
 #: OpenCV SGBM_3WAY at 1600x1200 with ground and obstacle bad-2 no worse). ``stereo.backend: opencv-sgbm`` with
 #: ``stereo.ground_band: false`` selects the previous default.
-PIPELINE_STEREO = StereoConfig(backend="native-sgm", ground_band=True)
+#: The depth limit and the search follow from the rig (docs/stereo.md "Mount geometry", issue 17), and rows that
+#: cannot contribute to the map (above the horizon, beyond the depth limit) are not matched (``ground_roi``): the
+#: rover's runs are unchanged (it has no such row; its limit stays 5 m, its search 0..64 px), a car gets 47 m.
+PIPELINE_STEREO = StereoConfig(
+    backend="native-sgm", ground_band=True, ground_roi=True, max_depth_m=AUTO, max_disparity_px=AUTO
+)
 
 
 @dataclass(frozen=True)
