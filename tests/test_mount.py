@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rasterio
+import yaml
 from matplotlib.path import Path as Polygon
 
 from groundmap.cli.main import main
@@ -240,3 +241,11 @@ def test_a_simulated_car_maps_the_road_ahead(tmp_path: Path) -> None:
     overall, by = visible_ground_coverage(out, rec, 0.1)
     assert by["0-15 m"] >= 0.97, by
     assert overall >= 0.5, (overall, by)
+
+
+def test_run_json_records_what_the_auto_stereo_keys_resolved_to(sim_run):
+    """config.yaml keeps "auto"; run.json says what this rig made of it (the rover: today's 5 m and 64 px)."""
+    cfg = yaml.safe_load((sim_run / "config.yaml").read_text())
+    assert cfg["stereo"]["max_depth_m"] == "auto" and cfg["stereo"]["max_disparity_px"] == "auto"
+    doc = json.loads((sim_run / "run.json").read_text())
+    assert doc["stereo_resolved"] == {"max_depth_m": 5.0, "max_disparity_px": 64}

@@ -45,6 +45,7 @@ from groundmap.pipeline_config import PipelineConfig
 from groundmap.result import PipelineResult
 from groundmap.rig import Rig
 from groundmap.stage import RunWarning
+from groundmap.stereo.config import AUTO
 from groundmap.types import Sensor
 
 # The free-space pre-flight's estimate of a run's outputs (estimated_run_output_bytes).
@@ -129,6 +130,14 @@ def run_recording(
         return _run_staged(
             rec, the_rig, use, cfg, stage.path, recording, out, progress, log, report, rig_source=rig_source
         )
+
+
+def _stereo_resolved(cfg: PipelineConfig, pipeline: Pipeline) -> dict[str, Any] | None:
+    """The values the stereo stage used for the keys the configuration gave as ``auto`` (None: no stereo)."""
+    if pipeline.stereo is None:
+        return None
+    used = pipeline.stereo.processor.config
+    return {k: getattr(used, k) for k in ("max_depth_m", "max_disparity_px") if getattr(cfg.stereo, k) == AUTO}
 
 
 def estimated_run_output_bytes(rec: Recording) -> int:
@@ -248,6 +257,8 @@ def _run_staged(
         "time_s": {"loop": t_loop, "finish": t_finish, "write": t_write},
         "real_time_factor": duration_s / wall if wall > 0 else None,
         "map_points": n_map_points,
+        # The stereo keys given as "auto" (config.yaml keeps "auto") as this rig resolved them (docs/stereo.md).
+        "stereo_resolved": _stereo_resolved(cfg, pipeline),
         "geometry": result.geometry.to_dict() if result.geometry else None,
         "layers": {k: v[1] for k, v in result.layers.items()},
         "outputs": written,

@@ -222,6 +222,12 @@ class StereoProcessor:
             why = "no pixel has a valid disparity (untextured or mismatched pair, or max_disparity_px too small)"
             if max_depth_m is not None and bool(np.any(np.isfinite(disp))):
                 why = f"no valid pixel is within max_depth_m = {max_depth_m:g} m (see `groundmap rig show`)"
+            elif max_depth_m is not None and not bool(np.any(self.search.active_rows)):
+                # ground_roi matched no row: none can see ground (or an obstacle on it) within the depth limit
+                why = (
+                    f"no valid pixel is within max_depth_m = {max_depth_m:g} m: no image row sees ground that near "
+                    "(see `groundmap rig show`)"
+                )
             return self._empty(left_r, right_r, why, clock, disp)
         clock.lap("voxel")
         if c.outlier_k > 0:
