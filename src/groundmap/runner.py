@@ -217,6 +217,7 @@ def _run_staged(
         pipeline.close()  # the stereo worker stops after its pair; nothing is written for a failed run
         raise
     t_loop = time.perf_counter() - t_wall
+    stereo_resolved = _stereo_resolved(cfg, pipeline)  # finish() frees the stages
     t0 = time.perf_counter()
     result = pipeline.finish()
     t_finish = time.perf_counter() - t0
@@ -258,7 +259,7 @@ def _run_staged(
         "real_time_factor": duration_s / wall if wall > 0 else None,
         "map_points": n_map_points,
         # The stereo keys given as "auto" (config.yaml keeps "auto") as this rig resolved them (docs/stereo.md).
-        "stereo_resolved": _stereo_resolved(cfg, pipeline),
+        "stereo_resolved": stereo_resolved,
         "geometry": result.geometry.to_dict() if result.geometry else None,
         "layers": {k: v[1] for k, v in result.layers.items()},
         "outputs": written,
