@@ -4,6 +4,7 @@
     .venv/bin/python benchmarks/bench_memory.py --minutes 1 2           # a quicker slope
     .venv/bin/python benchmarks/bench_memory.py --quick                 # 3 s, not cached (the CI smoke test)
     .venv/bin/python benchmarks/bench_memory.py --json mem.json
+    .venv/bin/python benchmarks/bench_memory.py --base-recording ~/.cache/groundmap/bench_memory/loop_demo_60s_seed7_X
 
 The ground is the simulator's ``loop`` scenario (laps of a 4 m circle on grass, demo profile): after the first lap
 every run maps the same area, so a peak that still grows with the minutes grows with time, not with the map. A
@@ -11,7 +12,9 @@ minute (a lap and most of another) is simulated once and cached (``$XDG_CACHE_HO
 by seed and a hash of the simulator's source); longer recordings repeat its first lap (every stream's rows shifted
 by the lap period, images referenced again, the VIS-NIR cube written out in full), which is the same drive as
 simulating the laps (the motion, the terrain and so the sensors' views are periodic; only the sensor noise repeats)
-at a fraction of the simulation's hour. Each run is `groundmap run` in a child process (its own peak RSS from
+at a fraction of the simulation's hour. ``--base-recording DIR`` takes a loop recording already simulated (an
+older cache entry: the cache key changes with every edit of the simulator's source, which would cost the hour
+again); its lap replays are cached beside it. Each run is `groundmap run` in a child process (its own peak RSS from
 ``wait4``). Reported per run: peak RSS, MB per recorded minute, the mapped area (cells of the density layer with
 points) and MB per mapped square metre; between runs, the slope in MB per added minute and the ratio of the longest
 run's peak to the shortest's (the issue's bar: a 10-minute run at most 2 GB and 1.5x a 1-minute run).
@@ -132,13 +135,16 @@ def mapped_area_m2(out: Path) -> float:
         return float(np.count_nonzero(np.isfinite(src.read(1)))) * cell_m2
 
 
-def measure(rec: Path, tmp: Path) -> dict[str, Any]:
-    out = tmp / f"run_{rec.name}"
+def measure(rec: Path, tmp: Path, *, keep: Path | None = None) -> dict[str, Any]:
+    out = (keep if keep is not None else tmp) / f"run_{rec.name}"
+    if keep is not None:
+        shutil.rmtree(out, ignore_errors=True)  # a kept run of an earlier call: `groundmap run` refuses to mix
     wall, cpu, rss = _run_child(rec, out)
     doc = json.loads((out / "run.json").read_text(encoding="utf-8"))
     minutes = float(doc["recording_duration_s"]) / 60.0
     area = mapped_area_m2(out)
-    shutil.rmtree(out, ignore_errors=True)
+    if keep is None:
+        shutil.rmtree(out, ignore_errors=True)
     mb = rss * 2**20 / 1e6
     return {
         "recorded_min": minutes,
@@ -159,6 +165,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--quick", action="store_true", help="3 s of the loop, simulated into a temporary folder (CI)")
     ap.add_argument("--json", type=Path, help="also write the figures to this JSON file")
+    ap.add_argument(
+        "--base-recording",
+        type=Path,
+        help="a simulated loop recording (demo profile, >= one lap) to replay instead of the cached or simulated one",
+    )
+    ap.add_argument("--keep", type=Path, help="keep each run's outputs in this folder (run_NAME), for analysis")
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="bench_memory_"))
     runs: list[dict[str, Any]] = []
@@ -168,11 +180,18 @@ def main(argv: list[str] | None = None) -> int:
         else:
             cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_memory"
             cache.mkdir(parents=True, exist_ok=True)
-            base = _base(args.seed, BASE_S, cache)
-            recs = [replay(base, cache / f"{base.name}_laps_{m:g}min", m * 60.0) for m in sorted(args.minutes)]
+            if args.base_recording is not None:
+                base = args.base_recording.expanduser().resolve()
+                if not (base / "rig.yaml").is_file():
+                    raise SystemExit(f"bench_memory: {base}: no rig.yaml (not a recording)")
+                laps_dir = base.parent
+            else:
+                base = _base(args.seed, BASE_S, cache)
+                laps_dir = cache
+            recs = [replay(base, laps_dir / f"{base.name}_laps_{m:g}min", m * 60.0) for m in sorted(args.minutes)]
         for rec in recs:
             load = os.getloadavg()[0]
-            row = measure(rec, tmp)
+            row = measure(rec, tmp, keep=args.keep)
             row["load_average_before"] = load
             runs.append(row)
             area = row["mapped_area_m2"]

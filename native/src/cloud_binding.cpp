@@ -276,7 +276,7 @@ py::tuple pointmap_take(groundmap::PointMapCore& core, const std::vector<std::pa
 
 void bind_pointmap(py::module_& m) {
   py::class_<groundmap::PointMapCore>(m, "PointMapCore")
-      .def(py::init<double, double>(), py::arg("cell_m"), py::arg("tile_m"))
+      .def(py::init<double, double, double>(), py::arg("cell_m"), py::arg("tile_m"), py::arg("z_tolerance_m") = 0.0)
       .def("add_columns", &groundmap::PointMapCore::add_columns, py::arg("width"))
       .def("add", &pointmap_add, py::arg("points"), py::arg("weights"), py::arg("attributes"), py::arg("lo"),
            py::arg("hi"), py::arg("merge"))

@@ -27,8 +27,45 @@ inline bool inside(const double* p, const double* lo, const double* hi) {
 }
 }  // namespace
 
-PointMapCore::PointMapCore(double cell_m, double tile_m)
-    : cell_m_(cell_m), tile_m_(tile_m), inv_tile_m_(1.0 / tile_m) {}
+PointMapCore::PointMapCore(double cell_m, double tile_m, double z_tolerance_m)
+    : cell_m_(cell_m), tile_m_(tile_m), inv_tile_m_(1.0 / tile_m), z_tolerance_m_(z_tolerance_m) {}
+
+void PointMapCore::join_columns(const std::vector<double>& g_xyz, std::vector<int64_t>& cell, size_t n_map) const {
+  // PointMap._cells: the map's points sorted by (column, z); each new point whose own cube (same column, same
+  // cell z) holds none of them takes the cell z of the nearest one in its column within the tolerance (ties: the
+  // lower one). The cube of a new point's height, when it holds map points, is next to the lower_bound.
+  const size_t g = g_xyz.size() / 3;
+  auto col = [&](size_t i) { return cell[3 * i] | (cell[3 * i + 1] << kKeyBits); };
+  std::vector<uint32_t> idx(n_map);
+  std::iota(idx.begin(), idx.end(), 0u);
+  std::vector<int64_t> m_col(n_map);
+  for (size_t i = 0; i < n_map; ++i) m_col[i] = col(i);
+  std::sort(idx.begin(), idx.end(), [&](uint32_t a, uint32_t b) {
+    return m_col[a] != m_col[b] ? m_col[a] < m_col[b] : (g_xyz[3 * a + 2] != g_xyz[3 * b + 2] ? g_xyz[3 * a + 2] < g_xyz[3 * b + 2] : a < b);
+  });
+  std::vector<int64_t> s_col(n_map), s_iz(n_map);
+  std::vector<double> s_z(n_map);
+  for (size_t r = 0; r < n_map; ++r) {
+    s_col[r] = m_col[idx[r]];
+    s_z[r] = g_xyz[3 * idx[r] + 2];
+    s_iz[r] = cell[3 * idx[r] + 2];
+  }
+  for (size_t i = n_map; i < g; ++i) {
+    const int64_t c = col(i);
+    const auto run = std::equal_range(s_col.begin(), s_col.end(), c);
+    if (run.first == run.second) continue;
+    const size_t start = static_cast<size_t>(run.first - s_col.begin()), end = static_cast<size_t>(run.second - s_col.begin());
+    const double z = g_xyz[3 * i + 2];
+    const size_t at = static_cast<size_t>(std::lower_bound(s_z.begin() + start, s_z.begin() + end, z) - s_z.begin());
+    const int64_t iz = cell[3 * i + 2];
+    const bool below = at > start, above = at < end;
+    if ((below && s_iz[at - 1] == iz) || (above && s_iz[at] == iz)) continue;  // its own cube is in the map
+    const double d_below = below ? z - s_z[at - 1] : std::numeric_limits<double>::infinity();
+    const double d_above = above ? s_z[at] - z : std::numeric_limits<double>::infinity();
+    const bool take_below = d_below <= d_above;
+    if ((take_below ? d_below : d_above) <= z_tolerance_m_) cell[3 * i + 2] = take_below ? s_iz[at - 1] : s_iz[at];
+  }
+}
 
 void PointMapCore::add_columns(int64_t width) {
   const int64_t old = n_cols_, now = n_cols_ + width;
@@ -125,9 +162,12 @@ MergeCounts PointMapCore::add(const double* p, const double* w, const float* A, 
   int64_t cmax[3] = {std::numeric_limits<int64_t>::min(), std::numeric_limits<int64_t>::min(),
                      std::numeric_limits<int64_t>::min()};
   for (size_t i = 0; i < g; ++i)
+    for (int d = 0; d < 3; ++d) cell[3 * i + d] = floor_i64(g_xyz[3 * i + d] / cell_m_) + kKeyHalf;
+  const size_t n_map = static_cast<size_t>(out.n_overlap_map);
+  if (z_tolerance_m_ > 0.0 && n_map > 0 && n_map < g) join_columns(g_xyz, cell, n_map);
+  for (size_t i = 0; i < g; ++i)
     for (int d = 0; d < 3; ++d) {
-      const int64_t c = floor_i64(g_xyz[3 * i + d] / cell_m_) + kKeyHalf;
-      cell[3 * i + d] = c;
+      const int64_t c = cell[3 * i + d];
       cmin[d] = std::min(cmin[d], c);
       cmax[d] = std::max(cmax[d], c);
     }

@@ -2,6 +2,7 @@
 // order of points, the same cell means; a merge reads and rewrites only the tiles the overlap box touches, and
 // sums cells in one hash pass where numpy sorts.
 #pragma once
+#include <cstddef>
 #include <cstdint>
 #include <map>
 #include <utility>
@@ -17,7 +18,9 @@ struct MergeCounts {
 
 class PointMapCore {
  public:
-  PointMapCore(double cell_m, double tile_m);
+  // z_tolerance_m: a new point whose own cube holds no map point joins the map point of its xy column nearest in
+  // z when that is at most z_tolerance_m away (0: the plain box-grid merge). See mapping/pointmap.py.
+  PointMapCore(double cell_m, double tile_m, double z_tolerance_m = 0.0);
 
   // Widen every point's attributes by `width` NaN columns (a new attribute name).
   void add_columns(int64_t width);
@@ -48,8 +51,10 @@ class PointMapCore {
     std::vector<float> A;
   };
   void append(const double* p, double w, const float* a);
+  // the z tolerance: cell[3 * i + 2] of the new points (i >= n_map) moved to the cube of the nearest map point
+  void join_columns(const std::vector<double>& g_xyz, std::vector<int64_t>& cell, std::size_t n_map) const;
 
-  double cell_m_, tile_m_, inv_tile_m_;
+  double cell_m_, tile_m_, inv_tile_m_, z_tolerance_m_;
   int64_t n_cols_ = 0;
   int64_t n_ = 0;
   std::map<std::pair<int64_t, int64_t>, Tile> tiles_;  // nodes never move: the cached pointer stays valid

@@ -106,7 +106,9 @@ class Pipeline:
             if self.stereo
             else None
         )
-        self.point_map = PointMap(cell_m=cfg.map.merge_cell_m) if self.stereo else None
+        self.point_map = (
+            PointMap(cell_m=cfg.map.merge_cell_m, z_tolerance_m=cfg.map.merge_z_tolerance_m) if self.stereo else None
+        )
         self.thermal = ThermalStage(rig, cfg.fusion, self.warn) if Stage.THERMAL in used else None
         self.visnir = None
         if Stage.VISNIR in used and rig.visnir is not None:

@@ -22,13 +22,18 @@ class OriginConfig:
 class MapConfig:
     """Point map and top-view layers.
 
-    cell_m: layer cell edge (m). merge_cell_m: box-grid merge cell (pcmerge gridStep, m). margin_m: border
+    cell_m: layer cell edge (m). merge_cell_m: box-grid merge cell (pcmerge gridStep, m).
+    merge_z_tolerance_m: a new point whose own merge cube is empty joins the map point of its xy column nearest
+      in height when that is at most this far (m), instead of opening a cube: ground seen again after the
+      odometry's height drift (~4 mm a lap of the loop benchmark) merges into the cubes it has (0: plain box grid;
+      docs/performance.md, Memory). margin_m: border
     around the mapped area. corridor_half_width_m: half width of the driven corridor used for coverage figures.
     elevation_statistic: mean | max | min per cell.
     """
 
     cell_m: float = 0.02
     merge_cell_m: float = 0.02
+    merge_z_tolerance_m: float = 0.02
     margin_m: float = 0.2
     elevation_statistic: ElevationStatistic = ElevationStatistic.MEAN
     corridor_half_width_m: float = 0.35
@@ -37,3 +42,5 @@ class MapConfig:
     def __post_init__(self) -> None:
         if not self.cell_m > 0 or not self.merge_cell_m > 0:
             raise ConfigError(f"map: cell_m and merge_cell_m must be > 0, got {self.cell_m}, {self.merge_cell_m}")
+        if not self.merge_z_tolerance_m >= 0:
+            raise ConfigError(f"map: merge_z_tolerance_m must be >= 0 (m), got {self.merge_z_tolerance_m}")

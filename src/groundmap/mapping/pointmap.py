@@ -10,6 +10,13 @@ For every new cloud (already in the world frame):
    towards the 21st more than the 21st deserves;
 4. points outside the overlap box, map or new, are kept untouched.
 
+With a z tolerance (``z_tolerance_m``, config ``map.merge_z_tolerance_m``), step 2 changes for the new points
+whose own cube holds no map point: such a point joins the map point of its xy column nearest in height when that
+is at most the tolerance away (it takes that point's cube), and the overlap box reaches the tolerance beyond both
+boxes in height. Without it, the same ground seen again after the odometry drifted a few millimetres in height
+falls into new cubes under or over the ones it has (a loop driven for 10 minutes held 1.7x the points of its
+first minute for 3 % more area: docs/performance.md, Memory); with it the map's points follow the mapped area.
+
 One difference from MATLAB, on purpose: cells are aligned to multiples of ``cell_m`` in the world frame, not to
 the corner of each overlap box, so successive merges fall into the same cells and a surface seen in many frames
 does not drift or blur from one merge to the next. Inside the map the density is at most one point per cell,
@@ -87,13 +94,21 @@ class PointMap:
     """
 
     def __init__(
-        self, cell_m: float = 0.01, *, tile_m: float = 1.0, method: Literal["auto", "native", "numpy"] = "auto"
+        self,
+        cell_m: float = 0.01,
+        *,
+        z_tolerance_m: float = 0.0,
+        tile_m: float = 1.0,
+        method: Literal["auto", "native", "numpy"] = "auto",
     ) -> None:
         if not (np.isfinite(cell_m) and cell_m > 0):
             raise InputError(f"PointMap: cell_m must be a positive length in m, got {cell_m!r}")
+        if not (np.isfinite(z_tolerance_m) and z_tolerance_m >= 0):
+            raise InputError(f"PointMap: z_tolerance_m must be a length >= 0 in m, got {z_tolerance_m!r}")
         if not (np.isfinite(tile_m) and tile_m >= cell_m):
             raise InputError(f"PointMap: tile_m must be a length >= cell_m ({cell_m} m), got {tile_m!r}")
         self.cell_m = float(cell_m)
+        self.z_tolerance_m = float(z_tolerance_m)
         self.tile_m = float(tile_m)
         self._tiles: dict[tuple[int, int], _Tile] = {}
         self._n_cols = 0
@@ -107,7 +122,9 @@ class PointMap:
         if method not in ("native", "numpy"):
             raise InputError(f"PointMap: method must be 'auto', 'native' or 'numpy', got {method!r}")
         self.method = method
-        self._core: Any = native.core().PointMapCore(self.cell_m, self.tile_m) if method == "native" else None
+        self._core: Any = (
+            native.core().PointMapCore(self.cell_m, self.tile_m, self.z_tolerance_m) if method == "native" else None
+        )
 
     def __len__(self) -> int:
         return len(self._core) if self._core is not None else self._n
@@ -183,6 +200,10 @@ class PointMap:
             return MergeStats(0, n_before, n_before, 0, 0, 0)
         lo_new, hi_new = p.min(axis=0), p.max(axis=0)
         lo, hi = np.maximum(self._lo, lo_new), np.minimum(self._hi, hi_new)
+        # the overlap box reaches the z tolerance beyond both boxes in height: a cloud drifted up or down by up to
+        # the tolerance still meets the map's points it may join (no change with the plain box grid)
+        lo[2] -= self.z_tolerance_m
+        hi[2] += self.z_tolerance_m
         self._lo = np.minimum(self._lo, lo_new)
         self._hi = np.maximum(self._hi, hi_new)
         if self._core is not None:
@@ -208,10 +229,12 @@ class PointMap:
         n_overlap_map = sum(x.shape[0] for x in got_xyz)
         self._n -= n_overlap_map
         in_new = np.all((p >= lo) & (p <= hi), axis=1)
+        g_xyz = np.concatenate([*got_xyz, p[in_new]])
         m_xyz, m_w, m_A = self._cell_means(
-            np.concatenate([*got_xyz, p[in_new]]),
+            g_xyz,
             np.concatenate([*got_w, w[in_new]]),
             np.concatenate([*got_A, A[in_new]]),
+            self._cells(g_xyz, n_overlap_map),
         )
         self._distribute(
             np.concatenate([m_xyz, p[~in_new]]), np.concatenate([m_w, w[~in_new]]), np.concatenate([m_A, A[~in_new]])
@@ -241,15 +264,62 @@ class PointMap:
                 tile.A = np.concatenate([tile.A, As[a:b]])
         self._n += p.shape[0]
 
+    def _cells(self, xyz: FloatArray, n_map: int) -> npt.NDArray[np.int64]:
+        """(N, 3) cell indexes (offset by 2^20) of the overlap box's points: the map's first ``n_map``, then the new.
+
+        With a z tolerance, a new point whose own cube holds no map point joins the map point of its xy column
+        nearest in z when that is at most ``z_tolerance_m`` away (its cell index z becomes that point's): the same
+        ground seen again with the odometry's height drift is merged into the cubes it already has instead of
+        opening a new layer of cubes under or over them. Ties go to the lower map point.
+        """
+        ijk = np.floor(xyz / self.cell_m).astype(np.int64) + _KEY_HALF
+        if self.z_tolerance_m <= 0 or n_map == 0 or n_map == xyz.shape[0]:
+            return ijk
+        col = ijk[:, 0] | (ijk[:, 1] << _KEY_BITS)
+        z = xyz[:, 2]
+        order = np.lexsort((z[:n_map], col[:n_map]))  # the map's points by column, then height
+        m_col, m_z, m_iz = col[:n_map][order], z[:n_map][order], ijk[:n_map, 2][order]
+        n_col, n_z = col[n_map:], z[n_map:]
+        start = np.searchsorted(m_col, n_col, side="left")  # each new point's column in the sorted map points
+        end = np.searchsorted(m_col, n_col, side="right")
+        # lower_bound of each new point's height in its column's run of map heights (a binary search, vectorised:
+        # as many steps as the tallest column's points need, ~5)
+        lo, hi = start.copy(), end.copy()
+        while True:
+            active = lo < hi
+            if not np.any(active):
+                break
+            mid = (lo + hi) // 2
+            go = active & (m_z[np.minimum(mid, m_z.size - 1)] < n_z)
+            lo = np.where(go, mid + 1, lo)
+            hi = np.where(active & ~go, mid, hi)
+        at = lo
+        has = end > start
+        below = has & (at > start)
+        above = has & (at < end)
+        i_below = np.where(below, at - 1, 0)
+        i_above = np.where(above, np.minimum(at, m_z.size - 1), 0)
+        n_iz = ijk[n_map:, 2]
+        own = (below & (m_iz[i_below] == n_iz)) | (above & (m_iz[i_above] == n_iz))
+        d_below = np.where(below, n_z - m_z[i_below], np.inf)
+        d_above = np.where(above, m_z[i_above] - n_z, np.inf)
+        take_below = d_below <= d_above
+        nearest = np.where(take_below, d_below, d_above)
+        join = ~own & (nearest <= self.z_tolerance_m)
+        ijk[n_map:, 2] = np.where(join, np.where(take_below, m_iz[i_below], m_iz[i_above]), n_iz)
+        return ijk
+
     def _cell_means(
-        self, xyz: FloatArray, w: FloatArray, A: Float32Array
+        self, xyz: FloatArray, w: FloatArray, A: Float32Array, ijk: npt.NDArray[np.int64]
     ) -> tuple[FloatArray, FloatArray, Float32Array]:
         """Weighted per-cell means of positions and attributes (numpy: one sort, then bincounts).
 
-        Returns (M, 3) float64 positions, (M,) float64 total weights, (M, K) float32 attributes; NaN values
-        are left out of their attribute's mean (NaN when a cell has none).
+        ijk: (N, 3) cell indexes of the points (offset by 2^20, :meth:`_cells`). Returns (M, 3) float64 positions,
+        (M,) float64 total weights, (M, K) float32 attributes; NaN values are left out of their attribute's mean
+        (NaN when a cell has none).
         """
-        ijk = np.floor(xyz / self.cell_m).astype(np.int64) + _KEY_HALF
+        if xyz.shape[0] == 0:  # an overlap box widened by the z tolerance may hold no point
+            return np.zeros((0, 3)), np.zeros(0), np.zeros((0, A.shape[1]), np.float32)
         key = ijk[:, 0] | (ijk[:, 1] << _KEY_BITS) | (ijk[:, 2] << (2 * _KEY_BITS))
         _, inv = np.unique(key, return_inverse=True)
         inv = inv.reshape(-1)
