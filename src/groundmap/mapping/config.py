@@ -25,15 +25,17 @@ class MapConfig:
     cell_m: layer cell edge (m). merge_cell_m: box-grid merge cell (pcmerge gridStep, m).
     merge_z_tolerance_m: a new point whose own merge cube is empty joins the map point of its xy column nearest
       in height when that is at most this far (m), instead of opening a cube: ground seen again after the
-      odometry's height drift (~4 mm a lap of the loop benchmark) merges into the cubes it has (0: plain box grid;
-      docs/performance.md, Memory). margin_m: border
+      odometry's height drift (~4 mm a lap of the loop benchmark) merges into the cubes it has. 0 (the default):
+      the paper's plain box grid. 0.02 bounds a looping run's map better (10 min / 1 min peak RSS 1.47x instead of
+      1.56x) but costs ~1 mm of elevation error on the demo and ~12 % more CPU (docs/performance.md, Memory).
+      margin_m: border
     around the mapped area. corridor_half_width_m: half width of the driven corridor used for coverage figures.
     elevation_statistic: mean | max | min per cell.
     """
 
     cell_m: float = 0.02
     merge_cell_m: float = 0.02
-    merge_z_tolerance_m: float = 0.02
+    merge_z_tolerance_m: float = 0.0
     margin_m: float = 0.2
     elevation_statistic: ElevationStatistic = ElevationStatistic.MEAN
     corridor_half_width_m: float = 0.35
