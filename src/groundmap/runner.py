@@ -81,8 +81,11 @@ def run_recording(
     sensors: set[Sensor] | None = None,
     report: ReportWriter | None = None,
     overwrite: bool = False,
+    source_options: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Run the whole pipeline on a recording and write the outputs. Returns the run.json document.
+
+    ``source_options`` go to the recording's reader (``open_recording``: e.g. a KITTI drive's ``cameras``).
 
     The outputs appear at ``out_dir`` only when all are written (a staged output, groundmap.atomic); an earlier
     run there is refused unless ``overwrite``, which replaces it whole. An interrupted or failed run leaves
@@ -93,7 +96,8 @@ def run_recording(
     report.html when the configuration asks for figures (None: no report)."""
     out = Path(out_dir)
     rig = Rig.load(rig_path) if rig_path is not None else None
-    rec = open_recording(recording, rig)
+    options = source_options or {}
+    rec = open_recording(recording, rig, **options)
     missing = [s for s in Sensor if s in (sensors or set()) - rec.sensors]
     if missing:
         needs = ", ".join(_STREAM_NAMES.get(s, f"{s.value} stream") for s in sorted(sensors or set()))
@@ -110,7 +114,7 @@ def run_recording(
         if cameras:
             raise RigError(f"{recording}: no rig.yaml in the recording; pass --rig RIG.yaml (see docs/rig.md)")
         # IMU + external odometry needs no calibration: vertical acceleration is taken in the Earth frame.
-        rec = open_recording(recording, Rig(name="none: IMU and odometry only"))
+        rec = open_recording(recording, Rig(name="none: IMU and odometry only"), **options)
         rig_source = "none (IMU and odometry only)"
     the_rig = rec.rig
     assert the_rig is not None  # loaded, given, or the empty rig above

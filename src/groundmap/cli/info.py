@@ -8,6 +8,8 @@ from typing import TYPE_CHECKING
 
 import typer
 
+from groundmap.cli.run import SOURCE_OPTION_HELP, parse_source_options
+
 if TYPE_CHECKING:
     from groundmap.io.base import Recording
     from groundmap.io.check import Finding
@@ -35,13 +37,14 @@ def info(
     check: bool = typer.Option(
         False, "--check", help="Open every image and header and report what `run` would stop on or skip."
     ),
+    source_option: list[str] = typer.Option([], "--source-option", help=SOURCE_OPTION_HELP),
 ) -> None:
     from rich.console import Console
     from rich.table import Table
 
     from groundmap.io import open_recording
 
-    rec = open_recording(recording, strict=False)
+    rec = open_recording(recording, strict=False, **parse_source_options(source_option))
     summary = rec.summary()
     errors = [i for i in rec.issues if i.is_error]
     findings = run_findings(rec) if check else []

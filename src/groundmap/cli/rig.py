@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
+from groundmap.cli.run import SOURCE_OPTION_HELP, parse_source_options
+
 if TYPE_CHECKING:
     from groundmap.pipeline_config import PipelineConfig
     from groundmap.rig import Rig
@@ -37,8 +39,9 @@ def register(app: typer.Typer) -> None:
     app.add_typer(rig_app, name="rig")
 
 
-def load_rig(source: Path) -> Rig:
-    """The rig of a calibration file (by its suffix) or of a recording; InputError when a recording has none."""
+def load_rig(source: Path, source_options: dict[str, Any] | None = None) -> Rig:
+    """The rig of a calibration file (by its suffix) or of a recording (read with ``source_options``);
+    InputError when a recording has none."""
     from groundmap.errors import InputError
     from groundmap.io import open_recording
     from groundmap.rig import Rig
@@ -47,7 +50,7 @@ def load_rig(source: Path) -> Rig:
         return Rig.load(source)
     if not source.exists():
         raise InputError(f"{source}: no such recording or rig file")
-    rig = open_recording(source, strict=False).rig
+    rig = open_recording(source, strict=False, **(source_options or {})).rig
     if rig is None:
         raise InputError(
             f"{source}: the recording has no rig (no rig.yaml and no calibration groundmap reads from it); "
@@ -147,6 +150,7 @@ def show(
     as_json: bool = typer.Option(False, "--json", help="Print machine-readable JSON instead of a table."),
     config: Path | None = typer.Option(None, "--config", help="Run configuration whose stereo section to resolve."),
     sets: list[str] = typer.Option([], "--set", help="SECTION.KEY=VALUE over the configuration (repeatable)."),
+    source_option: list[str] = typer.Option([], "--source-option", help=SOURCE_OPTION_HELP),
 ) -> None:
     from rich.console import Console
     from rich.table import Table
@@ -159,7 +163,7 @@ def show(
         changes = merge_dicts(changes, parse_assignment(text))
     if changes:
         cfg = cfg.updated(changes, "--set")
-    doc = {"source": str(source), **rig_summary(load_rig(source), cfg)}
+    doc = {"source": str(source), **rig_summary(load_rig(source, parse_source_options(source_option)), cfg)}
     if as_json:
         typer.echo(json.dumps(doc, indent=2))
         return
@@ -211,11 +215,12 @@ def export(
     source: Path = typer.Argument(..., help="Recording (folder or bag) or calibration file."),
     out: Path = typer.Option(..., "--out", "-o", help="rig.yaml to write."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUT if it exists."),
+    source_option: list[str] = typer.Option([], "--source-option", help=SOURCE_OPTION_HELP),
 ) -> None:
     from groundmap.errors import InputError
 
     if out.exists() and not overwrite:
         raise InputError(f"{out}: exists (pass --overwrite to replace it)")
-    rig = load_rig(source)
+    rig = load_rig(source, parse_source_options(source_option))
     rig.save(out)  # atomic: a temporary file, then a rename (groundmap.atomic)
     typer.echo(f"wrote {out}")

@@ -12,6 +12,26 @@ if TYPE_CHECKING:
     from groundmap.result import PipelineResult
 
 
+SOURCE_OPTION_HELP = (
+    "KEY=VALUE for the recording's reader (repeatable), e.g. cameras=color (a KITTI drive's colour pair), "
+    "velo_height_m=1.73 (KITTI), vehicle_frame=base_footprint (a bag's tf), stereo_tolerance_ns=5000000; "
+    "docs/your-data.md."
+)
+
+
+def parse_source_options(texts: list[str]) -> dict[str, Any]:
+    """``--source-option KEY=VALUE`` texts as a dict; the reader types and checks each value (io.registry)."""
+    from groundmap.errors import ConfigError
+
+    options: dict[str, Any] = {}
+    for text in texts:
+        key, sep, value = text.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--source-option {text!r}: expected KEY=VALUE, e.g. cameras=color")
+        options[key.strip()] = value.strip()
+    return options
+
+
 def register(app: typer.Typer) -> None:
     app.command(
         "run",
@@ -48,6 +68,7 @@ def run(
         False, "--overwrite", help="Replace an earlier run in OUT (whole: no file of it is kept)."
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
+    source_option: list[str] = typer.Option([], "--source-option", help=SOURCE_OPTION_HELP),
 ) -> None:
     from rich.console import Console
 
@@ -63,6 +84,7 @@ def run(
         log=None if quiet else (lambda s: con.print(f"[yellow]{s}[/]", highlight=False, soft_wrap=True)),
         report=write_report,
         overwrite=overwrite,
+        source_options=parse_source_options(source_option),
     )
     # The first of each kind was said as it came (not with --quiet); here each kind once, with its count, stamps
     # and what to do, so a repeated warning is read once, at the end, whatever scrolled by.

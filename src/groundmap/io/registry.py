@@ -6,6 +6,8 @@ a source (e.g. the simulator), add one entry; :func:`open_recording` tries the e
 
 from __future__ import annotations
 
+import difflib
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -31,8 +33,52 @@ class Source:
     description: str
 
 
+def source_options(reader: Callable[..., Recording]) -> tuple[str, ...]:
+    """The options a reader class takes (its keyword-only parameters but ``strict``), from its signature."""
+    params = inspect.signature(reader).parameters.values()
+    return tuple(p.name for p in params if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name != "strict")
+
+
+def _construct(
+    reader: Callable[..., Recording], what: str, path: Path, rig: Rig | None, strict: bool, options: dict[str, Any]
+) -> Recording:
+    """``reader(path, rig, strict=strict, **options)``; an option the reader does not take is one clear line
+    (a ``--source-option`` typo would otherwise be a TypeError)."""
+    known = source_options(reader)
+    unknown = sorted(set(options) - set(known))
+    if unknown:
+        near = difflib.get_close_matches(unknown[0], known, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise ConfigError(
+            f"{path}: {what} takes no source option {unknown[0]!r}{hint}; it takes: {', '.join(known) or 'none'}"
+        )
+    params = inspect.signature(reader).parameters
+    typed = {k: _from_text(v, params[k], f"{path}: source option {k}") for k, v in options.items()}
+    return reader(path, rig, strict=strict, **typed)
+
+
+def _from_text(value: Any, param: inspect.Parameter, where: str) -> Any:
+    """A source option given as text (``--source-option KEY=VALUE``) as the type of its default (a name where the
+    parameter takes a str, e.g. ``vehicle_frame: str | None``); other values (Python callers) as they are."""
+    default = param.default
+    takes_text = isinstance(default, str) or (default is None and "str" in str(param.annotation).split(" | "))
+    if not isinstance(value, str) or takes_text:
+        return value
+    kind = type(default)
+    if kind not in (bool, int, float):
+        raise ConfigError(f"{where}: cannot be given as text (it is not a number or a name); use the Python API")
+    try:
+        if kind is bool:
+            if value.lower() not in ("true", "false", "1", "0", "yes", "no"):
+                raise ValueError(value)
+            return value.lower() in ("true", "1", "yes")
+        return kind(value)
+    except ValueError:
+        raise ConfigError(f"{where}: expected {kind.__name__}, got {value!r}") from None
+
+
 def _open_bag(path: Path, rig: Rig | None, *, strict: bool = True, **options: Any) -> Recording:
-    return BagRecording(path, rig, strict=strict, **options)
+    return _construct(BagRecording, "a bag", path, rig, strict, options)
 
 
 def _is_kitti(path: Path) -> bool:
@@ -41,8 +87,8 @@ def _is_kitti(path: Path) -> bool:
 
 def _open_kitti(path: Path, rig: Rig | None, *, strict: bool = True, **options: Any) -> Recording:
     if is_kitti_raw(path):
-        return KittiRawRecording(path, rig, strict=strict, **options)
-    return KittiOdometryRecording(path, rig, strict=strict, **options)
+        return _construct(KittiRawRecording, "a KITTI raw drive", path, rig, strict, options)
+    return _construct(KittiOdometryRecording, "a KITTI odometry sequence", path, rig, strict, options)
 
 
 def _is_folder(path: Path) -> bool:
@@ -50,7 +96,7 @@ def _is_folder(path: Path) -> bool:
 
 
 def _open_folder(path: Path, rig: Rig | None, *, strict: bool = True, **options: Any) -> Recording:
-    return FolderRecording(path, rig, strict=strict, **options)
+    return _construct(FolderRecording, "a recording folder", path, rig, strict, options)
 
 
 # Order matters: a ROS 2 bag is a folder too (one with metadata.yaml), so bags are tried first; a KITTI drive or
