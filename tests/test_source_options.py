@@ -49,6 +49,14 @@ def test_run_reads_the_colour_pair_when_asked(kitti_drive: Path, tmp_path: Path)
     doc = json.loads((out / "run.json").read_text())
     assert doc["rig_source"].endswith("(image_02/image_03)")
     assert doc["complete"] is True
+    # A _sync drive's OXTS is the images' rate (here 7.5 Hz): the vibration layer is said to be coarse, once.
+    (slow,) = [r for r in doc["warning_records"] if r["code"] == "vibration.imu_rate_low"]
+    assert slow["count"] == 1 and slow["message"].startswith("the IMU stream runs at 7.5 Hz")
+
+
+def test_a_128_hz_imu_gets_no_rate_warning(sim_run: Path) -> None:
+    doc = json.loads((sim_run / "run.json").read_text())
+    assert "vibration.imu_rate_low" not in {r["code"] for r in doc["warning_records"]}
 
 
 @pytest.mark.parametrize(

@@ -144,6 +144,25 @@ def _stereo_resolved(cfg: PipelineConfig, pipeline: Pipeline) -> dict[str, Any] 
     return {k: getattr(used, k) for k in ("max_depth_m", "max_disparity_px") if getattr(cfg.stereo, k) == AUTO}
 
 
+#: Below this IMU rate the vibration layer is said to be coarse: a patch (~0.5 s at walking speed) then holds
+#: only a few samples and the band the paper's RMS measures (wheel-ground vibration up to tens of Hz) is aliased.
+#: The paper's IMU gives 128 Hz, BorealTC's 100 Hz; a KITTI _sync drive's OXTS 10 Hz.
+MIN_VIBRATION_IMU_RATE_HZ = 50.0
+
+
+def _slow_imu_warning(rec: Recording) -> RunWarning | None:
+    """A warning when the IMU stream's measured rate is too low for a meaningful vibration layer (None: fine)."""
+    imu = [s for s in rec.summary() if s.name == "imu" and s.rate_hz]
+    if not imu or imu[0].rate_hz is None or imu[0].rate_hz >= MIN_VIBRATION_IMU_RATE_HZ:
+        return None
+    return RunWarning(
+        f"the IMU stream runs at {imu[0].rate_hz:.1f} Hz: the vibration layer and feature take the RMS of so few "
+        f"samples a patch, aliased, that they say little about the ground (the paper's IMU: 128 Hz)",
+        "vibration.imu_rate_low",
+        hint=f"record the IMU at >= {MIN_VIBRATION_IMU_RATE_HZ:g} Hz (a KITTI _extract drive's OXTS is ~100 Hz)",
+    )
+
+
 def estimated_run_output_bytes(rec: Recording) -> int:
     """What a run's outputs take on disk, for the free-space pre-flight: RUN_OUTPUT_BASE_BYTES plus
     RUN_OUTPUT_BYTES_PER_S per recorded second (the longest stream's span). The point cloud dominates and grows with
@@ -181,6 +200,9 @@ def _run_staged(
     for issue in rec.issues:  # what the reader found (unpaired or unlisted images, outliers, gaps): said, counted
         if not issue.is_error:
             pipeline.warn(RunWarning(f"{recording}: {issue}", f"recording.{issue.kind.value}"))
+    slow = _slow_imu_warning(rec) if pipeline.vibration is not None else None
+    if slow is not None:
+        pipeline.warn(slow)
     total = progress_total(rec, use)
     messages = rec.messages(use)
     if pause_requested():
