@@ -396,3 +396,54 @@ def test_odometry_summary_names_the_camera_folders(kitti):
         ("left", "image_0", rec.n_stereo_pairs),
         ("right", "image_1", rec.n_stereo_pairs),
     ]
+
+
+# ---------------------------------------------------------------------- a forward-looking rig (the car profile)
+@pytest.fixture(scope="module")
+def car_drive(tmp_path_factory) -> dict[str, Path]:
+    """1 s of the simulator's car (forward stereo 1242x375, 0.54 m baseline, 1.65 m up, 10 Hz) on its road, as a
+    folder and as the KITTI raw drive and odometry sequence written from it."""
+    from groundmap.sim import simulate
+
+    root = tmp_path_factory.mktemp("car")
+    rec = simulate(root / "rec", scenario="road", duration_s=1.0, profile="car", seed=3)
+    return {
+        "folder": rec,
+        "sync": write_kitti_raw(rec, root / "raw"),
+        "odometry": write_kitti_odometry(rec, root / "odometry", sequence=7),
+    }
+
+
+@pytest.mark.slow
+def test_car_rig_through_kitti_runs_as_the_folder_with_its_rig_yaml(car_drive, tmp_path, capsys):
+    """A forward-looking rig written as KITTI: the rig read back puts the camera where the simulator mounted it
+    (1.65 m over the road, 5 deg down; a raw drive's vehicle has the IMU's axes, which the simulator mounts
+    ~0.3 deg off the chassis: measured 5.32 deg), and the KITTI runs give the folder run's trajectory."""
+    assert main(["rig", "show", str(car_drive["sync"]), "--json"]) == 0
+    mount = json.loads(capsys.readouterr().out)["stereo"]["mount"]
+    assert mount["height_m"] == pytest.approx(1.65, abs=0.01) and mount["pitch_down_deg"] == pytest.approx(5, abs=0.5)
+    runs = {}
+    for kind in ("folder", "sync", "odometry"):
+        out = tmp_path / kind
+        assert main(["run", str(car_drive[kind]), "-o", str(out), *RUN_FAST]) == 0
+        runs[kind] = read_tum(out / "trajectory.tum")
+    folder_rig = open_recording(car_drive["folder"]).rig
+    theirs = _relative(runs["folder"])
+    assert np.linalg.norm(theirs[-1, :3, 3]) > 5.0  # 8 m/s
+    for kind in ("sync", "odometry"):
+        # times.txt holds seconds from the sequence's start as text: the same frames, spacing within 1 ms
+        assert len(runs[kind]) == len(runs["folder"])
+        dt_ns = (runs[kind].t_ns - runs[kind].t_ns[0]) - (runs["folder"].t_ns - runs["folder"].t_ns[0])
+        assert np.abs(dt_ns).max() < 1_000_000
+        # Each vehicle frame differs from the simulated chassis by a fixed transform: compare through the left
+        # camera, which all three rigs share.
+        rig = open_recording(car_drive[kind]).rig
+        S = folder_rig.vehicle_from_left @ invert(rig.vehicle_from_left)
+        mine = S @ _relative(runs[kind]) @ invert(S)
+        err_m = np.abs(mine[:, :3, 3] - theirs[:, :3, 3]).max()
+        dR = Rotation.from_matrix(np.swapaxes(mine[:, :3, :3], 1, 2) @ theirs[:, :3, :3]).magnitude()
+        # The writer rectifies (bilinear) what the folder run rectifies itself: a few 0.01 px at 47 m of depth
+        # limit is centimetres there. Measured over the 8 m driven: 16 mm (0.2 %) and 0.008 deg (sync).
+        # The writer rectifies (bilinear) what the folder run rectifies itself: a few 0.01 px at the 47 m depth
+        # limit is centimetres there. Measured over the 8 m driven: 16 mm (0.2 %), 0.008 / 0.012 deg.
+        assert err_m < 5e-3 * np.linalg.norm(theirs[-1, :3, 3]) and np.degrees(dR).max() < 0.03
