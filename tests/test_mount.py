@@ -26,7 +26,12 @@ from groundmap.sim import simulate
 from groundmap.sim.rigs import get_profile, make_rig
 from groundmap.stereo import NativeSgm, StereoProcessor
 from groundmap.stereo.band import ground_band_search
-from groundmap.stereo.mount import AUTO_MIN_MAX_DEPTH_M, MountGeometry, resolve_stereo_config
+from groundmap.stereo.mount import (
+    AUTO_FARTHEST_GROUND_MARGIN,
+    AUTO_MIN_MAX_DEPTH_M,
+    MountGeometry,
+    resolve_stereo_config,
+)
 from groundmap.stereo.rectify import StereoRectification
 
 DEMO = make_rig(get_profile("demo"))
@@ -59,8 +64,19 @@ def test_the_height_error_of_a_ground_point_is_h_z_dd_over_f_b() -> None:
 def test_auto_resolves_from_the_rig_and_keeps_the_rover_at_its_old_values() -> None:
     _, depth, max_d = _resolved(DEMO)
     assert (depth, max_d) == (AUTO_MIN_MAX_DEPTH_M, 64)  # 4.45 m for 2 cm: the floor keeps 5.0
-    _, depth, max_d = _resolved(make_rig(get_profile("paper")))
-    assert max_d == 64 and depth == pytest.approx(0.02 * 1390 * 0.04 / 0.1, rel=0.01)
+    # The paper rig's 2 cm depth is 11.1 m, but its image sees ground only to 4.54 m (1 m up, 35 deg down): the
+    # limit stops at 1.1x that, and the floor keeps today's 5.0 m.
+    paper = make_rig(get_profile("paper"))
+    m_paper = MountGeometry.from_rig(paper)
+    assert m_paper.depth_for_height_error(0.02) == pytest.approx(0.02 * 1390 * 0.04 / 0.1, rel=0.01)
+    farthest = m_paper.farthest_ground_depth_m()
+    assert farthest is not None and AUTO_FARTHEST_GROUND_MARGIN * farthest < AUTO_MIN_MAX_DEPTH_M
+    w = m_paper.size_px[0]
+    corners = m_paper.ground_depth_m(np.array([0.0, w - 1.0]), np.array([0.0, 0.0]))
+    assert farthest == pytest.approx(float(np.max(corners)), rel=1e-12)  # a plane's farthest point: a top corner
+    _, depth, max_d = _resolved(paper)
+    assert (depth, max_d) == (AUTO_MIN_MAX_DEPTH_M, 64)
+    assert MountGeometry.from_rig(CAR).farthest_ground_depth_m() is None  # the horizon is in view: no cap
     rect, depth, max_d = _resolved(CAR)
     fb = rect.focal_px * rect.baseline_m
     assert depth == pytest.approx(0.02 * fb / (1.65 * 0.1), rel=1e-9)  # 47.0 m

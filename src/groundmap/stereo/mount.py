@@ -35,6 +35,11 @@ DISPARITY_ERROR_PX = 0.1
 #: map cells, the farthest, at 2.0-2.25 cm height error). The target only ever extends the limit, for a car or
 #: a tractor whose target depth is tens of metres; set a number to go below it.
 AUTO_MIN_MAX_DEPTH_M = 5.0
+#: ``max_depth_m: auto`` never reaches farther than the farthest flat ground the image sees times this (when the
+#: horizon is out of view): along a ray nothing beyond its ground point can be seen (it would be under the
+#: ground), so a longer limit only keeps noise, and it cost the paper rig 12-22 % more CPU a run for 0.04 % more
+#: map points (11.1 m against 5.0; docs/stereo.md). 1.1 is ~1 deg of pitch or rising ground at the top row.
+AUTO_FARTHEST_GROUND_MARGIN = 1.1
 #: ``max_disparity_px: auto`` never searches less than this (today's fixed range): with the ground band the full
 #: range is searched only at quarter resolution (16 candidates), so a narrower one saves next to nothing, and the
 #: rover keeps its figures.
@@ -139,6 +144,15 @@ class MountGeometry:
             z = c / s
         return np.where((s < 0) & (c < 0), z, np.nan)
 
+    def farthest_ground_depth_m(self) -> float | None:
+        """The largest depth at which a pixel of the image sees the flat ground (None: the horizon is in view,
+        the ground reaches to infinity). The farthest ground is on the image's border: its edges suffice."""
+        w, h = self.size_px
+        u = np.concatenate([np.arange(w, dtype=np.float64), np.zeros(h), np.full(h, w - 1.0)])
+        v = np.concatenate([np.zeros(w), np.arange(h, dtype=np.float64), np.arange(h, dtype=np.float64)])
+        z = self.ground_depth_m(u, v)
+        return float(np.max(z)) if np.all(np.isfinite(z)) else None
+
     def row_within_depth(self, max_depth_m: float, height_m: float) -> int:
         """The first image row where some pixel sees a point at most ``height_m`` above the ground within
         ``max_depth_m`` (rows above it cannot contribute to a map of that depth); the image height if none."""
@@ -210,7 +224,8 @@ def resolve_stereo_config(
     """``config`` with its ``auto`` values replaced by the rig's (docs/stereo.md "Mount geometry").
 
     max_depth_m: auto: the depth where a 0.1 px disparity error gives ``target_height_error_m`` on the ground, at
-    least :data:`AUTO_MIN_MAX_DEPTH_M`.
+    most :data:`AUTO_FARTHEST_GROUND_MARGIN` times the farthest ground the image sees (no cap with the horizon in
+    view), at least :data:`AUTO_MIN_MAX_DEPTH_M`.
     max_disparity_px: auto: the disparity of the nearest ground the image sees (its bottom row) plus
     ``band_above_px``, the range a multiple of 16, at least :data:`AUTO_MIN_MAX_DISPARITY_PX` (something nearer
     than the nearest visible ground is not searched: set a number for that). Raises ConfigError when ``auto``
@@ -229,7 +244,11 @@ def resolve_stereo_config(
     changes: dict[str, Any] = {}
     max_depth = config.max_depth_m
     if max_depth == AUTO:
-        max_depth = max(AUTO_MIN_MAX_DEPTH_M, mount.depth_for_height_error(config.target_height_error_m))
+        target = mount.depth_for_height_error(config.target_height_error_m)
+        farthest = mount.farthest_ground_depth_m()
+        if farthest is not None:
+            target = min(target, AUTO_FARTHEST_GROUND_MARGIN * farthest)
+        max_depth = max(AUTO_MIN_MAX_DEPTH_M, target)
         changes["max_depth_m"] = max_depth
     if config.max_disparity_px == AUTO:
         w, h = mount.size_px
