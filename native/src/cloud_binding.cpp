@@ -10,6 +10,7 @@
 #include <vector>
 
 #include "cloud.hpp"
+#include "pixel_inputs.hpp"
 #include "pointmap.hpp"
 
 namespace py = pybind11;
@@ -23,16 +24,11 @@ using U8 = py::array_t<uint8_t, py::array::c_style | py::array::forcecast>;
 py::tuple pixel_points(F32 disparity, double fb, double doffs_px, double d_min, double max_depth_m,
                        bool has_max_depth, bool compare_f32, F64 left_from_pixel, F64 vehicle_from_pixel, U8 image,
                        F32 map_x, F32 map_y, int n_threads) {
-  if (disparity.ndim() != 2) throw std::invalid_argument("disparity must have shape (H, W)");
-  const py::ssize_t h = disparity.shape(0), w = disparity.shape(1);
+  const auto [h, w] = groundmap::binding::disparity_size(disparity);
   if (left_from_pixel.size() != 9 || vehicle_from_pixel.size() != 12)
     throw std::invalid_argument("left_from_pixel (3, 3), vehicle_from_pixel (3, 4)");
-  const int channels = image.ndim() == 2 ? 1 : (image.ndim() == 3 ? static_cast<int>(image.shape(2)) : 0);
-  if (image.shape(0) != h || image.shape(1) != w || (channels != 1 && channels != 3))
-    throw std::invalid_argument("image must have shape (H, W) or (H, W, 3) of the disparity's size");
-  if (map_x.ndim() != 2 || map_y.ndim() != 2 || map_x.shape(0) != h || map_x.shape(1) != w || map_y.shape(0) != h ||
-      map_y.shape(1) != w)
-    throw std::invalid_argument("map_x, map_y must have shape (H, W) of the disparity's size");
+  const int channels = groundmap::binding::image_channels(image, h, w);
+  groundmap::binding::check_maps(map_x, map_y, h, w);
   const groundmap::PixelRule rule{fb, doffs_px, d_min, max_depth_m, has_max_depth, compare_f32};
   std::vector<uint8_t> keep(static_cast<size_t>(h * w));
   std::vector<int64_t> row_start(static_cast<size_t>(h) + 1, 0);
@@ -60,8 +56,7 @@ py::tuple pixel_points(F32 disparity, double fb, double doffs_px, double d_min, 
 // frame, then each per-pixel array is filled alone (pixel_fill) when a consumer asks for it.
 py::tuple pixel_valid(F32 disparity, double fb, double doffs_px, double d_min, double max_depth_m, bool has_max_depth,
                       bool compare_f32, int n_threads) {
-  if (disparity.ndim() != 2) throw std::invalid_argument("disparity must have shape (H, W)");
-  const py::ssize_t h = disparity.shape(0), w = disparity.shape(1);
+  const auto [h, w] = groundmap::binding::disparity_size(disparity);
   const groundmap::PixelRule rule{fb, doffs_px, d_min, max_depth_m, has_max_depth, compare_f32};
   py::array_t<uint8_t> keep({h, w});
   py::array_t<int64_t> row_start(h + 1);
@@ -80,19 +75,14 @@ py::tuple pixel_valid(F32 disparity, double fb, double doffs_px, double d_min, d
 py::array pixel_fill(const std::string& which, F32 disparity, double fb, double doffs_px, U8 keep,
                      py::array_t<int64_t, py::array::c_style | py::array::forcecast> row_start, F64 left_from_pixel,
                      F64 vehicle_from_pixel, U8 image, F32 map_x, F32 map_y, int n_threads) {
-  if (disparity.ndim() != 2) throw std::invalid_argument("disparity must have shape (H, W)");
-  const py::ssize_t h = disparity.shape(0), w = disparity.shape(1);
+  const auto [h, w] = groundmap::binding::disparity_size(disparity);
   if (keep.ndim() != 2 || keep.shape(0) != h || keep.shape(1) != w || row_start.ndim() != 1 ||
       row_start.shape(0) != h + 1)
     throw std::invalid_argument("keep (H, W) and row_start (H + 1,) of the disparity's size");
   if (left_from_pixel.size() != 9 || vehicle_from_pixel.size() != 12)
     throw std::invalid_argument("left_from_pixel (3, 3), vehicle_from_pixel (3, 4)");
-  const int channels = image.ndim() == 2 ? 1 : (image.ndim() == 3 ? static_cast<int>(image.shape(2)) : 0);
-  if (image.shape(0) != h || image.shape(1) != w || (channels != 1 && channels != 3))
-    throw std::invalid_argument("image must have shape (H, W) or (H, W, 3) of the disparity's size");
-  if (map_x.ndim() != 2 || map_y.ndim() != 2 || map_x.shape(0) != h || map_x.shape(1) != w || map_y.shape(0) != h ||
-      map_y.shape(1) != w)
-    throw std::invalid_argument("map_x, map_y must have shape (H, W) of the disparity's size");
+  const int channels = groundmap::binding::image_channels(image, h, w);
+  groundmap::binding::check_maps(map_x, map_y, h, w);
   groundmap::PixelRule rule;  // fill only needs the depth of a kept pixel
   rule.fb = fb;
   rule.doffs_px = doffs_px;
@@ -130,8 +120,7 @@ py::array pixel_fill(const std::string& which, F32 disparity, double fb, double 
 // pixel_valid's pixels whose raw left row is in [v_min, v_max]: (raw pixel (M, 2), left frame point (M, 3)).
 py::tuple pixel_band(F32 disparity, double fb, double doffs_px, U8 keep, F64 left_from_pixel, F32 map_x, F32 map_y,
                      double v_min, double v_max, int n_threads) {
-  if (disparity.ndim() != 2) throw std::invalid_argument("disparity must have shape (H, W)");
-  const py::ssize_t h = disparity.shape(0), w = disparity.shape(1);
+  const auto [h, w] = groundmap::binding::disparity_size(disparity);
   if (keep.ndim() != 2 || keep.shape(0) != h || keep.shape(1) != w || map_x.ndim() != 2 || map_y.ndim() != 2 ||
       map_x.shape(0) != h || map_x.shape(1) != w || map_y.shape(0) != h || map_y.shape(1) != w)
     throw std::invalid_argument("keep, map_x, map_y must have shape (H, W) of the disparity's size");

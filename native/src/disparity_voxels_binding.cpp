@@ -7,6 +7,7 @@
 #include <stdexcept>
 
 #include "disparity_voxels.hpp"
+#include "pixel_inputs.hpp"
 
 namespace py = pybind11;
 
@@ -19,12 +20,9 @@ using U8 = py::array_t<uint8_t, py::array::c_style | py::array::forcecast>;
 py::tuple disparity_voxel_grid(F32 disparity, double fb, double doffs_px, double d_min, double max_depth_m,
                                bool has_max_depth, bool compare_f32, F64 vehicle_from_pixel, U8 image, double voxel_m,
                                int n_threads) {
-  if (disparity.ndim() != 2) throw std::invalid_argument("disparity must have shape (H, W)");
-  const py::ssize_t h = disparity.shape(0), w = disparity.shape(1);
+  const auto [h, w] = groundmap::binding::disparity_size(disparity);
   if (vehicle_from_pixel.size() != 12) throw std::invalid_argument("vehicle_from_pixel must have shape (3, 4)");
-  const int channels = image.ndim() == 2 ? 1 : (image.ndim() == 3 ? static_cast<int>(image.shape(2)) : 0);
-  if (image.shape(0) != h || image.shape(1) != w || (channels != 1 && channels != 3))
-    throw std::invalid_argument("image must have shape (H, W) or (H, W, 3) of the disparity's size");
+  const int channels = groundmap::binding::image_channels(image, h, w);
   if (!(voxel_m > 0.0)) throw std::invalid_argument("voxel_m must be > 0");
   const groundmap::PixelRule rule{fb, doffs_px, d_min, max_depth_m, has_max_depth, compare_f32};
   groundmap::VoxelGrid r;
