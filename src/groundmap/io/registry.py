@@ -6,9 +6,8 @@ a source (e.g. the simulator), add one entry; :func:`open_recording` tries the e
 
 from __future__ import annotations
 
-import difflib
 import inspect
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -19,6 +18,7 @@ from groundmap.io.base import Recording
 from groundmap.io.folder import FolderRecording
 from groundmap.io.kitti import KittiOdometryRecording, KittiRawRecording, is_kitti_odometry, is_kitti_raw
 from groundmap.rig import Rig
+from groundmap.schema import did_you_mean
 
 Opener = Callable[..., Recording]
 
@@ -35,7 +35,10 @@ class Source:
 
 def source_options(reader: Callable[..., Recording]) -> tuple[str, ...]:
     """The options a reader class takes (its keyword-only parameters but ``strict``), from its signature."""
-    params = inspect.signature(reader).parameters.values()
+    return _keyword_options(inspect.signature(reader).parameters.values())
+
+
+def _keyword_options(params: Iterable[inspect.Parameter]) -> tuple[str, ...]:
     return tuple(p.name for p in params if p.kind is inspect.Parameter.KEYWORD_ONLY and p.name != "strict")
 
 
@@ -44,15 +47,15 @@ def _construct(
 ) -> Recording:
     """``reader(path, rig, strict=strict, **options)``; an option the reader does not take is one clear line
     (a ``--source-option`` typo would otherwise be a TypeError)."""
-    known = source_options(reader)
+    params = inspect.signature(reader).parameters
+    known = _keyword_options(params.values())
     unknown = sorted(set(options) - set(known))
     if unknown:
-        near = difflib.get_close_matches(unknown[0], known, n=1)
-        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        hint = did_you_mean(unknown[0], known) if known else ""
+        hint = hint if hint.startswith(" (did you mean") else ""  # the list follows anyway
         raise ConfigError(
             f"{path}: {what} takes no source option {unknown[0]!r}{hint}; it takes: {', '.join(known) or 'none'}"
         )
-    params = inspect.signature(reader).parameters
     typed = {k: _from_text(v, params[k], f"{path}: source option {k}") for k, v in options.items()}
     return reader(path, rig, strict=strict, **typed)
 
