@@ -135,7 +135,13 @@ class Pipeline:
         if Stage.VISNIR in used and rig.visnir is not None:
             wl = rig.visnir.wavelengths_nm if visnir_wavelengths_nm is None else visnir_wavelengths_nm
             self.visnir = VisNirStage(
-                rig, cfg.fusion, np.asarray(wl, np.float64), cfg.map.cell_m, self.warn, keep_samples=False
+                rig,
+                cfg.fusion,
+                np.asarray(wl, np.float64),
+                cfg.map.cell_m,
+                self.warn,
+                keep_samples=False,
+                point_spacing_px=1.0 / cfg.stereo.match_scale,
             )
         self.vibration = VibrationStage(self.warn) if Stage.VIBRATION in used else None
         self.estimation = (

@@ -127,9 +127,12 @@ class VisNirStage:
         warn: Warn,
         *,
         keep_samples: bool = True,
+        point_spacing_px: float = 1.0,
     ) -> None:
         """``keep_samples``: keep every placed sample's world point and NDVI for :meth:`result` (a run does not:
-        they grow with time, ~1 MB per recorded second at the demo profile, and no output uses them)."""
+        they grow with time, ~1 MB per recorded second at the demo profile, and no output uses them).
+        ``point_spacing_px``: raw left pixels between neighbouring stereo points (``1 / stereo.match_scale``),
+        the cell of the point index (:class:`PixelPointIndex`)."""
         if rig.visnir is None or rig.stereo is None:
             raise GroundmapError("VisNirStage needs a rig with stereo and visnir sections")
         self.rig, self.scanner, self.left = rig, rig.visnir, rig.stereo.left
@@ -142,6 +145,7 @@ class VisNirStage:
         self.n_lines = 0
         self.n_unmatched = 0  # lines no stereo frame was near enough to place (said once, in result())
         self.keep_samples = keep_samples
+        self.point_spacing_px = float(point_spacing_px)
         self._points: list[FloatArray] = []
         self._ndvi: list[npt.NDArray[np.float32]] = []
         line_px = self.scanner.line_in_left_px()
@@ -212,7 +216,7 @@ class VisNirStage:
         if points_left_m.shape[0] == 0:
             return none
         try:
-            index = PixelPointIndex(pixel_left_raw_px, points_left_m, rows_px=rows)
+            index = PixelPointIndex(pixel_left_raw_px, points_left_m, rows_px=rows, spacing_px=self.point_spacing_px)
             if not len(index):
                 return none
             world, li, pi = place_lines(

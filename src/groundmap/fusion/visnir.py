@@ -96,10 +96,12 @@ class PixelPointIndex:
     keeps only the points in those raw rows (the scan line's image band), which is cheaper than selecting them
     beforehand (one pass over the cloud's v, then the finiteness check on the band only).
 
-    Stereo points come from a regular rectified pixel grid, so in the raw image they are about one per pixel:
-    the index is an image of 1-px cells holding one point's row each (the last of the points rounding to it),
-    built with one scatter; the surface is a grid of inverse-depth planes fitted once per frame
-    (:meth:`depth_at`). Neither needs a k-d tree.
+    Stereo points come from a regular rectified pixel grid, so in the raw image they are about one per pixel
+    (one per ``spacing_px`` px along each axis when the pair was matched at reduced scale: ``1 /
+    stereo.match_scale``): the index is an image of cells of that size (whole px, at least 1) holding one point's
+    row each (the last of the points rounding to it), built with one scatter; the surface is a grid of
+    inverse-depth planes fitted once per frame (:meth:`depth_at`), thinned to about the same number of points a
+    window at any spacing. Neither needs a k-d tree.
     """
 
     def __init__(
@@ -107,6 +109,8 @@ class PixelPointIndex:
         pixel_left_raw_px: npt.ArrayLike,
         points_left_m: npt.ArrayLike,
         rows_px: tuple[float, float] | None = None,
+        *,
+        spacing_px: float = 1.0,
     ) -> None:
         px = np.asarray(pixel_left_raw_px, dtype=np.float64)
         pts = np.asarray(points_left_m, dtype=np.float64)
@@ -126,14 +130,20 @@ class PixelPointIndex:
         if not good.all():
             keep = np.flatnonzero(good)
             px, pts = np.take(px, keep, axis=0), np.take(pts, keep, axis=0)
+        if not (np.isfinite(spacing_px) and spacing_px > 0):
+            raise InputError(f"PixelPointIndex: spacing_px must be > 0, got {spacing_px}")
         self.pixel_px: FloatArray = px
         self.points_left_m: FloatArray = pts
+        self.cell_px = float(max(1, round(spacing_px)))
+        density = 1.0 / float(spacing_px) ** 2  # points per raw px
+        self._thin = max(1, round(SURFACE_THIN * density))
+        self._thin_density = density / self._thin  # thinned points per raw px
         self._surface: dict[float, _SurfaceGrid | None] = {}
         self._u0 = self._v0 = 0
         self._image = np.full((0, 0), -1, dtype=np.int32)
         if px.shape[0]:
-            ui = np.rint(px[:, 0]).astype(np.int64)
-            vi = np.rint(px[:, 1]).astype(np.int64)
+            ui = np.rint(self._scaled(px[:, 0])).astype(np.int64)
+            vi = np.rint(self._scaled(px[:, 1])).astype(np.int64)
             self._u0, self._v0 = int(ui.min()), int(vi.min())
             w, h = int(ui.max()) - self._u0 + 1, int(vi.max()) - self._v0 + 1
             if w * h > MAX_INDEX_CELLS:
@@ -146,15 +156,22 @@ class PixelPointIndex:
     def __len__(self) -> int:
         return int(self.points_left_m.shape[0])
 
+    def _scaled(self, a: FloatArray) -> FloatArray:
+        """Raw px -> cell units (unchanged at 1-px cells: no rounding added there)."""
+        return a if self.cell_px == 1.0 else a / self.cell_px
+
     def _cells(self, uv: FloatArray) -> IntArray:
-        """Point row in each (Q, 2) pixel's 1-px cell, -1 where empty or outside (NaN pixels: -1)."""
+        """Point row in each (Q, 2) pixel's cell, -1 where empty or outside (NaN pixels: -1)."""
         h, w = self._image.shape
-        out = np.full(uv.shape[0], -1, dtype=np.int64)
         with np.errstate(invalid="ignore"):
-            c = np.rint(uv[:, 0]) - self._u0
-            r = np.rint(uv[:, 1]) - self._v0
+            c = np.rint(self._scaled(uv[:, 0])) - self._u0
+            r = np.rint(self._scaled(uv[:, 1])) - self._v0
             ok = (c >= 0) & (c < w) & (r >= 0) & (r < h)
-        out[ok] = self._image[r[ok].astype(np.int64), c[ok].astype(np.int64)]
+        # one flat gather over every query (the out-of-image ones read cell 0 and are masked after): cheaper
+        # than a boolean-masked gather with two index arrays
+        flat = np.where(ok, r * w + c, 0.0).astype(np.int64)
+        out = np.take(self._image.reshape(-1), flat).astype(np.int64) if self._image.size else flat * 0 - 1
+        out[~ok] = -1
         return out
 
     def query(self, uv_px: npt.ArrayLike, radius_px: float = DEFAULT_RADIUS_PX) -> tuple[FloatArray, BoolArray]:
@@ -171,15 +188,17 @@ class PixelPointIndex:
         if len(self) == 0 or uv.shape[0] == 0:
             return out, found
         idx = self._cells(uv)
-        if radius_px < 0.75:  # else a point rounding to the pixel's own cell is within 0.71 px of it
+        cell = self.cell_px
+        if radius_px < 0.75 * cell:  # else a point rounding to the pixel's own cell is within 0.71 cells of it
             own = self.pixel_px[np.maximum(idx, 0)] - uv
             with np.errstate(invalid="ignore"):
                 idx[own[:, 0] ** 2 + own[:, 1] ** 2 > float(radius_px) ** 2] = -1
         miss = np.flatnonzero((idx < 0) & np.isfinite(uv[:, 0] + uv[:, 1]))
         r2 = float(radius_px) ** 2
-        for ring in _rings(float(radius_px)):  # nearer cells first; a pixel found in a ring stops there
+        for ring_cells in _rings(float(radius_px) / cell):  # nearer cells first; a pixel found in a ring stops
             if miss.size == 0:
                 break
+            ring = ring_cells if cell == 1.0 else ring_cells * cell
             cand = self._cells((uv[miss, None, :] + ring[None]).reshape(-1, 2)).reshape(miss.size, -1)
             dc = self.pixel_px[np.maximum(cand, 0)] - uv[miss, None, :]
             d2c = dc[..., 0] ** 2 + dc[..., 1] ** 2
@@ -200,8 +219,8 @@ class PixelPointIndex:
             return self._surface[key]
         grid = None
         cell = max(1.0, round(2.0 * key / SURFACE_BLOCK))
-        px = self.pixel_px[::SURFACE_THIN]
-        z = self.points_left_m[::SURFACE_THIN, 2]
+        px = self.pixel_px[:: self._thin]
+        z = self.points_left_m[:: self._thin, 2]
         front = z > 0
         px, z = px[front], z[front]
         if px.shape[0] >= 12:
@@ -229,7 +248,7 @@ class PixelPointIndex:
                 "bu": acc(b * du),
                 "bv": acc(b * dv),
             }
-            grid = _fit_planes(m, u0, v0, cell)
+            grid = _fit_planes(m, u0, v0, cell, self._thin_density)
         self._surface[key] = grid
         return grid
 
@@ -288,8 +307,11 @@ def _box(img: FloatArray, kernel: FloatArray) -> FloatArray:
     return np.asarray(cv2.filter2D(img, cv2.CV_64F, kernel, borderType=cv2.BORDER_CONSTANT), dtype=np.float64)
 
 
-def _fit_planes(m: dict[str, FloatArray], u0: float, v0: float, cell: float) -> _SurfaceGrid | None:
+def _fit_planes(
+    m: dict[str, FloatArray], u0: float, v0: float, cell: float, points_per_px: float = 1.0 / SURFACE_THIN
+) -> _SurfaceGrid | None:
     """Least-squares inverse-depth planes over SURFACE_BLOCK x SURFACE_BLOCK cells around each cell.
+    ``points_per_px``: the (thinned) points a raw pixel holds when the window is full (SURFACE_MIN_FILL's base).
 
     ``m`` holds per-cell moments about each cell's own centre (n, sums of du, dv, du^2, du dv, dv^2, b, b du,
     b dv). Moved to the window's centre cell, a neighbour at offset (ox, oy) cells contributes du + ox * cell:
@@ -309,7 +331,7 @@ def _fit_planes(m: dict[str, FloatArray], u0: float, v0: float, cell: float) -> 
     sb = _box(m["b"], one)
     sbu = _box(m["bu"], one) + _box(m["b"], X)
     sbv = _box(m["bv"], one) + _box(m["b"], Y)
-    min_n = max(12.0, SURFACE_MIN_FILL * (k * cell) ** 2 / SURFACE_THIN)
+    min_n = max(12.0, SURFACE_MIN_FILL * (k * cell) ** 2 * points_per_px)
     with np.errstate(divide="ignore", invalid="ignore"):
         mu, mv, mb = su / n, sv / n, sb / n
         cuu, cvv, cuv = suu - su * mu, svv - sv * mv, suv - su * mv
@@ -328,6 +350,50 @@ def _fit_planes(m: dict[str, FloatArray], u0: float, v0: float, cell: float) -> 
     return _SurfaceGrid(
         u0 - cell, v0 - cell, cell, np.pad(ok.astype(np.float64), 1), padded(b0), padded(bu), padded(bv)
     )
+
+
+class _Projector:
+    """``camera.project`` of a radial-tangential camera, the same bits at less cost: every point is computed
+    (no masked copies in and out), the zero coefficients' terms are left out (adding ``0 * r^6`` or dividing by
+    ``1 + 0 r^2 + 0 r^4 + 0 r^6`` changes no finite value) and points not in front are set NaN afterwards. Other
+    models go through ``camera.project``."""
+
+    def __init__(self, camera: CameraModel) -> None:
+        self.camera = camera
+        d = np.zeros(8)
+        d[: camera.dist.size] = camera.dist
+        self.k1, self.k2, self.p1, self.p2, self.k3, self.k4, self.k5, self.k6 = (float(x) for x in d)
+        self.rational = any((self.k4, self.k5, self.k6))
+        self.fx, self.cx = float(camera.K[0, 0]), float(camera.K[0, 2])
+        self.fy, self.cy = float(camera.K[1, 1]), float(camera.K[1, 2])
+        self.radtan = camera.model is CameraModelName.PINHOLE_RADTAN
+
+    def __call__(self, p: FloatArray) -> tuple[FloatArray, BoolArray]:
+        if not self.radtan:
+            return self.camera.project(p)
+        z = p[:, 2]
+        front = z > 1e-6
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            x = p[:, 0] / z
+            y = p[:, 1] / z
+            r2 = x * x + y * y
+            r4 = r2 * r2
+            num = 1.0 + self.k1 * r2 + self.k2 * r4
+            if self.k3 or self.rational:
+                r6 = r4 * r2
+                num = num + self.k3 * r6
+                if self.rational:
+                    num = num / (1.0 + self.k4 * r2 + self.k5 * r4 + self.k6 * r6)
+            xd = x * num + 2.0 * self.p1 * x * y + self.p2 * (r2 + 2.0 * x * x)
+            yd = y * num + self.p1 * (r2 + 2.0 * y * y) + 2.0 * self.p2 * x * y
+            uv = np.empty((p.shape[0], 2))
+            uv[:, 0] = self.fx * xd + self.cx
+            uv[:, 1] = self.fy * yd + self.cy
+        uv[~front] = np.nan
+        with np.errstate(invalid="ignore"):
+            inside = front & (uv[:, 0] >= -0.5) & (uv[:, 0] < self.camera.width_px - 0.5)
+            inside &= (uv[:, 1] >= -0.5) & (uv[:, 1] < self.camera.height_px - 0.5)
+        return uv, inside
 
 
 def pixel_rays(camera: CameraModel, uv_px: FloatArray) -> FloatArray:
@@ -398,6 +464,7 @@ def line_points(
         rays = pixel_rays(left_camera, uv_line)  # (P, 3), line frame == left frame at the line stamp
     elif rays.shape != (n_px, 3):
         raise InputError(f"rays: expected ({n_px}, 3) for the {n_px} line pixels, got {rays.shape}")
+    project = _Projector(left_camera)
     first, ok0 = index.query(uv_line, radius_px)
     z0 = first[:, 2]
     if not np.any(ok0):
@@ -414,7 +481,7 @@ def line_points(
     found = np.zeros((n_lines, n_px), dtype=bool)
     for _ in range(int(iterations)):  # a fixed number of vectorised passes
         x_stereo = D * z[..., None] + t[:, None]
-        uv, inside = left_camera.project(x_stereo.reshape(-1, 3))
+        uv, inside = project(x_stereo.reshape(-1, 3))
         uv[~inside] = np.nan
         q, hit = index.query(uv, radius_px)  # q is NaN where not hit
         pts = q.reshape(n_lines, n_px, 3)
@@ -424,7 +491,7 @@ def line_points(
             z = np.where(found & (z_new > 0), z_new, z)
     # The point found must project back onto the scanner pixel at the line stamp.
     back = np.matmul(np.nan_to_num(pts), R) + t_inv[:, None]
-    uv_back, inside_back = left_camera.project(back.reshape(-1, 3))
+    uv_back, inside_back = project(back.reshape(-1, 3))
     d_back = uv_back.reshape(n_lines, n_px, 2) - uv_line[None]
     with np.errstate(invalid="ignore"):
         err2 = d_back[..., 0] ** 2 + d_back[..., 1] ** 2
@@ -441,7 +508,7 @@ def line_points(
         z_line = np.take(back[..., 2].reshape(-1), flat)
         t_q = np.take(t, li, axis=0)
         x = d_st * z_line[:, None] + t_q
-        uv_q, _ = left_camera.project(x)
+        uv_q, _ = project(x)
         z_surf = index.depth_at(uv_q, surface_radius_px)
         with np.errstate(invalid="ignore"):
             z_line = np.where(np.isfinite(z_surf) & (x[:, 2] > 0), z_line * z_surf / x[:, 2], np.nan)

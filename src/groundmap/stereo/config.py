@@ -78,6 +78,13 @@ class StereoConfig:
       native_median_px: 0 (off), 3 or 5: median filter of the native disparity (after the speckle filter). One
         pixel's census costs alone set its sub-pixel position, so neighbours scatter (0.10 px pixel-to-pixel
         against OpenCV's 0.03 with its 5x5 block cost): 60 % more voxels, each a noisy thermal / VIS-NIR sample.
+    Resolution:
+      match_scale: the pair is matched at this fraction of its size (within (0, 1]; 1 = full size, 0.5 = half
+        the width and height, a quarter of the pixels): the full-size rectified images are area-downscaled for
+        the matcher and the points are triangulated with the scaled camera (same depth, docs/stereo.md "Matching
+        at reduced scale"); the odometry and the full-size rectified images it reads are unchanged. The
+        matcher's pixel keys (max_disparity_px, band_*_px, speckle_*_px, native_*_px) are pixels of the matched
+        images; max_depth_m: auto is the full-size camera's.
     Points:
       max_depth_m: drop points farther than this along the optical axis (None = keep all; auto = the depth where a
         0.1 px disparity error gives target_height_error_m of height error on the ground, from the rig's mount:
@@ -123,6 +130,7 @@ class StereoConfig:
     native_band_uniqueness_pct: int = 20
     native_band_lr_max_diff_px: int = 1
     native_median_px: int = 5
+    match_scale: float = 1.0
     max_depth_m: float | str | None = 5.0
     target_height_error_m: float = 0.02
     voxel_m: float = 0.02
@@ -176,6 +184,10 @@ class StereoConfig:
             raise bad("native_median_px", "must be 0 (off), 3 or 5")
         if not self.native_widen_margin_px >= 0:
             raise bad("native_widen_margin_px", "must be >= 0")
+        if isinstance(self.match_scale, bool) or not (
+            isinstance(self.match_scale, (int, float)) and 0.0 < self.match_scale <= 1.0
+        ):
+            raise bad("match_scale", "must be a number within (0, 1], e.g. 0.5 (1 = full resolution)")
         if isinstance(self.max_depth_m, str):
             if self.max_depth_m != AUTO:
                 raise bad("max_depth_m", f"must be a number > 0, {AUTO!r} or None")

@@ -13,15 +13,16 @@ import time
 from dataclasses import dataclass, field
 from functools import cached_property
 
+import cv2
 import numpy as np
 import numpy.typing as npt
 
-from groundmap.errors import InputError, RigError
+from groundmap.errors import ConfigError, InputError, RigError
 from groundmap.geometry import FloatArray, check_transform
 from groundmap.rig import Rig
 from groundmap.stereo.backends import DisparityBackend, make_backend
 from groundmap.stereo.band import DisparitySearch, ground_band_search
-from groundmap.stereo.config import StereoConfig
+from groundmap.stereo.config import AUTO, StereoConfig
 from groundmap.stereo.mount import resolve_stereo_config
 from groundmap.stereo.points import PixelArrays, disparity_voxel_grid, statistical_outlier_filter, voxel_grid
 from groundmap.stereo.rectify import StereoRectification
@@ -32,8 +33,10 @@ from groundmap.types import UInt8Image
 class StereoResult:
     """Everything one pair gives. N = valid pixels (before filtering), M = points of the filtered cloud.
 
-    left_rect, right_rect: (H, W, 3) or (H, W) uint8 rectified images (RGB).
-    disparity_px: (H, W) float32 rectified-left disparity in px, NaN = invalid, ``x_right = x_left - d``.
+    left_rect, right_rect: (H, W, 3) or (H, W) uint8 rectified images (RGB) at full size (what the odometry reads).
+    disparity_px: (h, w) float32 rectified-left disparity in px, NaN = invalid, ``x_right = x_left - d``, in the
+    matched geometry (``StereoProcessor.match_rect``: (H, W) unless ``stereo.match_scale`` < 1), as are the
+    rectified pixels of ``pixels`` (``pixel_left_raw_px`` is always of the full-size raw left image).
     pixels: the per-pixel arrays (:class:`PixelArrays`), each computed on first use and read through:
     points_left_m (N, 3) float64, raw left optical frame; points_vehicle_m (N, 3) float64, vehicle frame;
     rgb (N, 3) uint8 colour of each point; pixel_index (N,) int64 flat index ``v * W + u`` of each point's
@@ -42,7 +45,8 @@ class StereoResult:
     cloud_vehicle_m: (M, 3) float64 voxel means that passed the outlier filter; cloud_rgb: (M, 3) uint8;
     cloud_count: (M,) int64 raw points per voxel.
     reason: "" when points were produced, else why the result is empty.
-    timings_ms: wall-clock milliseconds per step (rectify, disparity, points, voxel, outliers); cpu_ms: the
+    timings_ms: wall-clock milliseconds per step (rectify, downscale when match_scale < 1, disparity, points,
+    voxel, outliers); cpu_ms: the
     process CPU time of the same steps (all threads), steadier than wall time on a shared machine. With the
     compiled core "points" only sets up the lazy per-pixel arrays and "voxel" is the one pass from disparity to
     voxel means; without it (or with ``voxel_m`` 0) "points" computes every per-pixel array.
@@ -117,6 +121,21 @@ class _StepClock:
         self._t, self._c = t, c
 
 
+#: The smallest matched image side ``stereo.match_scale`` may give.
+MIN_MATCH_SIZE_PX = 32
+
+
+def _resolve(
+    config: StereoConfig, rect: StereoRectification, match_rect: StereoRectification, vehicle_from_left: FloatArray
+) -> StereoConfig:
+    """``config`` resolved for the matched geometry, except ``max_depth_m: auto``, which is the full-size
+    camera's: the map covers the same ground at any matching scale (the height error there grows as 1/scale)."""
+    if match_rect is rect or config.max_depth_m != AUTO:
+        return resolve_stereo_config(config, match_rect, vehicle_from_left)
+    depth = resolve_stereo_config(config, rect, vehicle_from_left).max_depth_m
+    return resolve_stereo_config(config.replace(max_depth_m=depth), match_rect, vehicle_from_left)
+
+
 def _check_image(img: object, name: str) -> UInt8Image:
     if not isinstance(img, np.ndarray):
         raise InputError(f"{name} image: expected a numpy array, got {type(img).__name__}")
@@ -136,6 +155,8 @@ class StereoProcessor:
     ``rig.vehicle_from_left``. The ground band (``config.ground_band``/``ground_roi``) and the ``auto`` values
     (``max_depth_m``, ``max_disparity_px``) need the left camera above the ground plane of the vehicle frame;
     ``self.config`` holds them resolved (:func:`groundmap.stereo.mount.resolve_stereo_config`).
+    ``self.rect`` is the full-size rectification (the odometry's), ``self.match_rect`` the matched one
+    (``config.match_scale``).
     """
 
     def __init__(
@@ -154,9 +175,17 @@ class StereoProcessor:
         self.rig = rig
         self.rect = rectification
         self.vehicle_from_left = check_transform(rig.vehicle_from_left, "rig.vehicle_from_left")
-        self.config = resolve_stereo_config(config, self.rect, self.vehicle_from_left)
+        #: the geometry the pair is matched and triangulated in (``self.rect`` unless ``config.match_scale`` < 1)
+        self.match_rect = rectification.scaled(config.match_scale)
+        w, h = self.match_rect.size_px
+        if min(w, h) < MIN_MATCH_SIZE_PX:
+            raise ConfigError(
+                f"stereo.match_scale: {config.match_scale:g} of {rectification.size_px[0]}x"
+                f"{rectification.size_px[1]} px gives {w}x{h} px to match; need at least {MIN_MATCH_SIZE_PX} px a side"
+            )
+        self.config = _resolve(config, self.rect, self.match_rect, self.vehicle_from_left)
         self.backend = backend if backend is not None else make_backend(self.config)
-        self.search: DisparitySearch = ground_band_search(self.rect, self.vehicle_from_left, self.config)
+        self.search: DisparitySearch = ground_band_search(self.match_rect, self.vehicle_from_left, self.config)
 
     @classmethod
     def for_rectified(
@@ -203,13 +232,17 @@ class StereoProcessor:
                     "no texture to match; check exposure and lens cap",
                     clock,
                 )
-        disp = self.disparity(left_r, right_r)
+        left_m, right_m = self._match_images(left_r, right_r)
+        if self.match_rect is not self.rect:
+            clock.lap("downscale")
+        disp = self.disparity(left_m, right_m)
         clock.lap("disparity")
-        pixels = PixelArrays(self.rect, disp, left_r, max_depth_m, self.vehicle_from_left)
+        rect = self.match_rect
+        pixels = PixelArrays(rect, disp, left_m, max_depth_m, self.vehicle_from_left)
         if pixels.native and c.voxel_m > 0:  # the grid straight from the disparity; per-pixel arrays when asked
             clock.lap("points")
             cloud, cloud_attr, count, n_points = disparity_voxel_grid(
-                self.rect, disp, left_r, max_depth_m, self.vehicle_from_left, c.voxel_m
+                rect, disp, left_m, max_depth_m, self.vehicle_from_left, c.voxel_m
             )
         else:
             p_vehicle, rgb, n_points = pixels.points_vehicle_m, pixels.rgb, pixels.n_points
@@ -228,7 +261,7 @@ class StereoProcessor:
                     f"no valid pixel is within max_depth_m = {max_depth_m:g} m: no image row sees ground that near "
                     "(see `groundmap rig show`)"
                 )
-            return self._empty(left_r, right_r, why, clock, disp)
+            return self._empty(left_r, right_r, why, clock, disp, left_m)
         clock.lap("voxel")
         if c.outlier_k > 0:
             keep = statistical_outlier_filter(cloud, c.outlier_k, c.outlier_std_ratio, knn=c.outlier_knn, workers=-1)
@@ -248,6 +281,18 @@ class StereoProcessor:
             clock.cpu_ms,
         )
 
+    def _match_images(self, left_r: UInt8Image, right_r: UInt8Image) -> tuple[UInt8Image, UInt8Image]:
+        """The rectified pair at the matching scale: area averages of the full-size rectified images (the
+        odometry reads those, so they are made anyway; one ``cv2.resize`` a side costs less than a second remap
+        and does not alias, docs/stereo.md "Matching at reduced scale")."""
+        if self.match_rect is self.rect:
+            return left_r, right_r
+        size = self.match_rect.size_px
+        return (
+            np.asarray(cv2.resize(left_r, size, interpolation=cv2.INTER_AREA), np.uint8),
+            np.asarray(cv2.resize(right_r, size, interpolation=cv2.INTER_AREA), np.uint8),
+        )
+
     def _empty(
         self,
         left_r: UInt8Image,
@@ -255,14 +300,17 @@ class StereoProcessor:
         reason: str,
         clock: _StepClock,
         disp: npt.NDArray[np.float32] | None = None,
+        left_m: UInt8Image | None = None,
     ) -> StereoResult:
+        if left_m is None:
+            left_m = self._match_images(left_r, right_r)[0]
         if disp is None:
-            disp = np.full(left_r.shape[:2], np.nan, np.float32)
+            disp = np.full(left_m.shape[:2], np.nan, np.float32)
         return StereoResult(
             left_r,
             right_r,
             disp,
-            PixelArrays.empty(self.rect, left_r),
+            PixelArrays.empty(self.match_rect, left_m),
             np.zeros((0, 3)),
             np.zeros((0, 3), np.uint8),
             np.zeros(0, np.int64),

@@ -37,6 +37,7 @@ class StereoRectification:
     maps_right: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]] = field(repr=False)
     doffs_px: float = 0.0  # cx_right - cx_left of the rectified pair (0 for pairs rectified here)
     is_identity: bool = False  # images are already rectified: rectify() returns them unchanged
+    raw_size_px: tuple[int, int] | None = None  # (width, height) of the raw images when not size_px (scaled())
 
     @property
     def focal_px(self) -> float:
@@ -127,11 +128,66 @@ class StereoRectification:
             (np.asarray(m2[0], f32), np.asarray(m2[1], f32)),
         )
 
+    def scaled(self, scale: float) -> StereoRectification:
+        """The same rectified cameras with images ``scale`` times the size (``scale`` in (0, 1]; 1 = self).
+
+        The size is rounded to whole pixels, (w', h'), and the pixel grid is the one ``cv2.resize`` with
+        INTER_AREA gives from the full-size rectified images: a pixel's centre u' sits at
+        ``u = (u' + 0.5) w / w' - 0.5`` of the full grid, so ``K' = diag(w'/w, h'/h, 1) K`` with the principal
+        point moved by the same half-pixel rule, and disparities (and ``doffs``) scale by w'/w: the depth of a
+        point is unchanged. The maps sample the *raw* full-size images at those centres (bilinear in the
+        full-size maps, which are smooth: far below 1e-3 px off), so ``rectify`` on a scaled rectification is
+        one remap that rectifies and downscales, and ``maps_left`` gives each scaled pixel's raw left pixel.
+        """
+        if not 0 < scale <= 1:
+            raise InputError(f"rectification scale must be within (0, 1], got {scale}")
+        if scale == 1:
+            return self
+        w, h = self.size_px
+        w2, h2 = max(1, round(w * scale)), max(1, round(h * scale))
+        sx, sy = w2 / w, h2 / h
+        K = self.K_rect.copy()
+        K[0, 0] *= sx
+        K[1, 1] *= sy
+        K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+        K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+        doffs = self.doffs_px * sx
+        f, cx, cy, B = float(K[0, 0]), float(K[0, 2]), float(K[1, 2]), self.baseline_m
+        Q = np.array([[1.0, 0, 0, -cx], [0, 1.0, 0, -cy], [0, 0, 0, f], [0, 0, 1.0 / B, doffs / B]])
+        u = (np.arange(w2, dtype=np.float64) + 0.5) / sx - 0.5
+        v = (np.arange(h2, dtype=np.float64) + 0.5) / sy - 0.5
+
+        def resample(m: npt.NDArray[np.float32]) -> npt.NDArray[np.float32]:
+            # bilinear at the scaled centres, in float64 (cv2.remap would round the positions to 1/32 px)
+            u0 = np.clip(np.floor(u).astype(np.int64), 0, w - 2) if w > 1 else np.zeros(w2, np.int64)
+            v0 = np.clip(np.floor(v).astype(np.int64), 0, h - 2) if h > 1 else np.zeros(h2, np.int64)
+            fu = np.clip(u - u0, 0.0, 1.0)[None, :] if w > 1 else np.zeros((1, w2))
+            fv = np.clip(v - v0, 0.0, 1.0)[:, None] if h > 1 else np.zeros((h2, 1))
+            u1, v1 = np.minimum(u0 + 1, w - 1), np.minimum(v0 + 1, h - 1)
+            a = m.astype(np.float64)
+            top = a[v0][:, u0] * (1 - fu) + a[v0][:, u1] * fu
+            bottom = a[v1][:, u0] * (1 - fu) + a[v1][:, u1] * fu
+            return np.ascontiguousarray(top * (1 - fv) + bottom * fv, dtype=np.float32)
+
+        return StereoRectification(
+            (w2, h2),
+            K,
+            B,
+            self.rect_from_left,
+            self.rect_right_from_right,
+            Q,
+            (resample(self.maps_left[0]), resample(self.maps_left[1])),
+            (resample(self.maps_right[0]), resample(self.maps_right[1])),
+            doffs,
+            False,
+            self.raw_size_px or self.size_px,
+        )
+
     def rectify(
         self, left: npt.NDArray[Any], right: npt.NDArray[Any], interpolation: int = cv2.INTER_LINEAR
     ) -> tuple[npt.NDArray[Any], npt.NDArray[Any]]:
-        """Raw left/right images (H, W[, 3]) -> rectified images of the same size."""
-        w, h = self.size_px
+        """Raw left/right images (H, W[, 3]) -> rectified images of ``size_px`` (the raw size unless scaled)."""
+        w, h = self.raw_size_px or self.size_px
         for name, img in (("left", left), ("right", right)):
             if img.shape[1] != w or img.shape[0] != h:
                 raise ImageSizeError(f"{name} image is {img.shape[1]}x{img.shape[0]}, the rig says {w}x{h}")
