@@ -5,6 +5,13 @@
     .venv/bin/python benchmarks/bench_realtime.py --quick            # 2 s demo profile (the CI smoke test)
     .venv/bin/python benchmarks/bench_realtime.py --json out.json    # also write every figure as JSON
     .venv/bin/python benchmarks/bench_realtime.py --compare-sequential  # also run.concurrent=false: RSS ratio
+    .venv/bin/python benchmarks/bench_realtime.py --recording REC --match-scale 1 --match-scale 0.5 --rounds 2
+
+``--match-scale S`` (repeatable) runs the recording with ``stereo.match_scale: S`` for each S, back to back in
+the same session, ``--rounds N`` times in turn (1, 0.5, 1, 0.5, ...), and prints each run's figures and, per
+scale, the median CPU seconds per recorded second over its rounds: matching at half resolution against full
+resolution on the same machine state. ``--recording DIR`` takes that recording (read only) instead of simulating
+one (e.g. a cached recording whose simulator source has changed since).
 
 With ``--compare-sequential`` the same recording is also run one stage at a time (``run.concurrent: false``):
 its real-time factor, peak RSS (the concurrent run's ratio to it) and per-stage CPU with the process clock, and
@@ -137,7 +144,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--compare-sequential", action="store_true", help="also run with run.concurrent=false (RSS, same outputs)"
     )
+    ap.add_argument("--recording", type=Path, help="run this recording (read only) instead of simulating one")
+    ap.add_argument(
+        "--match-scale", type=float, action="append", help="stereo.match_scale of a run (repeatable: one run each)"
+    )
+    ap.add_argument("--rounds", type=int, default=1, help="with --match-scale: runs of each scale, in turn")
     args = ap.parse_args(argv)
+    if args.match_scale:
+        return _compare_scales(args)
     profile, duration = ("demo", 2.0) if args.quick else (args.profile, args.duration_s)
     cache_root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_realtime"
     cache = None if (args.quick or args.no_cache) else cache_root
@@ -204,6 +218,78 @@ def main(argv: list[str] | None = None) -> int:
         _print_stages(sequential["stages"])
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+def _one_run(rec: Path, out: Path, settings: list[str]) -> dict[str, Any]:
+    """One `groundmap run` + `groundmap eval`: the figures of :func:`main` for it."""
+    load_before = os.getloadavg()[0]
+    wall, cpu, rss_mib = _run_child(rec, out, settings)
+    load_after = os.getloadavg()[0]
+    doc = json.loads((out / "run.json").read_text(encoding="utf-8"))
+    metrics = evaluate_run(out, rec, write=False)
+    recorded = float(doc["recording_duration_s"])
+    return {
+        "settings": settings,
+        "recorded_s": recorded,
+        "load_average": [load_before, load_after],
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "real_time_factor": recorded / wall,
+        "pipeline_real_time_factor": doc.get("real_time_factor"),
+        "cpu_s_per_recorded_s": cpu / recorded,
+        "peak_rss_mib": rss_mib,
+        "stages": _stage_rows(doc),
+        "accuracy": _accuracy(metrics),
+    }
+
+
+def _compare_scales(args: argparse.Namespace) -> int:
+    """Each ``--match-scale`` in turn, ``--rounds`` times, on one recording (see the module docstring)."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench_realtime_"))
+    runs: list[dict[str, Any]] = []
+    try:
+        if args.recording is not None:
+            rec = args.recording
+        else:
+            cache_root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_realtime"
+            cache_root.mkdir(parents=True, exist_ok=True)
+            rec = _recording(args.profile, args.duration_s, args.seed, cache_root, tmp)
+        for r in range(max(1, args.rounds)):
+            for scale in args.match_scale:
+                out = tmp / f"run_{r}_{scale:g}"
+                run = _one_run(rec, out, [f"stereo.match_scale={scale}"])
+                run["match_scale"], run["round"] = scale, r
+                shutil.rmtree(out, ignore_errors=True)
+                runs.append(run)
+                print(
+                    f"match_scale {scale:g} (round {r + 1}): CPU {run['cpu_s']:.1f} s = "
+                    f"{run['cpu_s_per_recorded_s']:.2f} CPU-s per recorded s, wall {run['wall_s']:.1f} s (load "
+                    f"{run['load_average'][0]:.1f} -> {run['load_average'][1]:.1f}), peak RSS "
+                    f"{run['peak_rss_mib']:.0f} MiB",
+                    flush=True,
+                )
+                _print_stages(run["stages"])
+                for k, v in run["accuracy"].items():
+                    print(f"  {k:40s} {v if not isinstance(v, float) else f'{v:.4g}'}")
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    summary = {}
+    for scale in args.match_scale:
+        mine = [r for r in runs if r["match_scale"] == scale]
+        cpu = sorted(r["cpu_s_per_recorded_s"] for r in mine)
+        summary[f"{scale:g}"] = {
+            "cpu_s_per_recorded_s_median": cpu[len(cpu) // 2],
+            "cpu_s_per_recorded_s_all": cpu,
+            "peak_rss_mib_max": max(r["peak_rss_mib"] for r in mine),
+        }
+        print(
+            f"match_scale {scale:g}: CPU-s per recorded s {', '.join(f'{c:.2f}' for c in cpu)} (median "
+            f"{cpu[len(cpu) // 2]:.2f}; budget {BUDGET_CORES})"
+        )
+    if args.json is not None:
+        doc = {"recording": str(rec), "runs": runs, "summary": summary, "groundmap": groundmap.__version__}
+        args.json.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     return 0
 
 
