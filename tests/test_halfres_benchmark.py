@@ -28,3 +28,13 @@ def test_halfres_recording_halves_images_and_intrinsics_and_keeps_the_other_stre
     assert pair.left.load().shape[:2] == (half.stereo.left.height_px, half.stereo.left.width_px)
     assert rec.sensors == open_recording(sim_recording).sensors
     assert rec.n_stereo_pairs == open_recording(sim_recording).n_stereo_pairs
+
+
+def test_halfres_frames_mode_compares_the_ways_of_matching_at_half_scale(sim_recording):
+    """--frames N: full size, area average and one remap on the same frames, scored against truth disparity."""
+    mod: Any = load_benchmark(Path(__file__).parents[1] / "benchmarks" / "bench_halfres_recording.py")
+    rows = mod.compare_downscale(sim_recording, 1)
+    assert list(rows) == ["full size", "half, area average", "half, one remap"]
+    for row in rows.values():
+        assert row["cpu_ms"] > 0 and row["density"] > 0.8 and row["mae_full_px"] < 0.5
+    assert "step_downscale_ms" in rows["half, area average"] and "step_downscale_ms" not in rows["full size"]

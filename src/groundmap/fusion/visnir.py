@@ -189,7 +189,9 @@ class PixelPointIndex:
             return out, found
         idx = self._cells(uv)
         cell = self.cell_px
-        if radius_px < 0.75 * cell:  # else a point rounding to the pixel's own cell is within 0.71 cells of it
+        # 1-px cells: a radius of 0.75 px or more takes the own cell's point as it is (within a pixel or so);
+        # larger cells check it against the radius (two points of one 2-px cell can be 2.8 px apart)
+        if radius_px < (0.75 if cell == 1.0 else np.sqrt(2.0) * cell):
             own = self.pixel_px[np.maximum(idx, 0)] - uv
             with np.errstate(invalid="ignore"):
                 idx[own[:, 0] ** 2 + own[:, 1] ** 2 > float(radius_px) ** 2] = -1
