@@ -19,7 +19,7 @@ from groundmap.fusion.config import FusionConfig
 from groundmap.fusion.imu import AttitudeFilter, dynamic_acceleration_earth
 from groundmap.fusion.spectral import LayerBands, ndvi_from_channels
 from groundmap.fusion.thermal import sample_thermal_from_trajectory
-from groundmap.fusion.visnir import PixelPointIndex, pixel_rays, place_lines
+from groundmap.fusion.visnir import DEFAULT_SURFACE_RADIUS_PX, PixelPointIndex, pixel_rays, place_lines
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, rotation_from_quat_wxyz
 from groundmap.io.pages import release_pages
 from groundmap.mapping.grid import MapGeometry
@@ -228,6 +228,10 @@ class VisNirStage:
                 trajectory,
                 self.rig.vehicle_from_left,
                 rays=self._rays,
+                # the surface fit over the same number of points' spacings at any matching scale (a 30 px
+                # window at half scale: NDVI median abs error 0.00148 -> 0.00143 on a 3 s paper recording,
+                # full scale 0.00142)
+                surface_radius_px=DEFAULT_SURFACE_RADIUS_PX * self.point_spacing_px,
             )
         except GroundmapError as err:
             self.warn(
