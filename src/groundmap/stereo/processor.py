@@ -283,8 +283,8 @@ class StereoProcessor:
 
     def _match_images(self, left_r: UInt8Image, right_r: UInt8Image) -> tuple[UInt8Image, UInt8Image]:
         """The rectified pair at the matching scale: area averages of the full-size rectified images (the
-        odometry reads those, so they are made anyway; one ``cv2.resize`` a side costs less than a second remap
-        and does not alias, docs/stereo.md "Matching at reduced scale")."""
+        odometry reads those, so they are made anyway; one ``cv2.resize`` a side costs less than a second remap,
+        with the same accuracy, docs/stereo.md "Matching at reduced scale")."""
         if self.match_rect is self.rect:
             return left_r, right_r
         size = self.match_rect.size_px
