@@ -1,7 +1,9 @@
 """Feature detection with bucketing and pyramidal KLT matching, on rectified gray images.
 
 Everything here is vectorised over features: a detector that keeps the strongest Shi-Tomasi corner of every
-image bucket (so the whole image contributes, not only the most textured patch of ground), and thin wrappers
+image bucket (so the whole image contributes, not only the most textured patch of ground) against thresholds
+relative to the image and to each region (so dark frames still give features), optionally only in buckets not
+already held by a carried track, and thin wrappers
 over ``cv2.calcOpticalFlowPyrLK`` that take and return (N, 2) float32 pixel arrays plus a validity mask.
 """
 
@@ -36,13 +38,58 @@ class Pyramid:
 
 
 def detect_bucketed(
-    gray: GrayImage, bucket_px: int, border_px: int, min_eigen: float, quality: float, level: int = 0
+    gray: GrayImage,
+    bucket_px: int,
+    border_px: int,
+    min_eigen: float,
+    quality: float,
+    level: int = 0,
+    *,
+    local_quality: float = 0.0,
+    region_buckets: int = 8,
+    occupied: BoolArray | None = None,
 ) -> Float32Array:
-    """The strongest Shi-Tomasi corner of every ``bucket_px`` square bucket of a gray image.
+    """The strongest Shi-Tomasi corner of every ``bucket_px`` square bucket of a gray image: (N, 2) float32 (u, v).
 
-    A corner is kept when its minimum eigenvalue exceeds both ``min_eigen`` (absolute, rejects blank or
-    flat images) and ``quality`` times the image's strongest corner. Returns (N, 2) float32 (u, v) pixels
-    (integer positions, refined by KLT later), at most one per bucket, ``border_px`` away from the edges.
+    See :func:`detect_scored` (which also returns each corner's contrast-normalised strength).
+    """
+    return detect_scored(
+        gray,
+        bucket_px,
+        border_px,
+        min_eigen,
+        quality,
+        level,
+        local_quality=local_quality,
+        region_buckets=region_buckets,
+        occupied=occupied,
+    )[0]
+
+
+def detect_scored(
+    gray: GrayImage,
+    bucket_px: int,
+    border_px: int,
+    min_eigen: float,
+    quality: float,
+    level: int = 0,
+    *,
+    local_quality: float = 0.0,
+    region_buckets: int = 8,
+    occupied: BoolArray | None = None,
+) -> tuple[Float32Array, Float32Array]:
+    """The strongest Shi-Tomasi corner of every ``bucket_px`` square bucket, and its strength.
+
+    A bucket's corner is kept when its minimum eigenvalue exceeds ``min_eigen`` (an absolute floor: rejects blank
+    and uniform images, whose score is 0), ``quality`` times the image's strongest corner, and ``local_quality``
+    times the strongest corner within ``region_buckets`` buckets of it (a max filter over the bucket grid). The
+    two relative tests scale with exposure and contrast, so a dark or low-contrast frame (score ~ contrast^2: at
+    10 % exposure the scores are 100x lower) still gives features, and a dark region beside a bright one (a shadow
+    under a car, a facade against the sky) is judged against its own neighbourhood, not the image's brightest
+    corner. ``occupied`` (bucket rows, bucket columns) bool: buckets that already hold a feature (carried tracks)
+    get none. Returns (N, 2) float32 (u, v) pixels (integer positions, refined by KLT later), at most one per
+    bucket, ``border_px`` away from the edges, and (N,) float32 strengths: the score over the median of the kept
+    buckets' scores (contrast-normalised, comparable between frames).
 
     ``level`` > 0: the score is computed on that level of the image's Gaussian pyramid (``cv2.pyrDown``, whose
     pixel ``j`` is centred on full-resolution pixel ``2 j``) with buckets and border ``2**level`` times smaller, and
@@ -54,8 +101,17 @@ def detect_bucketed(
         for _ in range(level):
             small = np.asarray(cv2.pyrDown(small), dtype=np.uint8)
         s = 1 << level
-        pts = detect_bucketed(small, max(bucket_px // s, 1), max(border_px // s, 1), min_eigen, quality)
-        return pts * np.float32(s)
+        pts, strength = detect_scored(
+            small,
+            max(bucket_px // s, 1),
+            max(border_px // s, 1),
+            min_eigen,
+            quality,
+            local_quality=local_quality,
+            region_buckets=region_buckets,
+            occupied=occupied,
+        )
+        return pts * np.float32(s), strength
     h, w = gray.shape
     score = cv2.cornerMinEigenVal(gray, blockSize=5, ksize=3)
     if border_px > 0:
@@ -65,18 +121,28 @@ def detect_bucketed(
         score[:, -border_px:] = 0.0
     nb_r, nb_c = h // bucket_px, w // bucket_px
     if nb_r == 0 or nb_c == 0:
-        return np.zeros((0, 2), np.float32)
+        return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
     tiles = score[: nb_r * bucket_px, : nb_c * bucket_px].reshape(nb_r, bucket_px, nb_c, bucket_px)
     blocks = tiles.transpose(0, 2, 1, 3).reshape(nb_r, nb_c, bucket_px * bucket_px)
     arg = np.argmax(blocks, axis=2)
     best = np.take_along_axis(blocks, arg[..., None], axis=2)[..., 0]
     peak = float(score.max())
     keep = (best > min_eigen) & (best > quality * peak)
+    if local_quality > 0:
+        k = 2 * max(region_buckets, 1) + 1
+        local_peak = cv2.dilate(np.ascontiguousarray(best, dtype=np.float32), np.ones((k, k), np.uint8))
+        keep &= best > local_quality * local_peak
+    if occupied is not None:
+        # the caller's grid is the full-resolution one; a pyramid level's may have one more row / column
+        r, c = min(nb_r, occupied.shape[0]), min(nb_c, occupied.shape[1])
+        keep[:r, :c] &= ~occupied[:r, :c]
     rows, cols = np.nonzero(keep)
     a = arg[rows, cols]
     v = rows * bucket_px + a // bucket_px
     u = cols * bucket_px + a % bucket_px
-    return np.stack([u, v], axis=1).astype(np.float32)
+    b = best[rows, cols]
+    strength = (b / max(float(np.median(b)), 1e-30)).astype(np.float32) if b.size else np.zeros(0, np.float32)
+    return np.stack([u, v], axis=1).astype(np.float32), strength
 
 
 def klt(

@@ -37,7 +37,7 @@ Frames never raise for image content; only malformed inputs (shape, dtype, stamp
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any, Protocol
 
@@ -47,7 +47,7 @@ import numpy.typing as npt
 
 from groundmap.errors import InputError
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_transform, invert
-from groundmap.odometry.features import Pyramid, detect_bucketed, klt
+from groundmap.odometry.features import Pyramid, detect_scored, klt
 from groundmap.odometry.motion import (
     apply,
     average_motion,
@@ -89,8 +89,26 @@ class OdometryConfig:
     # resolution, where KLT refines them): at 1600 px it costs 30-50 ms on the full image and 4 ms on the 800 px one
     detect_max_width_px: int = 1000
     border_px: int = 8
-    min_eigen: float = 1e-4  # absolute Shi-Tomasi threshold: below it a bucket is "no texture"
+    # absolute Shi-Tomasi floor: rejects blank and uniform images (score 0). Not a texture threshold any more: the
+    # score scales with contrast^2 (a frame at 10 % exposure peaks at 1e-4, the old absolute threshold), so what is
+    # "texture" is decided relative to the image (quality) and to each region of it (local_quality)
+    min_eigen: float = 1e-7
     quality: float = 0.002  # relative to the image's strongest corner
+    local_quality: float = 0.02  # relative to the strongest corner within local_region_frac of the image width
+    local_region_frac: float = 0.125
+    # tracks across keyframes: a new keyframe keeps the current frame's inlier tracks (their identity, age, 3D point
+    # and both current pixels, already a stereo match) and detects and stereo-matches corners only in the buckets
+    # no kept track holds; per bucket the longest-lived, then strongest, well-fitting track is kept
+    carry_tracks: bool = True
+    carry_stereo: str = "tracked"
+    # ... plus, per bucket, the best far track (depth > far_depth_baselines baselines; disparity < fx / this):
+    # far points fix the rotation, near ones the translation
+    far_depth_baselines: float = 50.0
+    # the ground-plane warps are used only while at least this fraction of the keyframe's features lie on the
+    # fitted plane (disparity within plane_tol_px + 5 % of the plane's): a down-looking rover, not a car's view of
+    # facades and far structure, where the warps would distort most windows
+    warp_min_plane_frac: float = 0.5
+    plane_tol_px: float = 1.0
     klt_window_px: int = 7  # small windows: less of the ground relief's changing appearance in each (measured 5-11)
     klt_levels: int = 5  # pyramid levels above the image when there is no prediction to seed KLT
     klt_seeded_levels: int = 1  # ... and when the motion model / disparity line seeds it (a few px off)
@@ -98,6 +116,8 @@ class OdometryConfig:
     # px: the motion model's for tracking, the ground plane's for stereo matching), i.e. within the basin of a
     # klt_window_px window; a jolt beyond it sends the next frame back to klt_seeded_levels (0: never)
     klt_single_level_seed_px: float = 3.0
+    # windowed bundle adjustment over the last window_keyframes keyframes (0: off, two-view adjustment only)
+    window_keyframes: int = 0
     symmetric: bool = False  # also fit the motion backwards (points of t into t-1) and average both fits
     stereo_back_check: bool = False  # also track right -> left (the epipolar check catches most mismatches)
     # also track each current left track back into the keyframe and drop it when it misses by max_fb_error_px:
@@ -181,15 +201,56 @@ class OdometryStep:
     reason: str = ""  # why the images were not used, when they were not
 
 
+@dataclass(frozen=True, eq=False)
+class _Tracks:
+    """Features with an identity: per track (N,) arrays, pixels and points in one frame (rectified left)."""
+
+    track_id: npt.NDArray[np.int64]
+    uv_left: npt.NDArray[np.float32]  # (N, 2)
+    uv_right: npt.NDArray[np.float32]  # (N, 2)
+    X: FloatArray  # (N, 3) m
+    age: npt.NDArray[np.int32]  # keyframes the track has been measured in
+    strength: npt.NDArray[np.float32]  # corner score at detection over the median of its image (contrast-free)
+    residual_px: npt.NDArray[np.float32]  # largest per-image reprojection error at its last step (0: new)
+
+
+def _no_tracks() -> _Tracks:
+    return _Tracks(
+        np.zeros(0, np.int64),
+        np.zeros((0, 2), np.float32),
+        np.zeros((0, 2), np.float32),
+        np.zeros((0, 3)),
+        np.zeros(0, np.int32),
+        np.zeros(0, np.float32),
+        np.zeros(0, np.float32),
+    )
+
+
 @dataclass
 class _Frame:
     t_ns: int
     left: Pyramid
     right: Pyramid
-    uv_left: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 2), np.float32))
-    uv_right: npt.NDArray[np.float32] = field(default_factory=lambda: np.zeros((0, 2), np.float32))
-    X: FloatArray = field(default_factory=lambda: np.zeros((0, 3)))
+    tracks: _Tracks = field(default_factory=_no_tracks)  # the keyframe's stereo features
     plane: tuple[FloatArray, float] | None = None  # ground plane n . X = d fitted to X (rectified left frame)
+    plane_ok: bool = False  # enough of the features lie on the plane for the ground warps (warp_min_plane_frac)
+    carried: _Tracks | None = None  # the keyframe's tracks measured in this frame (inliers), for the next keyframe
+
+    @property
+    def uv_left(self) -> npt.NDArray[np.float32]:
+        return self.tracks.uv_left
+
+    @property
+    def uv_right(self) -> npt.NDArray[np.float32]:
+        return self.tracks.uv_right
+
+    @property
+    def X(self) -> FloatArray:  # noqa: N802 (a point array, named as in the geometry)
+        return self.tracks.X
+
+
+def _fields(t: _Tracks) -> tuple[npt.NDArray[Any], ...]:
+    return (t.track_id, t.uv_left, t.uv_right, t.X, t.age, t.strength, t.residual_px)
 
 
 class PoseSource(Protocol):
@@ -242,6 +303,7 @@ class StereoOdometry:
             self._detect_level += 1
         self._velocity: tuple[FloatArray, float] | None = None  # (cur_from_prev in rect frame, dt_s)
         self._disp_line: tuple[float, float] | None = None  # disparity ~ a * v + b
+        self._next_track_id = 0
         self._periods: list[float] = []
         self._n_predicted = 0
         self._pose = np.eye(4)
@@ -290,17 +352,17 @@ class StereoOdometry:
         nominal = float(np.median(self._periods)) if self._periods else None
         gap = nominal is not None and dt > cfg.gap_factor * nominal
         step_guess = self._predict(dt)
-        cur_from_key, n_matches, n_inliers, rms, reason = self._visual(
+        cur_from_key, n_matches, n_inliers, rms, reason, tracks = self._visual(
             key, frame, step_guess @ self._prev_from_key, dt + (prev.t_ns - key.t_ns) * 1e-9
         )
         if cur_from_key is None and key is not prev:
             # the keyframe is too far behind: start a new one at the previous frame and try again
             self._make_key(prev, self._poses[-1])
             key = prev
-            cur_from_key, n_matches, n_inliers, rms, reason = self._visual(key, frame, step_guess, dt)
+            cur_from_key, n_matches, n_inliers, rms, reason, tracks = self._visual(key, frame, step_guess, dt)
         if cur_from_key is None and self._velocity is not None:
             # the motion model misled the seeded search (a jolt): search again unseeded, full pyramid
-            cur_from_key, n_matches, n_inliers, rms, reason = self._visual(
+            cur_from_key, n_matches, n_inliers, rms, reason, tracks = self._visual(
                 key, frame, np.eye(4), dt + (prev.t_ns - key.t_ns) * 1e-9, seeded=False
             )
         guess_used = step_guess @ self._prev_from_key
@@ -309,12 +371,13 @@ class StereoOdometry:
             # once more from the measured motion and keep that when it explains more of the matches
             again = self._visual(key, frame, cur_from_key, dt + (prev.t_ns - key.t_ns) * 1e-9)
             if again[0] is not None and again[2] >= n_inliers:
-                cur_from_key, n_matches, n_inliers, rms, reason = again
+                cur_from_key, n_matches, n_inliers, rms, reason, tracks = again
         if cur_from_key is not None:
             cur_from_prev = cur_from_key @ invert(self._prev_from_key)
             source, status = MotionSource.VISUAL, OdometryStatus.OK
             self._n_predicted = 0
             self._velocity = (cur_from_prev, dt)
+            frame.carried = tracks
             self._pose = self._key_pose @ self._vehicle_motion(invert(cur_from_key))
             min_flow_px = cfg.keyframe_min_flow_frac * self.rect.size_px[0]
             promote = n_inliers < cfg.keyframe_inlier_ratio * key.X.shape[0] or self._last_flow_px >= min_flow_px
@@ -385,19 +448,63 @@ class StereoOdometry:
         self._key_pose = world_from_vehicle.copy()
 
     def _stereo_features(self, frame: _Frame) -> None:
+        """The keyframe's stereo features: the carried tracks one per bucket, new corners in the empty buckets."""
         cfg = self.config
-        pts = detect_bucketed(
-            frame.left.image, cfg.bucket_px, max(cfg.border_px, 1), cfg.min_eigen, cfg.quality, self._detect_level
+        w, h = (int(x) for x in self.rect.size_px)
+        nb_r, nb_c = h // cfg.bucket_px, w // cfg.bucket_px
+        kept = _no_tracks()
+        occupied: npt.NDArray[np.bool_] | None = None
+        plane, plane_ok = (self._key.plane, self._key.plane_ok) if self._key is not None else (None, False)
+        if cfg.carry_tracks and frame.carried is not None and frame.carried.track_id.size:
+            kept, occupied = self._select_tracks(frame.carried, nb_r, nb_c)
+            if kept.X.shape[0] >= 10:  # this frame's own plane, for the stereo warp of the new corners
+                plane = fit_ground_plane(kept.X)
+                plane_ok = plane is not None and self._plane_frac(kept, plane) >= cfg.warp_min_plane_frac
+            if cfg.carry_stereo == "rematch":
+                kept = self._rematch(frame, kept, plane if plane_ok else None)
+            elif cfg.carry_stereo == "triangulate":
+                kept = replace(kept, X=triangulate(kept.uv_left, kept.uv_right, self._K, self._B, self._doffs))
+        region = max(1, round(cfg.local_region_frac * w / cfg.bucket_px))
+        pts, strength = detect_scored(
+            frame.left.image,
+            cfg.bucket_px,
+            max(cfg.border_px, 1),
+            cfg.min_eigen,
+            cfg.quality,
+            self._detect_level,
+            local_quality=cfg.local_quality,
+            region_buckets=region,
+            occupied=occupied,
         )
+        new = self._stereo_match(frame, pts, strength, plane if plane_ok else None)
+        tracks = _Tracks(*(np.concatenate([a, b]) for a, b in zip(_fields(kept), _fields(new), strict=True)))
+        frame.tracks = tracks
+        if tracks.X.shape[0] >= 10:
+            d = tracks.uv_left[:, 0] - tracks.uv_right[:, 0] + self._doffs
+            A = np.stack([tracks.uv_left[:, 1], np.ones(d.size, np.float32)], axis=1).astype(np.float64)
+            coef, *_ = np.linalg.lstsq(A, d.astype(np.float64), rcond=None)
+            self._disp_line = (float(coef[0]), float(coef[1]))
+        frame.plane = fit_ground_plane(tracks.X)
+        frame.plane_ok = frame.plane is not None and self._plane_frac(tracks, frame.plane) >= cfg.warp_min_plane_frac
+
+    def _stereo_match(
+        self,
+        frame: _Frame,
+        pts: npt.NDArray[np.float32],
+        strength: npt.NDArray[np.float32],
+        plane: tuple[FloatArray, float] | None,
+    ) -> _Tracks:
+        """New tracks: left corners ``pts`` matched into the right image and triangulated (the plane seeds them)."""
+        cfg = self.config
         if pts.shape[0] == 0:
-            return
+            return _no_tracks()
         guess = pts.copy()
         levels = cfg.klt_levels
-        if self._disp_line is not None:
+        if self._disp_line is not None and plane is not None:
+            # the disparity line is the ground's: a seed only where the ground dominates the view
             a, b = self._disp_line
             guess[:, 0] -= (np.maximum(a * pts[:, 1] + b, 0.0) - self._doffs).astype(np.float32)
             levels = cfg.klt_seeded_levels
-        plane = self._key.plane if self._key is not None else None
         if cfg.stereo_warp and plane is not None and self._disp_line is not None:
             # the ground looks sheared from the right camera: match from the left image warped onto the right
             # one by the last keyframe's ground plane (it moves little between frames)
@@ -418,14 +525,74 @@ class StereoOdometry:
             ok &= ok_b & (np.linalg.norm(back - pts, axis=1) < cfg.max_fb_error_px)
         d = pts[:, 0] - right_pts[:, 0] + self._doffs
         ok &= (np.abs(pts[:, 1] - right_pts[:, 1]) < cfg.max_epipolar_px) & (d > cfg.min_disparity_px)
-        if np.count_nonzero(ok) >= 10:
-            A = np.stack([pts[ok, 1], np.ones(int(np.count_nonzero(ok)))], axis=1).astype(np.float64)
-            coef, *_ = np.linalg.lstsq(A, d[ok].astype(np.float64), rcond=None)
-            self._disp_line = (float(coef[0]), float(coef[1]))
-        frame.uv_left = pts[ok]
-        frame.uv_right = right_pts[ok]
-        frame.X = triangulate(frame.uv_left, frame.uv_right, self._K, self._B, self._doffs)
-        frame.plane = fit_ground_plane(frame.X)
+        n = int(np.count_nonzero(ok))
+        ids = np.arange(self._next_track_id, self._next_track_id + n, dtype=np.int64)
+        self._next_track_id += n
+        uv_l, uv_r = pts[ok], right_pts[ok]
+        X = triangulate(uv_l, uv_r, self._K, self._B, self._doffs)
+        return _Tracks(ids, uv_l, uv_r, X, np.ones(n, np.int32), strength[ok], np.zeros(n, np.float32))
+
+    def _rematch(self, frame: _Frame, tr: _Tracks, plane: tuple[FloatArray, float] | None) -> _Tracks:
+        """Carried tracks stereo-matched again in their new keyframe: one KLT level, seeded at the tracked right
+        pixel (the left pixel and the identity stay); the disparity is then measured directly, not as the
+        difference of two temporal tracks."""
+        cfg = self.config
+        pts, guess = tr.uv_left, tr.uv_right
+        if cfg.stereo_warp and plane is not None:
+            H = stereo_homography(plane[0], plane[1], self._K, self._B, self._doffs)
+            src, start = _warped_windows(frame.left, H, pts)
+            right_pts, ok = klt(src, frame.right, start, guess, 0)
+        else:
+            right_pts, ok = klt(frame.left, frame.right, pts, guess, 0)
+        d = pts[:, 0] - right_pts[:, 0] + self._doffs
+        ok &= (np.abs(pts[:, 1] - right_pts[:, 1]) < cfg.max_epipolar_px) & (d > cfg.min_disparity_px)
+        ok &= np.linalg.norm(right_pts - guess, axis=1) < cfg.inlier_px
+        out = _Tracks(*(a[ok] for a in _fields(tr)))
+        return replace(out, uv_right=right_pts[ok], X=triangulate(pts[ok], right_pts[ok], self._K, self._B, self._doffs))
+
+    def _select_tracks(self, tr: _Tracks, nb_r: int, nb_c: int) -> tuple[_Tracks, npt.NDArray[np.bool_]]:
+        """One carried track per image bucket (and one far one), and the (nb_r, nb_c) grid of buckets they hold.
+
+        Within a bucket the preference is: fits well (last residual under half ``inlier_px``), then lived longest
+        (its errors telescope between the steps that share it), then strongest. A bucket whose winner is near
+        also keeps its best far track (disparity under ``fx / far_depth_baselines``): rotation is measured best
+        on far points, whose depth errors hardly move their pixels.
+        """
+        cfg = self.config
+        b = cfg.bucket_px
+        col = np.clip((tr.uv_left[:, 0] // b).astype(np.int64), 0, max(nb_c - 1, 0))
+        row = np.clip((tr.uv_left[:, 1] // b).astype(np.int64), 0, max(nb_r - 1, 0))
+        cell = row * nb_c + col
+        good = tr.residual_px < 0.5 * cfg.inlier_px
+        far = (tr.uv_left[:, 0] - tr.uv_right[:, 0] + self._doffs) < self._K[0, 0] / cfg.far_depth_baselines
+        order = np.lexsort((-tr.strength, -tr.age, ~good, cell))
+        _, first = np.unique(cell[order], return_index=True)
+        win = order[first]
+        pick = np.zeros(cell.size, bool)
+        pick[win] = True
+        near_cells = np.zeros(nb_r * nb_c, bool)
+        near_cells[cell[win[~far[win]]]] = True
+        cand = np.flatnonzero(far & ~pick & near_cells[cell])
+        if cand.size:
+            o = cand[np.lexsort((-tr.strength[cand], -tr.age[cand], ~good[cand], cell[cand]))]
+            _, f = np.unique(cell[o], return_index=True)
+            pick[o[f]] = True
+        occupied = np.zeros(nb_r * nb_c, bool)
+        occupied[cell[pick]] = True
+        kept = _Tracks(*(a[pick] for a in _fields(tr)))
+        return kept, occupied.reshape(nb_r, nb_c)
+
+    def _plane_frac(self, tr: _Tracks, plane: tuple[FloatArray, float]) -> float:
+        """Fraction of the tracks whose disparity the plane explains (within plane_tol_px + 5 %).
+
+        The plane's disparity at a feature's pixel is ``d_meas * (n . X) / d`` (the ray through the pixel meets
+        the plane at depth ``z d / (n . X)``), so the residual needs no reprojection.
+        """
+        n, d0 = plane
+        disp = tr.uv_left[:, 0].astype(np.float64) - tr.uv_right[:, 0] + self._doffs
+        pred = disp * (tr.X @ n) / d0
+        on = np.abs(disp - pred) < self.config.plane_tol_px + 0.05 * np.abs(pred)
+        return float(np.mean(on)) if on.size else 0.0
 
     def _predict(self, dt: float) -> FloatArray:
         if self._velocity is None:
@@ -447,11 +614,13 @@ class StereoOdometry:
 
     def _visual(
         self, key: _Frame, cur: _Frame, guess: FloatArray, dt: float, seeded: bool = True
-    ) -> tuple[FloatArray | None, int, int, float, str]:
+    ) -> tuple[FloatArray | None, int, int, float, str, _Tracks | None]:
+        """Motion ``cur_from_key`` (None when the images fail), matches, inliers, RMS, the reason of a failure, and
+        the keyframe's inlier tracks measured in ``cur`` (their points moved into ``cur``'s frame)."""
         cfg = self.config
         n = key.X.shape[0]
         if n < cfg.min_inliers:
-            return None, 0, 0, float("nan"), f"keyframe has {n} stereo features (< {cfg.min_inliers})"
+            return None, 0, 0, float("nan"), f"keyframe has {n} stereo features (< {cfg.min_inliers})", None
         pl, pr = project_stereo(apply(guess, key.X), self._K, self._B, self._doffs)
         seed_l: npt.NDArray[np.float32] = np.where(np.isfinite(pl), pl, key.uv_left).astype(np.float32)
         seed_r: npt.NDArray[np.float32] = np.where(np.isfinite(pr), pr, key.uv_right).astype(np.float32)
@@ -460,7 +629,7 @@ class StereoOdometry:
         if predicted and self._seed_err_px < cfg.klt_single_level_seed_px:
             levels = 0  # the last prediction was good to a fraction of the window: no pyramid needed
         src_l, src_r, start_l, start_r = key.left, key.right, key.uv_left, key.uv_right
-        if cfg.ground_warp and predicted and key.plane is not None:
+        if cfg.ground_warp and predicted and key.plane is not None and key.plane_ok:
             # the ground patches deform between frames (perspective): track from the keyframe images warped by
             # the ground-plane homography of the predicted motion, so windows are compared undistorted
             Hl, Hr = ground_homographies(guess, key.plane[0], key.plane[1], self._K, self._B, self._doffs)
@@ -478,13 +647,13 @@ class StereoOdometry:
         ok &= uvl[:, 0] - uvr[:, 0] + self._doffs > cfg.min_disparity_px
         n_matches = int(np.count_nonzero(ok))
         if n_matches < cfg.min_inliers:
-            return None, n_matches, 0, float("nan"), f"{n_matches} temporal matches (< {cfg.min_inliers})"
+            return None, n_matches, 0, float("nan"), f"{n_matches} temporal matches (< {cfg.min_inliers})", None
         X = key.X[ok]
         ul = uvl[ok].astype(np.float64)
         ur = uvr[ok].astype(np.float64)
         T, inl = ransac_pnp(X, ul, self._K, guess, cfg.ransac_reproj_px, cfg.ransac_iterations, cfg.ransac_confidence)
         if T is None or np.count_nonzero(inl) < cfg.min_inliers:
-            return None, n_matches, int(np.count_nonzero(inl)), float("nan"), "RANSAC found no consensus"
+            return None, n_matches, int(np.count_nonzero(inl)), float("nan"), "RANSAC found no consensus", None
         for _ in range(2):
             T = refine_stereo(T, X[inl], ul[inl], ur[inl], self._K, self._B, cfg.huber_px, doffs_px=self._doffs)
             r = stereo_residuals(T, X, ul, ur, self._K, self._B, self._doffs)
@@ -494,9 +663,11 @@ class StereoOdometry:
                 break
         n_inl = int(np.count_nonzero(inl))
         if n_inl < cfg.min_inliers:
-            return None, n_matches, n_inl, float("nan"), f"{n_inl} inliers after refinement (< {cfg.min_inliers})"
+            reason = f"{n_inl} inliers after refinement (< {cfg.min_inliers})"
+            return None, n_matches, n_inl, float("nan"), reason, None
+        X_key = X[inl]
         if cfg.two_view_ba:
-            T, _ = refine_two_view(
+            T, X_key = refine_two_view(
                 T,
                 X[inl],
                 key.uv_left[ok][inl].astype(np.float64),
@@ -519,17 +690,28 @@ class StereoOdometry:
             T = average_motion(T, invert(Tb))
         self._last_flow_px = float(np.median(np.linalg.norm(ul[inl] - key.uv_left[ok][inl], axis=1)))
         if rms > cfg.max_rms_px:
-            return None, n_matches, n_inl, rms, f"reprojection RMS {rms:.2f} px (> {cfg.max_rms_px})"
+            return None, n_matches, n_inl, rms, f"reprojection RMS {rms:.2f} px (> {cfg.max_rms_px})", None
         speed = float(np.linalg.norm(T[:3, 3])) / max(dt, 1e-9)
         turn = float(np.linalg.norm(cv2.Rodrigues(T[:3, :3])[0])) / max(dt, 1e-9)
         if speed > cfg.max_speed_mps or turn > cfg.max_turn_radps:
-            return None, n_matches, n_inl, rms, f"implausible motion ({speed:.1f} m/s, {turn:.2f} rad/s)"
+            return None, n_matches, n_inl, rms, f"implausible motion ({speed:.1f} m/s, {turn:.2f} rad/s)", None
         # how far off the prediction was, over all the keyframe's features (not only the tracks that survived,
         # which a poor prediction at one pyramid level would bias towards small errors)
         moved, _ = project_stereo(apply(T, key.X), self._K, self._B, self._doffs)
         miss = np.linalg.norm(moved - pl, axis=1)
         self._seed_err_px = float(np.percentile(miss[np.isfinite(miss)], 90)) if np.isfinite(miss).any() else np.inf
-        return T, n_matches, n_inl, rms, ""
+        sel = np.flatnonzero(ok)[inl]
+        kt = key.tracks
+        tracks = _Tracks(
+            kt.track_id[sel],
+            uvl[sel],
+            uvr[sel],
+            apply(T, X_key),  # the points as the two-view adjustment refined them, in cur's frame
+            kt.age[sel] + np.int32(1),
+            kt.strength[sel],
+            np.max(np.abs(r[inl]), axis=1).astype(np.float32),
+        )
+        return T, n_matches, n_inl, rms, "", tracks
 
     def health(self) -> dict[str, Any]:
         """Counts of steps per status and source, for reports."""
