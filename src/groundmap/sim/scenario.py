@@ -28,6 +28,8 @@ class Material(IntEnum):
     POLE = 10
     WALL = 11
     TRUNK = 12
+    FACADE = 13
+    CAR = 14
 
 
 GROUND_MATERIALS = (Material.GRASS, Material.PAVED, Material.PLOUGHED)
@@ -75,6 +77,10 @@ class Scenario:
     manholes: tuple[tuple[float, float, float], ...] = ()  # (x, y, radius_m), flush in the ground
     params: dict[str, float] = field(default_factory=dict)
     speed_mps: float = SPEED_MPS  # the constant speed the path is driven at
+    # The terrain covers the path (up to 45 m past the run's end) +- this margin instead of the whole view
+    # frustum: the street's buildings close the view, and a frustum 60 m deep at every turn would cover a square
+    # several times the street's area (None: the frustum, as for every other scenario).
+    terrain_margin_m: float | None = None
 
     # ------------------------------------------------------------------ ground layout
     def ground_material(self, x_m: npt.ArrayLike, y_m: npt.ArrayLike) -> npt.NDArray[np.uint8]:
@@ -88,6 +94,9 @@ class Scenario:
             out[...] = np.where(x < self.params["boundary_x_m"], Material.GRASS, Material.PAVED)
         elif self.layout == "road":
             out[...] = np.where(np.abs(y) <= self.params["road_half_width_m"], Material.PAVED, Material.GRASS)
+        elif self.layout == "street":
+            d = path_distance(self.segments, x, y, extend_m=STREET_EXTENSION_M)
+            out[...] = np.where(d <= self.params["road_half_width_m"], Material.PAVED, Material.GRASS)
         elif self.layout == "tour":
             bx, by = self.params["boundary_x_m"], self.params["boundary_y_m"]
             out[...] = np.where(x < bx, Material.GRASS, np.where(y < by, Material.PAVED, Material.PLOUGHED))
@@ -150,6 +159,200 @@ LINE, ARC = 0.0, 1.0
 LOOP_RADIUS_M = 4.0
 _BOUNDARY_X = 8.0 + CHASSIS_LENGTH_M / 2  # the footprint's front edge reaches it after 10 s at 0.8 m/s
 
+
+#: The street's road continues this far straight past its defined path (the path() extension of a long run).
+STREET_EXTENSION_M = 200.0
+
+
+def segment_starts(segments: tuple[tuple[float, ...], ...]) -> list[tuple[float, float, float]]:
+    """(x, y, heading) at the start of every segment, as :meth:`Scenario.path` chains them (and after the last)."""
+    x0 = y0 = h0 = 0.0
+    out = [(x0, y0, h0)]
+    for seg in segments:
+        if seg[0] == 0:
+            x0, y0 = x0 + seg[1] * np.cos(h0), y0 + seg[1] * np.sin(h0)
+        else:
+            radius, angle = seg[1], seg[2]
+            side = np.sign(angle)
+            cx, cy = x0 - side * radius * np.sin(h0), y0 + side * radius * np.cos(h0)
+            h0 = h0 + angle
+            x0, y0 = cx + side * radius * np.sin(h0), cy - side * radius * np.cos(h0)
+        out.append((float(x0), float(y0), float(h0)))
+    return out
+
+
+def path_distance(
+    segments: tuple[tuple[float, ...], ...], x_m: npt.ArrayLike, y_m: npt.ArrayLike, extend_m: float = 0.0
+) -> FloatArray:
+    """Horizontal distance (m) of world points to the path of ``segments`` (plus a straight ``extend_m`` past its
+    end), analytic per segment (lines and arcs). Points further than 30 m from a segment's bounding box skip it."""
+    x = np.asarray(x_m, dtype=np.float64)
+    y = np.asarray(y_m, dtype=np.float64)
+    shape = np.broadcast(x, y).shape
+    xf = np.broadcast_to(x, shape).reshape(-1)
+    yf = np.broadcast_to(y, shape).reshape(-1)
+    segs = list(segments) + ([(LINE, extend_m)] if extend_m > 0 else [])
+    starts = segment_starts(tuple(segs))
+    out = np.full(xf.size, np.inf)
+    pad = 30.0
+    chunk = 1 << 20
+    for b in range(0, xf.size, chunk):
+        px, py = xf[b : b + chunk], yf[b : b + chunk]
+        best = out[b : b + chunk]
+        for seg, (x0, y0, h0), (x1, y1, _) in zip(segs, starts[:-1], starts[1:], strict=True):
+            if seg[0] == 0:
+                lo_x, hi_x, lo_y, hi_y = min(x0, x1), max(x0, x1), min(y0, y1), max(y0, y1)
+            else:
+                side = np.sign(seg[2])
+                cx, cy = x0 - side * seg[1] * np.sin(h0), y0 + side * seg[1] * np.cos(h0)
+                lo_x, hi_x, lo_y, hi_y = cx - seg[1], cx + seg[1], cy - seg[1], cy + seg[1]
+            sel = np.flatnonzero((px > lo_x - pad) & (px < hi_x + pad) & (py > lo_y - pad) & (py < hi_y + pad))
+            if sel.size == 0:
+                continue
+            qx, qy = px[sel], py[sel]
+            if seg[0] == 0:
+                tx, ty = np.cos(h0), np.sin(h0)
+                u = np.clip((qx - x0) * tx + (qy - y0) * ty, 0.0, seg[1])
+                d = np.hypot(qx - (x0 + u * tx), qy - (y0 + u * ty))
+            else:
+                radius, angle = seg[1], seg[2]
+                phi0 = np.arctan2(y0 - cy, x0 - cx)
+                delta = np.mod(side * (np.arctan2(qy - cy, qx - cx) - phi0), 2 * np.pi)
+                on_arc = np.abs(np.hypot(qx - cx, qy - cy) - radius)
+                ends = np.minimum(np.hypot(qx - x0, qy - y0), np.hypot(qx - x1, qy - y1))
+                d = np.where(delta <= abs(angle), on_arc, ends)
+            best[sel] = np.minimum(best[sel], d)
+    return out.reshape(shape)
+
+
+def _street_obstacles(
+    segments: tuple[tuple[float, ...], ...], length_m: float, road_half_width_m: float, seed: int = 2026
+) -> tuple[Obstacle, ...]:
+    """Buildings (facades 4-10 m back from the kerb, 8-20 m long, 2-5 m gaps, 5-12 m tall), street lights at the
+    kerb every 15 m on alternate sides and parked cars (a body and a cabin box each) along the street, placed by
+    walking along the path; anything whose footprint comes near the road (or another obstacle) is left out, so
+    inner corners and the S-bend stay clear. Fixed seed: the scenario is the same for every run seed."""
+    rng = np.random.default_rng(seed)
+    probe = Scenario("probe", "", segments, "grass", 1.0, speed_mps=1.0)
+    placed: list[tuple[FloatArray, FloatArray, FloatArray]] = []  # (centre xy, axes (2, 2), half xy)
+    out: list[Obstacle] = []
+
+    def frame(s: float) -> tuple[float, float, float]:
+        x, y, h = probe.path(np.array([s]), length_m + 1.0)
+        return float(x[0]), float(y[0]), float(h[0])
+
+    def footprint(c: FloatArray, yaw: float, half: FloatArray, step: float = 0.5) -> FloatArray:
+        u = np.linspace(-half[0], half[0], max(2, int(2 * half[0] / step) + 1))
+        v = np.linspace(-half[1], half[1], max(2, int(2 * half[1] / step) + 1))
+        U, V = np.meshgrid(u, v)
+        ca, sa = np.cos(yaw), np.sin(yaw)
+        return np.stack([c[0] + ca * U.ravel() - sa * V.ravel(), c[1] + sa * U.ravel() + ca * V.ravel()], axis=1)
+
+    def free(c: FloatArray, yaw: float, half: FloatArray, clearance_m: float) -> bool:
+        pts = footprint(c, yaw, half)
+        if np.min(path_distance(segments, pts[:, 0], pts[:, 1], extend_m=STREET_EXTENSION_M)) < clearance_m:
+            return False
+        for pc, axes, ph in placed:
+            # the footprints as points in each other's frame (sampled at 0.5 m): any inside means overlap
+            local = (pts - pc) @ axes.T
+            if np.any(np.all(np.abs(local) <= ph + 0.3, axis=1)):
+                return False
+            other = footprint(pc, float(np.arctan2(axes[0, 1], axes[0, 0])), ph)
+            ca, sa = np.cos(yaw), np.sin(yaw)
+            loc2 = (other - c) @ np.array([[ca, sa], [-sa, ca]]).T
+            if np.any(np.all(np.abs(loc2) <= half + 0.3, axis=1)):
+                return False
+        return True
+
+    def place(
+        kind: Material,
+        s: float,
+        side: float,
+        offset: float,
+        half: tuple[float, float, float],
+        z0: float,
+        degc: float,
+        clearance_m: float,
+    ) -> bool:
+        x, y, h = frame(s)
+        nx, ny = -np.sin(h) * side, np.cos(h) * side
+        c = np.array([x + nx * offset, y + ny * offset])
+        hxy = np.array(half[:2])
+        if not free(c, h, hxy, clearance_m):
+            return False
+        ca, sa = np.cos(h), np.sin(h)
+        placed.append((c, np.array([[ca, sa], [-sa, ca]]), hxy))
+        out.append(
+            Obstacle("box", kind, degc, centre=(float(c[0]), float(c[1]), z0 + half[2]), half_m=half, yaw_rad=float(h))
+        )
+        return True
+
+    kerb = road_half_width_m
+    for side in (1.0, -1.0):
+        s = float(rng.uniform(0.0, 6.0))
+        while s < length_m:
+            length, gap = float(rng.uniform(8.0, 20.0)), float(rng.uniform(2.0, 5.0))
+            setback, depth, height = (
+                float(rng.uniform(4.0, 10.0)),
+                float(rng.uniform(8.0, 12.0)),
+                float(rng.uniform(5.0, 12.0)),
+            )
+            place(
+                Material.FACADE,
+                s + 0.5 * length,
+                side,
+                kerb + setback + 0.5 * depth,
+                (0.5 * length, 0.5 * depth, 0.5 * height),
+                -0.2,
+                24.0,
+                kerb + 3.0,
+            )
+            s += length + gap
+    # parked cars at the kerb (both sides), a body and a cabin
+    for k in range(10):
+        s = 20.0 + k * (length_m - 40.0) / 10 + float(rng.uniform(-4.0, 4.0))
+        side = 1.0 if k % 2 == 0 else -1.0
+        if place(Material.CAR, s, side, kerb - 0.95, (2.15, 0.88, 0.35), 0.3, 30.0, kerb - 1.9):
+            x, y, h = frame(s - 0.3)
+            nx, ny = -np.sin(h) * side, np.cos(h) * side
+            off = kerb - 0.95
+            cx, cy = float(x + nx * off), float(y + ny * off)
+            out.append(
+                Obstacle("box", Material.CAR, 30.0, centre=(cx, cy, 1.0 + 0.23), half_m=(1.25, 0.8, 0.23), yaw_rad=h)
+            )
+    # street lights: concrete poles 5 m tall at the kerb, every 15 m on alternate sides
+    for k, s in enumerate(np.arange(8.0, length_m, 15.0)):
+        x, y, h = frame(float(s))
+        side = 1.0 if k % 2 == 0 else -1.0
+        off = kerb + 0.6
+        px, py = float(x - np.sin(h) * side * off), float(y + np.cos(h) * side * off)
+        if path_distance(segments, np.array([px]), np.array([py]), extend_m=STREET_EXTENSION_M)[0] < kerb + 0.3:
+            continue
+        if any(np.all(np.abs((np.array([px, py]) - pc) @ axes.T) <= ph + 0.3) for pc, axes, ph in placed):
+            continue
+        out.append(Obstacle("cylinder", Material.POLE, 26.0, p0=(px, py, -0.1), p1=(px, py, 5.0), radius_m=0.09))
+    return tuple(out)
+
+
+#: The street (issue 18): line with a gentle S-bend, two left turns and two right turns (R = 15 m) round two
+#: blocks of buildings, then a straight; 267 m, 32 s at 8 m/s.
+STREET_SEGMENTS: tuple[tuple[float, ...], ...] = (
+    (LINE, 15.0),
+    (ARC, 70.0, np.radians(15.0)),
+    (ARC, 70.0, -np.radians(15.0)),
+    (LINE, 18.4),
+    (ARC, 15.0, np.pi / 2),
+    (LINE, 4.0),
+    (ARC, 15.0, np.pi / 2),
+    (LINE, 55.0),
+    (ARC, 15.0, -np.pi / 2),
+    (LINE, 4.0),
+    (ARC, 15.0, -np.pi / 2),
+    (LINE, 40.0),
+)
+STREET_LENGTH_M = sum(seg[1] if seg[0] == 0 else abs(seg[1] * seg[2]) for seg in STREET_SEGMENTS)
+STREET_HALF_WIDTH_M = 3.5
+
 SCENARIOS: dict[str, Scenario] = {
     "grass-to-paved": Scenario(
         "grass-to-paved",
@@ -204,6 +407,18 @@ SCENARIOS: dict[str, Scenario] = {
         ),
         manholes=((4.0, 0.05, 0.30),),
         params={"boundary_x_m": _BOUNDARY_X, "boundary_y_m": 3.0, "furrows_along_y": 1.0},
+    ),
+    "street": Scenario(
+        "street",
+        "a car at 8 m/s through a town street 7 m wide: a gentle S-bend, two left and two right 90 deg turns "
+        "(R = 15 m) round blocks of buildings (facades 4-10 m back from the kerb), street lights, parked cars",
+        STREET_SEGMENTS,
+        "street",
+        32.0,
+        obstacles=_street_obstacles(STREET_SEGMENTS, STREET_LENGTH_M + 60.0, STREET_HALF_WIDTH_M),
+        params={"road_half_width_m": STREET_HALF_WIDTH_M},
+        speed_mps=8.0,
+        terrain_margin_m=15.0,
     ),
 }
 

@@ -76,6 +76,13 @@ def terrain_bounds(
     m = 0.6
     x0, x1 = float(min(X.min(), x.min() - 1.0)) - m, float(max(X.max(), x.max() + 1.0)) + m
     y0, y1 = float(min(Y.min(), y.min() - 1.0)) - m, float(max(Y.max(), y.max() + 1.0)) + m
+    if scenario.terrain_margin_m is not None:
+        # the path up to 45 m past the run's end, +- the margin: the view beyond is closed by buildings
+        s = np.arange(-5.0, scenario.speed_mps * (duration_s + 0.5) + 45.0, 0.5)
+        px, py, _ = scenario.path(s, duration_s + 0.5 + 45.0 / scenario.speed_mps)
+        mm = scenario.terrain_margin_m
+        x0, x1 = max(x0, float(px.min()) - mm), min(x1, float(px.max()) + mm)
+        y0, y1 = max(y0, float(py.min()) - mm), min(y1, float(py.max()) + mm)
     return x0, y0, x1, y1
 
 

@@ -89,6 +89,11 @@ def _recipes() -> npt.NDArray[np.float64]:
     put(Material.WALL, "brick_red", 0.9)
     put(Material.WALL, "concrete", 0.1)  # mortar
     put(Material.TRUNK, "bark", 1.0)
+    put(Material.FACADE, "concrete", 0.55)  # rendered plaster and stone: light grey, a little warm
+    put(Material.FACADE, "paving_light", 0.3)
+    put(Material.FACADE, "brick_red", 0.15)
+    put(Material.CAR, "cast_iron", 0.6)  # dark grey paint (a flat dark spectrum) and some lighter trim
+    put(Material.CAR, "concrete", 0.4)
     return C
 
 
