@@ -100,7 +100,12 @@ class OdometryConfig:
     # and both current pixels, already a stereo match) and detects and stereo-matches corners only in the buckets
     # no kept track holds; per bucket the longest-lived, then strongest, well-fitting track is kept
     carry_tracks: bool = True
-    carry_stereo: str = "tracked"
+    # how a carried track's disparity is measured in its new keyframe: "tracked" (its two temporal tracks' ends,
+    # already a stereo match: no stereo KLT), "rematch" (one-level stereo KLT from its left pixel, seeded at the
+    # tracked right one) or "ground" (rematch while the ground plane dominates the view, else tracked). Measured:
+    # rover grass-to-paved 15 s 0.0100 deg/m with rematch = re-detection, 0.0119 tracked; car road 10 s 0.0013
+    # tracked, 0.0017 rematch (re-detection 0.0027)
+    carry_stereo: str = "ground"
     # ... plus, per bucket, the best far track (depth > far_depth_baselines baselines; disparity < fx / this):
     # far points fix the rotation, near ones the translation
     far_depth_baselines: float = 50.0
@@ -172,6 +177,12 @@ class OdometryConfig:
             raise InputError(
                 "odometry config: klt_levels, klt_seeded_levels, max_predicted_frames and border_px must be >= 0"
             )
+        if self.carry_stereo not in ("tracked", "rematch", "ground"):
+            raise InputError(
+                f"odometry config: carry_stereo must be 'tracked', 'rematch' or 'ground', got {self.carry_stereo!r}"
+            )
+        if self.window_keyframes < 0 or (0 < self.window_keyframes < 2):
+            raise InputError(f"odometry config: window_keyframes must be 0 (off) or >= 2, got {self.window_keyframes}")
         if self.detect_max_width_px < 1 or self.klt_single_level_seed_px < 0 or self.keyframe_min_flow_frac < 0:
             raise InputError(
                 "odometry config: detect_max_width_px must be >= 1, klt_single_level_seed_px and "
@@ -455,15 +466,14 @@ class StereoOdometry:
         kept = _no_tracks()
         occupied: npt.NDArray[np.bool_] | None = None
         plane, plane_ok = (self._key.plane, self._key.plane_ok) if self._key is not None else (None, False)
-        if cfg.carry_tracks and frame.carried is not None and frame.carried.track_id.size:
-            kept, occupied = self._select_tracks(frame.carried, nb_r, nb_c)
+        carried = frame.carried if cfg.carry_tracks and frame.carried is not None else _no_tracks()
+        if carried.track_id.size:
+            kept, occupied = self._select_tracks(carried, nb_r, nb_c)
             if kept.X.shape[0] >= 10:  # this frame's own plane, for the stereo warp of the new corners
                 plane = fit_ground_plane(kept.X)
                 plane_ok = plane is not None and self._plane_frac(kept, plane) >= cfg.warp_min_plane_frac
-            if cfg.carry_stereo == "rematch":
+            if cfg.carry_stereo == "rematch" or (cfg.carry_stereo == "ground" and plane_ok):
                 kept = self._rematch(frame, kept, plane if plane_ok else None)
-            elif cfg.carry_stereo == "triangulate":
-                kept = replace(kept, X=triangulate(kept.uv_left, kept.uv_right, self._K, self._B, self._doffs))
         region = max(1, round(cfg.local_region_frac * w / cfg.bucket_px))
         pts, strength = detect_scored(
             frame.left.image,
@@ -538,6 +548,8 @@ class StereoOdometry:
         difference of two temporal tracks."""
         cfg = self.config
         pts, guess = tr.uv_left, tr.uv_right
+        if pts.shape[0] == 0:
+            return tr
         if cfg.stereo_warp and plane is not None:
             H = stereo_homography(plane[0], plane[1], self._K, self._B, self._doffs)
             src, start = _warped_windows(frame.left, H, pts)
@@ -548,13 +560,16 @@ class StereoOdometry:
         ok &= (np.abs(pts[:, 1] - right_pts[:, 1]) < cfg.max_epipolar_px) & (d > cfg.min_disparity_px)
         ok &= np.linalg.norm(right_pts - guess, axis=1) < cfg.inlier_px
         out = _Tracks(*(a[ok] for a in _fields(tr)))
-        return replace(out, uv_right=right_pts[ok], X=triangulate(pts[ok], right_pts[ok], self._K, self._B, self._doffs))
+        return replace(
+            out, uv_right=right_pts[ok], X=triangulate(pts[ok], right_pts[ok], self._K, self._B, self._doffs)
+        )
 
     def _select_tracks(self, tr: _Tracks, nb_r: int, nb_c: int) -> tuple[_Tracks, npt.NDArray[np.bool_]]:
         """One carried track per image bucket (and one far one), and the (nb_r, nb_c) grid of buckets they hold.
 
-        Within a bucket the preference is: fits well (last residual under half ``inlier_px``), then lived longest
-        (its errors telescope between the steps that share it), then strongest. A bucket whose winner is near
+        Within a bucket the preference is: fits well (last residual under half ``inlier_px``), then the strongest
+        corner (contrast-normalised score at detection: measured better than the longest-lived first, 0.0119 ->
+        0.0100 deg/m on the rover, 0.0016 -> 0.0013 on the car), then the longest-lived. A bucket whose winner is near
         also keeps its best far track (disparity under ``fx / far_depth_baselines``): rotation is measured best
         on far points, whose depth errors hardly move their pixels.
         """
@@ -565,7 +580,7 @@ class StereoOdometry:
         cell = row * nb_c + col
         good = tr.residual_px < 0.5 * cfg.inlier_px
         far = (tr.uv_left[:, 0] - tr.uv_right[:, 0] + self._doffs) < self._K[0, 0] / cfg.far_depth_baselines
-        order = np.lexsort((-tr.strength, -tr.age, ~good, cell))
+        order = np.lexsort((-tr.age, -tr.strength, ~good, cell))
         _, first = np.unique(cell[order], return_index=True)
         win = order[first]
         pick = np.zeros(cell.size, bool)
@@ -574,7 +589,7 @@ class StereoOdometry:
         near_cells[cell[win[~far[win]]]] = True
         cand = np.flatnonzero(far & ~pick & near_cells[cell])
         if cand.size:
-            o = cand[np.lexsort((-tr.strength[cand], -tr.age[cand], ~good[cand], cell[cand]))]
+            o = cand[np.lexsort((-tr.age[cand], -tr.strength[cand], ~good[cand], cell[cand]))]
             _, f = np.unique(cell[o], return_index=True)
             pick[o[f]] = True
         occupied = np.zeros(nb_r * nb_c, bool)
