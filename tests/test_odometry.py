@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import cv2
 import numpy as np
 import pytest
@@ -35,6 +37,8 @@ from groundmap.odometry.stereo import (
     ground_homographies,
     stereo_homography,
 )
+from groundmap.odometry.synthetic import simple_stereo_rig
+from groundmap.stereo.rectify import StereoRectification
 
 N_FRAMES = 16
 
@@ -366,3 +370,108 @@ def test_a_sudden_stop_far_from_the_one_level_prediction_is_still_measured(seq, 
     steps = [vo.update(t + k * 133_333_333, left, right) for k in (1, 2)]  # the same images again: standing still
     assert all(s.status is OdometryStatus.OK for s in steps)
     assert all(np.linalg.norm(s.previous_from_current[:3, 3]) < 1e-3 for s in steps)
+
+
+# ------------------------------------------------------------------------- tracks, thresholds, any mount
+def test_tracks_keep_their_ids_across_keyframes_and_new_corners_fill_only_empty_buckets(seq, pairs) -> None:
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
+    keys = []
+    for p in pairs[:10]:
+        vo.update(*p)
+        if vo._key is not None and (not keys or vo._key is not keys[-1]):
+            keys.append(vo._key)
+    assert len(keys) >= 3  # two-frame keyframes: several hand-overs
+    for a, b in itertools.pairwise(keys):
+        ids_a, ids_b = a.tracks.track_id, b.tracks.track_id
+        assert np.unique(ids_b).size == ids_b.size
+        shared = np.isin(ids_b, ids_a)
+        assert shared.mean() > 0.5  # most of the next keyframe's features are the old tracks, not re-detected
+        assert np.all(b.tracks.age[shared] >= 2) and np.all(b.tracks.age[~shared] == 1)
+        assert np.all(ids_b[~shared] > ids_a.max())  # new corners get new ids
+        # at most one near track per bucket: new corners went only where no kept track was
+        cells = (b.tracks.uv_left // vo.config.bucket_px).astype(int)
+        near = b.tracks.uv_left[:, 0] - b.tracks.uv_right[:, 0] >= vo._K[0, 0] / vo.config.far_depth_baselines
+        assert np.unique(cells[near], axis=0).shape[0] == int(near.sum())
+    assert max(int(k.tracks.age.max()) for k in keys) >= 3
+
+
+def test_a_dark_frame_still_gives_features_and_is_measured(seq, pairs) -> None:
+    # 6 % exposure (mean grey 7): Shi-Tomasi scores drop ~300x, below the old absolute threshold (1e-4) everywhere
+    dark = [(t, (left * 0.06).astype(np.uint8), (right * 0.06).astype(np.uint8)) for t, left, right in pairs[:6]]
+    old = detect_bucketed(dark[0][1], 16, 8, 1e-4, 0.002)
+    assert old.shape[0] == 0
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
+    steps = [vo.update(*p) for p in dark]
+    assert steps[0].n_features > 200
+    assert all(s.status is OdometryStatus.OK for s in steps)
+    truth = invert(seq.truth.world_from_body[0]) @ seq.truth.world_from_body[5]
+    assert np.linalg.norm(truth[:3, 3] - steps[-1].world_from_vehicle[:3, 3]) < 0.02
+    # a uniform image still has none (the floor rejects a score of 0)
+    assert detect_bucketed(np.full((96, 128), 90, np.uint8), 16, 4, 1e-7, 0.002, local_quality=0.02).shape == (0, 2)
+
+
+def test_a_dark_region_beside_a_bright_one_keeps_its_corners() -> None:
+    rng = np.random.default_rng(9)
+    img = cv2.GaussianBlur((rng.random((128, 256)) * 255).astype(np.float32), (0, 0), 1.0)
+    img[:, :128] *= 0.05  # the left half in deep shadow: its scores are 400x lower than the right half's
+    img = img.astype(np.uint8)
+    pts = detect_bucketed(img, 16, 4, 1e-7, 0.0, local_quality=0.02, region_buckets=2)
+    # the 6 x 8 buckets more than two buckets from the bright half are judged by their own region
+    assert np.count_nonzero(pts[:, 0] < 96) >= 0.8 * 6 * 8  # measured 40 of 48
+    old = detect_bucketed(img, 16, 4, 1e-4, 0.002)  # absolute and image-wide thresholds: none there
+    assert np.count_nonzero(old[:, 0] < 96) == 0 and np.count_nonzero(old[:, 0] >= 128) == 8 * 8
+
+
+def _street_pairs(n: int, speed_m: float = 0.6) -> tuple[StereoRectification, np.ndarray, list, Trajectory]:
+    """A forward-looking level camera driving between two textured facades towards a far wall: no ground seen.
+
+    Ray cast against three planes (facades x = -3 m and x = +3 m, a wall z = 60 m; camera optical frame = world
+    at the start), textured by smooth noise looked up by the hit point's in-plane coordinates (1 px = 2 cm).
+    """
+    w, h, f, B = 320, 240, 300.0, 0.3
+    rig = simple_stereo_rig(w, h, f, B)
+    rect = StereoRectification.from_rig(rig)
+    rng = np.random.default_rng(11)
+    tex = cv2.GaussianBlur(rng.standard_normal((1024, 1024)).astype(np.float32), (0, 0), 1.5)
+    tex = np.clip(128 + 55 * tex / tex.std(), 0, 255).astype(np.float32)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([(u - (w - 1) / 2) / f, (v - (h - 1) / 2) / f, np.ones_like(u)], axis=-1)
+    planes = [(0, -3.0, (2, 1)), (0, 3.0, (2, 1)), (2, 60.0, (0, 1))]  # (axis, position, texture axes)
+    poses, out = [], []
+    for k in range(n):
+        yaw = np.radians(0.4) * k  # turning slowly right
+        R = Rotation.from_euler("y", yaw).as_matrix()
+        c = np.array([0.2 * np.sin(0.3 * k), 0.0, speed_m * k])
+        T = make_transform(R, c)  # world_from_camera (left)
+        poses.append(T)
+        imgs = []
+        for dx in (0.0, B):
+            o = c + R @ np.array([dx, 0.0, 0.0])
+            d = rays @ R.T
+            best_t = np.full((h, w), np.inf)
+            mx, my = np.zeros((h, w), np.float32), np.zeros((h, w), np.float32)
+            for axis, pos, (a1, a2) in planes:
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t = (pos - o[axis]) / d[..., axis]
+                hit = np.isfinite(t) & (t > 0) & (t < best_t)
+                P = o + t[..., None] * d
+                best_t = np.where(hit, t, best_t)
+                mx = np.where(hit, (P[..., a1] * 50.0) % 1024, mx).astype(np.float32)
+                my = np.where(hit, (P[..., a2] * 50.0 + 512) % 1024, my).astype(np.float32)
+            imgs.append(cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP).astype(np.uint8))
+        out.append((1_000_000_000 + k * 100_000_000, imgs[0], imgs[1]))
+    t_ns = np.array([p[0] for p in out], np.int64)
+    return rect, np.eye(4), out, Trajectory(t_ns, np.stack(poses))
+
+
+def test_a_forward_looking_view_of_facades_without_ground_is_tracked() -> None:
+    rect, V, pairs, truth = _street_pairs(12)
+    vo = StereoOdometry(rect, V)
+    steps = [vo.update(*p) for p in pairs]
+    assert all(s.status is OdometryStatus.OK for s in steps), [s.reason for s in steps]
+    assert not vo._key.plane_ok  # the facades are no ground plane: no warps
+    est = vo.result()
+    end = invert(truth.world_from_body[0]) @ truth.world_from_body[-1]
+    assert np.linalg.norm(est.world_from_body[-1][:3, 3] - end[:3, 3]) < 0.05 * np.linalg.norm(end[:3, 3])
+    assert rotation_angle_deg(est.world_from_body[-1][:3, :3].T @ end[:3, :3]) < 0.1
+    assert max(int(vo._key.tracks.age.max()), 0) >= 3  # tracks lived across keyframes

@@ -44,6 +44,7 @@ from typing import Any, Protocol
 import cv2
 import numpy as np
 import numpy.typing as npt
+from scipy.ndimage import distance_transform_edt
 
 from groundmap.errors import InputError
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_transform, invert
@@ -59,6 +60,7 @@ from groundmap.odometry.motion import (
     stereo_residuals,
     triangulate,
 )
+from groundmap.odometry.window import SlidingWindowBA, WindowConfig
 from groundmap.stereo.rectify import StereoRectification
 
 
@@ -93,7 +95,9 @@ class OdometryConfig:
     # score scales with contrast^2 (a frame at 10 % exposure peaks at 1e-4, the old absolute threshold), so what is
     # "texture" is decided relative to the image (quality) and to each region of it (local_quality)
     min_eigen: float = 1e-7
-    quality: float = 0.002  # relative to the image's strongest corner
+    # relative to the image's strongest corner (0: off; the old 0.002 rejected regions ~20x lower in contrast than
+    # the brightest, e.g. a facade in shadow beside a sunlit one: the local test judges each region by its own)
+    quality: float = 0.0
     local_quality: float = 0.02  # relative to the strongest corner within local_region_frac of the image width
     local_region_frac: float = 0.125
     # tracks across keyframes: a new keyframe keeps the current frame's inlier tracks (their identity, age, 3D point
@@ -123,6 +127,7 @@ class OdometryConfig:
     klt_single_level_seed_px: float = 3.0
     # windowed bundle adjustment over the last window_keyframes keyframes (0: off, two-view adjustment only)
     window_keyframes: int = 0
+    window_iterations: int = 5  # Levenberg-Marquardt iterations per keyframe
     symmetric: bool = False  # also fit the motion backwards (points of t into t-1) and average both fits
     stereo_back_check: bool = False  # also track right -> left (the epipolar check catches most mismatches)
     # also track each current left track back into the keyframe and drop it when it misses by max_fb_error_px:
@@ -260,6 +265,22 @@ class _Frame:
         return self.tracks.X
 
 
+def _nearest_disparity(tr: _Tracks, pts: npt.NDArray[np.float32], bucket_px: int) -> npt.NDArray[np.float32]:
+    """(N,) ``u_left - u_right`` (px) of the track nearest to each of ``pts``, looked up on the
+    bucket grid (each empty cell takes its nearest filled cell: a distance transform, no per-point search)."""
+    cell = np.maximum((tr.uv_left // bucket_px).astype(np.int64), 0)
+    qc = np.maximum((pts // bucket_px).astype(np.int64), 0)
+    rows = int(max(cell[:, 1].max(), qc[:, 1].max())) + 1
+    cols = int(max(cell[:, 0].max(), qc[:, 0].max())) + 1
+    grid = np.zeros((rows, cols), np.float32)
+    filled = np.zeros((rows, cols), bool)
+    grid[cell[:, 1], cell[:, 0]] = tr.uv_left[:, 0] - tr.uv_right[:, 0]
+    filled[cell[:, 1], cell[:, 0]] = True
+    _, (ir, ic) = distance_transform_edt(~filled, return_indices=True)
+    out: npt.NDArray[np.float32] = grid[ir, ic][qc[:, 1], qc[:, 0]]
+    return out
+
+
 def _fields(t: _Tracks) -> tuple[npt.NDArray[Any], ...]:
     return (t.track_id, t.uv_left, t.uv_right, t.X, t.age, t.strength, t.residual_px)
 
@@ -315,6 +336,8 @@ class StereoOdometry:
         self._velocity: tuple[FloatArray, float] | None = None  # (cur_from_prev in rect frame, dt_s)
         self._disp_line: tuple[float, float] | None = None  # disparity ~ a * v + b
         self._next_track_id = 0
+        self._window: SlidingWindowBA | None = None  # the windowed adjustment over the keyframes (window_keyframes)
+        self._n_keyframes = 0
         self._periods: list[float] = []
         self._n_predicted = 0
         self._pose = np.eye(4)
@@ -404,7 +427,11 @@ class StereoOdometry:
             self._periods = [*self._periods[-19:], dt]
         n_key_features = key.X.shape[0]
         if promote:
-            self._make_key(frame, self._pose)
+            refined = self._make_key(frame, self._pose)
+            if cfg.window_keyframes > 0 and source is MotionSource.VISUAL:
+                # the window moved this keyframe: the step is what brings the previous pose to the refined one
+                self._pose = refined
+                cur_from_prev = self._rect_from_vehicle @ invert(refined) @ self._poses[-1] @ self._vehicle_from_rect
             cur_from_key = np.eye(4)
         step = OdometryStep(
             t_ns,
@@ -452,11 +479,38 @@ class StereoOdometry:
         """A motion between two rectified-left frames, expressed between the matching vehicle frames."""
         return self._vehicle_from_rect @ rect_a_from_b @ self._rect_from_vehicle
 
-    def _make_key(self, frame: _Frame, world_from_vehicle: FloatArray) -> None:
+    def _make_key(self, frame: _Frame, world_from_vehicle: FloatArray) -> FloatArray:
+        """Make ``frame`` the keyframe; returns its pose, refined by the windowed adjustment when that is on."""
+        linked = frame.carried is not None  # measured from the last keyframe: shares its tracks
         if frame.X.shape[0] == 0:
             self._stereo_features(frame)
         self._key = frame
         self._key_pose = world_from_vehicle.copy()
+        if self.config.window_keyframes > 0:
+            self._key_pose = self._refine_window(frame, world_from_vehicle, linked)
+        return self._key_pose.copy()
+
+    def _refine_window(self, frame: _Frame, world_from_vehicle: FloatArray, linked: bool) -> FloatArray:
+        """Add the keyframe to the fixed-lag window, adjust the window, and return the keyframe's refined pose.
+
+        The window's world is the rectified left camera's frame at the world origin; its poses are
+        ``camera_from_world`` of the rectified left camera. A keyframe not linked to the last one by tracks (after
+        a fallback, or the first) starts a new window: nothing would tie it to the old ones.
+        """
+        cfg = self.config
+        if self._window is None or not linked:
+            fx, fy, cx, cy = self._K[0, 0], self._K[1, 1], self._K[0, 2], self._K[1, 2]
+            self._window = SlidingWindowBA(
+                fx, fy, cx, cy, self._B, WindowConfig(keyframes=cfg.window_keyframes, iterations=cfg.window_iterations)
+            )
+        cam_from_world = invert(self._rect_from_vehicle @ world_from_vehicle @ self._vehicle_from_rect)
+        tr = frame.tracks
+        shift = np.asarray([self._doffs, 0.0], np.float32)  # the window's right camera has no principal offset
+        self._window.add_keyframe(self._n_keyframes, cam_from_world, tr.track_id, tr.uv_left, tr.uv_right - shift)
+        refined = self._window.optimize().get(self._n_keyframes, cam_from_world)
+        self._n_keyframes += 1
+        out: FloatArray = self._vehicle_from_rect @ invert(refined) @ self._rect_from_vehicle
+        return out
 
     def _stereo_features(self, frame: _Frame) -> None:
         """The keyframe's stereo features: the carried tracks one per bucket, new corners in the empty buckets."""
@@ -486,7 +540,7 @@ class StereoOdometry:
             region_buckets=region,
             occupied=occupied,
         )
-        new = self._stereo_match(frame, pts, strength, plane if plane_ok else None)
+        new = self._stereo_match(frame, pts, strength, plane if plane_ok else None, kept)
         tracks = _Tracks(*(np.concatenate([a, b]) for a, b in zip(_fields(kept), _fields(new), strict=True)))
         frame.tracks = tracks
         if tracks.X.shape[0] >= 10:
@@ -503,14 +557,24 @@ class StereoOdometry:
         pts: npt.NDArray[np.float32],
         strength: npt.NDArray[np.float32],
         plane: tuple[FloatArray, float] | None,
+        kept: _Tracks,
     ) -> _Tracks:
-        """New tracks: left corners ``pts`` matched into the right image and triangulated (the plane seeds them)."""
+        """New tracks: left corners ``pts`` matched into the right image and triangulated.
+
+        Seeds: the ground plane where it dominates the view; else the disparity of the nearest kept track (the
+        scene's depth varies smoothly over most of the image, so one pyramid level above the image suffices
+        instead of a full unseeded pyramid search: a third of the stereo KLT cost on the car street); with
+        neither, the full pyramid.
+        """
         cfg = self.config
         if pts.shape[0] == 0:
             return _no_tracks()
         guess = pts.copy()
         levels = cfg.klt_levels
-        if self._disp_line is not None and plane is not None:
+        if plane is None and kept.track_id.size >= 10:
+            guess[:, 0] -= _nearest_disparity(kept, pts, cfg.bucket_px)
+            levels = cfg.klt_seeded_levels + 1  # a new corner may sit on a nearer object than its neighbours
+        elif self._disp_line is not None and plane is not None:
             # the disparity line is the ground's: a seed only where the ground dominates the view
             a, b = self._disp_line
             guess[:, 0] -= (np.maximum(a * pts[:, 1] + b, 0.0) - self._doffs).astype(np.float32)
