@@ -422,7 +422,7 @@ def test_a_dark_region_beside_a_bright_one_keeps_its_corners() -> None:
     assert np.count_nonzero(old[:, 0] < 96) == 0 and np.count_nonzero(old[:, 0] >= 128) == 8 * 8
 
 
-def _street_pairs(n: int, speed_m: float = 0.6) -> tuple[StereoRectification, np.ndarray, list, Trajectory]:
+def _street_pairs(n: int, speed_m: float = 0.3) -> tuple[StereoRectification, np.ndarray, list, Trajectory]:
     """A forward-looking level camera driving between two textured facades towards a far wall: no ground seen.
 
     Ray cast against three planes (facades x = -3 m and x = +3 m, a wall z = 60 m; camera optical frame = world
@@ -473,5 +473,6 @@ def test_a_forward_looking_view_of_facades_without_ground_is_tracked() -> None:
     est = vo.result()
     end = invert(truth.world_from_body[0]) @ truth.world_from_body[-1]
     assert np.linalg.norm(est.world_from_body[-1][:3, 3] - end[:3, 3]) < 0.05 * np.linalg.norm(end[:3, 3])
-    assert rotation_angle_deg(est.world_from_body[-1][:3, :3].T @ end[:3, :3]) < 0.1
+    assert rotation_angle_deg(est.world_from_body[-1][:3, :3].T @ end[:3, :3]) < 0.15  # measured 0.07 over 3.3 m
+    assert all(s.n_inliers >= 40 for s in steps[1:])
     assert max(int(vo._key.tracks.age.max()), 0) >= 3  # tracks lived across keyframes

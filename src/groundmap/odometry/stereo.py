@@ -151,7 +151,10 @@ class OdometryConfig:
     # keep the keyframe while its features moved less than this fraction of the image width (median; 25 px at 640 px
     # wide, 62.5 px at 1600: the same angle of view, so the same two-frame keyframes at 7.5 Hz and 0.8 m/s)
     keyframe_min_flow_frac: float = 0.0390625
-    keyframe_inlier_ratio: float = 0.6  # ... and at least this fraction of them are inliers
+    # ... and at least this fraction of them are inliers (0.6 before tracks: on the car street a third of the
+    # features leave the view or the image each frame, so 0.6 made every frame a keyframe; 0.4: 18 % less CPU,
+    # rover unchanged, its ratio is ~0.75)
+    keyframe_inlier_ratio: float = 0.4
     retrack_deg: float = 0.3  # track again from the measured motion when it turned this far from the prediction
     two_view_ba: bool = True  # refine motion and the keyframe's points together in all four images
     ground_warp: bool = True  # track from keyframe images pre-warped by the predicted ground-plane homography
