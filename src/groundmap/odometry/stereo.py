@@ -5,11 +5,16 @@ Per frame ``t`` (both images rectified with :class:`~groundmap.stereo.rectify.St
 1. **Features with bucketing**: the strongest Shi-Tomasi corner of every image bucket of ``left_t`` (ground
    seen close up is textured everywhere; bucketing spreads features over the whole image, which conditions
    the motion far better than many features in one patch). On wide images the corner score is computed on a
-   pyramid level (``detect_max_width_px``) and the corners mapped back to full resolution.
+   pyramid level (``detect_max_width_px``) and the corners mapped back to full resolution. Thresholds are
+   relative to each region of the image (a dark frame still gives features). Features are **tracks**: a new
+   keyframe keeps the inlier tracks measured in it (id, age, strength, residual; one per bucket, plus a far one)
+   and detects new corners only in the buckets none of them holds.
 2. **Stereo matching** ``left_t -> right_t`` by KLT from the left image warped onto the right one by the last
    keyframe's ground-plane homography (the ground is sheared between the two views), seeded where that plane
    puts each feature (the disparity-versus-row line before there is a plane), and checked against the epipolar
-   constraint (same row). Matches are triangulated and a ground plane is fitted.
+   constraint (same row). Matches are triangulated and a ground plane is fitted. The plane's warps and seeds are
+   used only while most features lie on it (a rover; not a car's view of facades, where new corners are seeded
+   by the nearest track's disparity).
 3. **Temporal matching, circular check**: the keyframe's stereo matches are tracked ``left_key -> left_t`` and
    ``right_key -> right_t``, seeded by projecting their 3D points with the predicted motion, from keyframe
    images pre-warped by the ground-plane homography of that motion (the ground patches deform as the camera
