@@ -14,6 +14,8 @@ pybind11_add_module(_native MODULE src/binding.cpp src/voxel.cpp src/raycast.cpp
   src/sgm.cpp src/sgm_binding.cpp
   src/cloud.cpp src/cloud_binding.cpp src/pointmap.cpp
   src/disparity_voxels.cpp src/disparity_voxels_binding.cpp)
+# the windowed stereo bundle adjustment of groundmap.odometry.window
+target_sources(_native PRIVATE src/window_ba.cpp)
 target_include_directories(_native PRIVATE src)
 target_compile_options(_native PRIVATE -O3 -fno-math-errno -Wall -Wextra)
 find_package(Threads REQUIRED)

@@ -49,6 +49,7 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from groundmap import native
 from groundmap.errors import InputError
 from groundmap.geometry import FloatArray
 
@@ -71,6 +72,8 @@ class WindowConfig:
     min_disparity_px: a track is triangulated only from an observation with at least this disparity (px).
     fixed_observers: keyframes that left the window whose observations still constrain its points (poses fixed).
     initial_damping: Levenberg-Marquardt's first lambda (Marquardt scaling: the diagonal times 1 + lambda).
+    backend: "native" (the compiled core's solver, window_ba.cpp), "numpy" (the same algorithm step for step,
+        slower) or "auto" (native when the core is built).
     """
 
     keyframes: int = 7
@@ -81,10 +84,13 @@ class WindowConfig:
     min_disparity_px: float = 0.25
     fixed_observers: int = 7
     initial_damping: float = 1e-4
+    backend: str = "auto"
 
     def __post_init__(self) -> None:
         if self.keyframes < 2:
             raise InputError(f"WindowConfig.keyframes must be at least 2, got {self.keyframes}")
+        if self.backend not in ("auto", "native", "numpy"):
+            raise InputError(f"WindowConfig.backend must be 'auto', 'native' or 'numpy', got {self.backend!r}")
         if self.fixed_observers < 0:
             raise InputError(f"WindowConfig.fixed_observers must be >= 0, got {self.fixed_observers}")
         if self.iterations < 0:
@@ -316,7 +322,8 @@ class SlidingWindowBA:
             self.fx, self.fy, self.cx, self.cy, self.baseline_m, cam, p_idx, ul, ur, vm, n_dep + n_kf,
             act_idx.size, n_fixed=n_dep + 1,
         )  # fmt: skip
-        poses, X, st = problem.solve(poses, X, cfg)
+        use_native = cfg.backend == "native" or (cfg.backend == "auto" and native.available())
+        poses, X, st = problem.solve_native(poses, X, cfg) if use_native else problem.solve(poses, X, cfg)
         for k, kf in enumerate(self._window):
             kf.camera_from_world = poses[n_dep + k]
         self._points_world[act_idx] = X
@@ -365,6 +372,23 @@ class _Problem:
         r1 = u - self.fb * iz - self.ur
         r2 = _SQRT2 * (self.fy * y * iz + self.cy - self.vm)
         return r0, r1, r2, ok
+
+    def solve_native(
+        self, poses0: FloatArray, X0: FloatArray, cfg: WindowConfig
+    ) -> tuple[FloatArray, FloatArray, dict[str, Any]]:
+        """:meth:`solve` in the compiled core (GIL released)."""
+        poses, X, it_done, initial_cost, final_cost, n_valid, sum_sq = native.core().window_ba_solve(
+            poses0, X0, self.cam, self.pt, self.ul, self.ur, self.vm, self.n_fixed, self.fx, self.fy, self.cx,
+            self.cy, self.fb, cfg.huber_px, cfg.outlier_px, cfg.iterations, cfg.initial_damping,
+        )  # fmt: skip
+        st = {
+            "outliers": int(self.cam.size - n_valid),
+            "iterations": int(it_done),
+            "initial_cost": float(initial_cost),
+            "final_cost": float(final_cost),
+            "rms_px": float(np.sqrt(sum_sq / max(3 * n_valid, 1))),
+        }
+        return np.asarray(poses, dtype=np.float64), np.asarray(X, dtype=np.float64), st
 
     @staticmethod
     def _robust(norm: FloatArray, valid: BoolArray, huber: float) -> tuple[float, FloatArray]:
