@@ -118,7 +118,7 @@ def windows(args: argparse.Namespace) -> None:
         f"up to {args.iterations} iterations, median of {args.repeats}; CPU ms; errors: max over keyframes"
     )
     print(
-        f"{'tracks/kf':>9} {'obs':>6} {'solver':<28} {'build ms':>8} {'solve ms':>8} {'iters':>5} "
+        f"{'tracks/kf':>9} {'obs':>6} {'solver':<30} {'build ms':>8} {'solve ms':>8} {'iters':>5} "
         f"{'rot mdeg':>8} {'pos mm':>7}"
     )
     for n in args.tracks:
@@ -130,8 +130,12 @@ def windows(args: argparse.Namespace) -> None:
             rng = np.random.default_rng(rep)
             guesses = [sw.camera_from_world[0]] + [perturb(T, rng) for T in sw.camera_from_world[1:]]
             for name, cfg in (
-                ("ours, Huber (= GTSAM cost)", WindowConfig(iterations=args.iterations, outlier_px=1e9)),
-                ("ours, Huber + 5 px gate", WindowConfig(iterations=args.iterations)),
+                ("ours native, Huber (= GTSAM)", WindowConfig(iterations=args.iterations, outlier_px=1e9)),
+                (
+                    "ours numpy, Huber (= GTSAM)",
+                    WindowConfig(iterations=args.iterations, outlier_px=1e9, backend="numpy"),
+                ),
+                ("ours native, Huber + 5 px gate", WindowConfig(iterations=args.iterations)),
             ):
                 dt, out, it = run_ours(sw, guesses, cfg)
                 rows.setdefault(name, []).append((0.0, dt, it, *pose_errors(out, sw.camera_from_world)))
@@ -141,7 +145,7 @@ def windows(args: argparse.Namespace) -> None:
         for name, vals in rows.items():
             a = np.median(np.array(vals), axis=0)
             print(
-                f"{n:>9} {n_obs:>6} {name:<28} {1e3 * a[0]:>8.1f} {1e3 * a[1]:>8.1f} {a[2]:>5.0f} "
+                f"{n:>9} {n_obs:>6} {name:<30} {1e3 * a[0]:>8.1f} {1e3 * a[1]:>8.1f} {a[2]:>5.0f} "
                 f"{1e3 * a[3]:>8.2f} {a[4]:>7.2f}"
             )
 
@@ -154,11 +158,14 @@ def sequence(args: argparse.Namespace) -> None:
     # front-end motions: the true relative motion perturbed (0.05 deg, 1 cm), composed onto the last estimate
     rel = [truth[k] @ np.linalg.inv(truth[k - 1]) for k in range(1, n_kf)]
     rel_meas = [perturb(r, rng, 0.05, 0.01) for r in rel]
-    cfg = WindowConfig(keyframes=args.keyframes, iterations=args.iterations)
+    cfg = WindowConfig(
+        keyframes=args.keyframes, iterations=args.iterations, fixed_observers=args.fixed_observers, backend=args.backend
+    )
     ba = SlidingWindowBA(sw.fx, sw.fy, sw.cx, sw.cy, sw.baseline_m, cfg)
     est = {0: truth[0]}
     cpu = []
     n_obs = []
+    iters = []
     for k, kf in enumerate(sw.keyframes):
         guess = truth[0] if k == 0 else rel_meas[k - 1] @ est[k - 1]
         t0 = time.process_time()
@@ -166,12 +173,14 @@ def sequence(args: argparse.Namespace) -> None:
         out = ba.optimize()
         cpu.append(time.process_time() - t0)
         n_obs.append(ba.stats.observations)
+        iters.append(ba.stats.iterations)
         est.update(out)
     c = np.array(cpu[args.keyframes :]) * 1e3
     rot, pos = pose_errors({n_kf - 1: est[n_kf - 1]}, truth)
     print(
         f"sequence: {n_kf} keyframes, {args.tracks[0]} tracks/kf, K = {args.keyframes}: ours {np.median(c):.1f} ms "
-        f"median per keyframe (max {c.max():.1f}), {int(np.median(n_obs))} observations; last pose "
+        f"median per keyframe (max {c.max():.1f}), {int(np.median(n_obs))} observations, "
+        f"{np.median(iters):.0f} iterations; fixed observers {args.fixed_observers}, {args.backend}; last pose "
         f"{1e3 * rot:.2f} mdeg, {pos:.1f} mm"
     )
     chained = truth[0]
@@ -191,6 +200,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--mean-life", type=float, default=5.0)
     ap.add_argument("--sequence", type=int, default=0, help="drive this many keyframes through the fixed lag")
+    ap.add_argument("--fixed-observers", type=int, default=WindowConfig.fixed_observers)
+    ap.add_argument("--backend", default="auto", choices=["auto", "native", "numpy"])
     ap.add_argument("--no-gtsam", action="store_true")
     args = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.1f}; GTSAM {'not installed' if gtsam is None else 'installed'}")

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from groundmap import native
 from groundmap.errors import InputError
 from groundmap.geometry import FloatArray
 from groundmap.odometry.motion import refine_two_view, triangulate
@@ -124,6 +125,18 @@ def test_gross_outliers_are_down_weighted() -> None:
         errors.append(max(_pose_errors(out[k], sw.camera_from_world[k])[1] for k in out))
         rms = ba.stats.rms_px
         assert rms < 0.35
+        # the tracks reported as outliers are those with a planted outlier (moved more than the 5 px gate); of a
+        # track seen twice, either observation may be the one flagged (two views cannot tell which is wrong)
+        kf_ids, track_ids = ba.outliers()
+        assert kf_ids.size == track_ids.size == ba.stats.outliers
+        in_window = set(ba.points()[0].tolist())
+        planted = {int(t) for kf in sw.keyframes for t in kf.track_ids[kf.outlier]} & in_window
+        found = set(track_ids.tolist())
+        if sw is clean:
+            assert len(found) < 0.002 * len(in_window)
+        else:
+            assert len(found & planted) > 0.9 * len(planted), (len(found & planted), len(planted))
+            assert len(found - planted) < 0.005 * len(in_window), len(found - planted)
     # with 5 % gross outliers the poses stay within 2x of the clean window's error (and within 2 cm here)
     assert errors[1] < max(2.0 * errors[0], 0.005), errors
     assert errors[1] < 0.02
@@ -198,3 +211,31 @@ def test_bad_input_raises_input_error() -> None:
         WindowConfig(keyframes=1)
     with pytest.raises(InputError, match="huber_px must be a positive finite"):
         WindowConfig(huber_px=float("nan"))
+
+
+@pytest.mark.skipif(not native.available(), reason="the compiled core is not built")
+def test_the_compiled_solver_equals_the_numpy_one() -> None:
+    sw = SyntheticWindow.make(n_keyframes=9, tracks_per_keyframe=300, noise_px=0.3, outlier_frac=0.05, seed=8)
+    results = []
+    for backend in ("numpy", "native"):
+        ba = _ba(sw, keyframes=6, fixed_observers=2, backend=backend)  # type: ignore[arg-type]
+        rng = np.random.default_rng(2)
+        for k, kf in enumerate(sw.keyframes):
+            guess = sw.camera_from_world[k] if k == 0 else _perturb(sw.camera_from_world[k], rng)
+            ba.add_keyframe(k, guess, kf.track_ids, kf.uv_left, kf.uv_right)
+            out = ba.optimize()
+        results.append((out, ba.points(), ba.stats))
+    (out_a, (ids_a, X_a), st_a), (out_b, (ids_b, X_b), st_b) = results
+    assert sorted(out_a) == sorted(out_b) == list(range(3, 9))
+    for k in out_a:
+        assert np.abs(out_a[k] - out_b[k]).max() < 1e-9
+    np.testing.assert_array_equal(ids_a, ids_b)
+    assert np.abs(X_a - X_b).max() < 1e-6
+    assert st_a.iterations == st_b.iterations
+    assert st_a.outliers == st_b.outliers
+    assert st_a.final_cost == pytest.approx(st_b.final_cost, rel=1e-9)
+
+
+def test_config_rejects_an_unknown_backend() -> None:
+    with pytest.raises(InputError, match="backend must be 'auto', 'native' or 'numpy', got 'gtsam'"):
+        WindowConfig(backend="gtsam")

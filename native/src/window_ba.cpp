@@ -30,6 +30,7 @@ struct Problem {
   const double* ur;
   const double* vm;
   std::vector<int64_t> start, order;  // observations of each point (CSR)
+  int64_t max_obs_per_point = 0;
 };
 
 // poses: n_cams x 12 (R row-major, then t): camera_from_world
@@ -104,6 +105,18 @@ void build(const Problem& p, const double* pose, const double* X, const std::vec
   s.Hcc.assign(m * m, 0.0);
   s.gc.assign(m, 0.0);
   s.Hcp.assign(18 * p.n_obs, 0.0);
+  double acc_H[36] = {0}, acc_g[6] = {0};
+  int64_t acc_cam = -1;
+  auto flush = [&]() {
+    if (acc_cam < 0) return;
+    const int64_t k = acc_cam - nf;
+    for (int i = 0; i < 6; ++i) {
+      for (int j = 0; j < 6; ++j) s.Hcc[(6 * k + i) * m + 6 * k + j] += acc_H[6 * i + j];
+      s.gc[6 * k + i] += acc_g[i];
+    }
+    std::fill(acc_H, acc_H + 36, 0.0);
+    std::fill(acc_g, acc_g + 6, 0.0);
+  };
   for (int64_t o = 0; o < p.n_obs; ++o) {
     const double wo = w[o];
     if (wo == 0.0) continue;
@@ -145,23 +158,23 @@ void build(const Problem& p, const double* pose, const double* X, const std::vec
       g[2] += wr * J[2];
     }
     if (c < nf) continue;
-    const int64_t k = c - nf;
-    double* Hc = &s.Hcc[(6 * k) * m + 6 * k];
-    double* gcc = &s.gc[6 * k];
+    if (c != acc_cam) {  // observations come grouped by camera: accumulate its block locally, flush on change
+      flush();
+      acc_cam = c;
+    }
     double* Hx = &s.Hcp[18 * o];
     for (int q = 0; q < 3; ++q) {
       const double wr = wo * ro[q];
+      const double* J = Jc[q];
       for (int i = 0; i < 6; ++i) {
-        const double wJ = wo * Jc[q][i];
-        gcc[i] += wr * Jc[q][i];
-        for (int j = i; j < 6; ++j) Hc[i * m + j] += wJ * Jc[q][j];  // upper triangle; mirrored below
+        const double wJ = wo * J[i];
+        acc_g[i] += wr * J[i];
+        for (int j = 0; j < 6; ++j) acc_H[6 * i + j] += wJ * J[j];
         for (int j = 0; j < 3; ++j) Hx[3 * i + j] += wJ * Jp[q][j];
       }
     }
   }
-  for (int64_t k = 0; k < nc; ++k)
-    for (int i = 0; i < 6; ++i)
-      for (int j = 0; j < i; ++j) s.Hcc[(6 * k + i) * m + 6 * k + j] = s.Hcc[(6 * k + j) * m + 6 * k + i];
+  flush();
 }
 
 // Schur-complement solve of the damped system; false when singular
@@ -186,12 +199,11 @@ bool solve_damped(const Problem& p, const System& s, double lam, std::vector<dou
   }
   std::vector<double> S(s.Hcc), g(s.gc);
   for (int64_t i = 0; i < m; ++i) S[i * m + i] += lam * s.Hcc[i * m + i] + 1e-12;
-  std::vector<double> M;
+  std::vector<double> M(18 * p.max_obs_per_point);
   for (int64_t q = 0; q < p.n_pts; ++q) {
     const double* I = &inv[9 * q];
     const double* gq = &s.gp[3 * q];
     const int64_t b0 = p.start[q], b1 = p.start[q + 1];
-    M.assign(18 * (b1 - b0), 0.0);
     for (int64_t a = b0; a < b1; ++a) {
       const int64_t o = p.order[a];
       if (p.cam[o] < nf) continue;
@@ -301,11 +313,16 @@ py::tuple window_ba_solve(F64 poses, F64 points, I64 cam, I64 pt, F64 ul, F64 ur
   int it_done = 0;
   double initial_cost = 0, final_cost = 0, sum_sq = 0;
   int64_t n_valid = 0;
+  py::array_t<uint8_t> out_valid(n);
+  uint8_t* valid_out = out_valid.mutable_data();
   {
     py::gil_scoped_release release;
     p.start.assign(p.n_pts + 1, 0);
     for (int64_t o = 0; o < n; ++o) ++p.start[p.pt[o] + 1];
-    for (int64_t q = 0; q < p.n_pts; ++q) p.start[q + 1] += p.start[q];
+    for (int64_t q = 0; q < p.n_pts; ++q) {
+      p.max_obs_per_point = std::max(p.max_obs_per_point, p.start[q + 1]);
+      p.start[q + 1] += p.start[q];
+    }
     p.order.resize(n);
     std::vector<int64_t> fill(p.start.begin(), p.start.end() - 1);
     for (int64_t o = 0; o < n; ++o) p.order[fill[p.pt[o]]++] = o;
@@ -360,6 +377,7 @@ py::tuple window_ba_solve(F64 poses, F64 points, I64 cam, I64 pt, F64 ul, F64 ur
     }
     for (int64_t o = 0; o < n; ++o) {
       valid[o] = ok[o] && norm[o] <= gate;
+      valid_out[o] = valid[o];
       if (valid[o]) ++n_valid, sum_sq += norm[o] * norm[o];
     }
     final_cost = robust(norm, valid, huber, nullptr);
@@ -376,7 +394,7 @@ py::tuple window_ba_solve(F64 poses, F64 points, I64 cam, I64 pt, F64 ul, F64 ur
   }
   py::array_t<double> out_X({p.n_pts, py::ssize_t{3}});
   if (p.n_pts) std::memcpy(out_X.mutable_data(), X.data(), X.size() * sizeof(double));
-  return py::make_tuple(out_poses, out_X, it_done, initial_cost, final_cost, n_valid, sum_sq);
+  return py::make_tuple(out_poses, out_X, it_done, initial_cost, final_cost, n_valid, sum_sq, out_valid);
 }
 
 }  // namespace

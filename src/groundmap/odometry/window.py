@@ -42,7 +42,7 @@ API (engineer B's integration codes against it)::
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -121,10 +121,10 @@ class WindowStats:
 class _Keyframe:
     kf_id: int
     camera_from_world: FloatArray
-    track_ids: IntArray
-    uv_left: FloatArray
-    uv_right: FloatArray
-    order: IntArray = field(default_factory=lambda: np.zeros(0, np.int64))
+    track_ids: IntArray  # sorted
+    u_left: FloatArray  # (N,) contiguous columns: what the solver reads
+    u_right: FloatArray
+    v_mean: FloatArray  # mean of the left and right rows
 
 
 def _so3_exp(omega: FloatArray) -> FloatArray:
@@ -170,7 +170,9 @@ class SlidingWindowBA:
         self._point_ids: IntArray = np.zeros(0, np.int64)
         self._points_world: FloatArray = np.zeros((0, 3))
         self._has_point: BoolArray = np.zeros(0, bool)
+        self._seen_by: IntArray = np.zeros(0, np.int64)  # how many keyframes in the window see each track
         self.stats = WindowStats()
+        self._outliers: tuple[IntArray, IntArray] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
 
     # ------------------------------------------------------------------ input
     @property
@@ -218,28 +220,47 @@ class SlidingWindowBA:
                 f"SlidingWindowBA.add_keyframe: keyframe ids must increase, got {kf_id} after {self._window[-1].kf_id}"
             )
         # sorted by track id: merging with the point table is a searchsorted
-        self._window.append(_Keyframe(kf_id, T, ids[order], ul[order], ur[order]))
+        kf = _Keyframe(kf_id, T, ids[order], ul[order, 0], ur[order, 0], 0.5 * (ul[order, 1] + ur[order, 1]))
+        self._window.append(kf)
+        self._add_tracks(kf.track_ids)
         while len(self._window) > self.config.keyframes:
-            self._departed.append(self._window.popleft())
+            gone = self._window.popleft()
+            self._departed.append(gone)
+            self._drop_tracks(gone.track_ids)
         while len(self._departed) > self.config.fixed_observers:
             self._departed.popleft()
-        self._update_point_table()
 
-    def _update_point_table(self) -> None:
-        seen = np.unique(np.concatenate([kf.track_ids for kf in self._window]))
-        keep = np.isin(self._point_ids, seen, assume_unique=True)
-        old_ids, old_xyz, old_has = self._point_ids[keep], self._points_world[keep], self._has_point[keep]
-        new_ids = np.setdiff1d(seen, old_ids, assume_unique=True)
-        ids = np.concatenate([old_ids, new_ids])
-        order = np.argsort(ids, kind="stable")
-        self._point_ids = ids[order]
-        self._points_world = np.concatenate([old_xyz, np.zeros((new_ids.size, 3))])[order]
-        self._has_point = np.concatenate([old_has, np.zeros(new_ids.size, bool)])[order]
+    def _add_tracks(self, ids: IntArray) -> None:
+        """Count one more window keyframe for each of ``ids`` (sorted); new tracks enter the table unplaced."""
+        pos = np.searchsorted(self._point_ids, ids)
+        known = pos < self._point_ids.size
+        known[known] = self._point_ids[pos[known]] == ids[known]
+        self._seen_by[pos[known]] += 1
+        new, at = ids[~known], pos[~known]  # inserting at sorted positions keeps the table sorted
+        self._point_ids = np.insert(self._point_ids, at, new)
+        self._points_world = np.insert(self._points_world, at, 0.0, axis=0)
+        self._has_point = np.insert(self._has_point, at, False)
+        self._seen_by = np.insert(self._seen_by, at, 1)
+
+    def _drop_tracks(self, ids: IntArray) -> None:
+        """One window keyframe fewer for each of ``ids``; tracks no keyframe in the window sees leave the table."""
+        self._seen_by[np.searchsorted(self._point_ids, ids)] -= 1
+        keep = self._seen_by > 0
+        if not keep.all():
+            self._point_ids = self._point_ids[keep]
+            self._points_world = self._points_world[keep]
+            self._has_point = self._has_point[keep]
+            self._seen_by = self._seen_by[keep]
 
     # ------------------------------------------------------------------ output
     def points(self) -> tuple[IntArray, FloatArray]:
         """(ids (P,) int64, points_world (P, 3) float64) of the tracks triangulated so far in the window."""
         return self._point_ids[self._has_point].copy(), self._points_world[self._has_point].copy()
+
+    def outliers(self) -> tuple[IntArray, IntArray]:
+        """(kf_ids, track_ids) of the observations the last ``optimize()`` left above ``outlier_px`` (or behind
+        their camera): tracks the front end may drop."""
+        return self._outliers[0].copy(), self._outliers[1].copy()
 
     def poses(self) -> dict[int, FloatArray]:
         """The window's current ``camera_from_world`` estimates (copies), oldest first."""
@@ -250,18 +271,24 @@ class SlidingWindowBA:
         """(cam (n,), point index (n,), u_left, u_right, v_mean) of every observation, grouped by camera."""
         cams, pts, ul, ur, vm = [], [], [], [], []
         n_dep = len(self._departed)
+        n_table = self._point_ids.size
         for k, kf in enumerate([*self._departed, *self._window]):
             idx = np.searchsorted(self._point_ids, kf.track_ids)
             if k < n_dep:  # a departed keyframe's tracks that no keyframe in the window sees any more are gone
-                idx = np.minimum(idx, max(self._point_ids.size - 1, 0))
-                keep = self._point_ids[idx] == kf.track_ids if self._point_ids.size else np.zeros(idx.size, bool)
+                keep = idx < n_table
+                keep[keep] = self._point_ids[idx[keep]] == kf.track_ids[keep]
+                idx = idx[keep]
+                cams.append(np.full(idx.size, k, np.int64))
+                pts.append(idx)
+                ul.append(kf.u_left[keep])
+                ur.append(kf.u_right[keep])
+                vm.append(kf.v_mean[keep])
             else:
-                keep = np.ones(idx.size, bool)
-            cams.append(np.full(int(keep.sum()), k, np.int64))
-            pts.append(idx[keep].astype(np.int64))
-            ul.append(kf.uv_left[keep, 0])
-            ur.append(kf.uv_right[keep, 0])
-            vm.append(0.5 * (kf.uv_left[keep, 1] + kf.uv_right[keep, 1]))
+                cams.append(np.full(idx.size, k, np.int64))
+                pts.append(idx)
+                ul.append(kf.u_left)
+                ur.append(kf.u_right)
+                vm.append(kf.v_mean)
         return (
             np.concatenate(cams),
             np.concatenate(pts),
@@ -273,27 +300,54 @@ class SlidingWindowBA:
     def _triangulate_new(
         self, cam: IntArray, pt: IntArray, ul: FloatArray, ur: FloatArray, vm: FloatArray, active: BoolArray
     ) -> None:
-        """Give every active track without a position one, from its observation of largest disparity."""
+        """Give every active track without a position one: triangulated from each of its observations, the
+        candidate that best explains all of them (reprojection error truncated at ``outlier_px``; ties to the
+        largest disparity, the best-conditioned depth). Taking the largest disparity alone would prefer gross
+        outliers (a wrong match's disparity is as often too large as too small), and a point placed by an
+        outlier makes its good observations look like outliers."""
         need = active & ~self._has_point
-        sel = need[pt]
-        if not sel.any():
+        sel = np.flatnonzero(need[pt])
+        if sel.size == 0:
             return
-        o_cam, o_pt, o_ul, o_vm = cam[sel], pt[sel], ul[sel], vm[sel]
-        d = o_ul - ur[sel]
-        # last of each point after sorting by (point, disparity): its largest disparity
-        order = np.lexsort((d, o_pt))
-        last = np.ones(order.size, bool)
-        last[:-1] = o_pt[order[1:]] != o_pt[order[:-1]]
-        best = order[last]
-        best = best[d[best] >= self.config.min_disparity_px]
-        if best.size == 0:
-            return
-        z = self.fx * self.baseline_m / d[best]
-        Xc = np.stack([(o_ul[best] - self.cx) * z / self.fx, (o_vm[best] - self.cy) * z / self.fy, z], axis=1)
+        sel = sel[np.argsort(pt[sel], kind="stable")]  # grouped by point
+        o_cam, o_pt, o_ul, o_ur, o_vm = cam[sel], pt[sel], ul[sel], ur[sel], vm[sel]
+        n = sel.size
+        d = o_ul - o_ur
+        ok_d = d >= self.config.min_disparity_px
+        z = self.fx * self.baseline_m / np.where(ok_d, d, 1.0)
+        Xc = np.stack([(o_ul - self.cx) * z / self.fx, (o_vm - self.cy) * z / self.fy, z], axis=1)
         poses = np.stack([kf.camera_from_world for kf in [*self._departed, *self._window]])
-        T = poses[o_cam[best]]  # camera_from_world; world = R^T (Xc - t)
+        T = poses[o_cam]  # camera_from_world; world = R^T (Xc - t)
         Xw = np.einsum("nji,nj->ni", T[:, :3, :3], Xc - T[:, :3, 3])
-        self._points_world[o_pt[best]] = Xw
+        # every (candidate i, observation j) pair of the same point
+        first = np.ones(n, bool)
+        first[1:] = o_pt[1:] != o_pt[:-1]
+        starts = np.flatnonzero(first)
+        sizes = np.diff(np.append(starts, n))
+        group = np.cumsum(first) - 1
+        m = sizes[group]
+        ci = np.repeat(np.arange(n), m)
+        cj = np.repeat(starts[group], m) + (np.arange(ci.size) - np.repeat(np.cumsum(m) - m, m))
+        Tj = T[cj]
+        P = np.einsum("nij,nj->ni", Tj[:, :3, :3], Xw[ci]) + Tj[:, :3, 3]
+        zj = P[:, 2]
+        front = zj > _MIN_Z_M
+        izj = 1.0 / np.where(front, zj, 1.0)
+        u = self.fx * P[:, 0] * izj + self.cx
+        e0 = u - o_ul[cj]
+        e1 = u - self.fx * self.baseline_m * izj - o_ur[cj]
+        e2 = _SQRT2 * (self.fy * P[:, 1] * izj + self.cy - o_vm[cj])
+        gate2 = self.config.outlier_px**2
+        err2 = np.where(front, np.minimum(e0 * e0 + e1 * e1 + e2 * e2, gate2), gate2)
+        cost = np.bincount(ci, err2, n)
+        cost = np.where(ok_d, cost, np.inf)
+        # per point: the lowest cost (rounded, so that noise-free ties go to the larger disparity)
+        order = np.lexsort((-d, np.round(cost, 6), o_pt))
+        head = np.ones(n, bool)
+        head[1:] = o_pt[order[1:]] != o_pt[order[:-1]]
+        best = order[head]
+        best = best[ok_d[best]]
+        self._points_world[o_pt[best]] = Xw[best]
         self._has_point[o_pt[best]] = True
 
     def optimize(self) -> dict[int, FloatArray]:
@@ -302,6 +356,7 @@ class SlidingWindowBA:
         n_kf = len(self._window)
         if n_kf < 2:
             self.stats = WindowStats(keyframes=n_kf)
+            self._outliers = (np.zeros(0, np.int64), np.zeros(0, np.int64))
             return self.poses()
         cam, pt, ul, ur, vm = self._observations()
         counts = np.bincount(pt, minlength=self._point_ids.size)
@@ -327,6 +382,10 @@ class SlidingWindowBA:
         for k, kf in enumerate(self._window):
             kf.camera_from_world = poses[n_dep + k]
         self._points_world[act_idx] = X
+        valid = st.pop("valid")
+        kf_ids = np.array([kf.kf_id for kf in [*self._departed, *self._window]], np.int64)
+        bad = ~valid
+        self._outliers = (kf_ids[cam[bad]], self._point_ids[act_idx[p_idx[bad]]])
         self.stats = WindowStats(keyframes=n_kf, points=int(act_idx.size), observations=int(cam.size), **st)
         return self.poses()
 
@@ -377,7 +436,7 @@ class _Problem:
         self, poses0: FloatArray, X0: FloatArray, cfg: WindowConfig
     ) -> tuple[FloatArray, FloatArray, dict[str, Any]]:
         """:meth:`solve` in the compiled core (GIL released)."""
-        poses, X, it_done, initial_cost, final_cost, n_valid, sum_sq = native.core().window_ba_solve(
+        poses, X, it_done, initial_cost, final_cost, n_valid, sum_sq, valid = native.core().window_ba_solve(
             poses0, X0, self.cam, self.pt, self.ul, self.ur, self.vm, self.n_fixed, self.fx, self.fy, self.cx,
             self.cy, self.fb, cfg.huber_px, cfg.outlier_px, cfg.iterations, cfg.initial_damping,
         )  # fmt: skip
@@ -387,6 +446,7 @@ class _Problem:
             "initial_cost": float(initial_cost),
             "final_cost": float(final_cost),
             "rms_px": float(np.sqrt(sum_sq / max(3 * n_valid, 1))),
+            "valid": np.asarray(valid, dtype=bool),
         }
         return np.asarray(poses, dtype=np.float64), np.asarray(X, dtype=np.float64), st
 
@@ -513,6 +573,7 @@ class _Problem:
             "initial_cost": initial_cost,
             "final_cost": final_cost,
             "rms_px": rms,
+            "valid": final_valid,
         }
         return poses, X, st
 
