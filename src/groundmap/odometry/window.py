@@ -12,11 +12,14 @@ API (engineer B's integration codes against it)::
     ba.add_keyframe(kf_id, camera_from_world_guess, track_ids, uv_left, uv_right)   # rectified pixels
     refined = ba.optimize()          # {kf_id: (4, 4) camera_from_world} of every keyframe in the window
     ids, points_world = ba.points()  # the triangulated / refined tracks, for inspection
+    kf_ids, track_ids = ba.outliers()  # observations the last optimize() left above outlier_px: tracks to drop
     ba.stats                         # WindowStats of the last optimize(): points, observations, outliers, cost
 
-* A track id seen in several keyframes links them. A track's point is triangulated (``z = fx B / d``) from its
-  observation of largest disparity in the window (the best-conditioned depth), with that keyframe's current pose,
-  the first time it has at least ``min_observations`` observations; from then on it is refined and carried.
+* A track id seen in several keyframes links them. A track's point is triangulated (``z = fx B / d``) the first
+  time it has at least ``min_observations`` observations in the window: from each observation with that
+  keyframe's current pose, keeping the candidate that best explains all the track's observations (errors
+  truncated at ``outlier_px``; ties to the largest disparity, the best-conditioned depth). From then on it is
+  refined and carried.
 * Fixed lag: adding the ``keyframes + 1``-th keyframe drops the oldest; points no keyframe in the window sees are
   dropped with it. Cost per ``optimize()`` is therefore bounded by K and the tracks per keyframe.
 * Gauge: the oldest keyframe in the window is held fixed at its current estimate (the refined one once it has been
@@ -24,7 +27,7 @@ API (engineer B's integration codes against it)::
   keyframes that left the window keep their observations of the window's points, with their poses fixed
   (conditioning, as ORB-SLAM's local BA does with its fixed keyframes): exact, no linearisation frozen into a
   prior, and it costs only point-block terms. Refinement of the API: ``WindowConfig`` has more fields than the
-  brief's four (all defaulted), ``stats`` and ``poses()``/``keyframe_ids`` were added.
+  brief's four (all defaulted); ``stats``, ``outliers()``, ``poses()`` and ``keyframe_ids`` were added.
 * Guesses: ``camera_from_world_guess`` must be in the same world as the poses ``optimize()`` returns, i.e. the
   front end's relative motion composed onto the last refined keyframe pose.
 * Residuals per observation (px): ``u_left``, ``u_right`` and ``sqrt(2) (v - (v_left + v_right) / 2)`` -- the
