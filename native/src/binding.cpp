@@ -148,11 +148,14 @@ std::unique_ptr<groundmap::Shading> make_shading(F32 table, F64 sun, double ambi
                                               std::vector<float>(sky.data(), sky.data() + sky.size()));
 }
 
-void set_obstacle_looks(groundmap::Heightfield& hf, U8 material, F32 temperature_degc) {
+void set_obstacle_looks(groundmap::Heightfield& hf, U8 material, F32 temperature_degc, U8 pattern) {
   if (material.ndim() != 1 || temperature_degc.ndim() != 1 || material.size() != temperature_degc.size())
     throw std::invalid_argument("material (n_ids,) and temperature_degc (n_ids,)");
+  if (pattern.ndim() != 1 || (pattern.size() != 0 && pattern.size() != material.size()))
+    throw std::invalid_argument("pattern: (n_ids,) or empty");
   hf.set_obstacle_looks(std::vector<uint8_t>(material.data(), material.data() + material.size()),
-                        std::vector<float>(temperature_degc.data(), temperature_degc.data() + temperature_degc.size()));
+                        std::vector<float>(temperature_degc.data(), temperature_degc.data() + temperature_degc.size()),
+                        std::vector<uint8_t>(pattern.data(), pattern.data() + pattern.size()));
 }
 
 py::array_t<uint8_t> render_rgb(const groundmap::Heightfield& hf, F64 origin, F64 R, F64 rays, double t_max,
@@ -244,7 +247,8 @@ PYBIND11_MODULE(_native, m) {
            py::arg("n_threads"), py::arg("with_fields") = true)
       .def("render_depth", &render_depth, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),
            py::arg("n_threads"))
-      .def("set_obstacle_looks", &set_obstacle_looks, py::arg("material"), py::arg("temperature_degc"))
+      .def("set_obstacle_looks", &set_obstacle_looks, py::arg("material"), py::arg("temperature_degc"),
+           py::arg("pattern") = py::array_t<uint8_t>(0))
       .def("render_rgb", &render_rgb, py::arg("origin"), py::arg("R"), py::arg("rays"), py::arg("t_max"),
            py::arg("shading"), py::arg("noise"), py::arg("n_threads"))
       .def("cast", &cast_rays, py::arg("origins"), py::arg("dirs"), py::arg("t_max"), py::arg("n_threads"));

@@ -255,10 +255,51 @@ void Heightfield::set_obstacles(std::vector<Cylinder> cyl, std::vector<Box> box)
     const double r = std::sqrt(0.25 * dot3(a, a) + c.radius * c.radius) * (1.0 + 1e-9) + 1e-9;
     cyl_bound_.push_back({0.5 * (c.p0[0] + c.p1[0]), 0.5 * (c.p0[1] + c.p1[1]), 0.5 * (c.p0[2] + c.p1[2]), r * r});
   }
-  for (const auto& b : box_) {
+  box_of_id_.clear();
+  for (size_t k = 0; k < box_.size(); ++k) {
+    const auto& b = box_[k];
     const double r = std::sqrt(dot3(b.half, b.half)) * (1.0 + 1e-9) + 1e-9;
     box_bound_.push_back({b.centre[0], b.centre[1], b.centre[2], r * r});
+    if (b.id >= 0) {
+      if (static_cast<size_t>(b.id) >= box_of_id_.size()) box_of_id_.resize(static_cast<size_t>(b.id) + 1, -1);
+      box_of_id_[static_cast<size_t>(b.id)] = static_cast<int64_t>(k);
+    }
   }
+}
+
+namespace {
+// Value noise in [-1, 1]: hashed lattice values, smoothstep-bilinear between them.
+inline double lattice(int64_t ix, int64_t iy, uint32_t salt) {
+  uint64_t h = static_cast<uint64_t>(ix) * 0x9E3779B97F4A7C15ull ^ static_cast<uint64_t>(iy) * 0xC2B2AE3D27D4EB4Full ^
+               (static_cast<uint64_t>(salt) << 32);
+  h ^= h >> 29;
+  h *= 0xBF58476D1CE4E5B9ull;
+  h ^= h >> 32;
+  return static_cast<double>(h & 0xFFFFFF) / static_cast<double>(0x800000) - 1.0;
+}
+inline double value_noise(double x, double y, uint32_t salt) {
+  const int64_t ix = ffloor(x), iy = ffloor(y);
+  double fx = x - static_cast<double>(ix), fy = y - static_cast<double>(iy);
+  fx = fx * fx * (3.0 - 2.0 * fx);
+  fy = fy * fy * (3.0 - 2.0 * fy);
+  const double a = lattice(ix, iy, salt), b = lattice(ix + 1, iy, salt), c = lattice(ix, iy + 1, salt),
+               d = lattice(ix + 1, iy + 1, salt);
+  return (1 - fy) * ((1 - fx) * a + fx * b) + fy * ((1 - fx) * c + fx * d);
+}
+}  // namespace
+
+double facade_albedo(double u, double h, int32_t id) {
+  const uint32_t salt = static_cast<uint32_t>(id) * 2654435761u;
+  const double plaster = 1.0 + 0.09 * value_noise(u / 0.06, h / 0.06, salt) +
+                         0.10 * value_noise(u / 0.25, h / 0.25, salt + 1) + 0.06 * value_noise(u / 1.5, h / 1.5, salt + 2);
+  const double offset = 0.7 * (lattice(id, 7, salt) + 1.0);  // each building's window grid starts elsewhere
+  const double su = u + offset - 2.8 * std::floor((u + offset) / 2.8), sh = h - 3.0 * std::floor(h / 3.0);
+  const double du = std::min(su - 0.8, 2.0 - su), dh = std::min(sh - 0.9, 2.3 - sh);  // > 0 inside the window
+  const double inside = std::min(du, dh);
+  if (h < 0.3 || inside < 0.0) return plaster;
+  if (inside < 0.08) return 1.35 + 0.05 * value_noise(u / 0.1, h / 0.1, salt + 3);  // the frame
+  // glass: dark, with slow reflections of the street
+  return 0.28 + 0.10 * value_noise(u / 0.7, h / 0.5, salt + 4) + 0.04 * value_noise(u / 0.08, h / 0.08, salt + 5);
 }
 
 double Heightfield::h_grid(double gx, double gy) const {
@@ -511,15 +552,31 @@ void Heightfield::render_block(const double* origin, const double* R, const doub
       obstacle_texture_xy(x, y, z, tx, ty);
       sample_at(tx, ty, f);
       apply_obstacle_look(id, z, label_out[r], f);
+      const size_t uid = static_cast<size_t>(id);
+      if (uid < obstacle_pattern_.size() && obstacle_pattern_[uid] == kPatternFacade && uid < box_of_id_.size() &&
+          box_of_id_[uid] >= 0 && k_ > kAlbedo) {
+        const Box& b = box_[static_cast<size_t>(box_of_id_[uid])];
+        const double w[3] = {x - b.centre[0], y - b.centre[1], z - b.centre[2]};
+        double loc[3];
+        for (int i = 0; i < 3; ++i) loc[i] = b.R[0 * 3 + i] * w[0] + b.R[1 * 3 + i] * w[1] + b.R[2 * 3 + i] * w[2];
+        // the face hit: along the box's y faces u runs along x, on its x faces along y (roof: along x)
+        const bool x_face = std::abs(loc[0]) / b.half[0] > std::abs(loc[1]) / b.half[1];
+        const double u = x_face ? loc[1] + b.half[1] + 2.0 * b.half[0] : loc[0] + b.half[0];
+        f[kAlbedo] = static_cast<float>(facade_albedo(u, loc[2] + b.half[2], id));
+      }
     }
   }
 }
 
-void Heightfield::set_obstacle_looks(std::vector<uint8_t> material, std::vector<float> temperature_degc) {
+void Heightfield::set_obstacle_looks(std::vector<uint8_t> material, std::vector<float> temperature_degc,
+                                     std::vector<uint8_t> pattern) {
   if (material.size() != temperature_degc.size())
     throw std::invalid_argument("obstacle looks: material and temperature_degc differ in length");
+  if (!pattern.empty() && pattern.size() != material.size())
+    throw std::invalid_argument("obstacle looks: pattern and material differ in length");
   obstacle_material_ = std::move(material);
   obstacle_degc_ = std::move(temperature_degc);
+  obstacle_pattern_ = std::move(pattern);
 }
 
 void Heightfield::apply_obstacle_look(int32_t id, double z, uint8_t& label, float* f) const {

@@ -32,6 +32,14 @@ inline T obstacle_temperature(T own_degc, T texture_albedo, T z) {
   return own_degc + T(0.6) * (texture_albedo - T(1)) + T(0.2) * z;
 }
 
+// Obstacle surface patterns (set_obstacle_looks' pattern, per id). kPatternTexture: the terrain texture lookup
+// above. kPatternFacade (boxes only): a building's face in its own coordinates, u along the face and h above the
+// box's bottom: rendered plaster (value noise at 6 and 25 cm) with a regular grid of windows (1.2 m x 1.4 m,
+// every 2.8 m along, storeys of 3 m, sill 0.9 m; dark glass in a light 8 cm frame): the long-lived, far and
+// repetitive structure a car's cameras see in a street. Its albedo replaces obstacle_albedo().
+enum ObstaclePattern : uint8_t { kPatternTexture = 0, kPatternFacade = 1 };
+double facade_albedo(double u, double h, int32_t id);
+
 // How camera hits become colours (shade_rgb below): per material the linear endmember-mix coefficients
 // table (n_mat, 3, c) (c0, c1, c2 per channel), the unit sun direction, the ambient share, the exposure, a tone
 // curve lut (over linear [0, 1] -> DN) and the sky's linear colour (c,).
@@ -96,7 +104,8 @@ class Heightfield {
   void set_fields(const float* fields, int64_t k, const uint8_t* label);  // fields (k, rows, cols), label (rows, cols)
   // What each obstacle id is made of: material[id] (its terrain label) and its own temperature_degc[id], n_ids
   // entries (ids beyond get material 0 and 0 degC).
-  void set_obstacle_looks(std::vector<uint8_t> material, std::vector<float> temperature_degc);
+  void set_obstacle_looks(std::vector<uint8_t> material, std::vector<float> temperature_degc,
+                          std::vector<uint8_t> pattern = {});
   // Cast n camera rays d = R ray (R row-major world_from_cam rotation) from one origin, and look up what they hit:
   // t, normal, id as in cast(); label (the terrain label, the obstacle's material, 0 for misses); fields (n, k)
   // sampled at the hit (for obstacles the texture lookup and the rules of obstacle_albedo() and friends above).
@@ -150,7 +159,8 @@ class Heightfield {
   int64_t k_ = 0;
   std::vector<Cylinder> cyl_;
   std::vector<Box> box_;
-  std::vector<uint8_t> obstacle_material_;
+  std::vector<uint8_t> obstacle_material_, obstacle_pattern_;
+  std::vector<int64_t> box_of_id_;  // index into box_ of each obstacle id (-1: not a box)
   std::vector<float> obstacle_degc_;
   // Bounding spheres (centre xyz, radius^2) of the obstacles: most rays miss them, and the sphere test is cheap.
   std::vector<std::array<double, 4>> cyl_bound_, box_bound_;

@@ -21,6 +21,9 @@ from groundmap.types import Float32Array, FloatArray
 
 #: Ray parameter beyond which a ray counts as a miss, unless a caller says otherwise.
 DEFAULT_T_MAX = 50.0
+#: Obstacle patterns (native ObstaclePattern): the terrain texture lookup, or a building facade (boxes).
+PATTERN_TEXTURE = 0
+PATTERN_FACADE = 1
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,19 +118,26 @@ class RaycastScene:
         self._hf.set_fields(f, lab)
         self.n_fields = f.shape[0]
 
-    def set_obstacle_looks(self, material: npt.ArrayLike, temperature_degc: npt.ArrayLike) -> None:
+    def set_obstacle_looks(
+        self, material: npt.ArrayLike, temperature_degc: npt.ArrayLike, pattern: npt.ArrayLike | None = None
+    ) -> None:
         """What each obstacle id is made of: (max id + 1,) material labels and own temperatures (degC), by id.
 
         :meth:`render` and :meth:`render_rgb` give an obstacle hit this label and derive its fields from them
         (native/src/raycast.hpp, ``obstacle_albedo`` and friends); ids without an entry get label 0 and 0 degC.
+        ``pattern`` (same shape, uint8; None = all :data:`PATTERN_TEXTURE`): :data:`PATTERN_FACADE` gives a box
+        the native facade look (plaster and a grid of windows in the box's own coordinates) in the camera
+        renders; the VIS-NIR path (:func:`obstacle_look`) keeps the texture look.
         """
         m = np.ascontiguousarray(material, dtype=np.uint8).reshape(-1)
         t = np.ascontiguousarray(temperature_degc, dtype=np.float32).reshape(-1)
-        if m.shape != t.shape:
+        p = np.zeros(0, np.uint8) if pattern is None else np.ascontiguousarray(pattern, dtype=np.uint8).reshape(-1)
+        if m.shape != t.shape or (p.size and p.shape != m.shape):
             raise InputError(
-                f"RaycastScene.set_obstacle_looks: material {m.shape} and temperature_degc {t.shape} differ"
+                f"RaycastScene.set_obstacle_looks: material {m.shape}, temperature_degc {t.shape} and pattern "
+                f"{p.shape} differ"
             )
-        self._hf.set_obstacle_looks(m, t)
+        self._hf.set_obstacle_looks(m, t, p)
 
     def render(
         self,

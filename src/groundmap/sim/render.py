@@ -15,6 +15,7 @@ import numpy.typing as npt
 
 from groundmap.native import DEFAULT_THREADS
 from groundmap.rig import CameraModel, CameraModelName, Rig
+from groundmap.sim.camera import CameraEffects, develop, gamma_tables, vignetting_map
 from groundmap.sim.raycast import Shading, obstacle_look, obstacle_mix, obstacle_texture_xy, shade_rgb
 from groundmap.sim.rigs import Profile
 from groundmap.sim.scenario import Material
@@ -99,6 +100,9 @@ class Renderer:
             lut=gamma_lut,
             sky=SKY_RGB.astype(np.float32),
         )
+        self._gamma = gamma_tables(gamma_lut)
+        self._zero_noise = np.zeros((st.left.width_px * st.left.height_px, 3), np.float32)
+        self._vignetting: dict[tuple[str, float], npt.NDArray[np.float32]] = {}
 
     # ------------------------------------------------------------------ geometry
     def cast(
@@ -203,6 +207,76 @@ class Renderer:
         left = self.render_rgb(world_from_left, self.rays_left, self.rig.stereo.left, rng, nl)
         right = self.render_rgb(world_from_left @ self.left_from_right, self.rays_right, self.rig.stereo.right, rng, nr)
         return left, right
+
+    def frame_shading(self, gain: float, sun_share: float) -> Shading:
+        """The shading of one frame under camera effects: exposure times ``gain`` (the sky too: it is seen
+        through the same exposure), the direct sun times ``sun_share`` (a shadowed stretch)."""
+        base = self.shading_rgb
+        return Shading(
+            table=base.table,
+            sun=SUN_DIRECTION * float(sun_share),
+            ambient=AMBIENT,
+            exposure=EXPOSURE * float(gain),
+            lut=base.lut,
+            sky=(SKY_RGB * float(gain)).astype(np.float32),
+        )
+
+    def render_stereo_effects(
+        self,
+        world_from_left_sub: FloatArray,
+        effects: CameraEffects,
+        gains: tuple[float, float],
+        sun_share: float,
+        analog_gain: float,
+        noise: tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]],
+    ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.uint8]]:
+        """Left and right images under camera effects. world_from_left_sub: (S, 4, 4) left poses over the exposure
+        (S = ``effects.blur_samples``, averaged in linear light: motion blur); gains (left, right) relative to the
+        nominal exposure; noise: the pair's draws from :meth:`stereo_noise` (flat DN noise, or standard normals
+        times ``rgb_noise_dn`` that the sensor model rescales)."""
+        assert self.rig.stereo is not None
+        st = self.rig.stereo
+        poses = np.asarray(world_from_left_sub, dtype=np.float64).reshape(-1, 4, 4)
+        out = []
+        for cam, rays, gain, nz, right in (
+            (st.left, self.rays_left, gains[0], noise[0], False),
+            (st.right, self.rays_right, gains[1], noise[1], True),
+        ):
+            shading = self.frame_shading(gain, sun_share)
+            h, w = cam.height_px, cam.width_px
+            if not effects.post_processed:
+                img = self.terrain.scene.render_rgb(
+                    poses[poses.shape[0] // 2] @ (self.left_from_right if right else np.eye(4)),
+                    rays,
+                    shading,
+                    nz,
+                    self.max_range_m,
+                    self.n_threads,
+                )
+                out.append(np.asarray(img.reshape(h, w, 3), dtype=np.uint8))
+                continue
+            lin_of_dn, lut = self._gamma
+            acc = np.zeros((h * w, 3), np.float32)
+            for pose in poses:
+                dn = self.terrain.scene.render_rgb(
+                    pose @ self.left_from_right if right else pose,
+                    rays,
+                    shading,
+                    self._zero_noise,
+                    self.max_range_m,
+                    self.n_threads,
+                )
+                acc += lin_of_dn[dn]
+            acc *= np.float32(1.0 / poses.shape[0])
+            lin = acc.reshape(h, w, 3)
+            if effects.vignetting > 0.0:
+                key = (cam.name, effects.vignetting)
+                if key not in self._vignetting:
+                    self._vignetting[key] = vignetting_map(w, h, cam.K[0, 2], cam.K[1, 2], effects.vignetting)
+                lin = lin * self._vignetting[key]
+            normal = nz.reshape(h, w, 3) * np.float32(1.0 / max(self.profile.rgb_noise_dn, 1e-6))
+            out.append(develop(lin, lut, normal, effects, analog_gain, self.profile.rgb_noise_dn))
+        return out[0], out[1]
 
     def render_disparity(self, world_from_left: FloatArray) -> npt.NDArray[np.float32]:
         """(H, W) float32 truth disparity in rectified left geometry (d = f B / z_rect), NaN where no surface."""

@@ -14,6 +14,7 @@ import numpy.typing as npt
 
 from groundmap.errors import InputError
 from groundmap.estimation.patches import PatchConfig
+from groundmap.sim.camera import IDEAL, CameraEffects
 from groundmap.types import FloatArray
 
 
@@ -61,6 +62,7 @@ class Obstacle:
     centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
     half_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_rad: float = 0.0
+    facade: bool = False  # a box drawn as a building's face (plaster, windows) in the camera images
 
 
 @dataclass(frozen=True)
@@ -81,6 +83,9 @@ class Scenario:
     # frustum: the street's buildings close the view, and a frustum 60 m deep at every turn would cover a square
     # several times the street's area (None: the frustum, as for every other scenario).
     terrain_margin_m: float | None = None
+    # What the cameras add to the ideal image (auto-exposure, a shadowed stretch, motion blur, vignetting, sensor
+    # noise; groundmap.sim.camera): off for the rover scenarios, on for the street.
+    camera: CameraEffects = IDEAL
 
     # ------------------------------------------------------------------ ground layout
     def ground_material(self, x_m: npt.ArrayLike, y_m: npt.ArrayLike) -> npt.NDArray[np.uint8]:
@@ -283,7 +288,15 @@ def _street_obstacles(
         ca, sa = np.cos(h), np.sin(h)
         placed.append((c, np.array([[ca, sa], [-sa, ca]]), hxy))
         out.append(
-            Obstacle("box", kind, degc, centre=(float(c[0]), float(c[1]), z0 + half[2]), half_m=half, yaw_rad=float(h))
+            Obstacle(
+                "box",
+                kind,
+                degc,
+                centre=(float(c[0]), float(c[1]), z0 + half[2]),
+                half_m=half,
+                yaw_rad=float(h),
+                facade=kind is Material.FACADE,
+            )
         )
         return True
 
@@ -352,6 +365,21 @@ STREET_SEGMENTS: tuple[tuple[float, ...], ...] = (
 )
 STREET_LENGTH_M = sum(seg[1] if seg[0] == 0 else abs(seg[1] * seg[2]) for seg in STREET_SEGMENTS)
 STREET_HALF_WIDTH_M = 3.5
+#: The street's cameras: AE (0.5 s lag, 1/6 EV steps every 2nd frame, a 6 % drift over 11 s, 1 % flicker), the
+#: right sensor 4 % brighter (+-0.5 % per frame), the west leg under trees (s = 125-160 m, 15 % of the direct
+#: sun) and a building's shadow on the last leg, 3 ms exposure (12 ms at most, then analog gain) blurred over 3
+#: sub-exposures, 30 % vignetting at the corners, read (6 e-) + shot noise (9000 e- full well).
+STREET_CAMERA = CameraEffects(
+    auto_exposure=True,
+    drift=0.06,
+    flicker=0.01,
+    right_gain_ratio=1.04,
+    right_flicker=0.005,
+    shadow_stretches_m=((125.0, 160.0), (232.0, 240.0)),
+    blur_samples=3,
+    vignetting=0.3,
+    sensor_noise=True,
+)
 
 SCENARIOS: dict[str, Scenario] = {
     "grass-to-paved": Scenario(
@@ -419,6 +447,7 @@ SCENARIOS: dict[str, Scenario] = {
         params={"road_half_width_m": STREET_HALF_WIDTH_M},
         speed_mps=8.0,
         terrain_margin_m=15.0,
+        camera=STREET_CAMERA,
     ),
 }
 

@@ -20,7 +20,8 @@ from groundmap.mapping.grid import MapGeometry
 from groundmap.native import DEFAULT_THREADS
 from groundmap.rig import Rig
 from groundmap.sim import truth as truthmod
-from groundmap.sim.render import Renderer, pixel_rays
+from groundmap.sim.camera import IDEAL, ExposureSchedule, exposure_schedule
+from groundmap.sim.render import AMBIENT, SUN_DIRECTION, Renderer, pixel_rays
 from groundmap.sim.rigs import (
     CLOCK_OFFSETS_NS,
     RATES_HZ,
@@ -32,6 +33,7 @@ from groundmap.sim.rigs import (
 from groundmap.sim.scenario import (
     CHASSIS_LENGTH_M,
     CHASSIS_WIDTH_M,
+    STREET_CAMERA,
     TARGET_RMS_VERTICAL_ACCEL_MPS2,
     Material,
     Scenario,
@@ -131,8 +133,12 @@ def simulate(
     n_threads: int = DEFAULT_THREADS,
     progress: ProgressFn | None = None,
     disparity_every: int | None = None,
+    camera_effects: bool | None = None,
 ) -> Path:
     """Simulate a run and write it as a recording folder with ``truth/`` (layout: docs/simulator.md).
+
+    ``camera_effects``: the scenario's camera effects (None: as the scenario says; False: the ideal camera;
+    True: the street's effects, :data:`groundmap.sim.scenario.STREET_CAMERA`, on any scenario).
 
     Returns the recording path. Raises InputError for unknown scenario/profile or a non-positive duration.
     """
@@ -149,12 +155,16 @@ def simulate(
         raise InputError(f"duration_s must be a positive number of seconds, got {duration_s}")
     if Path(out).exists() and not overwrite:
         raise RecordingError("output already exists (choose another path or pass overwrite)", out)
+    if camera_effects is not None:
+        scen = dataclasses.replace(scen, camera=STREET_CAMERA if camera_effects else IDEAL)
     rig = make_rig(prof)
     ss = np.random.SeedSequence([int(seed), 0x51A])
     rngs = {
         k: np.random.default_rng(s)
         for k, s in zip(("stereo", "thermal", "visnir", "imu", "stamps"), ss.spawn(5), strict=True)
     }
+    # (a sixth child: the five streams above draw as they always did)
+    rngs["exposure"] = np.random.default_rng(ss.spawn(1)[0])
     report = progress or (lambda stage, i, n: None)
 
     report("terrain", 0, 1)
@@ -184,7 +194,7 @@ def simulate(
     geo = truthmod.truth_geometry(terrain, prof.truth_cell_m)
     rasters = truth_pool.submit(truthmod.rasters, terrain, geo, 1)
     try:
-        _write_streams(writer, renderer, motion, dur, rngs, report, pool)
+        _write_streams(writer, renderer, motion, dur, rngs, report, pool, scen)
         pool.shutdown(wait=True)
         _write_truth(writer, terrain, motion, dur, rig, scen, prof.name, seed, renderer, geo, rasters.result(), report)
     except BaseException:
@@ -204,6 +214,7 @@ def _write_streams(
     rngs: dict[str, np.random.Generator],
     report: ProgressFn,
     pool: ThreadPoolExecutor,
+    scen: Scenario | None = None,
 ) -> None:
     """Render and write every stream. The stereo pairs are rendered here; thermal frames and VIS-NIR lines in a
     second thread meanwhile, and each pair's image noise is drawn a frame ahead in a third (numpy draws without
@@ -273,12 +284,34 @@ def _write_streams(
         disp_dir.mkdir(exist_ok=True)
         disp_rows = ["stamp_ns,t_ns"]
         poses = motion.interpolate(t_st) @ v_from_left
+        effects = scen.camera if scen is not None else IDEAL
+        schedule = None
+        if not effects.ideal:
+            assert scen is not None
+            schedule = exposure_schedule(
+                effects, t_st, scen.speed_mps * t_st, AMBIENT, float(SUN_DIRECTION[2]), rngs["exposure"]
+            )
+            _write_exposure(writer.truth_dir, st_stamps, t_st, schedule)
         noise = aux.submit(renderer.stereo_noise, rngs["stereo"]) if t_st.size else None
         for k in range(t_st.size):
             assert noise is not None
             pair_noise = noise.result()
             noise = aux.submit(renderer.stereo_noise, rngs["stereo"]) if k + 1 < t_st.size else None
-            left, right = renderer.render_stereo(poses[k], rngs["stereo"], pair_noise)
+            if schedule is None:
+                left, right = renderer.render_stereo(poses[k], rngs["stereo"], pair_noise)
+            else:
+                # the exposure is centred on the stamp (the truth pose); blur samples span it
+                n_sub = effects.blur_samples
+                frac = np.linspace(-0.5, 0.5, n_sub) if n_sub > 1 else np.zeros(1)
+                sub = motion.interpolate(t_st[k] + frac * schedule.exposure_time_s[k]) @ v_from_left
+                left, right = renderer.render_stereo_effects(
+                    sub,
+                    effects,
+                    (float(schedule.gain_left[k]), float(schedule.gain_right[k])),
+                    float(schedule.sun_share[k]),
+                    float(schedule.analog_gain[k]),
+                    pair_noise,
+                )
             submit(writer.add_stereo, int(st_stamps[k]), left, right)
             if k % prof.disparity_every == 0:
                 submit(truthmod.save_npy, disp_dir / f"{int(st_stamps[k])}.npy", renderer.render_disparity(poses[k]))
@@ -294,6 +327,17 @@ def _write_streams(
     for k in range(t_imu.size):
         writer.add_imu(int(imu_stamps[k]), gyro[k], accel[k], quat[k])
     report("render", total, total)
+
+
+def _write_exposure(truth: Path, stamps: npt.NDArray[np.int64], t_s: FloatArray, sch: ExposureSchedule) -> None:
+    """truth/exposure.csv: what the camera effects did to every stereo frame (docs/simulator.md)."""
+    rows = ["stamp_ns,t_ns,sun_share,gain_left,gain_right,exposure_time_s,analog_gain"]
+    for k in range(t_s.size):
+        rows.append(
+            f"{int(stamps[k])},{T0_NS + round(t_s[k] * 1e9)},{sch.sun_share[k]:.4f},{sch.gain_left[k]:.5f},"
+            f"{sch.gain_right[k]:.5f},{sch.exposure_time_s[k]:.6f},{sch.analog_gain[k]:.4f}"
+        )
+    atomic_write_text(truth / "exposure.csv", "\n".join(rows) + "\n")
 
 
 def _write_truth(
@@ -360,6 +404,7 @@ def _write_truth(
                         if o.kind == "cylinder"
                         else {"centre": list(o.centre), "half_m": list(o.half_m), "yaw_rad": o.yaw_rad}
                     ),
+                    **({"facade": True} if o.facade else {}),
                 }
                 for o in scen.obstacles
             ],

@@ -18,7 +18,7 @@ import numpy.typing as npt
 
 from groundmap.mapping.grid import MapGeometry
 from groundmap.native import DEFAULT_THREADS
-from groundmap.sim.raycast import RaycastScene, sample_fields
+from groundmap.sim.raycast import PATTERN_FACADE, PATTERN_TEXTURE, RaycastScene, sample_fields
 from groundmap.sim.scenario import Material, Obstacle, Scenario
 from groundmap.sim.spectra import ENDMEMBER_NAMES
 from groundmap.types import FloatArray
@@ -277,9 +277,11 @@ def build_terrain(
     ids = [obstacle_id(i) for i in range(len(scenario.obstacles))]
     material = np.zeros(max(ids, default=0) + 1, np.uint8)
     temperature_degc = np.zeros(material.shape, np.float64)
+    pattern = np.zeros(material.shape, np.uint8)
     for oid, ob in zip(ids, scenario.obstacles, strict=True):
         material[oid], temperature_degc[oid] = ob.material, ob.temperature_degc
-    scene.set_obstacle_looks(material, temperature_degc)
+        pattern[oid] = PATTERN_FACADE if ob.facade else PATTERN_TEXTURE
+    scene.set_obstacle_looks(material, temperature_degc, pattern)
     return Terrain(scenario, geometry, fields, label.astype(np.uint8), scenario.obstacles, scene)
 
 
