@@ -67,6 +67,8 @@ def register(app: typer.Typer) -> None:
             "Simulate a field run of the sensor box and write it as a recording folder with ground truth in "
             "OUT/truth/ (docs/simulator.md).\n\nScenarios: grass-to-paved (10 s grass, then paved road), grass, paved, "
             "ploughed, tour (all three, obstacles, a curve), road (a car's paved street, 8 m/s; --profile car), "
+            "street (a car through a 267 m town street with four 90 deg turns, buildings, parked cars and camera "
+            "effects; --profile car), "
             "loop (laps of a 4 m circle on grass), calibration "
             "(checkerboard, heated board and lamp-sweep "
             "sequences).\n\nExamples:\n\n  groundmap simulate runs/sim1 --scenario grass-to-paved --profile demo\n\n"
@@ -107,6 +109,12 @@ def simulate(
         "--disparity-every",
         help="Write truth disparity for every n-th stereo frame only (default: the profile's, 1 for demo).",
     ),
+    camera_effects: bool | None = typer.Option(
+        None,
+        "--camera-effects/--no-camera-effects",
+        help="Real-camera effects (auto-exposure, a shadowed stretch, motion blur, vignetting, read + shot noise; "
+        "docs/simulator.md). Default: the scenario's (on for street, off for the rover scenarios).",
+    ),
 ) -> None:
     import shutil
 
@@ -146,6 +154,7 @@ def simulate(
                     n_threads=threads or native.DEFAULT_THREADS,
                     progress=report,
                     disparity_every=disparity_every,
+                    camera_effects=camera_effects,
                 )
         if fmt is not OutputFormat.FOLDER:
             from groundmap.io import open_recording

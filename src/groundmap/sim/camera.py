@@ -179,4 +179,5 @@ def develop(
     dn = lut[idx]
     if not effects.sensor_noise:
         dn = dn + normal * np.float32(flat_noise_dn)
-    return np.clip(dn + np.float32(0.5), 0.0, 255.0).astype(np.uint8)
+    out: npt.NDArray[np.uint8] = np.clip(dn + np.float32(0.5), 0.0, 255.0).astype(np.uint8)
+    return out
