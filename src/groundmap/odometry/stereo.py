@@ -134,11 +134,14 @@ class OdometryConfig:
     window_keyframes: int = 0
     window_iterations: int = 5  # Levenberg-Marquardt iterations per keyframe
     symmetric: bool = False  # also fit the motion backwards (points of t into t-1) and average both fits
-    stereo_back_check: bool = False  # also track right -> left (the epipolar check catches most mismatches)
-    # also track each current left track back into the keyframe and drop it when it misses by max_fb_error_px:
-    # the same-row test of the two current ends, RANSAC and the four-image inlier test after refinement already
-    # reject what it would (simulated runs: same inliers and errors without it), at a third of the tracking cost
-    temporal_back_check: bool = False
+    # Track right -> left after each stereo match, and each current left track back into the keyframe, and drop
+    # the ones that miss by max_fb_error_px. On ground texture the same-row test, RANSAC and the four-image inlier
+    # test reject what these would, but on a repeated pattern (the car street's window grid, fences, tiles, crop
+    # rows) KLT locks onto the neighbouring copy consistently in both images, so the circular check holds and
+    # RANSAC takes the wrong matches: without the back checks the street drifts 2.7 % / 0.029 deg/m, with both
+    # 0.061 % / 0.0009, for +12-18 % odometry CPU (docs/odometry.md "Repeated texture").
+    stereo_back_check: bool = True
+    temporal_back_check: bool = True
     max_epipolar_px: float = 1.0  # |v_left - v_right| allowed for a stereo match (rectified)
     min_disparity_px: float = 0.5
     max_fb_error_px: float = 1.0  # forward-backward KLT error allowed
