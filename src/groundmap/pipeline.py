@@ -10,6 +10,7 @@ the others cannot); :class:`Pipeline` builds them and routes each message (:meth
     ThermalFrame -> thermal (kept until no later frame can use it)
     VisNirLine   -> VIS-NIR (kept until its frame is finalised)
     ImuSample    -> vibration (gravity compensated up to each finalised frame)
+                 -> the odometry's gyro prior (``odometry.gyro.prior``: the rotation between two pairs)
     PoseSample   -> external odometry (bridges failed visual odometry; the trajectory when there is no stereo)
 
 :meth:`Pipeline.finish` closes the patches, runs the change detector and rasterises the layers. Each stage
@@ -40,6 +41,7 @@ from groundmap.geometry import FloatArray, Trajectory, invert, transform_points
 from groundmap.mapping.pointmap import PointMap
 from groundmap.mapping.raster import LayerInputs, map_geometry, map_layers
 from groundmap.odometry.external import PoseBuffer
+from groundmap.odometry.gyro import GyroIssue, GyroPrior
 from groundmap.odometry.stereo import OdometryStatus, OdometryStep, StereoOdometry
 from groundmap.pipeline_config import PipelineConfig
 from groundmap.plan import plan_stages
@@ -127,6 +129,11 @@ class Pipeline:
             if self.stereo
             else None
         )
+        self.gyro = (
+            GyroPrior.for_rig(rig.vehicle_from_left, rig.imu.vehicle_from_imu, cfg.odometry.gyro)
+            if self.odometry is not None and rig.imu is not None and cfg.odometry.gyro.prior
+            else None
+        )
         self.point_map = (
             PointMap(cell_m=cfg.map.merge_cell_m, z_tolerance_m=cfg.map.merge_z_tolerance_m) if self.stereo else None
         )
@@ -199,8 +206,11 @@ class Pipeline:
             self.thermal.update(msg)
         elif isinstance(msg, VisNirLine) and self.visnir is not None:
             self.visnir.update(msg)
-        elif isinstance(msg, ImuSample) and self.vibration is not None:
-            self.vibration.update(msg)
+        elif isinstance(msg, ImuSample):
+            if self.gyro is not None:
+                self.gyro.add(msg.t_ns, msg.gyro_radps)
+            if self.vibration is not None:
+                self.vibration.update(msg)
         elif isinstance(msg, PoseSample):
             self._n_pose_samples += 1
             if not self.external.add(msg):
@@ -264,7 +274,12 @@ class Pipeline:
         while len(self._pending) > (0 if final else 1):
             frame = self._pending.popleft()
             with self.plan[Stage.ODOMETRY].timed():
-                step = self.odometry.update(frame.t_ns, frame.result.left_rect, frame.result.right_rect)
+                prior = self._gyro_prior(frame.t_ns)
+                step = self.odometry.update(
+                    frame.t_ns, frame.result.left_rect, frame.result.right_rect, rotation_prior_left=prior
+                )
+            if prior is not None and self.gyro is not None:
+                self._gyro_warning(frame.t_ns, self.gyro.check(step.prior_error_deg), step.prior_error_deg)
             if self.world_from_vehicle0 is None:
                 self._compensate_imu(frame.t_ns)  # the IMU's attitude just before the first frame levels the world
                 self.world_from_vehicle0 = self._levelling(frame.t_ns)
@@ -277,6 +292,53 @@ class Pipeline:
         while len(self._frames) > (0 if final else 1):
             frame = self._frames.popleft()
             self._fuse(frame, self._frames[0].t_ns if self._frames else None)
+
+    def _gyro_prior(self, t_ns: int) -> FloatArray | None:
+        """The gyro's rotation of the left camera since the previous pair (None: no IMU, the first pair, or a
+        refused prior, said as a warning)."""
+        if self.gyro is None or not self._poses:
+            return None
+        R, issue = self.gyro.rotation(self._poses[-1][0], t_ns)
+        if issue is not GyroIssue.OFF:  # said once, when it was switched off
+            self._gyro_warning(t_ns, issue, float("nan"))
+        return R
+
+    def _gyro_warning(self, t_ns: int, issue: GyroIssue, error_deg: float) -> None:
+        """Say a refused or misleading gyro prior, counted per kind."""
+        if issue is GyroIssue.NONE:
+            return
+        assert self.gyro is not None
+        cfg = self.gyro.config
+        said = {
+            GyroIssue.GAP: (
+                f"no gyro sample within {cfg.max_gap_s} s of part of the step",
+                "had no gyro prior: a gap in the IMU samples (motion model instead)",
+            ),
+            GyroIssue.SATURATED: (
+                f"a gyro rate at or beyond odometry.gyro.saturation_radps ({cfg.saturation_radps} rad/s)",
+                "had no gyro prior: the gyro saturated (motion model instead)",
+            ),
+            GyroIssue.DISAGREES: (
+                f"the images measured a rotation {error_deg:.2f} deg from the gyro's (> {cfg.max_disagreement_deg})",
+                "measured a rotation far from the gyro's (a misleading seed; check imu.vehicle_from_imu)",
+            ),
+            GyroIssue.OFF: (
+                f"the gyro disagreed with the images {cfg.max_disagreeing_frames} steps in a row "
+                f"(last {error_deg:.2f} deg): prior switched off for the rest of the run",
+                "switched the gyro prior off after it disagreed with the images",
+            ),
+        }
+        what, summary = said[issue]
+        self.warn(
+            RunWarning(
+                f"odometry at {t_ns} ns: {what}",
+                f"odometry.{issue.value}",
+                int(t_ns),
+                hint="check the IMU stream and imu.vehicle_from_imu; odometry.gyro.* in docs/configuration.md",
+                counted="odometry frames",
+                summary=summary,
+            )
+        )
 
     def _levelling(self, t_ns: int) -> FloatArray:
         """``world_from_vehicle0``: the first pose without its roll and pitch (IMU attitude), heading kept."""

@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
+import numpy.typing as npt
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from groundmap import __version__
@@ -39,7 +40,8 @@ from groundmap.io.estimation import read_truth_changes, write_changes, write_pat
 from groundmap.io.tum import write_tum
 from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
 from groundmap.mapping.catalog import LAYERS
-from groundmap.odometry.stereo import OdometryStatus
+from groundmap.odometry.health import fallback_counts
+from groundmap.odometry.stereo import OdometryStatus, OdometryStep
 from groundmap.pipeline import Pipeline
 from groundmap.pipeline_config import PipelineConfig
 from groundmap.result import PipelineResult
@@ -329,6 +331,27 @@ def _odometry_summary(result: PipelineResult) -> dict[str, Any]:
         **{k.value: status.count(k) for k in OdometryStatus},
         "gaps": int(sum(bool(s.gap) for s in steps)),
         "median_inliers": float(np.median(inl)) if inl.size else None,
+        # frames whose motion did not come from their images, by reason code (odometry.health.FallbackReason)
+        "fallbacks": fallback_counts(steps),
+        **_odometry_health(steps),
+    }
+
+
+def _odometry_health(steps: list[OdometryStep]) -> dict[str, Any]:
+    """Medians of the measured steps' standard deviations and of the gyro prior's error (None: not measured)."""
+    sig = np.asarray([s.sigmas for s in steps if s.information is not None], dtype=np.float64).reshape(-1, 2)
+    prior = np.asarray([s.prior_error_deg for s in steps], dtype=np.float64)
+    prior = prior[np.isfinite(prior)]
+
+    def median(a: npt.NDArray[np.float64]) -> float | None:
+        a = a[np.isfinite(a)]
+        return float(np.median(a)) if a.size else None
+
+    return {
+        "median_sigma_rotation_deg": median(sig[:, 0]),
+        "median_sigma_translation_m": median(sig[:, 1]),
+        "gyro_prior_frames": int(prior.size),
+        "median_gyro_prior_error_deg": median(prior),
     }
 
 

@@ -117,7 +117,7 @@ def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = Tr
     truth_from_run = np.eye(4)
     if est is not None and truth.trajectory is not None:
         truth_from_run = _truth_from_run(out, truth.trajectory, est)
-        metrics["trajectory"] = _trajectory_metrics(truth.trajectory, est, truth_from_run)
+        metrics["trajectory"] = {**_trajectory_metrics(truth.trajectory, est, truth_from_run), **_fallbacks(out)}
     span = (int(est.t_ns[0]), int(est.t_ns[-1])) if est is not None else None
     metrics["layers"] = _layer_metrics(out, truth, truth_from_run, span) if truth.geometry is not None else {}
     metrics["changes"] = _change_metrics(out, truth, span)
@@ -136,6 +136,27 @@ def _truth_from_run(out: Path, truth: Trajectory, est: Trajectory) -> FloatArray
     world_from_vehicle0 = np.asarray(w0, dtype=np.float64) if w0 is not None else np.eye(4)
     out_T: FloatArray = truth.interpolate(est.t_ns[:1], OutOfRange.CLAMP)[0] @ invert(world_from_vehicle0)
     return out_T
+
+
+def _fallbacks(out: Path) -> dict[str, Any]:
+    """The odometry's fallbacks as the run counted them (run.json ``odometry``): frames whose motion did not come
+    from their images, in all and by reason code; empty when the run had no visual odometry."""
+    run_doc = out / "run.json"
+    if not run_doc.is_file():
+        return {}
+    try:
+        odo = json.loads(run_doc.read_text(encoding="utf-8")).get("odometry") or {}
+    except (json.JSONDecodeError, AttributeError) as err:
+        raise RecordingError(f"run.json is not a groundmap run document ({err})", run_doc) from err
+    if not isinstance(odo, dict) or "frames" not in odo:
+        return {}
+    by_reason = odo.get("fallbacks")
+    n = int(odo.get("predicted", 0)) + int(odo.get("lost", 0))
+    return {
+        "fallback_frames": n,
+        "fallbacks": {str(k): int(v) for k, v in by_reason.items()} if isinstance(by_reason, dict) else None,
+        "odometry_frames": int(odo["frames"]),
+    }
 
 
 def _anchor(truth: Trajectory, est: Trajectory) -> FloatArray:
@@ -192,7 +213,7 @@ def _evaluate_trajectory_only(out: Path, recording: Path, *, write: bool) -> dic
         "recording": str(recording),
         "run": str(out),
         "truth_source": str(getattr(rec, "truth_source", "")) or "the recording's ground truth",
-        "trajectory": _trajectory_metrics(truth, est, _anchor(truth, est)),
+        "trajectory": {**_trajectory_metrics(truth, est, _anchor(truth, est)), **_fallbacks(out)},
     }
     if write:
         write_json(out / "metrics.json", metrics)
@@ -334,6 +355,12 @@ def print_metrics(metrics: dict[str, Any], console: Console) -> None:
     for k in ("translation_error_pct", "rotation_error_deg_per_m", "ate_rmse_m"):
         if isinstance(tr.get(k), float):
             t.add_row(f"trajectory {k}", f"{tr[k]:.4g}")
+    if "fallback_frames" in tr:
+        reasons = ", ".join(f"{k}: {v}" for k, v in (tr.get("fallbacks") or {}).items())
+        t.add_row(
+            "odometry fallbacks",
+            f"{tr['fallback_frames']} of {tr['odometry_frames']} frames" + (f" ({reasons})" if reasons else ""),
+        )
     for det, sc in (metrics.get("changes", {}).get("detectors") or {}).items():
         delays = ", ".join("missed" if d is None else f"{d:.2f} s" for d in sc["delays_s"]) or "no true change"
         t.add_row(f"change detection ({det})", f"delay {delays}; {sc['false_alarms']} false alarm(s)")

@@ -48,6 +48,8 @@ import numpy.typing as npt
 from groundmap.errors import InputError
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_transform, invert
 from groundmap.odometry.features import Pyramid, detect_bucketed, klt
+from groundmap.odometry.gyro import GyroConfig
+from groundmap.odometry.health import Failure, FallbackReason, motion_information, motion_sigmas, reason_code
 from groundmap.odometry.motion import (
     apply,
     average_motion,
@@ -126,6 +128,7 @@ class OdometryConfig:
     two_view_ba: bool = True  # refine motion and the keyframe's points together in all four images
     ground_warp: bool = True  # track from keyframe images pre-warped by the predicted ground-plane homography
     stereo_warp: bool = True  # stereo-match from the left image warped onto the right by the ground plane
+    gyro: GyroConfig = field(default_factory=GyroConfig)  # the IMU's gyro as the rotation prior (the pipeline's)
 
     def __post_init__(self) -> None:
         positive = (
@@ -179,6 +182,21 @@ class OdometryStep:
     n_inliers: int
     rms_px: float  # reprojection RMS of the inliers over both images (NaN when not measured)
     reason: str = ""  # why the images were not used, when they were not
+    fallback: FallbackReason = FallbackReason.NONE  # ... as a code (what run.json counts)
+    # (6, 6) Gauss-Newton information of the measured motion (rectified left frame, (omega rad, v m), unit pixel
+    # noise; odometry.health.motion_information); None when the motion was not measured from the images
+    information: FloatArray | None = None
+    # angle between the rotation prior given to update() (the gyro's) and the measured rotation (NaN: no prior,
+    # or no measured motion)
+    prior_error_deg: float = float("nan")
+
+    @property
+    def sigmas(self) -> tuple[float, float]:
+        """(rotation deg, translation m) standard deviation of the motion along its worst direction (NaN: not
+        measured), from ``information`` and ``rms_px``."""
+        if self.information is None:
+            return float("nan"), float("nan")
+        return motion_sigmas(self.information, self.rms_px)
 
 
 @dataclass
@@ -248,12 +266,24 @@ class StereoOdometry:
         self._t: list[int] = []
         self._poses: list[FloatArray] = []
         self.steps: list[OdometryStep] = []
+        self._last_information: FloatArray | None = None  # of the last motion _visual measured
 
     # ----------------------------------------------------------------- public
-    def update(self, t_ns: int, left_rect_gray: npt.ArrayLike, right_rect_gray: npt.ArrayLike) -> OdometryStep:
+    def update(
+        self,
+        t_ns: int,
+        left_rect_gray: npt.ArrayLike,
+        right_rect_gray: npt.ArrayLike,
+        *,
+        rotation_prior_left: npt.ArrayLike | None = None,
+    ) -> OdometryStep:
         """Process one rectified pair. Images: (H, W) uint8 gray (or (H, W, 3) uint8 RGB, converted).
 
-        Returns the step (pose, motion, health). Raises InputError only for malformed input.
+        ``rotation_prior_left``: optional (3, 3) rotation ``previous_from_current`` of the raw left camera (the
+        frame ``vehicle_from_left`` places) since the previous pair, e.g. the gyro's integrated between the two
+        stamps; it replaces the motion model's rotation in the prediction that seeds tracking (the motion
+        model's displacement is kept). Returns the step (pose, motion, health). Raises InputError only for
+        malformed input.
         """
         t_ns = int(t_ns)
         left = self._gray(left_rect_gray, "left_rect_gray")
@@ -290,6 +320,13 @@ class StereoOdometry:
         nominal = float(np.median(self._periods)) if self._periods else None
         gap = nominal is not None and dt > cfg.gap_factor * nominal
         step_guess = self._predict(dt)
+        prior = self._rotation_prior(rotation_prior_left)
+        if prior is not None:
+            # keep the model's displacement in the previous frame (c = -R^T t), turn by the prior's rotation
+            step_guess = step_guess.copy()
+            step_guess[:3, 3] = prior @ (step_guess[:3, :3].T @ step_guess[:3, 3])
+            step_guess[:3, :3] = prior
+        self._last_information = None
         cur_from_key, n_matches, n_inliers, rms, reason = self._visual(
             key, frame, step_guess @ self._prev_from_key, dt + (prev.t_ns - key.t_ns) * 1e-9
         )
@@ -307,9 +344,12 @@ class StereoOdometry:
         if cur_from_key is not None and cfg.retrack_deg > 0 and _angle_deg(cur_from_key, guess_used) > cfg.retrack_deg:
             # the motion was far from the prediction (a jolt): the seeds and the ground warp were off, so track
             # once more from the measured motion and keep that when it explains more of the matches
+            information = self._last_information
             again = self._visual(key, frame, cur_from_key, dt + (prev.t_ns - key.t_ns) * 1e-9)
             if again[0] is not None and again[2] >= n_inliers:
                 cur_from_key, n_matches, n_inliers, rms, reason = again
+            else:
+                self._last_information = information
         if cur_from_key is not None:
             cur_from_prev = cur_from_key @ invert(self._prev_from_key)
             source, status = MotionSource.VISUAL, OdometryStatus.OK
@@ -329,6 +369,8 @@ class StereoOdometry:
         if not gap:
             self._periods = [*self._periods[-19:], dt]
         n_key_features = key.X.shape[0]
+        measured = source is MotionSource.VISUAL
+        prior_error = _angle_deg(cur_from_prev, _rotation4(prior)) if prior is not None and measured else float("nan")
         if promote:
             self._make_key(frame, self._pose)
             cur_from_key = np.eye(4)
@@ -345,8 +387,23 @@ class StereoOdometry:
             n_inliers,
             rms,
             reason,
+            reason_code(reason) if not measured else FallbackReason.NONE,
+            self._last_information if measured else None,
+            prior_error,
         )
         return self._commit(step, frame, cur_from_key)
+
+    def _rotation_prior(self, rotation_prior_left: npt.ArrayLike | None) -> FloatArray | None:
+        """The prior ``previous_from_current`` of the raw left camera as ``cur_from_prev`` of the rectified left
+        frame (the frame tracking works in), or None."""
+        if rotation_prior_left is None:
+            return None
+        R = np.asarray(rotation_prior_left, dtype=np.float64)
+        if R.shape != (3, 3) or not np.all(np.isfinite(R)) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6):
+            raise InputError(f"odometry: rotation_prior_left must be a (3, 3) rotation matrix, got {R.tolist()!r}")
+        rect_from_left = np.asarray(self.rect.rect_from_left, dtype=np.float64)[:3, :3]
+        out: FloatArray = rect_from_left @ R.T @ rect_from_left.T
+        return out
 
     def result(self) -> Trajectory:
         """The trajectory ``world_from_vehicle`` of every frame so far (world = vehicle at the first frame)."""
@@ -451,7 +508,15 @@ class StereoOdometry:
         cfg = self.config
         n = key.X.shape[0]
         if n < cfg.min_inliers:
-            return None, 0, 0, float("nan"), f"keyframe has {n} stereo features (< {cfg.min_inliers})"
+            return (
+                None,
+                0,
+                0,
+                float("nan"),
+                Failure(
+                    FallbackReason.FEW_KEYFRAME_FEATURES, f"keyframe has {n} stereo features (< {cfg.min_inliers})"
+                ),
+            )
         pl, pr = project_stereo(apply(guess, key.X), self._K, self._B, self._doffs)
         seed_l: npt.NDArray[np.float32] = np.where(np.isfinite(pl), pl, key.uv_left).astype(np.float32)
         seed_r: npt.NDArray[np.float32] = np.where(np.isfinite(pr), pr, key.uv_right).astype(np.float32)
@@ -478,13 +543,25 @@ class StereoOdometry:
         ok &= uvl[:, 0] - uvr[:, 0] + self._doffs > cfg.min_disparity_px
         n_matches = int(np.count_nonzero(ok))
         if n_matches < cfg.min_inliers:
-            return None, n_matches, 0, float("nan"), f"{n_matches} temporal matches (< {cfg.min_inliers})"
+            return (
+                None,
+                n_matches,
+                0,
+                float("nan"),
+                Failure(FallbackReason.FEW_TEMPORAL_MATCHES, f"{n_matches} temporal matches (< {cfg.min_inliers})"),
+            )
         X = key.X[ok]
         ul = uvl[ok].astype(np.float64)
         ur = uvr[ok].astype(np.float64)
         T, inl = ransac_pnp(X, ul, self._K, guess, cfg.ransac_reproj_px, cfg.ransac_iterations, cfg.ransac_confidence)
         if T is None or np.count_nonzero(inl) < cfg.min_inliers:
-            return None, n_matches, int(np.count_nonzero(inl)), float("nan"), "RANSAC found no consensus"
+            return (
+                None,
+                n_matches,
+                int(np.count_nonzero(inl)),
+                float("nan"),
+                Failure(FallbackReason.NO_CONSENSUS, "RANSAC found no consensus"),
+            )
         for _ in range(2):
             T = refine_stereo(T, X[inl], ul[inl], ur[inl], self._K, self._B, cfg.huber_px, doffs_px=self._doffs)
             r = stereo_residuals(T, X, ul, ur, self._K, self._B, self._doffs)
@@ -494,7 +571,13 @@ class StereoOdometry:
                 break
         n_inl = int(np.count_nonzero(inl))
         if n_inl < cfg.min_inliers:
-            return None, n_matches, n_inl, float("nan"), f"{n_inl} inliers after refinement (< {cfg.min_inliers})"
+            return (
+                None,
+                n_matches,
+                n_inl,
+                float("nan"),
+                Failure(FallbackReason.FEW_INLIERS, f"{n_inl} inliers after refinement (< {cfg.min_inliers})"),
+            )
         if cfg.two_view_ba:
             T, _ = refine_two_view(
                 T,
@@ -519,16 +602,31 @@ class StereoOdometry:
             T = average_motion(T, invert(Tb))
         self._last_flow_px = float(np.median(np.linalg.norm(ul[inl] - key.uv_left[ok][inl], axis=1)))
         if rms > cfg.max_rms_px:
-            return None, n_matches, n_inl, rms, f"reprojection RMS {rms:.2f} px (> {cfg.max_rms_px})"
+            return (
+                None,
+                n_matches,
+                n_inl,
+                rms,
+                Failure(FallbackReason.HIGH_RMS, f"reprojection RMS {rms:.2f} px (> {cfg.max_rms_px})"),
+            )
         speed = float(np.linalg.norm(T[:3, 3])) / max(dt, 1e-9)
         turn = float(np.linalg.norm(cv2.Rodrigues(T[:3, :3])[0])) / max(dt, 1e-9)
         if speed > cfg.max_speed_mps or turn > cfg.max_turn_radps:
-            return None, n_matches, n_inl, rms, f"implausible motion ({speed:.1f} m/s, {turn:.2f} rad/s)"
+            return (
+                None,
+                n_matches,
+                n_inl,
+                rms,
+                Failure(FallbackReason.IMPLAUSIBLE_MOTION, f"implausible motion ({speed:.1f} m/s, {turn:.2f} rad/s)"),
+            )
         # how far off the prediction was, over all the keyframe's features (not only the tracks that survived,
         # which a poor prediction at one pyramid level would bias towards small errors)
         moved, _ = project_stereo(apply(T, key.X), self._K, self._B, self._doffs)
         miss = np.linalg.norm(moved - pl, axis=1)
         self._seed_err_px = float(np.percentile(miss[np.isfinite(miss)], 90)) if np.isfinite(miss).any() else np.inf
+        self._last_information = motion_information(
+            T, X[inl], ul[inl], ur[inl], self._K, self._B, cfg.huber_px, self._doffs
+        )
         return T, n_matches, n_inl, rms, ""
 
     def health(self) -> dict[str, Any]:
@@ -538,6 +636,13 @@ class StereoOdometry:
             out[s.value] = sum(1 for st in self.steps if st.status is s)
         out["gaps"] = sum(1 for st in self.steps if st.gap)
         return out
+
+
+def _rotation4(R: FloatArray) -> FloatArray:
+    """A (3, 3) rotation as a 4x4 motion."""
+    out = np.eye(4)
+    out[:3, :3] = R
+    return out
 
 
 def _angle_deg(a: FloatArray, b: FloatArray) -> float:

@@ -10,6 +10,7 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.estimation import FEATURE_NAMES
+from groundmap.odometry.health import FallbackReason, fallback_counts
 from groundmap.report.figures import (
     DEFAULT_CMAPS,
     LayerView,
@@ -99,6 +100,47 @@ def _estimation_section(table: Any, result: PipelineResult, add: Any, truth_chan
             "features",
             time_series_figure(t_s, series, flags, truth_s, ncols=4),
             "Each of the 21 features over time with its own CUSUM alarms (paper Fig 15)",
+        )
+    )
+    return sec
+
+
+def _odometry_figures(result: PipelineResult, add: Any) -> Section | None:
+    """Visual odometry health over time: tracks, inliers, fallbacks (cumulative, and red lines where they are),
+    residuals, speed and the motion's uncertainty; a table of the fallbacks by reason."""
+    steps = result.odometry_steps[1:]
+    if not steps:
+        return None
+    t0 = result.odometry_steps[0].t_ns
+    ts = np.asarray([(s.t_ns - t0) * 1e-9 for s in steps])
+    fell = np.asarray([s.fallback is not FallbackReason.NONE for s in steps])
+    series = {
+        "temporal matches (tracks)": np.asarray([s.n_matches for s in steps], float),
+        "inliers": np.asarray([s.n_inliers for s in steps], float),
+        "fallbacks (cumulative)": np.cumsum(fell).astype(float),
+        "reprojection RMS [px]": np.asarray([s.rms_px for s in steps], float),
+        "speed [m/s]": np.asarray([np.linalg.norm(s.previous_from_current[:3, 3]) / max(s.dt_s, 1e-9) for s in steps]),
+        "sigma rotation [deg] (worst axis)": np.asarray([s.sigmas[0] for s in steps], float),
+    }
+    prior = np.asarray([s.prior_error_deg for s in steps], float)
+    if np.isfinite(prior).any():
+        series["gyro prior error [deg]"] = prior
+    fell_s = tuple(float(x) for x in ts[fell])
+    flags = dict.fromkeys(series, fell_s)
+    sec = Section("Visual odometry health")
+    counts = fallback_counts(steps)
+    sec.paragraphs.append(
+        f"{len(steps) + 1} frames; {int(fell.sum())} took their motion from a fallback (red lines), not from their "
+        "images. Tracks: keyframe features matched into the frame that passed the circular check; sigma: the "
+        "rotation's standard deviation along its worst axis from the final refinement's information."
+    )
+    if counts:
+        sec.tables.append((("fallback reason", "frames"), sorted(counts.items(), key=lambda kv: -kv[1])))
+    sec.figures.append(
+        add(
+            "odometry-health",
+            time_series_figure(ts, series, flags, title="visual odometry health", ncols=3),
+            "Visual odometry per frame: tracks, inliers, fallbacks, residuals, speed, uncertainty",
         )
     )
     return sec
@@ -203,28 +245,10 @@ def write_run_report(
                 f"Vehicle trajectory ({result.trajectory_source})",
             )
         )
-        steps = result.odometry_steps
-        if len(steps) > 1:
-            t0 = steps[0].t_ns
-            ts = np.asarray([(s.t_ns - t0) * 1e-9 for s in steps[1:]])
-            tr.figures.append(
-                add(
-                    "odometry-health",
-                    time_series_figure(
-                        ts,
-                        {
-                            "inliers": np.asarray([s.n_inliers for s in steps[1:]], float),
-                            "reprojection RMS [px]": np.asarray([s.rms_px for s in steps[1:]], float),
-                            "speed [m/s]": np.asarray(
-                                [np.linalg.norm(s.previous_from_current[:3, 3]) / max(s.dt_s, 1e-9) for s in steps[1:]]
-                            ),
-                        },
-                        title="visual odometry health",
-                    ),
-                    "Visual odometry: inliers, residuals, speed per frame",
-                )
-            )
         sections.append(tr)
+        odometry = _odometry_figures(result, add)
+        if odometry is not None:
+            sections.append(odometry)
     if result.imu_t_ns.size:
         vib = Section("Vibration")
         t = (result.imu_t_ns - result.imu_t_ns[0]) * 1e-9
