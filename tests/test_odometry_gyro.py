@@ -159,7 +159,7 @@ def test_eval_prints_the_fallbacks_by_reason(sim_recording: Path, sim_run: Path,
     doc = json.loads((sim_run / "run.json").read_text())
     doc["odometry"].update(predicted=3, lost=1, fallbacks={"no_consensus": 3, "few_temporal_matches": 1})
     (run / "run.json").write_text(json.dumps(doc))
-    res = CliRunner().invoke(app, ["eval", str(run), str(sim_recording)], env={"COLUMNS": "200"})
+    res = CliRunner().invoke(app, ["eval", str(run), "--truth", str(sim_recording)], env={"COLUMNS": "200"})
     assert res.exit_code == 0, res.output
     assert "4 of" in res.output and "no_consensus: 3, few_temporal_matches: 1" in res.output
 
@@ -177,5 +177,6 @@ def test_a_misplaced_imu_is_said_as_gyro_disagreement(sim_recording: Path, tmp_p
     doc = run_recording(sim_recording, tmp_path / "out", rig_path=tmp_path / "rig.yaml", config=cfg, progress=False)
     codes = {r["code"]: r for r in doc["warning_records"]}
     assert "odometry.gyro_prior_off" in codes, sorted(codes)
-    assert codes["odometry.gyro_disagrees"]["count"] >= 3
+    # three in a row: two said as disagreements, the third as the switch-off
+    assert codes["odometry.gyro_disagrees"]["count"] == 2 and codes["odometry.gyro_prior_off"]["count"] == 1
     assert doc["odometry"]["gyro_prior_frames"] == 3  # seeded until it was switched off
