@@ -125,6 +125,20 @@ def test_a_blank_frame_falls_back_with_a_code_and_no_information() -> None:
     assert fallback_counts(vo.steps) == {step.fallback.value: 1}
 
 
+def test_a_blank_frame_with_a_gyro_prior_takes_its_rotation() -> None:
+    seq = _sequence()
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
+    pairs = list(seq.pairs())
+    for p in pairs[:3]:
+        vo.update(*p)
+    t, left, right = pairs[3]
+    prior = cv2.Rodrigues(np.array([0.0, 0.02, 0.0]))[0]  # the left camera turned 1.15 deg about its y axis
+    step = vo.update(t, np.zeros_like(left), np.zeros_like(right), rotation_prior_left=prior)
+    assert step.status.value == "predicted" and step.source.value == "gyro"
+    left_motion = invert(seq.vehicle_from_left) @ step.previous_from_current @ seq.vehicle_from_left
+    assert _angle_deg(left_motion[:3, :3], prior) < 1e-6
+
+
 def test_failure_reasons_keep_their_text_and_carry_a_code() -> None:
     f = Failure(FallbackReason.NO_CONSENSUS, "RANSAC found no consensus")
     assert f == "RANSAC found no consensus" and reason_code(f) is FallbackReason.NO_CONSENSUS

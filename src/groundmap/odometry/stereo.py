@@ -29,7 +29,8 @@ Per frame ``t`` (both images rectified with :class:`~groundmap.stereo.rectify.St
 Failure behaviour (documented in docs/odometry.md): when a frame has too few inliers, too large a residual or
 an implausible speed (blank or textureless image, motion blur, occlusion), the motion comes from the external
 odometry trajectory if one was given and covers the stamps, else from the constant-velocity model (the last
-good motion, scaled to this frame's ``dt``); the step is flagged ``PREDICTED``, and ``LOST`` once more than
+good motion, scaled to this frame's ``dt``; its rotation replaced by the rotation prior when ``update`` got one,
+e.g. the gyro's); the step is flagged ``PREDICTED``, and ``LOST`` once more than
 ``max_predicted_frames`` frames in a row were predicted. A stamp gap longer than ``gap_factor`` nominal periods
 (a dropped frame) is flagged ``gap`` and the motion model used to seed tracking is scaled by ``dt``.
 Frames never raise for image content; only malformed inputs (shape, dtype, stamps going back) raise.
@@ -79,6 +80,7 @@ class MotionSource(StrEnum):
     VISUAL = "visual"
     EXTERNAL = "external"  # relative motion of the external odometry trajectory
     CONSTANT_VELOCITY = "constant_velocity"  # the last motion, scaled to this step's dt
+    GYRO = "gyro"  # the rotation prior (the gyro's) with the constant-velocity model's displacement
     NONE = "none"  # nothing to predict from yet: the vehicle is assumed to stand still
 
 
@@ -360,6 +362,8 @@ class StereoOdometry:
             promote = n_inliers < cfg.keyframe_inlier_ratio * key.X.shape[0] or self._last_flow_px >= min_flow_px
         else:
             cur_from_prev, source = self._fallback(prev.t_ns, t_ns, dt)
+            if prior is not None and source in (MotionSource.CONSTANT_VELOCITY, MotionSource.NONE):
+                cur_from_prev, source = step_guess, MotionSource.GYRO  # the measured rotation beats the model's
             self._seed_err_px = float("inf")  # no measured motion to trust the prediction by
             self._n_predicted += 1
             status = OdometryStatus.LOST if self._n_predicted > cfg.max_predicted_frames else OdometryStatus.PREDICTED
