@@ -5,6 +5,7 @@ the VO's own rate (rectification is shared with stereo matching in the pipeline 
 
     .venv/bin/python benchmarks/bench_odometry.py runs/tour              # a recording (e.g. groundmap simulate)
     .venv/bin/python benchmarks/bench_odometry.py runs/tour --frames 60  # the first 60 pairs only
+    .venv/bin/python benchmarks/bench_odometry.py runs/car --every 3     # every 3rd pair: longer steps
     .venv/bin/python benchmarks/bench_odometry.py                        # synthetic 640x480 sequence
     .venv/bin/python benchmarks/bench_odometry.py --quick                # tiny synthetic run (the smoke test)
     .venv/bin/python benchmarks/bench_odometry.py runs/gp --map          # also the merged point map's bars
@@ -248,6 +249,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("recording", nargs="?", type=Path, help="recording folder (default: a synthetic sequence)")
     ap.add_argument("--frames", type=int, default=None, help="use only the first N stereo pairs")
+    ap.add_argument("--every", type=int, default=1, help="use every N-th pair (a lower frame rate: longer steps)")
     ap.add_argument("--quick", action="store_true", help="tiny synthetic run for the smoke test")
     ap.add_argument("--map", action="store_true", help="merge truth-disparity clouds with the VO poses (sim runs)")
     ap.add_argument("--paper", action="store_true", help="a cached paper-profile recording (1600x1200, 7.5 Hz)")
@@ -262,13 +264,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows: list[Outcome] = []
         for profile, (scenario, duration_s) in PROFILES.items():
             rec = profile_recording(profile, scenario, args.duration_s or duration_s)
-            rows += run_one(rec, args.frames, args.against, False, f"{profile} {scenario}")
+            rows += run_one(rec, args.frames, args.against, False, f"{profile} {scenario}", every=args.every)
         print_table(rows)
         return 0
     if args.profile and args.recording is None:
         scenario, duration_s = PROFILES[args.profile]
         args.recording = profile_recording(args.profile, scenario, args.duration_s or duration_s)
-    run_one(args.recording, args.frames, args.against, args.map, None, quick=args.quick)
+    run_one(args.recording, args.frames, args.against, args.map, None, quick=args.quick, every=args.every)
     return 0
 
 
@@ -280,6 +282,7 @@ def run_one(
     label: str | None,
     *,
     quick: bool = False,
+    every: int = 1,
 ) -> list[Outcome]:
     """Benchmark the default configuration (and ``against``) on one recording (None: a synthetic sequence)."""
     truth: Trajectory | None
@@ -312,6 +315,7 @@ def run_one(
         rect, vehicle_from_left, truth = seq.rectification, seq.vehicle_from_left, seq.truth
         pairs = list(seq.pairs())
         what = f"synthetic {rect.size_px[0]}x{rect.size_px[1]}"
+    pairs = pairs[:: max(every, 1)]
     config = OdometryConfig()
     vo = StereoOdometry(rect, vehicle_from_left, config)
     gyro = gyro_for(rig, imu, config)
@@ -384,7 +388,7 @@ def run_one(
         )
         if truth is not None and len(pairs) > 2:
             print(f"  against: {kitti(truth, other.result())}")
-    if with_map and recording is not None:
+    if with_map and recording is not None and every == 1:  # the truth disparities are one per pair
         map_bars(recording, rect, vehicle_from_left, pairs, vo.result(), truth)
     return outcomes
 
