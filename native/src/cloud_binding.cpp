@@ -271,6 +271,20 @@ void bind_pointmap(py::module_& m) {
            py::arg("hi"), py::arg("merge"))
       .def("result", &pointmap_result)
       .def("take", &pointmap_take, py::arg("groups"))
+      .def("set_spill", &groundmap::PointMapCore::set_spill, py::arg("dir"), py::arg("after_adds"))
+      .def("spill_stats",
+           [](const groundmap::PointMapCore& core) {
+             const auto s = core.spill_stats();
+             py::dict d;
+             d["tiles"] = s.tiles;
+             d["tiles_spilled"] = s.tiles_spilled;
+             d["points_spilled"] = s.points_spilled;
+             d["spills"] = s.spills;
+             d["reloads"] = s.reloads;
+             d["bytes_written"] = s.bytes_written;
+             d["bytes_read"] = s.bytes_read;
+             return d;
+           })
       .def("__len__", &groundmap::PointMapCore::size)
       .def_property_readonly("n_cols", &groundmap::PointMapCore::n_cols);
 }

@@ -1,9 +1,12 @@
 #include "pointmap.hpp"
 
 #include <algorithm>
+#include <cerrno>
 #include <cmath>
+#include <cstdio>
 #include <limits>
 #include <numeric>
+#include <stdexcept>
 #if defined(__GLIBC__)
 #include <malloc.h>  // malloc_trim
 #endif
@@ -25,10 +28,151 @@ inline int64_t floor_i64(double x) {
 inline bool inside(const double* p, const double* lo, const double* hi) {
   return p[0] >= lo[0] && p[0] <= hi[0] && p[1] >= lo[1] && p[1] <= hi[1] && p[2] >= lo[2] && p[2] <= hi[2];
 }
+
+// A spill file's I/O error, in a form mapping/pointmap.py turns into OSError(errno, strerror, path): the run's
+// transaction then names the output and the system's reason in one line (a full disk is the user's to fix).
+[[noreturn]] void spill_error(int err, const std::string& path) {
+  throw std::runtime_error("groundmap.spill errno=" + std::to_string(err) + " " + path);
+}
+
+// freed tiles sit in the heap's free lists (glibc keeps small and medium chunks): they return to the system only
+// when trimmed, and a trim walks the free lists, so trim once every kTrimBytes of freed tiles, not per tile
+constexpr size_t kTrimBytes = size_t{32} << 20;
+
+inline void trim_heap() {
+#if defined(__GLIBC__)
+  malloc_trim(0);
+#endif
+}
+
+template <class T>
+size_t bytes_of(const std::vector<T>& v) {
+  return v.capacity() * sizeof(T);
+}
 }  // namespace
 
 PointMapCore::PointMapCore(double cell_m, double tile_m, double z_tolerance_m)
     : cell_m_(cell_m), tile_m_(tile_m), inv_tile_m_(1.0 / tile_m), z_tolerance_m_(z_tolerance_m) {}
+
+PointMapCore::~PointMapCore() {
+  for (const auto& kv : tiles_)
+    if (kv.second.spilled && kv.second.n_file > 0) std::remove(tile_path(kv.first).c_str());
+}
+
+void PointMapCore::set_spill(const std::string& dir, int64_t after_adds) {
+  if (after_adds < 0) throw std::invalid_argument("set_spill: after_adds must be >= 0");
+  if (after_adds > 0 && dir.empty()) throw std::invalid_argument("set_spill: a folder is needed to spill tiles");
+  bool any_spilled = false;
+  for (const auto& kv : tiles_) any_spilled = any_spilled || kv.second.spilled;
+  if (any_spilled && dir != spill_dir_) throw std::invalid_argument("set_spill: tiles are spilled in " + spill_dir_);
+  spill_dir_ = dir;
+  spill_after_ = after_adds;
+}
+
+PointMapCore::SpillStats PointMapCore::spill_stats() const {
+  SpillStats s = stats_;
+  s.tiles = static_cast<int64_t>(tiles_.size());
+  s.tiles_spilled = 0;
+  s.points_spilled = 0;
+  for (const auto& kv : tiles_)
+    if (kv.second.spilled) {
+      ++s.tiles_spilled;
+      s.points_spilled += kv.second.n_file;
+    }
+  return s;
+}
+
+std::string PointMapCore::tile_path(const Key& key) const {
+  return spill_dir_ + "/tile_" + std::to_string(key.first) + "_" + std::to_string(key.second) + ".bin";
+}
+
+void PointMapCore::read_tile(const Key& key, const Tile& t, std::vector<double>& xyz, std::vector<double>& w,
+                             std::vector<float>& A) const {
+  const size_t m = static_cast<size_t>(t.n_file), kf = static_cast<size_t>(t.n_file_cols);
+  const size_t k = static_cast<size_t>(n_cols_);
+  xyz.resize(3 * m);
+  w.resize(m);
+  A.resize(m * k);
+  if (m == 0) return;
+  const std::string path = tile_path(key);
+  std::FILE* f = std::fopen(path.c_str(), "rb");
+  if (f == nullptr) spill_error(errno, path);
+  std::vector<float> file_A;
+  std::vector<float>& dst = kf == k ? A : file_A;
+  dst.resize(m * kf);
+  const bool ok = std::fread(xyz.data(), sizeof(double), 3 * m, f) == 3 * m &&
+                  std::fread(w.data(), sizeof(double), m, f) == m &&
+                  (kf == 0 || std::fread(dst.data(), sizeof(float), m * kf, f) == m * kf);
+  const int err = ok ? 0 : (std::ferror(f) ? errno : EIO);  // a short read of our own file: EIO
+  std::fclose(f);
+  if (!ok) spill_error(err, path);
+  if (kf != k) {  // columns added while it was on disk (add_columns): NaN, as add_columns gives the tiles in RAM
+    std::fill(A.begin(), A.end(), std::numeric_limits<float>::quiet_NaN());
+    for (size_t i = 0; i < m; ++i) std::copy_n(&file_A[i * kf], kf, &A[i * k]);
+  }
+  stats_.bytes_read += static_cast<int64_t>(m * (4 * sizeof(double) + kf * sizeof(float)));
+}
+
+void PointMapCore::load(const Key& key, Tile& t) {
+  read_tile(key, t, t.xyz, t.w, t.A);
+  if (t.n_file > 0) std::remove(tile_path(key).c_str());  // rewritten whole when it is spilled again
+  t.spilled = false;
+  t.n_file = t.n_file_cols = 0;
+  t.last_used = adds_;
+  ++stats_.reloads;
+}
+
+void PointMapCore::spill(const Key& key, Tile& t) {
+  const size_t m = t.w.size(), k = static_cast<size_t>(n_cols_);
+  if (m > 0) {
+    const std::string path = tile_path(key);
+    std::FILE* f = std::fopen(path.c_str(), "wb");
+    if (f == nullptr) spill_error(errno, path);
+    bool ok = std::fwrite(t.xyz.data(), sizeof(double), 3 * m, f) == 3 * m &&
+              std::fwrite(t.w.data(), sizeof(double), m, f) == m &&
+              (k == 0 || std::fwrite(t.A.data(), sizeof(float), m * k, f) == m * k);
+    int err = ok ? 0 : errno;
+    if (std::fclose(f) != 0 && ok) {  // the buffered tail is written at the close: a full disk shows here
+      ok = false;
+      err = errno;
+    }
+    if (!ok) {
+      std::remove(path.c_str());
+      spill_error(err, path);
+    }
+    for (int d = 0; d < 3; ++d) {
+      t.lo[d] = std::numeric_limits<double>::infinity();
+      t.hi[d] = -std::numeric_limits<double>::infinity();
+    }
+    for (size_t i = 0; i < m; ++i)
+      for (int d = 0; d < 3; ++d) {
+        t.lo[d] = std::min(t.lo[d], t.xyz[3 * i + d]);
+        t.hi[d] = std::max(t.hi[d], t.xyz[3 * i + d]);
+      }
+    stats_.bytes_written += static_cast<int64_t>(m * (4 * sizeof(double) + k * sizeof(float)));
+  }
+  freed_since_trim_ += bytes_of(t.xyz) + bytes_of(t.w) + bytes_of(t.A);
+  std::vector<double>().swap(t.xyz);
+  std::vector<double>().swap(t.w);
+  std::vector<float>().swap(t.A);
+  t.spilled = true;
+  t.n_file = static_cast<int64_t>(m);
+  t.n_file_cols = static_cast<int64_t>(k);
+  ++stats_.spills;
+}
+
+void PointMapCore::spill_idle() {
+  if (spill_after_ <= 0) return;
+  for (auto& kv : tiles_) {
+    Tile& t = kv.second;
+    if (!t.spilled && adds_ - t.last_used >= spill_after_) spill(kv.first, t);
+  }
+  last_tile_ = nullptr;  // it may be on disk now
+  if (freed_since_trim_ >= kTrimBytes) {
+    trim_heap();
+    freed_since_trim_ = 0;
+  }
+}
 
 void PointMapCore::join_columns(const std::vector<double>& g_xyz, std::vector<int64_t>& cell, size_t n_map) const {
   // PointMap._cells: the map's points sorted by (column, z); each new point whose own cube (same column, same
@@ -71,6 +215,7 @@ void PointMapCore::add_columns(int64_t width) {
   const int64_t old = n_cols_, now = n_cols_ + width;
   for (auto& kv : tiles_) {
     Tile& t = kv.second;
+    if (t.spilled) continue;  // widened when read back (read_tile)
     const size_t n = t.w.size();
     std::vector<float> grown(n * static_cast<size_t>(now), std::numeric_limits<float>::quiet_NaN());
     for (size_t i = 0; i < n; ++i) std::copy_n(&t.A[i * old], old, &grown[i * now]);
@@ -85,6 +230,8 @@ void PointMapCore::append(const double* p, double w, const float* a) {
   if (last_tile_ == nullptr || key != last_key_) {  // runs of points share a tile: one map lookup per run
     last_tile_ = &tiles_[key];
     last_key_ = key;
+    if (last_tile_->spilled) load(key, *last_tile_);  // appended after its points, as in RAM
+    last_tile_->last_used = adds_;
   }
   Tile& t = *last_tile_;
   t.xyz.insert(t.xyz.end(), p, p + 3);
@@ -97,8 +244,11 @@ MergeCounts PointMapCore::add(const double* p, const double* w, const float* A, 
                               const double* hi, bool merge) {
   MergeCounts out;
   const int64_t k = n_cols_;
+  ++adds_;
+  last_tile_ = nullptr;  // a new add: the cached tile is looked up (and stamped) again
   if (!merge) {
     for (int64_t i = 0; i < n; ++i) append(p + 3 * i, w[i], A + i * k);
+    spill_idle();
     return out;
   }
   // 1. the map's points inside the box leave their tiles (the rest keep their order)
@@ -109,8 +259,16 @@ MergeCounts PointMapCore::add(const double* p, const double* w, const float* A, 
   for (int64_t tx = tx0; tx <= tx1; ++tx)
     for (auto it = tiles_.lower_bound({tx, ty0}); it != tiles_.end() && it->first.first == tx && it->first.second <= ty1;
          ++it) {
-      touched.push_back(&it->second);
-      room += it->second.w.size();
+      Tile& t = it->second;
+      if (t.spilled) {
+        // a spilled tile none of whose points is inside the box gives the merge nothing: it stays on disk
+        if (t.n_file == 0 || t.hi[0] < lo[0] || t.lo[0] > hi[0] || t.hi[1] < lo[1] || t.lo[1] > hi[1] ||
+            t.hi[2] < lo[2] || t.lo[2] > hi[2])
+          continue;
+        load(it->first, t);
+      }
+      touched.push_back(&t);
+      room += t.w.size();
     }
   std::vector<double> g_xyz, g_w;
   std::vector<float> g_A;
@@ -136,6 +294,7 @@ MergeCounts PointMapCore::add(const double* p, const double* w, const float* A, 
       }
       ++keep;
     }
+    if (keep != m) t.last_used = adds_;  // points left it: it is where the vehicle maps
     t.xyz.resize(3 * keep);
     t.w.resize(keep);
     t.A.resize(keep * static_cast<size_t>(k));
@@ -237,6 +396,7 @@ MergeCounts PointMapCore::add(const double* p, const double* w, const float* A, 
   }
   for (int64_t i = 0; i < n; ++i)
     if (!in_new[i]) append(p + 3 * i, w[i], A + i * k);
+  spill_idle();
   return out;
 }
 
@@ -247,10 +407,18 @@ void PointMapCore::result(std::vector<double>& xyz, std::vector<double>& w, std:
   xyz.reserve(3 * static_cast<size_t>(n_));
   w.reserve(static_cast<size_t>(n_));
   A.reserve(static_cast<size_t>(n_ * n_cols_));
+  std::vector<double> f_xyz, f_w;
+  std::vector<float> f_A;
   for (const auto& kv : tiles_) {
-    xyz.insert(xyz.end(), kv.second.xyz.begin(), kv.second.xyz.end());
-    w.insert(w.end(), kv.second.w.begin(), kv.second.w.end());
-    A.insert(A.end(), kv.second.A.begin(), kv.second.A.end());
+    const Tile* t = &kv.second;
+    Tile from_file;
+    if (t->spilled) {  // read from its file, left there
+      read_tile(kv.first, *t, from_file.xyz, from_file.w, from_file.A);
+      t = &from_file;
+    }
+    xyz.insert(xyz.end(), t->xyz.begin(), t->xyz.end());
+    w.insert(w.end(), t->w.begin(), t->w.end());
+    A.insert(A.end(), t->A.begin(), t->A.end());
   }
 }
 
@@ -258,12 +426,12 @@ void PointMapCore::take(double* xyz, float* count, const int64_t* c0, const int6
                         int64_t n_groups) {
   const int64_t k = n_cols_;
   // freed tiles sit in the heap's free lists inside the heap (the output arrays are new mappings): they return to
-  // the system only when trimmed, so trim every kTrimBytes of freed tiles (a trim walks the free lists: not per tile)
-  constexpr size_t kTrimBytes = size_t{32} << 20;
-  size_t freed = 0;
+  // the system only when trimmed (kTrimBytes); a spilled tile is read from its file, one tile at a time
+  size_t freed = freed_since_trim_;
   int64_t at = 0;
   for (auto it = tiles_.begin(); it != tiles_.end();) {
     Tile& t = it->second;
+    if (t.spilled) load(it->first, t);
     const int64_t m = static_cast<int64_t>(t.w.size());
     std::copy(t.xyz.begin(), t.xyz.end(), xyz + 3 * at);
     for (int64_t i = 0; i < m; ++i) count[at + i] = static_cast<float>(t.w[i]);  // numpy's astype(float32)
@@ -272,18 +440,15 @@ void PointMapCore::take(double* xyz, float* count, const int64_t* c0, const int6
       for (int64_t i = 0; i < m; ++i) std::copy_n(&t.A[i * k + c0[g]], width[g], dst + i * width[g]);
     }
     at += m;
-    freed += t.xyz.capacity() * sizeof(double) + t.w.capacity() * sizeof(double) + t.A.capacity() * sizeof(float);
+    freed += bytes_of(t.xyz) + bytes_of(t.w) + bytes_of(t.A);
     it = tiles_.erase(it);
-#if defined(__GLIBC__)
     if (freed >= kTrimBytes) {
-      malloc_trim(0);
+      trim_heap();
       freed = 0;
     }
-#endif
   }
-#if defined(__GLIBC__)
-  if (freed > 0) malloc_trim(0);
-#endif
+  if (freed > 0) trim_heap();
+  freed_since_trim_ = 0;
   n_ = 0;
   last_tile_ = nullptr;
 }

@@ -29,6 +29,7 @@ from collections import deque
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
@@ -108,6 +109,7 @@ class Pipeline:
         sensors: Iterable[Sensor],
         visnir_wavelengths_nm: npt.ArrayLike | None = None,
         on_warning: Callable[[str], None] | None = None,
+        spill_dir: Path | None = None,
     ) -> None:
         self.rig, self.config = rig, config or PipelineConfig()
         self.warnings = WarningLog(on_warning)
@@ -127,8 +129,17 @@ class Pipeline:
             if self.stereo
             else None
         )
+        # map.spill_tiles: the tiles the vehicle has left on disk (spill_dir: the run's staging folder; None: a
+        # temporary folder), removed at the finish or close
         self.point_map = (
-            PointMap(cell_m=cfg.map.merge_cell_m, z_tolerance_m=cfg.map.merge_z_tolerance_m) if self.stereo else None
+            PointMap(
+                cell_m=cfg.map.merge_cell_m,
+                z_tolerance_m=cfg.map.merge_z_tolerance_m,
+                spill_after_adds=cfg.map.spill_after_frames if cfg.map.spill_tiles else 0,
+                spill_dir=spill_dir,
+            )
+            if self.stereo
+            else None
         )
         self.thermal = ThermalStage(rig, cfg.fusion, self.warn) if Stage.THERMAL in used else None
         self.visnir = None
@@ -336,14 +347,17 @@ class Pipeline:
                     visnir_ndvi if visnir else None,
                 )
 
-    def close(self) -> None:
+    def close(self, *, keep_map: bool = False) -> None:
         """Stop the stereo worker (after its current pair); :meth:`finish` calls it, a caller that gives up on
-        a run should too. Queued messages are dropped."""
+        a run should too. Queued messages are dropped; the point map's spilled tiles too, unless ``keep_map``."""
         if self._worker is not None:
             self._worker.shutdown(wait=True, cancel_futures=True)
             self._worker = None
             self._queue.clear()
             self._jobs = 0
+        if self.point_map is not None and not keep_map:
+            self.point_map.close()  # the spilled tiles' files
+            self.point_map = None
 
     # ------------------------------------------------------------------ finish
     def finish(self) -> PipelineResult:
@@ -353,13 +367,15 @@ class Pipeline:
         try:
             self._drain(until_jobs=-1)
         finally:
-            self.close()
+            self.close(keep_map=True)
         if self.odometry is not None:
             self._advance(final=True)
         self._compensate_imu(None)
         trajectory, source = self._trajectory()
         self.stereo = self.odometry = None  # rectification maps, keyframe pyramids
         pm = self.point_map.take() if self.point_map is not None else None  # emptied as read: held once
+        if self.point_map is not None:
+            self.point_map.close()  # its spill folder, read out and empty
         self.point_map = None
         pts = pm.points_world if pm is not None else np.zeros((0, 3))
         attrs: dict[str, npt.NDArray[np.generic]] = dict(pm.attributes) if pm is not None else {}

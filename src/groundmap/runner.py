@@ -51,6 +51,8 @@ from groundmap.types import Sensor
 # The free-space pre-flight's estimate of a run's outputs (estimated_run_output_bytes).
 RUN_OUTPUT_BASE_BYTES = 16_000_000
 RUN_OUTPUT_BYTES_PER_S = 4_000_000
+#: The point map's spill folder in the run's staging root (map.spill_tiles), beside the staged output folder.
+SPILL_FOLDER = "map-tiles"
 
 # How a user finds a stream in a recording folder, for the error when a run needs one the recording lacks.
 _STREAM_NAMES = {Sensor.IMU: "IMU stream (imu0/data.csv)", Sensor.ODOMETRY: "external odometry (odom0/data.csv)"}
@@ -132,7 +134,8 @@ def run_recording(
     )
     with stage:
         return _run_staged(
-            rec, the_rig, use, cfg, stage.path, recording, out, progress, log, report, rig_source=rig_source
+            rec, the_rig, use, cfg, stage.path, recording, out, progress, log, report, rig_source=rig_source,
+            spill_dir=stage.root / SPILL_FOLDER,
         )
 
 
@@ -185,8 +188,11 @@ def _run_staged(
     report: ReportWriter | None,
     *,
     rig_source: str | None = None,
+    spill_dir: Path | None = None,
 ) -> dict[str, Any]:
-    """The run itself, writing into the staging folder ``work`` (``out`` is where it will be)."""
+    """The run itself, writing into the staging folder ``work`` (``out`` is where it will be). ``spill_dir``: where
+    the point map's spilled tiles go (beside ``work`` in the staging root: never part of the outputs, removed with
+    the staging folder on success, failure or interrupt)."""
     cfg.save(work / "config.yaml")
     pause_for_test("start")
     say = log or (lambda s: None)
@@ -196,6 +202,7 @@ def _run_staged(
         sensors=use,
         visnir_wavelengths_nm=rec.visnir_wavelengths_nm(),
         on_warning=lambda w: say(f"warning: {w}"),
+        spill_dir=spill_dir,
     )
     for issue in rec.issues:  # what the reader found (unpaired or unlisted images, outliers, gaps): said, counted
         if not issue.is_error:

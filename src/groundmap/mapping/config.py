@@ -28,6 +28,11 @@ class MapConfig:
       odometry's height drift (~4 mm a lap of the loop benchmark) merges into the cubes it has. 0 (the default):
       the paper's plain box grid. 0.02 bounds a looping run's map better (10 min / 1 min peak RSS 1.47x instead of
       1.56x) but costs ~1 mm of elevation error on the demo and ~12 % more CPU (docs/performance.md, Memory).
+      spill_tiles: keep only the point map's tiles near the vehicle in RAM: a 1 m tile that no merged frame has
+      touched for spill_after_frames frames is written to disk (the run's staging folder, removed with it) and read
+      back when a cloud reaches it again; the outputs are the same, the memory follows the ground near the vehicle,
+      not the whole map (a 10-minute loop: docs/performance.md, Memory). spill_after_frames: 15 is 2 s of the
+      paper's 7.5 Hz stereo, ~1.6 m of driving at 0.8 m/s: the tiles behind the vehicle's view.
       margin_m: border
     around the mapped area. corridor_half_width_m: half width of the driven corridor used for coverage figures.
     elevation_statistic: mean | max | min per cell.
@@ -36,6 +41,8 @@ class MapConfig:
     cell_m: float = 0.02
     merge_cell_m: float = 0.02
     merge_z_tolerance_m: float = 0.0
+    spill_tiles: bool = True
+    spill_after_frames: int = 15
     margin_m: float = 0.2
     elevation_statistic: ElevationStatistic = ElevationStatistic.MEAN
     corridor_half_width_m: float = 0.35
@@ -46,3 +53,7 @@ class MapConfig:
             raise ConfigError(f"map: cell_m and merge_cell_m must be > 0, got {self.cell_m}, {self.merge_cell_m}")
         if not self.merge_z_tolerance_m >= 0:
             raise ConfigError(f"map: merge_z_tolerance_m must be >= 0 (m), got {self.merge_z_tolerance_m}")
+        if isinstance(self.spill_after_frames, bool) or not (
+            isinstance(self.spill_after_frames, int) and self.spill_after_frames >= 1
+        ):
+            raise ConfigError(f"map: spill_after_frames must be an integer >= 1, got {self.spill_after_frames!r}")

@@ -32,12 +32,28 @@ covers (the box lies inside the new cloud's bounding box), so the cost of one ``
 new cloud, not on the size of the map. Cells use keys of 21 bits per axis: +-10 km from the world origin at 1 cm
 cells. The tiles live in the compiled core when it is built (``method="native"``: points of a tile in place,
 cells summed in one hash pass); ``method="numpy"`` is the reference, with the same points in the same order.
+
+**Spilled tiles** (native only; ``spill_after_adds``, config ``map.spill_tiles`` and ``map.spill_after_frames``): a
+tile that no merge has moved points out of or appended to for that many clouds is written to a file of the spill
+folder (``spill_dir``: the run's staging folder, or a temporary folder) and its memory freed; a merge whose overlap
+box reaches its points, or that appends to it, reads it back first. Its points keep their order, so every result is
+the one of the map kept in RAM, while the memory follows the tiles near the vehicle (the ground its clouds reach),
+not the whole map: a looping run keeps the laps' map on disk. :meth:`take` reads the spilled tiles back one at a
+time; :meth:`close` removes the folder (and a finalizer does, if nobody calls it).
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
+import os
+import re
+import shutil
+import tempfile
+import weakref
+from collections.abc import Iterator
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
@@ -76,6 +92,22 @@ class PointMapResult:
 _KEY_BITS = 21
 _KEY_HALF = 1 << (_KEY_BITS - 1)
 
+# the native core's spill I/O errors: "groundmap.spill errno=N PATH" (PointMapCore's spill_error)
+_SPILL_ERROR = re.compile(r"^groundmap\.spill errno=(?P<errno>\d+) (?P<path>.*)$")
+
+
+@contextlib.contextmanager
+def _spill_errors() -> Iterator[None]:
+    """The core's spill-file errors as the OSError they are (a full disk: the run names its output and the reason)."""
+    try:
+        yield
+    except RuntimeError as err:
+        m = _SPILL_ERROR.match(str(err))
+        if m is None:
+            raise
+        code = int(m["errno"])
+        raise OSError(code, os.strerror(code), m["path"]) from None
+
 
 @dataclass
 class _Tile:
@@ -91,6 +123,9 @@ class PointMap:
     tile_m: edge of the storage tiles (a performance knob only; results do not depend on it).
     method: "native" (tiles in the compiled core), "numpy" (the reference) or "auto" (native when built): the
     same points in the same order, means equal to float64 rounding.
+    spill_after_adds: native only; > 0 writes a tile to disk once that many :meth:`add` calls have left it alone
+    (read back when touched again: the same results, see the module docs). spill_dir: the folder for its files
+    (created if missing, and then removed by :meth:`close`); None: a new temporary folder.
     """
 
     def __init__(
@@ -100,6 +135,8 @@ class PointMap:
         z_tolerance_m: float = 0.0,
         tile_m: float = 1.0,
         method: Literal["auto", "native", "numpy"] = "auto",
+        spill_after_adds: int = 0,
+        spill_dir: str | Path | None = None,
     ) -> None:
         if not (np.isfinite(cell_m) and cell_m > 0):
             raise InputError(f"PointMap: cell_m must be a positive length in m, got {cell_m!r}")
@@ -125,9 +162,45 @@ class PointMap:
         self._core: Any = (
             native.core().PointMapCore(self.cell_m, self.tile_m, self.z_tolerance_m) if method == "native" else None
         )
+        if isinstance(spill_after_adds, bool) or not isinstance(spill_after_adds, int) or spill_after_adds < 0:
+            raise InputError(f"PointMap: spill_after_adds must be an integer >= 0, got {spill_after_adds!r}")
+        self.spill_dir: Path | None = None
+        self._spill_cleanup: weakref.finalize[Any, PointMap] | None = None
+        if spill_after_adds > 0 and self._core is not None:
+            if spill_dir is None:
+                self.spill_dir = Path(tempfile.mkdtemp(prefix="groundmap-map-tiles-"))
+                owned = True
+            else:
+                self.spill_dir = Path(spill_dir)
+                owned = not self.spill_dir.exists()
+                self.spill_dir.mkdir(parents=True, exist_ok=True)
+            if owned:  # the files go with the core (its destructor); the folder with this
+                self._spill_cleanup = weakref.finalize(self, shutil.rmtree, self.spill_dir, ignore_errors=True)
+            self._core.set_spill(str(self.spill_dir), spill_after_adds)
 
     def __len__(self) -> int:
         return len(self._core) if self._core is not None else self._n
+
+    def spill_stats(self) -> dict[str, int]:
+        """Tiles now (``tiles``, ``tiles_spilled``, ``points_spilled``) and since the start (``spills``,
+        ``reloads``, ``bytes_written``, ``bytes_read``); all 0 without spilling."""
+        if self._core is None:
+            keys = ("tiles_spilled", "points_spilled", "spills", "reloads", "bytes_written", "bytes_read")
+            return {"tiles": len(self._tiles), **dict.fromkeys(keys, 0)}
+        return {str(k): int(v) for k, v in self._core.spill_stats().items()}
+
+    def close(self) -> None:
+        """Stop spilling and remove the spill folder (when this made it); the map itself is kept only if nothing
+        was spilled. For the end of a run: after :meth:`take`, or when it gives up."""
+        if self._core is not None and self.spill_dir is not None:
+            if self._core.spill_stats()["tiles_spilled"] == 0:
+                self._core.set_spill("", 0)
+            else:  # files about to go: the map is gone with them
+                self._core = native.core().PointMapCore(self.cell_m, self.tile_m, self.z_tolerance_m)
+                self._core.add_columns(self._n_cols)
+                self._lo, self._hi = np.full(3, np.inf), np.full(3, -np.inf)
+        if self._spill_cleanup is not None:
+            self._spill_cleanup()
 
     @property
     def attribute_names(self) -> tuple[str, ...]:
@@ -208,7 +281,8 @@ class PointMap:
         self._hi = np.maximum(self._hi, hi_new)
         if self._core is not None:
             merge = not (n_before == 0 or np.any(lo > hi))
-            n_map, n_new, n_cells = self._core.add(p, w, A, lo, hi, merge)
+            with _spill_errors():
+                n_map, n_new, n_cells = self._core.add(p, w, A, lo, hi, merge)
             return MergeStats(p.shape[0], n_before, len(self), int(n_map), int(n_new), int(n_cells))
         if n_before == 0 or np.any(lo > hi):
             self._distribute(p, w, A)
@@ -347,7 +421,8 @@ class PointMap:
     def result(self) -> PointMapResult:
         """The map: (N, 3) float64 world points and float32 attributes (plus ``count``, the raw points per point)."""
         if self._core is not None:
-            xyz, w, A = self._core.result()
+            with _spill_errors():
+                xyz, w, A = self._core.result()
         else:
             tiles = [self._tiles[k] for k in sorted(self._tiles)]
             xyz = np.concatenate([t.xyz for t in tiles]) if tiles else np.zeros((0, 3))
@@ -369,7 +444,8 @@ class PointMap:
         """
         groups = [(c0, width) for c0, width, _ in self._columns.values()]
         if self._core is not None:
-            xyz, count, cols = self._core.take(groups)
+            with _spill_errors():
+                xyz, count, cols = self._core.take(groups)
         else:
             n = self._n
             xyz = np.empty((n, 3))
