@@ -5,6 +5,8 @@
     .venv/bin/python benchmarks/bench_memory.py --quick                 # 3 s, not cached (the CI smoke test)
     .venv/bin/python benchmarks/bench_memory.py --json mem.json
     .venv/bin/python benchmarks/bench_memory.py --base-recording ~/.cache/groundmap/bench_memory/loop_demo_60s_seed7_X
+    .venv/bin/python benchmarks/bench_memory.py --set map.spill_tiles=false     # the map kept whole in RAM
+    .venv/bin/python benchmarks/bench_memory.py --recording REC [REC ...]       # other recordings (a straight run)
 
 The ground is the simulator's ``loop`` scenario (laps of a 4 m circle on grass, demo profile): after the first lap
 every run maps the same area, so a peak that still grows with the minutes grows with time, not with the map. A
@@ -115,9 +117,10 @@ def replay(base: Path, out: Path, duration_s: float) -> Path:
     return out
 
 
-def _run_child(rec: Path, out: Path) -> tuple[float, float, float]:
+def _run_child(rec: Path, out: Path, settings: list[str]) -> tuple[float, float, float]:
     """`groundmap run` in a child process: (wall s, CPU s, peak RSS MiB) of that process alone."""
     cmd = [sys.executable, "-m", "groundmap.cli.main", "run", str(rec), "--out", str(out), "-q"]
+    cmd += [arg for s in settings for arg in ("--set", s)]
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     assert proc.stderr is not None
@@ -135,11 +138,11 @@ def mapped_area_m2(out: Path) -> float:
         return float(np.count_nonzero(np.isfinite(src.read(1)))) * cell_m2
 
 
-def measure(rec: Path, tmp: Path, *, keep: Path | None = None) -> dict[str, Any]:
+def measure(rec: Path, tmp: Path, *, keep: Path | None = None, settings: list[str] | None = None) -> dict[str, Any]:
     out = (keep if keep is not None else tmp) / f"run_{rec.name}"
     if keep is not None:
         shutil.rmtree(out, ignore_errors=True)  # a kept run of an earlier call: `groundmap run` refuses to mix
-    wall, cpu, rss = _run_child(rec, out)
+    wall, cpu, rss = _run_child(rec, out, settings or [])
     doc = json.loads((out / "run.json").read_text(encoding="utf-8"))
     minutes = float(doc["recording_duration_s"]) / 60.0
     area = mapped_area_m2(out)
@@ -156,6 +159,7 @@ def measure(rec: Path, tmp: Path, *, keep: Path | None = None) -> dict[str, Any]
         "mb_per_mapped_m2": mb / area if area > 0 else None,
         "map_points": int(doc["map_points"]),
         "time_s": doc["time_s"],
+        "settings": settings or [],
     }
 
 
@@ -171,12 +175,28 @@ def main(argv: list[str] | None = None) -> int:
         help="a simulated loop recording (demo profile, >= one lap) to replay instead of the cached or simulated one",
     )
     ap.add_argument("--keep", type=Path, help="keep each run's outputs in this folder (run_NAME), for analysis")
+    ap.add_argument(
+        "--set",
+        dest="settings",
+        action="append",
+        default=[],
+        metavar="SECTION.KEY=VALUE",
+        help="passed to each `groundmap run` (repeatable): e.g. map.spill_tiles=false for the map kept in RAM",
+    )
+    ap.add_argument(
+        "--recording",
+        type=Path,
+        nargs="+",
+        help="measure these recordings instead of the loop's laps (e.g. a straight run: area in proportion to time)",
+    )
     args = ap.parse_args(argv)
     tmp = Path(tempfile.mkdtemp(prefix="bench_memory_"))
     runs: list[dict[str, Any]] = []
     try:
         if args.quick:
             recs = [_base(args.seed, 3.0, tmp)]
+        elif args.recording:
+            recs = [r.expanduser().resolve() for r in args.recording]
         else:
             cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_memory"
             cache.mkdir(parents=True, exist_ok=True)
@@ -191,7 +211,7 @@ def main(argv: list[str] | None = None) -> int:
             recs = [replay(base, laps_dir / f"{base.name}_laps_{m:g}min", m * 60.0) for m in sorted(args.minutes)]
         for rec in recs:
             load = os.getloadavg()[0]
-            row = measure(rec, tmp, keep=args.keep)
+            row = measure(rec, tmp, keep=args.keep, settings=args.settings)
             row["load_average_before"] = load
             runs.append(row)
             area = row["mapped_area_m2"]
@@ -203,7 +223,8 @@ def main(argv: list[str] | None = None) -> int:
             )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
-    result: dict[str, Any] = {"scenario": "loop", "profile": "demo", "seed": args.seed, "runs": runs}
+    scenario = "recordings" if args.recording else "loop"
+    result: dict[str, Any] = {"scenario": scenario, "profile": "demo", "seed": args.seed, "runs": runs}
     if len(runs) > 1:
         a, b = runs[0], runs[-1]
         d_min = b["recorded_min"] - a["recorded_min"]
@@ -212,9 +233,11 @@ def main(argv: list[str] | None = None) -> int:
         result["slope_mb_per_added_min"] = d_mb / d_min
         result["added_area_m2"] = d_area
         result["peak_ratio_longest_to_shortest"] = b["peak_rss_mib"] / a["peak_rss_mib"]
+        result["mb_per_added_m2"] = d_mb / d_area if d_area > 0 else None
         print(
             f"{a['recorded_min']:g} -> {b['recorded_min']:g} min: peak x{result['peak_ratio_longest_to_shortest']:.2f}"
             f", {result['slope_mb_per_added_min']:+.1f} MB per added minute, mapped area {d_area:+.1f} m^2"
+            + (f" ({result['mb_per_added_m2']:+.2f} MB per added m^2)" if d_area > 0 else "")
         )
     if args.json is not None:
         args.json.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")

@@ -7,12 +7,17 @@ import errno
 import gc
 import os
 import shutil
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from groundmap import native
+from groundmap.atomic import STAGING_TAG
+from groundmap.cli.main import main
 from groundmap.errors import ConfigError, InputError
 from groundmap.mapping.config import MapConfig
 from groundmap.mapping.pointmap import PointMap, PointMapResult
@@ -131,7 +136,7 @@ def test_a_full_disk_while_spilling_is_enospc(tmp_path: Path) -> None:
     clouds = _clouds(12)
     for tx in range(-5, 6):  # every tile's file is a full disk
         for ty in range(-5, 6):
-            os.symlink("/dev/full", folder / f"tile_{tx}_{ty}.bin")
+            (folder / f"tile_{tx}_{ty}.bin").symlink_to("/dev/full")
     with pytest.raises(OSError) as got:
         _fill(pm, clouds[1:])
     assert got.value.errno == errno.ENOSPC
@@ -142,3 +147,61 @@ def test_bad_spill_settings_are_refused() -> None:
         PointMap(0.02, spill_after_adds=-1)
     with pytest.raises(ConfigError, match="spill_after_frames must be an integer >= 1"):
         MapConfig(spill_after_frames=0)
+
+
+# ------------------------------------------------------------------------------------ in a run (the transaction)
+NO_FIGURES = ["--set", "run.figures=false"]
+SPILL_EVERY_FRAME = ["--set", "map.spill_after_frames=1"]  # a 2 s run spills: tiles left for one frame go
+
+
+def test_a_run_spilling_every_frame_writes_the_same_outputs(sim_recording: Path, tmp_path: Path) -> None:
+    outs = {}
+    for name, extra in (("ram", ["--set", "map.spill_tiles=false"]), ("spill", SPILL_EVERY_FRAME)):
+        outs[name] = tmp_path / name
+        assert main(["run", str(sim_recording), "--out", str(outs[name]), "-q", *NO_FIGURES, *extra]) == 0
+    for f in ["cloud.ply", *(f"layers/{p.name}" for p in (outs["ram"] / "layers").glob("*.tif"))]:
+        assert (outs["spill"] / f).read_bytes() == (outs["ram"] / f).read_bytes(), f
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ram", "spill"]  # no staging folder, no spill folder
+
+
+def test_a_full_disk_while_spilling_in_a_run_gives_one_line_and_leaves_nothing(
+    sim_recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real_add = PointMap.add
+
+    def add_to_a_full_disk(self: PointMap, *args: object, **kwargs: object) -> object:
+        assert self.spill_dir is not None and self.spill_dir.parent.name.startswith(".run.groundmap-staging-")
+        if not any(self.spill_dir.iterdir()):  # every tile's file is a full disk
+            for tx in range(-10, 11):
+                for ty in range(-10, 11):
+                    (self.spill_dir / f"tile_{tx}_{ty}.bin").symlink_to("/dev/full")
+        return real_add(self, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(PointMap, "add", add_to_a_full_disk)
+    out = tmp_path / "run"
+    code = main(["run", str(sim_recording), "--out", str(out), "-q", *NO_FIGURES, *SPILL_EVERY_FRAME])
+    err = capsys.readouterr().err
+    assert (code, err) == (1, f"groundmap: error: {out}: cannot write (No space left on device)\n")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_an_interrupted_run_leaves_no_spilled_tile(sim_recording: Path, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    env = {**os.environ, "GROUNDMAP_TEST_PAUSE_AT": "loop"}
+    cmd = [sys.executable, "-m", "groundmap.cli.main", "run", str(sim_recording), "--out", str(out), "-q"]
+    proc = subprocess.Popen(
+        [*cmd, *NO_FIGURES, *SPILL_EVERY_FRAME], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True
+    )
+    assert proc.stderr is not None
+    try:
+        line = proc.stderr.readline()
+        assert line == "groundmap: test pause at loop\n", line + proc.stderr.read()
+        tiles = tmp_path / f".run{STAGING_TAG}{proc.pid}" / "map-tiles"
+        assert any(tiles.glob("tile_*.bin")), "half the run fed: tiles are spilled"
+        proc.send_signal(signal.SIGINT)
+        assert (proc.wait(timeout=60), proc.stderr.read()) == (130, "groundmap: interrupted, nothing written\n")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert list(tmp_path.iterdir()) == []

@@ -133,9 +133,20 @@ def run_recording(
         what="run",
     )
     with stage:
+        spill_dir = stage.root / SPILL_FOLDER  # beside the staged output: removed with the staging folder
         return _run_staged(
-            rec, the_rig, use, cfg, stage.path, recording, out, progress, log, report, rig_source=rig_source,
-            spill_dir=stage.root / SPILL_FOLDER,
+            rec,
+            the_rig,
+            use,
+            cfg,
+            stage.path,
+            recording,
+            out,
+            progress,
+            log,
+            report,
+            rig_source=rig_source,
+            spill_dir=spill_dir,
         )
 
 
