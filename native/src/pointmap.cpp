@@ -86,31 +86,38 @@ std::string PointMapCore::tile_path(const Key& key) const {
   return spill_dir_ + "/tile_" + std::to_string(key.first) + "_" + std::to_string(key.second) + ".bin";
 }
 
+void PointMapCore::read_file(const Key& key, const Tile& t, double* xyz, std::vector<double>& w,
+                             std::vector<float>& A_file) const {
+  const size_t m = static_cast<size_t>(t.n_file), kf = static_cast<size_t>(t.n_file_cols);
+  w.resize(m);
+  A_file.resize(m * kf);
+  if (m == 0) return;
+  const std::string path = tile_path(key);
+  std::FILE* f = std::fopen(path.c_str(), "rb");
+  if (f == nullptr) spill_error(errno, path);
+  const bool ok = std::fread(xyz, sizeof(double), 3 * m, f) == 3 * m &&
+                  std::fread(w.data(), sizeof(double), m, f) == m &&
+                  (kf == 0 || std::fread(A_file.data(), sizeof(float), m * kf, f) == m * kf);
+  const int err = ok ? 0 : (std::ferror(f) ? errno : EIO);  // a short read of our own file: EIO
+  std::fclose(f);
+  if (!ok) spill_error(err, path);
+  stats_.bytes_read += static_cast<int64_t>(m * (4 * sizeof(double) + kf * sizeof(float)));
+}
+
 void PointMapCore::read_tile(const Key& key, const Tile& t, std::vector<double>& xyz, std::vector<double>& w,
                              std::vector<float>& A) const {
   const size_t m = static_cast<size_t>(t.n_file), kf = static_cast<size_t>(t.n_file_cols);
   const size_t k = static_cast<size_t>(n_cols_);
   xyz.resize(3 * m);
-  w.resize(m);
-  A.resize(m * k);
-  if (m == 0) return;
-  const std::string path = tile_path(key);
-  std::FILE* f = std::fopen(path.c_str(), "rb");
-  if (f == nullptr) spill_error(errno, path);
-  std::vector<float> file_A;
-  std::vector<float>& dst = kf == k ? A : file_A;
-  dst.resize(m * kf);
-  const bool ok = std::fread(xyz.data(), sizeof(double), 3 * m, f) == 3 * m &&
-                  std::fread(w.data(), sizeof(double), m, f) == m &&
-                  (kf == 0 || std::fread(dst.data(), sizeof(float), m * kf, f) == m * kf);
-  const int err = ok ? 0 : (std::ferror(f) ? errno : EIO);  // a short read of our own file: EIO
-  std::fclose(f);
-  if (!ok) spill_error(err, path);
-  if (kf != k) {  // columns added while it was on disk (add_columns): NaN, as add_columns gives the tiles in RAM
-    std::fill(A.begin(), A.end(), std::numeric_limits<float>::quiet_NaN());
-    for (size_t i = 0; i < m; ++i) std::copy_n(&file_A[i * kf], kf, &A[i * k]);
+  if (kf == k) {
+    read_file(key, t, xyz.data(), w, A);
+    return;
   }
-  stats_.bytes_read += static_cast<int64_t>(m * (4 * sizeof(double) + kf * sizeof(float)));
+  std::vector<float> file_A;
+  read_file(key, t, xyz.data(), w, file_A);
+  // columns added while it was on disk (add_columns): NaN, as add_columns gives the tiles in RAM
+  A.assign(m * k, std::numeric_limits<float>::quiet_NaN());
+  for (size_t i = 0; i < m; ++i) std::copy_n(&file_A[i * kf], kf, &A[i * k]);
 }
 
 void PointMapCore::load(const Key& key, Tile& t) {
@@ -429,9 +436,28 @@ void PointMapCore::take(double* xyz, float* count, const int64_t* c0, const int6
   // the system only when trimmed (kTrimBytes); a spilled tile is read from its file, one tile at a time
   size_t freed = freed_since_trim_;
   int64_t at = 0;
+  std::vector<double> file_w;  // a spilled tile's weights and attributes, read straight from its file: buffers
+  std::vector<float> file_A;   // reused from tile to tile, no tile allocated and freed again in the heap
   for (auto it = tiles_.begin(); it != tiles_.end();) {
     Tile& t = it->second;
-    if (t.spilled) load(it->first, t);
+    if (t.spilled) {
+      const int64_t m = t.n_file, kf = t.n_file_cols;
+      read_file(it->first, t, xyz + 3 * at, file_w, file_A);
+      for (int64_t i = 0; i < m; ++i) count[at + i] = static_cast<float>(file_w[i]);
+      for (int64_t g = 0; g < n_groups; ++g) {  // columns added since it was written (>= kf): NaN
+        float* dst = attrs[g] + at * width[g];
+        for (int64_t i = 0; i < m; ++i)
+          for (int64_t j = 0; j < width[g]; ++j) {
+            const int64_t c = c0[g] + j;
+            dst[i * width[g] + j] = c < kf ? file_A[i * kf + c] : std::numeric_limits<float>::quiet_NaN();
+          }
+      }
+      if (m > 0) std::remove(tile_path(it->first).c_str());
+      ++stats_.reloads;
+      at += m;
+      it = tiles_.erase(it);
+      continue;
+    }
     const int64_t m = static_cast<int64_t>(t.w.size());
     std::copy(t.xyz.begin(), t.xyz.end(), xyz + 3 * at);
     for (int64_t i = 0; i < m; ++i) count[at + i] = static_cast<float>(t.w[i]);  // numpy's astype(float32)

@@ -75,6 +75,8 @@ class PointMapCore {
   using Key = std::pair<int64_t, int64_t>;
   void append(const double* p, double w, const float* a);
   std::string tile_path(const Key& key) const;
+  // a spilled tile's file as written: xyz (3 n_file) into `xyz`, weights and its n_file_cols attribute columns
+  void read_file(const Key& key, const Tile& t, double* xyz, std::vector<double>& w, std::vector<float>& A_file) const;
   // a spilled tile's points from its file, widened to n_cols_ columns with NaN (the columns added since)
   void read_tile(const Key& key, const Tile& t, std::vector<double>& xyz, std::vector<double>& w,
                  std::vector<float>& A) const;
