@@ -18,8 +18,9 @@ the VO's own rate (rectification is shared with stereo matching in the pipeline 
 paper's 4 s ``grass-to-paved``, the car's 10 s ``road``); ``--all``: every profile in turn, then one table.
 
 Parts: the CPU time of each part of ``update`` (:data:`PARTS`: pyramids, features, stereo matching, temporal
-tracking, RANSAC, refinement, the information measure, the rest), measured by wrapping the odometry's functions
-for the timed configuration only (exclusive: a part's time excludes the parts it calls), in ms per frame.
+tracking, RANSAC, refinement, the information measure, the windowed adjustment when on, the rest), measured by
+wrapping the odometry's functions for the timed configuration only (exclusive: a part's time excludes the parts it
+calls), in ms per frame.
 
 Gyro: when the recording has an IMU and ``OdometryConfig().gyro.prior`` (the pipeline's rule), its gyro predicts
 the rotation between frames (:class:`~groundmap.odometry.gyro.GyroPrior`); ``--against gyro.prior=false`` runs
@@ -65,6 +66,7 @@ from groundmap.odometry import OdometryConfig, StereoOdometry, SyntheticSequence
 from groundmap.odometry.features import Pyramid
 from groundmap.odometry.gyro import GyroPrior
 from groundmap.odometry.health import fallback_counts
+from groundmap.odometry.window import SlidingWindowBA
 from groundmap.rig import Rig
 from groundmap.stereo.rectify import StereoRectification
 from groundmap.types import ImuSeries
@@ -76,13 +78,14 @@ PROFILES = {"demo": ("tour", 25.0), "paper": ("grass-to-paved", 4.0), "car": ("r
 #: no longer has is reported as missing (the smoke test then fails: the table must follow the code).
 PARTS: tuple[tuple[str, object, str], ...] = (
     ("pyramids", Pyramid, "build"),
-    ("features", stereo_mod, "detect_bucketed"),
+    ("features", stereo_mod, "detect_scored"),
     ("stereo", StereoOdometry, "_stereo_features"),
     ("temporal", StereoOdometry, "_visual"),
     ("RANSAC", stereo_mod, "ransac_pnp"),
     ("refinement", stereo_mod, "refine_stereo"),
     ("refinement", stereo_mod, "refine_two_view"),
     ("information", stereo_mod, "motion_information"),
+    ("window", SlidingWindowBA, "optimize"),
 )
 
 

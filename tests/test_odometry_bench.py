@@ -11,7 +11,7 @@ import pytest
 from conftest import load_benchmark
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_odometry.py"
-PARTS = ("pyramids", "features", "stereo", "temporal", "RANSAC", "refinement", "information", "other")
+PARTS = ("pyramids", "features", "stereo", "temporal", "RANSAC", "refinement", "information", "window", "other")
 
 
 def test_the_odometry_benchmark_runs_in_quick_mode(capsys: pytest.CaptureFixture[str]) -> None:
