@@ -3,7 +3,8 @@
 The fixtures were made from main before the refactor of issue 14 (commit caa26df) and re-made once by issue 15,
 whose native matcher, odometry and VIS-NIR changes alter the outputs on purpose (docs/performance.md gives the
 accuracy before and after), and again by issue 18, whose carried tracks, back checks and gyro prior move the
-trajectory by 1.4 mm (demo) and 15 mm (tour) with the same changes detected (docs/odometry.md), with ``python tests/regression_snapshot.py RUN_DIR tests/data/regression/NAME.npz``:
+trajectory by 1-2 mm (demo) and 15 mm (tour) with the same changes detected (docs/odometry.md), with
+``python tests/regression_snapshot.py RUN_DIR tests/data/regression/NAME.npz``:
 
 - ``demo_seed7.npz``: ``groundmap demo`` (grass-to-paved, 14 s, demo profile, seed 7);
 - ``tour40_seed3.npz``: ``groundmap simulate REC --scenario tour --duration-s 40 --seed 3`` then

@@ -657,7 +657,10 @@ class StereoOdometry:
             H = stereo_homography(plane[0], plane[1], self._K, self._B, self._doffs)
             if self._stereo_seed_err_px < cfg.klt_single_level_seed_px:
                 levels = 0  # the plane predicted the last keyframe's matches to a fraction of the window
-            warp = _warped_windows if levels == 0 and not cfg.stereo_back_check else _warped
+            # one level: only the windows KLT reads need warping. The back check tracks into that mosaic too: a
+            # track that comes back within max_fb_error_px reads only its own tile, one that does not is dropped
+            # whatever it read (paper profile: the full warp for the back checks cost 1.3x the odometry)
+            warp = _warped_windows if levels == 0 else _warped
             src, start = warp(frame.left, H, pts)
             # the plane maps each feature onto the right image (the disparity line ignores the ground's roll)
             guess = _homography_map(H, pts)
@@ -793,8 +796,8 @@ class StereoOdometry:
             # the ground patches deform between frames (perspective): track from the keyframe images warped by
             # the ground-plane homography of the predicted motion, so windows are compared undistorted
             Hl, Hr = ground_homographies(guess, key.plane[0], key.plane[1], self._K, self._B, self._doffs)
-            # one level and no back-track into the warped image: only the windows KLT reads need warping
-            warp = _warped_windows if levels == 0 and not cfg.temporal_back_check else _warped
+            # one level: only the windows KLT reads need warping (the back check as in stereo matching)
+            warp = _warped_windows if levels == 0 else _warped
             src_l, start_l = warp(key.left, Hl, key.uv_left)
             src_r, start_r = warp(key.right, Hr, key.uv_right)
         uvl, ok_l = klt(src_l, cur.left, start_l, seed_l, levels)
