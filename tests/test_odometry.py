@@ -19,7 +19,7 @@ from groundmap.odometry import (
     StereoOdometry,
     SyntheticSequence,
 )
-from groundmap.odometry.features import Pyramid, detect_bucketed, klt
+from groundmap.odometry.features import Pyramid, detect_scored, klt
 from groundmap.odometry.motion import (
     apply,
     project_stereo,
@@ -198,11 +198,11 @@ def test_malformed_inputs_raise_input_errors(seq, pairs) -> None:
 def test_detection_keeps_one_corner_per_bucket_and_none_on_a_blank_image() -> None:
     rng = np.random.default_rng(0)
     img = (rng.random((96, 128)) * 255).astype(np.uint8)
-    pts = detect_bucketed(img, 16, 4, 1e-4, 0.0)
+    pts = detect_scored(img, 16, 4, 1e-4, 0.0)[0]
     assert pts.shape == (6 * 8, 2) and pts.dtype == np.float32
     buckets = set(map(tuple, (pts // 16).astype(int).tolist()))
     assert len(buckets) == 48
-    assert detect_bucketed(np.zeros((96, 128), np.uint8), 16, 4, 1e-4, 0.0).shape == (0, 2)
+    assert detect_scored(np.zeros((96, 128), np.uint8), 16, 4, 1e-4, 0.0)[0].shape == (0, 2)
 
 
 def test_klt_finds_a_known_subpixel_shift() -> None:
@@ -332,8 +332,8 @@ def test_two_view_adjustment_removes_the_pitch_bias_that_noisy_keyframe_points_c
 def test_detection_on_a_pyramid_level_keeps_the_bucket_grid_in_full_resolution_pixels() -> None:
     rng = np.random.default_rng(7)
     img = cv2.GaussianBlur((rng.random((192, 256)) * 255).astype(np.uint8), (0, 0), 1.0)
-    full = detect_bucketed(img, 16, 8, 1e-4, 0.0)
-    coarse = detect_bucketed(img, 16, 8, 1e-4, 0.0, level=1)
+    full = detect_scored(img, 16, 8, 1e-4, 0.0)[0]
+    coarse = detect_scored(img, 16, 8, 1e-4, 0.0, level=1)[0]
     assert coarse.shape == full.shape == (12 * 16, 2)
     assert np.all(coarse % 2 == 0)  # pyrDown pixel j is centred on full-resolution pixel 2 j
     assert set(map(tuple, (coarse // 16).astype(int).tolist())) == set(map(tuple, (full // 16).astype(int).tolist()))
@@ -345,7 +345,7 @@ def test_warping_only_the_klt_windows_tracks_like_warping_the_whole_image() -> N
     img = np.clip(128 + 3 * (base - base.mean()), 0, 255).astype(np.uint8)
     H = np.array([[1.02, 0.01, -2.5], [0.002, 1.05, 6.0], [1e-5, 1.5e-4, 1.0]])
     moved = cv2.warpPerspective(img, H, (320, 240), flags=cv2.INTER_LINEAR)
-    pts = detect_bucketed(img, 16, 24, 1e-4, 0.0)
+    pts = detect_scored(img, 16, 24, 1e-4, 0.0)[0]
     src, dst = Pyramid.build(img, 7, 0), Pyramid.build(moved, 7, 0)
     full, start_full = _warped(src, H, pts)
     tiles, start_tiles = _warped_windows(src, H, pts)
@@ -398,7 +398,7 @@ def test_tracks_keep_their_ids_across_keyframes_and_new_corners_fill_only_empty_
 def test_a_dark_frame_still_gives_features_and_is_measured(seq, pairs) -> None:
     # 6 % exposure (mean grey 7): Shi-Tomasi scores drop ~300x, below the old absolute threshold (1e-4) everywhere
     dark = [(t, (left * 0.06).astype(np.uint8), (right * 0.06).astype(np.uint8)) for t, left, right in pairs[:6]]
-    old = detect_bucketed(dark[0][1], 16, 8, 1e-4, 0.002)
+    old = detect_scored(dark[0][1], 16, 8, 1e-4, 0.002)[0]
     assert old.shape[0] == 0
     vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
     steps = [vo.update(*p) for p in dark]
@@ -407,7 +407,7 @@ def test_a_dark_frame_still_gives_features_and_is_measured(seq, pairs) -> None:
     truth = invert(seq.truth.world_from_body[0]) @ seq.truth.world_from_body[5]
     assert np.linalg.norm(truth[:3, 3] - steps[-1].world_from_vehicle[:3, 3]) < 0.02
     # a uniform image still has none (the floor rejects a score of 0)
-    assert detect_bucketed(np.full((96, 128), 90, np.uint8), 16, 4, 1e-7, 0.002, local_quality=0.02).shape == (0, 2)
+    assert detect_scored(np.full((96, 128), 90, np.uint8), 16, 4, 1e-7, 0.002, local_quality=0.02)[0].shape == (0, 2)
 
 
 def test_a_dark_region_beside_a_bright_one_keeps_its_corners() -> None:
@@ -415,10 +415,10 @@ def test_a_dark_region_beside_a_bright_one_keeps_its_corners() -> None:
     img = cv2.GaussianBlur((rng.random((128, 256)) * 255).astype(np.float32), (0, 0), 1.0)
     img[:, :128] *= 0.05  # the left half in deep shadow: its scores are 400x lower than the right half's
     img = img.astype(np.uint8)
-    pts = detect_bucketed(img, 16, 4, 1e-7, 0.0, local_quality=0.02, region_buckets=2)
+    pts = detect_scored(img, 16, 4, 1e-7, 0.0, local_quality=0.02, region_buckets=2)[0]
     # the 6 x 8 buckets more than two buckets from the bright half are judged by their own region
     assert np.count_nonzero(pts[:, 0] < 96) >= 0.8 * 6 * 8  # measured 40 of 48
-    old = detect_bucketed(img, 16, 4, 1e-4, 0.002)  # absolute and image-wide thresholds: none there
+    old = detect_scored(img, 16, 4, 1e-4, 0.002)[0]  # absolute and image-wide thresholds: none there
     assert np.count_nonzero(old[:, 0] < 96) == 0 and np.count_nonzero(old[:, 0] >= 128) == 8 * 8
 
 

@@ -37,35 +37,6 @@ class Pyramid:
         return cls(gray, window_px, max_level)
 
 
-def detect_bucketed(
-    gray: GrayImage,
-    bucket_px: int,
-    border_px: int,
-    min_eigen: float,
-    quality: float,
-    level: int = 0,
-    *,
-    local_quality: float = 0.0,
-    region_buckets: int = 8,
-    occupied: BoolArray | None = None,
-) -> Float32Array:
-    """The strongest Shi-Tomasi corner of every ``bucket_px`` square bucket of a gray image: (N, 2) float32 (u, v).
-
-    See :func:`detect_scored` (which also returns each corner's contrast-normalised strength).
-    """
-    return detect_scored(
-        gray,
-        bucket_px,
-        border_px,
-        min_eigen,
-        quality,
-        level,
-        local_quality=local_quality,
-        region_buckets=region_buckets,
-        occupied=occupied,
-    )[0]
-
-
 def detect_scored(
     gray: GrayImage,
     bucket_px: int,
