@@ -29,6 +29,9 @@ T0 = 1_700_000_000_000_000_000
 PERIOD = 100_000_000
 FORMATS = [("rosbag1", "run.bag"), ("rosbag2", "run_ros2"), ("mcap", "run_mcap"), ("mcap", "run.mcap")]
 
+# The streams a simulated recording holds (the simulator makes no GNSS or wheel stream yet).
+SIM_SENSORS = set(Sensor) - {Sensor.GNSS, Sensor.WHEELS}
+
 
 # ---------------------------------------------------------------------- inputs
 def _folder(path: Path, rig: Rig, n: int = 3) -> Path:
@@ -204,7 +207,7 @@ def test_bag_reader_gives_the_folder_readers_messages_stamps_and_arrays(folder, 
     src = open_recording(folder)
     bag = open_recording(write_recording(src, tmp_path / name, fmt))
     assert isinstance(bag, BagRecording)
-    assert bag.sensors == src.sensors == set(Sensor)
+    assert bag.sensors == src.sensors == SIM_SENSORS
     assert bag.rig is not None and bag.rig.to_dict() == rig.to_dict()
     assert np.array_equal(bag.visnir_wavelengths_nm(), src.visnir_wavelengths_nm())
     ref, got = list(src.messages()), list(bag.messages())
@@ -269,7 +272,7 @@ def test_writing_over_an_existing_output_needs_overwrite(folder, tmp_path):
     with pytest.raises(OutputError, match="already exists; pass --overwrite"):
         write_recording(src, tmp_path / "a.bag", "rosbag1")
     write_recording(src, tmp_path / "a.bag", "rosbag1", overwrite=True)
-    assert open_recording(tmp_path / "a.bag").sensors == set(Sensor)
+    assert open_recording(tmp_path / "a.bag").sensors == SIM_SENSORS
 
 
 # ---------------------------------------------------------------------- hand-written bags
@@ -524,7 +527,7 @@ def test_convert_and_info_run_end_to_end_on_every_format(folder, tmp_path, capsy
         out = capsys.readouterr().out
         assert '"stereo_pairs": 3' in out and '"/thermal/image_raw"' in out
     assert main(["convert", str(tmp_path / "run.bag"), str(tmp_path / "back"), "-f", "folder"]) == 0
-    assert open_recording(tmp_path / "back").sensors == set(Sensor)
+    assert open_recording(tmp_path / "back").sensors == SIM_SENSORS
 
 
 def test_convert_reports_bad_options_in_one_line(folder, tmp_path, capsys):
@@ -629,7 +632,7 @@ def test_a_simulated_runs_truth_travels_into_folder_outputs_but_not_beside_bag_f
     assert (back / "truth" / "trajectory.csv").read_text() == "#t\n1\n"
     bag = write_recording(src, tmp_path / "f.bag", "rosbag1")
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith("f.")) == ["f.bag", "f.bag.rig.yaml"]
-    assert open_recording(bag).sensors == set(Sensor)
+    assert open_recording(bag).sensors == SIM_SENSORS
 
 
 def test_non_finite_imu_samples_are_skipped_and_reported(tmp_path):

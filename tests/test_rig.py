@@ -62,7 +62,7 @@ def test_rig_sections_are_optional(tmp_path):
         (lambda d: d["stereo"]["left"].update(dist=[0.1, 0.2, 0.3]), "distortion coefficients"),
         (lambda d: d["stereo"]["left"]["K"][0].__setitem__(1, 0.7), "skew"),
         (lambda d: d["stereo"]["left"].update(model="kannala"), "unknown camera model"),
-        (lambda d: d.update(clock_offsets_ns={"lidar": 3}), r"clock_offsets_ns.lidar: unknown key \(known: imu, "),
+        (lambda d: d.update(clock_offsets_ns={"lidar": 3}), r"clock_offsets_ns.lidar: unknown key \(known: gnss, "),
         (lambda d: d.update(clock_offsets_ns={"imu": 0.5}), "integer number of nanoseconds"),
         (lambda d: d["visnir"].update(wavelengths_nm=[500, 400]), "strictly increasing"),
         (lambda d: d.update(extra=1), r"rig.yaml: extra: unknown key \(known: clock_offsets_ns, "),

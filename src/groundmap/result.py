@@ -8,6 +8,7 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.estimation.table import Change, PatchTable
+from groundmap.geo import Georeference
 from groundmap.geometry import FloatArray, Trajectory
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.raster import Layer
@@ -37,3 +38,4 @@ class PipelineResult:
     world_levelled: bool = False  # True when the IMU's gravity levelled the world (z up)
     imu_attitude: str = ""  # where the IMU orientation came from ("imu quaternion", "imufusion AHRS")
     warning_records: list[WarningRecord] = field(default_factory=list)  # the warnings, structured (run.json)
+    georeference: Georeference | None = None  # with GNSS: the world frame on the Earth and the outputs' CRS

@@ -454,6 +454,21 @@ class ImuMount:
 
 
 @dataclass(frozen=True, eq=False)
+class GnssMount:
+    """Where the GNSS antenna's phase centre sits on the vehicle: ``vehicle_from_gnss`` (only its translation, the
+    lever arm, matters for a position fix; a full transform is kept so a dual-antenna heading can use it)."""
+
+    vehicle_from_gnss: FloatArray
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "vehicle_from_gnss", _transform(self.vehicle_from_gnss, "gnss.vehicle_from_gnss"))
+
+    @property
+    def lever_arm_vehicle_m(self) -> FloatArray:
+        return np.asarray(self.vehicle_from_gnss[:3, 3], dtype=np.float64)
+
+
+@dataclass(frozen=True, eq=False)
 class Rig:
     """Everything needed to put every sensor's data in the vehicle frame and on one clock.
 
@@ -467,6 +482,7 @@ class Rig:
     imu: ImuMount | None = None
     clock_offsets_ns: dict[str, int] = field(default_factory=dict)
     name: str = ""
+    gnss: GnssMount | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "vehicle_from_left", _transform(self.vehicle_from_left, "vehicle_from_left"))
@@ -522,6 +538,8 @@ class Rig:
             }
         if self.imu is not None:
             d["imu"] = {"vehicle_from_imu": self.imu.vehicle_from_imu.tolist()}
+        if self.gnss is not None:
+            d["gnss"] = {"vehicle_from_gnss": self.gnss.vehicle_from_gnss.tolist()}
         d["clock_offsets_ns"] = dict(self.clock_offsets_ns)
         return d
 
@@ -566,6 +584,7 @@ class Rig:
             visnir = VisNirScanner(v["n_pixels"], v["wavelengths_nm"], line["u_coeffs"], line["v_coeffs"])
         if (i := r["imu"]) is not None:
             imu = ImuMount(i["vehicle_from_imu"])
+        gnss = GnssMount(g["vehicle_from_gnss"]) if (g := r["gnss"]) is not None else None
         offsets = {k: n for k, n in (r["clock_offsets_ns"] or {}).items() if n is not None}
         return cls(
             vehicle_from_left=r["vehicle_from_left"] if r["vehicle_from_left"] is not None else np.eye(4),
@@ -575,6 +594,7 @@ class Rig:
             imu=imu,
             clock_offsets_ns=offsets,
             name=r["name"],
+            gnss=gnss,
         )
 
     def save(self, path: str | Path) -> None:
@@ -926,6 +946,7 @@ RIG_SCHEMA: dict[str, Field] = {
         )
     ),
     "imu": Field(mapping({"vehicle_from_imu": Field(_TRANSFORM, required=True)})),
+    "gnss": Field(mapping({"vehicle_from_gnss": Field(_TRANSFORM, required=True)})),
     "clock_offsets_ns": Field(mapping({s.value: Field(_clock_offset) for s in Sensor})),
 }
 

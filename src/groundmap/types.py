@@ -36,6 +36,8 @@ class Sensor(StrEnum):
     VISNIR = "visnir"
     IMU = "imu"
     ODOMETRY = "odometry"
+    GNSS = "gnss"
+    WHEELS = "wheels"
 
 
 @dataclass(frozen=True, eq=False)
@@ -133,7 +135,51 @@ class PoseSample:
     sensor: Sensor = Sensor.ODOMETRY
 
 
-Message = StereoPair | ThermalFrame | VisNirLine | ImuSample | PoseSample
+class FixType(StrEnum):
+    """Quality of a GNSS fix, worst to best (NMEA GGA quality / ROS NavSatStatus, folded to five)."""
+
+    NONE = "none"  # no position: the fix is kept in the stream for gap reports, never used
+    SINGLE = "single"  # stand-alone code solution, ~2 m
+    DGPS = "dgps"  # differential / SBAS, ~0.5 m
+    RTK_FLOAT = "rtk-float"  # carrier phase, ambiguities unresolved, ~0.2 m
+    RTK_FIXED = "rtk-fixed"  # carrier phase, ambiguities fixed, ~2 cm
+
+    @property
+    def rank(self) -> int:
+        return list(FixType).index(self)
+
+
+@dataclass(frozen=True, eq=False)
+class GnssFix:
+    """One GNSS position of the antenna's phase centre: WGS84 latitude/longitude (deg), ellipsoidal altitude (m),
+    ``covariance_enu_m2`` the 3x3 position covariance in the local east-north-up frame (m^2; a diagonal one is
+    given as a diagonal matrix), and the receiver's fix type."""
+
+    t_ns: int
+    latitude_deg: float
+    longitude_deg: float
+    altitude_m: float
+    covariance_enu_m2: FloatArray
+    fix: FixType = FixType.SINGLE
+    index: int = -1
+    sensor: Sensor = Sensor.GNSS
+
+
+@dataclass(frozen=True, eq=False)
+class WheelSample:
+    """Wheel speeds (m/s, forward positive) and motor currents (A) of a skid-steer or differential drive; a value
+    the platform does not report is NaN."""
+
+    t_ns: int
+    left_speed_mps: float
+    right_speed_mps: float
+    left_current_a: float = float("nan")
+    right_current_a: float = float("nan")
+    index: int = -1
+    sensor: Sensor = Sensor.WHEELS
+
+
+Message = StereoPair | ThermalFrame | VisNirLine | ImuSample | PoseSample | GnssFix | WheelSample
 
 
 @dataclass(frozen=True, eq=False)

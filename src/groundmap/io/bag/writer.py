@@ -26,7 +26,7 @@ from groundmap.io.bag.tf import TF_MESSAGE
 from groundmap.io.bag.topics import CAMERA_INFO, IMAGE, IMU, META_TOPIC, ODOMETRY, STRING, BagTopics, Role
 from groundmap.io.base import VISNIR_REFLECTANCE_SCALE, Recording, nominal_rates, sensor_clock_ns
 from groundmap.rig import CameraModel, CameraModelName, Rig
-from groundmap.types import FloatArray, Message, PoseSample, StereoPair, ThermalFrame, VisNirLine
+from groundmap.types import FloatArray, ImuSample, Message, PoseSample, StereoPair, ThermalFrame, VisNirLine
 
 if TYPE_CHECKING:
     from rosbags.interfaces import Connection
@@ -272,8 +272,9 @@ def write_bag(
                 sink.image(_topic(tp, "visnir"), t, "visnir", np.ascontiguousarray(dn.T.astype(np.uint16)), "mono16")
             elif isinstance(m, PoseSample):
                 _write_pose(sink, _topic(tp, "odometry"), t, m.world_from_vehicle)
-            else:
+            elif isinstance(m, ImuSample):
                 _write_imu(sink, _topic(tp, "imu"), t, m.gyro_radps, m.accel_mps2, m.quat_wxyz)
+            # GNSS fixes and wheel samples are not written to bags yet (issue 19 / 20 add their topics)
             if progress is not None:
                 progress(n)
         sink.close()
