@@ -8,7 +8,7 @@ from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
 from groundmap.mapping.config import MapConfig
 from groundmap.mapping.grid import MapGeometry, rasterize_mean
 from groundmap.mapping.vibration_layer import rasterize_vibration_rms
-from groundmap.pipeline_config import PipelineConfig
+from groundmap.pipeline_config import PipelineConfig, parse_assignment
 from groundmap.report.figures import LayerView, layers_figure
 from groundmap.report.html import Figure, Section, render
 
@@ -106,15 +106,15 @@ def test_vibration_layer_is_rms_of_samples_under_the_footprint():
 
 
 def test_config_refuses_unknown_keys_and_wrong_types():
-    with pytest.raises(ConfigError, match=r"config.map: unknown key\(s\) \['cel_m'\]"):
+    with pytest.raises(ConfigError, match=r"config: map: unknown key\(s\) \['cel_m'\]"):
         PipelineConfig.from_dict({"map": {"cel_m": 0.1}})
     with pytest.raises(ConfigError, match="expected a number"):
         PipelineConfig.from_dict({"map": {"cell_m": "big"}})
     with pytest.raises(ConfigError, match=r"config: unknown key\(s\) \['mapp'\]"):
         PipelineConfig.from_dict({"mapp": {}})
-    with pytest.raises(ConfigError, match=r"config.estimation.patch.emit: 'later' is not one of"):
+    with pytest.raises(ConfigError, match=r"config: estimation.patch.emit: 'later' is not one of"):
         PipelineConfig.from_dict({"estimation": {"patch": {"emit": "later"}}})
-    with pytest.raises(ConfigError, match=r"config.estimation.detector.feature: unknown key\(s\) \['treshold'\]"):
+    with pytest.raises(ConfigError, match=r"config: estimation.detector.feature: unknown key\(s\) \['treshold'\]"):
         PipelineConfig.from_dict({"estimation": {"detector": {"feature": {"treshold": 5}}}})
     with pytest.raises(ConfigError, match="must be > 0"):
         MapConfig(cell_m=0.0)
@@ -205,3 +205,17 @@ def test_the_plan_says_why_each_stage_cannot_run(rig):
     no_rig = plan_stages({Sensor.STEREO, Sensor.THERMAL}, Rig(name="none"), PipelineConfig())
     assert no_rig[Stage.STEREO].reason == "the rig has no stereo section"
     assert "calibrate thermal-stereo" in no_rig[Stage.THERMAL].reason
+
+
+def test_a_set_error_names_the_assignment_and_the_key_once():
+    text = "stereo.match_scale=2"
+    with pytest.raises(ConfigError) as err:
+        PipelineConfig().updated(parse_assignment(text), f"--set {text}")
+    assert str(err.value) == (
+        "--set stereo.match_scale=2: stereo.match_scale: must be a number within (0, 1], e.g. 0.5 "
+        "(1 = full resolution), got 2.0"
+    )
+    text = "estimation.detector.feature.threshold=-3"
+    with pytest.raises(ConfigError) as err:
+        PipelineConfig().updated(parse_assignment(text), f"--set {text}")
+    assert str(err.value).startswith(f"--set {text}: estimation.detector.feature: CUSUM threshold")

@@ -22,8 +22,13 @@ from groundmap.errors import ConfigError
 T = TypeVar("T")
 
 
-def section_from_dict(cls: type[T], data: Any, where: str) -> T:
-    """Build the dataclass ``cls`` from a mapping; unknown keys and wrong types are ConfigErrors naming the key."""
+def section_from_dict(cls: type[T], data: Any, where: str, root: str | None = None) -> T:
+    """Build the dataclass ``cls`` from a mapping; unknown keys and wrong types are ConfigErrors naming the key.
+
+    ``where`` is the path of this section (``root`` + ``.section...``); ``root`` names the source (a file, a
+    ``--set`` assignment) and defaults to ``where``.
+    """
+    root = where if root is None else root
     if data is None:
         return cls()
     if dataclasses.is_dataclass(data) and isinstance(data, cls):
@@ -37,14 +42,26 @@ def section_from_dict(cls: type[T], data: Any, where: str) -> T:
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for key, value in data.items():
-        kwargs[key] = _coerce(value, hints.get(key, Any), f"{where}.{key}")
+        # the source and the key path are said apart ("--set x.y=2: x.y"), as a --set value may hold dots
+        kwargs[key] = _coerce(value, hints.get(key, Any), f"{root}: {key}" if where == root else f"{where}.{key}", root)
     try:
         return cls(**kwargs)
     except (TypeError, ValueError) as err:
-        raise ConfigError(f"{where}: {err}") from err
+        raise ConfigError(f"{_without_named_tail(where, root, str(err))}: {err}") from err
 
 
-def _coerce(value: Any, hint: Any, where: str) -> Any:
+def _without_named_tail(where: str, root: str, message: str) -> str:
+    """``where`` without the trailing section names that ``message`` already starts with: a section's own check
+    says "stereo.match_scale: ...", so "--set stereo.match_scale=2" + ".stereo" is not said twice."""
+    tail = where[len(root) + 2 :].split(".") if where.startswith(root + ": ") else []
+    for k in range(len(tail), 0, -1):
+        named = ".".join(tail[-k:])
+        if message.startswith((named + ":", named + ".")):
+            return ": ".join([root, ".".join(tail[:-k])]) if k < len(tail) else root
+    return where
+
+
+def _coerce(value: Any, hint: Any, where: str, root: str) -> Any:
     origin = typing.get_origin(hint)
     if origin in (typing.Union, types.UnionType):
         args = typing.get_args(hint)
@@ -55,7 +72,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
             if a is type(None):
                 continue
             try:
-                return _coerce(value, a, where)
+                return _coerce(value, a, where, root)
             except ConfigError as err:
                 last = err
         raise last or ConfigError(f"{where}: invalid value {value!r}")
@@ -81,7 +98,7 @@ def _coerce(value: Any, hint: Any, where: str) -> Any:
         except ValueError:
             raise ConfigError(f"{where}: {value!r} is not one of {[m.value for m in hint]}") from None
     if dataclasses.is_dataclass(hint) and isinstance(hint, type):
-        return section_from_dict(hint, value, where)
+        return section_from_dict(hint, value, where, root)
     return value
 
 
