@@ -46,6 +46,7 @@ COMMANDS: tuple[str, ...] = (
     "calibrate",
     "convert",
     "vibration",
+    "mosaic",
     "import_borealtc",
 )
 
