@@ -235,7 +235,8 @@ def _no_output(out: Path) -> bool:
         ),
         (
             "units",
-            "{b}/layers/thermal.tif: unit 'K', but {a}/layers/thermal.tif has 'degC'; layers of different units are not mosaicked",
+            "{b}/layers/thermal.tif: unit 'K', but {a}/layers/thermal.tif has 'degC'; layers of different units are "
+            "not mosaicked",
         ),
         ("corrupt", "{b}/layers/elevation.tif: not a readable GeoTIFF"),
         ("twice", "{a}: given twice (as {a})"),
@@ -264,3 +265,34 @@ def test_bad_input_is_one_line_naming_the_file_and_nothing_is_written(tmp_path, 
     expected = "groundmap: error: " + message.format(a=a, b=b)
     assert err == expected if case != "corrupt" else err.startswith(expected + " (")
     assert _no_output(out)
+
+
+def test_a_rotated_run_is_resampled_north_up_and_gnss_heights_share_a_datum(tmp_path):
+    # A: north-up. B: the same ground as a grid rotated 30 deg (map.origin heading 60), heights relative to an ENU
+    # origin 0.25 m lower than A's (run.json georeference): on one datum they agree.
+    a = make_run(tmp_path, "a", col0=0, cols=20, rows=20, elevation=1.0)
+    b = make_run(tmp_path, "b", col0=0, cols=10, rows=10, elevation=1.25)
+    rot = Affine.translation(E0 + 1.0, N0 - 1.0) @ Affine.rotation(30.0) @ Affine.scale(CELL, -CELL)
+    for layer in ("elevation", "density", "thermal", "rgb"):
+        p = b / "layers" / f"{layer}.tif"
+        with rasterio.open(p) as ds:
+            data, profile = ds.read(), ds.profile
+        profile["transform"] = rot
+        with rasterio.open(p, "w", **profile) as dst:
+            dst.write(data)
+            dst.update_tags(
+                1, unit={"elevation": "m", "density": "points/m^2", "thermal": "degC", "rgb": "8-bit sRGB"}[layer]
+            )
+    (b / "run.json").write_text(
+        json.dumps({"complete": True, "georeference": {"enu_origin": {"altitude_m": -0.25}, "crs": "EPSG:32633"}})
+    )
+    doc = mosaic_runs([a, b], tmp_path / "field", report=False)
+    assert doc["runs"][1]["vertical_offset_m"] == -0.25
+    with rasterio.open(tmp_path / "field" / "layers" / "elevation.tif") as ds:
+        assert ds.transform.b == 0.0 and ds.transform.d == 0.0  # north up
+        elev = ds.read(1)
+    mask = _read(tmp_path / "field" / "layers" / "run_mask.tif")
+    assert (mask == 3).sum() > 50
+    assert np.allclose(elev[np.isfinite(elev)], 1.0, atol=1e-5)
+    off = next(o for o in doc["offsets"] if o["layer"] == "elevation" and o["run"] == 1 and o["against"] == "others")
+    assert off["median"] == pytest.approx(0.0, abs=1e-6)

@@ -71,6 +71,8 @@ PROVENANCE = {
     "latest_start_s": ("s (UNIX)", "start time of the latest run with data in the cell"),
     "elevation_se": ("m", "standard error of the mosaicked elevation (1/sqrt of the summed inverse variances)"),
 }
+#: The layers of the report's overview figure.
+OVERVIEW = ("rgb", "elevation", "density", "thermal", "ndvi", "n_runs")
 _LAYER_ORDER = ("rgb", "elevation", "density", "thermal", "ndvi", "vibration_rms")
 
 
@@ -725,13 +727,17 @@ def write_mosaic_report(result: MosaicResult, out: Path, doc: dict[str, Any]) ->
     for name, (arr, unit) in sorted(result.layers.items(), key=lambda kv: _order(kv[0])):
         if name in PROVENANCE and name not in ("n_runs", "dominant_run"):
             continue
-        data = arr if arr.ndim == 3 else np.where(arr >= 0, arr, np.nan) if name in PROVENANCE else arr
+        # provenance integers: no run (n_runs 0, dominant_run -1) drawn as no data
+        data = np.where(arr > 0 if name == "n_runs" else arr >= 0, arr, np.nan) if name in PROVENANCE else arr
         vmin, vmax = (-1.0, 1.0) if name == "ndvi" else (None, None)
         views.append(LayerView(name, np.asarray(data, dtype=np.uint8 if arr.ndim == 3 else np.float64), unit,
                                DEFAULT_CMAPS.get(name, "viridis"), vmin, vmax))  # fmt: skip
     lay = Section("Mosaicked layers")
+    # matplotlib costs ~0.2 CPU-s a panel on a field's grid: the overview has the main layers, every layer has its
+    # own OpenCV image below (milliseconds)
+    main = [v for v in views if v.name in OVERVIEW]
     lay.figures.append(
-        add("layers", layers_figure(views, g), f"All layers, x/y in {result.grid.crs.to_string()} metres")
+        add("layers", layers_figure(main, g), f"Main layers, x/y in {result.grid.crs.to_string()} metres")
     )
     for v in views:
         lay.figures.append(add(f"layer-{v.name}", layer_image_png(v), f"Layer {v.name}, north up, grey = no data"))
