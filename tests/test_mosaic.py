@@ -4,6 +4,8 @@ the offsets and the provenance asserted numerically; the CLI's one-line errors e
 from __future__ import annotations
 
 import json
+import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -296,3 +298,87 @@ def test_a_rotated_run_is_resampled_north_up_and_gnss_heights_share_a_datum(tmp_
     assert np.allclose(elev[np.isfinite(elev)], 1.0, atol=1e-5)
     off = next(o for o in doc["offsets"] if o["layer"] == "elevation" and o["run"] == 1 and o["against"] == "others")
     assert off["median"] == pytest.approx(0.0, abs=1e-6)
+
+
+def _window(rec: Path, out: Path, t0_s: float, t1_s: float) -> None:
+    """The recording cut to [t0, t1) s from its first stereo frame: CSV rows kept, images linked, VIS-NIR cube cut
+    (until the simulator has a two-passes scenario: two passes over the same ground from one drive)."""
+    first = int((rec / "cam0" / "data.csv").read_text().splitlines()[1].split(",")[0])
+    lo, hi = first + int(t0_s * 1e9), first + int(t1_s * 1e9)
+    out.mkdir(parents=True)
+    shutil.copy(rec / "rig.yaml", out / "rig.yaml")
+    for s in ("cam0", "cam1", "thermal0", "imu0", "visnir0"):
+        (out / s).mkdir()
+        shutil.copy(rec / s / "sensor.yaml", out / s / "sensor.yaml")
+        lines = (rec / s / "data.csv").read_text().splitlines()
+        # the IMU from a little before the first frame: the run levels its world frame with the attitude there
+        start = lo - (50_000_000 if s == "imu0" else 0)
+        keep = [row for row in lines[1:] if start <= int(row.split(",")[0]) < hi]
+        if s == "visnir0":
+            hdr = (rec / s / "cube.hdr").read_text()
+            dims = {k: int(re.search(rf"^{k} = (\d+)", hdr, re.M)[1]) for k in ("samples", "bands", "lines")}  # type: ignore[index]
+            cube = np.fromfile(rec / s / "cube.bil", dtype="<u2").reshape(-1, dims["bands"], dims["samples"])
+            cube[[int(row.split(",")[1]) for row in keep]].tofile(out / s / "cube.bil")
+            (out / s / "cube.hdr").write_text(hdr.replace(f"lines = {dims['lines']}", f"lines = {len(keep)}"))
+            keep = [f"{row.split(',')[0]},{k}" for k, row in enumerate(keep)]
+        elif (rec / s / "data").is_dir():
+            (out / s / "data").mkdir()
+            for row in keep:
+                name = row.split(",")[1]
+                (out / s / "data" / name).symlink_to((rec / s / "data" / name).resolve())
+        (out / s / "data.csv").write_text("\n".join([lines[0], *keep]) + "\n")
+
+
+def _truth_pose(poses: np.ndarray, t_s: float) -> tuple[np.ndarray, float]:
+    """Position and yaw (rad) of the true vehicle pose at ``t_s`` (TUM rows), linearly interpolated."""
+    i = int(np.searchsorted(poses[:, 0], t_s))
+    a, b = poses[i - 1], poses[i]
+    f = (t_s - a[0]) / (b[0] - a[0])
+    qx, qy, qz, qw = a[4:8]
+    return a[1:4] + f * (b[1:4] - a[1:4]), float(np.arctan2(2 * (qw * qz + qx * qy), 1 - 2 * (qy**2 + qz**2)))
+
+
+@pytest.mark.slow
+def test_two_passes_of_a_simulated_recording_agree_in_their_overlap(sim_recording, tmp_path):
+    """Issue 19's bar on what exists today: two overlapping windows of one simulated drive, each a run of its own
+    (its own world frame at its first pose), the second georeferenced from the true pose at its start (an exact
+    'rtk-fixed' origin): the elevation offset in the overlap <= 2 cm median, the coverage the union of the runs."""
+    from groundmap.pipeline_config import PipelineConfig
+    from groundmap.runner import run_recording
+
+    runs = []
+    origin = {"crs": "EPSG:32633", "easting_m": E0, "northing_m": N0, "heading_deg": 90.0}
+    poses = np.loadtxt(sim_recording / "truth" / "poses.tum", comments="#")
+    for name, (t0, t1) in {"a": (0.0, 1.3), "b": (0.6, 2.1)}.items():
+        _window(sim_recording, tmp_path / f"rec_{name}", t0, t1)
+        if name == "b":  # B's world frame (its first pose, levelled) in A's, from the truth
+            t_a = float((runs[0] / "trajectory.tum").read_text().splitlines()[1].split()[0])
+            first_b = int((tmp_path / "rec_b" / "cam0" / "data.csv").read_text().splitlines()[1].split(",")[0])
+            t_b = (
+                t_a
+                + (first_b - int((tmp_path / "rec_a" / "cam0" / "data.csv").read_text().splitlines()[1].split(",")[0]))
+                * 1e-9
+            )
+            (pa, ya), (pb, yb) = _truth_pose(poses, t_a), _truth_pose(poses, t_b)
+            d = pb - pa
+            c, s = np.cos(-ya), np.sin(-ya)
+            origin = {**origin, "easting_m": E0 + c * d[0] - s * d[1], "northing_m": N0 + s * d[0] + c * d[1],
+                      "heading_deg": 90.0 - np.degrees(yb - ya)}  # fmt: skip
+        cfg = PipelineConfig().updated({"map": {"origin": origin}, "run": {"figures": False}}, "test")
+        run_recording(tmp_path / f"rec_{name}", tmp_path / f"run_{name}", config=cfg, progress=False)
+        runs.append(tmp_path / f"run_{name}")
+    out = tmp_path / "field"
+    doc = mosaic_runs(runs, out, report=False)
+    off = next(o for o in doc["offsets"] if o["layer"] == "elevation" and o["run"] == 1 and o["against"] == "others")
+    assert off["overlap_m2"] > 2.0
+    assert abs(off["median"]) <= 0.02
+    with rasterio.open(out / "layers" / "elevation.tif") as m:
+        mosaic, transform, crs = m.read(1), m.transform, m.crs
+    union = np.zeros(mosaic.shape, dtype=bool)
+    for run in runs:
+        with rasterio.open(run / "layers" / "elevation.tif") as src:
+            dst = np.full(mosaic.shape, np.nan, np.float32)
+            reproject(src.read(1), dst, src_transform=src.transform, src_crs=src.crs, dst_transform=transform,
+                      dst_crs=crs, src_nodata=np.nan, dst_nodata=np.nan, resampling=Resampling.nearest)  # fmt: skip
+            union |= np.isfinite(dst)
+    assert (np.isfinite(mosaic) == union).all()
