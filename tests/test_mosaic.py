@@ -243,6 +243,12 @@ def _no_output(out: Path) -> bool:
         ("corrupt", "{b}/layers/elevation.tif: not a readable GeoTIFF"),
         ("twice", "{a}: given twice (as {a})"),
         ("crs", "--crs EPSG:4326: not a projected CRS (metres); the mosaic needs one"),
+        ("cell", "--cell-m 0.0: must be a positive number of metres"),
+        (
+            "far",
+            "the runs span 2000000 x 1 m, 120 M cells of 0.1 m (at most 100 M): not one field? (check their CRSs, "
+            "or pass a coarser --cell-m)",
+        ),
     ],
 )
 def test_bad_input_is_one_line_naming_the_file_and_nothing_is_written(tmp_path, capsys, case, message):
@@ -259,6 +265,10 @@ def test_bad_input_is_one_line_naming_the_file_and_nothing_is_written(tmp_path, 
         p.write_bytes(p.read_bytes()[:300])
     elif case == "crs":
         extra = ["--crs", "EPSG:4326"]
+    elif case == "cell":
+        extra = ["--cell-m", "0"]
+    elif case == "far":  # B 2000 km east of A (a wrong easting in its map.origin)
+        b = make_run(tmp_path, "b2", col0=20_000_000, cols=4)
     runs = [str(a), str(a)] if case == "twice" else [str(a), str(b)]
     out = tmp_path / "field"
     assert main(["mosaic", *runs, "--out", str(out), "-q", *extra]) == 1

@@ -58,6 +58,10 @@ FloatArray = npt.NDArray[np.float64]
 MOSAIC_MARKERS = ("mosaic.json",)
 #: Bits of the run_mask layer (uint32): one per run.
 MAX_RUNS = 32
+#: The largest grid mosaicked (each layer is held whole for every run: 8 bytes a cell a run).
+MAX_CELLS = 100_000_000
+#: The largest side of a figure, in cells.
+MAX_FIGURE_CELLS = 3000
 #: Layers weighted by the stereo points observed in the cell (made of those points).
 POINT_LAYERS = ("elevation", "rgb", "thermal")
 #: Floor of a cell's elevation spread (m): stereo points of a flat cell may agree to far below the depth noise, and
@@ -327,6 +331,11 @@ def mosaic_grid(runs: Sequence[RunInput], crs: CRS | None = None, cell_m: float 
     y1 = ay + math.ceil((hi_y - ay) / cell - eps) * cell
     cols = max(1, math.ceil((hi_x - x0) / cell - eps))
     rows = max(1, math.ceil((y1 - lo_y) / cell - eps))
+    if rows * cols > MAX_CELLS:
+        raise InputError(
+            f"the runs span {cols * cell:.0f} x {rows * cell:.0f} m, {rows * cols / 1e6:.0f} M cells of {cell:g} m "
+            f"(at most {MAX_CELLS / 1e6:.0f} M): not one field? (check their CRSs, or pass a coarser --cell-m)"
+        )
     return Grid(target, x0, y1, cell, rows, cols)
 
 
@@ -723,12 +732,16 @@ def write_mosaic_report(result: MosaicResult, out: Path, doc: dict[str, Any]) ->
     summary.tables.append((("layer", "weighting"), sorted(result.weighting.items(), key=lambda kv: _order(kv[0]))))
     for n in result.notes:
         summary.paragraphs.append(f'<span class="warn">{n}</span>')
+    # the figures show every step-th cell of a grid larger than MAX_FIGURE_CELLS a side (a PNG's width is limited,
+    # and a screen shows no more); the GeoTIFFs have them all
+    step = max(1, math.ceil(max(result.grid.shape) / MAX_FIGURE_CELLS))
     views = []
     for name, (arr, unit) in sorted(result.layers.items(), key=lambda kv: _order(kv[0])):
         if name in PROVENANCE and name not in ("n_runs", "dominant_run"):
             continue
         # provenance integers: no run (n_runs 0, dominant_run -1) drawn as no data
         data = np.where(arr > 0 if name == "n_runs" else arr >= 0, arr, np.nan) if name in PROVENANCE else arr
+        data = data[::step, ::step]
         vmin, vmax = (-1.0, 1.0) if name == "ndvi" else (None, None)
         views.append(LayerView(name, np.asarray(data, dtype=np.uint8 if arr.ndim == 3 else np.float64), unit,
                                DEFAULT_CMAPS.get(name, "viridis"), vmin, vmax))  # fmt: skip
@@ -764,7 +777,8 @@ def write_mosaic_report(result: MosaicResult, out: Path, doc: dict[str, Any]) ->
     )
     if result.differences:
         diff_views = []
-        for i, d in sorted(result.differences.items()):
+        for i, d_full in sorted(result.differences.items()):
+            d = d_full[::step, ::step]
             a = d[np.isfinite(d)]
             lim = float(np.percentile(np.abs(a), 98)) if a.size else 0.01
             diff_views.append(
@@ -799,7 +813,10 @@ def _histogram(differences: dict[int, FloatArray]) -> bytes:
     ax.set_xlabel("elevation minus the other runs [cm]")
     ax.set_ylabel("cells")
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=8)
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no overlap between the runs", ha="center", transform=ax.transAxes)
     fig.tight_layout()
     return figure_png(fig)
 
