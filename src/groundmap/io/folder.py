@@ -11,6 +11,7 @@ Layout (docs/recording-format.md)::
       visnir0/ data.csv cube.hdr cube.bil        ENVI BIL cube, one line per row of data.csv
       imu0/ data.csv                             gyro, accel (incl. gravity) [, quaternion wxyz]
       odom0/ data.csv                            external odometry: position + quaternion wxyz
+      gnss0/ data.csv                            GNSS fixes: WGS84 lat/lon, altitude, ENU covariance, fix type
       truth/                                     simulated runs only
 
 Stamps in the files are each sensor's own clock; messages carry ``t_ns`` on the common clock
@@ -53,10 +54,13 @@ from groundmap.io.base import (
     stamp_issues,
 )
 from groundmap.io.euroc import rig_from_sensor_yamls
+from groundmap.io.gnss import FIX_NAMES, FIX_TYPES, GnssTrack
 from groundmap.io.images import read_image, write_image
 from groundmap.rig import Rig
 from groundmap.types import (
+    FixType,
     FloatArray,
+    GnssFix,
     ImageRef,
     ImuSeries,
     Message,
@@ -77,6 +81,7 @@ STREAM_FOLDERS: dict[str, str] = {
     "visnir": "visnir0",
     "imu": "imu0",
     "odometry": "odom0",
+    "gnss": "gnss0",
 }
 IMAGE_HEADER = "#timestamp [ns],filename"
 VISNIR_HEADER = "#timestamp [ns],line"
@@ -86,6 +91,12 @@ IMU_HEADER = (
 )
 IMU_QUAT_HEADER = ",q_ES_w [],q_ES_x [],q_ES_y [],q_ES_z []"
 ODOM_HEADER = "#timestamp [ns],p_RS_R_x [m],p_RS_R_y [m],p_RS_R_z [m],q_RS_w [],q_RS_x [],q_RS_y [],q_RS_z []"
+#: gnss0/data.csv (docs/recording-format.md): columns found by these names; the three off-diagonal covariance
+#: columns are optional (all or none), a diagonal covariance without them.
+GNSS_COLUMNS = ("t_ns", "latitude_deg", "longitude_deg", "altitude_m", "cov_ee_m2", "cov_nn_m2", "cov_uu_m2", "fix")
+GNSS_FULL_COLUMNS = ("cov_en_m2", "cov_eu_m2", "cov_nu_m2")
+GNSS_HEADER = "#" + ",".join(GNSS_COLUMNS)
+GNSS_FULL_HEADER = "#" + ",".join((*GNSS_COLUMNS[:7], *GNSS_FULL_COLUMNS, GNSS_COLUMNS[7]))
 
 
 @dataclass(frozen=True)
@@ -174,6 +185,178 @@ def _imu_width(rows: list[list[str]], path: Path) -> int:
     return widths[0] if widths else 6
 
 
+# ---------------------------------------------------------------------- GNSS stream (gnss0/)
+#: Why a GNSS row is skipped: the issue's words, in the order the issues are listed.
+_GNSS_SKIP_REASONS = {
+    "malformed": "malformed",
+    "fix": "unknown fix type",
+    "position": "no valid position",
+    "covariance": "covariance not finite or not positive semi-definite",
+}
+
+
+def _gnss_header(lines: list[str], path: Path) -> tuple[dict[str, int], int]:
+    """The column of each name in gnss0/data.csv's header line and the header's 1-based line: columns are found
+    by name, so a writer may order them as it likes or add its own."""
+    for lineno, line in enumerate(lines, start=1):
+        s = line.strip()
+        if not s:
+            continue
+        if not s.startswith("#"):
+            break
+        names = [c.strip() for c in s[1:].split(",")]
+        cols = {n: k for k, n in enumerate(names) if n}
+        missing = [c for c in GNSS_COLUMNS if c not in cols]
+        if missing:
+            raise RecordingError(
+                f"line {lineno}: the header names no column {', '.join(missing)} (expected {GNSS_HEADER}, "
+                f"optionally with {','.join(GNSS_FULL_COLUMNS)} after cov_uu_m2)",
+                path,
+            )
+        off = [c for c in GNSS_FULL_COLUMNS if c in cols]
+        if off and len(off) < len(GNSS_FULL_COLUMNS):
+            raise RecordingError(
+                f"line {lineno}: the header names {', '.join(off)} but not all of {', '.join(GNSS_FULL_COLUMNS)}: a "
+                "full covariance needs its three off-diagonal terms, a diagonal one none",
+                path,
+            )
+        return cols, lineno
+    raise RecordingError(f"no header line (the first line must be {GNSS_HEADER})", path)
+
+
+def read_gnss_csv(path: Path) -> tuple[GnssTrack, npt.NDArray[np.int64], list[StampIssue]]:
+    """gnss0/data.csv as a track in file order (stamps on the GNSS clock), each kept row's 1-based file line, and
+    the rows it skips (malformed, unknown fix type, no valid position on a fix that has one, a covariance that is
+    no covariance): one counted ``skipped`` issue per reason, naming the first row's line. A fix of type ``none``
+    may leave its position and covariance empty or NaN. Every row unusable: :class:`RecordingError` (the file is
+    not in this format)."""
+    if not path.is_file():
+        raise RecordingError("data.csv is missing", path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as err:
+        raise RecordingError(f"cannot read ({err})", path) from err
+    cols, header_line = _gnss_header(lines, path)
+    full = GNSS_FULL_COLUMNS[0] in cols
+    value_cols = [*GNSS_COLUMNS[1:7], *(GNSS_FULL_COLUMNS if full else ())]
+    idx_t, idx_fix = cols["t_ns"], cols["fix"]
+    idx_vals = [cols[c] for c in value_cols]
+    width = max(cols.values()) + 1
+    stamps: list[int] = []
+    values: list[list[float]] = []
+    fixes: list[int] = []
+    linenos: list[int] = []
+    first: dict[str, tuple[int, str]] = {}  # reason -> (line, what) of its first row
+    counts: dict[str, int] = {}
+
+    def skip(reason: str, lineno: int, what: str) -> None:
+        first.setdefault(reason, (lineno, what))
+        counts[reason] = counts.get(reason, 0) + 1
+
+    n_rows = 0
+    for lineno, line in enumerate(lines[header_line:], start=header_line + 1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        n_rows += 1
+        cells = [c.strip() for c in s.split(",")]
+        if len(cells) < width:
+            skip("malformed", lineno, f"{len(cells)} values where the header names {width} columns")
+            continue
+        try:
+            stamp = int(cells[idx_t])
+        except ValueError:
+            skip("malformed", lineno, f"t_ns {cells[idx_t]!r} is not an integer number of ns")
+            continue
+        if not -(2**63) <= stamp < 2**63:
+            skip("malformed", lineno, f"t_ns {cells[idx_t]!r} is beyond int64 (year 2262)")
+            continue
+        row: list[float] = []
+        for name, k in zip(value_cols, idx_vals, strict=True):
+            try:
+                row.append(float(cells[k]) if cells[k] else float("nan"))
+            except ValueError:
+                skip("malformed", lineno, f"{name} {cells[k]!r} is not a number")
+                break
+        if len(row) < len(value_cols):
+            continue
+        try:
+            fix = FixType(cells[idx_fix])
+        except ValueError:
+            skip("fix", lineno, f"fix {cells[idx_fix]!r} is not one of {FIX_NAMES}")
+            continue
+        stamps.append(stamp)
+        values.append(row)
+        fixes.append(fix.rank)
+        linenos.append(lineno)
+    v = np.asarray(values, np.float64).reshape(len(values), len(value_cols))
+    fix_rank = np.asarray(fixes, np.int8)
+    cov = np.zeros((v.shape[0], 3, 3))
+    cov[:, [0, 1, 2], [0, 1, 2]] = v[:, 3:6]
+    if full:
+        for (i, j), k in (((0, 1), 6), ((0, 2), 7), ((1, 2), 8)):
+            cov[:, i, j] = cov[:, j, i] = v[:, k]
+    # Vectorised checks of the parsed rows (a fix of type none needs neither position nor covariance).
+    has_pos = fix_rank != FixType.NONE.rank
+    lat, lon, alt = v[:, 0], v[:, 1], v[:, 2]
+    with np.errstate(invalid="ignore"):
+        pos_ok = np.isfinite(v[:, :3]).all(axis=1) & (np.abs(lat) <= 90.0) & (np.abs(lon) <= 180.0)
+        cov_finite = np.isfinite(cov).all(axis=(1, 2))
+        eig_min = np.full(v.shape[0], -1.0)
+        if cov_finite.any():
+            eig_min[cov_finite] = np.linalg.eigvalsh(cov[cov_finite])[:, 0]
+        scale = np.maximum(np.abs(cov).max(axis=(1, 2), initial=0.0), 1e-300)
+        cov_ok = cov_finite & (eig_min >= -1e-9 * scale)
+    bad_pos = has_pos & ~pos_ok
+    bad_cov = has_pos & pos_ok & ~cov_ok
+    line_arr = np.asarray(linenos, np.int64)
+    for b in np.flatnonzero(bad_pos | bad_cov):  # only the bad rows, in file order
+        where = int(line_arr[b])
+        if bad_pos[b]:
+            got = f"latitude_deg {float(lat[b])}, longitude_deg {float(lon[b])}, altitude_m {float(alt[b])}"
+            skip("position", where, f"{got} for a {FIX_TYPES[int(fix_rank[b])].value} fix")
+        else:
+            skip("covariance", where, "cov_ee/nn/uu_m2 " + ", ".join(str(float(x)) for x in np.diag(cov[b])))
+    keep = ~(bad_pos | bad_cov)
+    n_kept = int(keep.sum())
+    issues = [
+        StampIssue(
+            "gnss",
+            StampIssueKind.SKIPPED,
+            first[r][0],
+            f"{counts[r]} of {n_rows} rows of {path.parent.name}/{path.name} skipped ({words}); first: {first[r][1]}",
+            counts[r],
+            "line",
+        )
+        for r, words in _GNSS_SKIP_REASONS.items()
+        if r in counts
+    ]
+    if n_rows and not n_kept:
+        r = min(first, key=lambda r: first[r][0])
+        raise RecordingError(
+            f"none of the {n_rows} GNSS rows is usable, first at line {first[r][0]}: {first[r][1]} (the format: "
+            "docs/recording-format.md, gnss0)",
+            path,
+        )
+    track = GnssTrack(
+        np.asarray(stamps, np.int64)[keep],
+        lat[keep].copy(),
+        lon[keep].copy(),
+        alt[keep].copy(),
+        cov[keep],
+        fix_rank[keep],
+    )
+    return track, line_arr[keep], issues
+
+
+def _gnss_cell(x: float, decimals: int) -> str:
+    """A GNSS value with at least ``decimals`` decimals that reads back to the same float64 (lat/lon: >= 9
+    decimals, ~0.1 mm, the format's promise), "nan" for a missing one."""
+    if not np.isfinite(x):
+        return "nan"
+    return np.format_float_positional(float(x), unique=True, min_digits=decimals, trim="k")
+
+
 def find_root(path: Path) -> Path:
     """The folder holding the stream folders: ``path`` itself or its ``mav0`` (EuRoC)."""
     path = Path(path)
@@ -210,6 +393,7 @@ class FolderRecording:
         self.stereo_tolerance_ns = int(stereo_tolerance_ns)
         self.streams: dict[str, StreamIndex] = {}
         self._imu_rows: tuple[npt.NDArray[np.int64], FloatArray, bool, npt.NDArray[np.bool_]] | None = None
+        self._gnss_track: GnssTrack | None = None  # gnss0/, stamps on the GNSS clock, file order
         for name, folder in STREAM_FOLDERS.items():
             if (self.root / folder / "data.csv").is_file():
                 self.streams[name] = self._index(name, self.root / folder)
@@ -271,6 +455,8 @@ class FolderRecording:
             t, rows, lines = _read_csv(csv, 2)
             files = tuple(folder / "data" / r[0] for r in rows)
             return StreamIndex(name, folder, t, files, lines)
+        if name == "gnss":
+            return self._index_gnss(folder)
         if name == "visnir":
             t, _, lines = _read_csv(csv, 1)
             return StreamIndex(name, folder, t, lines=lines)
@@ -287,6 +473,14 @@ class FolderRecording:
         t, rows, lines = _read_csv(csv, 8)
         self._odom_rows = _floats(rows, 7, csv, lines)
         return StreamIndex(name, folder, t, lines=lines)
+
+    def _index_gnss(self, folder: Path) -> StreamIndex:
+        """gnss0/data.csv: the rows kept (skipped ones are counted issues); the stamp checks every stream gets
+        then run on the kept rows, numbered by their file lines."""
+        track, lines, issues = read_gnss_csv(folder / "data.csv")
+        self._read_issues += issues
+        self._gnss_track = track
+        return StreamIndex("gnss", folder, track.t_ns, lines=lines)
 
     def _offset(self, sensor: Sensor) -> int:
         return self.rig.clock_offset_ns(sensor) if self.rig is not None else 0
@@ -308,6 +502,7 @@ class FolderRecording:
             ("visnir", Sensor.VISNIR),
             ("imu", Sensor.IMU),
             ("odometry", Sensor.ODOMETRY),
+            ("gnss", Sensor.GNSS),
         ):
             if name in self.streams and self.streams[name].t_ns.size:
                 out.add(sensor)
@@ -384,6 +579,13 @@ class FolderRecording:
             return None
         return odometry_trajectory(s.t_ns + self._offset(Sensor.ODOMETRY), self._odom_rows, "external odometry", s.csv)
 
+    def gnss(self) -> GnssTrack | None:
+        """The GNSS fixes of gnss0/ in stamp order, on the common clock (the rig's ``clock_offsets_ns.gnss``
+        added); None without a GNSS stream."""
+        if self._gnss_track is None or len(self._gnss_track) == 0:
+            return None
+        return self._gnss_track.sorted().shifted(self._offset(Sensor.GNSS))
+
     def messages(self, sensors: Iterable[Sensor] | None = None) -> Iterator[Message]:
         """All messages of the chosen sensors, merged in common-clock order (stable on equal stamps)."""
         want = set(Sensor) if sensors is None else {Sensor(s) for s in sensors}
@@ -398,6 +600,8 @@ class FolderRecording:
             its.append(iter(imu.samples()))
         if Sensor.ODOMETRY in want and (odo := self.odometry()) is not None:
             its.append(pose_messages(odo))
+        if Sensor.GNSS in want and (gnss := self.gnss()) is not None:
+            its.append(gnss.messages())
         return heapq.merge(*its, key=lambda m: m.t_ns)
 
     def summary(self) -> list[StreamSummary]:
@@ -543,6 +747,7 @@ class FolderWriter:
         self._visnir_shape: tuple[int, int] | None = None
         self._visnir_wl: FloatArray | None = None
         self._imu_has_q: bool | None = None
+        self._gnss_rows: list[tuple[int, list[float], FixType]] = []  # (t_ns, 9 values, fix) until close
         self._closed = False
 
     @property
@@ -604,6 +809,64 @@ class FolderWriter:
         for s in imu.samples():
             self.add_imu(s.t_ns, s.gyro_radps, s.accel_mps2, s.quat_wxyz)
 
+    def add_gnss(
+        self,
+        t_ns: int,
+        latitude_deg: float,
+        longitude_deg: float,
+        altitude_m: float,
+        covariance_enu_m2: npt.ArrayLike,
+        fix: FixType | str,
+    ) -> None:
+        """One GNSS fix (gnss0/, stamp on the GNSS clock): WGS84 degrees, ellipsoidal metres, the ENU position
+        covariance in m^2 as a 3x3 matrix or its diagonal (3,), and the fix type. The file gets the off-diagonal
+        columns only when some fix has off-diagonal terms."""
+        try:
+            fx = FixType(fix)
+        except ValueError as err:
+            raise RecordingError(f"GNSS fix type {fix!r} is not one of {FIX_NAMES}", self.path) from err
+        c = np.asarray(covariance_enu_m2, dtype=np.float64)
+        if c.shape == (3,):
+            c = np.diag(c)
+        if c.shape != (3, 3):
+            raise RecordingError(f"GNSS covariance must be 3x3 or its diagonal (3,), got shape {c.shape}", self.path)
+        terms = (c[0, 0], c[1, 1], c[2, 2], c[0, 1], c[0, 2], c[1, 2])
+        vals = [float(latitude_deg), float(longitude_deg), float(altitude_m), *(float(x) for x in terms)]
+        self._gnss_rows.append((int(t_ns), vals, fx))
+
+    def add_gnss_series(self, track: GnssTrack | Iterable[GnssFix]) -> None:
+        """Every fix of a track (or of GnssFix messages), stamps as given (the GNSS clock)."""
+        t = track if isinstance(track, GnssTrack) else GnssTrack.from_fixes(track)
+        for k in range(len(t)):
+            self.add_gnss(
+                int(t.t_ns[k]),
+                float(t.latitude_deg[k]),
+                float(t.longitude_deg[k]),
+                float(t.altitude_m[k]),
+                t.covariance_enu_m2[k],
+                FIX_TYPES[int(t.fix[k])],
+            )
+
+    def _write_gnss_index(self) -> None:
+        """gnss0/data.csv and its sensor.yaml: lat/lon with >= 9 decimals (exact float64 round trip), the diagonal
+        header unless some fix has off-diagonal covariance terms."""
+        if not self._gnss_rows:
+            return
+        full = any(any(v != 0.0 for v in vals[6:9]) for _, vals, _ in self._gnss_rows)
+        rows = []
+        for t, vals, fx in self._gnss_rows:
+            cells = [_gnss_cell(vals[0], 9), _gnss_cell(vals[1], 9), _gnss_cell(vals[2], 3)]
+            cells += [repr(v) for v in vals[3 : 9 if full else 6]]  # shortest text that reads back exactly
+            rows.append(f"{t}," + ",".join(cells) + f",{fx.value}")
+        folder = self.tmp / STREAM_FOLDERS["gnss"]
+        folder.mkdir(parents=True, exist_ok=True)
+        header = GNSS_FULL_HEADER if full else GNSS_HEADER
+        atomic_write_text(folder / "data.csv", header + "\n" + "\n".join(rows) + "\n")
+        meta: dict[str, Any] = {"sensor_type": "gnss", "comment": "groundmap gnss stream (docs/recording-format.md)"}
+        if "gnss" in self.rates:
+            meta["rate_hz"] = float(self.rates["gnss"])
+        atomic_write_text(folder / "sensor.yaml", yaml.safe_dump(meta, sort_keys=False))
+
     def add_odometry(self, t_ns: int, world_from_vehicle: FloatArray) -> None:
         p, q = pose_from_transform(np.asarray(world_from_vehicle, dtype=np.float64))
         vals = [*p, *q]
@@ -641,6 +904,7 @@ class FolderWriter:
             "imu": "imu",
             "odometry": "odometry",
         }
+        self._write_gnss_index()
         for stream, rows in self._rows.items():
             if not rows:
                 continue
