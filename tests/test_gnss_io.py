@@ -4,14 +4,22 @@ both ways, KITTI OXTS fixes, the rig's antenna and `groundmap info`'s GNSS line.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import Writer as Writer2
+from rosbags.typesys import Stores, get_typestore
 
 from groundmap.errors import RecordingError, StampError
+from groundmap.io import open_recording
+from groundmap.io.bag import DEFAULT_TOPICS, BagFormat, BagRecording, write_bag
+from groundmap.io.convert import write_recording
 from groundmap.io.folder import GNSS_FULL_HEADER, GNSS_HEADER, FolderRecording, FolderWriter
 from groundmap.io.gnss import GnssTrack, default_covariance_enu_m2, gnss_stats
-from groundmap.rig import Rig
+from groundmap.io.kitti import KittiRawRecording, write_kitti_raw
+from groundmap.rig import GnssMount, Rig
 from groundmap.types import FixType, GnssFix, ImuSample, Sensor
 
 T0 = 1_700_000_000_000_000_000
@@ -213,3 +221,168 @@ def test_gnss_stats_counts_fix_types_rate_and_gaps():
     assert (s.count, s.n_gaps) == (9, 2)
     assert s.longest_gap_s == pytest.approx(2.5) and s.rate_hz == pytest.approx(8 / 4.6)
     assert s.line() == "9 fixes: rtk-fixed 6, single 2, none 1; 1.7 Hz; 2 gaps > 1 s, longest 2.50 s"
+
+
+# ---------------------------------------------------------------------- bags
+BAG_FORMATS = [("rosbag1", "run.bag"), ("rosbag2", "run_ros2"), ("mcap", "run.mcap")]
+
+
+def _lever_rig(base: Rig | None = None) -> Rig:
+    T = np.eye(4)
+    T[:3, 3] = [-0.4, 0.1, 1.6]  # antenna behind, left and above the vehicle origin
+    return (base or Rig()).replace(gnss=GnssMount(T), clock_offsets_ns={"gnss": 4_000_000})
+
+
+@pytest.mark.parametrize(("fmt", "name"), BAG_FORMATS)
+def test_gnss_travels_folder_to_bag_to_folder_exactly(tmp_path, fmt, name):
+    fixes = _fixes()
+    src = FolderRecording(_write(tmp_path / "rec", fixes, _lever_rig()))
+    bag = open_recording(write_recording(src, tmp_path / name, fmt))
+    assert bag.sensors == {Sensor.GNSS} and bag.issues == []
+    _same(list(bag.messages()), fixes, 4_000_000)
+    assert [s.count for s in bag.summary() if s.name == "gnss"] == [len(fixes)]
+    back = FolderRecording(write_recording(bag, tmp_path / "back", "folder"))
+    assert (tmp_path / "back" / "gnss0" / "data.csv").read_text() == (
+        tmp_path / "rec" / "gnss0" / "data.csv"
+    ).read_text()
+    _same(list(back.messages()), fixes, 4_000_000)
+    assert back.rig is not None and back.rig.to_dict() == src.rig.to_dict()
+
+
+class _NavSatBag:
+    """Hand-written NavSatFix messages, as a ROS driver records them."""
+
+    def __init__(self, path: Path, fmt: str = "rosbag1") -> None:
+        self.ros1 = fmt == "rosbag1"
+        self.ts = get_typestore(Stores.ROS1_NOETIC if self.ros1 else Stores.ROS2_HUMBLE)
+        self.w: Any = Writer1(path) if self.ros1 else Writer2(path, version=9)
+        self.w.open()
+        self.conn: Any = None
+        self.path = path
+
+    def fix(self, t_ns: int, status: int, lat: float, cov: list[float], cov_type: int, alt: float = 110.0) -> None:
+        T = self.ts.types
+        stamp = T["builtin_interfaces/msg/Time"](sec=t_ns // 10**9, nanosec=t_ns % 10**9)
+        header = T["std_msgs/msg/Header"](**({"seq": 0} if self.ros1 else {}), stamp=stamp, frame_id="gps")
+        msg = T["sensor_msgs/msg/NavSatFix"](
+            header=header,
+            status=T["sensor_msgs/msg/NavSatStatus"](status=status, service=1),
+            latitude=lat,
+            longitude=8.4,
+            altitude=alt,
+            position_covariance=np.asarray(cov, np.float64),
+            position_covariance_type=cov_type,
+        )
+        if self.conn is None:
+            self.conn = self.w.add_connection("/ublox/fix", "sensor_msgs/msg/NavSatFix", typestore=self.ts)
+        raw = (
+            self.ts.serialize_ros1(msg, self.conn.msgtype)
+            if self.ros1
+            else self.ts.serialize_cdr(msg, self.conn.msgtype)
+        )
+        self.w.write(self.conn, t_ns, raw)
+
+    def close(self) -> Path:
+        self.w.close()
+        return self.path
+
+
+def _diag(e: float, n: float, u: float) -> list[float]:
+    return [e, 0, 0, 0, n, 0, 0, 0, u]
+
+
+@pytest.mark.parametrize("fmt", ["rosbag1", "rosbag2"])
+def test_navsatfix_status_and_covariance_types_map_as_documented(tmp_path, fmt):
+    b = _NavSatBag(tmp_path / ("g.bag" if fmt == "rosbag1" else "g"), fmt)
+    full = [0.0004, 0.0001, 0.0, 0.0001, 0.0009, 0.0, 0.0, 0.0, 0.0025]
+    rows = [
+        (-1, float("nan"), _diag(0, 0, 0), 0),  # no fix: kept as none
+        (0, 49.0, _diag(0, 0, 0), 0),  # single, covariance unknown: the default
+        (1, 49.0, _diag(0.25, 0.25, 1.0), 2),  # SBAS: dgps, diagonal known
+        (2, 49.0, full, 3),  # GBAS, 2-3 cm: rtk-fixed, full covariance
+        (2, 49.0, _diag(0.04, 0.04, 0.16), 1),  # GBAS, 20 cm: rtk-float
+        (2, 49.0, _diag(0, 0, 0), 0),  # GBAS, covariance unknown: rtk-fixed (ROS's meaning), its default
+        (-2, 49.0, _diag(0, 0, 0), 0),  # ROS 2's STATUS_UNKNOWN: none
+    ]
+    for k, (status, lat, cov, ctype) in enumerate(rows):
+        b.fix(T0 + k * PERIOD, status, lat, cov, ctype)
+    rec = open_recording(b.close())
+    assert rec.issues == [] and rec.sensors == {Sensor.GNSS}
+    got = list(rec.messages())
+    assert [m.fix.value for m in got] == ["none", "single", "dgps", "rtk-fixed", "rtk-float", "rtk-fixed", "none"]
+    np.testing.assert_array_equal(got[1].covariance_enu_m2, np.diag([4.0, 4.0, 16.0]))
+    np.testing.assert_array_equal(got[2].covariance_enu_m2, np.diag([0.25, 0.25, 1.0]))
+    np.testing.assert_array_equal(got[3].covariance_enu_m2, np.asarray(full).reshape(3, 3))
+    np.testing.assert_allclose(got[5].covariance_enu_m2, np.diag([0.0004, 0.0004, 0.0016]))
+
+
+def test_unusable_navsatfix_messages_are_counted_skips_naming_the_topic_and_message(tmp_path):
+    b = _NavSatBag(tmp_path / "bad.bag")
+    b.fix(T0, 0, 49.0, _diag(4, 4, 16), 2)
+    b.fix(T0 + PERIOD, 0, float("nan"), _diag(4, 4, 16), 2)
+    b.fix(T0 + 2 * PERIOD, 5, 49.0, _diag(4, 4, 16), 2)
+    b.fix(T0 + 3 * PERIOD, 1, 49.0, _diag(4, -4, 16), 2)
+    b.fix(T0 + 4 * PERIOD, 0, 91.0, _diag(4, 4, 16), 2)
+    b.fix(T0 + 5 * PERIOD, 0, 49.0, _diag(4, 4, 16), 2)
+    rec = open_recording(b.close())
+    assert [str(i) for i in rec.issues] == [
+        "gnss: skipped at message 3: topic /ublox/fix: 1 of 6 NavSatFix message(s) skipped; first: status 5 is not a "
+        "NavSatStatus (-1 no fix, 0 fix, 1 SBAS, 2 GBAS)",
+        "gnss: skipped at message 2: topic /ublox/fix: 2 of 6 NavSatFix message(s) skipped; first: no valid position "
+        "(latitude nan, longitude 8.4, altitude 110.0)",
+        "gnss: skipped at message 4: topic /ublox/fix: 1 of 6 NavSatFix message(s) skipped; first: "
+        "position_covariance_type 2 with position_covariance 4, 0, 0, 0, -4, 0, 0, 0, 16 is no covariance (types "
+        "0-3, finite, positive semi-definite)",
+    ]
+    assert [m.t_ns for m in rec.messages()] == [T0, T0 + 5 * PERIOD]
+
+
+def test_the_antenna_frame_on_tf_static_becomes_the_rigs_gnss_mount(tmp_path, rig):
+    """A bag as a driver records it (no groundmap meta, no rig file): CameraInfo + /tf_static give the rig, and the
+    antenna's frame under base_link its lever arm."""
+    full = _lever_rig(rig)
+    rng = np.random.default_rng(2)
+    with FolderWriter(tmp_path / "rec", full) as w:
+        for k in range(2):
+            img = rng.integers(0, 256, (240, 320, 3), dtype=np.uint8)
+            w.add_stereo(T0 + k * PERIOD, img, img)
+        for f in _fixes(3):
+            w.add_gnss(f.t_ns, f.latitude_deg, f.longitude_deg, f.altitude_m, f.covariance_enu_m2, f.fix)
+    bag = tmp_path / "plain.bag"
+    write_bag(FolderRecording(tmp_path / "rec"), bag, BagFormat.ROSBAG1, DEFAULT_TOPICS, None, meta=False)
+    rec = BagRecording(bag)
+    assert rec.rig is not None and rec.rig.gnss is not None
+    np.testing.assert_allclose(rec.rig.gnss.lever_arm_vehicle_m, [-0.4, 0.1, 1.6], atol=1e-12)
+    assert rec.rig_source.endswith("+ /tf_static (base_link -> gnss)")
+
+
+# ---------------------------------------------------------------------- KITTI raw
+def test_kitti_oxts_rows_become_fixes_with_the_documented_fix_types_and_covariance(sim_recording, tmp_path):
+    drive = write_kitti_raw(sim_recording, tmp_path / "kitti")
+    files = sorted((drive / "oxts" / "data").glob("*.txt"))
+    # (navstat, posmode, pos_accuracy) per row: dgps, rtk-fixed, rtk-float, single, not locked, none, no accuracy.
+    flags = [(4, 4, 0.5), (4, 6, 0.01), (4, 5, 0.15), (4, 3, 1.5), (2, 6, 0.01), (4, 1, 3.0), (4, 6, 0.0)]
+    for f, (navstat, posmode, acc) in zip(files, flags, strict=False):
+        v = f.read_text().split()
+        v[23], v[25], v[27] = str(acc), str(navstat), str(posmode)
+        f.write_text(" ".join(v) + "\n")
+    rec = open_recording(drive)
+    assert isinstance(rec, KittiRawRecording) and Sensor.GNSS in rec.sensors
+    track = rec.gnss()
+    oxts = rec.oxts_fixes()
+    assert track is not None and oxts is not None and len(track) == len(oxts) == len(files)
+    fixes = list(track.messages())
+    assert [m.fix.value for m in fixes[: len(flags)]] == [
+        "dgps", "rtk-fixed", "rtk-float", "single", "none", "none", "rtk-fixed"
+    ]  # fmt: skip
+    np.testing.assert_array_equal(fixes[0].covariance_enu_m2, np.diag([0.25, 0.25, 1.0]))
+    np.testing.assert_array_equal(fixes[6].covariance_enu_m2, default_covariance_enu_m2(FixType.RTK_FIXED))
+    np.testing.assert_array_equal([m.latitude_deg for m in fixes], oxts.lat_deg)
+    np.testing.assert_array_equal(track.t_ns, rec.imu().t_ns)  # one OXTS row: one fix and one IMU sample
+    assert fixes[0].latitude_deg == pytest.approx(49.011, abs=1e-12)
+    # The fixes come with the other messages, in stamp order; the antenna is the OXTS unit (the IMU).
+    msgs = list(rec.messages([Sensor.GNSS, Sensor.IMU]))
+    assert sum(isinstance(m, GnssFix) for m in msgs) == len(files)
+    assert [m.t_ns for m in msgs] == sorted(m.t_ns for m in msgs)
+    np.testing.assert_array_equal(rec.rig.gnss.vehicle_from_gnss, rec.rig.imu.vehicle_from_imu)
+    assert [s.name for s in rec.summary()][-1] == "gnss"

@@ -191,11 +191,11 @@ def test_published_calibration_format_reads(tmp_path):
 def test_raw_streams_oxts_gnss_and_truth(kitti, sim_recording):
     rec = open_recording(kitti["sync"])
     folder = open_recording(sim_recording)
-    assert rec.sensors == {Sensor.STEREO, Sensor.IMU}
+    assert rec.sensors == {Sensor.STEREO, Sensor.IMU, Sensor.GNSS}
     assert rec.n_stereo_pairs == folder.n_stereo_pairs and rec.issues == []
     # Stereo stamps are the folder's common clock (text datetimes keep every nanosecond).
     assert [p.t_ns for p in rec.stereo_pairs()] == [p.t_ns for p in folder.stereo_pairs()]
-    imu, gnss, truth = rec.imu(), rec.gnss(), rec.ground_truth()
+    imu, gnss, truth = rec.imu(), rec.oxts_fixes(), rec.ground_truth()
     assert imu is not None and gnss is not None and truth is not None
     assert len(imu) == len(gnss) == len(truth) == rec.n_stereo_pairs  # sync: one fix a frame
     assert gnss.lat_deg[0] == pytest.approx(49.011, abs=1e-12) and set(gnss.posmode) == {4}

@@ -70,7 +70,7 @@ def convert(
         "--topic",
         "-t",
         help="Bag input: map a topic, ROLE=TOPIC; roles left, "
-        "right, thermal, visnir, imu, odometry, left_info, right_info, "
+        "right, thermal, visnir, imu, odometry, gnss, left_info, right_info, "
         "thermal_info. Unmapped roles are guessed from topic types and names.",
     ),
     stamps: str = typer.Option(

@@ -20,6 +20,7 @@ import numpy.typing as npt
 
 from groundmap.errors import ConfigError, RecordingError
 from groundmap.geometry import Trajectory, transform_from_pose
+from groundmap.io.gnss import GnssTrack
 from groundmap.rig import Rig
 from groundmap.sync import nearest
 from groundmap.types import (
@@ -328,6 +329,11 @@ class Recording(Protocol):
     def imu(self) -> ImuSeries | None: ...
 
     def odometry(self) -> Trajectory | None: ...
+
+    def gnss(self) -> GnssTrack | None:
+        """The GNSS fixes in stamp order on the common clock (None without a GNSS stream); ``messages()`` gives
+        the same fixes as :class:`groundmap.types.GnssFix`."""
+        ...
 
     def messages(self, sensors: Iterable[Sensor] | None = None) -> Iterator[Message]: ...
 

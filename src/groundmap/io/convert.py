@@ -13,7 +13,7 @@ from groundmap.io.bag.topics import DEFAULT_TOPICS, BagTopics, rig_sidecar_path
 from groundmap.io.bag.writer import BagFormat, write_bag
 from groundmap.io.base import Recording, nominal_rates, sensor_clock_ns
 from groundmap.io.folder import FolderWriter
-from groundmap.types import ImuSample, PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
+from groundmap.types import GnssFix, ImuSample, PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
 
 
 def write_recording(
@@ -148,7 +148,16 @@ def _write_folder(
                 w.add_odometry(sensor_clock_ns(recording, Sensor.ODOMETRY, m.t_ns), m.world_from_vehicle)
             elif isinstance(m, ImuSample):
                 w.add_imu(sensor_clock_ns(recording, Sensor.IMU, m.t_ns), m.gyro_radps, m.accel_mps2, m.quat_wxyz)
-            # GNSS fixes and wheel samples: the folder writer gains their streams with issues 19 / 20
+            elif isinstance(m, GnssFix):
+                w.add_gnss(
+                    sensor_clock_ns(recording, Sensor.GNSS, m.t_ns),
+                    m.latitude_deg,
+                    m.longitude_deg,
+                    m.altitude_m,
+                    m.covariance_enu_m2,
+                    m.fix,
+                )
+            # wheel samples: the folder writer gains their stream with issue 20
             if progress is not None:
                 progress(n)
     return out

@@ -76,19 +76,22 @@ class GnssTrack:
             np.asarray([FixType(f.fix).rank for f in fs], np.int8),
         )
 
+    def take(self, which: npt.NDArray[np.bool_] | IntArray) -> GnssTrack:
+        """The fixes a boolean mask or an index array selects."""
+        return GnssTrack(
+            self.t_ns[which],
+            self.latitude_deg[which],
+            self.longitude_deg[which],
+            self.altitude_m[which],
+            self.covariance_enu_m2[which],
+            self.fix[which],
+        )
+
     def sorted(self) -> GnssTrack:
         """The track in stamp order (stable: equal stamps keep their file order)."""
         if self.t_ns.size < 2 or bool(np.all(np.diff(self.t_ns) >= 0)):
             return self
-        o = np.argsort(self.t_ns, kind="stable")
-        return GnssTrack(
-            self.t_ns[o],
-            self.latitude_deg[o],
-            self.longitude_deg[o],
-            self.altitude_m[o],
-            self.covariance_enu_m2[o],
-            self.fix[o],
-        )
+        return self.take(np.argsort(self.t_ns, kind="stable"))
 
     def shifted(self, offset_ns: int) -> GnssTrack:
         """The same fixes, stamps moved by ``offset_ns`` (the rig's GNSS clock offset)."""

@@ -31,6 +31,17 @@ y left, z up) with its origin on the road:
 OXTS: the IMU stream (``wx wy wz``, ``ax ay az`` in the IMU frame, gravity included, and the orientation
 ``Rz(yaw) Ry(pitch) Rx(roll)`` = ENU earth from IMU, yaw 0 = east), the GNSS fixes (:meth:`KittiRawRecording.gnss`)
 and the ground truth (:meth:`ground_truth`: the devkit's Mercator poses, world = the vehicle at the first fix).
+
+GNSS from OXTS (the devkit's dataformat.txt names the fields; the values are OxTS NCOM's). ``lat lon alt`` are
+"of the oxts-unit", the RT3003's blended INS solution at the IMU: the rig's antenna mount is the IMU's
+(``vehicle_from_gnss = vehicle_from_imu``). The fix type (:data:`OXTS_POSMODE_FIX`) is the primary receiver's
+``posmode`` (NCOM position mode: 3 SPS single, 4 differential / 7 WAAS / 8 OmniSTAR dgps, 5 RTK float, 6 RTK
+integer, their post-processed 13-16 alike, 9 OmniSTAR HP / 17 XP rtk-float, everything else none) when ``navstat``
+is 4 (NCOM "locked": the navigation output is valid) and ``none`` otherwise. The covariance is diagonal from
+``pos_accuracy`` (dataformat.txt: "accuracy (north/east in m)", the 1-sigma horizontal error): east and north
+``pos_accuracy^2``, up ``(2 pos_accuracy)^2`` (GNSS vertical error is about twice the horizontal); a row whose
+``pos_accuracy`` is not positive takes the fix type's default (:data:`groundmap.io.gnss.DEFAULT_SIGMA_M`). Stamps
+are OXTS's, plus the rig's ``clock_offsets_ns.gnss``.
 """
 
 from __future__ import annotations
@@ -64,9 +75,11 @@ from groundmap.io.base import (
     stamp_issues,
 )
 from groundmap.io.folder import FolderRecording
+from groundmap.io.gnss import GnssTrack, default_covariance_enu_m2
 from groundmap.io.images import read_image, write_image
-from groundmap.rig import CameraModel, ImuMount, Rig, StereoRig
+from groundmap.rig import CameraModel, GnssMount, ImuMount, Rig, StereoRig
 from groundmap.types import (
+    FixType,
     FloatArray,
     ImageRef,
     ImuSeries,
@@ -82,6 +95,7 @@ __all__ = [
     "EARTH_RADIUS_M",
     "KITTI_VELO_HEIGHT_M",
     "OXTS_FIELDS",
+    "OXTS_POSMODE_FIX",
     "GnssFixes",
     "KittiOdometryRecording",
     "KittiRawRecording",
@@ -104,6 +118,25 @@ OXTS_FIELDS: tuple[str, ...] = (
     *("pos_accuracy", "vel_accuracy", "navstat", "numsats", "posmode", "velmode", "orimode"),
 )
 _F = {name: k for k, name in enumerate(OXTS_FIELDS)}
+#: OxTS NCOM position mode (OXTS ``posmode``) -> fix type; codes not listed are ``none`` (0 none, 1 search, 2
+#: Doppler, 10 no data, 11 blanked, ...).
+OXTS_POSMODE_FIX: dict[int, FixType] = {
+    3: FixType.SINGLE,  # SPS
+    13: FixType.SINGLE,  # SPS, post-processed
+    4: FixType.DGPS,  # differential
+    7: FixType.DGPS,  # WAAS
+    8: FixType.DGPS,  # OmniSTAR VBS
+    14: FixType.DGPS,  # differential, post-processed
+    18: FixType.DGPS,  # CDGPS
+    5: FixType.RTK_FLOAT,
+    15: FixType.RTK_FLOAT,  # post-processed
+    9: FixType.RTK_FLOAT,  # OmniSTAR HP (decimetre)
+    17: FixType.RTK_FLOAT,  # OmniSTAR XP (decimetre)
+    6: FixType.RTK_FIXED,  # RTK integer
+    16: FixType.RTK_FIXED,  # RTK integer, post-processed
+}
+#: NCOM navigation status "locked": the unit's position output is valid.
+OXTS_NAVSTAT_LOCKED = 4
 CAMERA_PAIRS = {"gray": (0, 1), "color": (2, 3)}
 _DRIVE_RE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})_(sync|extract)$")
 _RAW_IMAGE_DIGITS = 10
@@ -391,6 +424,8 @@ class _KittiBase:
         out = {Sensor.STEREO} if self._pairs else set()
         if self.imu() is not None:
             out.add(Sensor.IMU)
+        if self.gnss() is not None:
+            out.add(Sensor.GNSS)
         return out
 
     @property
@@ -430,6 +465,9 @@ class _KittiBase:
     def odometry(self) -> Trajectory | None:
         return None
 
+    def gnss(self) -> GnssTrack | None:
+        return None
+
     def ground_truth(self) -> Trajectory | None:
         """``world_from_vehicle`` as the recording's ground truth has it (world: the vehicle at its first pose),
         on the common clock; None without ground truth."""
@@ -442,6 +480,8 @@ class _KittiBase:
             its.append(self.stereo_pairs())
         if Sensor.IMU in want and (imu := self.imu()) is not None:
             its.append(iter(imu.samples()))
+        if Sensor.GNSS in want and (gnss := self.gnss()) is not None:
+            its.append(gnss.messages())
         return heapq.merge(*its, key=lambda m: m.t_ns)
 
     def _summaries(self) -> list[StreamSummary]:
@@ -499,6 +539,33 @@ class GnssFixes:
 
     def __len__(self) -> int:
         return int(self.t_ns.size)
+
+
+def oxts_gnss_track(t_ns: IntArray, values: FloatArray) -> GnssTrack:
+    """(N, 30) OXTS values at ``t_ns`` -> GNSS fixes (module docstring: fix type from posmode and navstat, the
+    covariance from pos_accuracy), vectorised."""
+    posmode = np.rint(values[:, _F["posmode"]]).astype(np.int64)
+    navstat = np.rint(values[:, _F["navstat"]]).astype(np.int64)
+    fix = np.full(posmode.size, FixType.NONE.rank, np.int8)
+    for code, fx in OXTS_POSMODE_FIX.items():
+        fix[posmode == code] = fx.rank
+    fix[navstat != OXTS_NAVSTAT_LOCKED] = FixType.NONE.rank
+    acc = values[:, _F["pos_accuracy"]]
+    cov = np.zeros((posmode.size, 3, 3))
+    ok = np.isfinite(acc) & (acc > 0)
+    cov[:, 0, 0] = cov[:, 1, 1] = acc**2
+    cov[:, 2, 2] = (2.0 * acc) ** 2
+    for fx in FixType:
+        sel = ~ok & (fix == fx.rank)
+        cov[sel] = default_covariance_enu_m2(fx)
+    return GnssTrack(
+        np.asarray(t_ns, np.int64),
+        values[:, _F["lat"]].copy(),
+        values[:, _F["lon"]].copy(),
+        values[:, _F["alt"]].copy(),
+        cov,
+        fix,
+    )
 
 
 def oxts_poses(values: FloatArray) -> FloatArray:
@@ -626,6 +693,7 @@ class KittiRawRecording(_KittiBase):
         # OXTS: the IMU stream, the GNSS fixes and the ground truth.
         self._imu: ImuSeries | None = None
         self._gnss: GnssFixes | None = None
+        self._gnss_track: GnssTrack | None = None
         self._oxts_t_ns = np.zeros(0, np.int64)
         oxts = drive / "oxts"
         if oxts.is_dir():
@@ -683,6 +751,7 @@ class KittiRawRecording(_KittiBase):
             stereo=_rectified_stereo(P_l, P_r, size_px, f"image_0{cl}/image_0{cr}"),
             imu=ImuMount(vehicle_from_imu),
             name=f"kitti-raw {self.drive.name} image_0{cl}/image_0{cr}",
+            gnss=GnssMount(vehicle_from_imu),  # OXTS gives the unit's (the IMU's) position (module docstring)
         )
 
     def _rect_maps(self, cam: int) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]:
@@ -707,6 +776,9 @@ class KittiRawRecording(_KittiBase):
         keep, found = imu_plausibility(gyro, accel, stamps_file.parent / "data", limits=limits, unit="line")
         issues += found
         self._imu = ImuSeries(t[keep] + off, gyro[keep], accel[keep], q_xyzw[keep][:, [3, 0, 1, 2]])
+        self._gnss_track = oxts_gnss_track(t, vals).shifted(
+            self.rig.clock_offset_ns(Sensor.GNSS) if self.rig is not None else 0
+        )
         self._gnss = GnssFixes(
             t + off,
             vals[:, _F["lat"]].copy(),
@@ -727,9 +799,15 @@ class KittiRawRecording(_KittiBase):
     def imu(self) -> ImuSeries | None:
         return self._imu
 
-    def gnss(self) -> GnssFixes | None:
-        """The OXTS GNSS fixes (None without oxts/)."""
+    def oxts_fixes(self) -> GnssFixes | None:
+        """The OXTS GNSS fields as the files hold them (None without oxts/)."""
         return self._gnss
+
+    def gnss(self) -> GnssTrack | None:
+        """The OXTS fixes as GNSS fixes in stamp order (module docstring: fix types, covariance); None without
+        oxts/."""
+        t = self._gnss_track
+        return t.sorted() if t is not None and len(t) else None
 
     def summary(self) -> list[StreamSummary]:
         out = self._summaries()
@@ -737,6 +815,8 @@ class KittiRawRecording(_KittiBase):
             out.append(
                 StreamSummary.of("imu", "oxts", self._oxts_t_ns, None, [i for i in self.issues if i.stream == "imu"])
             )
+        if (g := self.gnss()) is not None:  # the same OXTS rows: their stamp problems are said under imu
+            out.append(StreamSummary.of("gnss", "oxts", g.t_ns, None, []))
         return out
 
 

@@ -1,6 +1,6 @@
 """Decoding bag messages without ROS: ``sensor_msgs/Image`` and ``CompressedImage`` to numpy images, VIS-NIR
-line images to reflectance, ``CameraInfo`` to camera models. A message the reader cannot use raises
-:class:`SkipMessage` (the reader skips and reports it)."""
+line images to reflectance, ``CameraInfo`` to camera models, ``NavSatFix`` to GNSS fixes. A message the reader
+cannot use raises :class:`SkipMessage` (the reader skips and reports it)."""
 
 from __future__ import annotations
 
@@ -13,9 +13,10 @@ import numpy.typing as npt
 from groundmap.errors import RecordingError
 from groundmap.geometry import invert
 from groundmap.io.base import VISNIR_REFLECTANCE_SCALE
+from groundmap.io.gnss import DEFAULT_SIGMA_M, FIX_TYPES, GnssTrack
 from groundmap.io.images import PngDamagedError, png_pixels_only
 from groundmap.rig import CameraModel, CameraModelName, StereoRig
-from groundmap.types import FloatArray
+from groundmap.types import FixType, FloatArray, IntArray
 
 # Supported raw encodings per role: encoding -> (numpy dtype, channels).
 COLOUR_ENCODINGS: dict[str, tuple[str, int]] = {
@@ -202,3 +203,117 @@ def stereo_from_infos(left: Any, right: Any, *, rectified: bool = False) -> Ster
 def _field(msg: Any, name: str) -> Any:
     """CameraInfo matrices are ``K`` in ROS 1 and ``k`` in ROS 2."""
     return getattr(msg, name) if hasattr(msg, name) else getattr(msg, name.upper())
+
+
+# ---------------------------------------------------------------------- sensor_msgs/NavSatFix
+#: ``NavSatStatus.status`` -> fix type. ROS has four states: -1 no fix, 0 unaugmented fix, 1 satellite-based
+#: augmentation (SBAS: WAAS/EGNOS, and what drivers report for DGPS), 2 ground-based augmentation (GBAS: RTK,
+#: float or fixed alike; -2 is ROS 2's later STATUS_UNKNOWN, read as no fix). NavSatFix cannot tell RTK float from
+#: RTK fixed, so a GBAS fix is rtk-fixed unless its covariance says otherwise: a stated horizontal sigma above
+#: :data:`RTK_FIXED_MAX_SIGMA_M` makes it rtk-float (drivers such as ublox_gps and septentrio_gnss_driver give the
+#: receiver's own accuracy, ~1-2 cm fixed, decimetres float). The writer maps back none -1, single 0, dgps 1,
+#: rtk-float and rtk-fixed 2 (a rtk-float fix with a centimetre covariance reads back as rtk-fixed).
+NAVSAT_STATUS_FIX: dict[int, FixType] = {
+    -2: FixType.NONE,
+    -1: FixType.NONE,
+    0: FixType.SINGLE,
+    1: FixType.DGPS,
+    2: FixType.RTK_FIXED,
+}
+FIX_NAVSAT_STATUS: dict[FixType, int] = {
+    FixType.NONE: -1,
+    FixType.SINGLE: 0,
+    FixType.DGPS: 1,
+    FixType.RTK_FLOAT: 2,
+    FixType.RTK_FIXED: 2,
+}
+#: Above this horizontal 1-sigma (m) a GBAS fix is rtk-float: between rtk-fixed's ~2 cm and rtk-float's ~0.2 m.
+RTK_FIXED_MAX_SIGMA_M = 0.1
+#: ``position_covariance_type``: 0 unknown (the default of :data:`groundmap.io.gnss.DEFAULT_SIGMA_M` for the fix
+#: type is used), 1 approximated and 3 known (the 3x3 as given, ENU row-major), 2 diagonal known (its diagonal).
+COVARIANCE_UNKNOWN, COVARIANCE_APPROXIMATED, COVARIANCE_DIAGONAL_KNOWN, COVARIANCE_KNOWN = 0, 1, 2, 3
+#: The values :func:`navsat_row` takes from one message: lat, lon, alt, 9 covariance terms, status, covariance type.
+NAVSAT_ROW = 14
+
+
+def navsat_row(msg: Any) -> list[float]:
+    """The numbers of one ``sensor_msgs/NavSatFix`` (:data:`NAVSAT_ROW` of them) for :func:`navsat_track`."""
+    cov = [float(c) for c in msg.position_covariance]
+    return [
+        float(msg.latitude),
+        float(msg.longitude),
+        float(msg.altitude),
+        *cov,
+        float(msg.status.status),
+        float(msg.position_covariance_type),
+    ]
+
+
+def navsat_track(t_ns: IntArray, rows: FloatArray) -> tuple[GnssTrack, dict[str, tuple[npt.NDArray[np.bool_], str]]]:
+    """NavSatFix rows (:func:`navsat_row`, (N, 14)) at ``t_ns`` -> the track of every row (bad ones included, so
+    indexes stay the topic's) and, per reason a message is unusable, (mask, what the first one is): a status ROS
+    does not define, no valid position on a fix that has one, a covariance that is no covariance. Fix types and
+    covariances as :data:`NAVSAT_STATUS_FIX` and the covariance types say; vectorised."""
+    n = rows.shape[0]
+    status = rows[:, 12]
+    cov_type = rows[:, 13]
+    known = np.isin(status, list(NAVSAT_STATUS_FIX))
+    fix_of_status = np.zeros(n, np.int8)
+    for code, fx in NAVSAT_STATUS_FIX.items():
+        fix_of_status[status == code] = fx.rank
+    has_pos = known & (fix_of_status != FixType.NONE.rank)
+    lat, lon, alt = rows[:, 0], rows[:, 1], rows[:, 2]
+    with np.errstate(invalid="ignore"):
+        pos_ok = np.isfinite(rows[:, :3]).all(axis=1) & (np.abs(lat) <= 90.0) & (np.abs(lon) <= 180.0)
+    given = rows[:, 3:12].reshape(n, 3, 3)
+    diag = np.zeros_like(given)
+    idx = np.arange(3)
+    diag[:, idx, idx] = given[:, idx, idx]
+    cov = np.where(
+        (cov_type == COVARIANCE_DIAGONAL_KNOWN)[:, None, None], diag, 0.5 * (given + given.transpose(0, 2, 1))
+    )
+    unknown = cov_type == COVARIANCE_UNKNOWN
+    for fx in FIX_TYPES:  # covariance_type 0: the fix type's default
+        h, v = DEFAULT_SIGMA_M[fx]
+        sel = unknown & (fix_of_status == fx.rank)
+        cov[sel] = np.diag([h * h, h * h, v * v])
+    type_ok = np.isin(
+        cov_type, [COVARIANCE_UNKNOWN, COVARIANCE_APPROXIMATED, COVARIANCE_DIAGONAL_KNOWN, COVARIANCE_KNOWN]
+    )
+    finite = np.asarray(np.isfinite(cov).all(axis=(1, 2)), dtype=bool)
+    eig_min = np.full(n, -1.0)
+    if finite.any():
+        eig_min[finite] = np.linalg.eigvalsh(cov[finite])[:, 0]
+    scale = np.maximum(np.abs(np.where(finite[:, None, None], cov, 0.0)).max(axis=(1, 2), initial=0.0), 1e-300)
+    cov_ok = type_ok & finite & (eig_min >= -1e-9 * scale)
+    # GBAS: rtk-float when the stated horizontal sigma is above rtk-fixed's.
+    with np.errstate(invalid="ignore"):
+        sigma_h = np.sqrt(np.maximum(cov[:, 0, 0], cov[:, 1, 1]))
+    floated = (status == 2) & ~unknown & (sigma_h > RTK_FIXED_MAX_SIGMA_M)
+    fix = np.where(floated, np.int8(FixType.RTK_FLOAT.rank), fix_of_status).astype(np.int8)
+    bad_status = ~known
+    bad_pos = has_pos & ~pos_ok
+    bad_cov = has_pos & pos_ok & ~cov_ok
+    reasons: dict[str, tuple[npt.NDArray[np.bool_], str]] = {}
+    if bad_status.any():
+        k = int(np.flatnonzero(bad_status)[0])
+        reasons["status"] = (
+            bad_status,
+            f"status {status[k]:g} is not a NavSatStatus (-1 no fix, 0 fix, 1 SBAS, 2 GBAS)",
+        )
+    if bad_pos.any():
+        k = int(np.flatnonzero(bad_pos)[0])
+        reasons["position"] = (
+            bad_pos,
+            f"no valid position (latitude {float(lat[k])}, longitude {float(lon[k])}, altitude {float(alt[k])})",
+        )
+    if bad_cov.any():
+        k = int(np.flatnonzero(bad_cov)[0])
+        reasons["covariance"] = (
+            bad_cov,
+            f"position_covariance_type {cov_type[k]:g} with position_covariance "
+            f"{', '.join(f'{x:g}' for x in rows[k, 3:12])} is no covariance (types 0-3, finite, positive "
+            "semi-definite)",
+        )
+    track = GnssTrack(np.asarray(t_ns, np.int64), lat.copy(), lon.copy(), alt.copy(), cov, fix)
+    return track, reasons

@@ -11,7 +11,9 @@ from the bag itself (every format here embeds them). Conventions (docs/bags.md):
   one-band line); mono16 / 16UC1 hold reflectance x 10000, 32FC1 the reflectance fraction. Wavelengths come from
   the rig's ``visnir`` section, else from the ``/groundmap/meta`` topic groundmap writes;
 - IMU: ``sensor_msgs/Imu``; the orientation is used when ``orientation_covariance[0] != -1`` (REP-145);
-- external odometry: ``nav_msgs/Odometry`` or ``geometry_msgs/PoseStamped``, pose = ``world_from_vehicle``.
+- external odometry: ``nav_msgs/Odometry`` or ``geometry_msgs/PoseStamped``, pose = ``world_from_vehicle``;
+- GNSS: ``sensor_msgs/NavSatFix``; fix type from ``status.status`` (RTK float told from fixed by the covariance)
+  and the ENU ``position_covariance`` by its ``position_covariance_type`` (:mod:`.decode`, docs/bags.md).
 
 ``t_ns`` of a message is its header stamp (or, with ``stamps="receive"``, the time the recorder logged it) plus the
 rig's clock offset for that sensor, exactly as the folder source adds it to the stamps in ``data.csv``. A message
@@ -60,6 +62,8 @@ from groundmap.io.bag.decode import (
     decode_visnir,
     header_stamp_ns,
     image_layout,
+    navsat_row,
+    navsat_track,
     rect_from_raw,
     stereo_from_infos,
 )
@@ -89,7 +93,8 @@ from groundmap.io.base import (
     rate_issues,
     stamp_issues,
 )
-from groundmap.rig import CameraModel, ImuMount, Rig
+from groundmap.io.gnss import GnssTrack
+from groundmap.rig import CameraModel, GnssMount, ImuMount, Rig
 from groundmap.types import (
     FloatArray,
     ImageRef,
@@ -130,6 +135,11 @@ class _Openable(Protocol):
 
 
 _R = TypeVar("_R", bound=_Openable)
+
+
+#: tf frame names taken for the GNSS antenna when the NavSatFix frame_id is not in the tree (common driver and
+#: URDF names), in this order.
+GNSS_FRAMES = ("gnss", "gps", "navsat_link", "gnss_link", "gps_link", "gnss_antenna", "antenna")
 
 
 class StampSource(StrEnum):
@@ -243,6 +253,7 @@ class BagRecording:
         self._shapes: dict[str, tuple[int, int]] = {}
         self._imu_raw: tuple[npt.NDArray[np.int64], FloatArray, bool] | None = None
         self._odo_raw: tuple[npt.NDArray[np.int64], FloatArray] | None = None
+        self._gnss_raw: GnssTrack | None = None  # every NavSatFix message, sensor clock, log order
         with self._reader() as reader:
             self._typestore: Typestore = reader.typestore
             self._is2 = bool(reader.is2)
@@ -388,6 +399,7 @@ class BagRecording:
         imu_rows: list[list[float]] = []
         imu_quat: list[bool] = []
         odo_rows: list[list[float]] = []
+        gnss_rows: list[list[float]] = []
         first_skip: dict[str, int] = {}
         all_infos = [t for t, ty in self.types.items() if ty == CAMERA_INFO]
         tf_topics = [t for t in TF_TOPICS if self.types.get(t) == TF_MESSAGE]
@@ -450,6 +462,8 @@ class BagRecording:
                 pose = msg.pose.pose if conn.msgtype == ODOMETRY else msg.pose
                 p, q = pose.position, pose.orientation
                 odo_rows.append([p.x, p.y, p.z, q.w, q.x, q.y, q.z])
+            elif s.role is Role.GNSS:
+                gnss_rows.append(navsat_row(msg))
         for topic, n in first_skip.items():
             if n > 20:
                 s = by_topic[topic]
@@ -493,6 +507,8 @@ class BagRecording:
             )
             st.keep[valid[~plausible]] = False
             self.issues += found
+        if gnss_rows:
+            self._index_gnss(np.asarray(gnss_rows, dtype=np.float64))
         for s in self.streams.values():
             self.issues += [self._as_message(i) for i in stamp_issues(s.role.value, s.t_ns[s.keep])]
         if imu_rows:
@@ -513,6 +529,26 @@ class BagRecording:
         if odo_rows:
             self._odo_raw = (self.streams["odometry"].t_ns, np.asarray(odo_rows, dtype=np.float64))
 
+    def _index_gnss(self, rows: FloatArray) -> None:
+        """The NavSatFix messages as a track; the unusable ones (a status ROS does not define, no position on a fix
+        that has one, no covariance) are counted skips, one issue per reason naming the first message."""
+        st = self.streams["gnss"]
+        track, reasons = navsat_track(st.t_ns, rows)
+        for mask, what in reasons.values():
+            bad = np.flatnonzero(mask & st.keep)
+            if bad.size:
+                st.keep[bad] = False
+                self.issues.append(
+                    StampIssue(
+                        "gnss",
+                        StampIssueKind.SKIPPED,
+                        int(bad[0]) + 1,
+                        f"topic {st.topic}: {bad.size} of {len(track)} NavSatFix message(s) skipped; first: {what}",
+                        int(bad.size),
+                    )
+                )
+        self._gnss_raw = track
+
     def _as_message(self, issue: StampIssue) -> StampIssue:
         """An issue found on the stream's valid messages, renumbered to the topic's message (1-based)."""
         valid = np.flatnonzero(self.streams[issue.stream].keep)
@@ -521,7 +557,7 @@ class BagRecording:
         return dataclasses.replace(issue, index=int(valid[issue.index - 1]) + 1)
 
     def _validate(self, s: _Stream, msg: Any) -> None:
-        if s.role in (Role.IMU, Role.ODOMETRY):
+        if s.role in (Role.IMU, Role.ODOMETRY, Role.GNSS):
             return
         if s.msgtype == COMPRESSED:
             check_compressed(msg)
@@ -582,8 +618,35 @@ class BagRecording:
             " (rectified images: P)" if rectified else ""
         )
         vehicle_from_left, imu, frames = self._mounts(left_info, rectified)
-        self.rig_source = source + frames
-        return Rig(vehicle_from_left=vehicle_from_left, stereo=stereo, imu=imu, name=f"{self.path.name} ({source})")
+        gnss, gnss_frames = self._gnss_mount()
+        self.rig_source = source + frames + gnss_frames
+        return Rig(
+            vehicle_from_left=vehicle_from_left, stereo=stereo, imu=imu, name=f"{self.path.name} ({source})", gnss=gnss
+        )
+
+    def _gnss_mount(self) -> tuple[GnssMount | None, str]:
+        """The antenna's mount from /tf_static (+ /tf): the frame of the NavSatFix messages' ``frame_id``, else the
+        first of :data:`GNSS_FRAMES` the tree knows, looked up from the vehicle frame; and the words saying so. No
+        GNSS topic, no vehicle frame or no antenna frame: no mount (a frame_id that is not connected is said)."""
+        vehicle = (self.vehicle_frame or "base_link").lstrip("/")
+        if "gnss" not in self.streams or vehicle not in self.tf.frames:
+            return None, ""
+        given = self.frame_ids.get("gnss", "").lstrip("/")
+        frame = given if given in self.tf.frames else next((f for f in GNSS_FRAMES if f in self.tf.frames), "")
+        vehicle_from_gnss = self.tf.lookup(vehicle, frame) if frame else None
+        if vehicle_from_gnss is None:
+            self.issues.append(
+                StampIssue(
+                    "gnss",
+                    StampIssueKind.SKIPPED,
+                    0,
+                    f"the GNSS antenna's frame ({given!r}, the NavSatFix frame_id, or one of {', '.join(GNSS_FRAMES)}) "
+                    f"is not connected to {vehicle!r} in /tf_static or /tf: no lever arm (the fixes are taken at the "
+                    "vehicle origin); give a rig.yaml with a gnss section",
+                )
+            )
+            return None, ""
+        return GnssMount(vehicle_from_gnss), f" + /tf_static ({vehicle} -> {frame})"
 
     def _rectified(self, role: str) -> bool:
         """Whether the role's images are the rectified ones (``image_rect``, ``image_rect_color``): their camera is
@@ -686,7 +749,7 @@ class BagRecording:
         out: set[Sensor] = set()
         if self._pairs:
             out.add(Sensor.STEREO)
-        for name in ("thermal", "visnir", "imu", "odometry"):
+        for name in ("thermal", "visnir", "imu", "odometry", "gnss"):
             if name in self.streams and self._valid_t(name).size:
                 out.add(ROLE_SENSOR[Role(name)])
         return out
@@ -745,6 +808,8 @@ class BagRecording:
             its.append(iter(imu.samples()))
         if Sensor.ODOMETRY in want and (odo := self.odometry()) is not None:
             its.append(pose_messages(odo))
+        if Sensor.GNSS in want and (gnss := self.gnss()) is not None:
+            its.append(gnss.messages())
         merged = heapq.merge(*its, key=lambda m: m.t_ns)
         uses: dict[str, dict[int, int]] = {}
         if Sensor.STEREO in want and self._pairs:
@@ -840,6 +905,15 @@ class BagRecording:
         return odometry_trajectory(
             t + self._offset(Sensor.ODOMETRY), rows, f"external odometry on {self.topics.odometry}", self.path
         )
+
+    def gnss(self) -> GnssTrack | None:
+        """The kept NavSatFix fixes in stamp order, on the common clock (the rig's GNSS clock offset added); None
+        without a GNSS topic or without a usable fix."""
+        raw = self._gnss_raw
+        if raw is None:
+            return None
+        kept = raw.take(self.streams["gnss"].keep)
+        return kept.sorted().shifted(self._offset(Sensor.GNSS)) if len(kept) else None
 
     def summary(self) -> list[StreamSummary]:
         """One row per mapped topic (``sensor`` holds the topic name); counts exclude skipped messages; nominal

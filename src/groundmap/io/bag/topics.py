@@ -20,6 +20,7 @@ IMU = "sensor_msgs/msg/Imu"
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 STRING = "std_msgs/msg/String"
+NAVSATFIX = "sensor_msgs/msg/NavSatFix"
 IMAGE_TYPES = (IMAGE, COMPRESSED)
 POSE_TYPES = (ODOMETRY, POSE_STAMPED)
 META_TOPIC = "/groundmap/meta"
@@ -35,6 +36,7 @@ class Role(StrEnum):
     VISNIR = "visnir"
     IMU = "imu"
     ODOMETRY = "odometry"
+    GNSS = "gnss"
 
 
 ROLE_TYPES: dict[Role, tuple[str, ...]] = {
@@ -44,6 +46,7 @@ ROLE_TYPES: dict[Role, tuple[str, ...]] = {
     Role.VISNIR: (IMAGE,),
     Role.IMU: (IMU,),
     Role.ODOMETRY: POSE_TYPES,
+    Role.GNSS: (NAVSATFIX,),
 }
 # Topic-name words that suggest a role (the name is split at '/', '_', '-' and '.').
 ROLE_WORDS: dict[Role, frozenset[str]] = {
@@ -59,6 +62,7 @@ ROLE_SENSOR: dict[Role, Sensor] = {
     Role.VISNIR: Sensor.VISNIR,
     Role.IMU: Sensor.IMU,
     Role.ODOMETRY: Sensor.ODOMETRY,
+    Role.GNSS: Sensor.GNSS,
 }
 
 
@@ -75,6 +79,7 @@ class BagTopics:
     visnir: str | None = None
     imu: str | None = None
     odometry: str | None = None
+    gnss: str | None = None
     left_info: str | None = None
     right_info: str | None = None
     thermal_info: str | None = None
@@ -110,6 +115,7 @@ DEFAULT_TOPICS = BagTopics(
     visnir="/visnir/reflectance",
     imu="/imu/data",
     odometry="/odometry",
+    gnss="/gnss/fix",
     left_info="/stereo/left/camera_info",
     right_info="/stereo/right/camera_info",
     thermal_info="/thermal/camera_info",
@@ -154,7 +160,7 @@ def guess_topics(types: dict[str, str], given: BagTopics | None = None, *, guess
     A role with one candidate topic takes it; with several, :class:`ConfigError` lists the candidates and the
     option that chooses (``--topic ROLE=TOPIC`` / ``BagTopics(role=...)``). Camera images are recognised by words
     in the topic name (left/cam0, right/cam1, thermal/ir/lwir, visnir/nir/hyperspectral); IMU and odometry by
-    type alone. An explicitly given topic must exist with a usable type.
+    type alone, and so is GNSS (``sensor_msgs/NavSatFix``). An explicitly given topic must exist with a usable type.
     """
     given = given or BagTopics()
     chosen: dict[str, str] = {}

@@ -22,11 +22,37 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
 from groundmap.errors import ConfigError, RecordingError
 from groundmap.geometry import invert, pose_from_transform
+from groundmap.io.bag.decode import (
+    COVARIANCE_DIAGONAL_KNOWN,
+    COVARIANCE_KNOWN,
+    COVARIANCE_UNKNOWN,
+    FIX_NAVSAT_STATUS,
+)
 from groundmap.io.bag.tf import TF_MESSAGE
-from groundmap.io.bag.topics import CAMERA_INFO, IMAGE, IMU, META_TOPIC, ODOMETRY, STRING, BagTopics, Role
+from groundmap.io.bag.topics import (
+    CAMERA_INFO,
+    IMAGE,
+    IMU,
+    META_TOPIC,
+    NAVSATFIX,
+    ODOMETRY,
+    STRING,
+    BagTopics,
+    Role,
+)
 from groundmap.io.base import VISNIR_REFLECTANCE_SCALE, Recording, nominal_rates, sensor_clock_ns
 from groundmap.rig import CameraModel, CameraModelName, Rig
-from groundmap.types import FloatArray, ImuSample, Message, PoseSample, StereoPair, ThermalFrame, VisNirLine
+from groundmap.types import (
+    FixType,
+    FloatArray,
+    GnssFix,
+    ImuSample,
+    Message,
+    PoseSample,
+    StereoPair,
+    ThermalFrame,
+    VisNirLine,
+)
 
 if TYPE_CHECKING:
     from rosbags.interfaces import Connection
@@ -39,6 +65,7 @@ LEFT_FRAME = "left_camera_optical"
 RIGHT_FRAME = "right_camera_optical"
 THERMAL_FRAME = "thermal_camera_optical"
 IMU_FRAME = "imu"
+GNSS_FRAME = "gnss"  # the antenna's phase centre (the reader also finds gps, navsat_link, ...)
 TF_STATIC_TOPIC = "/tf_static"
 
 
@@ -203,6 +230,8 @@ def rig_frames(rig: Rig) -> dict[str, FloatArray]:
         frames[THERMAL_FRAME] = rig.vehicle_from_left @ invert(rig.thermal.thermal_from_left)
     if rig.imu is not None:
         frames[IMU_FRAME] = rig.imu.vehicle_from_imu
+    if rig.gnss is not None:
+        frames[GNSS_FRAME] = rig.gnss.vehicle_from_gnss
     return frames
 
 
@@ -274,7 +303,9 @@ def write_bag(
                 _write_pose(sink, _topic(tp, "odometry"), t, m.world_from_vehicle)
             elif isinstance(m, ImuSample):
                 _write_imu(sink, _topic(tp, "imu"), t, m.gyro_radps, m.accel_mps2, m.quat_wxyz)
-            # GNSS fixes and wheel samples are not written to bags yet (issue 19 / 20 add their topics)
+            elif isinstance(m, GnssFix):
+                _write_navsatfix(sink, _topic(tp, "gnss"), t, m)
+            # wheel samples are not written to bags yet (issue 20 adds their topic)
             if progress is not None:
                 progress(n)
         sink.close()
@@ -335,3 +366,27 @@ def _write_pose(sink: _BagSink, topic: str, t_ns: int, world_from_vehicle: Float
         twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=twist, covariance=np.zeros(36)),
     )
     sink.write(topic, ODOMETRY, t_ns, msg)
+
+
+def _write_navsatfix(sink: _BagSink, topic: str, t_ns: int, fix: GnssFix) -> None:
+    """A ``sensor_msgs/NavSatFix``: status as :data:`groundmap.io.bag.decode.FIX_NAVSAT_STATUS` (rtk-float and
+    rtk-fixed are both GBAS; the reader tells them apart by the covariance), the ENU covariance row-major, type
+    DIAGONAL_KNOWN or KNOWN (UNKNOWN and zeros for a fix of type none, whose position is NaN)."""
+    T = sink.ts.types
+    cov = np.asarray(fix.covariance_enu_m2, dtype=np.float64).reshape(3, 3)
+    fx = FixType(fix.fix)
+    if fx is FixType.NONE:
+        cov_type, cov = COVARIANCE_UNKNOWN, np.zeros((3, 3))
+    else:
+        cov_type = COVARIANCE_DIAGONAL_KNOWN if not np.any(cov - np.diag(np.diag(cov))) else COVARIANCE_KNOWN
+    status = T["sensor_msgs/msg/NavSatStatus"](status=FIX_NAVSAT_STATUS[fx], service=1)  # SERVICE_GPS
+    msg = T[NAVSATFIX](
+        header=sink.header(topic, t_ns, GNSS_FRAME),
+        status=status,
+        latitude=float(fix.latitude_deg),
+        longitude=float(fix.longitude_deg),
+        altitude=float(fix.altitude_m),
+        position_covariance=cov.reshape(-1).copy(),
+        position_covariance_type=cov_type,
+    )
+    sink.write(topic, NAVSATFIX, t_ns, msg)
