@@ -3,6 +3,7 @@ both ways, KITTI OXTS fixes, the rig's antenna and `groundmap info`'s GNSS line.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -12,6 +13,7 @@ from rosbags.rosbag1 import Writer as Writer1
 from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
+from groundmap.cli.main import main
 from groundmap.errors import RecordingError, StampError
 from groundmap.io import open_recording
 from groundmap.io.bag import DEFAULT_TOPICS, BagFormat, BagRecording, write_bag
@@ -386,3 +388,54 @@ def test_kitti_oxts_rows_become_fixes_with_the_documented_fix_types_and_covarian
     assert [m.t_ns for m in msgs] == sorted(m.t_ns for m in msgs)
     np.testing.assert_array_equal(rec.rig.gnss.vehicle_from_gnss, rec.rig.imu.vehicle_from_imu)
     assert [s.name for s in rec.summary()][-1] == "gnss"
+
+
+# ---------------------------------------------------------------------- groundmap info
+def test_info_reports_fix_types_rate_and_gaps_and_the_skipped_rows(tmp_path, capsys):
+    fixes = [
+        GnssFix(T0 + k * PERIOD, 49.0, 8.0, 100.0, default_covariance_enu_m2(fx), fx)
+        for k, fx in [(0, FixType.RTK_FIXED), (1, FixType.RTK_FIXED), (2, FixType.RTK_FLOAT), (20, FixType.NONE)]
+    ]
+    fixes += [GnssFix(T0 + k * PERIOD, 49.0, 8.0, 100.0, np.eye(3), FixType.SINGLE) for k in (35, 36)]
+    _write(tmp_path / "rec", fixes)
+    assert main(["info", str(tmp_path / "rec")]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert "gnss: 6 fixes: rtk-fixed 2, rtk-float 1, single 2, none 1; 1.4 Hz; 2 gaps > 1 s, longest 1.80 s" in out
+    assert main(["info", str(tmp_path / "rec"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["gnss"]["per_fix"] == {"none": 1, "single": 2, "dgps": 0, "rtk-float": 1, "rtk-fixed": 2}
+    assert (doc["gnss"]["count"], doc["gnss"]["n_gaps"]) == (6, 2)
+    assert doc["gnss"]["longest_gap_s"] == pytest.approx(1.8) and doc["gnss"]["rate_hz"] == pytest.approx(5 / 3.6)
+    assert doc["sensors"] == ["gnss"] and doc["ok"] is True
+
+
+def test_info_names_the_file_and_line_of_bad_rows_and_stops_on_stamps_out_of_order(tmp_path, capsys):
+    rec = _csv(tmp_path, BAD_ROWS)
+    assert main(["info", str(rec)]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert [ln for ln in out if "skipped at" in ln] == BAD_ROW_ISSUES
+    (rec / "gnss0" / "data.csv").write_text(
+        GNSS_HEADER + f"\n{T0},49,8,1,1,1,1,single\n{T0 + 2 * PERIOD},49,8,1,1,1,1,single\n"
+        f"{T0 + PERIOD},49,8,1,1,1,1,single\n"
+    )
+    assert main(["info", str(rec)]) == 1
+    assert f"gnss: non-monotonic at line 4: {T0 + PERIOD} ns comes after {T0 + 2 * PERIOD} ns" in (
+        capsys.readouterr().out.splitlines()
+    )
+    (rec / "gnss0" / "data.csv").write_text("#t_ns,latitude_deg,longitude_deg,altitude_m,fix\n")
+    assert main(["info", str(rec)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err == (
+        f"groundmap: error: {rec / 'gnss0' / 'data.csv'}: line 1: the header names no column cov_ee_m2, cov_nn_m2, "
+        f"cov_uu_m2 (expected {GNSS_HEADER}, optionally with cov_en_m2,cov_eu_m2,cov_nu_m2 after cov_uu_m2)"
+    )
+
+
+def test_rig_show_lists_the_gnss_antenna(tmp_path, capsys):
+    path = tmp_path / "rig.yaml"
+    _lever_rig().save(path)
+    assert main(["rig", "show", str(path), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["sensors"]["gnss"] is True and doc["gnss"] == {"lever_arm_vehicle_m": [-0.4, 0.1, 1.6]}
+    assert main(["rig", "show", str(path)]) == 0
+    assert "-0.400, 0.100, 1.600 m" in capsys.readouterr().out

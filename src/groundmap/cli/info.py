@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -13,6 +14,7 @@ from groundmap.cli.run import SOURCE_OPTION_HELP, parse_source_options
 if TYPE_CHECKING:
     from groundmap.io.base import Recording
     from groundmap.io.check import Finding
+    from groundmap.io.gnss import GnssStats
 
 
 def register(app: typer.Typer) -> None:
@@ -46,6 +48,7 @@ def info(
 
     rec = open_recording(recording, strict=False, **parse_source_options(source_option))
     summary = rec.summary()
+    gnss = gnss_summary(rec)
     errors = [i for i in rec.issues if i.is_error]
     findings = run_findings(rec) if check else []
     stops = [f for f in findings if f.severity.value == "stop"]
@@ -80,6 +83,7 @@ def info(
                 for s in summary
             ],
             "stereo_pairs": rec.n_stereo_pairs,
+            "gnss": None if gnss is None else dataclasses.asdict(gnss),
             "ok": not errors and not stops,
         }
         if check:
@@ -120,6 +124,8 @@ def info(
             con.print(f"rig: {source}", highlight=False, soft_wrap=True)
         if rec.n_stereo_pairs:
             con.print(f"stereo pairs: {rec.n_stereo_pairs}")
+        if gnss is not None:
+            con.print(f"gnss: {gnss.line()}", highlight=False, soft_wrap=True)
         for i in rec.issues[:30]:
             con.print(f"[{'red' if i.is_error else 'yellow'}]{i}[/]", highlight=False, soft_wrap=True)
         for f in findings:
@@ -128,6 +134,14 @@ def info(
             con.print("check: every image and header opened; nothing run would stop on or skip")
     if errors or stops:
         raise typer.Exit(1)
+
+
+def gnss_summary(rec: Recording) -> GnssStats | None:
+    """Fixes per fix type, rate and gaps of the recording's GNSS stream (None without one)."""
+    from groundmap.io.gnss import gnss_stats
+
+    track = rec.gnss()
+    return None if track is None else gnss_stats(track.t_ns, track.fix)
 
 
 def run_findings(rec: Recording) -> list[Finding]:

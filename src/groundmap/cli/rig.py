@@ -74,7 +74,10 @@ def rig_summary(rig: Rig, config: PipelineConfig) -> dict[str, Any]:
             "thermal": rig.thermal is not None,
             "visnir": rig.visnir is not None,
             "imu": rig.imu is not None,
+            "gnss": rig.gnss is not None,
         },
+        # The antenna's lever arm (its phase centre in the vehicle frame), with GNSS.
+        "gnss": None if rig.gnss is None else {"lever_arm_vehicle_m": rig.gnss.lever_arm_vehicle_m.tolist()},
     }
     if rig.stereo is None:
         doc["stereo"] = None
@@ -172,6 +175,9 @@ def show(
     t.add_column("value", justify="right")
     present = [k for k, v in doc["sensors"].items() if v]
     t.add_row("sensors", ", ".join(present) or "none")
+    if doc["gnss"] is not None:
+        x, y, z = doc["gnss"]["lever_arm_vehicle_m"]
+        t.add_row("gnss antenna (x fwd, y left, z up)", f"{x:.3f}, {y:.3f}, {z:.3f} m")
     st = doc["stereo"]
     if st is None:
         t.add_row("stereo", "none: no stereo map")
