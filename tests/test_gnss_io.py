@@ -14,10 +14,11 @@ from rosbags.rosbag2 import Writer as Writer2
 from rosbags.typesys import Stores, get_typestore
 
 from groundmap.cli.main import main
-from groundmap.errors import RecordingError, StampError
+from groundmap.errors import RecordingError, RigError, StampError
 from groundmap.io import open_recording
 from groundmap.io.bag import DEFAULT_TOPICS, BagFormat, BagRecording, write_bag
 from groundmap.io.convert import write_recording
+from groundmap.io.euroc import rig_from_sensor_yamls, write_sensor_yamls
 from groundmap.io.folder import GNSS_FULL_HEADER, GNSS_HEADER, FolderRecording, FolderWriter
 from groundmap.io.gnss import GnssTrack, default_covariance_enu_m2, gnss_stats
 from groundmap.io.kitti import KittiRawRecording, write_kitti_raw
@@ -439,3 +440,22 @@ def test_rig_show_lists_the_gnss_antenna(tmp_path, capsys):
     assert doc["sensors"]["gnss"] is True and doc["gnss"] == {"lever_arm_vehicle_m": [-0.4, 0.1, 1.6]}
     assert main(["rig", "show", str(path)]) == 0
     assert "-0.400, 0.100, 1.600 m" in capsys.readouterr().out
+
+
+def test_an_asl_folders_gnss0_sensor_yaml_places_the_antenna(tmp_path, rig):
+    write_sensor_yamls(rig, tmp_path)
+    (tmp_path / "gnss0").mkdir()
+    data = [1, 0, 0, -0.4, 0, 1, 0, 0.1, 0, 0, 1, 1.6, 0, 0, 0, 1]
+    (tmp_path / "gnss0" / "sensor.yaml").write_text(
+        f"sensor_type: gnss\nrate_hz: 10\nT_BS: {{cols: 4, rows: 4, data: {data}}}\n"
+    )
+    found = rig_from_sensor_yamls(tmp_path)
+    assert found is not None and found.rig.gnss is not None
+    np.testing.assert_array_equal(found.rig.gnss.lever_arm_vehicle_m, [-0.4, 0.1, 1.6])
+    assert found.source.endswith("imu0/sensor.yaml, gnss0/sensor.yaml")
+    (tmp_path / "gnss0" / "sensor.yaml").write_text("sensor_type: gnss\nT_SB: 1\n")
+    with pytest.raises(RigError, match=r"gnss0/sensor.yaml: T_SB: unknown key \(did you mean 'T_BS'\?\)"):
+        rig_from_sensor_yamls(tmp_path)
+    (tmp_path / "gnss0" / "sensor.yaml").write_text("sensor_type: gnss\nrate_hz: 10\n")  # FolderWriter's: no mount
+    again = rig_from_sensor_yamls(tmp_path)
+    assert again is not None and again.rig.gnss is None

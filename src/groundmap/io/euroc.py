@@ -15,7 +15,9 @@ A camera's sensor.yaml (EuRoC MAV dataset, ``mav0/cam0/sensor.yaml``)::
     distortion_model: radial-tangential                # or equidistant
     distortion_coefficients: [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05]
 
-and the IMU's: ``sensor_type: imu``, ``T_BS``, ``rate_hz`` and the four noise densities / random walks.
+and the IMU's: ``sensor_type: imu``, ``T_BS``, ``rate_hz`` and the four noise densities / random walks. A GNSS
+receiver's ``gnss0/sensor.yaml`` (not in EuRoC; the same ASL layout) may give its antenna's ``T_BS``: the rig's
+``gnss.vehicle_from_gnss`` (the lever arm).
 
 The rig: the vehicle frame is the body frame ``B`` of the files (``vehicle_from_left = T_BS`` of cam0),
 ``right_from_left = inv(T_BS cam1) @ T_BS cam0``, the IMU mount ``vehicle_from_imu = T_BS`` of imu0. EuRoC's body
@@ -36,13 +38,14 @@ import yaml
 
 from groundmap.errors import GroundmapError, RigError
 from groundmap.geometry import check_transform, invert
-from groundmap.rig import CameraModel, CameraModelName, ImuMount, Rig, StereoRig
+from groundmap.rig import CameraModel, CameraModelName, GnssMount, ImuMount, Rig, StereoRig
 from groundmap.schema import Field, FieldError, any_value, check_mapping, choice, integer, number, numbers
 from groundmap.types import FloatArray
 
 __all__ = [
     "CALIBRATION_KEYS",
     "CAMERA_SENSOR_SCHEMA",
+    "GNSS_SENSOR_SCHEMA",
     "IMU_SENSOR_SCHEMA",
     "SensorYamlRig",
     "read_sensor_yaml",
@@ -119,6 +122,14 @@ IMU_SENSOR_SCHEMA: dict[str, Field] = {
     },
 }
 
+#: A GNSS receiver's sensor.yaml (groundmap's FolderWriter writes sensor_type, comment, rate_hz; T_BS places the
+#: antenna's phase centre in the body frame).
+GNSS_SENSOR_SCHEMA: dict[str, Field] = {
+    "sensor_type": Field(choice(("gnss",), "sensor type")),
+    **_COMMON,
+    "T_BS": Field(_t_bs),
+}
+
 
 def read_sensor_yaml(path: Path) -> dict[str, Any]:
     """The mapping of one sensor.yaml; :class:`RigError` naming the file for an unreadable or non-YAML one."""
@@ -180,7 +191,7 @@ def rig_from_sensor_yamls(root: Path, name: str = "") -> SensorYamlRig | None:
     """The rig of a EuRoC/ASL folder ``root`` (the folder holding cam0/, cam1/, imu0/) from its sensor.yaml files,
     or None when cam0/sensor.yaml carries no calibration (or is absent). Raises :class:`RigError` naming the file
     and field for a damaged file, a calibration on one camera only, or cameras the stereo pair cannot be made of."""
-    f0, f1, fi = (root / d / SENSOR_YAML for d in ("cam0", "cam1", "imu0"))
+    f0, f1, fi, fg = (root / d / SENSOR_YAML for d in ("cam0", "cam1", "imu0", "gnss0"))
     d0 = read_sensor_yaml(f0) if f0.is_file() else {}
     d1 = read_sensor_yaml(f1) if f1.is_file() else {}
     if not _calibrated(d0) and not _calibrated(d1):
@@ -204,11 +215,20 @@ def rig_from_sensor_yamls(root: Path, name: str = "") -> SensorYamlRig | None:
         if m["T_BS"] is not None:
             imu = ImuMount(m["T_BS"])
             files.append(fi)
+    gnss = None
+    if fg.is_file():
+        try:
+            g = check_mapping(read_sensor_yaml(fg), "", GNSS_SENSOR_SCHEMA)
+        except FieldError as err:
+            raise RigError(f"{fg}: {err}") from err
+        if g["T_BS"] is not None:
+            gnss = GnssMount(g["T_BS"])
+            files.append(fg)
     try:
         stereo = StereoRig(left, right, invert(body_from_right) @ body_from_left)
     except RigError as err:
         raise RigError(f"{f0.parent.parent}: cam0 and cam1 sensor.yaml: {err}") from err
-    rig = Rig(vehicle_from_left=body_from_left, stereo=stereo, imu=imu, name=name or "EuRoC sensor.yaml")
+    rig = Rig(vehicle_from_left=body_from_left, stereo=stereo, imu=imu, name=name or "EuRoC sensor.yaml", gnss=gnss)
     return SensorYamlRig(rig, files)
 
 
