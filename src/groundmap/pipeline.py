@@ -38,8 +38,10 @@ import numpy.typing as npt
 from groundmap.estimation.stage import EstimationStage
 from groundmap.estimation.table import Change, patch_table
 from groundmap.fusion.stages import ThermalStage, VibrationStage, VisNirStage
+from groundmap.geo import Georeference
 from groundmap.geometry import FloatArray, Trajectory, invert, transform_points
 from groundmap.mapping.pointmap import PointMap
+from groundmap.mapping.projection import MapProjection, grid_frame, resample_cells
 from groundmap.mapping.raster import LayerInputs, map_geometry, map_layers
 from groundmap.odometry.external import PoseBuffer
 from groundmap.odometry.gyro import GyroIssue, GyroPrior
@@ -180,6 +182,9 @@ class Pipeline:
         self._span: tuple[int, int] | None = None
         self.world_from_vehicle0: FloatArray | None = None
         self.world_levelled = False
+        #: Where the world frame sits on the Earth (GNSS): set before :meth:`finish`, the layers are gridded north
+        #: up in its CRS; None (no GNSS): in the world frame, as before.
+        self.georeference: Georeference | None = None
 
     # ------------------------------------------------------------------ routing
     def feed(self, msg: Message) -> None:
@@ -454,8 +459,14 @@ class Pipeline:
                 table, changes = self.estimation.result(trajectory, imu_t, imu_az)
             self.estimation = None  # the corridor's buffered points
         patch = self.config.estimation.patch
-        geometry = map_geometry(pts, trajectory, self.config.map, patch.footprint_width_m)
+        # The grid's frame: the georeference's CRS (north up, docs/georeferencing.md) or the world frame.
+        projection = MapProjection(self.georeference) if self.georeference is not None else None
+        grid_pts, grid_path, grid_imu_pose = grid_frame(projection, pts, trajectory, imu_pose)
+        geometry = map_geometry(grid_pts, grid_path, self.config.map, patch.footprint_width_m)
         cells = self.visnir.result()[0] if self.visnir else None
+        if projection is not None and cells is not None and geometry is not None:
+            ground_z = float(np.nanmedian(pts[:, 2])) if pts.shape[0] else 0.0
+            cells = resample_cells(cells, projection, geometry, ground_z)
         if self.visnir is not None:
             self.warnings.totals["VIS-NIR lines"] = self.visnir.n_lines
         self.visnir = None  # the accumulator's tiles: `cells` holds the cells with data
@@ -463,12 +474,12 @@ class Pipeline:
         records = self._warning_records()
         warnings = [r.line for r in records]
         inputs = LayerInputs(
-            pts,
+            grid_pts,
             attrs.get("rgb", np.zeros((0, 3), np.float32)),
             attrs.get("temperature_degc") if with_thermal else None,
             cells,
             self.config.fusion.ndvi_width_nm,
-            imu_pose,
+            grid_imu_pose,
             imu_az,
             patch.footprint_length_m,
             patch.footprint_width_m,
@@ -491,6 +502,7 @@ class Pipeline:
             recording_span_ns=self._span,
             world_from_vehicle0=self.world_from_vehicle0,
             world_levelled=self.world_levelled,
+            georeference=self.georeference,
             imu_attitude=self.vibration.attitude_source if self.vibration is not None else "",
         )
 

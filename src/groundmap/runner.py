@@ -8,6 +8,8 @@ renamed to OUT once run.json is written; a failed or interrupted run leaves OUT 
     OUT/layers/<name>.tif    top-view layers (GeoTIFF, float32 NaN nodata; rgb.tif 3-band uint8)
     OUT/cloud.ply            merged point map, binary PLY with every per-point attribute
     OUT/trajectory.tum       vehicle trajectory (TUM: t_s x y z qx qy qz qw), world = first vehicle pose, levelled
+    OUT/patches.gpkg         with a georeference: one polygon per patch (its ground) with its features and alarms
+    OUT/trajectory.gpkg      with a georeference: the driven path (a line) and its poses (points), in the CRS
     OUT/run.json             version, input, sensors used and skipped, per-stage time, real-time factor, warnings
                              (each kind once: "warnings" the lines, "warning_records" code, count, out_of,
                              first/last stamp, hint), "complete": true (written last)
@@ -20,6 +22,7 @@ and the CLI imports the report writer then.
 
 from __future__ import annotations
 
+import json
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -38,8 +41,19 @@ from groundmap.io import open_recording
 from groundmap.io.base import Recording
 from groundmap.io.estimation import read_truth_changes, write_changes, write_patch_table
 from groundmap.io.tum import write_tum
-from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
+from groundmap.io.writers import (
+    GeoOrigin,
+    VectorLayer,
+    wkb_linestring,
+    wkb_points,
+    wkb_polygon,
+    write_geopackage,
+    write_geotiff,
+    write_json,
+    write_ply,
+)
 from groundmap.mapping.catalog import LAYERS
+from groundmap.mapping.projection import MapProjection, footprint_polygons
 from groundmap.odometry.health import fallback_counts
 from groundmap.odometry.stereo import OdometryStatus, OdometryStep
 from groundmap.pipeline import Pipeline
@@ -307,6 +321,8 @@ def _run_staged(
         # The stereo keys given as "auto" (config.yaml keeps "auto") as this rig resolved them (docs/stereo.md).
         "stereo_resolved": stereo_resolved,
         "geometry": result.geometry.to_dict() if result.geometry else None,
+        # With a georeference the geometry is in its CRS (easting/northing of the grid's corner, m)
+        **({"georeference": result.georeference.to_dict()} if result.georeference is not None else {}),
         "layers": {k: v[1] for k, v in result.layers.items()},
         "outputs": written,
         "warnings": result.warnings,
@@ -382,7 +398,15 @@ def write_outputs(
     """
     written: list[str] = []
     origin = None
-    if cfg.map.origin is not None and cfg.map.origin.crs:
+    projection = MapProjection(result.georeference) if result.georeference is not None else None
+    crs = projection.crs_name if projection is not None else None
+    tags: dict[str, str] = {}
+    descriptions = {name: info.description for name, info in LAYERS.items()}
+    if projection is not None:
+        # The layers were gridded north up on the CRS's axes (pipeline finish); map.origin is only the fallback.
+        tags["georeference"] = json.dumps(result.georeference.to_dict() if result.georeference else None)
+        descriptions["elevation"] = "ground height, WGS84 ellipsoidal (m), mean per cell"
+    elif cfg.map.origin is not None and cfg.map.origin.crs:
         o = cfg.map.origin
         origin = GeoOrigin(o.crs, o.easting_m, o.northing_m, o.heading_deg)
     if result.geometry is not None:
@@ -398,13 +422,23 @@ def write_outputs(
                         result.geometry,
                         name=f"{name}_{c}",
                         unit=unit,
-                        description=LAYERS[name].description,
+                        description=descriptions[name],
                         origin=origin,
+                        crs=crs,
+                        tags=tags,
                     )
                     written.append(str(p.relative_to(out)))
                 continue
             write_geotiff(
-                path, arr, result.geometry, name=name, unit=unit, description=LAYERS[name].description, origin=origin
+                path,
+                arr,
+                result.geometry,
+                name=name,
+                unit=unit,
+                description=descriptions[name],
+                origin=origin,
+                crs=crs,
+                tags=tags,
             )
             written.append(str(path.relative_to(out)))
             pause_for_test("layers")
@@ -442,4 +476,73 @@ def write_outputs(
         write_patch_table(out, result.estimation)
         write_changes(out, result.changes, meta)
         written += ["patches.parquet", "patches.csv", "changes.json"]
+    if projection is not None:
+        written += write_georeferenced_vectors(result, out, cfg, projection)
+    return written
+
+
+def write_georeferenced_vectors(
+    result: PipelineResult, out: Path, cfg: PipelineConfig, projection: MapProjection
+) -> list[str]:
+    """``trajectory.gpkg`` (layers ``trajectory``: the driven path as one line, ``poses``: a point per pose) and
+    ``patches.gpkg`` (layer ``patches``: one polygon per patch with the patch table's columns), in the CRS.
+    Returns the paths written, relative to ``out``."""
+    written: list[str] = []
+    crs = projection.crs_name
+    poses = projection.trajectory(result.trajectory)
+    if poses is None:
+        return written
+    xyz = poses.world_from_body[:, :3, 3]
+    t0 = int(poses.t_ns[0])
+    x_axis = poses.world_from_body[:, :3, 0]
+    heading = np.degrees(np.arctan2(x_axis[:, 0], x_axis[:, 1])) % 360.0  # grid azimuth, clockwise from north
+    vectors = []
+    if len(poses) >= 2:
+        step = np.linalg.norm(np.diff(xyz[:, :2], axis=0), axis=1)
+        vectors.append(
+            VectorLayer(
+                "trajectory",
+                "LineString Z",
+                [wkb_linestring(xyz)],
+                {
+                    "start_ns": np.array([t0], np.int64),
+                    "end_ns": np.array([int(poses.t_ns[-1])], np.int64),
+                    "duration_s": np.array([(int(poses.t_ns[-1]) - t0) * 1e-9]),
+                    "poses": np.array([len(poses)], np.int64),
+                    "length_m": np.array([float(np.nansum(step)) / projection.scale_factor]),
+                    "source": [result.trajectory_source],
+                },
+            )
+        )
+    vectors.append(
+        VectorLayer(
+            "poses",
+            "Point Z",
+            wkb_points(xyz),
+            {"t_ns": poses.t_ns, "t_s": (poses.t_ns - t0) * 1e-9, "heading_deg": heading},
+        )
+    )
+    write_geopackage(out / "trajectory.gpkg", vectors, crs)
+    written.append("trajectory.gpkg")
+    table = result.estimation
+    if len(table):
+        patch = cfg.estimation.patch
+        rings = footprint_polygons(
+            poses,
+            table.start_ns,
+            table.end_ns,
+            patch.footprint_length_m,
+            patch.footprint_width_m,
+            patch.footprint_offset_x_m,
+        )
+        centre = projection.points(table.center_m)
+        fields: dict[str, Any] = {
+            "patch_id" if k == "id" else k: v for k, v in table.columns().items()
+        }  # "id" clashes with the GeoPackage's feature id
+        fields.update({"easting_m": centre[:, 0], "northing_m": centre[:, 1], "height_m": centre[:, 2]})
+        fields["changed"] = np.isin(table.id, [c.patch_id for c in result.changes])
+        write_geopackage(
+            out / "patches.gpkg", [VectorLayer("patches", "Polygon", [wkb_polygon(r) for r in rings], fields)], crs
+        )
+        written.append("patches.gpkg")
     return written

@@ -1,17 +1,19 @@
-"""Output writers: GeoTIFF layers, binary PLY point clouds, JSON. All atomic (temporary name, then rename)."""
+"""Output writers: GeoTIFF layers, GeoPackage vectors, binary PLY point clouds, JSON. All atomic (temporary name,
+then rename)."""
 
 from __future__ import annotations
 
 import json
 import math
 import warnings
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
+import pyogrio.raw  # type: ignore[import-untyped]  # no stubs (pyogrio 0.13)
 import rasterio
 from affine import Affine
 from plyfile import PlyData, PlyElement
@@ -69,13 +71,18 @@ def write_geotiff(
     unit: str,
     description: str = "",
     origin: GeoOrigin | None = None,
+    crs: str | None = None,
     tags: Mapping[str, Any] | None = None,
 ) -> None:
     """One float32 band (H, W) with NaN nodata, or a 3-band uint8 image (H, W, 3) for RGB layers.
 
     The band description is the layer name; tags carry unit, description and the map geometry, so a GIS shows
-    what the numbers are. Without ``origin`` the map is in a local engineering frame (no CRS).
+    what the numbers are. ``crs``: the geometry is gridded on that projected CRS's axes (a georeferenced run:
+    north up, the geometry's corner is the easting/northing); ``origin``: the geometry is in the world frame and
+    is placed by hand (``map.origin``, the manual fallback); neither: a local engineering frame (no CRS).
     """
+    if origin is not None and crs is not None:
+        raise InputError(f"layer {name!r}: give a CRS-gridded geometry (crs) or a manual origin, not both")
     arr = np.asarray(layer)
     if arr.shape[:2] != geometry.shape:
         raise InputError(f"layer {name!r}: shape {arr.shape[:2]} does not match the map geometry {geometry.shape}")
@@ -103,12 +110,15 @@ def write_geotiff(
         profile["nodata"] = nodata
     if origin is not None:
         profile["crs"] = origin.crs
+    if crs is not None:
+        profile["crs"] = crs
+    frame = crs or (origin.crs if origin is not None else "local world frame (vehicle at first pose), metres")
     all_tags = {
         "layer": name,
         "unit": unit,
         "description": description,
         "software": "groundmap",
-        "frame": "local world frame (vehicle at first pose), metres" if origin is None else origin.crs,
+        "frame": frame,
         "geometry": json.dumps(geometry.to_dict()),
     }
     all_tags.update({k: str(v) for k, v in (tags or {}).items()})
@@ -122,6 +132,92 @@ def write_geotiff(
         else:
             dst.set_band_description(1, name)
             dst.update_tags(1, unit=unit)
+
+
+@dataclass(frozen=True, eq=False)
+class VectorLayer:
+    """One layer of a GeoPackage: its name, OGC geometry type (``"Polygon"``, ``"LineString Z"``, ``"Point Z"``),
+    one WKB geometry per feature and named columns of one value per feature (numpy int/float/bool arrays, or
+    sequences of str)."""
+
+    name: str
+    geometry_type: str
+    wkb: Sequence[bytes]
+    fields: Mapping[str, npt.ArrayLike | Sequence[str]] = field(default_factory=dict)
+
+
+def _field_array(name: str, values: npt.ArrayLike | Sequence[str], n: int) -> npt.NDArray[Any]:
+    v = np.asarray(values)
+    if v.ndim != 1 or v.shape[0] != n:
+        raise InputError(f"vector field {name!r}: expected {n} values, got shape {v.shape}")
+    if v.dtype.kind in "US":  # text columns go to OGR as Python strings
+        return v.astype(object)
+    return v
+
+
+def write_geopackage(path: Path, layers: Sequence[VectorLayer], crs: str) -> None:
+    """A GeoPackage with the layers (in order; all in ``crs``), written whole under a temporary name and renamed:
+    a reader sees the complete file or none. NaN floats are written as NULL."""
+    if not layers:
+        raise InputError(f"{path}: a GeoPackage needs at least one layer")
+    with atomic_path(Path(path)) as tmp:
+        # GDAL wants a .gpkg name and makes a new GeoPackage only where there is no file: built beside the
+        # temporary file, then moved onto it (which atomic_path renames to ``path``)
+        gpkg = tmp.with_name(tmp.name + ".gpkg")
+        try:
+            for i, lay in enumerate(layers):
+                n = len(lay.wkb)
+                fields = {k: _field_array(k, v, n) for k, v in lay.fields.items()}
+                pyogrio.raw.write(
+                    str(gpkg),
+                    np.asarray(list(lay.wkb), dtype=object),
+                    list(fields.values()),
+                    list(fields),
+                    layer=lay.name,
+                    driver="GPKG",
+                    geometry_type=lay.geometry_type,
+                    crs=crs,
+                    append=i > 0,
+                )
+            gpkg.replace(tmp)
+        finally:
+            gpkg.unlink(missing_ok=True)
+
+
+# ISO WKB (little endian): geometry type codes, +1000 for a Z coordinate.
+_WKB_POINT, _WKB_LINESTRING, _WKB_POLYGON = 1, 2, 3
+
+
+def wkb_points(xyz: npt.ArrayLike) -> list[bytes]:
+    """One ISO WKB ``Point Z`` per row of (N, 3) coordinates, built as one structured array."""
+    p = np.asarray(xyz, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(f"wkb_points: expected (N, 3) coordinates, got shape {p.shape}")
+    rec = np.empty(p.shape[0], dtype=[("order", "u1"), ("type", "<u4"), ("xyz", "<f8", (3,))])
+    rec["order"], rec["type"], rec["xyz"] = 1, 1000 + _WKB_POINT, p
+    raw = rec.tobytes()
+    size = rec.dtype.itemsize
+    return [raw[i * size : (i + 1) * size] for i in range(p.shape[0])]
+
+
+def wkb_linestring(xyz: npt.ArrayLike) -> bytes:
+    """An ISO WKB ``LineString Z`` through (K, 3) vertices."""
+    p = np.ascontiguousarray(xyz, dtype="<f8")
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 2:
+        raise InputError(f"wkb_linestring: expected (K >= 2, 3) vertices, got shape {p.shape}")
+    return np.array([1], "u1").tobytes() + np.array([1000 + _WKB_LINESTRING, p.shape[0]], "<u4").tobytes() + p.tobytes()
+
+
+def wkb_polygon(ring_xy: npt.ArrayLike) -> bytes:
+    """An ISO WKB ``Polygon`` of one exterior ring, (K, 2) vertices (closed here if it is not)."""
+    r = np.asarray(ring_xy, dtype="<f8")
+    if r.ndim != 2 or r.shape[1] != 2 or r.shape[0] < 3:
+        raise InputError(f"wkb_polygon: expected (K >= 3, 2) ring vertices, got shape {r.shape}")
+    if not np.array_equal(r[0], r[-1]):
+        r = np.vstack([r, r[:1]])
+    r = np.ascontiguousarray(r)
+    head = np.array([1], "u1").tobytes() + np.array([_WKB_POLYGON, 1, r.shape[0]], "<u4").tobytes()
+    return head + r.tobytes()
 
 
 def write_image_tiff(path: Path, band: npt.ArrayLike, *, band_tags: Mapping[str, str] | None = None) -> None:

@@ -10,6 +10,7 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.estimation import FEATURE_NAMES
+from groundmap.mapping.projection import MapProjection
 from groundmap.odometry.health import FallbackReason, fallback_counts
 from groundmap.report.figures import (
     DEFAULT_CMAPS,
@@ -163,6 +164,11 @@ def write_run_report(
         return figures[fid]
 
     path_xy = result.trajectory.world_from_body[:, :2, 3] if result.trajectory is not None else None
+    # A georeferenced run's layers are gridded on its CRS (north up): the path is drawn there too.
+    projection = MapProjection(result.georeference) if result.georeference is not None else None
+    crs = projection.crs_name if projection is not None else None
+    if projection is not None and result.trajectory is not None:
+        path_xy = projection.points(result.trajectory.world_from_body[:, :3, 3])[:, :2]
     summary = Section("Run summary")
     summary.tables.append(
         (
@@ -220,19 +226,31 @@ def write_run_report(
         views = layer_views(result)
         g = result.geometry
         lay = Section("Map layers (top views)")
-        lay.paragraphs.append(
-            f"Map {g.cols} x {g.rows} cells of {g.cell_m * 100:.0f} cm, x {g.x_min_m:.2f}..{g.x_max_m:.2f} m, "
-            f"y {g.y_min_m:.2f}..{g.y_max_m:.2f} m (world = the first vehicle pose, levelled when an IMU gives "
-            "gravity; x forward, y left). "
-            "The dashed line is the driven path. GeoTIFFs of every layer are in <code>layers/</code>."
-        )
-        lay.figures.append(add("layers", layers_figure(views, g, path_xy), "All layers side by side"))
+        if projection is None:
+            lay.paragraphs.append(
+                f"Map {g.cols} x {g.rows} cells of {g.cell_m * 100:.0f} cm, x {g.x_min_m:.2f}..{g.x_max_m:.2f} m, "
+                f"y {g.y_min_m:.2f}..{g.y_max_m:.2f} m (world = the first vehicle pose, levelled when an IMU gives "
+                "gravity; x forward, y left). "
+                "The dashed line is the driven path. GeoTIFFs of every layer are in <code>layers/</code>."
+            )
+        else:
+            lay.paragraphs.append(
+                f"Map {g.cols} x {g.rows} cells of {g.cell_m * 100:.0f} cm in {html.escape(str(crs))}, north up: "
+                f"easting {g.x_min_m:.2f}..{g.x_max_m:.2f} m, northing {g.y_min_m:.2f}..{g.y_max_m:.2f} m; "
+                f"elevation is the WGS84 ellipsoidal height. The arrow points to grid north (true north is "
+                f"{abs(projection.convergence_deg):.2f} deg {'west' if projection.convergence_deg > 0 else 'east'} "
+                "of it here). The dashed line is the driven path. GeoTIFFs of every layer are in "
+                "<code>layers/</code>, the patches and the path as GeoPackages (<code>patches.gpkg</code>, "
+                "<code>trajectory.gpkg</code>)."
+            )
+        lay.figures.append(add("layers", layers_figure(views, g, path_xy, crs=crs), "All layers side by side"))
+        up = "north up" if projection is not None else "+y up"
         for v in views:
             lay.figures.append(
                 add(
                     f"layer-{v.name}",
-                    layer_image_png(v),
-                    f"Layer {v.name}: one block per {g.cell_m * 100:.0f} cm cell, north (+y) up, grey = no data",
+                    layer_image_png(v, cell_m=g.cell_m, north_up=projection is not None),
+                    f"Layer {v.name}: one block per {g.cell_m * 100:.0f} cm cell, {up}, grey = no data",
                 )
             )
         sections.append(lay)

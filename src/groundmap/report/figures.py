@@ -13,7 +13,9 @@ import cv2
 import matplotlib
 import numpy as np
 import numpy.typing as npt
+from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from matplotlib.ticker import FuncFormatter, MaxNLocator
 
 from groundmap.atomic import atomic_write_bytes
 from groundmap.mapping.grid import MapGeometry
@@ -63,9 +65,24 @@ def _robust_range(a: npt.NDArray[Any]) -> tuple[float, float]:
     return (float(lo), float(hi if hi > lo else lo + 1e-6))
 
 
-def layer_image_png(view: LayerView, min_width_px: int = 640) -> bytes:
-    """One layer as a colour-mapped raster PNG, one block per cell (north up), with a legend strip.
+def scale_bar_length_m(extent_m: float) -> float:
+    """A round scale bar length (1, 2 or 5 x 10^k m) of at most about a fifth of the extent."""
+    target = max(extent_m / 5.0, 1e-3)
+    k = 10.0 ** np.floor(np.log10(target))
+    return float(max(m * k for m in (1.0, 2.0, 5.0) if m * k <= target * 1.0000001))
 
+
+def _length_label(m: float) -> str:
+    return f"{m * 100:g} cm" if m < 1 else (f"{m / 1000:g} km" if m >= 1000 else f"{m:g} m")
+
+
+def layer_image_png(
+    view: LayerView, min_width_px: int = 640, *, cell_m: float | None = None, north_up: bool = False
+) -> bytes:
+    """One layer as a colour-mapped raster PNG, one block per cell (row 0 at the top), with a legend strip.
+
+    ``cell_m``: the cell size, to draw a scale bar at the strip's right end; ``north_up``: the grid is north up
+    (a georeferenced run), so an "N" arrow is drawn there too.
     Drawn with numpy + OpenCV, not matplotlib: a report has one per layer, and this costs milliseconds.
     NaN cells are light grey.
     """
@@ -96,18 +113,77 @@ def layer_image_png(view: LayerView, min_width_px: int = 640) -> bytes:
     else:
         x_text = 4
     img = np.concatenate([rgb, bar], axis=0)
-    bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    bgr = np.asarray(cv2.cvtColor(img, cv2.COLOR_RGB2BGR), dtype=np.uint8)
     cv2.putText(bgr, legend, (x_text, img.shape[0] - 9), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
+    if cell_m is not None:
+        _draw_scale(bgr, cell_m / scale, north_up)
     ok, buf = cv2.imencode(".png", bgr)
     if not ok:  # pragma: no cover - OpenCV always encodes a uint8 image
         raise RuntimeError("PNG encoding failed")
     return bytes(buf.tobytes())
 
 
+def _draw_scale(bgr: npt.NDArray[np.uint8], m_per_px: float, north_up: bool) -> None:
+    """A scale bar (and an "N" arrow when north is up) at the right end of an image's legend strip (its last
+    28 rows), drawn in place."""
+    h, w = bgr.shape[:2]
+    length_m = scale_bar_length_m(w * m_per_px)
+    n_px = max(round(length_m / m_per_px), 1)
+    x1 = w - (34 if north_up else 8)
+    x0, y = max(x1 - n_px, 0), h - 8
+    ink = (20, 20, 20)
+    cv2.rectangle(bgr, (x0, y - 4), (x1, y), ink, -1)
+    label = _length_label(length_m)
+    (tw, _), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.4, 1)
+    cv2.putText(bgr, label, (max(x0 + (n_px - tw) // 2, 0), y - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, ink, 1, cv2.LINE_AA)
+    if north_up:
+        cv2.arrowedLine(bgr, (w - 14, h - 4), (w - 14, h - 24), ink, 2, cv2.LINE_AA, tipLength=0.35)
+        cv2.putText(bgr, "N", (w - 30, h - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, ink, 1, cv2.LINE_AA)
+
+
+def _scale_and_north(ax: Axes, extent: tuple[float, float, float, float], north_up: bool) -> None:
+    """A scale bar in the lower left of a map panel and, when the grid is north up, a north arrow in its upper
+    right (grid north: straight up)."""
+    x0, x1, y0, y1 = extent
+    length = scale_bar_length_m(x1 - x0)
+    bx, by = x0 + 0.04 * (x1 - x0), y0 + 0.06 * (y1 - y0)
+    ax.plot([bx, bx + length], [by, by], color="black", lw=3, solid_capstyle="butt", zorder=5)
+    ax.annotate(
+        _length_label(length),
+        (bx + length / 2, by),
+        xytext=(0, 3),
+        textcoords="offset points",
+        ha="center",
+        va="bottom",
+        fontsize=7,
+        zorder=5,
+    )
+    if north_up:
+        ax.annotate(
+            "N",
+            xy=(0.95, 0.95),
+            xytext=(0.95, 0.78),
+            xycoords="axes fraction",
+            ha="center",
+            va="top",
+            fontsize=8,
+            fontweight="bold",
+            arrowprops={"arrowstyle": "-|>", "color": "black", "lw": 1.2},
+            zorder=5,
+        )
+
+
 def layers_figure(
-    views: Sequence[LayerView], geometry: MapGeometry, path_xy_m: npt.NDArray[np.float64] | None = None, title: str = ""
+    views: Sequence[LayerView],
+    geometry: MapGeometry,
+    path_xy_m: npt.NDArray[np.float64] | None = None,
+    title: str = "",
+    *,
+    crs: str | None = None,
 ) -> bytes:
-    """Top views of the layers side by side on the same extent (x right, y up), with the driven path."""
+    """Top views of the layers side by side on the same extent (x right, y up), with the driven path, a scale
+    bar in each panel and, with ``crs`` (the geometry is gridded on that CRS: north up), easting/northing axes
+    and a north arrow."""
     n = max(len(views), 1)
     extent = (geometry.x_min_m, geometry.x_max_m, geometry.y_min_m, geometry.y_max_m)
     aspect = (geometry.y_max_m - geometry.y_min_m) / max(geometry.x_max_m - geometry.x_min_m, 1e-9)
@@ -154,8 +230,18 @@ def layers_figure(
             ax.plot(path_xy_m[:, 0], path_xy_m[:, 1], color="white", lw=0.8, alpha=0.8)
             ax.plot(path_xy_m[:, 0], path_xy_m[:, 1], color="black", lw=0.4, ls="--", alpha=0.8)
         ax.set_title(view.name + (f" [{view.unit}]" if view.unit and data.ndim == 2 else ""), fontsize=10, y=1.0)
-        ax.set_xlabel("x [m]")
-        ax.set_ylabel("y [m]")
+        if crs is None:
+            ax.set_xlabel("x [m]")
+            ax.set_ylabel("y [m]")
+        else:
+            # whole metres, few ticks: a UTM northing has seven digits
+            ax.set_xlabel(f"easting [m] ({crs})")
+            ax.set_ylabel("northing [m]")
+            for axis in (ax.xaxis, ax.yaxis):
+                axis.set_major_locator(MaxNLocator(4))
+                axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.0f}"))
+            ax.tick_params(labelsize=7)
+        _scale_and_north(ax, extent, crs is not None)
         ax.set_facecolor("#dddddd")
         ax.set_aspect("equal")
     for ax in axes.ravel()[len(views) :]:
