@@ -323,17 +323,17 @@ def test_the_tour_geotiff_has_the_epsg_code_and_the_bounds_of_its_points(
     assert has_n.sum() > 1000 and (has_n & has_e).sum() > 0.9 * has_n.sum()
 
 
-def _pole_positions(elevation: Any, transform: Any, near_xy: Any) -> Any:
-    """Each pole's position in an elevation layer: the centroid of the cells within 0.35 m of its expected
-    place that stand above 80 % of the highest one (the pole's top; lower cells are smeared ground)."""
+def _pole_positions(elevation: Any, transform: Any, near_xy: Any, n_cells: int = 30) -> Any:
+    """Each pole's position in an elevation layer: the centroid of the ``n_cells`` highest cells within 0.35 m
+    of its expected place (about the pole's 10 cm cross-section, twice over: the top of the pole, not the
+    smeared ground behind it nor one cell that happens to hold only its highest points)."""
     r, c = np.nonzero(np.isfinite(elevation))
     x, y = transform.c + (c + 0.5) * transform.a, transform.f + (r + 0.5) * transform.e
-    ground = np.median(elevation[r, c])
-    z = elevation[r, c] - ground
+    z = elevation[r, c]
     out = []
     for px, py in near_xy:
         near = np.hypot(x - px, y - py) < 0.35
-        top = near & (z > 0.8 * z[near].max())
+        top = np.argsort(np.where(near, z, -np.inf))[-n_cells:]
         out.append([x[top].mean(), y[top].mean()])
     return np.asarray(out)
 

@@ -10,7 +10,9 @@ from groundmap.mapping.layers import ElevationStatistic
 
 @dataclass(frozen=True)
 class OriginConfig:
-    """Geo-reference of the map: a projected CRS and where the world origin is on it (None = local frame)."""
+    """The manual geo-reference of a run without GNSS: a projected CRS, the world origin's easting/northing on it
+    and the world x axis's heading (None = local frame). A run with GNSS has its own georeference, which wins: its
+    layers are gridded north up in its CRS (docs/georeferencing.md)."""
 
     crs: str = ""
     easting_m: float = 0.0
@@ -36,6 +38,9 @@ class MapConfig:
       margin_m: border
     around the mapped area. corridor_half_width_m: half width of the driven corridor used for coverage figures.
     elevation_statistic: mean | max | min per cell.
+    origin: the manual geo-reference for recordings without GNSS (crs, easting_m, northing_m of the world origin,
+      heading_deg of the world x axis, compass degrees): the layers stay on the world grid, rotated into the CRS
+      by the GeoTIFF's transform. With GNSS the run's own georeference wins (docs/georeferencing.md).
     """
 
     cell_m: float = 0.02
