@@ -88,7 +88,8 @@ class MapProjection:
         self._world_from_ecef = np.linalg.inv(self.ecef_from_world)
         self._to_crs = Transformer.from_crs(CRS(ECEF_CRS), self.crs.to_3d(), always_xy=True)
         # The local linear map world -> CRS at the world origin (central differences over 1 m): its rotation part
-        # turns pose orientations, its scale is the projection's grid scale of a ground metre there (UTM k times the height reduction R / (R + h)).
+        # turns pose orientations, its scale is the grid length of a ground metre there (UTM's k times the height
+        # reduction R / (R + h)).
         e = np.vstack([np.eye(3), -np.eye(3)])
         f = self.points(e)
         J = (f[:3] - f[3:]).T / 2.0  # columns: d(E, N, h) / d(world x, y, z)

@@ -138,7 +138,7 @@ def _draw_scale(bgr: npt.NDArray[np.uint8], m_per_px: float, north_up: bool) -> 
     cv2.putText(bgr, label, (max(x0 + (n_px - tw) // 2, 0), y - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.4, ink, 1, cv2.LINE_AA)
     if north_up:
         cv2.arrowedLine(bgr, (w - 14, h - 4), (w - 14, h - 24), ink, 2, cv2.LINE_AA, tipLength=0.35)
-        cv2.putText(bgr, "N", (w - 30, h - 12), cv2.FONT_HERSHEY_SIMPLEX, 0.4, ink, 1, cv2.LINE_AA)
+        cv2.putText(bgr, "N", (w - 32, h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.4, ink, 1, cv2.LINE_AA)
 
 
 def _scale_and_north(ax: Axes, extent: tuple[float, float, float, float], north_up: bool) -> None:
@@ -198,14 +198,16 @@ def layers_figure(
     # Fixed margins in inches (tick labels, axis labels, titles, each colour bar's labels before the next
     # column) instead of tight_layout, which measures every text by drawing the figure once more.
     top_in = 0.35 + (0.35 if title else 0.0)
-    cell_w = (12.0 - 0.65 - 0.8 - (cols - 1) * 1.3) / cols
+    # a georeferenced panel's northing ticks have seven digits: more room on the left of each panel
+    left_in, gap_in = (0.95, 1.6) if crs is not None else (0.65, 1.3)
+    cell_w = (12.0 - left_in - 0.8 - (cols - 1) * gap_in) / cols
     cell_h = (height_in - 0.5 - top_in - (rows - 1) * 0.8) / rows
     fig.subplots_adjust(
-        left=0.65 / 12.0,
+        left=left_in / 12.0,
         right=1.0 - 0.8 / 12.0,
         bottom=0.5 / height_in,
         top=1.0 - top_in / height_in,
-        wspace=1.3 / max(cell_w, 1e-3),
+        wspace=gap_in / max(cell_w, 1e-3),
         hspace=0.8 / max(cell_h, 1e-3),
     )
     for ax, view in zip(axes.ravel(), views, strict=False):
