@@ -536,9 +536,9 @@ def write_georeferenced_vectors(
             patch.footprint_offset_x_m,
         )
         centre = projection.points(table.center_m)
-        fields: dict[str, Any] = {
-            "patch_id" if k == "id" else k: v for k, v in table.columns().items()
-        }  # "id" clashes with the GeoPackage's feature id
+        # "id" clashes with the GeoPackage's feature id; x_m/y_m/z_m are the world frame's, said so beside the CRS's
+        renamed = {"id": "patch_id", "x_m": "world_x_m", "y_m": "world_y_m", "z_m": "world_z_m"}
+        fields: dict[str, Any] = {renamed.get(k, k): v for k, v in table.columns().items()}
         fields.update({"easting_m": centre[:, 0], "northing_m": centre[:, 1], "height_m": centre[:, 2]})
         fields["changed"] = np.isin(table.id, [c.patch_id for c in result.changes])
         write_geopackage(
