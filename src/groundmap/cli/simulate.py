@@ -69,13 +69,15 @@ def register(app: typer.Typer) -> None:
             "ploughed, tour (all three, obstacles, a curve), road (a car's paved street, 8 m/s; --profile car), "
             "street (a car through a 267 m town street with four 90 deg turns, buildings, parked cars and camera "
             "effects; --profile car), "
-            "loop (laps of a 4 m circle on grass), calibration "
+            "loop (laps of a 4 m circle on grass), two-passes (one field driven twice, --pass 1|2), calibration "
             "(checkerboard, heated board and lamp-sweep "
             "sequences).\n\nExamples:\n\n  groundmap simulate runs/sim1 --scenario grass-to-paved --profile demo\n\n"
             "  groundmap simulate runs/tour --scenario tour --duration-s 40 --seed 3\n\n"
             "  groundmap simulate runs/paper --scenario grass --profile paper --duration-s 5\n\n"
             "  groundmap simulate runs/car --scenario road --profile car --duration-s 5\n\n"
             "  groundmap simulate runs/calib --scenario calibration\n\n"
+            "  groundmap simulate runs/rtk --scenario tour --gnss rtk-fixed   (a GNSS stream gnss0/, 10 Hz)\n\n"
+            "  groundmap simulate runs/p2 --scenario two-passes --pass 2 --gnss rtk-fixed\n\n"
             "  groundmap simulate runs/sim.bag --format rosbag1   (also rosbag2, mcap: the recording as a bag)"
         ),
     )(simulate)
@@ -115,6 +117,35 @@ def simulate(
         help="Real-camera effects (auto-exposure, a shadowed stretch, motion blur, vignetting, read + shot noise; "
         "docs/simulator.md). Default: the scenario's (on for street, off for the rover scenarios).",
     ),
+    gnss: str = typer.Option(
+        "none",
+        "--gnss",
+        help="A GNSS stream (gnss0/) of this fix type: rtk-fixed (~2 cm), rtk-float (~0.2 m), dgps (~0.5 m), "
+        "single (~2 m), with time-correlated errors (docs/simulator.md 'GNSS'); none: no stream (default).",
+    ),
+    gnss_rate_hz: float = typer.Option(10.0, "--gnss-rate-hz", help="GNSS fixes per second."),
+    gnss_outage: list[str] = typer.Option(
+        [], "--gnss-outage", help="START_S:DURATION_S without fixes (repeatable), e.g. --gnss-outage 10:30."
+    ),
+    gnss_jumps: int = typer.Option(0, "--gnss-jumps", help="N multipath jumps of 2-6 m for 1-5 s each."),
+    gnss_fix_schedule: str = typer.Option(
+        "",
+        "--gnss-fix-schedule",
+        help="T_S:FIX[,T_S:FIX...]: from T_S on the receiver reports FIX, e.g. 12:rtk-float,20:rtk-fixed.",
+    ),
+    gnss_tau_s: float | None = typer.Option(
+        None, "--gnss-tau-s", help="Time constant of every fix type's correlated error, s (default: the model's)."
+    ),
+    geo_origin: str | None = typer.Option(
+        None,
+        "--geo-origin",
+        help="LAT,LON,ALT of the world origin (deg, deg, m above the WGS84 ellipsoid); default 41.0185,16.8720,140 "
+        "(a field near Bari, Italy).",
+    ),
+    geo_heading_deg: float = typer.Option(
+        30.0, "--geo-heading-deg", help="Azimuth of the world x axis (the start heading), deg clockwise from north."
+    ),
+    pass_no: int = typer.Option(1, "--pass", help="Which pass over the field (two-passes: 1 or 2)."),
 ) -> None:
     import shutil
 
@@ -124,6 +155,26 @@ def simulate(
     from groundmap.atomic import staging_path
     from groundmap.io.convert import preflight_output
     from groundmap.sim import simulate as run
+    from groundmap.sim.gnss import GeoFrame, GnssConfig, parse_fix, parse_geo_origin, parse_outage, parse_schedule
+    from groundmap.types import FixType
+
+    # Options are checked before anything is written or built.
+    fix = parse_fix(gnss)
+    gnss_config = None
+    if fix is not FixType.NONE:
+        gnss_config = GnssConfig(
+            fix=fix,
+            rate_hz=gnss_rate_hz,
+            outages=tuple(parse_outage(o) for o in gnss_outage),
+            jumps=gnss_jumps,
+            schedule=parse_schedule(gnss_fix_schedule),
+            tau_s=gnss_tau_s,
+        )
+    elif gnss_outage or gnss_jumps or gnss_fix_schedule or gnss_tau_s is not None:
+        from groundmap.errors import InputError
+
+        raise InputError("--gnss-outage/--gnss-jumps/--gnss-fix-schedule/--gnss-tau-s need --gnss FIX (not none)")
+    frame = GeoFrame(parse_geo_origin(geo_origin) if geo_origin is not None else GeoFrame().origin, geo_heading_deg)
 
     # The output location and free space are checked before the world is built (seconds to minutes of work).
     preflight_output(
@@ -155,6 +206,9 @@ def simulate(
                     progress=report,
                     disparity_every=disparity_every,
                     camera_effects=camera_effects,
+                    gnss=gnss_config,
+                    geo_frame=frame,
+                    pass_no=pass_no,
                 )
         if fmt is not OutputFormat.FOLDER:
             from groundmap.io import open_recording

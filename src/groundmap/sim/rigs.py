@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from groundmap.errors import InputError
 from groundmap.geometry import invert, make_transform, transform_points
-from groundmap.rig import CameraModel, ImuMount, Rig, StereoRig, ThermalCamera, VisNirScanner
+from groundmap.rig import CameraModel, GnssMount, ImuMount, Rig, StereoRig, ThermalCamera, VisNirScanner
 from groundmap.types import FloatArray
 
 RATES_HZ = {"stereo": 7.5, "thermal": 15.0, "visnir": 128.0, "imu": 128.0}
@@ -66,6 +66,9 @@ class Profile:
     max_range_m: float = 40.0  # ray length of the renderer (beyond: sky)
     terrain_half_width_m: float | None = None  # the terrain's lateral half width around the path (None: the view)
     truth_cell_m: float = 0.01
+    # The GNSS antenna's phase centre (vehicle frame, m), used when a GNSS stream is simulated (sim/gnss.py):
+    # the rover's on a short pole at the back of the chassis, clear of the camera mast.
+    gnss_in_vehicle_m: tuple[float, float, float] = (-0.15, 0.0, 0.65)
 
     @property
     def wavelengths_nm(self) -> FloatArray:
@@ -113,6 +116,7 @@ CAR_PROFILE = Profile(
     max_range_m=80.0,
     terrain_half_width_m=15.0,
     truth_cell_m=0.04,
+    gnss_in_vehicle_m=(-0.30, 0.0, 1.72),  # on the roof, behind the cameras
 )
 
 PROFILES: dict[str, Profile] = {
@@ -184,9 +188,12 @@ def fit_scan_line(
     return np.asarray(u, np.float64), np.asarray(v, np.float64)
 
 
-def make_rig(profile: Profile) -> Rig:
+def make_rig(
+    profile: Profile, gnss_in_vehicle_m: tuple[float, float, float] | None = None, gnss_clock_offset_ns: int = 0
+) -> Rig:
     """The simulated rig for a profile (mild radtan distortion, a slightly rotated right camera, the profile's
-    baseline, mount and sensors)."""
+    baseline, mount and sensors). ``gnss_in_vehicle_m``: a GNSS antenna there (and the GNSS clock's offset);
+    None: no GNSS section, the rig of a recording without GNSS as before."""
     s = profile.width_px / 640.0
     f = profile.focal_px
     K_left = np.array(
@@ -224,16 +231,22 @@ def make_rig(profile: Profile) -> Rig:
         u, v = fit_scan_line(profile, left, v_from_left)
         visnir = VisNirScanner(profile.visnir_pixels, profile.wavelengths_nm, u, v)
     imu = ImuMount(make_transform(_rot(0.3, -0.2, 0.4), profile.imu_in_vehicle_m))
+    offsets = {
+        k: v
+        for k, v in CLOCK_OFFSETS_NS.items()
+        if (k != "thermal" or profile.thermal) and (k != "visnir" or profile.visnir)
+    }
+    gnss = None
+    if gnss_in_vehicle_m is not None:
+        gnss = GnssMount(make_transform(np.eye(3), gnss_in_vehicle_m))
+        offsets["gnss"] = int(gnss_clock_offset_ns)
     return Rig(
         vehicle_from_left=v_from_left,
         stereo=StereoRig(left, right, right_from_left),
         thermal=thermal,
         visnir=visnir,
         imu=imu,
-        clock_offsets_ns={
-            k: v
-            for k, v in CLOCK_OFFSETS_NS.items()
-            if (k != "thermal" or profile.thermal) and (k != "visnir" or profile.visnir)
-        },
+        clock_offsets_ns=offsets,
         name=f"groundmap-sim-{profile.name}",
+        gnss=gnss,
     )

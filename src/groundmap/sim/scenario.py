@@ -6,7 +6,7 @@ the vehicle's start position; the vehicle starts at (0, 0) heading +x.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import IntEnum
 
 import numpy as np
@@ -86,6 +86,12 @@ class Scenario:
     # What the cameras add to the ideal image (auto-exposure, a shadowed stretch, motion blur, vignetting, sensor
     # noise; groundmap.sim.camera): off for the rover scenarios, on for the street.
     camera: CameraEffects = IDEAL
+    # Where the path starts in the world (x, y, heading): (0, 0, 0) for every scenario but a field's later passes
+    # (two-passes: the world is the field's, the first pass's start).
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # The start poses of every pass over one field (two-passes): the terrain is built over all of them, so every
+    # pass sees the same ground (same seed, same grid). Empty: a single run.
+    passes: tuple[tuple[float, float, float], ...] = ()
 
     # ------------------------------------------------------------------ ground layout
     def ground_material(self, x_m: npt.ArrayLike, y_m: npt.ArrayLike) -> npt.NDArray[np.uint8]:
@@ -157,7 +163,21 @@ class Scenario:
                 x0, y0 = cx + side * radius * np.sin(h1), cy - side * radius * np.cos(h1)
                 h0 = h1
             s0 += length
+        if self.start != (0.0, 0.0, 0.0):
+            sx, sy, sh = self.start
+            c, sn = np.cos(sh), np.sin(sh)
+            x, y, yaw = sx + c * x - sn * y, sy + sn * x + c * y, yaw + sh
         return x, y, yaw
+
+    def pass_scenario(self, pass_no: int) -> Scenario:
+        """The scenario of pass ``pass_no`` (1-based) over this field; pass 1 of a single-run scenario is itself."""
+        if not self.passes:
+            if pass_no != 1:
+                raise InputError(f"--pass {pass_no}: scenario {self.name} has one pass (use --scenario two-passes)")
+            return self
+        if not 1 <= pass_no <= len(self.passes):
+            raise InputError(f"--pass {pass_no}: scenario {self.name} has passes 1 to {len(self.passes)}")
+        return replace(self, start=self.passes[pass_no - 1])
 
 
 LINE, ARC = 0.0, 1.0
@@ -450,6 +470,28 @@ SCENARIOS: dict[str, Scenario] = {
         camera=STREET_CAMERA,
     ),
 }
+
+
+#: two-passes: a strip driven twice (16 m each at the default 20 s), the second pass half an hour later in the
+#: opposite direction, 0.5 m to the side, starting where the first pass's view ended (16 m + the 5.4 m its camera
+#: sees ahead) so that both see the same ground (docs/simulator.md "Two passes over one field").
+TWO_PASSES_RETURN_X_M = 21.4
+TWO_PASSES_OFFSET_M = 0.5
+#: The second pass starts this much later (true time), so a mosaic sees two dates.
+PASS_START_INTERVAL_NS = 1_800_000_000_000
+
+SCENARIOS["two-passes"] = Scenario(
+    "two-passes",
+    "one field driven twice: pass 1 straight over grass then paved (a flush manhole cover at x = 4 m), pass 2 "
+    f"back over the same strip in the opposite direction from x = {TWO_PASSES_RETURN_X_M} m, "
+    f"{TWO_PASSES_OFFSET_M} m to the side (--pass 1|2)",
+    ((LINE, 40.0),),
+    "grass-to-paved",
+    20.0,
+    manholes=((4.0, 0.25, 0.30),),
+    params={"boundary_x_m": _BOUNDARY_X},
+    passes=((0.0, 0.0, 0.0), (TWO_PASSES_RETURN_X_M, TWO_PASSES_OFFSET_M, float(np.pi))),
+)
 
 
 def get_scenario(name: str) -> Scenario:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import json
 import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -21,6 +22,7 @@ from groundmap.native import DEFAULT_THREADS
 from groundmap.rig import Rig
 from groundmap.sim import truth as truthmod
 from groundmap.sim.camera import IDEAL, ExposureSchedule, exposure_schedule
+from groundmap.sim.gnss import GNSS_CLOCK_OFFSET_NS, GeoFrame, GnssConfig, SimulatedFixes, fix_times, simulate_gnss
 from groundmap.sim.render import AMBIENT, SUN_DIRECTION, Renderer, pixel_rays
 from groundmap.sim.rigs import (
     CLOCK_OFFSETS_NS,
@@ -33,6 +35,7 @@ from groundmap.sim.rigs import (
 from groundmap.sim.scenario import (
     CHASSIS_LENGTH_M,
     CHASSIS_WIDTH_M,
+    PASS_START_INTERVAL_NS,
     STREET_CAMERA,
     TARGET_RMS_VERTICAL_ACCEL_MPS2,
     Material,
@@ -59,11 +62,11 @@ def sample_times(sensor: str, duration_s: float, rates_hz: dict[str, float] | No
     return PHASE_S[sensor] + np.arange(max(n, 0)) / rate
 
 
-def sensor_stamps(sensor: str, t_s: FloatArray, rng: np.random.Generator) -> npt.NDArray[np.int64]:
+def sensor_stamps(sensor: str, t_s: FloatArray, rng: np.random.Generator, t0_ns: int = T0_NS) -> npt.NDArray[np.int64]:
     """Stamps on the sensor's own clock: t_true - clock offset + jitter (sub-ms, clipped at 3 sigma)."""
     sigma = STAMP_JITTER_NS[sensor]
     jitter = np.clip(rng.normal(0.0, sigma, t_s.size), -3 * sigma, 3 * sigma)
-    return (T0_NS + np.rint(t_s * 1e9) + np.rint(jitter)).astype(np.int64) - CLOCK_OFFSETS_NS[sensor]
+    return (t0_ns + np.rint(t_s * 1e9) + np.rint(jitter)).astype(np.int64) - CLOCK_OFFSETS_NS[sensor]
 
 
 def terrain_bounds(
@@ -88,14 +91,11 @@ def terrain_bounds(
     return x0, y0, x1, y1
 
 
-def build_world(
-    scen: Scenario, dur: float, cell_m: float, seed: int, rig: Rig, profile: Profile | None = None
-) -> tuple[Terrain, Motion]:
-    """The terrain (covering the ground the left camera sees during the run, up to the profile's view range
-    and lateral half width) and the vehicle's motion."""
-    prof = profile if profile is not None else get_profile("demo")
-    if rig.stereo is None or rig.imu is None:
-        raise InputError("simulated rig needs a stereo pair and an IMU")
+def view_footprint_vehicle(rig: Rig, prof: Profile) -> FloatArray:
+    """(K, 2) vehicle-frame ground points of the left image's border rays on flat ground (z = 0), each cut at
+    the profile's view range (and lateral half width): where the camera can see."""
+    if rig.stereo is None:
+        raise InputError("simulated rig needs a stereo pair")
     rays = pixel_rays(rig.stereo.left)
     h, w = rig.stereo.left.height_px, rig.stereo.left.width_px
     border = np.concatenate(
@@ -109,17 +109,71 @@ def build_world(
     ground_v = cam[:2] + tt[:, None] * rb[:, :2]
     if prof.terrain_half_width_m is not None:
         ground_v[:, 1] = np.clip(ground_v[:, 1], -prof.terrain_half_width_m, prof.terrain_half_width_m)
+    return np.asarray(ground_v, dtype=np.float64)
+
+
+def _footprints(ground_v: FloatArray, x: FloatArray, y: FloatArray, yaw: FloatArray) -> FloatArray:
+    """(T, K, 2) world points of the vehicle-frame ground points at the planar poses (x, y, yaw)."""
+    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
+    gx, gy = ground_v[None, :, 0], ground_v[None, :, 1]
+    return np.stack([x[:, None] + c * gx - s * gy, y[:, None] + s * gx + c * gy], axis=-1)
+
+
+def build_world(
+    scen: Scenario, dur: float, cell_m: float, seed: int, rig: Rig, profile: Profile | None = None
+) -> tuple[Terrain, Motion]:
+    """The terrain (covering the ground the left camera sees during the run, up to the profile's view range
+    and lateral half width; for a pass over a field of several, the ground of every pass) and the vehicle's
+    motion."""
+    prof = profile if profile is not None else get_profile("demo")
+    if rig.stereo is None or rig.imu is None:
+        raise InputError("simulated rig needs a stereo pair and an IMU")
+    ground_v = view_footprint_vehicle(rig, prof)
 
     def offsets(yaw: FloatArray) -> FloatArray:
-        c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-        return np.stack(
-            [c * ground_v[None, :, 0] - s * ground_v[None, :, 1], s * ground_v[None, :, 0] + c * ground_v[None, :, 1]],
-            axis=-1,
-        )
+        return _footprints(ground_v, np.zeros_like(yaw), np.zeros_like(yaw), yaw)
 
-    terrain = build_terrain(scen, terrain_bounds(scen, dur, offsets), seed, cell_m)
+    bounds = terrain_bounds(scen, dur, offsets)
+    if scen.passes:
+        # every pass over the field sees the same terrain: one grid over all of them (for the scenario's
+        # duration, or this run's if longer), drawn from the same seed
+        field_dur = max(dur, scen.default_duration_s)
+        every = [terrain_bounds(scen.pass_scenario(k + 1), field_dur, offsets) for k in range(len(scen.passes))]
+        bounds = (
+            min(b[0] for b in every),
+            min(b[1] for b in every),
+            max(b[2] for b in every),
+            max(b[3] for b in every),
+        )
+    terrain = build_terrain(scen, bounds, seed, cell_m)
     motion = simulate_motion(terrain, dur, rig.imu.vehicle_from_imu, wheelbase_m=prof.wheelbase_m, track_m=prof.track_m)
     return terrain, motion
+
+
+def ground_coverage(
+    scen: Scenario, duration_s: float, rig: Rig, profile: Profile, cell_m: float = 0.05
+) -> tuple[MapGeometry, npt.NDArray[np.bool_]]:
+    """The ground the left camera sees over a run on flat ground (the union of its footprints at the stereo
+    frames, to the profile's view range), rasterised on ``cell_m`` cells of one grid over the whole field (for a
+    pass of a two-passes field the grid covers every pass, so the masks of the passes compare cell by cell)."""
+    ground_v = view_footprint_vehicle(rig, profile)
+    t = sample_times("stereo", duration_s, profile.rates_hz)
+
+    def seen(sc: Scenario) -> FloatArray:
+        x, y, yaw = sc.path(sc.speed_mps * t, duration_s)
+        return _footprints(ground_v, x, y, yaw)
+
+    mine = seen(scen)
+    field = [seen(scen.pass_scenario(k + 1)) for k in range(len(scen.passes))] or [mine]
+    every = np.concatenate([p.reshape(-1, 2) for p in field])
+    lo, hi = every.min(axis=0) - 1.0, every.max(axis=0) + 1.0
+    geo = MapGeometry.covering(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]), cell_m=cell_m)
+    mask = np.zeros(geo.shape, dtype=np.uint8)
+    for poly in mine:
+        colrow = np.stack([(poly[:, 0] - geo.x_min_m) / cell_m, (geo.y_max_m - poly[:, 1]) / cell_m], axis=1)
+        hull = cv2.convexHull(np.rint(colrow * 16).astype(np.int32))  # 4 fractional bits (shift=4)
+        cv2.fillConvexPoly(mask, hull, 1, lineType=cv2.LINE_8, shift=4)
+    return geo, mask.astype(bool)
 
 
 def simulate(
@@ -134,11 +188,18 @@ def simulate(
     progress: ProgressFn | None = None,
     disparity_every: int | None = None,
     camera_effects: bool | None = None,
+    gnss: GnssConfig | None = None,
+    geo_frame: GeoFrame | None = None,
+    pass_no: int = 1,
 ) -> Path:
     """Simulate a run and write it as a recording folder with ``truth/`` (layout: docs/simulator.md).
 
     ``camera_effects``: the scenario's camera effects (None: as the scenario says; False: the ideal camera;
     True: the street's effects, :data:`groundmap.sim.scenario.STREET_CAMERA`, on any scenario).
+    ``gnss``: a GNSS stream ``gnss0/`` of that receiver (None: none, the recording as without GNSS);
+    ``geo_frame``: where the world sits on the Earth (default :class:`GeoFrame`: near Bari, x 30 deg east of
+    north), written to ``truth/georef.json`` with or without GNSS. ``pass_no``: the pass over a field of several
+    (``two-passes``): the same terrain, its own path, start time and noise.
 
     Returns the recording path. Raises InputError for unknown scenario/profile or a non-positive duration.
     """
@@ -157,14 +218,21 @@ def simulate(
         raise RecordingError("output already exists (choose another path or pass overwrite)", out)
     if camera_effects is not None:
         scen = dataclasses.replace(scen, camera=STREET_CAMERA if camera_effects else IDEAL)
-    rig = make_rig(prof)
-    ss = np.random.SeedSequence([int(seed), 0x51A])
+    scen = scen.pass_scenario(int(pass_no))
+    frame = geo_frame if geo_frame is not None else GeoFrame()
+    lever = None if gnss is None else (gnss.lever_arm_m or prof.gnss_in_vehicle_m)
+    rig = make_rig(prof, lever, GNSS_CLOCK_OFFSET_NS)
+    # A later pass over a field draws its own sensor noise (the terrain's seed stays ``seed``) and starts later.
+    ss = np.random.SeedSequence([int(seed), 0x51A] + ([int(pass_no)] if pass_no != 1 else []))
+    t0_ns = T0_NS + (int(pass_no) - 1) * PASS_START_INTERVAL_NS
     rngs = {
         k: np.random.default_rng(s)
         for k, s in zip(("stereo", "thermal", "visnir", "imu", "stamps"), ss.spawn(5), strict=True)
     }
     # (a sixth child: the five streams above draw as they always did)
     rngs["exposure"] = np.random.default_rng(ss.spawn(1)[0])
+    # GNSS: a sequence of its own (not a child of ``ss``), so no other stream's draws depend on it
+    gnss_seed = np.random.SeedSequence([int(seed), 0x6E55, int(pass_no)])
     report = progress or (lambda stage, i, n: None)
 
     report("terrain", 0, 1)
@@ -174,10 +242,13 @@ def simulate(
 
     # PNG: run-length deflate and one fixed row filter (camera noise defeats LZ77 matching and the per-row
     # filter search anyway): ~40 % less encoding time than the defaults, lossless, same size.
+    rates = prof.stream_rates_hz
+    if gnss is not None:
+        rates["gnss"] = gnss.rate_hz
     writer = FolderWriter(
         out,
         rig,
-        nominal_rates_hz=prof.stream_rates_hz,
+        nominal_rates_hz=rates,
         overwrite=overwrite,
         png_params=(
             cv2.IMWRITE_PNG_STRATEGY,
@@ -194,9 +265,14 @@ def simulate(
     geo = truthmod.truth_geometry(terrain, prof.truth_cell_m)
     rasters = truth_pool.submit(truthmod.rasters, terrain, geo, 1)
     try:
-        _write_streams(writer, renderer, motion, dur, rngs, report, pool, scen)
+        _write_streams(writer, renderer, motion, dur, rngs, report, pool, scen, t0_ns)
         pool.shutdown(wait=True)
-        _write_truth(writer, terrain, motion, dur, rig, scen, prof.name, seed, renderer, geo, rasters.result(), report)
+        if gnss is not None:
+            write_gnss(writer, motion, dur, rig, gnss, frame, gnss_seed, t0_ns)
+        _write_truth(
+            writer, terrain, motion, dur, rig, scen, prof.name, seed, renderer, geo, rasters.result(), report, t0_ns
+        )
+        atomic_write_text(writer.truth_dir / "georef.json", json.dumps(frame.to_dict(), indent=1) + "\n")
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)
         writer.abort()
@@ -215,6 +291,7 @@ def _write_streams(
     report: ProgressFn,
     pool: ThreadPoolExecutor,
     scen: Scenario | None = None,
+    t0_ns: int = T0_NS,
 ) -> None:
     """Render and write every stream. The stereo pairs are rendered here; thermal frames and VIS-NIR lines in a
     second thread meanwhile, and each pair's image noise is drawn a frame ahead in a third (numpy draws without
@@ -226,18 +303,18 @@ def _write_streams(
     v_from_left = rig.vehicle_from_left
     rates = prof.rates_hz
     t_st = sample_times("stereo", dur, rates)
-    st_stamps = sensor_stamps("stereo", t_st, rngs["stamps"])
+    st_stamps = sensor_stamps("stereo", t_st, rngs["stamps"], t0_ns)
     # absent sensors draw their stamps all the same: the other streams' stamps do not depend on the profile
     t_th = sample_times("thermal", dur, rates)
-    th_stamps = sensor_stamps("thermal", t_th, rngs["stamps"])
+    th_stamps = sensor_stamps("thermal", t_th, rngs["stamps"], t0_ns)
     t_vn = sample_times("visnir", dur, rates)
-    vn_stamps = sensor_stamps("visnir", t_vn, rngs["stamps"])
+    vn_stamps = sensor_stamps("visnir", t_vn, rngs["stamps"], t0_ns)
     if rig.thermal is None:
         t_th = t_th[:0]
     if rig.visnir is None:
         t_vn = t_vn[:0]
     t_imu = sample_times("imu", dur, rates)
-    imu_stamps = sensor_stamps("imu", t_imu, rngs["stamps"])
+    imu_stamps = sensor_stamps("imu", t_imu, rngs["stamps"], t0_ns)
     total = t_st.size + t_th.size // 4 + t_vn.size // 128 + 1
     progress = {"done": 0}
     lock = threading.Lock()
@@ -291,7 +368,7 @@ def _write_streams(
             schedule = exposure_schedule(
                 effects, t_st, scen.speed_mps * t_st, AMBIENT, float(SUN_DIRECTION[2]), rngs["exposure"]
             )
-            _write_exposure(writer.truth_dir, st_stamps, t_st, schedule)
+            _write_exposure(writer.truth_dir, st_stamps, t_st, schedule, t0_ns)
         noise = aux.submit(renderer.stereo_noise, rngs["stereo"]) if t_st.size else None
         for k in range(t_st.size):
             assert noise is not None
@@ -315,7 +392,7 @@ def _write_streams(
             submit(writer.add_stereo, int(st_stamps[k]), left, right)
             if k % prof.disparity_every == 0:
                 submit(truthmod.save_npy, disp_dir / f"{int(st_stamps[k])}.npy", renderer.render_disparity(poses[k]))
-                disp_rows.append(f"{int(st_stamps[k])},{T0_NS + round(t_st[k] * 1e9)}")
+                disp_rows.append(f"{int(st_stamps[k])},{t0_ns + round(t_st[k] * 1e9)}")
             step()
         atomic_write_text(disp_dir / "index.csv", "\n".join(disp_rows) + "\n")
         gyro, accel, quat = imu_measurements(motion, t_imu, rngs["imu"], prof.accel_noise_mps2, prof.gyro_noise_radps)
@@ -329,12 +406,14 @@ def _write_streams(
     report("render", total, total)
 
 
-def _write_exposure(truth: Path, stamps: npt.NDArray[np.int64], t_s: FloatArray, sch: ExposureSchedule) -> None:
+def _write_exposure(
+    truth: Path, stamps: npt.NDArray[np.int64], t_s: FloatArray, sch: ExposureSchedule, t0_ns: int = T0_NS
+) -> None:
     """truth/exposure.csv: what the camera effects did to every stereo frame (docs/simulator.md)."""
     rows = ["stamp_ns,t_ns,sun_share,gain_left,gain_right,exposure_time_s,analog_gain"]
     for k in range(t_s.size):
         rows.append(
-            f"{int(stamps[k])},{T0_NS + round(t_s[k] * 1e9)},{sch.sun_share[k]:.4f},{sch.gain_left[k]:.5f},"
+            f"{int(stamps[k])},{t0_ns + round(t_s[k] * 1e9)},{sch.sun_share[k]:.4f},{sch.gain_left[k]:.5f},"
             f"{sch.gain_right[k]:.5f},{sch.exposure_time_s[k]:.6f},{sch.analog_gain[k]:.4f}"
         )
     atomic_write_text(truth / "exposure.csv", "\n".join(rows) + "\n")
@@ -353,16 +432,17 @@ def _write_truth(
     geo: MapGeometry,
     rasters: dict[str, npt.NDArray[Any]],
     report: ProgressFn,
+    t0_ns: int = T0_NS,
 ) -> None:
     truth = writer.truth_dir
     report("truth", 0, 1)
     t_pose = np.arange(0.0, dur + 1e-9, 1.0 / 128.0)
-    t_pose_ns = T0_NS + np.rint(t_pose * 1e9).astype(np.int64)
+    t_pose_ns = t0_ns + np.rint(t_pose * 1e9).astype(np.int64)
     truthmod.write_poses(truth, t_pose_ns, motion.interpolate(t_pose))
     rig.save(truth / "rig.yaml")
     for name, arr in rasters.items():
         truthmod.save_npy(truth / f"{name}.npy", arr)
-    changes = truthmod.change_points(terrain, motion, T0_NS, dur)
+    changes = truthmod.change_points(terrain, motion, t0_ns, dur)
     atomic_write_text(
         truth / "changes.csv",
         "t_ns,x_m,y_m,from_material,to_material\n"
@@ -374,7 +454,7 @@ def _write_truth(
     atomic_write_text(
         truth / "imu_dynamic.csv",
         "t_ns,vertical_dynamic_accel_mps2,ground_material\n"
-        + "".join(f"{T0_NS + round(t * 1e9)},{a:.6f},{g}\n" for t, a, g in zip(t_imu, az, ground, strict=True)),
+        + "".join(f"{t0_ns + round(t * 1e9)},{a:.6f},{g}\n" for t, a, g in zip(t_imu, az, ground, strict=True)),
     )
     rms = truthmod.vibration_rms(motion, t_imu)
     meta = {
@@ -392,7 +472,9 @@ def _write_truth(
             "seed": int(seed),
             "duration_s": dur,
             "speed_mps": scen.speed_mps,
-            "t0_ns": T0_NS,
+            "t0_ns": t0_ns,
+            # a pass over a field of several (two-passes): which, and where its path starts in the field's world
+            **({"pass": scen.passes.index(scen.start) + 1, "start": list(scen.start)} if scen.passes else {}),
             "chassis_m": {"length": CHASSIS_LENGTH_M, "width": CHASSIS_WIDTH_M},
             "obstacles": [
                 {
@@ -417,3 +499,54 @@ def _write_truth(
     }
     truthmod.write_map_yaml(truth, geo, meta)
     report("truth", 1, 1)
+
+
+def write_gnss(
+    writer: FolderWriter,
+    motion: Motion,
+    dur: float,
+    rig: Rig,
+    config: GnssConfig,
+    frame: GeoFrame,
+    seed: np.random.SeedSequence,
+    t0_ns: int,
+) -> SimulatedFixes:
+    """gnss0/ (through the writer) and its truth: truth/gnss.csv (every fix written: the error-free antenna
+    position in the world, ENU, geodetic and UTM, and the error added) and truth/gnss.json (the receiver model,
+    outages, jumps). Stamps are on the GNSS clock: t_true - clock_offsets_ns.gnss, on the receiver's epochs."""
+    assert rig.gnss is not None
+    t = fix_times(dur, config.rate_hz)
+    antenna = (motion.interpolate(t) @ rig.gnss.vehicle_from_gnss)[:, :3, 3]
+    fixes = simulate_gnss(antenna, t, config, frame, seed)
+    offset = rig.clock_offsets_ns.get("gnss", 0)
+    t_true_ns = t0_ns + np.rint(fixes.t_s * 1e9).astype(np.int64)
+    stamps = t_true_ns - offset
+    for k in range(fixes.t_s.size):
+        lat, lon, alt = fixes.measured_lla[k]
+        writer.add_gnss(int(stamps[k]), float(lat), float(lon), float(alt), fixes.covariance_enu_m2[k], fixes.fix[k])
+    lla = frame.enu_to_geodetic(fixes.antenna_enu_m) if fixes.t_s.size else np.zeros((0, 3))
+    utm = frame.geodetic_to_utm(lla) if fixes.t_s.size else np.zeros((0, 3))
+    rows = [
+        "t_ns,stamp_ns,fix,x_m,y_m,z_m,east_m,north_m,up_m,latitude_deg,longitude_deg,altitude_m,utm_easting_m,"
+        "utm_northing_m,err_east_m,err_north_m,err_up_m,jump"
+    ]
+    for k in range(fixes.t_s.size):
+        p, q, g, u, e = fixes.antenna_world_m[k], fixes.antenna_enu_m[k], lla[k], utm[k], fixes.error_enu_m[k]
+        rows.append(
+            f"{int(t_true_ns[k])},{int(stamps[k])},{fixes.fix[k].value},{p[0]:.6f},{p[1]:.6f},{p[2]:.6f},"
+            f"{q[0]:.6f},{q[1]:.6f},{q[2]:.6f},{g[0]:.10f},{g[1]:.10f},{g[2]:.6f},{u[0]:.6f},{u[1]:.6f},"
+            f"{e[0]:.6f},{e[1]:.6f},{e[2]:.6f},{int(fixes.jump[k])}"
+        )
+    atomic_write_text(writer.truth_dir / "gnss.csv", "\n".join(rows) + "\n")
+    meta = {
+        **config.to_dict(),
+        "vehicle_from_gnss": rig.gnss.vehicle_from_gnss.tolist(),
+        "clock_offset_ns": offset,
+        "t0_ns": t0_ns,
+        "fixes_written": int(fixes.t_s.size),
+        "jumps_added": [{"start_s": s, "duration_s": d, "offset_enu_m": [e, n, u]} for s, d, e, n, u in fixes.jumps],
+        "truth": "truth/gnss.csv: t_ns true time of validity, stamp_ns as written (GNSS clock); the error-free "
+        "phase centre in the world (x, y, z), ENU (east, north, up), WGS84 and UTM; err_* the error added (ENU)",
+    }
+    atomic_write_text(writer.truth_dir / "gnss.json", json.dumps(meta, indent=1) + "\n")
+    return fixes
