@@ -249,3 +249,9 @@ def test_a_simulated_run_with_gnss_differs_from_one_without_only_by_the_gnss(tmp
     frame = GeoFrame(GeodeticPoint(**georef["enu_origin"]), georef["world_x_azimuth_deg"])
     lla = np.stack([truth["latitude_deg"], truth["longitude_deg"], truth["altitude_m"]], axis=1)
     assert np.max(np.abs(frame.geodetic_to_world(lla) - world)) < 1e-3
+    # the truth poses in UTM: the start at the origin's easting/northing, heading the grid azimuth of world x
+    utm = np.loadtxt(with_gnss / "truth" / "poses_utm.csv", delimiter=",", skiprows=1)
+    assert utm.shape[0] == poses.shape[0]
+    origin = georef["origin_utm_m"]
+    assert abs(utm[0, 1] - origin["easting"]) < 1e-3 and abs(utm[0, 2] - origin["northing"]) < 1e-3
+    assert abs(utm[0, 6] - georef["world_x_grid_azimuth_deg"]) < 0.1  # 28.77 deg (30 minus the convergence)

@@ -272,7 +272,7 @@ def simulate(
         _write_truth(
             writer, terrain, motion, dur, rig, scen, prof.name, seed, renderer, geo, rasters.result(), report, t0_ns
         )
-        atomic_write_text(writer.truth_dir / "georef.json", json.dumps(frame.to_dict(), indent=1) + "\n")
+        _write_georef(writer.truth_dir, motion, dur, frame, t0_ns)
     except BaseException:
         pool.shutdown(wait=True, cancel_futures=True)
         writer.abort()
@@ -550,3 +550,23 @@ def write_gnss(
     }
     atomic_write_text(writer.truth_dir / "gnss.json", json.dumps(meta, indent=1) + "\n")
     return fixes
+
+
+def _write_georef(truth: Path, motion: Motion, dur: float, frame: GeoFrame, t0_ns: int) -> None:
+    """truth/georef.json (the world on the Earth) and truth/poses_utm.csv: the truth poses of poses.csv (128 Hz)
+    as the vehicle origin's UTM easting/northing, ellipsoidal altitude, WGS84 lat/lon and the grid azimuth of the
+    vehicle's x axis (deg clockwise from grid north)."""
+    atomic_write_text(truth / "georef.json", json.dumps(frame.to_dict(), indent=1) + "\n")
+    t_pose = np.arange(0.0, dur + 1e-9, 1.0 / 128.0)
+    T = motion.interpolate(t_pose)
+    lla = frame.world_to_geodetic(T[:, :3, 3])
+    utm = frame.geodetic_to_utm(lla)
+    ahead = frame.world_to_utm(T[:, :3, 3] + T[:, :3, 0])  # 1 m along the vehicle's x
+    az = np.degrees(np.arctan2(ahead[:, 0] - utm[:, 0], ahead[:, 1] - utm[:, 1]))
+    rows = ["t_ns,utm_easting_m,utm_northing_m,altitude_m,latitude_deg,longitude_deg,grid_azimuth_deg"]
+    for k in range(t_pose.size):
+        rows.append(
+            f"{t0_ns + round(t_pose[k] * 1e9)},{utm[k, 0]:.6f},{utm[k, 1]:.6f},{lla[k, 2]:.6f},{lla[k, 0]:.10f},"
+            f"{lla[k, 1]:.10f},{az[k]:.6f}"
+        )
+    atomic_write_text(truth / "poses_utm.csv", "\n".join(rows) + "\n")
