@@ -57,6 +57,7 @@ def _utm_transformer(epsg: int) -> pyproj.Transformer:
     return pyproj.Transformer.from_crs("EPSG:4326", f"EPSG:{epsg}", always_xy=True)
 
 
+@functools.lru_cache(maxsize=64)
 def utm_epsg(latitude_deg: float, longitude_deg: float) -> int:
     """EPSG code of the WGS84 UTM zone that holds a point (pyproj's database, so the Norway and Svalbard
     exceptions are the database's)."""
