@@ -15,7 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from groundmap.cli.main import main
-from groundmap.geo import GeodeticPoint
+from groundmap.geo import GeodeticPoint, utm_crs
 from groundmap.io import open_recording
 from groundmap.io.folder import FolderWriter
 from groundmap.sim.gnss import (
@@ -25,7 +25,6 @@ from groundmap.sim.gnss import (
     GnssConfig,
     fix_times,
     simulate_gnss,
-    utm_epsg,
 )
 from groundmap.sim.rigs import get_profile, make_rig
 from groundmap.sim.scenario import TWO_PASSES_OFFSET_M, get_scenario
@@ -162,7 +161,7 @@ def test_the_world_is_placed_on_the_earth_consistently() -> None:
     assert np.allclose(frame.world_to_geodetic(np.zeros((1, 3)))[0], [41.0185, 16.8720, 140.0], atol=1e-9)
     north = frame.enu_to_geodetic(np.array([[0.0, 100.0, 0.0]]))[0]
     assert abs((north[0] - 41.0185) * 111_034.0 - 100.0) < 0.2
-    assert utm_epsg(-33.9, 18.4) == 32734 and utm_epsg(60.0, -0.5) == 32630
+    assert utm_crs(-33.9, 18.4) == "EPSG:32734" and utm_crs(60.0, -0.5) == "EPSG:32630"
 
 
 def test_georef_heading_and_origin_are_options(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:

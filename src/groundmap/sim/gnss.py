@@ -4,9 +4,9 @@
 left, z up) on the WGS84 ellipsoid: its origin at a geodetic point, its z axis along the ellipsoid normal there and
 its x axis at an azimuth ``heading_deg`` (clockwise from true north). The default field is near Bari, Italy (where
 the paper's authors work), with world x at 30 deg east of north: a heading that is neither east nor north, so a
-rotation forgotten or applied the wrong way round shows in a test. Every geodetic conversion is pyproj's (the
-``topocentric`` ENU conversion of PROJ over ECEF, and the UTM projection of the field's zone); none is written
-here.
+rotation forgotten or applied the wrong way round shows in a test. Every geodetic conversion is
+:mod:`groundmap.geo`'s (pyproj: the ``topocentric`` ENU conversion of PROJ over ECEF, and the UTM projection of
+the field's zone).
 
 The receiver (:func:`simulate_gnss`): the antenna's phase centre at a lever arm on the vehicle, fixes at a rate,
 and per fix type an error that is a first-order Gauss-Markov process (a slowly wandering offset: GNSS errors are
@@ -18,20 +18,23 @@ they did without GNSS.
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-import pyproj
-from pyproj.aoi import AreaOfInterest
-from pyproj.database import query_utm_crs_info
 from scipy import signal
 
 from groundmap.errors import InputError
-from groundmap.geo import GeodeticPoint, Georeference
+from groundmap.geo import (
+    GeodeticPoint,
+    Georeference,
+    enu_to_geodetic,
+    geodetic_to_crs,
+    geodetic_to_enu,
+    utm_crs,
+)
 from groundmap.geometry import make_transform
 from groundmap.types import FixType, FloatArray
 
@@ -40,37 +43,6 @@ from groundmap.types import FixType, FloatArray
 DEFAULT_GEO_ORIGIN = GeodeticPoint(41.0185, 16.8720, 140.0)
 #: Azimuth of the world x axis, degrees clockwise from true north (the start heading of every scenario).
 DEFAULT_HEADING_DEG = 30.0
-
-
-@functools.lru_cache(maxsize=16)
-def _enu_transformer(lat_deg: float, lon_deg: float, alt_m: float) -> pyproj.Transformer:
-    """Geodetic (lon, lat deg, ellipsoidal h m) -> ENU (m) at the origin, by PROJ's topocentric conversion
-    (geodetic -> ECEF -> local tangent frame; exact, no flat-Earth approximation)."""
-    return pyproj.Transformer.from_pipeline(
-        "+proj=pipeline +step +proj=unitconvert +xy_in=deg +xy_out=rad +step +proj=cart +ellps=WGS84 "
-        f"+step +proj=topocentric +ellps=WGS84 +lat_0={lat_deg!r} +lon_0={lon_deg!r} +h_0={alt_m!r}"
-    )
-
-
-@functools.lru_cache(maxsize=16)
-def _utm_transformer(epsg: int) -> pyproj.Transformer:
-    return pyproj.Transformer.from_crs("EPSG:4326", f"EPSG:{epsg}", always_xy=True)
-
-
-@functools.lru_cache(maxsize=64)
-def utm_epsg(latitude_deg: float, longitude_deg: float) -> int:
-    """EPSG code of the WGS84 UTM zone that holds a point (pyproj's database, so the Norway and Svalbard
-    exceptions are the database's)."""
-    found = query_utm_crs_info(
-        datum_name="WGS 84", area_of_interest=AreaOfInterest(longitude_deg, latitude_deg, longitude_deg, latitude_deg)
-    )
-    codes = sorted(int(c.code) for c in found if c.code.isdigit() and c.code.startswith(("326", "327")))
-    if not codes:
-        raise InputError(f"no WGS84 UTM zone for latitude {latitude_deg} deg (UTM covers 80 S to 84 N)")
-    # Points on a zone border belong to two zones: the east one (as the zone formula floor((lon+180)/6)+1 says)
-    zone = math.floor((longitude_deg + 180.0) / 6.0) % 60 + 1
-    want = (32600 if latitude_deg >= 0 else 32700) + zone
-    return want if want in codes else codes[0]
 
 
 @dataclass(frozen=True)
@@ -100,15 +72,11 @@ class GeoFrame:
 
     @property
     def epsg(self) -> int:
-        return utm_epsg(self.origin.latitude_deg, self.origin.longitude_deg)
+        return int(self.crs.removeprefix("EPSG:"))
 
     @property
     def crs(self) -> str:
-        return f"EPSG:{self.epsg}"
-
-    def _enu(self) -> pyproj.Transformer:
-        o = self.origin
-        return _enu_transformer(float(o.latitude_deg), float(o.longitude_deg), float(o.altitude_m))
+        return utm_crs(self.origin.latitude_deg, self.origin.longitude_deg)
 
     # ------------------------------------------------------------------ conversions
     def world_to_enu(self, points_world_m: npt.ArrayLike) -> FloatArray:
@@ -123,15 +91,11 @@ class GeoFrame:
 
     def enu_to_geodetic(self, points_enu_m: npt.ArrayLike) -> FloatArray:
         """(N, 3) ENU (m) -> (N, 3) latitude_deg, longitude_deg, altitude_m (ellipsoidal)."""
-        p = np.atleast_2d(np.asarray(points_enu_m, dtype=np.float64))
-        lon, lat, alt = self._enu().transform(p[:, 0], p[:, 1], p[:, 2], direction="INVERSE")
-        return np.stack([np.asarray(lat), np.asarray(lon), np.asarray(alt)], axis=1)
+        return enu_to_geodetic(self.origin, points_enu_m)
 
     def geodetic_to_enu(self, lla: npt.ArrayLike) -> FloatArray:
         """(N, 3) latitude_deg, longitude_deg, altitude_m -> (N, 3) ENU (m)."""
-        g = np.atleast_2d(np.asarray(lla, dtype=np.float64))
-        e, n, u = self._enu().transform(g[:, 1], g[:, 0], g[:, 2])
-        return np.stack([np.asarray(e), np.asarray(n), np.asarray(u)], axis=1)
+        return geodetic_to_enu(self.origin, lla)
 
     def world_to_geodetic(self, points_world_m: npt.ArrayLike) -> FloatArray:
         return self.enu_to_geodetic(self.world_to_enu(points_world_m))
@@ -142,9 +106,7 @@ class GeoFrame:
     def geodetic_to_utm(self, lla: npt.ArrayLike) -> FloatArray:
         """(N, 3) latitude_deg, longitude_deg, altitude_m -> (N, 3) easting_m, northing_m (the field's UTM zone),
         altitude_m (ellipsoidal, unchanged)."""
-        g = np.atleast_2d(np.asarray(lla, dtype=np.float64))
-        e, n = _utm_transformer(self.epsg).transform(g[:, 1], g[:, 0])
-        return np.stack([np.asarray(e), np.asarray(n), g[:, 2]], axis=1)
+        return geodetic_to_crs(self.crs, lla)
 
     def world_to_utm(self, points_world_m: npt.ArrayLike) -> FloatArray:
         return self.geodetic_to_utm(self.world_to_geodetic(points_world_m))
@@ -452,5 +414,4 @@ __all__ = [
     "parse_outage",
     "parse_schedule",
     "simulate_gnss",
-    "utm_epsg",
 ]
