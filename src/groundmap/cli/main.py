@@ -47,6 +47,7 @@ COMMANDS: tuple[str, ...] = (
     "convert",
     "vibration",
     "import_borealtc",
+    "terrain",
 )
 
 EXIT_DATA_ERROR = 1

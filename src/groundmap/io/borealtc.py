@@ -4,6 +4,8 @@ A BorealTC data folder holds one sub-folder per terrain class, each with ``imu_N
 ``time,wx,wy,wz,ax,ay,az``: time in s from the run start, gyro rad/s, accelerometer m/s^2 including gravity,
 no orientation quaternion) and ``pro_NN.csv`` (``time,curL,curR,velL,velR``: motor currents A, wheel ground
 speeds m/s). :func:`join_runs` lays runs end to end on one clock, the way a change-detection test needs them.
+``MIXED/pro_00.csv`` has no IMU file and one more column, ``terrain`` (the class of each row, empty where
+unlabelled): :func:`read_borealtc_mixed`.
 """
 
 from __future__ import annotations
@@ -17,10 +19,14 @@ import numpy.typing as npt
 
 from groundmap.errors import RecordingError
 from groundmap.io.base import ImuLimits, imu_plausibility
+from groundmap.io.folder import WheelSeries
 from groundmap.types import ImuSeries
 
 IMU_COLUMNS = ("time", "wx", "wy", "wz", "ax", "ay", "az")
 PRO_COLUMNS = ("time", "curL", "curR", "velL", "velR")
+MIXED_COLUMNS = (*PRO_COLUMNS, "terrain")
+#: The five classes, as the data folder names them (one sub-folder each).
+BOREALTC_CLASSES = ("ASPHALT", "FLOORING", "ICE", "SANDY_LOAM", "SNOW")
 #: Husky A200 track width (wheel centre to wheel centre), m.
 HUSKY_TRACK_M = 0.555
 #: Husky A200 outer length and width, m (the footprint its vibration patches use).
@@ -38,13 +44,37 @@ class BorealRun:
     wheel_t_ns: npt.NDArray[np.int64]
     speed_left_mps: npt.NDArray[np.float64]
     speed_right_mps: npt.NDArray[np.float64]
+    current_left_a: npt.NDArray[np.float64] | None = None
+    current_right_a: npt.NDArray[np.float64] | None = None
 
     @property
     def duration_ns(self) -> int:
         return int(max(self.imu.t_ns[-1], self.wheel_t_ns[-1]))
 
+    @property
+    def wheels(self) -> WheelSeries:
+        """The wheel stream (speeds and motor currents), the ``wheels0/`` record."""
+        nan = np.full(self.wheel_t_ns.size, np.nan)
+        cl = nan if self.current_left_a is None else self.current_left_a
+        cr = nan if self.current_right_a is None else self.current_right_a
+        return WheelSeries(self.wheel_t_ns, self.speed_left_mps, self.speed_right_mps, cl, cr)
 
-def _read(path: Path, columns: tuple[str, ...]) -> npt.NDArray[np.float64]:
+
+def list_runs(root: str | Path, terrain: str) -> list[int]:
+    """The run indices of ``root/<terrain>/`` that have both an IMU and a wheel file, in order."""
+    folder = Path(root) / terrain
+    if not folder.is_dir():
+        raise RecordingError("BorealTC class folder is missing", folder)
+    out = []
+    for f in sorted(folder.glob("imu_*.csv")):
+        idx = f.stem[4:]
+        if idx.isdigit() and (folder / f"pro_{idx}.csv").is_file():
+            out.append(int(idx))
+    return out
+
+
+def _read(path: Path, columns: tuple[str, ...], labels: list[str] | None = None) -> npt.NDArray[np.float64]:
+    """The numeric columns; with ``labels``, the last column (text) is appended to it, one string per row."""
     if not path.is_file():
         raise RecordingError("BorealTC file is missing", path)
     try:
@@ -52,7 +82,16 @@ def _read(path: Path, columns: tuple[str, ...]) -> npt.NDArray[np.float64]:
             header = tuple(c.strip() for c in fh.readline().split(","))
             if header != columns:
                 raise RecordingError(f"expected the header {','.join(columns)}, got {','.join(header)}", path)
-            data = np.loadtxt(fh, delimiter=",", dtype=np.float64, ndmin=2)
+            if labels is None:
+                data = np.loadtxt(fh, delimiter=",", dtype=np.float64, ndmin=2)
+            else:
+                rows = [line.rstrip("\n").split(",") for line in fh if line.strip()]
+                for k, r in enumerate(rows):
+                    if len(r) != len(columns):
+                        raise RecordingError(f"line {k + 2}: expected {len(columns)} values, got {len(r)}", path)
+                labels += [r[-1].strip() for r in rows]
+                data = np.asarray([r[:-1] for r in rows], dtype=np.float64).reshape(len(rows), len(columns) - 1)
+                columns = columns[:-1]
     except ValueError as err:
         raise RecordingError(f"malformed numbers ({err})", path) from err
     if data.shape[0] < 2 or data.shape[1] != len(columns):
@@ -101,6 +140,44 @@ def read_borealtc_run(
         tw,
         pro[:, 3].copy(),
         pro[:, 4].copy(),
+        pro[:, 1].copy(),
+        pro[:, 2].copy(),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class MixedRun:
+    """BorealTC's MIXED run: wheel data only (no IMU file), each row's terrain label ('' = unlabelled)."""
+
+    wheels: WheelSeries
+    labels: tuple[str, ...]
+
+    def segments(self) -> list[tuple[str, int, int]]:
+        """(label, start_ns, end_ns) of each stretch of equal non-empty labels; a row covers up to the next row."""
+        t = self.wheels.t_ns
+        ends = np.append(t[1:], t[-1] + (t[-1] - t[-2] if t.size > 1 else 0))
+        out: list[tuple[str, int, int]] = []
+        for k, lab in enumerate(self.labels):
+            if not lab:
+                continue
+            if out and out[-1][0] == lab and out[-1][2] == int(t[k]):
+                out[-1] = (lab, out[-1][1], int(ends[k]))
+            else:
+                out.append((lab, int(t[k]), int(ends[k])))
+        return out
+
+
+def read_borealtc_mixed(root: str | Path, index: int = 0) -> MixedRun:
+    """``root/MIXED/pro_<index>.csv``: motor currents, wheel speeds and a terrain label per row."""
+    labels: list[str] = []
+    path = Path(root) / "MIXED" / f"pro_{index:02d}.csv"
+    pro = _read(path, MIXED_COLUMNS, labels)
+    unknown = sorted({lab for lab in labels if lab and lab not in BOREALTC_CLASSES})
+    if unknown:
+        raise RecordingError(f"unknown terrain label(s) {', '.join(unknown)}", path)
+    t = np.rint(pro[:, 0] * 1e9).astype(np.int64)
+    return MixedRun(
+        WheelSeries(t, pro[:, 3].copy(), pro[:, 4].copy(), pro[:, 1].copy(), pro[:, 2].copy()), tuple(labels)
     )
 
 
@@ -113,6 +190,15 @@ class JoinedRuns:
     speed_left_mps: npt.NDArray[np.float64]
     speed_right_mps: npt.NDArray[np.float64]
     segments: tuple[tuple[str, int, int, int], ...]  # (terrain, run index, start_ns, end_ns)
+    current_left_a: npt.NDArray[np.float64] | None = None
+    current_right_a: npt.NDArray[np.float64] | None = None
+
+    @property
+    def wheels(self) -> WheelSeries:
+        nan = np.full(self.wheel_t_ns.size, np.nan)
+        cl = nan if self.current_left_a is None else self.current_left_a
+        cr = nan if self.current_right_a is None else self.current_right_a
+        return WheelSeries(self.wheel_t_ns, self.speed_left_mps, self.speed_right_mps, cl, cr)
 
     def terrain_changes_ns(self) -> list[tuple[int, str, str]]:
         """(stamp, from, to) at each join where the terrain class changes."""
@@ -124,7 +210,7 @@ def join_runs(runs: Sequence[BorealRun], gap_ns: int = 10_000_000, start_ns: int
     if not runs:
         raise RecordingError("no BorealTC runs to join")
     off = int(start_ns)
-    t, g, a, tw, vl, vr, seg = [], [], [], [], [], [], []
+    t, g, a, tw, vl, vr, cl, cr, seg = [], [], [], [], [], [], [], [], []
     for r in runs:
         t.append(r.imu.t_ns + off)
         g.append(r.imu.gyro_radps)
@@ -132,6 +218,9 @@ def join_runs(runs: Sequence[BorealRun], gap_ns: int = 10_000_000, start_ns: int
         tw.append(r.wheel_t_ns + off)
         vl.append(r.speed_left_mps)
         vr.append(r.speed_right_mps)
+        nan = np.full(r.wheel_t_ns.size, np.nan)
+        cl.append(nan if r.current_left_a is None else r.current_left_a)
+        cr.append(nan if r.current_right_a is None else r.current_right_a)
         seg.append((r.terrain, r.index, off, off + r.duration_ns))
         off += r.duration_ns + int(gap_ns)
     return JoinedRuns(
@@ -140,4 +229,6 @@ def join_runs(runs: Sequence[BorealRun], gap_ns: int = 10_000_000, start_ns: int
         np.concatenate(vl),
         np.concatenate(vr),
         tuple(seg),
+        np.concatenate(cl),
+        np.concatenate(cr),
     )

@@ -690,3 +690,118 @@ class FolderWriter:
             self.abort()
             if isinstance(exc, OSError) and not isinstance(exc, GroundmapError):
                 raise self._stage.error_for(exc) from exc
+
+
+# ---------------------------------------------------------------------- wheels0 (wheel speeds, motor currents)
+WHEELS_FOLDER = "wheels0"
+WHEELS_COLUMNS = ("t_ns", "left_speed_mps", "right_speed_mps", "left_current_a", "right_current_a")
+WHEELS_HEADER = "#" + ",".join(WHEELS_COLUMNS)
+
+
+@dataclass(frozen=True, eq=False)
+class WheelSeries:
+    """A whole wheel stream as arrays (the :class:`groundmap.types.WheelSample` fields): t_ns (N,), wheel ground
+    speeds m/s (forward positive), motor currents A; NaN where the platform does not report a value."""
+
+    t_ns: npt.NDArray[np.int64]
+    left_speed_mps: FloatArray
+    right_speed_mps: FloatArray
+    left_current_a: FloatArray
+    right_current_a: FloatArray
+
+    def __len__(self) -> int:
+        return int(self.t_ns.size)
+
+
+def read_wheels(root: str | Path, offset_ns: int = 0) -> WheelSeries | None:
+    """``root/wheels0/data.csv`` (docs/recording-format.md), stamps + ``offset_ns``; None when there is no stream.
+
+    Columns are found by header name (``#t_ns,left_speed_mps,right_speed_mps,left_current_a,right_current_a``);
+    the two speeds are required, a current column may be absent or a cell empty (NaN: not reported)."""
+    path = Path(root) / WHEELS_FOLDER / "data.csv"
+    if not path.is_file():
+        if (Path(root) / WHEELS_FOLDER).is_dir():
+            raise RecordingError("stream folder has no data.csv", Path(root) / WHEELS_FOLDER)
+        return None
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as err:
+        raise RecordingError(f"cannot read ({err})", path) from err
+    if not lines or not lines[0].startswith("#"):
+        raise RecordingError(f"line 1: expected the header {WHEELS_HEADER}", path)
+    names = [c.strip() for c in lines[0][1:].split(",")]
+    for need in WHEELS_COLUMNS[:3]:
+        if need not in names:
+            raise RecordingError(f"line 1: header has no column {need!r} (expected {WHEELS_HEADER})", path)
+    col = {n: names.index(n) for n in WHEELS_COLUMNS if n in names}
+    t: list[int] = []
+    vals: list[list[float]] = []
+    for lineno, line in enumerate(lines[1:], start=2):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        cells = [c.strip() for c in s.split(",")]
+        if len(cells) != len(names):
+            raise RecordingError(f"line {lineno}: expected {len(names)} values, got {len(cells)}", path)
+        try:
+            t.append(int(cells[col["t_ns"]]))
+        except ValueError as err:
+            raise RecordingError(f"line {lineno}: t_ns {cells[col['t_ns']]!r} is not an integer", path) from err
+        row = []
+        for n in WHEELS_COLUMNS[1:]:
+            cell = cells[col[n]] if n in col else ""
+            if cell == "" and n.endswith("_a"):
+                row.append(float("nan"))
+                continue
+            try:
+                v = float(cell)
+            except ValueError as err:
+                raise RecordingError(f"line {lineno}: {n} {cell!r} is not a number", path) from err
+            if not np.isfinite(v):
+                raise RecordingError(f"line {lineno}: {n} is not finite", path)
+            row.append(v)
+        vals.append(row)
+    tt = np.asarray(t, dtype=np.int64)
+    if tt.size and np.any(np.diff(tt) <= 0):
+        k = int(np.flatnonzero(np.diff(tt) <= 0)[0])
+        raise RecordingError(f"line {k + 3}: t_ns is not strictly increasing", path)
+    a = np.asarray(vals, dtype=np.float64).reshape(-1, 4)
+    return WheelSeries(tt + int(offset_ns), a[:, 0].copy(), a[:, 1].copy(), a[:, 2].copy(), a[:, 3].copy())
+
+
+def write_wheels(root: str | Path, wheels: WheelSeries, rate_hz: float | None = None) -> Path:
+    """Write ``root/wheels0/data.csv`` (and its sensor.yaml); NaN currents as empty cells. Returns the csv path."""
+    folder = Path(root) / WHEELS_FOLDER
+    folder.mkdir(parents=True, exist_ok=True)
+
+    def cell(v: float) -> str:
+        return "" if not np.isfinite(v) else f"{v:.9g}"
+
+    rows = [
+        f"{int(t)},{cell(a)},{cell(b)},{cell(c)},{cell(d)}"
+        for t, a, b, c, d in zip(
+            wheels.t_ns,
+            wheels.left_speed_mps,
+            wheels.right_speed_mps,
+            wheels.left_current_a,
+            wheels.right_current_a,
+            strict=True,
+        )
+    ]
+    atomic_write_text(folder / "data.csv", WHEELS_HEADER + "\n" + "".join(r + "\n" for r in rows))
+    meta: dict[str, Any] = {"sensor_type": "wheels", "comment": "groundmap wheels stream"}
+    if rate_hz is not None:
+        meta["rate_hz"] = float(rate_hz)
+    atomic_write_text(folder / "sensor.yaml", yaml.safe_dump(meta, sort_keys=False))
+    return folder / "data.csv"
+
+
+def folder_wheels(recording: FolderRecording) -> WheelSeries | None:
+    """A folder recording's wheel stream on the common clock (the rig's ``clock_offsets_ns.wheels``)."""
+    offset = recording.rig.clock_offset_ns(Sensor.WHEELS) if recording.rig is not None else 0
+    return read_wheels(recording.root, offset)
+
+
+def add_wheels(writer: FolderWriter, wheels: WheelSeries, rate_hz: float | None = None) -> Path:
+    """Write a wheel stream into a :class:`FolderWriter`'s staged recording (moved into place on close)."""
+    return write_wheels(writer.tmp, wheels, rate_hz)
