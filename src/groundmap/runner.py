@@ -33,6 +33,7 @@ from groundmap import __version__
 from groundmap.atomic import RUN_MARKERS, StagedOutput, pause_for_test, pause_requested, paused_midway
 from groundmap.config import section_to_dict
 from groundmap.errors import GroundmapError, RecordingError, RigError
+from groundmap.estimation.table import PatchTable
 from groundmap.eval.changes import score_changes
 from groundmap.io import open_recording
 from groundmap.io.base import Recording
@@ -86,8 +87,12 @@ def run_recording(
     report: ReportWriter | None = None,
     overwrite: bool = False,
     source_options: dict[str, Any] | None = None,
+    patch_classifier: Callable[[PatchTable, Recording], PatchTable] | None = None,
 ) -> dict[str, Any]:
     """Run the whole pipeline on a recording and write the outputs. Returns the run.json document.
+
+    ``patch_classifier``: adds columns to the patch table before it is written (``run --terrain-model``: the
+    terrain classifier's posterior per patch, :func:`groundmap.estimation.terrain.classify_recording_patches`).
 
     ``source_options`` go to the recording's reader (``open_recording``: e.g. a KITTI drive's ``cameras``).
 
@@ -149,6 +154,7 @@ def run_recording(
             report,
             rig_source=rig_source,
             spill_dir=spill_dir,
+            patch_classifier=patch_classifier,
         )
 
 
@@ -202,6 +208,7 @@ def _run_staged(
     *,
     rig_source: str | None = None,
     spill_dir: Path | None = None,
+    patch_classifier: Callable[[PatchTable, Recording], PatchTable] | None = None,
 ) -> dict[str, Any]:
     """The run itself, writing into the staging folder ``work`` (``out`` is where it will be). ``spill_dir``: where
     the point map's spilled tiles go (beside ``work`` in the staging root: never part of the outputs, removed with
@@ -266,6 +273,8 @@ def _run_staged(
     stereo_resolved = _stereo_resolved(cfg, pipeline)  # finish() frees the stages
     t0 = time.perf_counter()
     result = pipeline.finish()
+    if patch_classifier is not None and len(result.estimation):
+        result.estimation = patch_classifier(result.estimation, rec)
     t_finish = time.perf_counter() - t0
     t0 = time.perf_counter()
     truth_changes_ns = _truth_changes(Path(recording))

@@ -69,12 +69,28 @@ def run(
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
     source_option: list[str] = typer.Option([], "--source-option", help=SOURCE_OPTION_HELP),
+    terrain_model: Path | None = typer.Option(
+        None,
+        "--terrain-model",
+        help="Classify each patch with this model (`groundmap terrain train`): terrain_class, terrain_prob and "
+        "terrain_p_<CLASS> columns in patches.parquet/csv.",
+    ),
 ) -> None:
     from rich.console import Console
 
     from groundmap.runner import run_recording
 
     con = Console(stderr=True)
+    classifier = None
+    if terrain_model is not None:
+        # Loaded before the run, so a bad model file stops it at once; scikit-learn loads only with this option.
+        from groundmap.estimation.terrain import classify_recording_patches, load_model
+
+        model = load_model(terrain_model)
+
+        def classifier(table, rec):  # type: ignore[no-untyped-def]
+            return classify_recording_patches(table, model, rec)
+
     doc = run_recording(
         recording,
         out,
@@ -85,6 +101,7 @@ def run(
         report=write_report,
         overwrite=overwrite,
         source_options=parse_source_options(source_option),
+        patch_classifier=classifier,
     )
     # The first of each kind was said as it came (not with --quiet); here each kind once, with its count, stamps
     # and what to do, so a repeated warning is read once, at the end, whatever scrolled by.

@@ -92,7 +92,13 @@ def labelled_windows(
     import numpy as np
 
     from groundmap.errors import InputError
-    from groundmap.estimation.terrain import TerrainFeatureConfig, fixed_windows, imu_rate_hz, window_features
+    from groundmap.estimation.terrain import (
+        TerrainFeatureConfig,
+        fixed_windows,
+        imu_rate_hz,
+        recording_speed,
+        window_features,
+    )
     from groundmap.io.folder import FolderRecording, folder_wheels
 
     cfg = TerrainFeatureConfig()
@@ -106,13 +112,7 @@ def labelled_windows(
         wheels = folder_wheels(fr)
         if imu is None and wheels is None:
             raise InputError(f"{rec}: has neither imu0/ nor wheels0/: nothing to classify")
-        odo = fr.odometry() if wheels is None else None
-        speed_t, speed = (None, None)
-        if odo is not None and len(odo.t_ns) > 1:
-            p = odo.world_from_body[:, :3, 3]
-            dt = np.diff(odo.t_ns) * 1e-9
-            speed = np.linalg.norm(np.diff(p, axis=0), axis=1) / np.maximum(dt, 1e-9)
-            speed_t = odo.t_ns[1:]
+        speed_t, speed = recording_speed(fr) if wheels is None else (None, None)
         t_all = [a.t_ns for a in (imu, wheels) if a is not None]
         t0 = max(int(t[0]) for t in t_all)
         t1 = min(int(t[-1]) for t in t_all)

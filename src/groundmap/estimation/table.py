@@ -57,6 +57,10 @@ class PatchTable:
     #: (P,) what the vibration detectors watched instead of ``accel_z_rms`` (band-limited, log, speed-normalised:
     #: :func:`groundmap.estimation.vibration_table`); None when they watched the paper's feature
     vibration_detection: FloatArray | None = None
+    #: The terrain classifier's posterior per patch (P, C) over ``terrain_classes``
+    #: (:func:`groundmap.estimation.terrain.classify_patches`, ``groundmap run --terrain-model``); None without one
+    terrain_proba: FloatArray | None = None
+    terrain_classes: tuple[str, ...] = ()
 
     def __len__(self) -> int:
         return int(self.id.size)
@@ -85,6 +89,15 @@ class PatchTable:
                 cols[f"alarm_{g}"] = a
             for j, name in enumerate(self.alarms.feature_names):
                 cols[f"alarm_{name}"] = self.alarms.feature_alarms[:, j]
+        if self.terrain_proba is not None:
+            k = np.argmax(np.nan_to_num(self.terrain_proba, nan=-1.0), axis=1)
+            known: npt.NDArray[np.bool_] = np.asarray(np.isfinite(self.terrain_proba).all(axis=1))
+            cols["terrain_class"] = [
+                self.terrain_classes[j] if ok else "" for j, ok in zip(k.tolist(), known.tolist(), strict=True)
+            ]
+            cols["terrain_prob"] = np.where(known, self.terrain_proba[np.arange(len(self)), k], np.nan)
+            for j, c in enumerate(self.terrain_classes):
+                cols[f"terrain_p_{c}"] = self.terrain_proba[:, j]
         cols["nan_reasons"] = ["; ".join(f"{g}: {r}" for g, r in d.items()) for d in self.reasons]
         return cols
 

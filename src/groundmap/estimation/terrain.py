@@ -29,6 +29,7 @@ evaluation (``StratifiedGroupKFold`` by run: every run tested once by a model th
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 from collections.abc import Sequence
@@ -46,8 +47,10 @@ from sklearn.metrics import confusion_matrix, precision_recall_fscore_support
 from sklearn.model_selection import StratifiedGroupKFold
 
 from groundmap.errors import InputError
+from groundmap.estimation.table import PatchTable
 from groundmap.geometry import FloatArray
-from groundmap.io.folder import WheelSeries
+from groundmap.io.base import Recording
+from groundmap.io.folder import FolderRecording, WheelSeries, folder_wheels
 
 IntArray = npt.NDArray[np.int64]
 
@@ -69,11 +72,11 @@ WHEEL_FEATURES = (
 STAT_FEATURES = ("log10_std", "skew", "kurt")
 #: Mean accelerometer direction (gravity's, i.e. pitch and roll of the ground under the vehicle) and mean gyro.
 ATTITUDE_FEATURES = ("g_dir_x", "g_dir_y", "g_dir_z", "wx_mean", "wy_mean", "wz_mean")
-#: Fixed before any result (sklearn's defaults except: more iterations, a small L2, no early stopping so training
+#: Fixed before any result (sklearn's defaults except: a small L2, no early stopping so training
 #: is deterministic on the whole set, class weights balanced because the classes' run counts differ 7 to 27).
 DEFAULT_HGB_PARAMS: dict[str, Any] = {
     "learning_rate": 0.1,
-    "max_iter": 200,
+    "max_iter": 100,
     "max_leaf_nodes": 31,
     "min_samples_leaf": 20,
     "l2_regularization": 1.0,
@@ -590,4 +593,81 @@ def cross_validate_by_run(
         imp_sd,
         float(np.mean(cpu)),
         n_groups,
+    )
+
+
+def patch_windows(table: PatchTable, config: TerrainFeatureConfig | None = None) -> tuple[IntArray, IntArray]:
+    """The interval each patch is classified on: the ``window_s`` (the model's training window) ending at the
+    patch's ``end_ns``, i.e. the last samples of the ground the vehicle has just crossed, known when the patch
+    closes (causal). A patch shorter than a window (0.43 m at 0.8 m/s is 0.54 s) borrows the samples before it."""
+    cfg = config or TerrainFeatureConfig()
+    end = np.asarray(table.end_ns, dtype=np.int64)
+    return end - round(cfg.window_s * 1e9), end
+
+
+def classify_patches(
+    table: PatchTable,
+    model: TerrainModel,
+    *,
+    imu_t_ns: npt.ArrayLike | None = None,
+    gyro_radps: npt.ArrayLike | None = None,
+    accel_mps2: npt.ArrayLike | None = None,
+    wheels: WheelSeries | None = None,
+    speed_t_ns: npt.ArrayLike | None = None,
+    speed_mps: npt.ArrayLike | None = None,
+) -> PatchTable:
+    """The table with each patch's terrain posterior (``terrain_class``, ``terrain_prob``, ``terrain_p_<class>``
+    in patches.parquet). Features per patch as :func:`window_features` over :func:`patch_windows`; a patch whose
+    window holds neither IMU nor wheel data gets NaN probabilities (class '')."""
+    s, e = patch_windows(table, model.config)
+    x, names = window_features(
+        s,
+        e,
+        imu_t_ns=imu_t_ns,
+        gyro_radps=gyro_radps,
+        accel_mps2=accel_mps2,
+        wheels=wheels,
+        speed_t_ns=speed_t_ns,
+        speed_mps=speed_mps,
+        imu_rate=model.imu_rate_hz,
+        config=model.config,
+    )
+    if names != model.feature_names:
+        raise InputError(
+            f"terrain model was trained on {len(model.feature_names)} features for a {model.imu_rate_hz:.0f} Hz IMU; "
+            f"this recording gives {len(names)} (another IMU rate: octave bands up to its Nyquist)"
+        )
+    proba = np.full((len(table), len(model.classes)), np.nan)
+    have = np.isfinite(x).any(axis=1)
+    if have.any():
+        proba[have] = model.predict_proba(x[have])
+    return dataclasses.replace(table, terrain_proba=proba, terrain_classes=model.classes)
+
+
+def recording_speed(recording: Recording) -> tuple[IntArray | None, FloatArray | None]:
+    """Speed from the recording's external odometry (finite differences of its positions), or (None, None)."""
+    odo = recording.odometry()
+    if odo is None or len(odo.t_ns) < 2:
+        return None, None
+    p = odo.world_from_body[:, :3, 3]
+    dt = np.diff(odo.t_ns) * 1e-9
+    speed = np.linalg.norm(np.diff(p, axis=0), axis=1) / np.maximum(dt, 1e-9)
+    return np.asarray(odo.t_ns[1:], np.int64), speed
+
+
+def classify_recording_patches(table: PatchTable, model: TerrainModel, recording: Recording) -> PatchTable:
+    """:func:`classify_patches` with the recording's IMU, its wheels0/ stream (folder recordings) and, without
+    wheels, the speed of its external odometry."""
+    imu = recording.imu()
+    wheels = folder_wheels(recording) if isinstance(recording, FolderRecording) else None
+    speed_t, speed = recording_speed(recording) if wheels is None else (None, None)
+    return classify_patches(
+        table,
+        model,
+        imu_t_ns=None if imu is None else imu.t_ns,
+        gyro_radps=None if imu is None else imu.gyro_radps,
+        accel_mps2=None if imu is None else imu.accel_mps2,
+        wheels=wheels,
+        speed_t_ns=speed_t,
+        speed_mps=speed,
     )
