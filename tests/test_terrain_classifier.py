@@ -12,7 +12,7 @@ import scipy.signal
 import skops.io as sio
 
 from groundmap.cli.main import main
-from groundmap.errors import RecordingError
+from groundmap.errors import InputError, RecordingError
 from groundmap.estimation.terrain import (
     MODEL_FORMAT,
     TerrainFeatureConfig,
@@ -27,6 +27,11 @@ from groundmap.estimation.terrain import (
     window_features,
 )
 from groundmap.io.folder import WheelSeries, read_wheels, write_wheels
+
+
+class Untrusted:
+    """A type no model file may hold."""
+
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / "tests" / "data" / "borealtc"
@@ -102,15 +107,21 @@ def test_model_file_round_trips_and_refuses_untrusted_types(tmp_path: Path) -> N
     back = load_model(path)
     assert back.classes == ("ROUGH", "SMOOTH") and back.feature_names == names
     np.testing.assert_array_equal(back.predict_proba(x), model.predict_proba(x))
-    # A file that holds something else than the classifier's own types is refused, not executed.
+    # A file holding a type outside the trusted list is refused before anything in it is built.
+    bad = tmp_path / "bad.skops"
+    sio.dump({"format": MODEL_FORMAT, "estimator": Untrusted()}, bad)
+    with pytest.raises(InputError, match=r"not trusted: [\w.]*Untrusted"):
+        load_model(bad)
+    # A trusted but foreign estimator is not taken for a terrain model.
     from sklearn.pipeline import Pipeline
 
-    bad = tmp_path / "bad.skops"
-    sio.dump({"format": MODEL_FORMAT, "estimator": Pipeline([("m", model.estimator)])}, bad)
-    with pytest.raises(Exception, match=r"not trusted: sklearn\.pipeline\.Pipeline"):
-        load_model(bad)
+    other = tmp_path / "other.skops"
+    doc = {"format": MODEL_FORMAT, "estimator": Pipeline([("m", model.estimator)]), "classes": [], "config": {}}
+    sio.dump({**doc, "feature_names": [], "imu_rate_hz": 100.0}, other)
+    with pytest.raises(InputError, match="the model is a Pipeline, not a HistGradientBoostingClassifier"):
+        load_model(other)
     (tmp_path / "junk.skops").write_text("not a zip")
-    with pytest.raises(Exception, match="not a groundmap terrain model"):
+    with pytest.raises(InputError, match="not a groundmap terrain model"):
         load_model(tmp_path / "junk.skops")
 
 
@@ -171,3 +182,31 @@ def test_benchmark_runs_on_two_runs_per_class_of_the_whole_set(capsys: pytest.Ca
     assert bench_terrain.main(args) == 0
     out = capsys.readouterr().out
     assert "10 runs" in out and "5 classes" in out and "MIXED" in out
+
+
+def test_patches_get_the_posterior_of_the_window_that_ends_with_them() -> None:
+    from groundmap.estimation.table import PatchTable
+    from groundmap.estimation.terrain import classify_patches
+
+    x, ys, _, names = _synthetic_runs(2)
+    model = train(x, ys, names)
+    rng = np.random.default_rng(5)
+    fs, n = 100.0, 2000
+    t = (np.arange(n) * 1e9 / fs).astype(np.int64)
+    accel = rng.normal(scale=0.3, size=(n, 3)) + np.array([0.0, 0.0, 9.81])
+    accel[:, 2] += 0.6 * np.sin(2 * np.pi * 25.0 * t * 1e-9)  # SMOOTH's buzz
+    gyro = rng.normal(scale=0.02, size=(n, 3))
+    tw = np.arange(0, t[-1], int(1e9 / 6.5), dtype=np.int64)
+    v = np.full(tw.size, 0.4)
+    wheels = WheelSeries(tw, v, v, np.full(tw.size, 5.0), np.full(tw.size, 5.0))
+    end = np.array([5, 10, 15, 19], np.int64) * 1_000_000_000
+    k = end.size
+    table = PatchTable(
+        np.arange(k), end - 500_000_000, end, end, np.zeros((k, 3)), np.zeros(k, np.int64), np.zeros(k, np.int64),
+        np.full((k, 21), np.nan), tuple({} for _ in range(k)),
+    )  # fmt: skip
+    out = classify_patches(table, model, imu_t_ns=t, gyro_radps=gyro, accel_mps2=accel, wheels=wheels)
+    cols = out.columns()
+    assert list(cols["terrain_class"]) == ["SMOOTH"] * k
+    assert np.all(np.asarray(cols["terrain_prob"]) > 0.5)
+    np.testing.assert_allclose(np.asarray(cols["terrain_p_ROUGH"]) + np.asarray(cols["terrain_p_SMOOTH"]), 1.0)

@@ -429,6 +429,11 @@ def load_model(path: str | Path) -> TerrainModel:
         raise InputError(f"{p}: not a groundmap terrain model ({type(err).__name__}: {err})") from err
     if not isinstance(doc, dict) or doc.get("format") != MODEL_FORMAT:
         raise InputError(f"{p}: not a groundmap terrain model (format {MODEL_FORMAT} expected)")
+    missing = [k for k in ("estimator", "classes", "feature_names", "config", "imu_rate_hz") if k not in doc]
+    if missing:
+        raise InputError(f"{p}: not a groundmap terrain model (no {', '.join(missing)})")
+    if not isinstance(doc["estimator"], HistGradientBoostingClassifier):
+        raise InputError(f"{p}: the model is a {type(doc['estimator']).__name__}, not a HistGradientBoostingClassifier")
     cfg = TerrainFeatureConfig(**{k: float(v) for k, v in doc["config"].items()})
     return TerrainModel(
         doc["estimator"],
@@ -436,8 +441,8 @@ def load_model(path: str | Path) -> TerrainModel:
         tuple(doc["feature_names"]),
         cfg,
         float(doc["imu_rate_hz"]),
-        float(doc["train_seconds"]),
-        int(doc["n_train_windows"]),
+        float(doc.get("train_seconds", float("nan"))),
+        int(doc.get("n_train_windows", 0)),
     )
 
 
