@@ -48,6 +48,7 @@ COMMANDS: tuple[str, ...] = (
     "vibration",
     "mosaic",
     "import_borealtc",
+    "terrain",
 )
 
 EXIT_DATA_ERROR = 1
