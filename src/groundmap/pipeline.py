@@ -25,6 +25,7 @@ the same outputs (the heavy work of both threads is OpenCV and the compiled core
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -38,9 +39,10 @@ import numpy.typing as npt
 from groundmap.estimation.stage import EstimationStage
 from groundmap.estimation.table import Change, patch_table
 from groundmap.fusion.stages import ThermalStage, VibrationStage, VisNirStage
-from groundmap.geometry import FloatArray, Trajectory, invert, transform_points
+from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, transform_points
 from groundmap.mapping.pointmap import PointMap
 from groundmap.mapping.raster import LayerInputs, map_geometry, map_layers
+from groundmap.mapping.terrain_layer import cluster_terrain
 from groundmap.odometry.external import PoseBuffer
 from groundmap.odometry.gyro import GyroIssue, GyroPrior
 from groundmap.odometry.stereo import OdometryStatus, OdometryStep, StereoOdometry
@@ -453,6 +455,15 @@ class Pipeline:
             with self.plan[Stage.ESTIMATION].timed(0):
                 table, changes = self.estimation.result(trajectory, imu_t, imu_az)
             self.estimation = None  # the corridor's buffered points
+        terrain = None
+        if len(table) and trajectory is not None:
+            # no terrain model yet: unsupervised segments of the patch features (BIC-chosen Gaussian mixture)
+            seg = cluster_terrain(table.features)
+            table = dataclasses.replace(table, terrain_class=seg.label, terrain_probability=seg.probability)
+            frac = np.linspace(0.0, 1.0, 4)
+            t_fp = table.start_ns[:, None] + np.rint(frac[None, :] * (table.end_ns - table.start_ns)[:, None])
+            poses = trajectory.interpolate(t_fp.astype(np.int64).ravel(), OutOfRange.CLAMP)
+            terrain = (poses.reshape(len(table), frac.size, 4, 4), seg.label, seg.probability)
         patch = self.config.estimation.patch
         geometry = map_geometry(pts, trajectory, self.config.map, patch.footprint_width_m)
         cells = self.visnir.result()[0] if self.visnir else None
@@ -472,6 +483,7 @@ class Pipeline:
             imu_az,
             patch.footprint_length_m,
             patch.footprint_width_m,
+            terrain,
         )
         return PipelineResult(
             trajectory=trajectory,

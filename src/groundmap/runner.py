@@ -40,6 +40,7 @@ from groundmap.io.estimation import read_truth_changes, write_changes, write_pat
 from groundmap.io.tum import write_tum
 from groundmap.io.writers import GeoOrigin, write_geotiff, write_json, write_ply
 from groundmap.mapping.catalog import LAYERS
+from groundmap.mapping.terrain_layer import TERRAIN_COLOURS
 from groundmap.odometry.health import fallback_counts
 from groundmap.odometry.stereo import OdometryStatus, OdometryStep
 from groundmap.pipeline import Pipeline
@@ -404,7 +405,14 @@ def write_outputs(
                     written.append(str(p.relative_to(out)))
                 continue
             write_geotiff(
-                path, arr, result.geometry, name=name, unit=unit, description=LAYERS[name].description, origin=origin
+                path,
+                arr,
+                result.geometry,
+                name=name,
+                unit=unit,
+                description=LAYERS[name].description,
+                origin=origin,
+                colormap=TERRAIN_COLOURS if LAYERS[name].categorical else None,
             )
             written.append(str(path.relative_to(out)))
             pause_for_test("layers")

@@ -27,6 +27,8 @@ class EstimationConfig:
     speed_tolerance: > 0 restarts the tests when the patch speed leaves its segment by more than this fraction
       (pose-only runs; 0: off).
     max_delay_s: scoring window (an alarm this soon after a true change detects it).
+    min_coverage: a visual feature group enters the detectors on a patch only when at least this fraction of the
+      patch region was seen by its sensor (``Patch.coverage``); 0: every patch (the paper's, before issue 20).
     """
 
     patch: PatchConfig = field(default_factory=PatchConfig)
@@ -35,11 +37,14 @@ class EstimationConfig:
     pose_spacing_m: float = PAPER_FRAME_SPACING_M
     speed_tolerance: float = 0.0
     max_delay_s: float = 5.0
+    min_coverage: float = 0.9
 
     def __post_init__(self) -> None:
         if not self.pose_spacing_m > 0:
             raise ConfigError(f"estimation.pose_spacing_m must be > 0, got {self.pose_spacing_m}")
         if not self.speed_tolerance >= 0:
             raise ConfigError(f"estimation.speed_tolerance must be >= 0, got {self.speed_tolerance}")
+        if not 0 <= self.min_coverage <= 1:
+            raise ConfigError(f"estimation.min_coverage must be in [0, 1], got {self.min_coverage}")
         if not self.max_delay_s > 0:
             raise ConfigError(f"estimation.max_delay_s must be > 0, got {self.max_delay_s}")

@@ -102,6 +102,9 @@ class Patch:
     features: FeatureVector
     frame_poses: FloatArray = field(repr=False)  # (frames_per_patch, 4, 4) world_from_vehicle
     speed_mps: float = float("nan")  # mean speed over [start_ns, end_ns): path length of the frame poses / time
+    #: per visual group ("colour", "thermal", "ndvi"): the fraction of the patch region's COVERAGE_CELL_M cells
+    #: holding at least one point with that attribute (how much of its ground was seen; NaN without points)
+    coverage: dict[str, float] = field(default_factory=dict)
 
     @property
     def reasons(self) -> dict[str, str]:
@@ -143,6 +146,11 @@ def _in_footprint(p: FloatArray, T: FloatArray, config: PatchConfig) -> npt.NDAr
     q = (p - T[:3, 3]) @ T[:3, :3]  # vehicle frame: R^T (p - t)
     hl, hw = config.footprint_length_m / 2, config.footprint_width_m / 2
     return (np.abs(q[:, 0] - config.footprint_offset_x_m) <= hl) & (np.abs(q[:, 1]) <= hw)
+
+
+#: Cell size of the coverage grid (:attr:`Patch.coverage`): a few times the stereo point spacing on the ground at
+#: the near range, so a seen cell always holds points, and small against a patch (~300 cells).
+COVERAGE_CELL_M = 0.05
 
 
 #: Width of the bins a frame's corridor points are sorted into along the longer side of their xy box, so that a
@@ -399,7 +407,7 @@ class PatchBuilder:
         # points under any of the patch's footprints (an axis-aligned box around them first: cheap)
         corners = np.concatenate([_rect_world(T, self._corners) for T in p.poses])
         lo_xy, hi_xy = corners.min(axis=0), corners.max(axis=0)
-        sel_c, sel_t, sel_n = [], [], []
+        sel_c, sel_t, sel_n, sel_xy = [], [], [], []
         for ch in self._chunks:
             if np.any(ch.hi_xy < lo_xy) or np.any(ch.lo_xy > hi_xy):
                 continue
@@ -418,6 +426,7 @@ class PatchBuilder:
             sel_c.append(np.take(ch.rgb, idx, axis=0))
             sel_t.append(ch.temp[idx])
             sel_n.append(ch.ndvi[idx])
+            sel_xy.append(np.take(ch.pts, idx, axis=0)[:, :2])
         pts_rgb = np.concatenate(sel_c) if sel_c else np.zeros((0, 3))
         pts_t = np.concatenate(sel_t) if sel_t else np.zeros(0)
         pts_n = np.concatenate(sel_n) if sel_n else np.zeros(0)
@@ -439,6 +448,13 @@ class PatchBuilder:
             # a pose-only run has no visual sensor at all: say so rather than "no colour data" thrice
             visual = dict.fromkeys(("colour", "thermal", "ndvi"), "no stereo points")
             feats = FeatureVector(feats.values, {**feats.reasons, **visual})
+        pts_xy = np.concatenate(sel_xy) if sel_xy else np.zeros((0, 2))
+        seen = {
+            "colour": np.all(np.isfinite(pts_rgb), axis=1) if self._has["rgb"] else None,
+            "thermal": np.isfinite(pts_t) if self._has["temperature"] else None,
+            "ndvi": np.isfinite(pts_n) if self._has["ndvi"] else None,
+        }
+        coverage = self._coverage(p.poses, lo_xy, hi_xy, pts_xy, seen) if self._has["points"] else {}
         centre_xy = 0.5 * (lo_xy + hi_xy)
         centre = np.array([centre_xy[0], centre_xy[1], float(np.mean(poses[:, 2, 3]))])
         return Patch(
@@ -453,7 +469,38 @@ class PatchBuilder:
             feats,
             poses,
             self._speed(p.t_ns[0], p.end_ns),
+            coverage,
         )
+
+    def _coverage(
+        self,
+        poses: list[FloatArray],
+        lo_xy: FloatArray,
+        hi_xy: FloatArray,
+        xy: FloatArray,
+        seen: dict[str, npt.NDArray[np.bool_] | None],
+    ) -> dict[str, float]:
+        """Per group, the fraction of the region's coverage cells (centres under one of the patch's footprints)
+        holding a point with that group's attribute."""
+        n = np.maximum(np.ceil((hi_xy - lo_xy) / COVERAGE_CELL_M).astype(np.int64), 1)
+        gx, gy = np.meshgrid(
+            lo_xy[0] + (np.arange(n[0]) + 0.5) * COVERAGE_CELL_M,
+            lo_xy[1] + (np.arange(n[1]) + 0.5) * COVERAGE_CELL_M,
+            indexing="ij",
+        )
+        region = np.zeros(gx.size, dtype=bool)
+        for T in poses:
+            centres = np.stack([gx.ravel(), gy.ravel(), np.full(gx.size, T[2, 3])], axis=1)
+            region |= _in_footprint(centres, T, self.config)
+        cell = np.clip(((xy - lo_xy) / COVERAGE_CELL_M).astype(np.int64), 0, n - 1)
+        flat = cell[:, 0] * n[1] + cell[:, 1]
+        out: dict[str, float] = {}
+        for group, ok in seen.items():
+            if ok is None:
+                continue
+            occupied = np.bincount(flat[ok], minlength=gx.size) > 0
+            out[group] = float(np.count_nonzero(occupied & region) / max(int(np.count_nonzero(region)), 1))
+        return out
 
     def _speed(self, t0: int, t1: int) -> float:
         ft = np.asarray(self._frame_t, dtype=np.int64)

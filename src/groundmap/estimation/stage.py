@@ -12,6 +12,7 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.estimation.config import EstimationConfig
+from groundmap.estimation.features import group_slice
 from groundmap.estimation.patches import Patch, PatchBuilder, PointSet
 from groundmap.estimation.table import Change, PatchTable, patch_table
 from groundmap.estimation.vibration import vibration_table
@@ -63,7 +64,7 @@ class EstimationStage:
             self._patches += self._builder.finish()
             table = patch_table(self._patches)
             if len(table):
-                table = table.with_detection(cfg.detector)
+                table = table.with_detection(cfg.detector, detection_features=self._seen_features(table.features))
         elif trajectory is not None and imu_t_ns.size:
             table = vibration_table(
                 imu_t_ns,
@@ -79,3 +80,24 @@ class EstimationStage:
             table = patch_table([])
         changes = table.changes() if table.alarms is not None else []
         return table, changes
+
+    def _seen_features(self, features: FloatArray) -> FloatArray:
+        """What the detectors watch: the features, with a visual group's values NaN on the patches whose
+        region was seen less than ``min_coverage`` by that group's sensor.
+
+        Statistics of a partly seen patch describe only the part that was seen, from the few views that reached
+        it: at the start of a run the first metres of ground were never in the camera's view (they were under
+        or behind the vehicle), and a patch there holds the ground's far edge only. A reference window learnt
+        on those patches mistakes their bias for the ground's spread and alarms on the well-seen ground after
+        them (simulated grass-to-paved, 30 s, seed 7: the all-feature and NDVI tests alarmed 0.25 and 0.79 s
+        before the change, then missed it, their new reference straddling it). The patch table keeps every
+        feature as computed."""
+        x = features.copy()
+        lim = self.config.min_coverage
+        if lim <= 0:
+            return x
+        for i, p in enumerate(self._patches):
+            for group, frac in p.coverage.items():
+                if not frac >= lim:
+                    x[i, group_slice(group)] = np.nan
+        return x

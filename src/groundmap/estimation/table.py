@@ -57,6 +57,9 @@ class PatchTable:
     #: (P,) what the vibration detectors watched instead of ``accel_z_rms`` (band-limited, log, speed-normalised:
     #: :func:`groundmap.estimation.vibration_table`); None when they watched the paper's feature
     vibration_detection: FloatArray | None = None
+    #: (P,) terrain class / cluster index (-1: none) and its probability (the terrain layer's values)
+    terrain_class: IntArray | None = None
+    terrain_probability: FloatArray | None = None
 
     def __len__(self) -> int:
         return int(self.id.size)
@@ -79,6 +82,9 @@ class PatchTable:
             cols[name] = self.features[:, j]
         if self.vibration_detection is not None:
             cols["vibration_detection"] = self.vibration_detection
+        if self.terrain_class is not None and self.terrain_probability is not None:
+            cols["terrain_class"] = self.terrain_class
+            cols["terrain_probability"] = self.terrain_probability
         if self.alarms is not None:
             cols["alarm_all"] = self.alarms.all_alarms
             for g, a in self.alarms.group_alarms.items():

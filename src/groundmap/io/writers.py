@@ -70,8 +70,10 @@ def write_geotiff(
     description: str = "",
     origin: GeoOrigin | None = None,
     tags: Mapping[str, Any] | None = None,
+    colormap: Mapping[int, tuple[int, int, int, int]] | None = None,
 ) -> None:
-    """One float32 band (H, W) with NaN nodata, or a 3-band uint8 image (H, W, 3) for RGB layers.
+    """One float32 band (H, W) with NaN nodata, or a 3-band uint8 image (H, W, 3) for RGB layers; with
+    ``colormap`` one uint8 band of class indices (nodata 255) with that colour table (categorical layers).
 
     The band description is the layer name; tags carry unit, description and the map geometry, so a GIS shows
     what the numbers are. Without ``origin`` the map is in a local engineering frame (no CRS).
@@ -85,6 +87,9 @@ def write_geotiff(
         bands = np.moveaxis(arr, -1, 0)
         dtype: str = "uint8"
         nodata: float | None = None
+    elif colormap is not None:
+        bands = np.asarray(arr, dtype=np.uint8)[None]
+        dtype, nodata = "uint8", 255.0
     else:
         bands = np.asarray(arr, dtype=np.float32)[None]
         dtype, nodata = "float32", float("nan")
@@ -122,6 +127,8 @@ def write_geotiff(
         else:
             dst.set_band_description(1, name)
             dst.update_tags(1, unit=unit)
+            if colormap is not None:
+                dst.write_colormap(1, dict(colormap))
 
 
 def write_image_tiff(path: Path, band: npt.ArrayLike, *, band_tags: Mapping[str, str] | None = None) -> None:

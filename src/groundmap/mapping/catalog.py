@@ -14,6 +14,7 @@ class LayerInfo:
     name: str  # file stem under OUT/layers/ (multi-band reflectance layers add _red/_green/_blue)
     unit: str
     description: str
+    categorical: bool = False  # class indices (uint8, 255 = none) written with a colour table
 
 
 LAYERS: dict[str, LayerInfo] = {
@@ -32,5 +33,13 @@ LAYERS: dict[str, LayerInfo] = {
         LayerInfo(
             "vibration_rms", "m/s^2", "RMS vertical dynamic acceleration of the IMU samples taken over each cell"
         ),
+        LayerInfo(
+            "terrain_class",
+            "class",
+            "terrain class (or unsupervised cluster) of the patches whose footprints covered the cell "
+            "(255: none; names in changes.json terrain.names)",
+            categorical=True,
+        ),
+        LayerInfo("terrain_probability", "1", "probability of the cell's terrain class (mean over its patches)"),
     )
 }

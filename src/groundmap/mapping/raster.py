@@ -12,6 +12,7 @@ from groundmap.mapping import layers as lay
 from groundmap.mapping.catalog import LAYERS
 from groundmap.mapping.config import MapConfig
 from groundmap.mapping.grid import MapGeometry
+from groundmap.mapping.terrain_layer import rasterize_terrain
 from groundmap.mapping.vibration_layer import rasterize_vibration_rms
 
 Layer = tuple[npt.NDArray[np.generic], str]  # (rows, cols[, bands]) values and their unit
@@ -57,6 +58,8 @@ class LayerInputs:
     imu_accel_z_mps2: FloatArray
     footprint_length_m: float
     footprint_width_m: float
+    #: per patch: (P, n, 4, 4) footprint poses, (P,) class (-1: none), (P,) probability; None: no terrain layer
+    terrain: tuple[FloatArray, npt.NDArray[np.int64], FloatArray] | None = None
 
 
 def map_layers(g: MapGeometry, inputs: LayerInputs, config: MapConfig) -> dict[str, Layer]:
@@ -82,6 +85,10 @@ def map_layers(g: MapGeometry, inputs: LayerInputs, config: MapConfig) -> dict[s
             inputs.footprint_width_m,
         )
         out["vibration_rms"] = (rms, unit("vibration_rms"))
+    if inputs.terrain is not None and inputs.terrain[1].size:
+        cls, prob = rasterize_terrain(g, *inputs.terrain, inputs.footprint_length_m, inputs.footprint_width_m)
+        out["terrain_class"] = (cls, unit("terrain_class"))
+        out["terrain_probability"] = (prob, unit("terrain_probability"))
     return out
 
 
