@@ -78,6 +78,7 @@ ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "imu_ter
 CLASSES = ("ASPHALT", "FLOORING", "ICE", "SANDY_LOAM", "SNOW")
 N_FOLDS = 5
 PAIRS_PER_FOLD = 2
+PAIRS = [PAIRS_PER_FOLD]  # --pairs sets it
 WINDOW_S = 1.7
 HOP_S = 0.5
 IMU_HZ = 100.0
@@ -306,12 +307,14 @@ def fold_joins(streams: dict[tuple[str, int], Stream], folds: dict[tuple[str, in
             rb = [k for k in streams if k[0] == b and folds[k] == f]
             if not ra or not rb:
                 continue
-            for k in range(PAIRS_PER_FOLD):
+            for k in range(PAIRS[0]):
                 out.append(join(streams[ra[k % len(ra)]], streams[rb[k % len(rb)]]))
     return out
 
 
-def evaluate(root: Path, detectors: dict[str, Detector] | None = None, log: Callable[[str], None] = print) -> Any:
+def evaluate(
+    root: Path, detectors: dict[str, Detector] | None = None, log: Callable[[str], None] = print, mixed: bool = True
+) -> Any:
     t_start = time.process_time()
     runs = list_runs(root)
     streams = {(c, i): load_run(root, c, i) for c, idx in runs.items() for i in idx}
@@ -349,6 +352,10 @@ def evaluate(root: Path, detectors: dict[str, Detector] | None = None, log: Call
             dur = (s.span_ns[1] - s.span_ns[0]) * 1e-9
             for name, det in dets.items():
                 tallies.setdefault(name, Tally()).add(s.name, detect(det, e, p, x, sp), s.changes_ns, dur)
+        for name, t in tallies.items():
+            log(
+                f"  after fold {f}: {name} {t.summary()}",
+            )
     acc = sum(a for a, _ in accuracy) / max(sum(n for _, n in accuracy), 1)
     log(f"window accuracy (moving windows, leave-runs-out): {100 * acc:.1f} %")
     out = {name: t.summary() for name, t in tallies.items()}
@@ -358,9 +365,9 @@ def evaluate(root: Path, detectors: dict[str, Detector] | None = None, log: Call
             f"{sm['false_alarms']} false ({sm['false_alarms_per_5min']:.2f} per 5 min), median delay "
             f"{sm['median_delay_s']}, {sm['duration_min']:.0f} min"
         )
-    mixed = evaluate_mixed(root, streams, dets_for_mixed(), log)
+    mixed_res = evaluate_mixed(root, streams, dets_for_mixed(), log) if mixed else {}
     log(f"total {time.process_time() - t_start:.0f} CPU-s")
-    return {"joins": out, "accuracy": acc, "mixed": mixed, "rows": {n: t.rows for n, t in tallies.items()}}
+    return {"joins": out, "accuracy": acc, "mixed": mixed_res, "rows": {n: t.rows for n, t in tallies.items()}}
 
 
 def default_detectors(scale: tuple[FloatArray, FloatArray]) -> dict[str, Detector]:
@@ -511,6 +518,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     ap.add_argument("--sim", type=Path, default=None, help="folder of the simulated recordings and runs")
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     ap.add_argument("--durations", type=float, nargs="+", default=[14.0, 20.0])
+    ap.add_argument("--pairs", type=int, default=PAIRS_PER_FOLD, help="run pairs per ordered class pair and fold")
+    ap.add_argument("--quick", action="store_true", help="the posterior CUSUM only, no MIXED (a loaded machine)")
     ap.add_argument("--set", dest="sets", action="append", default=[], help="configuration override for the runs")
     args = ap.parse_args(argv)
     if args.sim is not None:
@@ -520,7 +529,9 @@ def main(argv: Sequence[str] | None = None) -> None:
             args.json.write_text(json.dumps(rows, indent=1))
         return
     with threadpool_limits(1):  # the shared machine: OpenMP threads of the boosting oversubscribe its 2 cores
-        res = evaluate(args.root)
+        PAIRS[0] = args.pairs
+        quick = {"posterior-cusum": cusum_detector(PosteriorCusumConfig())} if args.quick else None
+        res = evaluate(args.root, quick, mixed=not args.quick)
     if args.json:
         args.json.write_text(json.dumps(res, indent=1, default=float))
 

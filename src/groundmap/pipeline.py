@@ -459,7 +459,7 @@ class Pipeline:
         if len(table) and trajectory is not None:
             # no terrain model yet: unsupervised segments of the patch features (BIC-chosen Gaussian mixture)
             seg = cluster_terrain(table.features)
-            table = dataclasses.replace(table, terrain_class=seg.label, terrain_probability=seg.probability)
+            table = dataclasses.replace(table, terrain_cluster=seg.label, terrain_cluster_prob=seg.probability)
             frac = np.linspace(0.0, 1.0, 4)
             t_fp = table.start_ns[:, None] + np.rint(frac[None, :] * (table.end_ns - table.start_ns)[:, None])
             poses = trajectory.interpolate(t_fp.astype(np.int64).ravel(), OutOfRange.CLAMP)

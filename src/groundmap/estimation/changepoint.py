@@ -17,7 +17,8 @@ Two detectors, both fed one vector per window / patch in time order and answerin
   Gaussian observation model of unknown mean and variance per dimension (Normal-Gamma conjugate prior, Student-t
   predictive), run lengths truncated at ``max_run``. An alarm when the posterior probability that a change
   happened within the last ``window`` steps exceeds ``threshold``; then it is not re-armed until that
-  probability falls back below ``rearm`` (one change, one alarm).
+  probability falls back below ``rearm`` and the most probable run is longer than ``window`` (one change, one
+  alarm; and none while the first steps cannot tell a run from a change).
 
 Windows with a NaN value are skipped (no update, no alarm), as the CUSUM of :mod:`groundmap.estimation.cusum`
 does: the caller masks the windows that carry no terrain evidence (standing still) with NaN.
@@ -165,7 +166,7 @@ class Bocpd:
         self.kappa = np.full((1, d), c.kappa0)
         self.alpha = np.full((1, d), c.alpha0)
         self.beta = np.full((1, d), c.beta0)
-        self.armed = True
+        self.armed = False  # armed once the filter believes in a run longer than `window` (not at the start)
         self.recent = 0.0  # P(change within the last `window` steps)
 
     def _log_predictive(self, x: FloatArray) -> FloatArray:
@@ -216,11 +217,11 @@ class Bocpd:
         # a constant hazard it is always the prior's 1 / hazard_steps and carries no evidence yet.
         self.recent = float(np.exp(logsumexp(self.log_r[1 : c.window + 1]))) if self.log_r.size > 1 else 0.0
         alarm = False
-        if self.armed and self.recent > c.threshold and self._t > c.window:
+        if self.armed and self.recent > c.threshold:
             alarm = True
             self.armed = False
             self._alarms.append(self._t - 1)
-        elif not self.armed and self.recent < c.rearm:
+        elif not self.armed and self.recent < c.rearm and int(np.argmax(self.log_r)) >= c.window:
             self.armed = True
         return alarm
 

@@ -57,9 +57,14 @@ class PatchTable:
     #: (P,) what the vibration detectors watched instead of ``accel_z_rms`` (band-limited, log, speed-normalised:
     #: :func:`groundmap.estimation.vibration_table`); None when they watched the paper's feature
     vibration_detection: FloatArray | None = None
-    #: (P,) terrain class / cluster index (-1: none) and its probability (the terrain layer's values)
-    terrain_class: IntArray | None = None
-    terrain_probability: FloatArray | None = None
+    #: The terrain classifier's posterior per patch (P, C) over ``terrain_classes``
+    #: (:func:`groundmap.estimation.terrain.classify_patches`, ``groundmap run --terrain-model``); None without one
+    terrain_proba: FloatArray | None = None
+    terrain_classes: tuple[str, ...] = ()
+    #: (P,) unsupervised terrain segment (cluster index, -1: none) and its probability (the terrain layer's values
+    #: without a model: :func:`groundmap.mapping.terrain_layer.cluster_terrain`)
+    terrain_cluster: IntArray | None = None
+    terrain_cluster_prob: FloatArray | None = None
 
     def __len__(self) -> int:
         return int(self.id.size)
@@ -82,15 +87,24 @@ class PatchTable:
             cols[name] = self.features[:, j]
         if self.vibration_detection is not None:
             cols["vibration_detection"] = self.vibration_detection
-        if self.terrain_class is not None and self.terrain_probability is not None:
-            cols["terrain_class"] = self.terrain_class
-            cols["terrain_probability"] = self.terrain_probability
+        if self.terrain_cluster is not None and self.terrain_cluster_prob is not None:
+            cols["terrain_cluster"] = self.terrain_cluster
+            cols["terrain_cluster_prob"] = self.terrain_cluster_prob
         if self.alarms is not None:
             cols["alarm_all"] = self.alarms.all_alarms
             for g, a in self.alarms.group_alarms.items():
                 cols[f"alarm_{g}"] = a
             for j, name in enumerate(self.alarms.feature_names):
                 cols[f"alarm_{name}"] = self.alarms.feature_alarms[:, j]
+        if self.terrain_proba is not None:
+            k = np.argmax(np.nan_to_num(self.terrain_proba, nan=-1.0), axis=1)
+            known: npt.NDArray[np.bool_] = np.asarray(np.isfinite(self.terrain_proba).all(axis=1))
+            cols["terrain_class"] = [
+                self.terrain_classes[j] if ok else "" for j, ok in zip(k.tolist(), known.tolist(), strict=True)
+            ]
+            cols["terrain_prob"] = np.where(known, self.terrain_proba[np.arange(len(self)), k], np.nan)
+            for j, c in enumerate(self.terrain_classes):
+                cols[f"terrain_p_{c}"] = self.terrain_proba[:, j]
         cols["nan_reasons"] = ["; ".join(f"{g}: {r}" for g, r in d.items()) for d in self.reasons]
         return cols
 
