@@ -25,6 +25,7 @@ the same outputs (the heavy work of both threads is OpenCV and the compiled core
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -39,10 +40,11 @@ from groundmap.estimation.stage import EstimationStage
 from groundmap.estimation.table import Change, patch_table
 from groundmap.fusion.stages import ThermalStage, VibrationStage, VisNirStage
 from groundmap.geo import Georeference
-from groundmap.geometry import FloatArray, Trajectory, invert, transform_points
+from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, transform_points
 from groundmap.mapping.pointmap import PointMap
 from groundmap.mapping.projection import MapProjection, grid_frame, resample_cells
 from groundmap.mapping.raster import LayerInputs, map_geometry, map_layers
+from groundmap.mapping.terrain_layer import cluster_terrain
 from groundmap.odometry.external import PoseBuffer
 from groundmap.odometry.gyro import GyroIssue, GyroPrior
 from groundmap.odometry.stereo import OdometryStatus, OdometryStep, StereoOdometry
@@ -462,6 +464,15 @@ class Pipeline:
         # The grid's frame: the georeference's CRS (north up, docs/georeferencing.md) or the world frame.
         projection = MapProjection(self.georeference) if self.georeference is not None else None
         grid_pts, grid_path, grid_imu_pose = grid_frame(projection, pts, trajectory, imu_pose)
+        terrain = None
+        if len(table) and grid_path is not None:
+            # no terrain model yet: unsupervised segments of the patch features (BIC-chosen Gaussian mixture)
+            seg = cluster_terrain(table.features)
+            table = dataclasses.replace(table, terrain_cluster=seg.label, terrain_cluster_prob=seg.probability)
+            frac = np.linspace(0.0, 1.0, 4)
+            t_fp = table.start_ns[:, None] + np.rint(frac[None, :] * (table.end_ns - table.start_ns)[:, None])
+            poses = grid_path.interpolate(t_fp.astype(np.int64).ravel(), OutOfRange.CLAMP)
+            terrain = (poses.reshape(len(table), frac.size, 4, 4), seg.label, seg.probability)
         geometry = map_geometry(grid_pts, grid_path, self.config.map, patch.footprint_width_m)
         cells = self.visnir.result()[0] if self.visnir else None
         if projection is not None and cells is not None and geometry is not None:
@@ -483,6 +494,7 @@ class Pipeline:
             imu_az,
             patch.footprint_length_m,
             patch.footprint_width_m,
+            terrain,
         )
         return PipelineResult(
             trajectory=trajectory,

@@ -55,6 +55,7 @@ from groundmap.io.writers import (
 )
 from groundmap.mapping.catalog import LAYERS
 from groundmap.mapping.projection import MapProjection, footprint_polygons
+from groundmap.mapping.terrain_layer import TERRAIN_COLOURS
 from groundmap.odometry.health import fallback_counts
 from groundmap.odometry.stereo import OdometryStatus, OdometryStep
 from groundmap.pipeline import Pipeline
@@ -448,6 +449,7 @@ def write_outputs(
                 origin=origin,
                 crs=crs,
                 tags=tags,
+                colormap=TERRAIN_COLOURS if LAYERS[name].categorical else None,
             )
             written.append(str(path.relative_to(out)))
             pause_for_test("layers")

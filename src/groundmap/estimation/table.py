@@ -61,6 +61,10 @@ class PatchTable:
     #: (:func:`groundmap.estimation.terrain.classify_patches`, ``groundmap run --terrain-model``); None without one
     terrain_proba: FloatArray | None = None
     terrain_classes: tuple[str, ...] = ()
+    #: (P,) unsupervised terrain segment (cluster index, -1: none) and its probability (the terrain layer's values
+    #: without a model: :func:`groundmap.mapping.terrain_layer.cluster_terrain`)
+    terrain_cluster: IntArray | None = None
+    terrain_cluster_prob: FloatArray | None = None
 
     def __len__(self) -> int:
         return int(self.id.size)
@@ -83,6 +87,9 @@ class PatchTable:
             cols[name] = self.features[:, j]
         if self.vibration_detection is not None:
             cols["vibration_detection"] = self.vibration_detection
+        if self.terrain_cluster is not None and self.terrain_cluster_prob is not None:
+            cols["terrain_cluster"] = self.terrain_cluster
+            cols["terrain_cluster_prob"] = self.terrain_cluster_prob
         if self.alarms is not None:
             cols["alarm_all"] = self.alarms.all_alarms
             for g, a in self.alarms.group_alarms.items():
