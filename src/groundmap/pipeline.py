@@ -12,6 +12,8 @@ the others cannot); :class:`Pipeline` builds them and routes each message (:meth
     ImuSample    -> vibration (gravity compensated up to each finalised frame)
                  -> the odometry's gyro prior (``odometry.gyro.prior``: the rotation between two pairs)
     PoseSample   -> external odometry (bridges failed visual odometry; the trajectory when there is no stereo)
+    GnssFix      -> GNSS fusion (odometry/gnss.py): each frame's pose, once the fixes have aligned the world
+                    to ENU, is the fused one (``inv(enu_from_world) @ enu_from_vehicle``); the georeference
 
 :meth:`Pipeline.finish` closes the patches, runs the change detector and rasterises the layers. Each stage
 lives in its package and takes its own configuration section; this module holds no algorithm.
@@ -42,6 +44,7 @@ from groundmap.geometry import FloatArray, Trajectory, invert, transform_points
 from groundmap.mapping.pointmap import PointMap
 from groundmap.mapping.raster import LayerInputs, map_geometry, map_layers
 from groundmap.odometry.external import PoseBuffer
+from groundmap.odometry.gnss import GnssFusion
 from groundmap.odometry.gyro import GyroIssue, GyroPrior
 from groundmap.odometry.stereo import OdometryStatus, OdometryStep, StereoOdometry
 from groundmap.pipeline_config import PipelineConfig
@@ -51,7 +54,7 @@ from groundmap.rig import Rig
 from groundmap.stage import CpuClock, RunWarning, Stage, WarningLog, WarningRecord
 from groundmap.stereo.processor import StereoResult
 from groundmap.stereo.stage import StereoStage
-from groundmap.types import ImuSample, Message, PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
+from groundmap.types import GnssFix, ImuSample, Message, PoseSample, Sensor, StereoPair, ThermalFrame, VisNirLine
 
 
 def _odometry_warning(t_ns: int, step: OdometryStep) -> RunWarning:
@@ -165,6 +168,18 @@ class Pipeline:
         self.estimation = (
             EstimationStage(cfg.estimation, with_points=self.stereo is not None) if Stage.ESTIMATION in used else None
         )
+        self.gnss = None
+        if self.odometry is not None and self.plan.get(Stage.GNSS) is not None and self.plan[Stage.GNSS].used:
+            assert self.stereo is not None
+            vehicle_from_rect = rig.vehicle_from_left @ invert(self.stereo.processor.rect.rect_from_left)
+            self.gnss = GnssFusion(
+                cfg.gnss,
+                vehicle_from_gnss=rig.gnss.vehicle_from_gnss if rig.gnss is not None else None,
+                vehicle_from_rect=vehicle_from_rect,
+                warn=self.warn,
+            )
+            if rig.gnss is None:
+                self.warn(RunWarning(f"gnss: {self.plan[Stage.GNSS].reason}", "gnss.no_lever_arm"))
         self._n_pairs = 0
         self._n_pose_samples = 0  # external odometry samples received (the total their warnings count out of)
         self._worker = ThreadPoolExecutor(1, "groundmap-stereo") if self.stereo and cfg.run.concurrent else None
@@ -228,6 +243,10 @@ class Pipeline:
                 self.gyro.add(msg.t_ns, msg.gyro_radps)
             if self.vibration is not None:
                 self.vibration.update(msg)
+        elif isinstance(msg, GnssFix):
+            if self.gnss is not None:
+                with self.plan[Stage.GNSS].timed():
+                    self.gnss.add_fix(msg)
         elif isinstance(msg, PoseSample):
             self._n_pose_samples += 1
             if not self.external.add(msg):
@@ -301,6 +320,14 @@ class Pipeline:
                 self._compensate_imu(frame.t_ns)  # the IMU's attitude just before the first frame levels the world
                 self.world_from_vehicle0 = self._levelling(frame.t_ns)
             frame.world_from_vehicle = self.world_from_vehicle0 @ step.world_from_vehicle
+            if self.gnss is not None:
+                with self.plan[Stage.GNSS].timed(0):
+                    frame.world_from_vehicle = self.gnss.update(
+                        frame.t_ns,
+                        frame.world_from_vehicle,
+                        predicted=step.status is not OdometryStatus.OK,
+                        info=(step.information, step.rms_px) if step.information is not None else None,
+                    )
             if step.status is not OdometryStatus.OK or step.gap:
                 self.warn(_odometry_warning(frame.t_ns, step))
             self._steps.append(step)
@@ -439,7 +466,13 @@ class Pipeline:
         if self.odometry is not None:
             self._advance(final=True)
         self._compensate_imu(None)
+        georeference, gnss_summary = None, None
+        if self.gnss is not None:
+            self.gnss.finish()
+            self.warnings.totals["GNSS fixes"] = self.gnss.counts.received
+            georeference, gnss_summary = self.gnss.georeference(self.config.map.crs), self.gnss.summary()
         trajectory, source = self._trajectory()
+        self.gnss = None
         self.stereo = self.odometry = None  # rectification maps, keyframe pyramids
         pm = self.point_map.take() if self.point_map is not None else None  # emptied as read: held once
         if self.point_map is not None:
@@ -482,7 +515,7 @@ class Pipeline:
             layers=map_layers(geometry, inputs, self.config.map) if geometry else {},
             imu_t_ns=imu_t,
             imu_vertical_mps2=imu_az,
-            stages=[self.plan[s] for s in Stage],
+            stages=[self.plan[s] for s in Stage if s in self.plan],
             warnings=warnings,
             warning_records=records,
             odometry_steps=self._steps,
@@ -492,6 +525,8 @@ class Pipeline:
             world_from_vehicle0=self.world_from_vehicle0,
             world_levelled=self.world_levelled,
             imu_attitude=self.vibration.attitude_source if self.vibration is not None else "",
+            georeference=georeference,
+            gnss=gnss_summary,
         )
 
     def _warning_records(self) -> list[WarningRecord]:
@@ -507,11 +542,16 @@ class Pipeline:
         )
         if self.vibration is not None:
             log.totals["IMU samples"] = self.vibration.n_samples
+
         return log.records()
 
     def _trajectory(self) -> tuple[Trajectory | None, str]:
         """The run's trajectory in the world frame, and where it came from."""
         ext = self.external.trajectory()
+        if self.gnss is not None and self.gnss.aligned and self._poses:
+            # the fused poses the frames were mapped with (the odometry's before the alignment)
+            fused = Trajectory(np.asarray([t for t, _ in self._poses], np.int64), np.stack([T for _, T in self._poses]))
+            return fused, "stereo visual odometry fused with GNSS"
         if self.odometry is not None and self._poses:
             vo = self.odometry.result()
             assert self.world_from_vehicle0 is not None

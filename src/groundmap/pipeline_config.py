@@ -20,6 +20,7 @@ from groundmap.errors import ConfigError
 from groundmap.estimation.config import EstimationConfig
 from groundmap.fusion.config import FusionConfig
 from groundmap.mapping.config import MapConfig
+from groundmap.odometry.gnss import GnssConfig
 from groundmap.odometry.stereo import OdometryConfig
 from groundmap.stereo.config import AUTO, StereoConfig
 
@@ -62,6 +63,7 @@ class PipelineConfig:
     fusion: FusionConfig = field(default_factory=FusionConfig)
     run: RunConfig = field(default_factory=RunConfig)
     estimation: EstimationConfig = field(default_factory=EstimationConfig)
+    gnss: GnssConfig = field(default_factory=GnssConfig)
 
     @classmethod
     def from_dict(cls, data: Any, where: str = "config") -> PipelineConfig:

@@ -73,6 +73,17 @@ def plan_stages(
             "" if stereo else "vibration feature only (no stereo)",
         ),
     }
+    if Sensor.GNSS in have:  # planned only then: a run without GNSS lists exactly the stages it always did
+        rules[Stage.GNSS] = (
+            Sensor.GNSS,
+            [
+                (not config.gnss.fuse, "gnss.fuse is false"),
+                (not stereo, "GNSS is fused with the stereo odometry: no stereo"),
+            ],
+            ""
+            if rig.gnss is not None
+            else "the rig has no gnss section (vehicle_from_gnss): the antenna is taken at the vehicle origin",
+        )
     plan: dict[Stage, StageStatus] = {}
     for stage, (sensor, stops, note) in rules.items():
         why = next((why for stopped, why in stops if stopped and why), "")

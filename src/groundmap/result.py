@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -39,3 +40,4 @@ class PipelineResult:
     imu_attitude: str = ""  # where the IMU orientation came from ("imu quaternion", "imufusion AHRS")
     warning_records: list[WarningRecord] = field(default_factory=list)  # the warnings, structured (run.json)
     georeference: Georeference | None = None  # with GNSS: the world frame on the Earth and the outputs' CRS
+    gnss: dict[str, Any] | None = None  # with GNSS: what the fusion did with the fixes (run.json's "gnss")

@@ -318,6 +318,10 @@ def _run_staged(
             for c in result.changes
         ],
     }
+    if result.gnss is not None:  # only with GNSS: a run without it writes the run.json it always did
+        # the world frame (the TUM trajectory's, the layers') on the Earth: ENU origin, CRS, enu_from_world
+        doc["georeference"] = result.georeference.to_dict() if result.georeference is not None else None
+        doc["gnss"] = result.gnss
     if cfg.run.figures and report is not None:
         report(work, result, doc, truth_change_ns=truth_changes_ns)
     # run.json last: a folder named OUT always holds a complete run (the staging folder is renamed only now).

@@ -1,9 +1,9 @@
 """The stages of one run, what each did, and the clock that times them.
 
-A stage (stereo, odometry, thermal, VIS-NIR, vibration, estimation) is an object owned by its package, built
-from its own configuration section; :func:`groundmap.pipeline.plan_stages` decides which run and why the others
-do not, and :class:`groundmap.pipeline.Pipeline` routes messages to them. This module holds only what every
-layer shares: the names, the status record written to ``run.json`` and the timer.
+A stage (stereo, odometry, thermal, VIS-NIR, vibration, estimation, GNSS fusion) is an object owned by its
+package, built from its own configuration section; :func:`groundmap.pipeline.plan_stages` decides which run and
+why the others do not, and :class:`groundmap.pipeline.Pipeline` routes messages to them. This module holds only
+what every layer shares: the names, the status record written to ``run.json`` and the timer.
 """
 
 from __future__ import annotations
@@ -27,6 +27,7 @@ class Stage(StrEnum):
     VISNIR = "visnir"
     VIBRATION = "vibration"
     ESTIMATION = "estimation"
+    GNSS = "gnss"  # planned only when the recording has a GNSS stream (runs without it list the six above)
 
 
 class CpuClock(StrEnum):

@@ -36,6 +36,9 @@ class MapConfig:
       margin_m: border
     around the mapped area. corridor_half_width_m: half width of the driven corridor used for coverage figures.
     elevation_statistic: mean | max | min per cell.
+    crs: the projected CRS of a georeferenced run's outputs (a recording with GNSS: docs/odometry.md "GNSS
+      fusion"), e.g. "EPSG:32633"; "" = the WGS84 UTM zone of the first fix. origin: the manual fallback for
+      recordings without GNSS.
     """
 
     cell_m: float = 0.02
@@ -46,6 +49,7 @@ class MapConfig:
     margin_m: float = 0.2
     elevation_statistic: ElevationStatistic = ElevationStatistic.MEAN
     corridor_half_width_m: float = 0.35
+    crs: str = ""
     origin: OriginConfig | None = None
 
     def __post_init__(self) -> None:
