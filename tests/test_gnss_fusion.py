@@ -153,6 +153,9 @@ def test_enu_round_trip_and_utm_zone():
     assert np.allclose(frame.enu(52.52, 13.405, 40.0), 0.0, atol=1e-9)
     assert utm_crs(GeodeticPoint(52.52, 13.405, 40.0)) == "EPSG:32633"
     assert utm_crs(GeodeticPoint(-33.9, 18.4, 0.0)) == "EPSG:32734"
+    # a fix read as numpy scalars gives the same frame (their repr is not a PROJ number)
+    numpy_origin = EnuFrame(GeodeticPoint(np.float64(52.52), np.float64(13.405), np.float64(40.0)))  # type: ignore[arg-type]
+    assert np.allclose(numpy_origin.enu(*frame.geodetic(p).T), p, atol=1e-6)
 
 
 def test_the_gnss_section_is_checked_and_documented():

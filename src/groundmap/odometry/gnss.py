@@ -106,10 +106,12 @@ class EnuFrame:
     """The local east-north-up tangent frame at a geodetic origin (WGS84; pyproj: geodetic -> ECEF -> ENU)."""
 
     def __init__(self, origin: GeodeticPoint) -> None:
-        self.origin = origin
+        # plain floats: a numpy scalar's repr ("np.float64(41.1)") would not be a PROJ parameter
+        o = GeodeticPoint(float(origin.latitude_deg), float(origin.longitude_deg), float(origin.altitude_m))
+        self.origin = o
         self._to_enu = Transformer.from_pipeline(
             "+proj=pipeline +step +proj=cart +ellps=WGS84 +step +proj=topocentric +ellps=WGS84 "
-            f"+lat_0={origin.latitude_deg!r} +lon_0={origin.longitude_deg!r} +h_0={origin.altitude_m!r}"
+            f"+lat_0={o.latitude_deg!r} +lon_0={o.longitude_deg!r} +h_0={o.altitude_m!r}"
         )
 
     def enu(self, latitude_deg: Any, longitude_deg: Any, altitude_m: Any) -> FloatArray:
