@@ -331,7 +331,8 @@ def _run_staged(
         # The stereo keys given as "auto" (config.yaml keeps "auto") as this rig resolved them (docs/stereo.md).
         "stereo_resolved": stereo_resolved,
         "geometry": result.geometry.to_dict() if result.geometry else None,
-        # With a georeference the geometry is in its CRS (easting/northing of the grid's corner, m)
+        # With a georeference the geometry is in its CRS (easting/northing of the grid's corner, m), and the world
+        # frame (the TUM trajectory's, cloud.ply's) is placed on the Earth: ENU origin, CRS, enu_from_world
         **({"georeference": result.georeference.to_dict()} if result.georeference is not None else {}),
         "layers": {k: v[1] for k, v in result.layers.items()},
         "outputs": written,
@@ -344,6 +345,8 @@ def _run_staged(
             for c in result.changes
         ],
     }
+    if result.gnss is not None:  # only with GNSS: a run without it writes the run.json it always did
+        doc["gnss"] = result.gnss
     if cfg.run.figures and report is not None:
         report(work, result, doc, truth_change_ns=truth_changes_ns)
     # run.json last: a folder named OUT always holds a complete run (the staging folder is renamed only now).

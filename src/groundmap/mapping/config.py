@@ -38,6 +38,8 @@ class MapConfig:
       margin_m: border
     around the mapped area. corridor_half_width_m: half width of the driven corridor used for coverage figures.
     elevation_statistic: mean | max | min per cell.
+    crs: the projected CRS of a georeferenced run's outputs (a recording with GNSS: docs/georeferencing.md), e.g.
+      "EPSG:32633"; "" = the WGS84 UTM zone of the first fix.
     origin: the manual geo-reference for recordings without GNSS (crs, easting_m, northing_m of the world origin,
       heading_deg of the world x axis, compass degrees): the layers stay on the world grid, rotated into the CRS
       by the GeoTIFF's transform. With GNSS the run's own georeference wins (docs/georeferencing.md).
@@ -51,6 +53,7 @@ class MapConfig:
     margin_m: float = 0.2
     elevation_statistic: ElevationStatistic = ElevationStatistic.MEAN
     corridor_half_width_m: float = 0.35
+    crs: str = ""
     origin: OriginConfig | None = None
 
     def __post_init__(self) -> None:
