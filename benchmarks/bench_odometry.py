@@ -18,7 +18,8 @@ the VO's own rate (rectification is shared with stereo matching in the pipeline 
 paper's 4 s ``grass-to-paved``, the car's 10 s ``road``); ``--all``: every profile in turn, then one table.
 
 Parts: the CPU time of each part of ``update`` (:data:`PARTS`: pyramids, features, stereo matching, temporal
-tracking, RANSAC, refinement, the information measure, the windowed adjustment when on, the rest), measured by
+tracking, RANSAC, refinement, the information measure, the windowed adjustment when on, KLT itself (every call,
+stereo and temporal), the ground-plane warps, the rest), measured by
 wrapping the odometry's functions for the timed configuration only (exclusive: a part's time excludes the parts it
 calls), in ms per frame.
 
@@ -57,6 +58,7 @@ from typing import Any
 import numpy as np
 
 import groundmap
+import groundmap.odometry.features as features_mod
 import groundmap.odometry.stereo as stereo_mod
 from groundmap.calib.board import to_gray_u8
 from groundmap.eval.trajectory import DEFAULT_LENGTHS_M, RelativeErrors, relative_errors
@@ -84,8 +86,14 @@ PARTS: tuple[tuple[str, object, str], ...] = (
     ("RANSAC", stereo_mod, "ransac_pnp"),
     ("refinement", stereo_mod, "refine_stereo"),
     ("refinement", stereo_mod, "refine_two_view"),
+    ("refinement", stereo_mod, "_two_view"),
+    ("refinement", stereo_mod, "_refine_stereo"),
     ("information", stereo_mod, "motion_information"),
     ("window", SlidingWindowBA, "optimize"),
+    ("KLT", stereo_mod, "klt"),
+    ("KLT", features_mod, "klt"),
+    ("warps", stereo_mod, "_warped_windows"),
+    ("warps", stereo_mod, "_warped"),
 )
 
 

@@ -7,6 +7,12 @@
     .venv/bin/python benchmarks/bench_realtime.py --compare-sequential  # also run.concurrent=false: RSS ratio
     .venv/bin/python benchmarks/bench_realtime.py --recording REC --match-scale 1 --match-scale 0.5 --rounds 2
 
+``--against KEY=VALUE ...`` runs the recording with the defaults and with these ``--set`` assignments, in turn
+(``--rounds N`` pairs: default, against, default, ...), and prints each run's figures, the CPU ratio of each pair
+and whether the two runs wrote byte-identical outputs: a change's cost and effect measured against the code without
+it on the same machine state (e.g. ``--against odometry.native=false odometry.native_klt=false``: the odometry's
+compiled kernels against the numpy / OpenCV code they replace).
+
 ``--match-scale S`` (repeatable) runs the recording with ``stereo.match_scale: S`` for each S, back to back in
 the same session, ``--rounds N`` times in turn (1, 0.5, 1, 0.5, ...), and prints each run's figures and, per
 scale, the median CPU seconds per recorded second over its rounds: matching at half resolution against full
@@ -148,10 +154,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--match-scale", type=float, action="append", help="stereo.match_scale of a run (repeatable: one run each)"
     )
-    ap.add_argument("--rounds", type=int, default=1, help="with --match-scale: runs of each scale, in turn")
+    ap.add_argument("--rounds", type=int, default=1, help="with --match-scale / --against: runs of each, in turn")
+    ap.add_argument(
+        "--against", nargs="+", metavar="KEY=VALUE", help="also run with these --set assignments, in turn (ratio)"
+    )
     args = ap.parse_args(argv)
     if args.match_scale:
         return _compare_scales(args)
+    if args.against:
+        return _compare_against(args)
     profile, duration = ("demo", 2.0) if args.quick else (args.profile, args.duration_s)
     cache_root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_realtime"
     cache = None if (args.quick or args.no_cache) else cache_root
@@ -289,6 +300,53 @@ def _compare_scales(args: argparse.Namespace) -> int:
         )
     if args.json is not None:
         doc = {"recording": str(rec), "runs": runs, "summary": summary, "groundmap": groundmap.__version__}
+        args.json.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+    return 0
+
+
+def _compare_against(args: argparse.Namespace) -> int:
+    """The defaults and ``--against``'s settings in turn, ``--rounds`` pairs, on one recording (module docstring)."""
+    tmp = Path(tempfile.mkdtemp(prefix="bench_realtime_"))
+    pairs: list[dict[str, Any]] = []
+    try:
+        if args.recording is not None:
+            rec = args.recording
+        else:
+            cache_root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_realtime"
+            cache_root.mkdir(parents=True, exist_ok=True)
+            rec = _recording(args.profile, args.duration_s, args.seed, cache_root, tmp)
+        for r in range(max(1, args.rounds)):
+            pair: dict[str, Any] = {"round": r}
+            for what, settings in (("default", []), ("against", list(args.against))):
+                out = tmp / f"run_{r}_{what}"
+                run = _one_run(rec, out, settings)
+                pair[what] = run
+                print(
+                    f"{what} {' '.join(settings)} (round {r + 1}): CPU {run['cpu_s']:.1f} s = "
+                    f"{run['cpu_s_per_recorded_s']:.2f} CPU-s per recorded s, wall {run['wall_s']:.1f} s (load "
+                    f"{run['load_average'][0]:.1f} -> {run['load_average'][1]:.1f}), peak RSS "
+                    f"{run['peak_rss_mib']:.0f} MiB",
+                    flush=True,
+                )
+                _print_stages(run["stages"])
+                for k, v in run["accuracy"].items():
+                    print(f"  {k:40s} {v if not isinstance(v, float) else f'{v:.4g}'}")
+            same = _same_files(tmp / f"run_{r}_default", tmp / f"run_{r}_against")
+            pair["identical_files"] = same
+            pair["cpu_ratio_default_to_against"] = pair["default"]["cpu_s"] / pair["against"]["cpu_s"]
+            print(
+                f"round {r + 1}: CPU default / against {pair['cpu_ratio_default_to_against']:.3f}; byte-identical "
+                f"files {sum(same.values())}/{len(same)}"
+                + ("" if all(same.values()) else f" (differ: {[n for n, ok in same.items() if not ok]})"),
+                flush=True,
+            )
+            for what in ("default", "against"):
+                shutil.rmtree(tmp / f"run_{r}_{what}", ignore_errors=True)
+            pairs.append(pair)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if args.json is not None:
+        doc = {"recording": str(rec), "against": args.against, "pairs": pairs, "groundmap": groundmap.__version__}
         args.json.write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
     return 0
 

@@ -16,6 +16,10 @@ pybind11_add_module(_native MODULE src/binding.cpp src/voxel.cpp src/raycast.cpp
   src/disparity_voxels.cpp src/disparity_voxels_binding.cpp)
 # the windowed stereo bundle adjustment of groundmap.odometry.window
 target_sources(_native PRIVATE src/window_ba.cpp)
+# the odometry's two-view adjustment and KLT window maps (groundmap.odometry.stereo)
+target_sources(_native PRIVATE src/odometry_kernels.cpp)
+# float sums in OpenCV's order and no fused multiply-add: the KLT's tracks are OpenCV's bit for bit
+set_source_files_properties(src/odometry_kernels.cpp PROPERTIES COMPILE_OPTIONS "-ffp-contract=off")
 target_include_directories(_native PRIVATE src)
 target_compile_options(_native PRIVATE -O3 -fno-math-errno -Wall -Wextra)
 find_package(Threads REQUIRED)

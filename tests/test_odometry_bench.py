@@ -11,7 +11,19 @@ import pytest
 from conftest import load_benchmark
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks" / "bench_odometry.py"
-PARTS = ("pyramids", "features", "stereo", "temporal", "RANSAC", "refinement", "information", "window", "other")
+PARTS = (
+    "pyramids",
+    "features",
+    "stereo",
+    "temporal",
+    "RANSAC",
+    "refinement",
+    "information",
+    "window",
+    "KLT",
+    "warps",
+    "other",
+)
 
 
 def test_the_odometry_benchmark_runs_in_quick_mode(capsys: pytest.CaptureFixture[str]) -> None:
@@ -24,7 +36,7 @@ def test_the_odometry_benchmark_runs_in_quick_mode(capsys: pytest.CaptureFixture
     line = next(x for x in out.splitlines() if "CPU ms per frame by part" in x)
     found = dict(re.findall(r"(\w+) (-?\d+\.\d+)", line.split(":", 1)[1]))
     assert tuple(found) == PARTS
-    assert all(float(found[p]) > 0 for p in ("features", "stereo", "temporal", "RANSAC", "refinement"))
+    assert all(float(found[p]) > 0 for p in ("features", "stereo", "temporal", "RANSAC", "refinement", "KLT"))
 
 
 def test_the_benchmark_seeds_by_the_gyro_and_compares_without(

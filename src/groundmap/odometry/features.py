@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 import numpy.typing as npt
 
+from groundmap import native
+
 Float32Array = npt.NDArray[np.float32]
 BoolArray = npt.NDArray[np.bool_]
 GrayImage = npt.NDArray[np.uint8]
@@ -116,25 +118,21 @@ def detect_scored(
     return np.stack([u, v], axis=1).astype(np.float32), strength
 
 
-def klt(
-    src: Pyramid, dst: Pyramid, pts: Float32Array, guess: Float32Array | None = None, max_level: int | None = None
-) -> tuple[Float32Array, BoolArray]:
-    """Track (N, 2) float32 pixels from ``src`` to ``dst``; ``guess`` (N, 2) seeds the search.
+_KLT_ITERATIONS = 20
+_KLT_EPS_PX = 0.005
+_KLT_MIN_EIG = 1e-4  # OpenCV's default minEigThreshold
 
-    Returns the tracked (N, 2) float32 pixels and a mask of points KLT converged on, whose whole window lies
-    inside ``dst``.
-    """
-    n = pts.shape[0]
-    if n == 0:
-        return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+
+def _klt_opencv(
+    src: Pyramid, dst: Pyramid, pts: Float32Array, guess: Float32Array | None, level: int
+) -> tuple[Float32Array, npt.NDArray[np.uint8]] | None:
     p0 = np.ascontiguousarray(pts, dtype=np.float32).reshape(-1, 1, 2)
     flags = 0
     p1: Float32Array = p0.copy()
     if guess is not None:
         p1 = np.ascontiguousarray(guess, dtype=np.float32).reshape(-1, 1, 2).copy()
         flags = cv2.OPTFLOW_USE_INITIAL_FLOW
-    level = src.max_level if max_level is None else min(max_level, src.max_level, dst.max_level)
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.005)
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, _KLT_ITERATIONS, _KLT_EPS_PX)
     out, status, _ = cv2.calcOpticalFlowPyrLK(
         src.image,
         dst.image,
@@ -146,11 +144,90 @@ def klt(
         flags=flags,
     )
     if out is None:
+        return None
+    return out.reshape(-1, 2).astype(np.float32), status.reshape(-1).astype(np.uint8)
+
+
+def _klt_native(
+    src: Pyramid, dst: Pyramid, pts: Float32Array, guess: Float32Array
+) -> tuple[Float32Array, npt.NDArray[np.uint8]] | None:
+    """One-level KLT in the compiled core (OpenCV's algorithm without its whole-image work per call); the points
+    whose source window reaches the image border (status 2) are tracked by OpenCV, as before."""
+    p0 = np.ascontiguousarray(pts, dtype=np.float32).reshape(-1, 2)
+    p1 = np.ascontiguousarray(guess, dtype=np.float32).reshape(-1, 2)
+    q, status = native.core().klt_level0(
+        np.ascontiguousarray(src.image),
+        np.ascontiguousarray(dst.image),
+        p0,
+        p1,
+        src.window_px,
+        _KLT_ITERATIONS,
+        _KLT_EPS_PX,
+        _KLT_MIN_EIG,
+        native.DEFAULT_THREADS,
+    )
+    edge = np.flatnonzero(status == 2)
+    if edge.size:
+        rest = _klt_opencv(src, dst, p0[edge], p1[edge], 0)
+        if rest is None:
+            status[edge] = 0
+        else:
+            q[edge], status[edge] = rest
+    return np.asarray(q, dtype=np.float32), np.asarray(status, dtype=np.uint8)
+
+
+def klt(
+    src: Pyramid,
+    dst: Pyramid,
+    pts: Float32Array,
+    guess: Float32Array | None = None,
+    max_level: int | None = None,
+    use_native: bool = False,
+) -> tuple[Float32Array, BoolArray]:
+    """Track (N, 2) float32 pixels from ``src`` to ``dst``; ``guess`` (N, 2) seeds the search.
+
+    Returns the tracked (N, 2) float32 pixels and a mask of points KLT converged on, whose whole window lies
+    inside ``dst``. ``use_native``: one-level tracking (``max_level`` 0, with a guess) in the compiled core
+    (native/src/odometry_kernels.cpp) when it is built.
+    """
+    n = pts.shape[0]
+    if n == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+    level = src.max_level if max_level is None else min(max_level, src.max_level, dst.max_level)
+    if use_native and level == 0 and guess is not None and native.available() and src.image.shape == dst.image.shape:
+        res = _klt_native(src, dst, pts, guess)
+    else:
+        res = _klt_opencv(src, dst, pts, guess, level)
+    if res is None:
         return np.zeros((n, 2), np.float32), np.zeros(n, bool)
-    q = out.reshape(-1, 2).astype(np.float32)
+    q, status = res
     h, w = dst.image.shape[:2]
-    ok = (status.reshape(-1) == 1) & np.all(np.isfinite(q), axis=1)
+    ok = (status == 1) & np.all(np.isfinite(q), axis=1)
     # a window hanging over the image edge biases KLT towards the edge: keep whole windows only
     m = src.window_px // 2 + 1
     ok &= (q[:, 0] >= m) & (q[:, 0] <= w - 1 - m) & (q[:, 1] >= m) & (q[:, 1] <= h - 1 - m)
+    return q, ok
+
+
+def klt_where(
+    src: Pyramid,
+    dst: Pyramid,
+    pts: Float32Array,
+    guess: Float32Array,
+    max_level: int | None,
+    where: BoolArray,
+    use_native: bool = False,
+) -> tuple[Float32Array, BoolArray]:
+    """:func:`klt` of the points where ``where`` holds only; the others come back as their ``guess`` and not ok.
+
+    Exact: OpenCV tracks every point on its own (its pyramids and derivatives do not depend on the points), so a
+    point's result is the same tracked alone or among others. Used where a point already failed another test
+    (the other image's track, the same-row test) and tracking it could not make it pass (issue 18: at 1600x1200
+    13-25 % of the temporal tracks fail the left track, and the back checks ran on every point).
+    """
+    q = np.array(guess, dtype=np.float32, copy=True).reshape(-1, 2)
+    ok = np.zeros(q.shape[0], bool)
+    idx = np.flatnonzero(where)
+    if idx.size:
+        q[idx], ok[idx] = klt(src, dst, pts[idx], guess[idx], max_level, use_native)
     return q, ok

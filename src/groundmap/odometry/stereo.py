@@ -52,9 +52,10 @@ import numpy as np
 import numpy.typing as npt
 from scipy.ndimage import distance_transform_edt
 
+from groundmap import native
 from groundmap.errors import InputError
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, check_transform, invert
-from groundmap.odometry.features import Pyramid, detect_scored, klt
+from groundmap.odometry.features import Pyramid, detect_scored, klt, klt_where
 from groundmap.odometry.gyro import GyroConfig
 from groundmap.odometry.health import Failure, FallbackReason, motion_information, motion_sigmas, reason_code
 from groundmap.odometry.motion import (
@@ -172,6 +173,15 @@ class OdometryConfig:
     ground_warp: bool = True  # track from keyframe images pre-warped by the predicted ground-plane homography
     stereo_warp: bool = True  # stereo-match from the left image warped onto the right by the ground plane
     gyro: GyroConfig = field(default_factory=GyroConfig)  # the IMU's gyro as the rotation prior (the pipeline's)
+    # one-level KLT and the KLT windows' warp maps in the compiled core (native/src/odometry_kernels.cpp: OpenCV's
+    # LK without the whole-image copies and derivatives it repeats in every call, the maps without numpy's
+    # temporaries; both give the same bits as the OpenCV / numpy code, tests/test_odometry_native.py); False: that
+    # code for every call
+    native_klt: bool = True
+    # refine_stereo and the two-view adjustment in the compiled core: the same algorithm, equal to ~1e-15 but not
+    # bit for bit (numpy sums through BLAS in another order), so outputs would move by rounding; off by default to
+    # keep every output byte-identical (on: ~0.85x the odometry's CPU at 1600x1200, docs/odometry.md)
+    native_refine: bool = False
 
     def __post_init__(self) -> None:
         positive = (
@@ -343,6 +353,8 @@ class StereoOdometry:
     ) -> None:
         self.rect = rectification
         self.config = config or OdometryConfig()
+        self._native_klt = self.config.native_klt and native.available()  # the compiled kernels (else OpenCV / numpy)
+        self._native_refine = self.config.native_refine and native.available()
         V = np.eye(4) if vehicle_from_left is None else check_transform(vehicle_from_left, "vehicle_from_left")
         # vehicle <- raw left <- rectified left
         self._vehicle_from_rect = V @ invert(rectification.rect_from_left)
@@ -660,20 +672,21 @@ class StereoOdometry:
             # one level: only the windows KLT reads need warping. The back check tracks into that mosaic too: a
             # track that comes back within max_fb_error_px reads only its own tile, one that does not is dropped
             # whatever it read (paper profile: the full warp for the back checks cost 1.3x the odometry)
-            warp = _warped_windows if levels == 0 else _warped
-            src, start = warp(frame.left, H, pts)
+            src, start = (
+                _warped_windows(frame.left, H, pts, self._native_klt) if levels == 0 else _warped(frame.left, H, pts)
+            )
             # the plane maps each feature onto the right image (the disparity line ignores the ground's roll)
             guess = _homography_map(H, pts)
-            right_pts, ok = klt(src, frame.right, start, guess, levels)
+            right_pts, ok = klt(src, frame.right, start, guess, levels, self._native_klt)
             if np.any(ok):
                 self._stereo_seed_err_px = float(np.percentile(np.linalg.norm(right_pts[ok] - guess[ok], axis=1), 90))
         else:
-            right_pts, ok = klt(frame.left, frame.right, pts, guess, levels)
-        if cfg.stereo_back_check:
-            back, ok_b = klt(frame.right, frame.left, right_pts, pts, levels)
-            ok &= ok_b & (np.linalg.norm(back - pts, axis=1) < cfg.max_fb_error_px)
+            right_pts, ok = klt(frame.left, frame.right, pts, guess, levels, self._native_klt)
         d = pts[:, 0] - right_pts[:, 0] + self._doffs
         ok &= (np.abs(pts[:, 1] - right_pts[:, 1]) < cfg.max_epipolar_px) & (d > cfg.min_disparity_px)
+        if cfg.stereo_back_check:  # only the matches that passed the row and disparity tests (the same result)
+            back, ok_b = klt_where(frame.right, frame.left, right_pts, pts, levels, ok, self._native_klt)
+            ok &= ok_b & (np.linalg.norm(back - pts, axis=1) < cfg.max_fb_error_px)
         n = int(np.count_nonzero(ok))
         ids = np.arange(self._next_track_id, self._next_track_id + n, dtype=np.int64)
         self._next_track_id += n
@@ -691,10 +704,10 @@ class StereoOdometry:
             return tr
         if cfg.stereo_warp and plane is not None:
             H = stereo_homography(plane[0], plane[1], self._K, self._B, self._doffs)
-            src, start = _warped_windows(frame.left, H, pts)
-            right_pts, ok = klt(src, frame.right, start, guess, 0)
+            src, start = _warped_windows(frame.left, H, pts, self._native_klt)
+            right_pts, ok = klt(src, frame.right, start, guess, 0, self._native_klt)
         else:
-            right_pts, ok = klt(frame.left, frame.right, pts, guess, 0)
+            right_pts, ok = klt(frame.left, frame.right, pts, guess, 0, self._native_klt)
         d = pts[:, 0] - right_pts[:, 0] + self._doffs
         ok &= (np.abs(pts[:, 1] - right_pts[:, 1]) < cfg.max_epipolar_px) & (d > cfg.min_disparity_px)
         ok &= np.linalg.norm(right_pts - guess, axis=1) < cfg.inlier_px
@@ -797,17 +810,21 @@ class StereoOdometry:
             # the ground-plane homography of the predicted motion, so windows are compared undistorted
             Hl, Hr = ground_homographies(guess, key.plane[0], key.plane[1], self._K, self._B, self._doffs)
             # one level: only the windows KLT reads need warping (the back check as in stereo matching)
-            warp = _warped_windows if levels == 0 else _warped
-            src_l, start_l = warp(key.left, Hl, key.uv_left)
-            src_r, start_r = warp(key.right, Hr, key.uv_right)
-        uvl, ok_l = klt(src_l, cur.left, start_l, seed_l, levels)
-        uvr, ok_r = klt(src_r, cur.right, start_r, seed_r, levels)
-        ok = ok_l & ok_r
-        if cfg.temporal_back_check:
-            back, ok_b = klt(cur.left, src_l, uvl, start_l, levels)
-            ok &= ok_b & (np.linalg.norm(back - start_l, axis=1) < cfg.max_fb_error_px)
+            if levels == 0:
+                src_l, start_l = _warped_windows(key.left, Hl, key.uv_left, self._native_klt)
+                src_r, start_r = _warped_windows(key.right, Hr, key.uv_right, self._native_klt)
+            else:
+                src_l, start_l = _warped(key.left, Hl, key.uv_left)
+                src_r, start_r = _warped(key.right, Hr, key.uv_right)
+        # each track only where the tests before it passed: a point's KLT result does not depend on the others
+        # (features.klt_where), so this is the same result for 0.8-0.9x the tracking (paper profile)
+        uvl, ok_l = klt(src_l, cur.left, start_l, seed_l, levels, self._native_klt)
+        uvr, ok = klt_where(src_r, cur.right, start_r, seed_r, levels, ok_l, self._native_klt)
         ok &= np.abs(uvl[:, 1] - uvr[:, 1]) < cfg.max_epipolar_px
         ok &= uvl[:, 0] - uvr[:, 0] + self._doffs > cfg.min_disparity_px
+        if cfg.temporal_back_check:
+            back, ok_b = klt_where(cur.left, src_l, uvl, start_l, levels, ok, self._native_klt)
+            ok &= ok_b & (np.linalg.norm(back - start_l, axis=1) < cfg.max_fb_error_px)
         n_matches = int(np.count_nonzero(ok))
         if n_matches < cfg.min_inliers:
             return (
@@ -832,7 +849,9 @@ class StereoOdometry:
                 None,
             )
         for _ in range(2):
-            T = refine_stereo(T, X[inl], ul[inl], ur[inl], self._K, self._B, cfg.huber_px, doffs_px=self._doffs)
+            T = _refine_stereo(
+                self._native_refine, T, X[inl], ul[inl], ur[inl], self._K, self._B, cfg.huber_px, doffs_px=self._doffs
+            )
             r = stereo_residuals(T, X, ul, ur, self._K, self._B, self._doffs)
             err = np.max(np.abs(r), axis=1)
             inl = np.isfinite(err) & (err < cfg.inlier_px)
@@ -850,7 +869,8 @@ class StereoOdometry:
             )
         X_key = X[inl]
         if cfg.two_view_ba:
-            T, X_key = refine_two_view(
+            T, X_key = _two_view(
+                self._native_refine,
                 T,
                 X[inl],
                 key.uv_left[ok][inl].astype(np.float64),
@@ -869,7 +889,9 @@ class StereoOdometry:
             kl = key.uv_left[ok][inl].astype(np.float64)
             kr = key.uv_right[ok][inl].astype(np.float64)
             Xc = triangulate(ul[inl], ur[inl], self._K, self._B, self._doffs)
-            Tb = refine_stereo(invert(T), Xc, kl, kr, self._K, self._B, cfg.huber_px, doffs_px=self._doffs)
+            Tb = _refine_stereo(
+                self._native_refine, invert(T), Xc, kl, kr, self._K, self._B, cfg.huber_px, doffs_px=self._doffs
+            )
             T = average_motion(T, invert(Tb))
         self._last_flow_px = float(np.median(np.linalg.norm(ul[inl] - key.uv_left[ok][inl], axis=1)))
         if rms > cfg.max_rms_px:
@@ -986,8 +1008,79 @@ def _homography_map(H: FloatArray, uv: npt.NDArray[np.float32]) -> npt.NDArray[n
     return np.asarray(out, dtype=np.float32)
 
 
+def _two_view(
+    use_native: bool,
+    T0: FloatArray,
+    X0: FloatArray,
+    key_left: FloatArray,
+    key_right: FloatArray,
+    cur_left: FloatArray,
+    cur_right: FloatArray,
+    K: FloatArray,
+    baseline_m: float,
+    huber_px: float,
+    doffs_px: float = 0.0,
+) -> tuple[FloatArray, FloatArray]:
+    """:func:`~groundmap.odometry.motion.refine_two_view` (3 iterations), in the compiled core when ``use_native``:
+    the same steps per point in one pass instead of ~60 numpy passes over (N,) arrays (paper profile, 5600
+    inliers: ~12 CPU-ms a frame -> ~1; results equal to ~1e-15 of the pose, tests/test_odometry_native.py)."""
+    if not use_native:
+        return refine_two_view(
+            T0, X0, key_left, key_right, cur_left, cur_right, K, baseline_m, huber_px, doffs_px=doffs_px
+        )
+    T, X = native.core().two_view_ba(
+        np.ascontiguousarray(T0, dtype=np.float64),
+        np.ascontiguousarray(X0, dtype=np.float64),
+        np.ascontiguousarray(key_left, dtype=np.float64),
+        np.ascontiguousarray(key_right, dtype=np.float64),
+        np.ascontiguousarray(cur_left, dtype=np.float64),
+        np.ascontiguousarray(cur_right, dtype=np.float64),
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]),
+        float(K[1, 2]),
+        float(baseline_m),
+        float(huber_px),
+        3,
+        float(doffs_px),
+    )
+    return np.asarray(T, dtype=np.float64), np.asarray(X, dtype=np.float64)
+
+
+def _refine_stereo(
+    use_native: bool,
+    T0: FloatArray,
+    X: FloatArray,
+    uv_left: FloatArray,
+    uv_right: FloatArray,
+    K: FloatArray,
+    baseline_m: float,
+    huber_px: float,
+    doffs_px: float = 0.0,
+) -> FloatArray:
+    """:func:`~groundmap.odometry.motion.refine_stereo` (8 iterations at most), in the compiled core when
+    ``use_native`` (one pass over the points per iteration; results equal to rounding)."""
+    if not use_native:
+        return refine_stereo(T0, X, uv_left, uv_right, K, baseline_m, huber_px, doffs_px=doffs_px)
+    T = native.core().stereo_gauss_newton(
+        np.ascontiguousarray(T0, dtype=np.float64),
+        np.ascontiguousarray(X, dtype=np.float64),
+        np.ascontiguousarray(uv_left, dtype=np.float64),
+        np.ascontiguousarray(uv_right, dtype=np.float64),
+        float(K[0, 0]),
+        float(K[1, 1]),
+        float(K[0, 2]),
+        float(K[1, 2]),
+        float(baseline_m),
+        float(huber_px),
+        8,
+        float(doffs_px),
+    )
+    return np.asarray(T, dtype=np.float64)
+
+
 def _warped_windows(
-    pyr: Pyramid, H: FloatArray, uv: npt.NDArray[np.float32]
+    pyr: Pyramid, H: FloatArray, uv: npt.NDArray[np.float32], use_native: bool = False
 ) -> tuple[Pyramid, npt.NDArray[np.float32]]:
     """What :func:`_warped` gives one-level KLT, warping only the pixels it reads: a mosaic of small tiles.
 
@@ -1013,15 +1106,21 @@ def _warped_windows(
     base = np.empty((rows * per_row, 3))
     base[:n] = origin @ Hi[:, :2].T + Hi[:, 2]
     base[n:] = base[0]  # unused slots: copies of the first tile
-    b = np.repeat(base.astype(np.float32).reshape(rows, 1, per_row, 3), tile, axis=2)  # (rows, 1, L, 3)
     g = np.arange(tile, dtype=np.float64)
     grid = Hi[:, 0, None, None] * g[None, None, :] + Hi[:, 1, None, None] * g[None, :, None]  # (3, tile, tile)
-    grid_l = np.tile(grid.astype(np.float32), (1, 1, per_row))  # (3, tile, L)
-    den = b[..., 2] + grid_l[2]
-    mx = ((b[..., 0] + grid_l[0]) / den).reshape(rows * tile, per_row * tile)
-    my = ((b[..., 1] + grid_l[1]) / den).reshape(rows * tile, per_row * tile)
-    tiles = cv2.remap(pyr.image, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    mosaic = np.zeros_like(pyr.image)
+    if use_native:
+        # the same float32 map arithmetic, and the fixed-point maps cv2.remap would derive from it (bit for bit:
+        # tests/test_odometry_native.py), without numpy's (rows, tile, L) temporaries or remap's own conversion
+        xy, frac = native.core().warp_window_maps(base.astype(np.float32), grid.astype(np.float32), rows, per_row)
+        tiles = cv2.remap(pyr.image, xy, frac, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    else:
+        b = np.repeat(base.astype(np.float32).reshape(rows, 1, per_row, 3), tile, axis=2)  # (rows, 1, L, 3)
+        grid_l = np.tile(grid.astype(np.float32), (1, 1, per_row))  # (3, tile, L)
+        den = b[..., 2] + grid_l[2]
+        mx = ((b[..., 0] + grid_l[0]) / den).reshape(rows * tile, per_row * tile)
+        my = ((b[..., 1] + grid_l[1]) / den).reshape(rows * tile, per_row * tile)
+        tiles = cv2.remap(pyr.image, mx, my, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    mosaic = np.zeros(pyr.image.shape, pyr.image.dtype)  # calloc: the untouched rest stays unwritten pages
     mosaic[: rows * tile, : per_row * tile] = tiles
     k = np.arange(n)
     corner = np.stack([(k % per_row) * tile, (k // per_row) * tile], axis=1)
