@@ -116,3 +116,14 @@ def test_native_one_level_klt_tracks_like_opencv() -> None:
     corner = np.floor(pts - 3.0)  # the window's first pixel; its derivatives need one more pixel around it
     edge = (corner < 1).any(axis=1) | (corner[:, 0] + 8 >= 400) | (corner[:, 1] + 8 >= 300)
     assert edge.any() and np.array_equal(q_nat[edge], q_cv[edge])
+
+
+def test_native_klt_refuses_non_finite_points_like_opencv() -> None:
+    img = _texture(2)
+    src = dst = Pyramid.build(img, 7, 0)
+    pts = np.array([[100.0, 100.0], [np.nan, 50.0], [120.0, 80.0], [150.0, 90.0]], np.float32)
+    guess = np.array([[100.5, 100.0], [60.0, 50.0], [np.inf, 80.0], [150.0, 90.5]], np.float32)
+    q_cv, ok_cv = klt(src, dst, pts, guess, 0, use_native=False)
+    q_nat, ok_nat = klt(src, dst, pts, guess, 0, use_native=True)
+    assert ok_nat.tolist() == ok_cv.tolist() == [True, False, False, True]
+    assert np.array_equal(q_nat[ok_nat], q_cv[ok_cv])

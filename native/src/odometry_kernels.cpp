@@ -440,9 +440,18 @@ void klt_points(const uint8_t* I, const uint8_t* J, int rows, int cols, const fl
   std::vector<int> dx((w + 1) * (w + 1)), dy((w + 1) * (w + 1));
   for (py::ssize_t i = begin; i < end; ++i) {
     const float px = pts[2 * i] - half, py_ = pts[2 * i + 1] - half;
-    const int ix = static_cast<int>(std::floor(px)), iy = static_cast<int>(std::floor(py_));
     out[2 * i] = guess[2 * i];
     out[2 * i + 1] = guess[2 * i + 1];
+    // not finite (no int conversion of a NaN here) or near the border: OpenCV's (it says lost for NaN itself)
+    if (!(std::fabs(px) < 1e9f && std::fabs(py_) < 1e9f)) {
+      status[i] = 2;
+      continue;
+    }
+    if (!(std::fabs(guess[2 * i]) < 1e9f && std::fabs(guess[2 * i + 1]) < 1e9f)) {
+      status[i] = 0;  // OpenCV: the first iteration's window is off the image
+      continue;
+    }
+    const int ix = static_cast<int>(std::floor(px)), iy = static_cast<int>(std::floor(py_));
     if (ix < 1 || iy < 1 || ix + w + 1 >= cols || iy + w + 1 >= rows) {
       status[i] = 2;
       continue;

@@ -180,7 +180,7 @@ class OdometryConfig:
     native_klt: bool = True
     # refine_stereo and the two-view adjustment in the compiled core: the same algorithm, equal to ~1e-15 but not
     # bit for bit (numpy sums through BLAS in another order), so outputs would move by rounding; off by default to
-    # keep every output byte-identical (on: ~0.85x the odometry's CPU at 1600x1200, docs/odometry.md)
+    # keep every output byte-identical (on: ~0.83x the odometry's CPU at 1600x1200, docs/odometry.md)
     native_refine: bool = False
 
     def __post_init__(self) -> None:
@@ -817,7 +817,7 @@ class StereoOdometry:
                 src_l, start_l = _warped(key.left, Hl, key.uv_left)
                 src_r, start_r = _warped(key.right, Hr, key.uv_right)
         # each track only where the tests before it passed: a point's KLT result does not depend on the others
-        # (features.klt_where), so this is the same result for 0.8-0.9x the tracking (paper profile)
+        # (features.klt_where), so this is the same result; a small saving (a failed track fails fast)
         uvl, ok_l = klt(src_l, cur.left, start_l, seed_l, levels, self._native_klt)
         uvr, ok = klt_where(src_r, cur.right, start_r, seed_r, levels, ok_l, self._native_klt)
         ok &= np.abs(uvl[:, 1] - uvr[:, 1]) < cfg.max_epipolar_px
