@@ -4,11 +4,18 @@ ground truth poses a recording carries (KITTI OXTS, KITTI odometry poses); write
 Frames: the run's world is the vehicle frame at its first pose; the truth's world is the simulator's terrain
 frame. ``truth_from_run = truth_pose(t_first)`` (the true pose at the first estimated stamp) maps one into the
 other, so layer cells are compared where they really are, including the odometry's drift.
+
+A georeferenced run (run.json ``georeference``, from GNSS) of a recording whose truth is on the Earth
+(``truth/georef.json``) is scored absolutely instead: its world and its CRS layers are taken to the truth's world
+through the geodesy (run world -> ENU at the run's first fix -> WGS84 -> ENU at the truth's origin -> truth
+world), with no anchoring at the first pose, so a wrong heading or a GNSS offset shows. The trajectory metrics
+then add ``georeferenced``: the ATE so measured in 3D and horizontally in the truth's CRS (UTM).
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +34,14 @@ from groundmap.estimation.config import EstimationConfig
 from groundmap.eval.changes import score_changes
 from groundmap.eval.layers import manhole_edge_error
 from groundmap.eval.trajectory import Alignment, absolute_trajectory_error, relative_errors
+from groundmap.geo import (
+    GeodeticPoint,
+    Georeference,
+    crs_to_geodetic,
+    enu_to_geodetic,
+    geodetic_to_crs,
+    geodetic_to_enu,
+)
 from groundmap.geometry import FloatArray, OutOfRange, Trajectory, invert, transform_from_pose
 from groundmap.io.registry import open_recording
 from groundmap.io.tum import read_tum
@@ -50,6 +65,7 @@ class Truth:
         )
         self.geometry = MapGeometry.from_dict(self.meta["geometry"]) if "geometry" in self.meta else None
         self.materials = {int(k): str(v) for k, v in self.meta.get("materials", {}).items()}
+        self.georeference = _read_georeference(self.root / "georef.json")
         self.trajectory: Trajectory | None = None
         if poses_file.is_file():
             rows = np.loadtxt(poses_file, delimiter=",", skiprows=1, dtype=str, ndmin=2)
@@ -68,6 +84,84 @@ class Truth:
             return []
         lines = [ln.split(",") for ln in f.read_text(encoding="utf-8").splitlines()[1:] if ln.strip()]
         return [{"t_ns": int(a[0]), "x_m": float(a[1]), "y_m": float(a[2]), "from": a[3], "to": a[4]} for a in lines]
+
+
+def _read_georeference(path: Path) -> Georeference | None:
+    """A ``georeference`` mapping (run.json's, or a simulated truth's ``georef.json``), or None when absent."""
+    doc: Any = None
+    if path.is_file():
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as err:
+            raise RecordingError(f"not JSON ({err})", path) from err
+    if isinstance(doc, dict) and path.name == "run.json":
+        doc = doc.get("georeference")
+    if not isinstance(doc, dict):
+        return None
+    try:
+        o = doc["enu_origin"]
+        origin = GeodeticPoint(float(o["latitude_deg"]), float(o["longitude_deg"]), float(o["altitude_m"]))
+        return Georeference(origin, str(doc["crs"]), np.asarray(doc["enu_from_world"], dtype=np.float64))
+    except (KeyError, TypeError, ValueError) as err:
+        raise RecordingError(f"georeference: missing or malformed field ({err})", path) from err
+
+
+PointMap = Callable[[FloatArray], FloatArray]
+
+
+def _rigid(T: FloatArray) -> PointMap:
+    def apply(p: FloatArray) -> FloatArray:
+        out: FloatArray = p @ T[:3, :3].T + T[:3, 3]
+        return out
+
+    return apply
+
+
+def _georeferenced_maps(run: Georeference, truth: Georeference) -> tuple[PointMap, PointMap, PointMap]:
+    """(run world -> truth world, run CRS -> truth world, truth world -> run CRS): exact, through WGS84."""
+    Tr, Tt = np.asarray(run.enu_from_world), np.asarray(truth.enu_from_world)
+
+    def truth_world_from_lla(lla: FloatArray) -> FloatArray:
+        enu = geodetic_to_enu(truth.enu_origin, lla)
+        out: FloatArray = (enu - Tt[:3, 3]) @ Tt[:3, :3]
+        return out
+
+    def run_world_to_truth(p: FloatArray) -> FloatArray:
+        return truth_world_from_lla(enu_to_geodetic(run.enu_origin, p @ Tr[:3, :3].T + Tr[:3, 3]))
+
+    def run_crs_to_truth(p: FloatArray) -> FloatArray:
+        return truth_world_from_lla(crs_to_geodetic(run.crs, p))
+
+    def truth_to_run_crs(p: FloatArray) -> FloatArray:
+        return geodetic_to_crs(run.crs, enu_to_geodetic(truth.enu_origin, p @ Tt[:3, :3].T + Tt[:3, 3]))
+
+    return run_world_to_truth, run_crs_to_truth, truth_to_run_crs
+
+
+def _georeferenced_ate(
+    truth: Trajectory, est: Trajectory, run_world_to_truth: PointMap, crs: Georeference
+) -> dict[str, Any]:
+    """The fused trajectory against the truth with no alignment at all: 3D, and horizontally in the CRS."""
+    T, inside = truth.interpolate_with_mask(est.t_ns, OutOfRange.NAN)
+    if not inside.any():
+        return {}
+    p_truth = T[inside][:, :3, 3]
+    p_est = run_world_to_truth(est.world_from_body[inside][:, :3, 3])
+    d3 = np.linalg.norm(p_est - p_truth, axis=1)
+    Tt = np.asarray(crs.enu_from_world, dtype=np.float64)
+
+    def to_crs(p: FloatArray) -> FloatArray:
+        return geodetic_to_crs(crs.crs, enu_to_geodetic(crs.enu_origin, p @ Tt[:3, :3].T + Tt[:3, 3]))
+
+    dh = np.linalg.norm((to_crs(p_est) - to_crs(p_truth))[:, :2], axis=1)
+    return {
+        "crs": crs.crs,
+        "ate_rmse_m": float(np.sqrt(np.mean(d3**2))),
+        "ate_max_m": float(d3.max()),
+        "ate_horizontal_rmse_m": float(np.sqrt(np.mean(dh**2))),
+        "ate_horizontal_max_m": float(dh.max()),
+        "poses": int(d3.size),
+    }
 
 
 def _read_layer(path: Path) -> tuple[npt.NDArray[Any], MapGeometry]:
@@ -115,11 +209,21 @@ def evaluate_run(out_dir: str | Path, recording: str | Path, *, write: bool = Tr
     traj_file = out / "trajectory.tum"
     est: Trajectory | None = read_tum(traj_file) if traj_file.is_file() else None
     truth_from_run = np.eye(4)
+    run_geo = _read_georeference(out / "run.json")
+    maps = _georeferenced_maps(run_geo, truth.georeference) if run_geo and truth.georeference else None
     if est is not None and truth.trajectory is not None:
         truth_from_run = _truth_from_run(out, truth.trajectory, est)
         metrics["trajectory"] = {**_trajectory_metrics(truth.trajectory, est, truth_from_run), **_fallbacks(out)}
+        if maps is not None and truth.georeference is not None:
+            metrics["trajectory"]["georeferenced"] = _georeferenced_ate(
+                truth.trajectory, est, maps[0], truth.georeference
+            )
     span = (int(est.t_ns[0]), int(est.t_ns[-1])) if est is not None else None
-    metrics["layers"] = _layer_metrics(out, truth, truth_from_run, span) if truth.geometry is not None else {}
+    if maps is not None:  # layers in the run's CRS, placed on the truth through the geodesy
+        to_truth, to_layers = maps[1], maps[2]
+    else:
+        to_truth, to_layers = _rigid(truth_from_run), _rigid(invert(truth_from_run))
+    metrics["layers"] = _layer_metrics(out, truth, to_truth, to_layers, span) if truth.geometry is not None else {}
     metrics["changes"] = _change_metrics(out, truth, span)
     if write:
         write_json(out / "metrics.json", metrics)
@@ -234,8 +338,10 @@ def _lengths(truth: Trajectory, est: Trajectory) -> tuple[float, ...]:
 
 
 def _layer_metrics(
-    out: Path, truth: Truth, truth_from_run: FloatArray, span_ns: tuple[int, int] | None
+    out: Path, truth: Truth, to_truth: PointMap, to_layers: PointMap, span_ns: tuple[int, int] | None
 ) -> dict[str, Any]:
+    """Every layer's cells against the truth's rasters. ``to_truth`` takes (N, 3) points of the layers' frame (x,
+    y, the cell's elevation) to the truth's world, ``to_layers`` the truth's world to the layers' frame."""
     res: dict[str, Any] = {}
     layers_dir = out / "layers"
     geometry, tt = truth.geometry, truth.trajectory
@@ -245,7 +351,7 @@ def _layer_metrics(
     # The corridor the vehicle drove while the run's trajectory covers it (truth poses may extend beyond).
     sel = np.ones(len(tt), bool) if span_ns is None else (tt.t_ns >= span_ns[0]) & (tt.t_ns <= span_ns[1])
     path_truth = tt.world_from_body[sel] if sel.sum() > 1 else tt.world_from_body
-    path_run = (invert(truth_from_run) @ path_truth)[:, :2, 3]
+    path_run = to_layers(path_truth[:, :3, 3])[:, :2]
     elev_file = layers_dir / "elevation.tif"
     elev = _read_layer(elev_file)[0] if elev_file.is_file() else None
     for f in sorted(layers_dir.glob("*.tif")):
@@ -254,7 +360,7 @@ def _layer_metrics(
         X, Y = g.centres()
         z = elev if (elev is not None and elev.shape == data.shape[:2]) else np.zeros(g.shape)
         p = np.stack([X.ravel(), Y.ravel(), np.nan_to_num(z.ravel())], axis=1)
-        pt = p @ truth_from_run[:3, :3].T + truth_from_run[:3, 3]
+        pt = to_truth(p)
         has = np.isfinite(data) if data.ndim == 2 else np.any(data > 0, axis=-1)
         has = has.ravel()
         # Coverage of the corridor the vehicle drove (its width), on the layer's own grid.
