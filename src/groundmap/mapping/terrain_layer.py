@@ -34,7 +34,7 @@ _PALETTE = (
     (0, 114, 178),
     (213, 94, 0),
     (204, 121, 167),
-    (0, 0, 0),
+    (153, 153, 153),  # Okabe-Ito's black, lightened: black reads as "no data" on a map
 )
 TERRAIN_COLOURS: dict[int, tuple[int, int, int, int]] = {
     **{k: (*_PALETTE[k % len(_PALETTE)], 255) for k in range(NO_CLASS)},

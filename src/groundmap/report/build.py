@@ -10,7 +10,9 @@ import numpy as np
 import numpy.typing as npt
 
 from groundmap.estimation import FEATURE_NAMES
+from groundmap.mapping.catalog import LAYERS
 from groundmap.mapping.projection import MapProjection
+from groundmap.mapping.terrain_layer import TERRAIN_COLOURS
 from groundmap.odometry.health import FallbackReason, fallback_counts
 from groundmap.report.figures import (
     DEFAULT_CMAPS,
@@ -31,7 +33,11 @@ def layer_views(result: PipelineResult) -> list[LayerView]:
     views = []
     for name in sorted(result.layers, key=lambda n: LAYER_ORDER.index(n) if n in LAYER_ORDER else 99):
         arr, unit = result.layers[name]
-        if arr.ndim == 3 and arr.dtype != np.uint8:
+        if name in LAYERS and LAYERS[name].categorical:
+            # class indices drawn in the GeoTIFF's own colour table; NO_CLASS is (0, 0, 0): not drawn
+            lut = np.array([TERRAIN_COLOURS[k][:3] for k in range(256)], dtype=np.uint8)
+            arr = lut[np.asarray(arr, dtype=np.uint8)]
+        elif arr.ndim == 3 and arr.dtype != np.uint8:
             # Reflectance false colour: stretch each band to 0..255 for display (2-98 percentile).
             disp = np.zeros(arr.shape, dtype=np.uint8)
             for k in range(3):

@@ -243,6 +243,7 @@ def layers_figure(
                 axis.set_major_locator(MaxNLocator(4))
                 axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.0f}"))
             ax.tick_params(labelsize=7)
+            ax.tick_params(axis="x", labelrotation=30)  # six-digit eastings side by side overlap in a narrow panel
         _scale_and_north(ax, extent, crs is not None)
         ax.set_facecolor("#dddddd")
         ax.set_aspect("equal")
