@@ -96,10 +96,10 @@ def labelled_windows(
         TerrainFeatureConfig,
         fixed_windows,
         imu_rate_hz,
-        recording_speed,
+        recording_signals,
         window_features,
     )
-    from groundmap.io.folder import FolderRecording, folder_wheels
+    from groundmap.io.folder import FolderRecording
 
     cfg = TerrainFeatureConfig()
     stretches = read_labels(labels, recordings)
@@ -108,11 +108,10 @@ def labelled_windows(
     rate = 0.0
     for rec in recordings:
         fr = FolderRecording(rec, strict=False)
-        imu = fr.imu()
-        wheels = folder_wheels(fr)
+        signals = recording_signals(fr)
+        imu, wheels = fr.imu(), signals["wheels"]
         if imu is None and wheels is None:
             raise InputError(f"{rec}: has neither imu0/ nor wheels0/: nothing to classify")
-        speed_t, speed = recording_speed(fr) if wheels is None else (None, None)
         t_all = [a.t_ns for a in (imu, wheels) if a is not None]
         t0 = max(int(t[0]) for t in t_all)
         t1 = min(int(t[-1]) for t in t_all)
@@ -126,17 +125,7 @@ def labelled_windows(
         if not s_list:
             continue
         starts, ends = np.concatenate(s_list), np.concatenate(e_list)
-        x, nm = window_features(
-            starts,
-            ends,
-            imu_t_ns=None if imu is None else imu.t_ns,
-            gyro_radps=None if imu is None else imu.gyro_radps,
-            accel_mps2=None if imu is None else imu.accel_mps2,
-            wheels=wheels,
-            speed_t_ns=speed_t,
-            speed_mps=speed,
-            config=cfg,
-        )
+        x, nm = window_features(starts, ends, **signals, config=cfg)
         r = imu_rate_hz(imu.t_ns) if imu is not None else 100.0
         if names and (nm != names):
             raise InputError(f"{rec}: IMU rate {r:.1f} Hz gives other bands than the first recording's {rate:.1f} Hz")

@@ -660,19 +660,22 @@ def recording_speed(recording: Recording) -> tuple[IntArray | None, FloatArray |
     return np.asarray(odo.t_ns[1:], np.int64), speed
 
 
-def classify_recording_patches(table: PatchTable, model: TerrainModel, recording: Recording) -> PatchTable:
-    """:func:`classify_patches` with the recording's IMU, its wheels0/ stream (folder recordings) and, without
-    wheels, the speed of its external odometry."""
+def recording_signals(recording: Recording) -> dict[str, Any]:
+    """The keyword arguments of :func:`window_features` / :func:`classify_patches` a recording gives: its IMU,
+    its wheels0/ stream (folder recordings) and, without wheels, the speed of its external odometry."""
     imu = recording.imu()
     wheels = folder_wheels(recording) if isinstance(recording, FolderRecording) else None
     speed_t, speed = recording_speed(recording) if wheels is None else (None, None)
-    return classify_patches(
-        table,
-        model,
-        imu_t_ns=None if imu is None else imu.t_ns,
-        gyro_radps=None if imu is None else imu.gyro_radps,
-        accel_mps2=None if imu is None else imu.accel_mps2,
-        wheels=wheels,
-        speed_t_ns=speed_t,
-        speed_mps=speed,
-    )
+    return {
+        "imu_t_ns": None if imu is None else imu.t_ns,
+        "gyro_radps": None if imu is None else imu.gyro_radps,
+        "accel_mps2": None if imu is None else imu.accel_mps2,
+        "wheels": wheels,
+        "speed_t_ns": speed_t,
+        "speed_mps": speed,
+    }
+
+
+def classify_recording_patches(table: PatchTable, model: TerrainModel, recording: Recording) -> PatchTable:
+    """:func:`classify_patches` with :func:`recording_signals`."""
+    return classify_patches(table, model, **recording_signals(recording))
