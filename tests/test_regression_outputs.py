@@ -3,7 +3,10 @@
 The fixtures were made from main before the refactor of issue 14 (commit caa26df) and re-made once by issue 15,
 whose native matcher, odometry and VIS-NIR changes alter the outputs on purpose (docs/performance.md gives the
 accuracy before and after), and again by issue 18, whose carried tracks, back checks and gyro prior move the
-trajectory by 1-2 mm (demo) and 15 mm (tour) with the same changes detected (docs/odometry.md), with
+trajectory by 1-2 mm (demo) and 15 mm (tour) with the same changes detected (docs/odometry.md), and by issue
+20, whose coverage gate keeps partly seen patches out of the visual CUSUMs (the demo loses one early single-feature
+alarm; the tour's all/colour false alarm goes and thermal finds both changes) and whose terrain clusters add two
+layers and two patch columns, with
 ``python tests/regression_snapshot.py RUN_DIR tests/data/regression/NAME.npz``:
 
 - ``demo_seed7.npz``: ``groundmap demo`` (grass-to-paved, 14 s, demo profile, seed 7);
