@@ -64,6 +64,9 @@ MAX_CELLS = 100_000_000
 MAX_FIGURE_CELLS = 3000
 #: Layers weighted by the stereo points observed in the cell (made of those points).
 POINT_LAYERS = ("elevation", "rgb", "thermal")
+#: Layers whose values mean something only within their run: the terrain clusters of a run without a model are
+#: numbered by that run's own clustering (cluster 2 of one run is not cluster 2 of another), and their probability.
+PER_RUN_LAYERS = frozenset(n for n, info in LAYERS.items() if info.categorical) | {"terrain_probability"}
 #: Floor of a cell's elevation spread (m): stereo points of a flat cell may agree to far below the depth noise, and
 #: a zero spread would give that run all the weight.
 MIN_ELEVATION_STD_M = 0.001
@@ -499,7 +502,9 @@ def build_mosaic(
                 any_density |= obs[run.index] > 0
         layers["density"] = (np.where(any_density, density_sum, np.nan).astype(np.float32), units.get("density", ""))
         weighting["density"] = "sum of the runs' densities"
-    names = sorted({n for r in runs for n in r.layers} - {"density"}, key=_order)
+    names = sorted({n for r in runs for n in r.layers} - {"density"} - PER_RUN_LAYERS, key=_order)
+    if skipped := sorted({n for r in runs for n in r.layers} & PER_RUN_LAYERS):
+        notes.append(f"not mosaicked: {', '.join(skipped)} (each run's own unsupervised terrain clusters)")
     se = None
     spread_everywhere = True
     for name in names:
