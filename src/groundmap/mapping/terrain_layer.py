@@ -68,10 +68,12 @@ def cluster_terrain(features: npt.ArrayLike, max_k: int = 6, seed: int = 0) -> T
     if np.count_nonzero(rows) < 2:
         return none
     xr = x[rows]
-    with np.errstate(all="ignore"):
-        med = np.nanmedian(np.where(np.isfinite(xr), xr, np.nan), axis=0)
-    keep = np.isfinite(med)
-    xr = np.where(np.isfinite(xr), xr, med)[:, keep]
+    # features no patch has (a sensor the recording lacks) are dropped before the median: nanmedian of an all-NaN
+    # column warns on stderr, which a command line must not print
+    keep = np.any(np.isfinite(xr), axis=0)
+    xr = xr[:, keep]
+    med = np.nanmedian(np.where(np.isfinite(xr), xr, np.nan), axis=0)
+    xr = np.where(np.isfinite(xr), xr, med)
     sd = xr.std(axis=0)
     xr = (xr[:, sd > 0] - xr[:, sd > 0].mean(axis=0)) / sd[sd > 0]
     if xr.shape[1] == 0:
