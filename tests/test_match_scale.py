@@ -79,7 +79,7 @@ def test_match_scale_refused_on_the_command_line_with_one_line(sim_recording, tm
     res = subprocess.run([*cmd, "--set", "stereo.match_scale=2"], capture_output=True, text=True, check=False)
     assert res.returncode == 1 and res.stdout == ""
     assert res.stderr.strip().splitlines() == [
-        "groundmap: error: --set stereo.match_scale=2.stereo: stereo.match_scale: must be a number within (0, 1], "
+        "groundmap: error: --set stereo.match_scale=2: stereo.match_scale: must be a number within (0, 1], "
         "e.g. 0.5 (1 = full resolution), got 2.0"
     ]
     assert not (tmp_path / "o").exists()

@@ -14,17 +14,29 @@ The class layer is uint8 with ``NO_CLASS`` (255) where no patch was; :data:`TERR
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
-from sklearn.mixture import GaussianMixture
 
 from groundmap.errors import InputError
 from groundmap.mapping.grid import MapGeometry
 from groundmap.mapping.vibration_layer import _covered_cells, footprint_offsets_m
 
 NO_CLASS = 255
+
+
+def _gaussian_mixture() -> Any:
+    """scikit-learn's GaussianMixture, or None without the optional ``terrain`` extra: loaded when a run clusters
+    its patches, not when the pipeline is imported (scikit-learn pulls scipy.stats: ~1 s on every command)."""
+    try:
+        return importlib.import_module("sklearn.mixture").GaussianMixture
+    except ImportError:
+        return None
+
+
 #: Colour table of the class layer (class index -> RGBA), qualitative (Okabe-Ito, colour-blind safe), cycled.
 _PALETTE = (
     (230, 159, 0),
@@ -81,9 +93,12 @@ def cluster_terrain(features: npt.ArrayLike, max_k: int = 6, seed: int = 0) -> T
         return TerrainLabels(lab, np.where(rows, 1.0, np.nan), ("cluster 0",), {1: 0.0})
     n = xr.shape[0]
     bic: dict[int, float] = {}
-    models: dict[int, GaussianMixture] = {}
+    mixture = _gaussian_mixture()
+    if mixture is None:
+        return none
+    models: dict[int, Any] = {}
     for k in range(1, min(max_k, n) + 1):
-        gm = GaussianMixture(k, covariance_type="diag", reg_covar=1e-3, n_init=3, random_state=seed).fit(xr)
+        gm = mixture(k, covariance_type="diag", reg_covar=1e-3, n_init=3, random_state=seed).fit(xr)
         bic[k] = float(gm.bic(xr))
         models[k] = gm
     best = min(bic, key=lambda k: bic[k])
