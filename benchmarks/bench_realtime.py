@@ -255,17 +255,21 @@ def _one_run(rec: Path, out: Path, settings: list[str]) -> dict[str, Any]:
     }
 
 
+def _bench_recording(args: argparse.Namespace, tmp: Path) -> Path:
+    """``--recording``, or the simulated one of ``--profile/--duration-s/--seed`` (cached)."""
+    if args.recording is not None:
+        return Path(args.recording)
+    cache_root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_realtime"
+    cache_root.mkdir(parents=True, exist_ok=True)
+    return _recording(args.profile, args.duration_s, args.seed, cache_root, tmp)
+
+
 def _compare_scales(args: argparse.Namespace) -> int:
     """Each ``--match-scale`` in turn, ``--rounds`` times, on one recording (see the module docstring)."""
     tmp = Path(tempfile.mkdtemp(prefix="bench_realtime_"))
     runs: list[dict[str, Any]] = []
     try:
-        if args.recording is not None:
-            rec = args.recording
-        else:
-            cache_root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_realtime"
-            cache_root.mkdir(parents=True, exist_ok=True)
-            rec = _recording(args.profile, args.duration_s, args.seed, cache_root, tmp)
+        rec = _bench_recording(args, tmp)
         for r in range(max(1, args.rounds)):
             for scale in args.match_scale:
                 out = tmp / f"run_{r}_{scale:g}"
@@ -309,12 +313,7 @@ def _compare_against(args: argparse.Namespace) -> int:
     tmp = Path(tempfile.mkdtemp(prefix="bench_realtime_"))
     pairs: list[dict[str, Any]] = []
     try:
-        if args.recording is not None:
-            rec = args.recording
-        else:
-            cache_root = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "groundmap" / "bench_realtime"
-            cache_root.mkdir(parents=True, exist_ok=True)
-            rec = _recording(args.profile, args.duration_s, args.seed, cache_root, tmp)
+        rec = _bench_recording(args, tmp)
         for r in range(max(1, args.rounds)):
             pair: dict[str, Any] = {"round": r}
             for what, settings in (("default", []), ("against", list(args.against))):

@@ -119,15 +119,20 @@ class StreamIndex:
         return int(self.lines[row - 1]) if 1 <= row <= self.lines.size else row
 
 
-def _read_csv(path: Path, min_cols: int) -> tuple[npt.NDArray[np.int64], list[list[str]], npt.NDArray[np.int64]]:
-    """Read a EuRoC-style CSV: '#' header, comma separated, first column int64 ns. Returns stamps, the other
-    cells and each row's 1-based line number in the file."""
+def _data_csv_lines(path: Path) -> list[str]:
+    """A stream's data.csv as text lines; a missing or unreadable file is one RecordingError naming it."""
     if not path.is_file():
         raise RecordingError("data.csv is missing", path)
     try:
-        lines = path.read_text(encoding="utf-8").splitlines()
+        return path.read_text(encoding="utf-8").splitlines()
     except (OSError, UnicodeDecodeError) as err:
         raise RecordingError(f"cannot read ({err})", path) from err
+
+
+def _read_csv(path: Path, min_cols: int) -> tuple[npt.NDArray[np.int64], list[list[str]], npt.NDArray[np.int64]]:
+    """Read a EuRoC-style CSV: '#' header, comma separated, first column int64 ns. Returns stamps, the other
+    cells and each row's 1-based line number in the file."""
+    lines = _data_csv_lines(path)
     stamps: list[int] = []
     rows: list[list[str]] = []
     linenos: list[int] = []
@@ -230,12 +235,7 @@ def read_gnss_csv(path: Path) -> tuple[GnssTrack, npt.NDArray[np.int64], list[St
     no covariance): one counted ``skipped`` issue per reason, naming the first row's line. A fix of type ``none``
     may leave its position and covariance empty or NaN. Every row unusable: :class:`RecordingError` (the file is
     not in this format)."""
-    if not path.is_file():
-        raise RecordingError("data.csv is missing", path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except (OSError, UnicodeDecodeError) as err:
-        raise RecordingError(f"cannot read ({err})", path) from err
+    lines = _data_csv_lines(path)
     cols, header_line = _gnss_header(lines, path)
     full = GNSS_FULL_COLUMNS[0] in cols
     value_cols = [*GNSS_COLUMNS[1:7], *(GNSS_FULL_COLUMNS if full else ())]
