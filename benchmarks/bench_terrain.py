@@ -15,7 +15,10 @@ tuned). Then:
 2. Training on the whole set: CPU seconds (one thread: OMP_NUM_THREADS=1, set before scikit-learn loads).
 3. Inference on one core: features + predict_proba, CPU ms per window in one batch (a run's windows at once) and
    for one window at a time (the latency of a single call).
-4. MIXED (wheel data only, a label per row): a model on the wheel/motor columns only, trained on all five classes'
+4. The published protocol (for comparison with the published figures only): every run cut into 5 s blocks,
+   blocks shuffled into stratified folds (norlab-ulaval/BorealTC ``utils/preprocessing.partition_data``), so a
+   run's other blocks are in training; same features and classifier.
+5. MIXED (wheel data only, a label per row): a model on the wheel/motor columns only, trained on all five classes'
    runs, scored on MIXED's labelled windows (a run it never saw).
 
 Also, for reference (not the bar): the leave-runs-out accuracy of the wheel-only and the IMU-only columns.
@@ -51,6 +54,9 @@ from groundmap.estimation.terrain import (
 )
 from groundmap.io.borealtc import BOREALTC_CLASSES, list_runs, read_borealtc_mixed, read_borealtc_run
 
+#: The published BorealTC protocol's block (norlab-ulaval/BorealTC main.py ``PART_WINDOW = 5`` seconds).
+PARTITION_NS = 5_000_000_000
+
 DEFAULT_ROOT = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "imu_terrain" / "borealtc"
 
 
@@ -59,6 +65,7 @@ class DataSet:
     x: npt.NDArray[np.float64]
     y: npt.NDArray[np.str_]
     groups: npt.NDArray[np.str_]
+    partition: npt.NDArray[np.int64]  # index of the window's 5 s block of its run (the published protocol's unit)
     names: tuple[str, ...]
     feature_cpu_s: float
     duration_s: float
@@ -66,7 +73,7 @@ class DataSet:
 
 
 def load(root: Path, runs_per_class: int | None, config: TerrainFeatureConfig) -> DataSet:
-    xs, ys, gs = [], [], []
+    xs, ys, gs, parts = [], [], [], []
     names: tuple[str, ...] = ()
     cpu = 0.0
     dur = 0.0
@@ -80,11 +87,8 @@ def load(root: Path, runs_per_class: int | None, config: TerrainFeatureConfig) -
         for i in idx:
             run = read_borealtc_run(root, cls, i)
             t0 = time.process_time()
-            s, e = fixed_windows(
-                max(int(run.imu.t_ns[0]), int(run.wheel_t_ns[0])),
-                min(int(run.imu.t_ns[-1]), int(run.wheel_t_ns[-1])),
-                config,
-            )
+            start_ns = max(int(run.imu.t_ns[0]), int(run.wheel_t_ns[0]))
+            s, e = fixed_windows(start_ns, min(int(run.imu.t_ns[-1]), int(run.wheel_t_ns[-1])), config)
             x, names = window_features(
                 s,
                 e,
@@ -99,8 +103,13 @@ def load(root: Path, runs_per_class: int | None, config: TerrainFeatureConfig) -
             xs.append(x)
             ys += [cls] * s.size
             gs += [f"{cls}/{i}"] * s.size
+            # A window belongs to the block holding its start; one that reaches into the next block is marked -1
+            # (the published protocol cuts windows inside blocks only).
+            first = (s - start_ns) // PARTITION_NS
+            last = (e - 1 - start_ns) // PARTITION_NS
+            parts.append(np.where(first == last, first, -1))
             n_runs += 1
-    return DataSet(np.concatenate(xs), np.asarray(ys), np.asarray(gs), names, cpu, dur, n_runs)
+    return DataSet(np.concatenate(xs), np.asarray(ys), np.asarray(gs), np.concatenate(parts), names, cpu, dur, n_runs)
 
 
 def columns(names: tuple[str, ...], kind: str) -> npt.NDArray[np.bool_]:
@@ -184,6 +193,23 @@ def smoothed_accuracy(cv: CrossValidation, groups: npt.NDArray[np.str_], k: int)
     return float(np.mean(pred == cv.y_true))
 
 
+def published_protocol(ds: DataSet, folds: int) -> dict[str, float]:
+    """The protocol of the published BorealTC figures (93.96 % CNN): every run cut into 5 s blocks, the blocks
+    shuffled into stratified folds, so a test block's neighbours in time, of the same run, are in training.
+    Here: the same features and classifier, the windows lying inside one block, grouped by block. For comparison
+    with the published figure only; leave-runs-out (above) is what a new field asks of a model."""
+    keep = ds.partition >= 0
+    blocks = np.char.add(np.char.add(ds.groups[keep], "#"), ds.partition[keep].astype(str))
+    cv = cross_validate_by_run(ds.x[keep], ds.y[keep], blocks, n_splits=folds, permutation_repeats=0)
+    print(
+        f"published protocol (5 s blocks of every run in shuffled stratified folds; a run's other blocks are in "
+        f"training): {int(keep.sum())} windows in {len(set(blocks.tolist()))} blocks, accuracy "
+        f"{100 * cv.accuracy:.2f} %, macro F1 {cv.macro_f1:.3f}; recall "
+        + ", ".join(f"{c} {r:.3f}" for c, r in zip(cv.classes, cv.recall, strict=True))
+    )
+    return {"accuracy": cv.accuracy, "macro_f1": cv.macro_f1, "windows": int(keep.sum())}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--root", type=Path, default=DEFAULT_ROOT, help="BorealTC data folder (ASPHALT/, ...).")
@@ -191,6 +217,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--repeats", type=int, default=3, help="Permutation-importance repeats per fold.")
     ap.add_argument("--no-ablation", action="store_true", help="Skip the wheel-only / IMU-only CV.")
+    ap.add_argument(
+        "--no-published",
+        action="store_true",
+        help="Skip the published protocol's CV (5 s blocks of every run in shuffled stratified folds).",
+    )
     ap.add_argument("--json", type=Path, default=None, help="Write the figures here.")
     args = ap.parse_args(argv)
     cfg = TerrainFeatureConfig()
@@ -244,6 +275,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(f"{kind}-only columns ({int(m.sum())}): accuracy {100 * part.accuracy:.2f} %, F1 {part.macro_f1:.3f}")
             out[f"cv_{kind}_only"] = {"accuracy": part.accuracy, "macro_f1": part.macro_f1}
+    if not args.no_published:
+        out["cv_published_protocol"] = published_protocol(ds, args.folds)
     mixed = mixed_score(ds, args.root, cfg)
     if mixed is not None:
         print(f"MIXED (wheel-only model trained on the five classes): {mixed}")

@@ -100,6 +100,30 @@ def test_leave_runs_out_cv_tests_every_run_once_and_separates_distinct_spectra()
     assert top.startswith("az_"), top
 
 
+def test_runs_without_a_wheel_stream_train_and_predict() -> None:
+    # Every wheel column NaN (an IMU-only rover): scikit-learn's binning alone fails on an all-NaN column.
+    x, ys, gs, names = _synthetic_runs(2)
+    wheel = np.array([n.startswith(("cur_", "speed_", "current_", "yaw_rate_", "slip_")) for n in names])
+    assert wheel.sum() == 10
+    x[:, wheel] = np.nan
+    cv = cross_validate_by_run(x, ys, gs, n_splits=2, permutation_repeats=0)
+    assert cv.accuracy > 0.9
+    model = train(x, ys, names)
+    pred, prob = model.predict(x)
+    assert np.mean(pred == np.asarray(ys)) > 0.9 and np.isfinite(prob).all()
+
+
+def test_third_octave_bands_keep_the_octave_edges() -> None:
+    third = octave_bands(100.0, 1.0, 3)
+    assert len(third) == 17 and third[0][0] == 1.0 and third[-1][1] == 50.0
+    edges = {round(lo, 9) for lo, _ in third}
+    assert {1.0, 2.0, 4.0, 8.0, 16.0, 32.0} <= edges
+    # A name per band and channel; bands finer than the spectrum's 1.56 Hz bins come out NaN, not log10(0).
+    cfg = TerrainFeatureConfig(bands_per_octave=3)
+    names = feature_names(100.0, cfg)
+    assert sum(n.startswith("az_b") and not n.endswith("per_v2") for n in names) == 17
+
+
 def test_model_file_round_trips_and_refuses_untrusted_types(tmp_path: Path) -> None:
     x, ys, _, names = _synthetic_runs(2)
     model = train(x, ys, names, config=TerrainFeatureConfig())
@@ -178,10 +202,10 @@ def test_benchmark_runs_on_two_runs_per_class_of_the_whole_set(capsys: pytest.Ca
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import bench_terrain
 
-    args = ["--root", str(SHARED), "--runs-per-class", "2", "--repeats", "1", "--no-ablation"]
+    args = ["--root", str(SHARED), "--runs-per-class", "2", "--repeats", "1", "--no-ablation", "--folds", "3"]
     assert bench_terrain.main(args) == 0
     out = capsys.readouterr().out
-    assert "10 runs" in out and "5 classes" in out and "MIXED" in out
+    assert "10 runs" in out and "5 classes" in out and "MIXED" in out and "published protocol" in out
 
 
 def test_patches_get_the_posterior_of_the_window_that_ends_with_them() -> None:

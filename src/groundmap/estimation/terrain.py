@@ -96,7 +96,8 @@ class TerrainFeatureConfig:
     """How intervals are cut and described (docs/estimation.md).
 
     window_s / hop_s: fixed windows for training and evaluation (1.7 s, 50 % overlap).
-    f_low_hz: lowest octave band edge. min_speed_mps: below it the speed-normalised powers are NaN.
+    f_low_hz: lowest band edge. bands_per_octave: 1 octave bands, 3 third-octaves (measured no better at 100 Hz).
+    min_speed_mps: below it the speed-normalised powers are NaN.
     track_m: wheel track for the wheels' yaw rate (BorealTC Husky 0.555 m).
     min_imu_fraction: an interval with fewer IMU segments than this fraction of a full window's gets NaN powers.
     """
@@ -104,6 +105,7 @@ class TerrainFeatureConfig:
     window_s: float = 1.7
     hop_s: float = 0.85
     f_low_hz: float = 1.0
+    bands_per_octave: int = 1
     min_speed_mps: float = 0.05
     track_m: float = 0.555
     min_imu_fraction: float = 0.5
@@ -114,17 +116,20 @@ class TerrainFeatureConfig:
                 f"terrain features: window_s, hop_s, f_low_hz and track_m must be > 0, got {self.window_s}, "
                 f"{self.hop_s}, {self.f_low_hz}, {self.track_m}"
             )
+        if self.bands_per_octave < 1:
+            raise InputError(f"terrain features: bands_per_octave must be >= 1, got {self.bands_per_octave}")
 
     def to_dict(self) -> dict[str, float]:
-        return {k: float(getattr(self, k)) for k in self.__dataclass_fields__}
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
 
-def octave_bands(fs_hz: float, f_low_hz: float = 1.0) -> list[tuple[float, float]]:
-    """Octave bands ``[f_low 2^k, f_low 2^(k+1))`` up to Nyquist; the last band ends at Nyquist."""
+def octave_bands(fs_hz: float, f_low_hz: float = 1.0, per_octave: int = 1) -> list[tuple[float, float]]:
+    """Bands ``[f_low 2^(k/n), f_low 2^((k+1)/n))`` (n per octave: 1 octaves, 3 third-octaves) up to Nyquist; the
+    last band ends at Nyquist."""
     nyq = fs_hz / 2.0
     edges = [f_low_hz]
-    while edges[-1] * 2.0 < nyq:
-        edges.append(edges[-1] * 2.0)
+    while f_low_hz * 2.0 ** (len(edges) / per_octave) < nyq:
+        edges.append(f_low_hz * 2.0 ** (len(edges) / per_octave))
     edges.append(nyq)
     return list(itertools.pairwise(edges))
 
@@ -136,13 +141,13 @@ def welch_nperseg(fs_hz: float, window_s: float) -> int:
 
 
 def _band_label(lo: float, hi: float) -> str:
-    return f"b{lo:g}_{hi:g}".replace(".", "p")
+    return f"b{lo:.3g}_{hi:.3g}".replace(".", "p")
 
 
 def feature_names(fs_hz: float, config: TerrainFeatureConfig | None = None) -> tuple[str, ...]:
     """Column names of :func:`window_features` for an IMU sampled at ``fs_hz``."""
     cfg = config or TerrainFeatureConfig()
-    bands = [_band_label(lo, hi) for lo, hi in octave_bands(fs_hz, cfg.f_low_hz)]
+    bands = [_band_label(lo, hi) for lo, hi in octave_bands(fs_hz, cfg.f_low_hz, cfg.bands_per_octave)]
     raw = [f"{c}_{b}" for c in IMU_CHANNELS for b in bands]
     stats = [f"{c}_{m}" for c in IMU_CHANNELS for m in STAT_FEATURES]
     corr = [f"corr_{a}_{b}" for a, b in CORR_PAIRS]
@@ -206,7 +211,7 @@ def imu_band_powers(
     nper = welch_nperseg(fs, cfg.window_s)
     s = np.asarray(start_ns, dtype=np.int64)
     e = np.asarray(end_ns, dtype=np.int64)
-    bands = octave_bands(fs, cfg.f_low_hz)
+    bands = octave_bands(fs, cfg.f_low_hz, cfg.bands_per_octave)
     out = np.full((s.size, len(IMU_CHANNELS) * len(bands)), np.nan)
     if t.size < nper or s.size == 0:
         return out, fs
@@ -340,7 +345,7 @@ def window_features(
         gz = attitude[:, 5]
     else:
         fs = float(imu_rate or 100.0)
-        powers = np.full((s.size, n_ch * len(octave_bands(fs, cfg.f_low_hz))), np.nan)
+        powers = np.full((s.size, n_ch * len(octave_bands(fs, cfg.f_low_hz, cfg.bands_per_octave))), np.nan)
         stats = np.full((s.size, n_ch * len(STAT_FEATURES)), np.nan)
         corr = np.full((s.size, len(CORR_PAIRS)), np.nan)
         attitude = np.full((s.size, len(ATTITUDE_FEATURES)), np.nan)
@@ -455,7 +460,9 @@ def load_model(path: str | Path) -> TerrainModel:
         raise InputError(f"{p}: not a groundmap terrain model (no {', '.join(missing)})")
     if not isinstance(doc["estimator"], HistGradientBoostingClassifier):
         raise InputError(f"{p}: the model is a {type(doc['estimator']).__name__}, not a HistGradientBoostingClassifier")
-    cfg = TerrainFeatureConfig(**{k: float(v) for k, v in doc["config"].items()})
+    # Every field is a float but bands_per_octave; a model file from before that field has octaves.
+    values: dict[str, Any] = {k: int(v) if k == "bands_per_octave" else float(v) for k, v in doc["config"].items()}
+    cfg = TerrainFeatureConfig(**values)
     return TerrainModel(
         doc["estimator"],
         tuple(doc["classes"]),
@@ -470,6 +477,18 @@ def load_model(path: str | Path) -> TerrainModel:
 def _estimator(params: dict[str, Any] | None) -> Any:
 
     return HistGradientBoostingClassifier(**{**DEFAULT_HGB_PARAMS, **(params or {})})
+
+
+def _fit(est: Any, a: FloatArray, y: npt.NDArray[np.str_]) -> None:
+    """Fit with columns that hold no finite value in ``a`` set to 0: scikit-learn's binning fails on an all-NaN
+    column (1.9: "window shape cannot be larger than input array shape"), which is every wheel column of runs
+    without a wheel stream, or a band finer than the spectrum's bins. A constant column is never split on, so the
+    model ignores it, and at prediction its values (finite or not) change nothing."""
+    empty = ~np.isfinite(a).any(axis=0)
+    if empty.any():
+        a = a.copy()
+        a[:, empty] = 0.0
+    est.fit(a, y)
 
 
 def train(
@@ -491,7 +510,7 @@ def train(
         raise InputError(f"terrain train: need at least 2 classes, got {list(classes)}")
     est = _estimator(params)
     t0 = time.process_time()
-    est.fit(a, y)
+    _fit(est, a, y)
     dt = time.process_time() - t0
     if tuple(str(c) for c in est.classes_) != classes:
         raise RuntimeError("classifier classes out of order")
@@ -588,7 +607,7 @@ def cross_validate_by_run(
     for i, (tr, te) in enumerate(StratifiedGroupKFold(n_splits=k, shuffle=True, random_state=seed).split(a, y, g)):
         est = _estimator(params)
         t0 = time.process_time()
-        est.fit(a[tr], y[tr])
+        _fit(est, a[tr], y[tr])
         cpu.append(time.process_time() - t0)
         cols = [list(est.classes_).index(c) if c in est.classes_ else -1 for c in classes]
         p = est.predict_proba(a[te])
