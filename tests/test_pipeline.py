@@ -265,3 +265,21 @@ def test_a_rig_for_other_image_sizes_stops_the_run_with_the_cause(sim_recording,
     err = capsys.readouterr().err
     assert "left image is 640x480, the rig says 1280x960" in err and "is this the recording's rig" in err
     assert "Traceback" not in err and len(err.strip().splitlines()) <= 3
+
+
+def test_the_field_laptop_preset_halves_the_stereo_work_and_still_places_every_vis_nir_line(
+    sim_run, sim_recording, tmp_path
+):
+    from groundmap.presets import preset
+
+    doc = run_recording(sim_recording, tmp_path / "field", progress=False, config=preset("field-laptop"))
+    full = json.loads((sim_run / "run.json").read_text(encoding="utf-8"))
+    stages = {s["name"]: s for s in doc["stages"]}
+    stages_full = {s["name"]: s for s in full["stages"]}
+    assert stages["stereo"]["count"] == (stages_full["stereo"]["count"] + 1) // 2
+    assert stages["visnir"]["count"] >= stages_full["visnir"]["count"]
+    # Frames 267 ms apart: the 140 ms tolerance reaches every line between two of them (at 100 ms, a quarter
+    # of the lines would be lost); only lines after the last pair may be left.
+    lost = sum(w["count"] for w in doc["warning_records"] if w["code"] == "visnir.lines_unmatched")
+    assert lost <= 0.05 * stages["visnir"]["count"], lost
+    assert doc["patches"] >= 1

@@ -24,6 +24,18 @@ PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
         "runs: docs/estimation.md)",
         {},
     ),
+    "field-laptop": (
+        "a 2-core laptop in the field, 2.3x less CPU than the defaults at the paper profile: every second stereo pair (3.75 Hz at the paper's 7.5), matched "
+        "at half resolution, 2-frame patches (the same 0.53 s of driving as 4 frames at 7.5 Hz), VIS-NIR lines "
+        "placed with a frame up to 140 ms away (so every line still is); accuracy within 8 % of the defaults, "
+        "change delays within 2 s (docs/performance.md \"The field-laptop preset\")",
+        {
+            "run": {"stereo_every": 2},
+            "stereo": {"match_scale": 0.5},
+            "estimation": {"patch": {"frames_per_patch": 2}},
+            "fusion": {"visnir_tolerance_ms": 140.0},
+        },
+    ),
     "textbook-cusum": (
         "CUSUM k 0.5, h 5, reference 10 (the textbook values; on IMU + odometry runs 6 reference "
         "patches of correlated noise give too small a sigma: docs/estimation.md)",

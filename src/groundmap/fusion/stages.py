@@ -279,7 +279,7 @@ class VisNirStage:
                 RunWarning(
                     f"VIS-NIR: {unmatched} of {self.n_lines} lines are {where}",
                     "visnir.lines_unmatched",
-                    hint="fusion.visnir_tolerance_ns sets how far from its stereo pair a line may be",
+                    hint="fusion.visnir_tolerance_ms sets how far from its stereo pair a line may be",
                     counted="VIS-NIR lines",
                     summary=f"are {where}",
                     n=unmatched,
