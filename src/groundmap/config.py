@@ -18,6 +18,7 @@ from typing import Any, TypeVar
 import yaml
 
 from groundmap.errors import ConfigError
+from groundmap.yamlio import load_yaml
 
 T = TypeVar("T")
 
@@ -122,6 +123,6 @@ def read_yaml(path: Path) -> Any:
     if not path.is_file():
         raise ConfigError(f"{path}: configuration file does not exist")
     try:
-        return yaml.safe_load(path.read_text(encoding="utf-8"))
+        return load_yaml(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
         raise ConfigError(f"{path}: cannot read configuration ({err})") from err

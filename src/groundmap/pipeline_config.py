@@ -23,6 +23,7 @@ from groundmap.mapping.config import MapConfig
 from groundmap.odometry.gnss import GnssConfig
 from groundmap.odometry.stereo import OdometryConfig
 from groundmap.stereo.config import AUTO, StereoConfig
+from groundmap.yamlio import load_yaml
 
 #: The stereo stage of a run: the native ground-band matcher (docs/stereo.md "Native SGM": 4x less CPU than
 #: OpenCV SGBM_3WAY at 1600x1200 with ground and obstacle bad-2 no worse). ``stereo.backend: opencv-sgbm`` with
@@ -144,7 +145,7 @@ def parse_assignment(text: str) -> dict[str, Any]:
     if not sep or not key.strip():
         raise ConfigError(f"--set {text!r}: expected SECTION.KEY=VALUE, e.g. estimation.patch.frames_per_patch=2")
     try:
-        parsed = yaml.safe_load(value)
+        parsed = load_yaml(value)
     except yaml.YAMLError as err:
         raise ConfigError(f"--set {text!r}: the value is not valid YAML ({err})") from err
     out: dict[str, Any] = {}

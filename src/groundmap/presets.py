@@ -25,10 +25,11 @@ PRESETS: dict[str, tuple[str, dict[str, Any]]] = {
         {},
     ),
     "field-laptop": (
-        "a 2-core laptop in the field, 2.3x less CPU than the defaults at the paper profile: every second stereo pair (3.75 Hz at the paper's 7.5), matched "
+        "a 2-core laptop in the field, 2.3x less CPU than the defaults at the paper profile: every second stereo "
+        "pair (3.75 Hz at the paper's 7.5), matched "
         "at half resolution, 2-frame patches (the same 0.53 s of driving as 4 frames at 7.5 Hz), VIS-NIR lines "
         "placed with a frame up to 140 ms away (so every line still is); accuracy within 8 % of the defaults, "
-        "change delays within 2 s (docs/performance.md \"The field-laptop preset\")",
+        'change delays within 2 s (docs/performance.md "The field-laptop preset")',
         {
             "run": {"stereo_every": 2},
             "stereo": {"match_scale": 0.5},

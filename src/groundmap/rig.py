@@ -39,6 +39,7 @@ from groundmap.schema import (
     numbers,
 )
 from groundmap.types import FloatArray, Sensor
+from groundmap.yamlio import load_yaml
 
 # Sensor is defined in groundmap.types and re-exported here while modules still import it from here.
 __all__ = [
@@ -613,7 +614,7 @@ class Rig:
         if "%YAML:1.0" in text.splitlines()[0:1] or path.suffix == ".xml":
             return cls.from_opencv(path)
         try:
-            data = yaml.safe_load(text)
+            data = load_yaml(text)
         except yaml.YAMLError as err:
             raise RigError(f"{path}: not valid YAML ({_yaml_where(err)})") from err
         if isinstance(data, dict) and "cam0" in data and "groundmap_rig" not in data:
@@ -640,7 +641,7 @@ class Rig:
         """
         path = Path(path)
         try:
-            data = yaml.safe_load(_read_text(path))
+            data = load_yaml(_read_text(path))
         except yaml.YAMLError as err:
             raise RigError(f"{path}: not valid YAML ({_yaml_where(err)})") from err
         if not isinstance(data, dict) or "cam0" not in data or "cam1" not in data:

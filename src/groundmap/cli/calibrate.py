@@ -469,9 +469,10 @@ def _board_poses(path: Path, names: list[str]) -> list[Any]:
     from scipy.spatial.transform import Rotation
 
     from groundmap.errors import InputError
+    from groundmap.yamlio import load_yaml
 
     try:
-        d = yaml.safe_load(path.read_text(encoding="utf-8"))
+        d = load_yaml(path.read_text(encoding="utf-8"))
     except (OSError, yaml.YAMLError) as err:
         raise InputError(f"{path}: cannot read the board poses ({err})") from err
 

@@ -73,13 +73,14 @@ def stereo(
     from groundmap.io.images import read_image
     from groundmap.rig import Rig
     from groundmap.stereo import StereoConfig, StereoProcessor
+    from groundmap.yamlio import load_yaml
 
     if (rig is None) == (not rectified):
         raise InputError("give either --rig RIG.yaml or --rectified --focal-px F --baseline-m B (not both)")
     base: dict[str, Any] = {}
     if config is not None:
         try:
-            loaded = yaml.safe_load(config.read_text(encoding="utf-8")) or {}
+            loaded = load_yaml(config.read_text(encoding="utf-8")) or {}
         except (OSError, yaml.YAMLError) as err:
             raise ConfigError(f"{config}: cannot read the stereo configuration ({err})") from err
         base = loaded.get("stereo", loaded) if isinstance(loaded, dict) else loaded

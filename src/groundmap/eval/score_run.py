@@ -22,7 +22,6 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import rasterio
-import yaml
 from rich.console import Console
 from rich.table import Table
 from scipy import ndimage
@@ -47,6 +46,7 @@ from groundmap.io.registry import open_recording
 from groundmap.io.tum import read_tum
 from groundmap.io.writers import write_json
 from groundmap.mapping.grid import MapGeometry
+from groundmap.yamlio import load_yaml
 
 LAYER_TRUTH = {"elevation": "elevation_m", "thermal": "temperature_degc", "ndvi": "ndvi"}
 
@@ -60,9 +60,7 @@ class Truth:
             raise RecordingError("no truth/ folder: evaluation needs a simulated recording", Path(recording))
         # A simulated run has every part; imported real data (e.g. BorealTC) may have only changes.csv.
         map_file, poses_file = self.root / "map.yaml", self.root / "poses.csv"
-        self.meta: dict[str, Any] = (
-            yaml.safe_load(map_file.read_text(encoding="utf-8")) or {} if map_file.is_file() else {}
-        )
+        self.meta: dict[str, Any] = load_yaml(map_file.read_text(encoding="utf-8")) or {} if map_file.is_file() else {}
         self.geometry = MapGeometry.from_dict(self.meta["geometry"]) if "geometry" in self.meta else None
         self.materials = {int(k): str(v) for k, v in self.meta.get("materials", {}).items()}
         self.georeference = _read_georeference(self.root / "georef.json")

@@ -14,11 +14,11 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 import rasterio
-import yaml
 
 from groundmap.errors import InputError
 from groundmap.geo import GeodeticPoint, crs_to_geodetic, geodetic_to_enu
 from groundmap.mapping.grid import MapGeometry
+from groundmap.yamlio import load_yaml
 
 
 def zone_truth(zones_tif: Path, recording: Path) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.int64]]:
@@ -28,7 +28,7 @@ def zone_truth(zones_tif: Path, recording: Path) -> tuple[npt.NDArray[np.uint8],
     if not soils_path.exists():
         raise InputError(f"{soils_path}: no true soils (only the two-soils scenario writes them)")
     geo = json.loads((truth / "georef.json").read_text())
-    grid = MapGeometry.from_dict(yaml.safe_load((truth / "map.yaml").read_text())["geometry"])
+    grid = MapGeometry.from_dict(load_yaml((truth / "map.yaml").read_text())["geometry"])
     soils = np.load(soils_path)
     with rasterio.open(zones_tif) as ds:
         z, t, crs = ds.read(1), ds.transform, ds.crs.to_string()

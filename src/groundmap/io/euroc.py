@@ -41,6 +41,7 @@ from groundmap.geometry import check_transform, invert
 from groundmap.rig import CameraModel, CameraModelName, GnssMount, ImuMount, Rig, StereoRig
 from groundmap.schema import Field, FieldError, any_value, check_mapping, choice, integer, number, numbers
 from groundmap.types import FloatArray
+from groundmap.yamlio import load_yaml
 
 __all__ = [
     "CALIBRATION_KEYS",
@@ -138,7 +139,7 @@ def read_sensor_yaml(path: Path) -> dict[str, Any]:
     except (OSError, UnicodeDecodeError) as err:
         raise RigError(f"{path}: cannot read ({err})") from err
     try:
-        data = yaml.safe_load(text)
+        data = load_yaml(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         problem = getattr(err, "problem", None) or "syntax error"

@@ -69,6 +69,7 @@ from groundmap.types import (
     ThermalFrame,
     VisNirLine,
 )
+from groundmap.yamlio import load_yaml
 
 # spectral logs a header field it cannot parse ('spectral:WARNING: Unable to parse "wavelength" field') straight
 # onto the terminal; groundmap checks those fields itself and says what is wrong in one line.
@@ -650,7 +651,7 @@ def _nominal_rate(folder: Path) -> float | None:
     if not f.is_file():
         return None
     try:
-        d = yaml.safe_load(f.read_text(encoding="utf-8"))
+        d = load_yaml(f.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, yaml.YAMLError):
         return None
     rate = d.get("rate_hz") if isinstance(d, dict) else None

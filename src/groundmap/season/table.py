@@ -38,6 +38,7 @@ from groundmap.geo import GeodeticPoint, Georeference
 from groundmap.io.writers import write_json
 from groundmap.mapping.projection import MapProjection
 from groundmap.season.fields import SeasonRun
+from groundmap.yamlio import load_yaml
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -76,7 +77,7 @@ def patch_centres(run: SeasonRun, xyz_world_m: FloatArray) -> tuple[FloatArray, 
         return MapProjection(g).points(xyz_world_m), g.crs
     cfg_path = run.path / "config.yaml"
     try:
-        cfg = yaml.safe_load(cfg_path.read_text(encoding="utf-8")) or {}
+        cfg = load_yaml(cfg_path.read_text(encoding="utf-8")) or {}
         origin = cfg["map"]["origin"]
         e0, n0, h = float(origin["easting_m"]), float(origin["northing_m"]), np.radians(float(origin["heading_deg"]))
         crs = str(origin["crs"])

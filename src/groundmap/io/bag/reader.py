@@ -105,6 +105,7 @@ from groundmap.types import (
     ThermalFrame,
     VisNirLine,
 )
+from groundmap.yamlio import load_yaml
 
 if TYPE_CHECKING:
     from rosbags.interfaces import Connection
@@ -579,7 +580,7 @@ class BagRecording:
 
     def _read_meta(self, msg: Any) -> None:
         try:
-            doc = yaml.safe_load(str(msg.data))
+            doc = load_yaml(str(msg.data))
         except yaml.YAMLError:
             return
         if isinstance(doc, dict) and doc.get("groundmap_meta") == 1:
