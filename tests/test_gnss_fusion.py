@@ -314,6 +314,7 @@ def test_a_recording_with_gnss_gets_a_georeference_and_its_fused_trajectory(sim_
     assert rigid.trajectory is not None and rigid.georeference is not None and rigid.gnss is not None
     assert rigid.gnss["georeference"].startswith("rigid") and rigid.gnss["fixes"]["used"] == 0
     assert np.allclose(rigid.trajectory.world_from_body, plain.trajectory.world_from_body, atol=1e-9)
+    assert rigid.trajectory_source.endswith("rigid fit to the GNSS fixes")
     est = np.einsum("ij,njk->nik", rigid.georeference.enu_from_world, rigid.trajectory.world_from_body)[:, :3, 3]
     err = est - EnuFrame(rigid.georeference.enu_origin).enu(g[:, 0], g[:, 1], g[:, 2])
     assert _rms(err) < 0.05  # the odometry's shape over 2 s, placed by 2 cm fixes

@@ -584,6 +584,8 @@ class Pipeline:
         if self.gnss is not None and self.gnss.aligned and self._poses:
             # the fused poses the frames were mapped with (the odometry's before the alignment)
             fused = Trajectory(np.asarray([t for t, _ in self._poses], np.int64), np.stack([T for _, T in self._poses]))
+            if self.gnss.rigid is not None:  # no fix was fine enough for the filter: the odometry's own shape
+                return fused, "stereo visual odometry, placed on the Earth by a rigid fit to the GNSS fixes"
             return fused, "stereo visual odometry fused with GNSS"
         if self.odometry is not None and self._poses:
             vo = self.odometry.result()
