@@ -8,6 +8,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import pyogrio
 import pytest
@@ -19,7 +20,7 @@ from conftest import load_benchmark
 from groundmap.cli import zones as zones_cli
 from groundmap.cli.main import app, main
 from groundmap.eval.zones import fraction_right, zone_truth
-from groundmap.prescription.zones import merge_small_pieces, zones_from_folder
+from groundmap.prescription.zones import PALETTE, merge_small_pieces, preview_png, zones_from_folder
 
 pytestmark = pytest.mark.slow
 
@@ -185,3 +186,13 @@ def test_zones_benchmark_sweeps_on_the_field(field):
     rows = mod.sweep(rec, run, settings=[(0.5, 0.5)])
     assert [r["given"] for r in rows] == [1.0, 0.0] and rows[0]["zones"] == 2
     assert 0.9 <= rows[0]["right"] <= 1.0
+
+
+def test_the_preview_names_each_zone_with_its_colour_below_the_map() -> None:
+    z = np.zeros((200, 300), np.uint8)
+    z[:, :100], z[:, 100:250], z[50:80, 260:290] = 1, 2, 3
+    png = cv2.imdecode(np.frombuffer(preview_png(z, 0.5), np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
+    strip = png[-22:]  # the swatch row under the legend strip
+    for k in (1, 2, 3):
+        assert (strip == np.asarray(PALETTE[k - 1], np.uint8)).all(axis=-1).sum() >= 14 * 14, k
+    assert not (strip == np.asarray(PALETTE[3], np.uint8)).all(axis=-1).any()  # no swatch for a zone not there

@@ -467,14 +467,21 @@ def write_zones_tif(path: Path, zones: npt.NDArray[np.uint8], layers: FieldLayer
 
 
 def preview_png(zones: npt.NDArray[np.uint8], cell_m: float) -> bytes:
-    """ZONES.png: the zones in ZONES.tif's colours, north up, no zone grey, with a scale bar."""
+    """ZONES.png: the zones in ZONES.tif's colours, north up, no zone grey, with a scale bar and a swatch per zone
+    (its share of the zoned cells)."""
     step = max(1, math.ceil(max(zones.shape) / 1500))
     z = zones[::step, ::step]
     lut = np.zeros((256, 3), dtype=np.uint8)  # 0 (no zone) stays black: layer_image_png draws it grey
     for i in range(1, 256):
         lut[i] = PALETTE[(i - 1) % len(PALETTE)]
-    view = LayerView("zones 1..k (colours as ZONES.tif)", lut[z])
-    return layer_image_png(view, cell_m=cell_m * step, north_up=True)
+    view = LayerView("zones (colours as ZONES.tif)", lut[z])
+    ids, counts = np.unique(zones[zones > 0], return_counts=True)
+    total = max(int(counts.sum()), 1)
+    swatches = [
+        (f"zone {int(i)}: {100.0 * int(c) / total:.0f} %", (int(lut[i, 0]), int(lut[i, 1]), int(lut[i, 2])))
+        for i, c in zip(ids, counts, strict=True)
+    ]
+    return layer_image_png(view, cell_m=cell_m * step, north_up=True, swatches=swatches)
 
 
 def zones_from_folder(

@@ -77,12 +77,18 @@ def _length_label(m: float) -> str:
 
 
 def layer_image_png(
-    view: LayerView, min_width_px: int = 640, *, cell_m: float | None = None, north_up: bool = False
+    view: LayerView,
+    min_width_px: int = 640,
+    *,
+    cell_m: float | None = None,
+    north_up: bool = False,
+    swatches: Sequence[tuple[str, tuple[int, int, int]]] = (),
 ) -> bytes:
     """One layer as a colour-mapped raster PNG, one block per cell (row 0 at the top), with a legend strip.
 
     ``cell_m``: the cell size, to draw a scale bar at the strip's right end; ``north_up``: the grid is north up
-    (a georeferenced run), so an "N" arrow is drawn there too.
+    (a georeferenced run), so an "N" arrow is drawn there too. ``swatches``: (label, RGB) of each category of a
+    categorical layer, drawn as coloured squares with their labels below the strip (wrapped to the width).
     Drawn with numpy + OpenCV, not matplotlib: a report has one per layer, and this costs milliseconds.
     NaN cells are light grey.
     """
@@ -117,10 +123,32 @@ def layer_image_png(
     cv2.putText(bgr, legend, (x_text, img.shape[0] - 9), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (20, 20, 20), 1, cv2.LINE_AA)
     if cell_m is not None:
         _draw_scale(bgr, cell_m / scale, north_up)
+    if swatches:
+        bgr = np.concatenate([bgr, _swatch_rows(bgr.shape[1], swatches)], axis=0)
     ok, buf = cv2.imencode(".png", bgr)
     if not ok:  # pragma: no cover - OpenCV always encodes a uint8 image
         raise RuntimeError("PNG encoding failed")
     return bytes(buf.tobytes())
+
+
+def _swatch_rows(width_px: int, swatches: Sequence[tuple[str, tuple[int, int, int]]]) -> npt.NDArray[np.uint8]:
+    """White rows of 22 px holding a 14 px square in each swatch's colour and its label, left to right, wrapped."""
+    font, size = cv2.FONT_HERSHEY_SIMPLEX, 0.45
+    placed: list[tuple[int, int, str, tuple[int, int, int]]] = []  # row, x, label, colour
+    row, x = 0, 4
+    for label, rgb in swatches:
+        (tw, _), _ = cv2.getTextSize(label, font, size, 1)
+        need = 14 + 4 + tw + 14
+        if x > 4 and x + need > width_px:
+            row, x = row + 1, 4
+        placed.append((row, x, label, rgb))
+        x += need
+    out = np.full((22 * (row + 1), width_px, 3), 255, np.uint8)
+    for r, x0, label, (red, green, blue) in placed:
+        y0 = 22 * r + 4
+        out[y0 : y0 + 14, x0 : x0 + 14] = (blue, green, red)
+        cv2.putText(out, label, (x0 + 18, y0 + 12), font, size, (20, 20, 20), 1, cv2.LINE_AA)
+    return out
 
 
 def _draw_scale(bgr: npt.NDArray[np.uint8], m_per_px: float, north_up: bool) -> None:
