@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from groundmap.errors import InputError, RecordingError
@@ -80,6 +81,10 @@ def test_parquet_and_csv_hold_one_row_per_patch_with_features_and_alarms(tmp_pat
     assert float(rows[3]["c1_mean"]) == table.features[3, 0]
     assert rows[0]["nan_reasons"] == "thermal: no thermal data"
     assert not list(tmp_path.glob(".*part"))
+    # A missing value is null in the Parquet file (SQL's avg skips it), NaN once read back as numpy.
+    raw = pq.read_table(pq_path).column("temp_mean")
+    assert raw.null_count == 30 and np.isnan(cols["temp_mean"]).all()
+    assert pq.read_table(pq_path).column("accel_z_rms").null_count == 0
 
 
 def test_changes_json_lists_each_change_with_stamp_position_and_detectors(tmp_path: Path) -> None:

@@ -55,7 +55,10 @@ def write_patch_table(out_dir: str | Path, table: PatchTable) -> tuple[Path, Pat
     """Write ``patches.parquet`` and ``patches.csv`` into ``out_dir``; returns both paths."""
     out = Path(out_dir)
     cols = table.columns()
-    arrow = pa.table({k: pa.array(v) for k, v in cols.items()})
+    # A missing value (a feature of a patch without thermal, a class without a model...) is written as null, not
+    # NaN: SQL engines reading the table (DuckDB, the season table) then skip it in avg() as they should;
+    # read back as numpy it is NaN again (read_patch_table, pyarrow's to_numpy).
+    arrow = pa.table({k: pa.array(v, from_pandas=True) for k, v in cols.items()})
     pq_path, csv_path = out / PATCHES_PARQUET, out / PATCHES_CSV
     with atomic_path(pq_path) as tmp:
         pq.write_table(arrow, tmp)

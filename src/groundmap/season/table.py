@@ -10,7 +10,7 @@ One row per patch: the columns of the run's ``patches.parquet`` (every file of t
 the union over the season, a column a run lacks is null), then ``run`` (the run's folder name), ``recording`` (the
 recording it was run on), ``t_utc`` (the patch's middle, timestamp[ns, UTC]; the recording's clock, UNIX time for
 recordings with GNSS or a clock on UTC), ``easting_m``/``northing_m``/``height_m`` (the patch centre in the field's
-CRS, ``height_m`` ellipsoidal, NaN for a run placed by ``map.origin``), ``latitude_deg``/``longitude_deg``
+CRS, ``height_m`` ellipsoidal, null for a run placed by ``map.origin``), ``latitude_deg``/``longitude_deg``
 (WGS84) and ``crs`` (the field's CRS). ``field`` and ``date`` are the partition keys (in the folder names, not in
 the files, as hive partitioning has it).
 
@@ -51,7 +51,7 @@ ADDED_COLUMNS = {
     "t_utc": "middle of the patch (start_ns..end_ns), timestamp[ns, UTC]",
     "easting_m": "patch centre easting in the field's CRS, m",
     "northing_m": "patch centre northing in the field's CRS, m",
-    "height_m": "patch centre ellipsoidal height (WGS84), m; NaN without a GNSS georeference",
+    "height_m": "patch centre ellipsoidal height (WGS84), m; null without a GNSS georeference",
     "latitude_deg": "patch centre latitude, WGS84, deg",
     "longitude_deg": "patch centre longitude, WGS84, deg",
     "crs": "the field's CRS (easting_m / northing_m)",
@@ -130,11 +130,11 @@ def run_patch_table(run: SeasonRun, field_crs: str) -> pa.Table | None:
         "run": pa.array([run.name] * n, type=pa.string()),
         "recording": pa.array([str(run.doc.get("input", ""))] * n, type=pa.string()),
         "t_utc": t_utc,
-        "easting_m": pa.array(enh[:, 0], type=pa.float64()),
-        "northing_m": pa.array(enh[:, 1], type=pa.float64()),
-        "height_m": pa.array(enh[:, 2], type=pa.float64()),
-        "latitude_deg": pa.array(lat, type=pa.float64()),
-        "longitude_deg": pa.array(lon, type=pa.float64()),
+        "easting_m": pa.array(enh[:, 0], type=pa.float64(), from_pandas=True),
+        "northing_m": pa.array(enh[:, 1], type=pa.float64(), from_pandas=True),
+        "height_m": pa.array(enh[:, 2], type=pa.float64(), from_pandas=True),
+        "latitude_deg": pa.array(lat, type=pa.float64(), from_pandas=True),
+        "longitude_deg": pa.array(lon, type=pa.float64(), from_pandas=True),
         "crs": pa.array([field_crs] * n, type=pa.string()),
     }
     for name, arr in added.items():
