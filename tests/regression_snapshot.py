@@ -60,7 +60,7 @@ def differences(reference: dict[str, npt.NDArray[np.generic]], run: dict[str, np
             problems.append(f"{key}: shape {a.shape} -> {b.shape}")
             continue
         if key == "changes":
-            if str(a) != str(b):
+            if not _same_json(json.loads(str(a)), json.loads(str(b))):
                 problems.append(f"changes.json changes differ:\n  was {a}\n  now {b}")
             continue
         if a.dtype.kind in "USO" or b.dtype.kind in "USO":
@@ -81,6 +81,18 @@ def differences(reference: dict[str, npt.NDArray[np.generic]], run: dict[str, np
         if diff > tol:
             problems.append(f"{key}: max |diff| {diff:.3g} > {tol:g}")
     return problems
+
+
+def _same_json(a: object, b: object) -> bool:
+    """Equal JSON values, floats (a change's position, m) within TRAJECTORY_TOL_M: the same alarms at the same
+    patches and stamps, with positions that may move by rounding (a compiled kernel summing in another order)."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_json(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same_json(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) or isinstance(b, float):
+        return isinstance(a, int | float) and isinstance(b, int | float) and abs(a - b) <= TRAJECTORY_TOL_M
+    return a == b
 
 
 def save(snap: dict[str, npt.NDArray[np.generic]], path: Path) -> None:

@@ -20,8 +20,10 @@ difference is the pipeline's.
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from groundmap.runner import run_recording
@@ -55,3 +57,14 @@ def test_the_comparison_sees_a_changed_layer_value() -> None:
     elev[0, row, col] += 1e-5
     changed["layer/elevation"] = elev
     assert any("layer/elevation" in p for p in differences(reference, changed))
+
+
+def test_the_comparison_sees_a_changed_alarm_but_not_a_rounding_of_its_position() -> None:
+    reference = load(FIXTURES / "demo_seed7.npz")
+    changes = json.loads(str(reference["changes"]))
+    assert changes, "the demo fixture has changes"
+    moved = [dict(c, position_m=[v + 1e-12 for v in c["position_m"]]) for c in changes]
+    assert not differences(reference, dict(reference, changes=np.asarray(json.dumps(moved, sort_keys=True))))
+    fewer = [dict(changes[0], detectors=changes[0]["detectors"][1:]), *changes[1:]]
+    found = differences(reference, dict(reference, changes=np.asarray(json.dumps(fewer, sort_keys=True))))
+    assert any("changes.json" in p for p in found)

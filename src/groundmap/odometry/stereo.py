@@ -179,9 +179,10 @@ class OdometryConfig:
     # code for every call
     native_klt: bool = True
     # refine_stereo and the two-view adjustment in the compiled core: the same algorithm, equal to ~1e-15 but not
-    # bit for bit (numpy sums through BLAS in another order), so outputs would move by rounding; off by default to
-    # keep every output byte-identical (on: ~0.83x the odometry's CPU at 1600x1200, docs/odometry.md)
-    native_refine: bool = False
+    # bit for bit (numpy sums through BLAS in another order): poses move by rounding, the regression fixtures hold
+    # within their tolerances (tests/test_regression_outputs.py); ~0.83x the odometry's CPU at 1600x1200
+    # (docs/odometry.md); False: the numpy code
+    native_refine: bool = True
 
     def __post_init__(self) -> None:
         positive = (
