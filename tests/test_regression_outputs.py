@@ -6,11 +6,13 @@ accuracy before and after), and again by issue 18, whose carried tracks, back ch
 trajectory by 1-2 mm (demo) and 15 mm (tour) with the same changes detected (docs/odometry.md), and by issue
 20, whose coverage gate keeps partly seen patches out of the visual CUSUMs (the demo loses one early single-feature
 alarm; the tour's all/colour false alarm goes and thermal finds both changes) and whose terrain clusters add two
-layers and two patch columns, with
+layers and two patch columns. In the eighth session the 40 s tour became a 25 s one (the same grass, manhole,
+paved road, left curve and ploughed soil; CI's 20 minutes), made from the code that had just passed the 40 s
+fixture, with
 ``python tests/regression_snapshot.py RUN_DIR tests/data/regression/NAME.npz``:
 
 - ``demo_seed7.npz``: ``groundmap demo`` (grass-to-paved, 14 s, demo profile, seed 7);
-- ``tour40_seed3.npz``: ``groundmap simulate REC --scenario tour --duration-s 40 --seed 3`` then
+- ``tour25_seed3.npz``: ``groundmap simulate REC --scenario tour --duration-s 25 --seed 3`` then
   ``groundmap run REC --out RUN``.
 
 Every layer (max |diff| <= 1e-6 where finite, same NaN mask), the trajectory (<= 1e-9 m), the patch table and
@@ -40,11 +42,11 @@ def test_the_demo_run_is_unchanged(demo_run: Path) -> None:
     assert not problems, "\n".join(problems)
 
 
-def test_a_40_s_tour_run_is_unchanged(tmp_path: Path) -> None:
-    rec = simulate(tmp_path / "tour", scenario="tour", duration_s=40.0, profile="demo", seed=3)
+def test_a_25_s_tour_run_is_unchanged(tmp_path: Path) -> None:
+    rec = simulate(tmp_path / "tour", scenario="tour", duration_s=25.0, profile="demo", seed=3)
     out = tmp_path / "run"
     run_recording(rec, out, progress=False)
-    problems = differences(load(FIXTURES / "tour40_seed3.npz"), snapshot(out))
+    problems = differences(load(FIXTURES / "tour25_seed3.npz"), snapshot(out))
     assert not problems, "\n".join(problems)
 
 
