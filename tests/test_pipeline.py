@@ -283,3 +283,7 @@ def test_the_field_laptop_preset_halves_the_stereo_work_and_still_places_every_v
     lost = sum(w["count"] for w in doc["warning_records"] if w["code"] == "visnir.lines_unmatched")
     assert lost <= 0.05 * stages["visnir"]["count"], lost
     assert doc["patches"] >= 1
+    # These are 640x480 pairs: the run says once that half-scale matching is for larger cameras.
+    codes = [w["code"] for w in doc["warning_records"]]
+    assert codes.count("stereo.match_scale_small") == 1
+    assert "stereo.match_scale_small" not in [w["code"] for w in full["warning_records"]]

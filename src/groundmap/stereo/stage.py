@@ -11,6 +11,10 @@ from groundmap.stereo.config import StereoConfig
 from groundmap.stereo.processor import StereoProcessor, StereoResult
 from groundmap.types import StereoPair
 
+#: Below this matched width (px) half-scale matching measured worse maps (640x480 matched at 320x240:
+#: elevation 8.9 -> 11.1 mm, thermal 0.073 -> 0.109 degC; at 800x600 from 1600x1200 no loss, docs/performance.md).
+SMALL_MATCH_WIDTH_PX = 800
+
 #: Why a matched pair gave no points (the processor's ``reason``), as a warning's code, what the end-of-run line
 #: says of the frames it counts, and what to do: (pattern, code, summary (may use the pattern's groups), hint).
 _EMPTY_REASONS = (
@@ -64,6 +68,18 @@ class StereoStage:
         self.processor = StereoProcessor(rig, config)
         self.warn = warn
         self._matched_any = False  # a pair of the wrong size before any good one: the rig is not this recording's
+        w, h = self.processor.match_rect.size_px
+        if config.match_scale < 1.0 and w < SMALL_MATCH_WIDTH_PX:
+            full_w, full_h = self.processor.rect.size_px
+            warn(
+                RunWarning(
+                    f"stereo.match_scale {config.match_scale:g} matches the {full_w}x{full_h} pairs at {w}x{h}: "
+                    f"under {SMALL_MATCH_WIDTH_PX} px wide the coarser disparity costs map accuracy (at 640x480 "
+                    "half scale took the elevation error from 8.9 to 11.1 mm, docs/performance.md)",
+                    "stereo.match_scale_small",
+                    hint="match_scale (and --preset field-laptop) is meant for 1600x1200-class cameras",
+                )
+            )
 
     def update(self, pair: StereoPair) -> StereoResult | None:
         result, said = self.compute(pair)
