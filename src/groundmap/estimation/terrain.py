@@ -128,8 +128,8 @@ def octave_bands(fs_hz: float, f_low_hz: float = 1.0, per_octave: int = 1) -> li
     last band ends at Nyquist."""
     nyq = fs_hz / 2.0
     edges = [f_low_hz]
-    while f_low_hz * 2.0 ** (len(edges) / per_octave) < nyq:
-        edges.append(f_low_hz * 2.0 ** (len(edges) / per_octave))
+    while (edge := f_low_hz * 2.0 ** (len(edges) / per_octave)) < nyq:
+        edges.append(edge)
     edges.append(nyq)
     return list(itertools.pairwise(edges))
 
@@ -460,8 +460,12 @@ def load_model(path: str | Path) -> TerrainModel:
         raise InputError(f"{p}: not a groundmap terrain model (no {', '.join(missing)})")
     if not isinstance(doc["estimator"], HistGradientBoostingClassifier):
         raise InputError(f"{p}: the model is a {type(doc['estimator']).__name__}, not a HistGradientBoostingClassifier")
-    # Every field is a float but bands_per_octave; a model file from before that field has octaves.
-    values: dict[str, Any] = {k: int(v) if k == "bands_per_octave" else float(v) for k, v in doc["config"].items()}
+    # Each value as its field's type (a model file from before a field has that field's default).
+    default = TerrainFeatureConfig()
+    unknown = sorted(set(doc["config"]) - set(default.__dataclass_fields__))
+    if unknown:
+        raise InputError(f"{p}: the model's feature configuration has unknown keys {unknown}")
+    values: dict[str, Any] = {k: type(getattr(default, k))(v) for k, v in doc["config"].items()}
     cfg = TerrainFeatureConfig(**values)
     return TerrainModel(
         doc["estimator"],
