@@ -153,12 +153,14 @@ def inference_ms(ds: DataSet, root: Path, config: TerrainFeatureConfig, model_pa
     return {"batch_ms_per_window": batch, "single_ms_per_window": single, "single_predict_ms": single_predict}
 
 
-def mixed_score(ds: DataSet, root: Path, config: TerrainFeatureConfig) -> dict[str, object] | None:
+def mixed_score(
+    ds: DataSet, root: Path, config: TerrainFeatureConfig, params: dict[str, int] | None = None
+) -> dict[str, object] | None:
     """Wheel-only model trained on the five classes' runs, scored on MIXED's labelled windows."""
     if not (root / "MIXED" / "pro_00.csv").is_file():
         return None
     m = columns(ds.names, "wheels")
-    model = train(ds.x[:, m], ds.y, [n for n, k in zip(ds.names, m, strict=True) if k], config=config)
+    model = train(ds.x[:, m], ds.y, [n for n, k in zip(ds.names, m, strict=True) if k], config=config, params=params)
     mixed = read_borealtc_mixed(root)
     s_list, e_list, ys = [], [], []
     for lab, s0, e0 in mixed.segments():
@@ -193,14 +195,14 @@ def smoothed_accuracy(cv: CrossValidation, groups: npt.NDArray[np.str_], k: int)
     return float(np.mean(pred == cv.y_true))
 
 
-def published_protocol(ds: DataSet, folds: int) -> dict[str, float]:
+def published_protocol(ds: DataSet, folds: int, params: dict[str, int] | None = None) -> dict[str, float]:
     """The protocol of the published BorealTC figures (93.96 % CNN): every run cut into 5 s blocks, the blocks
     shuffled into stratified folds, so a test block's neighbours in time, of the same run, are in training.
     Here: the same features and classifier, the windows lying inside one block, grouped by block. For comparison
     with the published figure only; leave-runs-out (above) is what a new field asks of a model."""
     keep = ds.partition >= 0
     blocks = np.char.add(np.char.add(ds.groups[keep], "#"), ds.partition[keep].astype(str))
-    cv = cross_validate_by_run(ds.x[keep], ds.y[keep], blocks, n_splits=folds, permutation_repeats=0)
+    cv = cross_validate_by_run(ds.x[keep], ds.y[keep], blocks, n_splits=folds, permutation_repeats=0, params=params)
     print(
         f"published protocol (5 s blocks of every run in shuffled stratified folds; a run's other blocks are in "
         f"training): {int(keep.sum())} windows in {len(set(blocks.tolist()))} blocks, accuracy "
@@ -222,16 +224,27 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="Skip the published protocol's CV (5 s blocks of every run in shuffled stratified folds).",
     )
+    ap.add_argument(
+        "--max-iter",
+        type=int,
+        default=None,
+        help="Boosting iterations of every fit instead of the fixed parameters' (a smoke run, as in CI; its "
+        "accuracies are not the model's).",
+    )
     ap.add_argument("--json", type=Path, default=None, help="Write the figures here.")
     args = ap.parse_args(argv)
+    params = None if args.max_iter is None else {"max_iter": args.max_iter}
     cfg = TerrainFeatureConfig()
     ds = load(args.root, args.runs_per_class, cfg)
     print(
         f"BorealTC {args.root}: {ds.n_runs} runs, {ds.duration_s / 60:.1f} min, {ds.y.size} windows of "
         f"{cfg.window_s:g} s every {cfg.hop_s:g} s, {len(ds.names)} features; features {ds.feature_cpu_s:.2f} CPU-s"
+        + ("" if params is None else f"; SMOKE RUN, {args.max_iter} boosting iterations: not the model's figures")
     )
     t0 = time.process_time()
-    cv = cross_validate_by_run(ds.x, ds.y, ds.groups, n_splits=args.folds, permutation_repeats=args.repeats)
+    cv = cross_validate_by_run(
+        ds.x, ds.y, ds.groups, n_splits=args.folds, permutation_repeats=args.repeats, params=params
+    )
     cv_cpu = time.process_time() - t0
     for line in report_lines(cv, ds.names):
         print(line)
@@ -243,6 +256,7 @@ def main(argv: list[str] | None = None) -> int:
     out: dict[str, object] = {
         "smoothed_accuracy": {str(k): a for k, a in smooth.items()},
         "runs": ds.n_runs,
+        "max_iter": args.max_iter,
         "windows": int(ds.y.size),
         "features": len(ds.names),
         "feature_cpu_s": ds.feature_cpu_s,
@@ -250,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         "cv_cpu_s": cv_cpu,
     }
     t0 = time.process_time()
-    model = train(ds.x, ds.y, ds.names, config=cfg)
+    model = train(ds.x, ds.y, ds.names, config=cfg, params=params)
     train_cpu = time.process_time() - t0
     tmp = Path(os.environ.get("TMPDIR", "/tmp")) / f"bench_terrain_{os.getpid()}.skops"
     model.save(tmp)
@@ -271,13 +285,13 @@ def main(argv: list[str] | None = None) -> int:
         for kind in ("wheels", "imu"):
             m = columns(ds.names, kind)
             part: CrossValidation = cross_validate_by_run(
-                ds.x[:, m], ds.y, ds.groups, n_splits=args.folds, permutation_repeats=0
+                ds.x[:, m], ds.y, ds.groups, n_splits=args.folds, permutation_repeats=0, params=params
             )
             print(f"{kind}-only columns ({int(m.sum())}): accuracy {100 * part.accuracy:.2f} %, F1 {part.macro_f1:.3f}")
             out[f"cv_{kind}_only"] = {"accuracy": part.accuracy, "macro_f1": part.macro_f1}
     if not args.no_published:
-        out["cv_published_protocol"] = published_protocol(ds, args.folds)
-    mixed = mixed_score(ds, args.root, cfg)
+        out["cv_published_protocol"] = published_protocol(ds, args.folds, params)
+    mixed = mixed_score(ds, args.root, cfg, params)
     if mixed is not None:
         print(f"MIXED (wheel-only model trained on the five classes): {mixed}")
         out["mixed"] = mixed

@@ -476,3 +476,29 @@ def test_a_forward_looking_view_of_facades_without_ground_is_tracked() -> None:
     assert rotation_angle_deg(est.world_from_body[-1][:3, :3].T @ end[:3, :3]) < 0.15  # measured 0.07 over 3.3 m
     assert all(s.n_inliers >= 40 for s in steps[1:])
     assert max(int(vo._key.tracks.age.max()), 0) >= 3  # tracks lived across keyframes
+
+
+def test_a_weak_consensus_is_searched_again_and_the_best_supported_motion_kept(seq, pairs, monkeypatch) -> None:
+    """A step whose first tracking finds a small consistent wrong set (what a seed a turn away gives on a repeated
+    pattern) is tracked again from the other seeds, and the hypothesis with the most inliers wins; with the rule
+    off the wrong motion is kept (the jolt re-track, which would also catch this one, is off)."""
+    bad_frame = 6
+    real_visual = StereoOdometry._visual
+
+    def misled(self, key, cur, guess, dt, seeded=True):  # type: ignore[no-untyped-def]
+        out = real_visual(self, key, cur, guess, dt, seeded)
+        if len(self.steps) == bad_frame and not getattr(self, "_misled", False) and out[0] is not None:
+            self._misled = True  # only the first hypothesis of that frame: 30 inliers, turned by 2 degrees
+            wrong = make_transform(Rotation.from_euler("y", 2.0, degrees=True).as_matrix(), [0, 0, 0]) @ out[0]
+            return (wrong, out[1], 30, out[3], out[4], out[5])
+        return out
+
+    monkeypatch.setattr(StereoOdometry, "_visual", misled)
+    errors = {}
+    for ratio in (0.5, 0.0):
+        vo = run(seq, pairs[: bad_frame + 1], config=OdometryConfig(weak_inlier_ratio=ratio, retrack_deg=0.0))
+        truth = invert(seq.truth.world_from_body[bad_frame - 1]) @ seq.truth.world_from_body[bad_frame]
+        errors[ratio] = rotation_angle_deg((invert(truth) @ vo.steps[bad_frame].previous_from_current)[:3, :3])
+        assert vo.health()["searched_again"] == (1 if ratio else 0)
+    assert errors[0.0] > 1.0  # kept the wrong turn
+    assert errors[0.5] < 0.05  # searched again: the true motion, with its hundreds of inliers

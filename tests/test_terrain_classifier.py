@@ -16,6 +16,8 @@ from groundmap.errors import InputError, RecordingError
 from groundmap.estimation.terrain import (
     MODEL_FORMAT,
     TerrainFeatureConfig,
+    bin_edges,
+    binned,
     cross_validate_by_run,
     feature_names,
     fixed_windows,
@@ -202,7 +204,9 @@ def test_benchmark_runs_on_two_runs_per_class_of_the_whole_set(capsys: pytest.Ca
     sys.path.insert(0, str(ROOT / "benchmarks"))
     import bench_terrain
 
-    args = ["--root", str(SHARED), "--runs-per-class", "2", "--repeats", "1", "--no-ablation", "--folds", "3"]
+    # a smoke run: every section on real files, 20 boosting iterations (the benchmark's figures need the full 100)
+    args = ["--root", str(SHARED), "--runs-per-class", "2", "--repeats", "1", "--no-ablation", "--folds", "2"]
+    args += ["--max-iter", "20"]
     assert bench_terrain.main(args) == 0
     out = capsys.readouterr().out
     assert "10 runs" in out and "5 classes" in out and "MIXED" in out and "published protocol" in out
@@ -234,3 +238,24 @@ def test_patches_get_the_posterior_of_the_window_that_ends_with_them() -> None:
     assert list(cols["terrain_class"]) == ["SMOOTH"] * k
     assert np.all(np.asarray(cols["terrain_prob"]) > 0.5)
     np.testing.assert_allclose(np.asarray(cols["terrain_p_ROUGH"]) + np.asarray(cols["terrain_p_SMOOTH"]), 1.0)
+
+
+def test_features_are_binned_by_rank_with_missing_values_kept() -> None:
+    rng = np.random.default_rng(2)
+    few = rng.integers(0, 7, 400).astype(float)  # 7 distinct values: each its own bin, in order
+    many = rng.normal(size=400)  # more than 255: 255 bins of about equal counts
+    a = np.column_stack([few, many, np.full(400, np.nan)])
+    a[::10, 0] = np.nan
+    a[5, 1] = np.inf
+    edges = bin_edges(a)
+    b = binned(a, edges)
+    assert np.array_equal(np.isnan(b[:, 0]), np.isnan(a[:, 0])) and np.isnan(b[5, 1]) and np.isnan(b[:, 2]).all()
+    ok = np.isfinite(a[:, 0])
+    assert np.array_equal(b[ok, 0], np.unique(a[ok, 0], return_inverse=True)[1])
+    counts = np.bincount(b[np.isfinite(b[:, 1]), 1].astype(int))
+    assert counts.size == 255 and counts.max() <= 3
+    assert np.all(np.diff(b[np.argsort(a[:, 1])[:-1], 1]) >= 0)  # monotone (the inf sorts last and is dropped)
+    # a model keeps the edges it was fitted on: a file's predictions equal the trained model's
+    x, ys, _, names = _synthetic_runs(2)
+    model = train(x, ys, names)
+    assert model.bin_edges is not None and len(model.bin_edges) == len(names)

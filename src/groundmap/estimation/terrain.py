@@ -404,13 +404,16 @@ class TerrainModel:
     imu_rate_hz: float = 100.0
     train_seconds: float = float("nan")
     n_train_windows: int = 0
+    # the features' bin edges the estimator was fitted on (:func:`bin_edges`); None: raw features (model files
+    # written before the edges were kept)
+    bin_edges: tuple[FloatArray, ...] | None = None
 
     def predict_proba(self, x: npt.ArrayLike) -> FloatArray:
         """(W, C) posterior per window, columns in :attr:`classes` order."""
         a = np.asarray(x, dtype=np.float64)
         if a.ndim != 2 or a.shape[1] != len(self.feature_names):
             raise InputError(f"terrain model expects (W, {len(self.feature_names)}) features, got {a.shape}")
-        p: FloatArray = self.estimator.predict_proba(a)
+        p: FloatArray = self.estimator.predict_proba(a if self.bin_edges is None else binned(a, self.bin_edges))
         return p
 
     def predict(self, x: npt.ArrayLike) -> tuple[npt.NDArray[np.str_], FloatArray]:
@@ -430,6 +433,7 @@ class TerrainModel:
             "imu_rate_hz": float(self.imu_rate_hz),
             "train_seconds": float(self.train_seconds),
             "n_train_windows": int(self.n_train_windows),
+            "bin_edges": None if self.bin_edges is None else [np.asarray(e, np.float64) for e in self.bin_edges],
         }
         p = Path(path)
         tmp = p.with_name(f".{p.name}.tmp")
@@ -475,7 +479,16 @@ def load_model(path: str | Path) -> TerrainModel:
         float(doc["imu_rate_hz"]),
         float(doc.get("train_seconds", float("nan"))),
         int(doc.get("n_train_windows", 0)),
+        _edges(p, doc.get("bin_edges"), len(doc["feature_names"])),
     )
+
+
+def _edges(p: Path, edges: Any, n_features: int) -> tuple[FloatArray, ...] | None:
+    if edges is None:
+        return None
+    if not isinstance(edges, list) or len(edges) != n_features or not all(isinstance(e, np.ndarray) for e in edges):
+        raise InputError(f"{p}: the model's bin edges are not one array per feature ({n_features})")
+    return tuple(np.asarray(e, np.float64) for e in edges)
 
 
 def _estimator(params: dict[str, Any] | None) -> Any:
@@ -483,16 +496,51 @@ def _estimator(params: dict[str, Any] | None) -> Any:
     return HistGradientBoostingClassifier(**{**DEFAULT_HGB_PARAMS, **(params or {})})
 
 
-def _fit(est: Any, a: FloatArray, y: npt.NDArray[np.str_]) -> None:
-    """Fit with columns that hold no finite value in ``a`` set to 0: scikit-learn's binning fails on an all-NaN
-    column (1.9: "window shape cannot be larger than input array shape"), which is every wheel column of runs
-    without a wheel stream, or a band finer than the spectrum's bins. A constant column is never split on, so the
-    model ignores it, and at prediction its values (finite or not) change nothing."""
-    empty = ~np.isfinite(a).any(axis=0)
-    if empty.any():
-        a = a.copy()
-        a[:, empty] = 0.0
-    est.fit(a, y)
+#: Bins of each feature column, as HistGradientBoosting's own binning makes them (its ``max_bins``).
+MAX_BINS = 255
+
+
+def bin_edges(a: FloatArray, max_bins: int = MAX_BINS) -> tuple[FloatArray, ...]:
+    """Per column, the edges HistGradientBoosting's unweighted binning would take: midpoints between its finite
+    distinct values when there are at most ``max_bins``, else ``max_bins - 1`` quantiles.
+
+    Why not HistGradientBoosting's own binning: scikit-learn 1.9 made it weight-aware, and with sample weights
+    (our balanced classes) it computes each of the 254 quantiles of each column in a Python loop: 20 of the 21
+    CPU-s of a fit on 1166 windows were binning (cProfile; scikit-learn#34248 speeds it up in a later release).
+    Unweighted edges are what LightGBM and scikit-learn <= 1.8 use; :func:`binned` then gives HistGradientBoosting
+    at most ``max_bins`` distinct values a column, which it splits between as they are (its fast path)."""
+    q = np.linspace(0.0, 1.0, max_bins + 1)[1:-1]
+    edges = []
+    for j in range(a.shape[1]):  # one sort per column (~122), not per value
+        col = a[np.isfinite(a[:, j]), j]
+        u = np.unique(col)
+        if u.size <= max_bins:
+            edges.append(0.5 * (u[:-1] + u[1:]))
+        else:
+            edges.append(np.unique(np.quantile(col, q, method="averaged_inverted_cdf")))
+    return tuple(edges)
+
+
+def binned(a: FloatArray, edges: Sequence[FloatArray]) -> FloatArray:
+    """Each column's bin index (0 .. len(edges)) as a float, NaN (and +-inf) kept as NaN: missing, as learnt."""
+    out = np.full(a.shape, np.nan)
+    for j, e in enumerate(edges):  # one vectorised search per column (~122), not per value
+        col = a[:, j]
+        ok = np.isfinite(col)
+        out[ok, j] = np.searchsorted(e, col[ok], side="left")
+    return out
+
+
+def _fit(est: Any, a: FloatArray, y: npt.NDArray[np.str_]) -> tuple[FloatArray, ...]:
+    """Fit on the binned features; returns the bin edges (part of the model). A column without any finite value
+    (every wheel column of runs without a wheel stream, or a band finer than the spectrum's bins) is set to 0:
+    scikit-learn 1.9's binning fails on an all-NaN column, and a constant column is never split on."""
+    edges = bin_edges(a)
+    b = binned(a, edges)
+    empty = ~np.isfinite(b).any(axis=0)
+    b[:, empty] = 0.0
+    est.fit(b, y)
+    return edges
 
 
 def train(
@@ -514,11 +562,12 @@ def train(
         raise InputError(f"terrain train: need at least 2 classes, got {list(classes)}")
     est = _estimator(params)
     t0 = time.process_time()
-    _fit(est, a, y)
+    edges = _fit(est, a, y)
     dt = time.process_time() - t0
     if tuple(str(c) for c in est.classes_) != classes:
         raise RuntimeError("classifier classes out of order")
-    return TerrainModel(est, classes, tuple(feature_names), config or TerrainFeatureConfig(), imu_rate_hz, dt, y.size)
+    cfg = config or TerrainFeatureConfig()
+    return TerrainModel(est, classes, tuple(feature_names), cfg, imu_rate_hz, dt, y.size, edges)
 
 
 @dataclass(frozen=True)
@@ -611,15 +660,17 @@ def cross_validate_by_run(
     for i, (tr, te) in enumerate(StratifiedGroupKFold(n_splits=k, shuffle=True, random_state=seed).split(a, y, g)):
         est = _estimator(params)
         t0 = time.process_time()
-        _fit(est, a[tr], y[tr])
+        edges = _fit(est, a[tr], y[tr])  # the edges from the training folds only
         cpu.append(time.process_time() - t0)
         cols = [list(est.classes_).index(c) if c in est.classes_ else -1 for c in classes]
-        p = est.predict_proba(a[te])
+        b_te = binned(a[te], edges)
+        p = est.predict_proba(b_te)
         proba[te] = np.stack([p[:, j] if j >= 0 else np.zeros(te.size) for j in cols], axis=1)
         pred[te] = np.asarray(classes)[np.argmax(proba[te], axis=1)]
         fold[te] = i
         if permutation_repeats > 0:
-            r = permutation_importance(est, a[te], y[te], n_repeats=permutation_repeats, random_state=seed, n_jobs=1)
+            # binning is monotone per column, so permuting binned values is permuting the features
+            r = permutation_importance(est, b_te, y[te], n_repeats=permutation_repeats, random_state=seed, n_jobs=1)
             imps.append(r.importances_mean)
     yp = pred.astype(str)
     prec, rec, f1, sup = precision_recall_fscore_support(y, yp, labels=list(classes), zero_division=0)

@@ -169,6 +169,12 @@ class OdometryConfig:
     # rover unchanged, its ratio is ~0.75)
     keyframe_inlier_ratio: float = 0.4
     retrack_deg: float = 0.3  # track again from the measured motion when it turned this far from the prediction
+    # A step measured with fewer inliers than this fraction of the median of the last 5 measured steps' is searched
+    # again from two other seeds, the motion model without its rotation (a turn that ended) and none at all (full
+    # pyramid), and the hypothesis with the most inliers kept: without a gyro, on a repeated pattern, a seed a turn
+    # away locks KLT onto the neighbouring copies and a small consistent wrong set passes RANSAC (docs/odometry.md
+    # "Weak consensus"). 0: never.
+    weak_inlier_ratio: float = 0.5
     two_view_ba: bool = True  # refine motion and the keyframe's points together in all four images
     ground_warp: bool = True  # track from keyframe images pre-warped by the predicted ground-plane homography
     stereo_warp: bool = True  # stereo-match from the left image warped onto the right by the ground plane
@@ -389,6 +395,8 @@ class StereoOdometry:
         self._poses: list[FloatArray] = []
         self.steps: list[OdometryStep] = []
         self._last_information: FloatArray | None = None  # of the last motion _visual measured
+        self._inlier_history: list[int] = []  # inliers of the last measured steps (the weak-consensus test)
+        self.n_searched_again = 0  # steps searched again for a weak consensus (health)
 
     # ----------------------------------------------------------------- public
     def update(
@@ -444,10 +452,7 @@ class StereoOdometry:
         step_guess = self._predict(dt)
         prior = self._rotation_prior(rotation_prior_left)
         if prior is not None:
-            # keep the model's displacement in the previous frame (c = -R^T t), turn by the prior's rotation
-            step_guess = step_guess.copy()
-            step_guess[:3, 3] = prior @ (step_guess[:3, :3].T @ step_guess[:3, 3])
-            step_guess[:3, :3] = prior
+            step_guess = self._with_rotation(step_guess, prior)  # the prior's rotation, the model's displacement
         self._last_information = None
         cur_from_key, n_matches, n_inliers, rms, reason, tracks = self._visual(
             key, frame, step_guess @ self._prev_from_key, dt + (prev.t_ns - key.t_ns) * 1e-9
@@ -472,7 +477,13 @@ class StereoOdometry:
                 cur_from_key, n_matches, n_inliers, rms, reason, tracks = again
             else:
                 self._last_information = information
+        if cur_from_key is not None and self._weak(n_inliers):
+            cur_from_key, n_matches, n_inliers, rms, reason, tracks = self._search_again(
+                key, frame, step_guess, dt + (prev.t_ns - key.t_ns) * 1e-9,
+                (cur_from_key, n_matches, n_inliers, rms, reason, tracks),
+            )  # fmt: skip
         if cur_from_key is not None:
+            self._inlier_history = [*self._inlier_history[-4:], n_inliers]
             cur_from_prev = cur_from_key @ invert(self._prev_from_key)
             source, status = MotionSource.VISUAL, OdometryStatus.OK
             self._n_predicted = 0
@@ -762,6 +773,38 @@ class StereoOdometry:
         on = np.abs(disp - pred) < self.config.plane_tol_px + 0.05 * np.abs(pred)
         return float(np.mean(on)) if on.size else 0.0
 
+    def _weak(self, n_inliers: int) -> bool:
+        ratio, history = self.config.weak_inlier_ratio, self._inlier_history
+        return ratio > 0 and len(history) >= 3 and n_inliers < ratio * float(np.median(history))
+
+    def _search_again(
+        self,
+        key: _Frame,
+        cur: _Frame,
+        step_guess: FloatArray,
+        dt_key: float,
+        first: tuple[FloatArray | None, int, int, float, str, _Tracks | None],
+    ) -> tuple[FloatArray | None, int, int, float, str, _Tracks | None]:
+        """The alternatives of a weak step (``weak_inlier_ratio``): the hypothesis with the most inliers."""
+        self.n_searched_again += 1
+        best, information = first, self._last_information
+        straight = self._with_rotation(step_guess, np.eye(3))  # the same displacement, no turn
+        for guess, seeded in ((straight @ self._prev_from_key, True), (np.eye(4), False)):
+            again = self._visual(key, cur, guess, dt_key, seeded=seeded)
+            if again[0] is not None and again[2] > best[2]:
+                best, information = again, self._last_information
+        self._last_information = information
+        return best
+
+    @staticmethod
+    def _with_rotation(step: FloatArray, R: FloatArray) -> FloatArray:
+        """``step`` (cur_from_prev) turned by ``R`` instead, its displacement in the previous frame (c = -R^T t)
+        kept."""
+        out = step.copy()
+        out[:3, 3] = R @ (step[:3, :3].T @ step[:3, 3])
+        out[:3, :3] = R
+        return out
+
     def _predict(self, dt: float) -> FloatArray:
         if self._velocity is None:
             return np.eye(4)
@@ -942,6 +985,7 @@ class StereoOdometry:
         for s in OdometryStatus:
             out[s.value] = sum(1 for st in self.steps if st.status is s)
         out["gaps"] = sum(1 for st in self.steps if st.gap)
+        out["searched_again"] = self.n_searched_again
         return out
 
 
