@@ -158,6 +158,7 @@ def test_a_run_reports_fallbacks_gyro_use_and_eval_counts_them(sim_recording: Pa
     assert odo["fallbacks"] == {} or sum(odo["fallbacks"].values()) == odo["predicted"] + odo["lost"]
     assert odo["gyro_prior_frames"] == odo["frames"] - 1  # the recording has an IMU: every step was seeded by it
     assert odo["median_gyro_prior_error_deg"] < 0.1
+    assert odo["searched_again_frames"] == 0  # no weak consensus with the gyro's seeds on the rover
     assert 0 < odo["median_sigma_rotation_deg"] < 0.1
     assert "Visual odometry health" in (sim_run / "report.html").read_text()
     metrics = evaluate_run(sim_run, sim_recording, write=False)

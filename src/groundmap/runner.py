@@ -416,6 +416,8 @@ def _odometry_health(steps: list[OdometryStep]) -> dict[str, Any]:
         "median_sigma_rotation_deg": median(sig[:, 0]),
         "median_sigma_translation_m": median(sig[:, 1]),
         "gyro_prior_frames": int(prior.size),
+        # frames whose first tracking had a weak consensus, tracked again from other seeds (weak_inlier_ratio)
+        "searched_again_frames": int(sum(bool(s.searched_again) for s in steps)),
         "median_gyro_prior_error_deg": median(prior),
     }
 

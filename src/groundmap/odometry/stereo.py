@@ -255,6 +255,8 @@ class OdometryStep:
     # angle between the rotation prior given to update() (the gyro's) and the measured rotation (NaN: no prior,
     # or no measured motion)
     prior_error_deg: float = float("nan")
+    # its first measurement had a weak consensus and it was tracked again from other seeds (weak_inlier_ratio)
+    searched_again: bool = False
 
     @property
     def sigmas(self) -> tuple[float, float]:
@@ -396,7 +398,6 @@ class StereoOdometry:
         self.steps: list[OdometryStep] = []
         self._last_information: FloatArray | None = None  # of the last motion _visual measured
         self._inlier_history: list[int] = []  # inliers of the last measured steps (the weak-consensus test)
-        self.n_searched_again = 0  # steps searched again for a weak consensus (health)
 
     # ----------------------------------------------------------------- public
     def update(
@@ -477,7 +478,8 @@ class StereoOdometry:
                 cur_from_key, n_matches, n_inliers, rms, reason, tracks = again
             else:
                 self._last_information = information
-        if cur_from_key is not None and self._weak(n_inliers):
+        searched_again = cur_from_key is not None and self._weak(n_inliers)
+        if searched_again:
             cur_from_key, n_matches, n_inliers, rms, reason, tracks = self._search_again(
                 key, frame, step_guess, dt + (prev.t_ns - key.t_ns) * 1e-9,
                 (cur_from_key, n_matches, n_inliers, rms, reason, tracks),
@@ -530,6 +532,7 @@ class StereoOdometry:
             reason_code(reason) if not measured else FallbackReason.NONE,
             self._last_information if measured else None,
             prior_error,
+            searched_again,
         )
         return self._commit(step, frame, cur_from_key)
 
@@ -786,7 +789,6 @@ class StereoOdometry:
         first: tuple[FloatArray | None, int, int, float, str, _Tracks | None],
     ) -> tuple[FloatArray | None, int, int, float, str, _Tracks | None]:
         """The alternatives of a weak step (``weak_inlier_ratio``): the hypothesis with the most inliers."""
-        self.n_searched_again += 1
         best, information = first, self._last_information
         straight = self._with_rotation(step_guess, np.eye(3))  # the same displacement, no turn
         for guess, seeded in ((straight @ self._prev_from_key, True), (np.eye(4), False)):
@@ -985,7 +987,7 @@ class StereoOdometry:
         for s in OdometryStatus:
             out[s.value] = sum(1 for st in self.steps if st.status is s)
         out["gaps"] = sum(1 for st in self.steps if st.gap)
-        out["searched_again"] = self.n_searched_again
+        out["searched_again"] = sum(1 for st in self.steps if st.searched_again)
         return out
 
 

@@ -142,6 +142,11 @@ def _odometry_figures(result: PipelineResult, add: Any) -> Section | None:
         f"{len(steps) + 1} frames; {int(fell.sum())} took their motion from a fallback (red lines), not from their "
         "images. Tracks: keyframe features matched into the frame that passed the circular check; sigma: the "
         "rotation's standard deviation along its worst axis from the final refinement's information."
+        + (
+            f" {again} frame(s) had a weak first consensus and were tracked again from other seeds."
+            if (again := sum(1 for s in steps if s.searched_again))
+            else ""
+        )
     )
     if counts:
         sec.tables.append((("fallback reason", "frames"), sorted(counts.items(), key=lambda kv: -kv[1])))
