@@ -175,6 +175,11 @@ class OdometryConfig:
     # away locks KLT onto the neighbouring copies and a small consistent wrong set passes RANSAC (docs/odometry.md
     # "Weak consensus"). 0: never.
     weak_inlier_ratio: float = 0.5
+    # ... and so is a step whose speed differs from the motion model's by more than this acceleration allows (m/s^2;
+    # 2 g: beyond any ground vehicle's, far beyond the estimate's noise); hypotheses within it are preferred, and
+    # when none is, turns of these many degrees about the vehicle's up axis seed more (0: no such test)
+    max_accel_mps2: float = 20.0
+    turn_sweep_deg: tuple[float, ...] = (-3.0, -1.5, 1.5, 3.0)
     two_view_ba: bool = True  # refine motion and the keyframe's points together in all four images
     ground_warp: bool = True  # track from keyframe images pre-warped by the predicted ground-plane homography
     stereo_warp: bool = True  # stereo-match from the left image warped onto the right by the ground plane
@@ -478,10 +483,12 @@ class StereoOdometry:
                 cur_from_key, n_matches, n_inliers, rms, reason, tracks = again
             else:
                 self._last_information = information
-        searched_again = cur_from_key is not None and self._weak(n_inliers)
+        searched_again = cur_from_key is not None and (
+            self._weak(n_inliers) or not self._plausible(cur_from_key, step_guess, dt)
+        )
         if searched_again:
             cur_from_key, n_matches, n_inliers, rms, reason, tracks = self._search_again(
-                key, frame, step_guess, dt + (prev.t_ns - key.t_ns) * 1e-9,
+                key, frame, step_guess, dt, dt + (prev.t_ns - key.t_ns) * 1e-9,
                 (cur_from_key, n_matches, n_inliers, rms, reason, tracks),
             )  # fmt: skip
         if cur_from_key is not None:
@@ -780,22 +787,45 @@ class StereoOdometry:
         ratio, history = self.config.weak_inlier_ratio, self._inlier_history
         return ratio > 0 and len(history) >= 3 and n_inliers < ratio * float(np.median(history))
 
+    def _plausible(self, cur_from_key: FloatArray | None, step_guess: FloatArray, dt: float) -> bool:
+        """The step's change of speed from the motion model's is within ``max_accel_mps2`` (no model: True)."""
+        if cur_from_key is None or self.config.max_accel_mps2 <= 0 or self._velocity is None or dt <= 0:
+            return True
+        t_prev = (cur_from_key @ invert(self._prev_from_key))[:3, 3]
+        return float(np.linalg.norm(t_prev - step_guess[:3, 3])) <= self.config.max_accel_mps2 * dt * dt
+
     def _search_again(
         self,
         key: _Frame,
         cur: _Frame,
         step_guess: FloatArray,
+        dt: float,
         dt_key: float,
         first: tuple[FloatArray | None, int, int, float, str, _Tracks | None],
     ) -> tuple[FloatArray | None, int, int, float, str, _Tracks | None]:
-        """The alternatives of a weak step (``weak_inlier_ratio``): the hypothesis with the most inliers."""
-        best, information = first, self._last_information
-        straight = self._with_rotation(step_guess, np.eye(3))  # the same displacement, no turn
-        for guess, seeded in ((straight @ self._prev_from_key, True), (np.eye(4), False)):
-            again = self._visual(key, cur, guess, dt_key, seeded=seeded)
-            if again[0] is not None and again[2] > best[2]:
-                best, information = again, self._last_information
-        self._last_information = information
+        """The alternatives of a weak or implausible step: the plausible hypothesis with the most inliers, else the
+        one with the most inliers (``weak_inlier_ratio``, ``max_accel_mps2``)."""
+        found = [(first, self._last_information)]
+
+        def rank(h: tuple[tuple[Any, ...], Any]) -> tuple[bool, int]:
+            return self._plausible(h[0][0], step_guess, dt), int(h[0][2])
+
+        def attempt(cur_from_key: FloatArray, seeded: bool = True) -> None:
+            again = self._visual(key, cur, cur_from_key, dt_key, seeded=seeded)
+            if again[0] is not None:
+                found.append((again, self._last_information))
+
+        attempt(self._with_rotation(step_guess, np.eye(3)) @ self._prev_from_key)  # the same displacement, no turn
+        attempt(np.eye(4), seeded=False)  # no seed: the full pyramid
+        if not rank(max(found, key=rank))[0]:
+            # Every hypothesis breaks the acceleration bound: the displacement is aliased (a repeated pattern
+            # along the motion, seeds a turn away). Without a gyro, sweep the turn about the vehicle's up axis
+            # with the model's displacement, as a gyro would seed it
+            up = self._rect_from_vehicle[:3, :3] @ np.array([0.0, 0.0, 1.0])
+            for deg in self.config.turn_sweep_deg:
+                R = cv2.Rodrigues(up * np.radians(deg))[0] @ step_guess[:3, :3]
+                attempt(self._with_rotation(step_guess, R) @ self._prev_from_key)
+        best, self._last_information = max(found, key=rank)  # the first of equals: the original
         return best
 
     @staticmethod
