@@ -496,7 +496,11 @@ def test_a_weak_consensus_is_searched_again_and_the_best_supported_motion_kept(s
     monkeypatch.setattr(StereoOdometry, "_visual", misled)
     errors = {}
     for ratio in (0.5, 0.0):
-        vo = run(seq, pairs[: bad_frame + 1], config=OdometryConfig(weak_inlier_ratio=ratio, retrack_deg=0.0, max_accel_mps2=0.0))
+        vo = run(
+            seq,
+            pairs[: bad_frame + 1],
+            config=OdometryConfig(weak_inlier_ratio=ratio, retrack_deg=0.0, max_accel_mps2=0.0),
+        )
         truth = invert(seq.truth.world_from_body[bad_frame - 1]) @ seq.truth.world_from_body[bad_frame]
         errors[ratio] = rotation_angle_deg((invert(truth) @ vo.steps[bad_frame].previous_from_current)[:3, :3])
         assert vo.health()["searched_again"] == (1 if ratio else 0) and vo.steps[bad_frame].searched_again == bool(

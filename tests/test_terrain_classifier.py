@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import scipy.signal
 import skops.io as sio
+from threadpoolctl import threadpool_limits
 
 from groundmap.cli.main import main
 from groundmap.errors import InputError, RecordingError
@@ -207,7 +208,10 @@ def test_benchmark_runs_on_two_runs_per_class_of_the_whole_set(capsys: pytest.Ca
     # a smoke run: every section on real files, 20 boosting iterations (the benchmark's figures need the full 100)
     args = ["--root", str(SHARED), "--runs-per-class", "2", "--repeats", "1", "--no-ablation", "--folds", "2"]
     args += ["--max-iter", "20"]
-    assert bench_terrain.main(args) == 0
+    # one OpenMP thread, as the benchmark sets for itself when it is the process: beside a second test worker,
+    # HistGradientBoosting's two spinning threads took 62 s of CI for what takes 5 s alone
+    with threadpool_limits(1):
+        assert bench_terrain.main(args) == 0
     out = capsys.readouterr().out
     assert "10 runs" in out and "5 classes" in out and "MIXED" in out and "published protocol" in out
 
