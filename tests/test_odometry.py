@@ -508,3 +508,17 @@ def test_a_weak_consensus_is_searched_again_and_the_best_supported_motion_kept(s
         )
     assert errors[0.0] > 1.0  # kept the wrong turn
     assert errors[0.5] < 0.05  # searched again: the true motion, with its hundreds of inliers
+
+
+def test_the_acceleration_bound_allows_stamp_jitter_and_flags_an_aliased_displacement(seq) -> None:
+    """At 25 m/s and 10 Hz a stamp 8 ms late moves the frame 0.2 m from the model's prediction: allowed; a car at
+    8 m/s measured standing still (one window period of a facade grid aliased) is not."""
+    vo = StereoOdometry(seq.rectification, seq.vehicle_from_left)
+    dt = 0.1
+    for speed, measured, ok in ((25.0, 25.0 * (dt + 0.008), True), (8.0, 0.0, False), (8.0, 8.0 * dt - 0.1, True)):
+        model = make_transform(None, [0.0, 0.0, -speed * dt])  # cur_from_prev: the camera moved forward (z)
+        vo._velocity = (model, dt)
+        assert vo._plausible(make_transform(None, [0.0, 0.0, -measured]), model, dt) is ok, (speed, measured)
+    off = StereoOdometry(seq.rectification, seq.vehicle_from_left, OdometryConfig(max_accel_mps2=0.0))
+    off._velocity = (model, dt)
+    assert off._plausible(make_transform(None, [0.0, 0.0, 0.0]), model, dt)  # the test switched off

@@ -179,6 +179,9 @@ class OdometryConfig:
     # 2 g: beyond any ground vehicle's, far beyond the estimate's noise); hypotheses within it are preferred, and
     # when none is, turns of these many degrees about the vehicle's up axis seed more (0: no such test)
     max_accel_mps2: float = 20.0
+    # ... plus the model's speed times this much clock error of a frame's stamp (KITTI raw's camera stamps jitter by
+    # several ms; at 25 m/s, 10 ms is 0.25 m, more than the 2 g term's 0.2 m at 10 Hz)
+    stamp_jitter_ms: float = 10.0
     turn_sweep_deg: tuple[float, ...] = (-3.0, -1.5, 1.5, 3.0)
     two_view_ba: bool = True  # refine motion and the keyframe's points together in all four images
     ground_warp: bool = True  # track from keyframe images pre-warped by the predicted ground-plane homography
@@ -792,7 +795,9 @@ class StereoOdometry:
         if cur_from_key is None or self.config.max_accel_mps2 <= 0 or self._velocity is None or dt <= 0:
             return True
         t_prev = (cur_from_key @ invert(self._prev_from_key))[:3, 3]
-        return float(np.linalg.norm(t_prev - step_guess[:3, 3])) <= self.config.max_accel_mps2 * dt * dt
+        speed_mps = float(np.linalg.norm(step_guess[:3, 3])) / dt
+        bound_m = self.config.max_accel_mps2 * dt * dt + speed_mps * self.config.stamp_jitter_ms * 1e-3
+        return float(np.linalg.norm(t_prev - step_guess[:3, 3])) <= bound_m
 
     def _search_again(
         self,
