@@ -824,8 +824,8 @@ class StereoOdometry:
         attempt(np.eye(4), seeded=False)  # no seed: the full pyramid
         if not rank(max(found, key=rank))[0]:
             # Every hypothesis breaks the acceleration bound: the displacement is aliased (a repeated pattern
-            # along the motion, seeds a turn away). Without a gyro, sweep the turn about the vehicle's up axis
-            # with the model's displacement, as a gyro would seed it
+            # along the motion, seeds a turn away: the motion model's rotation when there is no gyro). Sweep the
+            # turn about the vehicle's up axis with the model's displacement, as a gyro would seed it
             up = self._rect_from_vehicle[:3, :3] @ np.array([0.0, 0.0, 1.0])
             for deg in self.config.turn_sweep_deg:
                 R = cv2.Rodrigues(up * np.radians(deg))[0] @ step_guess[:3, :3]
